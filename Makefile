@@ -1,0 +1,31 @@
+# make demo | make test | make bench — each creates .venv and installs what it needs (idempotent).
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.install-stamp
+# torch is pinned: 2.13.0 is a CPU build on these machines; an unpinned torch pulls a multi-GB CUDA build.
+TORCH  := torch==2.13.0
+
+.PHONY: install demo test bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet "$(TORCH)"
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: install
+	$(BIN)/lbdsil rollout --scenario scenarios/paper.toml --policy random --episodes 4 --seed 0
+
+test: install
+	$(BIN)/python -m pytest
+
+bench: install
+	$(BIN)/lbdsil bench env --num-envs 1,64,1024,4096
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,1 @@
+"""Throughput and latency benchmarks (run with `lbdsil bench ...`, never timed in tests)."""

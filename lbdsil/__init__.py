@@ -1,0 +1,1 @@
+"""lbdsil command line."""

@@ -1,0 +1,116 @@
+"""`lbdsil` console script: thin subcommands over run functions that tests call directly."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_SCENARIO = "scenarios/paper.toml"
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario TOML file (default: %(default)s)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set laser.efficiency=0.1 (repeatable)")
+
+
+def _scenario(args: argparse.Namespace):
+    from world_model import load_scenario
+    return load_scenario(args.scenario, args.overrides)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "env":
+        from benchmarks.env import bench_env
+        from lbdsil.perf import tune_allocator
+        report = bench_env(_scenario(args), args.num_envs, min_time_s=args.min_time)
+        report["allocator_tuned"] = tune_allocator() if not args.default_allocator else False
+        if args.json:
+            print(json.dumps(report))
+        else:
+            print(f"{'envs':>6} {'agent-steps/s':>15} {'kernel agent-steps/s':>22} {'ratio':>6}")
+            for r in report["results"]:
+                print(f"{r['num_envs']:>6} {r['agent_steps_per_s']:>15,} {r['kernel_agent_steps_per_s']:>22,} "
+                      f"{r['env_vs_kernel']:>6.2f}")
+    return 0
+
+
+def cmd_scenario(args: argparse.Namespace) -> int:
+    from world_model.summary import describe_scenario
+    sc = _scenario(args)
+    print(json.dumps(describe_scenario(sc), indent=2))
+    return 0
+
+
+def cmd_rollout(args: argparse.Namespace) -> int:
+    from lbdsil.rollout import rollout
+    report = rollout(_scenario(args), policy=args.policy, episodes=args.episodes, seed=args.seed)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"scenario {report['scenario']}: {report['episodes']} episode(s) of {report['slots']} slots, "
+              f"policy '{report['policy']}'")
+        print(f"  peak AoI  {report['peak_aoi_s']['mean']:.1f} s  (per episode {report['peak_aoi_s']['per_episode']})")
+        print(f"  mean AoI  {report['mean_aoi_s']['mean']:.1f} s")
+        print(f"  min battery {report['min_battery_fraction']:.1%}, dead UAVs {report['dead_uavs']}, "
+              f"collisions {report['collisions']}, geofence refusals {report['geofence_refusals']}")
+        print(f"  energy used {report['energy_used_j']:.0f} J, received {report['energy_received_j']:.0f} J")
+        print(f"  {report['agent_steps_per_s']:,.0f} agent-steps/s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lbdsil", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("bench", help="throughput/latency benchmarks")
+    p.add_argument("what", choices=["env"], help="what to benchmark")
+    _add_scenario_args(p)
+    p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
+    p.add_argument("--min-time", type=float, default=1.0, help="seconds to measure each case (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--default-allocator", action="store_true",
+                   help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
+    _add_scenario_args(p)
+    p.set_defaults(func=cmd_scenario)
+
+    p = sub.add_parser("rollout", help="run episodes of the batched env with a simple built-in policy")
+    _add_scenario_args(p)
+    p.add_argument("--policy", choices=["random", "hold"], default="random")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_rollout)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lbdsil.perf import tune_allocator
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "default_allocator", False):
+        tune_allocator()
+    try:
+        return args.func(args)
+    except ValueError as exc:
+        print(f"lbdsil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""`lbdsil rollout`: a few episodes of the batched env with a trivial built-in policy (demo, smoke)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from world_model import BatchedEnv, Scenario
+
+HOLD = 8
+
+
+def rollout(sc: Scenario, policy: str = "random", episodes: int = 4, seed: int = 0) -> dict:
+    if episodes < 1:
+        raise ValueError(f"--episodes = {episodes}: must be >= 1")
+    if policy == "hold" and not sc.actions.allow_hold:
+        raise ValueError("--policy hold needs the hold action: add --set actions.allow_hold=true")
+    env = BatchedEnv(sc, episodes)
+    rng = np.random.default_rng(seed)
+    res = env.reset(seed)
+    start = time.perf_counter()
+    while not res.done.all():
+        if policy == "random":
+            actions = rng.integers(0, env.n_actions, size=(episodes, env.n_uav))
+        elif policy == "hold":
+            actions = np.full((episodes, env.n_uav), HOLD)
+        else:
+            raise ValueError(f"unknown policy {policy!r}")
+        res = env.step(actions)
+    elapsed = time.perf_counter() - start
+    info = res.info
+    peak = info["peak_aoi_s"]
+    return {
+        "scenario": sc.name, "policy": policy, "episodes": episodes, "slots": sc.time.episode_slots,
+        "peak_aoi_s": {"mean": float(peak.mean()), "std": float(peak.std()), "per_episode": peak.tolist()},
+        "mean_aoi_s": {"mean": float(info["mean_aoi_s"].mean()), "std": float(info["mean_aoi_s"].std())},
+        "min_battery_fraction": float(info["min_energy_j"].min() / sc.uav.capacity_j),
+        "dead_uavs": int(info["dead"].sum()),
+        "collisions": int(info["collisions"].sum()),
+        "geofence_refusals": int(info["geofence_refusals"].sum()),
+        "energy_used_j": float(info["energy_used_j"].sum() / episodes),
+        "energy_received_j": float(info["energy_received_j"].sum() / episodes),
+        "agent_steps_per_s": sc.time.episode_slots * episodes * env.n_uav / elapsed,
+    }

@@ -1,0 +1,1 @@
+"""policy_runtime package (filled by later work; see docs/architecture.md)."""

@@ -1,0 +1,1 @@
+"""sil package (filled by later work; see docs/architecture.md)."""

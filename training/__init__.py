@@ -1,0 +1,1 @@
+"""training package (filled by later work; see docs/architecture.md)."""

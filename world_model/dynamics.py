@@ -1,0 +1,242 @@
+"""World state and the per-slot update: motion, collection/AoI, sensor energy, UAV energy ledger.
+
+`WorldModel` holds what a scenario fixes (constants, action table, LBD sites); `WorldState` holds
+batched arrays that change. `advance_slot` is the single update used by the batched env and the
+real-time world process; `apply_moves` turns discrete actions into positions for the env (the
+world process integrates continuous motion itself and calls `advance_slot` with the result).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import physics
+from .geometry import nearest_uav_in_range
+from .scenario import Scenario
+
+# Compass moves, index order N, NE, E, SE, S, SW, W, NW (x east, y north); index 8 is hold.
+ACTION_NAMES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW", "HOLD")
+_S = np.sqrt(0.5)
+ACTION_DIRECTIONS = np.array(
+    [[0, 1], [_S, _S], [1, 0], [_S, -_S], [0, -1], [-_S, -_S], [-1, 0], [-_S, _S], [0, 0]], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class WorldModel:
+    """Scenario constants compiled to arrays; build with `WorldModel.from_scenario`."""
+
+    scenario: Scenario
+    n_uav: int
+    n_sensor: int
+    n_actions: int
+    step_m: float
+    move_power_w: float
+    hover_power_w: float
+    center_m: np.ndarray            # (2,)
+    site_pos_m: np.ndarray          # (D, 3) distinct LBD positions
+    site_capacity: np.ndarray       # (D,) beams available at each site
+    site_lbd_ids: np.ndarray        # (D, max capacity) LBD index serving the k-th UAV at a site, -1 pad
+    comm_range_m: float             # horizontal range where eq. (1) gives rate * t_d >= V
+    start_pos_m: np.ndarray         # (U, 2)
+    faulty_from_slot: np.ndarray    # (S,) int, a large value for sensors that never fail
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> "WorldModel":
+        lbd = np.asarray(sc.laser.lbd_positions_m(), dtype=np.float64)
+        sites, inverse = np.unique(lbd, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        cap = np.array([sc.laser.beams_per_lbd * np.sum(inverse == k) for k in range(len(sites))])
+        table = np.full((len(sites), int(cap.max())), -1, dtype=np.int64)
+        for k in range(len(sites)):
+            ids = np.repeat(np.flatnonzero(inverse == k), sc.laser.beams_per_lbd)
+            table[k, : len(ids)] = ids
+        faulty = np.full(sc.sensors.count, np.iinfo(np.int64).max // 2, dtype=np.int64)
+        for sid, slot in zip(sc.sensors.faulty_ids, sc.sensors.faulty_from_slot):
+            faulty[sid] = min(faulty[sid], slot)
+        return cls(
+            scenario=sc,
+            n_uav=sc.uav.count,
+            n_sensor=sc.sensors.count,
+            n_actions=9 if sc.actions.allow_hold else 8,
+            step_m=sc.uav.speed_mps * sc.time.slot_s,
+            move_power_w=float(physics.propulsion_power_w(sc.uav.speed_mps, sc.rotor)),
+            hover_power_w=float(physics.propulsion_power_w(0.0, sc.rotor)),
+            center_m=np.asarray(sc.area.center_m, dtype=np.float64),
+            site_pos_m=sites,
+            site_capacity=cap,
+            site_lbd_ids=table,
+            comm_range_m=physics.communication_range_m(sc.uav.altitude_m, sc.sensors.update_bits,
+                                                       sc.time.slot_s, sc.sensors.tx_power_w, sc.channel),
+            start_pos_m=np.asarray(sc.uav.start_positions_m, dtype=np.float64),
+            faulty_from_slot=faulty,
+        )
+
+    def sensor_layout(self, seed: int | None = None) -> np.ndarray:
+        """(S, 2) sensor positions: the explicit list, or uniform in the flight area from a seed."""
+        sc = self.scenario.sensors
+        if sc.positions_m:
+            return np.asarray(sc.positions_m, dtype=np.float64)
+        rng = np.random.default_rng(sc.layout_seed if seed is None else seed)
+        r = self.scenario.area.radius_m * np.sqrt(rng.random(self.n_sensor))
+        theta = 2.0 * np.pi * rng.random(self.n_sensor)
+        return self.center_m + np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
+
+    def sensor_depleted(self, energy_j: np.ndarray) -> np.ndarray:
+        """Constraint (c): a sensor that could not afford a worst-case (one full slot) transmission."""
+        s = self.scenario.sensors
+        return energy_j - s.tx_power_w * self.scenario.time.slot_s < s.energy_threshold_j
+
+    def sensor_operational(self, slot: np.ndarray, energy_j: np.ndarray) -> np.ndarray:
+        """(B, S) bool: not faulty at `slot` (B,) and not depleted."""
+        return (slot[:, None] < self.faulty_from_slot[None, :]) & ~self.sensor_depleted(energy_j)
+
+
+@dataclass
+class WorldState:
+    """Batched mutable state; every array has the batch dimension first."""
+
+    slot: np.ndarray              # (B,) int, completed slots
+    uav_pos_m: np.ndarray         # (B, U, 2)
+    uav_energy_j: np.ndarray      # (B, U)
+    uav_alive: np.ndarray         # (B, U) bool
+    sensor_pos_m: np.ndarray      # (B, S, 2)
+    sensor_age_s: np.ndarray      # (B, S)
+    sensor_energy_j: np.ndarray   # (B, S)
+    peak_aoi_s: np.ndarray        # (B,) largest age reached so far by an operational sensor
+    aoi_sum_s: np.ndarray         # (B,) sum of end-of-slot ages of operational sensors
+    aoi_count: np.ndarray         # (B,) number of terms in aoi_sum_s
+
+    @classmethod
+    def initial(cls, model: WorldModel, sensor_pos_m: np.ndarray) -> "WorldState":
+        """Episode start: UAVs at their start positions with the initial energy, all ages 0."""
+        sc = model.scenario
+        if sensor_pos_m.ndim != 3 or sensor_pos_m.shape[1:] != (model.n_sensor, 2):
+            raise ValueError(f"sensor_pos_m has shape {sensor_pos_m.shape}, expected (B, {model.n_sensor}, 2)")
+        B = sensor_pos_m.shape[0]
+        return cls(
+            slot=np.zeros(B, dtype=np.int64),
+            uav_pos_m=np.broadcast_to(model.start_pos_m, (B, model.n_uav, 2)).copy(),
+            uav_energy_j=np.full((B, model.n_uav), sc.uav.capacity_j * sc.uav.initial_energy_fraction),
+            uav_alive=np.ones((B, model.n_uav), dtype=bool),
+            sensor_pos_m=np.array(sensor_pos_m, dtype=np.float64),
+            sensor_age_s=np.zeros((B, model.n_sensor)),
+            sensor_energy_j=np.full((B, model.n_sensor), sc.sensors.initial_energy_j),
+            peak_aoi_s=np.zeros(B),
+            aoi_sum_s=np.zeros(B),
+            aoi_count=np.zeros(B, dtype=np.int64),
+        )
+
+    def copy(self) -> "WorldState":
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)})
+
+    def mean_aoi_s(self) -> np.ndarray:
+        return self.aoi_sum_s / np.maximum(self.aoi_count, 1)
+
+
+@dataclass
+class SlotEvents:
+    """What happened in one slot (for rewards, metrics and telemetry)."""
+
+    operational: np.ndarray        # (B, S) bool, sensors able to send during the slot
+    ages_before_s: np.ndarray      # (B, S) ages just before collection
+    collected: np.ndarray          # (B, S) bool
+    collector: np.ndarray          # (B, S) int UAV index, -1 where not collected
+    collected_count: np.ndarray    # (B, U)
+    collected_age_s: np.ndarray    # (B, U) sum of the ages this UAV reset
+    charging_site: np.ndarray      # (B, U) int LBD site index, -1 if not charged
+    charging_lbd: np.ndarray       # (B, U) int LBD index, -1 if not charged
+    received_power_w: np.ndarray   # (B, U) laser power received, eq. (2)
+    flight_power_w: np.ndarray     # (B, U) propulsion power, eq. (4)
+    separation: np.ndarray         # (B, U) bool, constraint (e) violated
+    died: np.ndarray               # (B, U) bool, energy reached zero in this slot
+
+
+def apply_moves(model: WorldModel, state: WorldState, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discrete compass actions -> (new_pos_m (B,U,2), speed_mps (B,U), refused (B,U) bool).
+
+    A move that would leave the flight area is refused (the UAV hovers); dead UAVs stay put.
+    """
+    B, U = state.uav_alive.shape
+    if actions.shape != (B, U):
+        raise ValueError(f"actions have shape {actions.shape}, expected ({B}, {U})")
+    if actions.dtype.kind not in "iu":
+        raise ValueError(f"actions must be integer action indices, got dtype {actions.dtype}")
+    if actions.size and (actions.min() < 0 or actions.max() >= model.n_actions):
+        raise ValueError(f"actions must lie in [0, {model.n_actions}), got [{actions.min()}, {actions.max()}]")
+    target = state.uav_pos_m + model.step_m * ACTION_DIRECTIONS[actions]
+    ok = physics.inside_area(target, model.center_m, model.scenario.area.radius_m)
+    moving = actions != 8
+    refused = state.uav_alive & moving & ~ok
+    go = state.uav_alive & moving & ok
+    new_pos = np.where(go[..., None], target, state.uav_pos_m)
+    speed = np.where(go, model.scenario.uav.speed_mps, 0.0)
+    return new_pos, speed, refused
+
+
+def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, speed_mps: np.ndarray) -> SlotEvents:
+    """Advance every env by one slot of t_d seconds, in place.
+
+    Order within the slot: UAVs move to `new_pos_m` (flying at `speed_mps`); ages grow by t_d;
+    each operational sensor in range of a UAV that was alive at the slot start sends its update
+    to the nearest such UAV (highest rate, eq. 1) and its age resets; the energy ledger is
+    applied (flight eq. 4, reception, laser eq. 2, clamp at capacity); UAVs at zero energy die.
+    """
+    sc = model.scenario
+    t_d = sc.time.slot_s
+    B, U = state.uav_alive.shape
+    alive = state.uav_alive
+    pos = np.ascontiguousarray(np.where(alive[..., None], new_pos_m, state.uav_pos_m))
+    state.uav_pos_m = pos
+
+    # --- collection and AoI (eq. 1, generate-at-will) ---
+    operational = model.sensor_operational(state.slot, state.sensor_energy_j)
+    # The rate of eq. (1) falls strictly with horizontal distance at a fixed altitude, so
+    # "rate * t_d >= V" is "distance <= comm_range_m" and the best UAV is the nearest one.
+    nearest, best_d2 = nearest_uav_in_range(pos, alive, state.sensor_pos_m,
+                                            model.comm_range_m)
+    collected = (nearest >= 0) & operational
+    collector = np.where(collected, nearest, -1)
+
+    ages_before = state.sensor_age_s + t_d
+    peak_now = np.max(np.where(operational, ages_before, 0.0), axis=1)
+    state.peak_aoi_s = np.maximum(state.peak_aoi_s, peak_now)
+    state.sensor_age_s = np.where(collected, 0.0, ages_before)
+    state.aoi_sum_s = state.aoi_sum_s + np.sum(np.where(operational, state.sensor_age_s, 0.0), axis=1)
+    state.aoi_count = state.aoi_count + operational.sum(axis=1)
+
+    # Sensor transmit energy: P_i for the time on air V_i / R (<= t_d by the collection rule).
+    rate = physics.rate_bps(np.sqrt(best_d2[collected]), sc.uav.altitude_m, sc.sensors.tx_power_w, sc.channel)
+    energy_s = state.sensor_energy_j.copy()
+    energy_s[collected] -= sc.sensors.tx_power_w * sc.sensors.update_bits / rate
+    state.sensor_energy_j = energy_s
+
+    flat = (np.arange(B)[:, None] * U + collector)[collected]
+    collected_count = np.bincount(flat, minlength=B * U).reshape(B, U)
+    collected_age = np.bincount(flat, weights=ages_before[collected], minlength=B * U).reshape(B, U)
+
+    # --- laser charging (eq. 2), one beam per UAV, limited beams per LBD ---
+    site, lbd, dist_h = physics.assign_beams(pos, alive, model.site_pos_m, sc.laser.charging_radius_m,
+                                             model.site_lbd_ids)
+    charged = site >= 0
+    dz = sc.uav.altitude_m - model.site_pos_m[np.where(charged, site, 0), 2]
+    received = np.where(charged, physics.laser_power_w(np.sqrt(np.where(charged, dist_h, 0.0) ** 2 + dz**2),
+                                                       sc.laser), 0.0)
+
+    # --- energy ledger ---
+    flight_w = np.where(alive, physics.propulsion_power_w(speed_mps, sc.rotor), 0.0)
+    energy = state.uav_energy_j - flight_w * t_d - sc.uav.rx_energy_per_update_j * collected_count \
+        + received * t_d
+    energy = np.minimum(energy, sc.uav.capacity_j)
+    died = alive & (energy <= 0.0)
+    state.uav_energy_j = np.where(alive, np.maximum(energy, 0.0), state.uav_energy_j)
+    state.uav_alive = alive & ~died
+
+    separation = physics.separation_violations(pos, alive, sc.uav.min_separation_m)
+    state.slot = state.slot + 1
+    return SlotEvents(operational=operational, ages_before_s=ages_before, collected=collected,
+                      collector=collector, collected_count=collected_count, collected_age_s=collected_age,
+                      charging_site=site, charging_lbd=lbd, received_power_w=received,
+                      flight_power_w=flight_w, separation=separation, died=died)

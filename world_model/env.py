@@ -1,0 +1,114 @@
+"""Batched multi-UAV environment: the paper's POMDP over B independent copies of the world.
+
+Episodes have a fixed length of T slots, so every env in a batch ends together and `reset`
+starts the next round. Observations come from the one encoder in `observation.py`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import WorldModel, WorldState, advance_slot, apply_moves
+from .observation import (ObservationLayout, encode_global_state, encode_observations, global_state_dim,
+                          normalised_sensor_xy)
+from .rewards import RewardParts, compute_rewards
+from .scenario import Scenario
+
+
+@dataclass
+class StepResult:
+    obs: np.ndarray          # (B, U, obs_dim) float32 local observations
+    state: np.ndarray        # (B, state_dim) float32 global state
+    reward: np.ndarray       # (B, U) total reward
+    parts: RewardParts       # r_a, r_p, r_s and total, each (B, U)
+    done: np.ndarray         # (B,) bool, episode over (slot == T)
+    alive: np.ndarray        # (B, U) bool, UAVs still flying (use as the agent mask)
+    info: dict[str, np.ndarray]
+
+
+class BatchedEnv:
+    """B envs x N_U UAVs. `reset(seed)` then `step(actions)` with actions (B, U) ints."""
+
+    def __init__(self, scenario: Scenario, num_envs: int = 1):
+        if num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs}: must be >= 1")
+        self.scenario = scenario
+        self.model = WorldModel.from_scenario(scenario)
+        self.layout = ObservationLayout.from_scenario(scenario)
+        self.num_envs = num_envs
+        self.n_uav = self.model.n_uav
+        self.n_actions = self.model.n_actions
+        self.obs_dim = self.layout.dim
+        self.state_dim = global_state_dim(self.model.n_uav, self.model.n_sensor)
+        self.world: WorldState | None = None
+        self._zero_u = np.zeros((num_envs, self.n_uav), dtype=np.int64)
+
+    def layouts_for(self, seed: int) -> np.ndarray:
+        """(B, S, 2) sensor positions for a reset with `seed` (env b uses seed + b if per-episode)."""
+        if self.scenario.sensors.layout == "per_episode":
+            return np.stack([self.model.sensor_layout(seed + b) for b in range(self.num_envs)])
+        return np.broadcast_to(self.model.sensor_layout(), (self.num_envs, self.model.n_sensor, 2)).copy()
+
+    def reset(self, seed: int = 0) -> StepResult:
+        self.world = WorldState.initial(self.model, self.layouts_for(seed))
+        self._sensor_xy = normalised_sensor_xy(self.layout, self.world.sensor_pos_m)
+        self._collisions = self._zero_u.copy()
+        self._refusals = self._zero_u.copy()
+        self._energy_used_j = np.zeros((self.num_envs, self.n_uav))
+        self._energy_received_j = np.zeros((self.num_envs, self.n_uav))
+        self._min_energy_j = self.world.uav_energy_j.copy()
+        zeros = np.zeros((self.num_envs, self.n_uav))
+        parts = RewardParts(zeros, zeros, zeros, zeros)
+        return self._result(parts, extra={})
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        w = self.world
+        if w is None:
+            raise RuntimeError("call reset() before step()")
+        if np.any(w.slot >= self.scenario.time.episode_slots):
+            raise RuntimeError("episode is over: call reset()")
+        actions = np.asarray(actions)
+        alive_before = w.uav_alive.copy()
+        energy_before = w.uav_energy_j.copy()
+        new_pos, speed, refused = apply_moves(self.model, w, actions)
+        ev = advance_slot(self.model, w, new_pos, speed)
+        parts = compute_rewards(self.model, w, ev, refused, alive_before)
+        self._collisions += ev.separation
+        self._refusals += refused
+        t_d = self.scenario.time.slot_s
+        self._energy_received_j += ev.received_power_w * t_d
+        self._energy_used_j += ev.flight_power_w * t_d + self.scenario.uav.rx_energy_per_update_j * ev.collected_count
+        self._min_energy_j = np.minimum(self._min_energy_j, w.uav_energy_j)
+        extra = {
+            "refused": refused, "collision": ev.separation, "died": ev.died, "charging": ev.charging_site >= 0,
+            "received_power_w": ev.received_power_w, "collected": ev.collected_count,
+            "energy_delta_j": w.uav_energy_j - energy_before,
+        }
+        return self._result(parts, extra=extra)
+
+    def _result(self, parts: RewardParts, extra: dict) -> StepResult:
+        w = self.world
+        ok = self.model.sensor_operational(w.slot, w.sensor_energy_j)
+        obs = encode_observations(self.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
+                                  w.sensor_pos_m, w.sensor_age_s, ok)
+        state = encode_global_state(self.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
+                                    w.sensor_pos_m, w.sensor_age_s, ok, sensor_xy=self._sensor_xy)
+        info = {
+            "slot": w.slot.copy(),
+            "peak_aoi_s": w.peak_aoi_s.copy(),
+            "mean_aoi_s": w.mean_aoi_s(),
+            "energy_j": w.uav_energy_j.copy(),
+            "min_energy_j": self._min_energy_j.copy(),
+            "energy_used_j": self._energy_used_j.copy(),
+            "energy_received_j": self._energy_received_j.copy(),
+            "collisions": self._collisions.copy(),
+            "geofence_refusals": self._refusals.copy(),
+            "dead": ~w.uav_alive,
+            "sensor_ok": ok,
+            **extra,
+        }
+        done = w.slot >= self.scenario.time.episode_slots
+        return StepResult(obs=obs, state=state, reward=parts.total, parts=parts, done=done,
+                          alive=w.uav_alive.copy(), info=info)

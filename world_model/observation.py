@@ -1,0 +1,224 @@
+"""The one observation encoder (paper eq. 7) and the global state for centralised critics.
+
+The batched env and the per-UAV policy runtime both call `encode_observations`; the layout's
+`version` is recorded in exported policies and checked when they load. Change the feature set
+only together with OBS_LAYOUT_VERSION.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from numba import njit
+
+from .scenario import Scenario
+
+OBS_LAYOUT_VERSION = 1
+# Feature order; the compiled `_encode` writes exactly these (5 + 4 + 5 K [+ U] columns).
+OWN_FEATURES = ("x", "y", "energy", "alive", "time")
+CHARGE_FEATURES = ("site_dx", "site_dy", "boundary_dist", "inside")
+SENSOR_FEATURES = ("dx", "dy", "age", "ok", "present")
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Everything the encoder needs; all of it comes from the scenario."""
+
+    version: int
+    n_uav: int
+    max_sensors: int
+    radius_m: float
+    include_agent_id: bool
+    area_center_m: tuple[float, float]
+    area_radius_m: float
+    charging_radius_m: float
+    site_pos_m: tuple[tuple[float, float], ...]
+    capacity_j: float
+    episode_slots: int
+    slot_s: float
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> "ObservationLayout":
+        sites = sorted({(float(p[0]), float(p[1])) for p in sc.laser.lbd_positions_m()})
+        return cls(version=OBS_LAYOUT_VERSION, n_uav=sc.uav.count, max_sensors=sc.observation.max_sensors,
+                   radius_m=sc.observation.radius_m, include_agent_id=sc.observation.include_agent_id,
+                   area_center_m=tuple(sc.area.center_m), area_radius_m=sc.area.radius_m,
+                   charging_radius_m=sc.laser.charging_radius_m, site_pos_m=tuple(sites),
+                   capacity_j=sc.uav.capacity_j, episode_slots=sc.time.episode_slots, slot_s=sc.time.slot_s)
+
+    @property
+    def dim(self) -> int:
+        return len(OWN_FEATURES) + len(CHARGE_FEATURES) + self.max_sensors * len(SENSOR_FEATURES) \
+            + (self.n_uav if self.include_agent_id else 0)
+
+    def feature_names(self) -> list[str]:
+        names = [f"own.{f}" for f in OWN_FEATURES] + [f"charge.{f}" for f in CHARGE_FEATURES]
+        names += [f"sensor{k}.{f}" for k in range(self.max_sensors) for f in SENSOR_FEATURES]
+        if self.include_agent_id:
+            names += [f"agent_id.{i}" for i in range(self.n_uav)]
+        return names
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        """Stable hash of the layout (for artifact manifests)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
+    if arr.shape != shape:
+        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+
+
+def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray,
+                        uav_alive: np.ndarray, slot: np.ndarray, sensor_pos_m: np.ndarray,
+                        sensor_age_s: np.ndarray, sensor_ok: np.ndarray, *,
+                        agent_index: np.ndarray | None = None, sensor_known: np.ndarray | None = None) -> np.ndarray:
+    """Local observations (B, U, layout.dim) float32 for U observing UAVs.
+
+    uav_pos_m (B,U,2), uav_energy_j (B,U), uav_alive (B,U), slot (B,) completed slots;
+    sensor_pos_m (B,S,2), sensor_age_s (B,S), sensor_ok (B,S) the sensors' reported status.
+    agent_index (B,U): which UAV each row is (default 0..U-1). sensor_known (B,U,S): sensors this
+    UAV has a report of (the runtime's beacon table; default all). Sensors beyond `radius_m` are
+    not seen; of those seen, the K nearest fill the sensor block nearest first (ties: lower sensor
+    index first), the rest is zero.
+    """
+    B, U = uav_energy_j.shape
+    S = sensor_age_s.shape[1]
+    _check("uav_pos_m", uav_pos_m, (B, U, 2))
+    _check("uav_alive", uav_alive, (B, U))
+    _check("slot", slot, (B,))
+    _check("sensor_pos_m", sensor_pos_m, (B, S, 2))
+    _check("sensor_ok", sensor_ok, (B, S))
+    use_known = sensor_known is not None
+    if use_known:
+        _check("sensor_known", sensor_known, (B, U, S))
+    else:
+        sensor_known = np.ones((1, 1, 1), dtype=bool)  # placeholder: every sensor is known
+    if agent_index is None:
+        agent_index = np.broadcast_to(np.arange(U), (B, U))
+    _check("agent_index", agent_index, (B, U))
+    if layout.include_agent_id and (agent_index.min() < 0 or agent_index.max() >= layout.n_uav):
+        raise ValueError(f"agent_index must lie in [0, {layout.n_uav}), got {agent_index.min()}..{agent_index.max()}")
+    out = np.zeros((B, U, layout.dim), dtype=np.float32)
+    f64 = np.float64
+    _encode(np.ascontiguousarray(uav_pos_m, dtype=f64), np.ascontiguousarray(uav_energy_j, dtype=f64),
+            np.ascontiguousarray(uav_alive, dtype=np.bool_), np.ascontiguousarray(slot, dtype=np.int64),
+            np.ascontiguousarray(sensor_pos_m, dtype=f64), np.ascontiguousarray(sensor_age_s, dtype=f64),
+            np.ascontiguousarray(sensor_ok, dtype=np.bool_), np.ascontiguousarray(sensor_known, dtype=np.bool_),
+            use_known, np.ascontiguousarray(agent_index, dtype=np.int64), np.asarray(layout.area_center_m, dtype=f64),
+            float(layout.area_radius_m), np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
+            float(layout.charging_radius_m), float(layout.capacity_j), int(layout.episode_slots),
+            float(layout.slot_s), float(layout.radius_m), int(layout.max_sensors), bool(layout.include_agent_id),
+            out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, sensor_known,
+            use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j, episode_slots,
+            slot_s, radius_m, k, include_agent_id, out):  # pragma: no cover - compiled
+    """Fill out (B, U, dim) in the order of ObservationLayout.feature_names():
+    own      x, y (relative to the area centre, / area radius), energy / capacity, alive, slot / T;
+    charge   dx, dy to the nearest LBD site (/ area radius), (distance - R_c) / R_c, inside R_c;
+    sensors  k x [dx, dy (/ radio radius), age / (T t_d), ok, present], nearest first among the
+             known sensors within the radio radius (sorted insertion; ties keep the lower index);
+    agent id one-hot UAV index, if enabled.
+    """
+    B, U = uav_energy_j.shape
+    S = sensor_pos_m.shape[1]
+    D = site_pos_m.shape[0]
+    r2 = radius_m * radius_m
+    age_scale_s = episode_slots * slot_s
+    sensor_base = 9
+    dist = np.empty(k)
+    idx = np.empty(k, dtype=np.int64)
+    all_d2 = np.empty(S)
+    for b in range(B):
+        for u in range(U):
+            ux = uav_pos_m[b, u, 0]
+            uy = uav_pos_m[b, u, 1]
+            out[b, u, 0] = (ux - center_m[0]) / area_radius_m
+            out[b, u, 1] = (uy - center_m[1]) / area_radius_m
+            out[b, u, 2] = uav_energy_j[b, u] / capacity_j
+            out[b, u, 3] = 1.0 if uav_alive[b, u] else 0.0
+            out[b, u, 4] = slot[b] / episode_slots
+            best, best_d = 0, np.inf
+            for d in range(D):
+                dd = np.sqrt((site_pos_m[d, 0] - ux) ** 2 + (site_pos_m[d, 1] - uy) ** 2)
+                if dd < best_d:
+                    best, best_d = d, dd
+            out[b, u, 5] = (site_pos_m[best, 0] - ux) / area_radius_m
+            out[b, u, 6] = (site_pos_m[best, 1] - uy) / area_radius_m
+            out[b, u, 7] = (best_d - charging_radius_m) / charging_radius_m
+            out[b, u, 8] = 1.0 if best_d <= charging_radius_m else 0.0
+
+            for s in range(S):  # branch-free pass (vectorises); selection below touches few sensors
+                dx = sensor_pos_m[b, s, 0] - ux
+                dy = sensor_pos_m[b, s, 1] - uy
+                all_d2[s] = dx * dx + dy * dy
+            n = 0
+            for s in range(S):
+                d2 = all_d2[s]
+                if d2 > r2 or (n == k and d2 >= dist[k - 1]) or (use_known and not sensor_known[b, u, s]):
+                    continue
+                j = n if n < k else k - 1
+                while j > 0 and dist[j - 1] > d2:
+                    dist[j] = dist[j - 1]
+                    idx[j] = idx[j - 1]
+                    j -= 1
+                dist[j] = d2
+                idx[j] = s
+                if n < k:
+                    n += 1
+            for j in range(n):
+                s = idx[j]
+                o = sensor_base + 5 * j
+                out[b, u, o] = (sensor_pos_m[b, s, 0] - ux) / radius_m
+                out[b, u, o + 1] = (sensor_pos_m[b, s, 1] - uy) / radius_m
+                out[b, u, o + 2] = sensor_age_s[b, s] / age_scale_s
+                out[b, u, o + 3] = 1.0 if sensor_ok[b, s] else 0.0
+                out[b, u, o + 4] = 1.0
+            if include_agent_id:
+                out[b, u, sensor_base + 5 * k + agent_index[b, u]] = 1.0
+
+
+def global_state_dim(n_uav: int, n_sensor: int) -> int:
+    return 4 * n_uav + 4 * n_sensor + 1
+
+
+def encode_global_state(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray,
+                        uav_alive: np.ndarray, slot: np.ndarray, sensor_pos_m: np.ndarray,
+                        sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
+                        sensor_xy: np.ndarray | None = None) -> np.ndarray:
+    """Global state S_t (eq. 6) for centralised critics: (B, 4U + 4S + 1) float32, in blocks:
+    UAV x, y (U each, interleaved per UAV), UAV energy fraction (U), alive (U); sensor x, y
+    (interleaved, 2S), age fraction (S), status (S); time fraction (1). `sensor_xy` may pass the
+    sensor block precomputed by `normalised_sensor_xy` (sensors do not move within an episode).
+    """
+    B, U = uav_energy_j.shape
+    S = sensor_age_s.shape[1]
+    center = np.asarray(layout.area_center_m)
+    out = np.empty((B, global_state_dim(U, S)), dtype=np.float32)
+    out[:, 0: 2 * U] = ((uav_pos_m - center) / layout.area_radius_m).reshape(B, 2 * U)
+    out[:, 2 * U: 3 * U] = uav_energy_j / layout.capacity_j
+    out[:, 3 * U: 4 * U] = uav_alive
+    o = 4 * U
+    out[:, o: o + 2 * S] = normalised_sensor_xy(layout, sensor_pos_m) if sensor_xy is None else sensor_xy
+    out[:, o + 2 * S: o + 3 * S] = sensor_age_s / (layout.episode_slots * layout.slot_s)
+    out[:, o + 3 * S: o + 4 * S] = sensor_ok
+    out[:, -1] = slot / layout.episode_slots
+    return out
+
+
+def normalised_sensor_xy(layout: ObservationLayout, sensor_pos_m: np.ndarray) -> np.ndarray:
+    """(B, 2S) float32 sensor positions relative to the area centre, / area radius."""
+    B = sensor_pos_m.shape[0]
+    center = np.asarray(layout.area_center_m)
+    return ((sensor_pos_m - center) / layout.area_radius_m).reshape(B, -1).astype(np.float32)

@@ -1,0 +1,58 @@
+"""Reward of eq. (10)-(11): r = alpha r_a + beta r_p + gamma r_s, components kept apart.
+
+r_a (AoI, shared by the fleet): -(w * max age + (1 - w) * mean age) / (T t_d) over operational
+    sensors at the end of the slot, so it lies in [-1, 0].
+r_s (collection, per UAV): sum of the ages this UAV reset in the slot, / (T t_d).
+r_p (energy and constraints, per UAV), eq. (10) with d_c the distance still to fly:
+    E <= E_phi: -d_c * pen_low_per_m, d_c = distance to the charging-area boundary from outside;
+    E == E   : -d_c * pen_full_per_m, d_c = distance to the boundary from inside (leave when full);
+    otherwise r_0; plus -geofence_penalty per refused move, -collision_penalty per slot in
+    violation of the separation d, -death_penalty in the slot the UAV runs dry.
+UAVs dead at the start of the slot get 0. The evaluation metric is peak AoI, never this reward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import SlotEvents, WorldModel, WorldState
+
+
+@dataclass
+class RewardParts:
+    aoi: np.ndarray          # r_a (B, U)
+    penalty: np.ndarray      # r_p (B, U)
+    collection: np.ndarray   # r_s (B, U)
+    total: np.ndarray        # alpha r_a + beta r_p + gamma r_s (B, U)
+
+
+def nearest_site_distance_m(model: WorldModel, pos_m: np.ndarray) -> np.ndarray:
+    """(B, U) horizontal distance to the nearest LBD site."""
+    d = pos_m[:, :, None, :] - model.site_pos_m[None, None, :, :2]
+    return np.sqrt(np.min(d[..., 0] ** 2 + d[..., 1] ** 2, axis=2))
+
+
+def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refused: np.ndarray,
+                    alive_before: np.ndarray) -> RewardParts:
+    sc = model.scenario
+    rc = sc.reward
+    horizon_s = sc.time.episode_slots * sc.time.slot_s
+    ages = np.where(ev.operational, state.sensor_age_s, 0.0)
+    n_ok = np.maximum(ev.operational.sum(axis=1), 1)
+    fleet = rc.aoi_max_weight * ages.max(axis=1) + (1.0 - rc.aoi_max_weight) * ages.sum(axis=1) / n_ok
+    r_a = np.where(alive_before, -(fleet / horizon_s)[:, None], 0.0)
+    r_s = np.where(alive_before, ev.collected_age_s / horizon_s, 0.0)
+
+    rcharge = sc.laser.charging_radius_m
+    dist = nearest_site_distance_m(model, state.uav_pos_m)
+    energy = state.uav_energy_j
+    low = energy <= rc.low_energy_fraction * sc.uav.capacity_j
+    full = energy >= sc.uav.capacity_j
+    r_p = np.where(low, -np.maximum(dist - rcharge, 0.0) * rc.pen_low_per_m,
+                   np.where(full, -np.maximum(rcharge - dist, 0.0) * rc.pen_full_per_m, rc.r0))
+    r_p = r_p - rc.geofence_penalty * refused - rc.collision_penalty * ev.separation
+    r_p = np.where(alive_before, r_p - rc.death_penalty * ev.died, 0.0)
+    total = rc.alpha * r_a + rc.beta * r_p + rc.gamma * r_s
+    return RewardParts(aoi=r_a, penalty=r_p, collection=r_s, total=total)

@@ -1,0 +1,453 @@
+"""Scenario: every number the system model needs, as frozen dataclasses loaded from TOML.
+
+Values the paper gives (Table III) are in `scenarios/paper.toml`; values it leaves open are
+marked there and explained in `docs/assumptions.md`. Unknown keys and invalid values raise
+`ValueError` naming the field (``section.field``) and the value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+def _fail(name: str, value: Any, why: str) -> None:
+    raise ValueError(f"{name} = {value!r}: {why}")
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        _fail(name, value, "must be a finite number > 0")
+
+
+def _non_negative(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        _fail(name, value, "must be a finite number >= 0")
+
+
+def _unit_interval(name: str, value: float, *, open_low: bool = True) -> None:
+    ok = math.isfinite(value) and (value > 0 if open_low else value >= 0) and value <= 1
+    if not ok:
+        _fail(name, value, "must lie in (0, 1]" if open_low else "must lie in [0, 1]")
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    slot_s: float = 1.0
+    """Slot length t_d in seconds (Table III: 1 s)."""
+    episode_slots: int = 600
+    """Episode length T in slots (assumption: the paper gives none)."""
+
+    def validate(self, p: str = "time") -> None:
+        _positive(f"{p}.slot_s", self.slot_s)
+        if self.episode_slots < 1:
+            _fail(f"{p}.episode_slots", self.episode_slots, "must be >= 1")
+
+
+@dataclass(frozen=True)
+class AreaConfig:
+    center_m: tuple[float, float] = (0.0, 0.0)
+    """Centre of the circular flight area (x east, y north), metres."""
+    radius_m: float = 500.0
+    """Flight-area radius; constraint (f) makes it 2 R_c around the LBD site."""
+
+    def validate(self, p: str = "area") -> None:
+        if len(self.center_m) != 2:
+            _fail(f"{p}.center_m", self.center_m, "must be [x, y]")
+        _positive(f"{p}.radius_m", self.radius_m)
+
+
+@dataclass(frozen=True)
+class UavConfig:
+    count: int = 4
+    """Number of UAVs N_U."""
+    altitude_m: float = 80.0
+    """Fixed flight altitude H."""
+    speed_mps: float = 5.0
+    """Cruise speed v; one move covers speed_mps * slot_s metres."""
+    capacity_j: float = 30000.0
+    """Battery capacity E_u (Table III) in joules."""
+    initial_energy_fraction: float = 0.6
+    """Energy at episode start as a fraction of capacity (paper: 60 %)."""
+    start_positions_m: tuple[tuple[float, float], ...] = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+    """Horizontal start position of each UAV, metres (paper: (±1,0), (0,±1))."""
+    min_separation_m: float = 1.0
+    """Separation d of constraint (e); must be below the start spacing (√2 m in the paper)."""
+    rx_energy_per_update_j: float = 0.5
+    """UAV energy spent receiving one status update (communication part of the ledger)."""
+
+    def validate(self, p: str = "uav") -> None:
+        if self.count < 1:
+            _fail(f"{p}.count", self.count, "must be >= 1")
+        _positive(f"{p}.altitude_m", self.altitude_m)
+        _positive(f"{p}.speed_mps", self.speed_mps)
+        _positive(f"{p}.capacity_j", self.capacity_j)
+        _unit_interval(f"{p}.initial_energy_fraction", self.initial_energy_fraction)
+        if len(self.start_positions_m) != self.count:
+            _fail(f"{p}.start_positions_m", self.start_positions_m, f"needs one [x, y] per UAV ({self.count})")
+        for i, xy in enumerate(self.start_positions_m):
+            if len(xy) != 2 or not all(math.isfinite(c) for c in xy):
+                _fail(f"{p}.start_positions_m[{i}]", xy, "must be a finite [x, y]")
+        _non_negative(f"{p}.min_separation_m", self.min_separation_m)
+        _non_negative(f"{p}.rx_energy_per_update_j", self.rx_energy_per_update_j)
+
+
+@dataclass(frozen=True)
+class RotorConfig:
+    """Rotary-wing propulsion model, eq. (4) (Zeng et al. 2019); Table III constants."""
+
+    blade_profile_power_w: float = 14.7517
+    """P_alpha: blade profile power in hover."""
+    induced_power_w: float = 41.5409
+    """P_beta: induced power in hover."""
+    tip_speed_mps: float = 80.0
+    """v_tip: rotor blade tip speed."""
+    mean_induced_velocity_mps: float = 5.0463
+    """v_0: mean rotor induced velocity in hover."""
+    fuselage_drag_ratio: float = 0.5009
+    """d_0."""
+    air_density_kgpm3: float = 1.225
+    """rho."""
+    rotor_solidity: float = 0.1248
+    """omega (s in Zeng et al.)."""
+    rotor_disc_area_m2: float = 0.1256
+    """A."""
+
+    def validate(self, p: str = "rotor") -> None:
+        for f in dataclasses.fields(self):
+            _positive(f"{p}.{f.name}", getattr(self, f.name))
+
+
+@dataclass(frozen=True)
+class LaserConfig:
+    count: int = 10
+    """Number of LBDs N_D."""
+    positions_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0),)
+    """LBD positions [x, y, z]; one entry is shared by all LBDs (co-located, as in the paper)."""
+    beams_per_lbd: int = 1
+    """UAVs one LBD can charge at once; each UAV takes at most one beam."""
+    power_w: float = 1000.0
+    """Laser power P_L."""
+    efficiency: float = 0.15
+    """Laser-to-electricity conversion efficiency eta_le."""
+    attenuation_per_m: float = 1e-6
+    """Attenuation coefficient delta of eq. (2), 1/m."""
+    charging_radius_m: float = 250.0
+    """Horizontal radius R_c of the charging area around each LBD."""
+
+    def validate(self, p: str = "laser") -> None:
+        if self.count < 1:
+            _fail(f"{p}.count", self.count, "must be >= 1")
+        if len(self.positions_m) not in (1, self.count):
+            _fail(f"{p}.positions_m", self.positions_m, f"needs 1 shared or {self.count} [x, y, z] entries")
+        for i, xyz in enumerate(self.positions_m):
+            if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
+                _fail(f"{p}.positions_m[{i}]", xyz, "must be a finite [x, y, z]")
+        if self.beams_per_lbd < 1:
+            _fail(f"{p}.beams_per_lbd", self.beams_per_lbd, "must be >= 1")
+        _positive(f"{p}.power_w", self.power_w)
+        _unit_interval(f"{p}.efficiency", self.efficiency)
+        _non_negative(f"{p}.attenuation_per_m", self.attenuation_per_m)
+        _positive(f"{p}.charging_radius_m", self.charging_radius_m)
+
+    def lbd_positions_m(self) -> tuple[tuple[float, float, float], ...]:
+        """One position per LBD (a single entry is broadcast)."""
+        if len(self.positions_m) == 1:
+            return self.positions_m * self.count
+        return self.positions_m
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """Eq. (1) air-to-ground channel; only beta0/sigma^2 is in Table III."""
+
+    bandwidth_hz: float = 1e6
+    """W."""
+    snr_ref_db: float = 80.0
+    """beta_0 / sigma^2 at 1 m (Table III: 80 dB)."""
+    path_loss_exponent: float = 2.0
+    """alpha of eq. (1)."""
+    los_b1: float = 9.61
+    """Al-Hourani LoS constant b1 (urban), elevation in degrees."""
+    los_b2: float = 0.16
+    """Al-Hourani LoS constant b2 (urban)."""
+    excess_loss_los_db: float = 1.0
+    """eta_LoS; mu_LoS = 10^(-eta_LoS/10)."""
+    excess_loss_nlos_db: float = 20.0
+    """eta_NLoS; mu_NLoS = 10^(-eta_NLoS/10)."""
+
+    def validate(self, p: str = "channel") -> None:
+        _positive(f"{p}.bandwidth_hz", self.bandwidth_hz)
+        if not math.isfinite(self.snr_ref_db):
+            _fail(f"{p}.snr_ref_db", self.snr_ref_db, "must be finite")
+        _positive(f"{p}.path_loss_exponent", self.path_loss_exponent)
+        _positive(f"{p}.los_b1", self.los_b1)
+        _positive(f"{p}.los_b2", self.los_b2)
+        _non_negative(f"{p}.excess_loss_los_db", self.excess_loss_los_db)
+        _non_negative(f"{p}.excess_loss_nlos_db", self.excess_loss_nlos_db)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    count: int = 50
+    """Number of IoT sensors N_S."""
+    layout: str = "fixed"
+    """'fixed': one layout from layout_seed (or positions_m); 'per_episode': a new layout every reset."""
+    layout_seed: int = 0
+    """Seed of the uniform-in-area sensor layout."""
+    positions_m: tuple[tuple[float, float], ...] = ()
+    """Explicit sensor positions [x, y]; empty means drawn from layout_seed."""
+    update_bits: float = 9.6e6
+    """V_i: size of one status update; collected in a slot when rate * slot_s >= update_bits."""
+    tx_power_w: float = 0.1
+    """P_i: sensor transmit power."""
+    initial_energy_j: float = 100.0
+    """E_i: sensor battery at episode start."""
+    energy_threshold_j: float = 1.0
+    """E_theta of constraint (c): a sensor never transmits below this reserve."""
+    faulty_ids: tuple[int, ...] = ()
+    """Sensors that fail during the episode (send nothing from faulty_from_slot on)."""
+    faulty_from_slot: tuple[int, ...] = ()
+    """Slot from which each sensor of faulty_ids is faulty (0 = from the start)."""
+
+    def validate(self, p: str = "sensors", area: AreaConfig | None = None) -> None:
+        if self.count < 1:
+            _fail(f"{p}.count", self.count, "must be >= 1")
+        if self.layout not in ("fixed", "per_episode"):
+            _fail(f"{p}.layout", self.layout, "must be 'fixed' or 'per_episode'")
+        if self.positions_m:
+            if len(self.positions_m) != self.count:
+                _fail(f"{p}.positions_m", f"{len(self.positions_m)} entries", f"needs {self.count} (sensors.count)")
+            if self.layout != "fixed":
+                _fail(f"{p}.layout", self.layout, "explicit positions_m require layout = 'fixed'")
+            for i, xy in enumerate(self.positions_m):
+                if len(xy) != 2 or not all(math.isfinite(c) for c in xy):
+                    _fail(f"{p}.positions_m[{i}]", xy, "must be a finite [x, y]")
+                if area is not None and math.dist(xy, area.center_m) > area.radius_m:
+                    _fail(f"{p}.positions_m[{i}]", xy, f"lies outside the flight area (radius {area.radius_m} m)")
+        _positive(f"{p}.update_bits", self.update_bits)
+        _positive(f"{p}.tx_power_w", self.tx_power_w)
+        _positive(f"{p}.initial_energy_j", self.initial_energy_j)
+        _non_negative(f"{p}.energy_threshold_j", self.energy_threshold_j)
+        if len(self.faulty_ids) != len(self.faulty_from_slot):
+            _fail(f"{p}.faulty_from_slot", self.faulty_from_slot, "needs one slot per entry of faulty_ids")
+        for i, sid in enumerate(self.faulty_ids):
+            if not 0 <= sid < self.count:
+                _fail(f"{p}.faulty_ids[{i}]", sid, f"must be a sensor index in [0, {self.count})")
+        for i, s in enumerate(self.faulty_from_slot):
+            if s < 0:
+                _fail(f"{p}.faulty_from_slot[{i}]", s, "must be >= 0")
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    radius_m: float = 200.0
+    """A UAV observes the sensors within this horizontal radio range."""
+    max_sensors: int = 10
+    """K: the K nearest sensors in range fill a fixed, masked block of the observation."""
+    include_agent_id: bool = True
+    """Append a one-hot UAV index (for a policy shared across UAVs)."""
+
+    def validate(self, p: str = "observation") -> None:
+        _positive(f"{p}.radius_m", self.radius_m)
+        if self.max_sensors < 1:
+            _fail(f"{p}.max_sensors", self.max_sensors, "must be >= 1")
+
+
+@dataclass(frozen=True)
+class ActionConfig:
+    allow_hold: bool = False
+    """Add a ninth action 'hold' (hover in place) to the paper's eight compass moves."""
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Eq. (10)-(11): r = alpha r_a + beta r_p + gamma r_s (definitions in docs/assumptions.md)."""
+
+    alpha: float = 1.0
+    """Weight of the AoI reward r_a."""
+    beta: float = 1.0
+    """Weight of the energy/constraint penalty r_p."""
+    gamma: float = 1.0
+    """Weight of the collection reward r_s."""
+    aoi_max_weight: float = 0.5
+    """r_a blends the fleet's maximum age (this weight) and mean age (1 - this weight)."""
+    low_energy_fraction: float = 0.2
+    """E_phi as a fraction of capacity: below it r_p = -d_c * pen_low_per_m."""
+    pen_low_per_m: float = 0.004
+    """r_pen1 of eq. (10), per metre of distance d_c still to fly into the charging area."""
+    pen_full_per_m: float = 0.002
+    """r_pen2 of eq. (10), per metre a full UAV still has to fly to leave the charging area."""
+    r0: float = 0.005
+    """r_0 of eq. (10): per-slot reward of a live UAV with energy between E_phi and full."""
+    geofence_penalty: float = 0.1
+    """Added to r_p (negated) when a move that would leave the flight area is refused."""
+    collision_penalty: float = 1.0
+    """Added to r_p (negated) for each slot a UAV is closer than min_separation_m to another."""
+    death_penalty: float = 10.0
+    """Added to r_p (negated) once, in the slot a UAV's energy reaches zero."""
+
+    def validate(self, p: str = "reward") -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name == "r0":
+                if not math.isfinite(v):
+                    _fail(f"{p}.r0", v, "must be finite")
+            elif f.name == "aoi_max_weight":
+                _unit_interval(f"{p}.{f.name}", v, open_low=False)
+            elif f.name == "low_energy_fraction":
+                if not 0 <= v < 1:
+                    _fail(f"{p}.{f.name}", v, "must lie in [0, 1)")
+            else:
+                _non_negative(f"{p}.{f.name}", v)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "paper"
+    """Label used in logs and artifacts."""
+    time: TimeConfig = field(default_factory=TimeConfig)
+    area: AreaConfig = field(default_factory=AreaConfig)
+    uav: UavConfig = field(default_factory=UavConfig)
+    rotor: RotorConfig = field(default_factory=RotorConfig)
+    laser: LaserConfig = field(default_factory=LaserConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    actions: ActionConfig = field(default_factory=ActionConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def validate(self) -> "Scenario":
+        self.time.validate()
+        self.area.validate()
+        self.uav.validate()
+        self.rotor.validate()
+        self.laser.validate()
+        self.channel.validate()
+        self.sensors.validate(area=self.area)
+        self.observation.validate()
+        self.reward.validate()
+        for i, xy in enumerate(self.uav.start_positions_m):
+            if math.dist(xy, self.area.center_m) > self.area.radius_m:
+                _fail(f"uav.start_positions_m[{i}]", xy, "lies outside the flight area")
+        pos = self.uav.start_positions_m
+        for i in range(len(pos)):
+            for j in range(i + 1, len(pos)):
+                if math.dist(pos[i], pos[j]) <= self.uav.min_separation_m:
+                    _fail("uav.min_separation_m", self.uav.min_separation_m,
+                          f"UAVs {i} and {j} start only {math.dist(pos[i], pos[j]):.3f} m apart")
+        for i, sl in enumerate(self.sensors.faulty_from_slot):
+            if sl > self.time.episode_slots:
+                _fail(f"sensors.faulty_from_slot[{i}]", sl, "lies after the episode end")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# --- loading -------------------------------------------------------------------------------------
+
+
+def _convert(name: str, value: Any, tp: Any) -> Any:
+    """Convert a TOML value to the annotated field type, or raise naming the field."""
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        if not isinstance(value, bool):
+            _fail(name, value, "must be true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            _fail(name, value, "must be an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            _fail(name, value, "must be a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            _fail(name, value, "must be a string")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            _fail(name, value, "must be a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(f"{name}[{i}]", v, args[0]) for i, v in enumerate(value))
+        if len(value) != len(args):
+            _fail(name, value, f"must have {len(args)} entries")
+        return tuple(_convert(f"{name}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args)))
+    raise TypeError(f"unsupported field type {tp!r} for {name}")
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            where = f"{prefix}.{key}" if prefix else key
+            raise ValueError(f"{where}: unknown key (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for key, value in data.items():
+        tp = hints[key]
+        where = f"{prefix}.{key}" if prefix else key
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                _fail(where, value, "must be a table")
+            kwargs[key] = _build(tp, value, where)
+        else:
+            kwargs[key] = _convert(where, value, tp)
+    return cls(**kwargs)
+
+
+def _parse_override(item: str) -> tuple[list[str], Any]:
+    if "=" not in item:
+        raise ValueError(f"--set {item!r}: expected key=value, e.g. laser.efficiency=0.1")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ValueError(f"--set {item!r}: bad key {key!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # bare words are strings: --set sensors.layout=per_episode
+    return key.split("."), value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Apply `key.sub=value` strings (TOML literals) to a raw scenario dict."""
+    out = dict(data)
+    for item in overrides:
+        path, value = _parse_override(item)
+        node = out
+        for part in path[:-1]:
+            child = node.get(part, {})
+            if not isinstance(child, dict):
+                raise ValueError(f"--set {item!r}: {part!r} is not a table")
+            node[part] = dict(child)
+            node = node[part]
+        node[path[-1]] = value
+    return out
+
+
+def scenario_from_dict(data: dict[str, Any], overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    return _build(Scenario, apply_overrides(data, overrides), "").validate()
+
+
+def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Load, override and validate a scenario TOML file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"scenario file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: invalid TOML: {exc}") from None
+    try:
+        return scenario_from_dict(data, overrides)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
