@@ -1,0 +1,58 @@
+"""The console script: JSON shapes, exit codes and error messages."""
+
+import json
+
+import pytest
+
+from lbdsil.cli import main
+from tests.conftest import PAPER_TOML
+
+
+def test_bench_env_json_shape(capsys):
+    assert main(["bench", "env", "--scenario", str(PAPER_TOML), "--num-envs", "1,8", "--min-time", "0.01",
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [r["num_envs"] for r in report["results"]] == [1, 8]
+    for r in report["results"]:
+        assert r["agent_steps_per_s"] > 0 and r["kernel_agent_steps_per_s"] > 0
+        assert r["env_steps"] >= 5 and r["kernel_steps"] >= 5
+
+
+def test_rollout_reports_peak_aoi(capsys):
+    assert main(["rollout", "--scenario", str(PAPER_TOML), "--episodes", "2", "--json",
+                 "--set", "time.episode_slots=40"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["episodes"] == 2 and len(report["peak_aoi_s"]["per_episode"]) == 2
+    # in 40 slots no UAV gets near every sensor, so the peak is the episode length
+    assert report["peak_aoi_s"]["mean"] == 40.0
+    assert report["dead_uavs"] == 0
+
+
+def test_scenario_command_prints_derived_values(capsys):
+    assert main(["scenario", "--scenario", str(PAPER_TOML)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["derived"]["hover_power_w"] == pytest.approx(56.2926)
+    assert out["derived"]["laser_power_above_lbd_w"] == pytest.approx(149.988, abs=1e-3)
+    assert out["scenario"]["uav"]["count"] == 4
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["scenario", "--set", "uav.speed_mps=-2"], "uav.speed_mps = -2.0: must be a finite number > 0"),
+    (["scenario", "--scenario", "missing.toml"], "scenario file not found: missing.toml"),
+    (["rollout", "--policy", "hold"], "needs the hold action"),
+    (["rollout", "--episodes", "0"], "--episodes = 0"),
+])
+def test_errors_exit_2_with_a_message(argv, message, capsys):
+    if "--scenario" not in argv:
+        argv = argv + ["--scenario", str(PAPER_TOML)]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value, message", [("0,abc", "expected comma-separated integers, got '0,abc'"),
+                                            ("0,4", "expected positive integers, got '0,4'")])
+def test_bad_num_envs_is_an_argparse_error(value, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "env", "--num-envs", value])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err

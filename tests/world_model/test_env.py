@@ -1,0 +1,116 @@
+"""Batched env: determinism, batched == loop of single envs, API contract and errors."""
+
+import numpy as np
+import pytest
+
+from tests.conftest import make_scenario
+from world_model import BatchedEnv, encode_observations
+
+
+def rollout(env, seed, actions):
+    out = [env.reset(seed)]
+    for a in actions:
+        out.append(env.step(a))
+    return out
+
+
+def random_actions(env, n, seed):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, env.n_actions, size=(env.num_envs, env.n_uav)) for _ in range(n)]
+
+
+def assert_same(a, b):
+    np.testing.assert_array_equal(a.obs, b.obs)
+    np.testing.assert_array_equal(a.state, b.state)
+    np.testing.assert_array_equal(a.reward, b.reward)
+    for name in ("aoi", "penalty", "collection"):
+        np.testing.assert_array_equal(getattr(a.parts, name), getattr(b.parts, name))
+    for key in a.info:
+        np.testing.assert_array_equal(a.info[key], b.info[key], err_msg=key)
+
+
+def test_same_seed_and_actions_give_identical_trajectories():
+    sc = make_scenario("time.episode_slots=120", "sensors.layout=per_episode")
+    env1, env2 = BatchedEnv(sc, 3), BatchedEnv(sc, 3)
+    acts = random_actions(env1, 120, seed=5)
+    for a, b in zip(rollout(env1, 11, acts), rollout(env2, 11, acts)):
+        assert_same(a, b)
+
+
+def test_batched_equals_loop_of_single_envs():
+    sc = make_scenario("time.episode_slots=150", "sensors.layout=per_episode", "actions.allow_hold=true",
+                       "uav.initial_energy_fraction=0.05", "uav.start_positions_m=[[400,0],[-400,0],[0,400],[0,-30]]")
+    B = 4
+    batched = BatchedEnv(sc, B)
+    acts = random_actions(batched, 150, seed=2)
+    big = rollout(batched, 100, acts)
+    assert big[-1].info["dead"].any()  # low start energy: the death path is exercised too
+    for b in range(B):
+        single = rollout(BatchedEnv(sc, 1), 100 + b, [a[b: b + 1] for a in acts])
+        for t, (x, y) in enumerate(zip(big, single)):
+            np.testing.assert_array_equal(x.obs[b], y.obs[0], err_msg=f"env {b} slot {t}")
+            np.testing.assert_array_equal(x.state[b], y.state[0])
+            np.testing.assert_array_equal(x.reward[b], y.reward[0])
+            for key in x.info:
+                np.testing.assert_array_equal(x.info[key][b], y.info[key][0], err_msg=key)
+
+
+def test_fixed_layout_ignores_seed_and_per_episode_layout_uses_it():
+    fixed = BatchedEnv(make_scenario(), 2)
+    a, b = fixed.layouts_for(0), fixed.layouts_for(7)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a[0], a[1])
+    per = BatchedEnv(make_scenario("sensors.layout=per_episode"), 2)
+    c = per.layouts_for(3)
+    assert not np.array_equal(c[0], c[1])
+    np.testing.assert_array_equal(c[1], per.layouts_for(4)[0])
+    r = np.linalg.norm(c, axis=-1)
+    assert r.max() <= 500.0
+
+
+def test_step_contract_shapes_rewards_and_done():
+    sc = make_scenario("time.episode_slots=5")
+    env = BatchedEnv(sc, 2)
+    res = env.reset(0)
+    assert res.obs.shape == (2, 4, env.obs_dim) and res.obs.dtype == np.float32
+    assert res.state.shape == (2, env.state_dim) == (2, 4 * 4 + 4 * 50 + 1)
+    assert not res.done.any()
+    for t in range(5):
+        res = env.step(np.full((2, 4), t % 8))
+        p = res.parts
+        np.testing.assert_allclose(res.reward, 1.0 * p.aoi + 1.0 * p.penalty + 1.0 * p.collection)
+        assert np.all(p.aoi <= 0) and np.all(p.aoi >= -1) and np.all(p.collection >= 0)
+    assert res.done.all()
+    w = env.world
+    ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+    direct = encode_observations(env.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
+                                 w.sensor_pos_m, w.sensor_age_s, ok)
+    np.testing.assert_array_equal(res.obs, direct)  # the env uses the one encoder, nothing else
+    with pytest.raises(RuntimeError, match="episode is over"):
+        env.step(np.zeros((2, 4), dtype=np.int64))
+
+
+def test_aoi_reward_is_the_normalised_fleet_age():
+    sc = make_scenario("time.episode_slots=20")
+    env = BatchedEnv(sc, 1)
+    env.reset(0)
+    for _ in range(20):
+        res = env.step(np.zeros((1, 4), dtype=np.int64))
+    ages = env.world.sensor_age_s[0]
+    expected = -(0.5 * ages.max() + 0.5 * ages.mean()) / 20.0
+    assert res.parts.aoi[0].tolist() == pytest.approx([expected] * 4)
+
+
+def test_bad_actions_are_refused():
+    env = BatchedEnv(make_scenario(), 2)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((2, 4), dtype=np.int64))
+    env.reset(0)
+    with pytest.raises(ValueError, match=r"actions have shape \(2, 3\), expected \(2, 4\)"):
+        env.step(np.zeros((2, 3), dtype=np.int64))
+    with pytest.raises(ValueError, match=r"must lie in \[0, 8\)"):
+        env.step(np.full((2, 4), 8))  # hold is not enabled in the paper scenario
+    with pytest.raises(ValueError, match="integer action indices"):
+        env.step(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="num_envs = 0"):
+        BatchedEnv(make_scenario(), 0)

@@ -1,0 +1,109 @@
+"""The one observation encoder: layout, ordering, masking, normalisation, errors."""
+
+import numpy as np
+import pytest
+
+from tests.conftest import make_scenario
+from world_model import OBS_LAYOUT_VERSION, ObservationLayout, encode_global_state, encode_observations
+
+
+def layout(*extra):
+    return ObservationLayout.from_scenario(make_scenario(*extra))
+
+
+def encode(lay, uav_xy, sensor_xy, ages=None, ok=None, energy=15000.0, slot=30, **kw):
+    uav = np.asarray(uav_xy, dtype=np.float64)[None]
+    sens = np.asarray(sensor_xy, dtype=np.float64)[None]
+    U, S = uav.shape[1], sens.shape[1]
+    ages = np.zeros((1, S)) if ages is None else np.asarray(ages, dtype=np.float64)[None]
+    ok = np.ones((1, S), dtype=bool) if ok is None else np.asarray(ok)[None]
+    return encode_observations(lay, uav, np.full((1, U), energy), np.ones((1, U), dtype=bool),
+                               np.array([slot]), sens, ages, ok, **kw)
+
+
+def test_layout_dimension_and_names():
+    lay = layout()
+    assert lay.version == OBS_LAYOUT_VERSION == 1
+    assert lay.dim == 5 + 4 + 10 * 5 + 4 == 63
+    names = lay.feature_names()
+    assert len(names) == lay.dim
+    assert names[:9] == ["own.x", "own.y", "own.energy", "own.alive", "own.time",
+                         "charge.site_dx", "charge.site_dy", "charge.boundary_dist", "charge.inside"]
+    assert names[9:14] == ["sensor0.dx", "sensor0.dy", "sensor0.age", "sensor0.ok", "sensor0.present"]
+    assert names[-1] == "agent_id.3"
+    assert layout("observation.include_agent_id=false").dim == 59
+    assert lay.digest() == layout().digest() != layout("observation.radius_m=150").digest()
+
+
+def test_own_and_charging_features():
+    lay = layout()
+    obs = encode(lay, [[300.0, -400.0], [0, 0], [0, 0], [0, 0]], [[0.0, 0.0]], energy=15000.0, slot=150)
+    o = obs[0, 0]
+    assert o[0:5].tolist() == pytest.approx([0.6, -0.8, 0.5, 1.0, 0.25])
+    # nearest LBD site is the origin, 500 m away: vector (-300, 400)/500, (500 - 250)/250, outside
+    assert o[5:9].tolist() == pytest.approx([-0.6, 0.8, 1.0, 0.0])
+    assert obs[0, 1, 5:9].tolist() == pytest.approx([0.0, 0.0, -1.0, 1.0])
+    assert obs[0, :, 59:].tolist() == np.eye(4).tolist()
+
+
+def test_k_nearest_in_radius_nearest_first_and_masked():
+    lay = layout("observation.max_sensors=3", "uav.count=1", "uav.start_positions_m=[[0,0]]")
+    sensors = [[150, 0], [0, -20], [300, 0], [10, 0], [0, 199.9]]
+    obs = encode(lay, [[0.0, 0.0]], sensors, ages=[60, 120, 30, 300, 0], ok=[True, False, True, True, True])
+    block = obs[0, 0, 9:24].reshape(3, 5)
+    # in range (200 m): sensors 3 (10 m), 1 (20 m), 0 (150 m), 4 (199.9 m); K = 3 keeps the nearest
+    assert block[0].tolist() == pytest.approx([10 / 200, 0, 300 / 600, 1, 1])
+    assert block[1].tolist() == pytest.approx([0, -20 / 200, 120 / 600, 0, 1])
+    assert block[2].tolist() == pytest.approx([150 / 200, 0, 60 / 600, 1, 1])
+
+
+def test_fewer_sensors_than_slots_are_zero_padded():
+    lay = layout("uav.count=1", "uav.start_positions_m=[[0,0]]")
+    obs = encode(lay, [[0.0, 0.0]], [[50, 50], [400, 0]], ages=[6, 6])
+    block = obs[0, 0, 9:59].reshape(10, 5)
+    assert block[0].tolist() == pytest.approx([0.25, 0.25, 0.01, 1, 1])
+    assert np.all(block[1:] == 0)
+
+
+def test_equal_distances_keep_the_lower_sensor_index_first():
+    lay = layout("observation.max_sensors=2", "uav.count=1", "uav.start_positions_m=[[0,0]]")
+    obs = encode(lay, [[0.0, 0.0]], [[0, 30], [30, 0], [0, -30], [-30, 0]], ages=[1, 2, 3, 4])
+    block = obs[0, 0, 9:19].reshape(2, 5)
+    assert block[:, 2].tolist() == pytest.approx([1 / 600, 2 / 600])
+
+
+def test_known_mask_and_agent_index_for_a_single_runtime():
+    lay = layout()
+    known = np.array([[[False, True]]])
+    obs = encode(lay, [[0.0, 0.0]], [[10, 0], [20, 0]], sensor_known=known, agent_index=np.array([[2]]))
+    assert obs.shape == (1, 1, 63)
+    assert obs[0, 0, 9] == pytest.approx(20 / 200)  # the unknown nearer sensor is skipped
+    assert obs[0, 0, 14:19].tolist() == [0, 0, 0, 0, 0]
+    assert obs[0, 0, 59:].tolist() == [0, 0, 1, 0]
+
+
+def test_bad_shapes_and_indices_are_refused():
+    lay = layout()
+    with pytest.raises(ValueError, match=r"sensor_ok has shape \(1, 3\), expected \(1, 2\)"):
+        encode(lay, [[0.0, 0.0]], [[10, 0], [20, 0]], ok=[True, True, True])
+    with pytest.raises(ValueError, match=r"agent_index must lie in \[0, 4\)"):
+        encode(lay, [[0.0, 0.0]], [[10, 0]], agent_index=np.array([[4]]))
+    with pytest.raises(ValueError, match="sensor_known has shape"):
+        encode(lay, [[0.0, 0.0]], [[10, 0]], sensor_known=np.ones((1, 2, 1), dtype=bool))
+
+
+def test_global_state_blocks():
+    lay = layout()
+    uav = np.array([[[100.0, 0.0], [0.0, -250.0], [0, 0], [0, 0]]])
+    sens = np.array([[[500.0, 0.0], [0.0, 50.0]]])
+    st = encode_global_state(lay, uav, np.array([[30000.0, 0.0, 15000.0, 3000.0]]),
+                             np.array([[True, False, True, True]]), np.array([300]), sens,
+                             np.array([[60.0, 0.0]]), np.array([[True, False]]))
+    assert st.shape == (1, 4 * 4 + 4 * 2 + 1)
+    assert st[0, :8].tolist() == pytest.approx([0.2, 0, 0, -0.5, 0, 0, 0, 0])
+    assert st[0, 8:12].tolist() == pytest.approx([1.0, 0.0, 0.5, 0.1])
+    assert st[0, 12:16].tolist() == [1, 0, 1, 1]
+    assert st[0, 16:20].tolist() == pytest.approx([1.0, 0.0, 0.0, 0.1])
+    assert st[0, 20:22].tolist() == pytest.approx([0.1, 0.0])
+    assert st[0, 22:24].tolist() == [1, 0]
+    assert st[0, 24] == pytest.approx(0.5)
