@@ -102,7 +102,7 @@ class WorldState:
     uav_pos_m: np.ndarray         # (B, U, 2)
     uav_energy_j: np.ndarray      # (B, U)
     uav_alive: np.ndarray         # (B, U) bool
-    sensor_pos_m: np.ndarray      # (B, S, 2)
+    sensor_pos_m: np.ndarray      # (B, S, 2), read-only (may be a broadcast view of one layout)
     sensor_age_s: np.ndarray      # (B, S)
     sensor_energy_j: np.ndarray   # (B, S)
     peak_aoi_s: np.ndarray        # (B,) largest age reached so far by an operational sensor
@@ -121,7 +121,7 @@ class WorldState:
             uav_pos_m=np.broadcast_to(model.start_pos_m, (B, model.n_uav, 2)).copy(),
             uav_energy_j=np.full((B, model.n_uav), sc.uav.capacity_j * sc.uav.initial_energy_fraction),
             uav_alive=np.ones((B, model.n_uav), dtype=bool),
-            sensor_pos_m=np.array(sensor_pos_m, dtype=np.float64),
+            sensor_pos_m=_read_only(sensor_pos_m),
             sensor_age_s=np.zeros((B, model.n_sensor)),
             sensor_energy_j=np.full((B, model.n_sensor), sc.sensors.initial_energy_j),
             peak_aoi_s=np.zeros(B),
@@ -130,10 +130,20 @@ class WorldState:
         )
 
     def copy(self) -> "WorldState":
-        return dataclasses.replace(self, **{f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)})
+        fields = {f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self) if f.name != "sensor_pos_m"}
+        return dataclasses.replace(self, **fields)  # sensor positions are read-only and shared
 
     def mean_aoi_s(self) -> np.ndarray:
         return self.aoi_sum_s / np.maximum(self.aoi_count, 1)
+
+
+def _read_only(arr: np.ndarray) -> np.ndarray:
+    """float64 read-only view; a batch of identical layouts stays a stride-0 broadcast (cache-friendly)."""
+    out = np.asarray(arr, dtype=np.float64)
+    if out.flags.writeable:
+        out = out.copy()
+        out.flags.writeable = False
+    return out
 
 
 @dataclass
@@ -141,6 +151,9 @@ class SlotEvents:
     """What happened in one slot (for rewards, metrics and telemetry)."""
 
     operational: np.ndarray        # (B, S) bool, sensors able to send during the slot
+    n_operational: np.ndarray      # (B,) number of operational sensors
+    age_max_s: np.ndarray          # (B,) largest end-of-slot age among operational sensors
+    age_mean_s: np.ndarray         # (B,) mean end-of-slot age among operational sensors
     ages_before_s: np.ndarray      # (B, S) ages just before collection
     collected: np.ndarray          # (B, S) bool
     collector: np.ndarray          # (B, S) int UAV index, -1 where not collected
@@ -183,6 +196,7 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     each operational sensor in range of a UAV that was alive at the slot start sends its update
     to the nearest such UAV (highest rate, eq. 1) and its age resets; the energy ledger is
     applied (flight eq. 4, reception, laser eq. 2, clamp at capacity); UAVs at zero energy die.
+    State arrays are replaced by new ones, never written into, so earlier references stay valid.
     """
     sc = model.scenario
     t_d = sc.time.slot_s
@@ -204,8 +218,11 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     peak_now = np.max(np.where(operational, ages_before, 0.0), axis=1)
     state.peak_aoi_s = np.maximum(state.peak_aoi_s, peak_now)
     state.sensor_age_s = np.where(collected, 0.0, ages_before)
-    state.aoi_sum_s = state.aoi_sum_s + np.sum(np.where(operational, state.sensor_age_s, 0.0), axis=1)
-    state.aoi_count = state.aoi_count + operational.sum(axis=1)
+    ages_ok = np.where(operational, state.sensor_age_s, 0.0)
+    n_operational = operational.sum(axis=1)
+    age_sum = ages_ok.sum(axis=1)
+    state.aoi_sum_s = state.aoi_sum_s + age_sum
+    state.aoi_count = state.aoi_count + n_operational
 
     # Sensor transmit energy: P_i for the time on air V_i / R (<= t_d by the collection rule).
     rate = physics.rate_bps(np.sqrt(best_d2[collected]), sc.uav.altitude_m, sc.sensors.tx_power_w, sc.channel)
@@ -236,7 +253,8 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
 
     separation = physics.separation_violations(pos, alive, sc.uav.min_separation_m)
     state.slot = state.slot + 1
-    return SlotEvents(operational=operational, ages_before_s=ages_before, collected=collected,
+    return SlotEvents(operational=operational, n_operational=n_operational, age_max_s=ages_ok.max(axis=1),
+                      age_mean_s=age_sum / np.maximum(n_operational, 1), ages_before_s=ages_before, collected=collected,
                       collector=collector, collected_count=collected_count, collected_age_s=collected_age,
                       charging_site=site, charging_lbd=lbd, received_power_w=received,
                       flight_power_w=flight_w, separation=separation, died=died)

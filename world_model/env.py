@@ -49,7 +49,7 @@ class BatchedEnv:
         """(B, S, 2) sensor positions for a reset with `seed` (env b uses seed + b if per-episode)."""
         if self.scenario.sensors.layout == "per_episode":
             return np.stack([self.model.sensor_layout(seed + b) for b in range(self.num_envs)])
-        return np.broadcast_to(self.model.sensor_layout(), (self.num_envs, self.model.n_sensor, 2)).copy()
+        return np.broadcast_to(self.model.sensor_layout(), (self.num_envs, self.model.n_sensor, 2))
 
     def reset(self, seed: int = 0) -> StepResult:
         self.world = WorldState.initial(self.model, self.layouts_for(seed))
@@ -70,16 +70,18 @@ class BatchedEnv:
         if np.any(w.slot >= self.scenario.time.episode_slots):
             raise RuntimeError("episode is over: call reset()")
         actions = np.asarray(actions)
-        alive_before = w.uav_alive.copy()
-        energy_before = w.uav_energy_j.copy()
+        alive_before = w.uav_alive
+        energy_before = w.uav_energy_j
         new_pos, speed, refused = apply_moves(self.model, w, actions)
         ev = advance_slot(self.model, w, new_pos, speed)
         parts = compute_rewards(self.model, w, ev, refused, alive_before)
-        self._collisions += ev.separation
-        self._refusals += refused
+        # accumulators are rebound, never updated in place, so earlier infos stay valid without copies
+        self._collisions = self._collisions + ev.separation
+        self._refusals = self._refusals + refused
         t_d = self.scenario.time.slot_s
-        self._energy_received_j += ev.received_power_w * t_d
-        self._energy_used_j += ev.flight_power_w * t_d + self.scenario.uav.rx_energy_per_update_j * ev.collected_count
+        self._energy_received_j = self._energy_received_j + ev.received_power_w * t_d
+        self._energy_used_j = self._energy_used_j + ev.flight_power_w * t_d \
+            + self.scenario.uav.rx_energy_per_update_j * ev.collected_count
         self._min_energy_j = np.minimum(self._min_energy_j, w.uav_energy_j)
         extra = {
             "refused": refused, "collision": ev.separation, "died": ev.died, "charging": ev.charging_site >= 0,
@@ -95,20 +97,21 @@ class BatchedEnv:
                                   w.sensor_pos_m, w.sensor_age_s, ok)
         state = encode_global_state(self.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
                                     w.sensor_pos_m, w.sensor_age_s, ok, sensor_xy=self._sensor_xy)
+        # state arrays are replaced (not mutated) by advance_slot, so they can be handed out as they are
         info = {
-            "slot": w.slot.copy(),
-            "peak_aoi_s": w.peak_aoi_s.copy(),
+            "slot": w.slot,
+            "peak_aoi_s": w.peak_aoi_s,
             "mean_aoi_s": w.mean_aoi_s(),
-            "energy_j": w.uav_energy_j.copy(),
-            "min_energy_j": self._min_energy_j.copy(),
-            "energy_used_j": self._energy_used_j.copy(),
-            "energy_received_j": self._energy_received_j.copy(),
-            "collisions": self._collisions.copy(),
-            "geofence_refusals": self._refusals.copy(),
+            "energy_j": w.uav_energy_j,
+            "min_energy_j": self._min_energy_j,
+            "energy_used_j": self._energy_used_j,
+            "energy_received_j": self._energy_received_j,
+            "collisions": self._collisions,
+            "geofence_refusals": self._refusals,
             "dead": ~w.uav_alive,
             "sensor_ok": ok,
             **extra,
         }
         done = w.slot >= self.scenario.time.episode_slots
         return StepResult(obs=obs, state=state, reward=parts.total, parts=parts, done=done,
-                          alive=w.uav_alive.copy(), info=info)
+                          alive=w.uav_alive, info=info)

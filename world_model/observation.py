@@ -110,7 +110,7 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
     f64 = np.float64
     _encode(np.ascontiguousarray(uav_pos_m, dtype=f64), np.ascontiguousarray(uav_energy_j, dtype=f64),
             np.ascontiguousarray(uav_alive, dtype=np.bool_), np.ascontiguousarray(slot, dtype=np.int64),
-            np.ascontiguousarray(sensor_pos_m, dtype=f64), np.ascontiguousarray(sensor_age_s, dtype=f64),
+            np.asarray(sensor_pos_m, dtype=f64), np.ascontiguousarray(sensor_age_s, dtype=f64),
             np.ascontiguousarray(sensor_ok, dtype=np.bool_), np.ascontiguousarray(sensor_known, dtype=np.bool_),
             use_known, np.ascontiguousarray(agent_index, dtype=np.int64), np.asarray(layout.area_center_m, dtype=f64),
             float(layout.area_radius_m), np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),

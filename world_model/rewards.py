@@ -39,9 +39,7 @@ def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refuse
     sc = model.scenario
     rc = sc.reward
     horizon_s = sc.time.episode_slots * sc.time.slot_s
-    ages = np.where(ev.operational, state.sensor_age_s, 0.0)
-    n_ok = np.maximum(ev.operational.sum(axis=1), 1)
-    fleet = rc.aoi_max_weight * ages.max(axis=1) + (1.0 - rc.aoi_max_weight) * ages.sum(axis=1) / n_ok
+    fleet = rc.aoi_max_weight * ev.age_max_s + (1.0 - rc.aoi_max_weight) * ev.age_mean_s
     r_a = np.where(alive_before, -(fleet / horizon_s)[:, None], 0.0)
     r_s = np.where(alive_before, ev.collected_age_s / horizon_s, 0.0)
 

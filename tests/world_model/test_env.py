@@ -114,3 +114,16 @@ def test_bad_actions_are_refused():
         env.step(np.zeros((2, 4)))
     with pytest.raises(ValueError, match="num_envs = 0"):
         BatchedEnv(make_scenario(), 0)
+
+
+def test_results_of_earlier_steps_are_not_mutated_by_later_steps():
+    env = BatchedEnv(make_scenario("time.episode_slots=30"), 2)
+    first = env.step(np.zeros((2, 4), dtype=np.int64)) if env.reset(0) else None
+    snapshot = {k: v.copy() for k, v in first.info.items()}
+    obs, alive = first.obs.copy(), first.alive.copy()
+    for _ in range(20):
+        env.step(np.full((2, 4), 2))
+    for key, value in snapshot.items():
+        np.testing.assert_array_equal(first.info[key], value, err_msg=key)
+    np.testing.assert_array_equal(first.obs, obs)
+    np.testing.assert_array_equal(first.alive, alive)
