@@ -71,6 +71,43 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from training.train import TrainConfig, run
+    cfg = TrainConfig(algo=args.algo, scenario=args.scenario, overrides=tuple(args.overrides),
+                      algo_overrides=tuple(args.algo_overrides), env_steps=args.env_steps, seed=args.seed,
+                      out=args.out, resume=args.resume, eval_every=args.eval_every, threads=args.threads,
+                      progress=not args.no_progress)
+    report = run(cfg)
+    print(json.dumps(report))
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from training.evaluate import evaluate
+    from training.loading import load_policy
+    sc = _scenario(args)
+    policy = load_policy(args.policy, sc, deterministic=not args.stochastic)
+    report = evaluate(policy, sc, episodes=args.episodes, seeds=tuple(args.seeds),
+                      layout_seeds=tuple(args.layout_seeds) if args.layout_seeds else None)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        p = report["peak_aoi_s"]
+        print(f"{report['policy']}: peak AoI {p['mean']:.1f} ± {p['std']:.1f} s over {report['episodes']} episodes; "
+              f"mean AoI {report['mean_aoi_s']['mean']:.1f} s; dead UAVs {report['dead_uavs']}; "
+              f"collisions {report['collisions']}; min battery {report['min_battery_fraction']:.1%}")
+        if "peak_aoi_s_per_layout" in report:
+            print("  per layout: " + ", ".join(f"{k}: {v:.0f} s" for k, v in report["peak_aoi_s_per_layout"].items()))
+    return 0
+
+
+def _seed_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lbdsil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -84,6 +121,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("train", help="train a multi-agent policy")
+    p.add_argument("--algo", required=True, choices=["mappo-tm", "mappo", "matd3", "maddpg"])
+    _add_scenario_args(p)
+    p.add_argument("--env-steps", type=int, default=1_000_000, help="budget in env-steps (slots x envs)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run directory, e.g. runs/mappo-tm-s0")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--algo-set", dest="algo_overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an algorithm config field, e.g. --algo-set lr_actor=3e-4")
+    p.add_argument("--eval-every", type=int, default=5, help="evaluate every N iterations")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="evaluate a run, checkpoint or heuristic")
+    p.add_argument("--policy", required=True, help="runs/NAME | path/to/checkpoint.pt | heuristic:greedy | heuristic:tour")
+    _add_scenario_args(p)
+    p.add_argument("--episodes", type=int, default=4, help="episodes per seed and layout")
+    p.add_argument("--seeds", type=_seed_list, default=[0])
+    p.add_argument("--layout-seeds", type=_seed_list, default=None,
+                   help="evaluate on these sensor layouts (sensors.layout_seed) instead of the scenario's")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the argmax")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
     _add_scenario_args(p)

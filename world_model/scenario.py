@@ -384,7 +384,8 @@ def _convert(name: str, value: Any, tp: Any) -> Any:
     raise TypeError(f"unsupported field type {tp!r} for {name}")
 
 
-def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+def build_dataclass(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
+    """Instantiate (nested) dataclass `cls` from a dict, converting and checking every field."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     for key in data:
@@ -398,13 +399,13 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
         if dataclasses.is_dataclass(tp):
             if not isinstance(value, dict):
                 _fail(where, value, "must be a table")
-            kwargs[key] = _build(tp, value, where)
+            kwargs[key] = build_dataclass(tp, value, where)
         else:
             kwargs[key] = _convert(where, value, tp)
     return cls(**kwargs)
 
 
-def _parse_override(item: str) -> tuple[list[str], Any]:
+def parse_override(item: str) -> tuple[list[str], Any]:
     if "=" not in item:
         raise ValueError(f"--set {item!r}: expected key=value, e.g. laser.efficiency=0.1")
     key, raw = item.split("=", 1)
@@ -422,7 +423,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
     """Apply `key.sub=value` strings (TOML literals) to a raw scenario dict."""
     out = dict(data)
     for item in overrides:
-        path, value = _parse_override(item)
+        path, value = parse_override(item)
         node = out
         for part in path[:-1]:
             child = node.get(part, {})
@@ -435,7 +436,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
 
 
 def scenario_from_dict(data: dict[str, Any], overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    return _build(Scenario, apply_overrides(data, overrides), "").validate()
+    return build_dataclass(Scenario, apply_overrides(data, overrides)).validate()
 
 
 def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:

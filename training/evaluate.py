@@ -1,0 +1,121 @@
+"""One evaluation loop for every controller: heuristics, checkpoints and exported artifacts."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from world_model import BatchedEnv, Scenario, StepResult
+
+from .policy import Policy
+
+
+@dataclass
+class EpisodeStats:
+    """Metrics of one finished episode (the peak AoI is the evaluation metric)."""
+
+    peak_aoi_s: float
+    mean_aoi_s: float
+    episode_return: float          # sum over slots and UAVs of the total reward
+    aoi_reward: float              # sum of r_a
+    energy_reward: float           # sum of r_p
+    collection_reward: float       # sum of r_s
+    dead_uavs: int
+    collisions: int
+    geofence_refusals: int
+    min_battery_fraction: float
+    energy_used_j: float
+    energy_received_j: float
+
+
+class EpisodeTracker:
+    """Accumulates per-episode reward sums over slots; `finish` turns the last step into stats."""
+
+    def __init__(self, num_envs: int):
+        self.sums = {k: np.zeros(num_envs) for k in ("total", "aoi", "penalty", "collection")}
+
+    def add(self, res: StepResult) -> None:
+        self.sums["total"] += res.reward.sum(axis=1)
+        self.sums["aoi"] += res.parts.aoi.sum(axis=1)
+        self.sums["penalty"] += res.parts.penalty.sum(axis=1)
+        self.sums["collection"] += res.parts.collection.sum(axis=1)
+
+    def finish(self, env: BatchedEnv, res: StepResult) -> list[EpisodeStats]:
+        info, s = res.info, self.sums
+        cap = env.scenario.uav.capacity_j
+        return [EpisodeStats(
+            peak_aoi_s=float(info["peak_aoi_s"][b]), mean_aoi_s=float(info["mean_aoi_s"][b]),
+            episode_return=float(s["total"][b]), aoi_reward=float(s["aoi"][b]),
+            energy_reward=float(s["penalty"][b]), collection_reward=float(s["collection"][b]),
+            dead_uavs=int(info["dead"][b].sum()), collisions=int(info["collisions"][b].sum()),
+            geofence_refusals=int(info["geofence_refusals"][b].sum()),
+            min_battery_fraction=float(info["min_energy_j"][b].min() / cap),
+            energy_used_j=float(info["energy_used_j"][b].sum()),
+            energy_received_j=float(info["energy_received_j"][b].sum()),
+        ) for b in range(env.num_envs)]
+
+
+def run_episodes(policy: Policy, env: BatchedEnv, seed: int) -> list[EpisodeStats]:
+    """Run one episode in each of the env's B copies with `policy`; returns B stats."""
+    res = env.reset(seed)
+    policy.reset(env)
+    tracker = EpisodeTracker(env.num_envs)
+    while not res.done.all():
+        res = env.step(policy.act(env, res))
+        tracker.add(res)
+    return tracker.finish(env, res)
+
+
+def _mean_std(values: list[float]) -> dict:
+    a = np.asarray(values, dtype=np.float64)
+    return {"mean": float(a.mean()), "std": float(a.std()), "per_episode": a.tolist()}
+
+
+def summarise(name: str, stats: list[EpisodeStats], **extra) -> dict:
+    """The evaluation JSON (shape shared by `lbdsil evaluate` and the SIL summary)."""
+    peak = _mean_std([s.peak_aoi_s for s in stats])
+    mean = _mean_std([s.mean_aoi_s for s in stats])
+    mean.pop("per_episode")
+    out = {
+        "policy": name,
+        "episodes": len(stats),
+        "peak_aoi_s": peak,
+        "mean_aoi_s": mean,
+        "energy_reward": _mean_std([s.energy_reward for s in stats]) | {"per_episode": None},
+        "episode_return": float(np.mean([s.episode_return for s in stats])),
+        "min_battery_fraction": float(min(s.min_battery_fraction for s in stats)),
+        "dead_uavs": int(sum(s.dead_uavs for s in stats)),
+        "collisions": int(sum(s.collisions for s in stats)),
+        "geofence_refusals": int(sum(s.geofence_refusals for s in stats)),
+    }
+    out["energy_reward"].pop("per_episode")
+    out.update(extra)
+    return out
+
+
+def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple[int, ...] = (0,),
+             layout_seeds: tuple[int, ...] | None = None) -> dict:
+    """Evaluate `policy` for `episodes` episodes per seed (and per sensor layout, if given)."""
+    if episodes < 1:
+        raise ValueError(f"episodes = {episodes}: must be >= 1")
+    if not seeds:
+        raise ValueError("seeds: give at least one seed")
+    layouts = [None] if not layout_seeds else list(layout_seeds)
+    stats: list[EpisodeStats] = []
+    per_layout = {}
+    start = time.perf_counter()
+    for layout in layouts:
+        sc = scenario if layout is None else dataclasses.replace(
+            scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=int(layout))).validate()
+        env = BatchedEnv(sc, episodes)
+        got = [s for seed in seeds for s in run_episodes(policy, env, seed)]
+        stats += got
+        if layout is not None:
+            per_layout[str(layout)] = float(np.mean([s.peak_aoi_s for s in got]))
+    extra = {"scenario": scenario.name, "seeds": list(seeds), "wall_time_s": round(time.perf_counter() - start, 3)}
+    if per_layout:
+        extra["peak_aoi_s_per_layout"] = per_layout
+    return summarise(getattr(policy, "name", type(policy).__name__), stats, **extra)

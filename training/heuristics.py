@@ -1,0 +1,209 @@
+"""Non-learned planners: the yardsticks a learned policy has to beat.
+
+Both see the whole world state (every sensor's age and status, every battery), i.e. more than a
+UAV's local observation, and both obey the same energy rule: leave for the charging area while
+the energy left still covers the way back plus a reserve, recharge there, then resume.
+
+- `GreedyPlanner`: each UAV flies to the sensor with the highest age-minus-travel-time among the
+  sensors it can reach and still get back from; lower-index UAVs claim their targets first.
+- `TourPlanner`: sensors are split into one angular wedge per UAV around the LBD site; each wedge
+  is ordered as a closed tour (networkx Christofides + 2-opt) that the UAV flies cyclically.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import networkx as nx
+import numpy as np
+
+from world_model import BatchedEnv, StepResult
+
+from .policy import heading_action
+
+
+@dataclass(frozen=True)
+class EnergyRule:
+    reserve_fraction: float = 0.06
+    """Energy kept in hand beyond the trip back into the charging area, fraction of capacity."""
+    resume_fraction: float = 0.95
+    """A charging UAV resumes its mission once charged to this fraction of capacity."""
+    margin_m: float = 15.0
+    """A UAV counts as 'home' this far inside the charging boundary."""
+
+    def validate(self) -> None:
+        if not 0 <= self.reserve_fraction < 1:
+            raise ValueError(f"reserve_fraction = {self.reserve_fraction}: must lie in [0, 1)")
+        if not 0 < self.resume_fraction <= 1:
+            raise ValueError(f"resume_fraction = {self.resume_fraction}: must lie in (0, 1]")
+
+
+class _Planner:
+    """Shared state and energy bookkeeping of the planners."""
+
+    name = "heuristic"
+
+    def __init__(self, rule: EnergyRule = EnergyRule()):
+        rule.validate()
+        self.rule = rule
+
+    def reset(self, env: BatchedEnv) -> None:
+        m = env.model
+        self.charging = np.zeros((env.num_envs, env.n_uav), dtype=bool)
+        self.site_xy = m.site_pos_m[:, :2]
+        self.home_r = env.scenario.laser.charging_radius_m - self.rule.margin_m
+        self.j_per_m = m.move_power_w / env.scenario.uav.speed_mps   # cruise energy per metre
+        self.capacity = env.scenario.uav.capacity_j
+
+    def _site(self, p: np.ndarray) -> np.ndarray:
+        return self.site_xy[np.argmin(np.linalg.norm(self.site_xy - p, axis=1))]
+
+    def _cost_home_j(self, pts: np.ndarray) -> np.ndarray:
+        """Energy to fly from each point (..., 2) into the charging area."""
+        d = np.min(np.linalg.norm(pts[..., None, :] - self.site_xy, axis=-1), axis=-1)
+        return np.maximum(d - self.home_r, 0.0) * self.j_per_m
+
+    def _update_mode(self, b: int, u: int, p: np.ndarray, energy_j: float, step_j: float) -> bool:
+        reserve = self.rule.reserve_fraction * self.capacity
+        if self.charging[b, u] and energy_j >= self.rule.resume_fraction * self.capacity:
+            self.charging[b, u] = False
+        if not self.charging[b, u] and energy_j - float(self._cost_home_j(p)) - 2 * step_j <= reserve:
+            self.charging[b, u] = True
+        return bool(self.charging[b, u])
+
+
+class GreedyPlanner(_Planner):
+    name = "heuristic:greedy"
+
+    def __init__(self, rule: EnergyRule = EnergyRule(), distance_weight: float = 2.0):
+        super().__init__(rule)
+        self.distance_weight = distance_weight
+        # score = age - distance_weight * travel time; 2.0 was best of {0, 0.5, 1, 2, 4} on 4 layouts
+
+    def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
+        w, m = env.world, env.model
+        v = env.scenario.uav.speed_mps
+        ok = m.sensor_operational(w.slot, w.sensor_energy_j)
+        reserve = self.rule.reserve_fraction * self.capacity
+        step_j = m.move_power_w * env.scenario.time.slot_s
+        actions = np.zeros((env.num_envs, env.n_uav), dtype=np.int64)
+        for b in range(env.num_envs):
+            sens = w.sensor_pos_m[b]
+            home_cost = self._cost_home_j(sens)
+            free = ok[b].copy()
+            for u in range(env.n_uav):
+                if not w.uav_alive[b, u]:
+                    continue
+                p, e = w.uav_pos_m[b, u], float(w.uav_energy_j[b, u])
+                dist = np.linalg.norm(sens - p, axis=1)
+                score = w.sensor_age_s[b] - self.distance_weight * dist / v
+                if self._update_mode(b, u, p, e, step_j):
+                    site = self._site(p)
+                    if np.linalg.norm(p - site) > self.home_r:
+                        actions[b, u] = heading_action(site - p)
+                        continue
+                    cand = free & (np.linalg.norm(sens - site, axis=1) <= self.home_r)
+                else:
+                    cand = free & (dist * self.j_per_m + home_cost <= e - reserve - step_j)
+                if not cand.any():
+                    actions[b, u] = heading_action(self._site(p) - p)
+                    continue
+                t = int(np.argmax(np.where(cand, score, -np.inf)))
+                free[t] = False
+                actions[b, u] = heading_action(sens[t] - p)
+        return actions
+
+
+def _tour_length(order: list[int], pts: np.ndarray) -> float:
+    return float(sum(np.linalg.norm(pts[a] - pts[b]) for a, b in zip(order, order[1:] + order[:1])))
+
+
+def _two_opt(order: list[int], pts: np.ndarray) -> list[int]:
+    """Plain 2-opt on a closed tour (small tours: a dozen sensors)."""
+    best = order[:]
+    improved = True
+    while improved:
+        improved = False
+        for i in range(1, len(best) - 1):
+            for j in range(i + 1, len(best)):
+                cand = best[:i] + best[i:j + 1][::-1] + best[j + 1:]
+                if _tour_length(cand, pts) < _tour_length(best, pts) - 1e-9:
+                    best, improved = cand, True
+    return best
+
+
+def closed_tour(points_m: np.ndarray) -> list[int]:
+    """Short closed tour through `points_m` (index 0 = depot), starting at the depot."""
+    n = len(points_m)
+    if n <= 3:
+        return list(range(n))
+    g = nx.complete_graph(n)
+    for a, b in g.edges:
+        g[a][b]["weight"] = float(np.linalg.norm(points_m[a] - points_m[b]))
+    cycle = nx.approximation.traveling_salesman_problem(g, cycle=True, method=nx.approximation.christofides)
+    order = list(dict.fromkeys(cycle))
+    k = order.index(0)
+    return _two_opt(order[k:] + order[:k], points_m)
+
+
+class TourPlanner(_Planner):
+    name = "heuristic:tour"
+
+    def reset(self, env: BatchedEnv) -> None:
+        super().reset(env)
+        U = env.n_uav
+        center = self.site_xy[0]
+        self.tours: list[list[np.ndarray]] = []     # [b][u] -> sensor indices in visiting order
+        for b in range(env.num_envs):
+            sens = env.world.sensor_pos_m[b]
+            ang = np.arctan2(sens[:, 1] - center[1], sens[:, 0] - center[0])
+            order = np.argsort(ang, kind="stable")
+            shares = np.array_split(order, U)
+            tours = []
+            for share in shares:
+                pts = np.vstack([center[None], sens[share]])
+                seq = closed_tour(pts)
+                tours.append(np.array([share[i - 1] for i in seq if i > 0], dtype=np.int64))
+            self.tours.append(tours)
+        self.next = np.zeros((env.num_envs, U), dtype=np.int64)
+
+    def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
+        w, m = env.world, env.model
+        ok = m.sensor_operational(w.slot, w.sensor_energy_j)
+        reserve = self.rule.reserve_fraction * self.capacity
+        step_j = m.move_power_w * env.scenario.time.slot_s
+        actions = np.zeros((env.num_envs, env.n_uav), dtype=np.int64)
+        for b in range(env.num_envs):
+            sens = w.sensor_pos_m[b]
+            for u in range(env.n_uav):
+                tour = self.tours[b][u]
+                if not w.uav_alive[b, u] or len(tour) == 0:
+                    continue
+                p, e = w.uav_pos_m[b, u], float(w.uav_energy_j[b, u])
+                # skip waypoints already collected (in range now) or out of service
+                for _ in range(len(tour)):
+                    s = tour[self.next[b, u] % len(tour)]
+                    if ok[b, s] and np.linalg.norm(sens[s] - p) > m.comm_range_m:
+                        break
+                    self.next[b, u] += 1
+                target = sens[tour[self.next[b, u] % len(tour)]]
+                leg_j = np.linalg.norm(target - p) * self.j_per_m + float(self._cost_home_j(target))
+                charging = self._update_mode(b, u, p, e, step_j)
+                if not charging and leg_j > e - reserve - step_j:
+                    self.charging[b, u] = charging = True
+                if charging:
+                    site = self._site(p)
+                    inside_target = np.linalg.norm(target - site) <= self.home_r
+                    goal = target if inside_target and np.linalg.norm(p - site) <= self.home_r else site
+                    actions[b, u] = heading_action(goal - p)
+                else:
+                    actions[b, u] = heading_action(target - p)
+        return actions
+
+
+def make_heuristic(name: str) -> _Planner:
+    planners = {"greedy": GreedyPlanner, "tour": TourPlanner}
+    key = name.split(":", 1)[1] if name.startswith("heuristic:") else name
+    if key not in planners:
+        raise ValueError(f"unknown heuristic {name!r}: choose heuristic:greedy or heuristic:tour")
+    return planners[key]()

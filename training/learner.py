@@ -1,0 +1,84 @@
+"""What every learner shares: the iteration result, the actor-as-policy wrapper, checkpoints."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from world_model import BatchedEnv, StepResult
+from world_model.interface import check_interface, interface_digest, policy_interface
+
+from .evaluate import EpisodeStats
+from .nets import Actor
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class IterationResult:
+    episodes: list[EpisodeStats]
+    """Episodes that finished during the iteration."""
+    losses: dict[str, float] = field(default_factory=dict)
+    """Scalar diagnostics of the updates (losses, entropy, w_l / w_g, ...)."""
+
+
+class TorchActorPolicy:
+    """Runs a trained actor on the env's observations (greedy argmax by default)."""
+
+    def __init__(self, actor: Actor, name: str, deterministic: bool = True, seed: int = 0):
+        self.actor, self.name, self.deterministic = actor, name, deterministic
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def reset(self, env: BatchedEnv) -> None:
+        self.h, self.c = self.actor.initial_state(env.num_envs * env.n_uav)
+
+    @torch.no_grad()
+    def logits(self, obs: np.ndarray) -> torch.Tensor:
+        B, U, D = obs.shape
+        out, self.h, self.c = self.actor(torch.from_numpy(obs).view(1, B * U, D), self.h, self.c)
+        return out[0].view(B, U, -1)
+
+    def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
+        logits = self.logits(res.obs)
+        if self.deterministic:
+            return logits.argmax(-1).numpy()
+        probs = torch.softmax(logits, -1).view(-1, logits.shape[-1])
+        return torch.multinomial(probs, 1, generator=self.gen).view(logits.shape[:2]).numpy()
+
+
+def save_checkpoint(path: Path, algo: str, learner, scenario, extra: dict | None = None) -> None:
+    iface = policy_interface(scenario)
+    payload = {"format": CHECKPOINT_FORMAT, "algo": algo, "scenario": scenario.to_dict(),
+               "interface": iface, "interface_digest": interface_digest(iface),
+               "actor_spec": {"obs_dim": learner.actor.obs_dim, "n_actions": learner.actor.n_actions,
+                              "hidden": learner.actor.hidden, "lstm_hidden": learner.actor.lstm_hidden},
+               "learner": learner.state_dict(), **(extra or {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)  # never leave a half-written checkpoint behind
+
+
+def load_checkpoint(path: Path) -> dict:
+    if not path.exists():
+        raise ValueError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many kinds on a corrupt file
+        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not an lbdsil checkpoint of format {CHECKPOINT_FORMAT}")
+    return payload
+
+
+def actor_from_checkpoint(payload: dict, scenario, path: Path) -> Actor:
+    """The checkpoint's actor, after checking that it fits `scenario` (obs layout and actions)."""
+    check_interface(payload["interface"], scenario, what=f"checkpoint {path}")
+    spec = payload["actor_spec"]
+    actor = Actor(spec["obs_dim"], spec["n_actions"], spec["hidden"], spec["lstm_hidden"])
+    actor.load_state_dict(payload["learner"]["actor"])
+    actor.eval()
+    return actor

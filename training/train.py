@@ -1,0 +1,170 @@
+"""The experiment loop shared by every learner: iterate, log, evaluate, checkpoint, resume.
+
+One env-step = one slot of one env (all UAVs move); the budget `env_steps` is the same unit for
+every algorithm. Outputs in `out/`: config.json, metrics.jsonl and metrics.csv (one row per
+iteration), checkpoint.pt (latest) and best.pt (best deterministic evaluation without deaths).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from world_model import BatchedEnv, load_scenario
+from world_model.interface import check_interface
+from world_model.scenario import build_dataclass, parse_override
+
+from .evaluate import run_episodes
+from .learner import load_checkpoint, save_checkpoint
+from .registry import make_learner
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    algo: str
+    """mappo-tm, mappo, matd3 or maddpg."""
+    scenario: str = "scenarios/paper.toml"
+    """Scenario TOML file."""
+    overrides: tuple[str, ...] = ()
+    """Scenario --set overrides."""
+    algo_overrides: tuple[str, ...] = ()
+    """Algorithm config overrides (--algo-set lr_actor=3e-4)."""
+    env_steps: int = 1_000_000
+    """Budget in env-steps (slots x envs)."""
+    seed: int = 0
+    """Seed of networks, sampling and (per-episode) layouts."""
+    out: str = "runs/default"
+    """Output directory."""
+    resume: bool = False
+    """Continue from out/checkpoint.pt."""
+    eval_every: int = 5
+    """Evaluate the deterministic policy every this many iterations (0 = only at the end)."""
+    eval_episodes: int = 2
+    """Episodes per evaluation (one batch, seed 10_000; the same layout unless per_episode)."""
+    checkpoint_every: int = 5
+    """Write out/checkpoint.pt every this many iterations."""
+    threads: int = 0
+    """torch CPU threads (0 = torch's default)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def validate(self) -> "TrainConfig":
+        if self.env_steps < 1:
+            raise ValueError(f"env_steps = {self.env_steps}: must be >= 1")
+        if self.eval_every < 0 or self.checkpoint_every < 1 or self.eval_episodes < 1 or self.threads < 0:
+            raise ValueError("eval_every >= 0, checkpoint_every >= 1, eval_episodes >= 1 and threads >= 0 are required")
+        return self
+
+
+def algo_config_dict(items: tuple[str, ...]) -> dict:
+    data: dict = {}
+    for item in items:
+        path, value = parse_override(item)
+        if len(path) != 1:
+            raise ValueError(f"--algo-set {item!r}: algorithm fields are not nested")
+        data[path[0]] = value
+    return data
+
+
+def _row(it: int, env_steps: int, wall: float, episodes, losses: dict, evaluation: dict | None) -> dict:
+    mean = lambda xs: float(np.mean(xs)) if xs else math.nan  # noqa: E731
+    row = {
+        "iteration": it, "env_steps": env_steps, "wall_s": round(wall, 2),
+        "episodes": len(episodes),
+        "return": mean([e.episode_return for e in episodes]),
+        "aoi_reward": mean([e.aoi_reward for e in episodes]),
+        "energy_reward": mean([e.energy_reward for e in episodes]),
+        "collection_reward": mean([e.collection_reward for e in episodes]),
+        "peak_aoi_s": mean([e.peak_aoi_s for e in episodes]),
+        "mean_aoi_s": mean([e.mean_aoi_s for e in episodes]),
+        "deaths": mean([e.dead_uavs for e in episodes]),
+        "eval_peak_aoi_s": evaluation["peak"] if evaluation else math.nan,
+        "eval_deaths": evaluation["deaths"] if evaluation else math.nan,
+    }
+    row.update({f"loss.{k}": v for k, v in losses.items()})
+    return row
+
+
+def run(cfg: TrainConfig) -> dict:
+    cfg.validate()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    scenario = load_scenario(cfg.scenario, cfg.overrides)
+    out = Path(cfg.out)
+    ckpt_path = out / "checkpoint.pt"
+    learner, algo_cfg = make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)
+    best = {"peak": math.inf, "deaths": math.inf}
+    if cfg.resume:
+        payload = load_checkpoint(ckpt_path)
+        if payload["algo"] != cfg.algo:
+            raise ValueError(f"{ckpt_path} holds a {payload['algo']} run, not {cfg.algo}")
+        check_interface(payload["interface"], scenario, what=f"checkpoint {ckpt_path}")
+        learner.load_state_dict(payload["learner"])
+        best = payload.get("best", best)
+    elif ckpt_path.exists():
+        raise ValueError(f"{out} already holds a run: pass --resume to continue it or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "algo_config":
+                                                 dataclasses.asdict(algo_cfg), "scenario": scenario.to_dict()},
+                                                indent=2))
+    eval_env = BatchedEnv(scenario, cfg.eval_episodes)
+    jsonl = open(out / "metrics.jsonl", "a")
+    csv_file, writer = None, None
+    start = time.perf_counter()
+    start_steps = learner.env_steps
+    bar = tqdm(total=cfg.env_steps, initial=min(learner.env_steps, cfg.env_steps), unit="step",
+               disable=not cfg.progress, dynamic_ncols=True)
+    try:
+        while learner.env_steps < cfg.env_steps:
+            before = learner.env_steps
+            result = learner.iterate()
+            it = learner.iteration
+            done = learner.env_steps >= cfg.env_steps
+            evaluation = None
+            if (cfg.eval_every and it % cfg.eval_every == 0) or done:
+                eps = run_episodes(learner.policy(True), eval_env, 10_000)
+                evaluation = {"peak": float(np.mean([e.peak_aoi_s for e in eps])),
+                              "deaths": float(np.mean([e.dead_uavs for e in eps]))}
+                if (evaluation["deaths"], evaluation["peak"]) < (best["deaths"], best["peak"]):
+                    best = dict(evaluation)
+                    save_checkpoint(out / "best.pt", cfg.algo, learner, scenario, {"best": best})
+            row = _row(it, learner.env_steps, time.perf_counter() - start, result.episodes, result.losses, evaluation)
+            jsonl.write(json.dumps(row) + "\n")
+            jsonl.flush()
+            if writer is None:
+                new = not (out / "metrics.csv").exists()
+                csv_file = open(out / "metrics.csv", "a", newline="")
+                writer = csv.DictWriter(csv_file, fieldnames=list(row), extrasaction="ignore")
+                if new:
+                    writer.writeheader()
+            writer.writerow(row)
+            csv_file.flush()
+            if it % cfg.checkpoint_every == 0 or done:
+                save_checkpoint(ckpt_path, cfg.algo, learner, scenario, {"best": best})
+            elapsed = time.perf_counter() - start
+            bar.update(learner.env_steps - before)
+            bar.set_postfix({"sps": f"{(learner.env_steps - start_steps) / max(elapsed, 1e-9):,.0f}",
+                             "ret": f"{row['return']:.1f}", "peakAoI": f"{row['peak_aoi_s']:.0f}",
+                             **({"eval": f"{evaluation['peak']:.0f}"} if evaluation else {})})
+    finally:
+        bar.close()
+        jsonl.close()
+        if csv_file is not None:
+            csv_file.close()
+    wall = time.perf_counter() - start
+    return {"algo": cfg.algo, "out": str(out), "env_steps": learner.env_steps, "iterations": learner.iteration,
+            "wall_time_s": round(wall, 1), "best_eval": best,
+            "env_steps_per_s": (learner.env_steps - start_steps) / max(wall, 1e-9)}
+
+
+def train_config_from_args(**kwargs) -> TrainConfig:
+    return build_dataclass(TrainConfig, kwargs)
