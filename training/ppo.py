@@ -265,8 +265,8 @@ class PPOLearner:
         losses = self.update(buf)
         self.iteration += 1
         if isinstance(self.critic, CoordinatedValue):
-            losses["w_local"] = float(self.critic.w_l)
-            losses["w_global"] = float(self.critic.w_g)
+            losses["w_local"] = self.critic.w_l.item()
+            losses["w_global"] = self.critic.w_g.item()
         return IterationResult(episodes=buf["episodes"], losses=losses)
 
     # --- persistence ---------------------------------------------------------------------------

@@ -1,8 +1,13 @@
-"""The one observation encoder (paper eq. 7) and the global state for centralised critics.
+"""The one observation encoder (paper eq. 7, extended) and the global state for centralised critics.
 
 The batched env and the per-UAV policy runtime both call `encode_observations`; the layout's
-`version` is recorded in exported policies and checked when they load. Change the feature set
-only together with OBS_LAYOUT_VERSION.
+`version` is recorded in checkpoints and exported policies and checked when they load. Change
+the feature set only together with OBS_LAYOUT_VERSION.
+
+Layout version 2 (docs/assumptions.md explains each block): own state, the charging area, the K
+nearest sensors in radio range, the M stalest operational sensors of the fleet's shared age table
+(every collection is made by a fleet member, so the fleet knows every age exactly), teammates'
+positions and batteries, and a one-hot UAV index.
 """
 
 from __future__ import annotations
@@ -13,16 +18,17 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-
 from numba import njit
 
 from .scenario import Scenario
 
-OBS_LAYOUT_VERSION = 1
-# Feature order; the compiled `_encode` writes exactly these (5 + 4 + 5 K [+ U] columns).
+OBS_LAYOUT_VERSION = 2
+# Feature order; the compiled `_encode` writes exactly these columns.
 OWN_FEATURES = ("x", "y", "energy", "alive", "time")
 CHARGE_FEATURES = ("site_dx", "site_dy", "boundary_dist", "inside")
 SENSOR_FEATURES = ("dx", "dy", "age", "ok", "present")
+STALE_FEATURES = ("dx", "dy", "age", "dist", "present")
+TEAMMATE_FEATURES = ("dx", "dy", "energy", "alive")
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,8 @@ class ObservationLayout:
     n_uav: int
     max_sensors: int
     radius_m: float
+    stale_sensors: int
+    include_teammates: bool
     include_agent_id: bool
     area_center_m: tuple[float, float]
     area_radius_m: float
@@ -45,20 +53,27 @@ class ObservationLayout:
     @classmethod
     def from_scenario(cls, sc: Scenario) -> "ObservationLayout":
         sites = sorted({(float(p[0]), float(p[1])) for p in sc.laser.lbd_positions_m()})
-        return cls(version=OBS_LAYOUT_VERSION, n_uav=sc.uav.count, max_sensors=sc.observation.max_sensors,
-                   radius_m=sc.observation.radius_m, include_agent_id=sc.observation.include_agent_id,
-                   area_center_m=tuple(sc.area.center_m), area_radius_m=sc.area.radius_m,
-                   charging_radius_m=sc.laser.charging_radius_m, site_pos_m=tuple(sites),
-                   capacity_j=sc.uav.capacity_j, episode_slots=sc.time.episode_slots, slot_s=sc.time.slot_s)
+        o = sc.observation
+        return cls(version=OBS_LAYOUT_VERSION, n_uav=sc.uav.count, max_sensors=o.max_sensors,
+                   radius_m=o.radius_m, stale_sensors=o.stale_sensors, include_teammates=o.include_teammates,
+                   include_agent_id=o.include_agent_id, area_center_m=tuple(sc.area.center_m),
+                   area_radius_m=sc.area.radius_m, charging_radius_m=sc.laser.charging_radius_m,
+                   site_pos_m=tuple(sites), capacity_j=sc.uav.capacity_j, episode_slots=sc.time.episode_slots,
+                   slot_s=sc.time.slot_s)
+
+    @property
+    def n_teammates(self) -> int:
+        return self.n_uav - 1 if self.include_teammates else 0
 
     @property
     def dim(self) -> int:
-        return len(OWN_FEATURES) + len(CHARGE_FEATURES) + self.max_sensors * len(SENSOR_FEATURES) \
-            + (self.n_uav if self.include_agent_id else 0)
+        return len(self.feature_names())
 
     def feature_names(self) -> list[str]:
         names = [f"own.{f}" for f in OWN_FEATURES] + [f"charge.{f}" for f in CHARGE_FEATURES]
         names += [f"sensor{k}.{f}" for k in range(self.max_sensors) for f in SENSOR_FEATURES]
+        names += [f"stale{k}.{f}" for k in range(self.stale_sensors) for f in STALE_FEATURES]
+        names += [f"mate{k}.{f}" for k in range(self.n_teammates) for f in TEAMMATE_FEATURES]
         if self.include_agent_id:
             names += [f"agent_id.{i}" for i in range(self.n_uav)]
         return names
@@ -80,33 +95,38 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
                         uav_alive: np.ndarray, slot: np.ndarray, sensor_pos_m: np.ndarray,
                         sensor_age_s: np.ndarray, sensor_ok: np.ndarray, *,
                         agent_index: np.ndarray | None = None, sensor_known: np.ndarray | None = None) -> np.ndarray:
-    """Local observations (B, U, layout.dim) float32 for U observing UAVs.
+    """Local observations (B, R, layout.dim) float32 for R observing UAVs of a fleet of U.
 
-    uav_pos_m (B,U,2), uav_energy_j (B,U), uav_alive (B,U), slot (B,) completed slots;
-    sensor_pos_m (B,S,2), sensor_age_s (B,S), sensor_ok (B,S) the sensors' reported status.
-    agent_index (B,U): which UAV each row is (default 0..U-1). sensor_known (B,U,S): sensors this
-    UAV has a report of (the runtime's beacon table; default all). Sensors beyond `radius_m` are
-    not seen; of those seen, the K nearest fill the sensor block nearest first (ties: lower sensor
-    index first), the rest is zero.
+    Fleet state: uav_pos_m (B,U,2), uav_energy_j (B,U), uav_alive (B,U), slot (B,) completed
+    slots. Sensors: sensor_pos_m (B,S,2), sensor_age_s (B,S) the fleet's age table, sensor_ok
+    (B,S) status (operational). agent_index (B,R): the UAVs to encode (default all, R = U; the
+    runtime passes its own index). sensor_known (B,R,S): sensors this UAV hears (default all
+    within radio range). The radio block holds the K nearest heard sensors within `radius_m`,
+    nearest first; the stale block the M operational sensors of highest age, stalest first;
+    ties go to the lower sensor index; missing entries are zero.
     """
     B, U = uav_energy_j.shape
     S = sensor_age_s.shape[1]
+    if U != layout.n_uav:
+        raise ValueError(f"fleet has {U} UAVs, the layout expects {layout.n_uav}")
     _check("uav_pos_m", uav_pos_m, (B, U, 2))
     _check("uav_alive", uav_alive, (B, U))
     _check("slot", slot, (B,))
     _check("sensor_pos_m", sensor_pos_m, (B, S, 2))
     _check("sensor_ok", sensor_ok, (B, S))
-    use_known = sensor_known is not None
-    if use_known:
-        _check("sensor_known", sensor_known, (B, U, S))
-    else:
-        sensor_known = np.ones((1, 1, 1), dtype=bool)  # placeholder: every sensor is known
     if agent_index is None:
         agent_index = np.broadcast_to(np.arange(U), (B, U))
-    _check("agent_index", agent_index, (B, U))
-    if layout.include_agent_id and (agent_index.min() < 0 or agent_index.max() >= layout.n_uav):
-        raise ValueError(f"agent_index must lie in [0, {layout.n_uav}), got {agent_index.min()}..{agent_index.max()}")
-    out = np.zeros((B, U, layout.dim), dtype=np.float32)
+    if agent_index.ndim != 2 or agent_index.shape[0] != B:
+        raise ValueError(f"agent_index has shape {agent_index.shape}, expected ({B}, R)")
+    R = agent_index.shape[1]
+    if R and (agent_index.min() < 0 or agent_index.max() >= U):
+        raise ValueError(f"agent_index must lie in [0, {U}), got {agent_index.min()}..{agent_index.max()}")
+    use_known = sensor_known is not None
+    if use_known:
+        _check("sensor_known", sensor_known, (B, R, S))
+    else:
+        sensor_known = np.ones((1, 1, 1), dtype=bool)  # placeholder: every sensor is heard
+    out = np.zeros((B, R, layout.dim), dtype=np.float32)
     f64 = np.float64
     _encode(np.ascontiguousarray(uav_pos_m, dtype=f64), np.ascontiguousarray(uav_energy_j, dtype=f64),
             np.ascontiguousarray(uav_alive, dtype=np.bool_), np.ascontiguousarray(slot, dtype=np.int64),
@@ -115,49 +135,75 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
             use_known, np.ascontiguousarray(agent_index, dtype=np.int64), np.asarray(layout.area_center_m, dtype=f64),
             float(layout.area_radius_m), np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
             float(layout.charging_radius_m), float(layout.capacity_j), int(layout.episode_slots),
-            float(layout.slot_s), float(layout.radius_m), int(layout.max_sensors), bool(layout.include_agent_id),
-            out)
+            float(layout.slot_s), float(layout.radius_m), int(layout.max_sensors), int(layout.stale_sensors),
+            bool(layout.include_teammates), bool(layout.include_agent_id), out)
     return out
 
 
 @njit(cache=True, nogil=True)
 def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, sensor_known,
-            use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j, episode_slots,
-            slot_s, radius_m, k, include_agent_id, out):  # pragma: no cover - compiled
-    """Fill out (B, U, dim) in the order of ObservationLayout.feature_names():
+            use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j,
+            episode_slots, slot_s, radius_m, k, m, include_teammates, include_agent_id,
+            out):  # pragma: no cover - compiled
+    """Fill out (B, R, dim) in the order of ObservationLayout.feature_names():
     own      x, y (relative to the area centre, / area radius), energy / capacity, alive, slot / T;
     charge   dx, dy to the nearest LBD site (/ area radius), (distance - R_c) / R_c, inside R_c;
     sensors  k x [dx, dy (/ radio radius), age / (T t_d), ok, present], nearest first among the
-             known sensors within the radio radius (sorted insertion; ties keep the lower index);
+             heard sensors within the radio radius (sorted insertion; ties keep the lower index);
+    stale    m x [dx, dy (/ area radius), age / (T t_d), distance / (2 area radius), present],
+             stalest operational sensors first (ties keep the lower index);
+    mates    (U - 1) x [dx, dy (/ area radius), energy / capacity, alive], in index order;
     agent id one-hot UAV index, if enabled.
     """
-    B, U = uav_energy_j.shape
+    B, R = agent_index.shape
+    U = uav_energy_j.shape[1]
     S = sensor_pos_m.shape[1]
     D = site_pos_m.shape[0]
     r2 = radius_m * radius_m
     age_scale_s = episode_slots * slot_s
-    sensor_base = 9
+    o_sens = 9
+    o_stale = o_sens + 5 * k
+    o_mates = o_stale + 5 * m
+    o_id = o_mates + (4 * (U - 1) if include_teammates else 0)
     dist = np.empty(k)
     idx = np.empty(k, dtype=np.int64)
     all_d2 = np.empty(S)
+    stale_age = np.empty(max(m, 1))
+    stale_idx = np.empty(max(m, 1), dtype=np.int64)
     for b in range(B):
-        for u in range(U):
+        # the stale list is the same for every UAV of env b
+        ns = 0
+        for s in range(S):
+            a = sensor_age_s[b, s]
+            if not sensor_ok[b, s] or m == 0 or (ns == m and a <= stale_age[m - 1]):
+                continue
+            j = ns if ns < m else m - 1
+            while j > 0 and stale_age[j - 1] < a:
+                stale_age[j] = stale_age[j - 1]
+                stale_idx[j] = stale_idx[j - 1]
+                j -= 1
+            stale_age[j] = a
+            stale_idx[j] = s
+            if ns < m:
+                ns += 1
+        for r in range(R):
+            u = agent_index[b, r]
             ux = uav_pos_m[b, u, 0]
             uy = uav_pos_m[b, u, 1]
-            out[b, u, 0] = (ux - center_m[0]) / area_radius_m
-            out[b, u, 1] = (uy - center_m[1]) / area_radius_m
-            out[b, u, 2] = uav_energy_j[b, u] / capacity_j
-            out[b, u, 3] = 1.0 if uav_alive[b, u] else 0.0
-            out[b, u, 4] = slot[b] / episode_slots
+            out[b, r, 0] = (ux - center_m[0]) / area_radius_m
+            out[b, r, 1] = (uy - center_m[1]) / area_radius_m
+            out[b, r, 2] = uav_energy_j[b, u] / capacity_j
+            out[b, r, 3] = 1.0 if uav_alive[b, u] else 0.0
+            out[b, r, 4] = slot[b] / episode_slots
             best, best_d = 0, np.inf
             for d in range(D):
                 dd = np.sqrt((site_pos_m[d, 0] - ux) ** 2 + (site_pos_m[d, 1] - uy) ** 2)
                 if dd < best_d:
                     best, best_d = d, dd
-            out[b, u, 5] = (site_pos_m[best, 0] - ux) / area_radius_m
-            out[b, u, 6] = (site_pos_m[best, 1] - uy) / area_radius_m
-            out[b, u, 7] = (best_d - charging_radius_m) / charging_radius_m
-            out[b, u, 8] = 1.0 if best_d <= charging_radius_m else 0.0
+            out[b, r, 5] = (site_pos_m[best, 0] - ux) / area_radius_m
+            out[b, r, 6] = (site_pos_m[best, 1] - uy) / area_radius_m
+            out[b, r, 7] = (best_d - charging_radius_m) / charging_radius_m
+            out[b, r, 8] = 1.0 if best_d <= charging_radius_m else 0.0
 
             for s in range(S):  # branch-free pass (vectorises); selection below touches few sensors
                 dx = sensor_pos_m[b, s, 0] - ux
@@ -166,7 +212,7 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
             n = 0
             for s in range(S):
                 d2 = all_d2[s]
-                if d2 > r2 or (n == k and d2 >= dist[k - 1]) or (use_known and not sensor_known[b, u, s]):
+                if d2 > r2 or (n == k and d2 >= dist[k - 1]) or (use_known and not sensor_known[b, r, s]):
                     continue
                 j = n if n < k else k - 1
                 while j > 0 and dist[j - 1] > d2:
@@ -179,14 +225,32 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
                     n += 1
             for j in range(n):
                 s = idx[j]
-                o = sensor_base + 5 * j
-                out[b, u, o] = (sensor_pos_m[b, s, 0] - ux) / radius_m
-                out[b, u, o + 1] = (sensor_pos_m[b, s, 1] - uy) / radius_m
-                out[b, u, o + 2] = sensor_age_s[b, s] / age_scale_s
-                out[b, u, o + 3] = 1.0 if sensor_ok[b, s] else 0.0
-                out[b, u, o + 4] = 1.0
+                o = o_sens + 5 * j
+                out[b, r, o] = (sensor_pos_m[b, s, 0] - ux) / radius_m
+                out[b, r, o + 1] = (sensor_pos_m[b, s, 1] - uy) / radius_m
+                out[b, r, o + 2] = sensor_age_s[b, s] / age_scale_s
+                out[b, r, o + 3] = 1.0 if sensor_ok[b, s] else 0.0
+                out[b, r, o + 4] = 1.0
+            for j in range(ns):
+                s = stale_idx[j]
+                o = o_stale + 5 * j
+                out[b, r, o] = (sensor_pos_m[b, s, 0] - ux) / area_radius_m
+                out[b, r, o + 1] = (sensor_pos_m[b, s, 1] - uy) / area_radius_m
+                out[b, r, o + 2] = sensor_age_s[b, s] / age_scale_s
+                out[b, r, o + 3] = np.sqrt(all_d2[s]) / (2.0 * area_radius_m)
+                out[b, r, o + 4] = 1.0
+            if include_teammates:
+                o = o_mates
+                for v in range(U):
+                    if v == u:
+                        continue
+                    out[b, r, o] = (uav_pos_m[b, v, 0] - ux) / area_radius_m
+                    out[b, r, o + 1] = (uav_pos_m[b, v, 1] - uy) / area_radius_m
+                    out[b, r, o + 2] = uav_energy_j[b, v] / capacity_j
+                    out[b, r, o + 3] = 1.0 if uav_alive[b, v] else 0.0
+                    o += 4
             if include_agent_id:
-                out[b, u, sensor_base + 5 * k + agent_index[b, u]] = 1.0
+                out[b, r, o_id + u] = 1.0
 
 
 def global_state_dim(n_uav: int, n_sensor: int) -> int:

@@ -250,6 +250,10 @@ class ObservationConfig:
     """A UAV observes the sensors within this horizontal radio range."""
     max_sensors: int = 10
     """K: the K nearest sensors in range fill a fixed, masked block of the observation."""
+    stale_sensors: int = 5
+    """M: the M stalest operational sensors of the fleet's shared age table (0 = none)."""
+    include_teammates: bool = True
+    """Add the other UAVs' relative positions, batteries and alive flags (fleet telemetry)."""
     include_agent_id: bool = True
     """Append a one-hot UAV index (for a policy shared across UAVs)."""
 
@@ -257,6 +261,8 @@ class ObservationConfig:
         _positive(f"{p}.radius_m", self.radius_m)
         if self.max_sensors < 1:
             _fail(f"{p}.max_sensors", self.max_sensors, "must be >= 1")
+        if self.stale_sensors < 0:
+            _fail(f"{p}.stale_sensors", self.stale_sensors, "must be >= 0")
 
 
 @dataclass(frozen=True)

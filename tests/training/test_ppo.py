@@ -71,7 +71,7 @@ def test_recurrent_replay_reproduces_rollout_log_probs():
 
 def test_coordination_weights_receive_gradients_and_change():
     learner = MappoTm(BatchedEnv(tiny(), 2), MappoTmConfig(num_envs=2, chunk_len=8, epochs=1, minibatches=1), seed=0)
-    w_l, w_g = float(learner.critic.w_l), float(learner.critic.w_g)
+    w_l, w_g = learner.critic.w_l.item(), learner.critic.w_g.item()
     buf = learner.collect()
     grads = {}
     hooks = [learner.critic.w_l.register_hook(lambda g: grads.setdefault("w_l", g.clone())),
@@ -80,7 +80,7 @@ def test_coordination_weights_receive_gradients_and_change():
     for h in hooks:
         h.remove()
     assert grads["w_l"].abs() > 0 and grads["w_g"].abs() > 0
-    assert float(learner.critic.w_l) != w_l and float(learner.critic.w_g) != w_g
+    assert learner.critic.w_l.item() != w_l and learner.critic.w_g.item() != w_g
 
 
 def test_mappo_is_feed_forward_with_a_global_critic():

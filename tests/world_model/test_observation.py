@@ -23,15 +23,18 @@ def encode(lay, uav_xy, sensor_xy, ages=None, ok=None, energy=15000.0, slot=30, 
 
 def test_layout_dimension_and_names():
     lay = layout()
-    assert lay.version == OBS_LAYOUT_VERSION == 1
-    assert lay.dim == 5 + 4 + 10 * 5 + 4 == 63
+    assert lay.version == OBS_LAYOUT_VERSION == 2
+    assert lay.dim == 5 + 4 + 10 * 5 + 5 * 5 + 3 * 4 + 4 == 100
     names = lay.feature_names()
     assert len(names) == lay.dim
     assert names[:9] == ["own.x", "own.y", "own.energy", "own.alive", "own.time",
                          "charge.site_dx", "charge.site_dy", "charge.boundary_dist", "charge.inside"]
     assert names[9:14] == ["sensor0.dx", "sensor0.dy", "sensor0.age", "sensor0.ok", "sensor0.present"]
+    assert names[59:64] == ["stale0.dx", "stale0.dy", "stale0.age", "stale0.dist", "stale0.present"]
+    assert names[84:88] == ["mate0.dx", "mate0.dy", "mate0.energy", "mate0.alive"]
     assert names[-1] == "agent_id.3"
-    assert layout("observation.include_agent_id=false").dim == 59
+    assert layout("observation.include_agent_id=false").dim == 96
+    assert layout("observation.include_teammates=false", "observation.stale_sensors=0").dim == 63
     assert lay.digest() == layout().digest() != layout("observation.radius_m=150").digest()
 
 
@@ -43,7 +46,7 @@ def test_own_and_charging_features():
     # nearest LBD site is the origin, 500 m away: vector (-300, 400)/500, (500 - 250)/250, outside
     assert o[5:9].tolist() == pytest.approx([-0.6, 0.8, 1.0, 0.0])
     assert obs[0, 1, 5:9].tolist() == pytest.approx([0.0, 0.0, -1.0, 1.0])
-    assert obs[0, :, 59:].tolist() == np.eye(4).tolist()
+    assert obs[0, :, 96:].tolist() == np.eye(4).tolist()
 
 
 def test_k_nearest_in_radius_nearest_first_and_masked():
@@ -74,22 +77,60 @@ def test_equal_distances_keep_the_lower_sensor_index_first():
 
 def test_known_mask_and_agent_index_for_a_single_runtime():
     lay = layout()
+    fleet = [[0.0, 0.0], [100.0, 0.0], [0.0, 100.0], [50.0, 50.0]]
     known = np.array([[[False, True]]])
-    obs = encode(lay, [[0.0, 0.0]], [[10, 0], [20, 0]], sensor_known=known, agent_index=np.array([[2]]))
-    assert obs.shape == (1, 1, 63)
-    assert obs[0, 0, 9] == pytest.approx(20 / 200)  # the unknown nearer sensor is skipped
+    obs = encode(lay, fleet, [[10, 0], [20, 0]], sensor_known=known, agent_index=np.array([[2]]))
+    full = encode(lay, fleet, [[10, 0], [20, 0]])
+    assert obs.shape == (1, 1, 100)
+    # row 2 of the fleet, as the runtime of UAV 2 sees it: (0, 100) to the sensors
+    assert obs[0, 0, 9:11].tolist() == pytest.approx([20 / 200, -100 / 200])  # the unheard nearer one skipped
     assert obs[0, 0, 14:19].tolist() == [0, 0, 0, 0, 0]
-    assert obs[0, 0, 59:].tolist() == [0, 0, 1, 0]
+    assert obs[0, 0, 96:].tolist() == [0, 0, 1, 0]
+    np.testing.assert_array_equal(obs[0, 0, 59:], full[0, 2, 59:])  # stale, mates, id do not use the mask
+
+
+def test_stale_block_lists_the_oldest_operational_sensors():
+    lay = layout("observation.stale_sensors=3", "uav.count=1", "uav.start_positions_m=[[0,0]]")
+    sensors = [[100, 0], [0, 300], [-400, 0], [0, -50], [30, 40]]
+    obs = encode(lay, [[0.0, 0.0]], sensors, ages=[120, 480, 480, 600, 60], ok=[True, True, True, False, True])
+    block = obs[0, 0, 59:74].reshape(3, 5)
+    # sensor 3 is the oldest but out of service; 1 and 2 tie at 480 s (lower index first), then 0
+    assert block[0].tolist() == pytest.approx([0, 300 / 500, 480 / 600, 300 / 1000, 1])
+    assert block[1].tolist() == pytest.approx([-400 / 500, 0, 480 / 600, 400 / 1000, 1])
+    assert block[2].tolist() == pytest.approx([100 / 500, 0, 120 / 600, 100 / 1000, 1])
+
+
+def test_stale_block_pads_when_few_sensors_are_operational():
+    lay = layout("uav.count=1", "uav.start_positions_m=[[0,0]]")
+    obs = encode(lay, [[0.0, 0.0]], [[100, 0], [0, 300]], ages=[5, 7], ok=[False, True])
+    block = obs[0, 0, 59:84].reshape(5, 5)
+    assert block[0, 2] == pytest.approx(7 / 600) and block[0, 4] == 1
+    assert np.all(block[1:] == 0)
+
+
+def test_teammates_block_in_index_order_without_self():
+    lay = layout()
+    fleet = [[0.0, 0.0], [100.0, 0.0], [0.0, -250.0], [50.0, 50.0]]
+    uav = np.asarray(fleet)[None]
+    energy = np.array([[30000.0, 15000.0, 3000.0, 0.0]])
+    alive = np.array([[True, True, True, False]])
+    obs = encode_observations(lay, uav, energy, alive, np.array([0]), np.zeros((1, 1, 2)), np.zeros((1, 1)),
+                              np.ones((1, 1), dtype=bool))
+    mates_of_1 = obs[0, 1, 84:96].reshape(3, 4)
+    np.testing.assert_allclose(mates_of_1, [[-0.2, 0, 1.0, 1], [-0.2, -0.5, 0.1, 1], [-0.1, 0.1, 0.0, 0]], atol=1e-6)
 
 
 def test_bad_shapes_and_indices_are_refused():
     lay = layout()
     with pytest.raises(ValueError, match=r"sensor_ok has shape \(1, 3\), expected \(1, 2\)"):
-        encode(lay, [[0.0, 0.0]], [[10, 0], [20, 0]], ok=[True, True, True])
+        encode(lay, [[0.0, 0.0]] * 4, [[10, 0], [20, 0]], ok=[True, True, True])
+    fleet = [[0.0, 0.0]] * 4
     with pytest.raises(ValueError, match=r"agent_index must lie in \[0, 4\)"):
-        encode(lay, [[0.0, 0.0]], [[10, 0]], agent_index=np.array([[4]]))
+        encode(lay, fleet, [[10, 0]], agent_index=np.array([[4]]))
     with pytest.raises(ValueError, match="sensor_known has shape"):
-        encode(lay, [[0.0, 0.0]], [[10, 0]], sensor_known=np.ones((1, 2, 1), dtype=bool))
+        encode(lay, fleet, [[10, 0]], sensor_known=np.ones((1, 2, 1), dtype=bool))
+    with pytest.raises(ValueError, match="fleet has 1 UAVs, the layout expects 4"):
+        encode(lay, [[0.0, 0.0]], [[10, 0]])
 
 
 def test_global_state_blocks():
