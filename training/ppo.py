@@ -23,7 +23,7 @@ from .nets import Actor, CentralValue, CoordinatedValue
 
 @dataclass(frozen=True)
 class PPOConfig:
-    num_envs: int = 32
+    num_envs: int = 16
     """Parallel envs per rollout; one rollout = one episode in each."""
     lr_actor: float = 5e-4
     """Adam learning rate of the actor."""
@@ -37,7 +37,7 @@ class PPOConfig:
     """Clip range epsilon of eq. (14)."""
     epochs: int = 5
     """Passes over each rollout."""
-    minibatches: int = 4
+    minibatches: int = 8
     """Minibatches per epoch (split over whole BPTT chunks)."""
     chunk_len: int = 25
     """BPTT chunk length in slots (the largest divisor of T not above this is used)."""

@@ -154,11 +154,13 @@ class SlotEvents:
     n_operational: np.ndarray      # (B,) number of operational sensors
     age_max_s: np.ndarray          # (B,) largest end-of-slot age among operational sensors
     age_mean_s: np.ndarray         # (B,) mean end-of-slot age among operational sensors
+    peak_increase_s: np.ndarray    # (B,) growth of the episode's peak AoI in this slot (>= 0)
     ages_before_s: np.ndarray      # (B, S) ages just before collection
     collected: np.ndarray          # (B, S) bool
     collector: np.ndarray          # (B, S) int UAV index, -1 where not collected
     collected_count: np.ndarray    # (B, U)
     collected_age_s: np.ndarray    # (B, U) sum of the ages this UAV reset
+    collected_score: np.ndarray    # (B, U) sum of (age / (T t_d)) ** collection_age_exponent (for r_s)
     charging_site: np.ndarray      # (B, U) int LBD site index, -1 if not charged
     charging_lbd: np.ndarray       # (B, U) int LBD index, -1 if not charged
     received_power_w: np.ndarray   # (B, U) laser power received, eq. (2)
@@ -216,7 +218,8 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
 
     ages_before = state.sensor_age_s + t_d
     peak_now = np.max(np.where(operational, ages_before, 0.0), axis=1)
-    state.peak_aoi_s = np.maximum(state.peak_aoi_s, peak_now)
+    peak_before = state.peak_aoi_s
+    state.peak_aoi_s = np.maximum(peak_before, peak_now)
     state.sensor_age_s = np.where(collected, 0.0, ages_before)
     ages_ok = np.where(operational, state.sensor_age_s, 0.0)
     n_operational = operational.sum(axis=1)
@@ -233,6 +236,10 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     flat = (np.arange(B)[:, None] * U + collector)[collected]
     collected_count = np.bincount(flat, minlength=B * U).reshape(B, U)
     collected_age = np.bincount(flat, weights=ages_before[collected], minlength=B * U).reshape(B, U)
+    p = sc.reward.collection_age_exponent
+    horizon_s = sc.time.episode_slots * t_d
+    collected_score = np.bincount(flat, weights=(ages_before[collected] / horizon_s) ** p,
+                                  minlength=B * U).reshape(B, U)
 
     # --- laser charging (eq. 2), one beam per UAV, limited beams per LBD ---
     site, lbd, dist_h = physics.assign_beams(pos, alive, model.site_pos_m, sc.laser.charging_radius_m,
@@ -254,7 +261,9 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     separation = physics.separation_violations(pos, alive, sc.uav.min_separation_m)
     state.slot = state.slot + 1
     return SlotEvents(operational=operational, n_operational=n_operational, age_max_s=ages_ok.max(axis=1),
-                      age_mean_s=age_sum / np.maximum(n_operational, 1), ages_before_s=ages_before, collected=collected,
+                      age_mean_s=age_sum / np.maximum(n_operational, 1),
+                      peak_increase_s=state.peak_aoi_s - peak_before, ages_before_s=ages_before, collected=collected,
                       collector=collector, collected_count=collected_count, collected_age_s=collected_age,
+                      collected_score=collected_score,
                       charging_site=site, charging_lbd=lbd, received_power_w=received,
                       flight_power_w=flight_w, separation=separation, died=died)

@@ -1,8 +1,11 @@
 """Reward of eq. (10)-(11): r = alpha r_a + beta r_p + gamma r_s, components kept apart.
 
-r_a (AoI, shared by the fleet): -(w * max age + (1 - w) * mean age) / (T t_d) over operational
-    sensors at the end of the slot, so it lies in [-1, 0].
-r_s (collection, per UAV): sum of the ages this UAV reset in the slot, / (T t_d).
+r_a (AoI, shared by the fleet): -(w * growth of the episode's peak AoI in the slot
+    + (1 - w) * mean age * t_d / (T t_d)) / (T t_d). The peak part telescopes: over an episode it
+    sums to -peak AoI / (T t_d), so the return measures the evaluation metric itself; the mean
+    part sums to -(time-averaged mean age) / (T t_d) and gives a dense signal. Each in [-1, 0].
+r_s (collection, per UAV): sum over the updates this UAV collected in the slot of
+    (age / (T t_d)) ** p, p = collection_age_exponent; p > 1 makes stale sensors worth more.
 r_p (energy and constraints, per UAV), eq. (10) with d_c the distance still to fly:
     E <= E_phi: -d_c * pen_low_per_m, d_c = distance to the charging-area boundary from outside;
     E == E   : -d_c * pen_full_per_m, d_c = distance to the boundary from inside (leave when full);
@@ -39,9 +42,10 @@ def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refuse
     sc = model.scenario
     rc = sc.reward
     horizon_s = sc.time.episode_slots * sc.time.slot_s
-    fleet = rc.aoi_max_weight * ev.age_max_s + (1.0 - rc.aoi_max_weight) * ev.age_mean_s
+    t_d = sc.time.slot_s
+    fleet = rc.aoi_peak_weight * ev.peak_increase_s + (1.0 - rc.aoi_peak_weight) * ev.age_mean_s * t_d / horizon_s
     r_a = np.where(alive_before, -(fleet / horizon_s)[:, None], 0.0)
-    r_s = np.where(alive_before, ev.collected_age_s / horizon_s, 0.0)
+    r_s = np.where(alive_before, ev.collected_score, 0.0)
 
     rcharge = sc.laser.charging_radius_m
     dist = nearest_site_distance_m(model, state.uav_pos_m)

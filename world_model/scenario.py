@@ -275,14 +275,16 @@ class ActionConfig:
 class RewardConfig:
     """Eq. (10)-(11): r = alpha r_a + beta r_p + gamma r_s (definitions in docs/assumptions.md)."""
 
-    alpha: float = 1.0
-    """Weight of the AoI reward r_a."""
-    beta: float = 1.0
+    alpha: float = 100.0
+    """Weight of the AoI reward r_a (its peak part sums to -peak AoI / (T t_d) per episode)."""
+    beta: float = 0.2
     """Weight of the energy/constraint penalty r_p."""
-    gamma: float = 1.0
+    gamma: float = 30.0
     """Weight of the collection reward r_s."""
-    aoi_max_weight: float = 0.5
-    """r_a blends the fleet's maximum age (this weight) and mean age (1 - this weight)."""
+    collection_age_exponent: float = 2.0
+    """r_s sums (age / (T t_d)) ** this over the updates a UAV collects; > 1 favours stale sensors."""
+    aoi_peak_weight: float = 0.8
+    """r_a blends the growth of the peak AoI (this weight) and the mean age (1 - this weight)."""
     low_energy_fraction: float = 0.2
     """E_phi as a fraction of capacity: below it r_p = -d_c * pen_low_per_m."""
     pen_low_per_m: float = 0.004
@@ -295,7 +297,7 @@ class RewardConfig:
     """Added to r_p (negated) when a move that would leave the flight area is refused."""
     collision_penalty: float = 1.0
     """Added to r_p (negated) for each slot a UAV is closer than min_separation_m to another."""
-    death_penalty: float = 10.0
+    death_penalty: float = 50.0
     """Added to r_p (negated) once, in the slot a UAV's energy reaches zero."""
 
     def validate(self, p: str = "reward") -> None:
@@ -304,7 +306,7 @@ class RewardConfig:
             if f.name == "r0":
                 if not math.isfinite(v):
                     _fail(f"{p}.r0", v, "must be finite")
-            elif f.name == "aoi_max_weight":
+            elif f.name == "aoi_peak_weight":
                 _unit_interval(f"{p}.{f.name}", v, open_low=False)
             elif f.name == "low_energy_fraction":
                 if not 0 <= v < 1:

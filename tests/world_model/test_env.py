@@ -78,7 +78,8 @@ def test_step_contract_shapes_rewards_and_done():
     for t in range(5):
         res = env.step(np.full((2, 4), t % 8))
         p = res.parts
-        np.testing.assert_allclose(res.reward, 1.0 * p.aoi + 1.0 * p.penalty + 1.0 * p.collection)
+        w = sc.reward
+        np.testing.assert_allclose(res.reward, w.alpha * p.aoi + w.beta * p.penalty + w.gamma * p.collection)
         assert np.all(p.aoi <= 0) and np.all(p.aoi >= -1) and np.all(p.collection >= 0)
     assert res.done.all()
     w = env.world
@@ -90,15 +91,27 @@ def test_step_contract_shapes_rewards_and_done():
         env.step(np.zeros((2, 4), dtype=np.int64))
 
 
-def test_aoi_reward_is_the_normalised_fleet_age():
-    sc = make_scenario("time.episode_slots=20")
-    env = BatchedEnv(sc, 1)
+def test_aoi_reward_peak_part_telescopes_to_the_peak_aoi():
+    T = 60
+    env = BatchedEnv(make_scenario(f"time.episode_slots={T}", "reward.aoi_peak_weight=1.0"), 2)
     env.reset(0)
-    for _ in range(20):
+    total = np.zeros((2, 4))
+    rng = np.random.default_rng(3)
+    for _ in range(T):
+        res = env.step(rng.integers(0, 8, size=(2, 4)))
+        total += res.parts.aoi
+    # sum over the episode of r_a = -peak AoI / (T t_d), for every UAV
+    np.testing.assert_allclose(total, -(res.info["peak_aoi_s"] / T)[:, None] * np.ones((1, 4)), rtol=1e-12)
+
+
+def test_aoi_reward_mean_part_is_the_normalised_mean_age():
+    T = 20
+    env = BatchedEnv(make_scenario(f"time.episode_slots={T}", "reward.aoi_peak_weight=0.0"), 1)
+    env.reset(0)
+    for _ in range(T):
         res = env.step(np.zeros((1, 4), dtype=np.int64))
     ages = env.world.sensor_age_s[0]
-    expected = -(0.5 * ages.max() + 0.5 * ages.mean()) / 20.0
-    assert res.parts.aoi[0].tolist() == pytest.approx([expected] * 4)
+    assert res.parts.aoi[0].tolist() == pytest.approx([-ages.mean() / T / T] * 4)
 
 
 def test_bad_actions_are_refused():
