@@ -32,6 +32,15 @@ def _scenario(args: argparse.Namespace):
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "train":
+        from benchmarks.train import bench_train
+        report = bench_train(_scenario(args), args.algo, iterations=args.iterations)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            for r in report["results"]:
+                print(f"{r['algo']:>9}: {r['agent_steps_per_s']:>9,} agent-steps/s ({r['num_envs']} envs)")
+        return 0
     if args.what == "env":
         from benchmarks.env import bench_env
         from lbdsil.perf import tune_allocator
@@ -101,6 +110,48 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _algo_list(text: str) -> list[str]:
+    algos = [a.strip() for a in text.split(",") if a.strip()]
+    known = {"mappo-tm", "mappo", "matd3", "maddpg"}
+    bad = [a for a in algos if a not in known]
+    if bad or not algos:
+        raise argparse.ArgumentTypeError(f"unknown algorithm(s) {bad or text!r}: choose from {', '.join(sorted(known))}")
+    return algos
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from training import plot
+    out = Path(args.output)
+    if args.kind == "curves":
+        plot.training_curves([Path(p) for p in args.inputs], out)
+    elif args.kind in ("peak", "eta"):
+        evals = []
+        for path in args.inputs:
+            try:
+                evals.append(json.loads(Path(path).read_text()))
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ValueError(f"{path}: not an evaluation JSON file ({exc})") from None
+        if args.kind == "peak":
+            data: dict = {}
+            for e in evals:
+                data.setdefault(e["policy"], []).extend(e["peak_aoi_s"]["per_episode"])
+            plot.peak_aoi_bars(data, out)
+        else:
+            curves: dict = {}
+            for e in evals:
+                curves.setdefault(e.get("label", e["policy"]), {}).setdefault(e["eta_le"], []).extend(
+                    e["peak_aoi_s"]["per_episode"])
+            plot.eta_sweep(curves, out)
+    else:
+        from training.loading import load_policy
+        sc = _scenario(args)
+        plot.trajectories(load_policy(args.policy, sc), sc, out)
+    print(out)
+    return 0
+
+
 def _seed_list(text: str) -> list[int]:
     try:
         return [int(v) for v in text.split(",") if v.strip()]
@@ -113,10 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env"], help="what to benchmark")
+    p.add_argument("what", choices=["env", "train"], help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
-    p.add_argument("--min-time", type=float, default=1.0, help="seconds to measure each case (default: %(default)s)")
+    p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
+    p.add_argument("--algo", type=_algo_list, default=["mappo-tm", "mappo", "matd3", "maddpg"],
+                   help="train: comma-separated algorithms")
+    p.add_argument("--iterations", type=int, default=2, help="train: timed iterations per algorithm")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
@@ -146,6 +200,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the argmax")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("plot", help="paper-style figures from runs and evaluations")
+    p.add_argument("kind", choices=["curves", "peak", "eta", "trajectories"],
+                   help="curves: Fig. 3 from run dirs; peak / eta: Fig. 4a / 4b from evaluate --json files; "
+                        "trajectories: Fig. 4c of --policy")
+    p.add_argument("inputs", nargs="*", help="run directories (curves) or evaluation JSON files (peak, eta)")
+    p.add_argument("-o", "--output", required=True, help="PNG file to write")
+    p.add_argument("--policy", default="heuristic:greedy", help="trajectories: the policy to fly")
+    _add_scenario_args(p)
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
     _add_scenario_args(p)

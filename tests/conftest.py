@@ -21,3 +21,4 @@ def make_scenario(*overrides: str, **tables):
 @pytest.fixture
 def paper():
     return make_scenario()
+

@@ -115,7 +115,8 @@ def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple
         stats += got
         if layout is not None:
             per_layout[str(layout)] = float(np.mean([s.peak_aoi_s for s in got]))
-    extra = {"scenario": scenario.name, "seeds": list(seeds), "wall_time_s": round(time.perf_counter() - start, 3)}
+    extra = {"scenario": scenario.name, "eta_le": scenario.laser.efficiency, "seeds": list(seeds),
+             "wall_time_s": round(time.perf_counter() - start, 3)}
     if per_layout:
         extra["peak_aoi_s_per_layout"] = per_layout
     return summarise(getattr(policy, "name", type(policy).__name__), stats, **extra)

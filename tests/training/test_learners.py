@@ -1,0 +1,133 @@
+"""Every algorithm trains a little on a tiny world; checkpoints, resume and bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import PAPER_TOML, make_scenario
+from training.evaluate import evaluate
+from training.heuristics import make_heuristic
+from training.learner import load_checkpoint
+from training.loading import load_policy
+from training.registry import ALGORITHMS, make_learner
+from training.train import TrainConfig, run
+
+SMALL = ("time.episode_slots=30", "sensors.count=8")
+SMALL_ALGO = {"mappo-tm": {"num_envs": 2, "chunk_len": 10}, "mappo": {"num_envs": 2},
+              "matd3": {"num_envs": 2, "learning_starts": 40, "batch_size": 32, "update_every": 1},
+              "maddpg": {"num_envs": 2, "learning_starts": 40, "batch_size": 32, "update_every": 1}}
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_each_algorithm_updates_with_finite_losses(algo):
+    learner, _ = make_learner(algo, make_scenario(*SMALL), SMALL_ALGO[algo], seed=0)
+    before = [p.detach().clone() for p in learner.actor.parameters()]
+    for _ in range(2):
+        result = learner.iterate()
+    assert len(result.episodes) == 2 and result.losses
+    assert all(np.isfinite(v) for v in result.losses.values())
+    assert learner.env_steps == 2 * 30 * 2
+    changed = any(not torch.equal(a, b) for a, b in zip(before, learner.actor.parameters()))
+    assert changed
+
+
+def test_unknown_algorithm_and_bad_config_are_errors():
+    with pytest.raises(ValueError, match="unknown algorithm 'ppo2'"):
+        make_learner("ppo2", make_scenario(*SMALL))
+    with pytest.raises(ValueError, match=r"mappo-tm\.lr_actr: unknown key"):
+        make_learner("mappo-tm", make_scenario(*SMALL), {"lr_actr": 1e-3})
+    with pytest.raises(ValueError, match="learning_starts = 10"):
+        make_learner("matd3", make_scenario(*SMALL), {"learning_starts": 10, "batch_size": 32})
+
+
+def _train(tmp_path, algo="mappo-tm", steps=120, **kw):
+    cfg = TrainConfig(algo=algo, scenario=str(PAPER_TOML), overrides=SMALL,
+                      algo_overrides=tuple(f"{k}={v}" for k, v in SMALL_ALGO[algo].items()),
+                      env_steps=steps, out=str(tmp_path / "run"), eval_every=1, progress=False, **kw)
+    return run(cfg), cfg
+
+
+def test_train_writes_metrics_checkpoints_and_resumes(tmp_path):
+    report, cfg = _train(tmp_path)
+    out = tmp_path / "run"
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rows] == [60, 120]
+    for key in ("return", "aoi_reward", "energy_reward", "collection_reward", "peak_aoi_s", "mean_aoi_s",
+                "deaths", "eval_peak_aoi_s"):
+        assert np.isfinite(rows[-1][key]), key
+    assert (out / "metrics.csv").read_text().count("\n") == 3
+    assert report["env_steps"] == 120 and (out / "checkpoint.pt").exists() and (out / "best.pt").exists()
+    with pytest.raises(ValueError, match="already holds a run"):
+        run(cfg)
+    resumed = run(TrainConfig(**{**cfg.__dict__, "env_steps": 180, "resume": True}))
+    assert resumed["env_steps"] == 180 and resumed["iterations"] == 3
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 3
+
+
+def test_checkpoint_of_another_layout_is_refused(tmp_path):
+    _train(tmp_path)
+    path = tmp_path / "run"
+    policy = load_policy(str(path), make_scenario(*SMALL, "sensors.layout_seed=7"))  # new layout: fine
+    assert evaluate(policy, make_scenario(*SMALL, "sensors.layout_seed=7"), episodes=1)["episodes"] == 1
+    with pytest.raises(ValueError, match=r"obs_layout\.radius_m: saved 200\.0, here 150\.0"):
+        load_policy(str(path), make_scenario(*SMALL, "observation.radius_m=150"))
+    with pytest.raises(ValueError, match="checkpoint not found"):
+        load_policy(str(tmp_path / "nope.pt"), make_scenario(*SMALL))
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(ValueError, match="unknown heuristic"):
+        load_policy("heuristic:zigzag", make_scenario(*SMALL))
+
+
+def test_heuristics_never_let_a_uav_die_on_the_paper_scenario():
+    sc = make_scenario()
+    for name in ("heuristic:greedy", "heuristic:tour"):
+        report = evaluate(make_heuristic(name), sc, episodes=1, layout_seeds=(0, 101))
+        assert report["dead_uavs"] == 0, name
+        assert report["peak_aoi_s"]["mean"] < 500, name     # both visit every sensor
+        assert report["min_battery_fraction"] > 0.02, name
+
+
+def test_evaluate_json_shape():
+    report = evaluate(make_heuristic("heuristic:greedy"), make_scenario(*SMALL), episodes=2, seeds=(0, 1))
+    assert report["episodes"] == 4 and len(report["peak_aoi_s"]["per_episode"]) == 4
+    assert set(report) >= {"policy", "episodes", "peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions"}
+    assert set(report["peak_aoi_s"]) == {"mean", "std", "per_episode"}
+    assert set(report["mean_aoi_s"]) == {"mean", "std"}
+
+
+class RandomPolicy:
+    name = "random"
+
+    def reset(self, env):
+        self.rng = np.random.default_rng(0)
+
+    def act(self, env, res):
+        return self.rng.integers(0, env.n_actions, size=(env.num_envs, env.n_uav))
+
+
+LOOP_WORLD = ("uav.count=1", "uav.start_positions_m=[[0,0]]", "sensors.count=4",
+              "sensors.positions_m=[[80,0],[0,80],[-80,0],[0,-80]]", "area.radius_m=150",
+              "laser.charging_radius_m=50", "time.episode_slots=200", "sensors.update_bits=9.9e6",
+              "observation.radius_m=100")
+
+
+def test_mappo_tm_learns_to_beat_random_on_a_tiny_world():
+    # one UAV, four sensors 80 m out (collection range 44 m): a random walk never visits them all
+    sc = make_scenario(*LOOP_WORLD)
+    random_peak = evaluate(RandomPolicy(), sc, episodes=16)["peak_aoi_s"]["mean"]
+    assert random_peak == 200.0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        learner, _ = make_learner("mappo-tm", sc, {"chunk_len": 20}, seed=0)
+        for _ in range(90):      # about 45 s on one free core
+            learner.iterate()
+    finally:
+        torch.set_num_threads(threads)
+    trained = evaluate(learner.policy(deterministic=False), sc, episodes=16)["peak_aoi_s"]["mean"]
+    assert trained < 0.85 * random_peak, trained

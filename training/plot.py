@@ -1,0 +1,125 @@
+"""Paper-style figures from run directories and evaluation JSON files (matplotlib, Agg backend).
+
+Fig. 3: (a) cumulative, (b) AoI and (c) energy reward per episode against env-steps, mean and a
+band of one standard deviation over the seeds of each algorithm.
+Fig. 4: (a) peak AoI per policy, (b) peak AoI against eta_le, (c) UAV trajectories of one episode
+with the charging circle and the sensors.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from world_model import BatchedEnv, Scenario  # noqa: E402
+
+from .policy import Policy  # noqa: E402
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        raise ValueError(f"{run_dir}: no metrics.jsonl (not a training run directory)")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _algo_of(run_dir: Path) -> str:
+    cfg = Path(run_dir) / "config.json"
+    return json.loads(cfg.read_text())["train"]["algo"] if cfg.exists() else Path(run_dir).name
+
+
+def training_curves(run_dirs: list[Path], out_png: Path, points: int = 60) -> Path:
+    """Fig. 3 (a)-(c): reward components per episode vs env-steps, grouped by algorithm."""
+    groups: dict[str, list[list[dict]]] = defaultdict(list)
+    for d in run_dirs:
+        groups[_algo_of(d)].append(read_metrics(d))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    keys = [("return", "(a) cumulative reward"), ("aoi_reward", "(b) AoI reward"), ("energy_reward", "(c) energy reward")]
+    for algo, runs in sorted(groups.items()):
+        top = min(r[-1]["env_steps"] for r in runs)
+        grid = np.linspace(0, top, points)
+        for ax, (key, title) in zip(axes, keys):
+            ys = np.array([np.interp(grid, [row["env_steps"] for row in r], [row[key] for row in r]) for r in runs])
+            m, s = ys.mean(0), ys.std(0)
+            ax.plot(grid, m, label=f"{algo} ({len(runs)} seeds)")
+            ax.fill_between(grid, m - s, m + s, alpha=0.2)
+            ax.set_title(title)
+            ax.set_xlabel("env-steps")
+    axes[0].legend()
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
+def peak_aoi_bars(evaluations: dict[str, list[float]], out_png: Path) -> Path:
+    """Fig. 4 (a): mean and std of peak AoI per policy (values: one peak AoI per seed/episode)."""
+    names = list(evaluations)
+    means = [float(np.mean(evaluations[n])) for n in names]
+    stds = [float(np.std(evaluations[n])) for n in names]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.bar(names, means, yerr=stds, capsize=4)
+    ax.set_ylabel("peak AoI (s)")
+    ax.set_title("(a) peak AoI")
+    plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
+def eta_sweep(curves: dict[str, dict[float, list[float]]], out_png: Path) -> Path:
+    """Fig. 4 (b): peak AoI against eta_le, one line per policy (mean and std over seeds)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, by_eta in curves.items():
+        etas = sorted(by_eta)
+        m = [float(np.mean(by_eta[e])) for e in etas]
+        s = [float(np.std(by_eta[e])) for e in etas]
+        ax.errorbar(etas, m, yerr=s, marker="o", capsize=3, label=name)
+    ax.set_xlabel("laser-to-electricity efficiency eta_le")
+    ax.set_ylabel("peak AoI (s)")
+    ax.set_title("(b) peak AoI vs eta_le")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
+def trajectories(policy: Policy, scenario: Scenario, out_png: Path, seed: int = 0) -> Path:
+    """Fig. 4 (c): one episode's UAV paths with the charging circle(s) and the sensors."""
+    env = BatchedEnv(scenario, 1)
+    res = env.reset(seed)
+    policy.reset(env)
+    paths = [env.world.uav_pos_m[0].copy()]
+    while not res.done.all():
+        res = env.step(policy.act(env, res))
+        paths.append(env.world.uav_pos_m[0].copy())
+    p = np.array(paths)                                   # (T+1, U, 2)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    area = plt.Circle(scenario.area.center_m, scenario.area.radius_m, fill=False, ls=":", color="grey")
+    ax.add_patch(area)
+    for site in env.model.site_pos_m:
+        ax.add_patch(plt.Circle(site[:2], scenario.laser.charging_radius_m, fill=True, alpha=0.12, color="orange"))
+    s = env.world.sensor_pos_m[0]
+    ax.scatter(s[:, 0], s[:, 1], marker="^", color="k", s=20, label="IoT sensors")
+    for u in range(env.n_uav):
+        ax.plot(p[:, u, 0], p[:, u, 1], lw=1, label=f"UAV {u}")
+    ax.set_aspect("equal")
+    r = scenario.area.radius_m
+    ax.set_xlim(-r * 1.05, r * 1.05)
+    ax.set_ylim(-r * 1.05, r * 1.05)
+    ax.set_title(f"(c) trajectories, {getattr(policy, 'name', '')}; peak AoI {res.info['peak_aoi_s'][0]:.0f} s")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
