@@ -54,6 +54,8 @@ class _Planner:
         self.home_r = env.scenario.laser.charging_radius_m - self.rule.margin_m
         self.j_per_m = m.move_power_w / env.scenario.uav.speed_mps   # cruise energy per metre
         self.capacity = env.scenario.uav.capacity_j
+        self.reserve_j = self.rule.reserve_fraction * self.capacity
+        self.step_j = m.move_power_w * env.scenario.time.slot_s      # energy of one cruise slot
 
     def _site(self, p: np.ndarray) -> np.ndarray:
         return self.site_xy[np.argmin(np.linalg.norm(self.site_xy - p, axis=1))]
@@ -63,11 +65,11 @@ class _Planner:
         d = np.min(np.linalg.norm(pts[..., None, :] - self.site_xy, axis=-1), axis=-1)
         return np.maximum(d - self.home_r, 0.0) * self.j_per_m
 
-    def _update_mode(self, b: int, u: int, p: np.ndarray, energy_j: float, step_j: float) -> bool:
-        reserve = self.rule.reserve_fraction * self.capacity
+    def _update_mode(self, b: int, u: int, p: np.ndarray, energy_j: float) -> bool:
+        """Charging/mission switch: go home while the trip back still leaves the reserve."""
         if self.charging[b, u] and energy_j >= self.rule.resume_fraction * self.capacity:
             self.charging[b, u] = False
-        if not self.charging[b, u] and energy_j - float(self._cost_home_j(p)) - 2 * step_j <= reserve:
+        if not self.charging[b, u] and energy_j - float(self._cost_home_j(p)) - 2 * self.step_j <= self.reserve_j:
             self.charging[b, u] = True
         return bool(self.charging[b, u])
 
@@ -81,11 +83,9 @@ class GreedyPlanner(_Planner):
         # score = age - distance_weight * travel time; 2.0 was best of {0, 0.5, 1, 2, 4} on 4 layouts
 
     def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
-        w, m = env.world, env.model
+        w = env.world
         v = env.scenario.uav.speed_mps
-        ok = m.sensor_operational(w.slot, w.sensor_energy_j)
-        reserve = self.rule.reserve_fraction * self.capacity
-        step_j = m.move_power_w * env.scenario.time.slot_s
+        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
         actions = np.zeros((env.num_envs, env.n_uav), dtype=np.int64)
         for b in range(env.num_envs):
             sens = w.sensor_pos_m[b]
@@ -97,14 +97,14 @@ class GreedyPlanner(_Planner):
                 p, e = w.uav_pos_m[b, u], float(w.uav_energy_j[b, u])
                 dist = np.linalg.norm(sens - p, axis=1)
                 score = w.sensor_age_s[b] - self.distance_weight * dist / v
-                if self._update_mode(b, u, p, e, step_j):
+                if self._update_mode(b, u, p, e):
                     site = self._site(p)
                     if np.linalg.norm(p - site) > self.home_r:
                         actions[b, u] = heading_action(site - p)
                         continue
                     cand = free & (np.linalg.norm(sens - site, axis=1) <= self.home_r)
                 else:
-                    cand = free & (dist * self.j_per_m + home_cost <= e - reserve - step_j)
+                    cand = free & (dist * self.j_per_m + home_cost <= e - self.reserve_j - self.step_j)
                 if not cand.any():
                     actions[b, u] = heading_action(self._site(p) - p)
                     continue
@@ -170,8 +170,6 @@ class TourPlanner(_Planner):
     def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
         w, m = env.world, env.model
         ok = m.sensor_operational(w.slot, w.sensor_energy_j)
-        reserve = self.rule.reserve_fraction * self.capacity
-        step_j = m.move_power_w * env.scenario.time.slot_s
         actions = np.zeros((env.num_envs, env.n_uav), dtype=np.int64)
         for b in range(env.num_envs):
             sens = w.sensor_pos_m[b]
@@ -188,8 +186,8 @@ class TourPlanner(_Planner):
                     self.next[b, u] += 1
                 target = sens[tour[self.next[b, u] % len(tour)]]
                 leg_j = np.linalg.norm(target - p) * self.j_per_m + float(self._cost_home_j(target))
-                charging = self._update_mode(b, u, p, e, step_j)
-                if not charging and leg_j > e - reserve - step_j:
+                charging = self._update_mode(b, u, p, e)
+                if not charging and leg_j > e - self.reserve_j - self.step_j:
                     self.charging[b, u] = charging = True
                 if charging:
                     site = self._site(p)

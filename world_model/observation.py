@@ -140,6 +140,23 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
     return out
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _keep_smallest(keys, ids, n, key, item):  # pragma: no cover - compiled
+    """Insert (key, item) into the ascending list keys[:n] / ids[:n] of capacity len(keys), dropping
+    the largest when full. Equal keys keep the earlier item first. Returns the new length."""
+    cap = len(keys)
+    if n == cap and key >= keys[cap - 1]:
+        return n
+    j = n if n < cap else cap - 1
+    while j > 0 and keys[j - 1] > key:
+        keys[j] = keys[j - 1]
+        ids[j] = ids[j - 1]
+        j -= 1
+    keys[j] = key
+    ids[j] = item
+    return n + 1 if n < cap else n
+
+
 @njit(cache=True, nogil=True)
 def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, sensor_known,
             use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j,
@@ -168,24 +185,14 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
     dist = np.empty(k)
     idx = np.empty(k, dtype=np.int64)
     all_d2 = np.empty(S)
-    stale_age = np.empty(max(m, 1))
+    stale_key = np.empty(max(m, 1))       # minus the age: the smallest keys are the stalest
     stale_idx = np.empty(max(m, 1), dtype=np.int64)
     for b in range(B):
         # the stale list is the same for every UAV of env b
         ns = 0
         for s in range(S):
-            a = sensor_age_s[b, s]
-            if not sensor_ok[b, s] or m == 0 or (ns == m and a <= stale_age[m - 1]):
-                continue
-            j = ns if ns < m else m - 1
-            while j > 0 and stale_age[j - 1] < a:
-                stale_age[j] = stale_age[j - 1]
-                stale_idx[j] = stale_idx[j - 1]
-                j -= 1
-            stale_age[j] = a
-            stale_idx[j] = s
-            if ns < m:
-                ns += 1
+            if sensor_ok[b, s] and m > 0:
+                ns = _keep_smallest(stale_key, stale_idx, ns, -sensor_age_s[b, s], s)
         for r in range(R):
             u = agent_index[b, r]
             ux = uav_pos_m[b, u, 0]
@@ -211,18 +218,8 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
                 all_d2[s] = dx * dx + dy * dy
             n = 0
             for s in range(S):
-                d2 = all_d2[s]
-                if d2 > r2 or (n == k and d2 >= dist[k - 1]) or (use_known and not sensor_known[b, r, s]):
-                    continue
-                j = n if n < k else k - 1
-                while j > 0 and dist[j - 1] > d2:
-                    dist[j] = dist[j - 1]
-                    idx[j] = idx[j - 1]
-                    j -= 1
-                dist[j] = d2
-                idx[j] = s
-                if n < k:
-                    n += 1
+                if all_d2[s] <= r2 and not (use_known and not sensor_known[b, r, s]):
+                    n = _keep_smallest(dist, idx, n, all_d2[s], s)
             for j in range(n):
                 s = idx[j]
                 o = o_sens + 5 * j
