@@ -191,8 +191,13 @@ def apply_moves(model: WorldModel, state: WorldState, actions: np.ndarray) -> tu
     return new_pos, speed, refused
 
 
-def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, speed_mps: np.ndarray) -> SlotEvents:
+def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, speed_mps: np.ndarray,
+                 flying: np.ndarray | None = None) -> SlotEvents:
     """Advance every env by one slot of t_d seconds, in place.
+
+    `flying` (B, U) marks UAVs airborne at the mission altitude (default: every live UAV; the
+    world process passes False for vehicles on the ground, which then draw no propulsion power,
+    collect nothing and take no beam).
 
     Order within the slot: UAVs move to `new_pos_m` (flying at `speed_mps`); ages grow by t_d;
     each operational sensor in range of a UAV that was alive at the slot start sends its update
@@ -203,8 +208,9 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     sc = model.scenario
     t_d = sc.time.slot_s
     B, U = state.uav_alive.shape
-    alive = state.uav_alive
-    pos = np.ascontiguousarray(np.where(alive[..., None], new_pos_m, state.uav_pos_m))
+    live = state.uav_alive
+    alive = live if flying is None else live & flying       # the UAVs that take part in this slot
+    pos = np.ascontiguousarray(np.where(live[..., None], new_pos_m, state.uav_pos_m))
     state.uav_pos_m = pos
 
     # --- collection and AoI (eq. 1, generate-at-will) ---
@@ -256,7 +262,7 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     energy = np.minimum(energy, sc.uav.capacity_j)
     died = alive & (energy <= 0.0)
     state.uav_energy_j = np.where(alive, np.maximum(energy, 0.0), state.uav_energy_j)
-    state.uav_alive = alive & ~died
+    state.uav_alive = live & ~died
 
     separation = physics.separation_violations(pos, alive, sc.uav.min_separation_m)
     state.slot = state.slot + 1

@@ -195,3 +195,18 @@ def test_sensor_energy_reserve_constraint_c():
     assert sum(sent) == 3
     assert env.world.sensor_energy_j[0, 0] == pytest.approx(energy, rel=1e-9)
     assert env.world.sensor_energy_j[0, 0] >= 1.0
+
+
+def test_grounded_uavs_draw_no_power_collect_nothing_and_take_no_beam():
+    from world_model import WorldState, advance_slot
+    sc = make_scenario("uav.count=2", "uav.start_positions_m=[[0,0],[10,0]]", "sensors.count=2",
+                       "sensors.positions_m=[[0,0],[10,0]]", "laser.count=1")
+    env = BatchedEnv(sc, 1)
+    w = WorldState.initial(env.model, env.layouts_for(0))
+    e0 = w.uav_energy_j.copy()
+    ev = advance_slot(env.model, w, w.uav_pos_m.copy(), np.zeros((1, 2)), flying=np.array([[False, True]]))
+    assert w.uav_energy_j[0, 0] == e0[0, 0]                        # on the ground: ledger untouched
+    assert w.uav_energy_j[0, 1] == pytest.approx(e0[0, 1] - p_flight(0.0) - 2 * 0.5 + p_laser(10.0, 0.0))
+    assert ev.charging_lbd[0].tolist() == [-1, 0]                  # the single beam goes to the flyer
+    assert ev.collector[0].tolist() == [1, 1]                      # both sensors heard by the flyer only
+    assert w.uav_alive[0].tolist() == [True, True]
