@@ -1,0 +1,101 @@
+"""Emulated autopilots: command rules, motion at the scenario speed, geofence, failsafe, parity."""
+
+import numpy as np
+import pytest
+
+from tests.conftest import make_scenario
+from world_model import ACTION_DIRECTIONS, BatchedEnv, WorldModel, WorldState, advance_slot
+from world_model.autopilot import AutopilotConfig, Fleet, Landed, Mode
+
+
+def fleet(*extra):
+    sc = make_scenario(*extra)
+    return Fleet(WorldModel.from_scenario(sc)), sc
+
+
+def test_arm_guided_takeoff_and_fly_at_the_scenario_speed():
+    f, sc = fleet()
+    p = np.array(sc.uav.start_positions_m, dtype=np.float64)
+    assert not f.takeoff(0, 80.0, p[0]).ok                      # not armed
+    assert f.arm(0, True, p[0]).ok
+    assert f.takeoff(0, 80.0, p[0]).reason == "takeoff needs GUIDED mode"
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.takeoff(0, 80.0, p[0]).ok
+    assert f.vehicles[0].landed == Landed.TAKEOFF
+    assert f.goto(0, np.array([100.0, 0.0])).ok          # kept; flown once at altitude
+    for _ in range(40):                                          # 80 m at 2.5 m/s: 32 s
+        p = f.move(p, 1.0)
+    v = f.vehicles[0]
+    assert v.alt_m == 80.0 and v.landed == Landed.IN_AIR and f.at_altitude().tolist() == [True, False, False, False]
+    assert f.goto(0, np.array([101.0, 0.0])).ok
+    start = p[0].copy()
+    p = f.move(p, 1.0)
+    assert np.hypot(*(p[0] - start)) == pytest.approx(5.0) and v.speed_mps == pytest.approx(5.0)
+    for _ in range(30):
+        p = f.move(p, 0.5)
+    assert p[0].tolist() == [101.0, 0.0]                         # arrives exactly, no overshoot
+
+
+def test_command_refusals_name_the_reason():
+    f, sc = fleet()
+    p = np.array(sc.uav.start_positions_m, dtype=np.float64)
+    assert f.set_mode(1, 42, p[1]).reason == "unknown mode 42"
+    f.start_airborne(p)
+    assert f.goto(1, np.array([600.0, 0.0])).reason == "geofence: target outside the flight area"
+    assert f.goto(1, np.array([np.nan, 0.0])).reason == "target is not a finite position"
+    assert f.arm(1, False, p[1]).reason == "cannot disarm in the air"
+    f.set_mode(1, Mode.LOITER, p[1])
+    assert "need GUIDED mode" in f.goto(1, np.array([10.0, 0.0])).reason
+
+
+def test_battery_failsafe_switches_to_rtl_into_the_charging_area():
+    f, sc = fleet()
+    p = np.array([[450.0, 0.0], [0, 1], [0, -1], [-1, 0]])
+    f.start_airborne(p)
+    energy = np.array([0.1, 0.6, 0.6, 0.6]) * sc.uav.capacity_j
+    events = f.after_slot(p, energy, np.ones(4, dtype=bool))
+    assert events == [(0, "battery failsafe: RTL to the charging area")]
+    v = f.vehicles[0]
+    assert v.mode == Mode.RTL and v.failsafe
+    assert v.target_xy.tolist() == pytest.approx([230.0, 0.0])   # R_c - margin, toward the site
+    assert f.set_mode(0, Mode.GUIDED, p[0]).reason == "battery failsafe active"
+    assert f.after_slot(p, energy, np.array([False, True, True, True])) == [(0, "battery exhausted: vehicle down")]
+    assert f.vehicles[0].dead and f.goto(0, np.zeros(2)).reason == "vehicle is out of energy"
+
+
+def test_rtl_point_inside_the_area_is_the_current_position():
+    f, _ = fleet()
+    assert f.rtl_point(np.array([10.0, 20.0])).tolist() == [10.0, 20.0]
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="failsafe_fraction = 1.5"):
+        AutopilotConfig(failsafe_fraction=1.5).validate()
+
+
+def test_guided_waypoints_reproduce_the_batched_env_exactly():
+    # the world process loop in miniature: one waypoint of v t_d per slot, 10 sub-steps per slot
+    sc = make_scenario("time.episode_slots=120")
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    model = env.model
+    w = WorldState.initial(model, env.layouts_for(0))
+    f = Fleet(model)
+    f.start_airborne(w.uav_pos_m[0])
+    rng = np.random.default_rng(4)
+    for _ in range(120):
+        a = rng.integers(0, 8, size=(1, 4))
+        pos = w.uav_pos_m[0]
+        for u in range(4):
+            f.goto(u, pos[u] + model.step_m * ACTION_DIRECTIONS[a[0, u]])   # refused outside the fence
+        p = pos.copy()
+        speed = np.zeros(4)
+        for _ in range(10):
+            p = f.move(p, sc.time.slot_s / 10)
+            speed += np.array([v.speed_mps for v in f.vehicles]) / 10    # slot-mean speed for eq. (4)
+        advance_slot(model, w, p[None], speed[None], flying=f.at_altitude()[None])
+        f.after_slot(w.uav_pos_m[0], w.uav_energy_j[0], w.uav_alive[0])
+        res = env.step(a)
+        np.testing.assert_array_equal(w.uav_pos_m, env.world.uav_pos_m)
+        np.testing.assert_array_equal(w.uav_energy_j, env.world.uav_energy_j)
+        np.testing.assert_array_equal(w.sensor_age_s, env.world.sensor_age_s)
+    assert w.peak_aoi_s[0] == res.info["peak_aoi_s"][0]
