@@ -1,0 +1,130 @@
+"""MAVLink over Eclipse Zenoh: session configuration, key expressions, a frame link.
+
+Key expressions (docs/protocol.md):
+    <prefix>/<session>/uav/<sysid>/mav/out   raw MAVLink2 frames the vehicle sends
+    <prefix>/<session>/uav/<sysid>/mav/in    raw MAVLink2 frames sent to the vehicle
+    <prefix>/<session>/clock                 session clock (JSON: slot, sim time, mode)
+    <prefix>/<session>/metrics               session metrics (JSON)
+One sample carries one or more whole frames; payload encoding "application/x-mavlink2".
+Never fork a process after a session is open (spawn instead); callbacks only enqueue.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+import zenoh
+
+MAVLINK_ENCODING = "application/x-mavlink2"
+JSON_ENCODING = "application/json"
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    mode: str = "peer"
+    """Zenoh mode: peer (default, loopback), client (through a router) or router."""
+    listen: tuple[str, ...] = ()
+    """Endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to."""
+    multicast_scouting: bool = False
+    """Multicast scouting (off: it stalls in containers and leaks beyond loopback)."""
+    prefix: str = "lbdsil"
+    """First key-expression chunk."""
+    session: str = "default"
+    """Session name: several SIL sessions can share a Zenoh network."""
+
+    def validate(self) -> "LinkConfig":
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"mode = {self.mode!r}: must be peer, client or router")
+        for ep in self.listen + self.connect:
+            if "/" not in ep:
+                raise ValueError(f"endpoint {ep!r}: expected <proto>/<address>, e.g. tcp/127.0.0.1:7447")
+        for name in ("prefix", "session"):
+            v = getattr(self, name)
+            if not v or any(c in v for c in "/*$#?"):
+                raise ValueError(f"{name} = {v!r}: must be one non-empty key chunk without / * $ # ?")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("client mode needs at least one connect endpoint")
+        return self
+
+    def zenoh_config(self) -> zenoh.Config:
+        self.validate()
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        return c
+
+    def key(self, *chunks: object) -> str:
+        return "/".join([self.prefix, self.session, *map(str, chunks)])
+
+    def vehicle_out(self, sysid: int | str) -> str:
+        return self.key("uav", sysid, "mav", "out")
+
+    def vehicle_in(self, sysid: int | str) -> str:
+        return self.key("uav", sysid, "mav", "in")
+
+
+def free_tcp_port() -> int:
+    """A currently free TCP port on 127.0.0.1 (for tests and local sessions)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Inbox:
+    """Thread-safe queue filled by Zenoh callbacks (which must never block)."""
+
+    maxlen: int = 10_000
+    _items: deque = field(default_factory=deque)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    dropped: int = 0
+
+    def push(self, item) -> None:
+        with self._lock:
+            if len(self._items) >= self.maxlen:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+
+    def drain(self) -> list:
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+        return items
+
+
+class FrameLink:
+    """Publish and receive raw MAVLink frames on vehicle keys over one open Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, cfg: LinkConfig):
+        self.session, self.cfg = session, cfg
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: list = []
+
+    def publish(self, key: str, payload: bytes, encoding: str = MAVLINK_ENCODING) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding))
+        pub.put(payload)
+
+    def subscribe(self, key: str, inbox: Inbox) -> None:
+        """Every sample on `key` (may contain wildcards) lands in `inbox` as (key, bytes)."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.push((str(sample.key_expr), sample.payload.to_bytes()))
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        for pub in self._pubs.values():
+            pub.undeclare()
+        self._subs.clear()
+        self._pubs.clear()
