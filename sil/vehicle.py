@@ -90,6 +90,8 @@ class MavlinkFleet:
             "BATT_CAPACITY_J": sc.uav.capacity_j, "LBD_RADIUS": sc.laser.charging_radius_m,
         }
         self._pending_requests: set[tuple[int, str]] = set()
+        # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
+        self.last_target_ms = [-1] * len(fleet.vehicles)
 
     # --- helpers --------------------------------------------------------------------------------
     def _pack(self, u: int, msg) -> bytes:
@@ -208,6 +210,8 @@ class MavlinkFleet:
         m, t = self.m, msg.get_type()
         if t in ("COMMAND_LONG", "COMMAND_INT"):
             return self._command(u, msg, now_s, pos_xy)
+        if t.startswith("SET_POSITION_TARGET_"):
+            self.last_target_ms[u] = msg.time_boot_ms
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             if msg.coordinate_frame != m.MAV_FRAME_LOCAL_NED or not all(map(math.isfinite, (msg.x, msg.y))):
                 self.links[u].stats.rejected_commands += 1

@@ -1,0 +1,160 @@
+"""The emulated world behind the MAVLink link: physics, autopilots, sensors and chargers.
+
+`World` is pure: the process (sil/world_process.py) passes in the frames it received and the
+simulated time, and publishes what comes back. Physics comes from world_model (the same
+`advance_slot` as the batched env); motion from world_model.autopilot; MAVLink from sil.vehicle.
+
+Time: vehicles move in sub-steps of `substep_s`; every t_d seconds the physics slot runs with each
+vehicle's slot-mean speed. In lockstep the caller advances a slot only once every live vehicle has
+sent a position target stamped with the current slot (or a timeout passed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from world_model import ACTION_DIRECTIONS, Scenario, WorldModel, WorldState, advance_slot
+from world_model.autopilot import AutopilotConfig, Fleet
+
+from .vehicle import Home, MavlinkFleet
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    substeps: int = 10
+    """Motion sub-steps per slot (telemetry is produced at sub-step boundaries)."""
+    seed: int = 0
+    """Seed of the sensor layout (per-episode layouts) and of the noise."""
+    gps_noise_m: float = 0.0
+    """Std of the Gaussian noise on reported positions (the physics uses the true ones)."""
+    battery_noise_fraction: float = 0.0
+    """Std of the noise on the reported battery fraction."""
+    home: Home = field(default_factory=Home)
+    """Geodetic origin of the local frame."""
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    """Emulated autopilot settings (failsafe threshold, climb rate, ...)."""
+    snap_moves_m: float = 0.01
+    """A guided target this close to one compass move of v t_d from the vehicle's slot-start
+    position is taken as exactly that move (wire floats are float32), so that a lockstep session
+    reproduces the batched env bit for bit; 0 disables."""
+
+    def validate(self) -> "WorldConfig":
+        if self.substeps < 1:
+            raise ValueError(f"substeps = {self.substeps}: must be >= 1")
+        if self.gps_noise_m < 0 or self.battery_noise_fraction < 0:
+            raise ValueError("gps_noise_m and battery_noise_fraction must be >= 0")
+        self.autopilot.validate()
+        return self
+
+
+class World:
+    def __init__(self, scenario: Scenario, cfg: WorldConfig = WorldConfig(), airborne: bool = False):
+        self.cfg = cfg.validate()
+        self.scenario = scenario
+        self.model = WorldModel.from_scenario(scenario)
+        layout = self.model.sensor_layout(None if scenario.sensors.layout == "fixed" else cfg.seed)
+        self.state = WorldState.initial(self.model, layout[None])
+        self.fleet = Fleet(self.model, cfg.autopilot)
+        if airborne:
+            self.fleet.start_airborne(self.state.uav_pos_m[0])
+        self.mav = MavlinkFleet(self.fleet, cfg.home)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.dt_s = scenario.time.slot_s / cfg.substeps
+        self.substep = 0                       # sub-steps done in the current slot
+        self.pos = self.state.uav_pos_m[0].copy()
+        self.speed_sum = np.zeros(self.model.n_uav)
+        self.charging = (np.full(self.model.n_uav, -1), np.zeros(self.model.n_uav), np.full(self.model.n_uav, np.nan))
+        self.events: list[tuple[int, str]] = []
+
+    @property
+    def slot(self) -> int:
+        return int(self.state.slot[0])
+
+    @property
+    def now_s(self) -> float:
+        return self.slot * self.scenario.time.slot_s + self.substep * self.dt_s
+
+    @property
+    def done(self) -> bool:
+        return self.slot >= self.scenario.time.episode_slots
+
+    def receive(self, u: int, data: bytes) -> list[bytes]:
+        """Frames sent to vehicle u (index, sysid - 1); returns its replies."""
+        before = self.fleet.vehicles[u].target_xy
+        replies = self.mav.handle(u, data, self.now_s, self.pos[u])
+        v = self.fleet.vehicles[u]
+        if self.cfg.snap_moves_m > 0 and v.target_xy is not None and v.target_xy is not before and self.substep == 0:
+            moves = self.state.uav_pos_m[0, u] + self.model.step_m * ACTION_DIRECTIONS[:8]
+            d = np.hypot(*(moves - v.target_xy).T)
+            k = int(np.argmin(d))
+            if d[k] <= self.cfg.snap_moves_m:
+                v.target_xy = moves[k]
+        return replies
+
+    def slot_stamp_ms(self) -> int:
+        """time_boot_ms that a runtime puts on its position target for the current slot."""
+        return int(round(self.slot * self.scenario.time.slot_s * 1000))
+
+    def waiting_for(self) -> list[int]:
+        """Live vehicles at altitude whose target for the current slot has not arrived (lockstep)."""
+        active = self.fleet.at_altitude()
+        stamp = self.slot_stamp_ms()
+        return [u for u in range(self.model.n_uav) if active[u] and self.mav.last_target_ms[u] < stamp]
+
+    def step(self) -> dict[int, list[bytes]]:
+        """One motion sub-step; runs the physics slot at the slot boundary. Returns frames per vehicle."""
+        self.pos = self.fleet.move(self.pos, self.dt_s)
+        self.speed_sum += np.array([v.speed_mps for v in self.fleet.vehicles])
+        self.substep += 1
+        out: dict[int, list[bytes]] = {u: [] for u in range(self.model.n_uav)}
+        if self.substep == self.cfg.substeps:
+            flying = self.fleet.at_altitude()
+            ev = advance_slot(self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None],
+                              flying=flying[None])
+            self.pos = self.state.uav_pos_m[0].copy()
+            self.speed_sum[:] = 0.0
+            self.substep = 0
+            self.charging = (ev.charging_lbd[0], ev.received_power_w[0], self._lbd_distance(ev.charging_lbd[0]))
+            for u, text in self.fleet.after_slot(self.pos, self.state.uav_energy_j[0], self.state.uav_alive[0]):
+                self.events.append((u, text))
+                out[u].append(self.mav.statustext(u, text, self.mav.m.MAV_SEVERITY_CRITICAL))
+            for u in range(self.model.n_uav):
+                out[u] += self._beacons(u)
+        for u in range(self.model.n_uav):
+            out[u] += self._telemetry(u)
+        return out
+
+    def _lbd_distance(self, lbd: np.ndarray) -> np.ndarray:
+        lbd_pos = np.asarray(self.scenario.laser.lbd_positions_m())
+        d = np.full(len(lbd), np.nan)
+        for u, k in enumerate(lbd):
+            if k >= 0:
+                dx, dy = self.pos[u] - lbd_pos[k, :2]
+                d[u] = math.sqrt(dx * dx + dy * dy + (self.scenario.uav.altitude_m - lbd_pos[k, 2]) ** 2)
+        return d
+
+    def _telemetry(self, u: int) -> list[bytes]:
+        pos = self.pos[u]
+        if self.cfg.gps_noise_m > 0:
+            pos = pos + self.rng.normal(0.0, self.cfg.gps_noise_m, 2)
+        energy = float(self.state.uav_energy_j[0, u])
+        if self.cfg.battery_noise_fraction > 0:
+            energy += self.rng.normal(0.0, self.cfg.battery_noise_fraction) * self.scenario.uav.capacity_j
+        lbd, power, dist = self.charging
+        return self.mav.telemetry(u, self.now_s, pos, min(max(energy, 0.0), self.scenario.uav.capacity_j),
+                                  float(power[u]), int(lbd[u]), float(dist[u]), force=self.mav.take_requests(u))
+
+    def _beacons(self, u: int) -> list[bytes]:
+        """Beacons of the sensors in radio range of a vehicle at altitude (status and age)."""
+        if not self.fleet.at_altitude()[u]:
+            return []
+        w, m = self.state, self.mav.m
+        ok = self.model.sensor_operational(w.slot, w.sensor_energy_j)[0]
+        sens = w.sensor_pos_m[0]
+        near = np.flatnonzero(np.hypot(*(sens - self.pos[u]).T) <= self.scenario.observation.radius_m)
+        return [self.mav.beacon(u, self.now_s, int(s), sens[s], float(w.sensor_age_s[0, s]),
+                                m.LBDSIL_SENSOR_STATUS_OK if ok[s] else m.LBDSIL_SENSOR_STATUS_FAULTY,
+                                m.LBDSIL_BEACON_SOURCE_RADIO) for s in near]

@@ -1,0 +1,85 @@
+"""The emulated world over MAVLink, in-process: lockstep parity with the batched env, failsafe."""
+
+import numpy as np
+import pytest
+
+from sil import dialect
+from sil.world import World, WorldConfig
+from tests.conftest import make_scenario
+from world_model import ACTION_DIRECTIONS, BatchedEnv
+from world_model.autopilot import Mode
+
+
+def parse_all(frames):
+    rx = dialect.load().MAVLink(None)
+    return [m for f in frames for m in (rx.parse_buffer(f) or [])]
+
+
+def target_frame(m, tx, sysid, slot_ms, north, east, alt):
+    return m.MAVLink_set_position_target_local_ned_message(
+        slot_ms, sysid, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, north, east, -alt, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+
+
+def test_scripted_actions_over_mavlink_reproduce_the_batched_env():
+    sc = make_scenario("time.episode_slots=80")
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    world = World(sc, WorldConfig(substeps=10), airborne=True)
+    m = dialect.load()
+    tx = m.MAVLink(None, srcSystem=200, srcComponent=1)
+    rng = np.random.default_rng(9)
+    step_m = env.model.step_m
+    while not world.done:
+        actions = rng.integers(0, 8, size=(1, 4))
+        assert world.waiting_for() == [0, 1, 2, 3]
+        for u in range(4):
+            # the runtime's waypoint: its (here exact) position + v t_d * direction, over the wire as float32
+            x, y = world.state.uav_pos_m[0, u] + step_m * ACTION_DIRECTIONS[actions[0, u]]
+            world.receive(u, target_frame(m, tx, u + 1, world.slot_stamp_ms(), y, x, 80.0))
+        assert world.waiting_for() == []
+        for _ in range(10):
+            world.step()
+        res = env.step(actions)
+        # float32 waypoints are snapped to the compass moves: the trajectory is bit-identical
+        np.testing.assert_array_equal(world.state.uav_pos_m, env.world.uav_pos_m)
+        np.testing.assert_array_equal(world.state.uav_energy_j, env.world.uav_energy_j)
+        np.testing.assert_array_equal(world.state.sensor_age_s, env.world.sensor_age_s)
+    assert world.state.peak_aoi_s[0] == res.info["peak_aoi_s"][0]
+
+
+def test_battery_falls_outside_and_rises_inside_and_failsafe_brings_it_home():
+    sc = make_scenario("uav.count=1", "uav.start_positions_m=[[400,0]]", "uav.initial_energy_fraction=0.17",
+                       "time.episode_slots=200")
+    world = World(sc, WorldConfig(substeps=5), airborne=True)
+    e0 = world.state.uav_energy_j[0, 0]
+    texts = []
+    for _ in range(5 * 60):
+        out = world.step()
+        texts += [x.text for x in parse_all(out[0]) if x.get_type() == "STATUSTEXT"]
+    v = world.fleet.vehicles[0]
+    assert any("battery failsafe" in t for t in texts)
+    assert v.mode == Mode.RTL and world.state.uav_pos_m[0, 0, 0] < 400.0
+    assert world.state.uav_energy_j[0, 0] < e0          # flew outside the beam
+    for _ in range(5 * 60):
+        world.step()
+    assert np.hypot(*world.state.uav_pos_m[0, 0]) <= 250.0
+    e_in = world.state.uav_energy_j[0, 0]
+    for _ in range(5 * 10):
+        world.step()
+    assert world.state.uav_energy_j[0, 0] > e_in        # charging inside R_c, eq. (2)
+
+
+def test_beacons_report_sensors_in_radio_range():
+    sc = make_scenario("uav.count=1", "uav.start_positions_m=[[0,0]]", "sensors.count=3",
+                       "sensors.positions_m=[[10,0],[150,0],[300,0]]")
+    world = World(sc, WorldConfig(substeps=2), airborne=True)
+    frames = world.step()[0] + world.step()[0]
+    beacons = [x for x in parse_all(frames) if x.get_type() == "LBDSIL_SENSOR_BEACON"]
+    assert sorted(b.sensor_id for b in beacons) == [0, 1]            # 300 m is out of the 200 m range
+    b1 = next(b for b in beacons if b.sensor_id == 1)
+    assert (b1.x, b1.y, b1.age) == (0.0, 150.0, 1.0)                 # NED: north 0, east 150; 1 s old
+
+
+def test_world_config_validation():
+    with pytest.raises(ValueError, match="substeps = 0"):
+        WorldConfig(substeps=0).validate()
