@@ -152,6 +152,19 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_world(args: argparse.Namespace) -> int:
+    from sil.link import LinkConfig
+    from sil.world import WorldConfig
+    from sil.world_process import WorldProcessConfig, run
+    link = LinkConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), session=args.session)
+    cfg = WorldProcessConfig(scenario=args.scenario, overrides=tuple(args.overrides), link=link, clock=args.clock,
+                             duration_s=args.duration, airborne=args.airborne,
+                             world=WorldConfig(seed=args.seed, gps_noise_m=args.gps_noise),
+                             drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, tlog=args.tlog)
+    print(json.dumps(run(cfg)))
+    return 0
+
+
 def _seed_list(text: str) -> list[int]:
     try:
         return [int(v) for v in text.split(",") if v.strip()]
@@ -210,6 +223,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default="heuristic:greedy", help="trajectories: the policy to fly")
     _add_scenario_args(p)
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("world", help="run the world-model process (emulated autopilots over MAVLink/Zenoh)")
+    _add_scenario_args(p)
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
+    p.add_argument("--session", default="default", help="session name (key expression chunk)")
+    p.add_argument("--clock", default="lockstep", help="lockstep | realtime | x<k>")
+    p.add_argument("--duration", type=float, default=0.0, help="simulated seconds (0 = one episode)")
+    p.add_argument("--airborne", action="store_true", help="start the vehicles in the air in GUIDED")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gps-noise", type=float, default=0.0, help="std of reported position noise, m")
+    p.add_argument("--drop-rate", type=float, default=0.0)
+    p.add_argument("--latency", type=float, default=0.0, help="s")
+    p.add_argument("--jitter", type=float, default=0.0, help="s")
+    p.add_argument("--tlog", default="", help="telemetry log path")
+    p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
     _add_scenario_args(p)

@@ -1,0 +1,180 @@
+"""The world-model process: runs a `World` against a Zenoh session, paces the clock, records a .tlog.
+
+Clock modes: `lockstep` (a slot runs once every live vehicle at altitude has sent its target for
+it, or after `lockstep_timeout_s`), `realtime`, and `x<k>` (k times faster than real time).
+Outgoing vehicle traffic can be impaired (drop, latency, jitter; seeded). Every frame in either
+direction goes to the .tlog (8-byte big-endian microsecond timestamp + frame, as pymavlink
+writes and mavlogdump.py reads them). A bad sample never stops the loop.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import re
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from world_model import load_scenario
+
+from .link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
+from .world import World, WorldConfig
+
+_SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
+
+
+def parse_clock(text: str) -> float:
+    """'lockstep' -> 0.0, 'realtime' -> 1.0, 'x20' -> 20.0."""
+    if text == "lockstep":
+        return 0.0
+    if text == "realtime":
+        return 1.0
+    m = re.fullmatch(r"x(\d+(?:\.\d+)?)", text)
+    if not m or float(m.group(1)) <= 0:
+        raise ValueError(f"clock {text!r}: use lockstep, realtime or x<factor> (e.g. x20)")
+    return float(m.group(1))
+
+
+@dataclass(frozen=True)
+class WorldProcessConfig:
+    scenario: str = "scenarios/paper.toml"
+    """Scenario TOML file."""
+    overrides: tuple[str, ...] = ()
+    """Scenario --set overrides."""
+    link: LinkConfig = field(default_factory=LinkConfig)
+    """Zenoh session and keys."""
+    clock: str = "lockstep"
+    """lockstep, realtime or x<k>."""
+    lockstep_timeout_s: float = 2.0
+    """Lockstep: wall seconds to wait for missing targets before running the slot anyway."""
+    duration_s: float = 0.0
+    """Stop after this much simulated time (0 = at the episode end)."""
+    airborne: bool = False
+    """Start every vehicle armed in GUIDED at the mission altitude (the batched env's t = 0)."""
+    world: WorldConfig = field(default_factory=WorldConfig)
+    """Sub-steps, noise and autopilot settings."""
+    drop_rate: float = 0.0
+    """Fraction of outgoing vehicle frames dropped."""
+    latency_s: float = 0.0
+    """Extra wall-clock delay of outgoing vehicle frames."""
+    jitter_s: float = 0.0
+    """Uniform jitter added to that delay."""
+    tlog: str = ""
+    """Path of the telemetry log ('' = none)."""
+
+    def validate(self) -> "WorldProcessConfig":
+        parse_clock(self.clock)
+        self.link.validate()
+        self.world.validate()
+        if not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0 or self.lockstep_timeout_s <= 0:
+            raise ValueError("drop_rate in [0, 1), latency_s >= 0, jitter_s >= 0 and lockstep_timeout_s > 0 are required")
+        return self
+
+
+class TlogWriter:
+    def __init__(self, path: str, start_wall_s: float):
+        self.f = open(path, "ab") if path else None
+        self.start_us = int(start_wall_s * 1e6)
+        self.frames = 0
+
+    def write(self, sim_s: float, frame: bytes) -> None:
+        if self.f is not None:
+            self.f.write(struct.pack(">Q", self.start_us + int(sim_s * 1e6)) + frame)
+            self.frames += 1
+
+    def close(self) -> None:
+        if self.f is not None:
+            self.f.close()
+
+
+def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
+    """Run the world until the episode (or duration) ends or `stop` is set; returns a summary."""
+    cfg.validate()
+    scenario = load_scenario(cfg.scenario, cfg.overrides)
+    world = World(scenario, cfg.world, airborne=cfg.airborne)
+    speed = parse_clock(cfg.clock)
+    rng = np.random.default_rng(cfg.world.seed + 1)
+    stop = stop or threading.Event()
+    end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
+    start_wall = time.time()
+    tlog = TlogWriter(cfg.tlog, start_wall)
+    stats = {"frames_in": 0, "frames_out": 0, "dropped": 0, "bad_samples": 0, "lockstep_timeouts": 0}
+    delayed: list[tuple[float, int, str, bytes]] = []
+    seq = 0
+    with zenoh.open(cfg.link.zenoh_config()) as session:
+        link = FrameLink(session, cfg.link)
+        inbox = Inbox()
+        link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
+        t0 = time.monotonic()
+        wait_since = None
+        try:
+            while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
+                for key, data in inbox.drain():
+                    m = _SYSID_RE.search(key)
+                    u = int(m.group(1)) - 1 if m else -1
+                    if not 0 <= u < world.model.n_uav:
+                        stats["bad_samples"] += 1
+                        continue
+                    stats["frames_in"] += 1
+                    tlog.write(world.now_s, data)
+                    for reply in world.receive(u, data):
+                        seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats)
+                if speed == 0.0 and world.substep == 0 and world.waiting_for():
+                    wait_since = wait_since or time.monotonic()
+                    if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
+                        _flush(link, delayed, stats)
+                        time.sleep(0.0005)
+                        continue
+                    stats["lockstep_timeouts"] += 1
+                wait_since = None
+                out = world.step()
+                for u, frames in out.items():
+                    for frame in frames:
+                        seq = _send(link, cfg, rng, delayed, seq, u, frame, tlog, world.now_s, stats)
+                if world.substep == 0:
+                    link.publish(cfg.link.key("clock"), json.dumps(
+                        {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
+                _flush(link, delayed, stats)
+                if speed > 0:
+                    ahead = world.now_s / speed - (time.monotonic() - t0)
+                    if ahead > 0:
+                        time.sleep(ahead)
+        finally:
+            _flush(link, delayed, stats, everything=True)
+            link.close()
+            tlog.close()
+    wall = time.time() - start_wall
+    return {"slots": world.slot, "sim_time_s": world.now_s, "wall_time_s": wall,
+            "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
+            "peak_aoi_s": float(world.state.peak_aoi_s[0]), "mean_aoi_s": float(world.state.mean_aoi_s()[0]),
+            "dead_uavs": int((~world.state.uav_alive[0]).sum()), "tlog_frames": tlog.frames,
+            "link": {u + 1: vars(l.stats) for u, l in enumerate(world.mav.links)}, **stats}
+
+
+def _send(link, cfg, rng, delayed, seq, u, frame, tlog, sim_s, stats) -> int:
+    tlog.write(sim_s, frame)
+    if cfg.drop_rate and rng.random() < cfg.drop_rate:
+        stats["dropped"] += 1
+        return seq
+    key = cfg.link.vehicle_out(u + 1)
+    if cfg.latency_s or cfg.jitter_s:
+        release = time.monotonic() + cfg.latency_s + rng.uniform(0.0, cfg.jitter_s)
+        heapq.heappush(delayed, (release, seq, key, frame))
+        return seq + 1
+    link.publish(key, frame)
+    stats["frames_out"] += 1
+    return seq
+
+
+def _flush(link, delayed, stats, everything: bool = False) -> None:
+    now = time.monotonic()
+    while delayed and (everything or delayed[0][0] <= now):
+        _, _, key, frame = heapq.heappop(delayed)
+        link.publish(key, frame)
+        stats["frames_out"] += 1
+

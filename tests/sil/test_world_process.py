@@ -1,0 +1,129 @@
+"""The world process on a real Zenoh loopback session: a MAVLink client flies a vehicle, lockstep
+parity over the link, and the .tlog parses with pymavlink."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from pymavlink import mavutil
+
+from sil import dialect
+from sil.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from sil.world import WorldConfig
+from sil.world_process import WorldProcessConfig, parse_clock, run
+from tests.conftest import PAPER_TOML, make_scenario
+from world_model import ACTION_DIRECTIONS, BatchedEnv
+
+
+class WorldThread:
+    """Runs sil.world_process.run in a thread; always stopped and joined."""
+
+    def __init__(self, cfg):
+        self.stop = threading.Event()
+        self.result = {}
+        self.thread = threading.Thread(target=lambda: self.result.update(run(cfg, self.stop)), daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(timeout=10)
+        assert not self.thread.is_alive()
+
+
+def client(port, session):
+    cfg = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session=session)
+    return cfg, zenoh.open(cfg.zenoh_config())
+
+
+def collect(inbox, m, until, timeout_s=10.0):
+    rx = m.MAVLink(None)
+    msgs, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for _, data in inbox.drain():
+            msgs += rx.parse_buffer(data) or []
+        if until(msgs):
+            return msgs
+        time.sleep(0.005)
+    raise AssertionError(f"timed out; saw {sorted({x.get_type() for x in msgs})}")
+
+
+def handshake(link, ccfg, inboxes, m, tx, timeout_s=10.0):
+    """Until every vehicle ACKs a harmless command, both directions of the routes are up."""
+    rx = m.MAVLink(None)
+    pending, deadline = set(range(len(inboxes))), time.monotonic() + timeout_s
+    while pending and time.monotonic() < deadline:
+        for u in pending:
+            ping = m.MAVLink_command_long_message(u + 1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                  m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0).pack(tx)
+            link.publish(ccfg.vehicle_in(u + 1), ping)
+        time.sleep(0.05)
+        for u in list(pending):
+            msgs = [x for _, d in inboxes[u].drain() for x in (rx.parse_buffer(d) or [])]
+            if any(x.get_type() == "COMMAND_ACK" for x in msgs):
+                pending.discard(u)
+    assert not pending, f"no answer from vehicles {sorted(pending)}"
+
+
+def test_clock_parsing():
+    assert (parse_clock("lockstep"), parse_clock("realtime"), parse_clock("x50")) == (0.0, 1.0, 50.0)
+    with pytest.raises(ValueError, match="clock 'fast'"):
+        parse_clock("fast")
+
+
+def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
+    port = free_tcp_port()
+    T = 30
+    overrides = (f"time.episode_slots={T}",)
+    wcfg = WorldProcessConfig(scenario=str(PAPER_TOML), overrides=overrides, clock="lockstep", airborne=True,
+                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="lp"),
+                              world=WorldConfig(substeps=4), tlog=str(tmp_path / "s.tlog"))
+    sc = make_scenario(*overrides)
+    env = BatchedEnv(sc, 1)
+    env.reset(0)
+    m = dialect.load()
+    tx = m.MAVLink(None, srcSystem=200, srcComponent=1)
+    rng = np.random.default_rng(2)
+    ccfg, session = client(port, "lp")
+    with session, WorldThread(wcfg) as wt:
+        link = FrameLink(session, ccfg)
+        inboxes = {u: Inbox() for u in range(4)}
+        clock = Inbox()
+        for u in range(4):
+            link.subscribe(ccfg.vehicle_out(u + 1), inboxes[u])
+        link.subscribe(ccfg.key("clock"), clock)
+        handshake(link, ccfg, inboxes, m, tx)
+        pos = np.array(sc.uav.start_positions_m, dtype=np.float64)
+        for slot in range(T):
+            a = rng.integers(0, 8, size=(1, 4))
+            for u in range(4):
+                x, y = env.world.uav_pos_m[0, u] + env.model.step_m * ACTION_DIRECTIONS[a[0, u]]
+                frame = m.MAVLink_set_position_target_local_ned_message(
+                    int(slot * 1000), u + 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, y, x, -80.0,
+                    0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+                link.publish(ccfg.vehicle_in(u + 1), frame)
+            env.step(a)
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:   # wait for the world's clock to pass this slot
+                ticks = [int(__import__("json").loads(d)["slot"]) for _, d in clock.drain()]
+                if ticks and max(ticks) >= slot + 1:
+                    break
+                time.sleep(0.002)
+        link.close()
+    res = wt.result
+    assert res["slots"] == T and res["lockstep_timeouts"] == 0
+    assert res["peak_aoi_s"] == float(env.world.peak_aoi_s[0])
+    assert res["mean_aoi_s"] == pytest.approx(float(env.world.mean_aoi_s()[0]), rel=0, abs=1e-12)
+    # the tlog holds every frame and parses with pymavlink
+    log = mavutil.mavlink_connection(str(tmp_path / "s.tlog"), dialect="common")
+    counts: dict[str, int] = {}
+    while (msg := log.recv_match()) is not None:
+        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+    assert counts["SET_POSITION_TARGET_LOCAL_NED"] == 4 * T          # what the client sent
+    assert counts["HEARTBEAT"] == 4 * T                               # 1 Hz per vehicle, T s
+    assert counts["GLOBAL_POSITION_INT"] == 4 * T * 4    # 10 Hz asked, capped by the 4 sub-steps per slot
+    assert sum(counts.values()) <= res["tlog_frames"]                 # custom-dialect frames come on top
