@@ -160,7 +160,8 @@ def cmd_world(args: argparse.Namespace) -> int:
     cfg = WorldProcessConfig(scenario=args.scenario, overrides=tuple(args.overrides), link=link, clock=args.clock,
                              duration_s=args.duration, airborne=args.airborne,
                              world=WorldConfig(seed=args.seed, gps_noise_m=args.gps_noise),
-                             drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, tlog=args.tlog)
+                             drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, tlog=args.tlog,
+                             gcs=args.gcs)
     print(json.dumps(run(cfg)))
     return 0
 
@@ -239,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency", type=float, default=0.0, help="s")
     p.add_argument("--jitter", type=float, default=0.0, help="s")
     p.add_argument("--tlog", default="", help="telemetry log path")
+    p.add_argument("--gcs", default="", help="ground-station bridge udp:HOST:PORT (MAVProxy, QGroundControl)")
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import heapq
 import json
 import re
+import socket
 import struct
 import threading
 import time
@@ -40,6 +41,48 @@ def parse_clock(text: str) -> float:
     return float(m.group(1))
 
 
+def parse_udp(text: str) -> tuple[str, int]:
+    """'udp:HOST:PORT' -> (HOST, PORT)."""
+    m = re.fullmatch(r"udp:([^:]+):(\d+)", text)
+    if not m or not 0 < int(m.group(2)) < 65536:
+        raise ValueError(f"gcs {text!r}: expected udp:HOST:PORT, e.g. udp:127.0.0.1:14550")
+    return m.group(1), int(m.group(2))
+
+
+class GcsBridge:
+    """MAVLink over UDP to one ground station: vehicle frames out, GCS datagrams in."""
+
+    def __init__(self, target: str):
+        self.addr = parse_udp(target)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("0.0.0.0" if self.addr[0] not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.sent = self.received = self.errors = 0
+
+    def send(self, frame: bytes) -> None:
+        try:
+            self.sock.sendto(frame, self.addr)
+            self.sent += 1
+        except OSError:           # no GCS listening yet: keep running
+            self.errors += 1
+
+    def receive(self) -> list[bytes]:
+        out = []
+        while True:
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                self.errors += 1
+                return out
+            self.received += 1
+            out.append(data)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 @dataclass(frozen=True)
 class WorldProcessConfig:
     scenario: str = "scenarios/paper.toml"
@@ -66,11 +109,16 @@ class WorldProcessConfig:
     """Uniform jitter added to that delay."""
     tlog: str = ""
     """Path of the telemetry log ('' = none)."""
+    gcs: str = ""
+    """Ground-station bridge 'udp:HOST:PORT': all vehicle traffic is sent there as MAVLink over UDP,
+    and what comes back is handed to the vehicles ('' = none)."""
 
     def validate(self) -> "WorldProcessConfig":
         parse_clock(self.clock)
         self.link.validate()
         self.world.validate()
+        if self.gcs:
+            parse_udp(self.gcs)
         if not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0 or self.lockstep_timeout_s <= 0:
             raise ValueError("drop_rate in [0, 1), latency_s >= 0, jitter_s >= 0 and lockstep_timeout_s > 0 are required")
         return self
@@ -106,6 +154,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     stats = {"frames_in": 0, "frames_out": 0, "dropped": 0, "bad_samples": 0, "lockstep_timeouts": 0}
     delayed: list[tuple[float, int, str, bytes]] = []
     seq = 0
+    gcs = GcsBridge(cfg.gcs) if cfg.gcs else None
     with zenoh.open(cfg.link.zenoh_config()) as session:
         link = FrameLink(session, cfg.link)
         inbox = Inbox()
@@ -114,6 +163,11 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
         wait_since = None
         try:
             while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
+                for data in gcs.receive() if gcs else ():
+                    tlog.write(world.now_s, data)
+                    for u in range(world.model.n_uav):   # each vehicle drops what is not for it
+                        for reply in world.receive(u, data):
+                            seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
                 for key, data in inbox.drain():
                     m = _SYSID_RE.search(key)
                     u = int(m.group(1)) - 1 if m else -1
@@ -123,7 +177,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                     stats["frames_in"] += 1
                     tlog.write(world.now_s, data)
                     for reply in world.receive(u, data):
-                        seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats)
+                        seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
                 if speed == 0.0 and world.substep == 0 and world.waiting_for():
                     wait_since = wait_since or time.monotonic()
                     if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
@@ -135,7 +189,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                 out = world.step()
                 for u, frames in out.items():
                     for frame in frames:
-                        seq = _send(link, cfg, rng, delayed, seq, u, frame, tlog, world.now_s, stats)
+                        seq = _send(link, cfg, rng, delayed, seq, u, frame, tlog, world.now_s, stats, gcs)
                 if world.substep == 0:
                     link.publish(cfg.link.key("clock"), json.dumps(
                         {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
@@ -148,16 +202,21 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
             _flush(link, delayed, stats, everything=True)
             link.close()
             tlog.close()
+            if gcs is not None:
+                gcs.close()
     wall = time.time() - start_wall
     return {"slots": world.slot, "sim_time_s": world.now_s, "wall_time_s": wall,
             "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
             "peak_aoi_s": float(world.state.peak_aoi_s[0]), "mean_aoi_s": float(world.state.mean_aoi_s()[0]),
             "dead_uavs": int((~world.state.uav_alive[0]).sum()), "tlog_frames": tlog.frames,
-            "link": {u + 1: vars(l.stats) for u, l in enumerate(world.mav.links)}, **stats}
+            "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
+            "gcs": {"sent": gcs.sent, "received": gcs.received, "errors": gcs.errors} if gcs else None, **stats}
 
 
-def _send(link, cfg, rng, delayed, seq, u, frame, tlog, sim_s, stats) -> int:
+def _send(link, cfg, rng, delayed, seq, u, frame, tlog, sim_s, stats, gcs=None) -> int:
     tlog.write(sim_s, frame)
+    if gcs is not None:
+        gcs.send(frame)   # the ground station sees the unimpaired stream
     if cfg.drop_rate and rng.random() < cfg.drop_rate:
         stats["dropped"] += 1
         return seq

@@ -127,3 +127,41 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
     assert counts["HEARTBEAT"] == 4 * T                               # 1 Hz per vehicle, T s
     assert counts["GLOBAL_POSITION_INT"] == 4 * T * 4    # 10 Hz asked, capped by the 4 sub-steps per slot
     assert sum(counts.values()) <= res["tlog_frames"]                 # custom-dialect frames come on top
+
+
+def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
+    from sil.link import free_tcp_port as free_port
+    udp_port = free_port()          # a free port number; the GCS listens on it over UDP
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, dialect="common")
+    try:
+        wcfg = WorldProcessConfig(scenario=str(PAPER_TOML), clock="x40", gcs=f"udp:127.0.0.1:{udp_port}",
+                                  link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="gcs"),
+                                  overrides=("uav.count=1", "uav.start_positions_m=[[0,0]]"))
+        with WorldThread(wcfg):
+            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+            assert hb is not None and hb.get_srcSystem() == 1 and hb.type == mavutil.mavlink.MAV_TYPE_QUADROTOR
+            gcs.target_system, gcs.target_component = 1, 1
+            gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
+            gcs.set_mode(4)   # GUIDED in ArduCopter numbering
+            gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 80)
+            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
+            deadline = time.monotonic() + 20
+            alt = 0.0
+            while time.monotonic() < deadline and alt < 79.5:
+                gp = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
+                alt = gp.relative_alt / 1000.0
+            assert alt >= 79.5
+            gcs.mav.set_position_target_local_ned_send(0, 1, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                       0.0, 100.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0)
+            first = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
+            later = first
+            while later.time_boot_ms < first.time_boot_ms + 4000:
+                later = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
+            v = (later.y - first.y) / ((later.time_boot_ms - first.time_boot_ms) / 1000.0)
+            assert v == pytest.approx(5.0, rel=0.05)   # flies east at the scenario speed
+    finally:
+        gcs.close()
