@@ -41,6 +41,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
             for r in report["results"]:
                 print(f"{r['algo']:>9}: {r['agent_steps_per_s']:>9,} agent-steps/s ({r['num_envs']} envs)")
         return 0
+    if args.what == "world":
+        from benchmarks.world import bench_world
+        report = bench_world(args.scenario, args.uavs, sim_seconds=args.sim_seconds)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            for r in report["results"]:
+                print(f"{r['uavs']:>4} UAVs: {r['real_time_factor']:>8.1f}x real time, command RTT p50 "
+                      f"{r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
+        return 0
     if args.what == "env":
         from benchmarks.env import bench_env
         from lbdsil.perf import tune_allocator
@@ -178,13 +188,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train"], help="what to benchmark")
+    p.add_argument("what", choices=["env", "train", "world"], help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
     p.add_argument("--algo", type=_algo_list, default=["mappo-tm", "mappo", "matd3", "maddpg"],
                    help="train: comma-separated algorithms")
     p.add_argument("--iterations", type=int, default=2, help="train: timed iterations per algorithm")
+    p.add_argument("--uavs", type=_int_list, default=[4, 16, 64], help="world: fleet sizes")
+    p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")

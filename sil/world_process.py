@@ -162,7 +162,8 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
         t0 = time.monotonic()
         wait_since = None
         try:
-            while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
+            def serve_incoming() -> None:
+                nonlocal seq
                 for data in gcs.receive() if gcs else ():
                     tlog.write(world.now_s, data)
                     for u in range(world.model.n_uav):   # each vehicle drops what is not for it
@@ -178,6 +179,9 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                     tlog.write(world.now_s, data)
                     for reply in world.receive(u, data):
                         seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
+
+            while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
+                serve_incoming()
                 if speed == 0.0 and world.substep == 0 and world.waiting_for():
                     wait_since = wait_since or time.monotonic()
                     if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
@@ -194,10 +198,14 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                     link.publish(cfg.link.key("clock"), json.dumps(
                         {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
                 _flush(link, delayed, stats)
-                if speed > 0:
+                # free-running: wait for the wall clock, answering commands meanwhile (low round trip)
+                while speed > 0 and not stop.is_set():
                     ahead = world.now_s / speed - (time.monotonic() - t0)
-                    if ahead > 0:
-                        time.sleep(ahead)
+                    if ahead <= 0:
+                        break
+                    time.sleep(min(ahead, 0.0005))
+                    serve_incoming()
+                    _flush(link, delayed, stats)
         finally:
             _flush(link, delayed, stats, everything=True)
             link.close()

@@ -1,0 +1,90 @@
+"""World-process throughput: real-time factor with all telemetry published, and command round trips.
+
+The world runs as fast as it can (clock x1e6) on a loopback Zenoh session with a subscriber for
+every vehicle's traffic; then, in lockstep-free real time, a client measures COMMAND_LONG ->
+COMMAND_ACK round trips. Run with `lbdsil bench world --uavs 4,16,64`.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from sil import dialect
+from sil.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from sil.world import WorldConfig
+from sil.world_process import WorldProcessConfig, run
+
+
+def _start_positions(n: int) -> str:
+    side = math.ceil(math.sqrt(n))
+    pts = [[-20.0 * side / 2 + 20.0 * (i % side) + 3.0, -20.0 * side / 2 + 20.0 * (i // side) + 3.0] for i in range(n)]
+    return "uav.start_positions_m=" + str(pts).replace(" ", "")
+
+
+def _run_world(cfg: WorldProcessConfig):
+    stop, result = threading.Event(), {}
+    th = threading.Thread(target=lambda: result.update(run(cfg, stop)), daemon=True)
+    th.start()
+    return stop, th, result
+
+
+def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, rtt_samples: int = 200) -> dict:
+    m = dialect.load()
+    results = []
+    for n in uavs:
+        overrides = (f"uav.count={n}", _start_positions(n), "uav.min_separation_m=1.0")
+        port = free_tcp_port()
+        wlink = LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session=f"bench{n}")
+        clink = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session=f"bench{n}")
+        with zenoh.open(clink.zenoh_config()) as session:
+            link = FrameLink(session, clink)
+            sink = Inbox(maxlen=1_000_000)
+            link.subscribe(clink.key("uav", "*", "mav", "out"), sink)
+            time.sleep(0.3)
+            # 1) accelerated: as fast as possible, every frame published and received
+            cfg = WorldProcessConfig(scenario=scenario_path, overrides=overrides, clock="x1000000", airborne=True,
+                                     duration_s=sim_seconds, link=wlink, world=WorldConfig(substeps=10))
+            stop, th, res = _run_world(cfg)
+            th.join(timeout=600)
+            stop.set()
+            received = len(sink.drain())
+            # 2) command round trip in real time
+            cfg_rt = WorldProcessConfig(scenario=scenario_path, overrides=overrides, clock="realtime", airborne=True,
+                                        duration_s=3600.0, link=wlink, world=WorldConfig(substeps=10))
+            stop, th, _ = _run_world(cfg_rt)
+            inbox = Inbox()
+            link.subscribe(clink.vehicle_out(1), inbox)
+            tx = m.MAVLink(None, srcSystem=255, srcComponent=190)
+            rx = m.MAVLink(None)
+            rtts = []
+            deadline = time.monotonic() + 60.0
+            time.sleep(0.5)
+            while len(rtts) < rtt_samples and time.monotonic() < deadline:
+                inbox.drain()
+                frame = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                       m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0).pack(tx)
+                t0 = time.perf_counter()
+                link.publish(clink.vehicle_in(1), frame)
+                got = False
+                while not got and time.perf_counter() - t0 < 1.0:
+                    for _, data in inbox.drain():
+                        if any(x.get_type() == "COMMAND_ACK" for x in rx.parse_buffer(data) or []):
+                            got = True
+                    if not got:
+                        time.sleep(0.0001)
+                if got:
+                    rtts.append((time.perf_counter() - t0) * 1e6)
+            stop.set()
+            th.join(timeout=30)
+            link.close()
+        results.append({"uavs": n, "real_time_factor": round(res["real_time_factor"], 1),
+                        "frames_published": res["frames_out"], "frames_received_by_client": received,
+                        "command_rtt_p50_us": round(float(np.percentile(rtts, 50))) if rtts else None,
+                        "command_rtt_p99_us": round(float(np.percentile(rtts, 99))) if rtts else None,
+                        "rtt_samples": len(rtts)})
+    return {"benchmark": "world", "sim_seconds": sim_seconds, "results": results}
