@@ -14,6 +14,7 @@ import json
 import re
 import socket
 import struct
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -180,8 +181,17 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                     for reply in world.receive(u, data):
                         seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
 
+            last_report, reported = time.monotonic(), 0
             while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
                 serve_incoming()
+                if time.monotonic() - last_report > 5.0:     # bad input: one line per 5 s at most
+                    bad = stats["bad_samples"] + sum(lk.stats.bad_frames + lk.stats.foreign + lk.stats.rejected_commands
+                                                     for lk in world.mav.links)
+                    if bad > reported:
+                        print(f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s "
+                              f"({bad} in all)", file=sys.stderr)
+                        reported = bad
+                    last_report = time.monotonic()
                 if speed == 0.0 and world.substep == 0 and world.waiting_for():
                     wait_since = wait_since or time.monotonic()
                     if time.monotonic() - wait_since < cfg.lockstep_timeout_s:

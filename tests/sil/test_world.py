@@ -47,6 +47,29 @@ def test_scripted_actions_over_mavlink_reproduce_the_batched_env():
     assert world.state.peak_aoi_s[0] == res.info["peak_aoi_s"][0]
 
 
+def test_battery_follows_eq_4_outside_and_eq_2_inside():
+    from world_model import physics
+    sc = make_scenario("uav.count=1", "uav.start_positions_m=[[400,0]]", "sensors.count=1",
+                       "sensors.positions_m=[[-450,0]]")     # no sensor nearby: no reception energy
+    world = World(sc, WorldConfig(substeps=4), airborne=True)
+    e0 = world.state.uav_energy_j[0, 0]
+    m = dialect.load()
+    tx = m.MAVLink(None, srcSystem=200, srcComponent=1)
+    world.receive(0, target_frame(m, tx, 1, 0, 0.0, 350.0, 80.0))       # 50 m west: 10 slots at 5 m/s
+    for _ in range(4 * 10):
+        world.step()
+    p5 = float(physics.propulsion_power_w(5.0, sc.rotor))
+    assert world.state.uav_energy_j[0, 0] == pytest.approx(e0 - 10 * p5, rel=1e-12)
+    world.receive(0, target_frame(m, tx, 1, 10000, 0.0, 100.0, 80.0))   # into the beam
+    for _ in range(4 * 60):
+        world.step()
+    e1 = world.state.uav_energy_j[0, 0]
+    for _ in range(4 * 5):                                              # hover at (100, 0) for 5 slots
+        world.step()
+    gain = physics.laser_power_w(np.hypot(100.0, 80.0), sc.laser) - physics.propulsion_power_w(0.0, sc.rotor)
+    assert world.state.uav_energy_j[0, 0] == pytest.approx(e1 + 5 * gain, rel=1e-12)
+
+
 def test_battery_falls_outside_and_rises_inside_and_failsafe_brings_it_home():
     sc = make_scenario("uav.count=1", "uav.start_positions_m=[[400,0]]", "uav.initial_energy_fraction=0.17",
                        "time.episode_slots=200")
