@@ -222,6 +222,13 @@ class MavlinkFleet:
             x, y = self.home.to_local(msg.lat_int / 1e7, msg.lon_int / 1e7)
             res = self.fleet.goto(u, np.array([x, y]), msg.alt if msg.alt > 0 else None)
             return [] if res.ok else self._reject(u, res.reason)
+        if t == "SET_MODE":   # the legacy message MAVProxy and QGroundControl send; ACKed like ArduPilot does
+            if not msg.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return [self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_UNSUPPORTED, msg.get_srcSystem())]
+            res = self.fleet.set_mode(u, int(msg.custom_mode), pos_xy)
+            ack = self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_ACCEPTED if res.ok else m.MAV_RESULT_DENIED,
+                            msg.get_srcSystem())
+            return [ack] if res.ok else [ack, self.statustext(u, res.reason)]
         if t == "PARAM_REQUEST_LIST":
             return [self._param(u, name, i) for i, name in enumerate(self.params)]
         if t == "PARAM_REQUEST_READ":

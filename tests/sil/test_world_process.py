@@ -144,8 +144,9 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
             gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
             ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
             assert ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
-            gcs.set_mode(4)   # GUIDED in ArduCopter numbering
-            gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            gcs.mav.set_mode_send(1, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4)   # GUIDED, as MAVProxy does
+            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack.command == mavutil.mavlink.MAVLINK_MSG_ID_SET_MODE and ack.result == 0
             gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 80)
             ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
             assert ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
@@ -158,6 +159,8 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
             gcs.mav.set_position_target_local_ned_send(0, 1, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000,
                                                        0.0, 100.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0)
             first = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
+            while abs(first.y) < 1.0:                 # skip samples from before the target arrived
+                first = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
             later = first
             while later.time_boot_ms < first.time_boot_ms + 4000:
                 later = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
