@@ -130,3 +130,22 @@ def test_bad_input_is_counted_never_raised(world, gcs):
     assert ack.result == m.MAV_RESULT_UNSUPPORTED
     (ack,) = parse(mf.handle(0, command(m, tx, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, math.nan), 0.0, pos[0]))
     assert ack.result == m.MAV_RESULT_DENIED
+
+
+def test_command_int_reposition_to_a_geodetic_point(world, gcs):
+    mf, pos = world
+    m, tx = gcs
+    mf.fleet.start_airborne(pos)
+    lat, lon = mf.home.to_geodetic(60.0, -80.0)
+    frame = m.MAVLink_command_int_message(1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m.MAV_CMD_DO_REPOSITION, 0, 0,
+                                          -1, 0, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                          80.0).pack(tx)
+    (ack,) = parse(mf.handle(0, frame, 0.0, pos[0]))
+    assert ack.command == m.MAV_CMD_DO_REPOSITION and ack.result == m.MAV_RESULT_ACCEPTED
+    assert mf.fleet.vehicles[0].target_xy.tolist() == pytest.approx([60.0, -80.0], abs=0.02)   # 1e-7 deg grid
+    lat, lon = mf.home.to_geodetic(900.0, 0.0)
+    frame = m.MAVLink_command_int_message(1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m.MAV_CMD_DO_REPOSITION, 0, 0,
+                                          -1, 0, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                          80.0).pack(tx)
+    ack, txt = parse(mf.handle(0, frame, 0.0, pos[0]))
+    assert ack.result == m.MAV_RESULT_DENIED and "geofence" in txt.text
