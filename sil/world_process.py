@@ -152,7 +152,8 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
     start_wall = time.time()
     tlog = TlogWriter(cfg.tlog, start_wall)
-    stats = {"frames_in": 0, "frames_out": 0, "dropped": 0, "bad_samples": 0, "lockstep_timeouts": 0}
+    stats = {"frames_in": 0, "frames_out": 0, "dropped": 0, "bad_samples": 0, "lockstep_timeouts": 0,
+             "handler_errors": 0}
     delayed: list[tuple[float, int, str, bytes]] = []
     seq = 0
     gcs = GcsBridge(cfg.gcs) if cfg.gcs else None
@@ -168,7 +169,12 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                 for data in gcs.receive() if gcs else ():
                     tlog.write(world.now_s, data)
                     for u in range(world.model.n_uav):   # each vehicle drops what is not for it
-                        for reply in world.receive(u, data):
+                        try:
+                            replies = world.receive(u, data)
+                        except Exception:
+                            stats["handler_errors"] += 1
+                            continue
+                        for reply in replies:
                             seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
                 for key, data in inbox.drain():
                     m = _SYSID_RE.search(key)
@@ -178,7 +184,12 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                         continue
                     stats["frames_in"] += 1
                     tlog.write(world.now_s, data)
-                    for reply in world.receive(u, data):
+                    try:
+                        replies = world.receive(u, data)
+                    except Exception:   # a message no check foresaw must not stop the world
+                        stats["handler_errors"] += 1
+                        continue
+                    for reply in replies:
                         seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
 
             last_report, reported = time.monotonic(), 0

@@ -168,3 +168,27 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
             assert v == pytest.approx(5.0, rel=0.05)   # flies east at the scenario speed
     finally:
         gcs.close()
+
+
+def test_world_process_survives_garbage_on_the_link():
+    port = free_tcp_port()
+    wcfg = WorldProcessConfig(scenario=str(PAPER_TOML), clock="x10", duration_s=30.0,
+                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="junk"))
+    ccfg, session = client(port, "junk")
+    rng = np.random.default_rng(1)
+    with session, WorldThread(wcfg) as wt:
+        link = FrameLink(session, ccfg)
+        inbox = Inbox()
+        link.subscribe(ccfg.vehicle_out(1), inbox)
+        # connected once heartbeats flow (the client may have opened before the world listened)
+        assert collect(inbox, dialect.load(), lambda ms: any(x.get_type() == "HEARTBEAT" for x in ms))
+        for i in range(200):
+            link.publish(ccfg.vehicle_in(1 + i % 4), rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes())
+            link.publish(ccfg.key("uav", "99", "mav", "in"), b"\xfd\x01")          # no such vehicle
+            time.sleep(0.001)
+        assert collect(inbox, dialect.load(), lambda ms: sum(x.get_type() == "HEARTBEAT" for x in ms) >= 2)
+        wt.thread.join(timeout=20)
+        link.close()
+    res = wt.result
+    assert res["slots"] == 30 and res["bad_samples"] > 0
+    assert sum(v["bad_frames"] for v in res["link"].values()) > 0 and res["handler_errors"] == 0
