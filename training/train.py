@@ -89,6 +89,7 @@ def _row(it: int, env_steps: int, wall: float, episodes, losses: dict, evaluatio
         "deaths": mean([e.dead_uavs for e in episodes]),
         "eval_peak_aoi_s": evaluation["peak"] if evaluation else math.nan,
         "eval_deaths": evaluation["deaths"] if evaluation else math.nan,
+        "eval_mean_aoi_s": evaluation["mean"] if evaluation else math.nan,
     }
     row.update({f"loss.{k}": v for k, v in losses.items()})
     return row
@@ -102,7 +103,7 @@ def run(cfg: TrainConfig) -> dict:
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
     learner, algo_cfg = make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)
-    best = {"peak": math.inf, "deaths": math.inf}
+    best = {"peak": math.inf, "deaths": math.inf, "mean": math.inf}
     if cfg.resume:
         payload = load_checkpoint(ckpt_path)
         if payload["algo"] != cfg.algo:
@@ -133,8 +134,11 @@ def run(cfg: TrainConfig) -> dict:
             if (cfg.eval_every and it % cfg.eval_every == 0) or done:
                 eps = run_episodes(learner.policy(True), eval_env, 10_000)
                 evaluation = {"peak": float(np.mean([e.peak_aoi_s for e in eps])),
-                              "deaths": float(np.mean([e.dead_uavs for e in eps]))}
-                if (evaluation["deaths"], evaluation["peak"]) < (best["deaths"], best["peak"]):
+                              "deaths": float(np.mean([e.dead_uavs for e in eps])),
+                              "mean": float(np.mean([e.mean_aoi_s for e in eps]))}
+                # best = fewest deaths, then lowest peak AoI, then lowest mean AoI
+                key = (evaluation["deaths"], evaluation["peak"], evaluation["mean"])
+                if key < (best["deaths"], best["peak"], best.get("mean", math.inf)):
                     best = dict(evaluation)
                     save_checkpoint(out / "best.pt", cfg.algo, learner, scenario, {"best": best})
             row = _row(it, learner.env_steps, time.perf_counter() - start, result.episodes, result.losses, evaluation)
