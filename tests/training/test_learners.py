@@ -131,3 +131,13 @@ def test_mappo_tm_learns_to_beat_random_on_a_tiny_world():
         torch.set_num_threads(threads)
     trained = evaluate(learner.policy(deterministic=False), sc, episodes=16)["peak_aoi_s"]["mean"]
     assert trained < 0.85 * random_peak, trained
+
+
+def test_kept_paper_checkpoint_loads_and_flies_the_paper_scenario():
+    from tests.conftest import ROOT
+    sc = make_scenario()
+    policy = load_policy(str(ROOT / "checkpoints" / "paper_mappo_tm.pt"), sc)
+    report = evaluate(policy, sc, episodes=1)
+    # measured when it was kept (docs/results.md): deterministic, so exactly reproducible
+    assert report["mean_aoi_s"]["mean"] == pytest.approx(100.5, abs=0.05)
+    assert report["peak_aoi_s"]["mean"] == 600.0
