@@ -184,7 +184,7 @@ class PPOLearner:
     def update(self, buf: dict) -> dict:
         cfg, env = self.cfg, self.env
         T, N = buf["reward"].shape
-        B, U, D = env.num_envs, env.n_uav, env.obs_dim
+        B, U = env.num_envs, env.n_uav
         terminal = ~buf["alive_next"]
         terminal[-1] = True
         adv = compute_gae(buf["reward"], buf["value"], terminal, cfg.gamma, cfg.gae_lambda)

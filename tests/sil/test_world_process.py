@@ -97,7 +97,6 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
             link.subscribe(ccfg.vehicle_out(u + 1), inboxes[u])
         link.subscribe(ccfg.key("clock"), clock)
         handshake(link, ccfg, inboxes, m, tx)
-        pos = np.array(sc.uav.start_positions_m, dtype=np.float64)
         for slot in range(T):
             a = rng.integers(0, 8, size=(1, 4))
             for u in range(4):
