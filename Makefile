@@ -20,6 +20,9 @@ install: $(STAMP)
 
 demo: install
 	$(BIN)/lbdsil rollout --scenario scenarios/paper.toml --policy random --episodes 4 --seed 0
+	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:greedy --episodes 1
+	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:tour --episodes 1
+	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy checkpoints/paper_mappo_tm.pt --episodes 1
 
 test: install
 	$(BIN)/python -m pytest
