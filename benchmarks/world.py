@@ -39,8 +39,11 @@ def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, 
     for n in uavs:
         overrides = (f"uav.count={n}", _start_positions(n), "uav.min_separation_m=1.0")
         port = free_tcp_port()
-        wlink = LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session=f"bench{n}")
-        clink = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session=f"bench{n}")
+        # the client listens and the world connects, so the client's subscription is known to the
+        # world from its first sample on (the other way round, frames sent before the client's
+        # connect retry would count as lost)
+        clink = LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session=f"bench{n}")
+        wlink = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session=f"bench{n}")
         with zenoh.open(clink.zenoh_config()) as session:
             link = FrameLink(session, clink)
             sink = Inbox(maxlen=1_000_000)
@@ -52,7 +55,14 @@ def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, 
             stop, th, res = _run_world(cfg)
             th.join(timeout=600)
             stop.set()
-            received = len(sink.drain())
+            counter = m.MAVLink(None)
+            received, quiet_since = 0, time.monotonic()
+            while time.monotonic() - quiet_since < 1.0:      # let samples still in flight arrive
+                batch = sink.drain()
+                if batch:
+                    quiet_since = time.monotonic()
+                received += sum(len(counter.parse_buffer(data) or []) for _, data in batch)
+                time.sleep(0.01)
             # 2) command round trip in real time
             cfg_rt = WorldProcessConfig(scenario=scenario_path, overrides=overrides, clock="realtime", airborne=True,
                                         duration_s=3600.0, link=wlink, world=WorldConfig(substeps=10))
@@ -83,7 +93,8 @@ def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, 
             th.join(timeout=30)
             link.close()
         results.append({"uavs": n, "real_time_factor": round(res["real_time_factor"], 1),
-                        "frames_published": res["frames_out"], "frames_received_by_client": received,
+                        "frames_published": res["frames_out"], "samples_published": res["samples_out"],
+                        "frames_received_by_client": received,
                         "command_rtt_p50_us": round(float(np.percentile(rtts, 50))) if rtts else None,
                         "command_rtt_p99_us": round(float(np.percentile(rtts, 99))) if rtts else None,
                         "rtt_samples": len(rtts)})

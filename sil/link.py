@@ -37,6 +37,9 @@ class LinkConfig:
     """First key-expression chunk."""
     session: str = "default"
     """Session name: several SIL sessions can share a Zenoh network."""
+    block_when_congested: bool = True
+    """Publishers wait for the network instead of dropping samples (a SIL run must not lose
+    telemetry just because it runs faster than real time; impairments are applied on purpose)."""
 
     def validate(self) -> "LinkConfig":
         if self.mode not in ("peer", "client", "router"):
@@ -112,7 +115,9 @@ class FrameLink:
     def publish(self, key: str, payload: bytes, encoding: str = MAVLINK_ENCODING) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding))
+            cc = zenoh.CongestionControl.BLOCK if self.cfg.block_when_congested else zenoh.CongestionControl.DROP
+            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding),
+                                                                   congestion_control=cc)
         pub.put(payload)
 
     def subscribe(self, key: str, inbox: Inbox) -> None:

@@ -147,51 +147,47 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     scenario = load_scenario(cfg.scenario, cfg.overrides)
     world = World(scenario, cfg.world, airborne=cfg.airborne)
     speed = parse_clock(cfg.clock)
-    rng = np.random.default_rng(cfg.world.seed + 1)
     stop = stop or threading.Event()
     end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
     start_wall = time.time()
     tlog = TlogWriter(cfg.tlog, start_wall)
-    stats = {"frames_in": 0, "frames_out": 0, "dropped": 0, "bad_samples": 0, "lockstep_timeouts": 0,
-             "handler_errors": 0}
-    delayed: list[tuple[float, int, str, bytes]] = []
-    seq = 0
+    stats = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "dropped": 0, "bad_samples": 0,
+             "lockstep_timeouts": 0, "handler_errors": 0}
     gcs = GcsBridge(cfg.gcs) if cfg.gcs else None
     with zenoh.open(cfg.link.zenoh_config()) as session:
         link = FrameLink(session, cfg.link)
+        out = Outbox(link, cfg, tlog, gcs, stats)
         inbox = Inbox()
         link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
         t0 = time.monotonic()
         wait_since = None
-        try:
-            def serve_incoming() -> None:
-                nonlocal seq
-                for data in gcs.receive() if gcs else ():
-                    tlog.write(world.now_s, data)
-                    for u in range(world.model.n_uav):   # each vehicle drops what is not for it
-                        try:
-                            replies = world.receive(u, data)
-                        except Exception:
-                            stats["handler_errors"] += 1
-                            continue
-                        for reply in replies:
-                            seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
-                for key, data in inbox.drain():
-                    m = _SYSID_RE.search(key)
-                    u = int(m.group(1)) - 1 if m else -1
-                    if not 0 <= u < world.model.n_uav:
-                        stats["bad_samples"] += 1
-                        continue
-                    stats["frames_in"] += 1
-                    tlog.write(world.now_s, data)
-                    try:
-                        replies = world.receive(u, data)
-                    except Exception:   # a message no check foresaw must not stop the world
-                        stats["handler_errors"] += 1
-                        continue
-                    for reply in replies:
-                        seq = _send(link, cfg, rng, delayed, seq, u, reply, tlog, world.now_s, stats, gcs)
 
+        def deliver(u: int, data: bytes) -> None:
+            try:
+                replies = world.receive(u, data)
+            except Exception:   # a message no check foresaw must not stop the world
+                stats["handler_errors"] += 1
+                return
+            for reply in replies:
+                out.queue(u, reply, world.now_s)
+
+        def serve_incoming() -> None:
+            for data in gcs.receive() if gcs else ():
+                tlog.write(world.now_s, data)
+                for u in range(world.model.n_uav):   # each vehicle drops what is not for it
+                    deliver(u, data)
+            for key, data in inbox.drain():
+                m = _SYSID_RE.search(key)
+                u = int(m.group(1)) - 1 if m else -1
+                if not 0 <= u < world.model.n_uav:
+                    stats["bad_samples"] += 1
+                    continue
+                stats["frames_in"] += 1
+                tlog.write(world.now_s, data)
+                deliver(u, data)
+            out.commit()
+
+        try:
             last_report, reported = time.monotonic(), 0
             while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
                 serve_incoming()
@@ -206,19 +202,19 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                 if speed == 0.0 and world.substep == 0 and world.waiting_for():
                     wait_since = wait_since or time.monotonic()
                     if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
-                        _flush(link, delayed, stats)
+                        out.flush()
                         time.sleep(0.0005)
                         continue
                     stats["lockstep_timeouts"] += 1
                 wait_since = None
-                out = world.step()
-                for u, frames in out.items():
+                for u, frames in world.step().items():
                     for frame in frames:
-                        seq = _send(link, cfg, rng, delayed, seq, u, frame, tlog, world.now_s, stats, gcs)
+                        out.queue(u, frame, world.now_s)
+                out.commit()
                 if world.substep == 0:
                     link.publish(cfg.link.key("clock"), json.dumps(
                         {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
-                _flush(link, delayed, stats)
+                out.flush()
                 # free-running: wait for the wall clock, answering commands meanwhile (low round trip)
                 while speed > 0 and not stop.is_set():
                     ahead = world.now_s / speed - (time.monotonic() - t0)
@@ -226,9 +222,9 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                         break
                     time.sleep(min(ahead, 0.0005))
                     serve_incoming()
-                    _flush(link, delayed, stats)
+                    out.flush()
         finally:
-            _flush(link, delayed, stats, everything=True)
+            out.flush(everything=True)
             link.close()
             tlog.close()
             if gcs is not None:
@@ -242,27 +238,52 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
             "gcs": {"sent": gcs.sent, "received": gcs.received, "errors": gcs.errors} if gcs else None, **stats}
 
 
-def _send(link, cfg, rng, delayed, seq, u, frame, tlog, sim_s, stats, gcs=None) -> int:
-    tlog.write(sim_s, frame)
-    if gcs is not None:
-        gcs.send(frame)   # the ground station sees the unimpaired stream
-    if cfg.drop_rate and rng.random() < cfg.drop_rate:
-        stats["dropped"] += 1
-        return seq
-    key = cfg.link.vehicle_out(u + 1)
-    if cfg.latency_s or cfg.jitter_s:
-        release = time.monotonic() + cfg.latency_s + rng.uniform(0.0, cfg.jitter_s)
-        heapq.heappush(delayed, (release, seq, key, frame))
-        return seq + 1
-    link.publish(key, frame)
-    stats["frames_out"] += 1
-    return seq
+class Outbox:
+    """Outgoing vehicle traffic: every frame to the .tlog and the GCS as it is; on the link, the
+    frames a vehicle produced in one step travel as one sample (fewer, larger samples), after the
+    configured loss (per frame) and delay (per sample)."""
 
+    def __init__(self, link: FrameLink, cfg: WorldProcessConfig, tlog: TlogWriter, gcs: GcsBridge | None,
+                 stats: dict):
+        self.link, self.cfg, self.tlog, self.gcs, self.stats = link, cfg, tlog, gcs, stats
+        self.rng = np.random.default_rng(cfg.world.seed + 1)
+        self.pending: dict[int, list[bytes]] = {}
+        self.delayed: list[tuple[float, int, str, bytes, int]] = []
+        self.seq = 0
 
-def _flush(link, delayed, stats, everything: bool = False) -> None:
-    now = time.monotonic()
-    while delayed and (everything or delayed[0][0] <= now):
-        _, _, key, frame = heapq.heappop(delayed)
-        link.publish(key, frame)
-        stats["frames_out"] += 1
+    def queue(self, u: int, frame: bytes, sim_s: float) -> None:
+        self.tlog.write(sim_s, frame)
+        if self.gcs is not None:
+            self.gcs.send(frame)   # the ground station sees the unimpaired stream
+        if self.cfg.drop_rate and self.rng.random() < self.cfg.drop_rate:
+            self.stats["dropped"] += 1
+            return
+        self.pending.setdefault(u, []).append(frame)
 
+    def commit(self) -> None:
+        """Turn what each vehicle queued into one sample, sent now or after the configured delay."""
+        for u, frames in self.pending.items():
+            if not frames:
+                continue
+            key, payload = self.cfg.link.vehicle_out(u + 1), b"".join(frames)
+            if self.cfg.latency_s or self.cfg.jitter_s:
+                release = time.monotonic() + self.cfg.latency_s + self.rng.uniform(0.0, self.cfg.jitter_s)
+                heapq.heappush(self.delayed, (release, self.seq, key, payload, len(frames)))
+                self.seq += 1
+            else:
+                self._publish(key, payload, len(frames))
+        self.pending.clear()
+
+    def flush(self, everything: bool = False) -> None:
+        """Publish delayed samples that are due (all of them if `everything`)."""
+        if everything:
+            self.commit()
+        now = time.monotonic()
+        while self.delayed and (everything or self.delayed[0][0] <= now):
+            _, _, key, payload, n = heapq.heappop(self.delayed)
+            self._publish(key, payload, n)
+
+    def _publish(self, key: str, payload: bytes, n_frames: int) -> None:
+        self.link.publish(key, payload)
+        self.stats["frames_out"] += n_frames
+        self.stats["samples_out"] += 1
