@@ -56,3 +56,13 @@ def test_bad_num_envs_is_an_argparse_error(value, message, capsys):
         main(["bench", "env", "--num-envs", value])
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_bench_world_json_shape(capsys):
+    assert main(["bench", "world", "--scenario", str(PAPER_TOML), "--uavs", "2", "--sim-seconds", "3",
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (r,) = report["results"]
+    assert r["uavs"] == 2 and r["real_time_factor"] > 1
+    assert r["frames_received_by_client"] == r["frames_published"] > 0
+    assert r["command_rtt_p50_us"] > 0 and r["command_rtt_p99_us"] >= r["command_rtt_p50_us"]

@@ -1,0 +1,63 @@
+"""Figures: each kind of plot writes a PNG from real run directories and evaluation files."""
+
+import json
+
+import pytest
+
+from lbdsil.cli import main
+from tests.conftest import PAPER_TOML
+from training.train import TrainConfig, run
+
+SMALL = ("time.episode_slots=30", "sensors.count=8")
+
+
+@pytest.fixture(scope="module")
+def run_dirs(tmp_path_factory):
+    dirs = []
+    for algo, seed in (("mappo-tm", 0), ("mappo-tm", 1), ("mappo", 0)):
+        out = tmp_path_factory.mktemp(f"{algo}-{seed}")
+        run(TrainConfig(algo=algo, scenario=str(PAPER_TOML), overrides=SMALL, algo_overrides=("num_envs=2",),
+                        env_steps=180, seed=seed, out=str(out / "run"), eval_every=0, progress=False))
+        dirs.append(out / "run")
+    return dirs
+
+
+def is_png(path):
+    return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000
+
+
+def test_training_curves(run_dirs, tmp_path):
+    out = tmp_path / "fig3.png"
+    assert main(["plot", "curves", *map(str, run_dirs), "-o", str(out)]) == 0
+    assert is_png(out)
+
+
+def test_peak_and_eta_from_evaluation_files(tmp_path, capsys):
+    files = []
+    for eta in ("0.1", "0.2"):
+        assert main(["evaluate", "--policy", "heuristic:greedy", "--scenario", str(PAPER_TOML), "--episodes", "1",
+                     "--set", SMALL[0], "--set", SMALL[1], "--set", f"laser.efficiency={eta}", "--json"]) == 0
+        f = tmp_path / f"eval-{eta}.json"
+        f.write_text(capsys.readouterr().out)
+        files.append(str(f))
+    assert json.loads(open(files[0]).read())["eta_le"] == 0.1
+    for kind in ("peak", "eta"):
+        out = tmp_path / f"{kind}.png"
+        assert main(["plot", kind, *files, "-o", str(out)]) == 0
+        assert is_png(out)
+
+
+def test_trajectories_of_a_checkpoint(run_dirs, tmp_path):
+    out = tmp_path / "traj.png"
+    assert main(["plot", "trajectories", "--policy", str(run_dirs[0]), "--scenario", str(PAPER_TOML),
+                 "--set", SMALL[0], "--set", SMALL[1], "-o", str(out)]) == 0
+    assert is_png(out)
+
+
+def test_bad_plot_inputs_are_errors(tmp_path, capsys):
+    bad = tmp_path / "x.json"
+    bad.write_text("{not json")
+    assert main(["plot", "peak", str(bad), "-o", str(tmp_path / "p.png")]) == 2
+    assert "not an evaluation JSON file" in capsys.readouterr().err
+    assert main(["plot", "curves", str(tmp_path), "-o", str(tmp_path / "c.png")]) == 2
+    assert "no metrics.jsonl" in capsys.readouterr().err
