@@ -168,11 +168,20 @@ def cmd_world(args: argparse.Namespace) -> int:
     link = LinkConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), session=args.session)
     cfg = WorldProcessConfig(scenario=args.scenario, overrides=tuple(args.overrides), link=link, clock=args.clock,
                              duration_s=args.duration, airborne=args.airborne,
-                             world=WorldConfig(seed=args.seed, gps_noise_m=args.gps_noise),
+                             world=WorldConfig(seed=args.seed, gps_noise_m=args.gps_noise,
+                                               rates_hz=tuple(_rate(r) for r in args.rate)),
                              drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, tlog=args.tlog,
                              gcs=args.gcs)
     print(json.dumps(run(cfg)))
     return 0
+
+
+def _rate(text: str) -> tuple[str, float]:
+    name, _, hz = text.partition("=")
+    try:
+        return name.strip().upper(), float(hz)
+    except ValueError:
+        raise ValueError(f"--rate {text!r}: expected MESSAGE=HZ, e.g. GLOBAL_POSITION_INT=5") from None
 
 
 def _seed_list(text: str) -> list[int]:
@@ -252,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter", type=float, default=0.0, help="s")
     p.add_argument("--tlog", default="", help="telemetry log path")
     p.add_argument("--gcs", default="", help="ground-station bridge udp:HOST:PORT (MAVProxy, QGroundControl)")
+    p.add_argument("--rate", action="append", default=[], metavar="MESSAGE=HZ",
+                   help="telemetry rate, e.g. --rate GLOBAL_POSITION_INT=5 (0 turns it off; repeatable)")
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")

@@ -36,6 +36,8 @@ class WorldConfig:
     """Geodetic origin of the local frame."""
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     """Emulated autopilot settings (failsafe threshold, climb rate, ...)."""
+    rates_hz: tuple[tuple[str, float], ...] = ()
+    """Telemetry rate overrides, e.g. (("GLOBAL_POSITION_INT", 5.0),); 0 Hz turns a message off."""
     snap_moves_m: float = 0.01
     """A guided target this close to one compass move of v t_d from the vehicle's slot-start
     position is taken as exactly that move (wire floats are float32), so that a lockstep session
@@ -47,6 +49,12 @@ class WorldConfig:
         if self.gps_noise_m < 0 or self.battery_noise_fraction < 0:
             raise ValueError("gps_noise_m and battery_noise_fraction must be >= 0")
         self.autopilot.validate()
+        from .vehicle import DEFAULT_INTERVALS_S
+        for name, hz in self.rates_hz:
+            if name not in DEFAULT_INTERVALS_S:
+                raise ValueError(f"rates_hz: unknown message {name!r} (known: {', '.join(DEFAULT_INTERVALS_S)})")
+            if not (hz >= 0 and math.isfinite(hz)):
+                raise ValueError(f"rates_hz: {name} = {hz}: must be a finite rate >= 0 Hz")
         return self
 
 
@@ -60,7 +68,8 @@ class World:
         self.fleet = Fleet(self.model, cfg.autopilot)
         if airborne:
             self.fleet.start_airborne(self.state.uav_pos_m[0])
-        self.mav = MavlinkFleet(self.fleet, cfg.home)
+        intervals = {name: (1.0 / hz if hz > 0 else 0.0) for name, hz in cfg.rates_hz}
+        self.mav = MavlinkFleet(self.fleet, cfg.home, intervals)
         self.rng = np.random.default_rng(cfg.seed)
         self.dt_s = scenario.time.slot_s / cfg.substeps
         self.substep = 0                       # sub-steps done in the current slot

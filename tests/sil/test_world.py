@@ -106,3 +106,14 @@ def test_beacons_report_sensors_in_radio_range():
 def test_world_config_validation():
     with pytest.raises(ValueError, match="substeps = 0"):
         WorldConfig(substeps=0).validate()
+
+
+def test_telemetry_rates_are_configurable():
+    sc = make_scenario("uav.count=1", "uav.start_positions_m=[[0,0]]")
+    world = World(sc, WorldConfig(substeps=10, rates_hz=(("GLOBAL_POSITION_INT", 2.0), ("HEARTBEAT", 0.0))),
+                  airborne=True)
+    frames = [f for _ in range(20) for f in world.step()[0]]       # two seconds
+    types = [x.get_type() for x in parse_all(frames)]
+    assert types.count("GLOBAL_POSITION_INT") == 4 and "HEARTBEAT" not in types
+    with pytest.raises(ValueError, match="unknown message 'GPS'"):
+        WorldConfig(rates_hz=(("GPS", 1.0),)).validate()
