@@ -12,7 +12,7 @@ from world_model import BatchedEnv, StepResult
 from world_model.interface import check_interface, interface_digest, policy_interface
 
 from .evaluate import EpisodeStats
-from .nets import Actor
+from .nets import Actor, PerAgentActor
 
 CHECKPOINT_FORMAT = 1
 
@@ -54,7 +54,8 @@ def save_checkpoint(path: Path, algo: str, learner, scenario, extra: dict | None
     payload = {"format": CHECKPOINT_FORMAT, "algo": algo, "scenario": scenario.to_dict(),
                "interface": iface, "interface_digest": interface_digest(iface),
                "actor_spec": {"obs_dim": learner.actor.obs_dim, "n_actions": learner.actor.n_actions,
-                              "hidden": learner.actor.hidden, "lstm_hidden": learner.actor.lstm_hidden},
+                              "hidden": learner.actor.hidden, "lstm_hidden": learner.actor.lstm_hidden,
+                              "per_agent": getattr(learner.actor, "n_agents", 0)},
                "learner": learner.state_dict(), **(extra or {})}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -78,7 +79,10 @@ def actor_from_checkpoint(payload: dict, scenario, path: Path) -> Actor:
     """The checkpoint's actor, after checking that it fits `scenario` (obs layout and actions)."""
     check_interface(payload["interface"], scenario, what=f"checkpoint {path}")
     spec = payload["actor_spec"]
-    actor = Actor(spec["obs_dim"], spec["n_actions"], spec["hidden"], spec["lstm_hidden"])
+    if spec.get("per_agent"):
+        actor = PerAgentActor(spec["obs_dim"], spec["n_actions"], spec["per_agent"], spec["hidden"], spec["lstm_hidden"])
+    else:
+        actor = Actor(spec["obs_dim"], spec["n_actions"], spec["hidden"], spec["lstm_hidden"])
     actor.load_state_dict(payload["learner"]["actor"])
     actor.eval()
     return actor

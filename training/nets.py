@@ -39,7 +39,7 @@ class Actor(nn.Module):
 
     @property
     def recurrent(self) -> bool:
-        return self.lstm is not None
+        return self.lstm_hidden is not None and self.lstm_hidden > 0
 
     def initial_state(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         size = self.lstm_hidden or 1
@@ -57,6 +57,37 @@ class Actor(nn.Module):
         if self.lstm is not None:
             x, (h, c) = self.lstm(x, (h, c))
         return self.head(x), h, c
+
+
+class PerAgentActor(nn.Module):
+    """One Actor per UAV (the paper's layout) behind the shared-actor interface.
+
+    Rows are routed by the one-hot UAV index at the end of the observation (layout feature
+    `agent_id.*`), so rollout, replay and evaluation code stay the same.
+    """
+
+    def __init__(self, obs_dim: int, n_actions: int, n_agents: int, hidden: int = 128,
+                 lstm_hidden: int | None = None):
+        super().__init__()
+        self.obs_dim, self.n_actions, self.hidden, self.lstm_hidden = obs_dim, n_actions, hidden, lstm_hidden
+        self.n_agents = n_agents
+        self.agents = nn.ModuleList([Actor(obs_dim, n_actions, hidden, lstm_hidden) for _ in range(n_agents)])
+
+    recurrent = Actor.recurrent
+    initial_state = Actor.initial_state
+
+    def forward(self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+        ids = obs[0, :, -self.n_agents:].argmax(-1)          # (N,), constant along a row's sequence
+        logits = obs.new_zeros(*obs.shape[:2], self.n_actions)
+        h_out, c_out = h.clone(), c.clone()
+        for u, actor in enumerate(self.agents):
+            rows = (ids == u).nonzero(as_tuple=True)[0]
+            if len(rows) == 0:
+                continue
+            lg, hu, cu = actor(obs[:, rows], h[:, rows], c[:, rows])
+            logits[:, rows] = lg
+            h_out[:, rows], c_out[:, rows] = hu, cu
+        return logits, h_out, c_out
 
 
 class GlobalValue(nn.Module):

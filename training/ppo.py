@@ -18,7 +18,7 @@ from world_model import BatchedEnv
 
 from .evaluate import EpisodeTracker
 from .learner import IterationResult, TorchActorPolicy
-from .nets import Actor, CentralValue, CoordinatedValue
+from .nets import Actor, CentralValue, CoordinatedValue, PerAgentActor
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,8 @@ class PPOConfig:
     """Eq. (17) value w_l V_local(o) + w_g V_global(s) instead of V_global(s) alone."""
     value_norm: bool = True
     """Normalise value targets with running statistics."""
+    share_actor: bool = True
+    """One actor for all UAVs (the agent id is in the observation); False = one actor per UAV."""
 
     def validate(self) -> "PPOConfig":
         for name in ("num_envs", "epochs", "minibatches", "chunk_len", "hidden"):
@@ -129,7 +131,12 @@ class PPOLearner:
         self.cfg = cfg.validate()
         self.env, self.seed = env, seed
         torch.manual_seed(seed)
-        self.actor = Actor(env.obs_dim, env.n_actions, cfg.hidden, cfg.lstm_hidden or None)
+        if cfg.share_actor:
+            self.actor = Actor(env.obs_dim, env.n_actions, cfg.hidden, cfg.lstm_hidden or None)
+        else:
+            if not env.layout.include_agent_id:
+                raise ValueError("share_actor = False routes rows by the agent id: set observation.include_agent_id")
+            self.actor = PerAgentActor(env.obs_dim, env.n_actions, env.n_uav, cfg.hidden, cfg.lstm_hidden or None)
         value_cls = CoordinatedValue if cfg.coordinated_value else CentralValue
         self.critic = value_cls(env.obs_dim, env.state_dim, env.n_uav, cfg.hidden)
         self.value_norm = ValueNorm() if cfg.value_norm else None

@@ -141,3 +141,17 @@ def test_kept_paper_checkpoint_loads_and_flies_the_paper_scenario():
     # measured when it was kept (docs/results.md): deterministic, so exactly reproducible
     assert report["mean_aoi_s"]["mean"] == pytest.approx(100.5, abs=0.05)
     assert report["peak_aoi_s"]["mean"] == 600.0
+
+
+def test_per_agent_actor_checkpoint_round_trip(tmp_path):
+    from training.learner import actor_from_checkpoint, save_checkpoint
+    sc = make_scenario(*SMALL)
+    learner, _ = make_learner("mappo-tm", sc, {"num_envs": 2, "chunk_len": 10, "share_actor": False}, seed=0)
+    learner.iterate()
+    path = tmp_path / "c.pt"
+    save_checkpoint(path, "mappo-tm", learner, sc)
+    actor = actor_from_checkpoint(load_checkpoint(path), sc, path)
+    obs = torch.randn(3, 8, learner.env.obs_dim)
+    obs[..., -4:] = torch.eye(4).repeat(2, 1)          # rows 0..7 are UAVs 0..3, twice
+    h, c = actor.initial_state(8)
+    torch.testing.assert_close(actor(obs, h, c)[0], learner.actor(obs, h, c)[0])

@@ -105,3 +105,23 @@ def test_config_validation_names_the_field():
         MappoTmConfig(clip=0).validate()
     with pytest.raises(ValueError, match=r"gamma = 1.5"):
         MappoTmConfig(gamma=1.5).validate()
+
+
+def test_per_agent_actors_route_rows_by_agent_id_and_replay_exactly():
+    env = BatchedEnv(tiny(), 3)
+    learner = MappoTm(env, MappoTmConfig(num_envs=3, chunk_len=8, share_actor=False), seed=2)
+    actor = learner.actor
+    assert len(actor.agents) == 4
+    res = env.reset(0)
+    obs = torch.from_numpy(res.obs).view(1, 12, -1)
+    h, c = actor.initial_state(12)
+    logits, _, _ = actor(obs, h, c)
+    for n in range(12):   # row n is UAV n % 4: its own network, run alone, gives the same logits
+        own, _, _ = actor.agents[n % 4](obs[:, n:n + 1], h[:, n:n + 1], c[:, n:n + 1])
+        torch.testing.assert_close(logits[:, n], own[:, 0])
+    buf = learner.collect()
+    T, N = buf["reward"].shape
+    with torch.no_grad():
+        tt, n, _, dist = learner.replay_chunks(buf, torch.arange((T // learner.chunk) * N))
+    np.testing.assert_allclose(dist.log_prob(buf["action"][tt, n]).numpy(), buf["logp"][tt, n].numpy(), atol=1e-5)
+    assert np.isfinite(list(learner.update(buf).values())).all()
