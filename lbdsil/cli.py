@@ -176,6 +176,16 @@ def cmd_world(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from training.experiment import ExperimentConfig, run
+    cfg = ExperimentConfig(algos=tuple(args.algos), seeds=tuple(args.seeds), env_steps=args.env_steps,
+                           scenario=args.scenario, overrides=tuple(args.overrides), parallel=args.parallel,
+                           unseen_layouts=tuple(args.unseen_layouts), out=args.out)
+    summary = run(cfg)
+    print(open(f"{args.out}/summary.md").read() if summary else "")
+    return 0
+
+
 def _rate(text: str) -> tuple[str, float]:
     name, _, hz = text.partition("=")
     try:
@@ -223,6 +233,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("experiment", help="train every algorithm x seed at one budget, evaluate, summarise")
+    p.add_argument("--algos", type=_algo_list, default=["mappo-tm", "mappo", "matd3", "maddpg"])
+    p.add_argument("--seeds", type=_seed_list, default=[0, 1, 2])
+    p.add_argument("--env-steps", type=int, default=6_000_000)
+    _add_scenario_args(p)
+    p.add_argument("--parallel", type=int, default=2, help="training processes at once")
+    p.add_argument("--unseen-layouts", type=_seed_list, default=[101, 102, 103])
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("evaluate", help="evaluate a run, checkpoint or heuristic")
     p.add_argument("--policy", required=True, help="runs/NAME | path/to/checkpoint.pt | heuristic:greedy | heuristic:tour")

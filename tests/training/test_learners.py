@@ -155,3 +155,15 @@ def test_per_agent_actor_checkpoint_round_trip(tmp_path):
     obs[..., -4:] = torch.eye(4).repeat(2, 1)          # rows 0..7 are UAVs 0..3, twice
     h, c = actor.initial_state(8)
     torch.testing.assert_close(actor(obs, h, c)[0], learner.actor(obs, h, c)[0])
+
+
+def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
+    from training.experiment import ExperimentConfig, run as run_experiment
+    cfg = ExperimentConfig(algos=("mappo-tm", "mappo"), seeds=(0, 1), env_steps=60, overrides=SMALL, parallel=2,
+                           unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=str(PAPER_TOML))
+    summary = run_experiment(cfg)
+    assert set(summary["results"]) == {"mappo-tm", "mappo", "heuristic:greedy", "heuristic:tour"}
+    assert len(summary["results"]["mappo"]["peak"]["values"]) == 2
+    assert (tmp_path / "exp" / "summary.md").read_text().count("\n") == 6
+    again = run_experiment(cfg)              # complete runs are kept, not retrained
+    assert again["results"]["mappo-tm"]["mean"] == summary["results"]["mappo-tm"]["mean"]
