@@ -149,3 +149,23 @@ def test_command_int_reposition_to_a_geodetic_point(world, gcs):
                                           80.0).pack(tx)
     ack, txt = parse(mf.handle(0, frame, 0.0, pos[0]))
     assert ack.result == m.MAV_RESULT_DENIED and "geofence" in txt.text
+
+
+def test_global_int_target_and_param_read_set(world, gcs):
+    mf, pos = world
+    m, tx = gcs
+    mf.fleet.start_airborne(pos)
+    lat, lon = mf.home.to_geodetic(-120.0, 45.0)
+    frame = m.MAVLink_set_position_target_global_int_message(
+        0, 1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, int(round(lat * 1e7)), int(round(lon * 1e7)),
+        80.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+    assert mf.handle(0, frame, 0.0, pos[0]) == []
+    assert mf.fleet.vehicles[0].target_xy.tolist() == pytest.approx([-120.0, 45.0], abs=0.02)
+    (p,) = parse(mf.handle(0, m.MAVLink_param_request_read_message(1, 1, b"WPNAV_SPEED", -1).pack(tx), 0.0, pos[0]))
+    assert (p.param_id, p.param_value, p.param_index) == ("WPNAV_SPEED", 500.0, 0)
+    (p,) = parse(mf.handle(0, m.MAVLink_param_request_read_message(1, 1, b"", 2).pack(tx), 0.0, pos[0]))
+    assert p.param_id == "FENCE_RADIUS" and p.param_value == 500.0
+    # parameters are read-only: a set is answered with the value in force
+    (p,) = parse(mf.handle(0, m.MAVLink_param_set_message(1, 1, b"FENCE_RADIUS", 900.0, 9).pack(tx), 0.0, pos[0]))
+    assert p.param_value == 500.0 and mf.params["FENCE_RADIUS"] == 500.0
+    assert parse(mf.handle(0, m.MAVLink_param_request_read_message(1, 1, b"NOPE", -1).pack(tx), 0.0, pos[0])) == []
