@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from world_model import BatchedEnv, load_scenario
 from world_model.interface import check_interface
-from world_model.scenario import build_dataclass, parse_override
+from world_model.scenario import parse_override
 
 from .evaluate import run_episodes
 from .learner import load_checkpoint, save_checkpoint
@@ -169,6 +169,3 @@ def run(cfg: TrainConfig) -> dict:
             "wall_time_s": round(wall, 1), "best_eval": best,
             "env_steps_per_s": (learner.env_steps - start_steps) / max(wall, 1e-9)}
 
-
-def train_config_from_args(**kwargs) -> TrainConfig:
-    return build_dataclass(TrainConfig, kwargs)
