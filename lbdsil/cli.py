@@ -7,6 +7,7 @@ import json
 import sys
 
 DEFAULT_SCENARIO = "scenarios/paper.toml"
+DEFAULT_POLICY = "policies/paper_mappo_tm.lbdpolicy"
 
 
 def _int_list(text: str) -> list[int]:
@@ -49,6 +50,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
             for r in report["results"]:
                 print(f"{r['uavs']:>4} UAVs: {r['real_time_factor']:>8.1f}x real time, command RTT p50 "
                       f"{r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
+        return 0
+    if args.what == "runtime":
+        from benchmarks.runtime import bench_runtime
+        report = bench_runtime(args.policy, decisions=args.decisions)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            for r in report["results"]:
+                print(f"{r['backend']:>12}: per decision p50 {r['p50_us']} us, p99 {r['p99_us']} us, "
+                      f"max {r['max_us']} us ({report['decisions']} decisions, 1 thread)")
         return 0
     if args.what == "env":
         from benchmarks.env import bench_env
@@ -97,6 +108,16 @@ def cmd_train(args: argparse.Namespace) -> int:
                       progress=not args.no_progress)
     report = run(cfg)
     print(json.dumps(report))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from policy_runtime.artifact import export_policy
+    manifest = export_policy(args.source, args.output)
+    print(f"{args.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
+          f"({manifest['obs_dim']} features), {len(manifest['actions']['names'])} actions, "
+          f"scenario {manifest['scenario']['name']} (digest {manifest['scenario_digest']}), "
+          f"from {manifest['source']['checkpoint']}")
     return 0
 
 
@@ -206,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train", "world"], help="what to benchmark")
+    p.add_argument("what", choices=["env", "train", "world", "runtime"], help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
@@ -215,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=2, help="train: timed iterations per algorithm")
     p.add_argument("--uavs", type=_int_list, default=[4, 16, 64], help="world: fleet sizes")
     p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")
+    p.add_argument("--policy", default=DEFAULT_POLICY, help="runtime: policy artifact (default: %(default)s)")
+    p.add_argument("--decisions", type=int, default=5000, help="runtime: timed decisions")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
@@ -244,8 +267,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_experiment)
 
-    p = sub.add_parser("evaluate", help="evaluate a run, checkpoint or heuristic")
-    p.add_argument("--policy", required=True, help="runs/NAME | path/to/checkpoint.pt | heuristic:greedy | heuristic:tour")
+    p = sub.add_parser("export", help="export a run's actor to a self-contained .lbdpolicy artifact")
+    p.add_argument("source", help="runs/NAME (its best.pt) or path/to/checkpoint.pt")
+    p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("evaluate", help="evaluate a run, checkpoint, artifact or heuristic")
+    p.add_argument("--policy", required=True,
+                   help="runs/NAME | path/to/checkpoint.pt | path/to/X.lbdpolicy | heuristic:greedy | heuristic:tour")
     _add_scenario_args(p)
     p.add_argument("--episodes", type=int, default=4, help="episodes per seed and layout")
     p.add_argument("--seeds", type=_seed_list, default=[0])

@@ -1,4 +1,5 @@
-"""Resolve a --policy argument to something that acts: a heuristic, a run directory or a checkpoint."""
+"""Resolve a --policy argument to something that acts: a heuristic, a run directory, a checkpoint
+or an exported `.lbdpolicy` artifact."""
 
 from __future__ import annotations
 
@@ -21,8 +22,14 @@ def checkpoint_path(spec: str) -> Path:
 
 
 def load_policy(spec: str, scenario: Scenario, deterministic: bool = True):
+    """Evaluation may use another scenario than the policy's (sensor layouts, eta_le sweeps): only
+    the observation layout and the action table must match."""
     if spec.startswith("heuristic:"):
         return make_heuristic(spec)
+    if spec.endswith(".lbdpolicy"):
+        from policy_runtime.artifact import load_artifact
+        art = load_artifact(spec, scenario, allow_scenario_change=True)
+        return TorchActorPolicy(art, art.name, deterministic)
     path = checkpoint_path(spec)
     payload = load_checkpoint(path)
     actor = actor_from_checkpoint(payload, scenario, path)

@@ -181,12 +181,19 @@ def apply_moves(model: WorldModel, state: WorldState, actions: np.ndarray) -> tu
         raise ValueError(f"actions must be integer action indices, got dtype {actions.dtype}")
     if actions.size and (actions.min() < 0 or actions.max() >= model.n_actions):
         raise ValueError(f"actions must lie in [0, {model.n_actions}), got [{actions.min()}, {actions.max()}]")
-    target = state.uav_pos_m + model.step_m * ACTION_DIRECTIONS[actions]
+    return compass_moves(model, state.uav_pos_m, state.uav_alive, actions)
+
+
+def compass_moves(model: WorldModel, pos_m: np.ndarray, alive: np.ndarray,
+                  actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The move rule itself (the env and the policy runtime's waypoints both use it): the target
+    is pos + v t_d * direction; a target outside the flight area is refused (hover in place)."""
+    target = pos_m + model.step_m * ACTION_DIRECTIONS[actions]
     ok = physics.inside_area(target, model.center_m, model.scenario.area.radius_m)
     moving = actions != 8
-    refused = state.uav_alive & moving & ~ok
-    go = state.uav_alive & moving & ok
-    new_pos = np.where(go[..., None], target, state.uav_pos_m)
+    refused = alive & moving & ~ok
+    go = alive & moving & ok
+    new_pos = np.where(go[..., None], target, pos_m)
     speed = np.where(go, model.scenario.uav.speed_mps, 0.0)
     return new_pos, speed, refused
 

@@ -11,7 +11,7 @@ import hashlib
 import json
 
 from .dynamics import ACTION_DIRECTIONS, ACTION_NAMES, WorldModel
-from .observation import ObservationLayout
+from .observation import ObservationLayout, upgrade_layout_dict
 from .scenario import Scenario
 
 
@@ -30,18 +30,26 @@ def interface_digest(iface: dict) -> str:
     return hashlib.sha256(json.dumps(iface, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _diff(a, b, path: str = "") -> list[str]:
+def scenario_digest(sc: Scenario) -> str:
+    """Stable hash of every scenario parameter (exported policies record it)."""
+    return hashlib.sha256(json.dumps(sc.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def dict_diff(a, b, path: str = "", names: tuple[str, str] = ("saved", "here")) -> list[str]:
+    """Human-readable differences between two nested dicts, one line per differing leaf."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+            out += dict_diff(a.get(k), b.get(k), f"{path}.{k}" if path else k, names)
         return out
-    return [] if a == b else [f"{path}: saved {a!r}, here {b!r}"]
+    return [] if a == b else [f"{path}: {names[0]} {a!r}, {names[1]} {b!r}"]
 
 
 def check_interface(saved: dict, sc: Scenario, what: str = "checkpoint") -> None:
     """Raise ValueError naming every field where `saved` and this scenario's interface differ."""
-    diffs = _diff(saved, policy_interface(sc))
+    if isinstance(saved, dict) and "obs_layout" in saved:
+        saved = {**saved, "obs_layout": upgrade_layout_dict(saved["obs_layout"])}
+    diffs = dict_diff(saved, policy_interface(sc))
     if diffs:
         raise ValueError(f"{what} does not fit this scenario (observation layout or actions differ): "
                          + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else ""))

@@ -4,15 +4,18 @@ The batched env and the per-UAV policy runtime both call `encode_observations`; 
 `version` is recorded in checkpoints and exported policies and checked when they load. Change
 the feature set only together with OBS_LAYOUT_VERSION.
 
-Layout version 2 (docs/assumptions.md explains each block): own state, the charging area, the K
+Layout version 3 (docs/assumptions.md explains each block): own state, the charging area, the K
 nearest sensors in radio range, the M stalest operational sensors of the fleet's shared age table
-(every collection is made by a fleet member, so the fleet knows every age exactly), teammates'
-positions and batteries, and a one-hot UAV index.
+(every collection is made by a fleet member, so the fleet knows every age exactly), optionally
+with each stale sensor's "lead" (how much nearer this UAV is to it than the nearest teammate),
+teammates' positions and batteries, and a one-hot UAV index. Version 2 is version 3 without the
+lead column; `upgrade_layout_dict` reads saved v2 layouts as such.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from dataclasses import dataclass
@@ -22,7 +25,7 @@ from numba import njit
 
 from .scenario import Scenario
 
-OBS_LAYOUT_VERSION = 2
+OBS_LAYOUT_VERSION = 3
 # Feature order; the compiled `_encode` writes exactly these columns.
 OWN_FEATURES = ("x", "y", "energy", "alive", "time")
 CHARGE_FEATURES = ("site_dx", "site_dy", "boundary_dist", "inside")
@@ -40,6 +43,7 @@ class ObservationLayout:
     max_sensors: int
     radius_m: float
     stale_sensors: int
+    stale_lead: bool
     include_teammates: bool
     include_agent_id: bool
     area_center_m: tuple[float, float]
@@ -55,7 +59,8 @@ class ObservationLayout:
         sites = sorted({(float(p[0]), float(p[1])) for p in sc.laser.lbd_positions_m()})
         o = sc.observation
         return cls(version=OBS_LAYOUT_VERSION, n_uav=sc.uav.count, max_sensors=o.max_sensors,
-                   radius_m=o.radius_m, stale_sensors=o.stale_sensors, include_teammates=o.include_teammates,
+                   radius_m=o.radius_m, stale_sensors=o.stale_sensors, stale_lead=o.stale_lead,
+                   include_teammates=o.include_teammates,
                    include_agent_id=o.include_agent_id, area_center_m=tuple(sc.area.center_m),
                    area_radius_m=sc.area.radius_m, charging_radius_m=sc.laser.charging_radius_m,
                    site_pos_m=tuple(sites), capacity_j=sc.uav.capacity_j, episode_slots=sc.time.episode_slots,
@@ -65,14 +70,15 @@ class ObservationLayout:
     def n_teammates(self) -> int:
         return self.n_uav - 1 if self.include_teammates else 0
 
-    @property
-    def dim(self) -> int:
+    @functools.cached_property
+    def dim(self) -> int:  # cached: the runtime asks on every decision
         return len(self.feature_names())
 
     def feature_names(self) -> list[str]:
         names = [f"own.{f}" for f in OWN_FEATURES] + [f"charge.{f}" for f in CHARGE_FEATURES]
         names += [f"sensor{k}.{f}" for k in range(self.max_sensors) for f in SENSOR_FEATURES]
-        names += [f"stale{k}.{f}" for k in range(self.stale_sensors) for f in STALE_FEATURES]
+        stale = STALE_FEATURES + (("lead",) if self.stale_lead else ())
+        names += [f"stale{k}.{f}" for k in range(self.stale_sensors) for f in stale]
         names += [f"mate{k}.{f}" for k in range(self.n_teammates) for f in TEAMMATE_FEATURES]
         if self.include_agent_id:
             names += [f"agent_id.{i}" for i in range(self.n_uav)]
@@ -84,6 +90,13 @@ class ObservationLayout:
     def digest(self) -> str:
         """Stable hash of the layout (for artifact manifests)."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def upgrade_layout_dict(saved: dict) -> dict:
+    """A saved layout in the current version's terms: v2 is v3 without the stale lead column."""
+    if not isinstance(saved, dict) or saved.get("version") != 2:
+        return saved
+    return {**saved, "version": 3, "stale_lead": False}
 
 
 def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
@@ -136,7 +149,7 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
             float(layout.area_radius_m), np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
             float(layout.charging_radius_m), float(layout.capacity_j), int(layout.episode_slots),
             float(layout.slot_s), float(layout.radius_m), int(layout.max_sensors), int(layout.stale_sensors),
-            bool(layout.include_teammates), bool(layout.include_agent_id), out)
+            bool(layout.stale_lead), bool(layout.include_teammates), bool(layout.include_agent_id), out)
     return out
 
 
@@ -160,15 +173,17 @@ def _keep_smallest(keys, ids, n, key, item):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, sensor_known,
             use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j,
-            episode_slots, slot_s, radius_m, k, m, include_teammates, include_agent_id,
+            episode_slots, slot_s, radius_m, k, m, stale_lead, include_teammates, include_agent_id,
             out):  # pragma: no cover - compiled
     """Fill out (B, R, dim) in the order of ObservationLayout.feature_names():
     own      x, y (relative to the area centre, / area radius), energy / capacity, alive, slot / T;
     charge   dx, dy to the nearest LBD site (/ area radius), (distance - R_c) / R_c, inside R_c;
     sensors  k x [dx, dy (/ radio radius), age / (T t_d), ok, present], nearest first among the
              heard sensors within the radio radius (sorted insertion; ties keep the lower index);
-    stale    m x [dx, dy (/ area radius), age / (T t_d), distance / (2 area radius), present],
-             stalest operational sensors first (ties keep the lower index);
+    stale    m x [dx, dy (/ area radius), age / (T t_d), distance / (2 area radius), present
+             (, lead)], stalest operational sensors first (ties keep the lower index); lead =
+             (distance of the nearest other alive UAV - own distance) / (2 area radius), clipped
+             to [-1, 1], 1 without an alive teammate;
     mates    (U - 1) x [dx, dy (/ area radius), energy / capacity, alive], in index order;
     agent id one-hot UAV index, if enabled.
     """
@@ -180,7 +195,8 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
     age_scale_s = episode_slots * slot_s
     o_sens = 9
     o_stale = o_sens + 5 * k
-    o_mates = o_stale + 5 * m
+    w_stale = 6 if stale_lead else 5
+    o_mates = o_stale + w_stale * m
     o_id = o_mates + (4 * (U - 1) if include_teammates else 0)
     dist = np.empty(k)
     idx = np.empty(k, dtype=np.int64)
@@ -230,12 +246,21 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
                 out[b, r, o + 4] = 1.0
             for j in range(ns):
                 s = stale_idx[j]
-                o = o_stale + 5 * j
+                o = o_stale + w_stale * j
+                own_d = np.sqrt(all_d2[s])
                 out[b, r, o] = (sensor_pos_m[b, s, 0] - ux) / area_radius_m
                 out[b, r, o + 1] = (sensor_pos_m[b, s, 1] - uy) / area_radius_m
                 out[b, r, o + 2] = sensor_age_s[b, s] / age_scale_s
-                out[b, r, o + 3] = np.sqrt(all_d2[s]) / (2.0 * area_radius_m)
+                out[b, r, o + 3] = own_d / (2.0 * area_radius_m)
                 out[b, r, o + 4] = 1.0
+                if stale_lead:
+                    mate_d = np.inf
+                    for v in range(U):
+                        if v != u and uav_alive[b, v]:
+                            dd = np.sqrt((sensor_pos_m[b, s, 0] - uav_pos_m[b, v, 0]) ** 2
+                                         + (sensor_pos_m[b, s, 1] - uav_pos_m[b, v, 1]) ** 2)
+                            mate_d = min(mate_d, dd)
+                    out[b, r, o + 5] = min(1.0, max(-1.0, (mate_d - own_d) / (2.0 * area_radius_m)))
             if include_teammates:
                 o = o_mates
                 for v in range(U):

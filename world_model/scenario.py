@@ -252,6 +252,9 @@ class ObservationConfig:
     """K: the K nearest sensors in range fill a fixed, masked block of the observation."""
     stale_sensors: int = 5
     """M: the M stalest operational sensors of the fleet's shared age table (0 = none)."""
+    stale_lead: bool = False
+    """Add to each stale sensor how much nearer this UAV is to it than its nearest alive teammate
+    (layout v3), so that a shared policy can tell which UAV should go."""
     include_teammates: bool = True
     """Add the other UAVs' relative positions, batteries and alive flags (fleet telemetry)."""
     include_agent_id: bool = True

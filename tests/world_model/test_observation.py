@@ -23,7 +23,7 @@ def encode(lay, uav_xy, sensor_xy, ages=None, ok=None, energy=15000.0, slot=30, 
 
 def test_layout_dimension_and_names():
     lay = layout()
-    assert lay.version == OBS_LAYOUT_VERSION == 2
+    assert lay.version == OBS_LAYOUT_VERSION == 3
     assert lay.dim == 5 + 4 + 10 * 5 + 5 * 5 + 3 * 4 + 4 == 100
     names = lay.feature_names()
     assert len(names) == lay.dim
@@ -98,6 +98,38 @@ def test_stale_block_lists_the_oldest_operational_sensors():
     assert block[0].tolist() == pytest.approx([0, 300 / 500, 480 / 600, 300 / 1000, 1])
     assert block[1].tolist() == pytest.approx([-400 / 500, 0, 480 / 600, 400 / 1000, 1])
     assert block[2].tolist() == pytest.approx([100 / 500, 0, 120 / 600, 100 / 1000, 1])
+
+
+def test_stale_lead_says_how_much_nearer_this_uav_is_than_its_nearest_alive_teammate():
+    lay = layout("observation.stale_sensors=2", "observation.stale_lead=true")
+    assert lay.dim == 100 - 3 * 5 + 2 and lay.feature_names()[59:71:6] == ["stale0.dx", "stale1.dx"]
+    assert lay.feature_names()[64] == "stale0.lead"
+    fleet = np.array([[[0.0, 0.0], [300.0, 0.0], [0.0, -100.0], [-50.0, 0.0]]])
+    sensors = np.array([[[400.0, 0.0], [0.0, 200.0]]])
+    ages = np.array([[500.0, 400.0]])
+    alive = np.array([[True, True, True, False]])  # UAV 3 is dead: it claims nothing
+    obs = encode_observations(lay, fleet, np.full((1, 4), 15000.0), alive, np.array([0]), sensors, ages,
+                              np.ones((1, 2), dtype=bool))
+    lead = obs[0, :, [64, 70]].T  # (UAV, stale entry)
+    d = np.hypot(*(sensors[0][None, :, :] - fleet[0][:, None, :]).transpose(2, 0, 1))  # (U, S) distances
+    for u in range(4):
+        mates = [v for v in range(3) if v != u]
+        want = [(min(d[v, s] for v in mates) - d[u, s]) / 1000.0 for s in range(2)]
+        assert lead[u].tolist() == pytest.approx(want, abs=1e-6)
+    assert lead[1, 0] == pytest.approx((400 - 100) / 1000)   # UAV 1 is 100 m from sensor 0, UAV 0 400 m
+    alone = encode_observations(lay, fleet, np.full((1, 4), 15000.0), np.array([[True, False, False, False]]),
+                                np.array([0]), sensors, ages, np.ones((1, 2), dtype=bool))
+    assert alone[0, 0, [64, 70]].tolist() == [1.0, 1.0]      # no alive teammate: the sensor is this UAV's
+
+
+def test_a_saved_v2_layout_reads_as_v3_without_the_lead_column():
+    from world_model.interface import check_interface, policy_interface
+    sc = make_scenario()
+    saved = policy_interface(sc)
+    v2 = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k != "stale_lead"} | {"version": 2}}
+    check_interface(v2, sc)
+    with pytest.raises(ValueError, match="obs_layout.stale_lead: saved False, here True"):
+        check_interface(v2, make_scenario("observation.stale_lead=true"))
 
 
 def test_stale_block_pads_when_few_sensors_are_operational():

@@ -1,0 +1,210 @@
+"""The brain of one UAV's policy runtime, without I/O.
+
+A transport (sil/ or a real autopilot link) feeds it timestamped telemetry and asks for one
+command per slot:
+
+    rt = PolicyRuntime(load_artifact("policies/paper_mappo_tm.lbdpolicy", scenario), uav_index=0)
+    rt.on_fix(t_s, pos_m)                       # position fixes (scenario frame: x east, y north)
+    rt.on_battery(t_s, energy_j)
+    rt.on_beacon(t_s, sensor_id, pos_m, age_s, ok, radio=True)   # heard directly
+    rt.on_beacon(t_s, sensor_id, pos_m, age_s, ok, radio=False)  # from the fleet's age table
+    rt.on_teammate(t_s, index, pos_m, energy_j, alive)
+    cmd = rt.decide(t_s, slot)                  # Command: move to cmd.target_m or hold
+
+The observation comes from `world_model.encode_observations`, the same function the env uses,
+fed with the filtered own state, the teammates' last reports and the runtime's sensor table; the
+waypoint from `world_model.dynamics.compass_moves`, the env's move rule.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from world_model import ObservationLayout, WorldModel, encode_observations
+from world_model.dynamics import compass_moves
+
+from .artifact import PolicyArtifact
+from .estimator import EstimatorConfig, UavEstimator
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    """Kalman filter noise and gating."""
+    stale_fix_s: float = 2.0
+    """No accepted position fix for longer than this: stop moving, hold, report stale telemetry."""
+    heard_timeout_s: float = 1.5
+    """A sensor counts as heard (radio block) if a radio beacon came within this time."""
+    deterministic: bool = True
+    """Greedy (argmax) actions; False samples from the policy."""
+    seed: int = 0
+    """Seed of the action sampler (deterministic = False)."""
+
+    def validate(self) -> "RuntimeConfig":
+        self.estimator.validate()
+        for name in ("stale_fix_s", "heard_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"runtime.{name} = {v}: must be a finite value > 0")
+        return self
+
+
+@dataclass(frozen=True)
+class Command:
+    slot: int
+    """The slot this command is for (transports stamp it on the position target)."""
+    kind: str
+    """"move" (fly to target_m) or "hold" (stay; target_m is the position to hold, or None if unknown)."""
+    target_m: np.ndarray | None
+    """Horizontal waypoint in the scenario frame (x east, y north), m."""
+    altitude_m: float
+    """Flight altitude H, m."""
+    action: int | None
+    """Action index of the policy (None when the policy was not asked)."""
+    reason: str
+    """"policy", "geofence" (the move would leave the area), "stale telemetry", "no battery reading"."""
+    logits: np.ndarray | None = None
+    """The actor's logits for this decision."""
+
+
+class PolicyRuntime:
+    def __init__(self, artifact: PolicyArtifact, uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
+        self.cfg = cfg.validate()
+        self.artifact = artifact
+        sc = artifact.scenario
+        self.scenario = sc
+        self.model = WorldModel.from_scenario(sc)
+        self.layout = ObservationLayout.from_scenario(sc)
+        if self.layout.dim != artifact.obs_dim:
+            raise ValueError(f"observation layout has {self.layout.dim} features, the policy expects {artifact.obs_dim}")
+        U, S = sc.uav.count, sc.sensors.count
+        if not 0 <= uav_index < U:
+            raise ValueError(f"uav_index = {uav_index}: must lie in [0, {U})")
+        self.uav = uav_index
+        self.est = UavEstimator(cfg.estimator)
+        # fleet arrays in the encoder's (B = 1) shapes
+        self.fleet_pos = np.zeros((1, U, 2))
+        self.fleet_energy = np.zeros((1, U))
+        self.fleet_alive = np.zeros((1, U), dtype=bool)
+        self.sensor_pos = np.zeros((1, S, 2))
+        self.sensor_age = np.zeros((1, S))          # age at sensor_age_t
+        self.sensor_age_t = np.zeros(S)
+        self.sensor_ok = np.zeros((1, S), dtype=bool)
+        self.sensor_seen = np.zeros(S, dtype=bool)  # any beacon (radio or fleet) so far
+        self.heard_t = np.full(S, -np.inf)          # time of the last radio beacon
+        self.agent_index = np.array([[uav_index]])
+        self.rng = np.random.default_rng(cfg.seed)
+        self._alive_one = np.ones((1, 1), dtype=bool)
+        self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0,
+                         "bad_battery": 0}
+        self.stale = False
+        self.reset_memory()
+
+    # --- lifecycle ----------------------------------------------------------------------------
+    def reset_memory(self) -> None:
+        """Zero the LSTM state: at mission start and after a reconnect."""
+        self.h, self.c = self.artifact.initial_state(1)
+
+    def reset(self) -> None:
+        """Forget everything (new mission): LSTM state, estimator, sensor table, teammates."""
+        self.reset_memory()
+        self.est.reset()
+        self.sensor_seen[:] = False
+        self.sensor_ok[:] = False
+        self.heard_t[:] = -np.inf
+        self.fleet_alive[:] = False
+
+    # --- inputs -------------------------------------------------------------------------------
+    def on_fix(self, t_s: float, pos_m, vel_mps=None) -> bool:
+        """A position fix; False if the gate refused it (NaN, out of order, beyond physical speed)."""
+        return self.est.fix(t_s, pos_m, vel_mps)
+
+    def on_battery(self, t_s: float, energy_j: float) -> bool:
+        ok = self.est.battery(t_s, energy_j)
+        self.counters["bad_battery"] += not ok
+        return ok
+
+    def on_beacon(self, t_s: float, sensor_id: int, pos_m, age_s: float, ok: bool, radio: bool) -> bool:
+        """A sensor beacon: heard directly (radio) or from the fleet's shared age table."""
+        S = self.sensor_age.shape[1]
+        pos = np.asarray(pos_m, dtype=np.float64).reshape(2)
+        if not (0 <= sensor_id < S and math.isfinite(t_s) and math.isfinite(age_s) and age_s >= 0
+                and np.all(np.isfinite(pos))):
+            self.counters["bad_beacons"] += 1
+            return False
+        if self.sensor_seen[sensor_id] and t_s < self.sensor_age_t[sensor_id]:
+            return True  # older than what we know: keep the newer age
+        self.sensor_pos[0, sensor_id] = pos
+        self.sensor_age[0, sensor_id] = age_s
+        self.sensor_age_t[sensor_id] = t_s
+        self.sensor_ok[0, sensor_id] = bool(ok)
+        self.sensor_seen[sensor_id] = True
+        if radio:
+            self.heard_t[sensor_id] = t_s
+        return True
+
+    def on_teammate(self, t_s: float, index: int, pos_m, energy_j: float, alive: bool) -> bool:
+        """Another UAV's position, battery and liveness (fleet telemetry)."""
+        pos = np.asarray(pos_m, dtype=np.float64).reshape(2)
+        if not (0 <= index < self.fleet_pos.shape[1] and index != self.uav and np.all(np.isfinite(pos))
+                and math.isfinite(energy_j)):
+            self.counters["bad_teammates"] += 1
+            return False
+        self.fleet_pos[0, index] = pos
+        self.fleet_energy[0, index] = energy_j
+        self.fleet_alive[0, index] = bool(alive)
+        return True
+
+    # --- decision -----------------------------------------------------------------------------
+    def observation(self, t_s: float, slot: int) -> np.ndarray:
+        """The encoder's (1, 1, D) observation of this UAV at t_s."""
+        pos, _ = self.est.position(t_s)
+        u = self.uav
+        self.fleet_pos[0, u] = pos
+        self.fleet_energy[0, u] = self.est.energy_j(t_s)
+        self.fleet_alive[0, u] = True
+        age = self.sensor_age + (t_s - self.sensor_age_t)[None]   # ages grow with time between reports
+        known = ((t_s - self.heard_t) <= self.cfg.heard_timeout_s)[None, None]
+        return encode_observations(self.layout, self.fleet_pos, self.fleet_energy, self.fleet_alive,
+                                   np.array([slot]), self.sensor_pos, age, self.sensor_ok & self.sensor_seen[None],
+                                   agent_index=self.agent_index, sensor_known=known)
+
+    def _hold(self, slot: int, reason: str, target: np.ndarray | None) -> Command:
+        self.counters["holds"] += 1
+        return Command(slot, "hold", target, self.scenario.uav.altitude_m, None, reason)
+
+    def decide(self, t_s: float, slot: int) -> Command:
+        """The command for `slot`, decided at time t_s (normally the slot's start)."""
+        self.counters["decisions"] += 1
+        if not self.est.initialised or self.est.fix_age_s(t_s) > self.cfg.stale_fix_s:
+            self.stale = True
+            self.counters["stale_holds"] += 1
+            return self._hold(slot, "stale telemetry", None)
+        self.stale = False
+        if math.isnan(self.est.energy_j(t_s)):
+            return self._hold(slot, "no battery reading", self.est.position(t_s)[0])
+        obs = self.observation(t_s, slot)
+        with torch.inference_mode():
+            logits, self.h, self.c = self.artifact(torch.from_numpy(obs), self.h, self.c)
+        lg = logits[0, 0].numpy()
+        if self.cfg.deterministic:
+            action = int(lg.argmax())
+        else:
+            p = np.exp(lg - lg.max())
+            action = int(self.rng.choice(len(p), p=p / p.sum()))
+        pos = self.fleet_pos[:, self.uav:self.uav + 1]
+        target, _, refused = compass_moves(self.model, pos, self._alive_one, np.array([[action]]))
+        if action == 8 or refused[0, 0]:
+            self.counters["holds"] += 1
+            kind, reason = "hold", ("policy" if action == 8 else "geofence")
+        else:
+            kind, reason = "move", "policy"
+        return Command(slot, kind, target[0, 0].copy(), self.scenario.uav.altitude_m, action, reason, lg.copy())
+
+    def status(self) -> dict:
+        return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
+                "sensors_known": int(self.sensor_seen.sum()), **self.counters}

@@ -1,0 +1,144 @@
+"""Exported .lbdpolicy artifacts: the same actor as the checkpoint, manifest checks, bad files."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from policy_runtime.artifact import export_policy, load_artifact
+from tests.conftest import ROOT, make_scenario
+from training.evaluate import evaluate
+from training.learner import actor_from_checkpoint, load_checkpoint, save_checkpoint
+from training.loading import load_policy
+from training.registry import make_learner
+
+KEPT = ROOT / "checkpoints" / "paper_mappo_tm.pt"
+SHIPPED = ROOT / "policies" / "paper_mappo_tm.lbdpolicy"
+SMALL = ("time.episode_slots=30", "sensors.count=8")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("art") / "p.lbdpolicy"
+    manifest = export_policy(str(KEPT), out)
+    return out, manifest
+
+
+def test_manifest_records_what_the_policy_depends_on(exported):
+    out, manifest = exported
+    with zipfile.ZipFile(out) as z:
+        assert sorted(z.namelist()) == ["actor.pt", "manifest.json"]
+        assert json.loads(z.read("manifest.json")) == manifest
+    assert manifest["format"] == 1 and manifest["algorithm"] == "mappo-tm"
+    assert manifest["obs_layout"]["version"] == 3 and manifest["obs_dim"] == 100
+    assert manifest["actions"]["names"] == ["N", "NE", "E", "SE", "S", "SW", "W", "NW"]
+    assert manifest["actions"]["step_m"] == 5.0 and manifest["altitude_m"] == 80.0
+    assert manifest["actor"] == {"hidden": 128, "lstm_hidden": 64, "lstm_layers": 1, "per_agent": 0, "n_actions": 8}
+    assert manifest["normalisation"]["position_scale_m"] == 500.0
+    assert manifest["source"]["checkpoint"] == str(KEPT) and len(manifest["source"]["sha256"]) == 64
+
+
+def test_torchscript_actor_equals_the_checkpoint_actor(exported):
+    sc = make_scenario()
+    art = load_artifact(exported[0], sc)
+    actor = actor_from_checkpoint(load_checkpoint(KEPT), sc, KEPT)
+    obs = torch.randn(7, 5, 100)
+    h, c = actor.initial_state(5)
+    with torch.no_grad():
+        want = actor(obs, h, c)
+        got = art(obs, h, c)
+    for w, g in zip(want, got):
+        torch.testing.assert_close(g, w, rtol=0, atol=0)
+
+
+def test_shipped_artifact_loads_and_acts_like_its_checkpoint():
+    sc = make_scenario()
+    art = load_artifact(SHIPPED, sc)
+    assert art.manifest["source"]["sha256"] == __import__("hashlib").sha256(KEPT.read_bytes()).hexdigest()
+    a = evaluate(load_policy(str(SHIPPED), sc), sc, episodes=1)
+    b = evaluate(load_policy(str(KEPT), sc), sc, episodes=1)
+    for key in ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction"):
+        assert a[key] == b[key], key
+    assert a["policy"] == f"mappo-tm:{SHIPPED}"
+
+
+def test_per_uav_actors_export_and_route_by_agent_id(tmp_path):
+    sc = make_scenario(*SMALL)
+    learner, _ = make_learner("mappo-tm", sc, {"num_envs": 2, "chunk_len": 10, "share_actor": False}, seed=0)
+    learner.iterate()
+    ckpt = tmp_path / "c.pt"
+    save_checkpoint(ckpt, "mappo-tm", learner, sc)
+    manifest = export_policy(str(ckpt), tmp_path / "p.lbdpolicy")
+    assert manifest["actor"]["per_agent"] == 4
+    art = load_artifact(tmp_path / "p.lbdpolicy", sc)
+    obs = torch.randn(3, 8, learner.env.obs_dim)
+    obs[..., -4:] = torch.eye(4)[[2, 0, 3, 1, 1, 2, 0, 3]]     # UAV ids in scrambled order
+    h, c = art.initial_state(8)
+    with torch.no_grad():
+        torch.testing.assert_close(art(obs, h, c)[0], learner.actor(obs, h, c)[0])
+
+
+def test_an_artifact_refuses_another_layout_or_scenario_naming_the_field(exported):
+    out, _ = exported
+    with pytest.raises(ValueError, match=r"obs_layout.stale_sensors: artifact 5, scenario 8"):
+        load_artifact(out, make_scenario("observation.stale_sensors=8"))
+    with pytest.raises(ValueError, match=r"actions.names: artifact .*'NW'\], scenario .*'HOLD'\]"):
+        load_artifact(out, make_scenario("actions.allow_hold=true"))
+    with pytest.raises(ValueError, match=r"another scenario .*scenario.laser.efficiency: artifact 0.15, scenario 0.1"):
+        load_artifact(out, make_scenario("laser.efficiency=0.1"))
+    art = load_artifact(out, make_scenario("laser.efficiency=0.1"), allow_scenario_change=True)
+    assert art.scenario.laser.efficiency == 0.1
+    # the observation cannot be overridden, even with the flag
+    with pytest.raises(ValueError, match="obs_layout.radius_m"):
+        load_artifact(out, make_scenario("observation.radius_m=150"), allow_scenario_change=True)
+
+
+def _rewrite(src, dst, manifest=None, actor=None, drop=None):
+    with zipfile.ZipFile(src) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    if manifest is not None:
+        members["manifest.json"] = json.dumps(manifest).encode()
+    if actor is not None:
+        members["actor.pt"] = actor
+    if drop:
+        members.pop(drop)
+    with zipfile.ZipFile(dst, "w") as z:
+        for n, data in members.items():
+            z.writestr(n, data)
+    return dst
+
+
+def test_bad_artifact_files_are_clear_errors(exported, tmp_path):
+    out, manifest = exported
+    with pytest.raises(ValueError, match="policy artifact not found"):
+        load_artifact(tmp_path / "missing.lbdpolicy")
+    (tmp_path / "junk.lbdpolicy").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a zip archive"):
+        load_artifact(tmp_path / "junk.lbdpolicy")
+    with pytest.raises(ValueError, match="missing actor.pt"):
+        load_artifact(_rewrite(out, tmp_path / "a.lbdpolicy", drop="actor.pt"))
+    with pytest.raises(ValueError, match="artifact format 99, this version reads format 1"):
+        load_artifact(_rewrite(out, tmp_path / "b.lbdpolicy", manifest={**manifest, "format": 99}))
+    with pytest.raises(ValueError, match="manifest lacks 'scenario_digest'"):
+        load_artifact(_rewrite(out, tmp_path / "c.lbdpolicy",
+                               manifest={k: v for k, v in manifest.items() if k != "scenario_digest"}))
+    with pytest.raises(ValueError, match="actor.pt is not a loadable TorchScript module"):
+        load_artifact(_rewrite(out, tmp_path / "d.lbdpolicy", actor=b"\x00" * 100))
+    bad = json.loads(json.dumps(manifest))
+    bad["scenario"]["uav"]["speed_mps"] = -1
+    with pytest.raises(ValueError, match="manifest scenario is invalid: uav.speed_mps"):
+        load_artifact(_rewrite(out, tmp_path / "e.lbdpolicy", manifest=bad))
+
+
+def test_export_cli_and_evaluate_cli_on_the_artifact(tmp_path, capsys):
+    from lbdsil.cli import main
+    out = tmp_path / "x.lbdpolicy"
+    assert main(["export", str(KEPT), "-o", str(out)]) == 0
+    assert "obs layout v3 (100 features), 8 actions" in capsys.readouterr().out
+    assert main(["evaluate", "--policy", str(out), "--episodes", "1", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["peak_aoi_s"]["mean"] == 600.0 and report["mean_aoi_s"]["mean"] == pytest.approx(75.353, abs=1e-3)
+    assert main(["export", str(tmp_path / "none.pt"), "-o", str(out)]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
