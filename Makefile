@@ -22,13 +22,14 @@ demo: install
 	$(BIN)/lbdsil rollout --scenario scenarios/paper.toml --policy random --episodes 4 --seed 0
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:greedy --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:tour --episodes 1
-	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy checkpoints/paper_mappo_tm.pt --episodes 1
+	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --episodes 1
 
 test: install
 	$(BIN)/python -m pytest
 
 bench: install
 	$(BIN)/lbdsil bench env --num-envs 1,64,1024,4096
+	$(BIN)/lbdsil bench runtime
 
 clean:
 	rm -rf $(VENV) build *.egg-info

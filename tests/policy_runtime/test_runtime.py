@@ -189,3 +189,11 @@ def test_reset_memory_zeroes_the_lstm_state():
     assert rt.h.abs().sum() > 0
     rt.reset_memory()
     assert rt.h.abs().sum() == 0 and rt.c.abs().sum() == 0
+
+
+def test_bench_runtime_reports_latency_percentiles():
+    from benchmarks.runtime import bench_runtime
+    report = bench_runtime(str(SHIPPED), decisions=50, warmup=5)
+    (r,) = report["results"]
+    assert r["backend"] == "torchscript" and 0 < r["p50_us"] <= r["p99_us"] <= r["max_us"]
+    assert report["decisions"] == 50 and report["threads"] == 1
