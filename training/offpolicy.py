@@ -22,6 +22,7 @@ from world_model import BatchedEnv
 from .evaluate import EpisodeTracker
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, layer_init, mlp
+from .starts import exploring_starts
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,10 @@ class OffPolicyConfig:
     target_noise_clip: float = 0.5
     """MATD3: clip of that noise."""
 
+    random_starts: float = 0.0
+    """Fraction of envs whose UAVs start at random positions in the flight area (exploring
+    starts, training/starts.py); evaluation always uses the scenario's starts."""
+
     def validate(self) -> "OffPolicyConfig":
         for name in ("num_envs", "buffer_size", "batch_size", "update_every", "hidden", "policy_delay"):
             if getattr(self, name) < 1:
@@ -72,6 +77,8 @@ class OffPolicyConfig:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
         if not 0 < self.tau <= 1 or not 0 <= self.gamma <= 1 or not 0 <= self.explore_eps <= 1:
             raise ValueError("tau in (0, 1], gamma in [0, 1] and explore_eps in [0, 1] are required")
+        if not 0 <= self.random_starts <= 1:
+            raise ValueError(f"random_starts = {self.random_starts}: must lie in [0, 1]")
         if self.learning_starts < self.batch_size:
             raise ValueError(f"learning_starts = {self.learning_starts}: must be >= batch_size ({self.batch_size})")
         return self
@@ -204,7 +211,8 @@ class OffPolicyLearner:
     def iterate(self) -> IterationResult:
         env, cfg = self.env, self.cfg
         B, T = env.num_envs, env.scenario.time.episode_slots
-        res = env.reset(self.seed + self.iteration * B)
+        seed = self.seed + self.iteration * B
+        res = env.reset(seed, exploring_starts(env, cfg.random_starts, seed))
         tracker = EpisodeTracker(B)
         losses: dict[str, list[float]] = {}
         for t in range(T):

@@ -19,6 +19,7 @@ from world_model import BatchedEnv
 from .evaluate import EpisodeTracker
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, CentralValue, CoordinatedValue, PerAgentActor
+from .starts import exploring_starts
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,9 @@ class PPOConfig:
     """Normalise value targets with running statistics."""
     share_actor: bool = True
     """One actor for all UAVs (the agent id is in the observation); False = one actor per UAV."""
+    random_starts: float = 0.0
+    """Fraction of rollout envs whose UAVs start at random positions in the flight area
+    (exploring starts, training/starts.py); evaluation always uses the scenario's starts."""
 
     def validate(self) -> "PPOConfig":
         for name in ("num_envs", "epochs", "minibatches", "chunk_len", "hidden"):
@@ -68,6 +72,8 @@ class PPOConfig:
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} = {getattr(self, name)}: must lie in [0, 1]")
+        if not 0 <= self.random_starts <= 1:
+            raise ValueError(f"random_starts = {self.random_starts}: must lie in [0, 1]")
         if self.lstm_hidden < 0 or self.entropy_coef < 0:
             raise ValueError("lstm_hidden and entropy_coef must be >= 0")
         return self
@@ -166,7 +172,8 @@ class PPOLearner:
             "value": torch.zeros(T, N), "reward": torch.zeros(T, N),
             "alive": torch.zeros(T, N, dtype=torch.bool), "alive_next": torch.zeros(T, N, dtype=torch.bool),
         }
-        res = env.reset(self.seed + self.iteration * B)
+        seed = self.seed + self.iteration * B
+        res = env.reset(seed, exploring_starts(env, self.cfg.random_starts, seed))
         tracker = EpisodeTracker(B)
         h, c = self.actor.initial_state(N)
         for t in range(T):

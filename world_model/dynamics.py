@@ -110,15 +110,20 @@ class WorldState:
     aoi_count: np.ndarray         # (B,) number of terms in aoi_sum_s
 
     @classmethod
-    def initial(cls, model: WorldModel, sensor_pos_m: np.ndarray) -> "WorldState":
-        """Episode start: UAVs at their start positions with the initial energy, all ages 0."""
+    def initial(cls, model: WorldModel, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None) -> "WorldState":
+        """Episode start: UAVs at their start positions (the scenario's, or `start_pos_m` (B, U, 2))
+        with the initial energy, all ages 0."""
         sc = model.scenario
         if sensor_pos_m.ndim != 3 or sensor_pos_m.shape[1:] != (model.n_sensor, 2):
             raise ValueError(f"sensor_pos_m has shape {sensor_pos_m.shape}, expected (B, {model.n_sensor}, 2)")
         B = sensor_pos_m.shape[0]
+        if start_pos_m is None:
+            start_pos_m = model.start_pos_m
+        elif start_pos_m.shape != (B, model.n_uav, 2):
+            raise ValueError(f"start_pos_m has shape {start_pos_m.shape}, expected ({B}, {model.n_uav}, 2)")
         return cls(
             slot=np.zeros(B, dtype=np.int64),
-            uav_pos_m=np.broadcast_to(model.start_pos_m, (B, model.n_uav, 2)).copy(),
+            uav_pos_m=np.broadcast_to(start_pos_m, (B, model.n_uav, 2)).astype(np.float64, copy=True),
             uav_energy_j=np.full((B, model.n_uav), sc.uav.capacity_j * sc.uav.initial_energy_fraction),
             uav_alive=np.ones((B, model.n_uav), dtype=bool),
             sensor_pos_m=_read_only(sensor_pos_m),

@@ -51,8 +51,10 @@ class BatchedEnv:
             return np.stack([self.model.sensor_layout(seed + b) for b in range(self.num_envs)])
         return np.broadcast_to(self.model.sensor_layout(), (self.num_envs, self.model.n_sensor, 2))
 
-    def reset(self, seed: int = 0) -> StepResult:
-        self.world = WorldState.initial(self.model, self.layouts_for(seed))
+    def reset(self, seed: int = 0, start_pos_m: np.ndarray | None = None) -> StepResult:
+        """Start a new episode in every env. `start_pos_m` (B, U, 2) replaces the scenario's start
+        positions (training-time exploring starts); evaluation leaves it None."""
+        self.world = WorldState.initial(self.model, self.layouts_for(seed), start_pos_m)
         self._sensor_xy = normalised_sensor_xy(self.layout, self.world.sensor_pos_m)
         self._collisions = self._zero_u.copy()
         self._refusals = self._zero_u.copy()
