@@ -14,7 +14,8 @@ import numpy as np
 import torch
 
 from policy_runtime.artifact import load_artifact
-from policy_runtime.runtime import PolicyRuntime
+from policy_runtime.backends import onnxruntime_available
+from policy_runtime.runtime import PolicyRuntime, RuntimeConfig
 from world_model import Scenario, WorldModel
 
 
@@ -45,16 +46,20 @@ def _latencies_us(rt: PolicyRuntime, sc: Scenario, decisions: int, warmup: int, 
 
 def bench_runtime(policy: str, scenario: Scenario | None = None, decisions: int = 5000, warmup: int = 500,
                   seed: int = 0) -> dict:
+    """Latency per backend: TorchScript always; ONNX Runtime if installed and in the artifact."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    results = []
     try:
         art = load_artifact(policy, scenario)
-        rt = PolicyRuntime(art, 0)
-        lat = _latencies_us(rt, art.scenario, decisions, warmup, seed)
+        backends = ["torchscript"] + (["onnxruntime"] if art.onnx_graph(0) is not None and onnxruntime_available() else [])
+        for backend in backends:
+            rt = PolicyRuntime(art, 0, RuntimeConfig(backend=backend))
+            lat = _latencies_us(rt, art.scenario, decisions, warmup, seed)
+            p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
+            results.append({"backend": backend, "p50_us": round(float(p50), 1), "p99_us": round(float(p99), 1),
+                            "p99_9_us": round(float(p999), 1), "max_us": round(float(lat.max()), 1),
+                            "mean_us": round(float(lat.mean()), 1)})
     finally:
         torch.set_num_threads(threads)
-    p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
-    return {"policy": policy, "decisions": decisions, "threads": 1,
-            "results": [{"backend": "torchscript", "p50_us": round(float(p50), 1), "p99_us": round(float(p99), 1),
-                         "p99_9_us": round(float(p999), 1), "max_us": round(float(lat.max()), 1),
-                         "mean_us": round(float(lat.mean()), 1)}]}
+    return {"policy": policy, "decisions": decisions, "threads": 1, "results": results}

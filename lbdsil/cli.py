@@ -113,11 +113,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from policy_runtime.artifact import export_policy
-    manifest = export_policy(args.source, args.output)
+    manifest = export_policy(args.source, args.output, onnx=args.onnx)
     print(f"{args.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
           f"({manifest['obs_dim']} features), {len(manifest['actions']['names'])} actions, "
           f"scenario {manifest['scenario']['name']} (digest {manifest['scenario_digest']}), "
-          f"from {manifest['source']['checkpoint']}")
+          f"from {manifest['source']['checkpoint']}"
+          + (f"; ONNX too (max |logit diff| {manifest['onnx']['max_abs_diff']:.1e})" if "onnx" in manifest else ""))
     return 0
 
 
@@ -270,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="export a run's actor to a self-contained .lbdpolicy artifact")
     p.add_argument("source", help="runs/NAME (its best.pt) or path/to/checkpoint.pt")
     p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy")
+    p.add_argument("--onnx", action="store_true", help="also store the actor as ONNX (needs onnx, onnxruntime)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("evaluate", help="evaluate a run, checkpoint, artifact or heuristic")

@@ -6,13 +6,18 @@ A `.lbdpolicy` is a zip archive with two members:
   normalisation, digest), action table, the scenario the policy was trained on and its digest,
   the actor's sizes and the checkpoint it came from;
 - `actor.pt`: the actor as TorchScript, `forward(obs (L, N, D), h (1, N, H), c (1, N, H))
-  -> (logits (L, N, A), h, c)`, the same contract as `training.nets.Actor`.
+  -> (logits (L, N, A), h, c)`, the same contract as `training.nets.Actor`;
+- optionally (`export --onnx`) `actor.onnx` (one per UAV, `actor_<i>.onnx`, for per-UAV actors):
+  one step for a batch of N, inputs obs (1, N, D), h, c (1, N, H); outputs logits, h_out, c_out.
+  ONNX Runtime runs it about five times faster than TorchScript for the runtime's batch of one
+  (docs/performance.md); the manifest records how closely it matches the TorchScript actor.
 
 TorchScript (not a pickled module) so that loading needs torch only; a zip so that the manifest
 can be read, diffed and checked with any tool before a vehicle flies.
 """
 # no `from __future__ import annotations`: TorchScript reads the Final[...] annotations at runtime
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -22,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -118,8 +124,40 @@ def build_manifest(payload: dict, scenario: Scenario, checkpoint: Path) -> dict:
     }
 
 
-def export_policy(spec: str, out: Path) -> dict:
-    """Export the actor of a run directory or checkpoint to `out` (.lbdpolicy); returns the manifest."""
+ONNX_OPSET = 17
+ONNX_MATCH_ATOL = 1e-4   # export refuses an ONNX graph whose logits differ more from TorchScript
+
+
+def _onnx_member(agent: int, per_agent: bool) -> str:
+    return f"actor_{agent}.onnx" if per_agent else "actor.onnx"
+
+
+def _export_onnx(actor: nn.Module, obs_dim: int, lstm_hidden: int) -> tuple[bytes, float]:
+    """One actor step as ONNX, and its largest logit difference from the PyTorch actor."""
+    step = _StepActor(actor).eval()
+    size = lstm_hidden or 1
+    gen = torch.Generator().manual_seed(0)
+    example = (torch.rand(1, 3, obs_dim, generator=gen), torch.zeros(1, 3, size), torch.zeros(1, 3, size))
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exporter warns about batch_first-less LSTMs and deprecations
+        torch.onnx.export(step, example, buf, input_names=["obs", "h", "c"], output_names=["logits", "h_out", "c_out"],
+                          dynamic_axes={name: {1: "n"} for name in ("obs", "h", "c", "logits", "h_out", "c_out")},
+                          opset_version=ONNX_OPSET, dynamo=False)
+    import onnxruntime as ort
+    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    obs = torch.rand(1, 5, obs_dim, generator=gen)
+    h, c = torch.randn(1, 5, size, generator=gen), torch.randn(1, 5, size, generator=gen)
+    with torch.no_grad():
+        want = step(obs, h, c)
+    got = sess.run(None, {"obs": obs.numpy(), "h": h.numpy(), "c": c.numpy()})
+    diff = max(float(np.abs(w.numpy() - g).max()) for w, g in zip(want, got))
+    return buf.getvalue(), diff
+
+
+def export_policy(spec: str, out: Path, onnx: bool = False) -> dict:
+    """Export the actor of a run directory or checkpoint to `out` (.lbdpolicy); returns the manifest.
+    `onnx` adds ONNX graphs of the actor (needs the `onnx` extra: onnx and onnxruntime)."""
     from training.learner import actor_from_checkpoint, load_checkpoint
     from training.loading import checkpoint_path
 
@@ -128,7 +166,20 @@ def export_policy(spec: str, out: Path) -> dict:
     scenario = scenario_from_dict(payload["scenario"])
     actor = actor_from_checkpoint(payload, scenario, path)
     actors = list(actor.agents) if hasattr(actor, "agents") else [actor]
-    manifest = json.loads(json.dumps(build_manifest(payload, scenario, path)))  # as it will read back
+    manifest = build_manifest(payload, scenario, path)
+    per_agent = hasattr(actor, "agents")
+    extra: dict[str, bytes] = {}
+    if onnx:
+        worst = 0.0
+        for u, a in enumerate(actors):
+            extra[_onnx_member(u, per_agent)], diff = _export_onnx(a, actor.obs_dim, actor.lstm_hidden or 0)
+            worst = max(worst, diff)
+        if worst > ONNX_MATCH_ATOL:
+            raise ValueError(f"ONNX export differs from the TorchScript actor by {worst:.2e} (> {ONNX_MATCH_ATOL})")
+        manifest["onnx"] = {"members": sorted(extra), "opset": ONNX_OPSET, "per_agent": per_agent,
+                            "inputs": ["obs (1, N, D)", "h (1, N, H)", "c (1, N, H)"],
+                            "outputs": ["logits (1, N, A)", "h_out", "c_out"], "max_abs_diff": worst}
+    manifest = json.loads(json.dumps(manifest))  # as it will read back
     buf = io.BytesIO()
     with warnings.catch_warnings():
         # torch >= 2.10 marks TorchScript deprecated in favour of torch.export; TorchScript is
@@ -142,6 +193,8 @@ def export_policy(spec: str, out: Path) -> dict:
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
         z.writestr(MANIFEST, json.dumps(manifest, indent=2, sort_keys=True))
         z.writestr(ACTOR, buf.getvalue())
+        for name, data in extra.items():
+            z.writestr(name, data)
     tmp.replace(out)
     return manifest
 
@@ -154,6 +207,15 @@ class PolicyArtifact:
     manifest: dict
     module: torch.jit.ScriptModule
     scenario: Scenario
+    onnx: dict[str, bytes] = dataclasses.field(default_factory=dict)
+    """Raw ONNX members by name (empty if the artifact has none)."""
+
+    def onnx_graph(self, agent: int) -> bytes | None:
+        """The ONNX graph that acts for UAV `agent`, if the artifact has one."""
+        info = self.manifest.get("onnx")
+        if not info:
+            return None
+        return self.onnx.get(_onnx_member(agent, bool(info.get("per_agent"))))
 
     @property
     def name(self) -> str:
@@ -219,6 +281,7 @@ def load_artifact(path: str | Path, scenario: Scenario | None = None,
                 raise ValueError(f"{path}: not an lbdsil policy artifact (missing {', '.join(sorted(missing))})")
             manifest = json.loads(z.read(MANIFEST))
             actor_bytes = z.read(ACTOR)
+            onnx = {n: z.read(n) for n in names if n.endswith(".onnx")}
     except zipfile.BadZipFile:
         raise ValueError(f"{path}: not an lbdsil policy artifact (not a zip archive)") from None
     except json.JSONDecodeError as exc:
@@ -240,7 +303,11 @@ def load_artifact(path: str | Path, scenario: Scenario | None = None,
     except Exception as exc:  # torch raises several kinds on a corrupt archive
         raise ValueError(f"{path}: actor.pt is not a loadable TorchScript module ({type(exc).__name__})") from None
     module.eval()
-    art = PolicyArtifact(path, manifest, module, own)
+    if isinstance(manifest.get("onnx"), dict):
+        missing = sorted(set(manifest["onnx"].get("members", [])) - set(onnx))
+        if missing:
+            raise ValueError(f"{path}: manifest lists ONNX members that are not in the archive: {', '.join(missing)}")
+    art = PolicyArtifact(path, manifest, module, own, onnx)
     art.check(own)  # the artifact is consistent with its own scenario
     if scenario is not None:
         art.check(scenario, allow_scenario_change)

@@ -22,12 +22,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 from world_model import ObservationLayout, WorldModel, encode_observations
 from world_model.dynamics import compass_moves
 
 from .artifact import PolicyArtifact
+from .backends import BACKENDS, make_step
 from .estimator import EstimatorConfig, UavEstimator
 
 
@@ -43,9 +43,14 @@ class RuntimeConfig:
     """Greedy (argmax) actions; False samples from the policy."""
     seed: int = 0
     """Seed of the action sampler (deterministic = False)."""
+    backend: str = "auto"
+    """Actor backend: "torchscript", "onnxruntime" (artifact exported with --onnx, package
+    installed) or "auto" (ONNX Runtime when possible)."""
 
     def validate(self) -> "RuntimeConfig":
         self.estimator.validate()
+        if self.backend not in BACKENDS:
+            raise ValueError(f"runtime.backend = {self.backend!r}: choose from {', '.join(BACKENDS)}")
         for name in ("stale_fix_s", "heard_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -102,12 +107,12 @@ class PolicyRuntime:
         self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0,
                          "bad_battery": 0}
         self.stale = False
-        self.reset_memory()
+        self.step = make_step(artifact, uav_index, cfg.backend)
 
     # --- lifecycle ----------------------------------------------------------------------------
     def reset_memory(self) -> None:
         """Zero the LSTM state: at mission start and after a reconnect."""
-        self.h, self.c = self.artifact.initial_state(1)
+        self.step.reset()
 
     def reset(self) -> None:
         """Forget everything (new mission): LSTM state, estimator, sensor table, teammates."""
@@ -187,10 +192,7 @@ class PolicyRuntime:
         self.stale = False
         if math.isnan(self.est.energy_j(t_s)):
             return self._hold(slot, "no battery reading", self.est.position(t_s)[0])
-        obs = self.observation(t_s, slot)
-        with torch.inference_mode():
-            logits, self.h, self.c = self.artifact(torch.from_numpy(obs), self.h, self.c)
-        lg = logits[0, 0].numpy()
+        lg = self.step(self.observation(t_s, slot))
         if self.cfg.deterministic:
             action = int(lg.argmax())
         else:
@@ -207,4 +209,4 @@ class PolicyRuntime:
 
     def status(self) -> dict:
         return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
-                "sensors_known": int(self.sensor_seen.sum()), **self.counters}
+                "sensors_known": int(self.sensor_seen.sum()), "backend": self.step.name, **self.counters}

@@ -22,14 +22,14 @@ SMALL = ("time.episode_slots=30", "sensors.count=8")
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("art") / "p.lbdpolicy"
-    manifest = export_policy(str(KEPT), out)
+    manifest = export_policy(str(KEPT), out, onnx=True)
     return out, manifest
 
 
 def test_manifest_records_what_the_policy_depends_on(exported):
     out, manifest = exported
     with zipfile.ZipFile(out) as z:
-        assert sorted(z.namelist()) == ["actor.pt", "manifest.json"]
+        assert sorted(z.namelist()) == ["actor.onnx", "actor.pt", "manifest.json"]
         assert json.loads(z.read("manifest.json")) == manifest
     assert manifest["format"] == 1 and manifest["algorithm"] == "mappo-tm"
     assert manifest["obs_layout"]["version"] == 3 and manifest["obs_dim"] == 100
@@ -38,6 +38,7 @@ def test_manifest_records_what_the_policy_depends_on(exported):
     assert manifest["actor"] == {"hidden": 128, "lstm_hidden": 64, "lstm_layers": 1, "per_agent": 0, "n_actions": 8}
     assert manifest["normalisation"]["position_scale_m"] == 500.0
     assert manifest["source"]["checkpoint"] == str(KEPT) and len(manifest["source"]["sha256"]) == 64
+    assert manifest["onnx"]["members"] == ["actor.onnx"] and manifest["onnx"]["max_abs_diff"] < 1e-5
 
 
 def test_torchscript_actor_equals_the_checkpoint_actor(exported):
@@ -70,14 +71,22 @@ def test_per_uav_actors_export_and_route_by_agent_id(tmp_path):
     learner.iterate()
     ckpt = tmp_path / "c.pt"
     save_checkpoint(ckpt, "mappo-tm", learner, sc)
-    manifest = export_policy(str(ckpt), tmp_path / "p.lbdpolicy")
+    manifest = export_policy(str(ckpt), tmp_path / "p.lbdpolicy", onnx=True)
     assert manifest["actor"]["per_agent"] == 4
+    assert manifest["onnx"]["members"] == [f"actor_{u}.onnx" for u in range(4)]
     art = load_artifact(tmp_path / "p.lbdpolicy", sc)
     obs = torch.randn(3, 8, learner.env.obs_dim)
     obs[..., -4:] = torch.eye(4)[[2, 0, 3, 1, 1, 2, 0, 3]]     # UAV ids in scrambled order
     h, c = art.initial_state(8)
     with torch.no_grad():
-        torch.testing.assert_close(art(obs, h, c)[0], learner.actor(obs, h, c)[0])
+        want = learner.actor(obs, h, c)[0]
+        torch.testing.assert_close(art(obs, h, c)[0], want)
+    # each UAV's ONNX graph is that UAV's actor
+    from policy_runtime.backends import OnnxStep
+    for row, u in enumerate([2, 0, 3, 1]):
+        step = OnnxStep(art, art.onnx_graph(u))
+        got = np.stack([step(obs[t:t + 1, row:row + 1].numpy().copy()) for t in range(3)])
+        np.testing.assert_allclose(got, want[:, row].numpy(), atol=1e-5)
 
 
 def test_an_artifact_refuses_another_layout_or_scenario_naming_the_field(exported):
@@ -128,6 +137,8 @@ def test_bad_artifact_files_are_clear_errors(exported, tmp_path):
         load_artifact(_rewrite(out, tmp_path / "d.lbdpolicy", actor=b"\x00" * 100))
     bad = json.loads(json.dumps(manifest))
     bad["scenario"]["uav"]["speed_mps"] = -1
+    with pytest.raises(ValueError, match="ONNX members that are not in the archive: actor.onnx"):
+        load_artifact(_rewrite(out, tmp_path / "f.lbdpolicy", drop="actor.onnx"))
     with pytest.raises(ValueError, match="manifest scenario is invalid: uav.speed_mps"):
         load_artifact(_rewrite(out, tmp_path / "e.lbdpolicy", manifest=bad))
 

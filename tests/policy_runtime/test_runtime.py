@@ -1,5 +1,6 @@
 """The per-UAV runtime: parity with the training-side actor on the env, noise, holds, bad input."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -38,14 +39,17 @@ def feed_from_env(rts, env, t_s):
                 rt.on_teammate(t_s, v, st.uav_pos_m[0, v], float(st.uav_energy_j[0, v]), bool(st.uav_alive[0, v]))
 
 
-def test_runtime_parity_with_the_training_actor_over_a_paper_episode():
+@pytest.mark.parametrize("backend", ["torchscript", "onnxruntime"])
+def test_runtime_parity_with_the_training_actor_over_a_paper_episode(backend):
     sc = make_scenario()
     art = load_artifact(SHIPPED, sc)
     policy = load_policy(str(KEPT), sc)              # the training-side actor on the env's observations
     env = BatchedEnv(sc, 1)
     res = env.reset(0)
     policy.reset(env)
-    rts = [PolicyRuntime(art, u, NOISE_FREE) for u in range(sc.uav.count)]
+    cfg = dataclasses.replace(NOISE_FREE, backend=backend)
+    rts = [PolicyRuntime(art, u, cfg) for u in range(sc.uav.count)]
+    assert rts[0].status()["backend"] == backend
     worst = 0.0
     for slot in range(sc.time.episode_slots):
         feed_from_env(rts, env, float(slot))
@@ -186,14 +190,29 @@ def test_reset_memory_zeroes_the_lstm_state():
     rt = PolicyRuntime(load_artifact(SHIPPED, sc), 0, NOISE_FREE)
     _ready(rt, 0.0, [0.0, 0.0])
     rt.decide(0.0, 0)
-    assert rt.h.abs().sum() > 0
+    assert rt.step.state_norm() > 0
     rt.reset_memory()
-    assert rt.h.abs().sum() == 0 and rt.c.abs().sum() == 0
+    assert rt.step.state_norm() == 0
 
 
 def test_bench_runtime_reports_latency_percentiles():
     from benchmarks.runtime import bench_runtime
     report = bench_runtime(str(SHIPPED), decisions=50, warmup=5)
-    (r,) = report["results"]
-    assert r["backend"] == "torchscript" and 0 < r["p50_us"] <= r["p99_us"] <= r["max_us"]
+    for r in report["results"]:
+        assert 0 < r["p50_us"] <= r["p99_us"] <= r["max_us"]
     assert report["decisions"] == 50 and report["threads"] == 1
+    assert [r["backend"] for r in report["results"]] == ["torchscript", "onnxruntime"]
+
+
+def test_backend_choice_and_errors(tmp_path):
+    from policy_runtime.artifact import export_policy
+    sc = make_scenario()
+    assert PolicyRuntime(load_artifact(SHIPPED, sc), 0).status()["backend"] == "onnxruntime"   # auto
+    plain = tmp_path / "plain.lbdpolicy"
+    export_policy(str(KEPT), plain)                                                       # no --onnx
+    art = load_artifact(plain, sc)
+    assert PolicyRuntime(art, 0).status()["backend"] == "torchscript"
+    with pytest.raises(ValueError, match="has no ONNX actor"):
+        PolicyRuntime(art, 0, RuntimeConfig(backend="onnxruntime"))
+    with pytest.raises(ValueError, match="runtime.backend = 'tensorrt'"):
+        PolicyRuntime(art, 0, RuntimeConfig(backend="tensorrt"))
