@@ -1,7 +1,7 @@
 """Reward of eq. (10)-(11): r = alpha r_a + beta r_p + gamma r_s, components kept apart.
 
 r_a (AoI, shared by the fleet): -(w * growth of the episode's peak AoI in the slot
-    + (1 - w) * mean age * t_d / (T t_d)) / (T t_d). The peak part telescopes: over an episode it
+    + (1 - w) * mean age * t_d / (T t_d) [+ w_e * sum of ages above tau * t_d / (T t_d)]) / (T t_d). The peak part telescopes: over an episode it
     sums to -peak AoI / (T t_d), so the return measures the evaluation metric itself; the mean
     part sums to -(time-averaged mean age) / (T t_d) and gives a dense signal. Each in [-1, 0].
 r_s (collection, per UAV): sum over the updates this UAV collected in the slot of
@@ -44,6 +44,10 @@ def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refuse
     horizon_s = sc.time.episode_slots * sc.time.slot_s
     t_d = sc.time.slot_s
     fleet = rc.aoi_peak_weight * ev.peak_increase_s + (1.0 - rc.aoi_peak_weight) * ev.age_mean_s * t_d / horizon_s
+    if rc.aoi_excess_weight > 0:
+        ok = model.sensor_operational(state.slot, state.sensor_energy_j)
+        excess = np.where(ok, np.maximum(state.sensor_age_s - rc.aoi_excess_threshold_s, 0.0), 0.0).sum(axis=1)
+        fleet = fleet + rc.aoi_excess_weight * excess * t_d / horizon_s
     r_a = np.where(alive_before, -(fleet / horizon_s)[:, None], 0.0)
     r_s = np.where(alive_before, ev.collected_score, 0.0)
 

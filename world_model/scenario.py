@@ -288,6 +288,12 @@ class RewardConfig:
     """r_s sums (age / (T t_d)) ** this over the updates a UAV collects; > 1 favours stale sensors."""
     aoi_peak_weight: float = 0.8
     """r_a blends the growth of the peak AoI (this weight) and the mean age (1 - this weight)."""
+    aoi_excess_weight: float = 0.0
+    """Adds to r_a -this * sum over operational sensors of max(0, age - aoi_excess_threshold_s)
+    t_d / (T t_d)^2: a per-sensor surrogate of the peak that does not need every sensor to be
+    fresh at once before it gives a signal (0 = off)."""
+    aoi_excess_threshold_s: float = 250.0
+    """Age above which a sensor adds to the excess term."""
     low_energy_fraction: float = 0.2
     """E_phi as a fraction of capacity: below it r_p = -d_c * pen_low_per_m."""
     pen_low_per_m: float = 0.004

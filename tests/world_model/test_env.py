@@ -114,6 +114,23 @@ def test_aoi_reward_mean_part_is_the_normalised_mean_age():
     assert res.parts.aoi[0].tolist() == pytest.approx([-ages.mean() / T / T] * 4)
 
 
+def test_aoi_reward_excess_part_sums_ages_above_the_threshold():
+    T = 20
+    sc = make_scenario(f"time.episode_slots={T}", "reward.aoi_peak_weight=0.0", "reward.aoi_excess_weight=2.0",
+                       "reward.aoi_excess_threshold_s=12", "sensors.faulty_ids=[3]", "sensors.faulty_from_slot=[0]")
+    env = BatchedEnv(sc, 1)
+    env.reset(0)
+    for _ in range(T):
+        res = env.step(np.zeros((1, 4), dtype=np.int64))
+    ages = env.world.sensor_age_s[0]
+    ok = np.ones(len(ages), dtype=bool)
+    ok[3] = False                                        # the faulty sensor does not count
+    excess = np.maximum(ages[ok] - 12.0, 0.0).sum()
+    assert excess > 0
+    want = -(ages[ok].mean() / T + 2.0 * excess / T) / T
+    assert res.parts.aoi[0].tolist() == pytest.approx([want] * 4)
+
+
 def test_bad_actions_are_refused():
     env = BatchedEnv(make_scenario(), 2)
     with pytest.raises(RuntimeError, match="reset"):
