@@ -259,9 +259,15 @@ def check_manifest(manifest: dict, scenario: Scenario, allow_scenario_change: bo
     if diffs:
         raise ValueError(f"{what} does not fit this scenario (observation layout or actions differ): "
                          + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else ""))
-    if not allow_scenario_change and manifest["scenario_digest"] != scenario_digest(scenario):
-        changed = dict_diff(manifest["scenario"], json.loads(json.dumps(scenario.to_dict())), "scenario", names)
-        raise ValueError(f"{what} was exported for another scenario (digest {manifest['scenario_digest']}, "
+    if allow_scenario_change:
+        return
+    # compare scenarios as this version resolves them, so that a field added later (with its
+    # default) does not make every older artifact "another scenario"
+    own = scenario_from_dict(manifest["scenario"])
+    if scenario_digest(own) != scenario_digest(scenario):
+        changed = dict_diff(json.loads(json.dumps(own.to_dict())), json.loads(json.dumps(scenario.to_dict())),
+                            "scenario", names)
+        raise ValueError(f"{what} was exported for another scenario (digest {scenario_digest(own)}, "
                          f"here {scenario_digest(scenario)}): " + "; ".join(changed[:6])
                          + (" ..." if len(changed) > 6 else "")
                          + ". Pass allow_scenario_change (--allow-scenario-change) if the policy should fly it anyway.")

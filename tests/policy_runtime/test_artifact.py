@@ -153,3 +153,11 @@ def test_export_cli_and_evaluate_cli_on_the_artifact(tmp_path, capsys):
     assert report["peak_aoi_s"]["mean"] == 600.0 and report["mean_aoi_s"]["mean"] == pytest.approx(75.353, abs=1e-3)
     assert main(["export", str(tmp_path / "none.pt"), "-o", str(out)]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_an_artifact_from_before_a_new_scenario_field_still_fits(exported, tmp_path):
+    out, manifest = exported
+    older = json.loads(json.dumps(manifest))
+    del older["scenario"]["reward"]["aoi_excess_weight"]        # written before that field existed
+    art = load_artifact(_rewrite(out, tmp_path / "old.lbdpolicy", manifest=older), make_scenario())
+    assert art.scenario.reward.aoi_excess_weight == 0.0
