@@ -51,7 +51,7 @@ def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, 
             time.sleep(0.3)
             # 1) accelerated: as fast as possible, every frame published and received
             cfg = WorldProcessConfig(scenario=scenario_path, overrides=overrides, clock="x1000000", airborne=True,
-                                     duration_s=sim_seconds, link=wlink, world=WorldConfig(substeps=10))
+                                     duration_s=sim_seconds, link=wlink, world=WorldConfig(substeps=10, fleet_beacons=False))
             stop, th, res = _run_world(cfg)
             th.join(timeout=600)
             stop.set()
@@ -65,7 +65,7 @@ def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, 
                 time.sleep(0.01)
             # 2) command round trip in real time
             cfg_rt = WorldProcessConfig(scenario=scenario_path, overrides=overrides, clock="realtime", airborne=True,
-                                        duration_s=3600.0, link=wlink, world=WorldConfig(substeps=10))
+                                        duration_s=3600.0, link=wlink, world=WorldConfig(substeps=10, fleet_beacons=False))
             stop, th, _ = _run_world(cfg_rt)
             inbox = Inbox()
             link.subscribe(clink.vehicle_out(1), inbox)

@@ -17,6 +17,7 @@ import numpy as np
 from world_model.autopilot import Fleet, Landed, Mode
 
 from . import dialect
+from .mavio import new_parser, parse_sample
 
 EARTH_RADIUS_M = 6378137.0
 COMPONENT = 1
@@ -57,6 +58,7 @@ class LinkStats:
     foreign: int = 0             # valid frames addressed to another system
     unknown_commands: int = 0
     rejected_commands: int = 0
+    geofence_refusals: int = 0   # position targets outside the flight area (also in rejected_commands)
 
 
 @dataclass
@@ -80,8 +82,7 @@ class MavlinkFleet:
         self.links = []
         for u in range(len(fleet.vehicles)):
             mav = self.m.MAVLink(None, srcSystem=u + 1, srcComponent=COMPONENT)
-            parser = self.m.MAVLink(None)
-            parser.robust_parsing = True
+            parser = new_parser(self.m)
             self.links.append(VehicleLink(u + 1, mav, parser, dict(DEFAULT_INTERVALS_S | (intervals_s or {}))))
         sc = fleet.model.scenario
         self.params = {
@@ -183,21 +184,10 @@ class MavlinkFleet:
         corrupt or truncated sample cannot swallow the frames of the next one.
         """
         link = self.links[u]
-        link.parser.buf, link.parser.buf_index = bytearray(), 0
-        link.parser.expected_length = self.m.HEADER_LEN_V1 + 2
-        link.parser.have_prefix_error = False
-        try:
-            msgs = link.parser.parse_buffer(data) or []
-        except Exception:   # pymavlink raises on some corrupt input even in robust mode
-            link.stats.bad_frames += 1
-            return []
-        if link.parser.buf_len() > 0:   # a truncated frame at the end of the sample
-            link.stats.bad_frames += 1
+        msgs, bad = parse_sample(link.parser, self.m, data)
+        link.stats.bad_frames += bad
         replies = []
         for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
-                link.stats.bad_frames += 1
-                continue
             link.stats.received += 1
             target = getattr(msg, "target_system", None)
             if target not in (None, 0, link.sysid):
@@ -248,6 +238,7 @@ class MavlinkFleet:
 
     def _reject(self, u: int, reason: str) -> list[bytes]:
         self.links[u].stats.rejected_commands += 1
+        self.links[u].stats.geofence_refusals += reason.startswith("geofence")
         return [self.statustext(u, reason)]
 
     def _param(self, u: int, name: str, index: int) -> bytes:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from world_model import ACTION_DIRECTIONS, Scenario, WorldModel, WorldState, advance_slot
+from world_model.dynamics import slot_energy_j
 from world_model.autopilot import AutopilotConfig, Fleet
 
 from .vehicle import Home, MavlinkFleet
@@ -38,6 +39,9 @@ class WorldConfig:
     """Emulated autopilot settings (failsafe threshold, climb rate, ...)."""
     rates_hz: tuple[tuple[str, float], ...] = ()
     """Telemetry rate overrides, e.g. (("GLOBAL_POSITION_INT", 5.0),); 0 Hz turns a message off."""
+    fleet_beacons: bool = True
+    """Every slot, also send each vehicle a beacon (source FLEET) for every sensor out of its
+    radio range: the fleet's shared age table that the runtimes' stale block needs."""
     snap_moves_m: float = 0.01
     """A guided target this close to one compass move of v t_d from the vehicle's slot-start
     position is taken as exactly that move (wire floats are float32), so that a lockstep session
@@ -77,6 +81,13 @@ class World:
         self.speed_sum = np.zeros(self.model.n_uav)
         self.charging = (np.full(self.model.n_uav, -1), np.zeros(self.model.n_uav), np.full(self.model.n_uav, np.nan))
         self.events: list[tuple[int, str]] = []
+        U = self.model.n_uav
+        # session metrics, named as in `lbdsil evaluate`
+        self.energy_used_j = np.zeros(U)
+        self.energy_received_j = np.zeros(U)
+        self.min_energy_j = self.state.uav_energy_j[0].copy()
+        self.collisions = np.zeros(U, dtype=np.int64)
+        self.trajectory_m = [self.pos.copy()]   # true positions at every slot boundary
 
     @property
     def slot(self) -> int:
@@ -124,6 +135,12 @@ class World:
             ev = advance_slot(self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None],
                               flying=flying[None])
             self.pos = self.state.uav_pos_m[0].copy()
+            used, received = slot_energy_j(self.model, ev)
+            self.energy_used_j += used[0]
+            self.energy_received_j += received[0]
+            self.min_energy_j = np.minimum(self.min_energy_j, self.state.uav_energy_j[0])
+            self.collisions += ev.separation[0]
+            self.trajectory_m.append(self.pos.copy())
             self.speed_sum[:] = 0.0
             self.substep = 0
             self.charging = (ev.charging_lbd[0], ev.received_power_w[0], self._lbd_distance(ev.charging_lbd[0]))
@@ -131,10 +148,30 @@ class World:
                 self.events.append((u, text))
                 out[u].append(self.mav.statustext(u, text, self.mav.m.MAV_SEVERITY_CRITICAL))
             for u in range(self.model.n_uav):
-                out[u] += self._beacons(u)
+                out[u] += self._beacons(u) + [self._energy(u)]
         for u in range(self.model.n_uav):
             out[u] += self._telemetry(u)
         return out
+
+    def snapshot(self) -> dict[int, list[bytes]]:
+        """What a vehicle hears at a slot boundary (beacons, energy, telemetry), for the current
+        time without advancing it: the world process sends it once before the first slot."""
+        return {u: self._beacons(u) + [self._energy(u)] + self._telemetry(u) for u in range(self.model.n_uav)}
+
+    def metrics(self) -> dict:
+        """Fleet metrics of the session so far (keys as in `lbdsil evaluate` where they mean the same)."""
+        st, cap = self.state, self.scenario.uav.capacity_j
+        ok = self.model.sensor_operational(st.slot, st.sensor_energy_j)[0]
+        ages = st.sensor_age_s[0]
+        return {"slot": self.slot, "sim_time_s": self.now_s, "peak_aoi_s": float(st.peak_aoi_s[0]),
+                "mean_aoi_s": float(st.mean_aoi_s()[0]), "max_age_s": float(ages[ok].max()) if ok.any() else 0.0,
+                "dead_uavs": int((~st.uav_alive[0]).sum()), "collisions": int(self.collisions.sum()),
+                "min_battery_fraction": float(self.min_energy_j.min() / cap),
+                "energy_used_j": float(self.energy_used_j.sum()), "energy_received_j": float(self.energy_received_j.sum()),
+                "uavs": [{"sysid": u + 1, "mode": v.mode.name, "armed": v.armed, "alt_m": round(v.alt_m, 2),
+                          "battery_fraction": float(st.uav_energy_j[0, u] / cap), "pos_m": self.pos[u].round(2).tolist(),
+                          "charging": bool(self.charging[0][u] >= 0), "alive": bool(st.uav_alive[0, u])}
+                         for u, v in enumerate(self.fleet.vehicles)]}
 
     def _lbd_distance(self, lbd: np.ndarray) -> np.ndarray:
         lbd_pos = np.asarray(self.scenario.laser.lbd_positions_m())
@@ -156,14 +193,24 @@ class World:
         return self.mav.telemetry(u, self.now_s, pos, min(max(energy, 0.0), self.scenario.uav.capacity_j),
                                   float(power[u]), int(lbd[u]), float(dist[u]), force=self.mav.take_requests(u))
 
+    def _energy(self, u: int) -> bytes:
+        """The slot's exact ledger energy (the observation needs it; BATTERY_STATUS is coarse)."""
+        m, sc = self.mav.m, self.scenario
+        msg = m.MAVLink_lbdsil_energy_status_message(self.slot_stamp_ms(), float(self.state.uav_energy_j[0, u]),
+                                                      float(sc.uav.capacity_j), int(self.state.uav_alive[0, u]))
+        return self.mav._pack(u, msg)
+
     def _beacons(self, u: int) -> list[bytes]:
-        """Beacons of the sensors in radio range of a vehicle at altitude (status and age)."""
-        if not self.fleet.at_altitude()[u]:
-            return []
+        """Beacons of the sensors in radio range of a vehicle at altitude (status and age), and
+        with `fleet_beacons` of all the others from the fleet's age table."""
         w, m = self.state, self.mav.m
         ok = self.model.sensor_operational(w.slot, w.sensor_energy_j)[0]
         sens = w.sensor_pos_m[0]
-        near = np.flatnonzero(np.hypot(*(sens - self.pos[u]).T) <= self.scenario.observation.radius_m)
-        return [self.mav.beacon(u, self.now_s, int(s), sens[s], float(w.sensor_age_s[0, s]),
-                                m.LBDSIL_SENSOR_STATUS_OK if ok[s] else m.LBDSIL_SENSOR_STATUS_FAULTY,
-                                m.LBDSIL_BEACON_SOURCE_RADIO) for s in near]
+        heard = self.fleet.at_altitude()[u] & (np.hypot(*(sens - self.pos[u]).T) <= self.scenario.observation.radius_m)
+        out = []
+        for s in range(len(sens)):
+            if heard[s] or self.cfg.fleet_beacons:
+                out.append(self.mav.beacon(u, self.now_s, s, sens[s], float(w.sensor_age_s[0, s]),
+                                           m.LBDSIL_SENSOR_STATUS_OK if ok[s] else m.LBDSIL_SENSOR_STATUS_FAULTY,
+                                           m.LBDSIL_BEACON_SOURCE_RADIO if heard[s] else m.LBDSIL_BEACON_SOURCE_FLEET))
+        return out

@@ -28,6 +28,7 @@ from .link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from .world import World, WorldConfig
 
 _SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
+_RUNTIME_RE = re.compile(r"/runtime/(\d+)/status$")
 
 
 def parse_clock(text: str) -> float:
@@ -113,6 +114,13 @@ class WorldProcessConfig:
     gcs: str = ""
     """Ground-station bridge 'udp:HOST:PORT': all vehicle traffic is sent there as MAVLink over UDP,
     and what comes back is handed to the vehicles ('' = none)."""
+    wait_for: tuple[int, ...] = ()
+    """System ids of policy runtimes to wait for (their status key) before the first slot, so
+    that none of them misses the start; the launcher passes every UAV."""
+    start_timeout_s: float = 60.0
+    """Give up waiting for `wait_for` after this many wall seconds and start anyway."""
+    summary: str = ""
+    """Write the summary (with the trajectory) as JSON to this path at the end ('' = none)."""
 
     def validate(self) -> "WorldProcessConfig":
         parse_clock(self.clock)
@@ -120,6 +128,8 @@ class WorldProcessConfig:
         self.world.validate()
         if self.gcs:
             parse_udp(self.gcs)
+        if self.start_timeout_s <= 0:
+            raise ValueError(f"start_timeout_s = {self.start_timeout_s}: must be > 0")
         if not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0 or self.lockstep_timeout_s <= 0:
             raise ValueError("drop_rate in [0, 1), latency_s >= 0, jitter_s >= 0 and lockstep_timeout_s > 0 are required")
         return self
@@ -159,15 +169,30 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
         out = Outbox(link, cfg, tlog, gcs, stats)
         inbox = Inbox()
         link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
-        t0 = time.monotonic()
+        status_inbox = Inbox()
+        link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)
+        stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop)
         wait_since = None
+        clock_wall: dict[int, float] = {}   # slot -> wall time its clock tick went out
+        target_delay_s: list[float] = []
+
+        def tick() -> None:
+            """Clock and metrics of the slot that starts now (after the slot's frames)."""
+            clock_wall[world.slot] = time.monotonic()
+            link.publish(cfg.link.key("clock"), json.dumps(
+                {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
+            link.publish(cfg.link.key("metrics"), json.dumps(world.metrics()).encode(), JSON_ENCODING)
 
         def deliver(u: int, data: bytes) -> None:
+            before = world.mav.last_target_ms[u]
             try:
                 replies = world.receive(u, data)
             except Exception:   # a message no check foresaw must not stop the world
                 stats["handler_errors"] += 1
                 return
+            if world.mav.last_target_ms[u] != before and world.mav.last_target_ms[u] == world.slot_stamp_ms() \
+                    and world.slot in clock_wall:   # the slot's waypoint: how long after its tick
+                target_delay_s.append(time.monotonic() - clock_wall[world.slot])
             for reply in replies:
                 out.queue(u, reply, world.now_s)
 
@@ -187,6 +212,13 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                 deliver(u, data)
             out.commit()
 
+        for u, frames in world.snapshot().items():   # the start state, then the first tick
+            for frame in frames:
+                out.queue(u, frame, world.now_s)
+        out.commit()
+        tick()
+        out.flush()
+        t0 = time.monotonic()
         try:
             last_report, reported = time.monotonic(), 0
             while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
@@ -212,8 +244,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                         out.queue(u, frame, world.now_s)
                 out.commit()
                 if world.substep == 0:
-                    link.publish(cfg.link.key("clock"), json.dumps(
-                        {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
+                    tick()
                 out.flush()
                 # free-running: wait for the wall clock, answering commands meanwhile (low round trip)
                 while speed > 0 and not stop.is_set():
@@ -230,12 +261,49 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
             if gcs is not None:
                 gcs.close()
     wall = time.time() - start_wall
-    return {"slots": world.slot, "sim_time_s": world.now_s, "wall_time_s": wall,
-            "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
-            "peak_aoi_s": float(world.state.peak_aoi_s[0]), "mean_aoi_s": float(world.state.mean_aoi_s()[0]),
-            "dead_uavs": int((~world.state.uav_alive[0]).sum()), "tlog_frames": tlog.frames,
-            "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
-            "gcs": {"sent": gcs.sent, "received": gcs.received, "errors": gcs.errors} if gcs else None, **stats}
+    delays = np.array(target_delay_s) * 1e6
+    metrics = world.metrics()
+    summary = {"slots": world.slot, "sim_time_s": world.now_s, "wall_time_s": wall,
+               "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
+               **{k: metrics[k] for k in ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction",
+                                          "energy_used_j", "energy_received_j")},
+               "geofence_refusals": sum(lk.stats.geofence_refusals for lk in world.mav.links),
+               "events": [{"sysid": u + 1, "text": text} for u, text in world.events],
+               "command_latency_us": {"p50": float(np.percentile(delays, 50)) if len(delays) else None,
+                                      "p99": float(np.percentile(delays, 99)) if len(delays) else None,
+                                      "samples": int(len(delays))},
+               "tlog_frames": tlog.frames,
+               "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
+               "gcs": {"sent": gcs.sent, "received": gcs.received, "errors": gcs.errors} if gcs else None, **stats,
+               "trajectory_m": np.array(world.trajectory_m).round(6).tolist()}
+    if cfg.summary:
+        _write_json(cfg.summary, summary)
+    return summary
+
+
+def _write_json(path: str, data: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f)
+    import os
+    os.replace(tmp, path)   # a reader never sees half a summary
+
+
+def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event) -> list[int]:
+    """Block until every sysid in cfg.wait_for has published its status (or the timeout); returns
+    the ones still missing."""
+    missing = set(cfg.wait_for)
+    deadline = time.monotonic() + cfg.start_timeout_s
+    while missing and not stop.is_set() and time.monotonic() < deadline:
+        for key, _ in inbox.drain():
+            m = _RUNTIME_RE.search(key)
+            if m:
+                missing.discard(int(m.group(1)))
+        time.sleep(0.01)
+    if missing:
+        print(f"lbdsil world: starting without runtimes {sorted(missing)} (none heard within "
+              f"{cfg.start_timeout_s:g} s)", file=sys.stderr)
+    return sorted(missing)
 
 
 class Outbox:

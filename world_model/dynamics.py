@@ -174,6 +174,13 @@ class SlotEvents:
     died: np.ndarray               # (B, U) bool, energy reached zero in this slot
 
 
+def slot_energy_j(model: WorldModel, ev: SlotEvents) -> tuple[np.ndarray, np.ndarray]:
+    """(used, received) energy per UAV in the slot: propulsion plus reception, and laser."""
+    t_d = model.scenario.time.slot_s
+    used = ev.flight_power_w * t_d + model.scenario.uav.rx_energy_per_update_j * ev.collected_count
+    return used, ev.received_power_w * t_d
+
+
 def apply_moves(model: WorldModel, state: WorldState, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Discrete compass actions -> (new_pos_m (B,U,2), speed_mps (B,U), refused (B,U) bool).
 

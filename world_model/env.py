@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import WorldModel, WorldState, advance_slot, apply_moves
+from .dynamics import WorldModel, WorldState, advance_slot, apply_moves, slot_energy_j
 from .observation import (ObservationLayout, encode_global_state, encode_observations, global_state_dim,
                           normalised_sensor_xy)
 from .rewards import RewardParts, compute_rewards
@@ -80,10 +80,9 @@ class BatchedEnv:
         # accumulators are rebound, never updated in place, so earlier infos stay valid without copies
         self._collisions = self._collisions + ev.separation
         self._refusals = self._refusals + refused
-        t_d = self.scenario.time.slot_s
-        self._energy_received_j = self._energy_received_j + ev.received_power_w * t_d
-        self._energy_used_j = self._energy_used_j + ev.flight_power_w * t_d \
-            + self.scenario.uav.rx_energy_per_update_j * ev.collected_count
+        used_j, received_j = slot_energy_j(self.model, ev)
+        self._energy_received_j = self._energy_received_j + received_j
+        self._energy_used_j = self._energy_used_j + used_j
         self._min_energy_j = np.minimum(self._min_energy_j, w.uav_energy_j)
         extra = {
             "refused": refused, "collision": ev.separation, "died": ev.died, "charging": ev.charging_site >= 0,

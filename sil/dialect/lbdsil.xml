@@ -38,5 +38,12 @@
       <field type="float" name="distance" units="m">3-D distance to that LBD (NaN if none).</field>
       <field type="uint8_t" name="inside_area">1 if the vehicle is inside a charging area, else 0.</field>
     </message>
+    <message id="53102" name="LBDSIL_ENERGY_STATUS">
+      <description>Battery energy of this vehicle from the energy ledger, in joules (BATTERY_STATUS only carries whole percent and hectojoules).</description>
+      <field type="uint32_t" name="time_boot_ms" units="ms">Timestamp (time since system boot).</field>
+      <field type="float" name="energy" units="J">Energy left in the battery.</field>
+      <field type="float" name="capacity" units="J">Battery capacity.</field>
+      <field type="uint8_t" name="alive">1 while the vehicle has energy, 0 once it ran dry.</field>
+    </message>
   </messages>
 </mavlink>

@@ -26,7 +26,7 @@ def mav_module(tmp_path_factory):
 
 def test_custom_ids_do_not_collide_with_any_pymavlink_dialect():
     ours = {int(i) for i in re.findall(r'<message id="(\d+)"', dialect.XML.read_text())}
-    assert ours == {53100, 53101}
+    assert ours == {53100, 53101, 53102}
     defs = Path(pymavlink.__file__).parent / "dialects" / "v20"
     for xml in defs.glob("*.xml"):
         if xml.name == "all.xml":

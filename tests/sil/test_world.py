@@ -95,12 +95,22 @@ def test_battery_falls_outside_and_rises_inside_and_failsafe_brings_it_home():
 def test_beacons_report_sensors_in_radio_range():
     sc = make_scenario("uav.count=1", "uav.start_positions_m=[[0,0]]", "sensors.count=3",
                        "sensors.positions_m=[[10,0],[150,0],[300,0]]")
-    world = World(sc, WorldConfig(substeps=2), airborne=True)
+    world = World(sc, WorldConfig(substeps=2, fleet_beacons=False), airborne=True)
     frames = world.step()[0] + world.step()[0]
     beacons = [x for x in parse_all(frames) if x.get_type() == "LBDSIL_SENSOR_BEACON"]
     assert sorted(b.sensor_id for b in beacons) == [0, 1]            # 300 m is out of the 200 m range
     b1 = next(b for b in beacons if b.sensor_id == 1)
     assert (b1.x, b1.y, b1.age) == (0.0, 150.0, 1.0)                 # NED: north 0, east 150; 1 s old
+    m = world.mav.m
+    assert {b.source for b in beacons} == {m.LBDSIL_BEACON_SOURCE_RADIO}
+    # with the fleet's age table (the default) the far sensor comes too, marked FLEET
+    world = World(sc, WorldConfig(substeps=2), airborne=True)
+    msgs = parse_all(world.step()[0] + world.step()[0])
+    src = {b.sensor_id: b.source for b in msgs if b.get_type() == "LBDSIL_SENSOR_BEACON"}
+    assert src == {0: m.LBDSIL_BEACON_SOURCE_RADIO, 1: m.LBDSIL_BEACON_SOURCE_RADIO, 2: m.LBDSIL_BEACON_SOURCE_FLEET}
+    (energy,) = [x for x in msgs if x.get_type() == "LBDSIL_ENERGY_STATUS"]
+    assert energy.energy == pytest.approx(world.state.uav_energy_j[0, 0], rel=1e-7)
+    assert (energy.capacity, energy.alive, energy.time_boot_ms) == (30000.0, 1, 1000)
 
 
 def test_world_config_validation():

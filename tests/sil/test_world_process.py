@@ -123,8 +123,8 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
     while (msg := log.recv_match()) is not None:
         counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
     assert counts["SET_POSITION_TARGET_LOCAL_NED"] == 4 * T          # what the client sent
-    assert counts["HEARTBEAT"] == 4 * T                               # 1 Hz per vehicle, T s
-    assert counts["GLOBAL_POSITION_INT"] == 4 * T * 4    # 10 Hz asked, capped by the 4 sub-steps per slot
+    assert counts["HEARTBEAT"] == 4 * (T + 1)              # 1 Hz per vehicle, T s, plus the start snapshot
+    assert counts["GLOBAL_POSITION_INT"] == 4 * (T * 4 + 1)   # 10 Hz asked, capped by the 4 sub-steps per slot
     assert sum(counts.values()) <= res["tlog_frames"]                 # custom-dialect frames come on top
 
 
