@@ -183,21 +183,6 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_world(args: argparse.Namespace) -> int:
-    from sil.link import LinkConfig
-    from sil.world import WorldConfig
-    from sil.world_process import WorldProcessConfig, run
-    link = LinkConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), session=args.session)
-    cfg = WorldProcessConfig(scenario=args.scenario, overrides=tuple(args.overrides), link=link, clock=args.clock,
-                             duration_s=args.duration, airborne=args.airborne,
-                             world=WorldConfig(seed=args.seed, gps_noise_m=args.gps_noise,
-                                               rates_hz=tuple(_rate(r) for r in args.rate)),
-                             drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, tlog=args.tlog,
-                             gcs=args.gcs)
-    print(json.dumps(run(cfg)))
-    return 0
-
-
 def cmd_experiment(args: argparse.Namespace) -> int:
     from training.experiment import ExperimentConfig, run
     cfg = ExperimentConfig(algos=tuple(args.algos), seeds=tuple(args.seeds), env_steps=args.env_steps,
@@ -206,14 +191,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     summary = run(cfg)
     print(open(f"{args.out}/summary.md").read() if summary else "")
     return 0
-
-
-def _rate(text: str) -> tuple[str, float]:
-    name, _, hz = text.partition("=")
-    try:
-        return name.strip().upper(), float(hz)
-    except ValueError:
-        raise ValueError(f"--rate {text!r}: expected MESSAGE=HZ, e.g. GLOBAL_POSITION_INT=5") from None
 
 
 def _seed_list(text: str) -> list[int]:
@@ -296,25 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("world", help="run the world-model process (emulated autopilots over MAVLink/Zenoh)")
-    _add_scenario_args(p)
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
-    p.add_argument("--session", default="default", help="session name (key expression chunk)")
-    p.add_argument("--clock", default="lockstep", help="lockstep | realtime | x<k>")
-    p.add_argument("--duration", type=float, default=0.0, help="simulated seconds (0 = one episode)")
-    p.add_argument("--airborne", action="store_true", help="start the vehicles in the air in GUIDED")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--gps-noise", type=float, default=0.0, help="std of reported position noise, m")
-    p.add_argument("--drop-rate", type=float, default=0.0)
-    p.add_argument("--latency", type=float, default=0.0, help="s")
-    p.add_argument("--jitter", type=float, default=0.0, help="s")
-    p.add_argument("--tlog", default="", help="telemetry log path")
-    p.add_argument("--gcs", default="", help="ground-station bridge udp:HOST:PORT (MAVProxy, QGroundControl)")
-    p.add_argument("--rate", action="append", default=[], metavar="MESSAGE=HZ",
-                   help="telemetry rate, e.g. --rate GLOBAL_POSITION_INT=5 (0 turns it off; repeatable)")
-    p.set_defaults(func=cmd_world)
+    from lbdsil.cli_sil import add_sil_parsers
+    add_sil_parsers(sub, _add_scenario_args)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
     _add_scenario_args(p)

@@ -99,7 +99,8 @@ def connection_counts(session: zenoh.Session) -> dict[str, int]:
 
 def run_router(cfg: RouterConfig, stop: threading.Event | None = None,
                on_ready: Callable[[dict], None] | None = None) -> dict:
-    """Route until `stop` is set; returns {"zid", "uptime_s", "listen", "max_clients", ...}.
+    """Route until `stop` is set; returns {"zid", "uptime_s", "listen", "max_clients", "max_peers",
+    "max_routers"} (the maxima are sampled every status_every_s, so they stay 0 with status lines off).
 
     `on_ready` is called once with {"zid", "listen"} when the router listens.
     """
