@@ -13,7 +13,7 @@ import numpy as np
 from .dynamics import WorldModel, WorldState, advance_slot, apply_moves, slot_energy_j
 from .observation import (ObservationLayout, encode_global_state, encode_observations, global_state_dim,
                           normalised_sensor_xy)
-from .rewards import RewardParts, compute_rewards
+from .rewards import RewardParts, compute_rewards, staleness_potential
 from .scenario import Scenario
 
 
@@ -61,6 +61,8 @@ class BatchedEnv:
         self._energy_used_j = np.zeros((self.num_envs, self.n_uav))
         self._energy_received_j = np.zeros((self.num_envs, self.n_uav))
         self._min_energy_j = self.world.uav_energy_j.copy()
+        self._shaping = self.scenario.reward.staleness_shaping > 0
+        self._potential = staleness_potential(self.model, self.world) if self._shaping else None
         zeros = np.zeros((self.num_envs, self.n_uav))
         parts = RewardParts(zeros, zeros, zeros, zeros)
         return self._result(parts, extra={})
@@ -76,7 +78,12 @@ class BatchedEnv:
         energy_before = w.uav_energy_j
         new_pos, speed, refused = apply_moves(self.model, w, actions)
         ev = advance_slot(self.model, w, new_pos, speed)
-        parts = compute_rewards(self.model, w, ev, refused, alive_before)
+        shaping = None
+        if self._shaping:   # potential-based: Phi(s') - Phi(s), with Phi = 0 after the last slot
+            last = w.slot >= self.scenario.time.episode_slots
+            after = np.where(last, 0.0, staleness_potential(self.model, w))
+            shaping, self._potential = after - self._potential, after
+        parts = compute_rewards(self.model, w, ev, refused, alive_before, shaping)
         # accumulators are rebound, never updated in place, so earlier infos stay valid without copies
         self._collisions = self._collisions + ev.separation
         self._refusals = self._refusals + refused

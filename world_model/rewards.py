@@ -28,7 +28,18 @@ class RewardParts:
     aoi: np.ndarray          # r_a (B, U)
     penalty: np.ndarray      # r_p (B, U)
     collection: np.ndarray   # r_s (B, U)
-    total: np.ndarray        # alpha r_a + beta r_p + gamma r_s (B, U)
+    total: np.ndarray        # alpha r_a + beta r_p + gamma r_s (+ shaping) (B, U)
+
+
+def staleness_potential(model: WorldModel, state: WorldState) -> np.ndarray:
+    """(B,) Phi of reward.staleness_shaping: -sum_s (age_s / (T t_d))^p d_min(s) / (2 R)."""
+    sc = model.scenario
+    ok = model.sensor_operational(state.slot, state.sensor_energy_j)
+    w = np.where(ok, (state.sensor_age_s / (sc.time.episode_slots * sc.time.slot_s)) ** sc.reward.collection_age_exponent, 0.0)
+    d = np.hypot(*(state.sensor_pos_m[:, :, None, :] - state.uav_pos_m[:, None, :, :]).transpose(3, 0, 1, 2))
+    d = np.where(state.uav_alive[:, None, :], d, np.inf).min(axis=2)          # (B, S) nearest live UAV
+    d = np.where(np.isfinite(d), d, 2 * sc.area.radius_m)
+    return -(w * d).sum(axis=1) / (2 * sc.area.radius_m)
 
 
 def nearest_site_distance_m(model: WorldModel, pos_m: np.ndarray) -> np.ndarray:
@@ -38,7 +49,8 @@ def nearest_site_distance_m(model: WorldModel, pos_m: np.ndarray) -> np.ndarray:
 
 
 def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refused: np.ndarray,
-                    alive_before: np.ndarray) -> RewardParts:
+                    alive_before: np.ndarray, shaping: np.ndarray | None = None) -> RewardParts:
+    """`shaping` (B,): Phi(s') - Phi(s) of this slot, added (weighted) for every live UAV."""
     sc = model.scenario
     rc = sc.reward
     horizon_s = sc.time.episode_slots * sc.time.slot_s
@@ -61,4 +73,6 @@ def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refuse
     r_p = r_p - rc.geofence_penalty * refused - rc.collision_penalty * ev.separation
     r_p = np.where(alive_before, r_p - rc.death_penalty * ev.died, 0.0)
     total = rc.alpha * r_a + rc.beta * r_p + rc.gamma * r_s
+    if shaping is not None and rc.staleness_shaping > 0:
+        total = total + np.where(alive_before, rc.staleness_shaping * shaping[:, None], 0.0)
     return RewardParts(aoi=r_a, penalty=r_p, collection=r_s, total=total)

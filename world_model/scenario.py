@@ -294,6 +294,11 @@ class RewardConfig:
     fresh at once before it gives a signal (0 = off)."""
     aoi_excess_threshold_s: float = 250.0
     """Age above which a sensor adds to the excess term."""
+    staleness_shaping: float = 0.0
+    """Weight of a potential-based shaping term Phi(s') - Phi(s) added to every live UAV's reward,
+    Phi = -sum over operational sensors of (age / (T t_d)) ** collection_age_exponent times the
+    distance of the nearest live UAV / area diameter: flying toward stale sensors pays at once,
+    while the optimum is unchanged (the shaping telescopes). 0 = off."""
     low_energy_fraction: float = 0.2
     """E_phi as a fraction of capacity: below it r_p = -d_c * pen_low_per_m."""
     pen_low_per_m: float = 0.004

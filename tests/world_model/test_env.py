@@ -157,3 +157,20 @@ def test_results_of_earlier_steps_are_not_mutated_by_later_steps():
         np.testing.assert_array_equal(first.info[key], value, err_msg=key)
     np.testing.assert_array_equal(first.obs, obs)
     np.testing.assert_array_equal(first.alive, alive)
+
+
+def test_staleness_shaping_is_potential_based_and_points_at_stale_sensors():
+    T = 40
+    extra = (f"time.episode_slots={T}", "uav.count=1", "uav.start_positions_m=[[0,0]]", "sensors.count=2",
+             "sensors.positions_m=[[300,0],[-100,0]]")
+    shaped = BatchedEnv(make_scenario(*extra, "reward.staleness_shaping=50"), 1)
+    plain = BatchedEnv(make_scenario(*extra), 1)
+    shaped.reset(0), plain.reset(0)
+    diff = []
+    for t in range(T):
+        a = np.array([[2 if t < 20 else 6]])              # 20 slots east, then back west
+        diff.append(float(shaped.step(a).reward[0, 0] - plain.step(a).reward[0, 0]))
+    assert sum(diff) == pytest.approx(0.0, abs=1e-9)       # telescopes: Phi(s_0) = 0 = Phi(s_T)
+    # Phi after slot 1 by hand: ages 1 s, the UAV 5 m east: distances 295 m and 105 m
+    w = (1 / T) ** 2
+    assert diff[0] == pytest.approx(50 * -(w * 295 + w * 105) / 1000, rel=1e-9)
