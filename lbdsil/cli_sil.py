@@ -69,6 +69,20 @@ def cmd_runtime(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_launch(args: argparse.Namespace) -> int:
+    from sil.launch import LaunchConfig, run_launch
+    cfg = LaunchConfig(scenario=args.scenario, overrides=tuple(args.overrides), policy=args.policy, clock=args.clock,
+                       duration_s=args.duration, airborne=args.airborne, gps_noise_m=args.gps_noise,
+                       drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, failsafe=args.failsafe,
+                       gcs=args.gcs, out=args.out, session=args.session, status_every_s=args.status_every,
+                       seed=args.seed)
+    summary = run_launch(cfg, stop_on_signals())
+    keys = ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction", "real_time_factor")
+    print(json.dumps({k: summary[k] for k in keys}))
+    print(f"outputs in {args.out}: summary.json, trajectories.png, session.tlog, runtime-<sysid>.jsonl")
+    return 0 if summary.get("peak_aoi_s") is not None else 1
+
+
 def _add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
@@ -116,6 +130,24 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--max-wall", type=float, default=0.0, help="stop after this many wall seconds (0 = no limit)")
     p.add_argument("--keep-running", action="store_true", help="stay up after the episode ends (for restarts)")
     p.set_defaults(func=cmd_runtime)
+
+    p = sub.add_parser("launch", help="run a SIL session: the world and one runtime process per UAV")
+    add_scenario_args(p)
+    p.add_argument("--policy", default="policies/paper_mappo_tm.lbdpolicy")
+    p.add_argument("--clock", default="x20", help="lockstep | realtime | x<k> (default: %(default)s)")
+    p.add_argument("--duration", type=float, default=0.0, help="simulated seconds (0 = one episode)")
+    p.add_argument("--airborne", action="store_true", help="start in the air (the env's t = 0; parity)")
+    p.add_argument("--gps-noise", type=float, default=0.0, help="m; the runtimes' filter uses the same")
+    p.add_argument("--drop-rate", type=float, default=0.0)
+    p.add_argument("--latency", type=float, default=0.0, help="s")
+    p.add_argument("--jitter", type=float, default=0.0, help="s")
+    p.add_argument("--failsafe", type=float, default=None, help="battery failsafe fraction (0 = off)")
+    p.add_argument("--gcs", default="", help="ground-station bridge udp:HOST:PORT")
+    p.add_argument("--out", default="runs/sil", help="output directory (default: %(default)s)")
+    p.add_argument("--session", default="sil")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--status-every", type=float, default=1.0, help="status view refresh, s (0 = none)")
+    p.set_defaults(func=cmd_launch)
 
     from sil.router import add_router_parser
     add_router_parser(sub)

@@ -176,12 +176,25 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
         clock_wall: dict[int, float] = {}   # slot -> wall time its clock tick went out
         target_delay_s: list[float] = []
 
+        runtime_status: dict[str, dict] = {}
+
         def tick() -> None:
-            """Clock and metrics of the slot that starts now (after the slot's frames)."""
+            """Clock and metrics of the slot that starts now (after the slot's frames). The metrics
+            carry the runtimes' latest status too: a peer that only connects to the world (the
+            launcher's view) does not hear the runtimes directly."""
             clock_wall[world.slot] = time.monotonic()
             link.publish(cfg.link.key("clock"), json.dumps(
                 {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
-            link.publish(cfg.link.key("metrics"), json.dumps(world.metrics()).encode(), JSON_ENCODING)
+            for key, data in status_inbox.drain():
+                m = _RUNTIME_RE.search(key)
+                try:
+                    doc = json.loads(data)
+                except ValueError:
+                    continue
+                if m and isinstance(doc, dict):
+                    runtime_status[m.group(1)] = {k: doc.get(k) for k in ("phase", "slot", "targets_sent", "resets")}
+            link.publish(cfg.link.key("metrics"), json.dumps(world.metrics() | {"runtimes": runtime_status}).encode(),
+                         JSON_ENCODING)
 
         def deliver(u: int, data: bytes) -> None:
             before = world.mav.last_target_ms[u]

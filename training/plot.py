@@ -103,21 +103,30 @@ def trajectories(policy: Policy, scenario: Scenario, out_png: Path, seed: int = 
     while not res.done.all():
         res = env.step(policy.act(env, res))
         paths.append(env.world.uav_pos_m[0].copy())
-    p = np.array(paths)                                   # (T+1, U, 2)
+    title = f"(c) trajectories, {getattr(policy, 'name', '')}; peak AoI {res.info['peak_aoi_s'][0]:.0f} s"
+    return draw_trajectories(scenario, np.array(paths), env.world.sensor_pos_m[0], title, out_png)
+
+
+def draw_trajectories(scenario: Scenario, paths_m: np.ndarray, sensor_pos_m: np.ndarray, title: str,
+                      out_png: Path) -> Path:
+    """UAV paths (T+1, U, 2) over the flight area, charging circle(s) and sensors (also the SIL
+    session's trajectory plot)."""
+    from world_model import WorldModel
+    p = np.asarray(paths_m)
     fig, ax = plt.subplots(figsize=(6, 6))
     area = plt.Circle(scenario.area.center_m, scenario.area.radius_m, fill=False, ls=":", color="grey")
     ax.add_patch(area)
-    for site in env.model.site_pos_m:
+    for site in WorldModel.from_scenario(scenario).site_pos_m:
         ax.add_patch(plt.Circle(site[:2], scenario.laser.charging_radius_m, fill=True, alpha=0.12, color="orange"))
-    s = env.world.sensor_pos_m[0]
+    s = np.asarray(sensor_pos_m)
     ax.scatter(s[:, 0], s[:, 1], marker="^", color="k", s=20, label="IoT sensors")
-    for u in range(env.n_uav):
+    for u in range(p.shape[1]):
         ax.plot(p[:, u, 0], p[:, u, 1], lw=1, label=f"UAV {u}")
     ax.set_aspect("equal")
     r = scenario.area.radius_m
     ax.set_xlim(-r * 1.05, r * 1.05)
     ax.set_ylim(-r * 1.05, r * 1.05)
-    ax.set_title(f"(c) trajectories, {getattr(policy, 'name', '')}; peak AoI {res.info['peak_aoi_s'][0]:.0f} s")
+    ax.set_title(title)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(out_png, dpi=120)

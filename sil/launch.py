@@ -1,0 +1,273 @@
+"""`lbdsil launch`: one SIL session = the world process and one runtime process per UAV.
+
+The launcher spawns every process before it opens its own Zenoh session (never fork after a
+session is open), runtimes first: they connect to the world's endpoint and keep retrying, and the
+world waits (`--wait-for`) until each has announced itself, so nobody misses the start. It then
+shows a status view from the session's metrics and runtime-status keys, and at the end (episode
+over, Ctrl-C or SIGTERM) stops the processes in order (world, then runtimes: SIGTERM, then
+SIGKILL after a grace period) and writes `summary.json`, `trajectories.png`, the .tlog and one
+decision log per UAV into the output directory.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from world_model import load_scenario
+
+from .link import Inbox, FrameLink, LinkConfig, free_tcp_port
+from .world_process import parse_clock, parse_udp
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    scenario: str = "scenarios/paper.toml"
+    """Scenario TOML file."""
+    overrides: tuple[str, ...] = ()
+    """Scenario --set overrides (the runtimes then fly it with --allow-scenario-change)."""
+    policy: str = "policies/paper_mappo_tm.lbdpolicy"
+    """The .lbdpolicy every runtime flies."""
+    clock: str = "x20"
+    """lockstep, realtime or x<k>."""
+    duration_s: float = 0.0
+    """Simulated seconds (0 = one episode)."""
+    airborne: bool = False
+    """Start the vehicles in the air in GUIDED (the batched env's t = 0; needed for parity with
+    `lbdsil evaluate`). Otherwise each runtime arms and takes off."""
+    gps_noise_m: float = 0.0
+    """Std of the reported position noise; the runtimes' filter is told the same."""
+    drop_rate: float = 0.0
+    """Fraction of vehicle frames lost on the link."""
+    latency_s: float = 0.0
+    """Extra delay of vehicle frames."""
+    jitter_s: float = 0.0
+    """Uniform jitter on that delay."""
+    failsafe: float | None = None
+    """Battery failsafe fraction of the emulated autopilots (None = their default, 0 = off)."""
+    gcs: str = ""
+    """Ground-station bridge udp:HOST:PORT."""
+    out: str = "runs/sil"
+    """Output directory."""
+    session: str = "sil"
+    """Zenoh session name (key chunk)."""
+    port: int = 0
+    """TCP port of the world's endpoint on 127.0.0.1 (0 = a free one)."""
+    status_every_s: float = 1.0
+    """Status view refresh (0 = no view)."""
+    grace_s: float = 10.0
+    """Wall seconds a process gets to exit after SIGTERM before SIGKILL."""
+    start_timeout_s: float = 90.0
+    """How long the world waits for every runtime before starting without the missing ones."""
+    seed: int = 0
+    """Seed of the world's noise and impairments."""
+
+    def validate(self) -> "LaunchConfig":
+        parse_clock(self.clock)
+        if self.gcs:
+            parse_udp(self.gcs)
+        if not Path(self.policy).is_file():
+            raise ValueError(f"policy artifact not found: {self.policy}")
+        if not Path(self.scenario).is_file():
+            raise ValueError(f"scenario not found: {self.scenario}")
+        if self.gps_noise_m < 0 or not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0:
+            raise ValueError("gps_noise_m >= 0, drop_rate in [0, 1), latency_s >= 0 and jitter_s >= 0 are required")
+        if self.grace_s <= 0 or self.status_every_s < 0:
+            raise ValueError("grace_s > 0 and status_every_s >= 0 are required")
+        return self
+
+
+def _cli() -> list[str]:
+    return [sys.executable, "-m", "lbdsil.cli"]
+
+
+def world_command(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> list[str]:
+    cmd = _cli() + ["world", "--scenario", cfg.scenario, "--listen", endpoint, "--session", cfg.session,
+                    "--clock", cfg.clock, "--duration", str(cfg.duration_s), "--seed", str(cfg.seed),
+                    "--wait-for", ",".join(str(u + 1) for u in range(n_uav)),
+                    "--start-timeout", str(cfg.start_timeout_s),
+                    "--summary", str(out / "world.json"), "--tlog", str(out / "session.tlog")]
+    for o in cfg.overrides:
+        cmd += ["--set", o]
+    if cfg.airborne:
+        cmd.append("--airborne")
+    if cfg.gps_noise_m:
+        cmd += ["--gps-noise", str(cfg.gps_noise_m)]
+    if cfg.drop_rate:
+        cmd += ["--drop-rate", str(cfg.drop_rate)]
+    if cfg.latency_s or cfg.jitter_s:
+        cmd += ["--latency", str(cfg.latency_s), "--jitter", str(cfg.jitter_s)]
+    if cfg.failsafe is not None:
+        cmd += ["--failsafe", str(cfg.failsafe)]
+    if cfg.gcs:
+        cmd += ["--gcs", cfg.gcs]
+    return cmd
+
+
+def runtime_command(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> list[str]:
+    cmd = _cli() + ["runtime", "--policy", cfg.policy, "--sysid", str(sysid), "--connect", endpoint,
+                    "--session", cfg.session, "--fix-sigma", str(cfg.gps_noise_m),
+                    "--battery-sigma", "0" if not cfg.gps_noise_m else "300",
+                    "--log", str(out / f"runtime-{sysid}.jsonl")]
+    if cfg.overrides:
+        cmd += ["--scenario", cfg.scenario, "--allow-scenario-change"]
+        for o in cfg.overrides:
+            cmd += ["--set", o]
+    return cmd
+
+
+class Proc:
+    """A child process with its output in the run directory."""
+
+    def __init__(self, name: str, cmd: list[str], out: Path):
+        self.name, self.cmd = name, cmd
+        self.stdout = open(out / f"{name}.out", "w")
+        self.stderr = open(out / f"{name}.err", "w")
+        # own process group: a Ctrl-C in the terminal reaches the launcher only, which then stops
+        # the children in order
+        self.p = subprocess.Popen(cmd, stdout=self.stdout, stderr=self.stderr, start_new_session=True,
+                                  env=os.environ | {"PYTHONUNBUFFERED": "1"})
+
+    @property
+    def running(self) -> bool:
+        return self.p.poll() is None
+
+    def stop(self, grace_s: float) -> int:
+        if self.running:
+            self.p.terminate()
+            try:
+                self.p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        self.stdout.close()
+        self.stderr.close()
+        return self.p.returncode
+
+
+def _last_json_line(path: Path) -> dict | None:
+    try:
+        lines = [ln for ln in path.read_text().splitlines() if ln.startswith("{")]
+        return json.loads(lines[-1]) if lines else None
+    except (OSError, ValueError):
+        return None
+
+
+def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
+    if not metrics:
+        return "waiting for the world ..."
+    lines = [f"slot {metrics['slot']:>4}  peak AoI {metrics['peak_aoi_s']:6.1f} s  mean AoI {metrics['mean_aoi_s']:6.1f} s"
+             f"  oldest {metrics['max_age_s']:6.1f} s  dead {metrics['dead_uavs']}  collisions {metrics['collisions']}"]
+    for v in metrics["uavs"]:
+        rt = runtimes.get(v["sysid"], {})
+        lines.append(f"  UAV {v['sysid']}: {v['mode']:<9} battery {v['battery_fraction']:6.1%}  "
+                     f"pos ({v['pos_m'][0]:7.1f}, {v['pos_m'][1]:7.1f}) m  alt {v['alt_m']:5.1f} m"
+                     f"{'  charging' if v['charging'] else '          '}  runtime {rt.get('phase', '-')}")
+    return "\n".join(lines)
+
+
+def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_started=None) -> dict:
+    """Run one session; returns the summary (also written to out/summary.json)."""
+    cfg.validate()
+    stop = stop or threading.Event()
+    sc = load_scenario(cfg.scenario, cfg.overrides)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    port = cfg.port or free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    n = sc.uav.count
+    started = time.monotonic()
+    runtimes = {u + 1: Proc(f"runtime-{u + 1}", runtime_command(cfg, endpoint, u + 1, out), out) for u in range(n)}
+    world = Proc("world", world_command(cfg, endpoint, n, out), out)
+    procs = [world, *runtimes.values()]
+    if on_started:
+        on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
+    (out / "pids.json").write_text(json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()},
+                                               "endpoint": endpoint}))
+    exits: dict[str, int | None] = {}
+    gone: dict[int, float] = {}
+    metrics, statuses = None, {}
+    link = LinkConfig(connect=(endpoint,), session=cfg.session)
+    try:
+        with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
+            fl = FrameLink(session, link)
+            inbox = Inbox()
+            fl.subscribe(link.key("metrics"), inbox)
+            last_view = 0.0
+            try:
+                while not stop.is_set() and world.running:
+                    for key, data in inbox.drain():
+                        try:
+                            doc = json.loads(data)
+                        except ValueError:
+                            continue
+                        if key.endswith("/metrics") and isinstance(doc, dict):
+                            metrics = doc
+                            statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
+                    for sysid, p in runtimes.items():
+                        if not p.running and sysid not in gone:
+                            gone[sysid] = time.monotonic() - started
+                    now = time.monotonic()
+                    if cfg.status_every_s and now - last_view >= cfg.status_every_s:
+                        view = render_status(metrics, statuses)
+                        if sys.stdout.isatty():
+                            sys.stdout.write("\x1b[2J\x1b[H" + view + "\n")
+                        else:
+                            print(view, flush=True)
+                        last_view = now
+                    time.sleep(0.05)
+            finally:
+                fl.close()
+    finally:
+        exits["world"] = world.stop(cfg.grace_s)
+        deadline = time.monotonic() + cfg.grace_s   # runtimes leave by themselves at the episode end
+        for sysid, p in runtimes.items():
+            while p.running and time.monotonic() < deadline:
+                time.sleep(0.05)
+            exits[f"runtime-{sysid}"] = p.stop(cfg.grace_s)
+    return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set())
+
+
+def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool) -> dict:
+    world = {}
+    try:
+        world = json.loads((out / "world.json").read_text())
+    except (OSError, ValueError):
+        pass
+    trajectory = world.pop("trajectory_m", None)
+    rts = {sysid: _last_json_line(out / f"runtime-{sysid}.out") for sysid in range(1, sc.uav.count + 1)}
+    lat = [r["decision_latency_us"] for r in rts.values() if r]
+    summary = {
+        "scenario": sc.name, "policy": cfg.policy, "clock": cfg.clock, "interrupted": interrupted,
+        **{k: world.get(k) for k in ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction",
+                                     "energy_used_j", "energy_received_j", "geofence_refusals", "real_time_factor",
+                                     "slots", "sim_time_s", "lockstep_timeouts", "command_latency_us", "events")},
+        "messages": {"sent": world.get("frames_out"), "received": world.get("frames_in"), "dropped": world.get("dropped"),
+                     "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},
+        "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),
+                                "p99_max": max((x["p99"] for x in lat), default=None)},
+        "runtimes": rts, "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
+        "exit_codes": exits, "wall_time_s": round(wall_s, 2),
+        "outputs": {"summary": str(out / "summary.json"), "tlog": str(out / "session.tlog"),
+                    "trajectories": str(out / "trajectories.png") if trajectory else None,
+                    "decision_logs": [str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1)]},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if trajectory:
+        from training.plot import draw_trajectories
+        from world_model import WorldModel
+        sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.seed)
+        peak = summary["peak_aoi_s"]
+        title = f"SIL session ({cfg.clock}); peak AoI {peak:.0f} s" if isinstance(peak, (int, float)) and math.isfinite(peak) else "SIL session"
+        draw_trajectories(sc, np.array(trajectory), sensors, title, out / "trajectories.png")
+    return summary
