@@ -64,7 +64,8 @@ def cmd_runtime(args: argparse.Namespace) -> int:
     cfg = RuntimeProcessConfig(policy=args.policy, sysid=args.sysid, link=_link(args), mavlink=args.mavlink,
                                scenario=args.scenario or "", overrides=tuple(args.overrides),
                                allow_scenario_change=args.allow_scenario_change, runtime=rt, log=args.log,
-                               max_wall_s=args.max_wall, exit_at_end=not args.keep_running)
+                               max_wall_s=args.max_wall, exit_at_end=not args.keep_running,
+                               resume_fraction=args.resume_battery)
     print(json.dumps(run(cfg, stop_on_signals())))
     return 0
 
@@ -129,6 +130,8 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--log", default="", help="decision log (JSON lines)")
     p.add_argument("--max-wall", type=float, default=0.0, help="stop after this many wall seconds (0 = no limit)")
     p.add_argument("--keep-running", action="store_true", help="stay up after the episode ends (for restarts)")
+    p.add_argument("--resume-battery", type=float, default=0.4,
+                   help="after a failsafe RTL, take GUIDED back above this battery fraction")
     p.set_defaults(func=cmd_runtime)
 
     p = sub.add_parser("launch", help="run a SIL session: the world and one runtime process per UAV")
@@ -139,8 +142,8 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--airborne", action="store_true", help="start in the air (the env's t = 0; parity)")
     p.add_argument("--gps-noise", type=float, default=0.0, help="m; the runtimes' filter uses the same")
     p.add_argument("--drop-rate", type=float, default=0.0)
-    p.add_argument("--latency", type=float, default=0.0, help="s")
-    p.add_argument("--jitter", type=float, default=0.0, help="s")
+    p.add_argument("--latency", type=float, default=0.0, help="link delay, simulated s")
+    p.add_argument("--jitter", type=float, default=0.0, help="simulated s")
     p.add_argument("--failsafe", type=float, default=None, help="battery failsafe fraction (0 = off)")
     p.add_argument("--gcs", default="", help="ground-station bridge udp:HOST:PORT")
     p.add_argument("--out", default="runs/sil", help="output directory (default: %(default)s)")

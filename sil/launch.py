@@ -50,9 +50,10 @@ class LaunchConfig:
     drop_rate: float = 0.0
     """Fraction of vehicle frames lost on the link."""
     latency_s: float = 0.0
-    """Extra delay of vehicle frames."""
+    """Extra delay of vehicle frames in simulated seconds (the world gets it in wall seconds:
+    divided by k for a clock x<k>)."""
     jitter_s: float = 0.0
-    """Uniform jitter on that delay."""
+    """Uniform jitter on that delay, simulated seconds."""
     failsafe: float | None = None
     """Battery failsafe fraction of the emulated autopilots (None = their default, 0 = off)."""
     gcs: str = ""
@@ -106,7 +107,8 @@ def world_command(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> li
     if cfg.drop_rate:
         cmd += ["--drop-rate", str(cfg.drop_rate)]
     if cfg.latency_s or cfg.jitter_s:
-        cmd += ["--latency", str(cfg.latency_s), "--jitter", str(cfg.jitter_s)]
+        factor = parse_clock(cfg.clock) or 1.0   # lockstep: take the values as wall seconds
+        cmd += ["--latency", str(cfg.latency_s / factor), "--jitter", str(cfg.jitter_s / factor)]
     if cfg.failsafe is not None:
         cmd += ["--failsafe", str(cfg.failsafe)]
     if cfg.gcs:
@@ -119,6 +121,8 @@ def runtime_command(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> 
                     "--session", cfg.session, "--fix-sigma", str(cfg.gps_noise_m),
                     "--battery-sigma", "0" if not cfg.gps_noise_m else "300",
                     "--log", str(out / f"runtime-{sysid}.jsonl")]
+    if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
+        cmd += ["--resume-battery", str(min(cfg.failsafe + 0.15, 0.95))]
     if cfg.overrides:
         cmd += ["--scenario", cfg.scenario, "--allow-scenario-change"]
         for o in cfg.overrides:

@@ -406,6 +406,7 @@ class Pilot:
             self.log.write(json.dumps({
                 "slot": slot, "t_s": now_s, "kind": cmd.kind, "action": cmd.action, "reason": cmd.reason,
                 "target_m": None if cmd.target_m is None else [round(float(v), 4) for v in cmd.target_m],
+                "battery_fraction": None if math.isnan(self.battery_fraction) else round(self.battery_fraction, 4),
                 "latency_us": round(self.latency_us[-1], 1)}) + "\n")
 
     def _target(self, cmd: Command) -> None:

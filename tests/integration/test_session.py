@@ -1,0 +1,208 @@
+"""The SIL stack as separate processes on loopback: launcher, world, one runtime per UAV.
+
+Every process a test starts is stopped by it (also on failure); all traffic is on 127.0.0.1.
+"""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sil.link import free_tcp_port
+from tests.conftest import ROOT, make_scenario
+from training.evaluate import evaluate
+from training.loading import load_policy
+from world_model import BatchedEnv
+
+POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
+SCENARIO = str(ROOT / "scenarios" / "paper.toml")
+CLI = [sys.executable, "-m", "lbdsil.cli"]
+
+
+class Procs:
+    """Processes of one test: stopped (SIGTERM, then SIGKILL) whatever happens."""
+
+    def __init__(self, tmp: Path):
+        self.tmp, self.procs = tmp, []
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        out = open(self.tmp / f"{name}.log", "w")
+        p = subprocess.Popen(CLI + args, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True,
+                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
+        self.procs.append(p)
+        return p
+
+    def stop(self, p: subprocess.Popen, sig=signal.SIGTERM, timeout_s: float = 15.0) -> int:
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        return p.returncode
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.procs:
+            self.stop(p, timeout_s=10.0)
+
+
+def wait_for(cond, timeout_s: float, what: str, every_s: float = 0.1):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        got = cond()
+        if got:
+            return got
+        time.sleep(every_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def decisions(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue      # a line being written
+        if "slot" in row:
+            rows.append(row)
+    return rows
+
+
+def launch(procs: Procs, out: Path, *extra: str) -> subprocess.Popen:
+    return procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", POLICY, "--out", str(out),
+                                  "--status-every", "0", *extra])
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """`lbdsil evaluate` of the shipped policy and the env's trajectory (seed 0)."""
+    sc = make_scenario()
+    report = evaluate(load_policy(POLICY, sc), sc, episodes=1)
+    policy = load_policy(POLICY, sc)
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    policy.reset(env)
+    paths = [env.world.uav_pos_m[0].copy()]
+    while not res.done.all():
+        res = env.step(policy.act(env, res))
+        paths.append(env.world.uav_pos_m[0].copy())
+    return report, np.array(paths)
+
+
+@pytest.fixture(scope="module")
+def lockstep(tmp_path_factory, reference):
+    tmp = tmp_path_factory.mktemp("lockstep")
+    with Procs(tmp) as procs:
+        p = launch(procs, tmp / "run", "--clock", "lockstep", "--airborne", "--failsafe", "0")
+        assert p.wait(240) == 0, (tmp / "launch.log").read_text()[-2000:]
+    return json.loads((tmp / "run" / "summary.json").read_text()), tmp / "run"
+
+
+def test_lockstep_session_equals_evaluate_exactly(lockstep, reference):
+    summary, run = lockstep
+    report, paths = reference
+    assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
+    assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
+    assert summary["dead_uavs"] == report["dead_uavs"] and summary["collisions"] == report["collisions"]
+    assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 600
+    world = json.loads((run / "world.json").read_text())
+    np.testing.assert_array_equal(np.array(world["trajectory_m"]), paths.round(6))
+    assert all(summary["exit_codes"][k] == 0 for k in summary["exit_codes"])
+    for name in ("session.tlog", "trajectories.png", "runtime-1.jsonl"):
+        assert (run / name).stat().st_size > 0
+    assert len(decisions(run / "runtime-3.jsonl")) == 600
+    for key in ("energy_used_j", "energy_received_j", "min_battery_fraction", "geofence_refusals", "real_time_factor"):
+        assert summary[key] is not None, key
+    assert summary["messages"]["sent"] > 0 and summary["messages"]["received"] == 4 * 600
+    assert summary["command_latency_us"]["samples"] == 4 * 600
+
+
+def test_accelerated_session_with_noise_loss_and_latency_stays_close(tmp_path, lockstep):
+    with Procs(tmp_path) as procs:
+        p = launch(procs, tmp_path / "run", "--clock", "x20", "--airborne", "--failsafe", "0", "--gps-noise", "2",
+                   "--drop-rate", "0.05", "--latency", "0.05", "--seed", "1")
+        assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-2000:]
+    noisy = json.loads((tmp_path / "run" / "summary.json").read_text())
+    clean = lockstep[0]
+    print(f"peak AoI noisy {noisy['peak_aoi_s']} s vs lockstep {clean['peak_aoi_s']} s; "
+          f"mean AoI {noisy['mean_aoi_s']:.1f} vs {clean['mean_aoi_s']:.1f} s; dropped {noisy['messages']['dropped']}")
+    assert abs(noisy["peak_aoi_s"] - clean["peak_aoi_s"]) <= 0.10 * clean["peak_aoi_s"]
+    assert noisy["messages"]["dropped"] > 0 and noisy["dead_uavs"] == 0
+
+
+def test_killed_runtime_vehicle_holds_fails_safe_home_and_rejoins_after_restart(tmp_path):
+    run = tmp_path / "run"
+    with Procs(tmp_path) as procs:
+        # failsafe at 45 % of a battery that starts at 60 %: a hovering vehicle outside the
+        # charging area gets there within about a minute of simulated time
+        p = launch(procs, run, "--clock", "x20", "--airborne", "--failsafe", "0.45", "--duration", "400")
+        pids = wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
+                        60, "the launcher's pid file")
+        log2 = run / "runtime-2.jsonl"
+
+        def out_of_charging_area():
+            rows = decisions(log2)
+            return rows and rows[-1]["target_m"] and math.hypot(*rows[-1]["target_m"]) > 280 and rows[-1]["slot"] > 20
+        wait_for(out_of_charging_area, 120, "UAV 2 outside the charging area")
+        os.kill(pids["runtimes"]["2"], signal.SIGKILL)
+        killed_at = decisions(log2)[-1]["slot"]
+        others_before = len(decisions(run / "runtime-1.jsonl"))
+        wait_for(lambda: len(decisions(run / "runtime-1.jsonl")) > others_before + 40, 60, "UAV 1 to keep flying")
+        # restart it: it finds its vehicle in RTL (failsafe), follows it, takes GUIDED back once charged
+        log2b = tmp_path / "runtime-2-again.jsonl"
+        procs.start("runtime-2-again", ["runtime", "--policy", POLICY, "--sysid", "2", "--connect", pids["endpoint"],
+                                        "--session", "sil", "--fix-sigma", "0", "--battery-sigma", "0",
+                                        "--resume-battery", "0.5", "--log", str(log2b)])
+        wait_for(lambda: len(decisions(log2b)) > 5, 120, "the restarted runtime to fly again")
+        assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-2000:]
+    summary = json.loads((run / "summary.json").read_text())
+    assert "2" in summary["runtime_lost_at_wall_s"] and summary["exit_codes"]["runtime-2"] != 0
+    texts = [e["text"] for e in summary["events"] if e["sysid"] == 2]
+    assert any("failsafe" in t for t in texts), summary["events"]
+    world = json.loads((run / "world.json").read_text())
+    path2 = np.array(world["trajectory_m"])[:, 1]
+    held = path2[killed_at + 1: killed_at + 5]
+    assert np.ptp(held, axis=0).max() < 1.0              # it held where it was after the kill
+    assert min(np.hypot(*p) for p in path2[killed_at + 5:]) <= 250.0   # ... then RTL into the charging area
+    assert decisions(log2b)[0]["slot"] > killed_at and summary["dead_uavs"] == 0
+
+
+def test_runtimes_started_before_the_world_connect_and_survive_a_world_restart(tmp_path):
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    logs = [tmp_path / f"rt{u}.jsonl" for u in (1, 2, 3, 4)]
+    world_args = ["world", "--scenario", SCENARIO, "--listen", ep, "--session", "rs", "--clock", "x20",
+                  "--airborne", "--failsafe", "0", "--wait-for", "1,2,3,4", "--duration", "120"]
+    with Procs(tmp_path) as procs:
+        rts = [procs.start(f"rt{u}", ["runtime", "--policy", POLICY, "--sysid", str(u), "--connect", ep,
+                                      "--session", "rs", "--fix-sigma", "0", "--battery-sigma", "0",
+                                      "--keep-running", "--log", str(logs[u - 1])]) for u in (1, 2, 3, 4)]
+        time.sleep(3)                      # no world yet: the runtimes wait
+        assert all(p.poll() is None for p in rts) and not any(decisions(lg) for lg in logs)
+        world = procs.start("world1", world_args)
+        wait_for(lambda: all(len(decisions(lg)) > 30 for lg in logs), 90, "every runtime to fly")
+        procs.stop(world)                  # the world goes away mid-mission ...
+        before = [len(decisions(lg)) for lg in logs]
+        time.sleep(2)
+        procs.start("world2", world_args)  # ... and comes back from t = 0
+        wait_for(lambda: all(len(decisions(lg)) > n + 30 for lg, n in zip(logs, before)), 90,
+                 "every runtime to fly in the new world")
+        for lg, n in zip(logs, before):
+            after = decisions(lg)[n:]
+            assert after[0]["slot"] < 5                  # it follows the new world's clock from its start
+            events = [json.loads(x).get("event", "") for x in lg.read_text().splitlines() if '"event"' in x]
+            assert any(e.startswith("reset") or e == "link lost" for e in events), events
+        assert all(p.poll() is None for p in rts)        # nobody died of it
