@@ -23,6 +23,7 @@ demo: install
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:greedy --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:tour --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --episodes 1
+	$(BIN)/lbdsil launch --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --clock x20 --out runs/sil-demo
 
 test: install
 	$(BIN)/python -m pytest
