@@ -48,7 +48,7 @@ def cmd_world(args: argparse.Namespace) -> int:
                                                rates_hz=tuple(_rate(r) for r in args.rate)),
                              drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, tlog=args.tlog,
                              gcs=args.gcs, wait_for=tuple(args.wait_for), start_timeout_s=args.start_timeout,
-                             summary=args.summary)
+                             summary=args.summary, lockstep_timeout_s=args.lockstep_timeout)
     report = run(cfg, stop_on_signals())
     report.pop("trajectory_m", None)   # in --summary; too long for the terminal
     print(json.dumps(report))
@@ -112,6 +112,8 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--wait-for", type=_sysids, default=[], metavar="SYSIDS",
                    help="runtimes (system ids, e.g. 1,2,3,4) to wait for before the first slot")
     p.add_argument("--start-timeout", type=float, default=60.0, help="s to wait for --wait-for")
+    p.add_argument("--lockstep-timeout", type=float, default=2.0,
+                   help="lockstep: wall s to wait for a missing target before running the slot anyway")
     p.add_argument("--summary", default="", help="write the summary JSON (with trajectories) here")
     p.set_defaults(func=cmd_world)
 

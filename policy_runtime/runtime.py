@@ -123,6 +123,16 @@ class PolicyRuntime:
         self.heard_t[:] = -np.inf
         self.fleet_alive[:] = False
 
+    def warm_up(self) -> None:
+        """Run the encoder and the actor once on a blank picture, then forget it: the first real
+        decision must not pay for the encoder's JIT compilation or the backend's first call (a
+        lockstep world would time out on it)."""
+        saved = (self.fleet_pos.copy(), self.fleet_energy.copy(), self.fleet_alive.copy())
+        self.step(encode_observations(self.layout, *saved, np.array([0]), self.sensor_pos, self.sensor_age,
+                                      self.sensor_ok, agent_index=self.agent_index,
+                                      sensor_known=np.zeros((1, 1, self.sensor_age.shape[1]), dtype=bool)))
+        self.reset_memory()
+
     # --- inputs -------------------------------------------------------------------------------
     def on_fix(self, t_s: float, pos_m, vel_mps=None) -> bool:
         """A position fix; False if the gate refused it (NaN, out of order, beyond physical speed)."""

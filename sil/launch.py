@@ -96,7 +96,7 @@ def world_command(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> li
     cmd = _cli() + ["world", "--scenario", cfg.scenario, "--listen", endpoint, "--session", cfg.session,
                     "--clock", cfg.clock, "--duration", str(cfg.duration_s), "--seed", str(cfg.seed),
                     "--wait-for", ",".join(str(u + 1) for u in range(n_uav)),
-                    "--start-timeout", str(cfg.start_timeout_s),
+                    "--start-timeout", str(cfg.start_timeout_s), "--lockstep-timeout", "5",
                     "--summary", str(out / "world.json"), "--tlog", str(out / "session.tlog")]
     for o in cfg.overrides:
         cmd += ["--set", o]

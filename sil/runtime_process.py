@@ -167,6 +167,7 @@ class Pilot:
         self.artifact = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change)
         self.sc = self.artifact.scenario
         self.rt = PolicyRuntime(self.artifact, cfg.sysid - 1, cfg.runtime)
+        self.rt.warm_up()          # before we announce ourselves to the world's start gate
         self.m = dialect.load()
         self.mav = self.m.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.parser = new_parser(self.m)

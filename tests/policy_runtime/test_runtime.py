@@ -216,3 +216,10 @@ def test_backend_choice_and_errors(tmp_path):
         PolicyRuntime(art, 0, RuntimeConfig(backend="onnxruntime"))
     with pytest.raises(ValueError, match="runtime.backend = 'tensorrt'"):
         PolicyRuntime(art, 0, RuntimeConfig(backend="tensorrt"))
+
+
+def test_warm_up_leaves_no_trace():
+    sc = make_scenario()
+    rt = PolicyRuntime(load_artifact(SHIPPED, sc), 0, NOISE_FREE)
+    rt.warm_up()
+    assert rt.step.state_norm() == 0 and rt.status()["decisions"] == 0 and not rt.est.initialised
