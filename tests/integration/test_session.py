@@ -186,7 +186,7 @@ def test_killed_runtime_vehicle_holds_fails_safe_home_and_rejoins_after_restart(
     assert any("failsafe" in t for t in texts), summary["events"]
     world = json.loads((run / "world.json").read_text())
     path2 = np.array(world["trajectory_m"])[:, 1]
-    held = path2[killed_at + 1: killed_at + 5]
+    held = path2[killed_at + 2: killed_at + 6]           # (a last target may have left before the kill)
     assert np.ptp(held, axis=0).max() < 1.0              # it held where it was after the kill
     assert min(np.hypot(*p) for p in path2[killed_at + 5:]) <= 250.0   # ... then RTL into the charging area
     assert decisions(log2b)[0]["slot"] > killed_at and summary["dead_uavs"] == 0
