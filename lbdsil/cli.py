@@ -105,7 +105,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(algo=args.algo, scenario=args.scenario, overrides=tuple(args.overrides),
                       algo_overrides=tuple(args.algo_overrides), env_steps=args.env_steps, seed=args.seed,
                       out=args.out, resume=args.resume, eval_every=args.eval_every, threads=args.threads,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, warm_start=args.warm_start,
+                      warm_start_rounds=args.warm_start_rounds)
     report = run(cfg)
     print(json.dumps(report))
     return 0
@@ -233,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-every", type=int, default=5, help="evaluate every N iterations")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--warm-start", default="", metavar="TEACHER",
+                   help="imitate an observation-only teacher first (heuristic:lead; PPO learners)")
+    p.add_argument("--warm-start-rounds", type=int, default=4, help="DAgger rounds of --warm-start")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("experiment", help="train every algorithm x seed at one budget, evaluate, summarise")

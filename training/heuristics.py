@@ -199,9 +199,56 @@ class TourPlanner(_Planner):
         return actions
 
 
-def make_heuristic(name: str) -> _Planner:
-    planners = {"greedy": GreedyPlanner, "tour": TourPlanner}
+class LeadGreedy:
+    """Greedy on the local observation only (layout v3 with `observation.stale_lead`): fly to the
+    stale-block sensor with the highest age - travel_weight * travel time among those this UAV
+    is the nearest to (lead > 0), else the stalest; head home while the energy left only covers
+    the way back plus a reserve, charge to `resume_fraction`. Everything it uses is in the
+    observation, so an actor can imitate it exactly (the warm start of training/imitation.py)."""
+
+    name = "heuristic:lead"
+
+    def __init__(self, travel_weight: float = 1.0, reserve_fraction: float = 0.08, resume_fraction: float = 0.95):
+        self.travel_weight, self.reserve, self.resume = travel_weight, reserve_fraction, resume_fraction
+
+    def reset(self, env: BatchedEnv) -> None:
+        lay = env.layout
+        if not lay.stale_lead or lay.stale_sensors < 1:
+            raise ValueError("heuristic:lead needs observation.stale_lead = true and stale_sensors >= 1")
+        names = {n: i for i, n in enumerate(lay.feature_names())}
+        self.ix = names
+        M = lay.stale_sensors
+        self.cols = {f: np.array([names[f"stale{j}.{f}"] for j in range(M)]) for f in ("dx", "dy", "age", "dist", "present", "lead")}
+        sc = env.scenario
+        self.R, self.Rc, self.H = lay.area_radius_m, lay.charging_radius_m, lay.episode_slots * lay.slot_s
+        self.v = sc.uav.speed_mps
+        self.j_per_m = env.model.move_power_w / sc.uav.speed_mps / sc.uav.capacity_j   # capacity fraction per metre
+        self.charging = np.zeros((env.num_envs, env.n_uav), dtype=bool)
+
+    def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
+        return self.act_on(res.obs)
+
+    def act_on(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (B, U) from observations (B, U, D) alone."""
+        ix, c = self.ix, self.cols
+        energy = obs[..., ix["own.energy"]]
+        inside = obs[..., ix["charge.inside"]] > 0
+        home_m = np.maximum(obs[..., ix["charge.boundary_dist"]], 0.0) * self.Rc
+        need = home_m * self.j_per_m + self.reserve
+        self.charging = np.where(self.charging, ~(inside & (energy >= self.resume)), energy <= need + 0.02)
+        score = obs[..., c["age"]] * self.H - self.travel_weight * obs[..., c["dist"]] * 2 * self.R / self.v
+        score = np.where(obs[..., c["lead"]] > 0, score, score - 1e4)        # mine first
+        score = np.where(obs[..., c["present"]] > 0, score, -np.inf)
+        best = np.argmax(score, axis=-1)
+        to_sensor = np.stack([np.take_along_axis(obs[..., c[f]], best[..., None], -1)[..., 0] for f in ("dx", "dy")], -1)
+        to_site = np.stack([obs[..., ix["charge.site_dx"]], obs[..., ix["charge.site_dy"]]], -1)
+        target = np.where(self.charging[..., None] | ~np.isfinite(score.max(-1))[..., None], to_site, to_sensor)
+        return heading_action(target)
+
+
+def make_heuristic(name: str):
+    planners = {"greedy": GreedyPlanner, "tour": TourPlanner, "lead": LeadGreedy}
     key = name.split(":", 1)[1] if name.startswith("heuristic:") else name
     if key not in planners:
-        raise ValueError(f"unknown heuristic {name!r}: choose heuristic:greedy or heuristic:tour")
+        raise ValueError(f"unknown heuristic {name!r}: choose heuristic:greedy, heuristic:tour or heuristic:lead")
     return planners[key]()

@@ -11,6 +11,7 @@ import csv
 import dataclasses
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +57,10 @@ class TrainConfig:
     """torch CPU threads (0 = torch's default)."""
     progress: bool = True
     """Show a progress bar."""
+    warm_start: str = ""
+    """Imitate this observation-only teacher before PPO (e.g. heuristic:lead; '' = none; PPO learners)."""
+    warm_start_rounds: int = 4
+    """DAgger rounds of the warm start."""
 
     def validate(self) -> "TrainConfig":
         if self.env_steps < 1:
@@ -118,6 +123,17 @@ def run(cfg: TrainConfig) -> dict:
                                                  dataclasses.asdict(algo_cfg), "scenario": scenario.to_dict()},
                                                 indent=2))
     eval_env = BatchedEnv(scenario, cfg.eval_episodes)
+    if cfg.warm_start and not cfg.resume:
+        from .imitation import ImitationConfig, warm_start
+        if not hasattr(learner, "chunk"):
+            raise ValueError(f"--warm-start works with the PPO learners (mappo-tm, mappo), not {cfg.algo}")
+        info = warm_start(learner, ImitationConfig(teacher=cfg.warm_start, rounds=cfg.warm_start_rounds), cfg.seed,
+                          log=lambda text: print(text, file=sys.stderr))
+        eps = run_episodes(learner.policy(True), eval_env, 10_000)
+        best = {"peak": float(np.mean([e.peak_aoi_s for e in eps])), "deaths": float(np.mean([e.dead_uavs for e in eps])),
+                "mean": float(np.mean([e.mean_aoi_s for e in eps]))}
+        (out / "warm_start.json").write_text(json.dumps(info | {"eval_after": best}, indent=2))
+        save_checkpoint(out / "best.pt", cfg.algo, learner, scenario, {"best": best})
     jsonl = open(out / "metrics.jsonl", "a")
     csv_file, writer = None, None
     start = time.perf_counter()

@@ -1,0 +1,30 @@
+"""The observation-only teacher and the imitation warm start."""
+
+import numpy as np
+import pytest
+
+from tests.conftest import make_scenario
+from training.evaluate import evaluate
+from training.heuristics import make_heuristic
+from training.imitation import ImitationConfig, warm_start
+from training.registry import make_learner
+
+LEAD = ("observation.stale_lead=true", "observation.stale_sensors=8")
+
+
+def test_lead_greedy_uses_only_the_observation_and_keeps_every_uav_alive():
+    sc = make_scenario(*LEAD)
+    report = evaluate(make_heuristic("heuristic:lead"), sc, episodes=1, layout_seeds=(0, 101))
+    assert report["dead_uavs"] == 0
+    assert max(report["peak_aoi_s"]["per_episode"]) < 450          # it visits every sensor (600 = never)
+    with pytest.raises(ValueError, match="needs observation.stale_lead"):
+        evaluate(make_heuristic("heuristic:lead"), make_scenario(), episodes=1)
+
+
+def test_warm_start_teaches_the_actor_the_teacher():
+    sc = make_scenario(*LEAD, "time.episode_slots=50")
+    learner, _ = make_learner("mappo-tm", sc, {"num_envs": 4, "chunk_len": 25}, seed=0)
+    info = warm_start(learner, ImitationConfig(rounds=2, epochs=60), log=lambda _: None)
+    assert info["agreement"] > 0.5                                  # chance is 1/8
+    with pytest.raises(ValueError, match="cannot be imitated exactly"):
+        warm_start(learner, ImitationConfig(teacher="heuristic:greedy"))
