@@ -218,3 +218,45 @@ def test_runtimes_started_before_the_world_connect_and_survive_a_world_restart(t
             events = [json.loads(x).get("event", "") for x in lg.read_text().splitlines() if '"event"' in x]
             assert any(e.startswith("reset") or e == "link lost" for e in events), events
         assert all(p.poll() is None for p in rts)        # nobody died of it
+
+
+def test_launcher_stops_every_process_on_sigterm(tmp_path):
+    run = tmp_path / "run"
+    with Procs(tmp_path) as procs:
+        p = launch(procs, run, "--clock", "x5", "--airborne")
+        pids = wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
+                        60, "the launcher's pid file")
+        wait_for(lambda: len(decisions(run / "runtime-1.jsonl")) > 3, 90, "the mission to start")
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(60) == 0
+    children = [pids["world"], *pids["runtimes"].values()]
+    alive = []
+    for pid in children:
+        try:
+            os.kill(pid, 0)
+            alive.append(pid)
+        except ProcessLookupError:
+            pass
+    assert not alive, f"orphans: {alive}"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["interrupted"] and 0 < summary["slots"] < 600 and summary["peak_aoi_s"] is not None
+
+
+def test_runtime_flies_over_mavlink_udp_through_the_gcs_bridge(tmp_path):
+    udp = free_tcp_port()                  # a free port number for the UDP link
+    log = tmp_path / "rt1.jsonl"
+    summary = tmp_path / "world.json"
+    with Procs(tmp_path) as procs:
+        rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udp:127.0.0.1:{udp}",
+                                 "--fix-sigma", "0", "--battery-sigma", "0", "--keep-running", "--log", str(log)])
+        time.sleep(4)                      # the runtime listens before the world sends
+        world = procs.start("world", ["world", "--scenario", SCENARIO, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
+                                      "--session", "udp", "--clock", "x10", "--airborne", "--failsafe", "0",
+                                      "--duration", "60", "--gcs", f"udp:127.0.0.1:{udp}", "--summary", str(summary)])
+        assert world.wait(120) == 0, (tmp_path / "world.log").read_text()[-2000:]
+        procs.stop(rt)
+    rows = decisions(log)
+    assert len(rows) > 30 and all(r["kind"] in ("move", "hold") for r in rows)
+    path = np.array(json.loads(summary.read_text())["trajectory_m"])
+    assert np.hypot(*(path[-1, 0] - path[0, 0])) > 50      # UAV 1 flew its own mission
+    assert np.hypot(*(path[-1, 1] - path[0, 1])) < 1e-6    # UAV 2 has no runtime: it holds
