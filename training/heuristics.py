@@ -242,6 +242,8 @@ class LeadGreedy:
         best = np.argmax(score, axis=-1)
         to_sensor = np.stack([np.take_along_axis(obs[..., c[f]], best[..., None], -1)[..., 0] for f in ("dx", "dy")], -1)
         to_site = np.stack([obs[..., ix["charge.site_dx"]], obs[..., ix["charge.site_dy"]]], -1)
+        if "hint.dx" in ix:   # the encoder's hint is this very choice (same score): use it as is
+            to_sensor = np.stack([obs[..., ix["hint.dx"]], obs[..., ix["hint.dy"]]], -1)
         target = np.where(self.charging[..., None] | ~np.isfinite(score.max(-1))[..., None], to_site, to_sensor)
         return heading_action(target)
 

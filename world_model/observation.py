@@ -44,6 +44,8 @@ class ObservationLayout:
     radius_m: float
     stale_sensors: int
     stale_lead: bool
+    stale_hint: bool
+    hint_speed_mps: float
     include_teammates: bool
     include_agent_id: bool
     area_center_m: tuple[float, float]
@@ -60,6 +62,7 @@ class ObservationLayout:
         o = sc.observation
         return cls(version=OBS_LAYOUT_VERSION, n_uav=sc.uav.count, max_sensors=o.max_sensors,
                    radius_m=o.radius_m, stale_sensors=o.stale_sensors, stale_lead=o.stale_lead,
+                   stale_hint=o.stale_hint, hint_speed_mps=o.hint_speed_mps,
                    include_teammates=o.include_teammates,
                    include_agent_id=o.include_agent_id, area_center_m=tuple(sc.area.center_m),
                    area_radius_m=sc.area.radius_m, charging_radius_m=sc.laser.charging_radius_m,
@@ -80,6 +83,8 @@ class ObservationLayout:
         stale = STALE_FEATURES + (("lead",) if self.stale_lead else ())
         names += [f"stale{k}.{f}" for k in range(self.stale_sensors) for f in stale]
         names += [f"mate{k}.{f}" for k in range(self.n_teammates) for f in TEAMMATE_FEATURES]
+        if self.stale_hint:
+            names += ["hint.dx", "hint.dy"]
         if self.include_agent_id:
             names += [f"agent_id.{i}" for i in range(self.n_uav)]
         return names
@@ -92,11 +97,15 @@ class ObservationLayout:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
+# optional v3 features, off in layouts saved before they existed
+_V3_OPTIONAL_OFF = {"stale_lead": False, "stale_hint": False, "hint_speed_mps": 5.0}
+
+
 def upgrade_layout_dict(saved: dict) -> dict:
-    """A saved layout in the current version's terms: v2 is v3 without the stale lead column."""
-    if not isinstance(saved, dict) or saved.get("version") != 2:
+    """A saved layout in the current version's terms: v2 is v3 without the optional features."""
+    if not isinstance(saved, dict) or saved.get("version") not in (2, 3):
         return saved
-    return {**saved, "version": 3, "stale_lead": False}
+    return {**_V3_OPTIONAL_OFF, **saved, "version": 3}
 
 
 def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
@@ -149,7 +158,8 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
             float(layout.area_radius_m), np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
             float(layout.charging_radius_m), float(layout.capacity_j), int(layout.episode_slots),
             float(layout.slot_s), float(layout.radius_m), int(layout.max_sensors), int(layout.stale_sensors),
-            bool(layout.stale_lead), bool(layout.include_teammates), bool(layout.include_agent_id), out)
+            bool(layout.stale_lead), bool(layout.stale_hint), float(layout.hint_speed_mps),
+            bool(layout.include_teammates), bool(layout.include_agent_id), out)
     return out
 
 
@@ -173,8 +183,8 @@ def _keep_smallest(keys, ids, n, key, item):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, sensor_known,
             use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j,
-            episode_slots, slot_s, radius_m, k, m, stale_lead, include_teammates, include_agent_id,
-            out):  # pragma: no cover - compiled
+            episode_slots, slot_s, radius_m, k, m, stale_lead, stale_hint, hint_speed_mps, include_teammates,
+            include_agent_id, out):  # pragma: no cover - compiled
     """Fill out (B, R, dim) in the order of ObservationLayout.feature_names():
     own      x, y (relative to the area centre, / area radius), energy / capacity, alive, slot / T;
     charge   dx, dy to the nearest LBD site (/ area radius), (distance - R_c) / R_c, inside R_c;
@@ -185,6 +195,8 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
              (distance of the nearest other alive UAV - own distance) / (2 area radius), clipped
              to [-1, 1], 1 without an alive teammate;
     mates    (U - 1) x [dx, dy (/ area radius), energy / capacity, alive], in index order;
+    hint     unit vector to the stale sensor with the highest age - distance / hint_speed among
+             those this UAV leads (lead > 0; any, if it leads none), if enabled; 0 without one;
     agent id one-hot UAV index, if enabled.
     """
     B, R = agent_index.shape
@@ -197,7 +209,8 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
     o_stale = o_sens + 5 * k
     w_stale = 6 if stale_lead else 5
     o_mates = o_stale + w_stale * m
-    o_id = o_mates + (4 * (U - 1) if include_teammates else 0)
+    o_hint = o_mates + (4 * (U - 1) if include_teammates else 0)
+    o_id = o_hint + (2 if stale_hint else 0)
     dist = np.empty(k)
     idx = np.empty(k, dtype=np.int64)
     all_d2 = np.empty(S)
@@ -244,23 +257,32 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
                 out[b, r, o + 2] = sensor_age_s[b, s] / age_scale_s
                 out[b, r, o + 3] = 1.0 if sensor_ok[b, s] else 0.0
                 out[b, r, o + 4] = 1.0
+            best_score, best_s, best_d = -np.inf, -1, 0.0
             for j in range(ns):
                 s = stale_idx[j]
                 o = o_stale + w_stale * j
                 own_d = np.sqrt(all_d2[s])
+                mate_d = np.inf
+                if stale_lead or stale_hint:
+                    for v in range(U):
+                        if v != u and uav_alive[b, v]:
+                            dd = np.sqrt((sensor_pos_m[b, s, 0] - uav_pos_m[b, v, 0]) ** 2
+                                         + (sensor_pos_m[b, s, 1] - uav_pos_m[b, v, 1]) ** 2)
+                            mate_d = min(mate_d, dd)
+                if stale_hint:
+                    score = sensor_age_s[b, s] - own_d / hint_speed_mps - (0.0 if mate_d > own_d else 1e4)
+                    if score > best_score:
+                        best_score, best_s, best_d = score, s, own_d
                 out[b, r, o] = (sensor_pos_m[b, s, 0] - ux) / area_radius_m
                 out[b, r, o + 1] = (sensor_pos_m[b, s, 1] - uy) / area_radius_m
                 out[b, r, o + 2] = sensor_age_s[b, s] / age_scale_s
                 out[b, r, o + 3] = own_d / (2.0 * area_radius_m)
                 out[b, r, o + 4] = 1.0
                 if stale_lead:
-                    mate_d = np.inf
-                    for v in range(U):
-                        if v != u and uav_alive[b, v]:
-                            dd = np.sqrt((sensor_pos_m[b, s, 0] - uav_pos_m[b, v, 0]) ** 2
-                                         + (sensor_pos_m[b, s, 1] - uav_pos_m[b, v, 1]) ** 2)
-                            mate_d = min(mate_d, dd)
                     out[b, r, o + 5] = min(1.0, max(-1.0, (mate_d - own_d) / (2.0 * area_radius_m)))
+            if stale_hint and best_s >= 0 and best_d > 0:
+                out[b, r, o_hint] = (sensor_pos_m[b, best_s, 0] - ux) / best_d
+                out[b, r, o_hint + 1] = (sensor_pos_m[b, best_s, 1] - uy) / best_d
             if include_teammates:
                 o = o_mates
                 for v in range(U):

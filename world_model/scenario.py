@@ -255,6 +255,12 @@ class ObservationConfig:
     stale_lead: bool = False
     """Add to each stale sensor how much nearer this UAV is to it than its nearest alive teammate
     (layout v3), so that a shared policy can tell which UAV should go."""
+    stale_hint: bool = False
+    """Add a unit vector to the stale sensor with the highest age - distance / hint_speed_mps among
+    those this UAV is the nearest to: a function of the stale block itself, given pre-computed so
+    that an actor need not learn the argmax (layout v3)."""
+    hint_speed_mps: float = 5.0
+    """Speed that converts distance into seconds in the hint's score."""
     include_teammates: bool = True
     """Add the other UAVs' relative positions, batteries and alive flags (fleet telemetry)."""
     include_agent_id: bool = True
@@ -266,6 +272,7 @@ class ObservationConfig:
             _fail(f"{p}.max_sensors", self.max_sensors, "must be >= 1")
         if self.stale_sensors < 0:
             _fail(f"{p}.stale_sensors", self.stale_sensors, "must be >= 0")
+        _positive(f"{p}.hint_speed_mps", self.hint_speed_mps)
 
 
 @dataclass(frozen=True)
