@@ -180,3 +180,31 @@ def test_global_state_blocks():
     assert st[0, 20:22].tolist() == pytest.approx([0.1, 0.0])
     assert st[0, 22:24].tolist() == [1, 0]
     assert st[0, 24] == pytest.approx(0.5)
+
+
+def test_hint_points_at_the_best_stale_sensor_this_uav_leads():
+    lay = layout("observation.stale_sensors=2", "observation.stale_lead=true", "observation.stale_hint=true")
+    assert lay.feature_names()[-6:-4] == ["hint.dx", "hint.dy"] and lay.dim == 100 - 15 + 2 + 2
+    sensors = np.array([[[400.0, 0.0], [0.0, 100.0]]])   # A: 400 m east, B: 100 m north of UAV 0
+    ages = np.array([[500.0, 400.0]])                      # scores for UAV 0: A 500 - 80 = 420, B 400 - 20 = 380
+    energy, ok = np.full((1, 4), 15000.0), np.ones((1, 2), dtype=bool)
+
+    def hint(fleet, alive):
+        obs = encode_observations(lay, np.array([fleet], dtype=float), energy, np.array([alive]), np.array([0]),
+                                  sensors, ages, ok)
+        return obs[0, 0, -6:-4].tolist()
+    assert hint([[0, 0], [0, -300], [-300, 0], [0, -400]], [True] * 4) == pytest.approx([1.0, 0.0])   # A
+    # a teammate is nearer to A: UAV 0 takes B
+    assert hint([[0, 0], [350, 0], [-300, 0], [0, -400]], [True] * 4) == pytest.approx([0.0, 1.0])
+    # ... unless that teammate is dead
+    assert hint([[0, 0], [350, 0], [-300, 0], [0, -400]], [True, False, True, True]) == pytest.approx([1.0, 0.0])
+
+
+def test_a_saved_v3_layout_without_the_hint_reads_with_the_hint_off():
+    from world_model.interface import check_interface, policy_interface
+    sc = make_scenario()
+    saved = policy_interface(sc)
+    old = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k not in ("stale_hint", "hint_speed_mps")}}
+    check_interface(old, sc)
+    with pytest.raises(ValueError, match="obs_layout.stale_hint: saved False, here True"):
+        check_interface(old, make_scenario("observation.stale_hint=true"))
