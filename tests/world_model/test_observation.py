@@ -7,8 +7,13 @@ from tests.conftest import make_scenario
 from world_model import OBS_LAYOUT_VERSION, ObservationLayout, encode_global_state, encode_observations
 
 
+# these tests pin column positions of the base layout (M = 5, no optional columns), whatever
+# scenarios/paper.toml chooses
+BASE = ("observation.stale_sensors=5", "observation.stale_lead=false", "observation.stale_hint=false")
+
+
 def layout(*extra):
-    return ObservationLayout.from_scenario(make_scenario(*extra))
+    return ObservationLayout.from_scenario(make_scenario(*BASE, *extra))
 
 
 def encode(lay, uav_xy, sensor_xy, ages=None, ok=None, energy=15000.0, slot=30, **kw):
@@ -124,12 +129,12 @@ def test_stale_lead_says_how_much_nearer_this_uav_is_than_its_nearest_alive_team
 
 def test_a_saved_v2_layout_reads_as_v3_without_the_lead_column():
     from world_model.interface import check_interface, policy_interface
-    sc = make_scenario()
+    sc = make_scenario(*BASE)
     saved = policy_interface(sc)
     v2 = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k != "stale_lead"} | {"version": 2}}
     check_interface(v2, sc)
     with pytest.raises(ValueError, match="obs_layout.stale_lead: saved False, here True"):
-        check_interface(v2, make_scenario("observation.stale_lead=true"))
+        check_interface(v2, make_scenario(*BASE, "observation.stale_lead=true"))
 
 
 def test_stale_block_pads_when_few_sensors_are_operational():
@@ -202,9 +207,9 @@ def test_hint_points_at_the_best_stale_sensor_this_uav_leads():
 
 def test_a_saved_v3_layout_without_the_hint_reads_with_the_hint_off():
     from world_model.interface import check_interface, policy_interface
-    sc = make_scenario()
+    sc = make_scenario(*BASE)
     saved = policy_interface(sc)
     old = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k not in ("stale_hint", "hint_speed_mps")}}
     check_interface(old, sc)
     with pytest.raises(ValueError, match="obs_layout.stale_hint: saved False, here True"):
-        check_interface(old, make_scenario("observation.stale_hint=true"))
+        check_interface(old, make_scenario(*BASE, "observation.stale_hint=true"))
