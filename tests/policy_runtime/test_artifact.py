@@ -32,7 +32,7 @@ def test_manifest_records_what_the_policy_depends_on(exported):
         assert sorted(z.namelist()) == ["actor.onnx", "actor.pt", "manifest.json"]
         assert json.loads(z.read("manifest.json")) == manifest
     assert manifest["format"] == 1 and manifest["algorithm"] == "mappo-tm"
-    assert manifest["obs_layout"]["version"] == 3 and manifest["obs_dim"] == 100
+    assert manifest["obs_layout"]["version"] == 3 and manifest["obs_dim"] == 125
     assert manifest["actions"]["names"] == ["N", "NE", "E", "SE", "S", "SW", "W", "NW"]
     assert manifest["actions"]["step_m"] == 5.0 and manifest["altitude_m"] == 80.0
     assert manifest["actor"] == {"hidden": 128, "lstm_hidden": 64, "lstm_layers": 1, "per_agent": 0, "n_actions": 8}
@@ -45,7 +45,7 @@ def test_torchscript_actor_equals_the_checkpoint_actor(exported):
     sc = make_scenario()
     art = load_artifact(exported[0], sc)
     actor = actor_from_checkpoint(load_checkpoint(KEPT), sc, KEPT)
-    obs = torch.randn(7, 5, 100)
+    obs = torch.randn(7, 5, 125)
     h, c = actor.initial_state(5)
     with torch.no_grad():
         want = actor(obs, h, c)
@@ -91,8 +91,8 @@ def test_per_uav_actors_export_and_route_by_agent_id(tmp_path):
 
 def test_an_artifact_refuses_another_layout_or_scenario_naming_the_field(exported):
     out, _ = exported
-    with pytest.raises(ValueError, match=r"obs_layout.stale_sensors: artifact 5, scenario 8"):
-        load_artifact(out, make_scenario("observation.stale_sensors=8"))
+    with pytest.raises(ValueError, match=r"obs_layout.stale_sensors: artifact 8, scenario 5"):
+        load_artifact(out, make_scenario("observation.stale_sensors=5"))
     with pytest.raises(ValueError, match=r"actions.names: artifact .*'NW'\], scenario .*'HOLD'\]"):
         load_artifact(out, make_scenario("actions.allow_hold=true"))
     with pytest.raises(ValueError, match=r"another scenario .*scenario.laser.efficiency: artifact 0.15, scenario 0.1"):
@@ -147,10 +147,10 @@ def test_export_cli_and_evaluate_cli_on_the_artifact(tmp_path, capsys):
     from lbdsil.cli import main
     out = tmp_path / "x.lbdpolicy"
     assert main(["export", str(KEPT), "-o", str(out)]) == 0
-    assert "obs layout v3 (100 features), 8 actions" in capsys.readouterr().out
+    assert "obs layout v3 (125 features), 8 actions" in capsys.readouterr().out
     assert main(["evaluate", "--policy", str(out), "--episodes", "1", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["peak_aoi_s"]["mean"] == 600.0 and report["mean_aoi_s"]["mean"] == pytest.approx(75.353, abs=1e-3)
+    assert report["peak_aoi_s"]["mean"] == 327.0 and report["mean_aoi_s"]["mean"] == pytest.approx(100.1536, abs=1e-3)
     assert main(["export", str(tmp_path / "none.pt"), "-o", str(out)]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
 

@@ -18,7 +18,7 @@ def test_lead_greedy_uses_only_the_observation_and_keeps_every_uav_alive():
     assert report["dead_uavs"] == 0
     assert max(report["peak_aoi_s"]["per_episode"]) < 450          # it visits every sensor (600 = never)
     with pytest.raises(ValueError, match="needs observation.stale_lead"):
-        evaluate(make_heuristic("heuristic:lead"), make_scenario(), episodes=1)
+        evaluate(make_heuristic("heuristic:lead"), make_scenario("observation.stale_lead=false"), episodes=1)
 
 
 def test_warm_start_teaches_the_actor_the_teacher():
