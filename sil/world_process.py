@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import os
 import re
 import socket
 import struct
@@ -298,7 +299,6 @@ def _write_json(path: str, data: dict) -> None:
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(data, f)
-    import os
     os.replace(tmp, path)   # a reader never sees half a summary
 
 
