@@ -64,7 +64,6 @@ def run_closed_loop(artifact: PolicyArtifact, cfg: ClosedLoopConfig = ClosedLoop
     rng = np.random.default_rng(cfg.seed)
     U = world.model.n_uav
     rts = [PolicyRuntime(artifact, u, cfg.runtime) for u in range(U)]
-    dt = sc.time.slot_s / substeps
     fix_err, est_err = [], []
 
     def noisy_fixes(t_s: float) -> np.ndarray:

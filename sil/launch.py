@@ -18,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -193,7 +193,6 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     started = time.monotonic()
     runtimes = {u + 1: Proc(f"runtime-{u + 1}", runtime_command(cfg, endpoint, u + 1, out), out) for u in range(n)}
     world = Proc("world", world_command(cfg, endpoint, n, out), out)
-    procs = [world, *runtimes.values()]
     if on_started:
         on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
     (out / "pids.json").write_text(json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()},

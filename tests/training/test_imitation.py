@@ -1,6 +1,5 @@
 """The observation-only teacher and the imitation warm start."""
 
-import numpy as np
 import pytest
 
 from tests.conftest import make_scenario
