@@ -188,7 +188,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from training.experiment import ExperimentConfig, run
     cfg = ExperimentConfig(algos=tuple(args.algos), seeds=tuple(args.seeds), env_steps=args.env_steps,
                            scenario=args.scenario, overrides=tuple(args.overrides), parallel=args.parallel,
-                           unseen_layouts=tuple(args.unseen_layouts), out=args.out)
+                           unseen_layouts=tuple(args.unseen_layouts), out=args.out, warm_start=args.warm_start,
+                           warm_start_rounds=args.warm_start_rounds, algo_overrides=tuple(args.algo_overrides))
     summary = run(cfg)
     print(open(f"{args.out}/summary.md").read() if summary else "")
     return 0
@@ -247,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--parallel", type=int, default=2, help="training processes at once")
     p.add_argument("--unseen-layouts", type=_seed_list, default=[101, 102, 103])
     p.add_argument("--out", required=True)
+    p.add_argument("--algo-set", dest="algo_overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="algorithm config override for every run, e.g. --algo-set lr_actor=1e-4")
+    p.add_argument("--warm-start", default="", metavar="TEACHER", help="DAgger warm start of every run (PPO learners)")
+    p.add_argument("--warm-start-rounds", type=int, default=4, help="DAgger rounds of --warm-start")
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("export", help="export a run's actor to a self-contained .lbdpolicy artifact")

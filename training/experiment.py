@@ -5,6 +5,10 @@ unseen layouts, and write `summary.json` and `summary.md` (mean ± std over seed
 `lbdsil experiment --algos mappo-tm,mappo,matd3,maddpg --seeds 0,1,2 --env-steps 6000000
 --parallel 2 --out runs/exp-paper`. Runs already complete in `out` are kept (rerun to resume
 after a stop: unfinished runs continue from their checkpoint).
+
+Each run is reported twice: its final policy (`checkpoint.pt`, the honest number) and its
+`best.pt` (best periodic evaluation on the training layout, so only its unseen-layout numbers are
+free of selection). Wall time includes the warm start when there is one.
 """
 
 from __future__ import annotations
@@ -42,6 +46,27 @@ class ExperimentConfig:
     """Sensor layout seeds never used in training."""
     out: str = "runs/experiment"
     """Output directory: one run directory per algorithm and seed, plus the summaries."""
+    warm_start: str = ""
+    """Teacher of a DAgger warm start for every run (PPO learners only), e.g. heuristic:lead."""
+    warm_start_rounds: int = 4
+    """DAgger rounds of the warm start."""
+    algo_overrides: tuple[str, ...] = ()
+    """Algorithm config overrides (KEY=VALUE) for every run."""
+    baselines: tuple[str, ...] = ("heuristic:greedy", "heuristic:tour", "heuristic:lead")
+    """Non-learned policies evaluated beside the runs."""
+
+    def validate(self) -> "ExperimentConfig":
+        if self.parallel < 1:
+            raise ValueError(f"parallel = {self.parallel}: must be >= 1")
+        if self.env_steps < 1:
+            raise ValueError(f"env_steps = {self.env_steps}: must be >= 1")
+        if not self.algos or not self.seeds:
+            raise ValueError("give at least one algorithm and one seed")
+        if self.warm_start and set(self.algos) - {"mappo-tm", "mappo"}:
+            raise ValueError(f"warm_start works with mappo-tm and mappo only, not {sorted(set(self.algos) - {'mappo-tm', 'mappo'})}")
+        if self.warm_start_rounds < 1:
+            raise ValueError(f"warm_start_rounds = {self.warm_start_rounds}: must be >= 1")
+        return self
 
 
 def _done(run_dir: Path, budget: int) -> bool:
@@ -65,6 +90,9 @@ def train_all(cfg: ExperimentConfig) -> list[Path]:
                    "--env-steps", str(cfg.env_steps), "--seed", str(seed), "--out", str(run_dir), "--threads", "1",
                    "--no-progress"]
             cmd += [x for o in cfg.overrides for x in ("--set", o)]
+            cmd += [x for o in cfg.algo_overrides for x in ("--algo-set", o)]
+            if cfg.warm_start:
+                cmd += ["--warm-start", cfg.warm_start, "--warm-start-rounds", str(cfg.warm_start_rounds)]
             if (run_dir / "checkpoint.pt").exists():
                 cmd.append("--resume")
             log = open(out / f"{run_dir.name}.log", "a")
@@ -79,40 +107,98 @@ def train_all(cfg: ExperimentConfig) -> list[Path]:
     return [j[2] for j in jobs]
 
 
+def run_timing(run_dir: Path, target_peak_s: float) -> dict:
+    """Wall time, throughput and the time until the periodic evaluation first beat `target_peak_s`
+    with no deaths. The warm start's time (config.json to warm_start.json) is added when there is one."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    warm = run_dir / "warm_start.json"
+    warm_s = warm.stat().st_mtime - (run_dir / "config.json").stat().st_mtime if warm.exists() else 0.0
+    # wall_s restarts at 0 on --resume: accumulate over segments
+    offset, prev, walls = 0.0, 0.0, []
+    for r in rows:
+        if r["wall_s"] < prev:
+            offset += prev
+        prev = r["wall_s"]
+        walls.append(offset + r["wall_s"])
+    beat = next((warm_s + w for r, w in zip(rows, walls) if r["eval_deaths"] == 0 and r["eval_peak_aoi_s"] < target_peak_s),
+                None)
+    total = warm_s + walls[-1]
+    return {"wall_s": round(total, 1), "warm_start_s": round(warm_s, 1), "env_steps": rows[-1]["env_steps"],
+            "env_steps_per_s": round(rows[-1]["env_steps"] / max(walls[-1], 1e-9), 1),
+            "time_to_beat_s": None if beat is None else round(beat, 1)}
+
+
+def _evaluate_both(policy, sc, unseen: tuple[int, ...]) -> dict:
+    train_layout = evaluate(policy, sc, episodes=1)
+    other = evaluate(policy, sc, episodes=1, layout_seeds=unseen)
+    return {"peak": train_layout["peak_aoi_s"]["mean"], "mean": train_layout["mean_aoi_s"]["mean"],
+            "deaths": train_layout["dead_uavs"], "peak_unseen": other["peak_aoi_s"]["mean"],
+            "peak_unseen_per_layout": other["peak_aoi_s_per_layout"], "mean_unseen": other["mean_aoi_s"]["mean"],
+            "deaths_unseen": other["dead_uavs"]}
+
+
+def _stats(values: list[float]) -> dict:
+    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "values": values}
+
+
 def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
     sc = load_scenario(cfg.scenario, cfg.overrides)
-    per_algo: dict[str, dict] = {}
+    baselines = {name: _evaluate_both(load_policy(name, sc), sc, cfg.unseen_layouts) for name in cfg.baselines}
+    target = baselines.get("heuristic:greedy", {}).get("peak", float("-inf"))
+    runs, per_algo = {}, {}
     for run_dir in run_dirs:
         algo = json.loads((run_dir / "config.json").read_text())["train"]["algo"]
-        policy = load_policy(str(run_dir / "checkpoint.pt"), sc)
-        train_layout = evaluate(policy, sc, episodes=1)
-        unseen = evaluate(policy, sc, episodes=1, layout_seeds=cfg.unseen_layouts)
-        a = per_algo.setdefault(algo, {"peak": [], "peak_unseen": [], "mean": [], "deaths": []})
-        a["peak"].append(train_layout["peak_aoi_s"]["mean"])
-        a["peak_unseen"].append(unseen["peak_aoi_s"]["mean"])
-        a["mean"].append(train_layout["mean_aoi_s"]["mean"])
-        a["deaths"].append(train_layout["dead_uavs"] + unseen["dead_uavs"])
-    for name in ("heuristic:greedy", "heuristic:tour"):
-        pol = load_policy(name, sc)
-        per_algo[name] = {"peak": [evaluate(pol, sc, episodes=1)["peak_aoi_s"]["mean"]],
-                          "peak_unseen": [evaluate(pol, sc, episodes=1, layout_seeds=cfg.unseen_layouts)["peak_aoi_s"]["mean"]],
-                          "mean": [evaluate(pol, sc, episodes=1)["mean_aoi_s"]["mean"]], "deaths": [0]}
-    summary = {"env_steps": cfg.env_steps, "seeds": list(cfg.seeds), "results": {
-        k: {m: {"mean": float(np.mean(v)), "std": float(np.std(v)), "values": v} for m, v in d.items()}
-        for k, d in per_algo.items()}}
+        entry = {"algo": algo, **run_timing(run_dir, target),
+                 "final": _evaluate_both(load_policy(str(run_dir / "checkpoint.pt"), sc), sc, cfg.unseen_layouts)}
+        if (run_dir / "best.pt").exists():
+            entry["best"] = _evaluate_both(load_policy(str(run_dir / "best.pt"), sc), sc, cfg.unseen_layouts)
+        runs[run_dir.name] = entry
+        per_algo.setdefault(algo, []).append(entry)
+    results = {}
+    for algo, entries in per_algo.items():
+        results[algo] = {which: {m: _stats([e[which][m] for e in entries])
+                                 for m in ("peak", "peak_unseen", "mean", "mean_unseen", "deaths", "deaths_unseen")}
+                         for which in ("final", "best") if all(which in e for e in entries)}
+        results[algo]["wall_s"] = _stats([e["wall_s"] for e in entries])
+    summary = {"env_steps": cfg.env_steps, "seeds": list(cfg.seeds), "overrides": list(cfg.overrides),
+               "algo_overrides": list(cfg.algo_overrides), "warm_start": cfg.warm_start,
+               "eta_le": sc.laser.efficiency, "baselines": baselines, "runs": runs, "results": results}
     out = Path(cfg.out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    rows = ["| policy | peak AoI, training layout (s) | peak AoI, unseen layouts (s) | mean AoI (s) | deaths |",
-            "|---|---:|---:|---:|---:|"]
-    for k, d in summary["results"].items():
-        rows.append(f"| {k} | {d['peak']['mean']:.0f} ± {d['peak']['std']:.0f} | {d['peak_unseen']['mean']:.0f} ± "
-                    f"{d['peak_unseen']['std']:.0f} | {d['mean']['mean']:.1f} ± {d['mean']['std']:.1f} | "
-                    f"{sum(d['deaths']['values'])} |")
-    (out / "summary.md").write_text("\n".join(rows) + "\n")
+    (out / "summary.md").write_text(summary_markdown(summary))
     return summary
 
 
+def summary_markdown(summary: dict) -> str:
+    """Tables of one experiment: per algorithm (mean ± std over seeds), per run, and the baselines."""
+    def pm(d: dict, fmt: str = ".0f") -> str:
+        return f"{d['mean']:{fmt}} ± {d['std']:{fmt}}"
+    rows = [f"Budget {summary['env_steps']:,} env-steps per run, seeds {summary['seeds']}, "
+            f"eta_le = {summary['eta_le']}" + (f", warm start {summary['warm_start']}" if summary["warm_start"] else "")
+            + (f", {' '.join(summary['algo_overrides'])}" if summary["algo_overrides"] else "") + ".", "",
+            "| policy | peak AoI, layout 0 (s) | peak AoI, unseen (s) | mean AoI, layout 0 (s) | deaths (layout 0 / unseen) | wall (min) |",
+            "|---|---:|---:|---:|---:|---:|"]
+    for algo, r in summary["results"].items():
+        for which in ("final", "best"):
+            if which in r:
+                d = r[which]
+                rows.append(f"| {algo} ({which}) | {pm(d['peak'])} | {pm(d['peak_unseen'])} | {pm(d['mean'], '.1f')} | "
+                            f"{sum(d['deaths']['values']):.0f} / {sum(d['deaths_unseen']['values']):.0f} | "
+                            f"{r['wall_s']['mean'] / 60:.0f} |")
+    for name, b in summary["baselines"].items():
+        rows.append(f"| {name} | {b['peak']:.0f} | {b['peak_unseen']:.0f} | {b['mean']:.1f} | "
+                    f"{b['deaths']} / {b['deaths_unseen']} | — |")
+    rows += ["", "| run | final: peak / unseen peak / mean (s) | best: peak / unseen peak / mean (s) | wall (min) | "
+             "env-steps/s | first eval below greedy (min) |", "|---|---|---|---:|---:|---:|"]
+    for name, e in summary["runs"].items():
+        def cell(which):
+            d = e.get(which)
+            return "—" if d is None else f"{d['peak']:.0f} / {d['peak_unseen']:.0f} / {d['mean']:.1f}"
+        beat = "never" if e["time_to_beat_s"] is None else f"{e['time_to_beat_s'] / 60:.1f}"
+        rows.append(f"| {name} | {cell('final')} | {cell('best')} | {e['wall_s'] / 60:.1f} | {e['env_steps_per_s']:,.0f} | {beat} |")
+    return "\n".join(rows) + "\n"
+
+
 def run(cfg: ExperimentConfig) -> dict:
-    if cfg.parallel < 1 or cfg.env_steps < 1 or not cfg.algos or not cfg.seeds:
-        raise ValueError("parallel >= 1, env_steps >= 1 and at least one algorithm and seed are required")
+    cfg.validate()
     return summarise(cfg, train_all(cfg))

@@ -160,10 +160,42 @@ def test_per_agent_actor_checkpoint_round_trip(tmp_path):
 def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
     from training.experiment import ExperimentConfig, run as run_experiment
     cfg = ExperimentConfig(algos=("mappo-tm", "mappo"), seeds=(0, 1), env_steps=60, overrides=SMALL, parallel=2,
-                           unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=str(PAPER_TOML))
+                           unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=str(PAPER_TOML),
+                           algo_overrides=("lr_actor=1e-4",))
     summary = run_experiment(cfg)
-    assert set(summary["results"]) == {"mappo-tm", "mappo", "heuristic:greedy", "heuristic:tour"}
-    assert len(summary["results"]["mappo"]["peak"]["values"]) == 2
-    assert (tmp_path / "exp" / "summary.md").read_text().count("\n") == 6
+    assert set(summary["results"]) == {"mappo-tm", "mappo"}
+    assert set(summary["baselines"]) == {"heuristic:greedy", "heuristic:tour", "heuristic:lead"}
+    assert set(summary["runs"]) == {"mappo-tm-s0", "mappo-tm-s1", "mappo-s0", "mappo-s1"}
+    assert len(summary["results"]["mappo"]["final"]["peak"]["values"]) == 2
+    run = summary["runs"]["mappo-s1"]
+    assert run["env_steps"] >= 60 and run["final"]["peak_unseen_per_layout"].keys() == {"101"}
+    cfg_json = json.loads((tmp_path / "exp" / "mappo-s1" / "config.json").read_text())
+    assert cfg_json["algo_config"]["lr_actor"] == 1e-4          # --algo-set reached every run
+    md = (tmp_path / "exp" / "summary.md").read_text()
+    assert md.count("| mappo-tm-s") == 2 and "heuristic:lead" in md and "(final)" in md
     again = run_experiment(cfg)              # complete runs are kept, not retrained
-    assert again["results"]["mappo-tm"]["mean"] == summary["results"]["mappo-tm"]["mean"]
+    assert again["results"]["mappo-tm"]["final"]["mean"] == summary["results"]["mappo-tm"]["final"]["mean"]
+    assert again["runs"]["mappo-s0"]["wall_s"] == run_experiment(cfg)["runs"]["mappo-s0"]["wall_s"]
+
+
+def test_experiment_config_rejects_bad_settings():
+    from training.experiment import ExperimentConfig
+    with pytest.raises(ValueError, match="parallel = 0"):
+        ExperimentConfig(parallel=0).validate()
+    with pytest.raises(ValueError, match="matd3"):
+        ExperimentConfig(algos=("mappo-tm", "matd3"), warm_start="heuristic:lead").validate()
+
+
+def test_run_timing_adds_resumed_segments_and_finds_the_first_beating_evaluation(tmp_path):
+    from training.experiment import run_timing
+    nan = float("nan")
+    rows = [(100, 10.0, 600.0, 0.0), (200, 20.0, nan, nan), (300, 5.0, 340.0, 1.0),   # resumed: wall restarts
+            (400, 10.0, 330.0, 0.0), (500, 15.0, 300.0, 0.0)]
+    (tmp_path / "config.json").write_text("{}")
+    (tmp_path / "metrics.jsonl").write_text("".join(
+        json.dumps({"env_steps": e, "wall_s": w, "eval_peak_aoi_s": p, "eval_deaths": d}) + "\n" for e, w, p, d in rows))
+    t = run_timing(tmp_path, target_peak_s=344.0)
+    assert t["wall_s"] == 35.0 and t["warm_start_s"] == 0.0
+    assert t["time_to_beat_s"] == 30.0                 # 340 s had a death; 330 s at 20 + 10 s
+    assert t["env_steps_per_s"] == pytest.approx(500 / 35.0, abs=0.1)
+    assert run_timing(tmp_path, target_peak_s=100.0)["time_to_beat_s"] is None
