@@ -159,22 +159,22 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if args.kind == "curves":
         plot.training_curves([Path(p) for p in args.inputs], out)
     elif args.kind in ("peak", "eta"):
-        evals = []
+        points = []
         for path in args.inputs:
             try:
-                evals.append(json.loads(Path(path).read_text()))
+                doc = json.loads(Path(path).read_text())
             except (OSError, json.JSONDecodeError) as exc:
-                raise ValueError(f"{path}: not an evaluation JSON file ({exc})") from None
+                raise ValueError(f"{path}: not an evaluation or experiment JSON file ({exc})") from None
+            points += plot.peak_points(doc, path)
         if args.kind == "peak":
             data: dict = {}
-            for e in evals:
-                data.setdefault(e["policy"], []).extend(e["peak_aoi_s"]["per_episode"])
+            for label, _, peak in points:
+                data.setdefault(label, []).append(peak)
             plot.peak_aoi_bars(data, out)
         else:
             curves: dict = {}
-            for e in evals:
-                curves.setdefault(e.get("label", e["policy"]), {}).setdefault(e["eta_le"], []).extend(
-                    e["peak_aoi_s"]["per_episode"])
+            for label, eta, peak in points:
+                curves.setdefault(label, {}).setdefault(eta, []).append(peak)
             plot.eta_sweep(curves, out)
     else:
         from training.loading import load_policy
@@ -276,7 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=["curves", "peak", "eta", "trajectories"],
                    help="curves: Fig. 3 from run dirs; peak / eta: Fig. 4a / 4b from evaluate --json files; "
                         "trajectories: Fig. 4c of --policy")
-    p.add_argument("inputs", nargs="*", help="run directories (curves) or evaluation JSON files (peak, eta)")
+    p.add_argument("inputs", nargs="*", help="run directories (curves); evaluate --json files or experiment summary.json files (peak, eta)")
     p.add_argument("-o", "--output", required=True, help="PNG file to write")
     p.add_argument("--policy", default="heuristic:greedy", help="trajectories: the policy to fly")
     _add_scenario_args(p)

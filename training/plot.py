@@ -60,6 +60,20 @@ def training_curves(run_dirs: list[Path], out_png: Path, points: int = 60) -> Pa
     return out_png
 
 
+def peak_points(doc: dict, source: str = "") -> list[tuple[str, float, float]]:
+    """(label, eta_le, peak AoI) points of one JSON document: an `lbdsil evaluate --json` result
+    (one point per episode) or an experiment `summary.json` (one point per run's final policy on
+    the training layout, plus one per baseline)."""
+    if "runs" in doc and "baselines" in doc:
+        eta = float(doc["eta_le"])
+        points = [(run["algo"], eta, float(run["final"]["peak"])) for run in doc["runs"].values()]
+        return points + [(name, eta, float(b["peak"])) for name, b in doc["baselines"].items()]
+    if "peak_aoi_s" in doc and "policy" in doc:
+        return [(doc.get("label", doc["policy"]), float(doc["eta_le"]), float(v)) for v in doc["peak_aoi_s"]["per_episode"]]
+    raise ValueError(f"{source or 'input'}: neither an evaluation JSON (policy, peak_aoi_s) nor an experiment "
+                     "summary.json (runs, baselines)")
+
+
 def peak_aoi_bars(evaluations: dict[str, list[float]], out_png: Path) -> Path:
     """Fig. 4 (a): mean and std of peak AoI per policy (values: one peak AoI per seed/episode)."""
     names = list(evaluations)

@@ -58,6 +58,25 @@ def test_bad_plot_inputs_are_errors(tmp_path, capsys):
     bad = tmp_path / "x.json"
     bad.write_text("{not json")
     assert main(["plot", "peak", str(bad), "-o", str(tmp_path / "p.png")]) == 2
-    assert "not an evaluation JSON file" in capsys.readouterr().err
+    assert "not an evaluation or experiment JSON file" in capsys.readouterr().err
+    bad.write_text('{"policy_name": "x"}')
+    assert main(["plot", "eta", str(bad), "-o", str(tmp_path / "p.png")]) == 2
+    assert "neither an evaluation JSON" in capsys.readouterr().err
     assert main(["plot", "curves", str(tmp_path), "-o", str(tmp_path / "c.png")]) == 2
     assert "no metrics.jsonl" in capsys.readouterr().err
+
+
+def test_eta_points_from_experiment_summaries(tmp_path):
+    from training.plot import peak_points
+    docs = []
+    for eta, peaks in ((0.1, (400.0, 380.0)), (0.2, (350.0, 330.0))):
+        docs.append({"eta_le": eta, "baselines": {"heuristic:greedy": {"peak": 344.0 + eta}},
+                     "runs": {f"mappo-tm-s{i}": {"algo": "mappo-tm", "final": {"peak": v}} for i, v in enumerate(peaks)}})
+    assert peak_points(docs[0]) == [("mappo-tm", 0.1, 400.0), ("mappo-tm", 0.1, 380.0), ("heuristic:greedy", 0.1, 344.1)]
+    files = []
+    for i, d in enumerate(docs):
+        files.append(tmp_path / f"summary{i}.json")
+        files[-1].write_text(json.dumps(d))
+    out = tmp_path / "eta.png"
+    assert main(["plot", "eta", *map(str, files), "-o", str(out)]) == 0
+    assert is_png(out)
