@@ -67,6 +67,9 @@ class OffPolicyConfig:
     random_starts: float = 0.0
     """Fraction of envs whose UAVs start at random positions in the flight area (exploring
     starts, training/starts.py); evaluation always uses the scenario's starts."""
+    obs_position_noise_m: float = 0.0
+    """Std (m, per axis) of noise on the UAV positions the actors observe during training
+    (BatchedEnv.set_observation_noise); 0 = exact positions. Evaluation is noise-free."""
 
     def validate(self) -> "OffPolicyConfig":
         for name in ("num_envs", "buffer_size", "batch_size", "update_every", "hidden", "policy_delay"):
@@ -79,6 +82,8 @@ class OffPolicyConfig:
             raise ValueError("tau in (0, 1], gamma in [0, 1] and explore_eps in [0, 1] are required")
         if not 0 <= self.random_starts <= 1:
             raise ValueError(f"random_starts = {self.random_starts}: must lie in [0, 1]")
+        if not 0 <= self.obs_position_noise_m < float("inf"):
+            raise ValueError(f"obs_position_noise_m = {self.obs_position_noise_m}: must be a finite number >= 0")
         if self.learning_starts < self.batch_size:
             raise ValueError(f"learning_starts = {self.learning_starts}: must be >= batch_size ({self.batch_size})")
         return self
@@ -135,6 +140,7 @@ class OffPolicyLearner:
     def __init__(self, env: BatchedEnv, cfg: OffPolicyConfig, seed: int = 0):
         self.cfg = cfg.validate()
         self.env, self.seed = env, seed
+        env.set_observation_noise(cfg.obs_position_noise_m, seed)
         torch.manual_seed(seed)
         self.gen = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)

@@ -61,6 +61,9 @@ class PPOConfig:
     random_starts: float = 0.0
     """Fraction of rollout envs whose UAVs start at random positions in the flight area
     (exploring starts, training/starts.py); evaluation always uses the scenario's starts."""
+    obs_position_noise_m: float = 0.0
+    """Std (m, per axis) of noise on the UAV positions the actors observe during training
+    (BatchedEnv.set_observation_noise); 0 = exact positions. Evaluation is noise-free."""
 
     def validate(self) -> "PPOConfig":
         for name in ("num_envs", "epochs", "minibatches", "chunk_len", "hidden"):
@@ -74,6 +77,8 @@ class PPOConfig:
                 raise ValueError(f"{name} = {getattr(self, name)}: must lie in [0, 1]")
         if not 0 <= self.random_starts <= 1:
             raise ValueError(f"random_starts = {self.random_starts}: must lie in [0, 1]")
+        if not 0 <= self.obs_position_noise_m < float("inf"):
+            raise ValueError(f"obs_position_noise_m = {self.obs_position_noise_m}: must be a finite number >= 0")
         if self.lstm_hidden < 0 or self.entropy_coef < 0:
             raise ValueError("lstm_hidden and entropy_coef must be >= 0")
         return self
@@ -136,6 +141,7 @@ class PPOLearner:
     def __init__(self, env: BatchedEnv, cfg: PPOConfig, seed: int = 0):
         self.cfg = cfg.validate()
         self.env, self.seed = env, seed
+        env.set_observation_noise(cfg.obs_position_noise_m, seed)
         torch.manual_seed(seed)
         if cfg.share_actor:
             self.actor = Actor(env.obs_dim, env.n_actions, cfg.hidden, cfg.lstm_hidden or None)

@@ -44,6 +44,19 @@ class BatchedEnv:
         self.state_dim = global_state_dim(self.model.n_uav, self.model.n_sensor)
         self.world: WorldState | None = None
         self._zero_u = np.zeros((num_envs, self.n_uav), dtype=np.int64)
+        self.obs_position_noise_m = 0.0
+        self._noise_rng = np.random.default_rng(0)
+
+    def set_observation_noise(self, position_sigma_m: float, seed: int = 0) -> None:
+        """Training-time augmentation: add N(0, sigma^2) per axis to every UAV position the local
+        observations are encoded from (own and teammates', one draw per UAV and slot, as from one
+        broadcast fix). The global state, the dynamics and the rewards keep the true positions.
+        Deployed UAVs see filtered GPS; a policy trained on exact positions can flip its choices
+        on metre-sized errors."""
+        if not position_sigma_m >= 0 or not np.isfinite(position_sigma_m):
+            raise ValueError(f"position_sigma_m = {position_sigma_m}: must be a finite number >= 0")
+        self.obs_position_noise_m = float(position_sigma_m)
+        self._noise_rng = np.random.default_rng(seed)
 
     def layouts_for(self, seed: int) -> np.ndarray:
         """(B, S, 2) sensor positions for a reset with `seed` (env b uses seed + b if per-episode)."""
@@ -101,7 +114,10 @@ class BatchedEnv:
     def _result(self, parts: RewardParts, extra: dict) -> StepResult:
         w = self.world
         ok = self.model.sensor_operational(w.slot, w.sensor_energy_j)
-        obs = encode_observations(self.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
+        seen_pos_m = w.uav_pos_m
+        if self.obs_position_noise_m > 0:
+            seen_pos_m = w.uav_pos_m + self._noise_rng.normal(0.0, self.obs_position_noise_m, w.uav_pos_m.shape)
+        obs = encode_observations(self.layout, seen_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
                                   w.sensor_pos_m, w.sensor_age_s, ok)
         state = encode_global_state(self.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
                                     w.sensor_pos_m, w.sensor_age_s, ok, sensor_xy=self._sensor_xy)

@@ -1,4 +1,4 @@
-"""Exploring starts: which envs start where, and that the env honours them."""
+"""Training-time env options: exploring starts and observation noise."""
 
 import numpy as np
 import pytest
@@ -29,3 +29,16 @@ def test_random_starts_must_be_a_fraction():
     from training.registry import make_learner
     with pytest.raises(ValueError, match=r"random_starts = 1.5: must lie in \[0, 1\]"):
         make_learner("mappo-tm", make_scenario(), {"random_starts": 1.5})
+
+
+@pytest.mark.parametrize("algo", ["mappo-tm", "matd3"])
+def test_observation_noise_reaches_the_training_env_and_is_validated(algo):
+    from training.registry import make_learner
+    learner, _ = make_learner(algo, make_scenario(), {"num_envs": 2, "obs_position_noise_m": 1.5})
+    assert learner.env.obs_position_noise_m == 1.5
+    a = learner.env.reset(0)
+    b = BatchedEnv(learner.env.scenario, 2).reset(0)
+    np.testing.assert_array_equal(a.state, b.state)
+    assert np.abs(a.obs[..., :2] - b.obs[..., :2]).max() > 0       # own position features are perturbed
+    with pytest.raises(ValueError, match="obs_position_noise_m = -0.1"):
+        make_learner(algo, make_scenario(), {"obs_position_noise_m": -0.1})

@@ -174,3 +174,31 @@ def test_staleness_shaping_is_potential_based_and_points_at_stale_sensors():
     # Phi after slot 1 by hand: ages 1 s, the UAV 5 m east: distances 295 m and 105 m
     w = (1 / T) ** 2
     assert diff[0] == pytest.approx(50 * -(w * 295 + w * 105) / 1000, rel=1e-9)
+
+
+def test_observation_noise_perturbs_only_the_observed_uav_positions():
+    sc = make_scenario("time.episode_slots=40")
+    exact, noisy = BatchedEnv(sc, 2), BatchedEnv(sc, 2)
+    noisy.set_observation_noise(2.0, seed=7)
+    draws = np.random.default_rng(7)
+    acts = random_actions(exact, 40, seed=3)
+    results = [(exact.reset(0), noisy.reset(0))]
+    for a in acts:
+        results.append((exact.step(a), noisy.step(a)))
+        w = noisy.world
+        if len(results) == 2:
+            draws.normal(0.0, 2.0, w.uav_pos_m.shape)        # the draw of reset()
+        seen = w.uav_pos_m + draws.normal(0.0, 2.0, w.uav_pos_m.shape)
+        expected = encode_observations(noisy.layout, seen, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
+                                       w.sensor_age_s, results[-1][1].info["sensor_ok"])
+        np.testing.assert_array_equal(results[-1][1].obs, expected)
+    for e, n in results:
+        np.testing.assert_array_equal(e.state, n.state)         # the critic, dynamics and rewards see the truth
+        np.testing.assert_array_equal(e.reward, n.reward)
+        np.testing.assert_array_equal(e.info["energy_j"], n.info["energy_j"])
+    changed = np.mean([np.any(e.obs != n.obs) for e, n in results])
+    assert changed == 1.0
+    with pytest.raises(ValueError, match="position_sigma_m = -1"):
+        noisy.set_observation_noise(-1.0)
+    noisy.set_observation_noise(0.0)
+    np.testing.assert_array_equal(noisy.reset(0).obs, exact.reset(0).obs)
