@@ -84,6 +84,35 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return 0 if summary.get("peak_aoi_s") is not None else 1
 
 
+def cmd_closed_loop(args: argparse.Namespace) -> int:
+    import math
+
+    from policy_runtime.artifact import load_artifact
+    from policy_runtime.estimator import EstimatorConfig
+    from policy_runtime.runtime import RuntimeConfig
+    from sil.closed_loop import ClosedLoopConfig, run_closed_loop
+    from world_model import load_scenario
+    from world_model.autopilot import AutopilotConfig
+    sc = load_scenario(args.scenario, args.overrides) if args.scenario else None
+    art = load_artifact(args.policy, sc, allow_scenario_change=args.allow_scenario_change)
+    rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=args.gps_noise, battery_sigma_j=0.0), backend=args.backend)
+    rmse = lambda e: math.sqrt(float((e ** 2).sum(1).mean())) if len(e) else 0.0   # noqa: E731
+    runs = []
+    for seed in args.seeds:
+        res = run_closed_loop(art, ClosedLoopConfig(fix_rate_hz=args.fix_rate, gps_sigma_m=args.gps_noise, seed=seed,
+                                                    runtime=rt, autopilot=AutopilotConfig(failsafe_fraction=0.0)))
+        runs.append({"seed": seed, "peak_aoi_s": res.peak_aoi_s, "mean_aoi_s": res.mean_aoi_s,
+                     "dead_uavs": res.dead_uavs, "fix_rmse_m": rmse(res.fix_errors_m),
+                     "estimate_rmse_m": rmse(res.estimate_errors_m)})
+        if not args.json:
+            print(json.dumps(runs[-1]))
+    peaks = [r["peak_aoi_s"] for r in runs]
+    report = {"policy": args.policy, "gps_noise_m": args.gps_noise, "fix_rate_hz": args.fix_rate, "runs": runs,
+              "peak_aoi_s": {"mean": sum(peaks) / len(peaks), "per_seed": peaks}}
+    print(json.dumps(report, indent=2 if args.json else None))
+    return 0
+
+
 def _add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
@@ -153,6 +182,18 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--status-every", type=float, default=1.0, help="status view refresh, s (0 = none)")
     p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("closed-loop", help="fly an artifact in-process: the world and one runtime per UAV, "
+                                           "noisy fixes at the sub-step rate (robustness to GPS noise)")
+    add_scenario_args(p)
+    p.add_argument("--policy", default="policies/paper_mappo_tm.lbdpolicy")
+    p.add_argument("--allow-scenario-change", action="store_true")
+    p.add_argument("--gps-noise", type=float, default=0.0, help="std per axis, m; the runtimes' filter uses the same")
+    p.add_argument("--fix-rate", type=float, default=10.0, help="fixes per second (default: %(default)s)")
+    p.add_argument("--seeds", type=_sysids, default=[0], help="noise seeds, e.g. 0,1,2")
+    p.add_argument("--backend", choices=["auto", "torchscript", "onnxruntime"], default="auto")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_closed_loop)
 
     from sil.router import add_router_parser
     add_router_parser(sub)

@@ -66,3 +66,14 @@ def test_bench_world_json_shape(capsys):
     assert r["uavs"] == 2 and r["real_time_factor"] > 1
     assert r["frames_received_by_client"] == r["frames_published"] > 0
     assert r["command_rtt_p50_us"] > 0 and r["command_rtt_p99_us"] >= r["command_rtt_p50_us"]
+
+
+def test_closed_loop_of_the_shipped_policy_equals_its_evaluation(capsys):
+    assert main(["closed-loop", "--fix-rate", "1", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert main(["evaluate", "--policy", "policies/paper_mappo_tm.lbdpolicy", "--episodes", "1", "--json"]) == 0
+    evaluation = json.loads(capsys.readouterr().out)
+    run = report["runs"][0]
+    assert run["peak_aoi_s"] == evaluation["peak_aoi_s"]["mean"] and run["dead_uavs"] == evaluation["dead_uavs"]
+    assert run["mean_aoi_s"] == pytest.approx(evaluation["mean_aoi_s"]["mean"], abs=1e-9)
+    assert run["fix_rmse_m"] == 0.0
