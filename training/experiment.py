@@ -109,10 +109,13 @@ def train_all(cfg: ExperimentConfig) -> list[Path]:
 
 def run_timing(run_dir: Path, target_peak_s: float) -> dict:
     """Wall time, throughput and the time until the periodic evaluation first beat `target_peak_s`
-    with no deaths. The warm start's time (config.json to warm_start.json) is added when there is one."""
+    with no deaths. The warm start's time (from warm_start.json) is added when there is one."""
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     warm = run_dir / "warm_start.json"
-    warm_s = warm.stat().st_mtime - (run_dir / "config.json").stat().st_mtime if warm.exists() else 0.0
+    warm_s = 0.0
+    if warm.exists():   # runs before "wall_s" was recorded: config.json is written just before the warm start
+        warm_s = json.loads(warm.read_text()).get("wall_s",
+                                                  warm.stat().st_mtime - (run_dir / "config.json").stat().st_mtime)
     # wall_s restarts at 0 on --resume: accumulate over segments
     offset, prev, walls = 0.0, 0.0, []
     for r in rows:

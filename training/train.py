@@ -127,8 +127,10 @@ def run(cfg: TrainConfig) -> dict:
         from .imitation import ImitationConfig, warm_start
         if not hasattr(learner, "chunk"):
             raise ValueError(f"--warm-start works with the PPO learners (mappo-tm, mappo), not {cfg.algo}")
+        warm_start_began = time.perf_counter()
         info = warm_start(learner, ImitationConfig(teacher=cfg.warm_start, rounds=cfg.warm_start_rounds), cfg.seed,
                           log=lambda text: print(text, file=sys.stderr))
+        info["wall_s"] = round(time.perf_counter() - warm_start_began, 2)
         eps = run_episodes(learner.policy(True), eval_env, 10_000)
         best = {"peak": float(np.mean([e.peak_aoi_s for e in eps])), "deaths": float(np.mean([e.dead_uavs for e in eps])),
                 "mean": float(np.mean([e.mean_aoi_s for e in eps]))}

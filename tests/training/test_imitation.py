@@ -27,3 +27,21 @@ def test_warm_start_teaches_the_actor_the_teacher():
     assert info["agreement"] > 0.5                                  # chance is 1/8
     with pytest.raises(ValueError, match="cannot be imitated exactly"):
         warm_start(learner, ImitationConfig(teacher="heuristic:greedy"))
+
+
+def test_train_with_a_warm_start_records_it_and_keeps_it_as_the_first_best(tmp_path):
+    import json
+
+    from tests.conftest import PAPER_TOML
+    from training.train import TrainConfig, run
+    out = tmp_path / "run"
+    run(TrainConfig(algo="mappo-tm", scenario=str(PAPER_TOML), overrides=(*LEAD, "time.episode_slots=30"),
+                    algo_overrides=("num_envs=2", "chunk_len=10"), env_steps=60, out=str(out), eval_every=0,
+                    progress=False, warm_start="heuristic:lead", warm_start_rounds=1))
+    info = json.loads((out / "warm_start.json").read_text())
+    assert info["teacher"] == "heuristic:lead" and info["rounds"] == 1 and info["wall_s"] > 0
+    assert {"peak", "deaths", "mean"} <= set(info["eval_after"])
+    assert (out / "best.pt").exists() and (out / "checkpoint.pt").exists()
+    with pytest.raises(ValueError, match="PPO learners"):
+        run(TrainConfig(algo="matd3", scenario=str(PAPER_TOML), overrides=LEAD, env_steps=60,
+                        out=str(tmp_path / "off"), progress=False, warm_start="heuristic:lead"))

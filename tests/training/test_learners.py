@@ -199,3 +199,6 @@ def test_run_timing_adds_resumed_segments_and_finds_the_first_beating_evaluation
     assert t["time_to_beat_s"] == 30.0                 # 340 s had a death; 330 s at 20 + 10 s
     assert t["env_steps_per_s"] == pytest.approx(500 / 35.0, abs=0.1)
     assert run_timing(tmp_path, target_peak_s=100.0)["time_to_beat_s"] is None
+    (tmp_path / "warm_start.json").write_text(json.dumps({"wall_s": 12.5}))
+    t = run_timing(tmp_path, target_peak_s=344.0)
+    assert t["warm_start_s"] == 12.5 and t["wall_s"] == 47.5 and t["time_to_beat_s"] == 42.5
