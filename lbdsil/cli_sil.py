@@ -24,11 +24,11 @@ def _rate(text: str) -> tuple[str, float]:
         raise ValueError(f"--rate {text!r}: expected MESSAGE=HZ, e.g. GLOBAL_POSITION_INT=5") from None
 
 
-def _sysids(text: str) -> list[int]:
+def _int_list(text: str) -> list[int]:
     try:
         return [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated system ids, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def _link(args: argparse.Namespace):
@@ -93,8 +93,8 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from sil.closed_loop import ClosedLoopConfig, run_closed_loop
     from world_model import load_scenario
     from world_model.autopilot import AutopilotConfig
-    sc = load_scenario(args.scenario, args.overrides) if args.scenario else None
-    art = load_artifact(args.policy, sc, allow_scenario_change=args.allow_scenario_change)
+    art = load_artifact(args.policy, load_scenario(args.scenario, args.overrides),
+                        allow_scenario_change=args.allow_scenario_change)
     rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=args.gps_noise, battery_sigma_j=0.0), backend=args.backend)
     rmse = lambda e: math.sqrt(float((e ** 2).sum(1).mean())) if len(e) else 0.0   # noqa: E731
     runs = []
@@ -138,7 +138,7 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--gcs", default="", help="ground-station bridge udp:HOST:PORT (MAVProxy, QGroundControl)")
     p.add_argument("--rate", action="append", default=[], metavar="MESSAGE=HZ",
                    help="telemetry rate, e.g. --rate GLOBAL_POSITION_INT=5 (0 turns it off; repeatable)")
-    p.add_argument("--wait-for", type=_sysids, default=[], metavar="SYSIDS",
+    p.add_argument("--wait-for", type=_int_list, default=[], metavar="SYSIDS",
                    help="runtimes (system ids, e.g. 1,2,3,4) to wait for before the first slot")
     p.add_argument("--start-timeout", type=float, default=60.0, help="s to wait for --wait-for")
     p.add_argument("--lockstep-timeout", type=float, default=2.0,
@@ -190,7 +190,7 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--allow-scenario-change", action="store_true")
     p.add_argument("--gps-noise", type=float, default=0.0, help="std per axis, m; the runtimes' filter uses the same")
     p.add_argument("--fix-rate", type=float, default=10.0, help="fixes per second (default: %(default)s)")
-    p.add_argument("--seeds", type=_sysids, default=[0], help="noise seeds, e.g. 0,1,2")
+    p.add_argument("--seeds", type=_int_list, default=[0], help="noise seeds, e.g. 0,1,2")
     p.add_argument("--backend", choices=["auto", "torchscript", "onnxruntime"], default="auto")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)

@@ -77,3 +77,9 @@ def test_closed_loop_of_the_shipped_policy_equals_its_evaluation(capsys):
     assert run["peak_aoi_s"] == evaluation["peak_aoi_s"]["mean"] and run["dead_uavs"] == evaluation["dead_uavs"]
     assert run["mean_aoi_s"] == pytest.approx(evaluation["mean_aoi_s"]["mean"], abs=1e-9)
     assert run["fix_rmse_m"] == 0.0
+
+
+def test_closed_loop_rejects_bad_seeds(capsys):
+    with pytest.raises(SystemExit):
+        main(["closed-loop", "--seeds", "0,x"])
+    assert "expected comma-separated integers, got '0,x'" in capsys.readouterr().err
