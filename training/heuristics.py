@@ -8,6 +8,7 @@ the energy left still covers the way back plus a reserve, recharge there, then r
   sensors it can reach and still get back from; lower-index UAVs claim their targets first.
 - `TourPlanner`: sensors are split into one angular wedge per UAV around the LBD site; each wedge
   is ordered as a closed tour (networkx Christofides + 2-opt) that the UAV flies cyclically.
+- `CyclePlanner` (`heuristic:cycle`): the strongest planner, `planning.cycle` in the env.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 import networkx as nx
 import numpy as np
 
+from planning.cycle import CycleConfig, FleetController, plan_fleet
 from world_model import BatchedEnv, StepResult
 
 from .policy import heading_action
@@ -248,9 +250,42 @@ class LeadGreedy:
         return heading_action(target)
 
 
+class CyclePlanner:
+    """The shared-cycle planner of `planning.cycle` in the env: one plan per env copy (from the
+    layout and the start positions alone), then each UAV's compass move from its own position,
+    battery and the slot, exactly as a policy runtime flying `heuristic:cycle` computes it."""
+
+    name = "heuristic:cycle"
+
+    def __init__(self, cfg: CycleConfig = CycleConfig()):
+        self.cfg = cfg.validate()
+        self.plans: list = []
+
+    def reset(self, env: BatchedEnv) -> None:
+        w = env.world
+        self.controllers = []
+        self.plans = []
+        for b in range(env.num_envs):
+            plan = plan_fleet(env.scenario, w.sensor_pos_m[b], w.uav_pos_m[b], self.cfg)
+            self.plans.append(plan)
+            self.controllers.append(FleetController(plan, env.model, w.uav_pos_m[b].copy(), self.cfg))
+
+    def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
+        w = env.world
+        actions = np.zeros((env.num_envs, env.n_uav), dtype=np.int64)
+        for b, ctl in enumerate(self.controllers):
+            for u in range(env.n_uav):
+                if w.uav_alive[b, u]:
+                    actions[b, u] = ctl.act_one(u, w.uav_pos_m[b, u], float(w.uav_energy_j[b, u]), int(w.slot[b]))
+        return actions
+
+
+HEURISTICS = {"greedy": GreedyPlanner, "tour": TourPlanner, "lead": LeadGreedy, "cycle": CyclePlanner}
+
+
 def make_heuristic(name: str):
-    planners = {"greedy": GreedyPlanner, "tour": TourPlanner, "lead": LeadGreedy}
     key = name.split(":", 1)[1] if name.startswith("heuristic:") else name
-    if key not in planners:
-        raise ValueError(f"unknown heuristic {name!r}: choose heuristic:greedy, heuristic:tour or heuristic:lead")
-    return planners[key]()
+    if key not in HEURISTICS:
+        raise ValueError(f"unknown heuristic {name!r}: choose one of "
+                         f"{', '.join('heuristic:' + k for k in HEURISTICS)}")
+    return HEURISTICS[key]()

@@ -1,0 +1,5 @@
+"""Yardsticks for every controller: the shared-cycle planner and a proven lower bound on peak AoI.
+
+Pure numpy/numba plus a TSP solver (elkai); imports nothing from training/ or sil/, so the policy
+runtime can fly the planner and the evaluation can print the bound beside every policy.
+"""

@@ -1,0 +1,402 @@
+"""The shared-cycle planner: every UAV flies one short cycle through all collection discs.
+
+Plan (all of it a deterministic function of the scenario, the sensor layout and the start
+positions, so a policy runtime computes the same plan as the evaluation):
+
+1. A TSP-with-neighbourhoods cycle through every operational sensor's collection disc, shrunk
+   by a tracking margin (`planning.tspn`), in the octagonal metric of compass moves.
+2. Joining: UAV k flies straight from its start to entry arc a_k and then round the cycle. With
+   t_k the join time, a UAV that joins at a_k behaves from then on as if it had started at the
+   virtual arc b_k = a_k - v t_k; the sensor just behind a_{k+1} is first reached by UAV k at
+   t_{k+1} + (b_{k+1} - b_k) / v, and thereafter every point is revisited every gap / v. So the
+   peak is P = max_k (t_{k+1} + gap_k / v) and with gaps chosen so that every term equals P,
+   P = (L / v + sum_k t_k) / U: the patrol period L / (U v) plus the *mean* join time. The
+   entries are the fixed point a_{k+1} = a_k + v (P - t_k) for the best rotation a_1 and UAV order.
+3. A few candidate plans (tracking margins, cycle variants) are flown in the deterministic model
+   (`world_model.BatchedEnv`) and the one with the lowest peak AoI and no death is kept.
+4. Energy: `planning.safety.EnergyGuard` watches each UAV; if the battery would not last to
+   the next pass through the charging area, the UAV detours there, charges and rejoins its
+   scheduled place on the cycle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from world_model import BatchedEnv, Scenario, WorldModel
+
+from .safety import EnergyGuardConfig, EnergyRule
+from .kinematic import sample_route, score_paths
+from .track import PolylineFollower
+from .tspn import octagonal_length, optimise_cycle, tspn_cycle, tspn_path
+
+
+class InfeasiblePlan(ValueError):
+    """No plan can serve this scenario; the message names the cause."""
+
+
+@dataclass(frozen=True)
+class CycleConfig:
+    margins_m: tuple[float, ...] = (3.0,)
+    """Tracking margins tried: each disc is shrunk by this much so that the compass-move path,
+    which strays up to ~2 m from the planned chords, still passes inside it."""
+    area_margin_m: float = 4.0
+    """Touch points stay this far inside the flight area (moves outside it are refused)."""
+    tsp_runs: int = 10
+    """LKH runs per ordering."""
+    gates: tuple[int, ...] = (0, 3, 4, 6)
+    """Cycle variants: how many charging gates (`charging_gates`) each must pass through."""
+    gate_depth_m: float = 100.0
+    """How deep inside the charging boundary a gate forces the cycle."""
+    gate_radius_m: float = 40.0
+    """Radius of a gate disc."""
+    portal_radii_m: tuple[float, ...] = (140.0, 220.0)
+    """Rosette variants (`rosette_cycle`): distance of the petal portals from the LBD site."""
+    portal_radius_m: float = 30.0
+    """Radius of a portal disc."""
+    rotations: int = 2
+    """Rosette variants: sector rotations tried."""
+    top_formula: int = 40
+    """Entry choices per UAV order (best by the join formula) scored on ideal kinematics."""
+    simulate_top: int = 2
+    """Best-scored entry choices per cycle flown in the env with the compass tracker."""
+    guard: EnergyGuardConfig = dataclasses.field(default_factory=EnergyGuardConfig)
+    """The energy safety rule."""
+
+    def validate(self) -> "CycleConfig":
+        if not self.margins_m or any(not (0 <= m < 50) for m in self.margins_m):
+            raise ValueError(f"cycle.margins_m = {self.margins_m}: give margins in [0, 50) m")
+        if not 0 <= self.area_margin_m < 50:
+            raise ValueError(f"cycle.area_margin_m = {self.area_margin_m}: must lie in [0, 50) m")
+        if self.tsp_runs < 1:
+            raise ValueError(f"cycle.tsp_runs = {self.tsp_runs}: must be >= 1")
+        self.guard.validate()
+        return self
+
+
+@dataclass(frozen=True)
+class FleetPlan:
+    """The plan of one episode: the cycle and each UAV's way onto it."""
+
+    cycle_m: np.ndarray          # (n, 2) closed polyline, world frame
+    entries_m: np.ndarray        # (U, 2) entry point of each UAV on the cycle
+    entry_next: np.ndarray       # (U,) index of the cycle point after each entry
+    virtual_arc_m: np.ndarray    # (U,) arc where each UAV would have been at slot 0 had it started on the cycle
+    period_s: float              # patrol period L / (U v)
+    predicted_peak_s: float      # P of the join formula (before simulation)
+    length_m: float              # octagonal cycle length
+    margin_m: float
+    simulated_peak_s: float = float("nan")
+    simulated_deaths: int = -1
+
+    def followers(self, model: WorldModel, start_pos_m: np.ndarray) -> list[PolylineFollower]:
+        R = model.scenario.area.radius_m
+        return [PolylineFollower(np.stack([start_pos_m[u], self.entries_m[u]]), model.step_m, model.center_m, R,
+                                 cycle_m=self.cycle_m, cycle_start=int(self.entry_next[u]))
+                for u in range(len(start_pos_m))]
+
+
+class FleetController:
+    """Per-UAV controllers of a plan; each needs only its own position, energy and slot, so one
+    instance per runtime process flies exactly as the whole fleet does in the env."""
+
+    def __init__(self, plan: FleetPlan, model: WorldModel, start_pos_m: np.ndarray, cfg: CycleConfig):
+        self.plan, self.model = plan, model
+        self.followers = plan.followers(model, start_pos_m)
+        self.rules = [EnergyRule(cfg.guard, model) for _ in range(len(start_pos_m))]
+        self.arc, self.arc_pts, self.arc_seg, self.L = _arc_table(plan.cycle_m)
+
+    def act_one(self, u: int, pos_m: np.ndarray, energy_j: float, slot: int) -> int:
+        """The compass move of UAV u for `slot`, from its own position and battery."""
+        pos = np.asarray(pos_m, dtype=np.float64)
+        rule = self.rules[u]
+        was_charging = rule.charging
+        if rule.needs_charge(pos, energy_j):
+            return rule.charge_move(pos, slot)
+        if was_charging:      # recharged: rejoin the place the schedule has reached meanwhile
+            self.followers[u] = self._rejoin(u, pos, slot)
+        a = self.followers[u].act(pos)
+        return 0 if a is None else a
+
+    def _rejoin(self, u: int, pos: np.ndarray, slot: int) -> PolylineFollower:
+        v = self.model.scenario.uav.speed_mps
+        dt = self.model.scenario.time.slot_s
+        tau = 0.0
+        for _ in range(4):     # the schedule moves on while the UAV flies there
+            i = int(np.searchsorted(self.arc, (self.plan.virtual_arc_m[u] + v * (slot * dt + tau)) % self.L,
+                                    side="right") - 1)
+            tau = float(octagonal_length(self.arc_pts[i] - pos)) / v
+        R = self.model.scenario.area.radius_m
+        return PolylineFollower(np.stack([pos, self.arc_pts[i]]), self.model.step_m, self.model.center_m, R,
+                                cycle_m=self.plan.cycle_m, cycle_start=int((self.arc_seg[i] + 1) % len(self.plan.cycle_m)))
+
+
+def _operational_sensors(model: WorldModel) -> np.ndarray:
+    T = model.scenario.time.episode_slots
+    return np.flatnonzero(model.faulty_from_slot >= T // 2)
+
+
+def check_feasible(model: WorldModel, sensor_pos_m: np.ndarray) -> None:
+    """Raise InfeasiblePlan for sensors no UAV can ever collect."""
+    sc = model.scenario
+    rel = sensor_pos_m - model.center_m
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    out = np.flatnonzero(dist - sc.area.radius_m > model.comm_range_m)
+    if len(out):
+        s = int(out[0])
+        raise InfeasiblePlan(
+            f"sensor {s} at ({sensor_pos_m[s, 0]:.1f}, {sensor_pos_m[s, 1]:.1f}) m lies "
+            f"{dist[s] - sc.area.radius_m:.1f} m outside the flight area (radius {sc.area.radius_m:g} m), beyond "
+            f"the collection range {model.comm_range_m:.1f} m: no UAV can collect it")
+    if model.comm_range_m <= 0:
+        raise InfeasiblePlan("the collection range is 0 m (sensors.update_bits cannot be sent in one slot at any "
+                             "distance): no sensor can be collected")
+
+
+def _arc_table(cycle: np.ndarray, spacing_m: float = 2.5):
+    """Points along the closed cycle every ~spacing_m of octagonal arc: (arc (M,), xy (M, 2), seg (M,))."""
+    nxt = np.roll(cycle, -1, axis=0)
+    seg_len = octagonal_length(nxt - cycle)
+    arcs, pts, segs = [], [], []
+    s0 = 0.0
+    for i, (a, b, L) in enumerate(zip(cycle, nxt, seg_len)):
+        k = max(1, int(np.ceil(L / spacing_m)))
+        f = np.arange(k) / k
+        arcs.append(s0 + f * L)
+        pts.append(a + f[:, None] * (b - a))
+        segs.append(np.full(k, i))
+        s0 += L
+    return np.concatenate(arcs), np.concatenate(pts), np.concatenate(segs), s0
+
+
+def _fixed_point_entries(arc, t, L, v, order, first):
+    """For every first-entry grid index in `first` (A,), the entries of the join formula's fixed point.
+    Returns (idx (A, U) grid index of the k-th UAV of `order`, predicted P (A,))."""
+    U = len(order)
+    idx = np.tile(first[:, None], (1, U))
+    P = np.full(len(first), L / (U * v))
+    ts = np.zeros((len(first), U))
+    for _ in range(40):
+        a = arc[first].copy()
+        for k in range(U):
+            ik = np.searchsorted(arc, a % L, side="right") - 1
+            idx[:, k] = ik
+            ts[:, k] = t[order[k], ik]
+            a = a + v * (P - ts[:, k])
+        P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U
+    a_k = arc[idx]
+    a_k = a_k + L * np.cumsum(np.diff(a_k, axis=1, prepend=a_k[:, :1]) < 0, axis=1)     # unwrap
+    b = a_k - v * ts
+    gaps = np.diff(np.concatenate([b, b[:, :1] + L], axis=1), axis=1)
+    ok = (a_k[:, -1] - a_k[:, 0] < L) & (gaps >= 0).all(axis=1)
+    return idx, np.where(ok, (np.roll(ts, -1, axis=1) + gaps / v).max(axis=1), np.inf)
+
+
+def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray,
+                   cfg: "CycleConfig", top: int = 3) -> list[tuple[float, float, np.ndarray]]:
+    """Rank entry choices: the join formula's fixed point for every UAV order and first entry, then
+    the best `top_formula` of those (and spacings P (1 + d) around them) scored on ideal kinematics.
+
+    Returns up to `top` (score, min battery J, entry grid index per UAV (U,)), best first.
+    """
+    sc = model.scenario
+    arc, pts, seg, L = _arc_table(cycle)
+    U, v = len(start_pos_m), sc.uav.speed_mps
+    t = octagonal_length(pts[None, :, :] - start_pos_m[:, None, :]) / v      # (U, M) join time per arc
+    M = len(arc)
+    if U <= 4:
+        orders = list(itertools.permutations(range(U)))
+    else:
+        ang = np.argsort(np.arctan2(*(start_pos_m - model.center_m).T[::-1]), kind="stable")
+        orders = [tuple(np.roll(ang, k)) for k in range(U)] + [tuple(np.roll(ang[::-1], k)) for k in range(U)]
+    first = np.arange(0, M, max(1, M // 300))
+    cands = []
+    for order in orders:
+        order = np.asarray(order)
+        idx, P = _fixed_point_entries(arc, t, L, v, order, first)
+        for j in np.argsort(P)[: cfg.top_formula]:
+            if np.isfinite(P[j]):
+                per_uav = np.empty(U, dtype=np.int64)
+                per_uav[order] = idx[j]
+                cands.append((float(P[j]), per_uav))
+    cands.sort(key=lambda c: c[0])
+    T, dt = sc.time.episode_slots, sc.time.slot_s
+    e0 = sc.uav.capacity_j * sc.uav.initial_energy_fraction
+    gain = float(sc.laser.power_w * sc.laser.efficiency) * dt
+    site = model.site_pos_m[0, :2].copy()
+    sens = np.ascontiguousarray(sensor_pos_m)
+    reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
+    scored = []
+    for _, per_uav in cands[: cfg.top_formula]:
+        pos = np.stack([sample_route(start_pos_m[u], pts[per_uav[u]], arc, pts, L, arc[per_uav[u]], model.step_m, T)
+                        for u in range(U)])
+        peak, e_min = score_paths(pos, sens, model.comm_range_m - 1.0, site, sc.laser.charging_radius_m, e0,
+                                  sc.uav.capacity_j, model.move_power_w * dt, gain, dt)
+        scored.append((float(peak) + (1e4 if e_min < reserve else 0.0), float(e_min), per_uav))
+    scored.sort(key=lambda c: c[0])
+    return [(s, e, idx) for s, e, idx in scored[:top]], (arc, pts, seg, L)
+
+
+def entries_plan(cycle, start_pos_m, per_uav, table, v, margin) -> "FleetPlan":
+    arc, pts, seg, L = table
+    t = octagonal_length(pts[per_uav] - start_pos_m) / v
+    virtual = (arc[per_uav] - v * t) % L
+    U = len(start_pos_m)
+    order = np.argsort(virtual)
+    gaps = np.diff(np.concatenate([virtual[order], virtual[order][:1] + L]))
+    P = float(np.max(t[np.roll(order, -1)] + gaps / v))
+    return FleetPlan(cycle, pts[per_uav].copy(), (seg[per_uav] + 1) % len(cycle), virtual, L / (U * v), P, L, margin)
+
+
+def charging_gates(model: WorldModel, count: int, depth_m: float, radius_m: float) -> np.ndarray:
+    """`count` waypoint discs (centres (count, 2)) evenly around the LBD site, each `depth_m` inside
+    the charging boundary: a cycle that touches them all dips into the charging area `count`
+    times per lap, at different bearings, so every stretch of it gets charged."""
+    rc = model.scenario.laser.charging_radius_m
+    rho = max(rc - depth_m - radius_m, 0.0)
+    ang = 2.0 * np.pi * (np.arange(count) + 0.5) / max(count, 1)
+    return model.site_pos_m[0, :2] + rho * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
+def build_cycle(model: WorldModel, sensor_pos_m: np.ndarray, margin_m: float, cfg: CycleConfig,
+                gates: int = 0) -> np.ndarray:
+    ids = _operational_sensors(model)
+    R = model.scenario.area.radius_m
+    centers = sensor_pos_m[ids]
+    radius = np.full(len(ids), max(model.comm_range_m - margin_m, 0.5))
+    if gates:
+        centers = np.vstack([centers, charging_gates(model, gates, cfg.gate_depth_m, cfg.gate_radius_m)])
+        radius = np.concatenate([radius, np.full(gates, cfg.gate_radius_m)])
+    _, pts = tspn_cycle(centers - model.center_m, radius, R - cfg.area_margin_m, runs=cfg.tsp_runs)
+    return pts + model.center_m
+
+
+def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, portal_radius_m: float,
+                  margin_m: float, cfg: CycleConfig, rotation: float = 0.0, balance_iters: int = 12) -> np.ndarray:
+    """A cycle made of `n_petals` open paths, petal k from portal k to portal k+1 through the discs
+    of angular sector k; portals lie `portal_radius_m` from the LBD site on the sector borders.
+    With one petal per UAV every UAV starts next to its portal (short joins) and each petal dips
+    into the charging area at both ends. Sector borders are moved until the petals are balanced."""
+    ids = _operational_sensors(model)
+    R = model.scenario.area.radius_m
+    site = model.site_pos_m[0, :2]
+    rel = sensor_pos_m[ids] - site
+    ang = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - rotation, 2 * np.pi)
+    srt = np.argsort(ang, kind="stable")
+    n = len(ids)
+    cuts = np.rint(np.linspace(0, n, n_petals + 1)).astype(int)
+    r_disc = max(model.comm_range_m - margin_m, 0.5)
+
+    def border_angle(c):
+        if c <= 0 or c >= n:
+            return rotation
+        return rotation + 0.5 * (ang[srt[c - 1]] + ang[srt[c]])
+
+    centers = np.vstack([sensor_pos_m[ids], np.zeros((n_petals, 2))]) - model.center_m
+    radii = np.concatenate([np.full(n, r_disc), np.full(n_petals, cfg.portal_radius_m)])
+
+    def build(cuts):
+        portals = [site + portal_radius_m * np.array([np.cos(a), np.sin(a)])
+                   for a in (border_angle(c) for c in cuts[:-1])]
+        centers[n:] = np.array(portals) - model.center_m
+        where = centers[:n] + model.center_m          # node positions used for ordering
+        best_pts, best_len = None, np.inf
+        for _ in range(2):                            # order on centres, then on the touch points
+            seqs = []
+            for k in range(n_petals):
+                members = srt[cuts[k]:cuts[k + 1]]
+                a, b = portals[k], portals[(k + 1) % n_petals]
+                seqs.append(members[tspn_path(a, b, where[members], runs=cfg.tsp_runs)] if len(members) else members)
+            full = np.concatenate([np.concatenate([[n + k], seq]) for k, seq in enumerate(seqs)]).astype(np.int64)
+            pts = optimise_cycle(full, centers, radii, R - cfg.area_margin_m)
+            pos = np.flatnonzero(full >= n)
+            seglen = octagonal_length(np.roll(pts, -1, axis=0) - pts)
+            lengths = np.array([seglen[pos[k]:(pos[k + 1] if k + 1 < n_petals else len(full))].sum()
+                                for k in range(n_petals)])
+            if lengths.max() < best_len:
+                best_pts, best_len, best_lengths = pts, lengths.max(), lengths
+            where = np.empty((n, 2))
+            where[full[full < n]] = pts[full < n] + model.center_m
+        return best_pts + model.center_m, best_lengths
+
+    best = None
+    for _ in range(balance_iters):
+        pts, lengths = build(cuts)
+        if best is None or lengths.max() < best[0]:
+            best = (lengths.max(), pts)
+        k = int(np.argmax(lengths))
+        # hand one sensor of the longest petal to its shorter neighbour
+        left, right = (k - 1) % n_petals, (k + 1) % n_petals
+        if cuts[k + 1] - cuts[k] <= 1:
+            break
+        if lengths[left] <= lengths[right] and k > 0:
+            cuts[k] += 1
+        elif k < n_petals - 1:
+            cuts[k + 1] -= 1
+        elif k > 0:
+            cuts[k] += 1
+        else:
+            break
+    return best[1]
+
+
+def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
+               cfg: CycleConfig = CycleConfig()) -> FleetPlan:
+    """The best candidate plan for one layout, chosen by flying each in the deterministic model."""
+    cfg.validate()
+    model = WorldModel.from_scenario(scenario)
+    sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
+    start = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
+    check_feasible(model, sensor_pos_m)
+    best = None
+    cycles = [build_cycle(model, sensor_pos_m, margin, cfg, gates)
+              for margin, gates in itertools.product(cfg.margins_m, cfg.gates)]
+    U = len(start)
+    for margin, rho, rot in itertools.product(cfg.margins_m, cfg.portal_radii_m, range(cfg.rotations)):
+        cycles.append(rosette_cycle(model, sensor_pos_m, U, rho, margin, cfg, rotation=2 * np.pi * rot / (U * cfg.rotations)))
+    for cycle in cycles:
+        margin = cfg.margins_m[0]
+        ranked, table = design_entries(cycle, start, model, sensor_pos_m[_operational_sensors(model)], cfg,
+                                       top=cfg.simulate_top)
+        for _, _, per_uav in ranked:
+            plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin)
+            peak, deaths = simulate(plan, scenario, sensor_pos_m, start, cfg)
+            plan = dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths)
+            key = (deaths, peak)
+            if best is None or key < best[0]:
+                best = (key, plan)
+    plan = best[1]
+    if plan.simulated_deaths > 0:
+        raise InfeasiblePlan(_energy_message(model, plan))
+    return plan
+
+
+def _energy_message(model: WorldModel, plan: FleetPlan) -> str:
+    sc = model.scenario
+    gain = sc.laser.power_w * sc.laser.efficiency
+    return (f"no plan keeps the fleet alive: {plan.simulated_deaths} UAV(s) run out of energy even with the "
+            f"charging detours (laser.efficiency = {sc.laser.efficiency:g} gives {gain:.1f} W in the charging "
+            f"area of radius {sc.laser.charging_radius_m:g} m against {model.move_power_w:.1f} W cruise power, "
+            f"battery {sc.uav.capacity_j:g} J starting at {sc.uav.initial_energy_fraction:.0%})")
+
+
+def simulate(plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray,
+             cfg: CycleConfig) -> tuple[float, int]:
+    """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs)."""
+    sc = dataclasses.replace(scenario, sensors=dataclasses.replace(
+        scenario.sensors, positions_m=tuple(map(tuple, sensor_pos_m.tolist())), layout="fixed"),
+        uav=dataclasses.replace(scenario.uav, start_positions_m=tuple(map(tuple, start_pos_m.tolist()))))
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    ctl = FleetController(plan, env.model, start_pos_m, cfg)
+    U = env.n_uav
+    while not res.done.all():
+        w = env.world
+        acts = np.array([[ctl.act_one(u, w.uav_pos_m[0, u], float(w.uav_energy_j[0, u]), int(w.slot[0]))
+                          for u in range(U)]], dtype=np.int64)
+        res = env.step(acts)
+    return float(res.info["peak_aoi_s"][0]), int(res.info["dead"][0].sum())

@@ -1,0 +1,70 @@
+"""Fast scoring of candidate fleet plans on ideal kinematics (no tracking error).
+
+A plan flown exactly at v along its polylines (octagonal metric) gives each UAV's position per
+slot; from those, the collection times, the peak AoI and the battery ledger follow with the same
+rules as `world_model.dynamics.advance_slot` (move, then collect within the range; laser power
+inside the charging radius; clamp at capacity). Used to rank thousands of entry choices; the
+chosen few are then flown for real in the env with the compass tracker.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def score_paths(pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, capacity_j, move_j, gain_j,
+                slot_s):  # pragma: no cover - compiled
+    """pos_m (U, T, 2) positions after each slot's move -> (peak AoI s, min battery J over the fleet)."""
+    U, T, _ = pos_m.shape
+    S = sensor_pos_m.shape[0]
+    r2 = range_m * range_m
+    c2 = charge_r_m * charge_r_m
+    age = np.zeros(S)
+    peak = 0.0
+    energy = np.full(U, energy0_j)
+    e_min = energy0_j
+    for t in range(T):
+        for s in range(S):
+            a = age[s] + slot_s
+            if a > peak:
+                peak = a
+            hit = False
+            for u in range(U):
+                dx = pos_m[u, t, 0] - sensor_pos_m[s, 0]
+                dy = pos_m[u, t, 1] - sensor_pos_m[s, 1]
+                if dx * dx + dy * dy <= r2:
+                    hit = True
+                    break
+            age[s] = 0.0 if hit else a
+        for u in range(U):
+            dx = pos_m[u, t, 0] - site_xy[0]
+            dy = pos_m[u, t, 1] - site_xy[1]
+            e = energy[u] - move_j
+            if dx * dx + dy * dy <= c2:
+                e += gain_j
+            energy[u] = min(e, capacity_j)
+            if energy[u] < e_min:
+                e_min = energy[u]
+    return peak, e_min
+
+
+def sample_route(start_m: np.ndarray, entry_m: np.ndarray, arc: np.ndarray, pts: np.ndarray, length_m: float,
+                 entry_arc_m: float, step_m: float, slots: int) -> np.ndarray:
+    """(slots, 2) ideal positions: straight (octagonal) flight to the entry, then round the cycle."""
+    d = entry_m - start_m
+    a = np.abs(d)
+    approach = max(a[0], a[1]) + (np.sqrt(2.0) - 1.0) * min(a[0], a[1])
+    s = step_m * np.arange(1, slots + 1)
+    out = np.empty((slots, 2))
+    on = s <= approach
+    if approach > 0:
+        out[on] = start_m + (s[on] / approach)[:, None] * d
+    x = (entry_arc_m + s[~on] - approach) % length_m
+    i = np.searchsorted(arc, x, side="right") - 1
+    j = (i + 1) % len(arc)
+    span = np.where(j > i, arc[j] - arc[i], length_m - arc[i])
+    f = np.where(span > 0, (x - arc[i]) / np.maximum(span, 1e-12), 0.0)
+    out[~on] = pts[i] + f[:, None] * (pts[j] - pts[i])
+    return out

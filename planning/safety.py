@@ -1,0 +1,74 @@
+"""The energy safety rule shared by the planners and the flown policies.
+
+A UAV may keep doing what its controller wants while its battery still covers the flight into
+the charging area plus a reserve; when it does not, the rule takes over: fly straight into the
+charging area (the worst-case compass-move length of the straight line is budgeted), keep moving
+inside it (cruise draws less power than hover) until the battery is back at `resume_fraction`,
+then hand back to the controller, which rejoins its schedule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .track import line_move
+
+OCT_WORST = 2.0 * np.sin(np.pi / 8) / np.sin(np.pi / 4)   # worst compass-move factor of a straight line (1.082)
+
+
+@dataclass(frozen=True)
+class EnergyGuardConfig:
+    reserve_fraction: float = 0.05
+    """Battery kept in hand beyond the flight into the charging area, fraction of capacity."""
+    resume_fraction: float = 0.9
+    """A UAV that had to recharge resumes at this battery fraction."""
+    home_margin_m: float = 10.0
+    """'In the charging area' means this far inside its boundary."""
+
+    def validate(self) -> "EnergyGuardConfig":
+        if not 0 <= self.reserve_fraction < 1:
+            raise ValueError(f"guard.reserve_fraction = {self.reserve_fraction}: must lie in [0, 1)")
+        if not self.reserve_fraction < self.resume_fraction <= 1:
+            raise ValueError(f"guard.resume_fraction = {self.resume_fraction}: must lie in (reserve_fraction, 1]")
+        if not 0 <= self.home_margin_m:
+            raise ValueError(f"guard.home_margin_m = {self.home_margin_m}: must be >= 0")
+        return self
+
+
+class EnergyRule:
+    """Stateful per-UAV rule; `override` returns the move to fly instead, or None."""
+
+    def __init__(self, cfg: EnergyGuardConfig, model):
+        sc = model.scenario
+        self.cfg = cfg
+        self.model = model
+        self.site_xy = model.site_pos_m[:, :2]
+        self.home_r = max(sc.laser.charging_radius_m - cfg.home_margin_m, 0.0)
+        self.j_per_m = model.move_power_w / sc.uav.speed_mps
+        self.capacity = sc.uav.capacity_j
+        self.step_j = max(model.move_power_w, model.hover_power_w) * sc.time.slot_s
+        self.charging = False
+        self.engaged = 0          # slots in which the rule flew the UAV
+
+    def home_cost_j(self, pos_m: np.ndarray) -> float:
+        d = float(np.min(np.hypot(*(self.site_xy - pos_m).T)))
+        return max(d - self.home_r, 0.0) * OCT_WORST * self.j_per_m
+
+    def needs_charge(self, pos_m: np.ndarray, energy_j: float) -> bool:
+        if self.charging and energy_j >= self.cfg.resume_fraction * self.capacity:
+            self.charging = False
+        if not self.charging and energy_j - self.home_cost_j(pos_m) - 2 * self.step_j \
+                <= self.cfg.reserve_fraction * self.capacity:
+            self.charging = True
+        return self.charging
+
+    def charge_move(self, pos_m: np.ndarray, slot: int) -> int:
+        """Into the charging area, then to and fro inside it."""
+        self.engaged += 1
+        m = self.model
+        site = self.site_xy[int(np.argmin(np.hypot(*(self.site_xy - pos_m).T)))]
+        if np.hypot(*(pos_m - site)) > self.home_r:
+            return line_move(pos_m, pos_m, site, m.step_m, m.center_m, m.scenario.area.radius_m)
+        return 0 if slot % 2 == 0 else 4        # N / S shuttle keeps it inside at cruise power
