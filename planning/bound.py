@@ -131,19 +131,57 @@ def _oct_disc_dist_y(cx, cy, R):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _top2_y(cx, cy, R):  # pragma: no cover - compiled
+    """The dual vectors of the two best edges of `_oct_disc_dist` at c (see there)."""
+    tau = np.sqrt(2.0) - 1.0
+    f1, f2 = -1e300, -1e300
+    y1x, y1y, y2x, y2y = 0.0, 0.0, 0.0, 0.0
+    for k in range(8):
+        ang = k * np.pi / 4.0
+        ex, ey = np.cos(ang), np.sin(ang)
+        px, py = -ey, ex
+        cpar = cx * ex + cy * ey
+        cperp = cx * px + cy * py
+        if R <= 0.0 or abs(cperp) >= R:
+            s = tau if cperp >= 0 else -tau
+        else:
+            q = cperp / R
+            s = q / np.sqrt(1.0 - q * q)
+            s = min(tau, max(-tau, s))
+        f = cpar + s * cperp - R * np.sqrt(1.0 + s * s)
+        yx, yy = ex + s * px, ey + s * py
+        if f > f1:
+            f2, y2x, y2y = f1, y1x, y1y
+            f1, y1x, y1y = f, yx, yy
+        elif f > f2:
+            f2, y2x, y2y = f, yx, yy
+    return y1x, y1y, y2x, y2y
+
+
+@njit(cache=True)
 def _phi(px, py, ax, ay, ra, cx, cy, rc):  # pragma: no cover - compiled
-    va, yax, yay = _oct_disc_dist_y(ax - px, ay - py, ra)
-    vc, ycx, ycy = _oct_disc_dist_y(cx - px, cy - py, rc)
-    return va + vc, -(yax + ycx), -(yay + ycy)
+    """d_oct(p, A) + d_oct(p, C) (an upper estimate of the triple's length through p)."""
+    return _oct_disc_dist(ax - px, ay - py, ra) + _oct_disc_dist(cx - px, cy - py, rc)
+
+
+@njit(cache=True)
+def _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
+    """Weak duality: for y_a, y_c in the dual octagon, every path A -> B -> C is at least this long."""
+    gx, gy = yax + ycx, yay + ycy
+    return (yax * (ax - bx) + yay * (ay - by) + ycx * (cx - bx) + ycy * (cy - by)
+            - ra * np.sqrt(yax * yax + yay * yay) - rc * np.sqrt(ycx * ycx + ycy * ycy)
+            - rb * np.sqrt(gx * gx + gy * gy))
 
 
 @njit(cache=True)
 def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
     """Lower bound on the octagonal length of a path  disc A -> disc B -> disc C.
 
-    min over p in B of phi(p) = d(p, A) + d(p, C) is convex; for any q and subgradient g at q,
-    phi(p) >= phi(q) + g.(p - q), so the minimum over B is >= phi(q) + g.(b - q) - rb |g|.
-    q runs over boundary samples refined by golden section; also d(A, C) and d(A, B) + d(B, C).
+    The length is min over p in B of d(p, A) + d(p, C), a convex problem. Each term is a maximum
+    of affine functions y.(a - p) - r_a |y| over the dual octagon {y : y.e_k <= 1}, so any pair
+    (y_a, y_c) of dual vectors gives a lower bound (`_dual_lb`, weak duality). The pairs tried
+    are the optimal dual vectors (and blends of the two best edges) at near-minimisers p found
+    by boundary sampling and golden section; d(A, C) and d(A, B) + d(B, C) are lower bounds too.
     """
     base1 = _oct_disc_dist(cx - ax, cy - ay, ra + rc)
     base2 = _oct_disc_dist(bx - ax, by - ay, ra + rb) + _oct_disc_dist(cx - bx, cy - by, rb + rc)
@@ -152,7 +190,7 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     k_best, f_best = 0, 1e300
     for k in range(n):
         th = 2.0 * np.pi * k / n
-        f, gx, gy = _phi(bx + rb * np.cos(th), by + rb * np.sin(th), ax, ay, ra, cx, cy, rc)
+        f = _phi(bx + rb * np.cos(th), by + rb * np.sin(th), ax, ay, ra, cx, cy, rc)
         if f < f_best:
             f_best, k_best = f, k
     lo = 2.0 * np.pi * (k_best - 1) / n
@@ -161,17 +199,27 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     for _ in range(40):
         m1 = hi - gr * (hi - lo)
         m2 = lo + gr * (hi - lo)
-        f1, _a, _b = _phi(bx + rb * np.cos(m1), by + rb * np.sin(m1), ax, ay, ra, cx, cy, rc)
-        f2, _a, _b = _phi(bx + rb * np.cos(m2), by + rb * np.sin(m2), ax, ay, ra, cx, cy, rc)
+        f1 = _phi(bx + rb * np.cos(m1), by + rb * np.sin(m1), ax, ay, ra, cx, cy, rc)
+        f2 = _phi(bx + rb * np.cos(m2), by + rb * np.sin(m2), ax, ay, ra, cx, cy, rc)
         if f1 <= f2:
             hi = m2
         else:
             lo = m1
-    for j in range(3):
-        th = lo + (hi - lo) * j / 2.0
-        qx, qy = bx + rb * np.cos(th), by + rb * np.sin(th)
-        f, gx, gy = _phi(qx, qy, ax, ay, ra, cx, cy, rc)
-        lb = f + gx * (bx - qx) + gy * (by - qy) - rb * np.sqrt(gx * gx + gy * gy)
-        if lb > best_lb:
-            best_lb = lb
+    th = 0.5 * (lo + hi)
+    for j in range(2):
+        if j == 0:
+            qx, qy = bx + rb * np.cos(th), by + rb * np.sin(th)
+        else:
+            qx, qy = bx, by
+        a1x, a1y, a2x, a2y = _top2_y(ax - qx, ay - qy, ra)
+        c1x, c1y, c2x, c2y = _top2_y(cx - qx, cy - qy, rc)
+        for ia in range(11):
+            wa = ia / 10.0
+            yax, yay = (1 - wa) * a1x + wa * a2x, (1 - wa) * a1y + wa * a2y
+            for ic in range(11):
+                wc = ic / 10.0
+                ycx, ycy = (1 - wc) * c1x + wc * c2x, (1 - wc) * c1y + wc * c2y
+                lb = _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc)
+                if lb > best_lb:
+                    best_lb = lb
     return best_lb

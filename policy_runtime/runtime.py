@@ -78,14 +78,18 @@ class Command:
 
 class PolicyRuntime:
     def __init__(self, artifact: PolicyArtifact, uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
-        self.cfg = cfg.validate()
+        self._init_inputs(artifact.scenario, uav_index, cfg)
         self.artifact = artifact
-        sc = artifact.scenario
+        if self.layout.dim != artifact.obs_dim:
+            raise ValueError(f"observation layout has {self.layout.dim} features, the policy expects {artifact.obs_dim}")
+        self.step = make_step(artifact, uav_index, cfg.backend)
+
+    def _init_inputs(self, sc, uav_index: int, cfg: RuntimeConfig) -> None:
+        """Estimator, sensor table and teammates: what every runtime keeps, whatever decides."""
+        self.cfg = cfg.validate()
         self.scenario = sc
         self.model = WorldModel.from_scenario(sc)
         self.layout = ObservationLayout.from_scenario(sc)
-        if self.layout.dim != artifact.obs_dim:
-            raise ValueError(f"observation layout has {self.layout.dim} features, the policy expects {artifact.obs_dim}")
         U, S = sc.uav.count, sc.sensors.count
         if not 0 <= uav_index < U:
             raise ValueError(f"uav_index = {uav_index}: must lie in [0, {U})")
@@ -107,7 +111,6 @@ class PolicyRuntime:
         self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0,
                          "bad_battery": 0}
         self.stale = False
-        self.step = make_step(artifact, uav_index, cfg.backend)
 
     # --- lifecycle ----------------------------------------------------------------------------
     def reset_memory(self) -> None:
@@ -202,6 +205,10 @@ class PolicyRuntime:
         self.stale = False
         if math.isnan(self.est.energy_j(t_s)):
             return self._hold(slot, "no battery reading", self.est.position(t_s)[0])
+        return self._choose(t_s, slot)
+
+    def _choose(self, t_s: float, slot: int) -> Command:
+        """The actor's move, once the telemetry is fresh."""
         lg = self.step(self.observation(t_s, slot))
         if self.cfg.deterministic:
             action = int(lg.argmax())

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from policy_runtime.planner import PLANNERS
 from world_model import load_scenario
 
 from .link import Inbox, FrameLink, LinkConfig, free_tcp_port
@@ -37,7 +38,7 @@ class LaunchConfig:
     overrides: tuple[str, ...] = ()
     """Scenario --set overrides (the runtimes then fly it with --allow-scenario-change)."""
     policy: str = "policies/paper_mappo_tm.lbdpolicy"
-    """The .lbdpolicy every runtime flies."""
+    """The .lbdpolicy every runtime flies, or heuristic:cycle (each runtime computes the plan)."""
     clock: str = "x20"
     """lockstep, realtime or x<k>."""
     duration_s: float = 0.0
@@ -77,7 +78,10 @@ class LaunchConfig:
         parse_clock(self.clock)
         if self.gcs:
             parse_udp(self.gcs)
-        if not Path(self.policy).is_file():
+        if self.policy.startswith("heuristic:"):
+            if self.policy not in PLANNERS:
+                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
+        elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
         if not Path(self.scenario).is_file():
             raise ValueError(f"scenario not found: {self.scenario}")
@@ -123,7 +127,11 @@ def runtime_command(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> 
                     "--log", str(out / f"runtime-{sysid}.jsonl")]
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         cmd += ["--resume-battery", str(min(cfg.failsafe + 0.15, 0.95))]
-    if cfg.overrides:
+    if cfg.policy in PLANNERS:      # the runtime plans from the scenario itself
+        cmd += ["--scenario", cfg.scenario]
+        for o in cfg.overrides:
+            cmd += ["--set", o]
+    elif cfg.overrides:
         cmd += ["--scenario", cfg.scenario, "--allow-scenario-change"]
         for o in cfg.overrides:
             cmd += ["--set", o]

@@ -29,6 +29,7 @@ import numpy as np
 import zenoh
 
 from policy_runtime.artifact import load_artifact
+from policy_runtime.planner import PlannerRuntime
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
 from world_model import load_scenario
 
@@ -45,7 +46,7 @@ GCS_SYSID = 190          # our own MAVLink system id base: 190 + UAV sysid stays
 @dataclass(frozen=True)
 class RuntimeProcessConfig:
     policy: str
-    """Path of the .lbdpolicy artifact."""
+    """Path of the .lbdpolicy artifact, or a planner the runtime computes itself (heuristic:cycle)."""
     sysid: int
     """MAVLink system id of the vehicle (UAV index + 1)."""
     link: LinkConfig = field(default_factory=LinkConfig)
@@ -164,9 +165,15 @@ class Pilot:
     def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str):
         self.cfg, self.tx = cfg, transport
         sc = load_scenario(cfg.scenario, cfg.overrides) if cfg.scenario else None
-        self.artifact = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change)
-        self.sc = self.artifact.scenario
-        self.rt = PolicyRuntime(self.artifact, cfg.sysid - 1, cfg.runtime)
+        if cfg.policy.startswith("heuristic:"):      # a planner: the plan is computed from the scenario
+            if sc is None:
+                raise ValueError(f"--policy {cfg.policy} needs --scenario (the plan is computed from it)")
+            self.artifact, self.sc = None, sc
+            self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime)
+        else:
+            self.artifact = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change)
+            self.sc = self.artifact.scenario
+            self.rt = PolicyRuntime(self.artifact, cfg.sysid - 1, cfg.runtime)
         self.rt.warm_up()          # before we announce ourselves to the world's start gate
         self.m = dialect.load()
         self.mav = self.m.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
