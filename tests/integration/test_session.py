@@ -260,3 +260,23 @@ def test_runtime_flies_over_mavlink_udp_through_the_gcs_bridge(tmp_path):
     path = np.array(json.loads(summary.read_text())["trajectory_m"])
     assert np.hypot(*(path[-1, 0] - path[0, 0])) > 50      # UAV 1 flew its own mission
     assert np.hypot(*(path[-1, 1] - path[0, 1])) < 1e-6    # UAV 2 has no runtime: it holds
+
+
+def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
+    """heuristic:cycle through the stack: each runtime computes the plan from the scenario and
+    flies its UAV's part; the lockstep session reproduces `lbdsil evaluate` exactly."""
+    from training.heuristics import make_heuristic
+    sc = make_scenario()
+    report = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
+    with Procs(tmp_path) as procs:
+        p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", "heuristic:cycle",
+                                   "--out", str(tmp_path / "run"), "--status-every", "0", "--clock", "lockstep",
+                                   "--airborne", "--failsafe", "0"])
+        assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
+    assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
+    assert summary["dead_uavs"] == 0 == report["dead_uavs"] and summary["collisions"] == report["collisions"]
+    assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 600
+    rows = decisions(tmp_path / "run" / "runtime-2.jsonl")
+    assert len(rows) == 600 and {r["reason"] for r in rows} <= {"planner", "geofence"}

@@ -1,0 +1,105 @@
+"""The shared-cycle planner: TSPN geometry, compass tracking, plans and their errors."""
+
+import numpy as np
+import pytest
+
+from planning.cycle import CycleConfig, InfeasiblePlan, check_feasible, plan_fleet
+from planning.track import MOVES, PolylineFollower
+from planning.tspn import cycle_length_m, octagonal_length, tspn_cycle
+from tests.conftest import make_scenario
+from training.evaluate import evaluate
+from training.heuristics import make_heuristic
+from world_model import ACTION_DIRECTIONS, WorldModel
+
+
+def test_octagonal_length_is_the_compass_move_flight_length():
+    assert octagonal_length(np.array([10.0, 0.0])) == pytest.approx(10.0)
+    assert octagonal_length(np.array([3.0, 3.0])) == pytest.approx(3.0 * np.sqrt(2.0))
+    # 22.5 deg off a compass direction: |d| (sin 22.5 + sin 22.5) / sin 45 = 1.0824 |d|
+    d = np.array([np.cos(np.pi / 8), np.sin(np.pi / 8)]) * 100.0
+    assert octagonal_length(d) == pytest.approx(100.0 * 2 * np.sin(np.pi / 8) / np.sin(np.pi / 4))
+    np.testing.assert_allclose(MOVES, ACTION_DIRECTIONS[:8])
+
+
+def test_tspn_of_collinear_discs_is_the_gap_between_the_outer_discs():
+    # discs of radius 10 on a line every 30 m: the shortest closed path touching all goes from the
+    # first disc's inner edge to the last one's and back: 2 * (90 - 2 * 10) = 140 m
+    centers = np.array([[0.0, 0.0], [30.0, 0.0], [60.0, 0.0], [90.0, 0.0]])
+    order, pts = tspn_cycle(centers, np.full(4, 10.0), area_radius_m=1000.0)
+    assert sorted(order.tolist()) == [0, 1, 2, 3]
+    assert cycle_length_m(pts) == pytest.approx(140.0, abs=0.5)
+    assert np.all(np.hypot(*(pts - centers[order]).T) <= 10.0 + 1e-6)
+
+
+def test_tspn_touch_points_stay_in_their_discs_and_the_area():
+    rng = np.random.default_rng(3)
+    centers = rng.uniform(-400, 400, size=(30, 2))
+    centers = centers[np.hypot(*centers.T) < 480]
+    order, pts = tspn_cycle(centers, np.full(len(centers), 50.0), area_radius_m=470.0)
+    assert np.all(np.hypot(*(pts - centers[order]).T) <= 50.0 + 1e-6)
+    assert np.all(np.hypot(*pts.T) <= 470.0 + 1e-6)
+    assert cycle_length_m(pts) < cycle_length_m(centers[order])
+
+
+def test_follower_tracks_a_segment_within_two_metres_and_at_octagonal_speed():
+    a, b = np.array([0.0, 0.0]), np.array([300.0, 120.0])
+    f = PolylineFollower(np.stack([a, b]), 5.0, np.zeros(2), 1000.0)
+    pos, n = a.copy(), 0
+    u = (b - a) / np.linalg.norm(b - a)
+    while (act := f.act(pos)) is not None and n < 500:
+        pos = pos + 5.0 * MOVES[act]
+        r = pos - a
+        assert abs(u[0] * r[1] - u[1] * r[0]) <= 2.0
+        n += 1
+    assert np.linalg.norm(pos - b) <= 2.5
+    assert n == pytest.approx(octagonal_length(b - a) / 5.0, abs=1.0)
+
+
+@pytest.fixture(scope="module")
+def paper_cycle():
+    sc = make_scenario()
+    return sc, evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
+
+
+def test_cycle_planner_beats_the_tour_planner_with_no_death(paper_cycle):
+    sc, cyc = paper_cycle
+    tour = evaluate(make_heuristic("heuristic:tour"), sc, episodes=1)
+    assert cyc["dead_uavs"] == 0 and cyc["collisions"] == 0
+    assert cyc["peak_aoi_s"]["mean"] < 0.85 * tour["peak_aoi_s"]["mean"]
+
+
+def test_plan_is_deterministic_and_its_simulation_is_what_the_env_measures(paper_cycle):
+    sc, cyc = paper_cycle
+    m = WorldModel.from_scenario(sc)
+    a = plan_fleet(sc, m.sensor_layout(), m.start_pos_m)
+    b = plan_fleet(sc, m.sensor_layout(), m.start_pos_m)
+    np.testing.assert_array_equal(a.cycle_m, b.cycle_m)
+    np.testing.assert_array_equal(a.entries_m, b.entries_m)
+    assert a.simulated_peak_s == cyc["peak_aoi_s"]["mean"] and a.simulated_deaths == 0
+    # the patrol period is the cycle's flight time shared by the fleet
+    assert a.period_s == pytest.approx(a.length_m / (sc.uav.count * sc.uav.speed_mps))
+    assert a.period_s <= a.simulated_peak_s
+
+
+def test_cycle_planner_takes_any_start_positions():
+    sc = make_scenario("uav.start_positions_m=[[300.0, 0.0], [-200.0, 100.0], [0.0, -350.0], [50.0, 50.0]]",
+                       "time.episode_slots=300")
+    rep = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
+    assert rep["dead_uavs"] == 0 and rep["peak_aoi_s"]["mean"] < 300
+
+
+def test_unreachable_sensor_and_hopeless_energy_are_named():
+    sc = make_scenario("area.radius_m=200.0", "sensors.count=2", "sensors.positions_m=[[0.0, 0.0], [150.0, 0.0]]")
+    m = WorldModel.from_scenario(sc)
+    with pytest.raises(InfeasiblePlan, match="sensor 1 .* outside the flight area"):
+        check_feasible(m, np.array([[0.0, 0.0], [300.0, 0.0]]))
+    weak = make_scenario("laser.efficiency=0.001", "uav.initial_energy_fraction=0.1")
+    with pytest.raises(InfeasiblePlan, match="laser.efficiency = 0.001"):
+        plan_fleet(weak, WorldModel.from_scenario(weak).sensor_layout(), cfg=CycleConfig(gates=(0,), portal_radii_m=()))
+
+
+def test_bad_planner_config_is_named():
+    with pytest.raises(ValueError, match="cycle.margins_m"):
+        CycleConfig(margins_m=()).validate()
+    with pytest.raises(ValueError, match="guard.resume_fraction"):
+        CycleConfig(guard=__import__("planning.safety", fromlist=["x"]).EnergyGuardConfig(resume_fraction=0.01)).validate()
