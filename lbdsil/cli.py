@@ -129,7 +129,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     policy = load_policy(args.policy, sc, deterministic=not args.stochastic)
     report = evaluate(policy, sc, episodes=args.episodes, seeds=tuple(args.seeds),
-                      layout_seeds=tuple(args.layout_seeds) if args.layout_seeds else None)
+                      layout_seeds=tuple(args.layout_seeds) if args.layout_seeds else None, bound=not args.no_bound)
     if args.json:
         print(json.dumps(report))
     else:
@@ -137,8 +137,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(f"{report['policy']}: peak AoI {p['mean']:.1f} ± {p['std']:.1f} s over {report['episodes']} episodes; "
               f"mean AoI {report['mean_aoi_s']['mean']:.1f} s; dead UAVs {report['dead_uavs']}; "
               f"collisions {report['collisions']}; min battery {report['min_battery_fraction']:.1%}")
+        if "lower_bound_s" in report:
+            print(f"  proven lower bound {report['lower_bound_s']:.1f} s: ratio to the bound "
+                  f"{report['ratio_to_bound']:.2f}")
         if "peak_aoi_s_per_layout" in report:
             print("  per layout: " + ", ".join(f"{k}: {v:.0f} s" for k, v in report["peak_aoi_s_per_layout"].items()))
+    return 0
+
+
+def cmd_bound(args: argparse.Namespace) -> int:
+    from planning.bound import lower_bounds
+    rows = lower_bounds(_scenario(args), args.layout_seeds)
+    if args.json:
+        print(json.dumps({"bounds": rows}))
+    else:
+        for r in rows:
+            print(f"layout {r['layout_seed']}: peak AoI >= {r['lower_bound_s']:.0f} s ({r['method']})")
     return 0
 
 
@@ -262,15 +276,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="evaluate a run, checkpoint, artifact or heuristic")
     p.add_argument("--policy", required=True,
-                   help="runs/NAME | path/to/checkpoint.pt | path/to/X.lbdpolicy | heuristic:greedy | heuristic:tour")
+                   help="runs/NAME | path/to/checkpoint.pt | path/to/X.lbdpolicy | heuristic:greedy | heuristic:tour | "
+                        "heuristic:lead | heuristic:cycle")
     _add_scenario_args(p)
     p.add_argument("--episodes", type=int, default=4, help="episodes per seed and layout")
     p.add_argument("--seeds", type=_seed_list, default=[0])
     p.add_argument("--layout-seeds", type=_seed_list, default=None,
                    help="evaluate on these sensor layouts (sensors.layout_seed) instead of the scenario's")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the argmax")
+    p.add_argument("--no-bound", action="store_true", help="skip the lower bound on peak AoI (lower_bound_s)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("bound", help="proven lower bound on peak AoI per sensor layout (docs/bounds.md)")
+    _add_scenario_args(p)
+    p.add_argument("--layout-seeds", type=_seed_list, default=[0], help="sensor layouts (sensors.layout_seed)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bound)
 
     p = sub.add_parser("plot", help="paper-style figures from runs and evaluations")
     p.add_argument("kind", choices=["curves", "peak", "eta", "trajectories"],

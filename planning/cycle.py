@@ -54,16 +54,16 @@ class CycleConfig:
     """How deep inside the charging boundary a gate forces the cycle."""
     gate_radius_m: float = 40.0
     """Radius of a gate disc."""
-    portal_radii_m: tuple[float, ...] = (140.0, 220.0)
+    portal_radii_m: tuple[float, ...] = (100.0, 180.0)
     """Rosette variants (`rosette_cycle`): distance of the petal portals from the LBD site."""
     portal_radius_m: float = 30.0
     """Radius of a portal disc."""
-    rotations: int = 2
+    rotations: int = 4
     """Rosette variants: sector rotations tried."""
     top_formula: int = 40
     """Entry choices per UAV order (best by the join formula) scored on ideal kinematics."""
-    simulate_top: int = 2
-    """Best-scored entry choices per cycle flown in the env with the compass tracker."""
+    simulate_top: int = 3
+    """Best-scored plans (over all cycles and entry choices) flown in the env with the compass tracker."""
     guard: EnergyGuardConfig = dataclasses.field(default_factory=EnergyGuardConfig)
     """The energy safety rule."""
 
@@ -276,72 +276,71 @@ def build_cycle(model: WorldModel, sensor_pos_m: np.ndarray, margin_m: float, cf
 
 
 def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, portal_radius_m: float,
-                  margin_m: float, cfg: CycleConfig, rotation: float = 0.0, balance_iters: int = 12) -> np.ndarray:
+                  margin_m: float, cfg: CycleConfig, rotation: float = 0.0, max_moves: int = 40) -> np.ndarray:
     """A cycle made of `n_petals` open paths, petal k from portal k to portal k+1 through the discs
     of angular sector k; portals lie `portal_radius_m` from the LBD site on the sector borders.
     With one petal per UAV every UAV starts next to its portal (short joins) and each petal dips
-    into the charging area at both ends. Sector borders are moved until the petals are balanced."""
+    into the charging area at both ends. The sector borders then hill-climb (one sensor across
+    one border per move) to balance the petals: the longest petal sets the patrol period."""
     ids = _operational_sensors(model)
     R = model.scenario.area.radius_m
     site = model.site_pos_m[0, :2]
-    rel = sensor_pos_m[ids] - site
+    pos = sensor_pos_m[ids]
+    rel = pos - site
     ang = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - rotation, 2 * np.pi)
     srt = np.argsort(ang, kind="stable")
     n = len(ids)
-    cuts = np.rint(np.linspace(0, n, n_petals + 1)).astype(int)
+    if n < 2 * n_petals:
+        raise InfeasiblePlan(f"a rosette of {n_petals} petals needs at least {2 * n_petals} sensors, got {n}")
     r_disc = max(model.comm_range_m - margin_m, 0.5)
-
-    def border_angle(c):
-        if c <= 0 or c >= n:
-            return rotation
-        return rotation + 0.5 * (ang[srt[c - 1]] + ang[srt[c]])
-
-    centers = np.vstack([sensor_pos_m[ids], np.zeros((n_petals, 2))]) - model.center_m
+    centers = np.vstack([pos, np.zeros((n_petals, 2))]) - model.center_m
     radii = np.concatenate([np.full(n, r_disc), np.full(n_petals, cfg.portal_radius_m)])
 
-    def build(cuts):
-        portals = [site + portal_radius_m * np.array([np.cos(a), np.sin(a)])
-                   for a in (border_angle(c) for c in cuts[:-1])]
-        centers[n:] = np.array(portals) - model.center_m
-        where = centers[:n] + model.center_m          # node positions used for ordering
-        best_pts, best_len = None, np.inf
-        for _ in range(2):                            # order on centres, then on the touch points
-            seqs = []
-            for k in range(n_petals):
-                members = srt[cuts[k]:cuts[k + 1]]
-                a, b = portals[k], portals[(k + 1) % n_petals]
-                seqs.append(members[tspn_path(a, b, where[members], runs=cfg.tsp_runs)] if len(members) else members)
-            full = np.concatenate([np.concatenate([[n + k], seq]) for k, seq in enumerate(seqs)]).astype(np.int64)
+    def sectors(cuts):
+        return [srt[np.arange(cuts[k], cuts[k + 1] if k + 1 < n_petals else cuts[0] + n) % n] for k in range(n_petals)]
+
+    def build(cuts, rounds):
+        borders = [0.5 * (ang[srt[(c - 1) % n]] + ang[srt[c % n]] + (2 * np.pi if c % n == 0 else 0.0)) for c in cuts]
+        portals = site + portal_radius_m * np.stack([np.cos(np.add(borders, rotation)),
+                                                     np.sin(np.add(borders, rotation))], axis=1)
+        centers[n:] = portals - model.center_m
+        where = pos
+        best = ((np.inf, np.inf), None, None)
+        for _ in range(rounds):                       # order on centres, then on the touch points
+            seqs = [m[tspn_path(portals[k], portals[(k + 1) % n_petals], where[m], runs=3)]
+                    for k, m in enumerate(sectors(cuts))]
+            full = np.concatenate([np.concatenate([[n + k], sq]) for k, sq in enumerate(seqs)]).astype(np.int64)
             pts = optimise_cycle(full, centers, radii, R - cfg.area_margin_m)
-            pos = np.flatnonzero(full >= n)
+            at = np.flatnonzero(full >= n)
             seglen = octagonal_length(np.roll(pts, -1, axis=0) - pts)
-            lengths = np.array([seglen[pos[k]:(pos[k + 1] if k + 1 < n_petals else len(full))].sum()
-                                for k in range(n_petals)])
-            if lengths.max() < best_len:
-                best_pts, best_len, best_lengths = pts, lengths.max(), lengths
+            lengths = np.add.reduceat(seglen, at)
+            key = (lengths.max(), lengths.sum())
+            if key < best[0]:
+                best = (key, pts, lengths)
             where = np.empty((n, 2))
             where[full[full < n]] = pts[full < n] + model.center_m
-        return best_pts + model.center_m, best_lengths
+        return best
 
-    best = None
-    for _ in range(balance_iters):
-        pts, lengths = build(cuts)
-        if best is None or lengths.max() < best[0]:
-            best = (lengths.max(), pts)
-        k = int(np.argmax(lengths))
-        # hand one sensor of the longest petal to its shorter neighbour
-        left, right = (k - 1) % n_petals, (k + 1) % n_petals
-        if cuts[k + 1] - cuts[k] <= 1:
+    cuts = np.rint(np.linspace(0, n, n_petals + 1)[:-1]).astype(int)
+    key, pts, _ = build(cuts, 1)
+    for _ in range(max_moves):
+        moves = []
+        for k in range(n_petals):
+            for d in (-1, 1):
+                c = cuts.copy()
+                c[k] += d
+                widths = np.diff(np.concatenate([c, [c[0] + n]]))
+                if widths.min() >= 1:
+                    moves.append(c)
+        tried = [(build(c, 1), c) for c in moves]
+        (k2, p2, _), c2 = min(tried, key=lambda t: t[0][0])
+        if k2 >= key:
             break
-        if lengths[left] <= lengths[right] and k > 0:
-            cuts[k] += 1
-        elif k < n_petals - 1:
-            cuts[k + 1] -= 1
-        elif k > 0:
-            cuts[k] += 1
-        else:
-            break
-    return best[1]
+        key, pts, cuts = k2, p2, c2
+    k2, p2, _ = build(cuts, 2)
+    if k2 < key:
+        pts = p2
+    return pts + model.center_m
 
 
 def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
@@ -353,22 +352,25 @@ def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.nda
     start = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     check_feasible(model, sensor_pos_m)
     best = None
-    cycles = [build_cycle(model, sensor_pos_m, margin, cfg, gates)
+    cycles = [(margin, build_cycle(model, sensor_pos_m, margin, cfg, gates))
               for margin, gates in itertools.product(cfg.margins_m, cfg.gates)]
     U = len(start)
     for margin, rho, rot in itertools.product(cfg.margins_m, cfg.portal_radii_m, range(cfg.rotations)):
-        cycles.append(rosette_cycle(model, sensor_pos_m, U, rho, margin, cfg, rotation=2 * np.pi * rot / (U * cfg.rotations)))
-    for cycle in cycles:
-        margin = cfg.margins_m[0]
-        ranked, table = design_entries(cycle, start, model, sensor_pos_m[_operational_sensors(model)], cfg,
-                                       top=cfg.simulate_top)
-        for _, _, per_uav in ranked:
-            plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin)
-            peak, deaths = simulate(plan, scenario, sensor_pos_m, start, cfg)
-            plan = dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths)
-            key = (deaths, peak)
-            if best is None or key < best[0]:
-                best = (key, plan)
+        cycles.append((margin, rosette_cycle(model, sensor_pos_m, U, rho, margin, cfg,
+                                             rotation=2 * np.pi * rot / (U * cfg.rotations))))
+    ranked = []
+    operational = sensor_pos_m[_operational_sensors(model)]
+    for margin, cycle in cycles:
+        top, table = design_entries(cycle, start, model, operational, cfg, top=2)
+        ranked += [(score, margin, cycle, table, per_uav) for score, _, per_uav in top]
+    ranked.sort(key=lambda r: r[0])
+    for _, margin, cycle, table, per_uav in ranked[: cfg.simulate_top]:
+        plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin)
+        peak, deaths = simulate(plan, scenario, sensor_pos_m, start, cfg)
+        plan = dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths)
+        key = (deaths, peak)
+        if best is None or key < best[0]:
+            best = (key, plan)
     plan = best[1]
     if plan.simulated_deaths > 0:
         raise InfeasiblePlan(_energy_message(model, plan))

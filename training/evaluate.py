@@ -97,8 +97,12 @@ def summarise(name: str, stats: list[EpisodeStats], **extra) -> dict:
 
 
 def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple[int, ...] = (0,),
-             layout_seeds: tuple[int, ...] | None = None) -> dict:
-    """Evaluate `policy` for `episodes` episodes per seed (and per sensor layout, if given)."""
+             layout_seeds: tuple[int, ...] | None = None, bound: bool = False) -> dict:
+    """Evaluate `policy` for `episodes` episodes per seed (and per sensor layout, if given).
+
+    With `bound`, the report also holds the proven lower bound on peak AoI of every layout flown
+    (`planning.bound`), its mean `lower_bound_s` and the policy's `ratio_to_bound` (mean peak /
+    mean bound; 1 would be optimal)."""
     if episodes < 1:
         raise ValueError(f"episodes = {episodes}: must be >= 1")
     if not seeds:
@@ -106,12 +110,22 @@ def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple
     layouts = [None] if not layout_seeds else list(layout_seeds)
     stats: list[EpisodeStats] = []
     per_layout = {}
+    bounds: dict[bytes, float] = {}
+    if bound:
+        from planning.bound import peak_aoi_lower_bound
     start = time.perf_counter()
     for layout in layouts:
         sc = scenario if layout is None else dataclasses.replace(
             scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=int(layout))).validate()
         env = BatchedEnv(sc, episodes)
-        got = [s for seed in seeds for s in run_episodes(policy, env, seed)]
+        got = []
+        for seed in seeds:
+            got += run_episodes(policy, env, seed)
+            if bound:
+                for lay in env.world.sensor_pos_m:
+                    key = lay.tobytes()
+                    if key not in bounds:
+                        bounds[key] = peak_aoi_lower_bound(sc, lay, env.world.uav_pos_m[0]).lower_bound_s
         stats += got
         if layout is not None:
             per_layout[str(layout)] = float(np.mean([s.peak_aoi_s for s in got]))
@@ -119,4 +133,9 @@ def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple
              "wall_time_s": round(time.perf_counter() - start, 3)}
     if per_layout:
         extra["peak_aoi_s_per_layout"] = per_layout
+    if bound:
+        extra["lower_bound_s"] = float(np.mean(list(bounds.values())))
+        extra["ratio_to_bound"] = float(np.mean([s.peak_aoi_s for s in stats]) / extra["lower_bound_s"])
+        if per_layout:
+            extra["lower_bound_s_per_layout"] = dict(zip(per_layout, bounds.values()))
     return summarise(getattr(policy, "name", type(policy).__name__), stats, **extra)

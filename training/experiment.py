@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from planning.bound import lower_bounds
+
 from world_model import load_scenario
 
 from .evaluate import evaluate
@@ -52,7 +54,7 @@ class ExperimentConfig:
     """DAgger rounds of the warm start."""
     algo_overrides: tuple[str, ...] = ()
     """Algorithm config overrides (KEY=VALUE) for every run."""
-    baselines: tuple[str, ...] = ("heuristic:greedy", "heuristic:tour", "heuristic:lead")
+    baselines: tuple[str, ...] = ("heuristic:cycle", "heuristic:tour", "heuristic:greedy", "heuristic:lead")
     """Non-learned policies evaluated beside the runs."""
 
     def validate(self) -> "ExperimentConfig":
@@ -147,6 +149,9 @@ def _stats(values: list[float]) -> dict:
 def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
     sc = load_scenario(cfg.scenario, cfg.overrides)
     baselines = {name: _evaluate_both(load_policy(name, sc), sc, cfg.unseen_layouts) for name in cfg.baselines}
+    bounds = lower_bounds(sc, (sc.sensors.layout_seed, *cfg.unseen_layouts))
+    bound = {"peak": bounds[0]["lower_bound_s"], "peak_unseen": float(np.mean([b["lower_bound_s"] for b in bounds[1:]])),
+             "per_layout": bounds}
     target = baselines.get("heuristic:greedy", {}).get("peak", float("-inf"))
     runs, per_algo = {}, {}
     for run_dir in run_dirs:
@@ -165,7 +170,8 @@ def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
         results[algo]["wall_s"] = _stats([e["wall_s"] for e in entries])
     summary = {"env_steps": cfg.env_steps, "seeds": list(cfg.seeds), "overrides": list(cfg.overrides),
                "algo_overrides": list(cfg.algo_overrides), "warm_start": cfg.warm_start,
-               "eta_le": sc.laser.efficiency, "baselines": baselines, "runs": runs, "results": results}
+               "eta_le": sc.laser.efficiency, "lower_bound": bound, "baselines": baselines, "runs": runs,
+               "results": results}
     out = Path(cfg.out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "summary.md").write_text(summary_markdown(summary))
@@ -176,20 +182,28 @@ def summary_markdown(summary: dict) -> str:
     """Tables of one experiment: per algorithm (mean ± std over seeds), per run, and the baselines."""
     def pm(d: dict, fmt: str = ".0f") -> str:
         return f"{d['mean']:{fmt}} ± {d['std']:{fmt}}"
+    lb = summary.get("lower_bound")
+
+    def ratio(peak: float, key: str) -> str:
+        return f" ({peak / lb[key]:.2f}x)" if lb else ""
     rows = [f"Budget {summary['env_steps']:,} env-steps per run, seeds {summary['seeds']}, "
             f"eta_le = {summary['eta_le']}" + (f", warm start {summary['warm_start']}" if summary["warm_start"] else "")
             + (f", {' '.join(summary['algo_overrides'])}" if summary["algo_overrides"] else "") + ".", "",
-            "| policy | peak AoI, layout 0 (s) | peak AoI, unseen (s) | mean AoI, layout 0 (s) | deaths (layout 0 / unseen) | wall (min) |",
+            "| policy | peak AoI, layout 0 (s) (x bound) | peak AoI, unseen (s) (x bound) | mean AoI, layout 0 (s) | deaths (layout 0 / unseen) | wall (min) |",
             "|---|---:|---:|---:|---:|---:|"]
     for algo, r in summary["results"].items():
         for which in ("final", "best"):
             if which in r:
                 d = r[which]
-                rows.append(f"| {algo} ({which}) | {pm(d['peak'])} | {pm(d['peak_unseen'])} | {pm(d['mean'], '.1f')} | "
+                rows.append(f"| {algo} ({which}) | {pm(d['peak'])}{ratio(d['peak']['mean'], 'peak')} | "
+                            f"{pm(d['peak_unseen'])}{ratio(d['peak_unseen']['mean'], 'peak_unseen')} | {pm(d['mean'], '.1f')} | "
                             f"{sum(d['deaths']['values']):.0f} / {sum(d['deaths_unseen']['values']):.0f} | "
                             f"{r['wall_s']['mean'] / 60:.0f} |")
+    if lb:
+        rows.append(f"| lower bound (proven, docs/bounds.md) | {lb['peak']:.0f} | {lb['peak_unseen']:.0f} | — | — | — |")
     for name, b in summary["baselines"].items():
-        rows.append(f"| {name} | {b['peak']:.0f} | {b['peak_unseen']:.0f} | {b['mean']:.1f} | "
+        rows.append(f"| {name} | {b['peak']:.0f}{ratio(b['peak'], 'peak')} | "
+                    f"{b['peak_unseen']:.0f}{ratio(b['peak_unseen'], 'peak_unseen')} | {b['mean']:.1f} | "
                     f"{b['deaths']} / {b['deaths_unseen']} | — |")
     rows += ["", "| run | final: peak / unseen peak / mean (s) | best: peak / unseen peak / mean (s) | wall (min) | "
              "env-steps/s | first eval below greedy (min) |", "|---|---|---|---:|---:|---:|"]

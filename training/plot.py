@@ -60,6 +60,9 @@ def training_curves(run_dirs: list[Path], out_png: Path, points: int = 60) -> Pa
     return out_png
 
 
+LOWER_BOUND = "lower bound"
+
+
 def peak_points(doc: dict, source: str = "") -> list[tuple[str, float, float]]:
     """(label, eta_le, peak AoI) points of one JSON document: an `lbdsil evaluate --json` result
     (one point per episode) or an experiment `summary.json` (one point per run's final policy on
@@ -67,9 +70,15 @@ def peak_points(doc: dict, source: str = "") -> list[tuple[str, float, float]]:
     if "runs" in doc and "baselines" in doc:
         eta = float(doc["eta_le"])
         points = [(run["algo"], eta, float(run["final"]["peak"])) for run in doc["runs"].values()]
+        if "lower_bound" in doc:
+            points.append((LOWER_BOUND, eta, float(doc["lower_bound"]["peak"])))
         return points + [(name, eta, float(b["peak"])) for name, b in doc["baselines"].items()]
     if "peak_aoi_s" in doc and "policy" in doc:
-        return [(doc.get("label", doc["policy"]), float(doc["eta_le"]), float(v)) for v in doc["peak_aoi_s"]["per_episode"]]
+        points = [(doc.get("label", doc["policy"]), float(doc["eta_le"]), float(v))
+                  for v in doc["peak_aoi_s"]["per_episode"]]
+        if "lower_bound_s" in doc:
+            points.append((LOWER_BOUND, float(doc["eta_le"]), float(doc["lower_bound_s"])))
+        return points
     raise ValueError(f"{source or 'input'}: neither an evaluation JSON (policy, peak_aoi_s) nor an experiment "
                      "summary.json (runs, baselines)")
 
@@ -77,10 +86,17 @@ def peak_points(doc: dict, source: str = "") -> list[tuple[str, float, float]]:
 def peak_aoi_bars(evaluations: dict[str, list[float]], out_png: Path) -> Path:
     """Fig. 4 (a): mean and std of peak AoI per policy (values: one peak AoI per seed/episode)."""
     names = list(evaluations)
+    if LOWER_BOUND in names:        # the proven bound first, hatched: no controller can go below it
+        names = [LOWER_BOUND] + [n for n in names if n != LOWER_BOUND]
     means = [float(np.mean(evaluations[n])) for n in names]
     stds = [float(np.std(evaluations[n])) for n in names]
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.bar(names, means, yerr=stds, capsize=4)
+    bars = ax.bar(names, means, yerr=stds, capsize=4)
+    if names and names[0] == LOWER_BOUND:
+        bars[0].set_hatch("//")
+        bars[0].set_facecolor("white")
+        bars[0].set_edgecolor("black")
+        ax.axhline(means[0], color="black", lw=0.8, ls=":")
     ax.set_ylabel("peak AoI (s)")
     ax.set_title("(a) peak AoI")
     plt.setp(ax.get_xticklabels(), rotation=20, ha="right")

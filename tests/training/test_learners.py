@@ -164,7 +164,10 @@ def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
                            algo_overrides=("lr_actor=1e-4",))
     summary = run_experiment(cfg)
     assert set(summary["results"]) == {"mappo-tm", "mappo"}
-    assert set(summary["baselines"]) == {"heuristic:greedy", "heuristic:tour", "heuristic:lead"}
+    assert set(summary["baselines"]) == {"heuristic:cycle", "heuristic:greedy", "heuristic:tour", "heuristic:lead"}
+    lb = summary["lower_bound"]           # the proven bound sits below every controller
+    assert 0 < lb["peak"] <= min(b["peak"] for b in summary["baselines"].values())
+    assert lb["peak_unseen"] <= min(b["peak_unseen"] for b in summary["baselines"].values())
     assert set(summary["runs"]) == {"mappo-tm-s0", "mappo-tm-s1", "mappo-s0", "mappo-s1"}
     assert len(summary["results"]["mappo"]["final"]["peak"]["values"]) == 2
     run = summary["runs"]["mappo-s1"]
@@ -172,7 +175,7 @@ def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
     cfg_json = json.loads((tmp_path / "exp" / "mappo-s1" / "config.json").read_text())
     assert cfg_json["algo_config"]["lr_actor"] == 1e-4          # --algo-set reached every run
     md = (tmp_path / "exp" / "summary.md").read_text()
-    assert md.count("| mappo-tm-s") == 2 and "heuristic:lead" in md and "(final)" in md
+    assert md.count("| mappo-tm-s") == 2 and "heuristic:lead" in md and "(final)" in md and "lower bound" in md
     again = run_experiment(cfg)              # complete runs are kept, not retrained
     assert again["results"]["mappo-tm"]["final"]["mean"] == summary["results"]["mappo-tm"]["final"]["mean"]
     assert again["runs"]["mappo-s0"]["wall_s"] == run_experiment(cfg)["runs"]["mappo-s0"]["wall_s"]
