@@ -291,13 +291,14 @@ def _held_karp(reach, leg, cap):  # pragma: no cover - compiled
 @njit(cache=True)
 def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
     """As `_held_karp`, also with t_{k+2} >= t_k + tri[j_k, j_{k+1}, j_{k+2}] (t_0 = 0 at the start,
-    using tri0u). State (S, i, j) = (set, second-last, last) keeps two lower bounds, on t_i and on
-    t_j, each the minimum over all orders in the state; the update is monotone in both, so every
-    value stays below the bound of each order it stands for. i = n stands for the start."""
+    using tri0u). B[S, i, j] is a lower bound on t_j over the orders of S ending (i, j) and
+    last[S, j] = min_i B[S, i, j]; as lower bound on t_i such an order uses last[S - j, i]. Both
+    are minima over sets of orders and the update is monotone, so each value stays below the
+    recursion's value for every order it stands for. i = n stands for the start (t_0 = 0)."""
     n = reach.shape[0]
     N = 1 << n
-    A = np.zeros((N, n + 1, n), dtype=np.int32)           # lower bound on t_i
-    B = np.full((N, n + 1, n), cap, dtype=np.int32)       # lower bound on t_j
+    B = np.full((N, n + 1, n), cap, dtype=np.int32)
+    last = np.full((N, n), cap, dtype=np.int32)
     best = np.full(N, cap, dtype=np.int32)
     best[0] = 0
     work = 0
@@ -308,6 +309,7 @@ def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
         for j in range(n):
             if not (S >> j) & 1:
                 continue
+            R = S ^ (1 << j)
             lj = cap
             for i in range(n + 1):
                 v = B[S, i, j]
@@ -315,7 +317,7 @@ def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
                     continue
                 if v < lj:
                     lj = v
-                a = A[S, i, j]
+                a = 0 if i == n else last[R, i]
                 work += n
                 for k in range(n):
                     if (S >> k) & 1:
@@ -327,12 +329,9 @@ def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
                     T = S | (1 << k)
                     if w < B[T, j, k]:
                         B[T, j, k] = w
+            last[S, j] = lj
             if lj < b:
                 b = lj
-            if lj < cap:            # new states (S + k, j, k): t_j >= the best bound of any order
-                for k in range(n):
-                    if not (S >> k) & 1:
-                        A[S | (1 << k), j, k] = lj
         best[S] = b
     return best, work + N * n
 

@@ -54,14 +54,20 @@ class CycleConfig:
     """How deep inside the charging boundary a gate forces the cycle."""
     gate_radius_m: float = 40.0
     """Radius of a gate disc."""
-    portal_radii_m: tuple[float, ...] = (100.0, 180.0)
-    """Rosette variants (`rosette_cycle`): distance of the petal portals from the LBD site."""
+    portal_radii_m: tuple[float, ...] = (180.0,)
+    """Rosette variants (`rosette_cycle`, with U petals and, for an even fleet, U / 2): distance of
+    the petal portals from the LBD site."""
     portal_radius_m: float = 30.0
     """Radius of a portal disc."""
     rotations: int = 4
     """Rosette variants: sector rotations tried."""
+    reverse: bool = True
+    """Also try every cycle flown the other way round."""
     top_formula: int = 40
     """Entry choices per UAV order (best by the join formula) scored on ideal kinematics."""
+    refine_top: int = 8
+    """Best-scored plans (over all cycles) whose entries are refined by coordinate descent on
+    ideal kinematics."""
     simulate_top: int = 3
     """Best-scored plans (over all cycles and entry choices) flown in the env with the compass tracker."""
     guard: EnergyGuardConfig = dataclasses.field(default_factory=EnergyGuardConfig)
@@ -90,6 +96,7 @@ class FleetPlan:
     predicted_peak_s: float      # P of the join formula (before simulation)
     length_m: float              # octagonal cycle length
     margin_m: float
+    variant: str = ""            # which candidate family the cycle came from
     simulated_peak_s: float = float("nan")
     simulated_deaths: int = -1
 
@@ -197,11 +204,12 @@ def _fixed_point_entries(arc, t, L, v, order, first):
 
 
 def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray,
-                   cfg: "CycleConfig", top: int = 3) -> list[tuple[float, float, np.ndarray]]:
+                   cfg: "CycleConfig", top: int = 3):
     """Rank entry choices: the join formula's fixed point for every UAV order and first entry, then
     the best `top_formula` of those (and spacings P (1 + d) around them) scored on ideal kinematics.
 
-    Returns up to `top` (score, min battery J, entry grid index per UAV (U,)), best first.
+    Returns (up to `top` (score, min battery J, entry grid index per UAV (U,)), best first; the
+    arc table; the scoring function of an entry choice).
     """
     sc = model.scenario
     arc, pts, seg, L = _arc_table(cycle)
@@ -230,18 +238,44 @@ def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel
     site = model.site_pos_m[0, :2].copy()
     sens = np.ascontiguousarray(sensor_pos_m)
     reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
-    scored = []
-    for _, per_uav in cands[: cfg.top_formula]:
-        pos = np.stack([sample_route(start_pos_m[u], pts[per_uav[u]], arc, pts, L, arc[per_uav[u]], model.step_m, T)
-                        for u in range(U)])
+    routes: dict[tuple[int, int], np.ndarray] = {}
+
+    def score(per_uav: np.ndarray) -> tuple[float, float]:
+        for u in range(U):
+            if (u, per_uav[u]) not in routes:
+                i = int(per_uav[u])
+                routes[(u, i)] = sample_route(start_pos_m[u], pts[i], arc, pts, L, arc[i], model.step_m, T)
+        pos = np.stack([routes[(u, int(per_uav[u]))] for u in range(U)])
         peak, e_min = score_paths(pos, sens, model.comm_range_m - 1.0, site, sc.laser.charging_radius_m, e0,
                                   sc.uav.capacity_j, model.move_power_w * dt, gain, dt)
-        scored.append((float(peak) + (1e4 if e_min < reserve else 0.0), float(e_min), per_uav))
-    scored.sort(key=lambda c: c[0])
-    return [(s, e, idx) for s, e, idx in scored[:top]], (arc, pts, seg, L)
+        return float(peak) + (1e4 if e_min < reserve else 0.0), float(e_min)
+
+    scored = sorted(((*score(per_uav), per_uav) for _, per_uav in cands[: cfg.top_formula]),
+                    key=lambda c: (c[0], -c[1]))
+    return scored[:top], (arc, pts, seg, L), score
 
 
-def entries_plan(cycle, start_pos_m, per_uav, table, v, margin) -> "FleetPlan":
+def refine_entries(score, per_uav: np.ndarray, n_grid: int, sweeps: int = 4) -> tuple[float, float, np.ndarray]:
+    """Coordinate descent on each UAV's entry (grid steps of the arc table) with the kinematic
+    score: the join formula ignores what the approach flights collect on their way."""
+    peak, e_min = score(per_uav)
+    best = (peak, -e_min)
+    per_uav = per_uav.copy()
+    for _ in range(sweeps):
+        improved = False
+        for u in range(len(per_uav)):
+            for d in (-16, -8, -4, -2, -1, 1, 2, 4, 8, 16):
+                trial = per_uav.copy()
+                trial[u] = (trial[u] + d) % n_grid
+                p2, e2 = score(trial)
+                if (p2, -e2) < best:
+                    best, per_uav, improved = (p2, -e2), trial, True
+        if not improved:
+            break
+    return best[0], -best[1], per_uav
+
+
+def entries_plan(cycle, start_pos_m, per_uav, table, v, margin, variant="") -> "FleetPlan":
     arc, pts, seg, L = table
     t = octagonal_length(pts[per_uav] - start_pos_m) / v
     virtual = (arc[per_uav] - v * t) % L
@@ -249,7 +283,8 @@ def entries_plan(cycle, start_pos_m, per_uav, table, v, margin) -> "FleetPlan":
     order = np.argsort(virtual)
     gaps = np.diff(np.concatenate([virtual[order], virtual[order][:1] + L]))
     P = float(np.max(t[np.roll(order, -1)] + gaps / v))
-    return FleetPlan(cycle, pts[per_uav].copy(), (seg[per_uav] + 1) % len(cycle), virtual, L / (U * v), P, L, margin)
+    return FleetPlan(cycle, pts[per_uav].copy(), (seg[per_uav] + 1) % len(cycle), virtual, L / (U * v), P, L, margin,
+                     variant)
 
 
 def charging_gates(model: WorldModel, count: int, depth_m: float, radius_m: float) -> np.ndarray:
@@ -322,21 +357,21 @@ def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, po
         return best
 
     cuts = np.rint(np.linspace(0, n, n_petals + 1)[:-1]).astype(int)
-    key, pts, _ = build(cuts, 1)
+    key, pts, lengths = build(cuts, 1)
     for _ in range(max_moves):
-        moves = []
-        for k in range(n_petals):
-            for d in (-1, 1):
-                c = cuts.copy()
-                c[k] += d
-                widths = np.diff(np.concatenate([c, [c[0] + n]]))
-                if widths.min() >= 1:
-                    moves.append(c)
-        tried = [(build(c, 1), c) for c in moves]
-        (k2, p2, _), c2 = min(tried, key=lambda t: t[0][0])
-        if k2 >= key:
+        k = int(np.argmax(lengths))                  # shrink the longest petal from either end
+        moved = False
+        for border, d in ((k, 1), ((k + 1) % n_petals, -1)):
+            c = cuts.copy()
+            c[border] += d
+            if np.diff(np.concatenate([c, [c[0] + n]])).min() < 1:
+                continue
+            k2, p2, l2 = build(c, 1)
+            if k2 < key:
+                key, pts, lengths, cuts, moved = k2, p2, l2, c, True
+                break
+        if not moved:
             break
-        key, pts, cuts = k2, p2, c2
     k2, p2, _ = build(cuts, 2)
     if k2 < key:
         pts = p2
@@ -352,20 +387,29 @@ def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.nda
     start = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     check_feasible(model, sensor_pos_m)
     best = None
-    cycles = [(margin, build_cycle(model, sensor_pos_m, margin, cfg, gates))
+    cycles = [(margin, f"free, {gates} charging gates", build_cycle(model, sensor_pos_m, margin, cfg, gates))
               for margin, gates in itertools.product(cfg.margins_m, cfg.gates)]
     U = len(start)
-    for margin, rho, rot in itertools.product(cfg.margins_m, cfg.portal_radii_m, range(cfg.rotations)):
-        cycles.append((margin, rosette_cycle(model, sensor_pos_m, U, rho, margin, cfg,
-                                             rotation=2 * np.pi * rot / (U * cfg.rotations))))
+    petals = [U] + ([U // 2] if U % 2 == 0 and U >= 4 else [])
+    for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, cfg.portal_radii_m, range(cfg.rotations)):
+        cycles.append((margin, f"rosette, {n_p} petals, portals at {rho:g} m, rotation {rot}",
+                       rosette_cycle(model, sensor_pos_m, n_p, rho, margin, cfg,
+                                     rotation=2 * np.pi * rot / (n_p * cfg.rotations))))
+    if cfg.reverse:         # the same cycles flown the other way round join differently
+        cycles += [(margin, name + ", reversed", cycle[::-1].copy()) for margin, name, cycle in cycles]
     ranked = []
     operational = sensor_pos_m[_operational_sensors(model)]
-    for margin, cycle in cycles:
-        top, table = design_entries(cycle, start, model, operational, cfg, top=2)
-        ranked += [(score, margin, cycle, table, per_uav) for score, _, per_uav in top]
-    ranked.sort(key=lambda r: r[0])
-    for _, margin, cycle, table, per_uav in ranked[: cfg.simulate_top]:
-        plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin)
+    for margin, name, cycle in cycles:
+        top, table, score = design_entries(cycle, start, model, operational, cfg, top=2)
+        ranked += [(s, -e, margin, name, cycle, table, per_uav, score) for s, e, per_uav in top]
+    ranked.sort(key=lambda r: r[:2])
+    refined = []
+    for _, _, margin, name, cycle, table, per_uav, score in ranked[: cfg.refine_top]:
+        s, e, per_uav = refine_entries(score, per_uav, len(table[0]))
+        refined.append((s, -e, margin, name, cycle, table, per_uav))
+    refined.sort(key=lambda r: r[:2])
+    for _, _, margin, name, cycle, table, per_uav in refined[: cfg.simulate_top]:
+        plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin, name)
         peak, deaths = simulate(plan, scenario, sensor_pos_m, start, cfg)
         plan = dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths)
         key = (deaths, peak)
