@@ -22,6 +22,7 @@ demo: install
 	$(BIN)/lbdsil rollout --scenario scenarios/paper.toml --policy random --episodes 4 --seed 0
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:greedy --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:tour --episodes 1
+	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:cycle --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --episodes 1
 	$(BIN)/lbdsil launch --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --clock x20 --out runs/sil-demo
 
@@ -31,6 +32,7 @@ test: install
 bench: install
 	$(BIN)/lbdsil bench env --num-envs 1,64,1024,4096
 	$(BIN)/lbdsil bench runtime
+	$(BIN)/lbdsil bench plan --layout-seeds 0,101,102,103
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -51,6 +51,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 print(f"{r['uavs']:>4} UAVs: {r['real_time_factor']:>8.1f}x real time, command RTT p50 "
                       f"{r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
         return 0
+    if args.what == "plan":
+        from benchmarks.plan import bench_plan
+        report = bench_plan(_scenario(args), args.layout_seeds)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            for r in report["results"]:
+                print(f"layout {r['layout_seed']:>4}: plan {r['plan_s']:.2f} s (peak AoI {r['peak_aoi_s']:.0f} s, "
+                      f"{r['variant']}), bound {r['bound_s']:.2f} s ({r['lower_bound_s']:.0f} s)")
+        return 0
     if args.what == "runtime":
         from benchmarks.runtime import bench_runtime
         report = bench_runtime(args.policy, decisions=args.decisions)
@@ -221,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train", "world", "runtime"], help="what to benchmark")
+    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan"], help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
@@ -232,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")
     p.add_argument("--policy", default=DEFAULT_POLICY, help="runtime: policy artifact (default: %(default)s)")
     p.add_argument("--decisions", type=int, default=5000, help="runtime: timed decisions")
+    p.add_argument("--layout-seeds", type=_seed_list, default=[0, 101, 102, 103], help="plan: sensor layouts")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")

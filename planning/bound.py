@@ -449,6 +449,7 @@ class _Evaluator:
         cap = self.cap if cap is None else min(int(cap), self.cap)
         key = (tuple(sorted(int(x) for x in sub)), triple, merged, cap)
         hit = self.cache.get(key)
+        self.work += 1000               # a repeated query still counts, so searches always end
         if hit is not None:
             return hit
         a = np.array(key[0], dtype=np.int64)

@@ -125,11 +125,12 @@ class FleetController:
         if rule.needs_charge(pos, energy_j):
             return rule.charge_move(pos, slot)
         if was_charging:      # recharged: rejoin the place the schedule has reached meanwhile
-            self.followers[u] = self._rejoin(u, pos, slot)
+            self.followers[u] = self.rejoin(u, pos, slot)
         a = self.followers[u].act(pos)
         return 0 if a is None else a
 
-    def _rejoin(self, u: int, pos: np.ndarray, slot: int) -> PolylineFollower:
+    def rejoin(self, u: int, pos: np.ndarray, slot: int) -> PolylineFollower:
+        """A route from `pos` to where UAV u's schedule will be when it gets there, then the cycle."""
         v = self.model.scenario.uav.speed_mps
         dt = self.model.scenario.time.slot_s
         tau = 0.0

@@ -43,6 +43,7 @@ class PlannerRuntime(PolicyRuntime):
 
     def _new_controller(self) -> None:
         self.controller = FleetController(self.plan, self.model, self.start_pos_m, self.plan_cfg)
+        self._fresh = True
 
     def reset_memory(self) -> None:
         """A new mission or a reconnect: fly the plan from its start again."""
@@ -54,6 +55,9 @@ class PlannerRuntime(PolicyRuntime):
     def _choose(self, t_s: float, slot: int) -> Command:
         pos = np.asarray(self.est.position(t_s)[0], dtype=np.float64)
         energy = self.est.energy_j(t_s)
+        if self._fresh and slot > 0:    # (re)started mid-mission: rejoin the schedule, not the start
+            self.controller.followers[self.uav] = self.controller.rejoin(self.uav, pos, int(slot))
+        self._fresh = False
         action = self.controller.act_one(self.uav, pos, float(energy), int(slot))
         here = pos.reshape(1, 1, 2)
         target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
