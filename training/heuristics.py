@@ -260,13 +260,17 @@ class CyclePlanner:
     def __init__(self, cfg: CycleConfig = CycleConfig()):
         self.cfg = cfg.validate()
         self.plans: list = []
+        self._cache: dict = {}      # (scenario, layout, starts) -> plan: episodes of one layout plan once
 
     def reset(self, env: BatchedEnv) -> None:
         w = env.world
         self.controllers = []
         self.plans = []
         for b in range(env.num_envs):
-            plan = plan_fleet(env.scenario, w.sensor_pos_m[b], w.uav_pos_m[b], self.cfg)
+            key = (env.scenario, w.sensor_pos_m[b].tobytes(), w.uav_pos_m[b].tobytes())
+            if key not in self._cache:
+                self._cache[key] = plan_fleet(env.scenario, w.sensor_pos_m[b], w.uav_pos_m[b], self.cfg)
+            plan = self._cache[key]
             self.plans.append(plan)
             self.controllers.append(FleetController(plan, env.model, w.uav_pos_m[b].copy(), self.cfg))
 

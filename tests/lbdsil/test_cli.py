@@ -41,6 +41,11 @@ def test_scenario_command_prints_derived_values(capsys):
     (["scenario", "--scenario", "missing.toml"], "scenario file not found: missing.toml"),
     (["rollout", "--policy", "hold"], "needs the hold action"),
     (["rollout", "--episodes", "0"], "--episodes = 0"),
+    (["evaluate", "--policy", "heuristic:cycle", "--no-bound", "--set", "laser.efficiency=0.001",
+      "--set", "uav.initial_energy_fraction=0.1"], "no plan keeps the fleet alive"),
+    (["evaluate", "--policy", "heuristic:cycle", "--no-bound", "--set", "sensors.update_bits=1e12"],
+     "the collection range is 0 m"),
+    (["evaluate", "--policy", "heuristic:nope", "--no-bound"], "choose one of heuristic:greedy"),
 ])
 def test_errors_exit_2_with_a_message(argv, message, capsys):
     if "--scenario" not in argv:
