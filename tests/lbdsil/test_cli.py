@@ -88,3 +88,16 @@ def test_closed_loop_rejects_bad_seeds(capsys):
     with pytest.raises(SystemExit):
         main(["closed-loop", "--seeds", "0,x"])
     assert "expected comma-separated integers, got '0,x'" in capsys.readouterr().err
+
+
+def test_bound_and_evaluate_report_the_lower_bound(capsys):
+    assert main(["bound", "--scenario", str(PAPER_TOML), "--layout-seeds", "0,101", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["bounds"]
+    assert [r["layout_seed"] for r in rows] == [0, 101]
+    assert all(r["lower_bound_s"] > 100 and "first-cover" in r["method"] for r in rows)
+    assert main(["evaluate", "--scenario", str(PAPER_TOML), "--policy", "heuristic:tour", "--episodes", "1",
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["lower_bound_s"] == rows[0]["lower_bound_s"]
+    assert report["ratio_to_bound"] == pytest.approx(report["peak_aoi_s"]["mean"] / rows[0]["lower_bound_s"])
+    assert report["ratio_to_bound"] > 1.0

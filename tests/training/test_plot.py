@@ -80,3 +80,19 @@ def test_eta_points_from_experiment_summaries(tmp_path):
     out = tmp_path / "eta.png"
     assert main(["plot", "eta", *map(str, files), "-o", str(out)]) == 0
     assert is_png(out)
+
+
+def test_peak_points_carry_the_lower_bound(tmp_path):
+    from training.plot import LOWER_BOUND, peak_points
+    summary = {"eta_le": 0.15, "lower_bound": {"peak": 164.0, "peak_unseen": 165.0},
+               "baselines": {"heuristic:cycle": {"peak": 207.0}},
+               "runs": {"mappo-tm-s0": {"algo": "mappo-tm", "final": {"peak": 389.0}}}}
+    assert (LOWER_BOUND, 0.15, 164.0) in peak_points(summary)
+    evaluation = {"policy": "heuristic:cycle", "eta_le": 0.15, "peak_aoi_s": {"per_episode": [207.0]},
+                  "lower_bound_s": 164.0}
+    assert peak_points(evaluation) == [("heuristic:cycle", 0.15, 207.0), (LOWER_BOUND, 0.15, 164.0)]
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps(summary))
+    out = tmp_path / "peak.png"
+    assert main(["plot", "peak", str(f), "-o", str(out)]) == 0
+    assert is_png(out)
