@@ -1,11 +1,13 @@
 """A proven lower bound on the episode's peak AoI that no controller can beat (docs/bounds.md).
 
-First-cover argument: a sensor first collected in slot t has pre-collection age t t_d in that
-slot, and one never collected has age T t_d in the last slot, so peak >= min(max_j t_j, T) t_d
-over any subset of sensors. The slots a UAV needs are bounded below by octagonal distances (with
-eight compass moves of step_m, k moves displace by at most k step_m in the octagonal norm), so
-for every subset the min-max over UAVs of exact Held-Karp path bounds is a lower bound. The
-subset is picked by a deterministic local search that evaluates the exact DP.
+First-cover argument: ages start at 0, so a sensor first collected in slot t has pre-collection
+age t t_d in that slot, and one never collected has age T t_d in the last slot; hence
+peak >= min(max_j t_j, T) t_d over any subset of the sensors. A UAV flies at most step_m per
+slot in the octagonal norm of the eight compass moves, so the slot in which it has first-
+collected a set of discs in a given order is bounded below by octagonal distances between the
+discs (per leg, per three consecutive discs, and a dual chain bound over the whole path). An
+exact DP (Held-Karp per UAV, then the min-max assignment of the discs to the UAVs) gives the
+bound of a subset; a deterministic local search picks the subset.
 """
 
 from __future__ import annotations
@@ -19,21 +21,30 @@ from numba import njit
 
 from world_model import Scenario, WorldModel
 
-_TAU = math.sqrt(2.0) - 1.0          # tan(22.5 deg): half-width of a dual octagon edge
+_TAU = math.sqrt(2.0) - 1.0          # tan(22.5 deg): half-width of an edge of the dual octagon
 _H = math.sqrt(0.5)
-# Compass unit vectors (the extreme points of the octagonal unit ball), counter-clockwise from E.
+# Compass unit vectors (the vertices of the octagonal unit ball), counter-clockwise from east.
 _EX = np.array([1.0, _H, 0.0, -_H, -1.0, -_H, 0.0, _H])
 _EY = np.array([0.0, _H, 1.0, _H, 0.0, -_H, -1.0, -_H])
-_RANGE_PAD_M = 1e-6                  # collection discs are enlarged by this (rounding)
-_SLOT_TOL = 1e-7                     # ceil(x - tol): rounding may only lower a bound
-_BIG = 1 << 28
-_TRIPLE_MAX = 14                     # the two-leg DP stores 2^n (n+1) n states
+_RANGE_PAD_M = 1e-6                  # collection discs are enlarged by this (rounding of d^2 <= r^2)
+_SLOT_TOL = 1e-7                     # slots = ceil(metres / step - tol): rounding may only lower a bound
+_WORK_PER_S = 2.5e8                  # DP inner steps per second (sets the deterministic work budget)
+_MAX_SUBSET = 12                     # largest subset the search evaluates (2^n (n+1) n DP states)
 
 
-# --- geometry: octagonal distances, exact through the dual norm ----------------------------------
+@dataclass(frozen=True)
+class BoundResult:
+    """A lower bound on the peak AoI of every controller (for one scenario and layout)."""
+
+    lower_bound_s: float   # seconds (slots * slot_s), already min(..., T * slot_s)
+    method: str            # short human text
+    subset: tuple[int, ...]  # sensor ids the bound uses
 
 
-@njit(cache=True)
+# --- geometry: octagonal distances, through the dual norm ----------------------------------------
+
+
+@njit(cache=True, nogil=True)
 def _oct_disc_dist(cx, cy, R):  # pragma: no cover - compiled
     """min ||v||_oct over the Euclidean disc |v - c| <= R (0 if the disc holds the origin).
 
@@ -58,7 +69,7 @@ def _oct_disc_dist(cx, cy, R):  # pragma: no cover - compiled
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _dual_families(cx, cy, R, out):  # pragma: no cover - compiled
     """Candidate dual vectors of `_oct_disc_dist` at c, as two segments y(w) = p + w (q - p):
     out[0] blends the optimal vectors of the two best edges, out[1] runs from 0 to the largest
@@ -92,7 +103,7 @@ def _dual_families(cx, cy, R, out):  # pragma: no cover - compiled
         out[1, 2], out[1, 3] = ux / dual, uy / dual
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
     """Weak duality: for y_a, y_c in the dual octagon, every path disc A -> disc B -> disc C has
     octagonal length >= y_a.(a - b) + y_c.(c - b) - ra|y_a| - rc|y_c| - rb|y_a + y_c|."""
@@ -102,7 +113,7 @@ def _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma:
             - rb * np.sqrt(gx * gx + gy * gy))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _segment_lb(fa, fc, ia, ic, wa, wc, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
     yax = fa[ia, 0] + wa * (fa[ia, 2] - fa[ia, 0])
     yay = fa[ia, 1] + wa * (fa[ia, 3] - fa[ia, 1])
@@ -111,12 +122,12 @@ def _segment_lb(fa, fc, ia, ic, wa, wc, ax, ay, ra, bx, by, rb, cx, cy, rc):  # 
     return _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _phi(px, py, ax, ay, ra, cx, cy, rc):  # pragma: no cover - compiled
     return _oct_disc_dist(ax - px, ay - py, ra) + _oct_disc_dist(cx - px, cy - py, rc)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
     """Lower bound on the octagonal length of any path that meets disc A, then B, then C.
 
@@ -195,18 +206,40 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     return best
 
 
-# --- slot matrices ------------------------------------------------------------------------------
+
+@njit(cache=True, nogil=True)
+def _oct_subgradient(dx, dy):  # pragma: no cover - compiled
+    """A vector y of the dual octagon with y.d = ||d||_oct (the least-norm one on ties; 0 for d = 0)."""
+    best, bx, by = 0.0, 0.0, 0.0
+    for k in range(8):
+        ex, ey = _EX[k], _EY[k]
+        for sgn in (-1.0, 1.0):              # the dual vertices between compass directions
+            yx = (ex - sgn * _TAU * ey)
+            yy = (ey + sgn * _TAU * ex)
+            v = yx * dx + yy * dy
+            if v > best + 1e-12:
+                best, bx, by = v, yx, yy
+    # on a compass direction both neighbouring vertices tie: their midpoint e_k has the least norm
+    for k in range(8):
+        if abs((_EX[k] * dx + _EY[k] * dy) - best) <= 1e-12 * max(1.0, best):
+            return _EX[k], _EY[k]
+    return bx, by
 
 
-@njit(cache=True)
+
+
+# --- slot matrices --------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
 def _slots(length_m, step_m):  # pragma: no cover - compiled
-    return max(0, int(np.ceil(length_m / step_m - 1e-7)))
+    return max(0, int(np.ceil(length_m / step_m - _SLOT_TOL)))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _leg_reach(sensors, starts, r, step_m):  # pragma: no cover - compiled
     """leg[i, j]: slots between first-collecting i and then j (>= 0); reach[u, j]: first slot in
-    which UAV u can collect j (>= 1, collection follows the slot's move)."""
+    which UAV u can collect j (>= 1: collection follows the slot's move)."""
     n = sensors.shape[0]
     U = starts.shape[0]
     leg = np.zeros((n, n), dtype=np.int32)
@@ -223,87 +256,101 @@ def _leg_reach(sensors, starts, r, step_m):  # pragma: no cover - compiled
     return leg, reach
 
 
-@njit(cache=True)
-def _triples(sensors, starts, r, step_m):  # pragma: no cover - compiled
-    """tri[i, j, k]: slots between first-collecting i and k when j is collected in between;
-    tri0[u, j, k]: slots from the start of UAV u to k when j is collected first."""
-    n = sensors.shape[0]
+@njit(cache=True, nogil=True)
+def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cover - compiled
+    """Fill the entries of the pool-wide caches that the subset `sub` needs and that are still -1:
+    tri[i, j, k], slots between first-collecting i and k with j collected in between, and
+    tri0[u, j, k], slots from UAV u's start to k with j collected first. Returns the count."""
+    m = sub.shape[0]
     U = starts.shape[0]
-    tri = np.zeros((n, n, n), dtype=np.int32)
-    for i in range(n):
-        for k in range(i + 1, n):
-            for j in range(n):
-                if j == i or j == k:
+    done = 0
+    for x in range(m):
+        i = sub[x]
+        for z in range(m):
+            k = sub[z]
+            if k == i:
+                continue
+            for y in range(m):
+                j = sub[y]
+                if j == i or j == k or tri[i, j, k] >= 0:
                     continue
                 v = _slots(_triple_lb(sensors[i, 0], sensors[i, 1], r, sensors[j, 0], sensors[j, 1], r,
                                       sensors[k, 0], sensors[k, 1], r), step_m)
-                tri[i, j, k] = v      # the path reversed is as long
+                tri[i, j, k] = v      # the reversed path is as long
                 tri[k, j, i] = v
-    tri0 = np.zeros((U, n, n), dtype=np.int32)
+                done += 1
+    for u in range(U):
+        for y in range(m):
+            j = sub[y]
+            for z in range(m):
+                k = sub[z]
+                if j == k or tri0[u, j, k] >= 0:
+                    continue
+                tri0[u, j, k] = _slots(_triple_lb(starts[u, 0], starts[u, 1], 0.0, sensors[j, 0], sensors[j, 1], r,
+                                                  sensors[k, 0], sensors[k, 1], r), step_m)
+                done += 1
+    return done
+
+
+@njit(cache=True, nogil=True)
+def _chain_terms(sensors, starts, r):  # pragma: no cover - compiled
+    """Terms of the dual chain bound. With y_l the dual vector of leg l's centre direction (0 where
+    the two discs overlap), any path start -> D_1 -> ... -> D_m is at least
+    sum_l y_l.(c_l - c_{l-1}) - sum_{l<m} r |y_l - y_{l+1}| - r |y_m| long.
+    Returns y (n, n, 2), y0 (U, n, 2), lt (n, n) = y.(c_j - c_i), lt0 (U, n)."""
+    n = sensors.shape[0]
+    U = starts.shape[0]
+    y = np.zeros((n, n, 2))
+    lt = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            dx, dy = sensors[j, 0] - sensors[i, 0], sensors[j, 1] - sensors[i, 1]
+            if i != j and dx * dx + dy * dy > 4.0 * r * r:
+                y[i, j, 0], y[i, j, 1] = _oct_subgradient(dx, dy)
+                lt[i, j] = y[i, j, 0] * dx + y[i, j, 1] * dy
+    y0 = np.zeros((U, n, 2))
+    lt0 = np.zeros((U, n))
     for u in range(U):
         for j in range(n):
-            for k in range(n):
-                if j != k:
-                    tri0[u, j, k] = _slots(_triple_lb(starts[u, 0], starts[u, 1], 0.0, sensors[j, 0], sensors[j, 1],
-                                                      r, sensors[k, 0], sensors[k, 1], r), step_m)
-    return tri, tri0
+            dx, dy = sensors[j, 0] - starts[u, 0], sensors[j, 1] - starts[u, 1]
+            if dx * dx + dy * dy > r * r:
+                y0[u, j, 0], y0[u, j, 1] = _oct_subgradient(dx, dy)
+                lt0[u, j] = y0[u, j, 0] * dx + y0[u, j, 1] * dy
+    return y, y0, lt, lt0
 
 
-# --- exact DPs ------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
-def _held_karp(reach, leg, cap):  # pragma: no cover - compiled
-    """min(cap, f[S]) for every set S, with f[S] the min over orders of the slot by which one UAV
-    has first-collected exactly the discs S: t_1 >= reach[j_1] and
-    t_{k+1} >= max(t_k + leg[j_k, j_{k+1}], reach[j_{k+1}]); f[empty] = 0. Bounds only grow along
-    an order, so states at or above `cap` are not expanded. Returns (table, work)."""
-    n = reach.shape[0]
-    N = 1 << n
-    f = np.full((N, n), cap, dtype=np.int32)
-    best = np.full(N, cap, dtype=np.int32)
-    best[0] = 0
-    work = 0
-    for j in range(n):
-        f[1 << j, j] = min(cap, reach[j])
-    for S in range(1, N):
-        b = cap
-        for j in range(n):
-            if not (S >> j) & 1:
-                continue
-            v = f[S, j]
-            if v >= cap:
-                continue
-            if v < b:
-                b = v
-            work += n
-            for k in range(n):
-                if (S >> k) & 1:
-                    continue
-                w = max(v + leg[j, k], reach[k])
-                T = S | (1 << k)
-                if w < f[T, k]:
-                    f[T, k] = w
-        best[S] = b
-    return best, work + N
+# --- exact DPs --------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
-def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
-    """As `_held_karp`, also with t_{k+2} >= t_k + tri[j_k, j_{k+1}, j_{k+2}] (t_0 = 0 at the start,
-    using tri0u). B[S, i, j] is a lower bound on t_j over the orders of S ending (i, j) and
-    last[S, j] = min_i B[S, i, j]; as lower bound on t_i such an order uses last[S - j, i]. Both
-    are minima over sets of orders and the update is monotone, so each value stays below the
-    recursion's value for every order it stands for. i = n stands for the start (t_0 = 0)."""
+@njit(cache=True, nogil=True)
+def _first_cover_table(reach, leg, tri, tri0u, y, y0u, lt, lt0u, r, step_m, cap):  # pragma: no cover - compiled
+    """f[S] = min(cap, bound on the slot by which one UAV has first-collected exactly the discs S),
+    minimised over the orders of S (f[empty] = 0). Along an order j_1, j_2, ... the slots obey
+
+      t_1 >= reach[j_1],  t_{k+1} >= t_k + leg[j_k, j_{k+1}],  t_k >= reach[j_k],
+      t_{k+2} >= t_k + tri[j_k, j_{k+1}, j_{k+2}]        (t_0 = 0 at the start: tri0u),
+      t_k >= ceil((V_k - r |y_k|) / step)                (dual chain, `_chain_terms`),
+
+    V_1 = lt0u[j_1], V_{k+1} = V_k + lt[j_k, j_{k+1}] - r |y_k - y_{k+1}|. The state
+    (S, i, j) = (set, second-last, last; i = n for the start) keeps B, a lower bound on t_j, and V,
+    each the minimum over the orders in the state; last[S, j] = min_i B[S, i, j] serves as the
+    lower bound on t_i of an order ending (i, j). Every update is monotone in what it reads, so each
+    stored value is at most the recursion's value for each order it stands for. Bounds only grow
+    along an order, so states at or above `cap` are not expanded. Returns (f, work)."""
     n = reach.shape[0]
     N = 1 << n
     B = np.full((N, n + 1, n), cap, dtype=np.int32)
+    V = np.full((N, n + 1, n), 1e300)
     last = np.full((N, n), cap, dtype=np.int32)
     best = np.full(N, cap, dtype=np.int32)
     best[0] = 0
     work = 0
     for j in range(n):
-        B[1 << j, n, j] = min(cap, reach[j])
+        V[1 << j, n, j] = lt0u[j]
+        e = r * np.sqrt(y0u[j, 0] ** 2 + y0u[j, 1] ** 2)
+        B[1 << j, n, j] = min(cap, max(reach[j], _slots(lt0u[j] - e, step_m)))
     for S in range(1, N):
         b = cap
         for j in range(n):
@@ -318,6 +365,9 @@ def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
                 if v < lj:
                     lj = v
                 a = 0 if i == n else last[R, i]
+                vv = V[S, i, j]
+                yix = y0u[j, 0] if i == n else y[i, j, 0]
+                yiy = y0u[j, 1] if i == n else y[i, j, 1]
                 work += n
                 for k in range(n):
                     if (S >> k) & 1:
@@ -326,9 +376,16 @@ def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
                     g = a + (tri0u[j, k] if i == n else tri[i, j, k])
                     if g > w:
                         w = g
+                    dx, dy = yix - y[j, k, 0], yiy - y[j, k, 1]
+                    nv = vv + lt[j, k] - r * np.sqrt(dx * dx + dy * dy)
+                    h = _slots(nv - r * np.sqrt(y[j, k, 0] ** 2 + y[j, k, 1] ** 2), step_m)
+                    if h > w:
+                        w = h
                     T = S | (1 << k)
                     if w < B[T, j, k]:
                         B[T, j, k] = w
+                    if nv < V[T, j, k]:
+                        V[T, j, k] = nv
             last[S, j] = lj
             if lj < b:
                 b = lj
@@ -336,9 +393,9 @@ def _held_karp3(reach, leg, tri, tri0u, cap):  # pragma: no cover - compiled
     return best, work + N * n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _minmax_conv(a, b, same, only_full):  # pragma: no cover - compiled
-    """c[S] = min over T subset of S of max(a[T], b[S - T]) (two fleets share S). With `same`
+    """c[S] = min over T subset of S of max(a[T], b[S - T]): two fleets share the set S. With `same`
     (a is b) T may be taken to hold the lowest element of S. `only_full`: c[full] only."""
     N = a.shape[0]
     full = N - 1
@@ -362,120 +419,251 @@ def _minmax_conv(a, b, same, only_full):  # pragma: no cover - compiled
     return c, work
 
 
-def _assign_distinct(F: np.ndarray) -> tuple[int, int, int]:
-    """Exact min-max over assignments of the full set to U UAVs with tables F (U, 2^n)."""
-    U, N = F.shape
+def _assign_distinct(F: np.ndarray) -> tuple[int, int]:
+    """Exact min over assignments of the discs to the U UAVs (tables F (U, 2^n)) of the largest
+    table value: (value, work)."""
     g, work = F[0], 0
-    second = 0
-    for u in range(1, U):
-        if u == U - 1:
-            second = int(g[N - 1])
-        g, w = _minmax_conv(g, F[u], False, u == U - 1)
+    for u in range(1, len(F)):
+        g, w = _minmax_conv(g, F[u], False, u == len(F) - 1)
         work += w
-    return int(g[N - 1]), second, work
+    return int(g[-1]), work
 
 
-def _assign_identical(F: np.ndarray, U: int) -> tuple[int, int, int]:
-    """Exact min-max over assignments of the full set to U UAVs that share one table F (2^n):
-    tables for 2, 4, ... UAVs by squaring, then combined along the bits of U."""
-    N = F.shape[0]
+def _assign_identical(F: np.ndarray, U: int) -> tuple[int, int]:
+    """As `_assign_distinct` for U UAVs sharing one table F (2^n): tables of 2, 4, ... UAVs by
+    squaring, combined along the binary digits of U."""
     powers, work = [F], 0
     while 2 ** len(powers) <= U:
-        last = 2 ** len(powers) == U
-        g, w = _minmax_conv(powers[-1], powers[-1], True, last)
+        g, w = _minmax_conv(powers[-1], powers[-1], True, 2 ** len(powers) == U)
         powers.append(g)
         work += w
-    second = int(powers[-2][N - 1]) if len(powers) > 1 else 0
     bits = [i for i in range(len(powers)) if (U >> i) & 1]
     acc = powers[bits[-1]]
     for k, i in enumerate(reversed(bits[:-1])):
         acc, w = _minmax_conv(acc, powers[i], False, k == len(bits) - 2)
         work += w
-    return int(acc[N - 1]), second, work
+    return int(acc[-1]), work
 
 
-@njit(cache=True)
-def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cover - compiled
-    """Compute the entries of the pool-wide caches tri (n, n, n) / tri0 (U, n, n) that the subset
-    `sub` needs and that are still -1."""
-    m = sub.shape[0]
-    U = starts.shape[0]
-    for x in range(m):
-        i = sub[x]
-        for z in range(m):
-            k = sub[z]
-            if k == i:
-                continue
-            for y in range(m):
-                j = sub[y]
-                if j == i or j == k or tri[i, j, k] >= 0:
-                    continue
-                v = _slots(_triple_lb(sensors[i, 0], sensors[i, 1], r, sensors[j, 0], sensors[j, 1], r,
-                                      sensors[k, 0], sensors[k, 1], r), step_m)
-                tri[i, j, k] = v
-                tri[k, j, i] = v
-    for u in range(U):
-        for y in range(m):
-            j = sub[y]
-            for z in range(m):
-                k = sub[z]
-                if j == k or tri0[u, j, k] >= 0:
-                    continue
-                tri0[u, j, k] = _slots(_triple_lb(starts[u, 0], starts[u, 1], 0.0, sensors[j, 0], sensors[j, 1], r,
-                                                  sensors[k, 0], sensors[k, 1], r), step_m)
-
-
-# --- evaluation of one subset ----------------------------------------------------------------------
+# --- evaluation of one subset ------------------------------------------------------------------------
 
 
 class _Evaluator:
-    """Exact bound (in slots) of sensor subsets of a pool, with caches of the slot matrices."""
+    """Exact DP bound (slots) of subsets of a sensor pool, with the pool's slot matrices cached.
+
+    `merged` replaces the start-dependent terms of every UAV by values valid for all of them (the
+    fleet minimum of reach and tri0, one dual vector per first leg from the starts' centroid with
+    the smallest leg term over the starts): sound, and U times cheaper; meant for starts close
+    together. Work is counted in DP steps, so a budget gives the same result on every machine.
+    """
 
     def __init__(self, sensors_m: np.ndarray, starts_m: np.ndarray, r_m: float, step_m: float, cap: int):
         self.sensors = np.ascontiguousarray(sensors_m, dtype=np.float64)
         self.starts = np.ascontiguousarray(starts_m, dtype=np.float64)
         self.r, self.step, self.cap = float(r_m), float(step_m), int(cap)
+        n, self.U = len(self.sensors), len(self.starts)
         self.leg, self.reach = _leg_reach(self.sensors, self.starts, self.r, self.step)
-        n, U = len(self.sensors), len(self.starts)
-        self.U = U
         self.tri = np.full((n, n, n), -1, dtype=np.int32)
-        self.tri0 = np.full((U, n, n), -1, dtype=np.int32)
+        self.tri0 = np.full((self.U, n, n), -1, dtype=np.int32)
+        self.y, self.y0, self.lt, self.lt0 = _chain_terms(self.sensors, self.starts, self.r)
+        centroid = self.starts.mean(axis=0, keepdims=True)
+        self.y0m = _chain_terms(self.sensors, centroid, self.r)[1][0]
+        self.lt0m = np.min(np.einsum("jk,ujk->uj", self.y0m, self.sensors[None] - self.starts[:, None]), axis=0)
         self.cache: dict = {}
         self.work = 0
 
-    def value(self, sub, triple: bool, merged: bool, cap: int | None = None) -> tuple[int, int]:
-        """(bound, secondary) of the subset `sub` (pool indices); `merged` relaxes every UAV's
-        start-dependent costs to their minimum over the fleet (sound, and U times cheaper)."""
+    def value(self, sub, merged: bool, cap: int | None = None) -> int:
+        """min(cap, bound) of the subset `sub` (pool indices)."""
         cap = self.cap if cap is None else min(int(cap), self.cap)
-        key = (tuple(sorted(int(x) for x in sub)), triple, merged, cap)
+        key = (tuple(sorted(int(x) for x in sub)), merged, cap)
+        self.work += 2000                  # a repeated query still costs, so searches always end
         hit = self.cache.get(key)
-        self.work += 1000               # a repeated query still counts, so searches always end
         if hit is not None:
             return hit
         a = np.array(key[0], dtype=np.int64)
+        if len(a) == 0:
+            return 0
+        self.work += 20000 + 3000 * _fill_triples(self.sensors, self.starts, self.r, self.step, a, self.tri, self.tri0)
         leg = np.ascontiguousarray(self.leg[np.ix_(a, a)])
+        tri = np.ascontiguousarray(self.tri[np.ix_(a, a, a)])
+        y = np.ascontiguousarray(self.y[np.ix_(a, a)])
+        lt = np.ascontiguousarray(self.lt[np.ix_(a, a)])
         reach = self.reach[:, a]
-        if triple:
-            _fill_triples(self.sensors, self.starts, self.r, self.step, a, self.tri, self.tri0)
-            self.work += len(a) ** 3 * 40
-            tri = np.ascontiguousarray(self.tri[np.ix_(a, a, a)])
-            tri0 = self.tri0[:, a][:, :, a]
-        rows = [reach.min(axis=0)] if merged else list(reach)
-        t0s = ([tri0.min(axis=0)] if merged else list(tri0)) if triple else None
+        tri0 = self.tri0[:, a][:, :, a]
+        if merged:
+            fleets = [(reach.min(axis=0), tri0.min(axis=0), self.y0m[a], self.lt0m[a])]
+        else:
+            fleets = [(reach[u], tri0[u], self.y0[u, a], self.lt0[u, a]) for u in range(self.U)]
         F = []
-        for u, rch in enumerate(rows):
-            rch = np.ascontiguousarray(rch, dtype=np.int32)
-            if triple:
-                f, w = _held_karp3(rch, leg, tri, np.ascontiguousarray(t0s[u]), np.int32(cap))
-            else:
-                f, w = _held_karp(rch, leg, np.int32(cap))
+        for rch, t0, y0, lt0 in fleets:
+            f, w = _first_cover_table(np.ascontiguousarray(rch, dtype=np.int32), leg, tri,
+                                      np.ascontiguousarray(t0, dtype=np.int32), y, np.ascontiguousarray(y0),
+                                      lt, np.ascontiguousarray(lt0), self.r, self.step, np.int32(cap))
             F.append(f)
             self.work += int(w)
-        if merged or self.U == 1:
-            v, second, w = _assign_identical(F[0], self.U)
+        if len(F) == 1:
+            v, w = _assign_identical(F[0], self.U)
         else:
-            v, second, w = _assign_distinct(np.stack(F))
+            v, w = _assign_distinct(np.stack(F))
         self.work += int(w)
-        out = (min(v, cap), min(second, cap))
-        self.cache[key] = out
-        return out
+        v = min(v, cap)
+        self.cache[key] = v
+        return v
+
+
+# --- subset search ----------------------------------------------------------------------------------
+
+
+def _fps(leg: np.ndarray, first: int, k: int) -> list[int]:
+    """k sensors by farthest-point sampling in slots, from `first`."""
+    sub = [first]
+    d = np.minimum(leg[first], leg[:, first]).astype(np.int64)
+    d[first] = -1
+    while len(sub) < min(k, len(leg)):
+        c = int(np.argmax(d))
+        sub.append(c)
+        d = np.minimum(d, np.minimum(leg[c], leg[:, c]))
+        d[sub] = -1
+    return sub
+
+
+def _candidates(E: _Evaluator, sub: list[int], far: np.ndarray, K: int) -> list[int]:
+    """The K sensors outside `sub` with the largest isolation (slots to the nearest disc of `sub`)
+    plus half their distance from the starts."""
+    a = np.array(sub)
+    score = np.minimum(E.leg[a].min(axis=0), E.leg[:, a].min(axis=1)) + 0.5 * far
+    score = score.astype(np.float64)
+    score[a] = -np.inf
+    order = np.argsort(-score, kind="stable")
+    return [int(c) for c in order[:K] if np.isfinite(score[c])]
+
+
+def _local_search(E: _Evaluator, sub: list[int], cur: int, merged: bool, nmax: int, budget: float,
+                  far: np.ndarray, K: int = 16) -> tuple[list[int], int]:
+    """First-improvement search over 'add a sensor' and 'swap one' moves. Candidates are first
+    evaluated with the cap cur + 1 (cheap: only whether they improve), the winner exactly."""
+    while E.work < budget:
+        cands = _candidates(E, sub, far, K)
+        moved = False
+        if len(sub) < nmax:
+            for c in cands:
+                if E.value(sub + [c], merged, cur + 1) > cur:
+                    sub, cur, moved = sub + [c], E.value(sub + [c], merged), True
+                    break
+        if not moved:
+            for i in range(len(sub)):
+                for c in cands:
+                    s2 = sub[:i] + sub[i + 1:] + [c]
+                    if E.value(s2, merged, cur + 1) > cur:
+                        sub, cur, moved = s2, E.value(s2, merged), True
+                        break
+                    if E.work >= budget:
+                        break
+                if moved or E.work >= budget:
+                    break
+        if not moved:
+            break
+    return sub, cur
+
+
+def _search(E: _Evaluator, merged: bool, budget: float, nmax: int = _MAX_SUBSET) -> tuple[int, list[int]]:
+    """Best subset found within `budget` work: restarts by farthest-point sampling from each
+    sensor in turn (farthest from the starts first; sizes U+1 .. U+3), each improved by local
+    search; once every restart ran, random perturbations of the best (fixed seed)."""
+    n = len(E.sensors)
+    far = E.reach.min(axis=0).astype(np.int64)
+    order = [int(x) for x in np.argsort(-far, kind="stable")]
+    best_sub = [order[0]]
+    best = E.value(best_sub, merged)
+    rng = np.random.default_rng(0)
+    r = 0
+    while E.work < budget:
+        if r < 3 * n:
+            sub = _fps(E.leg, order[r // 3], E.U + 1 + r % 3)
+        else:
+            sub = list(best_sub)
+            for _ in range(min(2, len(sub) - 1)):
+                sub.pop(int(rng.integers(len(sub))))
+            rest = [c for c in range(n) if c not in sub]
+            if rest:
+                sub.append(rest[int(rng.integers(len(rest)))])
+        sub = sub[:nmax]
+        sub, v = _local_search(E, sub, E.value(sub, merged), merged, nmax, budget, far)
+        if v > best:
+            best, best_sub = v, sub
+        r += 1
+        if n <= 1:
+            break
+    return best, sorted(best_sub)
+
+
+# --- public API ---------------------------------------------------------------------------------------
+
+
+def counted_sensors(model: WorldModel) -> np.ndarray:
+    """Ids of the sensors the bound may use: operational from slot 0 until their first collection
+    in every episode. A sensor's energy changes only when it is collected, so one that is not
+    depleted at the start stays operational until then unless it is faulty; sensors faulty at any
+    slot of the episode (faulty_from_slot < T) are left out."""
+    sc = model.scenario
+    T = sc.time.episode_slots
+    depleted = model.sensor_depleted(np.full(model.n_sensor, sc.sensors.initial_energy_j))
+    return np.flatnonzero((model.faulty_from_slot >= T) & ~depleted)
+
+
+def _ages_s(slots: int, slot_s: float) -> float:
+    """The age the model reports after `slots` slots without collection (repeated addition)."""
+    age = 0.0
+    for _ in range(slots):
+        age += slot_s
+    return age
+
+
+def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None,
+                         time_budget_s: float = 2.0) -> BoundResult:
+    """A lower bound on the peak AoI (s) that every controller reaches in this scenario.
+
+    `sensor_pos_m` (S, 2) defaults to the scenario's layout (sensors.positions_m, else its
+    layout_seed); `start_pos_m` (U, 2) to uav.start_positions_m. The subset search spends about
+    `time_budget_s` on this machine, measured in DP steps, so the result is deterministic.
+    """
+    model = WorldModel.from_scenario(scenario)
+    T = scenario.time.episode_slots
+    sensors = model.sensor_layout() if sensor_pos_m is None else np.asarray(sensor_pos_m, dtype=np.float64)
+    starts = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
+    if sensors.shape != (model.n_sensor, 2):
+        raise ValueError(f"sensor_pos_m has shape {sensors.shape}, expected ({model.n_sensor}, 2)")
+    if starts.shape != (model.n_uav, 2):
+        raise ValueError(f"start_pos_m has shape {starts.shape}, expected ({model.n_uav}, 2)")
+    if not time_budget_s >= 0:
+        raise ValueError(f"time_budget_s = {time_budget_s}: must be >= 0")
+    ids = counted_sensors(model)
+    left_out = model.n_sensor - len(ids)
+    note = f", {left_out} faulty/depleted left out" if left_out else ""
+    if len(ids) == 0:
+        return BoundResult(0.0, f"no sensor counts{note}", ())
+    E = _Evaluator(sensors[ids], starts, model.comm_range_m + _RANGE_PAD_M, model.step_m, T)
+    spread = np.max(np.linalg.norm(starts[:, None] - starts[None], axis=-1))
+    merged = model.n_uav > 1 and spread <= 2.0 * model.step_m
+    budget = max(1.0, time_budget_s) * _WORK_PER_S if time_budget_s > 0 else 0.0
+    slots, sub = _search(E, merged, budget)
+    if merged:                          # the per-UAV terms are at least as tight; keep the larger
+        slots = max(slots, E.value(sub, False))
+    slots = min(slots, T)
+    subset = tuple(int(ids[i]) for i in sub)
+    method = f"first-cover DP over {len(subset)} of {model.n_sensor} sensors{note}"
+    if slots >= T:
+        method += " (capped at T)"
+    return BoundResult(_ages_s(slots, scenario.time.slot_s), method, subset)
+
+
+def lower_bounds(scenario: Scenario, layout_seeds, time_budget_s: float = 2.0) -> list[dict]:
+    """`peak_aoi_lower_bound` for each sensor layout seed (sensors.layout_seed replaced)."""
+    out = []
+    for seed in layout_seeds:
+        sc = dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors,
+                                                                       layout_seed=int(seed))).validate()
+        res = peak_aoi_lower_bound(sc, time_budget_s=time_budget_s)
+        out.append({"layout_seed": int(seed), "lower_bound_s": res.lower_bound_s, "method": res.method,
+                    "subset": list(res.subset)})
+    return out

@@ -125,7 +125,7 @@ def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple
                 for lay in env.world.sensor_pos_m:
                     key = lay.tobytes()
                     if key not in bounds:
-                        bounds[key] = peak_aoi_lower_bound(sc, lay, env.world.uav_pos_m[0]).lower_bound_s
+                        bounds[key] = peak_aoi_lower_bound(sc, lay).lower_bound_s   # from the start positions
         stats += got
         if layout is not None:
             per_layout[str(layout)] = float(np.mean([s.peak_aoi_s for s in got]))
