@@ -54,9 +54,10 @@ class CycleConfig:
     """How deep inside the charging boundary a gate forces the cycle."""
     gate_radius_m: float = 40.0
     """Radius of a gate disc."""
-    portal_radii_m: tuple[float, ...] = (180.0,)
+    portal_fractions: tuple[float, ...] = (0.72,)
     """Rosette variants (`rosette_cycle`, with U petals and, for an even fleet, U / 2): distance of
-    the petal portals from the LBD site."""
+    the petal portals from the LBD site as a fraction of the charging radius (0.72: 180 m of the
+    paper's 250 m, best of 100-220 m on the paper's layouts)."""
     portal_radius_m: float = 30.0
     """Radius of a portal disc."""
     rotations: int = 4
@@ -80,6 +81,15 @@ class CycleConfig:
             raise ValueError(f"cycle.area_margin_m = {self.area_margin_m}: must lie in [0, 50) m")
         if self.tsp_runs < 1:
             raise ValueError(f"cycle.tsp_runs = {self.tsp_runs}: must be >= 1")
+        if any(not 0 <= f <= 1 for f in self.portal_fractions):
+            raise ValueError(f"cycle.portal_fractions = {self.portal_fractions}: give fractions of the charging "
+                             "radius in [0, 1]")
+        if not self.gates and not self.portal_fractions:
+            raise ValueError("cycle.gates and cycle.portal_fractions are both empty: no candidate cycle")
+        if self.rotations < 1 or self.simulate_top < 1 or self.refine_top < 0 or self.top_formula < 1:
+            raise ValueError(f"cycle.rotations = {self.rotations}, simulate_top = {self.simulate_top}, "
+                             f"refine_top = {self.refine_top}, top_formula = {self.top_formula}: "
+                             "need rotations, simulate_top, top_formula >= 1 and refine_top >= 0")
         self.guard.validate()
         return self
 
@@ -392,8 +402,9 @@ def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.nda
               for margin, gates in itertools.product(cfg.margins_m, cfg.gates)]
     U = len(start)
     petals = [U] + ([U // 2] if U % 2 == 0 and U >= 4 else [])
-    for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, cfg.portal_radii_m, range(cfg.rotations)):
-        cycles.append((margin, f"rosette, {n_p} petals, portals at {rho:g} m, rotation {rot}",
+    radii = [f * scenario.laser.charging_radius_m for f in cfg.portal_fractions]
+    for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
+        cycles.append((margin, f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}",
                        rosette_cycle(model, sensor_pos_m, n_p, rho, margin, cfg,
                                      rotation=2 * np.pi * rot / (n_p * cfg.rotations))))
     if cfg.reverse:         # the same cycles flown the other way round join differently

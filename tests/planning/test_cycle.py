@@ -95,7 +95,7 @@ def test_unreachable_sensor_and_hopeless_energy_are_named():
         check_feasible(m, np.array([[0.0, 0.0], [300.0, 0.0]]))
     weak = make_scenario("laser.efficiency=0.001", "uav.initial_energy_fraction=0.1")
     with pytest.raises(InfeasiblePlan, match="laser.efficiency = 0.001"):
-        plan_fleet(weak, WorldModel.from_scenario(weak).sensor_layout(), cfg=CycleConfig(gates=(0,), portal_radii_m=()))
+        plan_fleet(weak, WorldModel.from_scenario(weak).sensor_layout(), cfg=CycleConfig(gates=(0,), portal_fractions=()))
 
 
 def test_bad_planner_config_is_named():
