@@ -28,7 +28,7 @@ _EX = np.array([1.0, _H, 0.0, -_H, -1.0, -_H, 0.0, _H])
 _EY = np.array([0.0, _H, 1.0, _H, 0.0, -_H, -1.0, -_H])
 _RANGE_PAD_M = 1e-6                  # collection discs are enlarged by this (rounding of d^2 <= r^2)
 _SLOT_TOL = 1e-7                     # slots = ceil(metres / step - tol): rounding may only lower a bound
-_WORK_PER_S = 2.5e8                  # DP inner steps per second (sets the deterministic work budget)
+_WORK_PER_S = 3.0e8                  # DP inner steps per second (sets the deterministic work budget)
 _MAX_SUBSET = 12                     # largest subset the search evaluates (2^n (n+1) n DP states)
 
 
@@ -206,7 +206,6 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     return best
 
 
-
 @njit(cache=True, nogil=True)
 def _oct_subgradient(dx, dy):  # pragma: no cover - compiled
     """A vector y of the dual octagon with y.d = ||d||_oct (the least-norm one on ties; 0 for d = 0)."""
@@ -224,8 +223,6 @@ def _oct_subgradient(dx, dy):  # pragma: no cover - compiled
         if abs((_EX[k] * dx + _EY[k] * dy) - best) <= 1e-12 * max(1.0, best):
             return _EX[k], _EY[k]
     return bx, by
-
-
 
 
 # --- slot matrices --------------------------------------------------------------------------------
@@ -319,8 +316,6 @@ def _chain_terms(sensors, starts, r):  # pragma: no cover - compiled
     return y, y0, lt, lt0
 
 
-
-
 # --- exact DPs --------------------------------------------------------------------------------------
 
 
@@ -390,7 +385,7 @@ def _first_cover_table(reach, leg, tri, tri0u, y, y0u, lt, lt0u, r, step_m, cap)
             if lj < b:
                 b = lj
         best[S] = b
-    return best, work + N * n
+    return best, 2 * work + N * (n + 1) * n // 2      # inner steps, and filling the tables
 
 
 @njit(cache=True, nogil=True)
@@ -416,31 +411,63 @@ def _minmax_conv(a, b, same, only_full):  # pragma: no cover - compiled
             work += 1
             T = (T - 1) & S
         c[S] = best
-    return c, work
+    return c, work // 3
 
 
-def _assign_distinct(F: np.ndarray) -> tuple[int, int]:
-    """Exact min over assignments of the discs to the U UAVs (tables F (U, 2^n)) of the largest
-    table value: (value, work)."""
+@njit(cache=True, nogil=True)
+def _minmax_conv_sparse(a, b, cap):  # pragma: no cover - compiled
+    """`_minmax_conv` clipped at cap, from the pairs of sets below cap (few when cap is tight)."""
+    N = a.shape[0]
+    la = np.flatnonzero(a < cap)
+    lb = np.flatnonzero(b < cap)
+    c = np.full(N, cap, dtype=a.dtype)
+    for x in range(la.shape[0]):
+        T = la[x]
+        aT = a[T]
+        for z in range(lb.shape[0]):
+            R = lb[z]
+            if T & R:
+                continue
+            m = max(aT, b[R])
+            if m < c[T | R]:
+                c[T | R] = m
+    return c, la.shape[0] * lb.shape[0] // 3
+
+
+def _conv(a: np.ndarray, b: np.ndarray, same: bool, only_full: bool, cap: int) -> tuple[np.ndarray, int]:
+    """min-max convolution, by pairs of sets below the cap when they are fewer than the 3^n
+    (set, subset) pairs of the plain loop; values at or above cap are clipped to cap."""
+    n = a.shape[0].bit_length() - 1
+    if not only_full:
+        pairs = int(np.count_nonzero(a < cap)) * int(np.count_nonzero(b < cap))
+        if pairs < 3 ** n // (2 if same else 1):
+            return _minmax_conv_sparse(a, b, np.int32(cap))
+    c, w = _minmax_conv(a, b, same, only_full)
+    return np.minimum(c, cap), w
+
+
+def _assign_distinct(F: np.ndarray, cap: int) -> tuple[int, int]:
+    """Exact min(cap, min over assignments of the discs to the U UAVs (tables F (U, 2^n)) of the
+    largest table value): (value, work)."""
     g, work = F[0], 0
     for u in range(1, len(F)):
-        g, w = _minmax_conv(g, F[u], False, u == len(F) - 1)
+        g, w = _conv(g, F[u], False, u == len(F) - 1, cap)
         work += w
     return int(g[-1]), work
 
 
-def _assign_identical(F: np.ndarray, U: int) -> tuple[int, int]:
+def _assign_identical(F: np.ndarray, U: int, cap: int) -> tuple[int, int]:
     """As `_assign_distinct` for U UAVs sharing one table F (2^n): tables of 2, 4, ... UAVs by
     squaring, combined along the binary digits of U."""
     powers, work = [F], 0
     while 2 ** len(powers) <= U:
-        g, w = _minmax_conv(powers[-1], powers[-1], True, 2 ** len(powers) == U)
+        g, w = _conv(powers[-1], powers[-1], True, 2 ** len(powers) == U, cap)
         powers.append(g)
         work += w
     bits = [i for i in range(len(powers)) if (U >> i) & 1]
     acc = powers[bits[-1]]
     for k, i in enumerate(reversed(bits[:-1])):
-        acc, w = _minmax_conv(acc, powers[i], False, k == len(bits) - 2)
+        acc, w = _conv(acc, powers[i], False, k == len(bits) - 2, cap)
         work += w
     return int(acc[-1]), work
 
@@ -502,9 +529,9 @@ class _Evaluator:
             F.append(f)
             self.work += int(w)
         if len(F) == 1:
-            v, w = _assign_identical(F[0], self.U)
+            v, w = _assign_identical(F[0], self.U, cap)
         else:
-            v, w = _assign_distinct(np.stack(F))
+            v, w = _assign_distinct(np.stack(F), cap)
         self.work += int(w)
         v = min(v, cap)
         self.cache[key] = v
@@ -566,18 +593,27 @@ def _local_search(E: _Evaluator, sub: list[int], cur: int, merged: bool, nmax: i
     return sub, cur
 
 
-def _search(E: _Evaluator, merged: bool, budget: float, nmax: int = _MAX_SUBSET) -> tuple[int, list[int]]:
-    """Best subset found within `budget` work: restarts by farthest-point sampling from each
-    sensor in turn (farthest from the starts first; sizes U+1 .. U+3), each improved by local
-    search; once every restart ran, random perturbations of the best (fixed seed)."""
+def _search(E: _Evaluator, merged: bool, budget: float, nmax: int | None = None) -> tuple[int, list[int]]:
+    """Best subset found within `budget` work. Pools of up to 8 sensors: every subset. Otherwise
+    restarts by farthest-point sampling from each sensor in turn (farthest from the starts first;
+    sizes U+1 .. U+3), each improved by local search; once every restart ran, random
+    perturbations of the best (fixed seed) until the budget is spent or nothing new turns up."""
+    nmax = _MAX_SUBSET if nmax is None else nmax
     n = len(E.sensors)
     far = E.reach.min(axis=0).astype(np.int64)
     order = [int(x) for x in np.argsort(-far, kind="stable")]
     best_sub = [order[0]]
     best = E.value(best_sub, merged)
+    if n <= 8:
+        for mask in range(1, 1 << n):
+            sub = [i for i in range(n) if (mask >> i) & 1]
+            v = E.value(sub, merged)
+            if v > best:
+                best, best_sub = v, sub
+        return best, sorted(best_sub)
     rng = np.random.default_rng(0)
-    r = 0
-    while E.work < budget:
+    r, stale = 0, 0
+    while E.work < budget and stale < 50:
         if r < 3 * n:
             sub = _fps(E.leg, order[r // 3], E.U + 1 + r % 3)
         else:
@@ -585,15 +621,14 @@ def _search(E: _Evaluator, merged: bool, budget: float, nmax: int = _MAX_SUBSET)
             for _ in range(min(2, len(sub) - 1)):
                 sub.pop(int(rng.integers(len(sub))))
             rest = [c for c in range(n) if c not in sub]
-            if rest:
-                sub.append(rest[int(rng.integers(len(rest)))])
+            sub.append(rest[int(rng.integers(len(rest)))])
         sub = sub[:nmax]
+        known = len(E.cache)
         sub, v = _local_search(E, sub, E.value(sub, merged), merged, nmax, budget, far)
+        stale = stale + 1 if len(E.cache) == known else 0
         if v > best:
             best, best_sub = v, sub
         r += 1
-        if n <= 1:
-            break
     return best, sorted(best_sub)
 
 
@@ -645,7 +680,7 @@ def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None
     E = _Evaluator(sensors[ids], starts, model.comm_range_m + _RANGE_PAD_M, model.step_m, T)
     spread = np.max(np.linalg.norm(starts[:, None] - starts[None], axis=-1))
     merged = model.n_uav > 1 and spread <= 2.0 * model.step_m
-    budget = max(1.0, time_budget_s) * _WORK_PER_S if time_budget_s > 0 else 0.0
+    budget = time_budget_s * _WORK_PER_S
     slots, sub = _search(E, merged, budget)
     if merged:                          # the per-UAV terms are at least as tight; keep the larger
         slots = max(slots, E.value(sub, False))
