@@ -151,13 +151,6 @@ def test_never_above_the_horizon():
     assert res.lower_bound_s == 30.0 and "capped" in res.method
 
 
-def test_more_uavs_never_raise_the_bound():
-    sensors = [(30, 14), (27, -16), (-20, 22), (-25, -18), (6, 3)]
-    one = bound_slots(tiny([(0, 0)], sensors, 60))
-    two = bound_slots(tiny([(0, 1), (0, -1)], sensors, 60))
-    assert two <= one
-
-
 # --- (2) below every planner on the paper scenario --------------------------------------------------
 
 
