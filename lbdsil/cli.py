@@ -31,46 +31,37 @@ def _scenario(args: argparse.Namespace):
     return load_scenario(args.scenario, args.overrides)
 
 
+def _emit(args: argparse.Namespace, report: dict, line) -> int:
+    """A benchmark report: one JSON object with --json, else one line per result."""
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for r in report["results"]:
+            print(line(r))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "train":
         from benchmarks.train import bench_train
         report = bench_train(_scenario(args), args.algo, iterations=args.iterations)
-        if args.json:
-            print(json.dumps(report))
-        else:
-            for r in report["results"]:
-                print(f"{r['algo']:>9}: {r['agent_steps_per_s']:>9,} agent-steps/s ({r['num_envs']} envs)")
-        return 0
+        return _emit(args, report, lambda r: f"{r['algo']:>9}: {r['agent_steps_per_s']:>9,} agent-steps/s "
+                     f"({r['num_envs']} envs)")
     if args.what == "world":
         from benchmarks.world import bench_world
         report = bench_world(args.scenario, args.uavs, sim_seconds=args.sim_seconds)
-        if args.json:
-            print(json.dumps(report))
-        else:
-            for r in report["results"]:
-                print(f"{r['uavs']:>4} UAVs: {r['real_time_factor']:>8.1f}x real time, command RTT p50 "
-                      f"{r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
-        return 0
+        return _emit(args, report, lambda r: f"{r['uavs']:>4} UAVs: {r['real_time_factor']:>8.1f}x real time, "
+                     f"command RTT p50 {r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
     if args.what == "plan":
         from benchmarks.plan import bench_plan
         report = bench_plan(_scenario(args), args.layout_seeds)
-        if args.json:
-            print(json.dumps(report))
-        else:
-            for r in report["results"]:
-                print(f"layout {r['layout_seed']:>4}: plan {r['plan_s']:.2f} s (peak AoI {r['peak_aoi_s']:.0f} s, "
-                      f"{r['variant']}), bound {r['bound_s']:.2f} s ({r['lower_bound_s']:.0f} s)")
-        return 0
+        return _emit(args, report, lambda r: f"layout {r['layout_seed']:>4}: plan {r['plan_s']:.2f} s (peak AoI "
+                     f"{r['peak_aoi_s']:.0f} s, {r['variant']}), bound {r['bound_s']:.2f} s ({r['lower_bound_s']:.0f} s)")
     if args.what == "runtime":
         from benchmarks.runtime import bench_runtime
         report = bench_runtime(args.policy, decisions=args.decisions)
-        if args.json:
-            print(json.dumps(report))
-        else:
-            for r in report["results"]:
-                print(f"{r['backend']:>12}: per decision p50 {r['p50_us']} us, p99 {r['p99_us']} us, "
-                      f"max {r['max_us']} us ({report['decisions']} decisions, 1 thread)")
-        return 0
+        return _emit(args, report, lambda r: f"{r['backend']:>12}: per decision p50 {r['p50_us']} us, p99 "
+                     f"{r['p99_us']} us, max {r['max_us']} us ({report['decisions']} decisions, 1 thread)")
     if args.what == "env":
         from benchmarks.env import bench_env
         from lbdsil.perf import tune_allocator

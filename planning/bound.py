@@ -45,6 +45,21 @@ class BoundResult:
 
 
 @njit(cache=True, nogil=True)
+def _edge_dual(cx, cy, R, k):  # pragma: no cover - compiled
+    """Best dual vector e_k + s e_k_perp on edge k of the dual octagon for the disc (c, R):
+    (its value y.c - R|y|, s)."""
+    ex, ey = _EX[k], _EY[k]
+    cpar = cx * ex + cy * ey
+    cperp = -cx * ey + cy * ex
+    if R <= 0.0 or abs(cperp) >= R:
+        s = _TAU if cperp >= 0 else -_TAU
+    else:
+        q = cperp / R
+        s = min(_TAU, max(-_TAU, q / np.sqrt(1.0 - q * q)))
+    return cpar + s * cperp - R * np.sqrt(1.0 + s * s), s
+
+
+@njit(cache=True, nogil=True)
 def _oct_disc_dist(cx, cy, R):  # pragma: no cover - compiled
     """min ||v||_oct over the Euclidean disc |v - c| <= R (0 if the disc holds the origin).
 
@@ -55,15 +70,7 @@ def _oct_disc_dist(cx, cy, R):  # pragma: no cover - compiled
     """
     best = 0.0
     for k in range(8):
-        ex, ey = _EX[k], _EY[k]
-        cpar = cx * ex + cy * ey
-        cperp = -cx * ey + cy * ex
-        if R <= 0.0 or abs(cperp) >= R:
-            s = _TAU if cperp >= 0 else -_TAU
-        else:
-            q = cperp / R
-            s = min(_TAU, max(-_TAU, q / np.sqrt(1.0 - q * q)))
-        f = cpar + s * cperp - R * np.sqrt(1.0 + s * s)
+        f, _ = _edge_dual(cx, cy, R, k)
         if f > best:
             best = f
     return best
@@ -77,15 +84,8 @@ def _dual_families(cx, cy, R, out):  # pragma: no cover - compiled
     f1, f2 = -1e300, -1e300
     y1x, y1y, y2x, y2y = 0.0, 0.0, 0.0, 0.0
     for k in range(8):
+        f, s = _edge_dual(cx, cy, R, k)
         ex, ey = _EX[k], _EY[k]
-        cpar = cx * ex + cy * ey
-        cperp = -cx * ey + cy * ex
-        if R <= 0.0 or abs(cperp) >= R:
-            s = _TAU if cperp >= 0 else -_TAU
-        else:
-            q = cperp / R
-            s = min(_TAU, max(-_TAU, q / np.sqrt(1.0 - q * q)))
-        f = cpar + s * cperp - R * np.sqrt(1.0 + s * s)
         yx, yy = ex - s * ey, ey + s * ex
         if f > f1:
             f2, y2x, y2y = f1, y1x, y1y
