@@ -37,31 +37,59 @@ class EnergyGuardConfig:
         return self
 
 
-class EnergyRule:
-    """Stateful per-UAV rule; `override` returns the move to fly instead, or None."""
+def home_cost_j(site_xy: np.ndarray, home_r_m: float, j_per_m: float, pos_m: np.ndarray) -> np.ndarray:
+    """Energy (...) to fly from `pos_m` (..., 2) straight into the charging area (worst compass factor)."""
+    d = np.min(np.linalg.norm(pos_m[..., None, :] - site_xy, axis=-1), axis=-1)
+    return np.maximum(d - home_r_m, 0.0) * OCT_WORST * j_per_m
+
+
+class EnergyGuard:
+    """The rule's constants for one scenario and its batched state switch (the one implementation:
+    the cycle planner's per-UAV `EnergyRule`, the fleet policy's action mask and the runtime all
+    call `update`)."""
 
     def __init__(self, cfg: EnergyGuardConfig, model):
         sc = model.scenario
-        self.cfg = cfg
-        self.model = model
+        self.cfg = cfg.validate()
         self.site_xy = model.site_pos_m[:, :2]
         self.home_r = max(sc.laser.charging_radius_m - cfg.home_margin_m, 0.0)
         self.j_per_m = model.move_power_w / sc.uav.speed_mps
         self.capacity = sc.uav.capacity_j
         self.step_j = max(model.move_power_w, model.hover_power_w) * sc.time.slot_s
+        self.reserve_j = cfg.reserve_fraction * self.capacity
+
+    def home_cost_j(self, pos_m: np.ndarray) -> np.ndarray:
+        return home_cost_j(self.site_xy, self.home_r, self.j_per_m, np.asarray(pos_m, dtype=np.float64))
+
+    def spare_j(self, pos_m: np.ndarray, energy_j: np.ndarray) -> np.ndarray:
+        """Energy beyond the way home, two slots and the reserve (negative: must go home now)."""
+        return energy_j - self.home_cost_j(pos_m) - 2 * self.step_j - self.reserve_j
+
+    def update(self, charging: np.ndarray, pos_m: np.ndarray, energy_j: np.ndarray) -> np.ndarray:
+        """New charging flags (...) from the old ones: resume once recharged, go once the spare is gone."""
+        charging = np.asarray(charging, dtype=bool) & (energy_j < self.cfg.resume_fraction * self.capacity)
+        return charging | (self.spare_j(pos_m, energy_j) <= 0.0)
+
+    def inside_home(self, pos_m: np.ndarray) -> np.ndarray:
+        d = np.min(np.linalg.norm(np.asarray(pos_m)[..., None, :] - self.site_xy, axis=-1), axis=-1)
+        return d <= self.home_r
+
+
+class EnergyRule:
+    """Stateful per-UAV rule; `needs_charge` then `charge_move` fly the UAV while it applies."""
+
+    def __init__(self, cfg: EnergyGuardConfig, model):
+        self.guard = EnergyGuard(cfg, model)
+        self.cfg, self.model = cfg, model
+        self.site_xy, self.home_r = self.guard.site_xy, self.guard.home_r
         self.charging = False
         self.engaged = 0          # slots in which the rule flew the UAV
 
     def home_cost_j(self, pos_m: np.ndarray) -> float:
-        d = float(np.min(np.hypot(*(self.site_xy - pos_m).T)))
-        return max(d - self.home_r, 0.0) * OCT_WORST * self.j_per_m
+        return float(self.guard.home_cost_j(pos_m))
 
     def needs_charge(self, pos_m: np.ndarray, energy_j: float) -> bool:
-        if self.charging and energy_j >= self.cfg.resume_fraction * self.capacity:
-            self.charging = False
-        if not self.charging and energy_j - self.home_cost_j(pos_m) - 2 * self.step_j \
-                <= self.cfg.reserve_fraction * self.capacity:
-            self.charging = True
+        self.charging = bool(self.guard.update(np.array(self.charging), pos_m, np.float64(energy_j)))
         return self.charging
 
     def charge_move(self, pos_m: np.ndarray, slot: int) -> int:

@@ -284,7 +284,17 @@ class CyclePlanner:
         return actions
 
 
-HEURISTICS = {"greedy": GreedyPlanner, "tour": TourPlanner, "lead": LeadGreedy, "cycle": CyclePlanner}
+def TourTargets():
+    """`heuristic:tour-targets`: the fleet policy's imitation teacher (`planning.fleet.TourTeacher`)
+    flown through the same target-level driver as the learned fleet policy."""
+    from .fleet import teacher_policy
+    p = teacher_policy()
+    p.name = "heuristic:tour-targets"
+    return p
+
+
+HEURISTICS = {"greedy": GreedyPlanner, "tour": TourPlanner, "lead": LeadGreedy, "cycle": CyclePlanner,
+              "tour-targets": TourTargets}
 
 
 def make_heuristic(name: str):

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from world_model import Scenario
 
+from .fleet import fleet_policy_from_checkpoint, read_fleet_checkpoint
 from .heuristics import make_heuristic
 from .learner import TorchActorPolicy, actor_from_checkpoint, load_checkpoint
 
@@ -31,6 +32,9 @@ def load_policy(spec: str, scenario: Scenario, deterministic: bool = True):
         art = load_artifact(spec, scenario, allow_scenario_change=True)
         return TorchActorPolicy(art, art.name, deterministic)
     path = checkpoint_path(spec)
+    fleet = read_fleet_checkpoint(path)
+    if fleet is not None:
+        return fleet_policy_from_checkpoint(fleet, scenario, f"fleet:{path}", deterministic)
     payload = load_checkpoint(path)
     actor = actor_from_checkpoint(payload, scenario, path)
     return TorchActorPolicy(actor, f"{payload['algo']}:{path}", deterministic)

@@ -1,0 +1,174 @@
+"""Target-level actions: a UAV picks where to go next, a move rule flies it there over several slots.
+
+A target is one of the layout's sensors (index 0..S-1) or the charging area (index S). The move
+rule is the compass move that heads most directly at the target (a straight line in the
+octagonal metric, as an autopilot flying to a guided waypoint in compass steps); a sensor target
+is reached on entering its collection disc (less a margin), the charging area on entering it.
+A UAV decides again when it reaches its target, when its target sensor was served by someone
+else, when the target is no longer allowed, or after `max_slots`.
+
+The energy guard (`planning.safety.EnergyGuard`) is part of the rule, not of the policy: a UAV
+whose battery only covers the way home plus the reserve is sent home; at home it may pick among
+the sensors inside the charging area (or stay), until recharged. Sensors it could not reach and
+still get home from are masked out. Everything here is numpy over (B, U) batches; the batched
+env's wrapper, the evaluation and the policy runtime (with B = 1) run the same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .safety import EnergyGuard, EnergyGuardConfig
+from .track import MOVES
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    max_slots: int = 150
+    """A UAV decides again after at most this many slots on one target."""
+    arrive_margin_m: float = 2.0
+    """A sensor counts as reached this far inside its collection disc."""
+    touch_margin_m: float = 3.0
+    """Each sensor is flown at through its touch point on the shared tour, this far inside its
+    collection disc (the compass path strays a little from the straight line)."""
+    area_margin_m: float = 4.0
+    """Touch points stay this far inside the flight area."""
+    stay_slots: int = 6
+    """Choosing the charging area while inside it shuttles there this many slots, then decides."""
+    guard: EnergyGuardConfig = EnergyGuardConfig()
+    """The energy safety rule."""
+
+    def validate(self) -> "TargetConfig":
+        if not 1 <= self.max_slots <= 1000:
+            raise ValueError(f"targets.max_slots = {self.max_slots}: must lie in [1, 1000]")
+        if not 0 <= self.arrive_margin_m < 30:
+            raise ValueError(f"targets.arrive_margin_m = {self.arrive_margin_m}: must lie in [0, 30) m")
+        if not 1 <= self.stay_slots <= 100:
+            raise ValueError(f"targets.stay_slots = {self.stay_slots}: must lie in [1, 100]")
+        self.guard.validate()
+        return self
+
+
+def steer(pos_m: np.ndarray, goal_m: np.ndarray, step_m: float, center_m: np.ndarray,
+          area_radius_m: float) -> np.ndarray:
+    """(..., 2) positions and goals -> (...) compass move 0-7 heading most directly at the goal
+    among the moves that stay inside the flight area (ties to the lower index)."""
+    d = goal_m - pos_m
+    score = d @ MOVES.T                                               # (..., 8)
+    nxt = pos_m[..., None, :] + step_m * MOVES
+    inside = np.sum((nxt - center_m) ** 2, axis=-1) <= area_radius_m**2
+    score = np.where(inside, score, -np.inf)
+    return np.argmax(score, axis=-1)
+
+
+class TargetLayer:
+    """Per-UAV targets of B envs x U UAVs; `decide_mask` says who decides, `moves` flies the rest."""
+
+    def __init__(self, model, num_envs: int, cfg: TargetConfig = TargetConfig()):
+        self.cfg = cfg.validate()
+        self.model = model
+        sc = model.scenario
+        self.guard = EnergyGuard(cfg.guard, model)
+        self.reach_m = max(model.comm_range_m - cfg.arrive_margin_m, 0.5)
+        self.B, self.U, self.S = num_envs, model.n_uav, model.n_sensor
+        self.charge = self.S                     # action index of the charging area
+        self.step_m, self.R = model.step_m, sc.area.radius_m
+        self.center = model.center_m
+        self.slot_s = sc.time.slot_s
+        self.reset()
+
+    def reset(self, goal_m: np.ndarray | None = None) -> None:
+        """New episode. `goal_m` (B, S, 2): the point flown at for each sensor target (a touch point
+        inside its collection disc); default the sensor itself."""
+        B, U = self.B, self.U
+        if goal_m is not None and np.shape(goal_m) != (B, self.S, 2):
+            raise ValueError(f"goal_m has shape {np.shape(goal_m)}, expected ({B}, {self.S}, 2)")
+        self.goal_m = None if goal_m is None else np.asarray(goal_m, dtype=np.float64)
+        self.target = np.full((B, U), -1, dtype=np.int64)     # -1: none yet
+        self.since = np.zeros((B, U), dtype=np.int64)         # slots on the current target
+        self.charging = np.zeros((B, U), dtype=bool)          # the guard holds the UAV
+        self.last_sensor = np.full((B, U), -1, dtype=np.int64)
+        self.decisions = 0
+
+    def home_point(self, pos_m: np.ndarray) -> np.ndarray:
+        """(..., 2) the nearest site of each position (the goal of the charging target)."""
+        site = self.guard.site_xy
+        k = np.argmin(np.linalg.norm(pos_m[..., None, :] - site, axis=-1), axis=-1)
+        return site[k]
+
+    def allowed(self, pos_m: np.ndarray, energy_j: np.ndarray, sensor_pos_m: np.ndarray,
+                sensor_ok: np.ndarray) -> np.ndarray:
+        """(B, U, S + 1) bool: the targets each UAV may choose now (the guard's mask).
+
+        Normal: operational sensors out of reach that it can fly to and still get home from, and the
+        charging area.
+        Charging (guard engaged): operational sensors inside the charging area, and the area."""
+        g = self.guard
+        dist_m = np.linalg.norm(sensor_pos_m[:, None, :, :] - pos_m[:, :, None, :], axis=-1)
+        trip_m = dist_m - self.reach_m
+        trip_j = np.maximum(trip_m, 0.0) * g.j_per_m * 1.082
+        home_j = g.home_cost_j(sensor_pos_m)[:, None, :]                       # (B, 1, S)
+        ok = sensor_ok[:, None, :] & (dist_m > self.reach_m)     # a sensor in reach is served anyway
+        normal = ok & (trip_j + home_j <= (energy_j[..., None] - 2 * g.step_j - g.reserve_j))
+        inside = ok & g.inside_home(sensor_pos_m)[:, None, :]
+        sensors = np.where(self.charging[..., None], inside, normal)
+        return np.concatenate([sensors, np.ones(sensors.shape[:2] + (1,), dtype=bool)], axis=-1)
+
+    def decide_mask(self, pos_m: np.ndarray, energy_j: np.ndarray, alive: np.ndarray, sensor_pos_m: np.ndarray,
+                    sensor_age_s: np.ndarray, sensor_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Update the guard and return (decide (B, U) bool, allowed (B, U, S + 1) bool).
+
+        A UAV decides when it has no target, reached it, its target sensor was just served (age 0)
+        or is no longer allowed, it timed out, or the guard just switched. A UAV the guard sends home
+        from outside the charging area does not decide: its target is the charging area."""
+        was = self.charging
+        self.charging = self.guard.update(was, pos_m, energy_j)
+        allowed = self.allowed(pos_m, energy_j, sensor_pos_m, sensor_ok)
+        t = self.target
+        has = t >= 0
+        is_sensor = has & (t < self.S)
+        ti = np.where(is_sensor, t, 0)
+        tpos = np.take_along_axis(sensor_pos_m, ti[..., None].repeat(2, -1), axis=1)
+        reached_s = is_sensor & (np.linalg.norm(tpos - pos_m, axis=-1) <= self.reach_m)
+        served = is_sensor & (np.take_along_axis(sensor_age_s, ti, axis=1) <= 0.0)
+        home = self.guard.inside_home(pos_m)
+        at_charge = (t == self.charge) & home & (self.since >= np.where(was, 1, self.cfg.stay_slots))
+        not_allowed = has & ~np.take_along_axis(allowed, np.where(has, t, 0)[..., None], axis=-1)[..., 0]
+        decide = ~has | reached_s | served | at_charge | not_allowed | (self.since >= self.cfg.max_slots) \
+            | (self.charging != was)
+        sent_home = self.charging & ~home
+        self.target = np.where(sent_home, self.charge, self.target)
+        self.last_sensor = np.where(reached_s | served, np.where(is_sensor, t, -1), self.last_sensor)
+        return decide & ~sent_home & alive, allowed
+
+    def set_targets(self, decide: np.ndarray, chosen: np.ndarray) -> None:
+        """Give the deciding UAVs their chosen target (B, U) ints in [0, S]."""
+        chosen = np.asarray(chosen, dtype=np.int64)
+        if chosen.shape != (self.B, self.U):
+            raise ValueError(f"chosen targets have shape {chosen.shape}, expected ({self.B}, {self.U})")
+        if np.any(decide & ((chosen < 0) | (chosen > self.S))):
+            raise ValueError(f"targets must lie in [0, {self.S}] (S sensors, then the charging area)")
+        self.target = np.where(decide, chosen, self.target)
+        self.since = np.where(decide, 0, self.since)
+        self.decisions += int(decide.sum())
+
+    def goals(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray) -> np.ndarray:
+        """(B, U, 2) the point each UAV flies at: its target sensor, or the nearest site."""
+        t = self.target
+        ti = np.clip(t, 0, self.S - 1)
+        pts = sensor_pos_m if self.goal_m is None else self.goal_m
+        tpos = np.take_along_axis(pts, ti[..., None].repeat(2, -1), axis=1)
+        return np.where(((t >= 0) & (t < self.S))[..., None], tpos, self.home_point(pos_m))
+
+    def moves(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """(B, U) compass moves of this slot; every UAV's target is set (call after set_targets)."""
+        goal = self.goals(pos_m, sensor_pos_m)
+        act = steer(pos_m, goal, self.step_m, self.center, self.R)
+        # inside the charging area with the area as target: shuttle N / S (cruise draws less than hover)
+        stay = (self.target == self.charge) & self.guard.inside_home(pos_m)
+        shuttle = np.where((np.asarray(slot)[:, None] % 2) == 0, 0, 4)
+        act = np.where(stay, shuttle, act)
+        self.since = self.since + 1
+        return act

@@ -1,0 +1,100 @@
+"""Target-level actions: the move rule, the energy guard's mask and the decision points."""
+
+import numpy as np
+import pytest
+
+from planning.safety import OCT_WORST, EnergyGuard, EnergyGuardConfig, EnergyRule
+from planning.targets import TargetConfig, TargetLayer, steer
+from planning.track import MOVES
+from tests.conftest import make_scenario
+from world_model import WorldModel
+
+
+def test_steer_takes_the_compass_move_nearest_in_angle_to_the_goal():
+    pos = np.zeros((1, 4, 2))
+    goal = np.array([[[100.0, 10.0], [3.0, 100.0], [-50.0, -45.0], [20.0, -60.0]]])
+    got = steer(pos, goal, 5.0, np.zeros(2), 500.0)
+    for u in range(4):   # independent: the smallest angle between the move and the goal direction
+        ang = np.arctan2(goal[0, u, 1], goal[0, u, 0])
+        diff = [abs((np.arctan2(m[1], m[0]) - ang + np.pi) % (2 * np.pi) - np.pi) for m in MOVES]
+        assert got[0, u] == int(np.argmin(diff))
+
+
+def test_steer_never_leaves_the_flight_area():
+    # on the eastern boundary, a goal straight east: E, NE and SE leave the area; N or S is taken
+    got = steer(np.array([[499.0, 0.0]]), np.array([[900.0, 0.0]]), 5.0, np.zeros(2), 500.0)
+    q = np.array([499.0, 0.0]) + 5.0 * MOVES[got[0]]
+    assert np.hypot(*q) <= 500.0
+
+
+def _layer(*overrides, num_envs=1):
+    sc = make_scenario("sensors.count=3", "observation.max_sensors=3", "observation.stale_sensors=3",
+                       "uav.count=2", "uav.start_positions_m=[[1.0, 0.0], [-1.0, 0.0]]", *overrides)
+    model = WorldModel.from_scenario(sc)
+    return TargetLayer(model, num_envs), model
+
+
+def test_guard_is_one_rule_for_the_planner_and_the_fleet():
+    sc = make_scenario()
+    model = WorldModel.from_scenario(sc)
+    g = EnergyGuard(EnergyGuardConfig(), model)
+    pos = np.array([400.0, 0.0])
+    # independent: (400 - (250 - 10)) m at worst compass factor, cruise J per metre
+    want = (400.0 - 240.0) * OCT_WORST * model.move_power_w / sc.uav.speed_mps
+    assert g.home_cost_j(pos) == pytest.approx(want)
+    low = want + 2 * g.step_j + g.reserve_j - 1.0          # 1 J short of the way home plus reserve
+    assert g.update(np.array(False), pos, np.float64(low))
+    assert not g.update(np.array(False), pos, np.float64(low + 2.0))
+    rule = EnergyRule(EnergyGuardConfig(), model)
+    assert rule.needs_charge(pos, low) and rule.needs_charge(pos, low + 2.0)     # stays until resumed
+    assert not rule.needs_charge(np.zeros(2), 0.95 * sc.uav.capacity_j)
+
+
+def test_allowed_masks_sensors_beyond_the_battery_and_sensors_already_in_reach():
+    layer, model = _layer()
+    sensors = np.array([[[30.0, 0.0], [200.0, 0.0], [-460.0, 0.0]]])
+    pos = np.array([[[0.0, 0.0], [0.0, 100.0]]])
+    cap = model.scenario.uav.capacity_j
+    g = layer.guard
+    # UAV 0 can afford sensor 1 but not the far sensor 2; sensor 0 is within reach (served anyway)
+    trip2 = (460.0 - layer.reach_m) * g.j_per_m * 1.082 + g.home_cost_j(sensors[0, 2])
+    energy = np.array([[trip2 + 2 * g.step_j + g.reserve_j - 50.0, cap]])
+    allowed = layer.allowed(pos, energy, sensors, np.ones((1, 3), dtype=bool))
+    assert allowed[0, 0].tolist() == [False, True, False, True]
+    assert allowed[0, 1].tolist() == [True, True, True, True]
+
+
+def test_a_uav_decides_on_arrival_and_the_guard_sends_a_low_uav_home():
+    layer, model = _layer()
+    sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])
+    ok = np.ones((1, 3), dtype=bool)
+    age = np.full((1, 3), 50.0)
+    cap = model.scenario.uav.capacity_j
+    alive = np.ones((1, 2), dtype=bool)
+    pos = np.array([[[0.0, 0.0], [400.0, 300.0]]])
+    energy = np.array([[cap, 0.02 * cap]])
+    decide, allowed = layer.decide_mask(pos, energy, alive, sensors, age, ok)
+    # UAV 1 is low and outside the charging area: the guard takes it home, it does not decide
+    assert decide.tolist() == [[True, False]] and layer.target[0, 1] == layer.charge
+    layer.set_targets(decide, np.array([[0, 0]]))
+    assert layer.target[0].tolist() == [0, layer.charge]
+    pos_now = pos.copy()
+    for _ in range(200):
+        mv = layer.moves(pos_now, sensors, np.zeros(1, dtype=np.int64))
+        pos_now = pos_now + model.step_m * MOVES[mv]
+        decide, _ = layer.decide_mask(pos_now, energy, alive, sensors, age, ok)
+        if decide[0, 0]:
+            break
+    # it decided when it entered sensor 0's disc (less the margin), not before
+    d = np.hypot(*(pos_now[0, 0] - sensors[0, 0]))
+    assert layer.reach_m - model.step_m < d <= layer.reach_m
+    assert layer.last_sensor[0, 0] == 0
+    with pytest.raises(ValueError, match="targets must lie"):
+        layer.set_targets(decide, np.array([[7, 0]]))
+
+
+def test_target_config_names_bad_fields():
+    with pytest.raises(ValueError, match="targets.max_slots"):
+        TargetConfig(max_slots=0).validate()
+    with pytest.raises(ValueError, match="guard.resume_fraction"):
+        TargetConfig(guard=EnergyGuardConfig(resume_fraction=0.01)).validate()

@@ -1,0 +1,85 @@
+"""The fleet policy's entity encoder: features against hand-computed values, shapes and errors."""
+
+import numpy as np
+import pytest
+
+from world_model.entities import (AGE_SCALE_S, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES, encode_entities,
+                                  tour_positions)
+
+
+def _inputs(**over):
+    d = dict(uav_pos_m=np.array([[[0.0, 0.0], [100.0, 0.0], [0.0, 300.0]]]),
+             uav_energy_j=np.array([[10000.0, 20000.0, 5000.0]]), uav_alive=np.array([[True, True, False]]),
+             slot=np.array([150]),
+             sensor_pos_m=np.array([[[50.0, 0.0], [0.0, -200.0], [300.0, 0.0], [-100.0, 100.0]]]),
+             sensor_age_s=np.array([[30.0, 60.0, 90.0, 0.0]]), sensor_ok=np.array([[True, True, True, False]]),
+             tour_pos=np.array([[0.0, 0.25, 0.5, 0.75]]), last_sensor=np.array([[1, -1, 3]]),
+             target_pos_m=np.array([[[300.0, 0.0], [300.0, 0.0], [0.0, 0.0]]]),
+             target_sensor=np.array([[2, 2, 0]]), charging=np.array([[False, True, False]]),
+             spare_j=np.array([[3000.0, 9000.0, 0.0]]), allowed=np.ones((1, 3, 4), dtype=bool),
+             entry_sensor=np.array([[-1, 2, -1]]),
+             center_m=np.zeros(2), area_radius_m=500.0, site_xy_m=np.zeros((1, 2)), home_radius_m=240.0,
+             capacity_j=30000.0, episode_slots=600)
+    d.update(over)
+    return d
+
+
+def test_features_equal_hand_computed_values():
+    out = encode_entities(**_inputs())
+    own, s, m = out["own"], out["sensors"], out["mates"]
+    assert own.shape == (1, 3, len(OWN_FEATURES)) and s.shape == (1, 3, 4, len(SENSOR_FEATURES))
+    assert m.shape == (1, 3, 2, len(MATE_FEATURES))
+    o = dict(zip(OWN_FEATURES, own[0, 1]))
+    assert o["x"] == pytest.approx(0.2) and o["energy"] == pytest.approx(2 / 3) and o["time"] == 0.25
+    assert o["charging"] == 1.0 and o["home_dist"] == pytest.approx((100 - 240) / 500)
+    assert o["spare"] == pytest.approx(0.3) and o["inside_home"] == 1.0 and o["fleet"] == pytest.approx(2 / 8)
+    f = {k: s[0, 0, :, i] for i, k in enumerate(SENSOR_FEATURES)}      # UAV 0's view
+    np.testing.assert_allclose(f["dist"], np.array([50, 200, 300, np.hypot(100, 100)]) / 500, rtol=1e-6)
+    np.testing.assert_allclose(f["age"], np.array([30, 60, 90, 0]) / AGE_SCALE_S, rtol=1e-6)
+    # lead = distance of the nearest *alive* teammate (UAV 1; UAV 2 is dead) minus my distance
+    d1 = np.hypot(*(np.array([[50, 0], [0, -200], [300, 0], [-100, 100]]) - [100, 0]).T)
+    d0 = np.array([50, 200, 300, np.hypot(100, 100)])
+    np.testing.assert_allclose(f["lead"], (d1 - d0) / 500, rtol=1e-5)
+    # tour ahead from my last sensor (1, at 0.25): (pos - 0.25) mod 1
+    np.testing.assert_allclose(f["tour_ahead"], [0.75, 0.0, 0.25, 0.5], atol=1e-6)
+    # teammates heading to each sensor: UAV 1 -> sensor 2 (UAV 2 is dead, its claim does not count)
+    assert f["claimed"].tolist() == [0.0, 0.0, 1.0, 0.0]
+    assert s[0, 1, 2, SENSOR_FEATURES.index("claimed")] == 1.0      # UAV 0 also heads there
+    assert f["inside_home"].tolist() == [1.0, 1.0, 0.0, 1.0]
+    assert f["entry"].tolist() == [0.0, 0.0, 0.0, 0.0]
+    assert s[0, 1, :, SENSOR_FEATURES.index("entry")].tolist() == [0.0, 0.0, 1.0, 0.0]
+    assert out["sensor_mask"][0, 0].tolist() == [True, True, True, False]
+    # UAV 0's mates: UAV 1 then UAV 2 (dead: masked)
+    mt = dict(zip(MATE_FEATURES, m[0, 0, 0]))
+    assert mt["dx"] == pytest.approx(0.2) and mt["target_dx"] == pytest.approx(0.6)
+    # UAV 1 has no last sensor: its entry (sensor 2, tour 0.5) stands in; 0.5 - 0.25
+    assert mt["tour_ahead"] == pytest.approx(0.25)
+    # seen from UAV 1: UAV 2 (dead, but still encoded) reached sensor 3 last (tour 0.75); UAV 1 is at 0.5
+    assert m[0, 1, 1, MATE_FEATURES.index("tour_ahead")] == pytest.approx((0.75 - 0.5) % 1.0)
+    assert out["mate_mask"][0, 0].tolist() == [True, False]
+
+
+def test_features_scale_with_the_area():
+    a = encode_entities(**_inputs())
+    scaled = _inputs()
+    for k in ("uav_pos_m", "sensor_pos_m", "target_pos_m"):
+        scaled[k] = scaled[k] * 1.4
+    scaled.update(area_radius_m=700.0, home_radius_m=240.0 * 1.4)
+    b = encode_entities(**scaled)
+    for k in ("sensors", "mates"):
+        np.testing.assert_allclose(a[k], b[k], atol=1e-6)
+
+
+def test_bad_shapes_are_named():
+    with pytest.raises(ValueError, match="tour_pos has shape"):
+        encode_entities(**_inputs(tour_pos=np.zeros((1, 3))))
+
+
+def test_tour_positions_are_arc_fractions_and_keep_ties_in_order():
+    pts = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [0.0, 10.0]])
+    pos = tour_positions(np.array([0, 1, 2, 3, 4]), pts)
+    np.testing.assert_allclose(pos[:4], [0.0, 0.25, 0.5, 0.75], atol=5e-4)   # + 1 cm per step
+    assert np.all(pos < 1.0) and np.all(np.diff(pos) > 1e-6)
+    assert pos[4] > pos[3]                      # coincident with 3 but after it on the tour
+    with pytest.raises(ValueError, match="permutation"):
+        tour_positions(np.array([0, 0, 1, 2, 3]), pts)

@@ -1,0 +1,134 @@
+"""The fleet policy's observation: entities (sensors, teammates) with masks, for any fleet and field size.
+
+One function, `encode_entities`, used by the target-level wrapper of the batched env and by the
+policy runtime. Unlike the paper's flat vector (`observation.py`) nothing here depends on the
+number of UAVs or sensors: a policy reads sets of tokens and pools over them, so one artifact
+serves fleets of 2-8 UAVs and fields of 30-100 sensors. Every length is divided by the area
+radius and every age by `AGE_SCALE_S`, so the features of a 700 m area look like those of a 400 m
+one.
+
+Tokens (ENTITY_LAYOUT_VERSION 1; feature names below, in column order):
+- own: position in the area, battery, time, guard state, the way home, spare energy;
+- sensors (S): offset and distance, age, status, lead (how much nearer this UAV is than the
+  nearest teammate), position along the fleet's shared tour counted forward from this UAV's last
+  sensor, inside the charging area, teammates already heading there, allowed by the energy guard,
+  this UAV's entry onto the tour (until it has joined);
+- teammates (U - 1): offset and distance, battery, the offset of their target, their place on
+  the tour ahead of this UAV.
+
+The shared tour (a closed TSP-with-neighbourhoods order of the sensors, `planning.tspn`) and each
+UAV's entry sensor on it (the cycle planner's join formula) are inputs: `tour_pos` (B, S) in
+[0, 1) is each sensor's arc fraction along the tour. Like the age table, they are fleet-wide
+knowledge every UAV computes from the layout and the start positions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+ENTITY_LAYOUT_VERSION = 1
+AGE_SCALE_S = 300.0
+OWN_FEATURES = ("x", "y", "energy", "time", "charging", "home_dist", "spare", "inside_home", "fleet")
+SENSOR_FEATURES = ("dx", "dy", "dist", "age", "ok", "lead", "tour_ahead", "inside_home", "claimed", "allowed",
+                   "entry")
+MATE_FEATURES = ("dx", "dy", "dist", "energy", "target_dx", "target_dy", "tour_ahead")
+MAX_FLEET = 8.0      # scale of the fleet-size feature only; larger fleets still encode
+
+
+def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
+    if arr.shape != shape:
+        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+
+
+def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_alive: np.ndarray, slot: np.ndarray,
+                    sensor_pos_m: np.ndarray, sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
+                    tour_pos: np.ndarray, last_sensor: np.ndarray, target_pos_m: np.ndarray,
+                    target_sensor: np.ndarray, charging: np.ndarray, spare_j: np.ndarray, allowed: np.ndarray,
+                    entry_sensor: np.ndarray,
+                    center_m: np.ndarray, area_radius_m: float, site_xy_m: np.ndarray, home_radius_m: float,
+                    capacity_j: float, episode_slots: int) -> dict[str, np.ndarray]:
+    """Tokens of every UAV of B fleets of U UAVs over S sensors.
+
+    Fleet: uav_pos_m (B,U,2) as this UAV's estimate sees them, uav_energy_j, uav_alive (B,U),
+    slot (B,). Sensors: sensor_pos_m (B,S,2), sensor_age_s (B,S) the shared age table,
+    sensor_ok (B,S). Tour: tour_pos (B,S) in [0,1), last_sensor (B,U) index of each UAV's last
+    reached sensor (-1: none; then its entry sensor, or the nearest sensor, stands in). Targets: target_pos_m (B,U,2) where
+    each UAV is heading, target_sensor (B,U) its sensor (-1: none or the charging area). Guard:
+    charging (B,U), spare_j (B,U) energy beyond the way home and reserve, allowed (B,U,S) sensors
+    the guard allows. entry_sensor (B,U): the sensor each UAV joins the tour at (-1 once joined).
+
+    Returns own (B,U,Fo), sensors (B,U,S,Fs), sensor_mask (B,U,S) (operational and present),
+    mates (B,U,U-1,Fm) (the other UAVs in index order), mate_mask (B,U,U-1) (alive), float32/bool.
+    """
+    B, U = uav_energy_j.shape
+    S = sensor_age_s.shape[1]
+    for name, arr, shape in (("uav_pos_m", uav_pos_m, (B, U, 2)), ("uav_alive", uav_alive, (B, U)),
+                             ("slot", slot, (B,)), ("sensor_pos_m", sensor_pos_m, (B, S, 2)),
+                             ("sensor_ok", sensor_ok, (B, S)), ("tour_pos", tour_pos, (B, S)),
+                             ("last_sensor", last_sensor, (B, U)), ("target_pos_m", target_pos_m, (B, U, 2)),
+                             ("target_sensor", target_sensor, (B, U)), ("charging", charging, (B, U)),
+                             ("spare_j", spare_j, (B, U)), ("allowed", allowed, (B, U, S)),
+                             ("entry_sensor", entry_sensor, (B, U))):
+        _check(name, np.asarray(arr), shape)
+    R = float(area_radius_m)
+    rel = (uav_pos_m - center_m) / R
+    d_site = np.min(np.linalg.norm(uav_pos_m[..., None, :] - site_xy_m, axis=-1), axis=-1)
+    own = np.stack([rel[..., 0], rel[..., 1], uav_energy_j / capacity_j,
+                    np.broadcast_to((slot / episode_slots)[:, None], (B, U)), charging.astype(np.float64),
+                    (d_site - home_radius_m) / R, spare_j / capacity_j, (d_site <= home_radius_m).astype(np.float64),
+                    np.broadcast_to(uav_alive.sum(axis=1, keepdims=True) / MAX_FLEET, (B, U))], axis=-1)
+
+    off = sensor_pos_m[:, None, :, :] - uav_pos_m[:, :, None, :]              # (B,U,S,2)
+    dist = np.linalg.norm(off, axis=-1)
+    # lead: nearest other alive UAV's distance minus mine (positive: I am nearer)
+    other = np.where(uav_alive[:, None, :, None] & ~np.eye(U, dtype=bool)[None, :, :, None], dist[:, None, :, :], np.inf)
+    nearest_other = other.min(axis=2)                                          # (B,U,S)
+    lead = np.clip(np.where(np.isfinite(nearest_other), nearest_other - dist, 2 * R) / R, -2.0, 2.0)
+    nearest_sensor = np.argmin(dist, axis=-1)
+    # tour reference: the last sensor reached; before that the entry sensor (or the nearest one)
+    ref = np.where(last_sensor >= 0, last_sensor, np.where(entry_sensor >= 0, entry_sensor, nearest_sensor))
+    my_tour = np.take_along_axis(tour_pos, ref, axis=1)                        # (B,U)
+    ahead = (tour_pos[:, None, :] - my_tour[..., None]) % 1.0
+    d_home = np.min(np.linalg.norm(sensor_pos_m[..., None, :] - site_xy_m, axis=-1), axis=-1)   # (B,S)
+    inside = np.broadcast_to((d_home <= home_radius_m)[:, None, :], (B, U, S))
+    live_target = np.where(uav_alive, target_sensor, -1)
+    claims = np.zeros((B, S + 1))
+    np.add.at(claims, (np.repeat(np.arange(B), U), np.where(live_target >= 0, live_target, S).ravel()), 1.0)
+    claims = claims[:, :S]
+    mine = (live_target[..., None] == np.arange(S)).astype(np.float64)
+    claimed = claims[:, None, :] - mine                                        # teammates heading there
+    sensors = np.stack([off[..., 0] / R, off[..., 1] / R, dist / R,
+                        np.broadcast_to(sensor_age_s[:, None, :] / AGE_SCALE_S, (B, U, S)),
+                        np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).astype(np.float64),
+                        lead, ahead, inside.astype(np.float64), claimed, allowed.astype(np.float64),
+                        (entry_sensor[..., None] == np.arange(S)).astype(np.float64)], axis=-1)
+    sensor_mask = np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).copy()
+
+    idx = np.array([[j for j in range(U) if j != i] for i in range(U)], dtype=np.int64).reshape(U, max(U - 1, 0))
+    m_off = uav_pos_m[:, idx, :] - uav_pos_m[:, :, None, :]                    # (B,U,U-1,2)
+    m_tgt = target_pos_m[:, idx, :] - uav_pos_m[:, :, None, :]
+    mate_ref = ref[:, idx]
+    mate_tour = np.take_along_axis(tour_pos, mate_ref.reshape(B, -1), axis=1).reshape(B, U, max(U - 1, 0))
+    mates = np.stack([m_off[..., 0] / R, m_off[..., 1] / R, np.linalg.norm(m_off, axis=-1) / R,
+                      uav_energy_j[:, idx] / capacity_j, m_tgt[..., 0] / R, m_tgt[..., 1] / R,
+                      (mate_tour - my_tour[..., None]) % 1.0], axis=-1)
+    mate_mask = uav_alive[:, idx]
+    return {"own": own.astype(np.float32), "sensors": sensors.astype(np.float32), "sensor_mask": sensor_mask,
+            "mates": mates.astype(np.float32), "mate_mask": mate_mask.copy()}
+
+
+def tour_positions(order: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+    """(S,) arc fraction in [0, 1) of each point along the closed tour visiting `order` (Euclidean legs)."""
+    order = np.asarray(order, dtype=np.int64)
+    if sorted(order.tolist()) != list(range(len(points_m))):
+        raise ValueError(f"tour order must be a permutation of the {len(points_m)} sensors")
+    pts = points_m[order]
+    legs = np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(legs)[:-1]])
+    # coincident points (overlapping discs share a touch point) keep their tour order: each step
+    # adds 1 cm, so the fractions rise strictly (and stay apart in float32) and stay below 1
+    eps_m = 0.01
+    frac = (arc + eps_m * np.arange(len(order))) / (legs.sum() + eps_m * len(order))
+    pos = np.empty(len(order))
+    pos[order] = frac
+    return pos
