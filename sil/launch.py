@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from policy_runtime.fleet_artifact import is_fleet_artifact
 from policy_runtime.planner import PLANNERS
 from world_model import load_scenario
 
@@ -127,7 +128,7 @@ def runtime_command(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> 
                     "--log", str(out / f"runtime-{sysid}.jsonl")]
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         cmd += ["--resume-battery", str(min(cfg.failsafe + 0.15, 0.95))]
-    if cfg.policy in PLANNERS:      # the runtime plans from the scenario itself
+    if cfg.policy in PLANNERS or is_fleet_artifact(cfg.policy):   # the runtime takes the mission's scenario
         cmd += ["--scenario", cfg.scenario]
         for o in cfg.overrides:
             cmd += ["--set", o]

@@ -29,6 +29,8 @@ import numpy as np
 import zenoh
 
 from policy_runtime.artifact import load_artifact
+from policy_runtime.fleet import FleetRuntime
+from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
 from policy_runtime.planner import PlannerRuntime
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
 from world_model import load_scenario
@@ -170,6 +172,11 @@ class Pilot:
                 raise ValueError(f"--policy {cfg.policy} needs --scenario (the plan is computed from it)")
             self.artifact, self.sc = None, sc
             self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime)
+        elif is_fleet_artifact(cfg.policy):           # the fleet policy flies any scenario in its ranges
+            if sc is None:
+                raise ValueError(f"--policy {cfg.policy} is a fleet policy: give the mission with --scenario")
+            self.artifact, self.sc = load_fleet_artifact(cfg.policy, sc), sc
+            self.rt = FleetRuntime(self.artifact, sc, cfg.sysid - 1, cfg.runtime)
         else:
             self.artifact = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change)
             self.sc = self.artifact.scenario

@@ -7,7 +7,9 @@ from pathlib import Path
 
 from world_model import Scenario
 
-from .fleet import fleet_policy_from_checkpoint, read_fleet_checkpoint
+from policy_runtime.fleet_artifact import ArtifactChooser, is_fleet_artifact, load_fleet_artifact
+
+from .fleet import FleetPolicy, fleet_policy_from_checkpoint, read_fleet_checkpoint
 from .heuristics import make_heuristic
 from .learner import TorchActorPolicy, actor_from_checkpoint, load_checkpoint
 
@@ -27,6 +29,9 @@ def load_policy(spec: str, scenario: Scenario, deterministic: bool = True):
     the observation layout and the action table must match."""
     if spec.startswith("heuristic:"):
         return make_heuristic(spec)
+    if spec.endswith(".lbdpolicy") and is_fleet_artifact(spec):
+        art = load_fleet_artifact(spec, scenario)
+        return FleetPolicy(ArtifactChooser(art, deterministic=deterministic), name=art.name, cfg=art.targets)
     if spec.endswith(".lbdpolicy"):
         from policy_runtime.artifact import load_artifact
         art = load_artifact(spec, scenario, allow_scenario_change=True)

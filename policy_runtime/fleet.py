@@ -1,0 +1,99 @@
+"""A runtime that flies the learned fleet policy (a `.lbdpolicy` of kind "fleet").
+
+The fleet policy decides at the level of targets (`planning.targets`): a UAV picks a sensor or
+the charging area and flies there over several slots. Its tokens hold the teammates' targets and
+places on the shared tour, so a runtime keeps a replica of the whole fleet's target state:
+`planning.fleet.FleetDriver` over its picture of the fleet (its own filtered state, the
+teammates' reports, the fleet's age table), with every UAV's decisions taken by the same actor on
+the same picture. In a lockstep session that picture equals the env's state, so the replica is the
+env's driver and the runtime's own moves are the evaluation's, bit for bit. The shared tour and
+the entries are computed from the scenario's layout and start positions, as in the evaluation.
+
+Commands are the move rule's per-slot compass waypoints, as for the other runtimes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planning.fleet import FleetDriver
+from world_model import Scenario
+from world_model.dynamics import compass_moves
+
+from .fleet_artifact import ArtifactChooser, FleetArtifact
+from .runtime import Command, PolicyRuntime, RuntimeConfig
+
+
+class FleetRuntime(PolicyRuntime):
+    """`PolicyRuntime` whose decision is the fleet policy's move for this UAV."""
+
+    def __init__(self, artifact: FleetArtifact, scenario: Scenario, uav_index: int,
+                 cfg: RuntimeConfig = RuntimeConfig()):
+        artifact.check(scenario)
+        self._init_inputs(scenario, uav_index, cfg)
+        self.artifact = artifact
+        backend = "auto" if cfg.backend == "auto" else cfg.backend
+        self.chooser = ArtifactChooser(artifact, backend=backend, deterministic=cfg.deterministic, seed=cfg.seed)
+        self.step = self.chooser.actor
+        self.driver = FleetDriver(self.model, 1, artifact.targets)
+        # sensor positions come from the mission (the scenario's layout), not from beacons: the tour
+        # is planned before every beacon has arrived, and a beacon cannot move a sensor
+        self.layout_m = self.model.sensor_layout()[None]
+        self._started = False
+
+    def reset_memory(self) -> None:
+        """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision."""
+        self._started = False
+
+    def reset(self) -> None:
+        self.reset_memory()
+        self.est.reset()
+        self.sensor_seen[:] = False
+        self.sensor_ok[:] = False
+        self.heard_t[:] = -np.inf
+        self.fleet_alive[:] = False
+
+    def warm_up(self) -> None:
+        """Plan the tour and run the actor once on the scenario's own layout, then forget it."""
+        d = FleetDriver(self.model, 1, self.artifact.targets)
+        S = self.model.n_sensor
+        d.reset(self.model.sensor_layout()[None], self.chooser, self.model.start_pos_m[None])
+        U = self.model.n_uav
+        cap = self.scenario.uav.capacity_j
+        d.step(self.model.start_pos_m[None], np.full((1, U), cap), np.ones((1, U), dtype=bool), np.array([0]),
+               self.model.sensor_layout()[None], np.zeros((1, S)), np.ones((1, S), dtype=bool))
+        self._started = False
+
+    def _picture(self, t_s: float):
+        pos, _ = self.est.position(t_s)
+        u = self.uav
+        self.fleet_pos[0, u] = pos
+        self.fleet_energy[0, u] = self.est.energy_j(t_s)
+        self.fleet_alive[0, u] = True
+        age = self.sensor_age + (t_s - self.sensor_age_t)[None]
+        ok = self.sensor_ok & self.sensor_seen[None]
+        return age, ok
+
+    def _choose(self, t_s: float, slot: int) -> Command:
+        age, ok = self._picture(t_s)
+        if not self._started:
+            # the tour and the entries from the layout and the fleet's start (mid-mission: from now)
+            start = self.model.start_pos_m[None] if slot == 0 else self.fleet_pos.copy()
+            self.driver.reset(self.layout_m, self.chooser, start)
+            self._started = True
+        moves = self.driver.step(self.fleet_pos, self.fleet_energy, self.fleet_alive, np.array([slot]),
+                                 self.layout_m, age, ok)
+        action = int(moves[0, self.uav])
+        here = self.fleet_pos[:, self.uav:self.uav + 1]
+        target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
+        if refused[0, 0]:
+            self.counters["holds"] += 1
+            return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
+        return Command(slot, "move", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "policy")
+
+    def status(self) -> dict:
+        L = self.driver.layer
+        tgt = int(L.target[0, self.uav]) if self._started else -1
+        return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
+                "backend": self.chooser.actor.name, "target": tgt, "charging": bool(L.charging[0, self.uav]),
+                "fleet_decisions": int(L.decisions), **self.counters}

@@ -1,0 +1,186 @@
+"""Loading a fleet `.lbdpolicy` (kind "fleet") and running its actor at the decisions.
+
+The loader checks the manifest (format, entity layout, ranges) and every member's SHA-256
+against the manifest before anything runs. The actor runs under ONNX Runtime when the artifact has
+an ONNX member and onnxruntime is installed (no torch needed), else as TorchScript (torch is
+imported only then). `ArtifactChooser` is the `planning.fleet.Chooser` both the policy runtime and
+`lbdsil evaluate` use for a fleet artifact, so evaluation scores the member that flies.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import warnings
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from planning.fleet import WorldRanges
+from planning.safety import EnergyGuardConfig
+from planning.targets import TargetConfig
+from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
+
+FLEET_ARTIFACT_FORMAT = 1
+_KEYS = ("own", "sensors", "sensor_mask", "mates", "mate_mask")
+
+
+@dataclass
+class FleetArtifact:
+    path: Path
+    manifest: dict
+    members: dict[str, bytes]
+    ranges: WorldRanges
+    targets: TargetConfig
+
+    @property
+    def name(self) -> str:
+        return f"{self.manifest['algorithm']}:{self.path}"
+
+    @property
+    def lstm_hidden(self) -> int:
+        return int(self.manifest["actor"]["lstm_hidden"])
+
+    def check(self, scenario) -> None:
+        self.ranges.check(scenario, what=f"policy {self.path}")
+
+
+def is_fleet_artifact(path: str | Path) -> bool:
+    try:
+        with zipfile.ZipFile(path) as z:
+            return json.loads(z.read("manifest.json")).get("kind") == "fleet"
+    except Exception:        # not a zip, no manifest, bad JSON: not a fleet artifact
+        return False
+
+
+def load_fleet_artifact(path: str | Path, scenario=None) -> FleetArtifact:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"policy artifact not found: {path}")
+    try:
+        with zipfile.ZipFile(path) as z:
+            manifest = json.loads(z.read("manifest.json"))
+            members = {n: z.read(n) for n in z.namelist() if n != "manifest.json"}
+    except (zipfile.BadZipFile, KeyError):
+        raise ValueError(f"{path}: not an lbdsil policy artifact (no zip with manifest.json)") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: manifest.json is not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("kind") != "fleet":
+        raise ValueError(f"{path}: not a fleet policy artifact")
+    if manifest.get("format") != FLEET_ARTIFACT_FORMAT:
+        raise ValueError(f"{path}: fleet artifact format {manifest.get('format')!r}, this version reads "
+                         f"{FLEET_ARTIFACT_FORMAT}")
+    lay = manifest.get("entity_layout", {})
+    want = {"version": ENTITY_LAYOUT_VERSION, "own": list(OWN_FEATURES), "sensor": list(SENSOR_FEATURES),
+            "mate": list(MATE_FEATURES)}
+    for key, value in want.items():
+        if lay.get(key) != value:
+            raise ValueError(f"{path}: entity_layout.{key} = {lay.get(key)!r}, this build encodes {value!r}")
+    listed = manifest.get("members")
+    if not isinstance(listed, dict) or "actor.pt" not in listed:
+        raise ValueError(f"{path}: manifest lists no members with their SHA-256")
+    for name, digest in listed.items():
+        if name not in members:
+            raise ValueError(f"{path}: member {name} is listed in the manifest but missing")
+        if hashlib.sha256(members[name]).hexdigest() != digest:
+            raise ValueError(f"{path}: member {name} does not match its SHA-256 in the manifest (modified?)")
+    extra = sorted(set(members) - set(listed))
+    if extra:
+        raise ValueError(f"{path}: members not in the manifest: {', '.join(extra)}")
+    try:
+        ranges = WorldRanges.from_dict(manifest["ranges"])
+        t = dict(manifest["targets"])
+        targets = TargetConfig(**{**t, "guard": EnergyGuardConfig(**t["guard"])}).validate()
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: bad ranges or targets in the manifest ({exc})") from None
+    art = FleetArtifact(path, manifest, members, ranges, targets)
+    if scenario is not None:
+        art.check(scenario)
+    return art
+
+
+class _OnnxActor:
+    name = "onnxruntime"
+
+    def __init__(self, graph: bytes):
+        import onnxruntime as ort
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        so.inter_op_num_threads = 1
+        self.sess = ort.InferenceSession(graph, so, providers=["CPUExecutionProvider"])
+
+    def __call__(self, inputs: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return tuple(self.sess.run(None, inputs))
+
+
+class _TorchScriptActor:
+    name = "torchscript"
+
+    def __init__(self, data: bytes):
+        import torch
+        self.torch = torch
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.module = torch.jit.load(io.BytesIO(data), map_location="cpu")
+        self.module.eval()
+
+    def __call__(self, inputs: dict):
+        t = self.torch
+        with t.no_grad():
+            out = self.module(*(t.from_numpy(np.ascontiguousarray(v)) for v in inputs.values()))
+        return tuple(o.numpy() for o in out)
+
+
+def make_actor(art: FleetArtifact, backend: str = "auto"):
+    if backend not in ("auto", "onnxruntime", "torchscript"):
+        raise ValueError(f"backend = {backend!r}: choose auto, onnxruntime or torchscript")
+    if backend in ("auto", "onnxruntime") and "actor.onnx" in art.members:
+        try:
+            return _OnnxActor(art.members["actor.onnx"])
+        except ImportError:
+            if backend == "onnxruntime":
+                raise ValueError("backend onnxruntime: the onnxruntime package is not installed") from None
+    if backend == "onnxruntime":
+        raise ValueError(f"{art.path}: has no ONNX member")
+    return _TorchScriptActor(art.members["actor.pt"])
+
+
+class ArtifactChooser:
+    """`planning.fleet.Chooser` over an artifact's actor: memory per UAV, argmax (or sampled) targets.
+
+    `only` (a UAV index) restricts the decisions taken to that UAV's (a runtime replays its
+    teammates' decisions from their reports instead; see policy_runtime.fleet)."""
+
+    def __init__(self, art: FleetArtifact, backend: str = "auto", deterministic: bool = True, seed: int = 0):
+        self.art, self.actor = art, make_actor(art, backend)
+        self.deterministic = deterministic
+        self.rng = np.random.default_rng(seed)
+        self.calls = 0
+
+    def reset(self, driver) -> None:
+        n = driver.B * driver.U
+        self.h = np.zeros((n, self.art.lstm_hidden), dtype=np.float32)
+        self.c = np.zeros((n, self.art.lstm_hidden), dtype=np.float32)
+
+    def choose(self, driver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
+        B, U = decide.shape
+        rows = np.flatnonzero(decide.reshape(-1))
+        inputs = {k: np.ascontiguousarray(tokens[k].reshape((B * U,) + tokens[k].shape[2:])[rows]) for k in _KEYS}
+        inputs["allowed"] = np.ascontiguousarray(allowed.reshape(B * U, -1)[rows])
+        inputs["h"], inputs["c"] = self.h[rows], self.c[rows]
+        logits, h, c = self.actor(inputs)
+        self.calls += 1
+        self.h[rows], self.c[rows] = h, c
+        if self.deterministic:
+            act = logits.argmax(-1)
+        else:
+            p = np.exp(logits - logits.max(-1, keepdims=True))
+            p /= p.sum(-1, keepdims=True)
+            act = np.array([self.rng.choice(p.shape[1], p=row) for row in p])
+        out = np.zeros(B * U, dtype=np.int64)
+        out[rows] = act
+        self.last_logits = logits
+        return out.reshape(B, U)
