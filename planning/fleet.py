@@ -119,7 +119,7 @@ class FleetDriver:
             key = sensor_pos_m[b].tobytes() + start_pos_m[b].tobytes()
             if key not in cache:
                 rel = sensor_pos_m[b] - self.model.center_m
-                order, pts = tspn_cycle(rel, radius, area_r)
+                order, pts = tspn_cycle(rel, radius, area_r, rounds=self.cfg.tour_rounds, runs=self.cfg.tour_runs)
                 touch = np.empty((self.S, 2))
                 touch[order] = pts + self.model.center_m
                 cache[key] = (tour_positions(order, touch), cycle_length_m(pts), touch,
@@ -149,7 +149,8 @@ class FleetDriver:
         tgt_pos = np.where((t >= 0)[..., None], tgt_pos, pos_m)
         return encode_entities(uav_pos_m=pos_m, uav_energy_j=energy_j, uav_alive=alive, slot=slot,
                                sensor_pos_m=sensor_pos_m, sensor_age_s=sensor_age_s, sensor_ok=sensor_ok,
-                               tour_pos=self.tour_pos, last_sensor=L.last_sensor, target_pos_m=tgt_pos,
+                               tour_pos=self.tour_pos, tour_len_m=self.tour_len_m, last_sensor=L.last_sensor,
+                               target_pos_m=tgt_pos,
                                target_sensor=tgt_sensor, charging=L.charging,
                                spare_j=L.guard.spare_j(pos_m, energy_j), allowed=allowed[..., :self.S],
                                entry_sensor=np.where(L.last_sensor < 0, self.entry_sensor, -1),

@@ -35,6 +35,10 @@ class TargetConfig:
     collection disc (the compass path strays a little from the straight line)."""
     area_margin_m: float = 4.0
     """Touch points stay this far inside the flight area."""
+    tour_runs: int = 2
+    """LKH runs per ordering of the shared tour (more: a few metres shorter, slower resets)."""
+    tour_rounds: int = 2
+    """Re-orderings of the tour's touch points."""
     stay_slots: int = 6
     """Choosing the charging area while inside it shuttles there this many slots, then decides."""
     guard: EnergyGuardConfig = EnergyGuardConfig()
@@ -45,6 +49,9 @@ class TargetConfig:
             raise ValueError(f"targets.max_slots = {self.max_slots}: must lie in [1, 1000]")
         if not 0 <= self.arrive_margin_m < 30:
             raise ValueError(f"targets.arrive_margin_m = {self.arrive_margin_m}: must lie in [0, 30) m")
+        if not (1 <= self.tour_runs <= 50 and 1 <= self.tour_rounds <= 10):
+            raise ValueError(f"targets.tour_runs = {self.tour_runs}, tour_rounds = {self.tour_rounds}: "
+                             "need 1..50 and 1..10")
         if not 1 <= self.stay_slots <= 100:
             raise ValueError(f"targets.stay_slots = {self.stay_slots}: must lie in [1, 100]")
         self.guard.validate()

@@ -26,6 +26,9 @@ def _mlp(a: int, b: int, out: int) -> nn.Sequential:
 
 def masked_mean_max(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(N, K, E) tokens with (N, K) mask -> (N, 2E) mean and max over the valid tokens (0 if none)."""
+    # one masked zero token more, so that K = 0 (a fleet of one) reduces like any other size
+    x = torch.cat([x, x.new_zeros(x.shape[0], 1, x.shape[2])], 1)
+    mask = torch.cat([mask, mask.new_zeros(mask.shape[0], 1)], 1)
     m = mask.unsqueeze(-1).to(x.dtype)
     n = m.sum(1).clamp(min=1.0)
     mean = (x * m).sum(1) / n

@@ -61,6 +61,8 @@ class FleetTrainConfig:
     """DAgger iterations before PPO (0: PPO from scratch)."""
     teacher_acts_start: float = 1.0
     """Imitation: share of decisions flown by the teacher in the first iteration, falling to 0."""
+    imitation_buffer: int = 8
+    """Imitation (DAgger) trains on the newest episode batch and up to this many earlier ones."""
     ppo_iters: int = 0
     """PPO iterations after imitation."""
     lr_actor: float = 3e-4
@@ -72,7 +74,8 @@ class FleetTrainConfig:
     """Discount per slot (a decision k slots long discounts its bootstrap by gamma^k)."""
     gae_lambda: float = 0.95
     clip: float = 0.2
-    epochs: int = 4
+    epochs: int = 3
+    """Passes over each batch per iteration (imitation: the new batch and two earlier ones)."""
     minibatches: int = 4
     entropy: float = 0.003
     imitation_weight: float = 0.0
@@ -148,22 +151,23 @@ class FleetTrainer:
         frac = 1.0 - self.iteration / max(cfg.imitation_iters - 1, 1)
         sc, seq, stats = self._episode(cfg.teacher_acts_start * max(frac, 0.0), deterministic=False)
         N = seq["valid"].shape[0]
-        losses = []
-        for _ in range(cfg.epochs):
-            perm = torch.randperm(N)
-            for mb in perm.chunk(cfg.minibatches):
-                logits, _ = _replay(self.actor, seq, mb)
-                v = seq["valid"][mb]
-                ce = torch.nn.functional.cross_entropy(logits[v], seq["label"][mb][v])
-                self.opt_a.zero_grad()
-                ce.backward()
-                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), 1.0)
-                self.opt_a.step()
-                losses.append(float(ce.detach()))
-        with torch.no_grad():
+        with torch.no_grad():       # agreement with the teacher on the new batch, before learning from it
             logits, _ = _replay(self.actor, seq, torch.arange(N))
             v = seq["valid"]
             acc = float((logits[v].argmax(-1) == seq["label"][v]).float().mean())
+        self.buffer = (getattr(self, "buffer", []) + [seq])[-cfg.imitation_buffer:]
+        losses = []
+        for _ in range(cfg.epochs):
+            for data in [seq] + [self.buffer[i] for i in self.rng.permutation(len(self.buffer) - 1)[:2]]:
+                for mb in torch.randperm(data["valid"].shape[0]).chunk(cfg.minibatches):
+                    logits, _ = _replay(self.actor, data, mb)
+                    v = data["valid"][mb]
+                    ce = torch.nn.functional.cross_entropy(logits[v], data["label"][mb][v])
+                    self.opt_a.zero_grad()
+                    ce.backward()
+                    torch.nn.utils.clip_grad_norm_(self.actor.parameters(), 1.0)
+                    self.opt_a.step()
+                    losses.append(float(ce.detach()))
         return self._log("imitation", sc, stats, {"ce": float(np.mean(losses)), "accuracy": acc})
 
     def ppo_step(self) -> dict:
@@ -214,10 +218,10 @@ class FleetTrainer:
                 vf.backward()
                 torch.nn.utils.clip_grad_norm_(self.critic.parameters(), 0.5)
                 self.opt_c.step()
-                out["pg"].append(float(pg))
-                out["vf"].append(float(vf))
-                out["ent"].append(float(ent))
-                out["kl"].append(float((seq["logp"][mb] - logp)[v].mean()))
+                out["pg"].append(float(pg.detach()))
+                out["vf"].append(float(vf.detach()))
+                out["ent"].append(float(ent.detach()))
+                out["kl"].append(float((seq["logp"][mb] - logp.detach())[v].mean()))
         w = self.critic.weights.detach()
         return self._log("ppo", sc, stats, {k: float(np.mean(x)) for k, x in out.items()}
                          | {"w_local": float(w[0]), "w_global": float(w[1])})

@@ -29,9 +29,9 @@ import numpy as np
 ENTITY_LAYOUT_VERSION = 1
 AGE_SCALE_S = 300.0
 OWN_FEATURES = ("x", "y", "energy", "time", "charging", "home_dist", "spare", "inside_home", "fleet")
-SENSOR_FEATURES = ("dx", "dy", "dist", "age", "ok", "lead", "tour_ahead", "inside_home", "claimed", "allowed",
-                   "entry")
-MATE_FEATURES = ("dx", "dy", "dist", "energy", "target_dx", "target_dy", "tour_ahead")
+SENSOR_FEATURES = ("dx", "dy", "dist", "age", "ok", "lead", "tour_ahead", "tour_ahead_r", "inside_home", "claimed",
+                   "allowed", "entry")
+MATE_FEATURES = ("dx", "dy", "dist", "energy", "target_dx", "target_dy", "tour_ahead", "tour_ahead_r")
 MAX_FLEET = 8.0      # scale of the fleet-size feature only; larger fleets still encode
 
 
@@ -42,7 +42,7 @@ def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
 
 def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_alive: np.ndarray, slot: np.ndarray,
                     sensor_pos_m: np.ndarray, sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
-                    tour_pos: np.ndarray, last_sensor: np.ndarray, target_pos_m: np.ndarray,
+                    tour_pos: np.ndarray, tour_len_m: np.ndarray, last_sensor: np.ndarray, target_pos_m: np.ndarray,
                     target_sensor: np.ndarray, charging: np.ndarray, spare_j: np.ndarray, allowed: np.ndarray,
                     entry_sensor: np.ndarray,
                     center_m: np.ndarray, area_radius_m: float, site_xy_m: np.ndarray, home_radius_m: float,
@@ -65,6 +65,7 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     for name, arr, shape in (("uav_pos_m", uav_pos_m, (B, U, 2)), ("uav_alive", uav_alive, (B, U)),
                              ("slot", slot, (B,)), ("sensor_pos_m", sensor_pos_m, (B, S, 2)),
                              ("sensor_ok", sensor_ok, (B, S)), ("tour_pos", tour_pos, (B, S)),
+                             ("tour_len_m", tour_len_m, (B,)),
                              ("last_sensor", last_sensor, (B, U)), ("target_pos_m", target_pos_m, (B, U, 2)),
                              ("target_sensor", target_sensor, (B, U)), ("charging", charging, (B, U)),
                              ("spare_j", spare_j, (B, U)), ("allowed", allowed, (B, U, S)),
@@ -100,7 +101,8 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     sensors = np.stack([off[..., 0] / R, off[..., 1] / R, dist / R,
                         np.broadcast_to(sensor_age_s[:, None, :] / AGE_SCALE_S, (B, U, S)),
                         np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).astype(np.float64),
-                        lead, ahead, inside.astype(np.float64), claimed, allowed.astype(np.float64),
+                        lead, ahead, ahead * tour_len_m[:, None, None] / R, inside.astype(np.float64), claimed,
+                        allowed.astype(np.float64),
                         (entry_sensor[..., None] == np.arange(S)).astype(np.float64)], axis=-1)
     sensor_mask = np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).copy()
 
@@ -109,9 +111,10 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     m_tgt = target_pos_m[:, idx, :] - uav_pos_m[:, :, None, :]
     mate_ref = ref[:, idx]
     mate_tour = np.take_along_axis(tour_pos, mate_ref.reshape(B, -1), axis=1).reshape(B, U, max(U - 1, 0))
+    m_ahead = (mate_tour - my_tour[..., None]) % 1.0
     mates = np.stack([m_off[..., 0] / R, m_off[..., 1] / R, np.linalg.norm(m_off, axis=-1) / R,
                       uav_energy_j[:, idx] / capacity_j, m_tgt[..., 0] / R, m_tgt[..., 1] / R,
-                      (mate_tour - my_tour[..., None]) % 1.0], axis=-1)
+                      m_ahead, m_ahead * tour_len_m[:, None, None] / R], axis=-1)
     mate_mask = uav_alive[:, idx]
     return {"own": own.astype(np.float32), "sensors": sensors.astype(np.float32), "sensor_mask": sensor_mask,
             "mates": mates.astype(np.float32), "mate_mask": mate_mask.copy()}

@@ -13,7 +13,7 @@ def _inputs(**over):
              slot=np.array([150]),
              sensor_pos_m=np.array([[[50.0, 0.0], [0.0, -200.0], [300.0, 0.0], [-100.0, 100.0]]]),
              sensor_age_s=np.array([[30.0, 60.0, 90.0, 0.0]]), sensor_ok=np.array([[True, True, True, False]]),
-             tour_pos=np.array([[0.0, 0.25, 0.5, 0.75]]), last_sensor=np.array([[1, -1, 3]]),
+             tour_pos=np.array([[0.0, 0.25, 0.5, 0.75]]), tour_len_m=np.array([2000.0]), last_sensor=np.array([[1, -1, 3]]),
              target_pos_m=np.array([[[300.0, 0.0], [300.0, 0.0], [0.0, 0.0]]]),
              target_sensor=np.array([[2, 2, 0]]), charging=np.array([[False, True, False]]),
              spare_j=np.array([[3000.0, 9000.0, 0.0]]), allowed=np.ones((1, 3, 4), dtype=bool),
@@ -42,6 +42,7 @@ def test_features_equal_hand_computed_values():
     np.testing.assert_allclose(f["lead"], (d1 - d0) / 500, rtol=1e-5)
     # tour ahead from my last sensor (1, at 0.25): (pos - 0.25) mod 1
     np.testing.assert_allclose(f["tour_ahead"], [0.75, 0.0, 0.25, 0.5], atol=1e-6)
+    np.testing.assert_allclose(f["tour_ahead_r"], np.array([0.75, 0.0, 0.25, 0.5]) * 2000 / 500, atol=1e-5)
     # teammates heading to each sensor: UAV 1 -> sensor 2 (UAV 2 is dead, its claim does not count)
     assert f["claimed"].tolist() == [0.0, 0.0, 1.0, 0.0]
     assert s[0, 1, 2, SENSOR_FEATURES.index("claimed")] == 1.0      # UAV 0 also heads there

@@ -1,0 +1,99 @@
+"""The target-level fleet driver and its tour teacher in the batched env."""
+
+import numpy as np
+import pytest
+
+from planning.fleet import FleetDriver, TourTeacher, WorldRanges
+from tests.conftest import make_scenario
+from training.evaluate import evaluate
+from training.fleet import teacher_policy
+from training.heuristics import make_heuristic
+from world_model import BatchedEnv, WorldModel
+
+
+class _Recorder(TourTeacher):
+    """The teacher, checking every choice against what the guard allows."""
+
+    def reset(self, driver):
+        super().reset(driver)
+        self.bad = 0
+        self.first = {}
+
+    def choose(self, driver, tokens, allowed, decide):
+        pick = super().choose(driver, tokens, allowed, decide)
+        chosen = np.take_along_axis(allowed, pick[..., None], -1)[..., 0]
+        self.bad += int((decide & ~chosen).sum())
+        for b, u in zip(*np.nonzero(decide)):
+            self.first.setdefault((b, u), int(pick[b, u]))
+        return pick
+
+
+def _fly(sc, chooser, num_envs=1, seed=0):
+    env = BatchedEnv(sc, num_envs)
+    res = env.reset(seed)
+    d = FleetDriver(env.model, num_envs)
+    d.reset(env.world.sensor_pos_m, chooser, env.world.uav_pos_m)
+    while not res.done.all():
+        w = env.world
+        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
+    return env, d, res
+
+
+def test_teacher_follows_the_shared_tour_from_its_entries_and_beats_the_wedge_tours():
+    sc = make_scenario()
+    rec = _Recorder()
+    env, d, res = _fly(sc, rec)
+    assert rec.bad == 0                                    # never a target the guard forbids
+    # every UAV's first target is its entry sensor or, if that is already in reach, one after it
+    for u in range(sc.uav.count):
+        entry, first = d.entry_sensor[0, u], rec.first[(0, u)]
+        ahead = (d.tour_pos[0, first] - d.tour_pos[0, entry]) % 1.0
+        assert ahead < 0.1
+    assert len(set(d.entry_sensor[0].tolist())) == sc.uav.count
+    assert res.info["dead"].sum() == 0 and res.info["collisions"].sum() == 0
+    tour = evaluate(make_heuristic("heuristic:tour"), sc, episodes=1)["peak_aoi_s"]["mean"]
+    assert res.info["peak_aoi_s"][0] < tour
+
+
+@pytest.mark.parametrize("overrides, served", [
+    (("laser.efficiency=0.1", "uav.count=6", "sensors.count=80", "sensors.layout_seed=7",
+      "uav.start_positions_m=[[2,0],[-2,0],[0,2],[0,-2],[2,2],[-2,-2]]"), True),
+    # 20 % battery far out at eta 0.10: recharging to the resume level takes most of the episode
+    (("laser.efficiency=0.1", "uav.count=3", "sensors.count=40", "uav.initial_energy_fraction=0.2",
+      "uav.start_positions_m=[[300,300],[-350,0],[0,-380]]"), False),
+])
+def test_the_guard_keeps_every_uav_alive_at_low_laser_efficiency(overrides, served):
+    sc = make_scenario(*overrides)
+    env, d, res = _fly(sc, TourTeacher())
+    assert res.info["dead"].sum() == 0
+    assert res.info["min_energy_j"].min() > 0.03 * sc.uav.capacity_j     # the reserve held
+    if served:      # no sensor kept its age from slot 0
+        assert res.info["peak_aoi_s"][0] < sc.time.episode_slots * sc.time.slot_s
+
+
+def test_teacher_policy_runs_in_evaluate_like_any_controller():
+    sc = make_scenario("sensors.layout_seed=101")
+    a = evaluate(teacher_policy(), sc, episodes=2)
+    b = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)
+    assert a["peak_aoi_s"]["per_episode"][0] == a["peak_aoi_s"]["per_episode"][1] == b["peak_aoi_s"]["mean"]
+
+
+def test_ranges_refuse_worlds_outside_them_naming_the_field():
+    r = WorldRanges()
+    r.check(make_scenario())
+    with pytest.raises(ValueError, match=r"uav.count = 9 is outside what the policy was trained for \(2..8\)"):
+        r.check(make_scenario("uav.count=9", "uav.start_positions_m=" + str([[2 * i, 0] for i in range(9)])))
+    with pytest.raises(ValueError, match="laser.efficiency = 0.05"):
+        r.check(make_scenario("laser.efficiency=0.05"))
+    with pytest.raises(ValueError, match="ranges.uavs"):
+        WorldRanges(uavs=(5, 2)).validate()
+    with pytest.raises(ValueError, match="unknown keys"):
+        WorldRanges.from_dict({"uavs": [2, 8], "colour": "red"})
+
+
+def test_driver_refuses_mismatched_shapes():
+    sc = make_scenario()
+    d = FleetDriver(WorldModel.from_scenario(sc), 2)
+    with pytest.raises(ValueError, match="sensor_pos_m has shape"):
+        d.reset(np.zeros((1, 50, 2)), TourTeacher(), np.zeros((2, 4, 2)))
