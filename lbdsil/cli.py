@@ -113,7 +113,38 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fleet_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from training.fleet_train import run
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.time_budget_min is not None and not args.time_budget_min > 0:
+        raise ValueError(f"--time-budget-min = {args.time_budget_min}: must be > 0")
+
+    def show(row: dict) -> None:
+        if not args.quiet:
+            keys = ("iteration", "phase", "uavs", "sensors", "peak_aoi_s", "dead_uavs", "accuracy", "wall_s")
+            print(" ".join(f"{k}={row[k]:.3g}" if isinstance(row.get(k), float) else f"{k}={row.get(k)}"
+                           for k in keys if k in row), flush=True)
+    budget = None if args.time_budget_min is None else 60.0 * args.time_budget_min
+    run(_scenario(args), args.fleet_overrides, args.out, seed=args.seed, time_budget_s=budget, log=show)
+    print(f"{args.out}: checkpoint.pt, log.jsonl, config.json")
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
+    from training.fleet import read_fleet_checkpoint
+    from training.loading import checkpoint_path
+    if read_fleet_checkpoint(checkpoint_path(args.source)) is not None:
+        from training.fleet_export import export_fleet
+        manifest = export_fleet(checkpoint_path(args.source), args.output)
+        r = manifest["ranges"]
+        print(f"{args.output}: fleet policy (entity layout v{manifest['entity_layout']['version']}) for "
+              f"{r['uavs'][0]}-{r['uavs'][1]} UAVs, {r['sensors'][0]}-{r['sensors'][1]} sensors, area radius "
+              f"{r['area_radius_m'][0]:g}-{r['area_radius_m'][1]:g} m, eta_le {r['eta_le'][0]:g}-{r['eta_le'][1]:g}; "
+              f"TorchScript + ONNX (max |diff| {manifest['onnx']['max_abs_diff']:.1e})")
+        return 0
     from policy_runtime.artifact import export_policy
     manifest = export_policy(args.source, args.output, onnx=args.onnx)
     print(f"{args.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
@@ -255,6 +286,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="imitate an observation-only teacher first (heuristic:lead; PPO learners)")
     p.add_argument("--warm-start-rounds", type=int, default=4, help="DAgger rounds of --warm-start")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("fleet-train", help="train the fleet policy (target-level MAPPO-TM, entity encoder)")
+    _add_scenario_args(p)
+    p.add_argument("--out", required=True, help="run directory, e.g. runs/fleet-s0")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fleet-set", dest="fleet_overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="training config field (training.fleet_train.FleetTrainConfig), e.g. --fleet-set "
+                        "ppo_iters=200 --fleet-set ranges.uavs=[2,8]")
+    p.add_argument("--time-budget-min", type=float, default=None, help="stop after this many wall minutes")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_fleet_train)
 
     p = sub.add_parser("experiment", help="train every algorithm x seed at one budget, evaluate, summarise")
     p.add_argument("--algos", type=_algo_list, default=["mappo-tm", "mappo", "matd3", "maddpg"])

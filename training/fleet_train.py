@@ -262,3 +262,29 @@ class FleetTrainer:
             row = self.imitation_step() if self.iteration < self.cfg.imitation_iters else self.ppo_step()
             row["wall_s"] = round(time.perf_counter() - start, 1)
             log(row)
+
+
+def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s: float | None = None,
+        log=print) -> FleetTrainer:
+    """`lbdsil fleet-train`: train into run directory `out` (log.jsonl, config.json, checkpoint.pt
+    every 10 iterations and at the end)."""
+    import json
+    from pathlib import Path
+
+    from world_model.scenario import apply_overrides, build_dataclass
+
+    cfg = build_dataclass(FleetTrainConfig, apply_overrides({}, overrides), "fleet").validate()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"seed": seed, "scenario": base.name, "overrides": list(overrides),
+                                                 "config": dataclasses.asdict(cfg)}, indent=2))
+    trainer = FleetTrainer(base, cfg, seed=seed)
+    with open(out / "log.jsonl", "a", buffering=1) as f:
+        def write(row: dict) -> None:
+            f.write(json.dumps(row) + "\n")
+            if row["iteration"] % 10 == 9:
+                trainer.save(out / "checkpoint.pt")
+            log(row)
+        trainer.train(log=write, time_budget_s=time_budget_s)
+    trainer.save(out / "checkpoint.pt")
+    return trainer

@@ -280,3 +280,32 @@ def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
     assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 600
     rows = decisions(tmp_path / "run" / "runtime-2.jsonl")
     assert len(rows) == 600 and {r["reason"] for r in rows} <= {"planner", "geofence"}
+
+
+def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
+    """A fleet artifact (target-level actions, entity encoder) through the stack on a scenario it
+    was not exported with (the artifact holds ranges, not a scenario): each runtime keeps a
+    replica of the fleet's targets over its telemetry picture; the lockstep session reproduces
+    `lbdsil evaluate` of the same file exactly."""
+    from training.fleet_export import export_fleet
+    from training.fleet_train import FleetTrainConfig, FleetTrainer
+    FleetTrainer(make_scenario(), FleetTrainConfig(embed=16, lstm_hidden=16), seed=5).save(tmp_path / "f.pt")
+    art = tmp_path / "fleet.lbdpolicy"
+    export_fleet(tmp_path / "f.pt", art)
+    overrides = ["uav.count=3", "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]", "sensors.count=40",
+                 "sensors.layout_seed=17"]
+    sc = make_scenario(*overrides)
+    report = evaluate(load_policy(str(art), sc), sc, episodes=1)
+    sets = [a for o in overrides for a in ("--set", o)]
+    with Procs(tmp_path) as procs:
+        p = procs.start("launch", ["launch", "--scenario", SCENARIO, *sets, "--policy", str(art),
+                                   "--out", str(tmp_path / "run"), "--status-every", "0", "--clock", "lockstep",
+                                   "--airborne", "--failsafe", "0"])
+        assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
+    assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
+    assert summary["dead_uavs"] == report["dead_uavs"] and summary["collisions"] == report["collisions"]
+    assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 600
+    rows = decisions(tmp_path / "run" / "runtime-3.jsonl")
+    assert len(rows) == 600 and {r["reason"] for r in rows} <= {"policy", "geofence"}

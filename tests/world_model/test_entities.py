@@ -65,7 +65,7 @@ def test_features_scale_with_the_area():
     scaled = _inputs()
     for k in ("uav_pos_m", "sensor_pos_m", "target_pos_m"):
         scaled[k] = scaled[k] * 1.4
-    scaled.update(area_radius_m=700.0, home_radius_m=240.0 * 1.4)
+    scaled.update(area_radius_m=700.0, home_radius_m=240.0 * 1.4, tour_len_m=scaled["tour_len_m"] * 1.4)
     b = encode_entities(**scaled)
     for k in ("sensors", "mates"):
         np.testing.assert_allclose(a[k], b[k], atol=1e-6)
