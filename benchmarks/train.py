@@ -12,9 +12,36 @@ from training.registry import make_learner
 from world_model import Scenario
 
 
+def bench_fleet(scenario: Scenario, iterations: int, seed: int) -> list[dict]:
+    """The fleet policy's trainer, imitation and PPO iterations timed apart. Worlds are drawn from
+    the default ranges (2-8 UAVs, 30-100 sensors): a decision is one UAV choosing its next target."""
+    from training.fleet_train import FleetTrainConfig, FleetTrainer
+
+    cfg = FleetTrainConfig(imitation_iters=iterations, ppo_iters=iterations)
+    tr = FleetTrainer(scenario, cfg, seed)
+    tr.imitation_step()                     # compile and warm up the encoder and the tour solver
+    out = []
+    for phase, step in (("imitation", tr.imitation_step), ("ppo", tr.ppo_step)):
+        s0, d0 = tr.env_steps, tr.decisions
+        agents = 0
+        start = time.perf_counter()
+        for _ in range(iterations):
+            row = step()
+            agents += row["uavs"] * cfg.num_envs * scenario.time.episode_slots
+        dt = time.perf_counter() - start
+        out.append({"algo": f"fleet ({phase})", "agent_steps_per_s": round(agents / dt),
+                    "env_steps_per_s": round((tr.env_steps - s0) / dt),
+                    "decisions_per_s": round((tr.decisions - d0) / dt), "iterations": iterations,
+                    "warmup_iterations": 1, "num_envs": cfg.num_envs, "seconds": round(dt, 2)})
+    return out
+
+
 def bench_train(scenario: Scenario, algos: list[str], iterations: int = 2, seed: int = 0) -> dict:
     results = []
     for algo in algos:
+        if algo == "fleet":
+            results += bench_fleet(scenario, iterations, seed)
+            continue
         learner, cfg = make_learner(algo, scenario, None, seed)
         warm = 0
         while getattr(learner, "replay", None) is not None and learner.replay.size < cfg.learning_starts:

@@ -45,8 +45,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "train":
         from benchmarks.train import bench_train
         report = bench_train(_scenario(args), args.algo, iterations=args.iterations)
-        return _emit(args, report, lambda r: f"{r['algo']:>9}: {r['agent_steps_per_s']:>9,} agent-steps/s "
-                     f"({r['num_envs']} envs)")
+        return _emit(args, report, lambda r: f"{r['algo']:>17}: {r['agent_steps_per_s']:>9,} agent-steps/s, "
+                     f"{r['env_steps_per_s']:>7,} env-steps/s" + (f", {r['decisions_per_s']:,} decisions/s"
+                                                                   if "decisions_per_s" in r else "")
+                     + f" ({r['num_envs']} envs)")
     if args.what == "world":
         from benchmarks.world import bench_world
         report = bench_world(args.scenario, args.uavs, sim_seconds=args.sim_seconds)
@@ -188,9 +190,8 @@ def cmd_bound(args: argparse.Namespace) -> int:
     return 0
 
 
-def _algo_list(text: str) -> list[str]:
+def _algo_list(text: str, known: frozenset = frozenset({"mappo-tm", "mappo", "matd3", "maddpg"})) -> list[str]:
     algos = [a.strip() for a in text.split(",") if a.strip()]
-    known = {"mappo-tm", "mappo", "matd3", "maddpg"}
     bad = [a for a in algos if a not in known]
     if bad or not algos:
         raise argparse.ArgumentTypeError(f"unknown algorithm(s) {bad or text!r}: choose from {', '.join(sorted(known))}")
@@ -257,8 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
-    p.add_argument("--algo", type=_algo_list, default=["mappo-tm", "mappo", "matd3", "maddpg"],
-                   help="train: comma-separated algorithms")
+    p.add_argument("--algo", type=lambda t: _algo_list(t, frozenset({"mappo-tm", "mappo", "matd3", "maddpg", "fleet"})),
+                   default=["mappo-tm", "mappo", "matd3", "maddpg"],
+                   help="train: comma-separated algorithms (fleet: the fleet policy's trainer)")
     p.add_argument("--iterations", type=int, default=2, help="train: timed iterations per algorithm")
     p.add_argument("--uavs", type=_int_list, default=[4, 16, 64], help="world: fleet sizes")
     p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")

@@ -60,7 +60,7 @@ def cmd_runtime(args: argparse.Namespace) -> int:
     from policy_runtime.runtime import RuntimeConfig
     from sil.runtime_process import RuntimeProcessConfig, run
     rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=args.fix_sigma, battery_sigma_j=args.battery_sigma),
-                       backend=args.backend)
+                       backend=args.backend, waypoints=args.waypoints)
     cfg = RuntimeProcessConfig(policy=args.policy, sysid=args.sysid, link=_link(args), mavlink=args.mavlink,
                                scenario=args.scenario or "", overrides=tuple(args.overrides),
                                allow_scenario_change=args.allow_scenario_change, runtime=rt, log=args.log,
@@ -93,14 +93,20 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from sil.closed_loop import ClosedLoopConfig, run_closed_loop
     from world_model import load_scenario
     from world_model.autopilot import AutopilotConfig
-    art = load_artifact(args.policy, load_scenario(args.scenario, args.overrides),
-                        allow_scenario_change=args.allow_scenario_change)
-    rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=args.gps_noise, battery_sigma_j=0.0), backend=args.backend)
+    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+    sc = load_scenario(args.scenario, args.overrides)
+    if is_fleet_artifact(args.policy):
+        art = load_fleet_artifact(args.policy, sc)
+    else:
+        art, sc = load_artifact(args.policy, sc, allow_scenario_change=args.allow_scenario_change), None
+    rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=args.gps_noise, battery_sigma_j=0.0), backend=args.backend,
+                       waypoints=args.waypoints)
     rmse = lambda e: math.sqrt(float((e ** 2).sum(1).mean())) if len(e) else 0.0   # noqa: E731
     runs = []
     for seed in args.seeds:
         res = run_closed_loop(art, ClosedLoopConfig(fix_rate_hz=args.fix_rate, gps_sigma_m=args.gps_noise, seed=seed,
-                                                    runtime=rt, autopilot=AutopilotConfig(failsafe_fraction=0.0)))
+                                                    runtime=rt, autopilot=AutopilotConfig(failsafe_fraction=0.0)),
+                              scenario=sc)
         runs.append({"seed": seed, "peak_aoi_s": res.peak_aoi_s, "mean_aoi_s": res.mean_aoi_s,
                      "dead_uavs": res.dead_uavs, "fix_rmse_m": rmse(res.fix_errors_m),
                      "estimate_rmse_m": rmse(res.estimate_errors_m)})
@@ -158,6 +164,8 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--fix-sigma", type=float, default=2.0, help="position fix std for the Kalman filter, m (0 = exact)")
     p.add_argument("--battery-sigma", type=float, default=300.0, help="battery reading std, J (0 = exact)")
     p.add_argument("--backend", default="auto", choices=["auto", "torchscript", "onnxruntime"])
+    p.add_argument("--waypoints", choices=["slot", "target"], default="slot",
+                   help="fleet policies: per-slot move waypoints (lockstep parity) or the target as one guided waypoint")
     p.add_argument("--log", default="", help="decision log (JSON lines)")
     p.add_argument("--max-wall", type=float, default=0.0, help="stop after this many wall seconds (0 = no limit)")
     p.add_argument("--keep-running", action="store_true", help="stay up after the episode ends (for restarts)")
@@ -192,6 +200,8 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--fix-rate", type=float, default=10.0, help="fixes per second (default: %(default)s)")
     p.add_argument("--seeds", type=_int_list, default=[0], help="noise seeds, e.g. 0,1,2")
     p.add_argument("--backend", choices=["auto", "torchscript", "onnxruntime"], default="auto")
+    p.add_argument("--waypoints", choices=["slot", "target"], default="slot",
+                   help="fleet policies: per-slot move waypoints, or the target as one guided waypoint")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)
 

@@ -9,7 +9,9 @@ the same picture. In a lockstep session that picture equals the env's state, so 
 env's driver and the runtime's own moves are the evaluation's, bit for bit. The shared tour and
 the entries are computed from the scenario's layout and start positions, as in the evaluation.
 
-Commands are the move rule's per-slot compass waypoints, as for the other runtimes.
+Commands are the move rule's per-slot compass waypoints, as for the other runtimes (lockstep
+parity needs them), or with `RuntimeConfig.waypoints = "target"` the target itself as one guided
+waypoint, which the autopilot flies straight.
 """
 
 from __future__ import annotations
@@ -85,6 +87,12 @@ class FleetRuntime(PolicyRuntime):
                                  self.layout_m, age, ok)
         action = int(moves[0, self.uav])
         here = self.fleet_pos[:, self.uav:self.uav + 1]
+        L = self.driver.layer
+        t = int(L.target[0, self.uav])
+        if self.cfg.waypoints == "target" and (t < L.S or not L.guard.inside_home(here[0, 0])):
+            # the target itself: its touch point, or the LBD site while outside the charging area
+            goal = L.goals(self.fleet_pos, self.layout_m)[0, self.uav].copy()
+            return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, "policy")
         target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
         if refused[0, 0]:
             self.counters["holds"] += 1

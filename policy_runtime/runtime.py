@@ -47,8 +47,15 @@ class RuntimeConfig:
     """Actor backend: "torchscript", "onnxruntime" (artifact exported with --onnx, package
     installed) or "auto" (ONNX Runtime when possible)."""
 
+    waypoints: str = "slot"
+    """Target-level policies (the fleet policy): "slot" sends the move rule's waypoint for each
+    slot (what lockstep parity with the env needs); "target" sends the target itself as one guided
+    waypoint and lets the autopilot fly there (straight, at its own speed)."""
+
     def validate(self) -> "RuntimeConfig":
         self.estimator.validate()
+        if self.waypoints not in ("slot", "target"):
+            raise ValueError(f"runtime.waypoints = {self.waypoints!r}: choose slot or target")
         if self.backend not in BACKENDS:
             raise ValueError(f"runtime.backend = {self.backend!r}: choose from {', '.join(BACKENDS)}")
         for name in ("stale_fix_s", "heard_timeout_s"):

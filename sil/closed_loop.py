@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from policy_runtime.artifact import PolicyArtifact
+from policy_runtime.fleet import FleetRuntime
+from policy_runtime.fleet_artifact import FleetArtifact
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
 
 from world_model.autopilot import AutopilotConfig
@@ -55,15 +57,20 @@ class ClosedLoopResult:
     runtime_status: list[dict]
 
 
-def run_closed_loop(artifact: PolicyArtifact, cfg: ClosedLoopConfig = ClosedLoopConfig()) -> ClosedLoopResult:
-    sc = artifact.scenario
+def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenario=None) -> ClosedLoopResult:
+    """`artifact`: a `PolicyArtifact` (flies its own scenario) or a `FleetArtifact` (flies `scenario`)."""
+    fleet = isinstance(artifact, FleetArtifact)
+    if fleet and scenario is None:
+        raise ValueError("a fleet policy needs the scenario it flies")
+    sc = scenario if fleet else artifact.scenario
     substeps = int(round(cfg.fix_rate_hz * sc.time.slot_s))
     if substeps < 1 or not math.isclose(substeps, cfg.fix_rate_hz * sc.time.slot_s):
         raise ValueError(f"fix_rate_hz = {cfg.fix_rate_hz}: must be a whole number of fixes per slot of {sc.time.slot_s} s")
     world = World(sc, WorldConfig(substeps=substeps, seed=cfg.seed, snap_moves_m=0.0, autopilot=cfg.autopilot), airborne=True)
     rng = np.random.default_rng(cfg.seed)
     U = world.model.n_uav
-    rts = [PolicyRuntime(artifact, u, cfg.runtime) for u in range(U)]
+    rts = [FleetRuntime(artifact, sc, u, cfg.runtime) if fleet else PolicyRuntime(artifact, u, cfg.runtime)
+           for u in range(U)]
     fix_err, est_err = [], []
 
     def noisy_fixes(t_s: float) -> np.ndarray:
