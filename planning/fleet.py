@@ -26,7 +26,7 @@ from .tspn import cycle_length_m, tspn_cycle
 
 _SENSOR_COL = {"age": SENSOR_FEATURES.index("age"), "ahead": SENSOR_FEATURES.index("tour_ahead"),
                "dist": SENSOR_FEATURES.index("dist"),
-               "claimed": SENSOR_FEATURES.index("claimed")}
+               "claimed": SENSOR_FEATURES.index("claimed"), "rank": SENSOR_FEATURES.index("tour_rank")}
 
 
 @dataclass(frozen=True)
@@ -154,7 +154,16 @@ class FleetDriver:
                                target_sensor=tgt_sensor, charging=L.charging,
                                spare_j=L.guard.spare_j(pos_m, energy_j), allowed=allowed[..., :self.S],
                                entry_sensor=np.where(L.last_sensor < 0, self.entry_sensor, -1),
+                               open_mask=self.open_mask(pos_m, sensor_pos_m, sensor_ok, allowed),
                                **self.geometry)
+
+    def open_mask(self, pos_m, sensor_pos_m, sensor_ok, allowed) -> np.ndarray:
+        """(B, U, S) sensors worth flying to, energy aside: operational and not yet in reach; while
+        the guard holds a UAV, what it allows."""
+        L = self.layer
+        dist = np.linalg.norm(sensor_pos_m[:, None, :, :] - pos_m[:, :, None, :], axis=-1)
+        free = sensor_ok[:, None, :] & (dist > L.reach_m)
+        return np.where(L.charging[..., None], allowed[..., :self.S], free | allowed[..., :self.S])
 
     def step(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok,
              seen_pos_m=None) -> np.ndarray:
@@ -176,12 +185,7 @@ class FleetDriver:
 
 
 class TourTeacher:
-    """Shared-tour chooser: next sensor ahead on the tour that is neither fresh nor claimed."""
-
-    def __init__(self, fresh_fraction: float = 0.0):
-        if not 0 <= fresh_fraction <= 1:
-            raise ValueError(f"fresh_fraction = {fresh_fraction}: must lie in [0, 1]")
-        self.fresh_fraction = fresh_fraction
+    """Shared-tour chooser: the next open sensor on the tour that no teammate is heading to."""
 
     def reset(self, driver: FleetDriver) -> None:
         pass
@@ -189,33 +193,20 @@ class TourTeacher:
     def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
         S, U = driver.S, driver.U
         s = tokens["sensors"]
-        names = _SENSOR_COL
-        age_s = s[..., names["age"]] * AGE_SCALE_S
-        ahead = s[..., names["ahead"]]
-        claimed = s[..., names["claimed"]] > 0
+        rank = s[..., _SENSOR_COL["rank"]]
         ok = allowed[..., :S]
-        n_alive = np.maximum(tokens["mate_mask"].sum(-1) + 1, 1)
-        period_s = driver.tour_len_m[:, None] / (n_alive * driver.model.scenario.uav.speed_mps)
-        fresh = age_s < self.fresh_fraction * period_s[..., None]
-        # before its first sensor a UAV joins the tour at its entry sensor
-        first = (driver.layer.last_sensor < 0)
-        # (its tour reference; if the entry is already in reach, the next sensor after it)
-        key = np.where(first[..., None], ahead, np.where(ahead > 0, ahead, 1.0))
-        # the next sensor on the tour, energy aside; if the battery cannot afford it, charge first
-        # (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
-        reach = driver.layer.reach_m / driver.model.scenario.area.radius_m
-        open_ = tokens["sensor_mask"] & (s[..., _SENSOR_COL["dist"]] > reach) & ~driver.layer.charging[..., None]
-        open_ |= ok
-        good = open_ & ~claimed & ~fresh
-        pick = np.full((driver.B, U), S, dtype=np.int64)
-        for u in range(U):                  # in index order, so two UAVs deciding together differ
-            cand = np.where(good[:, u], key[:, u], np.inf)
-            fallback = np.where(open_[:, u], key[:, u], np.inf)
-            p = np.where(np.isfinite(cand.min(-1)), np.argmin(cand, -1), np.argmin(fallback, -1))
-            p = np.where(np.isfinite(fallback.min(-1)), p, S)
-            p = np.where((p < S) & ~np.take_along_axis(ok[:, u], np.minimum(p, S - 1)[:, None], 1)[:, 0], S, p)
-            pick[:, u] = p
-            took = decide[:, u] & (p < S)
-            good[took, :, p[took]] = False
+        # the next open, unclaimed sensor on the tour (rank 0); if the battery cannot afford it, charge
+        # first (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
+        pick = np.where(rank.min(-1) < 1.0, np.argmin(rank, -1), S)
+        for u in range(1, U):               # two UAVs deciding in the same slot take different sensors
+            for v in range(u):
+                same = decide[:, u] & decide[:, v] & (pick[:, u] == pick[:, v]) & (pick[:, u] < S)
+                if same.any():
+                    r = rank[:, u].copy()
+                    r[np.arange(driver.B), pick[:, v]] = 2.0
+                    nxt = np.where(r.min(-1) < 1.0, np.argmin(r, -1), S)
+                    pick[:, u] = np.where(same, nxt, pick[:, u])
+        chosen_ok = np.take_along_axis(ok, np.minimum(pick, S - 1)[..., None], -1)[..., 0]
+        pick = np.where((pick < S) & ~chosen_ok, S, pick)
         return pick
 

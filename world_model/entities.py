@@ -12,7 +12,8 @@ Tokens (ENTITY_LAYOUT_VERSION 1; feature names below, in column order):
 - sensors (S): offset and distance, age, status, lead (how much nearer this UAV is than the
   nearest teammate), position along the fleet's shared tour counted forward from this UAV's last
   sensor, inside the charging area, teammates already heading there, allowed by the energy guard,
-  this UAV's entry onto the tour (until it has joined);
+  this UAV's entry onto the tour (until it has joined), and its rank among the open, unclaimed
+  sensors ahead on the tour (0 for the next one);
 - teammates (U - 1): offset and distance, battery, the offset of their target, their place on
   the tour ahead of this UAV.
 
@@ -30,7 +31,8 @@ ENTITY_LAYOUT_VERSION = 1
 AGE_SCALE_S = 300.0
 OWN_FEATURES = ("x", "y", "energy", "time", "charging", "home_dist", "spare", "inside_home", "fleet")
 SENSOR_FEATURES = ("dx", "dy", "dist", "age", "ok", "lead", "tour_ahead", "tour_ahead_r", "inside_home", "claimed",
-                   "allowed", "entry")
+                   "allowed", "entry", "tour_rank")
+RANK_SCALE = 10.0    # tour_rank: k-th open sensor ahead, k / RANK_SCALE, capped at 1
 MATE_FEATURES = ("dx", "dy", "dist", "energy", "target_dx", "target_dy", "tour_ahead", "tour_ahead_r")
 MAX_FLEET = 8.0      # scale of the fleet-size feature only; larger fleets still encode
 
@@ -44,7 +46,7 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
                     sensor_pos_m: np.ndarray, sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
                     tour_pos: np.ndarray, tour_len_m: np.ndarray, last_sensor: np.ndarray, target_pos_m: np.ndarray,
                     target_sensor: np.ndarray, charging: np.ndarray, spare_j: np.ndarray, allowed: np.ndarray,
-                    entry_sensor: np.ndarray,
+                    entry_sensor: np.ndarray, open_mask: np.ndarray,
                     center_m: np.ndarray, area_radius_m: float, site_xy_m: np.ndarray, home_radius_m: float,
                     capacity_j: float, episode_slots: int) -> dict[str, np.ndarray]:
     """Tokens of every UAV of B fleets of U UAVs over S sensors.
@@ -56,6 +58,7 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     each UAV is heading, target_sensor (B,U) its sensor (-1: none or the charging area). Guard:
     charging (B,U), spare_j (B,U) energy beyond the way home and reserve, allowed (B,U,S) sensors
     the guard allows. entry_sensor (B,U): the sensor each UAV joins the tour at (-1 once joined).
+    open_mask (B,U,S): sensors worth flying to (operational, not yet in reach; energy aside).
 
     Returns own (B,U,Fo), sensors (B,U,S,Fs), sensor_mask (B,U,S) (operational and present),
     mates (B,U,U-1,Fm) (the other UAVs in index order), mate_mask (B,U,U-1) (alive), float32/bool.
@@ -69,7 +72,7 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
                              ("last_sensor", last_sensor, (B, U)), ("target_pos_m", target_pos_m, (B, U, 2)),
                              ("target_sensor", target_sensor, (B, U)), ("charging", charging, (B, U)),
                              ("spare_j", spare_j, (B, U)), ("allowed", allowed, (B, U, S)),
-                             ("entry_sensor", entry_sensor, (B, U))):
+                             ("entry_sensor", entry_sensor, (B, U)), ("open_mask", open_mask, (B, U, S))):
         _check(name, np.asarray(arr), shape)
     R = float(area_radius_m)
     rel = (uav_pos_m - center_m) / R
@@ -98,12 +101,18 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     claims = claims[:, :S]
     mine = (live_target[..., None] == np.arange(S)).astype(np.float64)
     claimed = claims[:, None, :] - mine                                        # teammates heading there
+    # k-th open, unclaimed sensor ahead on the tour (the last one reached counts as a full lap away)
+    eff = np.where((ahead == 0) & (last_sensor >= 0)[..., None], 1.0, ahead)
+    cand = open_mask & (claimed <= 0)
+    key = np.where(cand, eff, np.inf)
+    rank = np.argsort(np.argsort(key, axis=-1, kind="stable"), axis=-1, kind="stable")
+    tour_rank = np.where(cand, np.minimum(rank / RANK_SCALE, 1.0), 1.0)
     sensors = np.stack([off[..., 0] / R, off[..., 1] / R, dist / R,
                         np.broadcast_to(sensor_age_s[:, None, :] / AGE_SCALE_S, (B, U, S)),
                         np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).astype(np.float64),
                         lead, ahead, ahead * tour_len_m[:, None, None] / R, inside.astype(np.float64), claimed,
                         allowed.astype(np.float64),
-                        (entry_sensor[..., None] == np.arange(S)).astype(np.float64)], axis=-1)
+                        (entry_sensor[..., None] == np.arange(S)).astype(np.float64), tour_rank], axis=-1)
     sensor_mask = np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).copy()
 
     idx = np.array([[j for j in range(U) if j != i] for i in range(U)], dtype=np.int64).reshape(U, max(U - 1, 0))

@@ -17,7 +17,7 @@ def _inputs(**over):
              target_pos_m=np.array([[[300.0, 0.0], [300.0, 0.0], [0.0, 0.0]]]),
              target_sensor=np.array([[2, 2, 0]]), charging=np.array([[False, True, False]]),
              spare_j=np.array([[3000.0, 9000.0, 0.0]]), allowed=np.ones((1, 3, 4), dtype=bool),
-             entry_sensor=np.array([[-1, 2, -1]]),
+             entry_sensor=np.array([[-1, 2, -1]]), open_mask=np.array([[[True, True, True, False]] * 3]),
              center_m=np.zeros(2), area_radius_m=500.0, site_xy_m=np.zeros((1, 2)), home_radius_m=240.0,
              capacity_j=30000.0, episode_slots=600)
     d.update(over)
@@ -48,6 +48,9 @@ def test_features_equal_hand_computed_values():
     assert s[0, 1, 2, SENSOR_FEATURES.index("claimed")] == 1.0      # UAV 0 also heads there
     assert f["inside_home"].tolist() == [1.0, 1.0, 0.0, 1.0]
     assert f["entry"].tolist() == [0.0, 0.0, 0.0, 0.0]
+    # UAV 0 from sensor 1: open and unclaimed ahead are sensor 0 (0.75 ahead) and sensor 1 itself
+    # (reached last: a full lap); sensor 2 is claimed by UAV 1, sensor 3 not open -> rank 1.0
+    np.testing.assert_allclose(f["tour_rank"], [0.0, 0.1, 1.0, 1.0])
     assert s[0, 1, :, SENSOR_FEATURES.index("entry")].tolist() == [0.0, 0.0, 1.0, 0.0]
     assert out["sensor_mask"][0, 0].tolist() == [True, True, True, False]
     # UAV 0's mates: UAV 1 then UAV 2 (dead: masked)
