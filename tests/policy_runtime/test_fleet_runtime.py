@@ -39,16 +39,39 @@ def test_closed_loop_without_noise_equals_evaluate(artifact):
 
 
 def test_target_waypoints_send_the_goal_itself(artifact):
+    """With waypoints = "target" the command is the target's touch point, the same over the slots
+    of one target; with "slot" it is the move rule's 5 m step toward it."""
+    from planning.fleet import TourTeacher
     sc = make_scenario()
-    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
-    res = run_closed_loop(load_fleet_artifact(artifact, sc), ClosedLoopConfig(
-        runtime=cfg, autopilot=AutopilotConfig(failsafe_fraction=0.0)), scenario=sc)
-    # a command is the target's touch point (or the site), so it repeats over many slots
-    targets = np.array([[c.target_m for c in row] for row in res.commands[:100]])     # (100, U, 2)
-    steps = np.hypot(*np.diff(targets, axis=0).transpose(2, 0, 1))
-    assert (steps < 1e-9).mean() > 0.8
-    assert np.hypot(*(targets[10, 0] - res.positions_m[10, 0])) > 2 * sc.uav.speed_mps
-    assert res.dead_uavs == 0
+    art = load_fleet_artifact(artifact, sc)
+    out = {}
+    for mode in ("target", "slot"):
+        cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints=mode)
+        rt = FleetRuntime(art, sc, 0, cfg)
+        rt.chooser = TourTeacher()          # a known chooser: the waypoint logic is what is tested
+        model = rt.model
+        cmds = []
+        pos = model.start_pos_m.copy()
+        for slot in range(3):
+            t = float(slot)
+            rt.on_fix(t, pos[0])
+            rt.on_battery(t, 20000.0)
+            for s, p in enumerate(model.sensor_layout()):
+                rt.on_beacon(t, s, p, 5.0 + t, True, radio=False)
+            for v in range(1, 4):
+                rt.on_teammate(t, v, pos[v], 20000.0, True)
+            cmds.append(rt.decide(t, slot))
+            pos[0] = cmds[-1].target_m if mode == "slot" else pos[0] + 5.0 * (cmds[-1].target_m - pos[0]) / np.hypot(
+                *(cmds[-1].target_m - pos[0]))
+        out[mode] = (cmds, rt)
+    cmds, rt = out["target"]
+    tgt = int(rt.driver.layer.target[0, 0])
+    assert tgt < rt.model.n_sensor
+    goal = rt.driver.layer.goal_m[0, tgt]
+    assert all(np.allclose(c.target_m, goal) for c in cmds)
+    assert np.hypot(*(goal - rt.model.start_pos_m[0])) > 20.0
+    steps = [c.target_m for c in out["slot"][0]]
+    assert np.hypot(*(steps[0] - rt.model.start_pos_m[0])) == pytest.approx(5.0)
 
 
 def test_runtime_refuses_a_world_outside_the_ranges(artifact):
