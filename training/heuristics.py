@@ -1,8 +1,10 @@
 """Non-learned planners: the yardsticks a learned policy has to beat.
 
 Both see the whole world state (every sensor's age and status, every battery), i.e. more than a
-UAV's local observation, and both obey the same energy rule: leave for the charging area while
-the energy left still covers the way back plus a reserve, recharge there, then resume.
+UAV's local observation, and both obey the shared energy rule (`planning.safety.EnergyGuard`):
+leave for the charging area while the energy left still covers the way back plus a reserve,
+recharge there, then resume. (`heuristic:lead` sees only the observation and keeps its own
+observation-level version of the rule.)
 
 - `GreedyPlanner`: each UAV flies to the sensor with the highest age-minus-travel-time among the
   sensors it can reach and still get back from; lower-index UAVs claim their targets first.
@@ -13,31 +15,19 @@ the energy left still covers the way back plus a reserve, recharge there, then r
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
 
 from planning.cycle import CycleConfig, FleetController, plan_fleet
+from planning.safety import EnergyGuard, EnergyGuardConfig
 from world_model import BatchedEnv, StepResult
 
 from .policy import heading_action
 
 
-@dataclass(frozen=True)
-class EnergyRule:
-    reserve_fraction: float = 0.06
-    """Energy kept in hand beyond the trip back into the charging area, fraction of capacity."""
-    resume_fraction: float = 0.95
-    """A charging UAV resumes its mission once charged to this fraction of capacity."""
-    margin_m: float = 15.0
-    """A UAV counts as 'home' this far inside the charging boundary."""
-
-    def validate(self) -> None:
-        if not 0 <= self.reserve_fraction < 1:
-            raise ValueError(f"reserve_fraction = {self.reserve_fraction}: must lie in [0, 1)")
-        if not 0 < self.resume_fraction <= 1:
-            raise ValueError(f"resume_fraction = {self.resume_fraction}: must lie in (0, 1]")
+# the greedy and tour planners' setting of the shared energy rule (planning.safety)
+PLANNER_GUARD = EnergyGuardConfig(reserve_fraction=0.06, resume_fraction=0.95, home_margin_m=15.0)
 
 
 class _Planner:
@@ -45,41 +35,37 @@ class _Planner:
 
     name = "heuristic"
 
-    def __init__(self, rule: EnergyRule = EnergyRule()):
-        rule.validate()
-        self.rule = rule
+    def __init__(self, rule: EnergyGuardConfig = PLANNER_GUARD):
+        self.rule = rule.validate()
 
     def reset(self, env: BatchedEnv) -> None:
         m = env.model
+        self.guard = EnergyGuard(self.rule, m)
         self.charging = np.zeros((env.num_envs, env.n_uav), dtype=bool)
-        self.site_xy = m.site_pos_m[:, :2]
-        self.home_r = env.scenario.laser.charging_radius_m - self.rule.margin_m
-        self.j_per_m = m.move_power_w / env.scenario.uav.speed_mps   # cruise energy per metre
-        self.capacity = env.scenario.uav.capacity_j
-        self.reserve_j = self.rule.reserve_fraction * self.capacity
-        self.step_j = m.move_power_w * env.scenario.time.slot_s      # energy of one cruise slot
+        self.site_xy = self.guard.site_xy
+        self.home_r = self.guard.home_r
+        self.j_per_m = self.guard.j_per_m       # cruise energy per metre
+        self.capacity = self.guard.capacity
+        self.reserve_j = self.guard.reserve_j
+        self.step_j = self.guard.step_j
 
     def _site(self, p: np.ndarray) -> np.ndarray:
         return self.site_xy[np.argmin(np.linalg.norm(self.site_xy - p, axis=1))]
 
     def _cost_home_j(self, pts: np.ndarray) -> np.ndarray:
         """Energy to fly from each point (..., 2) into the charging area."""
-        d = np.min(np.linalg.norm(pts[..., None, :] - self.site_xy, axis=-1), axis=-1)
-        return np.maximum(d - self.home_r, 0.0) * self.j_per_m
+        return self.guard.home_cost_j(pts)
 
     def _update_mode(self, b: int, u: int, p: np.ndarray, energy_j: float) -> bool:
-        """Charging/mission switch: go home while the trip back still leaves the reserve."""
-        if self.charging[b, u] and energy_j >= self.rule.resume_fraction * self.capacity:
-            self.charging[b, u] = False
-        if not self.charging[b, u] and energy_j - float(self._cost_home_j(p)) - 2 * self.step_j <= self.reserve_j:
-            self.charging[b, u] = True
+        """Charging/mission switch of the shared rule: go home while the trip back still leaves the reserve."""
+        self.charging[b, u] = bool(self.guard.update(np.array(self.charging[b, u]), p, np.float64(energy_j)))
         return bool(self.charging[b, u])
 
 
 class GreedyPlanner(_Planner):
     name = "heuristic:greedy"
 
-    def __init__(self, rule: EnergyRule = EnergyRule(), distance_weight: float = 2.0):
+    def __init__(self, rule: EnergyGuardConfig = PLANNER_GUARD, distance_weight: float = 2.0):
         super().__init__(rule)
         self.distance_weight = distance_weight
         # score = age - distance_weight * travel time; 2.0 was best of {0, 0.5, 1, 2, 4} on 4 layouts
