@@ -26,6 +26,9 @@ from .fleet_artifact import ArtifactChooser, FleetArtifact
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 
 
+RESYNC_SLOTS = 3
+
+
 class FleetRuntime(PolicyRuntime):
     """`PolicyRuntime` whose decision is the fleet policy's move for this UAV."""
 
@@ -46,6 +49,7 @@ class FleetRuntime(PolicyRuntime):
     def reset_memory(self) -> None:
         """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision."""
         self._started = False
+        self.__dict__.pop("_last_d", None)
 
     def reset(self) -> None:
         self.reset_memory()
@@ -85,6 +89,7 @@ class FleetRuntime(PolicyRuntime):
             self._started = True
         moves = self.driver.step(self.fleet_pos, self.fleet_energy, self.fleet_alive, np.array([slot]),
                                  self.layout_m, age, ok)
+        self._resync_teammates()
         action = int(moves[0, self.uav])
         here = self.fleet_pos[:, self.uav:self.uav + 1]
         L = self.driver.layer
@@ -98,6 +103,28 @@ class FleetRuntime(PolicyRuntime):
             self.counters["holds"] += 1
             return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
         return Command(slot, "move", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "policy")
+
+    def _resync_teammates(self) -> None:
+        """The replica's teammates decide from this runtime's picture; a lost or late report can
+        make a replica heading for a sensor the real teammate is not flying to (and claiming it,
+        so nobody serves it). A teammate that has not closed in on its replica's target for
+        `RESYNC_SLOTS` slots decides again at the next slot. In lockstep every teammate closes in
+        every slot (the move heads within 22.5 deg of the target), so parity is untouched."""
+        L = self.driver.layer
+        goal = L.goals(self.fleet_pos, self.layout_m)[0]
+        d = np.hypot(*(goal - self.fleet_pos[0]).T)
+        sensor_target = (L.target[0] >= 0) & (L.target[0] < L.S)
+        if not hasattr(self, "_last_d") or self._last_d.shape != d.shape:
+            self._last_d, self._stuck = d.copy(), np.zeros(len(d), dtype=np.int64)
+        closing = d < self._last_d - 1e-6
+        self._stuck = np.where(sensor_target & ~closing, self._stuck + 1, 0)
+        self._stuck[self.uav] = 0                       # our own target is ours, not a replica's
+        stuck = self._stuck >= RESYNC_SLOTS
+        if stuck.any():
+            L.since[0, stuck] = self.artifact.targets.max_slots
+            self.counters["teammate_resyncs"] = self.counters.get("teammate_resyncs", 0) + int(stuck.sum())
+            self._stuck[stuck] = 0
+        self._last_d = d
 
     def status(self) -> dict:
         L = self.driver.layer
