@@ -12,7 +12,7 @@ import torch
 
 from .artifact import PolicyArtifact
 
-BACKENDS = ("auto", "torchscript", "onnxruntime")
+from .runtime import BACKENDS  # noqa: F401  (one list, kept where the config validates it)
 
 
 class TorchScriptStep:

@@ -80,3 +80,13 @@ def test_runtime_refuses_a_world_outside_the_ranges(artifact):
         FleetRuntime(load_fleet_artifact(artifact), sc, 0)
     with pytest.raises(ValueError, match="runtime.waypoints"):
         RuntimeConfig(waypoints="wherever").validate()
+
+
+def test_the_fleet_runtime_imports_no_torch_no_training_no_simulator():
+    import subprocess
+    import sys
+    code = ("import sys, policy_runtime.fleet, policy_runtime.fleet_artifact; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'training', 'sil')]; "
+            "print(','.join(bad)); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
