@@ -130,7 +130,8 @@ def cmd_fleet_train(args: argparse.Namespace) -> int:
             print(" ".join(f"{k}={row[k]:.3g}" if isinstance(row.get(k), float) else f"{k}={row.get(k)}"
                            for k in keys if k in row), flush=True)
     budget = None if args.time_budget_min is None else 60.0 * args.time_budget_min
-    run(_scenario(args), args.fleet_overrides, args.out, seed=args.seed, time_budget_s=budget, log=show)
+    run(_scenario(args), args.fleet_overrides, args.out, seed=args.seed, time_budget_s=budget, log=show,
+        init=args.init or None)
     print(f"{args.out}: checkpoint.pt, log.jsonl, config.json")
     return 0
 
@@ -205,6 +206,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if args.kind == "curves":
         plot.training_curves([Path(p) for p in args.inputs], out)
+    elif args.kind == "fleet-curves":
+        plot.fleet_curves([Path(p) for p in args.inputs], out)
     elif args.kind in ("peak", "eta"):
         points = []
         for path in args.inputs:
@@ -297,6 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training config field (training.fleet_train.FleetTrainConfig), e.g. --fleet-set "
                         "ppo_iters=200 --fleet-set ranges.uavs=[2,8]")
     p.add_argument("--time-budget-min", type=float, default=None, help="stop after this many wall minutes")
+    p.add_argument("--init", default="", metavar="CHECKPOINT", help="start PPO from this fleet checkpoint (no imitation)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_fleet_train)
@@ -342,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bound)
 
     p = sub.add_parser("plot", help="paper-style figures from runs and evaluations")
-    p.add_argument("kind", choices=["curves", "peak", "eta", "trajectories"],
+    p.add_argument("kind", choices=["curves", "fleet-curves", "peak", "eta", "trajectories"],
                    help="curves: Fig. 3 from run dirs; peak / eta: Fig. 4a / 4b from evaluate --json files; "
                         "trajectories: Fig. 4c of --policy")
     p.add_argument("inputs", nargs="*", help="run directories (curves); evaluate --json files or experiment summary.json files (peak, eta)")

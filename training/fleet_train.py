@@ -245,6 +245,15 @@ class FleetTrainer:
                 "iteration": self.iteration, "env_steps": self.env_steps, "decisions": self.decisions,
                 "seed": self.seed}
 
+    def load(self, payload: dict, skip_imitation: bool = True) -> None:
+        """Continue from a fleet checkpoint's actor and critic (same sizes); with `skip_imitation`
+        the next iteration is PPO."""
+        self.actor.load_state_dict(payload["actor"])
+        self.critic.load_state_dict(payload["critic"])
+        self.env_steps = int(payload.get("env_steps", 0))
+        self.decisions = int(payload.get("decisions", 0))
+        self.iteration = self.cfg.imitation_iters if skip_imitation else int(payload.get("iteration", 0))
+
     def save(self, path) -> None:
         from pathlib import Path
         path = Path(path)
@@ -265,9 +274,10 @@ class FleetTrainer:
 
 
 def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s: float | None = None,
-        log=print) -> FleetTrainer:
+        log=print, init=None) -> FleetTrainer:
     """`lbdsil fleet-train`: train into run directory `out` (log.jsonl, config.json, checkpoint.pt
-    every 10 iterations and at the end)."""
+    every 10 iterations and at the end). `init`: a fleet checkpoint to start PPO from (imitation
+    is skipped)."""
     import json
     from pathlib import Path
 
@@ -277,8 +287,18 @@ def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"seed": seed, "scenario": base.name, "overrides": list(overrides),
+                                                 "init": None if init is None else str(init),
                                                  "config": dataclasses.asdict(cfg)}, indent=2))
     trainer = FleetTrainer(base, cfg, seed=seed)
+    if init is not None:
+        from .fleet import read_fleet_checkpoint
+        payload = read_fleet_checkpoint(init)
+        if payload is None:
+            raise ValueError(f"--init {init}: not a fleet checkpoint")
+        if payload["actor_spec"] != {"embed": cfg.embed, "lstm_hidden": cfg.lstm_hidden}:
+            raise ValueError(f"--init {init}: actor sizes {payload['actor_spec']} differ from the config's "
+                             f"embed = {cfg.embed}, lstm_hidden = {cfg.lstm_hidden}")
+        trainer.load(payload)
     with open(out / "log.jsonl", "a", buffering=1) as f:
         def write(row: dict) -> None:
             f.write(json.dumps(row) + "\n")

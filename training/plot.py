@@ -60,6 +60,37 @@ def training_curves(run_dirs: list[Path], out_png: Path, points: int = 60) -> Pa
     return out_png
 
 
+def fleet_curves(logs: list[Path], out_png: Path, window: int = 10) -> Path:
+    """The fleet trainer's log.jsonl files: (a) agreement with the teacher on each new batch (before
+    learning from it), (b) peak AoI of the training episodes (a rolling mean over `window`
+    iterations; every iteration draws another world, so this is noisy), against wall minutes."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for path in logs:
+        rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+        if not rows or "phase" not in rows[0]:
+            raise ValueError(f"{path}: not a fleet training log (log.jsonl of lbdsil fleet-train)")
+        label = Path(path).stem
+        t = np.array([r["wall_s"] for r in rows]) / 60.0
+        imi = [i for i, r in enumerate(rows) if r["phase"] == "imitation"]
+        axes[0].plot(t[imi], [rows[i]["accuracy"] for i in imi], label=label)
+        peak = np.array([r["peak_aoi_s"] for r in rows])
+        roll = np.convolve(peak, np.ones(window) / window, mode="valid")
+        axes[1].plot(t[window - 1:], roll, label=label)
+        if len(imi) < len(rows):
+            axes[1].axvline(t[len(imi)], color="grey", lw=0.8, ls="--")
+    axes[0].set_title("(a) agreement with the teacher (new batch)")
+    axes[0].set_xlabel("wall minutes")
+    axes[1].set_title(f"(b) training-episode peak AoI ({window}-iteration mean; dashed: PPO)")
+    axes[1].set_xlabel("wall minutes")
+    axes[1].set_ylabel("s")
+    axes[0].legend()
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
 LOWER_BOUND = "lower bound"
 
 

@@ -127,3 +127,16 @@ def test_train_config_names_bad_fields():
         FleetTrainConfig(num_envs=0).validate()
     with pytest.raises(ValueError, match="ranges.sensors"):
         FleetTrainConfig(ranges=WorldRanges(sensors=(50, 10))).validate()
+
+
+def test_fleet_train_run_continues_a_checkpoint_with_ppo(trained, tmp_path):
+    from training.fleet_train import run
+    _, _, path = trained
+    rows = []
+    sets = ["num_envs=2", "imitation_iters=2", "ppo_iters=1", "epochs=1", "embed=16", "lstm_hidden=16",
+            "ranges.uavs=[2,3]", "ranges.sensors=[30,34]", "ranges.area_radius_m=[450.0,500.0]"]
+    run(make_scenario(), sets, tmp_path / "run", seed=1, log=rows.append, init=path)
+    assert [r["phase"] for r in rows] == ["ppo"]
+    assert (tmp_path / "run" / "checkpoint.pt").exists() and (tmp_path / "run" / "log.jsonl").exists()
+    with pytest.raises(ValueError, match="actor sizes"):
+        run(make_scenario(), ["embed=32"], tmp_path / "run2", init=path)
