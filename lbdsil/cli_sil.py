@@ -76,7 +76,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
                        duration_s=args.duration, airborne=args.airborne, gps_noise_m=args.gps_noise,
                        drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter, failsafe=args.failsafe,
                        gcs=args.gcs, out=args.out, session=args.session, status_every_s=args.status_every,
-                       seed=args.seed)
+                       seed=args.seed, waypoints=args.waypoints)
     summary = run_launch(cfg, stop_on_signals())
     keys = ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction", "real_time_factor")
     print(json.dumps({k: summary[k] for k in keys}))
@@ -188,6 +188,9 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--out", default="runs/sil", help="output directory (default: %(default)s)")
     p.add_argument("--session", default="sil")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--waypoints", choices=["auto", "slot", "target"], default="auto",
+                   help="fleet policies: per-slot move waypoints (lockstep parity), the target as one guided "
+                        "waypoint, or auto: slot in lockstep, target otherwise")
     p.add_argument("--status-every", type=float, default=1.0, help="status view refresh, s (0 = none)")
     p.set_defaults(func=cmd_launch)
 

@@ -74,6 +74,10 @@ class LaunchConfig:
     """How long the world waits for every runtime before starting without the missing ones."""
     seed: int = 0
     """Seed of the world's noise and impairments."""
+    waypoints: str = "auto"
+    """Fleet policies: "slot" (the move rule's waypoint each slot, what lockstep parity needs),
+    "target" (the target as one guided waypoint: a lost frame costs nothing, the autopilot keeps
+    flying there) or "auto" (slot in lockstep, target on a free-running clock)."""
 
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
@@ -88,6 +92,8 @@ class LaunchConfig:
             raise ValueError(f"scenario not found: {self.scenario}")
         if self.gps_noise_m < 0 or not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0:
             raise ValueError("gps_noise_m >= 0, drop_rate in [0, 1), latency_s >= 0 and jitter_s >= 0 are required")
+        if self.waypoints not in ("auto", "slot", "target"):
+            raise ValueError(f"waypoints = {self.waypoints!r}: choose auto, slot or target")
         if self.grace_s <= 0 or self.status_every_s < 0:
             raise ValueError("grace_s > 0 and status_every_s >= 0 are required")
         return self
@@ -121,11 +127,17 @@ def world_command(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> li
     return cmd
 
 
+def _waypoints(cfg: LaunchConfig) -> str:
+    if cfg.waypoints != "auto":
+        return cfg.waypoints
+    return "slot" if parse_clock(cfg.clock) == 0.0 else "target"     # 0.0: lockstep
+
+
 def runtime_command(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> list[str]:
     cmd = _cli() + ["runtime", "--policy", cfg.policy, "--sysid", str(sysid), "--connect", endpoint,
                     "--session", cfg.session, "--fix-sigma", str(cfg.gps_noise_m),
                     "--battery-sigma", "0" if not cfg.gps_noise_m else "300",
-                    "--log", str(out / f"runtime-{sysid}.jsonl")]
+                    "--log", str(out / f"runtime-{sysid}.jsonl"), "--waypoints", _waypoints(cfg)]
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         cmd += ["--resume-battery", str(min(cfg.failsafe + 0.15, 0.95))]
     if cfg.policy in PLANNERS or is_fleet_artifact(cfg.policy):   # the runtime takes the mission's scenario
