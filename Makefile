@@ -24,7 +24,8 @@ demo: install
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:tour --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy heuristic:cycle --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --episodes 1
-	$(BIN)/lbdsil launch --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --clock x20 --out runs/sil-demo
+	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1
+	$(BIN)/lbdsil launch --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --clock x20 --out runs/sil-demo
 
 test: install
 	$(BIN)/python -m pytest

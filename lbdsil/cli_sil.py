@@ -175,7 +175,7 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
 
     p = sub.add_parser("launch", help="run a SIL session: the world and one runtime process per UAV")
     add_scenario_args(p)
-    p.add_argument("--policy", default="policies/paper_mappo_tm.lbdpolicy")
+    p.add_argument("--policy", default="policies/fleet_mappo_tm.lbdpolicy")
     p.add_argument("--clock", default="x20", help="lockstep | realtime | x<k> (default: %(default)s)")
     p.add_argument("--duration", type=float, default=0.0, help="simulated seconds (0 = one episode)")
     p.add_argument("--airborne", action="store_true", help="start in the air (the env's t = 0; parity)")
@@ -197,7 +197,7 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p = sub.add_parser("closed-loop", help="fly an artifact in-process: the world and one runtime per UAV, "
                                            "noisy fixes at the sub-step rate (robustness to GPS noise)")
     add_scenario_args(p)
-    p.add_argument("--policy", default="policies/paper_mappo_tm.lbdpolicy")
+    p.add_argument("--policy", default="policies/fleet_mappo_tm.lbdpolicy")
     p.add_argument("--allow-scenario-change", action="store_true")
     p.add_argument("--gps-noise", type=float, default=0.0, help="std per axis, m; the runtimes' filter uses the same")
     p.add_argument("--fix-rate", type=float, default=10.0, help="fixes per second (default: %(default)s)")

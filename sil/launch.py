@@ -38,7 +38,7 @@ class LaunchConfig:
     """Scenario TOML file."""
     overrides: tuple[str, ...] = ()
     """Scenario --set overrides (the runtimes then fly it with --allow-scenario-change)."""
-    policy: str = "policies/paper_mappo_tm.lbdpolicy"
+    policy: str = "policies/fleet_mappo_tm.lbdpolicy"
     """The .lbdpolicy every runtime flies, or heuristic:cycle (each runtime computes the plan)."""
     clock: str = "x20"
     """lockstep, realtime or x<k>."""
