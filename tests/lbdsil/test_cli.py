@@ -73,10 +73,12 @@ def test_bench_world_json_shape(capsys):
     assert r["command_rtt_p50_us"] > 0 and r["command_rtt_p99_us"] >= r["command_rtt_p50_us"]
 
 
-def test_closed_loop_of_the_shipped_policy_equals_its_evaluation(capsys):
-    assert main(["closed-loop", "--fix-rate", "1", "--json"]) == 0
+@pytest.mark.parametrize("policy", ["policies/fleet_mappo_tm.lbdpolicy", "policies/paper_mappo_tm.lbdpolicy"])
+def test_closed_loop_of_the_shipped_policies_equals_their_evaluation(capsys, policy):
+    args = ["--policy", policy] if "paper" in policy else []        # the fleet policy is the default
+    assert main(["closed-loop", "--fix-rate", "1", "--json", *args]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert main(["evaluate", "--policy", "policies/paper_mappo_tm.lbdpolicy", "--episodes", "1", "--json"]) == 0
+    assert main(["evaluate", "--policy", policy, "--episodes", "1", "--json", "--no-bound"]) == 0
     evaluation = json.loads(capsys.readouterr().out)
     run = report["runs"][0]
     assert run["peak_aoi_s"] == evaluation["peak_aoi_s"]["mean"] and run["dead_uavs"] == evaluation["dead_uavs"]
