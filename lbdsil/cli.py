@@ -141,11 +141,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     from training.loading import checkpoint_path
     if read_fleet_checkpoint(checkpoint_path(args.source)) is not None:
         from training.fleet_export import export_fleet
-        manifest = export_fleet(checkpoint_path(args.source), args.output)
+        manifest = export_fleet(checkpoint_path(args.source), args.output, tour=args.fleet_tour or None)
         r = manifest["ranges"]
         print(f"{args.output}: fleet policy (entity layout v{manifest['entity_layout']['version']}) for "
               f"{r['uavs'][0]}-{r['uavs'][1]} UAVs, {r['sensors'][0]}-{r['sensors'][1]} sensors, area radius "
               f"{r['area_radius_m'][0]:g}-{r['area_radius_m'][1]:g} m, eta_le {r['eta_le'][0]:g}-{r['eta_le'][1]:g}; "
+              f"tour {manifest['targets']['tour']}; "
               f"TorchScript + ONNX (max |diff| {manifest['onnx']['max_abs_diff']:.1e})")
         return 0
     from policy_runtime.artifact import export_policy
@@ -323,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="runs/NAME (its best.pt) or path/to/checkpoint.pt")
     p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy")
     p.add_argument("--onnx", action="store_true", help="also store the actor as ONNX (needs onnx, onnxruntime)")
+    p.add_argument("--fleet-tour", choices=["tspn", "cycle"], default="",
+                   help="fleet checkpoints: the shared tour the artifact flies (targets.tour; default: the checkpoint's)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("evaluate", help="evaluate a run, checkpoint, artifact or heuristic")

@@ -117,6 +117,10 @@ class FleetDriver:
         area_r = self.model.scenario.area.radius_m - self.cfg.area_margin_m
         for b in range(self.B):
             key = sensor_pos_m[b].tobytes() + start_pos_m[b].tobytes()
+            if key not in cache and self.cfg.tour == "cycle":
+                planned = _plan_tour(self.model, sensor_pos_m[b], start_pos_m[b], self.cfg.touch_margin_m)
+                if planned is not None:        # None: no feasible plan, the TSPN tour stands in
+                    cache[key] = planned
             if key not in cache:
                 rel = sensor_pos_m[b] - self.model.center_m
                 order, pts = tspn_cycle(rel, radius, area_r, rounds=self.cfg.tour_rounds, runs=self.cfg.tour_runs)
@@ -182,6 +186,43 @@ class FleetDriver:
             chosen = np.where(ok, chosen, L.charge)      # a forbidden choice becomes the charging area
             L.set_targets(decide, chosen)
         return L.moves(pos_m, sensor_pos_m, slot)
+
+
+_PLAN_CACHE: dict[bytes, tuple] = {}
+
+
+def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, touch_margin_m: float) -> tuple | None:
+    """The tour of `heuristic:cycle`'s plan: each sensor at the first point of the plan's cycle
+    inside its disc (shrunk by the margin), in that order; each UAV's entry is the first sensor
+    after its entry point. Cached per (scenario, layout, start), so a runtime's warm-up pays for it."""
+    from .cycle import InfeasiblePlan, _arc_table, plan_fleet
+    key = (repr(model.scenario.to_dict()).encode() + sensor_pos_m.tobytes() + start_pos_m.tobytes()
+           + np.float64(touch_margin_m).tobytes())
+    if key in _PLAN_CACHE:
+        return _PLAN_CACHE[key]
+    try:
+        plan = plan_fleet(model.scenario, sensor_pos_m, start_pos_m)
+    except InfeasiblePlan:
+        _PLAN_CACHE[key] = None
+        return None
+    arc, pts, _, L = _arc_table(plan.cycle_m, 1.0)
+    reach = max(model.comm_range_m - touch_margin_m + 0.5, 0.5)
+    inside = np.linalg.norm(pts[:, None, :] - sensor_pos_m[None], axis=-1) <= reach       # (M, S)
+    missing = ~inside.any(axis=0)
+    first = np.argmax(inside, axis=0)
+    # a sensor the plan does not pass (a faulty one): at its nearest point of the cycle
+    near = np.argmin(np.linalg.norm(pts[:, None, :] - sensor_pos_m[None], axis=-1), axis=0)
+    first = np.where(missing, near, first)
+    S = len(sensor_pos_m)
+    order = np.lexsort((np.arange(S), arc[first]))
+    frac = np.empty(S)
+    frac[order] = (arc[first][order] + 0.01 * np.arange(S)) / (L + 0.01 * S)
+    goal = np.where(missing[:, None], sensor_pos_m, pts[first])
+    entry_arc = np.array([arc[int(np.argmin(np.linalg.norm(pts - e, axis=1)))] for e in plan.entries_m]) / L
+    entries = np.array([int(np.argmin((frac - a) % 1.0)) for a in entry_arc], dtype=np.int64)
+    out = (frac, float(L), goal, entries)
+    _PLAN_CACHE[key] = out
+    return out
 
 
 class TourTeacher:

@@ -35,6 +35,10 @@ class TargetConfig:
     collection disc (the compass path strays a little from the straight line)."""
     area_margin_m: float = 4.0
     """Touch points stay this far inside the flight area."""
+    tour: str = "tspn"
+    """The fleet's shared tour: "tspn" (a TSP-with-neighbourhoods cycle through the collection
+    discs; milliseconds) or "cycle" (the order in which `heuristic:cycle`'s plan, rosettes through
+    the charging area included, reaches the discs, with its entries; seconds per layout)."""
     tour_runs: int = 2
     """LKH runs per ordering of the shared tour (more: a few metres shorter, slower resets)."""
     tour_rounds: int = 2
@@ -49,6 +53,8 @@ class TargetConfig:
             raise ValueError(f"targets.max_slots = {self.max_slots}: must lie in [1, 1000]")
         if not 0 <= self.arrive_margin_m < 30:
             raise ValueError(f"targets.arrive_margin_m = {self.arrive_margin_m}: must lie in [0, 30) m")
+        if self.tour not in ("tspn", "cycle"):
+            raise ValueError(f"targets.tour = {self.tour!r}: choose tspn or cycle")
         if not (1 <= self.tour_runs <= 50 and 1 <= self.tour_rounds <= 10):
             raise ValueError(f"targets.tour_runs = {self.tour_runs}, tour_rounds = {self.tour_rounds}: "
                              "need 1..50 and 1..10")

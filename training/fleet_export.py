@@ -51,8 +51,10 @@ def _sha(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
 
 
-def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, extra_manifest: dict | None = None) -> dict:
-    """Write `out` (.lbdpolicy) from a fleet checkpoint; returns the manifest."""
+def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, extra_manifest: dict | None = None,
+                 tour: str | None = None) -> dict:
+    """Write `out` (.lbdpolicy) from a fleet checkpoint; returns the manifest. `tour` overrides the
+    checkpoint's `targets.tour` (the tour the artifact flies: "tspn" or "cycle")."""
     from .fleet import read_fleet_checkpoint
 
     checkpoint = Path(checkpoint)
@@ -84,7 +86,7 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
         "entity_layout": {"version": ENTITY_LAYOUT_VERSION, "own": list(OWN_FEATURES),
                           "sensor": list(SENSOR_FEATURES), "mate": list(MATE_FEATURES), "age_scale_s": AGE_SCALE_S,
                           "length_scale": "area radius"},
-        "ranges": ranges.to_dict(), "targets": payload["targets"],
+        "ranges": ranges.to_dict(), "targets": _targets(payload["targets"], tour),
         "actor": {"embed": int(spec["embed"]), "lstm_hidden": int(spec["lstm_hidden"]),
                   "inputs": list(INPUTS), "outputs": list(OUTPUTS)},
         "source": {"checkpoint": str(checkpoint), "sha256": _sha(checkpoint.read_bytes()),
@@ -105,6 +107,17 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
             z.writestr(name, data)
     tmp.replace(out)
     return manifest
+
+
+def _targets(saved: dict, tour: str | None) -> dict:
+    from planning.safety import EnergyGuardConfig
+    from planning.targets import TargetConfig
+    t = dict(saved)
+    if tour is not None:
+        t["tour"] = tour
+    cfg = TargetConfig(**{**t, "guard": EnergyGuardConfig(**t["guard"])}).validate()     # names a bad value
+    import dataclasses
+    return dataclasses.asdict(cfg)
 
 
 def _export_onnx(actor: FleetActor) -> tuple[bytes, float]:

@@ -97,3 +97,24 @@ def test_driver_refuses_mismatched_shapes():
     d = FleetDriver(WorldModel.from_scenario(sc), 2)
     with pytest.raises(ValueError, match="sensor_pos_m has shape"):
         d.reset(np.zeros((1, 50, 2)), TourTeacher(), np.zeros((2, 4, 2)))
+
+
+def test_the_cycle_planners_tour_serves_every_sensor_and_comes_from_its_plan():
+    from planning.targets import TargetConfig
+    sc = make_scenario("sensors.layout_seed=101")
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    d = FleetDriver(env.model, 1, TargetConfig(tour="cycle"))
+    d.reset(env.world.sensor_pos_m, TourTeacher(), env.world.uav_pos_m)
+    # every goal lies in its sensor's collection disc, tour positions are distinct, entries distinct
+    reach = env.model.comm_range_m
+    assert np.all(np.hypot(*(d.layer.goal_m[0] - env.world.sensor_pos_m[0]).T) <= reach)
+    assert len(np.unique(d.tour_pos[0])) == sc.sensors.count
+    assert len(set(d.entry_sensor[0].tolist())) == sc.uav.count
+    while not res.done.all():
+        w = env.world
+        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
+    assert res.info["dead"].sum() == 0 and res.info["peak_aoi_s"][0] < 600
+    with pytest.raises(ValueError, match="targets.tour"):
+        TargetConfig(tour="scenic").validate()
