@@ -45,6 +45,7 @@ class FleetRuntime(PolicyRuntime):
         # is planned before every beacon has arrived, and a beacon cannot move a sensor
         self.layout_m = self.model.sensor_layout()[None]
         self._started = False
+        self.mate_target = {}       # teammate -> (t_s, reported target xy)
 
     def reset_memory(self) -> None:
         """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision."""
@@ -70,6 +71,35 @@ class FleetRuntime(PolicyRuntime):
                self.model.sensor_layout()[None], np.zeros((1, S)), np.ones((1, S), dtype=bool))
         self._started = False
 
+    def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
+        xy = np.asarray(target_m, dtype=np.float64).reshape(2)
+        if not (0 <= index < self.model.n_uav and index != self.uav and np.all(np.isfinite(xy))):
+            self.counters["bad_teammates"] += 1
+            return False
+        self.mate_target[index] = (float(t_s), xy)
+        return True
+
+    def _adopt_reported_targets(self, t_s: float) -> None:
+        """With guided-target waypoints a teammate's autopilot reports its target, the touch point of
+        the sensor it chose (or an LBD site): take that over the replica's guess. (Per-slot
+        waypoints report a 5 m step, which names no target; lockstep therefore keeps the replica.)"""
+        L = self.driver.layer
+        goals = L.goal_m[0]
+        for v, (t_rep, xy) in self.mate_target.items():
+            if t_s - t_rep > 3.0 * self.scenario.time.slot_s:
+                continue
+            d = np.hypot(*(goals - xy).T)
+            s = int(np.argmin(d))
+            if d[s] < 0.5:
+                new = s
+            elif np.min(np.hypot(*(L.guard.site_xy - xy).T)) < 0.5:
+                new = L.charge
+            else:
+                continue
+            if L.target[0, v] != new:
+                L.target[0, v], L.since[0, v] = new, 0
+                self.counters["teammate_targets_adopted"] = self.counters.get("teammate_targets_adopted", 0) + 1
+
     def _picture(self, t_s: float):
         pos, _ = self.est.position(t_s)
         u = self.uav
@@ -87,6 +117,8 @@ class FleetRuntime(PolicyRuntime):
             start = self.model.start_pos_m[None] if slot == 0 else self.fleet_pos.copy()
             self.driver.reset(self.layout_m, self.chooser, start)
             self._started = True
+        if self.cfg.waypoints == "target":
+            self._adopt_reported_targets(t_s)
         moves = self.driver.step(self.fleet_pos, self.fleet_energy, self.fleet_alive, np.array([slot]),
                                  self.layout_m, age, ok)
         self._resync_teammates()

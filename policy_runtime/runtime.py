@@ -191,6 +191,11 @@ class PolicyRuntime:
         self.fleet_alive[0, index] = bool(alive)
         return True
 
+    def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
+        """Where another UAV's autopilot is flying to (POSITION_TARGET_LOCAL_NED); only
+        target-level policies use it."""
+        return True
+
     # --- decision -----------------------------------------------------------------------------
     def observation(self, t_s: float, slot: int) -> np.ndarray:
         """The encoder's (1, 1, D) observation of this UAV at t_s."""

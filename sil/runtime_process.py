@@ -300,6 +300,9 @@ class Pilot:
                 self.mates_at.setdefault(k, set()).add(u)
         elif t == "HEARTBEAT" and msg.system_status == self.m.MAV_STATE_POWEROFF:
             self.mate_alive[u] = False
+        elif t == "POSITION_TARGET_LOCAL_NED":     # where the teammate's autopilot is flying to
+            self.rt.on_teammate_target(msg.time_boot_ms / 1000.0, u, [msg.y, msg.x])
+            return
         else:
             return
         if u in self.mate_pos and u in self.mate_energy:

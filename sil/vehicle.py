@@ -24,7 +24,10 @@ COMPONENT = 1
 DEFAULT_INTERVALS_S = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "GLOBAL_POSITION_INT": 0.1,
     "LOCAL_POSITION_NED": 0.1, "EXTENDED_SYS_STATE": 1.0, "HOME_POSITION": 5.0, "LBDSIL_CHARGING_STATUS": 1.0,
+    "POSITION_TARGET_LOCAL_NED": 1.0,
 }
+# POSITION_TARGET_LOCAL_NED reports the guided target as ArduCopter does: position only
+_TARGET_POSITION_ONLY = 0b0000110111111000
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,12 @@ class MavlinkFleet:
                 int(round(v.alt_m * 1000)), 0, 0, int(round(-v.climb_mps * 100)), 65535)
         if name == "LOCAL_POSITION_NED":
             return m.MAVLink_local_position_ned_message(ms, y_north, x_east, -v.alt_m, 0.0, 0.0, -v.climb_mps)
+        if name == "POSITION_TARGET_LOCAL_NED":
+            t = v.target_xy if v.target_xy is not None else pos_xy
+            return m.MAVLink_position_target_local_ned_message(ms, m.MAV_FRAME_LOCAL_NED, _TARGET_POSITION_ONLY,
+                                                               float(t[1]), float(t[0]),
+                                                               -float(v.target_alt_m if v.target_alt_m is not None
+                                                                      else v.alt_m), 0, 0, 0, 0, 0, 0, 0, 0)
         if name == "EXTENDED_SYS_STATE":
             return m.MAVLink_extended_sys_state_message(m.MAV_VTOL_STATE_UNDEFINED, int(v.landed))
         if name == "HOME_POSITION":
