@@ -64,7 +64,7 @@ def fleet_curves(logs: list[Path], out_png: Path, window: int = 10) -> Path:
     """The fleet trainer's log.jsonl files: (a) agreement with the teacher on each new batch (before
     learning from it), (b) peak AoI of the training episodes (a rolling mean over `window`
     iterations; every iteration draws another world, so this is noisy), against wall minutes."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(12.5, 4))
     for path in logs:
         rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
         if not rows or "phase" not in rows[0]:

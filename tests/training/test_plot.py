@@ -96,3 +96,21 @@ def test_peak_points_carry_the_lower_bound(tmp_path):
     out = tmp_path / "peak.png"
     assert main(["plot", "peak", str(f), "-o", str(out)]) == 0
     assert is_png(out)
+
+
+def test_fleet_curves_plot_a_fleet_training_log_and_refuse_other_files(tmp_path):
+    import json as _json
+
+    import pytest as _pytest
+
+    from training.plot import fleet_curves
+    log = tmp_path / "log.jsonl"
+    rows = [{"iteration": i, "phase": "imitation" if i < 12 else "ppo", "accuracy": min(1.0, i / 10),
+             "peak_aoi_s": 300.0 - i, "wall_s": 10.0 * i} for i in range(20)]
+    log.write_text("\n".join(_json.dumps(r) for r in rows))
+    out = fleet_curves([log], tmp_path / "f.png")
+    assert out.stat().st_size > 1000
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(_json.dumps({"env_steps": 1}))
+    with _pytest.raises(ValueError, match="not a fleet training log"):
+        fleet_curves([bad], tmp_path / "g.png")
