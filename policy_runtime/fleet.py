@@ -113,9 +113,13 @@ class FleetRuntime(PolicyRuntime):
     def _choose(self, t_s: float, slot: int) -> Command:
         age, ok = self._picture(t_s)
         if not self._started:
-            # the tour and the entries from the layout and the fleet's start (mid-mission: from now)
-            start = self.model.start_pos_m[None] if slot == 0 else self.fleet_pos.copy()
-            self.driver.reset(self.layout_m, self.chooser, start)
+            # the fleet's tour and entries come from the layout and the mission's start positions,
+            # so a runtime restarted mid-mission flies the same tour as its teammates; it (and its
+            # picture of them) then take up the tour at the nearest sensor instead of the entries
+            self.driver.reset(self.layout_m, self.chooser, self.model.start_pos_m[None])
+            if slot > 0:
+                d = np.hypot(*(self.layout_m[0][None, :, :] - self.fleet_pos[0][:, None, :]).transpose(2, 0, 1))
+                self.driver.layer.last_sensor[0] = np.argmin(d, axis=1)
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)

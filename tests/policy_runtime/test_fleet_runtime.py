@@ -90,3 +90,26 @@ def test_the_fleet_runtime_imports_no_torch_no_training_no_simulator():
             "print(','.join(bad)); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_runtime_restarted_mid_mission_takes_up_the_fleets_tour_where_it_is(artifact):
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    fresh = FleetRuntime(art, sc, 0, EXACT)
+    late = FleetRuntime(art, sc, 0, EXACT)
+    model = late.model
+    pos = np.array([[100.0, 50.0], [-200.0, 10.0], [0.0, 300.0], [50.0, -250.0]])
+    for rt, p, slot in ((fresh, model.start_pos_m, 0), (late, pos, 300)):
+        t = float(slot)
+        rt.on_fix(t, p[0])
+        rt.on_battery(t, 20000.0)
+        for s, q in enumerate(model.sensor_layout()):
+            rt.on_beacon(t, s, q, 10.0, True, radio=False)
+        for v in range(1, 4):
+            rt.on_teammate(t, v, p[v], 20000.0, True)
+        rt.decide(t, slot)
+    # the same tour as a runtime that started with the mission, entered at the nearest sensors
+    np.testing.assert_array_equal(late.driver.tour_pos, fresh.driver.tour_pos)
+    np.testing.assert_array_equal(late.driver.entry_sensor, fresh.driver.entry_sensor)
+    near = np.argmin(np.hypot(*(model.sensor_layout()[None] - pos[:, None]).transpose(2, 0, 1)), axis=1)
+    np.testing.assert_array_equal(late.driver.layer.last_sensor[0], near)
