@@ -7,8 +7,8 @@ returns the compass moves. The driver is torch-free, so the evaluation, the trai
 and the policy runtime (B = 1, one UAV's decisions) use the same code.
 
 `TourTeacher` is the non-learned chooser used to warm-start the network by imitation: all UAVs
-share one TSP tour of the sensors, start spread evenly along it and take the next sensor on it
-that is neither fresh nor claimed by a teammate; the energy guard sends them home.
+share one tour of the sensors, join it at their entries and take the next open sensor on it that
+no teammate is heading to; one they cannot afford sends them to charge first.
 """
 
 from __future__ import annotations
@@ -19,14 +19,12 @@ from typing import Protocol
 
 import numpy as np
 
-from world_model.entities import AGE_SCALE_S, SENSOR_FEATURES, encode_entities, tour_positions
+from world_model.entities import SENSOR_FEATURES, encode_entities, tour_positions
 
 from .targets import TargetConfig, TargetLayer
 from .tspn import cycle_length_m, tspn_cycle
 
-_SENSOR_COL = {"age": SENSOR_FEATURES.index("age"), "ahead": SENSOR_FEATURES.index("tour_ahead"),
-               "dist": SENSOR_FEATURES.index("dist"),
-               "claimed": SENSOR_FEATURES.index("claimed"), "rank": SENSOR_FEATURES.index("tour_rank")}
+_RANK = SENSOR_FEATURES.index("tour_rank")
 
 
 @dataclass(frozen=True)
@@ -234,7 +232,7 @@ class TourTeacher:
     def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
         S, U = driver.S, driver.U
         s = tokens["sensors"]
-        rank = s[..., _SENSOR_COL["rank"]]
+        rank = s[..., _RANK]
         ok = allowed[..., :S]
         # the next open, unclaimed sensor on the tour (rank 0); if the battery cannot afford it, charge
         # first (the UAV keeps its place on the tour instead of skipping ahead of its teammates)

@@ -44,21 +44,15 @@ class FleetRuntime(PolicyRuntime):
         # sensor positions come from the mission (the scenario's layout), not from beacons: the tour
         # is planned before every beacon has arrived, and a beacon cannot move a sensor
         self.layout_m = self.model.sensor_layout()[None]
-        self._started = False
-        self.mate_target = {}       # teammate -> (t_s, reported target xy)
+        self.reset_memory()
 
     def reset_memory(self) -> None:
-        """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision."""
+        """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision;
+        the teammates' reported targets are forgotten."""
         self._started = False
-        self.__dict__.pop("_last_d", None)
-
-    def reset(self) -> None:
-        self.reset_memory()
-        self.est.reset()
-        self.sensor_seen[:] = False
-        self.sensor_ok[:] = False
-        self.heard_t[:] = -np.inf
-        self.fleet_alive[:] = False
+        self._last_d = np.full(self.model.n_uav, np.inf)     # replica target distances, last slot
+        self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
+        self.mate_target = {}       # teammate -> (t_s, reported target xy)
 
     def warm_up(self) -> None:
         """Plan the tour and run the actor once on the scenario's own layout, then forget it."""
@@ -150,8 +144,6 @@ class FleetRuntime(PolicyRuntime):
         goal = L.goals(self.fleet_pos, self.layout_m)[0]
         d = np.hypot(*(goal - self.fleet_pos[0]).T)
         sensor_target = (L.target[0] >= 0) & (L.target[0] < L.S)
-        if not hasattr(self, "_last_d") or self._last_d.shape != d.shape:
-            self._last_d, self._stuck = d.copy(), np.zeros(len(d), dtype=np.int64)
         closing = d < self._last_d - 1e-6
         self._stuck = np.where(sensor_target & ~closing, self._stuck + 1, 0)
         self._stuck[self.uav] = 0                       # our own target is ours, not a replica's

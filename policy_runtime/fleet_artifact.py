@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from planning.fleet import WorldRanges
-from planning.safety import EnergyGuardConfig
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
@@ -92,8 +91,7 @@ def load_fleet_artifact(path: str | Path, scenario=None) -> FleetArtifact:
         raise ValueError(f"{path}: members not in the manifest: {', '.join(extra)}")
     try:
         ranges = WorldRanges.from_dict(manifest["ranges"])
-        t = dict(manifest["targets"])
-        targets = TargetConfig(**{**t, "guard": EnergyGuardConfig(**t["guard"])}).validate()
+        targets = TargetConfig.from_dict(manifest["targets"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: bad ranges or targets in the manifest ({exc})") from None
     art = FleetArtifact(path, manifest, members, ranges, targets)

@@ -192,7 +192,5 @@ def fleet_policy_from_checkpoint(payload: dict, scenario, name: str, determinist
     actor = FleetActor(int(spec["embed"]), int(spec["lstm_hidden"]))
     actor.load_state_dict(payload["actor"])
     actor.eval()
-    t = dict(payload["targets"])
-    from planning.safety import EnergyGuardConfig
-    cfg = TargetConfig(**{**t, "guard": EnergyGuardConfig(**t["guard"])})
-    return FleetPolicy(NetChooser(actor, deterministic=deterministic), name=name, cfg=cfg)
+    return FleetPolicy(NetChooser(actor, deterministic=deterministic), name=name,
+                       cfg=TargetConfig.from_dict(payload["targets"]))

@@ -110,14 +110,10 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
 
 
 def _targets(saved: dict, tour: str | None) -> dict:
-    from planning.safety import EnergyGuardConfig
-    from planning.targets import TargetConfig
-    t = dict(saved)
-    if tour is not None:
-        t["tour"] = tour
-    cfg = TargetConfig(**{**t, "guard": EnergyGuardConfig(**t["guard"])}).validate()     # names a bad value
     import dataclasses
-    return dataclasses.asdict(cfg)
+
+    from planning.targets import TargetConfig
+    return dataclasses.asdict(TargetConfig.from_dict({**saved, **({"tour": tour} if tour else {})}))
 
 
 def _export_onnx(actor: FleetActor) -> tuple[bytes, float]:

@@ -133,6 +133,7 @@ class FleetTrainer:
         self.env_steps = 0
         self.decisions = 0
         self.log: list[dict] = []
+        self.buffer: list[dict] = []        # recent imitation batches (DAgger)
 
     def _episode(self, teacher_acts: float, deterministic: bool):
         sc, noise, spread = sample_world(self.base, self.cfg.ranges, self.rng)
@@ -155,7 +156,7 @@ class FleetTrainer:
             logits, _ = _replay(self.actor, seq, torch.arange(N))
             v = seq["valid"]
             acc = float((logits[v].argmax(-1) == seq["label"][v]).float().mean())
-        self.buffer = (getattr(self, "buffer", []) + [seq])[-cfg.imitation_buffer:]
+        self.buffer = (self.buffer + [seq])[-cfg.imitation_buffer:]
         losses = []
         for _ in range(cfg.epochs):
             for data in [seq] + [self.buffer[i] for i in self.rng.permutation(len(self.buffer) - 1)[:2]]:

@@ -23,6 +23,14 @@ from world_model import BatchedEnv, Scenario  # noqa: E402
 from .policy import Policy  # noqa: E402
 
 
+def _save(fig, out_png: Path) -> Path:
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
 def read_metrics(run_dir: Path) -> list[dict]:
     path = Path(run_dir) / "metrics.jsonl"
     if not path.exists():
@@ -53,11 +61,7 @@ def training_curves(run_dirs: list[Path], out_png: Path, points: int = 60) -> Pa
             ax.set_title(title)
             ax.set_xlabel("env-steps")
     axes[0].legend()
-    fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png)
 
 
 def fleet_curves(logs: list[Path], out_png: Path, window: int = 10) -> Path:
@@ -84,11 +88,7 @@ def fleet_curves(logs: list[Path], out_png: Path, window: int = 10) -> Path:
     axes[1].set_xlabel("wall minutes")
     axes[1].set_ylabel("s")
     axes[0].legend()
-    fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png)
 
 
 LOWER_BOUND = "lower bound"
@@ -131,10 +131,7 @@ def peak_aoi_bars(evaluations: dict[str, list[float]], out_png: Path) -> Path:
     ax.set_ylabel("peak AoI (s)")
     ax.set_title("(a) peak AoI")
     plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png)
 
 
 def eta_sweep(curves: dict[str, dict[float, list[float]]], out_png: Path) -> Path:
@@ -149,10 +146,7 @@ def eta_sweep(curves: dict[str, dict[float, list[float]]], out_png: Path) -> Pat
     ax.set_ylabel("peak AoI (s)")
     ax.set_title("(b) peak AoI vs eta_le")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png)
 
 
 def trajectories(policy: Policy, scenario: Scenario, out_png: Path, seed: int = 0) -> Path:
@@ -189,7 +183,4 @@ def draw_trajectories(scenario: Scenario, paths_m: np.ndarray, sensor_pos_m: np.
     ax.set_ylim(-r * 1.05, r * 1.05)
     ax.set_title(title)
     ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png)

@@ -262,18 +262,22 @@ def test_runtime_flies_over_mavlink_udp_through_the_gcs_bridge(tmp_path):
     assert np.hypot(*(path[-1, 1] - path[0, 1])) < 1e-6    # UAV 2 has no runtime: it holds
 
 
+def lockstep_launch(tmp_path: Path, args: list[str]) -> dict:
+    """`lbdsil launch` in lockstep, airborne, failsafe off, into tmp_path/run; its summary.json."""
+    with Procs(tmp_path) as procs:
+        p = procs.start("launch", ["launch", "--scenario", SCENARIO, *args, "--out", str(tmp_path / "run"),
+                                   "--status-every", "0", "--clock", "lockstep", "--airborne", "--failsafe", "0"])
+        assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
+    return json.loads((tmp_path / "run" / "summary.json").read_text())
+
+
 def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
     """heuristic:cycle through the stack: each runtime computes the plan from the scenario and
     flies its UAV's part; the lockstep session reproduces `lbdsil evaluate` exactly."""
     from training.heuristics import make_heuristic
     sc = make_scenario()
     report = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
-    with Procs(tmp_path) as procs:
-        p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", "heuristic:cycle",
-                                   "--out", str(tmp_path / "run"), "--status-every", "0", "--clock", "lockstep",
-                                   "--airborne", "--failsafe", "0"])
-        assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    summary = lockstep_launch(tmp_path, ["--policy", "heuristic:cycle"])
     assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
     assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
     assert summary["dead_uavs"] == 0 == report["dead_uavs"] and summary["collisions"] == report["collisions"]
@@ -297,12 +301,7 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     sc = make_scenario(*overrides)
     report = evaluate(load_policy(str(art), sc), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
-    with Procs(tmp_path) as procs:
-        p = procs.start("launch", ["launch", "--scenario", SCENARIO, *sets, "--policy", str(art),
-                                   "--out", str(tmp_path / "run"), "--status-every", "0", "--clock", "lockstep",
-                                   "--airborne", "--failsafe", "0"])
-        assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    summary = lockstep_launch(tmp_path, [*sets, "--policy", str(art)])
     assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
     assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
     assert summary["dead_uavs"] == report["dead_uavs"] and summary["collisions"] == report["collisions"]
