@@ -324,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="runs/NAME (its best.pt) or path/to/checkpoint.pt")
     p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy")
     p.add_argument("--onnx", action="store_true", help="also store the actor as ONNX (needs onnx, onnxruntime)")
-    p.add_argument("--fleet-tour", choices=["tspn", "cycle"], default="",
+    p.add_argument("--fleet-tour", choices=["tspn", "cycle", "best"], default="",
                    help="fleet checkpoints: the shared tour the artifact flies (targets.tour; default: the checkpoint's)")
     p.set_defaults(func=cmd_export)
 

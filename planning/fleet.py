@@ -92,6 +92,7 @@ class FleetDriver:
         self.model, self.cfg = model, cfg
         self.layer = TargetLayer(model, num_envs, cfg)
         self.B, self.U, self.S = num_envs, model.n_uav, model.n_sensor
+        self.confirm_served = False     # a runtime on estimates waits for the age table (`TargetLayer.decide_mask`)
         g = self.layer.guard
         self.geometry = dict(center_m=model.center_m, area_radius_m=model.scenario.area.radius_m,
                              site_xy_m=g.site_xy, home_radius_m=g.home_r, capacity_j=model.scenario.uav.capacity_j,
@@ -106,41 +107,24 @@ class FleetDriver:
             raise ValueError(f"sensor_pos_m has shape {sensor_pos_m.shape}, expected ({self.B}, {self.S}, 2)")
         if start_pos_m.shape != (self.B, self.U, 2):
             raise ValueError(f"start_pos_m has shape {start_pos_m.shape}, expected ({self.B}, {self.U}, 2)")
-        self.tour_pos = np.empty((self.B, self.S))
-        self.tour_len_m = np.empty(self.B)
-        goal = np.empty((self.B, self.S, 2))
-        self.entry_sensor = np.empty((self.B, self.U), dtype=np.int64)
-        cache: dict[bytes, tuple] = {}
-        radius = np.full(self.S, max(self.model.comm_range_m - self.cfg.touch_margin_m, 0.5))
-        area_r = self.model.scenario.area.radius_m - self.cfg.area_margin_m
+        tours: dict[bytes, FleetTour] = {}      # the env copies of an evaluation share a layout
         for b in range(self.B):
             key = sensor_pos_m[b].tobytes() + start_pos_m[b].tobytes()
-            if key not in cache and self.cfg.tour == "cycle":
-                planned = _plan_tour(self.model, sensor_pos_m[b], start_pos_m[b], self.cfg.touch_margin_m)
-                if planned is not None:        # None: no feasible plan, the TSPN tour stands in
-                    cache[key] = planned
-            if key not in cache:
-                rel = sensor_pos_m[b] - self.model.center_m
-                order, pts = tspn_cycle(rel, radius, area_r, rounds=self.cfg.tour_rounds, runs=self.cfg.tour_runs)
-                touch = np.empty((self.S, 2))
-                touch[order] = pts + self.model.center_m
-                cache[key] = (tour_positions(order, touch), cycle_length_m(pts), touch,
-                              self._entries(order, pts + self.model.center_m, sensor_pos_m[b], start_pos_m[b]))
-            self.tour_pos[b], self.tour_len_m[b], goal[b], self.entry_sensor[b] = cache[key]
-        self.layer.reset(goal)
+            if key not in tours:
+                tours[key] = fleet_tour(self.model, sensor_pos_m[b], start_pos_m[b], self.cfg)
+        self.reset_tours([tours[sensor_pos_m[b].tobytes() + start_pos_m[b].tobytes()] for b in range(self.B)],
+                         chooser)
+
+    def reset_tours(self, tours: list[FleetTour], chooser: Chooser) -> None:
+        """New episode with one given tour per env copy (the tour search flies candidates)."""
+        if len(tours) != self.B:
+            raise ValueError(f"{len(tours)} tours for {self.B} env copies")
+        self.tour_pos = np.stack([t.tour_pos for t in tours])
+        self.tour_len_m = np.array([t.length_m for t in tours])
+        self.entry_sensor = np.stack([t.entries for t in tours]).astype(np.int64)
+        self.layer.reset(np.stack([t.goal_m for t in tours]))
         self.chooser = chooser
         chooser.reset(self)
-
-    def _entries(self, order: np.ndarray, touch_m: np.ndarray, sensor_pos_m: np.ndarray,
-                 start_pos_m: np.ndarray) -> np.ndarray:
-        """(U,) the sensor each UAV joins the tour at: the join formula of the cycle planner
-        (`planning.cycle.design_entries`) on the tour's touch points, from the start positions."""
-        from .cycle import CycleConfig, design_entries
-        top, (_, _, seg, _), _ = design_entries(touch_m, start_pos_m, self.model, sensor_pos_m,
-                                                CycleConfig(top_formula=8), top=1)
-        if not top:     # no finite fixed point (tiny tours): spread the UAVs evenly along the tour
-            return order[(np.arange(self.U) * len(order)) // self.U]
-        return order[(seg[top[0][2]] + 1) % len(order)]
 
     def tokens(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed) -> dict:
         """Entity tokens of every UAV (the runtime passes its estimates of the fleet)."""
@@ -173,7 +157,8 @@ class FleetDriver:
         observations are encoded from (noisy estimates); the truth flies the moves."""
         L = self.layer
         seen = pos_m if seen_pos_m is None else seen_pos_m
-        decide, allowed = L.decide_mask(pos_m, energy_j, alive, sensor_pos_m, sensor_age_s, sensor_ok)
+        decide, allowed = L.decide_mask(pos_m, energy_j, alive, sensor_pos_m, sensor_age_s, sensor_ok,
+                                        confirm_served=self.confirm_served)
         self.last_decide, self.last_allowed = decide, allowed
         if decide.any():
             tok = self.tokens(seen, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed)
@@ -186,25 +171,83 @@ class FleetDriver:
         return L.moves(pos_m, sensor_pos_m, slot)
 
 
-_PLAN_CACHE: dict[bytes, tuple] = {}
+@dataclass(frozen=True)
+class FleetTour:
+    """The fleet's shared tour of one layout and where each UAV joins it."""
+
+    tour_pos: np.ndarray     # (S,) arc fraction in [0, 1) of each sensor along the tour
+    length_m: float          # tour length
+    goal_m: np.ndarray       # (S, 2) the point each sensor is flown at (inside its disc)
+    entries: np.ndarray      # (U,) the sensor each UAV joins the tour at
+    source: str = ""         # which candidate it is
 
 
-def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, touch_margin_m: float) -> tuple | None:
+_TOUR_CACHE: dict[bytes, FleetTour] = {}
+_TOUR_CACHE_SIZE = 256      # planned tours kept (a runtime needs one; an evaluation one per layout)
+
+
+def fleet_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig) -> FleetTour:
+    """The shared tour `cfg.tour` names, a deterministic function of the scenario, the layout and
+    the start positions, so every runtime computes the one the evaluation flies. Cached."""
+    if cfg.tour == "tspn":      # milliseconds; training draws new layouts all the time
+        return _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1)[0]
+    key = (repr(model.scenario.to_dict()).encode() + sensor_pos_m.tobytes() + start_pos_m.tobytes()
+           + repr(cfg).encode())
+    if key not in _TOUR_CACHE:
+        if cfg.tour == "cycle":
+            tour = _plan_tour(model, sensor_pos_m, start_pos_m, cfg) \
+                or _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1)[0]   # no feasible plan
+        else:
+            tour = _best_tour(model, sensor_pos_m, start_pos_m, cfg)
+        if len(_TOUR_CACHE) >= _TOUR_CACHE_SIZE:
+            del _TOUR_CACHE[next(iter(_TOUR_CACHE))]
+        _TOUR_CACHE[key] = tour
+    return _TOUR_CACHE[key]
+
+
+def _entry_sensors(model, order: np.ndarray, touch_m: np.ndarray, sensor_pos_m: np.ndarray,
+                   start_pos_m: np.ndarray, top: int) -> list[np.ndarray]:
+    """Up to `top` choices of (U,) entry sensors on the tour visiting `order` through `touch_m`
+    (S, 2): the cycle planner's join formula (`planning.cycle.design_entries`), best first."""
+    from .cycle import CycleConfig, design_entries
+    U = len(start_pos_m)
+    best, (_, _, seg, _), _ = design_entries(touch_m[order], start_pos_m, model, sensor_pos_m,
+                                             CycleConfig(top_formula=8), top=top)
+    if not best:     # no finite fixed point (tiny tours): spread the UAVs evenly along the tour
+        return [order[(np.arange(U) * len(order)) // U]]
+    return [order[(seg[c[2]] + 1) % len(order)] for c in best]
+
+
+def _tspn_tours(model, sensor_pos_m, start_pos_m, cfg: TargetConfig, top: int, both_ways: bool = False):
+    """The TSP-with-neighbourhoods tour through the collection discs (shrunk by the touch margin),
+    with the join formula's `top` entry choices; `both_ways` adds it flown the other way round."""
+    radius = np.full(len(sensor_pos_m), max(model.comm_range_m - cfg.touch_margin_m, 0.5))
+    area_r = model.scenario.area.radius_m - cfg.area_margin_m
+    order, pts = tspn_cycle(sensor_pos_m - model.center_m, radius, area_r, rounds=cfg.tour_rounds,
+                            runs=cfg.tour_runs)
+    touch = np.empty((len(sensor_pos_m), 2))
+    touch[order] = pts + model.center_m
+    out = []
+    for name, o in (("tspn", order), ("tspn reversed", order[::-1].copy()))[: 2 if both_ways else 1]:
+        pos = tour_positions(o, touch)
+        for k, e in enumerate(_entry_sensors(model, o, touch, sensor_pos_m, start_pos_m, top)):
+            out.append(FleetTour(pos, cycle_length_m(pts), touch, e, f"{name}, entries {k}"))
+    return out
+
+
+def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig,
+               top: int = 0) -> list[FleetTour] | None:
     """The tour of `heuristic:cycle`'s plan: each sensor at the first point of the plan's cycle
     inside its disc (shrunk by the margin), in that order; each UAV's entry is the first sensor
-    after its entry point. Cached per (scenario, layout, start), so a runtime's warm-up pays for it."""
+    after its entry point (with `top`, the list: that and the join formula's `top` entry choices).
+    None if no plan is feasible."""
     from .cycle import InfeasiblePlan, _arc_table, plan_fleet
-    key = (repr(model.scenario.to_dict()).encode() + sensor_pos_m.tobytes() + start_pos_m.tobytes()
-           + np.float64(touch_margin_m).tobytes())
-    if key in _PLAN_CACHE:
-        return _PLAN_CACHE[key]
     try:
         plan = plan_fleet(model.scenario, sensor_pos_m, start_pos_m)
     except InfeasiblePlan:
-        _PLAN_CACHE[key] = None
         return None
     arc, pts, _, L = _arc_table(plan.cycle_m, 1.0)
-    reach = max(model.comm_range_m - touch_margin_m + 0.5, 0.5)
+    reach = max(model.comm_range_m - cfg.touch_margin_m + 0.5, 0.5)
     inside = np.linalg.norm(pts[:, None, :] - sensor_pos_m[None], axis=-1) <= reach       # (M, S)
     missing = ~inside.any(axis=0)
     first = np.argmax(inside, axis=0)
@@ -218,9 +261,39 @@ def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, touch_m
     goal = np.where(missing[:, None], sensor_pos_m, pts[first])
     entry_arc = np.array([arc[int(np.argmin(np.linalg.norm(pts - e, axis=1)))] for e in plan.entries_m]) / L
     entries = np.array([int(np.argmin((frac - a) % 1.0)) for a in entry_arc], dtype=np.int64)
-    out = (frac, float(L), goal, entries)
-    _PLAN_CACHE[key] = out
-    return out
+    tours = [FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})")]
+    if not top:
+        return tours[0]
+    for k, e in enumerate(_entry_sensors(model, order, goal, sensor_pos_m, start_pos_m, top)):
+        tours.append(FleetTour(frac, float(L), goal, e, f"cycle plan ({plan.variant}), entries {k}"))
+    return tours
+
+
+def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour:
+    """The candidate tour (the cycle plan's and the TSPN tour both ways, each with the join
+    formula's best entries) on which the tour teacher, flown in the deterministic model, loses
+    no UAV and has the lowest peak AoI: the network imitates that teacher, so the tour that suits
+    the teacher suits it. All candidates fly at once, one env copy each."""
+    import dataclasses as dc
+    from world_model import BatchedEnv
+    cands = _plan_tour(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries) or []
+    cands += _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, both_ways=True)
+    sc = model.scenario
+    sc = dc.replace(sc, sensors=dc.replace(sc.sensors, positions_m=tuple(map(tuple, sensor_pos_m.tolist())),
+                                           layout="fixed"),
+                    uav=dc.replace(sc.uav, start_positions_m=tuple(map(tuple, start_pos_m.tolist()))))
+    env = BatchedEnv(sc, len(cands))
+    res = env.reset(0)
+    driver = FleetDriver(env.model, len(cands), dc.replace(cfg, tour="tspn"))
+    driver.reset_tours(cands, TourTeacher())
+    while not res.done.all():
+        w = env.world
+        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        res = env.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
+                                   w.sensor_age_s, ok))
+    score = [(int(d), float(p), float(m), k) for k, (d, p, m) in
+             enumerate(zip(res.info["dead"].sum(axis=1), res.info["peak_aoi_s"], res.info["mean_aoi_s"]))]
+    return cands[min(score)[3]]
 
 
 class TourTeacher:

@@ -24,6 +24,11 @@ from .safety import EnergyGuard, EnergyGuardConfig
 from .track import MOVES
 
 
+CONFIRM_SLOTS = 5
+"""`decide_mask(confirm_served=True)`: slots in reach after which a sensor counts as reached even
+without the age table's confirmation (a lost table must not keep a UAV there for good)."""
+
+
 @dataclass(frozen=True)
 class TargetConfig:
     max_slots: int = 150
@@ -37,8 +42,12 @@ class TargetConfig:
     """Touch points stay this far inside the flight area."""
     tour: str = "tspn"
     """The fleet's shared tour: "tspn" (a TSP-with-neighbourhoods cycle through the collection
-    discs; milliseconds) or "cycle" (the order in which `heuristic:cycle`'s plan, rosettes through
-    the charging area included, reaches the discs, with its entries; seconds per layout)."""
+    discs; milliseconds), "cycle" (the order in which `heuristic:cycle`'s plan, rosettes through
+    the charging area included, reaches the discs, with its entries; seconds per layout) or
+    "best" (of those two, the TSPN one also flown the other way round, each with several entry
+    choices, the one on which the tour teacher flies best in the model; a few seconds more)."""
+    tour_entries: int = 3
+    """"best": entry choices (the join formula's best) tried on each candidate tour."""
     tour_runs: int = 2
     """LKH runs per ordering of the shared tour (more: a few metres shorter, slower resets)."""
     tour_rounds: int = 2
@@ -59,8 +68,10 @@ class TargetConfig:
             raise ValueError(f"targets.max_slots = {self.max_slots}: must lie in [1, 1000]")
         if not 0 <= self.arrive_margin_m < 30:
             raise ValueError(f"targets.arrive_margin_m = {self.arrive_margin_m}: must lie in [0, 30) m")
-        if self.tour not in ("tspn", "cycle"):
-            raise ValueError(f"targets.tour = {self.tour!r}: choose tspn or cycle")
+        if self.tour not in ("tspn", "cycle", "best"):
+            raise ValueError(f"targets.tour = {self.tour!r}: choose tspn, cycle or best")
+        if not 1 <= self.tour_entries <= 20:
+            raise ValueError(f"targets.tour_entries = {self.tour_entries}: must lie in [1, 20]")
         if not (1 <= self.tour_runs <= 50 and 1 <= self.tour_rounds <= 10):
             raise ValueError(f"targets.tour_runs = {self.tour_runs}, tour_rounds = {self.tour_rounds}: "
                              "need 1..50 and 1..10")
@@ -109,6 +120,7 @@ class TargetLayer:
         self.since = np.zeros((B, U), dtype=np.int64)         # slots on the current target
         self.charging = np.zeros((B, U), dtype=bool)          # the guard holds the UAV
         self.last_sensor = np.full((B, U), -1, dtype=np.int64)
+        self.in_reach = np.zeros((B, U), dtype=np.int64)      # slots in reach of the target sensor
         self.decisions = 0
 
     def home_point(self, pos_m: np.ndarray) -> np.ndarray:
@@ -136,12 +148,18 @@ class TargetLayer:
         return np.concatenate([sensors, np.ones(sensors.shape[:2] + (1,), dtype=bool)], axis=-1)
 
     def decide_mask(self, pos_m: np.ndarray, energy_j: np.ndarray, alive: np.ndarray, sensor_pos_m: np.ndarray,
-                    sensor_age_s: np.ndarray, sensor_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
+                    confirm_served: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Update the guard and return (decide (B, U) bool, allowed (B, U, S + 1) bool).
 
         A UAV decides when it has no target, reached it, its target sensor was just served (age 0)
         or is no longer allowed, it timed out, or the guard just switched. A UAV the guard sends home
-        from outside the charging area does not decide: its target is the charging area."""
+        from outside the charging area does not decide: its target is the charging area.
+
+        `confirm_served`: a sensor counts as reached only once the age table shows it served since
+        it was chosen (or after `CONFIRM_SLOTS` slots in reach). In the model a sensor in reach is
+        served in that slot, so this changes nothing there; a runtime flying on an estimate (a
+        metre of error at the disc's edge, a late fix) must not leave before the data is in."""
         was = self.charging
         self.charging = self.guard.update(was, pos_m, energy_j)
         allowed = self.allowed(pos_m, energy_j, sensor_pos_m, sensor_ok)
@@ -151,7 +169,12 @@ class TargetLayer:
         ti = np.where(is_sensor, t, 0)
         tpos = np.take_along_axis(sensor_pos_m, ti[..., None].repeat(2, -1), axis=1)
         reached_s = is_sensor & (np.linalg.norm(tpos - pos_m, axis=-1) <= self.reach_m)
-        served = is_sensor & (np.take_along_axis(sensor_age_s, ti, axis=1) <= 0.0)
+        t_age = np.take_along_axis(sensor_age_s, ti, axis=1)
+        served = is_sensor & (t_age <= 0.0)
+        self.in_reach = np.where(reached_s, self.in_reach + 1, 0)
+        if confirm_served:
+            since_chosen = t_age < self.since * self.slot_s
+            reached_s = reached_s & (since_chosen | (self.in_reach >= CONFIRM_SLOTS))
         home = self.guard.inside_home(pos_m)
         at_charge = (t == self.charge) & home & (self.since >= np.where(was, 1, self.cfg.stay_slots))
         not_allowed = has & ~np.take_along_axis(allowed, np.where(has, t, 0)[..., None], axis=-1)[..., 0]

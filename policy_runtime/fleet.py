@@ -27,6 +27,9 @@ from .runtime import Command, PolicyRuntime, RuntimeConfig
 
 
 RESYNC_SLOTS = 3
+LATE_START_SLOTS = 30
+"""A first decision up to this slot is a late start (lost or late first samples), not a restart:
+the fleet is still flying to its entries, so the replica joins them as at slot 0."""
 
 
 class FleetRuntime(PolicyRuntime):
@@ -41,6 +44,9 @@ class FleetRuntime(PolicyRuntime):
         self.chooser = ArtifactChooser(artifact, backend=backend, deterministic=cfg.deterministic, seed=cfg.seed)
         self.step = self.chooser.actor
         self.driver = FleetDriver(self.model, 1, artifact.targets)
+        # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
+        # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)
+        self.driver.confirm_served = cfg.waypoints == "target"
         # sensor positions come from the mission (the scenario's layout), not from beacons: the tour
         # is planned before every beacon has arrived, and a beacon cannot move a sensor
         self.layout_m = self.model.sensor_layout()[None]
@@ -93,6 +99,11 @@ class FleetRuntime(PolicyRuntime):
             if L.target[0, v] != new:
                 L.target[0, v], L.since[0, v] = new, 0
                 self.counters["teammate_targets_adopted"] = self.counters.get("teammate_targets_adopted", 0) + 1
+            if new < L.S and new == L.target[0, self.uav] and v < self.uav:
+                # two UAVs that decided in the same slot from slightly different pictures chose
+                # the same sensor: the lower index keeps it, this one decides again (with it claimed)
+                L.since[0, self.uav] = self.artifact.targets.max_slots
+                self.counters["target_conflicts"] = self.counters.get("target_conflicts", 0) + 1
 
     def _picture(self, t_s: float):
         pos, _ = self.est.position(t_s)
@@ -111,7 +122,7 @@ class FleetRuntime(PolicyRuntime):
             # so a runtime restarted mid-mission flies the same tour as its teammates; it (and its
             # picture of them) then take up the tour at the nearest sensor instead of the entries
             self.driver.reset(self.layout_m, self.chooser, self.model.start_pos_m[None])
-            if slot > 0:
+            if slot > LATE_START_SLOTS:
                 d = np.hypot(*(self.layout_m[0][None, :, :] - self.fleet_pos[0][:, None, :]).transpose(2, 0, 1))
                 self.driver.layer.last_sensor[0] = np.argmin(d, axis=1)
             self._started = True

@@ -54,7 +54,7 @@ def _sha(b: bytes) -> str:
 def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, extra_manifest: dict | None = None,
                  tour: str | None = None) -> dict:
     """Write `out` (.lbdpolicy) from a fleet checkpoint; returns the manifest. `tour` overrides the
-    checkpoint's `targets.tour` (the tour the artifact flies: "tspn" or "cycle")."""
+    checkpoint's `targets.tour` (the tour the artifact flies: "tspn", "cycle" or "best")."""
     from .fleet import read_fleet_checkpoint
 
     checkpoint = Path(checkpoint)

@@ -113,3 +113,53 @@ def test_a_runtime_restarted_mid_mission_takes_up_the_fleets_tour_where_it_is(ar
     np.testing.assert_array_equal(late.driver.entry_sensor, fresh.driver.entry_sensor)
     near = np.argmin(np.hypot(*(model.sensor_layout()[None] - pos[:, None]).transpose(2, 0, 1)), axis=1)
     np.testing.assert_array_equal(late.driver.layer.last_sensor[0], near)
+
+
+def _feed(rt, t: float, pos: np.ndarray) -> None:
+    rt.on_fix(t, pos[rt.uav])
+    rt.on_battery(t, 20000.0)
+    for s, q in enumerate(rt.model.sensor_layout()):
+        rt.on_beacon(t, s, q, 10.0 + t, True, radio=False)
+    for v in range(rt.model.n_uav):
+        if v != rt.uav:
+            rt.on_teammate(t, v, pos[v], 20000.0, True)
+
+
+def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact):
+    """Lost first samples make a runtime's first decision come a few slots late; the fleet is
+    still on its way to the entries, so the replica must not treat it as a mid-mission restart."""
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    from planning.fleet import TourTeacher
+    on_time, late = FleetRuntime(art, sc, 1, EXACT), FleetRuntime(art, sc, 1, EXACT)
+    for rt, slot in ((on_time, 0), (late, 3)):
+        rt.chooser = TourTeacher()          # a chooser that ignores the clock: the start logic is tested
+        _feed(rt, float(slot), rt.model.start_pos_m)
+        rt.decide(float(slot), slot)
+    np.testing.assert_array_equal(late.driver.layer.last_sensor, on_time.driver.layer.last_sensor)
+    np.testing.assert_array_equal(late.driver.layer.target, on_time.driver.layer.target)
+
+
+def test_two_uavs_that_chose_the_same_sensor_resolve_it_by_index(artifact):
+    """A teammate's autopilot reports it is flying to this UAV's sensor: the higher index gives
+    the sensor up and decides again; the lower index keeps it."""
+    from planning.fleet import TourTeacher
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
+    kept = {}
+    for me, mate in ((1, 0), (0, 1)):
+        rt = FleetRuntime(art, sc, me, cfg)
+        rt.chooser = TourTeacher()
+        pos = rt.model.start_pos_m.copy()
+        _feed(rt, 0.0, pos)
+        first = rt.decide(0.0, 0)
+        mine = int(rt.driver.layer.target[0, me])
+        assert mine < rt.model.n_sensor
+        rt.on_teammate_target(0.5, mate, first.target_m)      # the teammate flies to the same point
+        _feed(rt, 1.0, pos)
+        second = rt.decide(1.0, 1)
+        kept[me] = (int(rt.driver.layer.target[0, me]) == mine, rt.counters.get("target_conflicts", 0))
+        if me == 1:
+            assert not np.allclose(second.target_m, first.target_m)
+    assert kept == {1: (False, 1), 0: (True, 0)}
