@@ -203,8 +203,9 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--fix-rate", type=float, default=10.0, help="fixes per second (default: %(default)s)")
     p.add_argument("--seeds", type=_int_list, default=[0], help="noise seeds, e.g. 0,1,2")
     p.add_argument("--backend", choices=["auto", "torchscript", "onnxruntime"], default="auto")
-    p.add_argument("--waypoints", choices=["slot", "target"], default="slot",
-                   help="fleet policies: per-slot move waypoints, or the target as one guided waypoint")
+    p.add_argument("--waypoints", choices=["slot", "target"], default="target",
+                   help="fleet policies: the target as one guided waypoint (what flies; default), or per-slot "
+                        "move waypoints (noise-free, equal to evaluate)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)
 

@@ -122,7 +122,10 @@ class FleetDriver:
         self.tour_pos = np.stack([t.tour_pos for t in tours])
         self.tour_len_m = np.array([t.length_m for t in tours])
         self.entry_sensor = np.stack([t.entries for t in tours]).astype(np.int64)
-        self.layer.reset(np.stack([t.goal_m for t in tours]))
+        S = self.S
+        self.layer.reset(np.stack([t.goal_m for t in tours]),
+                         np.stack([np.full((S, 2), np.nan) if t.via_m is None else t.via_m for t in tours]),
+                         np.stack([np.full(S, -1) if t.via_from is None else t.via_from for t in tours]))
         self.chooser = chooser
         chooser.reset(self)
 
@@ -180,6 +183,8 @@ class FleetTour:
     goal_m: np.ndarray       # (S, 2) the point each sensor is flown at (inside its disc)
     entries: np.ndarray      # (U,) the sensor each UAV joins the tour at
     source: str = ""         # which candidate it is
+    via_m: np.ndarray | None = None      # (S, 2) point in the charging area flown through to reach a sensor, NaN: none
+    via_from: np.ndarray | None = None   # (S,) the predecessor sensor the via point applies after
 
 
 _TOUR_CACHE: dict[bytes, FleetTour] = {}
@@ -261,12 +266,41 @@ def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: Ta
     goal = np.where(missing[:, None], sensor_pos_m, pts[first])
     entry_arc = np.array([arc[int(np.argmin(np.linalg.norm(pts - e, axis=1)))] for e in plan.entries_m]) / L
     entries = np.array([int(np.argmin((frac - a) % 1.0)) for a in entry_arc], dtype=np.int64)
-    tours = [FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})")]
+    via, via_from = _charging_vias(model, cfg, pts, first[order], order, goal)
+    tours = [FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", via, via_from)]
     if not top:
         return tours[0]
     for k, e in enumerate(_entry_sensors(model, order, goal, sensor_pos_m, start_pos_m, top)):
-        tours.append(FleetTour(frac, float(L), goal, e, f"cycle plan ({plan.variant}), entries {k}"))
+        tours.append(FleetTour(frac, float(L), goal, e, f"cycle plan ({plan.variant}), entries {k}", via, via_from))
     return tours
+
+
+def _charging_vias(model, cfg: TargetConfig, pts: np.ndarray, first: np.ndarray, order: np.ndarray,
+                   goal_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the plan's cycle dips into the charging area between two consecutive sensors (a
+    rosette's portal) and the straight leg between their touch points does not: the cycle's point
+    deepest in the area becomes a via point of the second sensor. Without them the target-level
+    flight cuts the portals off and charges less than the plan it follows."""
+    from .safety import EnergyGuard
+    guard = EnergyGuard(cfg.guard, model)
+    site = guard.site_xy
+    depth = np.min(np.linalg.norm(pts[:, None, :] - site[None], axis=-1), axis=-1)      # (M,) to the nearest site
+    S, M = len(order), len(pts)
+    via = np.full((S, 2), np.nan)
+    via_from = np.full(S, -1, dtype=np.int64)
+    for k in range(S):
+        p, s = order[k - 1], order[k]
+        lo, hi = int(first[k - 1]), int(first[k])
+        idx = np.arange(lo, hi + (M if hi < lo else 0) + 1) % M
+        j = idx[int(np.argmin(depth[idx]))]
+        if depth[j] > guard.home_r:
+            continue
+        a, b = goal_m[p], goal_m[s]
+        t = np.linspace(0.0, 1.0, 33)[:, None]
+        if guard.inside_home(a + t * (b - a)).any():
+            continue                       # the straight leg passes through the area anyway
+        via[s], via_from[s] = pts[j], p
+    return via, via_from
 
 
 def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour:

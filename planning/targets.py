@@ -9,8 +9,8 @@ else, when the target is no longer allowed, or after `max_slots`.
 
 The energy guard (`planning.safety.EnergyGuard`) is part of the rule, not of the policy: a UAV
 whose battery only covers the way home plus the reserve is sent home; at home it may pick among
-the sensors inside the charging area (or stay), until recharged. Sensors it could not reach and
-still get home from are masked out. Everything here is numpy over (B, U) batches; the batched
+the sensors inside the charging area (or stay), until recharged. With `afford = "trip"` sensors it
+could not reach and still get home from are masked out as well. Everything here is numpy over (B, U) batches; the batched
 env's wrapper, the evaluation and the policy runtime (with B = 1) run the same code.
 """
 
@@ -47,6 +47,11 @@ class TargetConfig:
     "best" (of those two, the TSPN one also flown the other way round, each with several entry
     choices, the one on which the tour teacher flies best in the model; a few seconds more)."""
     tour_entries: int = 3
+    afford: str = "guard"
+    """Which sensors a UAV with energy to spare may choose: "guard" (any; the guard cuts in when
+    the spare is gone, mid-leg if need be, as it does for `heuristic:cycle`) or "trip" (only those
+    it can fly to and still get home from: fewer aborted legs, but UAVs go home early, which
+    costs more than it saves at eta_le = 0.10)."""
     """"best": entry choices (the join formula's best) tried on each candidate tour."""
     tour_runs: int = 2
     """LKH runs per ordering of the shared tour (more: a few metres shorter, slower resets)."""
@@ -70,6 +75,8 @@ class TargetConfig:
             raise ValueError(f"targets.arrive_margin_m = {self.arrive_margin_m}: must lie in [0, 30) m")
         if self.tour not in ("tspn", "cycle", "best"):
             raise ValueError(f"targets.tour = {self.tour!r}: choose tspn, cycle or best")
+        if self.afford not in ("guard", "trip"):
+            raise ValueError(f"targets.afford = {self.afford!r}: choose guard or trip")
         if not 1 <= self.tour_entries <= 20:
             raise ValueError(f"targets.tour_entries = {self.tour_entries}: must lie in [1, 20]")
         if not (1 <= self.tour_runs <= 50 and 1 <= self.tour_rounds <= 10):
@@ -109,13 +116,21 @@ class TargetLayer:
         self.slot_s = sc.time.slot_s
         self.reset()
 
-    def reset(self, goal_m: np.ndarray | None = None) -> None:
+    def reset(self, goal_m: np.ndarray | None = None, via_m: np.ndarray | None = None,
+              via_from: np.ndarray | None = None) -> None:
         """New episode. `goal_m` (B, S, 2): the point flown at for each sensor target (a touch point
-        inside its collection disc); default the sensor itself."""
+        inside its collection disc); default the sensor itself. `via_m` (B, S, 2), NaN for none: a
+        point inside the charging area flown through on the way to that sensor when coming from
+        sensor `via_from` (B, S) (its predecessor on a tour that dips into the charging area there)."""
         B, U = self.B, self.U
-        if goal_m is not None and np.shape(goal_m) != (B, self.S, 2):
-            raise ValueError(f"goal_m has shape {np.shape(goal_m)}, expected ({B}, {self.S}, 2)")
+        for name, arr, shape in (("goal_m", goal_m, (B, self.S, 2)), ("via_m", via_m, (B, self.S, 2)),
+                                 ("via_from", via_from, (B, self.S))):
+            if arr is not None and np.shape(arr) != shape:
+                raise ValueError(f"{name} has shape {np.shape(arr)}, expected {shape}")
         self.goal_m = None if goal_m is None else np.asarray(goal_m, dtype=np.float64)
+        self.via_m = np.full((B, self.S, 2), np.nan) if via_m is None else np.asarray(via_m, dtype=np.float64)
+        self.via_from = np.full((B, self.S), -1, dtype=np.int64) if via_from is None else np.asarray(via_from)
+        self.via_active = np.zeros((B, U), dtype=bool)        # flying through the target's via point
         self.target = np.full((B, U), -1, dtype=np.int64)     # -1: none yet
         self.since = np.zeros((B, U), dtype=np.int64)         # slots on the current target
         self.charging = np.zeros((B, U), dtype=bool)          # the guard holds the UAV
@@ -133,16 +148,18 @@ class TargetLayer:
                 sensor_ok: np.ndarray) -> np.ndarray:
         """(B, U, S + 1) bool: the targets each UAV may choose now (the guard's mask).
 
-        Normal: operational sensors out of reach that it can fly to and still get home from, and the
-        charging area.
+        Normal: operational sensors out of reach (with `afford = "trip"`: that it can fly to and
+        still get home from), and the charging area.
         Charging (guard engaged): operational sensors inside the charging area, and the area."""
         g = self.guard
         dist_m = np.linalg.norm(sensor_pos_m[:, None, :, :] - pos_m[:, :, None, :], axis=-1)
-        trip_m = dist_m - self.reach_m
-        trip_j = np.maximum(trip_m, 0.0) * g.j_per_m * 1.082
-        home_j = g.home_cost_j(sensor_pos_m)[:, None, :]                       # (B, 1, S)
         ok = sensor_ok[:, None, :] & (dist_m > self.reach_m)     # a sensor in reach is served anyway
-        normal = ok & (trip_j + home_j <= (energy_j[..., None] - 2 * g.step_j - g.reserve_j))
+        if self.cfg.afford == "trip":
+            trip_j = np.maximum(dist_m - self.reach_m, 0.0) * g.j_per_m * 1.082
+            home_j = g.home_cost_j(sensor_pos_m)[:, None, :]                       # (B, 1, S)
+            normal = ok & (trip_j + home_j <= (energy_j[..., None] - 2 * g.step_j - g.reserve_j))
+        else:
+            normal = ok & (g.spare_j(pos_m, energy_j) > 0.0)[..., None]
         inside = ok & g.inside_home(sensor_pos_m)[:, None, :]
         sensors = np.where(self.charging[..., None], inside, normal)
         return np.concatenate([sensors, np.ones(sensors.shape[:2] + (1,), dtype=bool)], axis=-1)
@@ -195,6 +212,11 @@ class TargetLayer:
         self.target = np.where(decide, chosen, self.target)
         self.since = np.where(decide, 0, self.since)
         self.decisions += int(decide.sum())
+        ci = np.clip(chosen, 0, self.S - 1)
+        has_via = np.isfinite(np.take_along_axis(self.via_m[..., 0], ci, axis=1))
+        from_pred = np.take_along_axis(self.via_from, ci, axis=1) == self.last_sensor
+        self.via_active = np.where(decide, (chosen < self.S) & has_via & from_pred & (self.last_sensor >= 0),
+                                   self.via_active)
 
     def goals(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray) -> np.ndarray:
         """(B, U, 2) the point each UAV flies at: its target sensor, or the nearest site."""
@@ -204,9 +226,21 @@ class TargetLayer:
         tpos = np.take_along_axis(pts, ti[..., None].repeat(2, -1), axis=1)
         return np.where(((t >= 0) & (t < self.S))[..., None], tpos, self.home_point(pos_m))
 
+    def flight_goals(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray) -> np.ndarray:
+        """(B, U, 2) the point each UAV flies at now: its via point until it is there, then `goals`.
+        Call once per slot (it retires the via points reached)."""
+        goal = self.goals(pos_m, sensor_pos_m)
+        if not self.via_active.any():
+            return goal
+        ti = np.clip(self.target, 0, self.S - 1)
+        via = np.take_along_axis(self.via_m, ti[..., None].repeat(2, -1), axis=1)
+        self.via_active &= np.linalg.norm(np.nan_to_num(via) - pos_m, axis=-1) > 2.0 * self.step_m
+        return np.where(self.via_active[..., None], via, goal)
+
     def moves(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray, slot: np.ndarray) -> np.ndarray:
         """(B, U) compass moves of this slot; every UAV's target is set (call after set_targets)."""
-        goal = self.goals(pos_m, sensor_pos_m)
+        goal = self.flight_goals(pos_m, sensor_pos_m)
+        self.flight_goal = goal            # what a runtime sends as its guided waypoint
         act = steer(pos_m, goal, self.step_m, self.center, self.R)
         # inside the charging area with the area as target: shuttle N / S (cruise draws less than hover)
         stay = (self.target == self.charge) & self.guard.inside_home(pos_m)

@@ -137,7 +137,7 @@ class FleetRuntime(PolicyRuntime):
         t = int(L.target[0, self.uav])
         if self.cfg.waypoints == "target" and (t < L.S or not L.guard.inside_home(here[0, 0])):
             # the target itself: its touch point, or the LBD site while outside the charging area
-            goal = L.goals(self.fleet_pos, self.layout_m)[0, self.uav].copy()
+            goal = L.flight_goal[0, self.uav].copy()
             return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, "policy")
         target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
         if refused[0, 0]:

@@ -277,7 +277,8 @@ class FleetTrainer:
 def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s: float | None = None,
         log=print, init=None) -> FleetTrainer:
     """`lbdsil fleet-train`: train into run directory `out` (log.jsonl, config.json, checkpoint.pt
-    every 10 iterations and at the end). `init`: a fleet checkpoint to start PPO from (imitation
+    every 10 iterations and at the end, snapshots/itNNN.pt of every 10th iteration to evaluate the
+    learning curve on held-out layouts). `init`: a fleet checkpoint to start PPO from (imitation
     is skipped)."""
     import json
     from pathlib import Path
@@ -305,6 +306,7 @@ def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s:
             f.write(json.dumps(row) + "\n")
             if row["iteration"] % 10 == 9:
                 trainer.save(out / "checkpoint.pt")
+                trainer.save(out / "snapshots" / f"it{row['iteration'] + 1:03d}.pt")    # the learning curve
             log(row)
         trainer.train(log=write, time_budget_s=time_budget_s)
     trainer.save(out / "checkpoint.pt")

@@ -75,7 +75,8 @@ def test_bench_world_json_shape(capsys):
 
 @pytest.mark.parametrize("policy", ["policies/fleet_mappo_tm.lbdpolicy", "policies/paper_mappo_tm.lbdpolicy"])
 def test_closed_loop_of_the_shipped_policies_equals_their_evaluation(capsys, policy):
-    args = ["--policy", policy] if "paper" in policy else []        # the fleet policy is the default
+    # the fleet policy is the default; per-slot waypoints are what the env models
+    args = ["--policy", policy] if "paper" in policy else ["--waypoints", "slot"]
     assert main(["closed-loop", "--fix-rate", "1", "--json", *args]) == 0
     report = json.loads(capsys.readouterr().out)
     assert main(["evaluate", "--policy", policy, "--episodes", "1", "--json", "--no-bound"]) == 0

@@ -118,3 +118,38 @@ def test_the_cycle_planners_tour_serves_every_sensor_and_comes_from_its_plan():
     assert res.info["dead"].sum() == 0 and res.info["peak_aoi_s"][0] < 600
     with pytest.raises(ValueError, match="targets.tour"):
         TargetConfig(tour="scenic").validate()
+
+
+def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
+    """tour = "best" picks among the cycle plan's tour and the TSPN tour (both ways, several
+    entries); flown on their own, neither "cycle" nor "tspn" beats it, and it is reproducible."""
+    from planning.fleet import fleet_tour
+    from planning.targets import TargetConfig
+    sc = make_scenario("sensors.layout_seed=7", "sensors.count=30", "uav.count=3",
+                       "uav.start_positions_m=[[2,0],[-1,1.7],[-1,-1.7]]")
+
+    def fly(tour: str) -> tuple[int, float]:
+        env = BatchedEnv(sc, 1)
+        res = env.reset(0)
+        d = FleetDriver(env.model, 1, TargetConfig(tour=tour))
+        d.reset(env.world.sensor_pos_m, TourTeacher(), env.world.uav_pos_m)
+        while not res.done.all():
+            w = env.world
+            ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+            res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
+                                  w.sensor_age_s, ok))
+        return int(res.info["dead"].sum()), float(res.info["peak_aoi_s"][0])
+
+    best, cycle, tspn = fly("best"), fly("cycle"), fly("tspn")
+    assert best[0] == 0 and best <= cycle and best <= tspn
+    model = WorldModel.from_scenario(sc)
+    cfg = TargetConfig(tour="best")
+    t = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
+    import planning.fleet
+    planning.fleet._TOUR_CACHE.clear()          # planned afresh (a runtime in another process)
+    again = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
+    np.testing.assert_array_equal(t.tour_pos, again.tour_pos)
+    np.testing.assert_array_equal(t.entries, again.entries)
+    assert t.source
+    with pytest.raises(ValueError, match="targets.tour_entries"):
+        TargetConfig(tour_entries=0).validate()

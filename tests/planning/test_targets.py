@@ -27,11 +27,11 @@ def test_steer_never_leaves_the_flight_area():
     assert np.hypot(*q) <= 500.0
 
 
-def _layer(*overrides, num_envs=1):
+def _layer(*overrides, num_envs=1, cfg=TargetConfig()):
     sc = make_scenario("sensors.count=3", "observation.max_sensors=3", "observation.stale_sensors=3",
                        "uav.count=2", "uav.start_positions_m=[[1.0, 0.0], [-1.0, 0.0]]", *overrides)
     model = WorldModel.from_scenario(sc)
-    return TargetLayer(model, num_envs), model
+    return TargetLayer(model, num_envs, cfg), model
 
 
 def test_guard_is_one_rule_for_the_planner_and_the_fleet():
@@ -51,7 +51,7 @@ def test_guard_is_one_rule_for_the_planner_and_the_fleet():
 
 
 def test_allowed_masks_sensors_beyond_the_battery_and_sensors_already_in_reach():
-    layer, model = _layer()
+    layer, model = _layer(cfg=TargetConfig(afford="trip"))
     sensors = np.array([[[30.0, 0.0], [200.0, 0.0], [-460.0, 0.0]]])
     pos = np.array([[[0.0, 0.0], [0.0, 100.0]]])
     cap = model.scenario.uav.capacity_j
@@ -62,6 +62,15 @@ def test_allowed_masks_sensors_beyond_the_battery_and_sensors_already_in_reach()
     allowed = layer.allowed(pos, energy, sensors, np.ones((1, 3), dtype=bool))
     assert allowed[0, 0].tolist() == [False, True, False, True]
     assert allowed[0, 1].tolist() == [True, True, True, True]
+    # the default ("guard"): any sensor out of reach while the guard has energy to spare
+    guard, _ = _layer()
+    assert guard.allowed(pos, energy, sensors, np.ones((1, 3), dtype=bool))[0, 0].tolist() == [False, True, True, True]
+    spare = g.spare_j(pos[0, 0], energy[0, 0])
+    broke = np.array([[energy[0, 0] - spare + 1.0, energy[0, 0] - spare - 1.0]])    # 1 J above / below
+    got = guard.allowed(np.array([[[0.0, 0.0], [0.0, 0.0]]]), broke, sensors, np.ones((1, 3), dtype=bool))
+    assert got[0, 0].tolist() == [False, True, True, True] and got[0, 1].tolist() == [False, False, False, True]
+    with pytest.raises(ValueError, match="targets.afford"):
+        TargetConfig(afford="maybe").validate()
 
 
 def test_a_uav_decides_on_arrival_and_the_guard_sends_a_low_uav_home():
