@@ -392,12 +392,21 @@ def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, po
 def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
                cfg: CycleConfig = CycleConfig()) -> FleetPlan:
     """The best candidate plan for one layout, chosen by flying each in the deterministic model."""
+    plan = plan_candidates(scenario, sensor_pos_m, start_pos_m, cfg)[0]
+    if plan.simulated_deaths > 0:
+        raise InfeasiblePlan(_energy_message(WorldModel.from_scenario(scenario), plan))
+    return plan
+
+
+def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
+                    cfg: CycleConfig = CycleConfig()) -> list[FleetPlan]:
+    """The `simulate_top` candidate plans flown in the deterministic model, best (fewest deaths,
+    then lowest peak) first."""
     cfg.validate()
     model = WorldModel.from_scenario(scenario)
     sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
     start = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     check_feasible(model, sensor_pos_m)
-    best = None
     cycles = [(margin, f"free, {gates} charging gates", build_cycle(model, sensor_pos_m, margin, cfg, gates))
               for margin, gates in itertools.product(cfg.margins_m, cfg.gates)]
     U = len(start)
@@ -420,17 +429,12 @@ def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.nda
         s, e, per_uav = refine_entries(score, per_uav, len(table[0]))
         refined.append((s, -e, margin, name, cycle, table, per_uav))
     refined.sort(key=lambda r: r[:2])
+    flown = []
     for _, _, margin, name, cycle, table, per_uav in refined[: cfg.simulate_top]:
         plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin, name)
         peak, deaths = simulate(plan, scenario, sensor_pos_m, start, cfg)
-        plan = dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths)
-        key = (deaths, peak)
-        if best is None or key < best[0]:
-            best = (key, plan)
-    plan = best[1]
-    if plan.simulated_deaths > 0:
-        raise InfeasiblePlan(_energy_message(model, plan))
-    return plan
+        flown.append(dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths))
+    return sorted(flown, key=lambda p: (p.simulated_deaths, p.simulated_peak_s))     # stable: ties keep rank
 
 
 def _energy_message(model: WorldModel, plan: FleetPlan) -> str:

@@ -241,16 +241,33 @@ def _tspn_tours(model, sensor_pos_m, start_pos_m, cfg: TargetConfig, top: int, b
 
 
 def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig,
-               top: int = 0) -> list[FleetTour] | None:
+               top: int = 0) -> FleetTour | list[FleetTour] | None:
     """The tour of `heuristic:cycle`'s plan: each sensor at the first point of the plan's cycle
     inside its disc (shrunk by the margin), in that order; each UAV's entry is the first sensor
-    after its entry point (with `top`, the list: that and the join formula's `top` entry choices).
-    None if no plan is feasible."""
-    from .cycle import InfeasiblePlan, _arc_table, plan_fleet
+    after its entry point. With `top`, the list of such tours of every plan the planner flew, each
+    also with the join formula's `top` entry choices. None if no plan is feasible."""
+    from .cycle import InfeasiblePlan, plan_candidates, plan_fleet
     try:
-        plan = plan_fleet(model.scenario, sensor_pos_m, start_pos_m)
+        plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m) if top else \
+            [plan_fleet(model.scenario, sensor_pos_m, start_pos_m)]
     except InfeasiblePlan:
         return None
+    tours = []
+    for plan in plans:
+        if plan.simulated_deaths > 0:
+            continue
+        tour, order = _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg)
+        tours.append(tour)
+        for k, e in enumerate(_entry_sensors(model, order, tour.goal_m, sensor_pos_m, start_pos_m, top)
+                              if top else []):
+            tours.append(dataclasses.replace(tour, entries=e, source=f"{tour.source}, entries {k}"))
+    if not tours:
+        return None
+    return tours if top else tours[0]
+
+
+def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> tuple[FleetTour, np.ndarray]:
+    from .cycle import _arc_table
     arc, pts, _, L = _arc_table(plan.cycle_m, 1.0)
     reach = max(model.comm_range_m - cfg.touch_margin_m + 0.5, 0.5)
     inside = np.linalg.norm(pts[:, None, :] - sensor_pos_m[None], axis=-1) <= reach       # (M, S)
@@ -267,12 +284,7 @@ def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: Ta
     entry_arc = np.array([arc[int(np.argmin(np.linalg.norm(pts - e, axis=1)))] for e in plan.entries_m]) / L
     entries = np.array([int(np.argmin((frac - a) % 1.0)) for a in entry_arc], dtype=np.int64)
     via, via_from = _charging_vias(model, cfg, pts, first[order], order, goal)
-    tours = [FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", via, via_from)]
-    if not top:
-        return tours[0]
-    for k, e in enumerate(_entry_sensors(model, order, goal, sensor_pos_m, start_pos_m, top)):
-        tours.append(FleetTour(frac, float(L), goal, e, f"cycle plan ({plan.variant}), entries {k}", via, via_from))
-    return tours
+    return FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", via, via_from), order
 
 
 def _charging_vias(model, cfg: TargetConfig, pts: np.ndarray, first: np.ndarray, order: np.ndarray,
@@ -308,17 +320,16 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
     formula's best entries) on which the tour teacher, flown in the deterministic model, loses
     no UAV and has the lowest peak AoI: the network imitates that teacher, so the tour that suits
     the teacher suits it. All candidates fly at once, one env copy each."""
-    import dataclasses as dc
     from world_model import BatchedEnv
     cands = _plan_tour(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries) or []
     cands += _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, both_ways=True)
     sc = model.scenario
-    sc = dc.replace(sc, sensors=dc.replace(sc.sensors, positions_m=tuple(map(tuple, sensor_pos_m.tolist())),
+    sc = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, positions_m=tuple(map(tuple, sensor_pos_m.tolist())),
                                            layout="fixed"),
-                    uav=dc.replace(sc.uav, start_positions_m=tuple(map(tuple, start_pos_m.tolist()))))
+                    uav=dataclasses.replace(sc.uav, start_positions_m=tuple(map(tuple, start_pos_m.tolist()))))
     env = BatchedEnv(sc, len(cands))
     res = env.reset(0)
-    driver = FleetDriver(env.model, len(cands), dc.replace(cfg, tour="tspn"))
+    driver = FleetDriver(env.model, len(cands), dataclasses.replace(cfg, tour="tspn"))
     driver.reset_tours(cands, TourTeacher())
     while not res.done.all():
         w = env.world
@@ -349,7 +360,8 @@ class TourTeacher:
                 same = decide[:, u] & decide[:, v] & (pick[:, u] == pick[:, v]) & (pick[:, u] < S)
                 if same.any():
                     r = rank[:, u].copy()
-                    r[np.arange(driver.B), pick[:, v]] = 2.0
+                    rows = np.flatnonzero(same)
+                    r[rows, pick[rows, v]] = 2.0
                     nxt = np.where(r.min(-1) < 1.0, np.argmin(r, -1), S)
                     pick[:, u] = np.where(same, nxt, pick[:, u])
         chosen_ok = np.take_along_axis(ok, np.minimum(pick, S - 1)[..., None], -1)[..., 0]

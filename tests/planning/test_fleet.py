@@ -153,3 +153,20 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
     assert t.source
     with pytest.raises(ValueError, match="targets.tour_entries"):
         TargetConfig(tour_entries=0).validate()
+
+
+def test_teacher_separates_same_slot_choices_when_another_env_charges():
+    """Env 0: both UAVs would take sensor 1, the second takes the next one; env 1: UAV 0 has no
+    open sensor (charging area, index S) while UAV 1 picks sensor 0."""
+    from types import SimpleNamespace
+    from world_model.entities import SENSOR_FEATURES
+    S = 3
+    sensors = np.zeros((2, 2, S, len(SENSOR_FEATURES)), dtype=np.float32)
+    rank = SENSOR_FEATURES.index("tour_rank")
+    sensors[0, :, :, rank] = [0.1, 0.0, 0.2]
+    sensors[1, 0, :, rank] = 1.0
+    sensors[1, 1, :, rank] = [0.0, 0.1, 1.0]
+    driver = SimpleNamespace(B=2, U=2, S=S)
+    pick = TourTeacher().choose(driver, {"sensors": sensors}, np.ones((2, 2, S + 1), dtype=bool),
+                                np.ones((2, 2), dtype=bool))
+    assert pick.tolist() == [[1, 0], [S, 0]]
