@@ -107,3 +107,34 @@ def test_target_config_names_bad_fields():
         TargetConfig(max_slots=0).validate()
     with pytest.raises(ValueError, match="guard.resume_fraction"):
         TargetConfig(guard=EnergyGuardConfig(resume_fraction=0.01)).validate()
+
+
+def test_a_via_point_is_flown_through_only_when_coming_from_its_predecessor():
+    """Sensor 1 has a via point (after sensor 0): a UAV coming from sensor 0 flies through it and
+    then on to sensor 1; a UAV coming from elsewhere flies straight."""
+    layer, model = _layer()
+    sensors = np.array([[[300.0, 0.0], [0.0, 300.0], [-300.0, 0.0]]])
+    via = np.full((1, 3, 2), np.nan)
+    via[0, 1] = [20.0, 20.0]
+    via_from = np.array([[-1, 0, -1]])
+    layer.reset(sensors.copy(), via, via_from)
+    layer.last_sensor[0] = [0, 2]
+    pos = np.array([[[290.0, 0.0], [-290.0, 0.0]]])
+    layer.set_targets(np.ones((1, 2), dtype=bool), np.array([[1, 1]]))
+    assert layer.via_active[0].tolist() == [True, False]
+    goal = layer.flight_goals(pos, sensors)
+    np.testing.assert_allclose(goal[0, 0], [20.0, 20.0])
+    np.testing.assert_allclose(goal[0, 1], sensors[0, 1])
+    track = [pos[0, 0].copy()]
+    for _ in range(200):
+        mv = layer.moves(pos, sensors, np.zeros(1, dtype=np.int64))
+        pos = pos + model.step_m * MOVES[mv]
+        track.append(pos[0, 0].copy())
+        if np.hypot(*(pos[0, 0] - sensors[0, 1])) < model.step_m:
+            break
+    track = np.array(track)
+    # UAV 0 passed within two steps of the via point, then reached sensor 1
+    assert np.min(np.hypot(*(track - [20.0, 20.0]).T)) <= 2 * model.step_m + 1e-9
+    assert np.hypot(*(track[-1] - sensors[0, 1])) < model.step_m and not layer.via_active[0, 0]
+    with pytest.raises(ValueError, match="via_m has shape"):
+        layer.reset(sensors.copy(), np.zeros((1, 2, 2)))
