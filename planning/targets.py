@@ -189,12 +189,16 @@ class TargetLayer:
         t_age = np.take_along_axis(sensor_age_s, ti, axis=1)
         served = is_sensor & (t_age <= 0.0)
         self.in_reach = np.where(reached_s, self.in_reach + 1, 0)
+        waiting = np.zeros_like(reached_s)
         if confirm_served:
             since_chosen = t_age < self.since * self.slot_s
-            reached_s = reached_s & (since_chosen | (self.in_reach >= CONFIRM_SLOTS))
+            confirmed = since_chosen | (self.in_reach >= CONFIRM_SLOTS)
+            waiting = reached_s & ~confirmed     # in reach, data not in yet: keep the target
+            reached_s = reached_s & confirmed
         home = self.guard.inside_home(pos_m)
         at_charge = (t == self.charge) & home & (self.since >= np.where(was, 1, self.cfg.stay_slots))
-        not_allowed = has & ~np.take_along_axis(allowed, np.where(has, t, 0)[..., None], axis=-1)[..., 0]
+        # (a sensor in reach is not allowed as a new target; the one being waited for stays)
+        not_allowed = has & ~waiting & ~np.take_along_axis(allowed, np.where(has, t, 0)[..., None], axis=-1)[..., 0]
         decide = ~has | reached_s | served | at_charge | not_allowed | (self.since >= self.cfg.max_slots) \
             | (self.charging != was)
         sent_home = self.charging & ~home

@@ -272,9 +272,12 @@ class CyclePlanner:
 
 def TourTargets():
     """`heuristic:tour-targets`: the fleet policy's imitation teacher (`planning.fleet.TourTeacher`)
-    flown through the same target-level driver as the learned fleet policy."""
+    flown through the same target-level driver as the learned fleet policy, on the tour the
+    shipped artifact flies (`targets.tour = best`; it trains on the TSPN tour)."""
+    from planning.targets import TargetConfig
+
     from .fleet import teacher_policy
-    p = teacher_policy()
+    p = teacher_policy(TargetConfig(tour="best"))
     p.name = "heuristic:tour-targets"
     return p
 

@@ -74,8 +74,9 @@ def test_the_guard_keeps_every_uav_alive_at_low_laser_efficiency(overrides, serv
 
 def test_teacher_policy_runs_in_evaluate_like_any_controller():
     sc = make_scenario("sensors.layout_seed=101")
-    a = evaluate(teacher_policy(), sc, episodes=2)
-    b = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)
+    from planning.targets import TargetConfig
+    a = evaluate(teacher_policy(TargetConfig(tour="best")), sc, episodes=2)
+    b = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)     # the shipped tour
     assert a["peak_aoi_s"]["per_episode"][0] == a["peak_aoi_s"]["per_episode"][1] == b["peak_aoi_s"]["mean"]
 
 

@@ -138,3 +138,42 @@ def test_a_via_point_is_flown_through_only_when_coming_from_its_predecessor():
     assert np.hypot(*(track[-1] - sensors[0, 1])) < model.step_m and not layer.via_active[0, 0]
     with pytest.raises(ValueError, match="via_m has shape"):
         layer.reset(sensors.copy(), np.zeros((1, 2, 2)))
+
+
+def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_data_in():
+    from planning.targets import CONFIRM_SLOTS
+    sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])
+    ok = np.ones((1, 3), dtype=bool)
+    alive = np.ones((1, 2), dtype=bool)
+    out = {}
+    for confirm in (False, True):
+        layer, model = _layer()
+        energy = np.full((1, 2), model.scenario.uav.capacity_j)
+        far = np.array([[[0.0, 0.0], [0.0, 100.0]]])
+        decide, _ = layer.decide_mask(far, energy, alive, sensors, np.full((1, 3), 50.0), ok, confirm_served=confirm)
+        layer.set_targets(decide, np.array([[0, 2]]))
+        layer.moves(far, sensors, np.zeros(1, dtype=np.int64))
+        near = np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]])      # UAV 0 just inside
+        stale = np.full((1, 3), 50.0)                                               # not served yet
+        slots = []
+        for k in range(CONFIRM_SLOTS + 2):
+            decide, _ = layer.decide_mask(near, energy, alive, sensors, stale, ok, confirm_served=confirm)
+            slots.append(bool(decide[0, 0]))
+            if decide[0, 0]:
+                break
+            layer.moves(near, sensors, np.zeros(1, dtype=np.int64))
+        out[confirm] = slots
+    assert out[False] == [True]                                   # the model's rule: in reach is reached
+    assert out[True] == [False] * (CONFIRM_SLOTS - 1) + [True]    # waits, then gives up waiting
+    # and with the table showing the sensor served since it was chosen, it moves on at once
+    layer, model = _layer()
+    energy = np.full((1, 2), model.scenario.uav.capacity_j)
+    decide, _ = layer.decide_mask(np.array([[[0.0, 0.0], [0.0, 100.0]]]), energy, alive, sensors,
+                                  np.full((1, 3), 50.0), ok, confirm_served=True)
+    layer.set_targets(decide, np.array([[0, 2]]))
+    for _ in range(3):
+        layer.moves(np.array([[[0.0, 0.0], [0.0, 100.0]]]), sensors, np.zeros(1, dtype=np.int64))
+    fresh = np.array([[1.0, 50.0, 50.0]])                         # served one second ago
+    decide, _ = layer.decide_mask(np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]]), energy, alive,
+                                  sensors, fresh, ok, confirm_served=True)
+    assert decide[0, 0] and layer.last_sensor[0, 0] == 0
