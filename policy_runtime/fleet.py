@@ -111,8 +111,10 @@ class FleetRuntime(PolicyRuntime):
         self.fleet_pos[0, u] = pos
         self.fleet_energy[0, u] = self.est.energy_j(t_s)
         self.fleet_alive[0, u] = True
-        age = self.sensor_age + (t_s - self.sensor_age_t)[None]
-        ok = self.sensor_ok & self.sensor_seen[None]
+        age = self.sensor_age + (t_s - self.sensor_age_t)[None]      # never heard of: the time since t = 0
+        # a sensor not heard from yet (its first beacons lost) is on the mission's layout all the
+        # same: it counts as operational, or the UAV whose entry it is would skip it for a lap
+        ok = np.where(self.sensor_seen[None], self.sensor_ok, True)
         return age, ok
 
     def _choose(self, t_s: float, slot: int) -> Command:
