@@ -446,13 +446,17 @@ def _energy_message(model: WorldModel, plan: FleetPlan) -> str:
             f"battery {sc.uav.capacity_j:g} J starting at {sc.uav.initial_energy_fraction:.0%})")
 
 
+def pinned_scenario(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray) -> Scenario:
+    """`scenario` with this sensor layout and these start positions fixed (to fly a plan on them)."""
+    return dataclasses.replace(scenario, sensors=dataclasses.replace(
+        scenario.sensors, positions_m=tuple(map(tuple, np.asarray(sensor_pos_m).tolist())), layout="fixed"),
+        uav=dataclasses.replace(scenario.uav, start_positions_m=tuple(map(tuple, np.asarray(start_pos_m).tolist()))))
+
+
 def simulate(plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray,
              cfg: CycleConfig) -> tuple[float, int]:
     """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs)."""
-    sc = dataclasses.replace(scenario, sensors=dataclasses.replace(
-        scenario.sensors, positions_m=tuple(map(tuple, sensor_pos_m.tolist())), layout="fixed"),
-        uav=dataclasses.replace(scenario.uav, start_positions_m=tuple(map(tuple, start_pos_m.tolist()))))
-    env = BatchedEnv(sc, 1)
+    env = BatchedEnv(pinned_scenario(scenario, sensor_pos_m, start_pos_m), 1)
     res = env.reset(0)
     ctl = FleetController(plan, env.model, start_pos_m, cfg)
     U = env.n_uav

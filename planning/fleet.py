@@ -200,8 +200,8 @@ def fleet_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: Ta
            + repr(cfg).encode())
     if key not in _TOUR_CACHE:
         if cfg.tour == "cycle":
-            tour = _plan_tour(model, sensor_pos_m, start_pos_m, cfg) \
-                or _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1)[0]   # no feasible plan
+            tour = (_plan_tours(model, sensor_pos_m, start_pos_m, cfg)        # no feasible plan: TSPN
+                    or _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1))[0]
         else:
             tour = _best_tour(model, sensor_pos_m, start_pos_m, cfg)
         if len(_TOUR_CACHE) >= _TOUR_CACHE_SIZE:
@@ -240,20 +240,19 @@ def _tspn_tours(model, sensor_pos_m, start_pos_m, cfg: TargetConfig, top: int, b
     return out
 
 
-def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig,
-               top: int = 0) -> FleetTour | list[FleetTour] | None:
+def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig,
+                top: int = 0) -> list[FleetTour]:
     """The tour of `heuristic:cycle`'s plan: each sensor at the first point of the plan's cycle
     inside its disc (shrunk by the margin), in that order; each UAV's entry is the first sensor
-    after its entry point. With `top`, the list of such tours of every plan the planner flew, each
-    also with the join formula's `top` entry choices. None if no plan is feasible."""
-    from .cycle import InfeasiblePlan, plan_candidates, plan_fleet
+    after its entry point. With `top`, the tours of every plan the planner flew, each also with
+    the join formula's `top` entry choices. Empty if no plan is feasible."""
+    from .cycle import InfeasiblePlan, plan_candidates
     try:
-        plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m) if top else \
-            [plan_fleet(model.scenario, sensor_pos_m, start_pos_m)]
+        plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m)
     except InfeasiblePlan:
-        return None
+        return []
     tours = []
-    for plan in plans:
+    for plan in plans if top else plans[:1]:         # best first; a plan that loses a UAV is no tour
         if plan.simulated_deaths > 0:
             continue
         tour, order = _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg)
@@ -261,12 +260,11 @@ def _plan_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: Ta
         for k, e in enumerate(_entry_sensors(model, order, tour.goal_m, sensor_pos_m, start_pos_m, top)
                               if top else []):
             tours.append(dataclasses.replace(tour, entries=e, source=f"{tour.source}, entries {k}"))
-    if not tours:
-        return None
-    return tours if top else tours[0]
+    return tours
 
 
 def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> tuple[FleetTour, np.ndarray]:
+    """One plan's tour (see `_plan_tours`) and its visiting order."""
     from .cycle import _arc_table
     arc, pts, _, L = _arc_table(plan.cycle_m, 1.0)
     reach = max(model.comm_range_m - cfg.touch_margin_m + 0.5, 0.5)
@@ -321,13 +319,11 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
     no UAV and has the lowest peak AoI: the network imitates that teacher, so the tour that suits
     the teacher suits it. All candidates fly at once, one env copy each."""
     from world_model import BatchedEnv
-    cands = _plan_tour(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries) or []
+
+    from .cycle import pinned_scenario
+    cands = _plan_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries)
     cands += _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, both_ways=True)
-    sc = model.scenario
-    sc = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, positions_m=tuple(map(tuple, sensor_pos_m.tolist())),
-                                           layout="fixed"),
-                    uav=dataclasses.replace(sc.uav, start_positions_m=tuple(map(tuple, start_pos_m.tolist()))))
-    env = BatchedEnv(sc, len(cands))
+    env = BatchedEnv(pinned_scenario(model.scenario, sensor_pos_m, start_pos_m), len(cands))
     res = env.reset(0)
     driver = FleetDriver(env.model, len(cands), dataclasses.replace(cfg, tour="tspn"))
     driver.reset_tours(cands, TourTeacher())
