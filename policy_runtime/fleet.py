@@ -39,6 +39,7 @@ class FleetRuntime(PolicyRuntime):
                  cfg: RuntimeConfig = RuntimeConfig()):
         artifact.check(scenario)
         self._init_inputs(scenario, uav_index, cfg)
+        self.counters.update(teammate_targets_adopted=0, target_conflicts=0, teammate_resyncs=0)
         self.artifact = artifact
         backend = "auto" if cfg.backend == "auto" else cfg.backend
         self.chooser = ArtifactChooser(artifact, backend=backend, deterministic=cfg.deterministic, seed=cfg.seed)
@@ -98,12 +99,12 @@ class FleetRuntime(PolicyRuntime):
                 continue
             if L.target[0, v] != new:
                 L.target[0, v], L.since[0, v] = new, 0
-                self.counters["teammate_targets_adopted"] = self.counters.get("teammate_targets_adopted", 0) + 1
+                self.counters["teammate_targets_adopted"] += 1
             if new < L.S and new == L.target[0, self.uav] and v < self.uav:
                 # two UAVs that decided in the same slot from slightly different pictures chose
                 # the same sensor: the lower index keeps it, this one decides again (with it claimed)
                 L.since[0, self.uav] = self.artifact.targets.max_slots
-                self.counters["target_conflicts"] = self.counters.get("target_conflicts", 0) + 1
+                self.counters["target_conflicts"] += 1
 
     def _picture(self, t_s: float):
         pos, _ = self.est.position(t_s)
@@ -163,7 +164,7 @@ class FleetRuntime(PolicyRuntime):
         stuck = self._stuck >= RESYNC_SLOTS
         if stuck.any():
             L.since[0, stuck] = self.artifact.targets.max_slots
-            self.counters["teammate_resyncs"] = self.counters.get("teammate_resyncs", 0) + int(stuck.sum())
+            self.counters["teammate_resyncs"] += int(stuck.sum())
             self._stuck[stuck] = 0
         self._last_d = d
 
