@@ -14,8 +14,8 @@ import time
 import numpy as np
 import zenoh
 
-from sil import dialect
-from sil.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from wire import dialect
+from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig, run
 

@@ -140,7 +140,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from training.fleet import read_fleet_checkpoint
     from training.loading import checkpoint_path
     if read_fleet_checkpoint(checkpoint_path(args.source)) is not None:
-        from training.fleet_export import export_fleet
+        from training.export import export_fleet
         manifest = export_fleet(checkpoint_path(args.source), args.output, tour=args.fleet_tour or None)
         r = manifest["ranges"]
         print(f"{args.output}: fleet policy (entity layout v{manifest['entity_layout']['version']}) for "
@@ -149,7 +149,7 @@ def cmd_export(args: argparse.Namespace) -> int:
               f"tour {manifest['targets']['tour']}; "
               f"TorchScript + ONNX (max |diff| {manifest['onnx']['max_abs_diff']:.1e})")
         return 0
-    from policy_runtime.artifact import export_policy
+    from training.export import export_policy
     manifest = export_policy(args.source, args.output, onnx=args.onnx)
     print(f"{args.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
           f"({manifest['obs_dim']} features), {len(manifest['actions']['names'])} actions, "
@@ -160,7 +160,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from training.evaluate import evaluate
+    from evaluation.evaluate import evaluate
     from training.loading import load_policy
     sc = _scenario(args)
     policy = load_policy(args.policy, sc, deterministic=not args.stochastic)
@@ -203,7 +203,7 @@ def _algo_list(text: str, known: frozenset = frozenset({"mappo-tm", "mappo", "ma
 def cmd_plot(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from training import plot
+    from evaluation import plot
     out = Path(args.output)
     if args.kind == "curves":
         plot.training_curves([Path(p) for p in args.inputs], out)

@@ -32,14 +32,14 @@ def _int_list(text: str) -> list[int]:
 
 
 def _link(args: argparse.Namespace):
-    from sil.link import LinkConfig
+    from wire.link import LinkConfig
     return LinkConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), session=args.session)
 
 
 def cmd_world(args: argparse.Namespace) -> int:
     from sil.world import WorldConfig
     from sil.world_process import WorldProcessConfig, run
-    from world_model.autopilot import AutopilotConfig
+    from sil.autopilot import AutopilotConfig
     autopilot = AutopilotConfig() if args.failsafe is None else AutopilotConfig(failsafe_fraction=args.failsafe)
     cfg = WorldProcessConfig(scenario=args.scenario, overrides=tuple(args.overrides), link=_link(args), clock=args.clock,
                              duration_s=args.duration, airborne=args.airborne,
@@ -58,7 +58,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_runtime(args: argparse.Namespace) -> int:
     from policy_runtime.estimator import EstimatorConfig
     from policy_runtime.runtime import RuntimeConfig
-    from sil.runtime_process import RuntimeProcessConfig, run
+    from policy_runtime.process import RuntimeProcessConfig, run
     rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=args.fix_sigma, battery_sigma_j=args.battery_sigma),
                        backend=args.backend, waypoints=args.waypoints)
     cfg = RuntimeProcessConfig(policy=args.policy, sysid=args.sysid, link=_link(args), mavlink=args.mavlink,
@@ -92,7 +92,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from policy_runtime.runtime import RuntimeConfig
     from sil.closed_loop import ClosedLoopConfig, run_closed_loop
     from world_model import load_scenario
-    from world_model.autopilot import AutopilotConfig
+    from sil.autopilot import AutopilotConfig
     from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
     sc = load_scenario(args.scenario, args.overrides)
     if is_fleet_artifact(args.policy):
@@ -209,5 +209,5 @@ def add_sil_parsers(sub, add_scenario_args) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)
 
-    from sil.router import add_router_parser
+    from wire.router import add_router_parser
     add_router_parser(sub)

@@ -1,18 +1,18 @@
 """One actor step for one UAV, with its LSTM state, on TorchScript or ONNX Runtime.
 
 The runtime calls `step(obs)` once per decision with obs (1, 1, D) float32 and gets the logits
-(A,) back; the backend keeps (h, c). ONNX Runtime is optional (`pip install lbdsil[onnx]`) and
+(A,) back; the backend keeps (h, c). ONNX Runtime comes with the `runtime` extra and
 needs an artifact exported with `--onnx`; "auto" takes it when both are there.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from .artifact import PolicyArtifact
 
-from .runtime import BACKENDS  # noqa: F401  (one list, kept where the config validates it)
+BACKENDS = ("auto", "torchscript", "onnxruntime")
+"""Actor backends; torch loads only when the TorchScript one runs."""
 
 
 class TorchScriptStep:
@@ -26,6 +26,7 @@ class TorchScriptStep:
         self.h, self.c = self.artifact.initial_state(1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
+        import torch     # only a TorchScript runtime loads torch
         with torch.inference_mode():
             logits, self.h, self.c = self.artifact.module(torch.from_numpy(obs), self.h, self.c)
         return logits[0, 0].numpy()
@@ -75,7 +76,7 @@ def make_step(artifact: PolicyArtifact, agent: int, backend: str = "auto"):
         if graph is None:
             raise ValueError(f"{artifact.path} has no ONNX actor (export it with --onnx)")
         if not onnxruntime_available():
-            raise ValueError("backend onnxruntime: the onnxruntime package is not installed (pip install lbdsil[onnx])")
+            raise ValueError("backend onnxruntime: the onnxruntime package is not installed (pip install lbdsil[runtime])")
         return OnnxStep(artifact, graph)
     if backend == "auto" and graph is not None and onnxruntime_available():
         return OnnxStep(artifact, graph)

@@ -27,14 +27,12 @@ import numpy as np
 from world_model import ObservationLayout, WorldModel, encode_observations
 from world_model.dynamics import compass_moves
 
+from .backends import BACKENDS, make_step
 from .estimator import EstimatorConfig, UavEstimator
 
 if TYPE_CHECKING:
     from .artifact import PolicyArtifact
 
-# the actor backends (and with them torch) load only for the paper's flat policies, so the fleet
-# and planner runtimes import no torch
-BACKENDS = ("auto", "torchscript", "onnxruntime")
 
 
 @dataclass(frozen=True)
@@ -91,7 +89,6 @@ class Command:
 
 class PolicyRuntime:
     def __init__(self, artifact: "PolicyArtifact", uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
-        from .backends import make_step
         self._init_inputs(artifact.scenario, uav_index, cfg)
         self.artifact = artifact
         if self.layout.dim != artifact.obs_dim:

@@ -14,13 +14,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from policy_runtime.artifact import PolicyArtifact
 from policy_runtime.fleet import FleetRuntime
 from policy_runtime.fleet_artifact import FleetArtifact
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
 
-from world_model.autopilot import AutopilotConfig
 
+from .autopilot import AutopilotConfig
 from .world import World, WorldConfig
 
 

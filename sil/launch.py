@@ -28,8 +28,8 @@ from policy_runtime.fleet_artifact import is_fleet_artifact
 from policy_runtime.planner import PLANNERS
 from world_model import load_scenario
 
-from .link import Inbox, FrameLink, LinkConfig, free_tcp_port
-from .world_process import parse_clock, parse_udp
+from wire.addresses import parse_clock, parse_udp
+from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 
 
 @dataclass(frozen=True)
@@ -82,7 +82,7 @@ class LaunchConfig:
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
         if self.gcs:
-            parse_udp(self.gcs)
+            parse_udp(self.gcs, "gcs")
         if self.policy.startswith("heuristic:"):
             if self.policy not in PLANNERS:
                 raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
@@ -288,7 +288,7 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if trajectory:
-        from training.plot import draw_trajectories
+        from evaluation.plot import draw_trajectories
         from world_model import WorldModel
         sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.seed)
         peak = summary["peak_aoi_s"]

@@ -14,10 +14,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from world_model.autopilot import Fleet, Landed, Mode
+from wire import dialect
+from wire.frames import new_parser, parse_sample
 
-from . import dialect
-from .mavio import new_parser, parse_sample
+from .autopilot import Fleet, Landed, Mode
 
 EARTH_RADIUS_M = 6378137.0
 COMPONENT = 1

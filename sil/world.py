@@ -2,7 +2,7 @@
 
 `World` is pure: the process (sil/world_process.py) passes in the frames it received and the
 simulated time, and publishes what comes back. Physics comes from world_model (the same
-`advance_slot` as the batched env); motion from world_model.autopilot; MAVLink from sil.vehicle.
+`advance_slot` as the batched env); motion from sil.autopilot; MAVLink from sil.vehicle.
 
 Time: vehicles move in sub-steps of `substep_s`; every t_d seconds the physics slot runs with each
 vehicle's slot-mean speed. In lockstep the caller advances a slot only once every live vehicle has
@@ -18,8 +18,8 @@ import numpy as np
 
 from world_model import ACTION_DIRECTIONS, Scenario, WorldModel, WorldState, advance_slot
 from world_model.dynamics import slot_energy_j
-from world_model.autopilot import AutopilotConfig, Fleet
 
+from .autopilot import AutopilotConfig, Fleet
 from .vehicle import Home, MavlinkFleet
 
 

@@ -25,38 +25,21 @@ import zenoh
 
 from world_model import load_scenario
 
-from .link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
+from wire.addresses import parse_clock, parse_udp
+from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
+
 from .world import World, WorldConfig
 
 _SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
 _RUNTIME_RE = re.compile(r"/runtime/(\d+)/status$")
 
 
-def parse_clock(text: str) -> float:
-    """'lockstep' -> 0.0, 'realtime' -> 1.0, 'x20' -> 20.0."""
-    if text == "lockstep":
-        return 0.0
-    if text == "realtime":
-        return 1.0
-    m = re.fullmatch(r"x(\d+(?:\.\d+)?)", text)
-    if not m or float(m.group(1)) <= 0:
-        raise ValueError(f"clock {text!r}: use lockstep, realtime or x<factor> (e.g. x20)")
-    return float(m.group(1))
-
-
-def parse_udp(text: str) -> tuple[str, int]:
-    """'udp:HOST:PORT' -> (HOST, PORT)."""
-    m = re.fullmatch(r"udp:([^:]+):(\d+)", text)
-    if not m or not 0 < int(m.group(2)) < 65536:
-        raise ValueError(f"gcs {text!r}: expected udp:HOST:PORT, e.g. udp:127.0.0.1:14550")
-    return m.group(1), int(m.group(2))
-
 
 class GcsBridge:
     """MAVLink over UDP to one ground station: vehicle frames out, GCS datagrams in."""
 
     def __init__(self, target: str):
-        self.addr = parse_udp(target)
+        self.addr = parse_udp(target, "gcs")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("0.0.0.0" if self.addr[0] not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
         self.sock.setblocking(False)
@@ -128,7 +111,7 @@ class WorldProcessConfig:
         self.link.validate()
         self.world.validate()
         if self.gcs:
-            parse_udp(self.gcs)
+            parse_udp(self.gcs, "gcs")
         if self.start_timeout_s <= 0:
             raise ValueError(f"start_timeout_s = {self.start_timeout_s}: must be > 0")
         if not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0 or self.lockstep_timeout_s <= 0:

@@ -26,7 +26,7 @@ from planning.bound import lower_bounds
 
 from world_model import load_scenario
 
-from .evaluate import evaluate
+from evaluation.evaluate import evaluate
 from .loading import load_policy
 
 

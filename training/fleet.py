@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from planning.fleet import FleetDriver, TourTeacher
+from evaluation.fleet import FleetPolicy
+from planning.fleet import FleetDriver
 from planning.targets import TargetConfig
 from world_model import BatchedEnv, StepResult
 
@@ -70,34 +71,6 @@ class NetChooser:
         return out.reshape(B, U)
 
 
-class FleetPolicy:
-    """Slot-level policy (the `training.policy.Policy` protocol) around a target-level chooser."""
-
-    def __init__(self, chooser, name: str = "fleet", cfg: TargetConfig = TargetConfig(),
-                 position_noise_m: float = 0.0, seed: int = 0):
-        self.chooser, self.name, self.cfg = chooser, name, cfg
-        self.noise_m = float(position_noise_m)
-        self.rng = np.random.default_rng(seed)
-
-    def reset(self, env: BatchedEnv) -> None:
-        self.driver = FleetDriver(env.model, env.num_envs, self.cfg)
-        self.driver.reset(env.world.sensor_pos_m, self.chooser, env.world.uav_pos_m)
-
-    def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
-        w = env.world
-        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
-        seen = None
-        if self.noise_m > 0:
-            seen = w.uav_pos_m + self.rng.normal(0.0, self.noise_m, w.uav_pos_m.shape)
-        self.driver.current_slot = int(w.slot[0])
-        return self.driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
-                                w.sensor_age_s, ok, seen_pos_m=seen)
-
-
-def teacher_policy(cfg: TargetConfig = TargetConfig()) -> FleetPolicy:
-    return FleetPolicy(TourTeacher(), name="fleet:tour-teacher", cfg=cfg)
-
-
 def slot_reward(prev_peak_s: np.ndarray, res: StepResult, peak_scale_s: float = 30.0,
                 mean_scale_s: float = 3000.0, death_penalty: float = 10.0) -> np.ndarray:
     """(B,) team reward of one slot: the rise of the peak AoI (its sum is -peak / scale), a small
@@ -114,7 +87,7 @@ def rollout(env: BatchedEnv, policy: FleetPolicy, seed: int, start_pos_m: np.nda
     sequences: per UAV (N = B U rows) the K decisions, padded: tokens (N,K,...), allowed (N,K,S+1),
     action, logp, label (N,K), valid (N,K), reward (N,K) discounted team reward from this decision
     to the next, discount (N,K) gamma^(slots to the next decision), 0 after the last."""
-    from .evaluate import EpisodeTracker
+    from evaluation.evaluate import EpisodeTracker
 
     ch = policy.chooser
     res = env.reset(seed, start_pos_m)

@@ -21,7 +21,9 @@ from world_model import BatchedEnv, Scenario
 
 from world_model.entities import ENTITY_LAYOUT_VERSION
 
-from .fleet import TOKEN_KEYS, FleetPolicy, NetChooser, rollout
+from evaluation.fleet import FleetPolicy
+
+from .fleet import TOKEN_KEYS, NetChooser, rollout
 from .fleet_net import FleetActor, FleetCritic
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .heuristics import make_heuristic
+from evaluation.heuristics import make_heuristic
 
 
 @dataclass(frozen=True)

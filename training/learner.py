@@ -11,7 +11,7 @@ import torch
 from world_model import BatchedEnv, StepResult
 from world_model.interface import check_interface, interface_digest, policy_interface
 
-from .evaluate import EpisodeStats
+from evaluation.evaluate import EpisodeStats
 from .nets import Actor, PerAgentActor
 
 CHECKPOINT_FORMAT = 1

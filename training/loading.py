@@ -9,8 +9,10 @@ from world_model import Scenario
 
 from policy_runtime.fleet_artifact import ArtifactChooser, is_fleet_artifact, load_fleet_artifact
 
-from .fleet import FleetPolicy, fleet_policy_from_checkpoint, read_fleet_checkpoint
-from .heuristics import make_heuristic
+from evaluation.fleet import FleetPolicy
+
+from .fleet import fleet_policy_from_checkpoint, read_fleet_checkpoint
+from evaluation.heuristics import make_heuristic
 from .learner import TorchActorPolicy, actor_from_checkpoint, load_checkpoint
 
 

@@ -19,7 +19,7 @@ from torch.nn import functional as F
 
 from world_model import BatchedEnv
 
-from .evaluate import EpisodeTracker
+from evaluation.evaluate import EpisodeTracker
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, layer_init, mlp
 from .starts import exploring_starts

@@ -16,7 +16,7 @@ from torch.distributions import Categorical
 
 from world_model import BatchedEnv
 
-from .evaluate import EpisodeTracker
+from evaluation.evaluate import EpisodeTracker
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, CentralValue, CoordinatedValue, PerAgentActor
 from .starts import exploring_starts

@@ -24,7 +24,7 @@ from world_model import BatchedEnv, load_scenario
 from world_model.interface import check_interface
 from world_model.scenario import parse_override
 
-from .evaluate import run_episodes
+from evaluation.evaluate import run_episodes
 from .learner import load_checkpoint, save_checkpoint
 from .registry import make_learner
 

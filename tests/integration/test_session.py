@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sil.link import free_tcp_port
+from wire.link import free_tcp_port
 from tests.conftest import ROOT, make_scenario
-from training.evaluate import evaluate
+from evaluation.evaluate import evaluate
 from training.loading import load_policy
 from world_model import BatchedEnv
 
@@ -274,7 +274,7 @@ def lockstep_launch(tmp_path: Path, args: list[str]) -> dict:
 def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
     """heuristic:cycle through the stack: each runtime computes the plan from the scenario and
     flies its UAV's part; the lockstep session reproduces `lbdsil evaluate` exactly."""
-    from training.heuristics import make_heuristic
+    from evaluation.heuristics import make_heuristic
     sc = make_scenario()
     report = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
     summary = lockstep_launch(tmp_path, ["--policy", "heuristic:cycle"])
@@ -291,7 +291,7 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     was not exported with (the artifact holds ranges, not a scenario): each runtime keeps a
     replica of the fleet's targets over its telemetry picture; the lockstep session reproduces
     `lbdsil evaluate` of the same file exactly."""
-    from training.fleet_export import export_fleet
+    from training.export import export_fleet
     from training.fleet_train import FleetTrainConfig, FleetTrainer
     FleetTrainer(make_scenario(), FleetTrainConfig(embed=16, lstm_hidden=16), seed=5).save(tmp_path / "f.pt")
     art = tmp_path / "fleet.lbdpolicy"

@@ -162,8 +162,8 @@ def paper_bound():
 
 @pytest.mark.parametrize("heuristic", ["heuristic:tour", "heuristic:greedy", "heuristic:cycle"])
 def test_paper_layout_bound_is_below_the_heuristics(paper_bound, heuristic):
-    from training.evaluate import evaluate
-    from training.heuristics import make_heuristic
+    from evaluation.evaluate import evaluate
+    from evaluation.heuristics import make_heuristic
     sc, res = paper_bound
     try:
         policy = make_heuristic(heuristic)

@@ -7,8 +7,8 @@ from planning.cycle import CycleConfig, InfeasiblePlan, check_feasible, plan_fle
 from planning.track import MOVES, PolylineFollower
 from planning.tspn import cycle_length_m, octagonal_length, tspn_cycle
 from tests.conftest import make_scenario
-from training.evaluate import evaluate
-from training.heuristics import make_heuristic
+from evaluation.evaluate import evaluate
+from evaluation.heuristics import make_heuristic
 from world_model import ACTION_DIRECTIONS, WorldModel
 
 

@@ -5,9 +5,9 @@ import pytest
 
 from planning.fleet import FleetDriver, TourTeacher, WorldRanges
 from tests.conftest import make_scenario
-from training.evaluate import evaluate
-from training.fleet import teacher_policy
-from training.heuristics import make_heuristic
+from evaluation.evaluate import evaluate
+from evaluation.fleet import teacher_policy
+from evaluation.heuristics import make_heuristic
 from world_model import BatchedEnv, WorldModel
 
 

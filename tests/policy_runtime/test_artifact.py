@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from policy_runtime.artifact import export_policy, load_artifact
+from policy_runtime.artifact import load_artifact
+from training.export import export_policy
 from tests.conftest import ROOT, make_scenario
-from training.evaluate import evaluate
+from evaluation.evaluate import evaluate
 from training.learner import actor_from_checkpoint, load_checkpoint, save_checkpoint
 from training.loading import load_policy
 from training.registry import make_learner

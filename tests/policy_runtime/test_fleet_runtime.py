@@ -9,11 +9,11 @@ from policy_runtime.fleet_artifact import load_fleet_artifact
 from policy_runtime.runtime import RuntimeConfig
 from sil.closed_loop import ClosedLoopConfig, run_closed_loop
 from tests.conftest import make_scenario
-from training.evaluate import evaluate
-from training.fleet_export import export_fleet
+from evaluation.evaluate import evaluate
+from training.export import export_fleet
 from training.fleet_train import FleetTrainConfig, FleetTrainer
 from training.loading import load_policy
-from world_model.autopilot import AutopilotConfig
+from sil.autopilot import AutopilotConfig
 
 
 @pytest.fixture(scope="module")

@@ -7,16 +7,17 @@ import numpy as np
 import pytest
 import torch
 
-from policy_runtime.artifact import PolicyArtifact, _ExportedActor, load_artifact
+from policy_runtime.artifact import PolicyArtifact, load_artifact
+from training.export import _ExportedActor
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.runtime import PolicyRuntime, RuntimeConfig
 from sil.closed_loop import ClosedLoopConfig, run_closed_loop
 from tests.conftest import ROOT, make_scenario
-from training.evaluate import evaluate
+from evaluation.evaluate import evaluate
 from training.loading import load_policy
 from training.nets import Actor
 from world_model import BatchedEnv
-from world_model.autopilot import AutopilotConfig
+from sil.autopilot import AutopilotConfig
 
 SHIPPED = ROOT / "policies" / "paper_mappo_tm.lbdpolicy"
 KEPT = ROOT / "checkpoints" / "paper_mappo_tm.pt"
@@ -117,7 +118,7 @@ def _fixed_action_artifact(sc, action: int) -> PolicyArtifact:
     manifest = {"obs_dim": dim, "actor": {"lstm_hidden": 4, "n_actions": 8}, "algorithm": "fixed",
                 "obs_layout": iface["obs_layout"], "actions": iface["actions"], "altitude_m": 80.0,
                 "scenario_digest": scenario_digest(sc)}
-    return PolicyArtifact(ROOT / "fixed.lbdpolicy", manifest, module, sc)
+    return PolicyArtifact(ROOT / "fixed.lbdpolicy", manifest, b"", sc, _module=module)
 
 
 def _ready(rt, t_s, pos):
@@ -208,7 +209,7 @@ def test_bench_runtime_reports_latency_percentiles():
 
 
 def test_backend_choice_and_errors(tmp_path):
-    from policy_runtime.artifact import export_policy
+    from training.export import export_policy
     sc = make_scenario()
     assert PolicyRuntime(load_artifact(SHIPPED, sc), 0).status()["backend"] == "onnxruntime"   # auto
     plain = tmp_path / "plain.lbdpolicy"

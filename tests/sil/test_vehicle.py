@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from sil import dialect
+from wire import dialect
 from sil.vehicle import Home, MavlinkFleet, battery_voltage_v
 from tests.conftest import make_scenario
 from world_model import WorldModel
-from world_model.autopilot import Fleet, Mode
+from sil.autopilot import Fleet, Mode
 
 
 @pytest.fixture

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from sil import dialect
+from wire import dialect
 from sil.world import World, WorldConfig
 from tests.conftest import make_scenario
 from world_model import ACTION_DIRECTIONS, BatchedEnv
-from world_model.autopilot import Mode
+from sil.autopilot import Mode
 
 
 def parse_all(frames):

@@ -9,8 +9,8 @@ import pytest
 import zenoh
 from pymavlink import mavutil
 
-from sil import dialect
-from sil.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from wire import dialect
+from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig, parse_clock, run
 from tests.conftest import PAPER_TOML, make_scenario
@@ -129,7 +129,7 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
 
 
 def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
-    from sil.link import free_tcp_port as free_port
+    from wire.link import free_tcp_port as free_port
     udp_port = free_port()          # a free port number; the GCS listens on it over UDP
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, dialect="common")
     try:

@@ -9,8 +9,8 @@ import torch
 
 from planning.fleet import WorldRanges
 from tests.conftest import make_scenario
-from training.evaluate import evaluate
-from training.fleet_export import example_inputs, export_fleet
+from evaluation.evaluate import evaluate
+from training.export import example_inputs, export_fleet
 from training.fleet_net import FleetActor
 from training.fleet_train import FleetTrainConfig, FleetTrainer
 from training.loading import load_policy
@@ -63,7 +63,8 @@ def test_training_runs_imitation_then_ppo_and_counts_its_work(trained):
 
 
 def test_semi_mdp_rewards_discount_by_elapsed_slots():
-    from training.fleet import FleetPolicy, NetChooser, rollout, slot_reward  # noqa: F401
+    from evaluation.fleet import FleetPolicy  # noqa: F401
+    from training.fleet import NetChooser, rollout, slot_reward  # noqa: F401
     from world_model import BatchedEnv
     sc = make_scenario("uav.count=2", "uav.start_positions_m=[[2,0],[-2,0]]", "sensors.count=30")
     env = BatchedEnv(sc, 1)

@@ -3,8 +3,8 @@
 import pytest
 
 from tests.conftest import make_scenario
-from training.evaluate import evaluate
-from training.heuristics import make_heuristic
+from evaluation.evaluate import evaluate
+from evaluation.heuristics import make_heuristic
 from training.imitation import ImitationConfig, warm_start
 from training.registry import make_learner
 

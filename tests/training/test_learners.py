@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from tests.conftest import PAPER_TOML, make_scenario
-from training.evaluate import evaluate
-from training.heuristics import make_heuristic
+from evaluation.evaluate import evaluate
+from evaluation.heuristics import make_heuristic
 from training.learner import load_checkpoint
 from training.loading import load_policy
 from training.registry import ALGORITHMS, make_learner

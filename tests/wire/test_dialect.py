@@ -8,7 +8,7 @@ from pathlib import Path
 import pymavlink
 import pytest
 
-from sil import dialect
+from wire import dialect
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 
 The ground machine runs `lbdsil router` next to the world; companion computers connect to it in
 client mode. The router only forwards: it declares nothing on the lbdsil keys itself. The
-configuration is explicit like `sil.link.LinkConfig`'s: mode router, multicast scouting off,
+configuration is explicit like `wire.link.LinkConfig`'s: mode router, multicast scouting off,
 given listen/connect endpoints, optionally on top of a JSON5 zenoh config file (TLS, access
 control: deploy/zenoh/router.json5).
 """

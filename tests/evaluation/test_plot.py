@@ -67,7 +67,7 @@ def test_bad_plot_inputs_are_errors(tmp_path, capsys):
 
 
 def test_eta_points_from_experiment_summaries(tmp_path):
-    from training.plot import peak_points
+    from evaluation.plot import peak_points
     docs = []
     for eta, peaks in ((0.1, (400.0, 380.0)), (0.2, (350.0, 330.0))):
         docs.append({"eta_le": eta, "baselines": {"heuristic:greedy": {"peak": 344.0 + eta}},
@@ -83,7 +83,7 @@ def test_eta_points_from_experiment_summaries(tmp_path):
 
 
 def test_peak_points_carry_the_lower_bound(tmp_path):
-    from training.plot import LOWER_BOUND, peak_points
+    from evaluation.plot import LOWER_BOUND, peak_points
     summary = {"eta_le": 0.15, "lower_bound": {"peak": 164.0, "peak_unseen": 165.0},
                "baselines": {"heuristic:cycle": {"peak": 207.0}},
                "runs": {"mappo-tm-s0": {"algo": "mappo-tm", "final": {"peak": 389.0}}}}
@@ -103,7 +103,7 @@ def test_fleet_curves_plot_a_fleet_training_log_and_refuse_other_files(tmp_path)
 
     import pytest as _pytest
 
-    from training.plot import fleet_curves
+    from evaluation.plot import fleet_curves
     log = tmp_path / "log.jsonl"
     rows = [{"iteration": i, "phase": "imitation" if i < 12 else "ppo", "accuracy": min(1.0, i / 10),
              "peak_aoi_s": 300.0 - i, "wall_s": 10.0 * i} for i in range(20)]

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from sil.link import FrameLink, Inbox, LinkConfig, free_tcp_port
-from sil.router import RouterConfig, add_router_parser, run_router, zenoh_config
+from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from wire.router import RouterConfig, add_router_parser, run_router, zenoh_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 

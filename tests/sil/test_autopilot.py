@@ -5,7 +5,7 @@ import pytest
 
 from tests.conftest import make_scenario
 from world_model import ACTION_DIRECTIONS, BatchedEnv, WorldModel, WorldState, advance_slot
-from world_model.autopilot import AutopilotConfig, Fleet, Landed, Mode
+from sil.autopilot import AutopilotConfig, Fleet, Landed, Mode
 
 
 def fleet(*extra):

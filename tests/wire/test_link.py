@@ -5,7 +5,7 @@ import time
 import pytest
 import zenoh
 
-from sil.link import MAVLINK_ENCODING, FrameLink, Inbox, LinkConfig, free_tcp_port
+from wire.link import MAVLINK_ENCODING, FrameLink, Inbox, LinkConfig, free_tcp_port
 
 
 def wait_for(inbox, n, timeout_s=5.0):

@@ -10,8 +10,10 @@ bridge; decisions follow the vehicle's own time_boot_ms). Either way the same lo
      battery is above `resume_fraction` and the vehicle is in the charging area
   -> link lost (no heartbeat) or a restarted world (time going back): forget, start over.
 
-Telemetry in: own LOCAL_POSITION_NED, LBDSIL_ENERGY_STATUS (BATTERY_STATUS if absent), sensor
-beacons; teammates' LOCAL_POSITION_NED and energy. A bad frame is counted, never fatal.
+Telemetry in (decoded by `policy_runtime.telemetry`): own LOCAL_POSITION_NED,
+LBDSIL_ENERGY_STATUS (BATTERY_STATUS if absent), sensor beacons; teammates' LOCAL_POSITION_NED and
+energy. A bad frame is counted, never fatal. The startup and failsafe sequence is the state machine
+of `policy_runtime.mission`; this module owns the transports, the wall clock and the decisions.
 """
 
 from __future__ import annotations
@@ -28,21 +30,21 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from policy_runtime.artifact import load_artifact
-from policy_runtime.fleet import FleetRuntime
-from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
-from policy_runtime.planner import PlannerRuntime
-from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
+from wire import dialect
+from wire.addresses import parse_clock, parse_udp
+from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
+from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from world_model import load_scenario
 
-from . import dialect
-from .link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
-from .mavio import new_parser, parse_sample
-from .world_process import parse_udp
+from .artifact import load_artifact
+from .fleet import FleetRuntime
+from .fleet_artifact import is_fleet_artifact, load_fleet_artifact
+from .mission import Event, Mission, MissionConfig, Phase
+from .planner import PlannerRuntime
+from .runtime import Command, PolicyRuntime, RuntimeConfig
+from .telemetry import TelemetryDecoder, VehicleState
 
 _OUT_RE = re.compile(r"/uav/(\d+)/mav/out$")
-GUIDED, RTL, LAND = 4, 6, 9
-GCS_SYSID = 190          # our own MAVLink system id base: 190 + UAV sysid stays below 255 for 64 UAVs
 
 
 @dataclass(frozen=True)
@@ -83,7 +85,7 @@ class RuntimeProcessConfig:
         if not 1 <= self.sysid <= 64:
             raise ValueError(f"sysid = {self.sysid}: must lie in [1, 64]")
         if self.mavlink:
-            parse_udp(self.mavlink)
+            parse_udp(self.mavlink, "mavlink")
         else:
             self.link.validate()
         self.runtime.validate()
@@ -131,7 +133,7 @@ class UdpTransport:
     """MAVLink over UDP as a ground station does it: listen on HOST:PORT, answer the last sender."""
 
     def __init__(self, target: str):
-        host, port = parse_udp(target)
+        host, port = parse_udp(target, "mavlink")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
@@ -162,7 +164,8 @@ class UdpTransport:
 
 
 class Pilot:
-    """The runtime's side of one vehicle: telemetry bookkeeping, the startup sequence, the mission."""
+    """The runtime's side of one vehicle: telemetry (`TelemetryDecoder`), the startup and failsafe
+    sequence (`Mission`) and the decisions of the runtime brain, one per slot."""
 
     def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str):
         self.cfg, self.tx = cfg, transport
@@ -183,40 +186,37 @@ class Pilot:
             self.rt = PolicyRuntime(self.artifact, cfg.sysid - 1, cfg.runtime)
         self.rt.warm_up()          # before we announce ourselves to the world's start gate
         self.m = dialect.load()
-        self.mav = self.m.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
-        self.parser = new_parser(self.m)
+        self.mav = self.m.MAVLink(None, srcSystem=COMPANION_SYSID_BASE, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
         self.counters = {"frames_in": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0, "resets": 0,
                          "failsafes": 0, "resumes": 0, "link_losses": 0}
         self.latency_us: list[float] = []
         self.U = self.sc.uav.count
-        self.mate_pos = {}
-        self.mate_energy = {}
-        self.mate_alive = {}
-        self.phase = "wait-heartbeat"
+        self.telemetry = TelemetryDecoder(self.m, cfg.sysid, self.U, self.sc.time.slot_s, self.sc.uav.capacity_j,
+                                          self.rt, self, self.counters)
+        self.mission = Mission(MissionConfig(self.sc.uav.altitude_m, link_timeout_s=cfg.link_timeout_s,
+                                             command_retry_s=cfg.command_retry_s,
+                                             resume_fraction=cfg.resume_fraction))
         self.ended = False
         self.wait_s = cfg.teammate_wait_s
         self._forget()
 
+    @property
+    def phase(self) -> Phase:
+        return self.mission.phase
+
+    @property
+    def v(self) -> VehicleState:
+        return self.telemetry.state
+
     # --- state ----------------------------------------------------------------------------------
     def _forget(self) -> None:
         self.rt.reset()
-        self.mode = None
-        self.armed = False
-        self.alt_m = 0.0
-        self.last_hb = None
-        self.last_time_ms = -1
-        self.decided_slot = -1
-        self.boundary_slot = -1           # latest slot whose own boundary report (energy status) arrived
-        self.boundary_wall = 0.0
+        self.telemetry.forget()
+        self.mission.reset()
         self.tick_slot = -1
         self.tick_wall = 0.0
-        self.mates_at: dict[int, set[int]] = {}   # slot -> teammates whose report of it arrived
-        self.energy_status = False
-        self.battery_fraction = math.nan
-        self.pending = None               # (name, sent wall time)
-        self.phase = "wait-heartbeat"
 
     def restart(self, why: str) -> None:
         self.counters["resets"] += 1
@@ -227,87 +227,24 @@ class Pilot:
         if self.log:
             self.log.write(json.dumps({"wall_s": round(time.time(), 3), "event": text}) + "\n")
 
-    # --- inputs ---------------------------------------------------------------------------------
+    # --- inputs (TelemetryDecoder's listener) ---------------------------------------------------
     def handle_sample(self, data: bytes) -> None:
-        msgs, bad = parse_sample(self.parser, self.m, data)
-        self.counters["bad_frames"] += bad
-        for msg in msgs:
-            self.counters["frames_in"] += 1
-            try:
-                self.handle(msg.get_srcSystem(), msg)
-            except Exception:   # a field no check foresaw: count it, keep flying
-                self.counters["bad_frames"] += 1
+        self.telemetry.handle_sample(data)
 
-    def handle(self, sysid: int, msg) -> None:
-        t = msg.get_type()
-        if not 1 <= sysid <= self.U or msg.get_srcComponent() != 1:
-            return
-        if sysid != self.cfg.sysid:
-            self._teammate(sysid - 1, t, msg)
-            return
-        if t == "HEARTBEAT":
-            if self.last_hb is None and self.phase == "link-lost":
-                self.restart("link back")
-            self.last_hb = time.monotonic()
-            self.mode = int(msg.custom_mode)
-            self.armed = bool(msg.base_mode & self.m.MAV_MODE_FLAG_SAFETY_ARMED)
-            if self.phase == "wait-heartbeat":
-                self.phase = "startup"
-            return
-        ms = getattr(msg, "time_boot_ms", None)
-        if ms is not None:
-            if ms + 1500 < self.last_time_ms:        # time went back: the world restarted
-                self.restart("vehicle time went back")
-            self.last_time_ms = max(self.last_time_ms, ms)
-        if t == "LOCAL_POSITION_NED":
-            now = ms / 1000.0
-            self.alt_m = -float(msg.z)
-            self.rt.on_fix(now, [msg.y, msg.x])   # (the emulated autopilot reports no velocity)
-            if self.clock == "vehicle" and not self.energy_status:
-                self.step()    # a real autopilot: no slot reports, decide on its own clock
-                self._maybe_decide_on_vehicle_time(now)
-        elif t == "LBDSIL_ENERGY_STATUS":
-            self.energy_status = True
-            self.battery_fraction = msg.energy / msg.capacity if msg.capacity > 0 else math.nan
-            self.rt.on_battery(ms / 1000.0, float(msg.energy))
-            # sent once per slot, after the slot's beacons and before its telemetry (one sample):
-            # the marker that the slot's own picture is complete once the sample is parsed
-            self.boundary_slot = self._slot_of(ms)
-            self.boundary_wall = time.monotonic()
-        elif t == "BATTERY_STATUS" and not self.energy_status and msg.battery_remaining >= 0:
-            self.battery_fraction = msg.battery_remaining / 100.0
-            self.rt.on_battery(self.last_time_ms / 1000.0, self.battery_fraction * self.sc.uav.capacity_j)
-        elif t == "LBDSIL_SENSOR_BEACON":
-            self.rt.on_beacon(ms / 1000.0, int(msg.sensor_id), [msg.y, msg.x], float(msg.age),
-                              msg.status == self.m.LBDSIL_SENSOR_STATUS_OK,
-                              radio=msg.source == self.m.LBDSIL_BEACON_SOURCE_RADIO)
-        elif t == "COMMAND_ACK" and self.pending and msg.result == self.m.MAV_RESULT_ACCEPTED:
-            self.pending = None
-        elif t == "STATUSTEXT":
-            self.note("vehicle: " + (msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")))
+    def on_heartbeat(self, first_after_loss: bool) -> None:
+        if first_after_loss and self.mission.phase == Phase.LINK_LOST:
+            self.restart("link back")
+        self.mission.on_heartbeat()
 
-    def _slot_of(self, ms: int) -> int:
-        return int(round(ms / (self.sc.time.slot_s * 1000.0)))
+    def on_own_fix(self, t_s: float) -> None:
+        if self.clock == "vehicle" and not self.v.energy_status:
+            self.step()    # a real autopilot: no slot reports, decide on its own clock
+            slot = int(math.floor(t_s / self.sc.time.slot_s + 1e-9))
+            if slot > self.v.decided_slot:
+                self.decide(slot, t_s)
 
-    def _teammate(self, u: int, t: str, msg) -> None:
-        if t == "LOCAL_POSITION_NED":
-            self.mate_pos[u] = (msg.time_boot_ms / 1000.0, [msg.y, msg.x])
-        elif t == "LBDSIL_ENERGY_STATUS":
-            self.mate_energy[u] = float(msg.energy)
-            self.mate_alive[u] = bool(msg.alive)
-            k = self._slot_of(msg.time_boot_ms)
-            if k > self.decided_slot:
-                self.mates_at.setdefault(k, set()).add(u)
-        elif t == "HEARTBEAT" and msg.system_status == self.m.MAV_STATE_POWEROFF:
-            self.mate_alive[u] = False
-        elif t == "POSITION_TARGET_LOCAL_NED":     # where the teammate's autopilot is flying to
-            self.rt.on_teammate_target(msg.time_boot_ms / 1000.0, u, [msg.y, msg.x])
-            return
-        else:
-            return
-        if u in self.mate_pos and u in self.mate_energy:
-            t_s, pos = self.mate_pos[u]
-            self.rt.on_teammate(t_s, u, pos, self.mate_energy[u], self.mate_alive.get(u, True))
+    def on_ack(self) -> None:
+        self.mission.on_ack()
 
     def handle_tick(self, tick: dict) -> None:
         """The world's clock: episode end, restarts, and a fallback trigger if our report of the
@@ -318,7 +255,7 @@ class Pilot:
             speed = tick.get("clock", "lockstep")
         except (KeyError, TypeError, ValueError):
             return
-        if slot + 1 < self.decided_slot:
+        if slot + 1 < self.v.decided_slot:
             self.restart("world clock went back")
             return
         if slot >= self.sc.time.episode_slots:
@@ -326,120 +263,94 @@ class Pilot:
             return
         if slot > self.tick_slot:
             self.tick_slot, self.tick_wall = slot, time.monotonic()
-        m = re.fullmatch(r"x(\d+(?:\.\d+)?)", str(speed))
-        factor = float(m.group(1)) if m else (1.0 if speed == "realtime" else 0.0)
+        try:
+            factor = parse_clock(str(speed))
+        except ValueError:
+            factor = 0.0
         self.wait_s = self.cfg.teammate_wait_s if factor == 0 else min(
             self.cfg.teammate_wait_s, 0.3 * self.sc.time.slot_s / factor)
 
     def poll(self) -> None:
         """Decide for the newest slot once its picture is complete (own report and every
         teammate's), or once waiting longer would eat into the slot."""
-        slot = max(self.boundary_slot, self.tick_slot)
-        if slot <= self.decided_slot or slot >= self.sc.time.episode_slots:
+        v = self.v
+        slot = max(v.boundary_slot, self.tick_slot)
+        if slot <= v.decided_slot or slot >= self.sc.time.episode_slots:
             return
         self.step()        # the slot's report may complete the startup
-        if self.phase != "mission" or self.mode != GUIDED:
+        v = self.v
+        if not self.mission.flying(v):
             return
         now = time.monotonic()
-        if self.boundary_slot == slot:
-            mates = self.mates_at.get(slot, set())
+        if v.boundary_slot == slot:
+            mates = v.mates_at.get(slot, set())
             complete = len(mates) >= self.U - 1
-            if not complete and now - self.boundary_wall < self.wait_s:
+            if not complete and now - v.boundary_wall_s < self.wait_s:
                 return
         elif now - self.tick_wall < self.wait_s:
             return                              # the tick came first: give our report a moment
         self.decide(slot, slot * self.sc.time.slot_s)
-        for k in [k for k in self.mates_at if k <= slot]:
-            del self.mates_at[k]
-
-    def _maybe_decide_on_vehicle_time(self, now_s: float) -> None:
-        slot = int(math.floor(now_s / self.sc.time.slot_s + 1e-9))
-        if slot > self.decided_slot:
-            self.decide(slot, now_s)
+        for k in [k for k in v.mates_at if k <= slot]:
+            del v.mates_at[k]
 
     # --- outputs --------------------------------------------------------------------------------
     def _send(self, msg) -> None:
         self.tx.send(msg.pack(self.mav))
 
-    def _command(self, name: str, command: int, *params: float) -> None:
-        p = list(params) + [0.0] * (7 - len(params))
-        self._send(self.m.MAVLink_command_long_message(self.cfg.sysid, 1, command, 0, *p))
-        self.pending = (name, time.monotonic())
-        self.counters["commands_sent"] += 1
-
     def step(self) -> None:
         """Time-driven part: link supervision and the startup / failsafe sequence."""
         now = time.monotonic()
-        if self.last_hb is not None and now - self.last_hb > self.cfg.link_timeout_s:
+        cmd, event = self.mission.step(self.v, now)
+        if event == Event.LINK_LOST:
             self.counters["link_losses"] += 1
             self.note("link lost")
             self._forget()
-            self.phase = "link-lost"
+            self.mission.phase = Phase.LINK_LOST
             return
-        if self.phase in ("wait-heartbeat", "link-lost") or self.mode is None:
-            return
-        at_alt = abs(self.alt_m - self.sc.uav.altitude_m) <= 0.5
-        if self.phase == "startup" and self.mode == GUIDED and self.armed and at_alt:
-            self.phase = "mission"
-            self.pending = None
+        if event == Event.MISSION:
             self.rt.reset_memory()
             self.note("mission")
-            return
-        if self.pending and now - self.pending[1] < self.cfg.command_retry_s:
-            return
-        if self.phase == "startup":
-            if self.mode != GUIDED and self.mode not in (RTL, LAND):
-                self._command("guided", self.m.MAV_CMD_DO_SET_MODE, self.m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
-            elif self.mode == GUIDED and not self.armed:
-                self._command("arm", self.m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            elif self.mode == GUIDED and self.alt_m < 0.5:
-                self._command("takeoff", self.m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.sc.uav.altitude_m)
-            elif self.mode in (RTL, LAND):
-                self.phase = "failsafe"
-            else:
-                self.pending = None      # climbing
-        elif self.phase == "mission" and self.mode in (RTL, LAND):
-            self.phase = "failsafe"
+        elif event == Event.FAILSAFE:
             self.counters["failsafes"] += 1
-            self.note(f"autopilot took over (mode {self.mode}): following it")
-        elif self.phase == "failsafe":
-            if self.mode == GUIDED and at_alt:
-                self.phase = "mission"
-            elif self.mode == RTL and at_alt and self.battery_fraction >= self.cfg.resume_fraction:
-                self.counters["resumes"] += 1
-                self._command("resume", self.m.MAV_CMD_DO_SET_MODE, self.m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+            self.note(f"autopilot took over (mode {self.v.mode}): following it")
+        elif event == Event.RESUME:
+            self.counters["resumes"] += 1
+        if cmd is not None:
+            p = list(cmd.params) + [0.0] * (7 - len(cmd.params))
+            self._send(self.m.MAVLink_command_long_message(self.cfg.sysid, 1, getattr(self.m, cmd.command), 0, *p))
+            self.mission.sent(cmd, now)
+            self.counters["commands_sent"] += 1
 
     def decide(self, slot: int, now_s: float) -> None:
-        if self.phase != "mission" or self.mode != GUIDED:
-            return
-        if slot <= self.decided_slot:
+        if not self.mission.flying(self.v) or slot <= self.v.decided_slot:
             return
         start = time.perf_counter_ns()
         cmd = self.rt.decide(now_s, slot)
-        self.decided_slot = slot
+        self.v.decided_slot = slot
         if cmd.target_m is not None:
             self._target(cmd)
         self.latency_us.append((time.perf_counter_ns() - start) / 1000.0)
         if self.log:
+            bf = self.v.battery_fraction
             self.log.write(json.dumps({
                 "slot": slot, "t_s": now_s, "kind": cmd.kind, "action": cmd.action, "reason": cmd.reason,
                 "target_m": None if cmd.target_m is None else [round(float(v), 4) for v in cmd.target_m],
-                "battery_fraction": None if math.isnan(self.battery_fraction) else round(self.battery_fraction, 4),
+                "battery_fraction": None if math.isnan(bf) else round(bf, 4),
                 "latency_us": round(self.latency_us[-1], 1)}) + "\n")
 
     def _target(self, cmd: Command) -> None:
         x_east, y_north = float(cmd.target_m[0]), float(cmd.target_m[1])
         stamp = int(round(cmd.slot * self.sc.time.slot_s * 1000))
-        mask = 0b110111111000            # position only
         self._send(self.m.MAVLink_set_position_target_local_ned_message(
-            stamp, self.cfg.sysid, 1, self.m.MAV_FRAME_LOCAL_NED, mask, y_north, x_east, -cmd.altitude_m,
-            0, 0, 0, 0, 0, 0, 0, 0))
+            stamp, self.cfg.sysid, 1, self.m.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, y_north, x_east,
+            -cmd.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0))
         self.counters["targets_sent"] += 1
 
     def status(self) -> dict:
         lat = np.array(self.latency_us) if self.latency_us else np.zeros(1)
-        return {"sysid": self.cfg.sysid, "phase": self.phase, "mode": self.mode, "slot": self.decided_slot,
-                "battery_fraction": None if math.isnan(self.battery_fraction) else round(self.battery_fraction, 4),
+        bf = self.v.battery_fraction
+        return {"sysid": self.cfg.sysid, "phase": self.phase.value, "mode": self.v.mode, "slot": self.v.decided_slot,
+                "battery_fraction": None if math.isnan(bf) else round(bf, 4),
                 "decision_latency_us": {"p50": round(float(np.percentile(lat, 50)), 1),
                                         "p99": round(float(np.percentile(lat, 99)), 1), "samples": len(self.latency_us)},
                 **self.counters, "runtime": self.rt.status()}
@@ -491,7 +402,7 @@ def _loop(cfg: RuntimeProcessConfig, pilot: Pilot, transport, stop: threading.Ev
         return pilot.status()
     finally:
         try:
-            transport.status(pilot.status() | {"phase": "stopped"})
+            transport.status(pilot.status() | {"phase": Phase.STOPPED.value})
         except Exception:
             pass
         pilot.close()

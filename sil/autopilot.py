@@ -15,28 +15,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import IntEnum
 
 import numpy as np
 
-from .dynamics import WorldModel
+from wire.ardupilot import Landed, Mode
+from world_model.dynamics import WorldModel
 
-
-class Mode(IntEnum):
-    STABILIZE = 0
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    LAND = 9
-
-
-class Landed(IntEnum):
-    """MAV_LANDED_STATE values."""
-
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,38 @@
+"""The fleet policy as a slot-level `Policy`: any target-level chooser (the learned actor of an
+artifact, a network in training, the tour teacher) flown through `planning.fleet.FleetDriver`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planning.fleet import FleetDriver, TourTeacher
+from planning.targets import TargetConfig
+from world_model import BatchedEnv, StepResult
+
+
+class FleetPolicy:
+    """Slot-level policy (the `evaluation.policy.Policy` protocol) around a target-level chooser."""
+
+    def __init__(self, chooser, name: str = "fleet", cfg: TargetConfig = TargetConfig(),
+                 position_noise_m: float = 0.0, seed: int = 0):
+        self.chooser, self.name, self.cfg = chooser, name, cfg
+        self.noise_m = float(position_noise_m)
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, env: BatchedEnv) -> None:
+        self.driver = FleetDriver(env.model, env.num_envs, self.cfg)
+        self.driver.reset(env.world.sensor_pos_m, self.chooser, env.world.uav_pos_m)
+
+    def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
+        w = env.world
+        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        seen = None
+        if self.noise_m > 0:
+            seen = w.uav_pos_m + self.rng.normal(0.0, self.noise_m, w.uav_pos_m.shape)
+        self.driver.current_slot = int(w.slot[0])
+        return self.driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
+                                w.sensor_age_s, ok, seen_pos_m=seen)
+
+
+def teacher_policy(cfg: TargetConfig = TargetConfig()) -> FleetPolicy:
+    return FleetPolicy(TourTeacher(), name="fleet:tour-teacher", cfg=cfg)

@@ -1,0 +1,146 @@
+"""Decoding a vehicle's MAVLink telemetry for the policy runtime.
+
+Own frames update the vehicle's state (mode, armed, altitude, battery, the slot boundary marker)
+and feed the runtime brain (fixes, battery, sensor beacons); teammates' frames feed its picture of
+the fleet. Frames from other systems than the fleet's vehicles, or from components other than the
+autopilot, are ignored. A frame no check foresaw is counted as bad, never fatal.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from wire.frames import new_parser, parse_sample
+
+
+@dataclass
+class VehicleState:
+    """What the process knows of its own vehicle."""
+
+    mode: int | None = None
+    armed: bool = False
+    alt_m: float = 0.0
+    """Height above ground (LOCAL_POSITION_NED -z)."""
+    last_heartbeat_s: float | None = None
+    """Wall (monotonic) time of the last heartbeat."""
+    last_time_ms: int = -1
+    """Newest vehicle time_boot_ms seen."""
+    energy_status: bool = False
+    """The vehicle sends LBDSIL_ENERGY_STATUS (a SIL world): decisions follow its slot reports."""
+    battery_fraction: float = math.nan
+    boundary_slot: int = -1
+    """Latest slot whose own boundary report (energy status) arrived ..."""
+    boundary_wall_s: float = 0.0
+    """... and when (monotonic)."""
+    mates_at: dict[int, set[int]] = field(default_factory=dict)
+    """slot -> teammates whose report of that slot arrived."""
+    decided_slot: int = -1
+    """Newest slot the process decided (teammates' reports of it or older are not waited for)."""
+
+
+class Listener(Protocol):
+    """What the decoder tells the process besides the state it keeps."""
+
+    def restart(self, why: str) -> None: ...
+    def on_heartbeat(self, first_after_loss: bool) -> None: ...
+    def on_own_fix(self, t_s: float) -> None: ...
+    def on_ack(self) -> None: ...
+    def note(self, text: str) -> None: ...
+
+
+class TelemetryDecoder:
+    def __init__(self, m, sysid: int, n_uav: int, slot_s: float, capacity_j: float, rt, listener: Listener,
+                 counters: dict):
+        self.m, self.sysid, self.U = m, sysid, n_uav
+        self.slot_s, self.capacity_j = slot_s, capacity_j
+        self.rt, self.listener, self.counters = rt, listener, counters
+        self.parser = new_parser(m)
+        self.state = VehicleState()
+        self.mate_pos: dict[int, tuple[float, list]] = {}
+        self.mate_energy: dict[int, float] = {}
+        self.mate_alive: dict[int, bool] = {}
+
+    def forget(self) -> None:
+        """A new vehicle state (restart, link lost); teammates' last reports are kept."""
+        self.state = VehicleState()
+
+    def slot_of(self, ms: int) -> int:
+        return int(round(ms / (self.slot_s * 1000.0)))
+
+    def handle_sample(self, data: bytes) -> None:
+        msgs, bad = parse_sample(self.parser, self.m, data)
+        self.counters["bad_frames"] += bad
+        for msg in msgs:
+            self.counters["frames_in"] += 1
+            try:
+                self.handle(msg.get_srcSystem(), msg)
+            except Exception:   # a field no check foresaw: count it, keep flying
+                self.counters["bad_frames"] += 1
+
+    def handle(self, sysid: int, msg) -> None:
+        t = msg.get_type()
+        if not 1 <= sysid <= self.U or msg.get_srcComponent() != 1:
+            return
+        if sysid != self.sysid:
+            self._teammate(sysid - 1, t, msg)
+            return
+        m, st = self.m, self.state
+        if t == "HEARTBEAT":
+            self.listener.on_heartbeat(st.last_heartbeat_s is None)
+            st = self.state                              # (a restart replaces it)
+            st.last_heartbeat_s = time.monotonic()
+            st.mode = int(msg.custom_mode)
+            st.armed = bool(msg.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+            return
+        ms = getattr(msg, "time_boot_ms", None)
+        if ms is not None:
+            if ms + 1500 < st.last_time_ms:        # time went back: the world restarted
+                self.listener.restart("vehicle time went back")
+                st = self.state
+            st.last_time_ms = max(st.last_time_ms, ms)
+        if t == "LOCAL_POSITION_NED":
+            st.alt_m = -float(msg.z)
+            self.rt.on_fix(ms / 1000.0, [msg.y, msg.x])   # (the emulated autopilot reports no velocity)
+            self.listener.on_own_fix(ms / 1000.0)
+        elif t == "LBDSIL_ENERGY_STATUS":
+            st.energy_status = True
+            st.battery_fraction = msg.energy / msg.capacity if msg.capacity > 0 else math.nan
+            self.rt.on_battery(ms / 1000.0, float(msg.energy))
+            # sent once per slot, after the slot's beacons and before its telemetry (one sample):
+            # the marker that the slot's own picture is complete once the sample is parsed
+            st.boundary_slot = self.slot_of(ms)
+            st.boundary_wall_s = time.monotonic()
+        elif t == "BATTERY_STATUS" and not st.energy_status and msg.battery_remaining >= 0:
+            st.battery_fraction = msg.battery_remaining / 100.0
+            self.rt.on_battery(st.last_time_ms / 1000.0, st.battery_fraction * self.capacity_j)
+        elif t == "LBDSIL_SENSOR_BEACON":
+            self.rt.on_beacon(ms / 1000.0, int(msg.sensor_id), [msg.y, msg.x], float(msg.age),
+                              msg.status == m.LBDSIL_SENSOR_STATUS_OK,
+                              radio=msg.source == m.LBDSIL_BEACON_SOURCE_RADIO)
+        elif t == "COMMAND_ACK" and msg.result == m.MAV_RESULT_ACCEPTED:
+            self.listener.on_ack()
+        elif t == "STATUSTEXT":
+            self.listener.note("vehicle: " + (msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")))
+
+    def _teammate(self, u: int, t: str, msg) -> None:
+        if t == "LOCAL_POSITION_NED":
+            self.mate_pos[u] = (msg.time_boot_ms / 1000.0, [msg.y, msg.x])
+        elif t == "LBDSIL_ENERGY_STATUS":
+            self.mate_energy[u] = float(msg.energy)
+            self.mate_alive[u] = bool(msg.alive)
+            k = self.slot_of(msg.time_boot_ms)
+            if k > self.state.decided_slot:
+                self.state.mates_at.setdefault(k, set()).add(u)
+        elif t == "HEARTBEAT" and msg.system_status == self.m.MAV_STATE_POWEROFF:
+            self.mate_alive[u] = False
+        elif t == "POSITION_TARGET_LOCAL_NED":     # where the teammate's autopilot is flying to
+            self.rt.on_teammate_target(msg.time_boot_ms / 1000.0, u, [msg.y, msg.x])
+            return
+        else:
+            return
+        if u in self.mate_pos and u in self.mate_energy:
+            t_s, pos = self.mate_pos[u]
+            self.rt.on_teammate(t_s, u, pos, self.mate_energy[u], self.mate_alive.get(u, True))
