@@ -1,4 +1,4 @@
-# make demo | make test | make bench — each creates .venv and installs what it needs (idempotent).
+# make demo | make test (lint + pytest) | make lint | make bench — each creates .venv and installs what it needs (idempotent).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.install-stamp
 # torch is pinned: 2.13.0 is a CPU build on these machines; an unpinned torch pulls a multi-GB CUDA build.
 TORCH  := torch==2.13.0
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,8 +27,13 @@ demo: install
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1
 	$(BIN)/lbdsil launch --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --clock x20 --out runs/sil-demo
 
-test: install
+test: install lint
 	$(BIN)/python -m pytest
+
+# style and imports everywhere; types on the flight side (policy_runtime/, wire/)
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 bench: install
 	$(BIN)/lbdsil bench env --num-envs 1,64,1024,4096

@@ -1,14 +1,14 @@
 """Training throughput: agent-steps/s of each learner, collection and learning included.
 
 Off-policy learners are first filled past `learning_starts`, so the timed iterations update.
-Run with `lbdsil bench train --algo mappo-tm,mappo,matd3,maddpg`.
+Run with `lbdsil bench train` (every registered algorithm; `--algo mappo-tm,fleet` for some).
 """
 
 from __future__ import annotations
 
 import time
 
-from training.registry import make_learner
+from training import registry
 from world_model import Scenario
 
 
@@ -42,9 +42,10 @@ def bench_train(scenario: Scenario, algos: list[str], iterations: int = 2, seed:
         if algo == "fleet":
             results += bench_fleet(scenario, iterations, seed)
             continue
-        learner, cfg = make_learner(algo, scenario, None, seed)
+        learner, cfg = registry.make_learner(algo, scenario, None, seed)
+        fills_replay = not registry.get(algo).capabilities.on_policy
         warm = 0
-        while getattr(learner, "replay", None) is not None and learner.replay.size < cfg.learning_starts:
+        while fills_replay and learner.replay.size < cfg.learning_starts:
             learner.iterate()
             warm += 1
         steps0 = learner.env_steps

@@ -14,10 +14,10 @@ import time
 import numpy as np
 import zenoh
 
-from wire import dialect
-from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig, run
+from wire import dialect
+from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 
 
 def _start_positions(n: int) -> str:

@@ -4,35 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
 from world_model import BatchedEnv, Scenario, StepResult
+from world_model.metrics import EpisodeStats
 
 from .policy import Policy
 
 
-@dataclass
-class EpisodeStats:
-    """Metrics of one finished episode (the peak AoI is the evaluation metric)."""
-
-    peak_aoi_s: float
-    mean_aoi_s: float
-    episode_return: float          # sum over slots and UAVs of the total reward
-    aoi_reward: float              # sum of r_a
-    energy_reward: float           # sum of r_p
-    collection_reward: float       # sum of r_s
-    dead_uavs: int
-    collisions: int
-    geofence_refusals: int
-    min_battery_fraction: float
-    energy_used_j: float
-    energy_received_j: float
-
-
 class EpisodeTracker:
-    """Accumulates per-episode reward sums over slots; `finish` turns the last step into stats."""
+    """Accumulates per-episode reward sums over slots (the env's `EpisodeMetrics` keeps the rest);
+    `finish` turns the last step into stats."""
 
     def __init__(self, num_envs: int):
         self.sums = {k: np.zeros(num_envs) for k in ("total", "aoi", "penalty", "collection")}
@@ -44,18 +27,11 @@ class EpisodeTracker:
         self.sums["collection"] += res.parts.collection.sum(axis=1)
 
     def finish(self, env: BatchedEnv, res: StepResult) -> list[EpisodeStats]:
-        info, s = res.info, self.sums
-        cap = env.scenario.uav.capacity_j
-        return [EpisodeStats(
-            peak_aoi_s=float(info["peak_aoi_s"][b]), mean_aoi_s=float(info["mean_aoi_s"][b]),
-            episode_return=float(s["total"][b]), aoi_reward=float(s["aoi"][b]),
-            energy_reward=float(s["penalty"][b]), collection_reward=float(s["collection"][b]),
-            dead_uavs=int(info["dead"][b].sum()), collisions=int(info["collisions"][b].sum()),
-            geofence_refusals=int(info["geofence_refusals"][b].sum()),
-            min_battery_fraction=float(info["min_energy_j"][b].min() / cap),
-            energy_used_j=float(info["energy_used_j"][b].sum()),
-            energy_received_j=float(info["energy_received_j"][b].sum()),
-        ) for b in range(env.num_envs)]
+        s = self.sums
+        return [env.metrics.stats(env.world, env.scenario.uav.capacity_j, b, rewards={
+            "episode_return": float(s["total"][b]), "aoi_reward": float(s["aoi"][b]),
+            "energy_reward": float(s["penalty"][b]), "collection_reward": float(s["collection"][b])})
+            for b in range(env.num_envs)]
 
 
 def run_episodes(policy: Policy, env: BatchedEnv, seed: int) -> list[EpisodeStats]:

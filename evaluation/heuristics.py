@@ -15,7 +15,6 @@ observation-level version of the rule.)
 
 from __future__ import annotations
 
-
 import networkx as nx
 import numpy as np
 
@@ -24,7 +23,6 @@ from planning.safety import EnergyGuard, EnergyGuardConfig
 from world_model import BatchedEnv, StepResult
 
 from .policy import heading_action
-
 
 # the greedy and tour planners' setting of the shared energy rule (planning.safety)
 PLANNER_GUARD = EnergyGuardConfig(reserve_fraction=0.06, resume_fraction=0.95, home_margin_m=15.0)
@@ -206,7 +204,8 @@ class LeadGreedy:
         names = {n: i for i, n in enumerate(lay.feature_names())}
         self.ix = names
         M = lay.stale_sensors
-        self.cols = {f: np.array([names[f"stale{j}.{f}"] for j in range(M)]) for f in ("dx", "dy", "age", "dist", "present", "lead")}
+        self.cols = {f: np.array([names[f"stale{j}.{f}"] for j in range(M)])
+                     for f in ("dx", "dy", "age", "dist", "present", "lead")}
         sc = env.scenario
         self.R, self.Rc, self.H = lay.area_radius_m, lay.charging_radius_m, lay.episode_slots * lay.slot_s
         self.v = sc.uav.speed_mps

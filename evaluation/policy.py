@@ -6,7 +6,7 @@ from typing import Protocol
 
 import numpy as np
 
-from world_model import ACTION_DIRECTIONS, BatchedEnv, StepResult
+from world_model import ACTION_DIRECTIONS, N_MOVES, BatchedEnv, StepResult
 
 
 class Policy(Protocol):
@@ -19,7 +19,7 @@ class Policy(Protocol):
         """(B, U) action indices for the current slot."""
 
 
-def heading_action(delta_xy: np.ndarray, n_moves: int = 8) -> np.ndarray:
+def heading_action(delta_xy: np.ndarray, n_moves: int = N_MOVES) -> np.ndarray:
     """Compass move whose direction is closest to `delta_xy` (..., 2); ties go to the lower index."""
     dirs = ACTION_DIRECTIONS[:n_moves]
     return np.argmax(delta_xy @ dirs.T, axis=-1)

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from training import registry
+
 DEFAULT_SCENARIO = "scenarios/paper.toml"
 DEFAULT_POLICY = "policies/paper_mappo_tm.lbdpolicy"
 
@@ -192,7 +194,7 @@ def cmd_bound(args: argparse.Namespace) -> int:
     return 0
 
 
-def _algo_list(text: str, known: frozenset = frozenset({"mappo-tm", "mappo", "matd3", "maddpg"})) -> list[str]:
+def _algo_list(text: str, known: frozenset = frozenset(registry.names())) -> list[str]:
     algos = [a.strip() for a in text.split(",") if a.strip()]
     bad = [a for a in algos if a not in known]
     if bad or not algos:
@@ -253,7 +255,9 @@ def _seed_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """`command`: the subcommand about to run (its config flags are built; the other SIL
+    subcommands import nothing)."""
     parser = argparse.ArgumentParser(prog="lbdsil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -262,8 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
-    p.add_argument("--algo", type=lambda t: _algo_list(t, frozenset({"mappo-tm", "mappo", "matd3", "maddpg", "fleet"})),
-                   default=["mappo-tm", "mappo", "matd3", "maddpg"],
+    p.add_argument("--algo", type=lambda t: _algo_list(t, frozenset({*registry.names(), "fleet"})),
+                   default=list(registry.names()),
                    help="train: comma-separated algorithms (fleet: the fleet policy's trainer)")
     p.add_argument("--iterations", type=int, default=2, help="train: timed iterations per algorithm")
     p.add_argument("--uavs", type=_int_list, default=[4, 16, 64], help="world: fleet sizes")
@@ -277,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("train", help="train a multi-agent policy")
-    p.add_argument("--algo", required=True, choices=["mappo-tm", "mappo", "matd3", "maddpg"])
+    p.add_argument("--algo", required=True, choices=registry.names())
     _add_scenario_args(p)
     p.add_argument("--env-steps", type=int, default=1_000_000, help="budget in env-steps (slots x envs)")
     p.add_argument("--seed", type=int, default=0)
@@ -289,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--warm-start", default="", metavar="TEACHER",
-                   help="imitate an observation-only teacher first (heuristic:lead; PPO learners)")
+                   help="imitate an observation-only teacher first (heuristic:lead; "
+                        f"{', '.join(registry.names(warm_start=True))})")
     p.add_argument("--warm-start-rounds", type=int, default=4, help="DAgger rounds of --warm-start")
     p.set_defaults(func=cmd_train)
 
@@ -307,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_fleet_train)
 
     p = sub.add_parser("experiment", help="train every algorithm x seed at one budget, evaluate, summarise")
-    p.add_argument("--algos", type=_algo_list, default=["mappo-tm", "mappo", "matd3", "maddpg"])
+    p.add_argument("--algos", type=_algo_list, default=list(registry.names()))
     p.add_argument("--seeds", type=_seed_list, default=[0, 1, 2])
     p.add_argument("--env-steps", type=int, default=6_000_000)
     _add_scenario_args(p)
@@ -316,7 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--algo-set", dest="algo_overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="algorithm config override for every run, e.g. --algo-set lr_actor=1e-4")
-    p.add_argument("--warm-start", default="", metavar="TEACHER", help="DAgger warm start of every run (PPO learners)")
+    p.add_argument("--warm-start", default="", metavar="TEACHER", help="DAgger warm start of every run "
+                   f"({', '.join(registry.names(warm_start=True))})")
     p.add_argument("--warm-start-rounds", type=int, default=4, help="DAgger rounds of --warm-start")
     p.set_defaults(func=cmd_experiment)
 
@@ -352,14 +358,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=["curves", "fleet-curves", "peak", "eta", "trajectories"],
                    help="curves: Fig. 3 from run dirs; peak / eta: Fig. 4a / 4b from evaluate --json files; "
                         "trajectories: Fig. 4c of --policy")
-    p.add_argument("inputs", nargs="*", help="run directories (curves); evaluate --json files or experiment summary.json files (peak, eta)")
+    p.add_argument("inputs", nargs="*",
+                   help="run directories (curves); evaluate --json files or experiment summary.json files (peak, eta)")
     p.add_argument("-o", "--output", required=True, help="PNG file to write")
     p.add_argument("--policy", default="heuristic:greedy", help="trajectories: the policy to fly")
     _add_scenario_args(p)
     p.set_defaults(func=cmd_plot)
 
     from lbdsil.cli_sil import add_sil_parsers
-    add_sil_parsers(sub, _add_scenario_args)
+    add_sil_parsers(sub, _add_scenario_args, command)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
     _add_scenario_args(p)
@@ -377,7 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from lbdsil.perf import tune_allocator
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(next((a for a in argv if not a.startswith("-")), None))
     args = parser.parse_args(argv)
     if not getattr(args, "default_allocator", False):
         tune_allocator()

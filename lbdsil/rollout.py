@@ -6,9 +6,7 @@ import time
 
 import numpy as np
 
-from world_model import BatchedEnv, Scenario
-
-HOLD = 8
+from world_model import HOLD_ACTION, BatchedEnv, Scenario
 
 
 def rollout(sc: Scenario, policy: str = "random", episodes: int = 4, seed: int = 0) -> dict:
@@ -24,7 +22,7 @@ def rollout(sc: Scenario, policy: str = "random", episodes: int = 4, seed: int =
         if policy == "random":
             actions = rng.integers(0, env.n_actions, size=(episodes, env.n_uav))
         elif policy == "hold":
-            actions = np.full((episodes, env.n_uav), HOLD)
+            actions = np.full((episodes, env.n_uav), HOLD_ACTION)
         else:
             raise ValueError(f"unknown policy {policy!r}")
         res = env.step(actions)

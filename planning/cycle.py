@@ -29,8 +29,8 @@ import numpy as np
 
 from world_model import BatchedEnv, Scenario, WorldModel
 
-from .safety import EnergyGuardConfig, EnergyRule
 from .kinematic import sample_route, score_paths
+from .safety import EnergyGuardConfig, EnergyRule
 from .track import PolylineFollower
 from .tspn import octagonal_length, optimise_cycle, tspn_cycle, tspn_path
 

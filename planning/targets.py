@@ -23,7 +23,6 @@ import numpy as np
 from .safety import EnergyGuard, EnergyGuardConfig
 from .track import MOVES
 
-
 CONFIRM_SLOTS = 5
 """`decide_mask(confirm_served=True)`: slots in reach after which a sensor counts as reached even
 without the age table's confirmation (a lost table must not keep a UAV there for good)."""

@@ -22,7 +22,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from world_model import Scenario
+from world_model import ObservationLayout, Scenario
 from world_model.interface import dict_diff, policy_interface, scenario_digest
 from world_model.observation import upgrade_layout_dict
 from world_model.scenario import scenario_from_dict
@@ -128,7 +128,10 @@ def check_manifest(manifest: dict, scenario: Scenario, allow_scenario_change: bo
     """
     here = json.loads(json.dumps(policy_interface(scenario)))  # tuples -> lists, as in the manifest
     names = ("artifact", "scenario")
+    # an older layout version reads as the current one when its fields say it has the same columns
     diffs = dict_diff(upgrade_layout_dict(manifest["obs_layout"]), here["obs_layout"], "obs_layout", names)
+    if not diffs:  # ... and the actor's input width must agree with those columns
+        diffs += dict_diff(manifest.get("obs_dim"), ObservationLayout.from_scenario(scenario).dim, "obs_dim", names)
     diffs += dict_diff(manifest["actions"], here["actions"], "actions", names)
     diffs += dict_diff(manifest["altitude_m"], here["altitude_m"], "altitude_m", names)
     if diffs:
@@ -179,9 +182,9 @@ def load_artifact(path: str | Path, scenario: Scenario | None = None,
         raise ValueError(f"{path}: manifest scenario is invalid: {exc}") from None
     _check_torchscript_archive(actor_bytes, path)
     if isinstance(manifest.get("onnx"), dict):
-        missing = sorted(set(manifest["onnx"].get("members", [])) - set(onnx))
-        if missing:
-            raise ValueError(f"{path}: manifest lists ONNX members that are not in the archive: {', '.join(missing)}")
+        absent = sorted(set(manifest["onnx"].get("members", [])) - set(onnx))
+        if absent:
+            raise ValueError(f"{path}: manifest lists ONNX members that are not in the archive: {', '.join(absent)}")
     art = PolicyArtifact(path, manifest, actor_bytes, own, onnx)
     art.check(own)  # the artifact is consistent with its own scenario
     if scenario is not None:

@@ -26,7 +26,7 @@ class TorchScriptStep:
         self.h, self.c = self.artifact.initial_state(1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        import torch     # only a TorchScript runtime loads torch
+        import torch  # only a TorchScript runtime loads torch
         with torch.inference_mode():
             logits, self.h, self.c = self.artifact.module(torch.from_numpy(obs), self.h, self.c)
         return logits[0, 0].numpy()

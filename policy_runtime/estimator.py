@@ -101,7 +101,7 @@ class UavEstimator:
         return m
 
     def _predict_to(self, t_s: float) -> None:
-        dt = t_s - self.t_s
+        dt = t_s - (t_s if self.t_s is None else self.t_s)
         if dt > 0:
             F, Q = self._model(dt, 2, self.cfg.accel_sigma_mps2)
             self.kf.predict(F=F, Q=Q)
@@ -125,7 +125,7 @@ class UavEstimator:
         if not self.initialised:
             self._start(t_s, z, vel)
             return True
-        if t_s < self.t_s:                     # out-of-order fix: older than the state
+        if self.t_s is None or self.last_fix_s is None or t_s < self.t_s:   # out of order: older than the state
             return self._refuse()
         self._predict_to(t_s)
         since = t_s - self.last_fix_s
@@ -156,7 +156,7 @@ class UavEstimator:
         if not self.initialised:
             raise RuntimeError("no position fix yet")
         x = self.kf.x
-        dt = 0.0 if t_s is None else max(t_s - self.t_s, 0.0)
+        dt = 0.0 if t_s is None or self.t_s is None else max(t_s - self.t_s, 0.0)
         return x[:2] + dt * x[2:4], x[2:4].copy()
 
     def fix_age_s(self, t_s: float) -> float:

@@ -25,7 +25,6 @@ from world_model.dynamics import compass_moves
 from .fleet_artifact import ArtifactChooser, FleetArtifact
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 
-
 RESYNC_SLOTS = 3
 LATE_START_SLOTS = 30
 """A first decision up to this slot is a late start (lost or late first samples), not a restart:
@@ -59,7 +58,7 @@ class FleetRuntime(PolicyRuntime):
         self._started = False
         self._last_d = np.full(self.model.n_uav, np.inf)     # replica target distances, last slot
         self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
-        self.mate_target = {}       # teammate -> (t_s, reported target xy)
+        self.mate_target: dict[int, tuple[float, np.ndarray]] = {}   # teammate -> (t_s, reported target xy)
 
     def warm_up(self) -> None:
         """Plan the tour and run the actor once on the scenario's own layout, then forget it."""
@@ -85,6 +84,8 @@ class FleetRuntime(PolicyRuntime):
         the sensor it chose (or an LBD site): take that over the replica's guess. (Per-slot
         waypoints report a 5 m step, which names no target; lockstep therefore keeps the replica.)"""
         L = self.driver.layer
+        if L.goal_m is None:        # no tour yet
+            return
         goals = L.goal_m[0]
         for v, (t_rep, xy) in self.mate_target.items():
             if t_s - t_rep > 3.0 * self.scenario.time.slot_s:

@@ -36,9 +36,9 @@ from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from world_model import load_scenario
 
-from .artifact import load_artifact
+from .artifact import PolicyArtifact, load_artifact
 from .fleet import FleetRuntime
-from .fleet_artifact import is_fleet_artifact, load_fleet_artifact
+from .fleet_artifact import FleetArtifact, is_fleet_artifact, load_fleet_artifact
 from .mission import Event, Mission, MissionConfig, Phase
 from .planner import PlannerRuntime
 from .runtime import Command, PolicyRuntime, RuntimeConfig
@@ -59,8 +59,8 @@ class RuntimeProcessConfig:
     """'udp:HOST:PORT': talk MAVLink over UDP (listen there, answer the sender) instead of Zenoh."""
     scenario: str = ""
     """Scenario TOML the vehicle flies ('' = the artifact's own)."""
-    overrides: tuple[str, ...] = ()
-    """Scenario --set overrides."""
+    overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--set", "metavar": "KEY=VALUE"})
+    """Scenario overrides, e.g. laser.efficiency=0.1 (repeatable)."""
     allow_scenario_change: bool = False
     """Fly a scenario other than the artifact's (the observation layout must still match)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
@@ -71,13 +71,13 @@ class RuntimeProcessConfig:
     """No heartbeat from the vehicle for this long (wall time): link lost."""
     command_retry_s: float = 0.5
     """Resend an unanswered startup command after this long (wall time)."""
-    resume_fraction: float = 0.4
+    resume_fraction: float = field(default=0.4, metadata={"flag": "--resume-battery"})
     """After a failsafe, ask for GUIDED again once the battery is above this fraction."""
     teammate_wait_s: float = 0.25
     """Wall time to wait for the teammates' reports of a slot before deciding without them (in
     an accelerated session at most 30 % of the slot's wall duration)."""
-    exit_at_end: bool = True
-    """Stop when the world's clock reaches the end of the episode."""
+    keep_running: bool = False
+    """Stay up after the world's clock reaches the end of the episode (for restarts)."""
     max_wall_s: float = 0.0
     """Stop after this much wall time (0 = no limit)."""
 
@@ -108,7 +108,7 @@ class ZenohTransport:
 
     def receive(self) -> list[tuple[str, object]]:
         """Events in arrival order: ("frames", bytes) or ("tick", dict)."""
-        events = []
+        events: list[tuple[str, object]] = []
         for key, data in self.inbox.drain():
             if key == self.clock_key:
                 try:
@@ -140,7 +140,7 @@ class UdpTransport:
         self.peer = None
 
     def receive(self) -> list[tuple[str, object]]:
-        events = []
+        events: list[tuple[str, object]] = []
         while True:
             try:
                 data, self.peer = self.sock.recvfrom(65535)
@@ -170,6 +170,8 @@ class Pilot:
     def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str):
         self.cfg, self.tx = cfg, transport
         sc = load_scenario(cfg.scenario, cfg.overrides) if cfg.scenario else None
+        self.artifact: FleetArtifact | PolicyArtifact | None
+        self.rt: PlannerRuntime | FleetRuntime | PolicyRuntime
         if cfg.policy.startswith("heuristic:"):      # a planner: the plan is computed from the scenario
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} needs --scenario (the plan is computed from it)")
@@ -178,12 +180,13 @@ class Pilot:
         elif is_fleet_artifact(cfg.policy):           # the fleet policy flies any scenario in its ranges
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} is a fleet policy: give the mission with --scenario")
-            self.artifact, self.sc = load_fleet_artifact(cfg.policy, sc), sc
-            self.rt = FleetRuntime(self.artifact, sc, cfg.sysid - 1, cfg.runtime)
+            fleet = load_fleet_artifact(cfg.policy, sc)
+            self.artifact, self.sc = fleet, sc
+            self.rt = FleetRuntime(fleet, sc, cfg.sysid - 1, cfg.runtime)
         else:
-            self.artifact = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change)
-            self.sc = self.artifact.scenario
-            self.rt = PolicyRuntime(self.artifact, cfg.sysid - 1, cfg.runtime)
+            flat = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change)
+            self.artifact, self.sc = flat, flat.scenario
+            self.rt = PolicyRuntime(flat, cfg.sysid - 1, cfg.runtime)
         self.rt.warm_up()          # before we announce ourselves to the world's start gate
         self.m = dialect.load()
         self.mav = self.m.MAVLink(None, srcSystem=COMPANION_SYSID_BASE, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -339,6 +342,8 @@ class Pilot:
                 "latency_us": round(self.latency_us[-1], 1)}) + "\n")
 
     def _target(self, cmd: Command) -> None:
+        if cmd.target_m is None:
+            return
         x_east, y_north = float(cmd.target_m[0]), float(cmd.target_m[1])
         stamp = int(round(cmd.slot * self.sc.time.slot_s * 1000))
         self._send(self.m.MAVLink_set_position_target_local_ned_message(
@@ -366,11 +371,11 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
     stop = stop or threading.Event()
     started = time.monotonic()
     if cfg.mavlink:
-        transport = UdpTransport(cfg.mavlink)
+        udp = UdpTransport(cfg.mavlink)
         try:
-            return _loop(cfg, Pilot(cfg, transport, clock="vehicle"), transport, stop, started)
+            return _loop(cfg, Pilot(cfg, udp, clock="vehicle"), udp, stop, started)
         finally:
-            transport.close()
+            udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
         transport = ZenohTransport(session, cfg.link, cfg.sysid)
         try:
@@ -382,7 +387,7 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
 def _loop(cfg: RuntimeProcessConfig, pilot: Pilot, transport, stop: threading.Event, started: float) -> dict:
     last_status = 0.0
     try:
-        while not stop.is_set() and not (cfg.exit_at_end and pilot.ended):
+        while not stop.is_set() and not (not cfg.keep_running and pilot.ended):
             if cfg.max_wall_s and time.monotonic() - started > cfg.max_wall_s:
                 break
             events = transport.receive()

@@ -20,11 +20,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from world_model import ObservationLayout, WorldModel, encode_observations
+from world_model import HOLD_ACTION, ObservationLayout, WorldModel, encode_observations
 from world_model.dynamics import compass_moves
 
 from .backends import BACKENDS, make_step
@@ -88,6 +88,9 @@ class Command:
 
 
 class PolicyRuntime:
+    artifact: Any
+    """What the runtime flies: a PolicyArtifact here; a FleetArtifact (FleetRuntime) or None (PlannerRuntime)."""
+
     def __init__(self, artifact: "PolicyArtifact", uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
         self._init_inputs(artifact.scenario, uav_index, cfg)
         self.artifact = artifact
@@ -233,9 +236,9 @@ class PolicyRuntime:
             action = int(self.rng.choice(len(p), p=p / p.sum()))
         pos = self.fleet_pos[:, self.uav:self.uav + 1]
         target, _, refused = compass_moves(self.model, pos, self._alive_one, np.array([[action]]))
-        if action == 8 or refused[0, 0]:
+        if action == HOLD_ACTION or refused[0, 0]:
             self.counters["holds"] += 1
-            kind, reason = "hold", ("policy" if action == 8 else "geofence")
+            kind, reason = "hold", ("policy" if action == HOLD_ACTION else "geofence")
         else:
             kind, reason = "move", "policy"
         return Command(slot, kind, target[0, 0].copy(), self.scenario.uav.altitude_m, action, reason, lg.copy())

@@ -95,12 +95,13 @@ class TelemetryDecoder:
             st.mode = int(msg.custom_mode)
             st.armed = bool(msg.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
             return
-        ms = getattr(msg, "time_boot_ms", None)
-        if ms is not None:
-            if ms + 1500 < st.last_time_ms:        # time went back: the world restarted
+        stamp = getattr(msg, "time_boot_ms", None)
+        if stamp is not None:
+            if stamp + 1500 < st.last_time_ms:        # time went back: the world restarted
                 self.listener.restart("vehicle time went back")
                 st = self.state
-            st.last_time_ms = max(st.last_time_ms, ms)
+            st.last_time_ms = max(st.last_time_ms, stamp)
+        ms: int = st.last_time_ms if stamp is None else stamp
         if t == "LOCAL_POSITION_NED":
             st.alt_m = -float(msg.z)
             self.rt.on_fix(ms / 1000.0, [msg.y, msg.x])   # (the emulated autopilot reports no velocity)

@@ -22,12 +22,11 @@ from wire.ardupilot import Landed, Mode
 from world_model.dynamics import WorldModel
 
 
-
 @dataclass(frozen=True)
 class AutopilotConfig:
     climb_rate_mps: float = 2.5
     """Vertical speed for takeoff and landing."""
-    failsafe_fraction: float = 0.15
+    failsafe_fraction: float = field(default=0.15, metadata={"flag": "--failsafe"})
     """Battery failsafe: below this fraction of capacity an airborne vehicle switches to RTL."""
     rtl_margin_m: float = 20.0
     """RTL target lies this far inside the charging-area boundary."""

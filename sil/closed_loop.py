@@ -17,7 +17,7 @@ import numpy as np
 from policy_runtime.fleet import FleetRuntime
 from policy_runtime.fleet_artifact import FleetArtifact
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
-
+from world_model.metrics import EpisodeStats
 
 from .autopilot import AutopilotConfig
 from .world import World, WorldConfig
@@ -54,6 +54,8 @@ class ClosedLoopResult:
     estimate_errors_m: np.ndarray
     """(N, 2) filtered estimate minus true position, right after each fix."""
     runtime_status: list[dict]
+    stats: EpisodeStats | None = None
+    """The episode in the schema of `lbdsil evaluate`."""
 
 
 def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenario=None) -> ClosedLoopResult:
@@ -118,8 +120,8 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
             fixes = noisy_fixes(t)
         slot_reports(t, fixes)
         positions.append(world.pos.copy())
-    st = world.state
+    stats = world.episode_stats()
     return ClosedLoopResult(
-        peak_aoi_s=float(st.peak_aoi_s[0]), mean_aoi_s=float(st.mean_aoi_s()[0]), dead_uavs=int((~st.uav_alive[0]).sum()), commands=commands,
+        peak_aoi_s=stats.peak_aoi_s, mean_aoi_s=stats.mean_aoi_s, dead_uavs=stats.dead_uavs, commands=commands, stats=stats,
         positions_m=np.array(positions), fix_errors_m=np.array(fix_err), estimate_errors_m=np.array(est_err),
         runtime_status=[rt.status() for rt in rts])

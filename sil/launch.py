@@ -18,26 +18,35 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
+from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import is_fleet_artifact
 from policy_runtime.planner import PLANNERS
-from world_model import load_scenario
-
+from policy_runtime.process import RuntimeProcessConfig
+from policy_runtime.runtime import RuntimeConfig
 from wire.addresses import parse_clock, parse_udp
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from world_model import load_scenario
+from world_model.metrics import EPISODE_KEYS
+from world_model.scenario import to_plain_dict
+
+from .autopilot import AutopilotConfig
+from .world import WorldConfig
+from .world_process import WorldProcessConfig
 
 
 @dataclass(frozen=True)
 class LaunchConfig:
     scenario: str = "scenarios/paper.toml"
     """Scenario TOML file."""
-    overrides: tuple[str, ...] = ()
-    """Scenario --set overrides (the runtimes then fly it with --allow-scenario-change)."""
+    overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--set", "metavar": "KEY=VALUE"})
+    """Scenario overrides, e.g. laser.efficiency=0.1 (repeatable; a paper policy then flies it with
+    allow_scenario_change)."""
     policy: str = "policies/fleet_mappo_tm.lbdpolicy"
     """The .lbdpolicy every runtime flies, or heuristic:cycle (each runtime computes the plan)."""
     clock: str = "x20"
@@ -103,28 +112,17 @@ def _cli() -> list[str]:
     return [sys.executable, "-m", "lbdsil.cli"]
 
 
-def world_command(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> list[str]:
-    cmd = _cli() + ["world", "--scenario", cfg.scenario, "--listen", endpoint, "--session", cfg.session,
-                    "--clock", cfg.clock, "--duration", str(cfg.duration_s), "--seed", str(cfg.seed),
-                    "--wait-for", ",".join(str(u + 1) for u in range(n_uav)),
-                    "--start-timeout", str(cfg.start_timeout_s), "--lockstep-timeout", "5",
-                    "--summary", str(out / "world.json"), "--tlog", str(out / "session.tlog")]
-    for o in cfg.overrides:
-        cmd += ["--set", o]
-    if cfg.airborne:
-        cmd.append("--airborne")
-    if cfg.gps_noise_m:
-        cmd += ["--gps-noise", str(cfg.gps_noise_m)]
-    if cfg.drop_rate:
-        cmd += ["--drop-rate", str(cfg.drop_rate)]
-    if cfg.latency_s or cfg.jitter_s:
-        factor = parse_clock(cfg.clock) or 1.0   # lockstep: take the values as wall seconds
-        cmd += ["--latency", str(cfg.latency_s / factor), "--jitter", str(cfg.jitter_s / factor)]
-    if cfg.failsafe is not None:
-        cmd += ["--failsafe", str(cfg.failsafe)]
-    if cfg.gcs:
-        cmd += ["--gcs", cfg.gcs]
-    return cmd
+def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> WorldProcessConfig:
+    """The world process of the session, as the config file it is started with."""
+    factor = parse_clock(cfg.clock) or 1.0   # lockstep: take latency and jitter as wall seconds
+    autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
+    return WorldProcessConfig(
+        scenario=cfg.scenario, overrides=cfg.overrides, link=LinkConfig(listen=(endpoint,), session=cfg.session),
+        clock=cfg.clock, lockstep_timeout_s=5.0, duration_s=cfg.duration_s, airborne=cfg.airborne,
+        world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot),
+        drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
+        tlog=str(out / "session.tlog"), gcs=cfg.gcs, wait_for=tuple(range(1, n_uav + 1)),
+        start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json")).validate()
 
 
 def _waypoints(cfg: LaunchConfig) -> str:
@@ -133,22 +131,27 @@ def _waypoints(cfg: LaunchConfig) -> str:
     return "slot" if parse_clock(cfg.clock) == 0.0 else "target"     # 0.0: lockstep
 
 
-def runtime_command(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> list[str]:
-    cmd = _cli() + ["runtime", "--policy", cfg.policy, "--sysid", str(sysid), "--connect", endpoint,
-                    "--session", cfg.session, "--fix-sigma", str(cfg.gps_noise_m),
-                    "--battery-sigma", "0" if not cfg.gps_noise_m else "300",
-                    "--log", str(out / f"runtime-{sysid}.jsonl"), "--waypoints", _waypoints(cfg)]
+def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> RuntimeProcessConfig:
+    """The runtime process of UAV `sysid`, as the config file it is started with."""
+    noisy = cfg.gps_noise_m > 0
+    estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
+    rc = RuntimeProcessConfig(
+        policy=cfg.policy, sysid=sysid, link=LinkConfig(connect=(endpoint,), session=cfg.session),
+        runtime=RuntimeConfig(estimator=estimator, waypoints=_waypoints(cfg)),
+        log=str(out / f"runtime-{sysid}.jsonl"))
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
-        cmd += ["--resume-battery", str(min(cfg.failsafe + 0.15, 0.95))]
+        rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
     if cfg.policy in PLANNERS or is_fleet_artifact(cfg.policy):   # the runtime takes the mission's scenario
-        cmd += ["--scenario", cfg.scenario]
-        for o in cfg.overrides:
-            cmd += ["--set", o]
+        rc = replace(rc, scenario=cfg.scenario, overrides=cfg.overrides)
     elif cfg.overrides:
-        cmd += ["--scenario", cfg.scenario, "--allow-scenario-change"]
-        for o in cfg.overrides:
-            cmd += ["--set", o]
-    return cmd
+        rc = replace(rc, scenario=cfg.scenario, overrides=cfg.overrides, allow_scenario_change=True)
+    return rc.validate()
+
+
+def _started_with(command: str, cfg, path: Path) -> list[str]:
+    """The command line of a child process: its config in a file, nothing assembled by hand."""
+    path.write_text(json.dumps(to_plain_dict(cfg), indent=2))
+    return _cli() + [command, "--config", str(path)]
 
 
 class Proc:
@@ -212,8 +215,10 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     endpoint = f"tcp/127.0.0.1:{port}"
     n = sc.uav.count
     started = time.monotonic()
-    runtimes = {u + 1: Proc(f"runtime-{u + 1}", runtime_command(cfg, endpoint, u + 1, out), out) for u in range(n)}
-    world = Proc("world", world_command(cfg, endpoint, n, out), out)
+    runtimes = {u + 1: Proc(f"runtime-{u + 1}", _started_with("runtime", runtime_config(cfg, endpoint, u + 1, out),
+                                                              out / f"runtime-{u + 1}.config.json"), out)
+                for u in range(n)}
+    world = Proc("world", _started_with("world", world_config(cfg, endpoint, n, out), out / "world.config.json"), out)
     if on_started:
         on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
     (out / "pids.json").write_text(json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()},
@@ -273,9 +278,9 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
     lat = [r["decision_latency_us"] for r in rts.values() if r]
     summary = {
         "scenario": sc.name, "policy": cfg.policy, "clock": cfg.clock, "interrupted": interrupted,
-        **{k: world.get(k) for k in ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction",
-                                     "energy_used_j", "energy_received_j", "geofence_refusals", "real_time_factor",
-                                     "slots", "sim_time_s", "lockstep_timeouts", "command_latency_us", "events")},
+        **{k: world.get(k) for k in EPISODE_KEYS},     # None when the world wrote no summary
+        **{k: world.get(k) for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts",
+                                     "command_latency_us", "events")},
         "messages": {"sent": world.get("frames_out"), "received": world.get("frames_in"), "dropped": world.get("dropped"),
                      "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},
         "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),
@@ -292,6 +297,7 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
         from world_model import WorldModel
         sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.seed)
         peak = summary["peak_aoi_s"]
-        title = f"SIL session ({cfg.clock}); peak AoI {peak:.0f} s" if isinstance(peak, (int, float)) and math.isfinite(peak) else "SIL session"
+        finite = isinstance(peak, (int, float)) and math.isfinite(peak)
+        title = f"SIL session ({cfg.clock}); peak AoI {peak:.0f} s" if finite else "SIL session"
         draw_trajectories(sc, np.array(trajectory), sensors, title, out / "trajectories.png")
     return summary

@@ -34,9 +34,12 @@ _TARGET_POSITION_ONLY = 0b0000110111111000
 class Home:
     """Geodetic origin of the local frame (x east / y north in the world, NED on the wire)."""
 
-    lat_deg: float = 47.397742
-    lon_deg: float = 8.545594
-    alt_m: float = 488.0
+    lat_deg: float = field(default=47.397742, metadata={"flag": "--home-lat"})
+    """Latitude of the local frame's origin, degrees."""
+    lon_deg: float = field(default=8.545594, metadata={"flag": "--home-lon"})
+    """Longitude of the local frame's origin, degrees."""
+    alt_m: float = field(default=488.0, metadata={"flag": "--home-alt"})
+    """Ground altitude above mean sea level at the origin, m."""
 
     def to_geodetic(self, x_east_m: float, y_north_m: float) -> tuple[float, float]:
         lat = self.lat_deg + math.degrees(y_north_m / EARTH_RADIUS_M)

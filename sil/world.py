@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from world_model import ACTION_DIRECTIONS, Scenario, WorldModel, WorldState, advance_slot
-from world_model.dynamics import slot_energy_j
+from world_model import ACTION_DIRECTIONS, N_MOVES, Scenario, WorldModel, WorldState, advance_slot
+from world_model.metrics import EpisodeMetrics, EpisodeStats
 
 from .autopilot import AutopilotConfig, Fleet
 from .vehicle import Home, MavlinkFleet
@@ -31,13 +31,13 @@ class WorldConfig:
     """Seed of the sensor layout (per-episode layouts) and of the noise."""
     gps_noise_m: float = 0.0
     """Std of the Gaussian noise on reported positions (the physics uses the true ones)."""
-    battery_noise_fraction: float = 0.0
+    battery_noise_fraction: float = field(default=0.0, metadata={"flag": "--battery-noise"})
     """Std of the noise on the reported battery fraction."""
     home: Home = field(default_factory=Home)
     """Geodetic origin of the local frame."""
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     """Emulated autopilot settings (failsafe threshold, climb rate, ...)."""
-    rates_hz: tuple[tuple[str, float], ...] = ()
+    rates_hz: tuple[tuple[str, float], ...] = field(default=(), metadata={"flag": "--rate", "metavar": "MESSAGE=HZ"})
     """Telemetry rate overrides, e.g. (("GLOBAL_POSITION_INT", 5.0),); 0 Hz turns a message off."""
     fleet_beacons: bool = True
     """Every slot, also send each vehicle a beacon (source FLEET) for every sensor out of its
@@ -81,12 +81,7 @@ class World:
         self.speed_sum = np.zeros(self.model.n_uav)
         self.charging = (np.full(self.model.n_uav, -1), np.zeros(self.model.n_uav), np.full(self.model.n_uav, np.nan))
         self.events: list[tuple[int, str]] = []
-        U = self.model.n_uav
-        # session metrics, named as in `lbdsil evaluate`
-        self.energy_used_j = np.zeros(U)
-        self.energy_received_j = np.zeros(U)
-        self.min_energy_j = self.state.uav_energy_j[0].copy()
-        self.collisions = np.zeros(U, dtype=np.int64)
+        self.episode = EpisodeMetrics(self.state)   # the batched env's accumulator, B = 1
         self.trajectory_m = [self.pos.copy()]   # true positions at every slot boundary
 
     @property
@@ -107,7 +102,7 @@ class World:
         replies = self.mav.handle(u, data, self.now_s, self.pos[u])
         v = self.fleet.vehicles[u]
         if self.cfg.snap_moves_m > 0 and v.target_xy is not None and v.target_xy is not before and self.substep == 0:
-            moves = self.state.uav_pos_m[0, u] + self.model.step_m * ACTION_DIRECTIONS[:8]
+            moves = self.state.uav_pos_m[0, u] + self.model.step_m * ACTION_DIRECTIONS[:N_MOVES]
             d = np.hypot(*(moves - v.target_xy).T)
             k = int(np.argmin(d))
             if d[k] <= self.cfg.snap_moves_m:
@@ -135,11 +130,7 @@ class World:
             ev = advance_slot(self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None],
                               flying=flying[None])
             self.pos = self.state.uav_pos_m[0].copy()
-            used, received = slot_energy_j(self.model, ev)
-            self.energy_used_j += used[0]
-            self.energy_received_j += received[0]
-            self.min_energy_j = np.minimum(self.min_energy_j, self.state.uav_energy_j[0])
-            self.collisions += ev.separation[0]
+            self.episode.add_slot(self.model, self.state, ev)
             self.trajectory_m.append(self.pos.copy())
             self.speed_sum[:] = 0.0
             self.substep = 0
@@ -158,16 +149,19 @@ class World:
         time without advancing it: the world process sends it once before the first slot."""
         return {u: self._beacons(u) + [self._energy(u)] + self._telemetry(u) for u in range(self.model.n_uav)}
 
+    def episode_stats(self) -> EpisodeStats:
+        """The episode so far, in the schema of `lbdsil evaluate` (geofence refusals: the guided
+        targets the autopilots refused)."""
+        refused = sum(lk.stats.geofence_refusals for lk in self.mav.links)
+        return self.episode.stats(self.state, self.scenario.uav.capacity_j, geofence_refusals=refused)
+
     def metrics(self) -> dict:
-        """Fleet metrics of the session so far (keys as in `lbdsil evaluate` where they mean the same)."""
+        """Fleet metrics of the session so far: the episode schema plus the live view."""
         st, cap = self.state, self.scenario.uav.capacity_j
         ok = self.model.sensor_operational(st.slot, st.sensor_energy_j)[0]
         ages = st.sensor_age_s[0]
-        return {"slot": self.slot, "sim_time_s": self.now_s, "peak_aoi_s": float(st.peak_aoi_s[0]),
-                "mean_aoi_s": float(st.mean_aoi_s()[0]), "max_age_s": float(ages[ok].max()) if ok.any() else 0.0,
-                "dead_uavs": int((~st.uav_alive[0]).sum()), "collisions": int(self.collisions.sum()),
-                "min_battery_fraction": float(self.min_energy_j.min() / cap),
-                "energy_used_j": float(self.energy_used_j.sum()), "energy_received_j": float(self.energy_received_j.sum()),
+        return {"slot": self.slot, "sim_time_s": self.now_s, **self.episode_stats().to_dict(),
+                "max_age_s": float(ages[ok].max()) if ok.any() else 0.0,
                 "uavs": [{"sysid": u + 1, "mode": v.mode.name, "armed": v.armed, "alt_m": round(v.alt_m, 2),
                           "battery_fraction": float(st.uav_energy_j[0, u] / cap), "pos_m": self.pos[u].round(2).tolist(),
                           "charging": bool(self.charging[0][u] >= 0), "alive": bool(st.uav_alive[0, u])}

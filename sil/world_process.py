@@ -23,10 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from world_model import load_scenario
-
 from wire.addresses import parse_clock, parse_udp
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
+from world_model import load_scenario
 
 from .world import World, WorldConfig
 
@@ -73,8 +72,8 @@ class GcsBridge:
 class WorldProcessConfig:
     scenario: str = "scenarios/paper.toml"
     """Scenario TOML file."""
-    overrides: tuple[str, ...] = ()
-    """Scenario --set overrides."""
+    overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--set", "metavar": "KEY=VALUE"})
+    """Scenario overrides, e.g. laser.efficiency=0.1 (repeatable)."""
     link: LinkConfig = field(default_factory=LinkConfig)
     """Zenoh session and keys."""
     clock: str = "lockstep"
@@ -98,7 +97,7 @@ class WorldProcessConfig:
     gcs: str = ""
     """Ground-station bridge 'udp:HOST:PORT': all vehicle traffic is sent there as MAVLink over UDP,
     and what comes back is handed to the vehicles ('' = none)."""
-    wait_for: tuple[int, ...] = ()
+    wait_for: tuple[int, ...] = field(default=(), metadata={"metavar": "SYSIDS"})
     """System ids of policy runtimes to wait for (their status key) before the first slot, so
     that none of them misses the start; the launcher passes every UAV."""
     start_timeout_s: float = 60.0
@@ -259,12 +258,9 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                 gcs.close()
     wall = time.time() - start_wall
     delays = np.array(target_delay_s) * 1e6
-    metrics = world.metrics()
     summary = {"slots": world.slot, "sim_time_s": world.now_s, "wall_time_s": wall,
                "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
-               **{k: metrics[k] for k in ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction",
-                                          "energy_used_j", "energy_received_j")},
-               "geofence_refusals": sum(lk.stats.geofence_refusals for lk in world.mav.links),
+               **world.episode_stats().to_dict(),
                "events": [{"sysid": u + 1, "text": text} for u, text in world.events],
                "command_latency_us": {"p50": float(np.percentile(delays, 50)) if len(delays) else None,
                                       "p99": float(np.percentile(delays, 99)) if len(delays) else None,

@@ -2,9 +2,9 @@
 parallel training processes, then evaluate each final policy on the training layout and on
 unseen layouts, and write `summary.json` and `summary.md` (mean ± std over seeds).
 
-`lbdsil experiment --algos mappo-tm,mappo,matd3,maddpg --seeds 0,1,2 --env-steps 6000000
---parallel 2 --out runs/exp-paper`. Runs already complete in `out` are kept (rerun to resume
-after a stop: unfinished runs continue from their checkpoint).
+`lbdsil experiment --seeds 0,1,2 --env-steps 6000000 --parallel 2 --out runs/exp-paper` trains
+every registered algorithm (`--algos mappo-tm,mappo` for some). Runs already complete in `out` are
+kept (rerun to resume after a stop: unfinished runs continue from their checkpoint).
 
 Each run is reported twice: its final policy (`checkpoint.pt`, the honest number) and its
 `best.pt` (best periodic evaluation on the training layout, so only its unseen-layout numbers are
@@ -22,18 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
+from evaluation.evaluate import evaluate
 from planning.bound import lower_bounds
-
 from world_model import load_scenario
 
-from evaluation.evaluate import evaluate
 from .loading import load_policy
+from .registry import get, names
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    algos: tuple[str, ...] = ("mappo-tm", "mappo", "matd3", "maddpg")
-    """Algorithms to compare."""
+    algos: tuple[str, ...] = names()
+    """Algorithms to compare (training.registry names; default: all)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Seeds per algorithm."""
     env_steps: int = 6_000_000
@@ -64,8 +64,10 @@ class ExperimentConfig:
             raise ValueError(f"env_steps = {self.env_steps}: must be >= 1")
         if not self.algos or not self.seeds:
             raise ValueError("give at least one algorithm and one seed")
-        if self.warm_start and set(self.algos) - {"mappo-tm", "mappo"}:
-            raise ValueError(f"warm_start works with mappo-tm and mappo only, not {sorted(set(self.algos) - {'mappo-tm', 'mappo'})}")
+        for algo in self.algos:
+            get(algo)  # an unknown name fails here, not in a training process after other runs
+        if self.warm_start and (bad := sorted({a for a in self.algos if not get(a).capabilities.warm_start})):
+            raise ValueError(f"warm_start works with {' and '.join(names(warm_start=True))} only, not {bad}")
         if self.warm_start_rounds < 1:
             raise ValueError(f"warm_start_rounds = {self.warm_start_rounds}: must be >= 1")
         return self
@@ -189,7 +191,8 @@ def summary_markdown(summary: dict) -> str:
     rows = [f"Budget {summary['env_steps']:,} env-steps per run, seeds {summary['seeds']}, "
             f"eta_le = {summary['eta_le']}" + (f", warm start {summary['warm_start']}" if summary["warm_start"] else "")
             + (f", {' '.join(summary['algo_overrides'])}" if summary["algo_overrides"] else "") + ".", "",
-            "| policy | peak AoI, layout 0 (s) (x bound) | peak AoI, unseen (s) (x bound) | mean AoI, layout 0 (s) | deaths (layout 0 / unseen) | wall (min) |",
+            "| policy | peak AoI, layout 0 (s) (x bound) | peak AoI, unseen (s) (x bound) | mean AoI, layout 0 (s) "
+            "| deaths (layout 0 / unseen) | wall (min) |",
             "|---|---:|---:|---:|---:|---:|"]
     for algo, r in summary["results"].items():
         for which in ("final", "best"):
@@ -212,7 +215,8 @@ def summary_markdown(summary: dict) -> str:
             d = e.get(which)
             return "—" if d is None else f"{d['peak']:.0f} / {d['peak_unseen']:.0f} / {d['mean']:.1f}"
         beat = "never" if e["time_to_beat_s"] is None else f"{e['time_to_beat_s'] / 60:.1f}"
-        rows.append(f"| {name} | {cell('final')} | {cell('best')} | {e['wall_s'] / 60:.1f} | {e['env_steps_per_s']:,.0f} | {beat} |")
+        rows.append(f"| {name} | {cell('final')} | {cell('best')} | {e['wall_s'] / 60:.1f} "
+                    f"| {e['env_steps_per_s']:,.0f} | {beat} |")
     return "\n".join(rows) + "\n"
 
 

@@ -15,13 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from evaluation.fleet import FleetPolicy
 from planning.fleet import TourTeacher, WorldRanges
 from planning.targets import TargetConfig
 from world_model import BatchedEnv, Scenario
-
 from world_model.entities import ENTITY_LAYOUT_VERSION
-
-from evaluation.fleet import FleetPolicy
 
 from .fleet import TOKEN_KEYS, NetChooser, rollout
 from .fleet_net import FleetActor, FleetCritic

@@ -18,6 +18,8 @@ from torch import nn
 
 from evaluation.heuristics import make_heuristic
 
+from .learner import ChunkedLearner
+
 
 @dataclass(frozen=True)
 class ImitationConfig:
@@ -38,7 +40,7 @@ class ImitationConfig:
         return self
 
 
-def _rollout(learner, teacher, student: bool, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _rollout(learner: ChunkedLearner, teacher, student: bool, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     env = learner.env
     T = env.scenario.time.episode_slots
     B, U, D = env.num_envs, env.n_uav, env.obs_dim
@@ -59,8 +61,9 @@ def _rollout(learner, teacher, student: bool, seed: int) -> tuple[torch.Tensor, 
     return obs_buf, lab_buf, alive_buf
 
 
-def warm_start(learner, cfg: ImitationConfig = ImitationConfig(), seed: int = 0, log=print) -> dict:
-    """Train `learner.actor` to imitate the teacher; returns the final agreement on student rollouts."""
+def warm_start(learner: ChunkedLearner, cfg: ImitationConfig = ImitationConfig(), seed: int = 0, log=print) -> dict:
+    """Train `learner.actor` to imitate the teacher; returns the final agreement on student rollouts.
+    Only learners whose registry entry has `capabilities.warm_start` qualify (train.py checks)."""
     cfg.validate()
     teacher = make_heuristic(cfg.teacher)
     if not hasattr(teacher, "act_on"):

@@ -1,17 +1,20 @@
-"""What every learner shares: the iteration result, the actor-as-policy wrapper, checkpoints."""
+"""What every learner shares: the `Learner` protocol, the iteration result, the actor-as-policy
+wrapper, checkpoints."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
+from evaluation.evaluate import EpisodeStats
 from world_model import BatchedEnv, StepResult
 from world_model.interface import check_interface, interface_digest, policy_interface
 
-from evaluation.evaluate import EpisodeStats
+from .config import LearnerConfig
 from .nets import Actor, PerAgentActor
 
 CHECKPOINT_FORMAT = 1
@@ -49,7 +52,65 @@ class TorchActorPolicy:
         return torch.multinomial(probs, 1, generator=self.gen).view(logits.shape[:2]).numpy()
 
 
-def save_checkpoint(path: Path, algo: str, learner, scenario, extra: dict | None = None) -> None:
+@runtime_checkable
+class Learner(Protocol):
+    """What the experiment loop (training/train.py), the benchmarks and the checkpoints use of a
+    learner. What else a learner can do is stated by its registry entry (training/registry.py,
+    `AlgorithmSpec.capabilities`), never probed with hasattr; the members a capability promises
+    are the sub-protocols below."""
+
+    name: ClassVar[str]
+    """Registry name of the algorithm (the policy's name)."""
+    env: BatchedEnv
+    """The training envs (cfg.num_envs of them)."""
+    cfg: LearnerConfig
+    """The validated algorithm config."""
+    actor: Actor | PerAgentActor
+    """The policy network; checkpoints and exports save it."""
+    env_steps: int
+    """Env-steps (slots x envs) collected so far: the budget's unit."""
+    iteration: int
+    """Iterations done so far (one episode in every env each)."""
+
+    def iterate(self) -> IterationResult:
+        """Collect one episode in every env and update; advances env_steps and iteration."""
+        ...
+
+    def policy(self, deterministic: bool = True) -> TorchActorPolicy:
+        """The current actor as an evaluation policy."""
+        ...
+
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs (networks, optimisers, counters)."""
+        ...
+
+    def load_state_dict(self, d: dict) -> None:
+        """Continue from a state_dict() (the config must match: --resume keeps it)."""
+        ...
+
+
+@runtime_checkable
+class ChunkedLearner(Learner, Protocol):
+    """Capabilities.warm_start: the actor is trained over BPTT chunks, which imitation reuses."""
+
+    chunk: int
+    """BPTT chunk length in slots (a divisor of the episode length)."""
+
+
+class _Replay(Protocol):
+    size: int
+    """Env-steps held."""
+
+
+@runtime_checkable
+class ReplayLearner(Learner, Protocol):
+    """Capabilities.on_policy is False: updates start once the replay holds cfg.learning_starts
+    env-steps."""
+
+    replay: _Replay
+
+
+def save_checkpoint(path: Path, algo: str, learner: Learner, scenario, extra: dict | None = None) -> None:
     iface = policy_interface(scenario)
     payload = {"format": CHECKPOINT_FORMAT, "algo": algo, "scenario": scenario.to_dict(),
                "interface": iface, "interface_digest": interface_digest(iface),

@@ -5,14 +5,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from evaluation.fleet import FleetPolicy
+from evaluation.heuristics import make_heuristic
+from policy_runtime.fleet_artifact import ArtifactChooser, is_fleet_artifact, load_fleet_artifact
 from world_model import Scenario
 
-from policy_runtime.fleet_artifact import ArtifactChooser, is_fleet_artifact, load_fleet_artifact
-
-from evaluation.fleet import FleetPolicy
-
 from .fleet import fleet_policy_from_checkpoint, read_fleet_checkpoint
-from evaluation.heuristics import make_heuristic
 from .learner import TorchActorPolicy, actor_from_checkpoint, load_checkpoint
 
 

@@ -11,24 +11,26 @@ from __future__ import annotations
 import copy
 import dataclasses
 from dataclasses import dataclass
+from typing import Self
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from evaluation.evaluate import EpisodeTracker
 from world_model import BatchedEnv
 
-from evaluation.evaluate import EpisodeTracker
+from .config import LearnerConfig, check_at_least_one, check_positive
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, layer_init, mlp
 from .starts import exploring_starts
 
 
 @dataclass(frozen=True)
-class OffPolicyConfig:
-    num_envs: int = 16
-    """Parallel envs; one iteration = one episode in each."""
+class OffPolicyConfig(LearnerConfig):
+    # num_envs, lr_actor, lr_critic, gamma, hidden, max_grad_norm, random_starts,
+    # obs_position_noise_m: LearnerConfig (its defaults are the off-policy ones)
     buffer_size: int = 100_000
     """Replay capacity in env-steps (each holds all UAVs)."""
     batch_size: int = 512
@@ -37,24 +39,14 @@ class OffPolicyConfig:
     """Env-steps collected before the first update."""
     update_every: int = 4
     """Batched env steps between gradient updates (16 envs x 4 = 64 new env-steps per update)."""
-    lr_actor: float = 3e-4
-    """Adam learning rate of the actor."""
-    lr_critic: float = 1e-3
-    """Adam learning rate of the critic(s)."""
-    gamma: float = 0.99
-    """Discount factor."""
     tau: float = 0.01
     """Polyak factor of the target networks."""
-    hidden: int = 128
-    """MLP width."""
     gumbel_temperature: float = 1.0
     """Temperature of the straight-through Gumbel-softmax."""
     explore_eps: float = 0.05
     """Probability of a uniformly random action while collecting (on top of Gumbel sampling)."""
     logit_reg: float = 1e-3
     """L2 penalty on actor logits (keeps the softmax from saturating)."""
-    max_grad_norm: float = 10.0
-    """Gradient-norm clip."""
     twin_critics: bool = False
     """MATD3: two critics, targets use their minimum."""
     policy_delay: int = 1
@@ -64,26 +56,12 @@ class OffPolicyConfig:
     target_noise_clip: float = 0.5
     """MATD3: clip of that noise."""
 
-    random_starts: float = 0.0
-    """Fraction of envs whose UAVs start at random positions in the flight area (exploring
-    starts, training/starts.py); evaluation always uses the scenario's starts."""
-    obs_position_noise_m: float = 0.0
-    """Std (m, per axis) of noise on the UAV positions the actors observe during training
-    (BatchedEnv.set_observation_noise); 0 = exact positions. Evaluation is noise-free."""
-
-    def validate(self) -> "OffPolicyConfig":
-        for name in ("num_envs", "buffer_size", "batch_size", "update_every", "hidden", "policy_delay"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
-        for name in ("lr_actor", "lr_critic", "gumbel_temperature", "max_grad_norm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
-        if not 0 < self.tau <= 1 or not 0 <= self.gamma <= 1 or not 0 <= self.explore_eps <= 1:
+    def validate(self) -> Self:
+        super().validate()
+        check_at_least_one(self, "buffer_size", "batch_size", "update_every", "policy_delay")
+        check_positive(self, "gumbel_temperature")
+        if not 0 < self.tau <= 1 or not 0 <= self.explore_eps <= 1:
             raise ValueError("tau in (0, 1], gamma in [0, 1] and explore_eps in [0, 1] are required")
-        if not 0 <= self.random_starts <= 1:
-            raise ValueError(f"random_starts = {self.random_starts}: must lie in [0, 1]")
-        if not 0 <= self.obs_position_noise_m < float("inf"):
-            raise ValueError(f"obs_position_noise_m = {self.obs_position_noise_m}: must be a finite number >= 0")
         if self.learning_starts < self.batch_size:
             raise ValueError(f"learning_starts = {self.learning_starts}: must be >= batch_size ({self.batch_size})")
         return self

@@ -9,29 +9,28 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Self
 
 import torch
 from torch import nn
 from torch.distributions import Categorical
 
+from evaluation.evaluate import EpisodeTracker
 from world_model import BatchedEnv
 
-from evaluation.evaluate import EpisodeTracker
+from .config import LearnerConfig, check_at_least_one, check_positive, check_unit_interval
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, CentralValue, CoordinatedValue, PerAgentActor
 from .starts import exploring_starts
 
 
 @dataclass(frozen=True)
-class PPOConfig:
-    num_envs: int = 16
-    """Parallel envs per rollout; one rollout = one episode in each."""
+class PPOConfig(LearnerConfig):
+    # num_envs, gamma, hidden, max_grad_norm, random_starts, obs_position_noise_m: LearnerConfig
     lr_actor: float = 5e-4
     """Adam learning rate of the actor."""
     lr_critic: float = 5e-4
     """Adam learning rate of the critic (and w_l, w_g)."""
-    gamma: float = 0.99
-    """Discount factor."""
     gae_lambda: float = 0.95
     """GAE lambda."""
     clip: float = 0.2
@@ -44,12 +43,8 @@ class PPOConfig:
     """BPTT chunk length in slots (the largest divisor of T not above this is used)."""
     entropy_coef: float = 0.01
     """Entropy bonus weight."""
-    max_grad_norm: float = 10.0
-    """Gradient-norm clip for actor and critic."""
     huber_delta: float = 10.0
     """Huber threshold of the value loss (on normalised returns)."""
-    hidden: int = 128
-    """Width of the actor and critic MLP layers."""
     lstm_hidden: int = 64
     """LSTM size of the actor; 0 = feed-forward actor."""
     coordinated_value: bool = True
@@ -58,27 +53,12 @@ class PPOConfig:
     """Normalise value targets with running statistics."""
     share_actor: bool = True
     """One actor for all UAVs (the agent id is in the observation); False = one actor per UAV."""
-    random_starts: float = 0.0
-    """Fraction of rollout envs whose UAVs start at random positions in the flight area
-    (exploring starts, training/starts.py); evaluation always uses the scenario's starts."""
-    obs_position_noise_m: float = 0.0
-    """Std (m, per axis) of noise on the UAV positions the actors observe during training
-    (BatchedEnv.set_observation_noise); 0 = exact positions. Evaluation is noise-free."""
 
-    def validate(self) -> "PPOConfig":
-        for name in ("num_envs", "epochs", "minibatches", "chunk_len", "hidden"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
-        for name in ("lr_actor", "lr_critic", "clip", "max_grad_norm", "huber_delta"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
-        for name in ("gamma", "gae_lambda"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"{name} = {getattr(self, name)}: must lie in [0, 1]")
-        if not 0 <= self.random_starts <= 1:
-            raise ValueError(f"random_starts = {self.random_starts}: must lie in [0, 1]")
-        if not 0 <= self.obs_position_noise_m < float("inf"):
-            raise ValueError(f"obs_position_noise_m = {self.obs_position_noise_m}: must be a finite number >= 0")
+    def validate(self) -> Self:
+        super().validate()
+        check_at_least_one(self, "epochs", "minibatches", "chunk_len")
+        check_positive(self, "clip", "huber_delta")
+        check_unit_interval(self, "gae_lambda")
         if self.lstm_hidden < 0 or self.entropy_coef < 0:
             raise ValueError("lstm_hidden and entropy_coef must be >= 0")
         return self

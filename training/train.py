@@ -20,19 +20,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from evaluation.evaluate import run_episodes
 from world_model import BatchedEnv, load_scenario
 from world_model.interface import check_interface
 from world_model.scenario import parse_override
 
-from evaluation.evaluate import run_episodes
+from . import registry
 from .learner import load_checkpoint, save_checkpoint
-from .registry import make_learner
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     algo: str
-    """mappo-tm, mappo, matd3 or maddpg."""
+    """Algorithm name, one of training.registry.names()."""
     scenario: str = "scenarios/paper.toml"
     """Scenario TOML file."""
     overrides: tuple[str, ...] = ()
@@ -107,7 +107,7 @@ def run(cfg: TrainConfig) -> dict:
     scenario = load_scenario(cfg.scenario, cfg.overrides)
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
-    learner, algo_cfg = make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)
+    learner, algo_cfg = registry.make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)
     best = {"peak": math.inf, "deaths": math.inf, "mean": math.inf}
     if cfg.resume:
         payload = load_checkpoint(ckpt_path)
@@ -125,8 +125,9 @@ def run(cfg: TrainConfig) -> dict:
     eval_env = BatchedEnv(scenario, cfg.eval_episodes)
     if cfg.warm_start and not cfg.resume:
         from .imitation import ImitationConfig, warm_start
-        if not hasattr(learner, "chunk"):
-            raise ValueError(f"--warm-start works with the PPO learners (mappo-tm, mappo), not {cfg.algo}")
+        if not registry.get(cfg.algo).capabilities.warm_start:
+            raise ValueError(f"--warm-start works with the PPO learners ({', '.join(registry.names(warm_start=True))}), "
+                             f"not {cfg.algo}")
         warm_start_began = time.perf_counter()
         info = warm_start(learner, ImitationConfig(teacher=cfg.warm_start, rounds=cfg.warm_start_rounds), cfg.seed,
                           log=lambda text: print(text, file=sys.stderr))

@@ -25,11 +25,11 @@ JSON_ENCODING = "application/json"
 
 @dataclass(frozen=True)
 class LinkConfig:
-    mode: str = "peer"
+    mode: str = field(default="peer", metadata={"choices": ("peer", "client", "router")})
     """Zenoh mode: peer (default, loopback), client (through a router) or router."""
-    listen: tuple[str, ...] = ()
+    listen: tuple[str, ...] = field(default=(), metadata={"metavar": "ENDPOINT"})
     """Endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
-    connect: tuple[str, ...] = ()
+    connect: tuple[str, ...] = field(default=(), metadata={"metavar": "ENDPOINT"})
     """Endpoints to connect to."""
     multicast_scouting: bool = False
     """Multicast scouting (off: it stalls in containers and leaks beyond loopback)."""

@@ -17,8 +17,15 @@ from . import physics
 from .geometry import nearest_uav_in_range
 from .scenario import Scenario
 
-# Compass moves, index order N, NE, E, SE, S, SW, W, NW (x east, y north); index 8 is hold.
-ACTION_NAMES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW", "HOLD")
+# Compass moves, index order N, NE, E, SE, S, SW, W, NW (x east, y north), then hold.
+MOVE_NAMES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
+N_MOVES = len(MOVE_NAMES)
+"""Number of compass moves: the paper's whole action set (indices 0 .. N_MOVES - 1)."""
+HOLD_ACTION = 8
+"""Index of "hold" (hover in place), the action after the eight compass moves. Only valid when
+the scenario sets `actions.allow_hold` (then n_actions = N_MOVES + 1); without it the policy's
+action set is the compass moves alone."""
+ACTION_NAMES = MOVE_NAMES + ("HOLD",)
 _S = np.sqrt(0.5)
 ACTION_DIRECTIONS = np.array(
     [[0, 1], [_S, _S], [1, 0], [_S, -_S], [0, -1], [-_S, -_S], [-1, 0], [-_S, _S], [0, 0]], dtype=np.float64)
@@ -60,7 +67,7 @@ class WorldModel:
             scenario=sc,
             n_uav=sc.uav.count,
             n_sensor=sc.sensors.count,
-            n_actions=9 if sc.actions.allow_hold else 8,
+            n_actions=N_MOVES + 1 if sc.actions.allow_hold else N_MOVES,
             step_m=sc.uav.speed_mps * sc.time.slot_s,
             move_power_w=float(physics.propulsion_power_w(sc.uav.speed_mps, sc.rotor)),
             hover_power_w=float(physics.propulsion_power_w(0.0, sc.rotor)),
@@ -202,7 +209,7 @@ def compass_moves(model: WorldModel, pos_m: np.ndarray, alive: np.ndarray,
     is pos + v t_d * direction; a target outside the flight area is refused (hover in place)."""
     target = pos_m + model.step_m * ACTION_DIRECTIONS[actions]
     ok = physics.inside_area(target, model.center_m, model.scenario.area.radius_m)
-    moving = actions != 8
+    moving = actions != HOLD_ACTION
     refused = alive & moving & ~ok
     go = alive & moving & ok
     new_pos = np.where(go[..., None], target, pos_m)

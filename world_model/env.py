@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import WorldModel, WorldState, advance_slot, apply_moves, slot_energy_j
-from .observation import (ObservationLayout, encode_global_state, encode_observations, global_state_dim,
-                          normalised_sensor_xy)
+from .dynamics import WorldModel, WorldState, advance_slot, apply_moves
+from .metrics import EpisodeMetrics
+from .observation import ObservationLayout, encode_global_state, encode_observations, global_state_dim, normalised_sensor_xy
 from .rewards import RewardParts, compute_rewards, staleness_potential
 from .scenario import Scenario
 
@@ -43,7 +43,6 @@ class BatchedEnv:
         self.obs_dim = self.layout.dim
         self.state_dim = global_state_dim(self.model.n_uav, self.model.n_sensor)
         self.world: WorldState | None = None
-        self._zero_u = np.zeros((num_envs, self.n_uav), dtype=np.int64)
         self.obs_position_noise_m = 0.0
         self._noise_rng = np.random.default_rng(0)
 
@@ -69,11 +68,7 @@ class BatchedEnv:
         positions (training-time exploring starts); evaluation leaves it None."""
         self.world = WorldState.initial(self.model, self.layouts_for(seed), start_pos_m)
         self._sensor_xy = normalised_sensor_xy(self.layout, self.world.sensor_pos_m)
-        self._collisions = self._zero_u.copy()
-        self._refusals = self._zero_u.copy()
-        self._energy_used_j = np.zeros((self.num_envs, self.n_uav))
-        self._energy_received_j = np.zeros((self.num_envs, self.n_uav))
-        self._min_energy_j = self.world.uav_energy_j.copy()
+        self.metrics = EpisodeMetrics(self.world)
         self._shaping = self.scenario.reward.staleness_shaping > 0
         self._potential = staleness_potential(self.model, self.world) if self._shaping else None
         zeros = np.zeros((self.num_envs, self.n_uav))
@@ -97,13 +92,7 @@ class BatchedEnv:
             after = np.where(last, 0.0, staleness_potential(self.model, w))
             shaping, self._potential = after - self._potential, after
         parts = compute_rewards(self.model, w, ev, refused, alive_before, shaping)
-        # accumulators are rebound, never updated in place, so earlier infos stay valid without copies
-        self._collisions = self._collisions + ev.separation
-        self._refusals = self._refusals + refused
-        used_j, received_j = slot_energy_j(self.model, ev)
-        self._energy_received_j = self._energy_received_j + received_j
-        self._energy_used_j = self._energy_used_j + used_j
-        self._min_energy_j = np.minimum(self._min_energy_j, w.uav_energy_j)
+        self.metrics.add_slot(self.model, w, ev, refused)
         extra = {
             "refused": refused, "collision": ev.separation, "died": ev.died, "charging": ev.charging_site >= 0,
             "received_power_w": ev.received_power_w, "collected": ev.collected_count,
@@ -127,11 +116,11 @@ class BatchedEnv:
             "peak_aoi_s": w.peak_aoi_s,
             "mean_aoi_s": w.mean_aoi_s(),
             "energy_j": w.uav_energy_j,
-            "min_energy_j": self._min_energy_j,
-            "energy_used_j": self._energy_used_j,
-            "energy_received_j": self._energy_received_j,
-            "collisions": self._collisions,
-            "geofence_refusals": self._refusals,
+            "min_energy_j": self.metrics.min_energy_j,
+            "energy_used_j": self.metrics.energy_used_j,
+            "energy_received_j": self.metrics.energy_received_j,
+            "collisions": self.metrics.collisions,
+            "geofence_refusals": self.metrics.geofence_refusals,
             "dead": ~w.uav_alive,
             "sensor_ok": ok,
             **extra,

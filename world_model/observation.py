@@ -2,14 +2,20 @@
 
 The batched env and the per-UAV policy runtime both call `encode_observations`; the layout's
 `version` is recorded in checkpoints and exported policies and checked when they load. Change
-the feature set only together with OBS_LAYOUT_VERSION.
+the feature set only together with OBS_LAYOUT_VERSION (and `upgrade_layout_dict`).
 
-Layout version 3 (docs/assumptions.md explains each block): own state, the charging area, the K
+Layout version 4 (docs/assumptions.md explains each block): own state, the charging area, the K
 nearest sensors in radio range, the M stalest operational sensors of the fleet's shared age table
 (every collection is made by a fleet member, so the fleet knows every age exactly), optionally
 with each stale sensor's "lead" (how much nearer this UAV is to it than the nearest teammate),
-teammates' positions and batteries, and a one-hot UAV index. Version 2 is version 3 without the
-lead column; `upgrade_layout_dict` reads saved v2 layouts as such.
+teammates' positions and batteries, optionally the hint (a unit vector to the lead-greedy stale
+sensor), and a one-hot UAV index, always last. Older saved layouts read as version 4
+(`upgrade_layout_dict`): v3 is v4 as it was before the version was bumped for the hint (a v3
+layout saved without the hint fields had the hint off), v2 is v3 without the lead column.
+
+Every column the encoder writes is looked up by its feature name in the layout
+(`ObservationLayout.columns`), so reordering or extending a feature tuple below moves the data
+with its name, and a name nothing writes is refused.
 """
 
 from __future__ import annotations
@@ -25,18 +31,45 @@ from numba import njit
 
 from .scenario import Scenario
 
-OBS_LAYOUT_VERSION = 3
-# Feature order; the compiled `_encode` writes exactly these columns.
+OBS_LAYOUT_VERSION = 4
+# Feature names per block; `_encode` writes each column found by these names (`_encoder_columns`).
 OWN_FEATURES = ("x", "y", "energy", "alive", "time")
 CHARGE_FEATURES = ("site_dx", "site_dy", "boundary_dist", "inside")
 SENSOR_FEATURES = ("dx", "dy", "age", "ok", "present")
 STALE_FEATURES = ("dx", "dy", "age", "dist", "present")
+STALE_LEAD_FEATURE = "lead"
 TEAMMATE_FEATURES = ("dx", "dy", "energy", "alive")
+HINT_FEATURES = ("dx", "dy")
+AGENT_ID_BLOCK = "agent_id"
+
+
+@dataclass(frozen=True)
+class FeatureBlock:
+    """`count` entries of `features`, named `{name}{k}.{feature}` if `indexed`, else `{name}.{feature}`
+    (count 0 or 1: the block is off or on)."""
+
+    name: str
+    features: tuple[str, ...]
+    count: int = 1
+    indexed: bool = False
+
+    def names(self) -> list[str]:
+        if self.indexed:
+            return [f"{self.name}{k}.{f}" for k in range(self.count) for f in self.features]
+        return [f"{self.name}.{f}" for _ in range(self.count) for f in self.features]
 
 
 @dataclass(frozen=True)
 class ObservationLayout:
-    """Everything the encoder needs; all of it comes from the scenario."""
+    """Everything the encoder needs; all of it comes from the scenario.
+
+    The columns are `feature_names()`, block by block (`blocks()`); find them by name with
+    `offset(name)`, `slice(block)` and `columns(block)` rather than by number. Rule: with
+    `include_agent_id` the one-hot UAV index is the LAST n_uav columns (`agent_id.0` ..
+    `agent_id.{n_uav-1}`), whatever other blocks a layout has: per-UAV actors route rows by
+    `obs[..., D - n_uav:]` (training.nets.PerAgentActor, training.export._ExportedActor), so a
+    block added later goes before it. The constructor checks this.
+    """
 
     version: int
     n_uav: int
@@ -55,6 +88,14 @@ class ObservationLayout:
     capacity_j: float
     episode_slots: int
     slot_s: float
+
+    def __post_init__(self) -> None:
+        if self.include_agent_id:
+            ids = [f"{AGENT_ID_BLOCK}.{i}" for i in range(self.n_uav)]
+            names = self.feature_names()
+            if names[len(names) - self.n_uav:] != ids:
+                raise ValueError(f"observation layout: the agent id must be the last {self.n_uav} columns "
+                                 f"(per-UAV actors route by them), got {names[len(names) - self.n_uav:]}")
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> "ObservationLayout":
@@ -75,19 +116,68 @@ class ObservationLayout:
 
     @functools.cached_property
     def dim(self) -> int:  # cached: the runtime asks on every decision
-        return len(self.feature_names())
+        return len(self._names)
+
+    def blocks(self) -> tuple[FeatureBlock, ...]:
+        """The feature blocks in column order (blocks that are off have count 0)."""
+        stale = STALE_FEATURES + ((STALE_LEAD_FEATURE,) if self.stale_lead else ())
+        return (FeatureBlock("own", OWN_FEATURES), FeatureBlock("charge", CHARGE_FEATURES),
+                FeatureBlock("sensor", SENSOR_FEATURES, self.max_sensors, indexed=True),
+                FeatureBlock("stale", stale, self.stale_sensors, indexed=True),
+                FeatureBlock("mate", TEAMMATE_FEATURES, self.n_teammates, indexed=True),
+                FeatureBlock("hint", HINT_FEATURES, int(self.stale_hint)),
+                # last: see the class docstring
+                FeatureBlock(AGENT_ID_BLOCK, tuple(str(i) for i in range(self.n_uav)), int(self.include_agent_id)))
+
+    @functools.cached_property
+    def _names(self) -> tuple[str, ...]:
+        return tuple(n for b in self.blocks() for n in b.names())
+
+    @functools.cached_property
+    def _index(self) -> dict[str, int]:
+        return {n: i for i, n in enumerate(self._names)}
+
+    @functools.cached_property
+    def _block_start(self) -> dict[str, int]:
+        out, o = {}, 0
+        for b in self.blocks():
+            out[b.name] = o
+            o += b.count * len(b.features)
+        return out
 
     def feature_names(self) -> list[str]:
-        names = [f"own.{f}" for f in OWN_FEATURES] + [f"charge.{f}" for f in CHARGE_FEATURES]
-        names += [f"sensor{k}.{f}" for k in range(self.max_sensors) for f in SENSOR_FEATURES]
-        stale = STALE_FEATURES + (("lead",) if self.stale_lead else ())
-        names += [f"stale{k}.{f}" for k in range(self.stale_sensors) for f in stale]
-        names += [f"mate{k}.{f}" for k in range(self.n_teammates) for f in TEAMMATE_FEATURES]
-        if self.stale_hint:
-            names += ["hint.dx", "hint.dy"]
-        if self.include_agent_id:
-            names += [f"agent_id.{i}" for i in range(self.n_uav)]
-        return names
+        return list(self._names)
+
+    def offset(self, name: str) -> int:
+        """Column of feature `name` (e.g. "own.energy", "stale2.lead", "agent_id.0")."""
+        try:
+            return self._index[name]
+        except KeyError:
+            raise ValueError(f"observation layout has no feature {name!r}") from None
+
+    def block(self, name: str) -> FeatureBlock:
+        for b in self.blocks():
+            if b.name == name:
+                return b
+        raise ValueError(f"observation layout has no block {name!r}: choose from "
+                         + ", ".join(b.name for b in self.blocks()))
+
+    def slice(self, name: str) -> slice:
+        """Columns of block `name`, all entries (empty, at its place, when the block is off)."""
+        b = self.block(name)
+        start = self._block_start[name]
+        return slice(start, start + b.count * len(b.features))
+
+    def columns(self, name: str, features: tuple[str, ...] | None = None) -> np.ndarray:
+        """(count, F) int64 columns of `features` (default: all of the block's) in each entry of
+        block `name`, looked up by feature name."""
+        b = self.block(name)
+        feats = b.features if features is None else tuple(features)
+        cols = np.empty((b.count, len(feats)), dtype=np.int64)
+        for k in range(b.count):
+            for j, f in enumerate(feats):
+                cols[k, j] = self.offset(f"{name}{k}.{f}" if b.indexed else f"{name}.{f}")
+        return cols
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -96,16 +186,69 @@ class ObservationLayout:
         """Stable hash of the layout (for artifact manifests)."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
+    @functools.cached_property
+    def _write_columns(self) -> "_WriteColumns":  # cached: looked up once per layout, not per call
+        return _encoder_columns(self)
 
-# optional v3 features, off in layouts saved before they existed
-_V3_OPTIONAL_OFF = {"stale_lead": False, "stale_hint": False, "hint_speed_mps": 5.0}
+
+# Fields each older version lacks, with the value under which that version's columns are
+# exactly v4's: v3 gained the hint fields before the version was bumped for them (a v3 layout
+# saved without them had no hint), v2 also lacked the lead column.
+_ADDED_SINCE = {2: {"stale_lead": False, "stale_hint": False, "hint_speed_mps": 5.0},
+                3: {"stale_hint": False, "hint_speed_mps": 5.0}}
 
 
 def upgrade_layout_dict(saved: dict) -> dict:
-    """A saved layout in the current version's terms: v2 is v3 without the optional features."""
-    if not isinstance(saved, dict) or saved.get("version") not in (2, 3):
+    """A saved layout (checkpoint or artifact) in the current version's terms.
+
+    A v2 or v3 layout becomes v4 with the fields it lacked filled in as "off"; the fields it
+    has are kept, so comparing the result with a scenario's layout names each field that really
+    differs (`interface.check_interface`, `policy_runtime.artifact.check_manifest`). Anything
+    else (the current version, a newer one, not a dict) is returned as it is, and that comparison
+    names the version.
+    """
+    if not isinstance(saved, dict) or saved.get("version") not in _ADDED_SINCE:
         return saved
-    return {**_V3_OPTIONAL_OFF, **saved, "version": 3}
+    return {**_ADDED_SINCE[saved["version"]], **saved, "version": OBS_LAYOUT_VERSION}
+
+
+# The quantities `_encode` computes, in the order it writes them, by the feature name of their
+# column: the layout decides where each one goes.
+_OWN_WRITES = ("x", "y", "energy", "alive", "time")
+_CHARGE_WRITES = ("site_dx", "site_dy", "boundary_dist", "inside")
+_SENSOR_WRITES = ("dx", "dy", "age", "ok", "present")
+_STALE_WRITES = ("dx", "dy", "age", "dist", "present")
+_MATE_WRITES = ("dx", "dy", "energy", "alive")
+_HINT_WRITES = ("dx", "dy")
+
+
+@dataclass(frozen=True)
+class _WriteColumns:
+    own: np.ndarray      # (5,)
+    charge: np.ndarray   # (4,)
+    sensor: np.ndarray   # (K, 5)
+    stale: np.ndarray    # (M, 5)
+    lead: np.ndarray     # (M,), -1 without the lead column
+    mate: np.ndarray     # (U - 1 or 0, 4)
+    hint: np.ndarray     # (2,) or (0,)
+    agent_id: np.ndarray  # (U,) or (0,): column of UAV u's one
+
+
+def _encoder_columns(lay: ObservationLayout) -> _WriteColumns:
+    """Where `_encode` writes each quantity; refuses a layout with a column nothing writes."""
+    m = lay.stale_sensors
+    cols = _WriteColumns(
+        own=lay.columns("own", _OWN_WRITES)[0], charge=lay.columns("charge", _CHARGE_WRITES)[0],
+        sensor=lay.columns("sensor", _SENSOR_WRITES), stale=lay.columns("stale", _STALE_WRITES),
+        lead=(lay.columns("stale", (STALE_LEAD_FEATURE,))[:, 0] if lay.stale_lead else np.full(m, -1, np.int64)),
+        mate=lay.columns("mate", _MATE_WRITES), hint=lay.columns("hint", _HINT_WRITES).reshape(-1),
+        agent_id=lay.columns(AGENT_ID_BLOCK).reshape(-1))
+    written = np.concatenate([a.reshape(-1) for a in dataclasses.astuple(cols)])
+    written = written[written >= 0]
+    if len(written) != lay.dim or set(written.tolist()) != set(range(lay.dim)):
+        unwritten = [n for i, n in enumerate(lay.feature_names()) if i not in set(written.tolist())]
+        raise ValueError(f"observation layout: the encoder writes no value for {unwritten}")
+    return cols
 
 
 def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
@@ -149,6 +292,7 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
     else:
         sensor_known = np.ones((1, 1, 1), dtype=bool)  # placeholder: every sensor is heard
     out = np.zeros((B, R, layout.dim), dtype=np.float32)
+    cols = layout._write_columns
     f64 = np.float64
     _encode(np.ascontiguousarray(uav_pos_m, dtype=f64), np.ascontiguousarray(uav_energy_j, dtype=f64),
             np.ascontiguousarray(uav_alive, dtype=np.bool_), np.ascontiguousarray(slot, dtype=np.int64),
@@ -157,9 +301,9 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
             use_known, np.ascontiguousarray(agent_index, dtype=np.int64), np.asarray(layout.area_center_m, dtype=f64),
             float(layout.area_radius_m), np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
             float(layout.charging_radius_m), float(layout.capacity_j), int(layout.episode_slots),
-            float(layout.slot_s), float(layout.radius_m), int(layout.max_sensors), int(layout.stale_sensors),
-            bool(layout.stale_lead), bool(layout.stale_hint), float(layout.hint_speed_mps),
-            bool(layout.include_teammates), bool(layout.include_agent_id), out)
+            float(layout.slot_s), float(layout.radius_m), bool(layout.stale_lead), bool(layout.stale_hint),
+            float(layout.hint_speed_mps), bool(layout.include_teammates), bool(layout.include_agent_id),
+            cols.own, cols.charge, cols.sensor, cols.stale, cols.lead, cols.mate, cols.hint, cols.agent_id, out)
     return out
 
 
@@ -183,9 +327,11 @@ def _keep_smallest(keys, ids, n, key, item):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, sensor_known,
             use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j,
-            episode_slots, slot_s, radius_m, k, m, stale_lead, stale_hint, hint_speed_mps, include_teammates,
-            include_agent_id, out):  # pragma: no cover - compiled
-    """Fill out (B, R, dim) in the order of ObservationLayout.feature_names():
+            episode_slots, slot_s, radius_m, stale_lead, stale_hint, hint_speed_mps, include_teammates,
+            include_agent_id, c_own, c_charge, c_sensor, c_stale, c_lead, c_mate, c_hint, c_id,
+            out):  # pragma: no cover - compiled
+    """Fill out (B, R, dim); each value goes to the column `_encoder_columns` found for its name
+    (c_sensor[j, 2]: the age of the j-th radio entry, ...):
     own      x, y (relative to the area centre, / area radius), energy / capacity, alive, slot / T;
     charge   dx, dy to the nearest LBD site (/ area radius), (distance - R_c) / R_c, inside R_c;
     sensors  k x [dx, dy (/ radio radius), age / (T t_d), ok, present], nearest first among the
@@ -203,14 +349,10 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
     U = uav_energy_j.shape[1]
     S = sensor_pos_m.shape[1]
     D = site_pos_m.shape[0]
+    k = c_sensor.shape[0]
+    m = c_stale.shape[0]
     r2 = radius_m * radius_m
     age_scale_s = episode_slots * slot_s
-    o_sens = 9
-    o_stale = o_sens + 5 * k
-    w_stale = 6 if stale_lead else 5
-    o_mates = o_stale + w_stale * m
-    o_hint = o_mates + (4 * (U - 1) if include_teammates else 0)
-    o_id = o_hint + (2 if stale_hint else 0)
     dist = np.empty(k)
     idx = np.empty(k, dtype=np.int64)
     all_d2 = np.empty(S)
@@ -226,20 +368,20 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
             u = agent_index[b, r]
             ux = uav_pos_m[b, u, 0]
             uy = uav_pos_m[b, u, 1]
-            out[b, r, 0] = (ux - center_m[0]) / area_radius_m
-            out[b, r, 1] = (uy - center_m[1]) / area_radius_m
-            out[b, r, 2] = uav_energy_j[b, u] / capacity_j
-            out[b, r, 3] = 1.0 if uav_alive[b, u] else 0.0
-            out[b, r, 4] = slot[b] / episode_slots
+            out[b, r, c_own[0]] = (ux - center_m[0]) / area_radius_m
+            out[b, r, c_own[1]] = (uy - center_m[1]) / area_radius_m
+            out[b, r, c_own[2]] = uav_energy_j[b, u] / capacity_j
+            out[b, r, c_own[3]] = 1.0 if uav_alive[b, u] else 0.0
+            out[b, r, c_own[4]] = slot[b] / episode_slots
             best, best_d = 0, np.inf
             for d in range(D):
                 dd = np.sqrt((site_pos_m[d, 0] - ux) ** 2 + (site_pos_m[d, 1] - uy) ** 2)
                 if dd < best_d:
                     best, best_d = d, dd
-            out[b, r, 5] = (site_pos_m[best, 0] - ux) / area_radius_m
-            out[b, r, 6] = (site_pos_m[best, 1] - uy) / area_radius_m
-            out[b, r, 7] = (best_d - charging_radius_m) / charging_radius_m
-            out[b, r, 8] = 1.0 if best_d <= charging_radius_m else 0.0
+            out[b, r, c_charge[0]] = (site_pos_m[best, 0] - ux) / area_radius_m
+            out[b, r, c_charge[1]] = (site_pos_m[best, 1] - uy) / area_radius_m
+            out[b, r, c_charge[2]] = (best_d - charging_radius_m) / charging_radius_m
+            out[b, r, c_charge[3]] = 1.0 if best_d <= charging_radius_m else 0.0
 
             for s in range(S):  # branch-free pass (vectorises); selection below touches few sensors
                 dx = sensor_pos_m[b, s, 0] - ux
@@ -251,16 +393,14 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
                     n = _keep_smallest(dist, idx, n, all_d2[s], s)
             for j in range(n):
                 s = idx[j]
-                o = o_sens + 5 * j
-                out[b, r, o] = (sensor_pos_m[b, s, 0] - ux) / radius_m
-                out[b, r, o + 1] = (sensor_pos_m[b, s, 1] - uy) / radius_m
-                out[b, r, o + 2] = sensor_age_s[b, s] / age_scale_s
-                out[b, r, o + 3] = 1.0 if sensor_ok[b, s] else 0.0
-                out[b, r, o + 4] = 1.0
+                out[b, r, c_sensor[j, 0]] = (sensor_pos_m[b, s, 0] - ux) / radius_m
+                out[b, r, c_sensor[j, 1]] = (sensor_pos_m[b, s, 1] - uy) / radius_m
+                out[b, r, c_sensor[j, 2]] = sensor_age_s[b, s] / age_scale_s
+                out[b, r, c_sensor[j, 3]] = 1.0 if sensor_ok[b, s] else 0.0
+                out[b, r, c_sensor[j, 4]] = 1.0
             best_score, best_s, best_d = -np.inf, -1, 0.0
             for j in range(ns):
                 s = stale_idx[j]
-                o = o_stale + w_stale * j
                 own_d = np.sqrt(all_d2[s])
                 mate_d = np.inf
                 if stale_lead or stale_hint:
@@ -273,28 +413,28 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
                     score = sensor_age_s[b, s] - own_d / hint_speed_mps - (0.0 if mate_d > own_d else 1e4)
                     if score > best_score:
                         best_score, best_s, best_d = score, s, own_d
-                out[b, r, o] = (sensor_pos_m[b, s, 0] - ux) / area_radius_m
-                out[b, r, o + 1] = (sensor_pos_m[b, s, 1] - uy) / area_radius_m
-                out[b, r, o + 2] = sensor_age_s[b, s] / age_scale_s
-                out[b, r, o + 3] = own_d / (2.0 * area_radius_m)
-                out[b, r, o + 4] = 1.0
+                out[b, r, c_stale[j, 0]] = (sensor_pos_m[b, s, 0] - ux) / area_radius_m
+                out[b, r, c_stale[j, 1]] = (sensor_pos_m[b, s, 1] - uy) / area_radius_m
+                out[b, r, c_stale[j, 2]] = sensor_age_s[b, s] / age_scale_s
+                out[b, r, c_stale[j, 3]] = own_d / (2.0 * area_radius_m)
+                out[b, r, c_stale[j, 4]] = 1.0
                 if stale_lead:
-                    out[b, r, o + 5] = min(1.0, max(-1.0, (mate_d - own_d) / (2.0 * area_radius_m)))
+                    out[b, r, c_lead[j]] = min(1.0, max(-1.0, (mate_d - own_d) / (2.0 * area_radius_m)))
             if stale_hint and best_s >= 0 and best_d > 0:
-                out[b, r, o_hint] = (sensor_pos_m[b, best_s, 0] - ux) / best_d
-                out[b, r, o_hint + 1] = (sensor_pos_m[b, best_s, 1] - uy) / best_d
+                out[b, r, c_hint[0]] = (sensor_pos_m[b, best_s, 0] - ux) / best_d
+                out[b, r, c_hint[1]] = (sensor_pos_m[b, best_s, 1] - uy) / best_d
             if include_teammates:
-                o = o_mates
+                j = 0
                 for v in range(U):
                     if v == u:
                         continue
-                    out[b, r, o] = (uav_pos_m[b, v, 0] - ux) / area_radius_m
-                    out[b, r, o + 1] = (uav_pos_m[b, v, 1] - uy) / area_radius_m
-                    out[b, r, o + 2] = uav_energy_j[b, v] / capacity_j
-                    out[b, r, o + 3] = 1.0 if uav_alive[b, v] else 0.0
-                    o += 4
+                    out[b, r, c_mate[j, 0]] = (uav_pos_m[b, v, 0] - ux) / area_radius_m
+                    out[b, r, c_mate[j, 1]] = (uav_pos_m[b, v, 1] - uy) / area_radius_m
+                    out[b, r, c_mate[j, 2]] = uav_energy_j[b, v] / capacity_j
+                    out[b, r, c_mate[j, 3]] = 1.0 if uav_alive[b, v] else 0.0
+                    j += 1
             if include_agent_id:
-                out[b, r, o_id + u] = 1.0
+                out[b, r, c_id[u]] = 1.0
 
 
 def global_state_dim(n_uav: int, n_sensor: int) -> int:

@@ -1,8 +1,9 @@
 """Reward of eq. (10)-(11): r = alpha r_a + beta r_p + gamma r_s, components kept apart.
 
 r_a (AoI, shared by the fleet): -(w * growth of the episode's peak AoI in the slot
-    + (1 - w) * mean age * t_d / (T t_d) [+ w_e * sum of ages above tau * t_d / (T t_d)]) / (T t_d). The peak part telescopes: over an episode it
-    sums to -peak AoI / (T t_d), so the return measures the evaluation metric itself; the mean
+    + (1 - w) * mean age * t_d / (T t_d) [+ w_e * sum of ages above tau * t_d / (T t_d)]) / (T t_d).
+    The peak part telescopes: over an episode it sums to -peak AoI / (T t_d),
+    so the return measures the evaluation metric itself; the mean
     part sums to -(time-averaged mean age) / (T t_d) and gives a dense signal. Each in [-1, 0].
 r_s (collection, per UAV): sum over the updates this UAV collected in the slot of
     (age / (T t_d)) ** p, p = collection_age_exponent; p > 1 makes stale sensors worth more.

@@ -8,8 +8,10 @@ marked there and explained in `docs/assumptions.md`. Unknown keys and invalid va
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -258,7 +260,7 @@ class ObservationConfig:
     stale_hint: bool = False
     """Add a unit vector to the stale sensor with the highest age - distance / hint_speed_mps among
     those this UAV is the nearest to: a function of the stale block itself, given pre-computed so
-    that an actor need not learn the argmax (layout v3)."""
+    that an actor need not learn the argmax (layout v4)."""
     hint_speed_mps: float = 5.0
     """Speed that converts distance into seconds in the hint's score."""
     include_teammates: bool = True
@@ -385,6 +387,12 @@ class Scenario:
 def _convert(name: str, value: Any, tp: Any) -> Any:
     """Convert a TOML value to the annotated field type, or raise naming the field."""
     origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):        # X | None
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None and len(args) < len(typing.get_args(tp)):
+            return None
+        if len(args) == 1:
+            return _convert(name, value, args[0])
     if tp is bool:
         if not isinstance(value, bool):
             _fail(name, value, "must be true or false")
@@ -432,6 +440,11 @@ def build_dataclass(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
         else:
             kwargs[key] = _convert(where, value, tp)
     return cls(**kwargs)
+
+
+def to_plain_dict(cfg: Any) -> dict[str, Any]:
+    """A (nested) dataclass as plain JSON data, tuples as lists: what `build_dataclass` reads back."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:

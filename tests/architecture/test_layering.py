@@ -67,7 +67,7 @@ def test_the_graph_is_real_and_has_no_import_cycles():
     g = _import_graph()
     # the check sees the imports it should (so that it could fail)
     assert g.has_edge("policy_runtime.process", "wire.link")
-    assert g.has_edge("sil.world", "world_model.dynamics")
+    assert g.has_edge("sil.world", "world_model.metrics")
     cycles = list(nx.simple_cycles(g))
     assert not cycles, f"import cycles: {cycles[:5]}"
 

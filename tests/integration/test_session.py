@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wire.link import free_tcp_port
-from tests.conftest import ROOT, make_scenario
 from evaluation.evaluate import evaluate
+from tests.conftest import ROOT, make_scenario
 from training.loading import load_policy
+from wire.link import free_tcp_port
 from world_model import BatchedEnv
 
 POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")

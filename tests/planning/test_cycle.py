@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+from evaluation.evaluate import evaluate
+from evaluation.heuristics import make_heuristic
 from planning.cycle import CycleConfig, InfeasiblePlan, check_feasible, plan_fleet
 from planning.track import MOVES, PolylineFollower
 from planning.tspn import cycle_length_m, octagonal_length, tspn_cycle
 from tests.conftest import make_scenario
-from evaluation.evaluate import evaluate
-from evaluation.heuristics import make_heuristic
 from world_model import ACTION_DIRECTIONS, WorldModel
 
 

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from planning.fleet import FleetDriver, TourTeacher, WorldRanges
-from tests.conftest import make_scenario
 from evaluation.evaluate import evaluate
 from evaluation.fleet import teacher_policy
 from evaluation.heuristics import make_heuristic
+from planning.fleet import FleetDriver, TourTeacher, WorldRanges
+from tests.conftest import make_scenario
 from world_model import BatchedEnv, WorldModel
 
 
@@ -160,6 +160,7 @@ def test_teacher_separates_same_slot_choices_when_another_env_charges():
     """Env 0: both UAVs would take sensor 1, the second takes the next one; env 1: UAV 0 has no
     open sensor (charging area, index S) while UAV 1 picks sensor 0."""
     from types import SimpleNamespace
+
     from world_model.entities import SENSOR_FEATURES
     S = 3
     sensors = np.zeros((2, 2, S, len(SENSOR_FEATURES)), dtype=np.float32)

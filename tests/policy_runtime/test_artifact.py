@@ -7,13 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from policy_runtime.artifact import load_artifact
-from training.export import export_policy
-from tests.conftest import ROOT, make_scenario
 from evaluation.evaluate import evaluate
+from policy_runtime.artifact import load_artifact
+from tests.conftest import ROOT, make_scenario
+from training.export import export_policy
 from training.learner import actor_from_checkpoint, load_checkpoint, save_checkpoint
 from training.loading import load_policy
 from training.registry import make_learner
+from world_model import OBS_LAYOUT_VERSION
+from world_model.observation import upgrade_layout_dict
 
 KEPT = ROOT / "checkpoints" / "paper_mappo_tm.pt"
 SHIPPED = ROOT / "policies" / "paper_mappo_tm.lbdpolicy"
@@ -33,7 +35,7 @@ def test_manifest_records_what_the_policy_depends_on(exported):
         assert sorted(z.namelist()) == ["actor.onnx", "actor.pt", "manifest.json"]
         assert json.loads(z.read("manifest.json")) == manifest
     assert manifest["format"] == 1 and manifest["algorithm"] == "mappo-tm"
-    assert manifest["obs_layout"]["version"] == 3 and manifest["obs_dim"] == 125
+    assert manifest["obs_layout"]["version"] == OBS_LAYOUT_VERSION == 4 and manifest["obs_dim"] == 125
     assert manifest["actions"]["names"] == ["N", "NE", "E", "SE", "S", "SW", "W", "NW"]
     assert manifest["actions"]["step_m"] == 5.0 and manifest["altitude_m"] == 80.0
     assert manifest["actor"] == {"hidden": 128, "lstm_hidden": 64, "lstm_layers": 1, "per_agent": 0, "n_actions": 8}
@@ -105,6 +107,35 @@ def test_an_artifact_refuses_another_layout_or_scenario_naming_the_field(exporte
         load_artifact(out, make_scenario("observation.radius_m=150"), allow_scenario_change=True)
 
 
+def test_a_v3_manifest_is_read_as_v4_and_a_different_layout_is_refused_naming_the_field(exported, tmp_path):
+    out, manifest = exported
+    # the shipped artifact and checkpoint were saved as layout v3 (hint block, before the bump)
+    with zipfile.ZipFile(SHIPPED) as z:
+        shipped = json.loads(z.read("manifest.json"))
+    assert shipped["obs_layout"]["version"] == 3
+    assert upgrade_layout_dict(shipped["obs_layout"]) == manifest["obs_layout"]
+    assert load_checkpoint(KEPT)["interface"]["obs_layout"]["version"] == 3
+    actor_from_checkpoint(load_checkpoint(KEPT), make_scenario(), KEPT)
+    v3 = json.loads(json.dumps(manifest))
+    v3["obs_layout"]["version"] = 3
+    art = load_artifact(_rewrite(out, tmp_path / "v3.lbdpolicy", manifest=v3), make_scenario())
+    assert art.manifest["obs_layout"]["version"] == 3 and art.obs_dim == 125
+
+    def refused(field, value, match):
+        bad = json.loads(json.dumps(v3))
+        if field == "obs_dim":
+            bad["obs_dim"] = value
+        else:
+            bad["obs_layout"][field] = value
+        with pytest.raises(ValueError, match=match):
+            load_artifact(_rewrite(out, tmp_path / f"{field}.lbdpolicy", manifest=bad))
+    refused("stale_sensors", 5, r"obs_layout.stale_sensors: artifact 5, scenario 8")
+    refused("stale_hint", False, r"obs_layout.stale_hint: artifact False, scenario True")
+    refused("hint_extra", 1, r"obs_layout.hint_extra: artifact 1, scenario None")
+    refused("version", 5, r"obs_layout.version: artifact 5, scenario 4")
+    refused("obs_dim", 123, r"obs_dim: artifact 123, scenario 125")
+
+
 def _rewrite(src, dst, manifest=None, actor=None, drop=None):
     with zipfile.ZipFile(src) as z:
         members = {n: z.read(n) for n in z.namelist()}
@@ -148,7 +179,7 @@ def test_export_cli_and_evaluate_cli_on_the_artifact(tmp_path, capsys):
     from lbdsil.cli import main
     out = tmp_path / "x.lbdpolicy"
     assert main(["export", str(KEPT), "-o", str(out)]) == 0
-    assert "obs layout v3 (125 features), 8 actions" in capsys.readouterr().out
+    assert "obs layout v4 (125 features), 8 actions" in capsys.readouterr().out
     assert main(["evaluate", "--policy", str(out), "--episodes", "1", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["peak_aoi_s"]["mean"] == 327.0 and report["mean_aoi_s"]["mean"] == pytest.approx(100.1536, abs=1e-3)

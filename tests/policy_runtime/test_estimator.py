@@ -38,7 +38,8 @@ def test_filter_reduces_gps_noise_on_a_manoeuvring_track():
         errs.append(est.position()[0] - p)
     errs = np.array(errs[50:])
     raw = fixes[50:] - truth[50:]
-    rmse = lambda e: math.sqrt((e ** 2).sum(1).mean())
+    def rmse(e):
+        return math.sqrt((e ** 2).sum(1).mean())
     assert rmse(raw) == pytest.approx(2.0 * math.sqrt(2), rel=0.1)
     assert rmse(errs) < 0.6 * rmse(raw)
     # the velocity estimate is usable too (5 m/s legs)

@@ -3,17 +3,17 @@
 import numpy as np
 import pytest
 
+from evaluation.evaluate import evaluate
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet import FleetRuntime
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from policy_runtime.runtime import RuntimeConfig
+from sil.autopilot import AutopilotConfig
 from sil.closed_loop import ClosedLoopConfig, run_closed_loop
 from tests.conftest import make_scenario
-from evaluation.evaluate import evaluate
 from training.export import export_fleet
 from training.fleet_train import FleetTrainConfig, FleetTrainer
 from training.loading import load_policy
-from sil.autopilot import AutopilotConfig
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from evaluation.evaluate import evaluate
+from evaluation.heuristics import make_heuristic
 from policy_runtime.planner import PlannerRuntime
 from tests.conftest import make_scenario
 from tests.policy_runtime.test_runtime import NOISE_FREE, feed_from_env
-from evaluation.evaluate import evaluate
-from evaluation.heuristics import make_heuristic
 from world_model import BatchedEnv
 
 SHORT = ("time.episode_slots=240",)

@@ -7,17 +7,17 @@ import numpy as np
 import pytest
 import torch
 
+from evaluation.evaluate import evaluate
 from policy_runtime.artifact import PolicyArtifact, load_artifact
-from training.export import _ExportedActor
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.runtime import PolicyRuntime, RuntimeConfig
+from sil.autopilot import AutopilotConfig
 from sil.closed_loop import ClosedLoopConfig, run_closed_loop
 from tests.conftest import ROOT, make_scenario
-from evaluation.evaluate import evaluate
+from training.export import _ExportedActor
 from training.loading import load_policy
 from training.nets import Actor
 from world_model import BatchedEnv
-from sil.autopilot import AutopilotConfig
 
 SHIPPED = ROOT / "policies" / "paper_mappo_tm.lbdpolicy"
 KEPT = ROOT / "checkpoints" / "paper_mappo_tm.pt"
@@ -93,7 +93,8 @@ def test_closed_loop_with_the_world_equals_the_env_evaluation(closed_loops):
 
 def test_gps_noise_is_filtered_and_the_mission_barely_changes(closed_loops):
     _, _, clean, noisy = closed_loops
-    rmse = lambda e: math.sqrt((e ** 2).sum(1).mean())
+    def rmse(e):
+        return math.sqrt((e ** 2).sum(1).mean())
     raw, est = rmse(noisy.fix_errors_m), rmse(noisy.estimate_errors_m)
     assert raw == pytest.approx(2.0 * math.sqrt(2), rel=0.05)
     assert est < 0.6 * raw, (raw, est)

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from sil.autopilot import AutopilotConfig, Fleet, Landed, Mode
 from tests.conftest import make_scenario
 from world_model import ACTION_DIRECTIONS, BatchedEnv, WorldModel, WorldState, advance_slot
-from sil.autopilot import AutopilotConfig, Fleet, Landed, Mode
 
 
 def fleet(*extra):

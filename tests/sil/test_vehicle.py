@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from wire import dialect
+from sil.autopilot import Fleet, Mode
 from sil.vehicle import Home, MavlinkFleet, battery_voltage_v
 from tests.conftest import make_scenario
+from wire import dialect
 from world_model import WorldModel
-from sil.autopilot import Fleet, Mode
 
 
 @pytest.fixture

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from wire import dialect
+from sil.autopilot import Mode
 from sil.world import World, WorldConfig
 from tests.conftest import make_scenario
+from wire import dialect
 from world_model import ACTION_DIRECTIONS, BatchedEnv
-from sil.autopilot import Mode
 
 
 def parse_all(frames):

@@ -9,11 +9,11 @@ import pytest
 import zenoh
 from pymavlink import mavutil
 
-from wire import dialect
-from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig, parse_clock, run
 from tests.conftest import PAPER_TOML, make_scenario
+from wire import dialect
+from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from world_model import ACTION_DIRECTIONS, BatchedEnv
 
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from evaluation.evaluate import evaluate
 from planning.fleet import WorldRanges
 from tests.conftest import make_scenario
-from evaluation.evaluate import evaluate
 from training.export import example_inputs, export_fleet
 from training.fleet_net import FleetActor
 from training.fleet_train import FleetTrainConfig, FleetTrainer

@@ -2,9 +2,9 @@
 
 import pytest
 
-from tests.conftest import make_scenario
 from evaluation.evaluate import evaluate
 from evaluation.heuristics import make_heuristic
+from tests.conftest import make_scenario
 from training.imitation import ImitationConfig, warm_start
 from training.registry import make_learner
 

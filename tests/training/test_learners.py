@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import PAPER_TOML, make_scenario
 from evaluation.evaluate import evaluate
 from evaluation.heuristics import make_heuristic
+from tests.conftest import PAPER_TOML, make_scenario
 from training.learner import load_checkpoint
 from training.loading import load_policy
 from training.registry import ALGORITHMS, make_learner
@@ -158,7 +158,8 @@ def test_per_agent_actor_checkpoint_round_trip(tmp_path):
 
 
 def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
-    from training.experiment import ExperimentConfig, run as run_experiment
+    from training.experiment import ExperimentConfig
+    from training.experiment import run as run_experiment
     cfg = ExperimentConfig(algos=("mappo-tm", "mappo"), seeds=(0, 1), env_steps=60, overrides=SMALL, parallel=2,
                            unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=str(PAPER_TOML),
                            algo_overrides=("lr_actor=1e-4",))

@@ -139,6 +139,27 @@ def test_geofence_refuses_moves_leaving_the_area():
     assert steps[2].parts.penalty[0, 0] == pytest.approx(0.005 - 0.1)
 
 
+def test_hold_is_the_zero_move_after_the_eight_compass_moves():
+    from world_model import ACTION_DIRECTIONS, ACTION_NAMES, HOLD_ACTION, N_MOVES, WorldModel
+    assert HOLD_ACTION == HOLD == N_MOVES == 8 and ACTION_NAMES[HOLD_ACTION] == "HOLD"
+    assert ACTION_DIRECTIONS.shape == (N_MOVES + 1, 2) and not ACTION_DIRECTIONS[HOLD_ACTION].any()
+    np.testing.assert_allclose(np.linalg.norm(ACTION_DIRECTIONS[:N_MOVES], axis=1), 1.0)
+    assert WorldModel.from_scenario(one_uav()).n_actions == N_MOVES
+    assert WorldModel.from_scenario(one_uav("actions.allow_hold=true")).n_actions == N_MOVES + 1
+    # on the boundary a hold is no refused move, an outward move is
+    sc = one_uav("uav.start_positions_m=[[495,0]]", "sensors.count=1", "sensors.positions_m=[[-450,0]]",
+                 "time.episode_slots=3", "actions.allow_hold=true")
+    env = BatchedEnv(sc, 1)
+    steps = run(env, [E, HOLD_ACTION, E])
+    assert [bool(s.info["refused"][0, 0]) for s in steps[1:]] == [False, False, True]
+    assert env.world.uav_pos_m[0, 0].tolist() == pytest.approx([500.0, 0.0])
+    # without actions.allow_hold the hold index is not an action
+    env = BatchedEnv(one_uav(), 1)
+    env.reset(0)
+    with pytest.raises(ValueError, match=r"actions must lie in \[0, 8\)"):
+        env.step(np.array([[HOLD_ACTION]]))
+
+
 def test_separation_violation_is_counted_and_penalised():
     sc = make_scenario("uav.count=2", "uav.start_positions_m=[[0,0],[5.5,0]]", "actions.allow_hold=true")
     env = BatchedEnv(sc, 1)

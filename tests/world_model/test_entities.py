@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from world_model.entities import (AGE_SCALE_S, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES, encode_entities,
-                                  tour_positions)
+from world_model.entities import AGE_SCALE_S, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES, encode_entities, tour_positions
 
 
 def _inputs(**over):

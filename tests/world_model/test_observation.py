@@ -6,7 +6,6 @@ import pytest
 from tests.conftest import make_scenario
 from world_model import OBS_LAYOUT_VERSION, ObservationLayout, encode_global_state, encode_observations
 
-
 # these tests pin column positions of the base layout (M = 5, no optional columns), whatever
 # scenarios/paper.toml chooses
 BASE = ("observation.stale_sensors=5", "observation.stale_lead=false", "observation.stale_hint=false")
@@ -28,7 +27,7 @@ def encode(lay, uav_xy, sensor_xy, ages=None, ok=None, energy=15000.0, slot=30, 
 
 def test_layout_dimension_and_names():
     lay = layout()
-    assert lay.version == OBS_LAYOUT_VERSION == 3
+    assert lay.version == OBS_LAYOUT_VERSION == 4
     assert lay.dim == 5 + 4 + 10 * 5 + 5 * 5 + 3 * 4 + 4 == 100
     names = lay.feature_names()
     assert len(names) == lay.dim
@@ -209,7 +208,148 @@ def test_a_saved_v3_layout_without_the_hint_reads_with_the_hint_off():
     from world_model.interface import check_interface, policy_interface
     sc = make_scenario(*BASE)
     saved = policy_interface(sc)
-    old = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k not in ("stale_hint", "hint_speed_mps")}}
+    old = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k not in ("stale_hint", "hint_speed_mps")}
+           | {"version": 3}}
     check_interface(old, sc)
     with pytest.raises(ValueError, match="obs_layout.stale_hint: saved False, here True"):
         check_interface(old, make_scenario(*BASE, "observation.stale_hint=true"))
+
+
+# --- the layout's names are the encoder's columns ----------------------------------------------
+
+# every block on, small: U = 3, K = 2, M = 2 with lead, hint
+FULL = ("uav.count=3", "uav.start_positions_m=[[0,0],[300,-300],[-100,-400]]", "observation.max_sensors=2",
+        "observation.stale_sensors=2", "observation.stale_lead=true", "observation.stale_hint=true")
+
+
+def full_inputs():
+    """UAV 0 at the origin; s0 in its radio range and the youngest; s1 (500 s) and s2 (400 s) far
+    and stalest (UAV 0 is the nearest UAV to both); teammates far from every sensor."""
+    return {"uav": np.array([[[0.0, 0.0], [300.0, -300.0], [-100.0, -400.0]]]),
+            "energy": np.array([[15000.0, 20000.0, 25000.0]]), "alive": np.ones((1, 3), dtype=bool),
+            "slot": np.array([30]), "sensors": np.array([[[100.0, 0.0], [-400.0, 0.0], [0.0, 250.0]]]),
+            "ages": np.array([[10.0, 500.0, 400.0]]), "ok": np.ones((1, 3), dtype=bool)}
+
+
+def encode_full(lay, x):
+    return encode_observations(lay, x["uav"], x["energy"], x["alive"], x["slot"], x["sensors"], x["ages"], x["ok"])
+
+
+def changed(lay, before, after, row=0):
+    """Names of the columns of `row` that differ."""
+    names = lay.feature_names()
+    return {names[i] for i in np.flatnonzero(before[0, row] != after[0, row])}
+
+
+def test_layout_blocks_offsets_and_slices_follow_the_feature_names():
+    lay = layout(*FULL)
+    names = lay.feature_names()
+    assert [b.name for b in lay.blocks()] == ["own", "charge", "sensor", "stale", "mate", "hint", "agent_id"]
+    assert lay.dim == 5 + 4 + 2 * 5 + 2 * 6 + 2 * 4 + 2 + 3 == len(names) == len(set(names))
+    for b in lay.blocks():
+        sl = lay.slice(b.name)
+        assert names[sl] == b.names() and all(n.startswith(b.name) for n in names[sl])
+        cols = lay.columns(b.name)
+        assert cols.shape == (b.count, len(b.features))
+        assert [names[c] for c in cols.reshape(-1)] == b.names()
+    assert [lay.offset(n) for n in names] == list(range(lay.dim))
+    assert lay.offset("stale1.lead") == 9 + 10 + 6 + 5 and lay.slice("hint") == slice(39, 41)
+    off = layout(*FULL, "observation.stale_hint=false")
+    assert off.slice("hint") == slice(39, 39) and off.columns("hint").shape == (0, 2)
+    with pytest.raises(ValueError, match="no feature 'hint.dx'"):
+        off.offset("hint.dx")
+    with pytest.raises(ValueError, match="no block 'radio'"):
+        lay.slice("radio")
+
+
+def test_each_input_moves_exactly_the_columns_named_for_it():
+    """One input changed at a time: the columns that change are those whose names say they
+    depend on it (a wrong offset in the encoder would move a value under another name)."""
+    lay = layout(*FULL)
+    x0 = full_inputs()
+    base = encode_full(lay, x0)
+
+    def after(**changes):
+        x = {k: v.copy() for k, v in x0.items()}
+        for key, (index, value) in changes.items():
+            x[key][index] = value
+        return encode_full(lay, x)
+
+    assert changed(lay, base, after(energy=((0, 0), 3000.0))) == {"own.energy"}
+    assert changed(lay, base, after(alive=((0, 0), False))) == {"own.alive"}
+    assert changed(lay, base, after(slot=(0, 90))) == {"own.time"}
+    # own x: every offset from this UAV along x, its distances and leads, nothing along y
+    assert changed(lay, base, after(uav=((0, 0, 0), 1.0))) == {
+        "own.x", "charge.site_dx", "charge.boundary_dist", "sensor0.dx", "stale0.dx", "stale0.dist",
+        "stale0.lead", "stale1.dx", "stale1.dist", "stale1.lead", "mate0.dx", "mate1.dx"}
+    # a sensor's age: radio entry (s0) or stale entry (s2, still second stalest)
+    assert changed(lay, base, after(ages=((0, 0), 20.0))) == {"sensor0.age"}
+    assert changed(lay, base, after(ages=((0, 2), 410.0))) == {"stale1.age"}
+    assert changed(lay, base, after(ok=((0, 0), False))) == {"sensor0.ok"}
+    assert changed(lay, base, after(sensors=((0, 0, 1), 1.0))) == {"sensor0.dy"}
+    # a teammate (UAV 2): its energy in each row that sees it, its position in the lead it sets
+    moved = after(energy=((0, 2), 6000.0))
+    assert [changed(lay, base, moved, row=r) for r in range(3)] == [{"mate1.energy"}, {"mate1.energy"}, {"own.energy"}]
+    assert changed(lay, base, after(uav=((0, 2, 1), -399.0))) == {"mate1.dy", "stale0.lead"}
+    # the hint alone: its speed flips the choice from s1 (500 - 400/5 > 400 - 250/5) to s2
+    slow = ObservationLayout(**{**lay.to_dict(), "hint_speed_mps": 1.0})
+    assert changed(lay, base, encode_full(slow, x0)) == {"hint.dx", "hint.dy"}
+    assert base[0, 0, lay.slice("hint")].tolist() == [-1.0, 0.0]
+    assert encode_full(slow, x0)[0, 0, lay.slice("hint")].tolist() == [0.0, 1.0]
+    # the agent id: row r's one at agent_id.r
+    assert base[0][:, lay.slice("agent_id")].tolist() == np.eye(3).tolist()
+    assert base[0, 1, lay.offset("agent_id.1")] == 1.0
+
+
+def test_the_encoder_writes_by_name_and_refuses_a_name_nothing_writes(monkeypatch):
+    from world_model import observation
+    lay = layout(*FULL)
+    want = encode_full(lay, full_inputs())
+    # a reordered feature tuple moves each value with its name
+    monkeypatch.setattr(observation, "SENSOR_FEATURES", observation.SENSOR_FEATURES[::-1])
+    monkeypatch.setattr(observation, "STALE_FEATURES", ("present", "age", "dist", "dy", "dx"))
+    moved = layout(*FULL)
+    assert moved.feature_names() != lay.feature_names()
+    got = encode_full(moved, full_inputs())
+    for name in lay.feature_names():
+        assert got[0, :, moved.offset(name)].tolist() == want[0, :, lay.offset(name)].tolist(), name
+    # a feature added to the list without the encoder computing it is refused, not left at 0
+    monkeypatch.setattr(observation, "OWN_FEATURES", observation.OWN_FEATURES + ("speed",))
+    with pytest.raises(ValueError, match=r"the encoder writes no value for \['own.speed'\]"):
+        encode_full(layout(*FULL), full_inputs())
+
+
+def test_the_agent_id_is_always_the_last_columns(monkeypatch):
+    for extra in ((), FULL, ("observation.include_teammates=false",), ("uav.count=1", "uav.start_positions_m=[[0,0]]")):
+        lay = layout(*extra)
+        assert lay.feature_names()[-lay.n_uav:] == [f"agent_id.{i}" for i in range(lay.n_uav)]
+        assert lay.slice("agent_id") == slice(lay.dim - lay.n_uav, lay.dim)
+    # a block placed after the agent id is refused when the layout is built
+    blocks = ObservationLayout.blocks
+    monkeypatch.setattr(ObservationLayout, "blocks", lambda self: blocks(self)[-1:] + blocks(self)[:-1])
+    with pytest.raises(ValueError, match="the agent id must be the last 4 columns"):
+        layout()
+
+
+def test_a_saved_v3_layout_reads_as_v4_and_a_different_one_is_refused_naming_the_field():
+    from world_model.interface import check_interface, policy_interface
+    from world_model.observation import upgrade_layout_dict
+    sc = make_scenario(*FULL)
+    saved = policy_interface(sc)
+    v3 = {**saved, "obs_layout": saved["obs_layout"] | {"version": 3}}   # as the shipped artifacts record it
+    assert upgrade_layout_dict(v3["obs_layout"]) == saved["obs_layout"]
+    check_interface(v3, sc)
+    with pytest.raises(ValueError, match="obs_layout.stale_sensors: saved 2, here 3"):
+        check_interface(v3, make_scenario(*FULL, "observation.stale_sensors=3"))
+    with pytest.raises(ValueError, match="obs_layout.stale_hint: saved True, here False"):
+        check_interface(v3, make_scenario(*FULL, "observation.stale_hint=false"))
+    odd = {**v3, "obs_layout": v3["obs_layout"] | {"stale_extra": True}}   # a field v4 does not have
+    with pytest.raises(ValueError, match="obs_layout.stale_extra: saved True, here None"):
+        check_interface(odd, sc)
+    newer = {**saved, "obs_layout": saved["obs_layout"] | {"version": 5}}
+    with pytest.raises(ValueError, match="obs_layout.version: saved 5, here 4"):
+        check_interface(newer, sc)
+    # a v4 layout must have every field: only older versions get the missing ones filled in
+    bare = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k != "stale_hint"}}
+    with pytest.raises(ValueError, match="obs_layout.stale_hint: saved None, here True"):
+        check_interface(bare, sc)

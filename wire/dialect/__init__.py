@@ -67,6 +67,8 @@ def load() -> ModuleType:
         if not path.exists():
             generate(path)
         spec = importlib.util.spec_from_file_location(MODULE_NAME, path)
+        if spec is None or spec.loader is None:
+            raise ImportError(f"cannot load the generated dialect {path}")
         module = importlib.util.module_from_spec(spec)
         sys.modules[MODULE_NAME] = module
         spec.loader.exec_module(module)

@@ -1,0 +1,198 @@
+"""Command-line flags generated from the config dataclasses: a field has one home.
+
+`add_config_args(parser, Config)` adds one flag per field of a (nested) frozen config dataclass; the
+field's docstring (the string literal under it) becomes the help, its default the default.
+`config_from_args(Config, ns)` builds the dataclass back from the parsed flags, on top of an
+optional `--config FILE` (JSON or TOML of the same fields, unknown keys refused), through the
+strict `world_model.scenario.build_dataclass`, then `validate()`s it. Child processes (the
+launcher's world and runtimes) get a config file, not a command line assembled by hand.
+
+Flag names: `--` + the field name with its unit suffix dropped (`latency_s` -> `--latency`,
+`gps_noise_m` -> `--gps-noise`), dashes for underscores, unless the field's metadata names one
+(`field(metadata={"flag": "--failsafe"})`). Nested dataclasses are flattened (their fields get
+flags of their own; two fields with one flag are an error when the parser is built). Types:
+bool (store_true; `--no-X` when the default is true), int, float, str, `X | None`, `tuple[str, ...]`
+(repeatable), `tuple[int, ...]` (comma list) and `tuple[tuple[str, float], ...]` (repeatable
+NAME=VALUE). `metadata={"choices": (...)}` restricts a value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import functools
+import inspect
+import json
+import textwrap
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+from world_model.scenario import build_dataclass
+
+_UNITS = {"_mps2": "M/S2", "_mps": "M/S", "_hz": "HZ", "_s": "SECONDS", "_m": "METRES", "_j": "JOULES", "_w": "WATTS"}
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Field name -> the docstring written under it in the class body."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for node, nxt in zip(body, body[1:] + [None]):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
+                    and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def flag_name(f: dataclasses.Field) -> str:
+    if "flag" in f.metadata:
+        return f.metadata["flag"]
+    name = f.name
+    for unit in _UNITS:
+        if name.endswith(unit) and len(name) > len(unit):
+            name = name[: -len(unit)]
+            break
+    return "--" + name.replace("_", "-")
+
+
+def int_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _name_value(text: str) -> list:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return [name.strip().upper(), float(value)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, e.g. GLOBAL_POSITION_INT=5, got {text!r}") from None
+
+
+def _optional(tp: Any) -> Any:
+    """X for `X | None`, else None."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return None
+
+
+def _walk(cls: type, path: tuple[str, ...] = ()):
+    """(field, type, dotted path) of every leaf field of a nested config dataclass."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name.startswith("_") or f.metadata.get("cli") is False:
+            continue
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp) and not f.metadata.get("flag"):
+            yield from _walk(tp, path + (f.name,))
+        else:
+            yield f, tp, cls, path + (f.name,)
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[str, ...] = (),
+                    config_file: bool = True) -> None:
+    """One flag per field of `cls` (see the module docstring); `exclude` = dotted field paths
+    the command sets itself."""
+    if config_file:
+        parser.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
+                            help=f"a JSON or TOML file of {cls.__name__} fields; flags given as well override it")
+    seen: dict[str, str] = {}
+    for f, tp, owner, path in _walk(cls):
+        dotted = ".".join(path)
+        if dotted in exclude:
+            continue
+        flag = flag_name(f)
+        if flag in seen:
+            raise ValueError(f"{cls.__name__}: fields {seen[flag]} and {dotted} both want the flag {flag}")
+        seen[flag] = dotted
+        doc = field_docs(owner).get(f.name, "")
+        default = _default(f)
+        kw: dict[str, Any] = {"dest": "cfg:" + dotted, "default": argparse.SUPPRESS}
+        inner = _optional(tp)
+        if tp is bool:
+            if default is True:
+                kw["action"] = argparse.BooleanOptionalAction
+            else:
+                kw["action"] = "store_true"
+        elif typing.get_origin(tp) is tuple:
+            args = typing.get_args(tp)
+            if args == (str, Ellipsis):
+                kw.update(action="append", metavar=f.metadata.get("metavar", "VALUE"))
+            elif args == (int, Ellipsis):
+                kw.update(type=int_list, metavar=f.metadata.get("metavar", "N,N,..."))
+            elif args == (tuple[str, float], Ellipsis):
+                kw.update(action="append", type=_name_value, metavar=f.metadata.get("metavar", "NAME=VALUE"))
+            else:
+                raise TypeError(f"{dotted}: no flag for type {tp!r}")
+        elif tp in (int, float, str) or inner in (int, float, str):
+            unit = next((label for suffix, label in _UNITS.items() if f.name.endswith(suffix)), None)
+            fallback = unit or {int: "N", float: "X", str: "TEXT"}[inner or tp]
+            kw.update(type=inner or tp, metavar=f.metadata.get("metavar", fallback))
+        else:
+            raise TypeError(f"{dotted}: no flag for type {tp!r}")
+        if "choices" in f.metadata:
+            kw["choices"] = f.metadata["choices"]
+        shown = "" if default is dataclasses.MISSING or default in ("", (), None) or tp is bool else f" (default: {default})"
+        required = default is dataclasses.MISSING
+        kw["help"] = (doc + shown + (" (required)" if required else "")).replace("%", "%%")
+        parser.add_argument(flag, **kw)
+
+
+def read_config_file(path: str) -> dict:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ValueError(f"--config {path}: cannot read it ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"--config {path}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'} ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path}: expected a table of config fields")
+    return data
+
+
+def config_from_args(cls: type, ns: argparse.Namespace, **fixed: Any):
+    """The config `cls` from `--config` (if given), the flags given, then `fixed` (dotted path ->
+    value, what the command sets itself); validated."""
+    data = read_config_file(ns.config) if getattr(ns, "config", None) else {}
+    given = {k[4:]: v for k, v in vars(ns).items() if k.startswith("cfg:")}
+    for dotted, value in (given | fixed).items():
+        node = data
+        *parents, leaf = dotted.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = list(value) if isinstance(value, tuple) else value
+    missing = [flag_name(f) for f, _, _, path in _walk(cls) if len(path) == 1 and _default(f) is dataclasses.MISSING
+               and f.name not in data]
+    if missing:
+        raise ValueError(f"{', '.join(missing)} is required")
+    cfg = build_dataclass(cls, data)
+    return cfg.validate() if hasattr(cfg, "validate") else cfg
+
+
