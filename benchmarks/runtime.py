@@ -8,10 +8,10 @@ with `lbdsil bench runtime --policy policies/paper_mappo_tm.lbdpolicy`.
 
 from __future__ import annotations
 
+import importlib.util
 import time
 
 import numpy as np
-import torch
 
 from policy_runtime.artifact import load_artifact
 from policy_runtime.backends import onnxruntime_available
@@ -46,13 +46,18 @@ def _latencies_us(rt: PolicyRuntime, sc: Scenario, decisions: int, warmup: int, 
 
 def bench_runtime(policy: str, scenario: Scenario | None = None, decisions: int = 5000, warmup: int = 500,
                   seed: int = 0) -> dict:
-    """Latency per backend: TorchScript always; ONNX Runtime if installed and in the artifact."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    """Latency per backend: TorchScript if torch is installed; ONNX Runtime if installed and in the
+    artifact (a torch-free runtime install measures ONNX Runtime only)."""
+    has_torch = importlib.util.find_spec("torch") is not None
+    if has_torch:
+        import torch
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
     results = []
     try:
         art = load_artifact(policy, scenario)
-        backends = ["torchscript"] + (["onnxruntime"] if art.onnx_graph(0) is not None and onnxruntime_available() else [])
+        backends = (["torchscript"] if has_torch else []) + (
+            ["onnxruntime"] if art.onnx_graph(0) is not None and onnxruntime_available() else [])
         for backend in backends:
             rt = PolicyRuntime(art, 0, RuntimeConfig(backend=backend))
             lat = _latencies_us(rt, art.scenario, decisions, warmup, seed)
@@ -61,5 +66,6 @@ def bench_runtime(policy: str, scenario: Scenario | None = None, decisions: int 
                             "p99_9_us": round(float(p999), 1), "max_us": round(float(lat.max()), 1),
                             "mean_us": round(float(lat.mean()), 1)})
     finally:
-        torch.set_num_threads(threads)
+        if has_torch:
+            torch.set_num_threads(threads)
     return {"policy": policy, "decisions": decisions, "threads": 1, "results": results}

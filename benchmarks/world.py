@@ -18,6 +18,7 @@ from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig, run
 from wire import dialect
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from world_model.scenario import ScenarioRef
 
 
 def _start_positions(n: int) -> str:
@@ -33,11 +34,13 @@ def _run_world(cfg: WorldProcessConfig):
     return stop, th, result
 
 
-def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, rtt_samples: int = 200) -> dict:
+def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.0, rtt_samples: int = 200) -> dict:
+    """`scenario`'s fleet is replaced by n UAVs for each n in `uavs`."""
     m = dialect.load()
     results = []
     for n in uavs:
-        overrides = (f"uav.count={n}", _start_positions(n), "uav.min_separation_m=1.0")
+        fleet = ScenarioRef(scenario.path, scenario.overrides + (f"uav.count={n}", _start_positions(n),
+                                                                "uav.min_separation_m=1.0"))
         port = free_tcp_port()
         # the client listens and the world connects, so the client's subscription is known to the
         # world from its first sample on (the other way round, frames sent before the client's
@@ -50,7 +53,7 @@ def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, 
             link.subscribe(clink.key("uav", "*", "mav", "out"), sink)
             time.sleep(0.3)
             # 1) accelerated: as fast as possible, every frame published and received
-            cfg = WorldProcessConfig(scenario=scenario_path, overrides=overrides, clock="x1000000", airborne=True,
+            cfg = WorldProcessConfig(scenario=fleet, clock="x1000000", airborne=True,
                                      duration_s=sim_seconds, link=wlink, world=WorldConfig(substeps=10, fleet_beacons=False))
             stop, th, res = _run_world(cfg)
             th.join(timeout=600)
@@ -64,7 +67,7 @@ def bench_world(scenario_path: str, uavs: list[int], sim_seconds: float = 60.0, 
                 received += sum(len(counter.parse_buffer(data) or []) for _, data in batch)
                 time.sleep(0.01)
             # 2) command round trip in real time
-            cfg_rt = WorldProcessConfig(scenario=scenario_path, overrides=overrides, clock="realtime", airborne=True,
+            cfg_rt = WorldProcessConfig(scenario=fleet, clock="realtime", airborne=True,
                                         duration_s=3600.0, link=wlink, world=WorldConfig(substeps=10, fleet_beacons=False))
             stop, th, _ = _run_world(cfg_rt)
             inbox = Inbox()

@@ -12,7 +12,8 @@ Flag names: `--` + the field name with its unit suffix dropped (`latency_s` -> `
 (`field(metadata={"flag": "--failsafe"})`). Nested dataclasses are flattened (their fields get
 flags of their own; two fields with one flag are an error when the parser is built). Types:
 bool (store_true; `--no-X` when the default is true), int, float, str, `X | None`, `tuple[str, ...]`
-(repeatable), `tuple[int, ...]` (comma list) and `tuple[tuple[str, float], ...]` (repeatable
+(repeatable; a comma list with `metadata={"csv": True}`),
+`tuple[int, ...]` (comma list) and `tuple[tuple[str, float], ...]` (repeatable
 NAME=VALUE). `metadata={"choices": (...)}` restricts a value.
 """
 
@@ -31,6 +32,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from wire.addresses import parse_int_list
 from world_model.scenario import build_dataclass
 
 _UNITS = {"_mps2": "M/S2", "_mps": "M/S", "_hz": "HZ", "_s": "SECONDS", "_m": "METRES", "_j": "JOULES", "_w": "WATTS"}
@@ -67,10 +69,15 @@ def flag_name(f: dataclasses.Field) -> str:
 
 
 def int_list(text: str) -> list[int]:
+    """argparse type of a comma list of integers (wire.addresses.parse_int_list)."""
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+        return parse_int_list(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _str_list(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
 
 
 def _name_value(text: str) -> list:
@@ -92,17 +99,19 @@ def _optional(tp: Any) -> Any:
     return None
 
 
-def _walk(cls: type, path: tuple[str, ...] = ()):
-    """(field, type, dotted path) of every leaf field of a nested config dataclass."""
+def _walk(cls: type, path: tuple[str, ...] = (), defaults: Any = None):
+    """(field, type, owner class, dotted path, default) of every leaf field of a nested config
+    dataclass; defaults come from the enclosing field's default instance when there is one."""
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if f.name.startswith("_") or f.metadata.get("cli") is False:
             continue
         tp = hints[f.name]
+        default = _default(f) if defaults is None else getattr(defaults, f.name)
         if dataclasses.is_dataclass(tp) and not f.metadata.get("flag"):
-            yield from _walk(tp, path + (f.name,))
+            yield from _walk(tp, path + (f.name,), None if default is dataclasses.MISSING else default)
         else:
-            yield f, tp, cls, path + (f.name,)
+            yield f, tp, cls, path + (f.name,), default
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -121,7 +130,7 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
         parser.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
                             help=f"a JSON or TOML file of {cls.__name__} fields; flags given as well override it")
     seen: dict[str, str] = {}
-    for f, tp, owner, path in _walk(cls):
+    for f, tp, owner, path, default in _walk(cls):
         dotted = ".".join(path)
         if dotted in exclude:
             continue
@@ -130,7 +139,6 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
             raise ValueError(f"{cls.__name__}: fields {seen[flag]} and {dotted} both want the flag {flag}")
         seen[flag] = dotted
         doc = field_docs(owner).get(f.name, "")
-        default = _default(f)
         kw: dict[str, Any] = {"dest": "cfg:" + dotted, "default": argparse.SUPPRESS}
         inner = _optional(tp)
         if tp is bool:
@@ -140,7 +148,9 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
                 kw["action"] = "store_true"
         elif typing.get_origin(tp) is tuple:
             args = typing.get_args(tp)
-            if args == (str, Ellipsis):
+            if args == (str, Ellipsis) and f.metadata.get("csv"):
+                kw.update(type=_str_list, metavar=f.metadata.get("metavar", "A,B,..."))
+            elif args == (str, Ellipsis):
                 kw.update(action="append", metavar=f.metadata.get("metavar", "VALUE"))
             elif args == (int, Ellipsis):
                 kw.update(type=int_list, metavar=f.metadata.get("metavar", "N,N,..."))
@@ -188,7 +198,7 @@ def config_from_args(cls: type, ns: argparse.Namespace, **fixed: Any):
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = list(value) if isinstance(value, tuple) else value
-    missing = [flag_name(f) for f, _, _, path in _walk(cls) if len(path) == 1 and _default(f) is dataclasses.MISSING
+    missing = [flag_name(f) for f, _, _, path, default in _walk(cls) if len(path) == 1 and default is dataclasses.MISSING
                and f.name not in data]
     if missing:
         raise ValueError(f"{', '.join(missing)} is required")

@@ -8,29 +8,33 @@ import sys
 
 from training import registry
 
+from .args import add_config_args, config_from_args, int_list
+
 DEFAULT_SCENARIO = "scenarios/paper.toml"
 DEFAULT_POLICY = "policies/paper_mappo_tm.lbdpolicy"
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+def _positive_ints(text: str) -> list[int]:
+    values = int_list(text)
     if not values or any(v < 1 for v in values):
         raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
     return values
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario TOML file (default: %(default)s)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, e.g. --set laser.efficiency=0.1 (repeatable)")
+    """--scenario and --set, from `world_model.scenario.ScenarioRef` (the flags every config with a
+    scenario has)."""
+    from world_model.scenario import ScenarioRef
+    add_config_args(p, ScenarioRef, config_file=False)
+
+
+def _scenario_ref(args: argparse.Namespace):
+    from world_model.scenario import ScenarioRef
+    return config_from_args(ScenarioRef, args)
 
 
 def _scenario(args: argparse.Namespace):
-    from world_model import load_scenario
-    return load_scenario(args.scenario, args.overrides)
+    return _scenario_ref(args).load()
 
 
 def _emit(args: argparse.Namespace, report: dict, line) -> int:
@@ -53,7 +57,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                      + f" ({r['num_envs']} envs)")
     if args.what == "world":
         from benchmarks.world import bench_world
-        report = bench_world(args.scenario, args.uavs, sim_seconds=args.sim_seconds)
+        report = bench_world(_scenario_ref(args), args.uavs, sim_seconds=args.sim_seconds)
         return _emit(args, report, lambda r: f"{r['uavs']:>4} UAVs: {r['real_time_factor']:>8.1f}x real time, "
                      f"command RTT p50 {r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
     if args.what == "plan":
@@ -107,12 +111,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from training.train import TrainConfig, run
-    cfg = TrainConfig(algo=args.algo, scenario=args.scenario, overrides=tuple(args.overrides),
-                      algo_overrides=tuple(args.algo_overrides), env_steps=args.env_steps, seed=args.seed,
-                      out=args.out, resume=args.resume, eval_every=args.eval_every, threads=args.threads,
-                      progress=not args.no_progress, warm_start=args.warm_start,
-                      warm_start_rounds=args.warm_start_rounds)
-    report = run(cfg)
+    report = run(config_from_args(TrainConfig, args))
     print(json.dumps(report))
     return 0
 
@@ -239,20 +238,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from training.experiment import ExperimentConfig, run
-    cfg = ExperimentConfig(algos=tuple(args.algos), seeds=tuple(args.seeds), env_steps=args.env_steps,
-                           scenario=args.scenario, overrides=tuple(args.overrides), parallel=args.parallel,
-                           unseen_layouts=tuple(args.unseen_layouts), out=args.out, warm_start=args.warm_start,
-                           warm_start_rounds=args.warm_start_rounds, algo_overrides=tuple(args.algo_overrides))
+    cfg = config_from_args(ExperimentConfig, args)
     summary = run(cfg)
-    print(open(f"{args.out}/summary.md").read() if summary else "")
+    print(open(f"{cfg.out}/summary.md").read() if summary else "")
     return 0
-
-
-def _seed_list(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -264,38 +253,26 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
     p.add_argument("what", choices=["env", "train", "world", "runtime", "plan"], help="what to benchmark")
     _add_scenario_args(p)
-    p.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
+    p.add_argument("--num-envs", type=_positive_ints, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
     p.add_argument("--algo", type=lambda t: _algo_list(t, frozenset({*registry.names(), "fleet"})),
                    default=list(registry.names()),
                    help="train: comma-separated algorithms (fleet: the fleet policy's trainer)")
     p.add_argument("--iterations", type=int, default=2, help="train: timed iterations per algorithm")
-    p.add_argument("--uavs", type=_int_list, default=[4, 16, 64], help="world: fleet sizes")
+    p.add_argument("--uavs", type=_positive_ints, default=[4, 16, 64], help="world: fleet sizes")
     p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")
     p.add_argument("--policy", default=DEFAULT_POLICY, help="runtime: policy artifact (default: %(default)s)")
     p.add_argument("--decisions", type=int, default=5000, help="runtime: timed decisions")
-    p.add_argument("--layout-seeds", type=_seed_list, default=[0, 101, 102, 103], help="plan: sensor layouts")
+    p.add_argument("--layout-seeds", type=int_list, default=[0, 101, 102, 103], help="plan: sensor layouts")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("train", help="train a multi-agent policy")
-    p.add_argument("--algo", required=True, choices=registry.names())
-    _add_scenario_args(p)
-    p.add_argument("--env-steps", type=int, default=1_000_000, help="budget in env-steps (slots x envs)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="run directory, e.g. runs/mappo-tm-s0")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--algo-set", dest="algo_overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override an algorithm config field, e.g. --algo-set lr_actor=3e-4")
-    p.add_argument("--eval-every", type=int, default=5, help="evaluate every N iterations")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--warm-start", default="", metavar="TEACHER",
-                   help="imitate an observation-only teacher first (heuristic:lead; "
-                        f"{', '.join(registry.names(warm_start=True))})")
-    p.add_argument("--warm-start-rounds", type=int, default=4, help="DAgger rounds of --warm-start")
+    if command == "train":     # flags from TrainConfig (importing it loads torch: only when needed)
+        from training.train import TrainConfig
+        add_config_args(p, TrainConfig)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("fleet-train", help="train the fleet policy (target-level MAPPO-TM, entity encoder)")
@@ -312,18 +289,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_fleet_train)
 
     p = sub.add_parser("experiment", help="train every algorithm x seed at one budget, evaluate, summarise")
-    p.add_argument("--algos", type=_algo_list, default=list(registry.names()))
-    p.add_argument("--seeds", type=_seed_list, default=[0, 1, 2])
-    p.add_argument("--env-steps", type=int, default=6_000_000)
-    _add_scenario_args(p)
-    p.add_argument("--parallel", type=int, default=2, help="training processes at once")
-    p.add_argument("--unseen-layouts", type=_seed_list, default=[101, 102, 103])
-    p.add_argument("--out", required=True)
-    p.add_argument("--algo-set", dest="algo_overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="algorithm config override for every run, e.g. --algo-set lr_actor=1e-4")
-    p.add_argument("--warm-start", default="", metavar="TEACHER", help="DAgger warm start of every run "
-                   f"({', '.join(registry.names(warm_start=True))})")
-    p.add_argument("--warm-start-rounds", type=int, default=4, help="DAgger rounds of --warm-start")
+    if command == "experiment":
+        from training.experiment import ExperimentConfig
+        add_config_args(p, ExperimentConfig)
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("export", help="export a run's actor to a self-contained .lbdpolicy artifact")
@@ -340,8 +308,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                         "heuristic:lead | heuristic:cycle")
     _add_scenario_args(p)
     p.add_argument("--episodes", type=int, default=4, help="episodes per seed and layout")
-    p.add_argument("--seeds", type=_seed_list, default=[0])
-    p.add_argument("--layout-seeds", type=_seed_list, default=None,
+    p.add_argument("--seeds", type=int_list, default=[0])
+    p.add_argument("--layout-seeds", type=int_list, default=None,
                    help="evaluate on these sensor layouts (sensors.layout_seed) instead of the scenario's")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the argmax")
     p.add_argument("--no-bound", action="store_true", help="skip the lower bound on peak AoI (lower_bound_s)")
@@ -350,7 +318,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("bound", help="proven lower bound on peak AoI per sensor layout (docs/bounds.md)")
     _add_scenario_args(p)
-    p.add_argument("--layout-seeds", type=_seed_list, default=[0], help="sensor layouts (sensors.layout_seed)")
+    p.add_argument("--layout-seeds", type=int_list, default=[0], help="sensor layouts (sensors.layout_seed)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bound)
 

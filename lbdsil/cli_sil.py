@@ -51,8 +51,8 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from policy_runtime.runtime import RuntimeConfig
     from sil.autopilot import AutopilotConfig
     from sil.closed_loop import ClosedLoopConfig, run_closed_loop
-    from world_model import load_scenario
-    sc = load_scenario(args.scenario, args.overrides)
+    from world_model.scenario import ScenarioRef
+    sc = config_from_args(ScenarioRef, args).load()
     if is_fleet_artifact(args.policy):
         art = load_fleet_artifact(args.policy, sc)
     else:

@@ -22,9 +22,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from world_model import ObservationLayout, Scenario
-from world_model.interface import dict_diff, policy_interface, scenario_digest
-from world_model.observation import upgrade_layout_dict
+from world_model import Scenario
+from world_model.interface import check_interface, dict_diff, scenario_digest
 from world_model.scenario import scenario_from_dict
 
 ARTIFACT_FORMAT = 1
@@ -126,17 +125,9 @@ def check_manifest(manifest: dict, scenario: Scenario, allow_scenario_change: bo
     Observation layout, action table and altitude must always match. Any other scenario change
     (a sensor layout, the laser efficiency, ...) is refused unless `allow_scenario_change`.
     """
-    here = json.loads(json.dumps(policy_interface(scenario)))  # tuples -> lists, as in the manifest
     names = ("artifact", "scenario")
-    # an older layout version reads as the current one when its fields say it has the same columns
-    diffs = dict_diff(upgrade_layout_dict(manifest["obs_layout"]), here["obs_layout"], "obs_layout", names)
-    if not diffs:  # ... and the actor's input width must agree with those columns
-        diffs += dict_diff(manifest.get("obs_dim"), ObservationLayout.from_scenario(scenario).dim, "obs_dim", names)
-    diffs += dict_diff(manifest["actions"], here["actions"], "actions", names)
-    diffs += dict_diff(manifest["altitude_m"], here["altitude_m"], "altitude_m", names)
-    if diffs:
-        raise ValueError(f"{what} does not fit this scenario (observation layout or actions differ): "
-                         + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else ""))
+    saved = {k: manifest[k] for k in ("obs_layout", "actions", "altitude_m")}
+    check_interface(saved, scenario, what, names, obs_dim=manifest.get("obs_dim"))
     if allow_scenario_change:
         return
     # compare scenarios as this version resolves them, so that a field added later (with its

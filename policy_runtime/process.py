@@ -34,7 +34,7 @@ from wire import dialect
 from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
-from world_model import load_scenario
+from world_model.scenario import ScenarioRef
 
 from .artifact import PolicyArtifact, load_artifact
 from .fleet import FleetRuntime
@@ -57,10 +57,8 @@ class RuntimeProcessConfig:
     """Zenoh session and keys (unused with `mavlink`)."""
     mavlink: str = ""
     """'udp:HOST:PORT': talk MAVLink over UDP (listen there, answer the sender) instead of Zenoh."""
-    scenario: str = ""
-    """Scenario TOML the vehicle flies ('' = the artifact's own)."""
-    overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--set", "metavar": "KEY=VALUE"})
-    """Scenario overrides, e.g. laser.efficiency=0.1 (repeatable)."""
+    scenario: ScenarioRef = field(default_factory=lambda: ScenarioRef(path=""))
+    """The scenario the vehicle flies: TOML file and overrides (no file = the artifact's own)."""
     allow_scenario_change: bool = False
     """Fly a scenario other than the artifact's (the observation layout must still match)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
@@ -84,6 +82,7 @@ class RuntimeProcessConfig:
     def validate(self) -> "RuntimeProcessConfig":
         if not 1 <= self.sysid <= 64:
             raise ValueError(f"sysid = {self.sysid}: must lie in [1, 64]")
+        self.scenario.validate()
         if self.mavlink:
             parse_udp(self.mavlink, "mavlink")
         else:
@@ -169,7 +168,7 @@ class Pilot:
 
     def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str):
         self.cfg, self.tx = cfg, transport
-        sc = load_scenario(cfg.scenario, cfg.overrides) if cfg.scenario else None
+        sc = cfg.scenario.load() if cfg.scenario.given else None
         self.artifact: FleetArtifact | PolicyArtifact | None
         self.rt: PlannerRuntime | FleetRuntime | PolicyRuntime
         if cfg.policy.startswith("heuristic:"):      # a planner: the plan is computed from the scenario

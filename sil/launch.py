@@ -31,9 +31,8 @@ from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from wire.addresses import parse_clock, parse_udp
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
-from world_model import load_scenario
 from world_model.metrics import EPISODE_KEYS
-from world_model.scenario import to_plain_dict
+from world_model.scenario import ScenarioRef, to_plain_dict
 
 from .autopilot import AutopilotConfig
 from .world import WorldConfig
@@ -42,10 +41,8 @@ from .world_process import WorldProcessConfig
 
 @dataclass(frozen=True)
 class LaunchConfig:
-    scenario: str = "scenarios/paper.toml"
-    """Scenario TOML file."""
-    overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--set", "metavar": "KEY=VALUE"})
-    """Scenario overrides, e.g. laser.efficiency=0.1 (repeatable; a paper policy then flies it with
+    scenario: ScenarioRef = field(default_factory=ScenarioRef)
+    """The scenario: TOML file and overrides (with overrides a paper policy flies it with
     allow_scenario_change)."""
     policy: str = "policies/fleet_mappo_tm.lbdpolicy"
     """The .lbdpolicy every runtime flies, or heuristic:cycle (each runtime computes the plan)."""
@@ -97,8 +94,7 @@ class LaunchConfig:
                 raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
         elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
-        if not Path(self.scenario).is_file():
-            raise ValueError(f"scenario not found: {self.scenario}")
+        self.scenario.validate()
         if self.gps_noise_m < 0 or not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0:
             raise ValueError("gps_noise_m >= 0, drop_rate in [0, 1), latency_s >= 0 and jitter_s >= 0 are required")
         if self.waypoints not in ("auto", "slot", "target"):
@@ -117,7 +113,7 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> Wor
     factor = parse_clock(cfg.clock) or 1.0   # lockstep: take latency and jitter as wall seconds
     autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
     return WorldProcessConfig(
-        scenario=cfg.scenario, overrides=cfg.overrides, link=LinkConfig(listen=(endpoint,), session=cfg.session),
+        scenario=cfg.scenario, link=LinkConfig(listen=(endpoint,), session=cfg.session),
         clock=cfg.clock, lockstep_timeout_s=5.0, duration_s=cfg.duration_s, airborne=cfg.airborne,
         world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
@@ -142,9 +138,9 @@ def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> R
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
     if cfg.policy in PLANNERS or is_fleet_artifact(cfg.policy):   # the runtime takes the mission's scenario
-        rc = replace(rc, scenario=cfg.scenario, overrides=cfg.overrides)
-    elif cfg.overrides:
-        rc = replace(rc, scenario=cfg.scenario, overrides=cfg.overrides, allow_scenario_change=True)
+        rc = replace(rc, scenario=cfg.scenario)
+    elif cfg.scenario.overrides:
+        rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
     return rc.validate()
 
 
@@ -208,7 +204,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     """Run one session; returns the summary (also written to out/summary.json)."""
     cfg.validate()
     stop = stop or threading.Event()
-    sc = load_scenario(cfg.scenario, cfg.overrides)
+    sc = cfg.scenario.load()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     port = cfg.port or free_tcp_port()

@@ -25,7 +25,7 @@ import zenoh
 
 from wire.addresses import parse_clock, parse_udp
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
-from world_model import load_scenario
+from world_model.scenario import ScenarioRef
 
 from .world import World, WorldConfig
 
@@ -70,10 +70,8 @@ class GcsBridge:
 
 @dataclass(frozen=True)
 class WorldProcessConfig:
-    scenario: str = "scenarios/paper.toml"
-    """Scenario TOML file."""
-    overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--set", "metavar": "KEY=VALUE"})
-    """Scenario overrides, e.g. laser.efficiency=0.1 (repeatable)."""
+    scenario: ScenarioRef = field(default_factory=ScenarioRef)
+    """The scenario: TOML file and overrides."""
     link: LinkConfig = field(default_factory=LinkConfig)
     """Zenoh session and keys."""
     clock: str = "lockstep"
@@ -107,6 +105,7 @@ class WorldProcessConfig:
 
     def validate(self) -> "WorldProcessConfig":
         parse_clock(self.clock)
+        self.scenario.validate()
         self.link.validate()
         self.world.validate()
         if self.gcs:
@@ -137,7 +136,7 @@ class TlogWriter:
 def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     """Run the world until the episode (or duration) ends or `stop` is set; returns a summary."""
     cfg.validate()
-    scenario = load_scenario(cfg.scenario, cfg.overrides)
+    scenario = cfg.scenario.load()
     world = World(scenario, cfg.world, airborne=cfg.airborne)
     speed = parse_clock(cfg.clock)
     stop = stop or threading.Event()

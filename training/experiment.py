@@ -17,31 +17,30 @@ import json
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from evaluation.evaluate import evaluate
 from planning.bound import lower_bounds
-from world_model import load_scenario
+from world_model.scenario import ScenarioRef, to_plain_dict
 
 from .loading import load_policy
 from .registry import get, names
+from .train import TrainConfig
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    algos: tuple[str, ...] = names()
+    algos: tuple[str, ...] = field(default=names(), metadata={"csv": True, "metavar": "ALGO,ALGO,..."})
     """Algorithms to compare (training.registry names; default: all)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Seeds per algorithm."""
     env_steps: int = 6_000_000
     """The same budget for every run."""
-    scenario: str = "scenarios/paper.toml"
-    """Scenario TOML file."""
-    overrides: tuple[str, ...] = ()
-    """Scenario --set overrides (applied to training and evaluation)."""
+    scenario: ScenarioRef = field(default_factory=ScenarioRef)
+    """The scenario (TOML file and overrides) of training and evaluation."""
     parallel: int = 2
     """Training processes at once (each gets one torch thread)."""
     unseen_layouts: tuple[int, ...] = (101, 102, 103)
@@ -52,12 +51,14 @@ class ExperimentConfig:
     """Teacher of a DAgger warm start for every run (PPO learners only), e.g. heuristic:lead."""
     warm_start_rounds: int = 4
     """DAgger rounds of the warm start."""
-    algo_overrides: tuple[str, ...] = ()
+    algo_overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--algo-set", "metavar": "KEY=VALUE"})
     """Algorithm config overrides (KEY=VALUE) for every run."""
-    baselines: tuple[str, ...] = ("heuristic:cycle", "heuristic:tour", "heuristic:greedy", "heuristic:lead")
+    baselines: tuple[str, ...] = field(default=("heuristic:cycle", "heuristic:tour", "heuristic:greedy", "heuristic:lead"),
+                                       metadata={"csv": True, "metavar": "POLICY,POLICY,..."})
     """Non-learned policies evaluated beside the runs."""
 
     def validate(self) -> "ExperimentConfig":
+        self.scenario.validate()
         if self.parallel < 1:
             raise ValueError(f"parallel = {self.parallel}: must be >= 1")
         if self.env_steps < 1:
@@ -90,15 +91,14 @@ def train_all(cfg: ExperimentConfig) -> list[Path]:
     while todo or running:
         while todo and len(running) < cfg.parallel:
             algo, seed, run_dir = todo.pop(0)
-            cmd = [sys.executable, "-m", "lbdsil.cli", "train", "--algo", algo, "--scenario", cfg.scenario,
-                   "--env-steps", str(cfg.env_steps), "--seed", str(seed), "--out", str(run_dir), "--threads", "1",
-                   "--no-progress"]
-            cmd += [x for o in cfg.overrides for x in ("--set", o)]
-            cmd += [x for o in cfg.algo_overrides for x in ("--algo-set", o)]
-            if cfg.warm_start:
-                cmd += ["--warm-start", cfg.warm_start, "--warm-start-rounds", str(cfg.warm_start_rounds)]
-            if (run_dir / "checkpoint.pt").exists():
-                cmd.append("--resume")
+            train = TrainConfig(algo=algo, scenario=cfg.scenario, algo_overrides=cfg.algo_overrides,
+                                env_steps=cfg.env_steps, seed=seed, out=str(run_dir), threads=1, progress=False,
+                                warm_start=cfg.warm_start, warm_start_rounds=cfg.warm_start_rounds,
+                                resume=(run_dir / "checkpoint.pt").exists()).validate()
+            # the run's config in a file: no command line assembled by hand
+            spec = out / f"{run_dir.name}.config.json"
+            spec.write_text(json.dumps(to_plain_dict(train), indent=2))
+            cmd = [sys.executable, "-m", "lbdsil.cli", "train", "--config", str(spec)]
             log = open(out / f"{run_dir.name}.log", "a")
             running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log))
         time.sleep(1.0)
@@ -149,7 +149,7 @@ def _stats(values: list[float]) -> dict:
 
 
 def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
-    sc = load_scenario(cfg.scenario, cfg.overrides)
+    sc = cfg.scenario.load()
     baselines = {name: _evaluate_both(load_policy(name, sc), sc, cfg.unseen_layouts) for name in cfg.baselines}
     bounds = lower_bounds(sc, (sc.sensors.layout_seed, *cfg.unseen_layouts))
     bound = {"peak": bounds[0]["lower_bound_s"], "peak_unseen": float(np.mean([b["lower_bound_s"] for b in bounds[1:]])),
@@ -170,7 +170,7 @@ def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
                                  for m in ("peak", "peak_unseen", "mean", "mean_unseen", "deaths", "deaths_unseen")}
                          for which in ("final", "best") if all(which in e for e in entries)}
         results[algo]["wall_s"] = _stats([e["wall_s"] for e in entries])
-    summary = {"env_steps": cfg.env_steps, "seeds": list(cfg.seeds), "overrides": list(cfg.overrides),
+    summary = {"env_steps": cfg.env_steps, "seeds": list(cfg.seeds), "overrides": list(cfg.scenario.overrides),
                "algo_overrides": list(cfg.algo_overrides), "warm_start": cfg.warm_start,
                "eta_le": sc.laser.efficiency, "lower_bound": bound, "baselines": baselines, "runs": runs,
                "results": results}

@@ -13,7 +13,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +21,9 @@ import torch
 from tqdm import tqdm
 
 from evaluation.evaluate import run_episodes
-from world_model import BatchedEnv, load_scenario
+from world_model import BatchedEnv
 from world_model.interface import check_interface
-from world_model.scenario import parse_override
+from world_model.scenario import ScenarioRef, parse_override
 
 from . import registry
 from .learner import load_checkpoint, save_checkpoint
@@ -31,13 +31,11 @@ from .learner import load_checkpoint, save_checkpoint
 
 @dataclass(frozen=True)
 class TrainConfig:
-    algo: str
+    algo: str = field(metadata={"metavar": "ALGO"})
     """Algorithm name, one of training.registry.names()."""
-    scenario: str = "scenarios/paper.toml"
-    """Scenario TOML file."""
-    overrides: tuple[str, ...] = ()
-    """Scenario --set overrides."""
-    algo_overrides: tuple[str, ...] = ()
+    scenario: ScenarioRef = field(default_factory=ScenarioRef)
+    """The scenario: TOML file and overrides."""
+    algo_overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--algo-set", "metavar": "KEY=VALUE"})
     """Algorithm config overrides (--algo-set lr_actor=3e-4)."""
     env_steps: int = 1_000_000
     """Budget in env-steps (slots x envs)."""
@@ -63,6 +61,8 @@ class TrainConfig:
     """DAgger rounds of the warm start."""
 
     def validate(self) -> "TrainConfig":
+        registry.get(self.algo)
+        self.scenario.validate()
         if self.env_steps < 1:
             raise ValueError(f"env_steps = {self.env_steps}: must be >= 1")
         if self.eval_every < 0 or self.checkpoint_every < 1 or self.eval_episodes < 1 or self.threads < 0:
@@ -104,7 +104,7 @@ def run(cfg: TrainConfig) -> dict:
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    scenario = load_scenario(cfg.scenario, cfg.overrides)
+    scenario = cfg.scenario.load()
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
     learner, algo_cfg = registry.make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)

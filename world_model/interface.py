@@ -45,11 +45,18 @@ def dict_diff(a, b, path: str = "", names: tuple[str, str] = ("saved", "here")) 
     return [] if a == b else [f"{path}: {names[0]} {a!r}, {names[1]} {b!r}"]
 
 
-def check_interface(saved: dict, sc: Scenario, what: str = "checkpoint") -> None:
-    """Raise ValueError naming every field where `saved` and this scenario's interface differ."""
+def check_interface(saved: dict, sc: Scenario, what: str = "checkpoint", names: tuple[str, str] = ("saved", "here"),
+                    obs_dim: int | None = None) -> None:
+    """Raise ValueError naming every field where `saved` (a checkpoint's or an artifact's
+    interface) and this scenario's differ. An older layout version reads as the current one when
+    its fields say it has the same columns; `obs_dim`, if given, must then agree with them."""
+    here = json.loads(json.dumps(policy_interface(sc)))   # tuples -> lists on both sides
+    saved = json.loads(json.dumps(saved))
     if isinstance(saved, dict) and "obs_layout" in saved:
         saved = {**saved, "obs_layout": upgrade_layout_dict(saved["obs_layout"])}
-    diffs = dict_diff(saved, policy_interface(sc))
+    diffs = dict_diff(saved, here, names=names)
+    if not diffs and obs_dim is not None:
+        diffs = dict_diff(obs_dim, ObservationLayout.from_scenario(sc).dim, "obs_dim", names)
     if diffs:
         raise ValueError(f"{what} does not fit this scenario (observation layout or actions differ): "
                          + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else ""))

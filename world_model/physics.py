@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
-from scipy.optimize import minimize_scalar
 
 from .scenario import ChannelConfig, LaserConfig, RotorConfig
 
@@ -32,6 +31,7 @@ def propulsion_power_w(speed_mps: np.ndarray | float, rotor: RotorConfig) -> np.
 
 def min_power_speed_mps(rotor: RotorConfig, max_speed_mps: float = 60.0) -> tuple[float, float]:
     """v_e = argmin_v P(v) and P(v_e); eq. (4) is convex for v > 0 (Wu et al. 2020, Prop. 1)."""
+    from scipy.optimize import minimize_scalar  # only `lbdsil scenario` needs it: a runtime never loads it
     res = minimize_scalar(lambda v: float(propulsion_power_w(v, rotor)), bounds=(0.0, max_speed_mps),
                           method="bounded", options={"xatol": 1e-9})
     return float(res.x), float(res.fun)

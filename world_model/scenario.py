@@ -494,3 +494,35 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         return scenario_from_dict(data, overrides)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
+
+
+DEFAULT_SCENARIO = "scenarios/paper.toml"
+
+
+@dataclass(frozen=True)
+class ScenarioRef:
+    """A scenario as a config names it: a TOML file plus overrides. Every config that carries a
+    scenario (world, runtime, launch, train, experiment) holds one of these."""
+
+    path: str = field(default=DEFAULT_SCENARIO, metadata={"flag": "--scenario", "metavar": "TOML"})
+    """Scenario TOML file."""
+    overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--set", "metavar": "KEY=VALUE"})
+    """Scenario field overrides as TOML literals, e.g. laser.efficiency=0.1 (repeatable)."""
+
+    @property
+    def given(self) -> bool:
+        """False for an empty path (a runtime then flies its artifact's own scenario)."""
+        return bool(self.path)
+
+    def validate(self) -> "ScenarioRef":
+        if self.path and not Path(self.path).is_file():
+            raise ValueError(f"scenario file not found: {self.path}")
+        for item in self.overrides:
+            parse_override(item)
+        return self
+
+    def load(self) -> Scenario:
+        if not self.path:
+            raise ValueError("no scenario given (--scenario)")
+        return load_scenario(self.path, self.overrides)
+

@@ -7,6 +7,7 @@ import pytest
 from lbdsil.cli import main
 from tests.conftest import PAPER_TOML
 from training.train import TrainConfig, run
+from world_model.scenario import ScenarioRef
 
 SMALL = ("time.episode_slots=30", "sensors.count=8")
 
@@ -16,7 +17,7 @@ def run_dirs(tmp_path_factory):
     dirs = []
     for algo, seed in (("mappo-tm", 0), ("mappo-tm", 1), ("mappo", 0)):
         out = tmp_path_factory.mktemp(f"{algo}-{seed}")
-        run(TrainConfig(algo=algo, scenario=str(PAPER_TOML), overrides=SMALL, algo_overrides=("num_envs=2",),
+        run(TrainConfig(algo=algo, scenario=ScenarioRef(str(PAPER_TOML), SMALL), algo_overrides=("num_envs=2",),
                         env_steps=180, seed=seed, out=str(out / "run"), eval_every=0, progress=False))
         dirs.append(out / "run")
     return dirs

@@ -15,6 +15,7 @@ from tests.conftest import PAPER_TOML, make_scenario
 from wire import dialect
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from world_model import ACTION_DIRECTIONS, BatchedEnv
+from world_model.scenario import ScenarioRef
 
 
 class WorldThread:
@@ -79,7 +80,7 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
     port = free_tcp_port()
     T = 30
     overrides = (f"time.episode_slots={T}",)
-    wcfg = WorldProcessConfig(scenario=str(PAPER_TOML), overrides=overrides, clock="lockstep", airborne=True,
+    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), tuple(overrides)), clock="lockstep", airborne=True,
                               link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="lp"),
                               world=WorldConfig(substeps=4), tlog=str(tmp_path / "s.tlog"))
     sc = make_scenario(*overrides)
@@ -133,9 +134,9 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
     udp_port = free_port()          # a free port number; the GCS listens on it over UDP
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, dialect="common")
     try:
-        wcfg = WorldProcessConfig(scenario=str(PAPER_TOML), clock="x40", gcs=f"udp:127.0.0.1:{udp_port}",
-                                  link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="gcs"),
-                                  overrides=("uav.count=1", "uav.start_positions_m=[[0,0]]"))
+        wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
+                                  clock="x40", gcs=f"udp:127.0.0.1:{udp_port}",
+                                  link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="gcs"))
         with WorldThread(wcfg):
             hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
             assert hb is not None and hb.get_srcSystem() == 1 and hb.type == mavutil.mavlink.MAV_TYPE_QUADROTOR
@@ -171,7 +172,7 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
 
 def test_world_process_survives_garbage_on_the_link():
     port = free_tcp_port()
-    wcfg = WorldProcessConfig(scenario=str(PAPER_TOML), clock="x10", duration_s=30.0,
+    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML)), clock="x10", duration_s=30.0,
                               link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="junk"))
     ccfg, session = client(port, "junk")
     rng = np.random.default_rng(1)

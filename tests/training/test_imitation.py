@@ -7,6 +7,7 @@ from evaluation.heuristics import make_heuristic
 from tests.conftest import make_scenario
 from training.imitation import ImitationConfig, warm_start
 from training.registry import make_learner
+from world_model.scenario import ScenarioRef
 
 LEAD = ("observation.stale_lead=true", "observation.stale_sensors=8")
 
@@ -35,7 +36,7 @@ def test_train_with_a_warm_start_records_it_and_keeps_it_as_the_first_best(tmp_p
     from tests.conftest import PAPER_TOML
     from training.train import TrainConfig, run
     out = tmp_path / "run"
-    run(TrainConfig(algo="mappo-tm", scenario=str(PAPER_TOML), overrides=(*LEAD, "time.episode_slots=30"),
+    run(TrainConfig(algo="mappo-tm", scenario=ScenarioRef(str(PAPER_TOML), (*LEAD, "time.episode_slots=30")),
                     algo_overrides=("num_envs=2", "chunk_len=10"), env_steps=60, out=str(out), eval_every=0,
                     progress=False, warm_start="heuristic:lead", warm_start_rounds=1))
     info = json.loads((out / "warm_start.json").read_text())
@@ -43,5 +44,5 @@ def test_train_with_a_warm_start_records_it_and_keeps_it_as_the_first_best(tmp_p
     assert {"peak", "deaths", "mean"} <= set(info["eval_after"])
     assert (out / "best.pt").exists() and (out / "checkpoint.pt").exists()
     with pytest.raises(ValueError, match="PPO learners"):
-        run(TrainConfig(algo="matd3", scenario=str(PAPER_TOML), overrides=LEAD, env_steps=60,
+        run(TrainConfig(algo="matd3", scenario=ScenarioRef(str(PAPER_TOML), LEAD), env_steps=60,
                         out=str(tmp_path / "off"), progress=False, warm_start="heuristic:lead"))

@@ -13,6 +13,7 @@ from training.learner import load_checkpoint
 from training.loading import load_policy
 from training.registry import ALGORITHMS, make_learner
 from training.train import TrainConfig, run
+from world_model.scenario import ScenarioRef
 
 SMALL = ("time.episode_slots=30", "sensors.count=8")
 SMALL_ALGO = {"mappo-tm": {"num_envs": 2, "chunk_len": 10}, "mappo": {"num_envs": 2},
@@ -43,7 +44,7 @@ def test_unknown_algorithm_and_bad_config_are_errors():
 
 
 def _train(tmp_path, algo="mappo-tm", steps=120, **kw):
-    cfg = TrainConfig(algo=algo, scenario=str(PAPER_TOML), overrides=SMALL,
+    cfg = TrainConfig(algo=algo, scenario=ScenarioRef(str(PAPER_TOML), SMALL),
                       algo_overrides=tuple(f"{k}={v}" for k, v in SMALL_ALGO[algo].items()),
                       env_steps=steps, out=str(tmp_path / "run"), eval_every=1, progress=False, **kw)
     return run(cfg), cfg
@@ -160,8 +161,8 @@ def test_per_agent_actor_checkpoint_round_trip(tmp_path):
 def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
     from training.experiment import ExperimentConfig
     from training.experiment import run as run_experiment
-    cfg = ExperimentConfig(algos=("mappo-tm", "mappo"), seeds=(0, 1), env_steps=60, overrides=SMALL, parallel=2,
-                           unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=str(PAPER_TOML),
+    cfg = ExperimentConfig(algos=("mappo-tm", "mappo"), seeds=(0, 1), env_steps=60, parallel=2,
+                           unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=ScenarioRef(str(PAPER_TOML), SMALL),
                            algo_overrides=("lr_actor=1e-4",))
     summary = run_experiment(cfg)
     assert set(summary["results"]) == {"mappo-tm", "mappo"}

@@ -13,6 +13,7 @@ import hashlib
 import importlib.util
 import io
 import os
+import py_compile
 import shutil
 import sys
 import tempfile
@@ -66,6 +67,12 @@ def load() -> ModuleType:
         path = cache_dir() / f"lbdsil_dialect_{_key()}.py"
         if not path.exists():
             generate(path)
+        cached = Path(importlib.util.cache_from_source(str(path)))
+        if not cached.exists():
+            # the 1.8 MB module costs ~50 MB more to import from source each start (no bytecode
+            # cache, e.g. PYTHONDONTWRITEBYTECODE): compile it once, explicitly
+            with contextlib.suppress(OSError, py_compile.PyCompileError):
+                py_compile.compile(str(path), cfile=str(cached), doraise=True)
         spec = importlib.util.spec_from_file_location(MODULE_NAME, path)
         if spec is None or spec.loader is None:
             raise ImportError(f"cannot load the generated dialect {path}")
