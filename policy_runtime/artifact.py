@@ -40,6 +40,20 @@ def onnx_member(agent: int, per_agent: bool) -> str:
 
 
 
+def verify_members(path: Path, listed, members: dict[str, bytes]) -> None:
+    """Every member of the archive is listed in the manifest with its SHA-256, and matches it."""
+    if not isinstance(listed, dict) or not all(isinstance(v, str) for v in listed.values()):
+        raise ValueError(f"{path}: manifest 'members' must map member names to SHA-256 digests")
+    for name, digest in sorted(listed.items()):
+        if name not in members:
+            raise ValueError(f"{path}: member {name} is listed in the manifest but missing")
+        if sha256_hex(members[name]) != digest:
+            raise ValueError(f"{path}: member {name} does not match its SHA-256 in the manifest (modified?)")
+    extra = sorted(set(members) - set(listed))
+    if extra:
+        raise ValueError(f"{path}: members not in the manifest: {', '.join(extra)}")
+
+
 def _load_torchscript(data: bytes, path: Path):
     import torch
     try:
@@ -155,8 +169,7 @@ def load_artifact(path: str | Path, scenario: Scenario | None = None,
             if missing:
                 raise ValueError(f"{path}: not an lbdsil policy artifact (missing {', '.join(sorted(missing))})")
             manifest = json.loads(z.read(MANIFEST))
-            actor_bytes = z.read(ACTOR)
-            onnx = {n: z.read(n) for n in names if n.endswith(".onnx")}
+            members = {n: z.read(n) for n in names if n != MANIFEST}
     except zipfile.BadZipFile:
         raise ValueError(f"{path}: not an lbdsil policy artifact (not a zip archive)") from None
     except json.JSONDecodeError as exc:
@@ -164,9 +177,16 @@ def load_artifact(path: str | Path, scenario: Scenario | None = None,
     if not isinstance(manifest, dict) or manifest.get("format") != ARTIFACT_FORMAT:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise ValueError(f"{path}: artifact format {got!r}, this version reads format {ARTIFACT_FORMAT}")
-    for key in ("algorithm", "obs_layout", "obs_dim", "actions", "altitude_m", "scenario", "scenario_digest", "actor"):
+    for key in ("algorithm", "obs_layout", "obs_dim", "actions", "altitude_m", "scenario", "scenario_digest", "actor",
+                "members"):
         if key not in manifest:
-            raise ValueError(f"{path}: manifest lacks {key!r}")
+            hint = " (exported before members were verified: export it again)" if key == "members" else ""
+            raise ValueError(f"{path}: manifest lacks {key!r}{hint}")
+    verify_members(path, manifest["members"], members)
+    actor_bytes, onnx = members[ACTOR], {n: d for n, d in members.items() if n.endswith(".onnx")}
+    # the scenario the manifest carries is the one its digest was taken of (nobody edited it)
+    if sha256_hex(json.dumps(manifest["scenario"], sort_keys=True).encode())[:16] != manifest["scenario_digest"]:
+        raise ValueError(f"{path}: manifest scenario does not match its scenario_digest (modified?)")
     try:
         own = scenario_from_dict(manifest["scenario"])
     except ValueError as exc:

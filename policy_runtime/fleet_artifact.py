@@ -9,7 +9,6 @@ imported only then). `ArtifactChooser` is the `planning.fleet.Chooser` both the 
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import warnings
@@ -22,6 +21,8 @@ import numpy as np
 from planning.fleet import WorldRanges
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
+
+from .artifact import verify_members
 
 FLEET_ARTIFACT_FORMAT = 1
 _KEYS = ("own", "sensors", "sensor_mask", "mates", "mate_mask")
@@ -81,14 +82,7 @@ def load_fleet_artifact(path: str | Path, scenario=None) -> FleetArtifact:
     listed = manifest.get("members")
     if not isinstance(listed, dict) or "actor.pt" not in listed:
         raise ValueError(f"{path}: manifest lists no members with their SHA-256")
-    for name, digest in listed.items():
-        if name not in members:
-            raise ValueError(f"{path}: member {name} is listed in the manifest but missing")
-        if hashlib.sha256(members[name]).hexdigest() != digest:
-            raise ValueError(f"{path}: member {name} does not match its SHA-256 in the manifest (modified?)")
-    extra = sorted(set(members) - set(listed))
-    if extra:
-        raise ValueError(f"{path}: members not in the manifest: {', '.join(extra)}")
+    verify_members(path, listed, members)
     try:
         ranges = WorldRanges.from_dict(manifest["ranges"])
         targets = TargetConfig.from_dict(manifest["targets"])

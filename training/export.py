@@ -175,7 +175,6 @@ def export_policy(spec: str, out: Path, onnx: bool = False) -> dict:
         manifest["onnx"] = {"members": sorted(extra), "opset": ONNX_OPSET, "per_agent": per_agent,
                             "inputs": ["obs (1, N, D)", "h (1, N, H)", "c (1, N, H)"],
                             "outputs": ["logits (1, N, A)", "h_out", "c_out"], "max_abs_diff": worst}
-    manifest = json.loads(json.dumps(manifest))  # as it will read back
     buf = io.BytesIO()
     with warnings.catch_warnings():
         # torch >= 2.10 marks TorchScript deprecated in favour of torch.export; TorchScript is
@@ -183,6 +182,9 @@ def export_policy(spec: str, out: Path, onnx: bool = False) -> dict:
         warnings.simplefilter("ignore", DeprecationWarning)
         module = torch.jit.script(_ExportedActor(actors, hasattr(actor, "agents"), actor.obs_dim, actor.n_actions).eval())
         torch.jit.save(module, buf)
+    # every member's digest: the loader refuses an artifact whose members were changed or added
+    manifest["members"] = {ACTOR: sha256_hex(buf.getvalue()), **{n: sha256_hex(d) for n, d in extra.items()}}
+    manifest = json.loads(json.dumps(manifest))  # as it will read back
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")

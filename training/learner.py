@@ -3,6 +3,7 @@ wrapper, checkpoints."""
 
 from __future__ import annotations
 
+import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Protocol, runtime_checkable
@@ -128,7 +129,14 @@ def load_checkpoint(path: Path) -> dict:
     if not path.exists():
         raise ValueError(f"checkpoint not found: {path}")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        # tensors and plain data only: a checkpoint is data, and a crafted file must not run code
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        what = next((ln.strip() for ln in str(exc).splitlines() if "unsupported global" in ln.lower()), "")[:160]
+        if not what:    # not a pickle at all (a truncated or corrupt file)
+            raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
+        raise ValueError(f"{path}: refused: it holds more than tensors and plain data, which could run code on "
+                         f"load ({what})") from None
     except Exception as exc:  # torch raises many kinds on a corrupt file
         raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:

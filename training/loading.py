@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from evaluation.fleet import FleetPolicy
 from evaluation.heuristics import make_heuristic
 from policy_runtime.fleet_artifact import ArtifactChooser, is_fleet_artifact, load_fleet_artifact
@@ -12,6 +14,23 @@ from world_model import Scenario
 
 from .fleet import fleet_policy_from_checkpoint, read_fleet_checkpoint
 from .learner import TorchActorPolicy, actor_from_checkpoint, load_checkpoint
+
+
+class _OnnxActor:
+    """An artifact's ONNX member, called the way `TorchActorPolicy` calls an actor."""
+
+    def __init__(self, art):
+        import onnxruntime as ort
+        self.art = art
+        self.session = ort.InferenceSession(art.onnx_graph(0), providers=["CPUExecutionProvider"])
+
+    def initial_state(self, n: int):
+        return self.art.initial_state(n)
+
+    def __call__(self, obs, h, c):
+        import torch
+        out = self.session.run(None, {"obs": obs.numpy().astype(np.float32), "h": h.numpy(), "c": c.numpy()})
+        return tuple(torch.from_numpy(v) for v in out)
 
 
 def checkpoint_path(spec: str) -> Path:
@@ -34,7 +53,12 @@ def load_policy(spec: str, scenario: Scenario, deterministic: bool = True):
         return FleetPolicy(ArtifactChooser(art, deterministic=deterministic), name=art.name, cfg=art.targets)
     if spec.endswith(".lbdpolicy"):
         from policy_runtime.artifact import load_artifact
+        from policy_runtime.backends import onnxruntime_available
         art = load_artifact(spec, scenario, allow_scenario_change=True)
+        # score the member a runtime flies: ONNX Runtime when the artifact has it ("auto" backend)
+        per_agent = bool((art.manifest.get("onnx") or {}).get("per_agent"))
+        if art.onnx_graph(0) is not None and not per_agent and onnxruntime_available():
+            return TorchActorPolicy(_OnnxActor(art), art.name, deterministic)
         return TorchActorPolicy(art, art.name, deterministic)
     path = checkpoint_path(spec)
     fleet = read_fleet_checkpoint(path)

@@ -1,6 +1,9 @@
 """Exported .lbdpolicy artifacts: the same actor as the checkpoint, manifest checks, bad files."""
 
+import hashlib
 import json
+import os
+import re
 import zipfile
 
 import numpy as np
@@ -109,12 +112,13 @@ def test_an_artifact_refuses_another_layout_or_scenario_naming_the_field(exporte
 
 def test_a_v3_manifest_is_read_as_v4_and_a_different_layout_is_refused_naming_the_field(exported, tmp_path):
     out, manifest = exported
-    # the shipped artifact and checkpoint were saved as layout v3 (hint block, before the bump)
+    # the kept checkpoint was saved as layout v3 (hint block, before the bump); the shipped
+    # artifact was exported again from it as v4
     with zipfile.ZipFile(SHIPPED) as z:
         shipped = json.loads(z.read("manifest.json"))
-    assert shipped["obs_layout"]["version"] == 3
-    assert upgrade_layout_dict(shipped["obs_layout"]) == manifest["obs_layout"]
-    assert load_checkpoint(KEPT)["interface"]["obs_layout"]["version"] == 3
+    assert shipped["obs_layout"] == manifest["obs_layout"] and shipped["obs_layout"]["version"] == 4
+    saved = load_checkpoint(KEPT)["interface"]["obs_layout"]
+    assert saved["version"] == 3 and json.loads(json.dumps(upgrade_layout_dict(saved))) == manifest["obs_layout"]
     actor_from_checkpoint(load_checkpoint(KEPT), make_scenario(), KEPT)
     v3 = json.loads(json.dumps(manifest))
     v3["obs_layout"]["version"] = 3
@@ -136,15 +140,22 @@ def test_a_v3_manifest_is_read_as_v4_and_a_different_layout_is_refused_naming_th
     refused("obs_dim", 123, r"obs_dim: artifact 123, scenario 125")
 
 
-def _rewrite(src, dst, manifest=None, actor=None, drop=None):
+def _rewrite(src, dst, manifest=None, actor=None, drop=None, redigest=True, add=None):
+    """A copy of artifact `src` with a changed manifest or members. `redigest`: the manifest's member
+    and scenario digests follow the change (an artifact exported that way); False: a tampered copy."""
     with zipfile.ZipFile(src) as z:
         members = {n: z.read(n) for n in z.namelist()}
-    if manifest is not None:
-        members["manifest.json"] = json.dumps(manifest).encode()
+    man = json.loads(members["manifest.json"]) if manifest is None else json.loads(json.dumps(manifest))
     if actor is not None:
         members["actor.pt"] = actor
     if drop:
         members.pop(drop)
+    members.update(add or {})
+    if redigest and isinstance(man.get("members"), dict):
+        man["members"] = {n: hashlib.sha256(d).hexdigest() for n, d in members.items() if n != "manifest.json"}
+    if redigest and "scenario" in man and "scenario_digest" in man:
+        man["scenario_digest"] = hashlib.sha256(json.dumps(man["scenario"], sort_keys=True).encode()).hexdigest()[:16]
+    members["manifest.json"] = json.dumps(man).encode()
     with zipfile.ZipFile(dst, "w") as z:
         for n, data in members.items():
             z.writestr(n, data)
@@ -193,3 +204,51 @@ def test_an_artifact_from_before_a_new_scenario_field_still_fits(exported, tmp_p
     del older["scenario"]["reward"]["aoi_excess_weight"]        # written before that field existed
     art = load_artifact(_rewrite(out, tmp_path / "old.lbdpolicy", manifest=older), make_scenario())
     assert art.scenario.reward.aoi_excess_weight == 0.0
+
+
+def test_a_changed_or_added_member_or_an_edited_scenario_is_refused_everywhere(exported, tmp_path, capsys):
+    from lbdsil.cli import main
+    out, manifest = exported
+    with zipfile.ZipFile(out) as z:
+        onnx = z.read("actor.onnx")
+    cases = {
+        "actor.pt": (_rewrite(out, tmp_path / "pt.lbdpolicy", actor=b"\x00" * 100, redigest=False),
+                     "member actor.pt does not match its SHA-256"),
+        "actor.onnx": (_rewrite(out, tmp_path / "onnx.lbdpolicy", add={"actor.onnx": onnx[:-1] + b"\x01"},
+                                redigest=False), "member actor.onnx does not match its SHA-256"),
+        "extra": (_rewrite(out, tmp_path / "extra.lbdpolicy", add={"actor_9.onnx": onnx}, redigest=False),
+                  "members not in the manifest: actor_9.onnx"),
+    }
+    edited = json.loads(json.dumps(manifest))
+    edited["scenario"]["laser"]["efficiency"] = 0.5
+    cases["scenario"] = (_rewrite(out, tmp_path / "sc.lbdpolicy", manifest=edited, redigest=False),
+                         "manifest scenario does not match its scenario_digest")
+    unlisted = {k: v for k, v in manifest.items() if k != "members"}
+    cases["old"] = (_rewrite(out, tmp_path / "old.lbdpolicy", manifest=unlisted),
+                    "manifest lacks 'members' .*export it again")
+    for name, (path, match) in cases.items():
+        with pytest.raises(ValueError, match=match):
+            load_artifact(path)
+        assert main(["evaluate", "--policy", str(path), "--episodes", "1", "--no-bound"]) == 2, name
+        assert re.search(match, capsys.readouterr().err), name
+    # the runtime refuses it too, before it flies
+    from policy_runtime.process import Pilot, RuntimeProcessConfig
+    with pytest.raises(ValueError, match="member actor.onnx does not match"):
+        Pilot(RuntimeProcessConfig(policy=str(cases["actor.onnx"][0]), sysid=1), transport=None, clock="world")
+
+
+def test_a_pickle_payload_in_a_checkpoint_does_not_run(tmp_path, capsys):
+    from lbdsil.cli import main
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": 1, "algo": "mappo-tm", "x": Payload()}, evil)
+    for argv in (["evaluate", "--policy", str(evil), "--episodes", "1", "--no-bound"],
+                 ["export", str(evil), "-o", str(tmp_path / "e.lbdpolicy")]):
+        assert main(argv) == 2
+        assert "refused: it holds more than tensors and plain data" in capsys.readouterr().err
+    assert not marker.exists()
+
