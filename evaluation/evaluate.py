@@ -51,7 +51,8 @@ def _mean_std(values: list[float]) -> dict:
 
 
 def summarise(name: str, stats: list[EpisodeStats], **extra) -> dict:
-    """The evaluation JSON (shape shared by `lbdsil evaluate` and the SIL summary)."""
+    """The evaluation JSON over episodes in the one episode schema (`world_model.metrics`): what
+    `lbdsil evaluate` and `lbdsil rollout` print. Reward sums appear when the episodes have them."""
     peak = _mean_std([s.peak_aoi_s for s in stats])
     mean = _mean_std([s.mean_aoi_s for s in stats])
     mean.pop("per_episode")
@@ -60,14 +61,17 @@ def summarise(name: str, stats: list[EpisodeStats], **extra) -> dict:
         "episodes": len(stats),
         "peak_aoi_s": peak,
         "mean_aoi_s": mean,
-        "energy_reward": _mean_std([s.energy_reward for s in stats]) | {"per_episode": None},
-        "episode_return": float(np.mean([s.episode_return for s in stats])),
         "min_battery_fraction": float(min(s.min_battery_fraction for s in stats)),
         "dead_uavs": int(sum(s.dead_uavs for s in stats)),
         "collisions": int(sum(s.collisions for s in stats)),
         "geofence_refusals": int(sum(s.geofence_refusals for s in stats)),
+        "energy_used_j": float(np.mean([s.energy_used_j for s in stats])),
+        "energy_received_j": float(np.mean([s.energy_received_j for s in stats])),
     }
-    out["energy_reward"].pop("per_episode")
+    if all(s.energy_reward is not None for s in stats):
+        out["energy_reward"] = _mean_std([s.energy_reward for s in stats])
+        out["energy_reward"].pop("per_episode")
+        out["episode_return"] = float(np.mean([s.episode_return for s in stats]))
     out.update(extra)
     return out
 

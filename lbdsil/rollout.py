@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from evaluation.evaluate import summarise
 from world_model import HOLD_ACTION, BatchedEnv, Scenario
 
 
@@ -27,17 +28,6 @@ def rollout(sc: Scenario, policy: str = "random", episodes: int = 4, seed: int =
             raise ValueError(f"unknown policy {policy!r}")
         res = env.step(actions)
     elapsed = time.perf_counter() - start
-    info = res.info
-    peak = info["peak_aoi_s"]
-    return {
-        "scenario": sc.name, "policy": policy, "episodes": episodes, "slots": sc.time.episode_slots,
-        "peak_aoi_s": {"mean": float(peak.mean()), "std": float(peak.std()), "per_episode": peak.tolist()},
-        "mean_aoi_s": {"mean": float(info["mean_aoi_s"].mean()), "std": float(info["mean_aoi_s"].std())},
-        "min_battery_fraction": float(info["min_energy_j"].min() / sc.uav.capacity_j),
-        "dead_uavs": int(info["dead"].sum()),
-        "collisions": int(info["collisions"].sum()),
-        "geofence_refusals": int(info["geofence_refusals"].sum()),
-        "energy_used_j": float(info["energy_used_j"].sum() / episodes),
-        "energy_received_j": float(info["energy_received_j"].sum() / episodes),
-        "agent_steps_per_s": sc.time.episode_slots * episodes * env.n_uav / elapsed,
-    }
+    stats = [env.metrics.stats(env.world, sc.uav.capacity_j, b) for b in range(episodes)]
+    return summarise(policy, stats, scenario=sc.name, slots=sc.time.episode_slots,
+                     agent_steps_per_s=sc.time.episode_slots * episodes * env.n_uav / elapsed)
