@@ -34,6 +34,7 @@ from wire import dialect
 from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
+from wire.signing import Verifier, check_exposure, keep_time, load_key, sign_outgoing, warn_exposure
 from world_model.scenario import ScenarioRef
 
 from .artifact import PolicyArtifact, load_artifact
@@ -78,6 +79,15 @@ class RuntimeProcessConfig:
     """Stay up after the world's clock reaches the end of the episode (for restarts)."""
     max_wall_s: float = 0.0
     """Stop after this much wall time (0 = no limit)."""
+    mavlink_key: str = ""
+    """MAVLink2 signing key file (32 raw bytes or 64 hex digits, mode 0600): the runtime signs its
+    commands and accepts only telemetry signed with it ('' = no signing)."""
+    insecure: bool = False
+    """Allow unsigned MAVLink (no --mavlink-key) on a non-loopback endpoint (still warned about)."""
+
+    def endpoints(self) -> tuple[str, ...]:
+        """Where the runtime's MAVLink travels: the UDP address, or the Zenoh endpoints."""
+        return (self.mavlink,) if self.mavlink else self.link.listen + self.link.connect
 
     def validate(self) -> "RuntimeProcessConfig":
         if not 1 <= self.sysid <= 64:
@@ -93,6 +103,9 @@ class RuntimeProcessConfig:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
         if not 0 <= self.resume_fraction <= 1:
             raise ValueError(f"resume_fraction = {self.resume_fraction}: must lie in [0, 1]")
+        check_exposure(self.endpoints(), self.mavlink_key, self.insecure)
+        if self.mavlink_key:
+            load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not in flight
         return self
 
 
@@ -189,14 +202,22 @@ class Pilot:
         self.rt.warm_up()          # before we announce ourselves to the world's start gate
         self.m = dialect.load()
         self.mav = self.m.MAVLink(None, srcSystem=COMPANION_SYSID_BASE, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
+        verifier = None
+        if cfg.mavlink_key:
+            key = load_key(cfg.mavlink_key)
+            # link id = the vehicle's sysid: every runtime has the same companion sysid, so this
+            # keeps their signed streams apart
+            sign_outgoing(self.mav, key, link_id=cfg.sysid)
+            verifier = Verifier(key)
         self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
         self.counters = {"frames_in": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0, "resets": 0,
-                         "failsafes": 0, "resumes": 0, "link_losses": 0}
+                         "failsafes": 0, "resumes": 0, "link_losses": 0,
+                         "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0}
         self.latency_us: list[float] = []
         self.U = self.sc.uav.count
         self.telemetry = TelemetryDecoder(self.m, cfg.sysid, self.U, self.sc.time.slot_s, self.sc.uav.capacity_j,
-                                          self.rt, self, self.counters)
+                                          self.rt, self, self.counters, verifier)
         self.mission = Mission(MissionConfig(self.sc.uav.altitude_m, link_timeout_s=cfg.link_timeout_s,
                                              command_retry_s=cfg.command_retry_s,
                                              resume_fraction=cfg.resume_fraction))
@@ -297,6 +318,7 @@ class Pilot:
 
     # --- outputs --------------------------------------------------------------------------------
     def _send(self, msg) -> None:
+        keep_time(self.mav)
         self.tx.send(msg.pack(self.mav))
 
     def step(self) -> None:
@@ -353,7 +375,8 @@ class Pilot:
     def status(self) -> dict:
         lat = np.array(self.latency_us) if self.latency_us else np.zeros(1)
         bf = self.v.battery_fraction
-        return {"sysid": self.cfg.sysid, "phase": self.phase.value, "mode": self.v.mode, "slot": self.v.decided_slot,
+        return {"sysid": self.cfg.sysid, "phase": self.phase.value, "signing": bool(self.cfg.mavlink_key),
+                "mode": self.v.mode, "slot": self.v.decided_slot,
                 "battery_fraction": None if math.isnan(bf) else round(bf, 4),
                 "decision_latency_us": {"p50": round(float(np.percentile(lat, 50)), 1),
                                         "p99": round(float(np.percentile(lat, 99)), 1), "samples": len(self.latency_us)},
@@ -369,6 +392,7 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
     cfg.validate()
     stop = stop or threading.Event()
     started = time.monotonic()
+    warn_exposure(f"lbdsil runtime {cfg.sysid}", cfg.endpoints(), cfg.mavlink_key)
     if cfg.mavlink:
         udp = UdpTransport(cfg.mavlink)
         try:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from wire.frames import new_parser, parse_sample
+from wire.signing import Verifier
 
 
 @dataclass
@@ -53,11 +54,13 @@ class Listener(Protocol):
 
 class TelemetryDecoder:
     def __init__(self, m, sysid: int, n_uav: int, slot_s: float, capacity_j: float, rt, listener: Listener,
-                 counters: dict):
+                 counters: dict, verifier: Verifier | None = None):
         self.m, self.sysid, self.U = m, sysid, n_uav
         self.slot_s, self.capacity_j = slot_s, capacity_j
         self.rt, self.listener, self.counters = rt, listener, counters
         self.parser = new_parser(m)
+        self.verifier = verifier
+        """Signing on: only frames signed with the key count (refusals by cause in `counters`)."""
         self.state = VehicleState()
         self.mate_pos: dict[int, tuple[float, list]] = {}
         self.mate_energy: dict[int, float] = {}
@@ -71,8 +74,10 @@ class TelemetryDecoder:
         return int(round(ms / (self.slot_s * 1000.0)))
 
     def handle_sample(self, data: bytes) -> None:
-        msgs, bad = parse_sample(self.parser, self.m, data)
+        msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
         self.counters["bad_frames"] += bad
+        if self.verifier is not None:
+            self.counters.update(self.verifier.rejected.as_dict())
         for msg in msgs:
             self.counters["frames_in"] += 1
             try:

@@ -31,6 +31,7 @@ from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from wire.addresses import parse_clock, parse_udp
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from wire.signing import create_key_file, load_key
 from world_model.metrics import EPISODE_KEYS
 from world_model.scenario import ScenarioRef, to_plain_dict
 
@@ -84,6 +85,10 @@ class LaunchConfig:
     """Fleet policies: "slot" (the move rule's waypoint each slot, what lockstep parity needs),
     "target" (the target as one guided waypoint: a lost frame costs nothing, the autopilot keeps
     flying there) or "auto" (slot in lockstep, target on a free-running clock)."""
+    mavlink_key: str = ""
+    """MAVLink2 signing key file for the session (32 raw bytes or 64 hex digits, mode 0600); '' =
+    a new random key per session, written to <out>/session.key (mode 0600). The world and every
+    runtime sign what they send and accept only signed frames."""
 
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
@@ -101,6 +106,8 @@ class LaunchConfig:
             raise ValueError(f"waypoints = {self.waypoints!r}: choose auto, slot or target")
         if self.grace_s <= 0 or self.status_every_s < 0:
             raise ValueError("grace_s > 0 and status_every_s >= 0 are required")
+        if self.mavlink_key:
+            load_key(self.mavlink_key)
         return self
 
 
@@ -108,7 +115,7 @@ def _cli() -> list[str]:
     return [sys.executable, "-m", "lbdsil.cli"]
 
 
-def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> WorldProcessConfig:
+def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
     """The world process of the session, as the config file it is started with."""
     factor = parse_clock(cfg.clock) or 1.0   # lockstep: take latency and jitter as wall seconds
     autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
@@ -118,7 +125,7 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path) -> Wor
         world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
         tlog=str(out / "session.tlog"), gcs=cfg.gcs, wait_for=tuple(range(1, n_uav + 1)),
-        start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json")).validate()
+        start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key).validate()
 
 
 def _waypoints(cfg: LaunchConfig) -> str:
@@ -127,14 +134,14 @@ def _waypoints(cfg: LaunchConfig) -> str:
     return "slot" if parse_clock(cfg.clock) == 0.0 else "target"     # 0.0: lockstep
 
 
-def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path) -> RuntimeProcessConfig:
+def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path, key: str = "") -> RuntimeProcessConfig:
     """The runtime process of UAV `sysid`, as the config file it is started with."""
     noisy = cfg.gps_noise_m > 0
     estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
     rc = RuntimeProcessConfig(
         policy=cfg.policy, sysid=sysid, link=LinkConfig(connect=(endpoint,), session=cfg.session),
         runtime=RuntimeConfig(estimator=estimator, waypoints=_waypoints(cfg)),
-        log=str(out / f"runtime-{sysid}.jsonl"))
+        log=str(out / f"runtime-{sysid}.jsonl"), mavlink_key=key)
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
     if cfg.policy in PLANNERS or is_fleet_artifact(cfg.policy):   # the runtime takes the mission's scenario
@@ -210,11 +217,16 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     port = cfg.port or free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     n = sc.uav.count
+    key = cfg.mavlink_key
+    if not key:          # signing is on in every session: a fresh key of its own
+        key = str((out / "session.key").resolve())
+        create_key_file(key)
     started = time.monotonic()
-    runtimes = {u + 1: Proc(f"runtime-{u + 1}", _started_with("runtime", runtime_config(cfg, endpoint, u + 1, out),
+    runtimes = {u + 1: Proc(f"runtime-{u + 1}", _started_with("runtime", runtime_config(cfg, endpoint, u + 1, out, key),
                                                               out / f"runtime-{u + 1}.config.json"), out)
                 for u in range(n)}
-    world = Proc("world", _started_with("world", world_config(cfg, endpoint, n, out), out / "world.config.json"), out)
+    world = Proc("world", _started_with("world", world_config(cfg, endpoint, n, out, key), out / "world.config.json"),
+                 out)
     if on_started:
         on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
     (out / "pids.json").write_text(json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()},
@@ -279,6 +291,7 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
                                      "command_latency_us", "events")},
         "messages": {"sent": world.get("frames_out"), "received": world.get("frames_in"), "dropped": world.get("dropped"),
                      "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},
+        "security": world.get("security"),
         "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),
                                 "p99_max": max((x["p99"] for x in lat), default=None)},
         "runtimes": rts, "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},

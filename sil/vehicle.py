@@ -16,6 +16,7 @@ import numpy as np
 
 from wire import dialect
 from wire.frames import new_parser, parse_sample
+from wire.signing import Rejections, Verifier, keep_time, sign_outgoing
 
 from .autopilot import Fleet, Landed, Mode
 
@@ -65,6 +66,9 @@ class LinkStats:
     unknown_commands: int = 0
     rejected_commands: int = 0
     geofence_refusals: int = 0   # position targets outside the flight area (also in rejected_commands)
+    rejected_unsigned: int = 0   # signing on: frames without a signature
+    rejected_bad_signature: int = 0
+    rejected_replay: int = 0     # signed with the key, but a timestamp already seen (or too old)
 
 
 @dataclass
@@ -77,6 +81,8 @@ class VehicleLink:
     intervals_s: dict[str, float]
     last_sent_s: dict[str, float] = field(default_factory=dict)
     stats: LinkStats = field(default_factory=LinkStats)
+    verifier: Verifier | None = None
+    """Signing on: checks what the vehicle receives (None = unsigned input accepted)."""
 
 
 class MavlinkFleet:
@@ -100,8 +106,31 @@ class MavlinkFleet:
         # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
         self.last_target_ms = [-1] * len(fleet.vehicles)
 
+    def enable_signing(self, key: bytes) -> None:
+        """Sign every frame the vehicles send and accept only frames signed with `key`. Each
+        vehicle signs as link id = its system id, so its stream is its own on a shared network."""
+        for link in self.links:
+            sign_outgoing(link.mav, key, link_id=link.sysid)
+            link.verifier = Verifier(key)
+
+    @property
+    def signing(self) -> bool:
+        return any(link.verifier is not None for link in self.links)
+
+    def rejections(self) -> Rejections:
+        """Frames refused by the signature check, summed over the vehicles."""
+        total = Rejections()
+        for link in self.links:
+            if link.verifier is not None:
+                r = link.verifier.rejected
+                total.unsigned += r.unsigned
+                total.bad_signature += r.bad_signature
+                total.replay += r.replay
+        return total
+
     # --- helpers --------------------------------------------------------------------------------
     def _pack(self, u: int, msg) -> bytes:
+        keep_time(self.links[u].mav)
         return msg.pack(self.links[u].mav)
 
     def _ack(self, u: int, command: int, result: int, target_system: int = 0) -> bytes:
@@ -189,15 +218,20 @@ class MavlinkFleet:
             ms, sensor_id, float(pos_xy[1]), float(pos_xy[0]), float(age_s), status, source))
 
     # --- commands -------------------------------------------------------------------------------
-    def handle(self, u: int, data: bytes, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
-        """Parse bytes sent to vehicle u and act on them; returns the reply frames.
+    def handle(self, u: int, data: bytes, now_s: float, pos_xy: np.ndarray, verified: bool = False) -> list[bytes]:
+        """Parse bytes sent to vehicle u and act on them; returns the reply frames. `verified`: the
+        signatures were checked by whoever handed the bytes on (the GCS bridge with its own key).
 
         Each call is one transport sample holding whole frames: the parser starts clean, so a
         corrupt or truncated sample cannot swallow the frames of the next one.
         """
         link = self.links[u]
-        msgs, bad = parse_sample(link.parser, self.m, data)
+        msgs, bad = parse_sample(link.parser, self.m, data, None if verified else link.verifier)
         link.stats.bad_frames += bad
+        if link.verifier is not None:
+            r = link.verifier.rejected
+            link.stats.rejected_unsigned, link.stats.rejected_bad_signature = r.unsigned, r.bad_signature
+            link.stats.rejected_replay = r.replay
         replies = []
         for msg in msgs:
             link.stats.received += 1

@@ -96,10 +96,11 @@ class World:
     def done(self) -> bool:
         return self.slot >= self.scenario.time.episode_slots
 
-    def receive(self, u: int, data: bytes) -> list[bytes]:
-        """Frames sent to vehicle u (index, sysid - 1); returns its replies."""
+    def receive(self, u: int, data: bytes, verified: bool = False) -> list[bytes]:
+        """Frames sent to vehicle u (index, sysid - 1); returns its replies. `verified`: their
+        signatures were checked already (the GCS bridge's own key)."""
         before = self.fleet.vehicles[u].target_xy
-        replies = self.mav.handle(u, data, self.now_s, self.pos[u])
+        replies = self.mav.handle(u, data, self.now_s, self.pos[u], verified)
         v = self.fleet.vehicles[u]
         if self.cfg.snap_moves_m > 0 and v.target_xy is not None and v.target_xy is not before and self.substep == 0:
             moves = self.state.uav_pos_m[0, u] + self.model.step_m * ACTION_DIRECTIONS[:N_MOVES]

@@ -23,8 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from wire import dialect
 from wire.addresses import parse_clock, parse_udp
+from wire.frames import new_parser, parse_sample
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
+from wire.signing import Signer, Verifier, check_exposure, load_key, warn_exposure
 from world_model.scenario import ScenarioRef
 
 from .world import World, WorldConfig
@@ -35,16 +38,43 @@ _RUNTIME_RE = re.compile(r"/runtime/(\d+)/status$")
 
 
 class GcsBridge:
-    """MAVLink over UDP to one ground station: vehicle frames out, GCS datagrams in."""
+    """MAVLink over UDP to one ground station: vehicle frames out, GCS datagrams in. Only datagrams
+    from the configured peer (HOST:PORT) are handed on unless `accept_any`: the socket listens on
+    every interface for a remote GCS, and anyone could otherwise command the vehicles through it.
+    With a GCS `key`, only frames signed with it are handed on (`verified`: the vehicles need not
+    check them again) and every frame sent to the GCS is signed with it."""
 
-    def __init__(self, target: str):
+    def __init__(self, target: str, accept_any: bool = False, key: bytes | None = None):
         self.addr = parse_udp(target, "gcs")
+        host = self.addr[0]
+        try:
+            self.peer = (socket.gethostbyname(host), self.addr[1])   # as recvfrom reports the sender
+        except OSError:          # not resolvable (yet): compare with the name as given
+            self.peer = self.addr
+        self.accept_any = accept_any
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("0.0.0.0" if self.addr[0] not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
+        self.sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
         self.sock.setblocking(False)
-        self.sent = self.received = self.errors = 0
+        self.sent = self.received = self.errors = self.rejected_peer = self.bad_frames = 0
+        self.signer: Signer | None = None
+        self.verifier: Verifier | None = None
+        if key is not None:
+            self.m = dialect.load()
+            self.parser = new_parser(self.m)
+            self.signer, self.verifier = Signer(self.m, key), Verifier(key)
+
+    @property
+    def verified(self) -> bool:
+        return self.verifier is not None
+
+    @property
+    def port(self) -> int:
+        """The bridge's own UDP port (where the GCS's replies must come from its peer address)."""
+        return self.sock.getsockname()[1]
 
     def send(self, frame: bytes) -> None:
+        if self.signer is not None:
+            frame = self.signer.sign(frame)
         try:
             self.sock.sendto(frame, self.addr)
             self.sent += 1
@@ -55,14 +85,29 @@ class GcsBridge:
         out = []
         while True:
             try:
-                data, _ = self.sock.recvfrom(65535)
+                data, sender = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return out
             except OSError:
                 self.errors += 1
                 return out
+            if not self.accept_any and sender[:2] != self.peer:
+                self.rejected_peer += 1
+                continue
             self.received += 1
+            if self.verifier is not None:     # keep only the frames signed with the GCS key
+                msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
+                self.bad_frames += bad
+                data = b"".join(bytes(msg.get_msgbuf()) for msg in msgs)
+                if not data:
+                    continue
             out.append(data)
+
+    def summary(self) -> dict:
+        doc = {"sent": self.sent, "received": self.received, "errors": self.errors, "rejected_peer": self.rejected_peer}
+        if self.verifier is not None:
+            doc |= {"signing": True, "bad_frames": self.bad_frames, **self.verifier.rejected.as_dict()}
+        return doc
 
     def close(self) -> None:
         self.sock.close()
@@ -102,14 +147,32 @@ class WorldProcessConfig:
     """Give up waiting for `wait_for` after this many wall seconds and start anyway."""
     summary: str = ""
     """Write the summary (with the trajectory) as JSON to this path at the end ('' = none)."""
+    mavlink_key: str = ""
+    """MAVLink2 signing key file (32 raw bytes or 64 hex digits, mode 0600): every frame the world
+    sends is signed, and the vehicles accept only frames signed with it ('' = no signing)."""
+    insecure: bool = False
+    """Allow unsigned MAVLink (no --mavlink-key) on a non-loopback endpoint (still warned about)."""
+    gcs_accept_any: bool = False
+    """GCS bridge: hand on datagrams from any sender, not only from the --gcs HOST:PORT."""
+    gcs_key: str = ""
+    """GCS bridge: key file of the GCS (MAVProxy: SHA-256 of its signing passphrase). Only GCS
+    frames signed with it reach the vehicles, and what the bridge sends the GCS is signed with it
+    ('' = GCS frames are checked like any other, with --mavlink-key if given)."""
 
     def validate(self) -> "WorldProcessConfig":
         parse_clock(self.clock)
         self.scenario.validate()
         self.link.validate()
+        check_exposure(self.link.listen + self.link.connect, self.mavlink_key, self.insecure)
+        if self.mavlink_key:
+            load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not mid-run
         self.world.validate()
         if self.gcs:
             parse_udp(self.gcs, "gcs")
+        if self.gcs_key:
+            if not self.gcs:
+                raise ValueError("gcs_key needs a GCS bridge (--gcs udp:HOST:PORT)")
+            load_key(self.gcs_key)
         if self.start_timeout_s <= 0:
             raise ValueError(f"start_timeout_s = {self.start_timeout_s}: must be > 0")
         if not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0 or self.lockstep_timeout_s <= 0:
@@ -138,6 +201,10 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     cfg.validate()
     scenario = cfg.scenario.load()
     world = World(scenario, cfg.world, airborne=cfg.airborne)
+    if cfg.mavlink_key:
+        world.mav.enable_signing(load_key(cfg.mavlink_key))
+    else:
+        warn_exposure("lbdsil world", cfg.link.listen + cfg.link.connect, cfg.mavlink_key)
     speed = parse_clock(cfg.clock)
     stop = stop or threading.Event()
     end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
@@ -145,7 +212,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     tlog = TlogWriter(cfg.tlog, start_wall)
     stats = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "dropped": 0, "bad_samples": 0,
              "lockstep_timeouts": 0, "handler_errors": 0}
-    gcs = GcsBridge(cfg.gcs) if cfg.gcs else None
+    gcs = GcsBridge(cfg.gcs, cfg.gcs_accept_any, load_key(cfg.gcs_key) if cfg.gcs_key else None) if cfg.gcs else None
     with zenoh.open(cfg.link.zenoh_config()) as session:
         link = FrameLink(session, cfg.link)
         out = Outbox(link, cfg, tlog, gcs, stats)
@@ -174,14 +241,16 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                 except ValueError:
                     continue
                 if m and isinstance(doc, dict):
-                    runtime_status[m.group(1)] = {k: doc.get(k) for k in ("phase", "slot", "targets_sent", "resets")}
+                    runtime_status[m.group(1)] = {k: doc.get(k) for k in (
+                        "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
+                        "rejected_replay")}
             link.publish(cfg.link.key("metrics"), json.dumps(world.metrics() | {"runtimes": runtime_status}).encode(),
                          JSON_ENCODING)
 
-        def deliver(u: int, data: bytes) -> None:
+        def deliver(u: int, data: bytes, verified: bool = False) -> None:
             before = world.mav.last_target_ms[u]
             try:
-                replies = world.receive(u, data)
+                replies = world.receive(u, data, verified)
             except Exception:   # a message no check foresaw must not stop the world
                 stats["handler_errors"] += 1
                 return
@@ -195,7 +264,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
             for data in gcs.receive() if gcs else ():
                 tlog.write(world.now_s, data)
                 for u in range(world.model.n_uav):   # each vehicle drops what is not for it
-                    deliver(u, data)
+                    deliver(u, data, gcs.verified)
             for key, data in inbox.drain():
                 m = _SYSID_RE.search(key)
                 u = int(m.group(1)) - 1 if m else -1
@@ -219,8 +288,8 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
             while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
                 serve_incoming()
                 if time.monotonic() - last_report > 5.0:     # bad input: one line per 5 s at most
-                    bad = stats["bad_samples"] + sum(lk.stats.bad_frames + lk.stats.foreign + lk.stats.rejected_commands
-                                                     for lk in world.mav.links)
+                    bad = stats["bad_samples"] + world.mav.rejections().total() + sum(
+                        lk.stats.bad_frames + lk.stats.foreign + lk.stats.rejected_commands for lk in world.mav.links)
                     if bad > reported:
                         print(f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s "
                               f"({bad} in all)", file=sys.stderr)
@@ -266,7 +335,8 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                                       "samples": int(len(delays))},
                "tlog_frames": tlog.frames,
                "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
-               "gcs": {"sent": gcs.sent, "received": gcs.received, "errors": gcs.errors} if gcs else None, **stats,
+               "gcs": gcs.summary() if gcs else None, **stats,
+               "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict()},
                "trajectory_m": np.array(world.trajectory_m).round(6).tolist()}
     if cfg.summary:
         _write_json(cfg.summary, summary)
@@ -309,6 +379,10 @@ class Outbox:
         self.pending: dict[int, list[bytes]] = {}
         self.delayed: list[tuple[float, int, str, bytes, int]] = []
         self.seq = 0
+        # signed frames must arrive in order (a receiver drops an older timestamp as a replay), so
+        # with signing a vehicle's delayed samples keep their order, as on a real radio link
+        self.fifo = bool(cfg.mavlink_key)
+        self.last_release: dict[str, float] = {}
 
     def queue(self, u: int, frame: bytes, sim_s: float) -> None:
         self.tlog.write(sim_s, frame)
@@ -327,6 +401,8 @@ class Outbox:
             key, payload = self.cfg.link.vehicle_out(u + 1), b"".join(frames)
             if self.cfg.latency_s or self.cfg.jitter_s:
                 release = time.monotonic() + self.cfg.latency_s + self.rng.uniform(0.0, self.cfg.jitter_s)
+                if self.fifo:
+                    release = self.last_release[key] = max(release, self.last_release.get(key, 0.0))
                 heapq.heappush(self.delayed, (release, self.seq, key, payload, len(frames)))
                 self.seq += 1
             else:

@@ -1,3 +1,4 @@
+import threading
 import tomllib
 from pathlib import Path
 
@@ -21,4 +22,21 @@ def make_scenario(*overrides: str, **tables):
 @pytest.fixture
 def paper():
     return make_scenario()
+
+
+class InThread:
+    """A context manager running `self.thread` (which watches `self.stop`): started on entry, stopped
+    and joined on exit, also when the test fails."""
+
+    thread: threading.Thread
+    stop: threading.Event
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(timeout=10)
+        assert not self.thread.is_alive()
 

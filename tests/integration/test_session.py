@@ -8,7 +8,6 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,54 +16,13 @@ import pytest
 
 from evaluation.evaluate import evaluate
 from tests.conftest import ROOT, make_scenario
+from tests.integration.procs import Procs, wait_for
 from training.loading import load_policy
 from wire.link import free_tcp_port
 from world_model import BatchedEnv
 
 POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
 SCENARIO = str(ROOT / "scenarios" / "paper.toml")
-CLI = [sys.executable, "-m", "lbdsil.cli"]
-
-
-class Procs:
-    """Processes of one test: stopped (SIGTERM, then SIGKILL) whatever happens."""
-
-    def __init__(self, tmp: Path):
-        self.tmp, self.procs = tmp, []
-
-    def start(self, name: str, args: list[str]) -> subprocess.Popen:
-        out = open(self.tmp / f"{name}.log", "w")
-        p = subprocess.Popen(CLI + args, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True,
-                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
-        self.procs.append(p)
-        return p
-
-    def stop(self, p: subprocess.Popen, sig=signal.SIGTERM, timeout_s: float = 15.0) -> int:
-        if p.poll() is None:
-            p.send_signal(sig)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-        return p.returncode
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        for p in self.procs:
-            self.stop(p, timeout_s=10.0)
-
-
-def wait_for(cond, timeout_s: float, what: str, every_s: float = 0.1):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        got = cond()
-        if got:
-            return got
-        time.sleep(every_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def decisions(path: Path) -> list[dict]:
@@ -177,7 +135,8 @@ def test_killed_runtime_vehicle_holds_fails_safe_home_and_rejoins_after_restart(
         log2b = tmp_path / "runtime-2-again.jsonl"
         procs.start("runtime-2-again", ["runtime", "--policy", POLICY, "--sysid", "2", "--connect", pids["endpoint"],
                                         "--session", "sil", "--fix-sigma", "0", "--battery-sigma", "0",
-                                        "--resume-battery", "0.5", "--log", str(log2b)])
+                                        "--resume-battery", "0.5", "--log", str(log2b),
+                                        "--mavlink-key", str(run / "session.key")])   # the session's signing key
         wait_for(lambda: len(decisions(log2b)) > 5, 150, "the restarted runtime to fly again")
         assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     summary = json.loads((run / "summary.json").read_text())

@@ -11,14 +11,14 @@ from pymavlink import mavutil
 
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig, parse_clock, run
-from tests.conftest import PAPER_TOML, make_scenario
+from tests.conftest import PAPER_TOML, InThread, make_scenario
 from wire import dialect
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from world_model import ACTION_DIRECTIONS, BatchedEnv
 from world_model.scenario import ScenarioRef
 
 
-class WorldThread:
+class WorldThread(InThread):
     """Runs sil.world_process.run in a thread; always stopped and joined."""
 
     def __init__(self, cfg):
@@ -26,14 +26,6 @@ class WorldThread:
         self.result = {}
         self.thread = threading.Thread(target=lambda: self.result.update(run(cfg, self.stop)), daemon=True)
 
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.thread.join(timeout=10)
-        assert not self.thread.is_alive()
 
 
 def client(port, session):
