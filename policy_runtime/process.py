@@ -46,6 +46,7 @@ from .runtime import Command, PolicyRuntime, RuntimeConfig
 from .telemetry import TelemetryDecoder, VehicleState
 
 _OUT_RE = re.compile(r"/uav/(\d+)/mav/out$")
+MAX_CLOCK_SAMPLE_BYTES = 4096
 
 
 @dataclass(frozen=True)
@@ -123,10 +124,10 @@ class ZenohTransport:
         events: list[tuple[str, object]] = []
         for key, data in self.inbox.drain():
             if key == self.clock_key:
-                try:
-                    events.append(("tick", json.loads(data)))
+                try:     # a clock sample is a small JSON object; anything else is counted as a bad clock
+                    events.append(("tick", json.loads(data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
                 except ValueError:
-                    pass
+                    events.append(("tick", None))
             elif _OUT_RE.search(key):
                 events.append(("frames", data))
         return events
@@ -213,7 +214,7 @@ class Pilot:
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
         self.counters = {"frames_in": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0, "resets": 0,
                          "failsafes": 0, "resumes": 0, "link_losses": 0,
-                         "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0}
+                         "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "bad_clock": 0}
         self.latency_us: list[float] = []
         self.U = self.sc.uav.count
         self.telemetry = TelemetryDecoder(self.m, cfg.sysid, self.U, self.sc.time.slot_s, self.sc.uav.capacity_j,
@@ -270,26 +271,37 @@ class Pilot:
         self.mission.on_ack()
 
     def handle_tick(self, tick: dict) -> None:
-        """The world's clock: episode end, restarts, and a fallback trigger if our report of the
-        slot was lost. (Ticks and frames come through different subscriptions, so a tick may
-        overtake the slot's frames: it never triggers a decision on its own straight away.)"""
-        try:
-            slot = int(tick["slot"])
-            speed = tick.get("clock", "lockstep")
-        except (KeyError, TypeError, ValueError):
-            return
-        if slot + 1 < self.v.decided_slot:
-            self.restart("world clock went back")
-            return
-        if slot >= self.sc.time.episode_slots:
-            self.ended = True
-            return
-        if slot > self.tick_slot:
-            self.tick_slot, self.tick_wall = slot, time.monotonic()
+        """The world's clock: episode end and a fallback trigger if our report of the slot was lost.
+        (Ticks and frames come through different subscriptions, so a tick may overtake the slot's
+        frames: it never triggers a decision on its own straight away.)
+
+        The clock is unsigned JSON, so a sample is believed only as far as the vehicle's own signed
+        telemetry agrees: a slot must be an integer within the episode and at most one slot ahead of
+        the vehicle's time; the episode ends only when the vehicle's time has reached it too; a clock
+        that goes back is ignored (a restarted world shows in the vehicle's time, which restarts the
+        runtime). Anything else is counted in `bad_clock`, never fatal."""
+        slot = tick.get("slot") if isinstance(tick, dict) else None
+        speed = tick.get("clock", "lockstep") if isinstance(tick, dict) else None
+        T = self.sc.time.episode_slots
         try:
             factor = parse_clock(str(speed))
         except ValueError:
-            factor = 0.0
+            factor = None
+        if isinstance(slot, bool) or not isinstance(slot, int) or not 0 <= slot <= T or factor is None:
+            self.counters["bad_clock"] += 1
+            return
+        own = self.telemetry.slot_of(self.v.last_time_ms) if self.v.last_time_ms >= 0 else -1
+        if slot >= T:
+            if own >= T - 1:
+                self.ended = True
+            else:
+                self.counters["bad_clock"] += 1
+            return
+        if slot > own + 1 or slot + 1 < self.v.decided_slot:
+            self.counters["bad_clock"] += 1
+            return
+        if slot > self.tick_slot:
+            self.tick_slot, self.tick_wall = slot, time.monotonic()
         self.wait_s = self.cfg.teammate_wait_s if factor == 0 else min(
             self.cfg.teammate_wait_s, 0.3 * self.sc.time.slot_s / factor)
 

@@ -1,0 +1,53 @@
+"""The runtime process's handling of the world's clock: unsigned JSON, believed only as far as the
+vehicle's own telemetry agrees; a bad sample is counted, never fatal, never a reset."""
+
+from __future__ import annotations
+
+import pytest
+
+from policy_runtime.mission import Phase
+from policy_runtime.process import Pilot, RuntimeProcessConfig
+from tests.conftest import ROOT
+
+POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
+
+
+class _NoTransport:
+    def send(self, frame: bytes) -> None:
+        raise AssertionError("nothing is sent in these tests")
+
+
+@pytest.fixture(scope="module")
+def pilot():
+    return Pilot(RuntimeProcessConfig(policy=POLICY, sysid=1), _NoTransport(), clock="world")
+
+
+def test_bad_or_implausible_clock_samples_are_counted_and_change_nothing(pilot):
+    pilot.restart("test")
+    resets = pilot.counters["resets"]
+    bad = [None, [], {"slot": float("inf")}, {"slot": float("nan")}, {"slot": "3"}, {"slot": True},
+           {"slot": 10 ** 12}, {"slot": -1}, {"slot": 2, "clock": "fast"},
+           {"slot": 600},      # the end, while the vehicle's own time says slot -1
+           {"slot": 5}]        # far ahead of the vehicle's time
+    before = pilot.counters["bad_clock"]
+    for tick in bad:
+        pilot.handle_tick(tick)
+    assert pilot.counters["bad_clock"] - before == len(bad)
+    assert not pilot.ended and pilot.tick_slot == -1 and pilot.counters["resets"] == resets
+    assert pilot.phase == Phase.WAIT_HEARTBEAT
+
+
+def test_a_clock_the_vehicle_agrees_with_is_followed(pilot):
+    pilot.restart("test")
+    before = pilot.counters["bad_clock"]
+    pilot.handle_tick({"slot": 0, "clock": "x20"})
+    assert pilot.tick_slot == 0 and pilot.wait_s == pytest.approx(min(0.25, 0.3 * 1.0 / 20))
+    pilot.v.last_time_ms = 41_000                       # the vehicle's telemetry is at slot 41
+    pilot.handle_tick({"slot": 42, "clock": "lockstep"})
+    assert pilot.tick_slot == 42
+    pilot.v.decided_slot = 42
+    pilot.handle_tick({"slot": 3})                      # the clock went back: ignored, no reset
+    assert pilot.tick_slot == 42 and pilot.counters["bad_clock"] - before == 1
+    pilot.v.last_time_ms = 599_000
+    pilot.handle_tick({"slot": 600})
+    assert pilot.ended
