@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from policy_runtime.artifact import load_artifact
 from policy_runtime.estimator import EstimatorConfig
-from policy_runtime.fleet_artifact import is_fleet_artifact
+from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
 from policy_runtime.planner import PLANNERS
 from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
@@ -99,6 +100,10 @@ class LaunchConfig:
                 raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
         elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
+        elif is_fleet_artifact(self.policy):    # verified here (member digests), not first in every runtime
+            load_fleet_artifact(self.policy)
+        else:
+            load_artifact(self.policy)
         self.scenario.validate()
         if self.gps_noise_m < 0 or not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0:
             raise ValueError("gps_noise_m >= 0, drop_rate in [0, 1), latency_s >= 0 and jitter_s >= 0 are required")

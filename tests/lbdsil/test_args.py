@@ -158,3 +158,17 @@ def test_flag_names_drop_units_only():
     fields = {f.name: f for f in WorldProcessConfig.__dataclass_fields__.values()}
     assert flag_name(fields["lockstep_timeout_s"]) == "--lockstep-timeout"
     assert flag_name(fields["drop_rate"]) == "--drop-rate"
+
+
+def test_launch_refuses_a_modified_artifact_before_it_starts_anything(tmp_path):
+    import zipfile
+    src = ROOT / "policies" / "fleet_mappo_tm.lbdpolicy"
+    bad = tmp_path / "bad.lbdpolicy"
+    with zipfile.ZipFile(src) as z, zipfile.ZipFile(bad, "w") as out:
+        for name in z.namelist():
+            data = z.read(name)
+            out.writestr(name, data[:-1] + bytes([data[-1] ^ 1]) if name == "actor.onnx" else data)
+    with pytest.raises(ValueError, match="member actor.onnx does not match its SHA-256"):
+        LaunchConfig(policy=str(bad), out=str(tmp_path / "run")).validate()
+    assert not (tmp_path / "run").exists()
+
