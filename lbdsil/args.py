@@ -25,6 +25,7 @@ import dataclasses
 import functools
 import inspect
 import json
+import re
 import textwrap
 import tomllib
 import types
@@ -203,6 +204,15 @@ def config_from_args(cls: type, ns: argparse.Namespace, **fixed: Any):
     if missing:
         raise ValueError(f"{', '.join(missing)} is required")
     cfg = build_dataclass(cls, data)
-    return cfg.validate() if hasattr(cfg, "validate") else cfg
+    if not hasattr(cfg, "validate"):
+        return cfg
+    try:
+        return cfg.validate()
+    except ValueError as exc:   # "latency_s = -1.0: ..." -> "--latency: latency_s = -1.0: ..."
+        field = re.match(r"([\w.]+) = ", str(exc))
+        flags = {p[-1]: flag_name(f) for f, _, _, p, _ in _walk(cls)}
+        if field and field.group(1).split(".")[-1] in flags:
+            raise ValueError(f"{flags[field.group(1).split('.')[-1]]}: {exc}") from None
+        raise
 
 

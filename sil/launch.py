@@ -34,7 +34,7 @@ from wire.addresses import parse_clock, parse_udp
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from wire.signing import create_key_file, load_key
 from world_model.metrics import EPISODE_KEYS
-from world_model.scenario import ScenarioRef, to_plain_dict
+from world_model.scenario import ScenarioRef, check_number, to_plain_dict
 
 from .autopilot import AutopilotConfig
 from .world import WorldConfig
@@ -105,12 +105,17 @@ class LaunchConfig:
         else:
             load_artifact(self.policy)
         self.scenario.validate()
-        if self.gps_noise_m < 0 or not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0:
-            raise ValueError("gps_noise_m >= 0, drop_rate in [0, 1), latency_s >= 0 and jitter_s >= 0 are required")
+        for name in ("gps_noise_m", "latency_s", "jitter_s", "duration_s", "start_timeout_s"):
+            check_number(name, getattr(self, name), 0, low_open=name == "start_timeout_s")
+        check_number("drop_rate", self.drop_rate, 0, 1)
+        if self.drop_rate == 1:
+            raise ValueError("drop_rate = 1: must be < 1 (every frame lost)")
+        if self.failsafe is not None:
+            check_number("failsafe", self.failsafe, 0, 1)
         if self.waypoints not in ("auto", "slot", "target"):
             raise ValueError(f"waypoints = {self.waypoints!r}: choose auto, slot or target")
-        if self.grace_s <= 0 or self.status_every_s < 0:
-            raise ValueError("grace_s > 0 and status_every_s >= 0 are required")
+        check_number("grace_s", self.grace_s, 0, low_open=True)
+        check_number("status_every_s", self.status_every_s, 0)
         if self.mavlink_key:
             load_key(self.mavlink_key)
         return self
@@ -199,6 +204,25 @@ def _last_json_line(path: Path) -> dict | None:
         return None
 
 
+_UAV_KEYS = {"sysid": int, "mode": str, "battery_fraction": float, "pos_m": list, "alt_m": float, "charging": bool}
+_METRIC_KEYS = {"slot": int, "peak_aoi_s": float, "mean_aoi_s": float, "max_age_s": float, "dead_uavs": int,
+                "collisions": int, "uavs": list}
+
+
+def _metrics_ok(doc) -> bool:
+    """A metrics sample the status view can show (keys and types), with a runtimes table of int keys."""
+    def typed(d, keys):
+        return isinstance(d, dict) and all(isinstance(d.get(k), (int, float) if t is float else t)
+                                           and not (t is not bool and isinstance(d.get(k), bool)) for k, t in keys.items())
+    if not typed(doc, _METRIC_KEYS) or not all(typed(v, _UAV_KEYS) and len(v["pos_m"]) == 2
+                                               and all(isinstance(c, (int, float)) for c in v["pos_m"])
+                                               for v in doc["uavs"]):
+        return False
+    rts = doc.get("runtimes", {})
+    return isinstance(rts, dict) and all(isinstance(k, str) and k.isdigit() and isinstance(v, dict)
+                                         for k, v in rts.items())
+
+
 def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
     if not metrics:
         return "waiting for the world ..."
@@ -239,6 +263,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     exits: dict[str, int | None] = {}
     gone: dict[int, float] = {}
     metrics, statuses = None, {}
+    bad_metrics = 0
     link = LinkConfig(connect=(endpoint,), session=cfg.session)
     try:
         with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
@@ -253,9 +278,11 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                             doc = json.loads(data)
                         except ValueError:
                             continue
-                        if key.endswith("/metrics") and isinstance(doc, dict):
+                        if key.endswith("/metrics") and _metrics_ok(doc):
                             metrics = doc
                             statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
+                        else:      # unsigned JSON from anyone on the network: counted, never fatal
+                            bad_metrics += 1
                     for sysid, p in runtimes.items():
                         if not p.running and sysid not in gone:
                             gone[sysid] = time.monotonic() - started
@@ -277,10 +304,12 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
             while p.running and time.monotonic() < deadline:
                 time.sleep(0.05)
             exits[f"runtime-{sysid}"] = p.stop(cfg.grace_s)
-    return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set())
+    return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
+                      bad_metrics=bad_metrics)
 
 
-def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool) -> dict:
+def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool,
+               bad_metrics: int = 0) -> dict:
     world = {}
     try:
         world = json.loads((out / "world.json").read_text())
@@ -305,7 +334,10 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
                     "trajectories": str(out / "trajectories.png") if trajectory else None,
                     "decision_logs": [str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1)]},
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    summary["bad_metrics_samples"] = bad_metrics
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    tmp.replace(out / "summary.json")      # a reader never sees half a summary
     if trajectory:
         from evaluation.plot import draw_trajectories
         from world_model import WorldModel

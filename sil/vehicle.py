@@ -29,6 +29,8 @@ DEFAULT_INTERVALS_S = {
 }
 # POSITION_TARGET_LOCAL_NED reports the guided target as ArduCopter does: position only
 _TARGET_POSITION_ONLY = 0b0000110111111000
+MIN_INTERVAL_US = 10_000
+"""Fastest telemetry interval a client may ask for (100 Hz)."""
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,8 @@ class MavlinkFleet:
             "WPNAV_SPEED": sc.uav.speed_mps * 100.0, "RTL_ALT": sc.uav.altitude_m * 100.0,
             "FENCE_RADIUS": sc.area.radius_m, "BATT_LOW_PCT": fleet.cfg.failsafe_fraction * 100.0,
             "BATT_CAPACITY_J": sc.uav.capacity_j, "LBD_RADIUS": sc.laser.charging_radius_m,
+            # ArduPilot's altitude fence (default 100 m), never below the mission altitude
+            "FENCE_ALT_MAX": max(100.0, 1.5 * sc.uav.altitude_m),
         }
         self._pending_requests: set[tuple[int, str]] = set()
         # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
@@ -252,7 +256,10 @@ class MavlinkFleet:
             if msg.coordinate_frame != m.MAV_FRAME_LOCAL_NED or not all(map(math.isfinite, (msg.x, msg.y))):
                 self.links[u].stats.rejected_commands += 1
                 return [self.statustext(u, "position target rejected: LOCAL_NED x/y required")]
-            res = self.fleet.goto(u, np.array([msg.y, msg.x]), -msg.z if math.isfinite(msg.z) and msg.z < 0 else None)
+            alt = -msg.z if math.isfinite(msg.z) and msg.z < 0 else None
+            if alt is not None and alt > self.params["FENCE_ALT_MAX"]:
+                return self._reject(u, f"target: {alt:.4g} m above FENCE_ALT_MAX {self.params['FENCE_ALT_MAX']:.0f}")
+            res = self.fleet.goto(u, np.array([msg.y, msg.x]), alt)
             return [] if res.ok else self._reject(u, res.reason)
         if t == "SET_POSITION_TARGET_GLOBAL_INT":
             x, y = self.home.to_local(msg.lat_int / 1e7, msg.lon_int / 1e7)
@@ -292,6 +299,19 @@ class MavlinkFleet:
                                                                  self.m.MAV_PARAM_TYPE_REAL32, len(self.params), index))
 
     def _command(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+        """Every COMMAND_LONG/INT gets a COMMAND_ACK, also one whose fields no check foresaw."""
+        try:
+            return self._command_checked(u, msg, now_s, pos_xy)
+        except (ValueError, OverflowError, TypeError, KeyError, IndexError) as exc:
+            self.links[u].stats.rejected_commands += 1
+            return [self._ack(u, msg.command, self.m.MAV_RESULT_DENIED, msg.get_srcSystem()),
+                    self.statustext(u, f"command {msg.command}: bad field ({type(exc).__name__})")]
+
+    def _deny(self, u: int, cmd: int, src: int, reason: str) -> list[bytes]:
+        self.links[u].stats.rejected_commands += 1
+        return [self._ack(u, cmd, self.m.MAV_RESULT_DENIED, src), self.statustext(u, reason)]
+
+    def _command_checked(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
         m, f = self.m, self.fleet
         cmd, src = msg.command, msg.get_srcSystem()
         p = [msg.param1, msg.param2, msg.param3, msg.param4]
@@ -304,12 +324,17 @@ class MavlinkFleet:
         if any(isinstance(x, float) and math.isnan(x) for x in p[:1]) and cmd != m.MAV_CMD_DO_REPOSITION:
             return [self._ack(u, cmd, m.MAV_RESULT_DENIED, src)]
         extra: list[bytes] = []
+        alt_max = self.params["FENCE_ALT_MAX"]
         if cmd == m.MAV_CMD_COMPONENT_ARM_DISARM:
             res = f.arm(u, p[0] > 0.5, pos_xy)
         elif cmd == m.MAV_CMD_NAV_TAKEOFF:
+            if math.isinf(p[6]) or p[6] > alt_max:
+                return self._deny(u, cmd, src, f"takeoff: {p[6]:.4g} m above FENCE_ALT_MAX {alt_max:.0f}")
             alt = p[6] if math.isfinite(p[6]) and p[6] > 0 else f.mission_alt_m
             res = f.takeoff(u, alt, pos_xy)
         elif cmd == m.MAV_CMD_DO_SET_MODE:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return self._deny(u, cmd, src, "set mode: mode is not a finite number")
             res = f.set_mode(u, int(p[1]), pos_xy) if int(p[0]) & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else None
             if res is None:
                 return [self._ack(u, cmd, m.MAV_RESULT_UNSUPPORTED, src)]
@@ -320,6 +345,8 @@ class MavlinkFleet:
         elif cmd == m.MAV_CMD_DO_REPOSITION:
             if not (math.isfinite(p[4]) and math.isfinite(p[5])):
                 return [self._ack(u, cmd, m.MAV_RESULT_DENIED, src)]
+            if math.isfinite(p[6]) and p[6] > alt_max:
+                return self._deny(u, cmd, src, f"reposition: {p[6]:.4g} m above FENCE_ALT_MAX {alt_max:.0f}")
             x, y = self.home.to_local(p[4], p[5])
             if f.vehicles[u].mode != Mode.GUIDED and f.vehicles[u].landed == Landed.IN_AIR:
                 f.set_mode(u, Mode.GUIDED, pos_xy)
@@ -329,6 +356,10 @@ class MavlinkFleet:
             if name is None or (name not in self.links[u].intervals_s and name != "AUTOPILOT_VERSION"):
                 return [self._ack(u, cmd, m.MAV_RESULT_UNSUPPORTED, src)]
             us = p[1]
+            if not math.isfinite(us) or 0 < us < MIN_INTERVAL_US:
+                return self._deny(u, cmd, src, f"interval {us:.4g} us: at least {MIN_INTERVAL_US} us")
+            if us < 0 and name == "HEARTBEAT":   # a vehicle without heartbeats is lost to every client
+                return self._deny(u, cmd, src, "HEARTBEAT cannot be turned off")
             self.links[u].intervals_s[name] = (DEFAULT_INTERVALS_S.get(name, 0.0) if us == 0 else
                                                0.0 if us < 0 else us / 1e6)
             return [self._ack(u, cmd, m.MAV_RESULT_ACCEPTED, src)]

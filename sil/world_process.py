@@ -28,7 +28,7 @@ from wire.addresses import parse_clock, parse_udp
 from wire.frames import new_parser, parse_sample
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import Signer, Verifier, check_exposure, load_key, warn_exposure
-from world_model.scenario import ScenarioRef
+from world_model.scenario import ScenarioRef, check_number
 
 from .world import World, WorldConfig
 
@@ -173,10 +173,14 @@ class WorldProcessConfig:
             if not self.gcs:
                 raise ValueError("gcs_key needs a GCS bridge (--gcs udp:HOST:PORT)")
             load_key(self.gcs_key)
-        if self.start_timeout_s <= 0:
-            raise ValueError(f"start_timeout_s = {self.start_timeout_s}: must be > 0")
-        if not 0 <= self.drop_rate < 1 or self.latency_s < 0 or self.jitter_s < 0 or self.lockstep_timeout_s <= 0:
-            raise ValueError("drop_rate in [0, 1), latency_s >= 0, jitter_s >= 0 and lockstep_timeout_s > 0 are required")
+        check_number("start_timeout_s", self.start_timeout_s, 0, low_open=True)
+        check_number("lockstep_timeout_s", self.lockstep_timeout_s, 0, low_open=True)
+        check_number("duration_s", self.duration_s, 0)
+        check_number("drop_rate", self.drop_rate, 0, 1)
+        if self.drop_rate == 1:
+            raise ValueError("drop_rate = 1: must be < 1 (every frame lost)")
+        check_number("latency_s", self.latency_s, 0)
+        check_number("jitter_s", self.jitter_s, 0)
         return self
 
 

@@ -526,3 +526,18 @@ class ScenarioRef:
             raise ValueError("no scenario given (--scenario)")
         return load_scenario(self.path, self.overrides)
 
+
+def check_number(name: str, value: float, low: float | None = None, high: float | None = None,
+                 low_open: bool = False) -> None:
+    """Raise ValueError naming the field unless `value` is a finite number within [low, high]
+    ((low, high] with `low_open`). NaN and infinities never pass."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value <= high
+    if not ok:
+        bound = ("" if low is None else f" {'>' if low_open else '>='} {low}") + \
+            ("" if high is None else f"{' and' if low is not None else ''} <= {high}")
+        raise ValueError(f"{name} = {value}: must be a finite number{bound}")
+

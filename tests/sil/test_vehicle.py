@@ -169,3 +169,39 @@ def test_global_int_target_and_param_read_set(world, gcs):
     (p,) = parse(mf.handle(0, m.MAVLink_param_set_message(1, 1, b"FENCE_RADIUS", 900.0, 9).pack(tx), 0.0, pos[0]))
     assert p.param_value == 500.0 and mf.params["FENCE_RADIUS"] == 500.0
     assert parse(mf.handle(0, m.MAVLink_param_request_read_message(1, 1, b"NOPE", -1).pack(tx), 0.0, pos[0])) == []
+
+
+def test_commands_out_of_limits_are_denied_with_a_reason_and_every_command_is_acked(world, gcs):
+    mf, pos = world
+    m, tx = gcs
+
+    def reply(frame):
+        msgs = parse(mf.handle(0, frame, 0.0, pos[0]))
+        acks = [x for x in msgs if x.get_type() == "COMMAND_ACK"]
+        texts = [x.text for x in msgs if x.get_type() == "STATUSTEXT"]
+        return acks, texts
+    fence = mf.params["FENCE_ALT_MAX"]
+    assert fence == 120.0          # 1.5 x the paper's 80 m mission altitude, above ArduPilot's default 100 m
+    for frame, why in (
+            (command(m, tx, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1e9), "above FENCE_ALT_MAX 120"),
+            (command(m, tx, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, math.inf), "above FENCE_ALT_MAX"),
+            (command(m, tx, 1, m.MAV_CMD_DO_SET_MODE, 1, math.nan), "mode is not a finite number"),
+            (command(m, tx, 1, m.MAV_CMD_DO_SET_MODE, math.inf, 4), "mode is not a finite number"),
+            (command(m, tx, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_HEARTBEAT, -1), "cannot be turned off"),
+            (command(m, tx, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10),
+             "at least 10000 us"),
+            (command(m, tx, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, math.nan),
+             "at least 10000 us")):
+        acks, texts = reply(frame)
+        assert [a.result for a in acks] == [m.MAV_RESULT_DENIED] and any(why in t for t in texts), (why, texts)
+    v = mf.fleet.vehicles[0]
+    assert v.target_alt_m is None and v.mode == Mode.STABILIZE     # nothing happened
+    # heartbeats still flow; an interval of 100 Hz is fine
+    acks, _ = reply(command(m, tx, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10_000))
+    assert acks[0].result == m.MAV_RESULT_ACCEPTED
+    assert any(x.get_type() == "HEARTBEAT" for x in parse(mf.telemetry(0, 5.0, pos[0], 18000.0, 0.0, -1, math.nan)))
+    # a guided target above the fence is refused
+    frame = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                            0, 0, -500, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+    _, texts = reply(frame)
+    assert any("above FENCE_ALT_MAX" in t for t in texts)
