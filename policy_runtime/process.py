@@ -135,6 +135,9 @@ class ZenohTransport:
     def send(self, frame: bytes) -> None:
         self.link.publish(self.cfg.vehicle_in(self.sysid), frame)
 
+    def inbox_counters(self) -> dict[str, int]:
+        return self.inbox.counters()
+
     def status(self, doc: dict) -> None:
         self.link.publish(self.cfg.key("runtime", self.sysid, "status"), json.dumps(doc).encode(), JSON_ENCODING)
 
@@ -168,6 +171,9 @@ class UdpTransport:
                 self.sock.sendto(frame, self.peer)
             except OSError:
                 pass
+
+    def inbox_counters(self) -> dict[str, int]:
+        return {}
 
     def status(self, doc: dict) -> None:
         pass
@@ -392,7 +398,8 @@ class Pilot:
                 "battery_fraction": None if math.isnan(bf) else round(bf, 4),
                 "decision_latency_us": {"p50": round(float(np.percentile(lat, 50)), 1),
                                         "p99": round(float(np.percentile(lat, 99)), 1), "samples": len(self.latency_us)},
-                **self.counters, "runtime": self.rt.status()}
+                **self.counters, "inbox": self.tx.inbox_counters() if self.tx is not None else {},
+                "runtime": self.rt.status()}
 
     def close(self) -> None:
         if self.log:

@@ -338,6 +338,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                                       "p99": float(np.percentile(delays, 99)) if len(delays) else None,
                                       "samples": int(len(delays))},
                "tlog_frames": tlog.frames,
+               "inbox": {"mav_in": inbox.counters(), "runtime_status": status_inbox.counters()},
                "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
                "gcs": gcs.summary() if gcs else None, **stats,
                "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict()},

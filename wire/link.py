@@ -74,6 +74,11 @@ class LinkConfig:
         return self.key("uav", sysid, "mav", "in")
 
 
+MAX_SAMPLE_BYTES = 256 * 1024
+"""Largest transport sample accepted: a sample holds one vehicle's frames of one slot (MAVLink frames are
+at most 280 bytes; a slot's telemetry and beacons of 100 sensors stay far below this) or a small JSON."""
+
+
 def free_tcp_port() -> int:
     """A currently free TCP port on 127.0.0.1 (for tests and local sessions)."""
     with socket.socket() as s:
@@ -83,25 +88,43 @@ def free_tcp_port() -> int:
 
 @dataclass
 class Inbox:
-    """Thread-safe queue filled by Zenoh callbacks (which must never block)."""
+    """Thread-safe queue of (key, payload) filled by Zenoh callbacks (which must never block),
+    bounded in samples, in bytes and per sample; every drop is counted by cause."""
 
     maxlen: int = 10_000
+    """Samples held at most; when full the oldest goes (counted in `dropped`)."""
+    max_bytes: int = 64 * 2**20
+    """Payload bytes held at most; when over the oldest go (counted in `dropped`)."""
+    max_sample_bytes: int = MAX_SAMPLE_BYTES
+    """A larger sample is dropped on arrival (counted in `oversize`)."""
     _items: deque = field(default_factory=deque)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _bytes: int = 0
     dropped: int = 0
+    oversize: int = 0
 
     def push(self, item) -> None:
+        size = len(item[1]) if isinstance(item, tuple) and len(item) == 2 else 0
         with self._lock:
-            if len(self._items) >= self.maxlen:
-                self._items.popleft()
+            if size > self.max_sample_bytes:
+                self.oversize += 1
+                return
+            while self._items and (len(self._items) >= self.maxlen or self._bytes + size > self.max_bytes):
+                old = self._items.popleft()
+                self._bytes -= len(old[1]) if isinstance(old, tuple) and len(old) == 2 else 0
                 self.dropped += 1
             self._items.append(item)
+            self._bytes += size
 
     def drain(self) -> list:
         with self._lock:
             items = list(self._items)
             self._items.clear()
+            self._bytes = 0
         return items
+
+    def counters(self) -> dict[str, int]:
+        return {"dropped_full": self.dropped, "dropped_oversize": self.oversize}
 
 
 class FrameLink:

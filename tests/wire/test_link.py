@@ -60,3 +60,18 @@ def test_key_expressions():
     cfg = LinkConfig(prefix="lbdsil", session="s")
     assert cfg.vehicle_in(4) == "lbdsil/s/uav/4/mav/in" and cfg.key("clock") == "lbdsil/s/clock"
     assert MAVLINK_ENCODING == "application/x-mavlink2"
+
+
+def test_the_inbox_is_bounded_in_samples_bytes_and_sample_size_and_counts_every_drop():
+    from wire.link import MAX_SAMPLE_BYTES, Inbox
+    box = Inbox(maxlen=4, max_bytes=1000)
+    box.push(("k", b"x" * (MAX_SAMPLE_BYTES + 1)))          # one oversize sample (e.g. 14 MB from a peer)
+    for i in range(6):
+        box.push(("k", bytes([i]) * 300))                    # 6 x 300 B into 1000 B: the oldest go
+    got = box.drain()
+    assert [d[0] for _, d in got] == [3, 4, 5]
+    assert box.counters() == {"dropped_full": 3, "dropped_oversize": 1}
+    assert 1 + 6 == len(got) + sum(box.counters().values())  # every sample accounted for
+    for i in range(6):
+        box.push(("k", b"%d" % i))                           # the sample count bound
+    assert len(box.drain()) == 4 and box.dropped == 5
