@@ -100,11 +100,14 @@ class LaunchConfig:
                 raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
         elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
-        elif is_fleet_artifact(self.policy):    # verified here (member digests), not first in every runtime
-            load_fleet_artifact(self.policy)
-        else:
-            load_artifact(self.policy)
         self.scenario.validate()
+        if not self.policy.startswith("heuristic:"):
+            # verified here (member digests, and that it fits the mission), not first in every runtime
+            mission = self.scenario.load()
+            if is_fleet_artifact(self.policy):
+                load_fleet_artifact(self.policy, mission)
+            else:
+                load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides))
         for name in ("gps_noise_m", "latency_s", "jitter_s", "duration_s", "start_timeout_s"):
             check_number(name, getattr(self, name), 0, low_open=name == "start_timeout_s")
         check_number("drop_rate", self.drop_rate, 0, 1)

@@ -172,3 +172,16 @@ def test_launch_refuses_a_modified_artifact_before_it_starts_anything(tmp_path):
         LaunchConfig(policy=str(bad), out=str(tmp_path / "run")).validate()
     assert not (tmp_path / "run").exists()
 
+
+def test_launch_refuses_a_policy_that_does_not_fit_the_mission(tmp_path):
+    def fleet_of(n):
+        starts = ",".join(f"[{10 * (k % 3)},{10 * (k // 3)}]" for k in range(n))
+        return ScenarioRef(PAPER, (f"uav.count={n}", f"uav.start_positions_m=[{starts}]"))
+    paper = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
+    with pytest.raises(ValueError, match="does not fit this scenario"):      # 6 UAVs: another observation
+        LaunchConfig(policy=paper, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()
+    fleet = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
+    with pytest.raises(ValueError, match="uav"):                             # 9 UAVs: outside the policy's 2-8
+        LaunchConfig(policy=fleet, scenario=fleet_of(9), out=str(tmp_path / "r")).validate()
+    LaunchConfig(policy=fleet, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()   # inside: fine
+    assert not (tmp_path / "r").exists()
