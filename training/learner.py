@@ -11,9 +11,9 @@ from typing import ClassVar, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from evaluation.evaluate import EpisodeStats
 from world_model import BatchedEnv, StepResult
 from world_model.interface import check_interface, interface_digest, policy_interface
+from world_model.metrics import EpisodeStats
 
 from .config import LearnerConfig
 from .nets import Actor, PerAgentActor
