@@ -60,6 +60,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         report = bench_world(_scenario_ref(args), args.uavs, sim_seconds=args.sim_seconds)
         return _emit(args, report, lambda r: f"{r['uavs']:>4} UAVs: {r['real_time_factor']:>8.1f}x real time, "
                      f"command RTT p50 {r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
+    if args.what == "flood":
+        from benchmarks.flood import bench_flood
+        report = bench_flood(_scenario_ref(args), clock=args.clock, rate_hz=args.rate, flood_s=args.flood_seconds)
+        if not args.json:
+            r = report
+            print(f"clock {r['clock']} (tick {r['nominal_tick_ms']} ms), {r['rate_sent_hz']:,} bad samples/s "
+                  f"for {r['flood_s']:g} s; RSS growth {r['rss_mb']['growth']} MB; every sample accounted for: "
+                  f"{r['accounted']}; tlog whole: {r['tlog']['whole']}")
+        return _emit(args, report, lambda r: f"{r['phase']:>6}: tick jitter p50 {r['jitter_p50_ms']} ms, "
+                     f"p99 {r['jitter_p99_ms']} ms, max {r['jitter_max_ms']} ms ({r['ticks']} ticks)")
     if args.what == "plan":
         from benchmarks.plan import bench_plan
         report = bench_plan(_scenario(args), args.layout_seeds)
@@ -137,26 +147,66 @@ def cmd_fleet_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_signed(path: str, trusted_key: str):
+    """The artifact at `path` (paper or fleet) loaded as a vehicle would with `trusted_key`."""
+    from policy_runtime.artifact import load_artifact
+    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+    if not path.endswith(".lbdpolicy"):
+        raise ValueError(f"--trusted-key {trusted_key}: {path} is not a .lbdpolicy artifact (only artifacts are signed)")
+    return (load_fleet_artifact if is_fleet_artifact(path) else load_artifact)(path, trusted_key=trusted_key)
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from training.fleet import read_fleet_checkpoint
     from training.loading import checkpoint_path
-    if read_fleet_checkpoint(checkpoint_path(args.source)) is not None:
+    if args.trusted_key:
+        if not args.sign:
+            raise ValueError(f"--trusted-key {args.trusted_key}: the written artifact is checked against it, so give "
+                             "--sign KEY.pem too")
+        from policy_runtime.artifact_signing import fingerprint, load_private_key, load_public_key
+        have, want = fingerprint(load_private_key(args.sign).public_key()), fingerprint(load_public_key(args.trusted_key))
+        if have != want:    # before the export's work: this artifact would be refused where that key is trusted
+            raise ValueError(f"--sign {args.sign} is the key {have}, not the trusted key {args.trusted_key} ({want})")
+    if args.source.endswith(".lbdpolicy"):
+        if not args.sign:
+            raise ValueError(f"{args.source} is already an artifact: give --sign KEY.pem to write a signed copy of it")
+        if args.onnx or args.fleet_tour:
+            raise ValueError(f"{args.source} is already an artifact: --onnx and --fleet-tour apply to checkpoints")
+        from training.export import sign_artifact
+        manifest = sign_artifact(args.source, args.output, args.sign)
+        print(f"{args.output}: signed copy of {args.source} ({manifest['algorithm']}; manifest and members unchanged)")
+    elif read_fleet_checkpoint(checkpoint_path(args.source)) is not None:
         from training.export import export_fleet
-        manifest = export_fleet(checkpoint_path(args.source), args.output, tour=args.fleet_tour or None)
+        manifest = export_fleet(checkpoint_path(args.source), args.output, tour=args.fleet_tour or None,
+                                sign=args.sign or None)
         r = manifest["ranges"]
         print(f"{args.output}: fleet policy (entity layout v{manifest['entity_layout']['version']}) for "
               f"{r['uavs'][0]}-{r['uavs'][1]} UAVs, {r['sensors'][0]}-{r['sensors'][1]} sensors, area radius "
               f"{r['area_radius_m'][0]:g}-{r['area_radius_m'][1]:g} m, eta_le {r['eta_le'][0]:g}-{r['eta_le'][1]:g}; "
               f"tour {manifest['targets']['tour']}; "
               f"TorchScript + ONNX (max |diff| {manifest['onnx']['max_abs_diff']:.1e})")
-        return 0
-    from training.export import export_policy
-    manifest = export_policy(args.source, args.output, onnx=args.onnx)
-    print(f"{args.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
-          f"({manifest['obs_dim']} features), {len(manifest['actions']['names'])} actions, "
-          f"scenario {manifest['scenario']['name']} (digest {manifest['scenario_digest']}), "
-          f"from {manifest['source']['checkpoint']}"
-          + (f"; ONNX too (max |logit diff| {manifest['onnx']['max_abs_diff']:.1e})" if "onnx" in manifest else ""))
+    else:
+        from training.export import export_policy
+        manifest = export_policy(args.source, args.output, onnx=args.onnx, sign=args.sign or None)
+        print(f"{args.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
+              f"({manifest['obs_dim']} features), {len(manifest['actions']['names'])} actions, "
+              f"scenario {manifest['scenario']['name']} (digest {manifest['scenario_digest']}), "
+              f"from {manifest['source']['checkpoint']}"
+              + (f"; ONNX too (max |logit diff| {manifest['onnx']['max_abs_diff']:.1e})" if "onnx" in manifest else ""))
+    if args.sign:
+        from policy_runtime.artifact_signing import fingerprint, load_private_key
+        fp = fingerprint(load_private_key(args.sign).public_key())
+        if args.trusted_key:
+            _load_signed(args.output, args.trusted_key)     # read back as a vehicle trusting that key would
+        print(f"  signed by {fp} (manifest.sig)" + (f"; verified with {args.trusted_key}" if args.trusted_key else ""))
+    return 0
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    from policy_runtime.artifact_signing import write_key_pair
+    priv, pub, fp = write_key_pair(args.private)
+    print(f"{priv}: Ed25519 private key (mode 0600) for `lbdsil export --sign`; keep it off the vehicles")
+    print(f"{pub}: its public key {fp}, for `--trusted-key` where artifacts are loaded")
     return 0
 
 
@@ -164,7 +214,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from evaluation.evaluate import evaluate
     from training.loading import load_policy
     sc = _scenario(args)
-    policy = load_policy(args.policy, sc, deterministic=not args.stochastic)
+    policy = load_policy(args.policy, sc, deterministic=not args.stochastic, trusted_key=args.trusted_key or None)
     report = evaluate(policy, sc, episodes=args.episodes, seeds=tuple(args.seeds),
                       layout_seeds=tuple(args.layout_seeds) if args.layout_seeds else None, bound=not args.no_bound)
     if args.json:
@@ -251,7 +301,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan"], help="what to benchmark")
+    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood"], help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_positive_ints, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
@@ -264,6 +314,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--policy", default=DEFAULT_POLICY, help="runtime: policy artifact (default: %(default)s)")
     p.add_argument("--decisions", type=int, default=5000, help="runtime: timed decisions")
     p.add_argument("--layout-seeds", type=int_list, default=[0, 101, 102, 103], help="plan: sensor layouts")
+    p.add_argument("--clock", default="x4", help="flood: the world's clock (default: %(default)s)")
+    p.add_argument("--rate", type=float, default=20_000.0, help="flood: bad samples per second (default: %(default)s)")
+    p.add_argument("--flood-seconds", type=float, default=10.0, help="flood: wall seconds of flooding (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
@@ -295,12 +348,23 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("export", help="export a run's actor to a self-contained .lbdpolicy artifact")
-    p.add_argument("source", help="runs/NAME (its best.pt) or path/to/checkpoint.pt")
+    p.add_argument("source", help="runs/NAME (its best.pt) or path/to/checkpoint.pt; or X.lbdpolicy with --sign "
+                                  "(a signed copy of an exported artifact)")
     p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy")
     p.add_argument("--onnx", action="store_true", help="also store the actor as ONNX (needs onnx, onnxruntime)")
     p.add_argument("--fleet-tour", choices=["tspn", "cycle", "best"], default="",
                    help="fleet checkpoints: the shared tour the artifact flies (targets.tour; default: the checkpoint's)")
+    p.add_argument("--sign", default="", metavar="KEY.pem",
+                   help="sign the artifact with this Ed25519 private key (PEM, mode 0600; see lbdsil keygen)")
+    p.add_argument("--trusted-key", default="", metavar="FILE",
+                   help="with --sign: the public key (PEM) the vehicles trust; a signing key that is not its pair "
+                        "is refused, and the written artifact is verified with it")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("keygen", help="write a new Ed25519 key pair for signing artifacts")
+    p.add_argument("private", metavar="PRIVATE.pem",
+                   help="private key to write (mode 0600); the public key goes next to it as PRIVATE.pub.pem")
+    p.set_defaults(func=cmd_keygen)
 
     p = sub.add_parser("evaluate", help="evaluate a run, checkpoint, artifact or heuristic")
     p.add_argument("--policy", required=True,
@@ -313,6 +377,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="evaluate on these sensor layouts (sensors.layout_seed) instead of the scenario's")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the argmax")
     p.add_argument("--no-bound", action="store_true", help="skip the lower bound on peak AoI (lower_bound_s)")
+    p.add_argument("--trusted-key", default="", metavar="FILE",
+                   help="Ed25519 public key (PEM): evaluate --policy only if it is an artifact signed by this key")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
@@ -352,6 +418,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from lbdsil.perf import tune_allocator
+    from wire.supervision import exit_with_parent
+    exit_with_parent()      # a child of `lbdsil launch` ends with it
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(next((a for a in argv if not a.startswith("-")), None))
     args = parser.parse_args(argv)

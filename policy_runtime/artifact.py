@@ -3,7 +3,9 @@
 A `.lbdpolicy` is a zip archive: `manifest.json` (artifact format version, algorithm, observation
 layout with version and digest, action table, the scenario the policy was trained on and its
 digest, the actor's sizes and its source checkpoint), `actor.pt` (the actor as TorchScript) and,
-optionally, `actor.onnx` (or `actor_<i>.onnx` per UAV) for ONNX Runtime.
+optionally, `actor.onnx` (or `actor_<i>.onnx` per UAV) for ONNX Runtime, and `manifest.sig`, an
+Ed25519 signature of the manifest (`policy_runtime.artifact_signing`), checked when the loader is
+given a trusted key.
 
 TorchScript (not a pickled module) so that loading needs no model code; a zip so that the manifest
 can be read, diffed and checked with any tool before a vehicle flies. torch is imported only when
@@ -26,6 +28,8 @@ from world_model import Scenario
 from world_model.interface import check_interface, dict_diff, scenario_digest
 from world_model.scenario import scenario_from_dict
 
+from .artifact_signing import SIGNATURE, verify_signature
+
 ARTIFACT_FORMAT = 1
 MANIFEST = "manifest.json"
 ACTOR = "actor.pt"
@@ -41,7 +45,8 @@ def onnx_member(agent: int, per_agent: bool) -> str:
 
 
 def verify_members(path: Path, listed, members: dict[str, bytes]) -> None:
-    """Every member of the archive is listed in the manifest with its SHA-256, and matches it."""
+    """Every member of the archive is listed in the manifest with its SHA-256, and matches it. The
+    one exception is the signature (`manifest.sig`), which signs the manifest and so cannot be in it."""
     if not isinstance(listed, dict) or not all(isinstance(v, str) for v in listed.values()):
         raise ValueError(f"{path}: manifest 'members' must map member names to SHA-256 digests")
     for name, digest in sorted(listed.items()):
@@ -49,9 +54,25 @@ def verify_members(path: Path, listed, members: dict[str, bytes]) -> None:
             raise ValueError(f"{path}: member {name} is listed in the manifest but missing")
         if sha256_hex(members[name]) != digest:
             raise ValueError(f"{path}: member {name} does not match its SHA-256 in the manifest (modified?)")
-    extra = sorted(set(members) - set(listed))
+    extra = sorted(set(members) - set(listed) - {SIGNATURE})
     if extra:
         raise ValueError(f"{path}: members not in the manifest: {', '.join(extra)}")
+
+
+def read_archive(path: Path, z: zipfile.ZipFile) -> tuple[bytes, dict[str, bytes]]:
+    """The exact bytes of manifest.json (what a signature signs) and every other member."""
+    names = z.namelist()
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:   # two members of one name: another zip reader could see other bytes than we verified
+        raise ValueError(f"{path}: duplicate member names: {', '.join(dup)}")
+    return z.read(MANIFEST), {n: z.read(n) for n in names if n != MANIFEST}
+
+
+def check_signature(path: Path, manifest_bytes: bytes, members: dict[str, bytes],
+                    trusted_key: str | Path | None) -> None:
+    """With a trusted key, the artifact must carry a valid signature by it; without, nothing is checked."""
+    if trusted_key:
+        verify_signature(path, manifest_bytes, members.get(SIGNATURE), trusted_key)
 
 
 def _load_torchscript(data: bytes, path: Path):
@@ -156,22 +177,26 @@ def check_manifest(manifest: dict, scenario: Scenario, allow_scenario_change: bo
                          + ". Pass allow_scenario_change (--allow-scenario-change) if the policy should fly it anyway.")
 
 
-def load_artifact(path: str | Path, scenario: Scenario | None = None,
-                  allow_scenario_change: bool = False) -> PolicyArtifact:
-    """Load and validate a `.lbdpolicy`. Without `scenario` the artifact's own scenario is used."""
+def load_artifact(path: str | Path, scenario: Scenario | None = None, allow_scenario_change: bool = False,
+                  trusted_key: str | Path | None = None) -> PolicyArtifact:
+    """Load and validate a `.lbdpolicy`. Without `scenario` the artifact's own scenario is used.
+    With `trusted_key` (an Ed25519 public key PEM file) the artifact must be signed by that key
+    (`policy_runtime.artifact_signing`); without, a signature is neither required nor checked."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"policy artifact not found: {path}")
     try:
         with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-            missing = {MANIFEST, ACTOR} - names
+            missing = {MANIFEST, ACTOR} - set(z.namelist())
             if missing:
                 raise ValueError(f"{path}: not an lbdsil policy artifact (missing {', '.join(sorted(missing))})")
-            manifest = json.loads(z.read(MANIFEST))
-            members = {n: z.read(n) for n in names if n != MANIFEST}
+            manifest_bytes, members = read_archive(path, z)
     except zipfile.BadZipFile:
         raise ValueError(f"{path}: not an lbdsil policy artifact (not a zip archive)") from None
+    # the signature first: nothing of an artifact that is not trusted is interpreted
+    check_signature(path, manifest_bytes, members, trusted_key)
+    try:
+        manifest = json.loads(manifest_bytes)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: manifest.json is not valid JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != ARTIFACT_FORMAT:

@@ -1,10 +1,11 @@
 """Loading a fleet `.lbdpolicy` (kind "fleet") and running its actor at the decisions.
 
 The loader checks the manifest (format, entity layout, ranges) and every member's SHA-256
-against the manifest before anything runs. The actor runs under ONNX Runtime when the artifact has
-an ONNX member and onnxruntime is installed (no torch needed), else as TorchScript (torch is
-imported only then). `ArtifactChooser` is the `planning.fleet.Chooser` both the policy runtime and
-`lbdsil evaluate` use for a fleet artifact, so evaluation scores the member that flies.
+against the manifest before anything runs, and first, given a trusted key, the manifest's
+signature. The actor runs under ONNX Runtime when the artifact has an ONNX member and onnxruntime
+is installed (no torch needed), else as TorchScript (torch is imported only then).
+`ArtifactChooser` is the `planning.fleet.Chooser` both the policy runtime and `lbdsil evaluate`
+use for a fleet artifact, so evaluation scores the member that flies.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from planning.fleet import WorldRanges
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
-from .artifact import verify_members
+from .artifact import check_signature, read_archive, verify_members
 
 FLEET_ARTIFACT_FORMAT = 1
 _KEYS = ("own", "sensors", "sensor_mask", "mates", "mate_mask")
@@ -56,16 +57,21 @@ def is_fleet_artifact(path: str | Path) -> bool:
         return False
 
 
-def load_fleet_artifact(path: str | Path, scenario=None) -> FleetArtifact:
+def load_fleet_artifact(path: str | Path, scenario=None, trusted_key: str | Path | None = None) -> FleetArtifact:
+    """Load and check a fleet artifact (and that it fits `scenario`, if given). With `trusted_key`
+    (an Ed25519 public key PEM file) it must be signed by that key; without, a signature is
+    neither required nor checked."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"policy artifact not found: {path}")
     try:
         with zipfile.ZipFile(path) as z:
-            manifest = json.loads(z.read("manifest.json"))
-            members = {n: z.read(n) for n in z.namelist() if n != "manifest.json"}
+            manifest_bytes, members = read_archive(path, z)
     except (zipfile.BadZipFile, KeyError):
         raise ValueError(f"{path}: not an lbdsil policy artifact (no zip with manifest.json)") from None
+    check_signature(path, manifest_bytes, members, trusted_key)   # before anything of it is interpreted
+    try:
+        manifest = json.loads(manifest_bytes)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: manifest.json is not valid JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("kind") != "fleet":

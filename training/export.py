@@ -19,6 +19,10 @@ Two kinds, both zip archives with a `manifest.json` that any tool can read befor
   The manifest records each member's SHA-256 (the loader refuses a member that does not match), the
   entity layout, the target-level action rules and how closely ONNX matches TorchScript.
 
+Either kind may be signed (`sign`, `lbdsil export --sign KEY.pem`; `sign_artifact` signs an
+artifact already exported): `manifest.sig` holds an Ed25519 signature of the exact manifest bytes,
+which hold every other member's digest (format in `policy_runtime.artifact_signing`).
+
 Loading lives in `policy_runtime.artifact` and `policy_runtime.fleet_artifact` (no training code,
 torch only for TorchScript); this module is the training side and needs torch.
 """
@@ -36,7 +40,8 @@ import torch
 from torch import nn
 
 from planning.fleet import WorldRanges
-from policy_runtime.artifact import ACTOR, ARTIFACT_FORMAT, MANIFEST, onnx_member, sha256_hex
+from policy_runtime.artifact import ACTOR, ARTIFACT_FORMAT, MANIFEST, load_artifact, onnx_member, sha256_hex
+from policy_runtime.artifact_signing import SIGNATURE, load_private_key, sign_manifest
 from policy_runtime.fleet_artifact import FLEET_ARTIFACT_FORMAT
 from world_model import ObservationLayout, Scenario
 from world_model.entities import AGE_SCALE_S, ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
@@ -151,12 +156,51 @@ def _export_onnx(actor: nn.Module, obs_dim: int, lstm_hidden: int) -> tuple[byte
     return buf.getvalue(), diff
 
 
-def export_policy(spec: str, out: Path, onnx: bool = False) -> dict:
+def _write_artifact(out: str | Path, manifest: dict, members: dict[str, bytes], sign: str | Path | None) -> None:
+    """The zip at `out` (written whole, then renamed): manifest.json, the members and, with a
+    signing key, manifest.sig, the signature of the manifest's exact bytes."""
+    manifest_bytes = json.dumps(manifest, indent=2, sort_keys=True).encode()
+    if sign:
+        members = {**members, SIGNATURE: sign_manifest(manifest_bytes, load_private_key(sign))}
+    _write_zip(out, manifest_bytes, members)
+
+
+def _write_zip(out: str | Path, manifest_bytes: bytes, members: dict[str, bytes]) -> None:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
+        z.writestr(MANIFEST, manifest_bytes)
+        for name, data in members.items():
+            z.writestr(name, data)
+    tmp.replace(out)   # a reader never sees half an artifact
+
+
+def sign_artifact(src: str | Path, out: str | Path, sign: str | Path) -> dict:
+    """A signed copy of the artifact `src` (paper or fleet) at `out` (may be `src`): the same manifest
+    and members byte for byte, with `manifest.sig` added or replaced. `src` is verified first (member
+    digests); its signature, if any, is not needed. Returns the manifest."""
+    from policy_runtime.artifact import read_archive
+    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+    key = load_private_key(sign)
+    src = Path(src)
+    (load_fleet_artifact if is_fleet_artifact(src) else load_artifact)(src)   # refuses a tampered source
+    with zipfile.ZipFile(src) as z:
+        manifest_bytes, members = read_archive(src, z)
+    members[SIGNATURE] = sign_manifest(manifest_bytes, key)
+    _write_zip(out, manifest_bytes, members)
+    return json.loads(manifest_bytes)
+
+
+def export_policy(spec: str, out: Path, onnx: bool = False, sign: str | Path | None = None) -> dict:
     """Export the actor of a run directory or checkpoint to `out` (.lbdpolicy); returns the manifest.
-    `onnx` adds ONNX graphs of the actor (needs the `onnx` extra: onnx and onnxruntime)."""
+    `onnx` adds ONNX graphs of the actor (needs the `onnx` extra: onnx and onnxruntime); `sign` (an
+    Ed25519 private key PEM file) adds the signature member `manifest.sig`."""
     from training.learner import actor_from_checkpoint, load_checkpoint
     from training.loading import checkpoint_path
 
+    if sign:
+        load_private_key(sign)      # a missing or open key fails before the export's work
     path = checkpoint_path(spec)
     payload = load_checkpoint(path)
     scenario = scenario_from_dict(payload["scenario"])
@@ -185,15 +229,7 @@ def export_policy(spec: str, out: Path, onnx: bool = False) -> dict:
     # every member's digest: the loader refuses an artifact whose members were changed or added
     manifest["members"] = {ACTOR: sha256_hex(buf.getvalue()), **{n: sha256_hex(d) for n, d in extra.items()}}
     manifest = json.loads(json.dumps(manifest))  # as it will read back
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
-        z.writestr(MANIFEST, json.dumps(manifest, indent=2, sort_keys=True))
-        z.writestr(ACTOR, buf.getvalue())
-        for name, data in extra.items():
-            z.writestr(name, data)
-    tmp.replace(out)
+    _write_artifact(out, manifest, {ACTOR: buf.getvalue(), **extra}, sign)
     return manifest
 
 
@@ -212,11 +248,14 @@ def example_inputs(actor: FleetActor, n: int, s: int, m: int, seed: int = 0) -> 
 
 
 def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, extra_manifest: dict | None = None,
-                 tour: str | None = None) -> dict:
+                 tour: str | None = None, sign: str | Path | None = None) -> dict:
     """Write `out` (.lbdpolicy) from a fleet checkpoint; returns the manifest. `tour` overrides the
-    checkpoint's `targets.tour` (the tour the artifact flies: "tspn", "cycle" or "best")."""
+    checkpoint's `targets.tour` (the tour the artifact flies: "tspn", "cycle" or "best"); `sign`
+    (an Ed25519 private key PEM file) adds the signature member `manifest.sig`."""
     from .fleet import read_fleet_checkpoint
 
+    if sign:
+        load_private_key(sign)      # a missing or open key fails before the export's work
     checkpoint = Path(checkpoint)
     payload = read_fleet_checkpoint(checkpoint)
     if payload is None:
@@ -258,14 +297,7 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
         manifest["onnx"] = {"opset": ONNX_OPSET, "max_abs_diff": diff}
     manifest["members"] = {name: sha256_hex(data) for name, data in members.items()}
     manifest.update(extra_manifest or {})
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
-        z.writestr("manifest.json", json.dumps(manifest, indent=2, sort_keys=True))
-        for name, data in members.items():
-            z.writestr(name, data)
-    tmp.replace(out)
+    _write_artifact(out, manifest, members, sign)
     return manifest
 
 

@@ -43,18 +43,21 @@ def checkpoint_path(spec: str) -> Path:
     return path
 
 
-def load_policy(spec: str, scenario: Scenario, deterministic: bool = True):
+def load_policy(spec: str, scenario: Scenario, deterministic: bool = True, trusted_key: str | None = None):
     """Evaluation may use another scenario than the policy's (sensor layouts, eta_le sweeps): only
-    the observation layout and the action table must match."""
+    the observation layout and the action table must match. With `trusted_key` only a `.lbdpolicy`
+    signed by that key loads (verified in the same read that loads it)."""
+    if trusted_key and not spec.endswith(".lbdpolicy"):
+        raise ValueError(f"--trusted-key {trusted_key}: {spec} is not a .lbdpolicy artifact (only artifacts are signed)")
     if spec.startswith("heuristic:"):
         return make_heuristic(spec)
     if spec.endswith(".lbdpolicy") and is_fleet_artifact(spec):
-        art = load_fleet_artifact(spec, scenario)
+        art = load_fleet_artifact(spec, scenario, trusted_key=trusted_key)
         return FleetPolicy(ArtifactChooser(art, deterministic=deterministic), name=art.name, cfg=art.targets)
     if spec.endswith(".lbdpolicy"):
         from policy_runtime.artifact import load_artifact
         from policy_runtime.backends import onnxruntime_available
-        art = load_artifact(spec, scenario, allow_scenario_change=True)
+        art = load_artifact(spec, scenario, allow_scenario_change=True, trusted_key=trusted_key)
         # score the member a runtime flies: ONNX Runtime when the artifact has it ("auto" backend)
         per_agent = bool((art.manifest.get("onnx") or {}).get("per_agent"))
         if art.onnx_graph(0) is not None and not per_agent and onnxruntime_available():
