@@ -3,8 +3,8 @@
 The ground machine runs `lbdsil router` next to the world; companion computers connect to it in
 client mode. The router only forwards: it declares nothing on the lbdsil keys itself. The
 configuration is explicit like `wire.link.LinkConfig`'s: mode router, multicast scouting off,
-given listen/connect endpoints, optionally on top of a JSON5 zenoh config file (TLS, access
-control: deploy/zenoh/router.json5).
+given listen/connect endpoints, optionally on top of a full JSON5 zenoh config file
+(`--zenoh-config`: mutual TLS and access control in deploy/zenoh/router-acl.json5).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import zenoh
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+_ZENOH_DEFAULT_LISTEN = json.loads(zenoh.Config().get_json("listen/endpoints"))
 _POLL_S = 0.2   # how fast a set stop event is noticed
 
 
@@ -33,7 +34,8 @@ class RouterConfig:
     connect: tuple[str, ...] = ()
     """Other routers to connect to (a router mesh across sites); empty keeps the file's, if any."""
     config_file: str = ""
-    """Optional JSON5 zenoh config file (TLS, access control, ...); the fields above are applied on top."""
+    """Optional full JSON5 zenoh config file (`--zenoh-config`: TLS, access control, ...); the fields
+    above are applied on top, mode router and multicast scouting off are forced."""
     status_every_s: float = 10.0
     """At most one status line (connected clients, peers, routers) per this many seconds, printed
     when the counts change; 0 turns status lines off."""
@@ -59,7 +61,11 @@ def zenoh_config(cfg: RouterConfig) -> zenoh.Config:
         try:
             c = zenoh.Config.from_file(cfg.config_file)
         except Exception as exc:    # zenoh raises its own ZError; report it as a config error
-            raise ValueError(f"config_file = {cfg.config_file!r}: {exc}") from None
+            raise ValueError(f"config_file = {cfg.config_file!r}: zenoh refuses it: {exc}") from None
+        if not cfg.listen and json.loads(c.get_json("listen/endpoints")) == _ZENOH_DEFAULT_LISTEN:
+            # zenoh's default would be every interface: the file must say where the router listens
+            raise ValueError(f"config_file = {cfg.config_file!r}: names no listen endpoints; give --listen "
+                             "or listen.endpoints in the file")
     else:
         c = zenoh.Config()
     c.insert_json5("mode", json.dumps("router"))
@@ -132,8 +138,8 @@ def run_router(cfg: RouterConfig, stop: threading.Event | None = None,
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    cfg = RouterConfig(listen=tuple(args.listen or (() if args.config else (DEFAULT_LISTEN,))),
-                       connect=tuple(args.connect), config_file=args.config, status_every_s=args.status_every)
+    cfg = RouterConfig(listen=tuple(args.listen or (() if args.zenoh_config else (DEFAULT_LISTEN,))),
+                       connect=tuple(args.connect), config_file=args.zenoh_config, status_every_s=args.status_every)
     cfg.validate()
     if hasattr(zenoh, "try_init_log_from_env"):
         zenoh.try_init_log_from_env()   # RUST_LOG=info shows zenoh's own connection log
@@ -156,11 +162,13 @@ def add_router_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
     p = sub.add_parser("router", help="run a Zenoh router for multi-host sessions (stops on SIGINT/SIGTERM)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help=f"endpoint to listen on, repeatable (default: {DEFAULT_LISTEN}, "
-                        "or the config file's when --config is given)")
+                        "or the file's when --zenoh-config is given)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="another router to connect to, repeatable")
-    p.add_argument("--config", default="", metavar="FILE.json5",
-                   help="zenoh JSON5 config (TLS, access control); --listen/--connect apply on top")
+    # --config: the flag's earlier name, still in installed units
+    p.add_argument("--zenoh-config", "--config", dest="zenoh_config", default="", metavar="FILE.json5",
+                   help="full zenoh JSON5 config (TLS, access control: deploy/zenoh/router-acl.json5); "
+                        "--listen/--connect apply on top, mode router and multicast scouting off are forced")
     p.add_argument("--status-every", type=float, default=10.0, metavar="S",
                    help="seconds between status lines at most (0 = none; default: %(default)s)")
     p.set_defaults(func=cmd_router)

@@ -1,6 +1,7 @@
 """The Python Zenoh router: config checks, and two loopback clients talking through it."""
 
 import argparse
+import json
 import threading
 import time
 from pathlib import Path
@@ -43,12 +44,43 @@ def test_explicit_fields_go_on_top_of_the_shipped_config_file():
     assert zenoh.Config.from_file(str(DEPLOY / "client.json5")).get_json("mode") == '"client"'
 
 
+def test_the_shipped_acl_config_keeps_its_tls_listener_and_denies_by_default():
+    c = zenoh_config(RouterConfig(listen=(), config_file=str(DEPLOY / "router-acl.json5")))
+    assert json.loads(c.get_json("listen/endpoints")) == ["tls/0.0.0.0:7448"]
+    acl = json.loads(c.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]} == {
+        "world": ["world"], "uav1": ["uav1"], "uav2": ["uav2"], "uav3": ["uav3"], "uav4": ["uav4"],
+        "observer": ["observer"]}
+    rules = {r["id"]: r for r in acl["rules"]}
+    subjects = {s["id"] for s in acl["subjects"]}
+    for p in acl["policies"]:       # every policy names rules and subjects that exist
+        assert set(p["rules"]) <= set(rules) and set(p["subjects"]) <= subjects
+    for k in range(1, 5):           # runtime k puts its own two keys, nothing else
+        assert rules[f"uav{k} sends"]["key_exprs"] == [f"lbdsil/*/uav/{k}/mav/in", f"lbdsil/*/runtime/{k}/status"]
+        assert rules[f"uav{k} sends"]["flows"] == ["ingress"] and rules[f"uav{k} sends"]["messages"] == ["put"]
+    tls = json.loads(c.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == "/etc/lbdsil/tls/ca.pem"
+
+
+def test_a_config_file_without_listen_endpoints_needs_listen(tmp_path):
+    f = tmp_path / "r.json5"
+    f.write_text("{ mode: 'router' }")
+    with pytest.raises(ValueError, match="names no listen endpoints"):
+        zenoh_config(RouterConfig(listen=(), config_file=str(f)))
+    c = zenoh_config(RouterConfig(listen=("tcp/127.0.0.1:7999",), config_file=str(f)))
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+
+
 def test_cli_parser_defaults():
     parser = argparse.ArgumentParser()
     add_router_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["router", "--connect", "tcp/10.0.0.2:7447"])
-    assert args.listen == [] and args.connect == ["tcp/10.0.0.2:7447"] and args.config == ""
+    assert args.listen == [] and args.connect == ["tcp/10.0.0.2:7447"] and args.zenoh_config == ""
     assert args.func.__name__ == "cmd_router"
+    # --config, the earlier name, still works (installed units use it)
+    for flag in ("--zenoh-config", "--config"):
+        assert parser.parse_args(["router", flag, "r.json5"]).zenoh_config == "r.json5"
 
 
 @pytest.fixture
