@@ -62,7 +62,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                      f"command RTT p50 {r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
     if args.what == "flood":
         from benchmarks.flood import bench_flood
-        report = bench_flood(_scenario_ref(args), clock=args.clock, rate_hz=args.rate, flood_s=args.flood_seconds)
+        report = bench_flood(_scenario_ref(args), clock=args.clock, rate_hz=args.rate, flood_s=args.flood_seconds,
+                             pool=args.pool)
         if not args.json:
             r = report
             print(f"clock {r['clock']} (tick {r['nominal_tick_ms']} ms), {r['rate_sent_hz']:,} bad samples/s "
@@ -70,6 +71,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
                   f"{r['accounted']}; tlog whole: {r['tlog']['whole']}")
         return _emit(args, report, lambda r: f"{r['phase']:>6}: tick jitter p50 {r['jitter_p50_ms']} ms, "
                      f"p99 {r['jitter_p99_ms']} ms, max {r['jitter_max_ms']} ms ({r['ticks']} ticks)")
+    if args.what == "fuzz":
+        from benchmarks.fuzz import bench_fuzz
+        report = bench_fuzz(args.frames, policy=args.policy)
+        return _emit(args, report, lambda r: f"{r['parser']:>7}: {r['samples']:,} mutated samples, "
+                     f"{r['escaped_exceptions']} escaped exceptions, {r['samples_per_s']:,} samples/s, "
+                     f"RSS growth {r['rss_growth_mb']} MB")
     if args.what == "plan":
         from benchmarks.plan import bench_plan
         report = bench_plan(_scenario(args), args.layout_seeds)
@@ -232,6 +239,26 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    import time
+
+    from planning.fleet import mission_tour
+    from planning.plan_file import write_plan
+    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+    from world_model import WorldModel
+    if not is_fleet_artifact(args.policy):
+        raise ValueError(f"--policy {args.policy}: not a fleet policy (only a fleet policy's runtime plans a tour)")
+    sc = _scenario(args)
+    art = load_fleet_artifact(args.policy, sc, trusted_key=args.trusted_key or None)
+    started = time.perf_counter()
+    tour = mission_tour(WorldModel.from_scenario(sc), art.targets)      # what every runtime would compute
+    doc = write_plan(args.output, sc, art.targets, tour, policy=art.name)
+    print(f"{args.output}: {art.targets.tour} tour of {len(tour.tour_pos)} sensors ({tour.source}), "
+          f"{tour.length_m:.0f} m, entries {tour.entries.tolist()}; scenario {sc.name} (digest "
+          f"{doc['scenario_digest']}); planned in {time.perf_counter() - started:.1f} s")
+    return 0
+
+
 def cmd_bound(args: argparse.Namespace) -> int:
     from planning.bound import lower_bounds
     rows = lower_bounds(_scenario(args), args.layout_seeds)
@@ -301,7 +328,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood"], help="what to benchmark")
+    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz"], help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_positive_ints, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
@@ -317,6 +344,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--clock", default="x4", help="flood: the world's clock (default: %(default)s)")
     p.add_argument("--rate", type=float, default=20_000.0, help="flood: bad samples per second (default: %(default)s)")
     p.add_argument("--flood-seconds", type=float, default=10.0, help="flood: wall seconds of flooding (default: %(default)s)")
+    p.add_argument("--pool", choices=["bad", "fuzz"], default="bad",
+                   help="flood: bad input (noise, damaged frames, slow and oversize samples) or fuzz (mutated signed "
+                        "companion frames, the world signing; default: %(default)s)")
+    p.add_argument("--frames", type=int, default=1_000_000, help="fuzz: mutated samples per parser (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
@@ -381,6 +412,14 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="Ed25519 public key (PEM): evaluate --policy only if it is an artifact signed by this key")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("plan", help="plan a fleet policy's tour of a mission once, for `lbdsil runtime --plan`")
+    p.add_argument("--policy", required=True, help="the fleet policy (.lbdpolicy) the runtimes fly")
+    _add_scenario_args(p)
+    p.add_argument("-o", "--output", required=True, help="plan file to write (JSON), e.g. runs/plan.json")
+    p.add_argument("--trusted-key", default="", metavar="FILE",
+                   help="Ed25519 public key (PEM): plan only with an artifact signed by this key")
+    p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("bound", help="proven lower bound on peak AoI per sensor layout (docs/bounds.md)")
     _add_scenario_args(p)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
+import sys
 import threading
 
 from .args import add_config_args, config_from_args, int_list
@@ -19,8 +21,13 @@ def stop_on_signals() -> threading.Event:
 
 
 def cmd_world(args: argparse.Namespace) -> int:
+    from sil.recordings import RecordingError
     from sil.world_process import WorldProcessConfig, run
-    report = run(config_from_args(WorldProcessConfig, args), stop_on_signals())
+    try:
+        report = run(config_from_args(WorldProcessConfig, args), stop_on_signals())
+    except RecordingError as exc:     # disk full, read-only, not a directory: one line, what was saved is kept
+        print(f"lbdsil world: error: {exc}", file=sys.stderr)
+        return 1
     report.pop("trajectory_m", None)   # in --summary; too long for the terminal
     print(json.dumps(report))
     return 0
@@ -36,9 +43,14 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from sil.launch import LaunchConfig, run_launch
     cfg = config_from_args(LaunchConfig, args)
     summary = run_launch(cfg, stop_on_signals())
+    if "error" in summary:
+        print(f"lbdsil launch: error: {summary['error']} (details in {cfg.out}/error.json)", file=sys.stderr)
+        return 1
     keys = ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction", "real_time_factor")
     print(json.dumps({k: summary[k] for k in keys}))
-    print(f"outputs in {cfg.out}: summary.json, trajectories.png, session.tlog, runtime-<sysid>.jsonl")
+    outputs = summary["outputs"]
+    written = [outputs["summary"], outputs["tlog"], outputs["trajectories"], *outputs["decision_logs"]]
+    print(f"outputs in {cfg.out}: " + ", ".join(os.path.basename(p) for p in written if p))
     return 0 if summary.get("peak_aoi_s") is not None else 1
 
 

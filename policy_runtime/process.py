@@ -26,15 +26,18 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
+from planning.plan_file import load_plan
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import Verifier, check_exposure, keep_time, load_key, sign_outgoing, warn_exposure
+from world_model import jit
 from world_model.scenario import ScenarioRef
 
 from .artifact import PolicyArtifact, load_artifact
@@ -47,6 +50,7 @@ from .telemetry import TelemetryDecoder, VehicleState
 
 _OUT_RE = re.compile(r"/uav/(\d+)/mav/out$")
 MAX_CLOCK_SAMPLE_BYTES = 4096
+HEARTBEAT_PERIOD_MS = 1000
 
 
 @dataclass(frozen=True)
@@ -63,6 +67,9 @@ class RuntimeProcessConfig:
     """The scenario the vehicle flies: TOML file and overrides (no file = the artifact's own)."""
     allow_scenario_change: bool = False
     """Fly a scenario other than the artifact's (the observation layout must still match)."""
+    trusted_key: str = field(default="", metadata={"metavar": "FILE"})
+    """Ed25519 public key (PEM): fly the artifact only if it is signed by this key ('' = no
+    signature needed)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     """Estimator, stale-telemetry hold and backend."""
     log: str = ""
@@ -80,15 +87,37 @@ class RuntimeProcessConfig:
     """Stay up after the world's clock reaches the end of the episode (for restarts)."""
     max_wall_s: float = 0.0
     """Stop after this much wall time (0 = no limit)."""
+    orphan_timeout_s: float = 60.0
+    """Exit when nothing came from the world (telemetry or clock) for this many wall seconds: the
+    session is gone (0 = wait forever; never with keep_running, which waits for the next episode)."""
     mavlink_key: str = ""
     """MAVLink2 signing key file (32 raw bytes or 64 hex digits, mode 0600): the runtime signs its
     commands and accepts only telemetry signed with it ('' = no signing)."""
     insecure: bool = False
     """Allow unsigned MAVLink (no --mavlink-key) on a non-loopback endpoint (still warned about)."""
+    plan: str = field(default="", metadata={"metavar": "FILE"})
+    """Fleet policy: the mission's tour, planned off the vehicle by `lbdsil plan` (refused unless it
+    was planned for this scenario and the policy's target settings); '' = plan it at start (seconds
+    with numba)."""
+    jit: str = field(default="auto", metadata={"choices": ("auto", "python", "numba"), "metavar": "{auto,python,numba}"})
+    """How the world model's loops run (world_model.jit): "python" (numba is never imported: about
+    100 MB less memory, decisions up to a millisecond slower), "numba" (compiled, as in the
+    simulator) or "auto" (python, unless the runtime plans at start: heuristic:cycle, or a fleet
+    policy without `plan`)."""
+
+    def plans_at_start(self) -> bool:
+        """Whether the runtime computes a plan before it flies (heuristic:cycle; a fleet policy without `plan`)."""
+        return self.policy.startswith("heuristic:") or (not self.plan and is_fleet_artifact(self.policy))
+
+    def jit_mode(self) -> str:
+        """The mode `jit` selects: "auto" compiles only when the runtime plans at start (and numba is there)."""
+        if self.jit != "auto":
+            return self.jit
+        return "numba" if self.plans_at_start() and jit.numba_installed() else "python"
 
     def endpoints(self) -> tuple[str, ...]:
         """Where the runtime's MAVLink travels: the UDP address, or the Zenoh endpoints."""
-        return (self.mavlink,) if self.mavlink else self.link.listen + self.link.connect
+        return (self.mavlink,) if self.mavlink else self.link.endpoints()   # the --zenoh-config file's too
 
     def validate(self) -> "RuntimeProcessConfig":
         if not 1 <= self.sysid <= 64:
@@ -102,11 +131,27 @@ class RuntimeProcessConfig:
         for name in ("link_timeout_s", "command_retry_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
+        if not (math.isfinite(self.orphan_timeout_s) and self.orphan_timeout_s >= 0):
+            raise ValueError(f"orphan_timeout_s = {self.orphan_timeout_s}: must be a finite number of seconds >= 0")
         if not 0 <= self.resume_fraction <= 1:
             raise ValueError(f"resume_fraction = {self.resume_fraction}: must lie in [0, 1]")
         check_exposure(self.endpoints(), self.mavlink_key, self.insecure)
         if self.mavlink_key:
             load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not in flight
+        if self.trusted_key:
+            if self.policy.startswith("heuristic:"):
+                raise ValueError(f"trusted_key = {self.trusted_key!r}: policy {self.policy} is no artifact to verify")
+            from .artifact_signing import load_public_key
+            load_public_key(self.trusted_key)
+        if self.plan:
+            if not is_fleet_artifact(self.policy):
+                raise ValueError(f"plan = {self.plan!r}: only a fleet policy flies a plan file, not {self.policy}")
+            if not Path(self.plan).is_file():
+                raise ValueError(f"plan = {self.plan!r}: file not found")
+        if self.jit not in ("auto", *jit.MODES):
+            raise ValueError(f"jit = {self.jit!r}: choose auto, {' or '.join(jit.MODES)}")
+        if self.jit == "numba" and not jit.numba_installed():
+            raise ValueError("jit = 'numba': numba is not installed (pip install \"lbdsil[jit]\")")
         return self
 
 
@@ -199,26 +244,30 @@ class Pilot:
         elif is_fleet_artifact(cfg.policy):           # the fleet policy flies any scenario in its ranges
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} is a fleet policy: give the mission with --scenario")
-            fleet = load_fleet_artifact(cfg.policy, sc)
+            fleet = load_fleet_artifact(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
             self.artifact, self.sc = fleet, sc
-            self.rt = FleetRuntime(fleet, sc, cfg.sysid - 1, cfg.runtime)
+            tour = load_plan(cfg.plan, sc, fleet.targets) if cfg.plan else None     # checked against the mission
+            self.rt = FleetRuntime(fleet, sc, cfg.sysid - 1, cfg.runtime, tour=tour)
         else:
-            flat = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change)
+            flat = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change,
+                                 trusted_key=cfg.trusted_key or None)
             self.artifact, self.sc = flat, flat.scenario
             self.rt = PolicyRuntime(flat, cfg.sysid - 1, cfg.runtime)
         self.rt.warm_up()          # before we announce ourselves to the world's start gate
         self.m = dialect.load()
-        self.mav = self.m.MAVLink(None, srcSystem=COMPANION_SYSID_BASE, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
+        # a system id of its own per companion (190 + the vehicle's), so a ground station tells them apart
+        self.mav = self.m.MAVLink(None, srcSystem=COMPANION_SYSID_BASE + cfg.sysid,
+                                  srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
         verifier = None
         if cfg.mavlink_key:
             key = load_key(cfg.mavlink_key)
-            # link id = the vehicle's sysid: every runtime has the same companion sysid, so this
-            # keeps their signed streams apart
+            # link id = the vehicle's sysid: each runtime's signed stream is its own
             sign_outgoing(self.mav, key, link_id=cfg.sysid)
             verifier = Verifier(key)
         self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
-        self.counters = {"frames_in": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0, "resets": 0,
+        self.counters = {"frames_in": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0, "heartbeats_sent": 0,
+                         "resets": 0,
                          "failsafes": 0, "resumes": 0, "link_losses": 0,
                          "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "bad_clock": 0}
         self.latency_us: list[float] = []
@@ -229,6 +278,7 @@ class Pilot:
                                              command_retry_s=cfg.command_retry_s,
                                              resume_fraction=cfg.resume_fraction))
         self.ended = False
+        self.orphaned = False                # the loop gave up on a world that went away
         self.wait_s = cfg.teammate_wait_s
         self._forget()
 
@@ -247,6 +297,7 @@ class Pilot:
         self.mission.reset()
         self.tick_slot = -1
         self.tick_wall = 0.0
+        self.heartbeat_ms, self.heartbeat_wall = -1, -math.inf    # vehicle time and wall time of our last heartbeat
 
     def restart(self, why: str) -> None:
         self.counters["resets"] += 1
@@ -339,9 +390,24 @@ class Pilot:
         keep_time(self.mav)
         self.tx.send(msg.pack(self.mav))
 
+    def _heartbeat(self, now: float) -> None:
+        """A companion heartbeat once per second of the vehicle's time (or of wall time while the
+        vehicle's time stands still): the autopilot's companion-loss failsafe watches for it."""
+        t_ms = self.v.last_time_ms
+        if self.v.last_heartbeat_s is None:
+            return                                  # no vehicle yet: nobody to tell
+        if t_ms - self.heartbeat_ms >= HEARTBEAT_PERIOD_MS or t_ms < self.heartbeat_ms \
+                or now - self.heartbeat_wall >= HEARTBEAT_PERIOD_MS / 1000:
+            m = self.m
+            self._send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                   m.MAV_STATE_ACTIVE, 3))
+            self.heartbeat_ms, self.heartbeat_wall = t_ms, now
+            self.counters["heartbeats_sent"] += 1
+
     def step(self) -> None:
-        """Time-driven part: link supervision and the startup / failsafe sequence."""
+        """Time-driven part: link supervision, our heartbeat, the startup / failsafe sequence."""
         now = time.monotonic()
+        self._heartbeat(now)
         cmd, event = self.mission.step(self.v, now)
         if event == Event.LINK_LOST:
             self.counters["link_losses"] += 1
@@ -394,12 +460,13 @@ class Pilot:
         lat = np.array(self.latency_us) if self.latency_us else np.zeros(1)
         bf = self.v.battery_fraction
         return {"sysid": self.cfg.sysid, "phase": self.phase.value, "signing": bool(self.cfg.mavlink_key),
+                "orphaned": self.orphaned,
                 "mode": self.v.mode, "slot": self.v.decided_slot,
                 "battery_fraction": None if math.isnan(bf) else round(bf, 4),
                 "decision_latency_us": {"p50": round(float(np.percentile(lat, 50)), 1),
                                         "p99": round(float(np.percentile(lat, 99)), 1), "samples": len(self.latency_us)},
                 **self.counters, "inbox": self.tx.inbox_counters() if self.tx is not None else {},
-                "runtime": self.rt.status()}
+                "runtime": self.rt.status(), "jit": jit.current_mode(), "numba_loaded": jit.numba_loaded()}
 
     def close(self) -> None:
         if self.log:
@@ -409,6 +476,10 @@ class Pilot:
 def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
     """Fly until the episode ends (world clock), `stop` is set or max_wall_s passes; returns the status."""
     cfg.validate()
+    jit.use(cfg.jit_mode())       # process-wide, before the first kernel runs (the runtime's warm-up)
+    if cfg.jit == "auto" and cfg.plans_at_start() and not jit.numba_installed():
+        print(f"lbdsil runtime {cfg.sysid}: numba is not installed: planning at start runs as plain Python "
+              "(minutes for a fleet tour); plan off the vehicle (lbdsil plan) and pass --plan", file=sys.stderr)
     stop = stop or threading.Event()
     started = time.monotonic()
     warn_exposure(f"lbdsil runtime {cfg.sysid}", cfg.endpoints(), cfg.mavlink_key)
@@ -428,11 +499,20 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
 
 def _loop(cfg: RuntimeProcessConfig, pilot: Pilot, transport, stop: threading.Event, started: float) -> dict:
     last_status = 0.0
+    heard = time.monotonic()
+    orphan_s = 0.0 if cfg.keep_running else cfg.orphan_timeout_s
     try:
         while not stop.is_set() and not (not cfg.keep_running and pilot.ended):
             if cfg.max_wall_s and time.monotonic() - started > cfg.max_wall_s:
                 break
+            if orphan_s and time.monotonic() - heard > orphan_s:
+                pilot.orphaned = True
+                pilot.note(f"nothing from the world for {orphan_s:g} s: session gone, exiting")
+                print(f"lbdsil runtime {cfg.sysid}: nothing from the world for {orphan_s:g} s: exiting", file=sys.stderr)
+                break
             events = transport.receive()
+            if events:
+                heard = time.monotonic()
             for kind, item in events:
                 if kind == "tick":
                     pilot.handle_tick(item)

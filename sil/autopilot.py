@@ -1,9 +1,9 @@
-"""Emulated multicopter autopilots: arming, modes, guided targets, geofence, battery failsafe.
+"""Emulated multicopter autopilots: arming, modes, guided targets, geofence, battery and companion failsafes.
 
 Pure logic, no MAVLink and no clock: the world process feeds commands in, calls `move` for each
 sub-step of simulated time and `after_slot` after each physics slot, and turns the results into
-MAVLink. Mode numbers follow ArduCopter (STABILIZE 0, GUIDED 4, LOITER 5, RTL 6, LAND 9) so that
-ground stations and SDKs that know ArduPilot name them correctly.
+MAVLink. Mode numbers follow ArduCopter (STABILIZE 0, AUTO 3, GUIDED 4, LOITER 5, RTL 6, LAND 9,
+POSHOLD 16, BRAKE 17) so that ground stations and SDKs that know ArduPilot name them correctly.
 
 Motion: horizontal flight toward the target at the scenario speed v, vertical at a climb rate;
 a vehicle arrives exactly on its target (no overshoot), which makes a lockstep session with one
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from wire.ardupilot import Landed, Mode
+from wire.ardupilot import HOLD_MODES, Landed, Mode
 from world_model.dynamics import WorldModel
 
 
@@ -28,6 +28,10 @@ class AutopilotConfig:
     """Vertical speed for takeoff and landing."""
     failsafe_fraction: float = field(default=0.15, metadata={"flag": "--failsafe"})
     """Battery failsafe: below this fraction of capacity an airborne vehicle switches to RTL."""
+    companion_timeout_s: float = 5.0
+    """Companion-loss failsafe (param FS_COMP_TIMEOUT; ArduPilot's GCS failsafe, for the runtime): a vehicle in
+    GUIDED whose companion computer was heard once and then sent neither a heartbeat nor a command for this
+    many simulated seconds switches to RTL. 0 = off."""
     rtl_margin_m: float = 20.0
     """RTL target lies this far inside the charging-area boundary."""
     altitude_tolerance_m: float = 0.5
@@ -38,9 +42,27 @@ class AutopilotConfig:
             raise ValueError(f"climb_rate_mps = {self.climb_rate_mps}: must be > 0")
         if not 0 <= self.failsafe_fraction < 1:
             raise ValueError(f"failsafe_fraction = {self.failsafe_fraction}: must lie in [0, 1)")
+        if not (math.isfinite(self.companion_timeout_s) and self.companion_timeout_s >= 0):
+            raise ValueError(f"companion_timeout_s = {self.companion_timeout_s}: must be finite and >= 0 s (0 = off)")
         if self.rtl_margin_m < 0 or self.altitude_tolerance_m <= 0:
             raise ValueError("rtl_margin_m >= 0 and altitude_tolerance_m > 0 are required")
         return self
+
+
+YAW_SLEW_DPS = 60.0
+"""How fast the emulated multicopter turns toward a commanded heading (ArduCopter's ATC_SLEW_YAW: 60 deg/s)."""
+VELOCITY_TIMEOUT_S = 3.0
+"""A guided velocity target is flown this long, then the vehicle stops (ArduCopter's GUID_TIMEOUT)."""
+MAX_SPEED_MPS = 20.0
+"""Fastest horizontal speed DO_CHANGE_SPEED may ask for (ArduCopter's WPNAV_SPEED upper bound)."""
+MIN_VELOCITY_ALT_M = 1.0
+"""Under velocity control the vehicle does not descend below this height (it never lands by a velocity)."""
+ARDUCOPTER_MODES = {1: "ACRO", 2: "ALT_HOLD", 7: "CIRCLE", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE",
+                    18: "THROW", 19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL", 22: "FLOWHOLD", 23: "FOLLOW",
+                    24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL", 28: "TURTLE"}
+"""ArduCopter modes the emulation does not fly (named in the refusal)."""
+NO_ARMING_MODES = (Mode.AUTO, Mode.RTL, Mode.LAND, Mode.BRAKE)
+"""Modes ArduCopter refuses to arm in (Mode::allows_arming)."""
 
 
 @dataclass
@@ -48,17 +70,30 @@ class Vehicle:
     index: int
     armed: bool = False
     mode: Mode = Mode.STABILIZE
-    alt_m: float = 0.0                       # height above ground, up positive
+    alt_m: float = 0.0                       # height above ground (= above home: flat terrain), up positive
     target_xy: np.ndarray | None = None      # horizontal target (x east, y north), metres
     target_alt_m: float | None = None
-    failsafe: bool = False
+    failsafe: bool = False                   # battery failsafe active
+    companion_lost: bool = False             # companion failsafe active (cleared when the companion is heard)
+    companion_rtl: bool = False              # the current RTL is the companion failsafe's (cleared by the next mode change)
     dead: bool = False
     speed_mps: float = 0.0                   # horizontal speed in the last sub-step
     climb_mps: float = 0.0                   # vertical speed in the last sub-step (up positive)
+    vel_en_mps: tuple[float, float] = (0.0, 0.0)   # horizontal velocity (east, north) in the last sub-step
+    heading_deg: float = 0.0                 # where the nose points: 0 north, 90 east
+    yaw_rate_dps: float = 0.0                # turn rate in the last sub-step (clockwise positive)
+    yaw_target_deg: float | None = None      # commanded heading (None: face the direction of travel)
+    yaw_rate_cmd_dps: float | None = None    # commanded turn rate (SET_POSITION_TARGET_* yaw_rate)
+    climb_first: bool = False                # takeoff / RTL: reach the target altitude before moving sideways
+    speed_limit_mps: float | None = None     # DO_CHANGE_SPEED (None: the scenario speed v); reset by a mode change
+    climb_limit_mps: float | None = None     # DO_CHANGE_SPEED climb / descent rate (None: AutopilotConfig's)
+    velocity_cmd: tuple[float, float, float] | None = None   # guided velocity target (east, north, up), m/s
+    velocity_left_s: float = 0.0             # ... flown for this much longer
+    paused: tuple[np.ndarray | None, float | None] | None = None   # DO_PAUSE_CONTINUE: the target to resume
 
     @property
     def landed(self) -> Landed:
-        if self.armed and self.target_alt_m is not None and self.target_alt_m > self.alt_m:
+        if self.armed and self.climb_first and self.mode == Mode.GUIDED:
             return Landed.TAKEOFF
         if self.alt_m <= 0.0:
             return Landed.ON_GROUND
@@ -66,11 +101,23 @@ class Vehicle:
             return Landed.LANDING
         return Landed.IN_AIR
 
+    @property
+    def in_failsafe(self) -> bool:
+        """A failsafe put the vehicle where it is: HEARTBEAT says MAV_STATE_CRITICAL (as ArduPilot does)."""
+        return self.failsafe or self.companion_rtl
+
 
 @dataclass(frozen=True)
 class Result:
     ok: bool
     reason: str = ""
+
+
+def mode_name(mode: int) -> str:
+    try:
+        return Mode(mode).name
+    except ValueError:
+        return ARDUCOPTER_MODES.get(mode, str(mode))
 
 
 @dataclass
@@ -84,6 +131,8 @@ class Fleet:
         self.cfg.validate()
         self.vehicles = [Vehicle(i) for i in range(self.model.n_uav)]
         self.mission_alt_m = self.model.scenario.uav.altitude_m
+        # ArduPilot's altitude fence (FENCE_ALT_MAX, default 100 m), never below 1.5 x the mission altitude
+        self.alt_max_m = max(100.0, 1.5 * self.mission_alt_m)
         uav = self.model.scenario.uav
         self._energy = np.full(self.model.n_uav, uav.capacity_j * uav.initial_energy_fraction)
 
@@ -101,74 +150,183 @@ class Fleet:
         if not arm:
             if v.alt_m > 0.0:
                 return Result(False, "cannot disarm in the air")
-            v.armed = False
+            v.armed, v.climb_first, v.velocity_cmd = False, False, None
             return Result(True)
+        if v.armed:
+            return Result(True)
+        if v.mode in NO_ARMING_MODES:
+            return Result(False, f"arming not allowed in {v.mode.name}")
+        if self._low_battery(i):
+            return Result(False, "pre-arm: battery below the failsafe level")
         v.armed = True
         v.target_xy = np.array(pos_xy, dtype=np.float64)
         return Result(True)
 
     def set_mode(self, i: int, mode: int, pos_xy: np.ndarray) -> Result:
+        """ArduCopter's mode change: the same mode again changes nothing; a hold mode (LOITER, POSHOLD,
+        BRAKE) and GUIDED stop where the vehicle is."""
         v = self.vehicles[i]
         try:
             mode = Mode(mode)
         except ValueError:
-            return Result(False, f"unknown mode {mode}")
+            name = ARDUCOPTER_MODES.get(mode)
+            return Result(False, f"mode {mode} ({name}) is not emulated" if name else f"unknown mode {mode}")
         if v.dead:
             return Result(False, "vehicle is out of energy")
+        if mode == v.mode:
+            return Result(True)
         if mode == Mode.RTL:
             return self.rtl(i, pos_xy)
-        if mode == Mode.LAND:
-            v.mode, v.target_alt_m = Mode.LAND, 0.0
-            v.target_xy = np.array(pos_xy, dtype=np.float64)
-            return Result(True)
+        if mode == Mode.AUTO:     # items 3-4: AUTO flies the uploaded mission once the mission protocol exists
+            return Result(False, "AUTO: no mission (mission upload not emulated)")
+        if mode == Mode.STABILIZE and v.alt_m > 0.0:
+            return Result(False, "STABILIZE in flight: no RC is emulated")
         if v.failsafe and mode == Mode.GUIDED and self._low_battery(i):
             return Result(False, "battery failsafe active")
-        v.mode = mode
-        if mode in (Mode.LOITER, Mode.GUIDED) and v.target_xy is None:
+        self._enter(v, mode)
+        if mode == Mode.LAND:
+            v.target_alt_m = 0.0
             v.target_xy = np.array(pos_xy, dtype=np.float64)
+            return Result(True)
+        if mode in (Mode.GUIDED, *HOLD_MODES):
+            self._hold_here(v, pos_xy)
         if mode == Mode.GUIDED:
             v.failsafe = False
         return Result(True)
 
+    def _enter(self, v: Vehicle, mode: Mode) -> None:
+        """A new mode: what the previous one was doing ends (ArduCopter re-initialises its controllers)."""
+        v.mode = mode
+        v.climb_first, v.velocity_cmd, v.paused, v.companion_rtl = False, None, None, False
+        v.yaw_target_deg = v.yaw_rate_cmd_dps = v.speed_limit_mps = v.climb_limit_mps = None
+
+    @staticmethod
+    def _hold_here(v: Vehicle, pos_xy: np.ndarray) -> None:
+        v.target_xy = np.array(pos_xy, dtype=np.float64)
+        if v.alt_m > 0.0:
+            v.target_alt_m = v.alt_m
+
     def takeoff(self, i: int, alt_m: float, pos_xy: np.ndarray) -> Result:
         v = self.vehicles[i]
+        if alt_m > self.alt_max_m:
+            return Result(False, f"takeoff: {alt_m:.4g} m above FENCE_ALT_MAX {self.alt_max_m:.0f}")
+        if not (math.isfinite(alt_m) and alt_m > 0):
+            return Result(False, f"bad takeoff altitude {alt_m}")
         if not v.armed:
             return Result(False, "not armed")
         if v.mode != Mode.GUIDED:
             return Result(False, "takeoff needs GUIDED mode")
-        if not (math.isfinite(alt_m) and alt_m > 0):
-            return Result(False, f"bad takeoff altitude {alt_m}")
+        if v.alt_m > 0.0 and not v.climb_first:
+            return Result(False, "takeoff: already flying")
         v.target_alt_m = float(alt_m)
         v.target_xy = np.array(pos_xy, dtype=np.float64)
+        v.climb_first = True
         return Result(True)
 
-    def goto(self, i: int, target_xy: np.ndarray, alt_m: float | None = None) -> Result:
-        """Guided position target; a target outside the flight area is refused (geofence)."""
-        v = self.vehicles[i]
+    def _check_target(self, v: Vehicle, alt_m: float | None) -> Result | None:
         if v.dead:
             return Result(False, "vehicle is out of energy")
         if v.mode != Mode.GUIDED:
-            return Result(False, f"position targets need GUIDED mode (mode is {v.mode.name})")
+            return Result(False, f"targets need GUIDED mode (mode is {v.mode.name})")
         if not v.armed or (v.alt_m <= 0.0 and (v.target_alt_m or 0.0) <= 0.0):
             return Result(False, "not flying")
+        if alt_m is not None and not (math.isfinite(alt_m) and alt_m > 0.0):
+            return Result(False, f"target altitude {alt_m:.4g} m: must be above the ground")
+        if alt_m is not None and alt_m > self.alt_max_m:
+            return Result(False, f"geofence: target {alt_m:.4g} m above FENCE_ALT_MAX {self.alt_max_m:.0f}")
+        return None
+
+    def goto(self, i: int, target_xy: np.ndarray, alt_m: float | None = None, yaw_deg: float | None = None) -> Result:
+        """Guided position target (x east, y north; height above home, None = keep the altitude target);
+        a target outside the flight area or above FENCE_ALT_MAX is refused (geofence). `yaw_deg`: hold
+        that heading (None: face the direction of travel)."""
+        v = self.vehicles[i]
+        refused = self._check_target(v, alt_m)
+        if refused is not None:
+            return refused
         xy = np.asarray(target_xy, dtype=np.float64)
         if xy.shape != (2,) or not np.all(np.isfinite(xy)):
             return Result(False, "target is not a finite position")
-        sc = self.model.scenario
-        if np.hypot(*(xy - self.model.center_m)) > sc.area.radius_m:
+        if not self.inside(xy):
             return Result(False, "geofence: target outside the flight area")
         v.target_xy = xy
-        if alt_m is not None and math.isfinite(alt_m) and alt_m > 0:
+        if alt_m is not None:
             v.target_alt_m = float(alt_m)
+        v.velocity_cmd, v.paused = None, None
+        v.yaw_target_deg = None if yaw_deg is None or not math.isfinite(yaw_deg) else float(yaw_deg) % 360.0
+        v.yaw_rate_cmd_dps = None
         return Result(True)
+
+    def velocity(self, i: int, vel_enu_mps: tuple[float, float, float], yaw_deg: float | None = None,
+                 yaw_rate_dps: float | None = None) -> Result:
+        """Guided velocity target (east, north, up m/s), flown for VELOCITY_TIMEOUT_S unless renewed; the
+        vehicle stops at the edge of the flight area and below FENCE_ALT_MAX."""
+        v = self.vehicles[i]
+        refused = self._check_target(v, None)
+        if refused is not None:
+            return refused
+        if not all(math.isfinite(c) for c in vel_enu_mps):
+            return Result(False, "velocity target is not finite")
+        v.velocity_cmd, v.velocity_left_s, v.paused = tuple(float(c) for c in vel_enu_mps), VELOCITY_TIMEOUT_S, None
+        v.climb_first = False
+        v.yaw_target_deg = None if yaw_deg is None or not math.isfinite(yaw_deg) else float(yaw_deg) % 360.0
+        v.yaw_rate_cmd_dps = yaw_rate_dps if yaw_rate_dps is not None and math.isfinite(yaw_rate_dps) else None
+        return Result(True)
+
+    def set_yaw(self, i: int, heading_deg: float | None, rate_dps: float | None = None) -> Result:
+        """CONDITION_YAW / a position target's yaw: turn to `heading_deg` (or at `rate_dps`) in GUIDED."""
+        v = self.vehicles[i]
+        if v.mode != Mode.GUIDED or v.alt_m <= 0.0:
+            return Result(False, "yaw: needs GUIDED mode in flight")
+        v.yaw_target_deg = None if heading_deg is None else float(heading_deg) % 360.0
+        v.yaw_rate_cmd_dps = rate_dps
+        return Result(True)
+
+    def set_speed(self, i: int, kind: int, speed_mps: float) -> Result:
+        """DO_CHANGE_SPEED: `kind` 0/1 horizontal (air = ground speed: no wind), 2 climb, 3 descent;
+        -1 leaves it, -2 restores the default. Lasts until the next mode change, as in ArduCopter."""
+        v = self.vehicles[i]
+        if v.dead:
+            return Result(False, "vehicle is out of energy")
+        if not math.isfinite(speed_mps) or kind not in (0, 1, 2, 3):
+            return Result(False, f"change speed: bad speed type {kind} or speed {speed_mps}")
+        if speed_mps == -1.0:
+            return Result(True)
+        value = None if speed_mps == -2.0 else speed_mps
+        if value is not None and not 0.0 < value <= MAX_SPEED_MPS:
+            return Result(False, f"change speed: {speed_mps:.4g} m/s outside (0, {MAX_SPEED_MPS:.0f}]")
+        if kind in (0, 1):
+            v.speed_limit_mps = value
+        else:
+            v.climb_limit_mps = value
+        return Result(True)
+
+    def pause(self, i: int, pause: bool, pos_xy: np.ndarray) -> Result:
+        """DO_PAUSE_CONTINUE in GUIDED: stop where it is / fly on to the target it had."""
+        v = self.vehicles[i]
+        if v.mode != Mode.GUIDED or v.alt_m <= 0.0:
+            return Result(False, "pause/continue: needs GUIDED mode in flight")
+        if pause and v.paused is None:
+            v.paused = (v.target_xy, v.target_alt_m)
+            v.velocity_cmd = None
+            self._hold_here(v, pos_xy)
+        elif not pause and v.paused is not None:
+            (v.target_xy, v.target_alt_m), v.paused = v.paused, None
+        return Result(True)
+
+    def inside(self, xy: np.ndarray) -> bool:
+        return bool(np.hypot(*(np.asarray(xy, dtype=np.float64) - self.model.center_m)) <= self.model.scenario.area.radius_m)
 
     def rtl(self, i: int, pos_xy: np.ndarray) -> Result:
         v = self.vehicles[i]
         if v.dead:
             return Result(False, "vehicle is out of energy")
-        v.mode = Mode.RTL
+        if v.mode != Mode.RTL:
+            self._enter(v, Mode.RTL)
         v.target_xy = self.rtl_point(pos_xy)
         v.target_alt_m = self.mission_alt_m
+        # like ArduCopter's RTL_ALT: climb to the return altitude before flying home
+        v.climb_first = v.alt_m < self.mission_alt_m - self.cfg.altitude_tolerance_m
         return Result(True)
 
     def rtl_point(self, pos_xy: np.ndarray) -> np.ndarray:
@@ -190,29 +348,82 @@ class Fleet:
         out = np.array(pos_xy, dtype=np.float64)
         for v in self.vehicles:
             v.speed_mps = v.climb_mps = 0.0
+            v.vel_en_mps = (0.0, 0.0)
+            start = out[v.index].copy()
             if v.dead or not v.armed:
+                v.yaw_rate_dps = 0.0
+                continue
+            climb_rate = v.climb_limit_mps or self.cfg.climb_rate_mps
+            if v.velocity_cmd is not None:
+                self._fly_velocity(v, out, dt_s, v.speed_limit_mps or v_max, climb_rate)
+                self._turn(v, out[v.index] - start, dt_s)
                 continue
             if v.target_alt_m is not None:
                 dz = v.target_alt_m - v.alt_m
-                step = min(abs(dz), self.cfg.climb_rate_mps * dt_s)
+                step = min(abs(dz), climb_rate * dt_s)
                 v.alt_m = v.target_alt_m if step == abs(dz) else v.alt_m + math.copysign(step, dz)
                 v.climb_mps = math.copysign(step / dt_s, dz) if step else 0.0
+                if v.alt_m == v.target_alt_m:
+                    v.climb_first = False
                 if v.alt_m <= 0.0 and v.mode == Mode.LAND:
                     v.alt_m, v.armed, v.target_alt_m = 0.0, False, None
-            if v.alt_m <= 0.0 or v.target_xy is None or v.landed == Landed.TAKEOFF:
+            if v.alt_m <= 0.0 or v.target_xy is None or v.climb_first:
+                self._turn(v, np.zeros(2), dt_s)
                 continue
             d = v.target_xy - out[v.index]
             dist = float(np.hypot(*d))
-            reach = v_max * dt_s
+            speed = v.speed_limit_mps or v_max
+            reach = speed * dt_s
             if dist <= reach * (1.0 + 1e-9):
                 # arrive exactly on the target (lockstep parity with the env); a last piece that
                 # differs from a full step only by rounding counts as flown at full speed
                 out[v.index] = v.target_xy
-                v.speed_mps = v_max if dist >= reach * (1.0 - 1e-9) else dist / dt_s
+                v.speed_mps = speed if dist >= reach * (1.0 - 1e-9) else dist / dt_s
             else:
                 out[v.index] = out[v.index] + d / dist * reach
-                v.speed_mps = v_max
+                v.speed_mps = speed
+            moved = out[v.index] - start
+            v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
+            self._turn(v, moved, dt_s)
         return out
+
+    def _fly_velocity(self, v: Vehicle, out: np.ndarray, dt_s: float, speed_max: float, climb_rate: float) -> None:
+        assert v.velocity_cmd is not None
+        ve, vn, vu = v.velocity_cmd
+        horizontal = math.hypot(ve, vn)
+        if horizontal > speed_max:
+            ve, vn = ve * speed_max / horizontal, vn * speed_max / horizontal
+        p = out[v.index] + np.array([ve, vn]) * dt_s
+        if not self.inside(p):        # the fence stops it at the edge of the flight area
+            p = out[v.index]
+        moved = p - out[v.index]
+        out[v.index] = p
+        v.speed_mps = float(np.hypot(*moved)) / dt_s
+        v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
+        floor_m = min(v.alt_m, MIN_VELOCITY_ALT_M)          # (one still below the floor does not jump up)
+        alt = min(max(v.alt_m + max(-climb_rate, min(climb_rate, vu)) * dt_s, floor_m), max(self.alt_max_m, v.alt_m))
+        v.climb_mps = (alt - v.alt_m) / dt_s
+        v.alt_m = v.target_alt_m = alt
+        v.velocity_left_s -= dt_s
+        if v.velocity_left_s <= 1e-9:     # no new velocity in time: stop and hold, as ArduCopter does
+            v.velocity_cmd = None
+            v.target_xy = out[v.index].copy()
+
+    @staticmethod
+    def _turn(v: Vehicle, moved_en_m: np.ndarray, dt_s: float) -> None:
+        """Heading: a commanded rate, else toward the commanded heading, else the direction of travel."""
+        before = v.heading_deg
+        if v.yaw_rate_cmd_dps is not None:
+            v.heading_deg = (v.heading_deg + max(-YAW_SLEW_DPS, min(YAW_SLEW_DPS, v.yaw_rate_cmd_dps)) * dt_s) % 360.0
+        else:
+            want = v.yaw_target_deg
+            if want is None and float(np.hypot(*moved_en_m)) > 1e-6:
+                want = math.degrees(math.atan2(moved_en_m[0], moved_en_m[1])) % 360.0
+            if want is not None:
+                diff = (want - v.heading_deg + 180.0) % 360.0 - 180.0
+                step = max(-YAW_SLEW_DPS * dt_s, min(YAW_SLEW_DPS * dt_s, diff))
+                v.heading_deg = (v.heading_deg + step) % 360.0
+        v.yaw_rate_dps = ((v.heading_deg - before + 180.0) % 360.0 - 180.0) / dt_s
 
     def at_altitude(self) -> np.ndarray:
         """(U,) bool: airborne at the mission altitude (these take part in the physics slot)."""
@@ -224,16 +435,38 @@ class Fleet:
         e = self._energy[i] if energy_j is None else energy_j
         return e < self.cfg.failsafe_fraction * self.model.scenario.uav.capacity_j
 
-    def after_slot(self, pos_xy: np.ndarray, energy_j: np.ndarray, alive: np.ndarray) -> list[tuple[int, str]]:
-        """Apply the battery failsafe and deaths after a physics slot; returns (vehicle, text) events."""
+    def low_battery(self, i: int) -> bool:
+        """Below the battery failsafe level (the last slot's energy)."""
+        return self._low_battery(i)
+
+    def companion_heard(self, i: int) -> None:
+        """The companion computer spoke (heartbeat or command): the companion failsafe re-arms."""
+        self.vehicles[i].companion_lost = False
+
+    def after_slot(self, pos_xy: np.ndarray, energy_j: np.ndarray, alive: np.ndarray,
+                   now_s: float = 0.0, companion_s: list[float | None] | None = None) -> list[tuple[int, str]]:
+        """Apply deaths and the failsafes after a physics slot; returns (vehicle, text) events.
+        `companion_s`: simulated time each vehicle last heard its companion (None = never)."""
         self._energy = np.asarray(energy_j, dtype=np.float64)
         events = []
+        timeout_s = self.cfg.companion_timeout_s
         for v in self.vehicles:
             if v.dead:
                 continue
             if not alive[v.index]:
                 v.dead, v.armed, v.mode, v.speed_mps = True, False, Mode.STABILIZE, 0.0
                 events.append((v.index, "battery exhausted: vehicle down"))
+                continue
+            heard_s = companion_s[v.index] if companion_s is not None else None
+            # like ArduPilot's GCS failsafe: armed only once the companion was heard, so a vehicle that
+            # a ground station flies without a companion is left alone
+            if timeout_s and heard_s is not None and v.mode == Mode.GUIDED and v.alt_m > 0.0 \
+                    and not v.companion_lost and now_s - heard_s > timeout_s:
+                v.companion_lost = True
+                self.rtl(v.index, pos_xy[v.index])
+                v.companion_rtl = True         # until the next mode change: HEARTBEAT says CRITICAL
+                events.append((v.index, f"companion failsafe: companion silent for {now_s - heard_s:.0f} s: "
+                                                "RTL to the charging area"))
                 continue
             if v.alt_m > 0.0 and not v.failsafe and v.mode not in (Mode.RTL, Mode.LAND) and self._low_battery(v.index):
                 v.failsafe = True

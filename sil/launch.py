@@ -33,10 +33,12 @@ from policy_runtime.runtime import RuntimeConfig
 from wire.addresses import parse_clock, parse_udp
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from wire.signing import create_key_file, load_key
+from wire.supervision import PARENT_PID_ENV
 from world_model.metrics import EPISODE_KEYS
 from world_model.scenario import ScenarioRef, check_number, to_plain_dict
 
 from .autopilot import AutopilotConfig
+from .recordings import write_json_atomic
 from .world import WorldConfig
 from .world_process import WorldProcessConfig
 
@@ -91,6 +93,15 @@ class LaunchConfig:
     a new random key per session, written to <out>/session.key (mode 0600). The world and every
     runtime sign what they send and accept only signed frames."""
 
+    zenoh_config: str = field(default="", metadata={"metavar": "FILE.json5"})
+    """A zenoh JSON5 config (deploy/zenoh/) under every process of the session and the launcher's own
+    view; "{role}" in the path becomes world, uav<k> or observer (per-role certificates). The session
+    endpoint, peer mode and scouting off are applied on top (leave endpoints out of the file).
+    Per-role access control is enforced by a router: deploy/README.md, section 5."""
+    trusted_key: str = field(default="", metadata={"metavar": "FILE"})
+    """Ed25519 public key (PEM): every runtime flies the artifact only if it is signed by this key
+    ('' = no signature needed)."""
+
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
         if self.gcs:
@@ -104,10 +115,14 @@ class LaunchConfig:
         if not self.policy.startswith("heuristic:"):
             # verified here (member digests, and that it fits the mission), not first in every runtime
             mission = self.scenario.load()
+            trusted = self.trusted_key or None
             if is_fleet_artifact(self.policy):
-                load_fleet_artifact(self.policy, mission)
+                load_fleet_artifact(self.policy, mission, trusted_key=trusted)
             else:
-                load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides))
+                load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides),
+                              trusted_key=trusted)
+        elif self.trusted_key:
+            raise ValueError(f"trusted_key = {self.trusted_key!r}: a {self.policy} session has no artifact to verify")
         for name in ("gps_noise_m", "latency_s", "jitter_s", "duration_s", "start_timeout_s"):
             check_number(name, getattr(self, name), 0, low_open=name == "start_timeout_s")
         check_number("drop_rate", self.drop_rate, 0, 1)
@@ -121,7 +136,17 @@ class LaunchConfig:
         check_number("status_every_s", self.status_every_s, 0)
         if self.mavlink_key:
             load_key(self.mavlink_key)
+        if self.zenoh_config:
+            for role in ("world", "observer", *(f"uav{k}" for k in range(1, self.scenario.load().uav.count + 1))):
+                _link(self, "tcp/127.0.0.1:0", role, listen=role == "world").validate()
         return self
+
+
+def _link(cfg: "LaunchConfig", endpoint: str, role: str, listen: bool = False) -> LinkConfig:
+    """The Zenoh side of one process of the session: the world listens, everyone else connects."""
+    file = cfg.zenoh_config.replace("{role}", role)
+    return LinkConfig(mode="peer", listen=(endpoint,) if listen else (), connect=() if listen else (endpoint,),
+                      session=cfg.session, zenoh_config_file=file)
 
 
 def _cli() -> list[str]:
@@ -133,7 +158,7 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: s
     factor = parse_clock(cfg.clock) or 1.0   # lockstep: take latency and jitter as wall seconds
     autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
     return WorldProcessConfig(
-        scenario=cfg.scenario, link=LinkConfig(listen=(endpoint,), session=cfg.session),
+        scenario=cfg.scenario, link=_link(cfg, endpoint, "world", listen=True),
         clock=cfg.clock, lockstep_timeout_s=5.0, duration_s=cfg.duration_s, airborne=cfg.airborne,
         world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
@@ -152,9 +177,9 @@ def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path, key:
     noisy = cfg.gps_noise_m > 0
     estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
     rc = RuntimeProcessConfig(
-        policy=cfg.policy, sysid=sysid, link=LinkConfig(connect=(endpoint,), session=cfg.session),
+        policy=cfg.policy, sysid=sysid, link=_link(cfg, endpoint, f"uav{sysid}"),
         runtime=RuntimeConfig(estimator=estimator, waypoints=_waypoints(cfg)),
-        log=str(out / f"runtime-{sysid}.jsonl"), mavlink_key=key)
+        log=str(out / f"runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key)
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
     if cfg.policy in PLANNERS or is_fleet_artifact(cfg.policy):   # the runtime takes the mission's scenario
@@ -179,12 +204,22 @@ class Proc:
         self.stderr = open(out / f"{name}.err", "w")
         # own process group: a Ctrl-C in the terminal reaches the launcher only, which then stops
         # the children in order
+        # the child ends with the launcher, even if the launcher is killed (wire.supervision)
         self.p = subprocess.Popen(cmd, stdout=self.stdout, stderr=self.stderr, start_new_session=True,
-                                  env=os.environ | {"PYTHONUNBUFFERED": "1"})
+                                  env=os.environ | {"PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())})
+        self.err_path = out / f"{name}.err"
 
     @property
     def running(self) -> bool:
         return self.p.poll() is None
+
+    def error(self) -> str:
+        """The child's own error: its `error:` line, else the last line it wrote to stderr."""
+        try:
+            lines = [ln.strip() for ln in self.err_path.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return next((ln for ln in reversed(lines) if "error:" in ln), lines[-1] if lines else "")[:500]
 
     def stop(self, grace_s: float) -> int:
         if self.running:
@@ -244,8 +279,9 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     cfg.validate()
     stop = stop or threading.Event()
     sc = cfg.scenario.load()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _output_dir(cfg.out)
+    for stale in ("summary.json", "error.json", "world.json"):     # a summary is this session's or none
+        (out / stale).unlink(missing_ok=True)
     port = cfg.port or free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     n = sc.uav.count
@@ -267,7 +303,8 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     gone: dict[int, float] = {}
     metrics, statuses = None, {}
     bad_metrics = 0
-    link = LinkConfig(connect=(endpoint,), session=cfg.session)
+    failure = ""
+    link = _link(cfg, endpoint, "observer")
     try:
         with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
             fl = FrameLink(session, link)
@@ -289,6 +326,11 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                     for sysid, p in runtimes.items():
                         if not p.running and sysid not in gone:
                             gone[sysid] = time.monotonic() - started
+                            if p.p.returncode != 0 and metrics is None:   # it never flew: fail fast
+                                failure = (f"runtime {sysid} exited with rc {p.p.returncode} before the session "
+                                           f"started: {p.error()}")
+                    if failure:
+                        break
                     now = time.monotonic()
                     if cfg.status_every_s and now - last_view >= cfg.status_every_s:
                         view = render_status(metrics, statuses)
@@ -300,15 +342,41 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                     time.sleep(0.05)
             finally:
                 fl.close()
+        world_rc = world.p.poll()
+        if not failure and world_rc not in (None, 0) and not stop.is_set():
+            failure = f"world exited with rc {world_rc}: {world.error()}"
     finally:
         exits["world"] = world.stop(cfg.grace_s)
-        deadline = time.monotonic() + cfg.grace_s   # runtimes leave by themselves at the episode end
+        # runtimes leave by themselves at the episode end; after a failure or a stop nobody waits for that
+        ended = not failure and not stop.is_set() and exits["world"] == 0
+        deadline = time.monotonic() + (cfg.grace_s if ended else 0.0)
         for sysid, p in runtimes.items():
             while p.running and time.monotonic() < deadline:
                 time.sleep(0.05)
             exits[f"runtime-{sysid}"] = p.stop(cfg.grace_s)
+    if not failure and not (out / "world.json").is_file():
+        failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
+    if failure:
+        doc = {"error": failure, "exit_codes": exits, "last_metrics": metrics,
+               "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
+               "wall_time_s": round(time.monotonic() - started, 2)}
+        write_json_atomic(str(out / "error.json"), doc, indent=2)
+        return doc
     return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
                       bad_metrics=bad_metrics)
+
+
+def _output_dir(path: str) -> Path:
+    """The output directory, created; a clear error if it cannot be (a file, read-only, ...)."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".lbdsil-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"out = {path!r}: not a writable directory ({exc.strerror or exc})") from None
+    return out
 
 
 def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool,
@@ -333,14 +401,15 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
                                 "p99_max": max((x["p99"] for x in lat), default=None)},
         "runtimes": rts, "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
         "exit_codes": exits, "wall_time_s": round(wall_s, 2),
-        "outputs": {"summary": str(out / "summary.json"), "tlog": str(out / "session.tlog"),
+        # only what exists (the trajectory plot is drawn after this summary is written)
+        "outputs": {"summary": str(out / "summary.json"),
+                    "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,
                     "trajectories": str(out / "trajectories.png") if trajectory else None,
-                    "decision_logs": [str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1)]},
+                    "decision_logs": [str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1)
+                                      if (out / f"runtime-{u}.jsonl").is_file()]},
     }
     summary["bad_metrics_samples"] = bad_metrics
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(out / "summary.json")      # a reader never sees half a summary
+    write_json_atomic(str(out / "summary.json"), summary, indent=2)
     if trajectory:
         from evaluation.plot import draw_trajectories
         from world_model import WorldModel

@@ -1,24 +1,29 @@
 """The MAVLink face of the emulated autopilots: telemetry out, commands in, for one world.
 
-No I/O and no clock: the world process passes the simulated time and the bytes it received
-for a vehicle, and publishes the frames returned. Speaks the common dialect the way ArduCopter
-does (mode numbers, HEARTBEAT flags, COMMAND_ACK), plus the lbdsil dialect's sensor beacons and
-charging status. Bad input never raises: malformed frames, bad CRCs and messages for another
-system are counted and dropped; invalid commands get a COMMAND_ACK with a failure result.
+No I/O: the world process passes the simulated time and the bytes it received for a vehicle, and
+publishes the frames returned (the one clock reading is the UNIX time at construction, the epoch
+SYSTEM_TIME adds the simulated time to, as the .tlog's timestamps do). Speaks the common dialect the
+way ArduCopter does (mode numbers, HEARTBEAT flags, SYS_STATUS sensor bits, COMMAND_ACK, guided
+targets in every frame a ground station sends), plus the lbdsil dialect's sensor beacons and charging
+status. Bad input never raises: malformed frames, bad CRCs and messages for another system are counted
+and dropped; invalid commands get a COMMAND_ACK with a failure result and a STATUSTEXT saying why.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from wire import dialect
-from wire.frames import new_parser, parse_sample
+from wire.ardupilot import COMPANION_SYSID_BASE
+from wire.frames import Intake, new_parser, parse_sample
 from wire.signing import Rejections, Verifier, keep_time, sign_outgoing
+from world_model.physics import propulsion_power_w
 
-from .autopilot import Fleet, Landed, Mode
+from .autopilot import Fleet, Mode, Result
 
 EARTH_RADIUS_M = 6378137.0
 COMPONENT = 1
@@ -26,11 +31,25 @@ DEFAULT_INTERVALS_S = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "GLOBAL_POSITION_INT": 0.1,
     "LOCAL_POSITION_NED": 0.1, "EXTENDED_SYS_STATE": 1.0, "HOME_POSITION": 5.0, "LBDSIL_CHARGING_STATUS": 1.0,
     "POSITION_TARGET_LOCAL_NED": 1.0,
+    # what a ground station shows (ArduCopter's SR0 groups EXT_STAT, EXTRA1, EXTRA2, EXTRA3, at modest rates)
+    "GPS_RAW_INT": 1.0, "ATTITUDE": 0.25, "VFR_HUD": 0.5, "SYSTEM_TIME": 1.0,
 }
 # POSITION_TARGET_LOCAL_NED reports the guided target as ArduCopter does: position only
 _TARGET_POSITION_ONLY = 0b0000110111111000
 MIN_INTERVAL_US = 10_000
 """Fastest telemetry interval a client may ask for (100 Hz)."""
+GPS_SATELLITES = 12
+GPS_HDOP, GPS_VDOP = 0.8, 1.2
+"""The emulated receiver's constellation: a 3D fix, 12 satellites, open-sky dilution of precision."""
+MIN_ACCURACY_M = 0.01
+"""GPS_RAW_INT accuracies never read 0 (a receiver reports some uncertainty)."""
+TEXT_REPEAT_S = 1.0
+"""A refusal repeated by a stream of targets (MAVSDK's offboard sends 20 a second) is told once per second."""
+UINT16_UNKNOWN = 65535
+
+# SET_POSITION_TARGET_* type_mask bits
+_IGNORE_POS, _IGNORE_Z, _IGNORE_VEL, _IGNORE_ACC = 0b111, 0b100, 0b111000, 0b111000000
+_IGNORE_YAW, _IGNORE_YAW_RATE = 1 << 10, 1 << 11
 
 
 @dataclass(frozen=True)
@@ -65,8 +84,11 @@ class LinkStats:
     received: int = 0
     bad_frames: int = 0          # CRC errors, truncated or unparseable bytes
     foreign: int = 0             # valid frames addressed to another system
+    other_component: int = 0     # addressed to another component of this system (a camera, a gimbal): not ours
+    mavlink1: int = 0            # MAVLink1 frames accepted (unsigned links only), answered in MAVLink2
     unknown_commands: int = 0
     rejected_commands: int = 0
+    ignored_targets: int = 0     # position targets outside GUIDED: ignored, as ArduCopter does
     geofence_refusals: int = 0   # position targets outside the flight area (also in rejected_commands)
     rejected_unsigned: int = 0   # signing on: frames without a signature
     rejected_bad_signature: int = 0
@@ -88,11 +110,16 @@ class VehicleLink:
 
 
 class MavlinkFleet:
-    """MAVLink encoding/decoding for every vehicle of a `Fleet` (system ids 1..U, component 1)."""
+    """MAVLink encoding/decoding for every vehicle of a `Fleet` (system ids 1..U, component 1).
+    `gps_noise_m`: the std of the noise the world puts on reported positions (GPS_RAW_INT's accuracy);
+    `epoch_unix_us`: UNIX time of simulated t = 0 (None: now)."""
 
-    def __init__(self, fleet: Fleet, home: Home = Home(), intervals_s: dict[str, float] | None = None):
+    def __init__(self, fleet: Fleet, home: Home = Home(), intervals_s: dict[str, float] | None = None,
+                 gps_noise_m: float = 0.0, epoch_unix_us: int | None = None):
         self.m = dialect.load()
         self.fleet, self.home = fleet, home
+        self.gps_noise_m = gps_noise_m
+        self.epoch_unix_us = int(time.time() * 1e6) if epoch_unix_us is None else int(epoch_unix_us)
         self.links = []
         for u in range(len(fleet.vehicles)):
             mav = self.m.MAVLink(None, srcSystem=u + 1, srcComponent=COMPONENT)
@@ -104,11 +131,26 @@ class MavlinkFleet:
             "FENCE_RADIUS": sc.area.radius_m, "BATT_LOW_PCT": fleet.cfg.failsafe_fraction * 100.0,
             "BATT_CAPACITY_J": sc.uav.capacity_j, "LBD_RADIUS": sc.laser.charging_radius_m,
             # ArduPilot's altitude fence (default 100 m), never below the mission altitude
-            "FENCE_ALT_MAX": max(100.0, 1.5 * sc.uav.altitude_m),
+            "FENCE_ALT_MAX": fleet.alt_max_m,
+            "FS_COMP_TIMEOUT": fleet.cfg.companion_timeout_s,
         }
+        # items 4 (writable parameters) go here: PARAM_SET answers with the value in force until then
         self._pending_requests: set[tuple[int, str]] = set()
         # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
         self.last_target_ms = [-1] * len(fleet.vehicles)
+        # simulated time each vehicle last heard its companion computer (None = never): the companion failsafe
+        self.companion_s: list[float | None] = [None] * len(fleet.vehicles)
+        self._last_text: list[tuple[str, float]] = [("", -math.inf)] * len(fleet.vehicles)
+        self._told_data_stream = [False] * len(fleet.vehicles)
+        m = self.m
+        self._sensors = (m.MAV_SYS_STATUS_SENSOR_3D_GYRO | m.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                         | m.MAV_SYS_STATUS_SENSOR_3D_MAG | m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                         | m.MAV_SYS_STATUS_SENSOR_GPS | m.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+                         | m.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | m.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+                         | m.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | m.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+                         | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | m.MAV_SYS_STATUS_GEOFENCE | m.MAV_SYS_STATUS_AHRS
+                         | m.MAV_SYS_STATUS_SENSOR_BATTERY | m.MAV_SYS_STATUS_PREARM_CHECK)
+        self._hover_w = float(propulsion_power_w(0.0, sc.rotor))
 
     def enable_signing(self, key: bytes) -> None:
         """Sign every frame the vehicles send and accept only frames signed with `key`. Each
@@ -134,11 +176,14 @@ class MavlinkFleet:
 
     # --- helpers --------------------------------------------------------------------------------
     def _pack(self, u: int, msg) -> bytes:
-        keep_time(self.links[u].mav)
-        return msg.pack(self.links[u].mav)
+        mav = self.links[u].mav
+        keep_time(mav)
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256    # pymavlink counts only in send(): each frame of a vehicle gets the next number
+        return frame
 
-    def _ack(self, u: int, command: int, result: int, target_system: int = 0) -> bytes:
-        return self._pack(u, self.m.MAVLink_command_ack_message(command, result, 0, 0, target_system, 0))
+    def _ack(self, u: int, command: int, result: int, target_system: int = 0, target_component: int = 0) -> bytes:
+        return self._pack(u, self.m.MAVLink_command_ack_message(command, result, 0, 0, target_system, target_component))
 
     def statustext(self, u: int, text: str, severity: int | None = None) -> bytes:
         sev = self.m.MAV_SEVERITY_WARNING if severity is None else severity
@@ -147,10 +192,10 @@ class MavlinkFleet:
     # --- telemetry ------------------------------------------------------------------------------
     def telemetry(self, u: int, now_s: float, pos_xy: np.ndarray, energy_j: float, received_w: float,
                   lbd: int, lbd_distance_m: float, force: tuple[str, ...] = ()) -> list[bytes]:
-        """Frames due for vehicle u at simulated time now_s (plus any in `force`)."""
-        link, v = self.links[u], self.fleet.vehicles[u]
+        """Frames due for vehicle u at simulated time now_s (plus any in `force`). `pos_xy` is the
+        reported (noisy) position: GLOBAL_POSITION_INT, LOCAL_POSITION_NED and GPS_RAW_INT agree."""
+        link = self.links[u]
         sc = self.fleet.model.scenario
-        ms = int(now_s * 1000) & 0xFFFFFFFF
         out = []
         frac = energy_j / sc.uav.capacity_j
         for name in list(link.intervals_s) + [n for n in force if n not in link.intervals_s]:
@@ -160,21 +205,42 @@ class MavlinkFleet:
             if not (due or name in force):
                 continue
             link.last_sent_s[name] = now_s
-            out.append(self._pack(u, self._message(name, v, ms, pos_xy, frac, received_w, lbd, lbd_distance_m)))
+            out.append(self._pack(u, self._message(u, name, now_s, pos_xy, frac, received_w, lbd, lbd_distance_m)))
         return out
 
-    def _message(self, name, v, ms, pos_xy, frac, received_w, lbd, lbd_distance_m):
-        m, sc = self.m, self.fleet.model.scenario
+    def sensor_bits(self, u: int, pos_xy: np.ndarray) -> tuple[int, int, int]:
+        """SYS_STATUS (present, enabled, health) as ArduCopter fills them: every sensor healthy but the
+        battery below the failsafe level, the geofence when breached, the pre-arm check while arming would
+        be refused for the battery; nothing healthy once the vehicle is down."""
+        m, v = self.m, self.fleet.vehicles[u]
+        present = self._sensors
+        enabled = present if v.armed else present & ~m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        if v.dead:
+            return present, enabled, 0
+        health = present
+        if self.fleet.low_battery(u):
+            health &= ~(m.MAV_SYS_STATUS_SENSOR_BATTERY | m.MAV_SYS_STATUS_PREARM_CHECK)
+        if not self.fleet.inside(pos_xy) or v.alt_m > self.fleet.alt_max_m:
+            health &= ~m.MAV_SYS_STATUS_GEOFENCE
+        return present, enabled, health
+
+    def _message(self, u, name, now_s, pos_xy, frac, received_w, lbd, lbd_distance_m):
+        m, sc, v = self.m, self.fleet.model.scenario, self.fleet.vehicles[u]
+        ms = int(now_s * 1000) & 0xFFFFFFFF
         x_east, y_north = float(pos_xy[0]), float(pos_xy[1])
+        ve, vn = v.vel_en_mps
         if name == "HEARTBEAT":
             base = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (m.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
-            state = m.MAV_STATE_POWEROFF if v.dead else (m.MAV_STATE_CRITICAL if v.failsafe else
+            # CRITICAL while a failsafe put the vehicle where it is (ArduPilot's any_failsafe_triggered)
+            state = m.MAV_STATE_POWEROFF if v.dead else (m.MAV_STATE_CRITICAL if v.in_failsafe else
                                                          (m.MAV_STATE_ACTIVE if v.armed else m.MAV_STATE_STANDBY))
             return m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA, base, int(v.mode),
                                                state, 3)
         if name == "SYS_STATUS":
             volt_mv = int(battery_voltage_v(frac) * 1000)
-            return m.MAVLink_sys_status_message(0, 0, 0, 0, volt_mv, -1, int(round(frac * 100)), 0, 0, 0, 0, 0, 0)
+            present, enabled, health = self.sensor_bits(u, pos_xy)
+            return m.MAVLink_sys_status_message(present, enabled, health, 0, volt_mv, -1, int(round(frac * 100)),
+                                                0, 0, 0, 0, 0, 0)
         if name == "BATTERY_STATUS":
             volt_mv = int(battery_voltage_v(frac) * 1000)
             charge = (m.MAV_BATTERY_CHARGE_STATE_CHARGING if received_w > 0 else
@@ -188,9 +254,30 @@ class MavlinkFleet:
             lat, lon = self.home.to_geodetic(x_east, y_north)
             return m.MAVLink_global_position_int_message(
                 ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((self.home.alt_m + v.alt_m) * 1000)),
-                int(round(v.alt_m * 1000)), 0, 0, int(round(-v.climb_mps * 100)), 65535)
+                int(round(v.alt_m * 1000)), int(round(vn * 100)), int(round(ve * 100)), int(round(-v.climb_mps * 100)),
+                int(round(v.heading_deg * 100)) % 36000)
         if name == "LOCAL_POSITION_NED":
-            return m.MAVLink_local_position_ned_message(ms, y_north, x_east, -v.alt_m, 0.0, 0.0, -v.climb_mps)
+            return m.MAVLink_local_position_ned_message(ms, y_north, x_east, -v.alt_m, vn, ve, -v.climb_mps)
+        if name == "GPS_RAW_INT":
+            lat, lon = self.home.to_geodetic(x_east, y_north)
+            h_acc_m = max(self.gps_noise_m * math.sqrt(2.0), MIN_ACCURACY_M)   # radial 1-sigma of the fix noise
+            alt_mm = int(round((self.home.alt_m + v.alt_m) * 1000))
+            cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000 if v.speed_mps > 0.1 else UINT16_UNKNOWN
+            return m.MAVLink_gps_raw_int_message(
+                int(now_s * 1e6), m.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)), alt_mm,
+                int(GPS_HDOP * 100), int(GPS_VDOP * 100), int(round(v.speed_mps * 100)), cog, GPS_SATELLITES,
+                alt_mm, int(round(h_acc_m * 1000)), int(MIN_ACCURACY_M * 1000), int(MIN_ACCURACY_M * 1000), 0, 0)
+        if name == "ATTITUDE":       # level flight (the motion model has no tilt); yaw = the heading
+            yaw = math.radians((v.heading_deg + 180.0) % 360.0 - 180.0)
+            return m.MAVLink_attitude_message(ms, 0.0, 0.0, yaw, 0.0, 0.0, math.radians(v.yaw_rate_dps))
+        if name == "VFR_HUD":        # no wind: air speed = ground speed; throttle 50 % in a hover, eq. (4) scaled
+            flying = v.armed and v.alt_m > 0.0
+            throttle = int(min(100.0, 50.0 * float(propulsion_power_w(v.speed_mps, sc.rotor)) / self._hover_w)) \
+                if flying else 0
+            return m.MAVLink_vfr_hud_message(v.speed_mps, v.speed_mps, int(round(v.heading_deg)) % 360, throttle,
+                                             self.home.alt_m + v.alt_m, v.climb_mps)
+        if name == "SYSTEM_TIME":
+            return m.MAVLink_system_time_message(self.epoch_unix_us + int(now_s * 1e6), ms)
         if name == "POSITION_TARGET_LOCAL_NED":
             t = v.target_xy if v.target_xy is not None else pos_xy
             return m.MAVLink_position_target_local_ned_message(ms, m.MAV_FRAME_LOCAL_NED, _TARGET_POSITION_ONLY,
@@ -221,16 +308,19 @@ class MavlinkFleet:
         return self._pack(u, self.m.MAVLink_lbdsil_sensor_beacon_message(
             ms, sensor_id, float(pos_xy[1]), float(pos_xy[0]), float(age_s), status, source))
 
-    # --- commands -------------------------------------------------------------------------------
-    def handle(self, u: int, data: bytes, now_s: float, pos_xy: np.ndarray, verified: bool = False) -> list[bytes]:
+    # --- input --------------------------------------------------------------------------------------
+    def handle(self, u: int, data: bytes, now_s: float, pos_xy: np.ndarray, verified: bool = False,
+               intake: Intake | None = None) -> list[bytes]:
         """Parse bytes sent to vehicle u and act on them; returns the reply frames. `verified`: the
         signatures were checked by whoever handed the bytes on (the GCS bridge with its own key).
+        `intake`, if given, receives the raw bytes of the frames that parsed and passed the signature
+        check, and the refused pieces with their cause (what the world process records where).
 
         Each call is one transport sample holding whole frames: the parser starts clean, so a
         corrupt or truncated sample cannot swallow the frames of the next one.
         """
         link = self.links[u]
-        msgs, bad = parse_sample(link.parser, self.m, data, None if verified else link.verifier)
+        msgs, bad = parse_sample(link.parser, self.m, data, None if verified else link.verifier, intake, known_only=True)
         link.stats.bad_frames += bad
         if link.verifier is not None:
             r = link.verifier.rejected
@@ -248,30 +338,42 @@ class MavlinkFleet:
 
     def _dispatch(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
         m, t = self.m, msg.get_type()
+        if msg.get_srcComponent() == m.MAV_COMP_ID_ONBOARD_COMPUTER and \
+                msg.get_srcSystem() in (u + 1, COMPANION_SYSID_BASE + u + 1):   # this vehicle's companion
+            self.companion_s[u] = now_s
+            self.fleet.companion_heard(u)
+        stats = self.links[u].stats
+        if msg.get_msgbuf()[:1] == b"\xfe":
+            # ArduPilot on a MAVLink2 link takes MAVLink1 too (never signed: refused when signing is on) and
+            # answers in MAVLink2; the GCS bridge answers a MAVLink1-only ground station in MAVLink1
+            stats.mavlink1 += 1
+        if getattr(msg, "target_component", 0) not in (0, COMPONENT):
+            stats.other_component += 1        # for a camera or gimbal of this system: the autopilot stays quiet
+            return []
         if t in ("COMMAND_LONG", "COMMAND_INT"):
             return self._command(u, msg, now_s, pos_xy)
         if t.startswith("SET_POSITION_TARGET_"):
             self.last_target_ms[u] = msg.time_boot_ms
-        if t == "SET_POSITION_TARGET_LOCAL_NED":
-            if msg.coordinate_frame != m.MAV_FRAME_LOCAL_NED or not all(map(math.isfinite, (msg.x, msg.y))):
-                self.links[u].stats.rejected_commands += 1
-                return [self.statustext(u, "position target rejected: LOCAL_NED x/y required")]
-            alt = -msg.z if math.isfinite(msg.z) and msg.z < 0 else None
-            if alt is not None and alt > self.params["FENCE_ALT_MAX"]:
-                return self._reject(u, f"target: {alt:.4g} m above FENCE_ALT_MAX {self.params['FENCE_ALT_MAX']:.0f}")
-            res = self.fleet.goto(u, np.array([msg.y, msg.x]), alt)
-            return [] if res.ok else self._reject(u, res.reason)
-        if t == "SET_POSITION_TARGET_GLOBAL_INT":
-            x, y = self.home.to_local(msg.lat_int / 1e7, msg.lon_int / 1e7)
-            res = self.fleet.goto(u, np.array([x, y]), msg.alt if msg.alt > 0 else None)
-            return [] if res.ok else self._reject(u, res.reason)
+            return self._position_target(u, msg, now_s, pos_xy)
+        if t in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            return self._mission_item(u, msg, now_s, pos_xy)
         if t == "SET_MODE":   # the legacy message MAVProxy and QGroundControl send; ACKed like ArduPilot does
             if not msg.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return [self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_UNSUPPORTED, msg.get_srcSystem())]
             res = self.fleet.set_mode(u, int(msg.custom_mode), pos_xy)
             ack = self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_ACCEPTED if res.ok else m.MAV_RESULT_DENIED,
-                            msg.get_srcSystem())
+                            msg.get_srcSystem(), msg.get_srcComponent())
             return [ack] if res.ok else [ack, self.statustext(u, res.reason)]
+        if t == "TIMESYNC":   # a request (tc1 = 0) is answered with the vehicle's boot time in ns, as ArduPilot does
+            if msg.tc1 != 0:
+                return []
+            return [self._pack(u, m.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))]
+        if t == "REQUEST_DATA_STREAM":
+            # the world's rates are per message and shared by every link (the runtimes' too): said once
+            if self._told_data_stream[u]:
+                return []
+            self._told_data_stream[u] = True
+            return [self.statustext(u, "REQUEST_DATA_STREAM ignored: SET_MESSAGE_INTERVAL", m.MAV_SEVERITY_INFO)]
         if t == "PARAM_REQUEST_LIST":
             return [self._param(u, name, i) for i, name in enumerate(self.params)]
         if t == "PARAM_REQUEST_READ":
@@ -284,102 +386,292 @@ class MavlinkFleet:
             if name not in self.params:
                 return []
             return [self._param(u, name, list(self.params).index(name))]   # read-only: echo the value in force
-        if t == "MISSION_REQUEST_LIST":
+        if t == "MISSION_REQUEST_LIST":   # items 3: the mission, fence and rally protocols go here
+            mission_type = getattr(msg, "mission_type", m.MAV_MISSION_TYPE_MISSION)
             return [self._pack(u, m.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                                   m.MAV_MISSION_TYPE_MISSION))]
+                                                                   mission_type))]
         return []
 
-    def _reject(self, u: int, reason: str) -> list[bytes]:
+    def _reject(self, u: int, reason: str, now_s: float | None = None) -> list[bytes]:
+        """A refused guided target: counted, and told by STATUSTEXT (once per TEXT_REPEAT_S for a repeat)."""
         self.links[u].stats.rejected_commands += 1
         self.links[u].stats.geofence_refusals += reason.startswith("geofence")
+        if now_s is not None:
+            text, when = self._last_text[u]
+            if text == reason and now_s - when < TEXT_REPEAT_S:
+                return []
+            self._last_text[u] = (reason, now_s)
         return [self.statustext(u, reason)]
 
     def _param(self, u: int, name: str, index: int) -> bytes:
         return self._pack(u, self.m.MAVLink_param_value_message(name.encode(), float(self.params[name]),
                                                                  self.m.MAV_PARAM_TYPE_REAL32, len(self.params), index))
 
+    # --- guided targets -------------------------------------------------------------------------
+    def _height(self, frame: int, alt: float, v) -> tuple[float | None, str]:
+        """A global frame's altitude as height above home (None = keep the altitude), or a refusal.
+        The terrain is flat at the home's altitude: terrain-relative = home-relative. 0 means "no
+        altitude given" (ArduPilot's Location::sanitize); NaN likewise."""
+        m = self.m
+        if not math.isfinite(alt) or alt == 0.0:
+            return None, ""
+        if frame in (m.MAV_FRAME_GLOBAL, m.MAV_FRAME_GLOBAL_INT):
+            height = alt - self.home.alt_m
+            if height <= 0.0:
+                return None, f"target {alt:.6g} m AMSL: at or below the ground"
+            return height, ""
+        if frame in (m.MAV_FRAME_GLOBAL_RELATIVE_ALT, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                     m.MAV_FRAME_GLOBAL_TERRAIN_ALT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):
+            if alt < 0.0:
+                return None, f"target altitude {alt:.6g} m below home"
+            return alt, ""
+        return None, f"frame {frame} is not a global frame"
+
+    def _global_frames(self) -> tuple[int, ...]:
+        m = self.m
+        return (m.MAV_FRAME_GLOBAL, m.MAV_FRAME_GLOBAL_INT, m.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
+
+    def _global_goto(self, u: int, frame: int, lat_deg: float, lon_deg: float, alt: float, pos_xy: np.ndarray,
+                     yaw_deg: float | None = None) -> Result:
+        """Fly to a geodetic point (lat = lon = 0: stay where it is, as ArduPilot's Location::sanitize)."""
+        if frame not in self._global_frames():
+            return Result(False, f"target frame {frame}: not a GLOBAL* frame")
+        if not (math.isfinite(lat_deg) and math.isfinite(lon_deg)) or abs(lat_deg) > 90 or abs(lon_deg) > 180:
+            return Result(False, "target is not a latitude/longitude")
+        v = self.fleet.vehicles[u]
+        height, why = self._height(frame, alt, v)
+        if why:
+            return Result(False, why)
+        xy = np.array(pos_xy, dtype=np.float64) if lat_deg == 0.0 and lon_deg == 0.0 else \
+            np.array(self.home.to_local(lat_deg, lon_deg))
+        return self.fleet.goto(u, xy, height, yaw_deg)
+
+    def _position_target(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+        """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT as ArduCopter takes them: outside GUIDED they are
+        ignored; a position (with or without a velocity) is flown to, a velocity alone is flown for
+        VELOCITY_TIMEOUT_S, an acceleration alone is refused; yaw and yaw rate when not masked."""
+        m, v = self.m, self.fleet.vehicles[u]
+        if v.mode != Mode.GUIDED:
+            self.links[u].stats.ignored_targets += 1
+            return []
+        mask = msg.type_mask
+        yaw = math.degrees(msg.yaw) if not mask & _IGNORE_YAW and math.isfinite(msg.yaw) else None
+        yaw_rate = math.degrees(msg.yaw_rate) if not mask & _IGNORE_YAW_RATE and math.isfinite(msg.yaw_rate) else None
+        frame = msg.coordinate_frame
+        use_pos, use_vel = mask & _IGNORE_POS != _IGNORE_POS, mask & _IGNORE_VEL != _IGNORE_VEL
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            local = (m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_LOCAL_OFFSET_NED, m.MAV_FRAME_BODY_NED,
+                     m.MAV_FRAME_BODY_OFFSET_NED, m.MAV_FRAME_BODY_FRD)
+            if frame not in local:
+                return self._reject(u, f"position target: frame {frame} not supported", now_s)
+            body = frame in (m.MAV_FRAME_BODY_NED, m.MAV_FRAME_BODY_OFFSET_NED, m.MAV_FRAME_BODY_FRD)
+            offset = frame != m.MAV_FRAME_LOCAL_NED
+
+            def north_east(x: float, y: float) -> tuple[float, float]:
+                if not body:           # BODY_*: forward/right turned by the heading (ArduCopter's rotate_body_frame_to_NE)
+                    return x, y
+                c, s = math.cos(math.radians(v.heading_deg)), math.sin(math.radians(v.heading_deg))
+                return x * c - y * s, x * s + y * c
+            if use_pos:
+                if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
+                    return self._reject(u, "position target: x/y are not finite", now_s)
+                n, e = north_east(msg.x, msg.y)
+                if offset:
+                    n, e = n + float(pos_xy[1]), e + float(pos_xy[0])
+                alt: float | None = None
+                if not mask & _IGNORE_Z and math.isfinite(msg.z) and (offset or msg.z != 0.0):
+                    alt = (v.alt_m if offset else 0.0) - msg.z
+                    if alt <= 0.0:
+                        return self._reject(u, f"position target: z {msg.z:.4g} m is at or below the ground", now_s)
+                res = self.fleet.goto(u, np.array([e, n]), alt, yaw)
+            elif use_vel:
+                vn, ve = north_east(msg.vx, msg.vy)
+                res = self.fleet.velocity(u, (ve, vn, -msg.vz), yaw, yaw_rate)
+            elif mask & _IGNORE_ACC != _IGNORE_ACC:
+                return self._reject(u, "acceleration targets are not emulated", now_s)
+            else:
+                res = self.fleet.set_yaw(u, yaw, yaw_rate) if yaw is not None or yaw_rate is not None else Result(True)
+        else:   # SET_POSITION_TARGET_GLOBAL_INT
+            if use_pos:
+                res = self._global_goto(u, frame, msg.lat_int / 1e7, msg.lon_int / 1e7,
+                                        msg.alt if not mask & _IGNORE_Z else math.nan, pos_xy, yaw)
+            elif use_vel:
+                res = self.fleet.velocity(u, (msg.vy, msg.vx, -msg.vz), yaw, yaw_rate)
+            elif mask & _IGNORE_ACC != _IGNORE_ACC:
+                return self._reject(u, "acceleration targets are not emulated", now_s)
+            else:
+                res = self.fleet.set_yaw(u, yaw, yaw_rate) if yaw is not None or yaw_rate is not None else Result(True)
+        return [] if res.ok else self._reject(u, res.reason, now_s)
+
+    def _mission_item(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+        """ArduPilot's guided waypoint (MAVProxy `guided`, Mission Planner "fly to here"): a MISSION_ITEM(_INT)
+        with current = 2 flies there in GUIDED, current = 3 changes the altitude only; answered with MISSION_ACK."""
+        m = self.m
+        mission_type = getattr(msg, "mission_type", m.MAV_MISSION_TYPE_MISSION)
+
+        def ack(result: int) -> bytes:
+            return self._pack(u, m.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result,
+                                                                mission_type))
+        if msg.current not in (2, 3):    # items 3: a mission upload's items are handled here
+            return [ack(m.MAV_MISSION_UNSUPPORTED),
+                    self.statustext(u, "mission upload is not emulated (guided only)")]
+        v = self.fleet.vehicles[u]
+        scale = 1e7 if msg.get_type() == "MISSION_ITEM_INT" else 1.0
+        if msg.current == 3:       # change the altitude of the current target
+            height, why = self._height(msg.frame, msg.z, v)
+            if height is None and not why:
+                why = "change altitude: no altitude given"
+            res = Result(False, why) if why else self.fleet.goto(
+                u, v.target_xy if v.target_xy is not None else np.array(pos_xy, dtype=np.float64), height)
+        elif msg.command != m.MAV_CMD_NAV_WAYPOINT:
+            res = Result(False, f"guided waypoint: command {msg.command} is not NAV_WAYPOINT")
+        elif v.mode != Mode.GUIDED:
+            res = Result(False, f"guided waypoint needs GUIDED (mode is {v.mode.name})")
+        else:
+            res = self._global_goto(u, msg.frame, msg.x / scale, msg.y / scale, msg.z, pos_xy)
+        if res.ok:
+            return [ack(m.MAV_MISSION_ACCEPTED)]
+        self.links[u].stats.rejected_commands += 1
+        self.links[u].stats.geofence_refusals += res.reason.startswith("geofence")
+        return [ack(m.MAV_MISSION_ERROR), self.statustext(u, res.reason)]
+
+    # --- commands -------------------------------------------------------------------------------
     def _command(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
         """Every COMMAND_LONG/INT gets a COMMAND_ACK, also one whose fields no check foresaw."""
         try:
             return self._command_checked(u, msg, now_s, pos_xy)
         except (ValueError, OverflowError, TypeError, KeyError, IndexError) as exc:
             self.links[u].stats.rejected_commands += 1
-            return [self._ack(u, msg.command, self.m.MAV_RESULT_DENIED, msg.get_srcSystem()),
+            return [self._ack(u, msg.command, self.m.MAV_RESULT_DENIED, msg.get_srcSystem(), msg.get_srcComponent()),
                     self.statustext(u, f"command {msg.command}: bad field ({type(exc).__name__})")]
 
-    def _deny(self, u: int, cmd: int, src: int, reason: str) -> list[bytes]:
+    def _deny(self, u: int, cmd: int, msg, reason: str, result: int | None = None) -> list[bytes]:
         self.links[u].stats.rejected_commands += 1
-        return [self._ack(u, cmd, self.m.MAV_RESULT_DENIED, src), self.statustext(u, reason)]
+        result = self.m.MAV_RESULT_DENIED if result is None else result
+        return [self._ack(u, cmd, result, msg.get_srcSystem(), msg.get_srcComponent()), self.statustext(u, reason)]
 
     def _command_checked(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
-        m, f = self.m, self.fleet
-        cmd, src = msg.command, msg.get_srcSystem()
+        m, f, v = self.m, self.fleet, self.fleet.vehicles[u]
+        cmd, src, comp = msg.command, msg.get_srcSystem(), msg.get_srcComponent()
         p = [msg.param1, msg.param2, msg.param3, msg.param4]
         if msg.get_type() == "COMMAND_LONG":
+            # ArduPilot takes a COMMAND_LONG's location as GLOBAL_RELATIVE_ALT (try_command_long_as_command_int)
+            frame = m.MAV_FRAME_GLOBAL_RELATIVE_ALT
             p += [msg.param5, msg.param6, msg.param7]
         else:
-            p += [msg.x / 1e7 if msg.frame in (m.MAV_FRAME_GLOBAL_INT, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT) else msg.x,
-                  msg.y / 1e7 if msg.frame in (m.MAV_FRAME_GLOBAL_INT, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT) else msg.y,
-                  msg.z]
-        if any(isinstance(x, float) and math.isnan(x) for x in p[:1]) and cmd != m.MAV_CMD_DO_REPOSITION:
-            return [self._ack(u, cmd, m.MAV_RESULT_DENIED, src)]
-        extra: list[bytes] = []
-        alt_max = self.params["FENCE_ALT_MAX"]
+            frame = msg.frame
+            geodetic = frame in self._global_frames()
+            p += [msg.x / 1e7 if geodetic else float(msg.x), msg.y / 1e7 if geodetic else float(msg.y), msg.z]
+
+        def ack(result: int) -> list[bytes]:
+            return [self._ack(u, cmd, result, src, comp)]
         if cmd == m.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not math.isfinite(p[0]):
+                return self._deny(u, cmd, msg, "arm/disarm: param1 is not a number")
             res = f.arm(u, p[0] > 0.5, pos_xy)
         elif cmd == m.MAV_CMD_NAV_TAKEOFF:
-            if math.isinf(p[6]) or p[6] > alt_max:
-                return self._deny(u, cmd, src, f"takeoff: {p[6]:.4g} m above FENCE_ALT_MAX {alt_max:.0f}")
-            alt = p[6] if math.isfinite(p[6]) and p[6] > 0 else f.mission_alt_m
+            alt = p[6] if math.isfinite(p[6]) and p[6] > 0 else (math.inf if math.isinf(p[6]) else f.mission_alt_m)
             res = f.takeoff(u, alt, pos_xy)
         elif cmd == m.MAV_CMD_DO_SET_MODE:
             if not (math.isfinite(p[0]) and math.isfinite(p[1])):
-                return self._deny(u, cmd, src, "set mode: mode is not a finite number")
-            res = f.set_mode(u, int(p[1]), pos_xy) if int(p[0]) & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else None
-            if res is None:
-                return [self._ack(u, cmd, m.MAV_RESULT_UNSUPPORTED, src)]
+                return self._deny(u, cmd, msg, "set mode: mode is not a finite number")
+            if not int(p[0]) & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return ack(m.MAV_RESULT_UNSUPPORTED)
+            res = f.set_mode(u, int(p[1]), pos_xy)
         elif cmd == m.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            res = f.rtl(u, pos_xy)
+            res = f.set_mode(u, Mode.RTL, pos_xy)
         elif cmd == m.MAV_CMD_NAV_LAND:
             res = f.set_mode(u, Mode.LAND, pos_xy)
+        elif cmd == m.MAV_CMD_NAV_LOITER_UNLIM:      # ArduCopter: LOITER where it is
+            res = f.set_mode(u, Mode.LOITER, pos_xy)
         elif cmd == m.MAV_CMD_DO_REPOSITION:
-            if not (math.isfinite(p[4]) and math.isfinite(p[5])):
-                return [self._ack(u, cmd, m.MAV_RESULT_DENIED, src)]
-            if math.isfinite(p[6]) and p[6] > alt_max:
-                return self._deny(u, cmd, src, f"reposition: {p[6]:.4g} m above FENCE_ALT_MAX {alt_max:.0f}")
-            x, y = self.home.to_local(p[4], p[5])
-            if f.vehicles[u].mode != Mode.GUIDED and f.vehicles[u].landed == Landed.IN_AIR:
+            change_mode = math.isfinite(p[1]) and int(p[1]) & m.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+            if v.mode != Mode.GUIDED and not change_mode:
+                return self._deny(u, cmd, msg, "reposition needs GUIDED or the change-mode flag")
+            if v.mode != Mode.GUIDED:
+                # ArduCopter checks the target before it changes the mode: a refused target leaves the mode alone
+                if v.dead or not v.armed or v.alt_m <= 0.0:
+                    return self._deny(u, cmd, msg, "reposition: not flying")
+                before = v.mode, v.target_xy, v.target_alt_m
                 f.set_mode(u, Mode.GUIDED, pos_xy)
-            res = f.goto(u, np.array([x, y]), p[6] if math.isfinite(p[6]) and p[6] > 0 else None)
+                res = self._global_goto(u, frame, p[4], p[5], p[6], pos_xy, _yaw_param_deg(p[3]))
+                if not res.ok:
+                    f.set_mode(u, before[0], pos_xy)
+                    v.target_xy, v.target_alt_m = before[1], before[2]
+            else:
+                res = self._global_goto(u, frame, p[4], p[5], p[6], pos_xy, _yaw_param_deg(p[3]))
+        elif cmd == m.MAV_CMD_DO_CHANGE_SPEED:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return self._deny(u, cmd, msg, "change speed: speed type and speed must be numbers")
+            res = f.set_speed(u, int(p[0]), p[1])
+        elif cmd == m.MAV_CMD_CONDITION_YAW:
+            if not math.isfinite(p[0]):
+                return self._deny(u, cmd, msg, "yaw: angle is not a number")
+            direction = -1.0 if math.isfinite(p[2]) and p[2] < 0 else 1.0
+            heading = v.heading_deg + direction * p[0] if math.isfinite(p[3]) and p[3] > 0 else p[0]
+            res = f.set_yaw(u, heading % 360.0)
+        elif cmd == m.MAV_CMD_DO_PAUSE_CONTINUE:
+            res = f.pause(u, not (math.isfinite(p[0]) and p[0] > 0.5), pos_xy)
+        elif cmd == m.MAV_CMD_DO_FENCE_ENABLE:
+            if math.isfinite(p[0]) and int(p[0]) == 1:
+                return ack(m.MAV_RESULT_ACCEPTED)
+            return self._deny(u, cmd, msg, "fence cannot be disabled: it is the flight area")
         elif cmd == m.MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = m.mavlink_map[int(p[0])].msgname if int(p[0]) in m.mavlink_map else None
+            name = m.mavlink_map[int(p[0])].msgname if math.isfinite(p[0]) and int(p[0]) in m.mavlink_map else None
             if name is None or (name not in self.links[u].intervals_s and name != "AUTOPILOT_VERSION"):
-                return [self._ack(u, cmd, m.MAV_RESULT_UNSUPPORTED, src)]
+                return ack(m.MAV_RESULT_UNSUPPORTED)
             us = p[1]
             if not math.isfinite(us) or 0 < us < MIN_INTERVAL_US:
-                return self._deny(u, cmd, src, f"interval {us:.4g} us: at least {MIN_INTERVAL_US} us")
+                return self._deny(u, cmd, msg, f"interval {us:.4g} us: at least {MIN_INTERVAL_US} us")
             if us < 0 and name == "HEARTBEAT":   # a vehicle without heartbeats is lost to every client
-                return self._deny(u, cmd, src, "HEARTBEAT cannot be turned off")
+                return self._deny(u, cmd, msg, "HEARTBEAT cannot be turned off")
             self.links[u].intervals_s[name] = (DEFAULT_INTERVALS_S.get(name, 0.0) if us == 0 else
                                                0.0 if us < 0 else us / 1e6)
-            return [self._ack(u, cmd, m.MAV_RESULT_ACCEPTED, src)]
-        elif cmd in (m.MAV_CMD_REQUEST_MESSAGE, m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
-            msg_id = m.MAVLINK_MSG_ID_AUTOPILOT_VERSION if cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(p[0])
+            return ack(m.MAV_RESULT_ACCEPTED)
+        elif cmd == m.MAV_CMD_GET_MESSAGE_INTERVAL:
+            name = m.mavlink_map[int(p[0])].msgname if math.isfinite(p[0]) and int(p[0]) in m.mavlink_map else None
+            interval = self.links[u].intervals_s.get(name or "", None)
+            us = 0 if interval is None else (-1 if interval <= 0 else int(round(interval * 1e6)))
+            return ack(m.MAV_RESULT_ACCEPTED) + [self._pack(u, m.MAVLink_message_interval_message(int(p[0]), us))]
+        elif cmd in (m.MAV_CMD_REQUEST_MESSAGE, m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, m.MAV_CMD_GET_HOME_POSITION):
+            msg_id = (m.MAVLINK_MSG_ID_AUTOPILOT_VERSION if cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else
+                      m.MAVLINK_MSG_ID_HOME_POSITION if cmd == m.MAV_CMD_GET_HOME_POSITION else
+                      int(p[0]) if math.isfinite(p[0]) else -1)
             name = m.mavlink_map[msg_id].msgname if msg_id in m.mavlink_map else None
             if name not in set(DEFAULT_INTERVALS_S) | {"AUTOPILOT_VERSION"}:
-                return [self._ack(u, cmd, m.MAV_RESULT_UNSUPPORTED, src)]
+                return ack(m.MAV_RESULT_UNSUPPORTED)
             self._pending_requests.add((u, name))
-            return [self._ack(u, cmd, m.MAV_RESULT_ACCEPTED, src)]
+            return ack(m.MAV_RESULT_ACCEPTED)
+        elif cmd in _REFUSED_COMMANDS:
+            self.links[u].stats.unknown_commands += 1
+            return self._deny(u, cmd, msg, _REFUSED_COMMANDS[cmd], m.MAV_RESULT_UNSUPPORTED)
         else:
             self.links[u].stats.unknown_commands += 1
-            return [self._ack(u, cmd, m.MAV_RESULT_UNSUPPORTED, src)]
+            return ack(m.MAV_RESULT_UNSUPPORTED)
         if not res.ok:
             self.links[u].stats.rejected_commands += 1
-            extra.append(self.statustext(u, res.reason))
-        return [self._ack(u, cmd, m.MAV_RESULT_ACCEPTED if res.ok else m.MAV_RESULT_DENIED, src)] + extra
+            self.links[u].stats.geofence_refusals += res.reason.startswith("geofence")
+            return ack(m.MAV_RESULT_DENIED) + [self.statustext(u, res.reason)]
+        return ack(m.MAV_RESULT_ACCEPTED)
 
     def take_requests(self, u: int) -> tuple[str, ...]:
         """Messages requested with REQUEST_MESSAGE since the last call, to send once now."""
         mine = tuple(sorted(n for v, n in self._pending_requests if v == u))
         self._pending_requests = {(v, n) for v, n in self._pending_requests if v != u}
         return mine
+
+
+def _yaw_param_deg(yaw: float) -> float | None:
+    """DO_REPOSITION's param 4: a heading in radians (as MAVSDK sends it), NaN = keep the yaw behaviour."""
+    return math.degrees(yaw) if math.isfinite(yaw) else None
+
+
+_REFUSED_COMMANDS = {
+    179: "home is fixed: the world's origin (--home-*)",        # DO_SET_HOME
+    185: "flight termination is not emulated",                                            # DO_FLIGHTTERMINATION
+    241: "calibration not emulated: sensors are simulated",                        # PREFLIGHT_CALIBRATION
+    246: "reboot/shutdown is not emulated: restart the world",                            # PREFLIGHT_REBOOT_SHUTDOWN
+    300: "mission start: no mission (upload not emulated)",              # MISSION_START (items 3)
+}
+"""Commands a ground station sends that the emulation answers UNSUPPORTED with the reason in a STATUSTEXT."""

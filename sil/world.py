@@ -16,10 +16,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from wire.frames import Intake
 from world_model import ACTION_DIRECTIONS, N_MOVES, Scenario, WorldModel, WorldState, advance_slot
 from world_model.metrics import EpisodeMetrics, EpisodeStats
 
-from .autopilot import AutopilotConfig, Fleet
+from .autopilot import AutopilotConfig, Fleet, Mode
 from .vehicle import Home, MavlinkFleet
 
 
@@ -73,7 +74,7 @@ class World:
         if airborne:
             self.fleet.start_airborne(self.state.uav_pos_m[0])
         intervals = {name: (1.0 / hz if hz > 0 else 0.0) for name, hz in cfg.rates_hz}
-        self.mav = MavlinkFleet(self.fleet, cfg.home, intervals)
+        self.mav = MavlinkFleet(self.fleet, cfg.home, intervals, gps_noise_m=cfg.gps_noise_m)
         self.rng = np.random.default_rng(cfg.seed)
         self.dt_s = scenario.time.slot_s / cfg.substeps
         self.substep = 0                       # sub-steps done in the current slot
@@ -96,11 +97,12 @@ class World:
     def done(self) -> bool:
         return self.slot >= self.scenario.time.episode_slots
 
-    def receive(self, u: int, data: bytes, verified: bool = False) -> list[bytes]:
+    def receive(self, u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list[bytes]:
         """Frames sent to vehicle u (index, sysid - 1); returns its replies. `verified`: their
-        signatures were checked already (the GCS bridge's own key)."""
+        signatures were checked already (the GCS bridge's own key). `intake` (optional) gets the
+        frames that parsed and the refused pieces (`MavlinkFleet.handle`)."""
         before = self.fleet.vehicles[u].target_xy
-        replies = self.mav.handle(u, data, self.now_s, self.pos[u], verified)
+        replies = self.mav.handle(u, data, self.now_s, self.pos[u], verified, intake)
         v = self.fleet.vehicles[u]
         if self.cfg.snap_moves_m > 0 and v.target_xy is not None and v.target_xy is not before and self.substep == 0:
             moves = self.state.uav_pos_m[0, u] + self.model.step_m * ACTION_DIRECTIONS[:N_MOVES]
@@ -118,7 +120,9 @@ class World:
         """Live vehicles at altitude whose target for the current slot has not arrived (lockstep)."""
         active = self.fleet.at_altitude()
         stamp = self.slot_stamp_ms()
-        return [u for u in range(self.model.n_uav) if active[u] and self.mav.last_target_ms[u] < stamp]
+        # only GUIDED vehicles take targets: one in RTL or LAND (a failsafe) holds nobody up
+        return [u for u in range(self.model.n_uav) if active[u] and self.fleet.vehicles[u].mode == Mode.GUIDED
+                and self.mav.last_target_ms[u] < stamp]
 
     def step(self) -> dict[int, list[bytes]]:
         """One motion sub-step; runs the physics slot at the slot boundary. Returns frames per vehicle."""
@@ -136,7 +140,8 @@ class World:
             self.speed_sum[:] = 0.0
             self.substep = 0
             self.charging = (ev.charging_lbd[0], ev.received_power_w[0], self._lbd_distance(ev.charging_lbd[0]))
-            for u, text in self.fleet.after_slot(self.pos, self.state.uav_energy_j[0], self.state.uav_alive[0]):
+            for u, text in self.fleet.after_slot(self.pos, self.state.uav_energy_j[0], self.state.uav_alive[0],
+                                                 self.now_s, self.mav.companion_s):
                 self.events.append((u, text))
                 out[u].append(self.mav.statustext(u, text, self.mav.m.MAV_SEVERITY_CRITICAL))
             for u in range(self.model.n_uav):

@@ -2,13 +2,22 @@
 
 Clock modes: `lockstep` (a slot runs once every live vehicle at altitude has sent its target for
 it, or after `lockstep_timeout_s`), `realtime`, and `x<k>` (k times faster than real time).
-Outgoing vehicle traffic can be impaired (drop, latency, jitter; seeded). Every frame in either
-direction goes to the .tlog (8-byte big-endian microsecond timestamp + frame, as pymavlink
-writes and mavlogdump.py reads them). A bad sample never stops the loop.
+Outgoing vehicle traffic can be impaired (drop, latency, jitter; seeded). Every frame that parsed,
+in either direction, goes to the .tlog (sil/recordings.py: 8-byte big-endian microsecond timestamp +
+frame, as pymavlink writes and mavlogdump.py reads them); input that did not parse goes to a bounded
+rejected.log next to it. A bad sample never stops the loop, and a flood of them cannot stall the
+clock: each pass of the loop parses incoming samples only within a time budget (`_pass_budget_s`;
+in a free-running clock also the idle time until the next sub-step is due), and what is left waits
+in the bounded inbox. Every sample is accounted for in the summary's `inbox.mav_in`:
+received = parsed + rejected (by cause) + dropped_full + dropped_oversize + queued.
+A file that cannot be written (disk full, read-only, not a directory) ends the run with
+`RecordingError` naming the path, after saving what it can.
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import heapq
 import json
 import os
@@ -25,16 +34,31 @@ import zenoh
 
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
-from wire.frames import new_parser, parse_sample
+from wire.frames import Intake, new_parser, parse_sample
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
-from wire.signing import Signer, Verifier, check_exposure, load_key, warn_exposure
+from wire.signing import IFLAG_SIGNED, MAVLINK2_MARKER, Signer, Verifier, check_exposure, load_key, warn_exposure
+from world_model import advance_slot
 from world_model.scenario import ScenarioRef, check_number
 
+from .recordings import RecordingError, RejectedLog, TlogWriter, check_writable, write_json_atomic
 from .world import World, WorldConfig
 
 _SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
 _RUNTIME_RE = re.compile(r"/runtime/(\d+)/status$")
 
+MAV_IN_MAX_SAMPLE_BYTES = 64 * 1024
+"""Largest sample accepted on mav/in (a UDP datagram's size): parsing one costs at most ~25 ms even
+when it is crafted to be slow, so no single sample can hold the clock up for long."""
+MAV_IN_MAX_BYTES = 4 << 20
+MAV_IN_MAXLEN = 4096
+"""mav/in holds at most this many samples and bytes while the loop is busy (then the oldest go)."""
+STATUS_MAX_SAMPLE_BYTES = 16 * 1024
+STATUS_PER_TICK = 64
+"""Runtime status samples read per clock tick (the rest wait for the next tick)."""
+GCS_DATAGRAMS_PER_PASS = 64
+MAVLINK1_MARKER = 0xFE
+LOCKSTEP_PASS_BUDGET_S = 0.005
+"""Lockstep: wall time one pass of the loop may spend parsing input (it then checks the slot)."""
 
 
 class GcsBridge:
@@ -42,9 +66,18 @@ class GcsBridge:
     from the configured peer (HOST:PORT) are handed on unless `accept_any`: the socket listens on
     every interface for a remote GCS, and anyone could otherwise command the vehicles through it.
     With a GCS `key`, only frames signed with it are handed on (`verified`: the vehicles need not
-    check them again) and every frame sent to the GCS is signed with it."""
+    check them again) and every frame sent to the GCS is signed with it.
 
-    def __init__(self, target: str, accept_any: bool = False, key: bytes | None = None):
+    The bridge is a MAVLink link of its own, as an autopilot's telemetry port is: it numbers the frames
+    it sends per (system, component) from 0 (a ground station counts loss by the gaps in the sequence),
+    leaves the sensor beacons out unless `beacons` (most of the traffic, of no use to a ground station),
+    and answers a ground station that speaks only MAVLink1 in MAVLink1, as ArduPilot does until it hears
+    MAVLink2 (unsigned links only; the lbdsil messages, ids above 255, have no MAVLink1 form).
+    `relay_key`: the world's signing key, to re-sign its frames after renumbering (without it, frames
+    signed by the world keep the world's numbering)."""
+
+    def __init__(self, target: str, accept_any: bool = False, key: bytes | None = None, beacons: bool = False,
+                 relay_key: bytes | None = None):
         self.addr = parse_udp(target, "gcs")
         host = self.addr[0]
         try:
@@ -56,11 +89,17 @@ class GcsBridge:
         self.sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
         self.sock.setblocking(False)
         self.sent = self.received = self.errors = self.rejected_peer = self.bad_frames = 0
+        self.beacons, self.relay_key = beacons, relay_key
+        self.beacons_left_out = self.mavlink1_left_out = 0
+        self.m = dialect.load()
+        self.parser = new_parser(self.m)
+        self._beacon_id = self.m.MAVLINK_MSG_ID_LBDSIL_SENSOR_BEACON
+        self._seq: dict[tuple[int, int], int] = {}
+        self._v1_encoders: dict[tuple[int, int], object] = {}
+        self.heard_mavlink1 = self.heard_mavlink2 = False
         self.signer: Signer | None = None
         self.verifier: Verifier | None = None
         if key is not None:
-            self.m = dialect.load()
-            self.parser = new_parser(self.m)
             self.signer, self.verifier = Signer(self.m, key), Verifier(key)
 
     @property
@@ -68,22 +107,84 @@ class GcsBridge:
         return self.verifier is not None
 
     @property
+    def mavlink1(self) -> bool:
+        """The ground station has sent only MAVLink1 (and nothing on this link is signed)."""
+        return self.heard_mavlink1 and not self.heard_mavlink2 and self.signer is None and self.relay_key is None
+
+    @property
     def port(self) -> int:
         """The bridge's own UDP port (where the GCS's replies must come from its peer address)."""
         return self.sock.getsockname()[1]
 
     def send(self, frame: bytes) -> None:
-        if self.signer is not None:
-            frame = self.signer.sign(frame)
+        out = self._relay(frame)
+        if out is None:
+            return
         try:
-            self.sock.sendto(frame, self.addr)
+            self.sock.sendto(out, self.addr)
             self.sent += 1
         except OSError:           # no GCS listening yet: keep running
             self.errors += 1
 
-    def receive(self) -> list[bytes]:
-        out = []
-        while True:
+    def _relay(self, frame: bytes) -> bytes | None:
+        """The frame as this link sends it (None: left out): its own sequence number, CRC and signature."""
+        if len(frame) < 8 or frame[0] not in (MAVLINK2_MARKER, MAVLINK1_MARKER):
+            return frame
+        v2 = frame[0] == MAVLINK2_MARKER
+        msgid = int.from_bytes(frame[7:10], "little") if v2 else frame[5]
+        if msgid == self._beacon_id and not self.beacons:
+            self.beacons_left_out += 1
+            return None
+        entry = self.m.mavlink_map.get(msgid)
+        signed = v2 and bool(frame[2] & IFLAG_SIGNED)
+        if entry is None or (signed and self.signer is None and self.relay_key is None):
+            return self.signer.sign(frame) if self.signer is not None else frame     # cannot renumber it
+        stream = (frame[5], frame[6]) if v2 else (frame[3], frame[4])
+        seq = self._seq.get(stream, 0)
+        if self.mavlink1 and v2:
+            if msgid > 255:
+                self.mavlink1_left_out += 1
+                return None
+            out = self._as_mavlink1(frame, stream, seq)
+            if out is None:
+                return frame
+        else:
+            out = self._renumbered(frame, v2, signed, seq, entry.crc_extra)
+        self._seq[stream] = (seq + 1) % 256
+        return out
+
+    def _renumbered(self, frame: bytes, v2: bool, signed: bool, seq: int, crc_extra: int) -> bytes:
+        end = (10 if v2 else 6) + frame[1]
+        body = bytearray(frame[:end])
+        body[4 if v2 else 2] = seq
+        if v2 and self.signer is not None:
+            body[2] &= ~IFLAG_SIGNED & 0xFF          # the signer adds the flag, the CRC and its signature
+            return self.signer.sign(bytes(body + self._crc(body, crc_extra)))
+        out = body + self._crc(body, crc_extra)
+        if signed:        # the world's own signature, same link id and timestamp, over the new header
+            out += frame[end + 2:end + 2 + 7]
+            out += hashlib.sha256(bytes(self.relay_key or b"") + bytes(out)).digest()[:6]
+        return bytes(out)
+
+    def _crc(self, body: bytearray, crc_extra: int) -> bytes:
+        crc = self.m.x25crc(body[1:])
+        crc.accumulate(struct.pack("B", crc_extra))
+        return struct.pack("<H", crc.crc)
+
+    def _as_mavlink1(self, frame: bytes, stream: tuple[int, int], seq: int) -> bytes | None:
+        msgs, _ = parse_sample(self.parser, self.m, frame)
+        if len(msgs) != 1:
+            return None
+        mav = self._v1_encoders.get(stream)
+        if mav is None:
+            mav = self._v1_encoders[stream] = self.m.MAVLink(None, srcSystem=stream[0], srcComponent=stream[1])
+        mav.seq = seq      # type: ignore[attr-defined]
+        return msgs[0].pack(mav, force_mavlink1=True)
+
+    def receive(self, max_datagrams: int | None = None) -> list[bytes]:
+        """Datagrams waiting on the socket, at most `max_datagrams` (the rest stay for the next call)."""
+        out: list[bytes] = []
+        while max_datagrams is None or len(out) < max_datagrams:
             try:
                 data, sender = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -95,6 +196,10 @@ class GcsBridge:
                 self.rejected_peer += 1
                 continue
             self.received += 1
+            if data[:1] == bytes([MAVLINK2_MARKER]):      # what the GCS speaks decides what it is answered in
+                self.heard_mavlink2 = True
+            elif data[:1] == bytes([MAVLINK1_MARKER]):
+                self.heard_mavlink1 = True
             if self.verifier is not None:     # keep only the frames signed with the GCS key
                 msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
                 self.bad_frames += bad
@@ -102,9 +207,12 @@ class GcsBridge:
                 if not data:
                     continue
             out.append(data)
+        return out
 
     def summary(self) -> dict:
-        doc = {"sent": self.sent, "received": self.received, "errors": self.errors, "rejected_peer": self.rejected_peer}
+        doc = {"sent": self.sent, "received": self.received, "errors": self.errors, "rejected_peer": self.rejected_peer,
+               "beacons": self.beacons, "beacons_left_out": self.beacons_left_out, "mavlink1": self.mavlink1,
+               "mavlink1_left_out": self.mavlink1_left_out}
         if self.verifier is not None:
             doc |= {"signing": True, "bad_frames": self.bad_frames, **self.verifier.rejected.as_dict()}
         return doc
@@ -136,7 +244,10 @@ class WorldProcessConfig:
     jitter_s: float = 0.0
     """Uniform jitter added to that delay."""
     tlog: str = ""
-    """Path of the telemetry log ('' = none)."""
+    """Path of the telemetry log ('' = none): every frame that parsed, in and out."""
+    rejected_log: str = ""
+    """Where input that did not parse is logged, one line per sample, at most 4 MB ('' = rejected.log
+    next to the tlog; none without a tlog)."""
     gcs: str = ""
     """Ground-station bridge 'udp:HOST:PORT': all vehicle traffic is sent there as MAVLink over UDP,
     and what comes back is handed to the vehicles ('' = none)."""
@@ -158,6 +269,9 @@ class WorldProcessConfig:
     """GCS bridge: key file of the GCS (MAVProxy: SHA-256 of its signing passphrase). Only GCS
     frames signed with it reach the vehicles, and what the bridge sends the GCS is signed with it
     ('' = GCS frames are checked like any other, with --mavlink-key if given)."""
+    gcs_beacons: bool = False
+    """GCS bridge: send the ground station the sensor beacons too (LBDSIL_SENSOR_BEACON: most of the
+    vehicles' traffic and of no use to a ground station; the runtimes always get them)."""
 
     def validate(self) -> "WorldProcessConfig":
         parse_clock(self.clock)
@@ -184,24 +298,60 @@ class WorldProcessConfig:
         return self
 
 
-class TlogWriter:
-    def __init__(self, path: str, start_wall_s: float):
-        self.f = open(path, "ab") if path else None
-        self.start_us = int(start_wall_s * 1e6)
-        self.frames = 0
+@dataclass
+class Ledger:
+    """What became of the samples one source handed the world: `parsed` (at least one frame parsed;
+    `partial` of them had bad bytes too) or rejected, by the cause of the first refused piece."""
 
-    def write(self, sim_s: float, frame: bytes) -> None:
-        if self.f is not None:
-            self.f.write(struct.pack(">Q", self.start_us + int(sim_s * 1e6)) + frame)
-            self.frames += 1
+    parsed: int = 0
+    partial: int = 0
+    frames: int = 0
+    """Frames in the parsed samples (what reached the vehicles and the .tlog)."""
+    rejected: dict[str, int] = field(default_factory=dict)
 
-    def close(self) -> None:
-        if self.f is not None:
-            self.f.close()
+    def reject(self, cause: str) -> None:
+        self.rejected[cause] = self.rejected.get(cause, 0) + 1
+
+    def as_dict(self) -> dict:
+        return {"parsed": self.parsed, "partial": self.partial, "frames": self.frames,
+                "rejected": dict(sorted(self.rejected.items()))}
+
+
+def _pass_budget_s(speed: float, substep_s: float) -> float:
+    """Wall time one pass of the loop may always spend parsing input: a tenth of a sub-step's wall
+    time (0.5 to 5 ms); a free-running clock parses in its idle time before each sub-step too."""
+    if speed == 0.0:
+        return LOCKSTEP_PASS_BUDGET_S
+    return min(max(0.1 * substep_s / speed, 0.0005), 0.005)
+
+
+def _percentiles_ms(values_s: list[float]) -> dict:
+    if not values_s:
+        return {"p50": None, "p99": None, "max": None}
+    a = np.array(values_s) * 1e3
+    return {"p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
+            "max": round(float(a.max()), 3)}
+
+
+def _clock_stats(clock_wall: dict[int, float], t0: float, slot_s: float, substep_s: float, speed: float) -> dict:
+    """How evenly the clock ticked (free-running clocks): |interval between consecutive ticks - the
+    nominal one|, and how late each tick went out after its slot's last sub-step was due."""
+    doc: dict = {"ticks": len(clock_wall)}
+    if speed > 0:
+        slots = sorted(clock_wall)
+        nominal_s = slot_s / speed
+        errors = [abs(clock_wall[b] - clock_wall[a] - nominal_s * (b - a)) for a, b in zip(slots, slots[1:])]
+        late = [max(clock_wall[k] - (t0 + (k * slot_s - substep_s) / speed), 0.0) for k in slots if k > 0]
+        doc |= {"nominal_interval_ms": round(nominal_s * 1e3, 3), "interval_error_ms": _percentiles_ms(errors),
+                "late_ms": _percentiles_ms(late)}
+    return doc
 
 
 def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
-    """Run the world until the episode (or duration) ends or `stop` is set; returns a summary."""
+    """Run the world until the episode (or duration) ends or `stop` is set; returns a summary.
+    Raises `RecordingError` (with the summary as `.summary`) when an output could not be written:
+    the run stops there, the .tlog ends on its last whole record, and the summary is still written
+    if its own path allows."""
     cfg.validate()
     scenario = cfg.scenario.load()
     world = World(scenario, cfg.world, airborne=cfg.airborne)
@@ -213,121 +363,186 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     stop = stop or threading.Event()
     end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
     start_wall = time.time()
+    if cfg.summary:
+        check_writable(cfg.summary)      # fail now, not after the session
+    _warm_up(world)
+    rejected_path = cfg.rejected_log or (os.path.join(os.path.dirname(cfg.tlog), "rejected.log") if cfg.tlog else "")
     tlog = TlogWriter(cfg.tlog, start_wall)
-    stats = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "dropped": 0, "bad_samples": 0,
-             "lockstep_timeouts": 0, "handler_errors": 0}
-    gcs = GcsBridge(cfg.gcs, cfg.gcs_accept_any, load_key(cfg.gcs_key) if cfg.gcs_key else None) if cfg.gcs else None
-    with zenoh.open(cfg.link.zenoh_config()) as session:
-        link = FrameLink(session, cfg.link)
-        out = Outbox(link, cfg, tlog, gcs, stats)
-        inbox = Inbox()
-        link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
-        status_inbox = Inbox()
-        link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)
-        stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop)
-        wait_since = None
-        clock_wall: dict[int, float] = {}   # slot -> wall time its clock tick went out
-        target_delay_s: list[float] = []
+    try:
+        rejected = RejectedLog(rejected_path)
+    except RecordingError:
+        tlog.close()
+        raise
+    stats: dict = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "dropped": 0, "bad_samples": 0,
+                   "lockstep_timeouts": 0, "handler_errors": 0}
+    mav_in, from_gcs = Ledger(), Ledger()
+    budget_stops = 0          # passes that ended on their budget with samples still queued
+    budget_s = _pass_budget_s(speed, world.dt_s)
+    failure: RecordingError | None = None
+    gcs = GcsBridge(cfg.gcs, cfg.gcs_accept_any, load_key(cfg.gcs_key) if cfg.gcs_key else None, beacons=cfg.gcs_beacons,
+                    relay_key=load_key(cfg.mavlink_key) if cfg.mavlink_key else None) if cfg.gcs else None
+    gcs_source = f"gcs:{cfg.gcs}"
+    try:
+        with zenoh.open(cfg.link.zenoh_config()) as session:
+            link = FrameLink(session, cfg.link)
+            out = Outbox(link, cfg, tlog, gcs, stats)
+            inbox = Inbox(maxlen=MAV_IN_MAXLEN, max_bytes=MAV_IN_MAX_BYTES, max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES)
+            link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
+            status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
+            link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)
+            stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop)
+            wait_since = None
+            clock_wall: dict[int, float] = {}   # slot -> wall time its clock tick went out
+            target_delay_s: list[float] = []
 
-        runtime_status: dict[str, dict] = {}
+            runtime_status: dict[str, dict] = {}
 
-        def tick() -> None:
-            """Clock and metrics of the slot that starts now (after the slot's frames). The metrics
-            carry the runtimes' latest status too: a peer that only connects to the world (the
-            launcher's view) does not hear the runtimes directly."""
-            clock_wall[world.slot] = time.monotonic()
-            link.publish(cfg.link.key("clock"), json.dumps(
-                {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
-            for key, data in status_inbox.drain():
-                m = _RUNTIME_RE.search(key)
-                try:
-                    doc = json.loads(data)
-                except ValueError:
-                    continue
-                if m and isinstance(doc, dict):
-                    runtime_status[m.group(1)] = {k: doc.get(k) for k in (
-                        "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
-                        "rejected_replay")}
-            link.publish(cfg.link.key("metrics"), json.dumps(world.metrics() | {"runtimes": runtime_status}).encode(),
-                         JSON_ENCODING)
-
-        def deliver(u: int, data: bytes, verified: bool = False) -> None:
-            before = world.mav.last_target_ms[u]
-            try:
-                replies = world.receive(u, data, verified)
-            except Exception:   # a message no check foresaw must not stop the world
-                stats["handler_errors"] += 1
-                return
-            if world.mav.last_target_ms[u] != before and world.mav.last_target_ms[u] == world.slot_stamp_ms() \
-                    and world.slot in clock_wall:   # the slot's waypoint: how long after its tick
-                target_delay_s.append(time.monotonic() - clock_wall[world.slot])
-            for reply in replies:
-                out.queue(u, reply, world.now_s)
-
-        def serve_incoming() -> None:
-            for data in gcs.receive() if gcs else ():
-                tlog.write(world.now_s, data)
-                for u in range(world.model.n_uav):   # each vehicle drops what is not for it
-                    deliver(u, data, gcs.verified)
-            for key, data in inbox.drain():
-                m = _SYSID_RE.search(key)
-                u = int(m.group(1)) - 1 if m else -1
-                if not 0 <= u < world.model.n_uav:
-                    stats["bad_samples"] += 1
-                    continue
-                stats["frames_in"] += 1
-                tlog.write(world.now_s, data)
-                deliver(u, data)
-            out.commit()
-
-        for u, frames in world.snapshot().items():   # the start state, then the first tick
-            for frame in frames:
-                out.queue(u, frame, world.now_s)
-        out.commit()
-        tick()
-        out.flush()
-        t0 = time.monotonic()
-        try:
-            last_report, reported = time.monotonic(), 0
-            while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
-                serve_incoming()
-                if time.monotonic() - last_report > 5.0:     # bad input: one line per 5 s at most
-                    bad = stats["bad_samples"] + world.mav.rejections().total() + sum(
-                        lk.stats.bad_frames + lk.stats.foreign + lk.stats.rejected_commands for lk in world.mav.links)
-                    if bad > reported:
-                        print(f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s "
-                              f"({bad} in all)", file=sys.stderr)
-                        reported = bad
-                    last_report = time.monotonic()
-                if speed == 0.0 and world.substep == 0 and world.waiting_for():
-                    wait_since = wait_since or time.monotonic()
-                    if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
-                        out.flush()
-                        time.sleep(0.0005)
+            def tick() -> None:
+                """Clock and metrics of the slot that starts now (after the slot's frames). The metrics
+                carry the runtimes' latest status too: a peer that only connects to the world (the
+                launcher's view) does not hear the runtimes directly."""
+                clock_wall[world.slot] = time.monotonic()
+                link.publish(cfg.link.key("clock"), json.dumps(
+                    {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
+                for key, data in status_inbox.drain(max_items=STATUS_PER_TICK):
+                    m = _RUNTIME_RE.search(key)
+                    try:
+                        doc = json.loads(data)
+                    except ValueError:
                         continue
-                    stats["lockstep_timeouts"] += 1
-                wait_since = None
-                for u, frames in world.step().items():
-                    for frame in frames:
-                        out.queue(u, frame, world.now_s)
-                out.commit()
-                if world.substep == 0:
-                    tick()
-                out.flush()
-                # free-running: wait for the wall clock, answering commands meanwhile (low round trip)
-                while speed > 0 and not stop.is_set():
-                    ahead = world.now_s / speed - (time.monotonic() - t0)
-                    if ahead <= 0:
+                    if m and isinstance(doc, dict):
+                        runtime_status[m.group(1)] = {k: doc.get(k) for k in (
+                            "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
+                            "rejected_replay")}
+                link.publish(cfg.link.key("metrics"), json.dumps(world.metrics() | {"runtimes": runtime_status}).encode(),
+                             JSON_ENCODING)
+
+            def deliver(u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> bool:
+                """Hand a sample to vehicle u; False if its handler failed."""
+                before = world.mav.last_target_ms[u]
+                try:
+                    replies = world.receive(u, data, verified, intake)
+                except Exception:   # a message no check foresaw must not stop the world
+                    stats["handler_errors"] += 1
+                    return False
+                if world.mav.last_target_ms[u] != before and world.mav.last_target_ms[u] == world.slot_stamp_ms() \
+                        and world.slot in clock_wall:   # the slot's waypoint: how long after its tick
+                    target_delay_s.append(time.monotonic() - clock_wall[world.slot])
+                for reply in replies:
+                    out.queue(u, reply, world.now_s)
+                return True
+
+            def record(ledger: Ledger, source: str, data: bytes, intake: Intake, cause: str | None = None) -> None:
+                """The sample's parsed frames to the .tlog, anything refused to rejected.log, and its count."""
+                if cause is None and not intake.accepted:
+                    cause = intake.cause or "empty"
+                if cause is not None:
+                    ledger.reject(cause)
+                    rejected.add(world.now_s, source, cause, data)
+                    return
+                ledger.parsed += 1
+                ledger.frames += len(intake.accepted)
+                for frame in intake.accepted:
+                    tlog.write(world.now_s, frame)
+                if intake.rejected:
+                    ledger.partial += 1
+                    rejected.add(world.now_s, source, str(intake.cause), data, f"partial frames_ok={len(intake.accepted)}")
+
+            def serve_incoming(until: float) -> None:
+                """Parse and act on incoming samples until the wall time `until` (monotonic s); what is
+                left stays queued for the next pass."""
+                nonlocal budget_stops
+                for data in gcs.receive(GCS_DATAGRAMS_PER_PASS) if gcs else ():
+                    intake, verified = Intake(), gcs is not None and gcs.verified
+                    ok = True
+                    for u in range(world.model.n_uav):   # each vehicle drops what is not for it
+                        ok = deliver(u, data, verified, intake if u == 0 else None) and ok
+                    record(from_gcs, gcs_source, data, intake, None if ok else "handler_error")
+                while time.monotonic() < until:
+                    batch = inbox.drain(max_items=1)     # one at a time: the budget is checked per sample
+                    if not batch:
                         break
-                    time.sleep(min(ahead, 0.0005))
-                    serve_incoming()
+                    key, data = batch[0]
+                    m = _SYSID_RE.search(key)
+                    u = int(m.group(1)) - 1 if m else -1
+                    if not 0 <= u < world.model.n_uav:
+                        stats["bad_samples"] += 1
+                        record(mav_in, key, data, Intake(), "unknown_vehicle")
+                        continue
+                    intake = Intake()
+                    ok = deliver(u, data, intake=intake)
+                    record(mav_in, key, data, intake, None if ok else "handler_error")
+                else:
+                    if inbox.queued():
+                        budget_stops += 1
+                out.commit()
+
+            def save() -> None:
+                """Records to disk at least once per simulated (and wall) second."""
+                if tlog.due(world.now_s, time.monotonic()):
+                    tlog.flush()
+                    rejected.flush()
+
+            for u, frames in world.snapshot().items():   # the start state, then the first tick
+                for frame in frames:
+                    out.queue(u, frame, world.now_s)
+            out.commit()
+            tick()
+            out.flush()
+            t0 = time.monotonic()
+            try:
+                last_report, reported = time.monotonic(), 0
+                while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
+                    serve_incoming(time.monotonic() + budget_s)
+                    save()
+                    if time.monotonic() - last_report > 5.0:     # bad input: one line per 5 s at most
+                        bad = stats["bad_samples"] + world.mav.rejections().total() + sum(
+                            lk.stats.bad_frames + lk.stats.foreign + lk.stats.rejected_commands for lk in world.mav.links)
+                        if bad > reported:
+                            print(f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s "
+                                  f"({bad} in all)", file=sys.stderr)
+                            reported = bad
+                        last_report = time.monotonic()
+                    if speed == 0.0 and world.substep == 0 and world.waiting_for():
+                        wait_since = wait_since or time.monotonic()
+                        if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
+                            out.flush()
+                            time.sleep(0.0005)
+                            continue
+                        stats["lockstep_timeouts"] += 1
+                    wait_since = None
+                    for u, frames in world.step().items():
+                        for frame in frames:
+                            out.queue(u, frame, world.now_s)
+                    out.commit()
+                    if world.substep == 0:
+                        tick()
                     out.flush()
-        finally:
-            out.flush(everything=True)
-            link.close()
-            tlog.close()
-            if gcs is not None:
-                gcs.close()
+                    # free-running: wait for the wall clock, answering commands meanwhile (low round trip);
+                    # parsing stops when the next sub-step is due, whatever is still queued
+                    while speed > 0 and not stop.is_set():
+                        due = t0 + world.now_s / speed
+                        ahead = due - time.monotonic()
+                        if ahead <= 0:
+                            break
+                        time.sleep(min(ahead, 0.0005))
+                        serve_incoming(due)
+                        out.flush()
+                save()
+            except RecordingError as exc:
+                failure = exc
+            finally:
+                out.flush(everything=True)
+                link.close()
+                if gcs is not None:
+                    gcs.close()
+    finally:
+        for rec in (tlog, rejected):      # what is in memory goes out, also after an error elsewhere
+            try:
+                rec.close()
+            except RecordingError as exc:
+                failure = failure or exc
+    stats["frames_in"] = mav_in.parsed        # samples, as always (the launcher's "messages received")
     wall = time.time() - start_wall
     delays = np.array(target_delay_s) * 1e6
     summary = {"slots": world.slot, "sim_time_s": world.now_s, "wall_time_s": wall,
@@ -337,22 +552,33 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                "command_latency_us": {"p50": float(np.percentile(delays, 50)) if len(delays) else None,
                                       "p99": float(np.percentile(delays, 99)) if len(delays) else None,
                                       "samples": int(len(delays))},
+               "clock": _clock_stats(clock_wall, t0, scenario.time.slot_s, world.dt_s, speed),
                "tlog_frames": tlog.frames,
-               "inbox": {"mav_in": inbox.counters(), "runtime_status": status_inbox.counters()},
+               "recordings": {"tlog": tlog.stats(), "rejected_log": rejected.stats()},
+               "inbox": {"mav_in": {**inbox.accounting(), **mav_in.as_dict(), "budget_stops": budget_stops,
+                                    "pass_budget_ms": round(budget_s * 1e3, 3)},
+                         "runtime_status": status_inbox.counters()},
                "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
-               "gcs": gcs.summary() if gcs else None, **stats,
+               "gcs": gcs.summary() | from_gcs.as_dict() if gcs else None, **stats,
                "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict()},
+               "error": str(failure) if failure else None,
                "trajectory_m": np.array(world.trajectory_m).round(6).tolist()}
     if cfg.summary:
-        _write_json(cfg.summary, summary)
+        try:
+            write_json_atomic(cfg.summary, summary)
+        except RecordingError as exc:
+            failure = failure or exc
+    if failure is not None:
+        failure.summary = summary
+        raise failure
     return summary
 
 
-def _write_json(path: str, data: dict) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(data, f)
-    os.replace(tmp, path)   # a reader never sees half a summary
+def _warm_up(world: World) -> None:
+    """Run the physics slot once on a copy of the start state (thrown away): its numba kernels
+    compile now, not in the first slot on the clock (half a second late otherwise)."""
+    advance_slot(world.model, copy.deepcopy(world.state), world.pos[None], np.zeros((1, world.model.n_uav)),
+                 flying=world.fleet.at_altitude()[None])
 
 
 def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event) -> list[int]:

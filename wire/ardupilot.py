@@ -1,7 +1,7 @@
 """ArduCopter's numbers that both ends of the link use: flight modes, landed states, type masks.
 
-Mode numbers follow ArduCopter (STABILIZE 0, GUIDED 4, LOITER 5, RTL 6, LAND 9) so that ground
-stations and SDKs that know ArduPilot name them correctly; the emulated autopilot (`sil.autopilot`)
+Mode numbers follow ArduCopter (STABILIZE 0, AUTO 3, GUIDED 4, LOITER 5, RTL 6, LAND 9, POSHOLD 16,
+BRAKE 17) so that ground stations and SDKs that know ArduPilot name them correctly; the emulated autopilot (`sil.autopilot`)
 and the runtime process (`policy_runtime.process`) take them from here.
 """
 
@@ -14,10 +14,17 @@ class Mode(IntEnum):
     """ArduCopter custom_mode values."""
 
     STABILIZE = 0
+    AUTO = 3
     GUIDED = 4
     LOITER = 5
     RTL = 6
     LAND = 9
+    POSHOLD = 16
+    BRAKE = 17
+
+
+HOLD_MODES = (Mode.LOITER, Mode.POSHOLD, Mode.BRAKE)
+"""Modes in which a multicopter holds where it is (MAVSDK's hold() is BRAKE or LOITER, QGroundControl's pause BRAKE)."""
 
 
 class Landed(IntEnum):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 from .signing import Verifier
 
 
@@ -13,25 +15,73 @@ def new_parser(m):
     return parser
 
 
-def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None) -> tuple[list, int]:
+@dataclass
+class Intake:
+    """What became of one sample: the raw bytes of every frame that parsed (and passed the signature
+    check), and every refused piece with its cause (see `bad_data_cause`; "truncated",
+    "parser_error", or the verifier's "unsigned", "bad_signature", "replay")."""
+
+    accepted: list[bytes] = field(default_factory=list)
+    rejected: list[tuple[str, bytes]] = field(default_factory=list)
+
+    @property
+    def cause(self) -> str | None:
+        """The first refusal's cause (None if nothing was refused)."""
+        return self.rejected[0][0] if self.rejected else None
+
+
+def bad_data_cause(reason: str) -> str:
+    """A pymavlink BAD_DATA reason as a counter name."""
+    if reason.startswith("invalid MAVLink CRC"):
+        return "bad_crc"
+    if reason.startswith("Bad prefix"):
+        return "bad_prefix"
+    if reason.startswith("unknown MAVLink message ID"):
+        return "unknown_message"
+    return "bad_data"
+
+
+def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None,
+                 intake: Intake | None = None, known_only: bool = False) -> tuple[list, int]:
     """(messages, bad) for one sample of whole frames. The parser starts clean, so a corrupt or
     truncated sample cannot swallow the frames of the next one; `bad` counts BAD_DATA, a
     truncated tail or a parser exception (pymavlink raises on some input even when robust).
     With a `verifier`, frames that are unsigned, badly signed or replayed are left out and counted
     in `verifier.rejected` by cause (not in `bad`); the replay state lives in the verifier, so it
-    spans samples."""
+    spans samples. With an `intake`, the accepted frames' bytes and the refused pieces are added to it.
+    `known_only`: a frame of a message id the dialect does not define is refused too (counted in `bad`,
+    cause "unknown_message"): pymavlink hands such frames on unchecked, since their CRC cannot be
+    verified without the message's CRC extra, so random bytes often "parse" as one."""
     parser.buf, parser.buf_index = bytearray(), 0
     parser.expected_length = m.HEADER_LEN_V1 + 2
     parser.have_prefix_error = False
     try:
         msgs = parser.parse_buffer(data) or []
     except Exception:
+        if intake is not None:
+            intake.rejected.append(("parser_error", bytes(data)))
         return [], 1
     bad = 1 if parser.buf_len() > 0 else 0
     good = []
+    unknown = getattr(m, "MAVLink_unknown", None) if known_only else None
     for msg in msgs:
         if msg.get_type() == "BAD_DATA":
             bad += 1
-        elif verifier is None or verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent()) is None:
+            if intake is not None:
+                intake.rejected.append((bad_data_cause(str(getattr(msg, "reason", ""))), bytes(msg.get_msgbuf())))
+            continue
+        if unknown is not None and isinstance(msg, unknown):
+            bad += 1
+            if intake is not None:
+                intake.rejected.append(("unknown_message", bytes(msg.get_msgbuf())))
+            continue
+        cause = None if verifier is None else verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent())
+        if cause is None:
             good.append(msg)
+            if intake is not None:
+                intake.accepted.append(bytes(msg.get_msgbuf()))
+        elif intake is not None:
+            intake.rejected.append((cause, bytes(msg.get_msgbuf())))
+    if parser.buf_len() > 0 and intake is not None:
+        intake.rejected.append(("truncated", bytes(parser.buf[parser.buf_index:])))
     return good, bad

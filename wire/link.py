@@ -25,12 +25,18 @@ JSON_ENCODING = "application/json"
 
 @dataclass(frozen=True)
 class LinkConfig:
-    mode: str = field(default="peer", metadata={"choices": ("peer", "client", "router")})
-    """Zenoh mode: peer (default, loopback), client (through a router) or router."""
+    mode: str = field(default="", metadata={"choices": ("peer", "client", "router"), "metavar": "MODE"})
+    """Zenoh mode: peer (loopback), client (through a router) or router; '' = the --zenoh-config
+    file's mode, else peer."""
     listen: tuple[str, ...] = field(default=(), metadata={"metavar": "ENDPOINT"})
-    """Endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
+    """Endpoints to listen on, e.g. tcp/127.0.0.1:7447; empty = the --zenoh-config file's (if it
+    names any), else none."""
     connect: tuple[str, ...] = field(default=(), metadata={"metavar": "ENDPOINT"})
-    """Endpoints to connect to."""
+    """Endpoints to connect to, e.g. tls/ground.example:7448; empty = the --zenoh-config file's."""
+    zenoh_config_file: str = field(default="", metadata={"flag": "--zenoh-config", "metavar": "FILE.json5"})
+    """A full zenoh JSON5 config (TLS certificates, access control, ...: deploy/zenoh/); --mode,
+    --listen and --connect apply on top when given, and multicast scouting is --multicast-scouting
+    (off) whatever the file says."""
     multicast_scouting: bool = False
     """Multicast scouting (off: it stalls in containers and leaks beyond loopback)."""
     prefix: str = "lbdsil"
@@ -42,7 +48,7 @@ class LinkConfig:
     telemetry just because it runs faster than real time; impairments are applied on purpose)."""
 
     def validate(self) -> "LinkConfig":
-        if self.mode not in ("peer", "client", "router"):
+        if self.mode not in ("", "peer", "client", "router"):
             raise ValueError(f"mode = {self.mode!r}: must be peer, client or router")
         for ep in self.listen + self.connect:
             if "/" not in ep:
@@ -51,18 +57,70 @@ class LinkConfig:
             v = getattr(self, name)
             if not v or any(c in v for c in "/*$#?"):
                 raise ValueError(f"{name} = {v!r}: must be one non-empty key chunk without / * $ # ?")
-        if self.mode == "client" and not self.connect:
-            raise ValueError("client mode needs at least one connect endpoint")
+        if not self.zenoh_config_file:
+            if self.mode == "client" and not self.connect:
+                raise ValueError("client mode needs at least one connect endpoint")
+            return self
+        c = self._file_config()
+        if self.effective_mode(c) == "client" and not self.connect and not self._endpoints(c, "connect", "client"):
+            raise ValueError(f"zenoh_config_file = {self.zenoh_config_file!r}: client mode needs at least one "
+                             "connect endpoint (--connect, or connect.endpoints in the file)")
         return self
 
+    def _file_config(self) -> zenoh.Config:
+        """The --zenoh-config file as zenoh reads it (ValueError naming the file if it cannot)."""
+        import os.path  # here: only a config file needs it
+        path = self.zenoh_config_file
+        if not os.path.isfile(path):
+            raise ValueError(f"zenoh_config_file = {path!r}: no such file")
+        try:
+            return zenoh.Config.from_file(path)
+        except Exception as exc:    # zenoh raises its own ZError; report it as a config error
+            raise ValueError(f"zenoh_config_file = {path!r}: zenoh refuses it: {exc}") from None
+
+    def effective_mode(self, file_config: zenoh.Config | None = None) -> str:
+        """`mode`, else the --zenoh-config file's mode, else peer."""
+        if self.mode:
+            return self.mode
+        if self.zenoh_config_file:
+            mode = json.loads((file_config or self._file_config()).get_json("mode"))
+            if mode:
+                return str(mode)
+        return "peer"
+
+    def endpoints(self) -> tuple[str, ...]:
+        """Every listen and connect endpoint the session will use (the fields, else the file's): what
+        an exposure check must look at."""
+        c = self.zenoh_config()
+        mode = self.effective_mode(c)
+        return tuple(self._endpoints(c, "listen", mode) + self._endpoints(c, "connect", mode))
+
     def zenoh_config(self) -> zenoh.Config:
+        """The zenoh config: the --zenoh-config file (if any) with the fields that are set on top."""
         self.validate()
-        c = zenoh.Config()
-        c.insert_json5("mode", json.dumps(self.mode))
+        c = self._file_config() if self.zenoh_config_file else zenoh.Config()
+        c.insert_json5("mode", json.dumps(self.effective_mode(c)))
+        # multicast stalls in containers and announces the session beyond the intended network
         c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
-        c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        # listen nowhere unless told: zenoh's default (a file without listen) is every interface
+        if self.listen or not self.zenoh_config_file or self._file_sets_no_listen(c):
+            c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect or not self.zenoh_config_file:
+            c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         return c
+
+    @staticmethod
+    def _file_sets_no_listen(c: zenoh.Config) -> bool:
+        return json.loads(c.get_json("listen/endpoints")) == json.loads(zenoh.Config().get_json("listen/endpoints"))
+
+    @staticmethod
+    def _endpoints(c: zenoh.Config, what: str, mode: str) -> list[str]:
+        """The `what` ("listen" or "connect") endpoints of `c` for `mode` (zenoh 1.x also takes one
+        list per mode)."""
+        eps = json.loads(c.get_json(f"{what}/endpoints"))
+        if isinstance(eps, dict):
+            eps = eps.get(mode, [])
+        return [str(e) for e in eps or []]
 
     def key(self, *chunks: object) -> str:
         return "/".join([self.prefix, self.session, *map(str, chunks)])
@@ -102,10 +160,17 @@ class Inbox:
     _bytes: int = 0
     dropped: int = 0
     oversize: int = 0
+    received: int = 0
+    """Every push, kept or not: received = taken + dropped + oversize + len(inbox)."""
+    taken: int = 0
+    """Samples handed out by `drain`."""
+    max_queued: int = 0
+    """Most samples held at once (how far a reader fell behind)."""
 
     def push(self, item) -> None:
         size = len(item[1]) if isinstance(item, tuple) and len(item) == 2 else 0
         with self._lock:
+            self.received += 1
             if size > self.max_sample_bytes:
                 self.oversize += 1
                 return
@@ -115,16 +180,44 @@ class Inbox:
                 self.dropped += 1
             self._items.append(item)
             self._bytes += size
+            self.max_queued = max(self.max_queued, len(self._items))
 
-    def drain(self) -> list:
+    def reject_oversize(self, size: int) -> bool:
+        """True, and the sample counted as received and oversize, if a sample of `size` bytes would be
+        dropped on arrival: a callback can skip copying it out of the transport."""
+        if size <= self.max_sample_bytes:
+            return False
         with self._lock:
-            items = list(self._items)
-            self._items.clear()
-            self._bytes = 0
+            self.received += 1
+            self.oversize += 1
+        return True
+
+    def drain(self, max_items: int | None = None) -> list:
+        """The oldest `max_items` samples (all if None); the rest stay queued for the next call, so a
+        reader can bound the work it takes on per pass."""
+        with self._lock:
+            if max_items is None or max_items >= len(self._items):
+                items = list(self._items)
+                self._items.clear()
+                self._bytes = 0
+            else:
+                items = [self._items.popleft() for _ in range(max(max_items, 0))]
+                self._bytes -= sum(len(it[1]) for it in items if isinstance(it, tuple) and len(it) == 2)
+            self.taken += len(items)
         return items
+
+    def queued(self) -> int:
+        with self._lock:
+            return len(self._items)
 
     def counters(self) -> dict[str, int]:
         return {"dropped_full": self.dropped, "dropped_oversize": self.oversize}
+
+    def accounting(self) -> dict[str, int]:
+        """`counters` plus where the rest went: received = taken + dropped_full + dropped_oversize + queued."""
+        with self._lock:
+            return {"received": self.received, "taken": self.taken, "queued": len(self._items),
+                    "max_queued": self.max_queued, **self.counters()}
 
 
 class FrameLink:
@@ -144,10 +237,16 @@ class FrameLink:
         pub.put(payload)
 
     def subscribe(self, key: str, inbox: Inbox) -> None:
-        """Every sample on `key` (may contain wildcards) lands in `inbox` as (key, bytes)."""
+        """Every sample on `key` (may contain wildcards) lands in `inbox` as (key, bytes), pushed from
+        zenoh's own receiving thread. A plain Python callable would be run by zenoh-python in a thread
+        of its own behind an unbounded queue: a flood then piles up there (30 MB in the flood benchmark),
+        out of the inbox's bounds and counters. Pushed directly, a receiver that falls behind slows the
+        link instead (TCP back-pressure), and whatever arrives is counted; an oversize sample is never
+        copied."""
         def on_sample(sample: zenoh.Sample) -> None:
-            inbox.push((str(sample.key_expr), sample.payload.to_bytes()))
-        self._subs.append(self.session.declare_subscriber(key, on_sample))
+            if not inbox.reject_oversize(len(sample.payload)):
+                inbox.push((str(sample.key_expr), sample.payload.to_bytes()))
+        self._subs.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False)))
 
     def close(self) -> None:
         for sub in self._subs:

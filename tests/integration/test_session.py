@@ -91,7 +91,10 @@ def test_lockstep_session_equals_evaluate_exactly(lockstep, reference):
     assert len(decisions(run / "runtime-3.jsonl")) == 600
     for key in ("energy_used_j", "energy_received_j", "min_battery_fraction", "geofence_refusals", "real_time_factor"):
         assert summary[key] is not None, key
-    assert summary["messages"]["sent"] > 0 and summary["messages"]["received"] == 4 * 600
+    # one target per runtime and slot, plus the runtimes' heartbeats (a last few may go after the world ended)
+    heartbeats = sum(r["heartbeats_sent"] for r in summary["runtimes"].values())
+    assert heartbeats >= 4 * 590 and summary["messages"]["sent"] > 0
+    assert 4 * 600 + heartbeats - 4 * 3 <= summary["messages"]["received"] <= 4 * 600 + heartbeats
     assert summary["command_latency_us"]["samples"] == 4 * 600
 
 
@@ -109,11 +112,10 @@ def test_accelerated_session_with_noise_loss_and_latency_stays_close(tmp_path, l
     assert noisy["peak_aoi_s"] < 600.0 and noisy["messages"]["dropped"] > 0 and noisy["slots"] == 600
 
 
-def test_killed_runtime_vehicle_holds_fails_safe_home_and_rejoins_after_restart(tmp_path):
+def test_killed_runtime_vehicle_holds_then_companion_failsafe_rtl_and_the_restarted_runtime_takes_it_back(tmp_path):
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
-        # failsafe at 35 % of a battery that starts at 60 %: a vehicle left hovering outside the
-        # charging area gets there within a couple of simulated minutes
+        # the battery failsafe (35 %) keeps every vehicle alive on a free-running clock
         p = launch(procs, run, "--clock", "x10", "--airborne", "--failsafe", "0.35", "--status-every", "0.2")
         pids = wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
                         60, "the launcher's pid file")
@@ -121,32 +123,29 @@ def test_killed_runtime_vehicle_holds_fails_safe_home_and_rejoins_after_restart(
 
         def out_of_charging_area():
             rows = decisions(log2)
-            return rows and rows[-1]["target_m"] and math.hypot(*rows[-1]["target_m"]) > 280 \
-                and rows[-1]["battery_fraction"] > 0.42
+            return rows and rows[-1]["target_m"] and math.hypot(*rows[-1]["target_m"]) > 280
         wait_for(out_of_charging_area, 120, "UAV 2 outside the charging area")
         os.kill(pids["runtimes"]["2"], signal.SIGKILL)
-        last = decisions(log2)[-1]
-        killed_at = last["slot"]
-        # hover power 56.3 W: time to the failsafe, plus the flight home
-        need_slots = (last["battery_fraction"] - 0.35) * 30000.0 / 56.3 + 60
-        wait_for(lambda: world_slot(tmp_path / "launch.log") > killed_at + need_slots, 120, "the failsafe of UAV 2")
+        killed_at = decisions(log2)[-1]["slot"]
+        # FS_COMP_TIMEOUT 5 s, then the flight home (at most 500 m at 5 m/s)
+        wait_for(lambda: world_slot(tmp_path / "launch.log") > killed_at + 30, 120, "the failsafe of UAV 2")
         assert decisions(run / "runtime-1.jsonl")[-1]["slot"] > killed_at + 20      # the others kept flying
-        # restart it: it finds its vehicle in RTL (failsafe), follows it, takes GUIDED back once charged
+        # restart it: it finds its vehicle in RTL (failsafe), follows it, takes GUIDED back (battery above 40 %)
         log2b = tmp_path / "runtime-2-again.jsonl"
         procs.start("runtime-2-again", ["runtime", "--policy", POLICY, "--sysid", "2", "--connect", pids["endpoint"],
                                         "--session", "sil", "--fix-sigma", "0", "--battery-sigma", "0",
-                                        "--resume-battery", "0.5", "--log", str(log2b),
+                                        "--log", str(log2b),
                                         "--mavlink-key", str(run / "session.key")])   # the session's signing key
         wait_for(lambda: len(decisions(log2b)) > 5, 150, "the restarted runtime to fly again")
         assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     summary = json.loads((run / "summary.json").read_text())
     assert "2" in summary["runtime_lost_at_wall_s"] and summary["exit_codes"]["runtime-2"] != 0
     texts = [e["text"] for e in summary["events"] if e["sysid"] == 2]
-    assert any("failsafe" in t for t in texts), summary["events"]
+    assert texts and texts[0].startswith("companion failsafe: companion silent for 6 s"), summary["events"]
     world = json.loads((run / "world.json").read_text())
     path2 = np.array(world["trajectory_m"])[:, 1]
-    held = path2[killed_at + 2: killed_at + 6]           # (a last target may have left before the kill)
-    assert np.ptp(held, axis=0).max() < 1.0              # it held where it was after the kill
+    held = path2[killed_at + 2: killed_at + 5]           # (a last target may have left before the kill)
+    assert np.ptp(held, axis=0).max() < 1.0              # it held where it was for FS_COMP_TIMEOUT ...
     assert min(np.hypot(*p) for p in path2[killed_at + 5:]) <= 250.0   # ... then RTL into the charging area
     assert decisions(log2b)[0]["slot"] > killed_at and summary["dead_uavs"] == 0
 

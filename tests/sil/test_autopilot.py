@@ -99,3 +99,85 @@ def test_guided_waypoints_reproduce_the_batched_env_exactly():
         np.testing.assert_array_equal(w.uav_energy_j, env.world.uav_energy_j)
         np.testing.assert_array_equal(w.sensor_age_s, env.world.sensor_age_s)
     assert w.peak_aoi_s[0] == res.info["peak_aoi_s"][0]
+
+
+def test_hold_modes_stop_where_the_vehicle_is_and_the_same_mode_changes_nothing():
+    f, sc = fleet()
+    p = np.array(sc.uav.start_positions_m, dtype=np.float64)
+    f.start_airborne(p)
+    for mode in (Mode.BRAKE, Mode.LOITER, Mode.POSHOLD):     # MAVSDK hold(), QGroundControl pause, a pilot
+        assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.goto(0, np.array([100.0, 0.0]), 60.0).ok
+        p = f.move(p, 1.0)                                     # under way: 5 m east, 2.5 m down
+        assert f.set_mode(0, mode, p[0]).ok
+        v = f.vehicles[0]
+        held, held_alt = p[0].copy(), v.alt_m
+        for _ in range(5):
+            p = f.move(p, 1.0)
+        assert p[0].tolist() == held.tolist() and v.alt_m == held_alt and v.speed_mps == 0.0, mode
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.goto(0, np.array([100.0, 0.0])).ok
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok                 # already GUIDED: the target is kept
+    assert f.vehicles[0].target_xy.tolist() == [100.0, 0.0]
+    assert "no mission" in f.set_mode(0, Mode.AUTO, p[0]).reason
+    assert "not emulated" in f.set_mode(0, 7, p[0]).reason        # CIRCLE
+    assert f.set_mode(0, Mode.STABILIZE, p[0]).reason == "STABILIZE in flight: no RC is emulated"
+
+
+def test_arming_follows_arducopter_modes_and_the_pre_arm_battery_check():
+    f, sc = fleet("uav.initial_energy_fraction=0.1")
+    p = np.array(sc.uav.start_positions_m, dtype=np.float64)
+    assert f.arm(0, True, p[0]).reason == "pre-arm: battery below the failsafe level"
+    f, sc = fleet()
+    for mode in (Mode.LAND, Mode.BRAKE):
+        assert f.set_mode(0, mode, p[0]).ok
+        assert f.arm(0, True, p[0]).reason == f"arming not allowed in {mode.name}"
+    assert f.set_mode(0, Mode.LOITER, p[0]).ok and f.arm(0, True, p[0]).ok
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.takeoff(0, 20.0, p[0]).ok
+    for _ in range(10):
+        p = f.move(p, 1.0)
+    assert f.vehicles[0].alt_m == 20.0 and f.takeoff(0, 30.0, p[0]).reason == "takeoff: already flying"
+
+
+def test_velocity_targets_fly_for_three_seconds_and_stop_at_the_fence():
+    f, sc = fleet("uav.count=1", "uav.start_positions_m=[[490,0]]")
+    p = np.array([[490.0, 0.0]])
+    f.start_airborne(p)
+    assert f.velocity(0, (-2.0, 0.0, 1.0)).ok                   # west 2 m/s, climbing 1 m/s
+    for _ in range(10):
+        p = f.move(p, 0.5)
+    v = f.vehicles[0]
+    assert p[0].tolist() == pytest.approx([484.0, 0.0]) and v.alt_m == pytest.approx(83.0)   # 3 s, then stopped
+    assert v.velocity_cmd is None and v.target_xy.tolist() == pytest.approx([484.0, 0.0])
+    assert f.velocity(0, (9.0, 0.0, 0.0)).ok                    # east, over the edge: capped at v, held at the fence
+    for _ in range(6):
+        p = f.move(p, 0.5)
+    assert np.hypot(*p[0]) <= sc.area.radius_m and p[0][0] > 495.0
+    assert f.velocity(0, (np.nan, 0.0, 0.0)).reason == "velocity target is not finite"
+
+
+def test_change_speed_heading_and_rtl_climbing_first():
+    f, sc = fleet()
+    p = np.array(sc.uav.start_positions_m, dtype=np.float64)
+    f.start_airborne(p)
+    assert f.set_speed(0, 1, 8.0).ok and f.goto(0, p[0] + np.array([0.0, 100.0])).ok
+    p = f.move(p, 1.0)
+    v = f.vehicles[0]
+    assert v.speed_mps == 8.0 and v.vel_en_mps == (0.0, 8.0) and v.heading_deg == 0.0      # north
+    assert f.goto(0, p[0] + np.array([-100.0, 0.0])).ok                                    # now west
+    p = f.move(p, 1.0)
+    assert v.heading_deg == 300.0 and v.yaw_rate_dps == -60.0                           # turning at 60 deg/s
+    p = f.move(p, 1.0)
+    assert v.heading_deg == 270.0
+    assert f.set_speed(0, 1, 50.0).reason.startswith("change speed: 50 m/s outside")
+    assert f.set_speed(0, 1, -2.0).ok and v.speed_limit_mps is None                         # back to the default
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.goto(0, np.array([400.0, 0.0]), 40.0).ok
+    for _ in range(90):
+        p = f.move(p, 1.0)
+    assert v.alt_m == 40.0 and p[0].tolist() == [400.0, 0.0]
+    assert f.rtl(0, p[0]).ok and v.climb_first                   # below the return altitude: climb first
+    start = p[0].copy()
+    for _ in range(15):
+        p = f.move(p, 1.0)
+    assert p[0].tolist() == start.tolist() and v.alt_m == pytest.approx(77.5) and v.landed == Landed.IN_AIR
+    for _ in range(40):
+        p = f.move(p, 1.0)
+    assert not v.climb_first and np.hypot(*p[0]) == pytest.approx(230.0)

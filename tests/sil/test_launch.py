@@ -1,6 +1,8 @@
 """The launcher's handling of what it reads from the network and of its command line."""
 
 import json
+import os
+from dataclasses import replace
 
 import pytest
 
@@ -33,3 +35,46 @@ def test_bad_numbers_on_the_command_line_name_the_flag(argv, message, capsys, tm
     assert main(argv + (["--out", str(tmp_path / "run")] if argv[0] == "launch" else [])) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("where", ["file", "under-a-file"])
+def test_an_output_path_that_cannot_be_a_directory_is_a_clear_error(where, capsys, tmp_path):
+    (tmp_path / "f").write_text("")
+    out = tmp_path / "f" if where == "file" else tmp_path / "f" / "run"
+    assert main(["launch", "--policy", "heuristic:cycle", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"out = '{out}': not a writable directory" in err and "Traceback" not in err
+
+
+def test_a_child_whose_named_parent_is_gone_exits_at_once():
+    import subprocess
+    import sys
+
+    from wire.supervision import PARENT_PID_ENV
+    gone = "1" if os.getppid() != 1 else "2"      # not our parent: as if the launcher had died
+    code = "from wire.supervision import exit_with_parent; exit_with_parent(); print('still here')"
+    p = subprocess.run([sys.executable, "-c", code], env=os.environ | {PARENT_PID_ENV: gone}, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 1 and f"parent process {gone} is gone" in p.stderr and "still here" not in p.stdout
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and "still here" in p.stdout       # no parent named: nothing to watch
+
+
+def test_a_zenoh_config_reaches_every_process_of_the_session_by_role(tmp_path):
+    from sil.launch import LaunchConfig, runtime_config, world_config
+    from world_model.scenario import ScenarioRef
+    for role in ("observer", "uav1", "uav2", "uav3", "uav4"):
+        (tmp_path / f"{role}.json5").write_text('{ mode: "client", connect: { endpoints: ["tcp/192.0.2.1:7447"] } }')
+    (tmp_path / "world.json5").write_text('{ mode: "client" }')
+    cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml"), policy="heuristic:cycle",
+                       zenoh_config=str(tmp_path / "{role}.json5"), out=str(tmp_path / "run")).validate()
+    ep = "tcp/127.0.0.1:7000"
+    world = world_config(cfg, ep, 4, tmp_path).link
+    rt3 = runtime_config(cfg, ep, 3, tmp_path).link
+    assert world.zenoh_config_file == str(tmp_path / "world.json5") and rt3.zenoh_config_file == str(tmp_path / "uav3.json5")
+    # the session's endpoints and peer mode win over the file's client settings (a file's extra connect
+    # endpoints would be kept by the listening world: the docs say to leave endpoints out)
+    assert world.endpoints() == (ep,) and rt3.endpoints() == (ep,) and rt3.effective_mode() == "peer"
+    (tmp_path / "uav4.json5").unlink()
+    with pytest.raises(ValueError, match="uav4.json5'?: no such file"):
+        replace(cfg).validate()

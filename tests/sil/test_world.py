@@ -127,3 +127,43 @@ def test_telemetry_rates_are_configurable():
     assert types.count("GLOBAL_POSITION_INT") == 4 and "HEARTBEAT" not in types
     with pytest.raises(ValueError, match="unknown message 'GPS'"):
         WorldConfig(rates_hz=(("GPS", 1.0),)).validate()
+
+
+def test_companion_loss_failsafe_rtl_after_fs_comp_timeout_and_the_companion_takes_it_back():
+    sc = make_scenario("time.episode_slots=40")
+    world = World(sc, WorldConfig(substeps=2), airborne=True)
+    m = dialect.load()
+    companion = [m.MAVLink(None, srcSystem=190 + u + 1, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER) for u in range(4)]
+    gcs = m.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def heartbeat(tx):
+        return m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(tx)
+
+    def run_slot(talking):
+        for u in talking:
+            world.receive(u, heartbeat(companion[u]))
+        world.receive(3, heartbeat(gcs))           # a ground station's heartbeat is not the companion's
+        return [f for _ in range(2) for frames in world.step().values() for f in frames]
+
+    run_slot([0, 1, 2])                            # UAV 4 never had a companion: never failsafed
+    timeout_s = world.fleet.cfg.companion_timeout_s
+    assert world.mav.params["FS_COMP_TIMEOUT"] == timeout_s == 5.0
+    silent_slots = 0
+    while world.fleet.vehicles[0].mode == Mode.GUIDED and silent_slots < 20:
+        run_slot([1, 2])                           # UAV 1's companion went quiet
+        silent_slots += 1
+    # heard at t = 0 s; the check after slot k runs at t = k + 1 s: RTL once more than 5 s passed
+    assert silent_slots == 5 and world.fleet.vehicles[0].mode == Mode.RTL
+    assert [e for e in world.events if e[0] == 0] == \
+        [(0, "companion failsafe: companion silent for 6 s: RTL to the charging area")]
+    assert [v.mode for v in world.fleet.vehicles[1:]] == [Mode.GUIDED] * 3
+    assert world.waiting_for() == [1, 2, 3]       # lockstep waits only for GUIDED vehicles
+    for _ in range(10):
+        run_slot([1, 2])
+    assert len([e for e in world.events if e[0] == 0]) == 1    # one failsafe, not one per slot
+    # the runtime comes back: it is heard and asks for GUIDED, which is granted (battery fine)
+    guided = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, Mode.GUIDED, 0, 0, 0, 0, 0)
+    acks = parse_all(world.receive(0, guided.pack(companion[0])))
+    assert [(a.command, a.result) for a in acks if a.get_type() == "COMMAND_ACK"] == \
+        [(m.MAV_CMD_DO_SET_MODE, m.MAV_RESULT_ACCEPTED)]
+    assert world.fleet.vehicles[0].mode == Mode.GUIDED and not world.fleet.vehicles[0].companion_lost

@@ -184,3 +184,125 @@ def test_world_process_survives_garbage_on_the_link():
     res = wt.result
     assert res["slots"] == 30 and res["bad_samples"] > 0
     assert sum(v["bad_frames"] for v in res["link"].values()) > 0 and res["handler_errors"] == 0
+
+
+def test_a_full_disk_ends_the_run_with_the_path_and_a_tlog_of_whole_records(tmp_path, monkeypatch):
+    import errno
+    import json
+    import os
+
+    from sil.recordings import RecordingError, check_tlog
+    real_write, calls = os.write, []
+
+    def filling_disk(fd, data):        # the fourth batch only half fits, then nothing does
+        calls.append(len(data))
+        if len(calls) < 4:
+            return real_write(fd, data)
+        if len(calls) == 4:
+            return real_write(fd, bytes(data[: len(data) // 2 + 3]))
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr("sil.recordings.os.write", filling_disk)
+    tlog, summary = tmp_path / "s.tlog", tmp_path / "summary.json"
+    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
+                              clock="x100", duration_s=60.0, airborne=True, tlog=str(tlog), summary=str(summary),
+                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="full"))
+    with pytest.raises(RecordingError, match=f"cannot write {tlog}: No space left on device") as exc:
+        run(wcfg)
+    st = check_tlog(str(tlog))
+    assert st["whole"] and st["records"] == exc.value.summary["tlog_frames"] > 0
+    doc = json.loads(summary.read_text())                      # what could be saved was saved
+    assert doc["error"] == str(exc.value) and doc["sim_time_s"] < 60.0 and doc["recordings"]["tlog"]["lost"] > 0
+
+
+def test_a_read_only_summary_path_at_the_end_still_leaves_the_whole_tlog(tmp_path, monkeypatch):
+    import errno
+    import os
+    import tempfile
+
+    from sil.recordings import RecordingError, check_tlog
+    real_mkstemp, calls = tempfile.mkstemp, []
+
+    def read_only_later(*args, **kwargs):     # the start-up probe passes, the summary at the end does not
+        calls.append(1)
+        if len(calls) > 1:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+        return real_mkstemp(*args, **kwargs)
+    monkeypatch.setattr("sil.recordings.tempfile.mkstemp", read_only_later)
+    tlog, summary = tmp_path / "s.tlog", tmp_path / "summary.json"
+    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
+                              clock="x100", duration_s=5.0, tlog=str(tlog), summary=str(summary),
+                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="ro"))
+    with pytest.raises(RecordingError, match=f"cannot write {summary}: Read-only file system \\(EROFS\\)") as exc:
+        run(wcfg)
+    assert exc.value.summary["sim_time_s"] == 5.0 and not summary.exists()
+    st = check_tlog(str(tlog))
+    assert st["whole"] and st["records"] == exc.value.summary["tlog_frames"] > 0
+
+
+def test_a_flood_of_bad_input_neither_stalls_the_clock_nor_reaches_the_tlog(tmp_path):
+    """Bad samples on mav/in as fast as a thread can publish them, with a few good commands among
+    them: the clock keeps its ticks (p99 within one tick), every sample is accounted for, the tlog
+    holds whole records of frames that parsed (the good commands among them) and rejected.log the rest."""
+    import json
+
+    from benchmarks.flood import bad_input_pool
+    from sil.recordings import check_tlog
+    port = free_tcp_port()
+    tlog = tmp_path / "s.tlog"
+    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=2", "uav.start_positions_m=[[0,0],[20,0]]")),
+                              clock="x4", duration_s=24.0, airborne=True, tlog=str(tlog),
+                              summary=str(tmp_path / "summary.json"),
+                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="flood"))
+    m = dialect.load()
+    tx = m.MAVLink(None, srcSystem=255, srcComponent=190)
+    good = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_HEARTBEAT,
+                                          0, 0, 0, 0, 0, 0).pack(tx)
+    pool = [(s if s == 99 else 1 + s % 2, d) for s, d in bad_input_pool(2)]
+    ccfg, session = client(port, "flood")
+    sent = good_sent = 0
+    with session, WorldThread(wcfg) as wt:
+        pubs = {s: session.declare_publisher(ccfg.vehicle_in(s)) for s in (1, 2, 99)}
+        clock = Inbox()
+        FrameLink(session, ccfg).subscribe(ccfg.key("clock"), clock)
+        deadline = time.monotonic() + 15
+        while not clock.drain() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        start = time.monotonic()
+        while time.monotonic() - start < 4.0 and wt.thread.is_alive():
+            for sysid, data in pool[sent % len(pool): sent % len(pool) + 50]:
+                pubs[sysid].put(data)
+                sent += 1
+            if sent % 1000 < 50:
+                pubs[1].put(good)
+                good_sent += 1
+            time.sleep(0.001)
+        wt.thread.join(timeout=30)
+        for pub in pubs.values():
+            pub.undeclare()
+    res = wt.result
+    assert res["sim_time_s"] == 24.0 and res["handler_errors"] == 0 and sent > 10_000
+    ticks = res["clock"]
+    assert ticks["ticks"] >= 24 and ticks["interval_error_ms"]["p99"] <= ticks["nominal_interval_ms"]
+    box = res["inbox"]["mav_in"]
+    assert box["received"] == (box["parsed"] + sum(box["rejected"].values()) + box["dropped_full"]
+                               + box["dropped_oversize"] + box["queued"])
+    assert box["rejected"]["unknown_vehicle"] > 0 and box["rejected"]["bad_crc"] > 0 and box["dropped_oversize"] > 0
+    assert 0 < box["parsed"] <= good_sent                        # only the good commands parsed
+    st = check_tlog(str(tlog))
+    assert st["whole"] and st["records"] == res["tlog_frames"]
+    log = mavutil.mavlink_connection(str(tlog), dialect="common")
+    counts: dict[str, int] = {}
+    for _ in range(st["records"] + 1):
+        msg = log.recv_match()
+        if msg is None:
+            break
+        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+    assert sum(counts.values()) == st["records"] and "BAD_DATA" not in counts
+    assert counts["COMMAND_LONG"] == box["parsed"] and counts["COMMAND_ACK"] == box["parsed"]
+    assert not any(t.startswith("UNKNOWN_") and t not in ("UNKNOWN_53100", "UNKNOWN_53101", "UNKNOWN_53102")
+                   for t in counts)                           # the dialect's own messages, nothing else
+    rejected = res["recordings"]["rejected_log"]
+    lines = (tmp_path / "rejected.log").read_text().splitlines()
+    assert len(lines) == rejected["lines"] > 0 and rejected["lines"] + rejected["not_logged"] >= sum(box["rejected"].values())
+    assert all(len(line.split(" ")) >= 5 for line in lines[:100])
+    assert json.loads((tmp_path / "summary.json").read_text())["inbox"]["mav_in"] == box

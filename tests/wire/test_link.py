@@ -1,6 +1,9 @@
 """Zenoh link on loopback: real sessions, explicit endpoints, no multicast, always closed."""
 
+import argparse
+import json
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -75,3 +78,75 @@ def test_the_inbox_is_bounded_in_samples_bytes_and_sample_size_and_counts_every_
     for i in range(6):
         box.push(("k", b"%d" % i))                           # the sample count bound
     assert len(box.drain()) == 4 and box.dropped == 5
+
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
+
+
+def test_a_missing_or_refused_zenoh_config_file_is_a_value_error_naming_it(tmp_path):
+    with pytest.raises(ValueError, match="zenoh_config_file = '/nonexistent/z.json5': no such file"):
+        LinkConfig(zenoh_config_file="/nonexistent/z.json5").validate()
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(ValueError, match=f"zenoh_config_file = '{bad}': zenoh refuses it"):
+        LinkConfig(zenoh_config_file=str(bad)).zenoh_config()
+    no_connect = tmp_path / "client.json5"
+    no_connect.write_text('{ mode: "client" }')
+    with pytest.raises(ValueError, match="client mode needs at least one connect endpoint"):
+        LinkConfig(zenoh_config_file=str(no_connect)).validate()
+    LinkConfig(zenoh_config_file=str(no_connect), connect=("tcp/127.0.0.1:7447",)).validate()
+
+
+def _get(c, key):
+    return json.loads(c.get_json(key))
+
+
+def test_the_fields_that_are_set_go_on_top_of_the_zenoh_config_file(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text("""{ mode: "client", connect: { endpoints: ["tls/ground.example:7448"] },
+                      listen: { endpoints: ["tcp/127.0.0.1:7001"] }, scouting: { multicast: { enabled: true } },
+                      transport: { link: { tls: { root_ca_certificate: "/etc/lbdsil/tls/ca.pem" } } } }""")
+    kept = LinkConfig(zenoh_config_file=str(f)).zenoh_config()
+    assert _get(kept, "mode") == "client" and _get(kept, "connect/endpoints") == ["tls/ground.example:7448"]
+    assert _get(kept, "listen/endpoints") == ["tcp/127.0.0.1:7001"]
+    assert _get(kept, "scouting/multicast/enabled") is False           # forced off whatever the file says
+    assert _get(kept, "transport/link/tls/root_ca_certificate") == "/etc/lbdsil/tls/ca.pem"
+    over = LinkConfig(zenoh_config_file=str(f), mode="peer", listen=("tcp/127.0.0.1:7002",),
+                      connect=("tcp/127.0.0.1:7003",)).zenoh_config()
+    assert _get(over, "mode") == "peer" and _get(over, "listen/endpoints") == ["tcp/127.0.0.1:7002"]
+    assert _get(over, "connect/endpoints") == ["tcp/127.0.0.1:7003"]
+    assert _get(over, "transport/link/tls/root_ca_certificate") == "/etc/lbdsil/tls/ca.pem"
+    assert LinkConfig(zenoh_config_file=str(f)).endpoints() == ("tcp/127.0.0.1:7001", "tls/ground.example:7448")
+
+
+def test_no_mode_means_peer_and_a_file_without_listen_listens_nowhere(tmp_path):
+    assert LinkConfig().effective_mode() == "peer" and _get(LinkConfig().zenoh_config(), "mode") == "peer"
+    f = tmp_path / "z.json5"
+    f.write_text('{ transport: { link: { tls: { enable_mtls: true } } } }')
+    c = LinkConfig(zenoh_config_file=str(f)).zenoh_config()
+    # zenoh's own default would be a peer listening on every interface
+    assert _get(c, "mode") == "peer" and _get(c, "listen/endpoints") == [] and _get(c, "connect/endpoints") == []
+    assert _get(c, "transport/link/tls/enable_mtls") is True
+
+
+@pytest.mark.parametrize("name, cert", [("client-world.json5", "world"), ("client-runtime.json5", "uav1"),
+                                        ("client-observer.json5", "observer"), ("client.json5", None)])
+def test_the_shipped_client_configs_load_as_clients(name, cert):
+    cfg = LinkConfig(zenoh_config_file=str(DEPLOY / name))
+    c = cfg.zenoh_config()
+    assert cfg.effective_mode(c) == "client" and _get(c, "listen/endpoints") == []
+    assert len(cfg.endpoints()) == 1 and cfg.endpoints()[0].startswith("tls/" if cert else "tcp/")
+    if cert:
+        tls = _get(c, "transport/link/tls")
+        assert tls["connect_certificate"] == f"/etc/lbdsil/tls/{cert}.pem" and tls["enable_mtls"] is True
+        assert tls["connect_private_key"] == f"/etc/lbdsil/tls/{cert}-key.pem"
+
+
+def test_zenoh_config_is_a_flag_and_a_missing_file_names_it():
+    from lbdsil.args import add_config_args, config_from_args
+    parser = argparse.ArgumentParser()
+    add_config_args(parser, LinkConfig, config_file=False)
+    cfg = config_from_args(LinkConfig, parser.parse_args(["--zenoh-config", str(DEPLOY / "client-world.json5")]))
+    assert cfg.zenoh_config_file.endswith("client-world.json5") and cfg.mode == ""
+    with pytest.raises(ValueError, match="--zenoh-config: zenoh_config_file = '/nonexistent.json5': no such file"):
+        config_from_args(LinkConfig, parser.parse_args(["--zenoh-config", "/nonexistent.json5"]))

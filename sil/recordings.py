@@ -1,0 +1,271 @@
+"""What the world process leaves on disk, written so that a kill or a full disk cannot spoil it.
+
+- `TlogWriter`: the .tlog (8-byte big-endian µs timestamp + one whole MAVLink frame per record, as
+  pymavlink writes and mavlogdump.py reads them). Records wait in memory and go out in batches,
+  one `os.write` per batch, so a process killed between batches leaves a file that ends on a record
+  boundary; a short write (disk full) is cut back to the last whole record.
+- `RejectedLog`: the input that did not parse, one text line per sample, bounded in bytes.
+- `write_json_atomic`: temporary file, fsync, rename: a reader sees the old file, the whole new one
+  or none, never a part.
+Every failure to write is a `RecordingError` naming the path.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import struct
+import tempfile
+
+FLUSH_EVERY_SIM_S = 1.0
+"""Records reach the file at least once per simulated second ..."""
+FLUSH_EVERY_WALL_S = 1.0
+"""... and once per wall second (a lockstep world waiting for its runtimes does not advance)."""
+FLUSH_AT_BYTES = 1 << 20
+"""... and whenever this much is waiting (memory stays bounded at any clock speed)."""
+REJECTED_LOG_MAX_BYTES = 4 << 20
+"""rejected.log stops growing here; what did not fit is counted (`not_logged`)."""
+HEX_PREFIX_BYTES = 32
+"""How much of a refused sample rejected.log shows, in hex."""
+
+
+class RecordingError(OSError):
+    """An output file could not be written; the message names the path. `summary`: what the run
+    had to say when it stopped (set by the world process)."""
+
+    summary: dict | None = None
+
+    def __init__(self, path: str, exc: OSError):
+        code = errno.errorcode.get(exc.errno or 0, "")
+        super().__init__(exc.errno, f"cannot write {path}: {exc.strerror or exc}" + (f" ({code})" if code else ""))
+        self.path = path
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+class RecordFile:
+    """An append-only file of whole records (bytes each), written in batches."""
+
+    def __init__(self, path: str, truncate: bool = False):
+        self.path = path
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (os.O_TRUNC if truncate else 0)
+        try:
+            self.fd: int | None = os.open(path, flags, 0o644)
+            self.size_bytes = os.fstat(self.fd).st_size     # the file's length up to the last whole record
+        except OSError as exc:
+            raise RecordingError(path, exc) from None
+        self.batch = bytearray()
+        self.ends: list[int] = []       # end offset of each record in the batch
+        self.records = 0                # records in the file (this session's)
+        self.lost = 0                   # records that could not be written
+        self.flushes = 0
+        self.error: RecordingError | None = None
+
+    def add(self, record: bytes) -> None:
+        if self.error is not None or self.fd is None:
+            self.lost += 1
+            return
+        self.batch += record
+        self.ends.append(len(self.batch))
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self.batch)
+
+    def flush(self) -> None:
+        """Write the batch; on a failure cut the file back to its last whole record and raise
+        `RecordingError` (later records are counted as lost, not written)."""
+        if not self.batch or self.fd is None or self.error is not None:
+            return
+        view, done = memoryview(self.batch), 0
+        try:
+            while done < len(view):          # one call, unless the kernel writes short
+                n = os.write(self.fd, view[done:])
+                if n <= 0:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                done += n
+        except OSError as exc:
+            whole = [end for end in self.ends if end <= done]
+            keep = whole[-1] if whole else 0
+            if keep < done:
+                try:
+                    os.ftruncate(self.fd, self.size_bytes + keep)
+                except OSError:
+                    pass
+            self.size_bytes += keep
+            self.records += len(whole)
+            self.lost += len(self.ends) - len(whole)
+            self.error = RecordingError(self.path, exc)
+            view.release()
+            self.batch, self.ends = bytearray(), []
+            raise self.error from None
+        view.release()
+        self.size_bytes += done
+        self.records += len(self.ends)
+        self.flushes += 1
+        self.batch, self.ends = bytearray(), []
+
+    def close(self) -> None:
+        """Flush (may raise `RecordingError`) and close, also after an error."""
+        if self.fd is None:
+            return
+        try:
+            self.flush()
+            try:
+                os.fsync(self.fd)
+            except OSError:      # a pipe or /dev/null: nothing to make durable
+                pass
+        finally:
+            os.close(self.fd)
+            self.fd = None
+
+    def stats(self) -> dict:
+        return {"path": self.path, "records": self.records, "bytes": self.size_bytes, "flushes": self.flushes,
+                "lost": self.lost + len(self.ends), "error": str(self.error) if self.error else None}
+
+
+class TlogWriter:
+    """The session's .tlog; `path` '' writes nothing. `due` says when the batch should go out."""
+
+    def __init__(self, path: str, start_wall_s: float):
+        self.file = RecordFile(path) if path else None
+        self.start_us = int(start_wall_s * 1e6)
+        self.next_flush_sim_s = FLUSH_EVERY_SIM_S
+        self.next_flush_wall_s = 0.0
+
+    @property
+    def frames(self) -> int:
+        """Frames in the file (written so far)."""
+        return self.file.records if self.file else 0
+
+    def write(self, sim_s: float, frame: bytes) -> None:
+        if self.file is not None:
+            self.file.add(struct.pack(">Q", self.start_us + int(sim_s * 1e6)) + frame)
+
+    def due(self, sim_s: float, wall_s: float) -> bool:
+        """True (and the next deadlines set) when the batch should be written now: a simulated or a
+        wall second passed since the last time, or `FLUSH_AT_BYTES` are waiting."""
+        if not (sim_s >= self.next_flush_sim_s or wall_s >= self.next_flush_wall_s
+                or (self.file is not None and self.file.pending_bytes >= FLUSH_AT_BYTES)):
+            return False
+        self.next_flush_sim_s = (int(sim_s / FLUSH_EVERY_SIM_S) + 1) * FLUSH_EVERY_SIM_S
+        self.next_flush_wall_s = wall_s + FLUSH_EVERY_WALL_S
+        return True
+
+    def flush(self) -> None:
+        if self.file is not None:
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+
+    def stats(self) -> dict | None:
+        return self.file.stats() if self.file else None
+
+
+class RejectedLog:
+    """Bad input, one line per sample: `<sim s> <key or source> <cause> len=<bytes> <hex prefix>`.
+    Holds at most `max_bytes` (written with the .tlog's batches); further lines are counted in
+    `not_logged`. `path` '' counts only."""
+
+    def __init__(self, path: str, max_bytes: int = REJECTED_LOG_MAX_BYTES):
+        self.file = RecordFile(path, truncate=True) if path else None
+        self.max_bytes = max_bytes
+        self.lines = 0
+        self.not_logged = 0
+        self._bytes = 0
+
+    def add(self, sim_s: float, source: str, cause: str, data: bytes, note: str = "") -> None:
+        line = (f"{sim_s:.3f} {source[:200]} {cause} len={len(data)}{' ' + note if note else ''} "
+                f"{data[:HEX_PREFIX_BYTES].hex()}\n").encode("ascii", "replace")
+        if self.file is None or self._bytes + len(line) > self.max_bytes:
+            self.not_logged += 1
+            return
+        self._bytes += len(line)
+        self.lines += 1
+        self.file.add(line)
+
+    def flush(self) -> None:
+        if self.file is not None:
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+
+    def stats(self) -> dict:
+        return {"path": self.file.path if self.file else None, "lines": self.lines, "not_logged": self.not_logged,
+                "bytes": self._bytes, "max_bytes": self.max_bytes,
+                "error": str(self.file.error) if self.file and self.file.error else None}
+
+
+def check_tlog(path: str) -> dict:
+    """Walk a .tlog record by record without a MAVLink parser (only the frame lengths): `whole`
+    is True if the file is a sequence of whole records up to its last byte; `records`, the first
+    and last timestamps (µs) and, if not whole, the offset where the framing broke."""
+    data = open(path, "rb").read()
+    pos, records, first_us, last_us = 0, 0, None, None
+    while pos + 8 + 8 <= len(data):
+        stamp_us = struct.unpack_from(">Q", data, pos)[0]
+        stx, n = data[pos + 8], data[pos + 9]
+        if stx == 0xFD:
+            size = 12 + n + (13 if data[pos + 10] & 0x01 else 0)
+        elif stx == 0xFE:
+            size = 8 + n
+        else:
+            break
+        if pos + 8 + size > len(data):
+            break
+        first_us = stamp_us if first_us is None else first_us
+        last_us = stamp_us
+        pos += 8 + size
+        records += 1
+    return {"records": records, "bytes": len(data), "whole": pos == len(data), "broken_at": None if pos == len(data) else pos,
+            "first_us": first_us, "last_us": last_us}
+
+
+def check_writable(path: str) -> None:
+    """Raise `RecordingError` now if a file cannot be created next to `path` (its directory is
+    missing, read-only or a regular file), rather than after a whole session."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".probe.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise RecordingError(path, exc) from None
+
+
+def write_json_atomic(path: str, doc: object, indent: int | None = None) -> None:
+    """Write `doc` as JSON to `path`: a temporary file in the same directory, fsync, rename, fsync of
+    the directory. A reader (or a kill at any point) sees the old file, the complete new one or
+    none. Raises `RecordingError` naming `path`."""
+    directory = os.path.dirname(os.path.abspath(path))
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=indent)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)        # mkstemp makes it 0600; a summary is for everyone to read
+        os.replace(tmp, path)
+        tmp = None
+        try:
+            dfd = os.open(directory, os.O_RDONLY)
+            try:
+                os.fsync(dfd)       # the rename itself survives a power cut
+            finally:
+                os.close(dfd)
+        except OSError:
+            pass
+    except OSError as exc:
+        raise RecordingError(path, exc) from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass

@@ -1,0 +1,98 @@
+"""Faults injected into real sessions on loopback: what keeps flying, what is recorded, the exit codes.
+
+Every process a test starts is stopped by it (also on failure).
+"""
+
+import json
+import os
+import signal
+import time
+from dataclasses import replace
+
+from sil import launch as launch_mod
+from sil.launch import LaunchConfig, run_launch
+from tests.integration.procs import Procs, wait_for
+from tests.integration.test_session import POLICY, SCENARIO, decisions, launch
+from world_model.scenario import ScenarioRef
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:                       # a zombie (exited, not yet reaped by a dead parent's init) counts as gone
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def session_pids(run):
+    return wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
+                    60, "the launcher's pid file")
+
+
+def test_launcher_fails_fast_with_the_runtimes_own_error_when_a_runtime_cannot_load_its_policy(tmp_path, monkeypatch):
+    broken = tmp_path / "broken.lbdpolicy"
+    broken.write_bytes(b"not a zip")
+    build = launch_mod.runtime_config
+
+    def runtime_config(cfg, endpoint, sysid, out, key=""):
+        rc = build(cfg, endpoint, sysid, out, key)
+        return replace(rc, policy=str(broken)) if sysid == 2 else rc    # only runtime 2 cannot load it
+    monkeypatch.setattr(launch_mod, "runtime_config", runtime_config)
+    cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=POLICY, clock="x20", airborne=True,
+                       out=str(tmp_path / "run"), status_every_s=0, start_timeout_s=90)
+    t0 = time.monotonic()
+    result = run_launch(cfg)
+    wall_s = time.monotonic() - t0
+    assert result["error"].startswith("runtime 2 exited with rc 2 before the session started: ")
+    assert "not an lbdsil policy artifact" in result["error"]
+    assert wall_s < 60, f"{wall_s:.0f} s: waited for the world's start timeout (90 s) instead of failing fast"
+    run = tmp_path / "run"
+    assert not (run / "summary.json").exists()
+    assert json.loads((run / "error.json").read_text())["error"] == result["error"]
+    pids = json.loads((run / "pids.json").read_text())
+    assert not [p for p in [pids["world"], *pids["runtimes"].values()] if alive(p)]
+
+
+def test_children_end_with_a_launcher_killed_by_sigkill(tmp_path):
+    run = tmp_path / "run"
+    with Procs(tmp_path) as procs:
+        p = launch(procs, run, "--clock", "x5", "--airborne")
+        pids = session_pids(run)
+        wait_for(lambda: len(decisions(run / "runtime-1.jsonl")) > 3, 90, "the mission to start")
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+        children = [pids["world"], *pids["runtimes"].values()]
+        wait_for(lambda: not [c for c in children if alive(c)], 30, "the world and the runtimes to end")
+    # the world ended on SIGTERM: its summary is complete (written atomically), never half a file
+    world = json.loads((run / "world.json").read_text())
+    assert 0 < world["slots"] < 600 and world["peak_aoi_s"] is not None
+    assert not (run / "summary.json").exists()         # the launcher died before it could write one
+
+
+def test_a_killed_world_ends_the_session_with_an_error_and_no_summary(tmp_path):
+    run = tmp_path / "run"
+    with Procs(tmp_path) as procs:
+        p = launch(procs, run, "--clock", "x5", "--airborne")
+        pids = session_pids(run)
+        wait_for(lambda: len(decisions(run / "runtime-1.jsonl")) > 3, 90, "the mission to start")
+        os.kill(pids["world"], signal.SIGKILL)
+        assert p.wait(60) == 1
+    log = (tmp_path / "launch.log").read_text()
+    assert "lbdsil launch: error: world exited with rc -9" in log and "outputs in" not in log
+    assert not (run / "summary.json").exists() and not (run / "world.json").exists()
+    error = json.loads((run / "error.json").read_text())
+    assert error["exit_codes"]["world"] == -9 and error["last_metrics"]["slot"] > 0
+    assert not [c for c in pids["runtimes"].values() if alive(c)]
+
+
+def test_a_runtime_whose_world_never_comes_exits_after_the_orphan_timeout(tmp_path):
+    from wire.link import free_tcp_port
+    with Procs(tmp_path) as procs:
+        p = procs.start("rt", ["runtime", "--policy", POLICY, "--sysid", "1", "--connect",
+                               f"tcp/127.0.0.1:{free_tcp_port()}", "--orphan-timeout", "2"])
+        assert p.wait(60) == 0
+    assert "nothing from the world for 2 s: exiting" in (tmp_path / "rt.log").read_text()
