@@ -127,7 +127,7 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
     for _ in range(2 * world.cfg.substeps):   # compiles the physics kernels before RSS is measured
         world.step()
     fuzz = Fuzzer(sc.uav.count, seed)
-    escaped = accepted = rejected = empty = 0
+    escaped = accepted = rejected = empty = traceless = 0
     rss0, t0 = _rss_mb(), time.perf_counter()
     for k in range(frames):
         sysid, data = next(fuzz)
@@ -138,7 +138,8 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
             escaped += 1
         accepted += len(intake.accepted)
         rejected += len(intake.rejected)
-        empty += not (intake.accepted or intake.rejected)
+        empty += data == b""
+        traceless += data != b"" and not (intake.accepted or intake.rejected)
         if k % 500 == 0:
             world.step()
     wall = time.perf_counter() - t0
@@ -146,7 +147,8 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
     ledger_ok = (sum(lk.stats.received for lk in links) == accepted
                  and sum(lk.stats.bad_frames for lk in links) + world.mav.rejections().total() == rejected)
     results.append({"parser": "world", "samples": frames, "escaped_exceptions": escaped, "frames_accepted": accepted,
-                    "pieces_rejected": rejected, "samples_without_outcome": empty, "ledger_ok": ledger_ok,
+                    "pieces_rejected": rejected, "empty_samples": empty,
+                    "samples_without_outcome": traceless, "ledger_ok": ledger_ok,
                     "samples_per_s": round(frames / wall), "rss_growth_mb": round(_rss_mb() - rss0, 1)})
 
     with tempfile.TemporaryDirectory() as tmp:

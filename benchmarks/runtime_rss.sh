@@ -10,22 +10,29 @@
 #    session (scenarios/paper.toml, --waypoints slot) from the torch-free venv, then, for
 #    comparison, from the main venv (auto backend = ONNX Runtime, and --backend torchscript).
 # 3. Peak RSS of each runtime process (GNU time's maximum resident set size, i.e. VmHWM) and the
-#    world's summary against `lbdsil evaluate --episodes 1 --json` (peak AoI, mean AoI, deaths).
-#    Before the sessions, one warm-up runtime per venv and policy (`--max-wall 1`, no world) fills
-#    the caches a deployed unit has after its first start: numba's compiled kernels (a first start
-#    compiles them, about +30 MB peak) and, with BYTECODE=1, the generated dialect's .pyc.
+#    world's summary against `lbdsil evaluate --episodes 1 --json` (peak AoI, mean AoI, deaths),
+#    and from each runtime's last status line its decision latency, its jit mode and whether it
+#    loaded numba. A fleet policy's tour is planned once beforehand (`lbdsil plan`, main venv) and
+#    given to every runtime (`--plan`), as `lbdsil launch` should; the session's equality with
+#    evaluate (which plans for itself) is then also the plan's. Before the sessions, one warm-up
+#    runtime per venv and policy (`--max-wall 1`, no world) fills the caches a deployed unit has
+#    after its first start: with BYTECODE=1 the generated dialect's .pyc (and numba's compiled
+#    kernels when a runtime runs with numba: a first start compiles them, about +30 MB peak).
 #
 # Environment: RTVENV (default /tmp/lbdsil-rtvenv), MAIN_PY (default .venv/bin/python), OUT (a new
 # /tmp/runtime_rss.XXXXXX), SESSION_TIMEOUT_S (wall bound of every process, default 300),
 # RSS_TARGET_MB (200), POLICIES (default: both shipped policies), MAIN_COMPARE (1: also fly the
-# runtimes from the main venv; 0: torch-free only), BYTECODE (1, default: as a deployed unit,
+# runtimes from the main venv; 0: torch-free only), PLAN (1, default: fleet runtimes fly the plan
+# file; 0: each plans at its start, with numba if installed), RUNTIME_ARGS (more flags for every
+# runtime, split at spaces, e.g. "--jit numba"), BYTECODE (1, default: as a deployed unit,
 # Python writes and reuses .pyc files, PYTHONDONTWRITEBYTECODE is dropped; 0: keep the caller's
 # setting: with PYTHONDONTWRITEBYTECODE=1 and no .pyc written yet, every runtime compiles the 1.8 MB
 # generated MAVLink dialect from source, about +53 MB peak RSS). Every process runs under
 # `timeout`; all of them are stopped on exit (trap). Exit status 0 only if every session equals
 # evaluate, every torch-free runtime flew ONNX Runtime and torch is not importable in that venv;
 # "rss_within_target" in the JSON tells whether every torch-free runtime stayed within RSS_TARGET_MB
-# (not part of the exit status). About 7 minutes with both policies and MAIN_COMPARE=1.
+# and "torch_free_runtimes_loaded_no_numba" whether none of them imported numba (neither is part of
+# the exit status). About 7-10 minutes with both policies and MAIN_COMPARE=1.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -36,6 +43,8 @@ T=${SESSION_TIMEOUT_S:-300}
 RSS_TARGET_MB=${RSS_TARGET_MB:-200}
 POLICIES=${POLICIES:-"policies/fleet_mappo_tm.lbdpolicy policies/paper_mappo_tm.lbdpolicy"}
 MAIN_COMPARE=${MAIN_COMPARE:-1}
+PLAN=${PLAN:-1}
+read -r -a EXTRA <<< "${RUNTIME_ARGS:-}"
 BYTECODE=${BYTECODE:-1}
 SCENARIO=$ROOT/scenarios/paper.toml
 SYSIDS=(1 2 3 4)                      # scenarios/paper.toml: uav.count = 4
@@ -84,14 +93,21 @@ if (cd / && "$RTPY" -c "import torch" 2>/dev/null); then
     die "torch is importable in $RTVENV: not a torch-free venv"
 fi
 [ "$BYTECODE" = 1 ] && unset PYTHONDONTWRITEBYTECODE
-# RSS after each import, in the order the runtime needs them (what dominates; docs/performance.md)
+(cd / && "$RTPY" -c "import numba" 2>/dev/null) \
+    && log "note: numba is installed in $RTVENV (a [runtime] install no longer brings it; the runtime need not import it)"
+# RSS after each import, in the order the runtime needs them (what dominates; docs/performance.md);
+# numba last: not imported by a runtime in python mode (absent from a [runtime] install)
 probe='import importlib, json, sys
 def rss():
     return next(int(x.split()[1]) // 1024 for x in open("/proc/self/status") if x.startswith("VmRSS"))
 steps = {"python": rss()}
-for m in ("numpy", "numba", "scipy.optimize", "filterpy.kalman", "zenoh", "pymavlink.generator.mavgen",
-          "policy_runtime.process", "onnxruntime"):
-    importlib.import_module(m)
+for m in ("numpy", "scipy.linalg", "filterpy.kalman", "zenoh", "pymavlink.generator.mavgen",
+          "policy_runtime.process", "onnxruntime", "numba"):
+    try:
+        importlib.import_module(m)
+    except ImportError:
+        steps[m] = None              # not installed
+        continue
     steps[m] = rss()
 print(json.dumps({"torch_loaded": "torch" in sys.modules, "rss_mb_after": steps}))'
 RT_IMPORTS=$(cd / && "$RTPY" -c "$probe")
@@ -103,20 +119,37 @@ is_fleet() {   # a fleet artifact flies the mission's scenario (--scenario)
     "$RTPY" -c 'import json, sys, zipfile
 sys.exit(json.loads(zipfile.ZipFile(sys.argv[1]).read("manifest.json")).get("kind") != "fleet")' "$ROOT/$1"
 }
+plan_file() { echo "$OUT/plan-$(basename "$1" .lbdpolicy).json"; }
 # start_runtime PYTHON CWD LOG_PREFIX POLICY SESSION ENDPOINT SYSID [flags...]: one bounded runtime in the
 # background (its `timeout` pid in $!), peak RSS to LOG_PREFIX.maxrss_kb
 start_runtime() {
     local py=$1 cwd=$2 pre=$3 pol=$4 sess=$5 ep=$6 sysid=$7; shift 7
     local scen=()
-    is_fleet "$pol" && scen=(--scenario "$SCENARIO")
+    if is_fleet "$pol"; then
+        scen=(--scenario "$SCENARIO")
+        [ "$PLAN" = 1 ] && scen+=(--plan "$(plan_file "$pol")")
+    fi
     (cd "$cwd" && exec timeout "$T" /usr/bin/time -f %M -o "$pre.maxrss_kb" \
         "$py" -m lbdsil.cli runtime --policy "$ROOT/$pol" --sysid "$sysid" --connect "$ep" --session "$sess" \
-        --fix-sigma 0 --battery-sigma 0 --waypoints slot --log "$pre.jsonl" "${scen[@]}" "$@") \
+        --fix-sigma 0 --battery-sigma 0 --waypoints slot --log "$pre.jsonl" "${scen[@]}" "${EXTRA[@]}" "$@") \
         >"$pre.out" 2>"$pre.err" &
 }
 
-# warm-up: one runtime per venv and policy, no world: it plans, compiles or loads its kernels,
-# loads the dialect and leaves after 1 s (--max-wall)
+# the fleet policy's tour, planned once off the vehicles (main venv, numba)
+PLAN_S=()
+if [ "$PLAN" = 1 ]; then
+    for pol in $POLICIES; do
+        is_fleet "$pol" || continue
+        log "lbdsil plan $pol"
+        start=$(date +%s.%N)
+        (cd "$ROOT" && timeout "$T" "$MAIN_PY" -m lbdsil.cli plan --policy "$pol" --scenario "$SCENARIO" \
+            -o "$(plan_file "$pol")") >"$OUT/plan.out" 2>"$OUT/plan.err" || die "lbdsil plan failed (see $OUT/plan.err)"
+        PLAN_S+=("$(basename "$pol" .lbdpolicy)=$(awk "BEGIN {printf \"%.1f\", $(date +%s.%N) - $start}")")
+    done
+fi
+
+# warm-up: one runtime per venv and policy, no world: it loads its plan (or plans), compiles or loads
+# its kernels when it runs with numba, loads the dialect and leaves after 1 s (--max-wall)
 mkdir -p "$OUT/warm-up"
 for pol in $POLICIES; do
     name=$(basename "$pol" .lbdpolicy)
@@ -165,9 +198,11 @@ session() {
         >"$dir/world.out" 2>"$dir/world.err" &
     wpid=$!; PIDS+=($wpid)
     local pid
-    while kill -0 "$wpid" 2>/dev/null; do  # a runtime gone before the world: the session failed, stop it
+    # a runtime gone before the world wrote its summary: the session failed, stop it (at the episode's
+    # end the runtimes may leave while the world is still closing its session)
+    while kill -0 "$wpid" 2>/dev/null; do
         for pid in "${rpids[@]}"; do
-            if ! kill -0 "$pid" 2>/dev/null; then
+            if ! kill -0 "$pid" 2>/dev/null && [ ! -s "$dir/world.json" ]; then
                 log "session $label: a runtime exited before the world; stopping the world"
                 kill -TERM "$wpid" 2>/dev/null || true
                 break 2
@@ -198,9 +233,10 @@ for pol in $POLICIES; do
 done
 
 # --- report -----------------------------------------------------------------------------------------
+PLAN="$PLAN" RUNTIME_ARGS="${RUNTIME_ARGS:-}" PLAN_S="${PLAN_S[*]}" \
 "$RTPY" - "$OUT" "$RSS_TARGET_MB" "$BYTECODE" "$RTVENV" "$RT_IMPORTS" "$MAIN_IMPORTS" \
     "$PACKAGES" "${SYSIDS[*]}" "${LABELS[@]}" <<'EOF'
-import json, re, sys
+import json, os, re, sys
 from pathlib import Path
 
 out, target, bytecode = Path(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1"
@@ -219,12 +255,16 @@ for item in sys.argv[9:]:
     name = Path(policy).stem
     ref = json.loads((out / f"evaluate-{name}.json").read_text())
     world = json.loads((d / "world.json").read_text()) if (d / "world.json").exists() else {}
-    rss, backends = {}, {}
+    rss, backends, latency, jit, numba = {}, {}, {}, {}, {}
     for s in sysids:
         f = d / f"runtime-{s}.maxrss_kb"
         kb = re.findall(r"^\d+$", f.read_text(), re.M) if f.exists() else []
         rss[s] = round(int(kb[-1]) / 1024, 1) if kb else None
-        backends[s] = status(d / f"runtime-{s}.err").get("runtime", {}).get("backend")
+        st = status(d / f"runtime-{s}.err")
+        backends[s] = st.get("runtime", {}).get("backend")
+        lat = st.get("decision_latency_us", {})
+        latency[s] = [lat.get("p50"), lat.get("p99")]
+        jit[s], numba[s] = st.get("jit"), st.get("numba_loaded")
     want = {"peak_aoi_s": ref["peak_aoi_s"]["mean"], "mean_aoi_s": ref["mean_aoi_s"]["mean"],
             "dead_uavs": ref["dead_uavs"], "collisions": ref["collisions"]}
     got = {k: world.get(k) for k in want}
@@ -235,7 +275,8 @@ for item in sys.argv[9:]:
     # (evaluate prints the mean AoI to 4 decimals; scenarios/paper.toml has 600 slots)
     values = [v for v in rss.values() if v is not None]
     row = {"session": label, "runtime_venv": venv, "policy": policy, "backend": backends, "rss_mb": rss,
-           "rss_max_mb": max(values) if values else None,
+           "rss_max_mb": max(values) if values else None, "jit": jit, "numba_loaded": numba,
+           "decision_latency_us_p50_p99": latency,
            "within_target": bool(values) and len(values) == len(sysids) and max(values) <= target,
            "world": got | {"slots": world.get("slots"), "lockstep_timeouts": world.get("lockstep_timeouts"),
                            "wall_time_s": round(world["wall_time_s"], 1) if world else None},
@@ -246,9 +287,13 @@ for item in sys.argv[9:]:
         ok = ok and set(backends.values()) == {"onnxruntime"}
 
 print(json.dumps({"rss_target_mb": target, "bytecode_cache": bytecode, "torch_free_venv": rtvenv, "torch_importable": False,
+                  "plan_file": os.environ["PLAN"] == "1", "plan_s": dict(p.split("=") for p in os.environ["PLAN_S"].split()),
+                  "runtime_args": os.environ["RUNTIME_ARGS"],
                   "imports": {"torch-free": rt_imports, "main": main_imports},
                   "torch_free_packages": packages.split(), "sessions": sessions,
                   "rss_within_target": all(r["within_target"] for r in sessions if r["runtime_venv"] == "torch-free"),
+                  "torch_free_runtimes_loaded_no_numba": all(v is False for r in sessions if r["runtime_venv"] == "torch-free"
+                                                             for v in r["numba_loaded"].values()),
                   "ok": ok, "out": str(out)}, indent=1))
 sys.exit(0 if ok else 1)
 EOF

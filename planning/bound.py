@@ -17,9 +17,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from world_model import Scenario, WorldModel
+from world_model.jit import njit
 
 _TAU = math.sqrt(2.0) - 1.0          # tan(22.5 deg): half-width of an edge of the dual octagon
 _H = math.sqrt(0.5)
@@ -142,7 +142,7 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     k_best, f_best = 0, 1e300
     for k in range(n):
         th = 2.0 * np.pi * k / n
-        f = _phi(bx + rb * np.cos(th), by + rb * np.sin(th), ax, ay, ra, cx, cy, rc)
+        f = _phi(bx + rb * math.cos(th), by + rb * math.sin(th), ax, ay, ra, cx, cy, rc)
         if f < f_best:
             f_best, k_best = f, k
     lo = 2.0 * np.pi * (k_best - 1) / n
@@ -151,13 +151,13 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     for _ in range(30):
         m1 = hi - gr * (hi - lo)
         m2 = lo + gr * (hi - lo)
-        if _phi(bx + rb * np.cos(m1), by + rb * np.sin(m1), ax, ay, ra, cx, cy, rc) <= \
-                _phi(bx + rb * np.cos(m2), by + rb * np.sin(m2), ax, ay, ra, cx, cy, rc):
+        if _phi(bx + rb * math.cos(m1), by + rb * math.sin(m1), ax, ay, ra, cx, cy, rc) <= \
+                _phi(bx + rb * math.cos(m2), by + rb * math.sin(m2), ax, ay, ra, cx, cy, rc):
             hi = m2
         else:
             lo = m1
     th = 0.5 * (lo + hi)
-    qx, qy = bx + rb * np.cos(th), by + rb * np.sin(th)
+    qx, qy = bx + rb * math.cos(th), by + rb * math.sin(th)
     fa = np.empty((2, 4))
     fc = np.empty((2, 4))
     _dual_families(ax - qx, ay - qy, ra, fa)

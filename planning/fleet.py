@@ -191,6 +191,13 @@ _TOUR_CACHE: dict[bytes, FleetTour] = {}
 _TOUR_CACHE_SIZE = 256      # planned tours kept (a runtime needs one; an evaluation one per layout)
 
 
+def mission_tour(model, cfg: TargetConfig) -> FleetTour:
+    """The tour of a mission: the scenario's own layout, flown from its start positions. What each
+    fleet runtime plans at its start and what `lbdsil plan` writes (`planning.plan_file`) instead."""
+    return fleet_tour(model, np.asarray(model.sensor_layout(), dtype=np.float64),
+                      np.asarray(model.start_pos_m, dtype=np.float64), cfg)
+
+
 def fleet_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig) -> FleetTour:
     """The shared tour `cfg.tour` names, a deterministic function of the scenario, the layout and
     the start positions, so every runtime computes the one the evaluation flies. Cached."""

@@ -10,7 +10,8 @@ chosen few are then flown for real in the env with the compass tracker.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from world_model.jit import njit
 
 
 @njit(cache=True)

@@ -16,9 +16,16 @@ takes |d| (sin(45 deg - beta) + sin beta) / sin 45 deg metres of flight (up to 8
 
 from __future__ import annotations
 
+import math
+
 import elkai
 import numpy as np
-from numba import njit
+
+from world_model.jit import njit
+
+# Kernels take scalar cos, sin and atan2 from `math`: numba compiles both `math` and numpy's to the
+# C library's, but numpy's own scalar atan2 (and exp) may differ in the last bit, and a kernel run
+# as plain Python (`world_model.jit`) must give what the compiled one gives.
 
 _SIN45 = np.sqrt(0.5)
 
@@ -53,7 +60,7 @@ def _best_in_disc(ax, ay, bx, by, cx, cy, r, area_r):  # pragma: no cover - comp
     if (px - cx) ** 2 + (py - cy) ** 2 <= r * r and px * px + py * py <= area_r * area_r:
         return px, py
     # otherwise on the boundary: golden section over the half circle facing the chord
-    phi0 = np.arctan2(py - cy, px - cx)
+    phi0 = math.atan2(py - cy, px - cx)
     lo, hi = phi0 - np.pi / 2, phi0 + np.pi / 2
     g = 0.5 * (np.sqrt(5.0) - 1.0)
     best_x, best_y, best_f = cx, cy, 1e300
@@ -63,7 +70,7 @@ def _best_in_disc(ax, ay, bx, by, cx, cy, r, area_r):  # pragma: no cover - comp
         f_best = 1e300
         for k in range(n + 1):
             phi = lo + (hi - lo) * k / n
-            x, y = cx + r * np.cos(phi), cy + r * np.sin(phi)
+            x, y = cx + r * math.cos(phi), cy + r * math.sin(phi)
             n2 = x * x + y * y
             if n2 > area_r * area_r:
                 s = area_r / np.sqrt(n2)
@@ -77,8 +84,8 @@ def _best_in_disc(ax, ay, bx, by, cx, cy, r, area_r):  # pragma: no cover - comp
     for _ in range(40):
         m1 = b_ - g * (b_ - a_)
         m2 = a_ + g * (b_ - a_)
-        x1, y1 = cx + r * np.cos(m1), cy + r * np.sin(m1)
-        x2, y2 = cx + r * np.cos(m2), cy + r * np.sin(m2)
+        x1, y1 = cx + r * math.cos(m1), cy + r * math.sin(m1)
+        x2, y2 = cx + r * math.cos(m2), cy + r * math.sin(m2)
         f1 = _oct(ax - x1, ay - y1) + _oct(x1 - bx, y1 - by)
         f2 = _oct(ax - x2, ay - y2) + _oct(x2 - bx, y2 - by)
         if f1 <= f2:
@@ -86,7 +93,7 @@ def _best_in_disc(ax, ay, bx, by, cx, cy, r, area_r):  # pragma: no cover - comp
         else:
             a_ = m1
     phi = 0.5 * (a_ + b_)
-    x, y = cx + r * np.cos(phi), cy + r * np.sin(phi)
+    x, y = cx + r * math.cos(phi), cy + r * math.sin(phi)
     n2 = x * x + y * y
     if n2 > area_r * area_r:          # pull back inside the area; stays in the disc if the two meet
         s = area_r / np.sqrt(n2)

@@ -7,7 +7,10 @@ places on the shared tour, so a runtime keeps a replica of the whole fleet's tar
 teammates' reports, the fleet's age table), with every UAV's decisions taken by the same actor on
 the same picture. In a lockstep session that picture equals the env's state, so the replica is the
 env's driver and the runtime's own moves are the evaluation's, bit for bit. The shared tour and
-the entries are computed from the scenario's layout and start positions, as in the evaluation.
+the entries are computed from the scenario's layout and start positions, as in the evaluation:
+by the runtime at its start (seconds, with numba), or once off the vehicle (`lbdsil plan`, a
+`planning.plan_file`) and given to every runtime (`tour`, `lbdsil runtime --plan`), which then
+plans nothing and needs no numba.
 
 Commands are the move rule's per-slot compass waypoints, as for the other runtimes (lockstep
 parity needs them), or with `RuntimeConfig.waypoints = "target"` the target itself as one guided
@@ -18,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planning.fleet import FleetDriver
+from planning.fleet import FleetDriver, FleetTour, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
 
@@ -35,8 +38,12 @@ class FleetRuntime(PolicyRuntime):
     """`PolicyRuntime` whose decision is the fleet policy's move for this UAV."""
 
     def __init__(self, artifact: FleetArtifact, scenario: Scenario, uav_index: int,
-                 cfg: RuntimeConfig = RuntimeConfig()):
+                 cfg: RuntimeConfig = RuntimeConfig(), tour: FleetTour | None = None):
+        """`tour`: the mission's tour planned off the vehicle (`planning.plan_file.load_plan` checks
+        that it is this mission's); None: planned here at `warm_up`."""
         artifact.check(scenario)
+        self.tour = tour
+        self.tour_from_plan = tour is not None      # (status: a plan file, or planned here)
         self._init_inputs(scenario, uav_index, cfg)
         self.counters.update(teammate_targets_adopted=0, target_conflicts=0, teammate_resyncs=0)
         self.artifact = artifact
@@ -60,11 +67,18 @@ class FleetRuntime(PolicyRuntime):
         self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
         self.mate_target: dict[int, tuple[float, np.ndarray]] = {}   # teammate -> (t_s, reported target xy)
 
+    def mission_tour(self) -> FleetTour:
+        """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
+        if self.tour is None:
+            self.tour = mission_tour(self.model, self.artifact.targets)
+        return self.tour
+
     def warm_up(self) -> None:
-        """Plan the tour and run the actor once on the scenario's own layout, then forget it."""
+        """Plan the tour (unless given) and run the actor once on the scenario's own layout, then
+        forget it."""
         d = FleetDriver(self.model, 1, self.artifact.targets)
         S = self.model.n_sensor
-        d.reset(self.model.sensor_layout()[None], self.chooser, self.model.start_pos_m[None])
+        d.reset_tours([self.mission_tour()], self.chooser)
         U = self.model.n_uav
         cap = self.scenario.uav.capacity_j
         d.step(self.model.start_pos_m[None], np.full((1, U), cap), np.ones((1, U), dtype=bool), np.array([0]),
@@ -125,7 +139,7 @@ class FleetRuntime(PolicyRuntime):
             # the fleet's tour and entries come from the layout and the mission's start positions,
             # so a runtime restarted mid-mission flies the same tour as its teammates; it (and its
             # picture of them) then take up the tour at the nearest sensor instead of the entries
-            self.driver.reset(self.layout_m, self.chooser, self.model.start_pos_m[None])
+            self.driver.reset_tours([self.mission_tour()], self.chooser)
             if slot > LATE_START_SLOTS:
                 d = np.hypot(*(self.layout_m[0][None, :, :] - self.fleet_pos[0][:, None, :]).transpose(2, 0, 1))
                 self.driver.layer.last_sensor[0] = np.argmin(d, axis=1)
@@ -174,4 +188,4 @@ class FleetRuntime(PolicyRuntime):
         tgt = int(L.target[0, self.uav]) if self._started else -1
         return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
                 "backend": self.chooser.actor.name, "target": tgt, "charging": bool(L.charging[0, self.uav]),
-                "fleet_decisions": int(L.decisions), **self.counters}
+                "fleet_decisions": int(L.decisions), "tour_from_plan": self.tour_from_plan, **self.counters}

@@ -172,7 +172,8 @@ def _waypoints(cfg: LaunchConfig) -> str:
     return "slot" if parse_clock(cfg.clock) == 0.0 else "target"     # 0.0: lockstep
 
 
-def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path, key: str = "") -> RuntimeProcessConfig:
+def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path, key: str = "",
+                   plan: str = "") -> RuntimeProcessConfig:
     """The runtime process of UAV `sysid`, as the config file it is started with."""
     noisy = cfg.gps_noise_m > 0
     estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
@@ -182,8 +183,10 @@ def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path, key:
         log=str(out / f"runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key)
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
-    if cfg.policy in PLANNERS or is_fleet_artifact(cfg.policy):   # the runtime takes the mission's scenario
+    if cfg.policy in PLANNERS:          # the runtime takes the mission's scenario
         rc = replace(rc, scenario=cfg.scenario)
+    elif is_fleet_artifact(cfg.policy):   # ... and the tour the launcher planned once (`plan`)
+        rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
     return rc.validate()
@@ -280,8 +283,9 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     stop = stop or threading.Event()
     sc = cfg.scenario.load()
     out = _output_dir(cfg.out)
-    for stale in ("summary.json", "error.json", "world.json"):     # a summary is this session's or none
+    for stale in ("summary.json", "error.json", "world.json", "plan.json"):   # this session's or none
         (out / stale).unlink(missing_ok=True)
+    plan = _plan(cfg, sc, out)
     port = cfg.port or free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     n = sc.uav.count
@@ -290,7 +294,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         key = str((out / "session.key").resolve())
         create_key_file(key)
     started = time.monotonic()
-    runtimes = {u + 1: Proc(f"runtime-{u + 1}", _started_with("runtime", runtime_config(cfg, endpoint, u + 1, out, key),
+    runtimes = {u + 1: Proc(f"runtime-{u + 1}", _started_with("runtime", runtime_config(cfg, endpoint, u + 1, out, key, plan),
                                                               out / f"runtime-{u + 1}.config.json"), out)
                 for u in range(n)}
     world = Proc("world", _started_with("world", world_config(cfg, endpoint, n, out, key), out / "world.config.json"),
@@ -364,6 +368,20 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         return doc
     return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
                       bad_metrics=bad_metrics)
+
+
+def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
+    """A fleet policy's tour, planned once here (numba; seconds) rather than in every runtime at its
+    start: each runtime then flies it from `plan.json` without numba (planning.plan_file)."""
+    if cfg.policy.startswith("heuristic:") or not is_fleet_artifact(cfg.policy):
+        return ""
+    from planning.fleet import mission_tour
+    from planning.plan_file import write_plan
+    from world_model import WorldModel
+    art = load_fleet_artifact(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
+    path = str((out / "plan.json").resolve())
+    write_plan(path, sc, art.targets, mission_tour(WorldModel.from_scenario(sc), art.targets), policy=art.name)
+    return path
 
 
 def _output_dir(path: str) -> Path:

@@ -3,13 +3,15 @@
 numpy can only express this per-row selection with (B, U, S) temporaries and strided
 reductions; compiled it is several times faster. Only distances and selection live here; every
 equation of the system model stays in `physics.py`. The loop runs in a fixed order, so results
-are bit-identical for any batch size. Compiled with numba (cached on disk after the first call).
+are bit-identical for any batch size. Compiled with numba (cached on disk after the first call),
+or run as plain Python with the same results (`world_model.jit`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from .jit import njit
 
 
 @njit(cache=True, nogil=True)

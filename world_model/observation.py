@@ -27,8 +27,8 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from .jit import njit
 from .scenario import Scenario
 
 OBS_LAYOUT_VERSION = 4

@@ -2,15 +2,15 @@
 
 Conventions: batch first; horizontal positions are ``(..., 2)`` arrays of (x east, y north) in
 metres; powers in watts, energies in joules, times in seconds. Nothing here keeps state. The two
-per-UAV assignment loops (beams, separation) are compiled with numba; loops run in a fixed order
-so results do not depend on the batch size.
+per-UAV assignment loops (beams, separation) are compiled with numba (or run as plain Python,
+`world_model.jit`); loops run in a fixed order so results do not depend on the batch size.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from .jit import njit
 from .scenario import ChannelConfig, LaserConfig, RotorConfig
 
 

@@ -4,6 +4,7 @@ the flight side loads nothing that simulates or trains."""
 from __future__ import annotations
 
 import ast
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -75,7 +76,23 @@ def test_the_graph_is_real_and_has_no_import_cycles():
 def test_the_runtime_process_loads_no_simulator_training_code_or_torch():
     code = ("import sys, policy_runtime.process, policy_runtime.fleet_artifact, policy_runtime.artifact\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sil', 'training', 'evaluation', 'torch',"
-            " 'matplotlib'))\nprint(','.join(bad))")
+            " 'matplotlib', 'numba', 'llvmlite'))\nprint(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "", f"the runtime process loaded {out.stdout.strip()}"
+
+
+def test_a_running_runtime_loads_no_numba():
+    """`lbdsil runtime` with the flat policy (jit auto = python): the console script, the warm-up
+    (encoder and actor) and the loop run without numba. (The fleet policy with a plan file:
+    tests/policy_runtime/test_plan_runtime.py.)"""
+    with socket.socket() as s:           # nobody listens there: the runtime starts, finds no world, leaves
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    code = ("import sys\nfrom lbdsil.cli import main\n"
+            "rc = main(['runtime', '--policy', 'policies/paper_mappo_tm.lbdpolicy', '--sysid', '1', '--connect', "
+            f"'tcp/127.0.0.1:{port}', '--session', 'layering', '--max-wall', '1'])\n"
+            "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite', 'torch'))[:3])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "0 []", out.stdout + out.stderr

@@ -11,6 +11,7 @@ from dataclasses import replace
 
 from sil import launch as launch_mod
 from sil.launch import LaunchConfig, run_launch
+from sil.recordings import check_tlog
 from tests.integration.procs import Procs, wait_for
 from tests.integration.test_session import POLICY, SCENARIO, decisions, launch
 from world_model.scenario import ScenarioRef
@@ -28,6 +29,13 @@ def alive(pid: int) -> bool:
         return True
 
 
+def readable_tlog(path) -> dict:
+    """A tlog of whole records; after a SIGKILL at most the batch being written is cut (the reader skips it)."""
+    t = check_tlog(str(path))
+    assert t["records"] > 100 and (t["whole"] or t["bytes"] - t["broken_at"] < 2**20), t
+    return t
+
+
 def session_pids(run):
     return wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
                     60, "the launcher's pid file")
@@ -38,8 +46,8 @@ def test_launcher_fails_fast_with_the_runtimes_own_error_when_a_runtime_cannot_l
     broken.write_bytes(b"not a zip")
     build = launch_mod.runtime_config
 
-    def runtime_config(cfg, endpoint, sysid, out, key=""):
-        rc = build(cfg, endpoint, sysid, out, key)
+    def runtime_config(cfg, endpoint, sysid, out, key="", plan=""):
+        rc = build(cfg, endpoint, sysid, out, key, plan)
         return replace(rc, policy=str(broken)) if sysid == 2 else rc    # only runtime 2 cannot load it
     monkeypatch.setattr(launch_mod, "runtime_config", runtime_config)
     cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=POLICY, clock="x20", airborne=True,
@@ -71,6 +79,7 @@ def test_children_end_with_a_launcher_killed_by_sigkill(tmp_path):
     world = json.loads((run / "world.json").read_text())
     assert 0 < world["slots"] < 600 and world["peak_aoi_s"] is not None
     assert not (run / "summary.json").exists()         # the launcher died before it could write one
+    assert readable_tlog(run / "session.tlog")["whole"]      # closed by the world on SIGTERM
 
 
 def test_a_killed_world_ends_the_session_with_an_error_and_no_summary(tmp_path):
@@ -86,6 +95,7 @@ def test_a_killed_world_ends_the_session_with_an_error_and_no_summary(tmp_path):
     assert not (run / "summary.json").exists() and not (run / "world.json").exists()
     error = json.loads((run / "error.json").read_text())
     assert error["exit_codes"]["world"] == -9 and error["last_metrics"]["slot"] > 0
+    readable_tlog(run / "session.tlog")
     assert not [c for c in pids["runtimes"].values() if alive(c)]
 
 

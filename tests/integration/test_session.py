@@ -266,3 +266,7 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 600
     rows = decisions(tmp_path / "run" / "runtime-3.jsonl")
     assert len(rows) == 600 and {r["reason"] for r in rows} <= {"policy", "geofence"}
+    # the tour was planned once by the launcher; the runtimes flew it from plan.json, without numba
+    assert (tmp_path / "run" / "plan.json").is_file()
+    status = summary["runtimes"]["3"]
+    assert status["runtime"]["tour_from_plan"] and status["jit"] == "python" and not status["numba_loaded"]
