@@ -27,8 +27,10 @@ demo: install
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1
 	$(BIN)/lbdsil launch --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --clock x20 --out runs/sil-demo
 
+# two workers, whole files per worker (module fixtures stay shared); most integration tests wait on
+# simulated clocks, so this halves the wall time on a 2-core machine
 test: install lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile
 
 # style and imports everywhere; types on the flight side (policy_runtime/, wire/)
 lint: install

@@ -268,7 +268,7 @@ class Pilot:
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
         self.counters = {"frames_in": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0, "heartbeats_sent": 0,
                          "resets": 0,
-                         "failsafes": 0, "resumes": 0, "link_losses": 0,
+                         "failsafes": 0, "resumes": 0, "operator_takeovers": 0, "link_losses": 0,
                          "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "bad_clock": 0}
         self.latency_us: list[float] = []
         self.U = self.sc.uav.count
@@ -423,6 +423,11 @@ class Pilot:
             self.note(f"autopilot took over (mode {self.v.mode}): following it")
         elif event == Event.RESUME:
             self.counters["resumes"] += 1
+        elif event == Event.OPERATOR:
+            self.counters["operator_takeovers"] += 1
+            self.note(f"operator took the vehicle (mode {self.v.mode}): waiting for GUIDED")
+        elif event == Event.HANDED_BACK:
+            self.note("operator handed the vehicle back (GUIDED)")
         if cmd is not None:
             p = list(cmd.params) + [0.0] * (7 - len(cmd.params))
             self._send(self.m.MAVLink_command_long_message(self.cfg.sysid, 1, getattr(self.m, cmd.command), 0, *p))

@@ -1,7 +1,7 @@
 """Decoding a vehicle's MAVLink telemetry for the policy runtime.
 
-Own frames update the vehicle's state (mode, armed, altitude, battery, the slot boundary marker)
-and feed the runtime brain (fixes, battery, sensor beacons); teammates' frames feed its picture of
+Own frames update the vehicle's state (mode, armed, altitude, battery, the slot boundary marker,
+whether a failsafe holds) and feed the runtime brain (fixes, battery, sensor beacons); teammates' frames feed its picture of
 the fleet. Frames from other systems than the fleet's vehicles, or from components other than the
 autopilot, are ignored. A frame no check foresaw is counted as bad, never fatal.
 """
@@ -13,8 +13,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from wire.ardupilot import COMPANION_SYSID_BASE, Mode
 from wire.frames import new_parser, parse_sample
 from wire.signing import Verifier
+
+GUIDED_MODE = int(Mode.GUIDED)
 
 
 @dataclass
@@ -40,6 +43,15 @@ class VehicleState:
     """slot -> teammates whose report of that slot arrived."""
     decided_slot: int = -1
     """Newest slot the process decided (teammates' reports of it or older are not waited for)."""
+    status_failsafe: bool = False
+    """The last HEARTBEAT's system_status says a failsafe holds (CRITICAL, EMERGENCY) or the vehicle is down."""
+    failsafe_text: bool = False
+    """A STATUSTEXT naming a failsafe arrived since the vehicle was last seen in GUIDED."""
+
+    @property
+    def failsafe(self) -> bool:
+        """The vehicle's own word that its autopilot, not an operator, took it out of GUIDED."""
+        return self.status_failsafe or self.failsafe_text
 
 
 class Listener(Protocol):
@@ -99,6 +111,9 @@ class TelemetryDecoder:
             st.last_heartbeat_s = time.monotonic()
             st.mode = int(msg.custom_mode)
             st.armed = bool(msg.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+            st.status_failsafe = msg.system_status in (m.MAV_STATE_CRITICAL, m.MAV_STATE_EMERGENCY, m.MAV_STATE_POWEROFF)
+            if st.mode == GUIDED_MODE:
+                st.failsafe_text = False
             return
         stamp = getattr(msg, "time_boot_ms", None)
         if stamp is not None:
@@ -126,10 +141,14 @@ class TelemetryDecoder:
             self.rt.on_beacon(ms / 1000.0, int(msg.sensor_id), [msg.y, msg.x], float(msg.age),
                               msg.status == m.LBDSIL_SENSOR_STATUS_OK,
                               radio=msg.source == m.LBDSIL_BEACON_SOURCE_RADIO)
-        elif t == "COMMAND_ACK" and msg.result == m.MAV_RESULT_ACCEPTED:
-            self.listener.on_ack()
+        elif t == "COMMAND_ACK" and msg.result == m.MAV_RESULT_ACCEPTED \
+                and getattr(msg, "target_system", 0) in (0, COMPANION_SYSID_BASE + self.sysid):
+            self.listener.on_ack()             # (not the answer to a ground station's command)
         elif t == "STATUSTEXT":
-            self.listener.note("vehicle: " + (msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")))
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            if "failsafe" in text.lower():     # e.g. "battery failsafe: RTL ...", as ArduPilot announces them
+                st.failsafe_text = True
+            self.listener.note("vehicle: " + text)
 
     def _teammate(self, u: int, t: str, msg) -> None:
         if t == "LOCAL_POSITION_NED":

@@ -5,9 +5,11 @@ sub-step of simulated time and `after_slot` after each physics slot, and turns t
 MAVLink. Mode numbers follow ArduCopter (STABILIZE 0, AUTO 3, GUIDED 4, LOITER 5, RTL 6, LAND 9,
 POSHOLD 16, BRAKE 17) so that ground stations and SDKs that know ArduPilot name them correctly.
 
-Motion: horizontal flight toward the target at the scenario speed v, vertical at a climb rate;
-a vehicle arrives exactly on its target (no overshoot), which makes a lockstep session with one
-waypoint of v t_d per slot reproduce the batched env's moves. RTL flies to the nearest point
+Motion: horizontal flight toward the target at the scenario speed v (or a DO_CHANGE_SPEED), vertical
+at a climb rate, both at once (a takeoff, and RTL from below, climb first); a vehicle arrives exactly
+on its target (no overshoot), which makes a lockstep session with one waypoint of v t_d per slot
+reproduce the batched env's moves. A guided velocity is flown for 3 s unless renewed. The nose
+follows the direction of travel, or a commanded heading, turning at 60 deg/s. RTL flies to the nearest point
 inside a charging area (margin inside R_c) and holds there while the beam charges it.
 """
 
@@ -111,13 +113,6 @@ class Vehicle:
 class Result:
     ok: bool
     reason: str = ""
-
-
-def mode_name(mode: int) -> str:
-    try:
-        return Mode(mode).name
-    except ValueError:
-        return ARDUCOPTER_MODES.get(mode, str(mode))
 
 
 @dataclass
@@ -267,7 +262,8 @@ class Fleet:
             return refused
         if not all(math.isfinite(c) for c in vel_enu_mps):
             return Result(False, "velocity target is not finite")
-        v.velocity_cmd, v.velocity_left_s, v.paused = tuple(float(c) for c in vel_enu_mps), VELOCITY_TIMEOUT_S, None
+        ve, vn, vu = (float(c) for c in vel_enu_mps)
+        v.velocity_cmd, v.velocity_left_s, v.paused = (ve, vn, vu), VELOCITY_TIMEOUT_S, None
         v.climb_first = False
         v.yaw_target_deg = None if yaw_deg is None or not math.isfinite(yaw_deg) else float(yaw_deg) % 360.0
         v.yaw_rate_cmd_dps = yaw_rate_dps if yaw_rate_dps is not None and math.isfinite(yaw_rate_dps) else None

@@ -70,6 +70,9 @@ class LaunchConfig:
     """Battery failsafe fraction of the emulated autopilots (None = their default, 0 = off)."""
     gcs: str = ""
     """Ground-station bridge udp:HOST:PORT."""
+    gcs_beacons: bool = False
+    """Send the sensor beacons to the ground station too (most of the traffic; a runtime flying over
+    `--mavlink` through the bridge needs them)."""
     out: str = "runs/sil"
     """Output directory."""
     session: str = "sil"
@@ -162,7 +165,7 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: s
         clock=cfg.clock, lockstep_timeout_s=5.0, duration_s=cfg.duration_s, airborne=cfg.airborne,
         world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
-        tlog=str(out / "session.tlog"), gcs=cfg.gcs, wait_for=tuple(range(1, n_uav + 1)),
+        tlog=str(out / "session.tlog"), gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, wait_for=tuple(range(1, n_uav + 1)),
         start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key).validate()
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -100,8 +101,8 @@ class VehicleLink:
     """Per-vehicle MAVLink encoder/parser state and message schedule."""
 
     sysid: int
-    mav: object
-    parser: object
+    mav: Any
+    parser: Any
     intervals_s: dict[str, float]
     last_sent_s: dict[str, float] = field(default_factory=dict)
     stats: LinkStats = field(default_factory=LinkStats)
@@ -368,6 +369,8 @@ class MavlinkFleet:
             if msg.tc1 != 0:
                 return []
             return [self._pack(u, m.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))]
+        if t in _NO_CONTROL:            # setpoint streams the emulation cannot fly: told once a second
+            return self._reject(u, _NO_CONTROL[t], now_s)
         if t == "REQUEST_DATA_STREAM":
             # the world's rates are per message and shared by every link (the runtimes' too): said once
             if self._told_data_stream[u]:
@@ -666,6 +669,13 @@ def _yaw_param_deg(yaw: float) -> float | None:
     """DO_REPOSITION's param 4: a heading in radians (as MAVSDK sends it), NaN = keep the yaw behaviour."""
     return math.degrees(yaw) if math.isfinite(yaw) else None
 
+
+_NO_CONTROL = {
+    "SET_ATTITUDE_TARGET": "attitude targets are not emulated",
+    "MANUAL_CONTROL": "manual control is not emulated (no RC)",
+    "RC_CHANNELS_OVERRIDE": "RC override is not emulated (no RC)",
+}
+"""Control streams (MAVSDK's offboard attitude, a joystick) the motion model has no input for."""
 
 _REFUSED_COMMANDS = {
     179: "home is fixed: the world's origin (--home-*)",        # DO_SET_HOME

@@ -496,8 +496,9 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                     serve_incoming(time.monotonic() + budget_s)
                     save()
                     if time.monotonic() - last_report > 5.0:     # bad input: one line per 5 s at most
+                        # (frames for another vehicle are not bad: a GCS talking to one vehicle reaches them all)
                         bad = stats["bad_samples"] + world.mav.rejections().total() + sum(
-                            lk.stats.bad_frames + lk.stats.foreign + lk.stats.rejected_commands for lk in world.mav.links)
+                            lk.stats.bad_frames + lk.stats.rejected_commands for lk in world.mav.links)
                         if bad > reported:
                             print(f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s "
                                   f"({bad} in all)", file=sys.stderr)

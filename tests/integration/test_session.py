@@ -210,7 +210,8 @@ def test_runtime_flies_over_mavlink_udp_through_the_gcs_bridge(tmp_path):
         time.sleep(4)                      # the runtime listens before the world sends
         world = procs.start("world", ["world", "--scenario", SCENARIO, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
                                       "--session", "udp", "--clock", "x10", "--airborne", "--failsafe", "0",
-                                      "--duration", "60", "--gcs", f"udp:127.0.0.1:{udp}", "--summary", str(summary)])
+                                      "--duration", "60", "--gcs", f"udp:127.0.0.1:{udp}", "--gcs-beacons",
+                                      "--summary", str(summary)])
         assert world.wait(120) == 0, (tmp_path / "world.log").read_text()[-2000:]
         procs.stop(rt)
     rows = decisions(log)

@@ -355,6 +355,13 @@ def test_goto_location_as_mavsdk_sends_it_and_the_geofence_refuses_only_what_is_
     long = command(m, tx, 1, m.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, 0.0, 0.0, 35.0)
     (ack,) = parse(mf.handle(0, long, 0.0, pos[0]))
     assert ack.result == m.MAV_RESULT_ACCEPTED and v.target_xy.tolist() == pos[0].tolist() and v.target_alt_m == 35.0
+    (ack,) = reposition(-80.0, 548.0, frame=m.MAV_FRAME_GLOBAL, east_m=40.0)    # QGroundControl's "Go to location"
+    assert ack.result == m.MAV_RESULT_ACCEPTED and v.target_alt_m == pytest.approx(60.0)
+    assert v.target_xy.tolist() == pytest.approx([40.0, -80.0], abs=0.02)
+    qgc_alt = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_OFFSET_NED, 0xFFF8,
+                                                              0, 0, -15.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+    assert mf.handle(0, qgc_alt, 0.0, pos[0]) == []                      # QGroundControl's "change altitude"
+    assert v.target_xy.tolist() == pos[0].tolist() and v.target_alt_m == 95.0
     assert mf.fleet.set_mode(0, Mode.LOITER, pos[0]).ok
     ack, txt = reposition(100.0, 568.0, flags=0)                          # no change-mode flag outside GUIDED
     assert ack.result == m.MAV_RESULT_DENIED and "GUIDED" in txt.text and v.mode == Mode.LOITER
