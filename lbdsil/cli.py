@@ -439,7 +439,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     from lbdsil.cli_sil import add_sil_parsers
-    add_sil_parsers(sub, _add_scenario_args, command)
+    add_sil_parsers(sub, command)
 
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
     _add_scenario_args(p)

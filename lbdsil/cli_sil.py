@@ -9,7 +9,7 @@ import signal
 import sys
 import threading
 
-from .args import add_config_args, config_from_args, int_list
+from .args import add_config_args, config_from_args
 
 
 def stop_on_signals() -> threading.Event:
@@ -55,35 +55,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
-    import math
-
-    from policy_runtime.artifact import load_artifact
-    from policy_runtime.estimator import EstimatorConfig
-    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
-    from policy_runtime.runtime import RuntimeConfig
-    from sil.autopilot import AutopilotConfig
-    from sil.closed_loop import ClosedLoopConfig, run_closed_loop
-    from world_model.scenario import ScenarioRef
-    sc = config_from_args(ScenarioRef, args).load()
-    if is_fleet_artifact(args.policy):
-        art = load_fleet_artifact(args.policy, sc)
-    else:
-        art, sc = load_artifact(args.policy, sc, allow_scenario_change=args.allow_scenario_change), None
-    rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=args.gps_noise, battery_sigma_j=0.0), backend=args.backend,
-                       waypoints=args.waypoints)
-    rmse = lambda e: math.sqrt(float((e ** 2).sum(1).mean())) if len(e) else 0.0   # noqa: E731
-    runs = []
-    for seed in args.seeds:
-        res = run_closed_loop(art, ClosedLoopConfig(fix_rate_hz=args.fix_rate, gps_sigma_m=args.gps_noise, seed=seed,
-                                                    runtime=rt, autopilot=AutopilotConfig(failsafe_fraction=0.0)),
-                              scenario=sc)
-        runs.append({"seed": seed, **res.stats.to_dict(), "fix_rmse_m": rmse(res.fix_errors_m),
-                     "estimate_rmse_m": rmse(res.estimate_errors_m)})
-        if not args.json:
-            print(json.dumps(runs[-1]))
-    peaks = [r["peak_aoi_s"] for r in runs]
-    report = {"policy": args.policy, "gps_noise_m": args.gps_noise, "fix_rate_hz": args.fix_rate, "runs": runs,
-              "peak_aoi_s": {"mean": sum(peaks) / len(peaks), "per_seed": peaks}}
+    from sil.closed_loop import ClosedLoopStudy
+    report = config_from_args(ClosedLoopStudy, args).run()
+    if not args.json:
+        for run in report["runs"]:
+            print(json.dumps(run))
     print(json.dumps(report, indent=2 if args.json else None))
     return 0
 
@@ -99,9 +75,10 @@ def _config_class(command: str):
     return LaunchConfig
 
 
-def add_sil_parsers(sub, add_scenario_args, command: str | None = None) -> None:
-    """world, runtime and launch take every flag from their config dataclass (lbdsil/args.py); only
-    the one about to run is imported (a runtime loads no simulator code to parse its flags)."""
+def add_sil_parsers(sub, command: str | None = None) -> None:
+    """world, runtime, launch and closed-loop take every flag from their config dataclass
+    (lbdsil/args.py); only the one about to run is imported (a runtime loads no simulator code to
+    parse its flags)."""
     for name, func, text in (
             ("world", cmd_world, "run the world-model process (emulated autopilots over MAVLink/Zenoh)"),
             ("runtime", cmd_runtime, "fly one UAV with an exported policy (MAVLink over Zenoh or UDP)"),
@@ -113,17 +90,10 @@ def add_sil_parsers(sub, add_scenario_args, command: str | None = None) -> None:
 
     p = sub.add_parser("closed-loop", help="fly an artifact in-process: the world and one runtime per UAV, "
                                            "noisy fixes at the sub-step rate (robustness to GPS noise)")
-    add_scenario_args(p)
-    p.add_argument("--policy", default="policies/fleet_mappo_tm.lbdpolicy")
-    p.add_argument("--allow-scenario-change", action="store_true")
-    p.add_argument("--gps-noise", type=float, default=0.0, help="std per axis, m; the runtimes' filter uses the same")
-    p.add_argument("--fix-rate", type=float, default=10.0, help="fixes per second (default: %(default)s)")
-    p.add_argument("--seeds", type=int_list, default=[0], help="noise seeds, e.g. 0,1,2")
-    p.add_argument("--backend", choices=["auto", "torchscript", "onnxruntime"], default="auto")
-    p.add_argument("--waypoints", choices=["slot", "target"], default="target",
-                   help="fleet policies: the target as one guided waypoint (what flies; default), or per-slot "
-                        "move waypoints (noise-free, equal to evaluate)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    if command == "closed-loop":         # (imports the simulator: only when it is the one to run)
+        from sil.closed_loop import ClosedLoopStudy
+        add_config_args(p, ClosedLoopStudy)
+        p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)
 
     from wire.router import add_router_parser

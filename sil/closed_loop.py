@@ -18,6 +18,7 @@ from policy_runtime.fleet import FleetRuntime
 from policy_runtime.fleet_artifact import FleetArtifact
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
 from world_model.metrics import EpisodeStats
+from world_model.scenario import ScenarioRef, check_number
 
 from .autopilot import AutopilotConfig
 from .world import World, WorldConfig
@@ -125,3 +126,63 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
         peak_aoi_s=stats.peak_aoi_s, mean_aoi_s=stats.mean_aoi_s, dead_uavs=stats.dead_uavs, commands=commands, stats=stats,
         positions_m=np.array(positions), fix_errors_m=np.array(fix_err), estimate_errors_m=np.array(est_err),
         runtime_status=[rt.status() for rt in rts])
+
+
+@dataclass(frozen=True)
+class ClosedLoopStudy:
+    """`lbdsil closed-loop`: one artifact flown in-process over several noise seeds (GPS-noise studies)."""
+
+    scenario: ScenarioRef = field(default_factory=ScenarioRef)
+    """The scenario a fleet policy flies (a paper policy flies its own unless allow_scenario_change)."""
+    policy: str = "policies/fleet_mappo_tm.lbdpolicy"
+    """The .lbdpolicy to fly."""
+    allow_scenario_change: bool = False
+    """Fly a paper policy on the given scenario instead of its own (the observation layout must match)."""
+    gps_noise_m: float = 0.0
+    """Std of the fix noise per axis; the runtimes' filter is told the same."""
+    fix_rate_hz: float = 10.0
+    """Position fixes per second (a whole number per slot)."""
+    seeds: tuple[int, ...] = field(default=(0,), metadata={"metavar": "SEEDS"})
+    """Noise seeds, e.g. 0,1,2: one episode each."""
+    backend: str = field(default="auto", metadata={"choices": ("auto", "torchscript", "onnxruntime")})
+    """Actor backend of the runtimes."""
+    waypoints: str = field(default="target", metadata={"choices": ("slot", "target")})
+    """Fleet policies: the target as one guided waypoint (what flies), or per-slot move waypoints
+    (noise-free, equal to evaluate)."""
+
+    def validate(self) -> "ClosedLoopStudy":
+        self.scenario.validate()
+        check_number("gps_noise_m", self.gps_noise_m, 0)
+        check_number("fix_rate_hz", self.fix_rate_hz, 0, low_open=True)
+        if not self.seeds:
+            raise ValueError("seeds = (): give at least one noise seed")
+        return self
+
+    def run(self) -> dict:
+        """Every seed's episode (`EpisodeStats` plus fix and estimate RMSE) and the mean peak AoI. The
+        battery failsafe is off (the batched env has none), so the numbers compare with evaluate."""
+        self.validate()
+        from policy_runtime.artifact import load_artifact
+        from policy_runtime.estimator import EstimatorConfig
+        from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+        sc = self.scenario.load()
+        if is_fleet_artifact(self.policy):
+            art, fly = load_fleet_artifact(self.policy, sc), sc
+        else:
+            art, fly = load_artifact(self.policy, sc, allow_scenario_change=self.allow_scenario_change), None
+        rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=self.gps_noise_m, battery_sigma_j=0.0),
+                           backend=self.backend, waypoints=self.waypoints)
+
+        def rmse(e: np.ndarray) -> float:
+            return math.sqrt(float((e ** 2).sum(1).mean())) if len(e) else 0.0
+        runs = []
+        for seed in self.seeds:
+            res = run_closed_loop(art, ClosedLoopConfig(fix_rate_hz=self.fix_rate_hz, gps_sigma_m=self.gps_noise_m,
+                                                        seed=seed, runtime=rt,
+                                                        autopilot=AutopilotConfig(failsafe_fraction=0.0)), scenario=fly)
+            assert res.stats is not None
+            runs.append({"seed": seed, **res.stats.to_dict(), "fix_rmse_m": rmse(res.fix_errors_m),
+                         "estimate_rmse_m": rmse(res.estimate_errors_m)})
+        peaks = [r["peak_aoi_s"] for r in runs]
+        return {"policy": self.policy, "gps_noise_m": self.gps_noise_m, "fix_rate_hz": self.fix_rate_hz, "runs": runs,
+                "peak_aoi_s": {"mean": sum(peaks) / len(peaks), "per_seed": peaks}}

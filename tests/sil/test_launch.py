@@ -30,6 +30,7 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     (["launch", "--drop-rate", "1"], "--drop-rate: drop_rate = 1"),
     (["world", "--lockstep-timeout", "nan"], "--lockstep-timeout: lockstep_timeout_s = nan: must be a finite number > 0"),
     (["world", "--start-timeout", "0"], "--start-timeout: start_timeout_s = 0.0: must be a finite number > 0"),
+    (["closed-loop", "--gps-noise", "-1"], "--gps-noise: gps_noise_m = -1.0: must be a finite number >= 0"),
 ])
 def test_bad_numbers_on_the_command_line_name_the_flag(argv, message, capsys, tmp_path):
     assert main(argv + (["--out", str(tmp_path / "run")] if argv[0] == "launch" else [])) == 2
