@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-# Same order as world_model.dynamics.ACTION_DIRECTIONS: N, NE, E, SE, S, SW, W, NW.
-_S = np.sqrt(0.5)
-MOVES = np.array([[0, 1], [_S, _S], [1, 0], [_S, -_S], [0, -1], [-_S, -_S], [-1, 0], [-_S, _S]], dtype=np.float64)
+from world_model.dynamics import ACTION_DIRECTIONS, N_MOVES
+
+MOVES = ACTION_DIRECTIONS[:N_MOVES]
+"""The compass moves N, NE, E, SE, S, SW, W, NW (unit vectors): the env's action table without hold."""
 
 
 def line_move(pos_m: np.ndarray, a_m: np.ndarray, b_m: np.ndarray, step_m: float, center_m: np.ndarray,

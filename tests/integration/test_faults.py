@@ -13,7 +13,7 @@ from sil import launch as launch_mod
 from sil.launch import LaunchConfig, run_launch
 from sil.recordings import check_tlog
 from tests.integration.procs import Procs, wait_for
-from tests.integration.test_session import POLICY, SCENARIO, decisions, launch
+from tests.integration.test_session import POLICY, SCENARIO, decisions, launch, world_slot
 from world_model.scenario import ScenarioRef
 
 
@@ -85,9 +85,10 @@ def test_children_end_with_a_launcher_killed_by_sigkill(tmp_path):
 def test_a_killed_world_ends_the_session_with_an_error_and_no_summary(tmp_path):
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
-        p = launch(procs, run, "--clock", "x5", "--airborne")
+        p = launch(procs, run, "--clock", "x5", "--airborne", "--status-every", "0.2")
         pids = session_pids(run)
-        wait_for(lambda: len(decisions(run / "runtime-1.jsonl")) > 3, 90, "the mission to start")
+        # the launcher's view shows the world's slots (its own Zenoh session may connect a little later)
+        wait_for(lambda: world_slot(tmp_path / "launch.log") > 3, 90, "the mission to start")
         os.kill(pids["world"], signal.SIGKILL)
         assert p.wait(60) == 1
     log = (tmp_path / "launch.log").read_text()
