@@ -32,6 +32,10 @@ RESYNC_SLOTS = 3
 LATE_START_SLOTS = 30
 """A first decision up to this slot is a late start (lost or late first samples), not a restart:
 the fleet is still flying to its entries, so the replica joins them as at slot 0."""
+AT_START_STEPS = 3.0
+"""A fleet whose every UAV is within this many moves (v t_d) of its start position has not begun
+the mission, whatever the slot (a ground start: the first decision comes after the climb to H):
+the replica joins the entries as at slot 0, not the tour at each UAV's nearest sensor."""
 
 
 class FleetRuntime(PolicyRuntime):
@@ -140,7 +144,9 @@ class FleetRuntime(PolicyRuntime):
             # so a runtime restarted mid-mission flies the same tour as its teammates; it (and its
             # picture of them) then take up the tour at the nearest sensor instead of the entries
             self.driver.reset_tours([self.mission_tour()], self.chooser)
-            if slot > LATE_START_SLOTS:
+            from_start = np.hypot(*(self.fleet_pos[0] - self.model.start_pos_m).T)
+            at_start = bool(np.all(from_start <= AT_START_STEPS * self.model.step_m))
+            if slot > LATE_START_SLOTS and not at_start:
                 d = np.hypot(*(self.layout_m[0][None, :, :] - self.fleet_pos[0][:, None, :]).transpose(2, 0, 1))
                 self.driver.layer.last_sensor[0] = np.argmin(d, axis=1)
             self._started = True

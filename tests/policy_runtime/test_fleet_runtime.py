@@ -190,3 +190,21 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
         rt.decide(0.0, 0)
         got[lost] = int(rt.driver.layer.target[0, 1])
     assert got[True] == got[False] < sc.sensors.count
+
+
+def test_a_ground_start_joins_the_entries_though_its_first_decision_comes_after_the_climb(artifact):
+    """From the ground the mission begins once the vehicles reach H (about slot 33): the fleet is
+    still at its start positions, so each runtime joins the tour at the entries as at slot 0. (It
+    once took this for a mid-mission restart: all four UAVs took up the tour at the same nearest
+    sensor and flew it together.)"""
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    from planning.fleet import TourTeacher
+    on_time, after_climb = FleetRuntime(art, sc, 2, EXACT), FleetRuntime(art, sc, 2, EXACT)
+    for rt, slot in ((on_time, 0), (after_climb, 34)):
+        rt.chooser = TourTeacher()          # a chooser that ignores the clock: the start logic is tested
+        _feed(rt, float(slot), rt.model.start_pos_m)
+        rt.decide(float(slot), slot)
+    np.testing.assert_array_equal(after_climb.driver.layer.last_sensor, on_time.driver.layer.last_sensor)
+    np.testing.assert_array_equal(after_climb.driver.layer.target, on_time.driver.layer.target)
+    assert len(set(after_climb.driver.layer.target[0].tolist())) == 4     # four UAVs, four targets
