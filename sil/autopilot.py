@@ -1,4 +1,5 @@
-"""Emulated multicopter autopilots: arming, modes, guided targets, geofence, battery and companion failsafes.
+"""Emulated multicopter autopilots: arming, modes, guided targets, AUTO missions, geofence (the flight area and
+uploaded zones), battery and companion failsafes, each vehicle's writable parameters (`Tuning`).
 
 Pure logic, no MAVLink and no clock: the world process feeds commands in, calls `move` for each
 sub-step of simulated time and `after_slot` after each physics slot, and turns the results into
@@ -22,6 +23,8 @@ import numpy as np
 
 from wire.ardupilot import HOLD_MODES, Landed, Mode
 from world_model.dynamics import WorldModel
+
+from .mission import DO_CHANGE_SPEED, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_WAYPOINT, Step, Zones
 
 
 @dataclass(frozen=True)
@@ -68,8 +71,26 @@ NO_ARMING_MODES = (Mode.AUTO, Mode.RTL, Mode.LAND, Mode.BRAKE)
 
 
 @dataclass
+class Tuning:
+    """One autopilot's writable parameters (sil.vehicle maps them to ArduPilot's names). The defaults
+    leave everything as the scenario and `AutopilotConfig` say: a session that sets none flies as before."""
+
+    rtl_alt_m: float                         # RTL_ALT: the return altitude (default H: the beam charges at H only)
+    failsafe_fraction: float                 # BATT_LOW_PCT / 100
+    companion_timeout_s: float               # FS_COMP_TIMEOUT, 0 = off
+    fence_radius_m: float                    # FENCE_RADIUS: circle around the area centre, at most the area's
+    alt_max_m: float                         # FENCE_ALT_MAX
+    wpnav_speed_mps: float | None = None     # WPNAV_SPEED; None = the scenario speed v. Ground-station targets and
+    # AUTO legs only: the companion's per-slot targets keep v (the env's moves of v t_d)
+    fence_enable: bool = True                # FENCE_ENABLE: the uploaded zones (the flight area is always on)
+    zones: Zones = field(default_factory=Zones)
+    rally_xy: tuple[tuple[float, float], ...] = ()
+
+
+@dataclass
 class Vehicle:
     index: int
+    tuning: Tuning
     armed: bool = False
     mode: Mode = Mode.STABILIZE
     alt_m: float = 0.0                       # height above ground (= above home: flat terrain), up positive
@@ -92,6 +113,15 @@ class Vehicle:
     velocity_cmd: tuple[float, float, float] | None = None   # guided velocity target (east, north, up), m/s
     velocity_left_s: float = 0.0             # ... flown for this much longer
     paused: tuple[np.ndarray | None, float | None] | None = None   # DO_PAUSE_CONTINUE: the target to resume
+    cruise_mps: float | None = None          # WPNAV_SPEED of the leg being flown (None: the scenario speed v)
+    mission: dict[int, Step] = field(default_factory=dict)    # the uploaded mission by seq (item 0, home, left out)
+    mission_total: int = 0                   # items in the uploaded list (home included), MISSION_CURRENT's total
+    mission_seq: int = 0                     # the current item
+    mission_done: bool = False               # AUTO flew past the last item
+    hold_left_s: float = 0.0                 # a waypoint's hold time still to wait
+    land_after: bool = False                 # NAV_LAND with a location: descend once there
+    notices: list[tuple[str, int | str]] = field(default_factory=list)
+    """What the MAVLink side tells: ("reached", seq), ("current", seq), ("text", why); drained by it."""
 
     @property
     def landed(self) -> Landed:
@@ -124,12 +154,19 @@ class Fleet:
 
     def __post_init__(self) -> None:
         self.cfg.validate()
-        self.vehicles = [Vehicle(i) for i in range(self.model.n_uav)]
         self.mission_alt_m = self.model.scenario.uav.altitude_m
         # ArduPilot's altitude fence (FENCE_ALT_MAX, default 100 m), never below 1.5 x the mission altitude
         self.alt_max_m = max(100.0, 1.5 * self.mission_alt_m)
+        self.vehicles = [Vehicle(i, self.default_tuning()) for i in range(self.model.n_uav)]
         uav = self.model.scenario.uav
         self._energy = np.full(self.model.n_uav, uav.capacity_j * uav.initial_energy_fraction)
+
+    def default_tuning(self) -> Tuning:
+        return Tuning(self.mission_alt_m, self.cfg.failsafe_fraction, self.cfg.companion_timeout_s,
+                      self.model.scenario.area.radius_m, self.alt_max_m)
+
+    def alt_max(self, i: int) -> float:
+        return self.vehicles[i].tuning.alt_max_m
 
     def start_airborne(self, pos_xy: np.ndarray) -> None:
         """Put every vehicle armed, in GUIDED, holding at the mission altitude (the env's t = 0)."""
@@ -172,8 +209,8 @@ class Fleet:
             return Result(True)
         if mode == Mode.RTL:
             return self.rtl(i, pos_xy)
-        if mode == Mode.AUTO:     # items 3-4: AUTO flies the uploaded mission once the mission protocol exists
-            return Result(False, "AUTO: no mission (mission upload not emulated)")
+        if mode == Mode.AUTO:
+            return self._auto(i, pos_xy)
         if mode == Mode.STABILIZE and v.alt_m > 0.0:
             return Result(False, "STABILIZE in flight: no RC is emulated")
         if v.failsafe and mode == Mode.GUIDED and self._low_battery(i):
@@ -193,7 +230,8 @@ class Fleet:
         """A new mode: what the previous one was doing ends (ArduCopter re-initialises its controllers)."""
         v.mode = mode
         v.climb_first, v.velocity_cmd, v.paused, v.companion_rtl = False, None, None, False
-        v.yaw_target_deg = v.yaw_rate_cmd_dps = v.speed_limit_mps = v.climb_limit_mps = None
+        v.yaw_target_deg = v.yaw_rate_cmd_dps = v.speed_limit_mps = v.climb_limit_mps = v.cruise_mps = None
+        v.land_after, v.hold_left_s = False, 0.0
 
     @staticmethod
     def _hold_here(v: Vehicle, pos_xy: np.ndarray) -> None:
@@ -203,8 +241,8 @@ class Fleet:
 
     def takeoff(self, i: int, alt_m: float, pos_xy: np.ndarray) -> Result:
         v = self.vehicles[i]
-        if alt_m > self.alt_max_m:
-            return Result(False, f"takeoff: {alt_m:.4g} m above FENCE_ALT_MAX {self.alt_max_m:.0f}")
+        if alt_m > v.tuning.alt_max_m:
+            return Result(False, f"takeoff: {alt_m:.4g} m above FENCE_ALT_MAX {v.tuning.alt_max_m:.0f}")
         if not (math.isfinite(alt_m) and alt_m > 0):
             return Result(False, f"bad takeoff altitude {alt_m}")
         if not v.armed:
@@ -227,14 +265,16 @@ class Fleet:
             return Result(False, "not flying")
         if alt_m is not None and not (math.isfinite(alt_m) and alt_m > 0.0):
             return Result(False, f"target altitude {alt_m:.4g} m: must be above the ground")
-        if alt_m is not None and alt_m > self.alt_max_m:
-            return Result(False, f"geofence: target {alt_m:.4g} m above FENCE_ALT_MAX {self.alt_max_m:.0f}")
+        if alt_m is not None and alt_m > v.tuning.alt_max_m:
+            return Result(False, f"geofence: target {alt_m:.4g} m above FENCE_ALT_MAX {v.tuning.alt_max_m:.0f}")
         return None
 
-    def goto(self, i: int, target_xy: np.ndarray, alt_m: float | None = None, yaw_deg: float | None = None) -> Result:
+    def goto(self, i: int, target_xy: np.ndarray, alt_m: float | None = None, yaw_deg: float | None = None,
+             speed_mps: float | None = None) -> Result:
         """Guided position target (x east, y north; height above home, None = keep the altitude target);
-        a target outside the flight area or above FENCE_ALT_MAX is refused (geofence). `yaw_deg`: hold
-        that heading (None: face the direction of travel)."""
+        a target outside the flight area, an uploaded fence or above FENCE_ALT_MAX is refused (geofence).
+        `yaw_deg`: hold that heading (None: face the direction of travel). `speed_mps`: the leg's speed
+        (None: the scenario speed v; a ground station's targets fly at WPNAV_SPEED)."""
         v = self.vehicles[i]
         refused = self._check_target(v, alt_m)
         if refused is not None:
@@ -242,9 +282,10 @@ class Fleet:
         xy = np.asarray(target_xy, dtype=np.float64)
         if xy.shape != (2,) or not np.all(np.isfinite(xy)):
             return Result(False, "target is not a finite position")
-        if not self.inside(xy):
-            return Result(False, "geofence: target outside the flight area")
+        if not self.inside(xy, i):
+            return Result(False, f"geofence: target {self.fence_reason(i, xy)}")
         v.target_xy = xy
+        v.cruise_mps = speed_mps
         if alt_m is not None:
             v.target_alt_m = float(alt_m)
         v.velocity_cmd, v.paused = None, None
@@ -310,8 +351,20 @@ class Fleet:
             (v.target_xy, v.target_alt_m), v.paused = v.paused, None
         return Result(True)
 
-    def inside(self, xy: np.ndarray) -> bool:
-        return bool(np.hypot(*(np.asarray(xy, dtype=np.float64) - self.model.center_m)) <= self.model.scenario.area.radius_m)
+    def inside(self, xy: np.ndarray, i: int | None = None) -> bool:
+        """Inside the flight area (FENCE_RADIUS of vehicle i) and, with FENCE_ENABLE, its uploaded fence."""
+        return not self.fence_reason(i, xy)
+
+    def fence_reason(self, i: int | None, xy: np.ndarray) -> str:
+        """Why a point is outside vehicle i's fence ('' = inside); i None: the flight area alone."""
+        p = np.asarray(xy, dtype=np.float64)
+        radius = self.model.scenario.area.radius_m if i is None else self.vehicles[i].tuning.fence_radius_m
+        if float(np.hypot(*(p - self.model.center_m))) > radius:
+            return "outside the flight area"
+        if i is not None and self.vehicles[i].tuning.fence_enable:
+            why = self.vehicles[i].tuning.zones.violation(p)
+            return why
+        return ""
 
     def rtl(self, i: int, pos_xy: np.ndarray) -> Result:
         v = self.vehicles[i]
@@ -319,16 +372,28 @@ class Fleet:
             return Result(False, "vehicle is out of energy")
         if v.mode != Mode.RTL:
             self._enter(v, Mode.RTL)
-        v.target_xy = self.rtl_point(pos_xy)
-        v.target_alt_m = self.mission_alt_m
-        # like ArduCopter's RTL_ALT: climb to the return altitude before flying home
-        v.climb_first = v.alt_m < self.mission_alt_m - self.cfg.altitude_tolerance_m
+        self._return(v, pos_xy)
         return Result(True)
 
-    def rtl_point(self, pos_xy: np.ndarray) -> np.ndarray:
-        """Nearest point at least rtl_margin_m inside a charging area."""
+    def _return(self, v: Vehicle, pos_xy: np.ndarray) -> None:
+        v.target_xy = self.rtl_point(pos_xy, v.index)
+        v.target_alt_m = v.tuning.rtl_alt_m
+        # like ArduCopter's RTL_ALT: climb to the return altitude before flying home
+        v.climb_first = v.alt_m < v.tuning.rtl_alt_m - self.cfg.altitude_tolerance_m
+
+    def rtl_point(self, pos_xy: np.ndarray, i: int | None = None) -> np.ndarray:
+        """Nearest point at least rtl_margin_m inside a charging area; with rally points of vehicle i that
+        lie that far inside one, the nearest of those (a rally point the beam does not reach is stored,
+        never flown to: the battery failsafe needs the charge)."""
         p = np.asarray(pos_xy, dtype=np.float64)
         sites = self.model.site_pos_m[:, :2]
+        inner_m = max(self.model.scenario.laser.charging_radius_m - self.cfg.rtl_margin_m, 0.0)
+        if i is not None and self.vehicles[i].tuning.rally_xy:
+            rally = np.array(self.vehicles[i].tuning.rally_xy, dtype=np.float64)
+            near = np.min(np.linalg.norm(rally[:, None, :] - sites[None], axis=2), axis=1) <= inner_m
+            if near.any():
+                ok = rally[near]
+                return ok[int(np.argmin(np.linalg.norm(ok - p, axis=1)))].copy()
         k = int(np.argmin(np.linalg.norm(sites - p, axis=1)))
         d = p - sites[k]
         r = float(np.hypot(*d))
@@ -336,6 +401,141 @@ class Fleet:
         if r <= inner:
             return p.copy()
         return sites[k] + d / r * inner
+
+    # --- AUTO: the uploaded mission --------------------------------------------------------------
+    def set_mission(self, i: int, steps: list[Step], total: int, pos_xy: np.ndarray) -> None:
+        """A new mission (its steps by seq, item 0 = home left out; `total` items in the list). In AUTO the
+        current item starts again from the new list; an empty list ends the mission (hold)."""
+        v = self.vehicles[i]
+        v.mission, v.mission_total = {s.seq: s for s in steps}, total
+        first = min(v.mission, default=0)
+        v.mission_seq = v.mission_seq if v.mission_seq in v.mission else first
+        v.mission_done = False
+        if v.mode == Mode.AUTO:
+            self._start_step(v, pos_xy)
+
+    def set_mission_current(self, i: int, seq: int, pos_xy: np.ndarray) -> Result:
+        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT: fly item `seq` next (0 = the first, as ArduPilot)."""
+        v = self.vehicles[i]
+        if not v.mission:
+            return Result(False, "set current: no mission")
+        seq = min(v.mission) if seq == 0 else seq
+        if seq not in v.mission:
+            return Result(False, f"set current: no item {seq} (mission has {v.mission_total})")
+        v.mission_seq, v.mission_done = seq, False
+        v.notices.append(("current", seq))
+        if v.mode == Mode.AUTO:
+            self._start_step(v, pos_xy)
+        return Result(True)
+
+    def _auto(self, i: int, pos_xy: np.ndarray) -> Result:
+        """AUTO as ArduCopter enters it: a mission is needed, and on the ground armed it must start with
+        NAV_TAKEOFF ("Missing Takeoff Cmd"); it starts at once (no RC throttle: AUTO_OPTIONS' take off
+        without raising the throttle). Disarmed it waits (arming is refused in AUTO, as in ArduCopter)."""
+        v = self.vehicles[i]
+        if not v.mission:
+            return Result(False, "AUTO: no mission uploaded")
+        if v.mission_done or v.mission_seq not in v.mission:
+            v.mission_seq, v.mission_done = min(v.mission), False
+        if v.armed and v.alt_m <= 0.0 and v.mission[v.mission_seq].command != NAV_TAKEOFF:
+            return Result(False, "AUTO: missing takeoff command")
+        self._enter(v, Mode.AUTO)
+        v.notices.append(("current", v.mission_seq))
+        if v.armed:
+            self._start_step(v, pos_xy)
+        return Result(True)
+
+    def _start_step(self, v: Vehicle, pos_xy: np.ndarray) -> None:
+        """Begin the current item; DO_CHANGE_SPEED items take effect and are passed at once."""
+        here = np.array(pos_xy, dtype=np.float64)
+        v.hold_left_s, v.land_after, v.climb_first = 0.0, False, False
+        v.cruise_mps = v.tuning.wpnav_speed_mps
+        step: Step | None = None
+        for _ in range(len(v.mission) + 1):          # bounded: every pass moves one item on or returns
+            step = v.mission.get(v.mission_seq)
+            if step is None:
+                self._mission_complete(v, here)
+                return
+            if step.command != DO_CHANGE_SPEED:
+                break
+            if step.speed_mps is not None:
+                v.speed_limit_mps = None if step.speed_mps < 0 else step.speed_mps
+            self._next_item(v)
+        if step is None or step.command == DO_CHANGE_SPEED:
+            return
+        if step.command == NAV_TAKEOFF:
+            climb_m = step.alt_m if step.alt_m else self.mission_alt_m
+            if climb_m > v.tuning.alt_max_m:
+                self._fence_stop(v, here, f"item {step.seq} above FENCE_ALT_MAX")
+                return
+            v.target_xy, v.target_alt_m = here, max(climb_m, v.alt_m)
+            v.climb_first = v.alt_m < climb_m
+        elif step.command in (NAV_WAYPOINT, NAV_LAND):
+            xy = here if step.xy is None else np.array(step.xy, dtype=np.float64)
+            alt = step.alt_m if step.alt_m is not None and step.command == NAV_WAYPOINT else None
+            why = self.fence_reason(v.index, xy) or (
+                "above FENCE_ALT_MAX" if alt is not None and alt > v.tuning.alt_max_m else "")
+            if why:
+                self._fence_stop(v, here, f"item {step.seq} {why}")
+                return
+            v.target_xy = xy
+            if alt is not None:
+                v.target_alt_m = alt
+            if step.command == NAV_LAND:
+                v.land_after = True
+                if step.xy is None:
+                    v.target_alt_m = 0.0
+        elif step.command == NAV_RETURN_TO_LAUNCH:
+            self._return(v, here)
+            v.cruise_mps = None          # RTL flies at v, as a failsafe RTL does
+
+    def _auto_progress(self, v: Vehicle, pos: np.ndarray, dt_s: float) -> None:
+        step = v.mission.get(v.mission_seq)
+        if step is None or v.mission_done or not v.armed and step.command != NAV_LAND:
+            return
+        there = v.target_xy is not None and bool(np.array_equal(pos, v.target_xy)) and v.alt_m == v.target_alt_m
+        if step.command == NAV_TAKEOFF:
+            done = not v.climb_first and v.alt_m == v.target_alt_m
+        elif step.command == NAV_LAND:
+            if v.land_after and there and v.target_alt_m != 0.0:
+                v.target_alt_m = 0.0             # over the landing point: descend
+            done = not v.armed
+        elif step.command == NAV_WAYPOINT:
+            if not there:
+                return
+            if v.hold_left_s == 0.0 and step.hold_s > 0:
+                v.hold_left_s = step.hold_s
+            v.hold_left_s -= dt_s
+            done = v.hold_left_s <= 1e-9
+        else:
+            done = there
+        if done:
+            v.notices.append(("reached", step.seq))
+            self._next_item(v)
+            if v.armed:
+                self._start_step(v, pos)
+            elif v.mission_seq not in v.mission:     # landed by the last item
+                self._mission_complete(v, pos)
+
+    def _next_item(self, v: Vehicle) -> None:
+        later = [s for s in v.mission if s > v.mission_seq]
+        v.mission_seq = min(later) if later else v.mission_total
+        if later:
+            v.notices.append(("current", v.mission_seq))
+
+    def _mission_complete(self, v: Vehicle, pos: np.ndarray) -> None:
+        """Past the last item: hold where it is, in AUTO (ArduCopter's mission-complete loiter)."""
+        v.mission_done = True
+        v.mission_seq = max(v.mission, default=0)
+        if v.armed and v.alt_m > 0.0:
+            self._hold_here(v, pos)
+        v.notices += [("current", v.mission_seq), ("text", "mission complete")]
+
+    def _fence_stop(self, v: Vehicle, pos: np.ndarray, why: str) -> None:
+        """AUTO would leave the fence: the mission stops and the vehicle holds in LOITER."""
+        self._enter(v, Mode.LOITER)
+        self._hold_here(v, pos)
+        v.notices.append(("text", f"geofence: {why}: LOITER"))
 
     # --- time -----------------------------------------------------------------------------------
     def move(self, pos_xy: np.ndarray, dt_s: float) -> np.ndarray:
@@ -361,14 +561,16 @@ class Fleet:
                 v.climb_mps = math.copysign(step / dt_s, dz) if step else 0.0
                 if v.alt_m == v.target_alt_m:
                     v.climb_first = False
-                if v.alt_m <= 0.0 and v.mode == Mode.LAND:
+                if v.alt_m <= 0.0 and (v.mode == Mode.LAND or (v.mode == Mode.AUTO and v.target_alt_m == 0.0)):
                     v.alt_m, v.armed, v.target_alt_m = 0.0, False, None
             if v.alt_m <= 0.0 or v.target_xy is None or v.climb_first:
                 self._turn(v, np.zeros(2), dt_s)
+                if v.mode == Mode.AUTO:
+                    self._auto_progress(v, out[v.index], dt_s)
                 continue
             d = v.target_xy - out[v.index]
             dist = float(np.hypot(*d))
-            speed = v.speed_limit_mps or v_max
+            speed = v.speed_limit_mps or v.cruise_mps or v_max
             reach = speed * dt_s
             if dist <= reach * (1.0 + 1e-9):
                 # arrive exactly on the target (lockstep parity with the env); a last piece that
@@ -378,9 +580,16 @@ class Fleet:
             else:
                 out[v.index] = out[v.index] + d / dist * reach
                 v.speed_mps = speed
+            if v.mode == Mode.AUTO and not self.inside(out[v.index], v.index) and self.inside(start, v.index):
+                # an AUTO leg stops where it would leave the fence (ArduPilot's breach: here a hold)
+                out[v.index] = start
+                v.speed_mps = 0.0
+                self._fence_stop(v, start, f"item {v.mission_seq} leg stopped at the fence")
             moved = out[v.index] - start
             v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
             self._turn(v, moved, dt_s)
+            if v.mode == Mode.AUTO:
+                self._auto_progress(v, out[v.index], dt_s)
         return out
 
     def _fly_velocity(self, v: Vehicle, out: np.ndarray, dt_s: float, speed_max: float, climb_rate: float) -> None:
@@ -390,14 +599,14 @@ class Fleet:
         if horizontal > speed_max:
             ve, vn = ve * speed_max / horizontal, vn * speed_max / horizontal
         p = out[v.index] + np.array([ve, vn]) * dt_s
-        if not self.inside(p):        # the fence stops it at the edge of the flight area
+        if not self.inside(p, v.index):        # the fence stops it at the edge of the flight area
             p = out[v.index]
         moved = p - out[v.index]
         out[v.index] = p
         v.speed_mps = float(np.hypot(*moved)) / dt_s
         v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
         floor_m = min(v.alt_m, MIN_VELOCITY_ALT_M)          # (one still below the floor does not jump up)
-        alt = min(max(v.alt_m + max(-climb_rate, min(climb_rate, vu)) * dt_s, floor_m), max(self.alt_max_m, v.alt_m))
+        alt = min(max(v.alt_m + max(-climb_rate, min(climb_rate, vu)) * dt_s, floor_m), max(v.tuning.alt_max_m, v.alt_m))
         v.climb_mps = (alt - v.alt_m) / dt_s
         v.alt_m = v.target_alt_m = alt
         v.velocity_left_s -= dt_s
@@ -429,7 +638,7 @@ class Fleet:
 
     def _low_battery(self, i: int, energy_j: float | None = None) -> bool:
         e = self._energy[i] if energy_j is None else energy_j
-        return e < self.cfg.failsafe_fraction * self.model.scenario.uav.capacity_j
+        return e < self.vehicles[i].tuning.failsafe_fraction * self.model.scenario.uav.capacity_j
 
     def low_battery(self, i: int) -> bool:
         """Below the battery failsafe level (the last slot's energy)."""
@@ -445,8 +654,8 @@ class Fleet:
         `companion_s`: simulated time each vehicle last heard its companion (None = never)."""
         self._energy = np.asarray(energy_j, dtype=np.float64)
         events = []
-        timeout_s = self.cfg.companion_timeout_s
         for v in self.vehicles:
+            timeout_s = v.tuning.companion_timeout_s
             if v.dead:
                 continue
             if not alive[v.index]:

@@ -4,14 +4,16 @@ No I/O: the world process passes the simulated time and the bytes it received fo
 publishes the frames returned (the one clock reading is the UNIX time at construction, the epoch
 SYSTEM_TIME adds the simulated time to, as the .tlog's timestamps do). Speaks the common dialect the
 way ArduCopter does (mode numbers, HEARTBEAT flags, SYS_STATUS sensor bits, COMMAND_ACK, guided
-targets in every frame a ground station sends), plus the lbdsil dialect's sensor beacons and charging
-status. Bad input never raises: malformed frames, bad CRCs and messages for another system are counted
+targets in every frame a ground station sends, the mission / fence / rally microservice of
+`sil.mission`, per-vehicle parameters), plus the lbdsil dialect's sensor beacons and charging status.
+Bad input never raises: malformed frames, bad CRCs and messages for another system are counted
 and dropped; invalid commands get a COMMAND_ACK with a failure result and a STATUSTEXT saying why.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,7 +26,8 @@ from wire.frames import Intake, new_parser, parse_sample
 from wire.signing import Rejections, Verifier, keep_time, sign_outgoing
 from world_model.physics import propulsion_power_w
 
-from .autopilot import Fleet, Mode, Result
+from . import mission as ms
+from .autopilot import MAX_SPEED_MPS, Fleet, Mode, Result
 
 EARTH_RADIUS_M = 6378137.0
 COMPONENT = 1
@@ -34,6 +37,7 @@ DEFAULT_INTERVALS_S = {
     "POSITION_TARGET_LOCAL_NED": 1.0,
     # what a ground station shows (ArduCopter's SR0 groups EXT_STAT, EXTRA1, EXTRA2, EXTRA3, at modest rates)
     "GPS_RAW_INT": 1.0, "ATTITUDE": 0.25, "VFR_HUD": 0.5, "SYSTEM_TIME": 1.0,
+    "MISSION_CURRENT": 1.0,     # ArduCopter streams it (and sends it when the item changes)
 }
 # POSITION_TARGET_LOCAL_NED reports the guided target as ArduCopter does: position only
 _TARGET_POSITION_ONLY = 0b0000110111111000
@@ -47,6 +51,14 @@ MIN_ACCURACY_M = 0.01
 TEXT_REPEAT_S = 1.0
 """A refusal repeated by a stream of targets (MAVSDK's offboard sends 20 a second) is told once per second."""
 UINT16_UNKNOWN = 65535
+
+PARAM_NAMES = ("WPNAV_SPEED", "RTL_ALT", "FENCE_RADIUS", "BATT_LOW_PCT", "BATT_CAPACITY_J", "LBD_RADIUS",
+               "FENCE_ALT_MAX", "FS_COMP_TIMEOUT", "FENCE_ENABLE")
+"""Each vehicle's parameters, in PARAM_VALUE's index order (all REAL32 on the wire)."""
+READ_ONLY_PARAMS = {"BATT_CAPACITY_J": "the battery capacity is physics", "LBD_RADIUS": "R_c is physics"}
+"""Parameters of the paper's physics: a PARAM_SET is answered with the value in force, unchanged, and a
+STATUSTEXT saying why (ArduPilot's answer to a refused set; MAVSDK and MAVProxy read the echo)."""
+MAX_FENCE_ALT_M = 10000.0
 
 # SET_POSITION_TARGET_* type_mask bits
 _IGNORE_POS, _IGNORE_Z, _IGNORE_VEL, _IGNORE_ACC = 0b111, 0b100, 0b111000, 0b111000000
@@ -127,15 +139,8 @@ class MavlinkFleet:
             parser = new_parser(self.m)
             self.links.append(VehicleLink(u + 1, mav, parser, dict(DEFAULT_INTERVALS_S | (intervals_s or {}))))
         sc = fleet.model.scenario
-        self.params = {
-            "WPNAV_SPEED": sc.uav.speed_mps * 100.0, "RTL_ALT": sc.uav.altitude_m * 100.0,
-            "FENCE_RADIUS": sc.area.radius_m, "BATT_LOW_PCT": fleet.cfg.failsafe_fraction * 100.0,
-            "BATT_CAPACITY_J": sc.uav.capacity_j, "LBD_RADIUS": sc.laser.charging_radius_m,
-            # ArduPilot's altitude fence (default 100 m), never below the mission altitude
-            "FENCE_ALT_MAX": fleet.alt_max_m,
-            "FS_COMP_TIMEOUT": fleet.cfg.companion_timeout_s,
-        }
-        # items 4 (writable parameters) go here: PARAM_SET answers with the value in force until then
+        self.missions = [ms.MissionStore() for _ in fleet.vehicles]
+        self._from_companion = False      # the frame being handled comes from the vehicle's companion
         self._pending_requests: set[tuple[int, str]] = set()
         # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
         self.last_target_ms = [-1] * len(fleet.vehicles)
@@ -152,6 +157,63 @@ class MavlinkFleet:
                          | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | m.MAV_SYS_STATUS_GEOFENCE | m.MAV_SYS_STATUS_AHRS
                          | m.MAV_SYS_STATUS_SENSOR_BATTERY | m.MAV_SYS_STATUS_PREARM_CHECK)
         self._hover_w = float(propulsion_power_w(0.0, sc.rotor))
+
+    @property
+    def params(self) -> dict[str, float]:
+        """Vehicle 1's parameters (every vehicle starts with the same values; each keeps its own)."""
+        return self.param_values(0)
+
+    def param_values(self, u: int) -> dict[str, float]:
+        """Vehicle u's parameters as PARAM_VALUE reports them (ArduPilot's units: cm, cm/s, %)."""
+        t, sc = self.fleet.vehicles[u].tuning, self.fleet.model.scenario
+        return {"WPNAV_SPEED": (t.wpnav_speed_mps or sc.uav.speed_mps) * 100.0, "RTL_ALT": t.rtl_alt_m * 100.0,
+                "FENCE_RADIUS": t.fence_radius_m, "BATT_LOW_PCT": t.failsafe_fraction * 100.0,
+                "BATT_CAPACITY_J": sc.uav.capacity_j, "LBD_RADIUS": sc.laser.charging_radius_m,
+                "FENCE_ALT_MAX": t.alt_max_m, "FS_COMP_TIMEOUT": t.companion_timeout_s,
+                "FENCE_ENABLE": 1.0 if t.fence_enable else 0.0}
+
+    def set_param(self, u: int, name: str, value: float) -> str:
+        """Write one of vehicle u's parameters; '' = done, else why it was refused (the value stays)."""
+        v, sc = self.fleet.vehicles[u], self.fleet.model.scenario
+        t = v.tuning
+        if name in READ_ONLY_PARAMS:
+            return f"{name} is read-only: {READ_ONLY_PARAMS[name]}"
+        if not math.isfinite(value):
+            return f"{name}: {value} is not a number"
+        if name == "WPNAV_SPEED":
+            if not 0 < value <= MAX_SPEED_MPS * 100:
+                return f"WPNAV_SPEED {value:.6g} cm/s outside (0, {MAX_SPEED_MPS * 100:.0f}]"
+            t.wpnav_speed_mps = value / 100.0
+            step = v.mission.get(v.mission_seq)
+            if v.mode == Mode.AUTO and step is not None and step.command != ms.NAV_RETURN_TO_LAUNCH:
+                v.cruise_mps = t.wpnav_speed_mps        # the leg being flown speeds up too, as in ArduCopter
+        elif name == "RTL_ALT":
+            if not 100 <= value <= t.alt_max_m * 100:
+                return f"RTL_ALT {value:.6g} cm outside [100, FENCE_ALT_MAX]"
+            t.rtl_alt_m = value / 100.0
+        elif name == "FENCE_RADIUS":
+            if not 1 <= value <= sc.area.radius_m:
+                return f"FENCE_RADIUS {value:.6g} m outside [1, {sc.area.radius_m:.6g}] (the area)"
+            t.fence_radius_m = value
+        elif name == "BATT_LOW_PCT":
+            if not 0 <= value < 100:
+                return f"BATT_LOW_PCT {value:.6g} outside [0, 100)"
+            t.failsafe_fraction = value / 100.0
+        elif name == "FENCE_ALT_MAX":
+            if not self.fleet.mission_alt_m <= value <= MAX_FENCE_ALT_M:
+                return f"FENCE_ALT_MAX {value:.6g} m outside [H = {self.fleet.mission_alt_m:.6g}, {MAX_FENCE_ALT_M:.0f}]"
+            t.alt_max_m = value
+        elif name == "FS_COMP_TIMEOUT":
+            if not 0 <= value <= 3600:
+                return f"FS_COMP_TIMEOUT {value:.6g} s outside [0, 3600]"
+            t.companion_timeout_s = value
+        elif name == "FENCE_ENABLE":
+            if value not in (0.0, 1.0):
+                return f"FENCE_ENABLE {value:.6g}: 0 or 1"
+            t.fence_enable = value == 1.0
+        else:
+            return f"unknown parameter {name}"
+        return ""
 
     def enable_signing(self, key: bytes) -> None:
         """Sign every frame the vehicles send and accept only frames signed with `key`. Each
@@ -221,7 +283,7 @@ class MavlinkFleet:
         health = present
         if self.fleet.low_battery(u):
             health &= ~(m.MAV_SYS_STATUS_SENSOR_BATTERY | m.MAV_SYS_STATUS_PREARM_CHECK)
-        if not self.fleet.inside(pos_xy) or v.alt_m > self.fleet.alt_max_m:
+        if not self.fleet.inside(pos_xy, u) or v.alt_m > self.fleet.alt_max(u):
             health &= ~m.MAV_SYS_STATUS_GEOFENCE
         return present, enabled, health
 
@@ -245,7 +307,7 @@ class MavlinkFleet:
         if name == "BATTERY_STATUS":
             volt_mv = int(battery_voltage_v(frac) * 1000)
             charge = (m.MAV_BATTERY_CHARGE_STATE_CHARGING if received_w > 0 else
-                      m.MAV_BATTERY_CHARGE_STATE_CRITICAL if frac < self.fleet.cfg.failsafe_fraction else
+                      m.MAV_BATTERY_CHARGE_STATE_CRITICAL if frac < v.tuning.failsafe_fraction else
                       m.MAV_BATTERY_CHARGE_STATE_OK)
             used_hj = int((1.0 - frac) * sc.uav.capacity_j / 100.0)       # hJ, as the message defines
             return m.MAVLink_battery_status_message(0, m.MAV_BATTERY_FUNCTION_ALL, m.MAV_BATTERY_TYPE_LIPO, 32767,
@@ -295,8 +357,14 @@ class MavlinkFleet:
                           <= sc.laser.charging_radius_m)
             return m.MAVLink_lbdsil_charging_status_message(ms, int(lbd), float(received_w), float(lbd_distance_m),
                                                             int(inside))
+        if name == "MISSION_CURRENT":
+            state = (m.MISSION_STATE_NO_MISSION if not v.mission else m.MISSION_STATE_COMPLETE if v.mission_done else
+                     m.MISSION_STATE_ACTIVE if v.mode == Mode.AUTO else m.MISSION_STATE_NOT_STARTED)
+            return m.MAVLink_mission_current_message(v.mission_seq, v.mission_total, state,
+                                                     1 if v.mode == Mode.AUTO else 2)
         if name == "AUTOPILOT_VERSION":
             caps = (m.MAV_PROTOCOL_CAPABILITY_MISSION_INT | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | m.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | m.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
                     | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                     | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | m.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
             return m.MAVLink_autopilot_version_message(caps, (4 << 24) | (5 << 16), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
@@ -339,8 +407,9 @@ class MavlinkFleet:
 
     def _dispatch(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
         m, t = self.m, msg.get_type()
-        if msg.get_srcComponent() == m.MAV_COMP_ID_ONBOARD_COMPUTER and \
-                msg.get_srcSystem() in (u + 1, COMPANION_SYSID_BASE + u + 1):   # this vehicle's companion
+        self._from_companion = msg.get_srcComponent() == m.MAV_COMP_ID_ONBOARD_COMPUTER and \
+            msg.get_srcSystem() in (u + 1, COMPANION_SYSID_BASE + u + 1)       # this vehicle's companion
+        if self._from_companion:
             self.companion_s[u] = now_s
             self.fleet.companion_heard(u)
         stats = self.links[u].stats
@@ -358,6 +427,8 @@ class MavlinkFleet:
             return self._position_target(u, msg, now_s, pos_xy)
         if t in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             return self._mission_item(u, msg, now_s, pos_xy)
+        if t in _MISSION_MESSAGES:
+            return self._mission(u, msg, now_s, pos_xy)
         if t == "SET_MODE":   # the legacy message MAVProxy and QGroundControl send; ACKed like ArduPilot does
             if not msg.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return [self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_UNSUPPORTED, msg.get_srcSystem())]
@@ -377,23 +448,41 @@ class MavlinkFleet:
                 return []
             self._told_data_stream[u] = True
             return [self.statustext(u, "REQUEST_DATA_STREAM ignored: SET_MESSAGE_INTERVAL", m.MAV_SEVERITY_INFO)]
+        if t == "FILE_TRANSFER_PROTOCOL":
+            return self._ftp(u, msg)
         if t == "PARAM_REQUEST_LIST":
-            return [self._param(u, name, i) for i, name in enumerate(self.params)]
+            return [self._param(u, name) for name in PARAM_NAMES]
         if t == "PARAM_REQUEST_READ":
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-            names = list(self.params)
-            name = names[msg.param_index] if 0 <= msg.param_index < len(names) else name.rstrip("\x00")
-            return [self._param(u, name, names.index(name))] if name in self.params else []
+            name = _param_name(msg.param_id)
+            name = PARAM_NAMES[msg.param_index] if 0 <= msg.param_index < len(PARAM_NAMES) else name
+            if name not in PARAM_NAMES:     # ArduPilot stays silent; a STATUSTEXT says why nothing comes
+                return self._reject(u, f"unknown parameter {name[:30]}", now_s)
+            return [self._param(u, name)]
         if t == "PARAM_SET":
-            name = (msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")).rstrip("\x00")
-            if name not in self.params:
-                return []
-            return [self._param(u, name, list(self.params).index(name))]   # read-only: echo the value in force
-        if t == "MISSION_REQUEST_LIST":   # items 3: the mission, fence and rally protocols go here
-            mission_type = getattr(msg, "mission_type", m.MAV_MISSION_TYPE_MISSION)
-            return [self._pack(u, m.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                                   mission_type))]
+            name = _param_name(msg.param_id)
+            why = self.set_param(u, name, float(msg.param_value))
+            if name not in PARAM_NAMES:
+                return self._reject(u, why[:50], now_s)
+            # the value in force, changed or not (ArduPilot's answer; a refusal also says why)
+            out = [self._param(u, name)]
+            return out + [self.statustext(u, why[:50])] if why else out
         return []
+
+    def _ftp(self, u: int, msg) -> list[bytes]:
+        """MAVLink FTP is not emulated (there are no files): a session reset or end is ACKed, a read or write
+        without a session is NAKed InvalidSession, anything else (opening @PARAM/param.pck, listing) NAKed
+        FileNotFound, so that MAVProxy's parameter fetch falls back to PARAM_REQUEST_LIST at once."""
+        req = bytes(msg.payload)
+        seq, session, opcode = int.from_bytes(req[0:2], "little"), req[2], req[3]
+        if opcode in (_FTP_ACK, _FTP_NAK):
+            return []
+        if opcode in (1, 2):                       # TerminateSession, ResetSessions
+            reply, data = _FTP_ACK, b""
+        else:                                      # ReadFile, WriteFile, BurstReadFile: no session is open
+            reply, data = _FTP_NAK, bytes([4 if opcode in (5, 7, 15) else 10])
+        payload = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, reply, len(data), opcode, 0, 0, 0) + data
+        return [self._pack(u, self.m.MAVLink_file_transfer_protocol_message(
+            msg.target_network, msg.get_srcSystem(), msg.get_srcComponent(), list(payload.ljust(251, b"\0"))))]
 
     def _reject(self, u: int, reason: str, now_s: float | None = None) -> list[bytes]:
         """A refused guided target: counted, and told by STATUSTEXT (once per TEXT_REPEAT_S for a repeat)."""
@@ -406,9 +495,10 @@ class MavlinkFleet:
             self._last_text[u] = (reason, now_s)
         return [self.statustext(u, reason)]
 
-    def _param(self, u: int, name: str, index: int) -> bytes:
-        return self._pack(u, self.m.MAVLink_param_value_message(name.encode(), float(self.params[name]),
-                                                                 self.m.MAV_PARAM_TYPE_REAL32, len(self.params), index))
+    def _param(self, u: int, name: str) -> bytes:
+        return self._pack(u, self.m.MAVLink_param_value_message(name.encode(), float(self.param_values(u)[name]),
+                                                                 self.m.MAV_PARAM_TYPE_REAL32, len(PARAM_NAMES),
+                                                                 PARAM_NAMES.index(name)))
 
     # --- guided targets -------------------------------------------------------------------------
     def _height(self, frame: int, alt: float, v) -> tuple[float | None, str]:
@@ -448,7 +538,7 @@ class MavlinkFleet:
             return Result(False, why)
         xy = np.array(pos_xy, dtype=np.float64) if lat_deg == 0.0 and lon_deg == 0.0 else \
             np.array(self.home.to_local(lat_deg, lon_deg))
-        return self.fleet.goto(u, xy, height, yaw_deg)
+        return self.fleet.goto(u, xy, height, yaw_deg, self._cruise(u))
 
     def _position_target(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
         """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT as ArduCopter takes them: outside GUIDED they are
@@ -487,7 +577,7 @@ class MavlinkFleet:
                     alt = (v.alt_m if offset else 0.0) - msg.z
                     if alt <= 0.0:
                         return self._reject(u, f"position target: z {msg.z:.4g} m is at or below the ground", now_s)
-                res = self.fleet.goto(u, np.array([e, n]), alt, yaw)
+                res = self.fleet.goto(u, np.array([e, n]), alt, yaw, self._cruise(u))
             elif use_vel:
                 vn, ve = north_east(msg.vx, msg.vy)
                 res = self.fleet.velocity(u, (ve, vn, -msg.vz), yaw, yaw_rate)
@@ -516,9 +606,11 @@ class MavlinkFleet:
         def ack(result: int) -> bytes:
             return self._pack(u, m.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result,
                                                                 mission_type))
-        if msg.current not in (2, 3):    # items 3: a mission upload's items are handled here
-            return [ack(m.MAV_MISSION_UNSUPPORTED),
-                    self.statustext(u, "mission upload is not emulated (guided only)")]
+        if msg.current not in (2, 3) or mission_type != m.MAV_MISSION_TYPE_MISSION:    # an upload's item
+            item = _item_from(msg)
+            partner = (msg.get_srcSystem(), msg.get_srcComponent())
+            return self._mission_out(u, self.missions[u].item(item, partner, now_s, self._check_height)) + \
+                self._apply_lists(u, pos_xy)
         v = self.fleet.vehicles[u]
         scale = 1e7 if msg.get_type() == "MISSION_ITEM_INT" else 1.0
         if msg.current == 3:       # change the altitude of the current target
@@ -526,7 +618,8 @@ class MavlinkFleet:
             if height is None and not why:
                 why = "change altitude: no altitude given"
             res = Result(False, why) if why else self.fleet.goto(
-                u, v.target_xy if v.target_xy is not None else np.array(pos_xy, dtype=np.float64), height)
+                u, v.target_xy if v.target_xy is not None else np.array(pos_xy, dtype=np.float64), height,
+                speed_mps=self._cruise(u))
         elif msg.command != m.MAV_CMD_NAV_WAYPOINT:
             res = Result(False, f"guided waypoint: command {msg.command} is not NAV_WAYPOINT")
         elif v.mode != Mode.GUIDED:
@@ -538,6 +631,111 @@ class MavlinkFleet:
         self.links[u].stats.rejected_commands += 1
         self.links[u].stats.geofence_refusals += res.reason.startswith("geofence")
         return [ack(m.MAV_MISSION_ERROR), self.statustext(u, res.reason)]
+
+    # --- mission, fence and rally lists (sil.mission) -----------------------------------------
+    def _mission(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+        t, store = msg.get_type(), self.missions[u]
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        kind = getattr(msg, "mission_type", ms.MissionType.MISSION)
+        if t == "MISSION_COUNT":
+            out = store.count(kind, msg.count, partner, now_s)
+        elif t == "MISSION_WRITE_PARTIAL_LIST":
+            out = store.write_partial(kind, msg.start_index, msg.end_index, partner, now_s)
+        elif t == "MISSION_REQUEST_LIST":
+            out = store.request_list(kind, partner)
+        elif t in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            out = store.request(kind, msg.seq, partner, as_int=t == "MISSION_REQUEST_INT")
+        elif t == "MISSION_REQUEST_PARTIAL_LIST":
+            out = store.request_partial(kind, msg.start_index, msg.end_index, partner)
+        elif t == "MISSION_CLEAR_ALL":
+            out = store.clear(kind, partner)
+        elif t == "MISSION_ACK":
+            out = store.ack(kind, msg.type, partner)
+        else:       # MISSION_SET_CURRENT: answered with MISSION_CURRENT, as ArduPilot does
+            res = self.fleet.set_mission_current(u, msg.seq, pos_xy)
+            if not res.ok:
+                return self._reject(u, res.reason)
+            self.fleet.vehicles[u].notices[:] = [n for n in self.fleet.vehicles[u].notices if n[0] != "current"]
+            return [self._pack(u, self._message(u, "MISSION_CURRENT", now_s, pos_xy, 0.0, 0.0, -1, math.nan))]
+        return self._mission_out(u, out) + self._apply_lists(u, pos_xy)
+
+    def _mission_out(self, u: int, outs: list[ms.Out]) -> list[bytes]:
+        m, frames = self.m, []
+        for o in outs:
+            if isinstance(o, ms.Request):
+                frames.append(self._pack(u, m.MAVLink_mission_request_int_message(*o.to, o.seq, o.mission_type)))
+            elif isinstance(o, ms.Count):
+                frames.append(self._pack(u, m.MAVLink_mission_count_message(*o.to, o.count, o.mission_type)))
+            elif isinstance(o, ms.Ack):
+                frames.append(self._pack(u, m.MAVLink_mission_ack_message(*o.to, int(o.result), o.mission_type)))
+                if o.reason:
+                    self.links[u].stats.rejected_commands += 1
+                    frames.append(self.statustext(u, o.reason[:50]))
+            else:
+                it = o.item
+                if o.as_int:
+                    frames.append(self._pack(u, m.MAVLink_mission_item_int_message(
+                        *o.to, it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
+                        it.param3, it.param4, it.x, it.y, it.z, it.mission_type)))
+                else:
+                    scale = 1e7 if it.frame in ms.GLOBAL_FRAMES else 1e4
+                    frames.append(self._pack(u, m.MAVLink_mission_item_message(
+                        *o.to, it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
+                        it.param3, it.param4, it.x / scale, it.y / scale, it.z, it.mission_type)))
+        return frames
+
+    def _check_height(self, item: ms.Item) -> tuple[ms.Result, str]:
+        """A mission location's altitude against home's (at or below the ground is refused)."""
+        if item.mission_type != ms.MissionType.MISSION or item.seq == 0 or item.command in ms.LOCATION_FREE \
+                or item.command == ms.NAV_LAND:
+            return ms.Result.ACCEPTED, ""
+        height, why = self._height(item.frame, item.z, self.fleet.vehicles[0])
+        return (ms.Result.INVALID_PARAM7, f"item {item.seq}: {why}") if why else (ms.Result.ACCEPTED, "")
+
+    def _apply_lists(self, u: int, pos_xy: np.ndarray) -> list[bytes]:
+        """A list that changed takes effect: the mission AUTO flies, the fence, the rally points."""
+        store, v = self.missions[u], self.fleet.vehicles[u]
+        for kind in sorted(store.changed):
+            items = store.lists[kind]
+            if kind == ms.MissionType.MISSION:
+                self.fleet.set_mission(u, [self._step(it) for it in items[1:]], len(items), pos_xy)
+            elif kind == ms.MissionType.FENCE:
+                v.tuning.zones = ms.Zones.from_items(items, self.home.to_local)
+            else:
+                v.tuning.rally_xy = tuple(self.home.to_local(it.lat_deg, it.lon_deg) for it in items)
+        store.changed.clear()
+        return []
+
+    def _step(self, it: ms.Item) -> ms.Step:
+        if it.command in ms.LOCATION_FREE:
+            return ms.Step(it.seq, it.command, speed_mps=it.param2 if it.command == ms.DO_CHANGE_SPEED else None)
+        xy = None if it.x == 0 and it.y == 0 else self.home.to_local(it.lat_deg, it.lon_deg)
+        height, _ = self._height(it.frame, it.z, self.fleet.vehicles[0])
+        hold = it.param1 if it.command == ms.NAV_WAYPOINT and math.isfinite(it.param1) and it.param1 > 0 else 0.0
+        return ms.Step(it.seq, it.command, xy, height, hold)
+
+    def tick(self, u: int, now_s: float) -> list[bytes]:
+        """Once per sub-step: an upload's re-requests and time-outs, and what AUTO did (MISSION_CURRENT,
+        MISSION_ITEM_REACHED, STATUSTEXT)."""
+        out = self._mission_out(u, self.missions[u].tick(now_s))
+        v = self.fleet.vehicles[u]
+        notices, v.notices = v.notices, []
+        for kind, value in notices:
+            if kind == "reached":
+                out.append(self._pack(u, self.m.MAVLink_mission_item_reached_message(int(value))))
+            elif kind == "current":
+                out.append(self._pack(u, self._message(u, "MISSION_CURRENT", now_s, np.zeros(2), 0.0, 0.0, -1,
+                                                       math.nan)))
+            else:
+                text = str(value)
+                out.append(self.statustext(u, text[:50], self.m.MAV_SEVERITY_WARNING if text.startswith("geofence")
+                                           else self.m.MAV_SEVERITY_INFO))
+        return out
+
+    def _cruise(self, u: int) -> float | None:
+        """The speed of a guided target: WPNAV_SPEED for a ground station's, the scenario speed (None) for the
+        companion's, whose per-slot targets are the env's moves of v t_d (lockstep parity)."""
+        return None if self._from_companion else self.fleet.vehicles[u].tuning.wpnav_speed_mps
 
     # --- commands -------------------------------------------------------------------------------
     def _command(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
@@ -617,9 +815,28 @@ class MavlinkFleet:
         elif cmd == m.MAV_CMD_DO_PAUSE_CONTINUE:
             res = f.pause(u, not (math.isfinite(p[0]) and p[0] > 0.5), pos_xy)
         elif cmd == m.MAV_CMD_DO_FENCE_ENABLE:
-            if math.isfinite(p[0]) and int(p[0]) == 1:
-                return ack(m.MAV_RESULT_ACCEPTED)
-            return self._deny(u, cmd, msg, "fence cannot be disabled: it is the flight area")
+            # FENCE_ENABLE: the uploaded fence on/off; the flight area stays (the physics' constraint (f))
+            if not (math.isfinite(p[0]) and p[0] in (0.0, 1.0)):
+                return self._deny(u, cmd, msg, "fence enable: param1 must be 0 or 1", m.MAV_RESULT_UNSUPPORTED)
+            v.tuning.fence_enable = p[0] == 1.0
+            if p[0] == 0.0:
+                return ack(m.MAV_RESULT_ACCEPTED) + [self.statustext(u, "uploaded fence off; the flight area stays",
+                                                                     m.MAV_SEVERITY_INFO)]
+            return ack(m.MAV_RESULT_ACCEPTED)
+        elif cmd == m.MAV_CMD_MISSION_START:
+            # ArduPilot: start (or resume) the mission in AUTO; param1 = first item (0: from the current one)
+            if not v.armed:
+                return self._deny(u, cmd, msg, "mission start: not armed")
+            first = int(p[0]) if math.isfinite(p[0]) else 0
+            if first > 0:
+                res = f.set_mission_current(u, first, pos_xy)
+                if not res.ok:
+                    return self._deny(u, cmd, msg, res.reason)
+            res = f.set_mode(u, Mode.AUTO, pos_xy)
+        elif cmd == m.MAV_CMD_DO_SET_MISSION_CURRENT:
+            if not math.isfinite(p[0]):
+                return self._deny(u, cmd, msg, "set current: seq is not a number")
+            res = f.set_mission_current(u, int(p[0]), pos_xy)
         elif cmd == m.MAV_CMD_SET_MESSAGE_INTERVAL:
             name = m.mavlink_map[int(p[0])].msgname if math.isfinite(p[0]) and int(p[0]) in m.mavlink_map else None
             if name is None or (name not in self.links[u].intervals_s and name != "AUTOPILOT_VERSION"):
@@ -665,6 +882,29 @@ class MavlinkFleet:
         return mine
 
 
+def _param_name(param_id) -> str:
+    return (param_id if isinstance(param_id, str) else param_id.decode(errors="replace")).rstrip("\x00")
+
+
+def _item_from(msg) -> ms.Item:
+    """A MISSION_ITEM(_INT) as the store keeps it (MISSION_ITEM's float lat/lon in degE7; a non-finite one
+    is out of range, so that the check refuses it)."""
+    if msg.get_type() == "MISSION_ITEM_INT":
+        x, y = int(msg.x), int(msg.y)
+    else:
+        scale = 1e7 if msg.frame in ms.GLOBAL_FRAMES else 1e4
+        x, y = (int(round(c * scale)) if math.isfinite(c) and abs(c * scale) < 2 ** 31 else 2 ** 31 - 1
+                for c in (msg.x, msg.y))
+    return ms.Item(msg.seq, msg.frame, msg.command, msg.autocontinue, msg.param1, msg.param2, msg.param3, msg.param4,
+                   x, y, msg.z, getattr(msg, "mission_type", 0), msg.current)
+
+
+_FTP_ACK, _FTP_NAK = 128, 129
+_MISSION_MESSAGES = ("MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST", "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT",
+                     "MISSION_REQUEST", "MISSION_REQUEST_PARTIAL_LIST", "MISSION_CLEAR_ALL", "MISSION_ACK",
+                     "MISSION_SET_CURRENT")
+
+
 def _yaw_param_deg(yaw: float) -> float | None:
     """DO_REPOSITION's param 4: a heading in radians (as MAVSDK sends it), NaN = keep the yaw behaviour."""
     return math.degrees(yaw) if math.isfinite(yaw) else None
@@ -682,6 +922,5 @@ _REFUSED_COMMANDS = {
     185: "flight termination is not emulated",                                            # DO_FLIGHTTERMINATION
     241: "calibration not emulated: sensors are simulated",                        # PREFLIGHT_CALIBRATION
     246: "reboot/shutdown is not emulated: restart the world",                            # PREFLIGHT_REBOOT_SHUTDOWN
-    300: "mission start: no mission (upload not emulated)",              # MISSION_START (items 3)
 }
 """Commands a ground station sends that the emulation answers UNSUPPORTED with the reason in a STATUSTEXT."""

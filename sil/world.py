@@ -147,7 +147,8 @@ class World:
             for u in range(self.model.n_uav):
                 out[u] += self._beacons(u) + [self._energy(u)]
         for u in range(self.model.n_uav):
-            out[u] += self._telemetry(u)
+            # mission transfers' re-requests and what AUTO did come before the telemetry of the sub-step
+            out[u] += self.mav.tick(u, self.now_s) + self._telemetry(u)
         return out
 
     def snapshot(self) -> dict[int, list[bytes]]:

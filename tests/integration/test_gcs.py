@@ -3,8 +3,12 @@
 MAVSDK (the native library of pip `mavsdk`, in a process of its own so that nothing it does can
 hang the test run) discovers a vehicle, waits for the health MAVSDK's examples wait for, arms,
 takes off, flies to a latitude/longitude 100 m north at an altitude above mean sea level, holds,
-flies an offboard position target, returns and lands. Loopback only; the world and the client are
-processes this test starts and always stops; every step of the client is bounded in time.
+flies an offboard position target, returns; sets WPNAV_SPEED (and is refused LBD_RADIUS), uploads a
+3-waypoint MissionRaw mission, downloads it, flies it in AUTO at WPNAV_SPEED, uploads a geofence that
+refuses a goto_location, clears the mission and lands. MAVProxy, as a router in front of the world,
+carries a pymavlink station's arm, takeoff, mode changes, PARAM_SET and mission upload. Loopback only;
+the world, MAVProxy and the client are processes this test starts and always stops; every step of a
+client is bounded in time.
 
 Run by hand: `python -m tests.integration.test_gcs PORT REPORT` flies a world whose --gcs is
 udp:127.0.0.1:PORT and writes one JSON line per step to REPORT.
@@ -32,9 +36,13 @@ from wire.link import free_tcp_port
 SCENARIO = str(ROOT / "scenarios" / "paper.toml")
 CLOCK = "x5"
 """MAVSDK keeps up with an accelerated world (its timeouts are wall time, the world answers at once)."""
-CLIENT_TIMEOUT_S = 75.0
+CLIENT_TIMEOUT_S = 80.0
 HOME_ALT_M = 488.0            # sil.vehicle.Home's default
 TAKEOFF_M, GOTO_M, NORTH_M, SPEED_MPS = 30.0, 40.0, 100.0, 8.0
+WPNAV_CMPS = 600.0            # set_param_float: the AUTO legs' speed
+MISSION_M = 40.0              # the mission's waypoints: above home
+WAYPOINTS_NE_M = ((60.0, 0.0), (60.0, 60.0), (0.0, 60.0))
+FENCE_NE_M, FENCE_RADIUS_M = (-80.0, -80.0), 30.0     # an exclusion circle, away from the waypoints
 
 
 # --- the bridge's link rules, without processes -----------------------------------------------
@@ -121,7 +129,7 @@ def test_mavsdk_discovers_arms_takes_off_flies_to_a_latlon_holds_returns_and_lan
     with Procs(tmp_path) as procs:
         world = procs.start("world", ["world", "--scenario", SCENARIO, "--clock", CLOCK, "--duration", "500",
                                       "--gcs", f"udp:127.0.0.1:{udp}", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
-                                      "--session", "mavsdk", "--summary", str(summary)])
+                                      "--session", "mavsdk", "--summary", str(summary), "--tlog", str(tmp_path / "world.tlog")])
         with open(tmp_path / "client.log", "w") as log:
             client = subprocess.Popen([sys.executable, "-m", "tests.integration.test_gcs", str(udp), str(report)],
                                       cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -155,12 +163,138 @@ def test_mavsdk_discovers_arms_takes_off_flies_to_a_latlon_holds_returns_and_lan
     assert offboard["east_m"] == pytest.approx(30.0, abs=0.5) and offboard["heading_deg"] == pytest.approx(90.0, abs=3.0)
     assert steps["offboard_stop"]["mode"] == "HOLD"
     assert steps["rtl"]["mode"] == "RETURN_TO_LAUNCH" and steps["rtl"]["relative_alt_m"] > 79.0
+    params = steps["params"]
+    assert params["wpnav_speed"] == WPNAV_CMPS and params["read_only_error"] and params["lbd_radius"] == 250.0
+    upload = steps["mission_upload"]
+    assert upload["downloaded"] == upload["uploaded"] and len(upload["uploaded"]) == 6
+    flown = steps["mission_flown"]
+    assert flown["finished"] and flown["mode"] == "MISSION"
+    assert flown["visited"] == [True, True, True]             # every waypoint passed within 1 m
+    assert flown["max_speed_mps"] == pytest.approx(WPNAV_CMPS / 100, abs=0.3)     # WPNAV_SPEED was flown
+    assert flown["progress_total"] == 6 and flown["progress_current_max"] >= 4
+    fence = steps["geofence"]
+    assert fence["goto_inside_exclusion"].startswith("ActionError") and fence["goto_outside_ok"]
+    # MAVSDK clears an ArduPilot mission by uploading home alone (item 0): what is left is that item
+    assert steps["mission_clear"]["downloaded"] == 1
     assert steps["land"]["armed"] is False and steps["land"]["in_air"] is False
 
     world_summary = json.loads(summary.read_text())
     gcs = world_summary["gcs"]
     assert gcs["received"] > 0 and gcs["sent"] > 0 and gcs["beacons_left_out"] > 0 and gcs["rejected_peer"] == 0
     assert world_summary["link"]["1"]["bad_frames"] == 0
+
+
+# --- MAVProxy as a router in front of the world ---------------------------------------------------
+class RouterClient:
+    """A pymavlink ground station (system 245) on UDP port `port`, behind MAVProxy's `--out udpout:`.
+    Every wait is bounded by its own deadline."""
+
+    def __init__(self, port: int):
+        self.m = dialect.load()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.1)
+        self.tx = self.m.MAVLink(None, srcSystem=245, srcComponent=190)
+        self.rx = self.m.MAVLink(None)
+        self.peer: tuple[str, int] | None = None
+        self.vehicle_seqs: list[int] = []
+        self.acks: dict[int, int] = {}
+
+    def _receive(self) -> list:
+        try:
+            data, self.peer = self.sock.recvfrom(65535)
+        except (TimeoutError, socket.timeout):
+            return []
+        msgs = [x for x in (self.rx.parse_buffer(data) or []) if x.get_type() != "BAD_DATA"]
+        for x in msgs:
+            if (x.get_srcSystem(), x.get_srcComponent()) == (1, 1):
+                self.vehicle_seqs.append(x.get_seq())
+                if x.get_type() == "COMMAND_ACK" and x.target_system == 245:
+                    self.acks[x.command] = self.acks.get(x.command, 0) + 1
+        return msgs
+
+    def wait(self, what: str, pred, timeout_s: float = 10.0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for x in self._receive():
+                if x.get_srcSystem() == 1 and pred(x):
+                    return x
+        raise AssertionError(f"through MAVProxy: no {what} within {timeout_s:g} s")
+
+    def send(self, msg) -> None:
+        assert self.peer is not None, "nothing heard from MAVProxy yet"
+        self.sock.sendto(msg.pack(self.tx), self.peer)
+
+    def command(self, cmd: int, *params: float):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(self.m.MAVLink_command_long_message(1, 1, cmd, 0, *p))
+        return self.wait(f"COMMAND_ACK {cmd}", lambda x: x.get_type() == "COMMAND_ACK" and x.command == cmd
+                         and x.target_system == 245)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uploads_a_mission(tmp_path):
+    try:
+        import MAVProxy  # noqa: F401
+    except ImportError:
+        pytest.fail("MAVProxy is missing: it is in the test extra (pip install -e '.[test]')")
+    master, out = free_tcp_port(), free_tcp_port()        # free port numbers for MAVProxy's UDP sockets
+    summary = tmp_path / "world.json"
+    started = time.monotonic()
+    client = RouterClient(out)
+    m = client.m
+    try:
+        with Procs(tmp_path) as procs:
+            world = procs.start("world", ["world", "--scenario", SCENARIO, "--clock", CLOCK, "--duration", "300",
+                                          "--gcs", f"udp:127.0.0.1:{master}", "--listen",
+                                          f"tcp/127.0.0.1:{free_tcp_port()}", "--session", "mavproxy",
+                                          "--summary", str(summary), "--tlog", str(tmp_path / "world.tlog")])
+            with open(tmp_path / "mavproxy.log", "w") as log:
+                router = subprocess.Popen([str(Path(sys.executable).parent / "mavproxy.py"), "--master",
+                                           f"udpin:127.0.0.1:{master}", "--out", f"udpout:127.0.0.1:{out}",
+                                           "--daemon", "--non-interactive"], cwd=tmp_path, stdout=log,
+                                          stderr=subprocess.STDOUT, start_new_session=True)
+            procs.procs.append(router)          # stopped with the world, whatever happens
+            try:
+                client.wait("HEARTBEAT of vehicle 1", lambda x: x.get_type() == "HEARTBEAT", 30.0)
+                assert client.command(m.MAV_CMD_DO_SET_MODE, 1, 4).result == m.MAV_RESULT_ACCEPTED     # GUIDED
+                assert client.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
+                assert client.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20).result == m.MAV_RESULT_ACCEPTED
+                client.wait("20 m above home", lambda x: x.get_type() == "GLOBAL_POSITION_INT"
+                            and x.relative_alt >= 19_900, 15.0)
+                client.send(m.MAVLink_set_mode_message(1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5))     # LOITER
+                ack = client.wait("SET_MODE's ACK", lambda x: x.get_type() == "COMMAND_ACK"
+                                  and x.command == m.MAVLINK_MSG_ID_SET_MODE)
+                assert ack.result == m.MAV_RESULT_ACCEPTED
+                client.wait("HEARTBEAT in LOITER", lambda x: x.get_type() == "HEARTBEAT" and x.custom_mode == 5)
+                client.send(m.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 700.0, m.MAV_PARAM_TYPE_REAL32))
+                p = client.wait("PARAM_VALUE WPNAV_SPEED", lambda x: x.get_type() == "PARAM_VALUE"
+                                and x.param_id == "WPNAV_SPEED" and x.param_value == 700.0)
+                assert p.param_count == 9
+                client.send(m.MAVLink_mission_count_message(1, 1, 2, 0))
+                for seq in (0, 1):
+                    req = client.wait(f"MISSION_REQUEST_INT {seq}", lambda x: x.get_type() == "MISSION_REQUEST_INT"
+                                      and x.target_system == 245)
+                    assert req.seq == seq
+                    client.send(m.MAVLink_mission_item_int_message(1, 1, seq, 6, 16, 0, 1, 0, 0, 0, 0, 473980000,
+                                                                   85456000, 30.0, 0))
+                ack = client.wait("MISSION_ACK", lambda x: x.get_type() == "MISSION_ACK" and x.target_system == 245)
+                assert ack.type == m.MAV_MISSION_ACCEPTED
+                assert client.command(m.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == m.MAV_RESULT_ACCEPTED
+                client.wait("HEARTBEAT in RTL", lambda x: x.get_type() == "HEARTBEAT" and x.custom_mode == 6)
+                assert world.poll() is None and router.poll() is None
+            finally:
+                procs.stop(world)
+    finally:
+        client.close()
+    assert set(client.acks.values()) == {1}, client.acks                 # every command ACKed exactly once
+    seqs = client.vehicle_seqs                                          # the bridge's numbering, routed unchanged
+    assert len(seqs) > 50 and all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))
+    link = json.loads(summary.read_text())["link"]["1"]
+    assert link["bad_frames"] == 0 and link["received"] > 10             # MAVProxy's own requests, too
+    assert time.monotonic() - started < 45
 
 
 # --- the client, in a process of its own ------------------------------------------------------
@@ -271,6 +405,8 @@ async def fly(port: int, out) -> None:
         p = await _until(lambda: at_height(80.0), 20.0, "RTL climb to the mission altitude")
         log("rtl", mode=(await tel.flight_mode()).name, relative_alt_m=p.relative_altitude_m)
 
+        await fly_mission(system, tel, action, home, log, step, mode_is)
+
         await step(action.land())
 
         async def landed():
@@ -283,6 +419,87 @@ async def fly(port: int, out) -> None:
         raise
     finally:
         sdk.destroy()
+
+
+def _ne_to_latlon(home, north_m: float, east_m: float) -> tuple[float, float]:
+    lat = home.latitude_deg + math.degrees(north_m / 6378137.0)
+    lon = home.longitude_deg + math.degrees(east_m / (6378137.0 * math.cos(math.radians(home.latitude_deg))))
+    return lat, lon
+
+
+async def fly_mission(system, tel, action, home, log, step, mode_is) -> None:
+    """Params, a MissionRaw upload / download, the mission flown in AUTO at WPNAV_SPEED, a geofence that
+    refuses a goto, the mission cleared."""
+    from mavsdk.asyncio.plugins.geofence import GeofenceAsync
+    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
+    from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point
+    from mavsdk.plugins.mission_raw import MissionItem
+
+    param, mission, geofence = ParamAsync(system), MissionRawAsync(system), GeofenceAsync(system)
+    await step(param.set_param_float("WPNAV_SPEED", WPNAV_CMPS))
+    wpnav = await step(param.get_param_float("WPNAV_SPEED"))
+    try:                                           # physics: the echo keeps the value, MAVSDK reports an error
+        await step(param.set_param_float("LBD_RADIUS", 5.0), 15.0)
+        read_only_error = ""
+    except Exception as exc:
+        read_only_error = f"{type(exc).__name__}: {exc}"
+    log("params", wpnav_speed=wpnav, read_only_error=read_only_error,
+        lbd_radius=await step(param.get_param_float("LBD_RADIUS")))
+
+    rel, nav = 6, 16        # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT
+    hx, hy = int(round(home.latitude_deg * 1e7)), int(round(home.longitude_deg * 1e7))
+    items = [MissionItem(0, 0, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, hy, 0.0, 0),           # ArduPilot's item 0: home
+             MissionItem(1, rel, 22, 1, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, TAKEOFF_M, 0)]     # NAV_TAKEOFF (flying: done)
+    for k, (n, e) in enumerate(WAYPOINTS_NE_M):
+        lat, lon = _ne_to_latlon(home, n, e)
+        items.append(MissionItem(2 + k, rel, nav, 0, 1, 0.0, 0.0, 0.0, float("nan"), int(round(lat * 1e7)),
+                                 int(round(lon * 1e7)), MISSION_M, 0))
+    items.append(MissionItem(5, 2, 20, 0, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0))         # NAV_RETURN_TO_LAUNCH
+    await step(mission.upload_mission(items))
+    got = await step(mission.download_mission())
+
+    def key(it):
+        return [it.seq, it.frame, it.command, it.x, it.y, round(it.z, 3)]
+    log("mission_upload", uploaded=[key(it) for it in items], downloaded=[key(it) for it in got])
+
+    await step(mission.start_mission())
+    await _until(lambda: mode_is("MISSION"), 5.0, "MISSION (AUTO) mode")
+    targets = [_ne_to_latlon(home, n, e) for n, e in WAYPOINTS_NE_M]
+    visited, max_speed, current_max, total = [False] * 3, 0.0, 0, 0
+
+    async def finished():
+        nonlocal max_speed, current_max, total
+        pv = await tel.position_velocity_ned()
+        for k, (n, e) in enumerate(WAYPOINTS_NE_M):
+            visited[k] |= math.hypot(pv.position.north_m - n, pv.position.east_m - e) < 1.0
+        max_speed = max(max_speed, math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s))
+        progress = await mission.mission_progress()
+        current_max, total = max(current_max, progress.current), progress.total
+        return await mission.is_mission_finished()
+    await _until(finished, 30.0, "mission finished")
+    log("mission_flown", finished=True, visited=visited, max_speed_mps=max_speed, progress_current_max=current_max,
+        progress_total=total, mode=(await tel.flight_mode()).name, waypoints=targets)
+
+    lat, lon = _ne_to_latlon(home, *FENCE_NE_M)
+    circle = Circle(Point(lat, lon), FENCE_RADIUS_M, FenceType.EXCLUSION)
+    await step(geofence.upload_geofence(GeofenceData([], [circle])))
+    try:
+        await step(action.goto_location(lat, lon, HOME_ALT_M + MISSION_M, 0.0))
+        inside = "accepted"
+    except Exception as exc:
+        inside = f"{type(exc).__name__}: {exc}"
+    lat2, lon2 = _ne_to_latlon(home, FENCE_NE_M[0], FENCE_NE_M[1] + 3 * FENCE_RADIUS_M)
+    await step(action.goto_location(lat2, lon2, HOME_ALT_M + MISSION_M, 0.0))
+    log("geofence", goto_inside_exclusion=inside, goto_outside_ok=True)
+
+    await step(mission.clear_mission())
+    try:
+        left: int | str = len(await step(mission.download_mission()))
+    except Exception as exc:          # MAVSDK may call an empty list an error
+        left = f"{type(exc).__name__}: {exc}"
+    log("mission_clear", downloaded=left)
+    await step(geofence.clear_geofence())
 
 
 if __name__ == "__main__":

@@ -181,3 +181,48 @@ def test_change_speed_heading_and_rtl_climbing_first():
     for _ in range(40):
         p = f.move(p, 1.0)
     assert not v.climb_first and np.hypot(*p[0]) == pytest.approx(230.0)
+
+
+def test_auto_flies_takeoff_speed_change_waypoints_with_a_hold_and_rtl_then_holds():
+    from sil.mission import DO_CHANGE_SPEED, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_WAYPOINT, Step
+    f, sc = fleet()
+    p = np.array(sc.uav.start_positions_m, dtype=np.float64)
+    v = f.vehicles[0]
+    steps = [Step(1, NAV_TAKEOFF, alt_m=20.0), Step(2, DO_CHANGE_SPEED, speed_mps=8.0),
+             Step(3, NAV_WAYPOINT, (1.0, 40.0), 20.0, hold_s=2.0), Step(4, NAV_WAYPOINT, (41.0, 40.0), None),
+             Step(5, NAV_RETURN_TO_LAUNCH)]
+    assert f.set_mode(0, Mode.AUTO, p[0]).reason == "AUTO: no mission uploaded"
+    f.set_mission(0, steps, 6, p[0])
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.arm(0, True, p[0]).ok and f.set_mode(0, Mode.AUTO, p[0]).ok
+    speeds, at_wp3 = [], 0
+    for _ in range(600):
+        p = f.move(p, 0.1)
+        speeds.append(v.speed_mps)
+        at_wp3 += p[0].tolist() == [1.0, 40.0]
+        if v.mission_done:
+            break
+    reached = [n[1] for n in v.notices if n[0] == "reached"]
+    # a DO_ item is done at once, never "reached" (ArduCopter's verify_command)
+    assert reached == [1, 3, 4, 5] and v.mode == Mode.AUTO and ("text", "mission complete") in v.notices
+    assert max(speeds) == pytest.approx(8.0)                      # DO_CHANGE_SPEED; RTL at v afterwards
+    assert at_wp3 >= 20                                           # held 2 s at the waypoint
+    assert p[0].tolist() == pytest.approx(f.rtl_point(p[0]).tolist()) and v.alt_m == 80.0   # RTL_ALT = H
+
+
+def test_tuning_defaults_change_nothing_and_fence_zones_stop_velocity_targets():
+    from sil.mission import Zones
+    f, sc = fleet()
+    t = f.vehicles[0].tuning
+    assert (t.rtl_alt_m, t.failsafe_fraction, t.companion_timeout_s, t.fence_radius_m, t.alt_max_m, t.wpnav_speed_mps) \
+        == (sc.uav.altitude_m, f.cfg.failsafe_fraction, f.cfg.companion_timeout_s, sc.area.radius_m, f.alt_max_m, None)
+    p = np.zeros((4, 2))
+    f.start_airborne(p)
+    t.zones = Zones(exclude_circles=((0.0, 15.0, 5.0),))
+    assert "exclusion circle" in f.goto(0, np.array([0.0, 15.0])).reason
+    assert f.goto(1, np.array([0.0, 15.0])).ok                      # another vehicle's fence is its own
+    assert f.velocity(0, (0.0, 5.0, 0.0)).ok
+    for _ in range(60):
+        p = f.move(p, 0.1)
+    assert 9.5 < p[0][1] <= 10.0 + 1e-9                              # stopped at the circle's edge
+    t.fence_enable = False
+    assert f.goto(0, np.array([0.0, 15.0])).ok

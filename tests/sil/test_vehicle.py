@@ -165,10 +165,11 @@ def test_global_int_target_and_param_read_set(world, gcs):
     assert (p.param_id, p.param_value, p.param_index) == ("WPNAV_SPEED", 500.0, 0)
     (p,) = parse(mf.handle(0, m.MAVLink_param_request_read_message(1, 1, b"", 2).pack(tx), 0.0, pos[0]))
     assert p.param_id == "FENCE_RADIUS" and p.param_value == 500.0
-    # parameters are read-only: a set is answered with the value in force
-    (p,) = parse(mf.handle(0, m.MAVLink_param_set_message(1, 1, b"FENCE_RADIUS", 900.0, 9).pack(tx), 0.0, pos[0]))
-    assert p.param_value == 500.0 and mf.params["FENCE_RADIUS"] == 500.0
-    assert parse(mf.handle(0, m.MAVLink_param_request_read_message(1, 1, b"NOPE", -1).pack(tx), 0.0, pos[0])) == []
+    # a set out of range is answered with the value in force, unchanged, and why
+    p, txt = parse(mf.handle(0, m.MAVLink_param_set_message(1, 1, b"FENCE_RADIUS", 900.0, 9).pack(tx), 0.0, pos[0]))
+    assert p.param_value == 500.0 and mf.params["FENCE_RADIUS"] == 500.0 and "FENCE_RADIUS" in txt.text
+    (txt,) = parse(mf.handle(0, m.MAVLink_param_request_read_message(1, 1, b"NOPE", -1).pack(tx), 0.0, pos[0]))
+    assert txt.get_type() == "STATUSTEXT" and "unknown parameter NOPE" in txt.text
 
 
 def test_commands_out_of_limits_are_denied_with_a_reason_and_every_command_is_acked(world, gcs):
@@ -390,8 +391,8 @@ def test_the_guided_waypoint_mission_item_of_mavproxy_and_mission_planner(world,
     mf.fleet.set_mode(0, Mode.LOITER, pos[0])
     ack, txt = item(2, 70.0)
     assert ack.type == m.MAV_MISSION_ERROR and "needs GUIDED" in txt.text
-    ack, txt = item(0, 70.0)                                       # a mission upload: not emulated (yet)
-    assert ack.type == m.MAV_MISSION_UNSUPPORTED and "mission upload" in txt.text
+    ack, txt = item(0, 70.0)                                       # an upload's item without a MISSION_COUNT
+    assert ack.type == m.MAV_MISSION_ERROR and "no upload in progress" in txt.text
 
 
 def test_modes_speed_and_the_commands_ground_stations_send(world, gcs):
@@ -424,7 +425,10 @@ def test_modes_speed_and_the_commands_ground_stations_send(world, gcs):
     result, (txt,) = reply(cmd=m.MAV_CMD_DO_SET_HOME)
     assert result == m.MAV_RESULT_UNSUPPORTED and "home" in txt.text
     assert reply(cmd=m.MAV_CMD_REQUEST_PROTOCOL_VERSION) == (m.MAV_RESULT_UNSUPPORTED, [])
-    assert reply(0, cmd=m.MAV_CMD_DO_FENCE_ENABLE)[0] == m.MAV_RESULT_DENIED
+    result, (txt,) = reply(0, cmd=m.MAV_CMD_DO_FENCE_ENABLE)        # the uploaded fence off, the area stays
+    assert result == m.MAV_RESULT_ACCEPTED and not v.tuning.fence_enable and "flight area stays" in txt.text
+    assert reply(1, cmd=m.MAV_CMD_DO_FENCE_ENABLE)[0] == m.MAV_RESULT_ACCEPTED and v.tuning.fence_enable
+    assert reply(2, cmd=m.MAV_CMD_DO_FENCE_ENABLE)[0] == m.MAV_RESULT_UNSUPPORTED
     stream = m.MAVLink_request_data_stream_message(1, 1, 0, 4, 1).pack(tx)
     (txt,) = parse(mf.handle(0, stream, 0.0, pos[0]))
     assert "SET_MESSAGE_INTERVAL" in txt.text and mf.handle(0, stream, 0.0, pos[0]) == []    # told once
