@@ -11,12 +11,24 @@ import threading
 
 from .args import add_config_args, config_from_args
 
+STOP_DEADLINE_S = 15.0
+"""A process told to stop (SIGINT/SIGTERM) ends within this many seconds even if closing hangs (a
+Zenoh session whose peer vanished, say): nobody may be left to SIGKILL it (the launcher died)."""
+
 
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, so that a process closes its Zenoh session cleanly."""
+    """An event set by SIGINT or SIGTERM, so that a process closes its Zenoh session cleanly; past
+    STOP_DEADLINE_S it exits regardless (128 + the signal)."""
     stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        if not stop.is_set():
+            timer = threading.Timer(STOP_DEADLINE_S, os._exit, (128 + signum,))
+            timer.daemon = True
+            timer.start()
+        stop.set()
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     return stop
 
 

@@ -29,6 +29,14 @@ def alive(pid: int) -> bool:
         return True
 
 
+def _state(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return " ".join(line.strip() for line in f if line.startswith(("State", "PPid", "Threads")))
+    except OSError:
+        return "gone"
+
+
 def readable_tlog(path) -> dict:
     """A tlog of whole records; after a SIGKILL at most the batch being written is cut (the reader skips it)."""
     t = check_tlog(str(path))
@@ -74,7 +82,10 @@ def test_children_end_with_a_launcher_killed_by_sigkill(tmp_path):
         p.send_signal(signal.SIGKILL)
         p.wait(10)
         children = [pids["world"], *pids["runtimes"].values()]
-        wait_for(lambda: not [c for c in children if alive(c)], 30, "the world and the runtimes to end")
+        try:        # each ends on SIGTERM, at the latest after its stop deadline (15 s)
+            wait_for(lambda: not [c for c in children if alive(c)], 45, "the world and the runtimes to end")
+        except AssertionError:
+            raise AssertionError({c: _state(c) for c in children if alive(c)}) from None
     # the world ended on SIGTERM: its summary is complete (written atomically), never half a file
     world = json.loads((run / "world.json").read_text())
     assert 0 < world["slots"] < 600 and world["peak_aoi_s"] is not None

@@ -6,6 +6,7 @@ Every process a test starts is stopped by it (also on failure); all traffic is o
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import time
@@ -141,7 +142,8 @@ def test_killed_runtime_vehicle_holds_then_companion_failsafe_rtl_and_the_restar
     summary = json.loads((run / "summary.json").read_text())
     assert "2" in summary["runtime_lost_at_wall_s"] and summary["exit_codes"]["runtime-2"] != 0
     texts = [e["text"] for e in summary["events"] if e["sysid"] == 2]
-    assert texts and texts[0].startswith("companion failsafe: companion silent for 6 s"), summary["events"]
+    # silent for more than FS_COMP_TIMEOUT (5 s), checked at the slot boundaries: 5-7 s after its last frame
+    assert texts and re.match(r"companion failsafe: companion silent for [5-7] s", texts[0]), summary["events"]
     world = json.loads((run / "world.json").read_text())
     path2 = np.array(world["trajectory_m"])[:, 1]
     held = path2[killed_at + 2: killed_at + 5]           # (a last target may have left before the kill)
