@@ -5,38 +5,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
-import threading
+
+from wire.supervision import STOP_DEADLINE_S, stop_on_signals
 
 from .args import add_config_args, config_from_args
-
-STOP_DEADLINE_S = 15.0
-"""A process told to stop (SIGINT/SIGTERM) ends within this many seconds even if closing hangs (a
-Zenoh session whose peer vanished, say): nobody may be left to SIGKILL it (the launcher died)."""
-
-
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, so that a process closes its Zenoh session cleanly; past
-    STOP_DEADLINE_S it exits regardless (128 + the signal)."""
-    stop = threading.Event()
-
-    def on_signal(signum, _frame) -> None:
-        if not stop.is_set():
-            timer = threading.Timer(STOP_DEADLINE_S, os._exit, (128 + signum,))
-            timer.daemon = True
-            timer.start()
-        stop.set()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-    return stop
 
 
 def cmd_world(args: argparse.Namespace) -> int:
     from sil.recordings import RecordingError
     from sil.world_process import WorldProcessConfig, run
     try:
-        report = run(config_from_args(WorldProcessConfig, args), stop_on_signals())
+        report = run(config_from_args(WorldProcessConfig, args), stop_on_signals(STOP_DEADLINE_S))
     except RecordingError as exc:     # disk full, read-only, not a directory: one line, what was saved is kept
         print(f"lbdsil world: error: {exc}", file=sys.stderr)
         return 1
@@ -47,14 +27,15 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 def cmd_runtime(args: argparse.Namespace) -> int:
     from policy_runtime.process import RuntimeProcessConfig, run
-    print(json.dumps(run(config_from_args(RuntimeProcessConfig, args), stop_on_signals())))
+    print(json.dumps(run(config_from_args(RuntimeProcessConfig, args), stop_on_signals(STOP_DEADLINE_S))))
     return 0
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
     from sil.launch import LaunchConfig, run_launch
     cfg = config_from_args(LaunchConfig, args)
-    summary = run_launch(cfg, stop_on_signals())
+    # no deadline for the supervisor: stopping its children in order takes their grace periods
+    summary = run_launch(cfg, stop_on_signals(None))
     if "error" in summary:
         print(f"lbdsil launch: error: {summary['error']} (details in {cfg.out}/error.json)", file=sys.stderr)
         return 1

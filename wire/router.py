@@ -144,7 +144,13 @@ def cmd_router(args: argparse.Namespace) -> int:
     if hasattr(zenoh, "try_init_log_from_env"):
         zenoh.try_init_log_from_env()   # RUST_LOG=info shows zenoh's own connection log
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signalled: list[int] = []
+
+    def on_signal(signum: int, _frame) -> None:
+        if not signalled:        # once: a second signal inside the first's Event.set would deadlock on its lock
+            signalled.append(signum)
+            stop.set()
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         summary = run_router(cfg, stop)
     except zenoh.ZError as exc:     # e.g. port in use: exit non-zero so systemd retries

@@ -1,4 +1,6 @@
-"""Children of `lbdsil launch` end with it, even when the launcher is killed with SIGKILL.
+"""Stopping processes: on a signal, within a deadline, and with the launcher, even when it is SIGKILLed.
+
+`stop_on_signals` gives the event that SIGINT/SIGTERM set (the processes' loops watch it).
 
 The launcher puts its pid in the child's environment (`PARENT_PID_ENV`); the child's entry point
 calls `exit_with_parent()`, which asks the kernel for SIGTERM when the parent dies (Linux
@@ -14,8 +16,12 @@ import os
 import signal
 import sys
 import threading
+import time
 
 PARENT_PID_ENV = "LBDSIL_PARENT_PID"
+STOP_DEADLINE_S = 15.0
+"""A world or runtime told to stop ends within this many seconds even if closing hangs (a Zenoh
+session whose peer vanished, say): after the launcher's death nobody is left to SIGKILL it."""
 _PR_SET_PDEATHSIG = 1
 _WATCH_S = 0.5
 
@@ -45,3 +51,30 @@ def exit_with_parent(environ: dict[str, str] | None = None) -> bool:
     if not armed:
         threading.Thread(target=_watch, args=(parent,), daemon=True, name="parent-watch").start()
     return True
+
+
+def stop_on_signals(deadline_s: float | None = STOP_DEADLINE_S) -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so that a process closes its Zenoh session and recordings
+    cleanly; with `deadline_s`, the process exits (128 + the signal) that long after the first signal
+    whatever it is doing. Only the first signal sets the event: a second one arriving while the first
+    handler holds the event's lock would otherwise wait for that lock forever (seen: PR_SET_PDEATHSIG
+    and a terminate in quick succession). The deadline thread is started here, not in the handler,
+    which must not create threads."""
+    stop = threading.Event()
+    first: list[int] = []
+
+    def on_signal(signum: int, _frame) -> None:
+        if first:
+            return
+        first.append(signum)
+        stop.set()
+
+    def deadline() -> None:
+        stop.wait()
+        time.sleep(deadline_s or 0.0)
+        os._exit(128 + (first[0] if first else int(signal.SIGTERM)))
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    if deadline_s:
+        threading.Thread(target=deadline, daemon=True, name="stop-deadline").start()
+    return stop

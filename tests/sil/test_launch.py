@@ -79,3 +79,29 @@ def test_a_zenoh_config_reaches_every_process_of_the_session_by_role(tmp_path):
     (tmp_path / "uav4.json5").unlink()
     with pytest.raises(ValueError, match="uav4.json5'?: no such file"):
         replace(cfg).validate()
+
+
+@pytest.mark.parametrize("shutdown_s, expected_rc", [(0.0, 0), (60.0, 128 + 15)])
+def test_a_stopped_process_ends_after_two_quick_signals_and_within_its_stop_deadline(shutdown_s, expected_rc):
+    """SIGTERM twice in a row (the launcher's parent-death signal, then a terminate) must not hang the
+    handler; a shutdown that hangs (60 s here) is cut at the deadline (1 s here) with 128 + SIGTERM."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    code = ("import sys, time; from wire.supervision import stop_on_signals\n"
+            "stop = stop_on_signals(1.0); print('ready', flush=True)\n"
+            "while not stop.wait(0.01): pass\n"
+            f"time.sleep({shutdown_s}); print('closed', flush=True)")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        t0 = time.monotonic()
+        for _ in range(2):
+            p.send_signal(signal.SIGTERM)
+        assert p.wait(20) == expected_rc
+        assert time.monotonic() - t0 < 10
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
