@@ -126,7 +126,21 @@ class RecordFile:
                 "lost": self.lost + len(self.ends), "error": str(self.error) if self.error else None}
 
 
-class TlogWriter:
+class _OptionalRecordFile:
+    """A recording that may have no file (path ''): flushing and closing it are then no-ops."""
+
+    file: RecordFile | None
+
+    def flush(self) -> None:
+        if self.file is not None:
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+
+
+class TlogWriter(_OptionalRecordFile):
     """The session's .tlog; `path` '' writes nothing. `due` says when the batch should go out."""
 
     def __init__(self, path: str, start_wall_s: float):
@@ -154,19 +168,12 @@ class TlogWriter:
         self.next_flush_wall_s = wall_s + FLUSH_EVERY_WALL_S
         return True
 
-    def flush(self) -> None:
-        if self.file is not None:
-            self.file.flush()
-
-    def close(self) -> None:
-        if self.file is not None:
-            self.file.close()
 
     def stats(self) -> dict | None:
         return self.file.stats() if self.file else None
 
 
-class RejectedLog:
+class RejectedLog(_OptionalRecordFile):
     """Bad input, one line per sample: `<sim s> <key or source> <cause> len=<bytes> <hex prefix>`.
     Holds at most `max_bytes` (written with the .tlog's batches); further lines are counted in
     `not_logged`. `path` '' counts only."""
@@ -188,13 +195,6 @@ class RejectedLog:
         self.lines += 1
         self.file.add(line)
 
-    def flush(self) -> None:
-        if self.file is not None:
-            self.file.flush()
-
-    def close(self) -> None:
-        if self.file is not None:
-            self.file.close()
 
     def stats(self) -> dict:
         return {"path": self.file.path if self.file else None, "lines": self.lines, "not_logged": self.not_logged,

@@ -36,8 +36,16 @@ umask 077
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 
-# signs $tmp/$1.csr with the CA under the v3 extensions in $tmp/$1.ext
-sign() {
+# a key and a v3 certificate signed by the CA: leaf FILE CN USAGE SAN (USAGE serverAuth or clientAuth)
+leaf() {
+    openssl req -new -newkey rsa:2048 -nodes -subj "/CN=$2" \
+        -keyout "$out/$1-key.pem" -out "$tmp/$1.csr" 2>/dev/null
+    cat > "$tmp/$1.ext" <<EOF
+basicConstraints=critical,CA:FALSE
+keyUsage=critical,digitalSignature,keyEncipherment
+extendedKeyUsage=$3
+subjectAltName=$4
+EOF
     openssl x509 -req -in "$tmp/$1.csr" -CA "$out/ca.pem" -CAkey "$out/ca-key.pem" \
         -CAserial "$out/ca.srl" -CAcreateserial -days "$days" -sha256 \
         -extfile "$tmp/$1.ext" -out "$out/$1.pem" 2>/dev/null
@@ -57,15 +65,7 @@ if [ ! -e "$out/router.pem" ]; then
     san="DNS:$host"
     [ "$host" = localhost ] || san="$san,DNS:localhost"
     san="$san,IP:127.0.0.1"
-    openssl req -new -newkey rsa:2048 -nodes -subj "/CN=$host" \
-        -keyout "$out/router-key.pem" -out "$tmp/router.csr" 2>/dev/null
-    cat > "$tmp/router.ext" <<EOF
-basicConstraints=critical,CA:FALSE
-keyUsage=critical,digitalSignature,keyEncipherment
-extendedKeyUsage=serverAuth
-subjectAltName=$san
-EOF
-    sign router
+    leaf router "$host" serverAuth "$san"
     echo "$out/router.pem: router ($san)"
 fi
 
@@ -74,14 +74,6 @@ for name in "${names[@]}"; do
         echo "$out/$name.pem: kept"
         continue
     fi
-    openssl req -new -newkey rsa:2048 -nodes -subj "/CN=$name" \
-        -keyout "$out/$name-key.pem" -out "$tmp/$name.csr" 2>/dev/null
-    cat > "$tmp/$name.ext" <<EOF
-basicConstraints=critical,CA:FALSE
-keyUsage=critical,digitalSignature,keyEncipherment
-extendedKeyUsage=clientAuth
-subjectAltName=DNS:$name
-EOF
-    sign "$name"
+    leaf "$name" "$name" clientAuth "DNS:$name"
     echo "$out/$name.pem: client CN=$name"
 done
