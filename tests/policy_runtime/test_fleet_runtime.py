@@ -143,3 +143,55 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
     np.testing.assert_array_equal(late.driver.layer.last_sensor, on_time.driver.layer.last_sensor)
     np.testing.assert_array_equal(late.driver.layer.target, on_time.driver.layer.target)
     assert len(set(late.driver.layer.target[0].tolist())) == 4     # four UAVs, four targets
+
+
+def test_two_uavs_that_chose_the_same_sensor_resolve_it_by_index(artifact):
+    """A teammate's autopilot reports it is flying to this UAV's sensor: the higher index gives
+    the sensor up and decides again; the lower index keeps it."""
+    from planning.fleet import TourTeacher
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
+    kept = {}
+    for me, mate in ((1, 0), (0, 1)):
+        rt = FleetRuntime(art, sc, me, cfg)
+        rt.chooser = TourTeacher()
+        pos = rt.model.start_pos_m.copy()
+        _feed(rt, 0.0, pos)
+        first = rt.decide(0.0, 0)
+        mine = int(rt.driver.layer.target[0, me])
+        assert mine < rt.model.n_sensor
+        rt.on_teammate_target(0.5, mate, first.target_m)      # the teammate flies to the same point
+        _feed(rt, 1.0, pos)
+        second = rt.decide(1.0, 1)
+        kept[me] = (int(rt.driver.layer.target[0, me]) == mine, rt.counters.get("target_conflicts", 0))
+        if me == 1:
+            assert not np.allclose(second.target_m, first.target_m)
+    assert kept == {1: (False, 1), 0: (True, 0)}
+
+
+def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
+    """The layout comes with the mission: a UAV whose entry sensor has not been heard from yet
+    (lost beacons) still chooses it, as it would with every beacon in."""
+    from planning.fleet import TourTeacher
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    got = {}
+    for lost in (False, True):
+        rt = FleetRuntime(art, sc, 1, EXACT)
+        rt.chooser = TourTeacher()
+        pos = rt.model.start_pos_m
+        rt.on_fix(0.0, pos[1])
+        rt.on_battery(0.0, 20000.0)
+        rt.warm_up()
+        entry = None
+        for s, q in enumerate(rt.model.sensor_layout()):
+            rt.on_beacon(0.0, s, q, 0.0, True, radio=False)
+        for v in (0, 2, 3):
+            rt.on_teammate(0.0, v, pos[v], 20000.0, True)
+        if lost:                                  # forget what was heard of the sensor it chose
+            entry = got[False]
+            rt.sensor_seen[entry] = False
+        rt.decide(0.0, 0)
+        got[lost] = int(rt.driver.layer.target[0, 1])
+    assert got[True] == got[False] < sc.sensors.count
