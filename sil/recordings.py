@@ -168,7 +168,6 @@ class TlogWriter(_OptionalRecordFile):
         self.next_flush_wall_s = wall_s + FLUSH_EVERY_WALL_S
         return True
 
-
     def stats(self) -> dict | None:
         return self.file.stats() if self.file else None
 
@@ -194,7 +193,6 @@ class RejectedLog(_OptionalRecordFile):
         self._bytes += len(line)
         self.lines += 1
         self.file.add(line)
-
 
     def stats(self) -> dict:
         return {"path": self.file.path if self.file else None, "lines": self.lines, "not_logged": self.not_logged,
