@@ -399,9 +399,10 @@ def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.nda
 
 
 def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
-                    cfg: CycleConfig = CycleConfig()) -> list[FleetPlan]:
+                    cfg: CycleConfig = CycleConfig(), simulate: bool = True) -> list[FleetPlan]:
     """The `simulate_top` candidate plans flown in the deterministic model, best (fewest deaths,
-    then lowest peak) first."""
+    then lowest peak) first; with `simulate=False` not flown, in the join formula's order (their
+    `simulated_*` fields stay unset: a caller that flies them its own way)."""
     cfg.validate()
     model = WorldModel.from_scenario(scenario)
     sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
@@ -432,8 +433,13 @@ def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
     flown = []
     for _, _, margin, name, cycle, table, per_uav in refined[: cfg.simulate_top]:
         plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin, name)
-        peak, deaths = simulate(plan, scenario, sensor_pos_m, start, cfg)
+        if not simulate:
+            flown.append(plan)
+            continue
+        peak, deaths = simulate_plan(plan, scenario, sensor_pos_m, start, cfg)
         flown.append(dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths))
+    if not simulate:
+        return flown
     return sorted(flown, key=lambda p: (p.simulated_deaths, p.simulated_peak_s))     # stable: ties keep rank
 
 
@@ -453,7 +459,7 @@ def pinned_scenario(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
         uav=dataclasses.replace(scenario.uav, start_positions_m=tuple(map(tuple, np.asarray(start_pos_m).tolist()))))
 
 
-def simulate(plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray,
+def simulate_plan(plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray,
              cfg: CycleConfig) -> tuple[float, int]:
     """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs)."""
     env = BatchedEnv(pinned_scenario(scenario, sensor_pos_m, start_pos_m), 1)

@@ -124,8 +124,10 @@ class FleetDriver:
         self.entry_sensor = np.stack([t.entries for t in tours]).astype(np.int64)
         S = self.S
         self.layer.reset(np.stack([t.goal_m for t in tours]),
-                         np.stack([np.full((S, 2), np.nan) if t.via_m is None else t.via_m for t in tours]),
-                         np.stack([np.full(S, -1) if t.via_from is None else t.via_from for t in tours]))
+                         _stack_paths([t.via_m for t in tours], S),
+                         np.stack([np.full(S, -1) if t.via_from is None else t.via_from for t in tours]),
+                         _stack_paths([t.entry_via_m for t in tours], self.U))
+        self.layer.start_join(self.entry_sensor)
         self.chooser = chooser
         chooser.reset(self)
 
@@ -183,8 +185,20 @@ class FleetTour:
     goal_m: np.ndarray       # (S, 2) the point each sensor is flown at (inside its disc)
     entries: np.ndarray      # (U,) the sensor each UAV joins the tour at
     source: str = ""         # which candidate it is
-    via_m: np.ndarray | None = None      # (S, 2) point in the charging area flown through to reach a sensor, NaN: none
-    via_from: np.ndarray | None = None   # (S,) the predecessor sensor the via point applies after
+    via_m: np.ndarray | None = None      # (S, K, 2) points flown through to reach a sensor, NaN-padded
+    via_from: np.ndarray | None = None   # (S,) the predecessor sensor the via points apply after
+    entry_via_m: np.ndarray | None = None  # (U, K, 2) each UAV's way onto the tour, NaN-padded
+
+
+def _stack_paths(paths: list, n: int) -> np.ndarray:
+    """Per-tour (n, K_i, 2) paths (or None) as one (B, n, max K, 2) NaN-padded array."""
+    paths = [np.full((n, 1, 2), np.nan) if p is None else np.asarray(p, dtype=np.float64).reshape(n, -1, 2)
+             for p in paths]
+    K = max(p.shape[1] for p in paths)
+    out = np.full((len(paths), n, K, 2), np.nan)
+    for b, p in enumerate(paths):
+        out[b, :, :p.shape[1]] = p
+    return out
 
 
 _TOUR_CACHE: dict[bytes, FleetTour] = {}
@@ -253,27 +267,34 @@ def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: T
     inside its disc (shrunk by the margin), in that order; each UAV's entry is the first sensor
     after its entry point. With `top`, the tours of every plan the planner flew, each also with
     the join formula's `top` entry choices. Empty if no plan is feasible."""
-    from .cycle import InfeasiblePlan, plan_candidates
+    from .cycle import CycleConfig, InfeasiblePlan, plan_candidates
     try:
-        plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m)
+        if top:     # the candidates are flown by the teacher in `_best_tour`: no need to fly them here
+            plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m,
+                                    CycleConfig(simulate_top=cfg.tour_plans, refine_top=max(8, cfg.tour_plans)),
+                                    simulate=False)
+        else:
+            plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m)[:1]
     except InfeasiblePlan:
         return []
     tours = []
-    for plan in plans if top else plans[:1]:         # best first; a plan that loses a UAV is no tour
+    for plan in plans:          # a plan that loses a UAV in the planner's own flight is no tour
         if plan.simulated_deaths > 0:
             continue
         tour, order = _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg)
         tours.append(tour)
         for k, e in enumerate(_entry_sensors(model, order, tour.goal_m, sensor_pos_m, start_pos_m, top)
                               if top else []):
-            tours.append(dataclasses.replace(tour, entries=e, source=f"{tour.source}, entries {k}"))
+            tours.append(dataclasses.replace(tour, entries=e, entry_via_m=None, source=f"{tour.source}, entries {k}"))
     return tours
 
 
 def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> tuple[FleetTour, np.ndarray]:
-    """One plan's tour (see `_plan_tours`) and its visiting order."""
+    """One plan's tour (see `_plan_tours`) and its visiting order. The legs between touch points
+    follow the plan's cycle (its bends, the rosettes' dips into the charging area) and every UAV
+    joins through its plan entry point, so the fleet keeps the plan's spacing and charging."""
     from .cycle import _arc_table
-    arc, pts, _, L = _arc_table(plan.cycle_m, 1.0)
+    arc, pts, seg, L = _arc_table(plan.cycle_m, 1.0)
     reach = max(model.comm_range_m - cfg.touch_margin_m + 0.5, 0.5)
     inside = np.linalg.norm(pts[:, None, :] - sensor_pos_m[None], axis=-1) <= reach       # (M, S)
     missing = ~inside.any(axis=0)
@@ -286,38 +307,40 @@ def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> 
     frac = np.empty(S)
     frac[order] = (arc[first][order] + 0.01 * np.arange(S)) / (L + 0.01 * S)
     goal = np.where(missing[:, None], sensor_pos_m, pts[first])
-    entry_arc = np.array([arc[int(np.argmin(np.linalg.norm(pts - e, axis=1)))] for e in plan.entries_m]) / L
-    entries = np.array([int(np.argmin((frac - a) % 1.0)) for a in entry_arc], dtype=np.int64)
-    via, via_from = _charging_vias(model, cfg, pts, first[order], order, goal)
-    return FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", via, via_from), order
-
-
-def _charging_vias(model, cfg: TargetConfig, pts: np.ndarray, first: np.ndarray, order: np.ndarray,
-                   goal_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Where the plan's cycle dips into the charging area between two consecutive sensors (a
-    rosette's portal) and the straight leg between their touch points does not: the cycle's point
-    deepest in the area becomes a via point of the second sensor. Without them the target-level
-    flight cuts the portals off and charges less than the plan it follows."""
-    from .safety import EnergyGuard
-    guard = EnergyGuard(cfg.guard, model)
-    site = guard.site_xy
-    depth = np.min(np.linalg.norm(pts[:, None, :] - site[None], axis=-1), axis=-1)      # (M,) to the nearest site
-    S, M = len(order), len(pts)
-    via = np.full((S, 2), np.nan)
+    entry_idx = [int(np.argmin(np.linalg.norm(pts - e, axis=1))) for e in plan.entries_m]
+    entries = np.array([int(np.argmin((frac - arc[i] / L) % 1.0)) for i in entry_idx], dtype=np.int64)
+    cyc = np.asarray(plan.cycle_m, dtype=np.float64)
+    paths: list = [None] * S
     via_from = np.full(S, -1, dtype=np.int64)
     for k in range(S):
         p, s = order[k - 1], order[k]
-        lo, hi = int(first[k - 1]), int(first[k])
-        idx = np.arange(lo, hi + (M if hi < lo else 0) + 1) % M
-        j = idx[int(np.argmin(depth[idx]))]
-        if depth[j] > guard.home_r:
-            continue
-        a, b = goal_m[p], goal_m[s]
-        t = np.linspace(0.0, 1.0, 33)[:, None]
-        if guard.inside_home(a + t * (b - a)).any():
-            continue                       # the straight leg passes through the area anyway
-        via[s], via_from[s] = pts[j], p
-    return via, via_from
+        paths[s] = _bends(cyc, seg, int(first[p]), int(first[s]))
+        if len(paths[s]):
+            via_from[s] = p
+    joins = [np.vstack([np.asarray(e, dtype=np.float64)[None], _bends(cyc, seg, i, int(first[s]))])
+             for e, i, s in zip(plan.entries_m, entry_idx, entries)]
+    return FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", _rows(paths), via_from,
+                     _rows(joins)), order
+
+
+def _bends(cycle_m: np.ndarray, seg: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """(k, 2) the cycle's vertices passed between arc-table points `lo` and `hi` (in flight
+    direction): where the plan's path bends between those points."""
+    n = len(cycle_m)
+    a, b = int(seg[lo]), int(seg[hi])
+    count = (b - a) % n
+    if count == 0 and hi < lo:
+        count = n
+    idx = (a + 1 + np.arange(count)) % n
+    return cycle_m[idx]
+
+
+def _rows(paths: list) -> np.ndarray:
+    """N paths of (k_i, 2) points -> (N, max(k_i, 1), 2), NaN-padded."""
+    out = np.full((len(paths), max([len(p) for p in paths] + [1]), 2), np.nan)
+    for i, p in enumerate(paths):
+        out[i, :len(p)] = p
+    return out
 
 
 def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour:

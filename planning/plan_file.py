@@ -7,14 +7,15 @@ flies it: the same tour, bit for bit (floats are written as Python's shortest ro
 
 The file is JSON:
 
-    format 1, kind "fleet_tour"
+    format 2, kind "fleet_tour"
     scenario, scenario_digest   the mission's scenario (as `Scenario.to_dict()`) and its digest
     targets                     the policy's target settings (`TargetConfig`: the kind of tour)
     sensor_pos_m, start_pos_m   the layout and start positions the tour was planned on
     policy                      the artifact it was planned with (for people; not checked)
     tour                        the `FleetTour`: source, length_m, tour_pos (S,), goal_m (S, 2),
-                                entries (U,), via_m (S entries, [x, y] or null) and via_from (S,),
-                                or null for both
+                                entries (U,), via_m (S entries, each null or a list of [x, y]
+                                points) and via_from (S,), or null for both; entry_via_m (U entries,
+                                each null or a list of [x, y] points) or null
 
 A plan is refused (ValueError naming the file and what differs) unless its scenario digest and
 target settings are the mission's and the policy's and its layout is the one this version
@@ -38,20 +39,59 @@ from world_model.interface import dict_diff, scenario_digest
 from .fleet import FleetTour
 from .targets import TargetConfig
 
-PLAN_FORMAT = 1
+PLAN_FORMAT = 2
+"""2: via paths of several points and entry routes (plans of format 1 fly differently: re-plan)."""
 PLAN_KIND = "fleet_tour"
 LAYOUT_TOLERANCE_M = 1e-6
 """The plan's layout may differ from the mission's by this much (another machine's libm)."""
 
 
+MAX_PATH_POINTS = 64
+"""Points of one via path or entry route a plan may hold."""
+
+
+def _paths_to_list(paths: np.ndarray | None) -> list | None:
+    """(N, K, 2) NaN-padded paths -> N entries, each null or a list of [x, y]."""
+    if paths is None:
+        return None
+    out: list = []
+    for row in np.asarray(paths, dtype=np.float64).reshape(len(paths), -1, 2):
+        pts = [[float(x), float(y)] for x, y in row if not (math.isnan(x) or math.isnan(y))]
+        out.append(pts or None)
+    return out
+
+
+def _paths_from_list(value: Any, n: int, key: str, what: str) -> np.ndarray:
+    """The inverse of `_paths_to_list` ((N, max(k, 1), 2)); a bare [x, y] is a one-point path."""
+    if not isinstance(value, list) or len(value) != n:
+        raise ValueError(f"{what}: tour.{key} must list {n} entries, each null or a list of [x, y] points")
+    rows = []
+    for p in value:
+        if p is not None and len(p) == 2 and all(isinstance(c, (int, float)) for c in p):
+            p = [p]
+        if p is not None and (not isinstance(p, list) or not 1 <= len(p) <= MAX_PATH_POINTS
+                              or any(not (isinstance(q, list) and len(q) == 2) for q in p)):
+            raise ValueError(f"{what}: tour.{key} entries must be null or 1..{MAX_PATH_POINTS} [x, y] points")
+        try:
+            rows.append(np.zeros((0, 2)) if p is None else np.array(p, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise ValueError(f"{what}: tour.{key} is not numeric") from None
+    out = np.full((n, max([len(r) for r in rows] + [1]), 2), np.nan)
+    for i, r in enumerate(rows):
+        if not np.isfinite(r).all():
+            raise ValueError(f"{what}: tour.{key} holds a value that is not finite")
+        out[i, :len(r)] = r
+    return out
+
+
 def tour_to_dict(tour: FleetTour) -> dict[str, Any]:
-    via = None if tour.via_m is None else [None if np.isnan(p).any() else [float(p[0]), float(p[1])]
-                                           for p in tour.via_m]
     return {"source": tour.source, "length_m": float(tour.length_m),
             "tour_pos": [float(v) for v in tour.tour_pos],
             "goal_m": [[float(x), float(y)] for x, y in tour.goal_m],
             "entries": [int(e) for e in tour.entries],
-            "via_m": via, "via_from": None if tour.via_from is None else [int(v) for v in tour.via_from]}
+            "via_m": _paths_to_list(tour.via_m),
+            "via_from": None if tour.via_from is None else [int(v) for v in tour.via_from],
+            "entry_via_m": _paths_to_list(tour.entry_via_m)}
 
 
 def tour_from_dict(d: dict, n_sensor: int, n_uav: int, what: str = "plan") -> FleetTour:
@@ -86,19 +126,13 @@ def tour_from_dict(d: dict, n_sensor: int, n_uav: int, what: str = "plan") -> Fl
     if (via_m is None) != (via_from is None):
         raise ValueError(f"{what}: tour.via_m and tour.via_from must both be given or both be null")
     if via_m is not None:
-        if not isinstance(via_m, list) or len(via_m) != S or \
-                any(p is not None and not (isinstance(p, list) and len(p) == 2) for p in via_m):
-            raise ValueError(f"{what}: tour.via_m must list {S} entries, each [x, y] or null")
-        try:
-            via_m = np.array([[np.nan, np.nan] if p is None else p for p in via_m], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{what}: tour.via_m is not numeric") from None
-        if np.isinf(via_m).any():
-            raise ValueError(f"{what}: tour.via_m holds a value that is not finite")
+        via_m = _paths_from_list(via_m, S, "via_m", what)
         via_from = array("via_from", (S,), np.int64)
         if np.any((via_from < -1) | (via_from >= S)):
             raise ValueError(f"{what}: tour.via_from must be sensor indices in [-1, {S})")
-    return FleetTour(tour_pos, float(length), goal, entries, str(d.get("source", "")), via_m, via_from)
+    entry_via = d.get("entry_via_m")
+    entry_via = None if entry_via is None else _paths_from_list(entry_via, U, "entry_via_m", what)
+    return FleetTour(tour_pos, float(length), goal, entries, str(d.get("source", "")), via_m, via_from, entry_via)
 
 
 def plan_document(scenario: Scenario, targets: TargetConfig, tour: FleetTour, policy: str = "") -> dict[str, Any]:

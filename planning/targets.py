@@ -5,7 +5,9 @@ rule is the compass move that heads most directly at the target (a straight line
 octagonal metric, as an autopilot flying to a guided waypoint in compass steps); a sensor target
 is reached on entering its collection disc (less a margin), the charging area on entering it.
 A UAV decides again when it reaches its target, when its target sensor was served by someone
-else, when the target is no longer allowed, or after `max_slots`.
+else, when the target is no longer allowed, or after `max_slots`. On the way to a target it may
+fly a route first (the bends of the tour it follows); a UAV joining the tour flies its entry
+route and then to its entry sensor without deciding.
 
 The energy guard (`planning.safety.EnergyGuard`) is part of the rule, not of the policy: a UAV
 whose battery only covers the way home plus the reserve is sent home; at home it may pick among
@@ -41,17 +43,19 @@ class TargetConfig:
     """Touch points stay this far inside the flight area."""
     tour: str = "tspn"
     """The fleet's shared tour: "tspn" (a TSP-with-neighbourhoods cycle through the collection
-    discs; milliseconds), "cycle" (the order in which `heuristic:cycle`'s plan, rosettes through
-    the charging area included, reaches the discs, with its entries; seconds per layout) or
-    "best" (of those two, the TSPN one also flown the other way round, each with several entry
-    choices, the one on which the tour teacher flies best in the model; a few seconds more)."""
+    discs; milliseconds), "cycle" (the order in which `heuristic:cycle`'s plan reaches the discs,
+    its bends and its entry routes; seconds per layout) or "best" (the tours of the planner's
+    `tour_plans` best plans and the TSPN tour both ways, each also with `tour_entries` entry
+    choices, the one on which the tour teacher flies best in the model; ~10 s per layout)."""
     tour_entries: int = 3
+    """"best": entry choices (the join formula's best) tried on each candidate tour."""
+    tour_plans: int = 12
+    """"best": the cycle planner's best plans (by its join formula) whose tours are candidates."""
     afford: str = "guard"
     """Which sensors a UAV with energy to spare may choose: "guard" (any; the guard cuts in when
     the spare is gone, mid-leg if need be, as it does for `heuristic:cycle`) or "trip" (only those
     it can fly to and still get home from: fewer aborted legs, but UAVs go home early, which
     costs more than it saves at eta_le = 0.10)."""
-    """"best": entry choices (the join formula's best) tried on each candidate tour."""
     tour_runs: int = 2
     """LKH runs per ordering of the shared tour (more: a few metres shorter, slower resets)."""
     tour_rounds: int = 2
@@ -76,6 +80,8 @@ class TargetConfig:
             raise ValueError(f"targets.tour = {self.tour!r}: choose tspn, cycle or best")
         if self.afford not in ("guard", "trip"):
             raise ValueError(f"targets.afford = {self.afford!r}: choose guard or trip")
+        if not 1 <= self.tour_plans <= 20:
+            raise ValueError(f"targets.tour_plans = {self.tour_plans}: must lie in [1, 20]")
         if not 1 <= self.tour_entries <= 20:
             raise ValueError(f"targets.tour_entries = {self.tour_entries}: must lie in [1, 20]")
         if not (1 <= self.tour_runs <= 50 and 1 <= self.tour_rounds <= 10):
@@ -85,6 +91,18 @@ class TargetConfig:
             raise ValueError(f"targets.stay_slots = {self.stay_slots}: must lie in [1, 100]")
         self.guard.validate()
         return self
+
+
+def _as_path(arr, name: str, lead: tuple[int, int]) -> np.ndarray | None:
+    """(B, N, 2) one point or (B, N, K, 2) points per row, as (B, N, K, 2) float (None stays None)."""
+    if arr is None:
+        return None
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.ndim == 3:
+        arr = arr[:, :, None, :]
+    if arr.ndim != 4 or arr.shape[:2] != lead or arr.shape[3] != 2 or arr.shape[2] < 1:
+        raise ValueError(f"{name} has shape {arr.shape}, expected {lead + (2,)} or {lead + ('K', 2)}")
+    return arr
 
 
 def steer(pos_m: np.ndarray, goal_m: np.ndarray, step_m: float, center_m: np.ndarray,
@@ -116,26 +134,55 @@ class TargetLayer:
         self.reset()
 
     def reset(self, goal_m: np.ndarray | None = None, via_m: np.ndarray | None = None,
-              via_from: np.ndarray | None = None) -> None:
+              via_from: np.ndarray | None = None, entry_via_m: np.ndarray | None = None) -> None:
         """New episode. `goal_m` (B, S, 2): the point flown at for each sensor target (a touch point
-        inside its collection disc); default the sensor itself. `via_m` (B, S, 2), NaN for none: a
-        point inside the charging area flown through on the way to that sensor when coming from
-        sensor `via_from` (B, S) (its predecessor on a tour that dips into the charging area there)."""
-        B, U = self.B, self.U
-        for name, arr, shape in (("goal_m", goal_m, (B, self.S, 2)), ("via_m", via_m, (B, self.S, 2)),
-                                 ("via_from", via_from, (B, self.S))):
+        inside its collection disc); default the sensor itself. `via_m` (B, S, K, 2) (or (B, S, 2)
+        for one point each), NaN-padded: the points flown through, in order, on the way to that
+        sensor when coming from sensor `via_from` (B, S) (its predecessor on a tour whose path bends
+        between the two, e.g. a dip into the charging area). `entry_via_m` (B, U, K, 2) (or (B, U, 2)),
+        NaN-padded: each UAV's way onto the tour (a plan's entry point and the path from it to the
+        entry sensor), flown whole before it decides again: the join's timing sets the fleet's
+        spacing, and cutting it short would leave the UAVs unevenly spaced for the whole mission."""
+        B, U, S = self.B, self.U, self.S
+        via_m, entry_via_m = _as_path(via_m, "via_m", (B, S)), _as_path(entry_via_m, "entry_via_m", (B, U))
+        for name, arr, shape in (("goal_m", goal_m, (B, S, 2)), ("via_from", via_from, (B, S))):
             if arr is not None and np.shape(arr) != shape:
                 raise ValueError(f"{name} has shape {np.shape(arr)}, expected {shape}")
         self.goal_m = None if goal_m is None else np.asarray(goal_m, dtype=np.float64)
-        self.via_m = np.full((B, self.S, 2), np.nan) if via_m is None else np.asarray(via_m, dtype=np.float64)
-        self.via_from = np.full((B, self.S), -1, dtype=np.int64) if via_from is None else np.asarray(via_from)
-        self.via_active = np.zeros((B, U), dtype=bool)        # flying through the target's via point
+        self.via_m = np.full((B, S, 1, 2), np.nan) if via_m is None else via_m
+        self.via_from = np.full((B, S), -1, dtype=np.int64) if via_from is None else np.asarray(via_from)
+        entry = np.full((B, U, 1, 2), np.nan) if entry_via_m is None else entry_via_m
+        K = max(self.via_m.shape[2], entry.shape[2])
+        self.route = np.full((B, U, K, 2), np.nan)            # the points still to fly through, in order
+        self.route[:, :, :entry.shape[2]] = entry
+        self.route_k = np.zeros((B, U), dtype=np.int64)       # the next one
+        self.joining = np.isfinite(entry[:, :, 0, 0])         # flying the entry route
         self.target = np.full((B, U), -1, dtype=np.int64)     # -1: none yet
         self.since = np.zeros((B, U), dtype=np.int64)         # slots on the current target
         self.charging = np.zeros((B, U), dtype=bool)          # the guard holds the UAV
         self.last_sensor = np.full((B, U), -1, dtype=np.int64)
         self.in_reach = np.zeros((B, U), dtype=np.int64)      # slots in reach of the target sensor
         self.decisions = 0
+
+    @property
+    def via_active(self) -> np.ndarray:
+        """(B, U) bool: flying through a route point before the target itself."""
+        k = np.minimum(self.route_k, self.route.shape[2] - 1)[..., None, None]
+        nxt = np.take_along_axis(self.route[..., 0:1], k, axis=2)[..., 0, 0]
+        return (self.route_k < self.route.shape[2]) & np.isfinite(nxt)
+
+    def start_join(self, entry_sensor: np.ndarray) -> None:
+        """The joining UAVs' target is their entry sensor (B, U): they fly the entry route and then
+        to it without deciding, as the plan they follow has them."""
+        self.target = np.where(self.joining, np.asarray(entry_sensor, dtype=np.int64), self.target)
+
+    def end_join(self, mask: np.ndarray) -> None:
+        """Drop the entry route of these (B, U) UAVs (the guard sends them home; a runtime takes up
+        the tour mid-mission): they decide again."""
+        mask = np.asarray(mask, dtype=bool) & self.joining
+        self.joining &= ~mask
+        self.route[mask] = np.nan
+        self.target = np.where(mask, -1, self.target)
 
     def home_point(self, pos_m: np.ndarray) -> np.ndarray:
         """(..., 2) the nearest site of each position (the goal of the charging target)."""
@@ -201,8 +248,12 @@ class TargetLayer:
         decide = ~has | reached_s | served | at_charge | not_allowed | (self.since >= self.cfg.max_slots) \
             | (self.charging != was)
         sent_home = self.charging & ~home
+        self.end_join(sent_home)
+        # a joining UAV flies its entry leg whole: sensors it serves on the way are passed again
+        decide &= ~self.joining | ~has
         self.target = np.where(sent_home, self.charge, self.target)
-        self.last_sensor = np.where(reached_s | served, np.where(is_sensor, t, -1), self.last_sensor)
+        self.last_sensor = np.where((reached_s | served) & ~self.joining, np.where(is_sensor, t, -1),
+                                    self.last_sensor)
         return decide & ~sent_home & alive, allowed
 
     def set_targets(self, decide: np.ndarray, chosen: np.ndarray) -> None:
@@ -216,10 +267,14 @@ class TargetLayer:
         self.since = np.where(decide, 0, self.since)
         self.decisions += int(decide.sum())
         ci = np.clip(chosen, 0, self.S - 1)
-        has_via = np.isfinite(np.take_along_axis(self.via_m[..., 0], ci, axis=1))
         from_pred = np.take_along_axis(self.via_from, ci, axis=1) == self.last_sensor
-        self.via_active = np.where(decide, (chosen < self.S) & has_via & from_pred & (self.last_sensor >= 0),
-                                   self.via_active)
+        new = decide & (chosen < self.S) & from_pred & (self.last_sensor >= 0) & ~self.joining
+        path = np.take_along_axis(self.via_m, ci[..., None, None], axis=1)       # (B, U, K, 2)
+        K = path.shape[2]
+        renew = decide & ~self.joining
+        self.route[renew] = np.nan
+        self.route[..., :K, :] = np.where(new[..., None, None], path, self.route[..., :K, :])
+        self.route_k = np.where(renew, 0, self.route_k)
 
     def goals(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray) -> np.ndarray:
         """(B, U, 2) the point each UAV flies at: its target sensor, or the nearest site."""
@@ -230,15 +285,27 @@ class TargetLayer:
         return np.where(((t >= 0) & (t < self.S))[..., None], tpos, self.home_point(pos_m))
 
     def flight_goals(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray) -> np.ndarray:
-        """(B, U, 2) the point each UAV flies at now: its via point until it is there, then `goals`.
-        Call once per slot (it retires the via points reached)."""
+        """(B, U, 2) the point each UAV flies at now: the next point of its route until it is there,
+        then `goals`. Call once per slot (it retires the route points reached)."""
         goal = self.goals(pos_m, sensor_pos_m)
-        if not self.via_active.any():
+        K = self.route.shape[2]
+        for _ in range(K):                      # retire every point reached (several in one slot)
+            active = self.via_active
+            if not active.any():
+                break
+            k = np.minimum(self.route_k, K - 1)[..., None, None]
+            nxt = np.take_along_axis(self.route, k.repeat(2, -1), axis=2)[..., 0, :]
+            near = active & (np.linalg.norm(np.nan_to_num(nxt) - pos_m, axis=-1) <= 2.0 * self.step_m)
+            if not near.any():
+                break
+            self.route_k = self.route_k + near
+        self.joining &= self.via_active
+        active = self.via_active
+        if not active.any():
             return goal
-        ti = np.clip(self.target, 0, self.S - 1)
-        via = np.take_along_axis(self.via_m, ti[..., None].repeat(2, -1), axis=1)
-        self.via_active &= np.linalg.norm(np.nan_to_num(via) - pos_m, axis=-1) > 2.0 * self.step_m
-        return np.where(self.via_active[..., None], via, goal)
+        k = np.minimum(self.route_k, K - 1)[..., None, None]
+        nxt = np.take_along_axis(self.route, k.repeat(2, -1), axis=2)[..., 0, :]
+        return np.where(active[..., None], nxt, goal)
 
     def moves(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray, slot: np.ndarray) -> np.ndarray:
         """(B, U) compass moves of this slot; every UAV's target is set (call after set_targets)."""

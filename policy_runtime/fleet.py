@@ -149,6 +149,7 @@ class FleetRuntime(PolicyRuntime):
             if slot > LATE_START_SLOTS and not at_start:
                 d = np.hypot(*(self.layout_m[0][None, :, :] - self.fleet_pos[0][:, None, :]).transpose(2, 0, 1))
                 self.driver.layer.last_sensor[0] = np.argmin(d, axis=1)
+                self.driver.layer.end_join(np.ones((1, self.model.n_uav), dtype=bool))
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)

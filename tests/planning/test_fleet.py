@@ -172,3 +172,38 @@ def test_teacher_separates_same_slot_choices_when_another_env_charges():
     pick = TourTeacher().choose(driver, {"sensors": sensors}, np.ones((2, 2, S + 1), dtype=bool),
                                 np.ones((2, 2), dtype=bool))
     assert pick.tolist() == [[1, 0], [S, 0]]
+
+
+def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
+    """The tour of `heuristic:cycle`'s plan carries each UAV's plan entry point and the plan's bends:
+    every UAV flies its entry route whole (no decision before its entry sensor, whatever it serves
+    on the way), passes its entry point, and the fleet keeps the plan's spacing, so the teacher is
+    no worse than the plan it follows (the planner's own simulated peak)."""
+    from planning.cycle import plan_candidates
+    from planning.fleet import _plan_tours
+    from planning.targets import TargetConfig
+    sc = make_scenario("sensors.layout_seed=202")
+    model = WorldModel.from_scenario(sc)
+    layout, start = np.asarray(model.sensor_layout(), float), np.asarray(model.start_pos_m, float)
+    plan = plan_candidates(sc, layout, start)[0]
+    tour = _plan_tours(model, layout, start, TargetConfig(tour="cycle"))[0]
+    np.testing.assert_array_equal(tour.entry_via_m[:, 0], plan.entries_m)
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    d = FleetDriver(env.model, 1, TargetConfig(tour="cycle"))
+    d.reset_tours([tour], TourTeacher())
+    assert d.layer.joining[0].all() and (d.layer.target[0] == tour.entries).all()
+    closest = np.full(sc.uav.count, np.inf)
+    first_decision = np.full(sc.uav.count, -1)
+    while not res.done.all():
+        w = env.world
+        closest = np.minimum(closest, np.hypot(*(w.uav_pos_m[0] - plan.entries_m).T))
+        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
+        for u in np.flatnonzero(d.last_decide[0] & (first_decision < 0)):
+            first_decision[u] = int(w.slot[0])
+            # the first decision comes on reaching the entry sensor
+            assert d.layer.last_sensor[0, u] == tour.entries[u]
+    assert (closest <= 2 * model.step_m + 1e-9).all()
+    assert res.info["dead"].sum() == 0
+    assert res.info["peak_aoi_s"][0] <= plan.simulated_peak_s

@@ -16,7 +16,7 @@ TSPN = TargetConfig(tour="tspn")        # milliseconds to plan
 
 
 def _same(a: FleetTour, b: FleetTour) -> None:
-    for f in ("tour_pos", "goal_m", "entries", "via_m", "via_from"):
+    for f in ("tour_pos", "goal_m", "entries", "via_m", "via_from", "entry_via_m"):
         x, y = getattr(a, f), getattr(b, f)
         assert (x is None) == (y is None), f
         if x is not None:
@@ -41,17 +41,28 @@ def test_the_plan_file_gives_back_the_tour_exactly(planned):
     assert doc["kind"] == "fleet_tour" and doc["targets"]["tour"] == "tspn" and len(doc["tour"]["entries"]) == 4
 
 
-def test_via_points_round_trip_with_their_gaps():
+def test_via_paths_and_entry_routes_round_trip_with_their_gaps():
     S, U = 5, 2
     rng = np.random.default_rng(0)
-    via = rng.normal(size=(S, 2)) * 100.0
-    via[[0, 3]] = np.nan
+    via = rng.normal(size=(S, 3, 2)) * 100.0
+    via[[0, 3]] = np.nan                  # no path
+    via[1, 2:] = np.nan                   # a path of two points
+    entry = rng.normal(size=(U, 2, 2)) * 50.0
+    entry[1, 1] = np.nan
     tour = FleetTour(rng.random(S), 1234.5678901234, rng.normal(size=(S, 2)), np.array([1, 4]), "cycle plan",
-                     via, np.array([-1, 0, 1, -1, 3]))
-    back = tour_from_dict(json.loads(json.dumps(tour_to_dict(tour), allow_nan=False)), S, U)
-    _same(back, tour)
+                     via, np.array([-1, 0, 1, -1, 3]), entry)
+    doc = json.loads(json.dumps(tour_to_dict(tour), allow_nan=False))
+    assert doc["via_m"][0] is None and len(doc["via_m"][1]) == 2 and len(doc["entry_via_m"][1]) == 1
+    _same(tour_from_dict(doc, S, U), tour)
     with pytest.raises(ValueError, match="tour.entries has shape"):
-        tour_from_dict(tour_to_dict(tour), S, 3)
+        tour_from_dict(doc, S, 3)
+    with pytest.raises(ValueError, match="tour.entry_via_m must list 2 entries"):
+        tour_from_dict({**doc, "entry_via_m": doc["entry_via_m"][:1]}, S, U)
+    with pytest.raises(ValueError, match="tour.via_m entries must be null or 1..64"):
+        tour_from_dict({**doc, "via_m": [[[0.0, 0.0]] * 65] + doc["via_m"][1:]}, S, U)
+    # a format-1 via point ([x, y]) is a one-point path
+    one = tour_from_dict({**doc, "via_m": [None, [1.0, 2.0], None, None, [3.0, 4.0]]}, S, U)
+    assert one.via_m.shape == (S, 1, 2) and one.via_m[1, 0].tolist() == [1.0, 2.0]
 
 
 def test_the_mission_tour_is_the_one_the_driver_plans(planned):
