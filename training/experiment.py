@@ -4,7 +4,8 @@ unseen layouts, and write `summary.json` and `summary.md` (mean ± std over seed
 
 `lbdsil experiment --seeds 0,1,2 --env-steps 6000000 --parallel 2 --out runs/exp-paper` trains
 every registered algorithm (`--algos mappo-tm,mappo` for some). Runs already complete in `out` are
-kept (rerun to resume after a stop: unfinished runs continue from their checkpoint).
+kept (rerun to resume after a stop: unfinished runs continue from their checkpoint). `--backend ray`
+trains the same runs as Ray tasks, on this machine or on a cluster (training/experiment_ray.py).
 
 Each run is reported twice: its final policy (`checkpoint.pt`, the honest number) and its
 `best.pt` (best periodic evaluation on the training layout, so only its unseen-layout numbers are
@@ -13,12 +14,17 @@ free of selection). Wall time includes the warm start when there is one.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import importlib.util
 import json
+import os
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -42,7 +48,7 @@ class ExperimentConfig:
     scenario: ScenarioRef = field(default_factory=ScenarioRef)
     """The scenario (TOML file and overrides) of training and evaluation."""
     parallel: int = 2
-    """Training processes at once (each gets one torch thread)."""
+    """Training runs at once (each one process with one torch thread; with backend ray, one CPU each)."""
     unseen_layouts: tuple[int, ...] = (101, 102, 103)
     """Sensor layout seeds never used in training."""
     out: str = "runs/experiment"
@@ -56,9 +62,24 @@ class ExperimentConfig:
     baselines: tuple[str, ...] = field(default=("heuristic:cycle", "heuristic:tour", "heuristic:greedy", "heuristic:lead"),
                                        metadata={"csv": True, "metavar": "POLICY,POLICY,..."})
     """Non-learned policies evaluated beside the runs."""
+    backend: str = field(default="local", metadata={"choices": ("local", "ray"), "metavar": "local|ray"})
+    """Where the runs train: local (processes on this machine) or ray (one Ray task per run; pip install "lbdsil[ray]")."""
+    address: str = field(default="", metadata={"metavar": "auto|HOST:PORT"})
+    """Ray cluster of backend ray: auto (the one `ray start --head` started on this machine) or HOST:PORT; empty: a
+    Ray instance started for the experiment with `parallel` CPUs. On several nodes `out` and the scenario file must be
+    on a filesystem every node shares."""
 
     def validate(self) -> "ExperimentConfig":
         self.scenario.validate()
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"backend = {self.backend!r}: use local or ray")
+        if self.address and self.backend != "ray":
+            raise ValueError(f"address = {self.address!r}: a Ray cluster address needs backend ray")
+        host, _, port = self.address.rpartition(":")
+        if self.address not in ("", "auto") and not (host and port.isdigit() and 0 < int(port) < 65536):
+            raise ValueError(f"address = {self.address!r}: use auto or HOST:PORT, e.g. 127.0.0.1:6380")
+        if self.backend == "ray" and importlib.util.find_spec("ray") is None:
+            raise ValueError(f"backend = {self.backend!r}: ray is not installed (pip install \"lbdsil[ray]\")")
         if self.parallel < 1:
             raise ValueError(f"parallel = {self.parallel}: must be >= 1")
         if self.env_steps < 1:
@@ -82,25 +103,38 @@ def _done(run_dir: Path, budget: int) -> bool:
     return bool(lines) and json.loads(lines[-1])["env_steps"] >= budget
 
 
-def train_all(cfg: ExperimentConfig) -> list[Path]:
+def run_name(algo: str, seed: int) -> str:
+    return f"{algo}-s{seed}"
+
+
+def train_config(cfg: ExperimentConfig, algo: str, seed: int) -> TrainConfig:
+    """The training of one run of the grid, the same on every backend: one torch thread, no
+    progress bar, resumed when the run left a checkpoint (decided when the run starts)."""
+    run_dir = Path(cfg.out) / run_name(algo, seed)
+    return TrainConfig(algo=algo, scenario=cfg.scenario, algo_overrides=cfg.algo_overrides, env_steps=cfg.env_steps,
+                       seed=seed, out=str(run_dir), threads=1, progress=False, warm_start=cfg.warm_start,
+                       warm_start_rounds=cfg.warm_start_rounds,
+                       resume=(run_dir / "checkpoint.pt").exists()).validate()
+
+
+def start_run(cfg: ExperimentConfig, algo: str, seed: int) -> tuple[subprocess.Popen, IO[str]]:
+    """Start one run's `lbdsil train --config` process (this Python's), its output appended to
+    out/NAME.log; returns the process and the open log."""
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [(a, s, out / f"{a}-s{s}") for a in cfg.algos for s in cfg.seeds]
-    todo = [j for j in jobs if not _done(j[2], cfg.env_steps)]
-    running: list[tuple[subprocess.Popen, object]] = []
+    name = run_name(algo, seed)
+    # the run's config in a file: no command line assembled by hand
+    spec = out / f"{name}.config.json"
+    spec.write_text(json.dumps(to_plain_dict(train_config(cfg, algo, seed)), indent=2))
+    cmd = [sys.executable, "-m", "lbdsil.cli", "train", "--config", str(spec)]
+    log = open(out / f"{name}.log", "a")
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log
+
+
+def _train_local(cfg: ExperimentConfig, todo: list[tuple[str, int]]) -> None:
+    running: list[tuple[subprocess.Popen, IO[str]]] = []
     while todo or running:
         while todo and len(running) < cfg.parallel:
-            algo, seed, run_dir = todo.pop(0)
-            train = TrainConfig(algo=algo, scenario=cfg.scenario, algo_overrides=cfg.algo_overrides,
-                                env_steps=cfg.env_steps, seed=seed, out=str(run_dir), threads=1, progress=False,
-                                warm_start=cfg.warm_start, warm_start_rounds=cfg.warm_start_rounds,
-                                resume=(run_dir / "checkpoint.pt").exists()).validate()
-            # the run's config in a file: no command line assembled by hand
-            spec = out / f"{run_dir.name}.config.json"
-            spec.write_text(json.dumps(to_plain_dict(train), indent=2))
-            cmd = [sys.executable, "-m", "lbdsil.cli", "train", "--config", str(spec)]
-            log = open(out / f"{run_dir.name}.log", "a")
-            running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log))
+            running.append(start_run(cfg, *todo.pop(0)))
         time.sleep(1.0)
         for proc, log in list(running):
             if proc.poll() is not None:
@@ -108,7 +142,27 @@ def train_all(cfg: ExperimentConfig) -> list[Path]:
                 running.remove((proc, log))
                 if proc.returncode != 0:
                     raise RuntimeError(f"training failed (exit {proc.returncode}); see {log.name}")
-    return [j[2] for j in jobs]
+
+
+def _absolute_paths(cfg: ExperimentConfig) -> ExperimentConfig:
+    """`cfg` with absolute `out` and scenario file: a Ray worker may start anywhere, on any node.
+    (os.path.abspath keeps symlinks: a shared mount is named the same on every node, its target may not be.)"""
+    scenario = dataclasses.replace(cfg.scenario, path=os.path.abspath(cfg.scenario.path) if cfg.scenario.path else "")
+    return dataclasses.replace(cfg, out=os.path.abspath(cfg.out), scenario=scenario)
+
+
+def train_all(cfg: ExperimentConfig) -> list[Path]:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    todo = [(a, s) for a in cfg.algos for s in cfg.seeds if not _done(out / run_name(a, s), cfg.env_steps)]
+    if cfg.backend == "ray":
+        from .experiment_ray import train_on_ray
+        shared = _absolute_paths(cfg)
+        train_on_ray([(run_name(a, s), functools.partial(start_run, shared, a, s)) for a, s in todo],
+                     address=cfg.address, parallel=cfg.parallel)
+    else:
+        _train_local(cfg, todo)
+    return [out / run_name(a, s) for a in cfg.algos for s in cfg.seeds]
 
 
 def run_timing(run_dir: Path, target_peak_s: float) -> dict:
@@ -155,7 +209,8 @@ def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
     bound = {"peak": bounds[0]["lower_bound_s"], "peak_unseen": float(np.mean([b["lower_bound_s"] for b in bounds[1:]])),
              "per_layout": bounds}
     target = baselines.get("heuristic:greedy", {}).get("peak", float("-inf"))
-    runs, per_algo = {}, {}
+    runs: dict[str, dict] = {}
+    per_algo: dict[str, list[dict]] = {}
     for run_dir in run_dirs:
         algo = json.loads((run_dir / "config.json").read_text())["train"]["algo"]
         entry = {"algo": algo, **run_timing(run_dir, target),
