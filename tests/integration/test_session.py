@@ -256,7 +256,9 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     from training.fleet_train import FleetTrainConfig, FleetTrainer
     FleetTrainer(make_scenario(), FleetTrainConfig(embed=16, lstm_hidden=16), seed=5).save(tmp_path / "f.pt")
     art = tmp_path / "fleet.lbdpolicy"
-    export_fleet(tmp_path / "f.pt", art)
+    # the cycle plan's tour: entry routes flown before the first decision and via paths through the
+    # plan's bends, in the runtimes' replicas as in the env
+    export_fleet(tmp_path / "f.pt", art, tour="cycle")
     overrides = ["uav.count=3", "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]", "sensors.count=40",
                  "sensors.layout_seed=17"]
     sc = make_scenario(*overrides)
