@@ -273,11 +273,11 @@ def TourTargets():
     """`heuristic:tour-targets`: the fleet policy's imitation teacher (`planning.fleet.TourTeacher`)
     flown through the same target-level driver as the learned fleet policy, on the tour the
     shipped artifact flies (`targets.tour = best`; it trains on the TSPN tour)."""
-    from planning.targets import TargetConfig
+    from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
 
     from .fleet import teacher_policy
-    p = teacher_policy(TargetConfig(tour="best"))
-    p.name = "heuristic:tour-targets"
+    p = teacher_policy(TEACHER_TARGETS)
+    p.name = TEACHER_POLICY
     return p
 
 

@@ -62,7 +62,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                      f"command RTT p50 {r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
     if args.what == "flood":
         from benchmarks.flood import bench_flood
-        report = bench_flood(_scenario_ref(args), clock=args.clock, rate_hz=args.rate, flood_s=args.flood_seconds,
+        report = bench_flood(_scenario_ref(args), clock=args.clock or "x4", rate_hz=args.rate, flood_s=args.flood_seconds,
                              pool=args.pool)
         if not args.json:
             r = report
@@ -87,6 +87,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         report = bench_runtime(args.policy, decisions=args.decisions)
         return _emit(args, report, lambda r: f"{r['backend']:>12}: per decision p50 {r['p50_us']} us, p99 "
                      f"{r['p99_us']} us, max {r['max_us']} us ({report['decisions']} decisions, 1 thread)")
+    if args.what == "session":
+        from benchmarks.session import bench_session
+        report = bench_session(_scenario_ref(args), args.uavs, policy=args.session_policy, clock=args.clock or "x5",
+                               slots=args.slots, teammates=args.teammates, out=args.out or "")
+        return _emit(args, report, lambda r: f"{r['uavs']:>4} UAVs ({r['policy']}): {r['real_time_factor']:.2f}x real "
+                     f"time, runtime RSS {r['runtime_rss_mb']} MB, {r['frames_per_runtime_per_slot']} frames per "
+                     f"runtime and slot, decision p99 {r['decision_p99_us']} us, {r['runtimes_lost']} runtimes lost")
     if args.what == "env":
         from benchmarks.env import bench_env
         from lbdsil.perf import tune_allocator
@@ -328,7 +335,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz"], help="what to benchmark")
+    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz", "session"],
+                   help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_positive_ints, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
     p.add_argument("--min-time", type=float, default=1.0, help="env: seconds to measure each case (default: %(default)s)")
@@ -336,12 +344,19 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    default=list(registry.names()),
                    help="train: comma-separated algorithms (fleet: the fleet policy's trainer)")
     p.add_argument("--iterations", type=int, default=2, help="train: timed iterations per algorithm")
-    p.add_argument("--uavs", type=_positive_ints, default=[4, 16, 64], help="world: fleet sizes")
+    p.add_argument("--uavs", type=_positive_ints, default=[4, 16, 64], help="world, session: fleet sizes")
+    p.add_argument("--session-policy", default="auto",
+                   help="session: what every runtime flies (auto: the fleet policy where its ranges allow, else "
+                        "heuristic:tour-targets)")
+    p.add_argument("--slots", type=int, default=300, help="session: slots per session (default: %(default)s)")
+    p.add_argument("--teammates", choices=["fleet", "telemetry"], default="fleet",
+                   help="session: the runtimes' source of teammate state (default: %(default)s)")
+    p.add_argument("--out", default="", help="session: output directory (default: a new temporary one)")
     p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")
     p.add_argument("--policy", default=DEFAULT_POLICY, help="runtime: policy artifact (default: %(default)s)")
     p.add_argument("--decisions", type=int, default=5000, help="runtime: timed decisions")
     p.add_argument("--layout-seeds", type=int_list, default=[0, 101, 102, 103], help="plan: sensor layouts")
-    p.add_argument("--clock", default="x4", help="flood: the world's clock (default: %(default)s)")
+    p.add_argument("--clock", default=None, help="flood, session: the world's clock (default: x4 flood, x5 session)")
     p.add_argument("--rate", type=float, default=20_000.0, help="flood: bad samples per second (default: %(default)s)")
     p.add_argument("--flood-seconds", type=float, default=10.0, help="flood: wall seconds of flooding (default: %(default)s)")
     p.add_argument("--pool", choices=["bad", "fuzz"], default="bad",

@@ -26,6 +26,12 @@ from .tspn import cycle_length_m, tspn_cycle
 
 _RANK = SENSOR_FEATURES.index("tour_rank")
 
+TEACHER_POLICY = "heuristic:tour-targets"
+"""The tour teacher (`TourTeacher`) as a policy of its own: the fleet policy's non-learned twin,
+the same driver, tour and rules for any fleet size (evaluation and runtime)."""
+TEACHER_TARGETS = TargetConfig(tour="best")
+"""Its target settings: the shipped artifact's kind of tour."""
+
 
 @dataclass(frozen=True)
 class WorldRanges:

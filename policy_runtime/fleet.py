@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planning.fleet import FleetDriver, FleetTour, mission_tour
+from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
 
@@ -38,23 +38,33 @@ the mission, whatever the slot (a ground start: the first decision comes after t
 the replica joins the entries as at slot 0, not the tour at each UAV's nearest sensor."""
 
 
-class FleetRuntime(PolicyRuntime):
-    """`PolicyRuntime` whose decision is the fleet policy's move for this UAV."""
+class _TeacherActor:
+    name = "tour-teacher"
 
-    def __init__(self, artifact: FleetArtifact, scenario: Scenario, uav_index: int,
+
+class FleetRuntime(PolicyRuntime):
+    """`PolicyRuntime` whose decision is the fleet policy's move for this UAV (the artifact's actor,
+    or with `artifact=None` the tour teacher, `heuristic:tour-targets`)."""
+
+    def __init__(self, artifact: FleetArtifact | None, scenario: Scenario, uav_index: int,
                  cfg: RuntimeConfig = RuntimeConfig(), tour: FleetTour | None = None):
         """`tour`: the mission's tour planned off the vehicle (`planning.plan_file.load_plan` checks
         that it is this mission's); None: planned here at `warm_up`."""
-        artifact.check(scenario)
+        if artifact is not None:
+            artifact.check(scenario)
         self.tour = tour
         self.tour_from_plan = tour is not None      # (status: a plan file, or planned here)
         self._init_inputs(scenario, uav_index, cfg)
         self.counters.update(teammate_targets_adopted=0, target_conflicts=0, teammate_resyncs=0)
         self.artifact = artifact
-        backend = "auto" if cfg.backend == "auto" else cfg.backend
-        self.chooser = ArtifactChooser(artifact, backend=backend, deterministic=cfg.deterministic, seed=cfg.seed)
-        self.step = self.chooser.actor
-        self.driver = FleetDriver(self.model, 1, artifact.targets)
+        self.chooser: ArtifactChooser | TourTeacher
+        if artifact is None:
+            self.targets, self.chooser, self.step = TEACHER_TARGETS, TourTeacher(), _TeacherActor()
+        else:
+            self.targets = artifact.targets
+            self.chooser = ArtifactChooser(artifact, backend=cfg.backend, deterministic=cfg.deterministic, seed=cfg.seed)
+            self.step = self.chooser.actor
+        self.driver = FleetDriver(self.model, 1, self.targets)
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
         # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)
         self.driver.confirm_served = cfg.waypoints == "target"
@@ -74,13 +84,13 @@ class FleetRuntime(PolicyRuntime):
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
         if self.tour is None:
-            self.tour = mission_tour(self.model, self.artifact.targets)
+            self.tour = mission_tour(self.model, self.targets)
         return self.tour
 
     def warm_up(self) -> None:
         """Plan the tour (unless given) and run the actor once on the scenario's own layout, then
         forget it."""
-        d = FleetDriver(self.model, 1, self.artifact.targets)
+        d = FleetDriver(self.model, 1, self.targets)
         S = self.model.n_sensor
         d.reset_tours([self.mission_tour()], self.chooser)
         U = self.model.n_uav
@@ -122,7 +132,7 @@ class FleetRuntime(PolicyRuntime):
             if new < L.S and new == L.target[0, self.uav] and v < self.uav:
                 # two UAVs that decided in the same slot from slightly different pictures chose
                 # the same sensor: the lower index keeps it, this one decides again (with it claimed)
-                L.since[0, self.uav] = self.artifact.targets.max_slots
+                L.since[0, self.uav] = self.targets.max_slots
                 self.counters["target_conflicts"] += 1
 
     def _picture(self, t_s: float):
@@ -185,7 +195,7 @@ class FleetRuntime(PolicyRuntime):
         self._stuck[self.uav] = 0                       # our own target is ours, not a replica's
         stuck = self._stuck >= RESYNC_SLOTS
         if stuck.any():
-            L.since[0, stuck] = self.artifact.targets.max_slots
+            L.since[0, stuck] = self.targets.max_slots
             self.counters["teammate_resyncs"] += int(stuck.sum())
             self._stuck[stuck] = 0
         self._last_d = d
@@ -194,5 +204,5 @@ class FleetRuntime(PolicyRuntime):
         L = self.driver.layer
         tgt = int(L.target[0, self.uav]) if self._started else -1
         return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
-                "backend": self.chooser.actor.name, "target": tgt, "charging": bool(L.charging[0, self.uav]),
+                "backend": self.step.name, "target": tgt, "charging": bool(L.charging[0, self.uav]),
                 "fleet_decisions": int(L.decisions), "tour_from_plan": self.tour_from_plan, **self.counters}

@@ -11,9 +11,11 @@ bridge; decisions follow the vehicle's own time_boot_ms). Either way the same lo
   -> link lost (no heartbeat) or a restarted world (time going back): forget, start over.
 
 Telemetry in (decoded by `policy_runtime.telemetry`): own LOCAL_POSITION_NED,
-LBDSIL_ENERGY_STATUS (BATTERY_STATUS if absent), sensor beacons; teammates' LOCAL_POSITION_NED and
-energy. A bad frame is counted, never fatal. The startup and failsafe sequence is the state machine
-of `policy_runtime.mission`; this module owns the transports, the wall clock and the decisions.
+LBDSIL_ENERGY_STATUS (BATTERY_STATUS if absent), sensor beacons; teammates' LOCAL_POSITION_NED,
+energy, heartbeat and guided target, from their `mav/fleet` keys (`--teammates fleet`, a few
+frames per teammate and slot) or their whole streams (`--teammates telemetry`). A bad frame is
+counted, never fatal. The startup and failsafe sequence is the state machine of
+`policy_runtime.mission`; this module owns the transports, the wall clock and the decisions.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import resource
 import socket
 import sys
 import threading
@@ -31,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
 from planning.plan_file import load_plan
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
@@ -48,7 +52,7 @@ from .planner import PlannerRuntime
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 from .telemetry import TelemetryDecoder, VehicleState
 
-_OUT_RE = re.compile(r"/uav/(\d+)/mav/out$")
+_OUT_RE = re.compile(r"/uav/(\d+)/mav/(out|fleet)$")
 MAX_CLOCK_SAMPLE_BYTES = 4096
 HEARTBEAT_PERIOD_MS = 1000
 
@@ -56,7 +60,8 @@ HEARTBEAT_PERIOD_MS = 1000
 @dataclass(frozen=True)
 class RuntimeProcessConfig:
     policy: str
-    """Path of the .lbdpolicy artifact, or a planner the runtime computes itself (heuristic:cycle)."""
+    """Path of the .lbdpolicy artifact, or a non-learned policy the runtime computes itself
+    (heuristic:cycle, heuristic:tour-targets)."""
     sysid: int
     """MAVLink system id of the vehicle (UAV index + 1)."""
     link: LinkConfig = field(default_factory=LinkConfig)
@@ -80,6 +85,10 @@ class RuntimeProcessConfig:
     """Resend an unanswered startup command after this long (wall time)."""
     resume_fraction: float = field(default=0.4, metadata={"flag": "--resume-battery"})
     """After a failsafe, ask for GUIDED again once the battery is above this fraction."""
+    teammates: str = field(default="fleet", metadata={"choices": ("fleet", "telemetry"), "metavar": "{fleet,telemetry}"})
+    """Where teammates' state comes from: "fleet" (their `mav/fleet` keys: the few frames the
+    policy reads of each, so a runtime's input grows by ~4 frames per teammate and slot) or
+    "telemetry" (every teammate's full stream, as a ground station sees it)."""
     teammate_wait_s: float = 0.25
     """Wall time to wait for the teammates' reports of a slot before deciding without them (in
     an accelerated session at most 30 % of the slot's wall duration)."""
@@ -107,7 +116,9 @@ class RuntimeProcessConfig:
 
     def plans_at_start(self) -> bool:
         """Whether the runtime computes a plan before it flies (heuristic:cycle; a fleet policy without `plan`)."""
-        return self.policy.startswith("heuristic:") or (not self.plan and is_fleet_artifact(self.policy))
+        if self.plan:
+            return False
+        return self.policy.startswith("heuristic:") or is_fleet_artifact(self.policy)
 
     def jit_mode(self) -> str:
         """The mode `jit` selects: "auto" compiles only when the runtime plans at start (and numba is there)."""
@@ -144,10 +155,13 @@ class RuntimeProcessConfig:
             from .artifact_signing import load_public_key
             load_public_key(self.trusted_key)
         if self.plan:
-            if not is_fleet_artifact(self.policy):
-                raise ValueError(f"plan = {self.plan!r}: only a fleet policy flies a plan file, not {self.policy}")
+            if not (self.policy == TEACHER_POLICY or is_fleet_artifact(self.policy)):
+                raise ValueError(f"plan = {self.plan!r}: only a fleet policy or {TEACHER_POLICY} flies a plan file, "
+                                 f"not {self.policy}")
             if not Path(self.plan).is_file():
                 raise ValueError(f"plan = {self.plan!r}: file not found")
+        if self.teammates not in ("fleet", "telemetry"):
+            raise ValueError(f"teammates = {self.teammates!r}: choose fleet or telemetry")
         if self.jit not in ("auto", *jit.MODES):
             raise ValueError(f"jit = {self.jit!r}: choose auto, {' or '.join(jit.MODES)}")
         if self.jit == "numba" and not jit.numba_installed():
@@ -156,11 +170,16 @@ class RuntimeProcessConfig:
 
 
 class ZenohTransport:
-    def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysid: int):
+    def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysid: int, teammates: str = "fleet"):
         self.cfg, self.sysid = cfg, sysid
         self.link = FrameLink(session, cfg)
         self.inbox = Inbox()
-        self.link.subscribe(cfg.key("uav", "*", "mav", "out"), self.inbox)
+        if teammates == "fleet":     # own vehicle's stream, teammates' fleet state
+            self.link.subscribe(cfg.vehicle_out(sysid), self.inbox)
+            self.link.subscribe(cfg.key("uav", "*", "mav", "fleet"), self.inbox)
+        else:
+            self.link.subscribe(cfg.key("uav", "*", "mav", "out"), self.inbox)
+        self.own_fleet = cfg.vehicle_fleet(sysid)
         self.link.subscribe(cfg.key("clock"), self.inbox)
         self.clock_key = cfg.key("clock")
 
@@ -173,6 +192,8 @@ class ZenohTransport:
                     events.append(("tick", json.loads(data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
                 except ValueError:
                     events.append(("tick", None))
+            elif key == self.own_fleet:
+                continue     # copies of frames that came on the vehicle's own stream
             elif _OUT_RE.search(key):
                 events.append(("frames", data))
         return events
@@ -240,7 +261,11 @@ class Pilot:
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} needs --scenario (the plan is computed from it)")
             self.artifact, self.sc = None, sc
-            self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime)
+            if cfg.policy == TEACHER_POLICY:       # the fleet driver with the tour teacher, any fleet size
+                tour = load_plan(cfg.plan, sc, TEACHER_TARGETS) if cfg.plan else None
+                self.rt = FleetRuntime(None, sc, cfg.sysid - 1, cfg.runtime, tour=tour)
+            else:
+                self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime)
         elif is_fleet_artifact(cfg.policy):           # the fleet policy flies any scenario in its ranges
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} is a fleet policy: give the mission with --scenario")
@@ -471,7 +496,8 @@ class Pilot:
                 "decision_latency_us": {"p50": round(float(np.percentile(lat, 50)), 1),
                                         "p99": round(float(np.percentile(lat, 99)), 1), "samples": len(self.latency_us)},
                 **self.counters, "inbox": self.tx.inbox_counters() if self.tx is not None else {},
-                "runtime": self.rt.status(), "jit": jit.current_mode(), "numba_loaded": jit.numba_loaded()}
+                "runtime": self.rt.status(), "jit": jit.current_mode(), "numba_loaded": jit.numba_loaded(),
+                "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
 
     def close(self) -> None:
         if self.log:
@@ -495,7 +521,7 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
         finally:
             udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
-        transport = ZenohTransport(session, cfg.link, cfg.sysid)
+        transport = ZenohTransport(session, cfg.link, cfg.sysid, cfg.teammates)
         try:
             return _loop(cfg, Pilot(cfg, transport, clock="world"), transport, stop, started)
         finally:

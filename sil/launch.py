@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
 from policy_runtime.artifact import load_artifact
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
@@ -42,6 +43,9 @@ from .recordings import write_json_atomic
 from .world import WorldConfig
 from .world_process import WorldProcessConfig
 
+SESSION_PLANNERS = (*PLANNERS, TEACHER_POLICY)
+"""The non-learned policies a session flies: the cycle planner and the fleet policy's tour teacher."""
+
 
 @dataclass(frozen=True)
 class LaunchConfig:
@@ -49,7 +53,8 @@ class LaunchConfig:
     """The scenario: TOML file and overrides (with overrides a paper policy flies it with
     allow_scenario_change)."""
     policy: str = "policies/fleet_mappo_tm.lbdpolicy"
-    """The .lbdpolicy every runtime flies, or heuristic:cycle (each runtime computes the plan)."""
+    """The .lbdpolicy every runtime flies, or heuristic:cycle / heuristic:tour-targets (the fleet
+    policy's tour teacher: any fleet size; its tour is planned once, as a fleet policy's)."""
     clock: str = "x20"
     """lockstep, realtime or x<k>."""
     duration_s: float = 0.0
@@ -91,6 +96,9 @@ class LaunchConfig:
     """Fleet policies: "slot" (the move rule's waypoint each slot, what lockstep parity needs),
     "target" (the target as one guided waypoint: a lost frame costs nothing, the autopilot keeps
     flying there) or "auto" (slot in lockstep, target on a free-running clock)."""
+    teammates: str = field(default="fleet", metadata={"choices": ("fleet", "telemetry"), "metavar": "{fleet,telemetry}"})
+    """Where each runtime takes its teammates' state from: their `mav/fleet` keys (a few frames
+    each) or their whole telemetry streams (RuntimeProcessConfig.teammates)."""
     mavlink_key: str = ""
     """MAVLink2 signing key file for the session (32 raw bytes or 64 hex digits, mode 0600); '' =
     a new random key per session, written to <out>/session.key (mode 0600). The world and every
@@ -110,8 +118,9 @@ class LaunchConfig:
         if self.gcs:
             parse_udp(self.gcs, "gcs")
         if self.policy.startswith("heuristic:"):
-            if self.policy not in PLANNERS:
-                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
+            if self.policy not in SESSION_PLANNERS:
+                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} "
+                                 "or a .lbdpolicy file")
         elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
         self.scenario.validate()
@@ -183,12 +192,13 @@ def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path, key:
     rc = RuntimeProcessConfig(
         policy=cfg.policy, sysid=sysid, link=_link(cfg, endpoint, f"uav{sysid}"),
         runtime=RuntimeConfig(estimator=estimator, waypoints=_waypoints(cfg)),
-        log=str(out / f"runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key)
+        log=str(out / f"runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key,
+        teammates=cfg.teammates)
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
     if cfg.policy in PLANNERS:          # the runtime takes the mission's scenario
         rc = replace(rc, scenario=cfg.scenario)
-    elif is_fleet_artifact(cfg.policy):   # ... and the tour the launcher planned once (`plan`)
+    elif cfg.policy == TEACHER_POLICY or is_fleet_artifact(cfg.policy):   # ... and the tour planned once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
@@ -376,14 +386,18 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
 def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     """A fleet policy's tour, planned once here (numba; seconds) rather than in every runtime at its
     start: each runtime then flies it from `plan.json` without numba (planning.plan_file)."""
-    if cfg.policy.startswith("heuristic:") or not is_fleet_artifact(cfg.policy):
-        return ""
     from planning.fleet import mission_tour
     from planning.plan_file import write_plan
     from world_model import WorldModel
-    art = load_fleet_artifact(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
+    if cfg.policy == TEACHER_POLICY:
+        targets, name = TEACHER_TARGETS, TEACHER_POLICY
+    elif cfg.policy.startswith("heuristic:") or not is_fleet_artifact(cfg.policy):
+        return ""
+    else:
+        art = load_fleet_artifact(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
+        targets, name = art.targets, art.name
     path = str((out / "plan.json").resolve())
-    write_plan(path, sc, art.targets, mission_tour(WorldModel.from_scenario(sc), art.targets), policy=art.name)
+    write_plan(path, sc, targets, mission_tour(WorldModel.from_scenario(sc), targets), policy=name)
     return path
 
 
@@ -415,7 +429,8 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
         **{k: world.get(k) for k in EPISODE_KEYS},     # None when the world wrote no summary
         **{k: world.get(k) for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts",
                                      "command_latency_us", "events")},
-        "messages": {"sent": world.get("frames_out"), "received": world.get("frames_in"), "dropped": world.get("dropped"),
+        "messages": {"sent": world.get("frames_out"), "fleet_state_sent": world.get("fleet_frames_out"),
+                     "received": world.get("frames_in"), "dropped": world.get("dropped"),
                      "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},
         "security": world.get("security"),
         "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),

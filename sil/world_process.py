@@ -20,6 +20,7 @@ import copy
 import hashlib
 import heapq
 import json
+import math
 import os
 import re
 import socket
@@ -34,7 +35,7 @@ import zenoh
 
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
-from wire.frames import Intake, new_parser, parse_sample
+from wire.frames import Intake, fleet_state_ids, frame_msgid, new_parser, parse_sample
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import IFLAG_SIGNED, MAVLINK2_MARKER, Signer, Verifier, check_exposure, load_key, warn_exposure
 from world_model import advance_slot
@@ -373,8 +374,8 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     except RecordingError:
         tlog.close()
         raise
-    stats: dict = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "dropped": 0, "bad_samples": 0,
-                   "lockstep_timeouts": 0, "handler_errors": 0}
+    stats: dict = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "fleet_frames_out": 0, "dropped": 0,
+                   "bad_samples": 0, "lockstep_timeouts": 0, "handler_errors": 0}
     mav_in, from_gcs = Ledger(), Ledger()
     budget_stops = 0          # passes that ended on their budget with samples still queued
     budget_s = _pass_budget_s(speed, world.dt_s)
@@ -385,7 +386,9 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     try:
         with zenoh.open(cfg.link.zenoh_config()) as session:
             link = FrameLink(session, cfg.link)
-            out = Outbox(link, cfg, tlog, gcs, stats)
+            m = world.mav.m
+            out = Outbox(link, cfg, tlog, gcs, stats, fleet_state_ids(m), m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS,
+                         world.scenario.time.slot_s)
             inbox = Inbox(maxlen=MAV_IN_MAXLEN, max_bytes=MAV_IN_MAX_BYTES, max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
@@ -602,13 +605,21 @@ def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Ev
 class Outbox:
     """Outgoing vehicle traffic: every frame to the .tlog and the GCS as it is; on the link, the
     frames a vehicle produced in one step travel as one sample (fewer, larger samples), after the
-    configured loss (per frame) and delay (per sample)."""
+    configured loss (per frame) and delay (per sample). Once per slot, with the slot's boundary
+    report (LBDSIL_ENERGY_STATUS), the newest frame of each type a teammate's runtime reads
+    (`wire.frames.FLEET_STATE_MESSAGES`) goes, as sent and in its own sample, to the vehicle's
+    `mav/fleet` key: a runtime's input then grows by four frames per teammate and slot, not by a
+    teammate's whole stream, and its picture at the decision is the one the full stream gives."""
 
     def __init__(self, link: FrameLink, cfg: WorldProcessConfig, tlog: TlogWriter, gcs: GcsBridge | None,
-                 stats: dict):
+                 stats: dict, fleet_ids: frozenset[int] = frozenset(), boundary_id: int = -1, slot_s: float = 1.0):
         self.link, self.cfg, self.tlog, self.gcs, self.stats = link, cfg, tlog, gcs, stats
+        self.fleet_ids, self.boundary_id, self.slot_s = fleet_ids, boundary_id, slot_s
         self.rng = np.random.default_rng(cfg.world.seed + 1)
         self.pending: dict[int, list[bytes]] = {}
+        self.fleet_latest: dict[int, dict[int, bytes]] = {}   # vehicle -> msgid -> newest frame, in arrival order
+        self.fleet_due: set[int] = set()
+        self.fleet_sent_s: dict[int, float] = {}
         self.delayed: list[tuple[float, int, str, bytes, int]] = []
         self.seq = 0
         # signed frames must arrive in order (a receiver drops an older timestamp as a replay), so
@@ -624,14 +635,29 @@ class Outbox:
             self.stats["dropped"] += 1
             return
         self.pending.setdefault(u, []).append(frame)
+        msgid = frame_msgid(frame)
+        if msgid in self.fleet_ids:
+            latest = self.fleet_latest.setdefault(u, {})
+            latest.pop(msgid, None)
+            latest[msgid] = frame
+            # with the slot's boundary report, or at least once per slot (a vehicle that sends none)
+            if msgid == self.boundary_id or sim_s - self.fleet_sent_s.get(u, -math.inf) >= self.slot_s:
+                self.fleet_due.add(u)
+                self.fleet_sent_s[u] = sim_s
 
     def commit(self) -> None:
-        """Turn what each vehicle queued into one sample, sent now or after the configured delay."""
-        for u, frames in self.pending.items():
+        """Turn what each vehicle queued into one sample (and a fleet-state sample when one is due),
+        sent now or after the configured delay."""
+        link = self.cfg.link
+        samples = [(link.vehicle_out(u + 1), frames) for u, frames in self.pending.items()]
+        for u in sorted(self.fleet_due):
+            samples.append((link.vehicle_fleet(u + 1), list(self.fleet_latest.pop(u, {}).values())))
+        delay = self.cfg.latency_s or self.cfg.jitter_s
+        for key, frames in samples:
             if not frames:
                 continue
-            key, payload = self.cfg.link.vehicle_out(u + 1), b"".join(frames)
-            if self.cfg.latency_s or self.cfg.jitter_s:
+            payload = b"".join(frames)
+            if delay:
                 release = time.monotonic() + self.cfg.latency_s + self.rng.uniform(0.0, self.cfg.jitter_s)
                 if self.fifo:
                     release = self.last_release[key] = max(release, self.last_release.get(key, 0.0))
@@ -640,6 +666,7 @@ class Outbox:
             else:
                 self._publish(key, payload, len(frames))
         self.pending.clear()
+        self.fleet_due.clear()
 
     def flush(self, everything: bool = False) -> None:
         """Publish delayed samples that are due (all of them if `everything`)."""
@@ -652,5 +679,5 @@ class Outbox:
 
     def _publish(self, key: str, payload: bytes, n_frames: int) -> None:
         self.link.publish(key, payload)
-        self.stats["frames_out"] += n_frames
+        self.stats["fleet_frames_out" if key.endswith("/fleet") else "frames_out"] += n_frames
         self.stats["samples_out"] += 1

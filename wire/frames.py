@@ -6,6 +6,26 @@ from dataclasses import dataclass, field
 
 from .signing import Verifier
 
+FLEET_STATE_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "LBDSIL_ENERGY_STATUS", "POSITION_TARGET_LOCAL_NED")
+"""What a teammate's runtime reads of a vehicle's telemetry (alive, position, battery and the slot
+marker, its guided target): the world also publishes copies of these frames on the vehicle's
+`mav/fleet` key, so a runtime parses its own vehicle's stream and a few frames per teammate
+instead of every teammate's full stream."""
+
+
+def fleet_state_ids(m) -> frozenset[int]:
+    """The message ids of `FLEET_STATE_MESSAGES` in the dialect module `m`."""
+    return frozenset(int(getattr(m, f"MAVLINK_MSG_ID_{name}")) for name in FLEET_STATE_MESSAGES)
+
+
+def frame_msgid(frame: bytes) -> int:
+    """The message id in a whole MAVLink frame's header (-1 if it is neither v2 nor v1)."""
+    if len(frame) >= 10 and frame[0] == 0xFD:
+        return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    if len(frame) >= 6 and frame[0] == 0xFE:
+        return frame[5]
+    return -1
+
 
 def new_parser(m):
     """A robust pymavlink parser of the dialect module `m` (no I/O attached). It is never given

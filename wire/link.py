@@ -2,6 +2,8 @@
 
 Key expressions (docs/protocol.md):
     <prefix>/<session>/uav/<sysid>/mav/out   raw MAVLink2 frames the vehicle sends
+    <prefix>/<session>/uav/<sysid>/mav/fleet the vehicle's fleet state: the copies of its frames a
+                                             teammate needs (`wire.frames.FLEET_STATE_MESSAGES`)
     <prefix>/<session>/uav/<sysid>/mav/in    raw MAVLink2 frames sent to the vehicle
     <prefix>/<session>/clock                 session clock (JSON: slot, sim time, mode)
     <prefix>/<session>/metrics               session metrics (JSON)
@@ -130,6 +132,9 @@ class LinkConfig:
 
     def vehicle_in(self, sysid: int | str) -> str:
         return self.key("uav", sysid, "mav", "in")
+
+    def vehicle_fleet(self, sysid: int | str) -> str:
+        return self.key("uav", sysid, "mav", "fleet")
 
 
 MAX_SAMPLE_BYTES = 256 * 1024

@@ -275,3 +275,31 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     assert (tmp_path / "run" / "plan.json").is_file()
     status = summary["runtimes"]["3"]
     assert status["runtime"]["tour_from_plan"] and status["jit"] == "python" and not status["numba_loaded"]
+
+
+def test_a_fleet_beyond_the_learned_policys_range_flies_its_tour_teacher_and_equals_evaluate(tmp_path):
+    """10 UAVs (the learned fleet policy supports 2-8) fly `heuristic:tour-targets`, the same driver
+    with the non-learned chooser, each runtime on its own stream and its teammates' `mav/fleet`
+    state: the lockstep session reproduces `lbdsil evaluate` exactly, and a runtime parses its own
+    vehicle's frames plus four per teammate and slot, far fewer than the teammates' streams."""
+    from evaluation.heuristics import make_heuristic
+    n = 10
+    ring = [[round(4.0 * math.cos(2 * math.pi * k / n), 3), round(4.0 * math.sin(2 * math.pi * k / n), 3)]
+            for k in range(n)]
+    overrides = [f"uav.count={n}", "uav.start_positions_m=" + json.dumps(ring).replace(" ", ""), "sensors.count=30",
+                 "time.episode_slots=120", "laser.count=25"]
+    sc = make_scenario(*overrides)
+    report = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)
+    sets = [a for o in overrides for a in ("--set", o)]
+    summary = lockstep_launch(tmp_path, [*sets, "--policy", "heuristic:tour-targets"])
+    assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
+    assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
+    assert summary["dead_uavs"] == report["dead_uavs"] and summary["collisions"] == report["collisions"]
+    assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 120
+    per_vehicle = summary["messages"]["sent"] / n / 120          # frames per vehicle and slot
+    for sysid, status in summary["runtimes"].items():
+        per_slot = status["frames_in"] / 120
+        # its own stream and about four fleet-state frames per teammate; telemetry would be ~n streams
+        assert per_vehicle < per_slot <= per_vehicle + 4.5 * (n - 1), (sysid, per_slot, per_vehicle)
+        assert status["bad_frames"] == 0 and status["runtime"]["tour_from_plan"]
+    assert (tmp_path / "run" / "plan.json").is_file()

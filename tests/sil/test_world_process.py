@@ -306,3 +306,56 @@ def test_a_flood_of_bad_input_neither_stalls_the_clock_nor_reaches_the_tlog(tmp_
     assert len(lines) == rejected["lines"] > 0 and rejected["lines"] + rejected["not_logged"] >= sum(box["rejected"].values())
     assert all(len(line.split(" ")) >= 5 for line in lines[:100])
     assert json.loads((tmp_path / "summary.json").read_text())["inbox"]["mav_in"] == box
+
+
+def test_the_fleet_state_key_carries_the_newest_frames_a_teammate_reads_once_per_slot(tmp_path):
+    """Each vehicle's `mav/fleet` sample comes with its slot's boundary report and holds, as sent,
+    the newest frame of each type a teammate's runtime reads: the last frames of those types in
+    its `mav/out` stream up to that report's sample, nothing else, at most one per type."""
+    from wire.frames import FLEET_STATE_MESSAGES, fleet_state_ids, frame_msgid
+    port = free_tcp_port()
+    T = 16
+    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), (f"time.episode_slots={T}",)), clock="x4",
+                              airborne=True, link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="fs"),
+                              world=WorldConfig(substeps=4))
+    m = dialect.load()
+    ids = fleet_state_ids(m)
+    assert len(ids) == len(FLEET_STATE_MESSAGES) == 4
+    energy = m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS
+    ccfg, session = client(port, "fs")
+    out = {u: Inbox() for u in range(4)}
+    fleet = {u: Inbox() for u in range(4)}
+    with session:
+        link = FrameLink(session, ccfg)
+        for u in range(4):
+            link.subscribe(ccfg.vehicle_out(u + 1), out[u])
+            link.subscribe(ccfg.vehicle_fleet(u + 1), fleet[u])
+        with WorldThread(wcfg) as wt:
+            deadline = time.monotonic() + 60
+            while not wt.result and time.monotonic() < deadline:
+                time.sleep(0.05)
+        link.close()
+    total = 0
+    for u in range(4):
+        sent = [[bytes(x.get_msgbuf()) for x in (m.MAVLink(None).parse_buffer(d) or [])] for _, d in out[u].drain()]
+        copies = [[bytes(x.get_msgbuf()) for x in (m.MAVLink(None).parse_buffer(d) or [])] for _, d in fleet[u].drain()]
+        flat = [f for sample in sent for f in sample]
+        where = {f: i for i, f in enumerate(flat)}
+        checked = 0
+        for sample in copies:
+            types = [frame_msgid(f) for f in sample]
+            assert set(types) <= ids and len(types) == len(set(types)), f"vehicle {u + 1}"
+            if not all(f in where for f in sample):
+                continue              # its out sample came before the subscription was routed
+            # the boundary report is in it; each copy is the newest of its type up to that sample's end
+            assert energy in types
+            end = max(where[f] for f in sample)
+            for f in sample:
+                later = [g for g in flat[where[f] + 1:end + 1] if frame_msgid(g) == frame_msgid(f)]
+                assert not later, f"vehicle {u + 1}: a newer frame of that type was left out"
+            checked += 1
+        assert checked >= T // 2, f"vehicle {u + 1}: {checked} fleet samples checked"
+        assert sum(len(c) for c in copies) <= 4 * (T + 2)
+        total += sum(len(c) for c in copies)
+    assert 0 < total <= wt.result["fleet_frames_out"]
+    assert frame_msgid(b"\x00" * 12) == -1

@@ -1,0 +1,79 @@
+"""Whole SIL sessions by fleet size: the world and one runtime process per UAV on this machine.
+
+`lbdsil bench session --uavs 4,16,64 --json` flies one accelerated session (`lbdsil launch`, clock
+x5 by default) per fleet size on the paper's scenario with the fleet replaced by n UAVs on a grid
+near the LBD site, the laser's beam count scaled with the fleet (the paper's 10 beams for 4 UAVs,
+2.5 per UAV) so that the physics can keep every UAV charged. It reports what grows with the
+fleet: the real-time factor the world kept, each runtime's peak RSS, the frames each runtime parsed
+per slot (its own stream plus its teammates' `mav/fleet` state: O(fleet) small frames, not
+O(fleet) whole streams; `--teammates telemetry` shows the other way), the decision latency and
+whether every runtime lasted the session.
+
+Policy "auto": the shipped fleet policy where its manifest's ranges cover the fleet, else its tour
+teacher (`heuristic:tour-targets`, the same driver and rules for any fleet size); each row says
+which one flew.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+
+from planning.fleet import TEACHER_POLICY
+from policy_runtime.fleet_artifact import load_fleet_artifact
+from sil.launch import LaunchConfig, run_launch
+from world_model.scenario import ScenarioRef
+
+from .world import _start_positions
+
+FLEET_POLICY = "policies/fleet_mappo_tm.lbdpolicy"
+BEAMS_PER_UAV = 2.5
+
+
+def fleet_scenario(scenario: ScenarioRef, n: int, slots: int) -> ScenarioRef:
+    return ScenarioRef(scenario.path, scenario.overrides + (
+        f"uav.count={n}", _start_positions(n), f"laser.count={max(10, math.ceil(BEAMS_PER_UAV * n))}",
+        f"time.episode_slots={slots}"))
+
+
+def pick_policy(policy: str, scenario: ScenarioRef) -> str:
+    """'auto': the fleet policy if its ranges cover the scenario, else its tour teacher."""
+    if policy != "auto":
+        return policy
+    try:
+        load_fleet_artifact(FLEET_POLICY, scenario.load())
+        return FLEET_POLICY
+    except ValueError:          # outside the artifact's ranges
+        return TEACHER_POLICY
+
+
+def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", clock: str = "x5",
+                  slots: int = 300, teammates: str = "fleet", out: str = "") -> dict:
+    results = []
+    root = Path(out) if out else Path(tempfile.mkdtemp(prefix="lbdsil-bench-session-"))
+    for n in uavs:
+        sc_ref = fleet_scenario(scenario, n, slots)
+        flown = pick_policy(policy, sc_ref)
+        cfg = LaunchConfig(scenario=sc_ref, policy=flown, clock=clock, airborne=True, failsafe=0.0,
+                           status_every_s=0.0, out=str(root / f"uavs{n}"), teammates=teammates,
+                           start_timeout_s=max(90.0, 6.0 * n), duration_s=0.0)
+        summary = run_launch(cfg)
+        rts = [r for r in summary["runtimes"].values() if r]
+        slots_flown = max(int(summary.get("slots") or 0), 1)
+        # lost: a runtime that failed, or whose last decision came before the session's end (a runtime
+        # leaving as the episode ends is not lost)
+        exits = summary.get("exit_codes") or {}
+        lost = {k.split("-")[1] for k, code in exits.items() if k.startswith("runtime-") and code not in (0, None)}
+        lost |= {k for k, r in summary["runtimes"].items() if not r or int(r.get("slot", -1)) < slots_flown - 2}
+        results.append({
+            "uavs": n, "policy": flown, "clock": clock, "teammates": teammates, "slots": summary.get("slots"),
+            "real_time_factor": summary.get("real_time_factor"),
+            "runtime_rss_mb": max((r.get("peak_rss_mb", 0.0) for r in rts), default=None),
+            "frames_per_runtime_per_slot": round(sum(r["frames_in"] for r in rts) / max(len(rts), 1) / slots_flown, 1),
+            "decision_p99_us": max((r["decision_latency_us"]["p99"] for r in rts), default=None),
+            "runtimes_reporting": len(rts), "runtimes_lost": len(lost),
+            "world_frames_per_slot": round((summary["messages"]["sent"] or 0) / slots_flown, 1),
+            "peak_aoi_s": summary.get("peak_aoi_s"), "dead_uavs": summary.get("dead_uavs"),
+            "collisions": summary.get("collisions"), "out": cfg.out})
+    return {"results": results}
