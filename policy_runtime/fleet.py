@@ -77,7 +77,8 @@ class FleetRuntime(PolicyRuntime):
         """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision;
         the teammates' reported targets are forgotten."""
         self._started = False
-        self._last_d = np.full(self.model.n_uav, np.inf)     # replica target distances, last slot
+        self._last_d = np.full(self.model.n_uav, np.inf)     # replica flight-goal distances, last slot
+        self._last_goal = np.full((self.model.n_uav, 2), np.nan)
         self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
         self.mate_target: dict[int, tuple[float, np.ndarray]] = {}   # teammate -> (t_s, reported target xy)
 
@@ -183,22 +184,25 @@ class FleetRuntime(PolicyRuntime):
     def _resync_teammates(self) -> None:
         """The replica's teammates decide from this runtime's picture; a lost or late report can
         make a replica heading for a sensor the real teammate is not flying to (and claiming it,
-        so nobody serves it). A teammate that has not closed in on its replica's target for
-        `RESYNC_SLOTS` slots decides again at the next slot. In lockstep every teammate closes in
-        every slot (the move heads within 22.5 deg of the target), so parity is untouched."""
+        so nobody serves it). A teammate that has not closed in on its replica's flight goal (its
+        target, or the bend of the route it flies first) for `RESYNC_SLOTS` slots decides again at
+        the next slot. In lockstep every teammate closes in every slot (the move heads within
+        22.5 deg of the goal; a goal reached gives way to the next, which counts afresh), so parity
+        is untouched."""
         L = self.driver.layer
-        goal = L.goals(self.fleet_pos, self.layout_m)[0]
+        goal = L.flight_goal[0]         # the point each flies at now (a route's bend, or the target)
         d = np.hypot(*(goal - self.fleet_pos[0]).T)
         sensor_target = (L.target[0] >= 0) & (L.target[0] < L.S)
         closing = d < self._last_d - 1e-6
-        self._stuck = np.where(sensor_target & ~closing, self._stuck + 1, 0)
+        moved_on = ~np.all(goal == self._last_goal, axis=1)     # a new target or the next bend: count afresh
+        self._stuck = np.where(sensor_target & ~closing & ~moved_on, self._stuck + 1, 0)
         self._stuck[self.uav] = 0                       # our own target is ours, not a replica's
         stuck = self._stuck >= RESYNC_SLOTS
         if stuck.any():
             L.since[0, stuck] = self.targets.max_slots
             self.counters["teammate_resyncs"] += int(stuck.sum())
             self._stuck[stuck] = 0
-        self._last_d = d
+        self._last_d, self._last_goal = d, goal.copy()
 
     def status(self) -> dict:
         L = self.driver.layer
