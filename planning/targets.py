@@ -248,7 +248,7 @@ class TargetLayer:
         decide = ~has | reached_s | served | at_charge | not_allowed | (self.since >= self.cfg.max_slots) \
             | (self.charging != was)
         sent_home = self.charging & ~home
-        self.end_join(sent_home)
+        self.end_join(self.charging & ~was)          # the guard cuts a join short, inside the area too
         # a joining UAV flies its entry leg whole: sensors it serves on the way are passed again
         decide &= ~self.joining | ~has
         self.target = np.where(sent_home, self.charge, self.target)

@@ -177,3 +177,63 @@ def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_
     decide, _ = layer.decide_mask(np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]]), energy, alive,
                                   sensors, fresh, ok, confirm_served=True)
     assert decide[0, 0] and layer.last_sensor[0, 0] == 0
+
+
+def _fly(layer, model, pos, sensors, energy, slots, ages=None):
+    """Fly the layer's moves for `slots` slots; returns positions and the decisions taken."""
+    taken = []
+    for k in range(slots):
+        age = np.full((1, 3), 50.0) if ages is None else ages
+        # a sensor within reach this slot is served (age 0), as the env does
+        d = np.hypot(*(sensors[0][None] - pos[0][:, None]).transpose(2, 0, 1))
+        age = np.where((d <= model.comm_range_m).any(axis=0)[None], 0.0, age)
+        decide, allowed = layer.decide_mask(pos, energy, np.ones((1, 2), dtype=bool), sensors, age,
+                                            np.ones((1, 3), dtype=bool))
+        taken.append(decide.copy())
+        if decide.any():
+            layer.set_targets(decide, np.where(decide, 2, 0))
+        pos = pos + model.step_m * MOVES[layer.moves(pos, sensors, np.array([k]))]
+    return pos, np.array(taken)
+
+
+def test_a_joining_uav_flies_its_entry_route_whole_then_its_entry_sensor_and_only_then_decides():
+    """UAV 0 joins through (0, 200) and (150, 200) towards its entry sensor 1 at (300, 200): it
+    passes sensor 0 (on its way at (0, 100)) without deciding, goes round both route points, and
+    decides first on reaching sensor 1. UAV 1 has no entry route and decides at once."""
+    layer, model = _layer()
+    sensors = np.array([[[0.0, 100.0], [300.0, 200.0], [-300.0, -300.0]]])
+    route = np.full((1, 2, 2, 2), np.nan)
+    route[0, 0] = [[0.0, 200.0], [150.0, 200.0]]
+    layer.reset(sensors.copy(), entry_via_m=route)
+    layer.start_join(np.array([[1, 2]]))
+    assert layer.joining[0].tolist() == [True, False] and layer.target[0].tolist() == [1, -1]
+    pos = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
+    energy = np.full((1, 2), model.scenario.uav.capacity_j)
+    track = []
+    for _ in range(120):
+        pos, taken = _fly(layer, model, pos, sensors, energy, 1)
+        track.append((pos[0, 0].copy(), bool(taken[0, 0, 0]), bool(layer.joining[0, 0])))
+        if taken[0, 0, 0]:
+            break
+    first = next(i for i, (_, t, _) in enumerate(track) if t)
+    near = lambda p, q: np.hypot(*(p - q)) <= 2 * model.step_m + 1e-9  # noqa: E731
+    assert any(near(p, [0.0, 200.0]) for p, _, _ in track[:first])
+    assert any(near(p, [150.0, 200.0]) for p, _, _ in track[:first])
+    assert np.hypot(*(track[first - 1][0] - sensors[0, 1])) <= model.comm_range_m + model.step_m
+    assert layer.last_sensor[0, 0] == 1 and not layer.joining[0, 0]
+
+
+def test_the_guard_ends_a_join():
+    layer, model = _layer()
+    sensors = np.array([[[0.0, 100.0], [300.0, 200.0], [-300.0, -300.0]]])
+    route = np.full((1, 2, 1, 2), np.nan)
+    route[0, :, 0] = [[0.0, 200.0], [0.0, -200.0]]
+    layer.reset(sensors.copy(), entry_via_m=route)
+    layer.start_join(np.array([[1, 2]]))
+    pos = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
+    energy = np.array([[model.scenario.uav.capacity_j, 0.02 * model.scenario.uav.capacity_j]])
+    decide, _ = layer.decide_mask(pos, energy, np.ones((1, 2), dtype=bool), sensors, np.full((1, 3), 50.0),
+                                  np.ones((1, 3), dtype=bool))
+    # UAV 1's battery is below the reserve: the guard holds it, its join is over, it decides (in the area)
+    assert layer.joining[0].tolist() == [True, False] and layer.charging[0].tolist() == [False, True]
+    assert decide[0].tolist() == [False, True]
