@@ -38,7 +38,7 @@ from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
 from planning.plan_file import load_plan
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
-from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
+from wire.ardupilot import COMPANION_SYSID_BASE, MAX_COMPANION_VEHICLES, POSITION_ONLY_MASK
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import Verifier, check_exposure, keep_time, load_key, sign_outgoing, warn_exposure
 from world_model import jit
@@ -131,8 +131,9 @@ class RuntimeProcessConfig:
         return (self.mavlink,) if self.mavlink else self.link.endpoints()   # the --zenoh-config file's too
 
     def validate(self) -> "RuntimeProcessConfig":
-        if not 1 <= self.sysid <= 64:
-            raise ValueError(f"sysid = {self.sysid}: must lie in [1, 64]")
+        if not 1 <= self.sysid <= MAX_COMPANION_VEHICLES:
+            raise ValueError(f"sysid = {self.sysid}: must lie in [1, {MAX_COMPANION_VEHICLES}] (the runtime's own "
+                             f"system id is {COMPANION_SYSID_BASE} + sysid)")
         self.scenario.validate()
         if self.mavlink:
             parse_udp(self.mavlink, "mavlink")

@@ -32,6 +32,7 @@ from policy_runtime.planner import PLANNERS
 from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from wire.addresses import parse_clock, parse_udp
+from wire.ardupilot import MAX_COMPANION_VEHICLES
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from wire.signing import create_key_file, load_key
 from wire.supervision import PARENT_PID_ENV
@@ -115,6 +116,10 @@ class LaunchConfig:
 
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
+        count = self.scenario.load().uav.count
+        if count > MAX_COMPANION_VEHICLES:
+            raise ValueError(f"uav.count = {count}: a session runs one runtime per UAV, at most "
+                             f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)")
         if self.gcs:
             parse_udp(self.gcs, "gcs")
         if self.policy.startswith("heuristic:"):

@@ -35,6 +35,7 @@ import zenoh
 
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
+from wire.ardupilot import MAX_VEHICLES
 from wire.frames import Intake, fleet_state_ids, frame_msgid, new_parser, parse_sample
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import IFLAG_SIGNED, MAVLINK2_MARKER, Signer, Verifier, check_exposure, load_key, warn_exposure
@@ -355,6 +356,9 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     if its own path allows."""
     cfg.validate()
     scenario = cfg.scenario.load()
+    if scenario.uav.count > MAX_VEHICLES:
+        raise ValueError(f"uav.count = {scenario.uav.count}: a session holds at most {MAX_VEHICLES} vehicles "
+                         "(one MAVLink system id each)")
     world = World(scenario, cfg.world, airborne=cfg.airborne)
     if cfg.mavlink_key:
         world.mav.enable_signing(load_key(cfg.mavlink_key))

@@ -41,6 +41,10 @@ POSITION_ONLY_MASK = 0b110111111000
 
 COMPANION_SYSID_BASE = 190
 """System id base of the policy runtimes (companion computers): 190 + UAV sysid stays below 255."""
+MAX_VEHICLES = 254
+"""Vehicles of one session: MAVLink's system id is one byte (0 is broadcast, 255 the ground station's)."""
+MAX_COMPANION_VEHICLES = 255 - COMPANION_SYSID_BASE - 1
+"""Vehicles with a policy runtime each (its system id 190 + sysid must stay below 255): 64."""
 
 CUSTOM_MODE_ENABLED = 1
 """MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: param 1 of DO_SET_MODE when param 2 is an ArduCopter mode."""

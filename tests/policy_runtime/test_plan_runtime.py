@@ -81,7 +81,7 @@ def test_the_runtime_process_loads_the_plan_and_refuses_another_missions(fleet, 
                                  scenario=ScenarioRef(path=str(PAPER_TOML), overrides=("sensors.layout_seed=9",)))
     with pytest.raises(ValueError, match=rf"{plan} was planned for another scenario .*sensors.layout_seed"):
         Pilot(other.validate(), _NoTransport(), clock="world")
-    with pytest.raises(ValueError, match="plan = .*only a fleet policy flies a plan file"):
+    with pytest.raises(ValueError, match="plan = .*only a fleet policy or heuristic:tour-targets flies a plan file"):
         RuntimeProcessConfig(policy=FLAT, sysid=1, plan=str(plan)).validate()
     with pytest.raises(ValueError, match="plan = .*file not found"):
         RuntimeProcessConfig(policy=str(path), sysid=1, plan=str(tmp_path / "none.json")).validate()

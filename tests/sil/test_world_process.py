@@ -359,3 +359,20 @@ def test_the_fleet_state_key_carries_the_newest_frames_a_teammate_reads_once_per
         total += sum(len(c) for c in copies)
     assert 0 < total <= wt.result["fleet_frames_out"]
     assert frame_msgid(b"\x00" * 12) == -1
+
+
+def test_fleets_beyond_the_mavlink_system_ids_are_refused_naming_the_count():
+    """MAVLink's system id is one byte: a world holds at most 254 vehicles, a session with a runtime
+    per UAV (system id 190 + the vehicle's) at most 64; both refuse more before anything starts."""
+    import json as _json
+
+    from sil.launch import LaunchConfig
+
+    def fleet(n):
+        pts = [[float(2 * (k % 20)), float(2 * (k // 20))] for k in range(n)]
+        return ScenarioRef(str(PAPER_TOML), (f"uav.count={n}", "uav.start_positions_m=" + _json.dumps(pts).replace(" ", "")))
+    with pytest.raises(ValueError, match="uav.count = 255: a session holds at most 254 vehicles"):
+        run(WorldProcessConfig(scenario=fleet(255), link=LinkConfig(listen=("tcp/127.0.0.1:1",))))
+    with pytest.raises(ValueError, match="uav.count = 65: a session runs one runtime per UAV, at most 64"):
+        LaunchConfig(scenario=fleet(65), policy="heuristic:tour-targets").validate()
+    LaunchConfig(scenario=fleet(64), policy="heuristic:tour-targets").validate()
