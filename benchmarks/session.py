@@ -25,7 +25,7 @@ from policy_runtime.fleet_artifact import load_fleet_artifact
 from sil.launch import LaunchConfig, run_launch
 from world_model.scenario import ScenarioRef
 
-from .world import _start_positions
+from .world import grid_start_positions
 
 FLEET_POLICY = "policies/fleet_mappo_tm.lbdpolicy"
 BEAMS_PER_UAV = 2.5
@@ -33,7 +33,7 @@ BEAMS_PER_UAV = 2.5
 
 def fleet_scenario(scenario: ScenarioRef, n: int, slots: int) -> ScenarioRef:
     return ScenarioRef(scenario.path, scenario.overrides + (
-        f"uav.count={n}", _start_positions(n), f"laser.count={max(10, math.ceil(BEAMS_PER_UAV * n))}",
+        f"uav.count={n}", grid_start_positions(n), f"laser.count={max(10, math.ceil(BEAMS_PER_UAV * n))}",
         f"time.episode_slots={slots}"))
 
 

@@ -21,7 +21,8 @@ from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from world_model.scenario import ScenarioRef
 
 
-def _start_positions(n: int) -> str:
+def grid_start_positions(n: int) -> str:
+    """The scenario override placing n UAVs on a 20 m grid around the LBD site."""
     side = math.ceil(math.sqrt(n))
     pts = [[-20.0 * side / 2 + 20.0 * (i % side) + 3.0, -20.0 * side / 2 + 20.0 * (i // side) + 3.0] for i in range(n)]
     return "uav.start_positions_m=" + str(pts).replace(" ", "")
@@ -39,7 +40,7 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
     m = dialect.load()
     results = []
     for n in uavs:
-        fleet = ScenarioRef(scenario.path, scenario.overrides + (f"uav.count={n}", _start_positions(n),
+        fleet = ScenarioRef(scenario.path, scenario.overrides + (f"uav.count={n}", grid_start_positions(n),
                                                                 "uav.min_separation_m=1.0"))
         port = free_tcp_port()
         # the client listens and the world connects, so the client's subscription is known to the

@@ -116,7 +116,9 @@ class LaunchConfig:
 
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
-        count = self.scenario.load().uav.count
+        self.scenario.validate()
+        mission = self.scenario.load()
+        count = mission.uav.count
         if count > MAX_COMPANION_VEHICLES:
             raise ValueError(f"uav.count = {count}: a session runs one runtime per UAV, at most "
                              f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)")
@@ -128,10 +130,8 @@ class LaunchConfig:
                                  "or a .lbdpolicy file")
         elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
-        self.scenario.validate()
         if not self.policy.startswith("heuristic:"):
             # verified here (member digests, and that it fits the mission), not first in every runtime
-            mission = self.scenario.load()
             trusted = self.trusted_key or None
             if is_fleet_artifact(self.policy):
                 load_fleet_artifact(self.policy, mission, trusted_key=trusted)
