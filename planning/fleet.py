@@ -14,6 +14,7 @@ no teammate is heading to; one they cannot afford sends them to charge first.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -49,6 +50,12 @@ class WorldRanges:
     """Share of episodes whose UAVs start anywhere in the area (the rest near the LBD site)."""
     position_noise_m: tuple[float, float] = (0.0, 3.0)
     """Sigma of the position noise in the observations (the truth flies)."""
+    log_uavs: bool = False
+    """Draw the fleet size log-uniformly (as many worlds of 2-4 UAVs as of 16-32), so that a wide
+    range is not all large fleets (whose episodes also cost the most)."""
+    beams_per_uav: float = 0.0
+    """A drawn fleet gets at least this many laser beams per UAV (the paper's 10 for 4 is 2.5), so
+    that the physics can keep a large fleet charged; 0 = the base scenario's beam count."""
 
     def validate(self) -> "WorldRanges":
         for name in ("uavs", "sensors", "area_radius_m", "eta_le", "position_noise_m"):
@@ -59,6 +66,8 @@ class WorldRanges:
             raise ValueError("ranges: need at least one UAV and one sensor")
         if not 0 <= self.spread_fraction <= 1:
             raise ValueError(f"ranges.spread_fraction = {self.spread_fraction}: must lie in [0, 1]")
+        if not (math.isfinite(self.beams_per_uav) and self.beams_per_uav >= 0):
+            raise ValueError(f"ranges.beams_per_uav = {self.beams_per_uav}: must be a finite number >= 0")
         return self
 
     def to_dict(self) -> dict:

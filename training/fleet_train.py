@@ -9,6 +9,7 @@ next decision, discounted per slot, and the bootstrap is discounted by gamma^(sl
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -27,18 +28,26 @@ from .fleet_net import FleetActor, FleetCritic
 
 def sample_world(base: Scenario, ranges: WorldRanges, rng: np.random.Generator) -> tuple[Scenario, float, bool]:
     """A scenario drawn from the ranges, its observation noise and whether starts are spread."""
-    U = int(rng.integers(ranges.uavs[0], ranges.uavs[1] + 1))
+    if ranges.log_uavs:
+        lo, hi = ranges.uavs
+        U = min(hi, int(np.exp(rng.uniform(np.log(lo), np.log(hi + 1)))))
+    else:
+        U = int(rng.integers(ranges.uavs[0], ranges.uavs[1] + 1))
     S = int(rng.integers(ranges.sensors[0], ranges.sensors[1] + 1))
     R = float(rng.uniform(*ranges.area_radius_m))
     ratio = base.laser.charging_radius_m / base.area.radius_m
-    starts = [[2.0 * float(np.cos(2 * np.pi * k / U)), 2.0 * float(np.sin(2 * np.pi * k / U))] for k in range(U)]
+    # a ring round the LBD site, 2 m across, wider for a fleet whose neighbours would sit closer than
+    # 1.5 minimum separations
+    ring_m = max(2.0, 1.5 * base.uav.min_separation_m / (2.0 * np.sin(np.pi / U))) if U > 1 else 2.0
+    starts = [[ring_m * float(np.cos(2 * np.pi * k / U)), ring_m * float(np.sin(2 * np.pi * k / U))] for k in range(U)]
     sc = dataclasses.replace(
         base, area=dataclasses.replace(base.area, radius_m=R),
         uav=dataclasses.replace(base.uav, count=U, start_positions_m=starts),
         sensors=dataclasses.replace(base.sensors, count=S, layout="per_episode", positions_m=[], faulty_ids=[],
                                     faulty_from_slot=[]),
         laser=dataclasses.replace(base.laser, efficiency=float(rng.uniform(*ranges.eta_le)),
-                                  charging_radius_m=ratio * R),
+                                  charging_radius_m=ratio * R,
+                                  count=max(base.laser.count, math.ceil(ranges.beams_per_uav * U))),
         observation=dataclasses.replace(base.observation, max_sensors=min(base.observation.max_sensors, S),
                                         stale_sensors=min(base.observation.stale_sensors, S)))
     return sc.validate(), float(rng.uniform(*ranges.position_noise_m)), bool(rng.random() < ranges.spread_fraction)
