@@ -49,7 +49,7 @@ def pick_policy(policy: str, scenario: ScenarioRef) -> str:
 
 
 def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", clock: str = "x5",
-                  slots: int = 300, teammates: str = "fleet", out: str = "") -> dict:
+                  slots: int = 300, teammates: str = "fleet", out: str = "", runtimes_per_process: int = 1) -> dict:
     results = []
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="lbdsil-bench-session-"))
     for n in uavs:
@@ -57,19 +57,25 @@ def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", 
         flown = pick_policy(policy, sc_ref)
         cfg = LaunchConfig(scenario=sc_ref, policy=flown, clock=clock, airborne=True, failsafe=0.0,
                            status_every_s=0.0, out=str(root / f"uavs{n}"), teammates=teammates,
-                           start_timeout_s=max(90.0, 6.0 * n), duration_s=0.0)
+                           start_timeout_s=max(90.0, 6.0 * n), duration_s=0.0,
+                           runtimes_per_process=runtimes_per_process)
         summary = run_launch(cfg)
         rts = [r for r in summary["runtimes"].values() if r]
         slots_flown = max(int(summary.get("slots") or 0), 1)
         # lost: a runtime that failed, or whose last decision came before the session's end (a runtime
         # leaving as the episode ends is not lost)
         exits = summary.get("exit_codes") or {}
-        lost = {k.split("-")[1] for k, code in exits.items() if k.startswith("runtime-") and code not in (0, None)}
-        lost |= {k for k, r in summary["runtimes"].items() if not r or int(r.get("slot", -1)) < slots_flown - 2}
+        groups = summary.get("runtime_processes") or {}
+        lost = {str(k) for name, code in exits.items() if code not in (0, None) for k in groups.get(name, ())}
+        lost |= {str(k) for k, r in summary["runtimes"].items() if not r or int(r.get("slot", -1)) < slots_flown - 2}
         results.append({
             "uavs": n, "policy": flown, "clock": clock, "teammates": teammates, "slots": summary.get("slots"),
             "real_time_factor": summary.get("real_time_factor"),
-            "runtime_rss_mb": max((r.get("peak_rss_mb", 0.0) for r in rts), default=None),
+            # a process's peak RSS shared out over the runtimes it ran
+            "runtime_rss_mb": max((round(r.get("peak_rss_mb", 0.0) / r.get("runtimes_in_process", 1), 1) for r in rts),
+                                  default=None),
+            "process_rss_mb": max((r.get("peak_rss_mb", 0.0) for r in rts), default=None),
+            "runtimes_per_process": runtimes_per_process,
             "frames_per_runtime_per_slot": round(sum(r["frames_in"] for r in rts) / max(len(rts), 1) / slots_flown, 1),
             "decision_p99_us": max((r["decision_latency_us"]["p99"] for r in rts), default=None),
             "runtimes_reporting": len(rts), "runtimes_lost": len(lost),

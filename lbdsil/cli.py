@@ -90,7 +90,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "session":
         from benchmarks.session import bench_session
         report = bench_session(_scenario_ref(args), args.uavs, policy=args.session_policy, clock=args.clock or "x5",
-                               slots=args.slots, teammates=args.teammates, out=args.out or "")
+                               slots=args.slots, teammates=args.teammates, out=args.out or "",
+                               runtimes_per_process=args.runtimes_per_process)
         return _emit(args, report, lambda r: f"{r['uavs']:>4} UAVs ({r['policy']}): {r['real_time_factor']:.2f}x real "
                      f"time, runtime RSS {r['runtime_rss_mb']} MB, {r['frames_per_runtime_per_slot']} frames per "
                      f"runtime and slot, decision p99 {r['decision_p99_us']} us, {r['runtimes_lost']} runtimes lost")
@@ -351,6 +352,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--slots", type=int, default=300, help="session: slots per session (default: %(default)s)")
     p.add_argument("--teammates", choices=["fleet", "telemetry"], default="fleet",
                    help="session: the runtimes' source of teammate state (default: %(default)s)")
+    p.add_argument("--runtimes-per-process", type=int, default=1,
+                   help="session: runtimes each runtime process runs (LaunchConfig.runtimes_per_process; default: 1)")
     p.add_argument("--out", default="", help="session: output directory (default: a new temporary one)")
     p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")
     p.add_argument("--policy", default=DEFAULT_POLICY, help="runtime: policy artifact (default: %(default)s)")

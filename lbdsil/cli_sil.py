@@ -27,7 +27,8 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 def cmd_runtime(args: argparse.Namespace) -> int:
     from policy_runtime.process import RuntimeProcessConfig, run
-    print(json.dumps(run(config_from_args(RuntimeProcessConfig, args), stop_on_signals(STOP_DEADLINE_S))))
+    for status in run(config_from_args(RuntimeProcessConfig, args), stop_on_signals(STOP_DEADLINE_S)):
+        print(json.dumps(status))        # one line per runtime of the process
     return 0
 
 

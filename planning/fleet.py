@@ -389,15 +389,16 @@ class TourTeacher:
         pass
 
     def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
-        S, U = driver.S, driver.U
+        S = driver.S
         s = tokens["sensors"]
         rank = s[..., _RANK]
         ok = allowed[..., :S]
         # the next open, unclaimed sensor on the tour (rank 0); if the battery cannot afford it, charge
         # first (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
         pick = np.where(rank.min(-1) < 1.0, np.argmin(rank, -1), S)
-        for u in range(1, U):               # two UAVs deciding in the same slot take different sensors
-            for v in range(u):
+        deciders = np.flatnonzero(decide.any(0))     # (pairs of which one does not decide never clash)
+        for i, u in enumerate(deciders):    # two UAVs deciding in the same slot take different sensors
+            for v in deciders[:i]:
                 same = decide[:, u] & decide[:, v] & (pick[:, u] == pick[:, v]) & (pick[:, u] < S)
                 if same.any():
                     r = rank[:, u].copy()

@@ -28,7 +28,7 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +50,7 @@ from .fleet_artifact import FleetArtifact, is_fleet_artifact, load_fleet_artifac
 from .mission import Event, Mission, MissionConfig, Phase
 from .planner import PlannerRuntime
 from .runtime import Command, PolicyRuntime, RuntimeConfig
-from .telemetry import TelemetryDecoder, VehicleState
+from .telemetry import TeammateFeed, TelemetryDecoder, VehicleState
 
 _OUT_RE = re.compile(r"/uav/(\d+)/mav/(out|fleet)$")
 MAX_CLOCK_SAMPLE_BYTES = 4096
@@ -64,6 +64,12 @@ class RuntimeProcessConfig:
     (heuristic:cycle, heuristic:tour-targets)."""
     sysid: int
     """MAVLink system id of the vehicle (UAV index + 1)."""
+    sysids: tuple[int, ...] = ()
+    """Fly several vehicles from this one process (`launch --runtimes-per-process`): their system
+    ids, `sysid` first. Each is an independent runtime: its own vehicle keys, signed stream (its
+    own system id and link id), replica of the fleet and decision log ('{sysid}' in `log` becomes
+    its id); they share the process's Zenoh session and one parse of the teammates' frames
+    (`TeammateFeed`). () = `sysid` alone."""
     link: LinkConfig = field(default_factory=LinkConfig)
     """Zenoh session and keys (unused with `mavlink`)."""
     mavlink: str = ""
@@ -78,7 +84,7 @@ class RuntimeProcessConfig:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     """Estimator, stale-telemetry hold and backend."""
     log: str = ""
-    """Decision log (JSON lines) path ('' = none)."""
+    """Decision log (JSON lines) path ('' = none); '{sysid}' in it becomes the vehicle's system id."""
     link_timeout_s: float = 3.0
     """No heartbeat from the vehicle for this long (wall time): link lost."""
     command_retry_s: float = 0.5
@@ -130,10 +136,29 @@ class RuntimeProcessConfig:
         """Where the runtime's MAVLink travels: the UDP address, or the Zenoh endpoints."""
         return (self.mavlink,) if self.mavlink else self.link.endpoints()   # the --zenoh-config file's too
 
+    def vehicles(self) -> tuple[int, ...]:
+        """The system ids this process flies."""
+        return self.sysids or (self.sysid,)
+
+    def for_vehicle(self, sysid: int) -> "RuntimeProcessConfig":
+        """The config of the one runtime of vehicle `sysid` among `vehicles()`."""
+        return replace(self, sysid=sysid, sysids=(), log=self.log.replace("{sysid}", str(sysid)))
+
     def validate(self) -> "RuntimeProcessConfig":
-        if not 1 <= self.sysid <= MAX_COMPANION_VEHICLES:
-            raise ValueError(f"sysid = {self.sysid}: must lie in [1, {MAX_COMPANION_VEHICLES}] (the runtime's own "
-                             f"system id is {COMPANION_SYSID_BASE} + sysid)")
+        for k in self.vehicles():
+            if not 1 <= k <= MAX_COMPANION_VEHICLES:
+                raise ValueError(f"sysid = {k}: must lie in [1, {MAX_COMPANION_VEHICLES}] (the runtime's own "
+                                 f"system id is {COMPANION_SYSID_BASE} + sysid)")
+        if self.sysids:
+            if self.sysids[0] != self.sysid:
+                raise ValueError(f"sysids = {list(self.sysids)}: must start with sysid = {self.sysid}")
+            if len(set(self.sysids)) != len(self.sysids):
+                raise ValueError(f"sysids = {list(self.sysids)}: a vehicle is named twice")
+            if len(self.sysids) > 1 and self.mavlink:
+                raise ValueError(f"sysids = {list(self.sysids)}: a --mavlink UDP link flies one vehicle")
+            if len(self.sysids) > 1 and self.log and "{sysid}" not in self.log:
+                raise ValueError(f"log = {self.log!r}: with several sysids it needs '{{sysid}}' (one decision "
+                                 "log per runtime)")
         self.scenario.validate()
         if self.mavlink:
             parse_udp(self.mavlink, "mavlink")
@@ -170,43 +195,54 @@ class RuntimeProcessConfig:
         return self
 
 
+LinkEvent = tuple[str, int, object]
+"""("own", sysid, bytes): a sample of vehicle sysid's own stream, for its runtime; ("mates", sysid,
+bytes): frames of vehicle sysid for its teammates' runtimes; ("tick", 0, dict | None): the clock."""
+
+
 class ZenohTransport:
-    def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysid: int, teammates: str = "fleet"):
-        self.cfg, self.sysid = cfg, sysid
+    """The Zenoh side of the runtimes of one process: each vehicle's own stream and commands, and
+    one subscription to the teammates' state for all of them."""
+
+    def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysids: tuple[int, ...], teammates: str = "fleet"):
+        self.cfg, self.sysids = cfg, tuple(sysids)
         self.link = FrameLink(session, cfg)
         self.inbox = Inbox()
-        if teammates == "fleet":     # own vehicle's stream, teammates' fleet state
-            self.link.subscribe(cfg.vehicle_out(sysid), self.inbox)
+        self.own_keys = {cfg.vehicle_out(k): k for k in self.sysids}
+        self.own_is_teammates = teammates == "telemetry"
+        """A vehicle's own stream is also its teammates' input (their whole telemetry)."""
+        if teammates == "fleet":     # own vehicles' streams, everybody's fleet state
+            for key in self.own_keys:
+                self.link.subscribe(key, self.inbox)
             self.link.subscribe(cfg.key("uav", "*", "mav", "fleet"), self.inbox)
         else:
             self.link.subscribe(cfg.key("uav", "*", "mav", "out"), self.inbox)
-        self.own_fleet = cfg.vehicle_fleet(sysid)
         self.link.subscribe(cfg.key("clock"), self.inbox)
         self.clock_key = cfg.key("clock")
 
-    def receive(self) -> list[tuple[str, object]]:
-        """Events in arrival order: ("frames", bytes) or ("tick", dict)."""
-        events: list[tuple[str, object]] = []
+    def receive(self) -> list[LinkEvent]:
+        """Events in arrival order (see `LinkEvent`)."""
+        events: list[LinkEvent] = []
         for key, data in self.inbox.drain():
             if key == self.clock_key:
                 try:     # a clock sample is a small JSON object; anything else is counted as a bad clock
-                    events.append(("tick", json.loads(data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
+                    events.append(("tick", 0, json.loads(data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
                 except ValueError:
-                    events.append(("tick", None))
-            elif key == self.own_fleet:
-                continue     # copies of frames that came on the vehicle's own stream
-            elif _OUT_RE.search(key):
-                events.append(("frames", data))
+                    events.append(("tick", 0, None))
+            elif key in self.own_keys:
+                events.append(("own", self.own_keys[key], data))
+            elif (m := _OUT_RE.search(key)) is not None:
+                events.append(("mates", int(m.group(1)), data))
         return events
 
-    def send(self, frame: bytes) -> None:
-        self.link.publish(self.cfg.vehicle_in(self.sysid), frame)
+    def send(self, sysid: int, frame: bytes) -> None:
+        self.link.publish(self.cfg.vehicle_in(sysid), frame)
 
     def inbox_counters(self) -> dict[str, int]:
         return self.inbox.counters()
 
-    def status(self, doc: dict) -> None:
-        self.link.publish(self.cfg.key("runtime", self.sysid, "status"), json.dumps(doc).encode(), JSON_ENCODING)
+    def status(self, sysid: int, doc: dict) -> None:
+        self.link.publish(self.cfg.key("runtime", sysid, "status"), json.dumps(doc).encode(), JSON_ENCODING)
 
     def close(self) -> None:
         self.link.close()
@@ -215,24 +251,27 @@ class ZenohTransport:
 class UdpTransport:
     """MAVLink over UDP as a ground station does it: listen on HOST:PORT, answer the last sender."""
 
-    def __init__(self, target: str):
+    own_is_teammates = True     # one stream: the vehicle's and whatever else the peer sends
+
+    def __init__(self, target: str, sysid: int):
         host, port = parse_udp(target, "mavlink")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.peer = None
+        self.sysid = sysid
 
-    def receive(self) -> list[tuple[str, object]]:
-        events: list[tuple[str, object]] = []
+    def receive(self) -> list[LinkEvent]:
+        events: list[LinkEvent] = []
         while True:
             try:
                 data, self.peer = self.sock.recvfrom(65535)
             except OSError:             # nothing waiting (BlockingIOError) or a transient error
                 break
-            events.append(("frames", data))
+            events.append(("own", self.sysid, data))
         return events
 
-    def send(self, frame: bytes) -> None:
+    def send(self, sysid: int, frame: bytes) -> None:
         if self.peer is not None:
             try:
                 self.sock.sendto(frame, self.peer)
@@ -242,19 +281,39 @@ class UdpTransport:
     def inbox_counters(self) -> dict[str, int]:
         return {}
 
-    def status(self, doc: dict) -> None:
+    def status(self, sysid: int, doc: dict) -> None:
         pass
 
     def close(self) -> None:
         self.sock.close()
 
 
+class VehicleChannel:
+    """One runtime's own side of its process's transport: its commands and its status."""
+
+    def __init__(self, transport: ZenohTransport | UdpTransport, sysid: int):
+        self.transport, self.sysid = transport, sysid
+
+    def send(self, frame: bytes) -> None:
+        self.transport.send(self.sysid, frame)
+
+    def status(self, doc: dict) -> None:
+        self.transport.status(self.sysid, doc)
+
+    def inbox_counters(self) -> dict[str, int]:
+        return self.transport.inbox_counters()
+
+
 class Pilot:
     """The runtime's side of one vehicle: telemetry (`TelemetryDecoder`), the startup and failsafe
     sequence (`Mission`) and the decisions of the runtime brain, one per slot."""
 
-    def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str):
+    def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str, feed: TeammateFeed | None = None,
+                 runtimes_in_process: int = 1):
+        """`transport`: what sends (`send(frame)`, `status(doc)`: a `VehicleChannel`); `feed`: the
+        process's shared parse of the teammates' frames (its counters are shown in the status)."""
         self.cfg, self.tx = cfg, transport
+        self.feed, self.runtimes_in_process = feed, runtimes_in_process
         sc = cfg.scenario.load() if cfg.scenario.given else None
         self.artifact: FleetArtifact | PolicyArtifact | None
         self.rt: PlannerRuntime | FleetRuntime | PolicyRuntime
@@ -335,8 +394,9 @@ class Pilot:
             self.log.write(json.dumps({"wall_s": round(time.time(), 3), "event": text}) + "\n")
 
     # --- inputs (TelemetryDecoder's listener) ---------------------------------------------------
-    def handle_sample(self, data: bytes) -> None:
-        self.telemetry.handle_sample(data)
+    def handle_sample(self, data: bytes) -> list:
+        """One sample of the vehicle's stream (teammates' frames in it count too); the frames accepted."""
+        return self.telemetry.handle_sample(data)
 
     def on_heartbeat(self, first_after_loss: bool) -> None:
         if first_after_loss and self.mission.phase == Phase.LINK_LOST:
@@ -498,15 +558,19 @@ class Pilot:
                                         "p99": round(float(np.percentile(lat, 99)), 1), "samples": len(self.latency_us)},
                 **self.counters, "inbox": self.tx.inbox_counters() if self.tx is not None else {},
                 "runtime": self.rt.status(), "jit": jit.current_mode(), "numba_loaded": jit.numba_loaded(),
-                "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
+                "teammate_feed": dict(self.feed.counters) if self.feed is not None else None,
+                # the process's peak, shared by the runtimes it runs
+                "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+                "runtimes_in_process": self.runtimes_in_process}
 
     def close(self) -> None:
         if self.log:
             self.log.close()
 
 
-def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
-    """Fly until the episode ends (world clock), `stop` is set or max_wall_s passes; returns the status."""
+def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[dict]:
+    """Fly until the episode ends (world clock), `stop` is set or max_wall_s passes; returns the
+    status of each runtime (one per vehicle of `cfg.vehicles()`)."""
     cfg.validate()
     jit.use(cfg.jit_mode())       # process-wide, before the first kernel runs (the runtime's warm-up)
     if cfg.jit == "auto" and cfg.plans_at_start() and not jit.numba_installed():
@@ -516,53 +580,78 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> dict:
     started = time.monotonic()
     warn_exposure(f"lbdsil runtime {cfg.sysid}", cfg.endpoints(), cfg.mavlink_key)
     if cfg.mavlink:
-        udp = UdpTransport(cfg.mavlink)
+        udp = UdpTransport(cfg.mavlink, cfg.sysid)
         try:
-            return _loop(cfg, Pilot(cfg, udp, clock="vehicle"), udp, stop, started)
+            return _loop(cfg, _pilots(cfg, udp, "vehicle"), udp, stop, started)
         finally:
             udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
-        transport = ZenohTransport(session, cfg.link, cfg.sysid, cfg.teammates)
+        transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates)
         try:
-            return _loop(cfg, Pilot(cfg, transport, clock="world"), transport, stop, started)
+            return _loop(cfg, _pilots(cfg, transport, "world"), transport, stop, started)
         finally:
             transport.close()
 
 
-def _loop(cfg: RuntimeProcessConfig, pilot: Pilot, transport, stop: threading.Event, started: float) -> dict:
+def _pilots(cfg: RuntimeProcessConfig, transport: ZenohTransport | UdpTransport, clock: str) -> dict[int, Pilot]:
+    m = dialect.load()
+    # the teammates' frames are checked with the session key like every frame, once for all runtimes
+    feed = TeammateFeed(m, Verifier(load_key(cfg.mavlink_key)) if cfg.mavlink_key else None)
+    n = len(cfg.vehicles())
+    return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n) for k in cfg.vehicles()}
+
+
+def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohTransport | UdpTransport,
+          stop: threading.Event, started: float) -> list[dict]:
     last_status = 0.0
     heard = time.monotonic()
     orphan_s = 0.0 if cfg.keep_running else cfg.orphan_timeout_s
+    feed = next(iter(pilots.values())).feed
+    assert feed is not None
+    share_own = transport.own_is_teammates and len(pilots) > 1
     try:
-        while not stop.is_set() and not (not cfg.keep_running and pilot.ended):
+        while not stop.is_set() and not (not cfg.keep_running and all(p.ended for p in pilots.values())):
             if cfg.max_wall_s and time.monotonic() - started > cfg.max_wall_s:
                 break
             if orphan_s and time.monotonic() - heard > orphan_s:
-                pilot.orphaned = True
-                pilot.note(f"nothing from the world for {orphan_s:g} s: session gone, exiting")
+                for p in pilots.values():
+                    p.orphaned = True
+                    p.note(f"nothing from the world for {orphan_s:g} s: session gone, exiting")
                 print(f"lbdsil runtime {cfg.sysid}: nothing from the world for {orphan_s:g} s: exiting", file=sys.stderr)
                 break
             events = transport.receive()
             if events:
                 heard = time.monotonic()
-            for kind, item in events:
+            for kind, sysid, item in events:
                 if kind == "tick":
-                    pilot.handle_tick(item)
-                else:
-                    pilot.handle_sample(item)
-            pilot.step()
-            pilot.poll()
+                    for p in pilots.values():
+                        p.handle_tick(item)           # type: ignore[arg-type]
+                elif kind == "own":
+                    msgs = pilots[sysid].handle_sample(item)      # type: ignore[arg-type]
+                    if share_own:     # whole telemetry: a vehicle's stream is its teammates' input too
+                        for k, p in pilots.items():
+                            if k != sysid:
+                                p.telemetry.handle_teammates(msgs)
+                else:                 # parsed once for every runtime of the process
+                    msgs = feed.parse(item)                     # type: ignore[arg-type]
+                    for p in pilots.values():
+                        p.telemetry.handle_teammates(msgs)
+            for p in pilots.values():
+                p.step()
+                p.poll()
             now = time.monotonic()
             if now - last_status > 0.25:       # also tells the world (start gate) that we are here
-                transport.status(pilot.status())
+                for p in pilots.values():
+                    p.tx.status(p.status())
                 last_status = now
             if not events:
                 time.sleep(0.0005)
-        return pilot.status()
+        return [p.status() for p in pilots.values()]
     finally:
-        try:
-            transport.status(pilot.status() | {"phase": Phase.STOPPED.value})
-        except Exception:
-            pass
-        pilot.close()
-        print(f"lbdsil runtime {cfg.sysid}: {json.dumps(pilot.status())}", file=sys.stderr)
+        for k, p in pilots.items():
+            try:
+                p.tx.status(p.status() | {"phase": Phase.STOPPED.value})
+            except Exception:
+                pass
+            p.close()
+            print(f"lbdsil runtime {k}: {json.dumps(p.status())}", file=sys.stderr)

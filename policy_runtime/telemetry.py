@@ -85,7 +85,8 @@ class TelemetryDecoder:
     def slot_of(self, ms: int) -> int:
         return int(round(ms / (self.slot_s * 1000.0)))
 
-    def handle_sample(self, data: bytes) -> None:
+    def handle_sample(self, data: bytes) -> list:
+        """Parse one sample (checking signatures) and take in its frames; returns the frames accepted."""
         msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
         self.counters["bad_frames"] += bad
         if self.verifier is not None:
@@ -96,6 +97,20 @@ class TelemetryDecoder:
                 self.handle(msg.get_srcSystem(), msg)
             except Exception:   # a field no check foresaw: count it, keep flying
                 self.counters["bad_frames"] += 1
+        return msgs
+
+    def handle_teammates(self, msgs: list) -> None:
+        """Frames already parsed and checked by a `TeammateFeed` (shared by the runtimes of one
+        process): every one of another vehicle is taken in, the own vehicle's are left out."""
+        for msg in msgs:
+            if msg.get_srcSystem() == self.sysid:
+                continue
+            self.counters["frames_in"] += 1
+            try:
+                self.handle(msg.get_srcSystem(), msg)
+            except Exception:
+                self.counters["bad_frames"] += 1
+
 
     def handle(self, sysid: int, msg) -> None:
         t = msg.get_type()
@@ -169,3 +184,22 @@ class TelemetryDecoder:
         if u in self.mate_pos and u in self.mate_energy:
             t_s, pos = self.mate_pos[u]
             self.rt.on_teammate(t_s, u, pos, self.mate_energy[u], self.mate_alive.get(u, True))
+
+
+class TeammateFeed:
+    """The teammates' frames parsed and signature-checked once per process, for every runtime it
+    runs (`lbdsil runtime --sysids`): K runtimes of one process parse the fleet's state once, not K
+    times. Its refusals are counted here (`counters`), shown in each runtime's status."""
+
+    def __init__(self, m, verifier: Verifier | None = None):
+        self.m, self.parser, self.verifier = m, new_parser(m), verifier
+        self.counters = {"samples": 0, "frames": 0, "bad_frames": 0}
+
+    def parse(self, data: bytes) -> list:
+        msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
+        self.counters["samples"] += 1
+        self.counters["frames"] += len(msgs)
+        self.counters["bad_frames"] += bad
+        if self.verifier is not None:
+            self.counters.update(self.verifier.rejected.as_dict())
+        return msgs

@@ -113,6 +113,10 @@ class LaunchConfig:
     trusted_key: str = field(default="", metadata={"metavar": "FILE"})
     """Ed25519 public key (PEM): every runtime flies the artifact only if it is signed by this key
     ('' = no signature needed)."""
+    runtimes_per_process: int = 1
+    """Runtimes one process runs (`lbdsil runtime --sysids`): dense fleets on few cores. Each is
+    still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
+    the runtimes of a process share its Zenoh session and one parse of the teammates' state."""
 
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
@@ -153,6 +157,12 @@ class LaunchConfig:
         check_number("status_every_s", self.status_every_s, 0)
         if self.mavlink_key:
             load_key(self.mavlink_key)
+        if not 1 <= self.runtimes_per_process <= MAX_COMPANION_VEHICLES:
+            raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: must lie in "
+                             f"[1, {MAX_COMPANION_VEHICLES}]")
+        if self.runtimes_per_process > 1 and "{role}" in self.zenoh_config:
+            raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: per-role Zenoh configs "
+                             f"({self.zenoh_config}) give each UAV's runtime a process of its own")
         if self.zenoh_config:
             for role in ("world", "observer", *(f"uav{k}" for k in range(1, self.scenario.load().uav.count + 1))):
                 _link(self, "tcp/127.0.0.1:0", role, listen=role == "world").validate()
@@ -189,15 +199,27 @@ def _waypoints(cfg: LaunchConfig) -> str:
     return "slot" if parse_clock(cfg.clock) == 0.0 else "target"     # 0.0: lockstep
 
 
-def runtime_config(cfg: LaunchConfig, endpoint: str, sysid: int, out: Path, key: str = "",
+def runtime_groups(cfg: LaunchConfig, n_uav: int) -> list[tuple[int, ...]]:
+    """The system ids each runtime process flies: runs of `runtimes_per_process`."""
+    k = cfg.runtimes_per_process
+    return [tuple(range(a, min(a + k, n_uav + 1))) for a in range(1, n_uav + 1, k)]
+
+
+def process_name(sysids: tuple[int, ...]) -> str:
+    return f"runtime-{sysids[0]}" if len(sysids) == 1 else f"runtimes-{sysids[0]}-{sysids[-1]}"
+
+
+def runtime_config(cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "",
                    plan: str = "") -> RuntimeProcessConfig:
-    """The runtime process of UAV `sysid`, as the config file it is started with."""
+    """The runtime process of the UAVs `sysids` (one, usually), as the config file it is started with."""
+    group = (sysids,) if isinstance(sysids, int) else tuple(sysids)
+    sysid = group[0]
     noisy = cfg.gps_noise_m > 0
     estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
     rc = RuntimeProcessConfig(
-        policy=cfg.policy, sysid=sysid, link=_link(cfg, endpoint, f"uav{sysid}"),
+        policy=cfg.policy, sysid=sysid, sysids=group if len(group) > 1 else (), link=_link(cfg, endpoint, f"uav{sysid}"),
         runtime=RuntimeConfig(estimator=estimator, waypoints=_waypoints(cfg)),
-        log=str(out / f"runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key,
+        log=str(out / "runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key,
         teammates=cfg.teammates)
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
@@ -255,12 +277,21 @@ class Proc:
         return self.p.returncode
 
 
-def _last_json_line(path: Path) -> dict | None:
+def _final_statuses(path: Path) -> dict[int, dict]:
+    """sysid -> the last status line a runtime process printed for it (one per runtime it ran)."""
+    found: dict[int, dict] = {}
     try:
         lines = [ln for ln in path.read_text().splitlines() if ln.startswith("{")]
-        return json.loads(lines[-1]) if lines else None
-    except (OSError, ValueError):
-        return None
+    except OSError:
+        return found
+    for ln in lines:
+        try:
+            doc = json.loads(ln)
+        except ValueError:
+            continue
+        if isinstance(doc, dict) and isinstance(doc.get("sysid"), int):
+            found[doc["sysid"]] = doc
+    return found
 
 
 _UAV_KEYS = {"sysid": int, "mode": str, "battery_fraction": float, "pos_m": list, "alt_m": float, "charging": bool}
@@ -312,9 +343,10 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         key = str((out / "session.key").resolve())
         create_key_file(key)
     started = time.monotonic()
-    runtimes = {u + 1: Proc(f"runtime-{u + 1}", _started_with("runtime", runtime_config(cfg, endpoint, u + 1, out, key, plan),
-                                                              out / f"runtime-{u + 1}.config.json"), out)
-                for u in range(n)}
+    procs = {process_name(g): (g, Proc(process_name(g), _started_with(
+        "runtime", runtime_config(cfg, endpoint, g, out, key, plan), out / f"{process_name(g)}.config.json"), out))
+        for g in runtime_groups(cfg, n)}
+    runtimes = {k: p for g, p in procs.values() for k in g}     # vehicle -> the process flying it
     world = Proc("world", _started_with("world", world_config(cfg, endpoint, n, out, key), out / "world.config.json"),
                  out)
     if on_started:
@@ -372,10 +404,10 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         # runtimes leave by themselves at the episode end; after a failure or a stop nobody waits for that
         ended = not failure and not stop.is_set() and exits["world"] == 0
         deadline = time.monotonic() + (cfg.grace_s if ended else 0.0)
-        for sysid, p in runtimes.items():
+        for name, (_, p) in procs.items():
             while p.running and time.monotonic() < deadline:
                 time.sleep(0.05)
-            exits[f"runtime-{sysid}"] = p.stop(cfg.grace_s)
+            exits[name] = p.stop(cfg.grace_s)
     if not failure and not (out / "world.json").is_file():
         failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
     if failure:
@@ -385,7 +417,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         write_json_atomic(str(out / "error.json"), doc, indent=2)
         return doc
     return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
-                      bad_metrics=bad_metrics)
+                      bad_metrics=bad_metrics, processes={name: g for name, (g, _) in procs.items()})
 
 
 def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
@@ -420,14 +452,16 @@ def _output_dir(path: str) -> Path:
 
 
 def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool,
-               bad_metrics: int = 0) -> dict:
+               bad_metrics: int = 0, processes: dict[str, tuple[int, ...]] | None = None) -> dict:
     world = {}
     try:
         world = json.loads((out / "world.json").read_text())
     except (OSError, ValueError):
         pass
     trajectory = world.pop("trajectory_m", None)
-    rts = {sysid: _last_json_line(out / f"runtime-{sysid}.out") for sysid in range(1, sc.uav.count + 1)}
+    processes = processes or {process_name(g): g for g in runtime_groups(cfg, sc.uav.count)}
+    final = {k: v for name, g in processes.items() for k, v in _final_statuses(out / f"{name}.out").items() if k in g}
+    rts = {sysid: final.get(sysid) for sysid in range(1, sc.uav.count + 1)}
     lat = [r["decision_latency_us"] for r in rts.values() if r]
     summary = {
         "scenario": sc.name, "policy": cfg.policy, "clock": cfg.clock, "interrupted": interrupted,
@@ -441,7 +475,8 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
         "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),
                                 "p99_max": max((x["p99"] for x in lat), default=None)},
         "runtimes": rts, "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
-        "exit_codes": exits, "wall_time_s": round(wall_s, 2),
+        "exit_codes": exits, "runtime_processes": {name: list(g) for name, g in processes.items()},
+        "wall_time_s": round(wall_s, 2),
         # only what exists (the trajectory plot is drawn after this summary is written)
         "outputs": {"summary": str(out / "summary.json"),
                     "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,

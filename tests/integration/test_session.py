@@ -278,10 +278,10 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
 
 
 def test_a_fleet_beyond_the_learned_policys_range_flies_its_tour_teacher_and_equals_evaluate(tmp_path):
-    """10 UAVs (the learned fleet policy supports 2-8) fly `heuristic:tour-targets`, the same driver
-    with the non-learned chooser, each runtime on its own stream and its teammates' `mav/fleet`
-    state: the lockstep session reproduces `lbdsil evaluate` exactly, and a runtime parses its own
-    vehicle's frames plus four per teammate and slot, far fewer than the teammates' streams."""
+    """10 UAVs fly `heuristic:tour-targets`, four runtimes per process, each runtime on its own
+    stream and its teammates' `mav/fleet` state (parsed once per process): the lockstep session
+    reproduces `lbdsil evaluate` exactly, and a runtime takes in its own vehicle's frames plus four
+    per teammate and slot, far fewer than the teammates' streams."""
     from evaluation.heuristics import make_heuristic
     n = 10
     ring = [[round(4.0 * math.cos(2 * math.pi * k / n), 3), round(4.0 * math.sin(2 * math.pi * k / n), 3)]
@@ -291,7 +291,10 @@ def test_a_fleet_beyond_the_learned_policys_range_flies_its_tour_teacher_and_equ
     sc = make_scenario(*overrides)
     report = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
-    summary = lockstep_launch(tmp_path, [*sets, "--policy", "heuristic:tour-targets"])
+    # four runtimes per process: independent runtimes, one parse of the fleet state per process
+    summary = lockstep_launch(tmp_path, [*sets, "--policy", "heuristic:tour-targets", "--runtimes-per-process", "4"])
+    assert summary["runtime_processes"] == {"runtimes-1-4": [1, 2, 3, 4], "runtimes-5-8": [5, 6, 7, 8],
+                                            "runtimes-9-10": [9, 10]}
     assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
     assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
     assert summary["dead_uavs"] == report["dead_uavs"] and summary["collisions"] == report["collisions"]
@@ -302,4 +305,9 @@ def test_a_fleet_beyond_the_learned_policys_range_flies_its_tour_teacher_and_equ
         # its own stream and about four fleet-state frames per teammate; telemetry would be ~n streams
         assert per_vehicle < per_slot <= per_vehicle + 4.5 * (n - 1), (sysid, per_slot, per_vehicle)
         assert status["bad_frames"] == 0 and status["runtime"]["tour_from_plan"]
+        # the process parsed the fleet state once: ~4 frames per vehicle and slot, for all its runtimes
+        feed = status["teammate_feed"]
+        assert status["runtimes_in_process"] == (2 if sysid in ("9", "10") else 4)
+        assert 3.5 * n <= feed["frames"] / 120 <= 4.5 * n and feed["bad_frames"] == 0, feed
+        assert status["targets_sent"] >= 100 and status["slot"] == 119
     assert (tmp_path / "run" / "plan.json").is_file()
