@@ -146,8 +146,10 @@ class FleetDriver:
         self.chooser = chooser
         chooser.reset(self)
 
-    def tokens(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed) -> dict:
-        """Entity tokens of every UAV (the runtime passes its estimates of the fleet)."""
+    def tokens(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed,
+               rows: np.ndarray | None = None) -> dict:
+        """Entity tokens of every UAV (the runtime passes its estimates of the fleet); with `rows`,
+        of those UAVs only (zeros elsewhere: `encode_entities`)."""
         L = self.layer
         t = L.target
         tgt_sensor = np.where((t >= 0) & (t < self.S), t, -1)
@@ -161,7 +163,7 @@ class FleetDriver:
                                spare_j=L.guard.spare_j(pos_m, energy_j), allowed=allowed[..., :self.S],
                                entry_sensor=np.where(L.last_sensor < 0, self.entry_sensor, -1),
                                open_mask=self.open_mask(pos_m, sensor_pos_m, sensor_ok, allowed),
-                               **self.geometry)
+                               rows=rows, **self.geometry)
 
     def open_mask(self, pos_m, sensor_pos_m, sensor_ok, allowed) -> np.ndarray:
         """(B, U, S) sensors worth flying to, energy aside: operational and not yet in reach; while
@@ -181,7 +183,9 @@ class FleetDriver:
                                         confirm_served=self.confirm_served)
         self.last_decide, self.last_allowed = decide, allowed
         if decide.any():
-            tok = self.tokens(seen, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed)
+            # the tokens of the UAVs deciding in some env copy: every chooser reads only theirs
+            tok = self.tokens(seen, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed,
+                              rows=np.flatnonzero(decide.any(axis=0)))
             self.last_tokens = tok
             chosen = self.chooser.choose(self, tok, allowed, decide)
             chosen = np.where(decide, chosen, 0)

@@ -115,15 +115,20 @@ class FleetRuntime(PolicyRuntime):
         L = self.driver.layer
         if L.goal_m is None:        # no tour yet
             return
-        goals = L.goal_m[0]
-        for v, (t_rep, xy) in self.mate_target.items():
-            if t_s - t_rep > 3.0 * self.scenario.time.slot_s:
-                continue
-            d = np.hypot(*(goals - xy).T)
-            s = int(np.argmin(d))
-            if d[s] < 0.5:
-                new = s
-            elif np.min(np.hypot(*(L.guard.site_xy - xy).T)) < 0.5:
+        fresh = [(v, xy) for v, (t_rep, xy) in self.mate_target.items()
+                 if t_s - t_rep <= 3.0 * self.scenario.time.slot_s]
+        if not fresh:
+            return
+        xy = np.array([p for _, p in fresh])                       # (n, 2): every report at once
+        goals, sites = L.goal_m[0], L.guard.site_xy
+        d = np.hypot(goals[None, :, 0] - xy[:, None, 0], goals[None, :, 1] - xy[:, None, 1])      # (n, S)
+        nearest = np.argmin(d, axis=1)
+        at_sensor = d[np.arange(len(fresh)), nearest] < 0.5
+        at_site = np.min(np.hypot(sites[None, :, 0] - xy[:, None, 0], sites[None, :, 1] - xy[:, None, 1]), axis=1) < 0.5
+        for i, (v, _) in enumerate(fresh):
+            if at_sensor[i]:
+                new = int(nearest[i])
+            elif at_site[i]:
                 new = L.charge
             else:
                 continue

@@ -25,6 +25,8 @@ knowledge every UAV computes from the layout and the start positions.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 ENTITY_LAYOUT_VERSION = 1
@@ -42,13 +44,21 @@ def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
         raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
 
 
+@functools.lru_cache(maxsize=64)
+def _others(U: int) -> np.ndarray:
+    """(U, U-1): row i lists every UAV but i, in index order."""
+    idx = np.array([[j for j in range(U) if j != i] for i in range(U)], dtype=np.int64).reshape(U, max(U - 1, 0))
+    idx.flags.writeable = False
+    return idx
+
+
 def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_alive: np.ndarray, slot: np.ndarray,
                     sensor_pos_m: np.ndarray, sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
                     tour_pos: np.ndarray, tour_len_m: np.ndarray, last_sensor: np.ndarray, target_pos_m: np.ndarray,
                     target_sensor: np.ndarray, charging: np.ndarray, spare_j: np.ndarray, allowed: np.ndarray,
                     entry_sensor: np.ndarray, open_mask: np.ndarray,
                     center_m: np.ndarray, area_radius_m: float, site_xy_m: np.ndarray, home_radius_m: float,
-                    capacity_j: float, episode_slots: int) -> dict[str, np.ndarray]:
+                    capacity_j: float, episode_slots: int, rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Tokens of every UAV of B fleets of U UAVs over S sensors.
 
     Fleet: uav_pos_m (B,U,2) as this UAV's estimate sees them, uav_energy_j, uav_alive (B,U),
@@ -59,6 +69,9 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     charging (B,U), spare_j (B,U) energy beyond the way home and reserve, allowed (B,U,S) sensors
     the guard allows. entry_sensor (B,U): the sensor each UAV joins the tour at (-1 once joined).
     open_mask (B,U,S): sensors worth flying to (operational, not yet in reach; energy aside).
+    rows: the UAV indices whose tokens are wanted (those deciding); the other UAVs' tokens are
+    zeros. A runtime's replica of a large fleet has a few deciders per slot: it pays for theirs,
+    not the fleet's (the wanted rows are the very values of the full encoding).
 
     Returns own (B,U,Fo), sensors (B,U,S,Fs), sensor_mask (B,U,S) (operational and present),
     mates (B,U,U-1,Fm) (the other UAVs in index order), mate_mask (B,U,U-1) (alive), float32/bool.
@@ -74,59 +87,75 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
                              ("spare_j", spare_j, (B, U)), ("allowed", allowed, (B, U, S)),
                              ("entry_sensor", entry_sensor, (B, U)), ("open_mask", open_mask, (B, U, S))):
         _check(name, np.asarray(arr), shape)
+    idx_rows = np.arange(U) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+    if idx_rows.size and not (0 <= idx_rows.min() and idx_rows.max() < U):
+        raise ValueError(f"rows must index the {U} UAVs, got {idx_rows.tolist()}")
+    Iw, n = idx_rows, len(idx_rows)
     R = float(area_radius_m)
-    rel = (uav_pos_m - center_m) / R
-    d_site = np.min(np.linalg.norm(uav_pos_m[..., None, :] - site_xy_m, axis=-1), axis=-1)
-    own = np.stack([rel[..., 0], rel[..., 1], uav_energy_j / capacity_j,
-                    np.broadcast_to((slot / episode_slots)[:, None], (B, U)), charging.astype(np.float64),
-                    (d_site - home_radius_m) / R, spare_j / capacity_j, (d_site <= home_radius_m).astype(np.float64),
-                    np.broadcast_to(uav_alive.sum(axis=1, keepdims=True) / MAX_FLEET, (B, U))], axis=-1)
+    pos_i = uav_pos_m[:, Iw]
+    rel = (pos_i - center_m) / R
+    d_site = np.min(np.linalg.norm(pos_i[..., None, :] - site_xy_m, axis=-1), axis=-1)
+    own = np.stack([rel[..., 0], rel[..., 1], uav_energy_j[:, Iw] / capacity_j,
+                    np.broadcast_to((slot / episode_slots)[:, None], (B, n)), charging[:, Iw].astype(np.float64),
+                    (d_site - home_radius_m) / R, spare_j[:, Iw] / capacity_j,
+                    (d_site <= home_radius_m).astype(np.float64),
+                    np.broadcast_to(uav_alive.sum(axis=1, keepdims=True) / MAX_FLEET, (B, n))], axis=-1)
 
-    off = sensor_pos_m[:, None, :, :] - uav_pos_m[:, :, None, :]              # (B,U,S,2)
-    dist = np.linalg.norm(off, axis=-1)
+    off_all = sensor_pos_m[:, None, :, :] - uav_pos_m[:, :, None, :]          # (B,U,S,2)
+    dist_all = np.linalg.norm(off_all, axis=-1)                                 # (B,U,S)
+    off, dist = off_all[:, Iw], dist_all[:, Iw]
     # lead: nearest other alive UAV's distance minus mine (positive: I am nearer)
-    other = np.where(uav_alive[:, None, :, None] & ~np.eye(U, dtype=bool)[None, :, :, None], dist[:, None, :, :], np.inf)
-    nearest_other = other.min(axis=2)                                          # (B,U,S)
+    not_me = np.arange(U)[None, :] != Iw[:, None]                              # (n,U)
+    other = np.where(uav_alive[:, None, :, None] & not_me[None, :, :, None], dist_all[:, None, :, :], np.inf)
+    nearest_other = other.min(axis=2)                                          # (B,n,S)
     lead = np.clip(np.where(np.isfinite(nearest_other), nearest_other - dist, 2 * R) / R, -2.0, 2.0)
-    nearest_sensor = np.argmin(dist, axis=-1)
+    nearest_sensor = np.argmin(dist_all, axis=-1)
     # tour reference: the last sensor reached; before that the entry sensor (or the nearest one)
     ref = np.where(last_sensor >= 0, last_sensor, np.where(entry_sensor >= 0, entry_sensor, nearest_sensor))
-    my_tour = np.take_along_axis(tour_pos, ref, axis=1)                        # (B,U)
+    my_tour = np.take_along_axis(tour_pos, ref, axis=1)[:, Iw]                 # (B,n)
     ahead = (tour_pos[:, None, :] - my_tour[..., None]) % 1.0
     d_home = np.min(np.linalg.norm(sensor_pos_m[..., None, :] - site_xy_m, axis=-1), axis=-1)   # (B,S)
-    inside = np.broadcast_to((d_home <= home_radius_m)[:, None, :], (B, U, S))
+    inside = np.broadcast_to((d_home <= home_radius_m)[:, None, :], (B, n, S))
     live_target = np.where(uav_alive, target_sensor, -1)
     claims = np.zeros((B, S + 1))
     np.add.at(claims, (np.repeat(np.arange(B), U), np.where(live_target >= 0, live_target, S).ravel()), 1.0)
     claims = claims[:, :S]
-    mine = (live_target[..., None] == np.arange(S)).astype(np.float64)
+    mine = (live_target[:, Iw, None] == np.arange(S)).astype(np.float64)
     claimed = claims[:, None, :] - mine                                        # teammates heading there
     # k-th open, unclaimed sensor ahead on the tour (the last one reached counts as a full lap away)
-    eff = np.where((ahead == 0) & (last_sensor >= 0)[..., None], 1.0, ahead)
-    cand = open_mask & (claimed <= 0)
+    eff = np.where((ahead == 0) & (last_sensor[:, Iw] >= 0)[..., None], 1.0, ahead)
+    cand = open_mask[:, Iw] & (claimed <= 0)
     key = np.where(cand, eff, np.inf)
     rank = np.argsort(np.argsort(key, axis=-1, kind="stable"), axis=-1, kind="stable")
     tour_rank = np.where(cand, np.minimum(rank / RANK_SCALE, 1.0), 1.0)
     sensors = np.stack([off[..., 0] / R, off[..., 1] / R, dist / R,
-                        np.broadcast_to(sensor_age_s[:, None, :] / AGE_SCALE_S, (B, U, S)),
-                        np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).astype(np.float64),
+                        np.broadcast_to(sensor_age_s[:, None, :] / AGE_SCALE_S, (B, n, S)),
+                        np.broadcast_to(sensor_ok[:, None, :], (B, n, S)).astype(np.float64),
                         lead, ahead, ahead * tour_len_m[:, None, None] / R, inside.astype(np.float64), claimed,
-                        allowed.astype(np.float64),
-                        (entry_sensor[..., None] == np.arange(S)).astype(np.float64), tour_rank], axis=-1)
-    sensor_mask = np.broadcast_to(sensor_ok[:, None, :], (B, U, S)).copy()
+                        allowed[:, Iw].astype(np.float64),
+                        (entry_sensor[:, Iw, None] == np.arange(S)).astype(np.float64), tour_rank], axis=-1)
+    sensor_mask = np.broadcast_to(sensor_ok[:, None, :], (B, n, S)).copy()
 
-    idx = np.array([[j for j in range(U) if j != i] for i in range(U)], dtype=np.int64).reshape(U, max(U - 1, 0))
-    m_off = uav_pos_m[:, idx, :] - uav_pos_m[:, :, None, :]                    # (B,U,U-1,2)
-    m_tgt = target_pos_m[:, idx, :] - uav_pos_m[:, :, None, :]
+    idx = _others(U)[Iw]                                                       # (n,U-1)
+    m_off = uav_pos_m[:, idx, :] - pos_i[:, :, None, :]                        # (B,n,U-1,2)
+    m_tgt = target_pos_m[:, idx, :] - pos_i[:, :, None, :]
     mate_ref = ref[:, idx]
-    mate_tour = np.take_along_axis(tour_pos, mate_ref.reshape(B, -1), axis=1).reshape(B, U, max(U - 1, 0))
+    mate_tour = np.take_along_axis(tour_pos, mate_ref.reshape(B, -1), axis=1).reshape(B, n, max(U - 1, 0))
     m_ahead = (mate_tour - my_tour[..., None]) % 1.0
     mates = np.stack([m_off[..., 0] / R, m_off[..., 1] / R, np.linalg.norm(m_off, axis=-1) / R,
                       uav_energy_j[:, idx] / capacity_j, m_tgt[..., 0] / R, m_tgt[..., 1] / R,
                       m_ahead, m_ahead * tour_len_m[:, None, None] / R], axis=-1)
     mate_mask = uav_alive[:, idx]
-    return {"own": own.astype(np.float32), "sensors": sensors.astype(np.float32), "sensor_mask": sensor_mask,
-            "mates": mates.astype(np.float32), "mate_mask": mate_mask.copy()}
+    out = {"own": own.astype(np.float32), "sensors": sensors.astype(np.float32), "sensor_mask": sensor_mask,
+           "mates": mates.astype(np.float32), "mate_mask": mate_mask.copy()}
+    if rows is None:
+        return out
+    full = {}
+    for k, v in out.items():         # the wanted rows in place, zeros elsewhere
+        a = np.zeros((B, U) + v.shape[2:], dtype=v.dtype)
+        a[:, Iw] = v
+        full[k] = a
+    return full
 
 
 def tour_positions(order: np.ndarray, points_m: np.ndarray) -> np.ndarray:

@@ -73,6 +73,39 @@ def test_features_scale_with_the_area():
         np.testing.assert_allclose(a[k], b[k], atol=1e-6)
 
 
+def _random_fleet(rng, B: int, U: int, S: int) -> dict:
+    return dict(uav_pos_m=rng.uniform(-500, 500, (B, U, 2)), uav_energy_j=rng.uniform(0, 3e4, (B, U)),
+                uav_alive=rng.random((B, U)) < 0.8, slot=rng.integers(0, 600, B),
+                sensor_pos_m=rng.uniform(-500, 500, (B, S, 2)), sensor_age_s=rng.uniform(0, 400, (B, S)),
+                sensor_ok=rng.random((B, S)) < 0.9, tour_pos=rng.random((B, S)), tour_len_m=rng.uniform(2e3, 5e3, B),
+                last_sensor=rng.integers(-1, S, (B, U)), target_pos_m=rng.uniform(-500, 500, (B, U, 2)),
+                target_sensor=rng.integers(-1, S, (B, U)), charging=rng.random((B, U)) < 0.3,
+                spare_j=rng.uniform(0, 2e4, (B, U)), allowed=rng.random((B, U, S)) < 0.7,
+                entry_sensor=rng.integers(-1, S, (B, U)), open_mask=rng.random((B, U, S)) < 0.8,
+                center_m=np.zeros(2), area_radius_m=500.0, site_xy_m=np.array([[0.0, 0.0], [30.0, 0.0]]),
+                home_radius_m=240.0, capacity_j=30000.0, episode_slots=600)
+
+
+def test_the_rows_of_a_few_uavs_are_exactly_those_of_the_whole_fleet():
+    """A runtime encodes only the deciding UAVs of its replica: their tokens are bit for bit the
+    whole fleet's encoding, and the other rows are zeros."""
+    rng = np.random.default_rng(5)
+    for B, U, S in ((1, 64, 50), (3, 7, 30), (1, 2, 5)):
+        d = _random_fleet(rng, B, U, S)
+        whole = encode_entities(**d)
+        rows = np.sort(rng.choice(U, size=max(1, U // 5), replace=False))
+        part = encode_entities(**d, rows=rows)
+        others = np.setdiff1d(np.arange(U), rows)
+        for k in whole:
+            assert part[k].shape == whole[k].shape and part[k].dtype == whole[k].dtype
+            np.testing.assert_array_equal(part[k][:, rows], whole[k][:, rows], err_msg=k)
+            assert not part[k][:, others].any(), k
+        none = encode_entities(**d, rows=np.array([], dtype=np.int64))
+        assert all(not v.any() for v in none.values())
+    with pytest.raises(ValueError, match="rows must index the 2 UAVs"):
+        encode_entities(**d, rows=np.array([2]))
+
+
 def test_bad_shapes_are_named():
     with pytest.raises(ValueError, match="tour_pos has shape"):
         encode_entities(**_inputs(tour_pos=np.zeros((1, 3))))
