@@ -165,7 +165,7 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
     telemetry = World(sc, WorldConfig(seed=seed + 1), airborne=True)
     telemetry.mav.enable_signing(KEY)
     fuzz = Fuzzer(1, seed + 1, corpus=lambda _: [f for frames_ in telemetry.step().values() for f in frames_])
-    names = ("frames_in", "bad_frames", "rejected_unsigned", "rejected_bad_signature", "rejected_replay")
+    names = ("frames_in", "frames_skipped", "bad_frames", "rejected_unsigned", "rejected_bad_signature", "rejected_replay")
     escaped = traceless = 0
     before = sum(pilot.counters[k] for k in names)
     rss0, t0 = _rss_mb(), time.perf_counter()

@@ -19,6 +19,8 @@ waypoint, which the autopilot flies straight.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, mission_tour
@@ -80,7 +82,7 @@ class FleetRuntime(PolicyRuntime):
         self._last_d = np.full(self.model.n_uav, np.inf)     # replica flight-goal distances, last slot
         self._last_goal = np.full((self.model.n_uav, 2), np.nan)
         self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
-        self.mate_target: dict[int, tuple[float, np.ndarray]] = {}   # teammate -> (t_s, reported target xy)
+        self.mate_target: dict[int, tuple[float, tuple[float, float]]] = {}   # teammate -> (t_s, reported target xy)
 
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
@@ -101,11 +103,14 @@ class FleetRuntime(PolicyRuntime):
         self._started = False
 
     def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
-        xy = np.asarray(target_m, dtype=np.float64).reshape(2)
-        if not (0 <= index < self.model.n_uav and index != self.uav and np.all(np.isfinite(xy))):
+        try:
+            x, y = (float(v) for v in target_m)
+        except (TypeError, ValueError):
+            x = y = math.nan
+        if not (0 <= index < self.model.n_uav and index != self.uav and math.isfinite(x) and math.isfinite(y)):
             self.counters["bad_teammates"] += 1
             return False
-        self.mate_target[index] = (float(t_s), xy)
+        self.mate_target[index] = (float(t_s), (x, y))
         return True
 
     def _adopt_reported_targets(self, t_s: float) -> None:

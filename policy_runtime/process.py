@@ -351,8 +351,8 @@ class Pilot:
             verifier = Verifier(key)
         self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
-        self.counters = {"frames_in": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0, "heartbeats_sent": 0,
-                         "resets": 0,
+        self.counters = {"frames_in": 0, "frames_skipped": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0,
+                         "heartbeats_sent": 0, "resets": 0,
                          "failsafes": 0, "resumes": 0, "operator_takeovers": 0, "link_losses": 0,
                          "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "bad_clock": 0}
         self.latency_us: list[float] = []

@@ -181,13 +181,17 @@ class PolicyRuntime:
 
     def on_teammate(self, t_s: float, index: int, pos_m, energy_j: float, alive: bool) -> bool:
         """Another UAV's position, battery and liveness (fleet telemetry)."""
-        pos = np.asarray(pos_m, dtype=np.float64).reshape(2)
-        if not (0 <= index < self.fleet_pos.shape[1] and index != self.uav and np.all(np.isfinite(pos))
-                and math.isfinite(energy_j)):
+        try:        # plain floats: called for every teammate frame, numpy's overhead would dominate
+            x, y = (float(v) for v in pos_m)
+            energy = float(energy_j)
+        except (TypeError, ValueError):
+            x = y = energy = math.nan
+        if not (0 <= index < self.fleet_pos.shape[1] and index != self.uav and math.isfinite(x) and math.isfinite(y)
+                and math.isfinite(energy)):
             self.counters["bad_teammates"] += 1
             return False
-        self.fleet_pos[0, index] = pos
-        self.fleet_energy[0, index] = energy_j
+        self.fleet_pos[0, index, 0], self.fleet_pos[0, index, 1] = x, y
+        self.fleet_energy[0, index] = energy
         self.fleet_alive[0, index] = bool(alive)
         return True
 

@@ -14,10 +14,14 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from wire.ardupilot import COMPANION_SYSID_BASE, Mode
-from wire.frames import new_parser, parse_sample
+from wire.frames import keep_frames, new_parser, parse_sample
 from wire.signing import Verifier
 
 GUIDED_MODE = int(Mode.GUIDED)
+RUNTIME_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "LBDSIL_ENERGY_STATUS", "BATTERY_STATUS", "LBDSIL_SENSOR_BEACON",
+                    "COMMAND_ACK", "STATUSTEXT", "POSITION_TARGET_LOCAL_NED")
+"""What a runtime reads of a vehicle's stream; the rest (what a ground station shows: attitude, GPS,
+HUD, ...) is left out by its header before any parsing, counted in `frames_skipped`."""
 
 
 @dataclass
@@ -71,6 +75,7 @@ class TelemetryDecoder:
         self.slot_s, self.capacity_j = slot_s, capacity_j
         self.rt, self.listener, self.counters = rt, listener, counters
         self.parser = new_parser(m)
+        self.wanted = frozenset(int(getattr(m, f"MAVLINK_MSG_ID_{name}")) for name in RUNTIME_MESSAGES)
         self.verifier = verifier
         """Signing on: only frames signed with the key count (refusals by cause in `counters`)."""
         self.state = VehicleState()
@@ -87,6 +92,10 @@ class TelemetryDecoder:
 
     def handle_sample(self, data: bytes) -> list:
         """Parse one sample (checking signatures) and take in its frames; returns the frames accepted."""
+        kept = keep_frames(data, self.wanted)
+        if kept is not None:
+            data, skipped = kept
+            self.counters["frames_skipped"] = self.counters.get("frames_skipped", 0) + skipped
         msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
         self.counters["bad_frames"] += bad
         if self.verifier is not None:

@@ -27,6 +27,26 @@ def frame_msgid(frame: bytes) -> int:
     return -1
 
 
+def keep_frames(data: bytes, wanted: frozenset[int]) -> tuple[bytes, int] | None:
+    """The sample with only the frames whose message id is in `wanted`, and how many were left out,
+    read from the MAVLink2 frame headers alone (a frame nobody reads is not CRC-checked, verified
+    or decoded); None if the sample is not a clean run of whole MAVLink2 frames: the caller then
+    parses it whole, as always."""
+    kept, skipped, pos, n = [], 0, 0, len(data)
+    while pos < n:
+        if data[pos] != 0xFD or pos + 10 > n:
+            return None
+        end = pos + 12 + data[pos + 1] + (13 if data[pos + 2] & 0x01 else 0)
+        if end > n:
+            return None
+        if data[pos + 7] | (data[pos + 8] << 8) | (data[pos + 9] << 16) in wanted:
+            kept.append(data[pos:end])
+        else:
+            skipped += 1
+        pos = end
+    return b"".join(kept), skipped
+
+
 def new_parser(m):
     """A robust pymavlink parser of the dialect module `m` (no I/O attached). It is never given
     the signing key: signatures are checked by `wire.signing.Verifier` (see there why)."""

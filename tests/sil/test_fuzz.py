@@ -58,7 +58,7 @@ def test_fuzzed_telemetry_into_a_runtime_raises_nothing_and_every_sample_is_coun
     world.mav.enable_signing(KEY)
     # the world's next telemetry (freshly signed), mutated
     fuzz = Fuzzer(1, seed=7, corpus=lambda _: [f for frames in world.step().values() for f in frames])
-    names = ("frames_in", "bad_frames", "rejected_unsigned", "rejected_bad_signature", "rejected_replay")
+    names = ("frames_in", "frames_skipped", "bad_frames", "rejected_unsigned", "rejected_bad_signature", "rejected_replay")
     before = sum(pilot.counters[k] for k in names)
     for _ in range(SAMPLES_PER_PARSER):
         _, data = next(fuzz)
