@@ -401,6 +401,16 @@ class TourTeacher:
         # first (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
         pick = np.where(rank.min(-1) < 1.0, np.argmin(rank, -1), S)
         deciders = np.flatnonzero(decide.any(0))     # (pairs of which one does not decide never clash)
+        if decide.shape[0] == 1:        # a runtime's replica: the same rule on plain ints
+            p = pick[0].tolist()
+            for i, u in enumerate(deciders.tolist()):
+                for v in deciders[:i].tolist():
+                    if p[u] == p[v] and p[u] < S:
+                        r = rank[0, u].copy()
+                        r[p[v]] = 2.0
+                        p[u] = int(np.argmin(r)) if r.min() < 1.0 else S
+            pick = np.array([p], dtype=pick.dtype)
+            deciders = deciders[:0]
         for i, u in enumerate(deciders):    # two UAVs deciding in the same slot take different sensors
             for v in deciders[:i]:
                 same = decide[:, u] & decide[:, v] & (pick[:, u] == pick[:, v]) & (pick[:, u] < S)
