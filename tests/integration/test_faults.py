@@ -54,9 +54,9 @@ def test_launcher_fails_fast_with_the_runtimes_own_error_when_a_runtime_cannot_l
     broken.write_bytes(b"not a zip")
     build = launch_mod.runtime_config
 
-    def runtime_config(cfg, endpoint, sysid, out, key="", plan=""):
-        rc = build(cfg, endpoint, sysid, out, key, plan)
-        return replace(rc, policy=str(broken)) if sysid == 2 else rc    # only runtime 2 cannot load it
+    def runtime_config(cfg, endpoint, sysids, out, key="", plan=""):
+        rc = build(cfg, endpoint, sysids, out, key, plan)
+        return replace(rc, policy=str(broken)) if sysids == (2,) else rc    # only runtime 2 cannot load it
     monkeypatch.setattr(launch_mod, "runtime_config", runtime_config)
     cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=POLICY, clock="x20", airborne=True,
                        out=str(tmp_path / "run"), status_every_s=0, start_timeout_s=90)

@@ -123,6 +123,29 @@ def test_artifact_flies_as_the_checkpoint_and_refuses_tampering(trained, tmp_pat
         load_policy(str(bad2), sc)
 
 
+def test_training_worlds_of_large_fleets_are_valid_and_drawn_as_asked():
+    """Fleets up to 64: the start ring keeps neighbours 1.5 separations apart, the beams grow with
+    the fleet, and log-uniform draws give small fleets their share."""
+    from training.fleet_train import sample_world
+    base = make_scenario()
+    rng = np.random.default_rng(0)
+    ranges = WorldRanges(uavs=(2, 64), log_uavs=True, beams_per_uav=2.5)
+    sizes = []
+    for _ in range(300):
+        sc, _, _ = sample_world(base, ranges, rng)
+        U = sc.uav.count
+        sizes.append(U)
+        assert 2 <= U <= 64 and sc.laser.count == max(base.laser.count, int(np.ceil(2.5 * U)))
+        starts = np.asarray(sc.uav.start_positions_m)
+        gaps = np.linalg.norm(starts[:, None] - starts[None], axis=-1)[~np.eye(U, dtype=bool)]
+        assert gaps.min() >= 1.5 * sc.uav.min_separation_m - 1e-9 or U <= 9     # (2 m ring: as before)
+    sizes = np.array(sizes)
+    # log-uniform over [2, 65): P(U < 8) = log(4) / log(32.5) ~ 0.40, P(U >= 32) ~ 0.20
+    assert 0.32 < np.mean(sizes < 8) < 0.48 and 0.13 < np.mean(sizes >= 32) < 0.27
+    with pytest.raises(ValueError, match="ranges.beams_per_uav"):
+        WorldRanges(beams_per_uav=-1.0).validate()
+
+
 def test_train_config_names_bad_fields():
     with pytest.raises(ValueError, match="fleet.num_envs"):
         FleetTrainConfig(num_envs=0).validate()
