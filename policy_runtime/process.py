@@ -200,6 +200,20 @@ LinkEvent = tuple[str, int, object]
 bytes): frames of vehicle sysid for its teammates' runtimes; ("tick", 0, dict | None): the clock."""
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident set size (Linux VmHWM). Not getrusage's ru_maxrss: Linux keeps
+    that across fork + exec, so a runtime started by a large launcher would report the launcher's
+    size (the sessions' "runtime RSS" read 238-297 MB that way, against 164 MB measured)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
 class ZenohTransport:
     """The Zenoh side of the runtimes of one process: each vehicle's own stream and commands, and
     one subscription to the teammates' state for all of them."""
@@ -560,7 +574,7 @@ class Pilot:
                 "runtime": self.rt.status(), "jit": jit.current_mode(), "numba_loaded": jit.numba_loaded(),
                 "teammate_feed": dict(self.feed.counters) if self.feed is not None else None,
                 # the process's peak, shared by the runtimes it runs
-                "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+                "peak_rss_mb": peak_rss_mb(),
                 "runtimes_in_process": self.runtimes_in_process}
 
     def close(self) -> None:

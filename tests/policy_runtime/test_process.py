@@ -51,3 +51,16 @@ def test_a_clock_the_vehicle_agrees_with_is_followed(pilot):
     pilot.v.last_time_ms = 599_000
     pilot.handle_tick({"slot": 600})
     assert pilot.ended
+
+
+def test_peak_rss_is_the_runtimes_own_not_its_launchers():
+    """A runtime started by a large process reports its own peak resident set: getrusage's
+    ru_maxrss keeps the parent's size across fork + exec on Linux, VmHWM does not."""
+    import subprocess
+    import sys
+    ballast = b"\x01" * (600 * 2**20)        # this process: 600 MB more, resident
+    code = "from policy_runtime.process import peak_rss_mb; print(peak_rss_mb())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    own = float(out.stdout.strip())
+    assert 20 < own < 400, own             # the imports of a runtime: ~100 MB, never the parent's 600+
+    assert len(ballast) == 600 * 2**20
