@@ -113,6 +113,10 @@ class LaunchConfig:
     trusted_key: str = field(default="", metadata={"metavar": "FILE"})
     """Ed25519 public key (PEM): every runtime flies the artifact only if it is signed by this key
     ('' = no signature needed)."""
+    fleet_beacon_refresh_slots: int = 1
+    """The world's fleet age-table beacons: every sensor every slot (1), or to each vehicle only
+    what changed plus a round-robin refresh every k slots (WorldConfig.fleet_beacon_refresh_slots:
+    dense fleets; a lost beacon stays wrong until the next refresh)."""
     runtimes_per_process: int = 1
     """Runtimes one process runs (`lbdsil runtime --sysids`): dense fleets on few cores. Each is
     still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
@@ -157,6 +161,8 @@ class LaunchConfig:
         check_number("status_every_s", self.status_every_s, 0)
         if self.mavlink_key:
             load_key(self.mavlink_key)
+        if self.fleet_beacon_refresh_slots < 1:
+            raise ValueError(f"fleet_beacon_refresh_slots = {self.fleet_beacon_refresh_slots}: must be >= 1")
         if not 1 <= self.runtimes_per_process <= MAX_COMPANION_VEHICLES:
             raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: must lie in "
                              f"[1, {MAX_COMPANION_VEHICLES}]")
@@ -187,7 +193,8 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: s
     return WorldProcessConfig(
         scenario=cfg.scenario, link=_link(cfg, endpoint, "world", listen=True),
         clock=cfg.clock, lockstep_timeout_s=5.0, duration_s=cfg.duration_s, airborne=cfg.airborne,
-        world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot),
+        world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot,
+                          fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
         tlog=str(out / "session.tlog"), gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, wait_for=tuple(range(1, n_uav + 1)),
         start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key).validate()

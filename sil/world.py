@@ -43,6 +43,12 @@ class WorldConfig:
     fleet_beacons: bool = True
     """Every slot, also send each vehicle a beacon (source FLEET) for every sensor out of its
     radio range: the fleet's shared age table that the runtimes' stale block needs."""
+    fleet_beacon_refresh_slots: int = 1
+    """1: every fleet beacon every slot. k > 1: a vehicle gets a sensor's fleet beacon when the age
+    fell (the sensor was served) or its status changed since the last one it got, and at least every
+    k slots (round robin over the sensors); its runtime ages the entry in between (exactly: ages are
+    whole slots), so a dense fleet's streams lose most of their beacons. A lost beacon then stays
+    wrong until the sensor's next refresh."""
     snap_moves_m: float = 0.01
     """A guided target this close to one compass move of v t_d from the vehicle's slot-start
     position is taken as exactly that move (wire floats are float32), so that a lockstep session
@@ -51,6 +57,8 @@ class WorldConfig:
     def validate(self) -> "WorldConfig":
         if self.substeps < 1:
             raise ValueError(f"substeps = {self.substeps}: must be >= 1")
+        if self.fleet_beacon_refresh_slots < 1:
+            raise ValueError(f"fleet_beacon_refresh_slots = {self.fleet_beacon_refresh_slots}: must be >= 1")
         if self.gps_noise_m < 0 or self.battery_noise_fraction < 0:
             raise ValueError("gps_noise_m and battery_noise_fraction must be >= 0")
         self.autopilot.validate()
@@ -84,6 +92,8 @@ class World:
         self.events: list[tuple[int, str]] = []
         self.episode = EpisodeMetrics(self.state)   # the batched env's accumulator, B = 1
         self.trajectory_m = [self.pos.copy()]   # true positions at every slot boundary
+        # per vehicle and sensor: slot, age and status of the last fleet beacon sent (NaN: none yet)
+        self.fleet_sent = np.full((self.model.n_uav, self.model.n_sensor, 3), np.nan)
 
     @property
     def slot(self) -> int:
@@ -154,7 +164,8 @@ class World:
     def snapshot(self) -> dict[int, list[bytes]]:
         """What a vehicle hears at a slot boundary (beacons, energy, telemetry), for the current
         time without advancing it: the world process sends it once before the first slot."""
-        return {u: self._beacons(u) + [self._energy(u)] + self._telemetry(u) for u in range(self.model.n_uav)}
+        return {u: self._beacons(u, every=True) + [self._energy(u)] + self._telemetry(u)
+                for u in range(self.model.n_uav)}
 
     def episode_stats(self) -> EpisodeStats:
         """The episode so far, in the schema of `lbdsil evaluate` (geofence refusals: the guided
@@ -201,17 +212,28 @@ class World:
                                                       float(sc.uav.capacity_j), int(self.state.uav_alive[0, u]))
         return self.mav._pack(u, msg)
 
-    def _beacons(self, u: int) -> list[bytes]:
+    def _beacons(self, u: int, every: bool = False) -> list[bytes]:
         """Beacons of the sensors in radio range of a vehicle at altitude (status and age), and
-        with `fleet_beacons` of all the others from the fleet's age table."""
+        with `fleet_beacons` of the others from the fleet's age table (all of them, or with
+        `fleet_beacon_refresh_slots` > 1 those due; `every`: all)."""
         w, m = self.state, self.mav.m
         ok = self.model.sensor_operational(w.slot, w.sensor_energy_j)[0]
         sens = w.sensor_pos_m[0]
         heard = self.fleet.at_altitude()[u] & (np.hypot(*(sens - self.pos[u]).T) <= self.scenario.observation.radius_m)
+        k, slot, slot_s = self.cfg.fleet_beacon_refresh_slots, self.slot, self.scenario.time.slot_s
+        last = self.fleet_sent[u]
         out = []
         for s in range(len(sens)):
-            if heard[s] or self.cfg.fleet_beacons:
-                out.append(self.mav.beacon(u, self.now_s, s, sens[s], float(w.sensor_age_s[0, s]),
-                                           m.LBDSIL_SENSOR_STATUS_OK if ok[s] else m.LBDSIL_SENSOR_STATUS_FAULTY,
-                                           m.LBDSIL_BEACON_SOURCE_RADIO if heard[s] else m.LBDSIL_BEACON_SOURCE_FLEET))
+            age = float(w.sensor_age_s[0, s])
+            if not heard[s]:
+                if not self.cfg.fleet_beacons:
+                    continue
+                due = (every or k == 1 or np.isnan(last[s, 0]) or (slot + s) % k == 0 or last[s, 2] != ok[s]
+                       or age < last[s, 1] + (slot - last[s, 0]) * slot_s - 1e-6)    # served since
+                if not due:
+                    continue
+            last[s] = (slot, age, ok[s])       # a radio beacon updates the runtime's table too
+            out.append(self.mav.beacon(u, self.now_s, s, sens[s], age,
+                                       m.LBDSIL_SENSOR_STATUS_OK if ok[s] else m.LBDSIL_SENSOR_STATUS_FAULTY,
+                                       m.LBDSIL_BEACON_SOURCE_RADIO if heard[s] else m.LBDSIL_BEACON_SOURCE_FLEET))
         return out

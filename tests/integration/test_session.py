@@ -292,7 +292,8 @@ def test_a_fleet_beyond_the_learned_policys_range_flies_its_tour_teacher_and_equ
     report = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
     # four runtimes per process: independent runtimes, one parse of the fleet state per process
-    summary = lockstep_launch(tmp_path, [*sets, "--policy", "heuristic:tour-targets", "--runtimes-per-process", "4"])
+    summary = lockstep_launch(tmp_path, [*sets, "--policy", "heuristic:tour-targets", "--runtimes-per-process", "4",
+                                         "--fleet-beacon-refresh-slots", "10"])
     assert summary["runtime_processes"] == {"runtimes-1-4": [1, 2, 3, 4], "runtimes-5-8": [5, 6, 7, 8],
                                             "runtimes-9-10": [9, 10]}
     assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]

@@ -113,6 +113,37 @@ def test_beacons_report_sensors_in_radio_range():
     assert (energy.capacity, energy.alive, energy.time_boot_ms) == (30000.0, 1, 1000)
 
 
+def test_fleet_beacons_on_change_keep_every_runtimes_table_exact_with_far_fewer_frames():
+    """fleet_beacon_refresh_slots = 10: a vehicle gets a sensor's fleet beacon when it was served
+    or changed status, and every 10 slots; aged in between, its table equals the true ages at every
+    slot boundary, exactly, with a fraction of the beacons."""
+    sc = make_scenario("uav.count=2", "uav.start_positions_m=[[0,0],[400,0]]", "sensors.count=5",
+                       "sensors.positions_m=[[5,0],[405,0],[150,150],[-300,0],[0,-350]]", "time.episode_slots=60")
+    counts = {}
+    for k in (1, 10):
+        world = World(sc, WorldConfig(substeps=2, fleet_beacon_refresh_slots=k), airborne=True)
+        m = world.mav.m
+        table = [{}, {}]                      # per vehicle: sensor -> (time of report, age then)
+        frames = world.snapshot()
+        n = 0
+        for slot in range(1, 41):
+            for u in (0, 1):
+                for b in (x for x in parse_all(frames[u]) if x.get_type() == "LBDSIL_SENSOR_BEACON"):
+                    table[u][b.sensor_id] = (b.time_boot_ms / 1000.0, b.age)
+                    n += b.source == m.LBDSIL_BEACON_SOURCE_FLEET
+            t = world.now_s
+            for u in (0, 1):               # the runtime's rule: the age at report plus the time since
+                seen = {s: a + (t - t0) for s, (t0, a) in table[u].items()}
+                assert seen == {s: float(world.state.sensor_age_s[0, s]) for s in range(5)}, (k, slot, u)
+            frames = world.step()
+            while world.substep:
+                more = world.step()
+                frames = {u: frames[u] + more[u] for u in frames}
+        counts[k] = n
+    # sensors 0 and 1 are served every slot (a beacon each time), the other three come every 10 slots
+    assert counts == {1: 320, 10: 110}, counts
+
+
 def test_world_config_validation():
     with pytest.raises(ValueError, match="substeps = 0"):
         WorldConfig(substeps=0).validate()
