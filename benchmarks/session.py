@@ -49,7 +49,8 @@ def pick_policy(policy: str, scenario: ScenarioRef) -> str:
 
 
 def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", clock: str = "x5",
-                  slots: int = 300, teammates: str = "fleet", out: str = "", runtimes_per_process: int = 1) -> dict:
+                  slots: int = 300, teammates: str = "fleet", out: str = "", runtimes_per_process: int = 1,
+                  fleet_beacon_refresh_slots: int = 1) -> dict:
     results = []
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="lbdsil-bench-session-"))
     for n in uavs:
@@ -58,7 +59,8 @@ def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", 
         cfg = LaunchConfig(scenario=sc_ref, policy=flown, clock=clock, airborne=True, failsafe=0.0,
                            status_every_s=0.0, out=str(root / f"uavs{n}"), teammates=teammates,
                            start_timeout_s=max(90.0, 6.0 * n), duration_s=0.0,
-                           runtimes_per_process=runtimes_per_process)
+                           runtimes_per_process=runtimes_per_process,
+                           fleet_beacon_refresh_slots=fleet_beacon_refresh_slots)
         summary = run_launch(cfg)
         rts = [r for r in summary["runtimes"].values() if r]
         slots_flown = max(int(summary.get("slots") or 0), 1)
@@ -75,7 +77,7 @@ def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", 
             "runtime_rss_mb": max((round(r.get("peak_rss_mb", 0.0) / r.get("runtimes_in_process", 1), 1) for r in rts),
                                   default=None),
             "process_rss_mb": max((r.get("peak_rss_mb", 0.0) for r in rts), default=None),
-            "runtimes_per_process": runtimes_per_process,
+            "runtimes_per_process": runtimes_per_process, "fleet_beacon_refresh_slots": fleet_beacon_refresh_slots,
             "frames_per_runtime_per_slot": round(sum(r["frames_in"] for r in rts) / max(len(rts), 1) / slots_flown, 1),
             "decision_p99_us": max((r["decision_latency_us"]["p99"] for r in rts), default=None),
             "runtimes_reporting": len(rts), "runtimes_lost": len(lost),

@@ -54,6 +54,10 @@ from .telemetry import TeammateFeed, TelemetryDecoder, VehicleState
 
 _OUT_RE = re.compile(r"/uav/(\d+)/mav/(out|fleet)$")
 MAX_CLOCK_SAMPLE_BYTES = 4096
+RECEIVE_BATCH = 256
+"""Samples a process takes in per pass of its loop: between passes every runtime steps (its
+heartbeat, the startup and failsafe sequence) and decides, so a process behind its input falls
+behind in telemetry, not silent to its autopilots (whose companion-loss failsafe would fire)."""
 HEARTBEAT_PERIOD_MS = 1000
 
 
@@ -234,10 +238,10 @@ class ZenohTransport:
         self.link.subscribe(cfg.key("clock"), self.inbox)
         self.clock_key = cfg.key("clock")
 
-    def receive(self) -> list[LinkEvent]:
-        """Events in arrival order (see `LinkEvent`)."""
+    def receive(self, max_samples: int | None = None) -> list[LinkEvent]:
+        """Events in arrival order (see `LinkEvent`), at most `max_samples` (the rest stay queued)."""
         events: list[LinkEvent] = []
-        for key, data in self.inbox.drain():
+        for key, data in self.inbox.drain(max_samples):
             if key == self.clock_key:
                 try:     # a clock sample is a small JSON object; anything else is counted as a bad clock
                     events.append(("tick", 0, json.loads(data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
@@ -253,7 +257,7 @@ class ZenohTransport:
         self.link.publish(self.cfg.vehicle_in(sysid), frame)
 
     def inbox_counters(self) -> dict[str, int]:
-        return self.inbox.counters()
+        return self.inbox.counters() | {"max_queued": self.inbox.max_queued}   # how far the loop fell behind
 
     def status(self, sysid: int, doc: dict) -> None:
         self.link.publish(self.cfg.key("runtime", sysid, "status"), json.dumps(doc).encode(), JSON_ENCODING)
@@ -275,9 +279,9 @@ class UdpTransport:
         self.peer = None
         self.sysid = sysid
 
-    def receive(self) -> list[LinkEvent]:
+    def receive(self, max_samples: int | None = None) -> list[LinkEvent]:
         events: list[LinkEvent] = []
-        while True:
+        while max_samples is None or len(events) < max_samples:
             try:
                 data, self.peer = self.sock.recvfrom(65535)
             except OSError:             # nothing waiting (BlockingIOError) or a transient error
@@ -633,7 +637,7 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
                     p.note(f"nothing from the world for {orphan_s:g} s: session gone, exiting")
                 print(f"lbdsil runtime {cfg.sysid}: nothing from the world for {orphan_s:g} s: exiting", file=sys.stderr)
                 break
-            events = transport.receive()
+            events = transport.receive(RECEIVE_BATCH)
             if events:
                 heard = time.monotonic()
             for kind, sysid, item in events:

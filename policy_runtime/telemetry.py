@@ -202,12 +202,16 @@ class TeammateFeed:
 
     def __init__(self, m, verifier: Verifier | None = None):
         self.m, self.parser, self.verifier = m, new_parser(m), verifier
+        self._poweroff = m.MAV_STATE_POWEROFF
         self.counters = {"samples": 0, "frames": 0, "bad_frames": 0}
 
     def parse(self, data: bytes) -> list:
+        """The sample's frames that tell a teammate's runtime anything: a HEARTBEAT only when it
+        says the vehicle is down (alive and position come with the other frames)."""
         msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
         self.counters["samples"] += 1
         self.counters["frames"] += len(msgs)
+        msgs = [x for x in msgs if x.get_type() != "HEARTBEAT" or x.system_status == self._poweroff]
         self.counters["bad_frames"] += bad
         if self.verifier is not None:
             self.counters.update(self.verifier.rejected.as_dict())

@@ -105,9 +105,14 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     dist_all = np.linalg.norm(off_all, axis=-1)                                 # (B,U,S)
     off, dist = off_all[:, Iw], dist_all[:, Iw]
     # lead: nearest other alive UAV's distance minus mine (positive: I am nearer)
-    not_me = np.arange(U)[None, :] != Iw[:, None]                              # (n,U)
-    other = np.where(uav_alive[:, None, :, None] & not_me[None, :, :, None], dist_all[:, None, :, :], np.inf)
-    nearest_other = other.min(axis=2)                                          # (B,n,S)
+    # (the nearest alive UAV but i: the nearest of all, or the second nearest where i is the nearest)
+    alive_d = np.where(uav_alive[:, :, None], dist_all, np.inf)                # (B,U,S)
+    first = np.argmin(alive_d, axis=1)                                         # (B,S)
+    best = np.take_along_axis(alive_d, first[:, None, :], axis=1)[:, 0]
+    without = alive_d.copy()
+    np.put_along_axis(without, first[:, None, :], np.inf, axis=1)
+    second = without.min(axis=1)
+    nearest_other = np.where(first[:, None, :] == Iw[None, :, None], second[:, None, :], best[:, None, :])   # (B,n,S)
     lead = np.clip(np.where(np.isfinite(nearest_other), nearest_other - dist, 2 * R) / R, -2.0, 2.0)
     nearest_sensor = np.argmin(dist_all, axis=-1)
     # tour reference: the last sensor reached; before that the entry sensor (or the nearest one)

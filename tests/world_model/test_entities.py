@@ -100,6 +100,12 @@ def test_the_rows_of_a_few_uavs_are_exactly_those_of_the_whole_fleet():
             assert part[k].shape == whole[k].shape and part[k].dtype == whole[k].dtype
             np.testing.assert_array_equal(part[k][:, rows], whole[k][:, rows], err_msg=k)
             assert not part[k][:, others].any(), k
+        # lead against the plain definition: the nearest other alive UAV's distance minus mine
+        dist = np.linalg.norm(d["sensor_pos_m"][:, None] - d["uav_pos_m"][:, :, None], axis=-1)     # (B,U,S)
+        other = np.where(d["uav_alive"][:, None, :, None] & ~np.eye(U, dtype=bool)[None, :, :, None],
+                         dist[:, None], np.inf).min(axis=2)
+        lead = np.clip(np.where(np.isfinite(other), other - dist, 1000.0) / 500.0, -2.0, 2.0).astype(np.float32)
+        np.testing.assert_array_equal(whole["sensors"][..., SENSOR_FEATURES.index("lead")], lead)
         none = encode_entities(**d, rows=np.array([], dtype=np.int64))
         assert all(not v.any() for v in none.values())
     with pytest.raises(ValueError, match="rows must index the 2 UAVs"):
