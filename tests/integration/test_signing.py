@@ -63,6 +63,14 @@ class Attacker(InThread):
 
 
 
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
 @pytest.fixture(scope="module")
 def reference():
     """What `lbdsil evaluate` flies (the env, seed 0) over the first SLOTS slots: the episode stats
@@ -90,6 +98,8 @@ def attacked(tmp_path_factory):
                                    "--out", str(run), "--status-every", "0", "--clock", "lockstep", "--airborne",
                                    "--failsafe", "0", "--port", str(port), "--session", "sig"])
         wait_for(lambda: (run / "pids.json").exists(), 60, "the launcher's pid file")
+        # connect once the world listens: a peer whose first connect fails retries only after a back-off
+        wait_for(lambda: _listening(port), 60, "the world's endpoint")
         with Attacker(f"tcp/127.0.0.1:{port}", "sig") as attacker:
             assert p.wait(180) == 0, (tmp / "launch.log").read_text()[-2000:]
     return json.loads((run / "summary.json").read_text()), run, attacker
