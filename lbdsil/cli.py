@@ -253,16 +253,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     from planning.fleet import mission_tour
     from planning.plan_file import write_plan
-    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+    from policy_runtime.fleet_artifact import tour_settings
     from world_model import WorldModel
-    if not is_fleet_artifact(args.policy):
-        raise ValueError(f"--policy {args.policy}: not a fleet policy (only a fleet policy's runtime plans a tour)")
     sc = _scenario(args)
-    art = load_fleet_artifact(args.policy, sc, trusted_key=args.trusted_key or None)
+    settings = tour_settings(args.policy, sc, trusted_key=args.trusted_key or None)
+    if settings is None:
+        raise ValueError(f"--policy {args.policy}: neither a fleet policy nor heuristic:tour-targets (only their "
+                         "runtimes fly a tour)")
+    targets, name = settings
     started = time.perf_counter()
-    tour = mission_tour(WorldModel.from_scenario(sc), art.targets)      # what every runtime would compute
-    doc = write_plan(args.output, sc, art.targets, tour, policy=art.name)
-    print(f"{args.output}: {art.targets.tour} tour of {len(tour.tour_pos)} sensors ({tour.source}), "
+    tour = mission_tour(WorldModel.from_scenario(sc), targets)      # what every runtime would compute
+    doc = write_plan(args.output, sc, targets, tour, policy=name)
+    print(f"{args.output}: {targets.tour} tour of {len(tour.tour_pos)} sensors ({tour.source}), "
           f"{tour.length_m:.0f} m, entries {tour.entries.tolist()}; scenario {sc.name} (digest "
           f"{doc['scenario_digest']}); planned in {time.perf_counter() - started:.1f} s")
     return 0

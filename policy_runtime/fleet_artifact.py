@@ -57,6 +57,19 @@ def is_fleet_artifact(path: str | Path) -> bool:
         return False
 
 
+def tour_settings(policy: str, scenario, trusted_key: str | Path | None = None) -> tuple[TargetConfig, str] | None:
+    """The target settings a fleet runtime plans its mission's tour with, and the policy's name:
+    the fleet artifact's (checked against the scenario), or the tour teacher's for
+    heuristic:tour-targets; None for any other policy (it flies no tour)."""
+    from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
+    if policy == TEACHER_POLICY:
+        return TEACHER_TARGETS, TEACHER_POLICY
+    if policy.startswith("heuristic:") or not is_fleet_artifact(policy):
+        return None
+    art = load_fleet_artifact(policy, scenario, trusted_key=trusted_key)
+    return art.targets, art.name
+
+
 def load_fleet_artifact(path: str | Path, scenario=None, trusted_key: str | Path | None = None) -> FleetArtifact:
     """Load and check a fleet artifact (and that it fits `scenario`, if given). With `trusted_key`
     (an Ed25519 public key PEM file) it must be signed by that key; without, a signature is

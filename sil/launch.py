@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
+from planning.fleet import TEACHER_POLICY
 from policy_runtime.artifact import load_artifact
 from policy_runtime.estimator import EstimatorConfig
-from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact, tour_settings
 from policy_runtime.planner import PLANNERS
 from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
@@ -433,13 +433,10 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     from planning.fleet import mission_tour
     from planning.plan_file import write_plan
     from world_model import WorldModel
-    if cfg.policy == TEACHER_POLICY:
-        targets, name = TEACHER_TARGETS, TEACHER_POLICY
-    elif cfg.policy.startswith("heuristic:") or not is_fleet_artifact(cfg.policy):
+    settings = tour_settings(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
+    if settings is None:
         return ""
-    else:
-        art = load_fleet_artifact(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
-        targets, name = art.targets, art.name
+    targets, name = settings
     path = str((out / "plan.json").resolve())
     write_plan(path, sc, targets, mission_tour(WorldModel.from_scenario(sc), targets), policy=name)
     return path

@@ -112,3 +112,19 @@ def test_a_fleet_runtime_flying_its_plan_loads_no_numba(fleet):
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "0 False", out.stdout + out.stderr
     assert '"jit": "python", "numba_loaded": false' in out.stderr
+
+
+def test_lbdsil_plan_writes_the_tour_teachers_plan_and_names_a_policy_without_a_tour(tmp_path, capsys):
+    from lbdsil.cli import main
+    from planning.fleet import TEACHER_TARGETS
+    out = tmp_path / "teacher-plan.json"
+    small = ["--set", "sensors.count=30", "--set", "time.episode_slots=100"]
+    assert main(["plan", "--policy", "heuristic:tour-targets", "--scenario", str(PAPER_TOML), *small, "-o", str(out)]) == 0
+    sc = ScenarioRef(str(PAPER_TOML), ("sensors.count=30", "time.episode_slots=100")).load()
+    tour = load_plan(str(out), sc, TEACHER_TARGETS)        # what a heuristic:tour-targets runtime flies
+    expected = mission_tour(WorldModel.from_scenario(sc), TEACHER_TARGETS)
+    np.testing.assert_array_equal(tour.tour_pos, expected.tour_pos)
+    assert tour.entries.tolist() == expected.entries.tolist()
+    capsys.readouterr()
+    assert main(["plan", "--policy", "heuristic:cycle", "--scenario", str(PAPER_TOML), "-o", str(out)]) == 2
+    assert "neither a fleet policy nor heuristic:tour-targets" in capsys.readouterr().err
