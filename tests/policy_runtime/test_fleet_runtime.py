@@ -195,3 +195,21 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
         rt.decide(0.0, 0)
         got[lost] = int(rt.driver.layer.target[0, 1])
     assert got[True] == got[False] < sc.sensors.count
+
+
+def test_uavs_deciding_in_the_same_slot_take_different_sensors():
+    """The lower index keeps its pick; the next one takes its best sensor left (by its own
+    logits), the charging area when none is; other envs and the charging area never clash."""
+    from policy_runtime.fleet_artifact import _distinct_picks
+    S = 3
+    inf = -np.inf
+    logits = np.array([[5.0, 1.0, 0.0, -1.0],      # env 0, UAV a: sensor 0
+                       [4.0, 3.0, 2.0, 0.0],       # env 0, UAV b: 0 as well -> 1
+                       [4.0, 3.5, inf, -2.0],      # env 0, UAV c: 0 -> 1 taken -> the charging area (S)
+                       [9.0, 0.0, 0.0, 0.0],       # env 1: sensor 0 is free there
+                       [0.0, 0.0, 0.0, 9.0],       # env 0: charging, no clash
+                       [1.0, 0.0, 0.0, 8.0]], dtype=np.float32)      # env 0: charging again
+    act = logits.argmax(-1)
+    env = np.array([0, 0, 0, 1, 0, 0])
+    assert _distinct_picks(act, logits, env, S).tolist() == [0, 1, 3, 0, 3, 3]
+    assert act.tolist() == [0, 0, 0, 0, 3, 3]            # the input is left as it was
