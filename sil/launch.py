@@ -424,7 +424,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         write_json_atomic(str(out / "error.json"), doc, indent=2)
         return doc
     return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
-                      bad_metrics=bad_metrics, processes={name: g for name, (g, _) in procs.items()})
+                      processes={name: g for name, (g, _) in procs.items()}, bad_metrics=bad_metrics)
 
 
 def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
@@ -456,14 +456,13 @@ def _output_dir(path: str) -> Path:
 
 
 def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool,
-               bad_metrics: int = 0, processes: dict[str, tuple[int, ...]] | None = None) -> dict:
+               processes: dict[str, tuple[int, ...]], bad_metrics: int = 0) -> dict:
     world = {}
     try:
         world = json.loads((out / "world.json").read_text())
     except (OSError, ValueError):
         pass
     trajectory = world.pop("trajectory_m", None)
-    processes = processes or {process_name(g): g for g in runtime_groups(cfg, sc.uav.count)}
     final = {k: v for name, g in processes.items() for k, v in _final_statuses(out / f"{name}.out").items() if k in g}
     rts = {sysid: final.get(sysid) for sysid in range(1, sc.uav.count + 1)}
     lat = [r["decision_latency_us"] for r in rts.values() if r]
