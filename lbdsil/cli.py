@@ -158,7 +158,7 @@ def cmd_fleet_train(args: argparse.Namespace) -> int:
                            for k in keys if k in row), flush=True)
     budget = None if args.time_budget_min is None else 60.0 * args.time_budget_min
     run(_scenario(args), args.fleet_overrides, args.out, seed=args.seed, time_budget_s=budget, log=show,
-        init=args.init or None)
+        init=args.init or None, init_phase=args.init_phase)
     print(f"{args.out}: checkpoint.pt, log.jsonl, config.json")
     return 0
 
@@ -391,7 +391,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="training config field (training.fleet_train.FleetTrainConfig), e.g. --fleet-set "
                         "ppo_iters=200 --fleet-set ranges.uavs=[2,8]")
     p.add_argument("--time-budget-min", type=float, default=None, help="stop after this many wall minutes")
-    p.add_argument("--init", default="", metavar="CHECKPOINT", help="start PPO from this fleet checkpoint (no imitation)")
+    p.add_argument("--init", default="", metavar="CHECKPOINT", help="start from this fleet checkpoint")
+    p.add_argument("--init-phase", choices=("ppo", "imitation"), default="ppo",
+                   help="with --init: start PPO (no imitation), or go on imitating from the checkpoint's "
+                        "iteration up to imitation_iters (e.g. on wider ranges)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_fleet_train)

@@ -21,6 +21,7 @@ from planning.fleet import TourTeacher, WorldRanges
 from planning.targets import TargetConfig
 from world_model import BatchedEnv, Scenario
 from world_model.entities import ENTITY_LAYOUT_VERSION
+from world_model.scenario import ring_start_positions
 
 from .fleet import TOKEN_KEYS, NetChooser, rollout
 from .fleet_net import FleetActor, FleetCritic
@@ -36,10 +37,7 @@ def sample_world(base: Scenario, ranges: WorldRanges, rng: np.random.Generator) 
     S = int(rng.integers(ranges.sensors[0], ranges.sensors[1] + 1))
     R = float(rng.uniform(*ranges.area_radius_m))
     ratio = base.laser.charging_radius_m / base.area.radius_m
-    # a ring round the LBD site, 2 m across, wider for a fleet whose neighbours would sit closer than
-    # 1.5 minimum separations
-    ring_m = max(2.0, 1.5 * base.uav.min_separation_m / (2.0 * np.sin(np.pi / U))) if U > 1 else 2.0
-    starts = [[ring_m * float(np.cos(2 * np.pi * k / U)), ring_m * float(np.sin(2 * np.pi * k / U))] for k in range(U)]
+    starts = ring_start_positions(U, base.uav.min_separation_m, base.area.center_m)
     sc = dataclasses.replace(
         base, area=dataclasses.replace(base.area, radius_m=R),
         uav=dataclasses.replace(base.uav, count=U, start_positions_m=starts),
@@ -284,21 +282,26 @@ class FleetTrainer:
 
 
 def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s: float | None = None,
-        log=print, init=None) -> FleetTrainer:
+        log=print, init=None, init_phase: str = "ppo") -> FleetTrainer:
     """`lbdsil fleet-train`: train into run directory `out` (log.jsonl, config.json, checkpoint.pt
     every 10 iterations and at the end, snapshots/itNNN.pt of every 10th iteration to evaluate the
-    learning curve on held-out layouts). `init`: a fleet checkpoint to start PPO from (imitation
-    is skipped)."""
+    learning curve on held-out layouts). `init`: a fleet checkpoint to start from; `init_phase`
+    "ppo" starts PPO from it (imitation is skipped), "imitation" goes on imitating from its
+    iteration up to `imitation_iters` (e.g. on wider ranges), the teacher's share of the acting
+    falling as it would have."""
     import json
     from pathlib import Path
 
     from world_model.scenario import apply_overrides, build_dataclass
 
     cfg = build_dataclass(FleetTrainConfig, apply_overrides({}, overrides), "fleet").validate()
+    if init_phase not in ("ppo", "imitation"):
+        raise ValueError(f"--init-phase {init_phase!r}: must be 'ppo' or 'imitation'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"seed": seed, "scenario": base.name, "overrides": list(overrides),
                                                  "init": None if init is None else str(init),
+                                                 "init_phase": init_phase,
                                                  "config": dataclasses.asdict(cfg)}, indent=2))
     trainer = FleetTrainer(base, cfg, seed=seed)
     if init is not None:
@@ -309,7 +312,10 @@ def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s:
         if payload["actor_spec"] != {"embed": cfg.embed, "lstm_hidden": cfg.lstm_hidden}:
             raise ValueError(f"--init {init}: actor sizes {payload['actor_spec']} differ from the config's "
                              f"embed = {cfg.embed}, lstm_hidden = {cfg.lstm_hidden}")
-        trainer.load(payload)
+        if init_phase == "imitation" and int(payload.get("iteration", 0)) >= cfg.imitation_iters:
+            raise ValueError(f"--init {init}: already at iteration {payload.get('iteration', 0)}; "
+                             f"--init-phase imitation needs imitation_iters above it (now {cfg.imitation_iters})")
+        trainer.load(payload, skip_imitation=init_phase == "ppo")
     with open(out / "log.jsonl", "a", buffering=1) as f:
         def write(row: dict) -> None:
             f.write(json.dumps(row) + "\n")

@@ -477,8 +477,34 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
     return out
 
 
+def ring_start_positions(count: int, min_separation_m: float, center_m=(0.0, 0.0)) -> list[list[float]]:
+    """`count` start positions on a ring round `center_m` (the area centre, the paper's LBD site),
+    2 m in radius or wider so that neighbours sit 1.5 minimum separations apart: the starts the
+    fleet policy is trained on."""
+    if count < 1:
+        raise ValueError(f"uav.count = {count}: must be >= 1")
+    ring_m = max(2.0, 1.5 * min_separation_m / (2.0 * math.sin(math.pi / count))) if count > 1 else 2.0
+    cx, cy = float(center_m[0]), float(center_m[1])
+    return [[cx + ring_m * math.cos(2 * math.pi * k / count), cy + ring_m * math.sin(2 * math.pi * k / count)]
+            for k in range(count)]
+
+
 def scenario_from_dict(data: dict[str, Any], overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    return build_dataclass(Scenario, apply_overrides(data, overrides)).validate()
+    """The scenario of `data` with `overrides`. An override of `uav.count` without one of
+    `uav.start_positions_m` that leaves the file's start positions for another fleet size puts the
+    fleet on `ring_start_positions` (so `--set uav.count=16` is a whole scenario)."""
+    merged = apply_overrides(data, overrides)
+    keys = {tuple(parse_override(o)[0]) for o in overrides}
+    uav = merged.get("uav")
+    if (("uav", "count") in keys and ("uav", "start_positions_m") not in keys and isinstance(uav, dict)
+            and isinstance(uav.get("count"), int) and not isinstance(uav.get("count"), bool)
+            and len(uav.get("start_positions_m", UavConfig.start_positions_m)) != uav["count"] and uav["count"] >= 1):
+        sep = uav.get("min_separation_m", UavConfig.min_separation_m)
+        area = merged.get("area") if isinstance(merged.get("area"), dict) else {}
+        merged["uav"] = dict(uav, start_positions_m=ring_start_positions(
+            uav["count"], float(sep) if isinstance(sep, (int, float)) else UavConfig.min_separation_m,
+            area.get("center_m", AreaConfig.center_m)))
+    return build_dataclass(Scenario, merged).validate()
 
 
 def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:

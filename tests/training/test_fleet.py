@@ -164,3 +164,20 @@ def test_fleet_train_run_continues_a_checkpoint_with_ppo(trained, tmp_path):
     assert (tmp_path / "run" / "checkpoint.pt").exists() and (tmp_path / "run" / "log.jsonl").exists()
     with pytest.raises(ValueError, match="actor sizes"):
         run(make_scenario(), ["embed=32"], tmp_path / "run2", init=path)
+
+
+def test_fleet_train_run_goes_on_imitating_a_checkpoint_on_wider_ranges(trained, tmp_path):
+    from training.fleet_train import run
+    _, _, path = trained        # 3 iterations: 2 imitation, 1 PPO
+    rows = []
+    sets = ["num_envs=2", "imitation_iters=5", "ppo_iters=0", "embed=16", "lstm_hidden=16",
+            "ranges.uavs=[4,5]", "ranges.sensors=[30,34]", "ranges.area_radius_m=[450.0,500.0]"]
+    run(make_scenario(), sets, tmp_path / "run", seed=1, log=rows.append, init=path, init_phase="imitation")
+    assert [(r["iteration"], r["phase"]) for r in rows] == [(3, "imitation"), (4, "imitation")]
+    assert all(4 <= r["uavs"] <= 5 for r in rows)       # the new ranges
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["init_phase"] == "imitation"
+    with pytest.raises(ValueError, match="already at iteration 3; --init-phase imitation needs imitation_iters above it"):
+        run(make_scenario(), sets[:1] + ["imitation_iters=3"] + sets[2:], tmp_path / "run2", init=path,
+            init_phase="imitation")
+    with pytest.raises(ValueError, match="--init-phase 'dagger'"):
+        run(make_scenario(), sets, tmp_path / "run3", init=path, init_phase="dagger")

@@ -1,5 +1,6 @@
 """Scenario loading: Table III values, assumptions as fields, errors that name the field."""
 
+import numpy as np
 import pytest
 
 from tests.conftest import PAPER_TOML, make_scenario, paper_dict
@@ -33,11 +34,31 @@ def test_overrides_apply_and_parse_toml_literals():
     assert sc.uav.start_positions_m[3] == (10.0, 10.0)
 
 
+def test_a_new_fleet_size_without_starts_flies_from_the_training_ring():
+    sc = make_scenario("uav.count=16")
+    pos = np.array(sc.uav.start_positions_m)
+    assert pos.shape == (16, 2)
+    radius = np.hypot(pos[:, 0], pos[:, 1])
+    # neighbours 1.5 separations apart: chord 2 r sin(pi / 16) = 1.5 m
+    np.testing.assert_allclose(radius, 1.5 / (2 * np.sin(np.pi / 16)), rtol=1e-12)
+    chords = np.hypot(*(pos - np.roll(pos, 1, axis=0)).T)
+    np.testing.assert_allclose(chords, 1.5, rtol=1e-12)
+    np.testing.assert_allclose(np.degrees(np.arctan2(pos[:, 1], pos[:, 0])) % 360, np.arange(16) * 22.5, atol=1e-9)
+    # small fleets: the 2 m ring; the separation and the centre are the scenario's
+    two = np.array(make_scenario("uav.count=2", "uav.min_separation_m=0.5").uav.start_positions_m)
+    np.testing.assert_allclose(two, [[2.0, 0.0], [-2.0, 0.0]], atol=1e-12)
+    wide = np.array(make_scenario("uav.count=8", "uav.min_separation_m=4", "area.center_m=[10,-5]").uav.start_positions_m)
+    np.testing.assert_allclose(np.hypot(wide[:, 0] - 10, wide[:, 1] + 5), 6.0 / (2 * np.sin(np.pi / 8)), rtol=1e-12)
+    # the file's own starts stay where they fit, and given starts are never replaced
+    assert make_scenario("uav.count=4").uav.start_positions_m == ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+    assert make_scenario("uav.count=1", "uav.start_positions_m=[[7,7]]").uav.start_positions_m == ((7.0, 7.0),)
+
+
 @pytest.mark.parametrize("override, message", [
     ("uav.speed_mps=-1", "uav.speed_mps = -1.0"),
     ("laser.efficiency=0", "laser.efficiency = 0.0"),
     ("laser.efficiency=1.5", "laser.efficiency = 1.5"),
-    ("uav.count=3", "uav.start_positions_m"),
+    ("uav.count=3;uav.start_positions_m=[[1.0,0.0]]", "uav.start_positions_m = ((1.0, 0.0),): needs one"),
     ("sensors.layout=grid", "sensors.layout = 'grid'"),
     ("uav.min_separation_m=1.5", "UAVs 0 and 2 start only 1.414 m apart"),
     ("time.episode_slots=0", "time.episode_slots = 0"),
