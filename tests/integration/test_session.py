@@ -277,22 +277,21 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     assert status["runtime"]["tour_from_plan"] and status["jit"] == "python" and not status["numba_loaded"]
 
 
-def test_a_fleet_beyond_the_learned_policys_range_flies_its_tour_teacher_and_equals_evaluate(tmp_path):
-    """10 UAVs fly `heuristic:tour-targets`, four runtimes per process, each runtime on its own
-    stream and its teammates' `mav/fleet` state (parsed once per process): the lockstep session
-    reproduces `lbdsil evaluate` exactly, and a runtime takes in its own vehicle's frames plus four
-    per teammate and slot, far fewer than the teammates' streams."""
-    from evaluation.heuristics import make_heuristic
+def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_path):
+    """10 UAVs fly the shipped fleet artifact (trained for 2-16), four runtimes per process, each
+    runtime on its own stream and its teammates' `mav/fleet` state (parsed once per process): the
+    lockstep session reproduces `lbdsil evaluate` of the same file exactly, and a runtime takes in
+    its own vehicle's frames plus four per teammate and slot, far fewer than the teammates' streams.
+    The fleet starts where `--set uav.count=10` alone puts it (the training ring)."""
     n = 10
-    ring = [[round(4.0 * math.cos(2 * math.pi * k / n), 3), round(4.0 * math.sin(2 * math.pi * k / n), 3)]
-            for k in range(n)]
-    overrides = [f"uav.count={n}", "uav.start_positions_m=" + json.dumps(ring).replace(" ", ""), "sensors.count=30",
-                 "time.episode_slots=120", "laser.count=25"]
+    art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
+    overrides = [f"uav.count={n}", "sensors.count=30", "time.episode_slots=120", "laser.count=25"]
     sc = make_scenario(*overrides)
-    report = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)
+    assert len(set(sc.uav.start_positions_m)) == n
+    report = evaluate(load_policy(art, sc), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
     # four runtimes per process: independent runtimes, one parse of the fleet state per process
-    summary = lockstep_launch(tmp_path, [*sets, "--policy", "heuristic:tour-targets", "--runtimes-per-process", "4",
+    summary = lockstep_launch(tmp_path, [*sets, "--policy", art, "--runtimes-per-process", "4",
                                          "--fleet-beacon-refresh-slots", "10"])
     assert summary["runtime_processes"] == {"runtimes-1-4": [1, 2, 3, 4], "runtimes-5-8": [5, 6, 7, 8],
                                             "runtimes-9-10": [9, 10]}
@@ -306,6 +305,7 @@ def test_a_fleet_beyond_the_learned_policys_range_flies_its_tour_teacher_and_equ
         # its own stream and about four fleet-state frames per teammate; telemetry would be ~n streams
         assert per_vehicle < per_slot <= per_vehicle + 4.5 * (n - 1), (sysid, per_slot, per_vehicle)
         assert status["bad_frames"] == 0 and status["runtime"]["tour_from_plan"]
+        assert status["runtime"]["backend"] in ("onnxruntime", "torchscript")     # the network, not its teacher
         # the process parsed the fleet state once: ~4 frames per vehicle and slot, for all its runtimes
         feed = status["teammate_feed"]
         assert status["runtimes_in_process"] == (2 if sysid in ("9", "10") else 4)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -181,7 +182,8 @@ def test_launch_refuses_a_policy_that_does_not_fit_the_mission(tmp_path):
     with pytest.raises(ValueError, match="does not fit this scenario"):      # 6 UAVs: another observation
         LaunchConfig(policy=paper, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()
     fleet = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
-    with pytest.raises(ValueError, match="uav"):                             # 9 UAVs: outside the policy's 2-8
-        LaunchConfig(policy=fleet, scenario=fleet_of(9), out=str(tmp_path / "r")).validate()
+    most = json.loads(zipfile.ZipFile(fleet).read("manifest.json"))["ranges"]["uavs"][1]
+    with pytest.raises(ValueError, match=f"uav.count = {most + 1} is outside"):   # one more than the policy's range
+        LaunchConfig(policy=fleet, scenario=fleet_of(most + 1), out=str(tmp_path / "r")).validate()
     LaunchConfig(policy=fleet, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()   # inside: fine
     assert not (tmp_path / "r").exists()
