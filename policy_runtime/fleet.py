@@ -115,8 +115,12 @@ class FleetRuntime(PolicyRuntime):
 
     def _adopt_reported_targets(self, t_s: float) -> None:
         """With guided-target waypoints a teammate's autopilot reports its target, the touch point of
-        the sensor it chose (or an LBD site): take that over the replica's guess. (Per-slot
-        waypoints report a 5 m step, which names no target; lockstep therefore keeps the replica.)"""
+        the sensor it chose (or an LBD site), or first the bend of that sensor's route: take that over
+        the replica's guess. (Per-slot waypoints report a 5 m step, which names no target; lockstep
+        therefore keeps the replica.) A replica's guess and the teammate's own choice can differ on
+        a near tie from slightly different pictures; before bends were read, a teammate on a bent
+        leg stayed on the replica's guess until its last leg, and a UAV that took the guess's sensor
+        for claimed left the real one unserved for a lap (+14 % on a lossy launch)."""
         L = self.driver.layer
         if L.goal_m is None:        # no tour yet
             return
@@ -130,16 +134,31 @@ class FleetRuntime(PolicyRuntime):
         nearest = np.argmin(d, axis=1)
         at_sensor = d[np.arange(len(fresh)), nearest] < 0.5
         at_site = np.min(np.hypot(sites[None, :, 0] - xy[:, None, 0], sites[None, :, 1] - xy[:, None, 1]), axis=1) < 0.5
+        # a teammate on a tour leg that bends (a dip into the charging area) reports the bend first:
+        # it names the sensor whose route that is, on the leg from that sensor's tour predecessor
+        via = L.via_m[0]                                                        # (S, K, 2), NaN-padded
+        d_via = np.hypot(via[None, :, :, 0] - xy[:, None, None, 0], via[None, :, :, 1] - xy[:, None, None, 1])
+        on_bend = np.nan_to_num(d_via, nan=np.inf) < 0.5                        # (n, S, K)
         for i, (v, _) in enumerate(fresh):
+            bend = None
             if at_sensor[i]:
                 new = int(nearest[i])
             elif at_site[i]:
                 new = L.charge
             else:
-                continue
+                routes = np.flatnonzero(on_bend[i].any(axis=1) & (L.via_from[0] == L.last_sensor[0, v]))
+                if len(routes) != 1:
+                    continue
+                new = int(routes[0])
+                bend = int(np.flatnonzero(on_bend[i, new])[0])
             if L.target[0, v] != new:
                 L.target[0, v], L.since[0, v] = new, 0
                 self.counters["teammate_targets_adopted"] += 1
+                # the route it flies now: from the reported bend on, or none (it heads straight there)
+                L.route[0, v] = np.nan
+                if bend is not None:
+                    L.route[0, v, :via.shape[1]] = via[new]
+                    L.route_k[0, v] = bend
             if new < L.S and new == L.target[0, self.uav] and v < self.uav:
                 # two UAVs that decided in the same slot from slightly different pictures chose
                 # the same sensor: the lower index keeps it, this one decides again (with it claimed)

@@ -213,3 +213,47 @@ def test_uavs_deciding_in_the_same_slot_take_different_sensors():
     env = np.array([0, 0, 0, 1, 0, 0])
     assert _distinct_picks(act, logits, env, S).tolist() == [0, 1, 3, 0, 3, 3]
     assert act.tolist() == [0, 0, 0, 0, 3, 3]            # the input is left as it was
+
+
+def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes_sensor(artifact):
+    """On a tour leg that bends (a dip into the charging area) a teammate's autopilot reports the
+    bend before the touch point. The bend names the sensor (the route of that sensor, flown from
+    its tour predecessor): the replica takes it over its own guess and flies that route from the
+    bend, so nobody leaves the real target unserved as claimed."""
+    from planning.fleet import TourTeacher
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
+    rt = FleetRuntime(art, sc, 1, cfg)
+    rt.chooser = TourTeacher()
+    pos = rt.model.start_pos_m.copy()
+    _feed(rt, 0.0, pos)
+    rt.decide(0.0, 0)
+    L = rt.driver.layer
+    mate, last, real, guess = 2, 7, 12, 30
+    # a bent route into sensor `real` from `last`, two bends (NaN-padded to the layer's K)
+    K = max(L.via_m.shape[2], 2)
+    via = np.full((1, L.S, K, 2), np.nan)
+    via[0, :, :L.via_m.shape[2]] = L.via_m[0]
+    via[0, real, :2] = [[40.0, -20.0], [60.0, -35.0]]
+    L.via_m = via
+    L.route = np.concatenate([L.route, np.full((1, L.U, K - L.route.shape[2], 2), np.nan)], axis=2) \
+        if L.route.shape[2] < K else L.route
+    L.via_from = L.via_from.copy()
+    L.via_from[0, real] = last
+    L.last_sensor[0, mate], L.target[0, mate] = last, guess       # the replica guessed another sensor
+    # the same bend from another predecessor names nothing: the guess stands
+    L.last_sensor[0, mate] = last + 1
+    rt.on_teammate_target(0.5, mate, (40.0, -20.0))
+    rt._adopt_reported_targets(0.6)
+    assert int(L.target[0, mate]) == guess and rt.counters["teammate_targets_adopted"] == 0
+    L.last_sensor[0, mate] = last
+    rt.on_teammate_target(0.7, mate, (60.0, -35.0))             # its second bend
+    rt._adopt_reported_targets(0.8)
+    assert int(L.target[0, mate]) == real and rt.counters["teammate_targets_adopted"] == 1
+    assert int(L.route_k[0, mate]) == 1 and bool(L.via_active[0, mate])
+    np.testing.assert_array_equal(L.route[0, mate, :2], [[40.0, -20.0], [60.0, -35.0]])
+    # then its touch point: straight there, no route left
+    rt.on_teammate_target(0.9, mate, L.goal_m[0, 5])
+    rt._adopt_reported_targets(1.0)
+    assert int(L.target[0, mate]) == 5 and not bool(L.via_active[0, mate])
