@@ -52,6 +52,15 @@ def test_a_new_fleet_size_without_starts_flies_from_the_training_ring():
     # the file's own starts stay where they fit, and given starts are never replaced
     assert make_scenario("uav.count=4").uav.start_positions_m == ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
     assert make_scenario("uav.count=1", "uav.start_positions_m=[[7,7]]").uav.start_positions_m == ((7.0, 7.0),)
+    # a malformed file is still named by the validation, not by the ring
+    bad = paper_dict()
+    bad["uav"]["start_positions_m"] = 5
+    with pytest.raises(ValueError, match="uav.start_positions_m"):
+        scenario_from_dict(bad, ["uav.count=3"])
+    bad = paper_dict()
+    bad["area"]["center_m"] = "middle"
+    with pytest.raises(ValueError, match="area.center_m"):
+        scenario_from_dict(bad, ["uav.count=6"])
 
 
 @pytest.mark.parametrize("override, message", [
