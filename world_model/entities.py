@@ -3,9 +3,9 @@
 One function, `encode_entities`, used by the target-level wrapper of the batched env and by the
 policy runtime. Unlike the paper's flat vector (`observation.py`) nothing here depends on the
 number of UAVs or sensors: a policy reads sets of tokens and pools over them, so one artifact
-serves fleets of 2-16 UAVs and fields of 30-100 sensors (the shipped one's ranges). Every length is divided by the area
-radius and every age by `AGE_SCALE_S`, so the features of a 700 m area look like those of a 400 m
-one.
+serves fleets of 2-16 UAVs and fields of 30-100 sensors (the shipped one's ranges). Every length
+is divided by the area radius and every age by `AGE_SCALE_S`, so the features of a 700 m area
+look like those of a 400 m one.
 
 Tokens (ENTITY_LAYOUT_VERSION 1; feature names below, in column order):
 - own: position in the area, battery, time, guard state, the way home, spare energy;

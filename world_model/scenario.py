@@ -498,17 +498,11 @@ def scenario_from_dict(data: dict[str, Any], overrides: list[str] | tuple[str, .
     uav = merged.get("uav")
     if ("uav", "count") in keys and ("uav", "start_positions_m") not in keys and isinstance(uav, dict):
         count, starts = uav.get("count"), uav.get("start_positions_m", UavConfig.start_positions_m)
-        if (type(count) is int and count >= 1 and isinstance(starts, (list, tuple)) and len(starts) != count):
-            # malformed separations or centres are left to the validation below, which names them
-            sep = uav.get("min_separation_m", UavConfig.min_separation_m)
-            area = merged.get("area")
-            center = area.get("center_m") if isinstance(area, dict) else None
-            if not (isinstance(center, (list, tuple)) and len(center) == 2
-                    and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in center)):
-                center = AreaConfig.center_m
-            ok_sep = isinstance(sep, (int, float)) and not isinstance(sep, bool) and math.isfinite(sep)
-            merged["uav"] = dict(uav, start_positions_m=ring_start_positions(
-                count, float(sep) if ok_sep else UavConfig.min_separation_m, center))
+        if type(count) is int and count >= 1 and isinstance(starts, (list, tuple)) and len(starts) != count:
+            # the separation and centre as typed fields (a malformed one is named here)
+            typed = build_dataclass(Scenario, dict(merged, uav=dict(uav, start_positions_m=[[0.0, 0.0]] * count)))
+            sep = typed.uav.min_separation_m if math.isfinite(typed.uav.min_separation_m) else UavConfig.min_separation_m
+            merged["uav"] = dict(uav, start_positions_m=ring_start_positions(count, sep, typed.area.center_m))
     return build_dataclass(Scenario, merged).validate()
 
 
