@@ -45,6 +45,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     outputs = summary["outputs"]
     written = [outputs["summary"], outputs["tlog"], outputs["trajectories"], *outputs["decision_logs"]]
     print(f"outputs in {cfg.out}: " + ", ".join(os.path.basename(p) for p in written if p))
+    if outputs["previous_session"]:
+        print(f"the earlier session's files are in {outputs['previous_session']}")
     return 0 if summary.get("peak_aoi_s") is not None else 1
 
 

@@ -80,7 +80,7 @@ class LaunchConfig:
     """Send the sensor beacons to the ground station too (most of the traffic; a runtime flying over
     `--mavlink` through the bridge needs them)."""
     out: str = "runs/sil"
-    """Output directory."""
+    """Output directory: one session's files; an earlier session's are moved to previous/<start time>/."""
     session: str = "sil"
     """Zenoh session name (key chunk)."""
     port: int = 0
@@ -339,8 +339,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     stop = stop or threading.Event()
     sc = cfg.scenario.load()
     out = _output_dir(cfg.out)
-    for stale in ("summary.json", "error.json", "world.json", "plan.json"):   # this session's or none
-        (out / stale).unlink(missing_ok=True)
+    previous = archive_previous_session(out)
     plan = _plan(cfg, sc, out)
     port = cfg.port or free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -419,12 +418,14 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
     if failure:
         doc = {"error": failure, "exit_codes": exits, "last_metrics": metrics,
+               "previous_session": str(previous) if previous else None,
                "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
                "wall_time_s": round(time.monotonic() - started, 2)}
         write_json_atomic(str(out / "error.json"), doc, indent=2)
         return doc
     return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
-                      processes={name: g for name, (g, _) in procs.items()}, bad_metrics=bad_metrics)
+                      processes={name: g for name, (g, _) in procs.items()}, bad_metrics=bad_metrics,
+                      previous=previous)
 
 
 def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
@@ -442,6 +443,37 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     return path
 
 
+SESSION_FILES = ("summary.json", "error.json", "world.json", "plan.json", "pids.json", "session.key", "session.tlog",
+                 "rejected.log", "trajectories.png", "world.config.json", "world.out", "world.err",
+                 "runtime-*.config.json", "runtime-*.out", "runtime-*.err", "runtime-*.jsonl")
+"""What a session writes into its output directory (`previous/` holds earlier sessions)."""
+
+
+def archive_previous_session(out: Path) -> Path | None:
+    """Move an earlier session's files out of the way, into `out/previous/<its start time>/`, so
+    that the directory holds one session: the .tlog and decision logs append, the stdout logs are
+    rewritten, and two sessions in one file (or a lost one) would mislead whoever reads them.
+    Files a session does not write (a scenario kept there, say) stay. Returns the new folder."""
+    files = sorted({f for pattern in SESSION_FILES for f in out.glob(pattern) if f.is_file()})
+    if not files:
+        return None
+    started = min(f.stat().st_mtime for f in files)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(started))
+    dest = out / "previous" / stamp
+    k = 1
+    while dest.exists():
+        k += 1
+        dest = out / "previous" / f"{stamp}-{k}"
+    try:
+        dest.mkdir(parents=True)
+        for f in files:
+            f.rename(dest / f.name)
+    except OSError as exc:
+        raise ValueError(f"out = {str(out)!r}: an earlier session's files could not be moved to {dest} "
+                         f"({exc.strerror or exc})") from None
+    return dest
+
+
 def _output_dir(path: str) -> Path:
     """The output directory, created; a clear error if it cannot be (a file, read-only, ...)."""
     out = Path(path)
@@ -456,7 +488,7 @@ def _output_dir(path: str) -> Path:
 
 
 def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool,
-               processes: dict[str, tuple[int, ...]], bad_metrics: int = 0) -> dict:
+               processes: dict[str, tuple[int, ...]], bad_metrics: int = 0, previous: Path | None = None) -> dict:
     world = {}
     try:
         world = json.loads((out / "world.json").read_text())
@@ -485,7 +517,8 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
                     "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,
                     "trajectories": str(out / "trajectories.png") if trajectory else None,
                     "decision_logs": [str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1)
-                                      if (out / f"runtime-{u}.jsonl").is_file()]},
+                                      if (out / f"runtime-{u}.jsonl").is_file()],
+                    "previous_session": str(previous) if previous else None},
     }
     summary["bad_metrics_samples"] = bad_metrics
     write_json_atomic(str(out / "summary.json"), summary, indent=2)

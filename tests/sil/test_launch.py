@@ -105,3 +105,26 @@ def test_a_stopped_process_ends_after_two_quick_signals_and_within_its_stop_dead
         if p.poll() is None:
             p.kill()
             p.wait(5)
+
+
+def test_an_earlier_sessions_files_move_aside_whole_and_nothing_else_moves(tmp_path):
+    from sil.launch import archive_previous_session
+    out = tmp_path / "run"
+    out.mkdir()
+    assert archive_previous_session(out) is None          # an empty directory: nothing to move
+    written = {"session.tlog": b"\x00" * 8, "summary.json": b"{}", "runtime-3.jsonl": b"{}\n",
+               "runtime-1-4.out": b"x", "world.config.json": b"{}", "rejected.log": b""}
+    for name, data in written.items():
+        (out / name).write_bytes(data)
+    (out / "mine.toml").write_text("[uav]\n")             # not a session's file: it stays
+    first = archive_previous_session(out)
+    assert first is not None and first.parent == out / "previous"
+    assert {f.name: f.read_bytes() for f in first.iterdir()} == written
+    assert sorted(f.name for f in out.iterdir()) == ["mine.toml", "previous"]
+    os.utime(out / "mine.toml")
+    (out / "session.tlog").write_bytes(b"\x01" * 8)
+    os.utime(out / "session.tlog", (first.stat().st_mtime, (first / "session.tlog").stat().st_mtime))
+    second = archive_previous_session(out)                # same start second: a folder of its own
+    assert second != first and second.name.startswith(first.name)
+    assert (second / "session.tlog").read_bytes() == b"\x01" * 8
+    assert (first / "session.tlog").read_bytes() == b"\x00" * 8
