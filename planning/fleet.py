@@ -7,8 +7,8 @@ returns the compass moves. The driver is torch-free, so the evaluation, the trai
 and the policy runtime (B = 1, one UAV's decisions) use the same code.
 
 `TourTeacher` is the non-learned chooser used to warm-start the network by imitation: all UAVs
-share one tour of the sensors, join it at their entries and take the next open sensor on it that
-no teammate is heading to; one they cannot afford sends them to charge first.
+share one tour of the sensors, join it at their entries and take the next open sensor on it; one
+they cannot afford sends them to charge first.
 """
 
 from __future__ import annotations
@@ -387,40 +387,20 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
 
 
 class TourTeacher:
-    """Shared-tour chooser: the next open sensor on the tour that no teammate is heading to."""
+    """Shared-tour chooser: the next open sensor on the tour, whoever else is heading there.
+
+    Every UAV keeps its place on the tour, as `heuristic:cycle`'s UAVs do: one that skipped the
+    sensor a teammate ahead of it is heading to (the v1 rule) overtook it, and the two then
+    leapfrogged as a pair while the gap behind them grew (16 UAVs: 150 s against 105 s)."""
 
     def reset(self, driver: FleetDriver) -> None:
         pass
 
     def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
         S = driver.S
-        s = tokens["sensors"]
-        rank = s[..., _RANK]
-        ok = allowed[..., :S]
-        # the next open, unclaimed sensor on the tour (rank 0); if the battery cannot afford it, charge
-        # first (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
+        rank = tokens["sensors"][..., _RANK]
+        # the next open sensor on the tour (rank 0); if the battery cannot afford it, charge first
+        # (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
         pick = np.where(rank.min(-1) < 1.0, np.argmin(rank, -1), S)
-        deciders = np.flatnonzero(decide.any(0))     # (pairs of which one does not decide never clash)
-        if decide.shape[0] == 1:        # a runtime's replica: the same rule on plain ints
-            p = pick[0].tolist()
-            for i, u in enumerate(deciders.tolist()):
-                for v in deciders[:i].tolist():
-                    if p[u] == p[v] and p[u] < S:
-                        r = rank[0, u].copy()
-                        r[p[v]] = 2.0
-                        p[u] = int(np.argmin(r)) if r.min() < 1.0 else S
-            pick = np.array([p], dtype=pick.dtype)
-            deciders = deciders[:0]
-        for i, u in enumerate(deciders):    # two UAVs deciding in the same slot take different sensors
-            for v in deciders[:i]:
-                same = decide[:, u] & decide[:, v] & (pick[:, u] == pick[:, v]) & (pick[:, u] < S)
-                if same.any():
-                    r = rank[:, u].copy()
-                    rows = np.flatnonzero(same)
-                    r[rows, pick[rows, v]] = 2.0
-                    nxt = np.where(r.min(-1) < 1.0, np.argmin(r, -1), S)
-                    pick[:, u] = np.where(same, nxt, pick[:, u])
-        chosen_ok = np.take_along_axis(ok, np.minimum(pick, S - 1)[..., None], -1)[..., 0]
-        pick = np.where((pick < S) & ~chosen_ok, S, pick)
-        return pick
-
+        chosen_ok = np.take_along_axis(allowed[..., :S], np.minimum(pick, S - 1)[..., None], -1)[..., 0]
+        return np.where((pick < S) & ~chosen_ok, S, pick)

@@ -4,8 +4,11 @@ A target is one of the layout's sensors (index 0..S-1) or the charging area (ind
 rule is the compass move that heads most directly at the target (a straight line in the
 octagonal metric, as an autopilot flying to a guided waypoint in compass steps); a sensor target
 is reached on entering its collection disc (less a margin), the charging area on entering it.
-A UAV decides again when it reaches its target, when its target sensor was served by someone
-else, when the target is no longer allowed, or after `max_slots`. On the way to a target it may
+A UAV decides again when it reaches its target (or serves it: the age table shows it served while
+the UAV is near it), when the target is no longer allowed, or after `max_slots`. A teammate that
+serves the target from afar does not count: on a shared tour that is the UAV ahead serving what the
+one behind heads for next, and a follower that moved on there would close up on it until the two
+fly as one (16 UAVs: every gap behind such a pair grows). On the way to a target it may
 fly a route first (the bends of the tour it follows); a UAV joining the tour flies its entry
 route and then to its entry sensor without deciding.
 
@@ -25,6 +28,9 @@ import numpy as np
 from .safety import EnergyGuard, EnergyGuardConfig
 from .track import MOVES
 
+SERVED_NEAR_M = 10.0
+"""A target sensor shown served counts as this UAV's own visit within the comm range plus this (a
+runtime's position estimate is off by metres); beyond it a teammate served it."""
 CONFIRM_SLOTS = 5
 """`decide_mask(confirm_served=True)`: slots in reach after which a sensor counts as reached even
 without the age table's confirmation (a lost table must not keep a UAV there for good)."""
@@ -216,7 +222,7 @@ class TargetLayer:
         """Update the guard and return (decide (B, U) bool, allowed (B, U, S + 1) bool).
 
         A UAV decides when it has no target, reached it, its target sensor was just served (age 0)
-        or is no longer allowed, it timed out, or the guard just switched. A UAV the guard sends home
+        with the UAV near it (`SERVED_NEAR_M`) or is no longer allowed, it timed out, or the guard just switched. A UAV the guard sends home
         from outside the charging area does not decide: its target is the charging area.
 
         `confirm_served`: a sensor counts as reached only once the age table shows it served since
@@ -233,7 +239,9 @@ class TargetLayer:
         tpos = np.take_along_axis(sensor_pos_m, ti[..., None].repeat(2, -1), axis=1)
         reached_s = is_sensor & (np.linalg.norm(tpos - pos_m, axis=-1) <= self.reach_m)
         t_age = np.take_along_axis(sensor_age_s, ti, axis=1)
-        served = is_sensor & (t_age <= 0.0)
+        # served by this UAV (in the model: in range this slot), not by a teammate passing by
+        served = is_sensor & (t_age <= 0.0) & (np.linalg.norm(tpos - pos_m, axis=-1)
+                                               <= self.model.comm_range_m + SERVED_NEAR_M)
         self.in_reach = np.where(reached_s, self.in_reach + 1, 0)
         waiting = np.zeros_like(reached_s)
         if confirm_served:

@@ -7,13 +7,14 @@ serves fleets of 2-16 UAVs and fields of 30-100 sensors (the shipped one's range
 is divided by the area radius and every age by `AGE_SCALE_S`, so the features of a 700 m area
 look like those of a 400 m one.
 
-Tokens (ENTITY_LAYOUT_VERSION 1; feature names below, in column order):
+Tokens (ENTITY_LAYOUT_VERSION 2; feature names below, in column order):
 - own: position in the area, battery, time, guard state, the way home, spare energy;
 - sensors (S): offset and distance, age, status, lead (how much nearer this UAV is than the
   nearest teammate), position along the fleet's shared tour counted forward from this UAV's last
   sensor, inside the charging area, teammates already heading there, allowed by the energy guard,
-  this UAV's entry onto the tour (until it has joined), and its rank among the open, unclaimed
-  sensors ahead on the tour (0 for the next one);
+  this UAV's entry onto the tour (until it has joined), and its rank among the open sensors ahead
+  on the tour (0 for the next one; v1 left out the claimed ones, which made UAVs that close up on
+  a teammate leapfrog it instead of keeping their place on the tour);
 - teammates (U - 1): offset and distance, battery, the offset of their target, their place on
   the tour ahead of this UAV.
 
@@ -29,7 +30,7 @@ import functools
 
 import numpy as np
 
-ENTITY_LAYOUT_VERSION = 1
+ENTITY_LAYOUT_VERSION = 2
 AGE_SCALE_S = 300.0
 OWN_FEATURES = ("x", "y", "energy", "time", "charging", "home_dist", "spare", "inside_home", "fleet")
 SENSOR_FEATURES = ("dx", "dy", "dist", "age", "ok", "lead", "tour_ahead", "tour_ahead_r", "inside_home", "claimed",
@@ -127,9 +128,9 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
     claims = claims[:, :S]
     mine = (live_target[:, Iw, None] == np.arange(S)).astype(np.float64)
     claimed = claims[:, None, :] - mine                                        # teammates heading there
-    # k-th open, unclaimed sensor ahead on the tour (the last one reached counts as a full lap away)
+    # k-th open sensor ahead on the tour (the last one reached counts as a full lap away)
     eff = np.where((ahead == 0) & (last_sensor[:, Iw] >= 0)[..., None], 1.0, ahead)
-    cand = open_mask[:, Iw] & (claimed <= 0)
+    cand = open_mask[:, Iw]
     key = np.where(cand, eff, np.inf)
     rank = np.argsort(np.argsort(key, axis=-1, kind="stable"), axis=-1, kind="stable")
     tour_rank = np.where(cand, np.minimum(rank / RANK_SCALE, 1.0), 1.0)
