@@ -156,9 +156,10 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
         TargetConfig(tour_entries=0).validate()
 
 
-def test_teacher_separates_same_slot_choices_when_another_env_charges():
-    """Env 0: both UAVs would take sensor 1, the second takes the next one; env 1: UAV 0 has no
-    open sensor (charging area, index S) while UAV 1 picks sensor 0."""
+def test_teacher_takes_the_next_open_sensor_whoever_heads_there_and_charges_when_it_cannot_afford_it():
+    """Env 0: both UAVs take sensor 1, the next open one on the tour (a UAV keeps its place behind a
+    teammate instead of leapfrogging it); env 1: UAV 0 has no open sensor (charging area, index S)
+    and UAV 1's next one (sensor 0) is beyond its battery (the guard forbids it): it charges first."""
     from types import SimpleNamespace
 
     from world_model.entities import SENSOR_FEATURES
@@ -168,10 +169,11 @@ def test_teacher_separates_same_slot_choices_when_another_env_charges():
     sensors[0, :, :, rank] = [0.1, 0.0, 0.2]
     sensors[1, 0, :, rank] = 1.0
     sensors[1, 1, :, rank] = [0.0, 0.1, 1.0]
+    allowed = np.ones((2, 2, S + 1), dtype=bool)
+    allowed[1, 1, :S] = False
     driver = SimpleNamespace(B=2, U=2, S=S)
-    pick = TourTeacher().choose(driver, {"sensors": sensors}, np.ones((2, 2, S + 1), dtype=bool),
-                                np.ones((2, 2), dtype=bool))
-    assert pick.tolist() == [[1, 0], [S, 0]]
+    pick = TourTeacher().choose(driver, {"sensors": sensors}, allowed, np.ones((2, 2), dtype=bool))
+    assert pick.tolist() == [[1, 1], [S, S]]
 
 
 def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():

@@ -237,3 +237,25 @@ def test_the_guard_ends_a_join():
     # UAV 1's battery is below the reserve: the guard holds it, its join is over, it decides (in the area)
     assert layer.joining[0].tolist() == [True, False] and layer.charging[0].tolist() == [False, True]
     assert decide[0].tolist() == [False, True]
+
+
+def test_a_target_a_teammate_serves_from_afar_keeps_the_uav_on_it_and_its_own_visit_counts():
+    """The UAV ahead on a shared tour serves what the one behind heads for: the follower keeps its
+    target and its place on the tour (no decision, no new last sensor). Shown served with the UAV
+    itself in range (a runtime's estimate, a metre short of the disc), it has been there."""
+    from planning.targets import SERVED_NEAR_M
+    layer, model = _layer()
+    sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])
+    ok = np.ones((1, 3), dtype=bool)
+    alive = np.ones((1, 2), dtype=bool)
+    energy = np.full((1, 2), model.scenario.uav.capacity_j)
+    pos = np.array([[[0.0, 0.0], [0.0, 100.0]]])
+    decide, _ = layer.decide_mask(pos, energy, alive, sensors, np.full((1, 3), 50.0), ok)
+    layer.set_targets(decide, np.array([[0, 1]]))
+    served = np.array([[0.0, 0.0, 50.0]])           # sensor 0 and 1 served this slot by someone
+    far = model.comm_range_m + SERVED_NEAR_M + 1.0
+    near = model.comm_range_m + 0.5 * SERVED_NEAR_M
+    pos = np.array([[[200.0 - far, 0.0], [0.0, -300.0 + near]]])
+    decide, _ = layer.decide_mask(pos, energy, alive, sensors, served, ok)
+    assert decide.tolist() == [[False, True]]
+    assert layer.target[0, 0] == 0 and layer.last_sensor[0].tolist() == [-1, 1]

@@ -47,9 +47,10 @@ def test_features_equal_hand_computed_values():
     assert s[0, 1, 2, SENSOR_FEATURES.index("claimed")] == 1.0      # UAV 0 also heads there
     assert f["inside_home"].tolist() == [1.0, 1.0, 0.0, 1.0]
     assert f["entry"].tolist() == [0.0, 0.0, 0.0, 0.0]
-    # UAV 0 from sensor 1: open and unclaimed ahead are sensor 0 (0.75 ahead) and sensor 1 itself
-    # (reached last: a full lap); sensor 2 is claimed by UAV 1, sensor 3 not open -> rank 1.0
-    np.testing.assert_allclose(f["tour_rank"], [0.0, 0.1, 1.0, 1.0])
+    # UAV 0 from sensor 1: the open sensors ahead are sensor 2 (0.25 ahead; that UAV 1 heads there
+    # too does not matter), sensor 0 (0.75) and sensor 1 itself (reached last: a full lap); sensor 3
+    # is not open -> rank 1.0
+    np.testing.assert_allclose(f["tour_rank"], [0.1, 0.2, 0.0, 1.0])
     assert s[0, 1, :, SENSOR_FEATURES.index("entry")].tolist() == [0.0, 0.0, 1.0, 0.0]
     assert out["sensor_mask"][0, 0].tolist() == [True, True, True, False]
     # UAV 0's mates: UAV 1 then UAV 2 (dead: masked)
