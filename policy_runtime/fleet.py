@@ -57,7 +57,7 @@ class FleetRuntime(PolicyRuntime):
         self.tour = tour
         self.tour_from_plan = tour is not None      # (status: a plan file, or planned here)
         self._init_inputs(scenario, uav_index, cfg)
-        self.counters.update(teammate_targets_adopted=0, target_conflicts=0, teammate_resyncs=0)
+        self.counters.update(teammate_targets_adopted=0, teammate_resyncs=0)
         self.artifact = artifact
         self.chooser: ArtifactChooser | TourTeacher
         if artifact is None:
@@ -118,9 +118,10 @@ class FleetRuntime(PolicyRuntime):
         the sensor it chose (or an LBD site), or first the bend of that sensor's route: take that over
         the replica's guess. (Per-slot waypoints report a 5 m step, which names no target; lockstep
         therefore keeps the replica.) A replica's guess and the teammate's own choice can differ on
-        a near tie from slightly different pictures; before bends were read, a teammate on a bent
-        leg stayed on the replica's guess until its last leg, and a UAV that took the guess's sensor
-        for claimed left the real one unserved for a lap (+14 % on a lossy launch)."""
+        a near tie from slightly different pictures; a replica left on its guess puts the teammate
+        elsewhere on the tour than it flies, and every decision reads the teammates' places on it
+        (with entity layout v1, whose teacher skipped claimed sensors, a teammate left on a bent
+        leg's guess cost +14 % on a lossy launch)."""
         L = self.driver.layer
         if L.goal_m is None:        # no tour yet
             return
@@ -159,11 +160,6 @@ class FleetRuntime(PolicyRuntime):
                 if bend is not None:
                     L.route[0, v, :via.shape[1]] = via[new]
                     L.route_k[0, v] = bend
-            if new < L.S and new == L.target[0, self.uav] and v < self.uav:
-                # two UAVs that decided in the same slot from slightly different pictures chose
-                # the same sensor: the lower index keeps it, this one decides again (with it claimed)
-                L.since[0, self.uav] = self.targets.max_slots
-                self.counters["target_conflicts"] += 1
 
     def _picture(self, t_s: float):
         pos, _ = self.est.position(t_s)

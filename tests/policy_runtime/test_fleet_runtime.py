@@ -145,14 +145,14 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
     assert len(set(late.driver.layer.target[0].tolist())) == 4     # four UAVs, four targets
 
 
-def test_two_uavs_that_chose_the_same_sensor_resolve_it_by_index(artifact):
-    """A teammate's autopilot reports it is flying to this UAV's sensor: the higher index gives
-    the sensor up and decides again; the lower index keeps it."""
+def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(artifact):
+    """Two UAVs heading for one sensor is the teacher's rule (the one behind keeps its place on the
+    tour, as in the simulator): a teammate's autopilot reporting this UAV's target as its own makes
+    neither runtime give its sensor up."""
     from planning.fleet import TourTeacher
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
-    kept = {}
     for me, mate in ((1, 0), (0, 1)):
         rt = FleetRuntime(art, sc, me, cfg)
         rt.chooser = TourTeacher()
@@ -164,10 +164,9 @@ def test_two_uavs_that_chose_the_same_sensor_resolve_it_by_index(artifact):
         rt.on_teammate_target(0.5, mate, first.target_m)      # the teammate flies to the same point
         _feed(rt, 1.0, pos)
         second = rt.decide(1.0, 1)
-        kept[me] = (int(rt.driver.layer.target[0, me]) == mine, rt.counters.get("target_conflicts", 0))
-        if me == 1:
-            assert not np.allclose(second.target_m, first.target_m)
-    assert kept == {1: (False, 1), 0: (True, 0)}
+        assert int(rt.driver.layer.target[0, me]) == mine and int(rt.driver.layer.target[0, mate]) == mine
+        np.testing.assert_array_equal(second.target_m, first.target_m)
+        assert rt.counters["teammate_targets_adopted"] == 1
 
 
 def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
