@@ -389,9 +389,11 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
 class TourTeacher:
     """Shared-tour chooser: the next open sensor on the tour, whoever else is heading there.
 
-    Every UAV keeps its place on the tour, as `heuristic:cycle`'s UAVs do: one that skipped the
-    sensor a teammate ahead of it is heading to (the v1 rule) overtook it, and the two then
-    leapfrogged as a pair while the gap behind them grew (16 UAVs: 150 s against 105 s)."""
+    Every UAV keeps its place on the tour, as `heuristic:cycle`'s UAVs do. The v1 rule skipped
+    the sensor a teammate ahead was heading to: a UAV that closed up on a teammate overtook it and
+    the two leapfrogged on as a pair, the gap behind them growing (16 UAVs, layouts 200-205: 122 s
+    against this rule's 105 s, both with `planning.targets`' rule that a target served from afar
+    does not move a UAV on; neither rule: 150 s)."""
 
     def reset(self, driver: FleetDriver) -> None:
         pass

@@ -199,9 +199,10 @@ class ArtifactChooser:
 
 
 def _distinct_picks(act: np.ndarray, logits: np.ndarray, env: np.ndarray, S: int) -> np.ndarray:
-    """Two UAVs of one env deciding in the same slot never take the same sensor (the tour teacher's
-    rule): in index order, a UAV whose pick a lower index already took takes its best remaining
-    sensor by its logits (the charging area if none is left). `act`, `env`: per deciding row, in
+    """Two UAVs of one env deciding in the same slot never take the same sensor (they would fly on
+    as a pair: at 16 UAVs the same peaks, but 226 separation violations without it, none with): in
+    index order, a UAV whose pick a lower index already took takes its best remaining sensor by
+    its logits (the charging area if none is left). `act`, `env`: per deciding row, in
     index order; logits (rows, S + 1), forbidden targets at -inf."""
     act = act.copy()
     taken: dict[int, set[int]] = {}
