@@ -404,5 +404,16 @@ class TourTeacher:
         # the next open sensor on the tour (rank 0); if the battery cannot afford it, charge first
         # (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
         pick = np.where(rank.min(-1) < 1.0, np.argmin(rank, -1), S)
+        # two UAVs deciding in the same slot on one sensor would fly on as a pair: in index order,
+        # one whose pick a lower index took takes its next open sensor (none left: charge)
+        rank = rank.copy()
+        for u in np.flatnonzero(decide.any(0))[1:]:
+            for _ in range(u):
+                taken = ((pick[:, :u] == pick[:, u:u + 1]) & decide[:, :u]).any(-1) & decide[:, u] & (pick[:, u] < S)
+                if not taken.any():
+                    break
+                rows = np.flatnonzero(taken)
+                rank[rows, u, pick[rows, u]] = 2.0
+                pick[rows, u] = np.where(rank[rows, u].min(-1) < 1.0, np.argmin(rank[rows, u], -1), S)
         chosen_ok = np.take_along_axis(allowed[..., :S], np.minimum(pick, S - 1)[..., None], -1)[..., 0]
         return np.where((pick < S) & ~chosen_ok, S, pick)

@@ -157,23 +157,26 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
 
 
 def test_teacher_takes_the_next_open_sensor_whoever_heads_there_and_charges_when_it_cannot_afford_it():
-    """Env 0: both UAVs take sensor 1, the next open one on the tour (a UAV keeps its place behind a
-    teammate instead of leapfrogging it); env 1: UAV 0 has no open sensor (charging area, index S)
-    and UAV 1's next one (sensor 0) is beyond its battery (the guard forbids it): it charges first."""
+    """Env 0: UAV 1 takes sensor 1, the next open one on its tour, though UAV 0 (not deciding) heads
+    there (it keeps its place behind a teammate instead of leapfrogging it). Env 1: both decide in
+    this slot with sensor 1 next: UAV 0 takes it, UAV 1 its next one (sensor 0), or they would fly
+    on as a pair. Env 2: UAV 0 has no open sensor (charging area, index S) and UAV 1's next one
+    (sensor 0) is beyond its battery (the guard forbids it): it charges first."""
     from types import SimpleNamespace
 
     from world_model.entities import SENSOR_FEATURES
     S = 3
-    sensors = np.zeros((2, 2, S, len(SENSOR_FEATURES)), dtype=np.float32)
+    sensors = np.zeros((3, 2, S, len(SENSOR_FEATURES)), dtype=np.float32)
     rank = SENSOR_FEATURES.index("tour_rank")
-    sensors[0, :, :, rank] = [0.1, 0.0, 0.2]
-    sensors[1, 0, :, rank] = 1.0
-    sensors[1, 1, :, rank] = [0.0, 0.1, 1.0]
-    allowed = np.ones((2, 2, S + 1), dtype=bool)
-    allowed[1, 1, :S] = False
-    driver = SimpleNamespace(B=2, U=2, S=S)
-    pick = TourTeacher().choose(driver, {"sensors": sensors}, allowed, np.ones((2, 2), dtype=bool))
-    assert pick.tolist() == [[1, 1], [S, S]]
+    sensors[:2, :, :, rank] = [0.1, 0.0, 0.2]
+    sensors[2, 0, :, rank] = 1.0
+    sensors[2, 1, :, rank] = [0.0, 0.1, 1.0]
+    allowed = np.ones((3, 2, S + 1), dtype=bool)
+    allowed[2, 1, :S] = False
+    decide = np.array([[False, True], [True, True], [True, True]])
+    driver = SimpleNamespace(B=3, U=2, S=S)
+    pick = TourTeacher().choose(driver, {"sensors": sensors}, allowed, decide)
+    assert pick[0, 1] == 1 and pick[1].tolist() == [1, 0] and pick[2].tolist() == [S, S]
 
 
 def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
