@@ -222,8 +222,9 @@ class TargetLayer:
         """Update the guard and return (decide (B, U) bool, allowed (B, U, S + 1) bool).
 
         A UAV decides when it has no target, reached it, its target sensor was just served (age 0)
-        with the UAV near it (`SERVED_NEAR_M`) or is no longer allowed, it timed out, or the guard just switched. A UAV the guard sends home
-        from outside the charging area does not decide: its target is the charging area.
+        with the UAV near it (`SERVED_NEAR_M`) or is no longer allowed, it timed out, or the guard
+        just switched. A UAV the guard sends home from outside the charging area does not decide:
+        its target is the charging area.
 
         `confirm_served`: a sensor counts as reached only once the age table shows it served since
         it was chosen (or after `CONFIRM_SLOTS` slots in reach). In the model a sensor in reach is
