@@ -404,16 +404,36 @@ class TourTeacher:
         # the next open sensor on the tour (rank 0); if the battery cannot afford it, charge first
         # (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
         pick = np.where(rank.min(-1) < 1.0, np.argmin(rank, -1), S)
-        # two UAVs deciding in the same slot on one sensor would fly on as a pair: in index order,
-        # one whose pick a lower index took takes its next open sensor (none left: charge)
-        rank = rank.copy()
-        for u in np.flatnonzero(decide.any(0))[1:]:
-            for _ in range(u):
-                taken = ((pick[:, :u] == pick[:, u:u + 1]) & decide[:, :u]).any(-1) & decide[:, u] & (pick[:, u] < S)
-                if not taken.any():
-                    break
-                rows = np.flatnonzero(taken)
-                rank[rows, u, pick[rows, u]] = 2.0
-                pick[rows, u] = np.where(rank[rows, u].min(-1) < 1.0, np.argmin(rank[rows, u], -1), S)
+        # two UAVs deciding in the same slot take different sensors, the later its next open one
+        B, U = decide.shape
+        rows = np.flatnonzero(decide.reshape(-1))
+        scores = np.full((len(rows), S + 1), -np.inf)
+        r = rank.reshape(B * U, S)[rows].astype(np.float64)
+        scores[:, :S] = np.where(r < 1.0, -r, -np.inf)
+        flat = pick.reshape(-1).copy()
+        flat[rows] = distinct_picks(flat[rows], scores, rows // U, S)
+        pick = flat.reshape(B, U)
         chosen_ok = np.take_along_axis(allowed[..., :S], np.minimum(pick, S - 1)[..., None], -1)[..., 0]
         return np.where((pick < S) & ~chosen_ok, S, pick)
+
+
+def distinct_picks(act: np.ndarray, scores: np.ndarray, env: np.ndarray, S: int) -> np.ndarray:
+    """Two UAVs of one env deciding in the same slot never take the same sensor (they would fly on
+    as a pair: at 16 UAVs the same peaks, but 226 separation violations without it, none with): in
+    index order, a UAV whose pick a lower index already took takes its best remaining sensor by
+    its scores (the charging area if none is left). `act`, `env`: per deciding row, in index
+    order; scores (rows, S + 1), higher is better, forbidden targets at -inf: the network's
+    logits, or the teacher's ranks negated."""
+    act = act.copy()
+    taken: dict[int, set[int]] = {}
+    for i in range(len(act)):
+        mine = taken.setdefault(int(env[i]), set())
+        a = int(act[i])
+        if a < S and a in mine:
+            lg = scores[i].astype(np.float64).copy()
+            lg[list(mine)] = -np.inf
+            a = int(np.argmax(lg)) if np.isfinite(lg.max()) else S
+            act[i] = a
+        if a < S:
+            mine.add(a)
+    return act

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planning.fleet import WorldRanges
+from planning.fleet import WorldRanges, distinct_picks
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
@@ -191,29 +191,8 @@ class ArtifactChooser:
             p = np.exp(logits - logits.max(-1, keepdims=True))
             p /= p.sum(-1, keepdims=True)
             act = np.array([self.rng.choice(p.shape[1], p=row) for row in p])
-        act = _distinct_picks(act, logits, rows // U, allowed.shape[-1] - 1)
+        act = distinct_picks(act, logits, rows // U, allowed.shape[-1] - 1)
         out = np.zeros(B * U, dtype=np.int64)
         out[rows] = act
         self.last_logits = logits
         return out.reshape(B, U)
-
-
-def _distinct_picks(act: np.ndarray, logits: np.ndarray, env: np.ndarray, S: int) -> np.ndarray:
-    """Two UAVs of one env deciding in the same slot never take the same sensor (they would fly on
-    as a pair: at 16 UAVs the same peaks, but 226 separation violations without it, none with): in
-    index order, a UAV whose pick a lower index already took takes its best remaining sensor by
-    its logits (the charging area if none is left). `act`, `env`: per deciding row, in
-    index order; logits (rows, S + 1), forbidden targets at -inf."""
-    act = act.copy()
-    taken: dict[int, set[int]] = {}
-    for i in range(len(act)):
-        mine = taken.setdefault(int(env[i]), set())
-        a = int(act[i])
-        if a < S and a in mine:
-            lg = logits[i].astype(np.float64).copy()
-            lg[list(mine)] = -np.inf
-            a = int(np.argmax(lg)) if np.isfinite(lg.max()) else S
-            act[i] = a
-        if a < S:
-            mine.add(a)
-    return act

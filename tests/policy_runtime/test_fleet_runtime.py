@@ -199,7 +199,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
 def test_uavs_deciding_in_the_same_slot_take_different_sensors():
     """The lower index keeps its pick; the next one takes its best sensor left (by its own
     logits), the charging area when none is; other envs and the charging area never clash."""
-    from policy_runtime.fleet_artifact import _distinct_picks
+    from planning.fleet import distinct_picks
     S = 3
     inf = -np.inf
     logits = np.array([[5.0, 1.0, 0.0, -1.0],      # env 0, UAV a: sensor 0
@@ -210,7 +210,7 @@ def test_uavs_deciding_in_the_same_slot_take_different_sensors():
                        [1.0, 0.0, 0.0, 8.0]], dtype=np.float32)      # env 0: charging again
     act = logits.argmax(-1)
     env = np.array([0, 0, 0, 1, 0, 0])
-    assert _distinct_picks(act, logits, env, S).tolist() == [0, 1, 3, 0, 3, 3]
+    assert distinct_picks(act, logits, env, S).tolist() == [0, 1, 3, 0, 3, 3]
     assert act.tolist() == [0, 0, 0, 0, 3, 3]            # the input is left as it was
 
 
