@@ -13,11 +13,12 @@ from .args import add_config_args, config_from_args
 
 
 def cmd_world(args: argparse.Namespace) -> int:
+    from sil.arducopter import SitlError
     from sil.recordings import RecordingError
     from sil.world_process import WorldProcessConfig, run
     try:
         report = run(config_from_args(WorldProcessConfig, args), stop_on_signals(STOP_DEADLINE_S))
-    except RecordingError as exc:     # disk full, read-only, not a directory: one line, what was saved is kept
+    except (RecordingError, SitlError) as exc:   # disk full, an ArduCopter gone: one line, what was saved is kept
         print(f"lbdsil world: error: {exc}", file=sys.stderr)
         return 1
     report.pop("trajectory_m", None)   # in --summary; too long for the terminal

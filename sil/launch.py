@@ -39,6 +39,7 @@ from wire.supervision import PARENT_PID_ENV
 from world_model.metrics import EPISODE_KEYS
 from world_model.scenario import ScenarioRef, check_number, to_plain_dict
 
+from .arducopter import ArduCopterConfig
 from .autopilot import AutopilotConfig
 from .recordings import write_json_atomic
 from .world import WorldConfig
@@ -117,6 +118,9 @@ class LaunchConfig:
     """The world's fleet age-table beacons: every sensor every slot (1), or to each vehicle only
     what changed plus a round-robin refresh every k slots (WorldConfig.fleet_beacon_refresh_slots:
     dense fleets; a lost beacon stays wrong until the next refresh)."""
+    vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
+    """What flies the UAVs: the emulated autopilot or one real ArduCopter SITL per UAV (the world's
+    `--autopilot`, `--sitl-binary`, `--wind`)."""
     runtimes_per_process: int = 1
     """Runtimes one process runs (`lbdsil runtime --sysids`): dense fleets on few cores. Each is
     still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
@@ -197,7 +201,8 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: s
                           fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
         tlog=str(out / "session.tlog"), gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, wait_for=tuple(range(1, n_uav + 1)),
-        start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key).validate()
+        start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key,
+        vehicles=cfg.vehicles).validate()
 
 
 def _waypoints(cfg: LaunchConfig) -> str:

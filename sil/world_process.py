@@ -26,9 +26,11 @@ import re
 import socket
 import struct
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -42,7 +44,9 @@ from wire.signing import IFLAG_SIGNED, MAVLINK2_MARKER, Signer, Verifier, check_
 from world_model import advance_slot
 from world_model.scenario import ScenarioRef, check_number
 
+from .arducopter import ArduCopterConfig, SitlError
 from .recordings import RecordingError, RejectedLog, TlogWriter, check_writable, write_json_atomic
+from .sitl_world import SitlWorld
 from .world import World, WorldConfig
 
 _SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
@@ -274,9 +278,21 @@ class WorldProcessConfig:
     gcs_beacons: bool = False
     """GCS bridge: send the ground station the sensor beacons too (LBDSIL_SENSOR_BEACON: most of the
     vehicles' traffic and of no use to a ground station; the runtimes always get them)."""
+    vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
+    """What flies the UAVs: the emulated autopilot or real ArduCopter SITL processes (sil/arducopter.py)."""
+    sitl_dir: str = ""
+    """ArduCopter: where each SITL's scratch directory (eeprom, logs, its output) goes ('' = sitl/ next to
+    the summary or tlog, else a temporary directory)."""
 
     def validate(self) -> "WorldProcessConfig":
         parse_clock(self.clock)
+        self.vehicles.validate()
+        if self.vehicles.arducopter and parse_clock(self.clock) == 0.0:
+            raise ValueError("clock lockstep is not available with --autopilot arducopter: ArduPilot's physics keeps "
+                             "its own time (use --clock realtime or x<k>)")
+        if self.vehicles.arducopter and self.airborne:
+            raise ValueError("airborne is not available with --autopilot arducopter: a real ArduCopter starts on the "
+                             "ground (its runtime arms it and takes off)")
         self.scenario.validate()
         self.link.validate()
         check_exposure(self.link.listen + self.link.connect, self.mavlink_key, self.insecure)
@@ -359,17 +375,36 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     if scenario.uav.count > MAX_VEHICLES:
         raise ValueError(f"uav.count = {scenario.uav.count}: a session holds at most {MAX_VEHICLES} vehicles "
                          "(one MAVLink system id each)")
-    world = World(scenario, cfg.world, airborne=cfg.airborne)
+    speed = parse_clock(cfg.clock)
+    stop = stop or threading.Event()
+    if cfg.summary:
+        check_writable(cfg.summary)      # fail now, not after the session
+    if cfg.vehicles.arducopter:
+        world: World = SitlWorld(scenario, cfg.world, cfg.vehicles, speed, Path(_sitl_dir(cfg)))
+        world.start(stop)                # EKFs ready before the mission clock starts
+    else:
+        world = World(scenario, cfg.world, airborne=cfg.airborne)
+    try:
+        return _run(cfg, scenario, world, speed, stop)
+    finally:
+        if isinstance(world, SitlWorld):
+            world.close()
+
+
+def _sitl_dir(cfg: WorldProcessConfig) -> str:
+    if cfg.sitl_dir:
+        return cfg.sitl_dir
+    near = cfg.summary or cfg.tlog
+    return os.path.join(os.path.dirname(os.path.abspath(near)), "sitl") if near else tempfile.mkdtemp(prefix="lbdsil-sitl-")
+
+
+def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: threading.Event) -> dict:
     if cfg.mavlink_key:
         world.mav.enable_signing(load_key(cfg.mavlink_key))
     else:
         warn_exposure("lbdsil world", cfg.link.listen + cfg.link.connect, cfg.mavlink_key)
-    speed = parse_clock(cfg.clock)
-    stop = stop or threading.Event()
     end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
     start_wall = time.time()
-    if cfg.summary:
-        check_writable(cfg.summary)      # fail now, not after the session
     _warm_up(world)
     rejected_path = cfg.rejected_log or (os.path.join(os.path.dirname(cfg.tlog), "rejected.log") if cfg.tlog else "")
     tlog = TlogWriter(cfg.tlog, start_wall)
@@ -383,7 +418,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     mav_in, from_gcs = Ledger(), Ledger()
     budget_stops = 0          # passes that ended on their budget with samples still queued
     budget_s = _pass_budget_s(speed, world.dt_s)
-    failure: RecordingError | None = None
+    failure: RecordingError | SitlError | None = None
     gcs = GcsBridge(cfg.gcs, cfg.gcs_accept_any, load_key(cfg.gcs_key) if cfg.gcs_key else None, beacons=cfg.gcs_beacons,
                     relay_key=load_key(cfg.mavlink_key) if cfg.mavlink_key else None) if cfg.gcs else None
     gcs_source = f"gcs:{cfg.gcs}"
@@ -537,7 +572,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                         serve_incoming(due)
                         out.flush()
                 save()
-            except RecordingError as exc:
+            except (RecordingError, SitlError) as exc:
                 failure = exc
             finally:
                 out.flush(everything=True)
@@ -570,6 +605,8 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
                "gcs": gcs.summary() | from_gcs.as_dict() if gcs else None, **stats,
                "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict()},
                "error": str(failure) if failure else None,
+               "autopilot": cfg.vehicles.autopilot,
+               **({"arducopter": world.sitl_report()} if isinstance(world, SitlWorld) else {}),
                "trajectory_m": np.array(world.trajectory_m).round(6).tolist()}
     if cfg.summary:
         try:

@@ -1,0 +1,365 @@
+"""Real ArduCopter SITL vehicles behind the world: one process per UAV, its MAVLink link, its state.
+
+`ArduCopterConfig` is the backend choice (`--autopilot emulated|arducopter`, `--sitl-binary`,
+`--wind`). `SitlVehicle` starts one ArduCopter SITL (ArduPilot's own firmware built for the host:
+EKF3, position controller, modes, failsafes, its built-in multicopter physics) in a scratch
+directory and talks to it over one TCP connection that the SITL opens to us (`--serial0
+tcpclient:127.0.0.1:PORT`): every other serial port is off, so the SITL listens on no TCP port.
+What it reports (position, velocity, mode, armed state, STATUSTEXT) is read here; the world
+(`sil/sitl_world.py`) relays it to the runtimes and keeps the physics ArduPilot does not model.
+
+The battery: ArduPilot's simulated battery voltage (SIM_BATT_VOLTAGE, set by the world once per
+slot) follows the world's energy ledger through `battery_voltage_v`, and its voltage failsafe
+(BATT_LOW_VOLT / BATT_CRT_VOLT, mAh thresholds off) is set at the same fractions as the emulated
+autopilot's, so ArduPilot's own battery failsafe acts on the ledger's charge.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from wire.ardupilot import Mode
+from wire.frames import new_parser
+
+from .vehicle import battery_voltage_v
+
+SITL_BINARY_ENV = "LBDSIL_SITL_BINARY"
+"""Environment variable naming the ArduCopter SITL binary (when --sitl-binary is not given)."""
+AUTOPILOTS = ("emulated", "arducopter")
+EKF_USING_GPS = "is using GPS"
+"""What EKF3 says (STATUSTEXT "EKF3 IMU0 is using GPS") once its position is absolute: EKF_STATUS_REPORT
+is an ArduPilot-only message, outside the project's dialect."""
+WORLD_SYSID, WORLD_COMPID = 245, 240
+"""The world's own MAVLink identity on each SITL link (battery updates, version request)."""
+TEXT_LINES_KEPT = 12
+"""STATUSTEXT lines kept per vehicle (an error names the last ones)."""
+BATTERY_CRITICAL_FRACTION = 0.05
+"""ArduPilot's critical battery level (BATT_CRT_VOLT; action LAND) as a fraction of capacity."""
+
+
+def checkout_sitl_binary() -> Path:
+    """`../shared/sitl/arducopter` next to this checkout (where the project ships it)."""
+    return Path(__file__).resolve().parents[2] / "shared" / "sitl" / "arducopter"
+
+
+def resolve_sitl_binary(path: str = "") -> Path:
+    """The SITL binary: `path`, else $LBDSIL_SITL_BINARY, else the checkout's; a clear error naming
+    the path when it is missing or not executable."""
+    chosen = path or os.environ.get(SITL_BINARY_ENV, "") or str(checkout_sitl_binary())
+    p = Path(chosen)
+    source = "--sitl-binary" if path else (SITL_BINARY_ENV if os.environ.get(SITL_BINARY_ENV) else "the checkout's")
+    if not p.is_file():
+        raise ValueError(f"ArduCopter SITL binary {p} ({source}) does not exist: give --sitl-binary PATH or set "
+                         f"{SITL_BINARY_ENV}")
+    if not os.access(p, os.X_OK):
+        raise ValueError(f"ArduCopter SITL binary {p} ({source}) is not executable")
+    return p
+
+
+def parse_wind(text: str) -> tuple[float, float, float]:
+    """'SPEED_MPS[,FROM_DEG[,TURBULENCE]]' -> (speed m/s, direction it blows from in degrees, turbulence)."""
+    if not text:
+        return 0.0, 0.0, 0.0
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"wind {text!r}: expected SPEED_MPS[,FROM_DEG[,TURBULENCE]], e.g. 3,270,1") from None
+    if not 1 <= len(values) <= 3 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"wind {text!r}: expected one to three finite numbers SPEED_MPS[,FROM_DEG[,TURBULENCE]]")
+    speed, from_deg, turb = values + [0.0] * (3 - len(values))
+    if not 0 <= speed <= 30:
+        raise ValueError(f"wind speed {speed:g} m/s: must lie in [0, 30]")
+    if turb < 0:
+        raise ValueError(f"wind turbulence {turb:g}: must be >= 0")
+    return speed, from_deg % 360.0, turb
+
+
+def wind_en_mps(speed_mps: float, from_deg: float) -> tuple[float, float]:
+    """The air's velocity (east, north) for a wind of `speed_mps` blowing from `from_deg` (meteorological)."""
+    rad = math.radians(from_deg)
+    return -speed_mps * math.sin(rad), -speed_mps * math.cos(rad)
+
+
+@dataclass(frozen=True)
+class ArduCopterConfig:
+    autopilot: str = field(default="emulated", metadata={"choices": AUTOPILOTS})
+    """What flies each UAV: the world's emulated autopilot, or one real ArduCopter SITL process per
+    UAV (no lockstep: ArduPilot's physics keeps its own time)."""
+    sitl_binary: str = field(default="", metadata={"metavar": "PATH"})
+    """ArduCopter SITL binary ('' = $LBDSIL_SITL_BINARY, else ../shared/sitl/arducopter of the checkout)."""
+    wind: str = field(default="", metadata={"metavar": "SPEED_MPS[,FROM_DEG[,TURBULENCE]]"})
+    """Steady wind (ArduCopter only): SIM_WIND_SPD / SIM_WIND_DIR / SIM_WIND_TURB on every vehicle, and
+    the airspeed of the energy ledger's eq. (4) (ground velocity minus the mean wind)."""
+    sitl_ready_timeout_s: float = 120.0
+    """Wall seconds to wait for every ArduCopter's EKF and pre-arm checks before giving up."""
+    sitl_silence_timeout_s: float = 5.0
+    """Wall seconds without a frame from an ArduCopter (once it was ready) that end the session."""
+
+    def validate(self) -> "ArduCopterConfig":
+        if self.autopilot not in AUTOPILOTS:
+            raise ValueError(f"autopilot {self.autopilot!r}: one of {', '.join(AUTOPILOTS)}")
+        parse_wind(self.wind)
+        if self.autopilot == "arducopter":
+            resolve_sitl_binary(self.sitl_binary)
+        elif self.wind and parse_wind(self.wind)[0] > 0:
+            raise ValueError("wind needs --autopilot arducopter (the emulated autopilot flies in still air)")
+        for name in ("sitl_ready_timeout_s", "sitl_silence_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} = {value}: must be a finite number of seconds > 0")
+        return self
+
+    @property
+    def arducopter(self) -> bool:
+        return self.autopilot == "arducopter"
+
+
+def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_fraction: float,
+                initial_fraction: float, companion_sysid: int, companion_timeout_s: float,
+                wind: tuple[float, float, float]) -> dict[str, float]:
+    """ArduCopter parameters that make a SITL vehicle fly the scenario: its speed v (WPNAV_SPEED), climb
+    rate, RTL to home at H and hover there (the start positions lie in the charging area), the ledger's
+    battery and failsafe levels, the companion failsafe on the runtime's heartbeat, telemetry rates,
+    wind. ArduPilot's units: cm, cm/s, V."""
+    speed, from_deg, turb = wind
+    params = {
+        "WPNAV_SPEED": speed_mps * 100.0, "WPNAV_SPEED_UP": climb_mps * 100.0, "WPNAV_SPEED_DN": climb_mps * 60.0,
+        "RTL_ALT": altitude_m * 100.0, "RTL_ALT_FINAL": altitude_m * 100.0, "RTL_SPEED": speed_mps * 100.0,
+        "RTL_LOIT_TIME": 0.0,
+        "FENCE_ENABLE": 0.0,          # the flight area is the world's constraint (f), checked there
+        "SIM_BATT_VOLTAGE": battery_voltage_v(initial_fraction), "BATT_CAPACITY": 5000.0,
+        "BATT_LOW_MAH": 0.0, "BATT_CRT_MAH": 0.0, "BATT_LOW_TIMER": 2.0,
+        "BATT_LOW_VOLT": battery_voltage_v(failsafe_fraction) if failsafe_fraction > 0 else 0.0,
+        "BATT_CRT_VOLT": battery_voltage_v(BATTERY_CRITICAL_FRACTION) if failsafe_fraction > 0 else 0.0,
+        "BATT_FS_LOW_ACT": 2.0, "BATT_FS_CRT_ACT": 1.0,       # low: RTL, critical: LAND (ArduCopter's numbers)
+        "MOT_BAT_VOLT_MAX": battery_voltage_v(1.0), "MOT_BAT_VOLT_MIN": battery_voltage_v(0.0),
+        "MAV_GCS_SYSID": float(companion_sysid),
+        "FS_GCS_ENABLE": 1.0 if companion_timeout_s > 0 else 0.0, "FS_GCS_TIMEOUT": max(companion_timeout_s, 2.0),
+        # stream rates of the world's link (SERIAL0 is MAVLink channel 1: MAV1_*, formerly SR0_*), in Hz of SITL time
+        "MAV1_EXT_STAT": 2.0, "MAV1_POSITION": 10.0, "MAV1_EXTRA1": 4.0, "MAV1_EXTRA2": 2.0, "MAV1_EXTRA3": 1.0,
+        "MAV1_RAW_SENS": 0.0, "MAV1_RC_CHAN": 0.0, "MAV1_RAW_CTRL": 0.0, "MAV1_ADSB": 0.0, "MAV1_PARAMS": 10.0,
+        "SIM_WIND_SPD": speed, "SIM_WIND_DIR": from_deg, "SIM_WIND_TURB": turb,
+    }
+    return params
+
+
+def _pdeathsig_prefix() -> list[str]:
+    """`setpriv --pdeathsig KILL --`: the SITL dies with the world, even when the world is SIGKILLed."""
+    exe = shutil.which("setpriv")
+    return [exe, "--pdeathsig", "KILL", "--"] if exe else []
+
+
+def _pdeathsig_preexec() -> None:      # fallback without setpriv: the SITLs start before any thread
+    ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))
+
+
+class SitlError(RuntimeError):
+    """An ArduCopter SITL process died, stopped answering or never became ready."""
+
+
+@dataclass
+class VehicleReport:
+    """What one ArduCopter last said about itself (its own frame: NED about its EKF origin)."""
+
+    mode: int = -1
+    armed: bool = False
+    system_status: int = 0
+    pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    origin: tuple[float, float, float] | None = None
+    """EKF origin (lat deg, lon deg, alt m) from GPS_GLOBAL_ORIGIN."""
+    ekf_gps: bool = False
+    """EKF3 announced that it uses GPS."""
+    gps_fix: int = 0
+    prearm_ok: bool = False
+    boot_ms: int = -1
+    version: str = ""
+
+
+class SitlVehicle:
+    """One ArduCopter SITL process and its MAVLink link (pymavlink with the project's dialect:
+    ArduPilot-only messages, outside common.xml, are not decoded and not relayed)."""
+
+    def __init__(self, index: int, sysid: int, binary: Path, workdir: Path, home: tuple[float, float, float],
+                 speedup: float, params: dict[str, float], m, defaults: Path | None = None):
+        self.index, self.sysid, self.m = index, sysid, m
+        self.workdir = workdir
+        workdir.mkdir(parents=True, exist_ok=True)
+        parm = workdir / "lbdsil.parm"
+        parm.write_text("".join(f"{k} {v:.9g}\n" for k, v in params.items()))
+        defaults = defaults or binary.parent / "copter.parm"
+        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.listener.bind(("127.0.0.1", 0))
+        self.listener.listen(1)
+        port = self.listener.getsockname()[1]
+        cmd = [str(binary), "--model", "+", "--speedup", f"{speedup:g}",
+               "--defaults", ",".join(str(p) for p in (defaults, parm) if p.is_file()),
+               "-I", str(index), "--sysid", str(sysid), "--home", ",".join(f"{v:.9f}" for v in home) + ",0", "-w",
+               "--serial0", f"tcpclient:127.0.0.1:{port}", "--rc-in-port", "0"]
+        cmd += ["--serial1", "none", "--serial2", "none"]      # (their default: TCP servers on every interface)
+        self.log_path = workdir / "arducopter.log"
+        prefix = _pdeathsig_prefix()
+        self.proc = subprocess.Popen(prefix + cmd, cwd=workdir, stdin=subprocess.DEVNULL,
+                                     stdout=open(self.log_path, "wb"), stderr=subprocess.STDOUT,
+                                     preexec_fn=None if prefix else _pdeathsig_preexec)
+        self.conn: socket.socket | None = None
+        self.parser = new_parser(m)
+        self.encoder = m.MAVLink(None, srcSystem=WORLD_SYSID, srcComponent=WORLD_COMPID)
+        self.report = VehicleReport()
+        self.texts: deque[str] = deque(maxlen=TEXT_LINES_KEPT)
+        self.last_frame_wall_s = time.monotonic()
+        self.frames_in = self.unknown_frames = self.bytes_in = 0
+        self.sent_voltage_v = math.nan
+        self.first_boot = (-1, 0.0)      # (boot ms, wall s) of the first frame after ready: SITL's own pace
+
+    # --- link -----------------------------------------------------------------------------------
+    def accept(self, timeout_s: float) -> None:
+        self.listener.settimeout(timeout_s)
+        try:
+            self.conn, _ = self.listener.accept()
+        except OSError:
+            raise SitlError(self._why(f"did not connect within {timeout_s:g} s")) from None
+        finally:
+            self.listener.close()
+        self.conn.setblocking(False)
+        self.conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.last_frame_wall_s = time.monotonic()
+
+    def poll(self) -> list:
+        """Every whole frame received since the last call, decoded (unknown message ids counted, dropped)."""
+        if self.conn is None:
+            return []
+        msgs: list = []
+        while True:
+            try:
+                data = self.conn.recv(1 << 16)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                raise SitlError(self._why(f"link failed: {exc}")) from None
+            if not data:
+                raise SitlError(self._why("closed its MAVLink link"))
+            self.bytes_in += len(data)
+            for msg in self.parser.parse_buffer(data) or []:
+                if msg.get_type() == "BAD_DATA":
+                    self.unknown_frames += 1
+                    continue
+                msgs.append(msg)
+        if msgs:
+            self.last_frame_wall_s = time.monotonic()
+            self.frames_in += len(msgs)
+            for msg in msgs:
+                self._take(msg)
+        return msgs
+
+    def send(self, frame: bytes) -> None:
+        if self.conn is None:
+            return
+        try:
+            self.conn.sendall(frame)
+        except BlockingIOError:      # its input buffer is full: ArduPilot is not reading; drop, as a radio would
+            pass
+        except OSError as exc:
+            raise SitlError(self._why(f"link failed: {exc}")) from None
+
+    def send_msg(self, msg) -> None:
+        """A message from the world's own identity (not a runtime's)."""
+        self.send(msg.pack(self.encoder))
+        self.encoder.seq = (self.encoder.seq + 1) % 256
+
+    def command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send_msg(self.m.MAVLink_command_long_message(self.sysid, 1, command, 0, *p))
+
+    def set_param(self, name: str, value: float) -> None:
+        self.send_msg(self.m.MAVLink_param_set_message(self.sysid, 1, name.encode(), float(value),
+                                                       self.m.MAV_PARAM_TYPE_REAL32))
+
+    def set_battery(self, fraction: float) -> None:
+        """ArduPilot's simulated battery voltage for the ledger's charge (sent when it moved by 5 mV)."""
+        volts = round(battery_voltage_v(fraction), 3)
+        if not abs(volts - self.sent_voltage_v) < 0.005:
+            self.set_param("SIM_BATT_VOLTAGE", volts)
+            self.sent_voltage_v = volts
+
+    # --- state ----------------------------------------------------------------------------------
+    def _take(self, msg) -> None:
+        r, t, m = self.report, msg.get_type(), self.m
+        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != 1:
+            return
+        if hasattr(msg, "time_boot_ms"):
+            r.boot_ms = max(r.boot_ms, int(msg.time_boot_ms))
+        if t == "HEARTBEAT":
+            r.mode, r.system_status = int(msg.custom_mode), int(msg.system_status)
+            r.armed = bool(msg.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+        elif t == "LOCAL_POSITION_NED":
+            r.pos_ned_m, r.vel_ned_mps = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
+        elif t == "GPS_GLOBAL_ORIGIN":
+            r.origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1e3)
+        elif t == "GPS_RAW_INT":
+            r.gps_fix = int(msg.fix_type)
+        elif t == "SYS_STATUS":
+            r.prearm_ok = bool(msg.onboard_control_sensors_health & m.MAV_SYS_STATUS_PREARM_CHECK)
+        elif t == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            self.texts.append(text)
+            r.ekf_gps = r.ekf_gps or EKF_USING_GPS in text
+        elif t == "AUTOPILOT_VERSION":
+            v = int(msg.flight_sw_version)
+            kind = {0: "dev", 64: "alpha", 128: "beta", 192: "rc", 255: "official"}.get(v & 0xFF, str(v & 0xFF))
+            sha = bytes(msg.flight_custom_version).rstrip(b"\0").decode(errors="replace")
+            r.version = f"ArduCopter {v >> 24}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}-{kind} ({sha})"
+
+    @property
+    def ready(self) -> bool:
+        """EKF origin set, a 3D fix, the EKF on GPS, pre-arm checks passed: ArduPilot would arm in GUIDED now."""
+        r = self.report
+        return r.origin is not None and r.gps_fix >= 3 and r.ekf_gps and r.prearm_ok
+
+    @property
+    def mode_name(self) -> str:
+        try:
+            return Mode(self.report.mode).name
+        except ValueError:
+            return f"MODE_{self.report.mode}"
+
+    def check_alive(self, silence_s: float) -> None:
+        """Raise `SitlError` if the process ended or its link went quiet for `silence_s` wall seconds."""
+        code = self.proc.poll()
+        if code is not None:
+            raise SitlError(self._why(f"exited with code {code}"))
+        if time.monotonic() - self.last_frame_wall_s > silence_s:
+            raise SitlError(self._why(f"sent nothing for {silence_s:g} s"))
+
+    def _why(self, what: str) -> str:
+        texts = "; ".join(self.texts) or "no STATUSTEXT"
+        return f"ArduCopter SITL of vehicle {self.sysid} {what} (last STATUSTEXT: {texts}; log {self.log_path})"
+
+    def close(self, grace_s: float = 3.0) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+        try:
+            self.listener.close()
+        except OSError:
+            pass
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()

@@ -1,0 +1,283 @@
+"""The world around real ArduCopters: each UAV is an ArduCopter SITL process (sil/arducopter.py).
+
+ArduPilot flies the vehicles (its EKF, position controller, modes and failsafes, its own physics
+with wind); the world keeps what ArduPilot does not model, through the same `advance_slot` as the
+batched env: the LBD beams and charging (eq. 2), the energy ledger (eq. 4 at the vehicle's airspeed:
+its ground velocity minus the mean wind), the IoT sensors, collection and AoI, separation and the
+metrics. Each slot the ledger's charge goes to ArduPilot's simulated battery (SIM_BATT_VOLTAGE),
+so ArduPilot's own battery failsafe acts on it; a UAV whose ledger reaches zero has its motors
+stopped (forced disarm).
+
+The relay, per vehicle: ArduPilot's frames go to the runtimes re-stamped with the world's mission
+clock (time_boot_ms: one time base per stream, whatever each SITL's boot time), positions moved
+from the vehicle's EKF origin to the session's local frame (LOCAL_POSITION_NED,
+POSITION_TARGET_LOCAL_NED), battery_remaining replaced by the ledger's, and signed by the world
+when the session signs; frames of messages outside the project's dialect (ArduPilot-only ones)
+are not relayed. What the runtimes and the GCS send passes the world's signature check and goes to
+the vehicle's ArduCopter unchanged, except SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED,
+moved into that vehicle's EKF frame. ArduCopter answers for itself (COMMAND_ACK, STATUSTEXT).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from wire.ardupilot import COMPANION_SYSID_BASE
+from wire.frames import Intake, parse_sample
+from world_model import Scenario, advance_slot
+
+from .arducopter import ArduCopterConfig, SitlError, SitlVehicle, parse_wind, resolve_sitl_binary, sitl_params, wind_en_mps
+from .world import World, WorldConfig
+
+FORCE_DISARM = 21196.0
+"""MAV_CMD_COMPONENT_ARM_DISARM param 2: disarm even in flight (the ledger says the battery is empty)."""
+FAILSAFE_WORDS = ("failsafe", "battery", "fence", "ekf", "crash")
+"""STATUSTEXT of ArduPilot's own that the summary lists per vehicle (warnings and worse that name these)."""
+
+
+class _VehicleView:
+    """What `World.metrics` reads of a vehicle (mode, armed, height), from ArduPilot's reports."""
+
+    def __init__(self, world: "SitlWorld", u: int):
+        self.world, self.u = world, u
+
+    @property
+    def mode(self):
+        return SimpleNamespace(name=self.world.vehicles[self.u].mode_name)
+
+    @property
+    def armed(self) -> bool:
+        return self.world.vehicles[self.u].report.armed
+
+    @property
+    def alt_m(self) -> float:
+        return self.world.alt_m[self.u]
+
+
+class _SitlFleet:
+    """The fleet as `World` asks about it: which vehicles are armed at the mission altitude."""
+
+    def __init__(self, world: "SitlWorld"):
+        self.world = world
+        self.vehicles = [_VehicleView(world, u) for u in range(world.model.n_uav)]
+
+    def at_altitude(self) -> np.ndarray:
+        w = self.world
+        armed = np.array([sv.report.armed for sv in w.vehicles])
+        return armed & (np.abs(w.alt_m - w.scenario.uav.altitude_m) <= w.cfg.autopilot.altitude_tolerance_m)
+
+
+class SitlWorld(World):
+    """`World` with real ArduCopters: the same slots, beacons, energy reports and metrics; motion,
+    modes and failsafes are ArduPilot's. `start()` launches the SITLs and waits for each to be
+    ready to arm; `close()` stops them. `speedup`: the session clock's factor (SITL runs at it)."""
+
+    def __init__(self, scenario: Scenario, cfg: WorldConfig, backend: ArduCopterConfig, speedup: float, workdir: Path):
+        super().__init__(scenario, cfg, airborne=False)
+        self.backend = backend.validate()
+        self.speedup, self.workdir = speedup, Path(workdir)
+        self.wind = parse_wind(backend.wind)
+        self.wind_en = np.array(wind_en_mps(self.wind[0], self.wind[1]))
+        self.binary = resolve_sitl_binary(backend.sitl_binary)
+        n = self.model.n_uav
+        self.vehicles: list[SitlVehicle] = []
+        self.origin_en = self.pos.copy()          # each vehicle's EKF origin in the local frame (east, north)
+        self.alt_m = np.zeros(n)
+        self.vel_en = np.zeros((n, 2))
+        self.failsafe_events: list[list[dict]] = [[] for _ in range(n)]
+        self.stopped = np.zeros(n, bool)          # motors stopped by the world (ledger empty)
+        self._fwd: dict[tuple[int, int], object] = {}
+        self.fleet = _SitlFleet(self)             # (self.mav keeps the emulated fleet only to encode frames)
+
+    # --- life cycle ---------------------------------------------------------------------------------
+    def start(self, stop=None) -> None:
+        """Start one SITL per UAV and wait until every one is ready to arm (EKF origin, GPS in use,
+        pre-arm checks passed), reading ArduPilot's own reports; `SitlError` names a vehicle that
+        is not ready in time."""
+        sc, ap = self.scenario, self.cfg.autopilot
+        try:
+            for u in range(self.model.n_uav):
+                lat, lon = self.cfg.home.to_geodetic(float(self.pos[u, 0]), float(self.pos[u, 1]))
+                params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, ap.climb_rate_mps, ap.failsafe_fraction,
+                                     sc.uav.initial_energy_fraction, COMPANION_SYSID_BASE + u + 1,
+                                     ap.companion_timeout_s, self.wind)
+                self.vehicles.append(SitlVehicle(u, u + 1, self.binary, self.workdir / f"uav{u + 1}",
+                                                 (lat, lon, self.cfg.home.alt_m), self.speedup, params, self.mav.m))
+            for sv in self.vehicles:
+                sv.accept(30.0)
+            deadline = time.monotonic() + self.backend.sitl_ready_timeout_s
+            while not all(sv.ready for sv in self.vehicles):
+                if stop is not None and stop.is_set():
+                    return
+                for sv in self.vehicles:
+                    sv.poll()
+                    sv.check_alive(self.backend.sitl_ready_timeout_s)
+                if time.monotonic() > deadline:
+                    late = next(sv for sv in self.vehicles if not sv.ready)
+                    r = late.report
+                    raise SitlError(late._why(f"was not ready to arm within {self.backend.sitl_ready_timeout_s:g} s "
+                                              f"(GPS fix {r.gps_fix}, EKF on GPS {r.ekf_gps}, "
+                                              f"pre-arm {'ok' if r.prearm_ok else 'failing'})"))
+                time.sleep(0.01)
+            m = self.mav.m
+            for u, sv in enumerate(self.vehicles):
+                lat, lon, _ = sv.report.origin or (0.0, 0.0, 0.0)
+                self.origin_en[u] = self.cfg.home.to_local(lat, lon)
+                sv.command(m.MAV_CMD_REQUEST_MESSAGE, float(m.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+                sv.first_boot = (sv.report.boot_ms, time.monotonic())
+            self._update_state()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        for sv in self.vehicles:
+            sv.close()
+
+    # --- what the runtimes and the GCS send -------------------------------------------------------
+    def receive(self, u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list[bytes]:
+        """Frames for vehicle u, checked like the emulated vehicle's (signature, addressee), then
+        handed to its ArduCopter; ArduCopter's answers come with the next `step`."""
+        m, link, sv = self.mav.m, self.mav.links[u], self.vehicles[u]
+        msgs, bad = parse_sample(link.parser, m, data, None if verified else link.verifier, intake, known_only=True)
+        link.stats.bad_frames += bad
+        if link.verifier is not None:
+            r = link.verifier.rejected
+            link.stats.rejected_unsigned, link.stats.rejected_bad_signature = r.unsigned, r.bad_signature
+            link.stats.rejected_replay = r.replay
+        for msg in msgs:
+            link.stats.received += 1
+            if getattr(msg, "target_system", None) not in (None, 0, u + 1):
+                link.stats.foreign += 1
+                continue
+            t = msg.get_type()
+            if t.startswith("SET_POSITION_TARGET_"):
+                self.mav.last_target_ms[u] = msg.time_boot_ms
+            if t == "SET_POSITION_TARGET_LOCAL_NED" and msg.coordinate_frame == m.MAV_FRAME_LOCAL_NED:
+                east, north = self.origin_en[u]
+                msg.x, msg.y = float(msg.x - north), float(msg.y - east)
+                sv.send(self._forward_pack(msg))
+            else:
+                sv.send(bytes(msg.get_msgbuf()))
+        return []
+
+    def _forward_pack(self, msg) -> bytes:
+        """A changed frame re-encoded as its sender's (same ids and sequence number; unsigned: the
+        SITL link is the vehicle's own wire)."""
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        enc = self._fwd.get(key)
+        if enc is None:
+            enc = self._fwd[key] = self.mav.m.MAVLink(None, srcSystem=key[0], srcComponent=key[1])
+        enc.seq = msg.get_seq()
+        return msg.pack(enc)
+
+    # --- time -----------------------------------------------------------------------------------
+    def step(self) -> dict[int, list[bytes]]:
+        """One sub-step: relay what each ArduCopter said, take its state; at the slot boundary run the
+        physics slot on the real positions and airspeeds, then the ledger's battery to ArduPilot."""
+        n = self.model.n_uav
+        out: dict[int, list[bytes]] = {u: [] for u in range(n)}
+        stamp_ms = int(round((self.now_s + self.dt_s) * 1000))      # the time this sub-step ends
+        for u, sv in enumerate(self.vehicles):
+            sv.check_alive(self.backend.sitl_silence_timeout_s)
+            for msg in sv.poll():
+                frame = self._relay(u, msg, stamp_ms)
+                if frame is not None:
+                    out[u].append(frame)
+        self._update_state()
+        self.speed_sum += np.hypot(*(self.vel_en - self.wind_en).T)
+        self.substep += 1
+        if self.substep == self.cfg.substeps:
+            flying = self.fleet.at_altitude()
+            was_alive = self.state.uav_alive[0].copy()
+            ev = advance_slot(self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None],
+                              flying=flying[None])
+            self.episode.add_slot(self.model, self.state, ev)
+            self.trajectory_m.append(self.pos.copy())
+            self.speed_sum[:] = 0.0
+            self.substep = 0
+            self.charging = (ev.charging_lbd[0], ev.received_power_w[0], self._lbd_distance(ev.charging_lbd[0]))
+            cap = self.scenario.uav.capacity_j
+            m = self.mav.m
+            for u, sv in enumerate(self.vehicles):
+                if was_alive[u] and not self.state.uav_alive[0, u] and not self.stopped[u]:
+                    self.stopped[u] = True
+                    sv.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM)
+                    text = "battery empty (energy ledger): motors stopped"
+                    self.events.append((u, text))
+                    out[u].append(self.mav.statustext(u, text, m.MAV_SEVERITY_CRITICAL))
+                elif not self.stopped[u]:
+                    sv.set_battery(float(self.state.uav_energy_j[0, u] / cap))
+                out[u] += self._beacons(u) + [self._energy(u)]
+        return out
+
+    def _update_state(self) -> None:
+        """Positions (east, north) in the local frame, heights and ground velocities from ArduPilot."""
+        for u, sv in enumerate(self.vehicles):
+            x_n, y_e, z_d = sv.report.pos_ned_m
+            vx, vy, _ = sv.report.vel_ned_mps
+            if not self.stopped[u]:
+                self.pos[u] = (self.origin_en[u, 0] + y_e, self.origin_en[u, 1] + x_n)
+            self.alt_m[u] = -z_d
+            self.vel_en[u] = (vy, vx)
+
+    def _relay(self, u: int, msg, stamp_ms: int) -> bytes | None:
+        """ArduPilot's frame as the runtimes get it (None: the world's own business, not relayed)."""
+        m, t = self.mav.m, msg.get_type()
+        if msg.get_srcSystem() != u + 1:
+            return None
+        if t == "COMMAND_ACK" and msg.target_system == self.vehicles[u].encoder.srcSystem:
+            return None                      # the answer to the world's own request
+        if t == "PARAM_VALUE" and _text(msg.param_id) == "SIM_BATT_VOLTAGE":
+            return None                      # the world's battery update, echoed
+        if hasattr(msg, "time_boot_ms"):
+            msg.time_boot_ms = stamp_ms & 0xFFFFFFFF
+        east, north = self.origin_en[u]
+        if t == "LOCAL_POSITION_NED" or (t == "POSITION_TARGET_LOCAL_NED"
+                                         and msg.coordinate_frame == m.MAV_FRAME_LOCAL_NED):
+            msg.x, msg.y = float(msg.x + north), float(msg.y + east)
+        elif t in ("BATTERY_STATUS", "SYS_STATUS"):
+            frac = float(self.state.uav_energy_j[0, u] / self.scenario.uav.capacity_j)
+            msg.battery_remaining = int(round(100 * frac))
+        elif t == "STATUSTEXT" and msg.severity <= m.MAV_SEVERITY_WARNING:
+            text = _text(msg.text)
+            if any(w in text.lower() for w in FAILSAFE_WORDS):
+                self.failsafe_events[u].append({"sim_time_s": round(self.now_s, 2), "text": text})
+                self.events.append((u, "ArduPilot: " + text))
+        return self.mav._pack(u, msg)
+
+    # --- what the emulated World did differently ------------------------------------------------------
+    def snapshot(self) -> dict[int, list[bytes]]:
+        return {u: self._beacons(u, every=True) + [self._energy(u)] for u in range(self.model.n_uav)}
+
+    def _telemetry(self, u: int) -> list[bytes]:
+        return []                             # ArduPilot's own telemetry is relayed instead
+
+    def waiting_for(self) -> list[int]:
+        return []                             # no lockstep with ArduPilot's clock
+
+    def sitl_report(self) -> dict:
+        """The summary's `arducopter` block: version, wind, per vehicle its failsafe events and pace."""
+        vehicles = []
+        for u, sv in enumerate(self.vehicles):
+            boot0, wall0 = sv.first_boot
+            wall = time.monotonic() - wall0
+            factor = (sv.report.boot_ms - boot0) / 1000.0 / wall if wall > 0 and boot0 >= 0 else math.nan
+            vehicles.append({"sysid": u + 1, "mode": sv.mode_name, "armed": sv.report.armed,
+                             "failsafe_events": self.failsafe_events[u], "frames_in": sv.frames_in,
+                             "frames_not_in_dialect": sv.unknown_frames, "sitl_time_factor": round(factor, 3),
+                             "motors_stopped_by_ledger": bool(self.stopped[u]), "last_statustext": list(sv.texts)[-5:]})
+        speed, from_deg, turb = self.wind
+        return {"version": next((sv.report.version for sv in self.vehicles if sv.report.version), ""),
+                "binary": str(self.binary), "speedup": self.speedup,
+                "wind": {"speed_mps": speed, "from_deg": from_deg, "turbulence": turb},
+                "vehicles": vehicles}
+
+
+def _text(value) -> str:
+    return value if isinstance(value, str) else bytes(value).decode(errors="replace").rstrip("\0")
