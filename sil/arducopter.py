@@ -154,6 +154,19 @@ def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_
     return params
 
 
+def sitl_command(binary: Path, index: int, sysid: int, home: tuple[float, float, float], speedup: float,
+                 defaults: tuple[Path, ...], serial0: str, serial1: str = "none") -> list[str]:
+    """The ArduCopter SITL command line: quad '+' model, wiped parameters, `defaults` files in order,
+    MAVLink on `serial0` (e.g. 'tcpclient:127.0.0.1:PORT' or 'udpclient:127.0.0.1:PORT': ArduPilot
+    connects out, so it listens on no TCP port) and `serial1` ('none' = off; its default, like
+    SERIAL2's, is a TCP server on every interface). The RC input (UDP, every interface: SITL has no
+    option to bind it elsewhere) takes an ephemeral port (--rc-in-port 0)."""
+    return [str(binary), "--model", "+", "--speedup", f"{speedup:g}",
+            "--defaults", ",".join(str(p) for p in defaults if p.is_file()),
+            "-I", str(index), "--sysid", str(sysid), "--home", ",".join(f"{v:.9f}" for v in home) + ",0", "-w",
+            "--serial0", serial0, "--serial1", serial1, "--serial2", "none", "--rc-in-port", "0"]
+
+
 def _pdeathsig_prefix() -> list[str]:
     """`setpriv --pdeathsig KILL --`: the SITL dies with the world, even when the world is SIGKILLed."""
     exe = shutil.which("setpriv")
@@ -203,16 +216,12 @@ class SitlVehicle:
         self.listener.bind(("127.0.0.1", 0))
         self.listener.listen(1)
         port = self.listener.getsockname()[1]
-        cmd = [str(binary), "--model", "+", "--speedup", f"{speedup:g}",
-               "--defaults", ",".join(str(p) for p in (defaults, parm) if p.is_file()),
-               "-I", str(index), "--sysid", str(sysid), "--home", ",".join(f"{v:.9f}" for v in home) + ",0", "-w",
-               "--serial0", f"tcpclient:127.0.0.1:{port}", "--rc-in-port", "0"]
-        cmd += ["--serial1", "none", "--serial2", "none"]      # (their default: TCP servers on every interface)
+        cmd = sitl_command(binary, index, sysid, home, speedup, (defaults, parm), f"tcpclient:127.0.0.1:{port}")
         self.log_path = workdir / "arducopter.log"
         prefix = _pdeathsig_prefix()
-        self.proc = subprocess.Popen(prefix + cmd, cwd=workdir, stdin=subprocess.DEVNULL,
-                                     stdout=open(self.log_path, "wb"), stderr=subprocess.STDOUT,
-                                     preexec_fn=None if prefix else _pdeathsig_preexec)
+        with open(self.log_path, "wb") as log:
+            self.proc = subprocess.Popen(prefix + cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=log,
+                                         stderr=subprocess.STDOUT, preexec_fn=None if prefix else _pdeathsig_preexec)
         self.conn: socket.socket | None = None
         self.parser = new_parser(m)
         self.encoder = m.MAVLink(None, srcSystem=WORLD_SYSID, srcComponent=WORLD_COMPID)
@@ -247,9 +256,9 @@ class SitlVehicle:
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:
-                raise SitlError(self._why(f"link failed: {exc}")) from None
+                raise SitlError(self._why(self._exit_or(f"link failed: {exc}"))) from None
             if not data:
-                raise SitlError(self._why("closed its MAVLink link"))
+                raise SitlError(self._why(self._exit_or("closed its MAVLink link")))
             self.bytes_in += len(data)
             for msg in self.parser.parse_buffer(data) or []:
                 if msg.get_type() == "BAD_DATA":
@@ -271,7 +280,7 @@ class SitlVehicle:
         except BlockingIOError:      # its input buffer is full: ArduPilot is not reading; drop, as a radio would
             pass
         except OSError as exc:
-            raise SitlError(self._why(f"link failed: {exc}")) from None
+            raise SitlError(self._why(self._exit_or(f"link failed: {exc}"))) from None
 
     def send_msg(self, msg) -> None:
         """A message from the world's own identity (not a runtime's)."""
@@ -336,11 +345,19 @@ class SitlVehicle:
 
     def check_alive(self, silence_s: float) -> None:
         """Raise `SitlError` if the process ended or its link went quiet for `silence_s` wall seconds."""
-        code = self.proc.poll()
-        if code is not None:
-            raise SitlError(self._why(f"exited with code {code}"))
+        if self.proc.poll() is not None:
+            raise SitlError(self._why(self._exit_or("")))
         if time.monotonic() - self.last_frame_wall_s > silence_s:
             raise SitlError(self._why(f"sent nothing for {silence_s:g} s"))
+
+    def _exit_or(self, what: str) -> str:
+        """What happened: the process's exit (a signal as its name) if it ended, else `what`."""
+        try:
+            code = self.proc.wait(0.5)
+        except subprocess.TimeoutExpired:
+            return what
+        how = f"signal {signal.Signals(-code).name}" if code < 0 else f"code {code}"
+        return f"exited with {how}"
 
     def _why(self, what: str) -> str:
         texts = "; ".join(self.texts) or "no STATUSTEXT"

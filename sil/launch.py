@@ -507,7 +507,9 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
         "scenario": sc.name, "policy": cfg.policy, "clock": cfg.clock, "interrupted": interrupted,
         **{k: world.get(k) for k in EPISODE_KEYS},     # None when the world wrote no summary
         **{k: world.get(k) for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts",
-                                     "command_latency_us", "events")},
+                                     "command_latency_us", "events", "autopilot")},
+        # ArduCopter: its version, the wind, per vehicle its failsafe events and SITL pace
+        **({"arducopter": world["arducopter"]} if "arducopter" in world else {}),
         "messages": {"sent": world.get("frames_out"), "fleet_state_sent": world.get("fleet_frames_out"),
                      "received": world.get("frames_in"), "dropped": world.get("dropped"),
                      "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},

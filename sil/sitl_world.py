@@ -92,6 +92,8 @@ class SitlWorld(World):
         self.failsafe_events: list[list[dict]] = [[] for _ in range(n)]
         self.stopped = np.zeros(n, bool)          # motors stopped by the world (ledger empty)
         self._fwd: dict[tuple[int, int], object] = {}
+        self._pending: list[list] = [[] for _ in range(n)]
+        self.mission_boot_ms: list[int] | None = None    # each SITL's boot time at slot 0
         self.fleet = _SitlFleet(self)             # (self.mav keeps the emulated fleet only to encode frames)
 
     # --- life cycle ---------------------------------------------------------------------------------
@@ -139,6 +141,27 @@ class SitlWorld(World):
         for sv in self.vehicles:
             sv.close()
 
+    def idle(self) -> None:
+        """Read what the ArduCopters say while the process waits: before the first slot their state
+        only (nothing of it is relayed), afterwards kept for the next `step` to relay."""
+        for u, sv in enumerate(self.vehicles):
+            msgs = sv.poll()
+            if self.mission_boot_ms is not None:
+                self._pending[u] += msgs
+            sv.check_alive(self.backend.sitl_silence_timeout_s)
+        self._update_state()
+
+    def sitl_elapsed_s(self) -> float:
+        """Simulated time every ArduCopter has flown since the mission started (the slowest one's)."""
+        if self.mission_boot_ms is None:
+            return 0.0
+        return min((sv.report.boot_ms - b0) / 1000.0 for sv, b0 in zip(self.vehicles, self.mission_boot_ms))
+
+    def can_step(self) -> bool:
+        """The world's clock follows ArduPilot's: a sub-step runs once every SITL has flown through it
+        (a SITL that falls behind its --speedup on a busy machine slows the session, not its physics)."""
+        return self.mission_boot_ms is None or self.now_s + self.dt_s <= self.sitl_elapsed_s() + 1e-6
+
     # --- what the runtimes and the GCS send -------------------------------------------------------
     def receive(self, u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list[bytes]:
         """Frames for vehicle u, checked like the emulated vehicle's (signature, addressee), then
@@ -181,14 +204,17 @@ class SitlWorld(World):
         """One sub-step: relay what each ArduCopter said, take its state; at the slot boundary run the
         physics slot on the real positions and airspeeds, then the ledger's battery to ArduPilot."""
         n = self.model.n_uav
+        if self.mission_boot_ms is None:
+            self.mission_boot_ms = [sv.report.boot_ms for sv in self.vehicles]
         out: dict[int, list[bytes]] = {u: [] for u in range(n)}
         stamp_ms = int(round((self.now_s + self.dt_s) * 1000))      # the time this sub-step ends
         for u, sv in enumerate(self.vehicles):
-            sv.check_alive(self.backend.sitl_silence_timeout_s)
-            for msg in sv.poll():
+            msgs, self._pending[u] = self._pending[u] + sv.poll(), []
+            for msg in msgs:
                 frame = self._relay(u, msg, stamp_ms)
                 if frame is not None:
                     out[u].append(frame)
+            sv.check_alive(self.backend.sitl_silence_timeout_s)
         self._update_state()
         self.speed_sum += np.hypot(*(self.vel_en - self.wind_en).T)
         self.substep += 1
@@ -268,6 +294,7 @@ class SitlWorld(World):
             boot0, wall0 = sv.first_boot
             wall = time.monotonic() - wall0
             factor = (sv.report.boot_ms - boot0) / 1000.0 / wall if wall > 0 and boot0 >= 0 else math.nan
+            # (first_boot: when it was ready; the pace is ArduPilot's own simulated time over wall time)
             vehicles.append({"sysid": u + 1, "mode": sv.mode_name, "armed": sv.report.armed,
                              "failsafe_events": self.failsafe_events[u], "frames_in": sv.frames_in,
                              "frames_not_in_dialect": sv.unknown_frames, "sitl_time_factor": round(factor, 3),

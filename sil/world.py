@@ -122,6 +122,14 @@ class World:
                 v.target_xy = moves[k]
         return replies
 
+    def idle(self) -> None:
+        """Called while the process waits (before the first slot, between sub-steps): nothing to do
+        for the emulated vehicles, which move only in `step`."""
+
+    def can_step(self) -> bool:
+        """Whether the next sub-step may run now (the emulated vehicles keep no clock of their own)."""
+        return True
+
     def slot_stamp_ms(self) -> int:
         """time_boot_ms that a runtime puts on its position target for the current slot."""
         return int(round(self.slot * self.scenario.time.slot_s * 1000))

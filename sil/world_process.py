@@ -432,7 +432,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)
-            stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop)
+            stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop, world.idle)
             wait_since = None
             clock_wall: dict[int, float] = {}   # slot -> wall time its clock tick went out
             target_delay_s: list[float] = []
@@ -571,6 +571,11 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                         time.sleep(min(ahead, 0.0005))
                         serve_incoming(due)
                         out.flush()
+                    while not world.can_step() and not stop.is_set():   # real autopilots set the pace
+                        time.sleep(0.0005)
+                        world.idle()
+                        serve_incoming(time.monotonic() + budget_s)
+                        out.flush()
                 save()
             except (RecordingError, SitlError) as exc:
                 failure = exc
@@ -626,9 +631,9 @@ def _warm_up(world: World) -> None:
                  flying=world.fleet.at_altitude()[None])
 
 
-def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event) -> list[int]:
+def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event, idle=lambda: None) -> list[int]:
     """Block until every sysid in cfg.wait_for has published its status (or the timeout); returns
-    the ones still missing."""
+    the ones still missing. `idle` runs meanwhile (real autopilots keep talking)."""
     missing = set(cfg.wait_for)
     deadline = time.monotonic() + cfg.start_timeout_s
     while missing and not stop.is_set() and time.monotonic() < deadline:
@@ -636,6 +641,7 @@ def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Ev
             m = _RUNTIME_RE.search(key)
             if m:
                 missing.discard(int(m.group(1)))
+        idle()
         time.sleep(0.01)
     if missing:
         print(f"lbdsil world: starting without runtimes {sorted(missing)} (none heard within "

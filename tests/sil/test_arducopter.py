@@ -1,0 +1,199 @@
+"""The ArduCopter backend: configuration and refusals, then a real ArduCopter SITL behind the world.
+
+The SITL tests find the binary at ../shared/sitl/arducopter (or $LBDSIL_SITL_BINARY) and skip with
+one line when it is absent.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sil.arducopter import (ArduCopterConfig, parse_wind, resolve_sitl_binary, sitl_params, wind_en_mps)
+from sil.vehicle import battery_voltage_v
+from sil.world import WorldConfig
+from sil.world_process import WorldProcessConfig
+from world_model.scenario import ScenarioRef
+
+SCENARIO = str(Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml")
+
+
+def sitl_binary() -> str:
+    try:
+        return str(resolve_sitl_binary())
+    except ValueError as exc:
+        pytest.skip(f"no ArduCopter SITL binary here ({exc})")
+
+
+# --- configuration (no binary needed) -------------------------------------------------------------
+def test_wind_parsing_and_direction():
+    assert parse_wind("") == (0.0, 0.0, 0.0)
+    assert parse_wind("3") == (3.0, 0.0, 0.0)
+    assert parse_wind("6, 450, 1.5") == (6.0, 90.0, 1.5)
+    # wind from the north blows south; from the east blows west (meteorological convention)
+    np.testing.assert_allclose(wind_en_mps(4.0, 0.0), (0.0, -4.0), atol=1e-12)
+    np.testing.assert_allclose(wind_en_mps(4.0, 90.0), (-4.0, 0.0), atol=1e-12)
+    for bad, word in (("fast", "SPEED_MPS"), ("1,2,3,4", "one to three"), ("-1", "[0, 30]"), ("3,0,-1", "turbulence"),
+                      ("nan", "finite")):
+        with pytest.raises(ValueError, match=word):
+            parse_wind(bad)
+
+
+def test_missing_or_unusable_binary_is_named(tmp_path, monkeypatch):
+    monkeypatch.delenv("LBDSIL_SITL_BINARY", raising=False)
+    missing = tmp_path / "nope" / "arducopter"
+    with pytest.raises(ValueError, match=f"{missing}.*does not exist"):
+        resolve_sitl_binary(str(missing))
+    plain = tmp_path / "arducopter"
+    plain.write_text("#!/bin/sh\n")
+    plain.chmod(0o644)
+    with pytest.raises(ValueError, match=f"{plain}.*not executable"):
+        resolve_sitl_binary(str(plain))
+    monkeypatch.setenv("LBDSIL_SITL_BINARY", str(missing))
+    with pytest.raises(ValueError, match="LBDSIL_SITL_BINARY"):
+        ArduCopterConfig(autopilot="arducopter").validate()
+
+
+def test_refusals():
+    with pytest.raises(ValueError, match="autopilot 'px4'"):
+        ArduCopterConfig(autopilot="px4").validate()
+    with pytest.raises(ValueError, match="wind needs --autopilot arducopter"):
+        ArduCopterConfig(wind="3").validate()
+    with pytest.raises(ValueError, match="sitl_ready_timeout_s"):
+        ArduCopterConfig(sitl_ready_timeout_s=0).validate()
+    binary = sitl_binary()
+    backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=binary)
+    with pytest.raises(ValueError, match="lockstep is not available with --autopilot arducopter"):
+        WorldProcessConfig(clock="lockstep", vehicles=backend).validate()
+    with pytest.raises(ValueError, match="airborne is not available"):
+        WorldProcessConfig(clock="x5", airborne=True, vehicles=backend).validate()
+    WorldProcessConfig(clock="x5", vehicles=backend).validate()
+
+
+def test_sitl_parameters_carry_the_scenario():
+    p = sitl_params(altitude_m=80.0, speed_mps=5.0, climb_mps=2.5, failsafe_fraction=0.15, initial_fraction=0.6,
+                    companion_sysid=191, companion_timeout_s=5.0, wind=(6.0, 270.0, 1.0))
+    assert p["WPNAV_SPEED"] == 500.0 and p["RTL_ALT"] == 8000.0 and p["RTL_ALT_FINAL"] == 8000.0
+    # 4 cells, 3.5 V empty, 4.2 V full: 15 % -> 14.42 V, 60 % -> 15.68 V, 5 % -> 14.14 V
+    assert p["BATT_LOW_VOLT"] == pytest.approx(14.42) and p["SIM_BATT_VOLTAGE"] == pytest.approx(15.68)
+    assert p["BATT_CRT_VOLT"] == pytest.approx(14.14)
+    assert p["BATT_LOW_MAH"] == 0 and p["BATT_FS_LOW_ACT"] == 2       # voltage only; low -> RTL
+    assert p["MAV_GCS_SYSID"] == 191 and p["FS_GCS_ENABLE"] == 1 and p["FS_GCS_TIMEOUT"] == 5.0
+    assert (p["SIM_WIND_SPD"], p["SIM_WIND_DIR"], p["SIM_WIND_TURB"]) == (6.0, 270.0, 1.0)
+    off = sitl_params(80.0, 5.0, 2.5, 0.0, 0.6, 191, 0.0, (0.0, 0.0, 0.0))
+    assert off["BATT_LOW_VOLT"] == 0 and off["FS_GCS_ENABLE"] == 0
+
+
+# --- a real ArduCopter behind the world -------------------------------------------------------------
+def _decode(m, frames: list[bytes]) -> list:
+    parser = m.MAVLink(None)
+    parser.robust_parsing = True
+    return [x for f in frames for x in (parser.parse_buffer(f) or []) if x.get_type() != "BAD_DATA"]
+
+
+def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
+    """One ArduCopter, started off the session's origin: armed, taken off and flown to two targets
+    sent as a runtime sends them (session frame); the runtimes hear it in the session frame on the
+    world's clock, and the battery ArduPilot reports follows the ledger, which the beam raises."""
+    from sil.sitl_world import SitlWorld
+    binary = sitl_binary()
+    start = (30.0, -20.0)
+    sc = ScenarioRef(SCENARIO, ("uav.count=1", f"uav.start_positions_m=[[{start[0]}, {start[1]}]]",
+                                "uav.altitude_m=20", "uav.initial_energy_fraction=0.5")).load()
+    world = SitlWorld(sc, WorldConfig(), ArduCopterConfig(autopilot="arducopter", sitl_binary=binary), 10.0, tmp_path)
+    m = world.mav.m
+    runtime = m.MAVLink(None, srcSystem=191, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER)
+
+    def send(msg) -> None:
+        world.receive(0, msg.pack(runtime))
+        runtime.seq = (runtime.seq + 1) % 256
+
+    def command(cmd: int, *params: float) -> None:
+        send(m.MAVLink_command_long_message(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params)))))
+
+    def goto(east: float, north: float) -> None:
+        send(m.MAVLink_set_position_target_local_ned_message(world.slot_stamp_ms(), 1, 1, m.MAV_FRAME_LOCAL_NED,
+                                                             0b110111111000, north, east, -20.0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    targets = [(60.0, 10.0), (0.0, 40.0)]
+    try:
+        world.start()
+        np.testing.assert_allclose(world.origin_en[0], start, atol=1.0)     # its EKF origin: where it stands
+        np.testing.assert_allclose(world.pos[0], start, atol=1.0)
+        heard, acks, reached, volts = [], [], [], []
+        phase, t0 = "guided", time.monotonic()
+        command(m.MAV_CMD_DO_SET_MODE, 1, 4)
+        while time.monotonic() - t0 < 90 and len(reached) < 2:
+            while not world.can_step():
+                time.sleep(0.001)
+                world.idle()
+            msgs = _decode(m, world.step()[0])
+            heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS")]
+            acks += [(x.command, x.result) for x in msgs if x.get_type() == "COMMAND_ACK"]
+            r = world.vehicles[0].report
+            if phase == "guided" and r.mode == 4:
+                command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                phase = "arm"
+            elif phase == "arm" and r.armed:
+                command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
+                phase = "takeoff"
+            elif phase == "takeoff" and world.fleet.at_altitude()[0]:
+                goto(*targets[0])
+                phase = "first"
+            elif phase in ("first", "second") and np.hypot(*(world.pos[0] - targets[len(reached)])) < 1.0:
+                reached.append((world.now_s, world.pos[0].copy()))
+                if phase == "first":
+                    goto(*targets[1])
+                phase = "second"
+            for x in msgs:
+                if x.get_type() == "BATTERY_STATUS":
+                    volts.append((x.voltages[0] / 1000.0, float(world.state.uav_energy_j[0, 0] / sc.uav.capacity_j)))
+        assert len(reached) == 2, f"reached {len(reached)} of 2 targets (phase {phase}, at {world.pos[0]})"
+        assert (m.MAV_CMD_DO_SET_MODE, 0) in acks and (m.MAV_CMD_COMPONENT_ARM_DISARM, 0) in acks
+        assert (m.MAV_CMD_NAV_TAKEOFF, 0) in acks
+        # what the runtimes hear: the session frame (NED: x north, y east) and the world's clock
+        fixes = [x for x in heard if x.get_type() == "LOCAL_POSITION_NED"]
+        last = fixes[-1]
+        assert math.hypot(last.y - targets[1][0], last.x - targets[1][1]) < 1.5
+        stamps = [x.time_boot_ms for x in fixes]
+        assert stamps == sorted(stamps) and stamps[-1] <= int(world.now_s * 1000) + 1
+        assert stamps[-1] >= int(world.now_s * 1000) - 200
+        # the ledger's charge in ArduPilot's own battery report (voltage) and in battery_remaining
+        batt = [x for x in heard if x.get_type() == "BATTERY_STATUS"][-1]
+        frac = float(world.state.uav_energy_j[0, 0] / sc.uav.capacity_j)
+        assert batt.battery_remaining == round(100 * frac)
+        late = [(v, f) for v, f in volts[len(volts) // 2:]]
+        assert all(abs(v - battery_voltage_v(f)) < 0.05 for v, f in late[-3:]), late[-3:]
+        # inside R_c the beam charges faster than the vehicle spends: the ledger and the voltage rose
+        assert world.episode.energy_received_j[0].sum() > 0
+        assert volts[-1][0] > volts[0][0] + 0.01 and volts[-1][1] > 0.5
+        report = world.sitl_report()
+        assert report["version"].startswith("ArduCopter ") and report["vehicles"][0]["armed"]
+    finally:
+        world.close()
+    assert world.vehicles[0].proc.poll() is not None           # stopped
+
+
+def test_a_dead_sitl_ends_the_world_naming_the_vehicle(tmp_path):
+    from sil.arducopter import SitlError
+    from sil.sitl_world import SitlWorld
+    binary = sitl_binary()
+    sc = ScenarioRef(SCENARIO, ("uav.count=1",)).load()
+    world = SitlWorld(sc, WorldConfig(), ArduCopterConfig(autopilot="arducopter", sitl_binary=binary,
+                                                           sitl_silence_timeout_s=1.0), 10.0, tmp_path)
+    try:
+        world.start()
+        world.vehicles[0].proc.kill()
+        world.vehicles[0].proc.wait()
+        with pytest.raises(SitlError, match=r"vehicle 1 exited with signal SIGKILL \(last STATUSTEXT: .*EKF3"):
+            for _ in range(200):
+                world.step()
+                time.sleep(0.01)
+    finally:
+        world.close()
+    assert os.path.isfile(tmp_path / "uav1" / "arducopter.log")
