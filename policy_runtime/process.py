@@ -266,6 +266,10 @@ class ZenohTransport:
         self.link.close()
 
 
+STREAM_REQUEST_S = 1.0
+"""A direct link without own position for this long (wall s): ask the autopilot for its streams again."""
+
+
 class UdpTransport:
     """MAVLink over UDP as a ground station does it: listen on HOST:PORT, answer the last sender."""
 
@@ -401,6 +405,7 @@ class Pilot:
         self.tick_slot = -1
         self.tick_wall = 0.0
         self.heartbeat_ms, self.heartbeat_wall = -1, -math.inf    # vehicle time and wall time of our last heartbeat
+        self.fix_wall, self.streams_wall = -math.inf, -math.inf    # last own fix; last stream request (wall)
 
     def restart(self, why: str) -> None:
         self.counters["resets"] += 1
@@ -422,14 +427,16 @@ class Pilot:
         self.mission.on_heartbeat()
 
     def on_own_fix(self, t_s: float) -> None:
+        self.fix_wall = time.monotonic()
         if self.clock == "vehicle" and not self.v.energy_status:
             self.step()    # a real autopilot: no slot reports, decide on its own clock
             slot = int(math.floor(t_s / self.sc.time.slot_s + 1e-9))
             if slot > self.v.decided_slot:
                 self.decide(slot, t_s)
 
-    def on_ack(self) -> None:
-        self.mission.on_ack()
+    def on_ack(self, command: int) -> None:
+        if command != self.m.MAV_CMD_SET_MESSAGE_INTERVAL:     # (our stream requests answer nothing of the mission's)
+            self.mission.on_ack()
 
     def handle_tick(self, tick: dict) -> None:
         """The world's clock: episode end and a fallback trigger if our report of the slot was lost.
@@ -508,10 +515,28 @@ class Pilot:
             self.heartbeat_ms, self.heartbeat_wall = t_ms, now
             self.counters["heartbeats_sent"] += 1
 
+    def _request_streams(self, now: float) -> None:
+        """A real autopilot on a direct link streams only what it is asked for (ArduPilot: nothing on a
+        port whose MAVn_* rates are 0): while the vehicle is heard but sends no position, ask for what
+        the runtime reads (SET_MESSAGE_INTERVAL, once a second). A SIL world's streams need no asking."""
+        if self.clock != "vehicle" or self.v.last_heartbeat_s is None or self.v.energy_status:
+            return
+        if now - self.fix_wall < STREAM_REQUEST_S or now - self.streams_wall < STREAM_REQUEST_S:
+            return
+        m = self.m
+        for msgid, interval_us in ((m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000), (m.MAVLINK_MSG_ID_BATTERY_STATUS, 1_000_000),
+                                   (m.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, 1_000_000)):
+            self._send(m.MAVLink_command_long_message(self.cfg.sysid, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                      float(msgid), float(interval_us), 0, 0, 0, 0, 0))
+        self.streams_wall = now
+        self.counters["stream_requests"] = self.counters.get("stream_requests", 0) + 1
+
     def step(self) -> None:
-        """Time-driven part: link supervision, our heartbeat, the startup / failsafe sequence."""
+        """Time-driven part: link supervision, our heartbeat, stream requests on a direct link, the
+        startup / failsafe sequence."""
         now = time.monotonic()
         self._heartbeat(now)
+        self._request_streams(now)
         cmd, event = self.mission.step(self.v, now)
         if event == Event.LINK_LOST:
             self.counters["link_losses"] += 1

@@ -134,7 +134,7 @@ class _Listener:
     def on_own_fix(self, t_s: float) -> None:
         pass
 
-    def on_ack(self) -> None:
+    def on_ack(self, command: int = 0) -> None:
         self.mission.on_ack()
 
     def note(self, text: str) -> None:

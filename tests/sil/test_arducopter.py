@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sil.arducopter import (ArduCopterConfig, parse_wind, resolve_sitl_binary, sitl_params, wind_en_mps)
+from sil.arducopter import ArduCopterConfig, parse_wind, resolve_sitl_binary, sitl_params, wind_en_mps
 from sil.vehicle import battery_voltage_v
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig
