@@ -85,7 +85,12 @@ class BatchedEnv:
         alive_before = w.uav_alive
         energy_before = w.uav_energy_j
         new_pos, speed, refused = apply_moves(self.model, w, actions)
-        ev = advance_slot(self.model, w, new_pos, speed)
+        flying = None
+        if self.scenario.uav.takeoff_slots:       # still on the ground or climbing: no move, no part in the slot
+            flying = np.broadcast_to((w.slot >= self.scenario.uav.takeoff_slots)[:, None], w.uav_alive.shape)
+            new_pos = np.where(flying[..., None], new_pos, w.uav_pos_m)
+            refused = refused & flying
+        ev = advance_slot(self.model, w, new_pos, speed, flying=flying)
         shaping = None
         if self._shaping:   # potential-based: Phi(s') - Phi(s), with Phi = 0 after the last slot
             last = w.slot >= self.scenario.time.episode_slots

@@ -82,6 +82,12 @@ class UavConfig:
     """Separation d of constraint (e); must be below the start spacing (√2 m in the paper)."""
     rx_energy_per_update_j: float = 0.5
     """UAV energy spent receiving one status update (communication part of the ledger)."""
+    takeoff_slots: int = 0
+    """Batched env only: slots each UAV spends on the ground, arming and climbing to H, before it flies
+    (no moves, no collection, no beam, no propulsion power, as the SIL world counts a climb); 0 = the
+    paper's start at altitude at t = 0. A SIL launch from the ground takes off for real: ~34 slots at
+    H = 80 m (climb 2.5 m/s plus the GUIDED / arm / takeoff handshake), so `lbdsil evaluate --set
+    uav.takeoff_slots=34` compares one to one with it."""
 
     def validate(self, p: str = "uav") -> None:
         if self.count < 1:
@@ -97,6 +103,8 @@ class UavConfig:
                 _fail(f"{p}.start_positions_m[{i}]", xy, "must be a finite [x, y]")
         _non_negative(f"{p}.min_separation_m", self.min_separation_m)
         _non_negative(f"{p}.rx_energy_per_update_j", self.rx_energy_per_update_j)
+        if isinstance(self.takeoff_slots, bool) or not isinstance(self.takeoff_slots, int) or self.takeoff_slots < 0:
+            _fail(f"{p}.takeoff_slots", self.takeoff_slots, "must be an integer >= 0")
 
 
 @dataclass(frozen=True)

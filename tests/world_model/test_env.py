@@ -202,3 +202,26 @@ def test_observation_noise_perturbs_only_the_observed_uav_positions():
         noisy.set_observation_noise(-1.0)
     noisy.set_observation_noise(0.0)
     np.testing.assert_array_equal(noisy.reset(0).obs, exact.reset(0).obs)
+
+
+def test_takeoff_slots_hold_every_uav_on_the_ground_then_the_mission_starts():
+    """uav.takeoff_slots = 3: three slots without moves, collection, beam or propulsion power (the
+    ledger only spends reception, and nothing is received); then the same moves as an airborne start."""
+    sc = make_scenario("uav.takeoff_slots=3")
+    env, air = BatchedEnv(sc, 2), BatchedEnv(make_scenario(), 2)
+    env.reset(0)
+    air.reset(0)
+    start_pos, start_energy = env.world.uav_pos_m.copy(), env.world.uav_energy_j.copy()
+    north = np.full((2, env.n_uav), 0)      # action 0 every slot
+    for k in range(3):
+        env.step(north)
+        np.testing.assert_array_equal(env.world.uav_pos_m, start_pos)
+        np.testing.assert_array_equal(env.world.uav_energy_j, start_energy)
+        # every operational sensor aged one slot per slot: nobody collects on the ground
+        np.testing.assert_allclose(env.world.sensor_age_s, (k + 1) * sc.time.slot_s)
+    env.step(north)
+    air.step(north)
+    np.testing.assert_allclose(env.world.uav_pos_m, air.world.uav_pos_m)     # the first move, as from t = 0
+    for bad in ("-1", "1.5", "true"):
+        with pytest.raises(ValueError, match="uav.takeoff_slots"):
+            make_scenario(f"uav.takeoff_slots={bad}")
