@@ -9,6 +9,10 @@ per slot (its own stream plus its teammates' `mav/fleet` state: O(fleet) small f
 O(fleet) whole streams; `--teammates telemetry` shows the other way), the decision latency and
 whether every runtime lasted the session.
 
+`--autopilot arducopter` flies each UAV on a real ArduCopter SITL (from the ground: ArduPilot's
+vehicles start landed); each row then also gives the slowest SITL's own pace (`sitl_time_factor_min`:
+ArduPilot's simulated seconds per wall second), which the session's clock follows.
+
 Policy "auto": the shipped fleet policy where its manifest's ranges cover the fleet, else its tour
 teacher (`heuristic:tour-targets`, the same driver and rules for any fleet size); each row says
 which one flew.
@@ -22,6 +26,7 @@ from pathlib import Path
 
 from planning.fleet import TEACHER_POLICY
 from policy_runtime.fleet_artifact import load_fleet_artifact
+from sil.arducopter import ArduCopterConfig
 from sil.launch import LaunchConfig, run_launch
 from world_model.scenario import ScenarioRef
 
@@ -50,13 +55,15 @@ def pick_policy(policy: str, scenario: ScenarioRef) -> str:
 
 def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", clock: str = "x5",
                   slots: int = 300, teammates: str = "fleet", out: str = "", runtimes_per_process: int = 1,
-                  fleet_beacon_refresh_slots: int = 1) -> dict:
+                  fleet_beacon_refresh_slots: int = 1, autopilot: str = "emulated", sitl_binary: str = "") -> dict:
+    vehicles = ArduCopterConfig(autopilot=autopilot, sitl_binary=sitl_binary).validate()
     results = []
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="lbdsil-bench-session-"))
     for n in uavs:
         sc_ref = fleet_scenario(scenario, n, slots)
         flown = pick_policy(policy, sc_ref)
-        cfg = LaunchConfig(scenario=sc_ref, policy=flown, clock=clock, airborne=True, failsafe=0.0,
+        cfg = LaunchConfig(scenario=sc_ref, policy=flown, clock=clock, airborne=not vehicles.arducopter,
+                           failsafe=None if vehicles.arducopter else 0.0, vehicles=vehicles,
                            status_every_s=0.0, out=str(root / f"uavs{n}"), teammates=teammates,
                            start_timeout_s=max(90.0, 6.0 * n), duration_s=0.0,
                            runtimes_per_process=runtimes_per_process,
@@ -82,6 +89,9 @@ def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", 
             "decision_p99_us": max((r["decision_latency_us"]["p99"] for r in rts), default=None),
             "runtimes_reporting": len(rts), "runtimes_lost": len(lost),
             "world_frames_per_slot": round((summary["messages"]["sent"] or 0) / slots_flown, 1),
+            "autopilot": autopilot,
+            "sitl_time_factor_min": min((v["sitl_time_factor"] for v in summary["arducopter"]["vehicles"]),
+                                        default=None) if "arducopter" in summary else None,
             "peak_aoi_s": summary.get("peak_aoi_s"), "dead_uavs": summary.get("dead_uavs"),
             "collisions": summary.get("collisions"), "out": cfg.out})
     return {"results": results}

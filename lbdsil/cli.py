@@ -92,7 +92,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         report = bench_session(_scenario_ref(args), args.uavs, policy=args.session_policy, clock=args.clock or "x5",
                                slots=args.slots, teammates=args.teammates, out=args.out or "",
                                runtimes_per_process=args.runtimes_per_process,
-                               fleet_beacon_refresh_slots=args.fleet_beacon_refresh_slots)
+                               fleet_beacon_refresh_slots=args.fleet_beacon_refresh_slots,
+                               autopilot=args.autopilot, sitl_binary=args.sitl_binary)
         return _emit(args, report, lambda r: f"{r['uavs']:>4} UAVs ({r['policy']}): {r['real_time_factor']:.2f}x real "
                      f"time, runtime RSS {r['runtime_rss_mb']} MB, {r['frames_per_runtime_per_slot']} frames per "
                      f"runtime and slot, decision p99 {r['decision_p99_us']} us, {r['runtimes_lost']} runtimes lost")
@@ -361,6 +362,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="session: the world's age-table beacons on change plus a refresh every k slots "
                         "(LaunchConfig.fleet_beacon_refresh_slots; default: 1, every slot)")
     p.add_argument("--out", default="", help="session: output directory (default: a new temporary one)")
+    p.add_argument("--autopilot", choices=["emulated", "arducopter"], default="emulated",
+                   help="session: what flies the UAVs (ArduCopterConfig.autopilot; default: %(default)s)")
+    p.add_argument("--sitl-binary", default="", help="session: ArduCopter SITL binary (ArduCopterConfig.sitl_binary)")
     p.add_argument("--sim-seconds", type=float, default=60.0, help="world: simulated seconds per fleet size")
     p.add_argument("--policy", default=DEFAULT_POLICY, help="runtime: policy artifact (default: %(default)s)")
     p.add_argument("--decisions", type=int, default=5000, help="runtime: timed decisions")
