@@ -126,8 +126,7 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
         np.testing.assert_allclose(world.origin_en[0], start, atol=1.0)     # its EKF origin: where it stands
         np.testing.assert_allclose(world.pos[0], start, atol=1.0)
         heard, acks, reached, volts = [], [], [], []
-        phase, t0 = "guided", time.monotonic()
-        command(m.MAV_CMD_DO_SET_MODE, 1, 4)
+        phase, t0, sent = "guided", time.monotonic(), -1e9
         while time.monotonic() - t0 < 90 and len(reached) < 2:
             while not world.can_step():
                 time.sleep(0.001)
@@ -136,12 +135,22 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
             heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS")]
             acks += [(x.command, x.result) for x in msgs if x.get_type() == "COMMAND_ACK"]
             r = world.vehicles[0].report
+            if world.substep == 0:      # the companion's heartbeat, once a slot
+                send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
+            retry = time.monotonic() - sent > 1.0      # as the runtime does: again until the vehicle shows it
             if phase == "guided" and r.mode == 4:
-                command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                 phase = "arm"
             elif phase == "arm" and r.armed:
-                command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
                 phase = "takeoff"
+            if phase == "guided" and retry:
+                command(m.MAV_CMD_DO_SET_MODE, 1, 4)
+                sent = time.monotonic()
+            elif phase == "arm" and retry:
+                command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                sent = time.monotonic()
+            elif phase == "takeoff" and retry and world.alt_m[0] < 1.0:
+                command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
+                sent = time.monotonic()
             elif phase == "takeoff" and world.fleet.at_altitude()[0]:
                 goto(*targets[0])
                 phase = "first"
@@ -153,7 +162,8 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
             for x in msgs:
                 if x.get_type() == "BATTERY_STATUS":
                     volts.append((x.voltages[0] / 1000.0, float(world.state.uav_energy_j[0, 0] / sc.uav.capacity_j)))
-        assert len(reached) == 2, f"reached {len(reached)} of 2 targets (phase {phase}, at {world.pos[0]})"
+        assert len(reached) == 2, (f"reached {len(reached)} of 2 targets (phase {phase}, at {world.pos[0]}, "
+                                   f"ArduPilot said {list(world.vehicles[0].texts)})")
         assert (m.MAV_CMD_DO_SET_MODE, 0) in acks and (m.MAV_CMD_COMPONENT_ARM_DISARM, 0) in acks
         assert (m.MAV_CMD_NAV_TAKEOFF, 0) in acks
         # what the runtimes hear: the session frame (NED: x north, y east) and the world's clock
@@ -166,7 +176,7 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
         # the ledger's charge in ArduPilot's own battery report (voltage) and in battery_remaining
         batt = [x for x in heard if x.get_type() == "BATTERY_STATUS"][-1]
         frac = float(world.state.uav_energy_j[0, 0] / sc.uav.capacity_j)
-        assert batt.battery_remaining == round(100 * frac)
+        assert abs(batt.battery_remaining - 100 * frac) <= 2.0       # (relayed up to a slot or two ago)
         late = [(v, f) for v, f in volts[len(volts) // 2:]]
         assert all(abs(v - battery_voltage_v(f)) < 0.05 for v, f in late[-3:]), late[-3:]
         # inside R_c the beam charges faster than the vehicle spends: the ledger and the voltage rose
