@@ -209,6 +209,36 @@ class FleetTour:
     entry_via_m: np.ndarray | None = None  # (U, K, 2) each UAV's way onto the tour, NaN-padded
 
 
+def entry_progress(tour: FleetTour, start_pos_m: np.ndarray, pos_m: np.ndarray, tol_m: float,
+                   max_arc_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which UAVs are still on their way onto the tour, and how far along it they are.
+
+    UAV u's way is the polyline from its start position through its entry route (`entry_via_m[u]`,
+    if any) to its entry sensor's touch point. A UAV within `tol_m` of that polyline, at most
+    `max_arc_m` along it (the distance it can have flown since the mission began), is on its way:
+    it has not begun (at its start: a late or ground start) or is flying its join. Returns
+    (on_way (U,) bool, next_via (U,) int: the first point of its entry route not yet passed; the
+    number of route points once it is on the last leg, to the entry sensor)."""
+    start_pos_m, pos_m = np.asarray(start_pos_m, dtype=np.float64), np.asarray(pos_m, dtype=np.float64)
+    U = len(start_pos_m)
+    on_way = np.zeros(U, dtype=bool)
+    next_via = np.zeros(U, dtype=np.int64)
+    for u in range(U):
+        via = np.empty((0, 2)) if tour.entry_via_m is None else np.asarray(tour.entry_via_m[u], dtype=np.float64)
+        via = via[np.isfinite(via).all(axis=1)]
+        pts = np.vstack([start_pos_m[u][None], via, tour.goal_m[int(tour.entries[u])][None]])
+        a, b = pts[:-1], pts[1:]
+        ab = b - a
+        seg_len = np.hypot(ab[:, 0], ab[:, 1])
+        f = np.clip(np.einsum("ij,ij->i", pos_m[u] - a, ab) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
+        d = np.hypot(*(a + f[:, None] * ab - pos_m[u]).T)
+        i = int(np.argmin(d))           # the first of equally near legs: at the start, the first leg
+        arc = float(seg_len[:i].sum() + f[i] * seg_len[i])
+        on_way[u] = d[i] <= tol_m and arc <= max_arc_m + tol_m
+        next_via[u] = i
+    return on_way, next_via
+
+
 def _stack_paths(paths: list, n: int) -> np.ndarray:
     """Per-tour (n, K_i, 2) paths (or None) as one (B, n, max K, 2) NaN-padded array."""
     paths = [np.full((n, 1, 2), np.nan) if p is None else np.asarray(p, dtype=np.float64).reshape(n, -1, 2)

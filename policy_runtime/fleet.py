@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, mission_tour
+from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
 
@@ -31,13 +31,10 @@ from .fleet_artifact import ArtifactChooser, FleetArtifact
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 
 RESYNC_SLOTS = 3
-LATE_START_SLOTS = 30
-"""A first decision up to this slot is a late start (lost or late first samples), not a restart:
-the fleet is still flying to its entries, so the replica joins them as at slot 0."""
-AT_START_STEPS = 3.0
-"""A fleet whose every UAV is within this many moves (v t_d) of its start position has not begun
-the mission, whatever the slot (a ground start: the first decision comes after the climb to H):
-the replica joins the entries as at slot 0, not the tour at each UAV's nearest sensor."""
+ENTRY_TOLERANCE_STEPS = 4.0
+"""At a runtime's first decision, a UAV within this many moves (v t_d) of its way onto the tour
+(start, entry route, entry sensor) is still joining it (`FleetRuntime._take_up_tour`); the compass
+path and the position noise stay well inside it."""
 
 
 class _TeacherActor:
@@ -177,15 +174,9 @@ class FleetRuntime(PolicyRuntime):
         age, ok = self._picture(t_s)
         if not self._started:
             # the fleet's tour and entries come from the layout and the mission's start positions,
-            # so a runtime restarted mid-mission flies the same tour as its teammates; it (and its
-            # picture of them) then take up the tour at the nearest sensor instead of the entries
+            # so a runtime restarted mid-mission flies the same tour as its teammates
             self.driver.reset_tours([self.mission_tour()], self.chooser)
-            from_start = np.hypot(*(self.fleet_pos[0] - self.model.start_pos_m).T)
-            at_start = bool(np.all(from_start <= AT_START_STEPS * self.model.step_m))
-            if slot > LATE_START_SLOTS and not at_start:
-                d = np.hypot(*(self.layout_m[0][None, :, :] - self.fleet_pos[0][:, None, :]).transpose(2, 0, 1))
-                self.driver.layer.last_sensor[0] = np.argmin(d, axis=1)
-                self.driver.layer.end_join(np.ones((1, self.model.n_uav), dtype=bool))
+            self._take_up_tour(t_s)
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)
@@ -205,6 +196,29 @@ class FleetRuntime(PolicyRuntime):
             self.counters["holds"] += 1
             return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
         return Command(slot, "move", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "policy")
+
+    def _take_up_tour(self, t_s: float) -> None:
+        """The first decision: where each UAV of the replica is on the mission. The fleet does not
+        begin together: from the ground each vehicle begins once it reaches H, and a lost startup
+        command delays one by seconds more, so a runtime that begins late finds its teammates on
+        their entry routes while its own UAV is still at its start. Every UAV on its way onto the
+        tour (`planning.fleet.entry_progress`) keeps its join, from the route point it has reached:
+        the entries' timing is what spaces the fleet on the tour. The others (a runtime restarted
+        mid-mission) take up the tour at their nearest sensor. (Taking the whole fleet for restarted
+        once a teammate had left its start sent a runtime that began 4-8 slots late to the nearest
+        sensor instead of its entry: it fell in behind a teammate and the two flew as a pair.)"""
+        L = self.driver.layer
+        pos = self.fleet_pos[0]
+        on_way, next_via = entry_progress(self.mission_tour(), self.model.start_pos_m, pos,
+                                          ENTRY_TOLERANCE_STEPS * self.model.step_m,
+                                          self.scenario.uav.speed_mps * t_s)
+        on_way |= ~self.fleet_alive[0]          # a teammate not heard from yet: where the mission starts it
+        L.route_k[0] = np.where(on_way & L.joining[0], next_via, L.route_k[0])
+        off = ~on_way
+        if off.any():
+            d = np.hypot(*(self.layout_m[0][None, :, :] - pos[:, None, :]).transpose(2, 0, 1))
+            L.last_sensor[0, off] = np.argmin(d, axis=1)[off]
+            L.end_join(off[None])
 
     def _resync_teammates(self) -> None:
         """The replica's teammates decide from this runtime's picture; a lost or late report can

@@ -8,15 +8,38 @@ teammate telemetry needed. Inputs, estimator and commands are those of `PolicyRu
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from planning.cycle import CycleConfig, FleetController, plan_fleet
 from world_model import Scenario
 from world_model.dynamics import compass_moves
+from world_model.physics import inside_area
 
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 
 PLANNERS = ("heuristic:cycle",)
+LOOKAHEAD_STEPS = 3
+"""`RuntimeConfig.waypoints = "target"` (a free-running clock): each slot's compass move is sent as
+a waypoint this many moves ahead in its direction, so that the autopilot flies the whole slot at v.
+A waypoint of one move from a position estimate is reached early whenever the estimate lags the
+vehicle, and a lost waypoint leaves it hovering for a slot: either way the UAV falls behind its
+schedule for good (2 m of GPS noise at 10 fixes/s, airborne: peak AoI 394 s, against 208 s with
+waypoints ahead). The next slot's waypoint takes over long before it is reached."""
+AT_START_STEPS = 3.0
+"""A first decision with the UAV within this many moves (v t_d) of its start position begins the
+plan's join there (a ground start: the climb to H takes the first ~30 slots), not a rejoin."""
+
+
+def noise_margins(plan_cfg: CycleConfig, fix_sigma_m: float) -> CycleConfig:
+    """The plan's discs shrunk by the fix noise as well: a UAV flying on a position estimate strays
+    from the planned chords by the estimate's error on top of the compass path's ~2 m, and a disc
+    passed at its edge is missed for a whole lap (2 m of GPS noise: first covers 25-80 s late, on
+    sensors passed 0.4 m outside the range). One fix sigma bounds the filtered estimate's error; the
+    model's peak grows by about 1 % (paper layout: 209 s against 207 s). Every runtime of a session
+    is given the same noise, so all compute the same plan; without noise it is the evaluated one."""
+    return dataclasses.replace(plan_cfg, margins_m=tuple(m + fix_sigma_m for m in plan_cfg.margins_m))
 
 
 class _NoActor:
@@ -30,7 +53,11 @@ class PlannerRuntime(PolicyRuntime):
     """`PolicyRuntime` whose decision is the planner's move for this UAV."""
 
     def __init__(self, planner: str, scenario: Scenario, uav_index: int, cfg: RuntimeConfig = RuntimeConfig(),
-                 plan_cfg: CycleConfig = CycleConfig()):
+                 plan_cfg: CycleConfig | None = None):
+        """`plan_cfg`: the planner's settings; None: its defaults with the discs shrunk by the fix
+        noise too (`noise_margins`)."""
+        if plan_cfg is None:
+            plan_cfg = noise_margins(CycleConfig(), cfg.estimator.fix_sigma_m)
         if planner not in PLANNERS:
             raise ValueError(f"planner {planner!r}: a runtime can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
         self._init_inputs(scenario, uav_index, cfg)
@@ -44,6 +71,7 @@ class PlannerRuntime(PolicyRuntime):
     def _new_controller(self) -> None:
         self.controller = FleetController(self.plan, self.model, self.start_pos_m, self.plan_cfg)
         self._fresh = True
+        self.begin_slot = 0         # the slot the plan's schedule counts from
 
     def reset_memory(self) -> None:
         """A new mission or a reconnect: fly the plan from its start again."""
@@ -55,16 +83,36 @@ class PlannerRuntime(PolicyRuntime):
     def _choose(self, t_s: float, slot: int) -> Command:
         pos = np.asarray(self.est.position(t_s)[0], dtype=np.float64)
         energy = self.est.energy_j(t_s)
-        if self._fresh and slot > 0:    # (re)started mid-mission: rejoin the schedule, not the start
-            self.controller.followers[self.uav] = self.controller.rejoin(self.uav, pos, int(slot))
+        if self._fresh and slot > 0:
+            if np.hypot(*(pos - self.start_pos_m[self.uav])) <= AT_START_STEPS * self.model.step_m:
+                # not begun (from the ground, the mission begins at H): the plan's join from the
+                # start, its schedule counted from now. Rejoining the schedule of slot 0 instead sent
+                # each UAV chasing a point ~30 s of flight ahead (298 s against 239 s in the model).
+                self.begin_slot = int(slot)
+            else:               # restarted mid-mission: rejoin the schedule, not the start
+                self.controller.followers[self.uav] = self.controller.rejoin(self.uav, pos, int(slot))
         self._fresh = False
-        action = self.controller.act_one(self.uav, pos, float(energy), int(slot))
+        action = self.controller.act_one(self.uav, pos, float(energy), int(slot) - self.begin_slot)
         here = pos.reshape(1, 1, 2)
         target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
         if refused[0, 0]:
             self.counters["holds"] += 1
             return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
-        return Command(slot, "move", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "planner")
+        goal = target[0, 0].copy()
+        if self.cfg.waypoints == "target":
+            goal = self._ahead(pos, goal)
+        return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, "planner")
+
+    def _ahead(self, pos_m: np.ndarray, step_target_m: np.ndarray) -> np.ndarray:
+        """The one-move waypoint carried `LOOKAHEAD_STEPS` moves ahead, as far as it stays inside
+        the flight area (the autopilot refuses a waypoint outside it)."""
+        step = step_target_m - pos_m
+        sc = self.scenario
+        for k in range(LOOKAHEAD_STEPS, 1, -1):
+            p = pos_m + k * step
+            if inside_area(p, self.model.center_m, sc.area.radius_m):
+                return p
+        return step_target_m
 
     def status(self) -> dict:
         return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,

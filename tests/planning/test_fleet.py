@@ -212,3 +212,26 @@ def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
     assert (closest <= 2 * model.step_m + 1e-9).all()
     assert res.info["dead"].sum() == 0
     assert res.info["peak_aoi_s"][0] <= plan.simulated_peak_s
+
+
+def test_entry_progress_finds_who_is_on_its_way_onto_the_tour_and_how_far():
+    """A UAV at its start, or on its way start -> entry route -> entry sensor, is joining (and has
+    passed the route points behind it); one elsewhere, or farther along than it can have flown
+    since the mission began, is not."""
+    from planning.fleet import FleetTour, entry_progress
+    goal = np.array([[200.0, 0.0], [0.0, 200.0], [-150.0, 0.0]])
+    via = np.full((3, 2, 2), np.nan)
+    via[0] = [[100.0, 100.0], [200.0, 100.0]]       # UAV 0: two bends, then down to sensor 0
+    via[1, 0] = [0.0, 100.0]                        # UAV 1: one, on the straight way to sensor 1
+    tour = FleetTour(np.array([0.0, 0.3, 0.6]), 1000.0, goal, np.array([0, 1, 2]), entry_via_m=via)
+    start = np.zeros((3, 2))
+    at_start, next_via = entry_progress(tour, start, start + 1.0, tol_m=15.0, max_arc_m=0.0)
+    assert at_start.all() and next_via.tolist() == [0, 0, 0]
+    pos = np.array([[150.0, 102.0],                 # on UAV 0's second leg, 2 m off it
+                    [3.0, 150.0],                   # past UAV 1's bend, on its last leg
+                    [-40.0, 40.0]])                 # 40 m off UAV 2's way: taking up the tour elsewhere
+    on_way, next_via = entry_progress(tour, start, pos, tol_m=15.0, max_arc_m=400.0)
+    assert on_way.tolist() == [True, True, False]
+    assert next_via[:2].tolist() == [1, 1]          # UAV 0 heads for its second bend; UAV 1 has none left
+    # 60 m flown since the mission began at most: neither can be that far along its way
+    assert entry_progress(tour, start, pos, tol_m=15.0, max_arc_m=60.0)[0].tolist() == [False, False, False]

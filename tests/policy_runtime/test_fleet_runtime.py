@@ -145,6 +145,45 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
     assert len(set(late.driver.layer.target[0].tolist())) == 4     # four UAVs, four targets
 
 
+def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(artifact):
+    """From the ground each vehicle begins at H, and a lost startup command delays one runtime by
+    a few slots: it begins with its own UAV still at its start and its teammates some way along
+    their entry routes. Every UAV keeps its join (the teammates from the route points they have
+    reached), exactly as for a runtime that began with them; none takes up the tour at its nearest
+    sensor (which sent the late UAV after a teammate, the two flying on as a pair)."""
+    import dataclasses
+
+    from planning.fleet import TourTeacher
+    sc = make_scenario()
+    art = load_fleet_artifact(artifact, sc)
+    base = FleetRuntime(art, sc, 2, EXACT)
+    tour = base.mission_tour()
+    start = base.model.start_pos_m
+    goal = tour.goal_m[tour.entries]
+    # an entry route of one bend each: 60 m off the straight way, half way there
+    side = np.stack([-(goal - start)[:, 1], (goal - start)[:, 0]], axis=1)
+    bend = 0.5 * (start + goal) + 60.0 * side / np.hypot(*side.T)[:, None]
+    tour = dataclasses.replace(tour, entry_via_m=bend[:, None, :])
+    first_leg = (bend - start) / np.hypot(*(bend - start).T)[:, None]
+    flown = np.array([30.0, 30.0, 0.0, np.hypot(*(bend - start)[3]) + 20.0])   # UAV 2 begins late;
+    pos = start + flown[:, None] * first_leg                                   # UAV 3 is past its bend
+    pos[3] = bend[3] + 20.0 * (goal - bend)[3] / np.hypot(*(goal - bend)[3])
+    runs = {}
+    for name, slot, where in (("with them", 34, start), ("late", 40, pos)):
+        rt = FleetRuntime(art, sc, 2, EXACT, tour=tour)
+        rt.chooser = TourTeacher()          # a chooser that ignores the clock: the start logic is tested
+        _feed(rt, float(slot), where)
+        rt.decide(float(slot), slot)
+        runs[name] = rt.driver.layer
+    L, ref = runs["late"], runs["with them"]
+    np.testing.assert_array_equal(L.target, ref.target)
+    np.testing.assert_array_equal(L.target[0], tour.entries)           # everyone flies to its entry
+    assert (L.last_sensor == -1).all()
+    assert L.joining[0].tolist() == [True, True, True, False]           # UAV 3 is on its last leg
+    assert L.route_k[0].tolist()[:3] == [0, 0, 0]
+    np.testing.assert_allclose(L.flight_goal[0, 2], bend[2])            # this UAV: its own entry route
+
+
 def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(artifact):
     """Two UAVs heading for one sensor is the teacher's rule (the one behind keeps its place on the
     tour, as in the simulator): a teammate's autopilot reporting this UAV's target as its own makes

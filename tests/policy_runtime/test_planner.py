@@ -8,7 +8,7 @@ from evaluation.heuristics import make_heuristic
 from policy_runtime.planner import PlannerRuntime
 from tests.conftest import make_scenario
 from tests.policy_runtime.test_runtime import NOISE_FREE, feed_from_env
-from world_model import BatchedEnv
+from world_model import BatchedEnv, WorldModel
 
 SHORT = ("time.episode_slots=240",)
 
@@ -46,3 +46,87 @@ def test_planner_runtime_restarted_mid_mission_rejoins_its_schedule():
 def test_planner_runtime_refuses_unknown_planners():
     with pytest.raises(ValueError, match="heuristic:cycle"):
         PlannerRuntime("heuristic:greedy", make_scenario(*SHORT), 0, NOISE_FREE)
+
+
+def _square_plan(sc, start_pos_m, cfg=None):
+    """A plan on a 600 m square cycle, each UAV entering at its own corner: built in milliseconds
+    (the start logic and the waypoints are tested, not the planner)."""
+    from planning.cycle import _arc_table, entries_plan
+    cycle = np.array([[300.0, 300.0], [300.0, -300.0], [-300.0, -300.0], [-300.0, 300.0]])
+    table = _arc_table(cycle)
+    per_uav = np.array([np.argmin(np.hypot(*(table[1] - c).T)) for c in cycle])[:len(start_pos_m)]
+    return entries_plan(cycle, start_pos_m, per_uav, table, sc.uav.speed_mps, 3.0, "square")
+
+
+@pytest.fixture
+def square(monkeypatch):
+    """PlannerRuntime with the square plan; the planner settings it asked for are kept in `asked`."""
+    asked = []
+
+    def plan(scenario, sensor_pos_m, start_pos_m, cfg):
+        asked.append(cfg)
+        return _square_plan(scenario, start_pos_m)
+    monkeypatch.setattr("policy_runtime.planner.plan_fleet", plan)
+    return asked
+
+
+def _fly(rt, pos, slots):
+    """Decide at these slots from `pos`, moving to each waypoint; the waypoints."""
+    out = []
+    for slot in slots:
+        rt.on_fix(float(slot), pos)
+        rt.on_battery(float(slot), 20000.0)
+        cmd = rt.decide(float(slot), slot)
+        out.append(cmd.target_m.copy())
+        pos = cmd.target_m
+    return np.array(out)
+
+
+def test_a_planner_runtime_that_begins_at_its_start_flies_the_plans_join_from_then(square):
+    """From the ground the mission begins once the vehicle is at H (about slot 33): a UAV still at
+    its start flies the plan's own join, its schedule counted from its first decision, as it would
+    have from slot 0 (rejoining the schedule of slot 0 sent it chasing a point half a minute of
+    flight ahead: 298 s against 239 s on the paper layout in the model)."""
+    sc = make_scenario(*SHORT)
+    start = WorldModel.from_scenario(sc).start_pos_m
+    on_time, late = (PlannerRuntime("heuristic:cycle", sc, 1, NOISE_FREE) for _ in range(2))
+    np.testing.assert_array_equal(_fly(late, start[1], range(34, 94)), _fly(on_time, start[1], range(60)))
+    assert late.begin_slot == 34 and on_time.begin_slot == 0
+
+
+def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(square):
+    """On a free-running clock the autopilot gets the compass move three moves ahead: it flies the
+    whole slot at v whatever the estimate's lag or a lost waypoint (with one move it hovered short
+    of it and fell behind its schedule for good); the direction is the move's. Near the edge of the
+    flight area the waypoint is shortened to stay inside it."""
+    import dataclasses
+
+    from policy_runtime.planner import LOOKAHEAD_STEPS
+    sc = make_scenario(*SHORT)
+    start = WorldModel.from_scenario(sc).start_pos_m
+    slot_rt = PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE)
+    ahead_rt = PlannerRuntime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, waypoints="target"))
+    one, ahead = _fly(slot_rt, start[0], [0])[0], _fly(ahead_rt, start[0], [0])[0]
+    assert np.hypot(*(one - start[0])) == pytest.approx(sc.uav.speed_mps)
+    np.testing.assert_allclose(ahead - start[0], LOOKAHEAD_STEPS * (one - start[0]))
+    R = sc.area.radius_m
+    edge = np.array([R - 7.0, 0.0])
+    np.testing.assert_allclose(ahead_rt._ahead(edge, edge + [5.0, 0.0]), edge + [5.0, 0.0])   # one move: 2 m inside
+    np.testing.assert_allclose(ahead_rt._ahead(edge - [5.0, 0.0], edge), edge + [5.0, 0.0])   # two fit
+
+
+def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(square):
+    """Flying on an estimate strays from the planned chords by its error too, and a disc passed at
+    its edge is missed for a lap: the plan's tracking margins grow by the fix sigma. Without noise
+    the plan is the evaluated one; settings given explicitly are flown as given."""
+    import dataclasses
+
+    from planning.cycle import CycleConfig
+    from policy_runtime.estimator import EstimatorConfig
+    sc = make_scenario(*SHORT)
+    noisy = dataclasses.replace(NOISE_FREE, estimator=EstimatorConfig(fix_sigma_m=2.0))
+    PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE)
+    PlannerRuntime("heuristic:cycle", sc, 0, noisy)
+    PlannerRuntime("heuristic:cycle", sc, 0, noisy, CycleConfig(margins_m=(3.0, 4.0)))
+    assert [c.margins_m for c in square] == [(3.0,), (5.0,), (3.0, 4.0)]
+    assert square[0] == CycleConfig()
