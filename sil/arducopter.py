@@ -36,6 +36,11 @@ from .vehicle import battery_voltage_v
 SITL_BINARY_ENV = "LBDSIL_SITL_BINARY"
 """Environment variable naming the ArduCopter SITL binary (when --sitl-binary is not given)."""
 AUTOPILOTS = ("emulated", "arducopter")
+EKF_STATUS_REPORT_ID = 193
+"""ArduPilot's EKF_STATUS_REPORT (ardupilotmega.xml, outside the project's dialect): its flags are read
+from the raw frame, since EXTRA3 streams it once a second whatever was lost before."""
+EKF_READY_FLAGS = 0x01 | 0x02 | 0x10       # EKF_ATTITUDE, EKF_VELOCITY_HORIZ, EKF_POS_HORIZ_ABS
+EKF_CONST_POS_MODE = 0x80
 EKF_USING_GPS = "is using GPS"
 """What EKF3 says (STATUSTEXT "EKF3 IMU0 is using GPS") once its position is absolute: EKF_STATUS_REPORT
 is an ArduPilot-only message, outside the project's dialect."""
@@ -194,6 +199,8 @@ class VehicleReport:
     """EKF origin (lat deg, lon deg, alt m) from GPS_GLOBAL_ORIGIN."""
     ekf_gps: bool = False
     """EKF3 announced that it uses GPS."""
+    ekf_flags: int = -1
+    """EKF_STATUS_REPORT flags (-1: none heard yet)."""
     gps_fix: int = 0
     prearm_ok: bool = False
     boot_ms: int = -1
@@ -261,8 +268,12 @@ class SitlVehicle:
                 raise SitlError(self._why(self._exit_or("closed its MAVLink link")))
             self.bytes_in += len(data)
             for msg in self.parser.parse_buffer(data) or []:
-                if msg.get_type() == "BAD_DATA":
+                kind = msg.get_type()
+                if kind == "BAD_DATA":          # e.g. the SITL's boot text on the port before MAVLink starts
+                    continue
+                if kind.startswith("UNKNOWN"):  # an ArduPilot-only message
                     self.unknown_frames += 1
+                    self._ekf_status(bytes(msg.get_msgbuf()))
                     continue
                 msgs.append(msg)
         if msgs:
@@ -303,6 +314,17 @@ class SitlVehicle:
             self.sent_voltage_v = volts
 
     # --- state ----------------------------------------------------------------------------------
+    def _ekf_status(self, frame: bytes) -> None:
+        """EKF_STATUS_REPORT's flags from a raw MAVLink2 frame of this vehicle (five floats, then the
+        uint16 flags; MAVLink2 drops trailing zero bytes of a payload)."""
+        if len(frame) < 12 or frame[0] != 0xFD or frame[5] != self.sysid or frame[6] != 1:
+            return
+        if frame[7] | (frame[8] << 8) | (frame[9] << 16) != EKF_STATUS_REPORT_ID:
+            return
+        payload = frame[10:10 + frame[1]].ljust(22, b"\0")
+        self.report.ekf_flags = int.from_bytes(payload[20:22], "little")
+
+
     def _take(self, msg) -> None:
         r, t, m = self.report, msg.get_type(), self.m
         if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != 1:
@@ -332,9 +354,14 @@ class SitlVehicle:
 
     @property
     def ready(self) -> bool:
-        """EKF origin set, a 3D fix, the EKF on GPS, pre-arm checks passed: ArduPilot would arm in GUIDED now."""
+        """EKF origin set, a 3D fix, the EKF on an absolute position (its status flags, or its word that it
+        uses GPS), pre-arm checks passed: ArduPilot would arm in GUIDED now."""
         r = self.report
-        return r.origin is not None and r.gps_fix >= 3 and r.ekf_gps and r.prearm_ok
+        if r.ekf_flags >= 0:
+            ekf = r.ekf_flags & EKF_READY_FLAGS == EKF_READY_FLAGS and not r.ekf_flags & EKF_CONST_POS_MODE
+        else:
+            ekf = r.ekf_gps
+        return r.origin is not None and r.gps_fix >= 3 and ekf and r.prearm_ok
 
     @property
     def mode_name(self) -> str:

@@ -31,7 +31,16 @@ from wire.ardupilot import COMPANION_SYSID_BASE
 from wire.frames import Intake, parse_sample
 from world_model import Scenario, advance_slot
 
-from .arducopter import ArduCopterConfig, SitlError, SitlVehicle, parse_wind, resolve_sitl_binary, sitl_params, wind_en_mps
+from .arducopter import (
+    EKF_STATUS_REPORT_ID,
+    ArduCopterConfig,
+    SitlError,
+    SitlVehicle,
+    parse_wind,
+    resolve_sitl_binary,
+    sitl_params,
+    wind_en_mps,
+)
 from .world import World, WorldConfig
 
 FORCE_DISARM = 21196.0
@@ -112,6 +121,7 @@ class SitlWorld(World):
                                                  (lat, lon, self.cfg.home.alt_m), self.speedup, params, self.mav.m))
             for sv in self.vehicles:
                 sv.accept(30.0)
+            asked = -math.inf
             deadline = time.monotonic() + self.backend.sitl_ready_timeout_s
             while not all(sv.ready for sv in self.vehicles):
                 if stop is not None and stop.is_set():
@@ -119,11 +129,16 @@ class SitlWorld(World):
                 for sv in self.vehicles:
                     sv.poll()
                     sv.check_alive(self.backend.sitl_ready_timeout_s)
+                if time.monotonic() - asked > 1.0:     # EKF_STATUS_REPORT once a second, asked until it comes
+                    for sv in self.vehicles:
+                        if sv.report.ekf_flags < 0:
+                            sv.command(self.mav.m.MAV_CMD_SET_MESSAGE_INTERVAL, float(EKF_STATUS_REPORT_ID), 1e6)
+                    asked = time.monotonic()
                 if time.monotonic() > deadline:
                     late = next(sv for sv in self.vehicles if not sv.ready)
                     r = late.report
                     raise SitlError(late._why(f"was not ready to arm within {self.backend.sitl_ready_timeout_s:g} s "
-                                              f"(GPS fix {r.gps_fix}, EKF on GPS {r.ekf_gps}, "
+                                              f"(GPS fix {r.gps_fix}, EKF flags {r.ekf_flags:#x}, "
                                               f"pre-arm {'ok' if r.prearm_ok else 'failing'})"))
                 time.sleep(0.01)
             m = self.mav.m
