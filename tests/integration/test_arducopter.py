@@ -82,6 +82,21 @@ def test_a_launcher_killed_by_sigkill_leaves_no_sitl_behind(tmp_path, binary):
         wait_for(lambda: not sitl_pids(run) and not alive(pids["world"]), 45, "the world and its SITLs to end")
 
 
+def test_a_sitl_that_dies_ends_the_session_naming_the_vehicle(tmp_path, binary):
+    run = tmp_path / "run"
+    with Procs(tmp_path) as procs:
+        p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", FLEET_POLICY, "--out", str(run),
+                                   "--status-every", "0", "--autopilot", "arducopter", "--sitl-binary", binary,
+                                   "--clock", "x10", "--set", "uav.count=2"])
+        wait_for(lambda: len(decisions(run / "runtime-2.jsonl")) > 2, 90, "the mission to start")
+        victim = next(pid for pid in sitl_pids(run) if os.readlink(f"/proc/{pid}/cwd").endswith("uav2"))
+        os.kill(victim, signal.SIGKILL)
+        assert p.wait(60) == 1
+    error = json.loads((run / "error.json").read_text())["error"]
+    assert "ArduCopter SITL of vehicle 2 exited with signal SIGKILL" in error and "STATUSTEXT: " in error, error
+    assert not sitl_pids(run)
+
+
 class Observer:
     """A ground station on the SITL's second serial port (it connects to us)."""
 
