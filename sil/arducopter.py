@@ -44,8 +44,9 @@ EKF_CONST_POS_MODE = 0x80
 EKF_USING_GPS = "is using GPS"
 """What EKF3 says (STATUSTEXT "EKF3 IMU0 is using GPS") once its position is absolute: EKF_STATUS_REPORT
 is an ArduPilot-only message, outside the project's dialect."""
-WORLD_SYSID, WORLD_COMPID = 245, 240
-"""The world's own MAVLink identity on each SITL link (battery updates, version request)."""
+WORLD_SYSID, WORLD_COMPID = 253, 240
+"""The world's own MAVLink identity on each SITL link (battery updates, requests): not a ground station's
+(QGroundControl and MAVProxy are 255, MAVSDK 245), whose acknowledgements the world must relay."""
 TEXT_LINES_KEPT = 12
 """STATUSTEXT lines kept per vehicle (an error names the last ones)."""
 BATTERY_CRITICAL_FRACTION = 0.05
