@@ -233,6 +233,8 @@ def runtime_config(cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ..
         runtime=RuntimeConfig(estimator=estimator, waypoints=_waypoints(cfg)),
         log=str(out / "runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key,
         teammates=cfg.teammates)
+    if cfg.vehicles.arducopter:   # the world is silent while its SITLs boot and their EKFs settle
+        rc = replace(rc, orphan_timeout_s=rc.orphan_timeout_s + cfg.vehicles.sitl_ready_timeout_s)
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
     if cfg.policy in PLANNERS:          # the runtime takes the mission's scenario

@@ -138,10 +138,15 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
             if world.substep == 0:      # the companion's heartbeat, once a slot
                 send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
             retry = time.monotonic() - sent > 1.0      # as the runtime does: again until the vehicle shows it
+            before = phase
             if phase == "guided" and r.mode == 4:
                 phase = "arm"
             elif phase == "arm" and r.armed:
                 phase = "takeoff"
+            elif phase == "takeoff" and not r.armed:     # ArduCopter disarms a landed vehicle after 10 s
+                phase = "arm"
+            if phase != before:
+                sent = -1e9                              # the next command at once
             if phase == "guided" and retry:
                 command(m.MAV_CMD_DO_SET_MODE, 1, 4)
                 sent = time.monotonic()
