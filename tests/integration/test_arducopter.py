@@ -49,12 +49,17 @@ def sitl_pids(under: Path) -> list[int]:
     return found
 
 
+def launch_two(procs: Procs, run: Path, binary: str, *extra: str) -> subprocess.Popen:
+    """`lbdsil launch` of the fleet policy on two real ArduCopters at x10 into `run`."""
+    return procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", FLEET_POLICY, "--out", str(run),
+                                  "--status-every", "0", "--autopilot", "arducopter", "--sitl-binary", binary,
+                                  "--clock", "x10", "--set", "uav.count=2", *extra])
+
+
 def test_launch_flies_the_fleet_policy_on_real_arducopters(tmp_path, binary):
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
-        p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", FLEET_POLICY, "--out", str(run),
-                                   "--status-every", "0", "--autopilot", "arducopter", "--sitl-binary", binary,
-                                   "--clock", "x10", "--duration", "70", "--set", "uav.count=2"])
+        p = launch_two(procs, run, binary, "--duration", "70")
         assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["autopilot"] == "arducopter" and summary["dead_uavs"] == 0 and summary["slots"] == 70
@@ -72,9 +77,7 @@ def test_launch_flies_the_fleet_policy_on_real_arducopters(tmp_path, binary):
 def test_a_launcher_killed_by_sigkill_leaves_no_sitl_behind(tmp_path, binary):
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
-        p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", FLEET_POLICY, "--out", str(run),
-                                   "--status-every", "0", "--autopilot", "arducopter", "--sitl-binary", binary,
-                                   "--clock", "x10", "--set", "uav.count=2"])
+        p = launch_two(procs, run, binary)
         pids = session_pids(run)
         wait_for(lambda: len(sitl_pids(run)) == 2, 60, "two SITL processes")
         p.send_signal(signal.SIGKILL)
@@ -85,9 +88,7 @@ def test_a_launcher_killed_by_sigkill_leaves_no_sitl_behind(tmp_path, binary):
 def test_a_sitl_that_dies_ends_the_session_naming_the_vehicle(tmp_path, binary):
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
-        p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", FLEET_POLICY, "--out", str(run),
-                                   "--status-every", "0", "--autopilot", "arducopter", "--sitl-binary", binary,
-                                   "--clock", "x10", "--set", "uav.count=2"])
+        p = launch_two(procs, run, binary)
         wait_for(lambda: len(decisions(run / "runtime-2.jsonl")) > 2, 90, "the mission to start")
         victim = next(pid for pid in sitl_pids(run) if os.readlink(f"/proc/{pid}/cwd").endswith("uav2"))
         os.kill(victim, signal.SIGKILL)
