@@ -9,9 +9,11 @@ then hand back to the controller, which rejoins its schedule.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from world_model.physics import worst_wind_power_w
 
 from .track import line_move
 
@@ -26,6 +28,14 @@ class EnergyGuardConfig:
     """A UAV that had to recharge resumes at this battery fraction."""
     home_margin_m: float = 10.0
     """'In the charging area' means this far inside its boundary."""
+    wind_mps: float = 0.0
+    """Steady wind speed the way home is budgeted for, from its worst direction: each metre costs the
+    highest eq. (4) power over the airspeeds a ground speed v gives in it (`worst_wind_power_w`;
+    with this rotor a tailwind near v costs most, up to hover power). 0: still air, P(v)."""
+
+    def in_wind(self, wind_mps: float) -> "EnergyGuardConfig":
+        """This rule budgeting for `wind_mps` (unchanged when it is 0)."""
+        return replace(self, wind_mps=float(wind_mps)).validate() if wind_mps else self
 
     def validate(self) -> "EnergyGuardConfig":
         if not 0 <= self.reserve_fraction < 1:
@@ -34,6 +44,8 @@ class EnergyGuardConfig:
             raise ValueError(f"guard.resume_fraction = {self.resume_fraction}: must lie in (reserve_fraction, 1]")
         if not 0 <= self.home_margin_m:
             raise ValueError(f"guard.home_margin_m = {self.home_margin_m}: must be >= 0")
+        if not (np.isfinite(self.wind_mps) and 0 <= self.wind_mps <= 30):
+            raise ValueError(f"guard.wind_mps = {self.wind_mps}: must lie in [0, 30]")
         return self
 
 
@@ -53,9 +65,10 @@ class EnergyGuard:
         self.cfg = cfg.validate()
         self.site_xy = model.site_pos_m[:, :2]
         self.home_r = max(sc.laser.charging_radius_m - cfg.home_margin_m, 0.0)
-        self.j_per_m = model.move_power_w / sc.uav.speed_mps
+        move_w = model.move_power_w if cfg.wind_mps == 0 else worst_wind_power_w(sc.uav.speed_mps, cfg.wind_mps, sc.rotor)
+        self.j_per_m = move_w / sc.uav.speed_mps
         self.capacity = sc.uav.capacity_j
-        self.step_j = max(model.move_power_w, model.hover_power_w) * sc.time.slot_s
+        self.step_j = max(move_w, model.hover_power_w) * sc.time.slot_s
         self.reserve_j = cfg.reserve_fraction * self.capacity
 
     def home_cost_j(self, pos_m: np.ndarray) -> np.ndarray:

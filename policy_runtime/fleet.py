@@ -20,12 +20,14 @@ waypoint, which the autopilot flies straight.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
 from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
+from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
 from .runtime import Command, PolicyRuntime, RuntimeConfig
@@ -63,6 +65,8 @@ class FleetRuntime(PolicyRuntime):
             self.targets = artifact.targets
             self.chooser = ArtifactChooser(artifact, backend=cfg.backend, deterministic=cfg.deterministic, seed=cfg.seed)
             self.step = self.chooser.actor
+        if cfg.guard_wind_mps:
+            self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
         self.driver = FleetDriver(self.model, 1, self.targets)
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
         # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)
@@ -80,6 +84,7 @@ class FleetRuntime(PolicyRuntime):
         self._last_goal = np.full((self.model.n_uav, 2), np.nan)
         self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
         self.mate_target: dict[int, tuple[float, tuple[float, float]]] = {}   # teammate -> (t_s, reported target xy)
+        self._lead: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # (goal, unit approach, point sent)
 
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
@@ -190,12 +195,44 @@ class FleetRuntime(PolicyRuntime):
         if self.cfg.waypoints == "target" and (t < L.S or not L.guard.inside_home(here[0, 0])):
             # the target itself: its touch point, or the LBD site while outside the charging area
             goal = L.flight_goal[0, self.uav].copy()
+            if t < L.S and self.cfg.target_lead_m > 0:
+                goal = self._led(here[0, 0], goal)
             return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, "policy")
         target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
         if refused[0, 0]:
             self.counters["holds"] += 1
             return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
         return Command(slot, "move", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "policy")
+
+    def _led(self, pos_m: np.ndarray, goal_m: np.ndarray) -> np.ndarray:
+        """The guided waypoint for `goal_m` (`RuntimeConfig.target_lead_m`): the goal itself until it
+        is within the lead, then a point the lead beyond it on the line of approach, fixed for that
+        goal (a direction taken again every slot would swing with the position noise as the UAV
+        closes in). A UAV half the lead past the goal with no decision (the age table's confirmation
+        is late) is sent back to it. Teammates match reported targets to touch points and bends, so
+        a point beyond one matches none and is passed over (`_adopt_reported_targets`): they have
+        matched the goal itself on the way there. Near the area's edge the lead shrinks so that the
+        point stays inside the flight area."""
+        lead = self.cfg.target_lead_m
+        if self._lead is not None and np.array_equal(self._lead[0], goal_m):
+            _, u, sent = self._lead
+            if float(np.dot(pos_m - goal_m, u)) > 0.5 * lead:      # for good: no to and fro
+                self._lead = (goal_m.copy(), u, goal_m.copy())
+                return goal_m
+            return sent
+        d = float(np.hypot(*(goal_m - pos_m)))
+        if d > lead or d < 1e-6:
+            return goal_m
+        u = (goal_m - pos_m) / d
+        limit = self.scenario.area.radius_m - self.targets.area_margin_m
+        for k in (1.0, 0.5, 0.25):
+            sent = goal_m + k * lead * u
+            if inside_area(sent, self.model.center_m, limit):
+                break
+        else:
+            sent = goal_m
+        self._lead = (goal_m.copy(), u, sent)
+        return sent
 
     def _take_up_tour(self, t_s: float) -> None:
         """The first decision: where each UAV of the replica is on the mission. The fleet does not

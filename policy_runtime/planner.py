@@ -58,6 +58,7 @@ class PlannerRuntime(PolicyRuntime):
         noise too (`noise_margins`)."""
         if plan_cfg is None:
             plan_cfg = noise_margins(CycleConfig(), cfg.estimator.fix_sigma_m)
+        plan_cfg = dataclasses.replace(plan_cfg, guard=plan_cfg.guard.in_wind(cfg.guard_wind_mps))
         if planner not in PLANNERS:
             raise ValueError(f"planner {planner!r}: a runtime can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
         self._init_inputs(scenario, uav_index, cfg)

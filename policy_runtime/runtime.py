@@ -55,6 +55,15 @@ class RuntimeConfig:
     """Target-level policies (the fleet policy): "slot" sends the move rule's waypoint for each
     slot (what lockstep parity with the env needs); "target" sends the target itself as one guided
     waypoint and lets the autopilot fly there (straight, at its own speed)."""
+    target_lead_m: float = 0.0
+    """With "target" waypoints: a sensor's touch point (or a route's bend) nearer than this is sent
+    as a point this far beyond it on the line of approach, so that an autopilot that brakes to a
+    stop at each guided target (ArduCopter: v^2 / 2 WPNAV_ACCEL before it) passes through it at
+    speed; the next target follows once it is reached. 0: the point itself (the emulated
+    autopilot arrives at speed)."""
+    guard_wind_mps: float = 0.0
+    """Steady wind the energy guard budgets the way home for (`planning.safety.EnergyGuardConfig.
+    wind_mps`), replacing the policy's or planner's own setting when > 0."""
 
     def validate(self) -> "RuntimeConfig":
         self.estimator.validate()
@@ -66,6 +75,12 @@ class RuntimeConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"runtime.{name} = {v}: must be a finite value > 0")
+        if not (math.isfinite(self.target_lead_m) and 0 <= self.target_lead_m <= 100):
+            raise ValueError(f"runtime.target_lead_m = {self.target_lead_m}: must lie in [0, 100] m")
+        if not (math.isfinite(self.guard_wind_mps) and 0 <= self.guard_wind_mps <= 30):
+            raise ValueError(f"runtime.guard_wind_mps = {self.guard_wind_mps}: must lie in [0, 30] m/s")
+        if self.target_lead_m and self.waypoints != "target":
+            raise ValueError("runtime.target_lead_m needs waypoints = target (slot waypoints are one move each)")
         return self
 
 

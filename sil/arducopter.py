@@ -49,6 +49,9 @@ WORLD_SYSID, WORLD_COMPID = 253, 240
 (QGroundControl and MAVProxy are 255, MAVSDK 245), whose acknowledgements the world must relay."""
 TEXT_LINES_KEPT = 12
 """STATUSTEXT lines kept per vehicle (an error names the last ones)."""
+WPNAV_ACCEL_MPSS = 2.5
+"""ArduCopter's horizontal acceleration limit in GUIDED and AUTO (WPNAV_ACCEL; its default, set
+explicitly by `sitl_params` so that the runtimes' lead is derived from what the vehicle flies)."""
 BATTERY_CRITICAL_FRACTION = 0.05
 """ArduPilot's critical battery level (BATT_CRT_VOLT; action LAND) as a fraction of capacity."""
 
@@ -130,6 +133,21 @@ class ArduCopterConfig:
     def arducopter(self) -> bool:
         return self.autopilot == "arducopter"
 
+    @property
+    def wind_budget_mps(self) -> float:
+        """The wind the runtimes' energy guard budgets for: the steady speed plus its turbulence."""
+        speed, _, turb = parse_wind(self.wind)
+        return speed + turb if self.arducopter else 0.0
+
+    def guided_lead_m(self, speed_mps: float, slot_s: float) -> float:
+        """How far beyond a guided target the runtimes aim (`RuntimeConfig.target_lead_m`): ArduCopter
+        brakes to a stop at each position target, starting v^2 / 2 WPNAV_ACCEL before it, and the next
+        target comes up to a slot after the current one is reached. 0 for the emulated autopilot.
+        (One ArduCopter over 9 legs of the paper tour: 162 s at no lead, 146 s at 8 m, 143 s ideal.)"""
+        if not self.arducopter:
+            return 0.0
+        return speed_mps * slot_s + speed_mps**2 / (2.0 * WPNAV_ACCEL_MPSS)
+
 
 def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_fraction: float,
                 initial_fraction: float, companion_sysid: int, companion_timeout_s: float,
@@ -140,7 +158,8 @@ def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_
     wind. ArduPilot's units: cm, cm/s, V."""
     speed, from_deg, turb = wind
     params = {
-        "WPNAV_SPEED": speed_mps * 100.0, "WPNAV_SPEED_UP": climb_mps * 100.0, "WPNAV_SPEED_DN": climb_mps * 60.0,
+        "WPNAV_SPEED": speed_mps * 100.0, "WPNAV_ACCEL": WPNAV_ACCEL_MPSS * 100.0,
+        "WPNAV_SPEED_UP": climb_mps * 100.0, "WPNAV_SPEED_DN": climb_mps * 60.0,
         "RTL_ALT": altitude_m * 100.0, "RTL_ALT_FINAL": altitude_m * 100.0, "RTL_SPEED": speed_mps * 100.0,
         "RTL_LOIT_TIME": 0.0,
         "FENCE_ENABLE": 0.0,          # the flight area is the world's constraint (f), checked there

@@ -228,9 +228,12 @@ def runtime_config(cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ..
     sysid = group[0]
     noisy = cfg.gps_noise_m > 0
     estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
+    waypoints, sc = _waypoints(cfg), cfg.scenario.load()
+    lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s) if waypoints == "target" else 0.0
     rc = RuntimeProcessConfig(
         policy=cfg.policy, sysid=sysid, sysids=group if len(group) > 1 else (), link=_link(cfg, endpoint, f"uav{sysid}"),
-        runtime=RuntimeConfig(estimator=estimator, waypoints=_waypoints(cfg)),
+        runtime=RuntimeConfig(estimator=estimator, waypoints=waypoints, guard_wind_mps=cfg.vehicles.wind_budget_mps,
+                              target_lead_m=lead_m),
         log=str(out / "runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key,
         teammates=cfg.teammates)
     if cfg.vehicles.arducopter:   # the world is silent while its SITLs boot and their EKFs settle

@@ -37,6 +37,16 @@ def min_power_speed_mps(rotor: RotorConfig, max_speed_mps: float = 60.0) -> tupl
     return float(res.x), float(res.fun)
 
 
+def worst_wind_power_w(ground_speed_mps: float, wind_mps: float, rotor: RotorConfig) -> float:
+    """The highest eq. (4) power of a flight at ground speed v in a steady wind of speed w from any
+    direction: the airspeed ranges over [|v - w|, v + w], and P falls up to v_e and rises after it
+    (one minimum), so the highest lies at an end of that range. w = 0 gives P(v)."""
+    v, w = float(ground_speed_mps), float(wind_mps)
+    if w == 0.0:
+        return float(propulsion_power_w(v, rotor))
+    return float(max(propulsion_power_w(abs(v - w), rotor), propulsion_power_w(v + w, rotor)))
+
+
 def los_probability(elevation_deg: np.ndarray, b1: float, b2: float) -> np.ndarray:
     """Al-Hourani LoS probability 1 / (1 + b1 exp(-b2 (theta - b1))), theta in degrees."""
     return 1.0 / (1.0 + b1 * np.exp(-b2 * (elevation_deg - b1)))

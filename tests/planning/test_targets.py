@@ -50,6 +50,23 @@ def test_guard_is_one_rule_for_the_planner_and_the_fleet():
     assert not rule.needs_charge(np.zeros(2), 0.95 * sc.uav.capacity_j)
 
 
+def test_the_guard_budgets_the_way_home_for_its_wind():
+    from world_model.physics import propulsion_power_w
+    sc = make_scenario()
+    model = WorldModel.from_scenario(sc)
+    calm, windy = EnergyGuard(EnergyGuardConfig(), model), EnergyGuard(EnergyGuardConfig().in_wind(6.0), model)
+    pos = np.array([400.0, 0.0])
+    # a 6 m/s tailwind at ground speed 5 leaves 1 m/s of airspeed: P(1) per 5 m of ground
+    want = (400.0 - 240.0) * OCT_WORST * float(propulsion_power_w(1.0, sc.rotor)) / sc.uav.speed_mps
+    assert windy.home_cost_j(pos) == pytest.approx(want) and windy.home_cost_j(pos) > 1.1 * calm.home_cost_j(pos)
+    energy = calm.home_cost_j(pos) + 2 * calm.step_j + calm.reserve_j + 100.0
+    assert not calm.update(np.array(False), pos, np.float64(energy))
+    assert windy.update(np.array(False), pos, np.float64(energy))       # the same charge: home now
+    assert EnergyGuardConfig().in_wind(0.0) == EnergyGuardConfig()
+    with pytest.raises(ValueError, match="guard.wind_mps = -1"):
+        EnergyGuardConfig(wind_mps=-1.0).validate()
+
+
 def test_allowed_masks_sensors_beyond_the_battery_and_sensors_already_in_reach():
     layer, model = _layer(cfg=TargetConfig(afford="trip"))
     sensors = np.array([[[30.0, 0.0], [200.0, 0.0], [-460.0, 0.0]]])

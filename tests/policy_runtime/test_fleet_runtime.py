@@ -74,6 +74,30 @@ def test_target_waypoints_send_the_goal_itself(artifact):
     assert np.hypot(*(steps[0] - rt.model.start_pos_m[0])) == pytest.approx(5.0)
 
 
+def test_a_guided_target_is_led_beyond_its_touch_point(artifact):
+    """`target_lead_m`: the goal itself while far, then a point the lead beyond it on the line of
+    approach, the same point for that goal whatever the noise; sent back to the goal for good once
+    half the lead past it; inside the flight area near its edge."""
+    sc = make_scenario()
+    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target",
+                        target_lead_m=10.0)
+    rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 0, cfg)
+    goal = np.array([100.0, 50.0])
+    assert np.array_equal(rt._led(goal - [30.0, 0.0], goal), goal)
+    assert np.allclose(rt._led(goal - [8.0, 0.0], goal), goal + [10.0, 0.0])
+    assert np.allclose(rt._led(goal - [3.0, 1.5], goal), goal + [10.0, 0.0])    # fixed for this goal
+    assert np.allclose(rt._led(goal + [4.0, 0.0], goal), goal + [10.0, 0.0])
+    assert np.array_equal(rt._led(goal + [6.0, 0.0], goal), goal)               # past: back to it
+    assert np.array_equal(rt._led(goal - [2.0, 0.0], goal), goal)               # ... for good
+    edge = np.array([sc.area.radius_m - 10.0, 0.0])                            # 10 m inside the area
+    sent = rt._led(edge - [6.0, 0.0], edge)
+    assert np.allclose(sent, edge + [5.0, 0.0])          # half the lead: 5 m inside, past the 4 m margin
+    with pytest.raises(ValueError, match="target_lead_m needs waypoints = target"):
+        RuntimeConfig(target_lead_m=10.0).validate()
+    with pytest.raises(ValueError, match="runtime.guard_wind_mps = -2"):
+        RuntimeConfig(guard_wind_mps=-2.0).validate()
+
+
 def test_runtime_refuses_a_world_outside_the_ranges(artifact):
     sc = make_scenario("laser.efficiency=0.4")
     with pytest.raises(ValueError, match="laser.efficiency = 0.4 is outside"):

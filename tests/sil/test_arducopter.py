@@ -89,6 +89,19 @@ def test_sitl_parameters_carry_the_scenario():
     assert off["BATT_LOW_VOLT"] == 0 and off["FS_GCS_ENABLE"] == 0
 
 
+def test_the_runtimes_lead_their_targets_and_budget_the_wind_only_on_arducopter(tmp_path):
+    """The launcher derives both from the vehicle: lead = v t_d + v^2 / 2 WPNAV_ACCEL (5 + 25/5 m),
+    the guard's wind = steady speed + turbulence; the emulated autopilot gets neither."""
+    from sil.launch import LaunchConfig, runtime_config
+    policy = str(Path(SCENARIO).parents[1] / "policies" / "fleet_mappo_tm.lbdpolicy")
+    backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=sitl_binary(), wind="6,270,2")
+    assert sitl_params(80.0, 5.0, 2.5, 0.15, 0.6, 191, 5.0, (0.0, 0.0, 0.0))["WPNAV_ACCEL"] == 250.0
+    for vehicles, lead, wind in ((backend, 10.0, 8.0), (ArduCopterConfig(), 0.0, 0.0)):
+        cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO), clock="x5", policy=policy, vehicles=vehicles)
+        r = runtime_config(cfg, "tcp/127.0.0.1:7447", 1, tmp_path).runtime
+        assert (r.waypoints, r.target_lead_m, r.guard_wind_mps) == ("target", pytest.approx(lead), wind)
+
+
 # --- a real ArduCopter behind the world -------------------------------------------------------------
 def _decode(m, frames: list[bytes]) -> list:
     parser = m.MAVLink(None)

@@ -121,3 +121,18 @@ def test_inside_area():
     c = np.zeros(2)
     pts = np.array([[500.0, 0.0], [500.0001, 0.0], [300.0, 400.0]])
     assert physics.inside_area(pts, c, 500.0).tolist() == [True, False, True]
+
+
+def test_worst_wind_power_is_the_highest_over_every_heading():
+    """Independent: fly ground speed v in every heading (3600) through a wind w, take eq. (4) at the
+    airspeed |v u - w| and keep the highest."""
+    rotor = RotorConfig()
+    heading = np.linspace(0.0, 2 * np.pi, 3600, endpoint=False)
+    for v, w in ((5.0, 0.0), (5.0, 3.0), (5.0, 6.0), (5.0, 14.0), (12.0, 4.0)):
+        air = np.hypot(v * np.cos(heading) - w, v * np.sin(heading))
+        brute = float(np.max(physics.propulsion_power_w(air, rotor)))
+        got = physics.worst_wind_power_w(v, w, rotor)
+        assert got >= brute - 1e-9 and got == pytest.approx(brute, rel=1e-5)
+    assert physics.worst_wind_power_w(5.0, 0.0, rotor) == float(physics.propulsion_power_w(5.0, rotor))
+    # Table III rotor: a tailwind of 6 m/s leaves 1 m/s of airspeed, near hover: ~16 % above P(5)
+    assert physics.worst_wind_power_w(5.0, 6.0, rotor) == pytest.approx(float(physics.propulsion_power_w(1.0, rotor)))
