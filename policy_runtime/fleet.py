@@ -27,10 +27,9 @@ import numpy as np
 from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
-from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
-from .runtime import Command, PolicyRuntime, RuntimeConfig
+from .runtime import Command, PolicyRuntime, RuntimeConfig, led_point
 
 RESYNC_SLOTS = 3
 ENTRY_TOLERANCE_STEPS = 4.0
@@ -224,13 +223,7 @@ class FleetRuntime(PolicyRuntime):
         if d > lead or d < 1e-6:
             return goal_m
         u = (goal_m - pos_m) / d
-        limit = self.scenario.area.radius_m - self.targets.area_margin_m
-        for k in (1.0, 0.5, 0.25):
-            sent = goal_m + k * lead * u
-            if inside_area(sent, self.model.center_m, limit):
-                break
-        else:
-            sent = goal_m
+        sent = led_point(goal_m, u, lead, self.model.center_m, self.scenario.area.radius_m - self.targets.area_margin_m)
         self._lead = (goal_m.copy(), u, sent)
         return sent
 

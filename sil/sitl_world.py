@@ -99,6 +99,7 @@ class SitlWorld(World):
         self.alt_m = np.zeros(n)
         self.vel_en = np.zeros((n, 2))
         self.failsafe_events: list[list[dict]] = [[] for _ in range(n)]
+        self.superseded_fixes = [0] * n                  # older LOCAL_POSITION_NED of a sub-step, not relayed
         self.stopped = np.zeros(n, bool)          # motors stopped by the world (ledger empty)
         self._fwd: dict[tuple[int, int], object] = {}
         self._pending: list[list] = [[] for _ in range(n)]
@@ -225,7 +226,16 @@ class SitlWorld(World):
         stamp_ms = int(round((self.now_s + self.dt_s) * 1000))      # the time this sub-step ends
         for u, sv in enumerate(self.vehicles):
             msgs, self._pending[u] = self._pending[u] + sv.poll(), []
+            # every frame of a sub-step carries its end time: of two fixes (SITL's 10 Hz beats
+            # against the sub-steps) only the newer is true then; the older, so stamped, reads as a
+            # jump of v dt to a runtime's gate (a quarter of all fixes refused on a calm mission)
+            fixes = [i for i, msg in enumerate(msgs) if msg.get_type() == "LOCAL_POSITION_NED"]
+            for i in fixes[:-1]:
+                msgs[i] = None
+            self.superseded_fixes[u] += max(len(fixes) - 1, 0)
             for msg in msgs:
+                if msg is None:
+                    continue
                 frame = self._relay(u, msg, stamp_ms)
                 if frame is not None:
                     out[u].append(frame)
@@ -312,7 +322,8 @@ class SitlWorld(World):
             # (first_boot: when it was ready; the pace is ArduPilot's own simulated time over wall time)
             vehicles.append({"sysid": u + 1, "mode": sv.mode_name, "armed": sv.report.armed,
                              "failsafe_events": self.failsafe_events[u], "frames_in": sv.frames_in,
-                             "frames_not_in_dialect": sv.unknown_frames, "sitl_time_factor": round(factor, 3),
+                             "frames_not_in_dialect": sv.unknown_frames, "fixes_superseded": self.superseded_fixes[u],
+                             "sitl_time_factor": round(factor, 3),
                              "motors_stopped_by_ledger": bool(self.stopped[u]), "last_statustext": list(sv.texts)[-5:]})
         speed, from_deg, turb = self.wind
         return {"version": next((sv.report.version for sv in self.vehicles if sv.report.version), ""),
