@@ -27,11 +27,19 @@ import numpy as np
 from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
+from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
 from .runtime import Command, PolicyRuntime, RuntimeConfig, led_point
 
 RESYNC_SLOTS = 3
+YIELD_HORIZON_SLOTS = 2.0
+"""With target waypoints, a UAV gives way to a teammate of lower index whose closest approach within
+this many slots would be nearer than `FleetRuntime.protect_m` (`FleetRuntime._give_way`)."""
+GIVE_WAY_SLOTS = 3
+"""A UAV gives way for at most this many slots in a row, then flies on (a teammate hovering on its
+line may be one that has not begun yet: it is not waited for)."""
+_HEADINGS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(8) * math.pi / 4])
 ENTRY_TOLERANCE_STEPS = 4.0
 """At a runtime's first decision, a UAV within this many moves (v t_d) of its way onto the tour
 (start, entry route, entry sensor) is still joining it (`FleetRuntime._take_up_tour`); the compass
@@ -55,7 +63,7 @@ class FleetRuntime(PolicyRuntime):
         self.tour = tour
         self.tour_from_plan = tour is not None      # (status: a plan file, or planned here)
         self._init_inputs(scenario, uav_index, cfg)
-        self.counters.update(teammate_targets_adopted=0, teammate_resyncs=0)
+        self.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0)
         self.artifact = artifact
         self.chooser: ArtifactChooser | TourTeacher
         if artifact is None:
@@ -84,6 +92,7 @@ class FleetRuntime(PolicyRuntime):
         self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
         self.mate_target: dict[int, tuple[float, tuple[float, float]]] = {}   # teammate -> (t_s, reported target xy)
         self._lead: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # (goal, unit approach, point sent)
+        self._given_way = 0                     # slots in a row this UAV gave way
 
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
@@ -196,12 +205,85 @@ class FleetRuntime(PolicyRuntime):
             goal = L.flight_goal[0, self.uav].copy()
             if t < L.S and self.cfg.target_lead_m > 0:
                 goal = self._led(here[0, 0], goal)
-            return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, "policy")
+            goal, reason = self._give_way(t_s, here[0, 0], goal)
+            return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, reason)
         target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
         if refused[0, 0]:
             self.counters["holds"] += 1
             return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
         return Command(slot, "move", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "policy")
+
+    @property
+    def protect_m(self) -> float:
+        """Closest approach to a teammate that counts as a conflict: the separation d plus twice the
+        fix noise (at least 2 m), for two estimates."""
+        return self.scenario.uav.min_separation_m + max(2.0, 2.0 * self.cfg.estimator.fix_sigma_m)
+
+    def _give_way(self, t_s: float, pos_m: np.ndarray, goal_m: np.ndarray) -> tuple[np.ndarray, str]:
+        """The guided waypoint once teammates are taken into account, and the command's reason.
+
+        The fleet's start positions lie a metre or two apart and the UAVs reach H seconds apart, so
+        two of them can cross each other's departure line at once (ArduCopter: 0.4 m apart 2 s
+        after reaching H; the model, which checks separation at slot ends only, never sees it).
+        The teammates of lower index have the right of way: each is taken to fly at v to the target
+        its autopilot last reported (hovering without a fresh one). If flying at v to `goal_m` would
+        bring this UAV nearer to one of them than `protect_m` within `YIELD_HORIZON_SLOTS`, it
+        hovers; if a teammate is closing in on it even then, it moves two steps on the heading
+        nearest its own that clears them all (one of eight, inside the area; else the one that keeps
+        farthest). Only closing motion counts: UAVs
+        hovering side by side at their starts are not in conflict. At most `GIVE_WAY_SLOTS` in a row."""
+        sc = self.scenario
+        v, slot_s = sc.uav.speed_mps, sc.time.slot_s
+        horizon = YIELD_HORIZON_SLOTS * slot_s
+        protect = self.protect_m
+        mates = []
+        for k in range(self.uav):
+            p = self.fleet_pos[0, k]
+            if not self.fleet_alive[0, k] or np.hypot(*(p - pos_m)) > protect + 2.0 * v * horizon:
+                continue
+            vel = np.zeros(2)
+            rep = self.mate_target.get(k)
+            if rep is not None and t_s - rep[0] <= 3.0 * slot_s:
+                d = np.asarray(rep[1]) - p
+                n = float(np.hypot(*d))
+                if n > 1.0:
+                    vel = v * d / n
+            mates.append((p, vel))
+        if not mates:
+            self._given_way = 0
+            return goal_m, "policy"
+
+        def clearance(own_vel: np.ndarray) -> float:
+            best = math.inf
+            for p, vel in mates:
+                r, w = p - pos_m, vel - own_vel
+                ww = float(w @ w)
+                if ww < 1e-9:
+                    continue
+                t_min = min(-float(r @ w) / ww, horizon)
+                if t_min <= 0.0:            # not closing
+                    continue
+                best = min(best, float(np.hypot(*(r + w * t_min))))
+            return best
+
+        d = goal_m - pos_m
+        n = float(np.hypot(*d))
+        if self._given_way >= GIVE_WAY_SLOTS or clearance(v * d / n if n > 1e-6 else np.zeros(2)) >= protect:
+            self._given_way = 0
+            return goal_m, "policy"
+        self._given_way += 1
+        self.counters["give_way"] += 1
+        if clearance(np.zeros(2)) >= protect:
+            return pos_m.copy(), "give way"
+        # the heading nearest its own that clears every teammate, else the one that keeps farthest
+        own = d / n if n > 1e-6 else _HEADINGS[0]
+        inside = sorted((h for h in _HEADINGS
+                         if inside_area(pos_m + 2.0 * self.model.step_m * h, self.model.center_m, sc.area.radius_m)),
+                        key=lambda h: -float(h @ own))
+        h = next((h for h in inside if clearance(v * h) >= protect), None)
+        if h is None:
+            h = max(inside, key=lambda h: clearance(v * h), default=np.zeros(2))
+        return pos_m + 2.0 * self.model.step_m * h, "give way"
 
     def _led(self, pos_m: np.ndarray, goal_m: np.ndarray) -> np.ndarray:
         """The guided waypoint for `goal_m` (`RuntimeConfig.target_lead_m`): the goal itself until it

@@ -73,6 +73,7 @@ class PlannerRuntime(PolicyRuntime):
         self.controller = FleetController(self.plan, self.model, self.start_pos_m, self.plan_cfg)
         self._fresh = True
         self.begin_slot = 0         # the slot the plan's schedule counts from
+        self._chord: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # (end, direction, point sent)
 
     def reset_memory(self) -> None:
         """A new mission or a reconnect: fly the plan from its start again."""
@@ -111,16 +112,27 @@ class PlannerRuntime(PolicyRuntime):
         lead beyond it once it is within the lead (`led_point`), so that the vehicle flies the chord
         straight and passes its end at speed. (A compass move's waypoint turns 45 degrees every slot
         on a chord between two compass headings; ArduCopter re-plans each and crawls: 373 s on the
-        paper layout.) The next chord comes when the plan's follower gets to the end."""
+        paper layout.) The next chord comes when the plan's follower gets to the end and the vehicle
+        has passed it."""
         f = self.controller.followers[self.uav]
         d = f.b - f.a
         n = float(np.hypot(*d))
         if n < 1e-9:
             return f.b.copy()
         u = d / n
+        prev = self._chord
+        if prev is not None and not np.array_equal(prev[0], f.b) and np.array_equal(prev[0], f.a) \
+                and float((pos_m - prev[0]) @ prev[1]) < 0.0:
+            # the follower moves on up to half a move before a chord's end, and a vehicle turning
+            # there cuts the corner: the plan's discs are touched at those ends (0.1-3 m short of
+            # the range on ArduCopter), so the end is passed first
+            return prev[2]
         if float((f.b - pos_m) @ u) > self.cfg.target_lead_m:
-            return f.b.copy()
-        return led_point(f.b, u, self.cfg.target_lead_m, self.model.center_m, self.scenario.area.radius_m)
+            sent = f.b.copy()
+        else:
+            sent = led_point(f.b, u, self.cfg.target_lead_m, self.model.center_m, self.scenario.area.radius_m)
+        self._chord = (f.b.copy(), u, sent)
+        return sent
 
     def _ahead(self, pos_m: np.ndarray, step_target_m: np.ndarray) -> np.ndarray:
         """The one-move waypoint carried `LOOKAHEAD_STEPS` moves ahead, as far as it stays inside

@@ -110,7 +110,8 @@ class Command:
     action: int | None
     """Action index of the policy (None when the policy was not asked)."""
     reason: str
-    """"policy", "geofence" (the move would leave the area), "stale telemetry", "no battery reading"."""
+    """"policy", "geofence" (the move would leave the area), "stale telemetry", "no battery reading",
+    "give way" (a teammate with the right of way crosses the UAV's line, `FleetRuntime._give_way`)."""
     logits: np.ndarray | None = None
     """The actor's logits for this decision."""
 

@@ -27,7 +27,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from wire.ardupilot import COMPANION_SYSID_BASE
+from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK, Mode
 from wire.frames import Intake, parse_sample
 from world_model import Scenario, advance_slot
 
@@ -42,6 +42,9 @@ from .arducopter import (
     wind_en_mps,
 )
 from .world import World, WorldConfig
+
+POSITION_IGNORED = 0b111
+"""type_mask bits of SET_POSITION_TARGET_* that leave the position out (x, y, z)."""
 
 FORCE_DISARM = 21196.0
 """MAV_CMD_COMPONENT_ARM_DISARM param 2: disarm even in flight (the ledger says the battery is empty)."""
@@ -103,6 +106,7 @@ class SitlWorld(World):
         self.stopped = np.zeros(n, bool)          # motors stopped by the world (ledger empty)
         self._fwd: dict[tuple[int, int], object] = {}
         self._pending: list[list] = [[] for _ in range(n)]
+        self.guided_target: list[tuple[float, float, float] | None] = [None] * n   # (x north, y east, z down), session frame
         self.mission_boot_ms: list[int] | None = None    # each SITL's boot time at slot 0
         self.fleet = _SitlFleet(self)             # (self.mav keeps the emulated fleet only to encode frames)
 
@@ -198,6 +202,8 @@ class SitlWorld(World):
             if t.startswith("SET_POSITION_TARGET_"):
                 self.mav.last_target_ms[u] = msg.time_boot_ms
             if t == "SET_POSITION_TARGET_LOCAL_NED" and msg.coordinate_frame == m.MAV_FRAME_LOCAL_NED:
+                if not msg.type_mask & POSITION_IGNORED:
+                    self.guided_target[u] = (float(msg.x), float(msg.y), float(msg.z))
                 east, north = self.origin_en[u]
                 msg.x, msg.y = float(msg.x - north), float(msg.y - east)
                 sv.send(self._forward_pack(msg))
@@ -264,8 +270,23 @@ class SitlWorld(World):
                     out[u].append(self.mav.statustext(u, text, m.MAV_SEVERITY_CRITICAL))
                 elif not self.stopped[u]:
                     sv.set_battery(float(self.state.uav_energy_j[0, u] / cap))
-                out[u] += self._beacons(u) + [self._energy(u)]
+                out[u] += self._beacons(u) + self._guided_target(u, stamp_ms) + [self._energy(u)]
         return out
+
+    def _guided_target(self, u: int, stamp_ms: int) -> list[bytes]:
+        """POSITION_TARGET_LOCAL_NED of the guided target the world handed vehicle u, once per slot
+        while it flies GUIDED. ArduCopter streams no POSITION_TARGET_LOCAL_NED, and its
+        POSITION_TARGET_GLOBAL_INT held, in every run here, a point within a few metres of home at
+        ground altitude, not the destination: without this the teammates' runtimes never learn where
+        a vehicle flies (0 reported targets adopted, and in 6 m/s of wind their replicas' guesses
+        drifted apart: 116 re-decisions per runtime, a sensor left unserved for 437 s)."""
+        target, sv = self.guided_target[u], self.vehicles[u]
+        if target is None or not sv.report.armed or sv.report.mode != Mode.GUIDED:
+            return []
+        m = self.mav.m
+        msg = m.MAVLink_position_target_local_ned_message(stamp_ms & 0xFFFFFFFF, m.MAV_FRAME_LOCAL_NED,
+                                                          POSITION_ONLY_MASK, *target, 0, 0, 0, 0, 0, 0, 0, 0)
+        return [self.mav._pack(u, msg)]
 
     def _update_state(self) -> None:
         """Positions (east, north) in the local frame, heights and ground velocities from ArduPilot."""

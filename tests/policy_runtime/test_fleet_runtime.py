@@ -98,6 +98,40 @@ def test_a_guided_target_is_led_beyond_its_touch_point(artifact):
         RuntimeConfig(guard_wind_mps=-2.0).validate()
 
 
+def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact):
+    """Target waypoints: the teammates of lower index have the right of way. A teammate hovering on
+    this UAV's line: it hovers, for at most GIVE_WAY_SLOTS slots; one closing in on it even then (its
+    reported target beyond it): it moves two steps out of the way, and the new point clears it; a
+    teammate of higher index, or one hovering beside it, changes nothing."""
+    from policy_runtime.fleet import GIVE_WAY_SLOTS
+    sc = make_scenario()
+    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
+    rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 2, cfg)
+    assert rt.protect_m == pytest.approx(sc.uav.min_separation_m + 2.0)
+    pos, goal = np.array([0.0, -1.0]), np.array([200.0, -1.0])        # due east
+    rt.fleet_alive[0] = True
+    rt.fleet_pos[0] = [[300.0, 300.0], [-300.0, 300.0], pos, [-300.0, -300.0]]
+    assert rt._give_way(0.0, pos, goal) == (goal, "policy")            # nobody near
+    rt.fleet_pos[0, 1] = [2.0, -0.5]                                   # UAV 1 hovers 2 m ahead, on the line
+    for _ in range(GIVE_WAY_SLOTS):
+        target, reason = rt._give_way(0.0, pos, goal)
+        assert reason == "give way" and np.array_equal(target, pos)
+    assert rt._give_way(0.0, pos, goal)[1] == "policy"                 # then it flies on
+    rt.fleet_pos[0, 1] = [300.0, 300.0]
+    rt.fleet_pos[0, 3] = [2.0, -0.5]                                   # a higher index: its business
+    assert rt._give_way(0.0, pos, goal)[1] == "policy"
+    rt.fleet_pos[0, 3] = [-300.0, -300.0]
+    rt.fleet_pos[0, 0] = [6.0, -1.0]                                   # UAV 0 heads west, through this one
+    rt.on_teammate_target(0.0, 0, [-200.0, -1.0])
+    target, reason = rt._give_way(0.0, pos, goal)
+    assert reason == "give way" and np.hypot(*(target - pos)) == pytest.approx(2 * rt.model.step_m)
+    away = (target - pos) / np.hypot(*(target - pos))
+    assert abs(away[1]) >= np.sqrt(0.5) - 1e-9                          # off its line, not along it
+    rt.fleet_pos[0, 0] = [1.0, 0.5]                                    # hovering beside it, no target
+    rt.mate_target.clear()
+    assert rt._give_way(0.0, pos, np.array([-200.0, -1.0]))[1] == "policy"   # flying away from it
+
+
 def test_runtime_refuses_a_world_outside_the_ranges(artifact):
     sc = make_scenario("laser.efficiency=0.4")
     with pytest.raises(ValueError, match="laser.efficiency = 0.4 is outside"):
@@ -224,7 +258,9 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
         first = rt.decide(0.0, 0)
         mine = int(rt.driver.layer.target[0, me])
         assert mine < rt.model.n_sensor
-        rt.on_teammate_target(0.5, mate, first.target_m)      # the teammate flies to the same point
+        # the teammate flies to the same point (the touch point: this UAV's own command may be to
+        # give way, the teammates starting 2 m apart)
+        rt.on_teammate_target(0.5, mate, rt.driver.layer.goal_m[0, mine])
         _feed(rt, 1.0, pos)
         second = rt.decide(1.0, 1)
         assert int(rt.driver.layer.target[0, me]) == mine and int(rt.driver.layer.target[0, mate]) == mine

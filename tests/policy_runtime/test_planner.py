@@ -150,3 +150,6 @@ def test_a_planner_runtime_that_leads_its_targets_flies_the_plans_chords(square)
     u = (f.b - f.a) / np.hypot(*(f.b - f.a))
     np.testing.assert_allclose(rt._on_chord(entry - 30.0 * u), entry)
     np.testing.assert_allclose(rt._on_chord(entry - 6.0 * u), entry + 10.0 * u)
+    f.a, f.b = entry.copy(), entry + [0.0, 100.0]           # the follower moved on to the next chord ...
+    np.testing.assert_allclose(rt._on_chord(entry - 2.0 * u), entry + 10.0 * u)    # ... before its end
+    np.testing.assert_allclose(rt._on_chord(entry + 1.0 * u), f.b)                 # passed: the next one

@@ -145,7 +145,8 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
                 time.sleep(0.001)
                 world.idle()
             msgs = _decode(m, world.step()[0])
-            heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS")]
+            heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS",
+                                                          "POSITION_TARGET_LOCAL_NED")]
             acks += [(x.command, x.result) for x in msgs if x.get_type() == "COMMAND_ACK"]
             r = world.vehicles[0].report
             if world.substep == 0:      # the companion's heartbeat, once a slot
@@ -188,6 +189,10 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
         fixes = [x for x in heard if x.get_type() == "LOCAL_POSITION_NED"]
         last = fixes[-1]
         assert math.hypot(last.y - targets[1][0], last.x - targets[1][1]) < 1.5
+        # the guided target, as the teammates' runtimes read it (ArduCopter sends none in this frame)
+        reported = [(x.y, x.x) for x in heard if x.get_type() == "POSITION_TARGET_LOCAL_NED"]
+        assert reported and np.allclose(reported[-1], targets[1], atol=1e-3)
+        assert any(np.allclose(p, targets[0], atol=1e-3) for p in reported)
         stamps = [x.time_boot_ms for x in fixes]
         assert stamps == sorted(stamps) and stamps[-1] <= int(world.now_s * 1000) + 1
         assert stamps[-1] >= int(world.now_s * 1000) - 200
