@@ -225,8 +225,8 @@ class FleetRuntime(PolicyRuntime):
         The fleet's start positions lie a metre or two apart and the UAVs reach H seconds apart, so
         two of them can cross each other's departure line at once (ArduCopter: 0.4 m apart 2 s
         after reaching H; the model, which checks separation at slot ends only, never sees it).
-        The teammates of lower index have the right of way: each is taken to fly at v to the target
-        its autopilot last reported (hovering without a fresh one). If flying at v to `goal_m` would
+        The teammates of lower index have the right of way: each is taken to fly at v to its
+        replica's goal (or the target its autopilot last reported; hovering without either). If flying at v to `goal_m` would
         bring this UAV nearer to one of them than `protect_m` within `YIELD_HORIZON_SLOTS`, it
         hovers; if a teammate is closing in on it even then, it moves two steps on the heading
         nearest its own that clears them all (one of eight, inside the area; else the one that keeps
@@ -236,19 +236,21 @@ class FleetRuntime(PolicyRuntime):
         v, slot_s = sc.uav.speed_mps, sc.time.slot_s
         horizon = YIELD_HORIZON_SLOTS * slot_s
         protect = self.protect_m
+        L = self.driver.layer
         mates = []
         for k in range(self.uav):
             p = self.fleet_pos[0, k]
             if not self.fleet_alive[0, k] or np.hypot(*(p - pos_m)) > protect + 2.0 * v * horizon:
                 continue
-            vel = np.zeros(2)
+            # where it flies: its replica's goal (decided this slot on this picture, as it decides
+            # itself: two UAVs that begin in one slot see each other's departure), else the target
+            # its autopilot reported, else nowhere
             rep = self.mate_target.get(k)
-            if rep is not None and t_s - rep[0] <= 3.0 * slot_s:
-                d = np.asarray(rep[1]) - p
-                n = float(np.hypot(*d))
-                if n > 1.0:
-                    vel = v * d / n
-            mates.append((p, vel))
+            goal = L.flight_goal[0, k] if L.target[0, k] >= 0 else \
+                np.asarray(rep[1]) if rep is not None and t_s - rep[0] <= 3.0 * slot_s else p
+            d = goal - p
+            n = float(np.hypot(*d))
+            mates.append((p, v * d / n if n > 1.0 else np.zeros(2)))
         if not mates:
             self._given_way = 0
             return goal_m, "policy"

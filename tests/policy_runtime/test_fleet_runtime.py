@@ -127,8 +127,12 @@ def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact
     assert reason == "give way" and np.hypot(*(target - pos)) == pytest.approx(2 * rt.model.step_m)
     away = (target - pos) / np.hypot(*(target - pos))
     assert abs(away[1]) >= np.sqrt(0.5) - 1e-9                          # off its line, not along it
+    rt.mate_target.clear()                                            # the same from its replica's goal
+    L = rt.driver.layer
+    L.target[0, 0], L.flight_goal = 5, np.tile([-200.0, -1.0], (1, 4, 1))
+    assert rt._give_way(0.0, pos, goal)[1] == "give way"
+    L.target[0, 0] = -1
     rt.fleet_pos[0, 0] = [1.0, 0.5]                                    # hovering beside it, no target
-    rt.mate_target.clear()
     assert rt._give_way(0.0, pos, np.array([-200.0, -1.0]))[1] == "policy"   # flying away from it
 
 
