@@ -17,7 +17,7 @@ from world_model import Scenario
 from world_model.dynamics import compass_moves
 from world_model.physics import inside_area
 
-from .runtime import Command, PolicyRuntime, RuntimeConfig, led_point
+from .runtime import Command, PolicyRuntime, RuntimeConfig
 
 PLANNERS = ("heuristic:cycle",)
 LOOKAHEAD_STEPS = 3
@@ -73,7 +73,6 @@ class PlannerRuntime(PolicyRuntime):
         self.controller = FleetController(self.plan, self.model, self.start_pos_m, self.plan_cfg)
         self._fresh = True
         self.begin_slot = 0         # the slot the plan's schedule counts from
-        self._chord: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # (end, direction, point sent)
 
     def reset_memory(self) -> None:
         """A new mission or a reconnect: fly the plan from its start again."""
@@ -102,37 +101,8 @@ class PlannerRuntime(PolicyRuntime):
             return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
         goal = target[0, 0].copy()
         if self.cfg.waypoints == "target":
-            charging = self.controller.rules[self.uav].charging
-            goal = self._ahead(pos, goal) if charging or self.cfg.target_lead_m == 0 else self._on_chord(pos)
+            goal = self._ahead(pos, goal)
         return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, "planner")
-
-    def _on_chord(self, pos_m: np.ndarray) -> np.ndarray:
-        """`RuntimeConfig.target_lead_m` > 0 (an autopilot that brakes to a stop at each guided
-        target): the end of the plan's chord being flown, one target for the whole chord, carried the
-        lead beyond it once it is within the lead (`led_point`), so that the vehicle flies the chord
-        straight and passes its end at speed. (A compass move's waypoint turns 45 degrees every slot
-        on a chord between two compass headings; ArduCopter re-plans each and crawls: 373 s on the
-        paper layout.) The next chord comes when the plan's follower gets to the end and the vehicle
-        has passed it."""
-        f = self.controller.followers[self.uav]
-        d = f.b - f.a
-        n = float(np.hypot(*d))
-        if n < 1e-9:
-            return f.b.copy()
-        u = d / n
-        prev = self._chord
-        if prev is not None and not np.array_equal(prev[0], f.b) and np.array_equal(prev[0], f.a) \
-                and float((pos_m - prev[0]) @ prev[1]) < 0.0:
-            # the follower moves on up to half a move before a chord's end, and a vehicle turning
-            # there cuts the corner: the plan's discs are touched at those ends (0.1-3 m short of
-            # the range on ArduCopter), so the end is passed first
-            return prev[2]
-        if float((f.b - pos_m) @ u) > self.cfg.target_lead_m:
-            sent = f.b.copy()
-        else:
-            sent = led_point(f.b, u, self.cfg.target_lead_m, self.model.center_m, self.scenario.area.radius_m)
-        self._chord = (f.b.copy(), u, sent)
-        return sent
 
     def _ahead(self, pos_m: np.ndarray, step_target_m: np.ndarray) -> np.ndarray:
         """The one-move waypoint carried `LOOKAHEAD_STEPS` moves ahead, as far as it stays inside

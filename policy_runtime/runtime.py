@@ -60,8 +60,8 @@ class RuntimeConfig:
     """With "target" waypoints: a sensor's touch point (or a route's bend) nearer than this is sent
     as a point this far beyond it on the line of approach, so that an autopilot that brakes to a
     stop at each guided target (ArduCopter: v^2 / 2 WPNAV_ACCEL before it) passes through it at
-    speed; the next target follows once it is reached (`heuristic:cycle` then sends its plan's
-    chords, one target each). 0: the point itself (the emulated autopilot arrives at speed)."""
+    speed; the next target follows once it is reached. 0: the point itself (the emulated
+    autopilot arrives at speed). (`heuristic:cycle` sends its moves ahead whatever the lead.)"""
     guard_wind_mps: float = 0.0
     """Steady wind (m/s) the energy guard budgets the way home for, from its worst direction
     (`EnergyGuardConfig.wind_mps` in `planning.safety`); replaces the policy's or planner's own

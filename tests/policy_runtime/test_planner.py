@@ -132,24 +132,11 @@ def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(s
     assert square[0] == CycleConfig()
 
 
-def test_a_planner_runtime_that_leads_its_targets_flies_the_plans_chords(square):
-    """`target_lead_m` > 0 (an autopilot that brakes at each target): one target per chord, its end,
-    then the end carried the lead further along the chord once it is within the lead; the planner's
-    energy guard budgets for the wind it is given."""
+def test_a_planner_runtime_budgets_the_wind_it_is_given(square):
+    """`guard_wind_mps`: the plan and the runtime's energy rule both budget the way home for it."""
     import dataclasses
     sc = make_scenario(*SHORT)
-    start = WorldModel.from_scenario(sc).start_pos_m
-    cfg = dataclasses.replace(NOISE_FREE, waypoints="target", target_lead_m=10.0, guard_wind_mps=6.0)
-    rt = PlannerRuntime("heuristic:cycle", sc, 0, cfg)
-    assert square[-1].guard.wind_mps == 6.0 and rt.plan_cfg.guard.wind_mps == 6.0     # planned with it too
-    cmds = _fly(rt, start[0], [0])
-    f = rt.controller.followers[0]
-    entry = f.b.copy()
-    assert np.hypot(*(entry - start[0])) > 50.0
-    np.testing.assert_allclose(cmds[0], entry)                    # the join's chord end, not a move
-    u = (f.b - f.a) / np.hypot(*(f.b - f.a))
-    np.testing.assert_allclose(rt._on_chord(entry - 30.0 * u), entry)
-    np.testing.assert_allclose(rt._on_chord(entry - 6.0 * u), entry + 10.0 * u)
-    f.a, f.b = entry.copy(), entry + [0.0, 100.0]           # the follower moved on to the next chord ...
-    np.testing.assert_allclose(rt._on_chord(entry - 2.0 * u), entry + 10.0 * u)    # ... before its end
-    np.testing.assert_allclose(rt._on_chord(entry + 1.0 * u), f.b)                 # passed: the next one
+    rt = PlannerRuntime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, guard_wind_mps=6.0))
+    assert square[-1].guard.wind_mps == 6.0 and rt.plan_cfg.guard.wind_mps == 6.0
+    assert rt.controller.rules[0].guard.j_per_m > PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE) \
+        .controller.rules[0].guard.j_per_m
