@@ -143,7 +143,8 @@ class ArduCopterConfig:
         """How far beyond a guided target the runtimes aim (`RuntimeConfig.target_lead_m`): ArduCopter
         brakes to a stop at each position target, starting v^2 / 2 WPNAV_ACCEL before it, and the next
         target comes up to a slot after the current one is reached. 0 for the emulated autopilot.
-        (One ArduCopter over 9 legs of the paper tour: 162 s at no lead, 146 s at 8 m, 143 s ideal.)"""
+        (One ArduCopter over 9 legs of the paper tour, docs/results/arducopter_lead.py: 162 s at no lead,
+        146 s at 8 m, 143 s ideal.)"""
         if not self.arducopter:
             return 0.0
         return speed_mps * slot_s + speed_mps**2 / (2.0 * WPNAV_ACCEL_MPSS)
