@@ -27,7 +27,6 @@ import numpy as np
 from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
-from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
 from .runtime import Command, PolicyRuntime, RuntimeConfig, led_point
@@ -39,7 +38,6 @@ this many slots would be nearer than `FleetRuntime.protect_m` (`FleetRuntime._gi
 GIVE_WAY_SLOTS = 3
 """A UAV gives way for at most this many slots in a row, then flies on (a teammate hovering on its
 line may be one that has not begun yet: it is not waited for)."""
-_HEADINGS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(8) * math.pi / 4])
 ENTRY_TOLERANCE_STEPS = 4.0
 """At a runtime's first decision, a UAV within this many moves (v t_d) of its way onto the tour
 (start, entry route, entry sensor) is still joining it (`FleetRuntime._take_up_tour`); the compass
@@ -226,12 +224,12 @@ class FleetRuntime(PolicyRuntime):
         two of them can cross each other's departure line at once (ArduCopter: 0.4 m apart 2 s
         after reaching H; the model, which checks separation at slot ends only, never sees it).
         The teammates of lower index have the right of way: each is taken to fly at v to its
-        replica's goal (or the target its autopilot last reported; hovering without either). If flying at v to `goal_m` would
-        bring this UAV nearer to one of them than `protect_m` within `YIELD_HORIZON_SLOTS`, it
-        hovers; if a teammate is closing in on it even then, it moves two steps on the heading
-        nearest its own that clears them all (one of eight, inside the area; else the one that keeps
-        farthest). Only closing motion counts: UAVs
-        hovering side by side at their starts are not in conflict. At most `GIVE_WAY_SLOTS` in a row."""
+        replica's goal (or the target its autopilot last reported; hovering without either). If
+        flying at v to `goal_m` would bring this UAV nearer to one of them than `protect_m` within
+        `YIELD_HORIZON_SLOTS`, it hovers, at most `GIVE_WAY_SLOTS` in a row. Only closing motion
+        counts: UAVs hovering side by side at their starts are not in conflict. (Stepping out of
+        the way of a teammate closing in on the hover point was tried: in the start cluster, with
+        three teammates leaving at once, the step led into another's departure.)"""
         sc = self.scenario
         v, slot_s = sc.uav.speed_mps, sc.time.slot_s
         horizon = YIELD_HORIZON_SLOTS * slot_s
@@ -275,17 +273,7 @@ class FleetRuntime(PolicyRuntime):
             return goal_m, "policy"
         self._given_way += 1
         self.counters["give_way"] += 1
-        if clearance(np.zeros(2)) >= protect:
-            return pos_m.copy(), "give way"
-        # the heading nearest its own that clears every teammate, else the one that keeps farthest
-        own = d / n if n > 1e-6 else _HEADINGS[0]
-        inside = sorted((h for h in _HEADINGS
-                         if inside_area(pos_m + 2.0 * self.model.step_m * h, self.model.center_m, sc.area.radius_m)),
-                        key=lambda h: -float(h @ own))
-        h = next((h for h in inside if clearance(v * h) >= protect), None)
-        if h is None:
-            h = max(inside, key=lambda h: clearance(v * h), default=np.zeros(2))
-        return pos_m + 2.0 * self.model.step_m * h, "give way"
+        return pos_m.copy(), "give way"
 
     def _led(self, pos_m: np.ndarray, goal_m: np.ndarray) -> np.ndarray:
         """The guided waypoint for `goal_m` (`RuntimeConfig.target_lead_m`): the goal itself until it

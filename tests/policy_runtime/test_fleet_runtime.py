@@ -100,9 +100,9 @@ def test_a_guided_target_is_led_beyond_its_touch_point(artifact):
 
 def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact):
     """Target waypoints: the teammates of lower index have the right of way. A teammate hovering on
-    this UAV's line: it hovers, for at most GIVE_WAY_SLOTS slots; one closing in on it even then (its
-    reported target beyond it): it moves two steps out of the way, and the new point clears it; a
-    teammate of higher index, or one hovering beside it, changes nothing."""
+    this UAV's line, or one flying at it (its reported target, or its replica's goal, beyond it): it
+    hovers, for at most GIVE_WAY_SLOTS slots in a row; a teammate of higher index, or one hovering
+    beside it, changes nothing."""
     from policy_runtime.fleet import GIVE_WAY_SLOTS
     sc = make_scenario()
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
@@ -123,10 +123,7 @@ def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact
     rt.fleet_pos[0, 3] = [-300.0, -300.0]
     rt.fleet_pos[0, 0] = [6.0, -1.0]                                   # UAV 0 heads west, through this one
     rt.on_teammate_target(0.0, 0, [-200.0, -1.0])
-    target, reason = rt._give_way(0.0, pos, goal)
-    assert reason == "give way" and np.hypot(*(target - pos)) == pytest.approx(2 * rt.model.step_m)
-    away = (target - pos) / np.hypot(*(target - pos))
-    assert abs(away[1]) >= np.sqrt(0.5) - 1e-9                          # off its line, not along it
+    assert rt._give_way(0.0, pos, goal) == (pytest.approx(pos), "give way")     # it hovers
     rt.mate_target.clear()                                            # the same from its replica's goal
     L = rt.driver.layer
     L.target[0, 0], L.flight_goal = 5, np.tile([-200.0, -1.0], (1, 4, 1))
