@@ -27,9 +27,10 @@ import numpy as np
 from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from world_model import Scenario
 from world_model.dynamics import compass_moves
+from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
-from .runtime import Command, PolicyRuntime, RuntimeConfig, led_point
+from .runtime import Command, PolicyRuntime, RuntimeConfig
 
 RESYNC_SLOTS = 3
 YIELD_HORIZON_SLOTS = 2.0
@@ -42,6 +43,17 @@ ENTRY_TOLERANCE_STEPS = 4.0
 """At a runtime's first decision, a UAV within this many moves (v t_d) of its way onto the tour
 (start, entry route, entry sensor) is still joining it (`FleetRuntime._take_up_tour`); the compass
 path and the position noise stay well inside it."""
+
+
+def led_point(goal_m: np.ndarray, unit: np.ndarray, lead_m: float, center_m: np.ndarray, radius_m: float) -> np.ndarray:
+    """`goal_m` carried `lead_m` further along `unit` (`RuntimeConfig.target_lead_m`), the lead
+    halved (twice at most) until the point lies within `radius_m` of the area's centre; the goal
+    itself when even a quarter of the lead leaves it."""
+    for k in (1.0, 0.5, 0.25):
+        p = goal_m + k * lead_m * unit
+        if inside_area(p, center_m, radius_m):
+            return p
+    return np.array(goal_m, dtype=np.float64)
 
 
 class _TeacherActor:
@@ -70,8 +82,7 @@ class FleetRuntime(PolicyRuntime):
             self.targets = artifact.targets
             self.chooser = ArtifactChooser(artifact, backend=cfg.backend, deterministic=cfg.deterministic, seed=cfg.seed)
             self.step = self.chooser.actor
-        if cfg.guard_wind_mps:
-            self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
+        self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
         self.driver = FleetDriver(self.model, 1, self.targets)
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
         # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)

@@ -26,7 +26,6 @@ import numpy as np
 
 from world_model import HOLD_ACTION, ObservationLayout, WorldModel, encode_observations
 from world_model.dynamics import compass_moves
-from world_model.physics import inside_area
 
 from .backends import BACKENDS, make_step
 from .estimator import EstimatorConfig, UavEstimator
@@ -84,17 +83,6 @@ class RuntimeConfig:
         if self.target_lead_m and self.waypoints != "target":
             raise ValueError("runtime.target_lead_m needs waypoints = target (slot waypoints are one move each)")
         return self
-
-
-def led_point(goal_m: np.ndarray, unit: np.ndarray, lead_m: float, center_m: np.ndarray, radius_m: float) -> np.ndarray:
-    """`goal_m` carried `lead_m` further along `unit` (`RuntimeConfig.target_lead_m`), the lead
-    halved (twice at most) until the point lies within `radius_m` of the area's centre; the goal
-    itself when even a quarter of the lead leaves it."""
-    for k in (1.0, 0.5, 0.25):
-        p = goal_m + k * lead_m * unit
-        if inside_area(p, center_m, radius_m):
-            return p
-    return np.array(goal_m, dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -276,7 +276,7 @@ class SitlWorld(World):
     def _guided_target(self, u: int, stamp_ms: int) -> list[bytes]:
         """POSITION_TARGET_LOCAL_NED of the guided target the world handed vehicle u, once per slot
         while it flies GUIDED. ArduCopter streams no POSITION_TARGET_LOCAL_NED, and its
-        POSITION_TARGET_GLOBAL_INT held, in every run here, a point within a few metres of home at
+        POSITION_TARGET_GLOBAL_INT held, in the runs checked, a point within a few metres of home at
         ground altitude, not the destination: without this the teammates' runtimes never learn where
         a vehicle flies (0 reported targets adopted, and in 6 m/s of wind their replicas' guesses
         drifted apart: 116 re-decisions per runtime, a sensor left unserved for 437 s)."""
