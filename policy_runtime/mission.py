@@ -86,16 +86,28 @@ class Mission:
 
     def reset(self) -> None:
         self.phase = Phase.WAIT_HEARTBEAT
-        self.pending: tuple[str, float] | None = None     # (command name, sent wall time)
+        self.pending: tuple[Command, float] | None = None     # (command, sent wall time)
         self.climb_needed = False      # handed back flying, off H: ask for the climb to H (until acknowledged)
 
     def on_heartbeat(self) -> None:
         if self.phase == Phase.WAIT_HEARTBEAT:
             self.phase = Phase.STARTUP
 
-    def on_ack(self) -> None:
-        if self.pending is not None and self.pending[0] == "climb":
+    def on_ack(self, command: str, v: VehicleState) -> None:
+        """An ACCEPTED COMMAND_ACK for `command` (a MAV_CMD name). ArduPilot accepts DO_SET_MODE once
+        the mode has changed and ARM once the motors are armed, so the vehicle is taken to be so at
+        once and the startup goes on; its next HEARTBEAT (up to a second later) says the same.
+        (Waiting for the heartbeat cost 1-2 s per step, and resent every command meanwhile.) The answer
+        to an earlier command is not the pending one's."""
+        if self.pending is None or self.pending[0].command != command:
+            return
+        name = self.pending[0].name
+        if name == "climb":
             self.climb_needed = False
+        elif name in ("guided", "resume"):
+            v.mode = int(Mode.GUIDED)
+        elif name == "arm":
+            v.armed = True
         self.pending = None
 
     def flying(self, v: VehicleState) -> bool:
@@ -103,7 +115,7 @@ class Mission:
         return self.phase == Phase.MISSION and v.mode == Mode.GUIDED
 
     def sent(self, cmd: Command, now_s: float) -> None:
-        self.pending = (cmd.name, now_s)
+        self.pending = (cmd, now_s)
 
     def _left_guided(self, v: VehicleState) -> tuple[None, Event]:
         """The vehicle is flying in a mode other than GUIDED: a failsafe's or the operator's."""

@@ -435,8 +435,9 @@ class Pilot:
                 self.decide(slot, t_s)
 
     def on_ack(self, command: int) -> None:
-        if command != self.m.MAV_CMD_SET_MESSAGE_INTERVAL:     # (our stream requests answer nothing of the mission's)
-            self.mission.on_ack()
+        entry = self.m.enums["MAV_CMD"].get(command)
+        if entry is not None:
+            self.mission.on_ack(entry.name, self.v)
 
     def handle_tick(self, tick: dict) -> None:
         """The world's clock: episode end and a fallback trigger if our report of the slot was lost.
@@ -567,7 +568,13 @@ class Pilot:
         if not self.mission.flying(self.v) or slot <= self.v.decided_slot:
             return
         start = time.perf_counter_ns()
-        cmd = self.rt.decide(now_s, slot)
+        if slot < self.sc.uav.takeoff_slots:
+            # the mission's plan starts the fleet at that slot (a ground launch plans for its takeoff): a
+            # vehicle at H sooner holds over its start until then, so the joins keep their planned timing
+            here = np.array(self.sc.uav.start_positions_m[self.cfg.sysid - 1], dtype=np.float64)
+            cmd = Command(slot, "hold", here, self.sc.uav.altitude_m, None, "takeoff")
+        else:
+            cmd = self.rt.decide(now_s, slot)
         self.v.decided_slot = slot
         if cmd.target_m is not None:
             self._target(cmd)

@@ -99,7 +99,8 @@ class Command:
     """Action index of the policy (None when the policy was not asked)."""
     reason: str
     """"policy", "geofence" (the move would leave the area), "stale telemetry", "no battery reading",
-    "give way" (a teammate with the right of way crosses the UAV's line, `FleetRuntime._give_way`)."""
+    "give way" (a teammate with the right of way crosses the UAV's line, `FleetRuntime._give_way`),
+    "takeoff" (at H before the slot the mission's plan begins, `uav.takeoff_slots`: held over its start)."""
     logits: np.ndarray | None = None
     """The actor's logits for this decision."""
 

@@ -149,6 +149,16 @@ class ArduCopterConfig:
             return 0.0
         return speed_mps * slot_s + speed_mps**2 / (2.0 * WPNAV_ACCEL_MPSS)
 
+    def takeoff_slots(self, altitude_m: float, climb_mps: float, slot_s: float) -> int:
+        """Slots from a ground launch's start to the runtimes' first decision at H (what a launch sets
+        as `uav.takeoff_slots` for the plan; a runtime at H sooner hovers until then): the climb at
+        `climb_mps`, plus the GUIDED / arm / takeoff handshake and the runtimes' own start, which
+        differ by process (4 slots on the emulated autopilot: in lockstep the last of four runtimes
+        has been seen at H 3 slots after its climb time), plus on ArduCopter its spool-up and the
+        jerk-limited end of its climb (6: its vehicles began 5-6 slots after the climb time on the
+        paper scenario, docs/results.md)."""
+        return math.ceil(altitude_m / climb_mps / slot_s - 1e-9) + (6 if self.arducopter else 4)
+
 
 def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_fraction: float,
                 initial_fraction: float, companion_sysid: int, companion_timeout_s: float,

@@ -136,6 +136,9 @@ class LaunchConfig:
                              f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)")
         if self.gcs:
             parse_udp(self.gcs, "gcs")
+        if self.airborne and mission.uav.takeoff_slots:
+            raise ValueError(f"uav.takeoff_slots = {mission.uav.takeoff_slots} with airborne: an airborne launch "
+                             "flies from t = 0 (takeoff_slots models a start from the ground)")
         if self.policy.startswith("heuristic:"):
             if self.policy not in SESSION_PLANNERS:
                 raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} "
@@ -345,7 +348,7 @@ def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
 
 def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_started=None) -> dict:
     """Run one session; returns the summary (also written to out/summary.json)."""
-    cfg.validate()
+    cfg = planned_for_the_ground(cfg.validate())
     stop = stop or threading.Event()
     sc = cfg.scenario.load()
     out = _output_dir(cfg.out)
@@ -438,6 +441,22 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                       previous=previous)
 
 
+def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
+    """A launch from the ground whose policy plans the fleet's tour plans it for a start at the
+    autopilot's takeoff (`ArduCopterConfig.takeoff_slots`), as `lbdsil evaluate --set
+    uav.takeoff_slots=K` does: the tour and entries that are best from an airborne start are not from
+    a late one (paper scenario, lockstep from the ground: 238 s planned airborne, 227 s planned for
+    slot 34; evaluate says 226 s). The session's scenario gets the override, so the plan, the
+    runtimes and summary.json agree on it; a `uav.takeoff_slots` given by the user stands."""
+    sc = cfg.scenario.load()
+    plans_a_tour = cfg.policy == TEACHER_POLICY or (not cfg.policy.startswith("heuristic:") and is_fleet_artifact(cfg.policy))
+    if cfg.airborne or sc.uav.takeoff_slots or not plans_a_tour:
+        return cfg
+    ap = AutopilotConfig()
+    k = cfg.vehicles.takeoff_slots(sc.uav.altitude_m, ap.climb_rate_mps, sc.time.slot_s)
+    return replace(cfg, scenario=replace(cfg.scenario, overrides=(*cfg.scenario.overrides, f"uav.takeoff_slots={k}")))
+
+
 def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     """A fleet policy's tour, planned once here (numba; seconds) rather than in every runtime at its
     start: each runtime then flies it from `plan.json` without numba (planning.plan_file)."""
@@ -509,7 +528,9 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
     rts = {sysid: final.get(sysid) for sysid in range(1, sc.uav.count + 1)}
     lat = [r["decision_latency_us"] for r in rts.values() if r]
     summary = {
-        "scenario": sc.name, "policy": cfg.policy, "clock": cfg.clock, "interrupted": interrupted,
+        "scenario": sc.name, "scenario_overrides": list(cfg.scenario.overrides), "policy": cfg.policy,
+        "clock": cfg.clock, "interrupted": interrupted,
+        "takeoff_slots": sc.uav.takeoff_slots,      # what the plan allowed for the takeoff (0: airborne)
         **{k: world.get(k) for k in EPISODE_KEYS},     # None when the world wrote no summary
         **{k: world.get(k) for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts",
                                      "command_latency_us", "events", "autopilot")},

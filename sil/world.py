@@ -142,6 +142,17 @@ class World:
         return [u for u in range(self.model.n_uav) if active[u] and self.fleet.vehicles[u].mode == Mode.GUIDED
                 and self.mav.last_target_ms[u] < stamp]
 
+    def not_taken_off(self, vehicles) -> list[int]:
+        """Of `vehicles` (indices), those still on the ground without a takeoff under way. Lockstep holds
+        t = 0 for them, so a launch from the ground climbs from t = 0 however long the runtimes'
+        start-up handshakes take in wall time (`uav.takeoff_slots` stays what the plan assumed)."""
+        out = []
+        for u in vehicles:
+            v = self.fleet.vehicles[u]
+            if not v.dead and v.alt_m <= 0.0 and not (v.armed and (v.target_alt_m or 0.0) > 0.0):
+                out.append(u)
+        return out
+
     def step(self) -> dict[int, list[bytes]]:
         """One motion sub-step; runs the physics slot at the slot boundary. Returns frames per vehicle."""
         self.pos = self.fleet.move(self.pos, self.dt_s)

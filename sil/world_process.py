@@ -259,7 +259,8 @@ class WorldProcessConfig:
     and what comes back is handed to the vehicles ('' = none)."""
     wait_for: tuple[int, ...] = field(default=(), metadata={"metavar": "SYSIDS"})
     """System ids of policy runtimes to wait for (their status key) before the first slot, so
-    that none of them misses the start; the launcher passes every UAV."""
+    that none of them misses the start; the launcher passes every UAV. In lockstep, t = 0 also waits
+    (up to lockstep_timeout_s) until each of their vehicles on the ground has its takeoff under way."""
     start_timeout_s: float = 60.0
     """Give up waiting for `wait_for` after this many wall seconds and start anyway."""
     summary: str = ""
@@ -433,6 +434,8 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)
             stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop, world.idle)
+            # lockstep from the ground: t = 0 waits for the takeoff of every vehicle whose runtime came
+            expected = [s - 1 for s in cfg.wait_for if s not in stats["runtimes_missing_at_start"]]
             wait_since = None
             clock_wall: dict[int, float] = {}   # slot -> wall time its clock tick went out
             target_delay_s: list[float] = []
@@ -546,7 +549,8 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                                   f"({bad} in all)", file=sys.stderr)
                             reported = bad
                         last_report = time.monotonic()
-                    if speed == 0.0 and world.substep == 0 and world.waiting_for():
+                    if speed == 0.0 and world.substep == 0 and (
+                            world.waiting_for() or (world.now_s == 0.0 and world.not_taken_off(expected))):
                         wait_since = wait_since or time.monotonic()
                         if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
                             out.flush()

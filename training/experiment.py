@@ -4,7 +4,8 @@ unseen layouts, and write `summary.json` and `summary.md` (mean ± std over seed
 
 `lbdsil experiment --seeds 0,1,2 --env-steps 6000000 --parallel 2 --out runs/exp-paper` trains
 every registered algorithm (`--algos mappo-tm,mappo` for some). Runs already complete in `out` are
-kept (rerun to resume after a stop: unfinished runs continue from their checkpoint). `--backend ray`
+kept (rerun to resume after a stop: unfinished runs continue from their checkpoint), and so are
+the baselines' figures (`baselines.json`, while the scenario and layouts match). `--backend ray`
 trains the same runs as Ray tasks, on this machine or on a cluster (training/experiment_ray.py).
 
 Each run is reported twice: its final policy (`checkpoint.pt`, the honest number) and its
@@ -30,6 +31,7 @@ import numpy as np
 
 from evaluation.evaluate import evaluate
 from planning.bound import lower_bounds
+from world_model.interface import scenario_digest
 from world_model.scenario import ScenarioRef, to_plain_dict
 
 from .loading import load_policy
@@ -135,7 +137,7 @@ def _train_local(cfg: ExperimentConfig, todo: list[tuple[str, int]]) -> None:
     while todo or running:
         while todo and len(running) < cfg.parallel:
             running.append(start_run(cfg, *todo.pop(0)))
-        time.sleep(1.0)
+        time.sleep(0.2)
         for proc, log in list(running):
             if proc.poll() is not None:
                 log.close()
@@ -202,10 +204,29 @@ def _stats(values: list[float]) -> dict:
     return {"mean": float(np.mean(values)), "std": float(np.std(values)), "values": values}
 
 
-def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
-    sc = cfg.scenario.load()
+def yardsticks(cfg: ExperimentConfig, sc) -> tuple[dict, list[dict]]:
+    """The baselines' figures and the lower bounds. They depend on the scenario, the layouts and the
+    (deterministic) baselines only, and the cycle planner takes seconds per layout, so they are kept
+    in `out/baselines.json` and reused while those match (delete the file to evaluate them again)."""
+    key = {"scenario_digest": scenario_digest(sc), "unseen_layouts": [int(x) for x in cfg.unseen_layouts],
+           "baselines": list(cfg.baselines)}
+    path = Path(cfg.out) / "baselines.json"
+    try:
+        kept = json.loads(path.read_text())
+        if kept.get("key") == key:
+            return kept["baselines"], kept["bounds"]
+    except (OSError, ValueError, AttributeError, KeyError):
+        pass            # none yet, or unreadable: evaluate afresh
     baselines = {name: _evaluate_both(load_policy(name, sc), sc, cfg.unseen_layouts) for name in cfg.baselines}
     bounds = lower_bounds(sc, (sc.sensors.layout_seed, *cfg.unseen_layouts))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"key": key, "baselines": baselines, "bounds": bounds}, indent=2))
+    return baselines, bounds
+
+
+def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
+    sc = cfg.scenario.load()
+    baselines, bounds = yardsticks(cfg, sc)
     bound = {"peak": bounds[0]["lower_bound_s"], "peak_unseen": float(np.mean([b["lower_bound_s"] for b in bounds[1:]])),
              "per_layout": bounds}
     target = baselines.get("heuristic:greedy", {}).get("peak", float("-inf"))

@@ -85,9 +85,11 @@ class UavConfig:
     takeoff_slots: int = 0
     """Batched env only: slots each UAV spends on the ground, arming and climbing to H, before it flies
     (no moves, no collection, no beam, no propulsion power, as the SIL world counts a climb); 0 = the
-    paper's start at altitude at t = 0. A SIL launch from the ground takes off for real: ~34 slots at
-    H = 80 m (climb 2.5 m/s plus the GUIDED / arm / takeoff handshake), so `lbdsil evaluate --set
-    uav.takeoff_slots=34` compares one to one with it."""
+    paper's start at altitude at t = 0. A SIL launch from the ground takes off for real and sets this
+    to the slot its runtimes begin (36 at H = 80 m on the emulated autopilot: the climb at 2.5 m/s plus
+    the GUIDED / arm / takeoff handshake; `sil.arducopter.ArduCopterConfig.takeoff_slots`): the plan
+    is made for it and a UAV at H sooner hovers until then, so `lbdsil evaluate --set
+    uav.takeoff_slots=36` is what a lockstep launch from the ground flies."""
 
     def validate(self, p: str = "uav") -> None:
         if self.count < 1:

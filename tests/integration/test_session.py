@@ -223,11 +223,13 @@ def test_runtime_flies_over_mavlink_udp_through_the_gcs_bridge(tmp_path):
     assert np.hypot(*(path[-1, 1] - path[0, 1])) < 1e-6    # UAV 2 has no runtime: it holds
 
 
-def lockstep_launch(tmp_path: Path, args: list[str]) -> dict:
-    """`lbdsil launch` in lockstep, airborne, failsafe off, into tmp_path/run; its summary.json."""
+def lockstep_launch(tmp_path: Path, args: list[str], airborne: bool = True) -> dict:
+    """`lbdsil launch` in lockstep, airborne (or from the ground), failsafe off, into tmp_path/run;
+    its summary.json."""
     with Procs(tmp_path) as procs:
         p = procs.start("launch", ["launch", "--scenario", SCENARIO, *args, "--out", str(tmp_path / "run"),
-                                   "--status-every", "0", "--clock", "lockstep", "--airborne", "--failsafe", "0"])
+                                   "--status-every", "0", "--clock", "lockstep", "--failsafe", "0",
+                                   *(["--airborne"] if airborne else [])])
         assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     return json.loads((tmp_path / "run" / "summary.json").read_text())
 
@@ -312,3 +314,35 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
         assert 3.5 * n <= feed["frames"] / 120 <= 4.5 * n and feed["bad_frames"] == 0, feed
         assert status["targets_sent"] >= 100 and status["slot"] == 119
     assert (tmp_path / "run" / "plan.json").is_file()
+
+
+def test_a_lockstep_launch_from_the_ground_flies_what_evaluate_flies_with_the_takeoff_modelled(tmp_path):
+    """From the ground every runtime arms, takes off and climbs to H; the launcher plans the fleet's
+    tour for the slot they begin (ceil(H / 2.5 m/s) + 4 = 16 at H = 30 m) and a vehicle at H sooner
+    hovers until then: every UAV makes the decisions of `lbdsil evaluate --set uav.takeoff_slots=16`,
+    slot for slot, and the peak AoI is the same. (The mean differs a little: hovering at H before
+    slot 16 a UAV serves the sensors in reach of its start, two here, which the env's takeoff,
+    on the ground until slot 16, does not.)"""
+    art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
+    overrides = ["uav.altitude_m=30", "time.episode_slots=160"]
+    sc = make_scenario(*overrides, "uav.takeoff_slots=16")
+    policy = load_policy(art, sc)
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    policy.reset(env)
+    actions = []
+    while not bool(np.asarray(res.done).all()):
+        actions.append(np.asarray(policy.act(env, res))[0].copy())
+        res = env.step(actions[-1][None])
+    sets = [a for o in overrides for a in ("--set", o)]
+    summary = lockstep_launch(tmp_path, [*sets, "--policy", art], airborne=False)
+    assert summary["takeoff_slots"] == 16 and summary["scenario_overrides"][-1] == "uav.takeoff_slots=16"
+    for k in range(1, 5):
+        held = [r for r in decisions(tmp_path / "run" / f"runtime-{k}.jsonl") if r["reason"] == "takeoff"]
+        assert all(r["slot"] < 16 and r["kind"] == "hold" for r in held)
+        rows = [r for r in decisions(tmp_path / "run" / f"runtime-{k}.jsonl") if r["reason"] != "takeoff"]
+        assert [r["slot"] for r in rows] == list(range(16, 160))
+        assert [r["action"] for r in rows] == [int(a[k - 1]) for a in actions[16:]], f"UAV {k}"
+    assert summary["peak_aoi_s"] == float(res.info["peak_aoi_s"][0])
+    assert summary["mean_aoi_s"] == pytest.approx(float(res.info["mean_aoi_s"][0]), rel=2e-3)
+    assert summary["dead_uavs"] == 0 and summary["collisions"] == 0 and summary["lockstep_timeouts"] == 0

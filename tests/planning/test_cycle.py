@@ -58,20 +58,21 @@ def test_follower_tracks_a_segment_within_two_metres_and_at_octagonal_speed():
 @pytest.fixture(scope="module")
 def paper_cycle():
     sc = make_scenario()
-    return sc, evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
+    planner = make_heuristic("heuristic:cycle")
+    report = evaluate(planner, sc, episodes=1)
+    return sc, report, planner.plans[0]
 
 
 def test_cycle_planner_beats_the_tour_planner_with_no_death(paper_cycle):
-    sc, cyc = paper_cycle
+    sc, cyc, _ = paper_cycle
     tour = evaluate(make_heuristic("heuristic:tour"), sc, episodes=1)
     assert cyc["dead_uavs"] == 0 and cyc["collisions"] == 0
     assert cyc["peak_aoi_s"]["mean"] < 0.85 * tour["peak_aoi_s"]["mean"]
 
 
 def test_plan_is_deterministic_and_its_simulation_is_what_the_env_measures(paper_cycle):
-    sc, cyc = paper_cycle
+    sc, cyc, a = paper_cycle            # a: the plan the evaluation flew
     m = WorldModel.from_scenario(sc)
-    a = plan_fleet(sc, m.sensor_layout(), m.start_pos_m)
     b = plan_fleet(sc, m.sensor_layout(), m.start_pos_m)
     np.testing.assert_array_equal(a.cycle_m, b.cycle_m)
     np.testing.assert_array_equal(a.entries_m, b.entries_m)

@@ -42,7 +42,7 @@ def steps(mission: Mission, v: VehicleState, seconds: float = 30.0) -> list:
         if cmd is not None:
             sent.append(cmd.name)
             mission.sent(cmd, t0 + k * 0.1)
-            mission.on_ack()
+            mission.on_ack(cmd.command, v)
     return sent
 
 
@@ -55,10 +55,31 @@ def test_startup_from_the_ground_is_guided_arm_takeoff_then_the_mission():
     for v in (vehicle(Mode.STABILIZE, 0.0, False), vehicle(Mode.GUIDED, 0.0, False), vehicle(Mode.GUIDED, 0.0)):
         cmd, _ = mission.step(v, now)
         names.append(cmd.name)
-        mission.on_ack()
+        mission.on_ack(cmd.command, v)
     assert names == ["guided", "arm", "takeoff"]
     assert mission.step(vehicle(Mode.GUIDED, 40.0), now) == (None, None)                 # climbing
     assert mission.step(vehicle(Mode.GUIDED), now) == (None, Event.MISSION) and mission.flying(vehicle(Mode.GUIDED))
+
+
+def test_an_accepted_ack_advances_the_startup_at_once_and_only_the_pending_commands_ack_counts():
+    """GUIDED -> arm -> takeoff within 0.2 s of wall time, with no HEARTBEAT in between (ArduPilot
+    ACKs DO_SET_MODE and ARM once done); the ACK of another command moves nothing."""
+    mission = Mission(MissionConfig(H, command_retry_s=0.5))
+    mission.on_heartbeat()
+    v, now = vehicle(Mode.STABILIZE, 0.0, False), time.monotonic()
+    cmd, _ = mission.step(v, now)
+    mission.sent(cmd, now)
+    mission.on_ack("MAV_CMD_COMPONENT_ARM_DISARM", v)             # not the answer to DO_SET_MODE
+    assert mission.step(v, now + 0.1) == (None, None) and v.mode == Mode.STABILIZE and not v.armed
+    mission.on_ack("MAV_CMD_DO_SET_MODE", v)
+    assert v.mode == Mode.GUIDED
+    names = [cmd.name]
+    for k in (1, 2):
+        cmd, _ = mission.step(v, now + 0.1 * k)
+        names.append(cmd.name)
+        mission.sent(cmd, now + 0.1 * k)
+        mission.on_ack(cmd.command, v)
+    assert names == ["guided", "arm", "takeoff"] and v.armed
 
 
 def test_an_operator_mode_change_is_never_undone_until_the_operator_hands_back_guided():
@@ -102,7 +123,7 @@ def test_a_vehicle_found_flying_in_another_mode_is_not_taken_and_a_hand_back_cli
     assert cmd.name == "climb" and cmd.command == "MAV_CMD_DO_REPOSITION" and cmd.params[6] == H
     assert cmd.params[4:6] == (0.0, 0.0) and math.isnan(cmd.params[3])     # lat = lon = 0: where it is
     mission.sent(cmd, time.monotonic())
-    mission.on_ack()
+    mission.on_ack(cmd.command, low)
     assert steps(mission, low, 2.0) == []                                # asked once
     assert mission.step(vehicle(Mode.GUIDED), time.monotonic()) == (None, Event.MISSION)
     # handed back on the ground after a landing: arm and take off again
@@ -121,8 +142,9 @@ class _Brain:
 
 
 class _Listener:
-    def __init__(self, mission: Mission):
-        self.mission = mission
+    def __init__(self, mission: Mission, m):
+        self.mission, self.m = mission, m
+        self.v = VehicleState()         # the decoder's, once it exists
         self.notes: list[str] = []
 
     def restart(self, why: str) -> None:
@@ -135,7 +157,7 @@ class _Listener:
         pass
 
     def on_ack(self, command: int = 0) -> None:
-        self.mission.on_ack()
+        self.mission.on_ack(self.m.enums["MAV_CMD"][command].name, self.v)
 
     def note(self, text: str) -> None:
         self.notes.append(text)
@@ -146,9 +168,10 @@ def test_over_mavlink_an_operator_rtl_stays_and_a_battery_failsafe_is_taken_back
     world = World(sc, WorldConfig(substeps=2), airborne=True)
     m = dialect.load()
     mission = Mission(MissionConfig(sc.uav.altitude_m, resume_fraction=0.4))
-    listener = _Listener(mission)
+    listener = _Listener(mission, m)
     decoder = TelemetryDecoder(m, 1, sc.uav.count, sc.time.slot_s, sc.uav.capacity_j, _Brain(), listener,
                                {"frames_in": 0, "bad_frames": 0})
+    listener.v = decoder.state
     companion = m.MAVLink(None, srcSystem=191, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER)
     gcs = m.MAVLink(None, srcSystem=255, srcComponent=190)
     sent: list[str] = []

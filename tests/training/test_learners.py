@@ -1,5 +1,6 @@
 """Every algorithm trains a little on a tiny world; checkpoints, resume and bad input."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -126,12 +127,12 @@ def test_mappo_tm_learns_to_beat_random_on_a_tiny_world():
     torch.set_num_threads(1)
     try:
         learner, _ = make_learner("mappo-tm", sc, {"chunk_len": 20}, seed=0)
-        for _ in range(90):      # about 45 s on one free core
+        for _ in range(35):      # about 35 s on one free core; seeds 0-2 reach 87-122 s by 30
             learner.iterate()
     finally:
         torch.set_num_threads(threads)
     trained = evaluate(learner.policy(deterministic=False), sc, episodes=16)["peak_aoi_s"]["mean"]
-    assert trained < 0.85 * random_peak, trained
+    assert trained < 0.75 * random_peak, trained
 
 
 def test_kept_paper_checkpoint_loads_and_flies_the_paper_scenario():
@@ -159,7 +160,7 @@ def test_per_agent_actor_checkpoint_round_trip(tmp_path):
 
 
 def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
-    from training.experiment import ExperimentConfig
+    from training.experiment import ExperimentConfig, yardsticks
     from training.experiment import run as run_experiment
     cfg = ExperimentConfig(algos=("mappo-tm", "mappo"), seeds=(0, 1), env_steps=60, parallel=2,
                            unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=ScenarioRef(str(PAPER_TOML), SMALL),
@@ -178,9 +179,15 @@ def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
     assert cfg_json["algo_config"]["lr_actor"] == 1e-4          # --algo-set reached every run
     md = (tmp_path / "exp" / "summary.md").read_text()
     assert md.count("| mappo-tm-s") == 2 and "heuristic:lead" in md and "(final)" in md and "lower bound" in md
-    again = run_experiment(cfg)              # complete runs are kept, not retrained
+    kept = json.loads((tmp_path / "exp" / "baselines.json").read_text())
+    assert kept["baselines"] == summary["baselines"] and kept["bounds"] == lb["per_layout"]
+    again = run_experiment(cfg)              # complete runs are kept, not retrained; baselines not re-evaluated
+    assert again["baselines"] == summary["baselines"]
     assert again["results"]["mappo-tm"]["final"]["mean"] == summary["results"]["mappo-tm"]["final"]["mean"]
     assert again["runs"]["mappo-s0"]["wall_s"] == run_experiment(cfg)["runs"]["mappo-s0"]["wall_s"]
+    # other layouts or baselines: evaluated afresh
+    other = dataclasses.replace(cfg, unseen_layouts=(102,), baselines=("heuristic:greedy",))
+    assert set(yardsticks(other, cfg.scenario.load())[0]["heuristic:greedy"]["peak_unseen_per_layout"]) == {"102"}
 
 
 def test_experiment_config_rejects_bad_settings():
