@@ -245,7 +245,7 @@ def runtime_config(cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ..
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
     if cfg.policy in PLANNERS:          # the runtime takes the mission's scenario
         rc = replace(rc, scenario=cfg.scenario)
-    elif cfg.policy == TEACHER_POLICY or is_fleet_artifact(cfg.policy):   # ... and the tour planned once (`plan`)
+    elif flies_a_tour(cfg.policy):        # ... and the tour planned once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
@@ -441,16 +441,20 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                       previous=previous)
 
 
+def flies_a_tour(policy: str) -> bool:
+    """A fleet artifact or its tour teacher: the fleet flies one shared tour, planned once (`_plan`)."""
+    return policy == TEACHER_POLICY or (not policy.startswith("heuristic:") and is_fleet_artifact(policy))
+
+
 def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
     """A launch from the ground whose policy plans the fleet's tour plans it for a start at the
     autopilot's takeoff (`ArduCopterConfig.takeoff_slots`), as `lbdsil evaluate --set
     uav.takeoff_slots=K` does: the tour and entries that are best from an airborne start are not from
-    a late one (paper scenario, lockstep from the ground: 238 s planned airborne, 227 s planned for
-    slot 34; evaluate says 226 s). The session's scenario gets the override, so the plan, the
-    runtimes and summary.json agree on it; a `uav.takeoff_slots` given by the user stands."""
+    a late one (paper scenario, lockstep from the ground: 238 s planned airborne, 228 s planned for
+    slot 36, as `evaluate --set uav.takeoff_slots=36`). The session's scenario gets the override, so
+    the plan, the runtimes and summary.json agree on it; a `uav.takeoff_slots` given by the user stands."""
     sc = cfg.scenario.load()
-    plans_a_tour = cfg.policy == TEACHER_POLICY or (not cfg.policy.startswith("heuristic:") and is_fleet_artifact(cfg.policy))
-    if cfg.airborne or sc.uav.takeoff_slots or not plans_a_tour:
+    if cfg.airborne or sc.uav.takeoff_slots or not flies_a_tour(cfg.policy):
         return cfg
     ap = AutopilotConfig()
     k = cfg.vehicles.takeoff_slots(sc.uav.altitude_m, ap.climb_rate_mps, sc.time.slot_s)

@@ -330,7 +330,7 @@ class SitlWorld(World):
     def _telemetry(self, u: int) -> list[bytes]:
         return []                             # ArduPilot's own telemetry is relayed instead
 
-    def waiting_for(self) -> list[int]:
+    def waiting_for(self, starting: tuple[int, ...] | list[int] = ()) -> list[int]:
         return []                             # no lockstep with ArduPilot's clock
 
     def sitl_report(self) -> dict:

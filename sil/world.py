@@ -134,24 +134,23 @@ class World:
         """time_boot_ms that a runtime puts on its position target for the current slot."""
         return int(round(self.slot * self.scenario.time.slot_s * 1000))
 
-    def waiting_for(self) -> list[int]:
-        """Live vehicles at altitude whose target for the current slot has not arrived (lockstep)."""
+    def waiting_for(self, starting: tuple[int, ...] | list[int] = ()) -> list[int]:
+        """Vehicles the lockstep clock waits for: live ones at altitude in GUIDED whose target for the
+        current slot has not arrived; and at t = 0, those of `starting` (the vehicles whose runtimes
+        came) still on the ground without a takeoff under way, so that a launch from the ground climbs
+        from t = 0 however long the runtimes' start-up handshakes take in wall time (`uav.takeoff_slots`
+        stays what the plan assumed)."""
         active = self.fleet.at_altitude()
         stamp = self.slot_stamp_ms()
         # only GUIDED vehicles take targets: one in RTL or LAND (a failsafe) holds nobody up
-        return [u for u in range(self.model.n_uav) if active[u] and self.fleet.vehicles[u].mode == Mode.GUIDED
-                and self.mav.last_target_ms[u] < stamp]
-
-    def not_taken_off(self, vehicles) -> list[int]:
-        """Of `vehicles` (indices), those still on the ground without a takeoff under way. Lockstep holds
-        t = 0 for them, so a launch from the ground climbs from t = 0 however long the runtimes'
-        start-up handshakes take in wall time (`uav.takeoff_slots` stays what the plan assumed)."""
-        out = []
-        for u in vehicles:
-            v = self.fleet.vehicles[u]
-            if not v.dead and v.alt_m <= 0.0 and not (v.armed and (v.target_alt_m or 0.0) > 0.0):
-                out.append(u)
-        return out
+        waiting = [u for u in range(self.model.n_uav) if active[u] and self.fleet.vehicles[u].mode == Mode.GUIDED
+                   and self.mav.last_target_ms[u] < stamp]
+        if self.now_s == 0.0:
+            for u in starting:
+                v = self.fleet.vehicles[u]
+                if not v.dead and v.alt_m <= 0.0 and not (v.armed and (v.target_alt_m or 0.0) > 0.0):
+                    waiting.append(u)
+        return waiting
 
     def step(self) -> dict[int, list[bytes]]:
         """One motion sub-step; runs the physics slot at the slot boundary. Returns frames per vehicle."""

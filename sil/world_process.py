@@ -549,8 +549,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                                   f"({bad} in all)", file=sys.stderr)
                             reported = bad
                         last_report = time.monotonic()
-                    if speed == 0.0 and world.substep == 0 and (
-                            world.waiting_for() or (world.now_s == 0.0 and world.not_taken_off(expected))):
+                    if speed == 0.0 and world.substep == 0 and world.waiting_for(expected):
                         wait_since = wait_since or time.monotonic()
                         if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
                             out.flush()

@@ -198,3 +198,26 @@ def test_companion_loss_failsafe_rtl_after_fs_comp_timeout_and_the_companion_tak
     assert [(a.command, a.result) for a in acks if a.get_type() == "COMMAND_ACK"] == \
         [(m.MAV_CMD_DO_SET_MODE, m.MAV_RESULT_ACCEPTED)]
     assert world.fleet.vehicles[0].mode == Mode.GUIDED and not world.fleet.vehicles[0].companion_lost
+
+
+def test_lockstep_holds_t0_for_the_takeoff_of_the_vehicles_whose_runtimes_came():
+    """From the ground, t = 0 waits for each vehicle of `starting` until its takeoff is accepted
+    (GUIDED, armed, NAV_TAKEOFF), not for the others; after t = 0 a climbing vehicle holds nobody up."""
+    world = World(make_scenario("time.episode_slots=40"), WorldConfig(substeps=2), airborne=False)
+    m = dialect.load()
+    companion = m.MAVLink(None, srcSystem=191, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER)
+    assert world.waiting_for() == [] and world.waiting_for([0, 2]) == [0, 2]
+
+    def command(cmd: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        acks = parse_all(world.receive(0, m.MAVLink_command_long_message(1, 1, cmd, 0, *p).pack(companion)))
+        assert [(a.command, a.result) for a in acks if a.get_type() == "COMMAND_ACK"] == [(cmd, m.MAV_RESULT_ACCEPTED)]
+
+    command(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED)
+    command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert world.waiting_for([0, 2]) == [0, 2]            # armed on the ground: no takeoff yet
+    command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 80)
+    assert world.waiting_for([0, 2]) == [2]
+    for _ in range(2):
+        world.step()
+    assert world.now_s == 1.0 and world.waiting_for([0, 2]) == []     # only t = 0 waits for a takeoff
