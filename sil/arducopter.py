@@ -114,6 +114,12 @@ class ArduCopterConfig:
     """Wall seconds to wait for every ArduCopter's EKF and pre-arm checks before giving up."""
     sitl_silence_timeout_s: float = 5.0
     """Wall seconds without a frame from an ArduCopter (once it was ready) that end the session."""
+    cruise_factor: float = 1.06
+    """WPNAV_SPEED = v x this. ArduCopter's position controller accelerates out of every turn and
+    rounds it on jerk-limited S-curves, so its mean ground speed stays below its cruise: 4.72-4.77
+    m/s at a cruise of v = 5 m/s on the paper tour, a schedule planned at v falling behind over the
+    mission. 6 % more makes up the mean (still air, 4 UAVs: peak AoI 255 -> 249 s; docs/results.md).
+    The energy ledger charges the airspeed actually flown (eq. 4). 1 = cruise at v."""
 
     def validate(self) -> "ArduCopterConfig":
         if self.autopilot not in AUTOPILOTS:
@@ -123,6 +129,8 @@ class ArduCopterConfig:
             resolve_sitl_binary(self.sitl_binary)
         elif self.wind and parse_wind(self.wind)[0] > 0:
             raise ValueError("wind needs --autopilot arducopter (the emulated autopilot flies in still air)")
+        if not (math.isfinite(self.cruise_factor) and 1.0 <= self.cruise_factor <= 1.5):
+            raise ValueError(f"cruise_factor = {self.cruise_factor}: must lie in [1, 1.5] (WPNAV_SPEED = v x it)")
         for name in ("sitl_ready_timeout_s", "sitl_silence_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -162,14 +170,14 @@ class ArduCopterConfig:
 
 def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_fraction: float,
                 initial_fraction: float, companion_sysid: int, companion_timeout_s: float,
-                wind: tuple[float, float, float]) -> dict[str, float]:
+                wind: tuple[float, float, float], cruise_factor: float = 1.0) -> dict[str, float]:
     """ArduCopter parameters that make a SITL vehicle fly the scenario: its speed v (WPNAV_SPEED), climb
-    rate, RTL to home at H and hover there (the start positions lie in the charging area), the ledger's
+    rate, `cruise_factor` (`ArduCopterConfig.cruise_factor`), RTL to home at H and hover there (the start positions lie in the charging area), the ledger's
     battery and failsafe levels, the companion failsafe on the runtime's heartbeat, telemetry rates,
     wind. ArduPilot's units: cm, cm/s, V."""
     speed, from_deg, turb = wind
     params = {
-        "WPNAV_SPEED": speed_mps * 100.0, "WPNAV_ACCEL": WPNAV_ACCEL_MPSS * 100.0,
+        "WPNAV_SPEED": speed_mps * cruise_factor * 100.0, "WPNAV_ACCEL": WPNAV_ACCEL_MPSS * 100.0,
         "WPNAV_SPEED_UP": climb_mps * 100.0, "WPNAV_SPEED_DN": climb_mps * 60.0,
         "RTL_ALT": altitude_m * 100.0, "RTL_ALT_FINAL": altitude_m * 100.0, "RTL_SPEED": speed_mps * 100.0,
         "RTL_LOIT_TIME": 0.0,

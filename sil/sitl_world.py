@@ -121,7 +121,7 @@ class SitlWorld(World):
                 lat, lon = self.cfg.home.to_geodetic(float(self.pos[u, 0]), float(self.pos[u, 1]))
                 params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, ap.climb_rate_mps, ap.failsafe_fraction,
                                      sc.uav.initial_energy_fraction, COMPANION_SYSID_BASE + u + 1,
-                                     ap.companion_timeout_s, self.wind)
+                                     ap.companion_timeout_s, self.wind, self.backend.cruise_factor)
                 self.vehicles.append(SitlVehicle(u, u + 1, self.binary, self.workdir / f"uav{u + 1}",
                                                  (lat, lon, self.cfg.home.alt_m), self.speedup, params, self.mav.m))
             for sv in self.vehicles:

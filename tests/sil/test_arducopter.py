@@ -87,6 +87,10 @@ def test_sitl_parameters_carry_the_scenario():
     assert (p["SIM_WIND_SPD"], p["SIM_WIND_DIR"], p["SIM_WIND_TURB"]) == (6.0, 270.0, 1.0)
     off = sitl_params(80.0, 5.0, 2.5, 0.0, 0.6, 191, 0.0, (0.0, 0.0, 0.0))
     assert off["BATT_LOW_VOLT"] == 0 and off["FS_GCS_ENABLE"] == 0
+    fast = sitl_params(80.0, 5.0, 2.5, 0.15, 0.6, 191, 5.0, (0.0, 0.0, 0.0), cruise_factor=1.06)
+    assert fast["WPNAV_SPEED"] == pytest.approx(530.0) and fast["RTL_SPEED"] == 500.0     # the cruise only
+    with pytest.raises(ValueError, match="cruise_factor = 0.9"):
+        ArduCopterConfig(cruise_factor=0.9).validate()
 
 
 def test_the_runtimes_lead_their_targets_and_budget_the_wind_only_on_arducopter(tmp_path):
