@@ -171,10 +171,11 @@ class ArduCopterConfig:
 def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_fraction: float,
                 initial_fraction: float, companion_sysid: int, companion_timeout_s: float,
                 wind: tuple[float, float, float], cruise_factor: float = 1.0) -> dict[str, float]:
-    """ArduCopter parameters that make a SITL vehicle fly the scenario: its speed v (WPNAV_SPEED), climb
-    rate, `cruise_factor` (`ArduCopterConfig.cruise_factor`), RTL to home at H and hover there (the start positions lie in the charging area), the ledger's
-    battery and failsafe levels, the companion failsafe on the runtime's heartbeat, telemetry rates,
-    wind. ArduPilot's units: cm, cm/s, V."""
+    """ArduCopter parameters that make a SITL vehicle fly the scenario: its cruise (WPNAV_SPEED = v x
+    `cruise_factor`, `ArduCopterConfig.cruise_factor`), climb rate, RTL to home at H and hover there
+    (the start positions lie in the charging area), the ledger's battery and failsafe levels, the
+    companion failsafe on the runtime's heartbeat, telemetry rates, wind. ArduPilot's units: cm,
+    cm/s, V."""
     speed, from_deg, turb = wind
     params = {
         "WPNAV_SPEED": speed_mps * cruise_factor * 100.0, "WPNAV_ACCEL": WPNAV_ACCEL_MPSS * 100.0,
