@@ -24,7 +24,8 @@ SESSION = "acl"
 CERT_DIR = "/etc/lbdsil/tls/"
 ROUND_S = 0.05          # one round of puts
 SETTLE_S = 0.5          # puts continue this long after the witnesses arrived, for a denied one to show up
-TIMEOUT_S = 5.0         # a witness that has not arrived by then fails the test
+TIMEOUT_S = 20.0        # a witness that has not arrived by then fails the test (a loaded 2-core CI machine
+                        # once took over 5 s to carry the first allowed key through the ACL router)
 
 K = LinkConfig(session=SESSION)
 OUT1, OUT2, IN1, IN2 = K.vehicle_out(1), K.vehicle_out(2), K.vehicle_in(1), K.vehicle_in(2)
