@@ -132,6 +132,14 @@ def acl(tmp_path_factory):
             net.add("observer", LinkConfig(zenoh_config_file=str(observer_cfg), session=SESSION))
             net.add("intruder", LinkConfig(zenoh_config_file=str(intruder_cfg), session=SESSION))
             net.add("plain", LinkConfig(mode="client", connect=(tcp,), session=SESSION))
+            # the subscriptions cross the router asynchronously: start once the world's keys have a
+            # match (bounded; a key that never matches fails in the tests, with what did arrive)
+            probes = [net.sessions["world"].declare_publisher(k) for k in (OUT1, CLOCK, METRICS)]
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and not all(pr.matching_status.matching for pr in probes):
+                time.sleep(0.05)
+            for pr in probes:
+                pr.undeclare()
             yield {"net": net, "tls": tls, "tcp": tcp, "certs": certs, "tmp": tmp}
         finally:
             net.close()
