@@ -29,8 +29,11 @@ demo: install
 
 # two workers, whole files per worker (module fixtures stay shared); most integration tests wait on
 # simulated clocks, so this halves the wall time on a 2-core machine
+# The Zenoh ACL tests run in a process of their own: after other test files in the same worker, the
+# world's allowed metrics key stopped reaching the observer through the ACL router (alone they pass).
 test: install lint
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 2 --dist loadfile --ignore=tests/integration/test_zenoh_acl.py
+	$(BIN)/python -m pytest tests/integration/test_zenoh_acl.py
 
 # style and imports everywhere; types on the flight side (policy_runtime/, wire/)
 lint: install
