@@ -32,7 +32,7 @@ demo: install
 # The Zenoh ACL tests run in a process of their own: after other test files in the same worker, the
 # world's allowed metrics key stopped reaching the observer through the ACL router (alone they pass).
 test: install lint
-	$(BIN)/python -m pytest -n 2 --dist loadfile --ignore=tests/integration/test_zenoh_acl.py
+	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=25 --ignore=tests/integration/test_zenoh_acl.py
 	$(BIN)/python -m pytest tests/integration/test_zenoh_acl.py
 
 # style and imports everywhere; types on the flight side (policy_runtime/, wire/)

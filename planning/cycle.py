@@ -145,7 +145,8 @@ class FleetController:
         dt = self.model.scenario.time.slot_s
         tau = 0.0
         for _ in range(4):     # the schedule moves on while the UAV flies there
-            i = int(np.searchsorted(self.arc, (self.plan.virtual_arc_m[u] + v * (slot * dt + tau)) % self.L,
+            flown_s = (slot - self.model.scenario.uav.takeoff_slots) * dt      # the schedule began at the takeoff
+            i = int(np.searchsorted(self.arc, (self.plan.virtual_arc_m[u] + v * (flown_s + tau)) % self.L,
                                     side="right") - 1)
             tau = float(octagonal_length(self.arc_pts[i] - pos)) / v
         R = self.model.scenario.area.radius_m
@@ -251,11 +252,15 @@ def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel
     reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
     routes: dict[tuple[int, int], np.ndarray] = {}
 
+    k = min(sc.uav.takeoff_slots, T)      # a start from the ground: no part in the first k slots (NaN: no
+    # sensor and no beam in reach; the score still draws cruise power then, on the safe side)
+
     def score(per_uav: np.ndarray) -> tuple[float, float]:
         for u in range(U):
             if (u, per_uav[u]) not in routes:
                 i = int(per_uav[u])
-                routes[(u, i)] = sample_route(start_pos_m[u], pts[i], arc, pts, L, arc[i], model.step_m, T)
+                flown = sample_route(start_pos_m[u], pts[i], arc, pts, L, arc[i], model.step_m, T - k)
+                routes[(u, i)] = np.concatenate([np.full((k, 2), np.nan), flown])
         pos = np.stack([routes[(u, int(per_uav[u]))] for u in range(U)])
         peak, e_min = score_paths(pos, sens, model.comm_range_m - 1.0, site, sc.laser.charging_radius_m, e0,
                                   sc.uav.capacity_j, model.move_power_w * dt, gain, dt)

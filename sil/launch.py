@@ -446,15 +446,21 @@ def flies_a_tour(policy: str) -> bool:
     return policy == TEACHER_POLICY or (not policy.startswith("heuristic:") and is_fleet_artifact(policy))
 
 
+def plans_its_start(policy: str) -> bool:
+    """A policy that plans the fleet's mission from its start (the tour, or the cycle planner's joins):
+    a start later than planned, or skewed between vehicles, breaks the plan's timing."""
+    return policy in PLANNERS or flies_a_tour(policy)
+
+
 def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
-    """A launch from the ground whose policy plans the fleet's tour plans it for a start at the
+    """A launch from the ground whose policy plans the fleet's mission plans it for a start at the
     autopilot's takeoff (`ArduCopterConfig.takeoff_slots`), as `lbdsil evaluate --set
     uav.takeoff_slots=K` does: the tour and entries that are best from an airborne start are not from
     a late one (paper scenario, lockstep from the ground: 238 s planned airborne, 228 s planned for
     slot 36, as `evaluate --set uav.takeoff_slots=36`). The session's scenario gets the override, so
     the plan, the runtimes and summary.json agree on it; a `uav.takeoff_slots` given by the user stands."""
     sc = cfg.scenario.load()
-    if cfg.airborne or sc.uav.takeoff_slots or not flies_a_tour(cfg.policy):
+    if cfg.airborne or sc.uav.takeoff_slots or not plans_its_start(cfg.policy):
         return cfg
     ap = AutopilotConfig()
     k = cfg.vehicles.takeoff_slots(sc.uav.altitude_m, ap.climb_rate_mps, sc.time.slot_s)

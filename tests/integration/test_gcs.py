@@ -192,6 +192,7 @@ class RouterClient:
     def __init__(self, port: int):
         self.m = dialect.load()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)   # a starved reader loses less
         self.sock.bind(("127.0.0.1", port))
         self.sock.settimeout(0.1)
         self.tx = self.m.MAVLink(None, srcSystem=245, srcComponent=190)
@@ -200,6 +201,7 @@ class RouterClient:
         self.vehicle_seqs: list[int] = []
         self.acks: dict[int, int] = {}
         self.sent: dict[int, int] = {}
+        self.texts: list[str] = []
 
     def _receive(self) -> list:
         try:
@@ -212,6 +214,8 @@ class RouterClient:
                 self.vehicle_seqs.append(x.get_seq())
                 if x.get_type() == "COMMAND_ACK" and x.target_system == 245:
                     self.acks[x.command] = self.acks.get(x.command, 0) + 1
+                if x.get_type() == "STATUSTEXT":
+                    self.texts.append(x.text)
         return msgs
 
     def wait(self, what: str, pred, timeout_s: float = 10.0):
@@ -274,7 +278,12 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
                 client.wait("HEARTBEAT of vehicle 1", lambda x: x.get_type() == "HEARTBEAT", 30.0)
                 assert client.command(m.MAV_CMD_DO_SET_MODE, 1, 4).result == m.MAV_RESULT_ACCEPTED     # GUIDED
                 assert client.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
-                assert client.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20).result == m.MAV_RESULT_ACCEPTED
+                takeoff = client.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
+                # a resend after a lost ACK meets a vehicle that is already climbing, and is refused as such
+                if takeoff.result != m.MAV_RESULT_ACCEPTED:
+                    assert client.sent[m.MAV_CMD_NAV_TAKEOFF] > 1, takeoff.result
+                    client.wait("the refusal's reason", lambda x: x.get_type() == "STATUSTEXT"
+                                and x.text == "takeoff: already flying", 5.0)
                 client.wait("20 m above home", lambda x: x.get_type() == "GLOBAL_POSITION_INT"
                             and x.relative_alt >= 19_900, 15.0)
                 ack = client.request(m.MAVLink_set_mode_message(1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5),  # LOITER

@@ -5,7 +5,7 @@ import pytest
 
 from evaluation.evaluate import evaluate
 from evaluation.heuristics import make_heuristic
-from planning.cycle import CycleConfig, InfeasiblePlan, check_feasible, plan_fleet
+from planning.cycle import CycleConfig, FleetController, InfeasiblePlan, check_feasible, plan_fleet
 from planning.track import MOVES, PolylineFollower
 from planning.tspn import cycle_length_m, octagonal_length, tspn_cycle
 from tests.conftest import make_scenario
@@ -80,6 +80,30 @@ def test_plan_is_deterministic_and_its_simulation_is_what_the_env_measures(paper
     # the patrol period is the cycle's flight time shared by the fleet
     assert a.period_s == pytest.approx(a.length_m / (sc.uav.count * sc.uav.speed_mps))
     assert a.period_s <= a.simulated_peak_s
+
+
+def test_a_start_from_the_ground_delays_the_schedule_by_the_takeoff(paper_cycle):
+    """With uav.takeoff_slots = K the plan's schedule begins at slot K: a UAV that rejoins after a charge
+    goes where its schedule is at slot K + s, which is where it is at slot s for an airborne start."""
+    sc, _, plan = paper_cycle
+
+    def rejoin(scenario, slot):
+        m = WorldModel.from_scenario(scenario)
+        f = FleetController(plan, m, m.start_pos_m, CycleConfig()).rejoin(1, np.array([120.0, -80.0]), slot)
+        return f.route.tolist(), f.cycle_start
+    late = make_scenario("uav.takeoff_slots=36")
+    for s in (0, 50, 217):
+        assert rejoin(late, 36 + s) == rejoin(sc, s)
+    assert rejoin(late, 36) != rejoin(sc, 36)
+
+
+def test_the_cycle_planner_flies_a_start_from_the_ground_with_no_death(paper_cycle):
+    """Planned for a start at slot 36 (the entries scored with the takeoff), the fleet flies it with
+    no death, its peak at most the airborne plan's peak plus the 36 s on the ground."""
+    _, airborne, _ = paper_cycle
+    rep = evaluate(make_heuristic("heuristic:cycle"), make_scenario("uav.takeoff_slots=36"), episodes=1)
+    assert rep["dead_uavs"] == 0
+    assert rep["peak_aoi_s"]["mean"] <= airborne["peak_aoi_s"]["mean"] + 36.0
 
 
 def test_cycle_planner_takes_any_start_positions():

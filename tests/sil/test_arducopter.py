@@ -107,9 +107,9 @@ def test_the_runtimes_lead_their_targets_and_budget_the_wind_only_on_arducopter(
 
 
 def test_a_ground_launch_plans_the_tour_for_the_autopilots_takeoff(tmp_path):
-    """From the ground, a policy that plans the fleet's tour plans it for the slot its runtimes begin:
-    ceil(H / climb / slot) + the handshake = 32 + 4 (emulated) or + 6 (ArduCopter) on the paper
-    scenario; airborne, a planner without a tour, or the user's own value: unchanged. An airborne
+    """From the ground, a policy that plans the fleet's mission (tour or cycle) plans it for the slot its
+    runtimes begin: ceil(H / climb / slot) + the handshake = 32 + 4 (emulated) or + 6 (ArduCopter) on
+    the paper scenario; airborne, a policy without a plan, or the user's own value: unchanged. An airborne
     launch with takeoff_slots set is refused (it flies from t = 0)."""
     from sil.launch import LaunchConfig, planned_for_the_ground
     policy = str(Path(SCENARIO).parents[1] / "policies" / "fleet_mappo_tm.lbdpolicy")
@@ -118,13 +118,13 @@ def test_a_ground_launch_plans_the_tour_for_the_autopilots_takeoff(tmp_path):
     assert ArduCopterConfig().takeoff_slots(81.0, 2.5, 2.0) == 17 + 4            # 16.2 slots of climb
     backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=sitl_binary())
     for vehicles, slots in ((ArduCopterConfig(), 36), (backend, 38)):
-        for pol in (policy, "heuristic:tour-targets"):
+        for pol in (policy, "heuristic:tour-targets", "heuristic:cycle"):
             cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO, ("sensors.count=30",)), policy=pol, vehicles=vehicles)
             got = planned_for_the_ground(cfg.validate()).scenario
             assert got.overrides == ("sensors.count=30", f"uav.takeoff_slots={slots}")
             assert got.load().uav.takeoff_slots == slots
     unchanged = [LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy, airborne=True),
-                 LaunchConfig(scenario=ScenarioRef(SCENARIO), policy="heuristic:cycle"),
+                 LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy.replace("fleet_", "paper_")),
                  LaunchConfig(scenario=ScenarioRef(SCENARIO, ("uav.takeoff_slots=40",)), policy=policy)]
     for cfg in unchanged:
         assert planned_for_the_ground(cfg.validate()) == cfg
