@@ -59,13 +59,82 @@ def verify_members(path: Path, listed, members: dict[str, bytes]) -> None:
         raise ValueError(f"{path}: members not in the manifest: {', '.join(extra)}")
 
 
-def read_archive(path: Path, z: zipfile.ZipFile) -> tuple[bytes, dict[str, bytes]]:
-    """The exact bytes of manifest.json (what a signature signs) and every other member."""
-    names = z.namelist()
+MAX_MEMBERS = 64
+"""Members an artifact may have (a paper artifact has 3 + one ONNX graph per UAV at most)."""
+MAX_MANIFEST_BYTES = 1 << 20
+"""Size bound of manifest.json and manifest.sig, read (and verified) before any other member."""
+MAX_MEMBER_BYTES = 256 << 20
+"""Size bound of any other member as it decompresses (a 16-UAV fleet actor is ~1.3 MB)."""
+MAX_COMPRESSION_RATIO = 100.0
+"""Decompressed / compressed size above which a member counts as a zip bomb (exports are stored)."""
+
+
+def _check_sizes(path: Path, infos: list[zipfile.ZipInfo]) -> None:
+    """From the central directory alone: nothing is decompressed that could blow up memory."""
+    if len(infos) > MAX_MEMBERS:
+        raise ValueError(f"{path}: {len(infos)} members in the archive, at most {MAX_MEMBERS}")
+    for info in infos:
+        limit = MAX_MANIFEST_BYTES if info.filename in (MANIFEST, SIGNATURE) else MAX_MEMBER_BYTES
+        if info.file_size > limit:
+            raise ValueError(f"{path}: member {info.filename} is {info.file_size} bytes decompressed, "
+                             f"at most {limit}")
+        if info.file_size > (1 << 20) and info.file_size > MAX_COMPRESSION_RATIO * max(info.compress_size, 1):
+            raise ValueError(f"{path}: member {info.filename} decompresses {info.file_size / max(info.compress_size, 1):.0f}"
+                             f"-fold, at most {MAX_COMPRESSION_RATIO:.0f} (a zip bomb?)")
+
+
+def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
+    """A member's bytes, never more than its declared size (a central directory that lies is refused)."""
+    with z.open(info) as f:
+        data = f.read(info.file_size + 1)
+    if len(data) != info.file_size:
+        raise ValueError(f"{path}: member {info.filename} is not the size its directory entry says")
+    return data
+
+
+def read_manifest(path: Path, z: zipfile.ZipFile) -> bytes:
+    """manifest.json alone, bounded (to tell an artifact's kind before it is loaded)."""
+    info = z.getinfo(MANIFEST)
+    _check_sizes(path, [info])
+    return _read_member(path, z, info)
+
+
+def _listed(manifest_bytes: bytes) -> set[str] | None:
+    """The member names the manifest lists, if it lists any (its other checks come later)."""
+    try:
+        listed = json.loads(manifest_bytes).get("members")
+    except (ValueError, AttributeError):
+        return None
+    return set(listed) if isinstance(listed, dict) else None
+
+
+def read_archive(path: Path, z: zipfile.ZipFile, trusted_key: str | Path | None = None
+                 ) -> tuple[bytes, dict[str, bytes]]:
+    """The exact bytes of manifest.json (what a signature signs) and every other member.
+
+    Bounded whatever the file holds: member count, sizes and compression ratios are checked from
+    the central directory first; then the manifest and its signature are read and, with
+    `trusted_key`, verified; a member the manifest does not list is refused before it is read.
+    """
+    infos = z.infolist()
+    names = [i.filename for i in infos]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:   # two members of one name: another zip reader could see other bytes than we verified
         raise ValueError(f"{path}: duplicate member names: {', '.join(dup)}")
-    return z.read(MANIFEST), {n: z.read(n) for n in names if n != MANIFEST}
+    if MANIFEST not in names:
+        raise ValueError(f"{path}: not an lbdsil policy artifact (missing {MANIFEST})")
+    _check_sizes(path, infos)
+    by_name = {i.filename: i for i in infos}
+    manifest_bytes = _read_member(path, z, by_name[MANIFEST])
+    members = {SIGNATURE: _read_member(path, z, by_name[SIGNATURE])} if SIGNATURE in by_name else {}
+    check_signature(path, manifest_bytes, members, trusted_key)    # before anything else is read
+    listed = _listed(manifest_bytes)
+    if listed is not None:
+        extra = sorted(set(names) - listed - {MANIFEST, SIGNATURE})
+        if extra:
+            raise ValueError(f"{path}: members not in the manifest: {', '.join(extra)}")
+    members.update({n: _read_member(path, z, by_name[n]) for n in names if n not in (MANIFEST, SIGNATURE)})
+    return manifest_bytes, members
 
 
 def check_signature(path: Path, manifest_bytes: bytes, members: dict[str, bytes],
@@ -190,11 +259,10 @@ def load_artifact(path: str | Path, scenario: Scenario | None = None, allow_scen
             missing = {MANIFEST, ACTOR} - set(z.namelist())
             if missing:
                 raise ValueError(f"{path}: not an lbdsil policy artifact (missing {', '.join(sorted(missing))})")
-            manifest_bytes, members = read_archive(path, z)
+            # the signature first: nothing of an artifact that is not trusted is interpreted
+            manifest_bytes, members = read_archive(path, z, trusted_key)
     except zipfile.BadZipFile:
         raise ValueError(f"{path}: not an lbdsil policy artifact (not a zip archive)") from None
-    # the signature first: nothing of an artifact that is not trusted is interpreted
-    check_signature(path, manifest_bytes, members, trusted_key)
     try:
         manifest = json.loads(manifest_bytes)
     except json.JSONDecodeError as exc:

@@ -23,7 +23,7 @@ from planning.fleet import WorldRanges, distinct_picks
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
-from .artifact import check_signature, read_archive, verify_members
+from .artifact import read_archive, read_manifest, verify_members
 
 FLEET_ARTIFACT_FORMAT = 1
 _KEYS = ("own", "sensors", "sensor_mask", "mates", "mate_mask")
@@ -52,7 +52,7 @@ class FleetArtifact:
 def is_fleet_artifact(path: str | Path) -> bool:
     try:
         with zipfile.ZipFile(path) as z:
-            return json.loads(z.read("manifest.json")).get("kind") == "fleet"
+            return json.loads(read_manifest(Path(path), z)).get("kind") == "fleet"
     except Exception:        # not a zip, no manifest, bad JSON: not a fleet artifact
         return False
 
@@ -79,10 +79,10 @@ def load_fleet_artifact(path: str | Path, scenario=None, trusted_key: str | Path
         raise ValueError(f"policy artifact not found: {path}")
     try:
         with zipfile.ZipFile(path) as z:
-            manifest_bytes, members = read_archive(path, z)
+            # the signature first, before anything of it is interpreted (or read past the manifest)
+            manifest_bytes, members = read_archive(path, z, trusted_key)
     except (zipfile.BadZipFile, KeyError):
         raise ValueError(f"{path}: not an lbdsil policy artifact (no zip with manifest.json)") from None
-    check_signature(path, manifest_bytes, members, trusted_key)   # before anything of it is interpreted
     try:
         manifest = json.loads(manifest_bytes)
     except json.JSONDecodeError as exc:

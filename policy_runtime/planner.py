@@ -32,14 +32,20 @@ AT_START_STEPS = 3.0
 plan's join there (a ground start: the climb to H takes the first ~30 slots), not a rejoin."""
 
 
+MARGIN_SIGMAS = 2.0
+"""Fix sigmas added to the plan's tracking margins when a runtime flies on noisy fixes (`noise_margins`)."""
+
+
 def noise_margins(plan_cfg: CycleConfig, fix_sigma_m: float) -> CycleConfig:
     """The plan's discs shrunk by the fix noise as well: a UAV flying on a position estimate strays
     from the planned chords by the estimate's error on top of the compass path's ~2 m, and a disc
-    passed at its edge is missed for a whole lap (2 m of GPS noise: first covers 25-80 s late, on
-    sensors passed 0.4 m outside the range). One fix sigma bounds the filtered estimate's error; the
-    model's peak grows by about 1 % (paper layout: 209 s against 207 s). Every runtime of a session
-    is given the same noise, so all compute the same plan; without noise it is the evaluated one."""
-    return dataclasses.replace(plan_cfg, margins_m=tuple(m + fix_sigma_m for m in plan_cfg.margins_m))
+    passed at its edge is missed for a whole lap. Measured in lossy ground launches (2 m of GPS
+    noise, paper layout): 1 % of slot ends 5.2-6.4 m off the cycle, against 1.9 m in lockstep; with
+    one sigma (5 m of margin) sensors passed 0.1-0.4 m outside the range waited a lap (278 s against
+    240 s; layout 202: 251 s against 213 s). Two sigmas cost the model 1-2 % (paper layout from
+    slot 36: 245 s against 240 s). Every runtime of a session is given the same noise, so all
+    compute the same plan; without noise it is the evaluated one."""
+    return dataclasses.replace(plan_cfg, margins_m=tuple(m + MARGIN_SIGMAS * fix_sigma_m for m in plan_cfg.margins_m))
 
 
 class _NoActor:
@@ -72,7 +78,7 @@ class PlannerRuntime(PolicyRuntime):
     def _new_controller(self) -> None:
         self.controller = FleetController(self.plan, self.model, self.start_pos_m, self.plan_cfg)
         self._fresh = True
-        self.begin_slot = 0         # the slot the plan's schedule counts from
+        self.begin_slot = self.scenario.uav.takeoff_slots     # the slot this UAV's schedule counts from
 
     def reset_memory(self) -> None:
         """A new mission or a reconnect: fly the plan from its start again."""
@@ -93,7 +99,10 @@ class PlannerRuntime(PolicyRuntime):
             else:               # restarted mid-mission: rejoin the schedule, not the start
                 self.controller.followers[self.uav] = self.controller.rejoin(self.uav, pos, int(slot))
         self._fresh = False
-        action = self.controller.act_one(self.uav, pos, float(energy), int(slot) - self.begin_slot)
+        # the env's slot had the UAV begun when the plan says (uav.takeoff_slots, whose schedule the
+        # controller counts from), however late its own start really was
+        plan_slot = int(slot) - self.begin_slot + self.scenario.uav.takeoff_slots
+        action = self.controller.act_one(self.uav, pos, float(energy), plan_slot)
         here = pos.reshape(1, 1, 2)
         target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
         if refused[0, 0]:

@@ -281,3 +281,45 @@ def test_an_archive_with_two_members_of_one_name_is_refused(signed, keys, tmp_pa
     for key in (keys["a"][1], None):
         with pytest.raises(ValueError, match="duplicate member names: manifest.json"):
             load_artifact(path, trusted_key=key)
+
+
+def _with_member(src, dst, name: str, data: bytes, compression=zipfile.ZIP_DEFLATED):
+    shutil.copy(src, dst)
+    with zipfile.ZipFile(dst, "a") as z:
+        z.writestr(name, data, compress_type=compression)
+    return dst
+
+
+@pytest.mark.parametrize("kind", ["paper", "fleet"])
+def test_a_zip_bomb_member_is_refused_from_the_directory_before_anything_is_decompressed(signed, keys, kind,
+                                                                                      tmp_path):
+    """8 MiB of zeros deflate to 8 KB (1000-fold): refused by its compression ratio, listed or not,
+    signed or not, with a few kB allocated; an unlisted member of plausible size is refused before
+    it is read. The figures of a 1 GiB member are in docs/security.md (benchmarks/attack.py)."""
+    import tracemalloc
+    bomb = _with_member(signed[kind], tmp_path / "bomb.lbdpolicy", "zeros.bin", bytes(8 << 20))
+    for key in (keys["a"][1], None):
+        tracemalloc.start()
+        with pytest.raises(ValueError, match=r"member zeros.bin decompresses \d+-fold, at most 100"):
+            _load(kind, bomb, key)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert peak < (1 << 20), peak
+    unlisted = _with_member(signed[kind], tmp_path / "unlisted.lbdpolicy", "extra.bin", os.urandom(1 << 16))
+    with pytest.raises(ValueError, match="members not in the manifest: extra.bin"):
+        _load(kind, unlisted, keys["a"][1])
+    # the kind probe reads the manifest alone, bounded as well
+    from policy_runtime.fleet_artifact import is_fleet_artifact
+    assert is_fleet_artifact(bomb) == (kind == "fleet")
+
+
+def test_a_manifest_beyond_its_bound_is_refused_unread(signed, tmp_path):
+    path = tmp_path / "big-manifest.lbdpolicy"
+    members = _members(signed["paper"])
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("manifest.json", b" " * (2 << 20) + members["manifest.json"])
+        for n, d in members.items():
+            if n != "manifest.json":
+                z.writestr(n, d)
+    with pytest.raises(ValueError, match=r"member manifest.json is \d+ bytes decompressed, at most 1048576"):
+        load_artifact(path)

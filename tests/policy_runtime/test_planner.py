@@ -5,6 +5,7 @@ import pytest
 
 from evaluation.evaluate import evaluate
 from evaluation.heuristics import make_heuristic
+from planning.cycle import FleetController
 from policy_runtime.planner import PlannerRuntime
 from tests.conftest import make_scenario
 from tests.policy_runtime.test_runtime import NOISE_FREE, feed_from_env
@@ -94,6 +95,32 @@ def test_a_planner_runtime_that_begins_at_its_start_flies_the_plans_join_from_th
     assert late.begin_slot == 34 and on_time.begin_slot == 0
 
 
+def test_a_planner_runtime_planned_for_a_ground_start_counts_its_schedule_as_the_env(square, monkeypatch):
+    """With uav.takeoff_slots = 20 the env's schedule begins at slot 20: a runtime that begins then
+    (or 3 slots late) flies the join of an airborne one from slot 0, and its controller is given the
+    env's slot (a charge's rejoin goes where the env's schedule is); one restarted mid-mission rejoins
+    at the env's slot itself."""
+    sc, ground = make_scenario(*SHORT), make_scenario(*SHORT, "uav.takeoff_slots=20")
+    start = WorldModel.from_scenario(sc).start_pos_m
+    airborne = _fly(PlannerRuntime("heuristic:cycle", sc, 1, NOISE_FREE), start[1], range(40))
+    seen = []
+    real = FleetController.act_one
+
+    def act_one(self, u, pos, energy, slot):
+        seen.append(slot)
+        return real(self, u, pos, energy, slot)
+    monkeypatch.setattr(FleetController, "act_one", act_one)
+    for begin in (20, 23):
+        seen.clear()
+        rt = PlannerRuntime("heuristic:cycle", ground, 1, NOISE_FREE)
+        np.testing.assert_array_equal(_fly(rt, start[1], range(begin, begin + 40)), airborne)
+        assert seen == list(range(20, 60)) and rt.begin_slot == begin
+    restarted = PlannerRuntime("heuristic:cycle", ground, 1, NOISE_FREE)
+    seen.clear()
+    _fly(restarted, np.array([-150.0, 200.0]), [120])
+    assert seen == [120] and restarted.begin_slot == 20
+
+
 def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(square):
     """On a free-running clock the autopilot gets the compass move three moves ahead: it flies the
     whole slot at v whatever the estimate's lag or a lost waypoint (with one move it hovered short
@@ -117,7 +144,7 @@ def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(squa
 
 def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(square):
     """Flying on an estimate strays from the planned chords by its error too, and a disc passed at
-    its edge is missed for a lap: the plan's tracking margins grow by the fix sigma. Without noise
+    its edge is missed for a lap: the plan's tracking margins grow by two fix sigmas. Without noise
     the plan is the evaluated one; settings given explicitly are flown as given."""
     import dataclasses
 
@@ -128,7 +155,7 @@ def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(s
     PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE)
     PlannerRuntime("heuristic:cycle", sc, 0, noisy)
     PlannerRuntime("heuristic:cycle", sc, 0, noisy, CycleConfig(margins_m=(3.0, 4.0)))
-    assert [c.margins_m for c in square] == [(3.0,), (5.0,), (3.0, 4.0)]
+    assert [c.margins_m for c in square] == [(3.0,), (7.0,), (3.0, 4.0)]
     assert square[0] == CycleConfig()
 
 
