@@ -58,6 +58,14 @@ class VehicleState:
         return self.status_failsafe or self.failsafe_text
 
 
+BACK_MS = 1500
+"""A vehicle time this far behind its newest is a jump back (frames of one sample may come a little out of order)."""
+AHEAD_MS = 30_000
+"""A vehicle time this far ahead of its newest is a jump ahead (30 s: a long sample gap at x20)."""
+JUMP_FRAMES = 3
+"""Frames in a row on a new timeline that confirm a jump (a restarted world sends tens per second)."""
+
+
 class Listener(Protocol):
     """What the decoder tells the process besides the state it keeps."""
 
@@ -79,6 +87,7 @@ class TelemetryDecoder:
         self.verifier = verifier
         """Signing on: only frames signed with the key count (refusals by cause in `counters`)."""
         self.state = VehicleState()
+        self._jump_ms, self._jump_frames = -1, 0
         self.mate_pos: dict[int, tuple[float, list]] = {}
         self.mate_energy: dict[int, float] = {}
         self.mate_alive: dict[int, bool] = {}
@@ -86,6 +95,27 @@ class TelemetryDecoder:
     def forget(self) -> None:
         """A new vehicle state (restart, link lost); teammates' last reports are kept."""
         self.state = VehicleState()
+        self._jump_ms, self._jump_frames = -1, 0
+
+    def _time_jump(self, stamp_ms: int) -> int | None:
+        """0: `stamp_ms` is on the vehicle's timeline (at most BACK_MS behind its newest time, at most
+        AHEAD_MS ahead); -1 / +1: a jump back / ahead, confirmed by JUMP_FRAMES frames in a row on the
+        new timeline (a restarted world, a long link gap); None: a jump not (yet) confirmed, whose
+        frame is left out. One frame with a stray time (junk on an unsigned link) neither resets the
+        runtime nor moves its clock."""
+        last = self.state.last_time_ms
+        if last < 0 or last - BACK_MS <= stamp_ms <= last + AHEAD_MS:
+            self._jump_frames = 0
+            return 0
+        if self._jump_frames and self._jump_ms - BACK_MS <= stamp_ms <= self._jump_ms + AHEAD_MS:
+            self._jump_frames += 1
+        else:
+            self._jump_frames = 1
+        self._jump_ms = stamp_ms if self._jump_frames == 1 else max(self._jump_ms, stamp_ms)
+        if self._jump_frames < JUMP_FRAMES:
+            return None
+        self._jump_frames = 0
+        return -1 if stamp_ms < last else 1
 
     def slot_of(self, ms: int) -> int:
         return int(round(ms / (self.slot_s * 1000.0)))
@@ -141,7 +171,11 @@ class TelemetryDecoder:
             return
         stamp = getattr(msg, "time_boot_ms", None)
         if stamp is not None:
-            if stamp + 1500 < st.last_time_ms:        # time went back: the world restarted
+            jump = self._time_jump(int(stamp))
+            if jump is None:                          # off the vehicle's timeline, not (yet) confirmed
+                self.counters["time_jumps_ignored"] = self.counters.get("time_jumps_ignored", 0) + 1
+                return
+            if jump < 0:                              # time went back for good: the world restarted
                 self.listener.restart("vehicle time went back")
                 st = self.state
             st.last_time_ms = max(st.last_time_ms, stamp)

@@ -31,7 +31,7 @@ from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
 from policy_runtime.planner import PLANNERS
 from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
-from wire.addresses import parse_clock, parse_udp
+from wire.addresses import check_port, parse_clock, parse_udp
 from wire.ardupilot import MAX_COMPANION_VEHICLES
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from wire.signing import create_key_file, load_key
@@ -128,6 +128,7 @@ class LaunchConfig:
 
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
+        check_port(self.port)
         self.scenario.validate()
         mission = self.scenario.load()
         count = mission.uav.count

@@ -772,8 +772,9 @@ class MavlinkFleet:
                 return self._deny(u, cmd, msg, "arm/disarm: param1 is not a number")
             res = f.arm(u, p[0] > 0.5, pos_xy)
         elif cmd == m.MAV_CMD_NAV_TAKEOFF:
-            alt = p[6] if math.isfinite(p[6]) and p[6] > 0 else (math.inf if math.isinf(p[6]) else f.mission_alt_m)
-            res = f.takeoff(u, alt, pos_xy)
+            if math.isnan(p[6]) or p[6] < 0:     # never "some altitude": NaN and below-ground are refused
+                return self._deny(u, cmd, msg, f"takeoff: altitude {p[6]:.4g} m is not above the ground")
+            res = f.takeoff(u, p[6] if p[6] > 0 else f.mission_alt_m, pos_xy)     # 0: the mission altitude
         elif cmd == m.MAV_CMD_DO_SET_MODE:
             if not (math.isfinite(p[0]) and math.isfinite(p[1])):
                 return self._deny(u, cmd, msg, "set mode: mode is not a finite number")

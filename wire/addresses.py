@@ -28,6 +28,26 @@ def parse_udp(text: str, what: str = "address") -> tuple[str, int]:
     return m.group(1), int(m.group(2))
 
 
+def check_port(port, what: str = "port", zero_ok: bool = True) -> int:
+    """A TCP/UDP port number (0 = let the system choose, where `zero_ok`), else ValueError naming it."""
+    low = 0 if zero_ok else 1
+    if isinstance(port, bool) or not isinstance(port, int) or not low <= port <= 65535:
+        raise ValueError(f"{what} = {port!r}: a port is an integer {low}-65535" + (" (0 = a free one)" if zero_ok else ""))
+    return port
+
+
+def check_endpoint_port(endpoint: str) -> None:
+    """A Zenoh endpoint `proto/host:port[#...]` whose port is out of range fails here, at once, not
+    when the session cannot open (zenoh retries for tens of seconds)."""
+    locator = endpoint.split("#", 1)[0]
+    proto, _, addr = locator.partition("/")
+    if proto in ("tcp", "udp", "tls", "quic", "ws") and ":" in addr:
+        text = addr.rsplit(":", 1)[1]
+        if not text.isdigit():
+            raise ValueError(f"endpoint {endpoint!r}: port {text!r} is not a number")
+        check_port(int(text), f"endpoint {endpoint!r}: port")
+
+
 def parse_int_list(text: str) -> list[int]:
     """'1,2, 3' -> [1, 2, 3]; empty items are skipped."""
     try:

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from .addresses import check_endpoint_port
+
 MAVLINK_ENCODING = "application/x-mavlink2"
 JSON_ENCODING = "application/json"
 
@@ -55,6 +57,7 @@ class LinkConfig:
         for ep in self.listen + self.connect:
             if "/" not in ep:
                 raise ValueError(f"endpoint {ep!r}: expected <proto>/<address>, e.g. tcp/127.0.0.1:7447")
+            check_endpoint_port(ep)
         for name in ("prefix", "session"):
             v = getattr(self, name)
             if not v or any(c in v for c in "/*$#?"):

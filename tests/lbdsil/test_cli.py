@@ -104,3 +104,15 @@ def test_bound_and_evaluate_report_the_lower_bound(capsys):
     assert report["lower_bound_s"] == rows[0]["lower_bound_s"]
     assert report["ratio_to_bound"] == pytest.approx(report["peak_aoi_s"]["mean"] / rows[0]["lower_bound_s"])
     assert report["ratio_to_bound"] > 1.0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["launch", "--port", "70000"], "port = 70000: a port is an integer 0-65535"),
+    (["world", "--listen", "tcp/127.0.0.1:70000"], "endpoint 'tcp/127.0.0.1:70000': port = 70000"),
+    (["runtime", "--policy", "heuristic:cycle", "--sysid", "1", "--connect", "tcp/127.0.0.1:port"], "port 'port' is not a number"),
+])
+def test_a_port_out_of_range_is_refused_before_anything_starts(argv, message, capsys, tmp_path):
+    """Zenoh retries an endpoint it cannot open for tens of seconds: the number is checked first."""
+    assert main(argv + (["--out", str(tmp_path / "run")] if argv[0] == "launch" else [])) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

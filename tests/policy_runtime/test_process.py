@@ -64,3 +64,34 @@ def test_peak_rss_is_the_runtimes_own_not_its_launchers():
     own = float(out.stdout.strip())
     assert 20 < own < 400, own             # the imports of a runtime: ~100 MB, never the parent's 600+
     assert len(ballast) == 600 * 2**20
+
+
+def _fixes(pilot, stamps_ms):
+    """LOCAL_POSITION_NED frames of vehicle 1 with these time_boot_ms, parsed as the runtime parses them."""
+    m = pilot.m
+    tx, rx = m.MAVLink(None, srcSystem=1, srcComponent=1), m.MAVLink(None)
+    return [rx.parse_char(m.MAVLink_local_position_ned_message(int(t), 10.0, 20.0, -80.0, 0, 0, 0).pack(tx))
+            for t in stamps_ms]
+
+
+def test_a_stray_vehicle_time_neither_resets_the_runtime_nor_moves_its_clock(pilot):
+    """Junk with random time_boot_ms among the vehicle's frames (an unsigned link) is left out and
+    counted; a real jump (a restarted world: three frames in a row on a new timeline) still resets."""
+    import random
+    pilot.restart("test")
+    resets = pilot.counters["resets"]
+    ignored = pilot.counters.get("time_jumps_ignored", 0)
+    rng = random.Random(5)
+    stamps = []
+    for k in range(100):                           # 10 s of fixes at 10 Hz, a junk frame after each
+        stamps += [100_000 + 100 * k, rng.choice([rng.randrange(0, 98_000), rng.randrange(140_000, 2 ** 32)])]
+    for msg in _fixes(pilot, stamps):
+        pilot.telemetry.handle(1, msg)
+    assert pilot.counters["resets"] == resets and pilot.v.last_time_ms == 109_900
+    assert pilot.counters["time_jumps_ignored"] - ignored == 100
+    for msg in _fixes(pilot, [200, 300]):          # the world restarted: two frames are not enough ...
+        pilot.telemetry.handle(1, msg)
+    assert pilot.counters["resets"] == resets and pilot.v.last_time_ms == 109_900
+    for msg in _fixes(pilot, [400]):               # ... the third is
+        pilot.telemetry.handle(1, msg)
+    assert pilot.counters["resets"] == resets + 1 and pilot.v.last_time_ms == 400

@@ -186,6 +186,9 @@ def test_commands_out_of_limits_are_denied_with_a_reason_and_every_command_is_ac
     for frame, why in (
             (command(m, tx, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1e9), "above FENCE_ALT_MAX 120"),
             (command(m, tx, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, math.inf), "above FENCE_ALT_MAX"),
+            (command(m, tx, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, math.nan), "altitude nan m is not above"),
+            (command(m, tx, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -1e9), "altitude -1e+09 m is not above"),
+            (command(m, tx, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -math.inf), "altitude -inf m is not above"),
             (command(m, tx, 1, m.MAV_CMD_DO_SET_MODE, 1, math.nan), "mode is not a finite number"),
             (command(m, tx, 1, m.MAV_CMD_DO_SET_MODE, math.inf, 4), "mode is not a finite number"),
             (command(m, tx, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_HEARTBEAT, -1), "cannot be turned off"),
