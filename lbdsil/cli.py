@@ -77,6 +77,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _emit(args, report, lambda r: f"{r['parser']:>7}: {r['samples']:,} mutated samples, "
                      f"{r['escaped_exceptions']} escaped exceptions, {r['samples_per_s']:,} samples/s, "
                      f"RSS growth {r['rss_growth_mb']} MB")
+    if args.what == "zipbomb":
+        from benchmarks.zipbomb import bench_zipbomb
+        report = bench_zipbomb(args.size_mb)
+        return _emit(args, report, lambda r: f"{r['case']:>13}: a {r['member_mb']} MiB member ({r['file_mb']} MB "
+                     f"file) refused in {r['seconds']} s, peak RSS +{r['rss_growth_mb']} MB: {r['refused']}")
     if args.what == "plan":
         from benchmarks.plan import bench_plan
         report = bench_plan(_scenario(args), args.layout_seeds)
@@ -340,7 +345,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz", "session"],
+    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz", "session", "zipbomb"],
                    help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_positive_ints, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
@@ -375,6 +380,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--pool", choices=["bad", "fuzz"], default="bad",
                    help="flood: bad input (noise, damaged frames, slow and oversize samples) or fuzz (mutated signed "
                         "companion frames, the world signing; default: %(default)s)")
+    p.add_argument("--size-mb", type=int, default=1024, help="zipbomb: MiB of zeros in the bomb member (default: %(default)s)")
     p.add_argument("--frames", type=int, default=1_000_000, help="fuzz: mutated samples per parser (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--default-allocator", action="store_true",

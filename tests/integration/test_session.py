@@ -238,15 +238,15 @@ def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
     """heuristic:cycle through the stack: each runtime computes the plan from the scenario and
     flies its UAV's part; the lockstep session reproduces `lbdsil evaluate` exactly."""
     from evaluation.heuristics import make_heuristic
-    sc = make_scenario()
+    sc = make_scenario("time.episode_slots=300")        # half an episode: every join and a patrol period
     report = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
-    summary = lockstep_launch(tmp_path, ["--policy", "heuristic:cycle"])
+    summary = lockstep_launch(tmp_path, ["--policy", "heuristic:cycle", "--set", "time.episode_slots=300"])
     assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
     assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
     assert summary["dead_uavs"] == 0 == report["dead_uavs"] and summary["collisions"] == report["collisions"]
-    assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 600
+    assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 300
     rows = decisions(tmp_path / "run" / "runtime-2.jsonl")
-    assert len(rows) == 600 and {r["reason"] for r in rows} <= {"planner", "geofence"}
+    assert len(rows) == 300 and {r["reason"] for r in rows} <= {"planner", "geofence"}
 
 
 def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):

@@ -109,10 +109,20 @@ def test_bound_and_evaluate_report_the_lower_bound(capsys):
 @pytest.mark.parametrize("argv, message", [
     (["launch", "--port", "70000"], "port = 70000: a port is an integer 0-65535"),
     (["world", "--listen", "tcp/127.0.0.1:70000"], "endpoint 'tcp/127.0.0.1:70000': port = 70000"),
-    (["runtime", "--policy", "heuristic:cycle", "--sysid", "1", "--connect", "tcp/127.0.0.1:port"], "port 'port' is not a number"),
+    (["runtime", "--policy", "heuristic:cycle", "--sysid", "1", "--connect", "tcp/127.0.0.1:port"],
+     "port 'port' is not a number"),
 ])
 def test_a_port_out_of_range_is_refused_before_anything_starts(argv, message, capsys, tmp_path):
     """Zenoh retries an endpoint it cannot open for tens of seconds: the number is checked first."""
     assert main(argv + (["--out", str(tmp_path / "run")] if argv[0] == "launch" else [])) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_bench_zipbomb_reports_the_refusal_of_a_bomb_member(capsys):
+    assert main(["bench", "zipbomb", "--size-mb", "8", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [r["case"] for r in report["results"]] == ["unsigned load", "trusted key"]
+    for r in report["results"]:
+        assert "member zeros.bin decompresses" in r["refused"] and r["file_mb"] < 4.0
+        assert r["rss_growth_mb"] < 8.0           # the 8 MiB were never decompressed
