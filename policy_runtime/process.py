@@ -39,6 +39,7 @@ from planning.plan_file import load_plan
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import COMPANION_SYSID_BASE, MAX_COMPANION_VEHICLES, POSITION_ONLY_MASK
+from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import Verifier, check_exposure, keep_time, load_key, sign_outgoing, warn_exposure
 from world_model import jit
@@ -222,8 +223,11 @@ class ZenohTransport:
     """The Zenoh side of the runtimes of one process: each vehicle's own stream and commands, and
     one subscription to the teammates' state for all of them."""
 
-    def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysids: tuple[int, ...], teammates: str = "fleet"):
+    def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysids: tuple[int, ...], teammates: str = "fleet",
+                 seal: JsonSeal | None = None):
         self.cfg, self.sysids = cfg, tuple(sysids)
+        self.seal = seal or JsonSeal(None)
+        """The session key's JSON seal: in a signed session a clock sample is believed only sealed."""
         self.link = FrameLink(session, cfg)
         self.inbox = Inbox()
         self.own_keys = {cfg.vehicle_out(k): k for k in self.sysids}
@@ -243,10 +247,8 @@ class ZenohTransport:
         events: list[LinkEvent] = []
         for key, data in self.inbox.drain(max_samples):
             if key == self.clock_key:
-                try:     # a clock sample is a small JSON object; anything else is counted as a bad clock
-                    events.append(("tick", 0, json.loads(data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
-                except ValueError:
-                    events.append(("tick", 0, None))
+                # a clock sample is a small (sealed) JSON object; anything else is counted as a bad clock
+                events.append(("tick", 0, self.seal.open(key, data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
             elif key in self.own_keys:
                 events.append(("own", self.own_keys[key], data))
             elif (m := _OUT_RE.search(key)) is not None:
@@ -260,7 +262,8 @@ class ZenohTransport:
         return self.inbox.counters() | {"max_queued": self.inbox.max_queued}   # how far the loop fell behind
 
     def status(self, sysid: int, doc: dict) -> None:
-        self.link.publish(self.cfg.key("runtime", sysid, "status"), json.dumps(doc).encode(), JSON_ENCODING)
+        key = self.cfg.key("runtime", sysid, "status")
+        self.link.publish(key, self.seal.seal(key, doc), JSON_ENCODING)
 
     def close(self) -> None:
         self.link.close()
@@ -636,7 +639,8 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[
         finally:
             udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
-        transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates)
+        seal = JsonSeal(load_key(cfg.mavlink_key) if cfg.mavlink_key else None)
+        transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates, seal)
         try:
             return _loop(cfg, _pilots(cfg, transport, "world"), transport, stop, started)
         finally:
@@ -670,13 +674,14 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
                 print(f"lbdsil runtime {cfg.sysid}: nothing from the world for {orphan_s:g} s: exiting", file=sys.stderr)
                 break
             events = transport.receive(RECEIVE_BATCH)
-            if events:
-                heard = time.monotonic()
             for kind, sysid, item in events:
                 if kind == "tick":
+                    if item is not None:      # only what is believed keeps the world alive: junk on the key does not
+                        heard = time.monotonic()
                     for p in pilots.values():
                         p.handle_tick(item)           # type: ignore[arg-type]
-                elif kind == "own":
+                    continue
+                if kind == "own":
                     msgs = pilots[sysid].handle_sample(item)      # type: ignore[arg-type]
                     if share_own:     # whole telemetry: a vehicle's stream is its teammates' input too
                         for k, p in pilots.items():
@@ -686,6 +691,8 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
                     msgs = feed.parse(item)                     # type: ignore[arg-type]
                     for p in pilots.values():
                         p.telemetry.handle_teammates(msgs)
+                if msgs:              # frames that parsed and, in a signed session, verified
+                    heard = time.monotonic()
             for p in pilots.values():
                 p.step()
                 p.poll()

@@ -33,6 +33,7 @@ from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from wire.addresses import check_port, parse_clock, parse_udp
 from wire.ardupilot import MAX_COMPANION_VEHICLES
+from wire.json_seal import JsonSeal
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from wire.signing import create_key_file, load_key
 from wire.supervision import PARENT_PID_ENV
@@ -384,15 +385,13 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
             fl = FrameLink(session, link)
             inbox = Inbox()
             fl.subscribe(link.key("metrics"), inbox)
+            seal = JsonSeal(load_key(key) if key else None)     # the world's metrics, sealed with the session key
             last_view = 0.0
             try:
                 while not stop.is_set() and world.running:
-                    for key, data in inbox.drain():
-                        try:
-                            doc = json.loads(data)
-                        except ValueError:
-                            continue
-                        if key.endswith("/metrics") and _metrics_ok(doc):
+                    for key_expr, data in inbox.drain():
+                        doc = seal.open(key_expr, data)
+                        if doc is not None and key_expr.endswith("/metrics") and _metrics_ok(doc):
                             metrics = doc
                             statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
                         else:      # unsigned JSON from anyone on the network: counted, never fatal

@@ -19,7 +19,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import heapq
-import json
 import math
 import os
 import re
@@ -39,6 +38,7 @@ from wire import dialect
 from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import MAX_VEHICLES
 from wire.frames import Intake, fleet_state_ids, frame_msgid, new_parser, parse_sample
+from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import IFLAG_SIGNED, MAVLINK2_MARKER, Signer, Verifier, check_exposure, load_key, warn_exposure
 from world_model import advance_slot
@@ -417,6 +417,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
     stats: dict = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "fleet_frames_out": 0, "dropped": 0,
                    "bad_samples": 0, "lockstep_timeouts": 0, "handler_errors": 0}
     mav_in, from_gcs = Ledger(), Ledger()
+    seal = JsonSeal(load_key(cfg.mavlink_key) if cfg.mavlink_key else None)    # clock, metrics, runtime status
     budget_stops = 0          # passes that ended on their budget with samples still queued
     budget_s = _pass_budget_s(speed, world.dt_s)
     failure: RecordingError | SitlError | None = None
@@ -433,7 +434,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)
-            stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop, world.idle)
+            stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop, world.idle, seal)
             # lockstep from the ground: t = 0 waits for the takeoff of every vehicle whose runtime came
             expected = [s - 1 for s in cfg.wait_for if s not in stats["runtimes_missing_at_start"]]
             wait_since = None
@@ -447,19 +448,17 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 carry the runtimes' latest status too: a peer that only connects to the world (the
                 launcher's view) does not hear the runtimes directly."""
                 clock_wall[world.slot] = time.monotonic()
-                link.publish(cfg.link.key("clock"), json.dumps(
-                    {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}).encode(), JSON_ENCODING)
+                link.publish(cfg.link.key("clock"), seal.seal(cfg.link.key("clock"), {
+                    "slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}), JSON_ENCODING)
                 for key, data in status_inbox.drain(max_items=STATUS_PER_TICK):
                     m = _RUNTIME_RE.search(key)
-                    try:
-                        doc = json.loads(data)
-                    except ValueError:
-                        continue
-                    if m and isinstance(doc, dict):
+                    doc = seal.open(key, data)       # signed session: only the runtimes' own, sealed
+                    if m and doc is not None:
                         runtime_status[m.group(1)] = {k: doc.get(k) for k in (
                             "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
                             "rejected_replay")}
-                link.publish(cfg.link.key("metrics"), json.dumps(world.metrics() | {"runtimes": runtime_status}).encode(),
+                link.publish(cfg.link.key("metrics"), seal.seal(cfg.link.key("metrics"),
+                                                                world.metrics() | {"runtimes": runtime_status}),
                              JSON_ENCODING)
 
             def deliver(u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> bool:
@@ -611,7 +610,8 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                          "runtime_status": status_inbox.counters()},
                "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
                "gcs": gcs.summary() | from_gcs.as_dict() if gcs else None, **stats,
-               "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict()},
+               "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict(),
+                            "status_rejected": dict(seal.rejected)},
                "error": str(failure) if failure else None,
                "autopilot": cfg.vehicles.autopilot,
                **({"arducopter": world.sitl_report()} if isinstance(world, SitlWorld) else {}),
@@ -634,15 +634,18 @@ def _warm_up(world: World) -> None:
                  flying=world.fleet.at_altitude()[None])
 
 
-def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event, idle=lambda: None) -> list[int]:
+def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event, idle=lambda: None,
+                       seal: JsonSeal | None = None) -> list[int]:
     """Block until every sysid in cfg.wait_for has published its status (or the timeout); returns
-    the ones still missing. `idle` runs meanwhile (real autopilots keep talking)."""
+    the ones still missing. `idle` runs meanwhile (real autopilots keep talking). In a signed
+    session only a status whose seal verifies counts: a keyless peer cannot open the gate."""
+    seal = seal or JsonSeal(None)
     missing = set(cfg.wait_for)
     deadline = time.monotonic() + cfg.start_timeout_s
     while missing and not stop.is_set() and time.monotonic() < deadline:
-        for key, _ in inbox.drain():
+        for key, data in inbox.drain():
             m = _RUNTIME_RE.search(key)
-            if m:
+            if m and seal.open(key, data) is not None:
                 missing.discard(int(m.group(1)))
         idle()
         time.sleep(0.01)

@@ -118,3 +118,31 @@ def test_a_runtime_whose_world_never_comes_exits_after_the_orphan_timeout(tmp_pa
                                f"tcp/127.0.0.1:{free_tcp_port()}", "--orphan-timeout", "2"])
         assert p.wait(60) == 0
     assert "nothing from the world for 2 s: exiting" in (tmp_path / "rt.log").read_text()
+
+
+def test_junk_on_the_clock_key_does_not_keep_a_signed_runtime_alive(tmp_path):
+    """A signed runtime whose world is gone exits after its orphan timeout even while a peer without
+    the key keeps putting clock samples (plain and badly sealed) on the session's clock key."""
+    import zenoh
+
+    from wire.json_seal import JsonSeal
+    from wire.link import FrameLink, LinkConfig, free_tcp_port
+    from wire.signing import create_key_file
+    key = tmp_path / "session.key"
+    create_key_file(key)
+    port = free_tcp_port()
+    peer = LinkConfig(listen=(f"tcp/127.0.0.1:{port}",))
+    with zenoh.open(peer.zenoh_config()) as session, Procs(tmp_path) as procs:
+        link = FrameLink(session, peer)
+        p = procs.start("rt", ["runtime", "--policy", POLICY, "--sysid", "1", "--connect", f"tcp/127.0.0.1:{port}",
+                               "--orphan-timeout", "3", "--mavlink-key", str(key)])
+        fake = JsonSeal(bytes(32))
+        clock = peer.key("clock")
+        deadline = time.monotonic() + 60.0
+        while p.poll() is None and time.monotonic() < deadline:
+            link.publish(clock, b'{"slot": 0, "clock": "x10"}')
+            link.publish(clock, fake.seal(clock, {"slot": 0, "clock": "x10"}))
+            time.sleep(0.05)
+        link.close()
+        assert p.wait(10) == 0
+    assert "nothing from the world for 3 s: exiting" in (tmp_path / "rt.log").read_text()

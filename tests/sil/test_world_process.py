@@ -376,3 +376,36 @@ def test_fleets_beyond_the_mavlink_system_ids_are_refused_naming_the_count():
     with pytest.raises(ValueError, match="uav.count = 65: a session runs one runtime per UAV, at most 64"):
         LaunchConfig(scenario=fleet(65), policy="heuristic:tour-targets").validate()
     LaunchConfig(scenario=fleet(64), policy="heuristic:tour-targets").validate()
+
+
+def test_a_keyless_peers_runtime_status_does_not_open_a_signed_worlds_start_gate(tmp_path):
+    """Signed session, --wait-for 1: fake status samples of runtime 1 from a peer without the key
+    (plain, and sealed with another key) are refused and counted; the gate opens only at its
+    timeout, naming runtime 1 as missing. A status sealed with the session key opens it."""
+    from wire.json_seal import JsonSeal
+    from wire.signing import create_key_file
+    key_path = tmp_path / "session.key"
+    key = create_key_file(key_path)
+    for genuine in (False, True):
+        port = free_tcp_port()
+        wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("time.episode_slots=3",)), clock="lockstep",
+                                  airborne=True, link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="gate"),
+                                  mavlink_key=str(key_path), wait_for=(1,), start_timeout_s=3.0)
+        ccfg, session = client(port, "gate")
+        with session, WorldThread(wcfg) as wt:
+            link = FrameLink(session, ccfg)
+            status_key = ccfg.key("runtime", 1, "status")
+            fake = JsonSeal(bytes(32))
+            deadline = time.monotonic() + 30.0
+            while wt.thread.is_alive() and time.monotonic() < deadline:
+                link.publish(status_key, b'{"phase": "MISSION", "slot": 0}')
+                link.publish(status_key, fake.seal(status_key, {"phase": "MISSION", "slot": 0}))
+                if genuine:
+                    link.publish(status_key, JsonSeal(key).seal(status_key, {"phase": "MISSION", "slot": 0}))
+                time.sleep(0.05)
+            link.close()
+        res = wt.result
+        assert res["runtimes_missing_at_start"] == ([] if genuine else [1]), genuine
+        if not genuine:
+            rej = res["security"]["status_rejected"]
+            assert rej["unsigned"] >= 10 and rej["bad_seal"] >= 10 and rej["replay"] == 0
