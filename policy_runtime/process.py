@@ -233,6 +233,9 @@ class ZenohTransport:
         self.own_keys = {cfg.vehicle_out(k): k for k in self.sysids}
         self.own_is_teammates = teammates == "telemetry"
         """A vehicle's own stream is also its teammates' input (their whole telemetry)."""
+        self.own_key_per_vehicle = True
+        """Each vehicle's key carries that vehicle's frames only: another system's frame on it is
+        foreign (a replay of a teammate's signed frames onto this vehicle's key) and left out."""
         if teammates == "fleet":     # own vehicles' streams, everybody's fleet state
             for key in self.own_keys:
                 self.link.subscribe(key, self.inbox)
@@ -383,7 +386,9 @@ class Pilot:
         self.latency_us: list[float] = []
         self.U = self.sc.uav.count
         self.telemetry = TelemetryDecoder(self.m, cfg.sysid, self.U, self.sc.time.slot_s, self.sc.uav.capacity_j,
-                                          self.rt, self, self.counters, verifier)
+                                          self.rt, self, self.counters, verifier,
+                                          own_only=bool(getattr(getattr(transport, "transport", None),
+                                                                "own_key_per_vehicle", False)))
         self.mission = Mission(MissionConfig(self.sc.uav.altitude_m, link_timeout_s=cfg.link_timeout_s,
                                              command_retry_s=cfg.command_retry_s,
                                              resume_fraction=cfg.resume_fraction))
@@ -688,7 +693,7 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
                             if k != sysid:
                                 p.telemetry.handle_teammates(msgs)
                 else:                 # parsed once for every runtime of the process
-                    msgs = feed.parse(item)                     # type: ignore[arg-type]
+                    msgs = feed.parse(item, sysid)              # type: ignore[arg-type]
                     for p in pilots.values():
                         p.telemetry.handle_teammates(msgs)
                 if msgs:              # frames that parsed and, in a signed session, verified

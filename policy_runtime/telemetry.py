@@ -78,7 +78,7 @@ class Listener(Protocol):
 
 class TelemetryDecoder:
     def __init__(self, m, sysid: int, n_uav: int, slot_s: float, capacity_j: float, rt, listener: Listener,
-                 counters: dict, verifier: Verifier | None = None):
+                 counters: dict, verifier: Verifier | None = None, own_only: bool = False):
         self.m, self.sysid, self.U = m, sysid, n_uav
         self.slot_s, self.capacity_j = slot_s, capacity_j
         self.rt, self.listener, self.counters = rt, listener, counters
@@ -86,6 +86,9 @@ class TelemetryDecoder:
         self.wanted = frozenset(int(getattr(m, f"MAVLINK_MSG_ID_{name}")) for name in RUNTIME_MESSAGES)
         self.verifier = verifier
         """Signing on: only frames signed with the key count (refusals by cause in `counters`)."""
+        self.own_only = own_only
+        """The stream is this vehicle's key: frames of any other system on it are left out
+        (`foreign_frames`); a direct MAVLink link carries whatever its peer sends."""
         self.state = VehicleState()
         self._jump_ms, self._jump_frames = -1, 0
         self.mate_pos: dict[int, tuple[float, list]] = {}
@@ -130,6 +133,11 @@ class TelemetryDecoder:
         self.counters["bad_frames"] += bad
         if self.verifier is not None:
             self.counters.update(self.verifier.rejected.as_dict())
+        if self.own_only:
+            own = [x for x in msgs if x.get_srcSystem() == self.sysid]
+            if len(own) < len(msgs):
+                self.counters["foreign_frames"] = self.counters.get("foreign_frames", 0) + len(msgs) - len(own)
+            msgs = own
         for msg in msgs:
             self.counters["frames_in"] += 1
             try:
@@ -239,10 +247,16 @@ class TeammateFeed:
         self._poweroff = m.MAV_STATE_POWEROFF
         self.counters = {"samples": 0, "frames": 0, "bad_frames": 0}
 
-    def parse(self, data: bytes) -> list:
+    def parse(self, data: bytes, sysid: int | None = None) -> list:
         """The sample's frames that tell a teammate's runtime anything: a HEARTBEAT only when it
-        says the vehicle is down (alive and position come with the other frames)."""
+        says the vehicle is down (alive and position come with the other frames). With `sysid`
+        (the vehicle whose key the sample came on) only that vehicle's frames: another's on its key
+        is a replay across keys (`foreign_frames`)."""
         msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
+        if sysid is not None:
+            own = [x for x in msgs if x.get_srcSystem() == sysid]
+            self.counters["foreign_frames"] = self.counters.get("foreign_frames", 0) + len(msgs) - len(own)
+            msgs = own
         self.counters["samples"] += 1
         self.counters["frames"] += len(msgs)
         msgs = [x for x in msgs if x.get_type() != "HEARTBEAT" or x.system_status == self._poweroff]

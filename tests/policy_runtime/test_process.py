@@ -95,3 +95,33 @@ def test_a_stray_vehicle_time_neither_resets_the_runtime_nor_moves_its_clock(pil
     for msg in _fixes(pilot, [400]):               # ... the third is
         pilot.telemetry.handle(1, msg)
     assert pilot.counters["resets"] == resets + 1 and pilot.v.last_time_ms == 400
+
+
+def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(tmp_path):
+    """Vehicle 2's genuinely signed frames put on vehicle 1's key (a replay across keys by a peer
+    without the key) are foreign there: left out and counted, not taken for the teammate; on the
+    fleet feed, a frame counts only on the key of the vehicle that sent it."""
+    from policy_runtime.telemetry import TeammateFeed
+    from wire.signing import Verifier, create_key_file, sign_outgoing
+
+    class _Channel:
+        class transport:
+            own_key_per_vehicle = True
+
+        def send(self, frame: bytes) -> None:
+            pass
+    key_path = tmp_path / "k"
+    key = create_key_file(key_path)
+    pilot = Pilot(RuntimeProcessConfig(policy=POLICY, sysid=1, mavlink_key=str(key_path)), _Channel(), clock="world")
+    m = pilot.m
+
+    def signed_fixes(sysid, stamps):
+        tx = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        sign_outgoing(tx, key, link_id=sysid)
+        return b"".join(m.MAVLink_local_position_ned_message(t, 1.0, 2.0, -80.0, 0, 0, 0).pack(tx) for t in stamps)
+    assert pilot.handle_sample(signed_fixes(2, range(0, 1000, 100))) == []
+    assert pilot.counters["foreign_frames"] == 10 and 1 not in pilot.telemetry.mate_pos
+    assert len(pilot.handle_sample(signed_fixes(1, range(0, 500, 100)))) == 5 and pilot.v.last_time_ms == 400
+    feed = TeammateFeed(m, Verifier(key))
+    assert feed.parse(signed_fixes(2, [100, 200]), sysid=3) == [] and feed.counters["foreign_frames"] == 2
+    assert len(feed.parse(signed_fixes(2, [300]), sysid=2)) == 1
