@@ -41,7 +41,15 @@ from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import COMPANION_SYSID_BASE, MAX_COMPANION_VEHICLES, POSITION_ONLY_MASK
 from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
-from wire.signing import Verifier, check_exposure, keep_time, load_key, sign_outgoing, warn_exposure
+from wire.signing import (
+    Verifier,
+    check_exposure,
+    first_frame_signed,
+    keep_time,
+    load_key,
+    sign_outgoing,
+    warn_exposure,
+)
 from world_model import jit
 from world_model.scenario import ScenarioRef
 
@@ -224,12 +232,15 @@ class ZenohTransport:
     one subscription to the teammates' state for all of them."""
 
     def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysids: tuple[int, ...], teammates: str = "fleet",
-                 seal: JsonSeal | None = None):
+                 seal: JsonSeal | None = None, mavlink_key: bytes = b""):
         self.cfg, self.sysids = cfg, tuple(sysids)
         self.seal = seal or JsonSeal(None)
         """The session key's JSON seal: in a signed session a clock sample is believed only sealed."""
         self.link = FrameLink(session, cfg)
-        self.inbox = Inbox()
+        self.clock_key = cfg.key("clock")
+        # signed session: a keyless flood displaces only what is not signed (frames) or sealed (the clock)
+        self.inbox = Inbox(screen=self._screen if mavlink_key else None)
+        self._key = mavlink_key
         self.own_keys = {cfg.vehicle_out(k): k for k in self.sysids}
         self.own_is_teammates = teammates == "telemetry"
         """A vehicle's own stream is also its teammates' input (their whole telemetry)."""
@@ -243,7 +254,10 @@ class ZenohTransport:
         else:
             self.link.subscribe(cfg.key("uav", "*", "mav", "out"), self.inbox)
         self.link.subscribe(cfg.key("clock"), self.inbox)
-        self.clock_key = cfg.key("clock")
+
+    def _screen(self, item: tuple) -> bool:
+        key, data = item
+        return self.seal.authentic(key, data) if key == self.clock_key else first_frame_signed(self._key, data)
 
     def receive(self, max_samples: int | None = None) -> list[LinkEvent]:
         """Events in arrival order (see `LinkEvent`), at most `max_samples` (the rest stay queued)."""
@@ -644,8 +658,8 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[
         finally:
             udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
-        seal = JsonSeal(load_key(cfg.mavlink_key) if cfg.mavlink_key else None)
-        transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates, seal)
+        key = load_key(cfg.mavlink_key) if cfg.mavlink_key else None
+        transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates, JsonSeal(key), key or b"")
         try:
             return _loop(cfg, _pilots(cfg, transport, "world"), transport, stop, started)
         finally:

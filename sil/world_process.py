@@ -40,7 +40,16 @@ from wire.ardupilot import MAX_VEHICLES
 from wire.frames import Intake, fleet_state_ids, frame_msgid, new_parser, parse_sample
 from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
-from wire.signing import IFLAG_SIGNED, MAVLINK2_MARKER, Signer, Verifier, check_exposure, load_key, warn_exposure
+from wire.signing import (
+    IFLAG_SIGNED,
+    MAVLINK2_MARKER,
+    Signer,
+    Verifier,
+    check_exposure,
+    first_frame_signed,
+    load_key,
+    warn_exposure,
+)
 from world_model import advance_slot
 from world_model.scenario import ScenarioRef, check_number
 
@@ -430,7 +439,10 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             m = world.mav.m
             out = Outbox(link, cfg, tlog, gcs, stats, fleet_state_ids(m), m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS,
                          world.scenario.time.slot_s)
-            inbox = Inbox(maxlen=MAV_IN_MAXLEN, max_bytes=MAV_IN_MAX_BYTES, max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES)
+            session_key = load_key(cfg.mavlink_key) if cfg.mavlink_key else b""
+            # signed session: a keyless flood on mav/in displaces only unsigned samples, never the runtimes'
+            inbox = Inbox(maxlen=MAV_IN_MAXLEN, max_bytes=MAV_IN_MAX_BYTES, max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES,
+                          screen=(lambda item: first_frame_signed(session_key, item[1])) if session_key else None)
             link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)

@@ -62,6 +62,20 @@ class JsonSeal:
         sealed[SEAL_FIELD] = {"n": self._sent_ns, "mac": self._mac(key_expr, self._sent_ns, body)}
         return json.dumps(sealed, separators=(",", ":"), allow_nan=False).encode()
 
+    def authentic(self, key_expr: str, data: bytes) -> bool:
+        """Whether the sample's seal verifies (no replay check, nothing counted, nothing kept): an
+        intake screen, so that a keyless flood cannot displace sealed samples."""
+        if self.key is None:
+            return True
+        try:
+            doc = json.loads(data)
+            seal = doc.pop(SEAL_FIELD)
+            n, mac = seal["n"], seal["mac"]
+            return (isinstance(n, int) and isinstance(mac, str) and 0 < n < 2**63
+                    and hmac.compare_digest(mac, self._mac(key_expr, n, canonical(doc))))
+        except (ValueError, TypeError, KeyError, AttributeError):
+            return False
+
     def open(self, key_expr: str, data: bytes) -> dict | None:
         """The object of a sample, or None if it is not JSON, not an object or (with a key) its seal
         does not verify (counted in `rejected`)."""

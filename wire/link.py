@@ -17,6 +17,7 @@ import json
 import socket
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -155,7 +156,12 @@ def free_tcp_port() -> int:
 @dataclass
 class Inbox:
     """Thread-safe queue of (key, payload) filled by Zenoh callbacks (which must never block),
-    bounded in samples, in bytes and per sample; every drop is counted by cause."""
+    bounded in samples, in bytes and per sample; every drop is counted by cause.
+
+    With a `screen` (e.g. "its first frame is signed with the session key"), samples that pass it
+    are never dropped to make room for samples that do not: a flood of junk displaces only junk
+    (`dropped_unscreened`), and a screened sample is dropped only when screened samples alone fill
+    the inbox. Samples come out in arrival order either way."""
 
     maxlen: int = 10_000
     """Samples held at most; when full the oldest goes (counted in `dropped`)."""
@@ -163,10 +169,16 @@ class Inbox:
     """Payload bytes held at most; when over the oldest go (counted in `dropped`)."""
     max_sample_bytes: int = MAX_SAMPLE_BYTES
     """A larger sample is dropped on arrival (counted in `oversize`)."""
+    screen: Callable[[tuple], bool] | None = None
+    """Called on each sample before it is queued (in the callback's thread, so it must be cheap)."""
     _items: deque = field(default_factory=deque)
+    _junk: deque = field(default_factory=deque)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _bytes: int = 0
+    _seq: int = 0
     dropped: int = 0
+    dropped_unscreened: int = 0
+    """Of `dropped`: samples that did not pass the screen."""
     oversize: int = 0
     received: int = 0
     """Every push, kept or not: received = taken + dropped + oversize + len(inbox)."""
@@ -175,20 +187,40 @@ class Inbox:
     max_queued: int = 0
     """Most samples held at once (how far a reader fell behind)."""
 
+    @staticmethod
+    def _size(item) -> int:
+        return len(item[1]) if isinstance(item, tuple) and len(item) == 2 else 0
+
     def push(self, item) -> None:
-        size = len(item[1]) if isinstance(item, tuple) and len(item) == 2 else 0
+        size = self._size(item)
+        if size > self.max_sample_bytes:
+            with self._lock:
+                self.received += 1
+                self.oversize += 1
+            return
+        passed = True
+        if self.screen is not None:
+            try:
+                passed = bool(self.screen(item))
+            except Exception:       # a screen that chokes on a sample does not pass it
+                passed = False
         with self._lock:
             self.received += 1
-            if size > self.max_sample_bytes:
-                self.oversize += 1
-                return
-            while self._items and (len(self._items) >= self.maxlen or self._bytes + size > self.max_bytes):
-                old = self._items.popleft()
-                self._bytes -= len(old[1]) if isinstance(old, tuple) and len(old) == 2 else 0
+            while (self._items or self._junk) and (len(self._items) + len(self._junk) >= self.maxlen
+                                                  or self._bytes + size > self.max_bytes):
+                victims = self._junk if self._junk else (self._items if passed else None)
+                if victims is None:             # only screened samples queued: the junk one goes
+                    self.dropped += 1
+                    self.dropped_unscreened += 1
+                    return
+                _, old = victims.popleft()
+                self._bytes -= self._size(old)
                 self.dropped += 1
-            self._items.append(item)
+                self.dropped_unscreened += victims is self._junk
+            self._seq += 1
+            (self._items if passed else self._junk).append((self._seq, item))
             self._bytes += size
-            self.max_queued = max(self.max_queued, len(self._items))
+            self.max_queued = max(self.max_queued, len(self._items) + len(self._junk))
 
     def reject_oversize(self, size: int) -> bool:
         """True, and the sample counted as received and oversize, if a sample of `size` bytes would be
@@ -204,27 +236,29 @@ class Inbox:
         """The oldest `max_items` samples (all if None); the rest stay queued for the next call, so a
         reader can bound the work it takes on per pass."""
         with self._lock:
-            if max_items is None or max_items >= len(self._items):
-                items = list(self._items)
-                self._items.clear()
-                self._bytes = 0
-            else:
-                items = [self._items.popleft() for _ in range(max(max_items, 0))]
-                self._bytes -= sum(len(it[1]) for it in items if isinstance(it, tuple) and len(it) == 2)
+            n = len(self._items) + len(self._junk)
+            n = n if max_items is None else min(max(max_items, 0), n)
+            items = []
+            a, b = self._items, self._junk
+            for _ in range(n):       # merge the two queues by arrival
+                src = a if (a and (not b or a[0][0] < b[0][0])) else b
+                items.append(src.popleft()[1])
+            self._bytes -= sum(self._size(it) for it in items)
             self.taken += len(items)
         return items
 
     def queued(self) -> int:
         with self._lock:
-            return len(self._items)
+            return len(self._items) + len(self._junk)
 
     def counters(self) -> dict[str, int]:
-        return {"dropped_full": self.dropped, "dropped_oversize": self.oversize}
+        return {"dropped_full": self.dropped, "dropped_oversize": self.oversize,
+                **({"dropped_unscreened": self.dropped_unscreened} if self.screen is not None else {})}
 
     def accounting(self) -> dict[str, int]:
         """`counters` plus where the rest went: received = taken + dropped_full + dropped_oversize + queued."""
         with self._lock:
-            return {"received": self.received, "taken": self.taken, "queued": len(self._items),
+            return {"received": self.received, "taken": self.taken, "queued": len(self._items) + len(self._junk),
                     "max_queued": self.max_queued, **self.counters()}
 
 

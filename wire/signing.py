@@ -163,6 +163,19 @@ class Verifier:
         return None
 
 
+def first_frame_signed(key: bytes, data: bytes) -> bool:
+    """Whether the first frame of a sample carries a valid signature with `key` (no replay check):
+    the cheap intake screen that lets a bounded inbox keep genuine frames when a keyless peer
+    floods it (one SHA-256 over at most 280 bytes)."""
+    if len(data) < 10 + 2 + SIGNATURE_BLOCK_BYTES or data[0] != MAVLINK2_MARKER or not data[2] & IFLAG_SIGNED:
+        return False
+    end = 10 + data[1] + 2 + SIGNATURE_BLOCK_BYTES
+    if end > len(data):
+        return False
+    expected = hashlib.sha256(key + bytes(data[:end - 6])).digest()[:6]
+    return hmac.compare_digest(expected, bytes(data[end - 6:end]))
+
+
 class Signer:
     """Signs whole MAVLink2 frames packed elsewhere (the GCS bridge re-signs the vehicles' frames
     with the GCS's key): an existing signature is replaced; an unsigned frame gets the signed flag

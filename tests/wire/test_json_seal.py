@@ -67,3 +67,13 @@ def test_counters_grow_within_one_sender_and_the_canonical_form_is_key_order_fre
     ns = [json.loads(tx.seal(CLOCK, {"slot": k}))["_seal"]["n"] for k in range(50)]
     assert ns == sorted(set(ns))
     assert canonical({"b": 1, "a": [1.5, None]}) == canonical({"a": [1.5, None], "b": 1}) == b'{"a":[1.5,null],"b":1}'
+
+
+def test_the_stateless_screen_passes_sealed_samples_only_and_keeps_no_state():
+    tx, rx = JsonSeal(KEY), JsonSeal(KEY)
+    data = tx.seal(CLOCK, {"slot": 1})
+    assert rx.authentic(CLOCK, data) and rx.authentic(CLOCK, data)        # no replay state
+    assert not rx.authentic(STATUS_1, data) and not rx.authentic(CLOCK, b'{"slot": 1}')
+    assert not rx.authentic(CLOCK, b"junk") and not rx.authentic(CLOCK, b"[]")
+    assert rx.open(CLOCK, data) == {"slot": 1}                         # the screen did not consume it
+    assert JsonSeal(None).authentic(CLOCK, b"anything")

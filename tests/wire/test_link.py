@@ -150,3 +150,41 @@ def test_zenoh_config_is_a_flag_and_a_missing_file_names_it():
     assert cfg.zenoh_config_file.endswith("client-world.json5") and cfg.mode == ""
     with pytest.raises(ValueError, match="--zenoh-config: zenoh_config_file = '/nonexistent.json5': no such file"):
         config_from_args(LinkConfig, parser.parse_args(["--zenoh-config", "/nonexistent.json5"]))
+
+
+def test_a_screened_inbox_keeps_every_screened_sample_under_a_flood_of_junk():
+    """maxlen 50, 2 000 junk samples with 20 genuine ones among them: every genuine one comes out,
+    in arrival order with the junk that survived; only junk was dropped, and every sample is
+    accounted for."""
+    inbox = Inbox(maxlen=50, screen=lambda item: item[1].startswith(b"ok"))
+    for k in range(2000):
+        inbox.push(("k", b"ok%04d" % k if k % 100 == 7 else b"junk%04d" % k))
+    got = [d for _, d in inbox.drain()]
+    genuine = [d for d in got if d.startswith(b"ok")]
+    assert genuine == [b"ok%04d" % k for k in range(7, 2000, 100)]
+    assert [int(d[-4:]) for d in got] == sorted(int(d[-4:]) for d in got)      # arrival order
+    acc = inbox.accounting()
+    assert acc["dropped_full"] == acc["dropped_unscreened"] == 2000 - 50
+    assert acc["received"] == acc["taken"] + acc["dropped_full"] + acc["dropped_oversize"] + acc["queued"]
+    # screened samples alone fill it: then the oldest of them goes, and a junk sample is refused
+    full = Inbox(maxlen=3, screen=lambda item: item[1] == b"ok")
+    for data in (b"ok", b"ok", b"ok", b"junk", b"ok"):
+        full.push(("k", data))
+    assert [d for _, d in full.drain()] == [b"ok"] * 3 and full.dropped == 2 and full.dropped_unscreened == 1
+
+
+def test_the_intake_screen_passes_frames_signed_with_the_key_only():
+    from wire import dialect
+    from wire.signing import first_frame_signed, sign_outgoing
+    m = dialect.load()
+    key, other = bytes(range(32)), bytes(32)
+    tx = m.MAVLink(None, srcSystem=191, srcComponent=191)
+    sign_outgoing(tx, key, link_id=1)
+    frame = m.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(tx)
+    assert first_frame_signed(key, frame) and first_frame_signed(key, frame + b"\x00junk")
+    assert not first_frame_signed(other, frame)
+    assert not first_frame_signed(key, frame[:-1]) and not first_frame_signed(key, b"")
+    tampered = bytearray(frame)
+    tampered[12] ^= 1
+    assert not first_frame_signed(key, bytes(tampered))
+    assert not first_frame_signed(key, m.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(m.MAVLink(None)))
