@@ -44,9 +44,11 @@ from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import (
     Verifier,
     check_exposure,
+    check_session_nonce,
     first_frame_signed,
     keep_time,
     load_key,
+    session_key,
     sign_outgoing,
     warn_exposure,
 )
@@ -121,6 +123,10 @@ class RuntimeProcessConfig:
     mavlink_key: str = ""
     """MAVLink2 signing key file (32 raw bytes or 64 hex digits, mode 0600): the runtime signs its
     commands and accepts only telemetry signed with it ('' = no signing)."""
+    session_nonce: str = ""
+    """32 hex digits given by the launcher: the session's signing key is derived from the key file
+    and this nonce (`wire.signing.session_key`), so frames of another session never verify ('' = the
+    key file's key as it is, for processes started by hand)."""
     insecure: bool = False
     """Allow unsigned MAVLink (no --mavlink-key) on a non-loopback endpoint (still warned about)."""
     plan: str = field(default="", metadata={"metavar": "FILE"})
@@ -157,6 +163,10 @@ class RuntimeProcessConfig:
         """The config of the one runtime of vehicle `sysid` among `vehicles()`."""
         return replace(self, sysid=sysid, sysids=(), log=self.log.replace("{sysid}", str(sysid)))
 
+    def signing_key(self) -> bytes | None:
+        """The session's MAVLink signing key (None: no signing)."""
+        return session_key(load_key(self.mavlink_key), self.session_nonce) if self.mavlink_key else None
+
     def validate(self) -> "RuntimeProcessConfig":
         for k in self.vehicles():
             if not 1 <= k <= MAX_COMPANION_VEHICLES:
@@ -188,6 +198,7 @@ class RuntimeProcessConfig:
         check_exposure(self.endpoints(), self.mavlink_key, self.insecure)
         if self.mavlink_key:
             load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not in flight
+        check_session_nonce(self.session_nonce)
         if self.trusted_key:
             if self.policy.startswith("heuristic:"):
                 raise ValueError(f"trusted_key = {self.trusted_key!r}: policy {self.policy} is no artifact to verify")
@@ -387,7 +398,8 @@ class Pilot:
                                   srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
         verifier = None
         if cfg.mavlink_key:
-            key = load_key(cfg.mavlink_key)
+            key = cfg.signing_key()
+            assert key is not None
             # link id = the vehicle's sysid: each runtime's signed stream is its own
             sign_outgoing(self.mav, key, link_id=cfg.sysid)
             verifier = Verifier(key)
@@ -658,7 +670,7 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[
         finally:
             udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
-        key = load_key(cfg.mavlink_key) if cfg.mavlink_key else None
+        key = cfg.signing_key()
         transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates, JsonSeal(key), key or b"")
         try:
             return _loop(cfg, _pilots(cfg, transport, "world"), transport, stop, started)
@@ -669,7 +681,8 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[
 def _pilots(cfg: RuntimeProcessConfig, transport: ZenohTransport | UdpTransport, clock: str) -> dict[int, Pilot]:
     m = dialect.load()
     # the teammates' frames are checked with the session key like every frame, once for all runtimes
-    feed = TeammateFeed(m, Verifier(load_key(cfg.mavlink_key)) if cfg.mavlink_key else None)
+    key = cfg.signing_key()
+    feed = TeammateFeed(m, Verifier(key) if key else None)
     n = len(cfg.vehicles())
     return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n) for k in cfg.vehicles()}
 

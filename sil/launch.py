@@ -35,7 +35,7 @@ from wire.addresses import check_port, parse_clock, parse_udp
 from wire.ardupilot import MAX_COMPANION_VEHICLES
 from wire.json_seal import JsonSeal
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
-from wire.signing import create_key_file, load_key
+from wire.signing import SESSION_NONCE_BYTES, create_key_file, load_key, session_key
 from wire.supervision import PARENT_PID_ENV
 from world_model.metrics import EPISODE_KEYS
 from world_model.scenario import ScenarioRef, check_number, to_plain_dict
@@ -363,12 +363,17 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     if not key:          # signing is on in every session: a fresh key of its own
         key = str((out / "session.key").resolve())
         create_key_file(key)
+    # the session's signing key is the key file's derived with a nonce of this session: frames of
+    # another session with the same key file never verify in this one
+    nonce = os.urandom(SESSION_NONCE_BYTES).hex()
     started = time.monotonic()
     procs = {process_name(g): (g, Proc(process_name(g), _started_with(
-        "runtime", runtime_config(cfg, endpoint, g, out, key, plan), out / f"{process_name(g)}.config.json"), out))
+        "runtime", replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce),
+        out / f"{process_name(g)}.config.json"), out))
         for g in runtime_groups(cfg, n)}
     runtimes = {k: p for g, p in procs.values() for k in g}     # vehicle -> the process flying it
-    world = Proc("world", _started_with("world", world_config(cfg, endpoint, n, out, key), out / "world.config.json"),
+    world = Proc("world", _started_with("world", replace(world_config(cfg, endpoint, n, out, key), session_nonce=nonce),
+                                        out / "world.config.json"),
                  out)
     if on_started:
         on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
@@ -385,7 +390,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
             fl = FrameLink(session, link)
             inbox = Inbox()
             fl.subscribe(link.key("metrics"), inbox)
-            seal = JsonSeal(load_key(key) if key else None)     # the world's metrics, sealed with the session key
+            seal = JsonSeal(session_key(load_key(key), nonce))     # the world's metrics, sealed with the session key
             last_view = 0.0
             try:
                 while not stop.is_set() and world.running:

@@ -46,8 +46,10 @@ from wire.signing import (
     Signer,
     Verifier,
     check_exposure,
+    check_session_nonce,
     first_frame_signed,
     load_key,
+    session_key,
     warn_exposure,
 )
 from world_model import advance_slot
@@ -277,6 +279,10 @@ class WorldProcessConfig:
     mavlink_key: str = ""
     """MAVLink2 signing key file (32 raw bytes or 64 hex digits, mode 0600): every frame the world
     sends is signed, and the vehicles accept only frames signed with it ('' = no signing)."""
+    session_nonce: str = ""
+    """32 hex digits given by the launcher: the session's signing key is derived from the key file
+    and this nonce (`wire.signing.session_key`), so frames of another session never verify ('' = the
+    key file's key as it is, for processes started by hand)."""
     insecure: bool = False
     """Allow unsigned MAVLink (no --mavlink-key) on a non-loopback endpoint (still warned about)."""
     gcs_accept_any: bool = False
@@ -294,6 +300,10 @@ class WorldProcessConfig:
     """ArduCopter: where each SITL's scratch directory (eeprom, logs, its output) goes ('' = sitl/ next to
     the summary or tlog, else a temporary directory)."""
 
+    def signing_key(self) -> bytes | None:
+        """The session's MAVLink signing key (None: no signing)."""
+        return session_key(load_key(self.mavlink_key), self.session_nonce) if self.mavlink_key else None
+
     def validate(self) -> "WorldProcessConfig":
         parse_clock(self.clock)
         self.vehicles.validate()
@@ -308,6 +318,7 @@ class WorldProcessConfig:
         check_exposure(self.link.listen + self.link.connect, self.mavlink_key, self.insecure)
         if self.mavlink_key:
             load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not mid-run
+        check_session_nonce(self.session_nonce)
         self.world.validate()
         if self.gcs:
             parse_udp(self.gcs, "gcs")
@@ -410,7 +421,7 @@ def _sitl_dir(cfg: WorldProcessConfig) -> str:
 
 def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: threading.Event) -> dict:
     if cfg.mavlink_key:
-        world.mav.enable_signing(load_key(cfg.mavlink_key))
+        world.mav.enable_signing(cfg.signing_key() or b"")
     else:
         warn_exposure("lbdsil world", cfg.link.listen + cfg.link.connect, cfg.mavlink_key)
     end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
@@ -426,12 +437,12 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
     stats: dict = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "fleet_frames_out": 0, "dropped": 0,
                    "bad_samples": 0, "lockstep_timeouts": 0, "handler_errors": 0}
     mav_in, from_gcs = Ledger(), Ledger()
-    seal = JsonSeal(load_key(cfg.mavlink_key) if cfg.mavlink_key else None)    # clock, metrics, runtime status
+    seal = JsonSeal(cfg.signing_key())    # clock, metrics, runtime status
     budget_stops = 0          # passes that ended on their budget with samples still queued
     budget_s = _pass_budget_s(speed, world.dt_s)
     failure: RecordingError | SitlError | None = None
     gcs = GcsBridge(cfg.gcs, cfg.gcs_accept_any, load_key(cfg.gcs_key) if cfg.gcs_key else None, beacons=cfg.gcs_beacons,
-                    relay_key=load_key(cfg.mavlink_key) if cfg.mavlink_key else None) if cfg.gcs else None
+                    relay_key=cfg.signing_key()) if cfg.gcs else None
     gcs_source = f"gcs:{cfg.gcs}"
     try:
         with zenoh.open(cfg.link.zenoh_config()) as session:
@@ -439,10 +450,10 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             m = world.mav.m
             out = Outbox(link, cfg, tlog, gcs, stats, fleet_state_ids(m), m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS,
                          world.scenario.time.slot_s)
-            session_key = load_key(cfg.mavlink_key) if cfg.mavlink_key else b""
+            signing_key = cfg.signing_key() or b""
             # signed session: a keyless flood on mav/in displaces only unsigned samples, never the runtimes'
             inbox = Inbox(maxlen=MAV_IN_MAXLEN, max_bytes=MAV_IN_MAX_BYTES, max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES,
-                          screen=(lambda item: first_frame_signed(session_key, item[1])) if session_key else None)
+                          screen=(lambda item: first_frame_signed(signing_key, item[1])) if signing_key else None)
             link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)

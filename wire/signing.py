@@ -61,6 +61,27 @@ def load_key(path: str | Path) -> bytes:
                      f"or {2 * KEY_BYTES} hex digits")
 
 
+SESSION_NONCE_BYTES = 16
+
+
+def check_session_nonce(nonce_hex: str) -> None:
+    """'' or 32 hex digits, else ValueError naming the field."""
+    if nonce_hex and not (len(nonce_hex) == 2 * SESSION_NONCE_BYTES and all(c in "0123456789abcdef" for c in nonce_hex)):
+        raise ValueError(f"session_nonce = {nonce_hex!r}: must be {2 * SESSION_NONCE_BYTES} lowercase hex digits or ''")
+
+
+def session_key(secret: bytes, nonce_hex: str = "") -> bytes:
+    """The signing key of one session. Without a nonce, the configured secret itself. With one (the
+    launcher draws 16 random bytes per session and gives them to the world and every runtime it
+    starts), SHA-256 over a label, the secret and the nonce: frames recorded in another session
+    with the same key file never verify in this one, however fresh their timestamps look (the
+    MAVLink 2 replay rule alone accepts a new stream up to a minute old)."""
+    if not nonce_hex:
+        return secret
+    check_session_nonce(nonce_hex)
+    return hashlib.sha256(b"lbdsil session key v1\0" + secret + bytes.fromhex(nonce_hex)).digest()
+
+
 def create_key_file(path: str | Path) -> bytes:
     """Write a new random key (32 raw bytes, mode 0600) to `path` atomically; returns the key."""
     p = Path(path)

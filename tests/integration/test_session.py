@@ -136,7 +136,9 @@ def test_killed_runtime_vehicle_holds_then_companion_failsafe_rtl_and_the_restar
         procs.start("runtime-2-again", ["runtime", "--policy", POLICY, "--sysid", "2", "--connect", pids["endpoint"],
                                         "--session", "sil", "--fix-sigma", "0", "--battery-sigma", "0",
                                         "--log", str(log2b),
-                                        "--mavlink-key", str(run / "session.key")])   # the session's signing key
+                                        "--mavlink-key", str(run / "session.key"),    # the session's signing key
+                                        "--session-nonce", json.loads((run / "world.config.json").read_text())[
+                                            "session_nonce"]])
         wait_for(lambda: len(decisions(log2b)) > 5, 150, "the restarted runtime to fly again")
         assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     summary = json.loads((run / "summary.json").read_text())

@@ -118,8 +118,12 @@ def test_signed_lockstep_session_still_equals_evaluate(attacked, reference):
     # the launcher made a private key of its own and gave it to every child through its config
     key = run / "session.key"
     assert key.stat().st_size == 32 and stat.S_IMODE(key.stat().st_mode) == 0o600
+    nonces = set()
     for name in ("world.config.json", "runtime-1.config.json", "runtime-4.config.json"):
         assert json.loads((run / name).read_text())["mavlink_key"] == str(key.resolve())
+        nonces.add(json.loads((run / name).read_text())["session_nonce"])
+    (nonce,) = nonces                     # one per session, the same for every process of it
+    assert len(nonce) == 32 and int(nonce, 16) >= 0
     assert summary["security"]["signing"] is True
     assert summary["security"]["rejected_bad_signature"] == 0 and summary["security"]["rejected_replay"] == 0
     assert all(r["signing"] and r["rejected_bad_signature"] == 0 == r["rejected_replay"]

@@ -212,3 +212,24 @@ def test_non_loopback_endpoints_need_a_key_or_insecure():
         check_exposure(("tcp/0.0.0.0:7447",), "", False)
     check_exposure(("tcp/0.0.0.0:7447",), "", True)
     check_exposure(("tcp/10.0.0.1:7447",), "some.key", False)
+
+
+def test_a_session_nonce_gives_each_session_a_key_of_its_own():
+    """Frames of a session with nonce A never verify in one with nonce B (same key file), however
+    fresh their timestamps; without a nonce the key file's key is used as it is."""
+    from wire import dialect
+    from wire.signing import Verifier, check_session_nonce, session_key, sign_outgoing
+    secret = bytes(range(32))
+    a, b = "ab" * 16, "cd" * 16
+    assert session_key(secret) == secret and session_key(secret, a) != session_key(secret, b) != secret
+    assert len(session_key(secret, a)) == 32
+    m = dialect.load()
+    tx = m.MAVLink(None, srcSystem=1, srcComponent=1)
+    sign_outgoing(tx, session_key(secret, a), link_id=1)
+    frame = m.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3).pack(tx)
+    assert Verifier(session_key(secret, a)).check(frame, 1, 1) is None
+    other = Verifier(session_key(secret, b))
+    assert other.check(frame, 1, 1) == "bad_signature" and other.rejected.bad_signature == 1
+    for bad in ("ab", "AB" * 16, "zz" * 16):
+        with pytest.raises(ValueError, match="session_nonce"):
+            check_session_nonce(bad)
