@@ -37,7 +37,14 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from sil.launch import LaunchConfig, run_launch
     cfg = config_from_args(LaunchConfig, args)
     # no deadline for the supervisor: stopping its children in order takes their grace periods
-    summary = run_launch(cfg, stop_on_signals(None))
+    try:
+        summary = run_launch(cfg, stop_on_signals(None))
+    except OSError as exc:       # a full disk, a read-only --out: say so, no traceback
+        why = exc.strerror or str(exc)
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"lbdsil launch: error: cannot write the session's files in {cfg.out}{where}: {why}; the children "
+              "were stopped (their own output, if any, is in that directory)", file=sys.stderr)
+        return 1
     if "error" in summary:
         print(f"lbdsil launch: error: {summary['error']} (details in {cfg.out}/error.json)", file=sys.stderr)
         return 1

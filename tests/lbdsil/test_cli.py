@@ -126,3 +126,18 @@ def test_bench_zipbomb_reports_the_refusal_of_a_bomb_member(capsys):
     for r in report["results"]:
         assert "member zeros.bin decompresses" in r["refused"] and r["file_mb"] < 4.0
         assert r["rss_growth_mb"] < 8.0           # the 8 MiB were never decompressed
+
+
+def test_a_launch_that_cannot_write_its_files_is_a_clear_error(monkeypatch, capsys, tmp_path):
+    """ENOSPC (or any OSError writing the session's files) ends the launcher with exit 1 and a message
+    naming the directory and the cause, not a traceback."""
+    import errno
+    import os
+
+    def full_disk(cfg, stop=None):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "run" / "summary.json"))
+    monkeypatch.setattr("sil.launch.run_launch", full_disk)
+    assert main(["launch", "--out", str(tmp_path / "run"), "--clock", "x10"]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot write the session's files in {tmp_path / 'run'}" in err and "No space left on device" in err
+    assert "Traceback" not in err
