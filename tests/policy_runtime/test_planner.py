@@ -14,9 +14,22 @@ from world_model import BatchedEnv, WorldModel
 SHORT = ("time.episode_slots=240",)
 
 
-def test_planner_runtimes_fly_exactly_the_evaluated_plan():
+def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
+    """Four runtimes, each with its own controller of the plan it computed from the scenario (computed
+    once here for the four: the same arguments give the same plan), fly the env's moves slot for
+    slot; `evaluate` computes the plan on its own and scores what they flew."""
+    import policy_runtime.planner as planner_mod
+    real, memo = planner_mod.plan_fleet, {}
+
+    def plan_once(scenario, sensor_pos_m, start_pos_m, cfg):
+        key = (scenario, np.asarray(sensor_pos_m).tobytes(), np.asarray(start_pos_m).tobytes(), cfg)
+        if key not in memo:
+            memo[key] = real(scenario, sensor_pos_m, start_pos_m, cfg)
+        return memo[key]
+    monkeypatch.setattr(planner_mod, "plan_fleet", plan_once)
     sc = make_scenario(*SHORT)
     rts = [PlannerRuntime("heuristic:cycle", sc, u, NOISE_FREE) for u in range(sc.uav.count)]
+    assert len(memo) == 1
     env = BatchedEnv(sc, 1)
     env.reset(0)
     for slot in range(sc.time.episode_slots):
