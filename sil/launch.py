@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -261,18 +262,37 @@ def _started_with(command: str, cfg, path: Path) -> list[str]:
 
 
 class Proc:
-    """A child process with its output in the run directory."""
+    """A child process with its output in the run directory. Its stderr passes through the launcher,
+    which keeps the last lines in memory too: the child's reason survives a run directory that can
+    no longer be written (a full disk)."""
+
+    TAIL_LINES = 200
 
     def __init__(self, name: str, cmd: list[str], out: Path):
         self.name, self.cmd = name, cmd
         self.stdout = open(out / f"{name}.out", "w")
         self.stderr = open(out / f"{name}.err", "w")
+        self.err_path = out / f"{name}.err"
+        self.stderr_tail: deque[str] = deque(maxlen=self.TAIL_LINES)
+        self.stderr_lost = 0          # lines that could not be written to the .err file
         # own process group: a Ctrl-C in the terminal reaches the launcher only, which then stops
         # the children in order
         # the child ends with the launcher, even if the launcher is killed (wire.supervision)
-        self.p = subprocess.Popen(cmd, stdout=self.stdout, stderr=self.stderr, start_new_session=True,
+        self.p = subprocess.Popen(cmd, stdout=self.stdout, stderr=subprocess.PIPE, start_new_session=True,
                                   env=os.environ | {"PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())})
-        self.err_path = out / f"{name}.err"
+        self._pump = threading.Thread(target=self._pump_stderr, name=f"{name}-stderr", daemon=True)
+        self._pump.start()
+
+    def _pump_stderr(self) -> None:
+        assert self.p.stderr is not None
+        for raw in iter(self.p.stderr.readline, b""):
+            line = raw.decode(errors="replace")
+            self.stderr_tail.append(line.rstrip("\n"))
+            try:
+                self.stderr.write(line)
+                self.stderr.flush()
+            except (OSError, ValueError):      # disk full, or the file already closed
+                self.stderr_lost += 1
 
     @property
     def running(self) -> bool:
@@ -280,10 +300,9 @@ class Proc:
 
     def error(self) -> str:
         """The child's own error: its `error:` line, else the last line it wrote to stderr."""
-        try:
-            lines = [ln.strip() for ln in self.err_path.read_text(errors="replace").splitlines() if ln.strip()]
-        except OSError:
-            return ""
+        if not self.running:
+            self._pump.join(2.0)      # its last lines may still be in the pipe
+        lines = [ln.strip() for ln in list(self.stderr_tail) if ln.strip()]
         return next((ln for ln in reversed(lines) if "error:" in ln), lines[-1] if lines else "")[:500]
 
     def stop(self, grace_s: float) -> int:
@@ -294,8 +313,12 @@ class Proc:
             except subprocess.TimeoutExpired:
                 self.p.kill()
                 self.p.wait(5)
-        self.stdout.close()
-        self.stderr.close()
+        self._pump.join(5.0)          # the child is gone: its stderr ends
+        for f in (self.stdout, self.stderr):
+            try:
+                f.close()
+            except OSError:           # what a full disk did not take stays lost; the tail is in memory
+                pass
         return self.p.returncode
 
 

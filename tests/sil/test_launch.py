@@ -128,3 +128,21 @@ def test_an_earlier_sessions_files_move_aside_whole_and_nothing_else_moves(tmp_p
     assert second != first and second.name.startswith(first.name)
     assert (second / "session.tlog").read_bytes() == b"\x01" * 8
     assert (first / "session.tlog").read_bytes() == b"\x00" * 8
+
+
+def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
+    """The launcher keeps the tail of each child's stderr in memory: with the run directory's disk
+    full (/dev/full: every write fails with ENOSPC) the child's reason is still what error() says."""
+    import sys
+
+    from sil.launch import Proc
+    code = "import sys, time; time.sleep(0.5); print('lbdsil world: error: the tlog cannot be written', file=sys.stderr)"
+    p = Proc("world", [sys.executable, "-c", code + "; sys.exit(3)"], tmp_path)
+    p.stderr.close()
+    p.stderr = open("/dev/full", "w")            # what the pump writes to from now on fails
+    try:
+        assert p.p.wait(30) == 3
+        assert p.error() == "lbdsil world: error: the tlog cannot be written"
+        assert p.stderr_lost == 1
+    finally:
+        p.stop(1.0)
