@@ -77,6 +77,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _emit(args, report, lambda r: f"{r['parser']:>7}: {r['samples']:,} mutated samples, "
                      f"{r['escaped_exceptions']} escaped exceptions, {r['samples_per_s']:,} samples/s, "
                      f"RSS growth {r['rss_growth_mb']} MB")
+    if args.what == "attack":
+        from benchmarks.attack import bench_attack
+        report = bench_attack(clock=args.clock or "x5", puts=args.puts, flood_s=args.flood_seconds)
+        return _emit(args, report, lambda r: f"{r['case']:>13}: peak AoI {r['peak_aoi_s']} s, genuine samples "
+                     f"dropped: world {r['world_inbox']['dropped_genuine']}, runtimes "
+                     f"{r['runtime_inboxes']['dropped_genuine']}; junk dropped {r['world_inbox']['dropped_junk']} + "
+                     f"{r['runtime_inboxes']['dropped_junk']}; clock late p99 {r['clock_late_ms_p99']} ms"
+                     + (f"; {r['junk_puts']:,} junk puts in {r['flood_wall_s']} s" if "junk_puts" in r else ""))
     if args.what == "zipbomb":
         from benchmarks.zipbomb import bench_zipbomb
         report = bench_zipbomb(args.size_mb)
@@ -345,7 +353,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
-    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz", "session", "zipbomb"],
+    p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz", "session", "zipbomb", "attack"],
                    help="what to benchmark")
     _add_scenario_args(p)
     p.add_argument("--num-envs", type=_positive_ints, default=[1, 64, 1024, 4096], help="batch sizes, e.g. 1,64,1024")
@@ -376,10 +384,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--layout-seeds", type=int_list, default=[0, 101, 102, 103], help="plan: sensor layouts")
     p.add_argument("--clock", default=None, help="flood, session: the world's clock (default: x4 flood, x5 session)")
     p.add_argument("--rate", type=float, default=20_000.0, help="flood: bad samples per second (default: %(default)s)")
-    p.add_argument("--flood-seconds", type=float, default=10.0, help="flood: wall seconds of flooding (default: %(default)s)")
+    p.add_argument("--flood-seconds", type=float, default=10.0,
+                   help="flood, attack: wall seconds of flooding (default: %(default)s)")
     p.add_argument("--pool", choices=["bad", "fuzz"], default="bad",
                    help="flood: bad input (noise, damaged frames, slow and oversize samples) or fuzz (mutated signed "
                         "companion frames, the world signing; default: %(default)s)")
+    p.add_argument("--puts", type=int, default=1_000_000, help="attack: keyless junk puts at most (default: %(default)s)")
     p.add_argument("--size-mb", type=int, default=1024, help="zipbomb: MiB of zeros in the bomb member (default: %(default)s)")
     p.add_argument("--frames", type=int, default=1_000_000, help="fuzz: mutated samples per parser (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

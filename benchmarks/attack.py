@@ -1,0 +1,100 @@
+"""A keyless flood against a signed `lbdsil launch`: does any genuine sample get lost?
+
+The launch (signed, as always: its own session key) flies the shipped fleet policy airborne at
+`clock` for `slots` slots. A peer on its endpoint, without the key, puts junk as fast as it can
+(bounded by `puts` and `flood_s`) on every vehicle's `mav/in` (what the world reads), `mav/out`
+(what the runtimes read) and the clock. Reported from the session's summary: every inbox's drops,
+split into junk (`dropped_unscreened`) and genuine (the rest), the runtimes' commands sent against
+the commands the world's vehicles received, the clock's tick error and the flight's figures next
+to the same launch without the flood. Run with `lbdsil bench attack`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import zenoh
+
+from wire.link import LinkConfig, free_tcp_port
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICY = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
+
+
+def _launch(out: Path, port: int, clock: str, slots: int) -> subprocess.Popen:
+    args = [sys.executable, "-m", "lbdsil.cli", "launch", "--scenario", str(ROOT / "scenarios" / "paper.toml"),
+            "--policy", POLICY, "--clock", clock, "--airborne", "--set", f"time.episode_slots={slots}",
+            "--port", str(port), "--status-every", "0", "--out", str(out)]
+    return subprocess.Popen(args, cwd=ROOT, stdout=open(out.with_suffix(".log"), "w"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def _figures(out: Path) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    world = json.loads((out / "world.json").read_text())
+    mav_in = world["inbox"]["mav_in"]
+    runtime_inboxes = [r.get("inbox", {}) for r in summary["runtimes"].values()]
+    received = sum(v["received"] for v in world["link"].values())
+    sent = sum(r["commands_sent"] + r["targets_sent"] + r["heartbeats_sent"] for r in summary["runtimes"].values())
+    return {
+        "peak_aoi_s": summary["peak_aoi_s"], "dead_uavs": summary["dead_uavs"], "slots": summary["slots"],
+        "world_inbox": {"received": mav_in["received"], "dropped_junk": mav_in.get("dropped_unscreened", 0),
+                        "dropped_genuine": mav_in["dropped_full"] - mav_in.get("dropped_unscreened", 0)},
+        "runtime_inboxes": {"dropped_junk": sum(i.get("dropped_unscreened", 0) for i in runtime_inboxes),
+                            "dropped_genuine": sum(i.get("dropped_full", 0) - i.get("dropped_unscreened", 0)
+                                                   for i in runtime_inboxes)},
+        "runtime_frames_sent": sent, "vehicle_frames_received": received,
+        "rejected_unsigned": summary["security"]["rejected_unsigned"],
+        "clock_late_ms_p99": world["clock"]["late_ms"]["p99"],
+        "clock_interval_error_ms_p99": world["clock"]["interval_error_ms"]["p99"],
+    }
+
+
+def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flood_s: float = 20.0) -> dict:
+    results = []
+    with tempfile.TemporaryDirectory(prefix="lbdsil-attack-") as tmp:
+        for flood in (False, True):
+            out, port = Path(tmp) / ("flood" if flood else "quiet"), free_tcp_port()
+            p = _launch(out, port, clock, slots)
+            sent = 0
+            try:
+                deadline = time.monotonic() + 120.0
+                while not (out / "pids.json").is_file() and time.monotonic() < deadline and p.poll() is None:
+                    time.sleep(0.1)
+                time.sleep(10.0)         # the runtimes load their policy and pass the start gate
+                if flood:
+                    peer = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session="sil")
+                    with zenoh.open(peer.zenoh_config()) as session:
+                        keys = [peer.vehicle_in(k) for k in range(1, 5)] + [peer.vehicle_out(k) for k in range(1, 5)]
+                        keys.append(peer.key("clock"))
+                        pubs = [session.declare_publisher(k) for k in keys]
+                        junk = [os.urandom(40 + 7 * i) for i in range(16)]
+                        start = time.monotonic()
+                        while sent < puts and time.monotonic() - start < flood_s and p.poll() is None:
+                            for pub in pubs:
+                                pub.put(junk[sent % len(junk)])
+                                sent += 1
+                        flood_wall_s = time.monotonic() - start
+                        for pub in pubs:
+                            pub.undeclare()
+                p.wait(600)
+            finally:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+                    p.wait(60)
+            row = {"case": "keyless flood" if flood else "no flood", **_figures(out)}
+            if flood:
+                row |= {"junk_puts": sent, "flood_wall_s": round(flood_wall_s, 2)}
+            results.append(row)
+    return {"benchmark": "attack", "clock": clock, "slots": slots, "results": results}
+
+
+if __name__ == "__main__":
+    print(json.dumps(bench_attack(), indent=2))
