@@ -216,7 +216,7 @@ def _fixed_point_entries(arc, t, L, v, order, first):
 
 
 def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray,
-                   cfg: "CycleConfig", top: int = 3):
+                   cfg: "CycleConfig", top: int = 3, takeoff_slots: int | None = None):
     """Rank entry choices: the join formula's fixed point for every UAV order and first entry, then
     the best `top_formula` of those (and spacings P (1 + d) around them) scored on ideal kinematics.
 
@@ -252,8 +252,9 @@ def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel
     reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
     routes: dict[tuple[int, int], np.ndarray] = {}
 
-    k = min(sc.uav.takeoff_slots, T)      # a start from the ground: no part in the first k slots (NaN: no
-    # sensor and no beam in reach; the score still draws cruise power then, on the safe side)
+    k = min(sc.uav.takeoff_slots if takeoff_slots is None else takeoff_slots, T)
+    # a start from the ground: no part in the first k slots (NaN:
+    # nothing collected, no power drawn, as in the env)
 
     def score(per_uav: np.ndarray) -> tuple[float, float]:
         for u in range(U):
@@ -424,19 +425,26 @@ def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
                                      rotation=2 * np.pi * rot / (n_p * cfg.rotations))))
     if cfg.reverse:         # the same cycles flown the other way round join differently
         cycles += [(margin, name + ", reversed", cycle[::-1].copy()) for margin, name, cycle in cycles]
-    ranked = []
     operational = sensor_pos_m[_operational_sensors(model)]
-    for margin, name, cycle in cycles:
-        top, table, score = design_entries(cycle, start, model, operational, cfg, top=2)
-        ranked += [(s, -e, margin, name, cycle, table, per_uav, score) for s, e, per_uav in top]
-    ranked.sort(key=lambda r: r[:2])
-    refined = []
-    for _, _, margin, name, cycle, table, per_uav, score in ranked[: cfg.refine_top]:
-        s, e, per_uav = refine_entries(score, per_uav, len(table[0]))
-        refined.append((s, -e, margin, name, cycle, table, per_uav))
-    refined.sort(key=lambda r: r[:2])
+    # a start from the ground: entries scored for it and for an airborne start, each ranking's best
+    # flown (the simulation, which models the takeoff, decides): the score with the takeoff alone
+    # ranked 8 UAVs' plans badly (192 s flown against 180 s for the airborne plan flown late)
+    chosen = []
+    for k in sorted({0, scenario.uav.takeoff_slots}):
+        ranked = []
+        for margin, name, cycle in cycles:
+            top, table, score = design_entries(cycle, start, model, operational, cfg, top=2, takeoff_slots=k)
+            ranked += [(s, -e, margin, name, cycle, table, per_uav, score) for s, e, per_uav in top]
+        ranked.sort(key=lambda r: r[:2])
+        refined = []
+        for _, _, margin, name, cycle, table, per_uav, score in ranked[: cfg.refine_top]:
+            s, e, per_uav = refine_entries(score, per_uav, len(table[0]))
+            refined.append((s, -e, margin, name, cycle, table, per_uav))
+        refined.sort(key=lambda r: r[:2])
+        chosen += [r for r in refined[: cfg.simulate_top]
+                   if not any(r[3] == c[3] and np.array_equal(r[6], c[6]) for c in chosen)]
     flown = []
-    for _, _, margin, name, cycle, table, per_uav in refined[: cfg.simulate_top]:
+    for _, _, margin, name, cycle, table, per_uav in chosen:
         plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin, name)
         if not simulate:
             flown.append(plan)

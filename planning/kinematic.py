@@ -17,7 +17,8 @@ from world_model.jit import njit
 @njit(cache=True)
 def score_paths(pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, capacity_j, move_j, gain_j,
                 slot_s):  # pragma: no cover - compiled
-    """pos_m (U, T, 2) positions after each slot's move -> (peak AoI s, min battery J over the fleet)."""
+    """pos_m (U, T, 2) positions after each slot's move -> (peak AoI s, min battery J over the fleet).
+    A NaN position is a UAV still on the ground: it collects nothing and draws no power."""
     U, T, _ = pos_m.shape
     S = sensor_pos_m.shape[0]
     r2 = range_m * range_m
@@ -40,6 +41,8 @@ def score_paths(pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, ca
                     break
             age[s] = 0.0 if hit else a
         for u in range(U):
+            if np.isnan(pos_m[u, t, 0]):      # not yet flying (a start from the ground): no power drawn
+                continue
             dx = pos_m[u, t, 0] - site_xy[0]
             dy = pos_m[u, t, 1] - site_xy[1]
             e = energy[u] - move_j

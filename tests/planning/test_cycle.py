@@ -128,3 +128,17 @@ def test_bad_planner_config_is_named():
         CycleConfig(margins_m=()).validate()
     with pytest.raises(ValueError, match="guard.resume_fraction"):
         CycleConfig(guard=__import__("planning.safety", fromlist=["x"]).EnergyGuardConfig(resume_fraction=0.01)).validate()
+
+
+def test_eight_uavs_from_the_ground_fly_at_most_the_airborne_plan_flown_late():
+    """The entries are ranked for the takeoff and for an airborne start, and the simulation picks:
+    ranked with the takeoff alone, 8 UAVs flew 192 s where the airborne plan flown 36 slots late
+    gives 180 s."""
+    from planning.cycle import simulate_plan
+    air, late = make_scenario("uav.count=8"), make_scenario("uav.count=8", "uav.takeoff_slots=36")
+    m = WorldModel.from_scenario(air)
+    airborne = plan_fleet(air, m.sensor_layout(), m.start_pos_m)
+    flown_late, deaths = simulate_plan(airborne, late, m.sensor_layout(), m.start_pos_m, CycleConfig())
+    planned = plan_fleet(late, m.sensor_layout(), m.start_pos_m)
+    assert deaths == 0 == planned.simulated_deaths
+    assert planned.simulated_peak_s <= flown_late
