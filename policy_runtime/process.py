@@ -243,15 +243,15 @@ class ZenohTransport:
     one subscription to the teammates' state for all of them."""
 
     def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysids: tuple[int, ...], teammates: str = "fleet",
-                 seal: JsonSeal | None = None, mavlink_key: bytes = b""):
+                 mavlink_key: bytes | None = None):
         self.cfg, self.sysids = cfg, tuple(sysids)
-        self.seal = seal or JsonSeal(None)
+        self.seal = JsonSeal(mavlink_key)
         """The session key's JSON seal: in a signed session a clock sample is believed only sealed."""
         self.link = FrameLink(session, cfg)
         self.clock_key = cfg.key("clock")
         # signed session: a keyless flood displaces only what is not signed (frames) or sealed (the clock)
         self.inbox = Inbox(screen=self._screen if mavlink_key else None)
-        self._key = mavlink_key
+        self._key = mavlink_key or b""
         self.own_keys = {cfg.vehicle_out(k): k for k in self.sysids}
         self.own_is_teammates = teammates == "telemetry"
         """A vehicle's own stream is also its teammates' input (their whole telemetry)."""
@@ -305,6 +305,7 @@ class UdpTransport:
     """MAVLink over UDP as a ground station does it: listen on HOST:PORT, answer the last sender."""
 
     own_is_teammates = True     # one stream: the vehicle's and whatever else the peer sends
+    own_key_per_vehicle = False
 
     def __init__(self, target: str, sysid: int):
         host, port = parse_udp(target, "mavlink")
@@ -355,6 +356,10 @@ class VehicleChannel:
 
     def inbox_counters(self) -> dict[str, int]:
         return self.transport.inbox_counters()
+
+    @property
+    def own_key_per_vehicle(self) -> bool:
+        return self.transport.own_key_per_vehicle
 
 
 class Pilot:
@@ -413,8 +418,7 @@ class Pilot:
         self.U = self.sc.uav.count
         self.telemetry = TelemetryDecoder(self.m, cfg.sysid, self.U, self.sc.time.slot_s, self.sc.uav.capacity_j,
                                           self.rt, self, self.counters, verifier,
-                                          own_only=bool(getattr(getattr(transport, "transport", None),
-                                                                "own_key_per_vehicle", False)))
+                                          own_only=bool(getattr(transport, "own_key_per_vehicle", False)))
         self.mission = Mission(MissionConfig(self.sc.uav.altitude_m, link_timeout_s=cfg.link_timeout_s,
                                              command_retry_s=cfg.command_retry_s,
                                              resume_fraction=cfg.resume_fraction))
@@ -671,7 +675,7 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[
             udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
         key = cfg.signing_key()
-        transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates, JsonSeal(key), key or b"")
+        transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates, key)
         try:
             return _loop(cfg, _pilots(cfg, transport, "world"), transport, stop, started)
         finally:

@@ -105,8 +105,7 @@ def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(
     from wire.signing import Verifier, create_key_file, sign_outgoing
 
     class _Channel:
-        class transport:
-            own_key_per_vehicle = True
+        own_key_per_vehicle = True
 
         def send(self, frame: bytes) -> None:
             pass
