@@ -42,6 +42,7 @@ from wire.ardupilot import COMPANION_SYSID_BASE, MAX_COMPANION_VEHICLES, POSITIO
 from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import (
+    ReplayWindow,
     Verifier,
     check_exposure,
     check_session_nonce,
@@ -257,7 +258,8 @@ class ZenohTransport:
         """A vehicle's own stream is also its teammates' input (their whole telemetry)."""
         self.own_key_per_vehicle = True
         """Each vehicle's key carries that vehicle's frames only: another system's frame on it is
-        foreign (a replay of a teammate's signed frames onto this vehicle's key) and left out."""
+        foreign (a replay of a teammate's signed frames onto this vehicle's key) and left out; each
+        teammate's `mav/fleet` key carries only the world's copies of that teammate's frames."""
         if teammates == "fleet":     # own vehicles' streams, everybody's fleet state
             for key in self.own_keys:
                 self.link.subscribe(key, self.inbox)
@@ -407,13 +409,16 @@ class Pilot:
             assert key is not None
             # link id = the vehicle's sysid: each runtime's signed stream is its own
             sign_outgoing(self.mav, key, link_id=cfg.sysid)
-            verifier = Verifier(key)
+            # one replay window per process: the teammate feed's, so a frame taken on one key is a replay on all
+            window = feed.verifier.window if feed is not None and feed.verifier is not None else ReplayWindow()
+            verifier = Verifier(key, window)
         self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
         self.counters = {"frames_in": 0, "frames_skipped": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0,
                          "heartbeats_sent": 0, "resets": 0,
                          "failsafes": 0, "resumes": 0, "operator_takeovers": 0, "link_losses": 0,
-                         "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "bad_clock": 0}
+                         "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "rejected_foreign": 0,
+                         "bad_clock": 0}
         self.latency_us: list[float] = []
         self.U = self.sc.uav.count
         self.telemetry = TelemetryDecoder(self.m, cfg.sysid, self.U, self.sc.time.slot_s, self.sc.uav.capacity_j,
@@ -686,7 +691,7 @@ def _pilots(cfg: RuntimeProcessConfig, transport: ZenohTransport | UdpTransport,
     m = dialect.load()
     # the teammates' frames are checked with the session key like every frame, once for all runtimes
     key = cfg.signing_key()
-    feed = TeammateFeed(m, Verifier(key) if key else None)
+    feed = TeammateFeed(m, Verifier(key) if key else None, fleet_copies=cfg.teammates == "fleet")
     n = len(cfg.vehicles())
     return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n) for k in cfg.vehicles()}
 

@@ -15,7 +15,7 @@ from typing import Protocol
 
 from wire.ardupilot import COMPANION_SYSID_BASE, Mode
 from wire.frames import keep_frames, new_parser, parse_sample
-from wire.signing import Verifier
+from wire.signing import FLEET_LINK_ID, Speaker, Verifier
 
 GUIDED_MODE = int(Mode.GUIDED)
 RUNTIME_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "LBDSIL_ENERGY_STATUS", "BATTERY_STATUS", "LBDSIL_SENSOR_BEACON",
@@ -87,8 +87,9 @@ class TelemetryDecoder:
         self.verifier = verifier
         """Signing on: only frames signed with the key count (refusals by cause in `counters`)."""
         self.own_only = own_only
-        """The stream is this vehicle's key: frames of any other system on it are left out
-        (`foreign_frames`); a direct MAVLink link carries whatever its peer sends."""
+        """The stream is this vehicle's key: frames of any other system (or, signed, any other
+        signing link) on it are left out (`rejected_foreign`); a direct MAVLink link carries
+        whatever its peer sends."""
         self.state = VehicleState()
         self._jump_ms, self._jump_frames = -1, 0
         self.mate_pos: dict[int, tuple[float, list]] = {}
@@ -129,14 +130,16 @@ class TelemetryDecoder:
         if kept is not None:
             data, skipped = kept
             self.counters["frames_skipped"] = self.counters.get("frames_skipped", 0) + skipped
-        msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
+        # signed: only the vehicle's own link and system verify on its key (the rest is rejected_foreign)
+        speaker = Speaker(link_id=self.sysid, sysid=self.sysid) if self.own_only else None
+        msgs, bad = parse_sample(self.parser, self.m, data, self.verifier, speaker=speaker)
         self.counters["bad_frames"] += bad
         if self.verifier is not None:
             self.counters.update(self.verifier.rejected.as_dict())
-        if self.own_only:
+        elif self.own_only:
             own = [x for x in msgs if x.get_srcSystem() == self.sysid]
             if len(own) < len(msgs):
-                self.counters["foreign_frames"] = self.counters.get("foreign_frames", 0) + len(msgs) - len(own)
+                self.counters["rejected_foreign"] = self.counters.get("rejected_foreign", 0) + len(msgs) - len(own)
             msgs = own
         for msg in msgs:
             self.counters["frames_in"] += 1
@@ -242,20 +245,26 @@ class TeammateFeed:
     runs (`lbdsil runtime --sysids`): K runtimes of one process parse the fleet's state once, not K
     times. Its refusals are counted here (`counters`), shown in each runtime's status."""
 
-    def __init__(self, m, verifier: Verifier | None = None):
+    def __init__(self, m, verifier: Verifier | None = None, fleet_copies: bool = True):
         self.m, self.parser, self.verifier = m, new_parser(m), verifier
+        self.fleet_copies = fleet_copies
+        """The samples are the world's fleet-state copies (`mav/fleet`, signed as FLEET_LINK_ID), not
+        the teammates' own streams (`mav/out`, each signed as its vehicle's link)."""
         self._poweroff = m.MAV_STATE_POWEROFF
-        self.counters = {"samples": 0, "frames": 0, "bad_frames": 0}
+        self.counters = {"samples": 0, "frames": 0, "bad_frames": 0, "rejected_foreign": 0}
 
     def parse(self, data: bytes, sysid: int | None = None) -> list:
         """The sample's frames that tell a teammate's runtime anything: a HEARTBEAT only when it
         says the vehicle is down (alive and position come with the other frames). With `sysid`
-        (the vehicle whose key the sample came on) only that vehicle's frames: another's on its key
-        is a replay across keys (`foreign_frames`)."""
-        msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
-        if sysid is not None:
+        (the vehicle whose key the sample came on) only that vehicle's frames, and signed only
+        under that key's link: anything else on it was moved from another key (`rejected_foreign`)."""
+        speaker = None
+        if sysid is not None and self.verifier is not None:
+            speaker = Speaker(link_id=FLEET_LINK_ID if self.fleet_copies else sysid, sysid=sysid)
+        msgs, bad = parse_sample(self.parser, self.m, data, self.verifier, speaker=speaker)
+        if sysid is not None and self.verifier is None:
             own = [x for x in msgs if x.get_srcSystem() == sysid]
-            self.counters["foreign_frames"] = self.counters.get("foreign_frames", 0) + len(msgs) - len(own)
+            self.counters["rejected_foreign"] += len(msgs) - len(own)
             msgs = own
         self.counters["samples"] += 1
         self.counters["frames"] += len(msgs)

@@ -88,6 +88,10 @@ class LaunchConfig:
     """Zenoh session name (key chunk)."""
     port: int = 0
     """TCP port of the world's endpoint on 127.0.0.1 (0 = a free one)."""
+    router: str = field(default="", metadata={"metavar": "ENDPOINT"})
+    """A Zenoh router's endpoint (`lbdsil router`, e.g. with deploy/zenoh/router-acl.json5) where
+    every process of the session meets instead of at the world's own listener: the world, the
+    runtimes and the launcher's view all connect to it as clients ('' = the world listens on `port`)."""
     status_every_s: float = 1.0
     """Status view refresh (0 = no view)."""
     grace_s: float = 10.0
@@ -131,6 +135,11 @@ class LaunchConfig:
     def validate(self) -> "LaunchConfig":
         parse_clock(self.clock)
         check_port(self.port)
+        if self.router:
+            if self.port:
+                raise ValueError(f"port = {self.port} and router = {self.router!r}: with a router the world "
+                                 "listens nowhere; give one of them")
+            LinkConfig(connect=(self.router,)).validate()
         self.scenario.validate()
         mission = self.scenario.load()
         count = mission.uav.count
@@ -188,6 +197,8 @@ class LaunchConfig:
 def _link(cfg: "LaunchConfig", endpoint: str, role: str, listen: bool = False) -> LinkConfig:
     """The Zenoh side of one process of the session: the world listens, everyone else connects."""
     file = cfg.zenoh_config.replace("{role}", role)
+    if cfg.router:         # everyone, the world too, is the router's client (it forwards to clients, not peers)
+        return LinkConfig(mode="client", connect=(cfg.router,), session=cfg.session, zenoh_config_file=file)
     return LinkConfig(mode="peer", listen=(endpoint,) if listen else (), connect=() if listen else (endpoint,),
                       session=cfg.session, zenoh_config_file=file)
 
@@ -379,8 +390,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     out = _output_dir(cfg.out)
     previous = archive_previous_session(out)
     plan = _plan(cfg, sc, out)
-    port = cfg.port or free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = cfg.router or f"tcp/127.0.0.1:{cfg.port or free_tcp_port()}"
     n = sc.uav.count
     key = cfg.mavlink_key
     if not key:          # signing is on in every session: a fresh key of its own

@@ -187,12 +187,11 @@ class SitlWorld(World):
         """Frames for vehicle u, checked like the emulated vehicle's (signature, addressee), then
         handed to its ArduCopter; ArduCopter's answers come with the next `step`."""
         m, link, sv = self.mav.m, self.mav.links[u], self.vehicles[u]
-        msgs, bad = parse_sample(link.parser, m, data, None if verified else link.verifier, intake, known_only=True)
+        msgs, bad = parse_sample(link.parser, m, data, None if verified else link.verifier, intake,
+                                 known_only=True, speaker=link.speaker)
         link.stats.bad_frames += bad
         if link.verifier is not None:
-            r = link.verifier.rejected
-            link.stats.rejected_unsigned, link.stats.rejected_bad_signature = r.unsigned, r.bad_signature
-            link.stats.rejected_replay = r.replay
+            link.stats.take_rejections(link.verifier.rejected)
         for msg in msgs:
             link.stats.received += 1
             if getattr(msg, "target_system", None) not in (None, 0, u + 1):

@@ -23,7 +23,7 @@ import numpy as np
 from wire import dialect
 from wire.ardupilot import COMPANION_SYSID_BASE
 from wire.frames import Intake, new_parser, parse_sample
-from wire.signing import Rejections, Verifier, keep_time, sign_outgoing
+from wire.signing import Rejections, ReplayWindow, Speaker, Verifier, keep_time, sign_outgoing
 from world_model.physics import propulsion_power_w
 
 from . import mission as ms
@@ -106,6 +106,11 @@ class LinkStats:
     rejected_unsigned: int = 0   # signing on: frames without a signature
     rejected_bad_signature: int = 0
     rejected_replay: int = 0     # signed with the key, but a timestamp already seen (or too old)
+    rejected_foreign: int = 0    # signed with the key under another vehicle's link (moved from its key)
+
+    def take_rejections(self, r: Rejections) -> None:
+        self.rejected_unsigned, self.rejected_bad_signature = r.unsigned, r.bad_signature
+        self.rejected_replay, self.rejected_foreign = r.replay, r.foreign
 
 
 @dataclass
@@ -120,6 +125,8 @@ class VehicleLink:
     stats: LinkStats = field(default_factory=LinkStats)
     verifier: Verifier | None = None
     """Signing on: checks what the vehicle receives (None = unsigned input accepted)."""
+    speaker: Speaker | None = None
+    """Signing on: the one signing link whose frames this vehicle's key may carry."""
 
 
 class MavlinkFleet:
@@ -217,10 +224,14 @@ class MavlinkFleet:
 
     def enable_signing(self, key: bytes) -> None:
         """Sign every frame the vehicles send and accept only frames signed with `key`. Each
-        vehicle signs as link id = its system id, so its stream is its own on a shared network."""
+        vehicle signs as link id = its system id, so its stream is its own on a shared network;
+        what comes in on a vehicle's key must be signed under that link too (its runtime signs so),
+        and one replay window spans all vehicles' keys."""
+        window = ReplayWindow()
         for link in self.links:
             sign_outgoing(link.mav, key, link_id=link.sysid)
-            link.verifier = Verifier(key)
+            link.verifier = Verifier(key, window)
+            link.speaker = Speaker(link_id=link.sysid)
 
     @property
     def signing(self) -> bool:
@@ -231,10 +242,7 @@ class MavlinkFleet:
         total = Rejections()
         for link in self.links:
             if link.verifier is not None:
-                r = link.verifier.rejected
-                total.unsigned += r.unsigned
-                total.bad_signature += r.bad_signature
-                total.replay += r.replay
+                total.add(link.verifier.rejected)
         return total
 
     # --- helpers --------------------------------------------------------------------------------
@@ -389,12 +397,11 @@ class MavlinkFleet:
         corrupt or truncated sample cannot swallow the frames of the next one.
         """
         link = self.links[u]
-        msgs, bad = parse_sample(link.parser, self.m, data, None if verified else link.verifier, intake, known_only=True)
+        msgs, bad = parse_sample(link.parser, self.m, data, None if verified else link.verifier, intake,
+                                 known_only=True, speaker=link.speaker)
         link.stats.bad_frames += bad
         if link.verifier is not None:
-            r = link.verifier.rejected
-            link.stats.rejected_unsigned, link.stats.rejected_bad_signature = r.unsigned, r.bad_signature
-            link.stats.rejected_replay = r.replay
+            link.stats.take_rejections(link.verifier.rejected)
         replies = []
         for msg in msgs:
             link.stats.received += 1

@@ -41,6 +41,7 @@ from wire.frames import Intake, fleet_state_ids, frame_msgid, new_parser, parse_
 from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import (
+    FLEET_LINK_ID,
     IFLAG_SIGNED,
     MAVLINK2_MARKER,
     Signer,
@@ -479,7 +480,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                     if m and doc is not None:
                         runtime_status[m.group(1)] = {k: doc.get(k) for k in (
                             "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
-                            "rejected_replay")}
+                            "rejected_replay", "rejected_foreign")}
                 link.publish(cfg.link.key("metrics"), seal.seal(cfg.link.key("metrics"),
                                                                 world.metrics() | {"runtimes": runtime_status}),
                              JSON_ENCODING)
@@ -701,6 +702,9 @@ class Outbox:
         # signed frames must arrive in order (a receiver drops an older timestamp as a replay), so
         # with signing a vehicle's delayed samples keep their order, as on a real radio link
         self.fifo = bool(cfg.mavlink_key)
+        key = cfg.signing_key()
+        # the fleet copies are re-signed as a link of their own: moved to a vehicle's key (or back), they never verify
+        self.fleet_signer = Signer(dialect.load(), key, FLEET_LINK_ID) if key is not None else None
         self.last_release: dict[str, float] = {}
 
     def queue(self, u: int, frame: bytes, sim_s: float) -> None:
@@ -727,7 +731,10 @@ class Outbox:
         link = self.cfg.link
         samples = [(link.vehicle_out(u + 1), frames) for u, frames in self.pending.items()]
         for u in sorted(self.fleet_due):
-            samples.append((link.vehicle_fleet(u + 1), list(self.fleet_latest.pop(u, {}).values())))
+            copies = list(self.fleet_latest.pop(u, {}).values())
+            if self.fleet_signer is not None:
+                copies = [self.fleet_signer.sign(f) for f in copies]
+            samples.append((link.vehicle_fleet(u + 1), copies))
         delay = self.cfg.latency_s or self.cfg.jitter_s
         for key, frames in samples:
             if not frames:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .signing import Verifier
+from .signing import Speaker, Verifier
 
 FLEET_STATE_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "LBDSIL_ENERGY_STATUS", "POSITION_TARGET_LOCAL_NED")
 """What a teammate's runtime reads of a vehicle's telemetry (alive, position, battery and the slot
@@ -82,13 +82,15 @@ def bad_data_cause(reason: str) -> str:
 
 
 def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None,
-                 intake: Intake | None = None, known_only: bool = False) -> tuple[list, int]:
+                 intake: Intake | None = None, known_only: bool = False,
+                 speaker: Speaker | None = None) -> tuple[list, int]:
     """(messages, bad) for one sample of whole frames. The parser starts clean, so a corrupt or
     truncated sample cannot swallow the frames of the next one; `bad` counts BAD_DATA, a
     truncated tail or a parser exception (pymavlink raises on some input even when robust).
     With a `verifier`, frames that are unsigned, badly signed or replayed are left out and counted
     in `verifier.rejected` by cause (not in `bad`); the replay state lives in the verifier, so it
-    spans samples. With an `intake`, the accepted frames' bytes and the refused pieces are added to it.
+    spans samples; `speaker`: the only link/system whose signed frames the sample's key may carry.
+    With an `intake`, the accepted frames' bytes and the refused pieces are added to it.
     `known_only`: a frame of a message id the dialect does not define is refused too (counted in `bad`,
     cause "unknown_message"): pymavlink hands such frames on unchecked, since their CRC cannot be
     verified without the message's CRC extra, so random bytes often "parse" as one."""
@@ -115,7 +117,8 @@ def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None,
             if intake is not None:
                 intake.rejected.append(("unknown_message", bytes(msg.get_msgbuf())))
             continue
-        cause = None if verifier is None else verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent())
+        cause = None if verifier is None else verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent(),
+                                                             speaker)
         if cause is None:
             good.append(msg)
             if intake is not None:

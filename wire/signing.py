@@ -11,7 +11,11 @@ pymavlink's (`MAVLink.signing`); verification is done here, after parsing, and n
     far-future timestamp would make every genuine frame of that stream look replayed.
 The replay rule is the MAVLink spec's: per stream (link id, system id, component id) the timestamp
 must grow strictly; the first frame of a new stream is accepted unless its timestamp is more than
-one minute behind the receiver's (its wall clock, or the newest timestamp it accepted).
+one minute behind the receiver's (its wall clock, or the newest timestamp it accepted). One
+`ReplayWindow` holds that state for every key a process reads, so a frame accepted on one key is a
+replay on all others; and each key names the one signing link (and system) that may speak on it
+(`Speaker`), so a genuine frame moved to another key is refused as foreign before it can touch the
+window. The world's fleet-state copies are re-signed under a link of their own (`FLEET_LINK_ID`).
 """
 
 from __future__ import annotations
@@ -127,6 +131,21 @@ def keep_time(mav) -> None:
         mav.signing.timestamp = max(mav.signing.timestamp, now_timestamp())
 
 
+FLEET_LINK_ID = 255
+"""The signing link of the world's fleet-state copies (`mav/fleet` keys). Vehicles sign as link id =
+their system id (1..254), so a vehicle's frame and its fleet copy are two streams, and neither
+verifies on the other's key."""
+
+
+@dataclass(frozen=True)
+class Speaker:
+    """Who may speak on one key: a frame signed under another link id, or from another system, is
+    refused as foreign (None: any)."""
+
+    link_id: int | None = None
+    sysid: int | None = None
+
+
 @dataclass
 class Rejections:
     """Incoming frames refused by the signature check, by cause."""
@@ -134,33 +153,50 @@ class Rejections:
     unsigned: int = 0
     bad_signature: int = 0
     replay: int = 0
+    foreign: int = 0
+    """Signed with the key but on a key its link or system may not speak on (moved from another key)."""
 
     def as_dict(self) -> dict[str, int]:
         return {"rejected_unsigned": self.unsigned, "rejected_bad_signature": self.bad_signature,
-                "rejected_replay": self.replay}
+                "rejected_replay": self.replay, "rejected_foreign": self.foreign}
 
     def total(self) -> int:
-        return self.unsigned + self.bad_signature + self.replay
+        return self.unsigned + self.bad_signature + self.replay + self.foreign
+
+    def add(self, other: Rejections) -> None:
+        self.unsigned += other.unsigned
+        self.bad_signature += other.bad_signature
+        self.replay += other.replay
+        self.foreign += other.foreign
+
+
+@dataclass
+class ReplayWindow:
+    """The replay state of one process: newest accepted timestamp per stream (link id, system id,
+    component id), shared by all its verifiers."""
+
+    streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
+    newest: int = 0
 
 
 @dataclass
 class Verifier:
-    """Checks the signature and the replay rule of parsed frames; counts what it refuses."""
+    """Checks the signature, the speaker and the replay rule of parsed frames; counts what it refuses.
+    Verifiers given one `window` share it (the counts stay each verifier's own)."""
 
     key: bytes
+    window: ReplayWindow = field(default_factory=ReplayWindow)
     rejected: Rejections = field(default_factory=Rejections)
     accepted: int = 0
-    streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
-    """(link id, system id, component id) -> newest accepted timestamp."""
-    newest: int = 0
 
     def __post_init__(self) -> None:
         if len(self.key) != KEY_BYTES:
             raise ValueError(f"signing key of {len(self.key)} bytes: must be {KEY_BYTES}")
 
-    def check(self, frame: bytes | bytearray, src_system: int, src_component: int) -> str | None:
-        """None if `frame` (one whole frame as parsed) is signed with the key and new; otherwise
-        the cause, counted: "unsigned", "bad_signature" or "replay"."""
+    def check(self, frame: bytes | bytearray, src_system: int, src_component: int,
+              speaker: Speaker | None = None) -> str | None:
+        """None if `frame` (one whole frame as parsed) is signed with the key, from the `speaker`
+        and new; otherwise the cause, counted: "unsigned", "bad_signature", "foreign" or "replay"."""
         if len(frame) < 10 + 2 + SIGNATURE_BLOCK_BYTES or frame[0] != MAVLINK2_MARKER or not frame[2] & IFLAG_SIGNED:
             self.rejected.unsigned += 1
             return "unsigned"
@@ -168,18 +204,24 @@ class Verifier:
         if not hmac.compare_digest(expected, bytes(frame[-6:])):
             self.rejected.bad_signature += 1
             return "bad_signature"
+        link_id = frame[-13]
+        if speaker is not None and ((speaker.link_id is not None and link_id != speaker.link_id)
+                                    or (speaker.sysid is not None and src_system != speaker.sysid)):
+            self.rejected.foreign += 1          # before the window: a moved frame cannot spoil the genuine one
+            return "foreign"
         stamp = int.from_bytes(frame[-12:-6], "little")
-        stream = (frame[-13], src_system, src_component)
-        last = self.streams.get(stream)
+        stream = (link_id, src_system, src_component)
+        w = self.window
+        last = w.streams.get(stream)
         if last is not None:
             if stamp <= last:
                 self.rejected.replay += 1
                 return "replay"
-        elif stamp + NEW_STREAM_WINDOW_UNITS < max(self.newest, now_timestamp()):
+        elif stamp + NEW_STREAM_WINDOW_UNITS < max(w.newest, now_timestamp()):
             self.rejected.replay += 1          # a "new" stream from more than a minute ago
             return "replay"
-        self.streams[stream] = stamp            # only after the signature held: no poisoning
-        self.newest = max(self.newest, stamp)
+        w.streams[stream] = stamp               # only after the signature held: no poisoning
+        w.newest = max(w.newest, stamp)
         self.accepted += 1
         return None
 

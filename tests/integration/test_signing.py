@@ -8,7 +8,6 @@ Every process a test starts is stopped by it (also on failure); all traffic is o
 import json
 import os
 import socket
-import stat
 import threading
 import time
 
@@ -24,7 +23,7 @@ from training.loading import load_policy
 from wire import dialect
 from wire.frames import new_parser, parse_sample
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
-from wire.signing import Verifier, sign_outgoing
+from wire.signing import SESSION_NONCE_BYTES, Verifier, create_key_file, session_key, sign_outgoing
 from world_model import BatchedEnv
 
 POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
@@ -33,34 +32,77 @@ SLOTS = 60          # a short session: --duration (the paper artifact's layout f
 
 
 class Attacker(InThread):
-    """A Zenoh peer without the key: publishes unsigned COMMAND_LONG NAV_LAND to vehicle 2 every
-    20 ms and records vehicle 2's mode from the session's metrics. (It connects to the world only,
-    and Zenoh peers do not forward for each other, so spoofed telemetry would not reach the
-    runtimes here; the runtime's refusal is tested in tests/wire/test_signing.py.)"""
+    """A Zenoh peer on the session's router without the session key. It holds the key file of
+    another session (frames recorded there are frames signed with the same secret under another
+    nonce) and, every 20 ms:
+      - sends vehicle 2 an unsigned NAV_LAND, and one signed as in another session;
+      - moves what it hears between keys: vehicle 2's frames (a second old) onto vehicle 1's key and
+        vehicle 3's fleet key, its fleet copies onto its own key, runtime 1's commands onto vehicle
+        2's input, and puts each back on its own key (replays);
+      - puts a fix of vehicle 2 from another session on vehicle 2's keys;
+      - puts runtime statuses and clock ticks that are not sealed;
+    and once puts a burst of keyless junk on every vehicle key. It records vehicle 2's mode from the
+    session's metrics."""
 
-    def __init__(self, endpoint: str, session: str):
-        self.cfg = LinkConfig(connect=(endpoint,), session=session)
+    JUNK_PUTS = 2_000
+
+    def __init__(self, endpoint: str, session: str, secret: bytes):
+        self.cfg = LinkConfig(mode="client", connect=(endpoint,), session=session)
+        self.old_key = session_key(secret, os.urandom(SESSION_NONCE_BYTES).hex())
         self.stop = threading.Event()
         self.sent, self.modes2 = 0, []
+        self.moved = {"out2->out1": 0, "out2->fleet3": 0, "fleet2->out2": 0, "in1->in2": 0, "replays": 0}
+        self.junk = self.slot = 0
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
-        m = dialect.load()
+        m, k = dialect.load(), self.cfg
         mav = m.MAVLink(None, srcSystem=255, srcComponent=190)
+        old_runtime = m.MAVLink(None, srcSystem=192, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER)
+        sign_outgoing(old_runtime, self.old_key, link_id=2)
+        old_vehicle = m.MAVLink(None, srcSystem=2, srcComponent=1)
+        sign_outgoing(old_vehicle, self.old_key, link_id=2)
+        heard: dict[str, list[bytes]] = {k.vehicle_out(2): [], k.vehicle_fleet(2): [], k.vehicle_in(1): []}
         with zenoh.open(self.cfg.zenoh_config()) as session:
             link = FrameLink(session, self.cfg)
-            metrics = Inbox()
-            link.subscribe(self.cfg.key("metrics"), metrics)
+            metrics, inbox = Inbox(), Inbox()
+            link.subscribe(k.key("metrics"), metrics)
+            for key in heard:
+                link.subscribe(key, inbox)
             while not self.stop.is_set():
-                land = m.MAVLink_command_long_message(2, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)
-                link.publish(self.cfg.vehicle_in(2), land)
+                land = m.MAVLink_command_long_message(2, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
+                link.publish(k.vehicle_in(2), land.pack(mav))
+                link.publish(k.vehicle_in(2), land.pack(old_runtime))
+                fix = m.MAVLink_local_position_ned_message(1000, 300.0, 300.0, -80.0, 0, 0, 0)
+                link.publish(k.vehicle_out(2), fix.pack(old_vehicle))
+                link.publish(k.vehicle_fleet(2), fix.pack(old_vehicle))
                 self.sent += 1
+                for key, data in inbox.drain():
+                    heard[key].append(data)
+                for src, dst, name in ((k.vehicle_out(2), k.vehicle_out(1), "out2->out1"),
+                                       (k.vehicle_out(2), k.vehicle_fleet(3), "out2->fleet3"),
+                                       (k.vehicle_fleet(2), k.vehicle_out(2), "fleet2->out2"),
+                                       (k.vehicle_in(1), k.vehicle_in(2), "in1->in2")):
+                    if heard[src]:
+                        old = heard[src][max(0, len(heard[src]) - 50)]
+                        link.publish(dst, old)
+                        link.publish(src, old)
+                        self.moved[name] += 1
+                        self.moved["replays"] += 1
+                for u in (1, 2, 3, 4):
+                    link.publish(k.key("runtime", u, "status"), json.dumps({"phase": "ready", "slot": 0}).encode())
+                link.publish(k.key("clock"), json.dumps({"slot": 10**6, "clock": "lockstep"}).encode())
+                if self.slot >= 20 and not self.junk:     # the mission is under way: a burst of keyless junk
+                    keys = [k.vehicle_in(u) for u in (1, 2, 3, 4)] + [k.vehicle_out(u) for u in (1, 2, 3, 4)]
+                    for i in range(self.JUNK_PUTS):
+                        link.publish(keys[i % len(keys)], os.urandom(40 + i % 60))
+                        self.junk += 1
                 for _, data in metrics.drain():
                     doc = json.loads(data)
+                    self.slot = max(self.slot, int(doc.get("slot", 0)))
                     self.modes2 += [v["mode"] for v in doc.get("uavs", []) if v["sysid"] == 2]
                 time.sleep(0.02)
             link.close()
-
 
 
 def _listening(port: int) -> bool:
@@ -93,14 +135,18 @@ def attacked(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("signed")
     run = tmp / "run"
     port = free_tcp_port()
+    router = f"tcp/127.0.0.1:{port}"
+    key = tmp / "fleet.key"
+    secret = create_key_file(key)
     with Procs(tmp) as procs:
-        p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--duration", str(SLOTS), "--policy", POLICY,
-                                   "--out", str(run), "--status-every", "0", "--clock", "lockstep", "--airborne",
-                                   "--failsafe", "0", "--port", str(port), "--session", "sig"])
-        wait_for(lambda: (run / "pids.json").exists(), 60, "the launcher's pid file")
-        # connect once the world listens: a peer whose first connect fails retries only after a back-off
-        wait_for(lambda: _listening(port), 60, "the world's endpoint")
-        with Attacker(f"tcp/127.0.0.1:{port}", "sig") as attacker:
+        # every process meets at a router, the attacker too: it reaches the runtimes, not just the world
+        procs.start("router", ["router", "--listen", router, "--status-every", "0"])
+        wait_for(lambda: _listening(port), 30, "the router")
+        with Attacker(router, "sig", secret) as attacker:
+            p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--duration", str(SLOTS), "--policy", POLICY,
+                                       "--out", str(run), "--status-every", "0", "--clock", "lockstep", "--airborne",
+                                       "--failsafe", "0", "--router", router, "--session", "sig",
+                                       "--mavlink-key", str(key)])
             assert p.wait(180) == 0, (tmp / "launch.log").read_text()[-2000:]
     return json.loads((run / "summary.json").read_text()), run, attacker
 
@@ -115,19 +161,51 @@ def test_signed_lockstep_session_still_equals_evaluate(attacked, reference):
     world = json.loads((run / "world.json").read_text())
     np.testing.assert_array_equal(np.array(world["trajectory_m"]), paths.round(6))
     assert all(code == 0 for code in summary["exit_codes"].values())
-    # the launcher made a private key of its own and gave it to every child through its config
-    key = run / "session.key"
-    assert key.stat().st_size == 32 and stat.S_IMODE(key.stat().st_mode) == 0o600
+    # the key file given went to every child through its config, with one nonce for the session
+    key = run.parent / "fleet.key"
     nonces = set()
     for name in ("world.config.json", "runtime-1.config.json", "runtime-4.config.json"):
-        assert json.loads((run / name).read_text())["mavlink_key"] == str(key.resolve())
+        assert json.loads((run / name).read_text())["mavlink_key"] == str(key)
         nonces.add(json.loads((run / name).read_text())["session_nonce"])
     (nonce,) = nonces                     # one per session, the same for every process of it
     assert len(nonce) == 32 and int(nonce, 16) >= 0
-    assert summary["security"]["signing"] is True
-    assert summary["security"]["rejected_bad_signature"] == 0 and summary["security"]["rejected_replay"] == 0
-    assert all(r["signing"] and r["rejected_bad_signature"] == 0 == r["rejected_replay"]
-               for r in summary["runtimes"].values())
+    assert summary["security"]["signing"] is True and all(r["signing"] for r in summary["runtimes"].values())
+
+
+def test_frames_moved_between_keys_or_from_another_session_are_refused_and_counted(attacked):
+    """Nothing of what the attacker moved, replayed or brought from another session was taken (the
+    flight equals evaluate, above); here, that each was refused for its cause, where it arrived."""
+    summary, run, attacker = attacked
+    assert min(attacker.moved.values()) > 20, attacker.moved
+    world = json.loads((run / "world.json").read_text())
+    in2, in1 = world["link"]["2"], world["link"]["1"]
+    assert in2["rejected_foreign"] > 0 and in1["rejected_foreign"] == 0     # runtime 1's commands on vehicle 2's key
+    assert in1["rejected_replay"] > 0                                      # ... and again on its own
+    assert in2["rejected_bad_signature"] > 0 and in2["rejected_unsigned"] > 0   # the NAV_LANDs of both kinds
+    rt1, rt2, rt3 = (summary["runtimes"][k] for k in ("1", "2", "3"))
+    assert rt1["rejected_foreign"] > 0                  # vehicle 2's frames on vehicle 1's key
+    assert rt2["rejected_foreign"] > 0                  # its fleet copies on its own key
+    assert rt2["rejected_replay"] > 0 and rt2["rejected_bad_signature"] > 0   # its own, again; another session's fixes
+    assert rt3["rejected_foreign"] == 0 == rt3["rejected_bad_signature"]      # nothing was put on vehicle 3's key
+    for r in summary["runtimes"].values():
+        # the teammate feed: vehicle 2's own frames on vehicle 3's fleet key, replays, another session's fixes
+        feed = r["teammate_feed"]
+        assert feed["rejected_foreign"] > 0 and feed["rejected_replay"] > 0 and feed["rejected_bad_signature"] > 0
+        assert r["bad_clock"] > 0                       # the unsealed ticks
+    assert summary["security"]["status_rejected"]["unsigned"] > 0
+
+
+def test_a_burst_of_keyless_junk_displaces_no_genuine_frame(attacked):
+    summary, run, attacker = attacked
+    assert attacker.junk == Attacker.JUNK_PUTS
+    world = json.loads((run / "world.json").read_text())
+    mav_in = world["inbox"]["mav_in"]
+    junk_pieces = sum(n for cause, n in mav_in["rejected"].items()
+                      if cause not in ("unsigned", "bad_signature", "replay", "foreign"))
+    assert junk_pieces + mav_in["dropped_unscreened"] >= Attacker.JUNK_PUTS // 2    # all of it came and was counted
+    assert mav_in["dropped_full"] == mav_in["dropped_unscreened"]
+    for r in summary["runtimes"].values():
+        assert r["inbox"]["dropped_full"] == r["inbox"].get("dropped_unscreened", 0)
 
 
 def test_an_unauthenticated_peer_cannot_land_a_vehicle(attacked):

@@ -99,10 +99,12 @@ def test_a_stray_vehicle_time_neither_resets_the_runtime_nor_moves_its_clock(pil
 
 def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(tmp_path):
     """Vehicle 2's genuinely signed frames put on vehicle 1's key (a replay across keys by a peer
-    without the key) are foreign there: left out and counted, not taken for the teammate; on the
-    fleet feed, a frame counts only on the key of the vehicle that sent it."""
+    without the key) are foreign there: left out and counted, not taken for the teammate. A fleet
+    key carries only the world's copies (signed as FLEET_LINK_ID) of its own vehicle's frames; one
+    replay window spans the process's keys."""
     from policy_runtime.telemetry import TeammateFeed
-    from wire.signing import Verifier, create_key_file, sign_outgoing
+    from wire import dialect
+    from wire.signing import FLEET_LINK_ID, Verifier, create_key_file, sign_outgoing
 
     class _Channel:
         own_key_per_vehicle = True
@@ -111,16 +113,24 @@ def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(
             pass
     key_path = tmp_path / "k"
     key = create_key_file(key_path)
-    pilot = Pilot(RuntimeProcessConfig(policy=POLICY, sysid=1, mavlink_key=str(key_path)), _Channel(), clock="world")
-    m = pilot.m
+    m = dialect.load()
+    feed = TeammateFeed(m, Verifier(key))
+    pilot = Pilot(RuntimeProcessConfig(policy=POLICY, sysid=1, mavlink_key=str(key_path)), _Channel(), clock="world",
+                  feed=feed)
 
-    def signed_fixes(sysid, stamps):
+    def signed_fixes(sysid, stamps, link_id=None):
         tx = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
-        sign_outgoing(tx, key, link_id=sysid)
+        sign_outgoing(tx, key, link_id=sysid if link_id is None else link_id)
         return b"".join(m.MAVLink_local_position_ned_message(t, 1.0, 2.0, -80.0, 0, 0, 0).pack(tx) for t in stamps)
     assert pilot.handle_sample(signed_fixes(2, range(0, 1000, 100))) == []
-    assert pilot.counters["foreign_frames"] == 10 and 1 not in pilot.telemetry.mate_pos
-    assert len(pilot.handle_sample(signed_fixes(1, range(0, 500, 100)))) == 5 and pilot.v.last_time_ms == 400
-    feed = TeammateFeed(m, Verifier(key))
-    assert feed.parse(signed_fixes(2, [100, 200]), sysid=3) == [] and feed.counters["foreign_frames"] == 2
-    assert len(feed.parse(signed_fixes(2, [300]), sysid=2)) == 1
+    assert pilot.counters["rejected_foreign"] == 10 and 1 not in pilot.telemetry.mate_pos
+    own = signed_fixes(1, range(0, 500, 100))
+    assert len(pilot.handle_sample(own)) == 5 and pilot.v.last_time_ms == 400
+    assert feed.parse(own, sysid=1) == []                       # the vehicle's own stream is no fleet copy
+    assert feed.parse(signed_fixes(2, [100]), sysid=2) == []     # neither is a teammate's
+    assert feed.counters["rejected_foreign"] == 6
+    copies = signed_fixes(2, [200, 300], link_id=FLEET_LINK_ID)
+    assert feed.parse(copies, sysid=3) == [] and feed.counters["rejected_foreign"] == 8
+    assert len(feed.parse(copies, sysid=2)) == 2
+    assert feed.parse(copies, sysid=2) == [] and feed.counters["rejected_replay"] == 2
+    assert pilot.handle_sample(own) == [] and pilot.counters["rejected_replay"] == 5

@@ -15,6 +15,8 @@ from wire import dialect
 from wire.frames import new_parser, parse_sample
 from wire.signing import (
     NEW_STREAM_WINDOW_UNITS,
+    ReplayWindow,
+    Speaker,
     Verifier,
     check_exposure,
     create_key_file,
@@ -91,7 +93,8 @@ def test_signed_frames_round_trip_and_the_rest_is_refused_by_cause(m):
     assert parse_sample(parser, m, land(m, sender(m, key=os.urandom(32))), ver) == ([], 0)
     assert parse_sample(parser, m, first, ver) == ([], 0)
     assert (ver.rejected.unsigned, ver.rejected.bad_signature, ver.rejected.replay) == (1, 1, 1)
-    assert ver.rejected.as_dict() == {"rejected_unsigned": 1, "rejected_bad_signature": 1, "rejected_replay": 1}
+    assert ver.rejected.as_dict() == {"rejected_unsigned": 1, "rejected_bad_signature": 1, "rejected_replay": 1,
+                                      "rejected_foreign": 0}
     # a changed signature is a bad one; a changed payload already fails the CRC (bad, as before)
     tampered = bytearray(land(m, tx))
     tampered[-1] ^= 0xFF
@@ -131,6 +134,24 @@ def test_streams_are_kept_apart_by_link_system_and_component(m):
     assert len(parse_sample(parser, m, land(m, a) + land(m, b), ver)[0]) == 2
 
 
+def test_verifiers_sharing_a_window_take_a_frame_once_and_a_speaker_refuses_what_was_moved(m):
+    """Two keys of one process: a frame accepted on one is a replay on the other; a key whose speaker
+    is link 2 refuses a genuine frame of link 1 as foreign, before it can mark the window (so the
+    frame still verifies where it belongs)."""
+    window = ReplayWindow()
+    own, mates = Verifier(KEY, window), Verifier(KEY, window)
+    parser = new_parser(m)
+    frame = land(m, sender(m, link_id=1, sysid=1))
+    assert len(parse_sample(parser, m, frame, own)[0]) == 1
+    assert parse_sample(parser, m, frame, mates)[0] == [] and mates.rejected.replay == 1
+    moved = land(m, sender(m, link_id=1, sysid=1))
+    assert parse_sample(parser, m, moved, own, speaker=Speaker(link_id=2))[0] == []
+    assert own.rejected.foreign == 1 and own.rejected.replay == 0
+    assert parse_sample(parser, m, moved, own, speaker=Speaker(sysid=3))[0] == [] and own.rejected.foreign == 2
+    assert len(parse_sample(parser, m, moved, mates, speaker=Speaker(link_id=1, sysid=1))[0]) == 1
+    assert own.rejected.total() == 2 and (own.accepted, mates.accepted) == (1, 1)
+
+
 def test_a_restarted_sender_continues_its_stream(m):
     """A restarted runtime or world signs from the wall clock again: newer than what it sent before."""
     ver, parser = Verifier(KEY), new_parser(m)
@@ -148,7 +169,10 @@ def test_a_signing_world_refuses_an_unsigned_land_and_obeys_a_signed_one(m):
     assert world.fleet.vehicles[1].mode == Mode.GUIDED
     stats = world.mav.links[1].stats
     assert stats.rejected_unsigned == 1 and world.mav.rejections().unsigned == 1 and stats.received == 0
-    replies = world.receive(1, land(m, sender(m)))
+    # signed, but under vehicle 1's link (its runtime's frame moved onto vehicle 2's key): foreign
+    world.receive(1, land(m, sender(m, link_id=1)))
+    assert world.fleet.vehicles[1].mode == Mode.GUIDED and stats.rejected_foreign == 1
+    replies = world.receive(1, land(m, sender(m, link_id=2)))
     assert world.fleet.vehicles[1].mode == Mode.LAND
     ver, parser = Verifier(KEY), new_parser(m)        # the ACK is signed by vehicle 2 as link id 2
     acks, _ = parse_sample(parser, m, b"".join(replies), ver)
