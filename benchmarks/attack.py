@@ -1,7 +1,9 @@
 """A keyless flood against a signed `lbdsil launch`: does any genuine sample get lost?
 
 The launch (signed, as always: its own session key) flies the shipped fleet policy airborne at
-`clock` for `slots` slots. A peer on its endpoint, without the key, puts junk as fast as it can
+`clock` for `slots` slots, its processes meeting at a Zenoh router (`lbdsil router`, as in a
+multi-host deployment; a peer on the world's own listener would reach the world only). A client of
+that router, without the key, puts junk as fast as it can
 (bounded by `puts` and `flood_s`) on every vehicle's `mav/in` (what the world reads), `mav/out`
 (what the runtimes read) and the clock. Reported from the session's summary: every inbox's drops,
 split into junk (`dropped_unscreened`) and genuine (the rest), the runtimes' commands sent against
@@ -28,12 +30,26 @@ ROOT = Path(__file__).resolve().parents[1]
 POLICY = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
 
 
-def _launch(out: Path, port: int, clock: str, slots: int) -> subprocess.Popen:
-    args = [sys.executable, "-m", "lbdsil.cli", "launch", "--scenario", str(ROOT / "scenarios" / "paper.toml"),
-            "--policy", POLICY, "--clock", clock, "--airborne", "--set", f"time.episode_slots={slots}",
-            "--port", str(port), "--status-every", "0", "--out", str(out)]
-    return subprocess.Popen(args, cwd=ROOT, stdout=open(out.with_suffix(".log"), "w"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
+def _start(args: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lbdsil.cli", *args], cwd=ROOT, stdout=open(log, "w"),
+                            stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _launch(out: Path, endpoint: str, clock: str, slots: int, router: bool) -> subprocess.Popen:
+    where = ["--router", endpoint] if router else ["--port", endpoint.rsplit(":", 1)[1]]
+    return _start(["launch", "--scenario", str(ROOT / "scenarios" / "paper.toml"), "--policy", POLICY, "--clock", clock,
+                   "--airborne", "--set", f"time.episode_slots={slots}", *where, "--status-every", "0",
+                   "--out", str(out)], out.with_suffix(".log"))
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(10)
 
 
 def _figures(out: Path) -> dict:
@@ -57,20 +73,33 @@ def _figures(out: Path) -> dict:
     }
 
 
-def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flood_s: float = 20.0) -> dict:
+def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flood_s: float = 30.0,
+                 topology: str = "router") -> dict:
+    """`topology`: "router" (every process, the attacker too, a client of an `lbdsil router`: the junk
+    reaches the world and the runtimes) or "world" (the launch's own layout: the attacker a peer on
+    the world's listener, which does not forward, so the junk reaches the world only)."""
+    if topology not in ("router", "world"):
+        raise ValueError(f"topology = {topology!r}: router or world")
+    routed = topology == "router"
     results = []
     with tempfile.TemporaryDirectory(prefix="lbdsil-attack-") as tmp:
         for flood in (False, True):
             out, port = Path(tmp) / ("flood" if flood else "quiet"), free_tcp_port()
-            p = _launch(out, port, clock, slots)
-            sent = 0
+            endpoint = f"tcp/127.0.0.1:{port}"
+            router = _start(["router", "--listen", endpoint, "--status-every", "0"],
+                            Path(tmp) / f"router-{flood}.log") if routed else None
+            p = None
+            sent, flood_wall_s = 0, 0.0
             try:
+                if routed:
+                    time.sleep(2.0)             # the router listens
+                p = _launch(out, endpoint, clock, slots, routed)
                 deadline = time.monotonic() + 120.0
                 while not (out / "pids.json").is_file() and time.monotonic() < deadline and p.poll() is None:
                     time.sleep(0.1)
                 time.sleep(10.0)         # the runtimes load their policy and pass the start gate
                 if flood:
-                    peer = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session="sil")
+                    peer = LinkConfig(mode="client" if routed else "peer", connect=(endpoint,), session="sil")
                     with zenoh.open(peer.zenoh_config()) as session:
                         keys = [peer.vehicle_in(k) for k in range(1, 5)] + [peer.vehicle_out(k) for k in range(1, 5)]
                         keys.append(peer.key("clock"))
@@ -86,14 +115,15 @@ def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flo
                             pub.undeclare()
                 p.wait(600)
             finally:
-                if p.poll() is None:
-                    p.send_signal(signal.SIGTERM)
-                    p.wait(60)
+                if p is not None:
+                    _stop(p)
+                if router is not None:
+                    _stop(router)
             row = {"case": "keyless flood" if flood else "no flood", **_figures(out)}
             if flood:
                 row |= {"junk_puts": sent, "flood_wall_s": round(flood_wall_s, 2)}
             results.append(row)
-    return {"benchmark": "attack", "clock": clock, "slots": slots, "results": results}
+    return {"benchmark": "attack", "clock": clock, "slots": slots, "topology": topology, "results": results}
 
 
 if __name__ == "__main__":

@@ -79,7 +79,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                      f"RSS growth {r['rss_growth_mb']} MB")
     if args.what == "attack":
         from benchmarks.attack import bench_attack
-        report = bench_attack(clock=args.clock or "x5", puts=args.puts, flood_s=args.flood_seconds)
+        report = bench_attack(clock=args.clock or "x5", puts=args.puts, flood_s=args.flood_seconds,
+                              topology=args.topology)
         return _emit(args, report, lambda r: f"{r['case']:>13}: peak AoI {r['peak_aoi_s']} s, genuine samples "
                      f"dropped: world {r['world_inbox']['dropped_genuine']}, runtimes "
                      f"{r['runtime_inboxes']['dropped_genuine']}; junk dropped {r['world_inbox']['dropped_junk']} + "
@@ -268,12 +269,25 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from planning.fleet import mission_tour
     from planning.plan_file import write_plan
     from policy_runtime.fleet_artifact import tour_settings
+    from policy_runtime.planner import PLANNERS
     from world_model import WorldModel
     sc = _scenario(args)
+    if args.policy in PLANNERS:       # the cycle planner's fleet plan, for a runtime of default settings
+        from planning.plan_file import write_cycle_plan
+        from policy_runtime.planner import mission_plan, planner_settings
+        from policy_runtime.runtime import RuntimeConfig
+        started = time.perf_counter()
+        plan_cfg = planner_settings(RuntimeConfig())
+        plan = mission_plan(sc, plan_cfg)
+        doc = write_cycle_plan(args.output, sc, plan_cfg, plan, policy=args.policy)
+        print(f"{args.output}: {plan.variant} cycle of {plan.length_m:.0f} m, simulated peak AoI "
+              f"{plan.simulated_peak_s:.0f} s; scenario {sc.name} (digest {doc['scenario_digest']}); planned in "
+              f"{time.perf_counter() - started:.1f} s (for a runtime of default estimator and wind settings)")
+        return 0
     settings = tour_settings(args.policy, sc, trusted_key=args.trusted_key or None)
     if settings is None:
-        raise ValueError(f"--policy {args.policy}: neither a fleet policy nor heuristic:tour-targets (only their "
-                         "runtimes fly a tour)")
+        raise ValueError(f"--policy {args.policy}: neither a fleet policy, heuristic:tour-targets nor "
+                         f"{', '.join(PLANNERS)} (only their runtimes fly a plan)")
     targets, name = settings
     started = time.perf_counter()
     tour = mission_tour(WorldModel.from_scenario(sc), targets)      # what every runtime would compute
@@ -390,6 +404,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="flood: bad input (noise, damaged frames, slow and oversize samples) or fuzz (mutated signed "
                         "companion frames, the world signing; default: %(default)s)")
     p.add_argument("--puts", type=int, default=1_000_000, help="attack: keyless junk puts at most (default: %(default)s)")
+    p.add_argument("--topology", choices=["router", "world"], default="router",
+                   help="attack: the session's processes meet at a router (the junk reaches everyone) or at the "
+                        "world's listener (the junk reaches the world only) (default: %(default)s)")
     p.add_argument("--size-mb", type=int, default=1024, help="zipbomb: MiB of zeros in the bomb member (default: %(default)s)")
     p.add_argument("--frames", type=int, default=1_000_000, help="fuzz: mutated samples per parser (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

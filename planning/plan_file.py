@@ -1,4 +1,4 @@
-"""The fleet's shared tour as a file: planned once off the vehicle, flown by every runtime.
+"""The fleet's shared plan as a file: planned once off the vehicle, flown by every runtime.
 
 A fleet runtime plans the tour of its mission at its start (`planning.fleet.mission_tour`: a few
 seconds with numba, minutes as plain Python). `lbdsil plan` computes it once and writes it here;
@@ -17,9 +17,16 @@ The file is JSON:
                                 points) and via_from (S,), or null for both; entry_via_m (U entries,
                                 each null or a list of [x, y] points) or null
 
-A plan is refused (ValueError naming the file and what differs) unless its scenario digest and
-target settings are the mission's and the policy's and its layout is the one this version
-derives from the scenario.
+The cycle planner's plan (`heuristic:cycle`, `planning.cycle.plan_fleet`: seconds per runtime,
+and 8 runtimes planning at once on 2 cores missed the world's start gate) is the same file with
+kind "cycle_plan": `cycle_config` (the runtime's `CycleConfig`: its discs shrunk by the fix noise,
+its guard budgeted for the wind) instead of `targets`, and `cycle` (the `FleetPlan`: cycle_m
+(n, 2), entries_m (U, 2), entry_next (U,), virtual_arc_m (U,), period_s, predicted_peak_s,
+length_m, margin_m, variant, simulated_peak_s, simulated_deaths) instead of `tour`.
+
+A plan is refused (ValueError naming the file and what differs) unless its kind is the policy's,
+its scenario digest and settings are the mission's and the policy's (the runtime's) and its
+layout is the one this version derives from the scenario.
 """
 
 from __future__ import annotations
@@ -36,12 +43,14 @@ import numpy as np
 from world_model import Scenario, WorldModel
 from world_model.interface import dict_diff, scenario_digest
 
+from .cycle import CycleConfig, FleetPlan
 from .fleet import FleetTour
 from .targets import TargetConfig
 
 PLAN_FORMAT = 2
 """2: via paths of several points and entry routes (plans of format 1 fly differently: re-plan)."""
 PLAN_KIND = "fleet_tour"
+CYCLE_KIND = "cycle_plan"
 LAYOUT_TOLERANCE_M = 1e-6
 """The plan's layout may differ from the mission's by this much (another machine's libm)."""
 
@@ -135,43 +144,51 @@ def tour_from_dict(d: dict, n_sensor: int, n_uav: int, what: str = "plan") -> Fl
     return FleetTour(tour_pos, float(length), goal, entries, str(d.get("source", "")), via_m, via_from, entry_via)
 
 
-def plan_document(scenario: Scenario, targets: TargetConfig, tour: FleetTour, policy: str = "") -> dict[str, Any]:
-    """The plan file's content for `tour`, planned on `scenario` with `targets`."""
+def _document(kind: str, scenario: Scenario, settings_key: str, settings: Any, body_key: str, body: dict,
+              policy: str) -> dict[str, Any]:
     model = WorldModel.from_scenario(scenario)
-    return {"format": PLAN_FORMAT, "kind": PLAN_KIND, "policy": policy,
+    return {"format": PLAN_FORMAT, "kind": kind, "policy": policy,
             "scenario_digest": scenario_digest(scenario), "scenario": json.loads(json.dumps(scenario.to_dict())),
-            "targets": json.loads(json.dumps(dataclasses.asdict(targets))),
+            settings_key: json.loads(json.dumps(dataclasses.asdict(settings))),
             "sensor_pos_m": np.asarray(model.sensor_layout(), dtype=np.float64).tolist(),
             "start_pos_m": np.asarray(model.start_pos_m, dtype=np.float64).tolist(),
-            "tour": tour_to_dict(tour)}
+            body_key: body}
 
 
-def write_plan(path: str | Path, scenario: Scenario, targets: TargetConfig, tour: FleetTour,
-               policy: str = "") -> dict[str, Any]:
-    """Write the plan file (see the module doc); returns its content."""
-    doc = plan_document(scenario, targets, tour, policy)
+def plan_document(scenario: Scenario, targets: TargetConfig, tour: FleetTour, policy: str = "") -> dict[str, Any]:
+    """The plan file's content for `tour`, planned on `scenario` with `targets`."""
+    return _document(PLAN_KIND, scenario, "targets", targets, "tour", tour_to_dict(tour), policy)
+
+
+def _write(path: str | Path, doc: dict[str, Any]) -> dict[str, Any]:
     # one top-level key per line, each value on one line (arrays of hundreds of numbers)
     lines = [f" {json.dumps(k)}: {json.dumps(v, allow_nan=False)}" for k, v in doc.items()]
     Path(path).write_text("{\n" + ",\n".join(lines) + "\n}\n")
     return doc
 
 
-def load_plan(path: str | Path, scenario: Scenario, targets: TargetConfig) -> FleetTour:
-    """The tour in the plan file at `path`, if it was planned for this mission (`scenario`) and
-    these target settings (the policy's); else ValueError naming the file and what differs."""
-    path = Path(path)
+def write_plan(path: str | Path, scenario: Scenario, targets: TargetConfig, tour: FleetTour,
+               policy: str = "") -> dict[str, Any]:
+    """Write the plan file (see the module doc); returns its content."""
+    return _write(path, plan_document(scenario, targets, tour, policy))
+
+
+def _read(path: Path, scenario: Scenario, kind: str, settings_key: str, settings: Any, body_key: str,
+          settings_owner: str, settings_label: str) -> dict:
+    """The plan file's content, if it is of `kind`, was planned for this mission (`scenario`) with
+    these `settings` and on this layout; else ValueError naming the file and what differs."""
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
         raise ValueError(f"plan file not found: {path}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a plan file ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("kind") != PLAN_KIND:
-        raise ValueError(f"{path}: not a plan file (kind {doc.get('kind') if isinstance(doc, dict) else None!r}, "
-                         f"expected {PLAN_KIND!r}; `lbdsil plan` writes one)")
+    if not isinstance(doc, dict) or doc.get("kind") != kind:
+        raise ValueError(f"{path}: not a plan file of this policy (kind {doc.get('kind') if isinstance(doc, dict) else None!r}, "
+                         f"expected {kind!r}; `lbdsil plan` writes one)")
     if doc.get("format") != PLAN_FORMAT:
         raise ValueError(f"{path}: plan format {doc.get('format')!r}, this version reads {PLAN_FORMAT}")
-    for key in ("scenario", "scenario_digest", "targets", "sensor_pos_m", "start_pos_m", "tour"):
+    for key in ("scenario", "scenario_digest", settings_key, "sensor_pos_m", "start_pos_m", body_key):
         if key not in doc:
             raise ValueError(f"{path}: plan file lacks {key!r}")
     saved = doc["scenario"]
@@ -182,10 +199,11 @@ def load_plan(path: str | Path, scenario: Scenario, targets: TargetConfig) -> Fl
         diffs = dict_diff(saved, here, "scenario", ("plan", "mission"))
         raise ValueError(f"{path} was planned for another scenario (digest {doc['scenario_digest']}, the mission's "
                          f"{scenario_digest(scenario)}): " + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else ""))
-    want = json.loads(json.dumps(dataclasses.asdict(targets)))
-    diffs = dict_diff(doc["targets"], want, "targets", ("plan", "policy"))
+    want = json.loads(json.dumps(dataclasses.asdict(settings)))
+    diffs = dict_diff(doc[settings_key], want, settings_key, ("plan", settings_owner))
     if diffs:
-        raise ValueError(f"{path} was planned with other target settings than the policy's: " + "; ".join(diffs[:6]))
+        raise ValueError(f"{path} was planned with other {settings_label} than the {settings_owner}'s: "
+                         + "; ".join(diffs[:6]))
     model = WorldModel.from_scenario(scenario)
     for key, mine in (("sensor_pos_m", model.sensor_layout()), ("start_pos_m", model.start_pos_m)):
         try:
@@ -195,8 +213,83 @@ def load_plan(path: str | Path, scenario: Scenario, targets: TargetConfig) -> Fl
         if theirs.shape != np.shape(mine) or not np.all(np.abs(theirs - mine) <= LAYOUT_TOLERANCE_M):
             raise ValueError(f"{path}: {key} is not what this version derives from the scenario (planned by "
                              "another version of lbdsil? plan it again)")
+    return doc
+
+
+def load_plan(path: str | Path, scenario: Scenario, targets: TargetConfig) -> FleetTour:
+    """The tour in the plan file at `path`, if it was planned for this mission (`scenario`) and
+    these target settings (the policy's); else ValueError naming the file and what differs."""
+    path = Path(path)
+    doc = _read(path, scenario, PLAN_KIND, "targets", targets, "tour", "policy", "target settings")
+    model = WorldModel.from_scenario(scenario)
     return tour_from_dict(doc["tour"], model.n_sensor, model.n_uav, what=str(path))
 
+
+def cycle_plan_to_dict(plan: FleetPlan) -> dict[str, Any]:
+    return {"variant": plan.variant, "cycle_m": np.asarray(plan.cycle_m, dtype=np.float64).tolist(),
+            "entries_m": np.asarray(plan.entries_m, dtype=np.float64).tolist(),
+            "entry_next": [int(i) for i in plan.entry_next],
+            "virtual_arc_m": [float(a) for a in plan.virtual_arc_m],
+            "period_s": float(plan.period_s), "predicted_peak_s": float(plan.predicted_peak_s),
+            "length_m": float(plan.length_m), "margin_m": float(plan.margin_m),
+            "simulated_peak_s": None if math.isnan(plan.simulated_peak_s) else float(plan.simulated_peak_s),
+            "simulated_deaths": int(plan.simulated_deaths)}
+
+
+def cycle_plan_from_dict(d: Any, n_uav: int, what: str = "plan") -> FleetPlan:
+    """A `FleetPlan` for U = n_uav UAVs; ValueError naming the bad field."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{what}: cycle must be an object")
+
+    def array(key: str, shape: tuple[int | None, ...]) -> np.ndarray:
+        try:
+            a = np.asarray(d[key], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{what}: cycle.{key} is missing or not numeric") from None
+        if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape)):
+            raise ValueError(f"{what}: cycle.{key} has shape {a.shape}, the mission needs "
+                             f"{tuple('n' if w is None else w for w in shape)} ({n_uav} UAVs)")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{what}: cycle.{key} holds a value that is not finite")
+        return a
+
+    def number(key: str, nullable: bool = False) -> float:
+        v = d.get(key)
+        if v is None and nullable:
+            return float("nan")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{what}: cycle.{key} = {v!r}: must be a finite number")
+        return float(v)
+
+    cycle = array("cycle_m", (None, 2))
+    if not 3 <= len(cycle) <= 100_000:
+        raise ValueError(f"{what}: cycle.cycle_m has {len(cycle)} points: a cycle needs 3 to 100000")
+    entry_next = array("entry_next", (n_uav,))
+    if not np.array_equal(entry_next, np.round(entry_next)) or np.any((entry_next < 0) | (entry_next >= len(cycle))):
+        raise ValueError(f"{what}: cycle.entry_next must be indices of cycle_m points in [0, {len(cycle)})")
+    deaths = d.get("simulated_deaths")
+    if isinstance(deaths, bool) or not isinstance(deaths, int):
+        raise ValueError(f"{what}: cycle.simulated_deaths = {deaths!r}: must be an integer")
+    return FleetPlan(cycle, array("entries_m", (n_uav, 2)), entry_next.astype(np.int64),
+                     array("virtual_arc_m", (n_uav,)), number("period_s"), number("predicted_peak_s"),
+                     number("length_m"), number("margin_m"), str(d.get("variant", "")),
+                     number("simulated_peak_s", nullable=True), deaths)
+
+
+def write_cycle_plan(path: str | Path, scenario: Scenario, plan_cfg: CycleConfig, plan: FleetPlan,
+                     policy: str = "heuristic:cycle") -> dict[str, Any]:
+    """Write the cycle planner's fleet plan (planned on `scenario` with `plan_cfg`); returns its content."""
+    return _write(path, _document(CYCLE_KIND, scenario, "cycle_config", plan_cfg, "cycle", cycle_plan_to_dict(plan),
+                                  policy))
+
+
+def load_cycle_plan(path: str | Path, scenario: Scenario, plan_cfg: CycleConfig) -> FleetPlan:
+    """The cycle plan in the file at `path`, if it was planned for this mission with these planner
+    settings (the runtime's: its fix noise and wind shrink the discs and budget the guard); else
+    ValueError naming the file and what differs."""
+    path = Path(path)
+    doc = _read(path, scenario, CYCLE_KIND, "cycle_config", plan_cfg, "cycle", "runtime", "planner settings")
+    return cycle_plan_from_dict(doc["cycle"], WorldModel.from_scenario(scenario).n_uav, what=str(path))
 
 
 def _digest(scenario_dict: dict) -> str:

@@ -1,7 +1,8 @@
 """A runtime that flies a non-learned planner (`heuristic:cycle`) instead of an exported actor.
 
 The plan is a deterministic function of the scenario (sensor layout, start positions, physics),
-so every runtime process computes the same fleet plan the evaluation computes, and then flies its
+so every runtime process computes the same fleet plan the evaluation computes (or loads it from a
+plan file computed once off the vehicle, `lbdsil plan`, as `lbdsil launch` does), and then flies its
 own UAV's part from its filtered position, its battery and the slot: no plan on the wire, no
 teammate telemetry needed. Inputs, estimator and commands are those of `PolicyRuntime`.
 """
@@ -12,8 +13,8 @@ import dataclasses
 
 import numpy as np
 
-from planning.cycle import CycleConfig, FleetController, plan_fleet
-from world_model import Scenario
+from planning.cycle import CycleConfig, FleetController, FleetPlan, plan_fleet
+from world_model import Scenario, WorldModel
 from world_model.dynamics import compass_moves
 from world_model.physics import inside_area
 
@@ -55,16 +56,29 @@ class _NoActor:
         pass
 
 
+def planner_settings(cfg: RuntimeConfig, plan_cfg: CycleConfig | None = None) -> CycleConfig:
+    """The planner's settings a runtime with `cfg` plans with: `plan_cfg` (None: the defaults with
+    the discs shrunk by the fix noise too, `noise_margins`), its energy guard budgeted for the wind.
+    What a plan file planned off the vehicle must have been planned with."""
+    if plan_cfg is None:
+        plan_cfg = noise_margins(CycleConfig(), cfg.estimator.fix_sigma_m)
+    return dataclasses.replace(plan_cfg, guard=plan_cfg.guard.in_wind(cfg.guard_wind_mps))
+
+
+def mission_plan(scenario: Scenario, plan_cfg: CycleConfig) -> FleetPlan:
+    """The fleet plan of the mission: what every runtime of it computes, or loads from a plan file."""
+    model = WorldModel.from_scenario(scenario)
+    return plan_fleet(scenario, model.sensor_layout(), model.start_pos_m, plan_cfg)
+
+
 class PlannerRuntime(PolicyRuntime):
     """`PolicyRuntime` whose decision is the planner's move for this UAV."""
 
     def __init__(self, planner: str, scenario: Scenario, uav_index: int, cfg: RuntimeConfig = RuntimeConfig(),
-                 plan_cfg: CycleConfig | None = None):
-        """`plan_cfg`: the planner's settings; None: its defaults with the discs shrunk by the fix
-        noise too (`noise_margins`)."""
-        if plan_cfg is None:
-            plan_cfg = noise_margins(CycleConfig(), cfg.estimator.fix_sigma_m)
-        plan_cfg = dataclasses.replace(plan_cfg, guard=plan_cfg.guard.in_wind(cfg.guard_wind_mps))
+                 plan_cfg: CycleConfig | None = None, plan: FleetPlan | None = None):
+        """`plan_cfg`: the planner's settings (`planner_settings`); `plan`: the fleet plan computed
+        with them off the vehicle (a plan file), None: computed here."""
+        plan_cfg = planner_settings(cfg, plan_cfg)
         if planner not in PLANNERS:
             raise ValueError(f"planner {planner!r}: a runtime can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
         self._init_inputs(scenario, uav_index, cfg)
@@ -72,7 +86,7 @@ class PlannerRuntime(PolicyRuntime):
         self.step = _NoActor()
         self.planner, self.plan_cfg = planner, plan_cfg
         self.start_pos_m = self.model.start_pos_m.copy()
-        self.plan = plan_fleet(scenario, self.model.sensor_layout(), self.start_pos_m, plan_cfg)
+        self.plan = plan if plan is not None else mission_plan(scenario, plan_cfg)
         self._new_controller()
 
     def _new_controller(self) -> None:

@@ -35,7 +35,7 @@ import numpy as np
 import zenoh
 
 from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
-from planning.plan_file import load_plan
+from planning.plan_file import load_cycle_plan, load_plan
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import COMPANION_SYSID_BASE, MAX_COMPANION_VEHICLES, POSITION_ONLY_MASK
@@ -60,7 +60,7 @@ from .artifact import PolicyArtifact, load_artifact
 from .fleet import FleetRuntime
 from .fleet_artifact import FleetArtifact, is_fleet_artifact, load_fleet_artifact
 from .mission import Event, Mission, MissionConfig, Phase
-from .planner import PlannerRuntime
+from .planner import PLANNERS, PlannerRuntime, planner_settings
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 from .telemetry import TeammateFeed, TelemetryDecoder, VehicleState
 
@@ -131,9 +131,10 @@ class RuntimeProcessConfig:
     insecure: bool = False
     """Allow unsigned MAVLink (no --mavlink-key) on a non-loopback endpoint (still warned about)."""
     plan: str = field(default="", metadata={"metavar": "FILE"})
-    """Fleet policy: the mission's tour, planned off the vehicle by `lbdsil plan` (refused unless it
-    was planned for this scenario and the policy's target settings); '' = plan it at start (seconds
-    with numba)."""
+    """Fleet policy or `heuristic:cycle`: the mission's tour or fleet plan, planned off the vehicle
+    by `lbdsil plan` (refused unless it was planned for this scenario and the policy's target
+    settings, or the planner settings this runtime's estimator and wind give); '' = plan it at
+    start (seconds with numba)."""
     jit: str = field(default="auto", metadata={"choices": ("auto", "python", "numba"), "metavar": "{auto,python,numba}"})
     """How the world model's loops run (world_model.jit): "python" (numba is never imported: about
     100 MB less memory, decisions up to a millisecond slower), "numba" (compiled, as in the
@@ -206,9 +207,9 @@ class RuntimeProcessConfig:
             from .artifact_signing import load_public_key
             load_public_key(self.trusted_key)
         if self.plan:
-            if not (self.policy == TEACHER_POLICY or is_fleet_artifact(self.policy)):
-                raise ValueError(f"plan = {self.plan!r}: only a fleet policy or {TEACHER_POLICY} flies a plan file, "
-                                 f"not {self.policy}")
+            if not (self.policy == TEACHER_POLICY or self.policy in PLANNERS or is_fleet_artifact(self.policy)):
+                raise ValueError(f"plan = {self.plan!r}: only a fleet policy, {TEACHER_POLICY} or "
+                                 f"{', '.join(PLANNERS)} flies a plan file, not {self.policy}")
             if not Path(self.plan).is_file():
                 raise ValueError(f"plan = {self.plan!r}: file not found")
         if self.teammates not in ("fleet", "telemetry"):
@@ -384,8 +385,9 @@ class Pilot:
             if cfg.policy == TEACHER_POLICY:       # the fleet driver with the tour teacher, any fleet size
                 tour = load_plan(cfg.plan, sc, TEACHER_TARGETS) if cfg.plan else None
                 self.rt = FleetRuntime(None, sc, cfg.sysid - 1, cfg.runtime, tour=tour)
-            else:
-                self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime)
+            else:      # the fleet plan from the plan file (planned once off the vehicle), else computed here
+                plan = load_cycle_plan(cfg.plan, sc, planner_settings(cfg.runtime)) if cfg.plan else None
+                self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime, plan=plan)
         elif is_fleet_artifact(cfg.policy):           # the fleet policy flies any scenario in its ranges
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} is a fleet policy: give the mission with --scenario")

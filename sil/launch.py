@@ -238,28 +238,31 @@ def process_name(sysids: tuple[int, ...]) -> str:
     return f"runtime-{sysids[0]}" if len(sysids) == 1 else f"runtimes-{sysids[0]}-{sysids[-1]}"
 
 
+def runtime_settings(cfg: LaunchConfig) -> RuntimeConfig:
+    """What every runtime of the session runs with: its estimator for the session's GPS noise, its
+    waypoints for the clock, its guard for the wind and its target lead for the autopilot."""
+    noisy = cfg.gps_noise_m > 0
+    estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
+    waypoints, sc = _waypoints(cfg), cfg.scenario.load()
+    lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s) if waypoints == "target" else 0.0
+    return RuntimeConfig(estimator=estimator, waypoints=waypoints, guard_wind_mps=cfg.vehicles.wind_budget_mps,
+                         target_lead_m=lead_m)
+
+
 def runtime_config(cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "",
                    plan: str = "") -> RuntimeProcessConfig:
     """The runtime process of the UAVs `sysids` (one, usually), as the config file it is started with."""
     group = (sysids,) if isinstance(sysids, int) else tuple(sysids)
     sysid = group[0]
-    noisy = cfg.gps_noise_m > 0
-    estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
-    waypoints, sc = _waypoints(cfg), cfg.scenario.load()
-    lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s) if waypoints == "target" else 0.0
     rc = RuntimeProcessConfig(
         policy=cfg.policy, sysid=sysid, sysids=group if len(group) > 1 else (), link=_link(cfg, endpoint, f"uav{sysid}"),
-        runtime=RuntimeConfig(estimator=estimator, waypoints=waypoints, guard_wind_mps=cfg.vehicles.wind_budget_mps,
-                              target_lead_m=lead_m),
-        log=str(out / "runtime-{sysid}.jsonl"), mavlink_key=key, trusted_key=cfg.trusted_key,
-        teammates=cfg.teammates)
+        runtime=runtime_settings(cfg), log=str(out / "runtime-{sysid}.jsonl"), mavlink_key=key,
+        trusted_key=cfg.trusted_key, teammates=cfg.teammates)
     if cfg.vehicles.arducopter:   # the world is silent while its SITLs boot and their EKFs settle
         rc = replace(rc, orphan_timeout_s=rc.orphan_timeout_s + cfg.vehicles.sitl_ready_timeout_s)
     if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
-    if cfg.policy in PLANNERS:          # the runtime takes the mission's scenario
-        rc = replace(rc, scenario=cfg.scenario)
-    elif flies_a_tour(cfg.policy):        # ... and the tour planned once (`plan`)
+    if cfg.policy in PLANNERS or flies_a_tour(cfg.policy):   # the mission's scenario, and its plan made once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
@@ -506,16 +509,23 @@ def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
 
 
 def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
-    """A fleet policy's tour, planned once here (numba; seconds) rather than in every runtime at its
-    start: each runtime then flies it from `plan.json` without numba (planning.plan_file)."""
+    """A fleet policy's tour or the cycle planner's fleet plan, planned once here (numba; seconds)
+    rather than in every runtime at its start: each runtime then flies it from `plan.json` without
+    numba (planning.plan_file). Eight cycle runtimes planning at once on 2 cores missed the world's
+    start gate (90 s)."""
     from planning.fleet import mission_tour
-    from planning.plan_file import write_plan
+    from planning.plan_file import write_cycle_plan, write_plan
+    from policy_runtime.planner import mission_plan, planner_settings
     from world_model import WorldModel
+    path = str((out / "plan.json").resolve())
+    if cfg.policy in PLANNERS:
+        plan_cfg = planner_settings(runtime_settings(cfg))
+        write_cycle_plan(path, sc, plan_cfg, mission_plan(sc, plan_cfg), policy=cfg.policy)
+        return path
     settings = tour_settings(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
     if settings is None:
         return ""
     targets, name = settings
-    path = str((out / "plan.json").resolve())
     write_plan(path, sc, targets, mission_tour(WorldModel.from_scenario(sc), targets), policy=name)
     return path
 

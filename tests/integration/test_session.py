@@ -237,8 +237,8 @@ def lockstep_launch(tmp_path: Path, args: list[str], airborne: bool = True) -> d
 
 
 def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
-    """heuristic:cycle through the stack: each runtime computes the plan from the scenario and
-    flies its UAV's part; the lockstep session reproduces `lbdsil evaluate` exactly."""
+    """heuristic:cycle through the stack: the launcher plans the fleet once (plan.json), each runtime
+    flies its UAV's part of it, without numba; the lockstep session reproduces `lbdsil evaluate` exactly."""
     from evaluation.heuristics import make_heuristic
     sc = make_scenario("time.episode_slots=300")        # half an episode: every join and a patrol period
     report = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
@@ -249,6 +249,10 @@ def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
     assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 300
     rows = decisions(tmp_path / "run" / "runtime-2.jsonl")
     assert len(rows) == 300 and {r["reason"] for r in rows} <= {"planner", "geofence"}
+    config = json.loads((tmp_path / "run" / "runtime-2.config.json").read_text())
+    assert config["plan"] == str((tmp_path / "run" / "plan.json").resolve())
+    assert json.loads((tmp_path / "run" / "plan.json").read_text())["kind"] == "cycle_plan"
+    assert all(not r["numba_loaded"] for r in summary["runtimes"].values())
 
 
 def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):

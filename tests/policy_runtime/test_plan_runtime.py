@@ -1,6 +1,7 @@
 """A fleet runtime flying a plan file (`--plan`) flies what it would have planned itself, and a
 runtime that plans nothing runs its loops as plain Python without loading numba."""
 
+import dataclasses
 import socket
 import subprocess
 import sys
@@ -81,7 +82,8 @@ def test_the_runtime_process_loads_the_plan_and_refuses_another_missions(fleet, 
                                  scenario=ScenarioRef(path=str(PAPER_TOML), overrides=("sensors.layout_seed=9",)))
     with pytest.raises(ValueError, match=rf"{plan} was planned for another scenario .*sensors.layout_seed"):
         Pilot(other.validate(), _NoTransport(), clock="world")
-    with pytest.raises(ValueError, match="plan = .*only a fleet policy or heuristic:tour-targets flies a plan file"):
+    with pytest.raises(ValueError, match="plan = .*only a fleet policy, heuristic:tour-targets or heuristic:cycle "
+                                         "flies a plan file"):
         RuntimeProcessConfig(policy=FLAT, sysid=1, plan=str(plan)).validate()
     with pytest.raises(ValueError, match="plan = .*file not found"):
         RuntimeProcessConfig(policy=str(path), sysid=1, plan=str(tmp_path / "none.json")).validate()
@@ -126,5 +128,41 @@ def test_lbdsil_plan_writes_the_tour_teachers_plan_and_names_a_policy_without_a_
     np.testing.assert_array_equal(tour.tour_pos, expected.tour_pos)
     assert tour.entries.tolist() == expected.entries.tolist()
     capsys.readouterr()
-    assert main(["plan", "--policy", "heuristic:cycle", "--scenario", str(PAPER_TOML), "-o", str(out)]) == 2
-    assert "neither a fleet policy nor heuristic:tour-targets" in capsys.readouterr().err
+    assert main(["plan", "--policy", "heuristic:greedy", "--scenario", str(PAPER_TOML), "-o", str(out)]) == 2
+    assert "neither a fleet policy, heuristic:tour-targets nor heuristic:cycle" in capsys.readouterr().err
+
+
+def test_a_cycle_plan_file_is_the_plan_the_runtime_computes_and_other_settings_are_refused(tmp_path):
+    """`lbdsil plan --policy heuristic:cycle` writes the fleet plan a cycle runtime would compute, bit
+    for bit; a runtime whose planner settings differ (GPS noise shrinks the discs) refuses it, naming
+    the field, as it refuses a tour file or a damaged plan."""
+    import json
+
+    from lbdsil.cli import main
+    from policy_runtime.planner import PlannerRuntime
+    out = tmp_path / "cycle-plan.json"
+    overrides = ("sensors.count=30", "time.episode_slots=100")
+    ref = ScenarioRef(str(PAPER_TOML), overrides)
+    assert main(["plan", "--policy", "heuristic:cycle", "--scenario", str(PAPER_TOML),
+                 *[a for o in overrides for a in ("--set", o)], "-o", str(out)]) == 0
+    cfg = RuntimeProcessConfig(policy="heuristic:cycle", sysid=2, scenario=ref, plan=str(out)).validate()
+    assert cfg.jit_mode() == "python"          # nothing to plan at start: no numba
+    flown = Pilot(cfg, _NoTransport(), clock="world").rt.plan
+    computed = PlannerRuntime("heuristic:cycle", ref.load(), 1).plan
+    for name in ("cycle_m", "entries_m", "entry_next", "virtual_arc_m"):
+        np.testing.assert_array_equal(getattr(flown, name), getattr(computed, name))
+    for name in ("period_s", "predicted_peak_s", "length_m", "margin_m", "variant", "simulated_peak_s",
+                 "simulated_deaths"):
+        assert getattr(flown, name) == getattr(computed, name), name
+    noisy = dataclasses.replace(cfg, runtime=RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=5.0)))
+    with pytest.raises(ValueError, match=r"planned with other planner settings than the runtime's: .*margins_m"):
+        Pilot(noisy, _NoTransport(), clock="world")
+    doc = json.loads(out.read_text())
+    doc["cycle"]["entry_next"][0] = len(doc["cycle"]["cycle_m"])
+    out.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"cycle.entry_next must be indices of cycle_m points"):
+        Pilot(cfg, _NoTransport(), clock="world")
+    doc["kind"] = "fleet_tour"
+    out.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"kind 'fleet_tour', expected 'cycle_plan'"):
+        Pilot(cfg, _NoTransport(), clock="world")
