@@ -74,10 +74,11 @@ def _figures(out: Path) -> dict:
 
 
 def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flood_s: float = 30.0,
-                 topology: str = "router") -> dict:
+                 topology: str = "router", rate_hz: float = 0.0) -> dict:
     """`topology`: "router" (every process, the attacker too, a client of an `lbdsil router`: the junk
     reaches the world and the runtimes) or "world" (the launch's own layout: the attacker a peer on
-    the world's listener, which does not forward, so the junk reaches the world only)."""
+    the world's listener, which does not forward, so the junk reaches the world only). `rate_hz`: puts
+    per second at most (0: as fast as one loop can)."""
     if topology not in ("router", "world"):
         raise ValueError(f"topology = {topology!r}: router or world")
     routed = topology == "router"
@@ -110,6 +111,8 @@ def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flo
                             for pub in pubs:
                                 pub.put(junk[sent % len(junk)])
                                 sent += 1
+                            if rate_hz and sent > rate_hz * (time.monotonic() - start):
+                                time.sleep(len(pubs) / rate_hz)
                         flood_wall_s = time.monotonic() - start
                         for pub in pubs:
                             pub.undeclare()
@@ -123,7 +126,8 @@ def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flo
             if flood:
                 row |= {"junk_puts": sent, "flood_wall_s": round(flood_wall_s, 2)}
             results.append(row)
-    return {"benchmark": "attack", "clock": clock, "slots": slots, "topology": topology, "results": results}
+    return {"benchmark": "attack", "clock": clock, "slots": slots, "topology": topology, "rate_hz": rate_hz,
+            "results": results}
 
 
 if __name__ == "__main__":

@@ -62,7 +62,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                      f"command RTT p50 {r['command_rtt_p50_us']} us, p99 {r['command_rtt_p99_us']} us")
     if args.what == "flood":
         from benchmarks.flood import bench_flood
-        report = bench_flood(_scenario_ref(args), clock=args.clock or "x4", rate_hz=args.rate, flood_s=args.flood_seconds,
+        rate_hz = 20_000.0 if args.rate is None else args.rate
+        report = bench_flood(_scenario_ref(args), clock=args.clock or "x4", rate_hz=rate_hz, flood_s=args.flood_seconds,
                              pool=args.pool)
         if not args.json:
             r = report
@@ -80,7 +81,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "attack":
         from benchmarks.attack import bench_attack
         report = bench_attack(clock=args.clock or "x5", puts=args.puts, flood_s=args.flood_seconds,
-                              topology=args.topology)
+                              topology=args.topology, rate_hz=args.rate or 0.0)
         return _emit(args, report, lambda r: f"{r['case']:>13}: peak AoI {r['peak_aoi_s']} s, genuine samples "
                      f"dropped: world {r['world_inbox']['dropped_genuine']}, runtimes "
                      f"{r['runtime_inboxes']['dropped_genuine']}; junk dropped {r['world_inbox']['dropped_junk']} + "
@@ -397,7 +398,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--decisions", type=int, default=5000, help="runtime: timed decisions")
     p.add_argument("--layout-seeds", type=int_list, default=[0, 101, 102, 103], help="plan: sensor layouts")
     p.add_argument("--clock", default=None, help="flood, session: the world's clock (default: x4 flood, x5 session)")
-    p.add_argument("--rate", type=float, default=20_000.0, help="flood: bad samples per second (default: %(default)s)")
+    p.add_argument("--rate", type=float, default=None,
+                   help="flood, attack: bad samples per second (default: 20000 for flood, as fast as it can for attack)")
     p.add_argument("--flood-seconds", type=float, default=10.0,
                    help="flood, attack: wall seconds of flooding (default: %(default)s)")
     p.add_argument("--pool", choices=["bad", "fuzz"], default="bad",
