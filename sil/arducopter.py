@@ -30,6 +30,7 @@ from pathlib import Path
 
 from wire.ardupilot import Mode
 from wire.frames import new_parser
+from world_model.motion import guided_lead_m
 
 from .vehicle import battery_voltage_v
 
@@ -155,7 +156,7 @@ class ArduCopterConfig:
         146 s at 8 m, 143 s ideal.)"""
         if not self.arducopter:
             return 0.0
-        return speed_mps * slot_s + speed_mps**2 / (2.0 * WPNAV_ACCEL_MPSS)
+        return guided_lead_m(speed_mps, slot_s, WPNAV_ACCEL_MPSS)
 
     def takeoff_slots(self, altitude_m: float, climb_mps: float, slot_s: float) -> int:
         """Slots from a ground launch's start to the runtimes' first decision at H (what a launch sets

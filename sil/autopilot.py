@@ -9,7 +9,10 @@ POSHOLD 16, BRAKE 17) so that ground stations and SDKs that know ArduPilot name 
 Motion: horizontal flight toward the target at the scenario speed v (or a DO_CHANGE_SPEED), vertical
 at a climb rate, both at once (a takeoff, and RTL from below, climb first); a vehicle arrives exactly
 on its target (no overshoot), which makes a lockstep session with one waypoint of v t_d per slot
-reproduce the batched env's moves. A guided velocity is flown for 3 s unless renewed. The nose
+reproduce the batched env's moves. With `motion.dynamics = "arducopter"` (`--dynamics arducopter`) a
+position target is flown as ArduCopter's position controller flies it instead
+(`world_model.motion.ShapedMotion`: jerk-limited, accelerating out of each turn and braking at
+each target; velocity commands and the vertical stay as above). A guided velocity is flown for 3 s unless renewed. The nose
 follows the direction of travel, or a commanded heading, turning at 60 deg/s. RTL flies to the nearest point
 inside a charging area (margin inside R_c) and holds there while the beam charges it.
 """
@@ -23,6 +26,7 @@ import numpy as np
 
 from wire.ardupilot import HOLD_MODES, Landed, Mode
 from world_model.dynamics import WorldModel
+from world_model.motion import MotionConfig, ShapedMotion
 
 from .mission import DO_CHANGE_SPEED, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_WAYPOINT, Step, Zones
 
@@ -41,8 +45,11 @@ class AutopilotConfig:
     """RTL target lies this far inside the charging-area boundary."""
     altitude_tolerance_m: float = 0.5
     """A vehicle within this of the mission altitude counts as at altitude (it collects, is charged)."""
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    """How a position target is flown: kinematic (the paper's, lockstep parity) or ArduCopter-like."""
 
     def validate(self) -> "AutopilotConfig":
+        self.motion.validate()
         if not self.climb_rate_mps > 0:
             raise ValueError(f"climb_rate_mps = {self.climb_rate_mps}: must be > 0")
         if not 0 <= self.failsafe_fraction < 1:
@@ -158,6 +165,9 @@ class Fleet:
         # ArduPilot's altitude fence (FENCE_ALT_MAX, default 100 m), never below 1.5 x the mission altitude
         self.alt_max_m = max(100.0, 1.5 * self.mission_alt_m)
         self.vehicles = [Vehicle(i, self.default_tuning()) for i in range(self.model.n_uav)]
+        # ArduCopter-like flight: each vehicle's commanded velocity and acceleration (None: kinematic)
+        self.shaped = ([ShapedMotion(self.cfg.motion, np.zeros(2)) for _ in self.vehicles]
+                       if self.cfg.motion.dynamics == "arducopter" else None)
         uav = self.model.scenario.uav
         self._energy = np.full(self.model.n_uav, uav.capacity_j * uav.initial_energy_fraction)
 
@@ -546,6 +556,10 @@ class Fleet:
             v.speed_mps = v.climb_mps = 0.0
             v.vel_en_mps = (0.0, 0.0)
             start = out[v.index].copy()
+            shaped = self.shaped[v.index] if self.shaped is not None else None
+            if shaped is not None and (v.dead or not v.armed or v.velocity_cmd is not None or v.alt_m <= 0.0
+                                       or v.target_xy is None or v.climb_first):
+                shaped.stop()           # not flying a position target: the next one starts from rest
             if v.dead or not v.armed:
                 v.yaw_rate_dps = 0.0
                 continue
@@ -572,7 +586,11 @@ class Fleet:
             dist = float(np.hypot(*d))
             speed = v.speed_limit_mps or v.cruise_mps or v_max
             reach = speed * dt_s
-            if dist <= reach * (1.0 + 1e-9):
+            if shaped is not None:
+                shaped.pos_m = out[v.index].copy()        # where the world has it
+                out[v.index] = shaped.step(v.target_xy, speed, dt_s)
+                v.speed_mps = float(np.hypot(*(out[v.index] - start))) / dt_s
+            elif dist <= reach * (1.0 + 1e-9):
                 # arrive exactly on the target (lockstep parity with the env); a last piece that
                 # differs from a full step only by rounding counts as flown at full speed
                 out[v.index] = v.target_xy

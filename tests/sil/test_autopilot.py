@@ -226,3 +226,30 @@ def test_tuning_defaults_change_nothing_and_fence_zones_stop_velocity_targets():
     assert 9.5 < p[0][1] <= 10.0 + 1e-9                              # stopped at the circle's edge
     t.fence_enable = False
     assert f.goto(0, np.array([0.0, 15.0])).ok
+
+
+def test_with_arducopter_dynamics_a_guided_target_is_flown_with_acceleration_and_braking():
+    """`--dynamics arducopter`: the same goto accelerates out of the hover, cruises at v and brakes to a
+    stop on the target, later than the kinematic point; switching GUIDED back starts from rest."""
+    from world_model.motion import MotionConfig
+    sc = make_scenario()
+    shaped = Fleet(WorldModel.from_scenario(sc), AutopilotConfig(motion=MotionConfig(dynamics="arducopter")))
+    kinematic = Fleet(WorldModel.from_scenario(sc))
+    times = {}
+    for name, f in (("shaped", shaped), ("kinematic", kinematic)):
+        p = np.array(sc.uav.start_positions_m, dtype=np.float64)
+        f.start_airborne(p)
+        assert f.goto(0, p[0] + [100.0, 0.0]).ok
+        speeds, t = [], 0.0
+        while np.hypot(*(p[0] - (np.array(sc.uav.start_positions_m[0]) + [100.0, 0.0]))) > 0.05 and t < 60:
+            p = f.move(p, 0.1)
+            speeds.append(f.vehicles[0].speed_mps)
+            t += 0.1
+        times[name] = t
+        if name == "shaped":
+            assert speeds[0] < 0.1 and max(speeds) == pytest.approx(5.0, abs=0.3) and speeds[-1] < 0.5
+            assert p[1:].tolist() == np.array(sc.uav.start_positions_m, dtype=np.float64)[1:].tolist()
+    assert times["kinematic"] == pytest.approx(20.0, abs=0.11)
+    assert 21.0 < times["shaped"] < 27.0
+    with pytest.raises(ValueError, match="dynamics = 'wobbly'"):
+        AutopilotConfig(motion=MotionConfig(dynamics="wobbly")).validate()

@@ -31,6 +31,10 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     (["world", "--lockstep-timeout", "nan"], "--lockstep-timeout: lockstep_timeout_s = nan: must be a finite number > 0"),
     (["world", "--start-timeout", "0"], "--start-timeout: start_timeout_s = 0.0: must be a finite number > 0"),
     (["closed-loop", "--gps-noise", "-1"], "--gps-noise: gps_noise_m = -1.0: must be a finite number >= 0"),
+    (["launch", "--autopilot", "arducopter", "--dynamics", "arducopter"],
+     "dynamics = 'arducopter' models the emulated autopilot: with --autopilot arducopter"),
+    (["launch", "--port", "7447", "--router", "tcp/127.0.0.1:7448"], "with a router the world listens nowhere"),
+    (["launch", "--router", "tcp/127.0.0.1:99999"], "99999"),
 ])
 def test_bad_numbers_on_the_command_line_name_the_flag(argv, message, capsys, tmp_path):
     assert main(argv + (["--out", str(tmp_path / "run")] if argv[0] == "launch" else [])) == 2
