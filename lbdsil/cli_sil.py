@@ -1,9 +1,10 @@
-"""The SIL subcommands of `lbdsil`: world, runtime (and launch, router)."""
+"""The SIL subcommands of `lbdsil`: world, runtime, launch, closed-loop, conformance (and router)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -58,6 +59,28 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return 0 if summary.get("peak_aoi_s") is not None else 1
 
 
+def cmd_conformance(args: argparse.Namespace) -> int:
+    from sil.arducopter import resolve_sitl_binary
+    from sil.conformance import CASES, run_suite
+    names = [n for n in args.cases.split(",") if n] or None
+    unknown = sorted(set(names or ()) - {c.name for c in CASES})
+    if unknown:
+        raise ValueError(f"--cases: unknown case(s) {', '.join(unknown)} (known: {', '.join(c.name for c in CASES)})")
+    if not (math.isfinite(args.speedup) and 0 < args.speedup <= 50):
+        raise ValueError(f"--speedup {args.speedup}: must lie in (0, 50]")
+    report = run_suite(resolve_sitl_binary(args.sitl_binary), args.speedup, names)
+    if args.json:
+        print(json.dumps({k: v for k, v in report.items() if k != "observations"} | {"observations": report["observations"]}))
+    else:
+        print(f"{report['cases']} cases, {report['match']} match, {len(report['deliberate'])} deliberate "
+              f"difference(s), {len(report['mismatch'])} mismatch(es)")
+        for d in report["mismatch"]:
+            print(f"  MISMATCH {d['case']}.{d['key']}: ArduCopter {d['sitl']!r}, emulated {d['emulated']!r}")
+        for d in report["deliberate"]:
+            print(f"  deliberate {d['case']}.{d['key']}: ArduCopter {d['sitl']!r}, emulated {d['emulated']!r} ({d['why']})")
+    return 0 if not report["mismatch"] else 1
+
+
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     from sil.closed_loop import ClosedLoopStudy
     report = config_from_args(ClosedLoopStudy, args).run()
@@ -99,6 +122,15 @@ def add_sil_parsers(sub, command: str | None = None) -> None:
         add_config_args(p, ClosedLoopStudy)
         p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)
+
+    p = sub.add_parser("conformance", help="play scripted MAVLink conversations against a real ArduCopter SITL and "
+                                           "the emulated vehicle, and list where they differ")
+    p.add_argument("--sitl-binary", default="", metavar="PATH",
+                   help="ArduCopter SITL binary (default: $LBDSIL_SITL_BINARY, else ../shared/sitl/arducopter)")
+    p.add_argument("--speedup", type=float, default=10.0, help="SITL speedup (default: %(default)s)")
+    p.add_argument("--cases", default="", metavar="A,B,...", help="only these cases (default: all)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_conformance)
 
     from wire.router import add_router_parser
     add_router_parser(sub)

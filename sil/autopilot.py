@@ -259,7 +259,7 @@ class Fleet:
             return Result(False, "not armed")
         if v.mode != Mode.GUIDED:
             return Result(False, "takeoff needs GUIDED mode")
-        if v.alt_m > 0.0 and not v.climb_first:
+        if v.alt_m > 0.0:              # ArduCopter takes off only from the ground (FAILED while climbing too)
             return Result(False, "takeoff: already flying")
         v.target_alt_m = float(alt_m)
         v.target_xy = np.array(pos_xy, dtype=np.float64)
@@ -439,12 +439,16 @@ class Fleet:
         return Result(True)
 
     def _auto(self, i: int, pos_xy: np.ndarray) -> Result:
-        """AUTO as ArduCopter enters it: a mission is needed, and on the ground armed it must start with
+        """AUTO as ArduCopter enters it: armed, a mission is needed, and on the ground it must start with
         NAV_TAKEOFF ("Missing Takeoff Cmd"); it starts at once (no RC throttle: AUTO_OPTIONS' take off
-        without raising the throttle). Disarmed it waits (arming is refused in AUTO, as in ArduCopter)."""
+        without raising the throttle). Disarmed it is entered with or without a mission and waits
+        (arming is refused in AUTO, as in ArduCopter, which skips AUTO's checks while disarmed)."""
         v = self.vehicles[i]
         if not v.mission:
-            return Result(False, "AUTO: no mission uploaded")
+            if v.armed:
+                return Result(False, "AUTO: no mission uploaded")
+            self._enter(v, Mode.AUTO)
+            return Result(True)
         if v.mission_done or v.mission_seq not in v.mission:
             v.mission_seq, v.mission_done = min(v.mission), False
         if v.armed and v.alt_m <= 0.0 and v.mission[v.mission_seq].command != NAV_TAKEOFF:

@@ -53,9 +53,13 @@ TEXT_REPEAT_S = 1.0
 UINT16_UNKNOWN = 65535
 
 PARAM_NAMES = ("WPNAV_SPEED", "RTL_ALT", "FENCE_RADIUS", "BATT_LOW_PCT", "BATT_CAPACITY_J", "LBD_RADIUS",
-               "FENCE_ALT_MAX", "FS_COMP_TIMEOUT", "FENCE_ENABLE")
-"""Each vehicle's parameters, in PARAM_VALUE's index order (all REAL32 on the wire)."""
-READ_ONLY_PARAMS = {"BATT_CAPACITY_J": "the battery capacity is physics", "LBD_RADIUS": "R_c is physics"}
+               "FENCE_ALT_MAX", "FS_COMP_TIMEOUT", "FENCE_ENABLE", "MAV_SYSID")
+"""Each vehicle's parameters, in PARAM_VALUE's index order."""
+INT_PARAMS = {"RTL_ALT": "INT32", "FENCE_ENABLE": "INT8", "MAV_SYSID": "INT16"}
+"""Parameters ArduCopter keeps as integers, with its type (PARAM_VALUE's param_type; the value still
+travels as a float, ArduPilot's cast encoding); the others are REAL32, as in ArduCopter."""
+READ_ONLY_PARAMS = {"BATT_CAPACITY_J": "the battery capacity is physics", "LBD_RADIUS": "R_c is physics",
+                    "MAV_SYSID": "the vehicle's system id is its place in the fleet (uav index + 1)"}
 """Parameters of the paper's physics: a PARAM_SET is answered with the value in force, unchanged, and a
 STATUSTEXT saying why (ArduPilot's answer to a refused set; MAVSDK and MAVProxy read the echo)."""
 MAX_FENCE_ALT_M = 10000.0
@@ -177,7 +181,7 @@ class MavlinkFleet:
                 "FENCE_RADIUS": t.fence_radius_m, "BATT_LOW_PCT": t.failsafe_fraction * 100.0,
                 "BATT_CAPACITY_J": sc.uav.capacity_j, "LBD_RADIUS": sc.laser.charging_radius_m,
                 "FENCE_ALT_MAX": t.alt_max_m, "FS_COMP_TIMEOUT": t.companion_timeout_s,
-                "FENCE_ENABLE": 1.0 if t.fence_enable else 0.0}
+                "FENCE_ENABLE": 1.0 if t.fence_enable else 0.0, "MAV_SYSID": float(u + 1)}
 
     def set_param(self, u: int, name: str, value: float) -> str:
         """Write one of vehicle u's parameters; '' = done, else why it was refused (the value stays)."""
@@ -275,7 +279,10 @@ class MavlinkFleet:
             due = interval > 0 and (last is None or now_s - last >= interval - 1e-9)
             if not (due or name in force):
                 continue
-            link.last_sent_s[name] = now_s
+            # a due frame keeps the stream's phase: at 4 Hz on 0.1 s sub-steps 0.3 s + 0.2 s + ..., 4 a
+            # second, not one every 0.3 s (3.3 Hz); after a gap, or when sent on request, it counts from now
+            keep_phase = due and last is not None and now_s - last < 2 * interval
+            link.last_sent_s[name] = last + interval if keep_phase else now_s
             out.append(self._pack(u, self._message(u, name, now_s, pos_xy, frac, received_w, lbd, lbd_distance_m)))
         return out
 
@@ -440,7 +447,7 @@ class MavlinkFleet:
             if not msg.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return [self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_UNSUPPORTED, msg.get_srcSystem())]
             res = self.fleet.set_mode(u, int(msg.custom_mode), pos_xy)
-            ack = self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_ACCEPTED if res.ok else m.MAV_RESULT_DENIED,
+            ack = self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_ACCEPTED if res.ok else m.MAV_RESULT_FAILED,
                             msg.get_srcSystem(), msg.get_srcComponent())
             return [ack] if res.ok else [ack, self.statustext(u, res.reason)]
         if t == "TIMESYNC":   # a request (tc1 = 0) is answered with the vehicle's boot time in ns, as ArduPilot does
@@ -503,9 +510,9 @@ class MavlinkFleet:
         return [self.statustext(u, reason)]
 
     def _param(self, u: int, name: str) -> bytes:
+        kind = getattr(self.m, f"MAV_PARAM_TYPE_{INT_PARAMS.get(name, 'REAL32')}")
         return self._pack(u, self.m.MAVLink_param_value_message(name.encode(), float(self.param_values(u)[name]),
-                                                                 self.m.MAV_PARAM_TYPE_REAL32, len(PARAM_NAMES),
-                                                                 PARAM_NAMES.index(name)))
+                                                                 kind, len(PARAM_NAMES), PARAM_NAMES.index(name)))
 
     # --- guided targets -------------------------------------------------------------------------
     def _height(self, frame: int, alt: float, v) -> tuple[float | None, str]:
@@ -755,8 +762,10 @@ class MavlinkFleet:
                     self.statustext(u, f"command {msg.command}: bad field ({type(exc).__name__})")]
 
     def _deny(self, u: int, cmd: int, msg, reason: str, result: int | None = None) -> list[bytes]:
+        """A refused command: COMMAND_ACK FAILED (ArduCopter's answer when it will not do what is asked:
+        an unknown mode, a takeoff not armed, a disarm in the air; `lbdsil conformance`) and the reason."""
         self.links[u].stats.rejected_commands += 1
-        result = self.m.MAV_RESULT_DENIED if result is None else result
+        result = self.m.MAV_RESULT_FAILED if result is None else result
         return [self._ack(u, cmd, result, msg.get_srcSystem(), msg.get_srcComponent()), self.statustext(u, reason)]
 
     def _command_checked(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
@@ -832,9 +841,8 @@ class MavlinkFleet:
                                                                      m.MAV_SEVERITY_INFO)]
             return ack(m.MAV_RESULT_ACCEPTED)
         elif cmd == m.MAV_CMD_MISSION_START:
-            # ArduPilot: start (or resume) the mission in AUTO; param1 = first item (0: from the current one)
-            if not v.armed:
-                return self._deny(u, cmd, msg, "mission start: not armed")
+            # ArduPilot: start (or resume) the mission in AUTO; param1 = first item (0: from the current one).
+            # Disarmed it only switches to AUTO, which waits (ArduCopter accepts it there, mission or not)
             first = int(p[0]) if math.isfinite(p[0]) else 0
             if first > 0:
                 res = f.set_mission_current(u, first, pos_xy)
@@ -868,7 +876,7 @@ class MavlinkFleet:
                       int(p[0]) if math.isfinite(p[0]) else -1)
             name = m.mavlink_map[msg_id].msgname if msg_id in m.mavlink_map else None
             if name not in set(DEFAULT_INTERVALS_S) | {"AUTOPILOT_VERSION"}:
-                return ack(m.MAV_RESULT_UNSUPPORTED)
+                return ack(m.MAV_RESULT_FAILED)          # ArduCopter's answer for a message it cannot send
             self._pending_requests.add((u, name))
             return ack(m.MAV_RESULT_ACCEPTED)
         elif cmd in _REFUSED_COMMANDS:
@@ -880,7 +888,7 @@ class MavlinkFleet:
         if not res.ok:
             self.links[u].stats.rejected_commands += 1
             self.links[u].stats.geofence_refusals += res.reason.startswith("geofence")
-            return ack(m.MAV_RESULT_DENIED) + [self.statustext(u, res.reason)]
+            return ack(m.MAV_RESULT_FAILED) + [self.statustext(u, res.reason)]
         return ack(m.MAV_RESULT_ACCEPTED)
 
     def take_requests(self, u: int) -> tuple[str, ...]:

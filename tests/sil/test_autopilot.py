@@ -191,7 +191,11 @@ def test_auto_flies_takeoff_speed_change_waypoints_with_a_hold_and_rtl_then_hold
     steps = [Step(1, NAV_TAKEOFF, alt_m=20.0), Step(2, DO_CHANGE_SPEED, speed_mps=8.0),
              Step(3, NAV_WAYPOINT, (1.0, 40.0), 20.0, hold_s=2.0), Step(4, NAV_WAYPOINT, (41.0, 40.0), None),
              Step(5, NAV_RETURN_TO_LAUNCH)]
-    assert f.set_mode(0, Mode.AUTO, p[0]).reason == "AUTO: no mission uploaded"
+    assert f.set_mode(0, Mode.AUTO, p[0]).ok and v.mode == Mode.AUTO     # disarmed: entered, it waits
+    assert f.arm(0, True, p[0]).reason and not v.armed                     # arming is refused in AUTO
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.arm(0, True, p[0]).ok
+    assert f.set_mode(0, Mode.AUTO, p[0]).reason == "AUTO: no mission uploaded"     # armed: a mission is needed
+    assert f.arm(0, False, p[0]).ok
     f.set_mission(0, steps, 6, p[0])
     assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.arm(0, True, p[0]).ok and f.set_mode(0, Mode.AUTO, p[0]).ok
     speeds, at_wp3 = [], 0

@@ -181,7 +181,8 @@ def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
     def set_(name: str, value: float, u: int = 0):
         return gcs.send(m.MAVLink_param_set_message(u + 1, 1, name.encode(), value, m.MAV_PARAM_TYPE_REAL32), u)
     (p,) = set_("WPNAV_SPEED", 600.0)
-    assert (p.param_id, p.param_value, p.param_count) == ("WPNAV_SPEED", 600.0, 9)
+    assert (p.param_id, p.param_value, p.param_count, p.param_type) == ("WPNAV_SPEED", 600.0, 10,
+                                                                      m.MAV_PARAM_TYPE_REAL32)
     (p,) = gcs.send(m.MAVLink_param_request_read_message(1, 1, b"WPNAV_SPEED", -1))
     assert p.param_value == 600.0                                       # kept for the session
     (p,) = gcs.send(m.MAVLink_param_request_read_message(2, 1, b"WPNAV_SPEED", -1), 1)
@@ -194,6 +195,13 @@ def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
     assert p.param_value == 120.0 and "FENCE_ALT_MAX" in txt.text
     (txt,) = set_("NO_SUCH", 1.0)
     assert "unknown parameter" in txt.text
+    # ArduCopter's integer parameters are typed as it types them; MAV_SYSID is the vehicle's place in the fleet
+    (p,) = gcs.send(m.MAVLink_param_request_read_message(2, 1, b"MAV_SYSID", -1), 1)
+    assert (p.param_value, p.param_type) == (2.0, m.MAV_PARAM_TYPE_INT16)
+    (p,) = gcs.send(m.MAVLink_param_request_read_message(1, 1, b"RTL_ALT", -1))
+    assert p.param_type == m.MAV_PARAM_TYPE_INT32
+    p, txt = set_("MAV_SYSID", 7.0)
+    assert p.param_value == 1.0 and "read-only" in txt.text
     v, t = gcs.world.fleet.vehicles[0], gcs.world.fleet.vehicles[0].tuning
     for name, value in (("RTL_ALT", 9000.0), ("BATT_LOW_PCT", 30.0), ("FENCE_RADIUS", 300.0), ("FENCE_ALT_MAX", 150.0),
                         ("FS_COMP_TIMEOUT", 2.0), ("FENCE_ENABLE", 0.0)):
@@ -202,7 +210,7 @@ def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
     assert (t.rtl_alt_m, t.failsafe_fraction, t.fence_radius_m, t.alt_max_m, t.companion_timeout_s, t.fence_enable) \
         == (90.0, 0.3, 300.0, 150.0, 2.0, False)
     params = gcs.send(m.MAVLink_param_request_list_message(1, 1))
-    assert [x.param_index for x in params] == list(range(9)) and params[1].param_value == 9000.0
+    assert [x.param_index for x in params] == list(range(10)) and params[1].param_value == 9000.0
     # they take effect: FENCE_RADIUS 300 m refuses a target 400 m out, BATT_LOW_PCT the failsafe, RTL_ALT its height
     gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED)
     gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -211,7 +219,7 @@ def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
     assert v.alt_m == 20.0
     lat, lon = geodetic(gcs, 0.0, 400.0)
     ack, txt = gcs.command(m.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, lat, lon, 0.0)
-    assert ack.result == m.MAV_RESULT_DENIED and "outside the flight area" in txt.text
+    assert ack.result == m.MAV_RESULT_FAILED and "outside the flight area" in txt.text
     set_("BATT_LOW_PCT", 70.0)              # above the 60 % the vehicles start with: the failsafe's RTL
     got = gcs.step(10)[0]
     assert v.mode == Mode.RTL and any("battery failsafe" in getattr(x, "text", "") for x in got)
@@ -227,8 +235,8 @@ def test_auto_flies_an_uploaded_mission_at_wpnav_speed_and_reports_its_progress(
     mission = [(16, 0.0, 0.0, 0.0), (22, 0.0, 0.0, 30.0)] + [(16, *geodetic(gcs, *xy), 30.0) for xy in legs[:2]] + \
         [(21, *geodetic(gcs, *legs[2]), 0.0)]
     assert gcs.upload(mission).type == m.MAV_MISSION_ACCEPTED
-    ack, txt = gcs.command(m.MAV_CMD_MISSION_START)
-    assert ack.result == m.MAV_RESULT_DENIED and "not armed" in txt.text
+    (ack,) = [x for x in gcs.command(m.MAV_CMD_MISSION_START) if x.get_type() == "COMMAND_ACK"]
+    assert ack.result == m.MAV_RESULT_ACCEPTED and v.mode == Mode.AUTO and not v.armed   # disarmed: AUTO, waiting
     assert gcs.send(m.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 600.0, 9))[0].param_value == 600.0
     gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED)
     gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -257,21 +265,24 @@ def test_auto_flies_an_uploaded_mission_at_wpnav_speed_and_reports_its_progress(
     (cur,) = gcs.send(m.MAVLink_mission_set_current_message(1, 1, 2))
     assert cur.get_type() == "MISSION_CURRENT" and cur.seq == 2
     ack, txt = gcs.command(m.MAV_CMD_DO_SET_MISSION_CURRENT, 9)
-    assert ack.result == m.MAV_RESULT_DENIED and "no item 9" in txt.text
+    assert ack.result == m.MAV_RESULT_FAILED and "no item 9" in txt.text
 
 
 def test_auto_on_the_ground_needs_a_takeoff_and_an_uploaded_fence_fences(gcs):
     m, world = gcs.m, gcs.world
     v = world.fleet.vehicles[0]
+    gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED)
+    gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     ack, txt = gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.AUTO)
-    assert ack.result == m.MAV_RESULT_DENIED and "no mission" in txt.text
+    assert ack.result == m.MAV_RESULT_FAILED and "no mission" in txt.text      # armed: AUTO needs a mission
+    gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     start = world.pos[0].copy()
     inside, blocked = start + [0.0, 50.0], start + [0.0, 150.0]
     gcs.upload([(16, 0.0, 0.0, 0.0), (16, *geodetic(gcs, *inside), 30.0)])
     gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED)
     gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     ack, txt = gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.AUTO)
-    assert ack.result == m.MAV_RESULT_DENIED and "missing takeoff" in txt.text
+    assert ack.result == m.MAV_RESULT_FAILED and "missing takeoff" in txt.text
     # an exclusion circle of 30 m around `blocked` and an inclusion polygon around the start
     square = [start + d for d in ([-120.0, -120.0], [120.0, -120.0], [120.0, 250.0], [-120.0, 250.0])]
     fence = [(5004, *geodetic(gcs, *blocked), 0.0, 30.0)] + [(5001, *geodetic(gcs, *xy), 0.0, 4.0) for xy in square]
@@ -281,7 +292,7 @@ def test_auto_on_the_ground_needs_a_takeoff_and_an_uploaded_fence_fences(gcs):
     for xy, why in ((blocked, "exclusion circle"), (start + [200.0, 0.0], "inclusion polygon")):
         lat, lon = geodetic(gcs, *xy)
         ack, txt = gcs.command(m.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, lat, lon, 0.0)
-        assert ack.result == m.MAV_RESULT_DENIED and why in txt.text and "geofence" in txt.text
+        assert ack.result == m.MAV_RESULT_FAILED and why in txt.text and "geofence" in txt.text
     # an AUTO leg through the exclusion circle stops where it would enter it, and holds in LOITER
     gcs.upload([(16, 0.0, 0.0, 0.0), (16, *geodetic(gcs, *(start + [0.0, 200.0])), 30.0)])
     (ack,) = gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.AUTO)

@@ -57,7 +57,7 @@ def test_arm_guided_takeoff_and_position_target(world, gcs):
     mf, pos = world
     m, tx = gcs
     acks = parse(mf.handle(1, command(m, tx, 2, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 80), 0.0, pos[1]))
-    assert acks[0].result == m.MAV_RESULT_DENIED and acks[1].get_type() == "STATUSTEXT"
+    assert acks[0].result == m.MAV_RESULT_FAILED and acks[1].get_type() == "STATUSTEXT"
     for frame in (command(m, tx, 2, m.MAV_CMD_COMPONENT_ARM_DISARM, 1),
                   command(m, tx, 2, m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, Mode.GUIDED),
                   command(m, tx, 2, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 80)):
@@ -129,7 +129,7 @@ def test_bad_input_is_counted_never_raised(world, gcs):
     (ack,) = parse(mf.handle(0, command(m, tx, 1, 31999), 0.0, pos[0]))
     assert ack.result == m.MAV_RESULT_UNSUPPORTED
     ack, why = parse(mf.handle(0, command(m, tx, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, math.nan), 0.0, pos[0]))
-    assert ack.result == m.MAV_RESULT_DENIED and "not a number" in why.text
+    assert ack.result == m.MAV_RESULT_FAILED and "not a number" in why.text
 
 
 def test_command_int_reposition_to_a_geodetic_point(world, gcs):
@@ -148,7 +148,7 @@ def test_command_int_reposition_to_a_geodetic_point(world, gcs):
                                           -1, 0, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                           80.0).pack(tx)
     ack, txt = parse(mf.handle(0, frame, 0.0, pos[0]))
-    assert ack.result == m.MAV_RESULT_DENIED and "geofence" in txt.text
+    assert ack.result == m.MAV_RESULT_FAILED and "geofence" in txt.text
 
 
 def test_global_int_target_and_param_read_set(world, gcs):
@@ -197,7 +197,7 @@ def test_commands_out_of_limits_are_denied_with_a_reason_and_every_command_is_ac
             (command(m, tx, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, math.nan),
              "at least 10000 us")):
         acks, texts = reply(frame)
-        assert [a.result for a in acks] == [m.MAV_RESULT_DENIED] and any(why in t for t in texts), (why, texts)
+        assert [a.result for a in acks] == [m.MAV_RESULT_FAILED] and any(why in t for t in texts), (why, texts)
     v = mf.fleet.vehicles[0]
     assert v.target_alt_m is None and v.mode == Mode.STABILIZE     # nothing happened
     # heartbeats still flow; an interval of 100 Hz is fine
@@ -345,7 +345,7 @@ def test_goto_location_as_mavsdk_sends_it_and_the_geofence_refuses_only_what_is_
         return parse(mf.handle(0, msg.pack(tx), 0.0, pos[0]))
     # outside the flight area (500 m): refused, and the mode is left alone
     ack, txt = reposition(600.0, 568.0)
-    assert ack.result == m.MAV_RESULT_DENIED and "geofence" in txt.text and v.mode == Mode.BRAKE
+    assert ack.result == m.MAV_RESULT_FAILED and "geofence" in txt.text and v.mode == Mode.BRAKE
     # Action.goto_location(47.3986403, 8.545594, 568, 0): 100 m north, 80 m above home, GUIDED by the flag
     (ack,) = reposition(100.0, 568.0)
     assert ack.result == m.MAV_RESULT_ACCEPTED and v.mode == Mode.GUIDED
@@ -354,7 +354,7 @@ def test_goto_location_as_mavsdk_sends_it_and_the_geofence_refuses_only_what_is_
     (ack,) = reposition(450.0, 20.0, flags=0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)   # inside, near the edge
     assert ack.result == m.MAV_RESULT_ACCEPTED and v.target_alt_m == 20.0
     ack, txt = reposition(100.0, 568.0 + 200.0)
-    assert ack.result == m.MAV_RESULT_DENIED and "FENCE_ALT_MAX" in txt.text
+    assert ack.result == m.MAV_RESULT_FAILED and "FENCE_ALT_MAX" in txt.text
     # a COMMAND_LONG's location is relative to home (ArduPilot's conversion); lat = lon = 0: where it is
     long = command(m, tx, 1, m.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, 0.0, 0.0, 35.0)
     (ack,) = parse(mf.handle(0, long, 0.0, pos[0]))
@@ -368,7 +368,7 @@ def test_goto_location_as_mavsdk_sends_it_and_the_geofence_refuses_only_what_is_
     assert v.target_xy.tolist() == pos[0].tolist() and v.target_alt_m == 95.0
     assert mf.fleet.set_mode(0, Mode.LOITER, pos[0]).ok
     ack, txt = reposition(100.0, 568.0, flags=0)                          # no change-mode flag outside GUIDED
-    assert ack.result == m.MAV_RESULT_DENIED and "GUIDED" in txt.text and v.mode == Mode.LOITER
+    assert ack.result == m.MAV_RESULT_FAILED and "GUIDED" in txt.text and v.mode == Mode.LOITER
 
 
 def test_the_guided_waypoint_mission_item_of_mavproxy_and_mission_planner(world, gcs):
@@ -410,13 +410,13 @@ def test_modes_speed_and_the_commands_ground_stations_send(world, gcs):
     for mode in (Mode.BRAKE, Mode.POSHOLD, Mode.LOITER, Mode.GUIDED):     # MAVSDK hold() = BRAKE in 4.1
         assert reply(1, mode)[0] == m.MAV_RESULT_ACCEPTED and v.mode == mode
     result, (txt,) = reply(1, Mode.AUTO)
-    assert result == m.MAV_RESULT_DENIED and "no mission" in txt.text
+    assert result == m.MAV_RESULT_FAILED and "no mission" in txt.text
     result, (txt,) = reply(1, 1)
-    assert result == m.MAV_RESULT_DENIED and "ACRO" in txt.text and "not emulated" in txt.text
+    assert result == m.MAV_RESULT_FAILED and "ACRO" in txt.text and "not emulated" in txt.text
     result, (txt,) = reply(1, Mode.STABILIZE)
-    assert result == m.MAV_RESULT_DENIED and "in flight" in txt.text
+    assert result == m.MAV_RESULT_FAILED and "in flight" in txt.text
     assert reply(1, 8.0, -1, cmd=m.MAV_CMD_DO_CHANGE_SPEED)[0] == m.MAV_RESULT_ACCEPTED and v.speed_limit_mps == 8.0
-    assert reply(1, 99.0, -1, cmd=m.MAV_CMD_DO_CHANGE_SPEED)[0] == m.MAV_RESULT_DENIED
+    assert reply(1, 99.0, -1, cmd=m.MAV_CMD_DO_CHANGE_SPEED)[0] == m.MAV_RESULT_FAILED
     assert reply(90, 0, 1, 0, cmd=m.MAV_CMD_CONDITION_YAW)[0] == m.MAV_RESULT_ACCEPTED and v.yaw_target_deg == 90.0
     assert reply(0, cmd=m.MAV_CMD_DO_PAUSE_CONTINUE)[0] == m.MAV_RESULT_ACCEPTED and v.paused is not None
     assert reply(1, cmd=m.MAV_CMD_DO_PAUSE_CONTINUE)[0] == m.MAV_RESULT_ACCEPTED and v.paused is None
