@@ -610,6 +610,8 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
                      "received": world.get("frames_in"), "dropped": world.get("dropped"),
                      "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},
         "security": world.get("security"),
+        "gcs": world.get("gcs"),          # the ground-station bridge's counters (None: no --gcs)
+        "dynamics": cfg.motion.dynamics,
         "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),
                                 "p99_max": max((x["p99"] for x in lat), default=None)},
         "runtimes": rts, "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},

@@ -150,3 +150,15 @@ def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
         assert p.stderr_lost == 1
     finally:
         p.stop(1.0)
+
+
+def test_the_summary_carries_the_worlds_gcs_and_security_counters_and_the_dynamics(tmp_path):
+    from sil.launch import LaunchConfig, _summarise
+    from world_model.motion import MotionConfig
+    from world_model.scenario import ScenarioRef
+    gcs = {"sent": 12, "received": 3, "rejected_peer": 1, "rejected_unsigned": 2}
+    (tmp_path / "world.json").write_text(json.dumps({"gcs": gcs, "security": {"signing": True}}))
+    cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml"), policy="heuristic:cycle",
+                       motion=MotionConfig(dynamics="arducopter"))
+    summary = _summarise(cfg, cfg.scenario.load(), tmp_path, {}, {}, 1.0, False, {})
+    assert summary["gcs"] == gcs and summary["security"] == {"signing": True} and summary["dynamics"] == "arducopter"
