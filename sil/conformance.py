@@ -673,17 +673,19 @@ def rally_download_count(c: Client) -> dict:
 @case
 def request_home_position(c: Client) -> dict:
     m = c.m
+    before = len(c.heard)
     ack = c.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HOME_POSITION)
-    got = c.pump(1.0)
-    return {"ack": ack, "sent": any(x.get_type() == "HOME_POSITION" for x in got)}
+    c.pump(1.0)
+    return {"ack": ack, "sent": any(x.get_type() == "HOME_POSITION" for x in c.heard[before:])}
 
 
 @case
 def get_home_position_command(c: Client) -> dict:
     m = c.m
+    before = len(c.heard)
     ack = c.command(m.MAV_CMD_GET_HOME_POSITION)
-    got = c.pump(1.0)
-    return {"ack": ack, "sent": any(x.get_type() == "HOME_POSITION" for x in got)}
+    c.pump(1.0)
+    return {"ack": ack, "sent": any(x.get_type() == "HOME_POSITION" for x in c.heard[before:])}
 
 
 @case
@@ -714,6 +716,174 @@ def land_on_the_ground(c: Client) -> dict:
     ack = c.set_mode(Mode.LAND)
     c.pump(1.0)
     return {"ack": ack, "mode": c.mode(), "armed": c.armed()}
+
+
+def _upload(c: Client, items: list[tuple[int, int, float, float, float]], kind: int = 0) -> dict:
+    """MISSION_COUNT, then each item as asked (MISSION_ITEM_INT, frame GLOBAL_RELATIVE_ALT_INT):
+    (command, param1, lat deg, lon deg, alt); what was asked and the final MISSION_ACK's type."""
+    m = c.m
+    c.link.send(m.MAVLink_mission_count_message(1, 1, len(items), kind))
+    asked, ack = [], None
+    for _ in range(4 * len(items) + 4):
+        got = c.pump(0.2)
+        for x in got:
+            if x.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and x.seq < len(items):
+                asked.append(int(x.seq))
+                cmd, p1, lat, lon, alt = items[x.seq]
+                c.link.send(m.MAVLink_mission_item_int_message(1, 1, x.seq, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd,
+                                                               0, 1, p1, 0, 0, 0, int(round(lat * 1e7)),
+                                                               int(round(lon * 1e7)), alt, kind))
+            elif x.get_type() == "MISSION_ACK":
+                ack = int(x.type)
+        if ack is not None:
+            break
+    return {"asked": sorted(set(asked)), "ack": ack}
+
+
+def _home(c: Client) -> tuple[float, float]:
+    pos = c.latest("GLOBAL_POSITION_INT")
+    return pos.lat / 1e7, pos.lon / 1e7
+
+
+@case
+def mission_upload_and_download(c: Client) -> dict:
+    """Three items (takeoff, waypoint 30 m north, RTL) up, then the count and item commands back."""
+    m = c.m
+    lat, lon = _home(c)
+    up = _upload(c, [(m.MAV_CMD_NAV_WAYPOINT, 0, lat, lon, 0.0), (m.MAV_CMD_NAV_TAKEOFF, 0, 0.0, 0.0, ALT_M),
+                     (m.MAV_CMD_NAV_WAYPOINT, 0, lat + 30.0 / 111_320.0, lon, ALT_M),
+                     (m.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0.0, 0.0, 0.0)])
+    c.link.send(m.MAVLink_mission_request_list_message(1, 1, 0))
+    count = next((x for x in c.pump(1.0) if x.get_type() == "MISSION_COUNT"), None)
+    commands = []
+    for seq in range(count.count if count is not None else 0):
+        c.link.send(m.MAVLink_mission_request_int_message(1, 1, seq, 0))
+        item = next((x for x in c.pump(0.5) if x.get_type() == "MISSION_ITEM_INT"), None)
+        commands.append(None if item is None else int(item.command))
+    c.link.send(m.MAVLink_mission_ack_message(1, 1, 0, 0))
+    c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 0))
+    c.pump(0.5)
+    return up | {"count": None if count is None else int(count.count), "commands": commands}
+
+
+@case
+def mission_set_current(c: Client) -> dict:
+    m = c.m
+    lat, lon = _home(c)
+    _upload(c, [(m.MAV_CMD_NAV_WAYPOINT, 0, lat, lon, 0.0), (m.MAV_CMD_NAV_TAKEOFF, 0, 0.0, 0.0, ALT_M),
+                (m.MAV_CMD_NAV_WAYPOINT, 0, lat + 30.0 / 111_320.0, lon, ALT_M)])
+    ack = c.command(m.MAV_CMD_DO_SET_MISSION_CURRENT, 2)
+    current = c.latest("MISSION_CURRENT", c.pump(1.5))
+    c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 0))
+    c.pump(0.5)
+    return {"ack": ack, "current": None if current is None else int(current.seq)}
+
+
+@case
+def mission_set_current_beyond_the_mission(c: Client) -> dict:
+    m = c.m
+    lat, lon = _home(c)
+    _upload(c, [(m.MAV_CMD_NAV_WAYPOINT, 0, lat, lon, 0.0), (m.MAV_CMD_NAV_TAKEOFF, 0, 0.0, 0.0, ALT_M)])
+    ack = c.command(m.MAV_CMD_DO_SET_MISSION_CURRENT, 9)
+    c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 0))
+    c.pump(0.5)
+    return {"ack": ack}
+
+
+@case
+def fence_upload(c: Client) -> dict:
+    """An inclusion circle of 300 m round home as the fence (MISSION_TYPE_FENCE): asked and acknowledged."""
+    m = c.m
+    lat, lon = _home(c)
+    up = _upload(c, [(m.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, 300.0, lat, lon, 0.0)], kind=1)
+    c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 1))
+    c.pump(0.5)
+    return up
+
+
+@case
+def rally_upload(c: Client) -> dict:
+    m = c.m
+    lat, lon = _home(c)
+    up = _upload(c, [(m.MAV_CMD_NAV_RALLY_POINT, 0, lat + 50.0 / 111_320.0, lon, 20.0)], kind=2)
+    c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 2))
+    c.pump(0.5)
+    return up
+
+
+@case
+def mission_item_out_of_sequence(c: Client) -> dict:
+    """During an upload of two items, item 1 sent before item 0 was asked for: the vehicle keeps asking for 0."""
+    m = c.m
+    c.link.send(m.MAVLink_mission_count_message(1, 1, 2, 0))
+    c.pump(0.3)
+    c.link.send(m.MAVLink_mission_item_int_message(1, 1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                                   m.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 0, 0, ALT_M, 0))
+    got = c.pump(1.0)
+    asked = sorted({int(x.seq) for x in got if x.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST")})
+    c.pump(8.0)           # let the upload time out
+    return {"still_asks_for_0": 0 in asked}
+
+
+@case
+def param_read_by_index(c: Client) -> dict:
+    m = c.m
+    c.link.send(m.MAVLink_param_request_read_message(1, 1, b"", 0))
+    got = c.pump(1.5)
+    p = next((x for x in got if x.get_type() == "PARAM_VALUE"), None)
+    return {"answered": p is not None, "index": None if p is None else int(p.param_index)}
+
+
+@case
+def change_speed_not_a_number(c: Client) -> dict:
+    c.take_off()
+    return {"ack": c.command(c.m.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan, -1)}
+
+
+@case
+def message_interval_unknown_message(c: Client) -> dict:
+    return {"ack": c.command(c.m.MAV_CMD_SET_MESSAGE_INTERVAL, 60000, 1_000_000)}
+
+
+@case
+def request_autopilot_capabilities(c: Client) -> dict:
+    m = c.m
+    before = len(c.heard)
+    ack = c.command(m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+    c.pump(1.0)
+    return {"ack": ack, "sent": any(x.get_type() == "AUTOPILOT_VERSION" for x in c.heard[before:])}
+
+
+@case
+def a_gcs_heartbeat_gets_no_reply(c: Client) -> dict:
+    m = c.m
+    c.pump(0.5)
+    c.link.send(m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE, 3))
+    got = c.pump(1.0)
+    return {"acks": sum(1 for x in got if x.get_type() == "COMMAND_ACK"), "mode": c.mode()}
+
+
+@case
+def command_resent_with_confirmation(c: Client) -> dict:
+    """The same DO_SET_MODE sent again with confirmation 1 (a GCS's retry): acknowledged again."""
+    m = c.m
+    first = c.set_mode(Mode.GUIDED)
+    c.link.send(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                               int(Mode.GUIDED), 0, 0, 0, 0, 0))
+    again = c._ack(m.MAV_CMD_DO_SET_MODE, 2.0)
+    c.pump(1.0)
+    return {"first": first, "again": again, "mode": c.mode()}
+
+
+@case
+def arm_in_stabilize_without_rc(c: Client) -> dict:
+    """Arming in STABILIZE with no RC: what the vehicle says."""
+    ack = c.command(c.m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    c.pump(1.0)
+    armed = c.armed()
+    if armed:
+        c.command(c.m.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    return {"ack": ack, "armed": armed}
 
 
 # --- running -------------------------------------------------------------------------------------------
