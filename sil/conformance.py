@@ -821,8 +821,9 @@ def mission_item_out_of_sequence(c: Client) -> dict:
                                                    m.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 0, 0, ALT_M, 0))
     got = c.pump(1.0)
     asked = sorted({int(x.seq) for x in got if x.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST")})
+    acks = [int(x.type) for x in got if x.get_type() == "MISSION_ACK"]
     c.pump(8.0)           # let the upload time out
-    return {"still_asks_for_0": 0 in asked}
+    return {"still_asks_for_0": 0 in asked, "acks": acks}
 
 
 @case
@@ -890,6 +891,8 @@ def arm_in_stabilize_without_rc(c: Client) -> dict:
 DELIBERATE: dict[str, str] = {
     "takeoff_altitude_nan.*": "ArduCopter SITL aborts (SIGABRT) on a NAV_TAKEOFF to NaN metres; the emulation "
                               "refuses it with FAILED and a STATUSTEXT, as it refuses any bad altitude",
+    "change_speed_not_a_number.*": "ArduCopter SITL aborts (SIGABRT) on a DO_CHANGE_SPEED to NaN m/s; the "
+                                   "emulation refuses it with FAILED and a STATUSTEXT",
     "mission_upload_asks_for_items.request": "the emulation asks for items with MISSION_REQUEST_INT, as the "
                                              "MAVLink mission protocol says; ArduCopter still sends the "
                                              "deprecated MISSION_REQUEST. MAVSDK, MAVProxy and QGroundControl "

@@ -256,8 +256,9 @@ class MissionStore:
             return [Ack(t, Result.ERROR, partner, f"{t.name.lower()} item {item.seq}: no upload in progress")]
         if item.seq == up.next_seq - 1 and item.seq >= up.start:
             return []           # a copy of the last one (its answer crossed our request): nothing to do
-        if item.seq != up.next_seq:
-            return [Ack(t, Result.INVALID_SEQUENCE, partner, f"{t.name.lower()} item {item.seq}: expected {up.next_seq}")]
+        if item.seq != up.next_seq:       # refused, and the upload goes on: asked again at once, as ArduCopter does
+            return [Ack(t, Result.INVALID_SEQUENCE, partner, f"{t.name.lower()} item {item.seq}: expected {up.next_seq}"),
+                    Request(t, up.next_seq, partner)]
         result, why = check_item(item)
         if result == Result.ACCEPTED and extra is not None:
             result, why = extra(item)

@@ -853,10 +853,12 @@ class MavlinkFleet:
             if not math.isfinite(p[0]):
                 return self._deny(u, cmd, msg, "set current: seq is not a number")
             res = f.set_mission_current(u, int(p[0]), pos_xy)
+            if not res.ok:     # an item the mission does not have is a bad parameter: DENIED, as in ArduCopter
+                return self._deny(u, cmd, msg, res.reason, m.MAV_RESULT_DENIED)
         elif cmd == m.MAV_CMD_SET_MESSAGE_INTERVAL:
             name = m.mavlink_map[int(p[0])].msgname if math.isfinite(p[0]) and int(p[0]) in m.mavlink_map else None
             if name is None or (name not in self.links[u].intervals_s and name != "AUTOPILOT_VERSION"):
-                return ack(m.MAV_RESULT_UNSUPPORTED)
+                return ack(m.MAV_RESULT_DENIED)          # ArduCopter's answer for a message it does not stream
             us = p[1]
             if not math.isfinite(us) or 0 < us < MIN_INTERVAL_US:
                 return self._deny(u, cmd, msg, f"interval {us:.4g} us: at least {MIN_INTERVAL_US} us")

@@ -146,8 +146,8 @@ def test_mission_errors_are_answered_with_the_spec_results(gcs):
     assert ack.type == m.MAV_MISSION_NO_SPACE and txt.get_type() == "STATUSTEXT"
     gcs.send(m.MAVLink_mission_count_message(1, 1, 3, MISSION))
     gcs.item(0, 16)
-    (ack, _) = gcs.item(2, 16, *geodetic(gcs, 1, 1), 10)
-    assert ack.type == m.MAV_MISSION_INVALID_SEQUENCE
+    (ack, _, again) = gcs.item(2, 16, *geodetic(gcs, 1, 1), 10)
+    assert ack.type == m.MAV_MISSION_INVALID_SEQUENCE and (again.get_type(), again.seq) == ("MISSION_REQUEST_INT", 1)
     (ack, _) = gcs.item(1, 16, *geodetic(gcs, 1, 1), 10, frame=m.MAV_FRAME_LOCAL_NED)
     assert ack.type == m.MAV_MISSION_UNSUPPORTED_FRAME
     gcs.send(m.MAVLink_mission_count_message(1, 1, 2, MISSION))
@@ -265,7 +265,7 @@ def test_auto_flies_an_uploaded_mission_at_wpnav_speed_and_reports_its_progress(
     (cur,) = gcs.send(m.MAVLink_mission_set_current_message(1, 1, 2))
     assert cur.get_type() == "MISSION_CURRENT" and cur.seq == 2
     ack, txt = gcs.command(m.MAV_CMD_DO_SET_MISSION_CURRENT, 9)
-    assert ack.result == m.MAV_RESULT_FAILED and "no item 9" in txt.text
+    assert ack.result == m.MAV_RESULT_DENIED and "no item 9" in txt.text      # a bad parameter, as ArduCopter says
 
 
 def test_auto_on_the_ground_needs_a_takeoff_and_an_uploaded_fence_fences(gcs):

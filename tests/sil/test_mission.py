@@ -86,7 +86,8 @@ def test_no_space_sequence_errors_duplicates_and_another_station():
     store.count(MissionType.MISSION, 3, GCS, 0.0)
     assert store.item(wp(0), GCS, 0.0) == [Request(MissionType.MISSION, 1, GCS)]
     assert store.item(wp(0), GCS, 0.0) == []                       # a copy of the last item: ignored
-    assert store.item(wp(2), GCS, 0.0)[0].result == Result.INVALID_SEQUENCE
+    wrong = store.item(wp(2), GCS, 0.0)
+    assert wrong[0].result == Result.INVALID_SEQUENCE and wrong[1:] == [Request(MissionType.MISSION, 1, GCS)]
     assert store.count(MissionType.MISSION, 2, OTHER, 0.0)[0].result == Result.DENIED   # one station at a time
     assert store.item(wp(1), OTHER, 0.0)[0].result == Result.ERROR
     assert store.item(wp(1), GCS, 0.0) == [Request(MissionType.MISSION, 2, GCS)]      # the first one goes on
