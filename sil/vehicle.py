@@ -12,6 +12,7 @@ and dropped; invalid commands get a COMMAND_ACK with a failure result and a STAT
 
 from __future__ import annotations
 
+import hashlib
 import math
 import struct
 import time
@@ -51,6 +52,8 @@ MIN_ACCURACY_M = 0.01
 TEXT_REPEAT_S = 1.0
 """A refusal repeated by a stream of targets (MAVSDK's offboard sends 20 a second) is told once per second."""
 UINT16_UNKNOWN = 65535
+EMULATOR_HASH = hashlib.sha256(b"lbdsil emulated ArduCopter").hexdigest()[:8].encode()
+"""AUTOPILOT_VERSION.flight_custom_version: 8 ASCII hex digits, as ArduPilot sends its git hash."""
 
 PARAM_NAMES = ("WPNAV_SPEED", "RTL_ALT", "FENCE_RADIUS", "BATT_LOW_PCT", "BATT_CAPACITY_J", "LBD_RADIUS",
                "FENCE_ALT_MAX", "FS_COMP_TIMEOUT", "FENCE_ENABLE", "MAV_SYSID")
@@ -382,8 +385,12 @@ class MavlinkFleet:
                     | m.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | m.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
                     | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                     | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | m.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-            return m.MAVLink_autopilot_version_message(caps, (4 << 24) | (5 << 16), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                       0, 0, v.index + 1, [0] * 18)
+            # identities a ground station shows and tells vehicles apart by (ArduPilot fills them from its
+            # git hash and the board's MCU id): the emulator's own hash, a uid per vehicle
+            ident = hashlib.sha256(f"lbdsil emulated autopilot {v.index + 1}".encode()).digest()
+            return m.MAVLink_autopilot_version_message(caps, (4 << 24) | (5 << 16), 0, 0, 0, list(EMULATOR_HASH),
+                                                       [0] * 8, [0] * 8, 0, 0, int.from_bytes(ident[:8], "little"),
+                                                       list(ident[8:26]))
         raise ValueError(f"no telemetry message {name!r}")
 
     def beacon(self, u: int, now_s: float, sensor_id: int, pos_xy: np.ndarray, age_s: float, status: int,

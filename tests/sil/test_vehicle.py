@@ -101,6 +101,11 @@ def test_message_interval_request_message_params_and_mission(world, gcs):
     ver = next(x for x in parse(mf.telemetry(0, 0.0, pos[0], 1, 0, -1, 0, force=forced))
                if x.get_type() == "AUTOPILOT_VERSION")
     assert ver.capabilities & m.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    # a hash and a uid a ground station can show, each vehicle its own (they were zero)
+    assert len(bytes(ver.flight_custom_version)) == 8 and int(bytes(ver.flight_custom_version), 16) > 0
+    other = next(x for x in parse(mf.telemetry(1, 0.0, pos[1], 1, 0, -1, 0, force=("AUTOPILOT_VERSION",)))
+                 if x.get_type() == "AUTOPILOT_VERSION")
+    assert ver.uid != 0 and other.uid not in (0, ver.uid) and list(ver.uid2) != list(other.uid2)
     params = parse(mf.handle(0, m.MAVLink_param_request_list_message(1, 1).pack(tx), 0.0, pos[0]))
     assert {p.param_id for p in params} == set(mf.params) and all(p.param_count == len(mf.params) for p in params)
     (count,) = parse(mf.handle(0, m.MAVLink_mission_request_list_message(1, 1, 0).pack(tx), 0.0, pos[0]))
