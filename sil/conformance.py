@@ -520,7 +520,8 @@ def streams_on_the_ground(c: Client) -> dict:
     got = c.pump(3.0)
     kinds = {x.get_type() for x in got}
     wanted = ("HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "GPS_RAW_INT",
-              "BATTERY_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME", "HOME_POSITION")
+              "BATTERY_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME", "HOME_POSITION", "VFR_HUD", "ALTITUDE",
+              "POSITION_TARGET_GLOBAL_INT", "MISSION_CURRENT")
     return {k: k in kinds for k in wanted}
 
 
