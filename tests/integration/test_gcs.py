@@ -294,7 +294,7 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
                 p = client.request(m.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 700.0, m.MAV_PARAM_TYPE_REAL32),
                                    "PARAM_VALUE WPNAV_SPEED", lambda x: x.get_type() == "PARAM_VALUE"
                                    and x.param_id == "WPNAV_SPEED" and x.param_value == 700.0)
-                assert p.param_count == 9
+                assert p.param_count == 10
                 def asks_for(seq: int):
                     return lambda x: (x.get_type() == "MISSION_REQUEST_INT" and x.target_system == 245
                                       and x.seq == seq)

@@ -217,7 +217,10 @@ def test_an_unauthenticated_peer_cannot_land_a_vehicle(attacked):
     assert np.hypot(*(path2[-1] - path2[-6])) > 10.0           # still flying its mission at the end
     assert summary["security"]["rejected_unsigned"] > 0        # the NAV_LANDs, counted by the world
     world = json.loads((run / "world.json").read_text())
-    assert world["link"]["2"]["rejected_unsigned"] == summary["security"]["rejected_unsigned"]
+    # every unsigned frame counted once, where it came: vehicle 2's NAV_LANDs (and what of the junk burst
+    # happened to parse as an unsigned frame on any vehicle's key)
+    assert sum(link["rejected_unsigned"] for link in world["link"].values()) == summary["security"]["rejected_unsigned"]
+    assert world["link"]["2"]["rejected_unsigned"] >= min(attacker.sent, summary["slots"])
 
 
 def test_gcs_bridge_drops_datagrams_from_anyone_but_its_peer():
