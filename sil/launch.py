@@ -83,6 +83,12 @@ class LaunchConfig:
     gcs_beacons: bool = False
     """Send the sensor beacons to the ground station too (most of the traffic; a runtime flying over
     `--mavlink` through the bridge needs them)."""
+    gcs_key: str = field(default="", metadata={"metavar": "FILE"})
+    """The ground station's own key file (WorldProcessConfig.gcs_key: only GCS frames signed with it
+    reach the vehicles)."""
+    gcs_unsigned: bool = False
+    """Trust a loopback ground station's unsigned frames in this signed session (MAVSDK, QGroundControl:
+    WorldProcessConfig.gcs_unsigned); refused for a GCS on any other address."""
     out: str = "runs/sil"
     """Output directory: one session's files; an earlier session's are moved to previous/<start time>/."""
     session: str = "sil"
@@ -145,6 +151,8 @@ class LaunchConfig:
             LinkConfig(connect=(self.router,)).validate()
         self.scenario.validate()
         self.motion.validate()
+        if self.gcs_unsigned or self.gcs_key:      # the world's rules for them, checked before anything starts
+            WorldProcessConfig(gcs=self.gcs, gcs_key=self.gcs_key, gcs_unsigned=self.gcs_unsigned).validate()
         if self.vehicles.arducopter and self.motion.dynamics != "kinematic":
             raise ValueError(f"dynamics = {self.motion.dynamics!r} models the emulated autopilot: with --autopilot "
                              "arducopter, ArduCopter's own physics flies the vehicles")
@@ -225,7 +233,8 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: s
         world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot,
                           fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
-        tlog=str(out / "session.tlog"), gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, wait_for=tuple(range(1, n_uav + 1)),
+        tlog=str(out / "session.tlog"), gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, gcs_key=cfg.gcs_key,
+        gcs_unsigned=cfg.gcs_unsigned, wait_for=tuple(range(1, n_uav + 1)),
         start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key,
         vehicles=cfg.vehicles).validate()
 

@@ -49,6 +49,7 @@ from wire.signing import (
     check_exposure,
     check_session_nonce,
     first_frame_signed,
+    is_loopback_host,
     load_key,
     session_key,
     warn_exposure,
@@ -95,7 +96,11 @@ class GcsBridge:
     signed by the world keep the world's numbering)."""
 
     def __init__(self, target: str, accept_any: bool = False, key: bytes | None = None, beacons: bool = False,
-                 relay_key: bytes | None = None):
+                 relay_key: bytes | None = None, trusted: bool = False):
+        self.trusted = trusted
+        """`WorldProcessConfig.gcs_unsigned`: the (loopback) GCS's frames are handed on as verified,
+        unsigned, and counted (`unsigned_trusted`)."""
+        self.unsigned_trusted = 0
         self.addr = parse_udp(target, "gcs")
         host = self.addr[0]
         try:
@@ -122,7 +127,7 @@ class GcsBridge:
 
     @property
     def verified(self) -> bool:
-        return self.verifier is not None
+        return self.verifier is not None or self.trusted
 
     @property
     def mavlink1(self) -> bool:
@@ -224,6 +229,8 @@ class GcsBridge:
                 data = b"".join(bytes(msg.get_msgbuf()) for msg in msgs)
                 if not data:
                     continue
+            elif self.trusted:
+                self.unsigned_trusted += 1
             out.append(data)
         return out
 
@@ -231,6 +238,8 @@ class GcsBridge:
         doc = {"sent": self.sent, "received": self.received, "errors": self.errors, "rejected_peer": self.rejected_peer,
                "beacons": self.beacons, "beacons_left_out": self.beacons_left_out, "mavlink1": self.mavlink1,
                "mavlink1_left_out": self.mavlink1_left_out}
+        if self.trusted:
+            doc |= {"unsigned_trusted": self.unsigned_trusted}
         if self.verifier is not None:
             doc |= {"signing": True, "bad_frames": self.bad_frames, **self.verifier.rejected.as_dict()}
         return doc
@@ -295,6 +304,10 @@ class WorldProcessConfig:
     gcs_beacons: bool = False
     """GCS bridge: send the ground station the sensor beacons too (LBDSIL_SENSOR_BEACON: most of the
     vehicles' traffic and of no use to a ground station; the runtimes always get them)."""
+    gcs_unsigned: bool = False
+    """GCS bridge: in a signed session, hand the vehicles the ground station's unsigned frames as
+    trusted (a local MAVSDK or QGroundControl cannot sign). Only for a GCS on loopback, refused for
+    any other address, and counted in the summary (`gcs.unsigned_trusted`)."""
     vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
     """What flies the UAVs: the emulated autopilot or real ArduCopter SITL processes (sil/arducopter.py)."""
     sitl_dir: str = ""
@@ -330,6 +343,12 @@ class WorldProcessConfig:
             if not self.gcs:
                 raise ValueError("gcs_key needs a GCS bridge (--gcs udp:HOST:PORT)")
             load_key(self.gcs_key)
+        if self.gcs_unsigned:
+            if not self.gcs or self.gcs_key:
+                raise ValueError("gcs_unsigned needs a GCS bridge (--gcs udp:HOST:PORT) and no --gcs-key")
+            if not is_loopback_host(parse_udp(self.gcs, "gcs")[0]) or self.gcs_accept_any:
+                raise ValueError(f"gcs_unsigned: the GCS {self.gcs} is not on loopback (or --gcs-accept-any is "
+                                 "given): unsigned commands are trusted only from this host's own ground station")
         check_number("start_timeout_s", self.start_timeout_s, 0, low_open=True)
         check_number("lockstep_timeout_s", self.lockstep_timeout_s, 0, low_open=True)
         check_number("duration_s", self.duration_s, 0)
@@ -446,7 +465,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
     budget_s = _pass_budget_s(speed, world.dt_s)
     failure: RecordingError | SitlError | None = None
     gcs = GcsBridge(cfg.gcs, cfg.gcs_accept_any, load_key(cfg.gcs_key) if cfg.gcs_key else None, beacons=cfg.gcs_beacons,
-                    relay_key=cfg.signing_key()) if cfg.gcs else None
+                    relay_key=cfg.signing_key(), trusted=cfg.gcs_unsigned) if cfg.gcs else None
     gcs_source = f"gcs:{cfg.gcs}"
     try:
         with zenoh.open(cfg.link.zenoh_config()) as session:

@@ -287,3 +287,53 @@ def test_unsigned_non_loopback_endpoints_are_refused_unless_insecure():
     WorldProcessConfig(link=LinkConfig(listen=("tcp/127.0.0.1:7447",))).validate()   # loopback: unsigned is fine
     with pytest.raises(ValueError, match="gcs_key needs a GCS bridge"):
         WorldProcessConfig(gcs_key="some.key").validate()
+
+
+@pytest.mark.parametrize("trusted", [False, True])
+def test_a_local_gcs_that_cannot_sign_commands_a_signed_world_only_with_gcs_unsigned(tmp_path, trusted):
+    """A signed `lbdsil world` with a GCS bridge on loopback: an unsigned DO_SET_MODE LOITER from the
+    GCS (MAVSDK cannot sign) is refused, unless `--gcs-unsigned`, which hands it on and counts it."""
+    from wire.signing import create_key_file
+    key = tmp_path / "session.key"
+    create_key_file(key)
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(1.0)
+    summary = tmp_path / "world.json"
+    m = dialect.load()
+    mav, rx = m.MAVLink(None, srcSystem=255, srcComponent=190), m.MAVLink(None)
+    try:
+        with Procs(tmp_path) as procs:
+            world = procs.start("world", ["world", "--scenario", SCENARIO, "--clock", "x5", "--airborne", "--duration", "20",
+                                          "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--mavlink-key", str(key),
+                                          "--gcs", f"udp:127.0.0.1:{gcs.getsockname()[1]}", "--summary", str(summary),
+                                          *(["--gcs-unsigned"] if trusted else [])])
+            bridge, acks, deadline = None, [], time.monotonic() + 30.0
+            while time.monotonic() < deadline and not acks:
+                try:
+                    data, bridge = gcs.recvfrom(65535)
+                except OSError:
+                    continue
+                acks += [x for x in (rx.parse_buffer(data) or []) if x.get_type() == "COMMAND_ACK"
+                         and x.command == m.MAV_CMD_DO_SET_MODE]
+                if bridge is not None and time.monotonic() + 25.0 > deadline:      # after ~5 s of telemetry
+                    gcs.sendto(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0,
+                                                              0).pack(mav), bridge)
+            assert world.wait(60) == 0, (tmp_path / "world.log").read_text()[-2000:]
+    finally:
+        gcs.close()
+    doc = json.loads(summary.read_text())
+    if trusted:
+        assert acks and acks[0].result == m.MAV_RESULT_ACCEPTED
+        assert doc["gcs"]["unsigned_trusted"] > 0
+    else:
+        assert not acks and doc["security"]["rejected_unsigned"] > 0 and "unsigned_trusted" not in doc["gcs"]
+
+
+def test_gcs_unsigned_is_refused_for_a_gcs_off_loopback_or_with_a_gcs_key():
+    with pytest.raises(ValueError, match="udp:192.0.2.7:14550 is not on loopback"):
+        WorldProcessConfig(gcs="udp:192.0.2.7:14550", gcs_unsigned=True).validate()
+    with pytest.raises(ValueError, match="gcs_unsigned needs a GCS bridge"):
+        WorldProcessConfig(gcs_unsigned=True).validate()
+    from lbdsil.cli import main
+    assert main(["launch", "--gcs", "udp:192.0.2.7:14550", "--gcs-unsigned", "--policy", "heuristic:cycle"]) == 2
