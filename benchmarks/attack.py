@@ -15,41 +15,24 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import zenoh
 
+from benchmarks.processes import ROOT, start_cli, stop
 from wire.link import LinkConfig, free_tcp_port
 
-ROOT = Path(__file__).resolve().parents[1]
 POLICY = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
-
-
-def _start(args: list[str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "lbdsil.cli", *args], cwd=ROOT, stdout=open(log, "w"),
-                            stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def _launch(out: Path, endpoint: str, clock: str, slots: int, router: bool) -> subprocess.Popen:
     where = ["--router", endpoint] if router else ["--port", endpoint.rsplit(":", 1)[1]]
-    return _start(["launch", "--scenario", str(ROOT / "scenarios" / "paper.toml"), "--policy", POLICY, "--clock", clock,
+    return start_cli(["launch", "--scenario", str(ROOT / "scenarios" / "paper.toml"), "--policy", POLICY, "--clock", clock,
                    "--airborne", "--set", f"time.episode_slots={slots}", *where, "--status-every", "0",
                    "--out", str(out)], out.with_suffix(".log"))
-
-
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(60)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(10)
 
 
 def _figures(out: Path) -> dict:
@@ -87,7 +70,7 @@ def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flo
         for flood in (False, True):
             out, port = Path(tmp) / ("flood" if flood else "quiet"), free_tcp_port()
             endpoint = f"tcp/127.0.0.1:{port}"
-            router = _start(["router", "--listen", endpoint, "--status-every", "0"],
+            router = start_cli(["router", "--listen", endpoint, "--status-every", "0"],
                             Path(tmp) / f"router-{flood}.log") if routed else None
             p = None
             sent, flood_wall_s = 0, 0.0
@@ -119,9 +102,9 @@ def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flo
                 p.wait(600)
             finally:
                 if p is not None:
-                    _stop(p)
+                    stop(p)
                 if router is not None:
-                    _stop(router)
+                    stop(router)
             row = {"case": "keyless flood" if flood else "no flood", **_figures(out)}
             if flood:
                 row |= {"junk_puts": sent, "flood_wall_s": round(flood_wall_s, 2)}

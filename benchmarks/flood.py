@@ -15,9 +15,6 @@ Run with `lbdsil bench flood --clock x4 --rate 20000 --flood-seconds 10`.
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -27,13 +24,13 @@ import numpy as np
 import zenoh
 
 from benchmarks.fuzz import KEY, Fuzzer
+from benchmarks.processes import start_cli, stop
 from sil.recordings import check_tlog
 from wire import dialect
 from wire.addresses import parse_clock
 from wire.link import LinkConfig, free_tcp_port
 from world_model.scenario import ScenarioRef
 
-ROOT = Path(__file__).resolve().parents[1]
 POOL_SIZE = 4096
 
 
@@ -133,14 +130,13 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
             key_file = Path(tmp) / "fuzz.key"
             key_file.write_bytes(KEY)
             key_file.chmod(0o600)
-        args = [sys.executable, "-m", "lbdsil.cli", "world", "--scenario", scenario.path,
+        args = ["world", "--scenario", scenario.path,
                 *[a for o in scenario.overrides for a in ("--set", o)],
                 "--clock", clock, "--airborne",
                 "--connect", f"tcp/127.0.0.1:{port}", "--session", session_name,
                 "--tlog", str(tlog_path), "--summary", str(summary_path),
                 *(["--mavlink-key", str(key_file)] if key_file else [])]
-        log = open(Path(tmp) / "world.log", "w")
-        world = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        world = start_cli(args, Path(tmp) / "world.log")
         rss: list[tuple[float, float]] = []
         done = threading.Event()
 
@@ -184,16 +180,9 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
             flood_end = time.monotonic()
             time.sleep(1.0)           # the world works off its backlog
         finally:
-            if world.poll() is None:
-                world.send_signal(signal.SIGTERM)
-            try:
-                world.wait(60)
-            except subprocess.TimeoutExpired:
-                world.kill()
-                world.wait(10)
+            stop(world)
             done.set()
             watcher.join(5)
-            log.close()
             sub.undeclare()
             for pub in pubs.values():
                 pub.undeclare()

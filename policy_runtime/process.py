@@ -370,9 +370,11 @@ class Pilot:
     sequence (`Mission`) and the decisions of the runtime brain, one per slot."""
 
     def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str, feed: TeammateFeed | None = None,
-                 runtimes_in_process: int = 1):
+                 runtimes_in_process: int = 1, window: ReplayWindow | None = None):
         """`transport`: what sends (`send(frame)`, `status(doc)`: a `VehicleChannel`); `feed`: the
-        process's shared parse of the teammates' frames (its counters are shown in the status)."""
+        process's shared parse of the teammates' frames (its counters are shown in the status);
+        `window`: the process's one replay window (a frame taken on one key is a replay on all), given
+        to the feed's verifier too; a window of its own when None."""
         self.cfg, self.tx = cfg, transport
         self.feed, self.runtimes_in_process = feed, runtimes_in_process
         sc = cfg.scenario.load() if cfg.scenario.given else None
@@ -411,9 +413,7 @@ class Pilot:
             assert key is not None
             # link id = the vehicle's sysid: each runtime's signed stream is its own
             sign_outgoing(self.mav, key, link_id=cfg.sysid)
-            # one replay window per process: the teammate feed's, so a frame taken on one key is a replay on all
-            window = feed.verifier.window if feed is not None and feed.verifier is not None else ReplayWindow()
-            verifier = Verifier(key, window)
+            verifier = Verifier(key, window if window is not None else ReplayWindow())
         self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
         self.counters = {"frames_in": 0, "frames_skipped": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0,
@@ -693,9 +693,11 @@ def _pilots(cfg: RuntimeProcessConfig, transport: ZenohTransport | UdpTransport,
     m = dialect.load()
     # the teammates' frames are checked with the session key like every frame, once for all runtimes
     key = cfg.signing_key()
-    feed = TeammateFeed(m, Verifier(key) if key else None, fleet_copies=cfg.teammates == "fleet")
+    window = ReplayWindow()          # one per process: a frame taken on one key is a replay on all
+    feed = TeammateFeed(m, Verifier(key, window) if key else None, fleet_copies=cfg.teammates == "fleet")
     n = len(cfg.vehicles())
-    return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n) for k in cfg.vehicles()}
+    return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n, window)
+            for k in cfg.vehicles()}
 
 
 def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohTransport | UdpTransport,

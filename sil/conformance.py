@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from functools import partial
 from dataclasses import dataclass, field
 from pathlib import Path
 from tempfile import TemporaryDirectory
@@ -653,40 +654,33 @@ def mission_start_on_the_ground(c: Client) -> dict:
     return {"ack": c.command(c.m.MAV_CMD_MISSION_START, 0, 0)}
 
 
-@case
-def fence_download_count(c: Client) -> dict:
-    m = c.m
-    c.link.send(m.MAVLink_mission_request_list_message(1, 1, 1))
+def _download_count(c: Client, kind: int) -> dict:
+    c.link.send(c.m.MAVLink_mission_request_list_message(1, 1, kind))
     got = c.pump(1.0)
     count = next((x for x in got if x.get_type() == "MISSION_COUNT"), None)
     return {"answered": count is not None, "type": None if count is None else int(count.mission_type)}
 
 
-@case
-def rally_download_count(c: Client) -> dict:
-    m = c.m
-    c.link.send(m.MAVLink_mission_request_list_message(1, 1, 2))
-    got = c.pump(1.0)
-    count = next((x for x in got if x.get_type() == "MISSION_COUNT"), None)
-    return {"answered": count is not None, "type": None if count is None else int(count.mission_type)}
-
-
-@case
-def request_home_position(c: Client) -> dict:
-    m = c.m
+def _home_position(c: Client, cmd: str, params: tuple[str, ...] = ()) -> dict:
+    """`cmd`, `params`: names in the dialect (the client's module is not known at import)."""
     before = len(c.heard)
-    ack = c.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HOME_POSITION)
+    ack = c.command(getattr(c.m, cmd), *(float(getattr(c.m, p)) for p in params))
     c.pump(1.0)
     return {"ack": ack, "sent": any(x.get_type() == "HOME_POSITION" for x in c.heard[before:])}
 
 
-@case
-def get_home_position_command(c: Client) -> dict:
-    m = c.m
-    before = len(c.heard)
-    ack = c.command(m.MAV_CMD_GET_HOME_POSITION)
-    c.pump(1.0)
-    return {"ack": ack, "sent": any(x.get_type() == "HOME_POSITION" for x in c.heard[before:])}
+def _variant(name: str, doc: str, play: Callable[[Client], dict]) -> None:
+    """One conversation of a family that differs in one argument, registered under its own name."""
+    CASES.append(Case(name, play, doc))
+
+
+for _kind, _what in ((1, "fence"), (2, "rally")):
+    _variant(f"{_what}_download_count", f"MISSION_REQUEST_LIST for the {_what} (type {_kind}): its MISSION_COUNT.",
+             partial(_download_count, kind=_kind))
+_variant("request_home_position", "REQUEST_MESSAGE HOME_POSITION: acknowledged and sent.",
+         partial(_home_position, cmd="MAV_CMD_REQUEST_MESSAGE", params=("MAVLINK_MSG_ID_HOME_POSITION",)))
+_variant("get_home_position_command", "The older MAV_CMD_GET_HOME_POSITION: acknowledged and sent.",
+         partial(_home_position, cmd="MAV_CMD_GET_HOME_POSITION"))
 
 
 @case
@@ -791,25 +785,22 @@ def mission_set_current_beyond_the_mission(c: Client) -> dict:
     return {"ack": ack}
 
 
-@case
-def fence_upload(c: Client) -> dict:
-    """An inclusion circle of 300 m round home as the fence (MISSION_TYPE_FENCE): asked and acknowledged."""
-    m = c.m
+def _upload_and_clear(c: Client, kind: int, item: Callable[[Client, float, float], tuple]) -> dict:
     lat, lon = _home(c)
-    up = _upload(c, [(m.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, 300.0, lat, lon, 0.0)], kind=1)
-    c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 1))
+    up = _upload(c, [item(c, lat, lon)], kind=kind)
+    c.link.send(c.m.MAVLink_mission_clear_all_message(1, 1, kind))
     c.pump(0.5)
     return up
 
 
-@case
-def rally_upload(c: Client) -> dict:
-    m = c.m
-    lat, lon = _home(c)
-    up = _upload(c, [(m.MAV_CMD_NAV_RALLY_POINT, 0, lat + 50.0 / 111_320.0, lon, 20.0)], kind=2)
-    c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 2))
-    c.pump(0.5)
-    return up
+_variant("fence_upload", "An inclusion circle of 300 m round home as the fence (MISSION_TYPE_FENCE): asked and "
+         "acknowledged, then cleared.",
+         lambda c: _upload_and_clear(c, 1, lambda c, lat, lon: (c.m.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, 300.0,
+                                                                  lat, lon, 0.0)))
+_variant("rally_upload", "A rally point 50 m north of home at 20 m (MISSION_TYPE_RALLY): asked and acknowledged, "
+         "then cleared.",
+         lambda c: _upload_and_clear(c, 2, lambda c, lat, lon: (c.m.MAV_CMD_NAV_RALLY_POINT, 0,
+                                                                  lat + 50.0 / 111_320.0, lon, 20.0)))
 
 
 @case

@@ -20,6 +20,7 @@ from pathlib import Path
 from tempfile import TemporaryDirectory
 
 import numpy as np
+from sitl_script import GuidedScript  # this folder
 
 from planning.fleet import TEACHER_TARGETS, mission_tour
 from sil.arducopter import ArduCopterConfig
@@ -29,7 +30,6 @@ from world_model import WorldModel
 from world_model.scenario import ScenarioRef
 
 ALT_M = 20.0          # a short climb; the horizontal flight is what is measured
-POSITION_ONLY = 0b110111111000
 
 
 def main() -> None:
@@ -50,41 +50,9 @@ def main() -> None:
 
 
 def fly(world: SitlWorld, sensors: np.ndarray, points: np.ndarray, reach: float, leads: list[float]) -> None:
-    world.start()
-    m = world.mav.m
-    companion = m.MAVLink(None, srcSystem=191, srcComponent=191)
-
-    def send(msg) -> None:
-        world.receive(0, msg.pack(companion))
-
-    def command(cmd: int, *p: float) -> None:
-        send(m.MAVLink_command_long_message(1, 1, cmd, 0, *(list(p) + [0.0] * (7 - len(p)))))
-
-    def goto(xy: np.ndarray) -> None:
-        send(m.MAVLink_set_position_target_local_ned_message(int(world.now_s * 1000), 1, 1, m.MAV_FRAME_LOCAL_NED,
-                                                             POSITION_ONLY, xy[1], xy[0], -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
-
-    def step() -> None:
-        if world.can_step():
-            world.step()
-        else:
-            world.idle()
-        time.sleep(world.dt_s / 20)
-
-    def until(done, timeout_s: float = 300.0) -> None:
-        t0 = time.monotonic()
-        while not done():
-            if time.monotonic() - t0 > timeout_s:
-                raise TimeoutError(f"no progress in {timeout_s:.0f} s (ArduPilot: {list(world.vehicles[0].texts)})")
-            step()
-
-    report = world.vehicles[0].report
-    command(m.MAV_CMD_DO_SET_MODE, 1, 4)
-    until(lambda: report.mode == 4)
-    command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    until(lambda: report.armed)
-    command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, ALT_M)
-    until(lambda: bool(world.fleet.at_altitude()[0]))
+    script = GuidedScript(world, ALT_M)
+    script.take_off()
+    goto, step, until = script.goto, script.step, script.until
     goto(points[0])
     until(lambda: np.hypot(*(world.pos[0] - points[0])) < 0.5)
     for lead in leads:

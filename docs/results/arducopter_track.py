@@ -23,6 +23,7 @@ from pathlib import Path
 from tempfile import TemporaryDirectory
 
 import numpy as np
+from sitl_script import GuidedScript  # this folder
 
 from sil.arducopter import ArduCopterConfig
 from sil.sitl_world import SitlWorld
@@ -38,7 +39,6 @@ ROUTES_M = {
     "short": ((30.0, 0.0), (30.0, 30.0), (0.0, 0.0), (50.0, -10.0), (80.0, 40.0), (20.0, 60.0), (35.0, 60.0),
               (35.0, 100.0), (-20.0, 80.0), (-30.0, 20.0), (10.0, 30.0), (60.0, 90.0), (110.0, 60.0), (90.0, 20.0)),
 }
-POSITION_ONLY = 0b110111111000
 
 
 def main() -> None:
@@ -61,42 +61,9 @@ def main() -> None:
 
 
 def fly(world: SitlWorld, route_m: np.ndarray) -> dict:
-    world.start()
-    m = world.mav.m
-    companion = m.MAVLink(None, srcSystem=191, srcComponent=191)
-
-    def send(msg) -> None:
-        world.receive(0, msg.pack(companion))
-
-    def command(cmd: int, *p: float) -> None:
-        send(m.MAVLink_command_long_message(1, 1, cmd, 0, *(list(p) + [0.0] * (7 - len(p)))))
-
-    def goto(en: np.ndarray) -> None:
-        send(m.MAVLink_set_position_target_local_ned_message(int(world.now_s * 1000), 1, 1, m.MAV_FRAME_LOCAL_NED,
-                                                             POSITION_ONLY, en[1], en[0], -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
-
-    def step() -> bool:
-        if world.can_step():
-            world.step()
-            return True
-        world.idle()
-        time.sleep(world.dt_s / 20)
-        return False
-
-    def until(done, timeout_s: float = 300.0) -> None:
-        t0 = time.monotonic()
-        while not done():
-            if time.monotonic() - t0 > timeout_s:
-                raise TimeoutError(f"no progress in {timeout_s:.0f} s (ArduPilot: {list(world.vehicles[0].texts)})")
-            step()
-
-    report = world.vehicles[0].report
-    command(m.MAV_CMD_DO_SET_MODE, 1, 4)
-    until(lambda: report.mode == 4)
-    command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    until(lambda: report.armed)
-    command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, ALT_M)
-    until(lambda: bool(world.fleet.at_altitude()[0]))
+    script = GuidedScript(world, ALT_M)
+    script.take_off()
+    goto, step, until = script.goto, script.step, script.until
     start = world.pos[0].copy()
     goto(start)                       # hover where the climb ended, then record from rest
     until(lambda: float(np.hypot(*world.vel_en[0])) < 0.05)

@@ -104,7 +104,7 @@ def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(
     replay window spans the process's keys."""
     from policy_runtime.telemetry import TeammateFeed
     from wire import dialect
-    from wire.signing import FLEET_LINK_ID, Verifier, create_key_file, sign_outgoing
+    from wire.signing import FLEET_LINK_ID, ReplayWindow, Verifier, create_key_file, sign_outgoing
 
     class _Channel:
         own_key_per_vehicle = True
@@ -114,9 +114,11 @@ def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(
     key_path = tmp_path / "k"
     key = create_key_file(key_path)
     m = dialect.load()
-    feed = TeammateFeed(m, Verifier(key))
+    window = ReplayWindow()
+    feed = TeammateFeed(m, Verifier(key, window))
     pilot = Pilot(RuntimeProcessConfig(policy=POLICY, sysid=1, mavlink_key=str(key_path)), _Channel(), clock="world",
-                  feed=feed)
+                  feed=feed, window=window)
+    assert pilot.telemetry.verifier is not None and pilot.telemetry.verifier.window is window
 
     def signed_fixes(sysid, stamps, link_id=None):
         tx = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
