@@ -507,20 +507,19 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                                                                 world.metrics() | {"runtimes": runtime_status}),
                              JSON_ENCODING)
 
-            def deliver(u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> bool:
-                """Hand a sample to vehicle u; False if its handler failed."""
+            def deliver(u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list | None:
+                """Hand a sample to vehicle u; its replies (to be queued once the sample is recorded,
+                so the .tlog holds each command before its answer), None if its handler failed."""
                 before = world.mav.last_target_ms[u]
                 try:
                     replies = world.receive(u, data, verified, intake)
                 except Exception:   # a message no check foresaw must not stop the world
                     stats["handler_errors"] += 1
-                    return False
+                    return None
                 if world.mav.last_target_ms[u] != before and world.mav.last_target_ms[u] == world.slot_stamp_ms() \
                         and world.slot in clock_wall:   # the slot's waypoint: how long after its tick
                     target_delay_s.append(time.monotonic() - clock_wall[world.slot])
-                for reply in replies:
-                    out.queue(u, reply, world.now_s)
-                return True
+                return [(u, reply) for reply in replies]
 
             def record(ledger: Ledger, source: str, data: bytes, intake: Intake, cause: str | None = None) -> None:
                 """The sample's parsed frames to the .tlog, anything refused to rejected.log, and its count."""
@@ -544,10 +543,13 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 nonlocal budget_stops
                 for data in gcs.receive(GCS_DATAGRAMS_PER_PASS) if gcs else ():
                     intake, verified = Intake(), gcs is not None and gcs.verified
-                    ok = True
+                    ok, replies = True, []
                     for u in range(world.model.n_uav):   # each vehicle drops what is not for it
-                        ok = deliver(u, data, verified, intake if u == 0 else None) and ok
+                        got = deliver(u, data, verified, intake if u == 0 else None)
+                        ok, replies = ok and got is not None, replies + (got or [])
                     record(from_gcs, gcs_source, data, intake, None if ok else "handler_error")
+                    for dst, reply in replies:
+                        out.queue(dst, reply, world.now_s)
                 while time.monotonic() < until:
                     batch = inbox.drain(max_items=1)     # one at a time: the budget is checked per sample
                     if not batch:
@@ -560,8 +562,10 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                         record(mav_in, key, data, Intake(), "unknown_vehicle")
                         continue
                     intake = Intake()
-                    ok = deliver(u, data, intake=intake)
-                    record(mav_in, key, data, intake, None if ok else "handler_error")
+                    got = deliver(u, data, intake=intake)
+                    record(mav_in, key, data, intake, None if got is not None else "handler_error")
+                    for dst, reply in got or ():
+                        out.queue(dst, reply, world.now_s)
                 else:
                     if inbox.queued():
                         budget_stops += 1

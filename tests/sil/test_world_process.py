@@ -122,12 +122,13 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
 
 
 def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
+    """... and the .tlog holds each of its commands before the COMMAND_ACK that answers it."""
     from wire.link import free_tcp_port as free_port
     udp_port = free_port()          # a free port number; the GCS listens on it over UDP
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, dialect="common")
     try:
         wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
-                                  clock="x40", gcs=f"udp:127.0.0.1:{udp_port}",
+                                  clock="x40", gcs=f"udp:127.0.0.1:{udp_port}", tlog=str(tmp_path / "gcs.tlog"),
                                   link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="gcs"))
         with WorldThread(wcfg):
             hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
@@ -160,6 +161,17 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
             assert v == pytest.approx(5.0, rel=0.05)   # flies east at the scenario speed
     finally:
         gcs.close()
+    log = mavutil.mavlink_connection(str(tmp_path / "gcs.tlog"), dialect="common")
+    asked, order = set(), []
+    while (msg := log.recv_match(type=["COMMAND_LONG", "SET_MODE", "COMMAND_ACK"])) is not None:
+        if msg.get_type() == "COMMAND_ACK":
+            order.append(("ack", msg.command, msg.command in asked))
+        else:
+            cmd = msg.command if msg.get_type() == "COMMAND_LONG" else mavutil.mavlink.MAVLINK_MSG_ID_SET_MODE
+            asked.add(cmd)
+            order.append(("asked", cmd, True))
+    acks = [o for o in order if o[0] == "ack"]
+    assert len(acks) == 3 and all(after for _, _, after in acks), order
 
 
 def test_world_process_survives_garbage_on_the_link():
