@@ -253,7 +253,9 @@ class SitlVehicle:
     ArduPilot-only messages, outside common.xml, are not decoded and not relayed)."""
 
     def __init__(self, index: int, sysid: int, binary: Path, workdir: Path, home: tuple[float, float, float],
-                 speedup: float, params: dict[str, float], m, defaults: Path | None = None):
+                 speedup: float, params: dict[str, float], m, defaults: Path | None = None, serial1: str = "none"):
+        """`serial1`: a second MAVLink port of the SITL (`sitl_command`), e.g. 'udpclient:127.0.0.1:PORT'
+        for a ground station that talks to ArduPilot itself; off by default."""
         self.index, self.sysid, self.m = index, sysid, m
         self.workdir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
@@ -264,7 +266,8 @@ class SitlVehicle:
         self.listener.bind(("127.0.0.1", 0))
         self.listener.listen(1)
         port = self.listener.getsockname()[1]
-        cmd = sitl_command(binary, index, sysid, home, speedup, (defaults, parm), f"tcpclient:127.0.0.1:{port}")
+        cmd = sitl_command(binary, index, sysid, home, speedup, (defaults, parm), f"tcpclient:127.0.0.1:{port}",
+                           serial1)
         self.log_path = workdir / "arducopter.log"
         prefix = _pdeathsig_prefix()
         with open(self.log_path, "wb") as log:

@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from functools import partial
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import Any
@@ -89,16 +89,20 @@ class EmulatedLink(Link):
 
 
 class SitlLink(Link):
-    """One ArduCopter SITL at `speedup`, its EKF ready, on the ground, disarmed."""
+    """One ArduCopter SITL at `speedup`, its EKF ready, on the ground, disarmed. `serial1`: a second
+    MAVLink port of it (`sil.arducopter.sitl_command`), for a client that talks to ArduPilot directly."""
 
-    def __init__(self, binary: Path, workdir: Path, speedup: float = 5.0, ready_timeout_s: float = 120.0):
+    def __init__(self, binary: Path, workdir: Path, speedup: float = 5.0, ready_timeout_s: float = 120.0,
+                 serial1: str = "none"):
         from sil.arducopter import SitlVehicle, sitl_params
         from world_model.scenario import ScenarioRef
         sc = ScenarioRef("scenarios/paper.toml", ("uav.count=1",)).load()
         self.m = dialect.load()
         home = (47.397742, 8.545594, 488.0)
         params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, 2.5, 0.0, 0.9, GCS_SYSID, 0.0, (0.0, 0.0, 0.0))
-        self.vehicle = SitlVehicle(0, 1, binary, workdir, home, speedup, params, self.m)
+        if serial1 != "none":       # its streams as on the first port (SERIAL1 is MAVLink channel 2: MAV2_*)
+            params |= {"MAV2_" + k[5:]: v for k, v in params.items() if k.startswith("MAV1_")}
+        self.vehicle = SitlVehicle(0, 1, binary, workdir, home, speedup, params, self.m, serial1=serial1)
         self.speedup = speedup
         self.tx = self.m.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
         self.vehicle.accept(30.0)

@@ -1,0 +1,175 @@
+"""MAVSDK-Python's Action / Param / MissionRaw / Geofence calls, one after another, each outcome recorded.
+
+Played against real ArduCopter and against `lbdsil world` by `test_mavsdk_conformance.py`, which
+compares the outcomes call by call. Each call's outcome is "ok" (with the value it returned, where
+that value is the vehicle's), the MAVSDK result name of its error (e.g. "COMMAND_DENIED",
+"TIMEOUT"), or "NO_ANSWER" when the call did not return within its own deadline. Every wait is
+bounded; the flight is a few dozen metres above and around home.
+
+    python -m tests.integration.mavsdk_calls PORT REPORT      # MAVSDK on udpin://127.0.0.1:PORT
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import re
+import sys
+import time
+
+TAKEOFF_M = 20.0
+NORTH_M = 30.0
+CALL_TIMEOUT_S = 20.0        # longer than MAVSDK's own retries (3 x 0.5 s for commands, 3 x 3 s for params)
+
+
+def _outcome(exc: BaseException) -> str:
+    """The MAVSDK result name an error starts with ("TIMEOUT; origin: ...", "COMMAND_DENIED: ...")."""
+    name = re.match(r"[A-Z][A-Z_]+", str(exc))
+    return name.group(0) if name else type(exc).__name__
+
+
+async def _until(probe, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        got = await asyncio.wait_for(probe(), timeout_s)
+        if got:
+            return got
+        await asyncio.sleep(0.1)
+    raise TimeoutError(what)
+
+
+async def play(port: int, out) -> None:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.geofence import GeofenceAsync
+    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.action import OrbitYawBehavior
+    from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point
+    from mavsdk.plugins.mission_raw import MissionItem
+
+    def log(name: str, **data) -> None:
+        out.write(json.dumps({"call": name, "t_s": round(time.monotonic() - t0, 2), **data}) + "\n")
+        out.flush()
+
+    async def call(name: str, coro, value=None):
+        """Run one call; log its outcome (and `value(result)` when it succeeded)."""
+        try:
+            got = await asyncio.wait_for(coro, CALL_TIMEOUT_S)
+        except asyncio.TimeoutError:
+            log(name, outcome="NO_ANSWER")
+            return None
+        except Exception as exc:       # a MAVSDK error: its result is the outcome
+            log(name, outcome=_outcome(exc), detail=str(exc)[:200])
+            return None
+        log(name, outcome="ok", **({"value": value(got)} if value is not None else {}))
+        return got
+
+    t0 = time.monotonic()
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        await asyncio.wait_for(sdk.add_any_connection(f"udpin://127.0.0.1:{port}"), 10.0)
+
+        async def system_1():
+            for s in await sdk.get_systems():
+                if await s.get_system_id() == 1 and await s.is_connected():
+                    return s
+            return None
+        system = await _until(system_1, 30.0, "system 1 discovered")
+        tel, action = TelemetryAsync(system), ActionAsync(system)
+        param, mission, fence = ParamAsync(system), MissionRawAsync(system), GeofenceAsync(system)
+
+        async def armable():
+            return await tel.health_all_ok() and (await tel.health()).is_armable
+        await _until(armable, 60.0, "health all OK and armable")
+        home = await tel.home()
+        log("connected")
+
+        async def relative_alt_at_least(alt_m: float):
+            return (await tel.position()).relative_altitude_m >= alt_m
+
+        async def landed():
+            return not await tel.armed() and not await tel.in_air()
+
+        # parameters: by name, of both types, unknown, of the other type
+        await call("get_param_float WPNAV_SPEED", param.get_param_float("WPNAV_SPEED"), lambda v: round(v))
+        await call("set_param_float WPNAV_SPEED", param.set_param_float("WPNAV_SPEED", 600.0))
+        await call("get_param_float WPNAV_SPEED after set", param.get_param_float("WPNAV_SPEED"), lambda v: round(v))
+        await call("get_param_int RTL_ALT", param.get_param_int("RTL_ALT"))
+        await call("set_param_int RTL_ALT", param.set_param_int("RTL_ALT", 3000))
+        await call("get_param_float NO_SUCH_PARAM", param.get_param_float("NO_SUCH_PARAM"))
+        await call("set_param_float NO_SUCH_PARAM", param.set_param_float("NO_SUCH_PARAM", 1.0))
+        await call("get_param_int WPNAV_SPEED", param.get_param_int("WPNAV_SPEED"))
+        # the action plugin's settings (parameters it maps to ArduPilot names)
+        await call("get_return_to_launch_altitude", action.get_return_to_launch_altitude(), lambda v: round(v, 1))
+        await call("set_return_to_launch_altitude", action.set_return_to_launch_altitude(30.0))
+        await call("get_takeoff_altitude", action.get_takeoff_altitude(), lambda v: round(v, 1))
+        await call("set_takeoff_altitude", action.set_takeoff_altitude(TAKEOFF_M))
+        await call("get_takeoff_altitude after set", action.get_takeoff_altitude(), lambda v: round(v, 1))
+        # on the ground, disarmed
+        await call("disarm on the ground", action.disarm())
+        await call("takeoff disarmed", action.takeoff())
+        await call("upload_mission", mission.upload_mission(_mission(home, MissionItem)))
+        await call("download_mission", mission.download_mission(), lambda items: len(items))
+        await call("upload_geofence", fence.upload_geofence(GeofenceData([], [Circle(
+            Point(home.latitude_deg, home.longitude_deg), 300.0, FenceType.INCLUSION)])))
+        await call("download_geofence", mission.download_geofence(), lambda items: len(items))
+        await call("clear_geofence", fence.clear_geofence())
+        await call("download_rallypoints", mission.download_rallypoints(), lambda items: len(items))
+        # flying
+        await call("arm", action.arm())
+        await call("arm armed", action.arm())
+        await call("takeoff", action.takeoff())
+        await _until(lambda: relative_alt_at_least(TAKEOFF_M - 1.0), 60.0, "takeoff altitude")
+        await call("takeoff flying", action.takeoff())
+        await call("disarm flying", action.disarm())
+        await call("set_current_speed", action.set_current_speed(4.0))
+        lat = home.latitude_deg + math.degrees(NORTH_M / 6378137.0)
+        await call("goto_location", action.goto_location(lat, home.longitude_deg, home.absolute_altitude_m
+                                                         + TAKEOFF_M, 0.0))
+
+        async def north_of_home():
+            return (await tel.position_velocity_ned()).position.north_m > NORTH_M - 2.0
+        await _until(north_of_home, 60.0, "goto_location target")
+        await call("hold", action.hold())
+        await call("do_orbit", action.do_orbit(10.0, 2.0, OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER,
+                                               math.nan, math.nan, math.nan))
+        await call("hold after orbit", action.hold())
+        await call("set_current_mission_item", mission.set_current_mission_item(1))
+        await call("start_mission", mission.start_mission())
+        await asyncio.sleep(2.0)
+        await call("pause_mission", mission.pause_mission())
+        await call("clear_mission", mission.clear_mission())
+        await call("download_mission after clear", mission.download_mission(), lambda items: len(items))
+        await call("return_to_launch", action.return_to_launch())
+        await asyncio.sleep(2.0)
+        await call("land", action.land())
+        await _until(landed, 120.0, "landed and disarmed")
+        log("landed")
+        await call("arm after landing", action.arm())
+        await call("disarm after landing", action.disarm())
+        log("done")
+    except Exception as exc:           # a wait that timed out: the report shows where
+        log("error", outcome=f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        sdk.destroy()
+
+
+def _mission(home, MissionItem) -> list:
+    """ArduPilot's item 0 (home), a takeoff, a waypoint 40 m east of home at 20 m, RTL."""
+    rel, nav = 6, 16          # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT
+    hx, hy = round(home.latitude_deg * 1e7), round(home.longitude_deg * 1e7)
+    east = round((home.longitude_deg + math.degrees(40.0 / (6378137.0 * math.cos(math.radians(home.latitude_deg)))))
+                 * 1e7)
+    return [MissionItem(0, 0, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, hy, 0.0, 0),
+            MissionItem(1, rel, 22, 1, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, TAKEOFF_M, 0),
+            MissionItem(2, rel, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, east, TAKEOFF_M, 0),
+            MissionItem(3, 2, 20, 0, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0)]
+
+
+if __name__ == "__main__":
+    with open(sys.argv[2], "w") as report:
+        asyncio.run(play(int(sys.argv[1]), report))
