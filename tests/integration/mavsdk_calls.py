@@ -6,7 +6,7 @@ that value is the vehicle's), the MAVSDK result name of its error (e.g. "COMMAND
 "TIMEOUT"), or "NO_ANSWER" when the call did not return within its own deadline. Every wait is
 bounded; the flight is a few dozen metres above and around home.
 
-    python -m tests.integration.mavsdk_calls PORT REPORT      # MAVSDK on udpin://127.0.0.1:PORT
+    python -m tests.integration.mavsdk_calls PORT REPORT [all|flight]    # MAVSDK on udpin://127.0.0.1:PORT
 """
 
 from __future__ import annotations
@@ -39,7 +39,9 @@ async def _until(probe, timeout_s: float, what: str):
     raise TimeoutError(what)
 
 
-async def play(port: int, out) -> None:
+async def play(port: int, out, script: str = "all") -> None:
+    """`script`: "all" (every call), or "flight" (what a user flies: params, a mission upload, arm,
+    takeoff, goto, hold, RTL, land; each expected to succeed)."""
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.geofence import GeofenceAsync
@@ -93,6 +95,9 @@ async def play(port: int, out) -> None:
         async def landed():
             return not await tel.armed() and not await tel.in_air()
 
+        if script == "flight":
+            await flight(call, log, _until, tel, action, param, mission, home, MissionItem)
+            return
         # parameters: by name, of both types, unknown, of the other type
         await call("get_param_float WPNAV_SPEED", param.get_param_float("WPNAV_SPEED"), lambda v: round(v))
         await call("set_param_float WPNAV_SPEED", param.set_param_float("WPNAV_SPEED", 600.0))
@@ -158,6 +163,36 @@ async def play(port: int, out) -> None:
         sdk.destroy()
 
 
+async def flight(call, log, until, tel, action, param, mission, home, MissionItem) -> None:
+    await call("set_param_float WPNAV_SPEED", param.set_param_float("WPNAV_SPEED", 600.0))
+    await call("get_param_float WPNAV_SPEED after set", param.get_param_float("WPNAV_SPEED"), lambda v: round(v))
+    await call("upload_mission", mission.upload_mission(_mission(home, MissionItem)))
+    await call("download_mission", mission.download_mission(), lambda items: len(items))
+    await call("set_takeoff_altitude", action.set_takeoff_altitude(TAKEOFF_M))
+    await call("arm", action.arm())
+    await call("takeoff", action.takeoff())
+
+    async def climbed():
+        return (await tel.position()).relative_altitude_m >= TAKEOFF_M - 1.0
+    await until(climbed, 60.0, "takeoff altitude")
+    lat = home.latitude_deg + math.degrees(NORTH_M / 6378137.0)
+    await call("goto_location", action.goto_location(lat, home.longitude_deg, home.absolute_altitude_m + TAKEOFF_M,
+                                                     0.0))
+
+    async def north_of_home():
+        return (await tel.position_velocity_ned()).position.north_m > NORTH_M - 2.0
+    await until(north_of_home, 60.0, "goto_location target")
+    await call("hold", action.hold())
+    await call("return_to_launch", action.return_to_launch())
+    await asyncio.sleep(2.0)
+    await call("land", action.land())
+
+    async def landed():
+        return not await tel.armed() and not await tel.in_air()
+    await until(landed, 120.0, "landed and disarmed")
+    log("done")
+
+
 def _mission(home, MissionItem) -> list:
     """ArduPilot's item 0 (home), a takeoff, a waypoint 40 m east of home at 20 m, RTL."""
     rel, nav = 6, 16          # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT
@@ -172,4 +207,4 @@ def _mission(home, MissionItem) -> list:
 
 if __name__ == "__main__":
     with open(sys.argv[2], "w") as report:
-        asyncio.run(play(int(sys.argv[1]), report))
+        asyncio.run(play(int(sys.argv[1]), report, sys.argv[3] if len(sys.argv) > 3 else "all"))

@@ -326,6 +326,54 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
     assert time.monotonic() - started < 45
 
 
+def test_mavsdk_behind_a_signing_mavproxy_flies_a_signed_world(tmp_path):
+    """MAVSDK cannot sign; MAVProxy in front of a signed world signs for it. MAVProxy re-packs what it
+    forwards under its own system and component ids, so the vehicle's COMMAND_ACKs go to those: with
+    `--source-system 245 --source-component 190` (MAVSDK's own) they reach MAVSDK, and every call of
+    a flight succeeds (with MAVProxy's default 255/230 each command ends in MAVSDK's TIMEOUT, as it
+    would with ArduPilot)."""
+    import hashlib
+    passphrase = "lbdsil-test"
+    key = tmp_path / "session.key"                 # MAVProxy's key is SHA-256(passphrase)
+    key.write_text(hashlib.sha256(passphrase.encode()).hexdigest() + "\n")
+    key.chmod(0o600)
+    master, out = free_tcp_port(), free_tcp_port()
+    summary, report = tmp_path / "world.json", tmp_path / "flight.jsonl"
+    with Procs(tmp_path) as procs:
+        world = procs.start("world", ["world", "--scenario", SCENARIO, "--set", "uav.count=1",
+                                      "--set", "uav.start_positions_m=[[0,0]]", "--clock", "x10", "--duration", "2000",
+                                      "--gcs", f"udp:127.0.0.1:{master}", "--mavlink-key", str(key),
+                                      "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--session", "mavproxy-signed",
+                                      "--summary", str(summary)])
+        with open(tmp_path / "mavproxy.log", "w") as log:
+            router = subprocess.Popen([str(Path(sys.executable).parent / "mavproxy.py"), "--master",
+                                       f"udpin:127.0.0.1:{master}", "--out", f"udpout:127.0.0.1:{out}",
+                                       "--source-system", "245", "--source-component", "190",
+                                       "--cmd", f"module load signing; signing key {passphrase}",
+                                       "--daemon", "--non-interactive"], cwd=tmp_path, stdout=log,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+        procs.procs.append(router)
+        with open(tmp_path / "client.log", "w") as log:
+            client = subprocess.Popen([sys.executable, "-m", "tests.integration.mavsdk_calls", str(out), str(report),
+                                       "flight"], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                                      start_new_session=True)
+        procs.procs.append(client)
+        try:
+            rc = client.wait(CLIENT_TIMEOUT_S + 60)
+        except subprocess.TimeoutExpired:
+            rc = None
+        assert world.poll() is None, (tmp_path / "world.log").read_text()[-2000:]
+        procs.stop(world)
+    rows = [json.loads(line) for line in report.read_text().splitlines()] if report.exists() else []
+    calls = {r["call"]: r for r in rows if "outcome" in r}
+    assert rc == 0 and rows and rows[-1]["call"] == "done", (rc, rows, (tmp_path / "client.log").read_text()[-2000:])
+    assert len(calls) == 11 and all(r["outcome"] == "ok" for r in calls.values()), calls
+    assert calls["download_mission"]["value"] == 4 and calls["get_param_float WPNAV_SPEED after set"]["value"] == 600
+    doc = json.loads(summary.read_text())
+    assert doc["security"]["signing"] and doc["gcs"]["received"] > 50
+    assert doc["security"]["rejected_unsigned"] == doc["security"]["rejected_bad_signature"] == 0
+
+
 # --- the client, in a process of its own ------------------------------------------------------
 async def _until(probe, timeout_s: float, what: str):
     """Poll the async `probe` until it returns something truthy; TimeoutError naming `what`."""
