@@ -81,8 +81,8 @@ class LaunchConfig:
     gcs: str = ""
     """Ground-station bridge udp:HOST:PORT."""
     gcs_beacons: bool = False
-    """Send the sensor beacons to the ground station too (most of the traffic; a runtime flying over
-    `--mavlink` through the bridge needs them)."""
+    """Send the lbdsil messages (sensor beacons, charging and energy reports) to the ground station
+    too (ids no ground station knows; a runtime flying over `--mavlink` through the bridge needs them)."""
     gcs_key: str = field(default="", metadata={"metavar": "FILE"})
     """The ground station's own key file (WorldProcessConfig.gcs_key: only GCS frames signed with it
     reach the vehicles)."""

@@ -89,7 +89,9 @@ class GcsBridge:
 
     The bridge is a MAVLink link of its own, as an autopilot's telemetry port is: it numbers the frames
     it sends per (system, component) from 0 (a ground station counts loss by the gaps in the sequence),
-    leaves the sensor beacons out unless `beacons` (most of the traffic, of no use to a ground station),
+    leaves the lbdsil messages out unless `beacons` (the sensor beacons are most of the traffic; a
+    ground station does not know these ids, and a MAVLink parser that drops a frame it cannot decode
+    counts its sequence number as lost: MAVProxy's `link` read 5.5 % loss on loopback with them),
     and answers a ground station that speaks only MAVLink1 in MAVLink1, as ArduPilot does until it hears
     MAVLink2 (unsigned links only; the lbdsil messages, ids above 255, have no MAVLink1 form).
     `relay_key`: the world's signing key, to re-sign its frames after renumbering (without it, frames
@@ -113,10 +115,10 @@ class GcsBridge:
         self.sock.setblocking(False)
         self.sent = self.received = self.errors = self.rejected_peer = self.bad_frames = 0
         self.beacons, self.relay_key = beacons, relay_key
-        self.beacons_left_out = self.mavlink1_left_out = 0
+        self.lbdsil_left_out = self.mavlink1_left_out = 0
         self.m = dialect.load()
         self.parser = new_parser(self.m)
-        self._beacon_id = self.m.MAVLINK_MSG_ID_LBDSIL_SENSOR_BEACON
+        self._lbdsil_ids = dialect.own_message_ids(self.m)
         self._seq: dict[tuple[int, int], int] = {}
         self._v1_encoders: dict[tuple[int, int], object] = {}
         self.heard_mavlink1 = self.heard_mavlink2 = False
@@ -155,8 +157,8 @@ class GcsBridge:
             return frame
         v2 = frame[0] == MAVLINK2_MARKER
         msgid = int.from_bytes(frame[7:10], "little") if v2 else frame[5]
-        if msgid == self._beacon_id and not self.beacons:
-            self.beacons_left_out += 1
+        if msgid in self._lbdsil_ids and not self.beacons:
+            self.lbdsil_left_out += 1
             return None
         entry = self.m.mavlink_map.get(msgid)
         signed = v2 and bool(frame[2] & IFLAG_SIGNED)
@@ -236,7 +238,7 @@ class GcsBridge:
 
     def summary(self) -> dict:
         doc = {"sent": self.sent, "received": self.received, "errors": self.errors, "rejected_peer": self.rejected_peer,
-               "beacons": self.beacons, "beacons_left_out": self.beacons_left_out, "mavlink1": self.mavlink1,
+               "beacons": self.beacons, "lbdsil_left_out": self.lbdsil_left_out, "mavlink1": self.mavlink1,
                "mavlink1_left_out": self.mavlink1_left_out}
         if self.trusted:
             doc |= {"unsigned_trusted": self.unsigned_trusted}
@@ -302,8 +304,9 @@ class WorldProcessConfig:
     frames signed with it reach the vehicles, and what the bridge sends the GCS is signed with it
     ('' = GCS frames are checked like any other, with --mavlink-key if given)."""
     gcs_beacons: bool = False
-    """GCS bridge: send the ground station the sensor beacons too (LBDSIL_SENSOR_BEACON: most of the
-    vehicles' traffic and of no use to a ground station; the runtimes always get them)."""
+    """GCS bridge: send the ground station the lbdsil messages too (LBDSIL_SENSOR_BEACON, most of the
+    vehicles' traffic, and the charging and energy reports: ids no ground station knows; a runtime
+    flying over `--mavlink udp:` through the bridge needs them; the Zenoh runtimes always get them)."""
     gcs_unsigned: bool = False
     """GCS bridge: in a signed session, hand the vehicles the ground station's unsigned frames as
     trusted (a local MAVSDK or QGroundControl cannot sign). Only for a GCS on loopback, refused for

@@ -56,6 +56,8 @@ def _receiver() -> socket.socket:
 def _frames(m, tx):
     return [m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, 4, 3, 3).pack(tx),
             m.MAVLink_lbdsil_sensor_beacon_message(0, 7, 1.0, 2.0, 3.0, 0, 0).pack(tx),
+            m.MAVLink_lbdsil_charging_status_message(
+                *([0] * len(m.MAVLink_lbdsil_charging_status_message.fieldnames))).pack(tx),
             m.MAVLink_sys_status_message(1, 2, 3, 0, 16000, -1, 60, 0, 0, 0, 0, 0, 0).pack(tx)]
 
 
@@ -72,7 +74,7 @@ def test_the_gcs_link_numbers_its_own_frames_and_leaves_the_beacons_out():
         got = [msg for _ in range(6) for msg in parser.parse_buffer(rx.recvfrom(4096)[0]) or []]
         assert [x.get_type() for x in got] == ["HEARTBEAT", "SYS_STATUS"] * 3
         assert [x.get_seq() for x in got] == list(range(6))      # no gap: a lossless link shows no loss
-        assert bridge.summary()["beacons_left_out"] == 3
+        assert bridge.summary()["lbdsil_left_out"] == 6
         beacons = GcsBridge(f"udp:127.0.0.1:{rx.getsockname()[1]}", beacons=True)    # --gcs-beacons
         beacons.send(_frames(m, tx)[1])
         assert parser.parse_buffer(rx.recvfrom(4096)[0])[0].get_type() == "LBDSIL_SENSOR_BEACON"
@@ -80,6 +82,32 @@ def test_the_gcs_link_numbers_its_own_frames_and_leaves_the_beacons_out():
     finally:
         bridge.close()
         rx.close()
+
+
+def test_a_ground_station_without_the_lbdsil_dialect_counts_no_loss_on_the_bridge():
+    """MAVProxy's `link` counts loss by sequence gaps among the frames it can decode (pymavlink's
+    mavfile.mav_loss, ardupilotmega dialect): the bridge leaves the lbdsil messages out, so a
+    lossless link reads 0 %; with them (--gcs-beacons) every lbdsil frame reads as one lost."""
+    from pymavlink import mavutil
+    m = dialect.load()
+    for beacons, lost in ((False, 0), (True, 2 * 20)):
+        port = free_tcp_port()
+        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="ardupilotmega", source_system=255)
+        bridge = GcsBridge(f"udp:127.0.0.1:{port}", beacons=beacons)
+        try:
+            tx = m.MAVLink(None, srcSystem=1, srcComponent=1)
+            for frame in _frames(m, tx) * 20:
+                bridge.send(frame)
+            known = []
+            deadline = time.monotonic() + 5.0
+            while len(known) < 40 and time.monotonic() < deadline:
+                msg = gcs.recv_match(blocking=True, timeout=0.5)
+                if msg is not None and msg.get_type() in ("HEARTBEAT", "SYS_STATUS"):
+                    known.append(msg)
+            assert len(known) == 40 and gcs.mav_loss == lost, (beacons, len(known), gcs.mav_loss)
+        finally:
+            bridge.close()
+            gcs.close()
 
 
 def test_a_mavlink1_ground_station_is_answered_in_mavlink1_until_it_speaks_mavlink2():
@@ -180,7 +208,7 @@ def test_mavsdk_discovers_arms_takes_off_flies_to_a_latlon_holds_returns_and_lan
 
     world_summary = json.loads(summary.read_text())
     gcs = world_summary["gcs"]
-    assert gcs["received"] > 0 and gcs["sent"] > 0 and gcs["beacons_left_out"] > 0 and gcs["rejected_peer"] == 0
+    assert gcs["received"] > 0 and gcs["sent"] > 0 and gcs["lbdsil_left_out"] > 0 and gcs["rejected_peer"] == 0
     assert world_summary["link"]["1"]["bad_frames"] == 0
 
 

@@ -81,3 +81,8 @@ def load() -> ModuleType:
         spec.loader.exec_module(module)
         _loaded = module
     return _loaded
+
+
+def own_message_ids(m: ModuleType) -> frozenset[int]:
+    """The ids of the messages `lbdsil.xml` adds (LBDSIL_*): unknown to ground stations and autopilots."""
+    return frozenset(msgid for msgid, cls in m.mavlink_map.items() if cls.msgname.startswith("LBDSIL_"))
