@@ -106,6 +106,7 @@ class Vehicle:
     failsafe: bool = False                   # battery failsafe active
     companion_lost: bool = False             # companion failsafe active (cleared when the companion is heard)
     companion_rtl: bool = False              # the current RTL is the companion failsafe's (cleared by the next mode change)
+    inside_fence: bool | None = None         # inside its fence at the last sub-step (None: not yet looked at)
     dead: bool = False
     speed_mps: float = 0.0                   # horizontal speed in the last sub-step
     climb_mps: float = 0.0                   # vertical speed in the last sub-step (up positive)
@@ -612,7 +613,20 @@ class Fleet:
             self._turn(v, moved, dt_s)
             if v.mode == Mode.AUTO:
                 self._auto_progress(v, out[v.index], dt_s)
+        for v in self.vehicles:
+            self._watch_fence(v, out[v.index])
         return out
+
+    def _watch_fence(self, v: Vehicle, pos: np.ndarray) -> None:
+        """A vehicle in flight that was inside its fence and is now outside (the fence shrank or was
+        enabled round it, a leg crossed an uploaded zone) breaches: RTL with a STATUSTEXT, as
+        ArduCopter's FENCE_ACTION 1 does. One that never was inside (a start outside) is left alone."""
+        why = self.fence_reason(v.index, pos)
+        if why and v.inside_fence is True and v.armed and not v.dead and v.alt_m > 0.0 and v.mode not in (Mode.RTL, Mode.LAND):
+            self._enter(v, Mode.RTL)
+            self._return(v, pos)
+            v.notices.append(("text", f"geofence breached ({why}): RTL"))
+        v.inside_fence = not why
 
     def _fly_velocity(self, v: Vehicle, out: np.ndarray, dt_s: float, speed_max: float, climb_rate: float) -> None:
         assert v.velocity_cmd is not None

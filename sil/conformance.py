@@ -29,6 +29,8 @@ from wire import dialect
 from wire.ardupilot import Mode
 
 GCS_SYSID, GCS_COMPID = 255, 190
+COMPANION_SYSID = 191        # the emulation's companion of vehicle 1 (policy_runtime: 190 + sysid)
+BATTERY_LOW = 0.15           # both sides' battery failsafe level, as a fraction of capacity (RTL below it)
 ALT_M = 10.0
 
 
@@ -47,6 +49,19 @@ class Link:
 
     def reset(self) -> None:
         """On the ground, disarmed, in STABILIZE, before each case."""
+
+    def send_as_companion(self, msg) -> None:
+        """`msg` from the vehicle's companion computer (system COMPANION_SYSID, component
+        ONBOARD_COMPUTER), whose heartbeat arms the companion-loss failsafe."""
+        raise NotImplementedError
+
+    def set_battery(self, fraction: float) -> None:
+        """The battery's charge becomes `fraction` of its capacity (and stays there)."""
+        raise NotImplementedError
+
+    def companion_failsafe(self, timeout_s: float) -> None:
+        """Arm (timeout > 0) or disarm (0) the failsafe that returns home when the companion falls silent."""
+        raise NotImplementedError
 
     @property
     def alive(self) -> bool:
@@ -70,19 +85,35 @@ class EmulatedLink(Link):
         from sil.world import World, WorldConfig
         self.world = World(self.scenario, WorldConfig(substeps=10))
         self.tx = self.m.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
+        self.companion = self.m.MAVLink(None, srcSystem=COMPANION_SYSID, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.rx = self.m.MAVLink(None)
         self.pending: list = []
+        self.battery_j: float | None = None
 
     def _parse(self, frames: list[bytes]) -> list:
         return [msg for f in frames for msg in (self.rx.parse_buffer(f) or []) if msg.get_type() != "BAD_DATA"]
 
     def send(self, msg) -> None:
-        self.pending += self._parse(self.world.receive(0, msg.pack(self.tx)))
-        self.tx.seq = (self.tx.seq + 1) % 256
+        self._send(msg, self.tx)
+
+    def send_as_companion(self, msg) -> None:
+        self._send(msg, self.companion)
+
+    def _send(self, msg, tx) -> None:
+        self.pending += self._parse(self.world.receive(0, msg.pack(tx)))
+        tx.seq = (tx.seq + 1) % 256
+
+    def set_battery(self, fraction: float) -> None:
+        self.battery_j = fraction * self.scenario.uav.capacity_j
+
+    def companion_failsafe(self, timeout_s: float) -> None:
+        self.world.fleet.vehicles[0].tuning.companion_timeout_s = timeout_s
 
     def pump(self, sim_s: float) -> list:
         got, self.pending = self.pending, []
         for _ in range(max(0, round(sim_s / self.world.dt_s))):
+            if self.battery_j is not None:        # held there: the charging area would refill it
+                self.world.state.uav_energy_j[0, 0] = self.battery_j
             for frames in self.world.step().values():
                 got += self._parse(frames)
         return got
@@ -99,12 +130,14 @@ class SitlLink(Link):
         sc = ScenarioRef("scenarios/paper.toml", ("uav.count=1",)).load()
         self.m = dialect.load()
         home = (47.397742, 8.545594, 488.0)
-        params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, 2.5, 0.0, 0.9, GCS_SYSID, 0.0, (0.0, 0.0, 0.0))
+        params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, 2.5, BATTERY_LOW, 0.9, COMPANION_SYSID, 0.0,
+                             (0.0, 0.0, 0.0))
         if serial1 != "none":       # its streams as on the first port (SERIAL1 is MAVLink channel 2: MAV2_*)
             params |= {"MAV2_" + k[5:]: v for k, v in params.items() if k.startswith("MAV1_")}
         self.vehicle = SitlVehicle(0, 1, binary, workdir, home, speedup, params, self.m, serial1=serial1)
         self.speedup = speedup
         self.tx = self.m.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
+        self.companion = self.m.MAVLink(None, srcSystem=COMPANION_SYSID, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.vehicle.accept(30.0)
         deadline = time.monotonic() + ready_timeout_s
         heard: list = []
@@ -117,6 +150,24 @@ class SitlLink(Link):
     def send(self, msg) -> None:
         self.vehicle.send(msg.pack(self.tx))
         self.tx.seq = (self.tx.seq + 1) % 256
+
+    def send_as_companion(self, msg) -> None:
+        self.vehicle.send(msg.pack(self.companion))
+        self.companion.seq = (self.companion.seq + 1) % 256
+
+    def set_battery(self, fraction: float) -> None:
+        """SIM_BATT_VOLTAGE: what the world does with the ledger's charge (sil.arducopter)."""
+        from sil.arducopter import battery_voltage_v
+        self._set_param("SIM_BATT_VOLTAGE", battery_voltage_v(fraction))
+
+    def companion_failsafe(self, timeout_s: float) -> None:
+        """ArduCopter's GCS failsafe on the companion's heartbeat (MAV_GCS_SYSID = the companion)."""
+        if timeout_s > 0:
+            self._set_param("FS_GCS_TIMEOUT", timeout_s)
+        self._set_param("FS_GCS_ENABLE", 1.0 if timeout_s > 0 else 0.0)
+
+    def _set_param(self, name: str, value: float) -> None:
+        self.send(self.m.MAVLink_param_set_message(1, 1, name.encode(), float(value), self.m.MAV_PARAM_TYPE_REAL32))
 
     def pump(self, sim_s: float) -> list:
         got: list = []
@@ -267,6 +318,9 @@ class Case:
     name: str
     run: Callable[[Client], dict]
     doc: str = ""
+    fresh_after: bool = False
+    """The case leaves what only a reboot clears (ArduCopter latches a battery failsafe): the next
+    case gets a new vehicle."""
 
 
 CASES: list[Case] = []
@@ -883,6 +937,109 @@ def arm_in_stabilize_without_rc(c: Client) -> dict:
     return {"ack": ack, "armed": armed}
 
 
+# --- failsafes ----------------------------------------------------------------------------------------
+def _failsafe(fn: Callable[[Client], dict]) -> Callable[[Client], dict]:
+    """A failsafe case: it leaves a vehicle only a reboot clears (`Case.fresh_after`)."""
+    CASES.append(Case(fn.__name__, fn, (fn.__doc__ or "").strip(), fresh_after=True))
+    return fn
+
+
+def _after_failsafe(c: Client, within_s: float) -> dict:
+    """Watch for `within_s`: the first mode the vehicle left GUIDED for, whether a STATUSTEXT came
+    meanwhile, and what the HEARTBEAT then says of its state."""
+    m, t, left = c.m, 0.0, None
+    before = len(c.heard)
+    while t < within_s and left is None:
+        c.pump(0.5)
+        t += 0.5
+        if c.mode() != "GUIDED":
+            left = c.mode()
+    c.pump(2.0)
+    hb = c.latest("HEARTBEAT")
+    return {"mode": left or c.mode(), "armed": c.armed(),
+            "critical": hb is not None and hb.system_status == m.MAV_STATE_CRITICAL,
+            "said_why": any(x.get_type() == "STATUSTEXT" for x in c.heard[before:])}
+
+
+@_failsafe
+def battery_failsafe_in_guided(c: Client) -> dict:
+    """Hovering in GUIDED, the battery falls to 10 % (below the 15 % failsafe level, above the
+    critical 5 %): the vehicle returns home (RTL), says why, and its HEARTBEAT says CRITICAL."""
+    if not c.take_off():
+        return {"took_off": False}
+    c.link.set_battery(0.10)
+    return _after_failsafe(c, 10.0)
+
+
+@_failsafe
+def companion_loss_in_guided(c: Client) -> dict:
+    """Hovering in GUIDED with the companion-loss failsafe armed (5 s), the companion computer's
+    heartbeats stop after 3 s: the vehicle returns home within the timeout and a second or two."""
+    m = c.m
+    c.link.companion_failsafe(5.0)
+    c.pump(0.5)
+    if not c.take_off():
+        return {"took_off": False}
+    for _ in range(6):
+        c.link.send_as_companion(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID,
+                                                             0, 0, m.MAV_STATE_ACTIVE, 3))
+        c.pump(0.5)
+    t0 = c.latest("HEARTBEAT")
+    silent = _after_failsafe(c, 12.0)
+    c.link.companion_failsafe(0.0)
+    return silent | {"hb_seen": t0 is not None}
+
+
+@_failsafe
+def companion_never_heard_is_no_failsafe(c: Client) -> dict:
+    """The companion-loss failsafe armed, but no companion ever heard: the vehicle stays in GUIDED."""
+    c.link.companion_failsafe(5.0)
+    c.pump(0.5)
+    if not c.take_off():
+        return {"took_off": False}
+    out = _after_failsafe(c, 8.0)
+    c.link.companion_failsafe(0.0)
+    return out
+
+
+def _fence_circle(c: Client, radius_m: float, enable: bool) -> None:
+    c.param_set("FENCE_RADIUS", radius_m)
+    c.param_set("FENCE_ENABLE", 1.0 if enable else 0.0)
+
+
+@_failsafe
+def guided_target_beyond_the_fence(c: Client) -> dict:
+    """The circular fence at 50 m round home enabled, a GUIDED target 100 m north: how far north the
+    vehicle is after 20 s (to 10 m) and the mode."""
+    m = c.m
+    if not c.take_off():
+        return {"took_off": False}
+    _fence_circle(c, 50.0, True)
+    c.pump(1.0)
+    c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                                100.0, 0.0, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
+    c.pump(20.0)
+    pos = c.latest("LOCAL_POSITION_NED")
+    out = {"mode": c.mode(), "north_m": None if pos is None else round(pos.x / 10.0) * 10}
+    _fence_circle(c, 300.0, False)
+    return out
+
+
+@_failsafe
+def fence_enabled_while_outside(c: Client) -> dict:
+    """Flown 80 m north with the fence off, then the 50 m circle enabled: the breach's action."""
+    m = c.m
+    if not c.take_off():
+        return {"took_off": False}
+    c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                                80.0, 0.0, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
+    c.wait_for(lambda: (p := c.latest("LOCAL_POSITION_NED")) is not None and p.x > 78.0, 40.0)
+    _fence_circle(c, 50.0, True)
+    out = _after_failsafe(c, 10.0)
+    _fence_circle(c, 300.0, False)
+    return out
+
+
 # --- running -------------------------------------------------------------------------------------------
 DELIBERATE: dict[str, str] = {
     "takeoff_altitude_nan.*": "ArduCopter SITL aborts (SIGABRT) on a NAV_TAKEOFF to NaN metres; the emulation "
@@ -933,6 +1090,9 @@ def play(make_link: Callable[[], Link], cases: list[Case]) -> dict[str, dict]:
                 out[c.name] = c.run(client)
                 # what the vehicle said meanwhile, for people reading the report (not compared)
                 out[c.name]["_texts"] = [_text(x.text) for x in client.heard if x.get_type() == "STATUSTEXT"]
+                if c.fresh_after:
+                    link.close()
+                    link = None
             except Exception as exc:          # a finding, not a crash of the suite
                 out[c.name] = {"error": f"{type(exc).__name__}: {exc}"}
                 if link is not None and not link.alive:

@@ -257,3 +257,34 @@ def test_with_arducopter_dynamics_a_guided_target_is_flown_with_acceleration_and
     assert 21.0 < times["shaped"] < 27.0
     with pytest.raises(ValueError, match="dynamics = 'wobbly'"):
         AutopilotConfig(motion=MotionConfig(dynamics="wobbly")).validate()
+
+
+def test_a_vehicle_the_fence_closes_round_breaches_and_returns_one_never_inside_is_left_alone():
+    """ArduCopter's FENCE_ACTION 1: a vehicle in flight that was inside its fence and is now outside
+    (FENCE_RADIUS shrunk under it, or a straight leg across an uploaded exclusion circle) switches to
+    RTL with a STATUSTEXT; the conformance suite found ArduCopter doing so (fence_enabled_while_outside)."""
+    from sil.mission import Zones
+    f, sc = fleet()
+    p = np.array([[80.0, 0.0], [0.0, 1.0], [0.0, -1.0], [-1.0, 0.0]])
+    f.start_airborne(p)
+    p = f.move(p, 0.1)
+    assert all(v.mode == Mode.GUIDED for v in f.vehicles)
+    f.vehicles[0].tuning.fence_radius_m = 50.0                  # vehicle 0 is 80 m out: breached
+    p = f.move(p, 0.1)
+    v = f.vehicles[0]
+    assert v.mode == Mode.RTL and ("text", "geofence breached (outside the flight area): RTL") in v.notices
+    assert [w.mode for w in f.vehicles[1:]] == [Mode.GUIDED] * 3
+    # a leg across an exclusion circle: the targets at its ends are allowed, the crossing is a breach
+    f.vehicles[1].tuning.zones = Zones(exclude_circles=((0.0, 20.0, 5.0),))
+    assert f.goto(1, np.array([0.0, 40.0])).ok
+    for _ in range(100):
+        p = f.move(p, 0.1)
+    assert f.vehicles[1].mode == Mode.RTL and 14.0 < p[1][1] < 16.0 + 5.0
+    # never inside (started outside the shrunk fence, hovering): no breach
+    g, _ = fleet()
+    q = np.array([[80.0, 0.0], [0.0, 1.0], [0.0, -1.0], [-1.0, 0.0]])
+    g.vehicles[0].tuning.fence_radius_m = 50.0
+    g.start_airborne(q)
+    for _ in range(3):
+        q = g.move(q, 0.1)
+    assert g.vehicles[0].mode == Mode.GUIDED and g.vehicles[0].inside_fence is False
