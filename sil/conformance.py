@@ -944,11 +944,12 @@ def _failsafe(fn: Callable[[Client], dict]) -> Callable[[Client], dict]:
     return fn
 
 
-def _after_failsafe(c: Client, within_s: float) -> dict:
+def _after_failsafe(c: Client, within_s: float, since: int) -> dict:
     """Watch for `within_s`: the first mode the vehicle left GUIDED for, whether a STATUSTEXT came
-    meanwhile, and what the HEARTBEAT then says of its state."""
+    since the failsafe's cause (`since`: the length of `c.heard` then), and what the HEARTBEAT then
+    says of its state."""
     m, t, left = c.m, 0.0, None
-    before = len(c.heard)
+    before = since
     while t < within_s and left is None:
         c.pump(0.5)
         t += 0.5
@@ -967,8 +968,9 @@ def battery_failsafe_in_guided(c: Client) -> dict:
     critical 5 %): the vehicle returns home (RTL), says why, and its HEARTBEAT says CRITICAL."""
     if not c.take_off():
         return {"took_off": False}
+    since = len(c.heard)
     c.link.set_battery(0.10)
-    return _after_failsafe(c, 10.0)
+    return _after_failsafe(c, 10.0, since)
 
 
 @_failsafe
@@ -985,7 +987,7 @@ def companion_loss_in_guided(c: Client) -> dict:
                                                              0, 0, m.MAV_STATE_ACTIVE, 3))
         c.pump(0.5)
     t0 = c.latest("HEARTBEAT")
-    silent = _after_failsafe(c, 12.0)
+    silent = _after_failsafe(c, 12.0, len(c.heard))
     c.link.companion_failsafe(0.0)
     return silent | {"hb_seen": t0 is not None}
 
@@ -997,7 +999,7 @@ def companion_never_heard_is_no_failsafe(c: Client) -> dict:
     c.pump(0.5)
     if not c.take_off():
         return {"took_off": False}
-    out = _after_failsafe(c, 8.0)
+    out = _after_failsafe(c, 8.0, len(c.heard))
     c.link.companion_failsafe(0.0)
     return out
 
@@ -1034,8 +1036,9 @@ def fence_enabled_while_outside(c: Client) -> dict:
     c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
                                                                 80.0, 0.0, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
     c.wait_for(lambda: (p := c.latest("LOCAL_POSITION_NED")) is not None and p.x > 78.0, 40.0)
+    since = len(c.heard)
     _fence_circle(c, 50.0, True)
-    out = _after_failsafe(c, 10.0)
+    out = _after_failsafe(c, 10.0, since)
     _fence_circle(c, 300.0, False)
     return out
 

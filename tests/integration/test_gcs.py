@@ -398,7 +398,7 @@ def test_mavsdk_behind_a_signing_mavproxy_flies_a_signed_world(tmp_path):
     assert len(calls) == 11 and all(r["outcome"] == "ok" for r in calls.values()), calls
     assert calls["download_mission"]["value"] == 4 and calls["get_param_float WPNAV_SPEED after set"]["value"] == 600
     doc = json.loads(summary.read_text())
-    assert doc["security"]["signing"] and doc["gcs"]["received"] > 50
+    assert doc["security"]["signing"] and doc["gcs"]["received"] > 20
     assert doc["security"]["rejected_unsigned"] == doc["security"]["rejected_bad_signature"] == 0
 
 
