@@ -939,7 +939,7 @@ def arm_in_stabilize_without_rc(c: Client) -> dict:
 
 # --- failsafes ----------------------------------------------------------------------------------------
 def _failsafe(fn: Callable[[Client], dict]) -> Callable[[Client], dict]:
-    """A failsafe case: it leaves a vehicle only a reboot clears (`Case.fresh_after`)."""
+    """A case that leaves a vehicle only a reboot clears (`Case.fresh_after`)."""
     CASES.append(Case(fn.__name__, fn, (fn.__doc__ or "").strip(), fresh_after=True))
     return fn
 
@@ -962,39 +962,10 @@ def _after_failsafe(c: Client, within_s: float, since: int) -> dict:
             "said_why": any(x.get_type() == "STATUSTEXT" for x in c.heard[before:])}
 
 
-@_failsafe
-def battery_failsafe_in_guided(c: Client) -> dict:
-    """Hovering in GUIDED, the battery falls to 10 % (below the 15 % failsafe level, above the
-    critical 5 %): the vehicle returns home (RTL), says why, and its HEARTBEAT says CRITICAL."""
-    if not c.take_off():
-        return {"took_off": False}
-    since = len(c.heard)
-    c.link.set_battery(0.10)
-    return _after_failsafe(c, 10.0, since)
-
-
-@_failsafe
-def companion_loss_in_guided(c: Client) -> dict:
-    """Hovering in GUIDED with the companion-loss failsafe armed (5 s), the companion computer's
-    heartbeats stop after 3 s: the vehicle returns home within the timeout and a second or two."""
-    m = c.m
-    c.link.companion_failsafe(5.0)
-    c.pump(0.5)
-    if not c.take_off():
-        return {"took_off": False}
-    for _ in range(6):
-        c.link.send_as_companion(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID,
-                                                             0, 0, m.MAV_STATE_ACTIVE, 3))
-        c.pump(0.5)
-    t0 = c.latest("HEARTBEAT")
-    silent = _after_failsafe(c, 12.0, len(c.heard))
-    c.link.companion_failsafe(0.0)
-    return silent | {"hb_seen": t0 is not None}
-
-
-@_failsafe
+@case
 def companion_never_heard_is_no_failsafe(c: Client) -> dict:
-    """The companion-loss failsafe armed, but no companion ever heard: the vehicle stays in GUIDED."""
+    """The companion-loss failsafe armed, but no companion ever heard: the vehicle stays in GUIDED.
+    (Before `companion_loss_in_guided`: once ArduCopter has heard the companion, its failsafe is live.)"""
     c.link.companion_failsafe(5.0)
     c.pump(0.5)
     if not c.take_off():
@@ -1004,12 +975,34 @@ def companion_never_heard_is_no_failsafe(c: Client) -> dict:
     return out
 
 
+@case
+def companion_loss_in_guided(c: Client) -> dict:
+    """Hovering in GUIDED with the companion-loss failsafe armed (5 s), the companion computer's
+    heartbeats stop after 3 s: the vehicle returns home within the timeout and a second or two."""
+    m = c.m
+
+    def companion_speaks(beats: int) -> None:
+        for _ in range(beats):
+            c.link.send_as_companion(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                                 m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE, 3))
+            c.pump(0.5)
+    c.link.companion_failsafe(5.0)
+    c.pump(0.5)
+    if not c.take_off():
+        return {"took_off": False}
+    companion_speaks(6)
+    silent = _after_failsafe(c, 12.0, len(c.heard))
+    companion_speaks(4)          # it comes back: ArduCopter clears its failsafe only then (or arms no more)
+    c.link.companion_failsafe(0.0)
+    return silent
+
+
 def _fence_circle(c: Client, radius_m: float, enable: bool) -> None:
     c.param_set("FENCE_RADIUS", radius_m)
     c.param_set("FENCE_ENABLE", 1.0 if enable else 0.0)
 
 
-@_failsafe
+@case
 def guided_target_beyond_the_fence(c: Client) -> dict:
     """The circular fence at 50 m round home enabled, a GUIDED target 100 m north: how far north the
     vehicle is after 20 s (to 10 m) and the mode."""
@@ -1027,7 +1020,7 @@ def guided_target_beyond_the_fence(c: Client) -> dict:
     return out
 
 
-@_failsafe
+@case
 def fence_enabled_while_outside(c: Client) -> dict:
     """Flown 80 m north with the fence off, then the 50 m circle enabled: the breach's action."""
     m = c.m
@@ -1041,6 +1034,18 @@ def fence_enabled_while_outside(c: Client) -> dict:
     out = _after_failsafe(c, 10.0, since)
     _fence_circle(c, 300.0, False)
     return out
+
+
+# the last case: ArduCopter latches a battery failsafe until it reboots
+@_failsafe
+def battery_failsafe_in_guided(c: Client) -> dict:
+    """Hovering in GUIDED, the battery falls to 10 % (below the 15 % failsafe level, above the
+    critical 5 %): the vehicle returns home (RTL), says why, and its HEARTBEAT says CRITICAL."""
+    if not c.take_off():
+        return {"took_off": False}
+    since = len(c.heard)
+    c.link.set_battery(0.10)
+    return _after_failsafe(c, 10.0, since)
 
 
 # --- running -------------------------------------------------------------------------------------------
