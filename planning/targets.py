@@ -36,6 +36,11 @@ CONFIRM_SLOTS = 5
 without the age table's confirmation (a lost table must not keep a UAV there for good)."""
 
 
+DECIDE_CAUSES = ("", "no target", "reached", "served", "charged", "not allowed", "timeout", "guard")
+"""`TargetLayer.cause` codes: why a UAV decided in the last `decide_mask` ("" = it did not; the
+first that holds, in this order)."""
+
+
 @dataclass(frozen=True)
 class TargetConfig:
     max_slots: int = 150
@@ -168,6 +173,7 @@ class TargetLayer:
         self.charging = np.zeros((B, U), dtype=bool)          # the guard holds the UAV
         self.last_sensor = np.full((B, U), -1, dtype=np.int64)
         self.in_reach = np.zeros((B, U), dtype=np.int64)      # slots in reach of the target sensor
+        self.cause = np.zeros((B, U), dtype=np.int64)         # DECIDE_CAUSES of the last decide_mask
         self.decisions = 0
 
     @property
@@ -254,8 +260,12 @@ class TargetLayer:
         at_charge = (t == self.charge) & home & (self.since >= np.where(was, 1, self.cfg.stay_slots))
         # (a sensor in reach is not allowed as a new target; the one being waited for stays)
         not_allowed = has & ~waiting & ~np.take_along_axis(allowed, np.where(has, t, 0)[..., None], axis=-1)[..., 0]
-        decide = ~has | reached_s | served | at_charge | not_allowed | (self.since >= self.cfg.max_slots) \
-            | (self.charging != was)
+        timeout, switched = self.since >= self.cfg.max_slots, self.charging != was
+        decide = ~has | reached_s | served | at_charge | not_allowed | timeout | switched
+        cause = np.zeros_like(self.cause)
+        for code, why in reversed(list(enumerate((~has, reached_s, served, at_charge, not_allowed, timeout,
+                                                   switched), start=1))):
+            cause = np.where(why, code, cause)
         sent_home = self.charging & ~home
         self.end_join(self.charging & ~was)          # the guard cuts a join short, inside the area too
         # a joining UAV flies its entry leg whole: sensors it serves on the way are passed again
@@ -263,7 +273,9 @@ class TargetLayer:
         self.target = np.where(sent_home, self.charge, self.target)
         self.last_sensor = np.where((reached_s | served) & ~self.joining, np.where(is_sensor, t, -1),
                                     self.last_sensor)
-        return decide & ~sent_home & alive, allowed
+        decide = decide & ~sent_home & alive
+        self.cause = np.where(decide, cause, 0)
+        return decide, allowed
 
     def set_targets(self, decide: np.ndarray, chosen: np.ndarray) -> None:
         """Give the deciding UAVs their chosen target (B, U) ints in [0, S]."""

@@ -25,6 +25,7 @@ from dataclasses import replace
 import numpy as np
 
 from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
+from planning.targets import DECIDE_CAUSES
 from world_model import Scenario
 from world_model.dynamics import compass_moves
 from world_model.physics import inside_area
@@ -193,6 +194,10 @@ class FleetRuntime(PolicyRuntime):
         return age, ok
 
     def _choose(self, t_s: float, slot: int) -> Command:
+        cmd = self._command(t_s, slot)
+        return replace(cmd, decided=DECIDE_CAUSES[int(self.driver.layer.cause[0, self.uav])])
+
+    def _command(self, t_s: float, slot: int) -> Command:
         age, ok = self._picture(t_s)
         if not self._started:
             # the fleet's tour and entries come from the layout and the mission's start positions,

@@ -630,7 +630,8 @@ class Pilot:
                 "slot": slot, "t_s": now_s, "kind": cmd.kind, "action": cmd.action, "reason": cmd.reason,
                 "target_m": None if cmd.target_m is None else [round(float(v), 4) for v in cmd.target_m],
                 "battery_fraction": None if math.isnan(bf) else round(bf, 4),
-                "latency_us": round(self.latency_us[-1], 1)}) + "\n")
+                "latency_us": round(self.latency_us[-1], 1)} | ({"decided": cmd.decided} if cmd.decided else {}))
+                + "\n")
 
     def _target(self, cmd: Command) -> None:
         if cmd.target_m is None:

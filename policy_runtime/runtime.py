@@ -103,6 +103,9 @@ class Command:
     "takeoff" (at H before the slot the mission's plan begins, `uav.takeoff_slots`: held over its start)."""
     logits: np.ndarray | None = None
     """The actor's logits for this decision."""
+    decided: str = ""
+    """Fleet runtimes: why the UAV took a new target in this slot (`planning.targets.DECIDE_CAUSES`;
+    "" = it kept its target), for the decision log."""
 
 
 class PolicyRuntime:

@@ -158,7 +158,8 @@ def test_a_via_point_is_flown_through_only_when_coming_from_its_predecessor():
 
 
 def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_data_in():
-    from planning.targets import CONFIRM_SLOTS
+    """... and `cause` says why each UAV decided."""
+    from planning.targets import CONFIRM_SLOTS, DECIDE_CAUSES
     sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])
     ok = np.ones((1, 3), dtype=bool)
     alive = np.ones((1, 2), dtype=bool)
@@ -194,6 +195,12 @@ def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_
     decide, _ = layer.decide_mask(np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]]), energy, alive,
                                   sensors, fresh, ok, confirm_served=True)
     assert decide[0, 0] and layer.last_sensor[0, 0] == 0
+    assert [DECIDE_CAUSES[c] for c in layer.cause[0]] == ["reached", ""]      # UAV 1 keeps its target
+    # a teammate's visit: the table shows sensor 2 served just now with UAV 1 near it, not in reach
+    near_2 = np.array([[[200.0, 0.0], [-200.0 + layer.reach_m + 5.0, 0.0]]])
+    decide, _ = layer.decide_mask(near_2, energy, alive, sensors, np.array([[50.0, 50.0, 0.0]]), ok,
+                                  confirm_served=True)
+    assert decide[0, 1] and DECIDE_CAUSES[layer.cause[0, 1]] == "served"
 
 
 def _fly(layer, model, pos, sensors, energy, slots, ages=None):
