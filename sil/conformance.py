@@ -773,7 +773,17 @@ def land_on_the_ground(c: Client) -> dict:
 
 def _upload(c: Client, items: list[tuple[int, int, float, float, float]], kind: int = 0) -> dict:
     """MISSION_COUNT, then each item as asked (MISSION_ITEM_INT, frame GLOBAL_RELATIVE_ALT_INT):
-    (command, param1, lat deg, lon deg, alt); what was asked and the final MISSION_ACK's type."""
+    (command, param1, lat deg, lon deg, alt); what was asked and the first MISSION_ACK's type. An
+    upload that ends in an error is tried once more, as a ground station does (`_retried`, not
+    compared): ArduCopter SITL on a loaded machine has answered a valid fence upload with ERROR."""
+    first = _upload_once(c, items, kind)
+    if first["ack"] in (None, 0):
+        return first
+    c.pump(1.0)
+    return _upload_once(c, items, kind) | {"_retried": first}
+
+
+def _upload_once(c: Client, items: list[tuple[int, int, float, float, float]], kind: int) -> dict:
     m = c.m
     c.link.send(m.MAVLink_mission_count_message(1, 1, len(items), kind))
     asked, ack = [], None
@@ -786,7 +796,10 @@ def _upload(c: Client, items: list[tuple[int, int, float, float, float]], kind: 
                 c.link.send(m.MAVLink_mission_item_int_message(1, 1, x.seq, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd,
                                                                0, 1, p1, 0, 0, 0, int(round(lat * 1e7)),
                                                                int(round(lon * 1e7)), alt, kind))
-            elif x.get_type() == "MISSION_ACK":
+            elif x.get_type() == "MISSION_ACK" and ack is None:
+                # the first ack is the upload's: on a loaded machine ArduCopter re-asks for an item
+                # (after 1 s of its time, 0.1 s at x10), the item then goes twice, and the second one,
+                # arriving after the upload ended, gets an ERROR ack of its own
                 ack = int(x.type)
         if ack is not None:
             break
