@@ -331,6 +331,11 @@ def case(fn: Callable[[Client], dict]) -> Callable[[Client], dict]:
     return fn
 
 
+def _variant(name: str, doc: str, play: Callable[[Client], dict]) -> None:
+    """One conversation of a family that differs in one argument, registered under its own name."""
+    CASES.append(Case(name, play, doc))
+
+
 # --- the conversations -------------------------------------------------------------------------------
 @case
 def heartbeat_on_the_ground(c: Client) -> dict:
@@ -416,12 +421,15 @@ def rtl_and_land_from_the_air(c: Client) -> dict:
             "disarmed_on_landing": landed}
 
 
-@case
-def brake_from_the_air(c: Client) -> dict:
+def _mode_from_the_air(c: Client, mode: Mode) -> dict:
     flying = c.take_off()
-    ack = c.set_mode(Mode.BRAKE)
+    ack = c.set_mode(mode)
     c.pump(1.0)
     return {"flying": flying, "ack": ack, "mode": c.mode()}
+
+
+_variant("brake_from_the_air", "BRAKE once flying: accepted, and the vehicle holds.",
+         partial(_mode_from_the_air, mode=Mode.BRAKE))
 
 
 @case
@@ -634,12 +642,8 @@ def mode_by_command_int(c: Client) -> dict:
     return {"ack": ack, "mode": c.mode()}
 
 
-@case
-def loiter_from_the_air(c: Client) -> dict:
-    flying = c.take_off()
-    ack = c.set_mode(Mode.LOITER)
-    c.pump(1.0)
-    return {"flying": flying, "ack": ack, "mode": c.mode()}
+_variant("loiter_from_the_air", "LOITER once flying (no RC: ArduCopter descends with the throttle at rest).",
+         partial(_mode_from_the_air, mode=Mode.LOITER))
 
 
 @case
@@ -725,11 +729,6 @@ def _home_position(c: Client, cmd: str, params: tuple[str, ...] = ()) -> dict:
     ack = c.command(getattr(c.m, cmd), *(float(getattr(c.m, p)) for p in params))
     c.pump(1.0)
     return {"ack": ack, "sent": any(x.get_type() == "HOME_POSITION" for x in c.heard[before:])}
-
-
-def _variant(name: str, doc: str, play: Callable[[Client], dict]) -> None:
-    """One conversation of a family that differs in one argument, registered under its own name."""
-    CASES.append(Case(name, play, doc))
 
 
 for _kind, _what in ((1, "fence"), (2, "rally")):

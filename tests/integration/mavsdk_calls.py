@@ -29,14 +29,16 @@ def _outcome(exc: BaseException) -> str:
     return name.group(0) if name else type(exc).__name__
 
 
-async def _until(probe, timeout_s: float, what: str):
+async def until(probe, timeout_s: float, what: str):
+    """Poll the async `probe` until it returns something truthy; TimeoutError naming `what`.
+    (Also the MAVSDK flight of test_gcs.py.)"""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         got = await asyncio.wait_for(probe(), timeout_s)
         if got:
             return got
-        await asyncio.sleep(0.1)
-    raise TimeoutError(what)
+        await asyncio.sleep(0.05)
+    raise TimeoutError(f"{what} (after {timeout_s:g} s)")
 
 
 async def play(port: int, out, script: str = "all") -> None:
@@ -79,13 +81,13 @@ async def play(port: int, out, script: str = "all") -> None:
                 if await s.get_system_id() == 1 and await s.is_connected():
                     return s
             return None
-        system = await _until(system_1, 30.0, "system 1 discovered")
+        system = await until(system_1, 30.0, "system 1 discovered")
         tel, action = TelemetryAsync(system), ActionAsync(system)
         param, mission, fence = ParamAsync(system), MissionRawAsync(system), GeofenceAsync(system)
 
         async def armable():
             return await tel.health_all_ok() and (await tel.health()).is_armable
-        await _until(armable, 60.0, "health all OK and armable")
+        await until(armable, 60.0, "health all OK and armable")
         home = await tel.home()
         log("connected")
 
@@ -96,7 +98,7 @@ async def play(port: int, out, script: str = "all") -> None:
             return not await tel.armed() and not await tel.in_air()
 
         if script == "flight":
-            await flight(call, log, _until, tel, action, param, mission, home, MissionItem)
+            await flight(call, log, until, tel, action, param, mission, home, MissionItem)
             return
         # parameters: by name, of both types, unknown, of the other type
         await call("get_param_float WPNAV_SPEED", param.get_param_float("WPNAV_SPEED"), lambda v: round(v))
@@ -127,7 +129,7 @@ async def play(port: int, out, script: str = "all") -> None:
         await call("arm", action.arm())
         await call("arm armed", action.arm())
         await call("takeoff", action.takeoff())
-        await _until(lambda: relative_alt_at_least(TAKEOFF_M - 1.0), 60.0, "takeoff altitude")
+        await until(lambda: relative_alt_at_least(TAKEOFF_M - 1.0), 60.0, "takeoff altitude")
         await call("takeoff flying", action.takeoff())
         await call("disarm flying", action.disarm())
         await call("set_current_speed", action.set_current_speed(4.0))
@@ -137,7 +139,7 @@ async def play(port: int, out, script: str = "all") -> None:
 
         async def north_of_home():
             return (await tel.position_velocity_ned()).position.north_m > NORTH_M - 2.0
-        await _until(north_of_home, 60.0, "goto_location target")
+        await until(north_of_home, 60.0, "goto_location target")
         await call("hold", action.hold())
         await call("do_orbit", action.do_orbit(10.0, 2.0, OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER,
                                                math.nan, math.nan, math.nan))
@@ -151,7 +153,7 @@ async def play(port: int, out, script: str = "all") -> None:
         await call("return_to_launch", action.return_to_launch())
         await asyncio.sleep(2.0)
         await call("land", action.land())
-        await _until(landed, 120.0, "landed and disarmed")
+        await until(landed, 120.0, "landed and disarmed")
         log("landed")
         await call("arm after landing", action.arm())
         await call("disarm after landing", action.disarm())

@@ -29,6 +29,7 @@ import pytest
 
 from sil.world_process import GcsBridge
 from tests.conftest import ROOT
+from tests.integration.mavsdk_calls import until
 from tests.integration.procs import Procs
 from wire import dialect
 from wire.link import free_tcp_port
@@ -403,17 +404,6 @@ def test_mavsdk_behind_a_signing_mavproxy_flies_a_signed_world(tmp_path):
 
 
 # --- the client, in a process of its own ------------------------------------------------------
-async def _until(probe, timeout_s: float, what: str):
-    """Poll the async `probe` until it returns something truthy; TimeoutError naming `what`."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        got = await asyncio.wait_for(probe(), timeout_s)
-        if got:
-            return got
-        await asyncio.sleep(0.05)
-    raise TimeoutError(f"{what} (after {timeout_s:g} s)")
-
-
 async def fly(port: int, out) -> None:
     from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
@@ -437,14 +427,14 @@ async def fly(port: int, out) -> None:
                 if await s.get_system_id() == 1 and await s.is_connected():
                     return s
             return None
-        system = await _until(system_1, 20.0, "system 1 discovered")
+        system = await until(system_1, 20.0, "system 1 discovered")
         log("connected", autopilot=Autopilot(int(await system.autopilot_type())).name)
         tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
 
         async def healthy():
             h = await tel.health()
             return h if await tel.health_all_ok() and h.is_armable else None
-        health = await _until(healthy, 15.0, "health all OK and armable")
+        health = await until(healthy, 15.0, "health all OK and armable")
         gps, heading = await tel.gps_info(), await tel.heading()
         log("health", health={k: bool(getattr(health, k)) for k in dir(health) if k.startswith("is_")},
             all_ok=await tel.health_all_ok(), fix=gps.fix_type.name, satellites=gps.num_satellites,
@@ -458,7 +448,7 @@ async def fly(port: int, out) -> None:
         async def at_height(alt_m: float):
             p = await tel.position()
             return p if abs(p.relative_altitude_m - alt_m) < 0.3 else None
-        p = await _until(lambda: at_height(TAKEOFF_M), 20.0, "takeoff altitude")
+        p = await until(lambda: at_height(TAKEOFF_M), 20.0, "takeoff altitude")
         log("takeoff", relative_alt_m=p.relative_altitude_m)
 
         await step(action.set_current_speed(SPEED_MPS))
@@ -473,7 +463,7 @@ async def fly(port: int, out) -> None:
             ground_speed = max(ground_speed, (await tel.raw_gps()).velocity_m_s)
             close = abs(pv.position.north_m - NORTH_M) < 0.5 and abs(pv.position.down_m + GOTO_M) < 0.3
             return pv if close else None
-        pv = await _until(arrived, 20.0, "goto_location target")
+        pv = await until(arrived, 20.0, "goto_location target")
         p = await tel.position()
         log("goto_location", north_m=pv.position.north_m, east_m=pv.position.east_m,
             relative_alt_m=p.relative_altitude_m, absolute_alt_m=p.absolute_altitude_m, max_north_mps=max_north,
@@ -484,7 +474,7 @@ async def fly(port: int, out) -> None:
 
         async def mode_is(name: str):
             return (await tel.flight_mode()).name == name
-        await _until(lambda: mode_is("HOLD"), 5.0, "HOLD mode")
+        await until(lambda: mode_is("HOLD"), 5.0, "HOLD mode")
         before = (await tel.position_velocity_ned()).position
         await asyncio.sleep(1.0)                                    # 5 s of the world's time
         pv = await tel.position_velocity_ned()
@@ -499,15 +489,15 @@ async def fly(port: int, out) -> None:
             pv = await tel.position_velocity_ned()
             h = (await tel.heading()).heading_deg
             return pv if abs(pv.position.east_m - 30.0) < 0.3 and abs(h - 90.0) < 2.0 else None
-        pv = await _until(offboard_there, 15.0, "offboard position target")
+        pv = await until(offboard_there, 15.0, "offboard position target")
         log("offboard", east_m=pv.position.east_m, heading_deg=(await tel.heading()).heading_deg,
             mode=(await tel.flight_mode()).name)
         await step(offboard.stop())
-        await _until(lambda: mode_is("HOLD"), 5.0, "HOLD after offboard stop")
+        await until(lambda: mode_is("HOLD"), 5.0, "HOLD after offboard stop")
         log("offboard_stop", mode=(await tel.flight_mode()).name)
 
         await step(action.return_to_launch())
-        p = await _until(lambda: at_height(80.0), 20.0, "RTL climb to the mission altitude")
+        p = await until(lambda: at_height(80.0), 20.0, "RTL climb to the mission altitude")
         log("rtl", mode=(await tel.flight_mode()).name, relative_alt_m=p.relative_altitude_m)
 
         await fly_mission(system, tel, action, home, log, step, mode_is)
@@ -516,7 +506,7 @@ async def fly(port: int, out) -> None:
 
         async def landed():
             return not await tel.armed() and not await tel.in_air()
-        await _until(landed, 25.0, "landed and disarmed")
+        await until(landed, 25.0, "landed and disarmed")
         log("land", armed=await tel.armed(), in_air=await tel.in_air())
         log("done")
     except Exception as exc:       # the test shows the failing step
@@ -569,7 +559,7 @@ async def fly_mission(system, tel, action, home, log, step, mode_is) -> None:
     log("mission_upload", uploaded=[key(it) for it in items], downloaded=[key(it) for it in got])
 
     await step(mission.start_mission())
-    await _until(lambda: mode_is("MISSION"), 5.0, "MISSION (AUTO) mode")
+    await until(lambda: mode_is("MISSION"), 5.0, "MISSION (AUTO) mode")
     targets = [_ne_to_latlon(home, n, e) for n, e in WAYPOINTS_NE_M]
     visited, max_speed, current_max, total = [False] * 3, 0.0, 0, 0
 
@@ -582,7 +572,7 @@ async def fly_mission(system, tel, action, home, log, step, mode_is) -> None:
         progress = await mission.mission_progress()
         current_max, total = max(current_max, progress.current), progress.total
         return await mission.is_mission_finished()
-    await _until(finished, 30.0, "mission finished")
+    await until(finished, 30.0, "mission finished")
     log("mission_flown", finished=True, visited=visited, max_speed_mps=max_speed, progress_current_max=current_max,
         progress_total=total, mode=(await tel.flight_mode()).name, waypoints=targets)
 
