@@ -25,7 +25,7 @@ class FleetPolicy:
 
     def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
         w = env.world
-        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = env.model.sensor_operational(w)
         seen = None
         if self.noise_m > 0:
             seen = w.uav_pos_m + self.rng.normal(0.0, self.noise_m, w.uav_pos_m.shape)

@@ -71,7 +71,7 @@ class GreedyPlanner(_Planner):
     def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
         w = env.world
         v = env.scenario.uav.speed_mps
-        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = env.model.sensor_operational(w)
         actions = np.zeros((env.num_envs, env.n_uav), dtype=np.int64)
         for b in range(env.num_envs):
             sens = w.sensor_pos_m[b]
@@ -155,7 +155,7 @@ class TourPlanner(_Planner):
 
     def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
         w, m = env.world, env.model
-        ok = m.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = m.sensor_operational(w)
         actions = np.zeros((env.num_envs, env.n_uav), dtype=np.int64)
         for b in range(env.num_envs):
             sens = w.sensor_pos_m[b]

@@ -248,14 +248,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     policy = load_policy(args.policy, sc, deterministic=not args.stochastic, trusted_key=args.trusted_key or None)
     report = evaluate(policy, sc, episodes=args.episodes, seeds=tuple(args.seeds),
-                      layout_seeds=tuple(args.layout_seeds) if args.layout_seeds else None, bound=not args.no_bound)
+                      layout_seeds=tuple(args.layout_seeds) if args.layout_seeds else None, bound=not args.no_bound,
+                      peak_from_slot=args.peak_from_slot)
     if args.json:
         print(json.dumps(report))
     else:
         p = report["peak_aoi_s"]
         print(f"{report['policy']}: peak AoI {p['mean']:.1f} ± {p['std']:.1f} s over {report['episodes']} episodes; "
               f"mean AoI {report['mean_aoi_s']['mean']:.1f} s; dead UAVs {report['dead_uavs']}; "
-              f"collisions {report['collisions']}; min battery {report['min_battery_fraction']:.1%}")
+              f"collisions {report['collisions']}; min battery {report['min_battery_fraction']:.1%}"
+              + (f"; lost UAVs {report['lost_uavs']}" if report["lost_uavs"] else ""))
+        if report["episodes_not_covering"]:
+            print(f"  warning: in {report['episodes_not_covering']} of {report['episodes']} episodes a sensor was never "
+                  f"collected ({report['sensors_never_collected']} in all): this controller does not cover every "
+                  "sensor, and its peak AoI is the horizon", file=sys.stderr)
+        if "peak_aoi_window_s" in report:
+            print(f"  peak AoI from slot {report['peak_from_slot']} on: {report['peak_aoi_window_s']['mean']:.1f} s")
         if "lower_bound_s" in report:
             print(f"  proven lower bound {report['lower_bound_s']:.1f} s: ratio to the bound "
                   f"{report['ratio_to_bound']:.2f}")
@@ -474,6 +482,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="evaluate on these sensor layouts (sensors.layout_seed) instead of the scenario's")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the argmax")
     p.add_argument("--no-bound", action="store_true", help="skip the lower bound on peak AoI (lower_bound_s)")
+    p.add_argument("--peak-from-slot", type=int, default=None, metavar="SLOT",
+                   help="also report the peak AoI over the slots from SLOT on (peak_aoi_window_s)")
     p.add_argument("--trusted-key", default="", metavar="FILE",
                    help="Ed25519 public key (PEM): evaluate --policy only if it is an artifact signed by this key")
     p.add_argument("--json", action="store_true")

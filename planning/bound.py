@@ -661,9 +661,19 @@ def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None
     `sensor_pos_m` (S, 2) defaults to the scenario's layout (sensors.positions_m, else its
     layout_seed); `start_pos_m` (U, 2) to uav.start_positions_m. The subset search spends about
     `time_budget_s` on this machine, measured in DP steps, so the result is deterministic.
+
+    Under disturbances (docs/bounds.md): wind never raises a ground speed above v, and a UAV lost
+    or an LBD out of service only takes capability away, so the bound holds as it is; sensors that
+    fail at random slots of `events.window_slots` are all operational before its first slot, which
+    caps the bound there; sensors that appear at random are refused (any sensor may be absent).
     """
     model = WorldModel.from_scenario(scenario)
     T = scenario.time.episode_slots
+    if scenario.events.sensor_arrivals:
+        raise ValueError(f"events.sensor_arrivals = {scenario.events.sensor_arrivals}: the lower bound is not "
+                         "proven when any sensor may be absent; evaluate without a bound")
+    if scenario.events.sensor_failures:     # every sensor operational until the window opens
+        T = min(T, scenario.events.window_slots[0])
     sensors = model.sensor_layout() if sensor_pos_m is None else np.asarray(sensor_pos_m, dtype=np.float64)
     starts = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     if sensors.shape != (model.n_sensor, 2):
@@ -688,7 +698,8 @@ def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None
     subset = tuple(int(ids[i]) for i in sub)
     method = f"first-cover DP over {len(subset)} of {model.n_sensor} sensors{note}"
     if slots >= T:
-        method += " (capped at T)"
+        method += " (capped at T)" if T == scenario.time.episode_slots else \
+            f" (capped at slot {T}: sensors may fail from then on)"
     return BoundResult(_ages_s(slots, scenario.time.slot_s), method, subset)
 
 

@@ -408,7 +408,7 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
     driver.reset_tours(cands, TourTeacher())
     while not res.done.all():
         w = env.world
-        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = env.model.sensor_operational(w)
         res = env.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
                                    w.sensor_age_s, ok))
     score = [(int(d), float(p), float(m), k) for k, (d, p, m) in

@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from world_model.physics import worst_wind_power_w
+from world_model.physics import worst_wind_j_per_m
 
 from .track import line_move
 
@@ -30,8 +30,9 @@ class EnergyGuardConfig:
     """'In the charging area' means this far inside its boundary."""
     wind_mps: float = 0.0
     """Steady wind speed the way home is budgeted for, from its worst direction: each metre costs the
-    highest eq. (4) power over the airspeeds a ground speed v gives in it (`worst_wind_power_w`;
-    with this rotor a tailwind near v costs most, up to hover power). 0: still air, P(v)."""
+    highest eq. (4) energy per metre over the directions (`worst_wind_j_per_m`; with this rotor a
+    tailwind near v costs most, up to hover power, unless the airspeed limit slows a headwind leg).
+    0: still air, P(v). The guard budgets at least the scenario's own `wind.budget_mps`."""
 
     def in_wind(self, wind_mps: float) -> "EnergyGuardConfig":
         """This rule budgeting for `wind_mps` (unchanged when it is 0)."""
@@ -65,8 +66,14 @@ class EnergyGuard:
         self.cfg = cfg.validate()
         self.site_xy = model.site_pos_m[:, :2]
         self.home_r = max(sc.laser.charging_radius_m - cfg.home_margin_m, 0.0)
-        move_w = model.move_power_w if cfg.wind_mps == 0 else worst_wind_power_w(sc.uav.speed_mps, cfg.wind_mps, sc.rotor)
-        self.j_per_m = move_w / sc.uav.speed_mps
+        wind = max(cfg.wind_mps, sc.wind.budget_mps)
+        v = sc.uav.speed_mps
+        if wind == 0:
+            move_w = model.move_power_w
+            self.j_per_m = move_w / v
+        else:
+            self.j_per_m = worst_wind_j_per_m(v, wind, sc.rotor, sc.uav.max_airspeed_mps)
+            move_w = self.j_per_m * v
         self.capacity = sc.uav.capacity_j
         self.step_j = max(move_w, model.hover_power_w) * sc.time.slot_s
         self.reserve_j = cfg.reserve_fraction * self.capacity

@@ -87,7 +87,7 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
     def slot_reports(t_s: float, fixes: np.ndarray) -> None:
         st = world.state
         energy = st.uav_energy_j[0] + (rng.normal(0.0, cfg.battery_sigma_j, U) if cfg.battery_sigma_j > 0 else 0.0)
-        ok = world.model.sensor_operational(st.slot, st.sensor_energy_j)[0]
+        ok = world.model.sensor_operational(st)[0]
         sens, age = st.sensor_pos_m[0], st.sensor_age_s[0]
         radius = sc.observation.radius_m
         for u, rt in enumerate(rts):

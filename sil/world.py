@@ -74,6 +74,12 @@ class WorldConfig:
 class World:
     def __init__(self, scenario: Scenario, cfg: WorldConfig = WorldConfig(), airborne: bool = False):
         self.cfg = cfg.validate()
+        if scenario.wind.enabled:
+            raise ValueError("wind.speed_mps / wind.gust_std_mps: a SIL session does not fly the scenario's wind "
+                             "(the emulated autopilot flies still air; ArduCopter takes --wind)")
+        if scenario.events.enabled:
+            raise ValueError("events.*: a SIL session does not play the scenario's events (UAV losses, sensor "
+                             "failures and arrivals, LBD outages); evaluate them in the env")
         self.scenario = scenario
         self.model = WorldModel.from_scenario(scenario)
         layout = self.model.sensor_layout(None if scenario.sensors.layout == "fixed" else cfg.seed)
@@ -194,7 +200,7 @@ class World:
     def metrics(self) -> dict:
         """Fleet metrics of the session so far: the episode schema plus the live view."""
         st, cap = self.state, self.scenario.uav.capacity_j
-        ok = self.model.sensor_operational(st.slot, st.sensor_energy_j)[0]
+        ok = self.model.sensor_operational(st)[0]
         ages = st.sensor_age_s[0]
         return {"slot": self.slot, "sim_time_s": self.now_s, **self.episode_stats().to_dict(),
                 "max_age_s": float(ages[ok].max()) if ok.any() else 0.0,
@@ -235,7 +241,7 @@ class World:
         with `fleet_beacons` of the others from the fleet's age table (all of them, or with
         `fleet_beacon_refresh_slots` > 1 those due; `every`: all)."""
         w, m = self.state, self.mav.m
-        ok = self.model.sensor_operational(w.slot, w.sensor_energy_j)[0]
+        ok = self.model.sensor_operational(w)[0]
         sens = w.sensor_pos_m[0]
         heard = self.fleet.at_altitude()[u] & (np.hypot(*(sens - self.pos[u]).T) <= self.scenario.observation.radius_m)
         k, slot, slot_s = self.cfg.fleet_beacon_refresh_slots, self.slot, self.scenario.time.slot_s

@@ -38,7 +38,8 @@ class TrainConfig:
     algo_overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--algo-set", "metavar": "KEY=VALUE"})
     """Algorithm config overrides (--algo-set lr_actor=3e-4)."""
     env_steps: int = 1_000_000
-    """Budget in env-steps (slots x envs)."""
+    """Budget in env-steps (slots x envs), rounded up to whole iterations: an iteration's rollout is
+    one batch, never cut short (the summary says how many were flown)."""
     seed: int = 0
     """Seed of networks, sampling and (per-episode) layouts."""
     out: str = "runs/default"
@@ -174,6 +175,9 @@ def run(cfg: TrainConfig) -> dict:
             if it % cfg.checkpoint_every == 0 or done:
                 save_checkpoint(ckpt_path, cfg.algo, learner, scenario, {"best": best})
             elapsed = time.perf_counter() - start
+            if cfg.progress and (before == start_steps or learner.env_steps > bar.total):   # whole iterations
+                per_it = max(learner.env_steps - before, 1)
+                bar.total = before + math.ceil(max(cfg.env_steps - before, 0) / per_it) * per_it
             bar.update(learner.env_steps - before)
             bar.set_postfix({"sps": f"{(learner.env_steps - start_steps) / max(elapsed, 1e-9):,.0f}",
                              "ret": f"{row['return']:.1f}", "peakAoI": f"{row['peak_aoi_s']:.0f}",
@@ -184,7 +188,8 @@ def run(cfg: TrainConfig) -> dict:
         if csv_file is not None:
             csv_file.close()
     wall = time.perf_counter() - start
-    return {"algo": cfg.algo, "out": str(out), "env_steps": learner.env_steps, "iterations": learner.iteration,
+    return {"algo": cfg.algo, "out": str(out), "env_steps": learner.env_steps, "env_steps_budget": cfg.env_steps,
+            "iterations": learner.iteration,
             "wall_time_s": round(wall, 1), "best_eval": best,
             "env_steps_per_s": (learner.env_steps - start_steps) / max(wall, 1e-9)}
 

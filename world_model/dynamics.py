@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import physics
+from . import disturbance, physics
+from .disturbance import Disturbances
 from .geometry import nearest_uav_in_range
 from .scenario import Scenario
 
@@ -96,9 +97,10 @@ class WorldModel:
         s = self.scenario.sensors
         return energy_j - s.tx_power_w * self.scenario.time.slot_s < s.energy_threshold_j
 
-    def sensor_operational(self, slot: np.ndarray, energy_j: np.ndarray) -> np.ndarray:
-        """(B, S) bool: not faulty at `slot` (B,) and not depleted."""
-        return (slot[:, None] < self.faulty_from_slot[None, :]) & ~self.sensor_depleted(energy_j)
+    def sensor_operational(self, state: "WorldState") -> np.ndarray:
+        """(B, S) bool: present and not yet faulty in the state's slot, and not depleted."""
+        d, t = state.disturbances, state.slot[:, None]
+        return (d.sensor_from_slot <= t) & (t < d.sensor_until_slot) & ~self.sensor_depleted(state.sensor_energy_j)
 
 
 @dataclass
@@ -115,11 +117,15 @@ class WorldState:
     peak_aoi_s: np.ndarray        # (B,) largest age reached so far by an operational sensor
     aoi_sum_s: np.ndarray         # (B,) sum of end-of-slot ages of operational sensors
     aoi_count: np.ndarray         # (B,) number of terms in aoi_sum_s
+    uav_lost: np.ndarray          # (B, U) bool, left the mission by an event (not by its battery)
+    disturbances: Disturbances    # the episodes' wind and events (read-only, shared by copies)
 
     @classmethod
-    def initial(cls, model: WorldModel, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None) -> "WorldState":
+    def initial(cls, model: WorldModel, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
+                seed: int = 0) -> "WorldState":
         """Episode start: UAVs at their start positions (the scenario's, or `start_pos_m` (B, U, 2))
-        with the initial energy, all ages 0."""
+        with the initial energy, all ages 0; the scenario's wind and events drawn from `seed`
+        (`world_model.disturbance.draw`)."""
         sc = model.scenario
         if sensor_pos_m.ndim != 3 or sensor_pos_m.shape[1:] != (model.n_sensor, 2):
             raise ValueError(f"sensor_pos_m has shape {sensor_pos_m.shape}, expected (B, {model.n_sensor}, 2)")
@@ -139,11 +145,14 @@ class WorldState:
             peak_aoi_s=np.zeros(B),
             aoi_sum_s=np.zeros(B),
             aoi_count=np.zeros(B, dtype=np.int64),
+            uav_lost=np.zeros((B, model.n_uav), dtype=bool),
+            disturbances=disturbance.draw(model, B, seed),
         )
 
     def copy(self) -> "WorldState":
-        fields = {f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self) if f.name != "sensor_pos_m"}
-        return dataclasses.replace(self, **fields)  # sensor positions are read-only and shared
+        fields = {f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)
+                  if f.name not in ("sensor_pos_m", "disturbances")}
+        return dataclasses.replace(self, **fields)  # the layout and the draws are read-only and shared
 
     def mean_aoi_s(self) -> np.ndarray:
         return self.aoi_sum_s / np.maximum(self.aoi_count, 1)
@@ -189,9 +198,10 @@ def slot_energy_j(model: WorldModel, ev: SlotEvents) -> tuple[np.ndarray, np.nda
 
 
 def apply_moves(model: WorldModel, state: WorldState, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Discrete compass actions -> (new_pos_m (B,U,2), speed_mps (B,U), refused (B,U) bool).
+    """Discrete compass actions -> (new_pos_m (B,U,2), airspeed_mps (B,U), refused (B,U) bool).
 
-    A move that would leave the flight area is refused (the UAV hovers); dead UAVs stay put.
+    A move that would leave the flight area is refused (the UAV hovers); dead UAVs stay put. In
+    wind, a move flies the ground speed `disturbance.wind_moves` allows and the airspeed it needs.
     """
     B, U = state.uav_alive.shape
     if actions.shape != (B, U):
@@ -200,21 +210,33 @@ def apply_moves(model: WorldModel, state: WorldState, actions: np.ndarray) -> tu
         raise ValueError(f"actions must be integer action indices, got dtype {actions.dtype}")
     if actions.size and (actions.min() < 0 or actions.max() >= model.n_actions):
         raise ValueError(f"actions must lie in [0, {model.n_actions}), got [{actions.min()}, {actions.max()}]")
-    return compass_moves(model, state.uav_pos_m, state.uav_alive, actions)
+    return compass_moves(model, state.uav_pos_m, state.uav_alive, actions,
+                         state.disturbances.wind_at(state.slot))
 
 
-def compass_moves(model: WorldModel, pos_m: np.ndarray, alive: np.ndarray,
-                  actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def compass_moves(model: WorldModel, pos_m: np.ndarray, alive: np.ndarray, actions: np.ndarray,
+                  wind_mps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The move rule itself (the env and the policy runtime's waypoints both use it): the target
-    is pos + v t_d * direction; a target outside the flight area is refused (hover in place)."""
-    target = pos_m + model.step_m * ACTION_DIRECTIONS[actions]
-    ok = physics.inside_area(target, model.center_m, model.scenario.area.radius_m)
+    is pos + v t_d * direction; a target outside the flight area is refused (hover in place).
+    With `wind_mps` (B, 2), the step is g t_d at the ground speed the wind allows, and the speed
+    returned is the airspeed (what eq. 4 is evaluated at; a hover flies |w|)."""
+    v = model.scenario.uav.speed_mps
+    direction = ACTION_DIRECTIONS[actions]
     moving = actions != HOLD_ACTION
+    if wind_mps is None:
+        target, air = pos_m + model.step_m * direction, None
+    else:
+        ground, air = disturbance.wind_moves(direction, moving, np.asarray(wind_mps, dtype=np.float64), v,
+                                             model.scenario.uav.max_airspeed_mps)
+        target = pos_m + (ground * model.scenario.time.slot_s)[..., None] * direction
+    ok = physics.inside_area(target, model.center_m, model.scenario.area.radius_m)
     refused = alive & moving & ~ok
     go = alive & moving & ok
     new_pos = np.where(go[..., None], target, pos_m)
-    speed = np.where(go, model.scenario.uav.speed_mps, 0.0)
-    return new_pos, speed, refused
+    if air is None:
+        return new_pos, np.where(go, v, 0.0), refused
+    hover_air = np.minimum(np.linalg.norm(wind_mps, axis=-1), model.scenario.uav.max_airspeed_mps)[:, None]
+    return new_pos, np.where(go, air, hover_air), refused
 
 
 def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, speed_mps: np.ndarray,
@@ -234,13 +256,18 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     sc = model.scenario
     t_d = sc.time.slot_s
     B, U = state.uav_alive.shape
+    dist = state.disturbances
+    gone = state.uav_alive & (dist.uav_lost_slot <= state.slot[:, None])   # lost or sent home at the slot start
+    if gone.any():
+        state.uav_lost = state.uav_lost | gone
+        state.uav_alive = state.uav_alive & ~gone
     live = state.uav_alive
     alive = live if flying is None else live & flying       # the UAVs that take part in this slot
     pos = np.ascontiguousarray(np.where(live[..., None], new_pos_m, state.uav_pos_m))
     state.uav_pos_m = pos
 
     # --- collection and AoI (eq. 1, generate-at-will) ---
-    operational = model.sensor_operational(state.slot, state.sensor_energy_j)
+    operational = model.sensor_operational(state)
     # The rate of eq. (1) falls strictly with horizontal distance at a fixed altitude, so
     # "rate * t_d >= V" is "distance <= comm_range_m" and the best UAV is the nearest one.
     nearest, best_d2 = nearest_uav_in_range(pos, alive, state.sensor_pos_m,
@@ -248,7 +275,8 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     collected = (nearest >= 0) & operational
     collector = np.where(collected, nearest, -1)
 
-    ages_before = state.sensor_age_s + t_d
+    # a sensor that has not appeared yet has no age
+    ages_before = np.where(dist.sensor_from_slot <= state.slot[:, None], state.sensor_age_s + t_d, 0.0)
     peak_now = np.max(np.where(operational, ages_before, 0.0), axis=1)
     peak_before = state.peak_aoi_s
     state.peak_aoi_s = np.maximum(peak_before, peak_now)
@@ -275,7 +303,7 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
 
     # --- laser charging (eq. 2), one beam per UAV, limited beams per LBD ---
     site, lbd, dist_h = physics.assign_beams(pos, alive, model.site_pos_m, sc.laser.charging_radius_m,
-                                             model.site_lbd_ids)
+                                             model.site_lbd_ids, dist.lbd_up(state.slot))
     charged = site >= 0
     dz = sc.uav.altitude_m - model.site_pos_m[np.where(charged, site, 0), 2]
     received = np.where(charged, physics.laser_power_w(np.sqrt(np.where(charged, dist_h, 0.0) ** 2 + dz**2),

@@ -66,7 +66,7 @@ class BatchedEnv:
     def reset(self, seed: int = 0, start_pos_m: np.ndarray | None = None) -> StepResult:
         """Start a new episode in every env. `start_pos_m` (B, U, 2) replaces the scenario's start
         positions (training-time exploring starts); evaluation leaves it None."""
-        self.world = WorldState.initial(self.model, self.layouts_for(seed), start_pos_m)
+        self.world = WorldState.initial(self.model, self.layouts_for(seed), start_pos_m, seed=seed)
         self._sensor_xy = normalised_sensor_xy(self.layout, self.world.sensor_pos_m)
         self.metrics = EpisodeMetrics(self.world)
         self._shaping = self.scenario.reward.staleness_shaping > 0
@@ -107,7 +107,7 @@ class BatchedEnv:
 
     def _result(self, parts: RewardParts, extra: dict) -> StepResult:
         w = self.world
-        ok = self.model.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = self.model.sensor_operational(w)
         seen_pos_m = w.uav_pos_m
         if self.obs_position_noise_m > 0:
             seen_pos_m = w.uav_pos_m + self._noise_rng.normal(0.0, self.obs_position_noise_m, w.uav_pos_m.shape)
@@ -127,6 +127,7 @@ class BatchedEnv:
             "collisions": self.metrics.collisions,
             "geofence_refusals": self.metrics.geofence_refusals,
             "dead": ~w.uav_alive,
+            "lost": w.uav_lost,
             "sensor_ok": ok,
             **extra,
         }

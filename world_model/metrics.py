@@ -29,6 +29,7 @@ class EpisodeStats:
     """Age averaged over sensors and slots, s."""
     dead_uavs: int
     """UAVs whose battery ran out."""
+
     collisions: int
     """UAV-slots in which a UAV broke the separation distance."""
     geofence_refusals: int
@@ -47,6 +48,13 @@ class EpisodeStats:
     """Sum of r_p (env only)."""
     collection_reward: float | None = None
     """Sum of r_s (env only)."""
+    lost_uavs: int = 0
+    """UAVs an event took out of the mission (`events.uav_lost`, `events.uav_losses`)."""
+    sensors_never_collected: int = 0
+    """Sensors operational at some slot whose update no UAV ever collected (a plan or policy that
+    does not cover every sensor: the peak is then the horizon)."""
+    peak_aoi_window_s: float | None = None
+    """The peak AoI over the slots from `EpisodeMetrics.stats`' `from_slot` on (None: not asked)."""
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -66,6 +74,9 @@ class EpisodeMetrics:
         self.energy_used_j = np.zeros((B, U))
         self.energy_received_j = np.zeros((B, U))
         self.min_energy_j = state.uav_energy_j.copy()
+        self.slot_peak_s: list[np.ndarray] = []      # (B,) per slot: the largest operational age in it
+        self.ever_operational = np.zeros(state.sensor_age_s.shape, dtype=bool)
+        self.ever_collected = np.zeros(state.sensor_age_s.shape, dtype=bool)
 
     def add_slot(self, model: WorldModel, state: WorldState, ev: SlotEvents,
                  refused: np.ndarray | None = None) -> None:
@@ -77,15 +88,23 @@ class EpisodeMetrics:
         self.energy_used_j = self.energy_used_j + used_j
         self.energy_received_j = self.energy_received_j + received_j
         self.min_energy_j = np.minimum(self.min_energy_j, state.uav_energy_j)
+        self.slot_peak_s.append(np.max(np.where(ev.operational, ev.ages_before_s, 0.0), axis=1))
+        self.ever_operational = self.ever_operational | ev.operational
+        self.ever_collected = self.ever_collected | ev.collected
 
     def stats(self, state: WorldState, capacity_j: float, b: int = 0, geofence_refusals: int | None = None,
-              rewards: dict[str, float] | None = None) -> EpisodeStats:
+              rewards: dict[str, float] | None = None, from_slot: int | None = None) -> EpisodeStats:
         """Episode `b` so far; `geofence_refusals` replaces the counted ones (the SIL world's autopilots
-        count refused targets themselves)."""
+        count refused targets themselves); `from_slot`: also the peak over the slots from it on."""
+        window = None
+        if from_slot is not None:
+            later = [p[b] for p in self.slot_peak_s[from_slot:]]
+            window = float(max(later)) if later else 0.0
         return EpisodeStats(
             peak_aoi_s=float(state.peak_aoi_s[b]), mean_aoi_s=float(state.mean_aoi_s()[b]),
-            dead_uavs=int((~state.uav_alive[b]).sum()), collisions=int(self.collisions[b].sum()),
+            dead_uavs=int((~state.uav_alive[b] & ~state.uav_lost[b]).sum()), collisions=int(self.collisions[b].sum()),
             geofence_refusals=int(self.geofence_refusals[b].sum()) if geofence_refusals is None else geofence_refusals,
             min_battery_fraction=float(self.min_energy_j[b].min() / capacity_j),
             energy_used_j=float(self.energy_used_j[b].sum()), energy_received_j=float(self.energy_received_j[b].sum()),
-            **(rewards or {}))
+            lost_uavs=int(state.uav_lost[b].sum()), peak_aoi_window_s=window,
+            sensors_never_collected=int((self.ever_operational[b] & ~self.ever_collected[b]).sum()), **(rewards or {}))

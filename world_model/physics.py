@@ -8,8 +8,11 @@ per-UAV assignment loops (beams, separation) are compiled with numba (or run as 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from .disturbance import wind_moves
 from .jit import njit
 from .scenario import ChannelConfig, LaserConfig, RotorConfig
 
@@ -47,6 +50,24 @@ def worst_wind_power_w(ground_speed_mps: float, wind_mps: float, rotor: RotorCon
     return float(max(propulsion_power_w(abs(v - w), rotor), propulsion_power_w(v + w, rotor)))
 
 
+def worst_wind_j_per_m(ground_speed_mps: float, wind_mps: float, rotor: RotorConfig,
+                       max_airspeed_mps: float = math.inf) -> float:
+    """The highest energy per metre of ground track (J/m) of a flight at ground speed v in a steady
+    wind w from any direction, with the airspeed limited to `max_airspeed_mps` (where v would need
+    more, the ground speed falls: `disturbance.wind_moves`): max over the track's direction of
+    P(airspeed) / ground speed. With the limit out of reach, `worst_wind_power_w` / v."""
+    v, w = float(ground_speed_mps), float(wind_mps)
+    if w == 0.0 or v + w <= max_airspeed_mps:
+        return worst_wind_power_w(v, w, rotor) / v
+    angle = np.linspace(0.0, 2.0 * np.pi, 721)
+    direction = np.stack([np.cos(angle), np.sin(angle)], axis=-1)[None]
+    ground, air = wind_moves(direction, np.ones((1, len(angle)), dtype=bool), np.array([[w, 0.0]]), v,
+                             max_airspeed_mps)
+    if (ground <= 0).any():
+        return math.inf
+    return float(np.max(propulsion_power_w(air, rotor) / ground))
+
+
 def los_probability(elevation_deg: np.ndarray, b1: float, b2: float) -> np.ndarray:
     """Al-Hourani LoS probability 1 / (1 + b1 exp(-b2 (theta - b1))), theta in degrees."""
     return 1.0 / (1.0 + b1 * np.exp(-b2 * (elevation_deg - b1)))
@@ -74,11 +95,12 @@ def laser_power_w(distance_3d_m: np.ndarray, laser: LaserConfig) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def assign_beams(uav_pos_m, active, site_pos_m, charging_radius_m, site_lbd_ids):  # pragma: no cover - compiled
+def assign_beams(uav_pos_m, active, site_pos_m, charging_radius_m, site_lbd_ids, lbd_up):  # pragma: no cover - compiled
     """Give each active UAV inside a charging area at most one beam (LBD beam limits).
 
     uav_pos_m (B,U,2), active (B,U) bool, site_pos_m (D,3) distinct LBD positions,
-    site_lbd_ids (D, C): the LBD behind each of a site's C beams (-1 pads sites with fewer).
+    site_lbd_ids (D, C): the LBD behind each of a site's C beams (-1 pads sites with fewer),
+    lbd_up (B, N_D) bool: the LBDs in service (an LBD out of service gives no beam).
     UAVs are served in index order, each by the nearest site (horizontally) with a free beam.
     Returns (site (B,U), lbd (B,U), horizontal distance to that site (B,U)); -1 / inf if uncharged.
     """
@@ -91,6 +113,9 @@ def assign_beams(uav_pos_m, active, site_pos_m, charging_radius_m, site_lbd_ids)
     used = np.zeros(D, dtype=np.int64)
     for b in range(B):
         used[:] = 0
+        for d in range(D):      # the next beam of a site is its next LBD in service
+            while used[d] < C and site_lbd_ids[d, used[d]] >= 0 and not lbd_up[b, site_lbd_ids[d, used[d]]]:
+                used[d] += 1
         for u in range(U):
             if not active[b, u]:
                 continue
@@ -108,6 +133,9 @@ def assign_beams(uav_pos_m, active, site_pos_m, charging_radius_m, site_lbd_ids)
                 lbd[b, u] = site_lbd_ids[best, used[best]]
                 dist[b, u] = np.sqrt(best_d2)
                 used[best] += 1
+                while used[best] < C and site_lbd_ids[best, used[best]] >= 0 \
+                        and not lbd_up[b, site_lbd_ids[best, used[best]]]:
+                    used[best] += 1
     return site, lbd, dist
 
 

@@ -35,7 +35,7 @@ class RewardParts:
 def staleness_potential(model: WorldModel, state: WorldState) -> np.ndarray:
     """(B,) Phi of reward.staleness_shaping: -sum_s (age_s / (T t_d))^p d_min(s) / (2 R)."""
     sc = model.scenario
-    ok = model.sensor_operational(state.slot, state.sensor_energy_j)
+    ok = model.sensor_operational(state)
     w = np.where(ok, (state.sensor_age_s / (sc.time.episode_slots * sc.time.slot_s)) ** sc.reward.collection_age_exponent, 0.0)
     d = np.hypot(*(state.sensor_pos_m[:, :, None, :] - state.uav_pos_m[:, None, :, :]).transpose(3, 0, 1, 2))
     d = np.where(state.uav_alive[:, None, :], d, np.inf).min(axis=2)          # (B, S) nearest live UAV
@@ -58,7 +58,7 @@ def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refuse
     t_d = sc.time.slot_s
     fleet = rc.aoi_peak_weight * ev.peak_increase_s + (1.0 - rc.aoi_peak_weight) * ev.age_mean_s * t_d / horizon_s
     if rc.aoi_excess_weight > 0:
-        ok = model.sensor_operational(state.slot, state.sensor_energy_j)
+        ok = model.sensor_operational(state)
         excess = np.where(ok, np.maximum(state.sensor_age_s - rc.aoi_excess_threshold_s, 0.0), 0.0).sum(axis=1)
         fleet = fleet + rc.aoi_excess_weight * excess * t_d / horizon_s
     r_a = np.where(alive_before, -(fleet / horizon_s)[:, None], 0.0)

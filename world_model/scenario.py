@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .disturbance import EventsConfig, WindConfig
+
 
 def _fail(name: str, value: Any, why: str) -> None:
     raise ValueError(f"{name} = {value!r}: {why}")
@@ -90,6 +92,9 @@ class UavConfig:
     the GUIDED / arm / takeoff handshake; `sil.arducopter.ArduCopterConfig.takeoff_slots`): the plan
     is made for it and a UAV at H sooner hovers until then, so `lbdsil evaluate --set
     uav.takeoff_slots=36` is what a lockstep launch from the ground flies."""
+    max_airspeed_mps: float = 12.0
+    """Highest airspeed the airframe flies (its lean-angle limit); only wind makes it bind: a move
+    that would need more flies a lower ground speed (`world_model.disturbance`). Assumption."""
 
     def validate(self, p: str = "uav") -> None:
         if self.count < 1:
@@ -107,6 +112,9 @@ class UavConfig:
         _non_negative(f"{p}.rx_energy_per_update_j", self.rx_energy_per_update_j)
         if isinstance(self.takeoff_slots, bool) or not isinstance(self.takeoff_slots, int) or self.takeoff_slots < 0:
             _fail(f"{p}.takeoff_slots", self.takeoff_slots, "must be an integer >= 0")
+        _positive(f"{p}.max_airspeed_mps", self.max_airspeed_mps)
+        if self.max_airspeed_mps < self.speed_mps:
+            _fail(f"{p}.max_airspeed_mps", self.max_airspeed_mps, f"must be >= uav.speed_mps ({self.speed_mps})")
 
 
 @dataclass(frozen=True)
@@ -362,6 +370,8 @@ class Scenario:
     observation: ObservationConfig = field(default_factory=ObservationConfig)
     actions: ActionConfig = field(default_factory=ActionConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    wind: WindConfig = field(default_factory=WindConfig)
+    events: EventsConfig = field(default_factory=EventsConfig)
 
     def validate(self) -> "Scenario":
         self.time.validate()
@@ -373,6 +383,11 @@ class Scenario:
         self.sensors.validate(area=self.area)
         self.observation.validate()
         self.reward.validate()
+        self.wind.validate()
+        if self.wind.speed_mps >= self.uav.max_airspeed_mps:
+            _fail("wind.speed_mps", self.wind.speed_mps,
+                  f"must be below uav.max_airspeed_mps ({self.uav.max_airspeed_mps}): no UAV could hold its place")
+        self.events.validate(self.uav.count, self.sensors.count, self.laser.count, self.time.episode_slots)
         for i, xy in enumerate(self.uav.start_positions_m):
             if math.dist(xy, self.area.center_m) > self.area.radius_m:
                 _fail(f"uav.start_positions_m[{i}]", xy, "lies outside the flight area")

@@ -28,7 +28,8 @@ def _select(st: WorldState, idx: np.ndarray, layout: np.ndarray) -> WorldState:
     return WorldState(slot=st.slot[idx], uav_pos_m=st.uav_pos_m[idx], uav_energy_j=st.uav_energy_j[idx],
                       uav_alive=st.uav_alive[idx], sensor_pos_m=np.broadcast_to(layout, (len(idx),) + layout.shape),
                       sensor_age_s=st.sensor_age_s[idx], sensor_energy_j=st.sensor_energy_j[idx],
-                      peak_aoi_s=st.peak_aoi_s[idx], aoi_sum_s=st.aoi_sum_s[idx], aoi_count=st.aoi_count[idx])
+                      peak_aoi_s=st.peak_aoi_s[idx], aoi_sum_s=st.aoi_sum_s[idx], aoi_count=st.aoi_count[idx],
+                      uav_lost=st.uav_lost[idx], disturbances=st.disturbances.take(idx))
 
 
 def reachable(sc, peak_slots: int, beam: int | None = None) -> bool:
@@ -255,3 +256,19 @@ def test_no_counted_sensor_gives_zero():
                        "sensors.positions_m=[[20.0, 0.0]]", "sensors.faulty_ids=[0]", "sensors.faulty_from_slot=[0]")
     res = peak_aoi_lower_bound(sc)
     assert res.lower_bound_s == 0.0 and res.subset == ()
+
+
+def test_the_bound_under_disturbances():
+    sc = make_scenario("sensors.count=20")
+    plain = peak_aoi_lower_bound(sc, time_budget_s=0.2).lower_bound_s
+    assert plain > 60
+    # wind, a UAV lost and an LBD outage only take capability away: the same bound
+    windy = make_scenario("sensors.count=20", "wind.speed_mps=6.0", "wind.gust_std_mps=1.0",
+                          "events.uav_lost=[[0, 50]]", "events.lbd_outages=[[-1, 10, 90]]")
+    assert peak_aoi_lower_bound(windy, time_budget_s=0.2).lower_bound_s == plain
+    # random failures from slot 40 on: every sensor is operational before, so the bound caps there
+    failing = make_scenario("sensors.count=20", "events.sensor_failures=3", "events.window_slots=[40, 300]")
+    res = peak_aoi_lower_bound(failing, time_budget_s=0.2)
+    assert res.lower_bound_s == pytest.approx(40.0) and "capped at slot 40" in res.method
+    with pytest.raises(ValueError, match="events.sensor_arrivals"):
+        peak_aoi_lower_bound(make_scenario("events.sensor_arrivals=2"))

@@ -35,7 +35,7 @@ def _fly(sc, chooser, num_envs=1, seed=0):
     d.reset(env.world.sensor_pos_m, chooser, env.world.uav_pos_m)
     while not res.done.all():
         w = env.world
-        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = env.model.sensor_operational(w)
         res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
     return env, d, res
 
@@ -114,7 +114,7 @@ def test_the_cycle_planners_tour_serves_every_sensor_and_comes_from_its_plan():
     assert len(set(d.entry_sensor[0].tolist())) == sc.uav.count
     while not res.done.all():
         w = env.world
-        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = env.model.sensor_operational(w)
         res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
     assert res.info["dead"].sum() == 0 and res.info["peak_aoi_s"][0] < 600
     with pytest.raises(ValueError, match="targets.tour"):
@@ -136,7 +136,7 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
         d.reset(env.world.sensor_pos_m, TourTeacher(), env.world.uav_pos_m)
         while not res.done.all():
             w = env.world
-            ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+            ok = env.model.sensor_operational(w)
             res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
                                   w.sensor_age_s, ok))
         return int(res.info["dead"].sum()), float(res.info["peak_aoi_s"][0])
@@ -203,7 +203,7 @@ def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
     while not res.done.all():
         w = env.world
         closest = np.minimum(closest, np.hypot(*(w.uav_pos_m[0] - plan.entries_m).T))
-        ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+        ok = env.model.sensor_operational(w)
         res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
         for u in np.flatnonzero(d.last_decide[0] & (first_decision < 0)):
             first_decision[u] = int(w.slot[0])

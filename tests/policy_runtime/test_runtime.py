@@ -28,7 +28,7 @@ NO_FAILSAFE = AutopilotConfig(failsafe_fraction=0.0)   # the batched env has no 
 def feed_from_env(rts, env, t_s):
     """What a link would deliver at a slot boundary, taken from the env's true state."""
     st, sc = env.world, env.scenario
-    ok = env.model.sensor_operational(st.slot, st.sensor_energy_j)[0]
+    ok = env.model.sensor_operational(st)[0]
     for u, rt in enumerate(rts):
         rt.on_fix(t_s, st.uav_pos_m[0, u])
         rt.on_battery(t_s, float(st.uav_energy_j[0, u]))

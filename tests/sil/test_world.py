@@ -221,3 +221,10 @@ def test_lockstep_holds_t0_for_the_takeoff_of_the_vehicles_whose_runtimes_came()
     for _ in range(2):
         world.step()
     assert world.now_s == 1.0 and world.waiting_for([0, 2]) == []     # only t = 0 waits for a takeoff
+
+
+@pytest.mark.parametrize("override, field", [("wind.speed_mps=3.0", "wind.speed_mps"),
+                                             ("events.uav_lost=[[1, 100]]", "events")])
+def test_a_session_refuses_the_disturbances_it_does_not_fly(override, field):
+    with pytest.raises(ValueError, match=field):
+        World(make_scenario(override))

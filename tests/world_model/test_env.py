@@ -83,7 +83,7 @@ def test_step_contract_shapes_rewards_and_done():
         assert np.all(p.aoi <= 0) and np.all(p.aoi >= -1) and np.all(p.collection >= 0)
     assert res.done.all()
     w = env.world
-    ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+    ok = env.model.sensor_operational(w)
     direct = encode_observations(env.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
                                  w.sensor_pos_m, w.sensor_age_s, ok)
     np.testing.assert_array_equal(res.obs, direct)  # the env uses the one encoder, nothing else

@@ -48,7 +48,7 @@ def test_the_observation_encoder_is_the_same_in_both_modes(both_modes):
         env.step(rng.integers(0, 8, size=(3, sc.uav.count)))
     w = env.world
     lay = ObservationLayout.from_scenario(sc)
-    ok = env.model.sensor_operational(w.slot, w.sensor_energy_j)
+    ok = env.model.sensor_operational(w)
     known = rng.random((3, sc.uav.count, sc.sensors.count)) < 0.7
 
     def encode():
@@ -66,8 +66,9 @@ def test_world_kernels_are_the_same_in_both_modes(both_modes):
     sensors = rng.uniform(-300, 300, (4, 30, 2))
     sites = np.array([[0.0, 0.0, 0.0], [120.0, -40.0, 0.0]])
     lbds = np.array([[0, 1], [2, -1]])
+    up = rng.random((4, 3)) < 0.7
     _equal(*both_modes(lambda: nearest_uav_in_range(pos, alive, sensors, 150.0)))
-    _equal(*both_modes(lambda: physics.assign_beams(pos, alive, sites, 250.0, lbds)))
+    _equal(*both_modes(lambda: physics.assign_beams(pos, alive, sites, 250.0, lbds, up)))
     _equal(*both_modes(lambda: physics.separation_violations(pos, alive, 80.0)))
 
 

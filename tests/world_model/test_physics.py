@@ -81,11 +81,12 @@ def test_communication_range_matches_rate_rule():
     assert physics.communication_range_m(80.0, 1e12, 1.0, 0.1, ch) == 0.0
 
 
-def _beams(pos, sites, lbd_ids, active=None, radius=250.0):
+def _beams(pos, sites, lbd_ids, active=None, radius=250.0, up=None):
     pos = np.asarray(pos, dtype=np.float64)[None]
     active = np.ones(pos.shape[:2], dtype=bool) if active is None else np.asarray(active)[None]
-    return physics.assign_beams(pos, active, np.asarray(sites, dtype=np.float64), radius,
-                                np.asarray(lbd_ids, dtype=np.int64))
+    ids = np.asarray(lbd_ids, dtype=np.int64)
+    up = np.ones((1, int(ids.max()) + 1), dtype=bool) if up is None else np.asarray(up)[None]
+    return physics.assign_beams(pos, active, np.asarray(sites, dtype=np.float64), radius, ids, up)
 
 
 def test_one_beam_serves_the_first_uav_in_range():
