@@ -268,6 +268,9 @@ class TargetLayer:
             cause = np.where(why, code, cause)
         sent_home = self.charging & ~home
         self.end_join(self.charging & ~was)          # the guard cuts a join short, inside the area too
+        # and the route to the old target: the way home is budgeted straight (a route's next point
+        # may lie further out: a UAV flew 10 slots away from home first and reached 2.7 %)
+        self.route[sent_home & ~was] = np.nan
         # a joining UAV flies its entry leg whole: sensors it serves on the way are passed again
         decide &= ~self.joining | ~has
         self.target = np.where(sent_home, self.charge, self.target)

@@ -283,3 +283,24 @@ def test_a_target_a_teammate_serves_from_afar_keeps_the_uav_on_it_and_its_own_vi
     decide, _ = layer.decide_mask(pos, energy, alive, sensors, served, ok)
     assert decide.tolist() == [[False, True]]
     assert layer.target[0, 0] == 0 and layer.last_sensor[0].tolist() == [-1, 1]
+
+
+def test_the_guard_sends_a_uav_on_a_route_straight_home():
+    """UAV 0 flies to sensor 1 through a via point further out; its battery runs low on the way:
+    from that slot it flies at the LBD site, not at the via point (the way home is budgeted straight)."""
+    layer, model = _layer()
+    sensors = np.array([[[300.0, 0.0], [0.0, 450.0], [-300.0, 0.0]]])
+    via = np.full((1, 3, 2), np.nan)
+    via[0, 1] = [300.0, 450.0]
+    layer.reset(sensors.copy(), via, np.array([[-1, 0, -1]]))
+    layer.last_sensor[0] = [0, 2]
+    pos = np.array([[[300.0, 60.0], [-290.0, 0.0]]])
+    layer.set_targets(np.ones((1, 2), dtype=bool), np.array([[1, 0]]))
+    np.testing.assert_allclose(layer.flight_goals(pos, sensors)[0, 0], [300.0, 450.0])
+    cap = model.scenario.uav.capacity_j
+    low = layer.guard.home_cost_j(pos[0, 0]) + layer.guard.reserve_j + layer.guard.step_j
+    layer.decide_mask(pos, np.array([[low, cap]]), np.ones((1, 2), dtype=bool), sensors, np.full((1, 3), 50.0),
+                      np.ones((1, 3), dtype=bool))
+    assert layer.charging[0].tolist() == [True, False] and layer.target[0, 0] == layer.charge
+    np.testing.assert_allclose(layer.flight_goals(pos, sensors)[0, 0], layer.guard.site_xy[0])
+    assert not layer.via_active[0, 0]
