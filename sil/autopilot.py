@@ -9,7 +9,7 @@ POSHOLD 16, BRAKE 17) so that ground stations and SDKs that know ArduPilot name 
 Motion: horizontal flight toward the target at the scenario speed v (or a DO_CHANGE_SPEED), vertical
 at a climb rate, both at once (a takeoff, and RTL from below, climb first); a vehicle arrives exactly
 on its target (no overshoot), which makes a lockstep session with one waypoint of v t_d per slot
-reproduce the batched env's moves. With `motion.dynamics = "arducopter"` (`--dynamics arducopter`) a
+reproduce the batched env's moves. With the scenario's `dynamics.model = "arducopter"` a
 position target is flown as ArduCopter's position controller flies it instead
 (`world_model.motion.ShapedMotion`: jerk-limited, accelerating out of each turn and braking at
 each target; velocity commands and the vertical stay as above). A guided velocity is flown for 3 s unless renewed. The nose
@@ -26,7 +26,7 @@ import numpy as np
 
 from wire.ardupilot import HOLD_MODES, Landed, Mode
 from world_model.dynamics import WorldModel
-from world_model.motion import MotionConfig, ShapedMotion
+from world_model.motion import ShapedMotion
 
 from .mission import DO_CHANGE_SPEED, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_WAYPOINT, Step, Zones
 
@@ -45,11 +45,8 @@ class AutopilotConfig:
     """RTL target lies this far inside the charging-area boundary."""
     altitude_tolerance_m: float = 0.5
     """A vehicle within this of the mission altitude counts as at altitude (it collects, is charged)."""
-    motion: MotionConfig = field(default_factory=MotionConfig)
-    """How a position target is flown: kinematic (the paper's, lockstep parity) or ArduCopter-like."""
 
     def validate(self) -> "AutopilotConfig":
-        self.motion.validate()
         if not self.climb_rate_mps > 0:
             raise ValueError(f"climb_rate_mps = {self.climb_rate_mps}: must be > 0")
         if not 0 <= self.failsafe_fraction < 1:
@@ -167,8 +164,9 @@ class Fleet:
         self.alt_max_m = max(100.0, 1.5 * self.mission_alt_m)
         self.vehicles = [Vehicle(i, self.default_tuning()) for i in range(self.model.n_uav)]
         # ArduCopter-like flight: each vehicle's commanded velocity and acceleration (None: kinematic)
-        self.shaped = ([ShapedMotion(self.cfg.motion, np.zeros(2)) for _ in self.vehicles]
-                       if self.cfg.motion.dynamics == "arducopter" else None)
+        motion = self.model.scenario.dynamics
+        self.shaped = ([ShapedMotion(motion, np.zeros(2)) for _ in self.vehicles]
+                       if motion.model == "arducopter" else None)
         uav = self.model.scenario.uav
         self._energy = np.full(self.model.n_uav, uav.capacity_j * uav.initial_energy_fraction)
 

@@ -39,7 +39,7 @@ from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from wire.signing import SESSION_NONCE_BYTES, create_key_file, load_key, session_key
 from wire.supervision import PARENT_PID_ENV
 from world_model.metrics import EPISODE_KEYS
-from world_model.motion import MotionConfig, guided_lead_m
+from world_model.motion import guided_lead_m
 from world_model.scenario import ScenarioRef, check_number, to_plain_dict
 
 from .arducopter import ArduCopterConfig
@@ -134,8 +134,6 @@ class LaunchConfig:
     vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
     """What flies the UAVs: the emulated autopilot or one real ArduCopter SITL per UAV (the world's
     `--autopilot`, `--sitl-binary`, `--wind`)."""
-    motion: MotionConfig = field(default_factory=MotionConfig)
-    """How the emulated autopilot flies a position target (`--dynamics kinematic|arducopter`)."""
     runtimes_per_process: int = 1
     """Runtimes one process runs (`lbdsil runtime --sysids`): dense fleets on few cores. Each is
     still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
@@ -150,13 +148,12 @@ class LaunchConfig:
                                  "listens nowhere; give one of them")
             LinkConfig(connect=(self.router,)).validate()
         self.scenario.validate()
-        self.motion.validate()
         if self.gcs_unsigned or self.gcs_key:      # the world's rules for them, checked before anything starts
             WorldProcessConfig(gcs=self.gcs, gcs_key=self.gcs_key, gcs_unsigned=self.gcs_unsigned).validate()
-        if self.vehicles.arducopter and self.motion.dynamics != "kinematic":
-            raise ValueError(f"dynamics = {self.motion.dynamics!r} models the emulated autopilot: with --autopilot "
-                             "arducopter, ArduCopter's own physics flies the vehicles")
         mission = self.scenario.load()
+        if self.vehicles.arducopter and mission.dynamics.model != "kinematic":
+            raise ValueError(f"dynamics.model = {mission.dynamics.model!r} models the emulated autopilot: with "
+                             "--autopilot arducopter, ArduCopter's own physics flies the vehicles")
         count = mission.uav.count
         if count > MAX_COMPANION_VEHICLES:
             raise ValueError(f"uav.count = {count}: a session runs one runtime per UAV, at most "
@@ -225,8 +222,7 @@ def _cli() -> list[str]:
 def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
     """The world process of the session, as the config file it is started with."""
     factor = parse_clock(cfg.clock) or 1.0   # lockstep: take latency and jitter as wall seconds
-    autopilot = AutopilotConfig(motion=cfg.motion) if cfg.failsafe is None else AutopilotConfig(
-        failsafe_fraction=cfg.failsafe, motion=cfg.motion)
+    autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
     return WorldProcessConfig(
         scenario=cfg.scenario, link=_link(cfg, endpoint, "world", listen=True),
         clock=cfg.clock, lockstep_timeout_s=5.0, duration_s=cfg.duration_s, airborne=cfg.airborne,
@@ -264,8 +260,8 @@ def runtime_settings(cfg: LaunchConfig) -> RuntimeConfig:
     lead_m = 0.0
     if waypoints == "target":      # a vehicle that brakes at each target is sent past it
         lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s)
-        if cfg.motion.dynamics == "arducopter":
-            lead_m = guided_lead_m(sc.uav.speed_mps, sc.time.slot_s, cfg.motion.accel_mps2)
+        if sc.dynamics.model == "arducopter":
+            lead_m = guided_lead_m(sc.uav.speed_mps, sc.time.slot_s, sc.dynamics.accel_mps2)
     return RuntimeConfig(estimator=estimator, waypoints=waypoints, guard_wind_mps=cfg.vehicles.wind_budget_mps,
                          target_lead_m=lead_m)
 
@@ -620,7 +616,7 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
                      "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},
         "security": world.get("security"),
         "gcs": world.get("gcs"),          # the ground-station bridge's counters (None: no --gcs)
-        "dynamics": cfg.motion.dynamics,
+        "dynamics": sc.dynamics.model,
         "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),
                                 "p99_max": max((x["p99"] for x in lat), default=None)},
         "runtimes": rts, "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},

@@ -330,10 +330,11 @@ class WorldProcessConfig:
         if self.vehicles.arducopter and self.airborne:
             raise ValueError("airborne is not available with --autopilot arducopter: a real ArduCopter starts on the "
                              "ground (its runtime arms it and takes off)")
-        if self.vehicles.arducopter and self.world.autopilot.motion.dynamics != "kinematic":
-            raise ValueError(f"dynamics {self.world.autopilot.motion.dynamics} is the emulated autopilot's motion "
-                             "model: with --autopilot arducopter, ArduCopter's own physics flies the vehicles")
         self.scenario.validate()
+        dynamics = self.scenario.load().dynamics.model
+        if self.vehicles.arducopter and dynamics != "kinematic":
+            raise ValueError(f"dynamics.model = {dynamics!r} models the emulated autopilot: with --autopilot "
+                             "arducopter, ArduCopter's own physics flies the vehicles")
         self.link.validate()
         check_exposure(self.link.listen + self.link.connect, self.mavlink_key, self.insecure)
         if self.mavlink_key:

@@ -12,6 +12,7 @@ import numpy as np
 
 from .dynamics import WorldModel, WorldState, advance_slot, apply_moves
 from .metrics import EpisodeMetrics
+from .motion import ShapedMotion, cruise_lead_m
 from .observation import ObservationLayout, encode_global_state, encode_observations, global_state_dim, normalised_sensor_xy
 from .rewards import RewardParts, compute_rewards, staleness_potential
 from .scenario import Scenario
@@ -43,6 +44,7 @@ class BatchedEnv:
         self.obs_dim = self.layout.dim
         self.state_dim = global_state_dim(self.model.n_uav, self.model.n_sensor)
         self.world: WorldState | None = None
+        self.shaped: ShapedMotion | None = None      # dynamics.model = "arducopter": the UAVs' velocities
         self.obs_position_noise_m = 0.0
         self._noise_rng = np.random.default_rng(0)
 
@@ -67,6 +69,8 @@ class BatchedEnv:
         """Start a new episode in every env. `start_pos_m` (B, U, 2) replaces the scenario's start
         positions (training-time exploring starts); evaluation leaves it None."""
         self.world = WorldState.initial(self.model, self.layouts_for(seed), start_pos_m, seed=seed)
+        if self.scenario.dynamics.model == "arducopter":
+            self.shaped = ShapedMotion(self.scenario.dynamics, self.world.uav_pos_m)
         self._sensor_xy = normalised_sensor_xy(self.layout, self.world.sensor_pos_m)
         self.metrics = EpisodeMetrics(self.world)
         self._shaping = self.scenario.reward.staleness_shaping > 0
@@ -90,6 +94,8 @@ class BatchedEnv:
             flying = np.broadcast_to((w.slot >= self.scenario.uav.takeoff_slots)[:, None], w.uav_alive.shape)
             new_pos = np.where(flying[..., None], new_pos, w.uav_pos_m)
             refused = refused & flying
+        if self.shaped is not None:
+            new_pos, speed = self._fly_shaped(w, new_pos, flying)
         ev = advance_slot(self.model, w, new_pos, speed, flying=flying)
         shaping = None
         if self._shaping:   # potential-based: Phi(s') - Phi(s), with Phi = 0 after the last slot
@@ -104,6 +110,27 @@ class BatchedEnv:
             "energy_delta_j": w.uav_energy_j - energy_before,
         }
         return self._result(parts, extra=extra)
+
+    def _fly_shaped(self, w: WorldState, move_to_m: np.ndarray, flying: np.ndarray | None):
+        """Each move's kinematic target flown as a guided target by `ShapedMotion`, carried
+        `cruise_lead_m` further along the move (so that a UAV on a straight line keeps v to the
+        slot's end, as a runtime leads a vehicle that brakes at its targets); a hold, a refused move
+        and a UAV on the ground or lost stop where they are. Returns the positions after the slot
+        and the mean airspeeds."""
+        sc = self.scenario
+        t_d, v = sc.time.slot_s, sc.uav.speed_mps
+        step = move_to_m - w.uav_pos_m
+        length = np.linalg.norm(step, axis=-1)
+        unit = np.divide(step, length[..., None], out=np.zeros_like(step), where=length[..., None] > 1e-9)
+        lead = cruise_lead_m(v, sc.dynamics)
+        target = np.where((length > 1e-9)[..., None], move_to_m + lead * unit, self.shaped.pos_m)
+        still = ~w.uav_alive if flying is None else ~(w.uav_alive & flying)
+        self.shaped.stop(still)
+        target = np.where(still[..., None], self.shaped.pos_m, target)
+        cruise = np.where(length > 1e-9, length / t_d, v)
+        wind = w.disturbances.wind_at(w.slot)
+        self.shaped.step(target, cruise, t_d, None if wind is None else wind[:, None, :])
+        return self.shaped.pos_m.copy(), self.shaped.mean_airspeed_mps
 
     def _result(self, parts: RewardParts, extra: dict) -> StepResult:
         w = self.world

@@ -21,7 +21,7 @@ SITL (docs/results/arducopter_track.py, tests/world_model/test_motion.py).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,27 +30,28 @@ MODELS = ("kinematic", "arducopter")
 
 @dataclass(frozen=True)
 class MotionConfig:
-    """The horizontal motion model of the emulated autopilot (and the world model's options)."""
+    """How a UAV flies to a position target: the scenario's `[dynamics]` table, flown by the batched
+    env and by the emulated autopilot alike."""
 
-    dynamics: str = field(default="kinematic", metadata={"choices": MODELS, "metavar": "{kinematic,arducopter}"})
+    model: str = "kinematic"
     """"kinematic" (straight at v, stops exactly on the target: the paper's model and lockstep
     parity) or "arducopter" (`ShapedMotion`: jerk-limited, accelerates and brakes)."""
-    accel_mps2: float = field(default=2.5, metadata={"cli": False})
+    accel_mps2: float = 2.5
     """Horizontal acceleration limit (ArduCopter's WPNAV_ACCEL, 250 cm/s^2 by default)."""
-    jerk_mps3: float = field(default=5.0, metadata={"cli": False})
+    jerk_mps3: float = 5.0
     """Rate-of-change limit of the acceleration (ArduCopter's PSC_JERK_XY, 5 m/s^3 by default)."""
-    brake_fraction: float = field(default=0.5, metadata={"cli": False})
+    brake_fraction: float = 0.5
     """Of `accel_mps2`, what the braking curve plans with (a_b): the rest is left for cornering."""
-    pos_gain_per_s: float = field(default=1.0, metadata={"cli": False})
+    pos_gain_per_s: float = 1.0
     """k_p: the braking curve's slope near the target (1/s)."""
-    vel_gain_per_s: float = field(default=4.0, metadata={"cli": False})
+    vel_gain_per_s: float = 4.0
     """k_v: how fast the velocity error is closed (1/s)."""
-    substep_s: float = field(default=0.02, metadata={"cli": False})
+    substep_s: float = 0.02
     """Integration step (s); a longer step is flown in pieces of at most this."""
 
     def validate(self) -> "MotionConfig":
-        if self.dynamics not in MODELS:
-            raise ValueError(f"dynamics = {self.dynamics!r}: choose {' or '.join(MODELS)}")
+        if self.model not in MODELS:
+            raise ValueError(f"dynamics.model = {self.model!r}: choose {' or '.join(MODELS)}")
         for name in ("accel_mps2", "jerk_mps3", "pos_gain_per_s", "vel_gain_per_s", "substep_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -77,9 +78,16 @@ def braking_speed(dist_m: np.ndarray, gain_per_s: float, brake_mps2: float) -> n
     return np.where(d > linear_m, far, gain_per_s * d)
 
 
+def cruise_lead_m(speed_mps: float, cfg: MotionConfig) -> float:
+    """How far ahead a target must lie for `ShapedMotion`'s braking curve to allow `speed_mps`:
+    v^2 / 2 a_b + d_l / 2 (the inverse of `braking_speed` beyond d_l)."""
+    brake = cfg.brake_fraction * cfg.accel_mps2
+    return speed_mps**2 / (2.0 * brake) + 0.5 * brake / cfg.pos_gain_per_s**2
+
+
 class ShapedMotion:
     """Position, velocity and acceleration of vehicles flying to position targets (`MotionConfig`
-    dynamics "arducopter"); arrays (..., 2) in metres, m/s and m/s^2, east/north."""
+    model "arducopter"); arrays (..., 2) in metres, m/s and m/s^2, east/north."""
 
     def __init__(self, cfg: MotionConfig, pos_m: np.ndarray):
         self.cfg = cfg.validate()
@@ -95,9 +103,11 @@ class ShapedMotion:
         self.vel_mps[where] = 0.0
         self.acc_mps2[where] = 0.0
 
-    def step(self, target_m: np.ndarray, speed_mps: np.ndarray | float, dt_s: float) -> np.ndarray:
+    def step(self, target_m: np.ndarray, speed_mps: np.ndarray | float, dt_s: float,
+             wind_mps: np.ndarray | None = None) -> np.ndarray:
         """Fly `dt_s` toward `target_m` (..., 2) at a cruise of at most `speed_mps` (scalar or (...));
-        returns the new positions (also in `pos_m`)."""
+        returns the new positions (also in `pos_m`). `mean_airspeed_mps` (...) is then the mean over
+        the step of |velocity - `wind_mps`| (the air's velocity, broadcast to (..., 2); None: still air)."""
         c = self.cfg
         target = np.asarray(target_m, dtype=np.float64)
         if target.shape != self.pos_m.shape:
@@ -108,6 +118,8 @@ class ShapedMotion:
         brake = c.brake_fraction * c.accel_mps2
         n = max(1, math.ceil(dt_s / c.substep_s - 1e-9))
         h = dt_s / n
+        air = np.zeros(self.pos_m.shape[:-1])
+        wind = np.zeros(2) if wind_mps is None else np.asarray(wind_mps, dtype=np.float64)
         for _ in range(n):
             err = target - self.pos_m
             dist = np.linalg.norm(err, axis=-1, keepdims=True)
@@ -122,4 +134,6 @@ class ShapedMotion:
             self.acc_mps2 = self.acc_mps2 + np.where(dnorm > jmax, delta * (jmax / np.maximum(dnorm, 1e-12)), delta)
             self.pos_m = self.pos_m + self.vel_mps * h + 0.5 * self.acc_mps2 * h * h
             self.vel_mps = self.vel_mps + self.acc_mps2 * h
+            air += np.linalg.norm(self.vel_mps - wind, axis=-1)
+        self.mean_airspeed_mps = air / n
         return self.pos_m

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from .disturbance import EventsConfig, WindConfig
+from .motion import MotionConfig
 
 
 def _fail(name: str, value: Any, why: str) -> None:
@@ -372,6 +373,7 @@ class Scenario:
     reward: RewardConfig = field(default_factory=RewardConfig)
     wind: WindConfig = field(default_factory=WindConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
+    dynamics: MotionConfig = field(default_factory=MotionConfig)
 
     def validate(self) -> "Scenario":
         self.time.validate()
@@ -384,6 +386,7 @@ class Scenario:
         self.observation.validate()
         self.reward.validate()
         self.wind.validate()
+        self.dynamics.validate()
         if self.wind.speed_mps >= self.uav.max_airspeed_mps:
             _fail("wind.speed_mps", self.wind.speed_mps,
                   f"must be below uav.max_airspeed_mps ({self.uav.max_airspeed_mps}): no UAV could hold its place")

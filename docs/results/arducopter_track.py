@@ -6,7 +6,7 @@ One ArduCopter SITL behind `sil.sitl_world.SitlWorld` (the launch's ArduCopter s
 per waypoint, re-sent once per simulated second, the next one once the vehicle is within
 ACCEPT_M of it. Every world sub-step is recorded (time, position, ground velocity, waypoint
 index) to a JSON file that `tests/world_model/test_motion.py` replays through the emulated
-autopilot's `--dynamics arducopter` model. Run from the checkout (needs ../shared/sitl/arducopter,
+autopilot's `--set dynamics.model=arducopter` model. Run from the checkout (needs ../shared/sitl/arducopter,
 ~2 min at speedup 2):
 
     .venv/bin/python docs/results/arducopter_track.py docs/results/tracks/arducopter-route.json [SPEEDUP [ROUTE]]

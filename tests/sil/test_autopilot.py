@@ -233,11 +233,10 @@ def test_tuning_defaults_change_nothing_and_fence_zones_stop_velocity_targets():
 
 
 def test_with_arducopter_dynamics_a_guided_target_is_flown_with_acceleration_and_braking():
-    """`--dynamics arducopter`: the same goto accelerates out of the hover, cruises at v and brakes to a
+    """`dynamics.model = "arducopter"`: the same goto accelerates out of the hover, cruises at v and brakes to a
     stop on the target, later than the kinematic point; switching GUIDED back starts from rest."""
-    from world_model.motion import MotionConfig
     sc = make_scenario()
-    shaped = Fleet(WorldModel.from_scenario(sc), AutopilotConfig(motion=MotionConfig(dynamics="arducopter")))
+    shaped = Fleet(WorldModel.from_scenario(make_scenario("dynamics.model=arducopter")))
     kinematic = Fleet(WorldModel.from_scenario(sc))
     times = {}
     for name, f in (("shaped", shaped), ("kinematic", kinematic)):
@@ -255,8 +254,8 @@ def test_with_arducopter_dynamics_a_guided_target_is_flown_with_acceleration_and
             assert p[1:].tolist() == np.array(sc.uav.start_positions_m, dtype=np.float64)[1:].tolist()
     assert times["kinematic"] == pytest.approx(20.0, abs=0.11)
     assert 21.0 < times["shaped"] < 27.0
-    with pytest.raises(ValueError, match="dynamics = 'wobbly'"):
-        AutopilotConfig(motion=MotionConfig(dynamics="wobbly")).validate()
+    with pytest.raises(ValueError, match="dynamics.model = 'wobbly'"):
+        make_scenario("dynamics.model=wobbly")
 
 
 def test_a_vehicle_the_fence_closes_round_breaches_and_returns_one_never_inside_is_left_alone():

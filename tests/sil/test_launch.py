@@ -31,8 +31,8 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     (["world", "--lockstep-timeout", "nan"], "--lockstep-timeout: lockstep_timeout_s = nan: must be a finite number > 0"),
     (["world", "--start-timeout", "0"], "--start-timeout: start_timeout_s = 0.0: must be a finite number > 0"),
     (["closed-loop", "--gps-noise", "-1"], "--gps-noise: gps_noise_m = -1.0: must be a finite number >= 0"),
-    (["launch", "--autopilot", "arducopter", "--dynamics", "arducopter"],
-     "dynamics = 'arducopter' models the emulated autopilot: with --autopilot arducopter"),
+    (["launch", "--autopilot", "arducopter", "--set", "dynamics.model=arducopter"],
+     "dynamics.model = 'arducopter' models the emulated autopilot: with --autopilot arducopter"),
     (["launch", "--port", "7447", "--router", "tcp/127.0.0.1:7448"], "with a router the world listens nowhere"),
     (["launch", "--router", "tcp/127.0.0.1:99999"], "99999"),
 ])
@@ -154,11 +154,10 @@ def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
 
 def test_the_summary_carries_the_worlds_gcs_and_security_counters_and_the_dynamics(tmp_path):
     from sil.launch import LaunchConfig, _summarise
-    from world_model.motion import MotionConfig
     from world_model.scenario import ScenarioRef
     gcs = {"sent": 12, "received": 3, "rejected_peer": 1, "rejected_unsigned": 2}
     (tmp_path / "world.json").write_text(json.dumps({"gcs": gcs, "security": {"signing": True}}))
-    cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml"), policy="heuristic:cycle",
-                       motion=MotionConfig(dynamics="arducopter"))
+    cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml", ("dynamics.model=arducopter",)),
+                       policy="heuristic:cycle")
     summary = _summarise(cfg, cfg.scenario.load(), tmp_path, {}, {}, 1.0, False, {})
     assert summary["gcs"] == gcs and summary["security"] == {"signing": True} and summary["dynamics"] == "arducopter"

@@ -11,7 +11,7 @@ from tests.conftest import ROOT
 from world_model.motion import MotionConfig, ShapedMotion, braking_speed, guided_lead_m
 
 TRACKS = ROOT / "docs" / "results" / "tracks"
-SHAPED = MotionConfig(dynamics="arducopter")
+SHAPED = MotionConfig(model="arducopter")
 
 
 def test_the_braking_curve_is_linear_near_the_target_and_a_square_root_beyond_and_meets_smoothly():
@@ -26,7 +26,7 @@ def test_the_braking_curve_is_linear_near_the_target_and_a_square_root_beyond_an
 
 
 def test_a_straight_leg_respects_speed_acceleration_and_jerk_and_stops_on_the_target():
-    cfg = MotionConfig(dynamics="arducopter", substep_s=0.01)
+    cfg = MotionConfig(model="arducopter", substep_s=0.01)
     m = ShapedMotion(cfg, np.zeros((1, 2)))
     target, v, h = np.array([[100.0, 0.0]]), 5.0, 0.01
     vel, acc = [], []
@@ -78,8 +78,8 @@ def test_the_model_flies_a_recorded_arducopter_track_within_two_metres_rms(name)
 
 
 def test_bad_motion_settings_are_refused_naming_the_field():
-    with pytest.raises(ValueError, match="dynamics = 'jerky'"):
-        MotionConfig(dynamics="jerky").validate()
+    with pytest.raises(ValueError, match="dynamics.model = 'jerky'"):
+        MotionConfig(model="jerky").validate()
     with pytest.raises(ValueError, match=r"dynamics.accel_mps2 = -1.0"):
         MotionConfig(accel_mps2=-1.0).validate()
     with pytest.raises(ValueError, match=r"dynamics.brake_fraction = 1.5"):
@@ -93,3 +93,33 @@ def test_bad_motion_settings_are_refused_naming_the_field():
 
 def test_the_guided_lead_is_the_braking_distance_plus_a_slot():
     assert guided_lead_m(5.0, 1.0, 2.5) == pytest.approx(5.0 + 25.0 / 5.0)
+
+
+def test_the_env_flies_its_moves_with_the_arducopter_model():
+    """dynamics.model = "arducopter" in the batched env: a UAV accelerates out of the hover, cruises
+    at v along its moves (each a guided target carried the braking lead further), slows in a turn and
+    brakes to a stop on hold; eq. (4) is charged at the slot's mean airspeed."""
+    from tests.conftest import make_scenario
+    from world_model import BatchedEnv
+    from world_model.physics import propulsion_power_w
+    sc = make_scenario("uav.count=1", "uav.start_positions_m=[[300.0, 0.0]]", "actions.allow_hold=true",
+                       "dynamics.model=arducopter", "uav.rx_energy_per_update_j=0.0")
+    env = BatchedEnv(sc, 1)
+    env.reset(0)
+    track, energy = [env.world.uav_pos_m[0, 0].copy()], []
+    for a in [2] * 30 + [0] * 30 + [8] * 15:          # east, then north, then hold
+        e0 = env.world.uav_energy_j[0, 0]
+        env.step(np.array([[a]]))
+        track.append(env.world.uav_pos_m[0, 0].copy())
+        energy.append((e0 - env.world.uav_energy_j[0, 0], env.shaped.mean_airspeed_mps[0, 0]))
+    step = np.linalg.norm(np.diff(np.array(track), axis=0), axis=1)
+    assert step[0] < 2.5                               # from rest: ~1.2 m in the first second
+    assert (step <= 5.0 * 1.02).all()                  # never much above the cruise speed (a turn's correction)
+    assert step[10:30] == pytest.approx(np.full(20, 5.0), abs=0.05)   # cruising east
+    assert step[30:35].min() < 4.5                     # the turn north costs speed
+    assert step[45:60] == pytest.approx(np.full(15, 5.0), abs=0.05)   # cruising north
+    assert step[-3:].max() < 0.05                      # stopped on hold
+    assert track[60][0] - track[30][0] < 20.0          # the turn's overshoot east is bounded
+    for used_j, air in energy:
+        assert used_j == pytest.approx(float(propulsion_power_w(air, sc.rotor)) * sc.time.slot_s)
+    assert energy[20][1] == pytest.approx(5.0, abs=0.05) and energy[-1][1] < 0.05

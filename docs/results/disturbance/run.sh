@@ -20,5 +20,6 @@ for p in $P; do
     wait
 done
 run loss-cycle-3uav --policy heuristic:cycle --episodes 1 --seeds 1 --set uav.count=3 --peak-from-slot 200 &
-run nominal-cycle-seed1 --policy heuristic:cycle --episodes 1 --seeds 1
+run nominal-fleet --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1
 wait
+run nominal-tour-targets --policy heuristic:tour-targets --episodes 1 --no-bound
