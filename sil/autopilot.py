@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wire.ardupilot import HOLD_MODES, Landed, Mode
+from world_model.disturbance import wind_moves
 from world_model.dynamics import WorldModel
 from world_model.motion import ShapedMotion
 
@@ -108,6 +109,7 @@ class Vehicle:
     speed_mps: float = 0.0                   # horizontal speed in the last sub-step
     climb_mps: float = 0.0                   # vertical speed in the last sub-step (up positive)
     vel_en_mps: tuple[float, float] = (0.0, 0.0)   # horizontal velocity (east, north) in the last sub-step
+    airspeed_mps: float = 0.0                # |velocity - wind| in the last sub-step (eq. 4 is evaluated at it)
     heading_deg: float = 0.0                 # where the nose points: 0 north, 90 east
     yaw_rate_dps: float = 0.0                # turn rate in the last sub-step (clockwise positive)
     yaw_target_deg: float | None = None      # commanded heading (None: face the direction of travel)
@@ -551,69 +553,81 @@ class Fleet:
         v.notices.append(("text", f"geofence: {why}: LOITER"))
 
     # --- time -----------------------------------------------------------------------------------
-    def move(self, pos_xy: np.ndarray, dt_s: float) -> np.ndarray:
-        """Advance every vehicle's motion by dt_s; pos_xy (U, 2) -> new positions (U, 2)."""
+    def move(self, pos_xy: np.ndarray, dt_s: float, wind_mps: np.ndarray | None = None) -> np.ndarray:
+        """Advance every vehicle's motion by dt_s; pos_xy (U, 2) -> new positions (U, 2). In the wind
+        `wind_mps` (2,) a position target is flown at the ground speed the airspeed limit allows
+        (`world_model.disturbance.wind_moves`, the env's rule) and `airspeed_mps` is |velocity - wind|."""
         v_max = self.model.scenario.uav.speed_mps
         out = np.array(pos_xy, dtype=np.float64)
         for v in self.vehicles:
-            v.speed_mps = v.climb_mps = 0.0
-            v.vel_en_mps = (0.0, 0.0)
-            start = out[v.index].copy()
-            shaped = self.shaped[v.index] if self.shaped is not None else None
-            if shaped is not None and (v.dead or not v.armed or v.velocity_cmd is not None or v.alt_m <= 0.0
-                                       or v.target_xy is None or v.climb_first):
-                shaped.stop()           # not flying a position target: the next one starts from rest
-            if v.dead or not v.armed:
-                v.yaw_rate_dps = 0.0
-                continue
-            climb_rate = v.climb_limit_mps or self.cfg.climb_rate_mps
-            if v.velocity_cmd is not None:
-                self._fly_velocity(v, out, dt_s, v.speed_limit_mps or v_max, climb_rate)
-                self._turn(v, out[v.index] - start, dt_s)
-                continue
-            if v.target_alt_m is not None:
-                dz = v.target_alt_m - v.alt_m
-                step = min(abs(dz), climb_rate * dt_s)
-                v.alt_m = v.target_alt_m if step == abs(dz) else v.alt_m + math.copysign(step, dz)
-                v.climb_mps = math.copysign(step / dt_s, dz) if step else 0.0
-                if v.alt_m == v.target_alt_m:
-                    v.climb_first = False
-                if v.alt_m <= 0.0 and (v.mode == Mode.LAND or (v.mode == Mode.AUTO and v.target_alt_m == 0.0)):
-                    v.alt_m, v.armed, v.target_alt_m = 0.0, False, None
-            if v.alt_m <= 0.0 or v.target_xy is None or v.climb_first:
-                self._turn(v, np.zeros(2), dt_s)
-                if v.mode == Mode.AUTO:
-                    self._auto_progress(v, out[v.index], dt_s)
-                continue
-            d = v.target_xy - out[v.index]
-            dist = float(np.hypot(*d))
-            speed = v.speed_limit_mps or v.cruise_mps or v_max
-            reach = speed * dt_s
-            if shaped is not None:
-                shaped.pos_m = out[v.index].copy()        # where the world has it
-                out[v.index] = shaped.step(v.target_xy, speed, dt_s)
-                v.speed_mps = float(np.hypot(*(out[v.index] - start))) / dt_s
-            elif dist <= reach * (1.0 + 1e-9):
-                # arrive exactly on the target (lockstep parity with the env); a last piece that
-                # differs from a full step only by rounding counts as flown at full speed
-                out[v.index] = v.target_xy
-                v.speed_mps = speed if dist >= reach * (1.0 - 1e-9) else dist / dt_s
-            else:
-                out[v.index] = out[v.index] + d / dist * reach
-                v.speed_mps = speed
-            if v.mode == Mode.AUTO and not self.inside(out[v.index], v.index) and self.inside(start, v.index):
-                # an AUTO leg stops where it would leave the fence (ArduPilot's breach: here a hold)
-                out[v.index] = start
-                v.speed_mps = 0.0
-                self._fence_stop(v, start, f"item {v.mission_seq} leg stopped at the fence")
-            moved = out[v.index] - start
-            v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
-            self._turn(v, moved, dt_s)
-            if v.mode == Mode.AUTO:
-                self._auto_progress(v, out[v.index], dt_s)
+            self._move_one(v, out, dt_s, v_max, wind_mps)
+            v.airspeed_mps = v.speed_mps if wind_mps is None else min(
+                float(np.hypot(v.vel_en_mps[0] - wind_mps[0], v.vel_en_mps[1] - wind_mps[1])),
+                self.model.scenario.uav.max_airspeed_mps)
         for v in self.vehicles:
             self._watch_fence(v, out[v.index])
         return out
+
+    def _move_one(self, v: Vehicle, out: np.ndarray, dt_s: float, v_max: float, wind_mps: np.ndarray | None) -> None:
+        """One vehicle's sub-step of `move` (its position in `out`, updated in place)."""
+        v.speed_mps = v.climb_mps = 0.0
+        v.vel_en_mps = (0.0, 0.0)
+        start = out[v.index].copy()
+        shaped = self.shaped[v.index] if self.shaped is not None else None
+        if shaped is not None and (v.dead or not v.armed or v.velocity_cmd is not None or v.alt_m <= 0.0
+                                   or v.target_xy is None or v.climb_first):
+            shaped.stop()           # not flying a position target: the next one starts from rest
+        if v.dead or not v.armed:
+            v.yaw_rate_dps = 0.0
+            return
+        climb_rate = v.climb_limit_mps or self.cfg.climb_rate_mps
+        if v.velocity_cmd is not None:
+            self._fly_velocity(v, out, dt_s, v.speed_limit_mps or v_max, climb_rate)
+            self._turn(v, out[v.index] - start, dt_s)
+            return
+        if v.target_alt_m is not None:
+            dz = v.target_alt_m - v.alt_m
+            step = min(abs(dz), climb_rate * dt_s)
+            v.alt_m = v.target_alt_m if step == abs(dz) else v.alt_m + math.copysign(step, dz)
+            v.climb_mps = math.copysign(step / dt_s, dz) if step else 0.0
+            if v.alt_m == v.target_alt_m:
+                v.climb_first = False
+            if v.alt_m <= 0.0 and (v.mode == Mode.LAND or (v.mode == Mode.AUTO and v.target_alt_m == 0.0)):
+                v.alt_m, v.armed, v.target_alt_m = 0.0, False, None
+        if v.alt_m <= 0.0 or v.target_xy is None or v.climb_first:
+            self._turn(v, np.zeros(2), dt_s)
+            if v.mode == Mode.AUTO:
+                self._auto_progress(v, out[v.index], dt_s)
+            return
+        d = v.target_xy - out[v.index]
+        dist = float(np.hypot(*d))
+        speed = v.speed_limit_mps or v.cruise_mps or v_max
+        if wind_mps is not None and dist > 0.0:     # the ground speed the airspeed limit allows
+            speed = float(wind_moves((d / dist)[None, None], np.ones((1, 1), dtype=bool), wind_mps[None], speed,
+                                     self.model.scenario.uav.max_airspeed_mps)[0][0, 0])
+        reach = speed * dt_s
+        if shaped is not None:
+            shaped.pos_m = out[v.index].copy()        # where the world has it
+            out[v.index] = shaped.step(v.target_xy, speed, dt_s)
+            v.speed_mps = float(np.hypot(*(out[v.index] - start))) / dt_s
+        elif dist <= reach * (1.0 + 1e-9):
+            # arrive exactly on the target (lockstep parity with the env); a last piece that
+            # differs from a full step only by rounding counts as flown at full speed
+            out[v.index] = v.target_xy
+            v.speed_mps = speed if dist >= reach * (1.0 - 1e-9) else dist / dt_s
+        else:
+            out[v.index] = out[v.index] + d / dist * reach
+            v.speed_mps = speed
+        if v.mode == Mode.AUTO and not self.inside(out[v.index], v.index) and self.inside(start, v.index):
+            # an AUTO leg stops where it would leave the fence (ArduPilot's breach: here a hold)
+            out[v.index] = start
+            v.speed_mps = 0.0
+            self._fence_stop(v, start, f"item {v.mission_seq} leg stopped at the fence")
+        moved = out[v.index] - start
+        v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
+        self._turn(v, moved, dt_s)
+        if v.mode == Mode.AUTO:
+            self._auto_progress(v, out[v.index], dt_s)
 
     def _watch_fence(self, v: Vehicle, pos: np.ndarray) -> None:
         """A vehicle in flight that was inside its fence and is now outside (the fence shrank or was
@@ -683,9 +697,11 @@ class Fleet:
         self.vehicles[i].companion_lost = False
 
     def after_slot(self, pos_xy: np.ndarray, energy_j: np.ndarray, alive: np.ndarray,
-                   now_s: float = 0.0, companion_s: list[float | None] | None = None) -> list[tuple[int, str]]:
+                   now_s: float = 0.0, companion_s: list[float | None] | None = None,
+                   lost: np.ndarray | None = None) -> list[tuple[int, str]]:
         """Apply deaths and the failsafes after a physics slot; returns (vehicle, text) events.
-        `companion_s`: simulated time each vehicle last heard its companion (None = never)."""
+        `companion_s`: simulated time each vehicle last heard its companion (None = never); `lost`:
+        the vehicles the scenario's events took out (down as a dead battery is, named so)."""
         self._energy = np.asarray(energy_j, dtype=np.float64)
         events = []
         for v in self.vehicles:
@@ -694,7 +710,8 @@ class Fleet:
                 continue
             if not alive[v.index]:
                 v.dead, v.armed, v.mode, v.speed_mps = True, False, Mode.STABILIZE, 0.0
-                events.append((v.index, "battery exhausted: vehicle down"))
+                gone = lost is not None and lost[v.index]
+                events.append((v.index, "vehicle lost (scenario event): down" if gone else "battery exhausted: vehicle down"))
                 continue
             heard_s = companion_s[v.index] if companion_s is not None else None
             # like ArduPilot's GCS failsafe: armed only once the companion was heard, so a vehicle that

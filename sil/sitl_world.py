@@ -90,6 +90,12 @@ class SitlWorld(World):
     ready to arm; `close()` stops them. `speedup`: the session clock's factor (SITL runs at it)."""
 
     def __init__(self, scenario: Scenario, cfg: WorldConfig, backend: ArduCopterConfig, speedup: float, workdir: Path):
+        if scenario.wind.enabled:
+            raise ValueError("wind.*: real ArduCopters fly ArduPilot's own wind: give it with --wind "
+                             "SPEED_MPS[,FROM_DEG[,TURBULENCE]] (SIM_WIND_*), not in the scenario")
+        if scenario.events.enabled:
+            raise ValueError("events.*: a session of real ArduCopters does not play the scenario's events yet; "
+                             "fly them with the emulated autopilot or in the env")
         super().__init__(scenario, cfg, airborne=False)
         self.backend = backend.validate()
         self.speedup, self.workdir = speedup, Path(workdir)

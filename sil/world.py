@@ -74,16 +74,11 @@ class WorldConfig:
 class World:
     def __init__(self, scenario: Scenario, cfg: WorldConfig = WorldConfig(), airborne: bool = False):
         self.cfg = cfg.validate()
-        if scenario.wind.enabled:
-            raise ValueError("wind.speed_mps / wind.gust_std_mps: a SIL session does not fly the scenario's wind "
-                             "(the emulated autopilot flies still air; ArduCopter takes --wind)")
-        if scenario.events.enabled:
-            raise ValueError("events.*: a SIL session does not play the scenario's events (UAV losses, sensor "
-                             "failures and arrivals, LBD outages); evaluate them in the env")
         self.scenario = scenario
         self.model = WorldModel.from_scenario(scenario)
         layout = self.model.sensor_layout(None if scenario.sensors.layout == "fixed" else cfg.seed)
-        self.state = WorldState.initial(self.model, layout[None])
+        # the episode's wind and events: the batched env's for `env.reset(cfg.seed)`
+        self.state = WorldState.initial(self.model, layout[None], seed=cfg.seed)
         self.fleet = Fleet(self.model, cfg.autopilot)
         if airborne:
             self.fleet.start_airborne(self.state.uav_pos_m[0])
@@ -160,8 +155,9 @@ class World:
 
     def step(self) -> dict[int, list[bytes]]:
         """One motion sub-step; runs the physics slot at the slot boundary. Returns frames per vehicle."""
-        self.pos = self.fleet.move(self.pos, self.dt_s)
-        self.speed_sum += np.array([v.speed_mps for v in self.fleet.vehicles])
+        wind = self.state.disturbances.wind_at(self.state.slot)
+        self.pos = self.fleet.move(self.pos, self.dt_s, None if wind is None else wind[0])
+        self.speed_sum += np.array([v.airspeed_mps for v in self.fleet.vehicles])
         self.substep += 1
         out: dict[int, list[bytes]] = {u: [] for u in range(self.model.n_uav)}
         if self.substep == self.cfg.substeps:
@@ -175,7 +171,7 @@ class World:
             self.substep = 0
             self.charging = (ev.charging_lbd[0], ev.received_power_w[0], self._lbd_distance(ev.charging_lbd[0]))
             for u, text in self.fleet.after_slot(self.pos, self.state.uav_energy_j[0], self.state.uav_alive[0],
-                                                 self.now_s, self.mav.companion_s):
+                                                 self.now_s, self.mav.companion_s, self.state.uav_lost[0]):
                 self.events.append((u, text))
                 out[u].append(self.mav.statustext(u, text, self.mav.m.MAV_SEVERITY_CRITICAL))
             for u in range(self.model.n_uav):

@@ -223,8 +223,37 @@ def test_lockstep_holds_t0_for_the_takeoff_of_the_vehicles_whose_runtimes_came()
     assert world.now_s == 1.0 and world.waiting_for([0, 2]) == []     # only t = 0 waits for a takeoff
 
 
-@pytest.mark.parametrize("override, field", [("wind.speed_mps=3.0", "wind.speed_mps"),
-                                             ("events.uav_lost=[[1, 100]]", "events")])
-def test_a_session_refuses_the_disturbances_it_does_not_fly(override, field):
-    with pytest.raises(ValueError, match=field):
-        World(make_scenario(override))
+@pytest.mark.parametrize("overrides", [
+    ("wind.speed_mps=6.0", "wind.from_deg=250.0", "wind.gust_std_mps=1.0"),
+    ("events.uav_lost=[[2, 30]]", "events.lbd_outages=[[-1, 10, 40]]", "events.sensor_failures=3",
+     "events.sensor_arrivals=2", "events.window_slots=[5, 60]"),
+    ("wind.speed_mps=9.0", "wind.from_deg=90.0"),          # headwinds beyond the airspeed limit: slower moves
+])
+def test_lockstep_world_flies_the_envs_wind_and_events(overrides):
+    """The emulated world draws the episode's wind and events as `env.reset(seed)` does and flies them
+    with the same rules: scripted moves over MAVLink give the env's trajectory, batteries and ages."""
+    sc = make_scenario("time.episode_slots=70", *overrides)
+    env = BatchedEnv(sc, 1)
+    env.reset(0)
+    world = World(sc, WorldConfig(substeps=10), airborne=True)
+    m = dialect.load()
+    tx = m.MAVLink(None, srcSystem=200, srcComponent=1)
+    rng = np.random.default_rng(4)
+    step_m = env.model.step_m
+    while not world.done:
+        actions = rng.integers(0, 8, size=(1, 4))
+        for u in range(4):
+            x, y = world.state.uav_pos_m[0, u] + step_m * ACTION_DIRECTIONS[actions[0, u]]
+            world.receive(u, target_frame(m, tx, u + 1, world.slot_stamp_ms(), y, x, 80.0))
+        for _ in range(10):
+            world.step()
+        env.step(actions)
+        np.testing.assert_allclose(world.state.uav_pos_m, env.world.uav_pos_m, atol=1e-9)
+        np.testing.assert_allclose(world.state.uav_energy_j, env.world.uav_energy_j, rtol=1e-12)
+        np.testing.assert_array_equal(world.state.sensor_age_s, env.world.sensor_age_s)
+        np.testing.assert_array_equal(world.state.uav_alive, env.world.uav_alive)
+    stats = world.episode_stats()
+    assert stats.peak_aoi_s == env.world.peak_aoi_s[0]
+    if "events" in overrides[0]:
+        assert stats.lost_uavs == 1 and stats.dead_uavs == 0
+        assert (2, "vehicle lost (scenario event): down") in world.events
