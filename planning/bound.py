@@ -646,6 +646,19 @@ def counted_sensors(model: WorldModel) -> np.ndarray:
     return np.flatnonzero((model.faulty_from_slot >= T) & ~depleted)
 
 
+def slot_reach_m(scenario: Scenario) -> float:
+    """The most a UAV covers in one slot, in the octagonal norm: one compass move (v t_d) in the
+    kinematic model; with `dynamics.model = "arducopter"` the flight is continuous, at most
+    (v + a_max h / 2) t_d long (`ShapedMotion`'s speed limit and integration step h), and a
+    Euclidean length l is at most l / cos(22.5 deg) = sqrt(4 - 2 sqrt 2) l = 1.0824 l in the
+    octagonal norm."""
+    v, t_d = scenario.uav.speed_mps, scenario.time.slot_s
+    dyn = scenario.dynamics
+    if dyn.model == "kinematic":
+        return v * t_d
+    return math.sqrt(4.0 - 2.0 * math.sqrt(2.0)) * (v + 0.5 * dyn.accel_mps2 * dyn.substep_s) * t_d
+
+
 def _ages_s(slots: int, slot_s: float) -> float:
     """The age the model reports after `slots` slots without collection (repeated addition)."""
     age = 0.0
@@ -687,9 +700,10 @@ def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None
     note = f", {left_out} faulty/depleted left out" if left_out else ""
     if len(ids) == 0:
         return BoundResult(0.0, f"no sensor counts{note}", ())
-    E = _Evaluator(sensors[ids], starts, model.comm_range_m + _RANGE_PAD_M, model.step_m, T)
+    reach_m = slot_reach_m(scenario)
+    E = _Evaluator(sensors[ids], starts, model.comm_range_m + _RANGE_PAD_M, reach_m, T)
     spread = np.max(np.linalg.norm(starts[:, None] - starts[None], axis=-1))
-    merged = model.n_uav > 1 and spread <= 2.0 * model.step_m
+    merged = model.n_uav > 1 and spread <= 2.0 * reach_m
     budget = time_budget_s * _WORK_PER_S
     slots, sub = _search(E, merged, budget)
     if merged:                          # the per-UAV terms are at least as tight; keep the larger

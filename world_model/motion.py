@@ -134,6 +134,10 @@ class ShapedMotion:
             self.acc_mps2 = self.acc_mps2 + np.where(dnorm > jmax, delta * (jmax / np.maximum(dnorm, 1e-12)), delta)
             self.pos_m = self.pos_m + self.vel_mps * h + 0.5 * self.acc_mps2 * h * h
             self.vel_mps = self.vel_mps + self.acc_mps2 * h
+            # the controller's speed limit: never above the cruise (so a slot covers at most
+            # (v + a_max h / 2) t_d, which `planning.bound` relies on)
+            vn = np.linalg.norm(self.vel_mps, axis=-1, keepdims=True)
+            self.vel_mps = np.where(vn > speed, self.vel_mps * (speed / np.maximum(vn, 1e-12)), self.vel_mps)
             air += np.linalg.norm(self.vel_mps - wind, axis=-1)
         self.mean_airspeed_mps = air / n
         return self.pos_m

@@ -272,3 +272,27 @@ def test_the_bound_under_disturbances():
     assert res.lower_bound_s == pytest.approx(40.0) and "capped at slot 40" in res.method
     with pytest.raises(ValueError, match="events.sensor_arrivals"):
         peak_aoi_lower_bound(make_scenario("events.sensor_arrivals=2"))
+
+
+def test_continuous_flight_never_outruns_the_bounds_reach_per_slot():
+    """dynamics.model = "arducopter": random moves flown by the env's shaped motion cover at most
+    `slot_reach_m` per slot in the octagonal norm, and the bound shrinks accordingly."""
+    from planning.bound import slot_reach_m
+    from world_model import BatchedEnv
+    sc = make_scenario("dynamics.model=arducopter", "time.episode_slots=200", "wind.speed_mps=4.0",
+                       "wind.gust_std_mps=2.0")
+    env = BatchedEnv(sc, 8)
+    env.reset(3)
+    rng = np.random.default_rng(0)
+    reach = slot_reach_m(sc)
+    worst = 0.0
+    for t in range(200):
+        before = env.world.uav_pos_m.copy()
+        env.step(rng.integers(0, 8, (8, 4)) if t % 7 else np.full((8, 4), t % 8))
+        d = np.abs(env.world.uav_pos_m - before)
+        worst = max(worst, float((np.max(d, -1) + (math.sqrt(2) - 1) * np.min(d, -1)).max()))
+    assert 5.0 < worst <= reach
+    kinematic = peak_aoi_lower_bound(make_scenario("sensors.count=20"), time_budget_s=0.2).lower_bound_s
+    shaped = peak_aoi_lower_bound(make_scenario("sensors.count=20", "dynamics.model=arducopter"),
+                                  time_budget_s=0.2).lower_bound_s
+    assert kinematic / 1.09 <= shaped < kinematic
