@@ -66,8 +66,10 @@ class WindConfig:
 
     @property
     def budget_mps(self) -> float:
-        """The wind an energy rule budgets for: the steady speed plus three gust deviations."""
-        return self.speed_mps + 3.0 * self.gust_std_mps
+        """The wind an energy rule budgets for: the steady speed plus one gust deviation (a flight
+        home of a minute or more averages a gust of a 10 s correlation time down to about half
+        its deviation; the reserve covers the rest). As `--wind`'s speed plus turbulence."""
+        return self.speed_mps + self.gust_std_mps
 
 
 @dataclass(frozen=True)

@@ -387,9 +387,10 @@ class Scenario:
         self.reward.validate()
         self.wind.validate()
         self.dynamics.validate()
-        if self.wind.speed_mps >= self.uav.max_airspeed_mps:
+        if self.wind.budget_mps >= self.uav.max_airspeed_mps:
             _fail("wind.speed_mps", self.wind.speed_mps,
-                  f"must be below uav.max_airspeed_mps ({self.uav.max_airspeed_mps}): no UAV could hold its place")
+                  f"plus wind.gust_std_mps ({self.wind.gust_std_mps}) must stay below uav.max_airspeed_mps "
+                  f"({self.uav.max_airspeed_mps}): no UAV could make way home into it")
         self.events.validate(self.uav.count, self.sensors.count, self.laser.count, self.time.episode_slots)
         for i, xy in enumerate(self.uav.start_positions_m):
             if math.dist(xy, self.area.center_m) > self.area.radius_m:

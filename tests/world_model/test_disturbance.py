@@ -151,7 +151,8 @@ def test_one_lbd_out_leaves_the_others_serving():
 
 @pytest.mark.parametrize("override, message", [
     ("wind.speed_mps=-1.0", "wind.speed_mps"),
-    ("wind.speed_mps=12.0", "wind.speed_mps = 12.0: must be below uav.max_airspeed_mps"),
+    ("wind.speed_mps=12.0", "wind.speed_mps = 12.0: plus wind.gust_std_mps"),
+    (("wind.speed_mps=10.0", "wind.gust_std_mps=2.0"), "must stay below uav.max_airspeed_mps"),
     ("wind.gust_tau_s=0.0", "wind.gust_tau_s"),
     ("uav.max_airspeed_mps=4.0", "uav.max_airspeed_mps"),
     ("events.uav_lost=[[7, 10]]", "events.uav_lost\\[0\\]"),
@@ -164,9 +165,10 @@ def test_one_lbd_out_leaves_the_others_serving():
     ("events.wind=3", "events.wind: unknown key"),
 ])
 def test_bad_disturbance_settings_name_the_field(override, message):
-    extra = ["events.uav_losses=1"] if override.startswith("events.window") else []
+    overrides = override if isinstance(override, tuple) else (override,)
+    extra = ["events.uav_losses=1"] if overrides[0].startswith("events.window") else []
     with pytest.raises(ValueError, match=message):
-        make_scenario(override, *extra)
+        make_scenario(*overrides, *extra)
 
 
 def test_the_worst_energy_per_metre_in_wind_is_the_worst_direction():
