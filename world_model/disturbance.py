@@ -19,7 +19,7 @@ so an episode is the same at every batch size and in every process that flies it
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -135,6 +135,16 @@ class Disturbances:
     sensor_until_slot: np.ndarray    # (B, S) first slot it is faulty (NEVER if never)
     lbd_down_from: np.ndarray        # (B, N_D, K) outage windows of each LBD (NEVER-padded)
     lbd_down_until: np.ndarray       # (B, N_D, K)
+    outages: bool = field(init=False)    # any LBD window at all (what every slot asks, worked out once)
+    arrivals: bool = field(init=False)   # any sensor absent at the start
+    losses: bool = field(init=False)     # any UAV lost
+    _all_up: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "outages", bool((self.lbd_down_from < NEVER).any()))
+        object.__setattr__(self, "arrivals", bool((self.sensor_from_slot > 0).any()))
+        object.__setattr__(self, "losses", bool((self.uav_lost_slot < NEVER).any()))
+        object.__setattr__(self, "_all_up", np.ones(self.lbd_down_from.shape[:2], dtype=bool))
 
     def take(self, idx: np.ndarray) -> "Disturbances":
         """The draws of the episodes `idx` (a state built from rows of another)."""
@@ -142,14 +152,10 @@ class Disturbances:
                             self.sensor_from_slot[idx], self.sensor_until_slot[idx], self.lbd_down_from[idx],
                             self.lbd_down_until[idx])
 
-    @property
-    def outages(self) -> bool:
-        return bool((self.lbd_down_from < NEVER).any())
-
     def lbd_up(self, slot: np.ndarray) -> np.ndarray:
         """(B, N_D) bool: the LBDs in service during slot `slot` (B,)."""
         if not self.outages:
-            return np.ones(self.lbd_down_from.shape[:2], dtype=bool)
+            return self._all_up
         t = slot[:, None, None]
         return ~np.any((self.lbd_down_from <= t) & (t < self.lbd_down_until), axis=-1)
 

@@ -257,8 +257,8 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     t_d = sc.time.slot_s
     B, U = state.uav_alive.shape
     dist = state.disturbances
-    gone = state.uav_alive & (dist.uav_lost_slot <= state.slot[:, None])   # lost or sent home at the slot start
-    if gone.any():
+    if dist.losses:
+        gone = state.uav_alive & (dist.uav_lost_slot <= state.slot[:, None])   # lost or sent home at the slot start
         state.uav_lost = state.uav_lost | gone
         state.uav_alive = state.uav_alive & ~gone
     live = state.uav_alive
@@ -276,7 +276,9 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     collector = np.where(collected, nearest, -1)
 
     # a sensor that has not appeared yet has no age
-    ages_before = np.where(dist.sensor_from_slot <= state.slot[:, None], state.sensor_age_s + t_d, 0.0)
+    ages_before = state.sensor_age_s + t_d
+    if dist.arrivals:
+        ages_before = np.where(dist.sensor_from_slot <= state.slot[:, None], ages_before, 0.0)
     peak_now = np.max(np.where(operational, ages_before, 0.0), axis=1)
     peak_before = state.peak_aoi_s
     state.peak_aoi_s = np.maximum(peak_before, peak_now)
