@@ -1,7 +1,8 @@
 """Real ArduCopter SITL vehicles behind the world: one process per UAV, its MAVLink link, its state.
 
-`ArduCopterConfig` is the backend choice (`--autopilot emulated|arducopter`, `--sitl-binary`,
-`--wind`). `SitlVehicle` starts one ArduCopter SITL (ArduPilot's own firmware built for the host:
+`ArduCopterConfig` is the backend choice (`--autopilot emulated|arducopter`, `--sitl-binary`; the
+wind is the scenario's `[wind]`, set as SIM_WIND_* by `sil.sitl_world`). `SitlVehicle` starts one
+ArduCopter SITL (ArduPilot's own firmware built for the host:
 EKF3, position controller, modes, failsafes, its built-in multicopter physics) in a scratch
 directory and talks to it over one TCP connection that the SITL opens to us (`--serial0
 tcpclient:127.0.0.1:PORT`): every other serial port is off, so the SITL listens on no TCP port.
@@ -76,31 +77,6 @@ def resolve_sitl_binary(path: str = "") -> Path:
     return p
 
 
-def parse_wind(text: str) -> tuple[float, float, float]:
-    """'SPEED_MPS[,FROM_DEG[,TURBULENCE]]' -> (speed m/s, direction it blows from in degrees, turbulence)."""
-    if not text:
-        return 0.0, 0.0, 0.0
-    parts = [p.strip() for p in str(text).split(",")]
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        raise ValueError(f"wind {text!r}: expected SPEED_MPS[,FROM_DEG[,TURBULENCE]], e.g. 3,270,1") from None
-    if not 1 <= len(values) <= 3 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"wind {text!r}: expected one to three finite numbers SPEED_MPS[,FROM_DEG[,TURBULENCE]]")
-    speed, from_deg, turb = values + [0.0] * (3 - len(values))
-    if not 0 <= speed <= 30:
-        raise ValueError(f"wind speed {speed:g} m/s: must lie in [0, 30]")
-    if turb < 0:
-        raise ValueError(f"wind turbulence {turb:g}: must be >= 0")
-    return speed, from_deg % 360.0, turb
-
-
-def wind_en_mps(speed_mps: float, from_deg: float) -> tuple[float, float]:
-    """The air's velocity (east, north) for a wind of `speed_mps` blowing from `from_deg` (meteorological)."""
-    rad = math.radians(from_deg)
-    return -speed_mps * math.sin(rad), -speed_mps * math.cos(rad)
-
-
 @dataclass(frozen=True)
 class ArduCopterConfig:
     autopilot: str = field(default="emulated", metadata={"choices": AUTOPILOTS})
@@ -108,9 +84,6 @@ class ArduCopterConfig:
     UAV (no lockstep: ArduPilot's physics keeps its own time)."""
     sitl_binary: str = field(default="", metadata={"metavar": "PATH"})
     """ArduCopter SITL binary ('' = $LBDSIL_SITL_BINARY, else ../shared/sitl/arducopter of the checkout)."""
-    wind: str = field(default="", metadata={"metavar": "SPEED_MPS[,FROM_DEG[,TURBULENCE]]"})
-    """Steady wind (ArduCopter only): SIM_WIND_SPD / SIM_WIND_DIR / SIM_WIND_TURB on every vehicle, and
-    the airspeed of the energy ledger's eq. (4) (ground velocity minus the mean wind)."""
     sitl_ready_timeout_s: float = 120.0
     """Wall seconds to wait for every ArduCopter's EKF and pre-arm checks before giving up."""
     sitl_silence_timeout_s: float = 5.0
@@ -125,11 +98,8 @@ class ArduCopterConfig:
     def validate(self) -> "ArduCopterConfig":
         if self.autopilot not in AUTOPILOTS:
             raise ValueError(f"autopilot {self.autopilot!r}: one of {', '.join(AUTOPILOTS)}")
-        parse_wind(self.wind)
         if self.autopilot == "arducopter":
             resolve_sitl_binary(self.sitl_binary)
-        elif self.wind and parse_wind(self.wind)[0] > 0:
-            raise ValueError("wind needs --autopilot arducopter (the emulated autopilot flies in still air)")
         if not (math.isfinite(self.cruise_factor) and 1.0 <= self.cruise_factor <= 1.5):
             raise ValueError(f"cruise_factor = {self.cruise_factor}: must lie in [1, 1.5] (WPNAV_SPEED = v x it)")
         for name in ("sitl_ready_timeout_s", "sitl_silence_timeout_s"):
@@ -141,12 +111,6 @@ class ArduCopterConfig:
     @property
     def arducopter(self) -> bool:
         return self.autopilot == "arducopter"
-
-    @property
-    def wind_budget_mps(self) -> float:
-        """The wind the runtimes' energy guard budgets for: the steady speed plus its turbulence."""
-        speed, _, turb = parse_wind(self.wind)
-        return speed + turb if self.arducopter else 0.0
 
     def guided_lead_m(self, speed_mps: float, slot_s: float) -> float:
         """How far beyond a guided target the runtimes aim (`RuntimeConfig.target_lead_m`): ArduCopter

@@ -133,7 +133,7 @@ class LaunchConfig:
     dense fleets; a lost beacon stays wrong until the next refresh)."""
     vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
     """What flies the UAVs: the emulated autopilot or one real ArduCopter SITL per UAV (the world's
-    `--autopilot`, `--sitl-binary`, `--wind`)."""
+    `--autopilot`, `--sitl-binary`; the wind is the scenario's)."""
     runtimes_per_process: int = 1
     """Runtimes one process runs (`lbdsil runtime --sysids`): dense fleets on few cores. Each is
     still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
@@ -262,8 +262,7 @@ def runtime_settings(cfg: LaunchConfig) -> RuntimeConfig:
         lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s)
         if sc.dynamics.model == "arducopter":
             lead_m = guided_lead_m(sc.uav.speed_mps, sc.time.slot_s, sc.dynamics.accel_mps2)
-    return RuntimeConfig(estimator=estimator, waypoints=waypoints, guard_wind_mps=cfg.vehicles.wind_budget_mps,
-                         target_lead_m=lead_m)
+    return RuntimeConfig(estimator=estimator, waypoints=waypoints, target_lead_m=lead_m)
 
 
 def runtime_config(cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "",

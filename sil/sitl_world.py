@@ -36,10 +36,8 @@ from .arducopter import (
     ArduCopterConfig,
     SitlError,
     SitlVehicle,
-    parse_wind,
     resolve_sitl_binary,
     sitl_params,
-    wind_en_mps,
 )
 from .world import World, WorldConfig
 
@@ -84,23 +82,34 @@ class _SitlFleet:
         return armed & (np.abs(w.alt_m - w.scenario.uav.altitude_m) <= w.cfg.autopilot.altitude_tolerance_m)
 
 
+def sitl_wind(scenario: Scenario, mean_en_mps: np.ndarray | None) -> tuple[tuple[float, float, float], np.ndarray]:
+    """The scenario's wind as ArduPilot's SIM_WIND_SPD / SIM_WIND_DIR / SIM_WIND_TURB (speed, the
+    direction it blows from, the gust deviation as its turbulence) and the steady air velocity
+    (east, north) the ledger subtracts: the episode's draw `mean_en_mps` (B, 2) (its direction
+    drawn when `wind.random_direction`), or still air."""
+    w = scenario.wind
+    if mean_en_mps is None:
+        return (0.0, 0.0, 0.0), np.zeros(2)
+    en = np.array(mean_en_mps[0], dtype=np.float64)
+    from_deg = math.degrees(math.atan2(-en[0], -en[1])) % 360.0 if w.speed_mps > 0 else 0.0
+    return (w.speed_mps, from_deg, w.gust_std_mps), en
+
+
 class SitlWorld(World):
     """`World` with real ArduCopters: the same slots, beacons, energy reports and metrics; motion,
     modes and failsafes are ArduPilot's. `start()` launches the SITLs and waits for each to be
     ready to arm; `close()` stops them. `speedup`: the session clock's factor (SITL runs at it)."""
 
     def __init__(self, scenario: Scenario, cfg: WorldConfig, backend: ArduCopterConfig, speedup: float, workdir: Path):
-        if scenario.wind.enabled:
-            raise ValueError("wind.*: real ArduCopters fly ArduPilot's own wind: give it with --wind "
-                             "SPEED_MPS[,FROM_DEG[,TURBULENCE]] (SIM_WIND_*), not in the scenario")
         if scenario.events.enabled:
             raise ValueError("events.*: a session of real ArduCopters does not play the scenario's events yet; "
                              "fly them with the emulated autopilot or in the env")
         super().__init__(scenario, cfg, airborne=False)
         self.backend = backend.validate()
         self.speedup, self.workdir = speedup, Path(workdir)
-        self.wind = parse_wind(backend.wind)
-        self.wind_en = np.array(wind_en_mps(self.wind[0], self.wind[1]))
+        # the scenario's wind, flown by ArduPilot's own model (SIM_WIND_SPD / _DIR / _TURB: the gust's
+        # deviation as its turbulence); the ledger's airspeed is the ground velocity minus the steady part
+        self.wind, self.wind_en = sitl_wind(scenario, self.state.disturbances.wind_mean_mps)
         self.binary = resolve_sitl_binary(backend.sitl_binary)
         n = self.model.n_uav
         self.vehicles: list[SitlVehicle] = []

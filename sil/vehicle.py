@@ -351,11 +351,11 @@ class MavlinkFleet:
         if name == "ATTITUDE":       # level flight (the motion model has no tilt); yaw = the heading
             yaw = math.radians((v.heading_deg + 180.0) % 360.0 - 180.0)
             return m.MAVLink_attitude_message(ms, 0.0, 0.0, yaw, 0.0, 0.0, math.radians(v.yaw_rate_dps))
-        if name == "VFR_HUD":        # no wind: air speed = ground speed; throttle 50 % in a hover, eq. (4) scaled
+        if name == "VFR_HUD":        # air speed (= ground speed in still air); throttle 50 % in a hover, eq. (4) scaled
             flying = v.armed and v.alt_m > 0.0
-            throttle = int(min(100.0, 50.0 * float(propulsion_power_w(v.speed_mps, sc.rotor)) / self._hover_w)) \
+            throttle = int(min(100.0, 50.0 * float(propulsion_power_w(v.airspeed_mps, sc.rotor)) / self._hover_w)) \
                 if flying else 0
-            return m.MAVLink_vfr_hud_message(v.speed_mps, v.speed_mps, int(round(v.heading_deg)) % 360, throttle,
+            return m.MAVLink_vfr_hud_message(v.airspeed_mps, v.speed_mps, int(round(v.heading_deg)) % 360, throttle,
                                              self.home.alt_m + v.alt_m, v.climb_mps)
         if name == "SYSTEM_TIME":
             return m.MAVLink_system_time_message(self.epoch_unix_us + int(now_s * 1e6), ms)

@@ -68,7 +68,7 @@ class WindConfig:
     def budget_mps(self) -> float:
         """The wind an energy rule budgets for: the steady speed plus one gust deviation (a flight
         home of a minute or more averages a gust of a 10 s correlation time down to about half
-        its deviation; the reserve covers the rest). As `--wind`'s speed plus turbulence."""
+        its deviation; the reserve covers the rest)."""
         return self.speed_mps + self.gust_std_mps
 
 
@@ -130,6 +130,7 @@ class Disturbances:
     """One batch of episodes' draws (B first): what `WorldState` flies with."""
 
     wind_mps: np.ndarray | None      # (B, T, 2) air velocity (east, north) in each slot; None: still air
+    wind_mean_mps: np.ndarray | None  # (B, 2) its steady part (the episode's direction drawn)
     uav_lost_slot: np.ndarray        # (B, U) slot at whose start a UAV leaves; NEVER if it does not
     sensor_from_slot: np.ndarray     # (B, S) first slot a sensor exists (0 for most)
     sensor_until_slot: np.ndarray    # (B, S) first slot it is faulty (NEVER if never)
@@ -148,7 +149,8 @@ class Disturbances:
 
     def take(self, idx: np.ndarray) -> "Disturbances":
         """The draws of the episodes `idx` (a state built from rows of another)."""
-        return Disturbances(None if self.wind_mps is None else self.wind_mps[idx], self.uav_lost_slot[idx],
+        return Disturbances(None if self.wind_mps is None else self.wind_mps[idx],
+                            None if self.wind_mean_mps is None else self.wind_mean_mps[idx], self.uav_lost_slot[idx],
                             self.sensor_from_slot[idx], self.sensor_until_slot[idx], self.lbd_down_from[idx],
                             self.lbd_down_until[idx])
 
@@ -199,6 +201,7 @@ def draw(model, B: int, seed: int) -> Disturbances:
     s_until = np.broadcast_to(model.faulty_from_slot, (B, S)).copy()
     windows: list[list[list[tuple[int, int]]]] = [[[] for _ in range(n_lbd)] for _ in range(B)]
     gusts = np.zeros((B, T, 2)) if wind.enabled else None
+    mean = np.zeros((B, 2)) if wind.enabled else None
     lbd = np.asarray(sc.laser.lbd_positions_m(), dtype=np.float64)
     _, site_of = np.unique(lbd, axis=0, return_inverse=True)
     site_of = site_of.reshape(-1)
@@ -207,7 +210,7 @@ def draw(model, B: int, seed: int) -> Disturbances:
         rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, b, 0x5EED])
         if gusts is not None:
             from_deg = rng.uniform(0.0, 360.0) if wind.random_direction else wind.from_deg
-            gusts[b] = wind_vector_mps(wind.speed_mps, from_deg)
+            gusts[b] = mean[b] = wind_vector_mps(wind.speed_mps, from_deg)
             if wind.gust_std_mps > 0:
                 gusts[b] += gust_series(rng, T, sc.time.slot_s, wind.gust_std_mps, wind.gust_tau_s)
         for u, slot in ev.uav_lost:
@@ -237,7 +240,7 @@ def draw(model, B: int, seed: int) -> Disturbances:
         for i in range(n_lbd):
             for k, (start, end) in enumerate(windows[b][i]):
                 down_from[b, i, k], down_until[b, i, k] = start, end
-    return Disturbances(gusts, lost, s_from, s_until, down_from, down_until)
+    return Disturbances(gusts, mean, lost, s_from, s_until, down_from, down_until)
 
 
 def wind_moves(direction: np.ndarray, moving: np.ndarray, wind_mps: np.ndarray, speed_mps: float,

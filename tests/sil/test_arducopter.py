@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sil.arducopter import ArduCopterConfig, parse_wind, resolve_sitl_binary, sitl_params, wind_en_mps
+from sil.arducopter import ArduCopterConfig, resolve_sitl_binary, sitl_params
 from sil.vehicle import battery_voltage_v
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig
+from tests.conftest import make_scenario
 from world_model.scenario import ScenarioRef
 
 SCENARIO = str(Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml")
@@ -31,17 +32,21 @@ def sitl_binary() -> str:
 
 
 # --- configuration (no binary needed) -------------------------------------------------------------
-def test_wind_parsing_and_direction():
-    assert parse_wind("") == (0.0, 0.0, 0.0)
-    assert parse_wind("3") == (3.0, 0.0, 0.0)
-    assert parse_wind("6, 450, 1.5") == (6.0, 90.0, 1.5)
-    # wind from the north blows south; from the east blows west (meteorological convention)
-    np.testing.assert_allclose(wind_en_mps(4.0, 0.0), (0.0, -4.0), atol=1e-12)
-    np.testing.assert_allclose(wind_en_mps(4.0, 90.0), (-4.0, 0.0), atol=1e-12)
-    for bad, word in (("fast", "SPEED_MPS"), ("1,2,3,4", "one to three"), ("-1", "[0, 30]"), ("3,0,-1", "turbulence"),
-                      ("nan", "finite")):
-        with pytest.raises(ValueError, match=word):
-            parse_wind(bad)
+def test_the_scenarios_wind_becomes_arducopters():
+    from sil.sitl_world import sitl_wind
+    from world_model.disturbance import draw
+    from world_model.dynamics import WorldModel
+    sc = make_scenario("wind.speed_mps=6.0", "wind.from_deg=270.0", "wind.gust_std_mps=1.5")
+    (speed, from_deg, turb), en = sitl_wind(sc, draw(WorldModel.from_scenario(sc), 1, 0).wind_mean_mps)
+    assert (speed, turb) == (6.0, 1.5) and from_deg == pytest.approx(270.0)
+    np.testing.assert_allclose(en, (6.0, 0.0), atol=1e-12)        # from the west: the air moves east
+    # a random direction is the episode's draw, the same the env flies
+    sc = make_scenario("wind.speed_mps=4.0", "wind.random_direction=true")
+    mean = draw(WorldModel.from_scenario(sc), 1, 5).wind_mean_mps
+    (speed, from_deg, _), en = sitl_wind(sc, mean)
+    rad = math.radians(from_deg)
+    np.testing.assert_allclose(en, (-4.0 * math.sin(rad), -4.0 * math.cos(rad)), atol=1e-9)
+    assert sitl_wind(make_scenario(), None) == ((0.0, 0.0, 0.0), pytest.approx(np.zeros(2)))
 
 
 def test_missing_or_unusable_binary_is_named(tmp_path, monkeypatch):
@@ -62,8 +67,6 @@ def test_missing_or_unusable_binary_is_named(tmp_path, monkeypatch):
 def test_refusals():
     with pytest.raises(ValueError, match="autopilot 'px4'"):
         ArduCopterConfig(autopilot="px4").validate()
-    with pytest.raises(ValueError, match="wind needs --autopilot arducopter"):
-        ArduCopterConfig(wind="3").validate()
     with pytest.raises(ValueError, match="sitl_ready_timeout_s"):
         ArduCopterConfig(sitl_ready_timeout_s=0).validate()
     binary = sitl_binary()
@@ -93,17 +96,25 @@ def test_sitl_parameters_carry_the_scenario():
         ArduCopterConfig(cruise_factor=0.9).validate()
 
 
-def test_the_runtimes_lead_their_targets_and_budget_the_wind_only_on_arducopter(tmp_path):
-    """The launcher derives both from the vehicle: lead = v t_d + v^2 / 2 WPNAV_ACCEL (5 + 25/5 m),
-    the guard's wind = steady speed + turbulence; the emulated autopilot gets neither."""
+def test_the_runtimes_lead_their_targets_only_on_arducopter_and_budget_the_scenarios_wind(tmp_path):
+    """The launcher derives the lead from the vehicle: v t_d + v^2 / 2 WPNAV_ACCEL (5 + 25/5 m); the
+    emulated autopilot gets none. The guard's wind is the scenario's (speed + one gust deviation),
+    taken by every runtime's guard from the scenario itself (no runtime setting)."""
+    from planning.safety import EnergyGuard, EnergyGuardConfig
     from sil.launch import LaunchConfig, runtime_config
+    from world_model.dynamics import WorldModel
+    from world_model.physics import worst_wind_j_per_m
     policy = str(Path(SCENARIO).parents[1] / "policies" / "fleet_mappo_tm.lbdpolicy")
-    backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=sitl_binary(), wind="6,270,2")
+    backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=sitl_binary())
     assert sitl_params(80.0, 5.0, 2.5, 0.15, 0.6, 191, 5.0, (0.0, 0.0, 0.0))["WPNAV_ACCEL"] == 250.0
-    for vehicles, lead, wind in ((backend, 10.0, 8.0), (ArduCopterConfig(), 0.0, 0.0)):
-        cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO), clock="x5", policy=policy, vehicles=vehicles)
+    windy = ("wind.speed_mps=6.0", "wind.from_deg=270.0", "wind.gust_std_mps=2.0")
+    for vehicles, lead in ((backend, 10.0), (ArduCopterConfig(), 0.0)):
+        cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO, windy), clock="x5", policy=policy, vehicles=vehicles)
         r = runtime_config(cfg, "tcp/127.0.0.1:7447", 1, tmp_path).runtime
-        assert (r.waypoints, r.target_lead_m, r.guard_wind_mps) == ("target", pytest.approx(lead), wind)
+        assert (r.waypoints, r.target_lead_m, r.guard_wind_mps) == ("target", pytest.approx(lead), 0.0)
+    sc = make_scenario(*windy)
+    guard = EnergyGuard(EnergyGuardConfig(), WorldModel.from_scenario(sc))
+    assert guard.j_per_m == worst_wind_j_per_m(5.0, 8.0, sc.rotor, 12.0)
 
 
 def test_a_ground_launch_plans_the_tour_for_the_autopilots_takeoff(tmp_path):
