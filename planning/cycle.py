@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from world_model import BatchedEnv, Scenario, WorldModel
+from world_model.disturbance import EventsConfig
 
 from .kinematic import sample_route, score_paths
 from .safety import EnergyGuardConfig, EnergyRule
@@ -466,8 +467,10 @@ def _energy_message(model: WorldModel, plan: FleetPlan) -> str:
 
 
 def pinned_scenario(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray) -> Scenario:
-    """`scenario` with this sensor layout and these start positions fixed (to fly a plan on them)."""
-    return dataclasses.replace(scenario, sensors=dataclasses.replace(
+    """`scenario` with this sensor layout and these start positions fixed (to fly a plan on them),
+    and without its events: a plan is made for the world known in advance (its wind included),
+    not for a loss or an outage nobody can foresee."""
+    return dataclasses.replace(scenario, events=EventsConfig(), sensors=dataclasses.replace(
         scenario.sensors, positions_m=tuple(map(tuple, np.asarray(sensor_pos_m).tolist())), layout="fixed"),
         uav=dataclasses.replace(scenario.uav, start_positions_m=tuple(map(tuple, np.asarray(start_pos_m).tolist()))))
 

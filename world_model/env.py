@@ -153,7 +153,7 @@ class BatchedEnv:
             "energy_received_j": self.metrics.energy_received_j,
             "collisions": self.metrics.collisions,
             "geofence_refusals": self.metrics.geofence_refusals,
-            "dead": ~w.uav_alive,
+            "dead": ~w.uav_alive & ~w.uav_lost,        # battery deaths; an event's loss is "lost"
             "lost": w.uav_lost,
             "sensor_ok": ok,
             **extra,

@@ -187,3 +187,12 @@ def test_the_worst_energy_per_metre_in_wind_is_the_worst_direction():
         best = max(best, float(propulsion_power_w(air, rotor)) / g)
     assert worst_wind_j_per_m(5.0, 9.0, rotor, 12.0) == pytest.approx(best, rel=2e-3)
     assert best > float(propulsion_power_w(12.0, rotor)) / 5.0      # the slowed headwind leg costs most
+
+
+def test_the_cycle_planner_plans_round_a_scheduled_loss():
+    """A UAV the scenario takes out is not a death the planner's own simulations must avoid."""
+    from evaluation.evaluate import evaluate
+    from evaluation.heuristics import CyclePlanner
+    sc = make_scenario("events.uav_lost=[[3, 100]]", "time.episode_slots=200")
+    report = evaluate(CyclePlanner(), sc, episodes=1, bound=False)
+    assert report["lost_uavs"] == 1 and report["dead_uavs"] == 0
