@@ -15,11 +15,14 @@ run() {   # NAME ARGS...
     [ -s "$out/$n.json" ] || lbdsil evaluate --scenario scenarios/paper.toml --layout-seeds $L --json "$@" > "$out/$n.json"
 }
 for p in $P; do
-    run "wind6-$(name $p)" --policy "$p" --episodes 2 --seeds 1 $WIND &
-    run "loss-$(name $p)" --policy "$p" --episodes 1 --seeds 1 $LOSS
-    wait
+    run "wind6-$(name $p)" --policy "$p" --episodes 2 --seeds 1 $WIND
 done
-run loss-cycle-3uav --policy heuristic:cycle --episodes 1 --seeds 1 --set uav.count=3 --peak-from-slot 200 &
-run nominal-fleet --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1
+run loss-fleet --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1 --seeds 1 $LOSS &
+run loss-tour-targets --policy heuristic:tour-targets --episodes 1 --seeds 1 $LOSS
 wait
+run loss-cycle --policy heuristic:cycle --episodes 1 --seeds 1 $LOSS &
+run loss-cycle-3uav --policy heuristic:cycle --episodes 1 --seeds 1 --set uav.count=3 --peak-from-slot 200
+wait
+run nominal-fleet --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1 &
 run nominal-tour-targets --policy heuristic:tour-targets --episodes 1 --no-bound
+wait
