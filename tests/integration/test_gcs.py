@@ -328,13 +328,22 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
                     return lambda x: (x.get_type() == "MISSION_REQUEST_INT" and x.target_system == 245
                                       and x.seq == seq)
 
-                msg = m.MAVLink_mission_count_message(1, 1, 2, 0)
-                client.request(msg, "MISSION_REQUEST_INT 0", asks_for(0))
-                for seq in (0, 1):
-                    msg = m.MAVLink_mission_item_int_message(1, 1, seq, 6, 16, 0, 1, 0, 0, 0, 0, 473980000,
-                                                             85456000, 30.0, 0)
-                    ack = client.request(msg, f"the answer to item {seq}", asks_for(1) if seq == 0 else
-                                         lambda x: x.get_type() == "MISSION_ACK" and x.target_system == 245)
+                def upload():
+                    client.request(m.MAVLink_mission_count_message(1, 1, 2, 0), "MISSION_REQUEST_INT 0", asks_for(0))
+                    for seq in (0, 1):
+                        msg = m.MAVLink_mission_item_int_message(1, 1, seq, 6, 16, 0, 1, 0, 0, 0, 0, 473980000,
+                                                                 85456000, 30.0, 0)
+                        ack = client.request(msg, f"the answer to item {seq}", asks_for(1) if seq == 0 else
+                                             lambda x: x.get_type() == "MISSION_ACK" and x.target_system == 245)
+                    return ack
+
+                ack = upload()
+                if ack.type != m.MAV_MISSION_ACCEPTED:
+                    # the world gives an upload up after 5 re-requests 1.5 s apart in its time, 1.8 s of wall
+                    # time at x5: a loaded machine can take longer to route an item both ways. A ground
+                    # station then uploads again; only that reason is let through.
+                    assert any("upload: no item" in t and "cancelled" in t for t in client.texts), (ack, client.texts)
+                    ack = upload()
                 assert ack.type == m.MAV_MISSION_ACCEPTED
                 assert client.command(m.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == m.MAV_RESULT_ACCEPTED
                 client.wait("HEARTBEAT in RTL", lambda x: x.get_type() == "HEARTBEAT" and x.custom_mode == 6)
