@@ -20,6 +20,14 @@ def target_frame(m, tx, sysid, slot_ms, north, east, alt):
         slot_ms, sysid, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, north, east, -alt, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
 
 
+def send_moves(world, m, tx, actions, step_m):
+    """Each UAV's runtime waypoint for its compass move: its (here exact) position + v t_d * direction,
+    over the wire as float32."""
+    for u in range(actions.shape[1]):
+        x, y = world.state.uav_pos_m[0, u] + step_m * ACTION_DIRECTIONS[actions[0, u]]
+        world.receive(u, target_frame(m, tx, u + 1, world.slot_stamp_ms(), y, x, 80.0))
+
+
 def test_scripted_actions_over_mavlink_reproduce_the_batched_env():
     sc = make_scenario("time.episode_slots=80")
     env = BatchedEnv(sc, 1)
@@ -32,10 +40,7 @@ def test_scripted_actions_over_mavlink_reproduce_the_batched_env():
     while not world.done:
         actions = rng.integers(0, 8, size=(1, 4))
         assert world.waiting_for() == [0, 1, 2, 3]
-        for u in range(4):
-            # the runtime's waypoint: its (here exact) position + v t_d * direction, over the wire as float32
-            x, y = world.state.uav_pos_m[0, u] + step_m * ACTION_DIRECTIONS[actions[0, u]]
-            world.receive(u, target_frame(m, tx, u + 1, world.slot_stamp_ms(), y, x, 80.0))
+        send_moves(world, m, tx, actions, step_m)
         assert world.waiting_for() == []
         for _ in range(10):
             world.step()
@@ -242,9 +247,7 @@ def test_lockstep_world_flies_the_envs_wind_and_events(overrides):
     step_m = env.model.step_m
     while not world.done:
         actions = rng.integers(0, 8, size=(1, 4))
-        for u in range(4):
-            x, y = world.state.uav_pos_m[0, u] + step_m * ACTION_DIRECTIONS[actions[0, u]]
-            world.receive(u, target_frame(m, tx, u + 1, world.slot_stamp_ms(), y, x, 80.0))
+        send_moves(world, m, tx, actions, step_m)
         for _ in range(10):
             world.step()
         env.step(actions)
