@@ -22,6 +22,7 @@ import numpy as np
 
 from world_model.entities import SENSOR_FEATURES, encode_entities, tour_positions
 
+from .respace import respace
 from .targets import TargetConfig, TargetLayer
 from .tspn import cycle_length_m, tspn_cycle
 
@@ -108,6 +109,7 @@ class FleetDriver:
         self.layer = TargetLayer(model, num_envs, cfg)
         self.B, self.U, self.S = num_envs, model.n_uav, model.n_sensor
         self.confirm_served = False     # a runtime on estimates waits for the age table (`TargetLayer.decide_mask`)
+        self.respaced = 0               # re-spacings in this episode (env copies x changes of the fleet)
         g = self.layer.guard
         self.geometry = dict(center_m=model.center_m, area_radius_m=model.scenario.area.radius_m,
                              site_xy_m=g.site_xy, home_radius_m=g.home_r, capacity_j=model.scenario.uav.capacity_j,
@@ -143,6 +145,9 @@ class FleetDriver:
                          np.stack([np.full(S, -1) if t.via_from is None else t.via_from for t in tours]),
                          _stack_paths([t.entry_via_m for t in tours], self.U))
         self.layer.start_join(self.entry_sensor)
+        self.alive_was: np.ndarray | None = None      # (B, U) the fleet at the last step
+        self.gone = np.zeros((self.B, self.U), dtype=bool)   # left the fleet after the start
+        self.respaced = 0
         self.chooser = chooser
         chooser.reset(self)
 
@@ -179,6 +184,7 @@ class FleetDriver:
         observations are encoded from (noisy estimates); the truth flies the moves."""
         L = self.layer
         seen = pos_m if seen_pos_m is None else seen_pos_m
+        self._follow_fleet(seen, np.asarray(alive, dtype=bool), sensor_age_s, sensor_ok)
         decide, allowed = L.decide_mask(pos_m, energy_j, alive, sensor_pos_m, sensor_age_s, sensor_ok,
                                         confirm_served=self.confirm_served)
         self.last_decide, self.last_allowed = decide, allowed
@@ -193,6 +199,35 @@ class FleetDriver:
             chosen = np.where(ok, chosen, L.charge)      # a forbidden choice becomes the charging area
             L.set_targets(decide, chosen)
         return L.moves(pos_m, sensor_pos_m, slot)
+
+    def _follow_fleet(self, pos_m, alive, sensor_age_s, sensor_ok) -> None:
+        """Re-space the survivors (`planning.respace`) in every env copy whose fleet changed since
+        the last step: a UAV lost, or one lost before back. (A teammate first heard from is no
+        change: the runtime's replica begins with the teammates it has not heard yet.)"""
+        if self.alive_was is not None:
+            changed = (self.alive_was & ~alive) | (self.gone & alive)
+            self.gone |= self.alive_was & ~alive
+            self.gone &= ~alive
+            for b in np.flatnonzero(changed.any(axis=1)):
+                self._respace(int(b), pos_m[b], alive[b], sensor_age_s[b], sensor_ok[b])
+        self.alive_was = alive.copy()
+
+    def _respace(self, b: int, pos_m, alive, sensor_age_s, sensor_ok) -> None:
+        """Even out the gaps between env copy b's survivors on the tour (`planning.respace`): each
+        waits where it is for its share, then flies on to the sensor it was heading for. One the
+        guard holds at home does not wait (its place is the sensor after its last one)."""
+        L, S = self.layer, self.S
+        surv = np.flatnonzero(alive)
+        by_tour = np.argsort(self.tour_pos[b], kind="stable")
+        at = np.empty(S, dtype=np.int64)
+        at[by_tour] = np.arange(S)
+        t, last = L.target[b, surv], L.last_sensor[b, surv]
+        ref = np.where(last >= 0, last, self.entry_sensor[b, surv])
+        place = np.where((t >= 0) & (t < S), t, by_tour[(at[ref] + 1) % S])
+        wait_s = respace(self.tour_pos[b], float(self.tour_len_m[b]), L.goal_m[b], pos_m[surv], place,
+                         sensor_age_s, sensor_ok, self.model.scenario.uav.speed_mps)
+        L.hold[b, surv] = np.where(L.charging[b, surv], 0, np.rint(wait_s / L.slot_s).astype(np.int64))
+        self.respaced += 1
 
 
 @dataclass(frozen=True)

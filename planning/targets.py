@@ -174,6 +174,7 @@ class TargetLayer:
         self.last_sensor = np.full((B, U), -1, dtype=np.int64)
         self.in_reach = np.zeros((B, U), dtype=np.int64)      # slots in reach of the target sensor
         self.cause = np.zeros((B, U), dtype=np.int64)         # DECIDE_CAUSES of the last decide_mask
+        self.hold = np.zeros((B, U), dtype=np.int64)          # slots still to wait where it is (re-spacing)
         self.decisions = 0
 
     @property
@@ -261,6 +262,7 @@ class TargetLayer:
         # (a sensor in reach is not allowed as a new target; the one being waited for stays)
         not_allowed = has & ~waiting & ~np.take_along_axis(allowed, np.where(has, t, 0)[..., None], axis=-1)[..., 0]
         timeout, switched = self.since >= self.cfg.max_slots, self.charging != was
+        self.hold = np.where(switched | ~alive, 0, self.hold)   # the guard ends a wait
         decide = ~has | reached_s | served | at_charge | not_allowed | timeout | switched
         cause = np.zeros_like(self.cause)
         for code, why in reversed(list(enumerate((~has, reached_s, served, at_charge, not_allowed, timeout,
@@ -276,7 +278,7 @@ class TargetLayer:
         self.target = np.where(sent_home, self.charge, self.target)
         self.last_sensor = np.where((reached_s | served) & ~self.joining, np.where(is_sensor, t, -1),
                                     self.last_sensor)
-        decide = decide & ~sent_home & alive
+        decide = decide & ~sent_home & alive & (self.hold == 0)
         self.cause = np.where(decide, cause, 0)
         return decide, allowed
 
@@ -333,12 +335,16 @@ class TargetLayer:
 
     def moves(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray, slot: np.ndarray) -> np.ndarray:
         """(B, U) compass moves of this slot; every UAV's target is set (call after set_targets)."""
+        waiting = self.hold > 0
         goal = self.flight_goals(pos_m, sensor_pos_m)
+        goal = np.where(waiting[..., None], pos_m, goal)
         self.flight_goal = goal            # what a runtime sends as its guided waypoint
         act = steer(pos_m, goal, self.step_m, self.center, self.R)
-        # inside the charging area with the area as target: shuttle N / S (cruise draws less than hover)
-        stay = (self.target == self.charge) & self.guard.inside_home(pos_m)
+        # inside the charging area with the area as target, or waiting: shuttle N / S (cruise draws
+        # less than hover)
+        stay = ((self.target == self.charge) & self.guard.inside_home(pos_m)) | waiting
         shuttle = np.where((np.asarray(slot)[:, None] % 2) == 0, 0, 4)
         act = np.where(stay, shuttle, act)
-        self.since = self.since + 1
+        self.since = np.where(waiting, self.since, self.since + 1)
+        self.hold = np.maximum(self.hold - 1, 0)
         return act

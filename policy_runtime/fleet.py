@@ -74,7 +74,7 @@ class FleetRuntime(PolicyRuntime):
         self.tour = tour
         self.tour_from_plan = tour is not None      # (status: a plan file, or planned here)
         self._init_inputs(scenario, uav_index, cfg)
-        self.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0)
+        self.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0, teammates_lost=0)
         self.artifact = artifact
         self.chooser: ArtifactChooser | TourTeacher
         if artifact is None:
@@ -187,6 +187,11 @@ class FleetRuntime(PolicyRuntime):
         self.fleet_pos[0, u] = pos
         self.fleet_energy[0, u] = self.est.energy_j(t_s)
         self.fleet_alive[0, u] = True
+        # a teammate silent too long is lost to the fleet (the world's POWEROFF may never come)
+        silent = (t_s - self.mate_heard_s > self.cfg.teammate_lost_s) & np.isfinite(self.mate_heard_s)
+        silent[u] = False
+        self.counters["teammates_lost"] += int((silent & self.fleet_alive[0]).sum())
+        self.fleet_alive[0, silent] = False
         age = self.sensor_age + (t_s - self.sensor_age_t)[None]      # never heard of: the time since t = 0
         # a sensor not heard from yet (its first beacons lost) is on the mission's layout all the
         # same: it counts as operational, or the UAV whose entry it is would skip it for a lap
@@ -366,4 +371,5 @@ class FleetRuntime(PolicyRuntime):
         tgt = int(L.target[0, self.uav]) if self._started else -1
         return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
                 "backend": self.step.name, "target": tgt, "charging": bool(L.charging[0, self.uav]),
-                "fleet_decisions": int(L.decisions), "tour_from_plan": self.tour_from_plan, **self.counters}
+                "fleet_decisions": int(L.decisions), "respaced": self.driver.respaced,
+                "tour_from_plan": self.tour_from_plan, **self.counters}

@@ -43,6 +43,9 @@ class RuntimeConfig:
     """No accepted position fix for longer than this: stop moving, hold, report stale telemetry."""
     heard_timeout_s: float = 1.5
     """A sensor counts as heard (radio block) if a radio beacon came within this time."""
+    teammate_lost_s: float = 10.0
+    """A teammate heard from before and silent for longer than this counts as lost: the fleet
+    policy re-spaces the fleet without it (`planning.respace`), and again when it is heard again."""
     deterministic: bool = True
     """Greedy (argmax) actions; False samples from the policy."""
     seed: int = 0
@@ -72,7 +75,7 @@ class RuntimeConfig:
             raise ValueError(f"runtime.waypoints = {self.waypoints!r}: choose slot or target")
         if self.backend not in BACKENDS:
             raise ValueError(f"runtime.backend = {self.backend!r}: choose from {', '.join(BACKENDS)}")
-        for name in ("stale_fix_s", "heard_timeout_s"):
+        for name in ("stale_fix_s", "heard_timeout_s", "teammate_lost_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"runtime.{name} = {v}: must be a finite value > 0")
@@ -134,6 +137,7 @@ class PolicyRuntime:
         self.fleet_pos = np.zeros((1, U, 2))
         self.fleet_energy = np.zeros((1, U))
         self.fleet_alive = np.zeros((1, U), dtype=bool)
+        self.mate_heard_s = np.full(U, -np.inf)     # time of each teammate's last report
         self.sensor_pos = np.zeros((1, S, 2))
         self.sensor_age = np.zeros((1, S))          # age at sensor_age_t
         self.sensor_age_t = np.zeros(S)
@@ -160,6 +164,7 @@ class PolicyRuntime:
         self.sensor_ok[:] = False
         self.heard_t[:] = -np.inf
         self.fleet_alive[:] = False
+        self.mate_heard_s[:] = -np.inf
 
     def warm_up(self) -> None:
         """Run the encoder and the actor once on a blank picture, then forget it: the first real
@@ -214,6 +219,7 @@ class PolicyRuntime:
         self.fleet_pos[0, index, 0], self.fleet_pos[0, index, 1] = x, y
         self.fleet_energy[0, index] = energy
         self.fleet_alive[0, index] = bool(alive)
+        self.mate_heard_s[index] = max(self.mate_heard_s[index], float(t_s))
         return True
 
     def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:

@@ -322,6 +322,27 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
     assert (tmp_path / "run" / "plan.json").is_file()
 
 
+def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does(tmp_path):
+    """A UAV lost mid-mission (a scenario event): the world takes it down, every runtime's replica
+    sees it go and re-spaces the survivors on the tour (`planning.respace`) as the env's driver
+    does; the lockstep session of the shipped fleet policy reproduces `lbdsil evaluate` exactly."""
+    art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
+    overrides = ["uav.count=3", "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]", "sensors.count=30",
+                 "time.episode_slots=240", "events.uav_lost=[[1,90]]"]
+    sc = make_scenario(*overrides)
+    report = evaluate(load_policy(art, sc), sc, episodes=1)
+    sets = [a for o in overrides for a in ("--set", o)]
+    summary = lockstep_launch(tmp_path, [*sets, "--policy", art])
+    assert report["lost_uavs"] == 1 and report["dead_uavs"] == 0
+    assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
+    assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
+    assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 240
+    # the lost UAV (sysid 2) is commanded until its vehicle goes down at slot 90, the others to the end
+    assert [r["slot"] for r in decisions(tmp_path / "run" / "runtime-2.jsonl")] == list(range(91))
+    assert len(decisions(tmp_path / "run" / "runtime-3.jsonl")) == 240
+    assert summary["runtimes"]["3"]["runtime"]["respaced"] == 1
+
+
 def test_a_lockstep_launch_from_the_ground_flies_what_evaluate_flies_with_the_takeoff_modelled(tmp_path):
     """From the ground every runtime arms, takes off and climbs to H; the launcher plans the fleet's
     tour for the slot they begin (ceil(H / 2.5 m/s) + 4 = 16 at H = 30 m) and a vehicle at H sooner

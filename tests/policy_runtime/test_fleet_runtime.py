@@ -38,6 +38,20 @@ def test_closed_loop_without_noise_equals_evaluate(artifact):
     assert all(s["fleet_decisions"] > 0 and s["backend"] == "onnxruntime" for s in res.runtime_status)
 
 
+
+def test_closed_loop_equals_evaluate_when_a_uav_is_lost_and_the_fleet_re_spaces(artifact):
+    sc = make_scenario("sensors.layout_seed=23", "uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]",
+                       "events.uav_lost=[[2,120]]", "time.episode_slots=400")
+    art = load_fleet_artifact(artifact, sc)
+    res = run_closed_loop(art, ClosedLoopConfig(runtime=EXACT, autopilot=AutopilotConfig(failsafe_fraction=0.0)),
+                          scenario=sc)
+    report = evaluate(load_policy(str(artifact), sc), sc, episodes=1)
+    assert report["lost_uavs"] == 1 and res.stats.lost_uavs == 1
+    assert res.peak_aoi_s == report["peak_aoi_s"]["mean"]
+    assert res.mean_aoi_s == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
+    assert all(c is None for c in res.commands[200][2:])         # the lost UAV is given nothing
+
+
 def test_target_waypoints_send_the_goal_itself(artifact):
     """With waypoints = "target" the command is the target's touch point, the same over the slots
     of one target; with "slot" it is the move rule's 5 m step toward it."""
@@ -174,13 +188,13 @@ def test_a_runtime_restarted_mid_mission_takes_up_the_fleets_tour_where_it_is(ar
     np.testing.assert_array_equal(late.driver.layer.last_sensor[0], near)
 
 
-def _feed(rt, t: float, pos: np.ndarray) -> None:
+def _feed(rt, t: float, pos: np.ndarray, silent: tuple[int, ...] = ()) -> None:
     rt.on_fix(t, pos[rt.uav])
     rt.on_battery(t, 20000.0)
     for s, q in enumerate(rt.model.sensor_layout()):
         rt.on_beacon(t, s, q, 10.0 + t, True, radio=False)
     for v in range(rt.model.n_uav):
-        if v != rt.uav:
+        if v != rt.uav and v not in silent:
             rt.on_teammate(t, v, pos[v], 20000.0, True)
 
 
@@ -356,3 +370,24 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     rt.on_teammate_target(0.9, mate, L.goal_m[0, 5])
     rt._adopt_reported_targets(1.0)
     assert int(L.target[0, mate]) == 5 and not bool(L.via_active[0, mate])
+
+
+def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
+    sc = make_scenario()
+    rt = FleetRuntime(None, sc, 0, EXACT)            # the tour teacher
+    pos = rt.model.start_pos_m.copy()
+    lost_s = rt.cfg.teammate_lost_s
+    for slot in range(3):
+        _feed(rt, float(slot), pos)
+        rt.decide(float(slot), slot)
+    assert rt.fleet_alive[0].all() and rt.driver.respaced == 0
+    quiet = int(lost_s) + 3
+    for slot in range(3, 3 + quiet):
+        _feed(rt, float(slot), pos, silent=(2,))      # teammate 2's reports stop after slot 2
+        rt.decide(float(slot), slot)
+        assert rt.fleet_alive[0, 2] == (slot - 2.0 <= lost_s)
+    assert rt.counters["teammates_lost"] == 1 and rt.driver.respaced == 1
+    slot = 3 + quiet
+    _feed(rt, float(slot), pos)                   # heard again: back in the fleet, re-spaced again
+    rt.decide(float(slot), slot)
+    assert rt.fleet_alive[0].all() and rt.driver.respaced == 2
