@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-import planning.fleet as fleet
 from planning.fleet import FleetDriver, TourTeacher
 from planning.respace import _scores, respace
 from planning.tspn import octagonal_length
