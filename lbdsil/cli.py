@@ -188,7 +188,23 @@ def _load_signed(path: str, trusted_key: str):
     return (load_fleet_artifact if is_fleet_artifact(path) else load_artifact)(path, trusted_key=trusted_key)
 
 
+def _export_mcap(args: argparse.Namespace) -> int:
+    from sil.mcap_export import export_mcap
+    if not args.session:
+        raise ValueError("export mcap: give the session directory (export mcap SESSION_DIR -o F.mcap)")
+    if args.onnx or args.fleet_tour or args.sign or args.trusted_key:
+        raise ValueError("export mcap: --onnx, --fleet-tour, --sign and --trusted-key apply to policy exports")
+    got = export_mcap(args.session, args.output)
+    topics = ", ".join(f"{t} {n}" for t, n in sorted(got["messages"].items()) if t != "/mavlink")
+    print(f"{args.output}: {got['messages'].get('/mavlink', 0)} MAVLink frames of {got['records']} records; {topics}")
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
+    if args.source == "mcap":
+        return _export_mcap(args)
+    if args.session:
+        raise ValueError(f"export {args.source} {args.session}: a second path is only for 'export mcap SESSION_DIR'")
     from training.fleet import read_fleet_checkpoint
     from training.loading import checkpoint_path
     if args.trusted_key:
@@ -452,10 +468,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         add_config_args(p, ExperimentConfig)
     p.set_defaults(func=cmd_experiment)
 
-    p = sub.add_parser("export", help="export a run's actor to a self-contained .lbdpolicy artifact")
+    p = sub.add_parser("export", help="export a run's actor to a self-contained .lbdpolicy artifact; "
+                                      "'export mcap SESSION_DIR -o F.mcap': a session's recording as MCAP")
     p.add_argument("source", help="runs/NAME (its best.pt) or path/to/checkpoint.pt; or X.lbdpolicy with --sign "
-                                  "(a signed copy of an exported artifact)")
-    p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy")
+                                  "(a signed copy of an exported artifact); or mcap")
+    p.add_argument("session", nargs="?", default="", help="with 'mcap': the session directory (lbdsil launch --out)")
+    p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy (or F.mcap)")
     p.add_argument("--onnx", action="store_true", help="also store the actor as ONNX (needs onnx, onnxruntime)")
     p.add_argument("--fleet-tour", choices=["tspn", "cycle", "best"], default="",
                    help="fleet checkpoints: the shared tour the artifact flies (targets.tour; default: the checkpoint's)")

@@ -99,6 +99,44 @@ def test_lockstep_session_equals_evaluate_exactly(lockstep, reference):
     assert summary["command_latency_us"]["samples"] == 4 * 600
 
 
+
+def test_the_mcap_export_holds_every_slot_of_the_session(lockstep, reference, tmp_path):
+    """`lbdsil export mcap`: read back with the mcap reader, one age table per slot, every vehicle's
+    pose at each slot boundary where the env put it, every frame of the .tlog."""
+    from mcap.reader import make_reader
+
+    from sil.recordings import check_tlog
+    summary, run = lockstep
+    _, paths = reference
+    out = tmp_path / "session.mcap"
+    r = subprocess.run(["lbdsil", "export", "mcap", str(run), "-o", str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    ages, poses, batteries, frames = {}, {}, 0, 0
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        schemas = {c.topic: reader.get_summary().schemas[c.schema_id].name
+                   for c in reader.get_summary().channels.values()}
+        for _, channel, msg in reader.iter_messages():
+            doc = json.loads(msg.data)
+            assert msg.log_time == doc["timestamp"]["sec"] * 10**9 + doc["timestamp"]["nsec"]
+            if channel.topic == "/sensors/ages":
+                ages[doc["slot"]] = doc
+            elif channel.topic.endswith("/pose") and msg.log_time % 10**9 == 0:
+                p = doc["pose"]["position"]
+                poses[(int(channel.topic[4:-5]), msg.log_time // 10**9)] = (p["x"], p["y"])
+            batteries += channel.topic.endswith("/battery")
+            frames += channel.topic == "/mavlink"
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert schemas["/uav1/fix"] == "foxglove.LocationFix" and schemas["/uav1/pose"] == "foxglove.PoseInFrame"
+    assert sorted(ages) == list(range(601)) and all(len(a["age_s"]) == 50 for a in ages.values())
+    assert batteries == 4 * 601 and frames == check_tlog(str(run / "session.tlog"))["records"]
+    for (sysid, slot), xy in poses.items():
+        np.testing.assert_allclose(xy, paths[slot, sysid - 1], atol=1e-3)
+    assert len(poses) == 4 * 601
+    assert json.loads(meta["lbdsil.summary"]["json"])["peak_aoi_s"] == summary["peak_aoi_s"]
+
+
 def test_accelerated_session_with_noise_loss_and_latency_stays_close(tmp_path, lockstep):
     with Procs(tmp_path) as procs:
         p = launch(procs, tmp_path / "run", "--clock", "x20", "--airborne", "--failsafe", "0", "--gps-noise", "2",
