@@ -87,6 +87,7 @@ def tlog_frames(path: str):
 def export_mcap(session_dir: str | Path, output: str | Path) -> dict:
     """Write `output` from the session in `session_dir`; returns counts per topic."""
     from mcap.writer import Writer
+
     from wire.dialect import load
     from wire.frames import new_parser
 
