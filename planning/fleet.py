@@ -31,6 +31,9 @@ _RANK = SENSOR_FEATURES.index("tour_rank")
 TEACHER_POLICY = "heuristic:tour-targets"
 """The tour teacher (`TourTeacher`) as a policy of its own: the fleet policy's non-learned twin,
 the same driver, tour and rules for any fleet size (evaluation and runtime)."""
+WAIT_ANYWHERE_FRACTION = 0.5
+"""A re-spacing wait is spent where the UAV is if this much of its battery is left after it, else
+inside the charging area (`FleetDriver._respace`)."""
 TEACHER_TARGETS = TargetConfig(tour="best")
 """Its target settings: the shipped artifact's kind of tour."""
 
@@ -184,7 +187,7 @@ class FleetDriver:
         observations are encoded from (noisy estimates); the truth flies the moves."""
         L = self.layer
         seen = pos_m if seen_pos_m is None else seen_pos_m
-        self._follow_fleet(seen, np.asarray(alive, dtype=bool), sensor_age_s, sensor_ok)
+        self._follow_fleet(seen, energy_j, np.asarray(alive, dtype=bool), sensor_age_s, sensor_ok)
         decide, allowed = L.decide_mask(pos_m, energy_j, alive, sensor_pos_m, sensor_age_s, sensor_ok,
                                         confirm_served=self.confirm_served)
         self.last_decide, self.last_allowed = decide, allowed
@@ -200,7 +203,7 @@ class FleetDriver:
             L.set_targets(decide, chosen)
         return L.moves(pos_m, sensor_pos_m, slot)
 
-    def _follow_fleet(self, pos_m, alive, sensor_age_s, sensor_ok) -> None:
+    def _follow_fleet(self, pos_m, energy_j, alive, sensor_age_s, sensor_ok) -> None:
         """Re-space the survivors (`planning.respace`) in every env copy whose fleet changed since
         the last step: a UAV lost, or one lost before back. (A teammate first heard from is no
         change: the runtime's replica begins with the teammates it has not heard yet.)"""
@@ -209,13 +212,15 @@ class FleetDriver:
             self.gone |= self.alive_was & ~alive
             self.gone &= ~alive
             for b in np.flatnonzero(changed.any(axis=1)):
-                self._respace(int(b), pos_m[b], alive[b], sensor_age_s[b], sensor_ok[b])
+                self._respace(int(b), pos_m[b], energy_j[b], alive[b], sensor_age_s[b], sensor_ok[b])
         self.alive_was = alive.copy()
 
-    def _respace(self, b: int, pos_m, alive, sensor_age_s, sensor_ok) -> None:
+    def _respace(self, b: int, pos_m, energy_j, alive, sensor_age_s, sensor_ok) -> None:
         """Even out the gaps between env copy b's survivors on the tour (`planning.respace`): each
-        waits where it is for its share, then flies on to the sensor it was heading for. One the
-        guard holds at home does not wait (its place is the sensor after its last one)."""
+        waits for its share, then flies on to the sensor it was heading for. It waits where it is
+        if its battery stays at `WAIT_ANYWHERE_FRACTION` or more after the wait, else once it is
+        inside the charging area. One the guard holds at home does not wait (its place is the
+        sensor after its last one)."""
         L, S = self.layer, self.S
         surv = np.flatnonzero(alive)
         by_tour = np.argsort(self.tour_pos[b], kind="stable")
@@ -226,7 +231,10 @@ class FleetDriver:
         place = np.where((t >= 0) & (t < S), t, by_tour[(at[ref] + 1) % S])
         wait_s = respace(self.tour_pos[b], float(self.tour_len_m[b]), L.goal_m[b], pos_m[surv], place,
                          sensor_age_s, sensor_ok, self.model.scenario.uav.speed_mps)
-        L.hold[b, surv] = np.where(L.charging[b, surv], 0, np.rint(wait_s / L.slot_s).astype(np.int64))
+        slots = np.where(L.charging[b, surv], 0, np.rint(wait_s / L.slot_s).astype(np.int64))
+        L.hold[b, surv] = slots
+        after_j = energy_j[surv] - slots * L.guard.step_j
+        L.hold_anywhere[b, surv] = after_j >= WAIT_ANYWHERE_FRACTION * self.model.scenario.uav.capacity_j
         self.respaced += 1
 
 

@@ -174,7 +174,8 @@ class TargetLayer:
         self.last_sensor = np.full((B, U), -1, dtype=np.int64)
         self.in_reach = np.zeros((B, U), dtype=np.int64)      # slots in reach of the target sensor
         self.cause = np.zeros((B, U), dtype=np.int64)         # DECIDE_CAUSES of the last decide_mask
-        self.hold = np.zeros((B, U), dtype=np.int64)          # slots still to wait where it is (re-spacing)
+        self.hold = np.zeros((B, U), dtype=np.int64)          # slots to wait (re-spacing) ...
+        self.hold_anywhere = np.zeros((B, U), dtype=bool)     # ... where it is, else once inside the charging area
         self.decisions = 0
 
     @property
@@ -278,7 +279,7 @@ class TargetLayer:
         self.target = np.where(sent_home, self.charge, self.target)
         self.last_sensor = np.where((reached_s | served) & ~self.joining, np.where(is_sensor, t, -1),
                                     self.last_sensor)
-        decide = decide & ~sent_home & alive & (self.hold == 0)
+        decide = decide & ~sent_home & alive & ~((self.hold > 0) & (home | self.hold_anywhere))
         self.cause = np.where(decide, cause, 0)
         return decide, allowed
 
@@ -335,7 +336,10 @@ class TargetLayer:
 
     def moves(self, pos_m: np.ndarray, sensor_pos_m: np.ndarray, slot: np.ndarray) -> np.ndarray:
         """(B, U) compass moves of this slot; every UAV's target is set (call after set_targets)."""
-        waiting = self.hold > 0
+        # a re-spacing wait the battery cannot spare is spent inside the charging area, where it
+        # costs nothing (a 2-minute wait out on the tour cost a survivor a quarter of its battery
+        # and a 250-slot recharge later)
+        waiting = (self.hold > 0) & (self.hold_anywhere | self.guard.inside_home(pos_m))
         goal = self.flight_goals(pos_m, sensor_pos_m)
         goal = np.where(waiting[..., None], pos_m, goal)
         self.flight_goal = goal            # what a runtime sends as its guided waypoint
@@ -346,5 +350,5 @@ class TargetLayer:
         shuttle = np.where((np.asarray(slot)[:, None] % 2) == 0, 0, 4)
         act = np.where(stay, shuttle, act)
         self.since = np.where(waiting, self.since, self.since + 1)
-        self.hold = np.maximum(self.hold - 1, 0)
+        self.hold = np.where(waiting, self.hold - 1, self.hold)
         return act

@@ -128,3 +128,21 @@ def test_the_fleet_re_spaces_after_a_loss_and_flies_the_survivors_tour_time(monk
     assert got[late].max() <= 1.05 * tour_s / 2
     assert keep[late].max() >= 1.1 * got[late].max()
     assert got[150:].max() <= keep[150:].max()      # the first round is no worse
+
+
+def test_a_wait_the_battery_cannot_spare_is_spent_inside_the_charging_area():
+    from planning.targets import TargetLayer
+    from world_model import WorldModel
+    model = WorldModel.from_scenario(make_scenario("uav.count=2", "uav.start_positions_m=[[1,0],[-1,0]]"))
+    L = TargetLayer(model, 1)
+    sensors = model.sensor_layout()[None]
+    L.target[:] = 0
+    L.hold[:] = 5
+    L.hold_anywhere[:] = [[False, True]]
+    out = np.array([[[400.0, 0.0], [400.0, 10.0]]])          # beyond the 250 m charging radius
+    L.moves(out, sensors, np.array([0]))
+    assert L.hold[0].tolist() == [5, 4]                      # UAV 0 flies on; UAV 1 waits where it is
+    assert not np.array_equal(L.flight_goal[0, 0], out[0, 0]) and np.array_equal(L.flight_goal[0, 1], out[0, 1])
+    inside = np.array([[[10.0, 0.0], [-10.0, 0.0]]])
+    acts = L.moves(inside, sensors, np.array([1]))
+    assert L.hold[0].tolist() == [4, 3] and acts[0].tolist() == [4, 4]     # both wait, shuttling

@@ -39,22 +39,33 @@ def main() -> None:
         print(row("heuristic:cycle", cycle, ref=cycle, bound_s=b))
         print(row("heuristic:tour-targets (the teacher)", load(f"{prefix}-tour-targets"), ref=cycle, bound_s=b))
         print(row("fleet policy (shipped)", load(f"{prefix}-fleet"), ref=cycle, bound_s=b))
-    three = load("loss-cycle-3uav")
-    print("\nUAV 3 of 4 lost at slot 200: the peak over slots 200-600 (`peak_aoi_window_s`)\n")
-    print("| policy | peak over 200-600 (s) | vs cycle with 3 UAVs from the start | whole-episode peak | deaths / lost |")
-    print("|---|---:|---:|---:|---:|")
-    for label, name in (("heuristic:cycle, 3 UAVs from the start", "loss-cycle-3uav"),
-                        ("heuristic:cycle, 4 UAVs, one lost", "loss-cycle"),
-                        ("heuristic:tour-targets, one lost", "loss-tour-targets"),
-                        ("fleet policy, one lost", "loss-fleet")):
+    loss_table("UAV 3 of 4 lost at slot 200: the peak over slots 200-600 (`peak_aoi_window_s`)", "200-600",
+               [("heuristic:cycle, 3 UAVs from the start", "loss-cycle-3uav"),
+                ("heuristic:cycle, 4 UAVs, one lost", "loss-cycle"),
+                ("heuristic:tour-targets, one lost", "loss-tour-targets"),
+                ("fleet policy, one lost", "loss-fleet")])
+    loss_table("The same loss in 1000-slot episodes: the peak over slots 600-1000, two tours after it", "600-1000",
+               [("heuristic:cycle, 3 UAVs from the start", "loss-long-cycle-3uav"),
+                ("heuristic:tour-targets, one lost, survivors keep their places (7cd0c5d)", "loss-long-keep"),
+                ("heuristic:tour-targets, one lost, survivors re-space", "loss-long-tour-targets")])
+
+
+def loss_table(title: str, window: str, rows: list[tuple[str, str]]) -> None:
+    """The window's peak of each run against the first row's (the cycle planner with 3 UAVs)."""
+    three = load(rows[0][1])
+    print(f"\n{title}\n")
+    print(f"| policy | peak over {window} (s) | vs cycle with 3 UAVs from the start | whole-episode peak | deaths / lost "
+          "| lowest battery |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for label, name in rows:
         r = load(name)
         if r is None:
-            print(f"| {label} | (not run) | | | |")
+            print(f"| {label} | (not run) | | | | |")
             continue
         w = r["peak_aoi_window_s"]["mean"]
         ratio = f"{w / three['peak_aoi_window_s']['mean']:.3f}x" if three else "—"
-        print(f"| {label} | {w:.1f} | {ratio} | {r['peak_aoi_s']['mean']:.1f} | {r['dead_uavs']} / {r.get('lost_uavs', 0)} |")
-
+        print(f"| {label} | {w:.1f} ± {r['peak_aoi_window_s']['std']:.1f} | {ratio} | {r['peak_aoi_s']['mean']:.1f} "
+              f"| {r['dead_uavs']} / {r.get('lost_uavs', 0)} | {r['min_battery_fraction']:.1%} |")
 
 if __name__ == "__main__":
     main()
