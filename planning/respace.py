@@ -16,12 +16,12 @@ kinematics from what the fleet knows now (positions, sensor ages):
 - the steady state: once all fly on, every sensor is passed at the same circular gaps, those of
   the survivors' phases (their times to their places less the places' tour times).
 
-Waiting costs battery (a 2-minute hover is a quarter of it); the driver spends a wait the battery
-cannot spare inside the charging area instead, where it costs nothing, which delays it
-(`planning.fleet.WAIT_ANYWHERE_FRACTION`). The score is the larger of the two peaks; among choices within `TIE_FRACTION` of the best the
+The score is the larger of the two peaks; among choices within `TIE_FRACTION` of the best the
 lowest steady-state peak wins (the first round's peak is set by the gap the loss left, and
-waiting can leave it as it is while the steady state drops to T/n). Numpy only: the evaluation
-and every fleet runtime compute the same waits.
+waiting can leave it as it is while the steady state drops to T/n). Waiting costs battery (a
+2-minute hover is a quarter of it): the driver spends a wait the battery cannot spare inside the
+charging area instead, where it costs nothing, which delays it (`planning.fleet.
+WAIT_ANYWHERE_FRACTION`). Numpy only: the evaluation and every fleet runtime compute the same waits.
 """
 
 from __future__ import annotations
