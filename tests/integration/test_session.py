@@ -105,13 +105,12 @@ def test_the_mcap_export_holds_every_slot_of_the_session(lockstep, reference, tm
     pose at each slot boundary where the env put it, every frame of the .tlog."""
     from mcap.reader import make_reader
 
+    from lbdsil.cli import main
     from sil.recordings import check_tlog
     summary, run = lockstep
     _, paths = reference
     out = tmp_path / "session.mcap"
-    r = subprocess.run(["lbdsil", "export", "mcap", str(run), "-o", str(out)], capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr
+    assert main(["export", "mcap", str(run), "-o", str(out)]) == 0
     ages, poses, batteries, frames = {}, {}, 0, 0
     with open(out, "rb") as f:
         reader = make_reader(f)
