@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 from pathlib import Path
 
-from .recordings import check_tlog
+from .recordings import tlog_records
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
 _XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
@@ -70,20 +69,6 @@ def _plain(v):
     return v
 
 
-def tlog_frames(path: str):
-    """(record µs, frame bytes) of every whole record of a .tlog."""
-    data = Path(path).read_bytes()
-    pos = 0
-    while pos + 10 <= len(data):
-        stamp = struct.unpack_from(">Q", data, pos)[0]
-        stx, n = data[pos + 8], data[pos + 9]
-        size = 12 + n + (13 if data[pos + 10] & 0x01 else 0) if stx == 0xFD else 8 + n if stx == 0xFE else 0
-        if size == 0 or pos + 8 + size > len(data):
-            return
-        yield stamp, data[pos + 8:pos + 8 + size]
-        pos += 8 + size
-
-
 def export_mcap(session_dir: str | Path, output: str | Path) -> dict:
     """Write `output` from the session in `session_dir`; returns counts per topic."""
     from mcap.writer import Writer
@@ -95,7 +80,8 @@ def export_mcap(session_dir: str | Path, output: str | Path) -> dict:
     tlog = session / "session.tlog"
     if not tlog.is_file():
         raise ValueError(f"{session}: no session.tlog (is it a session directory of lbdsil launch?)")
-    info = check_tlog(str(tlog))
+    data = tlog.read_bytes()
+    records, end = 0, 0
     m = load()
     parser = new_parser(m)
     counts: dict[str, int] = {}
@@ -125,7 +111,8 @@ def export_mcap(session_dir: str | Path, output: str | Path) -> dict:
                 "y_m": [ages[i][2] for i in ids], "ok": [ages[i][3] for i in ids],
                 "peak_age_s": max(ages[i][0] for i in ids if ages[i][3]) if any(ages[i][3] for i in ids) else 0.0})
 
-        for _, frame in tlog_frames(str(tlog)):
+        for pos, _, frame in tlog_records(data):
+            records, end = records + 1, pos + 8 + len(frame)
             for msg in parser.parse_buffer(frame) or []:
                 t = msg.get_type()
                 if t == "BAD_DATA":
@@ -162,4 +149,4 @@ def export_mcap(session_dir: str | Path, output: str | Path) -> dict:
         if summary.is_file():
             w.add_metadata("lbdsil.summary", {"json": summary.read_text()})
         w.finish()
-    return {"records": info["records"], "tlog_whole": info["whole"], "messages": counts}
+    return {"records": records, "tlog_whole": end == len(data), "messages": counts}

@@ -200,12 +200,10 @@ class RejectedLog(_OptionalRecordFile):
                 "error": str(self.file.error) if self.file and self.file.error else None}
 
 
-def check_tlog(path: str) -> dict:
-    """Walk a .tlog record by record without a MAVLink parser (only the frame lengths): `whole`
-    is True if the file is a sequence of whole records up to its last byte; `records`, the first
-    and last timestamps (µs) and, if not whole, the offset where the framing broke."""
-    data = open(path, "rb").read()
-    pos, records, first_us, last_us = 0, 0, None, None
+def tlog_records(data: bytes):
+    """(offset, µs timestamp, frame bytes) of each whole record of .tlog bytes, in order, without a
+    MAVLink parser (only the frame lengths); it stops where the framing breaks or a record is cut."""
+    pos = 0
     while pos + 8 + 8 <= len(data):
         stamp_us = struct.unpack_from(">Q", data, pos)[0]
         stx, n = data[pos + 8], data[pos + 9]
@@ -214,14 +212,25 @@ def check_tlog(path: str) -> dict:
         elif stx == 0xFE:
             size = 8 + n
         else:
-            break
+            return
         if pos + 8 + size > len(data):
-            break
+            return
+        yield pos, stamp_us, data[pos + 8:pos + 8 + size]
+        pos += 8 + size
+
+
+def check_tlog(path: str) -> dict:
+    """Walk a .tlog record by record (`tlog_records`): `whole` is True if the file is a sequence of
+    whole records up to its last byte; `records`, the first and last timestamps (µs) and, if not
+    whole, the offset where the framing broke."""
+    data = open(path, "rb").read()
+    end, records, first_us, last_us = 0, 0, None, None
+    for pos, stamp_us, frame in tlog_records(data):
         first_us = stamp_us if first_us is None else first_us
         last_us = stamp_us
-        pos += 8 + size
+        end = pos + 8 + len(frame)
         records += 1
-    return {"records": records, "bytes": len(data), "whole": pos == len(data), "broken_at": None if pos == len(data) else pos,
+    return {"records": records, "bytes": len(data), "whole": end == len(data), "broken_at": None if end == len(data) else end,
             "first_us": first_us, "last_us": last_us}
 
 
