@@ -28,7 +28,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from .env import BatchedEnv, StepResult
-from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
+from .scenario import DEFAULT_SCENARIO, Scenario, as_scenario
 
 RENDER_PX = 320
 """Side of the rendered frame, pixels."""
@@ -50,12 +50,7 @@ class LbdsilParallelEnv(ParallelEnv):
                  **overrides):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode = {render_mode!r}: choose None or 'rgb_array'")
-        if isinstance(scenario, Scenario):
-            if overrides:
-                raise ValueError("overrides apply to a scenario file; pass the Scenario already overridden")
-            sc = scenario
-        else:
-            sc = load_scenario(scenario, [_override(k, v) for k, v in overrides.items()])
+        sc = as_scenario(scenario, [_override(k, v) for k, v in overrides.items()])
         self.scenario, self.render_mode = sc, render_mode
         self.batched = BatchedEnv(sc, 1)
         self.possible_agents = [f"uav_{u}" for u in range(self.batched.n_uav)]

@@ -553,6 +553,16 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
 DEFAULT_SCENARIO = "scenarios/paper.toml"
 
 
+def as_scenario(scenario: "Scenario | str | Path", overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """A Scenario as it is, or a TOML file loaded with `--set`-style overrides (the env wrappers'
+    argument; overrides on a Scenario object are refused: apply them before)."""
+    if isinstance(scenario, Scenario):
+        if overrides:
+            raise ValueError("overrides apply to a scenario file; pass the Scenario already overridden")
+        return scenario
+    return load_scenario(scenario, list(overrides))
+
+
 @dataclass(frozen=True)
 class ScenarioRef:
     """A scenario as a config names it: a TOML file plus overrides. Every config that carries a

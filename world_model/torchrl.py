@@ -25,7 +25,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from .env import BatchedEnv, StepResult
-from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
+from .scenario import DEFAULT_SCENARIO, Scenario, as_scenario
 
 
 class LbdsilTorchRLEnv(EnvBase):
@@ -33,12 +33,7 @@ class LbdsilTorchRLEnv(EnvBase):
 
     def __init__(self, scenario: Scenario | str | Path = DEFAULT_SCENARIO, num_envs: int = 1,
                  overrides: list[str] | tuple[str, ...] = (), device: str | torch.device = "cpu", seed: int = 0):
-        if isinstance(scenario, Scenario):
-            if overrides:
-                raise ValueError("overrides apply to a scenario file; pass the Scenario already overridden")
-            sc = scenario
-        else:
-            sc = load_scenario(scenario, list(overrides))
+        sc = as_scenario(scenario, overrides)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.batched = BatchedEnv(sc, num_envs)
         self.scenario = sc
