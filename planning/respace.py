@@ -42,7 +42,6 @@ def _scores(arc_m: np.ndarray, age_s: np.ndarray, tour_m: float, speed_mps: floa
     reached after (C, n) s; arc_m (S,) each sensor's place on the tour, age_s (S,) its age now
     (-inf: not to be counted). Survivor u passes sensor s at t_u(s) + k T, t_u(s) its time to the
     entry plus the tour time from the entry to s, T the tour time."""
-    n = entry.shape[1]
     T = tour_m / speed_mps
     e_arc = arc_m[entry]                                                  # (C, n)
     tour_s = ((arc_m[None, None, :] - e_arc[..., None]) % tour_m) / speed_mps    # (C, n, S)
@@ -51,7 +50,7 @@ def _scores(arc_m: np.ndarray, age_s: np.ndarray, tour_m: float, speed_mps: floa
     # largest circular gap is the time between passes everywhere, once all are on the tour
     phase = np.sort((to_entry_s - e_arc / speed_mps) % T, axis=1)
     gaps = np.concatenate([np.diff(phase, axis=1), (phase[:, :1] + T) - phase[:, -1:]], axis=1)
-    return first_peak, np.max(gaps, axis=1) if n else np.full(len(entry), np.inf)
+    return first_peak, np.max(gaps, axis=1)
 
 
 def respace(tour_pos: np.ndarray, tour_len_m: float, goal_m: np.ndarray, pos_m: np.ndarray,
