@@ -58,18 +58,25 @@ async def play(port: int, out, script: str = "all") -> None:
         out.write(json.dumps({"call": name, "t_s": round(time.monotonic() - t0, 2), **data}) + "\n")
         out.flush()
 
-    async def call(name: str, coro, value=None):
-        """Run one call; log its outcome (and `value(result)` when it succeeded)."""
-        try:
-            got = await asyncio.wait_for(coro, CALL_TIMEOUT_S)
-        except asyncio.TimeoutError:
-            log(name, outcome="NO_ANSWER")
-            return None
-        except Exception as exc:       # a MAVSDK error: its result is the outcome
-            log(name, outcome=_outcome(exc), detail=str(exc)[:200])
-            return None
-        log(name, outcome="ok", **({"value": value(got)} if value is not None else {}))
-        return got
+    async def call(name: str, coro, value=None, again=None):
+        """Run one call; log its outcome (and `value(result)` when it succeeded). `again`: a function
+        that makes the same call anew, run once if the first one's exchange was lost (TIMEOUT or
+        NO_ANSWER), as a user's ground station retries; the row then says what the first try got."""
+        retried: dict = {}
+        while True:
+            try:
+                got = await asyncio.wait_for(coro, CALL_TIMEOUT_S)
+            except asyncio.TimeoutError:
+                outcome, detail = "NO_ANSWER", ""
+            except Exception as exc:       # a MAVSDK error: its result is the outcome
+                outcome, detail = _outcome(exc), str(exc)[:200]
+            else:
+                log(name, outcome="ok", **retried, **({"value": value(got)} if value is not None else {}))
+                return got
+            if outcome not in ("TIMEOUT", "NO_ANSWER") or again is None or retried:
+                log(name, outcome=outcome, **retried, **({"detail": detail} if detail else {}))
+                return None
+            retried, coro = {"retried": outcome}, again()
 
     t0 = time.monotonic()
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
@@ -166,28 +173,34 @@ async def play(port: int, out, script: str = "all") -> None:
 
 
 async def flight(call, log, until, tel, action, param, mission, home, MissionItem) -> None:
-    await call("set_param_float WPNAV_SPEED", param.set_param_float("WPNAV_SPEED", 600.0))
-    await call("get_param_float WPNAV_SPEED after set", param.get_param_float("WPNAV_SPEED"), lambda v: round(v))
-    await call("upload_mission", mission.upload_mission(_mission(home, MissionItem)))
-    await call("download_mission", mission.download_mission(), lambda items: len(items))
-    await call("set_takeoff_altitude", action.set_takeoff_altitude(TAKEOFF_M))
-    await call("arm", action.arm())
-    await call("takeoff", action.takeoff())
+    """What a user flies; each call is tried again once if its exchange was lost (every one of them
+    is idempotent: the same parameter, the same mission, the same mode)."""
+    async def retried(name: str, make, value=None):
+        return await call(name, make(), value, again=make)
+
+    await retried("set_param_float WPNAV_SPEED", lambda: param.set_param_float("WPNAV_SPEED", 600.0))
+    await retried("get_param_float WPNAV_SPEED after set", lambda: param.get_param_float("WPNAV_SPEED"),
+                  lambda v: round(v))
+    await retried("upload_mission", lambda: mission.upload_mission(_mission(home, MissionItem)))
+    await retried("download_mission", mission.download_mission, lambda items: len(items))
+    await retried("set_takeoff_altitude", lambda: action.set_takeoff_altitude(TAKEOFF_M))
+    await retried("arm", action.arm)
+    await retried("takeoff", action.takeoff)
 
     async def climbed():
         return (await tel.position()).relative_altitude_m >= TAKEOFF_M - 1.0
     await until(climbed, 60.0, "takeoff altitude")
     lat = home.latitude_deg + math.degrees(NORTH_M / 6378137.0)
-    await call("goto_location", action.goto_location(lat, home.longitude_deg, home.absolute_altitude_m + TAKEOFF_M,
-                                                     0.0))
+    await retried("goto_location", lambda: action.goto_location(lat, home.longitude_deg,
+                                                               home.absolute_altitude_m + TAKEOFF_M, 0.0))
 
     async def north_of_home():
         return (await tel.position_velocity_ned()).position.north_m > NORTH_M - 2.0
     await until(north_of_home, 60.0, "goto_location target")
-    await call("hold", action.hold())
-    await call("return_to_launch", action.return_to_launch())
+    await retried("hold", action.hold)
+    await retried("return_to_launch", action.return_to_launch)
     await asyncio.sleep(2.0)
-    await call("land", action.land())
+    await retried("land", action.land)
 
     async def landed():
         return not await tel.armed() and not await tel.in_air()

@@ -406,6 +406,9 @@ def test_mavsdk_behind_a_signing_mavproxy_flies_a_signed_world(tmp_path):
     calls = {r["call"]: r for r in rows if "outcome" in r}
     assert rc == 0 and rows and rows[-1]["call"] == "done", (rc, rows, (tmp_path / "client.log").read_text()[-2000:])
     assert len(calls) == 11 and all(r["outcome"] == "ok" for r in calls.values()), calls
+    # a lost exchange is tried again once (three Python processes share two loaded cores); more
+    # than two of them in one short flight is not load but a transfer that does not work
+    assert sum("retried" in r for r in calls.values()) <= 2, calls
     assert calls["download_mission"]["value"] == 4 and calls["get_param_float WPNAV_SPEED after set"]["value"] == 600
     doc = json.loads(summary.read_text())
     assert doc["security"]["signing"] and doc["gcs"]["received"] > 20
