@@ -14,7 +14,8 @@ flags of their own; two fields with one flag are an error when the parser is bui
 bool (store_true; `--no-X` when the default is true), int, float, str, `X | None`, `tuple[str, ...]`
 (repeatable; a comma list with `metadata={"csv": True}`),
 `tuple[int, ...]` (comma list) and `tuple[tuple[str, float], ...]` (repeatable
-NAME=VALUE). `metadata={"choices": (...)}` restricts a value.
+NAME=VALUE). `metadata={"choices": (...)}` restricts a value; `metadata={"const": V}` lets the flag
+stand alone for V (its value optional).
 """
 
 from __future__ import annotations
@@ -167,6 +168,8 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
             raise TypeError(f"{dotted}: no flag for type {tp!r}")
         if "choices" in f.metadata:
             kw["choices"] = f.metadata["choices"]
+        if "const" in f.metadata:          # the flag alone means this value (`--view` = the default address)
+            kw.update(nargs="?", const=f.metadata["const"])
         shown = "" if default is dataclasses.MISSING or default in ("", (), None) or tp is bool else f" (default: {default})"
         required = default is dataclasses.MISSING
         kw["help"] = (doc + shown + (" (required)" if required else "")).replace("%", "%%")

@@ -1,4 +1,4 @@
-"""The SIL subcommands of `lbdsil`: world, runtime, launch, closed-loop, conformance (and router)."""
+"""The SIL subcommands of `lbdsil`: world, runtime, launch, closed-loop, conformance, view (and router)."""
 
 from __future__ import annotations
 
@@ -36,6 +36,7 @@ def cmd_runtime(args: argparse.Namespace) -> int:
 
 def cmd_launch(args: argparse.Namespace) -> int:
     from sil.launch import LaunchConfig, run_launch
+    from sil.view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
     cfg = config_from_args(LaunchConfig, args)
     # no deadline for the supervisor: stopping its children in order takes their grace periods
     try:
@@ -52,8 +53,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
     keys = ("peak_aoi_s", "mean_aoi_s", "dead_uavs", "collisions", "min_battery_fraction", "real_time_factor")
     print(json.dumps({k: summary[k] for k in keys}))
     outputs = summary["outputs"]
-    written = [outputs["summary"], outputs["tlog"], outputs["trajectories"], *outputs["decision_logs"]]
+    written = [outputs["summary"], outputs["tlog"], outputs["metrics"], outputs["trajectories"], *outputs["decision_logs"]]
     print(f"outputs in {cfg.out}: " + ", ".join(os.path.basename(p) for p in written if p))
+    if outputs["metrics"]:
+        print(f"watch it again: lbdsil view {cfg.out}  (a web page on {DEFAULT_VIEW_ADDRESS}; "
+              "`lbdsil launch --view` shows a session live)")
     if outputs["previous_session"]:
         print(f"the earlier session's files are in {outputs['previous_session']}")
     return 0 if summary.get("peak_aoi_s") is not None else 1
@@ -88,6 +92,18 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
         for run in report["runs"]:
             print(json.dumps(run))
     print(json.dumps(report, indent=2 if args.json else None))
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from sil.view import ViewConfig, replay
+    cfg = config_from_args(ViewConfig, args, session_dir=args.session_dir)
+    try:
+        report = replay(cfg, stop_on_signals(None), on_serving=lambda url: print(f"view: {url}", flush=True))
+    except OSError as exc:        # the address is taken, or not this host's
+        print(f"lbdsil view: error: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(report))
     return 0
 
 
@@ -131,6 +147,14 @@ def add_sil_parsers(sub, command: str | None = None) -> None:
     p.add_argument("--cases", default="", metavar="A,B,...", help="only these cases (default: all)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_conformance)
+
+    p = sub.add_parser("view", help="replay a finished session in the session view (a web page)",
+                       description="replay a finished session (its metrics.jsonl) in the session view")
+    p.add_argument("session_dir", metavar="SESSION_DIR", help="a session directory of lbdsil launch")
+    if command == "view":
+        from sil.view import ViewConfig
+        add_config_args(p, ViewConfig, exclude=("session_dir",))
+    p.set_defaults(func=cmd_view)
 
     from wire.router import add_router_parser
     add_router_parser(sub)

@@ -45,6 +45,10 @@ from world_model.scenario import ScenarioRef, check_number, to_plain_dict
 from .arducopter import ArduCopterConfig
 from .autopilot import AutopilotConfig
 from .recordings import write_json_atomic
+from .view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
+from .view import RECORDING as METRICS_RECORDING
+from .view import ViewServer, ViewState, view_layout
+from .view import parse_address as parse_view_address
 from .world import WorldConfig
 from .world_process import WorldProcessConfig
 
@@ -101,6 +105,9 @@ class LaunchConfig:
     runtimes and the launcher's view all connect to it as clients ('' = the world listens on `port`)."""
     status_every_s: float = 1.0
     """Status view refresh (0 = no view)."""
+    view: str = field(default="", metadata={"metavar": "HOST:PORT", "const": DEFAULT_VIEW_ADDRESS})
+    """Serve the live session view (a web page: the area, LBDs, sensors by age, the fleet, the AoI
+    plot; sil/view.py) on this address; `--view` alone serves it on 127.0.0.1:8765 ('' = none)."""
     grace_s: float = 10.0
     """Wall seconds a process gets to exit after SIGTERM before SIGKILL."""
     start_timeout_s: float = 90.0
@@ -192,6 +199,8 @@ class LaunchConfig:
         check_number("status_every_s", self.status_every_s, 0)
         if self.mavlink_key:
             load_key(self.mavlink_key)
+        if self.view:
+            parse_view_address(self.view)
         if self.fleet_beacon_refresh_slots < 1:
             raise ValueError(f"fleet_beacon_refresh_slots = {self.fleet_beacon_refresh_slots}: must be >= 1")
         if not 1 <= self.runtimes_per_process <= MAX_COMPANION_VEHICLES:
@@ -229,7 +238,8 @@ def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: s
         world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot,
                           fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots),
         drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
-        tlog=str(out / "session.tlog"), gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, gcs_key=cfg.gcs_key,
+        tlog=str(out / "session.tlog"), metrics_log=str(out / METRICS_RECORDING),
+        gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, gcs_key=cfg.gcs_key,
         gcs_unsigned=cfg.gcs_unsigned, wait_for=tuple(range(1, n_uav + 1)),
         start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key,
         vehicles=cfg.vehicles).validate()
@@ -418,6 +428,8 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     # the session's signing key is the key file's derived with a nonce of this session: frames of
     # another session with the same key file never verify in this one
     nonce = os.urandom(SESSION_NONCE_BYTES).hex()
+    # bound before any child starts (an address in use fails the launch here); served from the loop on
+    view = ViewServer(ViewState(view_layout(sc)), cfg.view) if cfg.view else None
     started = time.monotonic()
     procs = {process_name(g): (g, Proc(process_name(g), _started_with(
         "runtime", replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce),
@@ -438,6 +450,9 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     failure = ""
     link = _link(cfg, endpoint, "observer")
     try:
+        if view is not None:
+            view.__enter__()
+            print(f"view: {view.url}", flush=True)
         with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
             fl = FrameLink(session, link)
             inbox = Inbox()
@@ -451,6 +466,8 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                         if doc is not None and key_expr.endswith("/metrics") and _metrics_ok(doc):
                             metrics = doc
                             statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
+                            if view is not None:
+                                view.state.push(doc)
                         else:      # unsigned JSON from anyone on the network: counted, never fatal
                             bad_metrics += 1
                     for sysid, p in runtimes.items():
@@ -463,11 +480,11 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                         break
                     now = time.monotonic()
                     if cfg.status_every_s and now - last_view >= cfg.status_every_s:
-                        view = render_status(metrics, statuses)
+                        lines = render_status(metrics, statuses) + (f"\nview: {view.url}" if view is not None else "")
                         if sys.stdout.isatty():
-                            sys.stdout.write("\x1b[2J\x1b[H" + view + "\n")
+                            sys.stdout.write("\x1b[2J\x1b[H" + lines + "\n")
                         else:
-                            print(view, flush=True)
+                            print(lines, flush=True)
                         last_view = now
                     time.sleep(0.05)
             finally:
@@ -484,6 +501,9 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
             while p.running and time.monotonic() < deadline:
                 time.sleep(0.05)
             exits[name] = p.stop(cfg.grace_s)
+        if view is not None:
+            view.state.finish()
+            view.close()
     if not failure and not (out / "world.json").is_file():
         failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
     if failure:
@@ -547,7 +567,7 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
 
 
 SESSION_FILES = ("summary.json", "error.json", "world.json", "plan.json", "pids.json", "session.key", "session.tlog",
-                 "rejected.log", "trajectories.png", "world.config.json", "world.out", "world.err",
+                 METRICS_RECORDING, "rejected.log", "trajectories.png", "world.config.json", "world.out", "world.err",
                  "runtime-*.config.json", "runtime-*.out", "runtime-*.err", "runtime-*.jsonl")
 """What a session writes into its output directory (`previous/` holds earlier sessions)."""
 
@@ -624,6 +644,7 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
         # only what exists (the trajectory plot is drawn after this summary is written)
         "outputs": {"summary": str(out / "summary.json"),
                     "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,
+                    "metrics": str(out / METRICS_RECORDING) if (out / METRICS_RECORDING).is_file() else None,
                     "trajectories": str(out / "trajectories.png") if trajectory else None,
                     "decision_logs": [str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1)
                                       if (out / f"runtime-{u}.jsonl").is_file()],

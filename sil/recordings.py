@@ -5,6 +5,7 @@
   one `os.write` per batch, so a process killed between batches leaves a file that ends on a record
   boundary; a short write (disk full) is cut back to the last whole record.
 - `RejectedLog`: the input that did not parse, one text line per sample, bounded in bytes.
+- `MetricsLog`: each slot's metrics document as a JSON line (what `lbdsil view` replays).
 - `write_json_atomic`: temporary file, fsync, rename: a reader sees the old file, the whole new one
   or none, never a part.
 Every failure to write is a `RecordingError` naming the path.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import errno
 import json
+import math
 import os
 import struct
 import tempfile
@@ -170,6 +172,38 @@ class TlogWriter(_OptionalRecordFile):
 
     def stats(self) -> dict | None:
         return self.file.stats() if self.file else None
+
+
+class MetricsLog(_OptionalRecordFile):
+    """The session's metrics, one JSON document per line: a header line first (what does not change:
+    the view's layout), then each slot's metrics as published. Lines are whole records of the same
+    batched file as the .tlog's (a kill leaves whole lines) and go out with its batches; `path` ''
+    writes nothing. Non-finite numbers are written as null (the lines are strict JSON)."""
+
+    def __init__(self, path: str, header: dict):
+        self.file = RecordFile(path, truncate=True) if path else None
+        self.lines = 0
+        if self.file is not None:
+            self.write(header)
+
+    def write(self, doc: dict) -> None:
+        if self.file is not None:
+            self.file.add(json.dumps(finite(doc), separators=(",", ":"), allow_nan=False).encode() + b"\n")
+            self.lines += 1
+
+    def stats(self) -> dict | None:
+        return self.file.stats() if self.file else None
+
+
+def finite(doc):
+    """`doc` with every NaN or infinity replaced by None (strict JSON has neither)."""
+    if isinstance(doc, float):
+        return doc if math.isfinite(doc) else None
+    if isinstance(doc, dict):
+        return {k: finite(v) for k, v in doc.items()}
+    if isinstance(doc, (list, tuple)):
+        return [finite(v) for v in doc]
+    return doc
 
 
 class RejectedLog(_OptionalRecordFile):

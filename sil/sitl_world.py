@@ -51,7 +51,7 @@ FAILSAFE_WORDS = ("failsafe", "battery", "fence", "ekf", "crash")
 
 
 class _VehicleView:
-    """What `World.metrics` reads of a vehicle (mode, armed, height), from ArduPilot's reports."""
+    """What `World.metrics` reads of a vehicle (mode, armed, height, target), from ArduPilot's reports."""
 
     def __init__(self, world: "SitlWorld", u: int):
         self.world, self.u = world, u
@@ -67,6 +67,12 @@ class _VehicleView:
     @property
     def alt_m(self) -> float:
         return self.world.alt_m[self.u]
+
+    @property
+    def target_xy(self) -> np.ndarray | None:
+        """The guided target it was handed, x east / y north (the session frame is NED)."""
+        t = self.world.guided_target[self.u]
+        return None if t is None else np.array([t[1], t[0]])
 
 
 class _SitlFleet:

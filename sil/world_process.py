@@ -58,8 +58,9 @@ from world_model import advance_slot
 from world_model.scenario import ScenarioRef, check_number
 
 from .arducopter import ArduCopterConfig, SitlError
-from .recordings import RecordingError, RejectedLog, TlogWriter, check_writable, write_json_atomic
+from .recordings import MetricsLog, RecordingError, RejectedLog, TlogWriter, check_writable, write_json_atomic
 from .sitl_world import SitlWorld
+from .view import view_layout
 from .world import World, WorldConfig
 
 _SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
@@ -274,6 +275,9 @@ class WorldProcessConfig:
     """Uniform jitter added to that delay."""
     tlog: str = ""
     """Path of the telemetry log ('' = none): every frame that parsed, in and out."""
+    metrics_log: str = ""
+    """Path of the metrics recording ('' = none): a header line (the area, LBDs and fleet size),
+    then each slot's metrics document as published, one JSON line each (`lbdsil view` replays it)."""
     rejected_log: str = ""
     """Where input that did not parse is logged, one line per sample, at most 4 MB ('' = rejected.log
     next to the tlog; none without a tlog)."""
@@ -461,6 +465,12 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
     except RecordingError:
         tlog.close()
         raise
+    try:
+        metrics_log = MetricsLog(cfg.metrics_log, {"layout": view_layout(scenario)})
+    except RecordingError:
+        tlog.close()
+        rejected.close()
+        raise
     stats: dict = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "fleet_frames_out": 0, "dropped": 0,
                    "bad_samples": 0, "lockstep_timeouts": 0, "handler_errors": 0}
     mav_in, from_gcs = Ledger(), Ledger()
@@ -507,9 +517,9 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                         runtime_status[m.group(1)] = {k: doc.get(k) for k in (
                             "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
                             "rejected_replay", "rejected_foreign")}
-                link.publish(cfg.link.key("metrics"), seal.seal(cfg.link.key("metrics"),
-                                                                world.metrics() | {"runtimes": runtime_status}),
-                             JSON_ENCODING)
+                doc = world.metrics() | {"runtimes": runtime_status}
+                link.publish(cfg.link.key("metrics"), seal.seal(cfg.link.key("metrics"), doc), JSON_ENCODING)
+                metrics_log.write(doc)
 
             def deliver(u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list | None:
                 """Hand a sample to vehicle u; its replies (to be queued once the sample is recorded,
@@ -580,6 +590,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 if tlog.due(world.now_s, time.monotonic()):
                     tlog.flush()
                     rejected.flush()
+                    metrics_log.flush()
 
             for u, frames in world.snapshot().items():   # the start state, then the first tick
                 for frame in frames:
@@ -641,7 +652,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 if gcs is not None:
                     gcs.close()
     finally:
-        for rec in (tlog, rejected):      # what is in memory goes out, also after an error elsewhere
+        for rec in (tlog, rejected, metrics_log):      # what is in memory goes out, also after an error elsewhere
             try:
                 rec.close()
             except RecordingError as exc:
@@ -658,7 +669,8 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                                       "samples": int(len(delays))},
                "clock": _clock_stats(clock_wall, t0, scenario.time.slot_s, world.dt_s, speed),
                "tlog_frames": tlog.frames,
-               "recordings": {"tlog": tlog.stats(), "rejected_log": rejected.stats()},
+               "recordings": {"tlog": tlog.stats(), "rejected_log": rejected.stats(),
+                              "metrics_log": metrics_log.stats()},
                "inbox": {"mav_in": {**inbox.accounting(), **mav_in.as_dict(), "budget_stops": budget_stops,
                                     "pass_budget_ms": round(budget_s * 1e3, 3)},
                          "runtime_status": status_inbox.counters()},
