@@ -47,7 +47,7 @@ from .autopilot import AutopilotConfig
 from .recordings import write_json_atomic
 from .view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
 from .view import RECORDING as METRICS_RECORDING
-from .view import ViewServer, ViewState, view_layout
+from .view import RecordingTail, ViewServer, ViewState, view_layout
 from .view import parse_address as parse_view_address
 from .world import WorldConfig
 from .world_process import WorldProcessConfig
@@ -430,6 +430,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     nonce = os.urandom(SESSION_NONCE_BYTES).hex()
     # bound before any child starts (an address in use fails the launch here); served from the loop on
     view = ViewServer(ViewState(view_layout(sc)), cfg.view) if cfg.view else None
+    tail = RecordingTail(out / METRICS_RECORDING)
     started = time.monotonic()
     procs = {process_name(g): (g, Proc(process_name(g), _started_with(
         "runtime", replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce),
@@ -466,8 +467,6 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                         if doc is not None and key_expr.endswith("/metrics") and _metrics_ok(doc):
                             metrics = doc
                             statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
-                            if view is not None:
-                                view.state.push(doc)
                         else:      # unsigned JSON from anyone on the network: counted, never fatal
                             bad_metrics += 1
                     for sysid, p in runtimes.items():
@@ -478,6 +477,9 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                                            f"started: {p.error()}")
                     if failure:
                         break
+                    if view is not None:       # from the world's recording: every slot, none lost on the way
+                        for doc in tail.read():
+                            view.state.push(doc)
                     now = time.monotonic()
                     if cfg.status_every_s and now - last_view >= cfg.status_every_s:
                         lines = render_status(metrics, statuses) + (f"\nview: {view.url}" if view is not None else "")
@@ -502,6 +504,8 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
                 time.sleep(0.05)
             exits[name] = p.stop(cfg.grace_s)
         if view is not None:
+            for doc in tail.read():          # the last slots, written as the world ended
+                view.state.push(doc)
             view.state.finish()
             view.close()
     if not failure and not (out / "world.json").is_file():

@@ -323,31 +323,64 @@ class ViewServer:
         self.httpd.server_close()
 
 
-def read_recording(session_dir: str | Path) -> tuple[dict, list[dict], int]:
-    """(layout, metrics documents, lines skipped) of a session's metrics recording. A line that is
-    not JSON (the last one of a session cut off mid-write, say) is skipped and counted."""
-    path = Path(session_dir) / RECORDING
-    if not path.is_file():
-        raise ValueError(f"{session_dir}: no {RECORDING} (a session of lbdsil launch writes one)")
-    layout, docs, skipped = None, [], 0
-    with open(path, "rb") as f:
-        for line in f:
+class RecordingTail:
+    """A metrics recording read as the world writes it: whole lines only (a line still being
+    written waits for the next read), from where the last read stopped. The first line is the
+    layout header; a line that is not a JSON object is skipped and counted. Reads at most
+    `max_read_bytes` per call (a long session catches up over a few calls)."""
+
+    def __init__(self, path: str | Path, max_read_bytes: int = 8 << 20):
+        self.path = Path(path)
+        self.max_read_bytes = max_read_bytes
+        self.offset = 0
+        self.partial = b""
+        self.layout: dict | None = None
+        self.lines = 0
+        self.skipped = 0
+
+    def read(self) -> list[dict]:
+        """The documents completed since the last call ([] while the file does not exist)."""
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read(self.max_read_bytes)
+        except FileNotFoundError:
+            return []
+        self.offset += len(data)
+        *lines, self.partial = (self.partial + data).split(b"\n")
+        docs = []
+        for line in lines:
+            self.lines += 1
             try:
                 doc = json.loads(line)
             except ValueError:
-                skipped += 1
-                continue
-            if layout is None:
-                if not isinstance(doc, dict) or not isinstance(doc.get("layout"), dict):
-                    raise ValueError(f"{path}: the first line is not the layout header")
-                layout = doc["layout"]
+                doc = None
+            if self.lines == 1:            # the header, or nothing of use
+                self.layout = doc.get("layout") if isinstance(doc, dict) and isinstance(doc.get("layout"), dict) else None
+                self.skipped += self.layout is None
             elif isinstance(doc, dict):
                 docs.append(doc)
             else:
-                skipped += 1
-    if layout is None:
-        raise ValueError(f"{path}: empty")
-    return layout, docs, skipped
+                self.skipped += 1
+        return docs
+
+
+def read_recording(session_dir: str | Path) -> tuple[dict, list[dict], int]:
+    """(layout, metrics documents, lines skipped) of a finished session's metrics recording; a last
+    line without its end (a session cut off mid-write) counts as skipped."""
+    path = Path(session_dir) / RECORDING
+    if not path.is_file():
+        raise ValueError(f"{session_dir}: no {RECORDING} (a session of lbdsil launch writes one)")
+    tail, size = RecordingTail(path), path.stat().st_size
+    docs: list[dict] = []
+    while tail.offset < size:
+        before = tail.offset
+        docs += tail.read()
+        if tail.offset == before:        # the file shrank under us: what was read is what there is
+            break
+    if tail.layout is None:
+        raise ValueError(f"{path}: the first line is not the layout header")
+    return tail.layout, docs, tail.skipped + (1 if tail.partial.strip() else 0)
 
 
 @dataclass(frozen=True)
