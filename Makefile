@@ -26,6 +26,8 @@ demo: install
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/paper_mappo_tm.lbdpolicy --episodes 1
 	$(BIN)/lbdsil evaluate --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --episodes 1
 	$(BIN)/lbdsil launch --scenario scenarios/paper.toml --policy policies/fleet_mappo_tm.lbdpolicy --clock x20 --out runs/sil-demo
+	@echo "watch it: $(BIN)/lbdsil view runs/sil-demo  (replay), or live: $(BIN)/lbdsil launch --scenario scenarios/paper.toml --clock x5 --view"
+	@echo "          then open http://127.0.0.1:8765/ (the session view; --view HOST:PORT serves it elsewhere)"
 
 # two workers, whole files per worker (module fixtures stay shared); most integration tests wait on
 # simulated clocks, so this halves the wall time on a 2-core machine
