@@ -324,18 +324,32 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
                                    "PARAM_VALUE WPNAV_SPEED", lambda x: x.get_type() == "PARAM_VALUE"
                                    and x.param_id == "WPNAV_SPEED" and x.param_value == 700.0)
                 assert p.param_count == 10
-                def asks_for(seq: int):
-                    return lambda x: (x.get_type() == "MISSION_REQUEST_INT" and x.target_system == 245
-                                      and x.seq == seq)
 
-                def upload():
-                    client.request(m.MAVLink_mission_count_message(1, 1, 2, 0), "MISSION_REQUEST_INT 0", asks_for(0))
-                    for seq in (0, 1):
-                        msg = m.MAVLink_mission_item_int_message(1, 1, seq, 6, 16, 0, 1, 0, 0, 0, 0, 473980000,
-                                                                 85456000, 30.0, 0)
-                        ack = client.request(msg, f"the answer to item {seq}", asks_for(1) if seq == 0 else
-                                             lambda x: x.get_type() == "MISSION_ACK" and x.target_system == 245)
-                    return ack
+                def upload(timeout_s: float = 20.0):
+                    """As ground stations upload: send the count, answer whichever item the vehicle asks
+                    for (again, if it asks again) until its MISSION_ACK; the count is sent again only while
+                    nothing was asked (a repeated count restarts the upload, as on ArduCopter). Under load
+                    a copy of an item can arrive late: refused as out of sequence, the upload goes on."""
+                    items = [m.MAVLink_mission_item_int_message(1, 1, seq, 6, 16, 0, 1, 0, 0, 0, 0, 473980000,
+                                                                 85456000, 30.0, 0) for seq in (0, 1)]
+                    count, asked = m.MAVLink_mission_count_message(1, 1, len(items), 0), False
+                    deadline = time.monotonic() + timeout_s
+                    while time.monotonic() < deadline:
+                        if not asked:
+                            client.send(count)
+                        try:
+                            x = client.wait("the vehicle's next mission message", lambda x: x.get_type() in (
+                                "MISSION_REQUEST_INT", "MISSION_ACK") and x.target_system == 245, 4.0)
+                        except AssertionError:
+                            continue
+                        if x.get_type() == "MISSION_ACK":
+                            if x.type == m.MAV_MISSION_INVALID_SEQUENCE:    # a late copy; the vehicle asks again
+                                continue
+                            return x
+                        asked = True
+                        if 0 <= x.seq < len(items):
+                            client.send(items[x.seq])
+                    raise AssertionError(f"through MAVProxy: the mission upload did not end within {timeout_s:g} s")
 
                 ack = upload()
                 if ack.type != m.MAV_MISSION_ACCEPTED:

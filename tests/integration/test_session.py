@@ -97,6 +97,11 @@ def test_lockstep_session_equals_evaluate_exactly(lockstep, reference):
     assert heartbeats >= 4 * 590 and summary["messages"]["sent"] > 0
     assert 4 * 600 + heartbeats - 4 * 3 <= summary["messages"]["received"] <= 4 * 600 + heartbeats
     assert summary["command_latency_us"]["samples"] == 4 * 600
+    # the metrics recording (what `lbdsil view` replays): every slot, the last one the session's figures
+    from sil.view import read_recording, view_frame
+    layout, docs, skipped = read_recording(run)
+    assert layout["n_uav"] == 4 and skipped == 0 and [d["slot"] for d in docs] == list(range(601))
+    assert docs[-1]["peak_aoi_s"] == summary["peak_aoi_s"] and all(len(view_frame(d)["sensors"]["age_s"]) == 50 for d in docs)
 
 
 
