@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from world_model import BatchedEnv, Scenario, WorldModel
+from world_model import Scenario, WorldModel
 from world_model.disturbance import EventsConfig
 
 from .kinematic import sample_route, score_paths
@@ -478,6 +478,8 @@ def pinned_scenario(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
 def simulate_plan(plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray,
              cfg: CycleConfig) -> tuple[float, int]:
     """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs)."""
+    # the env only where a plan is flown (a runtime may never fly one)
+    from world_model import BatchedEnv
     env = BatchedEnv(pinned_scenario(scenario, sensor_pos_m, start_pos_m), 1)
     res = env.reset(0)
     ctl = FleetController(plan, env.model, start_pos_m, cfg)

@@ -74,9 +74,12 @@ def test_the_graph_is_real_and_has_no_import_cycles():
 
 
 def test_the_runtime_process_loads_no_simulator_training_code_or_torch():
+    """Nor the RL env and its rewards (world_model exports them lazily)."""
     code = ("import sys, policy_runtime.process, policy_runtime.fleet_artifact, policy_runtime.artifact\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sil', 'training', 'evaluation', 'torch',"
-            " 'matplotlib', 'numba', 'llvmlite'))\nprint(','.join(bad))")
+            " 'matplotlib', 'numba', 'llvmlite') or m in ('world_model.env', 'world_model.rewards'))\n"
+            "import world_model\nassert world_model.BatchedEnv.__name__ == 'BatchedEnv'   # there when asked for\n"
+            "print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "", f"the runtime process loaded {out.stdout.strip()}"
