@@ -134,11 +134,6 @@ def _lkh_order(points_m: np.ndarray, runs: int) -> np.ndarray:
     return np.asarray(tour[:-1], dtype=np.int64)
 
 
-def tour_order(points_m: np.ndarray, runs: int = 4) -> np.ndarray:
-    """Visiting order (n,) of a short closed tour through the points in the octagonal metric (LKH)."""
-    return _lkh_order(np.ascontiguousarray(points_m, dtype=np.float64), runs)
-
-
 def tspn_cycle(centers_m: np.ndarray, radii_m: np.ndarray, area_radius_m: float, rounds: int = 4,
                sweeps: int = 60, runs: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """Closed path touching every disc (centers_m (n, 2), radii_m (n,)) inside |x| <= area_radius_m.

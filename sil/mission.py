@@ -20,7 +20,6 @@ module needs no dialect.
 from __future__ import annotations
 
 import math
-import zlib
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from typing import Callable
@@ -196,11 +195,6 @@ def check_list(mission_type: int, items: list[Item]) -> tuple[Result, str]:
         else:
             i += 1
     return Result.ACCEPTED, ""
-
-
-def list_id(items: list[Item]) -> int:
-    """An opaque 32-bit identity of a list (changes whenever the list does)."""
-    return zlib.crc32(repr(items).encode()) & 0xFFFFFFFF
 
 
 @dataclass
