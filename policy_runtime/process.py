@@ -21,6 +21,7 @@ counted, never fatal. The startup and failsafe sequence is the state machine of
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
 import resource
@@ -63,6 +64,8 @@ from .mission import Event, Mission, MissionConfig, Phase
 from .planner import PLANNERS, PlannerRuntime, planner_settings
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 from .telemetry import TeammateFeed, TelemetryDecoder, VehicleState
+
+log = logging.getLogger(__name__)
 
 _OUT_RE = re.compile(r"/uav/(\d+)/mav/(out|fleet)$")
 MAX_CLOCK_SAMPLE_BYTES = 4096
@@ -410,7 +413,8 @@ class Pilot:
         verifier = None
         if cfg.mavlink_key:
             key = cfg.signing_key()
-            assert key is not None
+            if key is None:
+                raise ValueError(f"mavlink_key = {cfg.mavlink_key!r}: no signing key in it")
             # link id = the vehicle's sysid: each runtime's signed stream is its own
             sign_outgoing(self.mav, key, link_id=cfg.sysid)
             verifier = Verifier(key, window if window is not None else ReplayWindow())
@@ -707,7 +711,8 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
     heard = time.monotonic()
     orphan_s = 0.0 if cfg.keep_running else cfg.orphan_timeout_s
     feed = next(iter(pilots.values())).feed
-    assert feed is not None
+    if feed is None:
+        raise RuntimeError("the runtimes of a process share one teammate feed; none was made")
     share_own = transport.own_is_teammates and len(pilots) > 1
     try:
         while not stop.is_set() and not (not cfg.keep_running and all(p.ended for p in pilots.values())):
@@ -754,7 +759,7 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
         for k, p in pilots.items():
             try:
                 p.tx.status(p.status() | {"phase": Phase.STOPPED.value})
-            except Exception:
-                pass
+            except Exception:      # a session already closed: the status goes to stderr below anyway
+                log.debug("runtime %d: the last status was not published", k, exc_info=True)
             p.close()
             print(f"lbdsil runtime {k}: {json.dumps(p.status())}", file=sys.stderr)

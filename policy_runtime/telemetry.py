@@ -8,6 +8,7 @@ autopilot, are ignored. A frame no check foresaw is counted as bad, never fatal.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -16,6 +17,8 @@ from typing import Protocol
 from wire.ardupilot import COMPANION_SYSID_BASE, Mode
 from wire.frames import keep_frames, new_parser, parse_sample
 from wire.signing import FLEET_LINK_ID, Speaker, Verifier
+
+log = logging.getLogger(__name__)
 
 GUIDED_MODE = int(Mode.GUIDED)
 RUNTIME_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "LBDSIL_ENERGY_STATUS", "BATTERY_STATUS", "LBDSIL_SENSOR_BEACON",
@@ -147,6 +150,7 @@ class TelemetryDecoder:
                 self.handle(msg.get_srcSystem(), msg)
             except Exception:   # a field no check foresaw: count it, keep flying
                 self.counters["bad_frames"] += 1
+                log.debug("own %s refused", msg.get_type(), exc_info=True)
         return msgs
 
     def handle_teammates(self, msgs: list) -> None:
@@ -160,6 +164,7 @@ class TelemetryDecoder:
                 self.handle(msg.get_srcSystem(), msg)
             except Exception:
                 self.counters["bad_frames"] += 1
+                log.debug("teammate %d's %s refused", msg.get_srcSystem(), msg.get_type(), exc_info=True)
 
 
     def handle(self, sysid: int, msg) -> None:

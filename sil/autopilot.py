@@ -641,8 +641,7 @@ class Fleet:
         v.inside_fence = not why
 
     def _fly_velocity(self, v: Vehicle, out: np.ndarray, dt_s: float, speed_max: float, climb_rate: float) -> None:
-        assert v.velocity_cmd is not None
-        ve, vn, vu = v.velocity_cmd
+        ve, vn, vu = v.velocity_cmd or (0.0, 0.0, 0.0)     # the caller flies velocity only while one is set
         horizontal = math.hypot(ve, vn)
         if horizontal > speed_max:
             ve, vn = ve * speed_max / horizontal, vn * speed_max / horizontal

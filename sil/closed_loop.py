@@ -180,7 +180,8 @@ class ClosedLoopStudy:
             res = run_closed_loop(art, ClosedLoopConfig(fix_rate_hz=self.fix_rate_hz, gps_sigma_m=self.gps_noise_m,
                                                         seed=seed, runtime=rt,
                                                         autopilot=AutopilotConfig(failsafe_fraction=0.0)), scenario=fly)
-            assert res.stats is not None
+            if res.stats is None:
+                raise RuntimeError(f"seed {seed}: the closed loop ended without episode statistics")
             runs.append({"seed": seed, **res.stats.to_dict(), "fix_rmse_m": rmse(res.fix_errors_m),
                          "estimate_rmse_m": rmse(res.estimate_errors_m)})
         peaks = [r["peak_aoi_s"] for r in runs]

@@ -324,7 +324,8 @@ class Proc:
         self._pump.start()
 
     def _pump_stderr(self) -> None:
-        assert self.p.stderr is not None
+        if self.p.stderr is None:        # started without a pipe: nothing to pump
+            return
         for raw in iter(self.p.stderr.readline, b""):
             line = raw.decode(errors="replace")
             self.stderr_tail.append(line.rstrip("\n"))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import heapq
+import logging
 import math
 import os
 import re
@@ -62,6 +63,8 @@ from .recordings import MetricsLog, RecordingError, RejectedLog, TlogWriter, che
 from .sitl_world import SitlWorld
 from .view import view_layout
 from .world import World, WorldConfig
+
+log = logging.getLogger(__name__)
 
 _SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
 _RUNTIME_RE = re.compile(r"/runtime/(\d+)/status$")
@@ -529,6 +532,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                     replies = world.receive(u, data, verified, intake)
                 except Exception:   # a message no check foresaw must not stop the world
                     stats["handler_errors"] += 1
+                    log.debug("vehicle %d: a sample's handler failed", u + 1, exc_info=True)
                     return None
                 if world.mav.last_target_ms[u] != before and world.mav.last_target_ms[u] == world.slot_stamp_ms() \
                         and world.slot in clock_wall:   # the slot's waypoint: how long after its tick

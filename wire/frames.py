@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from .signing import Speaker, Verifier
+
+log = logging.getLogger(__name__)
 
 FLEET_STATE_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "LBDSIL_ENERGY_STATUS", "POSITION_TARGET_LOCAL_NED")
 """What a teammate's runtime reads of a vehicle's telemetry (alive, position, battery and the slot
@@ -100,6 +103,7 @@ def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None,
     try:
         msgs = parser.parse_buffer(data) or []
     except Exception:
+        log.debug("pymavlink failed on a sample of %d bytes", len(data), exc_info=True)
         if intake is not None:
             intake.rejected.append(("parser_error", bytes(data)))
         return [], 1

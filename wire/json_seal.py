@@ -48,7 +48,8 @@ class JsonSeal:
         return self.key is not None
 
     def _mac(self, key_expr: str, counter: int, body: bytes) -> str:
-        assert self.key is not None
+        if self.key is None:
+            raise RuntimeError("JsonSeal without a key has no MAC to make")
         msg = key_expr.encode() + b"\0" + counter.to_bytes(8, "big") + body
         return hmac.new(self.key, msg, hashlib.sha256).hexdigest()
 

@@ -14,6 +14,7 @@ Never fork a process after a session is open (spawn instead); callbacks only enq
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import threading
 from collections import deque
@@ -23,6 +24,8 @@ from dataclasses import dataclass, field
 import zenoh
 
 from .addresses import check_endpoint_port
+
+log = logging.getLogger(__name__)
 
 MAVLINK_ENCODING = "application/x-mavlink2"
 JSON_ENCODING = "application/json"
@@ -204,6 +207,7 @@ class Inbox:
                 passed = bool(self.screen(item))
             except Exception:       # a screen that chokes on a sample does not pass it
                 passed = False
+                log.debug("the inbox's screen failed on a sample", exc_info=True)
         with self._lock:
             self.received += 1
             while (self._items or self._junk) and (len(self._items) + len(self._junk) >= self.maxlen

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import sys
@@ -20,6 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
+
+log = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 _ZENOH_DEFAULT_LISTEN = json.loads(zenoh.Config().get_json("listen/endpoints"))
@@ -83,6 +86,7 @@ def _listen_endpoints(c: zenoh.Config) -> list[str]:
     try:
         eps = json.loads(c.get_json("listen/endpoints"))
     except Exception:
+        log.debug("no listen endpoints in the config", exc_info=True)
         return []
     if isinstance(eps, dict):
         eps = eps.get("router", [])
