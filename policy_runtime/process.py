@@ -1,7 +1,7 @@
 """The policy-runtime process of one UAV: `PolicyRuntime` behind a MAVLink link.
 
 Transports: Zenoh (the SIL session's keys, the world's clock drives the decisions) or MAVLink
-over UDP (`--mavlink udp:HOST:PORT`, a real autopilot, ArduPilot/PX4 SITL or the world's GCS
+over UDP (`--mavlink udpin:HOST:PORT`, a real autopilot, ArduPilot/PX4 SITL or the world's GCS
 bridge; decisions follow the vehicle's own time_boot_ms). Either way the same loop:
 
   wait for the heartbeat -> GUIDED, arm, take off to H (skipped if already flying in GUIDED)
@@ -92,7 +92,7 @@ class RuntimeProcessConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
     """Zenoh session and keys (unused with `mavlink`)."""
     mavlink: str = ""
-    """'udp:HOST:PORT': talk MAVLink over UDP (listen there, answer the sender) instead of Zenoh."""
+    """'udpin:HOST:PORT': talk MAVLink over UDP (listen there, answer the sender) instead of Zenoh."""
     scenario: ScenarioRef = field(default_factory=lambda: ScenarioRef(path=""))
     """The scenario the vehicle flies: TOML file and overrides (no file = the artifact's own)."""
     allow_scenario_change: bool = False
@@ -189,7 +189,7 @@ class RuntimeProcessConfig:
                                  "log per runtime)")
         self.scenario.validate()
         if self.mavlink:
-            parse_udp(self.mavlink, "mavlink")
+            parse_udp(self.mavlink, "mavlink", "udpin")
         else:
             self.link.validate()
         self.runtime.validate()
@@ -314,7 +314,7 @@ class UdpTransport:
     own_key_per_vehicle = False
 
     def __init__(self, target: str, sysid: int):
-        host, port = parse_udp(target, "mavlink")
+        host, port = parse_udp(target, "mavlink", "udpin")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)

@@ -83,7 +83,7 @@ class LaunchConfig:
     failsafe: float | None = None
     """Battery failsafe fraction of the emulated autopilots (None = their default, 0 = off)."""
     gcs: str = ""
-    """Ground-station bridge udp:HOST:PORT."""
+    """Ground-station bridge udpout:HOST:PORT."""
     gcs_beacons: bool = False
     """Send the lbdsil messages (sensor beacons, charging and energy reports) to the ground station
     too (ids no ground station knows; a runtime flying over `--mavlink` through the bridge needs them)."""
@@ -166,7 +166,7 @@ class LaunchConfig:
             raise ValueError(f"uav.count = {count}: a session runs one runtime per UAV, at most "
                              f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)")
         if self.gcs:
-            parse_udp(self.gcs, "gcs")
+            parse_udp(self.gcs, "gcs", "udpout")
         if self.airborne and mission.uav.takeoff_slots:
             raise ValueError(f"uav.takeoff_slots = {mission.uav.takeoff_slots} with airborne: an airborne launch "
                              "flies from t = 0 (takeoff_slots models a start from the ground)")

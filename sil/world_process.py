@@ -107,7 +107,7 @@ class GcsBridge:
         """`WorldProcessConfig.gcs_unsigned`: the (loopback) GCS's frames are handed on as verified,
         unsigned, and counted (`unsigned_trusted`)."""
         self.unsigned_trusted = 0
-        self.addr = parse_udp(target, "gcs")
+        self.addr = parse_udp(target, "gcs", "udpout")
         host = self.addr[0]
         try:
             self.peer = (socket.gethostbyname(host), self.addr[1])   # as recvfrom reports the sender
@@ -285,7 +285,7 @@ class WorldProcessConfig:
     """Where input that did not parse is logged, one line per sample, at most 4 MB ('' = rejected.log
     next to the tlog; none without a tlog)."""
     gcs: str = ""
-    """Ground-station bridge 'udp:HOST:PORT': all vehicle traffic is sent there as MAVLink over UDP,
+    """Ground-station bridge 'udpout:HOST:PORT': all vehicle traffic is sent there as MAVLink over UDP,
     and what comes back is handed to the vehicles ('' = none)."""
     wait_for: tuple[int, ...] = field(default=(), metadata={"metavar": "SYSIDS"})
     """System ids of policy runtimes to wait for (their status key) before the first slot, so
@@ -313,7 +313,7 @@ class WorldProcessConfig:
     gcs_beacons: bool = False
     """GCS bridge: send the ground station the lbdsil messages too (LBDSIL_SENSOR_BEACON, most of the
     vehicles' traffic, and the charging and energy reports: ids no ground station knows; a runtime
-    flying over `--mavlink udp:` through the bridge needs them; the Zenoh runtimes always get them)."""
+    flying over `--mavlink udpin:` through the bridge needs them; the Zenoh runtimes always get them)."""
     gcs_unsigned: bool = False
     """GCS bridge: in a signed session, hand the vehicles the ground station's unsigned frames as
     trusted (a local MAVSDK or QGroundControl cannot sign). Only for a GCS on loopback, refused for
@@ -349,15 +349,15 @@ class WorldProcessConfig:
         check_session_nonce(self.session_nonce)
         self.world.validate()
         if self.gcs:
-            parse_udp(self.gcs, "gcs")
+            parse_udp(self.gcs, "gcs", "udpout")
         if self.gcs_key:
             if not self.gcs:
-                raise ValueError("gcs_key needs a GCS bridge (--gcs udp:HOST:PORT)")
+                raise ValueError("gcs_key needs a GCS bridge (--gcs udpout:HOST:PORT)")
             load_key(self.gcs_key)
         if self.gcs_unsigned:
             if not self.gcs or self.gcs_key:
-                raise ValueError("gcs_unsigned needs a GCS bridge (--gcs udp:HOST:PORT) and no --gcs-key")
-            if not is_loopback_host(parse_udp(self.gcs, "gcs")[0]) or self.gcs_accept_any:
+                raise ValueError("gcs_unsigned needs a GCS bridge (--gcs udpout:HOST:PORT) and no --gcs-key")
+            if not is_loopback_host(parse_udp(self.gcs, "gcs", "udpout")[0]) or self.gcs_accept_any:
                 raise ValueError(f"gcs_unsigned: the GCS {self.gcs} is not on loopback (or --gcs-accept-any is "
                                  "given): unsigned commands are trusted only from this host's own ground station")
         check_number("start_timeout_s", self.start_timeout_s, 0, low_open=True)

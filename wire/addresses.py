@@ -5,7 +5,8 @@ from __future__ import annotations
 import re
 
 _CLOCK_RE = re.compile(r"x(\d+(?:\.\d+)?)")
-_UDP_RE = re.compile(r"udp:([^:]+):(\d+)")
+_UDP_RE = re.compile(r"(udp|udpin|udpout):([^:]+):(\d+)")
+_UDP_DOES = {"udpout": "sends to that address", "udpin": "listens there"}
 
 
 def parse_clock(text: str) -> float:
@@ -20,12 +21,19 @@ def parse_clock(text: str) -> float:
     return float(m.group(1))
 
 
-def parse_udp(text: str, what: str = "address") -> tuple[str, int]:
-    """'udp:HOST:PORT' -> (HOST, PORT)."""
+def parse_udp(text: str, what: str = "address", direction: str = "udpout") -> tuple[str, int]:
+    """'udpout:HOST:PORT' (this end sends there) or 'udpin:HOST:PORT' (this end listens there), as
+    pymavlink and MAVSDK spell them -> (HOST, PORT). `direction` is the one the option means; the
+    other one, and the bare 'udp:' that once meant either, are refused with the spelling to use."""
+    if direction not in _UDP_DOES:
+        raise ValueError(f"direction {direction!r}: udpin or udpout")
     m = _UDP_RE.fullmatch(str(text))
-    if not m or not 0 < int(m.group(2)) < 65536:
-        raise ValueError(f"{what} {text!r}: expected udp:HOST:PORT, e.g. udp:127.0.0.1:14550")
-    return m.group(1), int(m.group(2))
+    if not m or not 0 < int(m.group(3)) < 65536:
+        raise ValueError(f"{what} {text!r}: expected {direction}:HOST:PORT, e.g. {direction}:127.0.0.1:14550")
+    if m.group(1) != direction:
+        raise ValueError(f"{what} {text!r}: write {direction}:{m.group(2)}:{m.group(3)} (the {what} end "
+                         f"{_UDP_DOES[direction]}; pymavlink's and MAVSDK's spelling)")
+    return m.group(2), int(m.group(3))
 
 
 def check_port(port, what: str = "port", zero_ok: bool = True) -> int:

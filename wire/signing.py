@@ -283,7 +283,7 @@ def is_loopback_host(host: str) -> bool:
 
 
 def endpoint_host(endpoint: str) -> str:
-    """The host of a Zenoh endpoint 'tcp/HOST:PORT' (IPv6 as [::1]:PORT), or of 'udp:HOST:PORT'."""
+    """The host of a Zenoh endpoint 'tcp/HOST:PORT' (IPv6 as [::1]:PORT), or of 'udpin:HOST:PORT' / 'udpout:...'."""
     rest = endpoint.split("/", 1)[1] if "/" in endpoint else endpoint.split(":", 1)[-1]
     rest = rest.split("#", 1)[0].split("?", 1)[0]
     if rest.startswith("["):

@@ -172,7 +172,7 @@ def test_companion_runtime_flies_an_arducopter_directly_and_obeys_the_operator(t
     sitl = None
     with Procs(tmp_path) as procs:
         try:
-            rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udp:127.0.0.1:{udp}",
+            rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udpin:127.0.0.1:{udp}",
                                      "--fix-sigma", "0", "--battery-sigma", "0", "--keep-running", "--log", str(log)])
             time.sleep(3)                    # the runtime listens before ArduPilot sends
             sitl = subprocess.Popen(cmd, cwd=tmp_path, stdout=open(tmp_path / "sitl.log", "wb"), stderr=subprocess.STDOUT)

@@ -11,7 +11,7 @@ the world, MAVProxy and the client are processes this test starts and always sto
 client is bounded in time.
 
 Run by hand: `python -m tests.integration.test_gcs PORT REPORT` flies a world whose --gcs is
-udp:127.0.0.1:PORT and writes one JSON line per step to REPORT.
+udpout:127.0.0.1:PORT and writes one JSON line per step to REPORT.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def _frames(m, tx):
 def test_the_gcs_link_numbers_its_own_frames_and_leaves_the_beacons_out():
     m = dialect.load()
     rx = _receiver()
-    bridge = GcsBridge(f"udp:127.0.0.1:{rx.getsockname()[1]}")
+    bridge = GcsBridge(f"udpout:127.0.0.1:{rx.getsockname()[1]}")
     try:
         tx = m.MAVLink(None, srcSystem=1, srcComponent=1)
         tx.seq = 200                           # the world's own numbering, gaps and all, is not the link's
@@ -76,7 +76,7 @@ def test_the_gcs_link_numbers_its_own_frames_and_leaves_the_beacons_out():
         assert [x.get_type() for x in got] == ["HEARTBEAT", "SYS_STATUS"] * 3
         assert [x.get_seq() for x in got] == list(range(6))      # no gap: a lossless link shows no loss
         assert bridge.summary()["lbdsil_left_out"] == 6
-        beacons = GcsBridge(f"udp:127.0.0.1:{rx.getsockname()[1]}", beacons=True)    # --gcs-beacons
+        beacons = GcsBridge(f"udpout:127.0.0.1:{rx.getsockname()[1]}", beacons=True)    # --gcs-beacons
         beacons.send(_frames(m, tx)[1])
         assert parser.parse_buffer(rx.recvfrom(4096)[0])[0].get_type() == "LBDSIL_SENSOR_BEACON"
         beacons.close()
@@ -94,7 +94,7 @@ def test_a_ground_station_without_the_lbdsil_dialect_counts_no_loss_on_the_bridg
     for beacons, lost in ((False, 0), (True, 2 * 20)):
         port = free_tcp_port()
         gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="ardupilotmega", source_system=255)
-        bridge = GcsBridge(f"udp:127.0.0.1:{port}", beacons=beacons)
+        bridge = GcsBridge(f"udpout:127.0.0.1:{port}", beacons=beacons)
         try:
             tx = m.MAVLink(None, srcSystem=1, srcComponent=1)
             for frame in _frames(m, tx) * 20:
@@ -114,7 +114,7 @@ def test_a_ground_station_without_the_lbdsil_dialect_counts_no_loss_on_the_bridg
 def test_a_mavlink1_ground_station_is_answered_in_mavlink1_until_it_speaks_mavlink2():
     m = dialect.load()
     rx = _receiver()
-    bridge = GcsBridge(f"udp:127.0.0.1:{rx.getsockname()[1]}")
+    bridge = GcsBridge(f"udpout:127.0.0.1:{rx.getsockname()[1]}")
     try:
         gcs = m.MAVLink(None, srcSystem=255, srcComponent=190)
         hb = m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
@@ -157,7 +157,7 @@ def test_mavsdk_discovers_arms_takes_off_flies_to_a_latlon_holds_returns_and_lan
     started = time.monotonic()
     with Procs(tmp_path) as procs:
         world = procs.start("world", ["world", "--scenario", SCENARIO, "--clock", CLOCK, "--duration", "500",
-                                      "--gcs", f"udp:127.0.0.1:{udp}", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
+                                      "--gcs", f"udpout:127.0.0.1:{udp}", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
                                       "--session", "mavsdk", "--summary", str(summary), "--tlog", str(tmp_path / "world.tlog")])
         with open(tmp_path / "client.log", "w") as log:
             client = subprocess.Popen([sys.executable, "-m", "tests.integration.test_gcs", str(udp), str(report)],
@@ -294,7 +294,7 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
     try:
         with Procs(tmp_path) as procs:
             world = procs.start("world", ["world", "--scenario", SCENARIO, "--clock", CLOCK, "--duration", "300",
-                                          "--gcs", f"udp:127.0.0.1:{master}", "--listen",
+                                          "--gcs", f"udpout:127.0.0.1:{master}", "--listen",
                                           f"tcp/127.0.0.1:{free_tcp_port()}", "--session", "mavproxy",
                                           "--summary", str(summary), "--tlog", str(tmp_path / "world.tlog")])
             with open(tmp_path / "mavproxy.log", "w") as log:
@@ -394,7 +394,7 @@ def test_mavsdk_behind_a_signing_mavproxy_flies_a_signed_world(tmp_path):
     with Procs(tmp_path) as procs:
         world = procs.start("world", ["world", "--scenario", SCENARIO, "--set", "uav.count=1",
                                       "--set", "uav.start_positions_m=[[0,0]]", "--clock", "x10", "--duration", "2000",
-                                      "--gcs", f"udp:127.0.0.1:{master}", "--mavlink-key", str(key),
+                                      "--gcs", f"udpout:127.0.0.1:{master}", "--mavlink-key", str(key),
                                       "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--session", "mavproxy-signed",
                                       "--summary", str(summary)])
         with open(tmp_path / "mavproxy.log", "w") as log:

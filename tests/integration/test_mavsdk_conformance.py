@@ -92,7 +92,7 @@ def _against_the_world(tmp: Path) -> dict[str, dict]:
         world = procs.start("world", ["world", "--scenario", str(ROOT / "scenarios" / "paper.toml"),
                                       "--set", "uav.count=1", "--set", "uav.start_positions_m=[[0,0]]",
                                       "--clock", f"x{SPEEDUP:g}", "--duration", "2000",
-                                      "--gcs", f"udp:127.0.0.1:{port}",
+                                      "--gcs", f"udpout:127.0.0.1:{port}",
                                       "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--session", "mavsdk-calls"])
         client = _client(port, tmp / "world.jsonl", tmp / "world-client.log")
         procs.procs.append(client)

@@ -251,12 +251,12 @@ def test_runtime_flies_over_mavlink_udp_through_the_gcs_bridge(tmp_path):
     log = tmp_path / "rt1.jsonl"
     summary = tmp_path / "world.json"
     with Procs(tmp_path) as procs:
-        rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udp:127.0.0.1:{udp}",
+        rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udpin:127.0.0.1:{udp}",
                                  "--fix-sigma", "0", "--battery-sigma", "0", "--keep-running", "--log", str(log)])
         time.sleep(4)                      # the runtime listens before the world sends
         world = procs.start("world", ["world", "--scenario", SCENARIO, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
                                       "--session", "udp", "--clock", "x10", "--airborne", "--failsafe", "0",
-                                      "--duration", "60", "--gcs", f"udp:127.0.0.1:{udp}", "--gcs-beacons",
+                                      "--duration", "60", "--gcs", f"udpout:127.0.0.1:{udp}", "--gcs-beacons",
                                       "--summary", str(summary)])
         assert world.wait(120) == 0, (tmp_path / "world.log").read_text()[-2000:]
         procs.stop(rt)

@@ -228,8 +228,8 @@ def test_gcs_bridge_drops_datagrams_from_anyone_but_its_peer():
     other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
     other.bind(("127.0.0.1", 0))
-    bridge = GcsBridge(f"udp:127.0.0.1:{gcs.getsockname()[1]}")
-    anyone = GcsBridge(f"udp:127.0.0.1:{gcs.getsockname()[1]}", accept_any=True)
+    bridge = GcsBridge(f"udpout:127.0.0.1:{gcs.getsockname()[1]}")
+    anyone = GcsBridge(f"udpout:127.0.0.1:{gcs.getsockname()[1]}", accept_any=True)
     try:
         other.sendto(b"from elsewhere", ("127.0.0.1", bridge.port))
         gcs.sendto(b"from the gcs", ("127.0.0.1", bridge.port))
@@ -250,7 +250,7 @@ def test_gcs_bridge_with_a_gcs_key_passes_only_frames_signed_with_it_and_signs_w
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
     gcs.settimeout(5.0)
-    bridge = GcsBridge(f"udp:127.0.0.1:{gcs.getsockname()[1]}", key=gcs_key)
+    bridge = GcsBridge(f"udpout:127.0.0.1:{gcs.getsockname()[1]}", key=gcs_key)
     try:
         mavproxy = m.MAVLink(None, srcSystem=255, srcComponent=190)
         land = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
@@ -282,8 +282,8 @@ def test_unsigned_non_loopback_endpoints_are_refused_unless_insecure():
     with pytest.raises(ValueError, match="not on loopback and no --mavlink-key is given.*--insecure"):
         WorldProcessConfig(link=exposed).validate()
     WorldProcessConfig(link=exposed, insecure=True).validate()
-    with pytest.raises(ValueError, match="udp:192.0.2.1:14550 are not on loopback"):
-        RuntimeProcessConfig(policy="heuristic:cycle", sysid=1, mavlink="udp:192.0.2.1:14550").validate()
+    with pytest.raises(ValueError, match="udpin:192.0.2.1:14550 are not on loopback"):
+        RuntimeProcessConfig(policy="heuristic:cycle", sysid=1, mavlink="udpin:192.0.2.1:14550").validate()
     WorldProcessConfig(link=LinkConfig(listen=("tcp/127.0.0.1:7447",))).validate()   # loopback: unsigned is fine
     with pytest.raises(ValueError, match="gcs_key needs a GCS bridge"):
         WorldProcessConfig(gcs_key="some.key").validate()
@@ -306,7 +306,7 @@ def test_a_local_gcs_that_cannot_sign_commands_a_signed_world_only_with_gcs_unsi
         with Procs(tmp_path) as procs:
             world = procs.start("world", ["world", "--scenario", SCENARIO, "--clock", "x5", "--airborne", "--duration", "20",
                                           "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--mavlink-key", str(key),
-                                          "--gcs", f"udp:127.0.0.1:{gcs.getsockname()[1]}", "--summary", str(summary),
+                                          "--gcs", f"udpout:127.0.0.1:{gcs.getsockname()[1]}", "--summary", str(summary),
                                           *(["--gcs-unsigned"] if trusted else [])])
             bridge, acks, deadline = None, [], time.monotonic() + 30.0
             while time.monotonic() < deadline and not acks:
@@ -331,9 +331,9 @@ def test_a_local_gcs_that_cannot_sign_commands_a_signed_world_only_with_gcs_unsi
 
 
 def test_gcs_unsigned_is_refused_for_a_gcs_off_loopback_or_with_a_gcs_key():
-    with pytest.raises(ValueError, match="udp:192.0.2.7:14550 is not on loopback"):
-        WorldProcessConfig(gcs="udp:192.0.2.7:14550", gcs_unsigned=True).validate()
+    with pytest.raises(ValueError, match="udpout:192.0.2.7:14550 is not on loopback"):
+        WorldProcessConfig(gcs="udpout:192.0.2.7:14550", gcs_unsigned=True).validate()
     with pytest.raises(ValueError, match="gcs_unsigned needs a GCS bridge"):
         WorldProcessConfig(gcs_unsigned=True).validate()
     from lbdsil.cli import main
-    assert main(["launch", "--gcs", "udp:192.0.2.7:14550", "--gcs-unsigned", "--policy", "heuristic:cycle"]) == 2
+    assert main(["launch", "--gcs", "udpout:192.0.2.7:14550", "--gcs-unsigned", "--policy", "heuristic:cycle"]) == 2

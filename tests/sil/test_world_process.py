@@ -128,7 +128,7 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, dialect="common")
     try:
         wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
-                                  clock="x40", gcs=f"udp:127.0.0.1:{udp_port}", tlog=str(tmp_path / "gcs.tlog"),
+                                  clock="x40", gcs=f"udpout:127.0.0.1:{udp_port}", tlog=str(tmp_path / "gcs.tlog"),
                                   link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="gcs"))
         with WorldThread(wcfg):
             hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)

@@ -230,7 +230,7 @@ def test_unsigned_worlds_accept_unsigned_frames_as_before(m):
 
 def test_non_loopback_endpoints_need_a_key_or_insecure():
     assert endpoint_host("tcp/127.0.0.1:7447") == "127.0.0.1" and endpoint_host("tcp/[::1]:7447") == "::1"
-    assert endpoint_host("udp:10.0.0.2:14550") == "10.0.0.2"
+    assert endpoint_host("udpin:10.0.0.2:14550") == endpoint_host("udpout:10.0.0.2:14550") == "10.0.0.2"
     check_exposure(("tcp/127.0.0.1:7447", "tcp/localhost:1", "tcp/[::1]:2"), "", False)
     with pytest.raises(ValueError, match=r"tcp/0.0.0.0:7447 are not on loopback .* --mavlink-key FILE .* --insecure"):
         check_exposure(("tcp/0.0.0.0:7447",), "", False)
