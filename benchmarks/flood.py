@@ -14,6 +14,8 @@ Run with `lbdsil bench flood --clock x4 --rate 20000 --flood-seconds 10`.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
 import tempfile
 import threading
@@ -80,7 +82,7 @@ def _rss_mb(pid: int) -> float | None:
 def _jitter(ticks: list[tuple[float, int]], nominal_s: float, start: float, end: float) -> dict:
     """|interval - nominal| between consecutive clock samples that arrived within [start, end)."""
     errors = [abs((t1 - t0) - nominal_s * (s1 - s0)) * 1e3
-              for (t0, s0), (t1, s1) in zip(ticks, ticks[1:]) if start <= t0 and t1 < end and s1 > s0]
+              for (t0, s0), (t1, s1) in itertools.pairwise(ticks) if start <= t0 and t1 < end and s1 > s0]
     if not errors:
         return {"ticks": 0, "jitter_p50_ms": None, "jitter_p99_ms": None, "jitter_max_ms": None}
     a = np.array(errors)
@@ -120,10 +122,8 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
         summary_path, tlog_path = Path(tmp) / "summary.json", Path(tmp) / "flood.tlog"
 
         def on_clock(sample: zenoh.Sample) -> None:
-            try:
+            with contextlib.suppress(ValueError, KeyError, TypeError):
                 ticks.append((time.monotonic(), int(json.loads(sample.payload.to_bytes())["slot"])))
-            except (ValueError, KeyError, TypeError):
-                pass
         sub = session.declare_subscriber(clink.key("clock"), on_clock)
         pubs = {sysid: session.declare_publisher(clink.vehicle_in(sysid)) for sysid in sysids}
         if pool == "fuzz":

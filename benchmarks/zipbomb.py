@@ -61,7 +61,7 @@ def bench_zipbomb(size_mb: int = 1024) -> dict:
         signed = d / "signed.lbdpolicy"
         sign_artifact(ARTIFACT, signed, private)
         results = []
-        for name, src, key in (("unsigned load", ARTIFACT, ""), ("trusted key", signed, str(public))):
+        for name, _src, key in (("unsigned load", ARTIFACT, ""), ("trusted key", signed, str(public))):
             path = d / f"bomb-{name.replace(' ', '-')}.lbdpolicy"
             compressed = _bomb(path, size_mb)
             out = subprocess.run([sys.executable, "-c", _CHILD, str(path), key], cwd=ROOT, capture_output=True,

@@ -129,5 +129,5 @@ def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple
         extra["lower_bound_s"] = float(np.mean(list(bounds.values())))
         extra["ratio_to_bound"] = float(np.mean([s.peak_aoi_s for s in stats]) / extra["lower_bound_s"])
         if per_layout:
-            extra["lower_bound_s_per_layout"] = dict(zip(per_layout, bounds.values()))
+            extra["lower_bound_s_per_layout"] = dict(zip(per_layout, bounds.values(), strict=True))
     return summarise(getattr(policy, "name", type(policy).__name__), stats, **extra)

@@ -101,7 +101,7 @@ class GreedyPlanner(_Planner):
 
 
 def _tour_length(order: list[int], pts: np.ndarray) -> float:
-    return float(sum(np.linalg.norm(pts[a] - pts[b]) for a, b in zip(order, order[1:] + order[:1])))
+    return float(sum(np.linalg.norm(pts[a] - pts[b]) for a, b in zip(order, order[1:] + order[:1], strict=True)))
 
 
 def _two_opt(order: list[int], pts: np.ndarray) -> list[int]:

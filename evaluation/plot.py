@@ -15,12 +15,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from world_model import BatchedEnv, Scenario  # noqa: E402
+from world_model import BatchedEnv, Scenario
 
-from .policy import Policy  # noqa: E402
+from .policy import Policy
 
 
 def _save(fig, out_png: Path) -> Path:
@@ -53,7 +53,7 @@ def training_curves(run_dirs: list[Path], out_png: Path, points: int = 60) -> Pa
     for algo, runs in sorted(groups.items()):
         top = min(r[-1]["env_steps"] for r in runs)
         grid = np.linspace(0, top, points)
-        for ax, (key, title) in zip(axes, keys):
+        for ax, (key, title) in zip(axes, keys, strict=True):
             ys = np.array([np.interp(grid, [row["env_steps"] for row in r], [row[key] for row in r]) for r in runs])
             m, s = ys.mean(0), ys.std(0)
             ax.plot(grid, m, label=f"{algo} ({len(runs)} seeds)")

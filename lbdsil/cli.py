@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 from training import registry
 
@@ -382,7 +383,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from training.experiment import ExperimentConfig, run
     cfg = config_from_args(ExperimentConfig, args)
     summary = run(cfg)
-    print(open(f"{cfg.out}/summary.md").read() if summary else "")
+    print(Path(cfg.out, "summary.md").read_text() if summary else "")
     return 0
 
 

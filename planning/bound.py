@@ -269,7 +269,7 @@ def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cov
                 continue
             for y in range(m):
                 j = sub[y]
-                if j == i or j == k or tri[i, j, k] >= 0:
+                if j in (i, k) or tri[i, j, k] >= 0:
                     continue
                 v = _slots(_triple_lb(sensors[i, 0], sensors[i, 1], r, sensors[j, 0], sensors[j, 1], r,
                                       sensors[k, 0], sensors[k, 1], r), step_m)
@@ -712,7 +712,7 @@ def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None
     subset = tuple(int(ids[i]) for i in sub)
     method = f"first-cover DP over {len(subset)} of {model.n_sensor} sensors{note}"
     if slots >= T:
-        method += " (capped at T)" if T == scenario.time.episode_slots else \
+        method += " (capped at T)" if scenario.time.episode_slots == T else \
             f" (capped at slot {T}: sensors may fail from then on)"
     return BoundResult(_ages_s(slots, scenario.time.slot_s), method, subset)
 

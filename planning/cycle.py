@@ -75,7 +75,7 @@ class CycleConfig:
     guard: EnergyGuardConfig = dataclasses.field(default_factory=EnergyGuardConfig)
     """The energy safety rule."""
 
-    def validate(self) -> "CycleConfig":
+    def validate(self) -> CycleConfig:
         if not self.margins_m or any(not (0 <= m < 50) for m in self.margins_m):
             raise ValueError(f"cycle.margins_m = {self.margins_m}: give margins in [0, 50) m")
         if not 0 <= self.area_margin_m < 50:
@@ -183,7 +183,7 @@ def _arc_table(cycle: np.ndarray, spacing_m: float = 2.5):
     seg_len = octagonal_length(nxt - cycle)
     arcs, pts, segs = [], [], []
     s0 = 0.0
-    for i, (a, b, L) in enumerate(zip(cycle, nxt, seg_len)):
+    for i, (a, b, L) in enumerate(zip(cycle, nxt, seg_len, strict=True)):
         k = max(1, int(np.ceil(L / spacing_m)))
         f = np.arange(k) / k
         arcs.append(s0 + f * L)
@@ -217,7 +217,7 @@ def _fixed_point_entries(arc, t, L, v, order, first):
 
 
 def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray,
-                   cfg: "CycleConfig", top: int = 3, takeoff_slots: int | None = None):
+                   cfg: CycleConfig, top: int = 3, takeoff_slots: int | None = None):
     """Rank entry choices: the join formula's fixed point for every UAV order and first entry, then
     the best `top_formula` of those (and spacings P (1 + d) around them) scored on ideal kinematics.
 
@@ -293,7 +293,7 @@ def refine_entries(score, per_uav: np.ndarray, n_grid: int, sweeps: int = 4) -> 
     return best[0], -best[1], per_uav
 
 
-def entries_plan(cycle, start_pos_m, per_uav, table, v, margin, variant="") -> "FleetPlan":
+def entries_plan(cycle, start_pos_m, per_uav, table, v, margin, variant="") -> FleetPlan:
     arc, pts, seg, L = table
     t = octagonal_length(pts[per_uav] - start_pos_m) / v
     virtual = (arc[per_uav] - v * t) % L

@@ -61,7 +61,7 @@ class WorldRanges:
     """A drawn fleet gets at least this many laser beams per UAV (the paper's 10 for 4 is 2.5), so
     that the physics can keep a large fleet charged; 0 = the base scenario's beam count."""
 
-    def validate(self) -> "WorldRanges":
+    def validate(self) -> WorldRanges:
         for name in ("uavs", "sensors", "area_radius_m", "eta_le", "position_noise_m"):
             lo, hi = getattr(self, name)
             if not (0 <= lo <= hi):
@@ -78,7 +78,7 @@ class WorldRanges:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "WorldRanges":
+    def from_dict(cls, d: dict) -> WorldRanges:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -97,10 +97,10 @@ class WorldRanges:
 
 
 class Chooser(Protocol):
-    def reset(self, driver: "FleetDriver") -> None:
+    def reset(self, driver: FleetDriver) -> None:
         """Called at the start of an episode."""
 
-    def choose(self, driver: "FleetDriver", tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
+    def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
         """(B, U) targets in [0, S] for the deciding UAVs (others are ignored)."""
 
 
@@ -410,7 +410,7 @@ def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> 
         if len(paths[s]):
             via_from[s] = p
     joins = [np.vstack([np.asarray(e, dtype=np.float64)[None], _bends(cyc, seg, i, int(first[s]))])
-             for e, i, s in zip(plan.entries_m, entry_idx, entries)]
+             for e, i, s in zip(plan.entries_m, entry_idx, entries, strict=True)]
     return FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", _rows(paths), via_from,
                      _rows(joins)), order
 
@@ -455,7 +455,7 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
         res = env.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
                                    w.sensor_age_s, ok))
     score = [(int(d), float(p), float(m), k) for k, (d, p, m) in
-             enumerate(zip(res.info["dead"].sum(axis=1), res.info["peak_aoi_s"], res.info["mean_aoi_s"]))]
+             enumerate(zip(res.info["dead"].sum(axis=1), res.info["peak_aoi_s"], res.info["mean_aoi_s"], strict=True))]
     return cands[min(score)[3]]
 
 

@@ -246,7 +246,7 @@ def cycle_plan_from_dict(d: Any, n_uav: int, what: str = "plan") -> FleetPlan:
             a = np.asarray(d[key], dtype=np.float64)
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"{what}: cycle.{key} is missing or not numeric") from None
-        if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape)):
+        if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape, strict=True)):
             raise ValueError(f"{what}: cycle.{key} has shape {a.shape}, the mission needs "
                              f"{tuple('n' if w is None else w for w in shape)} ({n_uav} UAVs)")
         if not np.isfinite(a).all():

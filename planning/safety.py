@@ -34,16 +34,16 @@ class EnergyGuardConfig:
     tailwind near v costs most, up to hover power, unless the airspeed limit slows a headwind leg).
     0: still air, P(v). The guard budgets at least the scenario's own `wind.budget_mps`."""
 
-    def in_wind(self, wind_mps: float) -> "EnergyGuardConfig":
+    def in_wind(self, wind_mps: float) -> EnergyGuardConfig:
         """This rule budgeting for `wind_mps` (unchanged when it is 0)."""
         return replace(self, wind_mps=float(wind_mps)).validate() if wind_mps else self
 
-    def validate(self) -> "EnergyGuardConfig":
+    def validate(self) -> EnergyGuardConfig:
         if not 0 <= self.reserve_fraction < 1:
             raise ValueError(f"guard.reserve_fraction = {self.reserve_fraction}: must lie in [0, 1)")
         if not self.reserve_fraction < self.resume_fraction <= 1:
             raise ValueError(f"guard.resume_fraction = {self.resume_fraction}: must lie in (reserve_fraction, 1]")
-        if not 0 <= self.home_margin_m:
+        if not self.home_margin_m >= 0:
             raise ValueError(f"guard.home_margin_m = {self.home_margin_m}: must be >= 0")
         if not (np.isfinite(self.wind_mps) and 0 <= self.wind_mps <= 30):
             raise ValueError(f"guard.wind_mps = {self.wind_mps}: must lie in [0, 30]")

@@ -77,12 +77,12 @@ class TargetConfig:
     """The energy safety rule."""
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TargetConfig":
+    def from_dict(cls, d: dict) -> TargetConfig:
         """From `dataclasses.asdict` output (checkpoints, manifests), validated."""
         d = dict(d)
         return cls(**{**d, "guard": EnergyGuardConfig(**d.get("guard", {}))}).validate()
 
-    def validate(self) -> "TargetConfig":
+    def validate(self) -> TargetConfig:
         if not 1 <= self.max_slots <= 1000:
             raise ValueError(f"targets.max_slots = {self.max_slots}: must lie in [1, 1000]")
         if not 0 <= self.arrive_margin_m < 30:

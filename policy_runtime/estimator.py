@@ -39,7 +39,7 @@ class EstimatorConfig:
     battery_rate_sigma_w: float = 5.0
     """Std of the change of the battery power per second (level-and-trend model), W/s."""
 
-    def validate(self) -> "EstimatorConfig":
+    def validate(self) -> EstimatorConfig:
         for name in ("fix_sigma_m", "velocity_sigma_mps", "battery_sigma_j"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):

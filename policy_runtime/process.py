@@ -20,6 +20,7 @@ counted, never fatal. The startup and failsafe sequence is the state machine of
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -164,7 +165,7 @@ class RuntimeProcessConfig:
         """The system ids this process flies."""
         return self.sysids or (self.sysid,)
 
-    def for_vehicle(self, sysid: int) -> "RuntimeProcessConfig":
+    def for_vehicle(self, sysid: int) -> RuntimeProcessConfig:
         """The config of the one runtime of vehicle `sysid` among `vehicles()`."""
         return replace(self, sysid=sysid, sysids=(), log=self.log.replace("{sysid}", str(sysid)))
 
@@ -172,7 +173,7 @@ class RuntimeProcessConfig:
         """The session's MAVLink signing key (None: no signing)."""
         return session_key(load_key(self.mavlink_key), self.session_nonce) if self.mavlink_key else None
 
-    def validate(self) -> "RuntimeProcessConfig":
+    def validate(self) -> RuntimeProcessConfig:
         for k in self.vehicles():
             if not 1 <= k <= MAX_COMPANION_VEHICLES:
                 raise ValueError(f"sysid = {k}: must lie in [1, {MAX_COMPANION_VEHICLES}] (the runtime's own "
@@ -333,10 +334,8 @@ class UdpTransport:
 
     def send(self, sysid: int, frame: bytes) -> None:
         if self.peer is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self.sock.sendto(frame, self.peer)
-            except OSError:
-                pass
 
     def inbox_counters(self) -> dict[str, int]:
         return {}
@@ -419,7 +418,7 @@ class Pilot:
             sign_outgoing(self.mav, key, link_id=cfg.sysid)
             verifier = Verifier(key, window if window is not None else ReplayWindow())
         self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
-        self.log = open(cfg.log, "a", buffering=1) if cfg.log else None
+        self.log = open(cfg.log, "a", buffering=1) if cfg.log else None  # noqa: SIM115 (the runtime's life; close())
         self.counters = {"frames_in": 0, "frames_skipped": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0,
                          "heartbeats_sent": 0, "resets": 0,
                          "failsafes": 0, "resumes": 0, "operator_takeovers": 0, "link_losses": 0,

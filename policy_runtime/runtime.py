@@ -69,7 +69,7 @@ class RuntimeConfig:
     (`EnergyGuardConfig.wind_mps` in `planning.safety`); replaces the policy's or planner's own
     setting when > 0."""
 
-    def validate(self) -> "RuntimeConfig":
+    def validate(self) -> RuntimeConfig:
         self.estimator.validate()
         if self.waypoints not in ("slot", "target"):
             raise ValueError(f"runtime.waypoints = {self.waypoints!r}: choose slot or target")
@@ -115,7 +115,7 @@ class PolicyRuntime:
     artifact: Any
     """What the runtime flies: a PolicyArtifact here; a FleetArtifact (FleetRuntime) or None (PlannerRuntime)."""
 
-    def __init__(self, artifact: "PolicyArtifact", uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
+    def __init__(self, artifact: PolicyArtifact, uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
         self._init_inputs(artifact.scenario, uav_index, cfg)
         self.artifact = artifact
         if self.layout.dim != artifact.obs_dim:

@@ -17,6 +17,7 @@ autopilot's, so ArduPilot's own battery failsafe acts on the ledger's charge.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import math
 import os
@@ -95,7 +96,7 @@ class ArduCopterConfig:
     mission. 6 % more makes up the mean (still air, 4 UAVs: peak AoI 255 -> 249 s; docs/results.md).
     The energy ledger charges the airspeed actually flown (eq. 4). 1 = cruise at v."""
 
-    def validate(self) -> "ArduCopterConfig":
+    def validate(self) -> ArduCopterConfig:
         if self.autopilot not in AUTOPILOTS:
             raise ValueError(f"autopilot {self.autopilot!r}: one of {', '.join(AUTOPILOTS)}")
         if self.autopilot == "arducopter":
@@ -400,14 +401,10 @@ class SitlVehicle:
 
     def close(self, grace_s: float = 3.0) -> None:
         if self.conn is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self.conn.close()
-            except OSError:
-                pass
-        try:
+        with contextlib.suppress(OSError):
             self.listener.close()
-        except OSError:
-            pass
         if self.proc.poll() is None:
             self.proc.terminate()
             try:

@@ -47,7 +47,7 @@ class AutopilotConfig:
     altitude_tolerance_m: float = 0.5
     """A vehicle within this of the mission altitude counts as at altitude (it collects, is charged)."""
 
-    def validate(self) -> "AutopilotConfig":
+    def validate(self) -> AutopilotConfig:
         if not self.climb_rate_mps > 0:
             raise ValueError(f"climb_rate_mps = {self.climb_rate_mps}: must be > 0")
         if not 0 <= self.failsafe_fraction < 1:
@@ -506,7 +506,7 @@ class Fleet:
 
     def _auto_progress(self, v: Vehicle, pos: np.ndarray, dt_s: float) -> None:
         step = v.mission.get(v.mission_seq)
-        if step is None or v.mission_done or not v.armed and step.command != NAV_LAND:
+        if step is None or v.mission_done or (not v.armed and step.command != NAV_LAND):
             return
         there = v.target_xy is not None and bool(np.array_equal(pos, v.target_xy)) and v.alt_m == v.target_alt_m
         if step.command == NAV_TAKEOFF:

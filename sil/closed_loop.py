@@ -150,7 +150,7 @@ class ClosedLoopStudy:
     """Fleet policies: the target as one guided waypoint (what flies), or per-slot move waypoints
     (noise-free, equal to evaluate)."""
 
-    def validate(self) -> "ClosedLoopStudy":
+    def validate(self) -> ClosedLoopStudy:
         self.scenario.validate()
         check_number("gps_noise_m", self.gps_noise_m, 0)
         check_number("fix_rate_hz", self.fix_rate_hz, 0, low_open=True)

@@ -665,7 +665,7 @@ def reposition_by_command_int(c: Client) -> dict:
     flying = c.take_off()
     pos = c.latest("GLOBAL_POSITION_INT")
     start = c.latest("LOCAL_POSITION_NED")
-    lat = pos.lat + int(round(20.0 / 111_320.0 * 1e7))
+    lat = pos.lat + round(20.0 / 111_320.0 * 1e7)
     ack = c.command_int(m.MAV_CMD_DO_REPOSITION, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, -1, 1, 0, math.nan,
                         x=lat, y=pos.lon, z=ALT_M)
     c.pump(10.0)

@@ -11,6 +11,7 @@ decision log per UAV into the output directory.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -146,7 +147,7 @@ class LaunchConfig:
     still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
     the runtimes of a process share its Zenoh session and one parse of the teammates' state."""
 
-    def validate(self) -> "LaunchConfig":
+    def validate(self) -> LaunchConfig:
         parse_clock(self.clock)
         check_port(self.port)
         if self.router:
@@ -215,7 +216,7 @@ class LaunchConfig:
         return self
 
 
-def _link(cfg: "LaunchConfig", endpoint: str, role: str, listen: bool = False) -> LinkConfig:
+def _link(cfg: LaunchConfig, endpoint: str, role: str, listen: bool = False) -> LinkConfig:
     """The Zenoh side of one process of the session: the world listens, everyone else connects."""
     file = cfg.zenoh_config.replace("{role}", role)
     if cfg.router:         # everyone, the world too, is the router's client (it forwards to clients, not peers)
@@ -310,8 +311,8 @@ class Proc:
 
     def __init__(self, name: str, cmd: list[str], out: Path):
         self.name, self.cmd = name, cmd
-        self.stdout = open(out / f"{name}.out", "w")
-        self.stderr = open(out / f"{name}.err", "w")
+        self.stdout = open(out / f"{name}.out", "w")  # noqa: SIM115 (the child's life; closed in stop())
+        self.stderr = open(out / f"{name}.err", "w")  # noqa: SIM115
         self.err_path = out / f"{name}.err"
         self.stderr_tail: deque[str] = deque(maxlen=self.TAIL_LINES)
         self.stderr_lost = 0          # lines that could not be written to the .err file
@@ -356,10 +357,8 @@ class Proc:
                 self.p.wait(5)
         self._pump.join(5.0)          # the child is gone: its stderr ends
         for f in (self.stdout, self.stderr):
-            try:
+            with contextlib.suppress(OSError):    # what a full disk did not take stays lost; the tail is in memory
                 f.close()
-            except OSError:           # what a full disk did not take stays lost; the tail is in memory
-                pass
         return self.p.returncode
 
 
@@ -618,10 +617,8 @@ def _output_dir(path: str) -> Path:
 def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool,
                processes: dict[str, tuple[int, ...]], bad_metrics: int = 0, previous: Path | None = None) -> dict:
     world = {}
-    try:
+    with contextlib.suppress(OSError, ValueError):
         world = json.loads((out / "world.json").read_text())
-    except (OSError, ValueError):
-        pass
     trajectory = world.pop("trajectory_m", None)
     final = {k: v for name, g in processes.items() for k, v in _final_statuses(out / f"{name}.out").items() if k in g}
     rts = {sysid: final.get(sysid) for sysid in range(1, sc.uav.count + 1)}

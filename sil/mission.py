@@ -20,9 +20,9 @@ module needs no dialect.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
-from typing import Callable
 
 import numpy as np
 
@@ -160,7 +160,8 @@ def check_item(item: Item) -> tuple[Result, str]:
         return Result.ACCEPTED, ""           # ArduPilot's item 0 is home: stored, never flown
     if item.command not in COMMANDS[t]:
         return Result.UNSUPPORTED, f"{t.name.lower()} item {item.seq}: command {item.command} not emulated"
-    if item.command == DO_CHANGE_SPEED and not (math.isfinite(item.param2) and 0 < item.param2 <= 20 or item.param2 in (-1, -2)):
+    speed_ok = (math.isfinite(item.param2) and 0 < item.param2 <= 20) or item.param2 in (-1, -2)
+    if item.command == DO_CHANGE_SPEED and not speed_ok:
         return Result.INVALID, f"item {item.seq}: speed {item.param2:.4g} m/s outside (0, 20]"
     if item.command in LOCATION_FREE:
         return Result.ACCEPTED, ""
@@ -366,7 +367,7 @@ class Zones:
     exclude_circles: tuple[tuple[float, float, float], ...] = ()
 
     @classmethod
-    def from_items(cls, items: list[Item], to_local: ToLocal) -> "Zones":
+    def from_items(cls, items: list[Item], to_local: ToLocal) -> Zones:
         inc_p: list[np.ndarray] = []
         exc_p: list[np.ndarray] = []
         inc_c: list[tuple[float, float, float]] = []

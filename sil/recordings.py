@@ -13,6 +13,7 @@ Every failure to write is a `RecordingError` naming the path.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import math
@@ -92,10 +93,8 @@ class RecordFile:
             whole = [end for end in self.ends if end <= done]
             keep = whole[-1] if whole else 0
             if keep < done:
-                try:
+                with contextlib.suppress(OSError):
                     os.ftruncate(self.fd, self.size_bytes + keep)
-                except OSError:
-                    pass
             self.size_bytes += keep
             self.records += len(whole)
             self.lost += len(self.ends) - len(whole)
@@ -115,10 +114,8 @@ class RecordFile:
             return
         try:
             self.flush()
-            try:
+            with contextlib.suppress(OSError):      # a pipe or /dev/null: nothing to make durable
                 os.fsync(self.fd)
-            except OSError:      # a pipe or /dev/null: nothing to make durable
-                pass
         finally:
             os.close(self.fd)
             self.fd = None
@@ -257,7 +254,8 @@ def check_tlog(path: str) -> dict:
     """Walk a .tlog record by record (`tlog_records`): `whole` is True if the file is a sequence of
     whole records up to its last byte; `records`, the first and last timestamps (µs) and, if not
     whole, the offset where the framing broke."""
-    data = open(path, "rb").read()
+    with open(path, "rb") as f:
+        data = f.read()
     end, records, first_us, last_us = 0, 0, None, None
     for pos, stamp_us, frame in tlog_records(data):
         first_us = stamp_us if first_us is None else first_us
@@ -306,7 +304,5 @@ def write_json_atomic(path: str, doc: object, indent: int | None = None) -> None
         raise RecordingError(path, exc) from None
     finally:
         if tmp is not None:
-            try:
+            with contextlib.suppress(OSError):
                 os.unlink(tmp)
-            except OSError:
-                pass

@@ -53,7 +53,7 @@ FAILSAFE_WORDS = ("failsafe", "battery", "fence", "ekf", "crash")
 class _VehicleView:
     """What `World.metrics` reads of a vehicle (mode, armed, height, target), from ArduPilot's reports."""
 
-    def __init__(self, world: "SitlWorld", u: int):
+    def __init__(self, world: SitlWorld, u: int):
         self.world, self.u = world, u
 
     @property
@@ -78,7 +78,7 @@ class _VehicleView:
 class _SitlFleet:
     """The fleet as `World` asks about it: which vehicles are armed at the mission altitude."""
 
-    def __init__(self, world: "SitlWorld"):
+    def __init__(self, world: SitlWorld):
         self.world = world
         self.vehicles = [_VehicleView(world, u) for u in range(world.model.n_uav)]
 
@@ -196,7 +196,7 @@ class SitlWorld(World):
         """Simulated time every ArduCopter has flown since the mission started (the slowest one's)."""
         if self.mission_boot_ms is None:
             return 0.0
-        return min((sv.report.boot_ms - b0) / 1000.0 for sv, b0 in zip(self.vehicles, self.mission_boot_ms))
+        return min((sv.report.boot_ms - b0) / 1000.0 for sv, b0 in zip(self.vehicles, self.mission_boot_ms, strict=True))
 
     def can_step(self) -> bool:
         """The world's clock follows ArduPilot's: a sub-step runs once every SITL has flown through it

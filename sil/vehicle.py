@@ -710,7 +710,7 @@ class MavlinkFleet:
         if item.mission_type != ms.MissionType.MISSION or item.seq == 0 or item.command in ms.LOCATION_FREE \
                 or item.command == ms.NAV_LAND:
             return ms.Result.ACCEPTED, ""
-        height, why = self._height(item.frame, item.z, self.fleet.vehicles[0])
+        _height, why = self._height(item.frame, item.z, self.fleet.vehicles[0])
         return (ms.Result.INVALID_PARAM7, f"item {item.seq}: {why}") if why else (ms.Result.ACCEPTED, "")
 
     def _apply_lists(self, u: int, pos_xy: np.ndarray) -> list[bytes]:

@@ -309,7 +309,7 @@ class ViewServer:
     def counters(self) -> dict:
         return dict(self.httpd.counters)
 
-    def __enter__(self) -> "ViewServer":
+    def __enter__(self) -> ViewServer:
         self._thread.start()
         return self
 
@@ -396,7 +396,7 @@ class ViewConfig:
     serve_s: float = 0.0
     """Stop this many wall seconds after the replay ended (0 = serve until interrupted)."""
 
-    def validate(self) -> "ViewConfig":
+    def validate(self) -> ViewConfig:
         if not self.session_dir:
             raise ValueError("session_dir: a session directory is needed")
         parse_address(self.address)

@@ -54,7 +54,7 @@ class WorldConfig:
     position is taken as exactly that move (wire floats are float32), so that a lockstep session
     reproduces the batched env bit for bit; 0 disables."""
 
-    def validate(self) -> "WorldConfig":
+    def validate(self) -> WorldConfig:
         if self.substeps < 1:
             raise ValueError(f"substeps = {self.substeps}: must be >= 1")
         if self.fleet_beacon_refresh_slots < 1:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import heapq
+import itertools
 import logging
 import math
 import os
@@ -328,7 +329,7 @@ class WorldProcessConfig:
         """The session's MAVLink signing key (None: no signing)."""
         return session_key(load_key(self.mavlink_key), self.session_nonce) if self.mavlink_key else None
 
-    def validate(self) -> "WorldProcessConfig":
+    def validate(self) -> WorldProcessConfig:
         parse_clock(self.clock)
         self.vehicles.validate()
         if self.vehicles.arducopter and parse_clock(self.clock) == 0.0:
@@ -413,7 +414,7 @@ def _clock_stats(clock_wall: dict[int, float], t0: float, slot_s: float, substep
     if speed > 0:
         slots = sorted(clock_wall)
         nominal_s = slot_s / speed
-        errors = [abs(clock_wall[b] - clock_wall[a] - nominal_s * (b - a)) for a, b in zip(slots, slots[1:])]
+        errors = [abs(clock_wall[b] - clock_wall[a] - nominal_s * (b - a)) for a, b in itertools.pairwise(slots)]
         late = [max(clock_wall[k] - (t0 + (k * slot_s - substep_s) / speed), 0.0) for k in slots if k > 0]
         doc |= {"nominal_interval_ms": round(nominal_s * 1e3, 3), "interval_error_ms": _percentiles_ms(errors),
                 "late_ms": _percentiles_ms(late)}
@@ -670,7 +671,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                "events": [{"sysid": u + 1, "text": text} for u, text in world.events],
                "command_latency_us": {"p50": float(np.percentile(delays, 50)) if len(delays) else None,
                                       "p99": float(np.percentile(delays, 99)) if len(delays) else None,
-                                      "samples": int(len(delays))},
+                                      "samples": len(delays)},
                "clock": _clock_stats(clock_wall, t0, scenario.time.slot_s, world.dt_s, speed),
                "tlog_frames": tlog.frames,
                "recordings": {"tlog": tlog.stats(), "rejected_log": rejected.stats(),

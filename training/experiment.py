@@ -71,7 +71,7 @@ class ExperimentConfig:
     Ray instance started for the experiment with `parallel` CPUs. On several nodes `out` and the scenario file must be
     on a filesystem every node shares."""
 
-    def validate(self) -> "ExperimentConfig":
+    def validate(self) -> ExperimentConfig:
         self.scenario.validate()
         if self.backend not in ("local", "ray"):
             raise ValueError(f"backend = {self.backend!r}: use local or ray")
@@ -128,7 +128,7 @@ def start_run(cfg: ExperimentConfig, algo: str, seed: int) -> tuple[subprocess.P
     spec = out / f"{name}.config.json"
     spec.write_text(json.dumps(to_plain_dict(train_config(cfg, algo, seed)), indent=2))
     cmd = [sys.executable, "-m", "lbdsil.cli", "train", "--config", str(spec)]
-    log = open(out / f"{name}.log", "a")
+    log = open(out / f"{name}.log", "a")  # noqa: SIM115 (the run's life; the caller closes it)
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log
 
 
@@ -183,8 +183,8 @@ def run_timing(run_dir: Path, target_peak_s: float) -> dict:
             offset += prev
         prev = r["wall_s"]
         walls.append(offset + r["wall_s"])
-    beat = next((warm_s + w for r, w in zip(rows, walls) if r["eval_deaths"] == 0 and r["eval_peak_aoi_s"] < target_peak_s),
-                None)
+    beat = next((warm_s + w for r, w in zip(rows, walls, strict=True)
+                 if r["eval_deaths"] == 0 and r["eval_peak_aoi_s"] < target_peak_s), None)
     total = warm_s + walls[-1]
     return {"wall_s": round(total, 1), "warm_start_s": round(warm_s, 1), "env_steps": rows[-1]["env_steps"],
             "env_steps_per_s": round(rows[-1]["env_steps"] / max(walls[-1], 1e-9), 1),
@@ -287,7 +287,7 @@ def summary_markdown(summary: dict) -> str:
     rows += ["", "| run | final: peak / unseen peak / mean (s) | best: peak / unseen peak / mean (s) | wall (min) | "
              "env-steps/s | first eval below greedy (min) |", "|---|---|---|---:|---:|---:|"]
     for name, e in summary["runs"].items():
-        def cell(which):
+        def cell(which, e=e):
             d = e.get(which)
             return "—" if d is None else f"{d['peak']:.0f} / {d['peak_unseen']:.0f} / {d['mean']:.1f}"
         beat = "never" if e["time_to_beat_s"] is None else f"{e['time_to_beat_s'] / 60:.1f}"

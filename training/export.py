@@ -152,7 +152,7 @@ def _export_onnx(actor: nn.Module, obs_dim: int, lstm_hidden: int) -> tuple[byte
     with torch.no_grad():
         want = step(obs, h, c)
     got = sess.run(None, {"obs": obs.numpy(), "h": h.numpy(), "c": c.numpy()})
-    diff = max(float(np.abs(w.numpy() - g).max()) for w, g in zip(want, got))
+    diff = max(float(np.abs(w.numpy() - g).max()) for w, g in zip(want, got, strict=True))
     return buf.getvalue(), diff
 
 
@@ -277,7 +277,7 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
     for n, s, m in ((1, 30, 1), (5, 100, 7)):
         x = example_inputs(actor, n, s, m, seed=n)
         with torch.no_grad():
-            worst_ts = max(worst_ts, max(float((a - b).abs().max()) for a, b in zip(actor(*x), traced(*x))))
+            worst_ts = max(worst_ts, max(float((a - b).abs().max()) for a, b in zip(actor(*x), traced(*x), strict=True)))
     if worst_ts > 1e-5:
         raise ValueError(f"traced actor differs from the module by {worst_ts:.2e} on other sizes")
     manifest = {
@@ -324,7 +324,7 @@ def _export_fleet_onnx(actor: FleetActor) -> tuple[bytes, float]:
         x = example_inputs(actor, n, s, m, seed=s)
         with torch.no_grad():
             want = actor(*x)
-        got = sess.run(None, {k: v.numpy() for k, v in zip(INPUTS, x)})
+        got = sess.run(None, {k: v.numpy() for k, v in zip(INPUTS, x, strict=True)})
         # forbidden logits are -1e9 in both; compare the allowed ones
         allowed = x[5].numpy()
         worst = max(worst, float(np.abs(np.where(allowed, want[0].numpy() - got[0], 0.0)).max()),

@@ -92,7 +92,7 @@ class FleetTrainConfig:
     ranges: WorldRanges = field(default_factory=WorldRanges)
     targets: TargetConfig = field(default_factory=TargetConfig)
 
-    def validate(self) -> "FleetTrainConfig":
+    def validate(self) -> FleetTrainConfig:
         if self.num_envs < 1:
             raise ValueError(f"fleet.num_envs = {self.num_envs}: must be >= 1")
         if self.imitation_iters < 0 or self.ppo_iters < 0:

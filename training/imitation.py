@@ -34,7 +34,7 @@ class ImitationConfig:
     lr: float = 3e-3
     """Adam learning rate of the actor during imitation."""
 
-    def validate(self) -> "ImitationConfig":
+    def validate(self) -> ImitationConfig:
         if self.rounds < 1 or self.epochs < 1 or self.keep_rounds < 1 or not self.lr > 0:
             raise ValueError("imitation: rounds, epochs and keep_rounds >= 1 and lr > 0 are required")
         return self

@@ -187,7 +187,7 @@ class OffPolicyLearner:
             self.actor_opt.step()
             with torch.no_grad():
                 for net, tgt in ((self.actor, self.actor_target), (self.critics, self.critic_targets)):
-                    for p, tp in zip(net.parameters(), tgt.parameters()):
+                    for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
                         tp.mul_(1 - cfg.tau).add_(p, alpha=cfg.tau)
             out["actor_loss"] = actor_loss.item()
         return out

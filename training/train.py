@@ -61,7 +61,7 @@ class TrainConfig:
     warm_start_rounds: int = 4
     """DAgger rounds of the warm start."""
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         registry.get(self.algo)
         self.scenario.validate()
         if self.env_steps < 1:
@@ -138,7 +138,7 @@ def run(cfg: TrainConfig) -> dict:
                 "mean": float(np.mean([e.mean_aoi_s for e in eps]))}
         (out / "warm_start.json").write_text(json.dumps(info | {"eval_after": best}, indent=2))
         save_checkpoint(out / "best.pt", cfg.algo, learner, scenario, {"best": best})
-    jsonl = open(out / "metrics.jsonl", "a")
+    jsonl = open(out / "metrics.jsonl", "a")  # noqa: SIM115 (the run's life; closed at its end)
     csv_file, writer = None, None
     start = time.perf_counter()
     start_steps = learner.env_steps
@@ -166,7 +166,7 @@ def run(cfg: TrainConfig) -> dict:
             jsonl.flush()
             if writer is None:
                 new = not (out / "metrics.csv").exists()
-                csv_file = open(out / "metrics.csv", "a", newline="")
+                csv_file = open(out / "metrics.csv", "a", newline="")  # noqa: SIM115
                 writer = csv.DictWriter(csv_file, fieldnames=list(row), extrasaction="ignore")
                 if new:
                     writer.writeheader()

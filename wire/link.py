@@ -55,7 +55,7 @@ class LinkConfig:
     """Publishers wait for the network instead of dropping samples (a SIL run must not lose
     telemetry just because it runs faster than real time; impairments are applied on purpose)."""
 
-    def validate(self) -> "LinkConfig":
+    def validate(self) -> LinkConfig:
         if self.mode not in ("", "peer", "client", "router"):
             raise ValueError(f"mode = {self.mode!r}: must be peer, client or router")
         for ep in self.listen + self.connect:

@@ -43,7 +43,7 @@ class RouterConfig:
     """At most one status line (connected clients, peers, routers) per this many seconds, printed
     when the counts change; 0 turns status lines off."""
 
-    def validate(self) -> "RouterConfig":
+    def validate(self) -> RouterConfig:
         if not self.listen and not self.config_file:
             raise ValueError("listen = (): give at least one endpoint, e.g. tcp/0.0.0.0:7447 (or a config_file)")
         for name in ("listen", "connect"):

@@ -20,6 +20,7 @@ window. The world's fleet-state copies are re-signed under a link of their own (
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import ipaddress
@@ -99,10 +100,8 @@ def create_key_file(path: str | Path) -> bytes:
         os.chmod(tmp, 0o600)
         os.replace(tmp, p)          # a reader never sees half a key
     except BaseException:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
-        except OSError:
-            pass
         raise
     return key
 

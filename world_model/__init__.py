@@ -20,9 +20,24 @@ from .observation import OBS_LAYOUT_VERSION, ObservationLayout, encode_global_st
 from .scenario import Scenario, load_scenario, scenario_from_dict
 
 __all__ = [
-    "ACTION_DIRECTIONS", "ACTION_NAMES", "BatchedEnv", "HOLD_ACTION", "N_MOVES", "OBS_LAYOUT_VERSION",
-    "ObservationLayout", "Scenario", "SlotEvents", "StepResult", "WorldModel", "WorldState", "advance_slot",
-    "apply_moves", "encode_global_state", "encode_observations", "load_scenario", "scenario_from_dict",
+    "ACTION_DIRECTIONS",
+    "ACTION_NAMES",
+    "HOLD_ACTION",
+    "N_MOVES",
+    "OBS_LAYOUT_VERSION",
+    "BatchedEnv",
+    "ObservationLayout",
+    "Scenario",
+    "SlotEvents",
+    "StepResult",
+    "WorldModel",
+    "WorldState",
+    "advance_slot",
+    "apply_moves",
+    "encode_global_state",
+    "encode_observations",
+    "load_scenario",
+    "scenario_from_dict",
 ]
 
 

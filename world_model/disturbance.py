@@ -147,7 +147,7 @@ class Disturbances:
         object.__setattr__(self, "losses", bool((self.uav_lost_slot < NEVER).any()))
         object.__setattr__(self, "_all_up", np.ones(self.lbd_down_from.shape[:2], dtype=bool))
 
-    def take(self, idx: np.ndarray) -> "Disturbances":
+    def take(self, idx: np.ndarray) -> Disturbances:
         """The draws of the episodes `idx` (a state built from rows of another)."""
         return Disturbances(None if self.wind_mps is None else self.wind_mps[idx],
                             None if self.wind_mean_mps is None else self.wind_mean_mps[idx], self.uav_lost_slot[idx],

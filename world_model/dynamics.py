@@ -52,7 +52,7 @@ class WorldModel:
     faulty_from_slot: np.ndarray    # (S,) int, a large value for sensors that never fail
 
     @classmethod
-    def from_scenario(cls, sc: Scenario) -> "WorldModel":
+    def from_scenario(cls, sc: Scenario) -> WorldModel:
         lbd = np.asarray(sc.laser.lbd_positions_m(), dtype=np.float64)
         sites, inverse = np.unique(lbd, axis=0, return_inverse=True)
         inverse = inverse.reshape(-1)
@@ -62,7 +62,7 @@ class WorldModel:
             ids = np.repeat(np.flatnonzero(inverse == k), sc.laser.beams_per_lbd)
             table[k, : len(ids)] = ids
         faulty = np.full(sc.sensors.count, np.iinfo(np.int64).max // 2, dtype=np.int64)
-        for sid, slot in zip(sc.sensors.faulty_ids, sc.sensors.faulty_from_slot):
+        for sid, slot in zip(sc.sensors.faulty_ids, sc.sensors.faulty_from_slot, strict=True):
             faulty[sid] = min(faulty[sid], slot)
         return cls(
             scenario=sc,
@@ -97,7 +97,7 @@ class WorldModel:
         s = self.scenario.sensors
         return energy_j - s.tx_power_w * self.scenario.time.slot_s < s.energy_threshold_j
 
-    def sensor_operational(self, state: "WorldState") -> np.ndarray:
+    def sensor_operational(self, state: WorldState) -> np.ndarray:
         """(B, S) bool: present and not yet faulty in the state's slot, and not depleted."""
         d, t = state.disturbances, state.slot[:, None]
         return (d.sensor_from_slot <= t) & (t < d.sensor_until_slot) & ~self.sensor_depleted(state.sensor_energy_j)
@@ -122,7 +122,7 @@ class WorldState:
 
     @classmethod
     def initial(cls, model: WorldModel, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
-                seed: int = 0) -> "WorldState":
+                seed: int = 0) -> WorldState:
         """Episode start: UAVs at their start positions (the scenario's, or `start_pos_m` (B, U, 2))
         with the initial energy, all ages 0; the scenario's wind and events drawn from `seed`
         (`world_model.disturbance.draw`)."""
@@ -149,7 +149,7 @@ class WorldState:
             disturbances=disturbance.draw(model, B, seed),
         )
 
-    def copy(self) -> "WorldState":
+    def copy(self) -> WorldState:
         fields = {f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)
                   if f.name not in ("sensor_pos_m", "disturbances")}
         return dataclasses.replace(self, **fields)  # the layout and the draws are read-only and shared

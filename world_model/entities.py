@@ -89,7 +89,7 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
                              ("entry_sensor", entry_sensor, (B, U)), ("open_mask", open_mask, (B, U, S))):
         _check(name, np.asarray(arr), shape)
     idx_rows = np.arange(U) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
-    if idx_rows.size and not (0 <= idx_rows.min() and idx_rows.max() < U):
+    if idx_rows.size and not (idx_rows.min() >= 0 and idx_rows.max() < U):
         raise ValueError(f"rows must index the {U} UAVs, got {idx_rows.tolist()}")
     Iw, n = idx_rows, len(idx_rows)
     R = float(area_radius_m)

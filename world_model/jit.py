@@ -24,12 +24,13 @@ from __future__ import annotations
 import importlib.util
 import sys
 import types
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 MODES = ("numba", "python")
 
 _mode: str | None = None            # None: not taken yet (the first call takes the default)
-_kernels: list["Kernel"] = []
+_kernels: list[Kernel] = []
 
 
 def numba_installed() -> bool:

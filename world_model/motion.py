@@ -49,7 +49,7 @@ class MotionConfig:
     substep_s: float = 0.02
     """Integration step (s); a longer step is flown in pieces of at most this."""
 
-    def validate(self) -> "MotionConfig":
+    def validate(self) -> MotionConfig:
         if self.model not in MODELS:
             raise ValueError(f"dynamics.model = {self.model!r}: choose {' or '.join(MODELS)}")
         for name in ("accel_mps2", "jerk_mps3", "pos_gain_per_s", "vel_gain_per_s", "substep_s"):

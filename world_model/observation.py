@@ -98,7 +98,7 @@ class ObservationLayout:
                                  f"(per-UAV actors route by them), got {names[len(names) - self.n_uav:]}")
 
     @classmethod
-    def from_scenario(cls, sc: Scenario) -> "ObservationLayout":
+    def from_scenario(cls, sc: Scenario) -> ObservationLayout:
         sites = sorted({(float(p[0]), float(p[1])) for p in sc.laser.lbd_positions_m()})
         o = sc.observation
         return cls(version=OBS_LAYOUT_VERSION, n_uav=sc.uav.count, max_sensors=o.max_sensors,
@@ -187,7 +187,7 @@ class ObservationLayout:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
     @functools.cached_property
-    def _write_columns(self) -> "_WriteColumns":  # cached: looked up once per layout, not per call
+    def _write_columns(self) -> _WriteColumns:  # cached: looked up once per layout, not per call
         return _encoder_columns(self)
 
 
@@ -272,7 +272,7 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
     """
     B, U = uav_energy_j.shape
     S = sensor_age_s.shape[1]
-    if U != layout.n_uav:
+    if layout.n_uav != U:
         raise ValueError(f"fleet has {U} UAVs, the layout expects {layout.n_uav}")
     _check("uav_pos_m", uav_pos_m, (B, U, 2))
     _check("uav_alive", uav_alive, (B, U))

@@ -18,9 +18,9 @@ flight side imports it.
 
 from __future__ import annotations
 
-import functools
 import json
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -44,7 +44,7 @@ def _override(key: str, value) -> str:
 class LbdsilParallelEnv(ParallelEnv):
     """One world of the scenario; see the module docstring."""
 
-    metadata = {"name": "lbdsil_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
+    metadata: ClassVar[dict] = {"name": "lbdsil_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
     def __init__(self, scenario: Scenario | str | Path = DEFAULT_SCENARIO, render_mode: str | None = None,
                  **overrides):
@@ -54,6 +54,7 @@ class LbdsilParallelEnv(ParallelEnv):
         self.scenario, self.render_mode = sc, render_mode
         self.batched = BatchedEnv(sc, 1)
         self.possible_agents = [f"uav_{u}" for u in range(self.batched.n_uav)]
+        self._indices = {a: u for u, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         self._obs_space = spaces.Box(-np.inf, np.inf, (self.batched.obs_dim,), np.float32)
         self._act_space = spaces.Discrete(self.batched.n_actions)
@@ -61,11 +62,9 @@ class LbdsilParallelEnv(ParallelEnv):
         self._rng = np.random.default_rng()
         self._res: StepResult | None = None
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Box:
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Discrete:
         return self._act_space
 
@@ -89,7 +88,7 @@ class LbdsilParallelEnv(ParallelEnv):
         for a, act in actions.items():
             if not self._act_space.contains(np.int64(act)):
                 raise ValueError(f"{a}: action {act!r} is not in {self._act_space}")
-            moves[0, self.possible_agents.index(a)] = int(act)
+            moves[0, self._indices[a]] = int(act)
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"no action for {missing}")
@@ -119,7 +118,7 @@ class LbdsilParallelEnv(ParallelEnv):
         pass
 
     def _index(self, agent: str) -> int:
-        return self.possible_agents.index(agent)
+        return self._indices[agent]
 
     def _observations(self, agents: list[str] | None = None) -> dict:
         obs = self._res.obs[0]
@@ -171,9 +170,9 @@ def render_rgb(batched: BatchedEnv, px: int = RENDER_PX) -> np.ndarray:
         img[max(row - half, 0):row + half + 1, max(col - half, 0):col + half + 1] = colour
 
     horizon_s = sc.time.episode_slots * sc.time.slot_s
-    for xy, age in zip(w.sensor_pos_m[0], w.sensor_age_s[0]):
+    for xy, age in zip(w.sensor_pos_m[0], w.sensor_age_s[0], strict=True):
         f = float(np.clip(age / horizon_s, 0.0, 1.0))
         dot(xy, 2, (int(40 + 215 * f), int(180 * (1 - f)), 40))
-    for xy, alive in zip(w.uav_pos_m[0], w.uav_alive[0]):
+    for xy, alive in zip(w.uav_pos_m[0], w.uav_alive[0], strict=True):
         dot(xy, 3, (30, 60, 230) if alive else (0, 0, 0))
     return img

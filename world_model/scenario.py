@@ -375,7 +375,7 @@ class Scenario:
     events: EventsConfig = field(default_factory=EventsConfig)
     dynamics: MotionConfig = field(default_factory=MotionConfig)
 
-    def validate(self) -> "Scenario":
+    def validate(self) -> Scenario:
         self.time.validate()
         self.area.validate()
         self.uav.validate()
@@ -446,7 +446,7 @@ def _convert(name: str, value: Any, tp: Any) -> Any:
             return tuple(_convert(f"{name}[{i}]", v, args[0]) for i, v in enumerate(value))
         if len(value) != len(args):
             _fail(name, value, f"must have {len(args)} entries")
-        return tuple(_convert(f"{name}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(_convert(f"{name}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args, strict=True)))
     raise TypeError(f"unsupported field type {tp!r} for {name}")
 
 
@@ -553,7 +553,7 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
 DEFAULT_SCENARIO = "scenarios/paper.toml"
 
 
-def as_scenario(scenario: "Scenario | str | Path", overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+def as_scenario(scenario: Scenario | str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     """A Scenario as it is, or a TOML file loaded with `--set`-style overrides (the env wrappers'
     argument; overrides on a Scenario object are refused: apply them before)."""
     if isinstance(scenario, Scenario):
@@ -578,7 +578,7 @@ class ScenarioRef:
         """False for an empty path (a runtime then flies its artifact's own scenario)."""
         return bool(self.path)
 
-    def validate(self) -> "ScenarioRef":
+    def validate(self) -> ScenarioRef:
         if self.path and not Path(self.path).is_file():
             raise ValueError(f"scenario file not found: {self.path}")
         for item in self.overrides:

@@ -27,7 +27,8 @@ def test_a_lost_uav_and_the_peak_after_it():
         if slot >= 30:
             late = np.maximum(late, np.where(ok, before_s, 0.0).max(axis=1))
     assert report["peak_aoi_window_s"]["per_episode"] == pytest.approx(late.tolist())
-    assert all(w <= p for w, p in zip(report["peak_aoi_window_s"]["per_episode"], report["peak_aoi_s"]["per_episode"]))
+    assert all(w <= p for w, p in zip(report["peak_aoi_window_s"]["per_episode"], report["peak_aoi_s"]["per_episode"],
+                                      strict=True))
 
 
 def test_a_window_outside_the_episode_is_refused():

@@ -1,6 +1,7 @@
 """Figures: each kind of plot writes a PNG from real run directories and evaluation files."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -41,7 +42,7 @@ def test_peak_and_eta_from_evaluation_files(tmp_path, capsys):
         f = tmp_path / f"eval-{eta}.json"
         f.write_text(capsys.readouterr().out)
         files.append(str(f))
-    assert json.loads(open(files[0]).read())["eta_le"] == 0.1
+    assert json.loads(Path(files[0]).read_text())["eta_le"] == 0.1
     for kind in ("peak", "eta"):
         out = tmp_path / f"{kind}.png"
         assert main(["plot", kind, *files, "-o", str(out)]) == 0

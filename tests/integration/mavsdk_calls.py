@@ -66,7 +66,7 @@ async def play(port: int, out, script: str = "all") -> None:
         while True:
             try:
                 got = await asyncio.wait_for(coro, CALL_TIMEOUT_S)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 outcome, detail = "NO_ANSWER", ""
             except Exception as exc:       # a MAVSDK error: its result is the outcome
                 outcome, detail = _outcome(exc), str(exc)[:200]

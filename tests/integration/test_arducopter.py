@@ -139,7 +139,7 @@ class Observer:
             self.ask_for_position()
             try:
                 data = self.conn.recv(65536) if self.conn else b""
-            except socket.timeout:
+            except TimeoutError:
                 continue
             for msg in self.parser.parse_buffer(data) or []:
                 if msg.get_srcSystem() == 1 and msg.get_srcComponent() == 1:
@@ -175,7 +175,8 @@ def test_companion_runtime_flies_an_arducopter_directly_and_obeys_the_operator(t
             rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udpin:127.0.0.1:{udp}",
                                      "--fix-sigma", "0", "--battery-sigma", "0", "--keep-running", "--log", str(log)])
             time.sleep(3)                    # the runtime listens before ArduPilot sends
-            sitl = subprocess.Popen(cmd, cwd=tmp_path, stdout=open(tmp_path / "sitl.log", "wb"), stderr=subprocess.STDOUT)
+            sitl_log = open(tmp_path / "sitl.log", "wb")  # noqa: SIM115 (SITL writes it while it runs)
+            sitl = subprocess.Popen(cmd, cwd=tmp_path, stdout=sitl_log, stderr=subprocess.STDOUT)
             obs.accept()
             deadline = time.monotonic() + 90
             while time.monotonic() < deadline and not (obs.mode() == 4 and len(decisions(log)) > 8):

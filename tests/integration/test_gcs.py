@@ -17,6 +17,7 @@ udpout:127.0.0.1:PORT and writes one JSON line per step to REPORT.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import math
 import socket
@@ -235,7 +236,7 @@ class RouterClient:
     def _receive(self) -> list:
         try:
             data, self.peer = self.sock.recvfrom(65535)
-        except (TimeoutError, socket.timeout):
+        except TimeoutError:
             return []
         msgs = [x for x in (self.rx.parse_buffer(data) or []) if x.get_type() != "BAD_DATA"]
         for x in msgs:
@@ -371,7 +372,7 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
     assert client.acks.keys() == client.sent.keys() - no_ack, (client.acks, client.sent)
     assert all(1 <= n <= client.sent[cmd] for cmd, n in client.acks.items()), (client.acks, client.sent)
     seqs = client.vehicle_seqs                                          # the bridge's numbering, routed unchanged:
-    steps = [(b - a) % 256 for a, b in zip(seqs, seqs[1:])]             # in order, never repeated; UDP may lose some
+    steps = [(b - a) % 256 for a, b in itertools.pairwise(seqs)]             # in order, never repeated; UDP may lose some
     assert len(seqs) > 50 and all(1 <= s < 128 for s in steps) and steps.count(1) >= 0.9 * len(steps), steps
     link = json.loads(summary.read_text())["link"]["1"]
     assert link["bad_frames"] == 0 and link["received"] > 10             # MAVProxy's own requests, too

@@ -214,9 +214,9 @@ def test_runtimes_started_before_the_world_connect_and_survive_a_world_restart(t
         before = [len(decisions(lg)) for lg in logs]
         time.sleep(2)
         procs.start("world2", world_args)  # ... and comes back from t = 0
-        wait_for(lambda: all(len(decisions(lg)) > n + 30 for lg, n in zip(logs, before)), 90,
+        wait_for(lambda: all(len(decisions(lg)) > n + 30 for lg, n in zip(logs, before, strict=True)), 90,
                  "every runtime to fly in the new world")
-        for lg, n in zip(logs, before):
+        for lg, n in zip(logs, before, strict=True):
             after = decisions(lg)[n:]
             assert after[0]["slot"] < 5                  # it follows the new world's clock from its start
             events = [json.loads(x).get("event", "") for x in lg.read_text().splitlines() if '"event"' in x]

@@ -23,7 +23,7 @@ class _Recorder(TourTeacher):
         pick = super().choose(driver, tokens, allowed, decide)
         chosen = np.take_along_axis(allowed, pick[..., None], -1)[..., 0]
         self.bad += int((decide & ~chosen).sum())
-        for b, u in zip(*np.nonzero(decide)):
+        for b, u in zip(*np.nonzero(decide), strict=True):
             self.first.setdefault((b, u), int(pick[b, u]))
         return pick
 
@@ -43,7 +43,7 @@ def _fly(sc, chooser, num_envs=1, seed=0):
 def test_teacher_follows_the_shared_tour_from_its_entries_and_beats_the_wedge_tours():
     sc = make_scenario()
     rec = _Recorder()
-    env, d, res = _fly(sc, rec)
+    _env, d, res = _fly(sc, rec)
     assert rec.bad == 0                                    # never a target the guard forbids
     # every UAV's first target is its entry sensor or, if that is already in reach, one after it
     for u in range(sc.uav.count):
@@ -65,7 +65,7 @@ def test_teacher_follows_the_shared_tour_from_its_entries_and_beats_the_wedge_to
 ])
 def test_the_guard_keeps_every_uav_alive_at_low_laser_efficiency(overrides, served):
     sc = make_scenario(*overrides)
-    env, d, res = _fly(sc, TourTeacher())
+    _env, _d, res = _fly(sc, TourTeacher())
     assert res.info["dead"].sum() == 0
     assert res.info["min_energy_j"].min() > 0.03 * sc.uav.capacity_j     # the reserve held
     if served:      # no sensor kept its age from slot 0

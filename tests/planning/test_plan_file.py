@@ -76,7 +76,7 @@ def test_the_mission_tour_is_the_one_the_driver_plans(planned):
 
 
 def test_a_plan_for_another_mission_is_refused_naming_what_differs(planned, tmp_path):
-    sc, tour, path = planned
+    sc, _tour, path = planned
     with pytest.raises(ValueError, match=rf"{path} was planned for another scenario .*sensors.layout_seed: plan 0, "
                                          "mission 5"):
         load_plan(path, make_scenario("sensors.layout_seed=5"), TSPN)

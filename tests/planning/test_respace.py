@@ -27,7 +27,7 @@ def _simulate(entry, wait_s, pos_m, age_s, goal, step_s, laps=3):
     entry and then around the ring: (peak age at the first visits, peak gap between later visits)."""
     visits = [[] for _ in range(S)]
     start = []
-    for e, w, p in zip(entry, wait_s, pos_m):
+    for e, w, p in zip(entry, wait_s, pos_m, strict=True):
         start.append(w + float(octagonal_length(goal[e] - p)) / V_MPS)
         for k in range(laps * S):
             visits[(e + k) % S].append(start[-1] + k * step_s)
@@ -61,7 +61,7 @@ def test_waits_even_the_gaps_out_without_raising_the_first_round():
 
 
 def test_scores_match_the_event_simulation_for_jumps_and_waits():
-    tour_pos, tour_len, goal, step_s, age, place, pos = _after_a_loss()
+    tour_pos, tour_len, goal, step_s, age, _place, pos = _after_a_loss()
     rng = np.random.default_rng(3)
     entry = rng.integers(0, S, size=(20, 3))
     wait = rng.uniform(0, 60, size=(20, 3))

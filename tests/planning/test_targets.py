@@ -99,7 +99,7 @@ def test_a_uav_decides_on_arrival_and_the_guard_sends_a_low_uav_home():
     alive = np.ones((1, 2), dtype=bool)
     pos = np.array([[[0.0, 0.0], [400.0, 300.0]]])
     energy = np.array([[cap, 0.02 * cap]])
-    decide, allowed = layer.decide_mask(pos, energy, alive, sensors, age, ok)
+    decide, _allowed = layer.decide_mask(pos, energy, alive, sensors, age, ok)
     # UAV 1 is low and outside the charging area: the guard takes it home, it does not decide
     assert decide.tolist() == [[True, False]] and layer.target[0, 1] == layer.charge
     layer.set_targets(decide, np.array([[0, 0]]))
@@ -174,7 +174,7 @@ def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_
         near = np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]])      # UAV 0 just inside
         stale = np.full((1, 3), 50.0)                                               # not served yet
         slots = []
-        for k in range(CONFIRM_SLOTS + 2):
+        for _k in range(CONFIRM_SLOTS + 2):
             decide, _ = layer.decide_mask(near, energy, alive, sensors, stale, ok, confirm_served=confirm)
             slots.append(bool(decide[0, 0]))
             if decide[0, 0]:
@@ -211,7 +211,7 @@ def _fly(layer, model, pos, sensors, energy, slots, ages=None):
         # a sensor within reach this slot is served (age 0), as the env does
         d = np.hypot(*(sensors[0][None] - pos[0][:, None]).transpose(2, 0, 1))
         age = np.where((d <= model.comm_range_m).any(axis=0)[None], 0.0, age)
-        decide, allowed = layer.decide_mask(pos, energy, np.ones((1, 2), dtype=bool), sensors, age,
+        decide, _allowed = layer.decide_mask(pos, energy, np.ones((1, 2), dtype=bool), sensors, age,
                                             np.ones((1, 3), dtype=bool))
         taken.append(decide.copy())
         if decide.any():

@@ -56,7 +56,7 @@ def test_torchscript_actor_equals_the_checkpoint_actor(exported):
     with torch.no_grad():
         want = actor(obs, h, c)
         got = art(obs, h, c)
-    for w, g in zip(want, got):
+    for w, g in zip(want, got, strict=True):
         torch.testing.assert_close(g, w, rtol=0, atol=0)
 
 

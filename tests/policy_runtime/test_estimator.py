@@ -33,7 +33,7 @@ def test_filter_reduces_gps_noise_on_a_manoeuvring_track():
     t, truth, fixes = _track()
     est = UavEstimator(EstimatorConfig(fix_sigma_m=2.0))
     errs = []
-    for ti, z, p in zip(t, fixes, truth):
+    for ti, z, p in zip(t, fixes, truth, strict=True):
         assert est.fix(ti, z)
         errs.append(est.position()[0] - p)
     errs = np.array(errs[50:])
@@ -82,7 +82,7 @@ def test_battery_smoothing_and_bad_readings():
     truth = 20000.0 - 48.3 * t
     noisy = truth + rng.normal(0, 300.0, len(t))
     errs = []
-    for ti, e, z in zip(t, truth, noisy):
+    for ti, e, z in zip(t, truth, noisy, strict=True):
         est.battery(ti, z)
         errs.append(est.energy_j() - e)
     assert np.sqrt(np.mean(np.square(errs[50:]))) < 0.5 * 300.0

@@ -199,8 +199,8 @@ def test_over_mavlink_an_operator_rtl_stays_and_a_battery_failsafe_is_taken_back
 
     def operator(mode: Mode) -> None:
         frame = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, int(mode), 0, 0, 0, 0, 0)
-        assert world.mav.m.MAV_RESULT_ACCEPTED == next(
-            x.result for x in m.MAVLink(None).parse_buffer(world.receive(0, frame.pack(gcs))[0]))
+        acks = m.MAVLink(None).parse_buffer(world.receive(0, frame.pack(gcs))[0])
+        assert next(x.result for x in acks) == world.mav.m.MAV_RESULT_ACCEPTED
     v = world.fleet.vehicles[0]
     for _ in range(3):
         slot()

@@ -84,7 +84,7 @@ def closed_loops():
 
 
 def test_closed_loop_with_the_world_equals_the_env_evaluation(closed_loops):
-    sc, art, clean, _ = closed_loops
+    sc, _art, clean, _ = closed_loops
     report = evaluate(load_policy(str(SHIPPED), sc), sc, episodes=1)
     assert clean.peak_aoi_s == report["peak_aoi_s"]["mean"]
     assert clean.mean_aoi_s == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)

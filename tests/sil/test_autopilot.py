@@ -263,7 +263,7 @@ def test_a_vehicle_the_fence_closes_round_breaches_and_returns_one_never_inside_
     (FENCE_RADIUS shrunk under it, or a straight leg across an uploaded exclusion circle) switches to
     RTL with a STATUSTEXT; the conformance suite found ArduCopter doing so (fence_enabled_while_outside)."""
     from sil.mission import Zones
-    f, sc = fleet()
+    f, _sc = fleet()
     p = np.array([[80.0, 0.0], [0.0, 1.0], [0.0, -1.0], [-1.0, 0.0]])
     f.start_airborne(p)
     p = f.move(p, 0.1)

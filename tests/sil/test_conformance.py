@@ -3,6 +3,7 @@ in-process: sequence numbers, one COMMAND_ACK per command, the mission microserv
 download, clear, partial lists, errors, vehicle-side retries), parameters, and AUTO flying an
 uploaded mission with MISSION_CURRENT / MISSION_ITEM_REACHED, fenced by an uploaded fence."""
 
+import itertools
 import math
 
 import numpy as np
@@ -106,7 +107,7 @@ def test_sequence_numbers_increment_per_vehicle_and_every_command_gets_exactly_o
     gcs.step(25)
     for u in (0, 1, 2):
         seqs = [x.get_seq() for x in gcs.heard[u]]
-        assert len(seqs) > 50 and all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:])), seqs[:20]
+        assert len(seqs) > 50 and all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs)), seqs[:20]
 
 
 def test_upload_download_clear_partial_lists_and_types_apart(gcs):
@@ -163,7 +164,7 @@ def test_mission_errors_are_answered_with_the_spec_results(gcs):
     (ack, _) = gcs.send(m.MAVLink_mission_count_message(1, 1, 1, 9))
     assert ack.type == m.MAV_MISSION_UNSUPPORTED
     # the vehicle asks again for an item that does not come, then gives up (simulated time)
-    (req,) = gcs.send(m.MAVLink_mission_count_message(1, 1, 2, RALLY))
+    (_req,) = gcs.send(m.MAVLink_mission_count_message(1, 1, 2, RALLY))
     asked, acks = [], []
     for _ in range(150):
         got = gcs.step()[0]

@@ -143,7 +143,7 @@ def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
     code = "import sys, time; time.sleep(0.5); print('lbdsil world: error: the tlog cannot be written', file=sys.stderr)"
     p = Proc("world", [sys.executable, "-c", code + "; sys.exit(3)"], tmp_path)
     p.stderr.close()
-    p.stderr = open("/dev/full", "w")            # what the pump writes to from now on fails
+    p.stderr = open("/dev/full", "w")  # noqa: SIM115 (what the pump writes to from now on fails)
     try:
         assert p.p.wait(30) == 3
         assert p.error() == "lbdsil world: error: the tlog cannot be written"

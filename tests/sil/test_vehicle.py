@@ -77,7 +77,7 @@ def test_arm_guided_takeoff_and_position_target(world, gcs):
 
 
 def test_geodetic_round_trip_and_global_target(world, gcs):
-    mf, pos = world
+    mf, _pos = world
     home = Home()
     lat, lon = home.to_geodetic(123.0, -45.0)
     x, y = home.to_local(lat, lon)

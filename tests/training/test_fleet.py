@@ -53,7 +53,7 @@ def trained(tmp_path_factory):
 
 
 def test_training_runs_imitation_then_ppo_and_counts_its_work(trained):
-    tr, rows, _ = trained
+    _tr, rows, _ = trained
     assert [r["phase"] for r in rows] == ["imitation", "imitation", "ppo"]
     assert all(2 <= r["uavs"] <= 3 and 30 <= r["sensors"] <= 34 for r in rows)
     assert rows[-1]["env_steps"] == 3 * 2 * 600
@@ -63,7 +63,7 @@ def test_training_runs_imitation_then_ppo_and_counts_its_work(trained):
 
 
 def test_semi_mdp_rewards_discount_by_elapsed_slots():
-    from evaluation.fleet import FleetPolicy  # noqa: F401
+    from evaluation.fleet import FleetPolicy
     from training.fleet import NetChooser, rollout, slot_reward  # noqa: F401
     from world_model import BatchedEnv
     sc = make_scenario("uav.count=2", "uav.start_positions_m=[[2,0],[-2,0]]", "sensors.count=30")

@@ -31,7 +31,7 @@ def test_each_algorithm_updates_with_finite_losses(algo):
     assert len(result.episodes) == 2 and result.losses
     assert all(np.isfinite(v) for v in result.losses.values())
     assert learner.env_steps == 2 * 30 * 2
-    changed = any(not torch.equal(a, b) for a, b in zip(before, learner.actor.parameters()))
+    changed = any(not torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True))
     assert changed
 
 

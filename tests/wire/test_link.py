@@ -74,7 +74,7 @@ def test_the_inbox_is_bounded_in_samples_bytes_and_sample_size_and_counts_every_
     got = box.drain()
     assert [d[0] for _, d in got] == [3, 4, 5]
     assert box.counters() == {"dropped_full": 3, "dropped_oversize": 1}
-    assert 1 + 6 == len(got) + sum(box.counters().values())  # every sample accounted for
+    assert len(got) + sum(box.counters().values()) == 1 + 6  # every sample accounted for
     for i in range(6):
         box.push(("k", b"%d" % i))                           # the sample count bound
     assert len(box.drain()) == 4 and box.dropped == 5

@@ -88,7 +88,7 @@ def test_draws_are_per_episode_and_independent_of_the_batch_size():
     assert not np.array_equal(draw(m, 1, seed=10).wind_mps[0], four.wind_mps[0])
     assert ((four.uav_lost_slot < NEVER).sum(axis=1) == 1).all()
     lost = four.uav_lost_slot[four.uav_lost_slot < NEVER]
-    assert ((100 <= lost) & (lost < 500)).all()
+    assert ((lost >= 100) & (lost < 500)).all()
     assert ((four.sensor_until_slot < NEVER).sum(axis=1) == 3).all()
     assert ((four.sensor_from_slot > 0).sum(axis=1) == 2).all()
     # one site (the paper's 10 co-located LBDs): all out together for 60 slots

@@ -4,6 +4,7 @@ Expected values are computed here from the equations and Table III directly, not
 package's own helpers.
 """
 
+import itertools
 import math
 
 import numpy as np
@@ -59,7 +60,7 @@ def test_aoi_one_uav_two_sensors_known_path():
     # peak so far is non-decreasing and counts the uncollected sensor's growing age
     peaks = [r.info["peak_aoi_s"][0] for r in steps]
     assert peaks[28] == 28.0 and peaks[40] == 28.0 and peaks[41] == 29.0
-    assert all(b >= a for a, b in zip(peaks, peaks[1:]))
+    assert all(b >= a for a, b in itertools.pairwise(peaks))
 
 
 def test_never_visited_sensor_counts_at_episode_end():

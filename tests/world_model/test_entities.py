@@ -28,7 +28,7 @@ def test_features_equal_hand_computed_values():
     own, s, m = out["own"], out["sensors"], out["mates"]
     assert own.shape == (1, 3, len(OWN_FEATURES)) and s.shape == (1, 3, 4, len(SENSOR_FEATURES))
     assert m.shape == (1, 3, 2, len(MATE_FEATURES))
-    o = dict(zip(OWN_FEATURES, own[0, 1]))
+    o = dict(zip(OWN_FEATURES, own[0, 1], strict=True))
     assert o["x"] == pytest.approx(0.2) and o["energy"] == pytest.approx(2 / 3) and o["time"] == 0.25
     assert o["charging"] == 1.0 and o["home_dist"] == pytest.approx((100 - 240) / 500)
     assert o["spare"] == pytest.approx(0.3) and o["inside_home"] == 1.0 and o["fleet"] == pytest.approx(2 / 8)
@@ -54,7 +54,7 @@ def test_features_equal_hand_computed_values():
     assert s[0, 1, :, SENSOR_FEATURES.index("entry")].tolist() == [0.0, 0.0, 1.0, 0.0]
     assert out["sensor_mask"][0, 0].tolist() == [True, True, True, False]
     # UAV 0's mates: UAV 1 then UAV 2 (dead: masked)
-    mt = dict(zip(MATE_FEATURES, m[0, 0, 0]))
+    mt = dict(zip(MATE_FEATURES, m[0, 0, 0], strict=True))
     assert mt["dx"] == pytest.approx(0.2) and mt["target_dx"] == pytest.approx(0.6)
     # UAV 1 has no last sensor: its entry (sensor 2, tour 0.5) stands in; 0.5 - 0.25
     assert mt["tour_ahead"] == pytest.approx(0.25)

@@ -33,7 +33,7 @@ def test_same_seed_and_actions_give_identical_trajectories():
     sc = make_scenario("time.episode_slots=120", "sensors.layout=per_episode")
     env1, env2 = BatchedEnv(sc, 3), BatchedEnv(sc, 3)
     acts = random_actions(env1, 120, seed=5)
-    for a, b in zip(rollout(env1, 11, acts), rollout(env2, 11, acts)):
+    for a, b in zip(rollout(env1, 11, acts), rollout(env2, 11, acts), strict=True):
         assert_same(a, b)
 
 
@@ -47,7 +47,7 @@ def test_batched_equals_loop_of_single_envs():
     assert big[-1].info["dead"].any()  # low start energy: the death path is exercised too
     for b in range(B):
         single = rollout(BatchedEnv(sc, 1), 100 + b, [a[b: b + 1] for a in acts])
-        for t, (x, y) in enumerate(zip(big, single)):
+        for t, (x, y) in enumerate(zip(big, single, strict=True)):
             np.testing.assert_array_equal(x.obs[b], y.obs[0], err_msg=f"env {b} slot {t}")
             np.testing.assert_array_equal(x.state[b], y.state[0])
             np.testing.assert_array_equal(x.reward[b], y.reward[0])

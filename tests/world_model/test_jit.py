@@ -31,7 +31,7 @@ def both_modes():
 def _equal(a, b):
     a, b = (a, b) if isinstance(a, tuple) else ((a,), (b,))
     assert len(a) == len(b)
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         x, y = np.asarray(x), np.asarray(y)
         assert x.dtype == y.dtype and x.shape == y.shape
         np.testing.assert_array_equal(x, y)      # bit for bit (NaN == NaN here)
