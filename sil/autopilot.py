@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 
@@ -146,10 +147,29 @@ class Vehicle:
         return self.failsafe or self.companion_rtl
 
 
+class Refusal(Enum):
+    """What kind of refusal a `Result` is: counters and replies read the kind, never the text."""
+
+    NONE = "none"
+    GEOFENCE = "geofence"
+    """A target outside the flight area or an uploaded fence, or above FENCE_ALT_MAX."""
+    OTHER = "other"
+
+
 @dataclass(frozen=True)
 class Result:
     ok: bool
     reason: str = ""
+    """What STATUSTEXT tells the ground station."""
+    kind: Refusal = Refusal.NONE
+
+    def __post_init__(self) -> None:
+        if not self.ok and self.kind is Refusal.NONE:
+            object.__setattr__(self, "kind", Refusal.OTHER)
+
+    @classmethod
+    def fence(cls, why: str) -> Result:
+        return cls(False, f"geofence: {why}", Refusal.GEOFENCE)
 
 
 @dataclass
@@ -277,7 +297,7 @@ class Fleet:
         if alt_m is not None and not (math.isfinite(alt_m) and alt_m > 0.0):
             return Result(False, f"target altitude {alt_m:.4g} m: must be above the ground")
         if alt_m is not None and alt_m > v.tuning.alt_max_m:
-            return Result(False, f"geofence: target {alt_m:.4g} m above FENCE_ALT_MAX {v.tuning.alt_max_m:.0f}")
+            return Result.fence(f"target {alt_m:.4g} m above FENCE_ALT_MAX {v.tuning.alt_max_m:.0f}")
         return None
 
     def goto(self, i: int, target_xy: np.ndarray, alt_m: float | None = None, yaw_deg: float | None = None,
@@ -294,7 +314,7 @@ class Fleet:
         if xy.shape != (2,) or not np.all(np.isfinite(xy)):
             return Result(False, "target is not a finite position")
         if not self.inside(xy, i):
-            return Result(False, f"geofence: target {self.fence_reason(i, xy)}")
+            return Result.fence(f"target {self.fence_reason(i, xy)}")
         v.target_xy = xy
         v.cruise_mps = speed_mps
         if alt_m is not None:

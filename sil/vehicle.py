@@ -28,7 +28,7 @@ from wire.signing import Rejections, ReplayWindow, Speaker, Verifier, keep_time,
 from world_model.physics import propulsion_power_w
 
 from . import mission as ms
-from .autopilot import MAX_SPEED_MPS, Fleet, Mode, Result
+from .autopilot import MAX_SPEED_MPS, Fleet, Mode, Refusal, Result
 
 EARTH_RADIUS_M = 6378137.0
 COMPONENT = 1
@@ -505,10 +505,10 @@ class MavlinkFleet:
         return [self._pack(u, self.m.MAVLink_file_transfer_protocol_message(
             msg.target_network, msg.get_srcSystem(), msg.get_srcComponent(), list(payload.ljust(251, b"\0"))))]
 
-    def _reject(self, u: int, reason: str, now_s: float | None = None) -> list[bytes]:
+    def _reject(self, u: int, reason: str, now_s: float | None = None, kind: Refusal = Refusal.OTHER) -> list[bytes]:
         """A refused guided target: counted, and told by STATUSTEXT (once per TEXT_REPEAT_S for a repeat)."""
         self.links[u].stats.rejected_commands += 1
-        self.links[u].stats.geofence_refusals += reason.startswith("geofence")
+        self.links[u].stats.geofence_refusals += kind is Refusal.GEOFENCE
         if now_s is not None:
             text, when = self._last_text[u]
             if text == reason and now_s - when < TEXT_REPEAT_S:
@@ -616,7 +616,7 @@ class MavlinkFleet:
                 return self._reject(u, "acceleration targets are not emulated", now_s)
             else:
                 res = self.fleet.set_yaw(u, yaw, yaw_rate) if yaw is not None or yaw_rate is not None else Result(True)
-        return [] if res.ok else self._reject(u, res.reason, now_s)
+        return [] if res.ok else self._reject(u, res.reason, now_s, res.kind)
 
     def _mission_item(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
         """ArduPilot's guided waypoint (MAVProxy `guided`, Mission Planner "fly to here"): a MISSION_ITEM(_INT)
@@ -650,7 +650,7 @@ class MavlinkFleet:
         if res.ok:
             return [ack(m.MAV_MISSION_ACCEPTED)]
         self.links[u].stats.rejected_commands += 1
-        self.links[u].stats.geofence_refusals += res.reason.startswith("geofence")
+        self.links[u].stats.geofence_refusals += res.kind is Refusal.GEOFENCE
         return [ack(m.MAV_MISSION_ERROR), self.statustext(u, res.reason)]
 
     # --- mission, fence and rally lists (sil.mission) -----------------------------------------
@@ -896,7 +896,7 @@ class MavlinkFleet:
             return ack(m.MAV_RESULT_UNSUPPORTED)
         if not res.ok:
             self.links[u].stats.rejected_commands += 1
-            self.links[u].stats.geofence_refusals += res.reason.startswith("geofence")
+            self.links[u].stats.geofence_refusals += res.kind is Refusal.GEOFENCE
             return ack(m.MAV_RESULT_FAILED) + [self.statustext(u, res.reason)]
         return ack(m.MAV_RESULT_ACCEPTED)
 
