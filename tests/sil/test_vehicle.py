@@ -74,6 +74,13 @@ def test_arm_guided_takeoff_and_position_target(world, gcs):
                                                             900.0, 0.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
     (txt,) = parse(mf.handle(1, fence, 0.0, pos[1]))
     assert txt.get_type() == "STATUSTEXT" and "geofence" in txt.text
+    stats = mf.links[1].stats
+    assert (stats.geofence_refusals, stats.rejected_commands) == (1, 2)    # the takeoff disarmed was refused too
+    # a target refused for another reason (not a finite position) is no geofence refusal
+    nan = m.MAVLink_set_position_target_local_ned_message(0, 2, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                          math.nan, 0.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+    (txt,) = parse(mf.handle(1, nan, 0.0, pos[1]))
+    assert "geofence" not in txt.text and (stats.geofence_refusals, stats.rejected_commands) == (1, 3)
 
 
 def test_geodetic_round_trip_and_global_target(world, gcs):
