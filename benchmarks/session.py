@@ -24,7 +24,7 @@ import math
 import tempfile
 from pathlib import Path
 
-from planning.fleet import TEACHER_POLICY
+from planning.fleet_driver import TEACHER_POLICY
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from sil.arducopter import ArduCopterConfig
 from sil.launch import LaunchConfig, run_launch

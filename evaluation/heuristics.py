@@ -270,12 +270,12 @@ class CyclePlanner:
 
 
 def TourTargets():
-    """`heuristic:tour-targets`: the fleet policy's imitation teacher (`planning.fleet.TourTeacher`)
+    """`heuristic:tour-targets`: the fleet policy's imitation teacher (`planning.fleet_driver.TourTeacher`)
     flown through the same target-level driver as the learned fleet policy, on the tour the
     shipped artifact flies (`targets.tour = best`; it trains on the TSPN tour)."""
-    from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
+    from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
 
-    from .fleet import teacher_policy
+    from .fleet_policy import teacher_policy
     p = teacher_policy(TEACHER_TARGETS)
     p.name = TEACHER_POLICY
     return p

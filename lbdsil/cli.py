@@ -207,7 +207,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         return _export_mcap(args)
     if args.session:
         raise ValueError(f"export {args.source} {args.session}: a second path is only for 'export mcap SESSION_DIR'")
-    from training.fleet import read_fleet_checkpoint
+    from training.fleet_rollout import read_fleet_checkpoint
     from training.loading import checkpoint_path
     if args.trusted_key:
         if not args.sign:
@@ -293,7 +293,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_plan(args: argparse.Namespace) -> int:
     import time
 
-    from planning.fleet import mission_tour
+    from planning.fleet_driver import mission_tour
     from planning.plan_file import write_plan
     from policy_runtime.fleet_artifact import tour_settings
     from policy_runtime.planner import PLANNERS

@@ -20,7 +20,7 @@ The score is the larger of the two peaks; among choices within `TIE_FRACTION` of
 lowest steady-state peak wins (the first round's peak is set by the gap the loss left, and
 waiting can leave it as it is while the steady state drops to T/n). Waiting costs battery (a
 2-minute hover is a quarter of it): the driver spends a wait the battery cannot spare inside the
-charging area instead, where it costs nothing, which delays it (`planning.fleet.
+charging area instead, where it costs nothing, which delays it (`planning.fleet_driver.
 WAIT_ANYWHERE_FRACTION`). Numpy only: the evaluation and every fleet runtime compute the same waits.
 """
 

@@ -4,7 +4,7 @@ The loader checks the manifest (format, entity layout, ranges) and every member'
 against the manifest before anything runs, and first, given a trusted key, the manifest's
 signature. The actor runs under ONNX Runtime when the artifact has an ONNX member and onnxruntime
 is installed (no torch needed), else as TorchScript (torch is imported only then).
-`ArtifactChooser` is the `planning.fleet.Chooser` both the policy runtime and `lbdsil evaluate`
+`ArtifactChooser` is the `planning.fleet_driver.Chooser` both the policy runtime and `lbdsil evaluate`
 use for a fleet artifact, so evaluation scores the member that flies.
 """
 
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planning.fleet import WorldRanges, distinct_picks
+from planning.fleet_driver import WorldRanges, distinct_picks
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
@@ -61,7 +61,7 @@ def tour_settings(policy: str, scenario, trusted_key: str | Path | None = None) 
     """The target settings a fleet runtime plans its mission's tour with, and the policy's name:
     the fleet artifact's (checked against the scenario), or the tour teacher's for
     heuristic:tour-targets; None for any other policy (it flies no tour)."""
-    from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
+    from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
     if policy == TEACHER_POLICY:
         return TEACHER_TARGETS, TEACHER_POLICY
     if policy.startswith("heuristic:") or not is_fleet_artifact(policy):
@@ -160,10 +160,10 @@ def make_actor(art: FleetArtifact, backend: str = "auto"):
 
 
 class ArtifactChooser:
-    """`planning.fleet.Chooser` over an artifact's actor: memory per UAV, argmax (or sampled) targets.
+    """`planning.fleet_driver.Chooser` over an artifact's actor: memory per UAV, argmax (or sampled) targets.
 
     `only` (a UAV index) restricts the decisions taken to that UAV's (a runtime replays its
-    teammates' decisions from their reports instead; see policy_runtime.fleet)."""
+    teammates' decisions from their reports instead; see policy_runtime.fleet_runtime)."""
 
     def __init__(self, art: FleetArtifact, backend: str = "auto", deterministic: bool = True, seed: int = 0):
         self.art, self.actor = art, make_actor(art, backend)

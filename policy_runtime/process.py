@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from planning.fleet import TEACHER_POLICY, TEACHER_TARGETS
+from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
 from planning.plan_file import load_cycle_plan, load_plan
 from wire import dialect
 from wire.addresses import parse_clock, parse_udp
@@ -59,8 +59,8 @@ from world_model import jit
 from world_model.scenario import ScenarioRef
 
 from .artifact import PolicyArtifact, load_artifact
-from .fleet import FleetRuntime
 from .fleet_artifact import FleetArtifact, is_fleet_artifact, load_fleet_artifact
+from .fleet_runtime import FleetRuntime
 from .mission import Event, Mission, MissionConfig, Phase
 from .planner import PLANNERS, PlannerRuntime, planner_settings
 from .runtime import Command, PolicyRuntime, RuntimeConfig

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from policy_runtime.fleet import FleetRuntime
 from policy_runtime.fleet_artifact import FleetArtifact
+from policy_runtime.fleet_runtime import FleetRuntime
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
 from world_model.metrics import EpisodeStats
 from world_model.scenario import ScenarioRef, check_number

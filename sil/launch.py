@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from planning.fleet import TEACHER_POLICY
+from planning.fleet_driver import TEACHER_POLICY
 from policy_runtime.artifact import load_artifact
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact, tour_settings
@@ -553,7 +553,7 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     rather than in every runtime at its start: each runtime then flies it from `plan.json` without
     numba (planning.plan_file). Eight cycle runtimes planning at once on 2 cores missed the world's
     start gate (90 s)."""
-    from planning.fleet import mission_tour
+    from planning.fleet_driver import mission_tour
     from planning.plan_file import write_cycle_plan, write_plan
     from policy_runtime.planner import mission_plan, planner_settings
     from world_model import WorldModel

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from planning.fleet import WorldRanges
+from planning.fleet_driver import WorldRanges
 from policy_runtime.artifact import ACTOR, ARTIFACT_FORMAT, MANIFEST, load_artifact, onnx_member, sha256_hex
 from policy_runtime.artifact_signing import SIGNATURE, load_private_key, sign_manifest
 from policy_runtime.fleet_artifact import FLEET_ARTIFACT_FORMAT
@@ -252,7 +252,7 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
     """Write `out` (.lbdpolicy) from a fleet checkpoint; returns the manifest. `tour` overrides the
     checkpoint's `targets.tour` (the tour the artifact flies: "tspn", "cycle" or "best"); `sign`
     (an Ed25519 private key PEM file) adds the signature member `manifest.sig`."""
-    from .fleet import read_fleet_checkpoint
+    from .fleet_rollout import read_fleet_checkpoint
 
     if sign:
         load_private_key(sign)      # a missing or open key fails before the export's work

@@ -16,15 +16,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from evaluation.fleet import FleetPolicy
-from planning.fleet import TourTeacher, WorldRanges
+from evaluation.fleet_policy import FleetPolicy
+from planning.fleet_driver import TourTeacher, WorldRanges
 from planning.targets import TargetConfig
 from world_model import BatchedEnv, Scenario
 from world_model.entities import ENTITY_LAYOUT_VERSION
 from world_model.scenario import ring_start_positions
 
-from .fleet import TOKEN_KEYS, NetChooser, rollout
 from .fleet_net import FleetActor, FleetCritic
+from .fleet_rollout import TOKEN_KEYS, NetChooser, rollout
 
 
 def sample_world(base: Scenario, ranges: WorldRanges, rng: np.random.Generator) -> tuple[Scenario, float, bool]:
@@ -305,7 +305,7 @@ def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s:
                                                  "config": dataclasses.asdict(cfg)}, indent=2))
     trainer = FleetTrainer(base, cfg, seed=seed)
     if init is not None:
-        from .fleet import read_fleet_checkpoint
+        from .fleet_rollout import read_fleet_checkpoint
         payload = read_fleet_checkpoint(init)
         if payload is None:
             raise ValueError(f"--init {init}: not a fleet checkpoint")

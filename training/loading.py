@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluation.fleet import FleetPolicy
+from evaluation.fleet_policy import FleetPolicy
 from evaluation.heuristics import make_heuristic
 from policy_runtime.fleet_artifact import ArtifactChooser, is_fleet_artifact, load_fleet_artifact
 from world_model import Scenario
 
-from .fleet import fleet_policy_from_checkpoint, read_fleet_checkpoint
+from .fleet_rollout import fleet_policy_from_checkpoint, read_fleet_checkpoint
 from .learner import TorchActorPolicy, actor_from_checkpoint, load_checkpoint
 
 

@@ -22,7 +22,7 @@ from tempfile import TemporaryDirectory
 import numpy as np
 from sitl_script import GuidedScript  # this folder
 
-from planning.fleet import TEACHER_TARGETS, mission_tour
+from planning.fleet_driver import TEACHER_TARGETS, mission_tour
 from sil.arducopter import ArduCopterConfig
 from sil.sitl_world import SitlWorld
 from sil.world import WorldConfig

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from evaluation.evaluate import evaluate
-from evaluation.fleet import teacher_policy
+from evaluation.fleet_policy import teacher_policy
 from evaluation.heuristics import make_heuristic
-from planning.fleet import FleetDriver, TourTeacher, WorldRanges
+from planning.fleet_driver import FleetDriver, TourTeacher, WorldRanges
 from tests.conftest import make_scenario
 from world_model import BatchedEnv, WorldModel
 
@@ -124,7 +124,7 @@ def test_the_cycle_planners_tour_serves_every_sensor_and_comes_from_its_plan():
 def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
     """tour = "best" picks among the cycle plan's tour and the TSPN tour (both ways, several
     entries); flown on their own, neither "cycle" nor "tspn" beats it, and it is reproducible."""
-    from planning.fleet import fleet_tour
+    from planning.fleet_driver import fleet_tour
     from planning.targets import TargetConfig
     sc = make_scenario("sensors.layout_seed=7", "sensors.count=30", "uav.count=3",
                        "uav.start_positions_m=[[2,0],[-1,1.7],[-1,-1.7]]")
@@ -146,8 +146,8 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
     model = WorldModel.from_scenario(sc)
     cfg = TargetConfig(tour="best")
     t = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
-    import planning.fleet
-    planning.fleet._TOUR_CACHE.clear()          # planned afresh (a runtime in another process)
+    import planning.fleet_driver
+    planning.fleet_driver._TOUR_CACHE.clear()          # planned afresh (a runtime in another process)
     again = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
     np.testing.assert_array_equal(t.tour_pos, again.tour_pos)
     np.testing.assert_array_equal(t.entries, again.entries)
@@ -185,7 +185,7 @@ def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
     on the way), passes its entry point, and the fleet keeps the plan's spacing, so the teacher is
     no worse than the plan it follows (the planner's own simulated peak)."""
     from planning.cycle import plan_candidates
-    from planning.fleet import _plan_tours
+    from planning.fleet_driver import _plan_tours
     from planning.targets import TargetConfig
     sc = make_scenario("sensors.layout_seed=202")
     model = WorldModel.from_scenario(sc)
@@ -218,7 +218,7 @@ def test_entry_progress_finds_who_is_on_its_way_onto_the_tour_and_how_far():
     """A UAV at its start, or on its way start -> entry route -> entry sensor, is joining (and has
     passed the route points behind it); one elsewhere, or farther along than it can have flown
     since the mission began, is not."""
-    from planning.fleet import FleetTour, entry_progress
+    from planning.fleet_driver import FleetTour, entry_progress
     goal = np.array([[200.0, 0.0], [0.0, 200.0], [-150.0, 0.0]])
     via = np.full((3, 2, 2), np.nan)
     via[0] = [[100.0, 100.0], [200.0, 100.0]]       # UAV 0: two bends, then down to sensor 0

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from planning.fleet import FleetDriver, FleetTour, TourTeacher, mission_tour
+from planning.fleet_driver import FleetDriver, FleetTour, TourTeacher, mission_tour
 from planning.plan_file import load_plan, tour_from_dict, tour_to_dict, write_plan
 from planning.targets import TargetConfig
 from tests.conftest import make_scenario

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from planning.fleet import FleetDriver, TourTeacher
+from planning.fleet_driver import FleetDriver, TourTeacher
 from planning.respace import _scores, respace
 from planning.tspn import octagonal_length
 from tests.conftest import make_scenario

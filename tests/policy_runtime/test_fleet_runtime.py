@@ -5,8 +5,8 @@ import pytest
 
 from evaluation.evaluate import evaluate
 from policy_runtime.estimator import EstimatorConfig
-from policy_runtime.fleet import FleetRuntime
 from policy_runtime.fleet_artifact import load_fleet_artifact
+from policy_runtime.fleet_runtime import FleetRuntime
 from policy_runtime.runtime import RuntimeConfig
 from sil.autopilot import AutopilotConfig
 from sil.closed_loop import ClosedLoopConfig, run_closed_loop
@@ -55,7 +55,7 @@ def test_closed_loop_equals_evaluate_when_a_uav_is_lost_and_the_fleet_re_spaces(
 def test_target_waypoints_send_the_goal_itself(artifact):
     """With waypoints = "target" the command is the target's touch point, the same over the slots
     of one target; with "slot" it is the move rule's 5 m step toward it."""
-    from planning.fleet import TourTeacher
+    from planning.fleet_driver import TourTeacher
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     out = {}
@@ -117,7 +117,7 @@ def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact
     this UAV's line, or one flying at it (its reported target, or its replica's goal, beyond it): it
     hovers, for at most GIVE_WAY_SLOTS slots in a row; a teammate of higher index, or one hovering
     beside it, changes nothing."""
-    from policy_runtime.fleet import GIVE_WAY_SLOTS
+    from policy_runtime.fleet_runtime import GIVE_WAY_SLOTS
     sc = make_scenario()
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
     rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 2, cfg)
@@ -158,7 +158,7 @@ def test_runtime_refuses_a_world_outside_the_ranges(artifact):
 def test_the_fleet_runtime_imports_no_torch_no_training_no_simulator():
     import subprocess
     import sys
-    code = ("import sys, policy_runtime.fleet, policy_runtime.fleet_artifact; "
+    code = ("import sys, policy_runtime.fleet_runtime, policy_runtime.fleet_artifact; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'training', 'sil')]; "
             "print(','.join(bad)); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -207,7 +207,7 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
     the tour at the same nearest sensor and flew it together.)"""
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
-    from planning.fleet import TourTeacher
+    from planning.fleet_driver import TourTeacher
     on_time, late = FleetRuntime(art, sc, 1, EXACT), FleetRuntime(art, sc, 1, EXACT)
     for rt, slot in ((on_time, 0), (late, first_slot)):
         rt.chooser = TourTeacher()          # a chooser that ignores the clock: the start logic is tested
@@ -226,7 +226,7 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
     sensor (which sent the late UAV after a teammate, the two flying on as a pair)."""
     import dataclasses
 
-    from planning.fleet import TourTeacher
+    from planning.fleet_driver import TourTeacher
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     base = FleetRuntime(art, sc, 2, EXACT)
@@ -261,7 +261,7 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
     """Two UAVs heading for one sensor is the teacher's rule (the one behind keeps its place on the
     tour, as in the simulator): a teammate's autopilot reporting this UAV's target as its own makes
     neither runtime give its sensor up."""
-    from planning.fleet import TourTeacher
+    from planning.fleet_driver import TourTeacher
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
@@ -286,7 +286,7 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
 def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
     """The layout comes with the mission: a UAV whose entry sensor has not been heard from yet
     (lost beacons) still chooses it, as it would with every beacon in."""
-    from planning.fleet import TourTeacher
+    from planning.fleet_driver import TourTeacher
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     got = {}
@@ -313,7 +313,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
 def test_uavs_deciding_in_the_same_slot_take_different_sensors():
     """The lower index keeps its pick; the next one takes its best sensor left (by its own
     logits), the charging area when none is; other envs and the charging area never clash."""
-    from planning.fleet import distinct_picks
+    from planning.fleet_driver import distinct_picks
     S = 3
     inf = -np.inf
     logits = np.array([[5.0, 1.0, 0.0, -1.0],      # env 0, UAV a: sensor 0
@@ -333,7 +333,7 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     bend before the touch point. The bend names the sensor (the route of that sensor, flown from
     its tour predecessor): the replica takes it over its own guess and flies that route from the
     bend, so nobody leaves the real target unserved as claimed."""
-    from planning.fleet import TourTeacher
+    from planning.fleet_driver import TourTeacher
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")

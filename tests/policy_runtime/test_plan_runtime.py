@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from planning.fleet import mission_tour
+from planning.fleet_driver import mission_tour
 from planning.plan_file import load_plan, write_plan
 from policy_runtime.estimator import EstimatorConfig
-from policy_runtime.fleet import FleetRuntime
 from policy_runtime.fleet_artifact import load_fleet_artifact
+from policy_runtime.fleet_runtime import FleetRuntime
 from policy_runtime.process import Pilot, RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from tests.conftest import PAPER_TOML, ROOT, make_scenario
@@ -118,7 +118,7 @@ def test_a_fleet_runtime_flying_its_plan_loads_no_numba(fleet):
 
 def test_lbdsil_plan_writes_the_tour_teachers_plan_and_names_a_policy_without_a_tour(tmp_path, capsys):
     from lbdsil.cli import main
-    from planning.fleet import TEACHER_TARGETS
+    from planning.fleet_driver import TEACHER_TARGETS
     out = tmp_path / "teacher-plan.json"
     small = ["--set", "sensors.count=30", "--set", "time.episode_slots=100"]
     assert main(["plan", "--policy", "heuristic:tour-targets", "--scenario", str(PAPER_TOML), *small, "-o", str(out)]) == 0

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from evaluation.evaluate import evaluate
-from planning.fleet import WorldRanges
+from planning.fleet_driver import WorldRanges
 from tests.conftest import make_scenario
 from training.export import example_inputs, export_fleet
 from training.fleet_net import FleetActor
@@ -63,8 +63,8 @@ def test_training_runs_imitation_then_ppo_and_counts_its_work(trained):
 
 
 def test_semi_mdp_rewards_discount_by_elapsed_slots():
-    from evaluation.fleet import FleetPolicy
-    from training.fleet import NetChooser, rollout, slot_reward  # noqa: F401
+    from evaluation.fleet_policy import FleetPolicy
+    from training.fleet_rollout import NetChooser, rollout, slot_reward  # noqa: F401
     from world_model import BatchedEnv
     sc = make_scenario("uav.count=2", "uav.start_positions_m=[[2,0],[-2,0]]", "sensors.count=30")
     env = BatchedEnv(sc, 1)

@@ -3,7 +3,7 @@
 The fleet policy decides at the level of targets (`planning.targets`): a UAV picks a sensor or
 the charging area and flies there over several slots. Its tokens hold the teammates' targets and
 places on the shared tour, so a runtime keeps a replica of the whole fleet's target state:
-`planning.fleet.FleetDriver` over its picture of the fleet (its own filtered state, the
+`planning.fleet_driver.FleetDriver` over its picture of the fleet (its own filtered state, the
 teammates' reports, the fleet's age table), with every UAV's decisions taken by the same actor on
 the same picture. In a lockstep session that picture equals the env's state, so the replica is the
 env's driver and the runtime's own moves are the evaluation's, bit for bit. The shared tour and
@@ -24,7 +24,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from planning.fleet import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
+from planning.fleet_driver import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from planning.targets import DECIDE_CAUSES
 from world_model import Scenario
 from world_model.dynamics import compass_moves
@@ -325,7 +325,7 @@ class FleetRuntime(PolicyRuntime):
         begin together: from the ground each vehicle begins once it reaches H, and a lost startup
         command delays one by seconds more, so a runtime that begins late finds its teammates on
         their entry routes while its own UAV is still at its start. Every UAV on its way onto the
-        tour (`planning.fleet.entry_progress`) keeps its join, from the route point it has reached:
+        tour (`planning.fleet_driver.entry_progress`) keeps its join, from the route point it has reached:
         the entries' timing is what spaces the fleet on the tour. The others (a runtime restarted
         mid-mission) take up the tour at their nearest sensor. (Taking the whole fleet for restarted
         once a teammate had left its start sent a runtime that began 4-8 slots late to the nearest

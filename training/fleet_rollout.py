@@ -1,7 +1,7 @@
 """The fleet policy: target-level MAPPO-TM with an entity encoder, warm-started by imitation.
 
-- `FleetPolicy` flies any chooser (the network or `planning.fleet.TourTeacher`) through the shared
-  `planning.fleet.FleetDriver`, so `evaluate` scores it like every other controller.
+- `FleetPolicy` flies any chooser (the network or `planning.fleet_driver.TourTeacher`) through the shared
+  `planning.fleet_driver.FleetDriver`, so `evaluate` scores it like every other controller.
 - `NetChooser` runs the `FleetActor` at the decisions only; with `record` it keeps, per UAV, the
   sequence of decisions (tokens, allowed targets, action, log-probability, slot, teacher label)
   and the team reward between them: the semi-MDP the learner trains on.
@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from evaluation.fleet import FleetPolicy
-from planning.fleet import FleetDriver
+from evaluation.fleet_policy import FleetPolicy
+from planning.fleet_driver import FleetDriver
 from planning.targets import TargetConfig
 from world_model import BatchedEnv, StepResult
 
@@ -154,7 +154,7 @@ def read_fleet_checkpoint(path) -> dict | None:
 def fleet_policy_from_checkpoint(payload: dict, scenario, name: str, deterministic: bool = True) -> FleetPolicy:
     """The checkpoint's actor flying `scenario`, refused (ValueError naming the field) when the
     scenario lies outside the ranges it was trained for."""
-    from planning.fleet import WorldRanges
+    from planning.fleet_driver import WorldRanges
     from world_model.entities import ENTITY_LAYOUT_VERSION
 
     if payload.get("entity_layout") != ENTITY_LAYOUT_VERSION:

@@ -1,11 +1,11 @@
 """The fleet policy as a slot-level `Policy`: any target-level chooser (the learned actor of an
-artifact, a network in training, the tour teacher) flown through `planning.fleet.FleetDriver`."""
+artifact, a network in training, the tour teacher) flown through `planning.fleet_driver.FleetDriver`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from planning.fleet import FleetDriver, TourTeacher
+from planning.fleet_driver import FleetDriver, TourTeacher
 from planning.targets import TargetConfig
 from world_model import BatchedEnv, StepResult
 
