@@ -462,11 +462,10 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
 class TourTeacher:
     """Shared-tour chooser: the next open sensor on the tour, whoever else is heading there.
 
-    Every UAV keeps its place on the tour, as `heuristic:cycle`'s UAVs do. The v1 rule skipped
-    the sensor a teammate ahead was heading to: a UAV that closed up on a teammate overtook it and
-    the two leapfrogged on as a pair, the gap behind them growing (16 UAVs, layouts 200-205: 122 s
-    against this rule's 105 s, both with `planning.targets`' rule that a target served from afar
-    does not move a UAV on; neither rule: 150 s)."""
+    Every UAV keeps its place on the tour, as `heuristic:cycle`'s UAVs do. A rule that skips the
+    sensor a teammate ahead is heading to lets a UAV that closed up on a teammate overtake it, and
+    the two leapfrog on as a pair, the gap behind them growing (docs/results.md, "Design rules,
+    measured")."""
 
     def reset(self, driver: FleetDriver) -> None:
         pass

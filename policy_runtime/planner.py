@@ -26,8 +26,8 @@ LOOKAHEAD_STEPS = 3
 a waypoint this many moves ahead in its direction, so that the autopilot flies the whole slot at v.
 A waypoint of one move from a position estimate is reached early whenever the estimate lags the
 vehicle, and a lost waypoint leaves it hovering for a slot: either way the UAV falls behind its
-schedule for good (2 m of GPS noise at 10 fixes/s, airborne: peak AoI 394 s, against 208 s with
-waypoints ahead). The next slot's waypoint takes over long before it is reached."""
+schedule for good (docs/results.md, "Design rules, measured"). The next slot's waypoint takes
+over long before it is reached."""
 AT_START_STEPS = 3.0
 """A first decision with the UAV within this many moves (v t_d) of its start position begins the
 plan's join there (a ground start: the climb to H takes the first ~30 slots), not a rejoin."""
@@ -40,11 +40,8 @@ MARGIN_SIGMAS = 2.0
 def noise_margins(plan_cfg: CycleConfig, fix_sigma_m: float) -> CycleConfig:
     """The plan's discs shrunk by the fix noise as well: a UAV flying on a position estimate strays
     from the planned chords by the estimate's error on top of the compass path's ~2 m, and a disc
-    passed at its edge is missed for a whole lap. Measured in lossy ground launches (2 m of GPS
-    noise, paper layout): 1 % of slot ends 5.2-6.4 m off the cycle, against 1.9 m in lockstep; with
-    one sigma (5 m of margin) sensors passed 0.1-0.4 m outside the range waited a lap (278 s against
-    240 s; layout 202: 251 s against 213 s). Two sigmas cost the model 1-2 % (paper layout from
-    slot 36: 245 s against 240 s). Every runtime of a session is given the same noise, so all
+    passed at its edge is missed for a whole lap; one sigma was not enough, two cost the model
+    little (docs/results.md, "Design rules, measured"). Every runtime of a session is given the same noise, so all
     compute the same plan; without noise it is the evaluated one."""
     return dataclasses.replace(plan_cfg, margins_m=tuple(m + MARGIN_SIGMAS * fix_sigma_m for m in plan_cfg.margins_m))
 

@@ -233,7 +233,7 @@ bytes): frames of vehicle sysid for its teammates' runtimes; ("tick", 0, dict | 
 def peak_rss_mb() -> float:
     """This process's peak resident set size (Linux VmHWM). Not getrusage's ru_maxrss: Linux keeps
     that across fork + exec, so a runtime started by a large launcher would report the launcher's
-    size (the sessions' "runtime RSS" read 238-297 MB that way, against 164 MB measured)."""
+    size, not its own."""
     try:
         with open("/proc/self/status") as f:
             for line in f:

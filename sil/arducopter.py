@@ -91,10 +91,9 @@ class ArduCopterConfig:
     """Wall seconds without a frame from an ArduCopter (once it was ready) that end the session."""
     cruise_factor: float = 1.06
     """WPNAV_SPEED = v x this. ArduCopter's position controller accelerates out of every turn and
-    rounds it on jerk-limited S-curves, so its mean ground speed stays below its cruise: 4.72-4.77
-    m/s at a cruise of v = 5 m/s on the paper tour, a schedule planned at v falling behind over the
-    mission. 6 % more makes up the mean (still air, 4 UAVs: peak AoI 255 -> 249 s; docs/results.md).
-    The energy ledger charges the airspeed actually flown (eq. 4). 1 = cruise at v."""
+    rounds it on jerk-limited S-curves, so its mean ground speed stays below its cruise and a
+    schedule planned at v falls behind over the mission; 6 % more makes up the mean (docs/results.md,
+    "Design rules, measured"). The energy ledger charges the airspeed actually flown (eq. 4). 1 = cruise at v."""
 
     def validate(self) -> ArduCopterConfig:
         if self.autopilot not in AUTOPILOTS:
