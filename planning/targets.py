@@ -8,8 +8,9 @@ A UAV decides again when it reaches its target (or serves it: the age table show
 the UAV is near it), when the target is no longer allowed, or after `max_slots`. A teammate that
 serves the target from afar does not count: on a shared tour that is the UAV ahead serving what the
 one behind heads for next, and a follower that moved on there would close up on it until the two
-fly as one (docs/results.md, "Design rules, measured"). On the way to a target it may fly a route first (the bends of the tour it follows); a UAV
-joining the tour flies its entry route and then to its entry sensor without deciding.
+fly as one (docs/results.md, "Design rules, measured"). On the way to a target it may fly a route
+first (the bends of the tour it follows); a UAV joining the tour flies its entry route and then to
+its entry sensor without deciding.
 
 The energy guard (`planning.safety.EnergyGuard`) is part of the rule, not of the policy: a UAV
 whose battery only covers the way home plus the reserve is sent home; at home it may pick among
