@@ -86,7 +86,7 @@ def bench_attack(clock: str = "x5", slots: int = 200, puts: int = 1_000_000, flo
                     peer = LinkConfig(mode="client" if routed else "peer", connect=(endpoint,), session="sil")
                     with zenoh.open(peer.zenoh_config()) as session:
                         keys = [peer.vehicle_in(k) for k in range(1, 5)] + [peer.vehicle_out(k) for k in range(1, 5)]
-                        keys.append(peer.key("clock"))
+                        keys.append(peer.clock_key())
                         pubs = [session.declare_publisher(k) for k in keys]
                         junk = [os.urandom(40 + 7 * i) for i in range(16)]
                         start = time.monotonic()

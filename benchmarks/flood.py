@@ -124,7 +124,7 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
         def on_clock(sample: zenoh.Sample) -> None:
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 ticks.append((time.monotonic(), int(json.loads(sample.payload.to_bytes())["slot"])))
-        sub = session.declare_subscriber(clink.key("clock"), on_clock)
+        sub = session.declare_subscriber(clink.clock_key(), on_clock)
         pubs = {sysid: session.declare_publisher(clink.vehicle_in(sysid)) for sysid in sysids}
         if pool == "fuzz":
             key_file = Path(tmp) / "fuzz.key"

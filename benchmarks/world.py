@@ -51,7 +51,7 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
         with zenoh.open(clink.zenoh_config()) as session:
             link = FrameLink(session, clink)
             sink = Inbox(maxlen=1_000_000)
-            link.subscribe(clink.key("uav", "*", "mav", "out"), sink)
+            link.subscribe(clink.vehicle_out(), sink)
             time.sleep(0.3)
             # 1) accelerated: as fast as possible, every frame published and received
             cfg = WorldProcessConfig(scenario=fleet, clock="x1000000", airborne=True,

@@ -24,7 +24,6 @@ import contextlib
 import json
 import logging
 import math
-import re
 import resource
 import socket
 import sys
@@ -68,7 +67,6 @@ from .telemetry import TeammateFeed, TelemetryDecoder, VehicleState
 
 log = logging.getLogger(__name__)
 
-_OUT_RE = re.compile(r"/uav/(\d+)/mav/(out|fleet)$")
 MAX_CLOCK_SAMPLE_BYTES = 4096
 RECEIVE_BATCH = 256
 """Samples a process takes in per pass of its loop: between passes every runtime steps (its
@@ -254,7 +252,7 @@ class ZenohTransport:
         self.seal = JsonSeal(mavlink_key)
         """The session key's JSON seal: in a signed session a clock sample is believed only sealed."""
         self.link = FrameLink(session, cfg)
-        self.clock_key = cfg.key("clock")
+        self.clock_key = cfg.clock_key()
         # signed session: a keyless flood displaces only what is not signed (frames) or sealed (the clock)
         self.inbox = Inbox(screen=self._screen if mavlink_key else None)
         self._key = mavlink_key or b""
@@ -268,10 +266,10 @@ class ZenohTransport:
         if teammates == "fleet":     # own vehicles' streams, everybody's fleet state
             for key in self.own_keys:
                 self.link.subscribe(key, self.inbox)
-            self.link.subscribe(cfg.key("uav", "*", "mav", "fleet"), self.inbox)
+            self.link.subscribe(cfg.vehicle_fleet(), self.inbox)
         else:
-            self.link.subscribe(cfg.key("uav", "*", "mav", "out"), self.inbox)
-        self.link.subscribe(cfg.key("clock"), self.inbox)
+            self.link.subscribe(cfg.vehicle_out(), self.inbox)
+        self.link.subscribe(cfg.clock_key(), self.inbox)
 
     def _screen(self, item: tuple) -> bool:
         key, data = item
@@ -286,8 +284,8 @@ class ZenohTransport:
                 events.append(("tick", 0, self.seal.open(key, data) if len(data) <= MAX_CLOCK_SAMPLE_BYTES else None))
             elif key in self.own_keys:
                 events.append(("own", self.own_keys[key], data))
-            elif (m := _OUT_RE.search(key)) is not None:
-                events.append(("mates", int(m.group(1)), data))
+            elif (named := self.cfg.parse_key(key)) is not None and named.kind in ("vehicle_out", "vehicle_fleet"):
+                events.append(("mates", named.sysid, data))
         return events
 
     def send(self, sysid: int, frame: bytes) -> None:
@@ -297,7 +295,7 @@ class ZenohTransport:
         return self.inbox.counters() | {"max_queued": self.inbox.max_queued}   # how far the loop fell behind
 
     def status(self, sysid: int, doc: dict) -> None:
-        key = self.cfg.key("runtime", sysid, "status")
+        key = self.cfg.runtime_status(sysid)
         self.link.publish(key, self.seal.seal(key, doc), JSON_ENCODING)
 
     def close(self) -> None:

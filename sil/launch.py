@@ -457,14 +457,15 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
             fl = FrameLink(session, link)
             inbox = Inbox()
-            fl.subscribe(link.key("metrics"), inbox)
+            fl.subscribe(link.metrics_key(), inbox)
             seal = JsonSeal(session_key(load_key(key), nonce))     # the world's metrics, sealed with the session key
             last_view = 0.0
             try:
                 while not stop.is_set() and world.running:
                     for key_expr, data in inbox.drain():
                         doc = seal.open(key_expr, data)
-                        if doc is not None and key_expr.endswith("/metrics") and _metrics_ok(doc):
+                        named = link.parse_key(key_expr)
+                        if doc is not None and named is not None and named.kind == "metrics" and _metrics_ok(doc):
                             metrics = doc
                             statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
                         else:      # unsigned JSON from anyone on the network: counted, never fatal

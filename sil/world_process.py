@@ -23,7 +23,6 @@ import itertools
 import logging
 import math
 import os
-import re
 import socket
 import struct
 import sys
@@ -67,8 +66,6 @@ from .world import World, WorldConfig
 
 log = logging.getLogger(__name__)
 
-_SYSID_RE = re.compile(r"/uav/(\d+)/mav/in$")
-_RUNTIME_RE = re.compile(r"/runtime/(\d+)/status$")
 
 MAV_IN_MAX_SAMPLE_BYTES = 64 * 1024
 """Largest sample accepted on mav/in (a UDP datagram's size): parsing one costs at most ~25 ms even
@@ -495,9 +492,9 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             # signed session: a keyless flood on mav/in displaces only unsigned samples, never the runtimes'
             inbox = Inbox(maxlen=MAV_IN_MAXLEN, max_bytes=MAV_IN_MAX_BYTES, max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES,
                           screen=(lambda item: first_frame_signed(signing_key, item[1])) if signing_key else None)
-            link.subscribe(cfg.link.key("uav", "*", "mav", "in"), inbox)
+            link.subscribe(cfg.link.vehicle_in(), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
-            link.subscribe(cfg.link.key("runtime", "*", "status"), status_inbox)
+            link.subscribe(cfg.link.runtime_status(), status_inbox)
             stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop, world.idle, seal)
             # lockstep from the ground: t = 0 waits for the takeoff of every vehicle whose runtime came
             expected = [s - 1 for s in cfg.wait_for if s not in stats["runtimes_missing_at_start"]]
@@ -512,17 +509,17 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 carry the runtimes' latest status too: a peer that only connects to the world (the
                 launcher's view) does not hear the runtimes directly."""
                 clock_wall[world.slot] = time.monotonic()
-                link.publish(cfg.link.key("clock"), seal.seal(cfg.link.key("clock"), {
+                link.publish(cfg.link.clock_key(), seal.seal(cfg.link.clock_key(), {
                     "slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}), JSON_ENCODING)
                 for key, data in status_inbox.drain(max_items=STATUS_PER_TICK):
-                    m = _RUNTIME_RE.search(key)
+                    named = cfg.link.parse_key(key)
                     doc = seal.open(key, data)       # signed session: only the runtimes' own, sealed
-                    if m and doc is not None:
-                        runtime_status[m.group(1)] = {k: doc.get(k) for k in (
+                    if named is not None and named.kind == "runtime_status" and doc is not None:
+                        runtime_status[str(named.sysid)] = {k: doc.get(k) for k in (
                             "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
                             "rejected_replay", "rejected_foreign")}
                 doc = world.metrics() | {"runtimes": runtime_status}
-                link.publish(cfg.link.key("metrics"), seal.seal(cfg.link.key("metrics"), doc), JSON_ENCODING)
+                link.publish(cfg.link.metrics_key(), seal.seal(cfg.link.metrics_key(), doc), JSON_ENCODING)
                 metrics_log.write(doc)
 
             def deliver(u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list | None:
@@ -574,8 +571,8 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                     if not batch:
                         break
                     key, data = batch[0]
-                    m = _SYSID_RE.search(key)
-                    u = int(m.group(1)) - 1 if m else -1
+                    named = cfg.link.parse_key(key)
+                    u = named.sysid - 1 if named is not None and named.kind == "vehicle_in" else -1
                     if not 0 <= u < world.model.n_uav:
                         stats["bad_samples"] += 1
                         record(mav_in, key, data, Intake(), "unknown_vehicle")
@@ -715,9 +712,9 @@ def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Ev
     deadline = time.monotonic() + cfg.start_timeout_s
     while missing and not stop.is_set() and time.monotonic() < deadline:
         for key, data in inbox.drain():
-            m = _RUNTIME_RE.search(key)
-            if m and seal.open(key, data) is not None:
-                missing.discard(int(m.group(1)))
+            named = cfg.link.parse_key(key)
+            if named is not None and named.kind == "runtime_status" and seal.open(key, data) is not None:
+                missing.discard(named.sysid)
         idle()
         time.sleep(0.01)
     if missing:

@@ -131,17 +131,54 @@ class LinkConfig:
             eps = eps.get(mode, [])
         return [str(e) for e in eps or []]
 
+    # --- the session's key expressions: built here and parsed here, nowhere else -------------------
     def key(self, *chunks: object) -> str:
         return "/".join([self.prefix, self.session, *map(str, chunks)])
 
-    def vehicle_out(self, sysid: int | str) -> str:
+    def vehicle_out(self, sysid: int | str = "*") -> str:
+        """What vehicle `sysid` sends (its telemetry): world -> its runtime."""
         return self.key("uav", sysid, "mav", "out")
 
-    def vehicle_in(self, sysid: int | str) -> str:
+    def vehicle_in(self, sysid: int | str = "*") -> str:
+        """What vehicle `sysid` is sent (commands): runtime -> world."""
         return self.key("uav", sysid, "mav", "in")
 
-    def vehicle_fleet(self, sysid: int | str) -> str:
+    def vehicle_fleet(self, sysid: int | str = "*") -> str:
+        """The few frames of vehicle `sysid` its teammates' runtimes read."""
         return self.key("uav", sysid, "mav", "fleet")
+
+    def runtime_status(self, sysid: int | str = "*") -> str:
+        return self.key("runtime", sysid, "status")
+
+    def clock_key(self) -> str:
+        return self.key("clock")
+
+    def metrics_key(self) -> str:
+        return self.key("metrics")
+
+    def parse_key(self, key: str) -> SessionKey | None:
+        """What a key of this session names (None: not one of its keys, or a malformed one)."""
+        chunks = str(key).split("/")
+        if chunks[:2] != [self.prefix, self.session]:
+            return None
+        rest = chunks[2:]
+        if rest in (["clock"], ["metrics"]):
+            return SessionKey(rest[0])
+        if len(rest) == 4 and rest[0] == "uav" and rest[2] == "mav" and rest[3] in ("in", "out", "fleet") \
+                and rest[1].isdigit() and len(rest[1]) <= 6:
+            return SessionKey(f"vehicle_{rest[3]}", int(rest[1]))
+        if len(rest) == 3 and rest[0] == "runtime" and rest[2] == "status" and rest[1].isdigit() and len(rest[1]) <= 6:
+            return SessionKey("runtime_status", int(rest[1]))
+        return None
+
+
+@dataclass(frozen=True)
+class SessionKey:
+    """A parsed key: `kind` is clock, metrics, vehicle_in, vehicle_out, vehicle_fleet or
+    runtime_status; `sysid` the vehicle's (0 for clock and metrics)."""
+
+    kind: str
+    sysid: int = 0
 
 
 MAX_SAMPLE_BYTES = 256 * 1024

@@ -188,3 +188,19 @@ def test_the_intake_screen_passes_frames_signed_with_the_key_only():
     tampered[12] ^= 1
     assert not first_frame_signed(key, bytes(tampered))
     assert not first_frame_signed(key, m.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(m.MAVLink(None)))
+
+
+def test_session_keys_are_built_and_parsed_in_one_place():
+    from wire.link import SessionKey
+    cfg = LinkConfig(prefix="lbdsil", session="s1")
+    for key, want in ((cfg.vehicle_in(3), SessionKey("vehicle_in", 3)),
+                      (cfg.vehicle_out(12), SessionKey("vehicle_out", 12)),
+                      (cfg.vehicle_fleet(1), SessionKey("vehicle_fleet", 1)),
+                      (cfg.runtime_status(4), SessionKey("runtime_status", 4)),
+                      (cfg.clock_key(), SessionKey("clock")), (cfg.metrics_key(), SessionKey("metrics"))):
+        assert cfg.parse_key(key) == want, key
+    assert cfg.vehicle_in() == "lbdsil/s1/uav/*/mav/in" and cfg.runtime_status() == "lbdsil/s1/runtime/*/status"
+    for foreign in ("lbdsil/s2/uav/3/mav/in", "other/s1/clock", "lbdsil/s1/uav/x/mav/in", "lbdsil/s1/uav/3/mav/up",
+                    "lbdsil/s1/uav/3/mav/in/extra", "lbdsil/s1/runtime/-1/status", "lbdsil/s1/uav/9999999/mav/in",
+                    "lbdsil/s1", "", "lbdsil/s1/clock/x"):
+        assert cfg.parse_key(foreign) is None, foreign
