@@ -48,7 +48,7 @@ from .autopilot import AutopilotConfig
 from .recordings import write_json_atomic
 from .view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
 from .view import RECORDING as METRICS_RECORDING
-from .view import RecordingTail, ViewServer, ViewState, view_layout
+from .view import RecordingTail, ViewServer, ViewState, view_frame, view_layout
 from .view import parse_address as parse_view_address
 from .world import WorldConfig
 from .world_process import WorldProcessConfig
@@ -379,19 +379,12 @@ def _final_statuses(path: Path) -> dict[int, dict]:
     return found
 
 
-_UAV_KEYS = {"sysid": int, "mode": str, "battery_fraction": float, "pos_m": list, "alt_m": float, "charging": bool}
-_METRIC_KEYS = {"slot": int, "peak_aoi_s": float, "mean_aoi_s": float, "max_age_s": float, "dead_uavs": int,
-                "collisions": int, "uavs": list}
-
-
 def _metrics_ok(doc) -> bool:
-    """A metrics sample the status view can show (keys and types), with a runtimes table of int keys."""
-    def typed(d, keys):
-        return isinstance(d, dict) and all(isinstance(d.get(k), (int, float) if t is float else t)
-                                           and not (t is not bool and isinstance(d.get(k), bool)) for k, t in keys.items())
-    if not typed(doc, _METRIC_KEYS) or not all(typed(v, _UAV_KEYS) and len(v["pos_m"]) == 2
-                                               and all(isinstance(c, (int, float)) for c in v["pos_m"])
-                                               for v in doc["uavs"]):
+    """A metrics sample the status view and the session view can show (`sil.view.view_frame` checks
+    it field by field), with a runtimes table of int keys."""
+    try:
+        view_frame(doc)
+    except ValueError:
         return False
     rts = doc.get("runtimes", {})
     return isinstance(rts, dict) and all(isinstance(k, str) and k.isdigit() and isinstance(v, dict)

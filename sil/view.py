@@ -100,7 +100,7 @@ def view_frame(metrics: dict) -> dict:
     frame = {"slot": slot, **{k: _number(metrics.get(k), k) for k in (
         "sim_time_s", "peak_aoi_s", "mean_aoi_s", "max_age_s")},
         "mean_age_s": _number(metrics.get("mean_age_s"), "mean_age_s", optional=True),
-        "dead_uavs": int(_number(metrics.get("dead_uavs", 0), "dead_uavs") or 0)}
+        **{k: int(_number(metrics.get(k), k) or 0) for k in ("dead_uavs", "collisions")}}
     uavs = metrics.get("uavs")
     if not isinstance(uavs, list) or len(uavs) > MAX_UAVS:
         raise ValueError(f"uavs: not a list of at most {MAX_UAVS}")
@@ -112,7 +112,7 @@ def view_frame(metrics: dict) -> dict:
             "sysid": u["sysid"], "mode": u["mode"][:32], "pos_m": _xy(u.get("pos_m"), f"uavs[{k}].pos_m"),
             "battery_fraction": _number(u.get("battery_fraction"), f"uavs[{k}].battery_fraction"),
             "alive": bool(u.get("alive")), "charging": bool(u.get("charging")), "armed": bool(u.get("armed")),
-            "alt_m": _number(u.get("alt_m", 0.0), f"uavs[{k}].alt_m"),
+            "alt_m": _number(u.get("alt_m"), f"uavs[{k}].alt_m"),
             "target_m": _xy(u.get("target_m"), f"uavs[{k}].target_m")})
     sensors = metrics.get("sensors")
     if not isinstance(sensors, dict):

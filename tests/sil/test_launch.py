@@ -20,7 +20,9 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     assert _metrics_ok(doc)
     assert "slot    1" in render_status(doc, {1: {"phase": "mission"}})
     for fake in ({"slot": 1}, [], None, "x", {**doc, "slot": "1"}, {**doc, "uavs": [{"sysid": 1}]},
-                 {**doc, "runtimes": {"one": {}}}, {**doc, "peak_aoi_s": True}):
+                 {**doc, "runtimes": {"one": {}}}, {**doc, "peak_aoi_s": True}, {**doc, "collisions": "0"},
+                 {**doc, "uavs": [{k: v for k, v in u.items() if k != "alt_m"} for u in doc["uavs"]]},
+                 {k: v for k, v in doc.items() if k != "sensors"}):
         assert not _metrics_ok(fake), fake
 
 
