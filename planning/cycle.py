@@ -193,19 +193,24 @@ def _arc_table(cycle: np.ndarray, spacing_m: float = 2.5):
     return np.concatenate(arcs), np.concatenate(pts), np.concatenate(segs), s0
 
 
-def _fixed_point_entries(arc, t, L, v, order, first):
-    """For every first-entry grid index in `first` (A,), the entries of the join formula's fixed point.
-    Returns (idx (A, U) grid index of the k-th UAV of `order`, predicted P (A,))."""
-    U = len(order)
-    idx = np.tile(first[:, None], (1, U))
-    P = np.full(len(first), L / (U * v))
-    ts = np.zeros((len(first), U))
+def _fixed_point_entries(arc, t, L, v, orders, first):
+    """For every UAV order in `orders` (O, U) and first-entry grid index in `first` (A,), the entries
+    of the join formula's fixed point, all orders at once (each row's arithmetic is the one it has
+    alone). Returns (idx (O, A, U) grid index of the k-th UAV of the order, predicted P (O, A))."""
+    orders = np.asarray(orders)
+    O, U = orders.shape
+    A = len(first)
+    who = np.repeat(orders, A, axis=0)                  # (O A, U): row o A + j is order o, first entry j
+    start = np.tile(arc[first], O)
+    idx = np.tile(np.repeat(first[:, None], U, axis=1), (O, 1))
+    P = np.full(O * A, L / (U * v))
+    ts = np.zeros((O * A, U))
     for _ in range(40):
-        a = arc[first].copy()
+        a = start.copy()
         for k in range(U):
             ik = np.searchsorted(arc, a % L, side="right") - 1
             idx[:, k] = ik
-            ts[:, k] = t[order[k], ik]
+            ts[:, k] = t[who[:, k], ik]
             a = a + v * (P - ts[:, k])
         P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U
     a_k = arc[idx]
@@ -213,7 +218,8 @@ def _fixed_point_entries(arc, t, L, v, order, first):
     b = a_k - v * ts
     gaps = np.diff(np.concatenate([b, b[:, :1] + L], axis=1), axis=1)
     ok = (a_k[:, -1] - a_k[:, 0] < L) & (gaps >= 0).all(axis=1)
-    return idx, np.where(ok, (np.roll(ts, -1, axis=1) + gaps / v).max(axis=1), np.inf)
+    P = np.where(ok, (np.roll(ts, -1, axis=1) + gaps / v).max(axis=1), np.inf)
+    return idx.reshape(O, A, U), P.reshape(O, A)
 
 
 def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray,
@@ -236,9 +242,9 @@ def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel
         orders = [tuple(np.roll(ang, k)) for k in range(U)] + [tuple(np.roll(ang[::-1], k)) for k in range(U)]
     first = np.arange(0, M, max(1, M // 300))
     cands = []
-    for order in orders:
-        order = np.asarray(order)
-        idx, P = _fixed_point_entries(arc, t, L, v, order, first)
+    idx_all, P_all = _fixed_point_entries(arc, t, L, v, orders, first)
+    for o, order in enumerate(orders):
+        order, idx, P = np.asarray(order), idx_all[o], P_all[o]
         for j in np.argsort(P)[: cfg.top_formula]:
             if np.isfinite(P[j]):
                 per_uav = np.empty(U, dtype=np.int64)
