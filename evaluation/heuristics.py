@@ -20,6 +20,7 @@ import numpy as np
 
 from planning.cycle import CycleConfig, FleetController, plan_fleet
 from planning.safety import EnergyGuard, EnergyGuardConfig
+from policy_runtime.spec import PolicySpec
 from world_model import BatchedEnv, StepResult
 
 from .policy import heading_action
@@ -286,7 +287,7 @@ HEURISTICS = {"greedy": GreedyPlanner, "tour": TourPlanner, "lead": LeadGreedy, 
 
 
 def make_heuristic(name: str):
-    key = name.split(":", 1)[1] if name.startswith("heuristic:") else name
+    key = PolicySpec.parse(name).heuristic or name
     if key not in HEURISTICS:
         raise ValueError(f"unknown heuristic {name!r}: choose one of "
                          f"{', '.join('heuristic:' + k for k in HEURISTICS)}")

@@ -184,10 +184,12 @@ def cmd_fleet_train(args: argparse.Namespace) -> int:
 def _load_signed(path: str, trusted_key: str):
     """The artifact at `path` (paper or fleet) loaded as a vehicle would with `trusted_key`."""
     from policy_runtime.artifact import load_artifact
-    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
-    if not path.endswith(".lbdpolicy"):
+    from policy_runtime.fleet_artifact import load_fleet_artifact
+    from policy_runtime.spec import PolicySpec
+    spec = PolicySpec.parse(path)
+    if not spec.is_artifact:
         raise ValueError(f"--trusted-key {trusted_key}: {path} is not a .lbdpolicy artifact (only artifacts are signed)")
-    return (load_fleet_artifact if is_fleet_artifact(path) else load_artifact)(path, trusted_key=trusted_key)
+    return (load_fleet_artifact if spec.is_fleet else load_artifact)(path, trusted_key=trusted_key)
 
 
 def _export_mcap(args: argparse.Namespace) -> int:

@@ -198,13 +198,13 @@ def _fixed_point_entries(arc, t, L, v, orders, first):
     of the join formula's fixed point, all orders at once (each row's arithmetic is the one it has
     alone). Returns (idx (O, A, U) grid index of the k-th UAV of the order, predicted P (O, A))."""
     orders = np.asarray(orders)
-    O, U = orders.shape
+    n_orders, U = orders.shape
     A = len(first)
-    who = np.repeat(orders, A, axis=0)                  # (O A, U): row o A + j is order o, first entry j
-    start = np.tile(arc[first], O)
-    idx = np.tile(np.repeat(first[:, None], U, axis=1), (O, 1))
-    P = np.full(O * A, L / (U * v))
-    ts = np.zeros((O * A, U))
+    who = np.repeat(orders, A, axis=0)                  # (n_orders A, U): row o A + j is order o, first entry j
+    start = np.tile(arc[first], n_orders)
+    idx = np.tile(np.repeat(first[:, None], U, axis=1), (n_orders, 1))
+    P = np.full(n_orders * A, L / (U * v))
+    ts = np.zeros((n_orders * A, U))
     for _ in range(40):
         a = start.copy()
         for k in range(U):
@@ -219,7 +219,7 @@ def _fixed_point_entries(arc, t, L, v, orders, first):
     gaps = np.diff(np.concatenate([b, b[:, :1] + L], axis=1), axis=1)
     ok = (a_k[:, -1] - a_k[:, 0] < L) & (gaps >= 0).all(axis=1)
     P = np.where(ok, (np.roll(ts, -1, axis=1) + gaps / v).max(axis=1), np.inf)
-    return idx.reshape(O, A, U), P.reshape(O, A)
+    return idx.reshape(n_orders, A, U), P.reshape(n_orders, A)
 
 
 def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray,

@@ -23,7 +23,8 @@ from planning.fleet_driver import WorldRanges, distinct_picks
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
-from .artifact import read_archive, read_manifest, verify_members
+from .artifact import read_archive, verify_members
+from .spec import PolicySpec
 
 FLEET_ARTIFACT_FORMAT = 1
 _KEYS = ("own", "sensors", "sensor_mask", "mates", "mate_mask")
@@ -49,14 +50,6 @@ class FleetArtifact:
         self.ranges.check(scenario, what=f"policy {self.path}")
 
 
-def is_fleet_artifact(path: str | Path) -> bool:
-    try:
-        with zipfile.ZipFile(path) as z:
-            return json.loads(read_manifest(Path(path), z)).get("kind") == "fleet"
-    except Exception:        # not a zip, no manifest, bad JSON: not a fleet artifact
-        return False
-
-
 def tour_settings(policy: str, scenario, trusted_key: str | Path | None = None) -> tuple[TargetConfig, str] | None:
     """The target settings a fleet runtime plans its mission's tour with, and the policy's name:
     the fleet artifact's (checked against the scenario), or the tour teacher's for
@@ -64,7 +57,7 @@ def tour_settings(policy: str, scenario, trusted_key: str | Path | None = None) 
     from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
     if policy == TEACHER_POLICY:
         return TEACHER_TARGETS, TEACHER_POLICY
-    if policy.startswith("heuristic:") or not is_fleet_artifact(policy):
+    if not PolicySpec.parse(policy).is_fleet:
         return None
     art = load_fleet_artifact(policy, scenario, trusted_key=trusted_key)
     return art.targets, art.name

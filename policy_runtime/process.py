@@ -58,11 +58,12 @@ from world_model import jit
 from world_model.scenario import ScenarioRef
 
 from .artifact import PolicyArtifact, load_artifact
-from .fleet_artifact import FleetArtifact, is_fleet_artifact, load_fleet_artifact
+from .fleet_artifact import FleetArtifact, load_fleet_artifact
 from .fleet_runtime import FleetRuntime
 from .mission import Event, Mission, MissionConfig, Phase
 from .planner import PLANNERS, PlannerRuntime, planner_settings
 from .runtime import Command, PolicyRuntime, RuntimeConfig
+from .spec import PolicySpec
 from .telemetry import TeammateFeed, TelemetryDecoder, VehicleState
 
 log = logging.getLogger(__name__)
@@ -147,7 +148,8 @@ class RuntimeProcessConfig:
         """Whether the runtime computes a plan before it flies (heuristic:cycle; a fleet policy without `plan`)."""
         if self.plan:
             return False
-        return self.policy.startswith("heuristic:") or is_fleet_artifact(self.policy)
+        spec = PolicySpec.parse(self.policy)
+        return spec.is_heuristic or spec.is_fleet
 
     def jit_mode(self) -> str:
         """The mode `jit` selects: "auto" compiles only when the runtime plans at start (and numba is there)."""
@@ -204,12 +206,12 @@ class RuntimeProcessConfig:
             load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not in flight
         check_session_nonce(self.session_nonce)
         if self.trusted_key:
-            if self.policy.startswith("heuristic:"):
+            if PolicySpec.parse(self.policy).is_heuristic:
                 raise ValueError(f"trusted_key = {self.trusted_key!r}: policy {self.policy} is no artifact to verify")
             from .artifact_signing import load_public_key
             load_public_key(self.trusted_key)
         if self.plan:
-            if not (self.policy == TEACHER_POLICY or self.policy in PLANNERS or is_fleet_artifact(self.policy)):
+            if not (self.policy == TEACHER_POLICY or self.policy in PLANNERS or PolicySpec.parse(self.policy).is_fleet):
                 raise ValueError(f"plan = {self.plan!r}: only a fleet policy, {TEACHER_POLICY} or "
                                  f"{', '.join(PLANNERS)} flies a plan file, not {self.policy}")
             if not Path(self.plan).is_file():
@@ -380,7 +382,8 @@ class Pilot:
         sc = cfg.scenario.load() if cfg.scenario.given else None
         self.artifact: FleetArtifact | PolicyArtifact | None
         self.rt: PlannerRuntime | FleetRuntime | PolicyRuntime
-        if cfg.policy.startswith("heuristic:"):      # a planner: the plan is computed from the scenario
+        spec = PolicySpec.parse(cfg.policy)
+        if spec.is_heuristic:      # a planner: the plan is computed from the scenario
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} needs --scenario (the plan is computed from it)")
             self.artifact, self.sc = None, sc
@@ -390,7 +393,7 @@ class Pilot:
             else:      # the fleet plan from the plan file (planned once off the vehicle), else computed here
                 plan = load_cycle_plan(cfg.plan, sc, planner_settings(cfg.runtime)) if cfg.plan else None
                 self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime, plan=plan)
-        elif is_fleet_artifact(cfg.policy):           # the fleet policy flies any scenario in its ranges
+        elif spec.is_fleet:           # the fleet policy flies any scenario in its ranges
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} is a fleet policy: give the mission with --scenario")
             fleet = load_fleet_artifact(cfg.policy, sc, trusted_key=cfg.trusted_key or None)

@@ -164,9 +164,10 @@ class ClosedLoopStudy:
         self.validate()
         from policy_runtime.artifact import load_artifact
         from policy_runtime.estimator import EstimatorConfig
-        from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+        from policy_runtime.fleet_artifact import load_fleet_artifact
+        from policy_runtime.spec import PolicySpec
         sc = self.scenario.load()
-        if is_fleet_artifact(self.policy):
+        if PolicySpec.parse(self.policy).is_fleet:
             art, fly = load_fleet_artifact(self.policy, sc), sc
         else:
             art, fly = load_artifact(self.policy, sc, allow_scenario_change=self.allow_scenario_change), None

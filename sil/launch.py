@@ -29,10 +29,11 @@ import zenoh
 from planning.fleet_driver import TEACHER_POLICY
 from policy_runtime.artifact import load_artifact
 from policy_runtime.estimator import EstimatorConfig
-from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact, tour_settings
+from policy_runtime.fleet_artifact import load_fleet_artifact, tour_settings
 from policy_runtime.planner import PLANNERS
 from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
+from policy_runtime.spec import PolicySpec
 from wire.addresses import check_port, parse_clock, parse_udp
 from wire.ardupilot import MAX_COMPANION_VEHICLES
 from wire.json_seal import JsonSeal
@@ -171,16 +172,17 @@ class LaunchConfig:
         if self.airborne and mission.uav.takeoff_slots:
             raise ValueError(f"uav.takeoff_slots = {mission.uav.takeoff_slots} with airborne: an airborne launch "
                              "flies from t = 0 (takeoff_slots models a start from the ground)")
-        if self.policy.startswith("heuristic:"):
+        spec = PolicySpec.parse(self.policy)
+        if spec.is_heuristic:
             if self.policy not in SESSION_PLANNERS:
                 raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} "
                                  "or a .lbdpolicy file")
         elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
-        if not self.policy.startswith("heuristic:"):
+        if not spec.is_heuristic:
             # verified here (member digests, and that it fits the mission), not first in every runtime
             trusted = self.trusted_key or None
-            if is_fleet_artifact(self.policy):
+            if spec.is_fleet:
                 load_fleet_artifact(self.policy, mission, trusted_key=trusted)
             else:
                 load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides),
@@ -518,7 +520,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
 
 def flies_a_tour(policy: str) -> bool:
     """A fleet artifact or its tour teacher: the fleet flies one shared tour, planned once (`_plan`)."""
-    return policy == TEACHER_POLICY or (not policy.startswith("heuristic:") and is_fleet_artifact(policy))
+    return policy == TEACHER_POLICY or PolicySpec.parse(policy).is_fleet
 
 
 def plans_its_start(policy: str) -> bool:

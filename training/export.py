@@ -181,10 +181,11 @@ def sign_artifact(src: str | Path, out: str | Path, sign: str | Path) -> dict:
     and members byte for byte, with `manifest.sig` added or replaced. `src` is verified first (member
     digests); its signature, if any, is not needed. Returns the manifest."""
     from policy_runtime.artifact import read_archive
-    from policy_runtime.fleet_artifact import is_fleet_artifact, load_fleet_artifact
+    from policy_runtime.fleet_artifact import load_fleet_artifact
+    from policy_runtime.spec import PolicySpec
     key = load_private_key(sign)
     src = Path(src)
-    (load_fleet_artifact if is_fleet_artifact(src) else load_artifact)(src)   # refuses a tampered source
+    (load_fleet_artifact if PolicySpec.parse(src).is_fleet else load_artifact)(src)   # refuses a tampered source
     with zipfile.ZipFile(src) as z:
         manifest_bytes, members = read_archive(src, z)
     members[SIGNATURE] = sign_manifest(manifest_bytes, key)

@@ -9,7 +9,8 @@ import numpy as np
 
 from evaluation.fleet_policy import FleetPolicy
 from evaluation.heuristics import make_heuristic
-from policy_runtime.fleet_artifact import ArtifactChooser, is_fleet_artifact, load_fleet_artifact
+from policy_runtime.fleet_artifact import ArtifactChooser, load_fleet_artifact
+from policy_runtime.spec import PolicyKind, PolicySpec
 from world_model import Scenario
 
 from .fleet_rollout import fleet_policy_from_checkpoint, read_fleet_checkpoint
@@ -47,14 +48,15 @@ def load_policy(spec: str, scenario: Scenario, deterministic: bool = True, trust
     """Evaluation may use another scenario than the policy's (sensor layouts, eta_le sweeps): only
     the observation layout and the action table must match. With `trusted_key` only a `.lbdpolicy`
     signed by that key loads (verified in the same read that loads it)."""
-    if trusted_key and not spec.endswith(".lbdpolicy"):
+    parsed = PolicySpec.parse(spec)
+    if trusted_key and not parsed.is_artifact:
         raise ValueError(f"--trusted-key {trusted_key}: {spec} is not a .lbdpolicy artifact (only artifacts are signed)")
-    if spec.startswith("heuristic:"):
+    if parsed.is_heuristic:
         return make_heuristic(spec)
-    if spec.endswith(".lbdpolicy") and is_fleet_artifact(spec):
+    if parsed.is_fleet:
         art = load_fleet_artifact(spec, scenario, trusted_key=trusted_key)
         return FleetPolicy(ArtifactChooser(art, deterministic=deterministic), name=art.name, cfg=art.targets)
-    if spec.endswith(".lbdpolicy"):
+    if parsed.kind is PolicyKind.PAPER_ARTIFACT:
         from policy_runtime.artifact import load_artifact
         from policy_runtime.backends import onnxruntime_available
         art = load_artifact(spec, scenario, allow_scenario_change=True, trusted_key=trusted_key)

@@ -309,7 +309,7 @@ def test_a_zip_bomb_member_is_refused_from_the_directory_before_anything_is_deco
     with pytest.raises(ValueError, match="members not in the manifest: extra.bin"):
         _load(kind, unlisted, keys["a"][1])
     # the kind probe reads the manifest alone, bounded as well
-    from policy_runtime.fleet_artifact import is_fleet_artifact
+    from policy_runtime.spec import is_fleet_artifact
     assert is_fleet_artifact(bomb) == (kind == "fleet")
 
 
