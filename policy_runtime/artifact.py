@@ -19,7 +19,6 @@ import dataclasses
 import hashlib
 import io
 import json
-import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from world_model import Scenario
 from world_model.interface import check_interface, dict_diff, scenario_digest
 from world_model.scenario import scenario_from_dict
 
+from .actor_session import load_torchscript
 from .artifact_signing import SIGNATURE, verify_signature
 
 ARTIFACT_FORMAT = 1
@@ -144,17 +144,6 @@ def check_signature(path: Path, manifest_bytes: bytes, members: dict[str, bytes]
         verify_signature(path, manifest_bytes, members.get(SIGNATURE), trusted_key)
 
 
-def _load_torchscript(data: bytes, path: Path):
-    import torch
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            module = torch.jit.load(io.BytesIO(data), map_location="cpu")
-    except Exception as exc:  # torch raises several kinds on a corrupt archive
-        raise ValueError(f"{path}: actor.pt is not a loadable TorchScript module ({type(exc).__name__})") from None
-    return module.eval()
-
-
 def _check_torchscript_archive(data: bytes, path: Path) -> None:
     """A TorchScript file is a zip with data.pkl and code/ members: checked without torch."""
     try:
@@ -183,7 +172,7 @@ class PolicyArtifact:
     def module(self):
         """The TorchScript actor (imports torch on first use)."""
         if self._module is None:
-            self._module = _load_torchscript(self.actor_pt, self.path)
+            self._module = load_torchscript(self.actor_pt, self.path)
         return self._module
 
     def onnx_graph(self, agent: int) -> bytes | None:

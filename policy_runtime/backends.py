@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .actor_session import BACKENDS, choose_backend, onnx_session, onnxruntime_available
 from .artifact import PolicyArtifact
 
-BACKENDS = ("auto", "torchscript", "onnxruntime")
-"""Actor backends; torch loads only when the TorchScript one runs."""
+__all__ = ["BACKENDS", "OnnxStep", "TorchScriptStep", "make_step", "onnxruntime_available"]
 
 
 class TorchScriptStep:
@@ -39,12 +39,7 @@ class OnnxStep:
     name = "onnxruntime"
 
     def __init__(self, artifact: PolicyArtifact, graph: bytes):
-        import onnxruntime as ort
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1      # one UAV, one decision at a time: no thread pool
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        self.session = ort.InferenceSession(graph, opts, providers=["CPUExecutionProvider"])
+        self.session = onnx_session(graph, threads=1, sequential=True)   # one UAV, one decision at a time
         self.size = artifact.lstm_hidden or 1
         self.reset()
 
@@ -60,24 +55,8 @@ class OnnxStep:
         return float(np.abs(self.h).sum() + np.abs(self.c).sum())
 
 
-def onnxruntime_available() -> bool:
-    try:
-        import onnxruntime  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def make_step(artifact: PolicyArtifact, agent: int, backend: str = "auto"):
-    if backend not in BACKENDS:
-        raise ValueError(f"backend = {backend!r}: choose from {', '.join(BACKENDS)}")
     graph = artifact.onnx_graph(agent)
-    if backend == "onnxruntime":
-        if graph is None:
-            raise ValueError(f"{artifact.path} has no ONNX actor (export it with --onnx)")
-        if not onnxruntime_available():
-            raise ValueError("backend onnxruntime: the onnxruntime package is not installed (pip install lbdsil[runtime])")
-        return OnnxStep(artifact, graph)
-    if backend == "auto" and graph is not None and onnxruntime_available():
+    if choose_backend(backend, graph is not None, artifact.path) == "onnxruntime" and graph is not None:
         return OnnxStep(artifact, graph)
     return TorchScriptStep(artifact)

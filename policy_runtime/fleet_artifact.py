@@ -10,9 +10,7 @@ use for a fleet artifact, so evaluation scores the member that flies.
 
 from __future__ import annotations
 
-import io
 import json
-import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +21,7 @@ from planning.fleet_driver import WorldRanges, distinct_picks
 from planning.targets import TargetConfig
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
+from .actor_session import choose_backend, load_torchscript, onnx_session
 from .artifact import read_archive, verify_members
 from .spec import PolicySpec
 
@@ -110,11 +109,7 @@ class _OnnxActor:
     name = "onnxruntime"
 
     def __init__(self, graph: bytes):
-        import onnxruntime as ort
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = 1
-        so.inter_op_num_threads = 1
-        self.sess = ort.InferenceSession(graph, so, providers=["CPUExecutionProvider"])
+        self.sess = onnx_session(graph, threads=1)
 
     def __call__(self, inputs: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return tuple(self.sess.run(None, inputs))
@@ -123,13 +118,10 @@ class _OnnxActor:
 class _TorchScriptActor:
     name = "torchscript"
 
-    def __init__(self, data: bytes):
+    def __init__(self, data: bytes, path: str | Path):
         import torch
         self.torch = torch
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            self.module = torch.jit.load(io.BytesIO(data), map_location="cpu")
-        self.module.eval()
+        self.module = load_torchscript(data, path)
 
     def __call__(self, inputs: dict):
         t = self.torch
@@ -139,17 +131,9 @@ class _TorchScriptActor:
 
 
 def make_actor(art: FleetArtifact, backend: str = "auto"):
-    if backend not in ("auto", "onnxruntime", "torchscript"):
-        raise ValueError(f"backend = {backend!r}: choose auto, onnxruntime or torchscript")
-    if backend in ("auto", "onnxruntime") and "actor.onnx" in art.members:
-        try:
-            return _OnnxActor(art.members["actor.onnx"])
-        except ImportError:
-            if backend == "onnxruntime":
-                raise ValueError("backend onnxruntime: the onnxruntime package is not installed") from None
-    if backend == "onnxruntime":
-        raise ValueError(f"{art.path}: has no ONNX member")
-    return _TorchScriptActor(art.members["actor.pt"])
+    if choose_backend(backend, "actor.onnx" in art.members, art.path) == "onnxruntime":
+        return _OnnxActor(art.members["actor.onnx"])
+    return _TorchScriptActor(art.members["actor.pt"], art.path)
 
 
 class ArtifactChooser:

@@ -40,6 +40,7 @@ import torch
 from torch import nn
 
 from planning.fleet_driver import WorldRanges
+from policy_runtime.actor_session import onnx_session
 from policy_runtime.artifact import ACTOR, ARTIFACT_FORMAT, MANIFEST, load_artifact, onnx_member, sha256_hex
 from policy_runtime.artifact_signing import SIGNATURE, load_private_key, sign_manifest
 from policy_runtime.fleet_artifact import FLEET_ARTIFACT_FORMAT
@@ -145,8 +146,7 @@ def _export_onnx(actor: nn.Module, obs_dim: int, lstm_hidden: int) -> tuple[byte
         torch.onnx.export(step, example, buf, input_names=["obs", "h", "c"], output_names=["logits", "h_out", "c_out"],
                           dynamic_axes={name: {1: "n"} for name in ("obs", "h", "c", "logits", "h_out", "c_out")},
                           opset_version=ONNX_OPSET, dynamo=False)
-    import onnxruntime as ort
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    sess = onnx_session(buf.getvalue(), threads=None)
     obs = torch.rand(1, 5, obs_dim, generator=gen)
     h, c = torch.randn(1, 5, size, generator=gen), torch.randn(1, 5, size, generator=gen)
     with torch.no_grad():
@@ -318,8 +318,7 @@ def _export_fleet_onnx(actor: FleetActor) -> tuple[bytes, float]:
         warnings.simplefilter("ignore")
         torch.onnx.export(actor, example_inputs(actor, 3, 7, 2), buf, input_names=list(INPUTS),
                           output_names=list(OUTPUTS), dynamic_axes=dyn, opset_version=ONNX_OPSET, dynamo=False)
-    import onnxruntime as ort
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    sess = onnx_session(buf.getvalue(), threads=None)
     worst = 0.0
     for n, s, m in ((1, 30, 1), (4, 50, 3), (2, 100, 7)):
         x = example_inputs(actor, n, s, m, seed=s)

@@ -21,9 +21,9 @@ class _OnnxActor:
     """An artifact's ONNX member, called the way `TorchActorPolicy` calls an actor."""
 
     def __init__(self, art):
-        import onnxruntime as ort
+        from policy_runtime.actor_session import onnx_session
         self.art = art
-        self.session = ort.InferenceSession(art.onnx_graph(0), providers=["CPUExecutionProvider"])
+        self.session = onnx_session(art.onnx_graph(0), threads=None)
 
     def initial_state(self, n: int):
         return self.art.initial_state(n)
@@ -57,12 +57,12 @@ def load_policy(spec: str, scenario: Scenario, deterministic: bool = True, trust
         art = load_fleet_artifact(spec, scenario, trusted_key=trusted_key)
         return FleetPolicy(ArtifactChooser(art, deterministic=deterministic), name=art.name, cfg=art.targets)
     if parsed.kind is PolicyKind.PAPER_ARTIFACT:
+        from policy_runtime.actor_session import choose_backend
         from policy_runtime.artifact import load_artifact
-        from policy_runtime.backends import onnxruntime_available
         art = load_artifact(spec, scenario, allow_scenario_change=True, trusted_key=trusted_key)
         # score the member a runtime flies: ONNX Runtime when the artifact has it ("auto" backend)
         per_agent = bool((art.manifest.get("onnx") or {}).get("per_agent"))
-        if art.onnx_graph(0) is not None and not per_agent and onnxruntime_available():
+        if not per_agent and choose_backend("auto", art.onnx_graph(0) is not None, art.path) == "onnxruntime":
             return TorchActorPolicy(_OnnxActor(art), art.name, deterministic)
         return TorchActorPolicy(art, art.name, deterministic)
     path = checkpoint_path(spec)
