@@ -42,3 +42,16 @@ def test_no_module_tells_policies_apart_by_hand():
         if 'startswith("heuristic:")' in text or re.search(r"\bis_fleet_artifact\(", text):
             offenders.append(rel)
     assert offenders == []
+
+
+def test_the_backend_is_chosen_in_one_place():
+    import pytest
+
+    from policy_runtime.actor_session import choose_backend, onnxruntime_available
+    assert onnxruntime_available()                      # the runtime extra is installed in the tests
+    assert choose_backend("auto", True, "a") == "onnxruntime" and choose_backend("auto", False, "a") == "torchscript"
+    assert choose_backend("torchscript", True, "a") == "torchscript"
+    with pytest.raises(ValueError, match="a.lbdpolicy has no ONNX actor"):
+        choose_backend("onnxruntime", False, "a.lbdpolicy")
+    with pytest.raises(ValueError, match="backend = 'tpu'"):
+        choose_backend("tpu", True, "a")
