@@ -17,8 +17,9 @@ import numpy as np
 from policy_runtime.fleet_artifact import FleetArtifact
 from policy_runtime.fleet_runtime import FleetRuntime
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
+from world_model.checks import check_number
 from world_model.metrics import EpisodeStats
-from world_model.scenario import ScenarioRef, check_number
+from world_model.scenario import ScenarioRef
 
 from .autopilot import AutopilotConfig
 from .world import World, WorldConfig

@@ -40,9 +40,10 @@ from wire.json_seal import JsonSeal
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 from wire.signing import SESSION_NONCE_BYTES, create_key_file, load_key, session_key
 from wire.supervision import PARENT_PID_ENV
+from world_model.checks import check_number
 from world_model.metrics import EPISODE_KEYS
 from world_model.motion import guided_lead_m
-from world_model.scenario import ScenarioRef, check_number, to_plain_dict
+from world_model.scenario import ScenarioRef, to_plain_dict
 
 from .arducopter import ArduCopterConfig
 from .autopilot import AutopilotConfig

@@ -56,7 +56,8 @@ from wire.signing import (
     warn_exposure,
 )
 from world_model import advance_slot
-from world_model.scenario import ScenarioRef, check_number
+from world_model.checks import check_number
+from world_model.scenario import ScenarioRef
 
 from .arducopter import ArduCopterConfig, SitlError
 from .recordings import MetricsLog, RecordingError, RejectedLog, TlogWriter, check_writable, write_json_atomic

@@ -12,23 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Self
 
-
-def check_at_least_one(cfg: object, *names: str) -> None:
-    for name in names:
-        if getattr(cfg, name) < 1:
-            raise ValueError(f"{name} = {getattr(cfg, name)}: must be >= 1")
-
-
-def check_positive(cfg: object, *names: str) -> None:
-    for name in names:
-        if not getattr(cfg, name) > 0:  # `not > 0` also rejects NaN
-            raise ValueError(f"{name} = {getattr(cfg, name)}: must be > 0")
-
-
-def check_unit_interval(cfg: object, *names: str) -> None:
-    for name in names:
-        if not 0 <= getattr(cfg, name) <= 1:
-            raise ValueError(f"{name} = {getattr(cfg, name)}: must lie in [0, 1]")
+from world_model.checks import fields_at_least_one, fields_in_unit_interval, fields_positive
 
 
 @dataclass(frozen=True)
@@ -53,9 +37,9 @@ class LearnerConfig:
     (BatchedEnv.set_observation_noise); 0 = exact positions. Evaluation is noise-free."""
 
     def validate(self) -> Self:
-        check_at_least_one(self, "num_envs", "hidden")
-        check_positive(self, "lr_actor", "lr_critic", "max_grad_norm")
-        check_unit_interval(self, "gamma", "random_starts")
+        fields_at_least_one(self, "num_envs", "hidden")
+        fields_positive(self, "lr_actor", "lr_critic", "max_grad_norm")
+        fields_in_unit_interval(self, "gamma", "random_starts")
         if not 0 <= self.obs_position_noise_m < float("inf"):
             raise ValueError(f"obs_position_noise_m = {self.obs_position_noise_m}: must be a finite number >= 0")
         return self

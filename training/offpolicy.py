@@ -20,8 +20,9 @@ from torch.nn import functional as F
 
 from evaluation.evaluate import EpisodeTracker
 from world_model import BatchedEnv
+from world_model.checks import fields_at_least_one, fields_positive
 
-from .config import LearnerConfig, check_at_least_one, check_positive
+from .config import LearnerConfig
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, layer_init, mlp
 from .starts import exploring_starts
@@ -58,8 +59,8 @@ class OffPolicyConfig(LearnerConfig):
 
     def validate(self) -> Self:
         super().validate()
-        check_at_least_one(self, "buffer_size", "batch_size", "update_every", "policy_delay")
-        check_positive(self, "gumbel_temperature")
+        fields_at_least_one(self, "buffer_size", "batch_size", "update_every", "policy_delay")
+        fields_positive(self, "gumbel_temperature")
         if not 0 < self.tau <= 1 or not 0 <= self.explore_eps <= 1:
             raise ValueError("tau in (0, 1], gamma in [0, 1] and explore_eps in [0, 1] are required")
         if self.learning_starts < self.batch_size:

@@ -17,8 +17,9 @@ from torch.distributions import Categorical
 
 from evaluation.evaluate import EpisodeTracker
 from world_model import BatchedEnv
+from world_model.checks import fields_at_least_one, fields_in_unit_interval, fields_positive
 
-from .config import LearnerConfig, check_at_least_one, check_positive, check_unit_interval
+from .config import LearnerConfig
 from .learner import IterationResult, TorchActorPolicy
 from .nets import Actor, CentralValue, CoordinatedValue, PerAgentActor
 from .starts import exploring_starts
@@ -56,9 +57,9 @@ class PPOConfig(LearnerConfig):
 
     def validate(self) -> Self:
         super().validate()
-        check_at_least_one(self, "epochs", "minibatches", "chunk_len")
-        check_positive(self, "clip", "huber_delta")
-        check_unit_interval(self, "gae_lambda")
+        fields_at_least_one(self, "epochs", "minibatches", "chunk_len")
+        fields_positive(self, "clip", "huber_delta")
+        fields_in_unit_interval(self, "gae_lambda")
         if self.lstm_hidden < 0 or self.entropy_coef < 0:
             raise ValueError("lstm_hidden and entropy_coef must be >= 0")
         return self

@@ -23,17 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .checks import finite, require
+
 NEVER = np.iinfo(np.int64).max // 2
 """A slot no episode reaches (an event that does not happen)."""
 
 
-def _check(name: str, value, ok: bool, why: str) -> None:
-    if not ok:
-        raise ValueError(f"{name} = {value!r}: {why}")
-
-
-def _finite(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -55,9 +50,9 @@ class WindConfig:
     def validate(self, p: str = "wind") -> None:
         for name in ("speed_mps", "gust_std_mps"):
             v = getattr(self, name)
-            _check(f"{p}.{name}", v, _finite(v) and 0 <= v <= 30, "must be a finite number in [0, 30]")
-        _check(f"{p}.from_deg", self.from_deg, _finite(self.from_deg), "must be a finite angle")
-        _check(f"{p}.gust_tau_s", self.gust_tau_s, _finite(self.gust_tau_s) and self.gust_tau_s > 0,
+            require(f"{p}.{name}", v, finite(v) and 0 <= v <= 30, "must be a finite number in [0, 30]")
+        require(f"{p}.from_deg", self.from_deg, finite(self.from_deg), "must be a finite angle")
+        require(f"{p}.gust_tau_s", self.gust_tau_s, finite(self.gust_tau_s) and self.gust_tau_s > 0,
                "must be a finite time > 0")
 
     @property
@@ -99,24 +94,24 @@ class EventsConfig:
 
     def validate(self, n_uav: int, n_sensor: int, n_lbd: int, episode_slots: int, p: str = "events") -> None:
         for i, pair in enumerate(self.uav_lost):
-            _check(f"{p}.uav_lost[{i}]", pair, len(pair) == 2 and 0 <= pair[0] < n_uav
+            require(f"{p}.uav_lost[{i}]", pair, len(pair) == 2 and 0 <= pair[0] < n_uav
                    and 0 <= pair[1] <= episode_slots, f"must be [uav in [0, {n_uav}), slot in [0, {episode_slots}]]")
         lost = [u for u, _ in self.uav_lost]
-        _check(f"{p}.uav_lost", self.uav_lost, len(set(lost)) == len(lost), "names a UAV twice")
+        require(f"{p}.uav_lost", self.uav_lost, len(set(lost)) == len(lost), "names a UAV twice")
         for name, limit in (("uav_losses", n_uav - len(lost)), ("sensor_failures", n_sensor),
                             ("sensor_arrivals", n_sensor)):
             v = getattr(self, name)
-            _check(f"{p}.{name}", v, 0 <= v <= limit, f"must lie in [0, {limit}]")
-        _check(f"{p}.sensor_arrivals", self.sensor_arrivals, self.sensor_failures + self.sensor_arrivals <= n_sensor,
+            require(f"{p}.{name}", v, 0 <= v <= limit, f"must lie in [0, {limit}]")
+        require(f"{p}.sensor_arrivals", self.sensor_arrivals, self.sensor_failures + self.sensor_arrivals <= n_sensor,
                f"with sensor_failures, at most {n_sensor} sensors")
         for i, w in enumerate(self.lbd_outages):
-            _check(f"{p}.lbd_outages[{i}]", w, len(w) == 3 and -1 <= w[0] < n_lbd and 0 <= w[1] < w[2],
+            require(f"{p}.lbd_outages[{i}]", w, len(w) == 3 and -1 <= w[0] < n_lbd and 0 <= w[1] < w[2],
                    f"must be [lbd in [-1, {n_lbd}), from_slot, until_slot > from_slot]")
-        _check(f"{p}.site_outages", self.site_outages, self.site_outages >= 0, "must be >= 0")
-        _check(f"{p}.outage_slots", self.outage_slots, self.outage_slots >= 1, "must be >= 1")
+        require(f"{p}.site_outages", self.site_outages, self.site_outages >= 0, "must be >= 0")
+        require(f"{p}.outage_slots", self.outage_slots, self.outage_slots >= 1, "must be >= 1")
         lo, hi = self.window_slots
         if self.uav_losses or self.sensor_failures or self.sensor_arrivals or self.site_outages:
-            _check(f"{p}.window_slots", self.window_slots, 0 <= lo < hi <= episode_slots,
+            require(f"{p}.window_slots", self.window_slots, 0 <= lo < hi <= episode_slots,
                    f"must be [first, last) with 0 <= first < last <= {episode_slots} (time.episode_slots)")
 
     @property

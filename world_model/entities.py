@@ -30,6 +30,8 @@ import functools
 
 import numpy as np
 
+from .checks import check_shape
+
 ENTITY_LAYOUT_VERSION = 2
 AGE_SCALE_S = 300.0
 OWN_FEATURES = ("x", "y", "energy", "time", "charging", "home_dist", "spare", "inside_home", "fleet")
@@ -40,9 +42,6 @@ MATE_FEATURES = ("dx", "dy", "dist", "energy", "target_dx", "target_dy", "tour_a
 MAX_FLEET = 8.0      # scale of the fleet-size feature only; larger fleets still encode
 
 
-def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
-    if arr.shape != shape:
-        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
 
 
 @functools.lru_cache(maxsize=64)
@@ -87,7 +86,7 @@ def encode_entities(*, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray, uav_aliv
                              ("target_sensor", target_sensor, (B, U)), ("charging", charging, (B, U)),
                              ("spare_j", spare_j, (B, U)), ("allowed", allowed, (B, U, S)),
                              ("entry_sensor", entry_sensor, (B, U)), ("open_mask", open_mask, (B, U, S))):
-        _check(name, np.asarray(arr), shape)
+        check_shape(name, np.asarray(arr), shape)
     idx_rows = np.arange(U) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
     if idx_rows.size and not (idx_rows.min() >= 0 and idx_rows.max() < U):
         raise ValueError(f"rows must index the {U} UAVs, got {idx_rows.tolist()}")

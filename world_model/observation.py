@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import check_shape
 from .jit import njit
 from .scenario import Scenario
 
@@ -251,9 +252,6 @@ def _encoder_columns(lay: ObservationLayout) -> _WriteColumns:
     return cols
 
 
-def _check(name: str, arr: np.ndarray, shape: tuple) -> None:
-    if arr.shape != shape:
-        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
 
 
 def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray,
@@ -274,11 +272,11 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
     S = sensor_age_s.shape[1]
     if layout.n_uav != U:
         raise ValueError(f"fleet has {U} UAVs, the layout expects {layout.n_uav}")
-    _check("uav_pos_m", uav_pos_m, (B, U, 2))
-    _check("uav_alive", uav_alive, (B, U))
-    _check("slot", slot, (B,))
-    _check("sensor_pos_m", sensor_pos_m, (B, S, 2))
-    _check("sensor_ok", sensor_ok, (B, S))
+    check_shape("uav_pos_m", uav_pos_m, (B, U, 2))
+    check_shape("uav_alive", uav_alive, (B, U))
+    check_shape("slot", slot, (B,))
+    check_shape("sensor_pos_m", sensor_pos_m, (B, S, 2))
+    check_shape("sensor_ok", sensor_ok, (B, S))
     if agent_index is None:
         agent_index = np.broadcast_to(np.arange(U), (B, U))
     if agent_index.ndim != 2 or agent_index.shape[0] != B:
@@ -288,7 +286,7 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
         raise ValueError(f"agent_index must lie in [0, {U}), got {agent_index.min()}..{agent_index.max()}")
     use_known = sensor_known is not None
     if use_known:
-        _check("sensor_known", sensor_known, (B, R, S))
+        check_shape("sensor_known", sensor_known, (B, R, S))
     else:
         sensor_known = np.ones((1, 1, 1), dtype=bool)  # placeholder: every sensor is heard
     out = np.zeros((B, R, layout.dim), dtype=np.float32)

@@ -17,28 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .checks import fail, non_negative, positive, unit_interval
 from .disturbance import EventsConfig, WindConfig
 from .motion import MotionConfig
-
-
-def _fail(name: str, value: Any, why: str) -> None:
-    raise ValueError(f"{name} = {value!r}: {why}")
-
-
-def _positive(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        _fail(name, value, "must be a finite number > 0")
-
-
-def _non_negative(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-        _fail(name, value, "must be a finite number >= 0")
-
-
-def _unit_interval(name: str, value: float, *, open_low: bool = True) -> None:
-    ok = math.isfinite(value) and (value > 0 if open_low else value >= 0) and value <= 1
-    if not ok:
-        _fail(name, value, "must lie in (0, 1]" if open_low else "must lie in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -49,9 +30,9 @@ class TimeConfig:
     """Episode length T in slots (assumption: the paper gives none)."""
 
     def validate(self, p: str = "time") -> None:
-        _positive(f"{p}.slot_s", self.slot_s)
+        positive(f"{p}.slot_s", self.slot_s)
         if self.episode_slots < 1:
-            _fail(f"{p}.episode_slots", self.episode_slots, "must be >= 1")
+            fail(f"{p}.episode_slots", self.episode_slots, "must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -63,8 +44,8 @@ class AreaConfig:
 
     def validate(self, p: str = "area") -> None:
         if len(self.center_m) != 2:
-            _fail(f"{p}.center_m", self.center_m, "must be [x, y]")
-        _positive(f"{p}.radius_m", self.radius_m)
+            fail(f"{p}.center_m", self.center_m, "must be [x, y]")
+        positive(f"{p}.radius_m", self.radius_m)
 
 
 @dataclass(frozen=True)
@@ -99,23 +80,23 @@ class UavConfig:
 
     def validate(self, p: str = "uav") -> None:
         if self.count < 1:
-            _fail(f"{p}.count", self.count, "must be >= 1")
-        _positive(f"{p}.altitude_m", self.altitude_m)
-        _positive(f"{p}.speed_mps", self.speed_mps)
-        _positive(f"{p}.capacity_j", self.capacity_j)
-        _unit_interval(f"{p}.initial_energy_fraction", self.initial_energy_fraction)
+            fail(f"{p}.count", self.count, "must be >= 1")
+        positive(f"{p}.altitude_m", self.altitude_m)
+        positive(f"{p}.speed_mps", self.speed_mps)
+        positive(f"{p}.capacity_j", self.capacity_j)
+        unit_interval(f"{p}.initial_energy_fraction", self.initial_energy_fraction)
         if len(self.start_positions_m) != self.count:
-            _fail(f"{p}.start_positions_m", self.start_positions_m, f"needs one [x, y] per UAV ({self.count})")
+            fail(f"{p}.start_positions_m", self.start_positions_m, f"needs one [x, y] per UAV ({self.count})")
         for i, xy in enumerate(self.start_positions_m):
             if len(xy) != 2 or not all(math.isfinite(c) for c in xy):
-                _fail(f"{p}.start_positions_m[{i}]", xy, "must be a finite [x, y]")
-        _non_negative(f"{p}.min_separation_m", self.min_separation_m)
-        _non_negative(f"{p}.rx_energy_per_update_j", self.rx_energy_per_update_j)
+                fail(f"{p}.start_positions_m[{i}]", xy, "must be a finite [x, y]")
+        non_negative(f"{p}.min_separation_m", self.min_separation_m)
+        non_negative(f"{p}.rx_energy_per_update_j", self.rx_energy_per_update_j)
         if isinstance(self.takeoff_slots, bool) or not isinstance(self.takeoff_slots, int) or self.takeoff_slots < 0:
-            _fail(f"{p}.takeoff_slots", self.takeoff_slots, "must be an integer >= 0")
-        _positive(f"{p}.max_airspeed_mps", self.max_airspeed_mps)
+            fail(f"{p}.takeoff_slots", self.takeoff_slots, "must be an integer >= 0")
+        positive(f"{p}.max_airspeed_mps", self.max_airspeed_mps)
         if self.max_airspeed_mps < self.speed_mps:
-            _fail(f"{p}.max_airspeed_mps", self.max_airspeed_mps, f"must be >= uav.speed_mps ({self.speed_mps})")
+            fail(f"{p}.max_airspeed_mps", self.max_airspeed_mps, f"must be >= uav.speed_mps ({self.speed_mps})")
 
 
 @dataclass(frozen=True)
@@ -141,7 +122,7 @@ class RotorConfig:
 
     def validate(self, p: str = "rotor") -> None:
         for f in dataclasses.fields(self):
-            _positive(f"{p}.{f.name}", getattr(self, f.name))
+            positive(f"{p}.{f.name}", getattr(self, f.name))
 
 
 @dataclass(frozen=True)
@@ -163,18 +144,18 @@ class LaserConfig:
 
     def validate(self, p: str = "laser") -> None:
         if self.count < 1:
-            _fail(f"{p}.count", self.count, "must be >= 1")
+            fail(f"{p}.count", self.count, "must be >= 1")
         if len(self.positions_m) not in (1, self.count):
-            _fail(f"{p}.positions_m", self.positions_m, f"needs 1 shared or {self.count} [x, y, z] entries")
+            fail(f"{p}.positions_m", self.positions_m, f"needs 1 shared or {self.count} [x, y, z] entries")
         for i, xyz in enumerate(self.positions_m):
             if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
-                _fail(f"{p}.positions_m[{i}]", xyz, "must be a finite [x, y, z]")
+                fail(f"{p}.positions_m[{i}]", xyz, "must be a finite [x, y, z]")
         if self.beams_per_lbd < 1:
-            _fail(f"{p}.beams_per_lbd", self.beams_per_lbd, "must be >= 1")
-        _positive(f"{p}.power_w", self.power_w)
-        _unit_interval(f"{p}.efficiency", self.efficiency)
-        _non_negative(f"{p}.attenuation_per_m", self.attenuation_per_m)
-        _positive(f"{p}.charging_radius_m", self.charging_radius_m)
+            fail(f"{p}.beams_per_lbd", self.beams_per_lbd, "must be >= 1")
+        positive(f"{p}.power_w", self.power_w)
+        unit_interval(f"{p}.efficiency", self.efficiency)
+        non_negative(f"{p}.attenuation_per_m", self.attenuation_per_m)
+        positive(f"{p}.charging_radius_m", self.charging_radius_m)
 
     def lbd_positions_m(self) -> tuple[tuple[float, float, float], ...]:
         """One position per LBD (a single entry is broadcast)."""
@@ -203,14 +184,14 @@ class ChannelConfig:
     """eta_NLoS; mu_NLoS = 10^(-eta_NLoS/10)."""
 
     def validate(self, p: str = "channel") -> None:
-        _positive(f"{p}.bandwidth_hz", self.bandwidth_hz)
+        positive(f"{p}.bandwidth_hz", self.bandwidth_hz)
         if not math.isfinite(self.snr_ref_db):
-            _fail(f"{p}.snr_ref_db", self.snr_ref_db, "must be finite")
-        _positive(f"{p}.path_loss_exponent", self.path_loss_exponent)
-        _positive(f"{p}.los_b1", self.los_b1)
-        _positive(f"{p}.los_b2", self.los_b2)
-        _non_negative(f"{p}.excess_loss_los_db", self.excess_loss_los_db)
-        _non_negative(f"{p}.excess_loss_nlos_db", self.excess_loss_nlos_db)
+            fail(f"{p}.snr_ref_db", self.snr_ref_db, "must be finite")
+        positive(f"{p}.path_loss_exponent", self.path_loss_exponent)
+        positive(f"{p}.los_b1", self.los_b1)
+        positive(f"{p}.los_b2", self.los_b2)
+        non_negative(f"{p}.excess_loss_los_db", self.excess_loss_los_db)
+        non_negative(f"{p}.excess_loss_nlos_db", self.excess_loss_nlos_db)
 
 
 @dataclass(frozen=True)
@@ -238,31 +219,31 @@ class SensorConfig:
 
     def validate(self, p: str = "sensors", area: AreaConfig | None = None) -> None:
         if self.count < 1:
-            _fail(f"{p}.count", self.count, "must be >= 1")
+            fail(f"{p}.count", self.count, "must be >= 1")
         if self.layout not in ("fixed", "per_episode"):
-            _fail(f"{p}.layout", self.layout, "must be 'fixed' or 'per_episode'")
+            fail(f"{p}.layout", self.layout, "must be 'fixed' or 'per_episode'")
         if self.positions_m:
             if len(self.positions_m) != self.count:
-                _fail(f"{p}.positions_m", f"{len(self.positions_m)} entries", f"needs {self.count} (sensors.count)")
+                fail(f"{p}.positions_m", f"{len(self.positions_m)} entries", f"needs {self.count} (sensors.count)")
             if self.layout != "fixed":
-                _fail(f"{p}.layout", self.layout, "explicit positions_m require layout = 'fixed'")
+                fail(f"{p}.layout", self.layout, "explicit positions_m require layout = 'fixed'")
             for i, xy in enumerate(self.positions_m):
                 if len(xy) != 2 or not all(math.isfinite(c) for c in xy):
-                    _fail(f"{p}.positions_m[{i}]", xy, "must be a finite [x, y]")
+                    fail(f"{p}.positions_m[{i}]", xy, "must be a finite [x, y]")
                 if area is not None and math.dist(xy, area.center_m) > area.radius_m:
-                    _fail(f"{p}.positions_m[{i}]", xy, f"lies outside the flight area (radius {area.radius_m} m)")
-        _positive(f"{p}.update_bits", self.update_bits)
-        _positive(f"{p}.tx_power_w", self.tx_power_w)
-        _positive(f"{p}.initial_energy_j", self.initial_energy_j)
-        _non_negative(f"{p}.energy_threshold_j", self.energy_threshold_j)
+                    fail(f"{p}.positions_m[{i}]", xy, f"lies outside the flight area (radius {area.radius_m} m)")
+        positive(f"{p}.update_bits", self.update_bits)
+        positive(f"{p}.tx_power_w", self.tx_power_w)
+        positive(f"{p}.initial_energy_j", self.initial_energy_j)
+        non_negative(f"{p}.energy_threshold_j", self.energy_threshold_j)
         if len(self.faulty_ids) != len(self.faulty_from_slot):
-            _fail(f"{p}.faulty_from_slot", self.faulty_from_slot, "needs one slot per entry of faulty_ids")
+            fail(f"{p}.faulty_from_slot", self.faulty_from_slot, "needs one slot per entry of faulty_ids")
         for i, sid in enumerate(self.faulty_ids):
             if not 0 <= sid < self.count:
-                _fail(f"{p}.faulty_ids[{i}]", sid, f"must be a sensor index in [0, {self.count})")
+                fail(f"{p}.faulty_ids[{i}]", sid, f"must be a sensor index in [0, {self.count})")
         for i, s in enumerate(self.faulty_from_slot):
             if s < 0:
-                _fail(f"{p}.faulty_from_slot[{i}]", s, "must be >= 0")
+                fail(f"{p}.faulty_from_slot[{i}]", s, "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -288,12 +269,12 @@ class ObservationConfig:
     """Append a one-hot UAV index (for a policy shared across UAVs)."""
 
     def validate(self, p: str = "observation") -> None:
-        _positive(f"{p}.radius_m", self.radius_m)
+        positive(f"{p}.radius_m", self.radius_m)
         if self.max_sensors < 1:
-            _fail(f"{p}.max_sensors", self.max_sensors, "must be >= 1")
+            fail(f"{p}.max_sensors", self.max_sensors, "must be >= 1")
         if self.stale_sensors < 0:
-            _fail(f"{p}.stale_sensors", self.stale_sensors, "must be >= 0")
-        _positive(f"{p}.hint_speed_mps", self.hint_speed_mps)
+            fail(f"{p}.stale_sensors", self.stale_sensors, "must be >= 0")
+        positive(f"{p}.hint_speed_mps", self.hint_speed_mps)
 
 
 @dataclass(frozen=True)
@@ -347,14 +328,14 @@ class RewardConfig:
             v = getattr(self, f.name)
             if f.name == "r0":
                 if not math.isfinite(v):
-                    _fail(f"{p}.r0", v, "must be finite")
+                    fail(f"{p}.r0", v, "must be finite")
             elif f.name == "aoi_peak_weight":
-                _unit_interval(f"{p}.{f.name}", v, open_low=False)
+                unit_interval(f"{p}.{f.name}", v, open_low=False)
             elif f.name == "low_energy_fraction":
                 if not 0 <= v < 1:
-                    _fail(f"{p}.{f.name}", v, "must lie in [0, 1)")
+                    fail(f"{p}.{f.name}", v, "must lie in [0, 1)")
             else:
-                _non_negative(f"{p}.{f.name}", v)
+                non_negative(f"{p}.{f.name}", v)
 
 
 @dataclass(frozen=True)
@@ -388,22 +369,22 @@ class Scenario:
         self.wind.validate()
         self.dynamics.validate()
         if self.wind.budget_mps >= self.uav.max_airspeed_mps:
-            _fail("wind.speed_mps", self.wind.speed_mps,
+            fail("wind.speed_mps", self.wind.speed_mps,
                   f"plus wind.gust_std_mps ({self.wind.gust_std_mps}) must stay below uav.max_airspeed_mps "
                   f"({self.uav.max_airspeed_mps}): no UAV could make way home into it")
         self.events.validate(self.uav.count, self.sensors.count, self.laser.count, self.time.episode_slots)
         for i, xy in enumerate(self.uav.start_positions_m):
             if math.dist(xy, self.area.center_m) > self.area.radius_m:
-                _fail(f"uav.start_positions_m[{i}]", xy, "lies outside the flight area")
+                fail(f"uav.start_positions_m[{i}]", xy, "lies outside the flight area")
         pos = self.uav.start_positions_m
         for i in range(len(pos)):
             for j in range(i + 1, len(pos)):
                 if math.dist(pos[i], pos[j]) <= self.uav.min_separation_m:
-                    _fail("uav.min_separation_m", self.uav.min_separation_m,
+                    fail("uav.min_separation_m", self.uav.min_separation_m,
                           f"UAVs {i} and {j} start only {math.dist(pos[i], pos[j]):.3f} m apart")
         for i, sl in enumerate(self.sensors.faulty_from_slot):
             if sl > self.time.episode_slots:
-                _fail(f"sensors.faulty_from_slot[{i}]", sl, "lies after the episode end")
+                fail(f"sensors.faulty_from_slot[{i}]", sl, "lies after the episode end")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -424,28 +405,28 @@ def _convert(name: str, value: Any, tp: Any) -> Any:
             return _convert(name, value, args[0])
     if tp is bool:
         if not isinstance(value, bool):
-            _fail(name, value, "must be true or false")
+            fail(name, value, "must be true or false")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            _fail(name, value, "must be an integer")
+            fail(name, value, "must be an integer")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            _fail(name, value, "must be a number")
+            fail(name, value, "must be a number")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            _fail(name, value, "must be a string")
+            fail(name, value, "must be a string")
         return value
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
-            _fail(name, value, "must be a list")
+            fail(name, value, "must be a list")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(f"{name}[{i}]", v, args[0]) for i, v in enumerate(value))
         if len(value) != len(args):
-            _fail(name, value, f"must have {len(args)} entries")
+            fail(name, value, f"must have {len(args)} entries")
         return tuple(_convert(f"{name}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args, strict=True)))
     raise TypeError(f"unsupported field type {tp!r} for {name}")
 
@@ -464,7 +445,7 @@ def build_dataclass(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
         where = f"{prefix}.{key}" if prefix else key
         if dataclasses.is_dataclass(tp):
             if not isinstance(value, dict):
-                _fail(where, value, "must be a table")
+                fail(where, value, "must be a table")
             kwargs[key] = build_dataclass(tp, value, where)
         else:
             kwargs[key] = _convert(where, value, tp)
@@ -591,17 +572,4 @@ class ScenarioRef:
         return load_scenario(self.path, self.overrides)
 
 
-def check_number(name: str, value: float, low: float | None = None, high: float | None = None,
-                 low_open: bool = False) -> None:
-    """Raise ValueError naming the field unless `value` is a finite number within [low, high]
-    ((low, high] with `low_open`). NaN and infinities never pass."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if ok and low is not None:
-        ok = value > low if low_open else value >= low
-    if ok and high is not None:
-        ok = value <= high
-    if not ok:
-        bound = ("" if low is None else f" {'>' if low_open else '>='} {low}") + \
-            ("" if high is None else f"{' and' if low is not None else ''} <= {high}")
-        raise ValueError(f"{name} = {value}: must be a finite number{bound}")
 
