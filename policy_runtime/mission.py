@@ -57,7 +57,7 @@ class Event(str, Enum):
 
 
 @dataclass(frozen=True)
-class Command:
+class MavCommand:
     """A COMMAND_LONG to send: its log name, MAV_CMD and params."""
 
     name: str
@@ -86,7 +86,7 @@ class Mission:
 
     def reset(self) -> None:
         self.phase = Phase.WAIT_HEARTBEAT
-        self.pending: tuple[Command, float] | None = None     # (command, sent wall time)
+        self.pending: tuple[MavCommand, float] | None = None     # (command, sent wall time)
         self.climb_needed = False      # handed back flying, off H: ask for the climb to H (until acknowledged)
 
     def on_heartbeat(self) -> None:
@@ -114,7 +114,7 @@ class Mission:
         """Decisions are taken (and sent) only in the mission, in GUIDED."""
         return self.phase == Phase.MISSION and v.mode == Mode.GUIDED
 
-    def sent(self, cmd: Command, now_s: float) -> None:
+    def sent(self, cmd: MavCommand, now_s: float) -> None:
         self.pending = (cmd, now_s)
 
     def _left_guided(self, v: VehicleState) -> tuple[None, Event]:
@@ -126,7 +126,7 @@ class Mission:
         self.phase = Phase.OPERATOR
         return None, Event.OPERATOR
 
-    def step(self, v: VehicleState, now_s: float) -> tuple[Command | None, Event | None]:
+    def step(self, v: VehicleState, now_s: float) -> tuple[MavCommand | None, Event | None]:
         """Supervise the link and advance the startup / failsafe sequence: (command to send, event)."""
         if v.last_heartbeat_s is not None and now_s - v.last_heartbeat_s > self.cfg.link_timeout_s:
             return None, Event.LINK_LOST
@@ -154,14 +154,14 @@ class Mission:
             return None, None
         if self.phase == Phase.STARTUP:
             if v.mode != Mode.GUIDED:
-                return Command("guided", "MAV_CMD_DO_SET_MODE", (float(CUSTOM_MODE_ENABLED), float(Mode.GUIDED))), None
+                return MavCommand("guided", "MAV_CMD_DO_SET_MODE", (float(CUSTOM_MODE_ENABLED), float(Mode.GUIDED))), None
             if not v.armed:
-                return Command("arm", "MAV_CMD_COMPONENT_ARM_DISARM", (1.0,)), None
+                return MavCommand("arm", "MAV_CMD_COMPONENT_ARM_DISARM", (1.0,)), None
             if not airborne:
-                return Command("takeoff", "MAV_CMD_NAV_TAKEOFF", (0, 0, 0, 0, 0, 0, self.cfg.altitude_m)), None
+                return MavCommand("takeoff", "MAV_CMD_NAV_TAKEOFF", (0, 0, 0, 0, 0, 0, self.cfg.altitude_m)), None
             if self.climb_needed and not at_alt:
                 # handed back at another height: to H where it is (lat = lon = 0: the current position)
-                return Command("climb", "MAV_CMD_DO_REPOSITION", (-1.0, 0.0, 0.0, math.nan, 0.0, 0.0,
+                return MavCommand("climb", "MAV_CMD_DO_REPOSITION", (-1.0, 0.0, 0.0, math.nan, 0.0, 0.0,
                                                                    self.cfg.altitude_m)), None
             self.pending = None      # climbing
         elif self.phase == Phase.FAILSAFE:
@@ -171,5 +171,5 @@ class Mission:
                 self.phase = Phase.OPERATOR            # the operator took it over from the failsafe
                 return None, Event.OPERATOR
             elif v.mode == Mode.RTL and at_alt and v.battery_fraction >= self.cfg.resume_fraction:
-                return Command("resume", "MAV_CMD_DO_SET_MODE", (float(CUSTOM_MODE_ENABLED), float(Mode.GUIDED))), Event.RESUME
+                return MavCommand("resume", "MAV_CMD_DO_SET_MODE", (float(CUSTOM_MODE_ENABLED), float(Mode.GUIDED))), Event.RESUME
         return None, None
