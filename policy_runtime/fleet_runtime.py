@@ -27,7 +27,6 @@ import numpy as np
 from planning.fleet_driver import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
 from planning.targets import DECIDE_CAUSES
 from world_model import Scenario
-from world_model.dynamics import compass_moves
 from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
@@ -226,11 +225,7 @@ class FleetRuntime(PolicyRuntime):
                 goal = self._led(here[0, 0], goal)
             goal, reason = self._give_way(t_s, here[0, 0], goal)
             return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, reason)
-        target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
-        if refused[0, 0]:
-            self.counters["holds"] += 1
-            return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
-        return Command(slot, "move", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "policy")
+        return self._move_command(slot, here, action, "policy")
 
     @property
     def protect_m(self) -> float:

@@ -15,7 +15,6 @@ import numpy as np
 
 from planning.cycle import CycleConfig, FleetController, FleetPlan, plan_fleet
 from world_model import Scenario, WorldModel
-from world_model.dynamics import compass_moves
 from world_model.physics import inside_area
 
 from .runtime import Command, PolicyRuntime, RuntimeConfig
@@ -114,15 +113,8 @@ class PlannerRuntime(PolicyRuntime):
         # controller counts from), however late its own start really was
         plan_slot = int(slot) - self.begin_slot + self.scenario.uav.takeoff_slots
         action = self.controller.act_one(self.uav, pos, float(energy), plan_slot)
-        here = pos.reshape(1, 1, 2)
-        target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
-        if refused[0, 0]:
-            self.counters["holds"] += 1
-            return Command(slot, "hold", target[0, 0].copy(), self.scenario.uav.altitude_m, action, "geofence")
-        goal = target[0, 0].copy()
-        if self.cfg.waypoints == "target":
-            goal = self._ahead(pos, goal)
-        return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, "planner")
+        ahead = (lambda goal: self._ahead(pos, goal)) if self.cfg.waypoints == "target" else None
+        return self._move_command(slot, pos.reshape(1, 1, 2), action, "planner", ahead=ahead)
 
     def _ahead(self, pos_m: np.ndarray, step_target_m: np.ndarray) -> np.ndarray:
         """The one-move waypoint carried `LOOKAHEAD_STEPS` moves ahead, as far as it stays inside

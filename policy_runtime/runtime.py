@@ -265,14 +265,24 @@ class PolicyRuntime:
         else:
             p = np.exp(lg - lg.max())
             action = int(self.rng.choice(len(p), p=p / p.sum()))
-        pos = self.fleet_pos[:, self.uav:self.uav + 1]
-        target, _, refused = compass_moves(self.model, pos, self._alive_one, np.array([[action]]))
-        if action == HOLD_ACTION or refused[0, 0]:
+        return self._move_command(slot, self.fleet_pos[:, self.uav:self.uav + 1], action, "policy", lg.copy(),
+                                  hold_action_holds=True)
+
+    def _move_command(self, slot: int, here: np.ndarray, action: int, reason: str, logits: np.ndarray | None = None,
+                      hold_action_holds: bool = False, ahead=None) -> Command:
+        """One compass move from `here` (1, 1, 2) as the slot's command, the one path every brain's
+        move takes: a move the flight area refuses holds where the move rule leaves the UAV
+        ("geofence"); with `hold_action_holds` the hold action is a hold too ("policy"), else a
+        move to where the UAV is; `ahead(goal)` may carry a move's waypoint further."""
+        target, _, refused = compass_moves(self.model, here, self._alive_one, np.array([[action]]))
+        goal = target[0, 0].copy()
+        held = hold_action_holds and action == HOLD_ACTION
+        if held or refused[0, 0]:
             self.counters["holds"] += 1
-            kind, reason = "hold", ("policy" if action == HOLD_ACTION else "geofence")
-        else:
-            kind, reason = "move", "policy"
-        return Command(slot, kind, target[0, 0].copy(), self.scenario.uav.altitude_m, action, reason, lg.copy())
+            return Command(slot, "hold", goal, self.scenario.uav.altitude_m, action,
+                           "policy" if held else "geofence", logits)
+        return Command(slot, "move", goal if ahead is None else ahead(goal), self.scenario.uav.altitude_m, action,
+                       reason, logits)
 
     def status(self) -> dict:
         return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
