@@ -394,7 +394,15 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     subcommands import nothing)."""
     parser = argparse.ArgumentParser(prog="lbdsil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_bench_parser(sub)
+    _add_training_parsers(sub, command)
+    _add_evaluation_parsers(sub)
+    from lbdsil.cli_sil import add_sil_parsers
+    add_sil_parsers(sub, command)
+    return parser
 
+
+def _add_bench_parser(sub) -> None:
     p = sub.add_parser("bench", help="throughput/latency benchmarks")
     p.add_argument("what", choices=["env", "train", "world", "runtime", "plan", "flood", "fuzz", "session", "zipbomb", "attack"],
                    help="what to benchmark")
@@ -444,6 +452,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="measure with glibc's default malloc settings (see lbdsil/perf.py)")
     p.set_defaults(func=cmd_bench)
 
+
+def _add_training_parsers(sub, command: str | None) -> None:
+    """train, fleet-train, experiment, export, keygen."""
     p = sub.add_parser("train", help="train a multi-agent policy")
     if command == "train":     # flags from TrainConfig (importing it loads torch: only when needed)
         from training.train import TrainConfig
@@ -493,6 +504,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="private key to write (mode 0600); the public key goes next to it as PRIVATE.pub.pem")
     p.set_defaults(func=cmd_keygen)
 
+
+def _add_evaluation_parsers(sub) -> None:
+    """evaluate, plan, bound, plot, scenario, rollout."""
     p = sub.add_parser("evaluate", help="evaluate a run, checkpoint, artifact or heuristic")
     p.add_argument("--policy", required=True,
                    help="runs/NAME | path/to/checkpoint.pt | path/to/X.lbdpolicy | heuristic:greedy | heuristic:tour | "
@@ -536,9 +550,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.set_defaults(func=cmd_plot)
 
-    from lbdsil.cli_sil import add_sil_parsers
-    add_sil_parsers(sub, command)
-
     p = sub.add_parser("scenario", help="print a resolved scenario and its derived quantities")
     _add_scenario_args(p)
     p.set_defaults(func=cmd_scenario)
@@ -550,7 +561,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_rollout)
-    return parser
 
 
 LOG_LEVEL_ENV = "LBDSIL_LOG"
