@@ -407,6 +407,79 @@ def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
     return "\n".join(lines)
 
 
+@dataclass
+class _Watch:
+    """What the launcher saw while the session flew."""
+
+    metrics: dict | None = None
+    """The world's last metrics document that verified."""
+    statuses: dict[int, dict] = field(default_factory=dict)
+    """Each runtime's last status, as the world's metrics carry it."""
+    bad_metrics: int = 0
+    """Samples on the metrics key that did not verify or parse (counted, never fatal)."""
+    gone: dict[int, float] = field(default_factory=dict)
+    """Vehicle -> wall seconds after the start when its runtime process ended."""
+    failure: str = ""
+
+
+def _watch(cfg: LaunchConfig, link: LinkConfig, seal_key: bytes, world: Proc, runtimes: dict[int, Proc],
+           started: float, view: ViewServer | None, tail: RecordingTail, stop: threading.Event) -> _Watch:
+    """Follow the session until the world ends, `stop` is set or a runtime fails before the start:
+    the world's sealed metrics for the status view, the recording for the session view."""
+    w = _Watch()
+    with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
+        fl = FrameLink(session, link)
+        inbox = Inbox()
+        fl.subscribe(link.metrics_key(), inbox)
+        seal = JsonSeal(seal_key)     # the world's metrics, sealed with the session key
+        last_view = 0.0
+        try:
+            while not stop.is_set() and world.running:
+                for key_expr, data in inbox.drain():
+                    doc = seal.open(key_expr, data)
+                    named = link.parse_key(key_expr)
+                    if doc is not None and named is not None and named.kind == "metrics" and _metrics_ok(doc):
+                        w.metrics = doc
+                        w.statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
+                    else:      # unsigned JSON from anyone on the network: counted, never fatal
+                        w.bad_metrics += 1
+                for sysid, p in runtimes.items():
+                    if not p.running and sysid not in w.gone:
+                        w.gone[sysid] = time.monotonic() - started
+                        if p.p.returncode != 0 and w.metrics is None:   # it never flew: fail fast
+                            w.failure = (f"runtime {sysid} exited with rc {p.p.returncode} before the session "
+                                         f"started: {p.error()}")
+                if w.failure:
+                    break
+                if view is not None:       # from the world's recording: every slot, none lost on the way
+                    for doc in tail.read():
+                        view.state.push(doc)
+                now = time.monotonic()
+                if cfg.status_every_s and now - last_view >= cfg.status_every_s:
+                    lines = render_status(w.metrics, w.statuses) + (f"\nview: {view.url}" if view is not None else "")
+                    if sys.stdout.isatty():
+                        sys.stdout.write("\x1b[2J\x1b[H" + lines + "\n")
+                    else:
+                        print(lines, flush=True)
+                    last_view = now
+                time.sleep(0.05)
+        finally:
+            fl.close()
+    return w
+
+
+def _stop_children(cfg: LaunchConfig, world: Proc, procs: dict, ended: bool) -> dict[str, int | None]:
+    """Stop the world, then the runtimes (after an episode that `ended`, each gets the grace period
+    to leave by itself first); their exit codes."""
+    exits: dict[str, int | None] = {"world": world.stop(cfg.grace_s)}
+    deadline = time.monotonic() + (cfg.grace_s if ended and exits["world"] == 0 else 0.0)
+    for name, (_, p) in procs.items():
+        while p.running and time.monotonic() < deadline:
+            time.sleep(0.05)
+        exits[name] = p.stop(cfg.grace_s)
+    return exits
+
+
 def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_started=None) -> dict:
     """Run one session; returns the summary (also written to out/summary.json)."""
     cfg = planned_for_the_ground(cfg.validate())
@@ -440,71 +513,24 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
     (out / "pids.json").write_text(json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()},
                                                "endpoint": endpoint}))
-    exits: dict[str, int | None] = {}
-    gone: dict[int, float] = {}
-    metrics, statuses = None, {}
-    bad_metrics = 0
-    failure = ""
+    watch = _Watch()
     link = _link(cfg, endpoint, "observer")
     try:
         if view is not None:
             view.__enter__()
             print(f"view: {view.url}", flush=True)
-        with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
-            fl = FrameLink(session, link)
-            inbox = Inbox()
-            fl.subscribe(link.metrics_key(), inbox)
-            seal = JsonSeal(session_key(load_key(key), nonce))     # the world's metrics, sealed with the session key
-            last_view = 0.0
-            try:
-                while not stop.is_set() and world.running:
-                    for key_expr, data in inbox.drain():
-                        doc = seal.open(key_expr, data)
-                        named = link.parse_key(key_expr)
-                        if doc is not None and named is not None and named.kind == "metrics" and _metrics_ok(doc):
-                            metrics = doc
-                            statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
-                        else:      # unsigned JSON from anyone on the network: counted, never fatal
-                            bad_metrics += 1
-                    for sysid, p in runtimes.items():
-                        if not p.running and sysid not in gone:
-                            gone[sysid] = time.monotonic() - started
-                            if p.p.returncode != 0 and metrics is None:   # it never flew: fail fast
-                                failure = (f"runtime {sysid} exited with rc {p.p.returncode} before the session "
-                                           f"started: {p.error()}")
-                    if failure:
-                        break
-                    if view is not None:       # from the world's recording: every slot, none lost on the way
-                        for doc in tail.read():
-                            view.state.push(doc)
-                    now = time.monotonic()
-                    if cfg.status_every_s and now - last_view >= cfg.status_every_s:
-                        lines = render_status(metrics, statuses) + (f"\nview: {view.url}" if view is not None else "")
-                        if sys.stdout.isatty():
-                            sys.stdout.write("\x1b[2J\x1b[H" + lines + "\n")
-                        else:
-                            print(lines, flush=True)
-                        last_view = now
-                    time.sleep(0.05)
-            finally:
-                fl.close()
+        watch = _watch(cfg, link, session_key(load_key(key), nonce), world, runtimes, started, view, tail, stop)
         world_rc = world.p.poll()
-        if not failure and world_rc not in (None, 0) and not stop.is_set():
-            failure = f"world exited with rc {world_rc}: {world.error()}"
+        if not watch.failure and world_rc not in (None, 0) and not stop.is_set():
+            watch.failure = f"world exited with rc {world_rc}: {world.error()}"
     finally:
-        exits["world"] = world.stop(cfg.grace_s)
-        # runtimes leave by themselves at the episode end; after a failure or a stop nobody waits for that
-        ended = not failure and not stop.is_set() and exits["world"] == 0
-        deadline = time.monotonic() + (cfg.grace_s if ended else 0.0)
-        for name, (_, p) in procs.items():
-            while p.running and time.monotonic() < deadline:
-                time.sleep(0.05)
-            exits[name] = p.stop(cfg.grace_s)
+        exits = _stop_children(cfg, world, procs, ended=not watch.failure and not stop.is_set())
         if view is not None:
             for doc in tail.read():          # the last slots, written as the world ended
                 view.state.push(doc)
             view.state.finish()
             view.close()
+    failure, metrics, gone = watch.failure, watch.metrics, watch.gone
     if not failure and not (out / "world.json").is_file():
         failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
     if failure:
@@ -515,7 +541,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         write_json_atomic(str(out / "error.json"), doc, indent=2)
         return doc
     return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
-                      processes={name: g for name, (g, _) in procs.items()}, bad_metrics=bad_metrics,
+                      processes={name: g for name, (g, _) in procs.items()}, bad_metrics=watch.bad_metrics,
                       previous=previous)
 
 
