@@ -69,6 +69,25 @@ def _plain(v):
     return v
 
 
+def _vehicle_topic(msg) -> tuple[str, str, dict] | None:
+    """(topic, schema, document) of a vehicle's fix, pose, battery or target frame; None for the rest."""
+    t, sysid = msg.get_type(), msg.get_srcSystem()
+    if t == "GLOBAL_POSITION_INT":
+        return f"/uav{sysid}/fix", "foxglove.LocationFix", {
+            "frame_id": f"uav{sysid}", "latitude": msg.lat / 1e7, "longitude": msg.lon / 1e7,
+            "altitude": msg.alt / 1000.0, "position_covariance": [0.0] * 9, "position_covariance_type": 0}
+    if t == "LOCAL_POSITION_NED":
+        return f"/uav{sysid}/pose", "foxglove.PoseInFrame", {"frame_id": "map", "pose": {
+            "position": {"x": msg.y, "y": msg.x, "z": -msg.z}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}
+    if t == "LBDSIL_ENERGY_STATUS":
+        return f"/uav{sysid}/battery", "lbdsil.Battery", {
+            "energy_j": msg.energy, "capacity_j": msg.capacity,
+            "fraction": msg.energy / msg.capacity if msg.capacity > 0 else None, "alive": bool(msg.alive)}
+    if t == "POSITION_TARGET_LOCAL_NED":
+        return f"/uav{sysid}/target", "lbdsil.Target", {"x_m": msg.y, "y_m": msg.x, "alt_m": -msg.z}
+    return None
+
+
 def export_mcap(session_dir: str | Path, output: str | Path) -> dict:
     """Write `output` from the session in `session_dir`; returns counts per topic."""
     from mcap.writer import Writer
@@ -119,31 +138,18 @@ def export_mcap(session_dir: str | Path, output: str | Path) -> dict:
                     continue
                 ms = getattr(msg, "time_boot_ms", None)
                 now_ms = max(now_ms, int(ms)) if ms is not None else now_ms
-                sysid = msg.get_srcSystem()
                 fields = {k: _plain(v) for k, v in msg.to_dict().items() if k != "mavpackettype"}
                 put("/mavlink", "lbdsil.MavlinkFrame", now_ms,
-                    {"type": t, "sysid": sysid, "compid": msg.get_srcComponent(), "fields": fields})
-                if t == "GLOBAL_POSITION_INT":
-                    put(f"/uav{sysid}/fix", "foxglove.LocationFix", now_ms, {
-                        "frame_id": f"uav{sysid}", "latitude": msg.lat / 1e7, "longitude": msg.lon / 1e7,
-                        "altitude": msg.alt / 1000.0, "position_covariance": [0.0] * 9, "position_covariance_type": 0})
-                elif t == "LOCAL_POSITION_NED":
-                    put(f"/uav{sysid}/pose", "foxglove.PoseInFrame", now_ms, {"frame_id": "map", "pose": {
-                        "position": {"x": msg.y, "y": msg.x, "z": -msg.z},
-                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}})
-                elif t == "LBDSIL_ENERGY_STATUS":
-                    put(f"/uav{sysid}/battery", "lbdsil.Battery", now_ms, {
-                        "energy_j": msg.energy, "capacity_j": msg.capacity,
-                        "fraction": msg.energy / msg.capacity if msg.capacity > 0 else None, "alive": bool(msg.alive)})
-                elif t == "POSITION_TARGET_LOCAL_NED":
-                    put(f"/uav{sysid}/target", "lbdsil.Target", now_ms, {"x_m": msg.y, "y_m": msg.x, "alt_m": -msg.z})
-                elif t == "LBDSIL_SENSOR_BEACON":
+                    {"type": t, "sysid": msg.get_srcSystem(), "compid": msg.get_srcComponent(), "fields": fields})
+                if t == "LBDSIL_SENSOR_BEACON":
                     if ages_ms is not None and now_ms != ages_ms:       # a new slot's beacons
                         flush_ages()
                         ages = {}
                     ages_ms = now_ms
                     ages[int(msg.sensor_id)] = (_plain(float(msg.age)), msg.y, msg.x,
                                                 msg.status == m.LBDSIL_SENSOR_STATUS_OK)
+                elif (topic := _vehicle_topic(msg)) is not None:
+                    put(*topic[:2], now_ms, topic[2])
         flush_ages()
         summary = session / "summary.json"
         if summary.is_file():
