@@ -101,14 +101,15 @@ def _row(it: int, env_steps: int, wall: float, episodes, losses: dict, evaluatio
     return row
 
 
-def run(cfg: TrainConfig) -> dict:
-    cfg.validate()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    scenario = cfg.scenario.load()
-    out = Path(cfg.out)
-    ckpt_path = out / "checkpoint.pt"
-    learner, algo_cfg = registry.make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)
+def _evaluation(learner, env: BatchedEnv) -> dict:
+    """The greedy policy's mean peak AoI, deaths and mean AoI over the evaluation episodes."""
+    eps = run_episodes(learner.policy(True), env, 10_000)
+    return {"peak": float(np.mean([e.peak_aoi_s for e in eps])), "deaths": float(np.mean([e.dead_uavs for e in eps])),
+            "mean": float(np.mean([e.mean_aoi_s for e in eps]))}
+
+
+def _resume(cfg: TrainConfig, scenario, learner, ckpt_path: Path) -> dict:
+    """The best evaluation so far: a resumed run's (its learner state loaded), else none yet."""
     best = {"peak": math.inf, "deaths": math.inf, "mean": math.inf}
     if cfg.resume:
         payload = load_checkpoint(ckpt_path)
@@ -118,28 +119,70 @@ def run(cfg: TrainConfig) -> dict:
         learner.load_state_dict(payload["learner"])
         best = payload.get("best", best)
     elif ckpt_path.exists():
-        raise ValueError(f"{out} already holds a run: pass --resume to continue it or choose another --out")
+        raise ValueError(f"{ckpt_path.parent} already holds a run: pass --resume to continue it or choose another --out")
+    return best
+
+
+def _warm_start(cfg: TrainConfig, scenario, learner, eval_env: BatchedEnv, out: Path) -> dict:
+    """Imitation of `cfg.warm_start` before RL (warm_start.json, best.pt); its evaluation."""
+    from .imitation import ImitationConfig, warm_start
+    if not registry.get(cfg.algo).capabilities.warm_start:
+        raise ValueError(f"--warm-start works with the PPO learners ({', '.join(registry.names(warm_start=True))}), "
+                         f"not {cfg.algo}")
+    began = time.perf_counter()
+    info = warm_start(learner, ImitationConfig(teacher=cfg.warm_start, rounds=cfg.warm_start_rounds), cfg.seed,
+                      log=lambda text: print(text, file=sys.stderr))
+    info["wall_s"] = round(time.perf_counter() - began, 2)
+    best = _evaluation(learner, eval_env)
+    (out / "warm_start.json").write_text(json.dumps(info | {"eval_after": best}, indent=2))
+    save_checkpoint(out / "best.pt", cfg.algo, learner, scenario, {"best": best})
+    return best
+
+
+class _MetricsFiles:
+    """metrics.jsonl and metrics.csv of a run, appended one row per iteration (flushed each time)."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.jsonl = open(out / "metrics.jsonl", "a")  # noqa: SIM115 (the run's life; closed in close())
+        self.csv_file = None
+        self.writer: csv.DictWriter | None = None
+
+    def write(self, row: dict) -> None:
+        self.jsonl.write(json.dumps(row) + "\n")
+        self.jsonl.flush()
+        if self.writer is None:
+            new = not (self.out / "metrics.csv").exists()
+            self.csv_file = open(self.out / "metrics.csv", "a", newline="")  # noqa: SIM115
+            self.writer = csv.DictWriter(self.csv_file, fieldnames=list(row), extrasaction="ignore")
+            if new:
+                self.writer.writeheader()
+        self.writer.writerow(row)
+        self.csv_file.flush()
+
+    def close(self) -> None:
+        self.jsonl.close()
+        if self.csv_file is not None:
+            self.csv_file.close()
+
+
+def run(cfg: TrainConfig) -> dict:
+    cfg.validate()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    scenario = cfg.scenario.load()
+    out = Path(cfg.out)
+    ckpt_path = out / "checkpoint.pt"
+    learner, algo_cfg = registry.make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)
+    best = _resume(cfg, scenario, learner, ckpt_path)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "algo_config":
                                                  dataclasses.asdict(algo_cfg), "scenario": scenario.to_dict()},
                                                 indent=2))
     eval_env = BatchedEnv(scenario, cfg.eval_episodes)
     if cfg.warm_start and not cfg.resume:
-        from .imitation import ImitationConfig, warm_start
-        if not registry.get(cfg.algo).capabilities.warm_start:
-            raise ValueError(f"--warm-start works with the PPO learners ({', '.join(registry.names(warm_start=True))}), "
-                             f"not {cfg.algo}")
-        warm_start_began = time.perf_counter()
-        info = warm_start(learner, ImitationConfig(teacher=cfg.warm_start, rounds=cfg.warm_start_rounds), cfg.seed,
-                          log=lambda text: print(text, file=sys.stderr))
-        info["wall_s"] = round(time.perf_counter() - warm_start_began, 2)
-        eps = run_episodes(learner.policy(True), eval_env, 10_000)
-        best = {"peak": float(np.mean([e.peak_aoi_s for e in eps])), "deaths": float(np.mean([e.dead_uavs for e in eps])),
-                "mean": float(np.mean([e.mean_aoi_s for e in eps]))}
-        (out / "warm_start.json").write_text(json.dumps(info | {"eval_after": best}, indent=2))
-        save_checkpoint(out / "best.pt", cfg.algo, learner, scenario, {"best": best})
-    jsonl = open(out / "metrics.jsonl", "a")  # noqa: SIM115 (the run's life; closed at its end)
-    csv_file, writer = None, None
+        best = _warm_start(cfg, scenario, learner, eval_env, out)
+    log = _MetricsFiles(out)
     start = time.perf_counter()
     start_steps = learner.env_steps
     bar = tqdm(total=cfg.env_steps, initial=min(learner.env_steps, cfg.env_steps), unit="step",
@@ -152,26 +195,14 @@ def run(cfg: TrainConfig) -> dict:
             done = learner.env_steps >= cfg.env_steps
             evaluation = None
             if (cfg.eval_every and it % cfg.eval_every == 0) or done:
-                eps = run_episodes(learner.policy(True), eval_env, 10_000)
-                evaluation = {"peak": float(np.mean([e.peak_aoi_s for e in eps])),
-                              "deaths": float(np.mean([e.dead_uavs for e in eps])),
-                              "mean": float(np.mean([e.mean_aoi_s for e in eps]))}
+                evaluation = _evaluation(learner, eval_env)
                 # best = fewest deaths, then lowest peak AoI, then lowest mean AoI
                 key = (evaluation["deaths"], evaluation["peak"], evaluation["mean"])
                 if key < (best["deaths"], best["peak"], best.get("mean", math.inf)):
                     best = dict(evaluation)
                     save_checkpoint(out / "best.pt", cfg.algo, learner, scenario, {"best": best})
             row = _row(it, learner.env_steps, time.perf_counter() - start, result.episodes, result.losses, evaluation)
-            jsonl.write(json.dumps(row) + "\n")
-            jsonl.flush()
-            if writer is None:
-                new = not (out / "metrics.csv").exists()
-                csv_file = open(out / "metrics.csv", "a", newline="")  # noqa: SIM115
-                writer = csv.DictWriter(csv_file, fieldnames=list(row), extrasaction="ignore")
-                if new:
-                    writer.writeheader()
-            writer.writerow(row)
-            csv_file.flush()
+            log.write(row)
             if it % cfg.checkpoint_every == 0 or done:
                 save_checkpoint(ckpt_path, cfg.algo, learner, scenario, {"best": best})
             elapsed = time.perf_counter() - start
@@ -184,9 +215,7 @@ def run(cfg: TrainConfig) -> dict:
                              **({"eval": f"{evaluation['peak']:.0f}"} if evaluation else {})})
     finally:
         bar.close()
-        jsonl.close()
-        if csv_file is not None:
-            csv_file.close()
+        log.close()
     wall = time.perf_counter() - start
     return {"algo": cfg.algo, "out": str(out), "env_steps": learner.env_steps, "env_steps_budget": cfg.env_steps,
             "iterations": learner.iteration,
