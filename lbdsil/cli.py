@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -563,23 +562,6 @@ def _add_evaluation_parsers(sub) -> None:
     p.set_defaults(func=cmd_rollout)
 
 
-LOG_LEVEL_ENV = "LBDSIL_LOG"
-"""debug, info, warning (the default) or error: the log level of every lbdsil process (a launcher's
-children inherit it); debug keeps the tracebacks of what the processes count and drop."""
-
-
-def configure_logging(command: str) -> None:
-    """One stderr handler per process, its lines named by command and pid."""
-    import logging
-    level = os.environ.get(LOG_LEVEL_ENV, "warning").upper()
-    if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
-        raise SystemExit(f"lbdsil: {LOG_LEVEL_ENV}={os.environ[LOG_LEVEL_ENV]!r}: use debug, info, warning or error")
-    logging.basicConfig(level="WARNING", format=f"%(asctime)s lbdsil {command}[%(process)d] %(name)s %(levelname)s: "
-                                                "%(message)s")
-    for package in ("world_model", "planning", "wire", "policy_runtime", "evaluation", "sil", "training", "lbdsil"):
-        logging.getLogger(package).setLevel(level)      # ours only: numba's and the others' debug stays quiet
-
-
 def main(argv: list[str] | None = None) -> int:
     from lbdsil.perf import tune_allocator
     from wire.supervision import exit_with_parent
@@ -587,6 +569,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(next((a for a in argv if not a.startswith("-")), None))
     args = parser.parse_args(argv)
+    from lbdsil.logs import configure_logging
     configure_logging(args.command)
     if not getattr(args, "default_allocator", False):
         tune_allocator()

@@ -4,7 +4,7 @@ import logging
 
 import pytest
 
-from lbdsil.cli import configure_logging
+from lbdsil.logs import configure_logging
 from policy_runtime.telemetry import TelemetryDecoder
 from wire import dialect
 
