@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -578,6 +579,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"lbdsil {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:       # the reader went away (`| head`): nothing more to say, and no traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
