@@ -29,6 +29,7 @@ from world_model.physics import propulsion_power_w
 
 from . import mission as ms
 from .autopilot import MAX_SPEED_MPS, Fleet, Mode, Refusal, Result
+from .commands import REFUSED, Call, handlers_by_id
 
 EARTH_RADIUS_M = 6378137.0
 COMPONENT = 1
@@ -42,8 +43,6 @@ DEFAULT_INTERVALS_S = {
 }
 # POSITION_TARGET_LOCAL_NED reports the guided target as ArduCopter does: position only
 _TARGET_POSITION_ONLY = 0b0000110111111000
-MIN_INTERVAL_US = 10_000
-"""Fastest telemetry interval a client may ask for (100 Hz)."""
 GPS_SATELLITES = 12
 GPS_HDOP, GPS_VDOP = 0.8, 1.2
 """The emulated receiver's constellation: a 3D fix, 12 satellites, open-sky dilution of precision."""
@@ -156,6 +155,7 @@ class MavlinkFleet:
         self.missions = [ms.MissionStore() for _ in fleet.vehicles]
         self._from_companion = False      # the frame being handled comes from the vehicle's companion
         self._pending_requests: set[tuple[int, str]] = set()
+        self._handlers = handlers_by_id(self.m)       # MAV_CMD -> its handler (sil/commands.py)
         # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
         self.last_target_ms = [-1] * len(fleet.vehicles)
         # simulated time each vehicle last heard its companion computer (None = never): the companion failsafe
@@ -776,8 +776,8 @@ class MavlinkFleet:
         return [self._ack(u, cmd, result, msg.get_srcSystem(), msg.get_srcComponent()), self.statustext(u, reason)]
 
     def _command_checked(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
-        m, f, v = self.m, self.fleet, self.fleet.vehicles[u]
-        cmd, src, comp = msg.command, msg.get_srcSystem(), msg.get_srcComponent()
+        """Decode the command and answer it through the dispatch table (sil/commands.py)."""
+        m = self.m
         p = [msg.param1, msg.param2, msg.param3, msg.param4]
         if msg.get_type() == "COMMAND_LONG":
             # ArduPilot takes a COMMAND_LONG's location as GLOBAL_RELATIVE_ALT (try_command_long_as_command_int)
@@ -787,118 +787,21 @@ class MavlinkFleet:
             frame = msg.frame
             geodetic = frame in self._global_frames()
             p += [msg.x / 1e7 if geodetic else float(msg.x), msg.y / 1e7 if geodetic else float(msg.y), msg.z]
-
-        def ack(result: int) -> list[bytes]:
-            return [self._ack(u, cmd, result, src, comp)]
-        if cmd == m.MAV_CMD_COMPONENT_ARM_DISARM:
-            if not math.isfinite(p[0]):
-                return self._deny(u, cmd, msg, "arm/disarm: param1 is not a number")
-            res = f.arm(u, p[0] > 0.5, pos_xy)
-        elif cmd == m.MAV_CMD_NAV_TAKEOFF:
-            if math.isnan(p[6]) or p[6] < 0:     # never "some altitude": NaN and below-ground are refused
-                return self._deny(u, cmd, msg, f"takeoff: altitude {p[6]:.4g} m is not above the ground")
-            res = f.takeoff(u, p[6] if p[6] > 0 else f.mission_alt_m, pos_xy)     # 0: the mission altitude
-        elif cmd == m.MAV_CMD_DO_SET_MODE:
-            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
-                return self._deny(u, cmd, msg, "set mode: mode is not a finite number")
-            if not int(p[0]) & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return ack(m.MAV_RESULT_UNSUPPORTED)
-            res = f.set_mode(u, int(p[1]), pos_xy)
-        elif cmd == m.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            res = f.set_mode(u, Mode.RTL, pos_xy)
-        elif cmd == m.MAV_CMD_NAV_LAND:
-            res = f.set_mode(u, Mode.LAND, pos_xy)
-        elif cmd == m.MAV_CMD_NAV_LOITER_UNLIM:      # ArduCopter: LOITER where it is
-            res = f.set_mode(u, Mode.LOITER, pos_xy)
-        elif cmd == m.MAV_CMD_DO_REPOSITION:
-            change_mode = math.isfinite(p[1]) and int(p[1]) & m.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
-            if v.mode != Mode.GUIDED and not change_mode:
-                return self._deny(u, cmd, msg, "reposition needs GUIDED or the change-mode flag")
-            if v.mode != Mode.GUIDED:
-                # ArduCopter checks the target before it changes the mode: a refused target leaves the mode alone
-                if v.dead or not v.armed or v.alt_m <= 0.0:
-                    return self._deny(u, cmd, msg, "reposition: not flying")
-                before = v.mode, v.target_xy, v.target_alt_m
-                f.set_mode(u, Mode.GUIDED, pos_xy)
-                res = self._global_goto(u, frame, p[4], p[5], p[6], pos_xy, _yaw_param_deg(p[3]))
-                if not res.ok:
-                    f.set_mode(u, before[0], pos_xy)
-                    v.target_xy, v.target_alt_m = before[1], before[2]
-            else:
-                res = self._global_goto(u, frame, p[4], p[5], p[6], pos_xy, _yaw_param_deg(p[3]))
-        elif cmd == m.MAV_CMD_DO_CHANGE_SPEED:
-            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
-                return self._deny(u, cmd, msg, "change speed: speed type and speed must be numbers")
-            res = f.set_speed(u, int(p[0]), p[1])
-        elif cmd == m.MAV_CMD_CONDITION_YAW:
-            if not math.isfinite(p[0]):
-                return self._deny(u, cmd, msg, "yaw: angle is not a number")
-            direction = -1.0 if math.isfinite(p[2]) and p[2] < 0 else 1.0
-            heading = v.heading_deg + direction * p[0] if math.isfinite(p[3]) and p[3] > 0 else p[0]
-            res = f.set_yaw(u, heading % 360.0)
-        elif cmd == m.MAV_CMD_DO_PAUSE_CONTINUE:
-            res = f.pause(u, not (math.isfinite(p[0]) and p[0] > 0.5), pos_xy)
-        elif cmd == m.MAV_CMD_DO_FENCE_ENABLE:
-            # FENCE_ENABLE: the uploaded fence on/off; the flight area stays (the physics' constraint (f))
-            if not (math.isfinite(p[0]) and p[0] in (0.0, 1.0)):
-                return self._deny(u, cmd, msg, "fence enable: param1 must be 0 or 1", m.MAV_RESULT_UNSUPPORTED)
-            v.tuning.fence_enable = p[0] == 1.0
-            if p[0] == 0.0:
-                return ack(m.MAV_RESULT_ACCEPTED) + [self.statustext(u, "uploaded fence off; the flight area stays",
-                                                                     m.MAV_SEVERITY_INFO)]
-            return ack(m.MAV_RESULT_ACCEPTED)
-        elif cmd == m.MAV_CMD_MISSION_START:
-            # ArduPilot: start (or resume) the mission in AUTO; param1 = first item (0: from the current one).
-            # Disarmed it only switches to AUTO, which waits (ArduCopter accepts it there, mission or not)
-            first = int(p[0]) if math.isfinite(p[0]) else 0
-            if first > 0:
-                res = f.set_mission_current(u, first, pos_xy)
-                if not res.ok:
-                    return self._deny(u, cmd, msg, res.reason)
-            res = f.set_mode(u, Mode.AUTO, pos_xy)
-        elif cmd == m.MAV_CMD_DO_SET_MISSION_CURRENT:
-            if not math.isfinite(p[0]):
-                return self._deny(u, cmd, msg, "set current: seq is not a number")
-            res = f.set_mission_current(u, int(p[0]), pos_xy)
-            if not res.ok:     # an item the mission does not have is a bad parameter: DENIED, as in ArduCopter
-                return self._deny(u, cmd, msg, res.reason, m.MAV_RESULT_DENIED)
-        elif cmd == m.MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = m.mavlink_map[int(p[0])].msgname if math.isfinite(p[0]) and int(p[0]) in m.mavlink_map else None
-            if name is None or (name not in self.links[u].intervals_s and name != "AUTOPILOT_VERSION"):
-                return ack(m.MAV_RESULT_DENIED)          # ArduCopter's answer for a message it does not stream
-            us = p[1]
-            if not math.isfinite(us) or 0 < us < MIN_INTERVAL_US:
-                return self._deny(u, cmd, msg, f"interval {us:.4g} us: at least {MIN_INTERVAL_US} us")
-            if us < 0 and name == "HEARTBEAT":   # a vehicle without heartbeats is lost to every client
-                return self._deny(u, cmd, msg, "HEARTBEAT cannot be turned off")
-            self.links[u].intervals_s[name] = (DEFAULT_INTERVALS_S.get(name, 0.0) if us == 0 else
-                                               0.0 if us < 0 else us / 1e6)
-            return ack(m.MAV_RESULT_ACCEPTED)
-        elif cmd == m.MAV_CMD_GET_MESSAGE_INTERVAL:
-            name = m.mavlink_map[int(p[0])].msgname if math.isfinite(p[0]) and int(p[0]) in m.mavlink_map else None
-            interval = self.links[u].intervals_s.get(name or "", None)
-            us = 0 if interval is None else (-1 if interval <= 0 else int(round(interval * 1e6)))
-            return ack(m.MAV_RESULT_ACCEPTED) + [self._pack(u, m.MAVLink_message_interval_message(int(p[0]), us))]
-        elif cmd in (m.MAV_CMD_REQUEST_MESSAGE, m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, m.MAV_CMD_GET_HOME_POSITION):
-            msg_id = (m.MAVLINK_MSG_ID_AUTOPILOT_VERSION if cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else
-                      m.MAVLINK_MSG_ID_HOME_POSITION if cmd == m.MAV_CMD_GET_HOME_POSITION else
-                      int(p[0]) if math.isfinite(p[0]) else -1)
-            name = m.mavlink_map[msg_id].msgname if msg_id in m.mavlink_map else None
-            if name not in set(DEFAULT_INTERVALS_S) | {"AUTOPILOT_VERSION"}:
-                return ack(m.MAV_RESULT_FAILED)          # ArduCopter's answer for a message it cannot send
-            self._pending_requests.add((u, name))
-            return ack(m.MAV_RESULT_ACCEPTED)
-        elif cmd in _REFUSED_COMMANDS:
+        call = Call(u, msg, msg.command, p, frame, pos_xy)
+        handler = self._handlers.get(call.cmd)
+        if handler is None:
             self.links[u].stats.unknown_commands += 1
-            return self._deny(u, cmd, msg, _REFUSED_COMMANDS[cmd], m.MAV_RESULT_UNSUPPORTED)
-        else:
-            self.links[u].stats.unknown_commands += 1
-            return ack(m.MAV_RESULT_UNSUPPORTED)
+            if call.cmd in REFUSED:
+                return call.deny(self, REFUSED[call.cmd], m.MAV_RESULT_UNSUPPORTED)
+            return call.ack(self, m.MAV_RESULT_UNSUPPORTED)
+        res = handler(self, call)
+        if not isinstance(res, Result):         # the handler's own answer
+            return res
         if not res.ok:
             self.links[u].stats.rejected_commands += 1
             self.links[u].stats.geofence_refusals += res.kind is Refusal.GEOFENCE
-            return ack(m.MAV_RESULT_FAILED) + [self.statustext(u, res.reason)]
-        return ack(m.MAV_RESULT_ACCEPTED)
+            return call.ack(self, m.MAV_RESULT_FAILED) + [self.statustext(u, res.reason)]
+        return call.ack(self, m.MAV_RESULT_ACCEPTED)
 
     def take_requests(self, u: int) -> tuple[str, ...]:
         """Messages requested with REQUEST_MESSAGE since the last call, to send once now."""
@@ -930,11 +833,6 @@ _MISSION_MESSAGES = ("MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST", "MISSION_REQ
                      "MISSION_SET_CURRENT")
 
 
-def _yaw_param_deg(yaw: float) -> float | None:
-    """DO_REPOSITION's param 4: a heading in radians (as MAVSDK sends it), NaN = keep the yaw behaviour."""
-    return math.degrees(yaw) if math.isfinite(yaw) else None
-
-
 _NO_CONTROL = {
     "SET_ATTITUDE_TARGET": "attitude targets are not emulated",
     "MANUAL_CONTROL": "manual control is not emulated (no RC)",
@@ -942,10 +840,3 @@ _NO_CONTROL = {
 }
 """Control streams (MAVSDK's offboard attitude, a joystick) the motion model has no input for."""
 
-_REFUSED_COMMANDS = {
-    179: "home is fixed: the world's origin (--home-*)",        # DO_SET_HOME
-    185: "flight termination is not emulated",                                            # DO_FLIGHTTERMINATION
-    241: "calibration not emulated: sensors are simulated",                        # PREFLIGHT_CALIBRATION
-    246: "reboot/shutdown is not emulated: restart the world",                            # PREFLIGHT_REBOOT_SHUTDOWN
-}
-"""Commands a ground station sends that the emulation answers UNSUPPORTED with the reason in a STATUSTEXT."""
