@@ -12,14 +12,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 
 from .autopilot import Mode, Result
 
-if TYPE_CHECKING:
-    from .vehicle import MavlinkFleet
+MavlinkFleet = Any
+"""`sil.vehicle.MavlinkFleet`, which imports this table (so this module does not import it)."""
 
 MIN_INTERVAL_US = 10_000
 """Fastest telemetry interval a client may ask for (100 Hz)."""
@@ -164,7 +164,6 @@ def _message_name(mf: MavlinkFleet, value: float) -> str | None:
 
 
 def _set_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
-    from .vehicle import DEFAULT_INTERVALS_S
     m, intervals = mf.m, mf.links[c.u].intervals_s
     name = _message_name(mf, c.p[0])
     if name is None or (name not in intervals and name != "AUTOPILOT_VERSION"):
@@ -174,7 +173,7 @@ def _set_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
         return c.deny(mf, f"interval {us:.4g} us: at least {MIN_INTERVAL_US} us")
     if us < 0 and name == "HEARTBEAT":   # a vehicle without heartbeats is lost to every client
         return c.deny(mf, "HEARTBEAT cannot be turned off")
-    intervals[name] = DEFAULT_INTERVALS_S.get(name, 0.0) if us == 0 else 0.0 if us < 0 else us / 1e6
+    intervals[name] = mf.default_intervals_s.get(name, 0.0) if us == 0 else 0.0 if us < 0 else us / 1e6
     return c.ack(mf, m.MAV_RESULT_ACCEPTED)
 
 
@@ -187,13 +186,12 @@ def _get_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
 
 def _request_message(mf: MavlinkFleet, c: Call) -> Answer:
     """REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES and GET_HOME_POSITION: the message once, soon."""
-    from .vehicle import DEFAULT_INTERVALS_S
     m = mf.m
     msg_id = (m.MAVLINK_MSG_ID_AUTOPILOT_VERSION if c.cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else
               m.MAVLINK_MSG_ID_HOME_POSITION if c.cmd == m.MAV_CMD_GET_HOME_POSITION else
               int(c.p[0]) if math.isfinite(c.p[0]) else -1)
     name = m.mavlink_map[msg_id].msgname if msg_id in m.mavlink_map else None
-    if name not in set(DEFAULT_INTERVALS_S) | {"AUTOPILOT_VERSION"}:
+    if name not in set(mf.default_intervals_s) | {"AUTOPILOT_VERSION"}:
         return c.ack(mf, m.MAV_RESULT_FAILED)          # ArduCopter's answer for a message it cannot send
     mf._pending_requests.add((c.u, name))
     return c.ack(mf, m.MAV_RESULT_ACCEPTED)

@@ -156,6 +156,7 @@ class MavlinkFleet:
         self._from_companion = False      # the frame being handled comes from the vehicle's companion
         self._pending_requests: set[tuple[int, str]] = set()
         self._handlers = handlers_by_id(self.m)       # MAV_CMD -> its handler (sil/commands.py)
+        self.default_intervals_s = DEFAULT_INTERVALS_S
         # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
         self.last_target_ms = [-1] * len(fleet.vehicles)
         # simulated time each vehicle last heard its companion computer (None = never): the companion failsafe

@@ -107,7 +107,8 @@ def test_the_live_view_shows_the_fleet_and_the_sensors_and_follows_a_lockstep_se
             _wait("the view to answer", lambda: _get(url) == 200, 180, launch)
             browser.get(url)
             data = lambda k: browser.execute_script(f"return document.body.dataset.{k};")   # noqa: E731
-            _wait("the page to show the fleet", lambda: data("uavs") == "4" and int(data("slot")) >= 1, 60, launch)
+            # from slot 30 on the UAVs fly >= 100 m apart: four distinct discs (at the start they overlap)
+            _wait("the page to show the fleet", lambda: data("uavs") == "4" and int(data("slot")) >= 30, 120, launch)
             canvas = browser.find_element("id", "map").rect
             slot1, updates1 = int(data("slot")), int(data("updates"))
             shot1 = browser.get_screenshot_as_png()
