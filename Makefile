@@ -37,9 +37,10 @@ test: install lint
 	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=25 --ignore=tests/integration/test_zenoh_acl.py
 	$(BIN)/python -m pytest tests/integration/test_zenoh_acl.py
 
-# style and imports everywhere; types on the flight side (policy_runtime/, wire/)
+# style, layout (ruff format) and imports everywhere; types on the flight side (policy_runtime/, wire/)
 lint: install
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
 bench: install

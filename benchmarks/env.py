@@ -32,8 +32,7 @@ def _bench_batch(scenario: Scenario, B: int, min_time_s: float, min_steps: int, 
     env = BatchedEnv(scenario, B)
     rng = np.random.default_rng(seed)
     actions = rng.integers(0, env.n_actions, size=(64, B, env.n_uav))
-    n, dt = _measure(lambda k: env.step(actions[k % 64]), lambda: env.reset(seed), min_time_s, min_steps,
-                     horizon)
+    n, dt = _measure(lambda k: env.step(actions[k % 64]), lambda: env.reset(seed), min_time_s, min_steps, horizon)
     env_rate = n * B * env.n_uav / dt
 
     model = env.model
@@ -50,12 +49,22 @@ def _bench_batch(scenario: Scenario, B: int, min_time_s: float, min_steps: int, 
 
     kn, kdt = _measure(kernel_step, kernel_reset, min_time_s, min_steps, horizon)
     kernel_rate = kn * B * env.n_uav / kdt
-    return {"num_envs": B, "agent_steps_per_s": round(env_rate), "kernel_agent_steps_per_s": round(kernel_rate),
-            "env_steps": n, "kernel_steps": kn, "env_vs_kernel": round(env_rate / kernel_rate, 3)}
+    return {
+        "num_envs": B,
+        "agent_steps_per_s": round(env_rate),
+        "kernel_agent_steps_per_s": round(kernel_rate),
+        "env_steps": n,
+        "kernel_steps": kn,
+        "env_vs_kernel": round(env_rate / kernel_rate, 3),
+    }
 
 
-def bench_env(scenario: Scenario, num_envs: list[int], min_time_s: float = 1.0, min_steps: int = 5,
-              seed: int = 0) -> dict:
+def bench_env(scenario: Scenario, num_envs: list[int], min_time_s: float = 1.0, min_steps: int = 5, seed: int = 0) -> dict:
     results = [_bench_batch(scenario, B, min_time_s, min_steps, seed) for B in num_envs]
-    return {"benchmark": "env", "scenario": scenario.name, "n_uav": scenario.uav.count,
-            "n_sensor": scenario.sensors.count, "results": results}
+    return {
+        "benchmark": "env",
+        "scenario": scenario.name,
+        "n_uav": scenario.uav.count,
+        "n_sensor": scenario.sensors.count,
+        "results": results,
+    }

@@ -41,10 +41,13 @@ def bad_input_pool(n_uav: int, seed: int = 0) -> list[tuple[int, bytes]]:
     m = dialect.load()
     tx = m.MAVLink(None, srcSystem=255, srcComponent=190)
     rng = np.random.default_rng(seed)
-    valid = [m.MAVLink_command_long_message(1, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx),
-             m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                             10.0, 10.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)]
-    slow = (b"\xfd\x09" + bytes(8)) * 200              # 2 kB of frame starts: ~0.5 ms to parse
+    valid = [
+        m.MAVLink_command_long_message(1, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx),
+        m.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, 10.0, 10.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0
+        ).pack(tx),
+    ]
+    slow = (b"\xfd\x09" + bytes(8)) * 200  # 2 kB of frame starts: ~0.5 ms to parse
     oversize = bytes(rng.integers(0, 256, 70_000, dtype=np.uint8))
     pool = []
     for i in range(POOL_SIZE):
@@ -54,11 +57,11 @@ def bad_input_pool(n_uav: int, seed: int = 0) -> list[tuple[int, bytes]]:
             data = rng.integers(0, 256, int(rng.integers(1, 301)), dtype=np.uint8).tobytes()
         elif r < 0.75:
             frame = bytearray(valid[i % 2])
-            frame[int(rng.integers(1, len(frame)))] ^= 0xFF          # bad CRC (or a bad header)
+            frame[int(rng.integers(1, len(frame)))] ^= 0xFF  # bad CRC (or a bad header)
             data = bytes(frame)
         elif r < 0.85:
             frame = valid[i % 2]
-            data = frame[: int(rng.integers(1, len(frame)))]        # cut short
+            data = frame[: int(rng.integers(1, len(frame)))]  # cut short
         elif r < 0.90:
             sysid, data = 99, b"\xfd\x01" + bytes(10)
         elif r < 0.99:
@@ -81,17 +84,31 @@ def _rss_mb(pid: int) -> float | None:
 
 def _jitter(ticks: list[tuple[float, int]], nominal_s: float, start: float, end: float) -> dict:
     """|interval - nominal| between consecutive clock samples that arrived within [start, end)."""
-    errors = [abs((t1 - t0) - nominal_s * (s1 - s0)) * 1e3
-              for (t0, s0), (t1, s1) in itertools.pairwise(ticks) if start <= t0 and t1 < end and s1 > s0]
+    errors = [
+        abs((t1 - t0) - nominal_s * (s1 - s0)) * 1e3
+        for (t0, s0), (t1, s1) in itertools.pairwise(ticks)
+        if start <= t0 and t1 < end and s1 > s0
+    ]
     if not errors:
         return {"ticks": 0, "jitter_p50_ms": None, "jitter_p99_ms": None, "jitter_max_ms": None}
     a = np.array(errors)
-    return {"ticks": len(errors), "jitter_p50_ms": round(float(np.percentile(a, 50)), 2),
-            "jitter_p99_ms": round(float(np.percentile(a, 99)), 2), "jitter_max_ms": round(float(a.max()), 2)}
+    return {
+        "ticks": len(errors),
+        "jitter_p50_ms": round(float(np.percentile(a, 50)), 2),
+        "jitter_p99_ms": round(float(np.percentile(a, 99)), 2),
+        "jitter_max_ms": round(float(a.max()), 2),
+    }
 
 
-def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_000.0, flood_s: float = 10.0,
-                quiet_s: float = 3.0, start_timeout_s: float = 60.0, pool: str = "bad") -> dict:
+def bench_flood(
+    scenario: ScenarioRef,
+    clock: str = "x4",
+    rate_hz: float = 20_000.0,
+    flood_s: float = 10.0,
+    quiet_s: float = 3.0,
+    start_timeout_s: float = 60.0,
+    pool: str = "bad",
+) -> dict:
     """`pool`: "bad" (the pool above) or "fuzz" (`benchmarks.fuzz.Fuzzer`'s mutated, signed companion
     frames, generated as they are sent; the world then signs and checks signatures)."""
     if pool not in ("bad", "fuzz"):
@@ -104,8 +121,10 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
     sc = scenario.load()
     nominal_s = sc.time.slot_s / speed
     if quiet_s + flood_s + 2.0 > sc.time.episode_slots * nominal_s:
-        raise ValueError(f"quiet {quiet_s:g} s + flood {flood_s:g} s: longer than the episode at {clock} "
-                         f"({sc.time.episode_slots * nominal_s:g} s wall)")
+        raise ValueError(
+            f"quiet {quiet_s:g} s + flood {flood_s:g} s: longer than the episode at {clock} "
+            f"({sc.time.episode_slots * nominal_s:g} s wall)"
+        )
     port = free_tcp_port()
     session_name = f"flood{port}"
     clink = LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session=session_name)
@@ -124,18 +143,31 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
         def on_clock(sample: zenoh.Sample) -> None:
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 ticks.append((time.monotonic(), int(json.loads(sample.payload.to_bytes())["slot"])))
+
         sub = session.declare_subscriber(clink.clock_key(), on_clock)
         pubs = {sysid: session.declare_publisher(clink.vehicle_in(sysid)) for sysid in sysids}
         if pool == "fuzz":
             key_file = Path(tmp) / "fuzz.key"
             key_file.write_bytes(KEY)
             key_file.chmod(0o600)
-        args = ["world", "--scenario", scenario.path,
-                *[a for o in scenario.overrides for a in ("--set", o)],
-                "--clock", clock, "--airborne",
-                "--connect", f"tcp/127.0.0.1:{port}", "--session", session_name,
-                "--tlog", str(tlog_path), "--summary", str(summary_path),
-                *(["--mavlink-key", str(key_file)] if key_file else [])]
+        args = [
+            "world",
+            "--scenario",
+            scenario.path,
+            *[a for o in scenario.overrides for a in ("--set", o)],
+            "--clock",
+            clock,
+            "--airborne",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--session",
+            session_name,
+            "--tlog",
+            str(tlog_path),
+            "--summary",
+            str(summary_path),
+            *(["--mavlink-key", str(key_file)] if key_file else []),
+        ]
         world = start_cli(args, Path(tmp) / "world.log")
         rss: list[tuple[float, float]] = []
         done = threading.Event()
@@ -145,6 +177,7 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
                 v = _rss_mb(world.pid)
                 if v is not None:
                     rss.append((time.monotonic(), v))
+
         watcher = threading.Thread(target=watch_rss, daemon=True)
         watcher.start()
         sent = 0
@@ -153,8 +186,9 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
             while len(ticks) < 3 and time.monotonic() < deadline and world.poll() is None:
                 time.sleep(0.05)
             if len(ticks) < 3:
-                raise RuntimeError(f"the world did not tick within {start_timeout_s:g} s:\n"
-                                   + (Path(tmp) / "world.log").read_text()[-2000:])
+                raise RuntimeError(
+                    f"the world did not tick within {start_timeout_s:g} s:\n" + (Path(tmp) / "world.log").read_text()[-2000:]
+                )
             # zenoh's receiving side takes ~20 MB once, after its first few large samples: a primer
             # of oversize ones keeps that one-time library cost (reported apart) out of the growth
             # the flood causes
@@ -166,7 +200,7 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
             quiet_start = time.monotonic()
             time.sleep(quiet_s)
             flood_start = time.monotonic()
-            chunk = max(1, int(rate_hz / 1000))          # a chunk per millisecond
+            chunk = max(1, int(rate_hz / 1000))  # a chunk per millisecond
             i = 0
             while time.monotonic() < flood_start + flood_s:
                 for _ in range(chunk):
@@ -178,7 +212,7 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
                 if ahead > 0:
                     time.sleep(ahead)
             flood_end = time.monotonic()
-            time.sleep(1.0)           # the world works off its backlog
+            time.sleep(1.0)  # the world works off its backlog
         finally:
             stop(world)
             done.set()
@@ -192,22 +226,44 @@ def bench_flood(scenario: ScenarioRef, clock: str = "x4", rate_hz: float = 20_00
         tlog = check_tlog(str(tlog_path))
         rejected_log = summary["recordings"]["rejected_log"]
     mav_in = summary["inbox"]["mav_in"]
-    accounted = mav_in["received"] == (mav_in["parsed"] + sum(mav_in["rejected"].values()) + mav_in["dropped_full"]
-                                       + mav_in["dropped_oversize"] + mav_in["queued"])
+    accounted = mav_in["received"] == (
+        mav_in["parsed"]
+        + sum(mav_in["rejected"].values())
+        + mav_in["dropped_full"]
+        + mav_in["dropped_oversize"]
+        + mav_in["queued"]
+    )
     unprimed = [v for t, v in rss if t < primer_at]
     before = [v for t, v in rss if quiet_start + quiet_s / 2 <= t < flood_start]
     during = [v for t, v in rss if flood_start <= t]
     base = float(np.median(before)) if before else None
     peak = max(during) if during else None
-    return {"benchmark": "flood", "pool": pool, "clock": clock, "scenario": sc.name, "uavs": sc.uav.count,
-            "nominal_tick_ms": round(nominal_s * 1e3, 3), "rate_target_hz": rate_hz,
-            "rate_sent_hz": round(sent / (flood_end - flood_start)), "samples_sent": sent, "flood_s": flood_s,
-            "results": [{"phase": "quiet", **_jitter(ticks, nominal_s, quiet_start, flood_start)},
-                        {"phase": "flood", **_jitter(ticks, nominal_s, flood_start, flood_end)}],
-            "rss_mb": {"before_flood": round(base, 1) if base else None, "peak": round(peak, 1) if peak else None,
-                       "growth": round(peak - base, 1) if base and peak else None,
-                       "zenoh_first_large_sample": round(base - unprimed[-1], 1) if base and unprimed else None},
-            "world_clock": summary["clock"], "inbox": mav_in, "accounted": accounted,
-            "tlog": {k: tlog[k] for k in ("records", "bytes", "whole")},
-            "rejected_log": {k: rejected_log[k] for k in ("lines", "not_logged", "bytes")},
-            "slots": summary["slots"], "real_time_factor": round(summary["real_time_factor"], 2)}
+    return {
+        "benchmark": "flood",
+        "pool": pool,
+        "clock": clock,
+        "scenario": sc.name,
+        "uavs": sc.uav.count,
+        "nominal_tick_ms": round(nominal_s * 1e3, 3),
+        "rate_target_hz": rate_hz,
+        "rate_sent_hz": round(sent / (flood_end - flood_start)),
+        "samples_sent": sent,
+        "flood_s": flood_s,
+        "results": [
+            {"phase": "quiet", **_jitter(ticks, nominal_s, quiet_start, flood_start)},
+            {"phase": "flood", **_jitter(ticks, nominal_s, flood_start, flood_end)},
+        ],
+        "rss_mb": {
+            "before_flood": round(base, 1) if base else None,
+            "peak": round(peak, 1) if peak else None,
+            "growth": round(peak - base, 1) if base and peak else None,
+            "zenoh_first_large_sample": round(base - unprimed[-1], 1) if base and unprimed else None,
+        },
+        "world_clock": summary["clock"],
+        "inbox": mav_in,
+        "accounted": accounted,
+        "tlog": {k: tlog[k] for k in ("records", "bytes", "whole")},
+        "rejected_log": {k: rejected_log[k] for k in ("lines", "not_logged", "bytes")},
+        "slots": summary["slots"],
+        "real_time_factor": round(summary["real_time_factor"], 2),
+    }

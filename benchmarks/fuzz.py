@@ -25,34 +25,36 @@ REFRESH_EVERY = 200
 
 def mutate(rng: np.random.Generator, corpus: list[bytes]) -> bytes:
     """One damaged sample made from the frames in `corpus`."""
+
     def pick() -> bytearray:
         return bytearray(corpus[int(rng.integers(len(corpus)))])
+
     kind = int(rng.integers(9))
     f = pick()
-    if kind == 0:                                                 # flip 1-3 bits
+    if kind == 0:  # flip 1-3 bits
         for _ in range(int(rng.integers(1, 4))):
             i = int(rng.integers(len(f)))
             f[i] ^= 1 << int(rng.integers(8))
-    elif kind == 1:                                               # truncated
+    elif kind == 1:  # truncated
         f = f[: int(rng.integers(len(f)))]
-    elif kind == 2:                                               # bytes inserted
+    elif kind == 2:  # bytes inserted
         i = int(rng.integers(len(f) + 1))
         f[i:i] = rng.bytes(int(rng.integers(1, 40)))
-    elif kind == 3:                                               # a range overwritten
+    elif kind == 3:  # a range overwritten
         i = int(rng.integers(len(f)))
-        f[i: i + 8] = rng.bytes(8)
-    elif kind == 4:                                               # length, flags or message id
+        f[i : i + 8] = rng.bytes(8)
+    elif kind == 4:  # length, flags or message id
         f[int(rng.choice([1, 2, 3, 7, 8, 9]))] = int(rng.integers(256))
-    elif kind == 5:                                               # several frames, one of them damaged
+    elif kind == 5:  # several frames, one of them damaged
         parts = [pick() for _ in range(int(rng.integers(2, 5)))]
         j = int(rng.integers(len(parts)))
         parts[j] = parts[j][: int(rng.integers(len(parts[j])))]
         f = bytearray(b"".join(parts))
-    elif kind == 6:                                               # noise
+    elif kind == 6:  # noise
         f = bytearray(rng.bytes(int(rng.integers(0, 300))))
-    elif kind == 7:                                               # a frame twice: the second is a replay
+    elif kind == 7:  # a frame twice: the second is a replay
         f = f + f
-    else:                                                         # MAVLink1 framing of a v2 frame
+    else:  # MAVLink1 framing of a v2 frame
         f[0] = 0xFE
     return bytes(f)
 
@@ -66,14 +68,17 @@ def companion_tx(m, sysid: int):
 
 def companion_corpus(m, tx, sysid: int) -> list[bytes]:
     """What a companion sends its vehicle, freshly signed."""
-    msgs = [m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3),
-            m.MAVLink_command_long_message(sysid, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0),
-            m.MAVLink_command_long_message(sysid, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 80),
-            m.MAVLink_command_long_message(sysid, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 1e5, 0, 0, 0, 0, 0),
-            m.MAVLink_set_position_target_local_ned_message(1000, sysid, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                            10.0, 20.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0),
-            m.MAVLink_param_request_list_message(sysid, 1),
-            m.MAVLink_mission_request_list_message(sysid, 1, 0)]
+    msgs = [
+        m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3),
+        m.MAVLink_command_long_message(sysid, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0),
+        m.MAVLink_command_long_message(sysid, 1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 80),
+        m.MAVLink_command_long_message(sysid, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 1e5, 0, 0, 0, 0, 0),
+        m.MAVLink_set_position_target_local_ned_message(
+            1000, sysid, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, 10.0, 20.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0
+        ),
+        m.MAVLink_param_request_list_message(sysid, 1),
+        m.MAVLink_mission_request_list_message(sysid, 1, 0),
+    ]
     return [msg.pack(tx) for msg in msgs]
 
 
@@ -124,7 +129,7 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
 
     world = World(sc, WorldConfig(seed=seed), airborne=True)
     world.mav.enable_signing(KEY)
-    for _ in range(2 * world.cfg.substeps):   # compiles the physics kernels before RSS is measured
+    for _ in range(2 * world.cfg.substeps):  # compiles the physics kernels before RSS is measured
         world.step()
     fuzz = Fuzzer(sc.uav.count, seed)
     escaped = accepted = rejected = empty = traceless = 0
@@ -144,23 +149,37 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
             world.step()
     wall = time.perf_counter() - t0
     links = world.mav.links
-    ledger_ok = (sum(lk.stats.received for lk in links) == accepted
-                 and sum(lk.stats.bad_frames for lk in links) + world.mav.rejections().total() == rejected)
-    results.append({"parser": "world", "samples": frames, "escaped_exceptions": escaped, "frames_accepted": accepted,
-                    "pieces_rejected": rejected, "empty_samples": empty,
-                    "samples_without_outcome": traceless, "ledger_ok": ledger_ok,
-                    "samples_per_s": round(frames / wall), "rss_growth_mb": round(_rss_mb() - rss0, 1)})
+    ledger_ok = (
+        sum(lk.stats.received for lk in links) == accepted
+        and sum(lk.stats.bad_frames for lk in links) + world.mav.rejections().total() == rejected
+    )
+    results.append(
+        {
+            "parser": "world",
+            "samples": frames,
+            "escaped_exceptions": escaped,
+            "frames_accepted": accepted,
+            "pieces_rejected": rejected,
+            "empty_samples": empty,
+            "samples_without_outcome": traceless,
+            "ledger_ok": ledger_ok,
+            "samples_per_s": round(frames / wall),
+            "rss_growth_mb": round(_rss_mb() - rss0, 1),
+        }
+    )
 
     with tempfile.TemporaryDirectory() as tmp:
         key = f"{tmp}/key"
         with open(key, "wb") as f:
             f.write(KEY)
         import os
+
         os.chmod(key, 0o600)
 
         class _Sink:
             def send(self, frame: bytes) -> None:
                 pass
+
         pilot = Pilot(RuntimeProcessConfig(policy=policy, sysid=1, mavlink_key=key), _Sink(), clock="world")
     telemetry = World(sc, WorldConfig(seed=seed + 1), airborne=True)
     telemetry.mav.enable_signing(KEY)
@@ -181,8 +200,16 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
         traceless += after == before and data != b""
         before = after
     wall = time.perf_counter() - t0
-    results.append({"parser": "runtime", "samples": frames, "escaped_exceptions": escaped,
-                    "samples_without_trace": traceless, **{k: pilot.counters[k] for k in names},
-                    "samples_per_s": round(frames / wall), "rss_growth_mb": round(_rss_mb() - rss0, 1)})
+    results.append(
+        {
+            "parser": "runtime",
+            "samples": frames,
+            "escaped_exceptions": escaped,
+            "samples_without_trace": traceless,
+            **{k: pilot.counters[k] for k in names},
+            "samples_per_s": round(frames / wall),
+            "rss_growth_mb": round(_rss_mb() - rss0, 1),
+        }
+    )
     pilot.close()
     return {"benchmark": "fuzz", "seed": seed, "results": results}

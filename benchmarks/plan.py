@@ -16,7 +16,7 @@ from world_model import Scenario, WorldModel
 
 def bench_plan(scenario: Scenario, layout_seeds: list[int]) -> dict:
     model = WorldModel.from_scenario(scenario)
-    plan_fleet(scenario, model.sensor_layout(layout_seeds[0]))          # compile, warm caches
+    plan_fleet(scenario, model.sensor_layout(layout_seeds[0]))  # compile, warm caches
     results = []
     for seed in layout_seeds:
         sc = dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=seed)).validate()
@@ -26,7 +26,14 @@ def bench_plan(scenario: Scenario, layout_seeds: list[int]) -> dict:
         t1 = time.perf_counter()
         bound = peak_aoi_lower_bound(sc, sensors)
         t2 = time.perf_counter()
-        results.append({"layout_seed": seed, "plan_s": round(t1 - t0, 2), "bound_s": round(t2 - t1, 2),
-                        "peak_aoi_s": plan.simulated_peak_s, "lower_bound_s": bound.lower_bound_s,
-                        "variant": plan.variant})
+        results.append(
+            {
+                "layout_seed": seed,
+                "plan_s": round(t1 - t0, 2),
+                "bound_s": round(t2 - t1, 2),
+                "peak_aoi_s": plan.simulated_peak_s,
+                "lower_bound_s": bound.lower_bound_s,
+                "variant": plan.variant,
+            }
+        )
     return {"benchmark": "plan", "scenario": scenario.name, "results": results}

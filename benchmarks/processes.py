@@ -13,9 +13,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def start_cli(args: list[str], log: Path) -> subprocess.Popen:
     """`python -m lbdsil.cli ARGS` from the checkout, stdout and stderr to `log`."""
-    with open(log, "w") as out:        # the child holds its own descriptor
-        return subprocess.Popen([sys.executable, "-m", "lbdsil.cli", *args], cwd=ROOT, stdout=out,
-                                stderr=subprocess.STDOUT, start_new_session=True)
+    with open(log, "w") as out:  # the child holds its own descriptor
+        return subprocess.Popen(
+            [sys.executable, "-m", "lbdsil.cli", *args], cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
 
 
 def stop(p: subprocess.Popen, grace_s: float = 60.0) -> None:

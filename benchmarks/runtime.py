@@ -44,27 +44,35 @@ def _latencies_us(rt: PolicyRuntime, sc: Scenario, decisions: int, warmup: int, 
     return out
 
 
-def bench_runtime(policy: str, scenario: Scenario | None = None, decisions: int = 5000, warmup: int = 500,
-                  seed: int = 0) -> dict:
+def bench_runtime(policy: str, scenario: Scenario | None = None, decisions: int = 5000, warmup: int = 500, seed: int = 0) -> dict:
     """Latency per backend: TorchScript if torch is installed; ONNX Runtime if installed and in the
     artifact (a torch-free runtime install measures ONNX Runtime only)."""
     has_torch = importlib.util.find_spec("torch") is not None
     if has_torch:
         import torch
+
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
     results = []
     try:
         art = load_artifact(policy, scenario)
         backends = (["torchscript"] if has_torch else []) + (
-            ["onnxruntime"] if art.onnx_graph(0) is not None and onnxruntime_available() else [])
+            ["onnxruntime"] if art.onnx_graph(0) is not None and onnxruntime_available() else []
+        )
         for backend in backends:
             rt = PolicyRuntime(art, 0, RuntimeConfig(backend=backend))
             lat = _latencies_us(rt, art.scenario, decisions, warmup, seed)
             p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
-            results.append({"backend": backend, "p50_us": round(float(p50), 1), "p99_us": round(float(p99), 1),
-                            "p99_9_us": round(float(p999), 1), "max_us": round(float(lat.max()), 1),
-                            "mean_us": round(float(lat.mean()), 1)})
+            results.append(
+                {
+                    "backend": backend,
+                    "p50_us": round(float(p50), 1),
+                    "p99_us": round(float(p99), 1),
+                    "p99_9_us": round(float(p999), 1),
+                    "max_us": round(float(lat.max()), 1),
+                    "mean_us": round(float(lat.mean()), 1),
+                }
+            )
     finally:
         if has_torch:
             torch.set_num_threads(threads)

@@ -37,9 +37,16 @@ BEAMS_PER_UAV = 2.5
 
 
 def fleet_scenario(scenario: ScenarioRef, n: int, slots: int) -> ScenarioRef:
-    return ScenarioRef(scenario.path, scenario.overrides + (
-        f"uav.count={n}", grid_start_positions(n), f"laser.count={max(10, math.ceil(BEAMS_PER_UAV * n))}",
-        f"time.episode_slots={slots}"))
+    return ScenarioRef(
+        scenario.path,
+        scenario.overrides
+        + (
+            f"uav.count={n}",
+            grid_start_positions(n),
+            f"laser.count={max(10, math.ceil(BEAMS_PER_UAV * n))}",
+            f"time.episode_slots={slots}",
+        ),
+    )
 
 
 def pick_policy(policy: str, scenario: ScenarioRef) -> str:
@@ -49,25 +56,44 @@ def pick_policy(policy: str, scenario: ScenarioRef) -> str:
     try:
         load_fleet_artifact(FLEET_POLICY, scenario.load())
         return FLEET_POLICY
-    except ValueError:          # outside the artifact's ranges
+    except ValueError:  # outside the artifact's ranges
         return TEACHER_POLICY
 
 
-def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", clock: str = "x5",
-                  slots: int = 300, teammates: str = "fleet", out: str = "", runtimes_per_process: int = 1,
-                  fleet_beacon_refresh_slots: int = 1, autopilot: str = "emulated", sitl_binary: str = "") -> dict:
+def bench_session(
+    scenario: ScenarioRef,
+    uavs: list[int],
+    policy: str = "auto",
+    clock: str = "x5",
+    slots: int = 300,
+    teammates: str = "fleet",
+    out: str = "",
+    runtimes_per_process: int = 1,
+    fleet_beacon_refresh_slots: int = 1,
+    autopilot: str = "emulated",
+    sitl_binary: str = "",
+) -> dict:
     vehicles = ArduCopterConfig(autopilot=autopilot, sitl_binary=sitl_binary).validate()
     results = []
     root = Path(out) if out else Path(tempfile.mkdtemp(prefix="lbdsil-bench-session-"))
     for n in uavs:
         sc_ref = fleet_scenario(scenario, n, slots)
         flown = pick_policy(policy, sc_ref)
-        cfg = LaunchConfig(scenario=sc_ref, policy=flown, clock=clock, airborne=not vehicles.arducopter,
-                           failsafe=None if vehicles.arducopter else 0.0, vehicles=vehicles,
-                           status_every_s=0.0, out=str(root / f"uavs{n}"), teammates=teammates,
-                           start_timeout_s=max(90.0, 6.0 * n), duration_s=0.0,
-                           runtimes_per_process=runtimes_per_process,
-                           fleet_beacon_refresh_slots=fleet_beacon_refresh_slots)
+        cfg = LaunchConfig(
+            scenario=sc_ref,
+            policy=flown,
+            clock=clock,
+            airborne=not vehicles.arducopter,
+            failsafe=None if vehicles.arducopter else 0.0,
+            vehicles=vehicles,
+            status_every_s=0.0,
+            out=str(root / f"uavs{n}"),
+            teammates=teammates,
+            start_timeout_s=max(90.0, 6.0 * n),
+            duration_s=0.0,
+            runtimes_per_process=runtimes_per_process,
+            fleet_beacon_refresh_slots=fleet_beacon_refresh_slots,
+        )
         summary = run_launch(cfg)
         rts = [r for r in summary["runtimes"].values() if r]
         slots_flown = max(int(summary.get("slots") or 0), 1)
@@ -77,21 +103,34 @@ def bench_session(scenario: ScenarioRef, uavs: list[int], policy: str = "auto", 
         groups = summary.get("runtime_processes") or {}
         lost = {str(k) for name, code in exits.items() if code not in (0, None) for k in groups.get(name, ())}
         lost |= {str(k) for k, r in summary["runtimes"].items() if not r or int(r.get("slot", -1)) < slots_flown - 2}
-        results.append({
-            "uavs": n, "policy": flown, "clock": clock, "teammates": teammates, "slots": summary.get("slots"),
-            "real_time_factor": summary.get("real_time_factor"),
-            # a process's peak RSS shared out over the runtimes it ran
-            "runtime_rss_mb": max((round(r.get("peak_rss_mb", 0.0) / r.get("runtimes_in_process", 1), 1) for r in rts),
-                                  default=None),
-            "process_rss_mb": max((r.get("peak_rss_mb", 0.0) for r in rts), default=None),
-            "runtimes_per_process": runtimes_per_process, "fleet_beacon_refresh_slots": fleet_beacon_refresh_slots,
-            "frames_per_runtime_per_slot": round(sum(r["frames_in"] for r in rts) / max(len(rts), 1) / slots_flown, 1),
-            "decision_p99_us": max((r["decision_latency_us"]["p99"] for r in rts), default=None),
-            "runtimes_reporting": len(rts), "runtimes_lost": len(lost),
-            "world_frames_per_slot": round((summary["messages"]["sent"] or 0) / slots_flown, 1),
-            "autopilot": autopilot,
-            "sitl_time_factor_min": min((v["sitl_time_factor"] for v in summary["arducopter"]["vehicles"]),
-                                        default=None) if "arducopter" in summary else None,
-            "peak_aoi_s": summary.get("peak_aoi_s"), "dead_uavs": summary.get("dead_uavs"),
-            "collisions": summary.get("collisions"), "out": cfg.out})
+        results.append(
+            {
+                "uavs": n,
+                "policy": flown,
+                "clock": clock,
+                "teammates": teammates,
+                "slots": summary.get("slots"),
+                "real_time_factor": summary.get("real_time_factor"),
+                # a process's peak RSS shared out over the runtimes it ran
+                "runtime_rss_mb": max(
+                    (round(r.get("peak_rss_mb", 0.0) / r.get("runtimes_in_process", 1), 1) for r in rts), default=None
+                ),
+                "process_rss_mb": max((r.get("peak_rss_mb", 0.0) for r in rts), default=None),
+                "runtimes_per_process": runtimes_per_process,
+                "fleet_beacon_refresh_slots": fleet_beacon_refresh_slots,
+                "frames_per_runtime_per_slot": round(sum(r["frames_in"] for r in rts) / max(len(rts), 1) / slots_flown, 1),
+                "decision_p99_us": max((r["decision_latency_us"]["p99"] for r in rts), default=None),
+                "runtimes_reporting": len(rts),
+                "runtimes_lost": len(lost),
+                "world_frames_per_slot": round((summary["messages"]["sent"] or 0) / slots_flown, 1),
+                "autopilot": autopilot,
+                "sitl_time_factor_min": min((v["sitl_time_factor"] for v in summary["arducopter"]["vehicles"]), default=None)
+                if "arducopter" in summary
+                else None,
+                "peak_aoi_s": summary.get("peak_aoi_s"),
+                "dead_uavs": summary.get("dead_uavs"),
+                "collisions": summary.get("collisions"),
+                "out": cfg.out,
+            }
+        )
     return {"results": results}

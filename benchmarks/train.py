@@ -19,7 +19,7 @@ def bench_fleet(scenario: Scenario, iterations: int, seed: int) -> list[dict]:
 
     cfg = FleetTrainConfig(imitation_iters=iterations, ppo_iters=iterations)
     tr = FleetTrainer(scenario, cfg, seed)
-    tr.imitation_step()                     # compile and warm up the encoder and the tour solver
+    tr.imitation_step()  # compile and warm up the encoder and the tour solver
     out = []
     for phase, step in (("imitation", tr.imitation_step), ("ppo", tr.ppo_step)):
         s0, d0 = tr.env_steps, tr.decisions
@@ -29,10 +29,18 @@ def bench_fleet(scenario: Scenario, iterations: int, seed: int) -> list[dict]:
             row = step()
             agents += row["uavs"] * cfg.num_envs * scenario.time.episode_slots
         dt = time.perf_counter() - start
-        out.append({"algo": f"fleet ({phase})", "agent_steps_per_s": round(agents / dt),
-                    "env_steps_per_s": round((tr.env_steps - s0) / dt),
-                    "decisions_per_s": round((tr.decisions - d0) / dt), "iterations": iterations,
-                    "warmup_iterations": 1, "num_envs": cfg.num_envs, "seconds": round(dt, 2)})
+        out.append(
+            {
+                "algo": f"fleet ({phase})",
+                "agent_steps_per_s": round(agents / dt),
+                "env_steps_per_s": round((tr.env_steps - s0) / dt),
+                "decisions_per_s": round((tr.decisions - d0) / dt),
+                "iterations": iterations,
+                "warmup_iterations": 1,
+                "num_envs": cfg.num_envs,
+                "seconds": round(dt, 2),
+            }
+        )
     return out
 
 
@@ -54,7 +62,15 @@ def bench_train(scenario: Scenario, algos: list[str], iterations: int = 2, seed:
             learner.iterate()
         dt = time.perf_counter() - start
         env_steps = learner.env_steps - steps0
-        results.append({"algo": algo, "agent_steps_per_s": round(env_steps * scenario.uav.count / dt),
-                        "env_steps_per_s": round(env_steps / dt), "iterations": iterations,
-                        "warmup_iterations": warm, "num_envs": cfg.num_envs, "seconds": round(dt, 2)})
+        results.append(
+            {
+                "algo": algo,
+                "agent_steps_per_s": round(env_steps * scenario.uav.count / dt),
+                "env_steps_per_s": round(env_steps / dt),
+                "iterations": iterations,
+                "warmup_iterations": warm,
+                "num_envs": cfg.num_envs,
+                "seconds": round(dt, 2),
+            }
+        )
     return {"benchmark": "train", "scenario": scenario.name, "results": results}

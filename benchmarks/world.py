@@ -40,8 +40,9 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
     m = dialect.load()
     results = []
     for n in uavs:
-        fleet = ScenarioRef(scenario.path, scenario.overrides + (f"uav.count={n}", grid_start_positions(n),
-                                                                "uav.min_separation_m=1.0"))
+        fleet = ScenarioRef(
+            scenario.path, scenario.overrides + (f"uav.count={n}", grid_start_positions(n), "uav.min_separation_m=1.0")
+        )
         port = free_tcp_port()
         # the client listens and the world connects, so the client's subscription is known to the
         # world from its first sample on (the other way round, frames sent before the client's
@@ -54,22 +55,34 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
             link.subscribe(clink.vehicle_out(), sink)
             time.sleep(0.3)
             # 1) accelerated: as fast as possible, every frame published and received
-            cfg = WorldProcessConfig(scenario=fleet, clock="x1000000", airborne=True,
-                                     duration_s=sim_seconds, link=wlink, world=WorldConfig(substeps=10, fleet_beacons=False))
+            cfg = WorldProcessConfig(
+                scenario=fleet,
+                clock="x1000000",
+                airborne=True,
+                duration_s=sim_seconds,
+                link=wlink,
+                world=WorldConfig(substeps=10, fleet_beacons=False),
+            )
             stop, th, res = _run_world(cfg)
             th.join(timeout=600)
             stop.set()
             counter = m.MAVLink(None)
             received, quiet_since = 0, time.monotonic()
-            while time.monotonic() - quiet_since < 1.0:      # let samples still in flight arrive
+            while time.monotonic() - quiet_since < 1.0:  # let samples still in flight arrive
                 batch = sink.drain()
                 if batch:
                     quiet_since = time.monotonic()
                 received += sum(len(counter.parse_buffer(data) or []) for _, data in batch)
                 time.sleep(0.01)
             # 2) command round trip in real time
-            cfg_rt = WorldProcessConfig(scenario=fleet, clock="realtime", airborne=True,
-                                        duration_s=3600.0, link=wlink, world=WorldConfig(substeps=10, fleet_beacons=False))
+            cfg_rt = WorldProcessConfig(
+                scenario=fleet,
+                clock="realtime",
+                airborne=True,
+                duration_s=3600.0,
+                link=wlink,
+                world=WorldConfig(substeps=10, fleet_beacons=False),
+            )
             stop, th, _ = _run_world(cfg_rt)
             inbox = Inbox()
             link.subscribe(clink.vehicle_out(1), inbox)
@@ -80,8 +93,9 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
             time.sleep(0.5)
             while len(rtts) < rtt_samples and time.monotonic() < deadline:
                 inbox.drain()
-                frame = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0,
-                                                       m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0).pack(tx)
+                frame = m.MAVLink_command_long_message(
+                    1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0
+                ).pack(tx)
                 t0 = time.perf_counter()
                 link.publish(clink.vehicle_in(1), frame)
                 got = False
@@ -96,10 +110,16 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
             stop.set()
             th.join(timeout=30)
             link.close()
-        results.append({"uavs": n, "real_time_factor": round(res["real_time_factor"], 1),
-                        "frames_published": res["frames_out"], "samples_published": res["samples_out"],
-                        "frames_received_by_client": received,
-                        "command_rtt_p50_us": round(float(np.percentile(rtts, 50))) if rtts else None,
-                        "command_rtt_p99_us": round(float(np.percentile(rtts, 99))) if rtts else None,
-                        "rtt_samples": len(rtts)})
+        results.append(
+            {
+                "uavs": n,
+                "real_time_factor": round(res["real_time_factor"], 1),
+                "frames_published": res["frames_out"],
+                "samples_published": res["samples_out"],
+                "frames_received_by_client": received,
+                "command_rtt_p50_us": round(float(np.percentile(rtts, 50))) if rtts else None,
+                "command_rtt_p99_us": round(float(np.percentile(rtts, 99))) if rtts else None,
+                "rtt_samples": len(rtts),
+            }
+        )
     return {"benchmark": "world", "sim_seconds": sim_seconds, "results": results}

@@ -55,6 +55,7 @@ def _bomb(dst: Path, size_mb: int) -> int:
 def bench_zipbomb(size_mb: int = 1024) -> dict:
     from policy_runtime.artifact_signing import write_key_pair
     from training.export import sign_artifact
+
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         private, public = write_key_pair(d / "key.pem")[:2]
@@ -64,10 +65,18 @@ def bench_zipbomb(size_mb: int = 1024) -> dict:
         for name, _src, key in (("unsigned load", ARTIFACT, ""), ("trusted key", signed, str(public))):
             path = d / f"bomb-{name.replace(' ', '-')}.lbdpolicy"
             compressed = _bomb(path, size_mb)
-            out = subprocess.run([sys.executable, "-c", _CHILD, str(path), key], cwd=ROOT, capture_output=True,
-                                 text=True, timeout=600, check=True)
-            results.append({"case": name, "member_mb": size_mb, "file_mb": round(path.stat().st_size / 2**20, 2),
-                            "compressed_member_kb": round(compressed / 1024, 1), **json.loads(out.stdout)})
+            out = subprocess.run(
+                [sys.executable, "-c", _CHILD, str(path), key], cwd=ROOT, capture_output=True, text=True, timeout=600, check=True
+            )
+            results.append(
+                {
+                    "case": name,
+                    "member_mb": size_mb,
+                    "file_mb": round(path.stat().st_size / 2**20, 2),
+                    "compressed_member_kb": round(compressed / 1024, 1),
+                    **json.loads(out.stdout),
+                }
+            )
     return {"benchmark": "zipbomb", "results": results}
 
 

@@ -28,10 +28,21 @@ class EpisodeTracker:
 
     def finish(self, env: BatchedEnv, res: StepResult, peak_from_slot: int | None = None) -> list[EpisodeStats]:
         s = self.sums
-        return [env.metrics.stats(env.world, env.scenario.uav.capacity_j, b, rewards={
-            "episode_return": float(s["total"][b]), "aoi_reward": float(s["aoi"][b]),
-            "energy_reward": float(s["penalty"][b]), "collection_reward": float(s["collection"][b])},
-            from_slot=peak_from_slot) for b in range(env.num_envs)]
+        return [
+            env.metrics.stats(
+                env.world,
+                env.scenario.uav.capacity_j,
+                b,
+                rewards={
+                    "episode_return": float(s["total"][b]),
+                    "aoi_reward": float(s["aoi"][b]),
+                    "energy_reward": float(s["penalty"][b]),
+                    "collection_reward": float(s["collection"][b]),
+                },
+                from_slot=peak_from_slot,
+            )
+            for b in range(env.num_envs)
+        ]
 
 
 def run_episodes(policy: Policy, env: BatchedEnv, seed: int, peak_from_slot: int | None = None) -> list[EpisodeStats]:
@@ -82,9 +93,15 @@ def summarise(name: str, stats: list[EpisodeStats], **extra) -> dict:
     return out
 
 
-def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple[int, ...] = (0,),
-             layout_seeds: tuple[int, ...] | None = None, bound: bool = False,
-             peak_from_slot: int | None = None) -> dict:
+def evaluate(
+    policy: Policy,
+    scenario: Scenario,
+    episodes: int = 4,
+    seeds: tuple[int, ...] = (0,),
+    layout_seeds: tuple[int, ...] | None = None,
+    bound: bool = False,
+    peak_from_slot: int | None = None,
+) -> dict:
     """Evaluate `policy` for `episodes` episodes per seed (and per sensor layout, if given).
     With `peak_from_slot`, the report also holds `peak_aoi_window_s`: the peak over the slots from
     it on (after a UAV is lost there, say).
@@ -106,8 +123,11 @@ def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple
         from planning.bound import peak_aoi_lower_bound
     start = time.perf_counter()
     for layout in layouts:
-        sc = scenario if layout is None else dataclasses.replace(
-            scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=int(layout))).validate()
+        sc = (
+            scenario
+            if layout is None
+            else dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=int(layout))).validate()
+        )
         env = BatchedEnv(sc, episodes)
         got = []
         for seed in seeds:
@@ -116,13 +136,17 @@ def evaluate(policy: Policy, scenario: Scenario, episodes: int = 4, seeds: tuple
                 for lay in env.world.sensor_pos_m:
                     key = lay.tobytes()
                     if key not in bounds:
-                        bounds[key] = peak_aoi_lower_bound(sc, lay).lower_bound_s   # from the start positions
+                        bounds[key] = peak_aoi_lower_bound(sc, lay).lower_bound_s  # from the start positions
         stats += got
         if layout is not None:
             per_layout[str(layout)] = float(np.mean([s.peak_aoi_s for s in got]))
-    extra = {"scenario": scenario.name, "eta_le": scenario.laser.efficiency, "seeds": list(seeds),
-             **({} if peak_from_slot is None else {"peak_from_slot": peak_from_slot}),
-             "wall_time_s": round(time.perf_counter() - start, 3)}
+    extra = {
+        "scenario": scenario.name,
+        "eta_le": scenario.laser.efficiency,
+        "seeds": list(seeds),
+        **({} if peak_from_slot is None else {"peak_from_slot": peak_from_slot}),
+        "wall_time_s": round(time.perf_counter() - start, 3),
+    }
     if per_layout:
         extra["peak_aoi_s_per_layout"] = per_layout
     if bound:

@@ -13,8 +13,9 @@ from world_model import BatchedEnv, StepResult
 class FleetPolicy:
     """Slot-level policy (the `evaluation.policy.Policy` protocol) around a target-level chooser."""
 
-    def __init__(self, chooser, name: str = "fleet", cfg: TargetConfig = TargetConfig(),
-                 position_noise_m: float = 0.0, seed: int = 0):
+    def __init__(
+        self, chooser, name: str = "fleet", cfg: TargetConfig = TargetConfig(), position_noise_m: float = 0.0, seed: int = 0
+    ):
         self.chooser, self.name, self.cfg = chooser, name, cfg
         self.noise_m = float(position_noise_m)
         self.rng = np.random.default_rng(seed)
@@ -30,8 +31,9 @@ class FleetPolicy:
         if self.noise_m > 0:
             seen = w.uav_pos_m + self.rng.normal(0.0, self.noise_m, w.uav_pos_m.shape)
         self.driver.current_slot = int(w.slot[0])
-        return self.driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
-                                w.sensor_age_s, ok, seen_pos_m=seen)
+        return self.driver.step(
+            w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok, seen_pos_m=seen
+        )
 
 
 def teacher_policy(cfg: TargetConfig = TargetConfig()) -> FleetPolicy:

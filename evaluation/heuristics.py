@@ -43,7 +43,7 @@ class _Planner:
         self.charging = np.zeros((env.num_envs, env.n_uav), dtype=bool)
         self.site_xy = self.guard.site_xy
         self.home_r = self.guard.home_r
-        self.j_per_m = self.guard.j_per_m       # cruise energy per metre
+        self.j_per_m = self.guard.j_per_m  # cruise energy per metre
         self.capacity = self.guard.capacity
         self.reserve_j = self.guard.reserve_j
         self.step_j = self.guard.step_j
@@ -113,7 +113,7 @@ def _two_opt(order: list[int], pts: np.ndarray) -> list[int]:
         improved = False
         for i in range(1, len(best) - 1):
             for j in range(i + 1, len(best)):
-                cand = best[:i] + best[i:j + 1][::-1] + best[j + 1:]
+                cand = best[:i] + best[i : j + 1][::-1] + best[j + 1 :]
                 if _tour_length(cand, pts) < _tour_length(best, pts) - 1e-9:
                     best, improved = cand, True
     return best
@@ -140,7 +140,7 @@ class TourPlanner(_Planner):
         super().reset(env)
         U = env.n_uav
         center = self.site_xy[0]
-        self.tours: list[list[np.ndarray]] = []     # [b][u] -> sensor indices in visiting order
+        self.tours: list[list[np.ndarray]] = []  # [b][u] -> sensor indices in visiting order
         for b in range(env.num_envs):
             sens = env.world.sensor_pos_m[b]
             ang = np.arctan2(sens[:, 1] - center[1], sens[:, 0] - center[0])
@@ -205,12 +205,13 @@ class LeadGreedy:
         names = {n: i for i, n in enumerate(lay.feature_names())}
         self.ix = names
         M = lay.stale_sensors
-        self.cols = {f: np.array([names[f"stale{j}.{f}"] for j in range(M)])
-                     for f in ("dx", "dy", "age", "dist", "present", "lead")}
+        self.cols = {
+            f: np.array([names[f"stale{j}.{f}"] for j in range(M)]) for f in ("dx", "dy", "age", "dist", "present", "lead")
+        }
         sc = env.scenario
         self.R, self.Rc, self.H = lay.area_radius_m, lay.charging_radius_m, lay.episode_slots * lay.slot_s
         self.v = sc.uav.speed_mps
-        self.j_per_m = env.model.move_power_w / sc.uav.speed_mps / sc.uav.capacity_j   # capacity fraction per metre
+        self.j_per_m = env.model.move_power_w / sc.uav.speed_mps / sc.uav.capacity_j  # capacity fraction per metre
         self.charging = np.zeros((env.num_envs, env.n_uav), dtype=bool)
 
     def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
@@ -225,12 +226,12 @@ class LeadGreedy:
         need = home_m * self.j_per_m + self.reserve
         self.charging = np.where(self.charging, ~(inside & (energy >= self.resume)), energy <= need + 0.02)
         score = obs[..., c["age"]] * self.H - self.travel_weight * obs[..., c["dist"]] * 2 * self.R / self.v
-        score = np.where(obs[..., c["lead"]] > 0, score, score - 1e4)        # mine first
+        score = np.where(obs[..., c["lead"]] > 0, score, score - 1e4)  # mine first
         score = np.where(obs[..., c["present"]] > 0, score, -np.inf)
         best = np.argmax(score, axis=-1)
         to_sensor = np.stack([np.take_along_axis(obs[..., c[f]], best[..., None], -1)[..., 0] for f in ("dx", "dy")], -1)
         to_site = np.stack([obs[..., ix["charge.site_dx"]], obs[..., ix["charge.site_dy"]]], -1)
-        if "hint.dx" in ix:   # the encoder's hint is this very choice (same score): use it as is
+        if "hint.dx" in ix:  # the encoder's hint is this very choice (same score): use it as is
             to_sensor = np.stack([obs[..., ix["hint.dx"]], obs[..., ix["hint.dy"]]], -1)
         target = np.where(self.charging[..., None] | ~np.isfinite(score.max(-1))[..., None], to_site, to_sensor)
         return heading_action(target)
@@ -246,7 +247,7 @@ class CyclePlanner:
     def __init__(self, cfg: CycleConfig = CycleConfig()):
         self.cfg = cfg.validate()
         self.plans: list = []
-        self._cache: dict = {}      # (scenario, layout, starts) -> plan: episodes of one layout plan once
+        self._cache: dict = {}  # (scenario, layout, starts) -> plan: episodes of one layout plan once
 
     def reset(self, env: BatchedEnv) -> None:
         w = env.world
@@ -277,18 +278,23 @@ def TourTargets():
     from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
 
     from .fleet_policy import teacher_policy
+
     p = teacher_policy(TEACHER_TARGETS)
     p.name = TEACHER_POLICY
     return p
 
 
-HEURISTICS = {"greedy": GreedyPlanner, "tour": TourPlanner, "lead": LeadGreedy, "cycle": CyclePlanner,
-              "tour-targets": TourTargets}
+HEURISTICS = {
+    "greedy": GreedyPlanner,
+    "tour": TourPlanner,
+    "lead": LeadGreedy,
+    "cycle": CyclePlanner,
+    "tour-targets": TourTargets,
+}
 
 
 def make_heuristic(name: str):
     key = PolicySpec.parse(name).heuristic or name
     if key not in HEURISTICS:
-        raise ValueError(f"unknown heuristic {name!r}: choose one of "
-                         f"{', '.join('heuristic:' + k for k in HEURISTICS)}")
+        raise ValueError(f"unknown heuristic {name!r}: choose one of {', '.join('heuristic:' + k for k in HEURISTICS)}")
     return HEURISTICS[key]()

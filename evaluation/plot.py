@@ -79,7 +79,7 @@ def fleet_curves(logs: list[Path], out_png: Path, window: int = 10) -> Path:
         axes[0].plot(t[imi], [rows[i]["accuracy"] for i in imi], label=label)
         peak = np.array([r["peak_aoi_s"] for r in rows])
         roll = np.convolve(peak, np.ones(window) / window, mode="valid")
-        axes[1].plot(t[window - 1:], roll, label=label)
+        axes[1].plot(t[window - 1 :], roll, label=label)
         if len(imi) < len(rows):
             axes[1].axvline(t[len(imi)], color="grey", lw=0.8, ls="--")
     axes[0].set_title("(a) agreement with the teacher (new batch)")
@@ -105,19 +105,19 @@ def peak_points(doc: dict, source: str = "") -> list[tuple[str, float, float]]:
             points.append((LOWER_BOUND, eta, float(doc["lower_bound"]["peak"])))
         return points + [(name, eta, float(b["peak"])) for name, b in doc["baselines"].items()]
     if "peak_aoi_s" in doc and "policy" in doc:
-        points = [(doc.get("label", doc["policy"]), float(doc["eta_le"]), float(v))
-                  for v in doc["peak_aoi_s"]["per_episode"]]
+        points = [(doc.get("label", doc["policy"]), float(doc["eta_le"]), float(v)) for v in doc["peak_aoi_s"]["per_episode"]]
         if "lower_bound_s" in doc:
             points.append((LOWER_BOUND, float(doc["eta_le"]), float(doc["lower_bound_s"])))
         return points
-    raise ValueError(f"{source or 'input'}: neither an evaluation JSON (policy, peak_aoi_s) nor an experiment "
-                     "summary.json (runs, baselines)")
+    raise ValueError(
+        f"{source or 'input'}: neither an evaluation JSON (policy, peak_aoi_s) nor an experiment summary.json (runs, baselines)"
+    )
 
 
 def peak_aoi_bars(evaluations: dict[str, list[float]], out_png: Path) -> Path:
     """Fig. 4 (a): mean and std of peak AoI per policy (values: one peak AoI per seed/episode)."""
     names = list(evaluations)
-    if LOWER_BOUND in names:        # the proven bound first, hatched: no controller can go below it
+    if LOWER_BOUND in names:  # the proven bound first, hatched: no controller can go below it
         names = [LOWER_BOUND] + [n for n in names if n != LOWER_BOUND]
     means = [float(np.mean(evaluations[n])) for n in names]
     stds = [float(np.std(evaluations[n])) for n in names]
@@ -162,11 +162,11 @@ def trajectories(policy: Policy, scenario: Scenario, out_png: Path, seed: int = 
     return draw_trajectories(scenario, np.array(paths), env.world.sensor_pos_m[0], title, out_png)
 
 
-def draw_trajectories(scenario: Scenario, paths_m: np.ndarray, sensor_pos_m: np.ndarray, title: str,
-                      out_png: Path) -> Path:
+def draw_trajectories(scenario: Scenario, paths_m: np.ndarray, sensor_pos_m: np.ndarray, title: str, out_png: Path) -> Path:
     """UAV paths (T+1, U, 2) over the flight area, charging circle(s) and sensors (also the SIL
     session's trajectory plot)."""
     from world_model import WorldModel
+
     p = np.asarray(paths_m)
     fig, ax = plt.subplots(figsize=(6, 6))
     area = plt.Circle(scenario.area.center_m, scenario.area.radius_m, fill=False, ls=":", color="grey")

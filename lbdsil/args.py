@@ -53,8 +53,13 @@ def field_docs(cls: type) -> dict[str, str]:
             continue
         body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
         for node, nxt in zip(body, body[1:] + [None], strict=True):
-            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
-                    and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
                 docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs
 
@@ -124,13 +129,16 @@ def _default(f: dataclasses.Field) -> Any:
     return dataclasses.MISSING
 
 
-def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[str, ...] = (),
-                    config_file: bool = True) -> None:
+def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[str, ...] = (), config_file: bool = True) -> None:
     """One flag per field of `cls` (see the module docstring); `exclude` = dotted field paths
     the command sets itself."""
     if config_file:
-        parser.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
-                            help=f"a JSON or TOML file of {cls.__name__} fields; flags given as well override it")
+        parser.add_argument(
+            "--config",
+            metavar="FILE",
+            default=argparse.SUPPRESS,
+            help=f"a JSON or TOML file of {cls.__name__} fields; flags given as well override it",
+        )
     seen: dict[str, str] = {}
     for f, tp, owner, path, default in _walk(cls):
         dotted = ".".join(path)
@@ -168,7 +176,7 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
             raise TypeError(f"{dotted}: no flag for type {tp!r}")
         if "choices" in f.metadata:
             kw["choices"] = f.metadata["choices"]
-        if "const" in f.metadata:          # the flag alone means this value (`--view` = the default address)
+        if "const" in f.metadata:  # the flag alone means this value (`--view` = the default address)
             kw.update(nargs="?", const=f.metadata["const"])
         shown = "" if default is dataclasses.MISSING or default in ("", (), None) or tp is bool else f" (default: {default})"
         required = default is dataclasses.MISSING
@@ -202,8 +210,11 @@ def config_from_args(cls: type, ns: argparse.Namespace, **fixed: Any):
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = list(value) if isinstance(value, tuple) else value
-    missing = [flag_name(f) for f, _, _, path, default in _walk(cls) if len(path) == 1 and default is dataclasses.MISSING
-               and f.name not in data]
+    missing = [
+        flag_name(f)
+        for f, _, _, path, default in _walk(cls)
+        if len(path) == 1 and default is dataclasses.MISSING and f.name not in data
+    ]
     if missing:
         raise ValueError(f"{', '.join(missing)} is required")
     cfg = build_dataclass(cls, data)
@@ -211,11 +222,9 @@ def config_from_args(cls: type, ns: argparse.Namespace, **fixed: Any):
         return cfg
     try:
         return cfg.validate()
-    except ValueError as exc:   # "latency_s = -1.0: ..." -> "--latency: latency_s = -1.0: ..."
+    except ValueError as exc:  # "latency_s = -1.0: ..." -> "--latency: latency_s = -1.0: ..."
         field = re.match(r"([\w.]+) = ", str(exc))
         flags = {p[-1]: flag_name(f) for f, _, _, p, _ in _walk(cls)}
         if field and field.group(1).split(".")[-1] in flags:
             raise ValueError(f"{flags[field.group(1).split('.')[-1]]}: {exc}") from None
         raise
-
-

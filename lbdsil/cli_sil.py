@@ -17,35 +17,41 @@ def cmd_world(args: argparse.Namespace) -> int:
     from sil.arducopter import SitlError
     from sil.recordings import RecordingError
     from sil.world_process import WorldProcessConfig, run
+
     try:
         report = run(config_from_args(WorldProcessConfig, args), stop_on_signals(STOP_DEADLINE_S))
-    except (RecordingError, SitlError) as exc:   # disk full, an ArduCopter gone: one line, what was saved is kept
+    except (RecordingError, SitlError) as exc:  # disk full, an ArduCopter gone: one line, what was saved is kept
         print(f"lbdsil world: error: {exc}", file=sys.stderr)
         return 1
-    report.pop("trajectory_m", None)   # in --summary; too long for the terminal
+    report.pop("trajectory_m", None)  # in --summary; too long for the terminal
     print(json.dumps(report))
     return 0
 
 
 def cmd_runtime(args: argparse.Namespace) -> int:
     from policy_runtime.process import RuntimeProcessConfig, run
+
     for status in run(config_from_args(RuntimeProcessConfig, args), stop_on_signals(STOP_DEADLINE_S)):
-        print(json.dumps(status))        # one line per runtime of the process
+        print(json.dumps(status))  # one line per runtime of the process
     return 0
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
     from sil.launch import LaunchConfig, run_launch
     from sil.view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
+
     cfg = config_from_args(LaunchConfig, args)
     # no deadline for the supervisor: stopping its children in order takes their grace periods
     try:
         summary = run_launch(cfg, stop_on_signals(None))
-    except OSError as exc:       # a full disk, a read-only --out: say so, no traceback
+    except OSError as exc:  # a full disk, a read-only --out: say so, no traceback
         why = exc.strerror or str(exc)
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
-        print(f"lbdsil launch: error: cannot write the session's files in {cfg.out}{where}: {why}; the children "
-              "were stopped (their own output, if any, is in that directory)", file=sys.stderr)
+        print(
+            f"lbdsil launch: error: cannot write the session's files in {cfg.out}{where}: {why}; the children "
+            "were stopped (their own output, if any, is in that directory)",
+            file=sys.stderr,
+        )
         return 1
     if "error" in summary:
         print(f"lbdsil launch: error: {summary['error']} (details in {cfg.out}/error.json)", file=sys.stderr)
@@ -56,8 +62,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     written = [outputs["summary"], outputs["tlog"], outputs["metrics"], outputs["trajectories"], *outputs["decision_logs"]]
     print(f"outputs in {cfg.out}: " + ", ".join(os.path.basename(p) for p in written if p))
     if outputs["metrics"]:
-        print(f"watch it again: lbdsil view {cfg.out}  (a web page on {DEFAULT_VIEW_ADDRESS}; "
-              "`lbdsil launch --view` shows a session live)")
+        print(
+            f"watch it again: lbdsil view {cfg.out}  (a web page on {DEFAULT_VIEW_ADDRESS}; "
+            "`lbdsil launch --view` shows a session live)"
+        )
     if outputs["previous_session"]:
         print(f"the earlier session's files are in {outputs['previous_session']}")
     return 0 if summary.get("peak_aoi_s") is not None else 1
@@ -66,6 +74,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 def cmd_conformance(args: argparse.Namespace) -> int:
     from sil.arducopter import resolve_sitl_binary
     from sil.conformance import CASES, run_suite
+
     names = [n for n in args.cases.split(",") if n] or None
     unknown = sorted(set(names or ()) - {c.name for c in CASES})
     if unknown:
@@ -76,8 +85,10 @@ def cmd_conformance(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({k: v for k, v in report.items() if k != "observations"} | {"observations": report["observations"]}))
     else:
-        print(f"{report['cases']} cases, {report['match']} match, {len(report['deliberate'])} deliberate "
-              f"difference(s), {len(report['mismatch'])} mismatch(es)")
+        print(
+            f"{report['cases']} cases, {report['match']} match, {len(report['deliberate'])} deliberate "
+            f"difference(s), {len(report['mismatch'])} mismatch(es)"
+        )
         for d in report["mismatch"]:
             print(f"  MISMATCH {d['case']}.{d['key']}: ArduCopter {d['sitl']!r}, emulated {d['emulated']!r}")
         for d in report["deliberate"]:
@@ -87,6 +98,7 @@ def cmd_conformance(args: argparse.Namespace) -> int:
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     from sil.closed_loop import ClosedLoopStudy
+
     report = config_from_args(ClosedLoopStudy, args).run()
     if not args.json:
         for run in report["runs"]:
@@ -97,10 +109,11 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
 
 def cmd_view(args: argparse.Namespace) -> int:
     from sil.view import ViewConfig, replay
+
     cfg = config_from_args(ViewConfig, args, session_dir=args.session_dir)
     try:
         report = replay(cfg, stop_on_signals(None), on_serving=lambda url: print(f"view: {url}", flush=True))
-    except OSError as exc:        # the address is taken, or not this host's
+    except OSError as exc:  # the address is taken, or not this host's
         print(f"lbdsil view: error: {exc.strerror or exc}", file=sys.stderr)
         return 1
     print(json.dumps(report))
@@ -110,11 +123,14 @@ def cmd_view(args: argparse.Namespace) -> int:
 def _config_class(command: str):
     if command == "world":
         from sil.world_process import WorldProcessConfig
+
         return WorldProcessConfig
     if command == "runtime":
         from policy_runtime.process import RuntimeProcessConfig
+
         return RuntimeProcessConfig
     from sil.launch import LaunchConfig
+
     return LaunchConfig
 
 
@@ -123,38 +139,55 @@ def add_sil_parsers(sub, command: str | None = None) -> None:
     (lbdsil/args.py); only the one about to run is imported (a runtime loads no simulator code to
     parse its flags)."""
     for name, func, text in (
-            ("world", cmd_world, "run the world-model process (emulated autopilots over MAVLink/Zenoh)"),
-            ("runtime", cmd_runtime, "fly one UAV with an exported policy (MAVLink over Zenoh or UDP)"),
-            ("launch", cmd_launch, "run a SIL session: the world and one runtime process per UAV")):
+        ("world", cmd_world, "run the world-model process (emulated autopilots over MAVLink/Zenoh)"),
+        ("runtime", cmd_runtime, "fly one UAV with an exported policy (MAVLink over Zenoh or UDP)"),
+        ("launch", cmd_launch, "run a SIL session: the world and one runtime process per UAV"),
+    ):
         p = sub.add_parser(name, help=text, description=text)
         if name == command:
             add_config_args(p, _config_class(name))
         p.set_defaults(func=func)
 
-    p = sub.add_parser("closed-loop", help="fly an artifact in-process: the world and one runtime per UAV, "
-                                           "noisy fixes at the sub-step rate (robustness to GPS noise)")
-    if command == "closed-loop":         # (imports the simulator: only when it is the one to run)
+    p = sub.add_parser(
+        "closed-loop",
+        help="fly an artifact in-process: the world and one runtime per UAV, "
+        "noisy fixes at the sub-step rate (robustness to GPS noise)",
+    )
+    if command == "closed-loop":  # (imports the simulator: only when it is the one to run)
         from sil.closed_loop import ClosedLoopStudy
+
         add_config_args(p, ClosedLoopStudy)
         p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)
 
-    p = sub.add_parser("conformance", help="play scripted MAVLink conversations against a real ArduCopter SITL and "
-                                           "the emulated vehicle, and list where they differ")
-    p.add_argument("--sitl-binary", default="", metavar="PATH",
-                   help="ArduCopter SITL binary (default: $LBDSIL_SITL_BINARY, else ../shared/sitl/arducopter)")
+    p = sub.add_parser(
+        "conformance",
+        help="play scripted MAVLink conversations against a real ArduCopter SITL and "
+        "the emulated vehicle, and list where they differ",
+    )
+    p.add_argument(
+        "--sitl-binary",
+        default="",
+        metavar="PATH",
+        help="ArduCopter SITL binary (default: $LBDSIL_SITL_BINARY, else ../shared/sitl/arducopter)",
+    )
     p.add_argument("--speedup", type=float, default=10.0, help="SITL speedup (default: %(default)s)")
     p.add_argument("--cases", default="", metavar="A,B,...", help="only these cases (default: all)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_conformance)
 
-    p = sub.add_parser("view", help="replay a finished session in the session view (a web page)",
-                       description="replay a finished session (its metrics.jsonl) in the session view")
+    p = sub.add_parser(
+        "view",
+        help="replay a finished session in the session view (a web page)",
+        description="replay a finished session (its metrics.jsonl) in the session view",
+    )
     p.add_argument("session_dir", metavar="SESSION_DIR", help="a session directory of lbdsil launch")
     if command == "view":
         from sil.view import ViewConfig
+
         add_config_args(p, ViewConfig, exclude=("session_dir",))
     p.set_defaults(func=cmd_view)
 
     from wire.router import add_router_parser
+
     add_router_parser(sub)

@@ -15,7 +15,6 @@ def configure_logging(command: str) -> None:
     level = os.environ.get(LOG_LEVEL_ENV, "warning").upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
         raise SystemExit(f"lbdsil: {LOG_LEVEL_ENV}={os.environ[LOG_LEVEL_ENV]!r}: use debug, info, warning or error")
-    logging.basicConfig(level="WARNING", format=f"%(asctime)s lbdsil {command}[%(process)d] %(name)s %(levelname)s: "
-                                                "%(message)s")
+    logging.basicConfig(level="WARNING", format=f"%(asctime)s lbdsil {command}[%(process)d] %(name)s %(levelname)s: %(message)s")
     for package in ("world_model", "planning", "wire", "policy_runtime", "evaluation", "sil", "training", "lbdsil"):
-        logging.getLogger(package).setLevel(level)      # ours only: numba's and the others' debug stays quiet
+        logging.getLogger(package).setLevel(level)  # ours only: numba's and the others' debug stays quiet

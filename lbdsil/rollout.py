@@ -29,5 +29,10 @@ def rollout(sc: Scenario, policy: str = "random", episodes: int = 4, seed: int =
         res = env.step(actions)
     elapsed = time.perf_counter() - start
     stats = [env.metrics.stats(env.world, sc.uav.capacity_j, b) for b in range(episodes)]
-    return summarise(policy, stats, scenario=sc.name, slots=sc.time.episode_slots,
-                     agent_steps_per_s=sc.time.episode_slots * episodes * env.n_uav / elapsed)
+    return summarise(
+        policy,
+        stats,
+        scenario=sc.name,
+        slots=sc.time.episode_slots,
+        agent_steps_per_s=sc.time.episode_slots * episodes * env.n_uav / elapsed,
+    )

@@ -21,23 +21,23 @@ import numpy as np
 from world_model import Scenario, WorldModel
 from world_model.jit import njit
 
-_TAU = math.sqrt(2.0) - 1.0          # tan(22.5 deg): half-width of an edge of the dual octagon
+_TAU = math.sqrt(2.0) - 1.0  # tan(22.5 deg): half-width of an edge of the dual octagon
 _H = math.sqrt(0.5)
 # Compass unit vectors (the vertices of the octagonal unit ball), counter-clockwise from east.
 _EX = np.array([1.0, _H, 0.0, -_H, -1.0, -_H, 0.0, _H])
 _EY = np.array([0.0, _H, 1.0, _H, 0.0, -_H, -1.0, -_H])
-_RANGE_PAD_M = 1e-6                  # collection discs are enlarged by this (rounding of d^2 <= r^2)
-_SLOT_TOL = 1e-7                     # slots = ceil(metres / step - tol): rounding may only lower a bound
-_WORK_PER_S = 3.0e8                  # DP inner steps per second (sets the deterministic work budget)
-_MAX_SUBSET = 12                     # largest subset the search evaluates (2^n (n+1) n DP states)
+_RANGE_PAD_M = 1e-6  # collection discs are enlarged by this (rounding of d^2 <= r^2)
+_SLOT_TOL = 1e-7  # slots = ceil(metres / step - tol): rounding may only lower a bound
+_WORK_PER_S = 3.0e8  # DP inner steps per second (sets the deterministic work budget)
+_MAX_SUBSET = 12  # largest subset the search evaluates (2^n (n+1) n DP states)
 
 
 @dataclass(frozen=True)
 class BoundResult:
     """A lower bound on the peak AoI of every controller (for one scenario and layout)."""
 
-    lower_bound_s: float   # seconds (slots * slot_s), already min(..., T * slot_s)
-    method: str            # short human text
+    lower_bound_s: float  # seconds (slots * slot_s), already min(..., T * slot_s)
+    method: str  # short human text
     subset: tuple[int, ...]  # sensor ids the bound uses
 
 
@@ -97,7 +97,7 @@ def _dual_families(cx, cy, R, out):  # pragma: no cover - compiled
     out[1, 0], out[1, 1], out[1, 2], out[1, 3] = 0.0, 0.0, 0.0, 0.0
     if n > 0.0:
         ux, uy = cx / n, cy / n
-        dual = 0.0                      # ||u||_* = max_k u.e_k
+        dual = 0.0  # ||u||_* = max_k u.e_k
         for k in range(8):
             dual = max(dual, ux * _EX[k] + uy * _EY[k])
         out[1, 2], out[1, 3] = ux / dual, uy / dual
@@ -108,9 +108,15 @@ def _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma:
     """Weak duality: for y_a, y_c in the dual octagon, every path disc A -> disc B -> disc C has
     octagonal length >= y_a.(a - b) + y_c.(c - b) - ra|y_a| - rc|y_c| - rb|y_a + y_c|."""
     gx, gy = yax + ycx, yay + ycy
-    return (yax * (ax - bx) + yay * (ay - by) + ycx * (cx - bx) + ycy * (cy - by)
-            - ra * np.sqrt(yax * yax + yay * yay) - rc * np.sqrt(ycx * ycx + ycy * ycy)
-            - rb * np.sqrt(gx * gx + gy * gy))
+    return (
+        yax * (ax - bx)
+        + yay * (ay - by)
+        + ycx * (cx - bx)
+        + ycy * (cy - by)
+        - ra * np.sqrt(yax * yax + yay * yay)
+        - rc * np.sqrt(ycx * ycx + ycy * ycy)
+        - rb * np.sqrt(gx * gx + gy * gy)
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -136,8 +142,10 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     near the subgradients at a near-minimiser p (boundary scan plus golden section). Only the
     dual values are returned, so an inexact p can only make the bound weaker, never unsound.
     """
-    best = max(_oct_disc_dist(cx - ax, cy - ay, ra + rc),
-               _oct_disc_dist(bx - ax, by - ay, ra + rb) + _oct_disc_dist(cx - bx, cy - by, rb + rc))
+    best = max(
+        _oct_disc_dist(cx - ax, cy - ay, ra + rc),
+        _oct_disc_dist(bx - ax, by - ay, ra + rb) + _oct_disc_dist(cx - bx, cy - by, rb + rc),
+    )
     n = 48
     k_best, f_best = 0, 1e300
     for k in range(n):
@@ -151,8 +159,9 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
     for _ in range(30):
         m1 = hi - gr * (hi - lo)
         m2 = lo + gr * (hi - lo)
-        if _phi(bx + rb * math.cos(m1), by + rb * math.sin(m1), ax, ay, ra, cx, cy, rc) <= \
-                _phi(bx + rb * math.cos(m2), by + rb * math.sin(m2), ax, ay, ra, cx, cy, rc):
+        if _phi(bx + rb * math.cos(m1), by + rb * math.sin(m1), ax, ay, ra, cx, cy, rc) <= _phi(
+            bx + rb * math.cos(m2), by + rb * math.sin(m2), ax, ay, ra, cx, cy, rc
+        ):
             hi = m2
         else:
             lo = m1
@@ -186,10 +195,40 @@ def _triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compil
                     for _ in range(16):
                         w1 = hi_w - gr * (hi_w - lo_w)
                         w2 = lo_w + gr * (hi_w - lo_w)
-                        v1 = _segment_lb(fa, fc, ia, ic, w1 if coord == 0 else bwa, bwc if coord == 0 else w1,
-                                         ax, ay, ra, bx, by, rb, cx, cy, rc)
-                        v2 = _segment_lb(fa, fc, ia, ic, w2 if coord == 0 else bwa, bwc if coord == 0 else w2,
-                                         ax, ay, ra, bx, by, rb, cx, cy, rc)
+                        v1 = _segment_lb(
+                            fa,
+                            fc,
+                            ia,
+                            ic,
+                            w1 if coord == 0 else bwa,
+                            bwc if coord == 0 else w1,
+                            ax,
+                            ay,
+                            ra,
+                            bx,
+                            by,
+                            rb,
+                            cx,
+                            cy,
+                            rc,
+                        )
+                        v2 = _segment_lb(
+                            fa,
+                            fc,
+                            ia,
+                            ic,
+                            w2 if coord == 0 else bwa,
+                            bwc if coord == 0 else w2,
+                            ax,
+                            ay,
+                            ra,
+                            bx,
+                            by,
+                            rb,
+                            cx,
+                            cy,
+                            rc,
+                        )
                         if v1 >= v2:
                             hi_w = w2
                         else:
@@ -212,9 +251,9 @@ def _oct_subgradient(dx, dy):  # pragma: no cover - compiled
     best, bx, by = 0.0, 0.0, 0.0
     for k in range(8):
         ex, ey = _EX[k], _EY[k]
-        for sgn in (-1.0, 1.0):              # the dual vertices between compass directions
-            yx = (ex - sgn * _TAU * ey)
-            yy = (ey + sgn * _TAU * ex)
+        for sgn in (-1.0, 1.0):  # the dual vertices between compass directions
+            yx = ex - sgn * _TAU * ey
+            yy = ey + sgn * _TAU * ex
             v = yx * dx + yy * dy
             if v > best + 1e-12:
                 best, bx, by = v, yx, yy
@@ -243,13 +282,11 @@ def _leg_reach(sensors, starts, r, step_m):  # pragma: no cover - compiled
     for i in range(n):
         for j in range(n):
             if i != j:
-                leg[i, j] = _slots(_oct_disc_dist(sensors[j, 0] - sensors[i, 0], sensors[j, 1] - sensors[i, 1],
-                                                  2.0 * r), step_m)
+                leg[i, j] = _slots(_oct_disc_dist(sensors[j, 0] - sensors[i, 0], sensors[j, 1] - sensors[i, 1], 2.0 * r), step_m)
     reach = np.zeros((U, n), dtype=np.int32)
     for u in range(U):
         for j in range(n):
-            reach[u, j] = max(1, _slots(_oct_disc_dist(sensors[j, 0] - starts[u, 0], sensors[j, 1] - starts[u, 1],
-                                                       r), step_m))
+            reach[u, j] = max(1, _slots(_oct_disc_dist(sensors[j, 0] - starts[u, 0], sensors[j, 1] - starts[u, 1], r), step_m))
     return leg, reach
 
 
@@ -271,9 +308,11 @@ def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cov
                 j = sub[y]
                 if j in (i, k) or tri[i, j, k] >= 0:
                     continue
-                v = _slots(_triple_lb(sensors[i, 0], sensors[i, 1], r, sensors[j, 0], sensors[j, 1], r,
-                                      sensors[k, 0], sensors[k, 1], r), step_m)
-                tri[i, j, k] = v      # the reversed path is as long
+                v = _slots(
+                    _triple_lb(sensors[i, 0], sensors[i, 1], r, sensors[j, 0], sensors[j, 1], r, sensors[k, 0], sensors[k, 1], r),
+                    step_m,
+                )
+                tri[i, j, k] = v  # the reversed path is as long
                 tri[k, j, i] = v
                 done += 1
     for u in range(U):
@@ -283,8 +322,10 @@ def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cov
                 k = sub[z]
                 if j == k or tri0[u, j, k] >= 0:
                     continue
-                tri0[u, j, k] = _slots(_triple_lb(starts[u, 0], starts[u, 1], 0.0, sensors[j, 0], sensors[j, 1], r,
-                                                  sensors[k, 0], sensors[k, 1], r), step_m)
+                tri0[u, j, k] = _slots(
+                    _triple_lb(starts[u, 0], starts[u, 1], 0.0, sensors[j, 0], sensors[j, 1], r, sensors[k, 0], sensors[k, 1], r),
+                    step_m,
+                )
                 done += 1
     return done
 
@@ -385,7 +426,7 @@ def _first_cover_table(reach, leg, tri, tri0u, y, y0u, lt, lt0u, r, step_m, cap)
             if lj < b:
                 b = lj
         best[S] = b
-    return best, 2 * work + N * (n + 1) * n // 2      # inner steps, and filling the tables
+    return best, 2 * work + N * (n + 1) * n // 2  # inner steps, and filling the tables
 
 
 @njit(cache=True, nogil=True)
@@ -397,7 +438,7 @@ def _minmax_conv(a, b, same, only_full):  # pragma: no cover - compiled
     c = np.empty_like(a)
     work = 0
     for S in range(full if only_full else 0, N):
-        best = max(a[0], b[S])      # T empty; the loop covers T = S
+        best = max(a[0], b[S])  # T empty; the loop covers T = S
         low = S & (-S)
         T = S
         while T > 0:
@@ -440,7 +481,7 @@ def _conv(a: np.ndarray, b: np.ndarray, same: bool, only_full: bool, cap: int) -
     n = a.shape[0].bit_length() - 1
     if not only_full:
         pairs = int(np.count_nonzero(a < cap)) * int(np.count_nonzero(b < cap))
-        if pairs < 3 ** n // (2 if same else 1):
+        if pairs < 3**n // (2 if same else 1):
             return _minmax_conv_sparse(a, b, np.int32(cap))
     c, w = _minmax_conv(a, b, same, only_full)
     return np.minimum(c, cap), w
@@ -503,7 +544,7 @@ class _Evaluator:
         """min(cap, bound) of the subset `sub` (pool indices)."""
         cap = self.cap if cap is None else min(int(cap), self.cap)
         key = (tuple(sorted(int(x) for x in sub)), merged, cap)
-        self.work += 2000                  # a repeated query still costs, so searches always end
+        self.work += 2000  # a repeated query still costs, so searches always end
         hit = self.cache.get(key)
         if hit is not None:
             return hit
@@ -523,9 +564,19 @@ class _Evaluator:
             fleets = [(reach[u], tri0[u], self.y0[u, a], self.lt0[u, a]) for u in range(self.U)]
         F = []
         for rch, t0, y0, lt0 in fleets:
-            f, w = _first_cover_table(np.ascontiguousarray(rch, dtype=np.int32), leg, tri,
-                                      np.ascontiguousarray(t0, dtype=np.int32), y, np.ascontiguousarray(y0),
-                                      lt, np.ascontiguousarray(lt0), self.r, self.step, np.int32(cap))
+            f, w = _first_cover_table(
+                np.ascontiguousarray(rch, dtype=np.int32),
+                leg,
+                tri,
+                np.ascontiguousarray(t0, dtype=np.int32),
+                y,
+                np.ascontiguousarray(y0),
+                lt,
+                np.ascontiguousarray(lt0),
+                self.r,
+                self.step,
+                np.int32(cap),
+            )
             F.append(f)
             self.work += int(w)
         if len(F) == 1:
@@ -565,8 +616,9 @@ def _candidates(E: _Evaluator, sub: list[int], far: np.ndarray, K: int) -> list[
     return [int(c) for c in order[:K] if np.isfinite(score[c])]
 
 
-def _local_search(E: _Evaluator, sub: list[int], cur: int, merged: bool, nmax: int, budget: float,
-                  far: np.ndarray, K: int = 16) -> tuple[list[int], int]:
+def _local_search(
+    E: _Evaluator, sub: list[int], cur: int, merged: bool, nmax: int, budget: float, far: np.ndarray, K: int = 16
+) -> tuple[list[int], int]:
     """First-improvement search over 'add a sensor' and 'swap one' moves. Candidates are first
     evaluated with the cap cur + 1 (cheap: only whether they improve), the winner exactly."""
     while E.work < budget:
@@ -580,7 +632,7 @@ def _local_search(E: _Evaluator, sub: list[int], cur: int, merged: bool, nmax: i
         if not moved:
             for i in range(len(sub)):
                 for c in cands:
-                    s2 = sub[:i] + sub[i + 1:] + [c]
+                    s2 = sub[:i] + sub[i + 1 :] + [c]
                     if E.value(s2, merged, cur + 1) > cur:
                         sub, cur, moved = s2, E.value(s2, merged), True
                         break
@@ -667,8 +719,7 @@ def _ages_s(slots: int, slot_s: float) -> float:
     return age
 
 
-def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None,
-                         time_budget_s: float = 2.0) -> BoundResult:
+def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None, time_budget_s: float = 2.0) -> BoundResult:
     """A lower bound on the peak AoI (s) that every controller reaches in this scenario.
 
     `sensor_pos_m` (S, 2) defaults to the scenario's layout (sensors.positions_m, else its
@@ -683,9 +734,11 @@ def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None
     model = WorldModel.from_scenario(scenario)
     T = scenario.time.episode_slots
     if scenario.events.sensor_arrivals:
-        raise ValueError(f"events.sensor_arrivals = {scenario.events.sensor_arrivals}: the lower bound is not "
-                         "proven when any sensor may be absent; evaluate without a bound")
-    if scenario.events.sensor_failures:     # every sensor operational until the window opens
+        raise ValueError(
+            f"events.sensor_arrivals = {scenario.events.sensor_arrivals}: the lower bound is not "
+            "proven when any sensor may be absent; evaluate without a bound"
+        )
+    if scenario.events.sensor_failures:  # every sensor operational until the window opens
         T = min(T, scenario.events.window_slots[0])
     sensors = model.sensor_layout() if sensor_pos_m is None else np.asarray(sensor_pos_m, dtype=np.float64)
     starts = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
@@ -706,14 +759,15 @@ def peak_aoi_lower_bound(scenario: Scenario, sensor_pos_m=None, start_pos_m=None
     merged = model.n_uav > 1 and spread <= 2.0 * reach_m
     budget = time_budget_s * _WORK_PER_S
     slots, sub = _search(E, merged, budget)
-    if merged:                          # the per-UAV terms are at least as tight; keep the larger
+    if merged:  # the per-UAV terms are at least as tight; keep the larger
         slots = max(slots, E.value(sub, False))
     slots = min(slots, T)
     subset = tuple(int(ids[i]) for i in sub)
     method = f"first-cover DP over {len(subset)} of {model.n_sensor} sensors{note}"
     if slots >= T:
-        method += " (capped at T)" if scenario.time.episode_slots == T else \
-            f" (capped at slot {T}: sensors may fail from then on)"
+        method += (
+            " (capped at T)" if scenario.time.episode_slots == T else f" (capped at slot {T}: sensors may fail from then on)"
+        )
     return BoundResult(_ages_s(slots, scenario.time.slot_s), method, subset)
 
 
@@ -721,9 +775,9 @@ def lower_bounds(scenario: Scenario, layout_seeds, time_budget_s: float = 2.0) -
     """`peak_aoi_lower_bound` for each sensor layout seed (sensors.layout_seed replaced)."""
     out = []
     for seed in layout_seeds:
-        sc = dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors,
-                                                                       layout_seed=int(seed))).validate()
+        sc = dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=int(seed))).validate()
         res = peak_aoi_lower_bound(sc, time_budget_s=time_budget_s)
-        out.append({"layout_seed": int(seed), "lower_bound_s": res.lower_bound_s, "method": res.method,
-                    "subset": list(res.subset)})
+        out.append(
+            {"layout_seed": int(seed), "lower_bound_s": res.lower_bound_s, "method": res.method, "subset": list(res.subset)}
+        )
     return out

@@ -83,14 +83,15 @@ class CycleConfig:
         if self.tsp_runs < 1:
             raise ValueError(f"cycle.tsp_runs = {self.tsp_runs}: must be >= 1")
         if any(not 0 <= f <= 1 for f in self.portal_fractions):
-            raise ValueError(f"cycle.portal_fractions = {self.portal_fractions}: give fractions of the charging "
-                             "radius in [0, 1]")
+            raise ValueError(f"cycle.portal_fractions = {self.portal_fractions}: give fractions of the charging radius in [0, 1]")
         if not self.gates and not self.portal_fractions:
             raise ValueError("cycle.gates and cycle.portal_fractions are both empty: no candidate cycle")
         if self.rotations < 1 or self.simulate_top < 1 or self.refine_top < 0 or self.top_formula < 1:
-            raise ValueError(f"cycle.rotations = {self.rotations}, simulate_top = {self.simulate_top}, "
-                             f"refine_top = {self.refine_top}, top_formula = {self.top_formula}: "
-                             "need rotations, simulate_top, top_formula >= 1 and refine_top >= 0")
+            raise ValueError(
+                f"cycle.rotations = {self.rotations}, simulate_top = {self.simulate_top}, "
+                f"refine_top = {self.refine_top}, top_formula = {self.top_formula}: "
+                "need rotations, simulate_top, top_formula >= 1 and refine_top >= 0"
+            )
         self.guard.validate()
         return self
 
@@ -99,23 +100,31 @@ class CycleConfig:
 class FleetPlan:
     """The plan of one episode: the cycle and each UAV's way onto it."""
 
-    cycle_m: np.ndarray          # (n, 2) closed polyline, world frame
-    entries_m: np.ndarray        # (U, 2) entry point of each UAV on the cycle
-    entry_next: np.ndarray       # (U,) index of the cycle point after each entry
-    virtual_arc_m: np.ndarray    # (U,) arc where each UAV would have been at slot 0 had it started on the cycle
-    period_s: float              # patrol period L / (U v)
-    predicted_peak_s: float      # P of the join formula (before simulation)
-    length_m: float              # octagonal cycle length
+    cycle_m: np.ndarray  # (n, 2) closed polyline, world frame
+    entries_m: np.ndarray  # (U, 2) entry point of each UAV on the cycle
+    entry_next: np.ndarray  # (U,) index of the cycle point after each entry
+    virtual_arc_m: np.ndarray  # (U,) arc where each UAV would have been at slot 0 had it started on the cycle
+    period_s: float  # patrol period L / (U v)
+    predicted_peak_s: float  # P of the join formula (before simulation)
+    length_m: float  # octagonal cycle length
     margin_m: float
-    variant: str = ""            # which candidate family the cycle came from
+    variant: str = ""  # which candidate family the cycle came from
     simulated_peak_s: float = float("nan")
     simulated_deaths: int = -1
 
     def followers(self, model: WorldModel, start_pos_m: np.ndarray) -> list[PolylineFollower]:
         R = model.scenario.area.radius_m
-        return [PolylineFollower(np.stack([start_pos_m[u], self.entries_m[u]]), model.step_m, model.center_m, R,
-                                 cycle_m=self.cycle_m, cycle_start=int(self.entry_next[u]))
-                for u in range(len(start_pos_m))]
+        return [
+            PolylineFollower(
+                np.stack([start_pos_m[u], self.entries_m[u]]),
+                model.step_m,
+                model.center_m,
+                R,
+                cycle_m=self.cycle_m,
+                cycle_start=int(self.entry_next[u]),
+            )
+            for u in range(len(start_pos_m))
+        ]
 
 
 class FleetController:
@@ -135,7 +144,7 @@ class FleetController:
         was_charging = rule.charging
         if rule.needs_charge(pos, energy_j):
             return rule.charge_move(pos, slot)
-        if was_charging:      # recharged: rejoin the place the schedule has reached meanwhile
+        if was_charging:  # recharged: rejoin the place the schedule has reached meanwhile
             self.followers[u] = self.rejoin(u, pos, slot)
         a = self.followers[u].act(pos)
         return 0 if a is None else a
@@ -145,14 +154,19 @@ class FleetController:
         v = self.model.scenario.uav.speed_mps
         dt = self.model.scenario.time.slot_s
         tau = 0.0
-        for _ in range(4):     # the schedule moves on while the UAV flies there
-            flown_s = (slot - self.model.scenario.uav.takeoff_slots) * dt      # the schedule began at the takeoff
-            i = int(np.searchsorted(self.arc, (self.plan.virtual_arc_m[u] + v * (flown_s + tau)) % self.L,
-                                    side="right") - 1)
+        for _ in range(4):  # the schedule moves on while the UAV flies there
+            flown_s = (slot - self.model.scenario.uav.takeoff_slots) * dt  # the schedule began at the takeoff
+            i = int(np.searchsorted(self.arc, (self.plan.virtual_arc_m[u] + v * (flown_s + tau)) % self.L, side="right") - 1)
             tau = float(octagonal_length(self.arc_pts[i] - pos)) / v
         R = self.model.scenario.area.radius_m
-        return PolylineFollower(np.stack([pos, self.arc_pts[i]]), self.model.step_m, self.model.center_m, R,
-                                cycle_m=self.plan.cycle_m, cycle_start=int((self.arc_seg[i] + 1) % len(self.plan.cycle_m)))
+        return PolylineFollower(
+            np.stack([pos, self.arc_pts[i]]),
+            self.model.step_m,
+            self.model.center_m,
+            R,
+            cycle_m=self.plan.cycle_m,
+            cycle_start=int((self.arc_seg[i] + 1) % len(self.plan.cycle_m)),
+        )
 
 
 def _operational_sensors(model: WorldModel) -> np.ndarray:
@@ -171,10 +185,13 @@ def check_feasible(model: WorldModel, sensor_pos_m: np.ndarray) -> None:
         raise InfeasiblePlan(
             f"sensor {s} at ({sensor_pos_m[s, 0]:.1f}, {sensor_pos_m[s, 1]:.1f}) m lies "
             f"{dist[s] - sc.area.radius_m:.1f} m outside the flight area (radius {sc.area.radius_m:g} m), beyond "
-            f"the collection range {model.comm_range_m:.1f} m: no UAV can collect it")
+            f"the collection range {model.comm_range_m:.1f} m: no UAV can collect it"
+        )
     if model.comm_range_m <= 0:
-        raise InfeasiblePlan("the collection range is 0 m (sensors.update_bits cannot be sent in one slot at any "
-                             "distance): no sensor can be collected")
+        raise InfeasiblePlan(
+            "the collection range is 0 m (sensors.update_bits cannot be sent in one slot at any "
+            "distance): no sensor can be collected"
+        )
 
 
 def _arc_table(cycle: np.ndarray, spacing_m: float = 2.5):
@@ -200,7 +217,7 @@ def _fixed_point_entries(arc, t, L, v, orders, first):
     orders = np.asarray(orders)
     n_orders, U = orders.shape
     A = len(first)
-    who = np.repeat(orders, A, axis=0)                  # (n_orders A, U): row o A + j is order o, first entry j
+    who = np.repeat(orders, A, axis=0)  # (n_orders A, U): row o A + j is order o, first entry j
     start = np.tile(arc[first], n_orders)
     idx = np.tile(np.repeat(first[:, None], U, axis=1), (n_orders, 1))
     P = np.full(n_orders * A, L / (U * v))
@@ -214,7 +231,7 @@ def _fixed_point_entries(arc, t, L, v, orders, first):
             a = a + v * (P - ts[:, k])
         P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U
     a_k = arc[idx]
-    a_k = a_k + L * np.cumsum(np.diff(a_k, axis=1, prepend=a_k[:, :1]) < 0, axis=1)     # unwrap
+    a_k = a_k + L * np.cumsum(np.diff(a_k, axis=1, prepend=a_k[:, :1]) < 0, axis=1)  # unwrap
     b = a_k - v * ts
     gaps = np.diff(np.concatenate([b, b[:, :1] + L], axis=1), axis=1)
     ok = (a_k[:, -1] - a_k[:, 0] < L) & (gaps >= 0).all(axis=1)
@@ -222,8 +239,15 @@ def _fixed_point_entries(arc, t, L, v, orders, first):
     return idx.reshape(n_orders, A, U), P.reshape(n_orders, A)
 
 
-def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray,
-                   cfg: CycleConfig, top: int = 3, takeoff_slots: int | None = None):
+def design_entries(
+    cycle: np.ndarray,
+    start_pos_m: np.ndarray,
+    model: WorldModel,
+    sensor_pos_m: np.ndarray,
+    cfg: CycleConfig,
+    top: int = 3,
+    takeoff_slots: int | None = None,
+):
     """Rank entry choices: the join formula's fixed point for every UAV order and first entry, then
     the best `top_formula` of those (and spacings P (1 + d) around them) scored on ideal kinematics.
 
@@ -233,7 +257,7 @@ def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel
     sc = model.scenario
     arc, pts, seg, L = _arc_table(cycle)
     U, v = len(start_pos_m), sc.uav.speed_mps
-    t = octagonal_length(pts[None, :, :] - start_pos_m[:, None, :]) / v      # (U, M) join time per arc
+    t = octagonal_length(pts[None, :, :] - start_pos_m[:, None, :]) / v  # (U, M) join time per arc
     M = len(arc)
     if U <= 4:
         orders = list(itertools.permutations(range(U)))
@@ -270,12 +294,21 @@ def design_entries(cycle: np.ndarray, start_pos_m: np.ndarray, model: WorldModel
                 flown = sample_route(start_pos_m[u], pts[i], arc, pts, L, arc[i], model.step_m, T - k)
                 routes[(u, i)] = np.concatenate([np.full((k, 2), np.nan), flown])
         pos = np.stack([routes[(u, int(per_uav[u]))] for u in range(U)])
-        peak, e_min = score_paths(pos, sens, model.comm_range_m - 1.0, site, sc.laser.charging_radius_m, e0,
-                                  sc.uav.capacity_j, model.move_power_w * dt, gain, dt)
+        peak, e_min = score_paths(
+            pos,
+            sens,
+            model.comm_range_m - 1.0,
+            site,
+            sc.laser.charging_radius_m,
+            e0,
+            sc.uav.capacity_j,
+            model.move_power_w * dt,
+            gain,
+            dt,
+        )
         return float(peak) + (1e4 if e_min < reserve else 0.0), float(e_min)
 
-    scored = sorted(((*score(per_uav), per_uav) for _, per_uav in cands[: cfg.top_formula]),
-                    key=lambda c: (c[0], -c[1]))
+    scored = sorted(((*score(per_uav), per_uav) for _, per_uav in cands[: cfg.top_formula]), key=lambda c: (c[0], -c[1]))
     return scored[:top], (arc, pts, seg, L), score
 
 
@@ -307,8 +340,7 @@ def entries_plan(cycle, start_pos_m, per_uav, table, v, margin, variant="") -> F
     order = np.argsort(virtual)
     gaps = np.diff(np.concatenate([virtual[order], virtual[order][:1] + L]))
     P = float(np.max(t[np.roll(order, -1)] + gaps / v))
-    return FleetPlan(cycle, pts[per_uav].copy(), (seg[per_uav] + 1) % len(cycle), virtual, L / (U * v), P, L, margin,
-                     variant)
+    return FleetPlan(cycle, pts[per_uav].copy(), (seg[per_uav] + 1) % len(cycle), virtual, L / (U * v), P, L, margin, variant)
 
 
 def charging_gates(model: WorldModel, count: int, depth_m: float, radius_m: float) -> np.ndarray:
@@ -321,8 +353,7 @@ def charging_gates(model: WorldModel, count: int, depth_m: float, radius_m: floa
     return model.site_pos_m[0, :2] + rho * np.stack([np.cos(ang), np.sin(ang)], axis=1)
 
 
-def build_cycle(model: WorldModel, sensor_pos_m: np.ndarray, margin_m: float, cfg: CycleConfig,
-                gates: int = 0) -> np.ndarray:
+def build_cycle(model: WorldModel, sensor_pos_m: np.ndarray, margin_m: float, cfg: CycleConfig, gates: int = 0) -> np.ndarray:
     ids = _operational_sensors(model)
     R = model.scenario.area.radius_m
     centers = sensor_pos_m[ids]
@@ -334,8 +365,16 @@ def build_cycle(model: WorldModel, sensor_pos_m: np.ndarray, margin_m: float, cf
     return pts + model.center_m
 
 
-def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, portal_radius_m: float,
-                  margin_m: float, cfg: CycleConfig, rotation: float = 0.0, max_moves: int = 40) -> np.ndarray:
+def rosette_cycle(
+    model: WorldModel,
+    sensor_pos_m: np.ndarray,
+    n_petals: int,
+    portal_radius_m: float,
+    margin_m: float,
+    cfg: CycleConfig,
+    rotation: float = 0.0,
+    max_moves: int = 40,
+) -> np.ndarray:
     """A cycle made of `n_petals` open paths, petal k from portal k to portal k+1 through the discs
     of angular sector k; portals lie `portal_radius_m` from the LBD site on the sector borders.
     With one petal per UAV every UAV starts next to its portal (short joins) and each petal dips
@@ -360,14 +399,14 @@ def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, po
 
     def build(cuts, rounds):
         borders = [0.5 * (ang[srt[(c - 1) % n]] + ang[srt[c % n]] + (2 * np.pi if c % n == 0 else 0.0)) for c in cuts]
-        portals = site + portal_radius_m * np.stack([np.cos(np.add(borders, rotation)),
-                                                     np.sin(np.add(borders, rotation))], axis=1)
+        portals = site + portal_radius_m * np.stack(
+            [np.cos(np.add(borders, rotation)), np.sin(np.add(borders, rotation))], axis=1
+        )
         centers[n:] = portals - model.center_m
         where = pos
         best = ((np.inf, np.inf), None, None)
-        for _ in range(rounds):                       # order on centres, then on the touch points
-            seqs = [m[tspn_path(portals[k], portals[(k + 1) % n_petals], where[m], runs=3)]
-                    for k, m in enumerate(sectors(cuts))]
+        for _ in range(rounds):  # order on centres, then on the touch points
+            seqs = [m[tspn_path(portals[k], portals[(k + 1) % n_petals], where[m], runs=3)] for k, m in enumerate(sectors(cuts))]
             full = np.concatenate([np.concatenate([[n + k], sq]) for k, sq in enumerate(seqs)]).astype(np.int64)
             pts = optimise_cycle(full, centers, radii, R - cfg.area_margin_m)
             at = np.flatnonzero(full >= n)
@@ -383,7 +422,7 @@ def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, po
     cuts = np.rint(np.linspace(0, n, n_petals + 1)[:-1]).astype(int)
     key, pts, lengths = build(cuts, 1)
     for _ in range(max_moves):
-        k = int(np.argmax(lengths))                  # shrink the longest petal from either end
+        k = int(np.argmax(lengths))  # shrink the longest petal from either end
         moved = False
         for border, d in ((k, 1), ((k + 1) % n_petals, -1)):
             c = cuts.copy()
@@ -402,8 +441,9 @@ def rosette_cycle(model: WorldModel, sensor_pos_m: np.ndarray, n_petals: int, po
     return pts + model.center_m
 
 
-def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
-               cfg: CycleConfig = CycleConfig()) -> FleetPlan:
+def plan_fleet(
+    scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, cfg: CycleConfig = CycleConfig()
+) -> FleetPlan:
     """The best candidate plan for one layout, chosen by flying each in the deterministic model."""
     plan = plan_candidates(scenario, sensor_pos_m, start_pos_m, cfg)[0]
     if plan.simulated_deaths > 0:
@@ -411,8 +451,13 @@ def plan_fleet(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.nda
     return plan
 
 
-def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
-                    cfg: CycleConfig = CycleConfig(), simulate: bool = True) -> list[FleetPlan]:
+def plan_candidates(
+    scenario: Scenario,
+    sensor_pos_m: np.ndarray,
+    start_pos_m: np.ndarray | None = None,
+    cfg: CycleConfig = CycleConfig(),
+    simulate: bool = True,
+) -> list[FleetPlan]:
     """The `simulate_top` candidate plans flown in the deterministic model, best (fewest deaths,
     then lowest peak) first; with `simulate=False` not flown, in the join formula's order (their
     `simulated_*` fields stay unset: a caller that flies them its own way)."""
@@ -421,16 +466,22 @@ def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
     sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
     start = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     check_feasible(model, sensor_pos_m)
-    cycles = [(margin, f"free, {gates} charging gates", build_cycle(model, sensor_pos_m, margin, cfg, gates))
-              for margin, gates in itertools.product(cfg.margins_m, cfg.gates)]
+    cycles = [
+        (margin, f"free, {gates} charging gates", build_cycle(model, sensor_pos_m, margin, cfg, gates))
+        for margin, gates in itertools.product(cfg.margins_m, cfg.gates)
+    ]
     U = len(start)
     petals = [U] + ([U // 2] if U % 2 == 0 and U >= 4 else [])
     radii = [f * scenario.laser.charging_radius_m for f in cfg.portal_fractions]
     for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
-        cycles.append((margin, f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}",
-                       rosette_cycle(model, sensor_pos_m, n_p, rho, margin, cfg,
-                                     rotation=2 * np.pi * rot / (n_p * cfg.rotations))))
-    if cfg.reverse:         # the same cycles flown the other way round join differently
+        cycles.append(
+            (
+                margin,
+                f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}",
+                rosette_cycle(model, sensor_pos_m, n_p, rho, margin, cfg, rotation=2 * np.pi * rot / (n_p * cfg.rotations)),
+            )
+        )
+    if cfg.reverse:  # the same cycles flown the other way round join differently
         cycles += [(margin, name + ", reversed", cycle[::-1].copy()) for margin, name, cycle in cycles]
     operational = sensor_pos_m[_operational_sensors(model)]
     # a start from the ground: entries scored for it and for an airborne start, each ranking's best
@@ -448,8 +499,7 @@ def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
             s, e, per_uav = refine_entries(score, per_uav, len(table[0]))
             refined.append((s, -e, margin, name, cycle, table, per_uav))
         refined.sort(key=lambda r: r[:2])
-        chosen += [r for r in refined[: cfg.simulate_top]
-                   if not any(r[3] == c[3] and np.array_equal(r[6], c[6]) for c in chosen)]
+        chosen += [r for r in refined[: cfg.simulate_top] if not any(r[3] == c[3] and np.array_equal(r[6], c[6]) for c in chosen)]
     flown = []
     for _, _, margin, name, cycle, table, per_uav in chosen:
         plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin, name)
@@ -460,39 +510,49 @@ def plan_candidates(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
         flown.append(dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths))
     if not simulate:
         return flown
-    return sorted(flown, key=lambda p: (p.simulated_deaths, p.simulated_peak_s))     # stable: ties keep rank
+    return sorted(flown, key=lambda p: (p.simulated_deaths, p.simulated_peak_s))  # stable: ties keep rank
 
 
 def _energy_message(model: WorldModel, plan: FleetPlan) -> str:
     sc = model.scenario
     gain = sc.laser.power_w * sc.laser.efficiency
-    return (f"no plan keeps the fleet alive: {plan.simulated_deaths} UAV(s) run out of energy even with the "
-            f"charging detours (laser.efficiency = {sc.laser.efficiency:g} gives {gain:.1f} W in the charging "
-            f"area of radius {sc.laser.charging_radius_m:g} m against {model.move_power_w:.1f} W cruise power, "
-            f"battery {sc.uav.capacity_j:g} J starting at {sc.uav.initial_energy_fraction:.0%})")
+    return (
+        f"no plan keeps the fleet alive: {plan.simulated_deaths} UAV(s) run out of energy even with the "
+        f"charging detours (laser.efficiency = {sc.laser.efficiency:g} gives {gain:.1f} W in the charging "
+        f"area of radius {sc.laser.charging_radius_m:g} m against {model.move_power_w:.1f} W cruise power, "
+        f"battery {sc.uav.capacity_j:g} J starting at {sc.uav.initial_energy_fraction:.0%})"
+    )
 
 
 def pinned_scenario(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray) -> Scenario:
     """`scenario` with this sensor layout and these start positions fixed (to fly a plan on them),
     and without its events: a plan is made for the world known in advance (its wind included),
     not for a loss or an outage nobody can foresee."""
-    return dataclasses.replace(scenario, events=EventsConfig(), sensors=dataclasses.replace(
-        scenario.sensors, positions_m=tuple(map(tuple, np.asarray(sensor_pos_m).tolist())), layout="fixed"),
-        uav=dataclasses.replace(scenario.uav, start_positions_m=tuple(map(tuple, np.asarray(start_pos_m).tolist()))))
+    return dataclasses.replace(
+        scenario,
+        events=EventsConfig(),
+        sensors=dataclasses.replace(
+            scenario.sensors, positions_m=tuple(map(tuple, np.asarray(sensor_pos_m).tolist())), layout="fixed"
+        ),
+        uav=dataclasses.replace(scenario.uav, start_positions_m=tuple(map(tuple, np.asarray(start_pos_m).tolist()))),
+    )
 
 
-def simulate_plan(plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray,
-             cfg: CycleConfig) -> tuple[float, int]:
+def simulate_plan(
+    plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: CycleConfig
+) -> tuple[float, int]:
     """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs)."""
     # the env only where a plan is flown (a runtime may never fly one)
     from world_model import BatchedEnv
+
     env = BatchedEnv(pinned_scenario(scenario, sensor_pos_m, start_pos_m), 1)
     res = env.reset(0)
     ctl = FleetController(plan, env.model, start_pos_m, cfg)
     U = env.n_uav
     while not res.done.all():
         w = env.world
-        acts = np.array([[ctl.act_one(u, w.uav_pos_m[0, u], float(w.uav_energy_j[0, u]), int(w.slot[0]))
-                          for u in range(U)]], dtype=np.int64)
+        acts = np.array(
+            [[ctl.act_one(u, w.uav_pos_m[0, u], float(w.uav_energy_j[0, u]), int(w.slot[0])) for u in range(U)]], dtype=np.int64
+        )
         res = env.step(acts)
     return float(res.info["peak_aoi_s"][0]), int(res.info["dead"][0].sum())

@@ -87,13 +87,14 @@ class WorldRanges:
 
     def check(self, scenario, what: str = "policy") -> None:
         """Refuse a scenario outside the ranges, naming the field."""
-        for field, value, (lo, hi) in (("uav.count", scenario.uav.count, self.uavs),
-                                       ("sensors.count", scenario.sensors.count, self.sensors),
-                                       ("area.radius_m", scenario.area.radius_m, self.area_radius_m),
-                                       ("laser.efficiency", scenario.laser.efficiency, self.eta_le)):
+        for field, value, (lo, hi) in (
+            ("uav.count", scenario.uav.count, self.uavs),
+            ("sensors.count", scenario.sensors.count, self.sensors),
+            ("area.radius_m", scenario.area.radius_m, self.area_radius_m),
+            ("laser.efficiency", scenario.laser.efficiency, self.eta_le),
+        ):
             if not lo - 1e-9 <= value <= hi + 1e-9:
-                raise ValueError(f"{field} = {value:g} is outside what the {what} was trained for "
-                                 f"({lo:g}..{hi:g})")
+                raise ValueError(f"{field} = {value:g} is outside what the {what} was trained for ({lo:g}..{hi:g})")
 
 
 class Chooser(Protocol):
@@ -111,12 +112,17 @@ class FleetDriver:
         self.model, self.cfg = model, cfg
         self.layer = TargetLayer(model, num_envs, cfg)
         self.B, self.U, self.S = num_envs, model.n_uav, model.n_sensor
-        self.confirm_served = False     # a runtime on estimates waits for the age table (`TargetLayer.decide_mask`)
-        self.respaced = 0               # re-spacings in this episode (env copies x changes of the fleet)
+        self.confirm_served = False  # a runtime on estimates waits for the age table (`TargetLayer.decide_mask`)
+        self.respaced = 0  # re-spacings in this episode (env copies x changes of the fleet)
         g = self.layer.guard
-        self.geometry = dict(center_m=model.center_m, area_radius_m=model.scenario.area.radius_m,
-                             site_xy_m=g.site_xy, home_radius_m=g.home_r, capacity_j=model.scenario.uav.capacity_j,
-                             episode_slots=model.scenario.time.episode_slots)
+        self.geometry = dict(
+            center_m=model.center_m,
+            area_radius_m=model.scenario.area.radius_m,
+            site_xy_m=g.site_xy,
+            home_radius_m=g.home_r,
+            capacity_j=model.scenario.uav.capacity_j,
+            episode_slots=model.scenario.time.episode_slots,
+        )
 
     def reset(self, sensor_pos_m: np.ndarray, chooser: Chooser, start_pos_m: np.ndarray) -> None:
         """New episode on these layouts (B, S, 2) from these start positions (B, U, 2): the shared
@@ -127,13 +133,12 @@ class FleetDriver:
             raise ValueError(f"sensor_pos_m has shape {sensor_pos_m.shape}, expected ({self.B}, {self.S}, 2)")
         if start_pos_m.shape != (self.B, self.U, 2):
             raise ValueError(f"start_pos_m has shape {start_pos_m.shape}, expected ({self.B}, {self.U}, 2)")
-        tours: dict[bytes, FleetTour] = {}      # the env copies of an evaluation share a layout
+        tours: dict[bytes, FleetTour] = {}  # the env copies of an evaluation share a layout
         for b in range(self.B):
             key = sensor_pos_m[b].tobytes() + start_pos_m[b].tobytes()
             if key not in tours:
                 tours[key] = fleet_tour(self.model, sensor_pos_m[b], start_pos_m[b], self.cfg)
-        self.reset_tours([tours[sensor_pos_m[b].tobytes() + start_pos_m[b].tobytes()] for b in range(self.B)],
-                         chooser)
+        self.reset_tours([tours[sensor_pos_m[b].tobytes() + start_pos_m[b].tobytes()] for b in range(self.B)], chooser)
 
     def reset_tours(self, tours: list[FleetTour], chooser: Chooser) -> None:
         """New episode with one given tour per env copy (the tour search flies candidates)."""
@@ -143,19 +148,22 @@ class FleetDriver:
         self.tour_len_m = np.array([t.length_m for t in tours])
         self.entry_sensor = np.stack([t.entries for t in tours]).astype(np.int64)
         S = self.S
-        self.layer.reset(np.stack([t.goal_m for t in tours]),
-                         _stack_paths([t.via_m for t in tours], S),
-                         np.stack([np.full(S, -1) if t.via_from is None else t.via_from for t in tours]),
-                         _stack_paths([t.entry_via_m for t in tours], self.U))
+        self.layer.reset(
+            np.stack([t.goal_m for t in tours]),
+            _stack_paths([t.via_m for t in tours], S),
+            np.stack([np.full(S, -1) if t.via_from is None else t.via_from for t in tours]),
+            _stack_paths([t.entry_via_m for t in tours], self.U),
+        )
         self.layer.start_join(self.entry_sensor)
-        self.alive_was: np.ndarray | None = None      # (B, U) the fleet at the last step
-        self.gone = np.zeros((self.B, self.U), dtype=bool)   # left the fleet after the start
+        self.alive_was: np.ndarray | None = None  # (B, U) the fleet at the last step
+        self.gone = np.zeros((self.B, self.U), dtype=bool)  # left the fleet after the start
         self.respaced = 0
         self.chooser = chooser
         chooser.reset(self)
 
-    def tokens(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed,
-               rows: np.ndarray | None = None) -> dict:
+    def tokens(
+        self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed, rows: np.ndarray | None = None
+    ) -> dict:
         """Entity tokens of every UAV (the runtime passes its estimates of the fleet); with `rows`,
         of those UAVs only (zeros elsewhere: `encode_entities`)."""
         L = self.layer
@@ -163,15 +171,27 @@ class FleetDriver:
         tgt_sensor = np.where((t >= 0) & (t < self.S), t, -1)
         tgt_pos = L.goals(pos_m, sensor_pos_m)
         tgt_pos = np.where((t >= 0)[..., None], tgt_pos, pos_m)
-        return encode_entities(uav_pos_m=pos_m, uav_energy_j=energy_j, uav_alive=alive, slot=slot,
-                               sensor_pos_m=sensor_pos_m, sensor_age_s=sensor_age_s, sensor_ok=sensor_ok,
-                               tour_pos=self.tour_pos, tour_len_m=self.tour_len_m, last_sensor=L.last_sensor,
-                               target_pos_m=tgt_pos,
-                               target_sensor=tgt_sensor, charging=L.charging,
-                               spare_j=L.guard.spare_j(pos_m, energy_j), allowed=allowed[..., :self.S],
-                               entry_sensor=np.where(L.last_sensor < 0, self.entry_sensor, -1),
-                               open_mask=self.open_mask(pos_m, sensor_pos_m, sensor_ok, allowed),
-                               rows=rows, **self.geometry)
+        return encode_entities(
+            uav_pos_m=pos_m,
+            uav_energy_j=energy_j,
+            uav_alive=alive,
+            slot=slot,
+            sensor_pos_m=sensor_pos_m,
+            sensor_age_s=sensor_age_s,
+            sensor_ok=sensor_ok,
+            tour_pos=self.tour_pos,
+            tour_len_m=self.tour_len_m,
+            last_sensor=L.last_sensor,
+            target_pos_m=tgt_pos,
+            target_sensor=tgt_sensor,
+            charging=L.charging,
+            spare_j=L.guard.spare_j(pos_m, energy_j),
+            allowed=allowed[..., : self.S],
+            entry_sensor=np.where(L.last_sensor < 0, self.entry_sensor, -1),
+            open_mask=self.open_mask(pos_m, sensor_pos_m, sensor_ok, allowed),
+            rows=rows,
+            **self.geometry,
+        )
 
     def open_mask(self, pos_m, sensor_pos_m, sensor_ok, allowed) -> np.ndarray:
         """(B, U, S) sensors worth flying to, energy aside: operational and not yet in reach; while
@@ -179,27 +199,36 @@ class FleetDriver:
         L = self.layer
         dist = np.linalg.norm(sensor_pos_m[:, None, :, :] - pos_m[:, :, None, :], axis=-1)
         free = sensor_ok[:, None, :] & (dist > L.reach_m)
-        return np.where(L.charging[..., None], allowed[..., :self.S], free | allowed[..., :self.S])
+        return np.where(L.charging[..., None], allowed[..., : self.S], free | allowed[..., : self.S])
 
-    def step(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok,
-             seen_pos_m=None) -> np.ndarray:
+    def step(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, seen_pos_m=None) -> np.ndarray:
         """(B, U) compass moves for this slot. `seen_pos_m` (B, U, 2): the positions the UAVs'
         observations are encoded from (noisy estimates); the truth flies the moves."""
         L = self.layer
         seen = pos_m if seen_pos_m is None else seen_pos_m
         self._follow_fleet(seen, energy_j, np.asarray(alive, dtype=bool), sensor_age_s, sensor_ok)
-        decide, allowed = L.decide_mask(pos_m, energy_j, alive, sensor_pos_m, sensor_age_s, sensor_ok,
-                                        confirm_served=self.confirm_served)
+        decide, allowed = L.decide_mask(
+            pos_m, energy_j, alive, sensor_pos_m, sensor_age_s, sensor_ok, confirm_served=self.confirm_served
+        )
         self.last_decide, self.last_allowed = decide, allowed
         if decide.any():
             # the tokens of the UAVs deciding in some env copy: every chooser reads only theirs
-            tok = self.tokens(seen, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed,
-                              rows=np.flatnonzero(decide.any(axis=0)))
+            tok = self.tokens(
+                seen,
+                energy_j,
+                alive,
+                slot,
+                sensor_pos_m,
+                sensor_age_s,
+                sensor_ok,
+                allowed,
+                rows=np.flatnonzero(decide.any(axis=0)),
+            )
             self.last_tokens = tok
             chosen = self.chooser.choose(self, tok, allowed, decide)
             chosen = np.where(decide, chosen, 0)
             ok = np.take_along_axis(allowed, chosen[..., None], axis=-1)[..., 0]
-            chosen = np.where(ok, chosen, L.charge)      # a forbidden choice becomes the charging area
+            chosen = np.where(ok, chosen, L.charge)  # a forbidden choice becomes the charging area
             L.set_targets(decide, chosen)
         return L.moves(pos_m, sensor_pos_m, slot)
 
@@ -229,8 +258,16 @@ class FleetDriver:
         t, last = L.target[b, surv], L.last_sensor[b, surv]
         ref = np.where(last >= 0, last, self.entry_sensor[b, surv])
         place = np.where((t >= 0) & (t < S), t, by_tour[(at[ref] + 1) % S])
-        wait_s = respace(self.tour_pos[b], float(self.tour_len_m[b]), L.goal_m[b], pos_m[surv], place,
-                         sensor_age_s, sensor_ok, self.model.scenario.uav.speed_mps)
+        wait_s = respace(
+            self.tour_pos[b],
+            float(self.tour_len_m[b]),
+            L.goal_m[b],
+            pos_m[surv],
+            place,
+            sensor_age_s,
+            sensor_ok,
+            self.model.scenario.uav.speed_mps,
+        )
         slots = np.where(L.charging[b, surv], 0, np.rint(wait_s / L.slot_s).astype(np.int64))
         L.hold[b, surv] = slots
         after_j = energy_j[surv] - slots * L.guard.step_j
@@ -242,18 +279,19 @@ class FleetDriver:
 class FleetTour:
     """The fleet's shared tour of one layout and where each UAV joins it."""
 
-    tour_pos: np.ndarray     # (S,) arc fraction in [0, 1) of each sensor along the tour
-    length_m: float          # tour length
-    goal_m: np.ndarray       # (S, 2) the point each sensor is flown at (inside its disc)
-    entries: np.ndarray      # (U,) the sensor each UAV joins the tour at
-    source: str = ""         # which candidate it is
-    via_m: np.ndarray | None = None      # (S, K, 2) points flown through to reach a sensor, NaN-padded
-    via_from: np.ndarray | None = None   # (S,) the predecessor sensor the via points apply after
+    tour_pos: np.ndarray  # (S,) arc fraction in [0, 1) of each sensor along the tour
+    length_m: float  # tour length
+    goal_m: np.ndarray  # (S, 2) the point each sensor is flown at (inside its disc)
+    entries: np.ndarray  # (U,) the sensor each UAV joins the tour at
+    source: str = ""  # which candidate it is
+    via_m: np.ndarray | None = None  # (S, K, 2) points flown through to reach a sensor, NaN-padded
+    via_from: np.ndarray | None = None  # (S,) the predecessor sensor the via points apply after
     entry_via_m: np.ndarray | None = None  # (U, K, 2) each UAV's way onto the tour, NaN-padded
 
 
-def entry_progress(tour: FleetTour, start_pos_m: np.ndarray, pos_m: np.ndarray, tol_m: float,
-                   max_arc_m: float) -> tuple[np.ndarray, np.ndarray]:
+def entry_progress(
+    tour: FleetTour, start_pos_m: np.ndarray, pos_m: np.ndarray, tol_m: float, max_arc_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Which UAVs are still on their way onto the tour, and how far along it they are.
 
     UAV u's way is the polyline from its start position through its entry route (`entry_via_m[u]`,
@@ -275,7 +313,7 @@ def entry_progress(tour: FleetTour, start_pos_m: np.ndarray, pos_m: np.ndarray, 
         seg_len = np.hypot(ab[:, 0], ab[:, 1])
         f = np.clip(np.einsum("ij,ij->i", pos_m[u] - a, ab) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
         d = np.hypot(*(a + f[:, None] * ab - pos_m[u]).T)
-        i = int(np.argmin(d))           # the first of equally near legs: at the start, the first leg
+        i = int(np.argmin(d))  # the first of equally near legs: at the start, the first leg
         arc = float(seg_len[:i].sum() + f[i] * seg_len[i])
         on_way[u] = d[i] <= tol_m and arc <= max_arc_m + tol_m
         next_via[u] = i
@@ -284,37 +322,38 @@ def entry_progress(tour: FleetTour, start_pos_m: np.ndarray, pos_m: np.ndarray, 
 
 def _stack_paths(paths: list, n: int) -> np.ndarray:
     """Per-tour (n, K_i, 2) paths (or None) as one (B, n, max K, 2) NaN-padded array."""
-    paths = [np.full((n, 1, 2), np.nan) if p is None else np.asarray(p, dtype=np.float64).reshape(n, -1, 2)
-             for p in paths]
+    paths = [np.full((n, 1, 2), np.nan) if p is None else np.asarray(p, dtype=np.float64).reshape(n, -1, 2) for p in paths]
     K = max(p.shape[1] for p in paths)
     out = np.full((len(paths), n, K, 2), np.nan)
     for b, p in enumerate(paths):
-        out[b, :, :p.shape[1]] = p
+        out[b, :, : p.shape[1]] = p
     return out
 
 
 _TOUR_CACHE: dict[bytes, FleetTour] = {}
-_TOUR_CACHE_SIZE = 256      # planned tours kept (a runtime needs one; an evaluation one per layout)
+_TOUR_CACHE_SIZE = 256  # planned tours kept (a runtime needs one; an evaluation one per layout)
 
 
 def mission_tour(model, cfg: TargetConfig) -> FleetTour:
     """The tour of a mission: the scenario's own layout, flown from its start positions. What each
     fleet runtime plans at its start and what `lbdsil plan` writes (`planning.plan_file`) instead."""
-    return fleet_tour(model, np.asarray(model.sensor_layout(), dtype=np.float64),
-                      np.asarray(model.start_pos_m, dtype=np.float64), cfg)
+    return fleet_tour(
+        model, np.asarray(model.sensor_layout(), dtype=np.float64), np.asarray(model.start_pos_m, dtype=np.float64), cfg
+    )
 
 
 def fleet_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig) -> FleetTour:
     """The shared tour `cfg.tour` names, a deterministic function of the scenario, the layout and
     the start positions, so every runtime computes the one the evaluation flies. Cached."""
-    if cfg.tour == "tspn":      # milliseconds; training draws new layouts all the time
+    if cfg.tour == "tspn":  # milliseconds; training draws new layouts all the time
         return _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1)[0]
-    key = (repr(model.scenario.to_dict()).encode() + sensor_pos_m.tobytes() + start_pos_m.tobytes()
-           + repr(cfg).encode())
+    key = repr(model.scenario.to_dict()).encode() + sensor_pos_m.tobytes() + start_pos_m.tobytes() + repr(cfg).encode()
     if key not in _TOUR_CACHE:
         if cfg.tour == "cycle":
-            tour = (_plan_tours(model, sensor_pos_m, start_pos_m, cfg)        # no feasible plan: TSPN
-                    or _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1))[0]
+            tour = (
+                _plan_tours(model, sensor_pos_m, start_pos_m, cfg)  # no feasible plan: TSPN
+                or _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1)
+            )[0]
         else:
             tour = _best_tour(model, sensor_pos_m, start_pos_m, cfg)
         if len(_TOUR_CACHE) >= _TOUR_CACHE_SIZE:
@@ -323,15 +362,18 @@ def fleet_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: Ta
     return _TOUR_CACHE[key]
 
 
-def _entry_sensors(model, order: np.ndarray, touch_m: np.ndarray, sensor_pos_m: np.ndarray,
-                   start_pos_m: np.ndarray, top: int) -> list[np.ndarray]:
+def _entry_sensors(
+    model, order: np.ndarray, touch_m: np.ndarray, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, top: int
+) -> list[np.ndarray]:
     """Up to `top` choices of (U,) entry sensors on the tour visiting `order` through `touch_m`
     (S, 2): the cycle planner's join formula (`planning.cycle.design_entries`), best first."""
     from .cycle import CycleConfig, design_entries
+
     U = len(start_pos_m)
-    best, (_, _, seg, _), _ = design_entries(touch_m[order], start_pos_m, model, sensor_pos_m,
-                                             CycleConfig(top_formula=8), top=top)
-    if not best:     # no finite fixed point (tiny tours): spread the UAVs evenly along the tour
+    best, (_, _, seg, _), _ = design_entries(
+        touch_m[order], start_pos_m, model, sensor_pos_m, CycleConfig(top_formula=8), top=top
+    )
+    if not best:  # no finite fixed point (tiny tours): spread the UAVs evenly along the tour
         return [order[(np.arange(U) * len(order)) // U]]
     return [order[(seg[c[2]] + 1) % len(order)] for c in best]
 
@@ -341,8 +383,7 @@ def _tspn_tours(model, sensor_pos_m, start_pos_m, cfg: TargetConfig, top: int, b
     with the join formula's `top` entry choices; `both_ways` adds it flown the other way round."""
     radius = np.full(len(sensor_pos_m), max(model.comm_range_m - cfg.touch_margin_m, 0.5))
     area_r = model.scenario.area.radius_m - cfg.area_margin_m
-    order, pts = tspn_cycle(sensor_pos_m - model.center_m, radius, area_r, rounds=cfg.tour_rounds,
-                            runs=cfg.tour_runs)
+    order, pts = tspn_cycle(sensor_pos_m - model.center_m, radius, area_r, rounds=cfg.tour_rounds, runs=cfg.tour_runs)
     touch = np.empty((len(sensor_pos_m), 2))
     touch[order] = pts + model.center_m
     out = []
@@ -353,30 +394,33 @@ def _tspn_tours(model, sensor_pos_m, start_pos_m, cfg: TargetConfig, top: int, b
     return out
 
 
-def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig,
-                top: int = 0) -> list[FleetTour]:
+def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig, top: int = 0) -> list[FleetTour]:
     """The tour of `heuristic:cycle`'s plan: each sensor at the first point of the plan's cycle
     inside its disc (shrunk by the margin), in that order; each UAV's entry is the first sensor
     after its entry point. With `top`, the tours of every plan the planner flew, each also with
     the join formula's `top` entry choices. Empty if no plan is feasible."""
     from .cycle import CycleConfig, InfeasiblePlan, plan_candidates
+
     try:
-        if top:     # the candidates are flown by the teacher in `_best_tour`: no need to fly them here
-            plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m,
-                                    CycleConfig(simulate_top=cfg.tour_plans, refine_top=max(8, cfg.tour_plans)),
-                                    simulate=False)
+        if top:  # the candidates are flown by the teacher in `_best_tour`: no need to fly them here
+            plans = plan_candidates(
+                model.scenario,
+                sensor_pos_m,
+                start_pos_m,
+                CycleConfig(simulate_top=cfg.tour_plans, refine_top=max(8, cfg.tour_plans)),
+                simulate=False,
+            )
         else:
             plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m)[:1]
     except InfeasiblePlan:
         return []
     tours = []
-    for plan in plans:          # a plan that loses a UAV in the planner's own flight is no tour
+    for plan in plans:  # a plan that loses a UAV in the planner's own flight is no tour
         if plan.simulated_deaths > 0:
             continue
         tour, order = _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg)
         tours.append(tour)
-        for k, e in enumerate(_entry_sensors(model, order, tour.goal_m, sensor_pos_m, start_pos_m, top)
-                              if top else []):
+        for k, e in enumerate(_entry_sensors(model, order, tour.goal_m, sensor_pos_m, start_pos_m, top) if top else []):
             tours.append(dataclasses.replace(tour, entries=e, entry_via_m=None, source=f"{tour.source}, entries {k}"))
     return tours
 
@@ -386,9 +430,10 @@ def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> 
     follow the plan's cycle (its bends, the rosettes' dips into the charging area) and every UAV
     joins through its plan entry point, so the fleet keeps the plan's spacing and charging."""
     from .cycle import _arc_table
+
     arc, pts, seg, L = _arc_table(plan.cycle_m, 1.0)
     reach = max(model.comm_range_m - cfg.touch_margin_m + 0.5, 0.5)
-    inside = np.linalg.norm(pts[:, None, :] - sensor_pos_m[None], axis=-1) <= reach       # (M, S)
+    inside = np.linalg.norm(pts[:, None, :] - sensor_pos_m[None], axis=-1) <= reach  # (M, S)
     missing = ~inside.any(axis=0)
     first = np.argmax(inside, axis=0)
     # a sensor the plan does not pass (a faulty one): at its nearest point of the cycle
@@ -409,10 +454,11 @@ def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> 
         paths[s] = _bends(cyc, seg, int(first[p]), int(first[s]))
         if len(paths[s]):
             via_from[s] = p
-    joins = [np.vstack([np.asarray(e, dtype=np.float64)[None], _bends(cyc, seg, i, int(first[s]))])
-             for e, i, s in zip(plan.entries_m, entry_idx, entries, strict=True)]
-    return FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", _rows(paths), via_from,
-                     _rows(joins)), order
+    joins = [
+        np.vstack([np.asarray(e, dtype=np.float64)[None], _bends(cyc, seg, i, int(first[s]))])
+        for e, i, s in zip(plan.entries_m, entry_idx, entries, strict=True)
+    ]
+    return FleetTour(frac, float(L), goal, entries, f"cycle plan ({plan.variant})", _rows(paths), via_from, _rows(joins)), order
 
 
 def _bends(cycle_m: np.ndarray, seg: np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -431,7 +477,7 @@ def _rows(paths: list) -> np.ndarray:
     """N paths of (k_i, 2) points -> (N, max(k_i, 1), 2), NaN-padded."""
     out = np.full((len(paths), max([len(p) for p in paths] + [1]), 2), np.nan)
     for i, p in enumerate(paths):
-        out[i, :len(p)] = p
+        out[i, : len(p)] = p
     return out
 
 
@@ -443,6 +489,7 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
     from world_model import BatchedEnv
 
     from .cycle import pinned_scenario
+
     cands = _plan_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries)
     cands += _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, both_ways=True)
     env = BatchedEnv(pinned_scenario(model.scenario, sensor_pos_m, start_pos_m), len(cands))
@@ -452,10 +499,13 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
     while not res.done.all():
         w = env.world
         ok = env.model.sensor_operational(w)
-        res = env.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
-                                   w.sensor_age_s, ok))
-    score = [(int(d), float(p), float(m), k) for k, (d, p, m) in
-             enumerate(zip(res.info["dead"].sum(axis=1), res.info["peak_aoi_s"], res.info["mean_aoi_s"], strict=True))]
+        res = env.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
+    score = [
+        (int(d), float(p), float(m), k)
+        for k, (d, p, m) in enumerate(
+            zip(res.info["dead"].sum(axis=1), res.info["peak_aoi_s"], res.info["mean_aoi_s"], strict=True)
+        )
+    ]
     return cands[min(score)[3]]
 
 

@@ -15,8 +15,9 @@ from world_model.jit import njit
 
 
 @njit(cache=True)
-def score_paths(pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, capacity_j, move_j, gain_j,
-                slot_s):  # pragma: no cover - compiled
+def score_paths(
+    pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, capacity_j, move_j, gain_j, slot_s
+):  # pragma: no cover - compiled
     """pos_m (U, T, 2) positions after each slot's move -> (peak AoI s, min battery J over the fleet).
     A NaN position is a UAV still on the ground: it collects nothing and draws no power."""
     U, T, _ = pos_m.shape
@@ -41,7 +42,7 @@ def score_paths(pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, ca
                     break
             age[s] = 0.0 if hit else a
         for u in range(U):
-            if np.isnan(pos_m[u, t, 0]):      # not yet flying (a start from the ground): no power drawn
+            if np.isnan(pos_m[u, t, 0]):  # not yet flying (a start from the ground): no power drawn
                 continue
             dx = pos_m[u, t, 0] - site_xy[0]
             dy = pos_m[u, t, 1] - site_xy[1]
@@ -54,8 +55,16 @@ def score_paths(pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, ca
     return peak, e_min
 
 
-def sample_route(start_m: np.ndarray, entry_m: np.ndarray, arc: np.ndarray, pts: np.ndarray, length_m: float,
-                 entry_arc_m: float, step_m: float, slots: int) -> np.ndarray:
+def sample_route(
+    start_m: np.ndarray,
+    entry_m: np.ndarray,
+    arc: np.ndarray,
+    pts: np.ndarray,
+    length_m: float,
+    entry_arc_m: float,
+    step_m: float,
+    slots: int,
+) -> np.ndarray:
     """(slots, 2) ideal positions: straight (octagonal) flight to the entry, then round the cycle."""
     d = entry_m - start_m
     a = np.abs(d)

@@ -78,8 +78,11 @@ def _paths_from_list(value: Any, n: int, key: str, what: str) -> np.ndarray:
     for p in value:
         if p is not None and len(p) == 2 and all(isinstance(c, (int, float)) for c in p):
             p = [p]
-        if p is not None and (not isinstance(p, list) or not 1 <= len(p) <= MAX_PATH_POINTS
-                              or any(not (isinstance(q, list) and len(q) == 2) for q in p)):
+        if p is not None and (
+            not isinstance(p, list)
+            or not 1 <= len(p) <= MAX_PATH_POINTS
+            or any(not (isinstance(q, list) and len(q) == 2) for q in p)
+        ):
             raise ValueError(f"{what}: tour.{key} entries must be null or 1..{MAX_PATH_POINTS} [x, y] points")
         try:
             rows.append(np.zeros((0, 2)) if p is None else np.array(p, dtype=np.float64))
@@ -89,18 +92,21 @@ def _paths_from_list(value: Any, n: int, key: str, what: str) -> np.ndarray:
     for i, r in enumerate(rows):
         if not np.isfinite(r).all():
             raise ValueError(f"{what}: tour.{key} holds a value that is not finite")
-        out[i, :len(r)] = r
+        out[i, : len(r)] = r
     return out
 
 
 def tour_to_dict(tour: FleetTour) -> dict[str, Any]:
-    return {"source": tour.source, "length_m": float(tour.length_m),
-            "tour_pos": [float(v) for v in tour.tour_pos],
-            "goal_m": [[float(x), float(y)] for x, y in tour.goal_m],
-            "entries": [int(e) for e in tour.entries],
-            "via_m": _paths_to_list(tour.via_m),
-            "via_from": None if tour.via_from is None else [int(v) for v in tour.via_from],
-            "entry_via_m": _paths_to_list(tour.entry_via_m)}
+    return {
+        "source": tour.source,
+        "length_m": float(tour.length_m),
+        "tour_pos": [float(v) for v in tour.tour_pos],
+        "goal_m": [[float(x), float(y)] for x, y in tour.goal_m],
+        "entries": [int(e) for e in tour.entries],
+        "via_m": _paths_to_list(tour.via_m),
+        "via_from": None if tour.via_from is None else [int(v) for v in tour.via_from],
+        "entry_via_m": _paths_to_list(tour.entry_via_m),
+    }
 
 
 def tour_from_dict(d: dict, n_sensor: int, n_uav: int, what: str = "plan") -> FleetTour:
@@ -114,8 +120,9 @@ def tour_from_dict(d: dict, n_sensor: int, n_uav: int, what: str = "plan") -> Fl
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"{what}: tour.{key} is missing or not numeric") from None
         if a.shape != shape:
-            raise ValueError(f"{what}: tour.{key} has shape {a.shape}, the mission needs {shape} "
-                             f"({n_sensor} sensors, {n_uav} UAVs)")
+            raise ValueError(
+                f"{what}: tour.{key} has shape {a.shape}, the mission needs {shape} ({n_sensor} sensors, {n_uav} UAVs)"
+            )
         if not np.isfinite(a).all():
             raise ValueError(f"{what}: tour.{key} holds a value that is not finite")
         if dtype is np.int64 and not np.array_equal(a, np.round(a)):
@@ -144,15 +151,21 @@ def tour_from_dict(d: dict, n_sensor: int, n_uav: int, what: str = "plan") -> Fl
     return FleetTour(tour_pos, float(length), goal, entries, str(d.get("source", "")), via_m, via_from, entry_via)
 
 
-def _document(kind: str, scenario: Scenario, settings_key: str, settings: Any, body_key: str, body: dict,
-              policy: str) -> dict[str, Any]:
+def _document(
+    kind: str, scenario: Scenario, settings_key: str, settings: Any, body_key: str, body: dict, policy: str
+) -> dict[str, Any]:
     model = WorldModel.from_scenario(scenario)
-    return {"format": PLAN_FORMAT, "kind": kind, "policy": policy,
-            "scenario_digest": scenario_digest(scenario), "scenario": json.loads(json.dumps(scenario.to_dict())),
-            settings_key: json.loads(json.dumps(dataclasses.asdict(settings))),
-            "sensor_pos_m": np.asarray(model.sensor_layout(), dtype=np.float64).tolist(),
-            "start_pos_m": np.asarray(model.start_pos_m, dtype=np.float64).tolist(),
-            body_key: body}
+    return {
+        "format": PLAN_FORMAT,
+        "kind": kind,
+        "policy": policy,
+        "scenario_digest": scenario_digest(scenario),
+        "scenario": json.loads(json.dumps(scenario.to_dict())),
+        settings_key: json.loads(json.dumps(dataclasses.asdict(settings))),
+        "sensor_pos_m": np.asarray(model.sensor_layout(), dtype=np.float64).tolist(),
+        "start_pos_m": np.asarray(model.start_pos_m, dtype=np.float64).tolist(),
+        body_key: body,
+    }
 
 
 def plan_document(scenario: Scenario, targets: TargetConfig, tour: FleetTour, policy: str = "") -> dict[str, Any]:
@@ -167,14 +180,21 @@ def _write(path: str | Path, doc: dict[str, Any]) -> dict[str, Any]:
     return doc
 
 
-def write_plan(path: str | Path, scenario: Scenario, targets: TargetConfig, tour: FleetTour,
-               policy: str = "") -> dict[str, Any]:
+def write_plan(path: str | Path, scenario: Scenario, targets: TargetConfig, tour: FleetTour, policy: str = "") -> dict[str, Any]:
     """Write the plan file (see the module doc); returns its content."""
     return _write(path, plan_document(scenario, targets, tour, policy))
 
 
-def _read(path: Path, scenario: Scenario, kind: str, settings_key: str, settings: Any, body_key: str,
-          settings_owner: str, settings_label: str) -> dict:
+def _read(
+    path: Path,
+    scenario: Scenario,
+    kind: str,
+    settings_key: str,
+    settings: Any,
+    body_key: str,
+    settings_owner: str,
+    settings_label: str,
+) -> dict:
     """The plan file's content, if it is of `kind`, was planned for this mission (`scenario`) with
     these `settings` and on this layout; else ValueError naming the file and what differs."""
     try:
@@ -184,8 +204,10 @@ def _read(path: Path, scenario: Scenario, kind: str, settings_key: str, settings
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a plan file ({exc})") from None
     if not isinstance(doc, dict) or doc.get("kind") != kind:
-        raise ValueError(f"{path}: not a plan file of this policy (kind {doc.get('kind') if isinstance(doc, dict) else None!r}, "
-                         f"expected {kind!r}; `lbdsil plan` writes one)")
+        raise ValueError(
+            f"{path}: not a plan file of this policy (kind {doc.get('kind') if isinstance(doc, dict) else None!r}, "
+            f"expected {kind!r}; `lbdsil plan` writes one)"
+        )
     if doc.get("format") != PLAN_FORMAT:
         raise ValueError(f"{path}: plan format {doc.get('format')!r}, this version reads {PLAN_FORMAT}")
     for key in ("scenario", "scenario_digest", settings_key, "sensor_pos_m", "start_pos_m", body_key):
@@ -197,13 +219,14 @@ def _read(path: Path, scenario: Scenario, kind: str, settings_key: str, settings
     here = json.loads(json.dumps(scenario.to_dict()))
     if doc["scenario_digest"] != scenario_digest(scenario):
         diffs = dict_diff(saved, here, "scenario", ("plan", "mission"))
-        raise ValueError(f"{path} was planned for another scenario (digest {doc['scenario_digest']}, the mission's "
-                         f"{scenario_digest(scenario)}): " + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else ""))
+        raise ValueError(
+            f"{path} was planned for another scenario (digest {doc['scenario_digest']}, the mission's "
+            f"{scenario_digest(scenario)}): " + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else "")
+        )
     want = json.loads(json.dumps(dataclasses.asdict(settings)))
     diffs = dict_diff(doc[settings_key], want, settings_key, ("plan", settings_owner))
     if diffs:
-        raise ValueError(f"{path} was planned with other {settings_label} than the {settings_owner}'s: "
-                         + "; ".join(diffs[:6]))
+        raise ValueError(f"{path} was planned with other {settings_label} than the {settings_owner}'s: " + "; ".join(diffs[:6]))
     model = WorldModel.from_scenario(scenario)
     for key, mine in (("sensor_pos_m", model.sensor_layout()), ("start_pos_m", model.start_pos_m)):
         try:
@@ -211,8 +234,10 @@ def _read(path: Path, scenario: Scenario, kind: str, settings_key: str, settings
         except (TypeError, ValueError):
             raise ValueError(f"{path}: {key} is not numeric") from None
         if theirs.shape != np.shape(mine) or not np.all(np.abs(theirs - mine) <= LAYOUT_TOLERANCE_M):
-            raise ValueError(f"{path}: {key} is not what this version derives from the scenario (planned by "
-                             "another version of lbdsil? plan it again)")
+            raise ValueError(
+                f"{path}: {key} is not what this version derives from the scenario (planned by "
+                "another version of lbdsil? plan it again)"
+            )
     return doc
 
 
@@ -226,14 +251,19 @@ def load_plan(path: str | Path, scenario: Scenario, targets: TargetConfig) -> Fl
 
 
 def cycle_plan_to_dict(plan: FleetPlan) -> dict[str, Any]:
-    return {"variant": plan.variant, "cycle_m": np.asarray(plan.cycle_m, dtype=np.float64).tolist(),
-            "entries_m": np.asarray(plan.entries_m, dtype=np.float64).tolist(),
-            "entry_next": [int(i) for i in plan.entry_next],
-            "virtual_arc_m": [float(a) for a in plan.virtual_arc_m],
-            "period_s": float(plan.period_s), "predicted_peak_s": float(plan.predicted_peak_s),
-            "length_m": float(plan.length_m), "margin_m": float(plan.margin_m),
-            "simulated_peak_s": None if math.isnan(plan.simulated_peak_s) else float(plan.simulated_peak_s),
-            "simulated_deaths": int(plan.simulated_deaths)}
+    return {
+        "variant": plan.variant,
+        "cycle_m": np.asarray(plan.cycle_m, dtype=np.float64).tolist(),
+        "entries_m": np.asarray(plan.entries_m, dtype=np.float64).tolist(),
+        "entry_next": [int(i) for i in plan.entry_next],
+        "virtual_arc_m": [float(a) for a in plan.virtual_arc_m],
+        "period_s": float(plan.period_s),
+        "predicted_peak_s": float(plan.predicted_peak_s),
+        "length_m": float(plan.length_m),
+        "margin_m": float(plan.margin_m),
+        "simulated_peak_s": None if math.isnan(plan.simulated_peak_s) else float(plan.simulated_peak_s),
+        "simulated_deaths": int(plan.simulated_deaths),
+    }
 
 
 def cycle_plan_from_dict(d: Any, n_uav: int, what: str = "plan") -> FleetPlan:
@@ -247,8 +277,10 @@ def cycle_plan_from_dict(d: Any, n_uav: int, what: str = "plan") -> FleetPlan:
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"{what}: cycle.{key} is missing or not numeric") from None
         if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape, strict=True)):
-            raise ValueError(f"{what}: cycle.{key} has shape {a.shape}, the mission needs "
-                             f"{tuple('n' if w is None else w for w in shape)} ({n_uav} UAVs)")
+            raise ValueError(
+                f"{what}: cycle.{key} has shape {a.shape}, the mission needs "
+                f"{tuple('n' if w is None else w for w in shape)} ({n_uav} UAVs)"
+            )
         if not np.isfinite(a).all():
             raise ValueError(f"{what}: cycle.{key} holds a value that is not finite")
         return a
@@ -270,17 +302,26 @@ def cycle_plan_from_dict(d: Any, n_uav: int, what: str = "plan") -> FleetPlan:
     deaths = d.get("simulated_deaths")
     if isinstance(deaths, bool) or not isinstance(deaths, int):
         raise ValueError(f"{what}: cycle.simulated_deaths = {deaths!r}: must be an integer")
-    return FleetPlan(cycle, array("entries_m", (n_uav, 2)), entry_next.astype(np.int64),
-                     array("virtual_arc_m", (n_uav,)), number("period_s"), number("predicted_peak_s"),
-                     number("length_m"), number("margin_m"), str(d.get("variant", "")),
-                     number("simulated_peak_s", nullable=True), deaths)
+    return FleetPlan(
+        cycle,
+        array("entries_m", (n_uav, 2)),
+        entry_next.astype(np.int64),
+        array("virtual_arc_m", (n_uav,)),
+        number("period_s"),
+        number("predicted_peak_s"),
+        number("length_m"),
+        number("margin_m"),
+        str(d.get("variant", "")),
+        number("simulated_peak_s", nullable=True),
+        deaths,
+    )
 
 
-def write_cycle_plan(path: str | Path, scenario: Scenario, plan_cfg: CycleConfig, plan: FleetPlan,
-                     policy: str = "heuristic:cycle") -> dict[str, Any]:
+def write_cycle_plan(
+    path: str | Path, scenario: Scenario, plan_cfg: CycleConfig, plan: FleetPlan, policy: str = "heuristic:cycle"
+) -> dict[str, Any]:
     """Write the cycle planner's fleet plan (planned on `scenario` with `plan_cfg`); returns its content."""
-    return _write(path, _document(CYCLE_KIND, scenario, "cycle_config", plan_cfg, "cycle", cycle_plan_to_dict(plan),
-                                  policy))
+    return _write(path, _document(CYCLE_KIND, scenario, "cycle_config", plan_cfg, "cycle", cycle_plan_to_dict(plan), policy))
 
 
 def load_cycle_plan(path: str | Path, scenario: Scenario, plan_cfg: CycleConfig) -> FleetPlan:

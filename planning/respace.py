@@ -36,15 +36,16 @@ FRACTIONS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
 """The waits tried, as fractions of the waits that even the gaps out (0: keep the places)."""
 
 
-def _scores(arc_m: np.ndarray, age_s: np.ndarray, tour_m: float, speed_mps: float,
-            entry: np.ndarray, to_entry_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _scores(
+    arc_m: np.ndarray, age_s: np.ndarray, tour_m: float, speed_mps: float, entry: np.ndarray, to_entry_s: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(C,) first-round and steady-state peaks of C choices of n entries (C, n) sensor indices,
     reached after (C, n) s; arc_m (S,) each sensor's place on the tour, age_s (S,) its age now
     (-inf: not to be counted). Survivor u passes sensor s at t_u(s) + k T, t_u(s) its time to the
     entry plus the tour time from the entry to s, T the tour time."""
     T = tour_m / speed_mps
-    e_arc = arc_m[entry]                                                  # (C, n)
-    tour_s = ((arc_m[None, None, :] - e_arc[..., None]) % tour_m) / speed_mps    # (C, n, S)
+    e_arc = arc_m[entry]  # (C, n)
+    tour_s = ((arc_m[None, None, :] - e_arc[..., None]) % tour_m) / speed_mps  # (C, n, S)
     first_peak = np.max(age_s[None, :] + np.min(to_entry_s[..., None] + tour_s, axis=1), axis=1)
     # t_u(s) - arc_s / v is the same at every sensor: the survivors' phases on the tour, whose
     # largest circular gap is the time between passes everywhere, once all are on the tour
@@ -53,8 +54,16 @@ def _scores(arc_m: np.ndarray, age_s: np.ndarray, tour_m: float, speed_mps: floa
     return first_peak, np.max(gaps, axis=1)
 
 
-def respace(tour_pos: np.ndarray, tour_len_m: float, goal_m: np.ndarray, pos_m: np.ndarray,
-            place: np.ndarray, age_s: np.ndarray, sensor_ok: np.ndarray, speed_mps: float) -> np.ndarray:
+def respace(
+    tour_pos: np.ndarray,
+    tour_len_m: float,
+    goal_m: np.ndarray,
+    pos_m: np.ndarray,
+    place: np.ndarray,
+    age_s: np.ndarray,
+    sensor_ok: np.ndarray,
+    speed_mps: float,
+) -> np.ndarray:
     """Waits (n,) in seconds for n survivors at `pos_m` (n, 2) whose places on the tour are the
     sensors `place` (n,) they head for now: each waits where it is, then flies on. All zero when
     keeping the places scores best.
@@ -83,9 +92,8 @@ def respace(tour_pos: np.ndarray, tour_len_m: float, goal_m: np.ndarray, pos_m: 
     even = np.concatenate([[0.0], np.cumsum(gap - tour_len_m / speed_mps / n)[:-1]])
     full = np.empty(n)
     full[order] = even - even.min()
-    wait = FRACTIONS[:, None] * full[None, :]                              # (choices, n)
-    first, steady = _scores(arc, age, float(tour_len_m), float(speed_mps),
-                            np.broadcast_to(place, wait.shape), d[None, :] + wait)
+    wait = FRACTIONS[:, None] * full[None, :]  # (choices, n)
+    first, steady = _scores(arc, age, float(tour_len_m), float(speed_mps), np.broadcast_to(place, wait.shape), d[None, :] + wait)
     score = np.maximum(first, steady)
     near = score <= score.min() * (1.0 + TIE_FRACTION)
     return wait[int(np.argmin(np.where(near, steady, np.inf)))]

@@ -17,7 +17,7 @@ from world_model.physics import worst_wind_j_per_m
 
 from .track import line_move
 
-OCT_WORST = 2.0 * np.sin(np.pi / 8) / np.sin(np.pi / 4)   # worst compass-move factor of a straight line (1.082)
+OCT_WORST = 2.0 * np.sin(np.pi / 8) / np.sin(np.pi / 4)  # worst compass-move factor of a straight line (1.082)
 
 
 @dataclass(frozen=True)
@@ -103,7 +103,7 @@ class EnergyRule:
         self.cfg, self.model = cfg, model
         self.site_xy, self.home_r = self.guard.site_xy, self.guard.home_r
         self.charging = False
-        self.engaged = 0          # slots in which the rule flew the UAV
+        self.engaged = 0  # slots in which the rule flew the UAV
 
     def home_cost_j(self, pos_m: np.ndarray) -> float:
         return float(self.guard.home_cost_j(pos_m))
@@ -119,4 +119,4 @@ class EnergyRule:
         site = self.site_xy[int(np.argmin(np.hypot(*(self.site_xy - pos_m).T)))]
         if np.hypot(*(pos_m - site)) > self.home_r:
             return line_move(pos_m, pos_m, site, m.step_m, m.center_m, m.scenario.area.radius_m)
-        return 0 if slot % 2 == 0 else 4        # N / S shuttle keeps it inside at cruise power
+        return 0 if slot % 2 == 0 else 4  # N / S shuttle keeps it inside at cruise power

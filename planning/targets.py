@@ -96,8 +96,7 @@ class TargetConfig:
         if not 1 <= self.tour_entries <= 20:
             raise ValueError(f"targets.tour_entries = {self.tour_entries}: must lie in [1, 20]")
         if not (1 <= self.tour_runs <= 50 and 1 <= self.tour_rounds <= 10):
-            raise ValueError(f"targets.tour_runs = {self.tour_runs}, tour_rounds = {self.tour_rounds}: "
-                             "need 1..50 and 1..10")
+            raise ValueError(f"targets.tour_runs = {self.tour_runs}, tour_rounds = {self.tour_rounds}: need 1..50 and 1..10")
         if not 1 <= self.stay_slots <= 100:
             raise ValueError(f"targets.stay_slots = {self.stay_slots}: must lie in [1, 100]")
         self.guard.validate()
@@ -116,12 +115,11 @@ def _as_path(arr, name: str, lead: tuple[int, int]) -> np.ndarray | None:
     return arr
 
 
-def steer(pos_m: np.ndarray, goal_m: np.ndarray, step_m: float, center_m: np.ndarray,
-          area_radius_m: float) -> np.ndarray:
+def steer(pos_m: np.ndarray, goal_m: np.ndarray, step_m: float, center_m: np.ndarray, area_radius_m: float) -> np.ndarray:
     """(..., 2) positions and goals -> (...) compass move 0-7 heading most directly at the goal
     among the moves that stay inside the flight area (ties to the lower index)."""
     d = goal_m - pos_m
-    score = d @ MOVES.T                                               # (..., 8)
+    score = d @ MOVES.T  # (..., 8)
     nxt = pos_m[..., None, :] + step_m * MOVES
     inside = np.sum((nxt - center_m) ** 2, axis=-1) <= area_radius_m**2
     score = np.where(inside, score, -np.inf)
@@ -138,14 +136,19 @@ class TargetLayer:
         self.guard = EnergyGuard(cfg.guard, model)
         self.reach_m = max(model.comm_range_m - cfg.arrive_margin_m, 0.5)
         self.B, self.U, self.S = num_envs, model.n_uav, model.n_sensor
-        self.charge = self.S                     # action index of the charging area
+        self.charge = self.S  # action index of the charging area
         self.step_m, self.R = model.step_m, sc.area.radius_m
         self.center = model.center_m
         self.slot_s = sc.time.slot_s
         self.reset()
 
-    def reset(self, goal_m: np.ndarray | None = None, via_m: np.ndarray | None = None,
-              via_from: np.ndarray | None = None, entry_via_m: np.ndarray | None = None) -> None:
+    def reset(
+        self,
+        goal_m: np.ndarray | None = None,
+        via_m: np.ndarray | None = None,
+        via_from: np.ndarray | None = None,
+        entry_via_m: np.ndarray | None = None,
+    ) -> None:
         """New episode. `goal_m` (B, S, 2): the point flown at for each sensor target (a touch point
         inside its collection disc); default the sensor itself. `via_m` (B, S, K, 2) (or (B, S, 2)
         for one point each), NaN-padded: the points flown through, in order, on the way to that
@@ -164,18 +167,18 @@ class TargetLayer:
         self.via_from = np.full((B, S), -1, dtype=np.int64) if via_from is None else np.asarray(via_from)
         entry = np.full((B, U, 1, 2), np.nan) if entry_via_m is None else entry_via_m
         K = max(self.via_m.shape[2], entry.shape[2])
-        self.route = np.full((B, U, K, 2), np.nan)            # the points still to fly through, in order
-        self.route[:, :, :entry.shape[2]] = entry
-        self.route_k = np.zeros((B, U), dtype=np.int64)       # the next one
-        self.joining = np.isfinite(entry[:, :, 0, 0])         # flying the entry route
-        self.target = np.full((B, U), -1, dtype=np.int64)     # -1: none yet
-        self.since = np.zeros((B, U), dtype=np.int64)         # slots on the current target
-        self.charging = np.zeros((B, U), dtype=bool)          # the guard holds the UAV
+        self.route = np.full((B, U, K, 2), np.nan)  # the points still to fly through, in order
+        self.route[:, :, : entry.shape[2]] = entry
+        self.route_k = np.zeros((B, U), dtype=np.int64)  # the next one
+        self.joining = np.isfinite(entry[:, :, 0, 0])  # flying the entry route
+        self.target = np.full((B, U), -1, dtype=np.int64)  # -1: none yet
+        self.since = np.zeros((B, U), dtype=np.int64)  # slots on the current target
+        self.charging = np.zeros((B, U), dtype=bool)  # the guard holds the UAV
         self.last_sensor = np.full((B, U), -1, dtype=np.int64)
-        self.in_reach = np.zeros((B, U), dtype=np.int64)      # slots in reach of the target sensor
-        self.cause = np.zeros((B, U), dtype=np.int64)         # DECIDE_CAUSES of the last decide_mask
-        self.hold = np.zeros((B, U), dtype=np.int64)          # slots to wait (re-spacing) ...
-        self.hold_anywhere = np.zeros((B, U), dtype=bool)     # ... where it is, else once inside the charging area
+        self.in_reach = np.zeros((B, U), dtype=np.int64)  # slots in reach of the target sensor
+        self.cause = np.zeros((B, U), dtype=np.int64)  # DECIDE_CAUSES of the last decide_mask
+        self.hold = np.zeros((B, U), dtype=np.int64)  # slots to wait (re-spacing) ...
+        self.hold_anywhere = np.zeros((B, U), dtype=bool)  # ... where it is, else once inside the charging area
         self.decisions = 0
 
     @property
@@ -204,8 +207,7 @@ class TargetLayer:
         k = np.argmin(np.linalg.norm(pos_m[..., None, :] - site, axis=-1), axis=-1)
         return site[k]
 
-    def allowed(self, pos_m: np.ndarray, energy_j: np.ndarray, sensor_pos_m: np.ndarray,
-                sensor_ok: np.ndarray) -> np.ndarray:
+    def allowed(self, pos_m: np.ndarray, energy_j: np.ndarray, sensor_pos_m: np.ndarray, sensor_ok: np.ndarray) -> np.ndarray:
         """(B, U, S + 1) bool: the targets each UAV may choose now (the guard's mask).
 
         Normal: operational sensors out of reach (with `afford = "trip"`: that it can fly to and
@@ -213,10 +215,10 @@ class TargetLayer:
         Charging (guard engaged): operational sensors inside the charging area, and the area."""
         g = self.guard
         dist_m = np.linalg.norm(sensor_pos_m[:, None, :, :] - pos_m[:, :, None, :], axis=-1)
-        ok = sensor_ok[:, None, :] & (dist_m > self.reach_m)     # a sensor in reach is served anyway
+        ok = sensor_ok[:, None, :] & (dist_m > self.reach_m)  # a sensor in reach is served anyway
         if self.cfg.afford == "trip":
             trip_j = np.maximum(dist_m - self.reach_m, 0.0) * g.j_per_m * 1.082
-            home_j = g.home_cost_j(sensor_pos_m)[:, None, :]                       # (B, 1, S)
+            home_j = g.home_cost_j(sensor_pos_m)[:, None, :]  # (B, 1, S)
             normal = ok & (trip_j + home_j <= (energy_j[..., None] - 2 * g.step_j - g.reserve_j))
         else:
             normal = ok & (g.spare_j(pos_m, energy_j) > 0.0)[..., None]
@@ -224,9 +226,16 @@ class TargetLayer:
         sensors = np.where(self.charging[..., None], inside, normal)
         return np.concatenate([sensors, np.ones(sensors.shape[:2] + (1,), dtype=bool)], axis=-1)
 
-    def decide_mask(self, pos_m: np.ndarray, energy_j: np.ndarray, alive: np.ndarray, sensor_pos_m: np.ndarray,
-                    sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
-                    confirm_served: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def decide_mask(
+        self,
+        pos_m: np.ndarray,
+        energy_j: np.ndarray,
+        alive: np.ndarray,
+        sensor_pos_m: np.ndarray,
+        sensor_age_s: np.ndarray,
+        sensor_ok: np.ndarray,
+        confirm_served: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Update the guard and return (decide (B, U) bool, allowed (B, U, S + 1) bool).
 
         A UAV decides when it has no target, reached it, its target sensor was just served (age 0)
@@ -249,36 +258,33 @@ class TargetLayer:
         reached_s = is_sensor & (np.linalg.norm(tpos - pos_m, axis=-1) <= self.reach_m)
         t_age = np.take_along_axis(sensor_age_s, ti, axis=1)
         # served by this UAV (in the model: in range this slot), not by a teammate passing by
-        served = is_sensor & (t_age <= 0.0) & (np.linalg.norm(tpos - pos_m, axis=-1)
-                                               <= self.model.comm_range_m + SERVED_NEAR_M)
+        served = is_sensor & (t_age <= 0.0) & (np.linalg.norm(tpos - pos_m, axis=-1) <= self.model.comm_range_m + SERVED_NEAR_M)
         self.in_reach = np.where(reached_s, self.in_reach + 1, 0)
         waiting = np.zeros_like(reached_s)
         if confirm_served:
             since_chosen = t_age < self.since * self.slot_s
             confirmed = since_chosen | (self.in_reach >= CONFIRM_SLOTS)
-            waiting = reached_s & ~confirmed     # in reach, data not in yet: keep the target
+            waiting = reached_s & ~confirmed  # in reach, data not in yet: keep the target
             reached_s = reached_s & confirmed
         home = self.guard.inside_home(pos_m)
         at_charge = (t == self.charge) & home & (self.since >= np.where(was, 1, self.cfg.stay_slots))
         # (a sensor in reach is not allowed as a new target; the one being waited for stays)
         not_allowed = has & ~waiting & ~np.take_along_axis(allowed, np.where(has, t, 0)[..., None], axis=-1)[..., 0]
         timeout, switched = self.since >= self.cfg.max_slots, self.charging != was
-        self.hold = np.where(switched | ~alive, 0, self.hold)   # the guard ends a wait
+        self.hold = np.where(switched | ~alive, 0, self.hold)  # the guard ends a wait
         decide = ~has | reached_s | served | at_charge | not_allowed | timeout | switched
         cause = np.zeros_like(self.cause)
-        for code, why in reversed(list(enumerate((~has, reached_s, served, at_charge, not_allowed, timeout,
-                                                   switched), start=1))):
+        for code, why in reversed(list(enumerate((~has, reached_s, served, at_charge, not_allowed, timeout, switched), start=1))):
             cause = np.where(why, code, cause)
         sent_home = self.charging & ~home
-        self.end_join(self.charging & ~was)          # the guard cuts a join short, inside the area too
+        self.end_join(self.charging & ~was)  # the guard cuts a join short, inside the area too
         # and the route to the old target: the way home is budgeted straight (a route's next point
         # may lie further out: a UAV flew 10 slots away from home first and reached 2.7 %)
         self.route[sent_home & ~was] = np.nan
         # a joining UAV flies its entry leg whole: sensors it serves on the way are passed again
         decide &= ~self.joining | ~has
         self.target = np.where(sent_home, self.charge, self.target)
-        self.last_sensor = np.where((reached_s | served) & ~self.joining, np.where(is_sensor, t, -1),
-                                    self.last_sensor)
+        self.last_sensor = np.where((reached_s | served) & ~self.joining, np.where(is_sensor, t, -1), self.last_sensor)
         decide = decide & ~sent_home & alive & ~((self.hold > 0) & (home | self.hold_anywhere))
         self.cause = np.where(decide, cause, 0)
         return decide, allowed
@@ -296,7 +302,7 @@ class TargetLayer:
         ci = np.clip(chosen, 0, self.S - 1)
         from_pred = np.take_along_axis(self.via_from, ci, axis=1) == self.last_sensor
         new = decide & (chosen < self.S) & from_pred & (self.last_sensor >= 0) & ~self.joining
-        path = np.take_along_axis(self.via_m, ci[..., None, None], axis=1)       # (B, U, K, 2)
+        path = np.take_along_axis(self.via_m, ci[..., None, None], axis=1)  # (B, U, K, 2)
         K = path.shape[2]
         renew = decide & ~self.joining
         self.route[renew] = np.nan
@@ -316,7 +322,7 @@ class TargetLayer:
         then `goals`. Call once per slot (it retires the route points reached)."""
         goal = self.goals(pos_m, sensor_pos_m)
         K = self.route.shape[2]
-        for _ in range(K):                      # retire every point reached (several in one slot)
+        for _ in range(K):  # retire every point reached (several in one slot)
             active = self.via_active
             if not active.any():
                 break
@@ -342,7 +348,7 @@ class TargetLayer:
         waiting = (self.hold > 0) & (self.hold_anywhere | self.guard.inside_home(pos_m))
         goal = self.flight_goals(pos_m, sensor_pos_m)
         goal = np.where(waiting[..., None], pos_m, goal)
-        self.flight_goal = goal            # what a runtime sends as its guided waypoint
+        self.flight_goal = goal  # what a runtime sends as its guided waypoint
         act = steer(pos_m, goal, self.step_m, self.center, self.R)
         # inside the charging area with the area as target, or waiting: shuttle N / S (cruise draws
         # less than hover)

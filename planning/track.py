@@ -16,8 +16,9 @@ MOVES = ACTION_DIRECTIONS[:N_MOVES]
 """The compass moves N, NE, E, SE, S, SW, W, NW (unit vectors): the env's action table without hold."""
 
 
-def line_move(pos_m: np.ndarray, a_m: np.ndarray, b_m: np.ndarray, step_m: float, center_m: np.ndarray,
-              area_radius_m: float) -> int:
+def line_move(
+    pos_m: np.ndarray, a_m: np.ndarray, b_m: np.ndarray, step_m: float, center_m: np.ndarray, area_radius_m: float
+) -> int:
     """The compass move (0-7) that advances from `pos_m` along the segment a -> b with the smallest
     cross-track error afterwards; moves that would leave the flight area are avoided."""
     d = b_m - a_m
@@ -39,9 +40,10 @@ def line_move(pos_m: np.ndarray, a_m: np.ndarray, b_m: np.ndarray, step_m: float
         err = abs(u[0] * r[1] - u[1] * r[0])
         if err < best_err - 1e-12:
             best, best_err = int(k), err
-    if best < 0:   # both refused by the geofence: the inside move that goes furthest along u
-        inside = [k for k in np.argsort(-dots, kind="stable")
-                  if np.sum((pos_m + step_m * MOVES[k] - center_m) ** 2) <= area_radius_m**2]
+    if best < 0:  # both refused by the geofence: the inside move that goes furthest along u
+        inside = [
+            k for k in np.argsort(-dots, kind="stable") if np.sum((pos_m + step_m * MOVES[k] - center_m) ** 2) <= area_radius_m**2
+        ]
         best = int(inside[0]) if inside else int(cand[0])
     return best
 
@@ -53,12 +55,19 @@ class PolylineFollower:
     cycle for ever starting at `cycle_start` (the index of the cycle point after the route's end).
     """
 
-    def __init__(self, route_m: np.ndarray, step_m: float, center_m: np.ndarray, area_radius_m: float,
-                 cycle_m: np.ndarray | None = None, cycle_start: int = 0):
+    def __init__(
+        self,
+        route_m: np.ndarray,
+        step_m: float,
+        center_m: np.ndarray,
+        area_radius_m: float,
+        cycle_m: np.ndarray | None = None,
+        cycle_start: int = 0,
+    ):
         self.route = np.asarray(route_m, dtype=np.float64).reshape(-1, 2)
         self.cycle = None if cycle_m is None else np.asarray(cycle_m, dtype=np.float64)
         self.step, self.center, self.R = float(step_m), np.asarray(center_m, dtype=np.float64), float(area_radius_m)
-        self.k = 1                      # index of the segment's end in route, then in the cycle
+        self.k = 1  # index of the segment's end in route, then in the cycle
         self.on_cycle = False
         self.cycle_start = cycle_start
         self.a = self.route[0].copy()

@@ -64,7 +64,7 @@ def _best_in_disc(ax, ay, bx, by, cx, cy, r, area_r):  # pragma: no cover - comp
     lo, hi = phi0 - np.pi / 2, phi0 + np.pi / 2
     g = 0.5 * (np.sqrt(5.0) - 1.0)
     best_x, best_y, best_f = cx, cy, 1e300
-    for _ in range(2):      # two passes: a coarse scan picks the basin, golden section refines it
+    for _ in range(2):  # two passes: a coarse scan picks the basin, golden section refines it
         n = 24
         k_best = 0
         f_best = 1e300
@@ -95,7 +95,7 @@ def _best_in_disc(ax, ay, bx, by, cx, cy, r, area_r):  # pragma: no cover - comp
     phi = 0.5 * (a_ + b_)
     x, y = cx + r * math.cos(phi), cy + r * math.sin(phi)
     n2 = x * x + y * y
-    if n2 > area_r * area_r:          # pull back inside the area; stays in the disc if the two meet
+    if n2 > area_r * area_r:  # pull back inside the area; stays in the disc if the two meet
         s = area_r / np.sqrt(n2)
         x, y = x * s, y * s
     f = _oct(ax - x, ay - y) + _oct(x - bx, y - by)
@@ -134,8 +134,9 @@ def _lkh_order(points_m: np.ndarray, runs: int) -> np.ndarray:
     return np.asarray(tour[:-1], dtype=np.int64)
 
 
-def tspn_cycle(centers_m: np.ndarray, radii_m: np.ndarray, area_radius_m: float, rounds: int = 4,
-               sweeps: int = 60, runs: int = 10) -> tuple[np.ndarray, np.ndarray]:
+def tspn_cycle(
+    centers_m: np.ndarray, radii_m: np.ndarray, area_radius_m: float, rounds: int = 4, sweeps: int = 60, runs: int = 10
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed path touching every disc (centers_m (n, 2), radii_m (n,)) inside |x| <= area_radius_m.
 
     Returns (order (n,) disc indices in visiting order, touch points (n, 2) in that order).
@@ -157,7 +158,7 @@ def tspn_cycle(centers_m: np.ndarray, radii_m: np.ndarray, area_radius_m: float,
             best = (length, order.copy(), pts)
         elif length >= best[0] - 1e-6:
             break
-        perm = _lkh_order(pts, runs)     # re-order the touch points, keep the disc of each
+        perm = _lkh_order(pts, runs)  # re-order the touch points, keep the disc of each
         order = order[perm]
     _, order, pts = best
     return order, pts
@@ -172,19 +173,25 @@ def tspn_path(start_m: np.ndarray, end_m: np.ndarray, centers_m: np.ndarray, run
     pts = np.vstack([start_m[None], end_m[None], centers_m])
     d = octagonal_length(pts[:, None, :] - pts[None, :, :])
     big = 10.0 * (float(d.max()) + 1.0)
-    d[:2, 2:] += big               # the tour must use the edge start-end; cut there it is the path
+    d[:2, 2:] += big  # the tour must use the edge start-end; cut there it is the path
     d[2:, :2] += big
     d[0, 1] = d[1, 0] = 0.0
     tour = elkai.DistanceMatrix(np.rint(d * 100.0).astype(np.int64).tolist()).solve_tsp(runs=runs)[:-1]
     k = tour.index(0)
     tour = tour[k:] + tour[:k]
-    if tour[1] == 1:                # 0 -> 1 -> ... : walk the other way round
+    if tour[1] == 1:  # 0 -> 1 -> ... : walk the other way round
         tour = [0] + tour[1:][::-1]
     return np.asarray([i - 2 for i in tour if i >= 2], dtype=np.int64)
 
 
-def optimise_cycle(order: np.ndarray, centers_m: np.ndarray, radii_m: np.ndarray, area_radius_m: float,
-                   sweeps: int = 60) -> np.ndarray:
+def optimise_cycle(
+    order: np.ndarray, centers_m: np.ndarray, radii_m: np.ndarray, area_radius_m: float, sweeps: int = 60
+) -> np.ndarray:
     """Touch points (n, 2) of a closed path visiting the discs in `order`."""
-    return _optimise_touch_points(np.ascontiguousarray(order, dtype=np.int64), np.ascontiguousarray(centers_m),
-                                  np.ascontiguousarray(radii_m, dtype=np.float64), float(area_radius_m), sweeps)
+    return _optimise_touch_points(
+        np.ascontiguousarray(order, dtype=np.int64),
+        np.ascontiguousarray(centers_m),
+        np.ascontiguousarray(radii_m, dtype=np.float64),
+        float(area_radius_m),
+        sweeps,
+    )

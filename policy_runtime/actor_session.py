@@ -25,7 +25,7 @@ def onnxruntime_available() -> bool:
 
 
 def choose_backend(backend: str, has_onnx: bool, what: str | Path) -> str:
-    """"onnxruntime" or "torchscript" for the requested `backend`; ValueError names what is missing."""
+    """ "onnxruntime" or "torchscript" for the requested `backend`; ValueError names what is missing."""
     if backend not in BACKENDS:
         raise ValueError(f"backend = {backend!r}: choose from {', '.join(BACKENDS)}")
     if backend == "onnxruntime":
@@ -43,6 +43,7 @@ def onnx_session(graph: bytes, threads: int | None = 1, sequential: bool = False
     """An ONNX Runtime session on the CPU. `threads` = 1: one decision at a time on a companion
     computer, no thread pool; None: ONNX Runtime's own choice (evaluation and export checks)."""
     import onnxruntime as ort
+
     opts = ort.SessionOptions()
     if threads is not None:
         opts.intra_op_num_threads = threads
@@ -55,6 +56,7 @@ def onnx_session(graph: bytes, threads: int | None = 1, sequential: bool = False
 def load_torchscript(data: bytes, path: str | Path):
     """The TorchScript module in `data` (on the CPU, in eval mode); ValueError for a corrupt one."""
     import torch
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)

@@ -43,7 +43,6 @@ def onnx_member(agent: int, per_agent: bool) -> str:
     return f"actor_{agent}.onnx" if per_agent else "actor.onnx"
 
 
-
 def verify_members(path: Path, listed, members: dict[str, bytes]) -> None:
     """Every member of the archive is listed in the manifest with its SHA-256, and matches it. The
     one exception is the signature (`manifest.sig`), which signs the manifest and so cannot be in it."""
@@ -76,11 +75,12 @@ def _check_sizes(path: Path, infos: list[zipfile.ZipInfo]) -> None:
     for info in infos:
         limit = MAX_MANIFEST_BYTES if info.filename in (MANIFEST, SIGNATURE) else MAX_MEMBER_BYTES
         if info.file_size > limit:
-            raise ValueError(f"{path}: member {info.filename} is {info.file_size} bytes decompressed, "
-                             f"at most {limit}")
+            raise ValueError(f"{path}: member {info.filename} is {info.file_size} bytes decompressed, at most {limit}")
         if info.file_size > (1 << 20) and info.file_size > MAX_COMPRESSION_RATIO * max(info.compress_size, 1):
-            raise ValueError(f"{path}: member {info.filename} decompresses {info.file_size / max(info.compress_size, 1):.0f}"
-                             f"-fold, at most {MAX_COMPRESSION_RATIO:.0f} (a zip bomb?)")
+            raise ValueError(
+                f"{path}: member {info.filename} decompresses {info.file_size / max(info.compress_size, 1):.0f}"
+                f"-fold, at most {MAX_COMPRESSION_RATIO:.0f} (a zip bomb?)"
+            )
 
 
 def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
@@ -108,8 +108,7 @@ def _listed(manifest_bytes: bytes) -> set[str] | None:
     return set(listed) if isinstance(listed, dict) else None
 
 
-def read_archive(path: Path, z: zipfile.ZipFile, trusted_key: str | Path | None = None
-                 ) -> tuple[bytes, dict[str, bytes]]:
+def read_archive(path: Path, z: zipfile.ZipFile, trusted_key: str | Path | None = None) -> tuple[bytes, dict[str, bytes]]:
     """The exact bytes of manifest.json (what a signature signs) and every other member.
 
     Bounded whatever the file holds: member count, sizes and compression ratios are checked from
@@ -119,7 +118,7 @@ def read_archive(path: Path, z: zipfile.ZipFile, trusted_key: str | Path | None 
     infos = z.infolist()
     names = [i.filename for i in infos]
     dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:   # two members of one name: another zip reader could see other bytes than we verified
+    if dup:  # two members of one name: another zip reader could see other bytes than we verified
         raise ValueError(f"{path}: duplicate member names: {', '.join(dup)}")
     if MANIFEST not in names:
         raise ValueError(f"{path}: not an lbdsil policy artifact (missing {MANIFEST})")
@@ -127,7 +126,7 @@ def read_archive(path: Path, z: zipfile.ZipFile, trusted_key: str | Path | None 
     by_name = {i.filename: i for i in infos}
     manifest_bytes = _read_member(path, z, by_name[MANIFEST])
     members = {SIGNATURE: _read_member(path, z, by_name[SIGNATURE])} if SIGNATURE in by_name else {}
-    check_signature(path, manifest_bytes, members, trusted_key)    # before anything else is read
+    check_signature(path, manifest_bytes, members, trusted_key)  # before anything else is read
     listed = _listed(manifest_bytes)
     if listed is not None:
         extra = sorted(set(names) - listed - {MANIFEST, SIGNATURE})
@@ -137,8 +136,7 @@ def read_archive(path: Path, z: zipfile.ZipFile, trusted_key: str | Path | None 
     return manifest_bytes, members
 
 
-def check_signature(path: Path, manifest_bytes: bytes, members: dict[str, bytes],
-                    trusted_key: str | Path | None) -> None:
+def check_signature(path: Path, manifest_bytes: bytes, members: dict[str, bytes], trusted_key: str | Path | None) -> None:
     """With a trusted key, the artifact must carry a valid signature by it; without, nothing is checked."""
     if trusted_key:
         verify_signature(path, manifest_bytes, members.get(SIGNATURE), trusted_key)
@@ -201,6 +199,7 @@ class PolicyArtifact:
     def initial_state(self, n: int):
         """Zero (h, c) torch tensors of shape (1, n, H) for the TorchScript actor."""
         import torch
+
         size = self.lstm_hidden or 1
         return torch.zeros(1, n, size), torch.zeros(1, n, size)
 
@@ -211,8 +210,7 @@ class PolicyArtifact:
         check_manifest(self.manifest, scenario, allow_scenario_change, what=f"policy {self.path}")
 
 
-def check_manifest(manifest: dict, scenario: Scenario, allow_scenario_change: bool = False,
-                   what: str = "policy") -> None:
+def check_manifest(manifest: dict, scenario: Scenario, allow_scenario_change: bool = False, what: str = "policy") -> None:
     """Refuse a scenario the policy does not fit, naming every differing field.
 
     Observation layout, action table and altitude must always match. Any other scenario change
@@ -227,16 +225,19 @@ def check_manifest(manifest: dict, scenario: Scenario, allow_scenario_change: bo
     # default) does not make every older artifact "another scenario"
     own = scenario_from_dict(manifest["scenario"])
     if scenario_digest(own) != scenario_digest(scenario):
-        changed = dict_diff(json.loads(json.dumps(own.to_dict())), json.loads(json.dumps(scenario.to_dict())),
-                            "scenario", names)
-        raise ValueError(f"{what} was exported for another scenario (digest {scenario_digest(own)}, "
-                         f"here {scenario_digest(scenario)}): " + "; ".join(changed[:6])
-                         + (" ..." if len(changed) > 6 else "")
-                         + ". Pass allow_scenario_change (--allow-scenario-change) if the policy should fly it anyway.")
+        changed = dict_diff(json.loads(json.dumps(own.to_dict())), json.loads(json.dumps(scenario.to_dict())), "scenario", names)
+        raise ValueError(
+            f"{what} was exported for another scenario (digest {scenario_digest(own)}, "
+            f"here {scenario_digest(scenario)}): "
+            + "; ".join(changed[:6])
+            + (" ..." if len(changed) > 6 else "")
+            + ". Pass allow_scenario_change (--allow-scenario-change) if the policy should fly it anyway."
+        )
 
 
-def load_artifact(path: str | Path, scenario: Scenario | None = None, allow_scenario_change: bool = False,
-                  trusted_key: str | Path | None = None) -> PolicyArtifact:
+def load_artifact(
+    path: str | Path, scenario: Scenario | None = None, allow_scenario_change: bool = False, trusted_key: str | Path | None = None
+) -> PolicyArtifact:
     """Load and validate a `.lbdpolicy`. Without `scenario` the artifact's own scenario is used.
     With `trusted_key` (an Ed25519 public key PEM file) the artifact must be signed by that key
     (`policy_runtime.artifact_signing`); without, a signature is neither required nor checked."""
@@ -259,8 +260,7 @@ def load_artifact(path: str | Path, scenario: Scenario | None = None, allow_scen
     if not isinstance(manifest, dict) or manifest.get("format") != ARTIFACT_FORMAT:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise ValueError(f"{path}: artifact format {got!r}, this version reads format {ARTIFACT_FORMAT}")
-    for key in ("algorithm", "obs_layout", "obs_dim", "actions", "altitude_m", "scenario", "scenario_digest", "actor",
-                "members"):
+    for key in ("algorithm", "obs_layout", "obs_dim", "actions", "altitude_m", "scenario", "scenario_digest", "actor", "members"):
         if key not in manifest:
             hint = " (exported before members were verified: export it again)" if key == "members" else ""
             raise ValueError(f"{path}: manifest lacks {key!r}{hint}")

@@ -69,13 +69,16 @@ def load_public_key(path: str | Path) -> Any:
     data = _read(path, what)
     serialization, ed25519 = _crypto()
     if b"PRIVATE KEY-----" in data:
-        raise ValueError(f"{what} {path}: is a private key; give its public key instead "
-                         f"(openssl pkey -in {path} -pubout -out KEY.pub.pem)")
+        raise ValueError(
+            f"{what} {path}: is a private key; give its public key instead (openssl pkey -in {path} -pubout -out KEY.pub.pem)"
+        )
     try:
         key = serialization.load_pem_public_key(data)
-    except Exception:         # ValueError or UnsupportedAlgorithm, by cryptography version
-        raise ValueError(f"{what} {path}: not a PEM public key (expected -----BEGIN PUBLIC KEY-----, "
-                         f"as `openssl pkey -in KEY.pem -pubout` writes)") from None
+    except Exception:  # ValueError or UnsupportedAlgorithm, by cryptography version
+        raise ValueError(
+            f"{what} {path}: not a PEM public key (expected -----BEGIN PUBLIC KEY-----, "
+            f"as `openssl pkey -in KEY.pem -pubout` writes)"
+        ) from None
     if not isinstance(key, ed25519.Ed25519PublicKey):
         raise ValueError(f"{what} {path}: a {type(key).__name__.lstrip('_')}, expected an Ed25519 public key")
     return key
@@ -94,12 +97,15 @@ def load_private_key(path: str | Path) -> Any:
         raise ValueError(f"{what} {path}: is a public key; signing needs the private key")
     try:
         key = serialization.load_pem_private_key(data, password=None)
-    except TypeError:         # cryptography's way of saying "encrypted, and no password given"
-        raise ValueError(f"{what} {path}: is encrypted; give an unencrypted PEM key "
-                         f"(openssl genpkey -algorithm ed25519 -out KEY.pem)") from None
+    except TypeError:  # cryptography's way of saying "encrypted, and no password given"
+        raise ValueError(
+            f"{what} {path}: is encrypted; give an unencrypted PEM key (openssl genpkey -algorithm ed25519 -out KEY.pem)"
+        ) from None
     except Exception:
-        raise ValueError(f"{what} {path}: not a PEM private key (expected -----BEGIN PRIVATE KEY-----, "
-                         f"as `openssl genpkey -algorithm ed25519` writes)") from None
+        raise ValueError(
+            f"{what} {path}: not a PEM private key (expected -----BEGIN PRIVATE KEY-----, "
+            f"as `openssl genpkey -algorithm ed25519` writes)"
+        ) from None
     if not isinstance(key, ed25519.Ed25519PrivateKey):
         raise ValueError(f"{what} {path}: a {type(key).__name__.lstrip('_')}, expected an Ed25519 private key")
     return key
@@ -120,10 +126,9 @@ def write_key_pair(private_path: str | Path) -> tuple[Path, Path, str]:
         if p.exists():
             raise ValueError(f"{p} exists: not overwritten (remove it first to make a new key)")
     key = ed25519.Ed25519PrivateKey.generate()
-    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                            serialization.NoEncryption())
+    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
     priv.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=priv.parent, prefix=priv.name + ".", suffix=".tmp")   # created 0600
+    fd, tmp = tempfile.mkstemp(dir=priv.parent, prefix=priv.name + ".", suffix=".tmp")  # created 0600
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(pem)
@@ -139,9 +144,13 @@ def write_key_pair(private_path: str | Path) -> tuple[Path, Path, str]:
 
 def sign_manifest(manifest_bytes: bytes, private_key: Any) -> bytes:
     """The `manifest.sig` member for these exact manifest bytes (a key from `load_private_key`)."""
-    doc = {"format": SIGNATURE_FORMAT, "algorithm": ALGORITHM, "signed_member": SIGNED_MEMBER,
-           "key_fingerprint": fingerprint(private_key.public_key()),
-           "signature": base64.b64encode(private_key.sign(manifest_bytes)).decode("ascii")}
+    doc = {
+        "format": SIGNATURE_FORMAT,
+        "algorithm": ALGORITHM,
+        "signed_member": SIGNED_MEMBER,
+        "key_fingerprint": fingerprint(private_key.public_key()),
+        "signature": base64.b64encode(private_key.sign(manifest_bytes)).decode("ascii"),
+    }
     return (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode()
 
 
@@ -156,8 +165,10 @@ def _parse_signature(path: Path, data: bytes) -> tuple[str, bytes]:
     if doc.get("format") != SIGNATURE_FORMAT:
         raise ValueError(f"{path}: {SIGNATURE} format {doc.get('format')!r}, this version reads {SIGNATURE_FORMAT}")
     if doc.get("algorithm") != ALGORITHM or doc.get("signed_member") != SIGNED_MEMBER:
-        raise ValueError(f"{path}: {SIGNATURE} is a {doc.get('algorithm')!r} signature of {doc.get('signed_member')!r}; "
-                         f"this version verifies {ALGORITHM} signatures of {SIGNED_MEMBER}")
+        raise ValueError(
+            f"{path}: {SIGNATURE} is a {doc.get('algorithm')!r} signature of {doc.get('signed_member')!r}; "
+            f"this version verifies {ALGORITHM} signatures of {SIGNED_MEMBER}"
+        )
     try:
         sig = base64.b64decode(str(doc.get("signature", "")), validate=True)
     except binascii.Error:
@@ -174,15 +185,20 @@ def verify_signature(path: Path, manifest_bytes: bytes, signature: bytes | None,
     key = load_public_key(trusted_key)
     want = fingerprint(key)
     if signature is None:
-        raise ValueError(f"{path}: not signed (no {SIGNATURE}), but the trusted key {trusted_key} ({want}) is "
-                         f"required: sign it with `lbdsil export ... --sign KEY.pem`")
+        raise ValueError(
+            f"{path}: not signed (no {SIGNATURE}), but the trusted key {trusted_key} ({want}) is "
+            f"required: sign it with `lbdsil export ... --sign KEY.pem`"
+        )
     claimed, sig = _parse_signature(path, signature)
     if claimed != want:
         raise ValueError(f"{path}: signed by another key ({claimed}), not by the trusted key {trusted_key} ({want})")
     from cryptography.exceptions import InvalidSignature
+
     try:
         key.verify(sig, manifest_bytes)
     except InvalidSignature:
-        raise ValueError(f"{path}: the signature in {SIGNATURE} does not verify with the trusted key {trusted_key} "
-                         f"({want}): manifest.json (or {SIGNATURE}) was modified after signing") from None
+        raise ValueError(
+            f"{path}: the signature in {SIGNATURE} does not verify with the trusted key {trusted_key} "
+            f"({want}): manifest.json (or {SIGNATURE}) was modified after signing"
+        ) from None
     return want

@@ -27,6 +27,7 @@ class TorchScriptStep:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         import torch  # only a TorchScript runtime loads torch
+
         with torch.inference_mode():
             logits, self.h, self.c = self.artifact.module(torch.from_numpy(obs), self.h, self.c)
         return logits[0, 0].numpy()
@@ -39,7 +40,7 @@ class OnnxStep:
     name = "onnxruntime"
 
     def __init__(self, artifact: PolicyArtifact, graph: bytes):
-        self.session = onnx_session(graph, threads=1, sequential=True)   # one UAV, one decision at a time
+        self.session = onnx_session(graph, threads=1, sequential=True)  # one UAV, one decision at a time
         self.size = artifact.lstm_hidden or 1
         self.reset()
 

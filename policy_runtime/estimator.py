@@ -57,8 +57,8 @@ def constant_velocity_matrices(dt_s: float, accel_sigma: float, dims: int = 2) -
     """F and Q of a constant-velocity model with white-noise acceleration, state [p (dims), v (dims)]."""
     eye = np.eye(dims)
     F = np.block([[eye, dt_s * eye], [np.zeros((dims, dims)), eye]])
-    q = accel_sigma ** 2
-    Q = q * np.block([[dt_s ** 3 / 3 * eye, dt_s ** 2 / 2 * eye], [dt_s ** 2 / 2 * eye, dt_s * eye]])
+    q = accel_sigma**2
+    Q = q * np.block([[dt_s**3 / 3 * eye, dt_s**2 / 2 * eye], [dt_s**2 / 2 * eye, dt_s * eye]])
     return F, Q
 
 
@@ -79,11 +79,11 @@ class UavEstimator:
         self.reset()
 
     def reset(self) -> None:
-        self.t_s: float | None = None          # time of the filter state
-        self.last_fix_s: float | None = None   # time of the last accepted fix
+        self.t_s: float | None = None  # time of the filter state
+        self.last_fix_s: float | None = None  # time of the last accepted fix
         self.bat_t_s: float | None = None
-        self.rejected = 0                      # fixes refused in a row
-        self.jumps = 0                         # of which beyond the speed gate
+        self.rejected = 0  # fixes refused in a row
+        self.jumps = 0  # of which beyond the speed gate
         self.rejected_total = 0
 
     @property
@@ -92,7 +92,7 @@ class UavEstimator:
 
     # --- position -----------------------------------------------------------------------------
     def _model(self, dt_s: float, dims: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-        key = (round(dt_s, 9), dims)   # fixes come at a few fixed intervals: build F, Q once each
+        key = (round(dt_s, 9), dims)  # fixes come at a few fixed intervals: build F, Q once each
         m = self._models.get(key)
         if m is None:
             if len(self._models) > 64:
@@ -109,7 +109,7 @@ class UavEstimator:
 
     def _start(self, t_s: float, z: np.ndarray, vel: np.ndarray | None) -> None:
         self.kf.x = np.array([z[0], z[1], 0.0, 0.0]) if vel is None else np.array([z[0], z[1], vel[0], vel[1]])
-        v0 = self.cfg.max_speed_mps ** 2 if vel is None else max(self.cfg.velocity_sigma_mps, _MIN_SIGMA) ** 2
+        v0 = self.cfg.max_speed_mps**2 if vel is None else max(self.cfg.velocity_sigma_mps, _MIN_SIGMA) ** 2
         self.kf.P = np.diag([self.kf.R[0, 0], self.kf.R[1, 1], v0, v0])
         self.t_s = self.last_fix_s = t_s
         self.rejected = self.jumps = 0
@@ -125,12 +125,15 @@ class UavEstimator:
         if not self.initialised:
             self._start(t_s, z, vel)
             return True
-        if self.t_s is None or self.last_fix_s is None or t_s < self.t_s:   # out of order: older than the state
+        if self.t_s is None or self.last_fix_s is None or t_s < self.t_s:  # out of order: older than the state
             return self._refuse()
         self._predict_to(t_s)
         since = t_s - self.last_fix_s
-        bound = self.cfg.max_speed_mps * since + self.cfg.gate_sigmas * max(self.cfg.fix_sigma_m, 0.1) \
+        bound = (
+            self.cfg.max_speed_mps * since
+            + self.cfg.gate_sigmas * max(self.cfg.fix_sigma_m, 0.1)
             + self.cfg.gate_sigmas * math.sqrt(self.kf.P[0, 0] + self.kf.P[1, 1])
+        )
         if math.hypot(*(z - self.kf.x[:2])) > bound:
             if self.jumps + 1 >= self.cfg.reinit_after_rejects:
                 self._start(t_s, z, vel)
@@ -169,7 +172,7 @@ class UavEstimator:
             return False
         if self.bat_t_s is None:
             self.bat.x = np.array([energy_j, 0.0])
-            self.bat.P = np.diag([self.bat.R[0, 0], 100.0 ** 2])
+            self.bat.P = np.diag([self.bat.R[0, 0], 100.0**2])
             self.bat_t_s = t_s
             return True
         dt = t_s - self.bat_t_s

@@ -54,6 +54,7 @@ def tour_settings(policy: str, scenario, trusted_key: str | Path | None = None) 
     the fleet artifact's (checked against the scenario), or the tour teacher's for
     heuristic:tour-targets; None for any other policy (it flies no tour)."""
     from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
+
     if policy == TEACHER_POLICY:
         return TEACHER_TARGETS, TEACHER_POLICY
     if not PolicySpec.parse(policy).is_fleet:
@@ -82,11 +83,14 @@ def load_fleet_artifact(path: str | Path, scenario=None, trusted_key: str | Path
     if not isinstance(manifest, dict) or manifest.get("kind") != "fleet":
         raise ValueError(f"{path}: not a fleet policy artifact")
     if manifest.get("format") != FLEET_ARTIFACT_FORMAT:
-        raise ValueError(f"{path}: fleet artifact format {manifest.get('format')!r}, this version reads "
-                         f"{FLEET_ARTIFACT_FORMAT}")
+        raise ValueError(f"{path}: fleet artifact format {manifest.get('format')!r}, this version reads {FLEET_ARTIFACT_FORMAT}")
     lay = manifest.get("entity_layout", {})
-    want = {"version": ENTITY_LAYOUT_VERSION, "own": list(OWN_FEATURES), "sensor": list(SENSOR_FEATURES),
-            "mate": list(MATE_FEATURES)}
+    want = {
+        "version": ENTITY_LAYOUT_VERSION,
+        "own": list(OWN_FEATURES),
+        "sensor": list(SENSOR_FEATURES),
+        "mate": list(MATE_FEATURES),
+    }
     for key, value in want.items():
         if lay.get(key) != value:
             raise ValueError(f"{path}: entity_layout.{key} = {lay.get(key)!r}, this build encodes {value!r}")
@@ -120,6 +124,7 @@ class _TorchScriptActor:
 
     def __init__(self, data: bytes, path: str | Path):
         import torch
+
         self.torch = torch
         self.module = load_torchscript(data, path)
 

@@ -64,14 +64,20 @@ class FleetRuntime(PolicyRuntime):
     """`PolicyRuntime` whose decision is the fleet policy's move for this UAV (the artifact's actor,
     or with `artifact=None` the tour teacher, `heuristic:tour-targets`)."""
 
-    def __init__(self, artifact: FleetArtifact | None, scenario: Scenario, uav_index: int,
-                 cfg: RuntimeConfig = RuntimeConfig(), tour: FleetTour | None = None):
+    def __init__(
+        self,
+        artifact: FleetArtifact | None,
+        scenario: Scenario,
+        uav_index: int,
+        cfg: RuntimeConfig = RuntimeConfig(),
+        tour: FleetTour | None = None,
+    ):
         """`tour`: the mission's tour planned off the vehicle (`planning.plan_file.load_plan` checks
         that it is this mission's); None: planned here at `warm_up`."""
         if artifact is not None:
             artifact.check(scenario)
         self.tour = tour
-        self.tour_from_plan = tour is not None      # (status: a plan file, or planned here)
+        self.tour_from_plan = tour is not None  # (status: a plan file, or planned here)
         self._init_inputs(scenario, uav_index, cfg)
         self.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0, teammates_lost=0)
         self.artifact = artifact
@@ -96,12 +102,12 @@ class FleetRuntime(PolicyRuntime):
         """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision;
         the teammates' reported targets are forgotten."""
         self._started = False
-        self._last_d = np.full(self.model.n_uav, np.inf)     # replica flight-goal distances, last slot
+        self._last_d = np.full(self.model.n_uav, np.inf)  # replica flight-goal distances, last slot
         self._last_goal = np.full((self.model.n_uav, 2), np.nan)
         self._stuck = np.zeros(self.model.n_uav, dtype=np.int64)
-        self.mate_target: dict[int, tuple[float, tuple[float, float]]] = {}   # teammate -> (t_s, reported target xy)
-        self._lead: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # (goal, unit approach, point sent)
-        self._given_way = 0                     # slots in a row this UAV gave way
+        self.mate_target: dict[int, tuple[float, tuple[float, float]]] = {}  # teammate -> (t_s, reported target xy)
+        self._lead: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (goal, unit approach, point sent)
+        self._given_way = 0  # slots in a row this UAV gave way
 
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
@@ -117,8 +123,15 @@ class FleetRuntime(PolicyRuntime):
         d.reset_tours([self.mission_tour()], self.chooser)
         U = self.model.n_uav
         cap = self.scenario.uav.capacity_j
-        d.step(self.model.start_pos_m[None], np.full((1, U), cap), np.ones((1, U), dtype=bool), np.array([0]),
-               self.model.sensor_layout()[None], np.zeros((1, S)), np.ones((1, S), dtype=bool))
+        d.step(
+            self.model.start_pos_m[None],
+            np.full((1, U), cap),
+            np.ones((1, U), dtype=bool),
+            np.array([0]),
+            self.model.sensor_layout()[None],
+            np.zeros((1, S)),
+            np.ones((1, S), dtype=bool),
+        )
         self._started = False
 
     def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
@@ -142,23 +155,22 @@ class FleetRuntime(PolicyRuntime):
         (with entity layout v1, whose teacher skipped claimed sensors, a teammate left on a bent
         leg's guess cost +14 % on a lossy launch)."""
         L = self.driver.layer
-        if L.goal_m is None:        # no tour yet
+        if L.goal_m is None:  # no tour yet
             return
-        fresh = [(v, xy) for v, (t_rep, xy) in self.mate_target.items()
-                 if t_s - t_rep <= 3.0 * self.scenario.time.slot_s]
+        fresh = [(v, xy) for v, (t_rep, xy) in self.mate_target.items() if t_s - t_rep <= 3.0 * self.scenario.time.slot_s]
         if not fresh:
             return
-        xy = np.array([p for _, p in fresh])                       # (n, 2): every report at once
+        xy = np.array([p for _, p in fresh])  # (n, 2): every report at once
         goals, sites = L.goal_m[0], L.guard.site_xy
-        d = np.hypot(goals[None, :, 0] - xy[:, None, 0], goals[None, :, 1] - xy[:, None, 1])      # (n, S)
+        d = np.hypot(goals[None, :, 0] - xy[:, None, 0], goals[None, :, 1] - xy[:, None, 1])  # (n, S)
         nearest = np.argmin(d, axis=1)
         at_sensor = d[np.arange(len(fresh)), nearest] < 0.5
         at_site = np.min(np.hypot(sites[None, :, 0] - xy[:, None, 0], sites[None, :, 1] - xy[:, None, 1]), axis=1) < 0.5
         # a teammate on a tour leg that bends (a dip into the charging area) reports the bend first:
         # it names the sensor whose route that is, on the leg from that sensor's tour predecessor
-        via = L.via_m[0]                                                        # (S, K, 2), NaN-padded
+        via = L.via_m[0]  # (S, K, 2), NaN-padded
         d_via = np.hypot(via[None, :, :, 0] - xy[:, None, None, 0], via[None, :, :, 1] - xy[:, None, None, 1])
-        on_bend = np.nan_to_num(d_via, nan=np.inf) < 0.5                        # (n, S, K)
+        on_bend = np.nan_to_num(d_via, nan=np.inf) < 0.5  # (n, S, K)
         for i, (v, _) in enumerate(fresh):
             bend = None
             if at_sensor[i]:
@@ -177,7 +189,7 @@ class FleetRuntime(PolicyRuntime):
                 # the route it flies now: from the reported bend on, or none (it heads straight there)
                 L.route[0, v] = np.nan
                 if bend is not None:
-                    L.route[0, v, :via.shape[1]] = via[new]
+                    L.route[0, v, : via.shape[1]] = via[new]
                     L.route_k[0, v] = bend
 
     def _picture(self, t_s: float):
@@ -191,7 +203,7 @@ class FleetRuntime(PolicyRuntime):
         silent[u] = False
         self.counters["teammates_lost"] += int((silent & self.fleet_alive[0]).sum())
         self.fleet_alive[0, silent] = False
-        age = self.sensor_age + (t_s - self.sensor_age_t)[None]      # never heard of: the time since t = 0
+        age = self.sensor_age + (t_s - self.sensor_age_t)[None]  # never heard of: the time since t = 0
         # a sensor not heard from yet (its first beacons lost) is on the mission's layout all the
         # same: it counts as operational, or the UAV whose entry it is would skip it for a lap
         ok = np.where(self.sensor_seen[None], self.sensor_ok, True)
@@ -211,11 +223,10 @@ class FleetRuntime(PolicyRuntime):
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)
-        moves = self.driver.step(self.fleet_pos, self.fleet_energy, self.fleet_alive, np.array([slot]),
-                                 self.layout_m, age, ok)
+        moves = self.driver.step(self.fleet_pos, self.fleet_energy, self.fleet_alive, np.array([slot]), self.layout_m, age, ok)
         self._resync_teammates()
         action = int(moves[0, self.uav])
-        here = self.fleet_pos[:, self.uav:self.uav + 1]
+        here = self.fleet_pos[:, self.uav : self.uav + 1]
         L = self.driver.layer
         t = int(L.target[0, self.uav])
         if self.cfg.waypoints == "target" and (t < L.S or not L.guard.inside_home(here[0, 0])):
@@ -260,8 +271,13 @@ class FleetRuntime(PolicyRuntime):
             # itself: two UAVs that begin in one slot see each other's departure), else the target
             # its autopilot reported, else nowhere
             rep = self.mate_target.get(k)
-            goal = L.flight_goal[0, k] if L.target[0, k] >= 0 else \
-                np.asarray(rep[1]) if rep is not None and t_s - rep[0] <= 3.0 * slot_s else p
+            goal = (
+                L.flight_goal[0, k]
+                if L.target[0, k] >= 0
+                else np.asarray(rep[1])
+                if rep is not None and t_s - rep[0] <= 3.0 * slot_s
+                else p
+            )
             d = goal - p
             n = float(np.hypot(*d))
             mates.append((p, v * d / n if n > 1.0 else np.zeros(2)))
@@ -277,7 +293,7 @@ class FleetRuntime(PolicyRuntime):
                 if ww < 1e-9:
                     continue
                 t_min = min(-float(r @ w) / ww, horizon)
-                if t_min <= 0.0:            # not closing
+                if t_min <= 0.0:  # not closing
                     continue
                 best = min(best, float(np.hypot(*(r + w * t_min))))
             return best
@@ -303,7 +319,7 @@ class FleetRuntime(PolicyRuntime):
         lead = self.cfg.target_lead_m
         if self._lead is not None and np.array_equal(self._lead[0], goal_m):
             _, u, sent = self._lead
-            if float(np.dot(pos_m - goal_m, u)) > 0.5 * lead:      # for good: no to and fro
+            if float(np.dot(pos_m - goal_m, u)) > 0.5 * lead:  # for good: no to and fro
                 self._lead = (goal_m.copy(), u, goal_m.copy())
                 return goal_m
             return sent
@@ -327,10 +343,14 @@ class FleetRuntime(PolicyRuntime):
         sensor instead of its entry: it fell in behind a teammate and the two flew as a pair.)"""
         L = self.driver.layer
         pos = self.fleet_pos[0]
-        on_way, next_via = entry_progress(self.mission_tour(), self.model.start_pos_m, pos,
-                                          ENTRY_TOLERANCE_STEPS * self.model.step_m,
-                                          self.scenario.uav.speed_mps * t_s)
-        on_way |= ~self.fleet_alive[0]          # a teammate not heard from yet: where the mission starts it
+        on_way, next_via = entry_progress(
+            self.mission_tour(),
+            self.model.start_pos_m,
+            pos,
+            ENTRY_TOLERANCE_STEPS * self.model.step_m,
+            self.scenario.uav.speed_mps * t_s,
+        )
+        on_way |= ~self.fleet_alive[0]  # a teammate not heard from yet: where the mission starts it
         L.route_k[0] = np.where(on_way & L.joining[0], next_via, L.route_k[0])
         off = ~on_way
         if off.any():
@@ -347,13 +367,13 @@ class FleetRuntime(PolicyRuntime):
         22.5 deg of the goal; a goal reached gives way to the next, which counts afresh), so parity
         is untouched."""
         L = self.driver.layer
-        goal = L.flight_goal[0]         # the point each flies at now (a route's bend, or the target)
+        goal = L.flight_goal[0]  # the point each flies at now (a route's bend, or the target)
         d = np.hypot(*(goal - self.fleet_pos[0]).T)
         sensor_target = (L.target[0] >= 0) & (L.target[0] < L.S)
         closing = d < self._last_d - 1e-6
-        moved_on = ~np.all(goal == self._last_goal, axis=1)     # a new target or the next bend: count afresh
+        moved_on = ~np.all(goal == self._last_goal, axis=1)  # a new target or the next bend: count afresh
         self._stuck = np.where(sensor_target & ~closing & ~moved_on, self._stuck + 1, 0)
-        self._stuck[self.uav] = 0                       # our own target is ours, not a replica's
+        self._stuck[self.uav] = 0  # our own target is ours, not a replica's
         stuck = self._stuck >= RESYNC_SLOTS
         if stuck.any():
             L.since[0, stuck] = self.targets.max_slots
@@ -364,7 +384,15 @@ class FleetRuntime(PolicyRuntime):
     def status(self) -> dict:
         L = self.driver.layer
         tgt = int(L.target[0, self.uav]) if self._started else -1
-        return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
-                "backend": self.step.name, "target": tgt, "charging": bool(L.charging[0, self.uav]),
-                "fleet_decisions": int(L.decisions), "respaced": self.driver.respaced,
-                "tour_from_plan": self.tour_from_plan, **self.counters}
+        return {
+            "uav": self.uav,
+            "stale_telemetry": self.stale,
+            "fixes_rejected": self.est.rejected_total,
+            "backend": self.step.name,
+            "target": tgt,
+            "charging": bool(L.charging[0, self.uav]),
+            "fleet_decisions": int(L.decisions),
+            "respaced": self.driver.respaced,
+            "tour_from_plan": self.tour_from_plan,
+            **self.counters,
+        }

@@ -86,8 +86,8 @@ class Mission:
 
     def reset(self) -> None:
         self.phase = Phase.WAIT_HEARTBEAT
-        self.pending: tuple[MavCommand, float] | None = None     # (command, sent wall time)
-        self.climb_needed = False      # handed back flying, off H: ask for the climb to H (until acknowledged)
+        self.pending: tuple[MavCommand, float] | None = None  # (command, sent wall time)
+        self.climb_needed = False  # handed back flying, off H: ask for the climb to H (until acknowledged)
 
     def on_heartbeat(self) -> None:
         if self.phase == Phase.WAIT_HEARTBEAT:
@@ -137,7 +137,7 @@ class Mission:
         if self.phase == Phase.OPERATOR:
             if v.mode != Mode.GUIDED:
                 return None, None
-            self.pending = None                     # handed back
+            self.pending = None  # handed back
             if v.armed and at_alt:
                 self.phase = Phase.MISSION
                 return None, Event.MISSION
@@ -149,7 +149,7 @@ class Mission:
         if self.phase == Phase.MISSION and v.mode != Mode.GUIDED:
             return self._left_guided(v)
         if self.phase == Phase.STARTUP and v.mode != Mode.GUIDED and (airborne or v.mode in (Mode.RTL, Mode.LAND)):
-            return self._left_guided(v)      # found flying in another mode: not the runtime's to take
+            return self._left_guided(v)  # found flying in another mode: not the runtime's to take
         if self.pending and now_s - self.pending[1] < self.cfg.command_retry_s:
             return None, None
         if self.phase == Phase.STARTUP:
@@ -161,14 +161,15 @@ class Mission:
                 return MavCommand("takeoff", "MAV_CMD_NAV_TAKEOFF", (0, 0, 0, 0, 0, 0, self.cfg.altitude_m)), None
             if self.climb_needed and not at_alt:
                 # handed back at another height: to H where it is (lat = lon = 0: the current position)
-                return MavCommand("climb", "MAV_CMD_DO_REPOSITION", (-1.0, 0.0, 0.0, math.nan, 0.0, 0.0,
-                                                                   self.cfg.altitude_m)), None
-            self.pending = None      # climbing
+                return MavCommand(
+                    "climb", "MAV_CMD_DO_REPOSITION", (-1.0, 0.0, 0.0, math.nan, 0.0, 0.0, self.cfg.altitude_m)
+                ), None
+            self.pending = None  # climbing
         elif self.phase == Phase.FAILSAFE:
             if v.mode == Mode.GUIDED and at_alt:
                 self.phase = Phase.MISSION
             elif v.mode not in (Mode.GUIDED, Mode.RTL, Mode.LAND):
-                self.phase = Phase.OPERATOR            # the operator took it over from the failsafe
+                self.phase = Phase.OPERATOR  # the operator took it over from the failsafe
                 return None, Event.OPERATOR
             elif v.mode == Mode.RTL and at_alt and v.battery_fraction >= self.cfg.resume_fraction:
                 return MavCommand("resume", "MAV_CMD_DO_SET_MODE", (float(CUSTOM_MODE_ENABLED), float(Mode.GUIDED))), Event.RESUME

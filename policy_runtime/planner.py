@@ -70,8 +70,15 @@ def mission_plan(scenario: Scenario, plan_cfg: CycleConfig) -> FleetPlan:
 class PlannerRuntime(PolicyRuntime):
     """`PolicyRuntime` whose decision is the planner's move for this UAV."""
 
-    def __init__(self, planner: str, scenario: Scenario, uav_index: int, cfg: RuntimeConfig = RuntimeConfig(),
-                 plan_cfg: CycleConfig | None = None, plan: FleetPlan | None = None):
+    def __init__(
+        self,
+        planner: str,
+        scenario: Scenario,
+        uav_index: int,
+        cfg: RuntimeConfig = RuntimeConfig(),
+        plan_cfg: CycleConfig | None = None,
+        plan: FleetPlan | None = None,
+    ):
         """`plan_cfg`: the planner's settings (`planner_settings`); `plan`: the fleet plan computed
         with them off the vehicle (a plan file), None: computed here."""
         plan_cfg = planner_settings(cfg, plan_cfg)
@@ -88,14 +95,14 @@ class PlannerRuntime(PolicyRuntime):
     def _new_controller(self) -> None:
         self.controller = FleetController(self.plan, self.model, self.start_pos_m, self.plan_cfg)
         self._fresh = True
-        self.begin_slot = self.scenario.uav.takeoff_slots     # the slot this UAV's schedule counts from
+        self.begin_slot = self.scenario.uav.takeoff_slots  # the slot this UAV's schedule counts from
 
     def reset_memory(self) -> None:
         """A new mission or a reconnect: fly the plan from its start again."""
         self._new_controller()
 
     def warm_up(self) -> None:
-        self._new_controller()     # the plan was computed (and its code compiled) in __init__
+        self._new_controller()  # the plan was computed (and its code compiled) in __init__
 
     def _choose(self, t_s: float, slot: int) -> Command:
         pos = np.asarray(self.est.position(t_s)[0], dtype=np.float64)
@@ -106,7 +113,7 @@ class PlannerRuntime(PolicyRuntime):
                 # start, its schedule counted from now. Rejoining the schedule of slot 0 instead sent
                 # each UAV chasing a point ~30 s of flight ahead (298 s against 239 s in the model).
                 self.begin_slot = int(slot)
-            else:               # restarted mid-mission: rejoin the schedule, not the start
+            else:  # restarted mid-mission: rejoin the schedule, not the start
                 self.controller.followers[self.uav] = self.controller.rejoin(self.uav, pos, int(slot))
         self._fresh = False
         # the env's slot had the UAV begun when the plan says (uav.takeoff_slots, whose schedule the
@@ -128,6 +135,12 @@ class PlannerRuntime(PolicyRuntime):
         return step_target_m
 
     def status(self) -> dict:
-        return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
-                "planner": self.planner, "plan_peak_s": self.plan.simulated_peak_s, "backend": "planner",
-                **self.counters}
+        return {
+            "uav": self.uav,
+            "stale_telemetry": self.stale,
+            "fixes_rejected": self.est.rejected_total,
+            "planner": self.planner,
+            "plan_peak_s": self.plan.simulated_peak_s,
+            "backend": "planner",
+            **self.counters,
+        }

@@ -159,7 +159,7 @@ class RuntimeProcessConfig:
 
     def endpoints(self) -> tuple[str, ...]:
         """Where the runtime's MAVLink travels: the UDP address, or the Zenoh endpoints."""
-        return (self.mavlink,) if self.mavlink else self.link.endpoints()   # the --zenoh-config file's too
+        return (self.mavlink,) if self.mavlink else self.link.endpoints()  # the --zenoh-config file's too
 
     def vehicles(self) -> tuple[int, ...]:
         """The system ids this process flies."""
@@ -176,8 +176,10 @@ class RuntimeProcessConfig:
     def validate(self) -> RuntimeProcessConfig:
         for k in self.vehicles():
             if not 1 <= k <= MAX_COMPANION_VEHICLES:
-                raise ValueError(f"sysid = {k}: must lie in [1, {MAX_COMPANION_VEHICLES}] (the runtime's own "
-                                 f"system id is {COMPANION_SYSID_BASE} + sysid)")
+                raise ValueError(
+                    f"sysid = {k}: must lie in [1, {MAX_COMPANION_VEHICLES}] (the runtime's own "
+                    f"system id is {COMPANION_SYSID_BASE} + sysid)"
+                )
         if self.sysids:
             if self.sysids[0] != self.sysid:
                 raise ValueError(f"sysids = {list(self.sysids)}: must start with sysid = {self.sysid}")
@@ -186,8 +188,7 @@ class RuntimeProcessConfig:
             if len(self.sysids) > 1 and self.mavlink:
                 raise ValueError(f"sysids = {list(self.sysids)}: a --mavlink UDP link flies one vehicle")
             if len(self.sysids) > 1 and self.log and "{sysid}" not in self.log:
-                raise ValueError(f"log = {self.log!r}: with several sysids it needs '{{sysid}}' (one decision "
-                                 "log per runtime)")
+                raise ValueError(f"log = {self.log!r}: with several sysids it needs '{{sysid}}' (one decision log per runtime)")
         self.scenario.validate()
         if self.mavlink:
             parse_udp(self.mavlink, "mavlink", "udpin")
@@ -203,17 +204,20 @@ class RuntimeProcessConfig:
             raise ValueError(f"resume_fraction = {self.resume_fraction}: must lie in [0, 1]")
         check_exposure(self.endpoints(), self.mavlink_key, self.insecure)
         if self.mavlink_key:
-            load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not in flight
+            load_key(self.mavlink_key)  # a missing, open or malformed key fails here, not in flight
         check_session_nonce(self.session_nonce)
         if self.trusted_key:
             if PolicySpec.parse(self.policy).is_heuristic:
                 raise ValueError(f"trusted_key = {self.trusted_key!r}: policy {self.policy} is no artifact to verify")
             from .artifact_signing import load_public_key
+
             load_public_key(self.trusted_key)
         if self.plan:
             if not (self.policy == TEACHER_POLICY or self.policy in PLANNERS or PolicySpec.parse(self.policy).is_fleet):
-                raise ValueError(f"plan = {self.plan!r}: only a fleet policy, {TEACHER_POLICY} or "
-                                 f"{', '.join(PLANNERS)} flies a plan file, not {self.policy}")
+                raise ValueError(
+                    f"plan = {self.plan!r}: only a fleet policy, {TEACHER_POLICY} or "
+                    f"{', '.join(PLANNERS)} flies a plan file, not {self.policy}"
+                )
             if not Path(self.plan).is_file():
                 raise ValueError(f"plan = {self.plan!r}: file not found")
         if self.teammates not in ("fleet", "telemetry"):
@@ -248,8 +252,14 @@ class ZenohTransport:
     """The Zenoh side of the runtimes of one process: each vehicle's own stream and commands, and
     one subscription to the teammates' state for all of them."""
 
-    def __init__(self, session: zenoh.Session, cfg: LinkConfig, sysids: tuple[int, ...], teammates: str = "fleet",
-                 mavlink_key: bytes | None = None):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        cfg: LinkConfig,
+        sysids: tuple[int, ...],
+        teammates: str = "fleet",
+        mavlink_key: bytes | None = None,
+    ):
         self.cfg, self.sysids = cfg, tuple(sysids)
         self.seal = JsonSeal(mavlink_key)
         """The session key's JSON seal: in a signed session a clock sample is believed only sealed."""
@@ -265,7 +275,7 @@ class ZenohTransport:
         """Each vehicle's key carries that vehicle's frames only: another system's frame on it is
         foreign (a replay of a teammate's signed frames onto this vehicle's key) and left out; each
         teammate's `mav/fleet` key carries only the world's copies of that teammate's frames."""
-        if teammates == "fleet":     # own vehicles' streams, everybody's fleet state
+        if teammates == "fleet":  # own vehicles' streams, everybody's fleet state
             for key in self.own_keys:
                 self.link.subscribe(key, self.inbox)
             self.link.subscribe(cfg.vehicle_fleet(), self.inbox)
@@ -294,7 +304,7 @@ class ZenohTransport:
         self.link.publish(self.cfg.vehicle_in(sysid), frame)
 
     def inbox_counters(self) -> dict[str, int]:
-        return self.inbox.counters() | {"max_queued": self.inbox.max_queued}   # how far the loop fell behind
+        return self.inbox.counters() | {"max_queued": self.inbox.max_queued}  # how far the loop fell behind
 
     def status(self, sysid: int, doc: dict) -> None:
         key = self.cfg.runtime_status(sysid)
@@ -311,7 +321,7 @@ STREAM_REQUEST_S = 1.0
 class UdpTransport:
     """MAVLink over UDP as a ground station does it: listen on HOST:PORT, answer the last sender."""
 
-    own_is_teammates = True     # one stream: the vehicle's and whatever else the peer sends
+    own_is_teammates = True  # one stream: the vehicle's and whatever else the peer sends
     own_key_per_vehicle = False
 
     def __init__(self, target: str, sysid: int):
@@ -327,7 +337,7 @@ class UdpTransport:
         while max_samples is None or len(events) < max_samples:
             try:
                 data, self.peer = self.sock.recvfrom(65535)
-            except OSError:             # nothing waiting (BlockingIOError) or a transient error
+            except OSError:  # nothing waiting (BlockingIOError) or a transient error
                 break
             events.append(("own", self.sysid, data))
         return events
@@ -371,8 +381,15 @@ class Pilot:
     """The runtime's side of one vehicle: telemetry (`TelemetryDecoder`), the startup and failsafe
     sequence (`Mission`) and the decisions of the runtime brain, one per slot."""
 
-    def __init__(self, cfg: RuntimeProcessConfig, transport, clock: str, feed: TeammateFeed | None = None,
-                 runtimes_in_process: int = 1, window: ReplayWindow | None = None):
+    def __init__(
+        self,
+        cfg: RuntimeProcessConfig,
+        transport,
+        clock: str,
+        feed: TeammateFeed | None = None,
+        runtimes_in_process: int = 1,
+        window: ReplayWindow | None = None,
+    ):
         """`transport`: what sends (`send(frame)`, `status(doc)`: a `VehicleChannel`); `feed`: the
         process's shared parse of the teammates' frames (its counters are shown in the status);
         `window`: the process's one replay window (a frame taken on one key is a replay on all), given
@@ -383,33 +400,35 @@ class Pilot:
         self.artifact: FleetArtifact | PolicyArtifact | None
         self.rt: PlannerRuntime | FleetRuntime | PolicyRuntime
         spec = PolicySpec.parse(cfg.policy)
-        if spec.is_heuristic:      # a planner: the plan is computed from the scenario
+        if spec.is_heuristic:  # a planner: the plan is computed from the scenario
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} needs --scenario (the plan is computed from it)")
             self.artifact, self.sc = None, sc
-            if cfg.policy == TEACHER_POLICY:       # the fleet driver with the tour teacher, any fleet size
+            if cfg.policy == TEACHER_POLICY:  # the fleet driver with the tour teacher, any fleet size
                 tour = load_plan(cfg.plan, sc, TEACHER_TARGETS) if cfg.plan else None
                 self.rt = FleetRuntime(None, sc, cfg.sysid - 1, cfg.runtime, tour=tour)
-            else:      # the fleet plan from the plan file (planned once off the vehicle), else computed here
+            else:  # the fleet plan from the plan file (planned once off the vehicle), else computed here
                 plan = load_cycle_plan(cfg.plan, sc, planner_settings(cfg.runtime)) if cfg.plan else None
                 self.rt = PlannerRuntime(cfg.policy, sc, cfg.sysid - 1, cfg.runtime, plan=plan)
-        elif spec.is_fleet:           # the fleet policy flies any scenario in its ranges
+        elif spec.is_fleet:  # the fleet policy flies any scenario in its ranges
             if sc is None:
                 raise ValueError(f"--policy {cfg.policy} is a fleet policy: give the mission with --scenario")
             fleet = load_fleet_artifact(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
             self.artifact, self.sc = fleet, sc
-            tour = load_plan(cfg.plan, sc, fleet.targets) if cfg.plan else None     # checked against the mission
+            tour = load_plan(cfg.plan, sc, fleet.targets) if cfg.plan else None  # checked against the mission
             self.rt = FleetRuntime(fleet, sc, cfg.sysid - 1, cfg.runtime, tour=tour)
         else:
-            flat = load_artifact(cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change,
-                                 trusted_key=cfg.trusted_key or None)
+            flat = load_artifact(
+                cfg.policy, sc, allow_scenario_change=cfg.allow_scenario_change, trusted_key=cfg.trusted_key or None
+            )
             self.artifact, self.sc = flat, flat.scenario
             self.rt = PolicyRuntime(flat, cfg.sysid - 1, cfg.runtime)
-        self.rt.warm_up()          # before we announce ourselves to the world's start gate
+        self.rt.warm_up()  # before we announce ourselves to the world's start gate
         self.m = dialect.load()
         # a system id of its own per companion (190 + the vehicle's), so a ground station tells them apart
-        self.mav = self.m.MAVLink(None, srcSystem=COMPANION_SYSID_BASE + cfg.sysid,
-                                  srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
+        self.mav = self.m.MAVLink(
+            None, srcSystem=COMPANION_SYSID_BASE + cfg.sysid, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER
+        )
         verifier = None
         if cfg.mavlink_key:
             key = cfg.signing_key()
@@ -418,23 +437,50 @@ class Pilot:
             # link id = the vehicle's sysid: each runtime's signed stream is its own
             sign_outgoing(self.mav, key, link_id=cfg.sysid)
             verifier = Verifier(key, window if window is not None else ReplayWindow())
-        self.clock = clock                  # "world": clock key ticks; "vehicle": own time_boot_ms
+        self.clock = clock  # "world": clock key ticks; "vehicle": own time_boot_ms
         self.log = open(cfg.log, "a", buffering=1) if cfg.log else None  # noqa: SIM115 (the runtime's life; close())
-        self.counters = {"frames_in": 0, "frames_skipped": 0, "bad_frames": 0, "targets_sent": 0, "commands_sent": 0,
-                         "heartbeats_sent": 0, "resets": 0,
-                         "failsafes": 0, "resumes": 0, "operator_takeovers": 0, "link_losses": 0,
-                         "rejected_unsigned": 0, "rejected_bad_signature": 0, "rejected_replay": 0, "rejected_foreign": 0,
-                         "bad_clock": 0}
+        self.counters = {
+            "frames_in": 0,
+            "frames_skipped": 0,
+            "bad_frames": 0,
+            "targets_sent": 0,
+            "commands_sent": 0,
+            "heartbeats_sent": 0,
+            "resets": 0,
+            "failsafes": 0,
+            "resumes": 0,
+            "operator_takeovers": 0,
+            "link_losses": 0,
+            "rejected_unsigned": 0,
+            "rejected_bad_signature": 0,
+            "rejected_replay": 0,
+            "rejected_foreign": 0,
+            "bad_clock": 0,
+        }
         self.latency_us: list[float] = []
         self.U = self.sc.uav.count
-        self.telemetry = TelemetryDecoder(self.m, cfg.sysid, self.U, self.sc.time.slot_s, self.sc.uav.capacity_j,
-                                          self.rt, self, self.counters, verifier,
-                                          own_only=bool(getattr(transport, "own_key_per_vehicle", False)))
-        self.mission = Mission(MissionConfig(self.sc.uav.altitude_m, link_timeout_s=cfg.link_timeout_s,
-                                             command_retry_s=cfg.command_retry_s,
-                                             resume_fraction=cfg.resume_fraction))
+        self.telemetry = TelemetryDecoder(
+            self.m,
+            cfg.sysid,
+            self.U,
+            self.sc.time.slot_s,
+            self.sc.uav.capacity_j,
+            self.rt,
+            self,
+            self.counters,
+            verifier,
+            own_only=bool(getattr(transport, "own_key_per_vehicle", False)),
+        )
+        self.mission = Mission(
+            MissionConfig(
+                self.sc.uav.altitude_m,
+                link_timeout_s=cfg.link_timeout_s,
+                command_retry_s=cfg.command_retry_s,
+                resume_fraction=cfg.resume_fraction,
+            )
+        )
         self.ended = False
-        self.orphaned = False                # the loop gave up on a world that went away
+        self.orphaned = False  # the loop gave up on a world that went away
         self.wait_s = cfg.teammate_wait_s
         self._forget()
 
@@ -453,8 +499,8 @@ class Pilot:
         self.mission.reset()
         self.tick_slot = -1
         self.tick_wall = 0.0
-        self.heartbeat_ms, self.heartbeat_wall = -1, -math.inf    # vehicle time and wall time of our last heartbeat
-        self.fix_wall, self.streams_wall = -math.inf, -math.inf    # last own fix; last stream request (wall)
+        self.heartbeat_ms, self.heartbeat_wall = -1, -math.inf  # vehicle time and wall time of our last heartbeat
+        self.fix_wall, self.streams_wall = -math.inf, -math.inf  # last own fix; last stream request (wall)
 
     def restart(self, why: str) -> None:
         self.counters["resets"] += 1
@@ -478,7 +524,7 @@ class Pilot:
     def on_own_fix(self, t_s: float) -> None:
         self.fix_wall = time.monotonic()
         if self.clock == "vehicle" and not self.v.energy_status:
-            self.step()    # a real autopilot: no slot reports, decide on its own clock
+            self.step()  # a real autopilot: no slot reports, decide on its own clock
             slot = int(math.floor(t_s / self.sc.time.slot_s + 1e-9))
             if slot > self.v.decided_slot:
                 self.decide(slot, t_s)
@@ -520,8 +566,9 @@ class Pilot:
             return
         if slot > self.tick_slot:
             self.tick_slot, self.tick_wall = slot, time.monotonic()
-        self.wait_s = self.cfg.teammate_wait_s if factor == 0 else min(
-            self.cfg.teammate_wait_s, 0.3 * self.sc.time.slot_s / factor)
+        self.wait_s = (
+            self.cfg.teammate_wait_s if factor == 0 else min(self.cfg.teammate_wait_s, 0.3 * self.sc.time.slot_s / factor)
+        )
 
     def poll(self) -> None:
         """Decide for the newest slot once its picture is complete (own report and every
@@ -530,7 +577,7 @@ class Pilot:
         slot = max(v.boundary_slot, self.tick_slot)
         if slot <= v.decided_slot or slot >= self.sc.time.episode_slots:
             return
-        self.step()        # the slot's report may complete the startup
+        self.step()  # the slot's report may complete the startup
         v = self.v
         if not self.mission.flying(v):
             return
@@ -541,7 +588,7 @@ class Pilot:
             if not complete and now - v.boundary_wall_s < self.wait_s:
                 return
         elif now - self.tick_wall < self.wait_s:
-            return                              # the tick came first: give our report a moment
+            return  # the tick came first: give our report a moment
         self.decide(slot, slot * self.sc.time.slot_s)
         for k in [k for k in v.mates_at if k <= slot]:
             del v.mates_at[k]
@@ -556,12 +603,16 @@ class Pilot:
         vehicle's time stands still): the autopilot's companion-loss failsafe watches for it."""
         t_ms = self.v.last_time_ms
         if self.v.last_heartbeat_s is None:
-            return                                  # no vehicle yet: nobody to tell
-        if t_ms - self.heartbeat_ms >= HEARTBEAT_PERIOD_MS or t_ms < self.heartbeat_ms \
-                or now - self.heartbeat_wall >= HEARTBEAT_PERIOD_MS / 1000:
+            return  # no vehicle yet: nobody to tell
+        if (
+            t_ms - self.heartbeat_ms >= HEARTBEAT_PERIOD_MS
+            or t_ms < self.heartbeat_ms
+            or now - self.heartbeat_wall >= HEARTBEAT_PERIOD_MS / 1000
+        ):
             m = self.m
-            self._send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                   m.MAV_STATE_ACTIVE, 3))
+            self._send(
+                m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE, 3)
+            )
             self.heartbeat_ms, self.heartbeat_wall = t_ms, now
             self.counters["heartbeats_sent"] += 1
 
@@ -574,10 +625,16 @@ class Pilot:
         if now - self.fix_wall < STREAM_REQUEST_S or now - self.streams_wall < STREAM_REQUEST_S:
             return
         m = self.m
-        for msgid, interval_us in ((m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000), (m.MAVLINK_MSG_ID_BATTERY_STATUS, 1_000_000),
-                                   (m.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, 1_000_000)):
-            self._send(m.MAVLink_command_long_message(self.cfg.sysid, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                                      float(msgid), float(interval_us), 0, 0, 0, 0, 0))
+        for msgid, interval_us in (
+            (m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000),
+            (m.MAVLINK_MSG_ID_BATTERY_STATUS, 1_000_000),
+            (m.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, 1_000_000),
+        ):
+            self._send(
+                m.MAVLink_command_long_message(
+                    self.cfg.sysid, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(msgid), float(interval_us), 0, 0, 0, 0, 0
+                )
+            )
         self.streams_wall = now
         self.counters["stream_requests"] = self.counters.get("stream_requests", 0) + 1
 
@@ -630,38 +687,76 @@ class Pilot:
         self.latency_us.append((time.perf_counter_ns() - start) / 1000.0)
         if self.log:
             bf = self.v.battery_fraction
-            self.log.write(json.dumps({
-                "slot": slot, "t_s": now_s, "kind": cmd.kind, "action": cmd.action, "reason": cmd.reason,
-                "target_m": None if cmd.target_m is None else [round(float(v), 4) for v in cmd.target_m],
-                "battery_fraction": None if math.isnan(bf) else round(bf, 4),
-                "latency_us": round(self.latency_us[-1], 1)} | ({"decided": cmd.decided} if cmd.decided else {}))
-                + "\n")
+            self.log.write(
+                json.dumps(
+                    {
+                        "slot": slot,
+                        "t_s": now_s,
+                        "kind": cmd.kind,
+                        "action": cmd.action,
+                        "reason": cmd.reason,
+                        "target_m": None if cmd.target_m is None else [round(float(v), 4) for v in cmd.target_m],
+                        "battery_fraction": None if math.isnan(bf) else round(bf, 4),
+                        "latency_us": round(self.latency_us[-1], 1),
+                    }
+                    | ({"decided": cmd.decided} if cmd.decided else {})
+                )
+                + "\n"
+            )
 
     def _target(self, cmd: Command) -> None:
         if cmd.target_m is None:
             return
         x_east, y_north = float(cmd.target_m[0]), float(cmd.target_m[1])
         stamp = int(round(cmd.slot * self.sc.time.slot_s * 1000))
-        self._send(self.m.MAVLink_set_position_target_local_ned_message(
-            stamp, self.cfg.sysid, 1, self.m.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, y_north, x_east,
-            -cmd.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0))
+        self._send(
+            self.m.MAVLink_set_position_target_local_ned_message(
+                stamp,
+                self.cfg.sysid,
+                1,
+                self.m.MAV_FRAME_LOCAL_NED,
+                POSITION_ONLY_MASK,
+                y_north,
+                x_east,
+                -cmd.altitude_m,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
         self.counters["targets_sent"] += 1
 
     def status(self) -> dict:
         lat = np.array(self.latency_us) if self.latency_us else np.zeros(1)
         bf = self.v.battery_fraction
-        return {"sysid": self.cfg.sysid, "phase": self.phase.value, "signing": bool(self.cfg.mavlink_key),
-                "orphaned": self.orphaned,
-                "mode": self.v.mode, "slot": self.v.decided_slot,
-                "battery_fraction": None if math.isnan(bf) else round(bf, 4),
-                "decision_latency_us": {"p50": round(float(np.percentile(lat, 50)), 1),
-                                        "p99": round(float(np.percentile(lat, 99)), 1), "samples": len(self.latency_us)},
-                **self.counters, "inbox": self.tx.inbox_counters() if self.tx is not None else {},
-                "runtime": self.rt.status(), "jit": jit.current_mode(), "numba_loaded": jit.numba_loaded(),
-                "teammate_feed": dict(self.feed.counters) if self.feed is not None else None,
-                # the process's peak, shared by the runtimes it runs
-                "peak_rss_mb": peak_rss_mb(),
-                "runtimes_in_process": self.runtimes_in_process}
+        return {
+            "sysid": self.cfg.sysid,
+            "phase": self.phase.value,
+            "signing": bool(self.cfg.mavlink_key),
+            "orphaned": self.orphaned,
+            "mode": self.v.mode,
+            "slot": self.v.decided_slot,
+            "battery_fraction": None if math.isnan(bf) else round(bf, 4),
+            "decision_latency_us": {
+                "p50": round(float(np.percentile(lat, 50)), 1),
+                "p99": round(float(np.percentile(lat, 99)), 1),
+                "samples": len(self.latency_us),
+            },
+            **self.counters,
+            "inbox": self.tx.inbox_counters() if self.tx is not None else {},
+            "runtime": self.rt.status(),
+            "jit": jit.current_mode(),
+            "numba_loaded": jit.numba_loaded(),
+            "teammate_feed": dict(self.feed.counters) if self.feed is not None else None,
+            # the process's peak, shared by the runtimes it runs
+            "peak_rss_mb": peak_rss_mb(),
+            "runtimes_in_process": self.runtimes_in_process,
+        }
 
     def close(self) -> None:
         if self.log:
@@ -672,10 +767,13 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[
     """Fly until the episode ends (world clock), `stop` is set or max_wall_s passes; returns the
     status of each runtime (one per vehicle of `cfg.vehicles()`)."""
     cfg.validate()
-    jit.use(cfg.jit_mode())       # process-wide, before the first kernel runs (the runtime's warm-up)
+    jit.use(cfg.jit_mode())  # process-wide, before the first kernel runs (the runtime's warm-up)
     if cfg.jit == "auto" and cfg.plans_at_start() and not jit.numba_installed():
-        print(f"lbdsil runtime {cfg.sysid}: numba is not installed: planning at start runs as plain Python "
-              "(minutes for a fleet tour); plan off the vehicle (lbdsil plan) and pass --plan", file=sys.stderr)
+        print(
+            f"lbdsil runtime {cfg.sysid}: numba is not installed: planning at start runs as plain Python "
+            "(minutes for a fleet tour); plan off the vehicle (lbdsil plan) and pass --plan",
+            file=sys.stderr,
+        )
     stop = stop or threading.Event()
     started = time.monotonic()
     warn_exposure(f"lbdsil runtime {cfg.sysid}", cfg.endpoints(), cfg.mavlink_key)
@@ -698,15 +796,19 @@ def _pilots(cfg: RuntimeProcessConfig, transport: ZenohTransport | UdpTransport,
     m = dialect.load()
     # the teammates' frames are checked with the session key like every frame, once for all runtimes
     key = cfg.signing_key()
-    window = ReplayWindow()          # one per process: a frame taken on one key is a replay on all
+    window = ReplayWindow()  # one per process: a frame taken on one key is a replay on all
     feed = TeammateFeed(m, Verifier(key, window) if key else None, fleet_copies=cfg.teammates == "fleet")
     n = len(cfg.vehicles())
-    return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n, window)
-            for k in cfg.vehicles()}
+    return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n, window) for k in cfg.vehicles()}
 
 
-def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohTransport | UdpTransport,
-          stop: threading.Event, started: float) -> list[dict]:
+def _loop(
+    cfg: RuntimeProcessConfig,
+    pilots: dict[int, Pilot],
+    transport: ZenohTransport | UdpTransport,
+    stop: threading.Event,
+    started: float,
+) -> list[dict]:
     last_status = 0.0
     heard = time.monotonic()
     orphan_s = 0.0 if cfg.keep_running else cfg.orphan_timeout_s
@@ -727,28 +829,28 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
             events = transport.receive(RECEIVE_BATCH)
             for kind, sysid, item in events:
                 if kind == "tick":
-                    if item is not None:      # only what is believed keeps the world alive: junk on the key does not
+                    if item is not None:  # only what is believed keeps the world alive: junk on the key does not
                         heard = time.monotonic()
                     for p in pilots.values():
-                        p.handle_tick(item)           # type: ignore[arg-type]
+                        p.handle_tick(item)  # type: ignore[arg-type]
                     continue
                 if kind == "own":
-                    msgs = pilots[sysid].handle_sample(item)      # type: ignore[arg-type]
-                    if share_own:     # whole telemetry: a vehicle's stream is its teammates' input too
+                    msgs = pilots[sysid].handle_sample(item)  # type: ignore[arg-type]
+                    if share_own:  # whole telemetry: a vehicle's stream is its teammates' input too
                         for k, p in pilots.items():
                             if k != sysid:
                                 p.telemetry.handle_teammates(msgs)
-                else:                 # parsed once for every runtime of the process
-                    msgs = feed.parse(item, sysid)              # type: ignore[arg-type]
+                else:  # parsed once for every runtime of the process
+                    msgs = feed.parse(item, sysid)  # type: ignore[arg-type]
                     for p in pilots.values():
                         p.telemetry.handle_teammates(msgs)
-                if msgs:              # frames that parsed and, in a signed session, verified
+                if msgs:  # frames that parsed and, in a signed session, verified
                     heard = time.monotonic()
             for p in pilots.values():
                 p.step()
                 p.poll()
             now = time.monotonic()
-            if now - last_status > 0.25:       # also tells the world (start gate) that we are here
+            if now - last_status > 0.25:  # also tells the world (start gate) that we are here
                 for p in pilots.values():
                     p.tx.status(p.status())
                 last_status = now
@@ -759,7 +861,7 @@ def _loop(cfg: RuntimeProcessConfig, pilots: dict[int, Pilot], transport: ZenohT
         for k, p in pilots.items():
             try:
                 p.tx.status(p.status() | {"phase": Phase.STOPPED.value})
-            except Exception:      # a session already closed: the status goes to stderr below anyway
+            except Exception:  # a session already closed: the status goes to stderr below anyway
                 log.debug("runtime %d: the last status was not published", k, exc_info=True)
             p.close()
             print(f"lbdsil runtime {k}: {json.dumps(p.status())}", file=sys.stderr)

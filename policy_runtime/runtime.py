@@ -34,7 +34,6 @@ if TYPE_CHECKING:
     from .artifact import PolicyArtifact
 
 
-
 @dataclass(frozen=True)
 class RuntimeConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -137,18 +136,17 @@ class PolicyRuntime:
         self.fleet_pos = np.zeros((1, U, 2))
         self.fleet_energy = np.zeros((1, U))
         self.fleet_alive = np.zeros((1, U), dtype=bool)
-        self.mate_heard_s = np.full(U, -np.inf)     # time of each teammate's last report
+        self.mate_heard_s = np.full(U, -np.inf)  # time of each teammate's last report
         self.sensor_pos = np.zeros((1, S, 2))
-        self.sensor_age = np.zeros((1, S))          # age at sensor_age_t
+        self.sensor_age = np.zeros((1, S))  # age at sensor_age_t
         self.sensor_age_t = np.zeros(S)
         self.sensor_ok = np.zeros((1, S), dtype=bool)
         self.sensor_seen = np.zeros(S, dtype=bool)  # any beacon (radio or fleet) so far
-        self.heard_t = np.full(S, -np.inf)          # time of the last radio beacon
+        self.heard_t = np.full(S, -np.inf)  # time of the last radio beacon
         self.agent_index = np.array([[uav_index]])
         self.rng = np.random.default_rng(cfg.seed)
         self._alive_one = np.ones((1, 1), dtype=bool)
-        self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0,
-                         "bad_battery": 0}
+        self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0, "bad_battery": 0}
         self.stale = False
 
     # --- lifecycle ----------------------------------------------------------------------------
@@ -171,9 +169,18 @@ class PolicyRuntime:
         decision must not pay for the encoder's JIT compilation or the backend's first call (a
         lockstep world would time out on it)."""
         saved = (self.fleet_pos.copy(), self.fleet_energy.copy(), self.fleet_alive.copy())
-        self.step(encode_observations(self.layout, *saved, np.array([0]), self.sensor_pos, self.sensor_age,
-                                      self.sensor_ok, agent_index=self.agent_index,
-                                      sensor_known=np.zeros((1, 1, self.sensor_age.shape[1]), dtype=bool)))
+        self.step(
+            encode_observations(
+                self.layout,
+                *saved,
+                np.array([0]),
+                self.sensor_pos,
+                self.sensor_age,
+                self.sensor_ok,
+                agent_index=self.agent_index,
+                sensor_known=np.zeros((1, 1, self.sensor_age.shape[1]), dtype=bool),
+            )
+        )
         self.reset_memory()
 
     # --- inputs -------------------------------------------------------------------------------
@@ -190,8 +197,7 @@ class PolicyRuntime:
         """A sensor beacon: heard directly (radio) or from the fleet's shared age table."""
         S = self.sensor_age.shape[1]
         pos = np.asarray(pos_m, dtype=np.float64).reshape(2)
-        if not (0 <= sensor_id < S and math.isfinite(t_s) and math.isfinite(age_s) and age_s >= 0
-                and np.all(np.isfinite(pos))):
+        if not (0 <= sensor_id < S and math.isfinite(t_s) and math.isfinite(age_s) and age_s >= 0 and np.all(np.isfinite(pos))):
             self.counters["bad_beacons"] += 1
             return False
         if self.sensor_seen[sensor_id] and t_s < self.sensor_age_t[sensor_id]:
@@ -207,13 +213,18 @@ class PolicyRuntime:
 
     def on_teammate(self, t_s: float, index: int, pos_m, energy_j: float, alive: bool) -> bool:
         """Another UAV's position, battery and liveness (fleet telemetry)."""
-        try:        # plain floats: called for every teammate frame, numpy's overhead would dominate
+        try:  # plain floats: called for every teammate frame, numpy's overhead would dominate
             x, y = (float(v) for v in pos_m)
             energy = float(energy_j)
         except (TypeError, ValueError):
             x = y = energy = math.nan
-        if not (0 <= index < self.fleet_pos.shape[1] and index != self.uav and math.isfinite(x) and math.isfinite(y)
-                and math.isfinite(energy)):
+        if not (
+            0 <= index < self.fleet_pos.shape[1]
+            and index != self.uav
+            and math.isfinite(x)
+            and math.isfinite(y)
+            and math.isfinite(energy)
+        ):
             self.counters["bad_teammates"] += 1
             return False
         self.fleet_pos[0, index, 0], self.fleet_pos[0, index, 1] = x, y
@@ -235,11 +246,20 @@ class PolicyRuntime:
         self.fleet_pos[0, u] = pos
         self.fleet_energy[0, u] = self.est.energy_j(t_s)
         self.fleet_alive[0, u] = True
-        age = self.sensor_age + (t_s - self.sensor_age_t)[None]   # ages grow with time between reports
+        age = self.sensor_age + (t_s - self.sensor_age_t)[None]  # ages grow with time between reports
         known = ((t_s - self.heard_t) <= self.cfg.heard_timeout_s)[None, None]
-        return encode_observations(self.layout, self.fleet_pos, self.fleet_energy, self.fleet_alive,
-                                   np.array([slot]), self.sensor_pos, age, self.sensor_ok & self.sensor_seen[None],
-                                   agent_index=self.agent_index, sensor_known=known)
+        return encode_observations(
+            self.layout,
+            self.fleet_pos,
+            self.fleet_energy,
+            self.fleet_alive,
+            np.array([slot]),
+            self.sensor_pos,
+            age,
+            self.sensor_ok & self.sensor_seen[None],
+            agent_index=self.agent_index,
+            sensor_known=known,
+        )
 
     def _hold(self, slot: int, reason: str, target: np.ndarray | None) -> Command:
         self.counters["holds"] += 1
@@ -265,11 +285,20 @@ class PolicyRuntime:
         else:
             p = np.exp(lg - lg.max())
             action = int(self.rng.choice(len(p), p=p / p.sum()))
-        return self._move_command(slot, self.fleet_pos[:, self.uav:self.uav + 1], action, "policy", lg.copy(),
-                                  hold_action_holds=True)
+        return self._move_command(
+            slot, self.fleet_pos[:, self.uav : self.uav + 1], action, "policy", lg.copy(), hold_action_holds=True
+        )
 
-    def _move_command(self, slot: int, here: np.ndarray, action: int, reason: str, logits: np.ndarray | None = None,
-                      hold_action_holds: bool = False, ahead=None) -> Command:
+    def _move_command(
+        self,
+        slot: int,
+        here: np.ndarray,
+        action: int,
+        reason: str,
+        logits: np.ndarray | None = None,
+        hold_action_holds: bool = False,
+        ahead=None,
+    ) -> Command:
         """One compass move from `here` (1, 1, 2) as the slot's command, the one path every brain's
         move takes: a move the flight area refuses holds where the move rule leaves the UAV
         ("geofence"); with `hold_action_holds` the hold action is a hold too ("policy"), else a
@@ -279,11 +308,15 @@ class PolicyRuntime:
         held = hold_action_holds and action == HOLD_ACTION
         if held or refused[0, 0]:
             self.counters["holds"] += 1
-            return Command(slot, "hold", goal, self.scenario.uav.altitude_m, action,
-                           "policy" if held else "geofence", logits)
-        return Command(slot, "move", goal if ahead is None else ahead(goal), self.scenario.uav.altitude_m, action,
-                       reason, logits)
+            return Command(slot, "hold", goal, self.scenario.uav.altitude_m, action, "policy" if held else "geofence", logits)
+        return Command(slot, "move", goal if ahead is None else ahead(goal), self.scenario.uav.altitude_m, action, reason, logits)
 
     def status(self) -> dict:
-        return {"uav": self.uav, "stale_telemetry": self.stale, "fixes_rejected": self.est.rejected_total,
-                "sensors_known": int(self.sensor_seen.sum()), "backend": self.step.name, **self.counters}
+        return {
+            "uav": self.uav,
+            "stale_telemetry": self.stale,
+            "fixes_rejected": self.est.rejected_total,
+            "sensors_known": int(self.sensor_seen.sum()),
+            "backend": self.step.name,
+            **self.counters,
+        }

@@ -45,7 +45,7 @@ class PolicySpec:
     def parse(cls, text: str | Path) -> PolicySpec:
         text = str(text)
         if text.startswith(HEURISTIC_PREFIX):
-            return cls(text, PolicyKind.HEURISTIC, text[len(HEURISTIC_PREFIX):])
+            return cls(text, PolicyKind.HEURISTIC, text[len(HEURISTIC_PREFIX) :])
         if _artifact_kind(text) == "fleet":
             return cls(text, PolicyKind.FLEET_ARTIFACT)
         if text.endswith(ARTIFACT_SUFFIX):
@@ -84,6 +84,6 @@ def _manifest_kind(path: str, size: int, mtime_ns: int) -> str:
     try:
         with zipfile.ZipFile(path) as z:
             kind = json.loads(read_manifest(Path(path), z)).get("kind")
-    except Exception:        # not a zip, no manifest, bad JSON: not a fleet artifact
+    except Exception:  # not a zip, no manifest, bad JSON: not a fleet artifact
         return ""
     return kind if isinstance(kind, str) else ""

@@ -21,8 +21,16 @@ from wire.signing import FLEET_LINK_ID, Speaker, Verifier
 log = logging.getLogger(__name__)
 
 GUIDED_MODE = int(Mode.GUIDED)
-RUNTIME_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "LBDSIL_ENERGY_STATUS", "BATTERY_STATUS", "LBDSIL_SENSOR_BEACON",
-                    "COMMAND_ACK", "STATUSTEXT", "POSITION_TARGET_LOCAL_NED")
+RUNTIME_MESSAGES = (
+    "HEARTBEAT",
+    "LOCAL_POSITION_NED",
+    "LBDSIL_ENERGY_STATUS",
+    "BATTERY_STATUS",
+    "LBDSIL_SENSOR_BEACON",
+    "COMMAND_ACK",
+    "STATUSTEXT",
+    "POSITION_TARGET_LOCAL_NED",
+)
 """What a runtime reads of a vehicle's stream; the rest (what a ground station shows: attitude, GPS,
 HUD, ...) is left out by its header before any parsing, counted in `frames_skipped`."""
 
@@ -80,8 +88,19 @@ class Listener(Protocol):
 
 
 class TelemetryDecoder:
-    def __init__(self, m, sysid: int, n_uav: int, slot_s: float, capacity_j: float, rt, listener: Listener,
-                 counters: dict, verifier: Verifier | None = None, own_only: bool = False):
+    def __init__(
+        self,
+        m,
+        sysid: int,
+        n_uav: int,
+        slot_s: float,
+        capacity_j: float,
+        rt,
+        listener: Listener,
+        counters: dict,
+        verifier: Verifier | None = None,
+        own_only: bool = False,
+    ):
         self.m, self.sysid, self.U = m, sysid, n_uav
         self.slot_s, self.capacity_j = slot_s, capacity_j
         self.rt, self.listener, self.counters = rt, listener, counters
@@ -148,7 +167,7 @@ class TelemetryDecoder:
             self.counters["frames_in"] += 1
             try:
                 self.handle(msg.get_srcSystem(), msg)
-            except Exception:   # a field no check foresaw: count it, keep flying
+            except Exception:  # a field no check foresaw: count it, keep flying
                 self.counters["bad_frames"] += 1
                 log.debug("own %s refused", msg.get_type(), exc_info=True)
         return msgs
@@ -166,7 +185,6 @@ class TelemetryDecoder:
                 self.counters["bad_frames"] += 1
                 log.debug("teammate %d's %s refused", msg.get_srcSystem(), msg.get_type(), exc_info=True)
 
-
     def handle(self, sysid: int, msg) -> None:
         t = msg.get_type()
         if not 1 <= sysid <= self.U or msg.get_srcComponent() != 1:
@@ -177,7 +195,7 @@ class TelemetryDecoder:
         m, st = self.m, self.state
         if t == "HEARTBEAT":
             self.listener.on_heartbeat(st.last_heartbeat_s is None)
-            st = self.state                              # (a restart replaces it)
+            st = self.state  # (a restart replaces it)
             st.last_heartbeat_s = time.monotonic()
             st.mode = int(msg.custom_mode)
             st.armed = bool(msg.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -188,17 +206,17 @@ class TelemetryDecoder:
         stamp = getattr(msg, "time_boot_ms", None)
         if stamp is not None:
             jump = self._time_jump(int(stamp))
-            if jump is None:                          # off the vehicle's timeline, not (yet) confirmed
+            if jump is None:  # off the vehicle's timeline, not (yet) confirmed
                 self.counters["time_jumps_ignored"] = self.counters.get("time_jumps_ignored", 0) + 1
                 return
-            if jump < 0:                              # time went back for good: the world restarted
+            if jump < 0:  # time went back for good: the world restarted
                 self.listener.restart("vehicle time went back")
                 st = self.state
             st.last_time_ms = max(st.last_time_ms, stamp)
         ms: int = st.last_time_ms if stamp is None else stamp
         if t == "LOCAL_POSITION_NED":
             st.alt_m = -float(msg.z)
-            self.rt.on_fix(ms / 1000.0, [msg.y, msg.x])   # (the emulated autopilot reports no velocity)
+            self.rt.on_fix(ms / 1000.0, [msg.y, msg.x])  # (the emulated autopilot reports no velocity)
             self.listener.on_own_fix(ms / 1000.0)
         elif t == "LBDSIL_ENERGY_STATUS":
             st.energy_status = True
@@ -212,15 +230,23 @@ class TelemetryDecoder:
             st.battery_fraction = msg.battery_remaining / 100.0
             self.rt.on_battery(st.last_time_ms / 1000.0, st.battery_fraction * self.capacity_j)
         elif t == "LBDSIL_SENSOR_BEACON":
-            self.rt.on_beacon(ms / 1000.0, int(msg.sensor_id), [msg.y, msg.x], float(msg.age),
-                              msg.status == m.LBDSIL_SENSOR_STATUS_OK,
-                              radio=msg.source == m.LBDSIL_BEACON_SOURCE_RADIO)
-        elif t == "COMMAND_ACK" and msg.result == m.MAV_RESULT_ACCEPTED \
-                and getattr(msg, "target_system", 0) in (0, COMPANION_SYSID_BASE + self.sysid):
-            self.listener.on_ack(int(msg.command))      # (not the answer to a ground station's command)
+            self.rt.on_beacon(
+                ms / 1000.0,
+                int(msg.sensor_id),
+                [msg.y, msg.x],
+                float(msg.age),
+                msg.status == m.LBDSIL_SENSOR_STATUS_OK,
+                radio=msg.source == m.LBDSIL_BEACON_SOURCE_RADIO,
+            )
+        elif (
+            t == "COMMAND_ACK"
+            and msg.result == m.MAV_RESULT_ACCEPTED
+            and getattr(msg, "target_system", 0) in (0, COMPANION_SYSID_BASE + self.sysid)
+        ):
+            self.listener.on_ack(int(msg.command))  # (not the answer to a ground station's command)
         elif t == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-            if "failsafe" in text.lower():     # e.g. "battery failsafe: RTL ...", as ArduPilot announces them
+            if "failsafe" in text.lower():  # e.g. "battery failsafe: RTL ...", as ArduPilot announces them
                 st.failsafe_text = True
             self.listener.note("vehicle: " + text)
 
@@ -235,7 +261,7 @@ class TelemetryDecoder:
                 self.state.mates_at.setdefault(k, set()).add(u)
         elif t == "HEARTBEAT" and msg.system_status == self.m.MAV_STATE_POWEROFF:
             self.mate_alive[u] = False
-        elif t == "POSITION_TARGET_LOCAL_NED":     # where the teammate's autopilot is flying to
+        elif t == "POSITION_TARGET_LOCAL_NED":  # where the teammate's autopilot is flying to
             self.rt.on_teammate_target(msg.time_boot_ms / 1000.0, u, [msg.y, msg.x])
             return
         else:

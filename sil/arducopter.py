@@ -42,7 +42,7 @@ AUTOPILOTS = ("emulated", "arducopter")
 EKF_STATUS_REPORT_ID = 193
 """ArduPilot's EKF_STATUS_REPORT (ardupilotmega.xml, outside the project's dialect): its flags are read
 from the raw frame, since EXTRA3 streams it once a second whatever was lost before."""
-EKF_READY_FLAGS = 0x01 | 0x02 | 0x10       # EKF_ATTITUDE, EKF_VELOCITY_HORIZ, EKF_POS_HORIZ_ABS
+EKF_READY_FLAGS = 0x01 | 0x02 | 0x10  # EKF_ATTITUDE, EKF_VELOCITY_HORIZ, EKF_POS_HORIZ_ABS
 EKF_CONST_POS_MODE = 0x80
 EKF_USING_GPS = "is using GPS"
 """What EKF3 says (STATUSTEXT "EKF3 IMU0 is using GPS") once its position is absolute: EKF_STATUS_REPORT
@@ -71,8 +71,9 @@ def resolve_sitl_binary(path: str = "") -> Path:
     p = Path(chosen)
     source = "--sitl-binary" if path else (SITL_BINARY_ENV if os.environ.get(SITL_BINARY_ENV) else "the checkout's")
     if not p.is_file():
-        raise ValueError(f"ArduCopter SITL binary {p} ({source}) does not exist: give --sitl-binary PATH or set "
-                         f"{SITL_BINARY_ENV}")
+        raise ValueError(
+            f"ArduCopter SITL binary {p} ({source}) does not exist: give --sitl-binary PATH or set {SITL_BINARY_ENV}"
+        )
     if not os.access(p, os.X_OK):
         raise ValueError(f"ArduCopter SITL binary {p} ({source}) is not executable")
     return p
@@ -133,9 +134,17 @@ class ArduCopterConfig:
         return math.ceil(altitude_m / climb_mps / slot_s - 1e-9) + (6 if self.arducopter else 4)
 
 
-def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_fraction: float,
-                initial_fraction: float, companion_sysid: int, companion_timeout_s: float,
-                wind: tuple[float, float, float], cruise_factor: float = 1.0) -> dict[str, float]:
+def sitl_params(
+    altitude_m: float,
+    speed_mps: float,
+    climb_mps: float,
+    failsafe_fraction: float,
+    initial_fraction: float,
+    companion_sysid: int,
+    companion_timeout_s: float,
+    wind: tuple[float, float, float],
+    cruise_factor: float = 1.0,
+) -> dict[str, float]:
     """ArduCopter parameters that make a SITL vehicle fly the scenario: its cruise (WPNAV_SPEED = v x
     `cruise_factor`, `ArduCopterConfig.cruise_factor`), climb rate, RTL to home at H and hover there
     (the start positions lie in the charging area), the ledger's battery and failsafe levels, the
@@ -143,38 +152,86 @@ def sitl_params(altitude_m: float, speed_mps: float, climb_mps: float, failsafe_
     cm/s, V."""
     speed, from_deg, turb = wind
     params = {
-        "WPNAV_SPEED": speed_mps * cruise_factor * 100.0, "WPNAV_ACCEL": WPNAV_ACCEL_MPSS * 100.0,
-        "WPNAV_SPEED_UP": climb_mps * 100.0, "WPNAV_SPEED_DN": climb_mps * 60.0,
-        "RTL_ALT": altitude_m * 100.0, "RTL_ALT_FINAL": altitude_m * 100.0, "RTL_SPEED": speed_mps * 100.0,
+        "WPNAV_SPEED": speed_mps * cruise_factor * 100.0,
+        "WPNAV_ACCEL": WPNAV_ACCEL_MPSS * 100.0,
+        "WPNAV_SPEED_UP": climb_mps * 100.0,
+        "WPNAV_SPEED_DN": climb_mps * 60.0,
+        "RTL_ALT": altitude_m * 100.0,
+        "RTL_ALT_FINAL": altitude_m * 100.0,
+        "RTL_SPEED": speed_mps * 100.0,
         "RTL_LOIT_TIME": 0.0,
-        "FENCE_ENABLE": 0.0,          # the flight area is the world's constraint (f), checked there
-        "SIM_BATT_VOLTAGE": battery_voltage_v(initial_fraction), "BATT_CAPACITY": 5000.0,
-        "BATT_LOW_MAH": 0.0, "BATT_CRT_MAH": 0.0, "BATT_LOW_TIMER": 2.0,
+        "FENCE_ENABLE": 0.0,  # the flight area is the world's constraint (f), checked there
+        "SIM_BATT_VOLTAGE": battery_voltage_v(initial_fraction),
+        "BATT_CAPACITY": 5000.0,
+        "BATT_LOW_MAH": 0.0,
+        "BATT_CRT_MAH": 0.0,
+        "BATT_LOW_TIMER": 2.0,
         "BATT_LOW_VOLT": battery_voltage_v(failsafe_fraction) if failsafe_fraction > 0 else 0.0,
         "BATT_CRT_VOLT": battery_voltage_v(BATTERY_CRITICAL_FRACTION) if failsafe_fraction > 0 else 0.0,
-        "BATT_FS_LOW_ACT": 2.0, "BATT_FS_CRT_ACT": 1.0,       # low: RTL, critical: LAND (ArduCopter's numbers)
-        "MOT_BAT_VOLT_MAX": battery_voltage_v(1.0), "MOT_BAT_VOLT_MIN": battery_voltage_v(0.0),
+        "BATT_FS_LOW_ACT": 2.0,
+        "BATT_FS_CRT_ACT": 1.0,  # low: RTL, critical: LAND (ArduCopter's numbers)
+        "MOT_BAT_VOLT_MAX": battery_voltage_v(1.0),
+        "MOT_BAT_VOLT_MIN": battery_voltage_v(0.0),
         "MAV_GCS_SYSID": float(companion_sysid),
-        "FS_GCS_ENABLE": 1.0 if companion_timeout_s > 0 else 0.0, "FS_GCS_TIMEOUT": max(companion_timeout_s, 2.0),
+        "FS_GCS_ENABLE": 1.0 if companion_timeout_s > 0 else 0.0,
+        "FS_GCS_TIMEOUT": max(companion_timeout_s, 2.0),
         # stream rates of the world's link (SERIAL0 is MAVLink channel 1: MAV1_*, formerly SR0_*), in Hz of SITL time
-        "MAV1_EXT_STAT": 2.0, "MAV1_POSITION": 10.0, "MAV1_EXTRA1": 4.0, "MAV1_EXTRA2": 2.0, "MAV1_EXTRA3": 1.0,
-        "MAV1_RAW_SENS": 0.0, "MAV1_RC_CHAN": 0.0, "MAV1_RAW_CTRL": 0.0, "MAV1_ADSB": 0.0, "MAV1_PARAMS": 10.0,
-        "SIM_WIND_SPD": speed, "SIM_WIND_DIR": from_deg, "SIM_WIND_TURB": turb,
+        "MAV1_EXT_STAT": 2.0,
+        "MAV1_POSITION": 10.0,
+        "MAV1_EXTRA1": 4.0,
+        "MAV1_EXTRA2": 2.0,
+        "MAV1_EXTRA3": 1.0,
+        "MAV1_RAW_SENS": 0.0,
+        "MAV1_RC_CHAN": 0.0,
+        "MAV1_RAW_CTRL": 0.0,
+        "MAV1_ADSB": 0.0,
+        "MAV1_PARAMS": 10.0,
+        "SIM_WIND_SPD": speed,
+        "SIM_WIND_DIR": from_deg,
+        "SIM_WIND_TURB": turb,
     }
     return params
 
 
-def sitl_command(binary: Path, index: int, sysid: int, home: tuple[float, float, float], speedup: float,
-                 defaults: tuple[Path, ...], serial0: str, serial1: str = "none") -> list[str]:
+def sitl_command(
+    binary: Path,
+    index: int,
+    sysid: int,
+    home: tuple[float, float, float],
+    speedup: float,
+    defaults: tuple[Path, ...],
+    serial0: str,
+    serial1: str = "none",
+) -> list[str]:
     """The ArduCopter SITL command line: quad '+' model, wiped parameters, `defaults` files in order,
     MAVLink on `serial0` (e.g. 'tcpclient:127.0.0.1:PORT' or 'udpclient:127.0.0.1:PORT': ArduPilot
     connects out, so it listens on no TCP port) and `serial1` ('none' = off; its default, like
     SERIAL2's, is a TCP server on every interface). The RC input (UDP, every interface: SITL has no
     option to bind it elsewhere) takes an ephemeral port (--rc-in-port 0)."""
-    return [str(binary), "--model", "+", "--speedup", f"{speedup:g}",
-            "--defaults", ",".join(str(p) for p in defaults if p.is_file()),
-            "-I", str(index), "--sysid", str(sysid), "--home", ",".join(f"{v:.9f}" for v in home) + ",0", "-w",
-            "--serial0", serial0, "--serial1", serial1, "--serial2", "none", "--rc-in-port", "0"]
+    return [
+        str(binary),
+        "--model",
+        "+",
+        "--speedup",
+        f"{speedup:g}",
+        "--defaults",
+        ",".join(str(p) for p in defaults if p.is_file()),
+        "-I",
+        str(index),
+        "--sysid",
+        str(sysid),
+        "--home",
+        ",".join(f"{v:.9f}" for v in home) + ",0",
+        "-w",
+        "--serial0",
+        serial0,
+        "--serial1",
+        serial1,
+        "--serial2",
+        "none",
+        "--rc-in-port",
+        "0",
+    ]
 
 
 def _pdeathsig_prefix() -> list[str]:
@@ -183,7 +240,7 @@ def _pdeathsig_prefix() -> list[str]:
     return [exe, "--pdeathsig", "KILL", "--"] if exe else []
 
 
-def _pdeathsig_preexec() -> None:      # fallback without setpriv: the SITLs start before any thread
+def _pdeathsig_preexec() -> None:  # fallback without setpriv: the SITLs start before any thread
     ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))
 
 
@@ -216,8 +273,19 @@ class SitlVehicle:
     """One ArduCopter SITL process and its MAVLink link (pymavlink with the project's dialect:
     ArduPilot-only messages, outside common.xml, are not decoded and not relayed)."""
 
-    def __init__(self, index: int, sysid: int, binary: Path, workdir: Path, home: tuple[float, float, float],
-                 speedup: float, params: dict[str, float], m, defaults: Path | None = None, serial1: str = "none"):
+    def __init__(
+        self,
+        index: int,
+        sysid: int,
+        binary: Path,
+        workdir: Path,
+        home: tuple[float, float, float],
+        speedup: float,
+        params: dict[str, float],
+        m,
+        defaults: Path | None = None,
+        serial1: str = "none",
+    ):
         """`serial1`: a second MAVLink port of the SITL (`sitl_command`), e.g. 'udpclient:127.0.0.1:PORT'
         for a ground station that talks to ArduPilot itself; off by default."""
         self.index, self.sysid, self.m = index, sysid, m
@@ -230,13 +298,18 @@ class SitlVehicle:
         self.listener.bind(("127.0.0.1", 0))
         self.listener.listen(1)
         port = self.listener.getsockname()[1]
-        cmd = sitl_command(binary, index, sysid, home, speedup, (defaults, parm), f"tcpclient:127.0.0.1:{port}",
-                           serial1)
+        cmd = sitl_command(binary, index, sysid, home, speedup, (defaults, parm), f"tcpclient:127.0.0.1:{port}", serial1)
         self.log_path = workdir / "arducopter.log"
         prefix = _pdeathsig_prefix()
         with open(self.log_path, "wb") as log:
-            self.proc = subprocess.Popen(prefix + cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=log,
-                                         stderr=subprocess.STDOUT, preexec_fn=None if prefix else _pdeathsig_preexec)
+            self.proc = subprocess.Popen(
+                prefix + cmd,
+                cwd=workdir,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                preexec_fn=None if prefix else _pdeathsig_preexec,
+            )
         self.conn: socket.socket | None = None
         self.parser = new_parser(m)
         self.encoder = m.MAVLink(None, srcSystem=WORLD_SYSID, srcComponent=WORLD_COMPID)
@@ -245,7 +318,7 @@ class SitlVehicle:
         self.last_frame_wall_s = time.monotonic()
         self.frames_in = self.unknown_frames = self.bytes_in = 0
         self.sent_voltage_v = math.nan
-        self.first_boot = (-1, 0.0)      # (boot ms, wall s) of the first frame after ready: SITL's own pace
+        self.first_boot = (-1, 0.0)  # (boot ms, wall s) of the first frame after ready: SITL's own pace
 
     # --- link -----------------------------------------------------------------------------------
     def accept(self, timeout_s: float) -> None:
@@ -277,7 +350,7 @@ class SitlVehicle:
             self.bytes_in += len(data)
             for msg in self.parser.parse_buffer(data) or []:
                 kind = msg.get_type()
-                if kind == "BAD_DATA":          # e.g. the SITL's boot text on the port before MAVLink starts
+                if kind == "BAD_DATA":  # e.g. the SITL's boot text on the port before MAVLink starts
                     continue
                 if kind.startswith("UNKNOWN"):  # an ArduPilot-only message
                     self.unknown_frames += 1
@@ -296,7 +369,7 @@ class SitlVehicle:
             return
         try:
             self.conn.sendall(frame)
-        except BlockingIOError:      # its input buffer is full: ArduPilot is not reading; drop, as a radio would
+        except BlockingIOError:  # its input buffer is full: ArduPilot is not reading; drop, as a radio would
             pass
         except OSError as exc:
             raise SitlError(self._why(self._exit_or(f"link failed: {exc}"))) from None
@@ -311,8 +384,7 @@ class SitlVehicle:
         self.send_msg(self.m.MAVLink_command_long_message(self.sysid, 1, command, 0, *p))
 
     def set_param(self, name: str, value: float) -> None:
-        self.send_msg(self.m.MAVLink_param_set_message(self.sysid, 1, name.encode(), float(value),
-                                                       self.m.MAV_PARAM_TYPE_REAL32))
+        self.send_msg(self.m.MAVLink_param_set_message(self.sysid, 1, name.encode(), float(value), self.m.MAV_PARAM_TYPE_REAL32))
 
     def set_battery(self, fraction: float) -> None:
         """ArduPilot's simulated battery voltage for the ledger's charge (sent when it moved by 5 mV)."""
@@ -329,9 +401,8 @@ class SitlVehicle:
             return
         if frame[7] | (frame[8] << 8) | (frame[9] << 16) != EKF_STATUS_REPORT_ID:
             return
-        payload = frame[10:10 + frame[1]].ljust(22, b"\0")
+        payload = frame[10 : 10 + frame[1]].ljust(22, b"\0")
         self.report.ekf_flags = int.from_bytes(payload[20:22], "little")
-
 
     def _take(self, msg) -> None:
         r, t, m = self.report, msg.get_type(), self.m

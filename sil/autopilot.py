@@ -68,9 +68,26 @@ MAX_SPEED_MPS = 20.0
 """Fastest horizontal speed DO_CHANGE_SPEED may ask for (ArduCopter's WPNAV_SPEED upper bound)."""
 MIN_VELOCITY_ALT_M = 1.0
 """Under velocity control the vehicle does not descend below this height (it never lands by a velocity)."""
-ARDUCOPTER_MODES = {1: "ACRO", 2: "ALT_HOLD", 7: "CIRCLE", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE",
-                    18: "THROW", 19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL", 22: "FLOWHOLD", 23: "FOLLOW",
-                    24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL", 28: "TURTLE"}
+ARDUCOPTER_MODES = {
+    1: "ACRO",
+    2: "ALT_HOLD",
+    7: "CIRCLE",
+    11: "DRIFT",
+    13: "SPORT",
+    14: "FLIP",
+    15: "AUTOTUNE",
+    18: "THROW",
+    19: "AVOID_ADSB",
+    20: "GUIDED_NOGPS",
+    21: "SMART_RTL",
+    22: "FLOWHOLD",
+    23: "FOLLOW",
+    24: "ZIGZAG",
+    25: "SYSTEMID",
+    26: "AUTOROTATE",
+    27: "AUTO_RTL",
+    28: "TURTLE",
+}
 """ArduCopter modes the emulation does not fly (named in the refusal)."""
 NO_ARMING_MODES = (Mode.AUTO, Mode.RTL, Mode.LAND, Mode.BRAKE)
 """Modes ArduCopter refuses to arm in (Mode::allows_arming)."""
@@ -81,14 +98,14 @@ class Tuning:
     """One autopilot's writable parameters (sil.vehicle maps them to ArduPilot's names). The defaults
     leave everything as the scenario and `AutopilotConfig` say: a session that sets none flies as before."""
 
-    rtl_alt_m: float                         # RTL_ALT: the return altitude (default H: the beam charges at H only)
-    failsafe_fraction: float                 # BATT_LOW_PCT / 100
-    companion_timeout_s: float               # FS_COMP_TIMEOUT, 0 = off
-    fence_radius_m: float                    # FENCE_RADIUS: circle around the area centre, at most the area's
-    alt_max_m: float                         # FENCE_ALT_MAX
-    wpnav_speed_mps: float | None = None     # WPNAV_SPEED; None = the scenario speed v. Ground-station targets and
+    rtl_alt_m: float  # RTL_ALT: the return altitude (default H: the beam charges at H only)
+    failsafe_fraction: float  # BATT_LOW_PCT / 100
+    companion_timeout_s: float  # FS_COMP_TIMEOUT, 0 = off
+    fence_radius_m: float  # FENCE_RADIUS: circle around the area centre, at most the area's
+    alt_max_m: float  # FENCE_ALT_MAX
+    wpnav_speed_mps: float | None = None  # WPNAV_SPEED; None = the scenario speed v. Ground-station targets and
     # AUTO legs only: the companion's per-slot targets keep v (the env's moves of v t_d)
-    fence_enable: bool = True                # FENCE_ENABLE: the uploaded zones (the flight area is always on)
+    fence_enable: bool = True  # FENCE_ENABLE: the uploaded zones (the flight area is always on)
     zones: Zones = field(default_factory=Zones)
     rally_xy: tuple[tuple[float, float], ...] = ()
 
@@ -99,35 +116,35 @@ class Vehicle:
     tuning: Tuning
     armed: bool = False
     mode: Mode = Mode.STABILIZE
-    alt_m: float = 0.0                       # height above ground (= above home: flat terrain), up positive
-    target_xy: np.ndarray | None = None      # horizontal target (x east, y north), metres
+    alt_m: float = 0.0  # height above ground (= above home: flat terrain), up positive
+    target_xy: np.ndarray | None = None  # horizontal target (x east, y north), metres
     target_alt_m: float | None = None
-    failsafe: bool = False                   # battery failsafe active
-    companion_lost: bool = False             # companion failsafe active (cleared when the companion is heard)
-    companion_rtl: bool = False              # the current RTL is the companion failsafe's (cleared by the next mode change)
-    inside_fence: bool | None = None         # inside its fence at the last sub-step (None: not yet looked at)
+    failsafe: bool = False  # battery failsafe active
+    companion_lost: bool = False  # companion failsafe active (cleared when the companion is heard)
+    companion_rtl: bool = False  # the current RTL is the companion failsafe's (cleared by the next mode change)
+    inside_fence: bool | None = None  # inside its fence at the last sub-step (None: not yet looked at)
     dead: bool = False
-    speed_mps: float = 0.0                   # horizontal speed in the last sub-step
-    climb_mps: float = 0.0                   # vertical speed in the last sub-step (up positive)
-    vel_en_mps: tuple[float, float] = (0.0, 0.0)   # horizontal velocity (east, north) in the last sub-step
-    airspeed_mps: float = 0.0                # |velocity - wind| in the last sub-step (eq. 4 is evaluated at it)
-    heading_deg: float = 0.0                 # where the nose points: 0 north, 90 east
-    yaw_rate_dps: float = 0.0                # turn rate in the last sub-step (clockwise positive)
-    yaw_target_deg: float | None = None      # commanded heading (None: face the direction of travel)
-    yaw_rate_cmd_dps: float | None = None    # commanded turn rate (SET_POSITION_TARGET_* yaw_rate)
-    climb_first: bool = False                # takeoff / RTL: reach the target altitude before moving sideways
-    speed_limit_mps: float | None = None     # DO_CHANGE_SPEED (None: the scenario speed v); reset by a mode change
-    climb_limit_mps: float | None = None     # DO_CHANGE_SPEED climb / descent rate (None: AutopilotConfig's)
-    velocity_cmd: tuple[float, float, float] | None = None   # guided velocity target (east, north, up), m/s
-    velocity_left_s: float = 0.0             # ... flown for this much longer
-    paused: tuple[np.ndarray | None, float | None] | None = None   # DO_PAUSE_CONTINUE: the target to resume
-    cruise_mps: float | None = None          # WPNAV_SPEED of the leg being flown (None: the scenario speed v)
-    mission: dict[int, Step] = field(default_factory=dict)    # the uploaded mission by seq (item 0, home, left out)
-    mission_total: int = 0                   # items in the uploaded list (home included), MISSION_CURRENT's total
-    mission_seq: int = 0                     # the current item
-    mission_done: bool = False               # AUTO flew past the last item
-    hold_left_s: float = 0.0                 # a waypoint's hold time still to wait
-    land_after: bool = False                 # NAV_LAND with a location: descend once there
+    speed_mps: float = 0.0  # horizontal speed in the last sub-step
+    climb_mps: float = 0.0  # vertical speed in the last sub-step (up positive)
+    vel_en_mps: tuple[float, float] = (0.0, 0.0)  # horizontal velocity (east, north) in the last sub-step
+    airspeed_mps: float = 0.0  # |velocity - wind| in the last sub-step (eq. 4 is evaluated at it)
+    heading_deg: float = 0.0  # where the nose points: 0 north, 90 east
+    yaw_rate_dps: float = 0.0  # turn rate in the last sub-step (clockwise positive)
+    yaw_target_deg: float | None = None  # commanded heading (None: face the direction of travel)
+    yaw_rate_cmd_dps: float | None = None  # commanded turn rate (SET_POSITION_TARGET_* yaw_rate)
+    climb_first: bool = False  # takeoff / RTL: reach the target altitude before moving sideways
+    speed_limit_mps: float | None = None  # DO_CHANGE_SPEED (None: the scenario speed v); reset by a mode change
+    climb_limit_mps: float | None = None  # DO_CHANGE_SPEED climb / descent rate (None: AutopilotConfig's)
+    velocity_cmd: tuple[float, float, float] | None = None  # guided velocity target (east, north, up), m/s
+    velocity_left_s: float = 0.0  # ... flown for this much longer
+    paused: tuple[np.ndarray | None, float | None] | None = None  # DO_PAUSE_CONTINUE: the target to resume
+    cruise_mps: float | None = None  # WPNAV_SPEED of the leg being flown (None: the scenario speed v)
+    mission: dict[int, Step] = field(default_factory=dict)  # the uploaded mission by seq (item 0, home, left out)
+    mission_total: int = 0  # items in the uploaded list (home included), MISSION_CURRENT's total
+    mission_seq: int = 0  # the current item
+    mission_done: bool = False  # AUTO flew past the last item
+    hold_left_s: float = 0.0  # a waypoint's hold time still to wait
+    land_after: bool = False  # NAV_LAND with a location: descend once there
     notices: list[tuple[str, int | str]] = field(default_factory=list)
     """What the MAVLink side tells: ("reached", seq), ("current", seq), ("text", why); drained by it."""
 
@@ -187,14 +204,18 @@ class Fleet:
         self.vehicles = [Vehicle(i, self.default_tuning()) for i in range(self.model.n_uav)]
         # ArduCopter-like flight: each vehicle's commanded velocity and acceleration (None: kinematic)
         motion = self.model.scenario.dynamics
-        self.shaped = ([ShapedMotion(motion, np.zeros(2)) for _ in self.vehicles]
-                       if motion.model == "arducopter" else None)
+        self.shaped = [ShapedMotion(motion, np.zeros(2)) for _ in self.vehicles] if motion.model == "arducopter" else None
         uav = self.model.scenario.uav
         self._energy = np.full(self.model.n_uav, uav.capacity_j * uav.initial_energy_fraction)
 
     def default_tuning(self) -> Tuning:
-        return Tuning(self.mission_alt_m, self.cfg.failsafe_fraction, self.cfg.companion_timeout_s,
-                      self.model.scenario.area.radius_m, self.alt_max_m)
+        return Tuning(
+            self.mission_alt_m,
+            self.cfg.failsafe_fraction,
+            self.cfg.companion_timeout_s,
+            self.model.scenario.area.radius_m,
+            self.alt_max_m,
+        )
 
     def alt_max(self, i: int) -> float:
         return self.vehicles[i].tuning.alt_max_m
@@ -280,7 +301,7 @@ class Fleet:
             return Result(False, "not armed")
         if v.mode != Mode.GUIDED:
             return Result(False, "takeoff needs GUIDED mode")
-        if v.alt_m > 0.0:              # ArduCopter takes off only from the ground (FAILED while climbing too)
+        if v.alt_m > 0.0:  # ArduCopter takes off only from the ground (FAILED while climbing too)
             return Result(False, "takeoff: already flying")
         v.target_alt_m = float(alt_m)
         v.target_xy = np.array(pos_xy, dtype=np.float64)
@@ -300,8 +321,14 @@ class Fleet:
             return Result.fence(f"target {alt_m:.4g} m above FENCE_ALT_MAX {v.tuning.alt_max_m:.0f}")
         return None
 
-    def goto(self, i: int, target_xy: np.ndarray, alt_m: float | None = None, yaw_deg: float | None = None,
-             speed_mps: float | None = None) -> Result:
+    def goto(
+        self,
+        i: int,
+        target_xy: np.ndarray,
+        alt_m: float | None = None,
+        yaw_deg: float | None = None,
+        speed_mps: float | None = None,
+    ) -> Result:
         """Guided position target (x east, y north; height above home, None = keep the altitude target);
         a target outside the flight area, an uploaded fence or above FENCE_ALT_MAX is refused (geofence).
         `yaw_deg`: hold that heading (None: face the direction of travel). `speed_mps`: the leg's speed
@@ -324,8 +351,9 @@ class Fleet:
         v.yaw_rate_cmd_dps = None
         return Result(True)
 
-    def velocity(self, i: int, vel_enu_mps: tuple[float, float, float], yaw_deg: float | None = None,
-                 yaw_rate_dps: float | None = None) -> Result:
+    def velocity(
+        self, i: int, vel_enu_mps: tuple[float, float, float], yaw_deg: float | None = None, yaw_rate_dps: float | None = None
+    ) -> Result:
         """Guided velocity target (east, north, up m/s), flown for VELOCITY_TIMEOUT_S unless renewed; the
         vehicle stops at the edge of the flight area and below FENCE_ALT_MAX."""
         v = self.vehicles[i]
@@ -486,7 +514,7 @@ class Fleet:
         v.hold_left_s, v.land_after, v.climb_first = 0.0, False, False
         v.cruise_mps = v.tuning.wpnav_speed_mps
         step: Step | None = None
-        for _ in range(len(v.mission) + 1):          # bounded: every pass moves one item on or returns
+        for _ in range(len(v.mission) + 1):  # bounded: every pass moves one item on or returns
             step = v.mission.get(v.mission_seq)
             if step is None:
                 self._mission_complete(v, here)
@@ -509,7 +537,8 @@ class Fleet:
             xy = here if step.xy is None else np.array(step.xy, dtype=np.float64)
             alt = step.alt_m if step.alt_m is not None and step.command == NAV_WAYPOINT else None
             why = self.fence_reason(v.index, xy) or (
-                "above FENCE_ALT_MAX" if alt is not None and alt > v.tuning.alt_max_m else "")
+                "above FENCE_ALT_MAX" if alt is not None and alt > v.tuning.alt_max_m else ""
+            )
             if why:
                 self._fence_stop(v, here, f"item {step.seq} {why}")
                 return
@@ -522,7 +551,7 @@ class Fleet:
                     v.target_alt_m = 0.0
         elif step.command == NAV_RETURN_TO_LAUNCH:
             self._return(v, here)
-            v.cruise_mps = None          # RTL flies at v, as a failsafe RTL does
+            v.cruise_mps = None  # RTL flies at v, as a failsafe RTL does
 
     def _auto_progress(self, v: Vehicle, pos: np.ndarray, dt_s: float) -> None:
         step = v.mission.get(v.mission_seq)
@@ -533,7 +562,7 @@ class Fleet:
             done = not v.climb_first and v.alt_m == v.target_alt_m
         elif step.command == NAV_LAND:
             if v.land_after and there and v.target_alt_m != 0.0:
-                v.target_alt_m = 0.0             # over the landing point: descend
+                v.target_alt_m = 0.0  # over the landing point: descend
             done = not v.armed
         elif step.command == NAV_WAYPOINT:
             if not there:
@@ -549,7 +578,7 @@ class Fleet:
             self._next_item(v)
             if v.armed:
                 self._start_step(v, pos)
-            elif v.mission_seq not in v.mission:     # landed by the last item
+            elif v.mission_seq not in v.mission:  # landed by the last item
                 self._mission_complete(v, pos)
 
     def _next_item(self, v: Vehicle) -> None:
@@ -581,9 +610,14 @@ class Fleet:
         out = np.array(pos_xy, dtype=np.float64)
         for v in self.vehicles:
             self._move_one(v, out, dt_s, v_max, wind_mps)
-            v.airspeed_mps = v.speed_mps if wind_mps is None else min(
-                float(np.hypot(v.vel_en_mps[0] - wind_mps[0], v.vel_en_mps[1] - wind_mps[1])),
-                self.model.scenario.uav.max_airspeed_mps)
+            v.airspeed_mps = (
+                v.speed_mps
+                if wind_mps is None
+                else min(
+                    float(np.hypot(v.vel_en_mps[0] - wind_mps[0], v.vel_en_mps[1] - wind_mps[1])),
+                    self.model.scenario.uav.max_airspeed_mps,
+                )
+            )
         for v in self.vehicles:
             self._watch_fence(v, out[v.index])
         return out
@@ -594,9 +628,10 @@ class Fleet:
         v.vel_en_mps = (0.0, 0.0)
         start = out[v.index].copy()
         shaped = self.shaped[v.index] if self.shaped is not None else None
-        if shaped is not None and (v.dead or not v.armed or v.velocity_cmd is not None or v.alt_m <= 0.0
-                                   or v.target_xy is None or v.climb_first):
-            shaped.stop()           # not flying a position target: the next one starts from rest
+        if shaped is not None and (
+            v.dead or not v.armed or v.velocity_cmd is not None or v.alt_m <= 0.0 or v.target_xy is None or v.climb_first
+        ):
+            shaped.stop()  # not flying a position target: the next one starts from rest
         if v.dead or not v.armed:
             v.yaw_rate_dps = 0.0
             return
@@ -622,12 +657,19 @@ class Fleet:
         d = v.target_xy - out[v.index]
         dist = float(np.hypot(*d))
         speed = v.speed_limit_mps or v.cruise_mps or v_max
-        if wind_mps is not None and dist > 0.0:     # the ground speed the airspeed limit allows
-            speed = float(wind_moves((d / dist)[None, None], np.ones((1, 1), dtype=bool), wind_mps[None], speed,
-                                     self.model.scenario.uav.max_airspeed_mps)[0][0, 0])
+        if wind_mps is not None and dist > 0.0:  # the ground speed the airspeed limit allows
+            speed = float(
+                wind_moves(
+                    (d / dist)[None, None],
+                    np.ones((1, 1), dtype=bool),
+                    wind_mps[None],
+                    speed,
+                    self.model.scenario.uav.max_airspeed_mps,
+                )[0][0, 0]
+            )
         reach = speed * dt_s
         if shaped is not None:
-            shaped.pos_m = out[v.index].copy()        # where the world has it
+            shaped.pos_m = out[v.index].copy()  # where the world has it
             out[v.index] = shaped.step(v.target_xy, speed, dt_s)
             v.speed_mps = float(np.hypot(*(out[v.index] - start))) / dt_s
         elif dist <= reach * (1.0 + 1e-9):
@@ -661,23 +703,23 @@ class Fleet:
         v.inside_fence = not why
 
     def _fly_velocity(self, v: Vehicle, out: np.ndarray, dt_s: float, speed_max: float, climb_rate: float) -> None:
-        ve, vn, vu = v.velocity_cmd or (0.0, 0.0, 0.0)     # the caller flies velocity only while one is set
+        ve, vn, vu = v.velocity_cmd or (0.0, 0.0, 0.0)  # the caller flies velocity only while one is set
         horizontal = math.hypot(ve, vn)
         if horizontal > speed_max:
             ve, vn = ve * speed_max / horizontal, vn * speed_max / horizontal
         p = out[v.index] + np.array([ve, vn]) * dt_s
-        if not self.inside(p, v.index):        # the fence stops it at the edge of the flight area
+        if not self.inside(p, v.index):  # the fence stops it at the edge of the flight area
             p = out[v.index]
         moved = p - out[v.index]
         out[v.index] = p
         v.speed_mps = float(np.hypot(*moved)) / dt_s
         v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
-        floor_m = min(v.alt_m, MIN_VELOCITY_ALT_M)          # (one still below the floor does not jump up)
+        floor_m = min(v.alt_m, MIN_VELOCITY_ALT_M)  # (one still below the floor does not jump up)
         alt = min(max(v.alt_m + max(-climb_rate, min(climb_rate, vu)) * dt_s, floor_m), max(v.tuning.alt_max_m, v.alt_m))
         v.climb_mps = (alt - v.alt_m) / dt_s
         v.alt_m = v.target_alt_m = alt
         v.velocity_left_s -= dt_s
-        if v.velocity_left_s <= 1e-9:     # no new velocity in time: stop and hold, as ArduCopter does
+        if v.velocity_left_s <= 1e-9:  # no new velocity in time: stop and hold, as ArduCopter does
             v.velocity_cmd = None
             v.target_xy = out[v.index].copy()
 
@@ -700,8 +742,7 @@ class Fleet:
     def at_altitude(self) -> np.ndarray:
         """(U,) bool: airborne at the mission altitude (these take part in the physics slot)."""
         tol = self.cfg.altitude_tolerance_m
-        return np.array([(not v.dead) and v.armed and abs(v.alt_m - self.mission_alt_m) <= tol
-                         for v in self.vehicles])
+        return np.array([(not v.dead) and v.armed and abs(v.alt_m - self.mission_alt_m) <= tol for v in self.vehicles])
 
     def _low_battery(self, i: int, energy_j: float | None = None) -> bool:
         e = self._energy[i] if energy_j is None else energy_j
@@ -715,9 +756,15 @@ class Fleet:
         """The companion computer spoke (heartbeat or command): the companion failsafe re-arms."""
         self.vehicles[i].companion_lost = False
 
-    def after_slot(self, pos_xy: np.ndarray, energy_j: np.ndarray, alive: np.ndarray,
-                   now_s: float = 0.0, companion_s: list[float | None] | None = None,
-                   lost: np.ndarray | None = None) -> list[tuple[int, str]]:
+    def after_slot(
+        self,
+        pos_xy: np.ndarray,
+        energy_j: np.ndarray,
+        alive: np.ndarray,
+        now_s: float = 0.0,
+        companion_s: list[float | None] | None = None,
+        lost: np.ndarray | None = None,
+    ) -> list[tuple[int, str]]:
         """Apply deaths and the failsafes after a physics slot; returns (vehicle, text) events.
         `companion_s`: simulated time each vehicle last heard its companion (None = never); `lost`:
         the vehicles the scenario's events took out (down as a dead battery is, named so)."""
@@ -735,13 +782,20 @@ class Fleet:
             heard_s = companion_s[v.index] if companion_s is not None else None
             # like ArduPilot's GCS failsafe: armed only once the companion was heard, so a vehicle that
             # a ground station flies without a companion is left alone
-            if timeout_s and heard_s is not None and v.mode == Mode.GUIDED and v.alt_m > 0.0 \
-                    and not v.companion_lost and now_s - heard_s > timeout_s:
+            if (
+                timeout_s
+                and heard_s is not None
+                and v.mode == Mode.GUIDED
+                and v.alt_m > 0.0
+                and not v.companion_lost
+                and now_s - heard_s > timeout_s
+            ):
                 v.companion_lost = True
                 self.rtl(v.index, pos_xy[v.index])
-                v.companion_rtl = True         # until the next mode change: HEARTBEAT says CRITICAL
-                events.append((v.index, f"companion failsafe: companion silent for {now_s - heard_s:.0f} s: "
-                                                "RTL to the charging area"))
+                v.companion_rtl = True  # until the next mode change: HEARTBEAT says CRITICAL
+                events.append(
+                    (v.index, f"companion failsafe: companion silent for {now_s - heard_s:.0f} s: RTL to the charging area")
+                )
                 continue
             if v.alt_m > 0.0 and not v.failsafe and v.mode not in (Mode.RTL, Mode.LAND) and self._low_battery(v.index):
                 v.failsafe = True

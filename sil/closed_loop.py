@@ -72,8 +72,7 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
     world = World(sc, WorldConfig(substeps=substeps, seed=cfg.seed, snap_moves_m=0.0, autopilot=cfg.autopilot), airborne=True)
     rng = np.random.default_rng(cfg.seed)
     U = world.model.n_uav
-    rts = [FleetRuntime(artifact, sc, u, cfg.runtime) if fleet else PolicyRuntime(artifact, u, cfg.runtime)
-           for u in range(U)]
+    rts = [FleetRuntime(artifact, sc, u, cfg.runtime) if fleet else PolicyRuntime(artifact, u, cfg.runtime) for u in range(U)]
     fix_err, est_err = [], []
 
     def noisy_fixes(t_s: float) -> np.ndarray:
@@ -124,9 +123,16 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
         positions.append(world.pos.copy())
     stats = world.episode_stats()
     return ClosedLoopResult(
-        peak_aoi_s=stats.peak_aoi_s, mean_aoi_s=stats.mean_aoi_s, dead_uavs=stats.dead_uavs, commands=commands, stats=stats,
-        positions_m=np.array(positions), fix_errors_m=np.array(fix_err), estimate_errors_m=np.array(est_err),
-        runtime_status=[rt.status() for rt in rts])
+        peak_aoi_s=stats.peak_aoi_s,
+        mean_aoi_s=stats.mean_aoi_s,
+        dead_uavs=stats.dead_uavs,
+        commands=commands,
+        stats=stats,
+        positions_m=np.array(positions),
+        fix_errors_m=np.array(fix_err),
+        estimate_errors_m=np.array(est_err),
+        runtime_status=[rt.status() for rt in rts],
+    )
 
 
 @dataclass(frozen=True)
@@ -167,25 +173,49 @@ class ClosedLoopStudy:
         from policy_runtime.estimator import EstimatorConfig
         from policy_runtime.fleet_artifact import load_fleet_artifact
         from policy_runtime.spec import PolicySpec
+
         sc = self.scenario.load()
         if PolicySpec.parse(self.policy).is_fleet:
             art, fly = load_fleet_artifact(self.policy, sc), sc
         else:
             art, fly = load_artifact(self.policy, sc, allow_scenario_change=self.allow_scenario_change), None
-        rt = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=self.gps_noise_m, battery_sigma_j=0.0),
-                           backend=self.backend, waypoints=self.waypoints)
+        rt = RuntimeConfig(
+            estimator=EstimatorConfig(fix_sigma_m=self.gps_noise_m, battery_sigma_j=0.0),
+            backend=self.backend,
+            waypoints=self.waypoints,
+        )
 
         def rmse(e: np.ndarray) -> float:
-            return math.sqrt(float((e ** 2).sum(1).mean())) if len(e) else 0.0
+            return math.sqrt(float((e**2).sum(1).mean())) if len(e) else 0.0
+
         runs = []
         for seed in self.seeds:
-            res = run_closed_loop(art, ClosedLoopConfig(fix_rate_hz=self.fix_rate_hz, gps_sigma_m=self.gps_noise_m,
-                                                        seed=seed, runtime=rt,
-                                                        autopilot=AutopilotConfig(failsafe_fraction=0.0)), scenario=fly)
+            res = run_closed_loop(
+                art,
+                ClosedLoopConfig(
+                    fix_rate_hz=self.fix_rate_hz,
+                    gps_sigma_m=self.gps_noise_m,
+                    seed=seed,
+                    runtime=rt,
+                    autopilot=AutopilotConfig(failsafe_fraction=0.0),
+                ),
+                scenario=fly,
+            )
             if res.stats is None:
                 raise RuntimeError(f"seed {seed}: the closed loop ended without episode statistics")
-            runs.append({"seed": seed, **res.stats.to_dict(), "fix_rmse_m": rmse(res.fix_errors_m),
-                         "estimate_rmse_m": rmse(res.estimate_errors_m)})
+            runs.append(
+                {
+                    "seed": seed,
+                    **res.stats.to_dict(),
+                    "fix_rmse_m": rmse(res.fix_errors_m),
+                    "estimate_rmse_m": rmse(res.estimate_errors_m),
+                }
+            )
         peaks = [r["peak_aoi_s"] for r in runs]
-        return {"policy": self.policy, "gps_noise_m": self.gps_noise_m, "fix_rate_hz": self.fix_rate_hz, "runs": runs,
-                "peak_aoi_s": {"mean": sum(peaks) / len(peaks), "per_seed": peaks}}
+        return {
+            "policy": self.policy,
+            "gps_noise_m": self.gps_noise_m,
+            "fix_rate_hz": self.fix_rate_hz,
+            "runs": runs,
+            "peak_aoi_s": {"mean": sum(peaks) / len(peaks), "per_seed": peaks},
+        }

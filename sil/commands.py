@@ -25,9 +25,9 @@ MIN_INTERVAL_US = 10_000
 """Fastest telemetry interval a client may ask for (100 Hz)."""
 
 REFUSED = {
-    179: "home is fixed: the world's origin (--home-*)",        # DO_SET_HOME
-    185: "flight termination is not emulated",                  # DO_FLIGHTTERMINATION
-    241: "calibration not emulated: sensors are simulated",     # PREFLIGHT_CALIBRATION
+    179: "home is fixed: the world's origin (--home-*)",  # DO_SET_HOME
+    185: "flight termination is not emulated",  # DO_FLIGHTTERMINATION
+    241: "calibration not emulated: sensors are simulated",  # PREFLIGHT_CALIBRATION
     246: "reboot/shutdown is not emulated: restart the world",  # PREFLIGHT_REBOOT_SHUTDOWN
 }
 """Commands a ground station sends that the emulation answers UNSUPPORTED with the reason in a STATUSTEXT."""
@@ -70,9 +70,9 @@ def _arm(mf: MavlinkFleet, c: Call) -> Answer:
 
 def _takeoff(mf: MavlinkFleet, c: Call) -> Answer:
     alt = c.p[6]
-    if math.isnan(alt) or alt < 0:     # never "some altitude": NaN and below-ground are refused
+    if math.isnan(alt) or alt < 0:  # never "some altitude": NaN and below-ground are refused
         return c.deny(mf, f"takeoff: altitude {alt:.4g} m is not above the ground")
-    return mf.fleet.takeoff(c.u, alt if alt > 0 else mf.fleet.mission_alt_m, c.pos_xy)     # 0: the mission altitude
+    return mf.fleet.takeoff(c.u, alt if alt > 0 else mf.fleet.mission_alt_m, c.pos_xy)  # 0: the mission altitude
 
 
 def _set_mode(mf: MavlinkFleet, c: Call) -> Answer:
@@ -133,8 +133,9 @@ def _fence_enable(mf: MavlinkFleet, c: Call) -> Answer:
         return c.deny(mf, "fence enable: param1 must be 0 or 1", m.MAV_RESULT_UNSUPPORTED)
     mf.fleet.vehicles[c.u].tuning.fence_enable = p[0] == 1.0
     if p[0] == 0.0:
-        return c.ack(mf, m.MAV_RESULT_ACCEPTED) + [mf.statustext(c.u, "uploaded fence off; the flight area stays",
-                                                                 m.MAV_SEVERITY_INFO)]
+        return c.ack(mf, m.MAV_RESULT_ACCEPTED) + [
+            mf.statustext(c.u, "uploaded fence off; the flight area stays", m.MAV_SEVERITY_INFO)
+        ]
     return c.ack(mf, m.MAV_RESULT_ACCEPTED)
 
 
@@ -153,7 +154,7 @@ def _set_mission_current(mf: MavlinkFleet, c: Call) -> Answer:
     if not math.isfinite(c.p[0]):
         return c.deny(mf, "set current: seq is not a number")
     res = mf.fleet.set_mission_current(c.u, int(c.p[0]), c.pos_xy)
-    if not res.ok:     # an item the mission does not have is a bad parameter: DENIED, as in ArduCopter
+    if not res.ok:  # an item the mission does not have is a bad parameter: DENIED, as in ArduCopter
         return c.deny(mf, res.reason, mf.m.MAV_RESULT_DENIED)
     return res
 
@@ -167,11 +168,11 @@ def _set_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
     m, intervals = mf.m, mf.links[c.u].intervals_s
     name = _message_name(mf, c.p[0])
     if name is None or (name not in intervals and name != "AUTOPILOT_VERSION"):
-        return c.ack(mf, m.MAV_RESULT_DENIED)          # ArduCopter's answer for a message it does not stream
+        return c.ack(mf, m.MAV_RESULT_DENIED)  # ArduCopter's answer for a message it does not stream
     us = c.p[1]
     if not math.isfinite(us) or 0 < us < MIN_INTERVAL_US:
         return c.deny(mf, f"interval {us:.4g} us: at least {MIN_INTERVAL_US} us")
-    if us < 0 and name == "HEARTBEAT":   # a vehicle without heartbeats is lost to every client
+    if us < 0 and name == "HEARTBEAT":  # a vehicle without heartbeats is lost to every client
         return c.deny(mf, "HEARTBEAT cannot be turned off")
     intervals[name] = mf.default_intervals_s.get(name, 0.0) if us == 0 else 0.0 if us < 0 else us / 1e6
     return c.ack(mf, m.MAV_RESULT_ACCEPTED)
@@ -187,12 +188,18 @@ def _get_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
 def _request_message(mf: MavlinkFleet, c: Call) -> Answer:
     """REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES and GET_HOME_POSITION: the message once, soon."""
     m = mf.m
-    msg_id = (m.MAVLINK_MSG_ID_AUTOPILOT_VERSION if c.cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else
-              m.MAVLINK_MSG_ID_HOME_POSITION if c.cmd == m.MAV_CMD_GET_HOME_POSITION else
-              int(c.p[0]) if math.isfinite(c.p[0]) else -1)
+    msg_id = (
+        m.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+        if c.cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+        else m.MAVLINK_MSG_ID_HOME_POSITION
+        if c.cmd == m.MAV_CMD_GET_HOME_POSITION
+        else int(c.p[0])
+        if math.isfinite(c.p[0])
+        else -1
+    )
     name = m.mavlink_map[msg_id].msgname if msg_id in m.mavlink_map else None
     if name not in set(mf.default_intervals_s) | {"AUTOPILOT_VERSION"}:
-        return c.ack(mf, m.MAV_RESULT_FAILED)          # ArduCopter's answer for a message it cannot send
+        return c.ack(mf, m.MAV_RESULT_FAILED)  # ArduCopter's answer for a message it cannot send
     mf._pending_requests.add((c.u, name))
     return c.ack(mf, m.MAV_RESULT_ACCEPTED)
 

@@ -29,8 +29,8 @@ from wire import dialect
 from wire.ardupilot import Mode
 
 GCS_SYSID, GCS_COMPID = 255, 190
-COMPANION_SYSID = 191        # the emulation's companion of vehicle 1 (policy_runtime: 190 + sysid)
-BATTERY_LOW = 0.15           # both sides' battery failsafe level, as a fraction of capacity (RTL below it)
+COMPANION_SYSID = 191  # the emulation's companion of vehicle 1 (policy_runtime: 190 + sysid)
+BATTERY_LOW = 0.15  # both sides' battery failsafe level, as a fraction of capacity (RTL below it)
 ALT_M = 10.0
 
 
@@ -77,12 +77,14 @@ class EmulatedLink(Link):
 
     def __init__(self, scenario_path: str = "scenarios/paper.toml"):
         from world_model.scenario import ScenarioRef
+
         self.scenario = ScenarioRef(scenario_path, ("uav.count=1",)).load()
         self.m = dialect.load()
         self.reset()
 
     def reset(self) -> None:
         from sil.world import World, WorldConfig
+
         self.world = World(self.scenario, WorldConfig(substeps=10))
         self.tx = self.m.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
         self.companion = self.m.MAVLink(None, srcSystem=COMPANION_SYSID, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -112,7 +114,7 @@ class EmulatedLink(Link):
     def pump(self, sim_s: float) -> list:
         got, self.pending = self.pending, []
         for _ in range(max(0, round(sim_s / self.world.dt_s))):
-            if self.battery_j is not None:        # held there: the charging area would refill it
+            if self.battery_j is not None:  # held there: the charging area would refill it
                 self.world.state.uav_energy_j[0, 0] = self.battery_j
             for frames in self.world.step().values():
                 got += self._parse(frames)
@@ -123,16 +125,15 @@ class SitlLink(Link):
     """One ArduCopter SITL at `speedup`, its EKF ready, on the ground, disarmed. `serial1`: a second
     MAVLink port of it (`sil.arducopter.sitl_command`), for a client that talks to ArduPilot directly."""
 
-    def __init__(self, binary: Path, workdir: Path, speedup: float = 5.0, ready_timeout_s: float = 120.0,
-                 serial1: str = "none"):
+    def __init__(self, binary: Path, workdir: Path, speedup: float = 5.0, ready_timeout_s: float = 120.0, serial1: str = "none"):
         from sil.arducopter import SitlVehicle, sitl_params
         from world_model.scenario import ScenarioRef
+
         sc = ScenarioRef("scenarios/paper.toml", ("uav.count=1",)).load()
         self.m = dialect.load()
         home = (47.397742, 8.545594, 488.0)
-        params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, 2.5, BATTERY_LOW, 0.9, COMPANION_SYSID, 0.0,
-                             (0.0, 0.0, 0.0))
-        if serial1 != "none":       # its streams as on the first port (SERIAL1 is MAVLink channel 2: MAV2_*)
+        params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, 2.5, BATTERY_LOW, 0.9, COMPANION_SYSID, 0.0, (0.0, 0.0, 0.0))
+        if serial1 != "none":  # its streams as on the first port (SERIAL1 is MAVLink channel 2: MAV2_*)
             params |= {"MAV2_" + k[5:]: v for k, v in params.items() if k.startswith("MAV1_")}
         self.vehicle = SitlVehicle(0, 1, binary, workdir, home, speedup, params, self.m, serial1=serial1)
         self.speedup = speedup
@@ -158,6 +159,7 @@ class SitlLink(Link):
     def set_battery(self, fraction: float) -> None:
         """SIM_BATT_VOLTAGE: what the world does with the ledger's charge (sil.arducopter)."""
         from sil.arducopter import battery_voltage_v
+
         self._set_param("SIM_BATT_VOLTAGE", battery_voltage_v(fraction))
 
     def companion_failsafe(self, timeout_s: float) -> None:
@@ -219,8 +221,9 @@ class Client:
         self.link.send(self.m.MAVLink_command_long_message(target, 1, cmd, 0, *p))
         return self._ack(cmd, wait_s)
 
-    def command_int(self, cmd: int, frame: int, *params: float, x: int = 0, y: int = 0, z: float = 0.0,
-                    wait_s: float = 2.0) -> str:
+    def command_int(
+        self, cmd: int, frame: int, *params: float, x: int = 0, y: int = 0, z: float = 0.0, wait_s: float = 2.0
+    ) -> str:
         p = list(params) + [0.0] * (4 - len(params))
         self.link.send(self.m.MAVLink_command_int_message(1, 1, frame, cmd, 0, 0, *p, x, y, z))
         return self._ack(cmd, wait_s)
@@ -275,8 +278,10 @@ class Client:
         landing, while its checks settle)."""
         self.set_mode(Mode.GUIDED)
         for _ in range(5):
-            if self.command(self.m.MAV_CMD_COMPONENT_ARM_DISARM, 1) == "ACCEPTED" and \
-                    self.command(self.m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m) == "ACCEPTED":
+            if (
+                self.command(self.m.MAV_CMD_COMPONENT_ARM_DISARM, 1) == "ACCEPTED"
+                and self.command(self.m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m) == "ACCEPTED"
+            ):
                 break
             self.pump(1.0)
         reached = self.wait_for(lambda: self.alt_m() >= alt_m - 0.5, 40.0)
@@ -303,9 +308,14 @@ class Client:
 
 
 def result_name(m, result: int) -> str:
-    names = {m.MAV_RESULT_ACCEPTED: "ACCEPTED", m.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
-             m.MAV_RESULT_DENIED: "DENIED", m.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED", m.MAV_RESULT_FAILED: "FAILED",
-             m.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS"}
+    names = {
+        m.MAV_RESULT_ACCEPTED: "ACCEPTED",
+        m.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
+        m.MAV_RESULT_DENIED: "DENIED",
+        m.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
+        m.MAV_RESULT_FAILED: "FAILED",
+        m.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
+    }
     return names.get(result, f"RESULT_{result}")
 
 
@@ -343,9 +353,14 @@ def heartbeat_on_the_ground(c: Client) -> dict:
     c.pump(2.0)
     hb = c.latest("HEARTBEAT")
     m = c.m
-    return {"type": int(hb.type), "autopilot": int(hb.autopilot), "mode": c.mode(), "armed": c.armed(),
-            "custom_mode_flag": bool(hb.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
-            "system_status": int(hb.system_status)}
+    return {
+        "type": int(hb.type),
+        "autopilot": int(hb.autopilot),
+        "mode": c.mode(),
+        "armed": c.armed(),
+        "custom_mode_flag": bool(hb.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+        "system_status": int(hb.system_status),
+    }
 
 
 @case
@@ -417,8 +432,14 @@ def rtl_and_land_from_the_air(c: Client) -> dict:
     c.pump(1.0)
     mode_land = c.mode()
     landed = c.wait_for(lambda: not c.armed(), 60.0, 0.5)
-    return {"flying": flying, "rtl": rtl, "mode_rtl": mode_rtl, "land": land, "mode_land": mode_land,
-            "disarmed_on_landing": landed}
+    return {
+        "flying": flying,
+        "rtl": rtl,
+        "mode_rtl": mode_rtl,
+        "land": land,
+        "mode_land": mode_land,
+        "disarmed_on_landing": landed,
+    }
 
 
 def _mode_from_the_air(c: Client, mode: Mode) -> dict:
@@ -428,8 +449,9 @@ def _mode_from_the_air(c: Client, mode: Mode) -> dict:
     return {"flying": flying, "ack": ack, "mode": c.mode()}
 
 
-_variant("brake_from_the_air", "BRAKE once flying: accepted, and the vehicle holds.",
-         partial(_mode_from_the_air, mode=Mode.BRAKE))
+_variant(
+    "brake_from_the_air", "BRAKE once flying: accepted, and the vehicle holds.", partial(_mode_from_the_air, mode=Mode.BRAKE)
+)
 
 
 @case
@@ -438,8 +460,11 @@ def guided_local_ned_target(c: Client) -> dict:
     flying = c.take_off()
     start = c.latest("LOCAL_POSITION_NED")
     m = c.m
-    c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                                start.x + 20.0, start.y, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
+    c.link.send(
+        m.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, start.x + 20.0, start.y, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
     c.pump(10.0)
     end = c.latest("LOCAL_POSITION_NED")
     return {"flying": flying, "moved_north_m": round(end.x - start.x) // 5 * 5, "mode": c.mode()}
@@ -452,8 +477,11 @@ def guided_target_outside_guided(c: Client) -> dict:
     c.set_mode(Mode.BRAKE)
     start = c.latest("LOCAL_POSITION_NED")
     m = c.m
-    c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                                start.x + 20.0, start.y, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
+    c.link.send(
+        m.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, start.x + 20.0, start.y, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
     c.pump(5.0)
     end = c.latest("LOCAL_POSITION_NED")
     return {"mode": c.mode(), "moved_m": round(math.hypot(end.x - start.x, end.y - start.y))}
@@ -483,8 +511,11 @@ def takeoff_altitude_nan(c: Client) -> dict:
 @case
 def param_read_by_name(c: Client) -> dict:
     p = c.param("WPNAV_SPEED")
-    return {"answered": p is not None, "type": None if p is None else int(p.param_type),
-            "value": None if p is None else round(p.param_value)}
+    return {
+        "answered": p is not None,
+        "type": None if p is None else int(p.param_type),
+        "value": None if p is None else round(p.param_value),
+    }
 
 
 @case
@@ -511,9 +542,8 @@ def param_set_and_echo(c: Client) -> dict:
     p = c.param_set("WPNAV_SPEED", 600.0)
     back = c.param("WPNAV_SPEED")
     if before is not None:
-        c.param_set("WPNAV_SPEED", before.param_value)         # as it was, for the next case
-    return {"echo": None if p is None else round(p.param_value),
-            "read_back": None if back is None else round(back.param_value)}
+        c.param_set("WPNAV_SPEED", before.param_value)  # as it was, for the next case
+    return {"echo": None if p is None else round(p.param_value), "read_back": None if back is None else round(back.param_value)}
 
 
 @case
@@ -535,8 +565,11 @@ def request_autopilot_version(c: Client) -> dict:
     ack = c.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     c.pump(1.0)
     v = c.latest("AUTOPILOT_VERSION")
-    return {"ack": ack, "sent": v is not None,
-            "mission_int": v is not None and bool(v.capabilities & m.MAV_PROTOCOL_CAPABILITY_MISSION_INT)}
+    return {
+        "ack": ack,
+        "sent": v is not None,
+        "mission_int": v is not None and bool(v.capabilities & m.MAV_PROTOCOL_CAPABILITY_MISSION_INT),
+    }
 
 
 @case
@@ -547,7 +580,7 @@ def message_interval_attitude(c: Client) -> dict:
     c.pump(1.0)
     got = c.pump(5.0)
     n = sum(1 for x in got if x.get_type() == "ATTITUDE")
-    c.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_ATTITUDE, 0)             # its default again
+    c.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_ATTITUDE, 0)  # its default again
     return {"ack": ack, "rate_hz": round(n / 5.0)}
 
 
@@ -586,9 +619,22 @@ def streams_on_the_ground(c: Client) -> dict:
     """Which common messages arrive within 3 s without asking."""
     got = c.pump(3.0)
     kinds = {x.get_type() for x in got}
-    wanted = ("HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "GPS_RAW_INT",
-              "BATTERY_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME", "HOME_POSITION", "VFR_HUD", "ALTITUDE",
-              "POSITION_TARGET_GLOBAL_INT", "MISSION_CURRENT")
+    wanted = (
+        "HEARTBEAT",
+        "SYS_STATUS",
+        "GLOBAL_POSITION_INT",
+        "LOCAL_POSITION_NED",
+        "ATTITUDE",
+        "GPS_RAW_INT",
+        "BATTERY_STATUS",
+        "EXTENDED_SYS_STATE",
+        "SYSTEM_TIME",
+        "HOME_POSITION",
+        "VFR_HUD",
+        "ALTITUDE",
+        "POSITION_TARGET_GLOBAL_INT",
+        "MISSION_CURRENT",
+    )
     return {k: k in kinds for k in wanted}
 
 
@@ -642,8 +688,11 @@ def mode_by_command_int(c: Client) -> dict:
     return {"ack": ack, "mode": c.mode()}
 
 
-_variant("loiter_from_the_air", "LOITER once flying (no RC: ArduCopter descends with the throttle at rest).",
-         partial(_mode_from_the_air, mode=Mode.LOITER))
+_variant(
+    "loiter_from_the_air",
+    "LOITER once flying (no RC: ArduCopter descends with the throttle at rest).",
+    partial(_mode_from_the_air, mode=Mode.LOITER),
+)
 
 
 @case
@@ -666,8 +715,9 @@ def reposition_by_command_int(c: Client) -> dict:
     pos = c.latest("GLOBAL_POSITION_INT")
     start = c.latest("LOCAL_POSITION_NED")
     lat = pos.lat + round(20.0 / 111_320.0 * 1e7)
-    ack = c.command_int(m.MAV_CMD_DO_REPOSITION, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, -1, 1, 0, math.nan,
-                        x=lat, y=pos.lon, z=ALT_M)
+    ack = c.command_int(
+        m.MAV_CMD_DO_REPOSITION, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, -1, 1, 0, math.nan, x=lat, y=pos.lon, z=ALT_M
+    )
     c.pump(10.0)
     end = c.latest("LOCAL_POSITION_NED")
     return {"flying": flying, "ack": ack, "moved_north_m": round(end.x - start.x) // 5 * 5}
@@ -681,9 +731,11 @@ def guided_global_int_target(c: Client) -> dict:
     pos = c.latest("GLOBAL_POSITION_INT")
     start = c.latest("LOCAL_POSITION_NED")
     lon = pos.lon + int(round(20.0 / (111_320.0 * math.cos(math.radians(pos.lat / 1e7))) * 1e7))
-    c.link.send(m.MAVLink_set_position_target_global_int_message(0, 1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                                                                 0b110111111000, pos.lat, lon, ALT_M, 0, 0, 0, 0, 0, 0,
-                                                                 0, 0))
+    c.link.send(
+        m.MAVLink_set_position_target_global_int_message(
+            0, 1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, pos.lat, lon, ALT_M, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
     c.pump(10.0)
     end = c.latest("LOCAL_POSITION_NED")
     return {"flying": flying, "moved_east_m": round(end.y - start.y) // 5 * 5}
@@ -696,8 +748,11 @@ def velocity_target_local_ned(c: Client) -> dict:
     flying = c.take_off()
     start = c.latest("LOCAL_POSITION_NED")
     for _ in range(6):
-        c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111000111,
-                                                                    0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 0))
+        c.link.send(
+            m.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111000111, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 0
+            )
+        )
         c.pump(0.5)
     end = c.latest("LOCAL_POSITION_NED")
     return {"flying": flying, "moved_north_m": round((end.x - start.x) / 5.0) * 5}
@@ -732,12 +787,21 @@ def _home_position(c: Client, cmd: str, params: tuple[str, ...] = ()) -> dict:
 
 
 for _kind, _what in ((1, "fence"), (2, "rally")):
-    _variant(f"{_what}_download_count", f"MISSION_REQUEST_LIST for the {_what} (type {_kind}): its MISSION_COUNT.",
-             partial(_download_count, kind=_kind))
-_variant("request_home_position", "REQUEST_MESSAGE HOME_POSITION: acknowledged and sent.",
-         partial(_home_position, cmd="MAV_CMD_REQUEST_MESSAGE", params=("MAVLINK_MSG_ID_HOME_POSITION",)))
-_variant("get_home_position_command", "The older MAV_CMD_GET_HOME_POSITION: acknowledged and sent.",
-         partial(_home_position, cmd="MAV_CMD_GET_HOME_POSITION"))
+    _variant(
+        f"{_what}_download_count",
+        f"MISSION_REQUEST_LIST for the {_what} (type {_kind}): its MISSION_COUNT.",
+        partial(_download_count, kind=_kind),
+    )
+_variant(
+    "request_home_position",
+    "REQUEST_MESSAGE HOME_POSITION: acknowledged and sent.",
+    partial(_home_position, cmd="MAV_CMD_REQUEST_MESSAGE", params=("MAVLINK_MSG_ID_HOME_POSITION",)),
+)
+_variant(
+    "get_home_position_command",
+    "The older MAV_CMD_GET_HOME_POSITION: acknowledged and sent.",
+    partial(_home_position, cmd="MAV_CMD_GET_HOME_POSITION"),
+)
 
 
 @case
@@ -752,7 +816,7 @@ def message_interval_off(c: Client) -> dict:
     ack = c.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1)
     c.pump(1.0)
     got = c.pump(3.0)
-    c.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0)     # its default again
+    c.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0)  # its default again
     return {"ack": ack, "streaming": any(x.get_type() == "GLOBAL_POSITION_INT" for x in got)}
 
 
@@ -792,9 +856,25 @@ def _upload_once(c: Client, items: list[tuple[int, int, float, float, float]], k
             if x.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and x.seq < len(items):
                 asked.append(int(x.seq))
                 cmd, p1, lat, lon, alt = items[x.seq]
-                c.link.send(m.MAVLink_mission_item_int_message(1, 1, x.seq, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd,
-                                                               0, 1, p1, 0, 0, 0, int(round(lat * 1e7)),
-                                                               int(round(lon * 1e7)), alt, kind))
+                c.link.send(
+                    m.MAVLink_mission_item_int_message(
+                        1,
+                        1,
+                        x.seq,
+                        m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                        cmd,
+                        0,
+                        1,
+                        p1,
+                        0,
+                        0,
+                        0,
+                        int(round(lat * 1e7)),
+                        int(round(lon * 1e7)),
+                        alt,
+                        kind,
+                    )
+                )
             elif x.get_type() == "MISSION_ACK" and ack is None:
                 # the first ack is the upload's: on a loaded machine ArduCopter re-asks for an item
                 # (after 1 s of its time, 0.1 s at x10), the item then goes twice, and the second one,
@@ -815,9 +895,15 @@ def mission_upload_and_download(c: Client) -> dict:
     """Three items (takeoff, waypoint 30 m north, RTL) up, then the count and item commands back."""
     m = c.m
     lat, lon = _home(c)
-    up = _upload(c, [(m.MAV_CMD_NAV_WAYPOINT, 0, lat, lon, 0.0), (m.MAV_CMD_NAV_TAKEOFF, 0, 0.0, 0.0, ALT_M),
-                     (m.MAV_CMD_NAV_WAYPOINT, 0, lat + 30.0 / 111_320.0, lon, ALT_M),
-                     (m.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0.0, 0.0, 0.0)])
+    up = _upload(
+        c,
+        [
+            (m.MAV_CMD_NAV_WAYPOINT, 0, lat, lon, 0.0),
+            (m.MAV_CMD_NAV_TAKEOFF, 0, 0.0, 0.0, ALT_M),
+            (m.MAV_CMD_NAV_WAYPOINT, 0, lat + 30.0 / 111_320.0, lon, ALT_M),
+            (m.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0.0, 0.0, 0.0),
+        ],
+    )
     c.link.send(m.MAVLink_mission_request_list_message(1, 1, 0))
     count = next((x for x in c.pump(1.0) if x.get_type() == "MISSION_COUNT"), None)
     commands = []
@@ -835,8 +921,14 @@ def mission_upload_and_download(c: Client) -> dict:
 def mission_set_current(c: Client) -> dict:
     m = c.m
     lat, lon = _home(c)
-    _upload(c, [(m.MAV_CMD_NAV_WAYPOINT, 0, lat, lon, 0.0), (m.MAV_CMD_NAV_TAKEOFF, 0, 0.0, 0.0, ALT_M),
-                (m.MAV_CMD_NAV_WAYPOINT, 0, lat + 30.0 / 111_320.0, lon, ALT_M)])
+    _upload(
+        c,
+        [
+            (m.MAV_CMD_NAV_WAYPOINT, 0, lat, lon, 0.0),
+            (m.MAV_CMD_NAV_TAKEOFF, 0, 0.0, 0.0, ALT_M),
+            (m.MAV_CMD_NAV_WAYPOINT, 0, lat + 30.0 / 111_320.0, lon, ALT_M),
+        ],
+    )
     ack = c.command(m.MAV_CMD_DO_SET_MISSION_CURRENT, 2)
     current = c.latest("MISSION_CURRENT", c.pump(1.5))
     c.link.send(m.MAVLink_mission_clear_all_message(1, 1, 0))
@@ -863,14 +955,16 @@ def _upload_and_clear(c: Client, kind: int, item: Callable[[Client, float, float
     return up
 
 
-_variant("fence_upload", "An inclusion circle of 300 m round home as the fence (MISSION_TYPE_FENCE): asked and "
-         "acknowledged, then cleared.",
-         lambda c: _upload_and_clear(c, 1, lambda c, lat, lon: (c.m.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, 300.0,
-                                                                  lat, lon, 0.0)))
-_variant("rally_upload", "A rally point 50 m north of home at 20 m (MISSION_TYPE_RALLY): asked and acknowledged, "
-         "then cleared.",
-         lambda c: _upload_and_clear(c, 2, lambda c, lat, lon: (c.m.MAV_CMD_NAV_RALLY_POINT, 0,
-                                                                  lat + 50.0 / 111_320.0, lon, 20.0)))
+_variant(
+    "fence_upload",
+    "An inclusion circle of 300 m round home as the fence (MISSION_TYPE_FENCE): asked and acknowledged, then cleared.",
+    lambda c: _upload_and_clear(c, 1, lambda c, lat, lon: (c.m.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, 300.0, lat, lon, 0.0)),
+)
+_variant(
+    "rally_upload",
+    "A rally point 50 m north of home at 20 m (MISSION_TYPE_RALLY): asked and acknowledged, then cleared.",
+    lambda c: _upload_and_clear(c, 2, lambda c, lat, lon: (c.m.MAV_CMD_NAV_RALLY_POINT, 0, lat + 50.0 / 111_320.0, lon, 20.0)),
+)
 
 
 @case
@@ -879,12 +973,15 @@ def mission_item_out_of_sequence(c: Client) -> dict:
     m = c.m
     c.link.send(m.MAVLink_mission_count_message(1, 1, 2, 0))
     c.pump(0.3)
-    c.link.send(m.MAVLink_mission_item_int_message(1, 1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                                                   m.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 0, 0, ALT_M, 0))
+    c.link.send(
+        m.MAVLink_mission_item_int_message(
+            1, 1, 1, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 0, 0, ALT_M, 0
+        )
+    )
     got = c.pump(1.0)
     asked = sorted({int(x.seq) for x in got if x.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST")})
     acks = [int(x.type) for x in got if x.get_type() == "MISSION_ACK"]
-    c.pump(8.0)           # let the upload time out
+    c.pump(8.0)  # let the upload time out
     return {"still_asks_for_0": 0 in asked, "acks": acks}
 
 
@@ -931,8 +1028,11 @@ def command_resent_with_confirmation(c: Client) -> dict:
     """The same DO_SET_MODE sent again with confirmation 1 (a GCS's retry): acknowledged again."""
     m = c.m
     first = c.set_mode(Mode.GUIDED)
-    c.link.send(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                               int(Mode.GUIDED), 0, 0, 0, 0, 0))
+    c.link.send(
+        m.MAVLink_command_long_message(
+            1, 1, m.MAV_CMD_DO_SET_MODE, 1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(Mode.GUIDED), 0, 0, 0, 0, 0
+        )
+    )
     again = c._ack(m.MAV_CMD_DO_SET_MODE, 2.0)
     c.pump(1.0)
     return {"first": first, "again": again, "mode": c.mode()}
@@ -969,9 +1069,12 @@ def _after_failsafe(c: Client, within_s: float, since: int) -> dict:
             left = c.mode()
     c.pump(2.0)
     hb = c.latest("HEARTBEAT")
-    return {"mode": left or c.mode(), "armed": c.armed(),
-            "critical": hb is not None and hb.system_status == m.MAV_STATE_CRITICAL,
-            "said_why": any(x.get_type() == "STATUSTEXT" for x in c.heard[before:])}
+    return {
+        "mode": left or c.mode(),
+        "armed": c.armed(),
+        "critical": hb is not None and hb.system_status == m.MAV_STATE_CRITICAL,
+        "said_why": any(x.get_type() == "STATUSTEXT" for x in c.heard[before:]),
+    }
 
 
 @case
@@ -995,16 +1098,18 @@ def companion_loss_in_guided(c: Client) -> dict:
 
     def companion_speaks(beats: int) -> None:
         for _ in range(beats):
-            c.link.send_as_companion(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER,
-                                                                 m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE, 3))
+            c.link.send_as_companion(
+                m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE, 3)
+            )
             c.pump(0.5)
+
     c.link.companion_failsafe(5.0)
     c.pump(0.5)
     if not c.take_off():
         return {"took_off": False}
     companion_speaks(6)
     silent = _after_failsafe(c, 12.0, len(c.heard))
-    companion_speaks(4)          # it comes back: ArduCopter clears its failsafe only then (or arms no more)
+    companion_speaks(4)  # it comes back: ArduCopter clears its failsafe only then (or arms no more)
     c.link.companion_failsafe(0.0)
     return silent
 
@@ -1023,8 +1128,11 @@ def guided_target_beyond_the_fence(c: Client) -> dict:
         return {"took_off": False}
     _fence_circle(c, 50.0, True)
     c.pump(1.0)
-    c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                                100.0, 0.0, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
+    c.link.send(
+        m.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, 100.0, 0.0, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
     c.pump(20.0)
     pos = c.latest("LOCAL_POSITION_NED")
     out = {"mode": c.mode(), "north_m": None if pos is None else round(pos.x / 10.0) * 10}
@@ -1038,8 +1146,11 @@ def fence_enabled_while_outside(c: Client) -> dict:
     m = c.m
     if not c.take_off():
         return {"took_off": False}
-    c.link.send(m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                                80.0, 0.0, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
+    c.link.send(
+        m.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, 80.0, 0.0, -ALT_M, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
     c.wait_for(lambda: (p := c.latest("LOCAL_POSITION_NED")) is not None and p.x > 78.0, 40.0)
     since = len(c.heard)
     _fence_circle(c, 50.0, True)
@@ -1063,21 +1174,21 @@ def battery_failsafe_in_guided(c: Client) -> dict:
 # --- running -------------------------------------------------------------------------------------------
 DELIBERATE: dict[str, str] = {
     "takeoff_altitude_nan.*": "ArduCopter SITL aborts (SIGABRT) on a NAV_TAKEOFF to NaN metres; the emulation "
-                              "refuses it with FAILED and a STATUSTEXT, as it refuses any bad altitude",
+    "refuses it with FAILED and a STATUSTEXT, as it refuses any bad altitude",
     "change_speed_not_a_number.*": "ArduCopter SITL aborts (SIGABRT) on a DO_CHANGE_SPEED to NaN m/s; the "
-                                   "emulation refuses it with FAILED and a STATUSTEXT",
+    "emulation refuses it with FAILED and a STATUSTEXT",
     "mission_upload_asks_for_items.request": "the emulation asks for items with MISSION_REQUEST_INT, as the "
-                                             "MAVLink mission protocol says; ArduCopter still sends the "
-                                             "deprecated MISSION_REQUEST. MAVSDK, MAVProxy and QGroundControl "
-                                             "answer either with MISSION_ITEM_INT",
+    "MAVLink mission protocol says; ArduCopter still sends the "
+    "deprecated MISSION_REQUEST. MAVSDK, MAVProxy and QGroundControl "
+    "answer either with MISSION_ITEM_INT",
     "streams_on_the_ground.EXTENDED_SYS_STATE": "streamed at 1 Hz unasked, so that a ground station that never "
-                                                "asks for it (MAVProxy's status) shows the landed state; "
-                                                "ArduCopter sends it only once asked",
+    "asks for it (MAVProxy's status) shows the landed state; "
+    "ArduCopter sends it only once asked",
     "streams_on_the_ground.HOME_POSITION": "streamed every 5 s unasked (the home a ground station draws); "
-                                           "ArduCopter sends it on request and when it changes",
+    "ArduCopter sends it on request and when it changes",
     "param_set_out_of_range.echo_is_the_request": "the emulation refuses a value outside the parameter's range "
-                                                  "(it flies the value) and echoes the value in force with a "
-                                                  "STATUSTEXT saying why; ArduCopter stores whatever it is sent",
+    "(it flies the value) and echoes the value in force with a "
+    "STATUSTEXT saying why; ArduCopter stores whatever it is sent",
 }
 """case.key (or case.*) -> why the emulation differs on purpose (docs/protocol.md, "Conformance")."""
 
@@ -1113,7 +1224,7 @@ def play(make_link: Callable[[], Link], cases: list[Case]) -> dict[str, dict]:
                 if c.fresh_after:
                     link.close()
                     link = None
-            except Exception as exc:          # a finding, not a crash of the suite
+            except Exception as exc:  # a finding, not a crash of the suite
                 out[c.name] = {"error": f"{type(exc).__name__}: {exc}"}
                 if link is not None and not link.alive:
                     out[c.name]["vehicle_died"] = True
@@ -1134,8 +1245,7 @@ def compare(sitl: dict[str, dict], emulated: dict[str, dict]) -> dict:
         kept = [d for d in diffs if why[d]]
         rest = [d for d in diffs if d not in kept]
         for d in kept:
-            deliberate.append({"case": name, "key": d, "sitl": o.sitl.get(d), "emulated": o.emulated.get(d),
-                               "why": why[d]})
+            deliberate.append({"case": name, "key": d, "sitl": o.sitl.get(d), "emulated": o.emulated.get(d), "why": why[d]})
         for d in rest:
             mismatch.append({"case": name, "key": d, "sitl": o.sitl.get(d), "emulated": o.emulated.get(d)})
         if not rest:

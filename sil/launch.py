@@ -154,30 +154,36 @@ class LaunchConfig:
         check_port(self.port)
         if self.router:
             if self.port:
-                raise ValueError(f"port = {self.port} and router = {self.router!r}: with a router the world "
-                                 "listens nowhere; give one of them")
+                raise ValueError(
+                    f"port = {self.port} and router = {self.router!r}: with a router the world listens nowhere; give one of them"
+                )
             LinkConfig(connect=(self.router,)).validate()
         self.scenario.validate()
-        if self.gcs_unsigned or self.gcs_key:      # the world's rules for them, checked before anything starts
+        if self.gcs_unsigned or self.gcs_key:  # the world's rules for them, checked before anything starts
             WorldProcessConfig(gcs=self.gcs, gcs_key=self.gcs_key, gcs_unsigned=self.gcs_unsigned).validate()
         mission = self.scenario.load()
         if self.vehicles.arducopter and mission.dynamics.model != "kinematic":
-            raise ValueError(f"dynamics.model = {mission.dynamics.model!r} models the emulated autopilot: with "
-                             "--autopilot arducopter, ArduCopter's own physics flies the vehicles")
+            raise ValueError(
+                f"dynamics.model = {mission.dynamics.model!r} models the emulated autopilot: with "
+                "--autopilot arducopter, ArduCopter's own physics flies the vehicles"
+            )
         count = mission.uav.count
         if count > MAX_COMPANION_VEHICLES:
-            raise ValueError(f"uav.count = {count}: a session runs one runtime per UAV, at most "
-                             f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)")
+            raise ValueError(
+                f"uav.count = {count}: a session runs one runtime per UAV, at most "
+                f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)"
+            )
         if self.gcs:
             parse_udp(self.gcs, "gcs", "udpout")
         if self.airborne and mission.uav.takeoff_slots:
-            raise ValueError(f"uav.takeoff_slots = {mission.uav.takeoff_slots} with airborne: an airborne launch "
-                             "flies from t = 0 (takeoff_slots models a start from the ground)")
+            raise ValueError(
+                f"uav.takeoff_slots = {mission.uav.takeoff_slots} with airborne: an airborne launch "
+                "flies from t = 0 (takeoff_slots models a start from the ground)"
+            )
         spec = PolicySpec.parse(self.policy)
         if spec.is_heuristic:
             if self.policy not in SESSION_PLANNERS:
-                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} "
-                                 "or a .lbdpolicy file")
+                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} or a .lbdpolicy file")
         elif not Path(self.policy).is_file():
             raise ValueError(f"policy artifact not found: {self.policy}")
         if not spec.is_heuristic:
@@ -186,8 +192,7 @@ class LaunchConfig:
             if spec.is_fleet:
                 load_fleet_artifact(self.policy, mission, trusted_key=trusted)
             else:
-                load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides),
-                              trusted_key=trusted)
+                load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides), trusted_key=trusted)
         elif self.trusted_key:
             raise ValueError(f"trusted_key = {self.trusted_key!r}: a {self.policy} session has no artifact to verify")
         for name in ("gps_noise_m", "latency_s", "jitter_s", "duration_s", "start_timeout_s"):
@@ -208,11 +213,12 @@ class LaunchConfig:
         if self.fleet_beacon_refresh_slots < 1:
             raise ValueError(f"fleet_beacon_refresh_slots = {self.fleet_beacon_refresh_slots}: must be >= 1")
         if not 1 <= self.runtimes_per_process <= MAX_COMPANION_VEHICLES:
-            raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: must lie in "
-                             f"[1, {MAX_COMPANION_VEHICLES}]")
+            raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: must lie in [1, {MAX_COMPANION_VEHICLES}]")
         if self.runtimes_per_process > 1 and "{role}" in self.zenoh_config:
-            raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: per-role Zenoh configs "
-                             f"({self.zenoh_config}) give each UAV's runtime a process of its own")
+            raise ValueError(
+                f"runtimes_per_process = {self.runtimes_per_process}: per-role Zenoh configs "
+                f"({self.zenoh_config}) give each UAV's runtime a process of its own"
+            )
         if self.zenoh_config:
             for role in ("world", "observer", *(f"uav{k}" for k in range(1, self.scenario.load().uav.count + 1))):
                 _link(self, "tcp/127.0.0.1:0", role, listen=role == "world").validate()
@@ -222,10 +228,15 @@ class LaunchConfig:
 def _link(cfg: LaunchConfig, endpoint: str, role: str, listen: bool = False) -> LinkConfig:
     """The Zenoh side of one process of the session: the world listens, everyone else connects."""
     file = cfg.zenoh_config.replace("{role}", role)
-    if cfg.router:         # everyone, the world too, is the router's client (it forwards to clients, not peers)
+    if cfg.router:  # everyone, the world too, is the router's client (it forwards to clients, not peers)
         return LinkConfig(mode="client", connect=(cfg.router,), session=cfg.session, zenoh_config_file=file)
-    return LinkConfig(mode="peer", listen=(endpoint,) if listen else (), connect=() if listen else (endpoint,),
-                      session=cfg.session, zenoh_config_file=file)
+    return LinkConfig(
+        mode="peer",
+        listen=(endpoint,) if listen else (),
+        connect=() if listen else (endpoint,),
+        session=cfg.session,
+        zenoh_config_file=file,
+    )
 
 
 def _cli() -> list[str]:
@@ -234,25 +245,42 @@ def _cli() -> list[str]:
 
 def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
     """The world process of the session, as the config file it is started with."""
-    factor = parse_clock(cfg.clock) or 1.0   # lockstep: take latency and jitter as wall seconds
+    factor = parse_clock(cfg.clock) or 1.0  # lockstep: take latency and jitter as wall seconds
     autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
     return WorldProcessConfig(
-        scenario=cfg.scenario, link=_link(cfg, endpoint, "world", listen=True),
-        clock=cfg.clock, lockstep_timeout_s=5.0, duration_s=cfg.duration_s, airborne=cfg.airborne,
-        world=WorldConfig(seed=cfg.seed, gps_noise_m=cfg.gps_noise_m, autopilot=autopilot,
-                          fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots),
-        drop_rate=cfg.drop_rate, latency_s=cfg.latency_s / factor, jitter_s=cfg.jitter_s / factor,
-        tlog=str(out / "session.tlog"), metrics_log=str(out / METRICS_RECORDING),
-        gcs=cfg.gcs, gcs_beacons=cfg.gcs_beacons, gcs_key=cfg.gcs_key,
-        gcs_unsigned=cfg.gcs_unsigned, wait_for=tuple(range(1, n_uav + 1)),
-        start_timeout_s=cfg.start_timeout_s, summary=str(out / "world.json"), mavlink_key=key,
-        vehicles=cfg.vehicles).validate()
+        scenario=cfg.scenario,
+        link=_link(cfg, endpoint, "world", listen=True),
+        clock=cfg.clock,
+        lockstep_timeout_s=5.0,
+        duration_s=cfg.duration_s,
+        airborne=cfg.airborne,
+        world=WorldConfig(
+            seed=cfg.seed,
+            gps_noise_m=cfg.gps_noise_m,
+            autopilot=autopilot,
+            fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots,
+        ),
+        drop_rate=cfg.drop_rate,
+        latency_s=cfg.latency_s / factor,
+        jitter_s=cfg.jitter_s / factor,
+        tlog=str(out / "session.tlog"),
+        metrics_log=str(out / METRICS_RECORDING),
+        gcs=cfg.gcs,
+        gcs_beacons=cfg.gcs_beacons,
+        gcs_key=cfg.gcs_key,
+        gcs_unsigned=cfg.gcs_unsigned,
+        wait_for=tuple(range(1, n_uav + 1)),
+        start_timeout_s=cfg.start_timeout_s,
+        summary=str(out / "world.json"),
+        mavlink_key=key,
+        vehicles=cfg.vehicles,
+    ).validate()
 
 
 def _waypoints(cfg: LaunchConfig) -> str:
     if cfg.waypoints != "auto":
         return cfg.waypoints
-    return "slot" if parse_clock(cfg.clock) == 0.0 else "target"     # 0.0: lockstep
+    return "slot" if parse_clock(cfg.clock) == 0.0 else "target"  # 0.0: lockstep
 
 
 def runtime_groups(cfg: LaunchConfig, n_uav: int) -> list[tuple[int, ...]]:
@@ -272,27 +300,35 @@ def runtime_settings(cfg: LaunchConfig) -> RuntimeConfig:
     estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
     waypoints, sc = _waypoints(cfg), cfg.scenario.load()
     lead_m = 0.0
-    if waypoints == "target":      # a vehicle that brakes at each target is sent past it
+    if waypoints == "target":  # a vehicle that brakes at each target is sent past it
         lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s)
         if sc.dynamics.model == "arducopter":
             lead_m = guided_lead_m(sc.uav.speed_mps, sc.time.slot_s, sc.dynamics.accel_mps2)
     return RuntimeConfig(estimator=estimator, waypoints=waypoints, target_lead_m=lead_m)
 
 
-def runtime_config(cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "",
-                   plan: str = "") -> RuntimeProcessConfig:
+def runtime_config(
+    cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "", plan: str = ""
+) -> RuntimeProcessConfig:
     """The runtime process of the UAVs `sysids` (one, usually), as the config file it is started with."""
     group = (sysids,) if isinstance(sysids, int) else tuple(sysids)
     sysid = group[0]
     rc = RuntimeProcessConfig(
-        policy=cfg.policy, sysid=sysid, sysids=group if len(group) > 1 else (), link=_link(cfg, endpoint, f"uav{sysid}"),
-        runtime=runtime_settings(cfg), log=str(out / "runtime-{sysid}.jsonl"), mavlink_key=key,
-        trusted_key=cfg.trusted_key, teammates=cfg.teammates)
-    if cfg.vehicles.arducopter:   # the world is silent while its SITLs boot and their EKFs settle
+        policy=cfg.policy,
+        sysid=sysid,
+        sysids=group if len(group) > 1 else (),
+        link=_link(cfg, endpoint, f"uav{sysid}"),
+        runtime=runtime_settings(cfg),
+        log=str(out / "runtime-{sysid}.jsonl"),
+        mavlink_key=key,
+        trusted_key=cfg.trusted_key,
+        teammates=cfg.teammates,
+    )
+    if cfg.vehicles.arducopter:  # the world is silent while its SITLs boot and their EKFs settle
         rc = replace(rc, orphan_timeout_s=rc.orphan_timeout_s + cfg.vehicles.sitl_ready_timeout_s)
-    if cfg.failsafe:   # take GUIDED back only well above the failsafe threshold (no flapping)
+    if cfg.failsafe:  # take GUIDED back only well above the failsafe threshold (no flapping)
         rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
-    if cfg.policy in PLANNERS or flies_a_tour(cfg.policy):   # the mission's scenario, and its plan made once (`plan`)
+    if cfg.policy in PLANNERS or flies_a_tour(cfg.policy):  # the mission's scenario, and its plan made once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
@@ -318,17 +354,22 @@ class Proc:
         self.stderr = open(out / f"{name}.err", "w")  # noqa: SIM115
         self.err_path = out / f"{name}.err"
         self.stderr_tail: deque[str] = deque(maxlen=self.TAIL_LINES)
-        self.stderr_lost = 0          # lines that could not be written to the .err file
+        self.stderr_lost = 0  # lines that could not be written to the .err file
         # own process group: a Ctrl-C in the terminal reaches the launcher only, which then stops
         # the children in order
         # the child ends with the launcher, even if the launcher is killed (wire.supervision)
-        self.p = subprocess.Popen(cmd, stdout=self.stdout, stderr=subprocess.PIPE, start_new_session=True,
-                                  env=os.environ | {"PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())})
+        self.p = subprocess.Popen(
+            cmd,
+            stdout=self.stdout,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+            env=os.environ | {"PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())},
+        )
         self._pump = threading.Thread(target=self._pump_stderr, name=f"{name}-stderr", daemon=True)
         self._pump.start()
 
     def _pump_stderr(self) -> None:
-        if self.p.stderr is None:        # started without a pipe: nothing to pump
+        if self.p.stderr is None:  # started without a pipe: nothing to pump
             return
         for raw in iter(self.p.stderr.readline, b""):
             line = raw.decode(errors="replace")
@@ -336,7 +377,7 @@ class Proc:
             try:
                 self.stderr.write(line)
                 self.stderr.flush()
-            except (OSError, ValueError):      # disk full, or the file already closed
+            except (OSError, ValueError):  # disk full, or the file already closed
                 self.stderr_lost += 1
 
     @property
@@ -346,7 +387,7 @@ class Proc:
     def error(self) -> str:
         """The child's own error: its `error:` line, else the last line it wrote to stderr."""
         if not self.running:
-            self._pump.join(2.0)      # its last lines may still be in the pipe
+            self._pump.join(2.0)  # its last lines may still be in the pipe
         lines = [ln.strip() for ln in list(self.stderr_tail) if ln.strip()]
         return next((ln for ln in reversed(lines) if "error:" in ln), lines[-1] if lines else "")[:500]
 
@@ -358,9 +399,9 @@ class Proc:
             except subprocess.TimeoutExpired:
                 self.p.kill()
                 self.p.wait(5)
-        self._pump.join(5.0)          # the child is gone: its stderr ends
+        self._pump.join(5.0)  # the child is gone: its stderr ends
         for f in (self.stdout, self.stderr):
-            with contextlib.suppress(OSError):    # what a full disk did not take stays lost; the tail is in memory
+            with contextlib.suppress(OSError):  # what a full disk did not take stays lost; the tail is in memory
                 f.close()
         return self.p.returncode
 
@@ -390,20 +431,23 @@ def _metrics_ok(doc) -> bool:
     except ValueError:
         return False
     rts = doc.get("runtimes", {})
-    return isinstance(rts, dict) and all(isinstance(k, str) and k.isdigit() and isinstance(v, dict)
-                                         for k, v in rts.items())
+    return isinstance(rts, dict) and all(isinstance(k, str) and k.isdigit() and isinstance(v, dict) for k, v in rts.items())
 
 
 def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
     if not metrics:
         return "waiting for the world ..."
-    lines = [f"slot {metrics['slot']:>4}  peak AoI {metrics['peak_aoi_s']:6.1f} s  mean AoI {metrics['mean_aoi_s']:6.1f} s"
-             f"  oldest {metrics['max_age_s']:6.1f} s  dead {metrics['dead_uavs']}  collisions {metrics['collisions']}"]
+    lines = [
+        f"slot {metrics['slot']:>4}  peak AoI {metrics['peak_aoi_s']:6.1f} s  mean AoI {metrics['mean_aoi_s']:6.1f} s"
+        f"  oldest {metrics['max_age_s']:6.1f} s  dead {metrics['dead_uavs']}  collisions {metrics['collisions']}"
+    ]
     for v in metrics["uavs"]:
         rt = runtimes.get(v["sysid"], {})
-        lines.append(f"  UAV {v['sysid']}: {v['mode']:<9} battery {v['battery_fraction']:6.1%}  "
-                     f"pos ({v['pos_m'][0]:7.1f}, {v['pos_m'][1]:7.1f}) m  alt {v['alt_m']:5.1f} m"
-                     f"{'  charging' if v['charging'] else '          '}  runtime {rt.get('phase', '-')}")
+        lines.append(
+            f"  UAV {v['sysid']}: {v['mode']:<9} battery {v['battery_fraction']:6.1%}  "
+            f"pos ({v['pos_m'][0]:7.1f}, {v['pos_m'][1]:7.1f}) m  alt {v['alt_m']:5.1f} m"
+            f"{'  charging' if v['charging'] else '          '}  runtime {rt.get('phase', '-')}"
+        )
     return "\n".join(lines)
 
 
@@ -422,16 +466,25 @@ class _Watch:
     failure: str = ""
 
 
-def _watch(cfg: LaunchConfig, link: LinkConfig, seal_key: bytes, world: Proc, runtimes: dict[int, Proc],
-           started: float, view: ViewServer | None, tail: RecordingTail, stop: threading.Event) -> _Watch:
+def _watch(
+    cfg: LaunchConfig,
+    link: LinkConfig,
+    seal_key: bytes,
+    world: Proc,
+    runtimes: dict[int, Proc],
+    started: float,
+    view: ViewServer | None,
+    tail: RecordingTail,
+    stop: threading.Event,
+) -> _Watch:
     """Follow the session until the world ends, `stop` is set or a runtime fails before the start:
     the world's sealed metrics for the status view, the recording for the session view."""
     w = _Watch()
-    with zenoh.open(link.zenoh_config()) as session:   # opened only after every spawn
+    with zenoh.open(link.zenoh_config()) as session:  # opened only after every spawn
         fl = FrameLink(session, link)
         inbox = Inbox()
         fl.subscribe(link.metrics_key(), inbox)
-        seal = JsonSeal(seal_key)     # the world's metrics, sealed with the session key
+        seal = JsonSeal(seal_key)  # the world's metrics, sealed with the session key
         last_view = 0.0
         try:
             while not stop.is_set() and world.running:
@@ -441,17 +494,16 @@ def _watch(cfg: LaunchConfig, link: LinkConfig, seal_key: bytes, world: Proc, ru
                     if doc is not None and named is not None and named.kind == "metrics" and _metrics_ok(doc):
                         w.metrics = doc
                         w.statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
-                    else:      # unsigned JSON from anyone on the network: counted, never fatal
+                    else:  # unsigned JSON from anyone on the network: counted, never fatal
                         w.bad_metrics += 1
                 for sysid, p in runtimes.items():
                     if not p.running and sysid not in w.gone:
                         w.gone[sysid] = time.monotonic() - started
-                        if p.p.returncode != 0 and w.metrics is None:   # it never flew: fail fast
-                            w.failure = (f"runtime {sysid} exited with rc {p.p.returncode} before the session "
-                                         f"started: {p.error()}")
+                        if p.p.returncode != 0 and w.metrics is None:  # it never flew: fail fast
+                            w.failure = f"runtime {sysid} exited with rc {p.p.returncode} before the session started: {p.error()}"
                 if w.failure:
                     break
-                if view is not None:       # from the world's recording: every slot, none lost on the way
+                if view is not None:  # from the world's recording: every slot, none lost on the way
                     for doc in tail.read():
                         view.state.push(doc)
                 now = time.monotonic()
@@ -491,7 +543,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     endpoint = cfg.router or f"tcp/127.0.0.1:{cfg.port or free_tcp_port()}"
     n = sc.uav.count
     key = cfg.mavlink_key
-    if not key:          # signing is on in every session: a fresh key of its own
+    if not key:  # signing is on in every session: a fresh key of its own
         key = str((out / "session.key").resolve())
         create_key_file(key)
     # the session's signing key is the key file's derived with a nonce of this session: frames of
@@ -501,18 +553,32 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     view = ViewServer(ViewState(view_layout(sc)), cfg.view) if cfg.view else None
     tail = RecordingTail(out / METRICS_RECORDING)
     started = time.monotonic()
-    procs = {process_name(g): (g, Proc(process_name(g), _started_with(
-        "runtime", replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce),
-        out / f"{process_name(g)}.config.json"), out))
-        for g in runtime_groups(cfg, n)}
-    runtimes = {k: p for g, p in procs.values() for k in g}     # vehicle -> the process flying it
-    world = Proc("world", _started_with("world", replace(world_config(cfg, endpoint, n, out, key), session_nonce=nonce),
-                                        out / "world.config.json"),
-                 out)
+    procs = {
+        process_name(g): (
+            g,
+            Proc(
+                process_name(g),
+                _started_with(
+                    "runtime",
+                    replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce),
+                    out / f"{process_name(g)}.config.json",
+                ),
+                out,
+            ),
+        )
+        for g in runtime_groups(cfg, n)
+    }
+    runtimes = {k: p for g, p in procs.values() for k in g}  # vehicle -> the process flying it
+    world = Proc(
+        "world",
+        _started_with("world", replace(world_config(cfg, endpoint, n, out, key), session_nonce=nonce), out / "world.config.json"),
+        out,
+    )
     if on_started:
         on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
-    (out / "pids.json").write_text(json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()},
-                                               "endpoint": endpoint}))
+    (out / "pids.json").write_text(
+        json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
+    )
     watch = _Watch()
     link = _link(cfg, endpoint, "observer")
     try:
@@ -526,7 +592,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     finally:
         exits = _stop_children(cfg, world, procs, ended=not watch.failure and not stop.is_set())
         if view is not None:
-            for doc in tail.read():          # the last slots, written as the world ended
+            for doc in tail.read():  # the last slots, written as the world ended
                 view.state.push(doc)
             view.state.finish()
             view.close()
@@ -534,15 +600,28 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     if not failure and not (out / "world.json").is_file():
         failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
     if failure:
-        doc = {"error": failure, "exit_codes": exits, "last_metrics": metrics,
-               "previous_session": str(previous) if previous else None,
-               "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
-               "wall_time_s": round(time.monotonic() - started, 2)}
+        doc = {
+            "error": failure,
+            "exit_codes": exits,
+            "last_metrics": metrics,
+            "previous_session": str(previous) if previous else None,
+            "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
+            "wall_time_s": round(time.monotonic() - started, 2),
+        }
         write_json_atomic(str(out / "error.json"), doc, indent=2)
         return doc
-    return _summarise(cfg, sc, out, exits, gone, time.monotonic() - started, interrupted=stop.is_set(),
-                      processes={name: g for name, (g, _) in procs.items()}, bad_metrics=watch.bad_metrics,
-                      previous=previous)
+    return _summarise(
+        cfg,
+        sc,
+        out,
+        exits,
+        gone,
+        time.monotonic() - started,
+        interrupted=stop.is_set(),
+        processes={name: g for name, (g, _) in procs.items()},
+        bad_metrics=watch.bad_metrics,
+        previous=previous,
+    )
 
 
 def flies_a_tour(policy: str) -> bool:
@@ -580,6 +659,7 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     from planning.plan_file import write_cycle_plan, write_plan
     from policy_runtime.planner import mission_plan, planner_settings
     from world_model import WorldModel
+
     path = str((out / "plan.json").resolve())
     if cfg.policy in PLANNERS:
         plan_cfg = planner_settings(runtime_settings(cfg))
@@ -593,9 +673,25 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     return path
 
 
-SESSION_FILES = ("summary.json", "error.json", "world.json", "plan.json", "pids.json", "session.key", "session.tlog",
-                 METRICS_RECORDING, "rejected.log", "trajectories.png", "world.config.json", "world.out", "world.err",
-                 "runtime-*.config.json", "runtime-*.out", "runtime-*.err", "runtime-*.jsonl")
+SESSION_FILES = (
+    "summary.json",
+    "error.json",
+    "world.json",
+    "plan.json",
+    "pids.json",
+    "session.key",
+    "session.tlog",
+    METRICS_RECORDING,
+    "rejected.log",
+    "trajectories.png",
+    "world.config.json",
+    "world.out",
+    "world.err",
+    "runtime-*.config.json",
+    "runtime-*.out",
+    "runtime-*.err",
+    "runtime-*.jsonl",
+)
 """What a session writes into its output directory (`previous/` holds earlier sessions)."""
 
 
@@ -619,8 +715,9 @@ def archive_previous_session(out: Path) -> Path | None:
         for f in files:
             f.rename(dest / f.name)
     except OSError as exc:
-        raise ValueError(f"out = {str(out)!r}: an earlier session's files could not be moved to {dest} "
-                         f"({exc.strerror or exc})") from None
+        raise ValueError(
+            f"out = {str(out)!r}: an earlier session's files could not be moved to {dest} ({exc.strerror or exc})"
+        ) from None
     return dest
 
 
@@ -637,8 +734,18 @@ def _output_dir(path: str) -> Path:
     return out
 
 
-def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s: float, interrupted: bool,
-               processes: dict[str, tuple[int, ...]], bad_metrics: int = 0, previous: Path | None = None) -> dict:
+def _summarise(
+    cfg: LaunchConfig,
+    sc,
+    out: Path,
+    exits: dict,
+    gone: dict,
+    wall_s: float,
+    interrupted: bool,
+    processes: dict[str, tuple[int, ...]],
+    bad_metrics: int = 0,
+    previous: Path | None = None,
+) -> dict:
     world = {}
     with contextlib.suppress(OSError, ValueError):
         world = json.loads((out / "world.json").read_text())
@@ -647,39 +754,57 @@ def _summarise(cfg: LaunchConfig, sc, out: Path, exits: dict, gone: dict, wall_s
     rts = {sysid: final.get(sysid) for sysid in range(1, sc.uav.count + 1)}
     lat = [r["decision_latency_us"] for r in rts.values() if r]
     summary = {
-        "scenario": sc.name, "scenario_overrides": list(cfg.scenario.overrides), "policy": cfg.policy,
-        "clock": cfg.clock, "interrupted": interrupted,
-        "takeoff_slots": sc.uav.takeoff_slots,      # what the plan allowed for the takeoff (0: airborne)
-        **{k: world.get(k) for k in EPISODE_KEYS},     # None when the world wrote no summary
-        **{k: world.get(k) for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts",
-                                     "command_latency_us", "events", "autopilot")},
+        "scenario": sc.name,
+        "scenario_overrides": list(cfg.scenario.overrides),
+        "policy": cfg.policy,
+        "clock": cfg.clock,
+        "interrupted": interrupted,
+        "takeoff_slots": sc.uav.takeoff_slots,  # what the plan allowed for the takeoff (0: airborne)
+        **{k: world.get(k) for k in EPISODE_KEYS},  # None when the world wrote no summary
+        **{
+            k: world.get(k)
+            for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts", "command_latency_us", "events", "autopilot")
+        },
         # ArduCopter: its version, the wind, per vehicle its failsafe events and SITL pace
         **({"arducopter": world["arducopter"]} if "arducopter" in world else {}),
-        "messages": {"sent": world.get("frames_out"), "fleet_state_sent": world.get("fleet_frames_out"),
-                     "received": world.get("frames_in"), "dropped": world.get("dropped"),
-                     "samples_out": world.get("samples_out"), "bad_samples": world.get("bad_samples")},
+        "messages": {
+            "sent": world.get("frames_out"),
+            "fleet_state_sent": world.get("fleet_frames_out"),
+            "received": world.get("frames_in"),
+            "dropped": world.get("dropped"),
+            "samples_out": world.get("samples_out"),
+            "bad_samples": world.get("bad_samples"),
+        },
         "security": world.get("security"),
-        "gcs": world.get("gcs"),          # the ground-station bridge's counters (None: no --gcs)
+        "gcs": world.get("gcs"),  # the ground-station bridge's counters (None: no --gcs)
         "dynamics": sc.dynamics.model,
-        "decision_latency_us": {"p50_max": max((x["p50"] for x in lat), default=None),
-                                "p99_max": max((x["p99"] for x in lat), default=None)},
-        "runtimes": rts, "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
-        "exit_codes": exits, "runtime_processes": {name: list(g) for name, g in processes.items()},
+        "decision_latency_us": {
+            "p50_max": max((x["p50"] for x in lat), default=None),
+            "p99_max": max((x["p99"] for x in lat), default=None),
+        },
+        "runtimes": rts,
+        "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
+        "exit_codes": exits,
+        "runtime_processes": {name: list(g) for name, g in processes.items()},
         "wall_time_s": round(wall_s, 2),
         # only what exists (the trajectory plot is drawn after this summary is written)
-        "outputs": {"summary": str(out / "summary.json"),
-                    "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,
-                    "metrics": str(out / METRICS_RECORDING) if (out / METRICS_RECORDING).is_file() else None,
-                    "trajectories": str(out / "trajectories.png") if trajectory else None,
-                    "decision_logs": [str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1)
-                                      if (out / f"runtime-{u}.jsonl").is_file()],
-                    "previous_session": str(previous) if previous else None},
+        "outputs": {
+            "summary": str(out / "summary.json"),
+            "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,
+            "metrics": str(out / METRICS_RECORDING) if (out / METRICS_RECORDING).is_file() else None,
+            "trajectories": str(out / "trajectories.png") if trajectory else None,
+            "decision_logs": [
+                str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1) if (out / f"runtime-{u}.jsonl").is_file()
+            ],
+            "previous_session": str(previous) if previous else None,
+        },
     }
     summary["bad_metrics_samples"] = bad_metrics
     write_json_atomic(str(out / "summary.json"), summary, indent=2)
     if trajectory:
         from evaluation.plot import draw_trajectories
         from world_model import WorldModel
+
         sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.seed)
         peak = summary["peak_aoi_s"]
         finite = isinstance(peak, (int, float)) and math.isfinite(peak)

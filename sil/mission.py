@@ -61,8 +61,13 @@ NAV_COMMANDS = (NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF)
 """What AUTO flies (DO_CHANGE_SPEED changes the speed of the legs after it)."""
 COMMANDS = {
     MissionType.MISSION: (*NAV_COMMANDS, DO_CHANGE_SPEED),
-    MissionType.FENCE: (FENCE_RETURN_POINT, FENCE_POLYGON_INCLUSION, FENCE_POLYGON_EXCLUSION,
-                        FENCE_CIRCLE_INCLUSION, FENCE_CIRCLE_EXCLUSION),
+    MissionType.FENCE: (
+        FENCE_RETURN_POINT,
+        FENCE_POLYGON_INCLUSION,
+        FENCE_POLYGON_EXCLUSION,
+        FENCE_CIRCLE_INCLUSION,
+        FENCE_CIRCLE_EXCLUSION,
+    ),
     MissionType.RALLY: (RALLY_POINT,),
 }
 LOCATION_FREE = (NAV_RETURN_TO_LAUNCH, DO_CHANGE_SPEED)
@@ -145,9 +150,9 @@ Out = Request | Ack | Count | ItemOut
 @dataclass
 class Upload:
     partner: Partner
-    start: int                 # first seq requested (0, or a partial write's start)
-    end: int                   # last seq requested
-    items: list[Item]          # the list being built (a copy of the one in force for a partial write)
+    start: int  # first seq requested (0, or a partial write's start)
+    end: int  # last seq requested
+    items: list[Item]  # the list being built (a copy of the one in force for a partial write)
     next_seq: int
     asked_s: float
     retries: int = 0
@@ -157,7 +162,7 @@ def check_item(item: Item) -> tuple[Result, str]:
     """An item as it arrives: the command and frame this emulation flies, a location that is one."""
     t = MissionType(item.mission_type)
     if t == MissionType.MISSION and item.seq == 0:
-        return Result.ACCEPTED, ""           # ArduPilot's item 0 is home: stored, never flown
+        return Result.ACCEPTED, ""  # ArduPilot's item 0 is home: stored, never flown
     if item.command not in COMMANDS[t]:
         return Result.UNSUPPORTED, f"{t.name.lower()} item {item.seq}: command {item.command} not emulated"
     speed_ok = (math.isfinite(item.param2) and 0 < item.param2 <= 20) or item.param2 in (-1, -2)
@@ -189,7 +194,7 @@ def check_list(mission_type: int, items: list[Item]) -> tuple[Result, str]:
         it = items[i]
         if it.command in (FENCE_POLYGON_INCLUSION, FENCE_POLYGON_EXCLUSION):
             n = int(it.param1)
-            run = items[i:i + n]
+            run = items[i : i + n]
             if len(run) < n or any(r.command != it.command or int(r.param1) != n for r in run):
                 return Result.INVALID, f"fence item {it.seq}: polygon of {n} vertices is incomplete"
             i += n
@@ -219,11 +224,11 @@ class MissionStore:
         if n > CAPACITY[t]:
             self.uploads.pop(t, None)
             return [Ack(t, Result.NO_SPACE, partner, f"{t.name.lower()}: {n} items, room for {CAPACITY[t]}")]
-        if n <= 0:          # an empty upload clears the list
+        if n <= 0:  # an empty upload clears the list
             self.uploads.pop(t, None)
             self._replace(t, [])
             return [Ack(t, Result.ACCEPTED, partner)]
-        self.uploads[t] = Upload(partner, 0, n - 1, [], 0, now_s)       # a repeated COUNT restarts
+        self.uploads[t] = Upload(partner, 0, n - 1, [], 0, now_s)  # a repeated COUNT restarts
         return [Request(t, 0, partner)]
 
     def write_partial(self, mission_type: int, start: int, end: int, partner: Partner, now_s: float) -> list[Out]:
@@ -233,15 +238,15 @@ class MissionStore:
         have = self.lists[t]
         end = len(have) - 1 if end == -1 else end
         if not 0 <= start <= end < len(have):
-            return [Ack(t, Result.INVALID_SEQUENCE, partner,
-                        f"partial write {start}..{end}: the list has {len(have)} items")]
+            return [Ack(t, Result.INVALID_SEQUENCE, partner, f"partial write {start}..{end}: the list has {len(have)} items")]
         if t in self.uploads and self.uploads[t].partner != partner:
             return [Ack(t, Result.DENIED, partner, f"{t.name.lower()} upload from another station in progress")]
         self.uploads[t] = Upload(partner, start, end, list(have), start, now_s)
         return [Request(t, start, partner)]
 
-    def item(self, item: Item, partner: Partner, now_s: float,
-             extra: Callable[[Item], tuple[Result, str]] | None = None) -> list[Out]:
+    def item(
+        self, item: Item, partner: Partner, now_s: float, extra: Callable[[Item], tuple[Result, str]] | None = None
+    ) -> list[Out]:
         """An uploaded item; `extra` checks what this module cannot (an altitude against home's)."""
         t = _type(item.mission_type)
         if t is None:
@@ -250,18 +255,20 @@ class MissionStore:
         if up is None or up.partner != partner:
             return [Ack(t, Result.ERROR, partner, f"{t.name.lower()} item {item.seq}: no upload in progress")]
         if item.seq == up.next_seq - 1 and item.seq >= up.start:
-            return []           # a copy of the last one (its answer crossed our request): nothing to do
-        if item.seq != up.next_seq:       # refused, and the upload goes on: asked again at once, as ArduCopter does
-            return [Ack(t, Result.INVALID_SEQUENCE, partner, f"{t.name.lower()} item {item.seq}: expected {up.next_seq}"),
-                    Request(t, up.next_seq, partner)]
+            return []  # a copy of the last one (its answer crossed our request): nothing to do
+        if item.seq != up.next_seq:  # refused, and the upload goes on: asked again at once, as ArduCopter does
+            return [
+                Ack(t, Result.INVALID_SEQUENCE, partner, f"{t.name.lower()} item {item.seq}: expected {up.next_seq}"),
+                Request(t, up.next_seq, partner),
+            ]
         result, why = check_item(item)
         if result == Result.ACCEPTED and extra is not None:
             result, why = extra(item)
         if result != Result.ACCEPTED:
-            del self.uploads[t]          # the upload ends on the first bad item; the list in force stays
+            del self.uploads[t]  # the upload ends on the first bad item; the list in force stays
             return [Ack(t, result, partner, why)]
         item = replace(item, current=0)
-        if item.seq < len(up.items):          # a partial write replaces the item
+        if item.seq < len(up.items):  # a partial write replaces the item
             up.items[item.seq] = item
         else:
             up.items.append(item)
@@ -281,7 +288,7 @@ class MissionStore:
         t = _type(mission_type)
         up = self.uploads.get(t) if t is not None else None
         if up is not None and up.partner == partner:
-            del self.uploads[t]   # type: ignore[arg-type]
+            del self.uploads[t]  # type: ignore[arg-type]
         return []
 
     def tick(self, now_s: float) -> list[Out]:
@@ -292,8 +299,14 @@ class MissionStore:
                 continue
             if up.retries >= MAX_RETRIES:
                 del self.uploads[t]
-                out.append(Ack(t, Result.OPERATION_CANCELLED, up.partner,
-                               f"{MissionType(t).name.lower()} upload: no item {up.next_seq}, cancelled"))
+                out.append(
+                    Ack(
+                        t,
+                        Result.OPERATION_CANCELLED,
+                        up.partner,
+                        f"{MissionType(t).name.lower()} upload: no item {up.next_seq}, cancelled",
+                    )
+                )
                 continue
             up.retries += 1
             up.asked_s = now_s
@@ -325,12 +338,12 @@ class MissionStore:
         end = len(items) - 1 if end == -1 else end
         if not 0 <= start <= end < len(items):
             return [Ack(t, Result.INVALID_SEQUENCE, partner, f"partial list {start}..{end}: list has {len(items)}")]
-        return [ItemOut(it, partner) for it in items[start:end + 1]]
+        return [ItemOut(it, partner) for it in items[start : end + 1]]
 
     def clear(self, mission_type: int, partner: Partner) -> list[Out]:
         t = _type(mission_type)
         if t is None:
-            if mission_type == 255:           # MAV_MISSION_TYPE_ALL
+            if mission_type == 255:  # MAV_MISSION_TYPE_ALL
                 for k in MissionType:
                     self.uploads.pop(k, None)
                     self._replace(k, [])
@@ -363,7 +376,7 @@ class Zones:
 
     include_polygons: tuple[np.ndarray, ...] = ()
     exclude_polygons: tuple[np.ndarray, ...] = ()
-    include_circles: tuple[tuple[float, float, float], ...] = ()     # (x, y, radius) m
+    include_circles: tuple[tuple[float, float, float], ...] = ()  # (x, y, radius) m
     exclude_circles: tuple[tuple[float, float, float], ...] = ()
 
     @classmethod
@@ -377,7 +390,7 @@ class Zones:
             it = items[i]
             if it.command in (FENCE_POLYGON_INCLUSION, FENCE_POLYGON_EXCLUSION):
                 n = int(it.param1)
-                poly = np.array([to_local(v.lat_deg, v.lon_deg) for v in items[i:i + n]], dtype=np.float64)
+                poly = np.array([to_local(v.lat_deg, v.lon_deg) for v in items[i : i + n]], dtype=np.float64)
                 (inc_p if it.command == FENCE_POLYGON_INCLUSION else exc_p).append(poly)
                 i += n
                 continue

@@ -56,13 +56,13 @@ class RecordFile:
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (os.O_TRUNC if truncate else 0)
         try:
             self.fd: int | None = os.open(path, flags, 0o644)
-            self.size_bytes = os.fstat(self.fd).st_size     # the file's length up to the last whole record
+            self.size_bytes = os.fstat(self.fd).st_size  # the file's length up to the last whole record
         except OSError as exc:
             raise RecordingError(path, exc) from None
         self.batch = bytearray()
-        self.ends: list[int] = []       # end offset of each record in the batch
-        self.records = 0                # records in the file (this session's)
-        self.lost = 0                   # records that could not be written
+        self.ends: list[int] = []  # end offset of each record in the batch
+        self.records = 0  # records in the file (this session's)
+        self.lost = 0  # records that could not be written
         self.flushes = 0
         self.error: RecordingError | None = None
 
@@ -84,7 +84,7 @@ class RecordFile:
             return
         view, done = memoryview(self.batch), 0
         try:
-            while done < len(view):          # one call, unless the kernel writes short
+            while done < len(view):  # one call, unless the kernel writes short
                 n = os.write(self.fd, view[done:])
                 if n <= 0:
                     raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -114,15 +114,21 @@ class RecordFile:
             return
         try:
             self.flush()
-            with contextlib.suppress(OSError):      # a pipe or /dev/null: nothing to make durable
+            with contextlib.suppress(OSError):  # a pipe or /dev/null: nothing to make durable
                 os.fsync(self.fd)
         finally:
             os.close(self.fd)
             self.fd = None
 
     def stats(self) -> dict:
-        return {"path": self.path, "records": self.records, "bytes": self.size_bytes, "flushes": self.flushes,
-                "lost": self.lost + len(self.ends), "error": str(self.error) if self.error else None}
+        return {
+            "path": self.path,
+            "records": self.records,
+            "bytes": self.size_bytes,
+            "flushes": self.flushes,
+            "lost": self.lost + len(self.ends),
+            "error": str(self.error) if self.error else None,
+        }
 
 
 class _OptionalRecordFile:
@@ -160,8 +166,11 @@ class TlogWriter(_OptionalRecordFile):
     def due(self, sim_s: float, wall_s: float) -> bool:
         """True (and the next deadlines set) when the batch should be written now: a simulated or a
         wall second passed since the last time, or `FLUSH_AT_BYTES` are waiting."""
-        if not (sim_s >= self.next_flush_sim_s or wall_s >= self.next_flush_wall_s
-                or (self.file is not None and self.file.pending_bytes >= FLUSH_AT_BYTES)):
+        if not (
+            sim_s >= self.next_flush_sim_s
+            or wall_s >= self.next_flush_wall_s
+            or (self.file is not None and self.file.pending_bytes >= FLUSH_AT_BYTES)
+        ):
             return False
         self.next_flush_sim_s = (int(sim_s / FLUSH_EVERY_SIM_S) + 1) * FLUSH_EVERY_SIM_S
         self.next_flush_wall_s = wall_s + FLUSH_EVERY_WALL_S
@@ -216,8 +225,9 @@ class RejectedLog(_OptionalRecordFile):
         self._bytes = 0
 
     def add(self, sim_s: float, source: str, cause: str, data: bytes, note: str = "") -> None:
-        line = (f"{sim_s:.3f} {source[:200]} {cause} len={len(data)}{' ' + note if note else ''} "
-                f"{data[:HEX_PREFIX_BYTES].hex()}\n").encode("ascii", "replace")
+        line = (
+            f"{sim_s:.3f} {source[:200]} {cause} len={len(data)}{' ' + note if note else ''} {data[:HEX_PREFIX_BYTES].hex()}\n"
+        ).encode("ascii", "replace")
         if self.file is None or self._bytes + len(line) > self.max_bytes:
             self.not_logged += 1
             return
@@ -226,9 +236,14 @@ class RejectedLog(_OptionalRecordFile):
         self.file.add(line)
 
     def stats(self) -> dict:
-        return {"path": self.file.path if self.file else None, "lines": self.lines, "not_logged": self.not_logged,
-                "bytes": self._bytes, "max_bytes": self.max_bytes,
-                "error": str(self.file.error) if self.file and self.file.error else None}
+        return {
+            "path": self.file.path if self.file else None,
+            "lines": self.lines,
+            "not_logged": self.not_logged,
+            "bytes": self._bytes,
+            "max_bytes": self.max_bytes,
+            "error": str(self.file.error) if self.file and self.file.error else None,
+        }
 
 
 def tlog_records(data: bytes):
@@ -246,7 +261,7 @@ def tlog_records(data: bytes):
             return
         if pos + 8 + size > len(data):
             return
-        yield pos, stamp_us, data[pos + 8:pos + 8 + size]
+        yield pos, stamp_us, data[pos + 8 : pos + 8 + size]
         pos += 8 + size
 
 
@@ -262,8 +277,14 @@ def check_tlog(path: str) -> dict:
         last_us = stamp_us
         end = pos + 8 + len(frame)
         records += 1
-    return {"records": records, "bytes": len(data), "whole": end == len(data), "broken_at": None if end == len(data) else end,
-            "first_us": first_us, "last_us": last_us}
+    return {
+        "records": records,
+        "bytes": len(data),
+        "whole": end == len(data),
+        "broken_at": None if end == len(data) else end,
+        "first_us": first_us,
+        "last_us": last_us,
+    }
 
 
 def check_writable(path: str) -> None:
@@ -289,13 +310,13 @@ def write_json_atomic(path: str, doc: object, indent: int | None = None) -> None
             json.dump(doc, f, indent=indent)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)        # mkstemp makes it 0600; a summary is for everyone to read
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a summary is for everyone to read
         os.replace(tmp, path)
         tmp = None
         try:
             dfd = os.open(directory, os.O_RDONLY)
             try:
-                os.fsync(dfd)       # the rename itself survives a power cut
+                os.fsync(dfd)  # the rename itself survives a power cut
             finally:
                 os.close(dfd)
         except OSError:

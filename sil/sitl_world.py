@@ -108,8 +108,10 @@ class SitlWorld(World):
 
     def __init__(self, scenario: Scenario, cfg: WorldConfig, backend: ArduCopterConfig, speedup: float, workdir: Path):
         if scenario.events.enabled:
-            raise ValueError("events.*: a session of real ArduCopters does not play the scenario's events yet; "
-                             "fly them with the emulated autopilot or in the env")
+            raise ValueError(
+                "events.*: a session of real ArduCopters does not play the scenario's events yet; "
+                "fly them with the emulated autopilot or in the env"
+            )
         super().__init__(scenario, cfg, airborne=False)
         self.backend = backend.validate()
         self.speedup, self.workdir = speedup, Path(workdir)
@@ -119,17 +121,17 @@ class SitlWorld(World):
         self.binary = resolve_sitl_binary(backend.sitl_binary)
         n = self.model.n_uav
         self.vehicles: list[SitlVehicle] = []
-        self.origin_en = self.pos.copy()          # each vehicle's EKF origin in the local frame (east, north)
+        self.origin_en = self.pos.copy()  # each vehicle's EKF origin in the local frame (east, north)
         self.alt_m = np.zeros(n)
         self.vel_en = np.zeros((n, 2))
         self.failsafe_events: list[list[dict]] = [[] for _ in range(n)]
-        self.superseded_fixes = [0] * n                  # older LOCAL_POSITION_NED of a sub-step, not relayed
-        self.stopped = np.zeros(n, bool)          # motors stopped by the world (ledger empty)
+        self.superseded_fixes = [0] * n  # older LOCAL_POSITION_NED of a sub-step, not relayed
+        self.stopped = np.zeros(n, bool)  # motors stopped by the world (ledger empty)
         self._fwd: dict[tuple[int, int], object] = {}
         self._pending: list[list] = [[] for _ in range(n)]
-        self.guided_target: list[tuple[float, float, float] | None] = [None] * n   # (x north, y east, z down), session frame
-        self.mission_boot_ms: list[int] | None = None    # each SITL's boot time at slot 0
-        self.fleet = _SitlFleet(self)             # (self.mav keeps the emulated fleet only to encode frames)
+        self.guided_target: list[tuple[float, float, float] | None] = [None] * n  # (x north, y east, z down), session frame
+        self.mission_boot_ms: list[int] | None = None  # each SITL's boot time at slot 0
+        self.fleet = _SitlFleet(self)  # (self.mav keeps the emulated fleet only to encode frames)
 
     # --- life cycle ---------------------------------------------------------------------------------
     def start(self, stop=None) -> None:
@@ -140,11 +142,29 @@ class SitlWorld(World):
         try:
             for u in range(self.model.n_uav):
                 lat, lon = self.cfg.home.to_geodetic(float(self.pos[u, 0]), float(self.pos[u, 1]))
-                params = sitl_params(sc.uav.altitude_m, sc.uav.speed_mps, ap.climb_rate_mps, ap.failsafe_fraction,
-                                     sc.uav.initial_energy_fraction, COMPANION_SYSID_BASE + u + 1,
-                                     ap.companion_timeout_s, self.wind, self.backend.cruise_factor)
-                self.vehicles.append(SitlVehicle(u, u + 1, self.binary, self.workdir / f"uav{u + 1}",
-                                                 (lat, lon, self.cfg.home.alt_m), self.speedup, params, self.mav.m))
+                params = sitl_params(
+                    sc.uav.altitude_m,
+                    sc.uav.speed_mps,
+                    ap.climb_rate_mps,
+                    ap.failsafe_fraction,
+                    sc.uav.initial_energy_fraction,
+                    COMPANION_SYSID_BASE + u + 1,
+                    ap.companion_timeout_s,
+                    self.wind,
+                    self.backend.cruise_factor,
+                )
+                self.vehicles.append(
+                    SitlVehicle(
+                        u,
+                        u + 1,
+                        self.binary,
+                        self.workdir / f"uav{u + 1}",
+                        (lat, lon, self.cfg.home.alt_m),
+                        self.speedup,
+                        params,
+                        self.mav.m,
+                    )
+                )
             for sv in self.vehicles:
                 sv.accept(30.0)
             asked = -math.inf
@@ -155,7 +175,7 @@ class SitlWorld(World):
                 for sv in self.vehicles:
                     sv.poll()
                     sv.check_alive(self.backend.sitl_ready_timeout_s)
-                if time.monotonic() - asked > 1.0:     # EKF_STATUS_REPORT once a second, asked until it comes
+                if time.monotonic() - asked > 1.0:  # EKF_STATUS_REPORT once a second, asked until it comes
                     for sv in self.vehicles:
                         if sv.report.ekf_flags < 0:
                             sv.command(self.mav.m.MAV_CMD_SET_MESSAGE_INTERVAL, float(EKF_STATUS_REPORT_ID), 1e6)
@@ -163,9 +183,13 @@ class SitlWorld(World):
                 if time.monotonic() > deadline:
                     late = next(sv for sv in self.vehicles if not sv.ready)
                     r = late.report
-                    raise SitlError(late._why(f"was not ready to arm within {self.backend.sitl_ready_timeout_s:g} s "
-                                              f"(GPS fix {r.gps_fix}, EKF flags {r.ekf_flags:#x}, "
-                                              f"pre-arm {'ok' if r.prearm_ok else 'failing'})"))
+                    raise SitlError(
+                        late._why(
+                            f"was not ready to arm within {self.backend.sitl_ready_timeout_s:g} s "
+                            f"(GPS fix {r.gps_fix}, EKF flags {r.ekf_flags:#x}, "
+                            f"pre-arm {'ok' if r.prearm_ok else 'failing'})"
+                        )
+                    )
                 time.sleep(0.01)
             m = self.mav.m
             for u, sv in enumerate(self.vehicles):
@@ -208,8 +232,9 @@ class SitlWorld(World):
         """Frames for vehicle u, checked like the emulated vehicle's (signature, addressee), then
         handed to its ArduCopter; ArduCopter's answers come with the next `step`."""
         m, link, sv = self.mav.m, self.mav.links[u], self.vehicles[u]
-        msgs, bad = parse_sample(link.parser, m, data, None if verified else link.verifier, intake,
-                                 known_only=True, speaker=link.speaker)
+        msgs, bad = parse_sample(
+            link.parser, m, data, None if verified else link.verifier, intake, known_only=True, speaker=link.speaker
+        )
         link.stats.bad_frames += bad
         if link.verifier is not None:
             link.stats.take_rejections(link.verifier.rejected)
@@ -249,7 +274,7 @@ class SitlWorld(World):
         if self.mission_boot_ms is None:
             self.mission_boot_ms = [sv.report.boot_ms for sv in self.vehicles]
         out: dict[int, list[bytes]] = {u: [] for u in range(n)}
-        stamp_ms = int(round((self.now_s + self.dt_s) * 1000))      # the time this sub-step ends
+        stamp_ms = int(round((self.now_s + self.dt_s) * 1000))  # the time this sub-step ends
         for u, sv in enumerate(self.vehicles):
             msgs, self._pending[u] = self._pending[u] + sv.poll(), []
             # every frame of a sub-step carries its end time: of two fixes (SITL's 10 Hz beats
@@ -272,8 +297,9 @@ class SitlWorld(World):
         if self.substep == self.cfg.substeps:
             flying = self.fleet.at_altitude()
             was_alive = self.state.uav_alive[0].copy()
-            ev = advance_slot(self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None],
-                              flying=flying[None])
+            ev = advance_slot(
+                self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None], flying=flying[None]
+            )
             self.episode.add_slot(self.model, self.state, ev)
             self.trajectory_m.append(self.pos.copy())
             self.speed_sum[:] = 0.0
@@ -304,8 +330,9 @@ class SitlWorld(World):
         if target is None or not sv.report.armed or sv.report.mode != Mode.GUIDED:
             return []
         m = self.mav.m
-        msg = m.MAVLink_position_target_local_ned_message(stamp_ms & 0xFFFFFFFF, m.MAV_FRAME_LOCAL_NED,
-                                                          POSITION_ONLY_MASK, *target, 0, 0, 0, 0, 0, 0, 0, 0)
+        msg = m.MAVLink_position_target_local_ned_message(
+            stamp_ms & 0xFFFFFFFF, m.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, *target, 0, 0, 0, 0, 0, 0, 0, 0
+        )
         return [self.mav._pack(u, msg)]
 
     def _update_state(self) -> None:
@@ -324,14 +351,13 @@ class SitlWorld(World):
         if msg.get_srcSystem() != u + 1:
             return None
         if t == "COMMAND_ACK" and msg.target_system == self.vehicles[u].encoder.srcSystem:
-            return None                      # the answer to the world's own request
+            return None  # the answer to the world's own request
         if t == "PARAM_VALUE" and _text(msg.param_id) == "SIM_BATT_VOLTAGE":
-            return None                      # the world's battery update, echoed
+            return None  # the world's battery update, echoed
         if hasattr(msg, "time_boot_ms"):
             msg.time_boot_ms = stamp_ms & 0xFFFFFFFF
         east, north = self.origin_en[u]
-        if t == "LOCAL_POSITION_NED" or (t == "POSITION_TARGET_LOCAL_NED"
-                                         and msg.coordinate_frame == m.MAV_FRAME_LOCAL_NED):
+        if t == "LOCAL_POSITION_NED" or (t == "POSITION_TARGET_LOCAL_NED" and msg.coordinate_frame == m.MAV_FRAME_LOCAL_NED):
             msg.x, msg.y = float(msg.x + north), float(msg.y + east)
         elif t in ("BATTERY_STATUS", "SYS_STATUS"):
             frac = float(self.state.uav_energy_j[0, u] / self.scenario.uav.capacity_j)
@@ -348,10 +374,10 @@ class SitlWorld(World):
         return {u: self._beacons(u, every=True) + [self._energy(u)] for u in range(self.model.n_uav)}
 
     def _telemetry(self, u: int) -> list[bytes]:
-        return []                             # ArduPilot's own telemetry is relayed instead
+        return []  # ArduPilot's own telemetry is relayed instead
 
     def waiting_for(self, starting: tuple[int, ...] | list[int] = ()) -> list[int]:
-        return []                             # no lockstep with ArduPilot's clock
+        return []  # no lockstep with ArduPilot's clock
 
     def sitl_report(self) -> dict:
         """The summary's `arducopter` block: version, wind, per vehicle its failsafe events and pace."""
@@ -361,16 +387,28 @@ class SitlWorld(World):
             wall = time.monotonic() - wall0
             factor = (sv.report.boot_ms - boot0) / 1000.0 / wall if wall > 0 and boot0 >= 0 else math.nan
             # (first_boot: when it was ready; the pace is ArduPilot's own simulated time over wall time)
-            vehicles.append({"sysid": u + 1, "mode": sv.mode_name, "armed": sv.report.armed,
-                             "failsafe_events": self.failsafe_events[u], "frames_in": sv.frames_in,
-                             "frames_not_in_dialect": sv.unknown_frames, "fixes_superseded": self.superseded_fixes[u],
-                             "sitl_time_factor": round(factor, 3),
-                             "motors_stopped_by_ledger": bool(self.stopped[u]), "last_statustext": list(sv.texts)[-5:]})
+            vehicles.append(
+                {
+                    "sysid": u + 1,
+                    "mode": sv.mode_name,
+                    "armed": sv.report.armed,
+                    "failsafe_events": self.failsafe_events[u],
+                    "frames_in": sv.frames_in,
+                    "frames_not_in_dialect": sv.unknown_frames,
+                    "fixes_superseded": self.superseded_fixes[u],
+                    "sitl_time_factor": round(factor, 3),
+                    "motors_stopped_by_ledger": bool(self.stopped[u]),
+                    "last_statustext": list(sv.texts)[-5:],
+                }
+            )
         speed, from_deg, turb = self.wind
-        return {"version": next((sv.report.version for sv in self.vehicles if sv.report.version), ""),
-                "binary": str(self.binary), "speedup": self.speedup,
-                "wind": {"speed_mps": speed, "from_deg": from_deg, "turbulence": turb},
-                "vehicles": vehicles}
+        return {
+            "version": next((sv.report.version for sv in self.vehicles if sv.report.version), ""),
+            "binary": str(self.binary),
+            "speedup": self.speedup,
+            "wind": {"speed_mps": speed, "from_deg": from_deg, "turbulence": turb},
+            "vehicles": vehicles,
+        }
 
 
 def _text(value) -> str:

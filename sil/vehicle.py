@@ -34,12 +34,21 @@ from .commands import REFUSED, Call, handlers_by_id
 EARTH_RADIUS_M = 6378137.0
 COMPONENT = 1
 DEFAULT_INTERVALS_S = {
-    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "GLOBAL_POSITION_INT": 0.1,
-    "LOCAL_POSITION_NED": 0.1, "EXTENDED_SYS_STATE": 1.0, "HOME_POSITION": 5.0, "LBDSIL_CHARGING_STATUS": 1.0,
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "BATTERY_STATUS": 1.0,
+    "GLOBAL_POSITION_INT": 0.1,
+    "LOCAL_POSITION_NED": 0.1,
+    "EXTENDED_SYS_STATE": 1.0,
+    "HOME_POSITION": 5.0,
+    "LBDSIL_CHARGING_STATUS": 1.0,
     "POSITION_TARGET_LOCAL_NED": 1.0,
     # what a ground station shows (ArduCopter's SR0 groups EXT_STAT, EXTRA1, EXTRA2, EXTRA3, at modest rates)
-    "GPS_RAW_INT": 1.0, "ATTITUDE": 0.25, "VFR_HUD": 0.5, "SYSTEM_TIME": 1.0,
-    "MISSION_CURRENT": 1.0,     # ArduCopter streams it (and sends it when the item changes)
+    "GPS_RAW_INT": 1.0,
+    "ATTITUDE": 0.25,
+    "VFR_HUD": 0.5,
+    "SYSTEM_TIME": 1.0,
+    "MISSION_CURRENT": 1.0,  # ArduCopter streams it (and sends it when the item changes)
 }
 # POSITION_TARGET_LOCAL_NED reports the guided target as ArduCopter does: position only
 _TARGET_POSITION_ONLY = 0b0000110111111000
@@ -54,14 +63,27 @@ UINT16_UNKNOWN = 65535
 EMULATOR_HASH = hashlib.sha256(b"lbdsil emulated ArduCopter").hexdigest()[:8].encode()
 """AUTOPILOT_VERSION.flight_custom_version: 8 ASCII hex digits, as ArduPilot sends its git hash."""
 
-PARAM_NAMES = ("WPNAV_SPEED", "RTL_ALT", "FENCE_RADIUS", "BATT_LOW_PCT", "BATT_CAPACITY_J", "LBD_RADIUS",
-               "FENCE_ALT_MAX", "FS_COMP_TIMEOUT", "FENCE_ENABLE", "MAV_SYSID")
+PARAM_NAMES = (
+    "WPNAV_SPEED",
+    "RTL_ALT",
+    "FENCE_RADIUS",
+    "BATT_LOW_PCT",
+    "BATT_CAPACITY_J",
+    "LBD_RADIUS",
+    "FENCE_ALT_MAX",
+    "FS_COMP_TIMEOUT",
+    "FENCE_ENABLE",
+    "MAV_SYSID",
+)
 """Each vehicle's parameters, in PARAM_VALUE's index order."""
 INT_PARAMS = {"RTL_ALT": "INT32", "FENCE_ENABLE": "INT8", "MAV_SYSID": "INT16"}
 """Parameters ArduCopter keeps as integers, with its type (PARAM_VALUE's param_type; the value still
 travels as a float, ArduPilot's cast encoding); the others are REAL32, as in ArduCopter."""
-READ_ONLY_PARAMS = {"BATT_CAPACITY_J": "the battery capacity is physics", "LBD_RADIUS": "R_c is physics",
-                    "MAV_SYSID": "the vehicle's system id is its place in the fleet (uav index + 1)"}
+READ_ONLY_PARAMS = {
+    "BATT_CAPACITY_J": "the battery capacity is physics",
+    "LBD_RADIUS": "R_c is physics",
+    "MAV_SYSID": "the vehicle's system id is its place in the fleet (uav index + 1)",
+}
 """Parameters of the paper's physics: a PARAM_SET is answered with the value in force, unchanged, and a
 STATUSTEXT saying why (ArduPilot's answer to a refused set; MAVSDK and MAVProxy read the echo)."""
 MAX_FENCE_ALT_M = 10000.0
@@ -101,18 +123,18 @@ def battery_voltage_v(fraction: float, cells: int = 4) -> float:
 @dataclass
 class LinkStats:
     received: int = 0
-    bad_frames: int = 0          # CRC errors, truncated or unparseable bytes
-    foreign: int = 0             # valid frames addressed to another system
-    other_component: int = 0     # addressed to another component of this system (a camera, a gimbal): not ours
-    mavlink1: int = 0            # MAVLink1 frames accepted (unsigned links only), answered in MAVLink2
+    bad_frames: int = 0  # CRC errors, truncated or unparseable bytes
+    foreign: int = 0  # valid frames addressed to another system
+    other_component: int = 0  # addressed to another component of this system (a camera, a gimbal): not ours
+    mavlink1: int = 0  # MAVLink1 frames accepted (unsigned links only), answered in MAVLink2
     unknown_commands: int = 0
     rejected_commands: int = 0
-    ignored_targets: int = 0     # position targets outside GUIDED: ignored, as ArduCopter does
-    geofence_refusals: int = 0   # position targets outside the flight area (also in rejected_commands)
-    rejected_unsigned: int = 0   # signing on: frames without a signature
+    ignored_targets: int = 0  # position targets outside GUIDED: ignored, as ArduCopter does
+    geofence_refusals: int = 0  # position targets outside the flight area (also in rejected_commands)
+    rejected_unsigned: int = 0  # signing on: frames without a signature
     rejected_bad_signature: int = 0
-    rejected_replay: int = 0     # signed with the key, but a timestamp already seen (or too old)
-    rejected_foreign: int = 0    # signed with the key under another vehicle's link (moved from its key)
+    rejected_replay: int = 0  # signed with the key, but a timestamp already seen (or too old)
+    rejected_foreign: int = 0  # signed with the key under another vehicle's link (moved from its key)
 
     def take_rejections(self, r: Rejections) -> None:
         self.rejected_unsigned, self.rejected_bad_signature = r.unsigned, r.bad_signature
@@ -140,8 +162,14 @@ class MavlinkFleet:
     `gps_noise_m`: the std of the noise the world puts on reported positions (GPS_RAW_INT's accuracy);
     `epoch_unix_us`: UNIX time of simulated t = 0 (None: now)."""
 
-    def __init__(self, fleet: Fleet, home: Home = Home(), intervals_s: dict[str, float] | None = None,
-                 gps_noise_m: float = 0.0, epoch_unix_us: int | None = None):
+    def __init__(
+        self,
+        fleet: Fleet,
+        home: Home = Home(),
+        intervals_s: dict[str, float] | None = None,
+        gps_noise_m: float = 0.0,
+        epoch_unix_us: int | None = None,
+    ):
         self.m = dialect.load()
         self.fleet, self.home = fleet, home
         self.gps_noise_m = gps_noise_m
@@ -153,9 +181,9 @@ class MavlinkFleet:
             self.links.append(VehicleLink(u + 1, mav, parser, dict(DEFAULT_INTERVALS_S | (intervals_s or {}))))
         sc = fleet.model.scenario
         self.missions = [ms.MissionStore() for _ in fleet.vehicles]
-        self._from_companion = False      # the frame being handled comes from the vehicle's companion
+        self._from_companion = False  # the frame being handled comes from the vehicle's companion
         self._pending_requests: set[tuple[int, str]] = set()
-        self._handlers = handlers_by_id(self.m)       # MAV_CMD -> its handler (sil/commands.py)
+        self._handlers = handlers_by_id(self.m)  # MAV_CMD -> its handler (sil/commands.py)
         self.default_intervals_s = DEFAULT_INTERVALS_S
         # time_boot_ms stamp of the latest position target per vehicle, accepted or not (lockstep)
         self.last_target_ms = [-1] * len(fleet.vehicles)
@@ -164,13 +192,23 @@ class MavlinkFleet:
         self._last_text: list[tuple[str, float]] = [("", -math.inf)] * len(fleet.vehicles)
         self._told_data_stream = [False] * len(fleet.vehicles)
         m = self.m
-        self._sensors = (m.MAV_SYS_STATUS_SENSOR_3D_GYRO | m.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                         | m.MAV_SYS_STATUS_SENSOR_3D_MAG | m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-                         | m.MAV_SYS_STATUS_SENSOR_GPS | m.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-                         | m.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | m.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-                         | m.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | m.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-                         | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | m.MAV_SYS_STATUS_GEOFENCE | m.MAV_SYS_STATUS_AHRS
-                         | m.MAV_SYS_STATUS_SENSOR_BATTERY | m.MAV_SYS_STATUS_PREARM_CHECK)
+        self._sensors = (
+            m.MAV_SYS_STATUS_SENSOR_3D_GYRO
+            | m.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | m.MAV_SYS_STATUS_SENSOR_3D_MAG
+            | m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | m.MAV_SYS_STATUS_SENSOR_GPS
+            | m.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | m.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+            | m.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+            | m.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | m.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            | m.MAV_SYS_STATUS_GEOFENCE
+            | m.MAV_SYS_STATUS_AHRS
+            | m.MAV_SYS_STATUS_SENSOR_BATTERY
+            | m.MAV_SYS_STATUS_PREARM_CHECK
+        )
         self._hover_w = float(propulsion_power_w(0.0, sc.rotor))
 
     @property
@@ -181,11 +219,18 @@ class MavlinkFleet:
     def param_values(self, u: int) -> dict[str, float]:
         """Vehicle u's parameters as PARAM_VALUE reports them (ArduPilot's units: cm, cm/s, %)."""
         t, sc = self.fleet.vehicles[u].tuning, self.fleet.model.scenario
-        return {"WPNAV_SPEED": (t.wpnav_speed_mps or sc.uav.speed_mps) * 100.0, "RTL_ALT": t.rtl_alt_m * 100.0,
-                "FENCE_RADIUS": t.fence_radius_m, "BATT_LOW_PCT": t.failsafe_fraction * 100.0,
-                "BATT_CAPACITY_J": sc.uav.capacity_j, "LBD_RADIUS": sc.laser.charging_radius_m,
-                "FENCE_ALT_MAX": t.alt_max_m, "FS_COMP_TIMEOUT": t.companion_timeout_s,
-                "FENCE_ENABLE": 1.0 if t.fence_enable else 0.0, "MAV_SYSID": float(u + 1)}
+        return {
+            "WPNAV_SPEED": (t.wpnav_speed_mps or sc.uav.speed_mps) * 100.0,
+            "RTL_ALT": t.rtl_alt_m * 100.0,
+            "FENCE_RADIUS": t.fence_radius_m,
+            "BATT_LOW_PCT": t.failsafe_fraction * 100.0,
+            "BATT_CAPACITY_J": sc.uav.capacity_j,
+            "LBD_RADIUS": sc.laser.charging_radius_m,
+            "FENCE_ALT_MAX": t.alt_max_m,
+            "FS_COMP_TIMEOUT": t.companion_timeout_s,
+            "FENCE_ENABLE": 1.0 if t.fence_enable else 0.0,
+            "MAV_SYSID": float(u + 1),
+        }
 
     def set_param(self, u: int, name: str, value: float) -> str:
         """Write one of vehicle u's parameters; '' = done, else why it was refused (the value stays)."""
@@ -201,7 +246,7 @@ class MavlinkFleet:
             t.wpnav_speed_mps = value / 100.0
             step = v.mission.get(v.mission_seq)
             if v.mode == Mode.AUTO and step is not None and step.command != ms.NAV_RETURN_TO_LAUNCH:
-                v.cruise_mps = t.wpnav_speed_mps        # the leg being flown speeds up too, as in ArduCopter
+                v.cruise_mps = t.wpnav_speed_mps  # the leg being flown speeds up too, as in ArduCopter
         elif name == "RTL_ALT":
             if not 100 <= value <= t.alt_max_m * 100:
                 return f"RTL_ALT {value:.6g} cm outside [100, FENCE_ALT_MAX]"
@@ -258,7 +303,7 @@ class MavlinkFleet:
         mav = self.links[u].mav
         keep_time(mav)
         frame = msg.pack(mav)
-        mav.seq = (mav.seq + 1) % 256    # pymavlink counts only in send(): each frame of a vehicle gets the next number
+        mav.seq = (mav.seq + 1) % 256  # pymavlink counts only in send(): each frame of a vehicle gets the next number
         return frame
 
     def _ack(self, u: int, command: int, result: int, target_system: int = 0, target_component: int = 0) -> bytes:
@@ -269,8 +314,17 @@ class MavlinkFleet:
         return self._pack(u, self.m.MAVLink_statustext_message(sev, text.encode()[:50], 0, 0))
 
     # --- telemetry ------------------------------------------------------------------------------
-    def telemetry(self, u: int, now_s: float, pos_xy: np.ndarray, energy_j: float, received_w: float,
-                  lbd: int, lbd_distance_m: float, force: tuple[str, ...] = ()) -> list[bytes]:
+    def telemetry(
+        self,
+        u: int,
+        now_s: float,
+        pos_xy: np.ndarray,
+        energy_j: float,
+        received_w: float,
+        lbd: int,
+        lbd_distance_m: float,
+        force: tuple[str, ...] = (),
+    ) -> list[bytes]:
         """Frames due for vehicle u at simulated time now_s (plus any in `force`). `pos_xy` is the
         reported (noisy) position: GLOBAL_POSITION_INT, LOCAL_POSITION_NED and GPS_RAW_INT agree."""
         link = self.links[u]
@@ -314,95 +368,182 @@ class MavlinkFleet:
         if name == "HEARTBEAT":
             base = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (m.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
             # CRITICAL while a failsafe put the vehicle where it is (ArduPilot's any_failsafe_triggered)
-            state = m.MAV_STATE_POWEROFF if v.dead else (m.MAV_STATE_CRITICAL if v.in_failsafe else
-                                                         (m.MAV_STATE_ACTIVE if v.armed else m.MAV_STATE_STANDBY))
-            return m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA, base, int(v.mode),
-                                               state, 3)
+            state = (
+                m.MAV_STATE_POWEROFF
+                if v.dead
+                else (m.MAV_STATE_CRITICAL if v.in_failsafe else (m.MAV_STATE_ACTIVE if v.armed else m.MAV_STATE_STANDBY))
+            )
+            return m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA, base, int(v.mode), state, 3)
         if name == "SYS_STATUS":
             volt_mv = int(battery_voltage_v(frac) * 1000)
             present, enabled, health = self.sensor_bits(u, pos_xy)
-            return m.MAVLink_sys_status_message(present, enabled, health, 0, volt_mv, -1, int(round(frac * 100)),
-                                                0, 0, 0, 0, 0, 0)
+            return m.MAVLink_sys_status_message(
+                present, enabled, health, 0, volt_mv, -1, int(round(frac * 100)), 0, 0, 0, 0, 0, 0
+            )
         if name == "BATTERY_STATUS":
             volt_mv = int(battery_voltage_v(frac) * 1000)
-            charge = (m.MAV_BATTERY_CHARGE_STATE_CHARGING if received_w > 0 else
-                      m.MAV_BATTERY_CHARGE_STATE_CRITICAL if frac < v.tuning.failsafe_fraction else
-                      m.MAV_BATTERY_CHARGE_STATE_OK)
-            used_hj = int((1.0 - frac) * sc.uav.capacity_j / 100.0)       # hJ, as the message defines
-            return m.MAVLink_battery_status_message(0, m.MAV_BATTERY_FUNCTION_ALL, m.MAV_BATTERY_TYPE_LIPO, 32767,
-                                                    [volt_mv] + [65535] * 9, -1, -1, used_hj,
-                                                    int(round(frac * 100)), 0, charge)
+            charge = (
+                m.MAV_BATTERY_CHARGE_STATE_CHARGING
+                if received_w > 0
+                else m.MAV_BATTERY_CHARGE_STATE_CRITICAL
+                if frac < v.tuning.failsafe_fraction
+                else m.MAV_BATTERY_CHARGE_STATE_OK
+            )
+            used_hj = int((1.0 - frac) * sc.uav.capacity_j / 100.0)  # hJ, as the message defines
+            return m.MAVLink_battery_status_message(
+                0,
+                m.MAV_BATTERY_FUNCTION_ALL,
+                m.MAV_BATTERY_TYPE_LIPO,
+                32767,
+                [volt_mv] + [65535] * 9,
+                -1,
+                -1,
+                used_hj,
+                int(round(frac * 100)),
+                0,
+                charge,
+            )
         if name == "GLOBAL_POSITION_INT":
             lat, lon = self.home.to_geodetic(x_east, y_north)
             return m.MAVLink_global_position_int_message(
-                ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((self.home.alt_m + v.alt_m) * 1000)),
-                int(round(v.alt_m * 1000)), int(round(vn * 100)), int(round(ve * 100)), int(round(-v.climb_mps * 100)),
-                int(round(v.heading_deg * 100)) % 36000)
+                ms,
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                int(round((self.home.alt_m + v.alt_m) * 1000)),
+                int(round(v.alt_m * 1000)),
+                int(round(vn * 100)),
+                int(round(ve * 100)),
+                int(round(-v.climb_mps * 100)),
+                int(round(v.heading_deg * 100)) % 36000,
+            )
         if name == "LOCAL_POSITION_NED":
             return m.MAVLink_local_position_ned_message(ms, y_north, x_east, -v.alt_m, vn, ve, -v.climb_mps)
         if name == "GPS_RAW_INT":
             lat, lon = self.home.to_geodetic(x_east, y_north)
-            h_acc_m = max(self.gps_noise_m * math.sqrt(2.0), MIN_ACCURACY_M)   # radial 1-sigma of the fix noise
+            h_acc_m = max(self.gps_noise_m * math.sqrt(2.0), MIN_ACCURACY_M)  # radial 1-sigma of the fix noise
             alt_mm = int(round((self.home.alt_m + v.alt_m) * 1000))
             cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000 if v.speed_mps > 0.1 else UINT16_UNKNOWN
             return m.MAVLink_gps_raw_int_message(
-                int(now_s * 1e6), m.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)), alt_mm,
-                int(GPS_HDOP * 100), int(GPS_VDOP * 100), int(round(v.speed_mps * 100)), cog, GPS_SATELLITES,
-                alt_mm, int(round(h_acc_m * 1000)), int(MIN_ACCURACY_M * 1000), int(MIN_ACCURACY_M * 1000), 0, 0)
-        if name == "ATTITUDE":       # level flight (the motion model has no tilt); yaw = the heading
+                int(now_s * 1e6),
+                m.GPS_FIX_TYPE_3D_FIX,
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                alt_mm,
+                int(GPS_HDOP * 100),
+                int(GPS_VDOP * 100),
+                int(round(v.speed_mps * 100)),
+                cog,
+                GPS_SATELLITES,
+                alt_mm,
+                int(round(h_acc_m * 1000)),
+                int(MIN_ACCURACY_M * 1000),
+                int(MIN_ACCURACY_M * 1000),
+                0,
+                0,
+            )
+        if name == "ATTITUDE":  # level flight (the motion model has no tilt); yaw = the heading
             yaw = math.radians((v.heading_deg + 180.0) % 360.0 - 180.0)
             return m.MAVLink_attitude_message(ms, 0.0, 0.0, yaw, 0.0, 0.0, math.radians(v.yaw_rate_dps))
-        if name == "VFR_HUD":        # air speed (= ground speed in still air); throttle 50 % in a hover, eq. (4) scaled
+        if name == "VFR_HUD":  # air speed (= ground speed in still air); throttle 50 % in a hover, eq. (4) scaled
             flying = v.armed and v.alt_m > 0.0
-            throttle = int(min(100.0, 50.0 * float(propulsion_power_w(v.airspeed_mps, sc.rotor)) / self._hover_w)) \
-                if flying else 0
-            return m.MAVLink_vfr_hud_message(v.airspeed_mps, v.speed_mps, int(round(v.heading_deg)) % 360, throttle,
-                                             self.home.alt_m + v.alt_m, v.climb_mps)
+            throttle = (
+                int(min(100.0, 50.0 * float(propulsion_power_w(v.airspeed_mps, sc.rotor)) / self._hover_w)) if flying else 0
+            )
+            return m.MAVLink_vfr_hud_message(
+                v.airspeed_mps, v.speed_mps, int(round(v.heading_deg)) % 360, throttle, self.home.alt_m + v.alt_m, v.climb_mps
+            )
         if name == "SYSTEM_TIME":
             return m.MAVLink_system_time_message(self.epoch_unix_us + int(now_s * 1e6), ms)
         if name == "POSITION_TARGET_LOCAL_NED":
             t = v.target_xy if v.target_xy is not None else pos_xy
-            return m.MAVLink_position_target_local_ned_message(ms, m.MAV_FRAME_LOCAL_NED, _TARGET_POSITION_ONLY,
-                                                               float(t[1]), float(t[0]),
-                                                               -float(v.target_alt_m if v.target_alt_m is not None
-                                                                      else v.alt_m), 0, 0, 0, 0, 0, 0, 0, 0)
+            return m.MAVLink_position_target_local_ned_message(
+                ms,
+                m.MAV_FRAME_LOCAL_NED,
+                _TARGET_POSITION_ONLY,
+                float(t[1]),
+                float(t[0]),
+                -float(v.target_alt_m if v.target_alt_m is not None else v.alt_m),
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
         if name == "EXTENDED_SYS_STATE":
             return m.MAVLink_extended_sys_state_message(m.MAV_VTOL_STATE_UNDEFINED, int(v.landed))
         if name == "HOME_POSITION":
-            return m.MAVLink_home_position_message(int(round(self.home.lat_deg * 1e7)), int(round(self.home.lon_deg * 1e7)),
-                                                   int(round(self.home.alt_m * 1000)), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0)
+            return m.MAVLink_home_position_message(
+                int(round(self.home.lat_deg * 1e7)),
+                int(round(self.home.lon_deg * 1e7)),
+                int(round(self.home.alt_m * 1000)),
+                0,
+                0,
+                0,
+                [1, 0, 0, 0],
+                0,
+                0,
+                0,
+                0,
+            )
         if name == "LBDSIL_CHARGING_STATUS":
-            inside = bool(np.min(np.hypot(*(self.fleet.model.site_pos_m[:, :2] - pos_xy).T))
-                          <= sc.laser.charging_radius_m)
-            return m.MAVLink_lbdsil_charging_status_message(ms, int(lbd), float(received_w), float(lbd_distance_m),
-                                                            int(inside))
+            inside = bool(np.min(np.hypot(*(self.fleet.model.site_pos_m[:, :2] - pos_xy).T)) <= sc.laser.charging_radius_m)
+            return m.MAVLink_lbdsil_charging_status_message(ms, int(lbd), float(received_w), float(lbd_distance_m), int(inside))
         if name == "MISSION_CURRENT":
-            state = (m.MISSION_STATE_NO_MISSION if not v.mission else m.MISSION_STATE_COMPLETE if v.mission_done else
-                     m.MISSION_STATE_ACTIVE if v.mode == Mode.AUTO else m.MISSION_STATE_NOT_STARTED)
-            return m.MAVLink_mission_current_message(v.mission_seq, v.mission_total, state,
-                                                     1 if v.mode == Mode.AUTO else 2)
+            state = (
+                m.MISSION_STATE_NO_MISSION
+                if not v.mission
+                else m.MISSION_STATE_COMPLETE
+                if v.mission_done
+                else m.MISSION_STATE_ACTIVE
+                if v.mode == Mode.AUTO
+                else m.MISSION_STATE_NOT_STARTED
+            )
+            return m.MAVLink_mission_current_message(v.mission_seq, v.mission_total, state, 1 if v.mode == Mode.AUTO else 2)
         if name == "AUTOPILOT_VERSION":
-            caps = (m.MAV_PROTOCOL_CAPABILITY_MISSION_INT | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                    | m.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | m.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
-                    | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                    | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | m.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+            caps = (
+                m.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | m.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | m.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+                | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+                | m.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            )
             # identities a ground station shows and tells vehicles apart by (ArduPilot fills them from its
             # git hash and the board's MCU id): the emulator's own hash, a uid per vehicle
             ident = hashlib.sha256(f"lbdsil emulated autopilot {v.index + 1}".encode()).digest()
-            return m.MAVLink_autopilot_version_message(caps, (4 << 24) | (5 << 16), 0, 0, 0, list(EMULATOR_HASH),
-                                                       [0] * 8, [0] * 8, 0, 0, int.from_bytes(ident[:8], "little"),
-                                                       list(ident[8:26]))
+            return m.MAVLink_autopilot_version_message(
+                caps,
+                (4 << 24) | (5 << 16),
+                0,
+                0,
+                0,
+                list(EMULATOR_HASH),
+                [0] * 8,
+                [0] * 8,
+                0,
+                0,
+                int.from_bytes(ident[:8], "little"),
+                list(ident[8:26]),
+            )
         raise ValueError(f"no telemetry message {name!r}")
 
-    def beacon(self, u: int, now_s: float, sensor_id: int, pos_xy: np.ndarray, age_s: float, status: int,
-               source: int) -> bytes:
+    def beacon(self, u: int, now_s: float, sensor_id: int, pos_xy: np.ndarray, age_s: float, status: int, source: int) -> bytes:
         ms = int(now_s * 1000) & 0xFFFFFFFF
-        return self._pack(u, self.m.MAVLink_lbdsil_sensor_beacon_message(
-            ms, sensor_id, float(pos_xy[1]), float(pos_xy[0]), float(age_s), status, source))
+        return self._pack(
+            u,
+            self.m.MAVLink_lbdsil_sensor_beacon_message(
+                ms, sensor_id, float(pos_xy[1]), float(pos_xy[0]), float(age_s), status, source
+            ),
+        )
 
     # --- input --------------------------------------------------------------------------------------
-    def handle(self, u: int, data: bytes, now_s: float, pos_xy: np.ndarray, verified: bool = False,
-               intake: Intake | None = None) -> list[bytes]:
+    def handle(
+        self, u: int, data: bytes, now_s: float, pos_xy: np.ndarray, verified: bool = False, intake: Intake | None = None
+    ) -> list[bytes]:
         """Parse bytes sent to vehicle u and act on them; returns the reply frames. `verified`: the
         signatures were checked by whoever handed the bytes on (the GCS bridge with its own key).
         `intake`, if given, receives the raw bytes of the frames that parsed and passed the signature
@@ -412,8 +553,9 @@ class MavlinkFleet:
         corrupt or truncated sample cannot swallow the frames of the next one.
         """
         link = self.links[u]
-        msgs, bad = parse_sample(link.parser, self.m, data, None if verified else link.verifier, intake,
-                                 known_only=True, speaker=link.speaker)
+        msgs, bad = parse_sample(
+            link.parser, self.m, data, None if verified else link.verifier, intake, known_only=True, speaker=link.speaker
+        )
         link.stats.bad_frames += bad
         if link.verifier is not None:
             link.stats.take_rejections(link.verifier.rejected)
@@ -429,8 +571,10 @@ class MavlinkFleet:
 
     def _dispatch(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
         m, t = self.m, msg.get_type()
-        self._from_companion = msg.get_srcComponent() == m.MAV_COMP_ID_ONBOARD_COMPUTER and \
-            msg.get_srcSystem() in (u + 1, COMPANION_SYSID_BASE + u + 1)       # this vehicle's companion
+        self._from_companion = msg.get_srcComponent() == m.MAV_COMP_ID_ONBOARD_COMPUTER and msg.get_srcSystem() in (
+            u + 1,
+            COMPANION_SYSID_BASE + u + 1,
+        )  # this vehicle's companion
         if self._from_companion:
             self.companion_s[u] = now_s
             self.fleet.companion_heard(u)
@@ -440,7 +584,7 @@ class MavlinkFleet:
             # answers in MAVLink2; the GCS bridge answers a MAVLink1-only ground station in MAVLink1
             stats.mavlink1 += 1
         if getattr(msg, "target_component", 0) not in (0, COMPONENT):
-            stats.other_component += 1        # for a camera or gimbal of this system: the autopilot stays quiet
+            stats.other_component += 1  # for a camera or gimbal of this system: the autopilot stays quiet
             return []
         if t in ("COMMAND_LONG", "COMMAND_INT"):
             return self._command(u, msg, now_s, pos_xy)
@@ -451,18 +595,23 @@ class MavlinkFleet:
             return self._mission_item(u, msg, now_s, pos_xy)
         if t in _MISSION_MESSAGES:
             return self._mission(u, msg, now_s, pos_xy)
-        if t == "SET_MODE":   # the legacy message MAVProxy and QGroundControl send; ACKed like ArduPilot does
+        if t == "SET_MODE":  # the legacy message MAVProxy and QGroundControl send; ACKed like ArduPilot does
             if not msg.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return [self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_UNSUPPORTED, msg.get_srcSystem())]
             res = self.fleet.set_mode(u, int(msg.custom_mode), pos_xy)
-            ack = self._ack(u, m.MAVLINK_MSG_ID_SET_MODE, m.MAV_RESULT_ACCEPTED if res.ok else m.MAV_RESULT_FAILED,
-                            msg.get_srcSystem(), msg.get_srcComponent())
+            ack = self._ack(
+                u,
+                m.MAVLINK_MSG_ID_SET_MODE,
+                m.MAV_RESULT_ACCEPTED if res.ok else m.MAV_RESULT_FAILED,
+                msg.get_srcSystem(),
+                msg.get_srcComponent(),
+            )
             return [ack] if res.ok else [ack, self.statustext(u, res.reason)]
-        if t == "TIMESYNC":   # a request (tc1 = 0) is answered with the vehicle's boot time in ns, as ArduPilot does
+        if t == "TIMESYNC":  # a request (tc1 = 0) is answered with the vehicle's boot time in ns, as ArduPilot does
             if msg.tc1 != 0:
                 return []
             return [self._pack(u, m.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))]
-        if t in _NO_CONTROL:            # setpoint streams the emulation cannot fly: told once a second
+        if t in _NO_CONTROL:  # setpoint streams the emulation cannot fly: told once a second
             return self._reject(u, _NO_CONTROL[t], now_s)
         if t == "REQUEST_DATA_STREAM":
             # the world's rates are per message and shared by every link (the runtimes' too): said once
@@ -477,7 +626,7 @@ class MavlinkFleet:
         if t == "PARAM_REQUEST_READ":
             name = _param_name(msg.param_id)
             name = PARAM_NAMES[msg.param_index] if 0 <= msg.param_index < len(PARAM_NAMES) else name
-            if name not in PARAM_NAMES:     # ArduPilot stays silent; a STATUSTEXT says why nothing comes
+            if name not in PARAM_NAMES:  # ArduPilot stays silent; a STATUSTEXT says why nothing comes
                 return self._reject(u, f"unknown parameter {name[:30]}", now_s)
             return [self._param(u, name)]
         if t == "PARAM_SET":
@@ -498,13 +647,19 @@ class MavlinkFleet:
         seq, session, opcode = int.from_bytes(req[0:2], "little"), req[2], req[3]
         if opcode in (_FTP_ACK, _FTP_NAK):
             return []
-        if opcode in (1, 2):                       # TerminateSession, ResetSessions
+        if opcode in (1, 2):  # TerminateSession, ResetSessions
             reply, data = _FTP_ACK, b""
-        else:                                      # ReadFile, WriteFile, BurstReadFile: no session is open
+        else:  # ReadFile, WriteFile, BurstReadFile: no session is open
             reply, data = _FTP_NAK, bytes([4 if opcode in (5, 7, 15) else 10])
         payload = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, reply, len(data), opcode, 0, 0, 0) + data
-        return [self._pack(u, self.m.MAVLink_file_transfer_protocol_message(
-            msg.target_network, msg.get_srcSystem(), msg.get_srcComponent(), list(payload.ljust(251, b"\0"))))]
+        return [
+            self._pack(
+                u,
+                self.m.MAVLink_file_transfer_protocol_message(
+                    msg.target_network, msg.get_srcSystem(), msg.get_srcComponent(), list(payload.ljust(251, b"\0"))
+                ),
+            )
+        ]
 
     def _reject(self, u: int, reason: str, now_s: float | None = None, kind: Refusal = Refusal.OTHER) -> list[bytes]:
         """A refused guided target: counted, and told by STATUSTEXT (once per TEXT_REPEAT_S for a repeat)."""
@@ -519,8 +674,12 @@ class MavlinkFleet:
 
     def _param(self, u: int, name: str) -> bytes:
         kind = getattr(self.m, f"MAV_PARAM_TYPE_{INT_PARAMS.get(name, 'REAL32')}")
-        return self._pack(u, self.m.MAVLink_param_value_message(name.encode(), float(self.param_values(u)[name]),
-                                                                 kind, len(PARAM_NAMES), PARAM_NAMES.index(name)))
+        return self._pack(
+            u,
+            self.m.MAVLink_param_value_message(
+                name.encode(), float(self.param_values(u)[name]), kind, len(PARAM_NAMES), PARAM_NAMES.index(name)
+            ),
+        )
 
     # --- guided targets -------------------------------------------------------------------------
     def _height(self, frame: int, alt: float, v) -> tuple[float | None, str]:
@@ -535,8 +694,12 @@ class MavlinkFleet:
             if height <= 0.0:
                 return None, f"target {alt:.6g} m AMSL: at or below the ground"
             return height, ""
-        if frame in (m.MAV_FRAME_GLOBAL_RELATIVE_ALT, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                     m.MAV_FRAME_GLOBAL_TERRAIN_ALT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):
+        if frame in (
+            m.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            m.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+            m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+        ):
             if alt < 0.0:
                 return None, f"target altitude {alt:.6g} m below home"
             return alt, ""
@@ -544,11 +707,18 @@ class MavlinkFleet:
 
     def _global_frames(self) -> tuple[int, ...]:
         m = self.m
-        return (m.MAV_FRAME_GLOBAL, m.MAV_FRAME_GLOBAL_INT, m.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
+        return (
+            m.MAV_FRAME_GLOBAL,
+            m.MAV_FRAME_GLOBAL_INT,
+            m.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            m.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+            m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+        )
 
-    def _global_goto(self, u: int, frame: int, lat_deg: float, lon_deg: float, alt: float, pos_xy: np.ndarray,
-                     yaw_deg: float | None = None) -> Result:
+    def _global_goto(
+        self, u: int, frame: int, lat_deg: float, lon_deg: float, alt: float, pos_xy: np.ndarray, yaw_deg: float | None = None
+    ) -> Result:
         """Fly to a geodetic point (lat = lon = 0: stay where it is, as ArduPilot's Location::sanitize)."""
         if frame not in self._global_frames():
             return Result(False, f"target frame {frame}: not a GLOBAL* frame")
@@ -558,8 +728,11 @@ class MavlinkFleet:
         height, why = self._height(frame, alt, v)
         if why:
             return Result(False, why)
-        xy = np.array(pos_xy, dtype=np.float64) if lat_deg == 0.0 and lon_deg == 0.0 else \
-            np.array(self.home.to_local(lat_deg, lon_deg))
+        xy = (
+            np.array(pos_xy, dtype=np.float64)
+            if lat_deg == 0.0 and lon_deg == 0.0
+            else np.array(self.home.to_local(lat_deg, lon_deg))
+        )
         return self.fleet.goto(u, xy, height, yaw_deg, self._cruise(u))
 
     def _position_target(self, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
@@ -576,18 +749,24 @@ class MavlinkFleet:
         frame = msg.coordinate_frame
         use_pos, use_vel = mask & _IGNORE_POS != _IGNORE_POS, mask & _IGNORE_VEL != _IGNORE_VEL
         if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-            local = (m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_LOCAL_OFFSET_NED, m.MAV_FRAME_BODY_NED,
-                     m.MAV_FRAME_BODY_OFFSET_NED, m.MAV_FRAME_BODY_FRD)
+            local = (
+                m.MAV_FRAME_LOCAL_NED,
+                m.MAV_FRAME_LOCAL_OFFSET_NED,
+                m.MAV_FRAME_BODY_NED,
+                m.MAV_FRAME_BODY_OFFSET_NED,
+                m.MAV_FRAME_BODY_FRD,
+            )
             if frame not in local:
                 return self._reject(u, f"position target: frame {frame} not supported", now_s)
             body = frame in (m.MAV_FRAME_BODY_NED, m.MAV_FRAME_BODY_OFFSET_NED, m.MAV_FRAME_BODY_FRD)
             offset = frame != m.MAV_FRAME_LOCAL_NED
 
             def north_east(x: float, y: float) -> tuple[float, float]:
-                if not body:           # BODY_*: forward/right turned by the heading (ArduCopter's rotate_body_frame_to_NE)
+                if not body:  # BODY_*: forward/right turned by the heading (ArduCopter's rotate_body_frame_to_NE)
                     return x, y
                 c, s = math.cos(math.radians(v.heading_deg)), math.sin(math.radians(v.heading_deg))
                 return x * c - y * s, x * s + y * c
+
             if use_pos:
                 if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
                     return self._reject(u, "position target: x/y are not finite", now_s)
@@ -607,10 +786,11 @@ class MavlinkFleet:
                 return self._reject(u, "acceleration targets are not emulated", now_s)
             else:
                 res = self.fleet.set_yaw(u, yaw, yaw_rate) if yaw is not None or yaw_rate is not None else Result(True)
-        else:   # SET_POSITION_TARGET_GLOBAL_INT
+        else:  # SET_POSITION_TARGET_GLOBAL_INT
             if use_pos:
-                res = self._global_goto(u, frame, msg.lat_int / 1e7, msg.lon_int / 1e7,
-                                        msg.alt if not mask & _IGNORE_Z else math.nan, pos_xy, yaw)
+                res = self._global_goto(
+                    u, frame, msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt if not mask & _IGNORE_Z else math.nan, pos_xy, yaw
+                )
             elif use_vel:
                 res = self.fleet.velocity(u, (msg.vy, msg.vx, -msg.vz), yaw, yaw_rate)
             elif mask & _IGNORE_ACC != _IGNORE_ACC:
@@ -626,22 +806,30 @@ class MavlinkFleet:
         mission_type = getattr(msg, "mission_type", m.MAV_MISSION_TYPE_MISSION)
 
         def ack(result: int) -> bytes:
-            return self._pack(u, m.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result,
-                                                                mission_type))
-        if msg.current not in (2, 3) or mission_type != m.MAV_MISSION_TYPE_MISSION:    # an upload's item
+            return self._pack(u, m.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type))
+
+        if msg.current not in (2, 3) or mission_type != m.MAV_MISSION_TYPE_MISSION:  # an upload's item
             item = _item_from(msg)
             partner = (msg.get_srcSystem(), msg.get_srcComponent())
-            return self._mission_out(u, self.missions[u].item(item, partner, now_s, self._check_height)) + \
-                self._apply_lists(u, pos_xy)
+            return self._mission_out(u, self.missions[u].item(item, partner, now_s, self._check_height)) + self._apply_lists(
+                u, pos_xy
+            )
         v = self.fleet.vehicles[u]
         scale = 1e7 if msg.get_type() == "MISSION_ITEM_INT" else 1.0
-        if msg.current == 3:       # change the altitude of the current target
+        if msg.current == 3:  # change the altitude of the current target
             height, why = self._height(msg.frame, msg.z, v)
             if height is None and not why:
                 why = "change altitude: no altitude given"
-            res = Result(False, why) if why else self.fleet.goto(
-                u, v.target_xy if v.target_xy is not None else np.array(pos_xy, dtype=np.float64), height,
-                speed_mps=self._cruise(u))
+            res = (
+                Result(False, why)
+                if why
+                else self.fleet.goto(
+                    u,
+                    v.target_xy if v.target_xy is not None else np.array(pos_xy, dtype=np.float64),
+                    height,
+                    speed_mps=self._cruise(u),
+                )
+            )
         elif msg.command != m.MAV_CMD_NAV_WAYPOINT:
             res = Result(False, f"guided waypoint: command {msg.command} is not NAV_WAYPOINT")
         elif v.mode != Mode.GUIDED:
@@ -673,7 +861,7 @@ class MavlinkFleet:
             out = store.clear(kind, partner)
         elif t == "MISSION_ACK":
             out = store.ack(kind, msg.type, partner)
-        else:       # MISSION_SET_CURRENT: answered with MISSION_CURRENT, as ArduPilot does
+        else:  # MISSION_SET_CURRENT: answered with MISSION_CURRENT, as ArduPilot does
             res = self.fleet.set_mission_current(u, msg.seq, pos_xy)
             if not res.ok:
                 return self._reject(u, res.reason)
@@ -696,20 +884,60 @@ class MavlinkFleet:
             else:
                 it = o.item
                 if o.as_int:
-                    frames.append(self._pack(u, m.MAVLink_mission_item_int_message(
-                        *o.to, it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
-                        it.param3, it.param4, it.x, it.y, it.z, it.mission_type)))
+                    frames.append(
+                        self._pack(
+                            u,
+                            m.MAVLink_mission_item_int_message(
+                                *o.to,
+                                it.seq,
+                                it.frame,
+                                it.command,
+                                it.current,
+                                it.autocontinue,
+                                it.param1,
+                                it.param2,
+                                it.param3,
+                                it.param4,
+                                it.x,
+                                it.y,
+                                it.z,
+                                it.mission_type,
+                            ),
+                        )
+                    )
                 else:
                     scale = 1e7 if it.frame in ms.GLOBAL_FRAMES else 1e4
-                    frames.append(self._pack(u, m.MAVLink_mission_item_message(
-                        *o.to, it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
-                        it.param3, it.param4, it.x / scale, it.y / scale, it.z, it.mission_type)))
+                    frames.append(
+                        self._pack(
+                            u,
+                            m.MAVLink_mission_item_message(
+                                *o.to,
+                                it.seq,
+                                it.frame,
+                                it.command,
+                                it.current,
+                                it.autocontinue,
+                                it.param1,
+                                it.param2,
+                                it.param3,
+                                it.param4,
+                                it.x / scale,
+                                it.y / scale,
+                                it.z,
+                                it.mission_type,
+                            ),
+                        )
+                    )
         return frames
 
     def _check_height(self, item: ms.Item) -> tuple[ms.Result, str]:
         """A mission location's altitude against home's (at or below the ground is refused)."""
-        if item.mission_type != ms.MissionType.MISSION or item.seq == 0 or item.command in ms.LOCATION_FREE \
-                or item.command == ms.NAV_LAND:
+        if (
+            item.mission_type != ms.MissionType.MISSION
+            or item.seq == 0
+            or item.command in ms.LOCATION_FREE
+            or item.command == ms.NAV_LAND
+        ):
             return ms.Result.ACCEPTED, ""
         _height, why = self._height(item.frame, item.z, self.fleet.vehicles[0])
         return (ms.Result.INVALID_PARAM7, f"item {item.seq}: {why}") if why else (ms.Result.ACCEPTED, "")
@@ -746,12 +974,14 @@ class MavlinkFleet:
             if kind == "reached":
                 out.append(self._pack(u, self.m.MAVLink_mission_item_reached_message(int(value))))
             elif kind == "current":
-                out.append(self._pack(u, self._message(u, "MISSION_CURRENT", now_s, np.zeros(2), 0.0, 0.0, -1,
-                                                       math.nan)))
+                out.append(self._pack(u, self._message(u, "MISSION_CURRENT", now_s, np.zeros(2), 0.0, 0.0, -1, math.nan)))
             else:
                 text = str(value)
-                out.append(self.statustext(u, text[:50], self.m.MAV_SEVERITY_WARNING if text.startswith("geofence")
-                                           else self.m.MAV_SEVERITY_INFO))
+                out.append(
+                    self.statustext(
+                        u, text[:50], self.m.MAV_SEVERITY_WARNING if text.startswith("geofence") else self.m.MAV_SEVERITY_INFO
+                    )
+                )
         return out
 
     def _cruise(self, u: int) -> float | None:
@@ -766,8 +996,10 @@ class MavlinkFleet:
             return self._command_checked(u, msg, now_s, pos_xy)
         except (ValueError, OverflowError, TypeError, KeyError, IndexError) as exc:
             self.links[u].stats.rejected_commands += 1
-            return [self._ack(u, msg.command, self.m.MAV_RESULT_DENIED, msg.get_srcSystem(), msg.get_srcComponent()),
-                    self.statustext(u, f"command {msg.command}: bad field ({type(exc).__name__})")]
+            return [
+                self._ack(u, msg.command, self.m.MAV_RESULT_DENIED, msg.get_srcSystem(), msg.get_srcComponent()),
+                self.statustext(u, f"command {msg.command}: bad field ({type(exc).__name__})"),
+            ]
 
     def _deny(self, u: int, cmd: int, msg, reason: str, result: int | None = None) -> list[bytes]:
         """A refused command: COMMAND_ACK FAILED (ArduCopter's answer when it will not do what is asked:
@@ -796,7 +1028,7 @@ class MavlinkFleet:
                 return call.deny(self, REFUSED[call.cmd], m.MAV_RESULT_UNSUPPORTED)
             return call.ack(self, m.MAV_RESULT_UNSUPPORTED)
         res = handler(self, call)
-        if not isinstance(res, Result):         # the handler's own answer
+        if not isinstance(res, Result):  # the handler's own answer
             return res
         if not res.ok:
             self.links[u].stats.rejected_commands += 1
@@ -822,16 +1054,36 @@ def _item_from(msg) -> ms.Item:
         x, y = int(msg.x), int(msg.y)
     else:
         scale = 1e7 if msg.frame in ms.GLOBAL_FRAMES else 1e4
-        x, y = (int(round(c * scale)) if math.isfinite(c) and abs(c * scale) < 2 ** 31 else 2 ** 31 - 1
-                for c in (msg.x, msg.y))
-    return ms.Item(msg.seq, msg.frame, msg.command, msg.autocontinue, msg.param1, msg.param2, msg.param3, msg.param4,
-                   x, y, msg.z, getattr(msg, "mission_type", 0), msg.current)
+        x, y = (int(round(c * scale)) if math.isfinite(c) and abs(c * scale) < 2**31 else 2**31 - 1 for c in (msg.x, msg.y))
+    return ms.Item(
+        msg.seq,
+        msg.frame,
+        msg.command,
+        msg.autocontinue,
+        msg.param1,
+        msg.param2,
+        msg.param3,
+        msg.param4,
+        x,
+        y,
+        msg.z,
+        getattr(msg, "mission_type", 0),
+        msg.current,
+    )
 
 
 _FTP_ACK, _FTP_NAK = 128, 129
-_MISSION_MESSAGES = ("MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST", "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT",
-                     "MISSION_REQUEST", "MISSION_REQUEST_PARTIAL_LIST", "MISSION_CLEAR_ALL", "MISSION_ACK",
-                     "MISSION_SET_CURRENT")
+_MISSION_MESSAGES = (
+    "MISSION_COUNT",
+    "MISSION_WRITE_PARTIAL_LIST",
+    "MISSION_REQUEST_LIST",
+    "MISSION_REQUEST_INT",
+    "MISSION_REQUEST",
+    "MISSION_REQUEST_PARTIAL_LIST",
+    "MISSION_CLEAR_ALL",
+    "MISSION_ACK",
+    "MISSION_SET_CURRENT",
+)
 
 
 _NO_CONTROL = {
@@ -840,4 +1092,3 @@ _NO_CONTROL = {
     "RC_CHANNELS_OVERRIDE": "RC override is not emulated (no RC)",
 }
 """Control streams (MAVSDK's offboard attitude, a joystick) the motion model has no input for."""
-

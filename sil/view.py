@@ -58,19 +58,26 @@ def parse_address(text: str) -> tuple[str, int]:
         try:
             ipaddress.ip_address(host)
         except ValueError:
-            raise ValueError(f"view address {text!r}: the host must be an IP address or localhost "
-                             "(the view binds exactly where it is told)") from None
+            raise ValueError(
+                f"view address {text!r}: the host must be an IP address or localhost (the view binds exactly where it is told)"
+            ) from None
     return host, int(port)
 
 
 def view_layout(scenario) -> dict:
     """What the page draws once: the area, the LBDs, the charging radius, sizes and the clock."""
-    return {"version": VERSION, "scenario": scenario.name,
-            "area": {"center_m": list(scenario.area.center_m), "radius_m": scenario.area.radius_m},
-            "lbds_m": [list(p) for p in scenario.laser.lbd_positions_m()],
-            "charging_radius_m": scenario.laser.charging_radius_m, "altitude_m": scenario.uav.altitude_m,
-            "n_uav": scenario.uav.count, "n_sensor": scenario.sensors.count,
-            "slot_s": scenario.time.slot_s, "episode_slots": scenario.time.episode_slots}
+    return {
+        "version": VERSION,
+        "scenario": scenario.name,
+        "area": {"center_m": list(scenario.area.center_m), "radius_m": scenario.area.radius_m},
+        "lbds_m": [list(p) for p in scenario.laser.lbd_positions_m()],
+        "charging_radius_m": scenario.laser.charging_radius_m,
+        "altitude_m": scenario.uav.altitude_m,
+        "n_uav": scenario.uav.count,
+        "n_sensor": scenario.sensors.count,
+        "slot_s": scenario.time.slot_s,
+        "episode_slots": scenario.time.episode_slots,
+    }
 
 
 def _number(v, what: str, optional: bool = False) -> float | None:
@@ -97,10 +104,12 @@ def view_frame(metrics: dict) -> dict:
     slot = metrics.get("slot")
     if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0:
         raise ValueError(f"slot: {slot!r} is not a slot number")
-    frame = {"slot": slot, **{k: _number(metrics.get(k), k) for k in (
-        "sim_time_s", "peak_aoi_s", "mean_aoi_s", "max_age_s")},
+    frame = {
+        "slot": slot,
+        **{k: _number(metrics.get(k), k) for k in ("sim_time_s", "peak_aoi_s", "mean_aoi_s", "max_age_s")},
         "mean_age_s": _number(metrics.get("mean_age_s"), "mean_age_s", optional=True),
-        **{k: int(_number(metrics.get(k), k) or 0) for k in ("dead_uavs", "collisions")}}
+        **{k: int(_number(metrics.get(k), k) or 0) for k in ("dead_uavs", "collisions")},
+    }
     uavs = metrics.get("uavs")
     if not isinstance(uavs, list) or len(uavs) > MAX_UAVS:
         raise ValueError(f"uavs: not a list of at most {MAX_UAVS}")
@@ -108,12 +117,19 @@ def view_frame(metrics: dict) -> dict:
     for k, u in enumerate(uavs):
         if not isinstance(u, dict) or not isinstance(u.get("sysid"), int) or not isinstance(u.get("mode"), str):
             raise ValueError(f"uavs[{k}]: needs an int sysid and a mode")
-        frame["uavs"].append({
-            "sysid": u["sysid"], "mode": u["mode"][:32], "pos_m": _xy(u.get("pos_m"), f"uavs[{k}].pos_m"),
-            "battery_fraction": _number(u.get("battery_fraction"), f"uavs[{k}].battery_fraction"),
-            "alive": bool(u.get("alive")), "charging": bool(u.get("charging")), "armed": bool(u.get("armed")),
-            "alt_m": _number(u.get("alt_m"), f"uavs[{k}].alt_m"),
-            "target_m": _xy(u.get("target_m"), f"uavs[{k}].target_m")})
+        frame["uavs"].append(
+            {
+                "sysid": u["sysid"],
+                "mode": u["mode"][:32],
+                "pos_m": _xy(u.get("pos_m"), f"uavs[{k}].pos_m"),
+                "battery_fraction": _number(u.get("battery_fraction"), f"uavs[{k}].battery_fraction"),
+                "alive": bool(u.get("alive")),
+                "charging": bool(u.get("charging")),
+                "armed": bool(u.get("armed")),
+                "alt_m": _number(u.get("alt_m"), f"uavs[{k}].alt_m"),
+                "target_m": _xy(u.get("target_m"), f"uavs[{k}].target_m"),
+            }
+        )
     sensors = metrics.get("sensors")
     if not isinstance(sensors, dict):
         raise ValueError("sensors: missing (a world older than the view?)")
@@ -121,10 +137,12 @@ def view_frame(metrics: dict) -> dict:
     n = len(cols["x_m"]) if isinstance(cols["x_m"], list) else -1
     if n < 0 or n > MAX_SENSORS or any(not isinstance(c, list) or len(c) != n for c in cols.values()):
         raise ValueError(f"sensors: x_m, y_m, age_s and ok must be lists of one length <= {MAX_SENSORS}")
-    frame["sensors"] = {"x_m": [_number(v, "sensors.x_m") for v in cols["x_m"]],
-                        "y_m": [_number(v, "sensors.y_m") for v in cols["y_m"]],
-                        "age_s": [_number(v, "sensors.age_s") for v in cols["age_s"]],
-                        "ok": [bool(v) for v in cols["ok"]]}
+    frame["sensors"] = {
+        "x_m": [_number(v, "sensors.x_m") for v in cols["x_m"]],
+        "y_m": [_number(v, "sensors.y_m") for v in cols["y_m"]],
+        "age_s": [_number(v, "sensors.age_s") for v in cols["age_s"]],
+        "ok": [bool(v) for v in cols["ok"]],
+    }
     return frame
 
 
@@ -138,7 +156,7 @@ class ViewState:
         self.max_history = max_history
         self._lock = threading.Lock()
         self._history: list[dict] = []
-        self._first = 0              # index of _history[0] since the start (older slots were let go)
+        self._first = 0  # index of _history[0] since the start (older slots were let go)
         self._latest: dict | None = None
         self.done = False
         self.frames = 0
@@ -155,7 +173,7 @@ class ViewState:
         light["uav_xy"] = [u["pos_m"] for u in frame["uavs"]]
         with self._lock:
             if self._latest is not None and self._history and self._history[-1]["slot"] == frame["slot"]:
-                self._history[-1] = light          # the same slot again (a world that waits): replaced
+                self._history[-1] = light  # the same slot again (a world that waits): replaced
             else:
                 self._history.append(light)
                 if len(self._history) > self.max_history:
@@ -173,9 +191,17 @@ class ViewState:
         """The latest frame and the history from index `since` on (at most MAX_BATCH of it)."""
         with self._lock:
             start = max(since, self._first)
-            part = self._history[start - self._first:start - self._first + MAX_BATCH]
-            return {"version": VERSION, "latest": self._latest, "history": part, "from": start,
-                    "next": start + len(part), "done": self.done, "frames": self.frames, "rejected": self.rejected}
+            part = self._history[start - self._first : start - self._first + MAX_BATCH]
+            return {
+                "version": VERSION,
+                "latest": self._latest,
+                "history": part,
+                "from": start,
+                "next": start + len(part),
+                "done": self.done,
+                "frames": self.frames,
+                "rejected": self.rejected,
+            }
 
 
 def _page() -> bytes:
@@ -212,7 +238,7 @@ class _Server(ThreadingHTTPServer):
 
 def _host_is_loopback(host_header: str) -> bool:
     host = host_header.strip()
-    host = host[1:host.index("]")] if host.startswith("[") and "]" in host else host.rsplit(":", 1)[0]
+    host = host[1 : host.index("]")] if host.startswith("[") and "]" in host else host.rsplit(":", 1)[0]
     if host == "localhost":
         return True
     try:
@@ -226,7 +252,7 @@ class _Handler(BaseHTTPRequestHandler):
     server_version = "lbdsil-view"
     sys_version = ""
     protocol_version = "HTTP/1.0"
-    default_request_version = "HTTP/1.0"      # no bare HTTP/0.9 answers: every error has its status line
+    default_request_version = "HTTP/1.0"  # no bare HTTP/0.9 answers: every error has its status line
     timeout = 10.0
 
     def do_GET(self) -> None:
@@ -265,8 +291,10 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Content-Type-Options", "nosniff")
-        self.send_header("Content-Security-Policy", "default-src 'none'; script-src 'unsafe-inline'; "
-                         "style-src 'unsafe-inline'; connect-src 'self'; img-src 'self' data:")
+        self.send_header(
+            "Content-Security-Policy",
+            "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; connect-src 'self'; img-src 'self' data:",
+        )
         self.end_headers()
         self.wfile.write(body)
         self.server.counters["served"] += 1
@@ -283,7 +311,7 @@ class _Handler(BaseHTTPRequestHandler):
         if code == HTTPStatus.METHOD_NOT_ALLOWED:
             self.send_header("Allow", "GET")
 
-    def log_message(self, format, *args) -> None:     # counted in `counters`, not printed per request
+    def log_message(self, format, *args) -> None:  # counted in `counters`, not printed per request
         pass
 
 
@@ -297,8 +325,7 @@ class ViewServer:
             self.httpd = _Server((host, port), state)
         except OSError as exc:
             raise OSError(exc.errno, f"view: cannot listen on {address}: {exc.strerror}") from None
-        self._thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.1},
-                                        name="view", daemon=True)
+        self._thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.1}, name="view", daemon=True)
 
     @property
     def url(self) -> str:
@@ -355,7 +382,7 @@ class RecordingTail:
                 doc = json.loads(line)
             except ValueError:
                 doc = None
-            if self.lines == 1:            # the header, or nothing of use
+            if self.lines == 1:  # the header, or nothing of use
                 self.layout = doc.get("layout") if isinstance(doc, dict) and isinstance(doc.get("layout"), dict) else None
                 self.skipped += self.layout is None
             elif isinstance(doc, dict):
@@ -376,7 +403,7 @@ def read_recording(session_dir: str | Path) -> tuple[dict, list[dict], int]:
     while tail.offset < size:
         before = tail.offset
         docs += tail.read()
-        if tail.offset == before:        # the file shrank under us: what was read is what there is
+        if tail.offset == before:  # the file shrank under us: what was read is what there is
             break
     if tail.layout is None:
         raise ValueError(f"{path}: the first line is not the layout header")
@@ -425,5 +452,11 @@ def replay(cfg: ViewConfig, stop: threading.Event | None = None, on_serving=None
             state.push(doc)
         state.finish()
         stop.wait(cfg.serve_s if cfg.serve_s > 0 else None)
-        return {"url": view.url, "slots": len(docs), "shown": state.frames, "rejected": state.rejected,
-                "skipped_lines": skipped, "requests": view.counters}
+        return {
+            "url": view.url,
+            "slots": len(docs),
+            "shown": state.frames,
+            "rejected": state.rejected,
+            "skipped_lines": skipped,
+            "requests": view.counters,
+        }

@@ -63,6 +63,7 @@ class WorldConfig:
             raise ValueError("gps_noise_m and battery_noise_fraction must be >= 0")
         self.autopilot.validate()
         from .vehicle import DEFAULT_INTERVALS_S
+
         for name, hz in self.rates_hz:
             if name not in DEFAULT_INTERVALS_S:
                 raise ValueError(f"rates_hz: unknown message {name!r} (known: {', '.join(DEFAULT_INTERVALS_S)})")
@@ -86,13 +87,13 @@ class World:
         self.mav = MavlinkFleet(self.fleet, cfg.home, intervals, gps_noise_m=cfg.gps_noise_m)
         self.rng = np.random.default_rng(cfg.seed)
         self.dt_s = scenario.time.slot_s / cfg.substeps
-        self.substep = 0                       # sub-steps done in the current slot
+        self.substep = 0  # sub-steps done in the current slot
         self.pos = self.state.uav_pos_m[0].copy()
         self.speed_sum = np.zeros(self.model.n_uav)
         self.charging = (np.full(self.model.n_uav, -1), np.zeros(self.model.n_uav), np.full(self.model.n_uav, np.nan))
         self.events: list[tuple[int, str]] = []
-        self.episode = EpisodeMetrics(self.state)   # the batched env's accumulator, B = 1
-        self.trajectory_m = [self.pos.copy()]   # true positions at every slot boundary
+        self.episode = EpisodeMetrics(self.state)  # the batched env's accumulator, B = 1
+        self.trajectory_m = [self.pos.copy()]  # true positions at every slot boundary
         # per vehicle and sensor: slot, age and status of the last fleet beacon sent (NaN: none yet)
         self.fleet_sent = np.full((self.model.n_uav, self.model.n_sensor, 3), np.nan)
 
@@ -144,8 +145,11 @@ class World:
         active = self.fleet.at_altitude()
         stamp = self.slot_stamp_ms()
         # only GUIDED vehicles take targets: one in RTL or LAND (a failsafe) holds nobody up
-        waiting = [u for u in range(self.model.n_uav) if active[u] and self.fleet.vehicles[u].mode == Mode.GUIDED
-                   and self.mav.last_target_ms[u] < stamp]
+        waiting = [
+            u
+            for u in range(self.model.n_uav)
+            if active[u] and self.fleet.vehicles[u].mode == Mode.GUIDED and self.mav.last_target_ms[u] < stamp
+        ]
         if self.now_s == 0.0:
             for u in starting:
                 v = self.fleet.vehicles[u]
@@ -162,16 +166,23 @@ class World:
         out: dict[int, list[bytes]] = {u: [] for u in range(self.model.n_uav)}
         if self.substep == self.cfg.substeps:
             flying = self.fleet.at_altitude()
-            ev = advance_slot(self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None],
-                              flying=flying[None])
+            ev = advance_slot(
+                self.model, self.state, self.pos[None], (self.speed_sum / self.cfg.substeps)[None], flying=flying[None]
+            )
             self.pos = self.state.uav_pos_m[0].copy()
             self.episode.add_slot(self.model, self.state, ev)
             self.trajectory_m.append(self.pos.copy())
             self.speed_sum[:] = 0.0
             self.substep = 0
             self.charging = (ev.charging_lbd[0], ev.received_power_w[0], self._lbd_distance(ev.charging_lbd[0]))
-            for u, text in self.fleet.after_slot(self.pos, self.state.uav_energy_j[0], self.state.uav_alive[0],
-                                                 self.now_s, self.mav.companion_s, self.state.uav_lost[0]):
+            for u, text in self.fleet.after_slot(
+                self.pos,
+                self.state.uav_energy_j[0],
+                self.state.uav_alive[0],
+                self.now_s,
+                self.mav.companion_s,
+                self.state.uav_lost[0],
+            ):
                 self.events.append((u, text))
                 out[u].append(self.mav.statustext(u, text, self.mav.m.MAV_SEVERITY_CRITICAL))
             for u in range(self.model.n_uav):
@@ -184,8 +195,7 @@ class World:
     def snapshot(self) -> dict[int, list[bytes]]:
         """What a vehicle hears at a slot boundary (beacons, energy, telemetry), for the current
         time without advancing it: the world process sends it once before the first slot."""
-        return {u: self._beacons(u, every=True) + [self._energy(u)] + self._telemetry(u)
-                for u in range(self.model.n_uav)}
+        return {u: self._beacons(u, every=True) + [self._energy(u)] + self._telemetry(u) for u in range(self.model.n_uav)}
 
     def episode_stats(self) -> EpisodeStats:
         """The episode so far, in the schema of `lbdsil evaluate` (geofence refusals: the guided
@@ -199,16 +209,33 @@ class World:
         ok = self.model.sensor_operational(st)[0]
         ages = st.sensor_age_s[0]
         xy = st.sensor_pos_m[0]
-        return {"slot": self.slot, "sim_time_s": self.now_s, **self.episode_stats().to_dict(),
-                "max_age_s": float(ages[ok].max()) if ok.any() else 0.0,
-                "mean_age_s": float(ages[ok].mean()) if ok.any() else 0.0,
-                "uavs": [{"sysid": u + 1, "mode": v.mode.name, "armed": v.armed, "alt_m": round(v.alt_m, 2),
-                          "battery_fraction": float(st.uav_energy_j[0, u] / cap), "pos_m": self.pos[u].round(2).tolist(),
-                          "charging": bool(self.charging[0][u] >= 0), "alive": bool(st.uav_alive[0, u]),
-                          "target_m": None if v.target_xy is None else np.round(v.target_xy, 2).tolist()}
-                         for u, v in enumerate(self.fleet.vehicles)],
-                "sensors": {"x_m": xy[:, 0].round(2).tolist(), "y_m": xy[:, 1].round(2).tolist(),
-                            "age_s": ages.round(3).tolist(), "ok": ok.tolist()}}
+        return {
+            "slot": self.slot,
+            "sim_time_s": self.now_s,
+            **self.episode_stats().to_dict(),
+            "max_age_s": float(ages[ok].max()) if ok.any() else 0.0,
+            "mean_age_s": float(ages[ok].mean()) if ok.any() else 0.0,
+            "uavs": [
+                {
+                    "sysid": u + 1,
+                    "mode": v.mode.name,
+                    "armed": v.armed,
+                    "alt_m": round(v.alt_m, 2),
+                    "battery_fraction": float(st.uav_energy_j[0, u] / cap),
+                    "pos_m": self.pos[u].round(2).tolist(),
+                    "charging": bool(self.charging[0][u] >= 0),
+                    "alive": bool(st.uav_alive[0, u]),
+                    "target_m": None if v.target_xy is None else np.round(v.target_xy, 2).tolist(),
+                }
+                for u, v in enumerate(self.fleet.vehicles)
+            ],
+            "sensors": {
+                "x_m": xy[:, 0].round(2).tolist(),
+                "y_m": xy[:, 1].round(2).tolist(),
+                "age_s": ages.round(3).tolist(),
+                "ok": ok.tolist(),
+            },
+        }
 
     def _lbd_distance(self, lbd: np.ndarray) -> np.ndarray:
         lbd_pos = np.asarray(self.scenario.laser.lbd_positions_m())
@@ -227,14 +254,23 @@ class World:
         if self.cfg.battery_noise_fraction > 0:
             energy += self.rng.normal(0.0, self.cfg.battery_noise_fraction) * self.scenario.uav.capacity_j
         lbd, power, dist = self.charging
-        return self.mav.telemetry(u, self.now_s, pos, min(max(energy, 0.0), self.scenario.uav.capacity_j),
-                                  float(power[u]), int(lbd[u]), float(dist[u]), force=self.mav.take_requests(u))
+        return self.mav.telemetry(
+            u,
+            self.now_s,
+            pos,
+            min(max(energy, 0.0), self.scenario.uav.capacity_j),
+            float(power[u]),
+            int(lbd[u]),
+            float(dist[u]),
+            force=self.mav.take_requests(u),
+        )
 
     def _energy(self, u: int) -> bytes:
         """The slot's exact ledger energy (the observation needs it; BATTERY_STATUS is coarse)."""
         m, sc = self.mav.m, self.scenario
-        msg = m.MAVLink_lbdsil_energy_status_message(self.slot_stamp_ms(), float(self.state.uav_energy_j[0, u]),
-                                                      float(sc.uav.capacity_j), int(self.state.uav_alive[0, u]))
+        msg = m.MAVLink_lbdsil_energy_status_message(
+            self.slot_stamp_ms(), float(self.state.uav_energy_j[0, u]), float(sc.uav.capacity_j), int(self.state.uav_alive[0, u])
+        )
         return self.mav._pack(u, msg)
 
     def _beacons(self, u: int, every: bool = False) -> list[bytes]:
@@ -253,12 +289,26 @@ class World:
             if not heard[s]:
                 if not self.cfg.fleet_beacons:
                     continue
-                due = (every or k == 1 or np.isnan(last[s, 0]) or (slot + s) % k == 0 or last[s, 2] != ok[s]
-                       or age < last[s, 1] + (slot - last[s, 0]) * slot_s - 1e-6)    # served since
+                due = (
+                    every
+                    or k == 1
+                    or np.isnan(last[s, 0])
+                    or (slot + s) % k == 0
+                    or last[s, 2] != ok[s]
+                    or age < last[s, 1] + (slot - last[s, 0]) * slot_s - 1e-6
+                )  # served since
                 if not due:
                     continue
-            last[s] = (slot, age, ok[s])       # a radio beacon updates the runtime's table too
-            out.append(self.mav.beacon(u, self.now_s, s, sens[s], age,
-                                       m.LBDSIL_SENSOR_STATUS_OK if ok[s] else m.LBDSIL_SENSOR_STATUS_FAULTY,
-                                       m.LBDSIL_BEACON_SOURCE_RADIO if heard[s] else m.LBDSIL_BEACON_SOURCE_FLEET))
+            last[s] = (slot, age, ok[s])  # a radio beacon updates the runtime's table too
+            out.append(
+                self.mav.beacon(
+                    u,
+                    self.now_s,
+                    s,
+                    sens[s],
+                    age,
+                    m.LBDSIL_SENSOR_STATUS_OK if ok[s] else m.LBDSIL_SENSOR_STATUS_FAULTY,
+                    m.LBDSIL_BEACON_SOURCE_RADIO if heard[s] else m.LBDSIL_BEACON_SOURCE_FLEET,
+                )
+            )
         return out

@@ -100,8 +100,15 @@ class GcsBridge:
     `relay_key`: the world's signing key, to re-sign its frames after renumbering (without it, frames
     signed by the world keep the world's numbering)."""
 
-    def __init__(self, target: str, accept_any: bool = False, key: bytes | None = None, beacons: bool = False,
-                 relay_key: bytes | None = None, trusted: bool = False):
+    def __init__(
+        self,
+        target: str,
+        accept_any: bool = False,
+        key: bytes | None = None,
+        beacons: bool = False,
+        relay_key: bytes | None = None,
+        trusted: bool = False,
+    ):
         self.trusted = trusted
         """`WorldProcessConfig.gcs_unsigned`: the (loopback) GCS's frames are handed on as verified,
         unsigned, and counted (`unsigned_trusted`)."""
@@ -109,8 +116,8 @@ class GcsBridge:
         self.addr = parse_udp(target, "gcs", "udpout")
         host = self.addr[0]
         try:
-            self.peer = (socket.gethostbyname(host), self.addr[1])   # as recvfrom reports the sender
-        except OSError:          # not resolvable (yet): compare with the name as given
+            self.peer = (socket.gethostbyname(host), self.addr[1])  # as recvfrom reports the sender
+        except OSError:  # not resolvable (yet): compare with the name as given
             self.peer = self.addr
         self.accept_any = accept_any
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -151,7 +158,7 @@ class GcsBridge:
         try:
             self.sock.sendto(out, self.addr)
             self.sent += 1
-        except OSError:           # no GCS listening yet: keep running
+        except OSError:  # no GCS listening yet: keep running
             self.errors += 1
 
     def _relay(self, frame: bytes) -> bytes | None:
@@ -166,7 +173,7 @@ class GcsBridge:
         entry = self.m.mavlink_map.get(msgid)
         signed = v2 and bool(frame[2] & IFLAG_SIGNED)
         if entry is None or (signed and self.signer is None and self.relay_key is None):
-            return self.signer.sign(frame) if self.signer is not None else frame     # cannot renumber it
+            return self.signer.sign(frame) if self.signer is not None else frame  # cannot renumber it
         stream = (frame[5], frame[6]) if v2 else (frame[3], frame[4])
         seq = self._seq.get(stream, 0)
         if self.mavlink1 and v2:
@@ -186,11 +193,11 @@ class GcsBridge:
         body = bytearray(frame[:end])
         body[4 if v2 else 2] = seq
         if v2 and self.signer is not None:
-            body[2] &= ~IFLAG_SIGNED & 0xFF          # the signer adds the flag, the CRC and its signature
+            body[2] &= ~IFLAG_SIGNED & 0xFF  # the signer adds the flag, the CRC and its signature
             return self.signer.sign(bytes(body + self._crc(body, crc_extra)))
         out = body + self._crc(body, crc_extra)
-        if signed:        # the world's own signature, same link id and timestamp, over the new header
-            out += frame[end + 2:end + 2 + 7]
+        if signed:  # the world's own signature, same link id and timestamp, over the new header
+            out += frame[end + 2 : end + 2 + 7]
             out += hashlib.sha256(bytes(self.relay_key or b"") + bytes(out)).digest()[:6]
         return bytes(out)
 
@@ -206,7 +213,7 @@ class GcsBridge:
         mav = self._v1_encoders.get(stream)
         if mav is None:
             mav = self._v1_encoders[stream] = self.m.MAVLink(None, srcSystem=stream[0], srcComponent=stream[1])
-        mav.seq = seq      # type: ignore[attr-defined]
+        mav.seq = seq  # type: ignore[attr-defined]
         return msgs[0].pack(mav, force_mavlink1=True)
 
     def receive(self, max_datagrams: int | None = None) -> list[bytes]:
@@ -224,11 +231,11 @@ class GcsBridge:
                 self.rejected_peer += 1
                 continue
             self.received += 1
-            if data[:1] == bytes([MAVLINK2_MARKER]):      # what the GCS speaks decides what it is answered in
+            if data[:1] == bytes([MAVLINK2_MARKER]):  # what the GCS speaks decides what it is answered in
                 self.heard_mavlink2 = True
             elif data[:1] == bytes([MAVLINK1_MARKER]):
                 self.heard_mavlink1 = True
-            if self.verifier is not None:     # keep only the frames signed with the GCS key
+            if self.verifier is not None:  # keep only the frames signed with the GCS key
                 msgs, bad = parse_sample(self.parser, self.m, data, self.verifier)
                 self.bad_frames += bad
                 data = b"".join(bytes(msg.get_msgbuf()) for msg in msgs)
@@ -240,9 +247,16 @@ class GcsBridge:
         return out
 
     def summary(self) -> dict:
-        doc = {"sent": self.sent, "received": self.received, "errors": self.errors, "rejected_peer": self.rejected_peer,
-               "beacons": self.beacons, "lbdsil_left_out": self.lbdsil_left_out, "mavlink1": self.mavlink1,
-               "mavlink1_left_out": self.mavlink1_left_out}
+        doc = {
+            "sent": self.sent,
+            "received": self.received,
+            "errors": self.errors,
+            "rejected_peer": self.rejected_peer,
+            "beacons": self.beacons,
+            "lbdsil_left_out": self.lbdsil_left_out,
+            "mavlink1": self.mavlink1,
+            "mavlink1_left_out": self.mavlink1_left_out,
+        }
         if self.trusted:
             doc |= {"unsigned_trusted": self.unsigned_trusted}
         if self.verifier is not None:
@@ -331,20 +345,26 @@ class WorldProcessConfig:
         parse_clock(self.clock)
         self.vehicles.validate()
         if self.vehicles.arducopter and parse_clock(self.clock) == 0.0:
-            raise ValueError("clock lockstep is not available with --autopilot arducopter: ArduPilot's physics keeps "
-                             "its own time (use --clock realtime or x<k>)")
+            raise ValueError(
+                "clock lockstep is not available with --autopilot arducopter: ArduPilot's physics keeps "
+                "its own time (use --clock realtime or x<k>)"
+            )
         if self.vehicles.arducopter and self.airborne:
-            raise ValueError("airborne is not available with --autopilot arducopter: a real ArduCopter starts on the "
-                             "ground (its runtime arms it and takes off)")
+            raise ValueError(
+                "airborne is not available with --autopilot arducopter: a real ArduCopter starts on the "
+                "ground (its runtime arms it and takes off)"
+            )
         self.scenario.validate()
         dynamics = self.scenario.load().dynamics.model
         if self.vehicles.arducopter and dynamics != "kinematic":
-            raise ValueError(f"dynamics.model = {dynamics!r} models the emulated autopilot: with --autopilot "
-                             "arducopter, ArduCopter's own physics flies the vehicles")
+            raise ValueError(
+                f"dynamics.model = {dynamics!r} models the emulated autopilot: with --autopilot "
+                "arducopter, ArduCopter's own physics flies the vehicles"
+            )
         self.link.validate()
         check_exposure(self.link.listen + self.link.connect, self.mavlink_key, self.insecure)
         if self.mavlink_key:
-            load_key(self.mavlink_key)       # a missing, open or malformed key fails here, not mid-run
+            load_key(self.mavlink_key)  # a missing, open or malformed key fails here, not mid-run
         check_session_nonce(self.session_nonce)
         self.world.validate()
         if self.gcs:
@@ -357,8 +377,10 @@ class WorldProcessConfig:
             if not self.gcs or self.gcs_key:
                 raise ValueError("gcs_unsigned needs a GCS bridge (--gcs udpout:HOST:PORT) and no --gcs-key")
             if not is_loopback_host(parse_udp(self.gcs, "gcs", "udpout")[0]) or self.gcs_accept_any:
-                raise ValueError(f"gcs_unsigned: the GCS {self.gcs} is not on loopback (or --gcs-accept-any is "
-                                 "given): unsigned commands are trusted only from this host's own ground station")
+                raise ValueError(
+                    f"gcs_unsigned: the GCS {self.gcs} is not on loopback (or --gcs-accept-any is "
+                    "given): unsigned commands are trusted only from this host's own ground station"
+                )
         check_number("start_timeout_s", self.start_timeout_s, 0, low_open=True)
         check_number("lockstep_timeout_s", self.lockstep_timeout_s, 0, low_open=True)
         check_number("duration_s", self.duration_s, 0)
@@ -385,8 +407,12 @@ class Ledger:
         self.rejected[cause] = self.rejected.get(cause, 0) + 1
 
     def as_dict(self) -> dict:
-        return {"parsed": self.parsed, "partial": self.partial, "frames": self.frames,
-                "rejected": dict(sorted(self.rejected.items()))}
+        return {
+            "parsed": self.parsed,
+            "partial": self.partial,
+            "frames": self.frames,
+            "rejected": dict(sorted(self.rejected.items())),
+        }
 
 
 def _pass_budget_s(speed: float, substep_s: float) -> float:
@@ -401,8 +427,11 @@ def _percentiles_ms(values_s: list[float]) -> dict:
     if not values_s:
         return {"p50": None, "p99": None, "max": None}
     a = np.array(values_s) * 1e3
-    return {"p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
-            "max": round(float(a.max()), 3)}
+    return {
+        "p50": round(float(np.percentile(a, 50)), 3),
+        "p99": round(float(np.percentile(a, 99)), 3),
+        "max": round(float(a.max()), 3),
+    }
 
 
 def _clock_stats(clock_wall: dict[int, float], t0: float, slot_s: float, substep_s: float, speed: float) -> dict:
@@ -414,8 +443,11 @@ def _clock_stats(clock_wall: dict[int, float], t0: float, slot_s: float, substep
         nominal_s = slot_s / speed
         errors = [abs(clock_wall[b] - clock_wall[a] - nominal_s * (b - a)) for a, b in itertools.pairwise(slots)]
         late = [max(clock_wall[k] - (t0 + (k * slot_s - substep_s) / speed), 0.0) for k in slots if k > 0]
-        doc |= {"nominal_interval_ms": round(nominal_s * 1e3, 3), "interval_error_ms": _percentiles_ms(errors),
-                "late_ms": _percentiles_ms(late)}
+        doc |= {
+            "nominal_interval_ms": round(nominal_s * 1e3, 3),
+            "interval_error_ms": _percentiles_ms(errors),
+            "late_ms": _percentiles_ms(late),
+        }
     return doc
 
 
@@ -427,15 +459,16 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     cfg.validate()
     scenario = cfg.scenario.load()
     if scenario.uav.count > MAX_VEHICLES:
-        raise ValueError(f"uav.count = {scenario.uav.count}: a session holds at most {MAX_VEHICLES} vehicles "
-                         "(one MAVLink system id each)")
+        raise ValueError(
+            f"uav.count = {scenario.uav.count}: a session holds at most {MAX_VEHICLES} vehicles (one MAVLink system id each)"
+        )
     speed = parse_clock(cfg.clock)
     stop = stop or threading.Event()
     if cfg.summary:
-        check_writable(cfg.summary)      # fail now, not after the session
+        check_writable(cfg.summary)  # fail now, not after the session
     if cfg.vehicles.arducopter:
         world: World = SitlWorld(scenario, cfg.world, cfg.vehicles, speed, Path(_sitl_dir(cfg)))
-        world.start(stop)                # EKFs ready before the mission clock starts
+        world.start(stop)  # EKFs ready before the mission clock starts
     else:
         world = World(scenario, cfg.world, airborne=cfg.airborne)
     try:
@@ -473,26 +506,49 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
         tlog.close()
         rejected.close()
         raise
-    stats: dict = {"frames_in": 0, "frames_out": 0, "samples_out": 0, "fleet_frames_out": 0, "dropped": 0,
-                   "bad_samples": 0, "lockstep_timeouts": 0, "handler_errors": 0}
+    stats: dict = {
+        "frames_in": 0,
+        "frames_out": 0,
+        "samples_out": 0,
+        "fleet_frames_out": 0,
+        "dropped": 0,
+        "bad_samples": 0,
+        "lockstep_timeouts": 0,
+        "handler_errors": 0,
+    }
     mav_in, from_gcs = Ledger(), Ledger()
-    seal = JsonSeal(cfg.signing_key())    # clock, metrics, runtime status
-    budget_stops = 0          # passes that ended on their budget with samples still queued
+    seal = JsonSeal(cfg.signing_key())  # clock, metrics, runtime status
+    budget_stops = 0  # passes that ended on their budget with samples still queued
     budget_s = _pass_budget_s(speed, world.dt_s)
     failure: RecordingError | SitlError | None = None
-    gcs = GcsBridge(cfg.gcs, cfg.gcs_accept_any, load_key(cfg.gcs_key) if cfg.gcs_key else None, beacons=cfg.gcs_beacons,
-                    relay_key=cfg.signing_key(), trusted=cfg.gcs_unsigned) if cfg.gcs else None
+    gcs = (
+        GcsBridge(
+            cfg.gcs,
+            cfg.gcs_accept_any,
+            load_key(cfg.gcs_key) if cfg.gcs_key else None,
+            beacons=cfg.gcs_beacons,
+            relay_key=cfg.signing_key(),
+            trusted=cfg.gcs_unsigned,
+        )
+        if cfg.gcs
+        else None
+    )
     gcs_source = f"gcs:{cfg.gcs}"
     try:
         with zenoh.open(cfg.link.zenoh_config()) as session:
             link = FrameLink(session, cfg.link)
             m = world.mav.m
-            out = Outbox(link, cfg, tlog, gcs, stats, fleet_state_ids(m), m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS,
-                         world.scenario.time.slot_s)
+            out = Outbox(
+                link, cfg, tlog, gcs, stats, fleet_state_ids(m), m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS, world.scenario.time.slot_s
+            )
             signing_key = cfg.signing_key() or b""
             # signed session: a keyless flood on mav/in displaces only unsigned samples, never the runtimes'
-            inbox = Inbox(maxlen=MAV_IN_MAXLEN, max_bytes=MAV_IN_MAX_BYTES, max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES,
-                          screen=(lambda item: first_frame_signed(signing_key, item[1])) if signing_key else None)
+            inbox = Inbox(
+                maxlen=MAV_IN_MAXLEN,
+                max_bytes=MAV_IN_MAX_BYTES,
+                max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES,
+                screen=(lambda item: first_frame_signed(signing_key, item[1])) if signing_key else None,
+            )
             link.subscribe(cfg.link.vehicle_in(), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.runtime_status(), status_inbox)
@@ -500,7 +556,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             # lockstep from the ground: t = 0 waits for the takeoff of every vehicle whose runtime came
             expected = [s - 1 for s in cfg.wait_for if s not in stats["runtimes_missing_at_start"]]
             wait_since = None
-            clock_wall: dict[int, float] = {}   # slot -> wall time its clock tick went out
+            clock_wall: dict[int, float] = {}  # slot -> wall time its clock tick went out
             target_delay_s: list[float] = []
 
             runtime_status: dict[str, dict] = {}
@@ -510,15 +566,28 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 carry the runtimes' latest status too: a peer that only connects to the world (the
                 launcher's view) does not hear the runtimes directly."""
                 clock_wall[world.slot] = time.monotonic()
-                link.publish(cfg.link.clock_key(), seal.seal(cfg.link.clock_key(), {
-                    "slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}), JSON_ENCODING)
+                link.publish(
+                    cfg.link.clock_key(),
+                    seal.seal(cfg.link.clock_key(), {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}),
+                    JSON_ENCODING,
+                )
                 for key, data in status_inbox.drain(max_items=STATUS_PER_TICK):
                     named = cfg.link.parse_key(key)
-                    doc = seal.open(key, data)       # signed session: only the runtimes' own, sealed
+                    doc = seal.open(key, data)  # signed session: only the runtimes' own, sealed
                     if named is not None and named.kind == "runtime_status" and doc is not None:
-                        runtime_status[str(named.sysid)] = {k: doc.get(k) for k in (
-                            "phase", "slot", "targets_sent", "resets", "rejected_unsigned", "rejected_bad_signature",
-                            "rejected_replay", "rejected_foreign")}
+                        runtime_status[str(named.sysid)] = {
+                            k: doc.get(k)
+                            for k in (
+                                "phase",
+                                "slot",
+                                "targets_sent",
+                                "resets",
+                                "rejected_unsigned",
+                                "rejected_bad_signature",
+                                "rejected_replay",
+                                "rejected_foreign",
+                            )
+                        }
                 doc = world.metrics() | {"runtimes": runtime_status}
                 link.publish(cfg.link.metrics_key(), seal.seal(cfg.link.metrics_key(), doc), JSON_ENCODING)
                 metrics_log.write(doc)
@@ -529,12 +598,15 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 before = world.mav.last_target_ms[u]
                 try:
                     replies = world.receive(u, data, verified, intake)
-                except Exception:   # a message no check foresaw must not stop the world
+                except Exception:  # a message no check foresaw must not stop the world
                     stats["handler_errors"] += 1
                     log.debug("vehicle %d: a sample's handler failed", u + 1, exc_info=True)
                     return None
-                if world.mav.last_target_ms[u] != before and world.mav.last_target_ms[u] == world.slot_stamp_ms() \
-                        and world.slot in clock_wall:   # the slot's waypoint: how long after its tick
+                if (
+                    world.mav.last_target_ms[u] != before
+                    and world.mav.last_target_ms[u] == world.slot_stamp_ms()
+                    and world.slot in clock_wall
+                ):  # the slot's waypoint: how long after its tick
                     target_delay_s.append(time.monotonic() - clock_wall[world.slot])
                 return [(u, reply) for reply in replies]
 
@@ -561,14 +633,14 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 for data in gcs.receive(GCS_DATAGRAMS_PER_PASS) if gcs else ():
                     intake, verified = Intake(), gcs is not None and gcs.verified
                     ok, replies = True, []
-                    for u in range(world.model.n_uav):   # each vehicle drops what is not for it
+                    for u in range(world.model.n_uav):  # each vehicle drops what is not for it
                         got = deliver(u, data, verified, intake if u == 0 else None)
                         ok, replies = ok and got is not None, replies + (got or [])
                     record(from_gcs, gcs_source, data, intake, None if ok else "handler_error")
                     for dst, reply in replies:
                         out.queue(dst, reply, world.now_s)
                 while time.monotonic() < until:
-                    batch = inbox.drain(max_items=1)     # one at a time: the budget is checked per sample
+                    batch = inbox.drain(max_items=1)  # one at a time: the budget is checked per sample
                     if not batch:
                         break
                     key, data = batch[0]
@@ -595,7 +667,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                     rejected.flush()
                     metrics_log.flush()
 
-            for u, frames in world.snapshot().items():   # the start state, then the first tick
+            for u, frames in world.snapshot().items():  # the start state, then the first tick
                 for frame in frames:
                     out.queue(u, frame, world.now_s)
             out.commit()
@@ -607,13 +679,18 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
                     serve_incoming(time.monotonic() + budget_s)
                     save()
-                    if time.monotonic() - last_report > 5.0:     # bad input: one line per 5 s at most
+                    if time.monotonic() - last_report > 5.0:  # bad input: one line per 5 s at most
                         # (frames for another vehicle are not bad: a GCS talking to one vehicle reaches them all)
-                        bad = stats["bad_samples"] + world.mav.rejections().total() + sum(
-                            lk.stats.bad_frames + lk.stats.rejected_commands for lk in world.mav.links)
+                        bad = (
+                            stats["bad_samples"]
+                            + world.mav.rejections().total()
+                            + sum(lk.stats.bad_frames + lk.stats.rejected_commands for lk in world.mav.links)
+                        )
                         if bad > reported:
-                            print(f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s "
-                                  f"({bad} in all)", file=sys.stderr)
+                            print(
+                                f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s ({bad} in all)",
+                                file=sys.stderr,
+                            )
                             reported = bad
                         last_report = time.monotonic()
                     if speed == 0.0 and world.substep == 0 and world.waiting_for(expected):
@@ -641,7 +718,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                         time.sleep(min(ahead, 0.0005))
                         serve_incoming(due)
                         out.flush()
-                    while not world.can_step() and not stop.is_set():   # real autopilots set the pace
+                    while not world.can_step() and not stop.is_set():  # real autopilots set the pace
                         time.sleep(0.0005)
                         world.idle()
                         serve_incoming(time.monotonic() + budget_s)
@@ -655,36 +732,47 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 if gcs is not None:
                     gcs.close()
     finally:
-        for rec in (tlog, rejected, metrics_log):      # what is in memory goes out, also after an error elsewhere
+        for rec in (tlog, rejected, metrics_log):  # what is in memory goes out, also after an error elsewhere
             try:
                 rec.close()
             except RecordingError as exc:
                 failure = failure or exc
-    stats["frames_in"] = mav_in.parsed        # samples, as always (the launcher's "messages received")
+    stats["frames_in"] = mav_in.parsed  # samples, as always (the launcher's "messages received")
     wall = time.time() - start_wall
     delays = np.array(target_delay_s) * 1e6
-    summary = {"slots": world.slot, "sim_time_s": world.now_s, "wall_time_s": wall,
-               "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
-               **world.episode_stats().to_dict(),
-               "events": [{"sysid": u + 1, "text": text} for u, text in world.events],
-               "command_latency_us": {"p50": float(np.percentile(delays, 50)) if len(delays) else None,
-                                      "p99": float(np.percentile(delays, 99)) if len(delays) else None,
-                                      "samples": len(delays)},
-               "clock": _clock_stats(clock_wall, t0, scenario.time.slot_s, world.dt_s, speed),
-               "tlog_frames": tlog.frames,
-               "recordings": {"tlog": tlog.stats(), "rejected_log": rejected.stats(),
-                              "metrics_log": metrics_log.stats()},
-               "inbox": {"mav_in": {**inbox.accounting(), **mav_in.as_dict(), "budget_stops": budget_stops,
-                                    "pass_budget_ms": round(budget_s * 1e3, 3)},
-                         "runtime_status": status_inbox.counters()},
-               "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
-               "gcs": gcs.summary() | from_gcs.as_dict() if gcs else None, **stats,
-               "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict(),
-                            "status_rejected": dict(seal.rejected)},
-               "error": str(failure) if failure else None,
-               "autopilot": cfg.vehicles.autopilot,
-               **({"arducopter": world.sitl_report()} if isinstance(world, SitlWorld) else {}),
-               "trajectory_m": np.array(world.trajectory_m).round(6).tolist()}
+    summary = {
+        "slots": world.slot,
+        "sim_time_s": world.now_s,
+        "wall_time_s": wall,
+        "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
+        **world.episode_stats().to_dict(),
+        "events": [{"sysid": u + 1, "text": text} for u, text in world.events],
+        "command_latency_us": {
+            "p50": float(np.percentile(delays, 50)) if len(delays) else None,
+            "p99": float(np.percentile(delays, 99)) if len(delays) else None,
+            "samples": len(delays),
+        },
+        "clock": _clock_stats(clock_wall, t0, scenario.time.slot_s, world.dt_s, speed),
+        "tlog_frames": tlog.frames,
+        "recordings": {"tlog": tlog.stats(), "rejected_log": rejected.stats(), "metrics_log": metrics_log.stats()},
+        "inbox": {
+            "mav_in": {
+                **inbox.accounting(),
+                **mav_in.as_dict(),
+                "budget_stops": budget_stops,
+                "pass_budget_ms": round(budget_s * 1e3, 3),
+            },
+            "runtime_status": status_inbox.counters(),
+        },
+        "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
+        "gcs": gcs.summary() | from_gcs.as_dict() if gcs else None,
+        **stats,
+        "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict(), "status_rejected": dict(seal.rejected)},
+        "error": str(failure) if failure else None,
+        "autopilot": cfg.vehicles.autopilot,
+        **({"arducopter": world.sitl_report()} if isinstance(world, SitlWorld) else {}),
+        "trajectory_m": np.array(world.trajectory_m).round(6).tolist(),
+    }
     if cfg.summary:
         try:
             write_json_atomic(cfg.summary, summary)
@@ -699,12 +787,18 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
 def _warm_up(world: World) -> None:
     """Run the physics slot once on a copy of the start state (thrown away): its numba kernels
     compile now, not in the first slot on the clock (half a second late otherwise)."""
-    advance_slot(world.model, copy.deepcopy(world.state), world.pos[None], np.zeros((1, world.model.n_uav)),
-                 flying=world.fleet.at_altitude()[None])
+    advance_slot(
+        world.model,
+        copy.deepcopy(world.state),
+        world.pos[None],
+        np.zeros((1, world.model.n_uav)),
+        flying=world.fleet.at_altitude()[None],
+    )
 
 
-def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event, idle=lambda: None,
-                       seal: JsonSeal | None = None) -> list[int]:
+def _wait_for_runtimes(
+    cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Event, idle=lambda: None, seal: JsonSeal | None = None
+) -> list[int]:
     """Block until every sysid in cfg.wait_for has published its status (or the timeout); returns
     the ones still missing. `idle` runs meanwhile (real autopilots keep talking). In a signed
     session only a status whose seal verifies counts: a keyless peer cannot open the gate."""
@@ -719,8 +813,10 @@ def _wait_for_runtimes(cfg: WorldProcessConfig, inbox: Inbox, stop: threading.Ev
         idle()
         time.sleep(0.01)
     if missing:
-        print(f"lbdsil world: starting without runtimes {sorted(missing)} (none heard within "
-              f"{cfg.start_timeout_s:g} s)", file=sys.stderr)
+        print(
+            f"lbdsil world: starting without runtimes {sorted(missing)} (none heard within {cfg.start_timeout_s:g} s)",
+            file=sys.stderr,
+        )
     return sorted(missing)
 
 
@@ -733,13 +829,22 @@ class Outbox:
     `mav/fleet` key: a runtime's input then grows by four frames per teammate and slot, not by a
     teammate's whole stream, and its picture at the decision is the one the full stream gives."""
 
-    def __init__(self, link: FrameLink, cfg: WorldProcessConfig, tlog: TlogWriter, gcs: GcsBridge | None,
-                 stats: dict, fleet_ids: frozenset[int] = frozenset(), boundary_id: int = -1, slot_s: float = 1.0):
+    def __init__(
+        self,
+        link: FrameLink,
+        cfg: WorldProcessConfig,
+        tlog: TlogWriter,
+        gcs: GcsBridge | None,
+        stats: dict,
+        fleet_ids: frozenset[int] = frozenset(),
+        boundary_id: int = -1,
+        slot_s: float = 1.0,
+    ):
         self.link, self.cfg, self.tlog, self.gcs, self.stats = link, cfg, tlog, gcs, stats
         self.fleet_ids, self.boundary_id, self.slot_s = fleet_ids, boundary_id, slot_s
         self.rng = np.random.default_rng(cfg.world.seed + 1)
         self.pending: dict[int, list[bytes]] = {}
-        self.fleet_latest: dict[int, dict[int, bytes]] = {}   # vehicle -> msgid -> newest frame, in arrival order
+        self.fleet_latest: dict[int, dict[int, bytes]] = {}  # vehicle -> msgid -> newest frame, in arrival order
         self.fleet_due: set[int] = set()
         self.fleet_sent_s: dict[int, float] = {}
         self.delayed: list[tuple[float, int, str, bytes, int]] = []
@@ -755,7 +860,7 @@ class Outbox:
     def queue(self, u: int, frame: bytes, sim_s: float) -> None:
         self.tlog.write(sim_s, frame)
         if self.gcs is not None:
-            self.gcs.send(frame)   # the ground station sees the unimpaired stream
+            self.gcs.send(frame)  # the ground station sees the unimpaired stream
         if self.cfg.drop_rate and self.rng.random() < self.cfg.drop_rate:
             self.stats["dropped"] += 1
             return

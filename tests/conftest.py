@@ -39,4 +39,3 @@ class InThread:
         self.stop.set()
         self.thread.join(timeout=10)
         assert not self.thread.is_alive()
-

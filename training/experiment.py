@@ -61,8 +61,10 @@ class ExperimentConfig:
     """DAgger rounds of the warm start."""
     algo_overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--algo-set", "metavar": "KEY=VALUE"})
     """Algorithm config overrides (KEY=VALUE) for every run."""
-    baselines: tuple[str, ...] = field(default=("heuristic:cycle", "heuristic:tour", "heuristic:greedy", "heuristic:lead"),
-                                       metadata={"csv": True, "metavar": "POLICY,POLICY,..."})
+    baselines: tuple[str, ...] = field(
+        default=("heuristic:cycle", "heuristic:tour", "heuristic:greedy", "heuristic:lead"),
+        metadata={"csv": True, "metavar": "POLICY,POLICY,..."},
+    )
     """Non-learned policies evaluated beside the runs."""
     backend: str = field(default="local", metadata={"choices": ("local", "ray"), "metavar": "local|ray"})
     """Where the runs train: local (processes on this machine) or ray (one Ray task per run; pip install "lbdsil[ray]")."""
@@ -81,7 +83,7 @@ class ExperimentConfig:
         if self.address not in ("", "auto") and not (host and port.isdigit() and 0 < int(port) < 65536):
             raise ValueError(f"address = {self.address!r}: use auto or HOST:PORT, e.g. 127.0.0.1:6380")
         if self.backend == "ray" and importlib.util.find_spec("ray") is None:
-            raise ValueError(f"backend = {self.backend!r}: ray is not installed (pip install \"lbdsil[ray]\")")
+            raise ValueError(f'backend = {self.backend!r}: ray is not installed (pip install "lbdsil[ray]")')
         if self.parallel < 1:
             raise ValueError(f"parallel = {self.parallel}: must be >= 1")
         if self.env_steps < 1:
@@ -113,10 +115,19 @@ def train_config(cfg: ExperimentConfig, algo: str, seed: int) -> TrainConfig:
     """The training of one run of the grid, the same on every backend: one torch thread, no
     progress bar, resumed when the run left a checkpoint (decided when the run starts)."""
     run_dir = Path(cfg.out) / run_name(algo, seed)
-    return TrainConfig(algo=algo, scenario=cfg.scenario, algo_overrides=cfg.algo_overrides, env_steps=cfg.env_steps,
-                       seed=seed, out=str(run_dir), threads=1, progress=False, warm_start=cfg.warm_start,
-                       warm_start_rounds=cfg.warm_start_rounds,
-                       resume=(run_dir / "checkpoint.pt").exists()).validate()
+    return TrainConfig(
+        algo=algo,
+        scenario=cfg.scenario,
+        algo_overrides=cfg.algo_overrides,
+        env_steps=cfg.env_steps,
+        seed=seed,
+        out=str(run_dir),
+        threads=1,
+        progress=False,
+        warm_start=cfg.warm_start,
+        warm_start_rounds=cfg.warm_start_rounds,
+        resume=(run_dir / "checkpoint.pt").exists(),
+    ).validate()
 
 
 def start_run(cfg: ExperimentConfig, algo: str, seed: int) -> tuple[subprocess.Popen, IO[str]]:
@@ -159,9 +170,13 @@ def train_all(cfg: ExperimentConfig) -> list[Path]:
     todo = [(a, s) for a in cfg.algos for s in cfg.seeds if not _done(out / run_name(a, s), cfg.env_steps)]
     if cfg.backend == "ray":
         from .experiment_ray import train_on_ray
+
         shared = _absolute_paths(cfg)
-        train_on_ray([(run_name(a, s), functools.partial(start_run, shared, a, s)) for a, s in todo],
-                     address=cfg.address, parallel=cfg.parallel)
+        train_on_ray(
+            [(run_name(a, s), functools.partial(start_run, shared, a, s)) for a, s in todo],
+            address=cfg.address,
+            parallel=cfg.parallel,
+        )
     else:
         _train_local(cfg, todo)
     return [out / run_name(a, s) for a in cfg.algos for s in cfg.seeds]
@@ -173,9 +188,8 @@ def run_timing(run_dir: Path, target_peak_s: float) -> dict:
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     warm = run_dir / "warm_start.json"
     warm_s = 0.0
-    if warm.exists():   # runs before "wall_s" was recorded: config.json is written just before the warm start
-        warm_s = json.loads(warm.read_text()).get("wall_s",
-                                                  warm.stat().st_mtime - (run_dir / "config.json").stat().st_mtime)
+    if warm.exists():  # runs before "wall_s" was recorded: config.json is written just before the warm start
+        warm_s = json.loads(warm.read_text()).get("wall_s", warm.stat().st_mtime - (run_dir / "config.json").stat().st_mtime)
     # wall_s restarts at 0 on --resume: accumulate over segments
     offset, prev, walls = 0.0, 0.0, []
     for r in rows:
@@ -183,21 +197,32 @@ def run_timing(run_dir: Path, target_peak_s: float) -> dict:
             offset += prev
         prev = r["wall_s"]
         walls.append(offset + r["wall_s"])
-    beat = next((warm_s + w for r, w in zip(rows, walls, strict=True)
-                 if r["eval_deaths"] == 0 and r["eval_peak_aoi_s"] < target_peak_s), None)
+    beat = next(
+        (warm_s + w for r, w in zip(rows, walls, strict=True) if r["eval_deaths"] == 0 and r["eval_peak_aoi_s"] < target_peak_s),
+        None,
+    )
     total = warm_s + walls[-1]
-    return {"wall_s": round(total, 1), "warm_start_s": round(warm_s, 1), "env_steps": rows[-1]["env_steps"],
-            "env_steps_per_s": round(rows[-1]["env_steps"] / max(walls[-1], 1e-9), 1),
-            "time_to_beat_s": None if beat is None else round(beat, 1)}
+    return {
+        "wall_s": round(total, 1),
+        "warm_start_s": round(warm_s, 1),
+        "env_steps": rows[-1]["env_steps"],
+        "env_steps_per_s": round(rows[-1]["env_steps"] / max(walls[-1], 1e-9), 1),
+        "time_to_beat_s": None if beat is None else round(beat, 1),
+    }
 
 
 def _evaluate_both(policy, sc, unseen: tuple[int, ...]) -> dict:
     train_layout = evaluate(policy, sc, episodes=1)
     other = evaluate(policy, sc, episodes=1, layout_seeds=unseen)
-    return {"peak": train_layout["peak_aoi_s"]["mean"], "mean": train_layout["mean_aoi_s"]["mean"],
-            "deaths": train_layout["dead_uavs"], "peak_unseen": other["peak_aoi_s"]["mean"],
-            "peak_unseen_per_layout": other["peak_aoi_s_per_layout"], "mean_unseen": other["mean_aoi_s"]["mean"],
-            "deaths_unseen": other["dead_uavs"]}
+    return {
+        "peak": train_layout["peak_aoi_s"]["mean"],
+        "mean": train_layout["mean_aoi_s"]["mean"],
+        "deaths": train_layout["dead_uavs"],
+        "peak_unseen": other["peak_aoi_s"]["mean"],
+        "peak_unseen_per_layout": other["peak_aoi_s_per_layout"],
+        "mean_unseen": other["mean_aoi_s"]["mean"],
+        "deaths_unseen": other["dead_uavs"],
+    }
 
 
 def _stats(values: list[float]) -> dict:
@@ -208,15 +233,18 @@ def yardsticks(cfg: ExperimentConfig, sc) -> tuple[dict, list[dict]]:
     """The baselines' figures and the lower bounds. They depend on the scenario, the layouts and the
     (deterministic) baselines only, and the cycle planner takes seconds per layout, so they are kept
     in `out/baselines.json` and reused while those match (delete the file to evaluate them again)."""
-    key = {"scenario_digest": scenario_digest(sc), "unseen_layouts": [int(x) for x in cfg.unseen_layouts],
-           "baselines": list(cfg.baselines)}
+    key = {
+        "scenario_digest": scenario_digest(sc),
+        "unseen_layouts": [int(x) for x in cfg.unseen_layouts],
+        "baselines": list(cfg.baselines),
+    }
     path = Path(cfg.out) / "baselines.json"
     try:
         kept = json.loads(path.read_text())
         if kept.get("key") == key:
             return kept["baselines"], kept["bounds"]
     except (OSError, ValueError, AttributeError, KeyError):
-        pass            # none yet, or unreadable: evaluate afresh
+        pass  # none yet, or unreadable: evaluate afresh
     baselines = {name: _evaluate_both(load_policy(name, sc), sc, cfg.unseen_layouts) for name in cfg.baselines}
     bounds = lower_bounds(sc, (sc.sensors.layout_seed, *cfg.unseen_layouts))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -227,29 +255,48 @@ def yardsticks(cfg: ExperimentConfig, sc) -> tuple[dict, list[dict]]:
 def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
     sc = cfg.scenario.load()
     baselines, bounds = yardsticks(cfg, sc)
-    bound = {"peak": bounds[0]["lower_bound_s"], "peak_unseen": float(np.mean([b["lower_bound_s"] for b in bounds[1:]])),
-             "per_layout": bounds}
+    bound = {
+        "peak": bounds[0]["lower_bound_s"],
+        "peak_unseen": float(np.mean([b["lower_bound_s"] for b in bounds[1:]])),
+        "per_layout": bounds,
+    }
     target = baselines.get("heuristic:greedy", {}).get("peak", float("-inf"))
     runs: dict[str, dict] = {}
     per_algo: dict[str, list[dict]] = {}
     for run_dir in run_dirs:
         algo = json.loads((run_dir / "config.json").read_text())["train"]["algo"]
-        entry = {"algo": algo, **run_timing(run_dir, target),
-                 "final": _evaluate_both(load_policy(str(run_dir / "checkpoint.pt"), sc), sc, cfg.unseen_layouts)}
+        entry = {
+            "algo": algo,
+            **run_timing(run_dir, target),
+            "final": _evaluate_both(load_policy(str(run_dir / "checkpoint.pt"), sc), sc, cfg.unseen_layouts),
+        }
         if (run_dir / "best.pt").exists():
             entry["best"] = _evaluate_both(load_policy(str(run_dir / "best.pt"), sc), sc, cfg.unseen_layouts)
         runs[run_dir.name] = entry
         per_algo.setdefault(algo, []).append(entry)
     results = {}
     for algo, entries in per_algo.items():
-        results[algo] = {which: {m: _stats([e[which][m] for e in entries])
-                                 for m in ("peak", "peak_unseen", "mean", "mean_unseen", "deaths", "deaths_unseen")}
-                         for which in ("final", "best") if all(which in e for e in entries)}
+        results[algo] = {
+            which: {
+                m: _stats([e[which][m] for e in entries])
+                for m in ("peak", "peak_unseen", "mean", "mean_unseen", "deaths", "deaths_unseen")
+            }
+            for which in ("final", "best")
+            if all(which in e for e in entries)
+        }
         results[algo]["wall_s"] = _stats([e["wall_s"] for e in entries])
-    summary = {"env_steps": cfg.env_steps, "seeds": list(cfg.seeds), "overrides": list(cfg.scenario.overrides),
-               "algo_overrides": list(cfg.algo_overrides), "warm_start": cfg.warm_start,
-               "eta_le": sc.laser.efficiency, "lower_bound": bound, "baselines": baselines, "runs": runs,
-               "results": results}
+    summary = {
+        "env_steps": cfg.env_steps,
+        "seeds": list(cfg.seeds),
+        "overrides": list(cfg.scenario.overrides),
+        "algo_overrides": list(cfg.algo_overrides),
+        "warm_start": cfg.warm_start,
+        "eta_le": sc.laser.efficiency,
+        "lower_bound": bound,
+        "baselines": baselines,
+        "runs": runs,
+        "results": results,
+    }
     out = Path(cfg.out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "summary.md").write_text(summary_markdown(summary))
@@ -258,41 +305,60 @@ def summarise(cfg: ExperimentConfig, run_dirs: list[Path]) -> dict:
 
 def summary_markdown(summary: dict) -> str:
     """Tables of one experiment: per algorithm (mean ± std over seeds), per run, and the baselines."""
+
     def pm(d: dict, fmt: str = ".0f") -> str:
         return f"{d['mean']:{fmt}} ± {d['std']:{fmt}}"
+
     lb = summary.get("lower_bound")
 
     def ratio(peak: float, key: str) -> str:
         return f" ({peak / lb[key]:.2f}x)" if lb else ""
-    rows = [f"Budget {summary['env_steps']:,} env-steps per run, seeds {summary['seeds']}, "
-            f"eta_le = {summary['eta_le']}" + (f", warm start {summary['warm_start']}" if summary["warm_start"] else "")
-            + (f", {' '.join(summary['algo_overrides'])}" if summary["algo_overrides"] else "") + ".", "",
-            "| policy | peak AoI, layout 0 (s) (x bound) | peak AoI, unseen (s) (x bound) | mean AoI, layout 0 (s) "
-            "| deaths (layout 0 / unseen) | wall (min) |",
-            "|---|---:|---:|---:|---:|---:|"]
+
+    rows = [
+        f"Budget {summary['env_steps']:,} env-steps per run, seeds {summary['seeds']}, "
+        f"eta_le = {summary['eta_le']}"
+        + (f", warm start {summary['warm_start']}" if summary["warm_start"] else "")
+        + (f", {' '.join(summary['algo_overrides'])}" if summary["algo_overrides"] else "")
+        + ".",
+        "",
+        "| policy | peak AoI, layout 0 (s) (x bound) | peak AoI, unseen (s) (x bound) | mean AoI, layout 0 (s) "
+        "| deaths (layout 0 / unseen) | wall (min) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for algo, r in summary["results"].items():
         for which in ("final", "best"):
             if which in r:
                 d = r[which]
-                rows.append(f"| {algo} ({which}) | {pm(d['peak'])}{ratio(d['peak']['mean'], 'peak')} | "
-                            f"{pm(d['peak_unseen'])}{ratio(d['peak_unseen']['mean'], 'peak_unseen')} | {pm(d['mean'], '.1f')} | "
-                            f"{sum(d['deaths']['values']):.0f} / {sum(d['deaths_unseen']['values']):.0f} | "
-                            f"{r['wall_s']['mean'] / 60:.0f} |")
+                rows.append(
+                    f"| {algo} ({which}) | {pm(d['peak'])}{ratio(d['peak']['mean'], 'peak')} | "
+                    f"{pm(d['peak_unseen'])}{ratio(d['peak_unseen']['mean'], 'peak_unseen')} | {pm(d['mean'], '.1f')} | "
+                    f"{sum(d['deaths']['values']):.0f} / {sum(d['deaths_unseen']['values']):.0f} | "
+                    f"{r['wall_s']['mean'] / 60:.0f} |"
+                )
     if lb:
         rows.append(f"| lower bound (proven, docs/bounds.md) | {lb['peak']:.0f} | {lb['peak_unseen']:.0f} | — | — | — |")
     for name, b in summary["baselines"].items():
-        rows.append(f"| {name} | {b['peak']:.0f}{ratio(b['peak'], 'peak')} | "
-                    f"{b['peak_unseen']:.0f}{ratio(b['peak_unseen'], 'peak_unseen')} | {b['mean']:.1f} | "
-                    f"{b['deaths']} / {b['deaths_unseen']} | — |")
-    rows += ["", "| run | final: peak / unseen peak / mean (s) | best: peak / unseen peak / mean (s) | wall (min) | "
-             "env-steps/s | first eval below greedy (min) |", "|---|---|---|---:|---:|---:|"]
+        rows.append(
+            f"| {name} | {b['peak']:.0f}{ratio(b['peak'], 'peak')} | "
+            f"{b['peak_unseen']:.0f}{ratio(b['peak_unseen'], 'peak_unseen')} | {b['mean']:.1f} | "
+            f"{b['deaths']} / {b['deaths_unseen']} | — |"
+        )
+    rows += [
+        "",
+        "| run | final: peak / unseen peak / mean (s) | best: peak / unseen peak / mean (s) | wall (min) | "
+        "env-steps/s | first eval below greedy (min) |",
+        "|---|---|---|---:|---:|---:|",
+    ]
     for name, e in summary["runs"].items():
+
         def cell(which, e=e):
             d = e.get(which)
             return "—" if d is None else f"{d['peak']:.0f} / {d['peak_unseen']:.0f} / {d['mean']:.1f}"
+
         beat = "never" if e["time_to_beat_s"] is None else f"{e['time_to_beat_s'] / 60:.1f}"
-        rows.append(f"| {name} | {cell('final')} | {cell('best')} | {e['wall_s'] / 60:.1f} "
-                    f"| {e['env_steps_per_s']:,.0f} | {beat} |")
+        rows.append(
+            f"| {name} | {cell('final')} | {cell('best')} | {e['wall_s'] / 60:.1f} | {e['env_steps_per_s']:,.0f} | {beat} |"
+        )
     return "\n".join(rows) + "\n"
 
 

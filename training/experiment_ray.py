@@ -32,13 +32,12 @@ def _train_run(name: str, start: Start) -> None:
     with log:
         try:
             code = proc.wait()
-        finally:   # a cancelled task stops its training; the run resumes from its checkpoint next time
+        finally:  # a cancelled task stops its training; the run resumes from its checkpoint next time
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
     if code != 0:
-        raise RuntimeError(f"training run {name} failed (exit {code}) on {socket.gethostname()}; "
-                           f"see {log.name}")
+        raise RuntimeError(f"training run {name} failed (exit {code}) on {socket.gethostname()}; see {log.name}")
 
 
 def init_local(cpus: int) -> None:
@@ -50,7 +49,7 @@ def init_local(cpus: int) -> None:
     constants = ray._private.ray_constants
     multi_node = constants.ENABLE_RAY_CLUSTER
     constants.ENABLE_RAY_CLUSTER = False
-    try:    # "local": a new instance even when RAY_ADDRESS or a `ray start` cluster is around
+    try:  # "local": a new instance even when RAY_ADDRESS or a `ray start` cluster is around
         ray.init(address="local", num_cpus=cpus, include_dashboard=False, _node_ip_address="127.0.0.1")
     finally:
         constants.ENABLE_RAY_CLUSTER = multi_node
@@ -80,10 +79,10 @@ def train_on_ray(runs: list[tuple[str, Start]], address: str, parallel: int) -> 
             name = pending.pop(ready[0])
             try:
                 ray.get(ready[0])
-            except ray.exceptions.RayTaskError as exc:   # raised in the task: the remote traceback is noise here
+            except ray.exceptions.RayTaskError as exc:  # raised in the task: the remote traceback is noise here
                 message = str(exc.cause or exc)
                 raise RuntimeError(message if name in message else f"training run {name}: {message}") from None
-            except ray.exceptions.RayError as exc:       # the worker or its node died, past Ray's retries
+            except ray.exceptions.RayError as exc:  # the worker or its node died, past Ray's retries
                 raise RuntimeError(f"training run {name}: {exc}") from None
     finally:
         for ref in pending:

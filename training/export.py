@@ -52,7 +52,7 @@ from world_model.scenario import scenario_from_dict
 from .fleet_net import FleetActor
 
 ONNX_OPSET = 17
-ONNX_MATCH_ATOL = 1e-4   # export refuses an ONNX graph whose logits differ more from TorchScript
+ONNX_MATCH_ATOL = 1e-4  # export refuses an ONNX graph whose logits differ more from TorchScript
 
 
 class _StepActor(nn.Module):
@@ -93,7 +93,7 @@ class _ExportedActor(nn.Module):
             raise ValueError("obs must have shape (L, N, obs_dim)")
         if self.n_route == 0:
             return self.agents[0](obs, h, c)
-        ids = obs[0, :, obs.shape[2] - self.n_route:].argmax(-1)
+        ids = obs[0, :, obs.shape[2] - self.n_route :].argmax(-1)
         logits = obs.new_zeros(obs.shape[0], obs.shape[1], self.n_actions)
         h_out, c_out = h.clone(), c.clone()
         for u, actor in enumerate(self.agents):
@@ -118,19 +118,29 @@ def build_manifest(payload: dict, scenario: Scenario, checkpoint: Path) -> dict:
         "obs_dim": layout.dim,
         "normalisation": {
             "where": "inside the encoder (world_model.observation); the actor takes its output as is",
-            "position_scale_m": layout.area_radius_m, "radio_scale_m": layout.radius_m,
-            "age_scale_s": layout.episode_slots * layout.slot_s, "energy_scale_j": layout.capacity_j,
+            "position_scale_m": layout.area_radius_m,
+            "radio_scale_m": layout.radius_m,
+            "age_scale_s": layout.episode_slots * layout.slot_s,
+            "energy_scale_j": layout.capacity_j,
         },
         "actions": iface["actions"],
         "altitude_m": iface["altitude_m"],
         "scenario": scenario.to_dict(),
         "scenario_digest": scenario_digest(scenario),
-        "actor": {"hidden": spec["hidden"], "lstm_hidden": spec["lstm_hidden"] or 0,
-                  "lstm_layers": 1 if spec["lstm_hidden"] else 0, "per_agent": spec.get("per_agent", 0),
-                  "n_actions": spec["n_actions"]},
-        "source": {"checkpoint": str(checkpoint), "sha256": sha256_hex(checkpoint.read_bytes()),
-                   "env_steps": payload.get("env_steps"), "iteration": payload.get("iteration"),
-                   "interface_digest": payload.get("interface_digest")},
+        "actor": {
+            "hidden": spec["hidden"],
+            "lstm_hidden": spec["lstm_hidden"] or 0,
+            "lstm_layers": 1 if spec["lstm_hidden"] else 0,
+            "per_agent": spec.get("per_agent", 0),
+            "n_actions": spec["n_actions"],
+        },
+        "source": {
+            "checkpoint": str(checkpoint),
+            "sha256": sha256_hex(checkpoint.read_bytes()),
+            "env_steps": payload.get("env_steps"),
+            "iteration": payload.get("iteration"),
+            "interface_digest": payload.get("interface_digest"),
+        },
     }
 
 
@@ -143,9 +153,16 @@ def _export_onnx(actor: nn.Module, obs_dim: int, lstm_hidden: int) -> tuple[byte
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exporter warns about batch_first-less LSTMs and deprecations
-        torch.onnx.export(step, example, buf, input_names=["obs", "h", "c"], output_names=["logits", "h_out", "c_out"],
-                          dynamic_axes={name: {1: "n"} for name in ("obs", "h", "c", "logits", "h_out", "c_out")},
-                          opset_version=ONNX_OPSET, dynamo=False)
+        torch.onnx.export(
+            step,
+            example,
+            buf,
+            input_names=["obs", "h", "c"],
+            output_names=["logits", "h_out", "c_out"],
+            dynamic_axes={name: {1: "n"} for name in ("obs", "h", "c", "logits", "h_out", "c_out")},
+            opset_version=ONNX_OPSET,
+            dynamo=False,
+        )
     sess = onnx_session(buf.getvalue(), threads=None)
     obs = torch.rand(1, 5, obs_dim, generator=gen)
     h, c = torch.randn(1, 5, size, generator=gen), torch.randn(1, 5, size, generator=gen)
@@ -173,7 +190,7 @@ def _write_zip(out: str | Path, manifest_bytes: bytes, members: dict[str, bytes]
         z.writestr(MANIFEST, manifest_bytes)
         for name, data in members.items():
             z.writestr(name, data)
-    tmp.replace(out)   # a reader never sees half an artifact
+    tmp.replace(out)  # a reader never sees half an artifact
 
 
 def sign_artifact(src: str | Path, out: str | Path, sign: str | Path) -> dict:
@@ -183,9 +200,10 @@ def sign_artifact(src: str | Path, out: str | Path, sign: str | Path) -> dict:
     from policy_runtime.artifact import read_archive
     from policy_runtime.fleet_artifact import load_fleet_artifact
     from policy_runtime.spec import PolicySpec
+
     key = load_private_key(sign)
     src = Path(src)
-    (load_fleet_artifact if PolicySpec.parse(src).is_fleet else load_artifact)(src)   # refuses a tampered source
+    (load_fleet_artifact if PolicySpec.parse(src).is_fleet else load_artifact)(src)  # refuses a tampered source
     with zipfile.ZipFile(src) as z:
         manifest_bytes, members = read_archive(src, z)
     members[SIGNATURE] = sign_manifest(manifest_bytes, key)
@@ -201,7 +219,7 @@ def export_policy(spec: str, out: Path, onnx: bool = False, sign: str | Path | N
     from training.loading import checkpoint_path
 
     if sign:
-        load_private_key(sign)      # a missing or open key fails before the export's work
+        load_private_key(sign)  # a missing or open key fails before the export's work
     path = checkpoint_path(spec)
     payload = load_checkpoint(path)
     scenario = scenario_from_dict(payload["scenario"])
@@ -217,9 +235,14 @@ def export_policy(spec: str, out: Path, onnx: bool = False, sign: str | Path | N
             worst = max(worst, diff)
         if worst > ONNX_MATCH_ATOL:
             raise ValueError(f"ONNX export differs from the TorchScript actor by {worst:.2e} (> {ONNX_MATCH_ATOL})")
-        manifest["onnx"] = {"members": sorted(extra), "opset": ONNX_OPSET, "per_agent": per_agent,
-                            "inputs": ["obs (1, N, D)", "h (1, N, H)", "c (1, N, H)"],
-                            "outputs": ["logits (1, N, A)", "h_out", "c_out"], "max_abs_diff": worst}
+        manifest["onnx"] = {
+            "members": sorted(extra),
+            "opset": ONNX_OPSET,
+            "per_agent": per_agent,
+            "inputs": ["obs (1, N, D)", "h (1, N, H)", "c (1, N, H)"],
+            "outputs": ["logits (1, N, A)", "h_out", "c_out"],
+            "max_abs_diff": worst,
+        }
     buf = io.BytesIO()
     with warnings.catch_warnings():
         # torch >= 2.10 marks TorchScript deprecated in favour of torch.export; TorchScript is
@@ -242,21 +265,33 @@ def example_inputs(actor: FleetActor, n: int, s: int, m: int, seed: int = 0) -> 
     g = torch.Generator().manual_seed(seed)
     allowed = torch.rand(n, s + 1, generator=g) > 0.2
     allowed[:, -1] = True
-    return (torch.rand(n, len(OWN_FEATURES), generator=g), torch.rand(n, s, len(SENSOR_FEATURES), generator=g),
-            torch.rand(n, s, generator=g) > 0.1, torch.rand(n, m, len(MATE_FEATURES), generator=g),
-            torch.rand(n, m, generator=g) > 0.3, allowed,
-            torch.randn(n, actor.lstm_hidden, generator=g), torch.randn(n, actor.lstm_hidden, generator=g))
+    return (
+        torch.rand(n, len(OWN_FEATURES), generator=g),
+        torch.rand(n, s, len(SENSOR_FEATURES), generator=g),
+        torch.rand(n, s, generator=g) > 0.1,
+        torch.rand(n, m, len(MATE_FEATURES), generator=g),
+        torch.rand(n, m, generator=g) > 0.3,
+        allowed,
+        torch.randn(n, actor.lstm_hidden, generator=g),
+        torch.randn(n, actor.lstm_hidden, generator=g),
+    )
 
 
-def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, extra_manifest: dict | None = None,
-                 tour: str | None = None, sign: str | Path | None = None) -> dict:
+def export_fleet(
+    checkpoint: str | Path,
+    out: str | Path,
+    onnx: bool = True,
+    extra_manifest: dict | None = None,
+    tour: str | None = None,
+    sign: str | Path | None = None,
+) -> dict:
     """Write `out` (.lbdpolicy) from a fleet checkpoint; returns the manifest. `tour` overrides the
     checkpoint's `targets.tour` (the tour the artifact flies: "tspn", "cycle" or "best"); `sign`
     (an Ed25519 private key PEM file) adds the signature member `manifest.sig`."""
     from .fleet_rollout import read_fleet_checkpoint
 
     if sign:
-        load_private_key(sign)      # a missing or open key fails before the export's work
+        load_private_key(sign)  # a missing or open key fails before the export's work
     checkpoint = Path(checkpoint)
     payload = read_fleet_checkpoint(checkpoint)
     if payload is None:
@@ -268,7 +303,7 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
     ranges = WorldRanges.from_dict(payload["ranges"])
     ex = example_inputs(actor, 3, 7, 2)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")        # tracer and TorchScript deprecation warnings
+        warnings.simplefilter("ignore")  # tracer and TorchScript deprecation warnings
         traced = torch.jit.trace(actor, ex, check_trace=False)
         buf = io.BytesIO()
         torch.jit.save(traced, buf)
@@ -282,16 +317,33 @@ def export_fleet(checkpoint: str | Path, out: str | Path, onnx: bool = True, ext
     if worst_ts > 1e-5:
         raise ValueError(f"traced actor differs from the module by {worst_ts:.2e} on other sizes")
     manifest = {
-        "format": FLEET_ARTIFACT_FORMAT, "kind": "fleet", "algorithm": "fleet-mappo-tm",
-        "entity_layout": {"version": ENTITY_LAYOUT_VERSION, "own": list(OWN_FEATURES),
-                          "sensor": list(SENSOR_FEATURES), "mate": list(MATE_FEATURES), "age_scale_s": AGE_SCALE_S,
-                          "length_scale": "area radius"},
-        "ranges": ranges.to_dict(), "targets": _targets(payload["targets"], tour),
-        "actor": {"embed": int(spec["embed"]), "lstm_hidden": int(spec["lstm_hidden"]),
-                  "inputs": list(INPUTS), "outputs": list(OUTPUTS)},
-        "source": {"checkpoint": str(checkpoint), "sha256": sha256_hex(checkpoint.read_bytes()),
-                   "iteration": payload.get("iteration"), "env_steps": payload.get("env_steps"),
-                   "decisions": payload.get("decisions"), "seed": payload.get("seed")},
+        "format": FLEET_ARTIFACT_FORMAT,
+        "kind": "fleet",
+        "algorithm": "fleet-mappo-tm",
+        "entity_layout": {
+            "version": ENTITY_LAYOUT_VERSION,
+            "own": list(OWN_FEATURES),
+            "sensor": list(SENSOR_FEATURES),
+            "mate": list(MATE_FEATURES),
+            "age_scale_s": AGE_SCALE_S,
+            "length_scale": "area radius",
+        },
+        "ranges": ranges.to_dict(),
+        "targets": _targets(payload["targets"], tour),
+        "actor": {
+            "embed": int(spec["embed"]),
+            "lstm_hidden": int(spec["lstm_hidden"]),
+            "inputs": list(INPUTS),
+            "outputs": list(OUTPUTS),
+        },
+        "source": {
+            "checkpoint": str(checkpoint),
+            "sha256": sha256_hex(checkpoint.read_bytes()),
+            "iteration": payload.get("iteration"),
+            "env_steps": payload.get("env_steps"),
+            "decisions": payload.get("decisions"),
+            "seed": payload.get("seed"),
+        },
     }
     if onnx:
         members["actor.onnx"], diff = _export_fleet_onnx(actor)
@@ -306,18 +358,37 @@ def _targets(saved: dict, tour: str | None) -> dict:
     import dataclasses
 
     from planning.targets import TargetConfig
+
     return dataclasses.asdict(TargetConfig.from_dict({**saved, **({"tour": tour} if tour else {})}))
 
 
 def _export_fleet_onnx(actor: FleetActor) -> tuple[bytes, float]:
     buf = io.BytesIO()
-    dyn = {"own": {0: "n"}, "sensors": {0: "n", 1: "s"}, "sensor_mask": {0: "n", 1: "s"}, "mates": {0: "n", 1: "m"},
-           "mate_mask": {0: "n", 1: "m"}, "allowed": {0: "n", 1: "s1"}, "h": {0: "n"}, "c": {0: "n"},
-           "logits": {0: "n", 1: "s1"}, "h_out": {0: "n"}, "c_out": {0: "n"}}
+    dyn = {
+        "own": {0: "n"},
+        "sensors": {0: "n", 1: "s"},
+        "sensor_mask": {0: "n", 1: "s"},
+        "mates": {0: "n", 1: "m"},
+        "mate_mask": {0: "n", 1: "m"},
+        "allowed": {0: "n", 1: "s1"},
+        "h": {0: "n"},
+        "c": {0: "n"},
+        "logits": {0: "n", 1: "s1"},
+        "h_out": {0: "n"},
+        "c_out": {0: "n"},
+    }
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(actor, example_inputs(actor, 3, 7, 2), buf, input_names=list(INPUTS),
-                          output_names=list(OUTPUTS), dynamic_axes=dyn, opset_version=ONNX_OPSET, dynamo=False)
+        torch.onnx.export(
+            actor,
+            example_inputs(actor, 3, 7, 2),
+            buf,
+            input_names=list(INPUTS),
+            output_names=list(OUTPUTS),
+            dynamic_axes=dyn,
+            opset_version=ONNX_OPSET,
+            dynamo=False,
+        )
     sess = onnx_session(buf.getvalue(), threads=None)
     worst = 0.0
     for n, s, m in ((1, 30, 1), (4, 50, 3), (2, 100, 7)):
@@ -327,8 +398,12 @@ def _export_fleet_onnx(actor: FleetActor) -> tuple[bytes, float]:
         got = sess.run(None, {k: v.numpy() for k, v in zip(INPUTS, x, strict=True)})
         # forbidden logits are -1e9 in both; compare the allowed ones
         allowed = x[5].numpy()
-        worst = max(worst, float(np.abs(np.where(allowed, want[0].numpy() - got[0], 0.0)).max()),
-                    float(np.abs(want[1].numpy() - got[1]).max()), float(np.abs(want[2].numpy() - got[2]).max()))
+        worst = max(
+            worst,
+            float(np.abs(np.where(allowed, want[0].numpy() - got[0], 0.0)).max()),
+            float(np.abs(want[1].numpy() - got[1]).max()),
+            float(np.abs(want[2].numpy() - got[2]).max()),
+        )
     if worst > ONNX_MATCH_ATOL:
         raise ValueError(f"ONNX export differs from the actor by {worst:.2e} (> {ONNX_MATCH_ATOL})")
     return buf.getvalue(), worst

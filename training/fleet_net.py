@@ -47,23 +47,23 @@ class EntityEncoder(nn.Module):
         self.sensor = _mlp(len(SENSOR_FEATURES), embed, embed)
         self.mate = _mlp(len(MATE_FEATURES), embed, embed)
         self.query = layer_init(nn.Linear(embed, embed), gain=1.0)
-        self.sensor_ctx = _mlp(2 * embed, embed, embed)       # sensors seen with the fleet's pooled view
+        self.sensor_ctx = _mlp(2 * embed, embed, embed)  # sensors seen with the fleet's pooled view
         self.context_dim = 6 * embed
 
     def forward(self, own, sensors, sensor_mask, mates, mate_mask):
         e_own = self.own(own)
         e_mate = self.mate(mates)
-        pooled_mates = masked_mean_max(e_mate, mate_mask)                  # (N, 2E)
-        e_s = self.sensor(sensors)                                          # (N, S, E)
+        pooled_mates = masked_mean_max(e_mate, mate_mask)  # (N, 2E)
+        e_s = self.sensor(sensors)  # (N, S, E)
         q = self.query(e_own).unsqueeze(1)
         score = (e_s * q).sum(-1) / math.sqrt(self.embed)
         score = torch.where(sensor_mask, score, torch.full_like(score, NEG))
         att = torch.softmax(score, -1) * sensor_mask.any(1, keepdim=True).to(score.dtype)
-        attended = (att.unsqueeze(-1) * e_s).sum(1)                         # (N, E)
-        pooled_s = masked_mean_max(e_s, sensor_mask)                        # (N, 2E)
+        attended = (att.unsqueeze(-1) * e_s).sum(1)  # (N, E)
+        pooled_s = masked_mean_max(e_s, sensor_mask)  # (N, 2E)
         keys = self.sensor_ctx(torch.cat([e_s, pooled_s[:, None, : self.embed].expand_as(e_s)], -1))
         ctx = torch.cat([e_own, attended, pooled_s, pooled_mates[:, : self.embed]], -1)
-        ctx = torch.cat([ctx, pooled_mates[:, self.embed:]], -1)
+        ctx = torch.cat([ctx, pooled_mates[:, self.embed :]], -1)
         return ctx, keys
 
 
@@ -78,10 +78,10 @@ class FleetActor(nn.Module):
         for name, p in self.cell.named_parameters():
             (nn.init.orthogonal_ if "weight" in name else nn.init.zeros_)(p)
         self.ptr_q = layer_init(nn.Linear(lstm_hidden, embed), gain=1.0)
-        self.ptr = nn.Sequential(layer_init(nn.Linear(2 * embed, embed)), nn.ReLU(),
-                                 layer_init(nn.Linear(embed, 1), gain=0.01))
-        self.charge = nn.Sequential(layer_init(nn.Linear(lstm_hidden + embed, embed)), nn.ReLU(),
-                                    layer_init(nn.Linear(embed, 1), gain=0.01))
+        self.ptr = nn.Sequential(layer_init(nn.Linear(2 * embed, embed)), nn.ReLU(), layer_init(nn.Linear(embed, 1), gain=0.01))
+        self.charge = nn.Sequential(
+            layer_init(nn.Linear(lstm_hidden + embed, embed)), nn.ReLU(), layer_init(nn.Linear(embed, 1), gain=0.01)
+        )
 
     def initial_state(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.zeros(n, self.lstm_hidden), torch.zeros(n, self.lstm_hidden)
@@ -106,10 +106,12 @@ class FleetCritic(nn.Module):
     def __init__(self, embed: int = 64, lstm_hidden: int = 128):
         super().__init__()
         self.encoder = EntityEncoder(embed)
-        self.local = nn.Sequential(layer_init(nn.Linear(embed + lstm_hidden, embed)), nn.Tanh(),
-                                   layer_init(nn.Linear(embed, 1), gain=1.0))
-        self.glob = nn.Sequential(layer_init(nn.Linear(self.encoder.context_dim, 2 * embed)), nn.Tanh(),
-                                  layer_init(nn.Linear(2 * embed, 1), gain=1.0))
+        self.local = nn.Sequential(
+            layer_init(nn.Linear(embed + lstm_hidden, embed)), nn.Tanh(), layer_init(nn.Linear(embed, 1), gain=1.0)
+        )
+        self.glob = nn.Sequential(
+            layer_init(nn.Linear(self.encoder.context_dim, 2 * embed)), nn.Tanh(), layer_init(nn.Linear(2 * embed, 1), gain=1.0)
+        )
         self.w = nn.Parameter(torch.zeros(2))
 
     @property

@@ -26,8 +26,15 @@ TOKEN_KEYS = ("own", "sensors", "sensor_mask", "mates", "mate_mask")
 class NetChooser:
     """The actor as a chooser; memory per UAV, updated at that UAV's decisions only."""
 
-    def __init__(self, actor: FleetActor, deterministic: bool = True, seed: int = 0, teacher=None,
-                 record: bool = False, teacher_acts: float = 0.0):
+    def __init__(
+        self,
+        actor: FleetActor,
+        deterministic: bool = True,
+        seed: int = 0,
+        teacher=None,
+        record: bool = False,
+        teacher_acts: float = 0.0,
+    ):
         self.actor, self.deterministic = actor, deterministic
         self.gen = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -44,11 +51,11 @@ class NetChooser:
     def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
         B, U = decide.shape
         rows = np.flatnonzero(decide.reshape(-1))
-        flat = {k: torch.from_numpy(np.ascontiguousarray(v.reshape((B * U,) + v.shape[2:])[rows]))
-                for k, v in tokens.items()}
+        flat = {k: torch.from_numpy(np.ascontiguousarray(v.reshape((B * U,) + v.shape[2:])[rows])) for k, v in tokens.items()}
         allow = torch.from_numpy(allowed.reshape(B * U, -1)[rows])
-        logits, h, c = self.actor(flat["own"], flat["sensors"], flat["sensor_mask"], flat["mates"],
-                                  flat["mate_mask"], allow, self.h[rows], self.c[rows])
+        logits, h, c = self.actor(
+            flat["own"], flat["sensors"], flat["sensor_mask"], flat["mates"], flat["mate_mask"], allow, self.h[rows], self.c[rows]
+        )
         h_before = self.h[rows]
         self.h[rows], self.c[rows] = h, c
         if self.deterministic:
@@ -63,25 +70,43 @@ class NetChooser:
                 act = torch.where(use, torch.from_numpy(label), act)
         if self.record:
             logp = torch.log_softmax(logits, -1).gather(1, act[:, None]).squeeze(1)
-            self.events.append({"rows": rows, "slot": int(driver.current_slot), **{k: v for k, v in flat.items()},
-                                "allowed": allow, "action": act, "logp": logp, "h": h_before,
-                                "label": None if label is None else torch.from_numpy(label)})
+            self.events.append(
+                {
+                    "rows": rows,
+                    "slot": int(driver.current_slot),
+                    **{k: v for k, v in flat.items()},
+                    "allowed": allow,
+                    "action": act,
+                    "logp": logp,
+                    "h": h_before,
+                    "label": None if label is None else torch.from_numpy(label),
+                }
+            )
         out = np.zeros(B * U, dtype=np.int64)
         out[rows] = act.numpy()
         return out.reshape(B, U)
 
 
-def slot_reward(prev_peak_s: np.ndarray, res: StepResult, peak_scale_s: float = 30.0,
-                mean_scale_s: float = 3000.0, death_penalty: float = 10.0) -> np.ndarray:
+def slot_reward(
+    prev_peak_s: np.ndarray,
+    res: StepResult,
+    peak_scale_s: float = 30.0,
+    mean_scale_s: float = 3000.0,
+    death_penalty: float = 10.0,
+) -> np.ndarray:
     """(B,) team reward of one slot: the rise of the peak AoI (its sum is -peak / scale), a small
     mean-age term for a dense signal, and a penalty per UAV lost."""
     info = res.info
-    return (-(info["peak_aoi_s"] - prev_peak_s) / peak_scale_s - info["mean_aoi_s"] / mean_scale_s
-            - death_penalty * info["died"].sum(axis=1))
+    return (
+        -(info["peak_aoi_s"] - prev_peak_s) / peak_scale_s
+        - info["mean_aoi_s"] / mean_scale_s
+        - death_penalty * info["died"].sum(axis=1)
+    )
 
 
-def rollout(env: BatchedEnv, policy: FleetPolicy, seed: int, start_pos_m: np.ndarray | None = None,
-            gamma: float = 0.99) -> tuple[dict, list]:
+def rollout(
+    env: BatchedEnv, policy: FleetPolicy, seed: int, start_pos_m: np.ndarray | None = None, gamma: float = 0.99
+) -> tuple[dict, list]:
     """One episode in each env with a recording `NetChooser`; returns (sequences, episode stats).
 
     sequences: per UAV (N = B U rows) the K decisions, padded: tokens (N,K,...), allowed (N,K,S+1),
@@ -100,7 +125,7 @@ def rollout(env: BatchedEnv, policy: FleetPolicy, seed: int, start_pos_m: np.nda
         tracker.add(res)
         rewards.append(slot_reward(prev, res))
     T = len(rewards)
-    r = np.stack(rewards, axis=1)                                     # (B, T)
+    r = np.stack(rewards, axis=1)  # (B, T)
     B, U = env.num_envs, env.n_uav
     # discounted reward-to-go per env: G[t] = sum_{t' >= t} gamma^(t'-t) r[t']
     G = np.zeros((B, T + 1))
@@ -141,12 +166,13 @@ def read_fleet_checkpoint(path) -> dict | None:
     """The payload of a fleet checkpoint, None if `path` is some other file; read with
     `weights_only=True`, so a crafted file cannot run code."""
     from pathlib import Path
+
     path = Path(path)
     if not path.is_file():
         return None
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:       # not a plain-tensor file (an older learner checkpoint) or unreadable
+    except Exception:  # not a plain-tensor file (an older learner checkpoint) or unreadable
         return None
     return payload if isinstance(payload, dict) and payload.get("kind") == "fleet" else None
 
@@ -158,12 +184,10 @@ def fleet_policy_from_checkpoint(payload: dict, scenario, name: str, determinist
     from world_model.entities import ENTITY_LAYOUT_VERSION
 
     if payload.get("entity_layout") != ENTITY_LAYOUT_VERSION:
-        raise ValueError(f"{name}: entity layout {payload.get('entity_layout')} but this build reads "
-                         f"{ENTITY_LAYOUT_VERSION}")
+        raise ValueError(f"{name}: entity layout {payload.get('entity_layout')} but this build reads {ENTITY_LAYOUT_VERSION}")
     WorldRanges.from_dict(payload["ranges"]).check(scenario, what=name)
     spec = payload["actor_spec"]
     actor = FleetActor(int(spec["embed"]), int(spec["lstm_hidden"]))
     actor.load_state_dict(payload["actor"])
     actor.eval()
-    return FleetPolicy(NetChooser(actor, deterministic=deterministic), name=name,
-                       cfg=TargetConfig.from_dict(payload["targets"]))
+    return FleetPolicy(NetChooser(actor, deterministic=deterministic), name=name, cfg=TargetConfig.from_dict(payload["targets"]))

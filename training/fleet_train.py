@@ -39,15 +39,24 @@ def sample_world(base: Scenario, ranges: WorldRanges, rng: np.random.Generator) 
     ratio = base.laser.charging_radius_m / base.area.radius_m
     starts = ring_start_positions(U, base.uav.min_separation_m, base.area.center_m)
     sc = dataclasses.replace(
-        base, area=dataclasses.replace(base.area, radius_m=R),
+        base,
+        area=dataclasses.replace(base.area, radius_m=R),
         uav=dataclasses.replace(base.uav, count=U, start_positions_m=starts),
-        sensors=dataclasses.replace(base.sensors, count=S, layout="per_episode", positions_m=[], faulty_ids=[],
-                                    faulty_from_slot=[]),
-        laser=dataclasses.replace(base.laser, efficiency=float(rng.uniform(*ranges.eta_le)),
-                                  charging_radius_m=ratio * R,
-                                  count=max(base.laser.count, math.ceil(ranges.beams_per_uav * U))),
-        observation=dataclasses.replace(base.observation, max_sensors=min(base.observation.max_sensors, S),
-                                        stale_sensors=min(base.observation.stale_sensors, S)))
+        sensors=dataclasses.replace(
+            base.sensors, count=S, layout="per_episode", positions_m=[], faulty_ids=[], faulty_from_slot=[]
+        ),
+        laser=dataclasses.replace(
+            base.laser,
+            efficiency=float(rng.uniform(*ranges.eta_le)),
+            charging_radius_m=ratio * R,
+            count=max(base.laser.count, math.ceil(ranges.beams_per_uav * U)),
+        ),
+        observation=dataclasses.replace(
+            base.observation,
+            max_sensors=min(base.observation.max_sensors, S),
+            stale_sensors=min(base.observation.stale_sensors, S),
+        ),
+    )
     return sc.validate(), float(rng.uniform(*ranges.position_noise_m)), bool(rng.random() < ranges.spread_fraction)
 
 
@@ -140,14 +149,20 @@ class FleetTrainer:
         self.env_steps = 0
         self.decisions = 0
         self.log: list[dict] = []
-        self.buffer: list[dict] = []        # recent imitation batches (DAgger)
+        self.buffer: list[dict] = []  # recent imitation batches (DAgger)
 
     def _episode(self, teacher_acts: float, deterministic: bool):
         sc, noise, spread = sample_world(self.base, self.cfg.ranges, self.rng)
         env = BatchedEnv(sc, self.cfg.num_envs)
         starts = spread_starts(sc, self.cfg.num_envs, self.rng) if spread else None
-        chooser = NetChooser(self.actor, deterministic=deterministic, seed=int(self.rng.integers(1 << 30)),
-                             teacher=TourTeacher(), record=True, teacher_acts=teacher_acts)
+        chooser = NetChooser(
+            self.actor,
+            deterministic=deterministic,
+            seed=int(self.rng.integers(1 << 30)),
+            teacher=TourTeacher(),
+            record=True,
+            teacher_acts=teacher_acts,
+        )
         pol = FleetPolicy(chooser, cfg=self.cfg.targets, position_noise_m=noise, seed=int(self.rng.integers(1 << 30)))
         seq, stats = rollout(env, pol, seed=int(self.rng.integers(1 << 30)), start_pos_m=starts, gamma=self.cfg.gamma)
         self.env_steps += env.num_envs * sc.time.episode_slots
@@ -159,11 +174,11 @@ class FleetTrainer:
         frac = 1.0 - self.iteration / max(cfg.imitation_iters - 1, 1)
         sc, seq, stats = self._episode(cfg.teacher_acts_start * max(frac, 0.0), deterministic=False)
         N = seq["valid"].shape[0]
-        with torch.no_grad():       # agreement with the teacher on the new batch, before learning from it
+        with torch.no_grad():  # agreement with the teacher on the new batch, before learning from it
             logits, _ = _replay(self.actor, seq, torch.arange(N))
             v = seq["valid"]
             acc = float((logits[v].argmax(-1) == seq["label"][v]).float().mean())
-        self.buffer = (self.buffer + [seq])[-cfg.imitation_buffer:]
+        self.buffer = (self.buffer + [seq])[-cfg.imitation_buffer :]
         losses = []
         for _ in range(cfg.epochs):
             for data in [seq] + [self.buffer[i] for i in self.rng.permutation(len(self.buffer) - 1)[:2]]:
@@ -186,8 +201,9 @@ class FleetTrainer:
         N, K = seq["valid"].shape
         valid = seq["valid"]
         with torch.no_grad():
-            values = torch.stack([self.critic(*(seq[key][:, k] for key in TOKEN_KEYS), seq["h"][:, k])
-                                  for k in range(K)], 1) * valid
+            values = (
+                torch.stack([self.critic(*(seq[key][:, k] for key in TOKEN_KEYS), seq["h"][:, k]) for k in range(K)], 1) * valid
+            )
         adv = torch.zeros(N, K)
         last = torch.zeros(N)
         for k in range(K - 1, -1, -1):
@@ -219,8 +235,9 @@ class FleetTrainer:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.actor.parameters(), 0.5)
                 self.opt_a.step()
-                vals = torch.stack([self.critic(*(seq[key][mb, k] for key in TOKEN_KEYS), hs[:, k].detach())
-                                    for k in range(K)], 1)
+                vals = torch.stack(
+                    [self.critic(*(seq[key][mb, k] for key in TOKEN_KEYS), hs[:, k].detach()) for k in range(K)], 1
+                )
                 vf = ((vals - ret[mb]) ** 2)[v].mean()
                 self.opt_c.zero_grad()
                 vf.backward()
@@ -231,27 +248,44 @@ class FleetTrainer:
                 out["ent"].append(float(ent.detach()))
                 out["kl"].append(float((seq["logp"][mb] - logp.detach())[v].mean()))
         w = self.critic.weights.detach()
-        return self._log("ppo", sc, stats, {k: float(np.mean(x)) for k, x in out.items()}
-                         | {"w_local": float(w[0]), "w_global": float(w[1])})
+        return self._log(
+            "ppo", sc, stats, {k: float(np.mean(x)) for k, x in out.items()} | {"w_local": float(w[0]), "w_global": float(w[1])}
+        )
 
     def _log(self, phase: str, sc: Scenario, stats, extra: dict) -> dict:
-        row = {"iteration": self.iteration, "phase": phase, "uavs": sc.uav.count, "sensors": sc.sensors.count,
-               "area_radius_m": round(sc.area.radius_m, 1), "eta_le": round(sc.laser.efficiency, 3),
-               "peak_aoi_s": float(np.mean([s.peak_aoi_s for s in stats])),
-               "dead_uavs": int(sum(s.dead_uavs for s in stats)), "env_steps": self.env_steps,
-               "decisions": self.decisions, **extra}
+        row = {
+            "iteration": self.iteration,
+            "phase": phase,
+            "uavs": sc.uav.count,
+            "sensors": sc.sensors.count,
+            "area_radius_m": round(sc.area.radius_m, 1),
+            "eta_le": round(sc.laser.efficiency, 3),
+            "peak_aoi_s": float(np.mean([s.peak_aoi_s for s in stats])),
+            "dead_uavs": int(sum(s.dead_uavs for s in stats)),
+            "env_steps": self.env_steps,
+            "decisions": self.decisions,
+            **extra,
+        }
         self.iteration += 1
         self.log.append(row)
         return row
 
     def checkpoint(self) -> dict:
         """Plain tensors and numbers only, so `torch.load(weights_only=True)` reads it."""
-        return {"format": FLEET_CHECKPOINT_FORMAT, "kind": "fleet", "entity_layout": ENTITY_LAYOUT_VERSION,
-                "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "actor_spec": {"embed": self.cfg.embed, "lstm_hidden": self.cfg.lstm_hidden},
-                "ranges": self.cfg.ranges.to_dict(), "targets": _targets_dict(self.cfg.targets),
-                "iteration": self.iteration, "env_steps": self.env_steps, "decisions": self.decisions,
-                "seed": self.seed}
+        return {
+            "format": FLEET_CHECKPOINT_FORMAT,
+            "kind": "fleet",
+            "entity_layout": ENTITY_LAYOUT_VERSION,
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_spec": {"embed": self.cfg.embed, "lstm_hidden": self.cfg.lstm_hidden},
+            "ranges": self.cfg.ranges.to_dict(),
+            "targets": _targets_dict(self.cfg.targets),
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "decisions": self.decisions,
+            "seed": self.seed,
+        }
 
     def load(self, payload: dict, skip_imitation: bool = True) -> None:
         """Continue from a fleet checkpoint's actor and critic (same sizes); with `skip_imitation`
@@ -264,6 +298,7 @@ class FleetTrainer:
 
     def save(self, path) -> None:
         from pathlib import Path
+
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
@@ -281,8 +316,16 @@ class FleetTrainer:
             log(row)
 
 
-def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s: float | None = None,
-        log=print, init=None, init_phase: str = "ppo") -> FleetTrainer:
+def run(
+    base: Scenario,
+    overrides: list[str],
+    out,
+    seed: int = 0,
+    time_budget_s: float | None = None,
+    log=print,
+    init=None,
+    init_phase: str = "ppo",
+) -> FleetTrainer:
     """`lbdsil fleet-train`: train into run directory `out` (log.jsonl, config.json, checkpoint.pt
     every 10 iterations and at the end, snapshots/itNNN.pt of every 10th iteration to evaluate the
     learning curve on held-out layouts). `init`: a fleet checkpoint to start from; `init_phase`
@@ -299,30 +342,46 @@ def run(base: Scenario, overrides: list[str], out, seed: int = 0, time_budget_s:
         raise ValueError(f"--init-phase {init_phase!r}: must be 'ppo' or 'imitation'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({"seed": seed, "scenario": base.name, "overrides": list(overrides),
-                                                 "init": None if init is None else str(init),
-                                                 "init_phase": init_phase,
-                                                 "config": dataclasses.asdict(cfg)}, indent=2))
+    (out / "config.json").write_text(
+        json.dumps(
+            {
+                "seed": seed,
+                "scenario": base.name,
+                "overrides": list(overrides),
+                "init": None if init is None else str(init),
+                "init_phase": init_phase,
+                "config": dataclasses.asdict(cfg),
+            },
+            indent=2,
+        )
+    )
     trainer = FleetTrainer(base, cfg, seed=seed)
     if init is not None:
         from .fleet_rollout import read_fleet_checkpoint
+
         payload = read_fleet_checkpoint(init)
         if payload is None:
             raise ValueError(f"--init {init}: not a fleet checkpoint")
         if payload["actor_spec"] != {"embed": cfg.embed, "lstm_hidden": cfg.lstm_hidden}:
-            raise ValueError(f"--init {init}: actor sizes {payload['actor_spec']} differ from the config's "
-                             f"embed = {cfg.embed}, lstm_hidden = {cfg.lstm_hidden}")
+            raise ValueError(
+                f"--init {init}: actor sizes {payload['actor_spec']} differ from the config's "
+                f"embed = {cfg.embed}, lstm_hidden = {cfg.lstm_hidden}"
+            )
         if init_phase == "imitation" and int(payload.get("iteration", 0)) >= cfg.imitation_iters:
-            raise ValueError(f"--init {init}: already at iteration {payload.get('iteration', 0)}; "
-                             f"--init-phase imitation needs imitation_iters above it (now {cfg.imitation_iters})")
+            raise ValueError(
+                f"--init {init}: already at iteration {payload.get('iteration', 0)}; "
+                f"--init-phase imitation needs imitation_iters above it (now {cfg.imitation_iters})"
+            )
         trainer.load(payload, skip_imitation=init_phase == "ppo")
     with open(out / "log.jsonl", "a", buffering=1) as f:
+
         def write(row: dict) -> None:
             f.write(json.dumps(row) + "\n")
             if row["iteration"] % 10 == 9:
                 trainer.save(out / "checkpoint.pt")
-                trainer.save(out / "snapshots" / f"it{row['iteration'] + 1:03d}.pt")    # the learning curve
+                trainer.save(out / "snapshots" / f"it{row['iteration'] + 1:03d}.pt")  # the learning curve
             log(row)
+
         trainer.train(log=write, time_budget_s=time_budget_s)
     trainer.save(out / "checkpoint.pt")
     return trainer

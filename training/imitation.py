@@ -75,17 +75,18 @@ def warm_start(learner: ChunkedLearner, cfg: ImitationConfig = ImitationConfig()
     agreement = 0.0
     for r in range(cfg.rounds):
         obs, lab, alive = _rollout(learner, teacher, student=r > 0, seed=seed + 1000 * r)
-        data = (data + [(obs, lab, alive)])[-cfg.keep_rounds:]
+        data = (data + [(obs, lab, alive)])[-cfg.keep_rounds :]
         for _ in range(cfg.epochs):
             for obs_r, lab_r, alive_r in data:
                 T, N, _ = obs_r.shape
                 h, c = actor.initial_state(N)
                 for t0 in range(0, T, chunk):
-                    logits, h, c = actor(obs_r[t0:t0 + chunk], h, c)
+                    logits, h, c = actor(obs_r[t0 : t0 + chunk], h, c)
                     h, c = h.detach(), c.detach()
-                    ce = nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab_r[t0:t0 + chunk].reshape(-1),
-                                                     reduction="none")
-                    m = alive_r[t0:t0 + chunk].reshape(-1)
+                    ce = nn.functional.cross_entropy(
+                        logits.reshape(-1, logits.shape[-1]), lab_r[t0 : t0 + chunk].reshape(-1), reduction="none"
+                    )
+                    m = alive_r[t0 : t0 + chunk].reshape(-1)
                     loss = (ce * m).sum() / m.sum().clamp(min=1.0)
                     opt.zero_grad()
                     loss.backward()

@@ -113,12 +113,22 @@ class ReplayLearner(Learner, Protocol):
 
 def save_checkpoint(path: Path, algo: str, learner: Learner, scenario, extra: dict | None = None) -> None:
     iface = policy_interface(scenario)
-    payload = {"format": CHECKPOINT_FORMAT, "algo": algo, "scenario": scenario.to_dict(),
-               "interface": iface, "interface_digest": interface_digest(iface),
-               "actor_spec": {"obs_dim": learner.actor.obs_dim, "n_actions": learner.actor.n_actions,
-                              "hidden": learner.actor.hidden, "lstm_hidden": learner.actor.lstm_hidden,
-                              "per_agent": getattr(learner.actor, "n_agents", 0)},
-               "learner": learner.state_dict(), **(extra or {})}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "algo": algo,
+        "scenario": scenario.to_dict(),
+        "interface": iface,
+        "interface_digest": interface_digest(iface),
+        "actor_spec": {
+            "obs_dim": learner.actor.obs_dim,
+            "n_actions": learner.actor.n_actions,
+            "hidden": learner.actor.hidden,
+            "lstm_hidden": learner.actor.lstm_hidden,
+            "per_agent": getattr(learner.actor, "n_agents", 0),
+        },
+        "learner": learner.state_dict(),
+        **(extra or {}),
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save(payload, tmp)
@@ -133,10 +143,11 @@ def load_checkpoint(path: Path) -> dict:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         what = next((ln.strip() for ln in str(exc).splitlines() if "unsupported global" in ln.lower()), "")[:160]
-        if not what:    # not a pickle at all (a truncated or corrupt file)
+        if not what:  # not a pickle at all (a truncated or corrupt file)
             raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
-        raise ValueError(f"{path}: refused: it holds more than tensors and plain data, which could run code on "
-                         f"load ({what})") from None
+        raise ValueError(
+            f"{path}: refused: it holds more than tensors and plain data, which could run code on load ({what})"
+        ) from None
     except Exception as exc:  # torch raises many kinds on a corrupt file
         raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:

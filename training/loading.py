@@ -22,6 +22,7 @@ class _OnnxActor:
 
     def __init__(self, art):
         from policy_runtime.actor_session import onnx_session
+
         self.art = art
         self.session = onnx_session(art.onnx_graph(0), threads=None)
 
@@ -30,6 +31,7 @@ class _OnnxActor:
 
     def __call__(self, obs, h, c):
         import torch
+
         out = self.session.run(None, {"obs": obs.numpy().astype(np.float32), "h": h.numpy(), "c": c.numpy()})
         return tuple(torch.from_numpy(v) for v in out)
 
@@ -59,6 +61,7 @@ def load_policy(spec: str, scenario: Scenario, deterministic: bool = True, trust
     if parsed.kind is PolicyKind.PAPER_ARTIFACT:
         from policy_runtime.actor_session import choose_backend
         from policy_runtime.artifact import load_artifact
+
         art = load_artifact(spec, scenario, allow_scenario_change=True, trusted_key=trusted_key)
         # score the member a runtime flies: ONNX Runtime when the artifact has it ("auto" backend)
         per_agent = bool((art.manifest.get("onnx") or {}).get("per_agent"))

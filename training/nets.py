@@ -67,8 +67,7 @@ class PerAgentActor(nn.Module):
     `agent_id.*`), so rollout, replay and evaluation code stay the same.
     """
 
-    def __init__(self, obs_dim: int, n_actions: int, n_agents: int, hidden: int = 128,
-                 lstm_hidden: int | None = None):
+    def __init__(self, obs_dim: int, n_actions: int, n_agents: int, hidden: int = 128, lstm_hidden: int | None = None):
         super().__init__()
         self.obs_dim, self.n_actions, self.hidden, self.lstm_hidden = obs_dim, n_actions, hidden, lstm_hidden
         self.n_agents = n_agents
@@ -78,7 +77,7 @@ class PerAgentActor(nn.Module):
     initial_state = Actor.initial_state
 
     def forward(self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
-        ids = obs[0, :, -self.n_agents:].argmax(-1)          # (N,), constant along a row's sequence
+        ids = obs[0, :, -self.n_agents :].argmax(-1)  # (N,), constant along a row's sequence
         logits = obs.new_zeros(*obs.shape[:2], self.n_actions)
         h_out, c_out = h.clone(), c.clone()
         for u, actor in enumerate(self.agents):

@@ -74,8 +74,9 @@ class JointQ(nn.Module):
     def __init__(self, state_dim: int, n_agents: int, n_actions: int, hidden: int):
         super().__init__()
         self.n_agents, self.n_actions = n_agents, n_actions
-        self.net = nn.Sequential(mlp([state_dim + n_agents * n_actions + n_agents, hidden, hidden], nn.ReLU),
-                                 layer_init(nn.Linear(hidden, 1), 1.0))
+        self.net = nn.Sequential(
+            mlp([state_dim + n_agents * n_actions + n_agents, hidden, hidden], nn.ReLU), layer_init(nn.Linear(hidden, 1), 1.0)
+        )
 
     def forward(self, state: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
         """state (N, G), joint (N, U, U*A): row i is the joint action seen by agent i."""
@@ -109,8 +110,9 @@ class Replay:
 
     def sample(self, n: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
         idx = torch.randint(0, self.size, (n,), generator=gen)
-        return {k: getattr(self, k)[idx] for k in
-                ("obs", "next_obs", "state", "next_state", "action", "reward", "alive", "terminal")}
+        return {
+            k: getattr(self, k)[idx] for k in ("obs", "next_obs", "state", "next_state", "action", "reward", "alive", "terminal")
+        }
 
 
 class OffPolicyLearner:
@@ -125,8 +127,7 @@ class OffPolicyLearner:
         self.rng = np.random.default_rng(seed)
         U, A = env.n_uav, env.n_actions
         self.actor = Actor(env.obs_dim, A, cfg.hidden)
-        self.critics = nn.ModuleList([JointQ(env.state_dim, U, A, cfg.hidden)
-                                      for _ in range(2 if cfg.twin_critics else 1)])
+        self.critics = nn.ModuleList([JointQ(env.state_dim, U, A, cfg.hidden) for _ in range(2 if cfg.twin_critics else 1)])
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_targets = copy.deepcopy(self.critics)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
@@ -164,7 +165,7 @@ class OffPolicyLearner:
         with torch.no_grad():
             next_logits = self._logits(self.actor_target, b["next_obs"])
             if cfg.target_noise > 0:
-                noise = (torch.randn(next_logits.shape, generator=self.gen) * cfg.target_noise)
+                noise = torch.randn(next_logits.shape, generator=self.gen) * cfg.target_noise
                 next_logits = next_logits + noise.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
             next_a = F.one_hot(next_logits.argmax(-1), A).float()
             q_next = torch.stack([q(b["next_state"], self._joint(next_a)) for q in self.critic_targets]).min(0).values
@@ -206,27 +207,40 @@ class OffPolicyLearner:
             res = env.step(action.numpy())
             tracker.add(res)
             terminal = ~torch.from_numpy(res.alive) | bool(res.done.all())
-            self.replay.add(obs=obs, next_obs=torch.from_numpy(res.obs), state=state,
-                            next_state=torch.from_numpy(res.state), action=action,
-                            reward=torch.from_numpy(res.reward).float(), alive=alive, terminal=terminal)
+            self.replay.add(
+                obs=obs,
+                next_obs=torch.from_numpy(res.obs),
+                state=state,
+                next_state=torch.from_numpy(res.state),
+                action=action,
+                reward=torch.from_numpy(res.reward).float(),
+                alive=alive,
+                terminal=terminal,
+            )
             self.env_steps += B
             if self.replay.size >= cfg.learning_starts and t % cfg.update_every == 0:
                 for k, v in self._update().items():
                     losses.setdefault(k, []).append(v)
         self.iteration += 1
-        return IterationResult(episodes=tracker.finish(env, res),
-                               losses={k: float(np.mean(v)) for k, v in losses.items()})
+        return IterationResult(episodes=tracker.finish(env, res), losses={k: float(np.mean(v)) for k, v in losses.items()})
 
     def policy(self, deterministic: bool = True) -> TorchActorPolicy:
         return TorchActorPolicy(self.actor, self.name, deterministic)
 
     def state_dict(self) -> dict:
         # the replay buffer is not saved: a resumed run refills it before updating again
-        return {"config": dataclasses.asdict(self.cfg), "actor": self.actor.state_dict(),
-                "critics": self.critics.state_dict(), "actor_target": self.actor_target.state_dict(),
-                "critic_targets": self.critic_targets.state_dict(), "actor_opt": self.actor_opt.state_dict(),
-                "critic_opt": self.critic_opt.state_dict(), "env_steps": self.env_steps,
-                "iteration": self.iteration, "n_updates": self.n_updates}
+        return {
+            "config": dataclasses.asdict(self.cfg),
+            "actor": self.actor.state_dict(),
+            "critics": self.critics.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_targets": self.critic_targets.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "env_steps": self.env_steps,
+            "iteration": self.iteration,
+            "n_updates": self.n_updates,
+        }
 
     def load_state_dict(self, d: dict) -> None:
         for name in ("actor", "critics", "actor_target", "critic_targets", "actor_opt", "critic_opt"):

@@ -65,8 +65,7 @@ class PPOConfig(LearnerConfig):
         return self
 
 
-def compute_gae(rewards: torch.Tensor, values: torch.Tensor, terminal: torch.Tensor, gamma: float,
-                lam: float) -> torch.Tensor:
+def compute_gae(rewards: torch.Tensor, values: torch.Tensor, terminal: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
     """Advantages (T, N). terminal[t] = the agent's episode ends after step t (no bootstrap)."""
     T = rewards.shape[0]
     adv = torch.zeros_like(rewards)
@@ -153,11 +152,16 @@ class PPOLearner:
         N = B * U
         H = self.actor.lstm_hidden or 1
         buf = {
-            "obs": torch.zeros(T, B, U, D), "state": torch.zeros(T, B, env.state_dim),
-            "h": torch.zeros(T, N, H), "c": torch.zeros(T, N, H),
-            "action": torch.zeros(T, N, dtype=torch.long), "logp": torch.zeros(T, N),
-            "value": torch.zeros(T, N), "reward": torch.zeros(T, N),
-            "alive": torch.zeros(T, N, dtype=torch.bool), "alive_next": torch.zeros(T, N, dtype=torch.bool),
+            "obs": torch.zeros(T, B, U, D),
+            "state": torch.zeros(T, B, env.state_dim),
+            "h": torch.zeros(T, N, H),
+            "c": torch.zeros(T, N, H),
+            "action": torch.zeros(T, N, dtype=torch.long),
+            "logp": torch.zeros(T, N),
+            "value": torch.zeros(T, N),
+            "reward": torch.zeros(T, N),
+            "alive": torch.zeros(T, N, dtype=torch.bool),
+            "alive_next": torch.zeros(T, N, dtype=torch.bool),
         }
         seed = self.seed + self.iteration * B
         res = env.reset(seed, exploring_starts(env, self.cfg.random_starts, seed))
@@ -275,11 +279,17 @@ class PPOLearner:
         return TorchActorPolicy(self.actor, self.name, deterministic)
 
     def state_dict(self) -> dict:
-        return {"config": dataclasses.asdict(self.cfg), "actor": self.actor.state_dict(),
-                "critic": self.critic.state_dict(), "actor_opt": self.actor_opt.state_dict(),
-                "critic_opt": self.critic_opt.state_dict(),
-                "value_norm": self.value_norm.state_dict() if self.value_norm is not None else None,
-                "env_steps": self.env_steps, "iteration": self.iteration, "torch_rng": torch.get_rng_state()}
+        return {
+            "config": dataclasses.asdict(self.cfg),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "value_norm": self.value_norm.state_dict() if self.value_norm is not None else None,
+            "env_steps": self.env_steps,
+            "iteration": self.iteration,
+            "torch_rng": torch.get_rng_state(),
+        }
 
     def load_state_dict(self, d: dict) -> None:
         self.actor.load_state_dict(d["actor"])
@@ -290,4 +300,3 @@ class PPOLearner:
             self.value_norm.load_state_dict(d["value_norm"])
         self.env_steps, self.iteration = d["env_steps"], d["iteration"]
         torch.set_rng_state(d["torch_rng"])
-

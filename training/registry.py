@@ -70,20 +70,39 @@ def _import(ref: str) -> type:
     return getattr(importlib.import_module(module), attr)
 
 
-ALGORITHMS: dict[str, AlgorithmSpec] = {spec.name: spec for spec in (
-    AlgorithmSpec("mappo-tm", "training.mappo_tm:MappoTm", "training.mappo_tm:MappoTmConfig",
-                  Capabilities(on_policy=True, recurrent=True, warm_start=True),
-                  "MAPPO with temporal memory (LSTM actor) and the coordinated value (paper Sec. IV-F)"),
-    AlgorithmSpec("mappo", "training.mappo:Mappo", "training.mappo:MappoConfig",
-                  Capabilities(on_policy=True, recurrent=False, warm_start=True),
-                  "MAPPO (Yu et al. 2022): feed-forward actor, centralised critic V(s)"),
-    AlgorithmSpec("matd3", "training.matd3:Matd3", "training.matd3:Matd3Config",
-                  Capabilities(on_policy=False, recurrent=False, warm_start=False),
-                  "MATD3 (Ackermann et al. 2019): twin critics, delayed actor, target smoothing"),
-    AlgorithmSpec("maddpg", "training.maddpg:Maddpg", "training.maddpg:MaddpgConfig",
-                  Capabilities(on_policy=False, recurrent=False, warm_start=False),
-                  "MADDPG (Lowe et al. 2017) with Gumbel-softmax actors"),
-)}
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    spec.name: spec
+    for spec in (
+        AlgorithmSpec(
+            "mappo-tm",
+            "training.mappo_tm:MappoTm",
+            "training.mappo_tm:MappoTmConfig",
+            Capabilities(on_policy=True, recurrent=True, warm_start=True),
+            "MAPPO with temporal memory (LSTM actor) and the coordinated value (paper Sec. IV-F)",
+        ),
+        AlgorithmSpec(
+            "mappo",
+            "training.mappo:Mappo",
+            "training.mappo:MappoConfig",
+            Capabilities(on_policy=True, recurrent=False, warm_start=True),
+            "MAPPO (Yu et al. 2022): feed-forward actor, centralised critic V(s)",
+        ),
+        AlgorithmSpec(
+            "matd3",
+            "training.matd3:Matd3",
+            "training.matd3:Matd3Config",
+            Capabilities(on_policy=False, recurrent=False, warm_start=False),
+            "MATD3 (Ackermann et al. 2019): twin critics, delayed actor, target smoothing",
+        ),
+        AlgorithmSpec(
+            "maddpg",
+            "training.maddpg:Maddpg",
+            "training.maddpg:MaddpgConfig",
+            Capabilities(on_policy=False, recurrent=False, warm_start=False),
+            "MADDPG (Lowe et al. 2017) with Gumbel-softmax actors",
+        ),
+    )
+}
 
 
 def names(**required: bool) -> tuple[str, ...]:
@@ -92,8 +111,9 @@ def names(**required: bool) -> tuple[str, ...]:
     known = {f.name for f in dataclasses.fields(Capabilities)}
     if unknown := sorted(set(required) - known):
         raise ValueError(f"unknown capabilities {unknown}: choose from {', '.join(sorted(known))}")
-    return tuple(name for name, spec in ALGORITHMS.items()
-                 if all(getattr(spec.capabilities, k) == v for k, v in required.items()))
+    return tuple(
+        name for name, spec in ALGORITHMS.items() if all(getattr(spec.capabilities, k) == v for k, v in required.items())
+    )
 
 
 def get(name: str) -> AlgorithmSpec:
@@ -103,8 +123,7 @@ def get(name: str) -> AlgorithmSpec:
         raise ValueError(f"unknown algorithm {name!r}: choose one of {', '.join(ALGORITHMS)}") from None
 
 
-def make_learner(algo: str, scenario: Scenario, config: dict | None = None,
-                 seed: int = 0) -> tuple[Learner, LearnerConfig]:
+def make_learner(algo: str, scenario: Scenario, config: dict | None = None, seed: int = 0) -> tuple[Learner, LearnerConfig]:
     """Build a learner with its env; `config` overrides fields of the algorithm's config."""
     # imported here so that `names()` stays cheap (see the module docstring)
     from world_model import BatchedEnv

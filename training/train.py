@@ -84,7 +84,9 @@ def algo_config_dict(items: tuple[str, ...]) -> dict:
 def _row(it: int, env_steps: int, wall: float, episodes, losses: dict, evaluation: dict | None) -> dict:
     mean = lambda xs: float(np.mean(xs)) if xs else math.nan  # noqa: E731
     row = {
-        "iteration": it, "env_steps": env_steps, "wall_s": round(wall, 2),
+        "iteration": it,
+        "env_steps": env_steps,
+        "wall_s": round(wall, 2),
         "episodes": len(episodes),
         "return": mean([e.episode_return for e in episodes]),
         "aoi_reward": mean([e.aoi_reward for e in episodes]),
@@ -104,8 +106,11 @@ def _row(it: int, env_steps: int, wall: float, episodes, losses: dict, evaluatio
 def _evaluation(learner, env: BatchedEnv) -> dict:
     """The greedy policy's mean peak AoI, deaths and mean AoI over the evaluation episodes."""
     eps = run_episodes(learner.policy(True), env, 10_000)
-    return {"peak": float(np.mean([e.peak_aoi_s for e in eps])), "deaths": float(np.mean([e.dead_uavs for e in eps])),
-            "mean": float(np.mean([e.mean_aoi_s for e in eps]))}
+    return {
+        "peak": float(np.mean([e.peak_aoi_s for e in eps])),
+        "deaths": float(np.mean([e.dead_uavs for e in eps])),
+        "mean": float(np.mean([e.mean_aoi_s for e in eps])),
+    }
 
 
 def _resume(cfg: TrainConfig, scenario, learner, ckpt_path: Path) -> dict:
@@ -126,12 +131,18 @@ def _resume(cfg: TrainConfig, scenario, learner, ckpt_path: Path) -> dict:
 def _warm_start(cfg: TrainConfig, scenario, learner, eval_env: BatchedEnv, out: Path) -> dict:
     """Imitation of `cfg.warm_start` before RL (warm_start.json, best.pt); its evaluation."""
     from .imitation import ImitationConfig, warm_start
+
     if not registry.get(cfg.algo).capabilities.warm_start:
-        raise ValueError(f"--warm-start works with the PPO learners ({', '.join(registry.names(warm_start=True))}), "
-                         f"not {cfg.algo}")
+        raise ValueError(
+            f"--warm-start works with the PPO learners ({', '.join(registry.names(warm_start=True))}), not {cfg.algo}"
+        )
     began = time.perf_counter()
-    info = warm_start(learner, ImitationConfig(teacher=cfg.warm_start, rounds=cfg.warm_start_rounds), cfg.seed,
-                      log=lambda text: print(text, file=sys.stderr))
+    info = warm_start(
+        learner,
+        ImitationConfig(teacher=cfg.warm_start, rounds=cfg.warm_start_rounds),
+        cfg.seed,
+        log=lambda text: print(text, file=sys.stderr),
+    )
     info["wall_s"] = round(time.perf_counter() - began, 2)
     best = _evaluation(learner, eval_env)
     (out / "warm_start.json").write_text(json.dumps(info | {"eval_after": best}, indent=2))
@@ -176,17 +187,25 @@ def run(cfg: TrainConfig) -> dict:
     learner, algo_cfg = registry.make_learner(cfg.algo, scenario, algo_config_dict(cfg.algo_overrides), cfg.seed)
     best = _resume(cfg, scenario, learner, ckpt_path)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "algo_config":
-                                                 dataclasses.asdict(algo_cfg), "scenario": scenario.to_dict()},
-                                                indent=2))
+    (out / "config.json").write_text(
+        json.dumps(
+            {"train": dataclasses.asdict(cfg), "algo_config": dataclasses.asdict(algo_cfg), "scenario": scenario.to_dict()},
+            indent=2,
+        )
+    )
     eval_env = BatchedEnv(scenario, cfg.eval_episodes)
     if cfg.warm_start and not cfg.resume:
         best = _warm_start(cfg, scenario, learner, eval_env, out)
     log = _MetricsFiles(out)
     start = time.perf_counter()
     start_steps = learner.env_steps
-    bar = tqdm(total=cfg.env_steps, initial=min(learner.env_steps, cfg.env_steps), unit="step",
-               disable=not cfg.progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.env_steps,
+        initial=min(learner.env_steps, cfg.env_steps),
+        unit="step",
+        disable=not cfg.progress,
+        dynamic_ncols=True,
+    )
     try:
         while learner.env_steps < cfg.env_steps:
             before = learner.env_steps
@@ -206,19 +225,29 @@ def run(cfg: TrainConfig) -> dict:
             if it % cfg.checkpoint_every == 0 or done:
                 save_checkpoint(ckpt_path, cfg.algo, learner, scenario, {"best": best})
             elapsed = time.perf_counter() - start
-            if cfg.progress and (before == start_steps or learner.env_steps > bar.total):   # whole iterations
+            if cfg.progress and (before == start_steps or learner.env_steps > bar.total):  # whole iterations
                 per_it = max(learner.env_steps - before, 1)
                 bar.total = before + math.ceil(max(cfg.env_steps - before, 0) / per_it) * per_it
             bar.update(learner.env_steps - before)
-            bar.set_postfix({"sps": f"{(learner.env_steps - start_steps) / max(elapsed, 1e-9):,.0f}",
-                             "ret": f"{row['return']:.1f}", "peakAoI": f"{row['peak_aoi_s']:.0f}",
-                             **({"eval": f"{evaluation['peak']:.0f}"} if evaluation else {})})
+            bar.set_postfix(
+                {
+                    "sps": f"{(learner.env_steps - start_steps) / max(elapsed, 1e-9):,.0f}",
+                    "ret": f"{row['return']:.1f}",
+                    "peakAoI": f"{row['peak_aoi_s']:.0f}",
+                    **({"eval": f"{evaluation['peak']:.0f}"} if evaluation else {}),
+                }
+            )
     finally:
         bar.close()
         log.close()
     wall = time.perf_counter() - start
-    return {"algo": cfg.algo, "out": str(out), "env_steps": learner.env_steps, "env_steps_budget": cfg.env_steps,
-            "iterations": learner.iteration,
-            "wall_time_s": round(wall, 1), "best_eval": best,
-            "env_steps_per_s": (learner.env_steps - start_steps) / max(wall, 1e-9)}
-
+    return {
+        "algo": cfg.algo,
+        "out": str(out),
+        "env_steps": learner.env_steps,
+        "env_steps_budget": cfg.env_steps,
+        "iterations": learner.iteration,
+        "wall_time_s": round(wall, 1),
+        "best_eval": best,
+        "env_steps_per_s": (learner.env_steps - start_steps) / max(wall, 1e-9),
+    }

@@ -31,8 +31,10 @@ def parse_udp(text: str, what: str = "address", direction: str = "udpout") -> tu
     if not m or not 0 < int(m.group(3)) < 65536:
         raise ValueError(f"{what} {text!r}: expected {direction}:HOST:PORT, e.g. {direction}:127.0.0.1:14550")
     if m.group(1) != direction:
-        raise ValueError(f"{what} {text!r}: write {direction}:{m.group(2)}:{m.group(3)} (the {what} end "
-                         f"{_UDP_DOES[direction]}; pymavlink's and MAVSDK's spelling)")
+        raise ValueError(
+            f"{what} {text!r}: write {direction}:{m.group(2)}:{m.group(3)} (the {what} end "
+            f"{_UDP_DOES[direction]}; pymavlink's and MAVSDK's spelling)"
+        )
     return m.group(2), int(m.group(3))
 
 

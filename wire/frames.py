@@ -84,9 +84,15 @@ def bad_data_cause(reason: str) -> str:
     return "bad_data"
 
 
-def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None,
-                 intake: Intake | None = None, known_only: bool = False,
-                 speaker: Speaker | None = None) -> tuple[list, int]:
+def parse_sample(
+    parser,
+    m,
+    data: bytes,
+    verifier: Verifier | None = None,
+    intake: Intake | None = None,
+    known_only: bool = False,
+    speaker: Speaker | None = None,
+) -> tuple[list, int]:
     """(messages, bad) for one sample of whole frames. The parser starts clean, so a corrupt or
     truncated sample cannot swallow the frames of the next one; `bad` counts BAD_DATA, a
     truncated tail or a parser exception (pymavlink raises on some input even when robust).
@@ -121,8 +127,9 @@ def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None,
             if intake is not None:
                 intake.rejected.append(("unknown_message", bytes(msg.get_msgbuf())))
             continue
-        cause = None if verifier is None else verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent(),
-                                                             speaker)
+        cause = (
+            None if verifier is None else verifier.check(msg.get_msgbuf(), msg.get_srcSystem(), msg.get_srcComponent(), speaker)
+        )
         if cause is None:
             good.append(msg)
             if intake is not None:
@@ -130,5 +137,5 @@ def parse_sample(parser, m, data: bytes, verifier: Verifier | None = None,
         elif intake is not None:
             intake.rejected.append((cause, bytes(msg.get_msgbuf())))
     if parser.buf_len() > 0 and intake is not None:
-        intake.rejected.append(("truncated", bytes(parser.buf[parser.buf_index:])))
+        intake.rejected.append(("truncated", bytes(parser.buf[parser.buf_index :])))
     return good, bad

@@ -72,8 +72,12 @@ class JsonSeal:
             doc = json.loads(data)
             seal = doc.pop(SEAL_FIELD)
             n, mac = seal["n"], seal["mac"]
-            return (isinstance(n, int) and isinstance(mac, str) and 0 < n < 2**63
-                    and hmac.compare_digest(mac, self._mac(key_expr, n, canonical(doc))))
+            return (
+                isinstance(n, int)
+                and isinstance(mac, str)
+                and 0 < n < 2**63
+                and hmac.compare_digest(mac, self._mac(key_expr, n, canonical(doc)))
+            )
         except (ValueError, TypeError, KeyError, AttributeError):
             return False
 
@@ -96,7 +100,7 @@ class JsonSeal:
             return None
         try:
             body = canonical(doc)
-        except ValueError:          # NaN or infinity: never what a sealed sample holds
+        except ValueError:  # NaN or infinity: never what a sealed sample holds
             self.rejected["bad_seal"] += 1
             return None
         if not hmac.compare_digest(mac, self._mac(key_expr, n, body)):

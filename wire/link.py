@@ -72,19 +72,22 @@ class LinkConfig:
             return self
         c = self._file_config()
         if self.effective_mode(c) == "client" and not self.connect and not self._endpoints(c, "connect", "client"):
-            raise ValueError(f"zenoh_config_file = {self.zenoh_config_file!r}: client mode needs at least one "
-                             "connect endpoint (--connect, or connect.endpoints in the file)")
+            raise ValueError(
+                f"zenoh_config_file = {self.zenoh_config_file!r}: client mode needs at least one "
+                "connect endpoint (--connect, or connect.endpoints in the file)"
+            )
         return self
 
     def _file_config(self) -> zenoh.Config:
         """The --zenoh-config file as zenoh reads it (ValueError naming the file if it cannot)."""
         import os.path  # here: only a config file needs it
+
         path = self.zenoh_config_file
         if not os.path.isfile(path):
             raise ValueError(f"zenoh_config_file = {path!r}: no such file")
         try:
             return zenoh.Config.from_file(path)
-        except Exception as exc:    # zenoh raises its own ZError; report it as a config error
+        except Exception as exc:  # zenoh raises its own ZError; report it as a config error
             raise ValueError(f"zenoh_config_file = {path!r}: zenoh refuses it: {exc}") from None
 
     def effective_mode(self, file_config: zenoh.Config | None = None) -> str:
@@ -164,8 +167,14 @@ class LinkConfig:
         rest = chunks[2:]
         if rest in (["clock"], ["metrics"]):
             return SessionKey(rest[0])
-        if len(rest) == 4 and rest[0] == "uav" and rest[2] == "mav" and rest[3] in ("in", "out", "fleet") \
-                and rest[1].isdigit() and len(rest[1]) <= 6:
+        if (
+            len(rest) == 4
+            and rest[0] == "uav"
+            and rest[2] == "mav"
+            and rest[3] in ("in", "out", "fleet")
+            and rest[1].isdigit()
+            and len(rest[1]) <= 6
+        ):
             return SessionKey(f"vehicle_{rest[3]}", int(rest[1]))
         if len(rest) == 3 and rest[0] == "runtime" and rest[2] == "status" and rest[1].isdigit() and len(rest[1]) <= 6:
             return SessionKey("runtime_status", int(rest[1]))
@@ -242,15 +251,16 @@ class Inbox:
         if self.screen is not None:
             try:
                 passed = bool(self.screen(item))
-            except Exception:       # a screen that chokes on a sample does not pass it
+            except Exception:  # a screen that chokes on a sample does not pass it
                 passed = False
                 log.debug("the inbox's screen failed on a sample", exc_info=True)
         with self._lock:
             self.received += 1
-            while (self._items or self._junk) and (len(self._items) + len(self._junk) >= self.maxlen
-                                                  or self._bytes + size > self.max_bytes):
+            while (self._items or self._junk) and (
+                len(self._items) + len(self._junk) >= self.maxlen or self._bytes + size > self.max_bytes
+            ):
                 victims = self._junk if self._junk else (self._items if passed else None)
-                if victims is None:             # only screened samples queued: the junk one goes
+                if victims is None:  # only screened samples queued: the junk one goes
                     self.dropped += 1
                     self.dropped_unscreened += 1
                     return
@@ -281,7 +291,7 @@ class Inbox:
             n = n if max_items is None else min(max(max_items, 0), n)
             items = []
             a, b = self._items, self._junk
-            for _ in range(n):       # merge the two queues by arrival
+            for _ in range(n):  # merge the two queues by arrival
                 src = a if (a and (not b or a[0][0] < b[0][0])) else b
                 items.append(src.popleft()[1])
             self._bytes -= sum(self._size(it) for it in items)
@@ -293,14 +303,22 @@ class Inbox:
             return len(self._items) + len(self._junk)
 
     def counters(self) -> dict[str, int]:
-        return {"dropped_full": self.dropped, "dropped_oversize": self.oversize,
-                **({"dropped_unscreened": self.dropped_unscreened} if self.screen is not None else {})}
+        return {
+            "dropped_full": self.dropped,
+            "dropped_oversize": self.oversize,
+            **({"dropped_unscreened": self.dropped_unscreened} if self.screen is not None else {}),
+        }
 
     def accounting(self) -> dict[str, int]:
         """`counters` plus where the rest went: received = taken + dropped_full + dropped_oversize + queued."""
         with self._lock:
-            return {"received": self.received, "taken": self.taken, "queued": len(self._items) + len(self._junk),
-                    "max_queued": self.max_queued, **self.counters()}
+            return {
+                "received": self.received,
+                "taken": self.taken,
+                "queued": len(self._items) + len(self._junk),
+                "max_queued": self.max_queued,
+                **self.counters(),
+            }
 
 
 class FrameLink:
@@ -315,8 +333,7 @@ class FrameLink:
         pub = self._pubs.get(key)
         if pub is None:
             cc = zenoh.CongestionControl.BLOCK if self.cfg.block_when_congested else zenoh.CongestionControl.DROP
-            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding),
-                                                                   congestion_control=cc)
+            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding), congestion_control=cc)
         pub.put(payload)
 
     def subscribe(self, key: str, inbox: Inbox) -> None:
@@ -326,9 +343,11 @@ class FrameLink:
         out of the inbox's bounds and counters. Pushed directly, a receiver that falls behind slows the
         link instead (TCP back-pressure), and whatever arrives is counted; an oversize sample is never
         copied."""
+
         def on_sample(sample: zenoh.Sample) -> None:
             if not inbox.reject_oversize(len(sample.payload)):
                 inbox.push((str(sample.key_expr), sample.payload.to_bytes()))
+
         self._subs.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False)))
 
     def close(self) -> None:

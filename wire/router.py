@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 _ZENOH_DEFAULT_LISTEN = json.loads(zenoh.Config().get_json("listen/endpoints"))
-_POLL_S = 0.2   # how fast a set stop event is noticed
+_POLL_S = 0.2  # how fast a set stop event is noticed
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ class RouterConfig:
             for ep in getattr(self, name):
                 if not isinstance(ep, str) or "/" not in ep or ep.startswith("/") or ep.endswith("/"):
                     raise ValueError(f"{name} endpoint {ep!r}: expected <proto>/<address>, e.g. tcp/0.0.0.0:7447")
-        if not self.status_every_s >= 0:    # also refuses NaN
+        if not self.status_every_s >= 0:  # also refuses NaN
             raise ValueError(f"status_every_s = {self.status_every_s!r}: must be >= 0 (0 = no status lines)")
         if self.config_file and not os.path.isfile(self.config_file):
             raise ValueError(f"config_file = {self.config_file!r}: no such file")
@@ -63,12 +63,13 @@ def zenoh_config(cfg: RouterConfig) -> zenoh.Config:
     if cfg.config_file:
         try:
             c = zenoh.Config.from_file(cfg.config_file)
-        except Exception as exc:    # zenoh raises its own ZError; report it as a config error
+        except Exception as exc:  # zenoh raises its own ZError; report it as a config error
             raise ValueError(f"config_file = {cfg.config_file!r}: zenoh refuses it: {exc}") from None
         if not cfg.listen and json.loads(c.get_json("listen/endpoints")) == _ZENOH_DEFAULT_LISTEN:
             # zenoh's default would be every interface: the file must say where the router listens
-            raise ValueError(f"config_file = {cfg.config_file!r}: names no listen endpoints; give --listen "
-                             "or listen.endpoints in the file")
+            raise ValueError(
+                f"config_file = {cfg.config_file!r}: names no listen endpoints; give --listen or listen.endpoints in the file"
+            )
     else:
         c = zenoh.Config()
     c.insert_json5("mode", json.dumps("router"))
@@ -97,7 +98,7 @@ def connection_counts(session: zenoh.Session) -> dict[str, int]:
     """Connected clients, peers and routers of an open session."""
     info = session.info
     transports = getattr(info, "transports", None)
-    if transports is not None:   # lists clients too, which peers_zid()/routers_zid() do not
+    if transports is not None:  # lists clients too, which peers_zid()/routers_zid() do not
         counts = {"clients": 0, "peers": 0, "routers": 0}
         for t in transports():
             kind = str(t.whatami).lower()
@@ -107,8 +108,7 @@ def connection_counts(session: zenoh.Session) -> dict[str, int]:
     return {"clients": 0, "peers": len(list(info.peers_zid())), "routers": len(list(info.routers_zid()))}
 
 
-def run_router(cfg: RouterConfig, stop: threading.Event | None = None,
-               on_ready: Callable[[dict], None] | None = None) -> dict:
+def run_router(cfg: RouterConfig, stop: threading.Event | None = None, on_ready: Callable[[dict], None] | None = None) -> dict:
     """Route until `stop` is set; returns {"zid", "uptime_s", "listen", "max_clients", "max_peers",
     "max_routers"} (the maxima are sampled every status_every_s, so they stay 0 with status lines off).
 
@@ -121,9 +121,13 @@ def run_router(cfg: RouterConfig, stop: threading.Event | None = None,
     t0 = time.monotonic()
     with zenoh.open(zcfg) as session:
         zid = str(session.info.zid())
-        print(f"lbdsil router: listening on {', '.join(listen) or '(config file endpoints)'}"
-              + (f", connecting to {', '.join(cfg.connect)}" if cfg.connect else "") + f" (zid {zid})",
-              file=sys.stderr, flush=True)
+        print(
+            f"lbdsil router: listening on {', '.join(listen) or '(config file endpoints)'}"
+            + (f", connecting to {', '.join(cfg.connect)}" if cfg.connect else "")
+            + f" (zid {zid})",
+            file=sys.stderr,
+            flush=True,
+        )
         if on_ready is not None:
             on_ready({"zid": zid, "listen": listen})
         last_status_s, last_counts = time.monotonic(), None
@@ -134,30 +138,37 @@ def run_router(cfg: RouterConfig, stop: threading.Event | None = None,
                 for k, v in counts.items():
                     peak[k] = max(peak[k], v)
                 if counts != last_counts:
-                    print("lbdsil router: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + " connected",
-                          file=sys.stderr, flush=True)
+                    print(
+                        "lbdsil router: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + " connected",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     last_counts = counts
-    return {"zid": zid, "uptime_s": round(time.monotonic() - t0, 3), "listen": listen,
-            **{f"max_{k}": v for k, v in peak.items()}}
+    return {"zid": zid, "uptime_s": round(time.monotonic() - t0, 3), "listen": listen, **{f"max_{k}": v for k, v in peak.items()}}
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    cfg = RouterConfig(listen=tuple(args.listen or (() if args.zenoh_config else (DEFAULT_LISTEN,))),
-                       connect=tuple(args.connect), config_file=args.zenoh_config, status_every_s=args.status_every)
+    cfg = RouterConfig(
+        listen=tuple(args.listen or (() if args.zenoh_config else (DEFAULT_LISTEN,))),
+        connect=tuple(args.connect),
+        config_file=args.zenoh_config,
+        status_every_s=args.status_every,
+    )
     cfg.validate()
     if hasattr(zenoh, "try_init_log_from_env"):
-        zenoh.try_init_log_from_env()   # RUST_LOG=info shows zenoh's own connection log
+        zenoh.try_init_log_from_env()  # RUST_LOG=info shows zenoh's own connection log
     stop = threading.Event()
     signalled: list[int] = []
 
     def on_signal(signum: int, _frame) -> None:
-        if not signalled:        # once: a second signal inside the first's Event.set would deadlock on its lock
+        if not signalled:  # once: a second signal inside the first's Event.set would deadlock on its lock
             signalled.append(signum)
             stop.set()
+
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         summary = run_router(cfg, stop)
-    except zenoh.ZError as exc:     # e.g. port in use: exit non-zero so systemd retries
+    except zenoh.ZError as exc:  # e.g. port in use: exit non-zero so systemd retries
         print(f"lbdsil router: error: {exc}", file=sys.stderr)
         return 1
     finally:
@@ -170,16 +181,30 @@ def cmd_router(args: argparse.Namespace) -> int:
 def add_router_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add `router` to the `lbdsil` subcommands."""
     p = sub.add_parser("router", help="run a Zenoh router for multi-host sessions (stops on SIGINT/SIGTERM)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help=f"endpoint to listen on, repeatable (default: {DEFAULT_LISTEN}, "
-                        "or the file's when --zenoh-config is given)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="another router to connect to, repeatable")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (default: {DEFAULT_LISTEN}, or the file's when --zenoh-config is given)",
+    )
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to connect to, repeatable")
     # --config: the flag's earlier name, still in installed units
-    p.add_argument("--zenoh-config", "--config", dest="zenoh_config", default="", metavar="FILE.json5",
-                   help="full zenoh JSON5 config (TLS, access control: deploy/zenoh/router-acl.json5); "
-                        "--listen/--connect apply on top, mode router and multicast scouting off are forced")
-    p.add_argument("--status-every", type=float, default=10.0, metavar="S",
-                   help="seconds between status lines at most (0 = none; default: %(default)s)")
+    p.add_argument(
+        "--zenoh-config",
+        "--config",
+        dest="zenoh_config",
+        default="",
+        metavar="FILE.json5",
+        help="full zenoh JSON5 config (TLS, access control: deploy/zenoh/router-acl.json5); "
+        "--listen/--connect apply on top, mode router and multicast scouting off are forced",
+    )
+    p.add_argument(
+        "--status-every",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="seconds between status lines at most (0 = none; default: %(default)s)",
+    )
     p.set_defaults(func=cmd_router)
     return p

@@ -34,11 +34,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 KEY_BYTES = 32
-SIGNATURE_BLOCK_BYTES = 13                  # link id 1 + timestamp 6 + signature 6
+SIGNATURE_BLOCK_BYTES = 13  # link id 1 + timestamp 6 + signature 6
 IFLAG_SIGNED = 0x01
 MAVLINK2_MARKER = 0xFD
-EPOCH_2015_UNIX_S = 1420070400              # 2015-01-01 00:00:00 UTC
-TIMESTAMP_UNITS_PER_S = 100_000             # 10 µs units
+EPOCH_2015_UNIX_S = 1420070400  # 2015-01-01 00:00:00 UTC
+TIMESTAMP_UNITS_PER_S = 100_000  # 10 µs units
 NEW_STREAM_WINDOW_UNITS = 60 * TIMESTAMP_UNITS_PER_S
 
 
@@ -52,8 +52,7 @@ def load_key(path: str | Path) -> bytes:
     except OSError as e:
         raise ValueError(f"MAVLink key file {p}: cannot read it ({e.strerror})") from None
     if mode & 0o077:
-        raise ValueError(f"MAVLink key file {p}: mode {mode:04o} lets group/others read it; "
-                         f"run `chmod 600 {p}`")
+        raise ValueError(f"MAVLink key file {p}: mode {mode:04o} lets group/others read it; run `chmod 600 {p}`")
     if len(data) == KEY_BYTES:
         return data
     text = data.strip()
@@ -62,8 +61,7 @@ def load_key(path: str | Path) -> bytes:
             return bytes.fromhex(text.decode("ascii"))
         except (UnicodeDecodeError, ValueError):
             pass
-    raise ValueError(f"MAVLink key file {p}: {len(data)} bytes; expected {KEY_BYTES} raw bytes "
-                     f"or {2 * KEY_BYTES} hex digits")
+    raise ValueError(f"MAVLink key file {p}: {len(data)} bytes; expected {KEY_BYTES} raw bytes or {2 * KEY_BYTES} hex digits")
 
 
 SESSION_NONCE_BYTES = 16
@@ -91,14 +89,14 @@ def create_key_file(path: str | Path) -> bytes:
     """Write a new random key (32 raw bytes, mode 0600) to `path` atomically; returns the key."""
     p = Path(path)
     key = os.urandom(KEY_BYTES)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name + ".", suffix=".tmp")   # created 0600
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name + ".", suffix=".tmp")  # created 0600
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(key)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o600)
-        os.replace(tmp, p)          # a reader never sees half a key
+        os.replace(tmp, p)  # a reader never sees half a key
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
@@ -156,8 +154,12 @@ class Rejections:
     """Signed with the key but on a key its link or system may not speak on (moved from another key)."""
 
     def as_dict(self) -> dict[str, int]:
-        return {"rejected_unsigned": self.unsigned, "rejected_bad_signature": self.bad_signature,
-                "rejected_replay": self.replay, "rejected_foreign": self.foreign}
+        return {
+            "rejected_unsigned": self.unsigned,
+            "rejected_bad_signature": self.bad_signature,
+            "rejected_replay": self.replay,
+            "rejected_foreign": self.foreign,
+        }
 
     def total(self) -> int:
         return self.unsigned + self.bad_signature + self.replay + self.foreign
@@ -192,8 +194,7 @@ class Verifier:
         if len(self.key) != KEY_BYTES:
             raise ValueError(f"signing key of {len(self.key)} bytes: must be {KEY_BYTES}")
 
-    def check(self, frame: bytes | bytearray, src_system: int, src_component: int,
-              speaker: Speaker | None = None) -> str | None:
+    def check(self, frame: bytes | bytearray, src_system: int, src_component: int, speaker: Speaker | None = None) -> str | None:
         """None if `frame` (one whole frame as parsed) is signed with the key, from the `speaker`
         and new; otherwise the cause, counted: "unsigned", "bad_signature", "foreign" or "replay"."""
         if len(frame) < 10 + 2 + SIGNATURE_BLOCK_BYTES or frame[0] != MAVLINK2_MARKER or not frame[2] & IFLAG_SIGNED:
@@ -204,9 +205,11 @@ class Verifier:
             self.rejected.bad_signature += 1
             return "bad_signature"
         link_id = frame[-13]
-        if speaker is not None and ((speaker.link_id is not None and link_id != speaker.link_id)
-                                    or (speaker.sysid is not None and src_system != speaker.sysid)):
-            self.rejected.foreign += 1          # before the window: a moved frame cannot spoil the genuine one
+        if speaker is not None and (
+            (speaker.link_id is not None and link_id != speaker.link_id)
+            or (speaker.sysid is not None and src_system != speaker.sysid)
+        ):
+            self.rejected.foreign += 1  # before the window: a moved frame cannot spoil the genuine one
             return "foreign"
         stamp = int.from_bytes(frame[-12:-6], "little")
         stream = (link_id, src_system, src_component)
@@ -217,9 +220,9 @@ class Verifier:
                 self.rejected.replay += 1
                 return "replay"
         elif stamp + NEW_STREAM_WINDOW_UNITS < max(w.newest, now_timestamp()):
-            self.rejected.replay += 1          # a "new" stream from more than a minute ago
+            self.rejected.replay += 1  # a "new" stream from more than a minute ago
             return "replay"
-        w.streams[stream] = stamp               # only after the signature held: no poisoning
+        w.streams[stream] = stamp  # only after the signature held: no poisoning
         w.newest = max(w.newest, stamp)
         self.accepted += 1
         return None
@@ -234,8 +237,8 @@ def first_frame_signed(key: bytes, data: bytes) -> bool:
     end = 10 + data[1] + 2 + SIGNATURE_BLOCK_BYTES
     if end > len(data):
         return False
-    expected = hashlib.sha256(key + bytes(data[:end - 6])).digest()[:6]
-    return hmac.compare_digest(expected, bytes(data[end - 6:end]))
+    expected = hashlib.sha256(key + bytes(data[: end - 6])).digest()[:6]
+    return hmac.compare_digest(expected, bytes(data[end - 6 : end]))
 
 
 class Signer:
@@ -256,7 +259,7 @@ class Signer:
             body = bytearray(frame[:-SIGNATURE_BLOCK_BYTES])
         else:
             entry = self.m.mavlink_map.get(int.from_bytes(frame[7:10], "little"))
-            if entry is None:        # no CRC extra known: cannot recompute the CRC
+            if entry is None:  # no CRC extra known: cannot recompute the CRC
                 return frame
             body = bytearray(frame)
             body[2] |= IFLAG_SIGNED
@@ -286,7 +289,7 @@ def endpoint_host(endpoint: str) -> str:
     rest = endpoint.split("/", 1)[1] if "/" in endpoint else endpoint.split(":", 1)[-1]
     rest = rest.split("#", 1)[0].split("?", 1)[0]
     if rest.startswith("["):
-        return rest[1:rest.find("]")]
+        return rest[1 : rest.find("]")]
     return rest.rsplit(":", 1)[0]
 
 
@@ -299,15 +302,19 @@ def check_exposure(endpoints: tuple[str, ...] | list[str], key_path: str, insecu
     """Refuse unsigned MAVLink on a non-loopback endpoint unless `insecure` (ValueError naming the fix)."""
     exposed = exposed_endpoints(endpoints)
     if exposed and not key_path and not insecure:
-        raise ValueError(f"endpoint(s) {', '.join(exposed)} are not on loopback and no --mavlink-key is given: "
-                         "anyone who reaches them can command the vehicles. Give --mavlink-key FILE "
-                         "(a 32-byte key, mode 0600) or accept the risk with --insecure")
+        raise ValueError(
+            f"endpoint(s) {', '.join(exposed)} are not on loopback and no --mavlink-key is given: "
+            "anyone who reaches them can command the vehicles. Give --mavlink-key FILE "
+            "(a 32-byte key, mode 0600) or accept the risk with --insecure"
+        )
 
 
 def warn_exposure(who: str, endpoints: tuple[str, ...] | list[str], key_path: str) -> None:
     """One line on stderr when unsigned MAVLink travels over a non-loopback endpoint."""
     exposed = exposed_endpoints(endpoints)
     if exposed and not key_path:
-        print(f"{who}: WARNING: unsigned MAVLink on non-loopback endpoint(s) {', '.join(exposed)} "
-              "(--insecure): anyone who reaches them can command the vehicles; use --mavlink-key FILE",
-              file=sys.stderr)
+        print(
+            f"{who}: WARNING: unsigned MAVLink on non-loopback endpoint(s) {', '.join(exposed)} "
+            "(--insecure): anyone who reaches them can command the vehicles; use --mavlink-key FILE",
+            file=sys.stderr,
+        )

@@ -45,7 +45,7 @@ def exit_with_parent(environ: dict[str, str] | None = None) -> bool:
             armed = ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM)) == 0
         except (OSError, AttributeError):
             armed = False
-    if os.getppid() != parent:      # it died before the request took effect
+    if os.getppid() != parent:  # it died before the request took effect
         print(f"parent process {parent} is gone: exiting", file=sys.stderr)
         sys.exit(1)
     if not armed:
@@ -73,6 +73,7 @@ def stop_on_signals(deadline_s: float | None = STOP_DEADLINE_S) -> threading.Eve
         stop.wait()
         time.sleep(deadline_s or 0.0)
         os._exit(128 + (first[0] if first else int(signal.SIGTERM)))
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
     if deadline_s:

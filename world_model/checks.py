@@ -41,8 +41,7 @@ def unit_interval(name: str, value: float, *, open_low: bool = True) -> None:
         fail(name, value, "must lie in (0, 1]" if open_low else "must lie in [0, 1]")
 
 
-def check_number(name: str, value: float, low: float | None = None, high: float | None = None,
-                 low_open: bool = False) -> None:
+def check_number(name: str, value: float, low: float | None = None, high: float | None = None, low_open: bool = False) -> None:
     """Raise ValueError naming the field unless `value` is a finite number within [low, high]
     ((low, high] with `low_open`). NaN and infinities never pass."""
     ok = finite(value)
@@ -51,8 +50,9 @@ def check_number(name: str, value: float, low: float | None = None, high: float 
     if ok and high is not None:
         ok = value <= high
     if not ok:
-        bound = ("" if low is None else f" {'>' if low_open else '>='} {low}") + \
-            ("" if high is None else f"{' and' if low is not None else ''} <= {high}")
+        bound = ("" if low is None else f" {'>' if low_open else '>='} {low}") + (
+            "" if high is None else f"{' and' if low is not None else ''} <= {high}"
+        )
         raise ValueError(f"{name} = {value}: must be a finite number{bound}")
 
 

@@ -29,8 +29,6 @@ NEVER = np.iinfo(np.int64).max // 2
 """A slot no episode reaches (an event that does not happen)."""
 
 
-
-
 @dataclass(frozen=True)
 class WindConfig:
     """Steady wind plus gusts (0 m/s: still air, the paper's world)."""
@@ -52,8 +50,7 @@ class WindConfig:
             v = getattr(self, name)
             require(f"{p}.{name}", v, finite(v) and 0 <= v <= 30, "must be a finite number in [0, 30]")
         require(f"{p}.from_deg", self.from_deg, finite(self.from_deg), "must be a finite angle")
-        require(f"{p}.gust_tau_s", self.gust_tau_s, finite(self.gust_tau_s) and self.gust_tau_s > 0,
-               "must be a finite time > 0")
+        require(f"{p}.gust_tau_s", self.gust_tau_s, finite(self.gust_tau_s) and self.gust_tau_s > 0, "must be a finite time > 0")
 
     @property
     def enabled(self) -> bool:
@@ -94,46 +91,67 @@ class EventsConfig:
 
     def validate(self, n_uav: int, n_sensor: int, n_lbd: int, episode_slots: int, p: str = "events") -> None:
         for i, pair in enumerate(self.uav_lost):
-            require(f"{p}.uav_lost[{i}]", pair, len(pair) == 2 and 0 <= pair[0] < n_uav
-                   and 0 <= pair[1] <= episode_slots, f"must be [uav in [0, {n_uav}), slot in [0, {episode_slots}]]")
+            require(
+                f"{p}.uav_lost[{i}]",
+                pair,
+                len(pair) == 2 and 0 <= pair[0] < n_uav and 0 <= pair[1] <= episode_slots,
+                f"must be [uav in [0, {n_uav}), slot in [0, {episode_slots}]]",
+            )
         lost = [u for u, _ in self.uav_lost]
         require(f"{p}.uav_lost", self.uav_lost, len(set(lost)) == len(lost), "names a UAV twice")
-        for name, limit in (("uav_losses", n_uav - len(lost)), ("sensor_failures", n_sensor),
-                            ("sensor_arrivals", n_sensor)):
+        for name, limit in (("uav_losses", n_uav - len(lost)), ("sensor_failures", n_sensor), ("sensor_arrivals", n_sensor)):
             v = getattr(self, name)
             require(f"{p}.{name}", v, 0 <= v <= limit, f"must lie in [0, {limit}]")
-        require(f"{p}.sensor_arrivals", self.sensor_arrivals, self.sensor_failures + self.sensor_arrivals <= n_sensor,
-               f"with sensor_failures, at most {n_sensor} sensors")
+        require(
+            f"{p}.sensor_arrivals",
+            self.sensor_arrivals,
+            self.sensor_failures + self.sensor_arrivals <= n_sensor,
+            f"with sensor_failures, at most {n_sensor} sensors",
+        )
         for i, w in enumerate(self.lbd_outages):
-            require(f"{p}.lbd_outages[{i}]", w, len(w) == 3 and -1 <= w[0] < n_lbd and 0 <= w[1] < w[2],
-                   f"must be [lbd in [-1, {n_lbd}), from_slot, until_slot > from_slot]")
+            require(
+                f"{p}.lbd_outages[{i}]",
+                w,
+                len(w) == 3 and -1 <= w[0] < n_lbd and 0 <= w[1] < w[2],
+                f"must be [lbd in [-1, {n_lbd}), from_slot, until_slot > from_slot]",
+            )
         require(f"{p}.site_outages", self.site_outages, self.site_outages >= 0, "must be >= 0")
         require(f"{p}.outage_slots", self.outage_slots, self.outage_slots >= 1, "must be >= 1")
         lo, hi = self.window_slots
         if self.uav_losses or self.sensor_failures or self.sensor_arrivals or self.site_outages:
-            require(f"{p}.window_slots", self.window_slots, 0 <= lo < hi <= episode_slots,
-                   f"must be [first, last) with 0 <= first < last <= {episode_slots} (time.episode_slots)")
+            require(
+                f"{p}.window_slots",
+                self.window_slots,
+                0 <= lo < hi <= episode_slots,
+                f"must be [first, last) with 0 <= first < last <= {episode_slots} (time.episode_slots)",
+            )
 
     @property
     def enabled(self) -> bool:
-        return bool(self.uav_lost or self.uav_losses or self.sensor_failures or self.sensor_arrivals
-                    or self.lbd_outages or self.site_outages)
+        return bool(
+            self.uav_lost
+            or self.uav_losses
+            or self.sensor_failures
+            or self.sensor_arrivals
+            or self.lbd_outages
+            or self.site_outages
+        )
 
 
 @dataclass(frozen=True)
 class Disturbances:
     """One batch of episodes' draws (B first): what `WorldState` flies with."""
 
-    wind_mps: np.ndarray | None      # (B, T, 2) air velocity (east, north) in each slot; None: still air
+    wind_mps: np.ndarray | None  # (B, T, 2) air velocity (east, north) in each slot; None: still air
     wind_mean_mps: np.ndarray | None  # (B, 2) its steady part (the episode's direction drawn)
-    uav_lost_slot: np.ndarray        # (B, U) slot at whose start a UAV leaves; NEVER if it does not
-    sensor_from_slot: np.ndarray     # (B, S) first slot a sensor exists (0 for most)
-    sensor_until_slot: np.ndarray    # (B, S) first slot it is faulty (NEVER if never)
-    lbd_down_from: np.ndarray        # (B, N_D, K) outage windows of each LBD (NEVER-padded)
-    lbd_down_until: np.ndarray       # (B, N_D, K)
-    outages: bool = field(init=False)    # any LBD window at all (what every slot asks, worked out once)
-    arrivals: bool = field(init=False)   # any sensor absent at the start
-    losses: bool = field(init=False)     # any UAV lost
+    uav_lost_slot: np.ndarray  # (B, U) slot at whose start a UAV leaves; NEVER if it does not
+    sensor_from_slot: np.ndarray  # (B, S) first slot a sensor exists (0 for most)
+    sensor_until_slot: np.ndarray  # (B, S) first slot it is faulty (NEVER if never)
+    lbd_down_from: np.ndarray  # (B, N_D, K) outage windows of each LBD (NEVER-padded)
+    lbd_down_until: np.ndarray  # (B, N_D, K)
+    outages: bool = field(init=False)  # any LBD window at all (what every slot asks, worked out once)
+    arrivals: bool = field(init=False)  # any sensor absent at the start
+    losses: bool = field(init=False)  # any UAV lost
     _all_up: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -144,10 +162,15 @@ class Disturbances:
 
     def take(self, idx: np.ndarray) -> Disturbances:
         """The draws of the episodes `idx` (a state built from rows of another)."""
-        return Disturbances(None if self.wind_mps is None else self.wind_mps[idx],
-                            None if self.wind_mean_mps is None else self.wind_mean_mps[idx], self.uav_lost_slot[idx],
-                            self.sensor_from_slot[idx], self.sensor_until_slot[idx], self.lbd_down_from[idx],
-                            self.lbd_down_until[idx])
+        return Disturbances(
+            None if self.wind_mps is None else self.wind_mps[idx],
+            None if self.wind_mean_mps is None else self.wind_mean_mps[idx],
+            self.uav_lost_slot[idx],
+            self.sensor_from_slot[idx],
+            self.sensor_until_slot[idx],
+            self.lbd_down_from[idx],
+            self.lbd_down_until[idx],
+        )
 
     def lbd_up(self, slot: np.ndarray) -> np.ndarray:
         """(B, N_D) bool: the LBDs in service during slot `slot` (B,)."""
@@ -216,12 +239,12 @@ def draw(model, B: int, seed: int) -> Disturbances:
                 lost[b, u] = rng.integers(lo, hi)
         if ev.sensor_failures or ev.sensor_arrivals:
             picked = rng.choice(S, ev.sensor_failures + ev.sensor_arrivals, replace=False)
-            for s in picked[:ev.sensor_failures]:
+            for s in picked[: ev.sensor_failures]:
                 s_until[b, s] = min(s_until[b, s], rng.integers(lo, hi))
-            for s in picked[ev.sensor_failures:]:
+            for s in picked[ev.sensor_failures :]:
                 s_from[b, s] = rng.integers(lo, hi)
         for k, start, end in ev.lbd_outages:
-            for i in (range(n_lbd) if k < 0 else (k,)):
+            for i in range(n_lbd) if k < 0 else (k,):
                 windows[b][i].append((start, end))
         for _ in range(ev.site_outages):
             site = rng.integers(site_of.max() + 1)
@@ -238,8 +261,9 @@ def draw(model, B: int, seed: int) -> Disturbances:
     return Disturbances(gusts, mean, lost, s_from, s_until, down_from, down_until)
 
 
-def wind_moves(direction: np.ndarray, moving: np.ndarray, wind_mps: np.ndarray, speed_mps: float,
-               max_airspeed_mps: float) -> tuple[np.ndarray, np.ndarray]:
+def wind_moves(
+    direction: np.ndarray, moving: np.ndarray, wind_mps: np.ndarray, speed_mps: float, max_airspeed_mps: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Ground speed and airspeed (both (B, U)) of UAVs that fly `direction` (B, U, 2, unit) where
     `moving`, hover elsewhere, in the wind `wind_mps` (B, 2): the ground speed is v, or less where
     v would need more than `max_airspeed_mps` (the largest g with |g d - w| <= a_max; 0 if none)."""

@@ -29,7 +29,8 @@ action set is the compass moves alone."""
 ACTION_NAMES = MOVE_NAMES + ("HOLD",)
 _S = np.sqrt(0.5)
 ACTION_DIRECTIONS = np.array(
-    [[0, 1], [_S, _S], [1, 0], [_S, -_S], [0, -1], [-_S, -_S], [-1, 0], [-_S, _S], [0, 0]], dtype=np.float64)
+    [[0, 1], [_S, _S], [1, 0], [_S, -_S], [0, -1], [-_S, -_S], [-1, 0], [-_S, _S], [0, 0]], dtype=np.float64
+)
 
 
 @dataclass(frozen=True)
@@ -43,13 +44,13 @@ class WorldModel:
     step_m: float
     move_power_w: float
     hover_power_w: float
-    center_m: np.ndarray            # (2,)
-    site_pos_m: np.ndarray          # (D, 3) distinct LBD positions
-    site_capacity: np.ndarray       # (D,) beams available at each site
-    site_lbd_ids: np.ndarray        # (D, max capacity) LBD index serving the k-th UAV at a site, -1 pad
-    comm_range_m: float             # horizontal range where eq. (1) gives rate * t_d >= V
-    start_pos_m: np.ndarray         # (U, 2)
-    faulty_from_slot: np.ndarray    # (S,) int, a large value for sensors that never fail
+    center_m: np.ndarray  # (2,)
+    site_pos_m: np.ndarray  # (D, 3) distinct LBD positions
+    site_capacity: np.ndarray  # (D,) beams available at each site
+    site_lbd_ids: np.ndarray  # (D, max capacity) LBD index serving the k-th UAV at a site, -1 pad
+    comm_range_m: float  # horizontal range where eq. (1) gives rate * t_d >= V
+    start_pos_m: np.ndarray  # (U, 2)
+    faulty_from_slot: np.ndarray  # (S,) int, a large value for sensors that never fail
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> WorldModel:
@@ -76,8 +77,9 @@ class WorldModel:
             site_pos_m=sites,
             site_capacity=cap,
             site_lbd_ids=table,
-            comm_range_m=physics.communication_range_m(sc.uav.altitude_m, sc.sensors.update_bits,
-                                                       sc.time.slot_s, sc.sensors.tx_power_w, sc.channel),
+            comm_range_m=physics.communication_range_m(
+                sc.uav.altitude_m, sc.sensors.update_bits, sc.time.slot_s, sc.sensors.tx_power_w, sc.channel
+            ),
             start_pos_m=np.asarray(sc.uav.start_positions_m, dtype=np.float64),
             faulty_from_slot=faulty,
         )
@@ -107,22 +109,23 @@ class WorldModel:
 class WorldState:
     """Batched mutable state; every array has the batch dimension first."""
 
-    slot: np.ndarray              # (B,) int, completed slots
-    uav_pos_m: np.ndarray         # (B, U, 2)
-    uav_energy_j: np.ndarray      # (B, U)
-    uav_alive: np.ndarray         # (B, U) bool
-    sensor_pos_m: np.ndarray      # (B, S, 2), read-only (may be a broadcast view of one layout)
-    sensor_age_s: np.ndarray      # (B, S)
-    sensor_energy_j: np.ndarray   # (B, S)
-    peak_aoi_s: np.ndarray        # (B,) largest age reached so far by an operational sensor
-    aoi_sum_s: np.ndarray         # (B,) sum of end-of-slot ages of operational sensors
-    aoi_count: np.ndarray         # (B,) number of terms in aoi_sum_s
-    uav_lost: np.ndarray          # (B, U) bool, left the mission by an event (not by its battery)
-    disturbances: Disturbances    # the episodes' wind and events (read-only, shared by copies)
+    slot: np.ndarray  # (B,) int, completed slots
+    uav_pos_m: np.ndarray  # (B, U, 2)
+    uav_energy_j: np.ndarray  # (B, U)
+    uav_alive: np.ndarray  # (B, U) bool
+    sensor_pos_m: np.ndarray  # (B, S, 2), read-only (may be a broadcast view of one layout)
+    sensor_age_s: np.ndarray  # (B, S)
+    sensor_energy_j: np.ndarray  # (B, S)
+    peak_aoi_s: np.ndarray  # (B,) largest age reached so far by an operational sensor
+    aoi_sum_s: np.ndarray  # (B,) sum of end-of-slot ages of operational sensors
+    aoi_count: np.ndarray  # (B,) number of terms in aoi_sum_s
+    uav_lost: np.ndarray  # (B, U) bool, left the mission by an event (not by its battery)
+    disturbances: Disturbances  # the episodes' wind and events (read-only, shared by copies)
 
     @classmethod
-    def initial(cls, model: WorldModel, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None,
-                seed: int = 0) -> WorldState:
+    def initial(
+        cls, model: WorldModel, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, seed: int = 0
+    ) -> WorldState:
         """Episode start: UAVs at their start positions (the scenario's, or `start_pos_m` (B, U, 2))
         with the initial energy, all ages 0; the scenario's wind and events drawn from `seed`
         (`world_model.disturbance.draw`)."""
@@ -150,8 +153,11 @@ class WorldState:
         )
 
     def copy(self) -> WorldState:
-        fields = {f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)
-                  if f.name not in ("sensor_pos_m", "disturbances")}
+        fields = {
+            f.name: getattr(self, f.name).copy()
+            for f in dataclasses.fields(self)
+            if f.name not in ("sensor_pos_m", "disturbances")
+        }
         return dataclasses.replace(self, **fields)  # the layout and the draws are read-only and shared
 
     def mean_aoi_s(self) -> np.ndarray:
@@ -171,23 +177,23 @@ def _read_only(arr: np.ndarray) -> np.ndarray:
 class SlotEvents:
     """What happened in one slot (for rewards, metrics and telemetry)."""
 
-    operational: np.ndarray        # (B, S) bool, sensors able to send during the slot
-    n_operational: np.ndarray      # (B,) number of operational sensors
-    age_max_s: np.ndarray          # (B,) largest end-of-slot age among operational sensors
-    age_mean_s: np.ndarray         # (B,) mean end-of-slot age among operational sensors
-    peak_increase_s: np.ndarray    # (B,) growth of the episode's peak AoI in this slot (>= 0)
-    ages_before_s: np.ndarray      # (B, S) ages just before collection
-    collected: np.ndarray          # (B, S) bool
-    collector: np.ndarray          # (B, S) int UAV index, -1 where not collected
-    collected_count: np.ndarray    # (B, U)
-    collected_age_s: np.ndarray    # (B, U) sum of the ages this UAV reset
-    collected_score: np.ndarray    # (B, U) sum of (age / (T t_d)) ** collection_age_exponent (for r_s)
-    charging_site: np.ndarray      # (B, U) int LBD site index, -1 if not charged
-    charging_lbd: np.ndarray       # (B, U) int LBD index, -1 if not charged
-    received_power_w: np.ndarray   # (B, U) laser power received, eq. (2)
-    flight_power_w: np.ndarray     # (B, U) propulsion power, eq. (4)
-    separation: np.ndarray         # (B, U) bool, constraint (e) violated
-    died: np.ndarray               # (B, U) bool, energy reached zero in this slot
+    operational: np.ndarray  # (B, S) bool, sensors able to send during the slot
+    n_operational: np.ndarray  # (B,) number of operational sensors
+    age_max_s: np.ndarray  # (B,) largest end-of-slot age among operational sensors
+    age_mean_s: np.ndarray  # (B,) mean end-of-slot age among operational sensors
+    peak_increase_s: np.ndarray  # (B,) growth of the episode's peak AoI in this slot (>= 0)
+    ages_before_s: np.ndarray  # (B, S) ages just before collection
+    collected: np.ndarray  # (B, S) bool
+    collector: np.ndarray  # (B, S) int UAV index, -1 where not collected
+    collected_count: np.ndarray  # (B, U)
+    collected_age_s: np.ndarray  # (B, U) sum of the ages this UAV reset
+    collected_score: np.ndarray  # (B, U) sum of (age / (T t_d)) ** collection_age_exponent (for r_s)
+    charging_site: np.ndarray  # (B, U) int LBD site index, -1 if not charged
+    charging_lbd: np.ndarray  # (B, U) int LBD index, -1 if not charged
+    received_power_w: np.ndarray  # (B, U) laser power received, eq. (2)
+    flight_power_w: np.ndarray  # (B, U) propulsion power, eq. (4)
+    separation: np.ndarray  # (B, U) bool, constraint (e) violated
+    died: np.ndarray  # (B, U) bool, energy reached zero in this slot
 
 
 def slot_energy_j(model: WorldModel, ev: SlotEvents) -> tuple[np.ndarray, np.ndarray]:
@@ -210,12 +216,12 @@ def apply_moves(model: WorldModel, state: WorldState, actions: np.ndarray) -> tu
         raise ValueError(f"actions must be integer action indices, got dtype {actions.dtype}")
     if actions.size and (actions.min() < 0 or actions.max() >= model.n_actions):
         raise ValueError(f"actions must lie in [0, {model.n_actions}), got [{actions.min()}, {actions.max()}]")
-    return compass_moves(model, state.uav_pos_m, state.uav_alive, actions,
-                         state.disturbances.wind_at(state.slot))
+    return compass_moves(model, state.uav_pos_m, state.uav_alive, actions, state.disturbances.wind_at(state.slot))
 
 
-def compass_moves(model: WorldModel, pos_m: np.ndarray, alive: np.ndarray, actions: np.ndarray,
-                  wind_mps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def compass_moves(
+    model: WorldModel, pos_m: np.ndarray, alive: np.ndarray, actions: np.ndarray, wind_mps: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The move rule itself (the env and the policy runtime's waypoints both use it): the target
     is pos + v t_d * direction; a target outside the flight area is refused (hover in place).
     With `wind_mps` (B, 2), the step is g t_d at the ground speed the wind allows, and the speed
@@ -226,8 +232,9 @@ def compass_moves(model: WorldModel, pos_m: np.ndarray, alive: np.ndarray, actio
     if wind_mps is None:
         target, air = pos_m + model.step_m * direction, None
     else:
-        ground, air = disturbance.wind_moves(direction, moving, np.asarray(wind_mps, dtype=np.float64), v,
-                                             model.scenario.uav.max_airspeed_mps)
+        ground, air = disturbance.wind_moves(
+            direction, moving, np.asarray(wind_mps, dtype=np.float64), v, model.scenario.uav.max_airspeed_mps
+        )
         target = pos_m + (ground * model.scenario.time.slot_s)[..., None] * direction
     ok = physics.inside_area(target, model.center_m, model.scenario.area.radius_m)
     refused = alive & moving & ~ok
@@ -239,8 +246,9 @@ def compass_moves(model: WorldModel, pos_m: np.ndarray, alive: np.ndarray, actio
     return new_pos, np.where(go, air, hover_air), refused
 
 
-def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, speed_mps: np.ndarray,
-                 flying: np.ndarray | None = None) -> SlotEvents:
+def advance_slot(
+    model: WorldModel, state: WorldState, new_pos_m: np.ndarray, speed_mps: np.ndarray, flying: np.ndarray | None = None
+) -> SlotEvents:
     """Advance every env by one slot of t_d seconds, in place.
 
     `flying` (B, U) marks UAVs airborne at the mission altitude (default: every live UAV; the
@@ -258,11 +266,11 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     B, U = state.uav_alive.shape
     dist = state.disturbances
     if dist.losses:
-        gone = state.uav_alive & (dist.uav_lost_slot <= state.slot[:, None])   # lost or sent home at the slot start
+        gone = state.uav_alive & (dist.uav_lost_slot <= state.slot[:, None])  # lost or sent home at the slot start
         state.uav_lost = state.uav_lost | gone
         state.uav_alive = state.uav_alive & ~gone
     live = state.uav_alive
-    alive = live if flying is None else live & flying       # the UAVs that take part in this slot
+    alive = live if flying is None else live & flying  # the UAVs that take part in this slot
     pos = np.ascontiguousarray(np.where(live[..., None], new_pos_m, state.uav_pos_m))
     state.uav_pos_m = pos
 
@@ -270,8 +278,7 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     operational = model.sensor_operational(state)
     # The rate of eq. (1) falls strictly with horizontal distance at a fixed altitude, so
     # "rate * t_d >= V" is "distance <= comm_range_m" and the best UAV is the nearest one.
-    nearest, best_d2 = nearest_uav_in_range(pos, alive, state.sensor_pos_m,
-                                            model.comm_range_m)
+    nearest, best_d2 = nearest_uav_in_range(pos, alive, state.sensor_pos_m, model.comm_range_m)
     collected = (nearest >= 0) & operational
     collector = np.where(collected, nearest, -1)
 
@@ -300,21 +307,19 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
     collected_age = np.bincount(flat, weights=ages_before[collected], minlength=B * U).reshape(B, U)
     p = sc.reward.collection_age_exponent
     horizon_s = sc.time.episode_slots * t_d
-    collected_score = np.bincount(flat, weights=(ages_before[collected] / horizon_s) ** p,
-                                  minlength=B * U).reshape(B, U)
+    collected_score = np.bincount(flat, weights=(ages_before[collected] / horizon_s) ** p, minlength=B * U).reshape(B, U)
 
     # --- laser charging (eq. 2), one beam per UAV, limited beams per LBD ---
-    site, lbd, dist_h = physics.assign_beams(pos, alive, model.site_pos_m, sc.laser.charging_radius_m,
-                                             model.site_lbd_ids, dist.lbd_up(state.slot))
+    site, lbd, dist_h = physics.assign_beams(
+        pos, alive, model.site_pos_m, sc.laser.charging_radius_m, model.site_lbd_ids, dist.lbd_up(state.slot)
+    )
     charged = site >= 0
     dz = sc.uav.altitude_m - model.site_pos_m[np.where(charged, site, 0), 2]
-    received = np.where(charged, physics.laser_power_w(np.sqrt(np.where(charged, dist_h, 0.0) ** 2 + dz**2),
-                                                       sc.laser), 0.0)
+    received = np.where(charged, physics.laser_power_w(np.sqrt(np.where(charged, dist_h, 0.0) ** 2 + dz**2), sc.laser), 0.0)
 
     # --- energy ledger ---
     flight_w = np.where(alive, physics.propulsion_power_w(speed_mps, sc.rotor), 0.0)
-    energy = state.uav_energy_j - flight_w * t_d - sc.uav.rx_energy_per_update_j * collected_count \
-        + received * t_d
+    energy = state.uav_energy_j - flight_w * t_d - sc.uav.rx_energy_per_update_j * collected_count + received * t_d
     energy = np.minimum(energy, sc.uav.capacity_j)
     died = alive & (energy <= 0.0)
     state.uav_energy_j = np.where(alive, np.maximum(energy, 0.0), state.uav_energy_j)
@@ -322,10 +327,22 @@ def advance_slot(model: WorldModel, state: WorldState, new_pos_m: np.ndarray, sp
 
     separation = physics.separation_violations(pos, alive, sc.uav.min_separation_m)
     state.slot = state.slot + 1
-    return SlotEvents(operational=operational, n_operational=n_operational, age_max_s=ages_ok.max(axis=1),
-                      age_mean_s=age_sum / np.maximum(n_operational, 1),
-                      peak_increase_s=state.peak_aoi_s - peak_before, ages_before_s=ages_before, collected=collected,
-                      collector=collector, collected_count=collected_count, collected_age_s=collected_age,
-                      collected_score=collected_score,
-                      charging_site=site, charging_lbd=lbd, received_power_w=received,
-                      flight_power_w=flight_w, separation=separation, died=died)
+    return SlotEvents(
+        operational=operational,
+        n_operational=n_operational,
+        age_max_s=ages_ok.max(axis=1),
+        age_mean_s=age_sum / np.maximum(n_operational, 1),
+        peak_increase_s=state.peak_aoi_s - peak_before,
+        ages_before_s=ages_before,
+        collected=collected,
+        collector=collector,
+        collected_count=collected_count,
+        collected_age_s=collected_age,
+        collected_score=collected_score,
+        charging_site=site,
+        charging_lbd=lbd,
+        received_power_w=received,
+        flight_power_w=flight_w,
+        separation=separation,
+        died=died,
+    )

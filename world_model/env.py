@@ -20,12 +20,12 @@ from .scenario import Scenario
 
 @dataclass
 class StepResult:
-    obs: np.ndarray          # (B, U, obs_dim) float32 local observations
-    state: np.ndarray        # (B, state_dim) float32 global state
-    reward: np.ndarray       # (B, U) total reward
-    parts: RewardParts       # r_a, r_p, r_s and total, each (B, U)
-    done: np.ndarray         # (B,) bool, episode over (slot == T)
-    alive: np.ndarray        # (B, U) bool, UAVs still flying (use as the agent mask)
+    obs: np.ndarray  # (B, U, obs_dim) float32 local observations
+    state: np.ndarray  # (B, state_dim) float32 global state
+    reward: np.ndarray  # (B, U) total reward
+    parts: RewardParts  # r_a, r_p, r_s and total, each (B, U)
+    done: np.ndarray  # (B,) bool, episode over (slot == T)
+    alive: np.ndarray  # (B, U) bool, UAVs still flying (use as the agent mask)
     info: dict[str, np.ndarray]
 
 
@@ -44,7 +44,7 @@ class BatchedEnv:
         self.obs_dim = self.layout.dim
         self.state_dim = global_state_dim(self.model.n_uav, self.model.n_sensor)
         self.world: WorldState | None = None
-        self.shaped: ShapedMotion | None = None      # dynamics.model = "arducopter": the UAVs' velocities
+        self.shaped: ShapedMotion | None = None  # dynamics.model = "arducopter": the UAVs' velocities
         self.obs_position_noise_m = 0.0
         self._noise_rng = np.random.default_rng(0)
 
@@ -90,7 +90,7 @@ class BatchedEnv:
         energy_before = w.uav_energy_j
         new_pos, speed, refused = apply_moves(self.model, w, actions)
         flying = None
-        if self.scenario.uav.takeoff_slots:       # still on the ground or climbing: no move, no part in the slot
+        if self.scenario.uav.takeoff_slots:  # still on the ground or climbing: no move, no part in the slot
             flying = np.broadcast_to((w.slot >= self.scenario.uav.takeoff_slots)[:, None], w.uav_alive.shape)
             new_pos = np.where(flying[..., None], new_pos, w.uav_pos_m)
             refused = refused & flying
@@ -98,15 +98,19 @@ class BatchedEnv:
             new_pos, speed = self._fly_shaped(w, new_pos, flying)
         ev = advance_slot(self.model, w, new_pos, speed, flying=flying)
         shaping = None
-        if self._shaping:   # potential-based: Phi(s') - Phi(s), with Phi = 0 after the last slot
+        if self._shaping:  # potential-based: Phi(s') - Phi(s), with Phi = 0 after the last slot
             last = w.slot >= self.scenario.time.episode_slots
             after = np.where(last, 0.0, staleness_potential(self.model, w))
             shaping, self._potential = after - self._potential, after
         parts = compute_rewards(self.model, w, ev, refused, alive_before, shaping)
         self.metrics.add_slot(self.model, w, ev, refused)
         extra = {
-            "refused": refused, "collision": ev.separation, "died": ev.died, "charging": ev.charging_site >= 0,
-            "received_power_w": ev.received_power_w, "collected": ev.collected_count,
+            "refused": refused,
+            "collision": ev.separation,
+            "died": ev.died,
+            "charging": ev.charging_site >= 0,
+            "received_power_w": ev.received_power_w,
+            "collected": ev.collected_count,
             "energy_delta_j": w.uav_energy_j - energy_before,
         }
         return self._result(parts, extra=extra)
@@ -138,10 +142,20 @@ class BatchedEnv:
         seen_pos_m = w.uav_pos_m
         if self.obs_position_noise_m > 0:
             seen_pos_m = w.uav_pos_m + self._noise_rng.normal(0.0, self.obs_position_noise_m, w.uav_pos_m.shape)
-        obs = encode_observations(self.layout, seen_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
-                                  w.sensor_pos_m, w.sensor_age_s, ok)
-        state = encode_global_state(self.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
-                                    w.sensor_pos_m, w.sensor_age_s, ok, sensor_xy=self._sensor_xy)
+        obs = encode_observations(
+            self.layout, seen_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok
+        )
+        state = encode_global_state(
+            self.layout,
+            w.uav_pos_m,
+            w.uav_energy_j,
+            w.uav_alive,
+            w.slot,
+            w.sensor_pos_m,
+            w.sensor_age_s,
+            ok,
+            sensor_xy=self._sensor_xy,
+        )
         # state arrays are replaced (not mutated) by advance_slot, so they can be handed out as they are
         info = {
             "slot": w.slot,
@@ -153,11 +167,10 @@ class BatchedEnv:
             "energy_received_j": self.metrics.energy_received_j,
             "collisions": self.metrics.collisions,
             "geofence_refusals": self.metrics.geofence_refusals,
-            "dead": ~w.uav_alive & ~w.uav_lost,        # battery deaths; an event's loss is "lost"
+            "dead": ~w.uav_alive & ~w.uav_lost,  # battery deaths; an event's loss is "lost"
             "lost": w.uav_lost,
             "sensor_ok": ok,
             **extra,
         }
         done = w.slot >= self.scenario.time.episode_slots
-        return StepResult(obs=obs, state=state, reward=parts.total, parts=parts, done=done,
-                          alive=w.uav_alive, info=info)
+        return StepResult(obs=obs, state=state, reward=parts.total, parts=parts, done=done, alive=w.uav_alive, info=info)

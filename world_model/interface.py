@@ -20,8 +20,7 @@ def policy_interface(sc: Scenario) -> dict:
     n = model.n_actions
     return {
         "obs_layout": ObservationLayout.from_scenario(sc).to_dict(),
-        "actions": {"names": list(ACTION_NAMES[:n]), "directions": ACTION_DIRECTIONS[:n].tolist(),
-                    "step_m": model.step_m},
+        "actions": {"names": list(ACTION_NAMES[:n]), "directions": ACTION_DIRECTIONS[:n].tolist(), "step_m": model.step_m},
         "altitude_m": sc.uav.altitude_m,
     }
 
@@ -45,12 +44,13 @@ def dict_diff(a, b, path: str = "", names: tuple[str, str] = ("saved", "here")) 
     return [] if a == b else [f"{path}: {names[0]} {a!r}, {names[1]} {b!r}"]
 
 
-def check_interface(saved: dict, sc: Scenario, what: str = "checkpoint", names: tuple[str, str] = ("saved", "here"),
-                    obs_dim: int | None = None) -> None:
+def check_interface(
+    saved: dict, sc: Scenario, what: str = "checkpoint", names: tuple[str, str] = ("saved", "here"), obs_dim: int | None = None
+) -> None:
     """Raise ValueError naming every field where `saved` (a checkpoint's or an artifact's
     interface) and this scenario's differ. An older layout version reads as the current one when
     its fields say it has the same columns; `obs_dim`, if given, must then agree with them."""
-    here = json.loads(json.dumps(policy_interface(sc)))   # tuples -> lists on both sides
+    here = json.loads(json.dumps(policy_interface(sc)))  # tuples -> lists on both sides
     saved = json.loads(json.dumps(saved))
     if isinstance(saved, dict) and "obs_layout" in saved:
         saved = {**saved, "obs_layout": upgrade_layout_dict(saved["obs_layout"])}
@@ -58,5 +58,8 @@ def check_interface(saved: dict, sc: Scenario, what: str = "checkpoint", names: 
     if not diffs and obs_dim is not None:
         diffs = dict_diff(obs_dim, ObservationLayout.from_scenario(sc).dim, "obs_dim", names)
     if diffs:
-        raise ValueError(f"{what} does not fit this scenario (observation layout or actions differ): "
-                         + "; ".join(diffs[:6]) + (" ..." if len(diffs) > 6 else ""))
+        raise ValueError(
+            f"{what} does not fit this scenario (observation layout or actions differ): "
+            + "; ".join(diffs[:6])
+            + (" ..." if len(diffs) > 6 else "")
+        )

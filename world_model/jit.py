@@ -29,7 +29,7 @@ from typing import Any
 
 MODES = ("numba", "python")
 
-_mode: str | None = None            # None: not taken yet (the first call takes the default)
+_mode: str | None = None  # None: not taken yet (the first call takes the default)
 _kernels: list[Kernel] = []
 
 
@@ -58,7 +58,7 @@ def use(mode: str) -> str:
     previous = current_mode()
     _mode = mode
     for k in _kernels:
-        k._fn = None                # resolved again at its next call
+        k._fn = None  # resolved again at its next call
     return previous
 
 
@@ -92,12 +92,13 @@ class Kernel:
         """numba's dispatcher of this kernel (imports numba; compiles at its first call)."""
         if self._dispatcher is None:
             import numba
+
             f = self.py_func
-            glob = dict(f.__globals__)       # a copy, so that the module's own names stay Kernels
+            glob = dict(f.__globals__)  # a copy, so that the module's own names stay Kernels
             twin = types.FunctionType(f.__code__, glob, f.__name__, f.__defaults__, f.__closure__)
             twin.__qualname__, twin.__module__, twin.__doc__ = f.__qualname__, f.__module__, f.__doc__
             self._dispatcher = numba.njit(**self.options)(twin)
-            for name, value in glob.items():     # kernels it calls: as dispatchers (set first: recursion)
+            for name, value in glob.items():  # kernels it calls: as dispatchers (set first: recursion)
                 if isinstance(value, Kernel):
                     glob[name] = value.dispatcher()
         return self._dispatcher

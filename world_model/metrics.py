@@ -74,12 +74,11 @@ class EpisodeMetrics:
         self.energy_used_j = np.zeros((B, U))
         self.energy_received_j = np.zeros((B, U))
         self.min_energy_j = state.uav_energy_j.copy()
-        self.slot_peak_s: list[np.ndarray] = []      # (B,) per slot: the largest operational age in it
+        self.slot_peak_s: list[np.ndarray] = []  # (B,) per slot: the largest operational age in it
         self.ever_operational = np.zeros(state.sensor_age_s.shape, dtype=bool)
         self.ever_collected = np.zeros(state.sensor_age_s.shape, dtype=bool)
 
-    def add_slot(self, model: WorldModel, state: WorldState, ev: SlotEvents,
-                 refused: np.ndarray | None = None) -> None:
+    def add_slot(self, model: WorldModel, state: WorldState, ev: SlotEvents, refused: np.ndarray | None = None) -> None:
         """After `advance_slot` (with the moves refused by the geofence, if the caller has them)."""
         used_j, received_j = slot_energy_j(model, ev)
         self.collisions = self.collisions + ev.separation
@@ -92,8 +91,15 @@ class EpisodeMetrics:
         self.ever_operational = self.ever_operational | ev.operational
         self.ever_collected = self.ever_collected | ev.collected
 
-    def stats(self, state: WorldState, capacity_j: float, b: int = 0, geofence_refusals: int | None = None,
-              rewards: dict[str, float] | None = None, from_slot: int | None = None) -> EpisodeStats:
+    def stats(
+        self,
+        state: WorldState,
+        capacity_j: float,
+        b: int = 0,
+        geofence_refusals: int | None = None,
+        rewards: dict[str, float] | None = None,
+        from_slot: int | None = None,
+    ) -> EpisodeStats:
         """Episode `b` so far; `geofence_refusals` replaces the counted ones (the SIL world's autopilots
         count refused targets themselves); `from_slot`: also the peak over the slots from it on."""
         window = None
@@ -101,10 +107,16 @@ class EpisodeMetrics:
             later = [p[b] for p in self.slot_peak_s[from_slot:]]
             window = float(max(later)) if later else 0.0
         return EpisodeStats(
-            peak_aoi_s=float(state.peak_aoi_s[b]), mean_aoi_s=float(state.mean_aoi_s()[b]),
-            dead_uavs=int((~state.uav_alive[b] & ~state.uav_lost[b]).sum()), collisions=int(self.collisions[b].sum()),
+            peak_aoi_s=float(state.peak_aoi_s[b]),
+            mean_aoi_s=float(state.mean_aoi_s()[b]),
+            dead_uavs=int((~state.uav_alive[b] & ~state.uav_lost[b]).sum()),
+            collisions=int(self.collisions[b].sum()),
             geofence_refusals=int(self.geofence_refusals[b].sum()) if geofence_refusals is None else geofence_refusals,
             min_battery_fraction=float(self.min_energy_j[b].min() / capacity_j),
-            energy_used_j=float(self.energy_used_j[b].sum()), energy_received_j=float(self.energy_received_j[b].sum()),
-            lost_uavs=int(state.uav_lost[b].sum()), peak_aoi_window_s=window,
-            sensors_never_collected=int((self.ever_operational[b] & ~self.ever_collected[b]).sum()), **(rewards or {}))
+            energy_used_j=float(self.energy_used_j[b].sum()),
+            energy_received_j=float(self.energy_received_j[b].sum()),
+            lost_uavs=int(state.uav_lost[b].sum()),
+            peak_aoi_window_s=window,
+            sensors_never_collected=int((self.ever_operational[b] & ~self.ever_collected[b]).sum()),
+            **(rewards or {}),
+        )

@@ -73,7 +73,7 @@ def braking_speed(dist_m: np.ndarray, gain_per_s: float, brake_mps2: float) -> n
     d_l = a_b / k_p^2 of the target, a square-root curve sqrt(2 a_b (d - d_l / 2)) beyond (the two
     meet with equal value and slope at d_l)."""
     d = np.asarray(dist_m, dtype=np.float64)
-    linear_m = brake_mps2 / gain_per_s ** 2
+    linear_m = brake_mps2 / gain_per_s**2
     far = np.sqrt(2.0 * brake_mps2 * np.maximum(d - 0.5 * linear_m, 0.0))
     return np.where(d > linear_m, far, gain_per_s * d)
 
@@ -103,8 +103,9 @@ class ShapedMotion:
         self.vel_mps[where] = 0.0
         self.acc_mps2[where] = 0.0
 
-    def step(self, target_m: np.ndarray, speed_mps: np.ndarray | float, dt_s: float,
-             wind_mps: np.ndarray | None = None) -> np.ndarray:
+    def step(
+        self, target_m: np.ndarray, speed_mps: np.ndarray | float, dt_s: float, wind_mps: np.ndarray | None = None
+    ) -> np.ndarray:
         """Fly `dt_s` toward `target_m` (..., 2) at a cruise of at most `speed_mps` (scalar or (...));
         returns the new positions (also in `pos_m`). `mean_airspeed_mps` (...) is then the mean over
         the step of |velocity - `wind_mps`| (the air's velocity, broadcast to (..., 2); None: still air)."""

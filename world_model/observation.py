@@ -94,22 +94,35 @@ class ObservationLayout:
         if self.include_agent_id:
             ids = [f"{AGENT_ID_BLOCK}.{i}" for i in range(self.n_uav)]
             names = self.feature_names()
-            if names[len(names) - self.n_uav:] != ids:
-                raise ValueError(f"observation layout: the agent id must be the last {self.n_uav} columns "
-                                 f"(per-UAV actors route by them), got {names[len(names) - self.n_uav:]}")
+            if names[len(names) - self.n_uav :] != ids:
+                raise ValueError(
+                    f"observation layout: the agent id must be the last {self.n_uav} columns "
+                    f"(per-UAV actors route by them), got {names[len(names) - self.n_uav :]}"
+                )
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> ObservationLayout:
         sites = sorted({(float(p[0]), float(p[1])) for p in sc.laser.lbd_positions_m()})
         o = sc.observation
-        return cls(version=OBS_LAYOUT_VERSION, n_uav=sc.uav.count, max_sensors=o.max_sensors,
-                   radius_m=o.radius_m, stale_sensors=o.stale_sensors, stale_lead=o.stale_lead,
-                   stale_hint=o.stale_hint, hint_speed_mps=o.hint_speed_mps,
-                   include_teammates=o.include_teammates,
-                   include_agent_id=o.include_agent_id, area_center_m=tuple(sc.area.center_m),
-                   area_radius_m=sc.area.radius_m, charging_radius_m=sc.laser.charging_radius_m,
-                   site_pos_m=tuple(sites), capacity_j=sc.uav.capacity_j, episode_slots=sc.time.episode_slots,
-                   slot_s=sc.time.slot_s)
+        return cls(
+            version=OBS_LAYOUT_VERSION,
+            n_uav=sc.uav.count,
+            max_sensors=o.max_sensors,
+            radius_m=o.radius_m,
+            stale_sensors=o.stale_sensors,
+            stale_lead=o.stale_lead,
+            stale_hint=o.stale_hint,
+            hint_speed_mps=o.hint_speed_mps,
+            include_teammates=o.include_teammates,
+            include_agent_id=o.include_agent_id,
+            area_center_m=tuple(sc.area.center_m),
+            area_radius_m=sc.area.radius_m,
+            charging_radius_m=sc.laser.charging_radius_m,
+            site_pos_m=tuple(sites),
+            capacity_j=sc.uav.capacity_j,
+            episode_slots=sc.time.episode_slots,
+            slot_s=sc.time.slot_s,
+        )
 
     @property
     def n_teammates(self) -> int:
@@ -122,13 +135,16 @@ class ObservationLayout:
     def blocks(self) -> tuple[FeatureBlock, ...]:
         """The feature blocks in column order (blocks that are off have count 0)."""
         stale = STALE_FEATURES + ((STALE_LEAD_FEATURE,) if self.stale_lead else ())
-        return (FeatureBlock("own", OWN_FEATURES), FeatureBlock("charge", CHARGE_FEATURES),
-                FeatureBlock("sensor", SENSOR_FEATURES, self.max_sensors, indexed=True),
-                FeatureBlock("stale", stale, self.stale_sensors, indexed=True),
-                FeatureBlock("mate", TEAMMATE_FEATURES, self.n_teammates, indexed=True),
-                FeatureBlock("hint", HINT_FEATURES, int(self.stale_hint)),
-                # last: see the class docstring
-                FeatureBlock(AGENT_ID_BLOCK, tuple(str(i) for i in range(self.n_uav)), int(self.include_agent_id)))
+        return (
+            FeatureBlock("own", OWN_FEATURES),
+            FeatureBlock("charge", CHARGE_FEATURES),
+            FeatureBlock("sensor", SENSOR_FEATURES, self.max_sensors, indexed=True),
+            FeatureBlock("stale", stale, self.stale_sensors, indexed=True),
+            FeatureBlock("mate", TEAMMATE_FEATURES, self.n_teammates, indexed=True),
+            FeatureBlock("hint", HINT_FEATURES, int(self.stale_hint)),
+            # last: see the class docstring
+            FeatureBlock(AGENT_ID_BLOCK, tuple(str(i) for i in range(self.n_uav)), int(self.include_agent_id)),
+        )
 
     @functools.cached_property
     def _names(self) -> tuple[str, ...]:
@@ -160,8 +176,7 @@ class ObservationLayout:
         for b in self.blocks():
             if b.name == name:
                 return b
-        raise ValueError(f"observation layout has no block {name!r}: choose from "
-                         + ", ".join(b.name for b in self.blocks()))
+        raise ValueError(f"observation layout has no block {name!r}: choose from " + ", ".join(b.name for b in self.blocks()))
 
     def slice(self, name: str) -> slice:
         """Columns of block `name`, all entries (empty, at its place, when the block is off)."""
@@ -195,8 +210,10 @@ class ObservationLayout:
 # Fields each older version lacks, with the value under which that version's columns are
 # exactly v4's: v3 gained the hint fields before the version was bumped for them (a v3 layout
 # saved without them had no hint), v2 also lacked the lead column.
-_ADDED_SINCE = {2: {"stale_lead": False, "stale_hint": False, "hint_speed_mps": 5.0},
-                3: {"stale_hint": False, "hint_speed_mps": 5.0}}
+_ADDED_SINCE = {
+    2: {"stale_lead": False, "stale_hint": False, "hint_speed_mps": 5.0},
+    3: {"stale_hint": False, "hint_speed_mps": 5.0},
+}
 
 
 def upgrade_layout_dict(saved: dict) -> dict:
@@ -225,13 +242,13 @@ _HINT_WRITES = ("dx", "dy")
 
 @dataclass(frozen=True)
 class _WriteColumns:
-    own: np.ndarray      # (5,)
-    charge: np.ndarray   # (4,)
-    sensor: np.ndarray   # (K, 5)
-    stale: np.ndarray    # (M, 5)
-    lead: np.ndarray     # (M,), -1 without the lead column
-    mate: np.ndarray     # (U - 1 or 0, 4)
-    hint: np.ndarray     # (2,) or (0,)
+    own: np.ndarray  # (5,)
+    charge: np.ndarray  # (4,)
+    sensor: np.ndarray  # (K, 5)
+    stale: np.ndarray  # (M, 5)
+    lead: np.ndarray  # (M,), -1 without the lead column
+    mate: np.ndarray  # (U - 1 or 0, 4)
+    hint: np.ndarray  # (2,) or (0,)
     agent_id: np.ndarray  # (U,) or (0,): column of UAV u's one
 
 
@@ -239,11 +256,15 @@ def _encoder_columns(lay: ObservationLayout) -> _WriteColumns:
     """Where `_encode` writes each quantity; refuses a layout with a column nothing writes."""
     m = lay.stale_sensors
     cols = _WriteColumns(
-        own=lay.columns("own", _OWN_WRITES)[0], charge=lay.columns("charge", _CHARGE_WRITES)[0],
-        sensor=lay.columns("sensor", _SENSOR_WRITES), stale=lay.columns("stale", _STALE_WRITES),
+        own=lay.columns("own", _OWN_WRITES)[0],
+        charge=lay.columns("charge", _CHARGE_WRITES)[0],
+        sensor=lay.columns("sensor", _SENSOR_WRITES),
+        stale=lay.columns("stale", _STALE_WRITES),
         lead=(lay.columns("stale", (STALE_LEAD_FEATURE,))[:, 0] if lay.stale_lead else np.full(m, -1, np.int64)),
-        mate=lay.columns("mate", _MATE_WRITES), hint=lay.columns("hint", _HINT_WRITES).reshape(-1),
-        agent_id=lay.columns(AGENT_ID_BLOCK).reshape(-1))
+        mate=lay.columns("mate", _MATE_WRITES),
+        hint=lay.columns("hint", _HINT_WRITES).reshape(-1),
+        agent_id=lay.columns(AGENT_ID_BLOCK).reshape(-1),
+    )
     written = np.concatenate([a.reshape(-1) for a in dataclasses.astuple(cols)])
     written = written[written >= 0]
     if len(written) != lay.dim or set(written.tolist()) != set(range(lay.dim)):
@@ -252,12 +273,19 @@ def _encoder_columns(lay: ObservationLayout) -> _WriteColumns:
     return cols
 
 
-
-
-def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray,
-                        uav_alive: np.ndarray, slot: np.ndarray, sensor_pos_m: np.ndarray,
-                        sensor_age_s: np.ndarray, sensor_ok: np.ndarray, *,
-                        agent_index: np.ndarray | None = None, sensor_known: np.ndarray | None = None) -> np.ndarray:
+def encode_observations(
+    layout: ObservationLayout,
+    uav_pos_m: np.ndarray,
+    uav_energy_j: np.ndarray,
+    uav_alive: np.ndarray,
+    slot: np.ndarray,
+    sensor_pos_m: np.ndarray,
+    sensor_age_s: np.ndarray,
+    sensor_ok: np.ndarray,
+    *,
+    agent_index: np.ndarray | None = None,
+    sensor_known: np.ndarray | None = None,
+) -> np.ndarray:
     """Local observations (B, R, layout.dim) float32 for R observing UAVs of a fleet of U.
 
     Fleet state: uav_pos_m (B,U,2), uav_energy_j (B,U), uav_alive (B,U), slot (B,) completed
@@ -292,16 +320,40 @@ def encode_observations(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
     out = np.zeros((B, R, layout.dim), dtype=np.float32)
     cols = layout._write_columns
     f64 = np.float64
-    _encode(np.ascontiguousarray(uav_pos_m, dtype=f64), np.ascontiguousarray(uav_energy_j, dtype=f64),
-            np.ascontiguousarray(uav_alive, dtype=np.bool_), np.ascontiguousarray(slot, dtype=np.int64),
-            np.asarray(sensor_pos_m, dtype=f64), np.ascontiguousarray(sensor_age_s, dtype=f64),
-            np.ascontiguousarray(sensor_ok, dtype=np.bool_), np.ascontiguousarray(sensor_known, dtype=np.bool_),
-            use_known, np.ascontiguousarray(agent_index, dtype=np.int64), np.asarray(layout.area_center_m, dtype=f64),
-            float(layout.area_radius_m), np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
-            float(layout.charging_radius_m), float(layout.capacity_j), int(layout.episode_slots),
-            float(layout.slot_s), float(layout.radius_m), bool(layout.stale_lead), bool(layout.stale_hint),
-            float(layout.hint_speed_mps), bool(layout.include_teammates), bool(layout.include_agent_id),
-            cols.own, cols.charge, cols.sensor, cols.stale, cols.lead, cols.mate, cols.hint, cols.agent_id, out)
+    _encode(
+        np.ascontiguousarray(uav_pos_m, dtype=f64),
+        np.ascontiguousarray(uav_energy_j, dtype=f64),
+        np.ascontiguousarray(uav_alive, dtype=np.bool_),
+        np.ascontiguousarray(slot, dtype=np.int64),
+        np.asarray(sensor_pos_m, dtype=f64),
+        np.ascontiguousarray(sensor_age_s, dtype=f64),
+        np.ascontiguousarray(sensor_ok, dtype=np.bool_),
+        np.ascontiguousarray(sensor_known, dtype=np.bool_),
+        use_known,
+        np.ascontiguousarray(agent_index, dtype=np.int64),
+        np.asarray(layout.area_center_m, dtype=f64),
+        float(layout.area_radius_m),
+        np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
+        float(layout.charging_radius_m),
+        float(layout.capacity_j),
+        int(layout.episode_slots),
+        float(layout.slot_s),
+        float(layout.radius_m),
+        bool(layout.stale_lead),
+        bool(layout.stale_hint),
+        float(layout.hint_speed_mps),
+        bool(layout.include_teammates),
+        bool(layout.include_agent_id),
+        cols.own,
+        cols.charge,
+        cols.sensor,
+        cols.stale,
+        cols.lead,
+        cols.mate,
+        cols.hint,
+        cols.agent_id,
+        out,
+    )
     return out
 
 
@@ -323,11 +375,40 @@ def _keep_smallest(keys, ids, n, key, item):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, sensor_known,
-            use_known, agent_index, center_m, area_radius_m, site_pos_m, charging_radius_m, capacity_j,
-            episode_slots, slot_s, radius_m, stale_lead, stale_hint, hint_speed_mps, include_teammates,
-            include_agent_id, c_own, c_charge, c_sensor, c_stale, c_lead, c_mate, c_hint, c_id,
-            out):  # pragma: no cover - compiled
+def _encode(
+    uav_pos_m,
+    uav_energy_j,
+    uav_alive,
+    slot,
+    sensor_pos_m,
+    sensor_age_s,
+    sensor_ok,
+    sensor_known,
+    use_known,
+    agent_index,
+    center_m,
+    area_radius_m,
+    site_pos_m,
+    charging_radius_m,
+    capacity_j,
+    episode_slots,
+    slot_s,
+    radius_m,
+    stale_lead,
+    stale_hint,
+    hint_speed_mps,
+    include_teammates,
+    include_agent_id,
+    c_own,
+    c_charge,
+    c_sensor,
+    c_stale,
+    c_lead,
+    c_mate,
+    c_hint,
+    c_id,
+    out,
+):  # pragma: no cover - compiled
     """Fill out (B, R, dim); each value goes to the column `_encoder_columns` found for its name
     (c_sensor[j, 2]: the age of the j-th radio entry, ...):
     own      x, y (relative to the area centre, / area radius), energy / capacity, alive, slot / T;
@@ -354,7 +435,7 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
     dist = np.empty(k)
     idx = np.empty(k, dtype=np.int64)
     all_d2 = np.empty(S)
-    stale_key = np.empty(max(m, 1))       # minus the age: the smallest keys are the stalest
+    stale_key = np.empty(max(m, 1))  # minus the age: the smallest keys are the stalest
     stale_idx = np.empty(max(m, 1), dtype=np.int64)
     for b in range(B):
         # the stale list is the same for every UAV of env b
@@ -404,8 +485,10 @@ def _encode(uav_pos_m, uav_energy_j, uav_alive, slot, sensor_pos_m, sensor_age_s
                 if stale_lead or stale_hint:
                     for v in range(U):
                         if v != u and uav_alive[b, v]:
-                            dd = np.sqrt((sensor_pos_m[b, s, 0] - uav_pos_m[b, v, 0]) ** 2
-                                         + (sensor_pos_m[b, s, 1] - uav_pos_m[b, v, 1]) ** 2)
+                            dd = np.sqrt(
+                                (sensor_pos_m[b, s, 0] - uav_pos_m[b, v, 0]) ** 2
+                                + (sensor_pos_m[b, s, 1] - uav_pos_m[b, v, 1]) ** 2
+                            )
                             mate_d = min(mate_d, dd)
                 if stale_hint:
                     score = sensor_age_s[b, s] - own_d / hint_speed_mps - (0.0 if mate_d > own_d else 1e4)
@@ -439,10 +522,17 @@ def global_state_dim(n_uav: int, n_sensor: int) -> int:
     return 4 * n_uav + 4 * n_sensor + 1
 
 
-def encode_global_state(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_energy_j: np.ndarray,
-                        uav_alive: np.ndarray, slot: np.ndarray, sensor_pos_m: np.ndarray,
-                        sensor_age_s: np.ndarray, sensor_ok: np.ndarray,
-                        sensor_xy: np.ndarray | None = None) -> np.ndarray:
+def encode_global_state(
+    layout: ObservationLayout,
+    uav_pos_m: np.ndarray,
+    uav_energy_j: np.ndarray,
+    uav_alive: np.ndarray,
+    slot: np.ndarray,
+    sensor_pos_m: np.ndarray,
+    sensor_age_s: np.ndarray,
+    sensor_ok: np.ndarray,
+    sensor_xy: np.ndarray | None = None,
+) -> np.ndarray:
     """Global state S_t (eq. 6) for centralised critics: (B, 4U + 4S + 1) float32, in blocks:
     UAV x, y (U each, interleaved per UAV), UAV energy fraction (U), alive (U); sensor x, y
     (interleaved, 2S), age fraction (S), status (S); time fraction (1). `sensor_xy` may pass the
@@ -452,13 +542,13 @@ def encode_global_state(layout: ObservationLayout, uav_pos_m: np.ndarray, uav_en
     S = sensor_age_s.shape[1]
     center = np.asarray(layout.area_center_m)
     out = np.empty((B, global_state_dim(U, S)), dtype=np.float32)
-    out[:, 0: 2 * U] = ((uav_pos_m - center) / layout.area_radius_m).reshape(B, 2 * U)
-    out[:, 2 * U: 3 * U] = uav_energy_j / layout.capacity_j
-    out[:, 3 * U: 4 * U] = uav_alive
+    out[:, 0 : 2 * U] = ((uav_pos_m - center) / layout.area_radius_m).reshape(B, 2 * U)
+    out[:, 2 * U : 3 * U] = uav_energy_j / layout.capacity_j
+    out[:, 3 * U : 4 * U] = uav_alive
     o = 4 * U
-    out[:, o: o + 2 * S] = normalised_sensor_xy(layout, sensor_pos_m) if sensor_xy is None else sensor_xy
-    out[:, o + 2 * S: o + 3 * S] = sensor_age_s / (layout.episode_slots * layout.slot_s)
-    out[:, o + 3 * S: o + 4 * S] = sensor_ok
+    out[:, o : o + 2 * S] = normalised_sensor_xy(layout, sensor_pos_m) if sensor_xy is None else sensor_xy
+    out[:, o + 2 * S : o + 3 * S] = sensor_age_s / (layout.episode_slots * layout.slot_s)
+    out[:, o + 3 * S : o + 4 * S] = sensor_ok
     out[:, -1] = slot / layout.episode_slots
     return out
 

@@ -46,8 +46,7 @@ class LbdsilParallelEnv(ParallelEnv):
 
     metadata: ClassVar[dict] = {"name": "lbdsil_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
-    def __init__(self, scenario: Scenario | str | Path = DEFAULT_SCENARIO, render_mode: str | None = None,
-                 **overrides):
+    def __init__(self, scenario: Scenario | str | Path = DEFAULT_SCENARIO, render_mode: str | None = None, **overrides):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode = {render_mode!r}: choose None or 'rgb_array'")
         sc = as_scenario(scenario, [_override(k, v) for k, v in overrides.items()])
@@ -84,7 +83,7 @@ class LbdsilParallelEnv(ParallelEnv):
         unknown = set(actions) - set(self.agents)
         if unknown:
             raise ValueError(f"actions for agents that are not acting: {sorted(unknown)}")
-        moves = np.zeros((1, self.batched.n_uav), dtype=np.int64)   # the env ignores a UAV no longer flying
+        moves = np.zeros((1, self.batched.n_uav), dtype=np.int64)  # the env ignores a UAV no longer flying
         for a, act in actions.items():
             if not self._act_space.contains(np.int64(act)):
                 raise ValueError(f"{a}: action {act!r} is not in {self._act_space}")
@@ -126,13 +125,18 @@ class LbdsilParallelEnv(ParallelEnv):
 
     def _info(self, agent: str) -> dict:
         info, u = self._res.info, self._index(agent)
-        return {"slot": int(info["slot"][0]), "energy_j": float(info["energy_j"][0, u]),
-                "peak_aoi_s": float(info["peak_aoi_s"][0]), "mean_aoi_s": float(info["mean_aoi_s"][0]),
-                "lost": bool(info["lost"][0, u])}
+        return {
+            "slot": int(info["slot"][0]),
+            "energy_j": float(info["energy_j"][0, u]),
+            "peak_aoi_s": float(info["peak_aoi_s"][0]),
+            "mean_aoi_s": float(info["mean_aoi_s"][0]),
+            "lost": bool(info["lost"][0, u]),
+        }
 
 
-def parallel_env(scenario: Scenario | str | Path = DEFAULT_SCENARIO, render_mode: str | None = None,
-                 **overrides) -> LbdsilParallelEnv:
+def parallel_env(
+    scenario: Scenario | str | Path = DEFAULT_SCENARIO, render_mode: str | None = None, **overrides
+) -> LbdsilParallelEnv:
     """The Parallel env of `scenario` (a TOML file, default the paper's, or a Scenario) with
     `--set`-style overrides as keywords: `uav__count=3` or `**{"laser.efficiency": 0.1}`."""
     return LbdsilParallelEnv(scenario, render_mode, **overrides)
@@ -167,7 +171,7 @@ def render_rgb(batched: BatchedEnv, px: int = RENDER_PX) -> np.ndarray:
     def dot(xy, half: int, colour) -> None:
         col = int((xy[0] - c[0]) / (2 * R) * px + px / 2)
         row = int(px / 2 - (xy[1] - c[1]) / (2 * R) * px)
-        img[max(row - half, 0):row + half + 1, max(col - half, 0):col + half + 1] = colour
+        img[max(row - half, 0) : row + half + 1, max(col - half, 0) : col + half + 1] = colour
 
     horizon_s = sc.time.episode_slots * sc.time.slot_s
     for xy, age in zip(w.sensor_pos_m[0], w.sensor_age_s[0], strict=True):

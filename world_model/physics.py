@@ -27,16 +27,17 @@ def propulsion_power_w(speed_mps: np.ndarray | float, rotor: RotorConfig) -> np.
     v0 = rotor.mean_induced_velocity_mps
     profile = rotor.blade_profile_power_w * (1.0 + 3.0 * v**2 / rotor.tip_speed_mps**2)
     induced = rotor.induced_power_w * np.sqrt(np.sqrt(1.0 + v**4 / (4.0 * v0**4)) - v**2 / (2.0 * v0**2))
-    parasite = 0.5 * rotor.fuselage_drag_ratio * rotor.air_density_kgpm3 * rotor.rotor_solidity \
-        * rotor.rotor_disc_area_m2 * v**3
+    parasite = 0.5 * rotor.fuselage_drag_ratio * rotor.air_density_kgpm3 * rotor.rotor_solidity * rotor.rotor_disc_area_m2 * v**3
     return profile + induced + parasite
 
 
 def min_power_speed_mps(rotor: RotorConfig, max_speed_mps: float = 60.0) -> tuple[float, float]:
     """v_e = argmin_v P(v) and P(v_e); eq. (4) is convex for v > 0 (Wu et al. 2020, Prop. 1)."""
     from scipy.optimize import minimize_scalar  # only `lbdsil scenario` needs it: a runtime never loads it
-    res = minimize_scalar(lambda v: float(propulsion_power_w(v, rotor)), bounds=(0.0, max_speed_mps),
-                          method="bounded", options={"xatol": 1e-9})
+
+    res = minimize_scalar(
+        lambda v: float(propulsion_power_w(v, rotor)), bounds=(0.0, max_speed_mps), method="bounded", options={"xatol": 1e-9}
+    )
     return float(res.x), float(res.fun)
 
 
@@ -50,8 +51,7 @@ def worst_wind_power_w(ground_speed_mps: float, wind_mps: float, rotor: RotorCon
     return float(max(propulsion_power_w(abs(v - w), rotor), propulsion_power_w(v + w, rotor)))
 
 
-def worst_wind_j_per_m(ground_speed_mps: float, wind_mps: float, rotor: RotorConfig,
-                       max_airspeed_mps: float = math.inf) -> float:
+def worst_wind_j_per_m(ground_speed_mps: float, wind_mps: float, rotor: RotorConfig, max_airspeed_mps: float = math.inf) -> float:
     """The highest energy per metre of ground track (J/m) of a flight at ground speed v in a steady
     wind w from any direction, with the airspeed limited to `max_airspeed_mps` (where v would need
     more, the ground speed falls: `disturbance.wind_moves`): max over the track's direction of
@@ -61,8 +61,7 @@ def worst_wind_j_per_m(ground_speed_mps: float, wind_mps: float, rotor: RotorCon
         return worst_wind_power_w(v, w, rotor) / v
     angle = np.linspace(0.0, 2.0 * np.pi, 721)
     direction = np.stack([np.cos(angle), np.sin(angle)], axis=-1)[None]
-    ground, air = wind_moves(direction, np.ones((1, len(angle)), dtype=bool), np.array([[w, 0.0]]), v,
-                             max_airspeed_mps)
+    ground, air = wind_moves(direction, np.ones((1, len(angle)), dtype=bool), np.array([[w, 0.0]]), v, max_airspeed_mps)
     if (ground <= 0).any():
         return math.inf
     return float(np.max(propulsion_power_w(air, rotor) / ground))
@@ -113,7 +112,7 @@ def assign_beams(uav_pos_m, active, site_pos_m, charging_radius_m, site_lbd_ids,
     used = np.zeros(D, dtype=np.int64)
     for b in range(B):
         used[:] = 0
-        for d in range(D):      # the next beam of a site is its next LBD in service
+        for d in range(D):  # the next beam of a site is its next LBD in service
             while used[d] < C and site_lbd_ids[d, used[d]] >= 0 and not lbd_up[b, site_lbd_ids[d, used[d]]]:
                 used[d] += 1
         for u in range(U):
@@ -133,8 +132,7 @@ def assign_beams(uav_pos_m, active, site_pos_m, charging_radius_m, site_lbd_ids,
                 lbd[b, u] = site_lbd_ids[best, used[best]]
                 dist[b, u] = np.sqrt(best_d2)
                 used[best] += 1
-                while used[best] < C and site_lbd_ids[best, used[best]] >= 0 \
-                        and not lbd_up[b, site_lbd_ids[best, used[best]]]:
+                while used[best] < C and site_lbd_ids[best, used[best]] >= 0 and not lbd_up[b, site_lbd_ids[best, used[best]]]:
                     used[best] += 1
     return site, lbd, dist
 
@@ -166,14 +164,17 @@ def inside_area(pos_m: np.ndarray, center_m: np.ndarray, radius_m: float) -> np.
     return d[..., 0] ** 2 + d[..., 1] ** 2 <= radius_m**2
 
 
-def communication_range_m(altitude_m: float, update_bits: float, slot_s: float, tx_power_w: float,
-                          ch: ChannelConfig, max_range_m: float = 1e5) -> float:
+def communication_range_m(
+    altitude_m: float, update_bits: float, slot_s: float, tx_power_w: float, ch: ChannelConfig, max_range_m: float = 1e5
+) -> float:
     """Largest horizontal distance at which rate * slot_s >= update_bits (0 if never).
 
     Informational only (logs, docs, heuristics); collection itself evaluates eq. (1) every slot.
     """
+
     def ok(h: float) -> bool:
         return float(rate_bps(np.float64(h), altitude_m, tx_power_w, ch)) * slot_s >= update_bits
+
     if not ok(0.0):
         return 0.0
     lo, hi = 0.0, max_range_m

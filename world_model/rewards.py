@@ -26,10 +26,10 @@ from .dynamics import SlotEvents, WorldModel, WorldState
 
 @dataclass
 class RewardParts:
-    aoi: np.ndarray          # r_a (B, U)
-    penalty: np.ndarray      # r_p (B, U)
-    collection: np.ndarray   # r_s (B, U)
-    total: np.ndarray        # alpha r_a + beta r_p + gamma r_s (+ shaping) (B, U)
+    aoi: np.ndarray  # r_a (B, U)
+    penalty: np.ndarray  # r_p (B, U)
+    collection: np.ndarray  # r_s (B, U)
+    total: np.ndarray  # alpha r_a + beta r_p + gamma r_s (+ shaping) (B, U)
 
 
 def staleness_potential(model: WorldModel, state: WorldState) -> np.ndarray:
@@ -38,7 +38,7 @@ def staleness_potential(model: WorldModel, state: WorldState) -> np.ndarray:
     ok = model.sensor_operational(state)
     w = np.where(ok, (state.sensor_age_s / (sc.time.episode_slots * sc.time.slot_s)) ** sc.reward.collection_age_exponent, 0.0)
     d = np.hypot(*(state.sensor_pos_m[:, :, None, :] - state.uav_pos_m[:, None, :, :]).transpose(3, 0, 1, 2))
-    d = np.where(state.uav_alive[:, None, :], d, np.inf).min(axis=2)          # (B, S) nearest live UAV
+    d = np.where(state.uav_alive[:, None, :], d, np.inf).min(axis=2)  # (B, S) nearest live UAV
     d = np.where(np.isfinite(d), d, 2 * sc.area.radius_m)
     return -(w * d).sum(axis=1) / (2 * sc.area.radius_m)
 
@@ -49,8 +49,14 @@ def nearest_site_distance_m(model: WorldModel, pos_m: np.ndarray) -> np.ndarray:
     return np.sqrt(np.min(d[..., 0] ** 2 + d[..., 1] ** 2, axis=2))
 
 
-def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refused: np.ndarray,
-                    alive_before: np.ndarray, shaping: np.ndarray | None = None) -> RewardParts:
+def compute_rewards(
+    model: WorldModel,
+    state: WorldState,
+    ev: SlotEvents,
+    refused: np.ndarray,
+    alive_before: np.ndarray,
+    shaping: np.ndarray | None = None,
+) -> RewardParts:
     """`shaping` (B,): Phi(s') - Phi(s) of this slot, added (weighted) for every live UAV."""
     sc = model.scenario
     rc = sc.reward
@@ -69,8 +75,11 @@ def compute_rewards(model: WorldModel, state: WorldState, ev: SlotEvents, refuse
     energy = state.uav_energy_j
     low = energy <= rc.low_energy_fraction * sc.uav.capacity_j
     full = energy >= sc.uav.capacity_j
-    r_p = np.where(low, -np.maximum(dist - rcharge, 0.0) * rc.pen_low_per_m,
-                   np.where(full, -np.maximum(rcharge - dist, 0.0) * rc.pen_full_per_m, rc.r0))
+    r_p = np.where(
+        low,
+        -np.maximum(dist - rcharge, 0.0) * rc.pen_low_per_m,
+        np.where(full, -np.maximum(rcharge - dist, 0.0) * rc.pen_full_per_m, rc.r0),
+    )
     r_p = r_p - rc.geofence_penalty * refused - rc.collision_penalty * ev.separation
     r_p = np.where(alive_before, r_p - rc.death_penalty * ev.died, 0.0)
     total = rc.alpha * r_a + rc.beta * r_p + rc.gamma * r_s

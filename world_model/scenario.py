@@ -369,9 +369,12 @@ class Scenario:
         self.wind.validate()
         self.dynamics.validate()
         if self.wind.budget_mps >= self.uav.max_airspeed_mps:
-            fail("wind.speed_mps", self.wind.speed_mps,
-                  f"plus wind.gust_std_mps ({self.wind.gust_std_mps}) must stay below uav.max_airspeed_mps "
-                  f"({self.uav.max_airspeed_mps}): no UAV could make way home into it")
+            fail(
+                "wind.speed_mps",
+                self.wind.speed_mps,
+                f"plus wind.gust_std_mps ({self.wind.gust_std_mps}) must stay below uav.max_airspeed_mps "
+                f"({self.uav.max_airspeed_mps}): no UAV could make way home into it",
+            )
         self.events.validate(self.uav.count, self.sensors.count, self.laser.count, self.time.episode_slots)
         for i, xy in enumerate(self.uav.start_positions_m):
             if math.dist(xy, self.area.center_m) > self.area.radius_m:
@@ -380,8 +383,11 @@ class Scenario:
         for i in range(len(pos)):
             for j in range(i + 1, len(pos)):
                 if math.dist(pos[i], pos[j]) <= self.uav.min_separation_m:
-                    fail("uav.min_separation_m", self.uav.min_separation_m,
-                          f"UAVs {i} and {j} start only {math.dist(pos[i], pos[j]):.3f} m apart")
+                    fail(
+                        "uav.min_separation_m",
+                        self.uav.min_separation_m,
+                        f"UAVs {i} and {j} start only {math.dist(pos[i], pos[j]):.3f} m apart",
+                    )
         for i, sl in enumerate(self.sensors.faulty_from_slot):
             if sl > self.time.episode_slots:
                 fail(f"sensors.faulty_from_slot[{i}]", sl, "lies after the episode end")
@@ -397,7 +403,7 @@ class Scenario:
 def _convert(name: str, value: Any, tp: Any) -> Any:
     """Convert a TOML value to the annotated field type, or raise naming the field."""
     origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):        # X | None
+    if origin in (typing.Union, types.UnionType):  # X | None
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None and len(args) < len(typing.get_args(tp)):
             return None
@@ -495,8 +501,9 @@ def ring_start_positions(count: int, min_separation_m: float, center_m=(0.0, 0.0
         raise ValueError(f"uav.count = {count}: must be >= 1")
     ring_m = max(2.0, 1.5 * min_separation_m / (2.0 * math.sin(math.pi / count))) if count > 1 else 2.0
     cx, cy = float(center_m[0]), float(center_m[1])
-    return [[cx + ring_m * math.cos(2 * math.pi * k / count), cy + ring_m * math.sin(2 * math.pi * k / count)]
-            for k in range(count)]
+    return [
+        [cx + ring_m * math.cos(2 * math.pi * k / count), cy + ring_m * math.sin(2 * math.pi * k / count)] for k in range(count)
+    ]
 
 
 def scenario_from_dict(data: dict[str, Any], overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
@@ -570,6 +577,3 @@ class ScenarioRef:
         if not self.path:
             raise ValueError("no scenario given (--scenario)")
         return load_scenario(self.path, self.overrides)
-
-
-

@@ -31,26 +31,38 @@ from .scenario import DEFAULT_SCENARIO, Scenario, as_scenario
 class LbdsilTorchRLEnv(EnvBase):
     """`num_envs` worlds of one scenario (a Scenario, or a TOML file with `--set`-style overrides)."""
 
-    def __init__(self, scenario: Scenario | str | Path = DEFAULT_SCENARIO, num_envs: int = 1,
-                 overrides: list[str] | tuple[str, ...] = (), device: str | torch.device = "cpu", seed: int = 0):
+    def __init__(
+        self,
+        scenario: Scenario | str | Path = DEFAULT_SCENARIO,
+        num_envs: int = 1,
+        overrides: list[str] | tuple[str, ...] = (),
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ):
         sc = as_scenario(scenario, overrides)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.batched = BatchedEnv(sc, num_envs)
         self.scenario = sc
         B, U = num_envs, self.batched.n_uav
         self.observation_spec = Composite(
-            agents=Composite(observation=Unbounded((B, U, self.batched.obs_dim), dtype=torch.float32, device=device),
-                             alive=Categorical(2, (B, U), dtype=torch.bool, device=device), shape=(B, U)),
-            state=Unbounded((B, self.batched.state_dim), dtype=torch.float32, device=device), shape=(B,))
+            agents=Composite(
+                observation=Unbounded((B, U, self.batched.obs_dim), dtype=torch.float32, device=device),
+                alive=Categorical(2, (B, U), dtype=torch.bool, device=device),
+                shape=(B, U),
+            ),
+            state=Unbounded((B, self.batched.state_dim), dtype=torch.float32, device=device),
+            shape=(B,),
+        )
         self.action_spec = Composite(
-            agents=Composite(action=Categorical(self.batched.n_actions, (B, U), dtype=torch.int64, device=device),
-                             shape=(B, U)), shape=(B,))
+            agents=Composite(action=Categorical(self.batched.n_actions, (B, U), dtype=torch.int64, device=device), shape=(B, U)),
+            shape=(B,),
+        )
         self.reward_spec = Composite(
-            agents=Composite(reward=Unbounded((B, U, 1), dtype=torch.float32, device=device), shape=(B, U)),
-            shape=(B,))
+            agents=Composite(reward=Unbounded((B, U, 1), dtype=torch.float32, device=device), shape=(B, U)), shape=(B,)
+        )
         self.done_spec = Composite(
-            {k: Categorical(2, (B, 1), dtype=torch.bool, device=device) for k in ("done", "terminated", "truncated")},
-            shape=(B,))
+            {k: Categorical(2, (B, 1), dtype=torch.bool, device=device) for k in ("done", "terminated", "truncated")}, shape=(B,)
+        )
         self._seed = int(seed)
 
     def _set_seed(self, seed: int | None) -> None:
@@ -66,8 +78,9 @@ class LbdsilTorchRLEnv(EnvBase):
         action = tensordict.get(("agents", "action"))
         moves = action.detach().to("cpu").numpy().astype(np.int64)
         if moves.shape != (self.batched.num_envs, self.batched.n_uav):
-            raise ValueError(f"('agents', 'action') has shape {tuple(moves.shape)}, expected "
-                             f"({self.batched.num_envs}, {self.batched.n_uav})")
+            raise ValueError(
+                f"('agents', 'action') has shape {tuple(moves.shape)}, expected ({self.batched.num_envs}, {self.batched.n_uav})"
+            )
         if moves.min() < 0 or moves.max() >= self.batched.n_actions:
             raise ValueError(f"actions must lie in [0, {self.batched.n_actions})")
         return self._out(self.batched.step(moves), done=True, reward=True)
@@ -76,11 +89,20 @@ class LbdsilTorchRLEnv(EnvBase):
         B, U = self.batched.num_envs, self.batched.n_uav
         dev = self.device
         over = torch.as_tensor(np.asarray(res.done, dtype=bool).reshape(B, 1) & done, device=dev)
-        agents = {"observation": torch.as_tensor(res.obs, dtype=torch.float32, device=dev),
-                  "alive": torch.as_tensor(res.alive, device=dev)}
+        agents = {
+            "observation": torch.as_tensor(res.obs, dtype=torch.float32, device=dev),
+            "alive": torch.as_tensor(res.alive, device=dev),
+        }
         if reward:
             agents["reward"] = torch.as_tensor(res.reward, dtype=torch.float32, device=dev).reshape(B, U, 1)
-        return TensorDict({"agents": TensorDict(agents, batch_size=(B, U), device=dev),
-                           "state": torch.as_tensor(res.state, dtype=torch.float32, device=dev),
-                           "done": over, "terminated": torch.zeros_like(over), "truncated": over.clone()},
-                          batch_size=(B,), device=dev)
+        return TensorDict(
+            {
+                "agents": TensorDict(agents, batch_size=(B, U), device=dev),
+                "state": torch.as_tensor(res.state, dtype=torch.float32, device=dev),
+                "done": over,
+                "terminated": torch.zeros_like(over),
+                "truncated": over.clone(),
+            },
+            batch_size=(B,),
+            device=dev,
+        )

@@ -29,7 +29,7 @@ from sil.world import WorldConfig
 from world_model import WorldModel
 from world_model.scenario import ScenarioRef
 
-ALT_M = 20.0          # a short climb; the horizontal flight is what is measured
+ALT_M = 20.0  # a short climb; the horizontal flight is what is measured
 
 
 def main() -> None:
@@ -37,7 +37,7 @@ def main() -> None:
     first = int(sys.argv[2]) if len(sys.argv) > 2 else 0
     model = WorldModel.from_scenario(ScenarioRef("scenarios/paper.toml").load())
     tour = mission_tour(model, TEACHER_TARGETS)
-    sel = np.argsort(tour.tour_pos)[first:first + 10]
+    sel = np.argsort(tour.tour_pos)[first : first + 10]
     sensors, points = model.sensor_layout()[sel], tour.goal_m[sel]
     reach = model.comm_range_m - 2.0
     sc = ScenarioRef("scenarios/paper.toml", ("uav.count=1", f"uav.altitude_m={ALT_M}")).load()
@@ -60,7 +60,7 @@ def fly(world: SitlWorld, sensors: np.ndarray, points: np.ndarray, reach: float,
         t_start = time.monotonic()
         while i < len(points) and time.monotonic() - t_start < 600:
             step()
-            if world.now_s - last_decision < 1.0:       # one decision per simulated second
+            if world.now_s - last_decision < 1.0:  # one decision per simulated second
                 continue
             last_decision = world.now_s
             pos = world.pos[0]
@@ -78,7 +78,7 @@ def fly(world: SitlWorld, sensors: np.ndarray, points: np.ndarray, reach: float,
                 goto(goal)
         ideal = float(np.hypot(*np.diff(points, axis=0).T).sum()) / 5.0
         print(f"lead {lead:5.1f} m: {world.now_s - t0:6.1f} s (ideal {ideal:.0f} s)", flush=True)
-        points, sensors = points[::-1].copy(), sensors[::-1].copy()     # and back again for the next lead
+        points, sensors = points[::-1].copy(), sensors[::-1].copy()  # and back again for the next lead
 
 
 if __name__ == "__main__":

@@ -30,14 +30,28 @@ from sil.sitl_world import SitlWorld
 from sil.world import WorldConfig
 from world_model.scenario import ScenarioRef
 
-ALT_M = 20.0          # a short climb; the horizontal flight is what is recorded
+ALT_M = 20.0  # a short climb; the horizontal flight is what is recorded
 ACCEPT_M = 2.0
 ROUTES_M = {
     # ~630 m: 100 m legs, turns of 90 and 135 degrees
     "route": ((100.0, 0.0), (100.0, 100.0), (0.0, 100.0), (60.0, 40.0), (160.0, 40.0), (160.0, -60.0), (40.0, -20.0)),
     # ~600 m of short legs (15-60 m: the vehicle never reaches cruise on some), acute turns
-    "short": ((30.0, 0.0), (30.0, 30.0), (0.0, 0.0), (50.0, -10.0), (80.0, 40.0), (20.0, 60.0), (35.0, 60.0),
-              (35.0, 100.0), (-20.0, 80.0), (-30.0, 20.0), (10.0, 30.0), (60.0, 90.0), (110.0, 60.0), (90.0, 20.0)),
+    "short": (
+        (30.0, 0.0),
+        (30.0, 30.0),
+        (0.0, 0.0),
+        (50.0, -10.0),
+        (80.0, 40.0),
+        (20.0, 60.0),
+        (35.0, 60.0),
+        (35.0, 100.0),
+        (-20.0, 80.0),
+        (-30.0, 20.0),
+        (10.0, 30.0),
+        (60.0, 90.0),
+        (110.0, 60.0),
+        (90.0, 20.0),
+    ),
 }
 
 
@@ -53,8 +67,13 @@ def main() -> None:
             doc = fly(world, np.array(ROUTES_M[route]))
         finally:
             world.close()
-    doc |= {"route": route, "wpnav_speed_mps": backend.cruise_factor * sc.uav.speed_mps, "accept_m": ACCEPT_M, "alt_m": ALT_M,
-            "sitl_version": world.sitl_report().get("version", "")}
+    doc |= {
+        "route": route,
+        "wpnav_speed_mps": backend.cruise_factor * sc.uav.speed_mps,
+        "accept_m": ACCEPT_M,
+        "alt_m": ALT_M,
+        "sitl_version": world.sitl_report().get("version", ""),
+    }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc) + "\n")
     print(f"{out}: {len(doc['t_s'])} samples, {doc['t_s'][-1] - doc['t_s'][0]:.1f} s of flight")
@@ -65,13 +84,13 @@ def fly(world: SitlWorld, route_m: np.ndarray) -> dict:
     script.take_off()
     goto, step, until = script.goto, script.step, script.until
     start = world.pos[0].copy()
-    goto(start)                       # hover where the climb ended, then record from rest
+    goto(start)  # hover where the climb ended, then record from rest
     until(lambda: float(np.hypot(*world.vel_en[0])) < 0.05)
     waypoints = start + route_m
     rec: dict[str, list] = {"t_s": [], "pos_m": [], "vel_mps": [], "waypoint": []}
     i, last_sent, t_start = 0, -1.0, time.monotonic()
     while i < len(waypoints) and time.monotonic() - t_start < 900:
-        if world.now_s - last_sent >= 1.0:           # re-sent once per simulated second, as a runtime does
+        if world.now_s - last_sent >= 1.0:  # re-sent once per simulated second, as a runtime does
             goto(waypoints[i])
             last_sent = world.now_s
         if not step():

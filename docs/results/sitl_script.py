@@ -14,7 +14,7 @@ import numpy as np
 
 from sil.sitl_world import SitlWorld
 
-POSITION_ONLY = 0b110111111000      # SET_POSITION_TARGET type_mask: use x, y, z only
+POSITION_ONLY = 0b110111111000  # SET_POSITION_TARGET type_mask: use x, y, z only
 
 
 class GuidedScript:
@@ -35,9 +35,26 @@ class GuidedScript:
     def goto(self, en_m: np.ndarray) -> None:
         """A guided position target (east, north in the session's frame) at the script's altitude."""
         m = self.m
-        self.send(m.MAVLink_set_position_target_local_ned_message(
-            int(self.world.now_s * 1000), 1, 1, m.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
-            en_m[1], en_m[0], -self.alt_m, 0, 0, 0, 0, 0, 0, 0, 0))
+        self.send(
+            m.MAVLink_set_position_target_local_ned_message(
+                int(self.world.now_s * 1000),
+                1,
+                1,
+                m.MAV_FRAME_LOCAL_NED,
+                POSITION_ONLY,
+                en_m[1],
+                en_m[0],
+                -self.alt_m,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
 
     def step(self) -> bool:
         """One world sub-step if the SITL is ready for it (True), else an idle poll (False)."""

@@ -14,8 +14,17 @@ import networkx as nx
 ROOT = Path(__file__).resolve().parents[2]
 # a package may import from its own level's package and from lower levels only (sil and training
 # share a level and import neither each other)
-LAYERS = {"world_model": 0, "planning": 1, "wire": 1, "policy_runtime": 2, "evaluation": 3, "sil": 4,
-          "training": 4, "benchmarks": 5, "lbdsil": 6}
+LAYERS = {
+    "world_model": 0,
+    "planning": 1,
+    "wire": 1,
+    "policy_runtime": 2,
+    "evaluation": 3,
+    "sil": 4,
+    "training": 4,
+    "benchmarks": 5,
+    "lbdsil": 6,
+}
 
 
 def _module_name(path: Path) -> str:
@@ -42,13 +51,12 @@ def _import_graph() -> nx.DiGraph:
                 elif isinstance(node, ast.ImportFrom):
                     if node.level:
                         base = mod.split(".")
-                        base = base[:len(base) - node.level + (1 if is_pkg else 0)]
+                        base = base[: len(base) - node.level + (1 if is_pkg else 0)]
                         prefix = ".".join(base + ([node.module] if node.module else []))
                     else:
                         prefix = node.module or ""
                     # `from pkg import name` names a submodule or something defined in pkg
-                    targets = [f"{prefix}.{a.name}" if _is_module(f"{prefix}.{a.name}") else prefix
-                               for a in node.names]
+                    targets = [f"{prefix}.{a.name}" if _is_module(f"{prefix}.{a.name}") else prefix for a in node.names]
                 else:
                     continue
                 for t in targets:
@@ -59,8 +67,7 @@ def _import_graph() -> nx.DiGraph:
 
 def test_no_package_imports_a_higher_or_sibling_layer():
     g = _import_graph()
-    bad = [(a, b) for a, b in g.edges
-           if (pa := a.split(".")[0]) != (pb := b.split(".")[0]) and LAYERS[pb] >= LAYERS[pa]]
+    bad = [(a, b) for a, b in g.edges if (pa := a.split(".")[0]) != (pb := b.split(".")[0]) and LAYERS[pb] >= LAYERS[pa]]
     assert not bad, f"upward or sideways imports: {bad}"
 
 
@@ -75,11 +82,13 @@ def test_the_graph_is_real_and_has_no_import_cycles():
 
 def test_the_runtime_process_loads_no_simulator_training_code_or_torch():
     """Nor the RL env and its rewards (world_model exports them lazily)."""
-    code = ("import sys, policy_runtime.process, policy_runtime.fleet_artifact, policy_runtime.artifact\n"
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sil', 'training', 'evaluation', 'torch',"
-            " 'matplotlib', 'numba', 'llvmlite') or m in ('world_model.env', 'world_model.rewards'))\n"
-            "import world_model\nassert world_model.BatchedEnv.__name__ == 'BatchedEnv'   # there when asked for\n"
-            "print(','.join(bad))")
+    code = (
+        "import sys, policy_runtime.process, policy_runtime.fleet_artifact, policy_runtime.artifact\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sil', 'training', 'evaluation', 'torch',"
+        " 'matplotlib', 'numba', 'llvmlite') or m in ('world_model.env', 'world_model.rewards'))\n"
+        "import world_model\nassert world_model.BatchedEnv.__name__ == 'BatchedEnv'   # there when asked for\n"
+        "print(','.join(bad))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "", f"the runtime process loaded {out.stdout.strip()}"
@@ -89,13 +98,15 @@ def test_a_running_runtime_loads_no_numba():
     """`lbdsil runtime` with the flat policy (jit auto = python): the console script, the warm-up
     (encoder and actor) and the loop run without numba. (The fleet policy with a plan file:
     tests/policy_runtime/test_plan_runtime.py.)"""
-    with socket.socket() as s:           # nobody listens there: the runtime starts, finds no world, leaves
+    with socket.socket() as s:  # nobody listens there: the runtime starts, finds no world, leaves
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    code = ("import sys\nfrom lbdsil.cli import main\n"
-            "rc = main(['runtime', '--policy', 'policies/paper_mappo_tm.lbdpolicy', '--sysid', '1', '--connect', "
-            f"'tcp/127.0.0.1:{port}', '--session', 'layering', '--max-wall', '1'])\n"
-            "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite', 'torch'))[:3])")
+    code = (
+        "import sys\nfrom lbdsil.cli import main\n"
+        "rc = main(['runtime', '--policy', 'policies/paper_mappo_tm.lbdpolicy', '--sysid', '1', '--connect', "
+        f"'tcp/127.0.0.1:{port}', '--session', 'layering', '--max-wall', '1'])\n"
+        "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite', 'torch'))[:3])"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "0 []", out.stdout + out.stderr

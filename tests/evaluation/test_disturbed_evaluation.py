@@ -22,13 +22,14 @@ def test_a_lost_uav_and_the_peak_after_it():
     while not res.done.all():
         slot = int(env.world.slot[0])
         ok = env.model.sensor_operational(env.world)
-        before_s = env.world.sensor_age_s + sc.time.slot_s      # every age grows by t_d before collection
+        before_s = env.world.sensor_age_s + sc.time.slot_s  # every age grows by t_d before collection
         res = env.step(policy.act(env, res))
         if slot >= 30:
             late = np.maximum(late, np.where(ok, before_s, 0.0).max(axis=1))
     assert report["peak_aoi_window_s"]["per_episode"] == pytest.approx(late.tolist())
-    assert all(w <= p for w, p in zip(report["peak_aoi_window_s"]["per_episode"], report["peak_aoi_s"]["per_episode"],
-                                      strict=True))
+    assert all(
+        w <= p for w, p in zip(report["peak_aoi_window_s"]["per_episode"], report["peak_aoi_s"]["per_episode"], strict=True)
+    )
 
 
 def test_a_window_outside_the_episode_is_refused():
@@ -38,8 +39,13 @@ def test_a_window_outside_the_episode_is_refused():
 
 def test_a_sensor_no_uav_reaches_is_reported():
     # one UAV shuttling north and south at the centre; a sensor 400 m east is never in range
-    sc = make_scenario("uav.count=1", "uav.start_positions_m=[[0.0, 0.0]]", "sensors.count=2",
-                       "sensors.positions_m=[[0.0, 20.0], [400.0, 0.0]]", "time.episode_slots=40")
+    sc = make_scenario(
+        "uav.count=1",
+        "uav.start_positions_m=[[0.0, 0.0]]",
+        "sensors.count=2",
+        "sensors.positions_m=[[0.0, 20.0], [400.0, 0.0]]",
+        "time.episode_slots=40",
+    )
     env = BatchedEnv(sc, 1)
     env.reset(0)
     for t in range(40):

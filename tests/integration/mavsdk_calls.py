@@ -20,7 +20,7 @@ import time
 
 TAKEOFF_M = 20.0
 NORTH_M = 30.0
-CALL_TIMEOUT_S = 20.0        # longer than MAVSDK's own retries (3 x 0.5 s for commands, 3 x 3 s for params)
+CALL_TIMEOUT_S = 20.0  # longer than MAVSDK's own retries (3 x 0.5 s for commands, 3 x 3 s for params)
 
 
 def _outcome(exc: BaseException) -> str:
@@ -68,7 +68,7 @@ async def play(port: int, out, script: str = "all") -> None:
                 got = await asyncio.wait_for(coro, CALL_TIMEOUT_S)
             except TimeoutError:
                 outcome, detail = "NO_ANSWER", ""
-            except Exception as exc:       # a MAVSDK error: its result is the outcome
+            except Exception as exc:  # a MAVSDK error: its result is the outcome
                 outcome, detail = _outcome(exc), str(exc)[:200]
             else:
                 log(name, outcome="ok", **retried, **({"value": value(got)} if value is not None else {}))
@@ -88,12 +88,14 @@ async def play(port: int, out, script: str = "all") -> None:
                 if await s.get_system_id() == 1 and await s.is_connected():
                     return s
             return None
+
         system = await until(system_1, 30.0, "system 1 discovered")
         tel, action = TelemetryAsync(system), ActionAsync(system)
         param, mission, fence = ParamAsync(system), MissionRawAsync(system), GeofenceAsync(system)
 
         async def armable():
             return await tel.health_all_ok() and (await tel.health()).is_armable
+
         await until(armable, 60.0, "health all OK and armable")
         home = await tel.home()
         log("connected")
@@ -127,8 +129,12 @@ async def play(port: int, out, script: str = "all") -> None:
         await call("takeoff disarmed", action.takeoff())
         await call("upload_mission", mission.upload_mission(_mission(home, MissionItem)))
         await call("download_mission", mission.download_mission(), lambda items: len(items))
-        await call("upload_geofence", fence.upload_geofence(GeofenceData([], [Circle(
-            Point(home.latitude_deg, home.longitude_deg), 300.0, FenceType.INCLUSION)])))
+        await call(
+            "upload_geofence",
+            fence.upload_geofence(
+                GeofenceData([], [Circle(Point(home.latitude_deg, home.longitude_deg), 300.0, FenceType.INCLUSION)])
+            ),
+        )
         await call("download_geofence", mission.download_geofence(), lambda items: len(items))
         await call("clear_geofence", fence.clear_geofence())
         await call("download_rallypoints", mission.download_rallypoints(), lambda items: len(items))
@@ -141,15 +147,16 @@ async def play(port: int, out, script: str = "all") -> None:
         await call("disarm flying", action.disarm())
         await call("set_current_speed", action.set_current_speed(4.0))
         lat = home.latitude_deg + math.degrees(NORTH_M / 6378137.0)
-        await call("goto_location", action.goto_location(lat, home.longitude_deg, home.absolute_altitude_m
-                                                         + TAKEOFF_M, 0.0))
+        await call("goto_location", action.goto_location(lat, home.longitude_deg, home.absolute_altitude_m + TAKEOFF_M, 0.0))
 
         async def north_of_home():
             return (await tel.position_velocity_ned()).position.north_m > NORTH_M - 2.0
+
         await until(north_of_home, 60.0, "goto_location target")
         await call("hold", action.hold())
-        await call("do_orbit", action.do_orbit(10.0, 2.0, OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER,
-                                               math.nan, math.nan, math.nan))
+        await call(
+            "do_orbit", action.do_orbit(10.0, 2.0, OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER, math.nan, math.nan, math.nan)
+        )
         await call("hold after orbit", action.hold())
         await call("set_current_mission_item", mission.set_current_mission_item(1))
         await call("start_mission", mission.start_mission())
@@ -165,7 +172,7 @@ async def play(port: int, out, script: str = "all") -> None:
         await call("arm after landing", action.arm())
         await call("disarm after landing", action.disarm())
         log("done")
-    except Exception as exc:           # a wait that timed out: the report shows where
+    except Exception as exc:  # a wait that timed out: the report shows where
         log("error", outcome=f"{type(exc).__name__}: {exc}")
         raise
     finally:
@@ -175,12 +182,12 @@ async def play(port: int, out, script: str = "all") -> None:
 async def flight(call, log, until, tel, action, param, mission, home, MissionItem) -> None:
     """What a user flies; each call is tried again once if its exchange was lost (every one of them
     is idempotent: the same parameter, the same mission, the same mode)."""
+
     async def retried(name: str, make, value=None):
         return await call(name, make(), value, again=make)
 
     await retried("set_param_float WPNAV_SPEED", lambda: param.set_param_float("WPNAV_SPEED", 600.0))
-    await retried("get_param_float WPNAV_SPEED after set", lambda: param.get_param_float("WPNAV_SPEED"),
-                  lambda v: round(v))
+    await retried("get_param_float WPNAV_SPEED after set", lambda: param.get_param_float("WPNAV_SPEED"), lambda v: round(v))
     await retried("upload_mission", lambda: mission.upload_mission(_mission(home, MissionItem)))
     await retried("download_mission", mission.download_mission, lambda items: len(items))
     await retried("set_takeoff_altitude", lambda: action.set_takeoff_altitude(TAKEOFF_M))
@@ -189,13 +196,16 @@ async def flight(call, log, until, tel, action, param, mission, home, MissionIte
 
     async def climbed():
         return (await tel.position()).relative_altitude_m >= TAKEOFF_M - 1.0
+
     await until(climbed, 60.0, "takeoff altitude")
     lat = home.latitude_deg + math.degrees(NORTH_M / 6378137.0)
-    await retried("goto_location", lambda: action.goto_location(lat, home.longitude_deg,
-                                                               home.absolute_altitude_m + TAKEOFF_M, 0.0))
+    await retried(
+        "goto_location", lambda: action.goto_location(lat, home.longitude_deg, home.absolute_altitude_m + TAKEOFF_M, 0.0)
+    )
 
     async def north_of_home():
         return (await tel.position_velocity_ned()).position.north_m > NORTH_M - 2.0
+
     await until(north_of_home, 60.0, "goto_location target")
     await retried("hold", action.hold)
     await retried("return_to_launch", action.return_to_launch)
@@ -204,20 +214,22 @@ async def flight(call, log, until, tel, action, param, mission, home, MissionIte
 
     async def landed():
         return not await tel.armed() and not await tel.in_air()
+
     await until(landed, 120.0, "landed and disarmed")
     log("done")
 
 
 def _mission(home, MissionItem) -> list:
     """ArduPilot's item 0 (home), a takeoff, a waypoint 40 m east of home at 20 m, RTL."""
-    rel, nav = 6, 16          # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT
+    rel, nav = 6, 16  # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT
     hx, hy = round(home.latitude_deg * 1e7), round(home.longitude_deg * 1e7)
-    east = round((home.longitude_deg + math.degrees(40.0 / (6378137.0 * math.cos(math.radians(home.latitude_deg)))))
-                 * 1e7)
-    return [MissionItem(0, 0, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, hy, 0.0, 0),
-            MissionItem(1, rel, 22, 1, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, TAKEOFF_M, 0),
-            MissionItem(2, rel, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, east, TAKEOFF_M, 0),
-            MissionItem(3, 2, 20, 0, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0)]
+    east = round((home.longitude_deg + math.degrees(40.0 / (6378137.0 * math.cos(math.radians(home.latitude_deg))))) * 1e7)
+    return [
+        MissionItem(0, 0, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, hy, 0.0, 0),
+        MissionItem(1, rel, 22, 1, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, TAKEOFF_M, 0),
+        MissionItem(2, rel, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, east, TAKEOFF_M, 0),
+        MissionItem(3, 2, 20, 0, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0),
+    ]
 
 
 if __name__ == "__main__":

@@ -20,8 +20,14 @@ class Procs:
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
         out = open(self.tmp / f"{name}.log", "w")  # noqa: SIM115 (the child writes it while it runs)
-        p = subprocess.Popen(CLI + args, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True,
-                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
+        p = subprocess.Popen(
+            CLI + args,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+            start_new_session=True,
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
+        )
         self.procs.append(p)
         return p
 

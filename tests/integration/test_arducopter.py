@@ -51,9 +51,29 @@ def sitl_pids(under: Path) -> list[int]:
 
 def launch_two(procs: Procs, run: Path, binary: str, *extra: str) -> subprocess.Popen:
     """`lbdsil launch` of the fleet policy on two real ArduCopters at x10 into `run`."""
-    return procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", FLEET_POLICY, "--out", str(run),
-                                  "--status-every", "0", "--autopilot", "arducopter", "--sitl-binary", binary,
-                                  "--clock", "x10", "--set", "uav.count=2", *extra])
+    return procs.start(
+        "launch",
+        [
+            "launch",
+            "--scenario",
+            SCENARIO,
+            "--policy",
+            FLEET_POLICY,
+            "--out",
+            str(run),
+            "--status-every",
+            "0",
+            "--autopilot",
+            "arducopter",
+            "--sitl-binary",
+            binary,
+            "--clock",
+            "x10",
+            "--set",
+            "uav.count=2",
+            *extra,
+        ],
+    )
 
 
 def test_launch_flies_the_fleet_policy_on_real_arducopters(tmp_path, binary):
@@ -67,11 +87,11 @@ def test_launch_flies_the_fleet_policy_on_real_arducopters(tmp_path, binary):
     assert ac["version"].startswith("ArduCopter ") and ac["wind"]["speed_mps"] == 0.0
     assert [v["sysid"] for v in ac["vehicles"]] == [1, 2] and all(v["armed"] for v in ac["vehicles"])
     path = np.array(json.loads((run / "world.json").read_text())["trajectory_m"])
-    for u in range(2):       # each runtime armed its ArduCopter, took off to H and flew the policy's targets
+    for u in range(2):  # each runtime armed its ArduCopter, took off to H and flew the policy's targets
         rows = decisions(run / f"runtime-{u + 1}.jsonl")
         assert len(rows) > 10, rows[:3]
         assert np.hypot(*(path[-1, u] - path[0, u])) > 30, path[[0, -1], u]
-    assert not sitl_pids(run)                 # every SITL stopped with the world
+    assert not sitl_pids(run)  # every SITL stopped with the world
 
 
 def test_a_launcher_killed_by_sigkill_leaves_no_sitl_behind(tmp_path, binary):
@@ -124,8 +144,11 @@ class Observer:
         """ArduPilot streams per port what that port asked for (asked again until it comes)."""
         if "LOCAL_POSITION_NED" not in self.last and time.monotonic() - self.asked > 1.0:
             m = self.m
-            self.send(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                                     m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000, 0, 0, 0, 0, 0))
+            self.send(
+                m.MAVLink_command_long_message(
+                    1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000, 0, 0, 0, 0, 0
+                )
+            )
             self.asked = time.monotonic()
 
     def send(self, msg) -> None:
@@ -166,15 +189,40 @@ def test_companion_runtime_flies_an_arducopter_directly_and_obeys_the_operator(t
     udp = free_tcp_port()
     obs = Observer()
     home = (47.397742, 8.545594, 488.0)
-    cmd = sitl_command(Path(binary), 0, 1, home, 10.0, (Path(binary).parent / "copter.parm",),
-                       f"udpclient:127.0.0.1:{udp}", serial1=f"tcpclient:127.0.0.1:{obs.port}")
+    cmd = sitl_command(
+        Path(binary),
+        0,
+        1,
+        home,
+        10.0,
+        (Path(binary).parent / "copter.parm",),
+        f"udpclient:127.0.0.1:{udp}",
+        serial1=f"tcpclient:127.0.0.1:{obs.port}",
+    )
     log = tmp_path / "rt1.jsonl"
     sitl = None
     with Procs(tmp_path) as procs:
         try:
-            rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udpin:127.0.0.1:{udp}",
-                                     "--fix-sigma", "0", "--battery-sigma", "0", "--keep-running", "--log", str(log)])
-            time.sleep(3)                    # the runtime listens before ArduPilot sends
+            rt = procs.start(
+                "rt1",
+                [
+                    "runtime",
+                    "--policy",
+                    POLICY,
+                    "--sysid",
+                    "1",
+                    "--mavlink",
+                    f"udpin:127.0.0.1:{udp}",
+                    "--fix-sigma",
+                    "0",
+                    "--battery-sigma",
+                    "0",
+                    "--keep-running",
+                    "--log",
+                    str(log),
+                ],
+            )
+            time.sleep(3)  # the runtime listens before ArduPilot sends
             sitl_log = open(tmp_path / "sitl.log", "wb")  # noqa: SIM115 (SITL writes it while it runs)
             sitl = subprocess.Popen(cmd, cwd=tmp_path, stdout=sitl_log, stderr=subprocess.STDOUT)
             obs.accept()
@@ -183,17 +231,17 @@ def test_companion_runtime_flies_an_arducopter_directly_and_obeys_the_operator(t
                 obs.pump(0.5)
             assert obs.mode() == 4 and len(decisions(log)) > 8, ((tmp_path / "rt1.log").read_text()[-2000:], obs.last)
             alt = -obs.last["LOCAL_POSITION_NED"].z
-            assert abs(alt - 80.0) < 1.0                        # the scenario's H
+            assert abs(alt - 80.0) < 1.0  # the scenario's H
             flown = obs.local_xy()
             obs.pump(2.0)
-            assert np.hypot(*(obs.local_xy() - flown)) > 3.0      # flying the policy's moves
+            assert np.hypot(*(obs.local_xy() - flown)) > 3.0  # flying the policy's moves
             # the operator takes over: BRAKE (17; LOITER would follow the RC throttle, which no one holds
             # here: ArduCopter then descends); the runtime must not take the vehicle back
             obs.send(obs.m.MAVLink_command_long_message(1, 1, obs.m.MAV_CMD_DO_SET_MODE, 0, 1, 17, 0, 0, 0, 0, 0))
             obs.pump(1.0)
             assert obs.mode() == 17
             held = obs.local_xy()
-            obs.pump(3.0)                                        # 30 s of ArduPilot's time
+            obs.pump(3.0)  # 30 s of ArduPilot's time
             assert obs.mode() == 17 and np.hypot(*(obs.local_xy() - held)) < 3.0
             assert abs(-obs.last["LOCAL_POSITION_NED"].z - 80.0) < 1.0
             # handed back with GUIDED: the runtime flies on

@@ -22,7 +22,7 @@ def alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    try:                       # a zombie (exited, not yet reaped by a dead parent's init) counts as gone
+    try:  # a zombie (exited, not yet reaped by a dead parent's init) counts as gone
         with open(f"/proc/{pid}/stat") as f:
             return f.read().split(")")[-1].split()[0] != "Z"
     except OSError:
@@ -45,8 +45,9 @@ def readable_tlog(path) -> dict:
 
 
 def session_pids(run):
-    return wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
-                    60, "the launcher's pid file")
+    return wait_for(
+        lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()), 60, "the launcher's pid file"
+    )
 
 
 def test_launcher_fails_fast_with_the_runtimes_own_error_when_a_runtime_cannot_load_its_policy(tmp_path, monkeypatch):
@@ -56,10 +57,18 @@ def test_launcher_fails_fast_with_the_runtimes_own_error_when_a_runtime_cannot_l
 
     def runtime_config(cfg, endpoint, sysids, out, key="", plan=""):
         rc = build(cfg, endpoint, sysids, out, key, plan)
-        return replace(rc, policy=str(broken)) if sysids == (2,) else rc    # only runtime 2 cannot load it
+        return replace(rc, policy=str(broken)) if sysids == (2,) else rc  # only runtime 2 cannot load it
+
     monkeypatch.setattr(launch_mod, "runtime_config", runtime_config)
-    cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=POLICY, clock="x20", airborne=True,
-                       out=str(tmp_path / "run"), status_every_s=0, start_timeout_s=90)
+    cfg = LaunchConfig(
+        scenario=ScenarioRef(SCENARIO),
+        policy=POLICY,
+        clock="x20",
+        airborne=True,
+        out=str(tmp_path / "run"),
+        status_every_s=0,
+        start_timeout_s=90,
+    )
     t0 = time.monotonic()
     result = run_launch(cfg)
     wall_s = time.monotonic() - t0
@@ -82,15 +91,15 @@ def test_children_end_with_a_launcher_killed_by_sigkill(tmp_path):
         p.send_signal(signal.SIGKILL)
         p.wait(10)
         children = [pids["world"], *pids["runtimes"].values()]
-        try:        # each ends on SIGTERM, at the latest after its stop deadline (15 s)
+        try:  # each ends on SIGTERM, at the latest after its stop deadline (15 s)
             wait_for(lambda: not [c for c in children if alive(c)], 45, "the world and the runtimes to end")
         except AssertionError:
             raise AssertionError({c: _state(c) for c in children if alive(c)}) from None
     # the world ended on SIGTERM: its summary is complete (written atomically), never half a file
     world = json.loads((run / "world.json").read_text())
     assert 0 < world["slots"] < 600 and world["peak_aoi_s"] is not None
-    assert not (run / "summary.json").exists()         # the launcher died before it could write one
-    assert readable_tlog(run / "session.tlog")["whole"]      # closed by the world on SIGTERM
+    assert not (run / "summary.json").exists()  # the launcher died before it could write one
+    assert readable_tlog(run / "session.tlog")["whole"]  # closed by the world on SIGTERM
 
 
 def test_a_killed_world_ends_the_session_with_an_error_and_no_summary(tmp_path):
@@ -113,9 +122,22 @@ def test_a_killed_world_ends_the_session_with_an_error_and_no_summary(tmp_path):
 
 def test_a_runtime_whose_world_never_comes_exits_after_the_orphan_timeout(tmp_path):
     from wire.link import free_tcp_port
+
     with Procs(tmp_path) as procs:
-        p = procs.start("rt", ["runtime", "--policy", POLICY, "--sysid", "1", "--connect",
-                               f"tcp/127.0.0.1:{free_tcp_port()}", "--orphan-timeout", "2"])
+        p = procs.start(
+            "rt",
+            [
+                "runtime",
+                "--policy",
+                POLICY,
+                "--sysid",
+                "1",
+                "--connect",
+                f"tcp/127.0.0.1:{free_tcp_port()}",
+                "--orphan-timeout",
+                "2",
+            ],
+        )
         assert p.wait(60) == 0
     assert "nothing from the world for 2 s: exiting" in (tmp_path / "rt.log").read_text()
 
@@ -128,14 +150,29 @@ def test_junk_on_the_clock_key_does_not_keep_a_signed_runtime_alive(tmp_path):
     from wire.json_seal import JsonSeal
     from wire.link import FrameLink, LinkConfig, free_tcp_port
     from wire.signing import create_key_file
+
     key = tmp_path / "session.key"
     create_key_file(key)
     port = free_tcp_port()
     peer = LinkConfig(listen=(f"tcp/127.0.0.1:{port}",))
     with zenoh.open(peer.zenoh_config()) as session, Procs(tmp_path) as procs:
         link = FrameLink(session, peer)
-        p = procs.start("rt", ["runtime", "--policy", POLICY, "--sysid", "1", "--connect", f"tcp/127.0.0.1:{port}",
-                               "--orphan-timeout", "3", "--mavlink-key", str(key)])
+        p = procs.start(
+            "rt",
+            [
+                "runtime",
+                "--policy",
+                POLICY,
+                "--sysid",
+                "1",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--orphan-timeout",
+                "3",
+                "--mavlink-key",
+                str(key),
+            ],
+        )
         fake = JsonSeal(bytes(32))
         clock = peer.key("clock")
         deadline = time.monotonic() + 60.0

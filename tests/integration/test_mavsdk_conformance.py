@@ -32,8 +32,13 @@ DELIBERATE: dict[str, str] = {}
 
 def _client(port: int, report: Path, log: Path) -> subprocess.Popen:
     with open(log, "w") as out:
-        return subprocess.Popen([sys.executable, "-m", "tests.integration.mavsdk_calls", str(port), str(report)],
-                                cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        return subprocess.Popen(
+            [sys.executable, "-m", "tests.integration.mavsdk_calls", str(port), str(report)],
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
 
 def _wait(client: subprocess.Popen) -> int | None:
@@ -53,21 +58,25 @@ def _outcomes(report: Path) -> dict[str, dict]:
 
 def differences(sitl: dict[str, dict], emulated: dict[str, dict]) -> list[str]:
     """Calls that ended otherwise on the emulated vehicle than on ArduCopter (outside DELIBERATE)."""
-    return [f"{call}: ArduCopter {sitl.get(call)}, emulated {emulated.get(call)}"
-            for call in sorted(set(sitl) | set(emulated))
-            if call not in DELIBERATE and sitl.get(call) != emulated.get(call)]
+    return [
+        f"{call}: ArduCopter {sitl.get(call)}, emulated {emulated.get(call)}"
+        for call in sorted(set(sitl) | set(emulated))
+        if call not in DELIBERATE and sitl.get(call) != emulated.get(call)
+    ]
 
 
 def _against_arducopter(tmp: Path) -> dict[str, dict]:
     from sil.conformance import SitlLink
-    port = free_tcp_port()                # a free port number: MAVSDK listens on it over UDP
+
+    port = free_tcp_port()  # a free port number: MAVSDK listens on it over UDP
     link = SitlLink(BINARY, tmp / "sitl", speedup=SPEEDUP, serial1=f"udpclient:127.0.0.1:{port}")
     stop = threading.Event()
 
-    def drain() -> None:                  # the first port is read too: ArduPilot never blocks on it
+    def drain() -> None:  # the first port is read too: ArduPilot never blocks on it
         while not stop.is_set() and link.alive:
             link.vehicle.poll()
             time.sleep(0.01)
+
     reader = threading.Thread(target=drain, daemon=True)
     reader.start()
     try:
@@ -89,11 +98,28 @@ def _against_arducopter(tmp: Path) -> dict[str, dict]:
 def _against_the_world(tmp: Path) -> dict[str, dict]:
     port = free_tcp_port()
     with Procs(tmp) as procs:
-        world = procs.start("world", ["world", "--scenario", str(ROOT / "scenarios" / "paper.toml"),
-                                      "--set", "uav.count=1", "--set", "uav.start_positions_m=[[0,0]]",
-                                      "--clock", f"x{SPEEDUP:g}", "--duration", "2000",
-                                      "--gcs", f"udpout:127.0.0.1:{port}",
-                                      "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--session", "mavsdk-calls"])
+        world = procs.start(
+            "world",
+            [
+                "world",
+                "--scenario",
+                str(ROOT / "scenarios" / "paper.toml"),
+                "--set",
+                "uav.count=1",
+                "--set",
+                "uav.start_positions_m=[[0,0]]",
+                "--clock",
+                f"x{SPEEDUP:g}",
+                "--duration",
+                "2000",
+                "--gcs",
+                f"udpout:127.0.0.1:{port}",
+                "--listen",
+                f"tcp/127.0.0.1:{free_tcp_port()}",
+                "--session",
+                "mavsdk-calls",
+            ],
+        )
         client = _client(port, tmp / "world.jsonl", tmp / "world-client.log")
         procs.procs.append(client)
         rc = _wait(client)
@@ -111,7 +137,9 @@ def test_every_mavsdk_call_ends_on_the_emulated_vehicle_as_on_arducopter(tmp_pat
     assert differences(sitl, emulated) == []
     # MAVSDK's own TIMEOUT only where ArduCopter does not answer: unknown parameter names
     assert {c for c, o in emulated.items() if o.get("outcome") in ("TIMEOUT", "NO_ANSWER")} == {
-        "get_param_float NO_SUCH_PARAM", "set_param_float NO_SUCH_PARAM"}
+        "get_param_float NO_SUCH_PARAM",
+        "set_param_float NO_SUCH_PARAM",
+    }
     assert emulated["get_param_float WPNAV_SPEED after set"]["value"] == 600
     assert emulated["disarm flying"]["outcome"] == emulated["takeoff disarmed"]["outcome"] == "FAILED"
 
@@ -121,6 +149,8 @@ def test_a_call_that_ends_otherwise_is_a_difference():
     emulated = {"arm": {"outcome": "DENIED"}, "download_mission": {"outcome": "ok", "value": 3}}
     assert differences(sitl, emulated) == [
         "arm: ArduCopter {'outcome': 'ok'}, emulated {'outcome': 'DENIED'}",
-        "download_mission: ArduCopter {'outcome': 'ok', 'value': 4}, emulated {'outcome': 'ok', 'value': 3}"]
+        "download_mission: ArduCopter {'outcome': 'ok', 'value': 4}, emulated {'outcome': 'ok', 'value': 3}",
+    ]
     assert differences(sitl, {"arm": {"outcome": "ok"}}) == [
-        "download_mission: ArduCopter {'outcome': 'ok', 'value': 4}, emulated None"]
+        "download_mission: ArduCopter {'outcome': 'ok', 'value': 4}, emulated None"
+    ]

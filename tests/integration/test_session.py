@@ -34,7 +34,7 @@ def decisions(path: Path) -> list[dict]:
         try:
             row = json.loads(line)
         except ValueError:
-            continue      # a line being written
+            continue  # a line being written
         if "slot" in row:
             rows.append(row)
     return rows
@@ -42,8 +42,7 @@ def decisions(path: Path) -> list[dict]:
 
 def launch(procs: Procs, out: Path, *extra: str) -> subprocess.Popen:
     status = [] if "--status-every" in extra else ["--status-every", "0"]
-    return procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", POLICY, "--out", str(out),
-                                  *status, *extra])
+    return procs.start("launch", ["launch", "--scenario", SCENARIO, "--policy", POLICY, "--out", str(out), *status, *extra])
 
 
 def world_slot(launch_log: Path) -> int:
@@ -99,10 +98,10 @@ def test_lockstep_session_equals_evaluate_exactly(lockstep, reference):
     assert summary["command_latency_us"]["samples"] == 4 * 600
     # the metrics recording (what `lbdsil view` replays): every slot, the last one the session's figures
     from sil.view import read_recording, view_frame
+
     layout, docs, skipped = read_recording(run)
     assert layout["n_uav"] == 4 and skipped == 0 and [d["slot"] for d in docs] == list(range(601))
     assert docs[-1]["peak_aoi_s"] == summary["peak_aoi_s"] and all(len(view_frame(d)["sensors"]["age_s"]) == 50 for d in docs)
-
 
 
 def test_the_mcap_export_holds_every_slot_of_the_session(lockstep, reference, tmp_path):
@@ -112,6 +111,7 @@ def test_the_mcap_export_holds_every_slot_of_the_session(lockstep, reference, tm
 
     from lbdsil.cli import main
     from sil.recordings import check_tlog
+
     summary, run = lockstep
     _, paths = reference
     out = tmp_path / "session.mcap"
@@ -119,8 +119,7 @@ def test_the_mcap_export_holds_every_slot_of_the_session(lockstep, reference, tm
     ages, poses, batteries, frames = {}, {}, 0, 0
     with open(out, "rb") as f:
         reader = make_reader(f)
-        schemas = {c.topic: reader.get_summary().schemas[c.schema_id].name
-                   for c in reader.get_summary().channels.values()}
+        schemas = {c.topic: reader.get_summary().schemas[c.schema_id].name for c in reader.get_summary().channels.values()}
         for _, channel, msg in reader.iter_messages():
             doc = json.loads(msg.data)
             assert msg.log_time == doc["timestamp"]["sec"] * 10**9 + doc["timestamp"]["nsec"]
@@ -143,14 +142,31 @@ def test_the_mcap_export_holds_every_slot_of_the_session(lockstep, reference, tm
 
 def test_accelerated_session_with_noise_loss_and_latency_stays_close(tmp_path, lockstep):
     with Procs(tmp_path) as procs:
-        p = launch(procs, tmp_path / "run", "--clock", "x20", "--airborne", "--failsafe", "0", "--gps-noise", "2",
-                   "--drop-rate", "0.05", "--latency", "0.05", "--seed", "1")
+        p = launch(
+            procs,
+            tmp_path / "run",
+            "--clock",
+            "x20",
+            "--airborne",
+            "--failsafe",
+            "0",
+            "--gps-noise",
+            "2",
+            "--drop-rate",
+            "0.05",
+            "--latency",
+            "0.05",
+            "--seed",
+            "1",
+        )
         assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     noisy = json.loads((tmp_path / "run" / "summary.json").read_text())
     clean = lockstep[0]
-    print(f"peak AoI noisy {noisy['peak_aoi_s']} s vs lockstep {clean['peak_aoi_s']} s; "
-          f"mean AoI {noisy['mean_aoi_s']:.1f} vs {clean['mean_aoi_s']:.1f} s; dropped {noisy['messages']['dropped']}; "
-          f"dead {noisy['dead_uavs']}")
+    print(
+        f"peak AoI noisy {noisy['peak_aoi_s']} s vs lockstep {clean['peak_aoi_s']} s; "
+        f"mean AoI {noisy['mean_aoi_s']:.1f} vs {clean['mean_aoi_s']:.1f} s; dropped {noisy['messages']['dropped']}; "
+        f"dead {noisy['dead_uavs']}"
+    )
     # every sensor is still visited; the peak moves by more than 10 % (docs/performance.md)
     assert noisy["peak_aoi_s"] < 600.0 and noisy["messages"]["dropped"] > 0 and noisy["slots"] == 600
 
@@ -160,27 +176,47 @@ def test_killed_runtime_vehicle_holds_then_companion_failsafe_rtl_and_the_restar
     with Procs(tmp_path) as procs:
         # the battery failsafe (35 %) keeps every vehicle alive on a free-running clock
         p = launch(procs, run, "--clock", "x10", "--airborne", "--failsafe", "0.35", "--status-every", "0.2")
-        pids = wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
-                        60, "the launcher's pid file")
+        pids = wait_for(
+            lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()), 60, "the launcher's pid file"
+        )
         log2 = run / "runtime-2.jsonl"
 
         def out_of_charging_area():
             rows = decisions(log2)
             return rows and rows[-1]["target_m"] and math.hypot(*rows[-1]["target_m"]) > 280
+
         wait_for(out_of_charging_area, 120, "UAV 2 outside the charging area")
         os.kill(pids["runtimes"]["2"], signal.SIGKILL)
         killed_at = decisions(log2)[-1]["slot"]
         # FS_COMP_TIMEOUT 5 s, then the flight home (at most 500 m at 5 m/s)
         wait_for(lambda: world_slot(tmp_path / "launch.log") > killed_at + 30, 120, "the failsafe of UAV 2")
-        assert decisions(run / "runtime-1.jsonl")[-1]["slot"] > killed_at + 20      # the others kept flying
+        assert decisions(run / "runtime-1.jsonl")[-1]["slot"] > killed_at + 20  # the others kept flying
         # restart it: it finds its vehicle in RTL (failsafe), follows it, takes GUIDED back (battery above 40 %)
         log2b = tmp_path / "runtime-2-again.jsonl"
-        procs.start("runtime-2-again", ["runtime", "--policy", POLICY, "--sysid", "2", "--connect", pids["endpoint"],
-                                        "--session", "sil", "--fix-sigma", "0", "--battery-sigma", "0",
-                                        "--log", str(log2b),
-                                        "--mavlink-key", str(run / "session.key"),    # the session's signing key
-                                        "--session-nonce", json.loads((run / "world.config.json").read_text())[
-                                            "session_nonce"]])
+        procs.start(
+            "runtime-2-again",
+            [
+                "runtime",
+                "--policy",
+                POLICY,
+                "--sysid",
+                "2",
+                "--connect",
+                pids["endpoint"],
+                "--session",
+                "sil",
+                "--fix-sigma",
+                "0",
+                "--battery-sigma",
+                "0",
+                "--log",
+                str(log2b),
+                "--mavlink-key",
+                str(run / "session.key"),  # the session's signing key
+                "--session-nonce",
+                json.loads((run / "world.config.json").read_text())["session_nonce"],
+            ],
+        )
         wait_for(lambda: len(decisions(log2b)) > 5, 150, "the restarted runtime to fly again")
         assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     summary = json.loads((run / "summary.json").read_text())
@@ -190,9 +226,9 @@ def test_killed_runtime_vehicle_holds_then_companion_failsafe_rtl_and_the_restar
     assert texts and re.match(r"companion failsafe: companion silent for [5-7] s", texts[0]), summary["events"]
     world = json.loads((run / "world.json").read_text())
     path2 = np.array(world["trajectory_m"])[:, 1]
-    held = path2[killed_at + 2: killed_at + 5]           # (a last target may have left before the kill)
-    assert np.ptp(held, axis=0).max() < 1.0              # it held where it was for FS_COMP_TIMEOUT ...
-    assert min(np.hypot(*p) for p in path2[killed_at + 5:]) <= 250.0   # ... then RTL into the charging area
+    held = path2[killed_at + 2 : killed_at + 5]  # (a last target may have left before the kill)
+    assert np.ptp(held, axis=0).max() < 1.0  # it held where it was for FS_COMP_TIMEOUT ...
+    assert min(np.hypot(*p) for p in path2[killed_at + 5 :]) <= 250.0  # ... then RTL into the charging area
     assert decisions(log2b)[0]["slot"] > killed_at and summary["dead_uavs"] == 0
 
 
@@ -200,36 +236,77 @@ def test_runtimes_started_before_the_world_connect_and_survive_a_world_restart(t
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     logs = [tmp_path / f"rt{u}.jsonl" for u in (1, 2, 3, 4)]
-    world_args = ["world", "--scenario", SCENARIO, "--listen", ep, "--session", "rs", "--clock", "x20",
-                  "--airborne", "--failsafe", "0", "--wait-for", "1,2,3,4", "--duration", "120"]
+    world_args = [
+        "world",
+        "--scenario",
+        SCENARIO,
+        "--listen",
+        ep,
+        "--session",
+        "rs",
+        "--clock",
+        "x20",
+        "--airborne",
+        "--failsafe",
+        "0",
+        "--wait-for",
+        "1,2,3,4",
+        "--duration",
+        "120",
+    ]
     with Procs(tmp_path) as procs:
-        rts = [procs.start(f"rt{u}", ["runtime", "--policy", POLICY, "--sysid", str(u), "--connect", ep,
-                                      "--session", "rs", "--fix-sigma", "0", "--battery-sigma", "0",
-                                      "--keep-running", "--log", str(logs[u - 1])]) for u in (1, 2, 3, 4)]
-        time.sleep(3)                      # no world yet: the runtimes wait
+        rts = [
+            procs.start(
+                f"rt{u}",
+                [
+                    "runtime",
+                    "--policy",
+                    POLICY,
+                    "--sysid",
+                    str(u),
+                    "--connect",
+                    ep,
+                    "--session",
+                    "rs",
+                    "--fix-sigma",
+                    "0",
+                    "--battery-sigma",
+                    "0",
+                    "--keep-running",
+                    "--log",
+                    str(logs[u - 1]),
+                ],
+            )
+            for u in (1, 2, 3, 4)
+        ]
+        time.sleep(3)  # no world yet: the runtimes wait
         assert all(p.poll() is None for p in rts) and not any(decisions(lg) for lg in logs)
         world = procs.start("world1", world_args)
         wait_for(lambda: all(len(decisions(lg)) > 30 for lg in logs), 90, "every runtime to fly")
-        procs.stop(world)                  # the world goes away mid-mission ...
+        procs.stop(world)  # the world goes away mid-mission ...
         before = [len(decisions(lg)) for lg in logs]
         time.sleep(2)
         procs.start("world2", world_args)  # ... and comes back from t = 0
-        wait_for(lambda: all(len(decisions(lg)) > n + 30 for lg, n in zip(logs, before, strict=True)), 90,
-                 "every runtime to fly in the new world")
+        wait_for(
+            lambda: all(len(decisions(lg)) > n + 30 for lg, n in zip(logs, before, strict=True)),
+            90,
+            "every runtime to fly in the new world",
+        )
         for lg, n in zip(logs, before, strict=True):
             after = decisions(lg)[n:]
-            assert after[0]["slot"] < 5                  # it follows the new world's clock from its start
+            assert after[0]["slot"] < 5  # it follows the new world's clock from its start
             events = [json.loads(x).get("event", "") for x in lg.read_text().splitlines() if '"event"' in x]
             assert any(e.startswith("reset") or e == "link lost" for e in events), events
-        assert all(p.poll() is None for p in rts)        # nobody died of it
+        assert all(p.poll() is None for p in rts)  # nobody died of it
 
 
 def test_launcher_stops_every_process_on_sigterm(tmp_path):
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
         p = launch(procs, run, "--clock", "x5", "--airborne")
-        pids = wait_for(lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()),
-                        60, "the launcher's pid file")
+        pids = wait_for(
+            lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()), 60, "the launcher's pid file"
+        )
         wait_for(lambda: len(decisions(run / "runtime-1.jsonl")) > 3, 90, "the mission to start")
         p.send_signal(signal.SIGTERM)
         assert p.wait(60) == 0
@@ -247,33 +324,85 @@ def test_launcher_stops_every_process_on_sigterm(tmp_path):
 
 
 def test_runtime_flies_over_mavlink_udp_through_the_gcs_bridge(tmp_path):
-    udp = free_tcp_port()                  # a free port number for the UDP link
+    udp = free_tcp_port()  # a free port number for the UDP link
     log = tmp_path / "rt1.jsonl"
     summary = tmp_path / "world.json"
     with Procs(tmp_path) as procs:
-        rt = procs.start("rt1", ["runtime", "--policy", POLICY, "--sysid", "1", "--mavlink", f"udpin:127.0.0.1:{udp}",
-                                 "--fix-sigma", "0", "--battery-sigma", "0", "--keep-running", "--log", str(log)])
-        time.sleep(4)                      # the runtime listens before the world sends
-        world = procs.start("world", ["world", "--scenario", SCENARIO, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
-                                      "--session", "udp", "--clock", "x10", "--airborne", "--failsafe", "0",
-                                      "--duration", "60", "--gcs", f"udpout:127.0.0.1:{udp}", "--gcs-beacons",
-                                      "--summary", str(summary)])
+        rt = procs.start(
+            "rt1",
+            [
+                "runtime",
+                "--policy",
+                POLICY,
+                "--sysid",
+                "1",
+                "--mavlink",
+                f"udpin:127.0.0.1:{udp}",
+                "--fix-sigma",
+                "0",
+                "--battery-sigma",
+                "0",
+                "--keep-running",
+                "--log",
+                str(log),
+            ],
+        )
+        time.sleep(4)  # the runtime listens before the world sends
+        world = procs.start(
+            "world",
+            [
+                "world",
+                "--scenario",
+                SCENARIO,
+                "--listen",
+                f"tcp/127.0.0.1:{free_tcp_port()}",
+                "--session",
+                "udp",
+                "--clock",
+                "x10",
+                "--airborne",
+                "--failsafe",
+                "0",
+                "--duration",
+                "60",
+                "--gcs",
+                f"udpout:127.0.0.1:{udp}",
+                "--gcs-beacons",
+                "--summary",
+                str(summary),
+            ],
+        )
         assert world.wait(120) == 0, (tmp_path / "world.log").read_text()[-2000:]
         procs.stop(rt)
     rows = decisions(log)
     assert len(rows) > 30 and all(r["kind"] in ("move", "hold") for r in rows)
     path = np.array(json.loads(summary.read_text())["trajectory_m"])
-    assert np.hypot(*(path[-1, 0] - path[0, 0])) > 50      # UAV 1 flew its own mission
-    assert np.hypot(*(path[-1, 1] - path[0, 1])) < 1e-6    # UAV 2 has no runtime: it holds
+    assert np.hypot(*(path[-1, 0] - path[0, 0])) > 50  # UAV 1 flew its own mission
+    assert np.hypot(*(path[-1, 1] - path[0, 1])) < 1e-6  # UAV 2 has no runtime: it holds
 
 
 def lockstep_launch(tmp_path: Path, args: list[str], airborne: bool = True) -> dict:
     """`lbdsil launch` in lockstep, airborne (or from the ground), failsafe off, into tmp_path/run;
     its summary.json."""
     with Procs(tmp_path) as procs:
-        p = procs.start("launch", ["launch", "--scenario", SCENARIO, *args, "--out", str(tmp_path / "run"),
-                                   "--status-every", "0", "--clock", "lockstep", "--failsafe", "0",
-                                   *(["--airborne"] if airborne else [])])
+        p = procs.start(
+            "launch",
+            [
+                "launch",
+                "--scenario",
+                SCENARIO,
+                *args,
+                "--out",
+                str(tmp_path / "run"),
+                "--status-every",
+                "0",
+                "--clock",
+                "lockstep",
+                "--failsafe",
+                "0",
+                *(["--airborne"] if airborne else []),
+            ],
+        )
         assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     return json.loads((tmp_path / "run" / "summary.json").read_text())
 
@@ -282,7 +411,8 @@ def test_lockstep_session_of_the_cycle_planner_equals_evaluate(tmp_path):
     """heuristic:cycle through the stack: the launcher plans the fleet once (plan.json), each runtime
     flies its UAV's part of it, without numba; the lockstep session reproduces `lbdsil evaluate` exactly."""
     from evaluation.heuristics import make_heuristic
-    sc = make_scenario("time.episode_slots=300")        # half an episode: every join and a patrol period
+
+    sc = make_scenario("time.episode_slots=300")  # half an episode: every join and a patrol period
     report = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
     summary = lockstep_launch(tmp_path, ["--policy", "heuristic:cycle", "--set", "time.episode_slots=300"])
     assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
@@ -304,13 +434,18 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     `lbdsil evaluate` of the same file exactly."""
     from training.export import export_fleet
     from training.fleet_train import FleetTrainConfig, FleetTrainer
+
     FleetTrainer(make_scenario(), FleetTrainConfig(embed=16, lstm_hidden=16), seed=5).save(tmp_path / "f.pt")
     art = tmp_path / "fleet.lbdpolicy"
     # the cycle plan's tour: entry routes flown before the first decision and via paths through the
     # plan's bends, in the runtimes' replicas as in the env
     export_fleet(tmp_path / "f.pt", art, tour="cycle")
-    overrides = ["uav.count=3", "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]", "sensors.count=40",
-                 "sensors.layout_seed=17"]
+    overrides = [
+        "uav.count=3",
+        "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]",
+        "sensors.count=40",
+        "sensors.layout_seed=17",
+    ]
     sc = make_scenario(*overrides)
     report = evaluate(load_policy(str(art), sc), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
@@ -341,21 +476,21 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
     report = evaluate(load_policy(art, sc), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
     # four runtimes per process: independent runtimes, one parse of the fleet state per process
-    summary = lockstep_launch(tmp_path, [*sets, "--policy", art, "--runtimes-per-process", "4",
-                                         "--fleet-beacon-refresh-slots", "10"])
-    assert summary["runtime_processes"] == {"runtimes-1-4": [1, 2, 3, 4], "runtimes-5-8": [5, 6, 7, 8],
-                                            "runtimes-9-10": [9, 10]}
+    summary = lockstep_launch(
+        tmp_path, [*sets, "--policy", art, "--runtimes-per-process", "4", "--fleet-beacon-refresh-slots", "10"]
+    )
+    assert summary["runtime_processes"] == {"runtimes-1-4": [1, 2, 3, 4], "runtimes-5-8": [5, 6, 7, 8], "runtimes-9-10": [9, 10]}
     assert summary["peak_aoi_s"] == report["peak_aoi_s"]["mean"]
     assert summary["mean_aoi_s"] == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
     assert summary["dead_uavs"] == report["dead_uavs"] and summary["collisions"] == report["collisions"]
     assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 120
-    per_vehicle = summary["messages"]["sent"] / n / 120          # frames per vehicle and slot
+    per_vehicle = summary["messages"]["sent"] / n / 120  # frames per vehicle and slot
     for sysid, status in summary["runtimes"].items():
         per_slot = status["frames_in"] / 120
         # its own stream and about four fleet-state frames per teammate; telemetry would be ~n streams
         assert per_vehicle < per_slot <= per_vehicle + 4.5 * (n - 1), (sysid, per_slot, per_vehicle)
         assert status["bad_frames"] == 0 and status["runtime"]["tour_from_plan"]
-        assert status["runtime"]["backend"] in ("onnxruntime", "torchscript")     # the network, not its teacher
+        assert status["runtime"]["backend"] in ("onnxruntime", "torchscript")  # the network, not its teacher
         # the process parsed the fleet state once: ~4 frames per vehicle and slot, for all its runtimes
         feed = status["teammate_feed"]
         assert status["runtimes_in_process"] == (2 if sysid in ("9", "10") else 4)
@@ -369,8 +504,13 @@ def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does(tmp_path
     sees it go and re-spaces the survivors on the tour (`planning.respace`) as the env's driver
     does; the lockstep session of the shipped fleet policy reproduces `lbdsil evaluate` exactly."""
     art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
-    overrides = ["uav.count=3", "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]", "sensors.count=30",
-                 "time.episode_slots=240", "events.uav_lost=[[1,90]]"]
+    overrides = [
+        "uav.count=3",
+        "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]",
+        "sensors.count=30",
+        "time.episode_slots=240",
+        "events.uav_lost=[[1,90]]",
+    ]
     sc = make_scenario(*overrides)
     report = evaluate(load_policy(art, sc), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]

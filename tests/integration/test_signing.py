@@ -28,7 +28,7 @@ from world_model import BatchedEnv
 
 POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
 SCENARIO = str(ROOT / "scenarios" / "paper.toml")
-SLOTS = 60          # a short session: --duration (the paper artifact's layout fixes the episode length)
+SLOTS = 60  # a short session: --duration (the paper artifact's layout fixes the episode length)
 
 
 class Attacker(InThread):
@@ -79,10 +79,12 @@ class Attacker(InThread):
                 self.sent += 1
                 for key, data in inbox.drain():
                     heard[key].append(data)
-                for src, dst, name in ((k.vehicle_out(2), k.vehicle_out(1), "out2->out1"),
-                                       (k.vehicle_out(2), k.vehicle_fleet(3), "out2->fleet3"),
-                                       (k.vehicle_fleet(2), k.vehicle_out(2), "fleet2->out2"),
-                                       (k.vehicle_in(1), k.vehicle_in(2), "in1->in2")):
+                for src, dst, name in (
+                    (k.vehicle_out(2), k.vehicle_out(1), "out2->out1"),
+                    (k.vehicle_out(2), k.vehicle_fleet(3), "out2->fleet3"),
+                    (k.vehicle_fleet(2), k.vehicle_out(2), "fleet2->out2"),
+                    (k.vehicle_in(1), k.vehicle_in(2), "in1->in2"),
+                ):
                     if heard[src]:
                         old = heard[src][max(0, len(heard[src]) - 50)]
                         link.publish(dst, old)
@@ -92,7 +94,7 @@ class Attacker(InThread):
                 for u in (1, 2, 3, 4):
                     link.publish(k.key("runtime", u, "status"), json.dumps({"phase": "ready", "slot": 0}).encode())
                 link.publish(k.key("clock"), json.dumps({"slot": 10**6, "clock": "lockstep"}).encode())
-                if self.slot >= 20 and not self.junk:     # the mission is under way: a burst of keyless junk
+                if self.slot >= 20 and not self.junk:  # the mission is under way: a burst of keyless junk
                     keys = [k.vehicle_in(u) for u in (1, 2, 3, 4)] + [k.vehicle_out(u) for u in (1, 2, 3, 4)]
                     for i in range(self.JUNK_PUTS):
                         link.publish(keys[i % len(keys)], os.urandom(40 + i % 60))
@@ -143,10 +145,33 @@ def attacked(tmp_path_factory):
         procs.start("router", ["router", "--listen", router, "--status-every", "0"])
         wait_for(lambda: _listening(port), 30, "the router")
         with Attacker(router, "sig", secret) as attacker:
-            p = procs.start("launch", ["launch", "--scenario", SCENARIO, "--duration", str(SLOTS), "--policy", POLICY,
-                                       "--out", str(run), "--status-every", "0", "--clock", "lockstep", "--airborne",
-                                       "--failsafe", "0", "--router", router, "--session", "sig",
-                                       "--mavlink-key", str(key)])
+            p = procs.start(
+                "launch",
+                [
+                    "launch",
+                    "--scenario",
+                    SCENARIO,
+                    "--duration",
+                    str(SLOTS),
+                    "--policy",
+                    POLICY,
+                    "--out",
+                    str(run),
+                    "--status-every",
+                    "0",
+                    "--clock",
+                    "lockstep",
+                    "--airborne",
+                    "--failsafe",
+                    "0",
+                    "--router",
+                    router,
+                    "--session",
+                    "sig",
+                    "--mavlink-key",
+                    str(key),
+                ],
+            )
             assert p.wait(180) == 0, (tmp / "launch.log").read_text()[-2000:]
     return json.loads((run / "summary.json").read_text()), run, attacker
 
@@ -167,7 +192,7 @@ def test_signed_lockstep_session_still_equals_evaluate(attacked, reference):
     for name in ("world.config.json", "runtime-1.config.json", "runtime-4.config.json"):
         assert json.loads((run / name).read_text())["mavlink_key"] == str(key)
         nonces.add(json.loads((run / name).read_text())["session_nonce"])
-    (nonce,) = nonces                     # one per session, the same for every process of it
+    (nonce,) = nonces  # one per session, the same for every process of it
     assert len(nonce) == 32 and int(nonce, 16) >= 0
     assert summary["security"]["signing"] is True and all(r["signing"] for r in summary["runtimes"].values())
 
@@ -179,19 +204,19 @@ def test_frames_moved_between_keys_or_from_another_session_are_refused_and_count
     assert min(attacker.moved.values()) > 20, attacker.moved
     world = json.loads((run / "world.json").read_text())
     in2, in1 = world["link"]["2"], world["link"]["1"]
-    assert in2["rejected_foreign"] > 0 and in1["rejected_foreign"] == 0     # runtime 1's commands on vehicle 2's key
-    assert in1["rejected_replay"] > 0                                      # ... and again on its own
-    assert in2["rejected_bad_signature"] > 0 and in2["rejected_unsigned"] > 0   # the NAV_LANDs of both kinds
+    assert in2["rejected_foreign"] > 0 and in1["rejected_foreign"] == 0  # runtime 1's commands on vehicle 2's key
+    assert in1["rejected_replay"] > 0  # ... and again on its own
+    assert in2["rejected_bad_signature"] > 0 and in2["rejected_unsigned"] > 0  # the NAV_LANDs of both kinds
     rt1, rt2, rt3 = (summary["runtimes"][k] for k in ("1", "2", "3"))
-    assert rt1["rejected_foreign"] > 0                  # vehicle 2's frames on vehicle 1's key
-    assert rt2["rejected_foreign"] > 0                  # its fleet copies on its own key
-    assert rt2["rejected_replay"] > 0 and rt2["rejected_bad_signature"] > 0   # its own, again; another session's fixes
-    assert rt3["rejected_foreign"] == 0 == rt3["rejected_bad_signature"]      # nothing was put on vehicle 3's key
+    assert rt1["rejected_foreign"] > 0  # vehicle 2's frames on vehicle 1's key
+    assert rt2["rejected_foreign"] > 0  # its fleet copies on its own key
+    assert rt2["rejected_replay"] > 0 and rt2["rejected_bad_signature"] > 0  # its own, again; another session's fixes
+    assert rt3["rejected_foreign"] == 0 == rt3["rejected_bad_signature"]  # nothing was put on vehicle 3's key
     for r in summary["runtimes"].values():
         # the teammate feed: vehicle 2's own frames on vehicle 3's fleet key, replays, another session's fixes
         feed = r["teammate_feed"]
         assert feed["rejected_foreign"] > 0 and feed["rejected_replay"] > 0 and feed["rejected_bad_signature"] > 0
-        assert r["bad_clock"] > 0                       # the unsealed ticks
+        assert r["bad_clock"] > 0  # the unsealed ticks
     assert summary["security"]["status_rejected"]["unsigned"] > 0
 
 
@@ -200,9 +225,10 @@ def test_a_burst_of_keyless_junk_displaces_no_genuine_frame(attacked):
     assert attacker.junk == Attacker.JUNK_PUTS
     world = json.loads((run / "world.json").read_text())
     mav_in = world["inbox"]["mav_in"]
-    junk_pieces = sum(n for cause, n in mav_in["rejected"].items()
-                      if cause not in ("unsigned", "bad_signature", "replay", "foreign"))
-    assert junk_pieces + mav_in["dropped_unscreened"] >= Attacker.JUNK_PUTS // 2    # all of it came and was counted
+    junk_pieces = sum(
+        n for cause, n in mav_in["rejected"].items() if cause not in ("unsigned", "bad_signature", "replay", "foreign")
+    )
+    assert junk_pieces + mav_in["dropped_unscreened"] >= Attacker.JUNK_PUTS // 2  # all of it came and was counted
     assert mav_in["dropped_full"] == mav_in["dropped_unscreened"]
     for r in summary["runtimes"].values():
         assert r["inbox"]["dropped_full"] == r["inbox"].get("dropped_unscreened", 0)
@@ -214,8 +240,8 @@ def test_an_unauthenticated_peer_cannot_land_a_vehicle(attacked):
     assert set(attacker.modes2) == {"GUIDED"}
     assert not any("LAND" in e["text"].upper() for e in summary["events"])
     path2 = np.array(json.loads((run / "world.json").read_text())["trajectory_m"])[:, 1]
-    assert np.hypot(*(path2[-1] - path2[-6])) > 10.0           # still flying its mission at the end
-    assert summary["security"]["rejected_unsigned"] > 0        # the NAV_LANDs, counted by the world
+    assert np.hypot(*(path2[-1] - path2[-6])) > 10.0  # still flying its mission at the end
+    assert summary["security"]["rejected_unsigned"] > 0  # the NAV_LANDs, counted by the world
     world = json.loads((run / "world.json").read_text())
     # every unsigned frame counted once, where it came: vehicle 2's NAV_LANDs (and what of the junk burst
     # happened to parse as an unsigned frame on any vehicle's key)
@@ -254,7 +280,7 @@ def test_gcs_bridge_with_a_gcs_key_passes_only_frames_signed_with_it_and_signs_w
     try:
         mavproxy = m.MAVLink(None, srcSystem=255, srcComponent=190)
         land = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
-        gcs.sendto(land.pack(mavproxy), ("127.0.0.1", bridge.port))            # unsigned
+        gcs.sendto(land.pack(mavproxy), ("127.0.0.1", bridge.port))  # unsigned
         sign_outgoing(mavproxy, gcs_key)
         signed = land.pack(mavproxy)
         gcs.sendto(signed, ("127.0.0.1", bridge.port))
@@ -284,7 +310,7 @@ def test_unsigned_non_loopback_endpoints_are_refused_unless_insecure():
     WorldProcessConfig(link=exposed, insecure=True).validate()
     with pytest.raises(ValueError, match="udpin:192.0.2.1:14550 are not on loopback"):
         RuntimeProcessConfig(policy="heuristic:cycle", sysid=1, mavlink="udpin:192.0.2.1:14550").validate()
-    WorldProcessConfig(link=LinkConfig(listen=("tcp/127.0.0.1:7447",))).validate()   # loopback: unsigned is fine
+    WorldProcessConfig(link=LinkConfig(listen=("tcp/127.0.0.1:7447",))).validate()  # loopback: unsigned is fine
     with pytest.raises(ValueError, match="gcs_key needs a GCS bridge"):
         WorldProcessConfig(gcs_key="some.key").validate()
 
@@ -294,6 +320,7 @@ def test_a_local_gcs_that_cannot_sign_commands_a_signed_world_only_with_gcs_unsi
     """A signed `lbdsil world` with a GCS bridge on loopback: an unsigned DO_SET_MODE LOITER from the
     GCS (MAVSDK cannot sign) is refused, unless `--gcs-unsigned`, which hands it on and counts it."""
     from wire.signing import create_key_file
+
     key = tmp_path / "session.key"
     create_key_file(key)
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -304,21 +331,43 @@ def test_a_local_gcs_that_cannot_sign_commands_a_signed_world_only_with_gcs_unsi
     mav, rx = m.MAVLink(None, srcSystem=255, srcComponent=190), m.MAVLink(None)
     try:
         with Procs(tmp_path) as procs:
-            world = procs.start("world", ["world", "--scenario", SCENARIO, "--clock", "x5", "--airborne", "--duration", "20",
-                                          "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--mavlink-key", str(key),
-                                          "--gcs", f"udpout:127.0.0.1:{gcs.getsockname()[1]}", "--summary", str(summary),
-                                          *(["--gcs-unsigned"] if trusted else [])])
+            world = procs.start(
+                "world",
+                [
+                    "world",
+                    "--scenario",
+                    SCENARIO,
+                    "--clock",
+                    "x5",
+                    "--airborne",
+                    "--duration",
+                    "20",
+                    "--listen",
+                    f"tcp/127.0.0.1:{free_tcp_port()}",
+                    "--mavlink-key",
+                    str(key),
+                    "--gcs",
+                    f"udpout:127.0.0.1:{gcs.getsockname()[1]}",
+                    "--summary",
+                    str(summary),
+                    *(["--gcs-unsigned"] if trusted else []),
+                ],
+            )
             bridge, acks, deadline = None, [], time.monotonic() + 30.0
             while time.monotonic() < deadline and not acks:
                 try:
                     data, bridge = gcs.recvfrom(65535)
                 except OSError:
                     continue
-                acks += [x for x in (rx.parse_buffer(data) or []) if x.get_type() == "COMMAND_ACK"
-                         and x.command == m.MAV_CMD_DO_SET_MODE]
-                if bridge is not None and time.monotonic() + 25.0 > deadline:      # after ~5 s of telemetry
-                    gcs.sendto(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0,
-                                                              0).pack(mav), bridge)
+                acks += [
+                    x
+                    for x in (rx.parse_buffer(data) or [])
+                    if x.get_type() == "COMMAND_ACK" and x.command == m.MAV_CMD_DO_SET_MODE
+                ]
+                if bridge is not None and time.monotonic() + 25.0 > deadline:  # after ~5 s of telemetry
+                    gcs.sendto(
+                        m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0, 0).pack(mav), bridge
+                    )
             assert world.wait(60) == 0, (tmp_path / "world.log").read_text()[-2000:]
     finally:
         gcs.close()
@@ -336,4 +385,5 @@ def test_gcs_unsigned_is_refused_for_a_gcs_off_loopback_or_with_a_gcs_key():
     with pytest.raises(ValueError, match="gcs_unsigned needs a GCS bridge"):
         WorldProcessConfig(gcs_unsigned=True).validate()
     from lbdsil.cli import main
+
     assert main(["launch", "--gcs", "udpout:192.0.2.7:14550", "--gcs-unsigned", "--policy", "heuristic:cycle"]) == 2

@@ -27,10 +27,19 @@ from wire.link import free_tcp_port
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 # no background traffic: this machine's network is closed, and a test talks to 127.0.0.1 only
-FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--force-device-scale-factor=1", "--window-size=1120,1100")
-UAV_RGB = np.array([31, 79, 255])         # #1f4fff, the page's UAV disc
+FLAGS = (
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--force-device-scale-factor=1",
+    "--window-size=1120,1100",
+)
+UAV_RGB = np.array([31, 79, 255])  # #1f4fff, the page's UAV disc
 SLOTS = 120
 
 
@@ -42,6 +51,7 @@ def _browser(tmp_path: Path):
         pytest.skip(why)
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
+
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
     for flag in (*FLAGS, f"--user-data-dir={tmp_path / 'chromium-profile'}"):
@@ -64,9 +74,10 @@ def what_the_map_shows(png: bytes, rect: dict) -> dict:
     8 x 8 px) on the map canvas of a screenshot. A square under a disc or on a circle's outline is
     not counted, so the sensors found are at most the layout's."""
     from matplotlib import image
+
     rgb = image.imread(io.BytesIO(png), format="png")[..., :3] * 255.0
     x0, y0 = int(rect["x"]), int(rect["y"])
-    crop = rgb[y0 + 2:y0 + int(rect["height"]) - 2, x0 + 2:x0 + int(rect["width"]) - 2]
+    crop = rgb[y0 + 2 : y0 + int(rect["height"]) - 2, x0 + 2 : x0 + int(rect["width"]) - 2]
     uav = np.all(np.abs(crop - UAV_RGB) < 40, axis=-1)
     r, g, b = crop[..., 0], crop[..., 1], crop[..., 2]
     sensor = (b < 70) & (np.maximum(r, g) > 150) & ~uav
@@ -98,15 +109,32 @@ def test_the_live_view_shows_the_fleet_and_the_sensors_and_follows_a_lockstep_se
     url = f"http://127.0.0.1:{port}/"
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
-        launch = procs.start("launch", ["launch", "--scenario", str(ROOT / "scenarios" / "paper.toml"),
-                                        "--policy", str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy"),
-                                        "--clock", "lockstep", "--airborne", "--duration", str(SLOTS),
-                                        "--view", f"127.0.0.1:{port}", "--out", str(run), "--status-every", "0"])
-        browser = _browser(tmp_path)           # its start takes a while: meanwhile the session plans and starts
+        launch = procs.start(
+            "launch",
+            [
+                "launch",
+                "--scenario",
+                str(ROOT / "scenarios" / "paper.toml"),
+                "--policy",
+                str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy"),
+                "--clock",
+                "lockstep",
+                "--airborne",
+                "--duration",
+                str(SLOTS),
+                "--view",
+                f"127.0.0.1:{port}",
+                "--out",
+                str(run),
+                "--status-every",
+                "0",
+            ],
+        )
+        browser = _browser(tmp_path)  # its start takes a while: meanwhile the session plans and starts
         try:
             _wait("the view to answer", lambda: _get(url) == 200, 180, launch)
             browser.get(url)
-            data = lambda k: browser.execute_script(f"return document.body.dataset.{k};")   # noqa: E731
+            data = lambda k: browser.execute_script(f"return document.body.dataset.{k};")  # noqa: E731
             # from slot 30 on the UAVs fly >= 100 m apart: four distinct discs (at the start they overlap)
             _wait("the page to show the fleet", lambda: data("uavs") == "4" and int(data("slot")) >= 30, 120, launch)
             canvas = browser.find_element("id", "map").rect
@@ -122,18 +150,20 @@ def test_the_live_view_shows_the_fleet_and_the_sensors_and_follows_a_lockstep_se
             gapless = browser.execute_script("return hist.length > 0 && hist.every((h, i) => h.slot === i);")
         finally:
             browser.quit()
-        (tmp_path / "view-1.png").write_bytes(shot1)        # kept for whoever reads a failure
+        (tmp_path / "view-1.png").write_bytes(shot1)  # kept for whoever reads a failure
         (tmp_path / "view-2.png").write_bytes(shot2)
         assert launch.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
     shown = re.match(r"slot (\d+) ", summary)
     assert rows == 4 and "50/50 sensors up" in summary and shown and int(shown.group(1)) >= slot1 and status == "live"
     first, second = what_the_map_shows(shot1, canvas), what_the_map_shows(shot2, canvas)
     assert len(first["uavs"]) == 4 and len(second["uavs"]) == 4, (first["uavs"], second["uavs"])
-    assert 40 <= len(first["sensors"]) <= 50 and 40 <= len(second["sensors"]) <= 50, (len(first["sensors"]),
-                                                                                     len(second["sensors"]))
+    assert 40 <= len(first["sensors"]) <= 50 and 40 <= len(second["sensors"]) <= 50, (
+        len(first["sensors"]),
+        len(second["sensors"]),
+    )
     assert slot2 >= slot1 + 8 and updates2 > updates1 and gapless
     moved = [min(np.hypot(a[0] - b[0], a[1] - b[1]) for b in second["uavs"]) for a in first["uavs"]]
-    assert max(moved) > 3.0, moved            # the fleet flew on the page, not only in the counter
+    assert max(moved) > 3.0, moved  # the fleet flew on the page, not only in the counter
     recorded = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert "layout" in recorded[0] and [d["slot"] for d in recorded[1:]] == list(range(SLOTS + 1))
     summary_doc = json.loads((run / "summary.json").read_text())

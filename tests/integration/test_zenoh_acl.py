@@ -22,10 +22,10 @@ from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 SESSION = "acl"
 CERT_DIR = "/etc/lbdsil/tls/"
-ROUND_S = 0.05          # one round of puts
-SETTLE_S = 0.5          # puts continue this long after the witnesses arrived, for a denied one to show up
-TIMEOUT_S = 20.0        # a witness that has not arrived by then fails the test (a loaded 2-core CI machine
-                        # once took over 5 s to carry the first allowed key through the ACL router)
+ROUND_S = 0.05  # one round of puts
+SETTLE_S = 0.5  # puts continue this long after the witnesses arrived, for a denied one to show up
+TIMEOUT_S = 20.0  # a witness that has not arrived by then fails the test (a loaded 2-core CI machine
+# once took over 5 s to carry the first allowed key through the ACL router)
 
 K = LinkConfig(session=SESSION)
 OUT1, OUT2, IN1, IN2 = K.vehicle_out(1), K.vehicle_out(2), K.vehicle_in(1), K.vehicle_in(2)
@@ -78,7 +78,7 @@ class Net:
         `witnesses` has arrived, then SETTLE_S more; the count of each (receiver, key, sender) that
         crossed between two sessions."""
         for inbox in self.inboxes.values():
-            inbox.drain()       # leftovers of an earlier test
+            inbox.drain()  # leftovers of an earlier test
         seen: Counter = Counter()
         start = time.monotonic()
         deadline, settled_at, seq, again = start + TIMEOUT_S, None, 0, True
@@ -113,9 +113,12 @@ def acl(tmp_path_factory):
     CA with a common name no subject lists) and plain (tcp, no certificate)."""
     tmp = tmp_path_factory.mktemp("zenoh_acl")
     certs = tmp / "certs"
-    made = subprocess.run(["bash", str(ZENOH_DIR / "make-certs.sh"), str(certs),
-                           "world", "uav1", "uav2", "observer", "intruder"],
-                          capture_output=True, text=True, timeout=60)
+    made = subprocess.run(
+        ["bash", str(ZENOH_DIR / "make-certs.sh"), str(certs), "world", "uav1", "uav2", "observer", "intruder"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert made.returncode == 0, made.stderr
     tls_port, tcp_port = free_tcp_port(), free_tcp_port()
     tls, tcp = f"tls/localhost:{tls_port}", f"tcp/127.0.0.1:{tcp_port}"
@@ -123,8 +126,7 @@ def acl(tmp_path_factory):
     ground = ("tls/ground.example:7448", tls)
     router_cfg = shipped("router-acl.json5", tmp / "router.json5", paths, ('"tls/0.0.0.0:7448"', f'"{tls}", "{tcp}"'))
     world_cfg = shipped("client-world.json5", tmp / "world.json5", paths, ("tls/localhost:7448", tls))
-    uav_cfgs = {k: shipped("client-runtime.json5", tmp / f"uav{k}.json5", paths, ground, ("uav1", f"uav{k}"))
-                for k in (1, 2)}
+    uav_cfgs = {k: shipped("client-runtime.json5", tmp / f"uav{k}.json5", paths, ground, ("uav1", f"uav{k}")) for k in (1, 2)}
     observer_cfg = shipped("client-observer.json5", tmp / "observer.json5", paths, ground)
     intruder_cfg = shipped("client-observer.json5", tmp / "intruder.json5", paths, ground, ("observer", "intruder"))
     with Procs(tmp) as procs:
@@ -156,33 +158,51 @@ def acl(tmp_path_factory):
 
 def test_allowed_puts_arrive(acl):
     acl["net"].exchange(
-        sends=[("world", OUT1), ("world", CLOCK), ("world", METRICS), ("uav1", IN1), ("uav2", IN2),
-               ("uav2", STATUS2)],
-        witnesses=[("observer", OUT1, "world"), ("uav1", OUT1, "world"), ("uav2", OUT1, "world"),
-                   ("uav1", CLOCK, "world"), ("observer", METRICS, "world"), ("world", IN1, "uav1"),
-                   ("world", IN2, "uav2"), ("observer", IN2, "uav2"), ("world", STATUS2, "uav2")])
+        sends=[("world", OUT1), ("world", CLOCK), ("world", METRICS), ("uav1", IN1), ("uav2", IN2), ("uav2", STATUS2)],
+        witnesses=[
+            ("observer", OUT1, "world"),
+            ("uav1", OUT1, "world"),
+            ("uav2", OUT1, "world"),
+            ("uav1", CLOCK, "world"),
+            ("observer", METRICS, "world"),
+            ("world", IN1, "uav1"),
+            ("world", IN2, "uav2"),
+            ("observer", IN2, "uav2"),
+            ("world", STATUS2, "uav2"),
+        ],
+    )
 
 
 def test_a_runtime_cannot_command_another_vehicle_nor_spoof_telemetry(acl):
     seen = acl["net"].exchange(
         sends=[("uav2", IN2), ("uav2", IN1), ("uav2", STATUS1), ("uav2", CLOCK), ("uav1", OUT1), ("uav1", OUT2)],
-        witnesses=[("world", IN2, "uav2")])
+        witnesses=[("world", IN2, "uav2")],
+    )
     denied = {k: n for k, n in seen.items() if k[1] in (IN1, STATUS1, CLOCK, OUT1, OUT2)}
     assert denied == {}, denied
 
 
 def test_the_world_and_an_observer_cannot_command_a_vehicle(acl):
     seen = acl["net"].exchange(
-        sends=[("world", OUT1), ("uav1", IN1), ("world", IN1), ("world", STATUS1), ("observer", IN1),
-               ("observer", OUT1), ("observer", CLOCK)],
-        witnesses=[("world", IN1, "uav1"), ("observer", OUT1, "world")])
+        sends=[
+            ("world", OUT1),
+            ("uav1", IN1),
+            ("world", IN1),
+            ("world", STATUS1),
+            ("observer", IN1),
+            ("observer", OUT1),
+            ("observer", CLOCK),
+        ],
+        witnesses=[("world", IN1, "uav1"), ("observer", OUT1, "world")],
+    )
     denied = {k: n for k, n in seen.items() if k[2] == "observer" or (k[2] == "world" and k[1] != OUT1)}
     assert denied == {}, denied
 
 
 def test_clients_without_a_known_certificate_deliver_and_receive_nothing(acl):
-    sends = [("world", OUT1), ("uav1", IN1)] + [(who, key) for who in ("intruder", "plain")
-                                                for key in (IN1, OUT1, STATUS1, CLOCK)]
+    sends = [("world", OUT1), ("uav1", IN1)] + [
+        (who, key) for who in ("intruder", "plain") for key in (IN1, OUT1, STATUS1, CLOCK)
+    ]
     seen = acl["net"].exchange(sends, witnesses=[("observer", OUT1, "world"), ("world", IN1, "uav1")])
     strangers = {k: n for k, n in seen.items() if {k[0], k[2]} & {"intruder", "plain"}}
     assert strangers == {}, strangers

@@ -72,8 +72,27 @@ def test_every_field_is_a_flag_with_its_docstring_as_help():
     assert {"--width", "--rate", "--names", "--ids", "--verbose", "--checks", "--limit", "--label", "--config"} <= set(helps)
     assert helps["--width"] == "Width of the thing (required). (required)"
     assert helps["--rate"] == "How often. (default: 2.0)"
-    cfg = _parse(_Outer, ["--width", "3", "--rate", "5", "--names", "x", "--names", "y", "--ids", "4,5",
-                          "--verbose", "--no-checks", "--limit", "1.5", "--label", "b"])
+    cfg = _parse(
+        _Outer,
+        [
+            "--width",
+            "3",
+            "--rate",
+            "5",
+            "--names",
+            "x",
+            "--names",
+            "y",
+            "--ids",
+            "4,5",
+            "--verbose",
+            "--no-checks",
+            "--limit",
+            "1.5",
+            "--label",
+            "b",
+        ],
+    )
     assert cfg == _Outer(3.0, _Inner(5.0, ("x", "y")), (4, 5), True, False, 1.5, "b")
     assert _parse(_Outer, ["--width", "1"]) == _Outer(1.0)
 
@@ -94,6 +113,7 @@ def test_bad_flags_are_errors_that_name_the_field(tmp_path, capsys):
     class Clash:
         a: _Inner = field(default_factory=_Inner)
         b: _Inner = field(default_factory=_Inner)
+
     with pytest.raises(ValueError, match="fields a.rate_hz and b.rate_hz both want the flag --rate"):
         add_config_args(argparse.ArgumentParser(), Clash)
 
@@ -120,16 +140,57 @@ def test_a_config_file_is_read_strictly_and_flags_override_it(tmp_path):
 
 
 def test_world_and_runtime_flags_build_the_same_configs_as_code():
-    w = _parse(WorldProcessConfig, ["--scenario", PAPER, "--set", "uav.count=2", "--listen", "tcp/127.0.0.1:7000",
-                                    "--clock", "x20", "--gps-noise", "2", "--failsafe", "0", "--latency", "0.05",
-                                    "--wait-for", "1,2", "--rate", "GLOBAL_POSITION_INT=5", "--airborne"])
-    assert w == WorldProcessConfig(scenario=ScenarioRef(PAPER, ("uav.count=2",)),
-                                   link=LinkConfig(listen=("tcp/127.0.0.1:7000",)), clock="x20", airborne=True,
-                                   world=WorldConfig(gps_noise_m=2.0, autopilot=AutopilotConfig(failsafe_fraction=0.0),
-                                                     rates_hz=(("GLOBAL_POSITION_INT", 5.0),)),
-                                   latency_s=0.05, wait_for=(1, 2))
-    r = _parse(RuntimeProcessConfig, ["--policy", "heuristic:cycle", "--sysid", "3", "--scenario", PAPER,
-                                      "--fix-sigma", "0", "--waypoints", "target", "--keep-running"])
+    w = _parse(
+        WorldProcessConfig,
+        [
+            "--scenario",
+            PAPER,
+            "--set",
+            "uav.count=2",
+            "--listen",
+            "tcp/127.0.0.1:7000",
+            "--clock",
+            "x20",
+            "--gps-noise",
+            "2",
+            "--failsafe",
+            "0",
+            "--latency",
+            "0.05",
+            "--wait-for",
+            "1,2",
+            "--rate",
+            "GLOBAL_POSITION_INT=5",
+            "--airborne",
+        ],
+    )
+    assert w == WorldProcessConfig(
+        scenario=ScenarioRef(PAPER, ("uav.count=2",)),
+        link=LinkConfig(listen=("tcp/127.0.0.1:7000",)),
+        clock="x20",
+        airborne=True,
+        world=WorldConfig(
+            gps_noise_m=2.0, autopilot=AutopilotConfig(failsafe_fraction=0.0), rates_hz=(("GLOBAL_POSITION_INT", 5.0),)
+        ),
+        latency_s=0.05,
+        wait_for=(1, 2),
+    )
+    r = _parse(
+        RuntimeProcessConfig,
+        [
+            "--policy",
+            "heuristic:cycle",
+            "--sysid",
+            "3",
+            "--scenario",
+            PAPER,
+            "--fix-sigma",
+            "0",
+            "--waypoints",
+            "target",
+            "--keep-running",
+        ],
+    )
     assert (r.sysid, r.runtime.estimator.fix_sigma_m, r.runtime.waypoints, r.keep_running) == (3, 0.0, "target", True)
     assert r.scenario == ScenarioRef(PAPER) and not ScenarioRef("").given
     with pytest.raises(ValueError, match="sysid = 70: must lie in"):
@@ -141,14 +202,20 @@ def test_world_and_runtime_flags_build_the_same_configs_as_code():
 
 def test_the_launchers_child_configs_read_back_exactly(tmp_path):
     """What the launcher writes is what the child parses (world.config.json, runtime-<n>.config.json)."""
-    cfg = LaunchConfig(scenario=ScenarioRef(PAPER, ("laser.efficiency=0.1",)), clock="x10", gps_noise_m=2.0,
-                       latency_s=0.5, failsafe=0.3, policy=str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy"))
+    cfg = LaunchConfig(
+        scenario=ScenarioRef(PAPER, ("laser.efficiency=0.1",)),
+        clock="x10",
+        gps_noise_m=2.0,
+        latency_s=0.5,
+        failsafe=0.3,
+        policy=str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy"),
+    )
     w = world_config(cfg, "tcp/127.0.0.1:7447", 4, tmp_path)
     assert (w.latency_s, w.world.autopilot.failsafe_fraction, w.wait_for) == (0.05, 0.3, (1, 2, 3, 4))
     r = runtime_config(cfg, "tcp/127.0.0.1:7447", 2, tmp_path)
     assert (r.runtime.waypoints, r.runtime.estimator.battery_sigma_j) == ("target", 300.0)
-    assert r.resume_fraction == pytest.approx(0.45)      # failsafe + 0.15: no flapping at the threshold
-    assert r.scenario == cfg.scenario      # a fleet policy takes the mission's scenario
+    assert r.resume_fraction == pytest.approx(0.45)  # failsafe + 0.15: no flapping at the threshold
+    assert r.scenario == cfg.scenario  # a fleet policy takes the mission's scenario
     for c in (w, r):
         f = tmp_path / "c.json"
         f.write_text(json.dumps(to_plain_dict(c)))
@@ -163,6 +230,7 @@ def test_flag_names_drop_units_only():
 
 def test_launch_refuses_a_modified_artifact_before_it_starts_anything(tmp_path):
     import zipfile
+
     src = ROOT / "policies" / "fleet_mappo_tm.lbdpolicy"
     bad = tmp_path / "bad.lbdpolicy"
     with zipfile.ZipFile(src) as z, zipfile.ZipFile(bad, "w") as out:
@@ -178,12 +246,13 @@ def test_launch_refuses_a_policy_that_does_not_fit_the_mission(tmp_path):
     def fleet_of(n):
         starts = ",".join(f"[{10 * (k % 3)},{10 * (k // 3)}]" for k in range(n))
         return ScenarioRef(PAPER, (f"uav.count={n}", f"uav.start_positions_m=[{starts}]"))
+
     paper = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
-    with pytest.raises(ValueError, match="does not fit this scenario"):      # 6 UAVs: another observation
+    with pytest.raises(ValueError, match="does not fit this scenario"):  # 6 UAVs: another observation
         LaunchConfig(policy=paper, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()
     fleet = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
     most = json.loads(zipfile.ZipFile(fleet).read("manifest.json"))["ranges"]["uavs"][1]
-    with pytest.raises(ValueError, match=f"uav.count = {most + 1} is outside"):   # one more than the policy's range
+    with pytest.raises(ValueError, match=f"uav.count = {most + 1} is outside"):  # one more than the policy's range
         LaunchConfig(policy=fleet, scenario=fleet_of(most + 1), out=str(tmp_path / "r")).validate()
-    LaunchConfig(policy=fleet, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()   # inside: fine
+    LaunchConfig(policy=fleet, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()  # inside: fine
     assert not (tmp_path / "r").exists()

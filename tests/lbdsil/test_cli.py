@@ -9,8 +9,7 @@ from tests.conftest import PAPER_TOML
 
 
 def test_bench_env_json_shape(capsys):
-    assert main(["bench", "env", "--scenario", str(PAPER_TOML), "--num-envs", "1,8", "--min-time", "0.01",
-                 "--json"]) == 0
+    assert main(["bench", "env", "--scenario", str(PAPER_TOML), "--num-envs", "1,8", "--min-time", "0.01", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert [r["num_envs"] for r in report["results"]] == [1, 8]
     for r in report["results"]:
@@ -19,8 +18,7 @@ def test_bench_env_json_shape(capsys):
 
 
 def test_rollout_reports_peak_aoi(capsys):
-    assert main(["rollout", "--scenario", str(PAPER_TOML), "--episodes", "2", "--json",
-                 "--set", "time.episode_slots=40"]) == 0
+    assert main(["rollout", "--scenario", str(PAPER_TOML), "--episodes", "2", "--json", "--set", "time.episode_slots=40"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["episodes"] == 2 and len(report["peak_aoi_s"]["per_episode"]) == 2
     # in 40 slots no UAV gets near every sensor, so the peak is the episode length
@@ -36,17 +34,33 @@ def test_scenario_command_prints_derived_values(capsys):
     assert out["scenario"]["uav"]["count"] == 4
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["scenario", "--set", "uav.speed_mps=-2"], "uav.speed_mps = -2.0: must be a finite number > 0"),
-    (["scenario", "--scenario", "missing.toml"], "scenario file not found: missing.toml"),
-    (["rollout", "--policy", "hold"], "needs the hold action"),
-    (["rollout", "--episodes", "0"], "--episodes = 0"),
-    (["evaluate", "--policy", "heuristic:cycle", "--no-bound", "--set", "laser.efficiency=0.001",
-      "--set", "uav.initial_energy_fraction=0.1"], "no plan keeps the fleet alive"),
-    (["evaluate", "--policy", "heuristic:cycle", "--no-bound", "--set", "sensors.update_bits=1e12"],
-     "the collection range is 0 m"),
-    (["evaluate", "--policy", "heuristic:nope", "--no-bound"], "choose one of heuristic:greedy"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["scenario", "--set", "uav.speed_mps=-2"], "uav.speed_mps = -2.0: must be a finite number > 0"),
+        (["scenario", "--scenario", "missing.toml"], "scenario file not found: missing.toml"),
+        (["rollout", "--policy", "hold"], "needs the hold action"),
+        (["rollout", "--episodes", "0"], "--episodes = 0"),
+        (
+            [
+                "evaluate",
+                "--policy",
+                "heuristic:cycle",
+                "--no-bound",
+                "--set",
+                "laser.efficiency=0.001",
+                "--set",
+                "uav.initial_energy_fraction=0.1",
+            ],
+            "no plan keeps the fleet alive",
+        ),
+        (
+            ["evaluate", "--policy", "heuristic:cycle", "--no-bound", "--set", "sensors.update_bits=1e12"],
+            "the collection range is 0 m",
+        ),
+        (["evaluate", "--policy", "heuristic:nope", "--no-bound"], "choose one of heuristic:greedy"),
+    ],
+)
 def test_errors_exit_2_with_a_message(argv, message, capsys):
     if "--scenario" not in argv:
         argv = argv + ["--scenario", str(PAPER_TOML)]
@@ -54,8 +68,10 @@ def test_errors_exit_2_with_a_message(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("value, message", [("0,abc", "expected comma-separated integers, got '0,abc'"),
-                                            ("0,4", "expected positive integers, got '0,4'")])
+@pytest.mark.parametrize(
+    "value, message",
+    [("0,abc", "expected comma-separated integers, got '0,abc'"), ("0,4", "expected positive integers, got '0,4'")],
+)
 def test_bad_num_envs_is_an_argparse_error(value, message, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["bench", "env", "--num-envs", value])
@@ -64,8 +80,7 @@ def test_bad_num_envs_is_an_argparse_error(value, message, capsys):
 
 
 def test_bench_world_json_shape(capsys):
-    assert main(["bench", "world", "--scenario", str(PAPER_TOML), "--uavs", "2", "--sim-seconds", "3",
-                 "--json"]) == 0
+    assert main(["bench", "world", "--scenario", str(PAPER_TOML), "--uavs", "2", "--sim-seconds", "3", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     (r,) = report["results"]
     assert r["uavs"] == 2 and r["real_time_factor"] > 1
@@ -98,20 +113,24 @@ def test_bound_and_evaluate_report_the_lower_bound(capsys):
     rows = json.loads(capsys.readouterr().out)["bounds"]
     assert [r["layout_seed"] for r in rows] == [0, 101]
     assert all(r["lower_bound_s"] > 100 and "first-cover" in r["method"] for r in rows)
-    assert main(["evaluate", "--scenario", str(PAPER_TOML), "--policy", "heuristic:tour", "--episodes", "1",
-                 "--json"]) == 0
+    assert main(["evaluate", "--scenario", str(PAPER_TOML), "--policy", "heuristic:tour", "--episodes", "1", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["lower_bound_s"] == rows[0]["lower_bound_s"]
     assert report["ratio_to_bound"] == pytest.approx(report["peak_aoi_s"]["mean"] / rows[0]["lower_bound_s"])
     assert report["ratio_to_bound"] > 1.0
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["launch", "--port", "70000"], "port = 70000: a port is an integer 0-65535"),
-    (["world", "--listen", "tcp/127.0.0.1:70000"], "endpoint 'tcp/127.0.0.1:70000': port = 70000"),
-    (["runtime", "--policy", "heuristic:cycle", "--sysid", "1", "--connect", "tcp/127.0.0.1:port"],
-     "port 'port' is not a number"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["launch", "--port", "70000"], "port = 70000: a port is an integer 0-65535"),
+        (["world", "--listen", "tcp/127.0.0.1:70000"], "endpoint 'tcp/127.0.0.1:70000': port = 70000"),
+        (
+            ["runtime", "--policy", "heuristic:cycle", "--sysid", "1", "--connect", "tcp/127.0.0.1:port"],
+            "port 'port' is not a number",
+        ),
+    ],
+)
 def test_a_port_out_of_range_is_refused_before_anything_starts(argv, message, capsys, tmp_path):
     """Zenoh retries an endpoint it cannot open for tens of seconds: the number is checked first."""
     assert main(argv + (["--out", str(tmp_path / "run")] if argv[0] == "launch" else [])) == 2
@@ -125,7 +144,7 @@ def test_bench_zipbomb_reports_the_refusal_of_a_bomb_member(capsys):
     assert [r["case"] for r in report["results"]] == ["unsigned load", "trusted key"]
     for r in report["results"]:
         assert "member zeros.bin decompresses" in r["refused"] and r["file_mb"] < 4.0
-        assert r["rss_growth_mb"] < 8.0           # the 8 MiB were never decompressed
+        assert r["rss_growth_mb"] < 8.0  # the 8 MiB were never decompressed
 
 
 def test_a_launch_that_cannot_write_its_files_is_a_clear_error(monkeypatch, capsys, tmp_path):
@@ -136,6 +155,7 @@ def test_a_launch_that_cannot_write_its_files_is_a_clear_error(monkeypatch, caps
 
     def full_disk(cfg, stop=None):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "run" / "summary.json"))
+
     monkeypatch.setattr("sil.launch.run_launch", full_disk)
     assert main(["launch", "--out", str(tmp_path / "run"), "--clock", "x10"]) == 1
     err = capsys.readouterr().err

@@ -19,17 +19,31 @@ TINY = ("uav.altitude_m=5", "sensors.update_bits=1.6e7", "area.radius_m=100")
 def tiny(uavs, sensors, slots):
     starts = ", ".join(f"[{x:.1f}, {y:.1f}]" for x, y in uavs)
     pos = ", ".join(f"[{x:.1f}, {y:.1f}]" for x, y in sensors)
-    return make_scenario(*TINY, f"uav.count={len(uavs)}", f"uav.start_positions_m=[{starts}]",
-                         f"sensors.count={len(sensors)}", f"sensors.positions_m=[{pos}]",
-                         f"time.episode_slots={slots}")
+    return make_scenario(
+        *TINY,
+        f"uav.count={len(uavs)}",
+        f"uav.start_positions_m=[{starts}]",
+        f"sensors.count={len(sensors)}",
+        f"sensors.positions_m=[{pos}]",
+        f"time.episode_slots={slots}",
+    )
 
 
 def _select(st: WorldState, idx: np.ndarray, layout: np.ndarray) -> WorldState:
-    return WorldState(slot=st.slot[idx], uav_pos_m=st.uav_pos_m[idx], uav_energy_j=st.uav_energy_j[idx],
-                      uav_alive=st.uav_alive[idx], sensor_pos_m=np.broadcast_to(layout, (len(idx),) + layout.shape),
-                      sensor_age_s=st.sensor_age_s[idx], sensor_energy_j=st.sensor_energy_j[idx],
-                      peak_aoi_s=st.peak_aoi_s[idx], aoi_sum_s=st.aoi_sum_s[idx], aoi_count=st.aoi_count[idx],
-                      uav_lost=st.uav_lost[idx], disturbances=st.disturbances.take(idx))
+    return WorldState(
+        slot=st.slot[idx],
+        uav_pos_m=st.uav_pos_m[idx],
+        uav_energy_j=st.uav_energy_j[idx],
+        uav_alive=st.uav_alive[idx],
+        sensor_pos_m=np.broadcast_to(layout, (len(idx),) + layout.shape),
+        sensor_age_s=st.sensor_age_s[idx],
+        sensor_energy_j=st.sensor_energy_j[idx],
+        peak_aoi_s=st.peak_aoi_s[idx],
+        aoi_sum_s=st.aoi_sum_s[idx],
+        aoi_count=st.aoi_count[idx],
+        uav_lost=st.uav_lost[idx],
+        disturbances=st.disturbances.take(idx),
+    )
 
 
 def reachable(sc, peak_slots: int, beam: int | None = None) -> bool:
@@ -60,7 +74,7 @@ def reachable(sc, peak_slots: int, beam: int | None = None) -> bool:
         ok &= np.all((age + need <= peak_slots + 1e-9) | (age + (T - t - 1) <= peak_slots + 1e-9), axis=1)
         keys = np.round(st.uav_pos_m, 6)
         order = np.lexsort((keys[..., 1], keys[..., 0]), axis=-1) if U > 1 else None
-        if U > 1:           # the UAVs are interchangeable for the ages to come
+        if U > 1:  # the UAVs are interchangeable for the ages to come
             keys = np.take_along_axis(keys, order[..., None], axis=1)
         keys = np.concatenate([keys.reshape(len(keys), -1), st.sensor_age_s], axis=1)
         idx = np.flatnonzero(ok)
@@ -68,7 +82,7 @@ def reachable(sc, peak_slots: int, beam: int | None = None) -> bool:
         idx = idx[np.sort(first)]
         if len(idx) == 0:
             return False
-        if beam is not None and len(idx) > beam:      # keep the least urgent states
+        if beam is not None and len(idx) > beam:  # keep the least urgent states
             slack = np.min(peak_slots - (age + need), axis=1)[idx]
             idx = idx[np.argsort(-slack, kind="stable")[:beam]]
         st = _select(st, idx, layout)
@@ -108,14 +122,14 @@ def test_bound_equals_the_optimum_on_small_cases(name, optimum):
     uavs, sensors, T = CASES[name]
     sc = tiny(uavs, sensors, T)
     assert bound_slots(sc) == optimum
-    assert reachable(sc, optimum, beam=3000)        # a flown schedule reaches the bound
+    assert reachable(sc, optimum, beam=3000)  # a flown schedule reaches the bound
 
 
 def test_bound_is_within_a_slot_of_the_optimum():
     uavs, sensors, T = CASES["diagonal-1uav"]
     sc = tiny(uavs, sensors, T)
     b = bound_slots(sc)
-    assert not reachable(sc, b) and reachable(sc, b + 1)     # the optimum is b + 1 = 15
+    assert not reachable(sc, b) and reachable(sc, b + 1)  # the optimum is b + 1 = 15
     assert b == 14
 
 
@@ -143,7 +157,7 @@ def test_two_sensors_on_opposite_sides_follow_the_ceil_formula():
 
 def test_single_sensor_within_range_counts_one_slot():
     sc = tiny([(0, 0)], [(3, 4)], 10)
-    assert bound_slots(sc) == 1      # collected in slot 1 at the earliest (after the first move)
+    assert bound_slots(sc) == 1  # collected in slot 1 at the earliest (after the first move)
 
 
 def test_never_above_the_horizon():
@@ -165,6 +179,7 @@ def paper_bound():
 def test_paper_layout_bound_is_below_the_heuristics(paper_bound, heuristic):
     from evaluation.evaluate import evaluate
     from evaluation.heuristics import make_heuristic
+
     sc, res = paper_bound
     try:
         policy = make_heuristic(heuristic)
@@ -198,9 +213,15 @@ def test_lower_bounds_per_layout_seed():
     rows = lower_bounds(sc, [0, 101], time_budget_s=0.3)
     assert [r["layout_seed"] for r in rows] == [0, 101]
     for row in rows:
-        direct = peak_aoi_lower_bound(make_scenario("sensors.count=20", "uav.count=2",
-                                                    "uav.start_positions_m=[[1.0, 0.0], [-1.0, 0.0]]",
-                                                    f"sensors.layout_seed={row['layout_seed']}"), time_budget_s=0.3)
+        direct = peak_aoi_lower_bound(
+            make_scenario(
+                "sensors.count=20",
+                "uav.count=2",
+                "uav.start_positions_m=[[1.0, 0.0], [-1.0, 0.0]]",
+                f"sensors.layout_seed={row['layout_seed']}",
+            ),
+            time_budget_s=0.3,
+        )
         assert row["lower_bound_s"] == direct.lower_bound_s and row["method"] == direct.method
 
 
@@ -217,9 +238,16 @@ def test_explicit_positions_and_starts():
 def test_slot_length_scales_the_bound():
     # 0.5 s slots at 10 m/s: still 5 m per move, ages in steps of 0.5 s (a shorter slot also
     # shortens the collection range: rate * t_d >= V)
-    sc = make_scenario(*TINY, "uav.count=1", "uav.start_positions_m=[[0.0, 0.0]]", "sensors.count=2",
-                       "sensors.positions_m=[[20.0, 0.0], [40.0, 0.0]]", "time.episode_slots=24",
-                       "time.slot_s=0.5", "uav.speed_mps=10.0")
+    sc = make_scenario(
+        *TINY,
+        "uav.count=1",
+        "uav.start_positions_m=[[0.0, 0.0]]",
+        "sensors.count=2",
+        "sensors.positions_m=[[20.0, 0.0], [40.0, 0.0]]",
+        "time.episode_slots=24",
+        "time.slot_s=0.5",
+        "uav.speed_mps=10.0",
+    )
     r = WorldModel.from_scenario(sc).comm_range_m
     assert peak_aoi_lower_bound(sc, time_budget_s=0.2).lower_bound_s == 0.5 * math.ceil((40 - r) / 5)
 
@@ -228,8 +256,13 @@ def test_slot_length_scales_the_bound():
 
 
 def test_faulty_sensors_are_left_out():
-    base = ("uav.count=1", "uav.start_positions_m=[[0.0, 0.0]]", "sensors.count=2",
-            "sensors.positions_m=[[20.0, 0.0], [60.0, 0.0]]", "time.episode_slots=30")
+    base = (
+        "uav.count=1",
+        "uav.start_positions_m=[[0.0, 0.0]]",
+        "sensors.count=2",
+        "sensors.positions_m=[[20.0, 0.0], [60.0, 0.0]]",
+        "time.episode_slots=30",
+    )
     healthy = peak_aoi_lower_bound(make_scenario(*TINY, *base), time_budget_s=0.2)
     assert healthy.subset == (1,)
     for slot in (0, 10, 29):
@@ -245,15 +278,28 @@ def test_faulty_sensors_are_left_out():
 
 def test_sensors_depleted_at_the_start_are_left_out():
     # 1.05 J left, a worst-case transmission costs 0.1 J: below the 1 J reserve from the start
-    sc = make_scenario(*TINY, "uav.count=1", "uav.start_positions_m=[[0.0, 0.0]]", "sensors.count=2",
-                       "sensors.positions_m=[[20.0, 0.0], [60.0, 0.0]]", "sensors.initial_energy_j=1.05")
+    sc = make_scenario(
+        *TINY,
+        "uav.count=1",
+        "uav.start_positions_m=[[0.0, 0.0]]",
+        "sensors.count=2",
+        "sensors.positions_m=[[20.0, 0.0], [60.0, 0.0]]",
+        "sensors.initial_energy_j=1.05",
+    )
     assert len(counted_sensors(WorldModel.from_scenario(sc))) == 0
     assert peak_aoi_lower_bound(sc).lower_bound_s == 0.0
 
 
 def test_no_counted_sensor_gives_zero():
-    sc = make_scenario(*TINY, "uav.count=1", "uav.start_positions_m=[[0.0, 0.0]]", "sensors.count=1",
-                       "sensors.positions_m=[[20.0, 0.0]]", "sensors.faulty_ids=[0]", "sensors.faulty_from_slot=[0]")
+    sc = make_scenario(
+        *TINY,
+        "uav.count=1",
+        "uav.start_positions_m=[[0.0, 0.0]]",
+        "sensors.count=1",
+        "sensors.positions_m=[[20.0, 0.0]]",
+        "sensors.faulty_ids=[0]",
+        "sensors.faulty_from_slot=[0]",
+    )
     res = peak_aoi_lower_bound(sc)
     assert res.lower_bound_s == 0.0 and res.subset == ()
 
@@ -263,8 +309,13 @@ def test_the_bound_under_disturbances():
     plain = peak_aoi_lower_bound(sc, time_budget_s=0.2).lower_bound_s
     assert plain > 60
     # wind, a UAV lost and an LBD outage only take capability away: the same bound
-    windy = make_scenario("sensors.count=20", "wind.speed_mps=6.0", "wind.gust_std_mps=1.0",
-                          "events.uav_lost=[[0, 50]]", "events.lbd_outages=[[-1, 10, 90]]")
+    windy = make_scenario(
+        "sensors.count=20",
+        "wind.speed_mps=6.0",
+        "wind.gust_std_mps=1.0",
+        "events.uav_lost=[[0, 50]]",
+        "events.lbd_outages=[[-1, 10, 90]]",
+    )
     assert peak_aoi_lower_bound(windy, time_budget_s=0.2).lower_bound_s == plain
     # random failures from slot 40 on: every sensor is operational before, so the bound caps there
     failing = make_scenario("sensors.count=20", "events.sensor_failures=3", "events.window_slots=[40, 300]")
@@ -279,8 +330,8 @@ def test_continuous_flight_never_outruns_the_bounds_reach_per_slot():
     `slot_reach_m` per slot in the octagonal norm, and the bound shrinks accordingly."""
     from planning.bound import slot_reach_m
     from world_model import BatchedEnv
-    sc = make_scenario("dynamics.model=arducopter", "time.episode_slots=200", "wind.speed_mps=4.0",
-                       "wind.gust_std_mps=2.0")
+
+    sc = make_scenario("dynamics.model=arducopter", "time.episode_slots=200", "wind.speed_mps=4.0", "wind.gust_std_mps=2.0")
     env = BatchedEnv(sc, 8)
     env.reset(3)
     rng = np.random.default_rng(0)
@@ -293,6 +344,5 @@ def test_continuous_flight_never_outruns_the_bounds_reach_per_slot():
         worst = max(worst, float((np.max(d, -1) + (math.sqrt(2) - 1) * np.min(d, -1)).max()))
     assert 5.0 < worst <= reach
     kinematic = peak_aoi_lower_bound(make_scenario("sensors.count=20"), time_budget_s=0.2).lower_bound_s
-    shaped = peak_aoi_lower_bound(make_scenario("sensors.count=20", "dynamics.model=arducopter"),
-                                  time_budget_s=0.2).lower_bound_s
+    shaped = peak_aoi_lower_bound(make_scenario("sensors.count=20", "dynamics.model=arducopter"), time_budget_s=0.2).lower_bound_s
     assert kinematic / 1.09 <= shaped < kinematic

@@ -71,7 +71,7 @@ def test_cycle_planner_beats_the_tour_planner_with_no_death(paper_cycle):
 
 
 def test_plan_is_deterministic_and_its_simulation_is_what_the_env_measures(paper_cycle):
-    sc, cyc, a = paper_cycle            # a: the plan the evaluation flew
+    sc, cyc, a = paper_cycle  # a: the plan the evaluation flew
     m = WorldModel.from_scenario(sc)
     b = plan_fleet(sc, m.sensor_layout(), m.start_pos_m)
     np.testing.assert_array_equal(a.cycle_m, b.cycle_m)
@@ -91,6 +91,7 @@ def test_a_start_from_the_ground_delays_the_schedule_by_the_takeoff(paper_cycle)
         m = WorldModel.from_scenario(scenario)
         f = FleetController(plan, m, m.start_pos_m, CycleConfig()).rejoin(1, np.array([120.0, -80.0]), slot)
         return f.route.tolist(), f.cycle_start
+
     late = make_scenario("uav.takeoff_slots=36")
     for s in (0, 50, 217):
         assert rejoin(late, 36 + s) == rejoin(sc, s)
@@ -107,8 +108,9 @@ def test_the_cycle_planner_flies_a_start_from_the_ground_with_no_death(paper_cyc
 
 
 def test_cycle_planner_takes_any_start_positions():
-    sc = make_scenario("uav.start_positions_m=[[300.0, 0.0], [-200.0, 100.0], [0.0, -350.0], [50.0, 50.0]]",
-                       "time.episode_slots=300")
+    sc = make_scenario(
+        "uav.start_positions_m=[[300.0, 0.0], [-200.0, 100.0], [0.0, -350.0], [50.0, 50.0]]", "time.episode_slots=300"
+    )
     rep = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
     assert rep["dead_uavs"] == 0 and rep["peak_aoi_s"]["mean"] < 300
 
@@ -135,6 +137,7 @@ def test_eight_uavs_from_the_ground_fly_at_most_the_airborne_plan_flown_late():
     ranked with the takeoff alone, 8 UAVs flew 192 s where the airborne plan flown 36 slots late
     gives 180 s."""
     from planning.cycle import simulate_plan
+
     air, late = make_scenario("uav.count=8"), make_scenario("uav.count=8", "uav.takeoff_slots=36")
     m = WorldModel.from_scenario(air)
     airborne = plan_fleet(air, m.sensor_layout(), m.start_pos_m)

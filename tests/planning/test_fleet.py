@@ -44,7 +44,7 @@ def test_teacher_follows_the_shared_tour_from_its_entries_and_beats_the_wedge_to
     sc = make_scenario()
     rec = _Recorder()
     _env, d, res = _fly(sc, rec)
-    assert rec.bad == 0                                    # never a target the guard forbids
+    assert rec.bad == 0  # never a target the guard forbids
     # every UAV's first target is its entry sensor or, if that is already in reach, one after it
     for u in range(sc.uav.count):
         entry, first = d.entry_sensor[0, u], rec.first[(0, u)]
@@ -56,27 +56,47 @@ def test_teacher_follows_the_shared_tour_from_its_entries_and_beats_the_wedge_to
     assert res.info["peak_aoi_s"][0] < tour
 
 
-@pytest.mark.parametrize("overrides, served", [
-    (("laser.efficiency=0.1", "uav.count=6", "sensors.count=80", "sensors.layout_seed=7",
-      "uav.start_positions_m=[[2,0],[-2,0],[0,2],[0,-2],[2,2],[-2,-2]]"), True),
-    # 20 % battery far out at eta 0.10: recharging to the resume level takes most of the episode
-    (("laser.efficiency=0.1", "uav.count=3", "sensors.count=40", "uav.initial_energy_fraction=0.2",
-      "uav.start_positions_m=[[300,300],[-350,0],[0,-380]]"), False),
-])
+@pytest.mark.parametrize(
+    "overrides, served",
+    [
+        (
+            (
+                "laser.efficiency=0.1",
+                "uav.count=6",
+                "sensors.count=80",
+                "sensors.layout_seed=7",
+                "uav.start_positions_m=[[2,0],[-2,0],[0,2],[0,-2],[2,2],[-2,-2]]",
+            ),
+            True,
+        ),
+        # 20 % battery far out at eta 0.10: recharging to the resume level takes most of the episode
+        (
+            (
+                "laser.efficiency=0.1",
+                "uav.count=3",
+                "sensors.count=40",
+                "uav.initial_energy_fraction=0.2",
+                "uav.start_positions_m=[[300,300],[-350,0],[0,-380]]",
+            ),
+            False,
+        ),
+    ],
+)
 def test_the_guard_keeps_every_uav_alive_at_low_laser_efficiency(overrides, served):
     sc = make_scenario(*overrides)
     _env, _d, res = _fly(sc, TourTeacher())
     assert res.info["dead"].sum() == 0
-    assert res.info["min_energy_j"].min() > 0.03 * sc.uav.capacity_j     # the reserve held
-    if served:      # no sensor kept its age from slot 0
+    assert res.info["min_energy_j"].min() > 0.03 * sc.uav.capacity_j  # the reserve held
+    if served:  # no sensor kept its age from slot 0
         assert res.info["peak_aoi_s"][0] < sc.time.episode_slots * sc.time.slot_s
 
 
 def test_teacher_policy_runs_in_evaluate_like_any_controller():
     sc = make_scenario("sensors.layout_seed=101")
     from planning.targets import TargetConfig
+
     a = evaluate(teacher_policy(TargetConfig(tour="best")), sc, episodes=2)
-    b = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)     # the shipped tour
+    b = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)  # the shipped tour
     assert a["peak_aoi_s"]["per_episode"][0] == a["peak_aoi_s"]["per_episode"][1] == b["peak_aoi_s"]["mean"]
 
 
@@ -102,6 +122,7 @@ def test_driver_refuses_mismatched_shapes():
 
 def test_the_cycle_planners_tour_serves_every_sensor_and_comes_from_its_plan():
     from planning.targets import TargetConfig
+
     sc = make_scenario("sensors.layout_seed=101")
     env = BatchedEnv(sc, 1)
     res = env.reset(0)
@@ -126,8 +147,10 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
     entries); flown on their own, neither "cycle" nor "tspn" beats it, and it is reproducible."""
     from planning.fleet_driver import fleet_tour
     from planning.targets import TargetConfig
-    sc = make_scenario("sensors.layout_seed=7", "sensors.count=30", "uav.count=3",
-                       "uav.start_positions_m=[[2,0],[-1,1.7],[-1,-1.7]]")
+
+    sc = make_scenario(
+        "sensors.layout_seed=7", "sensors.count=30", "uav.count=3", "uav.start_positions_m=[[2,0],[-1,1.7],[-1,-1.7]]"
+    )
 
     def fly(tour: str) -> tuple[int, float]:
         env = BatchedEnv(sc, 1)
@@ -137,8 +160,7 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
         while not res.done.all():
             w = env.world
             ok = env.model.sensor_operational(w)
-            res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
-                                  w.sensor_age_s, ok))
+            res = env.step(d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
         return int(res.info["dead"].sum()), float(res.info["peak_aoi_s"][0])
 
     best, cycle, tspn = fly("best"), fly("cycle"), fly("tspn")
@@ -147,7 +169,8 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
     cfg = TargetConfig(tour="best")
     t = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
     import planning.fleet_driver
-    planning.fleet_driver._TOUR_CACHE.clear()          # planned afresh (a runtime in another process)
+
+    planning.fleet_driver._TOUR_CACHE.clear()  # planned afresh (a runtime in another process)
     again = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
     np.testing.assert_array_equal(t.tour_pos, again.tour_pos)
     np.testing.assert_array_equal(t.entries, again.entries)
@@ -165,6 +188,7 @@ def test_teacher_takes_the_next_open_sensor_whoever_heads_there_and_charges_when
     from types import SimpleNamespace
 
     from world_model.entities import SENSOR_FEATURES
+
     S = 3
     sensors = np.zeros((3, 2, S, len(SENSOR_FEATURES)), dtype=np.float32)
     rank = SENSOR_FEATURES.index("tour_rank")
@@ -187,6 +211,7 @@ def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
     from planning.cycle import plan_candidates
     from planning.fleet_driver import _plan_tours
     from planning.targets import TargetConfig
+
     sc = make_scenario("sensors.layout_seed=202")
     model = WorldModel.from_scenario(sc)
     layout, start = np.asarray(model.sensor_layout(), float), np.asarray(model.start_pos_m, float)
@@ -219,19 +244,24 @@ def test_entry_progress_finds_who_is_on_its_way_onto_the_tour_and_how_far():
     passed the route points behind it); one elsewhere, or farther along than it can have flown
     since the mission began, is not."""
     from planning.fleet_driver import FleetTour, entry_progress
+
     goal = np.array([[200.0, 0.0], [0.0, 200.0], [-150.0, 0.0]])
     via = np.full((3, 2, 2), np.nan)
-    via[0] = [[100.0, 100.0], [200.0, 100.0]]       # UAV 0: two bends, then down to sensor 0
-    via[1, 0] = [0.0, 100.0]                        # UAV 1: one, on the straight way to sensor 1
+    via[0] = [[100.0, 100.0], [200.0, 100.0]]  # UAV 0: two bends, then down to sensor 0
+    via[1, 0] = [0.0, 100.0]  # UAV 1: one, on the straight way to sensor 1
     tour = FleetTour(np.array([0.0, 0.3, 0.6]), 1000.0, goal, np.array([0, 1, 2]), entry_via_m=via)
     start = np.zeros((3, 2))
     at_start, next_via = entry_progress(tour, start, start + 1.0, tol_m=15.0, max_arc_m=0.0)
     assert at_start.all() and next_via.tolist() == [0, 0, 0]
-    pos = np.array([[150.0, 102.0],                 # on UAV 0's second leg, 2 m off it
-                    [3.0, 150.0],                   # past UAV 1's bend, on its last leg
-                    [-40.0, 40.0]])                 # 40 m off UAV 2's way: taking up the tour elsewhere
+    pos = np.array(
+        [
+            [150.0, 102.0],  # on UAV 0's second leg, 2 m off it
+            [3.0, 150.0],  # past UAV 1's bend, on its last leg
+            [-40.0, 40.0],
+        ]
+    )  # 40 m off UAV 2's way: taking up the tour elsewhere
     on_way, next_via = entry_progress(tour, start, pos, tol_m=15.0, max_arc_m=400.0)
     assert on_way.tolist() == [True, True, False]
-    assert next_via[:2].tolist() == [1, 1]          # UAV 0 heads for its second bend; UAV 1 has none left
+    assert next_via[:2].tolist() == [1, 1]  # UAV 0 heads for its second bend; UAV 1 has none left
     # 60 m flown since the mission began at most: neither can be that far along its way
     assert entry_progress(tour, start, pos, tol_m=15.0, max_arc_m=60.0)[0].tolist() == [False, False, False]

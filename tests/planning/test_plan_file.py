@@ -12,7 +12,7 @@ from planning.targets import TargetConfig
 from tests.conftest import make_scenario
 from world_model import WorldModel
 
-TSPN = TargetConfig(tour="tspn")        # milliseconds to plan
+TSPN = TargetConfig(tour="tspn")  # milliseconds to plan
 
 
 def _same(a: FleetTour, b: FleetTour) -> None:
@@ -21,7 +21,7 @@ def _same(a: FleetTour, b: FleetTour) -> None:
         assert (x is None) == (y is None), f
         if x is not None:
             assert np.asarray(x).dtype == np.asarray(y).dtype, f
-            np.testing.assert_array_equal(x, y, err_msg=f)     # bit for bit, NaN where NaN
+            np.testing.assert_array_equal(x, y, err_msg=f)  # bit for bit, NaN where NaN
     assert a.length_m == b.length_m and a.source == b.source
 
 
@@ -45,12 +45,20 @@ def test_via_paths_and_entry_routes_round_trip_with_their_gaps():
     S, U = 5, 2
     rng = np.random.default_rng(0)
     via = rng.normal(size=(S, 3, 2)) * 100.0
-    via[[0, 3]] = np.nan                  # no path
-    via[1, 2:] = np.nan                   # a path of two points
+    via[[0, 3]] = np.nan  # no path
+    via[1, 2:] = np.nan  # a path of two points
     entry = rng.normal(size=(U, 2, 2)) * 50.0
     entry[1, 1] = np.nan
-    tour = FleetTour(rng.random(S), 1234.5678901234, rng.normal(size=(S, 2)), np.array([1, 4]), "cycle plan",
-                     via, np.array([-1, 0, 1, -1, 3]), entry)
+    tour = FleetTour(
+        rng.random(S),
+        1234.5678901234,
+        rng.normal(size=(S, 2)),
+        np.array([1, 4]),
+        "cycle plan",
+        via,
+        np.array([-1, 0, 1, -1, 3]),
+        entry,
+    )
     doc = json.loads(json.dumps(tour_to_dict(tour), allow_nan=False))
     assert doc["via_m"][0] is None and len(doc["via_m"][1]) == 2 and len(doc["entry_via_m"][1]) == 1
     _same(tour_from_dict(doc, S, U), tour)
@@ -77,11 +85,17 @@ def test_the_mission_tour_is_the_one_the_driver_plans(planned):
 
 def test_a_plan_for_another_mission_is_refused_naming_what_differs(planned, tmp_path):
     sc, _tour, path = planned
-    with pytest.raises(ValueError, match=rf"{path} was planned for another scenario .*sensors.layout_seed: plan 0, "
-                                         "mission 5"):
+    with pytest.raises(
+        ValueError,
+        match=rf"{path} was planned for another scenario .*sensors.layout_seed: plan 0, "
+        "mission 5",
+    ):
         load_plan(path, make_scenario("sensors.layout_seed=5"), TSPN)
-    with pytest.raises(ValueError, match=rf"{path} was planned with other target settings .*targets.tour: plan "
-                                         "'tspn', policy 'best'"):
+    with pytest.raises(
+        ValueError,
+        match=rf"{path} was planned with other target settings .*targets.tour: plan "
+        "'tspn', policy 'best'",
+    ):
         load_plan(path, sc, dataclasses.replace(TSPN, tour="best"))
     doc = json.loads(path.read_text())
     edited = tmp_path / "edited.json"

@@ -32,7 +32,7 @@ def _simulate(entry, wait_s, pos_m, age_s, goal, step_s, laps=3):
         for k in range(laps * S):
             visits[(e + k) % S].append(start[-1] + k * step_s)
     first = max(age_s[s] + min(visits[s]) for s in range(S))
-    lap_s, t0 = S * step_s, max(start) + S * step_s      # a whole lap once every survivor is on the tour
+    lap_s, t0 = S * step_s, max(start) + S * step_s  # a whole lap once every survivor is on the tour
     later = 0.0
     for v in visits:
         lap = np.sort([t for t in v if t0 <= t < t0 + lap_s])
@@ -57,7 +57,7 @@ def test_waits_even_the_gaps_out_without_raising_the_first_round():
     keep = _simulate(place, np.zeros(3), pos, age, goal, step_s)
     got = _simulate(place, wait, pos, age, goal, step_s)
     assert keep == pytest.approx((12 * step_s, 12 * step_s))
-    assert got == pytest.approx((12 * step_s, 8 * step_s))      # the hole's first round stays; then T / 3
+    assert got == pytest.approx((12 * step_s, 8 * step_s))  # the hole's first round stays; then T / 3
 
 
 def test_scores_match_the_event_simulation_for_jumps_and_waits():
@@ -73,7 +73,6 @@ def test_scores_match_the_event_simulation_for_jumps_and_waits():
         assert steady[c] == pytest.approx(later)
 
 
-
 def test_no_choice_of_entries_beats_twice_the_old_spacing_in_the_first_round():
     """docs/bounds.md "After a loss": n survivors of n + 1 evenly spaced UAVs (spacing g) that fly
     the tour from entries of their choosing, flown to straight, first reach one of the n + 1
@@ -84,7 +83,8 @@ def test_no_choice_of_entries_beats_twice_the_old_spacing_in_the_first_round():
     d = octagonal_length(goal[entry] - pos[None]) / V_MPS
     first, _ = _scores(tour_pos * tour_len, age, tour_len, V_MPS, entry, d)
     assert first.min() >= 12 * step_s - 1e-9
-    assert first[np.all(entry == place, axis=1)][0] == pytest.approx(12 * step_s)     # keeping the places
+    assert first[np.all(entry == place, axis=1)][0] == pytest.approx(12 * step_s)  # keeping the places
+
 
 def test_respace_keeps_a_single_survivor_and_refuses_bad_shapes():
     tour_pos, tour_len, goal, _, age, _, _ = _after_a_loss()
@@ -106,8 +106,9 @@ def _fly_loss(sc, keep: bool, monkeypatch):
     held = 0
     while not res.done.all():
         w = env.world
-        moves = d.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s,
-                       env.model.sensor_operational(w))
+        moves = d.step(
+            w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, env.model.sensor_operational(w)
+        )
         held = max(held, int(d.layer.hold.max()))
         res = env.step(moves)
     monkeypatch.undo()
@@ -115,34 +116,41 @@ def _fly_loss(sc, keep: bool, monkeypatch):
 
 
 def test_the_fleet_re_spaces_after_a_loss_and_flies_the_survivors_tour_time(monkeypatch):
-    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=30",
-                       "laser.efficiency=0.25", "uav.initial_energy_fraction=1.0", "time.episode_slots=900",
-                       "events.uav_lost=[[1,150]]")
+    sc = make_scenario(
+        "uav.count=3",
+        "uav.start_positions_m=[[2,0],[-2,0],[0,2]]",
+        "sensors.count=30",
+        "laser.efficiency=0.25",
+        "uav.initial_energy_fraction=1.0",
+        "time.episode_slots=900",
+        "events.uav_lost=[[1,150]]",
+    )
     keep, _, res_keep, _ = _fly_loss(sc, True, monkeypatch)
     got, d, res, held = _fly_loss(sc, False, monkeypatch)
     assert d.respaced == 1 and held > 0
     assert res.info["lost"].sum() == 1 and res.info["dead"].sum() == 0 and res_keep.info["dead"].sum() == 0
     tour_s = float(d.tour_len_m[0]) / sc.uav.speed_mps
-    late = slice(600, 900)          # a tour after the loss
+    late = slice(600, 900)  # a tour after the loss
     # re-spaced, the two survivors pass every sensor half a tour apart; kept places leave the gap
     assert got[late].max() <= 1.05 * tour_s / 2
     assert keep[late].max() >= 1.1 * got[late].max()
-    assert got[150:].max() <= keep[150:].max()      # the first round is no worse
+    assert got[150:].max() <= keep[150:].max()  # the first round is no worse
 
 
 def test_a_wait_the_battery_cannot_spare_is_spent_inside_the_charging_area():
     from planning.targets import TargetLayer
     from world_model import WorldModel
+
     model = WorldModel.from_scenario(make_scenario("uav.count=2", "uav.start_positions_m=[[1,0],[-1,0]]"))
     L = TargetLayer(model, 1)
     sensors = model.sensor_layout()[None]
     L.target[:] = 0
     L.hold[:] = 5
     L.hold_anywhere[:] = [[False, True]]
-    out = np.array([[[400.0, 0.0], [400.0, 10.0]]])          # beyond the 250 m charging radius
+    out = np.array([[[400.0, 0.0], [400.0, 10.0]]])  # beyond the 250 m charging radius
     L.moves(out, sensors, np.array([0]))
-    assert L.hold[0].tolist() == [5, 4]                      # UAV 0 flies on; UAV 1 waits where it is
+    assert L.hold[0].tolist() == [5, 4]  # UAV 0 flies on; UAV 1 waits where it is
     assert not np.array_equal(L.flight_goal[0, 0], out[0, 0]) and np.array_equal(L.flight_goal[0, 1], out[0, 1])
     inside = np.array([[[10.0, 0.0], [-10.0, 0.0]]])
     acts = L.moves(inside, sensors, np.array([1]))
-    assert L.hold[0].tolist() == [4, 3] and acts[0].tolist() == [4, 4]     # both wait, shuttling
+    assert L.hold[0].tolist() == [4, 3] and acts[0].tolist() == [4, 4]  # both wait, shuttling

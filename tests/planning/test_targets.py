@@ -14,7 +14,7 @@ def test_steer_takes_the_compass_move_nearest_in_angle_to_the_goal():
     pos = np.zeros((1, 4, 2))
     goal = np.array([[[100.0, 10.0], [3.0, 100.0], [-50.0, -45.0], [20.0, -60.0]]])
     got = steer(pos, goal, 5.0, np.zeros(2), 500.0)
-    for u in range(4):   # independent: the smallest angle between the move and the goal direction
+    for u in range(4):  # independent: the smallest angle between the move and the goal direction
         ang = np.arctan2(goal[0, u, 1], goal[0, u, 0])
         diff = [abs((np.arctan2(m[1], m[0]) - ang + np.pi) % (2 * np.pi) - np.pi) for m in MOVES]
         assert got[0, u] == int(np.argmin(diff))
@@ -28,8 +28,14 @@ def test_steer_never_leaves_the_flight_area():
 
 
 def _layer(*overrides, num_envs=1, cfg=TargetConfig()):
-    sc = make_scenario("sensors.count=3", "observation.max_sensors=3", "observation.stale_sensors=3",
-                       "uav.count=2", "uav.start_positions_m=[[1.0, 0.0], [-1.0, 0.0]]", *overrides)
+    sc = make_scenario(
+        "sensors.count=3",
+        "observation.max_sensors=3",
+        "observation.stale_sensors=3",
+        "uav.count=2",
+        "uav.start_positions_m=[[1.0, 0.0], [-1.0, 0.0]]",
+        *overrides,
+    )
     model = WorldModel.from_scenario(sc)
     return TargetLayer(model, num_envs, cfg), model
 
@@ -42,16 +48,17 @@ def test_guard_is_one_rule_for_the_planner_and_the_fleet():
     # independent: (400 - (250 - 10)) m at worst compass factor, cruise J per metre
     want = (400.0 - 240.0) * OCT_WORST * model.move_power_w / sc.uav.speed_mps
     assert g.home_cost_j(pos) == pytest.approx(want)
-    low = want + 2 * g.step_j + g.reserve_j - 1.0          # 1 J short of the way home plus reserve
+    low = want + 2 * g.step_j + g.reserve_j - 1.0  # 1 J short of the way home plus reserve
     assert g.update(np.array(False), pos, np.float64(low))
     assert not g.update(np.array(False), pos, np.float64(low + 2.0))
     rule = EnergyRule(EnergyGuardConfig(), model)
-    assert rule.needs_charge(pos, low) and rule.needs_charge(pos, low + 2.0)     # stays until resumed
+    assert rule.needs_charge(pos, low) and rule.needs_charge(pos, low + 2.0)  # stays until resumed
     assert not rule.needs_charge(np.zeros(2), 0.95 * sc.uav.capacity_j)
 
 
 def test_the_guard_budgets_the_way_home_for_its_wind():
     from world_model.physics import propulsion_power_w
+
     sc = make_scenario()
     model = WorldModel.from_scenario(sc)
     calm, windy = EnergyGuard(EnergyGuardConfig(), model), EnergyGuard(EnergyGuardConfig().in_wind(6.0), model)
@@ -61,7 +68,7 @@ def test_the_guard_budgets_the_way_home_for_its_wind():
     assert windy.home_cost_j(pos) == pytest.approx(want) and windy.home_cost_j(pos) > 1.1 * calm.home_cost_j(pos)
     energy = calm.home_cost_j(pos) + 2 * calm.step_j + calm.reserve_j + 100.0
     assert not calm.update(np.array(False), pos, np.float64(energy))
-    assert windy.update(np.array(False), pos, np.float64(energy))       # the same charge: home now
+    assert windy.update(np.array(False), pos, np.float64(energy))  # the same charge: home now
     assert EnergyGuardConfig().in_wind(0.0) == EnergyGuardConfig()
     with pytest.raises(ValueError, match="guard.wind_mps = -1"):
         EnergyGuardConfig(wind_mps=-1.0).validate()
@@ -83,7 +90,7 @@ def test_allowed_masks_sensors_beyond_the_battery_and_sensors_already_in_reach()
     guard, _ = _layer()
     assert guard.allowed(pos, energy, sensors, np.ones((1, 3), dtype=bool))[0, 0].tolist() == [False, True, True, True]
     spare = g.spare_j(pos[0, 0], energy[0, 0])
-    broke = np.array([[energy[0, 0] - spare + 1.0, energy[0, 0] - spare - 1.0]])    # 1 J above / below
+    broke = np.array([[energy[0, 0] - spare + 1.0, energy[0, 0] - spare - 1.0]])  # 1 J above / below
     got = guard.allowed(np.array([[[0.0, 0.0], [0.0, 0.0]]]), broke, sensors, np.ones((1, 3), dtype=bool))
     assert got[0, 0].tolist() == [False, True, True, True] and got[0, 1].tolist() == [False, False, False, True]
     with pytest.raises(ValueError, match="targets.afford"):
@@ -160,6 +167,7 @@ def test_a_via_point_is_flown_through_only_when_coming_from_its_predecessor():
 def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_data_in():
     """... and `cause` says why each UAV decided."""
     from planning.targets import CONFIRM_SLOTS, DECIDE_CAUSES
+
     sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])
     ok = np.ones((1, 3), dtype=bool)
     alive = np.ones((1, 2), dtype=bool)
@@ -171,8 +179,8 @@ def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_
         decide, _ = layer.decide_mask(far, energy, alive, sensors, np.full((1, 3), 50.0), ok, confirm_served=confirm)
         layer.set_targets(decide, np.array([[0, 2]]))
         layer.moves(far, sensors, np.zeros(1, dtype=np.int64))
-        near = np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]])      # UAV 0 just inside
-        stale = np.full((1, 3), 50.0)                                               # not served yet
+        near = np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]])  # UAV 0 just inside
+        stale = np.full((1, 3), 50.0)  # not served yet
         slots = []
         for _k in range(CONFIRM_SLOTS + 2):
             decide, _ = layer.decide_mask(near, energy, alive, sensors, stale, ok, confirm_served=confirm)
@@ -181,25 +189,26 @@ def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_
                 break
             layer.moves(near, sensors, np.zeros(1, dtype=np.int64))
         out[confirm] = slots
-    assert out[False] == [True]                                   # the model's rule: in reach is reached
-    assert out[True] == [False] * (CONFIRM_SLOTS - 1) + [True]    # waits, then gives up waiting
+    assert out[False] == [True]  # the model's rule: in reach is reached
+    assert out[True] == [False] * (CONFIRM_SLOTS - 1) + [True]  # waits, then gives up waiting
     # and with the table showing the sensor served since it was chosen, it moves on at once
     layer, model = _layer()
     energy = np.full((1, 2), model.scenario.uav.capacity_j)
-    decide, _ = layer.decide_mask(np.array([[[0.0, 0.0], [0.0, 100.0]]]), energy, alive, sensors,
-                                  np.full((1, 3), 50.0), ok, confirm_served=True)
+    decide, _ = layer.decide_mask(
+        np.array([[[0.0, 0.0], [0.0, 100.0]]]), energy, alive, sensors, np.full((1, 3), 50.0), ok, confirm_served=True
+    )
     layer.set_targets(decide, np.array([[0, 2]]))
     for _ in range(3):
         layer.moves(np.array([[[0.0, 0.0], [0.0, 100.0]]]), sensors, np.zeros(1, dtype=np.int64))
-    fresh = np.array([[1.0, 50.0, 50.0]])                         # served one second ago
-    decide, _ = layer.decide_mask(np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]]), energy, alive,
-                                  sensors, fresh, ok, confirm_served=True)
+    fresh = np.array([[1.0, 50.0, 50.0]])  # served one second ago
+    decide, _ = layer.decide_mask(
+        np.array([[[200.0 - layer.reach_m + 1.0, 0.0], [0.0, 100.0]]]), energy, alive, sensors, fresh, ok, confirm_served=True
+    )
     assert decide[0, 0] and layer.last_sensor[0, 0] == 0
-    assert [DECIDE_CAUSES[c] for c in layer.cause[0]] == ["reached", ""]      # UAV 1 keeps its target
+    assert [DECIDE_CAUSES[c] for c in layer.cause[0]] == ["reached", ""]  # UAV 1 keeps its target
     # a teammate's visit: the table shows sensor 2 served just now with UAV 1 near it, not in reach
     near_2 = np.array([[[200.0, 0.0], [-200.0 + layer.reach_m + 5.0, 0.0]]])
-    decide, _ = layer.decide_mask(near_2, energy, alive, sensors, np.array([[50.0, 50.0, 0.0]]), ok,
-                                  confirm_served=True)
+    decide, _ = layer.decide_mask(near_2, energy, alive, sensors, np.array([[50.0, 50.0, 0.0]]), ok, confirm_served=True)
     assert decide[0, 1] and DECIDE_CAUSES[layer.cause[0, 1]] == "served"
 
 
@@ -211,8 +220,7 @@ def _fly(layer, model, pos, sensors, energy, slots, ages=None):
         # a sensor within reach this slot is served (age 0), as the env does
         d = np.hypot(*(sensors[0][None] - pos[0][:, None]).transpose(2, 0, 1))
         age = np.where((d <= model.comm_range_m).any(axis=0)[None], 0.0, age)
-        decide, _allowed = layer.decide_mask(pos, energy, np.ones((1, 2), dtype=bool), sensors, age,
-                                            np.ones((1, 3), dtype=bool))
+        decide, _allowed = layer.decide_mask(pos, energy, np.ones((1, 2), dtype=bool), sensors, age, np.ones((1, 3), dtype=bool))
         taken.append(decide.copy())
         if decide.any():
             layer.set_targets(decide, np.where(decide, 2, 0))
@@ -256,8 +264,9 @@ def test_the_guard_ends_a_join():
     layer.start_join(np.array([[1, 2]]))
     pos = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
     energy = np.array([[model.scenario.uav.capacity_j, 0.02 * model.scenario.uav.capacity_j]])
-    decide, _ = layer.decide_mask(pos, energy, np.ones((1, 2), dtype=bool), sensors, np.full((1, 3), 50.0),
-                                  np.ones((1, 3), dtype=bool))
+    decide, _ = layer.decide_mask(
+        pos, energy, np.ones((1, 2), dtype=bool), sensors, np.full((1, 3), 50.0), np.ones((1, 3), dtype=bool)
+    )
     # UAV 1's battery is below the reserve: the guard holds it, its join is over, it decides (in the area)
     assert layer.joining[0].tolist() == [True, False] and layer.charging[0].tolist() == [False, True]
     assert decide[0].tolist() == [False, True]
@@ -268,6 +277,7 @@ def test_a_target_a_teammate_serves_from_afar_keeps_the_uav_on_it_and_its_own_vi
     target and its place on the tour (no decision, no new last sensor). Shown served with the UAV
     itself in range (a runtime's estimate, a metre short of the disc), it has been there."""
     from planning.targets import SERVED_NEAR_M
+
     layer, model = _layer()
     sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])
     ok = np.ones((1, 3), dtype=bool)
@@ -276,7 +286,7 @@ def test_a_target_a_teammate_serves_from_afar_keeps_the_uav_on_it_and_its_own_vi
     pos = np.array([[[0.0, 0.0], [0.0, 100.0]]])
     decide, _ = layer.decide_mask(pos, energy, alive, sensors, np.full((1, 3), 50.0), ok)
     layer.set_targets(decide, np.array([[0, 1]]))
-    served = np.array([[0.0, 0.0, 50.0]])           # sensor 0 and 1 served this slot by someone
+    served = np.array([[0.0, 0.0, 50.0]])  # sensor 0 and 1 served this slot by someone
     far = model.comm_range_m + SERVED_NEAR_M + 1.0
     near = model.comm_range_m + 0.5 * SERVED_NEAR_M
     pos = np.array([[[200.0 - far, 0.0], [0.0, -300.0 + near]]])
@@ -299,8 +309,9 @@ def test_the_guard_sends_a_uav_on_a_route_straight_home():
     np.testing.assert_allclose(layer.flight_goals(pos, sensors)[0, 0], [300.0, 450.0])
     cap = model.scenario.uav.capacity_j
     low = layer.guard.home_cost_j(pos[0, 0]) + layer.guard.reserve_j + layer.guard.step_j
-    layer.decide_mask(pos, np.array([[low, cap]]), np.ones((1, 2), dtype=bool), sensors, np.full((1, 3), 50.0),
-                      np.ones((1, 3), dtype=bool))
+    layer.decide_mask(
+        pos, np.array([[low, cap]]), np.ones((1, 2), dtype=bool), sensors, np.full((1, 3), 50.0), np.ones((1, 3), dtype=bool)
+    )
     assert layer.charging[0].tolist() == [True, False] and layer.target[0, 0] == layer.charge
     np.testing.assert_allclose(layer.flight_goals(pos, sensors)[0, 0], layer.guard.site_xy[0])
     assert not layer.via_active[0, 0]

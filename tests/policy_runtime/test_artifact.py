@@ -82,16 +82,17 @@ def test_per_uav_actors_export_and_route_by_agent_id(tmp_path):
     assert manifest["onnx"]["members"] == [f"actor_{u}.onnx" for u in range(4)]
     art = load_artifact(tmp_path / "p.lbdpolicy", sc)
     obs = torch.randn(3, 8, learner.env.obs_dim)
-    obs[..., -4:] = torch.eye(4)[[2, 0, 3, 1, 1, 2, 0, 3]]     # UAV ids in scrambled order
+    obs[..., -4:] = torch.eye(4)[[2, 0, 3, 1, 1, 2, 0, 3]]  # UAV ids in scrambled order
     h, c = art.initial_state(8)
     with torch.no_grad():
         want = learner.actor(obs, h, c)[0]
         torch.testing.assert_close(art(obs, h, c)[0], want)
     # each UAV's ONNX graph is that UAV's actor
     from policy_runtime.backends import OnnxStep
+
     for row, u in enumerate([2, 0, 3, 1]):
         step = OnnxStep(art, art.onnx_graph(u))
-        got = np.stack([step(obs[t:t + 1, row:row + 1].numpy().copy()) for t in range(3)])
+        got = np.stack([step(obs[t : t + 1, row : row + 1].numpy().copy()) for t in range(3)])
         np.testing.assert_allclose(got, want[:, row].numpy(), atol=1e-5)
 
 
@@ -133,6 +134,7 @@ def test_a_v3_manifest_is_read_as_v4_and_a_different_layout_is_refused_naming_th
             bad["obs_layout"][field] = value
         with pytest.raises(ValueError, match=match):
             load_artifact(_rewrite(out, tmp_path / f"{field}.lbdpolicy", manifest=bad))
+
     refused("stale_sensors", 5, r"obs_layout.stale_sensors: artifact 5, scenario 8")
     refused("stale_hint", False, r"obs_layout.stale_hint: artifact False, scenario True")
     refused("hint_extra", 1, r"obs_layout.hint_extra: artifact 1, scenario None")
@@ -174,8 +176,9 @@ def test_bad_artifact_files_are_clear_errors(exported, tmp_path):
     with pytest.raises(ValueError, match="artifact format 99, this version reads format 1"):
         load_artifact(_rewrite(out, tmp_path / "b.lbdpolicy", manifest={**manifest, "format": 99}))
     with pytest.raises(ValueError, match="manifest lacks 'scenario_digest'"):
-        load_artifact(_rewrite(out, tmp_path / "c.lbdpolicy",
-                               manifest={k: v for k, v in manifest.items() if k != "scenario_digest"}))
+        load_artifact(
+            _rewrite(out, tmp_path / "c.lbdpolicy", manifest={k: v for k, v in manifest.items() if k != "scenario_digest"})
+        )
     with pytest.raises(ValueError, match="actor.pt is not a loadable TorchScript module"):
         load_artifact(_rewrite(out, tmp_path / "d.lbdpolicy", actor=b"\x00" * 100))
     bad = json.loads(json.dumps(manifest))
@@ -188,6 +191,7 @@ def test_bad_artifact_files_are_clear_errors(exported, tmp_path):
 
 def test_export_cli_and_evaluate_cli_on_the_artifact(tmp_path, capsys):
     from lbdsil.cli import main
+
     out = tmp_path / "x.lbdpolicy"
     assert main(["export", str(KEPT), "-o", str(out)]) == 0
     assert "obs layout v4 (125 features), 8 actions" in capsys.readouterr().out
@@ -201,31 +205,39 @@ def test_export_cli_and_evaluate_cli_on_the_artifact(tmp_path, capsys):
 def test_an_artifact_from_before_a_new_scenario_field_still_fits(exported, tmp_path):
     out, manifest = exported
     older = json.loads(json.dumps(manifest))
-    del older["scenario"]["reward"]["aoi_excess_weight"]        # written before that field existed
+    del older["scenario"]["reward"]["aoi_excess_weight"]  # written before that field existed
     art = load_artifact(_rewrite(out, tmp_path / "old.lbdpolicy", manifest=older), make_scenario())
     assert art.scenario.reward.aoi_excess_weight == 0.0
 
 
 def test_a_changed_or_added_member_or_an_edited_scenario_is_refused_everywhere(exported, tmp_path, capsys):
     from lbdsil.cli import main
+
     out, manifest = exported
     with zipfile.ZipFile(out) as z:
         onnx = z.read("actor.onnx")
     cases = {
-        "actor.pt": (_rewrite(out, tmp_path / "pt.lbdpolicy", actor=b"\x00" * 100, redigest=False),
-                     "member actor.pt does not match its SHA-256"),
-        "actor.onnx": (_rewrite(out, tmp_path / "onnx.lbdpolicy", add={"actor.onnx": onnx[:-1] + b"\x01"},
-                                redigest=False), "member actor.onnx does not match its SHA-256"),
-        "extra": (_rewrite(out, tmp_path / "extra.lbdpolicy", add={"actor_9.onnx": onnx}, redigest=False),
-                  "members not in the manifest: actor_9.onnx"),
+        "actor.pt": (
+            _rewrite(out, tmp_path / "pt.lbdpolicy", actor=b"\x00" * 100, redigest=False),
+            "member actor.pt does not match its SHA-256",
+        ),
+        "actor.onnx": (
+            _rewrite(out, tmp_path / "onnx.lbdpolicy", add={"actor.onnx": onnx[:-1] + b"\x01"}, redigest=False),
+            "member actor.onnx does not match its SHA-256",
+        ),
+        "extra": (
+            _rewrite(out, tmp_path / "extra.lbdpolicy", add={"actor_9.onnx": onnx}, redigest=False),
+            "members not in the manifest: actor_9.onnx",
+        ),
     }
     edited = json.loads(json.dumps(manifest))
     edited["scenario"]["laser"]["efficiency"] = 0.5
-    cases["scenario"] = (_rewrite(out, tmp_path / "sc.lbdpolicy", manifest=edited, redigest=False),
-                         "manifest scenario does not match its scenario_digest")
+    cases["scenario"] = (
+        _rewrite(out, tmp_path / "sc.lbdpolicy", manifest=edited, redigest=False),
+        "manifest scenario does not match its scenario_digest",
+    )
     unlisted = {k: v for k, v in manifest.items() if k != "members"}
-    cases["old"] = (_rewrite(out, tmp_path / "old.lbdpolicy", manifest=unlisted),
-                    "manifest lacks 'members' .*export it again")
+    cases["old"] = (_rewrite(out, tmp_path / "old.lbdpolicy", manifest=unlisted), "manifest lacks 'members' .*export it again")
     for name, (path, match) in cases.items():
         with pytest.raises(ValueError, match=match):
             load_artifact(path)
@@ -233,22 +245,26 @@ def test_a_changed_or_added_member_or_an_edited_scenario_is_refused_everywhere(e
         assert re.search(match, capsys.readouterr().err), name
     # the runtime refuses it too, before it flies
     from policy_runtime.process import Pilot, RuntimeProcessConfig
+
     with pytest.raises(ValueError, match="member actor.onnx does not match"):
         Pilot(RuntimeProcessConfig(policy=str(cases["actor.onnx"][0]), sysid=1), transport=None, clock="world")
 
 
 def test_a_pickle_payload_in_a_checkpoint_does_not_run(tmp_path, capsys):
     from lbdsil.cli import main
+
     marker = tmp_path / "ran"
 
     class Payload:
         def __reduce__(self):
             return (os.system, (f"touch {marker}",))
+
     evil = tmp_path / "evil.pt"
     torch.save({"format": 1, "algo": "mappo-tm", "x": Payload()}, evil)
-    for argv in (["evaluate", "--policy", str(evil), "--episodes", "1", "--no-bound"],
-                 ["export", str(evil), "-o", str(tmp_path / "e.lbdpolicy")]):
+    for argv in (
+        ["evaluate", "--policy", str(evil), "--episodes", "1", "--no-bound"],
+        ["export", str(evil), "-o", str(tmp_path / "e.lbdpolicy")],
+    ):
         assert main(argv) == 2
         assert "refused: it holds more than tensors and plain data" in capsys.readouterr().err
     assert not marker.exists()
-

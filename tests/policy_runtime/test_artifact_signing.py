@@ -72,10 +72,10 @@ def test_a_signed_artifact_loads_with_its_key_and_the_signature_signs_the_exact_
     pub = load_public_key(keys["a"][1])
     assert sig["format"] == 1 and sig["algorithm"] == "ed25519" and sig["signed_member"] == "manifest.json"
     assert sig["key_fingerprint"] == fingerprint(pub) and fingerprint(pub).startswith("sha256:")
-    pub.verify(base64.b64decode(sig["signature"]), members["manifest.json"])   # any Ed25519 tool can check it
+    pub.verify(base64.b64decode(sig["signature"]), members["manifest.json"])  # any Ed25519 tool can check it
     art = _load(kind, path, keys["a"][1])
     assert art.manifest == json.loads(members["manifest.json"])
-    _load(kind, path)      # without a trusted key the signature is not looked at
+    _load(kind, path)  # without a trusted key the signature is not looked at
 
 
 def test_signing_an_exported_artifact_keeps_every_member_byte_for_byte(keys, tmp_path):
@@ -94,16 +94,22 @@ def test_signing_an_exported_artifact_keeps_every_member_byte_for_byte(keys, tmp
 @pytest.mark.parametrize("kind", ["paper", "fleet"])
 def test_another_key_is_refused_naming_both_fingerprints(signed, keys, kind):
     a, b = (fingerprint(load_public_key(keys[k][1])) for k in "ab")
-    with pytest.raises(ValueError, match=rf"{signed[kind].name}: signed by another key \({a}\), not by the trusted "
-                                         rf"key .*b.pub.pem \({b}\)"):
+    with pytest.raises(
+        ValueError,
+        match=rf"{signed[kind].name}: signed by another key \({a}\), not by the trusted "
+        rf"key .*b.pub.pem \({b}\)",
+    ):
         _load(kind, signed[kind], keys["b"][1])
 
 
 def test_an_unsigned_artifact_is_refused_when_a_key_is_trusted(keys):
     for kind, path in (("paper", SHIPPED), ("fleet", FLEET_SHIPPED)):
         _load(kind, path)
-        with pytest.raises(ValueError, match=rf"{path.name}: not signed \(no manifest.sig\), but the trusted key "
-                                             r".*a.pub.pem \(sha256:[0-9a-f]{32}\) is required"):
+        with pytest.raises(
+            ValueError,
+            match=rf"{path.name}: not signed \(no manifest.sig\), but the trusted key "
+            r".*a.pub.pem \(sha256:[0-9a-f]{32}\) is required",
+        ):
             _load(kind, path, keys["a"][1])
 
 
@@ -112,11 +118,16 @@ def test_a_manifest_modified_after_signing_is_refused(signed, keys, kind, tmp_pa
     manifest = _members(signed[kind])["manifest.json"]
     edited = json.loads(manifest)
     edited["algorithm"] = "something-else"
-    for name, data in (("edited", json.dumps(edited, indent=2, sort_keys=True).encode()),
-                       ("reformatted", manifest + b"\n")):      # the exact bytes are signed
+    for name, data in (
+        ("edited", json.dumps(edited, indent=2, sort_keys=True).encode()),
+        ("reformatted", manifest + b"\n"),
+    ):  # the exact bytes are signed
         path = _repack(signed[kind], tmp_path / f"{name}.lbdpolicy", {"manifest.json": data})
-        with pytest.raises(ValueError, match=r"signature in manifest.sig does not verify with the trusted key .*"
-                                             r"manifest.json \(or manifest.sig\) was modified after signing"):
+        with pytest.raises(
+            ValueError,
+            match=r"signature in manifest.sig does not verify with the trusted key .*"
+            r"manifest.json \(or manifest.sig\) was modified after signing",
+        ):
             _load(kind, path, keys["a"][1])
     # a signature made by another key but claiming the trusted key's fingerprint does not verify either
     by_b = tmp_path / "b.lbdpolicy"
@@ -149,11 +160,13 @@ def test_verify_members_accepts_the_signature_and_no_other_unlisted_member(tmp_p
 
 def test_a_malformed_signature_member_is_a_clear_error(signed, keys, tmp_path):
     good = json.loads(_members(signed["paper"])[SIGNATURE])
-    cases = {b"not json": "manifest.sig is not valid JSON",
-             json.dumps({**good, "format": 2}).encode(): "manifest.sig format 2, this version reads 1",
-             json.dumps({**good, "algorithm": "rsa"}).encode(): "manifest.sig is a 'rsa' signature",
-             json.dumps({**good, "signature": "@@"}).encode(): "holds no 64-byte base64 signature",
-             json.dumps({**good, "signature": "AAAA"}).encode(): "holds no 64-byte base64 signature"}
+    cases = {
+        b"not json": "manifest.sig is not valid JSON",
+        json.dumps({**good, "format": 2}).encode(): "manifest.sig format 2, this version reads 1",
+        json.dumps({**good, "algorithm": "rsa"}).encode(): "manifest.sig is a 'rsa' signature",
+        json.dumps({**good, "signature": "@@"}).encode(): "holds no 64-byte base64 signature",
+        json.dumps({**good, "signature": "AAAA"}).encode(): "holds no 64-byte base64 signature",
+    }
     for i, (data, match) in enumerate(cases.items()):
         path = _repack(signed["paper"], tmp_path / f"{i}.lbdpolicy", {SIGNATURE: data})
         with pytest.raises(ValueError, match=match):
@@ -163,6 +176,7 @@ def test_a_malformed_signature_member_is_a_clear_error(signed, keys, tmp_path):
 def test_bad_key_files_are_clear_errors(keys, tmp_path, signed):
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric import ed25519, rsa
+
     priv, pub = keys["a"]
     with pytest.raises(ValueError, match=r"trusted key .*missing.pem: cannot read it \(No such file"):
         load_artifact(signed["paper"], trusted_key=tmp_path / "missing.pem")
@@ -172,8 +186,9 @@ def test_bad_key_files_are_clear_errors(keys, tmp_path, signed):
     with pytest.raises(ValueError, match=r"trusted key .*a.pem: is a private key; give its public key instead"):
         load_public_key(priv)
     rsa_pub = rsa.generate_private_key(public_exponent=65537, key_size=1024).public_key()
-    (tmp_path / "rsa.pub.pem").write_bytes(rsa_pub.public_bytes(serialization.Encoding.PEM,
-                                                                serialization.PublicFormat.SubjectPublicKeyInfo))
+    (tmp_path / "rsa.pub.pem").write_bytes(
+        rsa_pub.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    )
     with pytest.raises(ValueError, match=r"rsa.pub.pem: a RSAPublicKey, expected an Ed25519 public key"):
         load_public_key(tmp_path / "rsa.pub.pem")
     with pytest.raises(ValueError, match=r"signing key .*a.pub.pem: mode 0644 lets group/others read it"):
@@ -188,7 +203,8 @@ def test_bad_key_files_are_clear_errors(keys, tmp_path, signed):
         export_policy(str(KEPT), tmp_path / "x.lbdpolicy", sign=tmp_path / "open.pem")
     assert not (tmp_path / "x.lbdpolicy").exists()
     enc = ed25519.Ed25519PrivateKey.generate().private_bytes(
-        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.BestAvailableEncryption(b"pw"))
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.BestAvailableEncryption(b"pw")
+    )
     (tmp_path / "enc.pem").write_bytes(enc)
     os.chmod(tmp_path / "enc.pem", 0o600)
     with pytest.raises(ValueError, match=r"enc.pem: is encrypted; give an unencrypted PEM key"):
@@ -208,6 +224,7 @@ def test_keys_made_by_openssl_sign_and_verify(tmp_path):
 
 def test_keygen_writes_a_private_key_0600_and_its_public_key_and_never_overwrites(tmp_path, capsys):
     from lbdsil.cli import main
+
     assert main(["keygen", str(tmp_path / "release.pem")]) == 0
     out = capsys.readouterr().out
     priv, pub = tmp_path / "release.pem", tmp_path / "release.pub.pem"
@@ -220,16 +237,17 @@ def test_keygen_writes_a_private_key_0600_and_its_public_key_and_never_overwrite
 
 def test_export_cli_signs_and_refuses_a_signing_key_that_is_not_the_trusted_one(keys, tmp_path, capsys):
     from lbdsil.cli import main
+
     (a, a_pub), (_, b_pub) = keys["a"], keys["b"]
     out = tmp_path / "p.lbdpolicy"
     assert main(["export", str(FLEET_SHIPPED), "-o", str(out), "--sign", str(a), "--trusted-key", str(a_pub)]) == 0
     text = capsys.readouterr().out
     assert f"signed by {fingerprint(load_public_key(a_pub))} (manifest.sig); verified with {a_pub}" in text
     load_fleet_artifact(out, trusted_key=a_pub)
-    assert main(["export", str(KEPT), "-o", str(tmp_path / "q.lbdpolicy"), "--sign", str(a), "--trusted-key",
-                 str(b_pub)]) == 2
-    assert re.search(r"--sign .*a.pem is the key sha256:\w+, not the trusted key .*b.pub.pem \(sha256:\w+\)",
-                     capsys.readouterr().err)
+    assert main(["export", str(KEPT), "-o", str(tmp_path / "q.lbdpolicy"), "--sign", str(a), "--trusted-key", str(b_pub)]) == 2
+    assert re.search(
+        r"--sign .*a.pem is the key sha256:\w+, not the trusted key .*b.pub.pem \(sha256:\w+\)", capsys.readouterr().err
+    )
     assert not (tmp_path / "q.lbdpolicy").exists()
     assert main(["export", str(KEPT), "-o", str(tmp_path / "q.lbdpolicy"), "--trusted-key", str(a_pub)]) == 2
     assert "give --sign KEY.pem too" in capsys.readouterr().err
@@ -239,25 +257,33 @@ def test_export_cli_signs_and_refuses_a_signing_key_that_is_not_the_trusted_one(
 
 def test_evaluate_cli_with_a_trusted_key_refuses_an_unsigned_artifact_and_a_checkpoint(keys, signed, capsys):
     from lbdsil.cli import main
+
     argv = ["--trusted-key", str(keys["a"][1]), "--episodes", "1", "--no-bound", "--json"]
     for policy, match in ((SHIPPED, "not signed (no manifest.sig)"), (KEPT, "is not a .lbdpolicy artifact")):
         assert main(["evaluate", "--policy", str(policy), *argv]) == 2
         assert match in capsys.readouterr().err
     assert main(["evaluate", "--policy", str(signed["paper"]), *argv]) == 0
-    assert json.loads(capsys.readouterr().out)["peak_aoi_s"]["mean"] == 327.0     # what the unsigned one scores
+    assert json.loads(capsys.readouterr().out)["peak_aoi_s"]["mean"] == 327.0  # what the unsigned one scores
 
 
 def test_the_runtime_takes_a_trusted_key(keys, signed, capsys):
     from lbdsil.cli import main
     from policy_runtime.process import Pilot, RuntimeProcessConfig
+
     with pytest.raises(SystemExit):
         main(["runtime", "--help"])
     assert "--trusted-key FILE" in capsys.readouterr().out
-    Pilot(RuntimeProcessConfig(policy=str(signed["paper"]), sysid=1, trusted_key=str(keys["a"][1])).validate(),
-          transport=None, clock="world")
+    Pilot(
+        RuntimeProcessConfig(policy=str(signed["paper"]), sysid=1, trusted_key=str(keys["a"][1])).validate(),
+        transport=None,
+        clock="world",
+    )
     with pytest.raises(ValueError, match="not signed"):
-        Pilot(RuntimeProcessConfig(policy=str(SHIPPED), sysid=1, trusted_key=str(keys["a"][1])).validate(),
-              transport=None, clock="world")
+        Pilot(
+            RuntimeProcessConfig(policy=str(SHIPPED), sysid=1, trusted_key=str(keys["a"][1])).validate(),
+            transport=None,
+            clock="world",
+        )
     with pytest.raises(ValueError, match="trusted key .*: not a PEM public key"):
         RuntimeProcessConfig(policy=str(SHIPPED), sysid=1, trusted_key=str(SHIPPED)).validate()
     with pytest.raises(ValueError, match="heuristic:cycle is no artifact to verify"):
@@ -265,8 +291,10 @@ def test_the_runtime_takes_a_trusted_key(keys, signed, capsys):
 
 
 def test_the_runtime_does_not_load_cryptography_without_a_trusted_key():
-    code = ("import sys, policy_runtime.process\nfrom policy_runtime.artifact import load_artifact\n"
-            f"load_artifact({str(SHIPPED)!r})\nprint('cryptography' in sys.modules)")
+    code = (
+        "import sys, policy_runtime.process\nfrom policy_runtime.artifact import load_artifact\n"
+        f"load_artifact({str(SHIPPED)!r})\nprint('cryptography' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
@@ -291,12 +319,12 @@ def _with_member(src, dst, name: str, data: bytes, compression=zipfile.ZIP_DEFLA
 
 
 @pytest.mark.parametrize("kind", ["paper", "fleet"])
-def test_a_zip_bomb_member_is_refused_from_the_directory_before_anything_is_decompressed(signed, keys, kind,
-                                                                                      tmp_path):
+def test_a_zip_bomb_member_is_refused_from_the_directory_before_anything_is_decompressed(signed, keys, kind, tmp_path):
     """8 MiB of zeros deflate to 8 KB (1000-fold): refused by its compression ratio, listed or not,
     signed or not, with a few kB allocated; an unlisted member of plausible size is refused before
     it is read. The figures of a 1 GiB member are in docs/security.md (benchmarks/attack.py)."""
     import tracemalloc
+
     bomb = _with_member(signed[kind], tmp_path / "bomb.lbdpolicy", "zeros.bin", bytes(8 << 20))
     for key in (keys["a"][1], None):
         tracemalloc.start()
@@ -310,6 +338,7 @@ def test_a_zip_bomb_member_is_refused_from_the_directory_before_anything_is_deco
         _load(kind, unlisted, keys["a"][1])
     # the kind probe reads the manifest alone, bounded as well
     from policy_runtime.spec import is_fleet_artifact
+
     assert is_fleet_artifact(bomb) == (kind == "fleet")
 
 

@@ -12,8 +12,9 @@ def test_constant_velocity_model_matrices():
     F, Q = constant_velocity_matrices(0.5, 2.0)
     assert F.tolist() == [[1, 0, 0.5, 0], [0, 1, 0, 0.5], [0, 0, 1, 0], [0, 0, 0, 1]]
     q = 4.0  # sigma^2
-    want = q * np.array([[0.5 ** 3 / 3, 0, 0.5 ** 2 / 2, 0], [0, 0.5 ** 3 / 3, 0, 0.5 ** 2 / 2],
-                         [0.5 ** 2 / 2, 0, 0.5, 0], [0, 0.5 ** 2 / 2, 0, 0.5]])
+    want = q * np.array(
+        [[0.5**3 / 3, 0, 0.5**2 / 2, 0], [0, 0.5**3 / 3, 0, 0.5**2 / 2], [0.5**2 / 2, 0, 0.5, 0], [0, 0.5**2 / 2, 0, 0.5]]
+    )
     np.testing.assert_allclose(Q, want, rtol=1e-12)
     F1, Q1 = constant_velocity_matrices(2.0, 1.0, dims=1)
     assert F1.tolist() == [[1, 2], [0, 1]]
@@ -38,8 +39,10 @@ def test_filter_reduces_gps_noise_on_a_manoeuvring_track():
         errs.append(est.position()[0] - p)
     errs = np.array(errs[50:])
     raw = fixes[50:] - truth[50:]
+
     def rmse(e):
-        return math.sqrt((e ** 2).sum(1).mean())
+        return math.sqrt((e**2).sum(1).mean())
+
     assert rmse(raw) == pytest.approx(2.0 * math.sqrt(2), rel=0.1)
     assert rmse(errs) < 0.6 * rmse(raw)
     # the velocity estimate is usable too (5 m/s legs)
@@ -51,18 +54,18 @@ def test_noise_free_fixes_pass_through_exactly():
     for k, p in enumerate([[0, 0], [5, 0], [5, 5], [1.5, 8.25]]):
         est.fix(float(k), p)
         np.testing.assert_allclose(est.position()[0], p, atol=1e-9)
-        est.battery(float(k), 18000.0 - 40.0 * k ** 2)
-        assert est.energy_j() == pytest.approx(18000.0 - 40.0 * k ** 2, abs=1e-6)
+        est.battery(float(k), 18000.0 - 40.0 * k**2)
+        assert est.energy_j() == pytest.approx(18000.0 - 40.0 * k**2, abs=1e-6)
 
 
 def test_gate_refuses_nan_out_of_order_and_impossible_jumps_then_reinitialises():
     est = UavEstimator(EstimatorConfig(fix_sigma_m=2.0, max_speed_mps=15.0, reinit_after_rejects=3))
     assert est.fix(0.0, [0.0, 0.0]) and est.fix(1.0, [5.0, 0.0])
     assert not est.fix(2.0, [np.nan, 0.0])
-    assert not est.fix(0.5, [2.0, 0.0])                 # older than the state
-    assert not est.fix(2.0, [500.0, 0.0])               # 495 m in 1 s
+    assert not est.fix(0.5, [2.0, 0.0])  # older than the state
+    assert not est.fix(2.0, [500.0, 0.0])  # 495 m in 1 s
     assert est.rejected == 3 and est.rejected_total == 3
-    assert est.position()[0][0] < 20                    # the jump did not move the estimate
+    assert est.position()[0][0] < 20  # the jump did not move the estimate
     # a third (by config) consecutive impossible fix is believed: the filter restarts there
     est2 = UavEstimator(EstimatorConfig(reinit_after_rejects=3))
     est2.fix(0.0, [0.0, 0.0])
@@ -86,7 +89,7 @@ def test_battery_smoothing_and_bad_readings():
         est.battery(ti, z)
         errs.append(est.energy_j() - e)
     assert np.sqrt(np.mean(np.square(errs[50:]))) < 0.5 * 300.0
-    assert est.energy_j(t[-1] + 10) == pytest.approx(truth[-1] - 483.0, abs=200)   # follows the trend
+    assert est.energy_j(t[-1] + 10) == pytest.approx(truth[-1] - 483.0, abs=200)  # follows the trend
     assert not est.battery(300.0, float("nan")) and not est.battery(300.0, -5.0) and not est.battery(1.0, 100.0)
     assert math.isnan(UavEstimator().energy_j())
 

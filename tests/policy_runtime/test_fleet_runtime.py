@@ -30,39 +30,42 @@ EXACT = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j
 def test_closed_loop_without_noise_equals_evaluate(artifact):
     sc = make_scenario("sensors.layout_seed=23", "uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]")
     art = load_fleet_artifact(artifact, sc)
-    res = run_closed_loop(art, ClosedLoopConfig(runtime=EXACT, autopilot=AutopilotConfig(failsafe_fraction=0.0)),
-                          scenario=sc)
+    res = run_closed_loop(art, ClosedLoopConfig(runtime=EXACT, autopilot=AutopilotConfig(failsafe_fraction=0.0)), scenario=sc)
     report = evaluate(load_policy(str(artifact), sc), sc, episodes=1)
     assert res.peak_aoi_s == report["peak_aoi_s"]["mean"]
     assert res.mean_aoi_s == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
     assert all(s["fleet_decisions"] > 0 and s["backend"] == "onnxruntime" for s in res.runtime_status)
 
 
-
 def test_closed_loop_equals_evaluate_when_a_uav_is_lost_and_the_fleet_re_spaces(artifact):
-    sc = make_scenario("sensors.layout_seed=23", "uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]",
-                       "events.uav_lost=[[2,120]]", "time.episode_slots=400")
+    sc = make_scenario(
+        "sensors.layout_seed=23",
+        "uav.count=3",
+        "uav.start_positions_m=[[2,0],[-2,0],[0,2]]",
+        "events.uav_lost=[[2,120]]",
+        "time.episode_slots=400",
+    )
     art = load_fleet_artifact(artifact, sc)
-    res = run_closed_loop(art, ClosedLoopConfig(runtime=EXACT, autopilot=AutopilotConfig(failsafe_fraction=0.0)),
-                          scenario=sc)
+    res = run_closed_loop(art, ClosedLoopConfig(runtime=EXACT, autopilot=AutopilotConfig(failsafe_fraction=0.0)), scenario=sc)
     report = evaluate(load_policy(str(artifact), sc), sc, episodes=1)
     assert report["lost_uavs"] == 1 and res.stats.lost_uavs == 1
     assert res.peak_aoi_s == report["peak_aoi_s"]["mean"]
     assert res.mean_aoi_s == pytest.approx(report["mean_aoi_s"]["mean"], abs=1e-9)
-    assert all(c is None for c in res.commands[200][2:])         # the lost UAV is given nothing
+    assert all(c is None for c in res.commands[200][2:])  # the lost UAV is given nothing
 
 
 def test_target_waypoints_send_the_goal_itself(artifact):
     """With waypoints = "target" the command is the target's touch point, the same over the slots
     of one target; with "slot" it is the move rule's 5 m step toward it."""
     from planning.fleet_driver import TourTeacher
+
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     out = {}
     for mode in ("target", "slot"):
         cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints=mode)
         rt = FleetRuntime(art, sc, 0, cfg)
-        rt.chooser = TourTeacher()          # a known chooser: the waypoint logic is what is tested
+        rt.chooser = TourTeacher()  # a known chooser: the waypoint logic is what is tested
         model = rt.model
         cmds = []
         pos = model.start_pos_m.copy()
@@ -75,8 +78,11 @@ def test_target_waypoints_send_the_goal_itself(artifact):
             for v in range(1, 4):
                 rt.on_teammate(t, v, pos[v], 20000.0, True)
             cmds.append(rt.decide(t, slot))
-            pos[0] = cmds[-1].target_m if mode == "slot" else pos[0] + 5.0 * (cmds[-1].target_m - pos[0]) / np.hypot(
-                *(cmds[-1].target_m - pos[0]))
+            pos[0] = (
+                cmds[-1].target_m
+                if mode == "slot"
+                else pos[0] + 5.0 * (cmds[-1].target_m - pos[0]) / np.hypot(*(cmds[-1].target_m - pos[0]))
+            )
         out[mode] = (cmds, rt)
     cmds, rt = out["target"]
     tgt = int(rt.driver.layer.target[0, 0])
@@ -93,19 +99,18 @@ def test_a_guided_target_is_led_beyond_its_touch_point(artifact):
     approach, the same point for that goal whatever the noise; sent back to the goal for good once
     half the lead past it; inside the flight area near its edge."""
     sc = make_scenario()
-    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target",
-                        target_lead_m=10.0)
+    cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target", target_lead_m=10.0)
     rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 0, cfg)
     goal = np.array([100.0, 50.0])
     assert np.array_equal(rt._led(goal - [30.0, 0.0], goal), goal)
     assert np.allclose(rt._led(goal - [8.0, 0.0], goal), goal + [10.0, 0.0])
-    assert np.allclose(rt._led(goal - [3.0, 1.5], goal), goal + [10.0, 0.0])    # fixed for this goal
+    assert np.allclose(rt._led(goal - [3.0, 1.5], goal), goal + [10.0, 0.0])  # fixed for this goal
     assert np.allclose(rt._led(goal + [4.0, 0.0], goal), goal + [10.0, 0.0])
-    assert np.array_equal(rt._led(goal + [6.0, 0.0], goal), goal)               # past: back to it
-    assert np.array_equal(rt._led(goal - [2.0, 0.0], goal), goal)               # ... for good
-    edge = np.array([sc.area.radius_m - 10.0, 0.0])                            # 10 m inside the area
+    assert np.array_equal(rt._led(goal + [6.0, 0.0], goal), goal)  # past: back to it
+    assert np.array_equal(rt._led(goal - [2.0, 0.0], goal), goal)  # ... for good
+    edge = np.array([sc.area.radius_m - 10.0, 0.0])  # 10 m inside the area
     sent = rt._led(edge - [6.0, 0.0], edge)
-    assert np.allclose(sent, edge + [5.0, 0.0])          # half the lead: 5 m inside, past the 4 m margin
+    assert np.allclose(sent, edge + [5.0, 0.0])  # half the lead: 5 m inside, past the 4 m margin
     with pytest.raises(ValueError, match="target_lead_m needs waypoints = target"):
         RuntimeConfig(target_lead_m=10.0).validate()
     with pytest.raises(ValueError, match="runtime.guard_wind_mps = -2"):
@@ -118,33 +123,34 @@ def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact
     hovers, for at most GIVE_WAY_SLOTS slots in a row; a teammate of higher index, or one hovering
     beside it, changes nothing."""
     from policy_runtime.fleet_runtime import GIVE_WAY_SLOTS
+
     sc = make_scenario()
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
     rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 2, cfg)
     assert rt.protect_m == pytest.approx(sc.uav.min_separation_m + 2.0)
-    pos, goal = np.array([0.0, -1.0]), np.array([200.0, -1.0])        # due east
+    pos, goal = np.array([0.0, -1.0]), np.array([200.0, -1.0])  # due east
     rt.fleet_alive[0] = True
     rt.fleet_pos[0] = [[300.0, 300.0], [-300.0, 300.0], pos, [-300.0, -300.0]]
-    assert rt._give_way(0.0, pos, goal) == (goal, "policy")            # nobody near
-    rt.fleet_pos[0, 1] = [2.0, -0.5]                                   # UAV 1 hovers 2 m ahead, on the line
+    assert rt._give_way(0.0, pos, goal) == (goal, "policy")  # nobody near
+    rt.fleet_pos[0, 1] = [2.0, -0.5]  # UAV 1 hovers 2 m ahead, on the line
     for _ in range(GIVE_WAY_SLOTS):
         target, reason = rt._give_way(0.0, pos, goal)
         assert reason == "give way" and np.array_equal(target, pos)
-    assert rt._give_way(0.0, pos, goal)[1] == "policy"                 # then it flies on
+    assert rt._give_way(0.0, pos, goal)[1] == "policy"  # then it flies on
     rt.fleet_pos[0, 1] = [300.0, 300.0]
-    rt.fleet_pos[0, 3] = [2.0, -0.5]                                   # a higher index: its business
+    rt.fleet_pos[0, 3] = [2.0, -0.5]  # a higher index: its business
     assert rt._give_way(0.0, pos, goal)[1] == "policy"
     rt.fleet_pos[0, 3] = [-300.0, -300.0]
-    rt.fleet_pos[0, 0] = [6.0, -1.0]                                   # UAV 0 heads west, through this one
+    rt.fleet_pos[0, 0] = [6.0, -1.0]  # UAV 0 heads west, through this one
     rt.on_teammate_target(0.0, 0, [-200.0, -1.0])
-    assert rt._give_way(0.0, pos, goal) == (pytest.approx(pos), "give way")     # it hovers
-    rt.mate_target.clear()                                            # the same from its replica's goal
+    assert rt._give_way(0.0, pos, goal) == (pytest.approx(pos), "give way")  # it hovers
+    rt.mate_target.clear()  # the same from its replica's goal
     L = rt.driver.layer
     L.target[0, 0], L.flight_goal = 5, np.tile([-200.0, -1.0], (1, 4, 1))
     assert rt._give_way(0.0, pos, goal)[1] == "give way"
     L.target[0, 0] = -1
-    rt.fleet_pos[0, 0] = [1.0, 0.5]                                    # hovering beside it, no target
-    assert rt._give_way(0.0, pos, np.array([-200.0, -1.0]))[1] == "policy"   # flying away from it
+    rt.fleet_pos[0, 0] = [1.0, 0.5]  # hovering beside it, no target
+    assert rt._give_way(0.0, pos, np.array([-200.0, -1.0]))[1] == "policy"  # flying away from it
 
 
 def test_runtime_refuses_a_world_outside_the_ranges(artifact):
@@ -158,9 +164,12 @@ def test_runtime_refuses_a_world_outside_the_ranges(artifact):
 def test_the_fleet_runtime_imports_no_torch_no_training_no_simulator():
     import subprocess
     import sys
-    code = ("import sys, policy_runtime.fleet_runtime, policy_runtime.fleet_artifact; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'training', 'sil')]; "
-            "print(','.join(bad)); sys.exit(1 if bad else 0)")
+
+    code = (
+        "import sys, policy_runtime.fleet_runtime, policy_runtime.fleet_artifact; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'training', 'sil')]; "
+        "print(','.join(bad)); sys.exit(1 if bad else 0)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
 
@@ -208,14 +217,15 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     from planning.fleet_driver import TourTeacher
+
     on_time, late = FleetRuntime(art, sc, 1, EXACT), FleetRuntime(art, sc, 1, EXACT)
     for rt, slot in ((on_time, 0), (late, first_slot)):
-        rt.chooser = TourTeacher()          # a chooser that ignores the clock: the start logic is tested
+        rt.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
         _feed(rt, float(slot), rt.model.start_pos_m)
         rt.decide(float(slot), slot)
     np.testing.assert_array_equal(late.driver.layer.last_sensor, on_time.driver.layer.last_sensor)
     np.testing.assert_array_equal(late.driver.layer.target, on_time.driver.layer.target)
-    assert len(set(late.driver.layer.target[0].tolist())) == 4     # four UAVs, four targets
+    assert len(set(late.driver.layer.target[0].tolist())) == 4  # four UAVs, four targets
 
 
 def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(artifact):
@@ -227,6 +237,7 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
     import dataclasses
 
     from planning.fleet_driver import TourTeacher
+
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     base = FleetRuntime(art, sc, 2, EXACT)
@@ -238,23 +249,23 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
     bend = 0.5 * (start + goal) + 60.0 * side / np.hypot(*side.T)[:, None]
     tour = dataclasses.replace(tour, entry_via_m=bend[:, None, :])
     first_leg = (bend - start) / np.hypot(*(bend - start).T)[:, None]
-    flown = np.array([30.0, 30.0, 0.0, np.hypot(*(bend - start)[3]) + 20.0])   # UAV 2 begins late;
-    pos = start + flown[:, None] * first_leg                                   # UAV 3 is past its bend
+    flown = np.array([30.0, 30.0, 0.0, np.hypot(*(bend - start)[3]) + 20.0])  # UAV 2 begins late;
+    pos = start + flown[:, None] * first_leg  # UAV 3 is past its bend
     pos[3] = bend[3] + 20.0 * (goal - bend)[3] / np.hypot(*(goal - bend)[3])
     runs = {}
     for name, slot, where in (("with them", 34, start), ("late", 40, pos)):
         rt = FleetRuntime(art, sc, 2, EXACT, tour=tour)
-        rt.chooser = TourTeacher()          # a chooser that ignores the clock: the start logic is tested
+        rt.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
         _feed(rt, float(slot), where)
         rt.decide(float(slot), slot)
         runs[name] = rt.driver.layer
     L, ref = runs["late"], runs["with them"]
     np.testing.assert_array_equal(L.target, ref.target)
-    np.testing.assert_array_equal(L.target[0], tour.entries)           # everyone flies to its entry
+    np.testing.assert_array_equal(L.target[0], tour.entries)  # everyone flies to its entry
     assert (L.last_sensor == -1).all()
-    assert L.joining[0].tolist() == [True, True, True, False]           # UAV 3 is on its last leg
+    assert L.joining[0].tolist() == [True, True, True, False]  # UAV 3 is on its last leg
     assert L.route_k[0].tolist()[:3] == [0, 0, 0]
-    np.testing.assert_allclose(L.flight_goal[0, 2], bend[2])            # this UAV: its own entry route
+    np.testing.assert_allclose(L.flight_goal[0, 2], bend[2])  # this UAV: its own entry route
 
 
 def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(artifact):
@@ -262,6 +273,7 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
     tour, as in the simulator): a teammate's autopilot reporting this UAV's target as its own makes
     neither runtime give its sensor up."""
     from planning.fleet_driver import TourTeacher
+
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
@@ -287,6 +299,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
     """The layout comes with the mission: a UAV whose entry sensor has not been heard from yet
     (lost beacons) still chooses it, as it would with every beacon in."""
     from planning.fleet_driver import TourTeacher
+
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     got = {}
@@ -302,7 +315,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
             rt.on_beacon(0.0, s, q, 0.0, True, radio=False)
         for v in (0, 2, 3):
             rt.on_teammate(0.0, v, pos[v], 20000.0, True)
-        if lost:                                  # forget what was heard of the sensor it chose
+        if lost:  # forget what was heard of the sensor it chose
             entry = got[False]
             rt.sensor_seen[entry] = False
         rt.decide(0.0, 0)
@@ -314,18 +327,24 @@ def test_uavs_deciding_in_the_same_slot_take_different_sensors():
     """The lower index keeps its pick; the next one takes its best sensor left (by its own
     logits), the charging area when none is; other envs and the charging area never clash."""
     from planning.fleet_driver import distinct_picks
+
     S = 3
     inf = -np.inf
-    logits = np.array([[5.0, 1.0, 0.0, -1.0],      # env 0, UAV a: sensor 0
-                       [4.0, 3.0, 2.0, 0.0],       # env 0, UAV b: 0 as well -> 1
-                       [4.0, 3.5, inf, -2.0],      # env 0, UAV c: 0 -> 1 taken -> the charging area (S)
-                       [9.0, 0.0, 0.0, 0.0],       # env 1: sensor 0 is free there
-                       [0.0, 0.0, 0.0, 9.0],       # env 0: charging, no clash
-                       [1.0, 0.0, 0.0, 8.0]], dtype=np.float32)      # env 0: charging again
+    logits = np.array(
+        [
+            [5.0, 1.0, 0.0, -1.0],  # env 0, UAV a: sensor 0
+            [4.0, 3.0, 2.0, 0.0],  # env 0, UAV b: 0 as well -> 1
+            [4.0, 3.5, inf, -2.0],  # env 0, UAV c: 0 -> 1 taken -> the charging area (S)
+            [9.0, 0.0, 0.0, 0.0],  # env 1: sensor 0 is free there
+            [0.0, 0.0, 0.0, 9.0],  # env 0: charging, no clash
+            [1.0, 0.0, 0.0, 8.0],
+        ],
+        dtype=np.float32,
+    )  # env 0: charging again
     act = logits.argmax(-1)
     env = np.array([0, 0, 0, 1, 0, 0])
     assert distinct_picks(act, logits, env, S).tolist() == [0, 1, 3, 0, 3, 3]
-    assert act.tolist() == [0, 0, 0, 0, 3, 3]            # the input is left as it was
+    assert act.tolist() == [0, 0, 0, 0, 3, 3]  # the input is left as it was
 
 
 def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes_sensor(artifact):
@@ -334,6 +353,7 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     its tour predecessor): the replica takes it over its own guess and flies that route from the
     bend, so nobody leaves the real target unserved as claimed."""
     from planning.fleet_driver import TourTeacher
+
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
@@ -347,21 +367,22 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     # a bent route into sensor `real` from `last`, two bends (NaN-padded to the layer's K)
     K = max(L.via_m.shape[2], 2)
     via = np.full((1, L.S, K, 2), np.nan)
-    via[0, :, :L.via_m.shape[2]] = L.via_m[0]
+    via[0, :, : L.via_m.shape[2]] = L.via_m[0]
     via[0, real, :2] = [[40.0, -20.0], [60.0, -35.0]]
     L.via_m = via
-    L.route = np.concatenate([L.route, np.full((1, L.U, K - L.route.shape[2], 2), np.nan)], axis=2) \
-        if L.route.shape[2] < K else L.route
+    L.route = (
+        np.concatenate([L.route, np.full((1, L.U, K - L.route.shape[2], 2), np.nan)], axis=2) if L.route.shape[2] < K else L.route
+    )
     L.via_from = L.via_from.copy()
     L.via_from[0, real] = last
-    L.last_sensor[0, mate], L.target[0, mate] = last, guess       # the replica guessed another sensor
+    L.last_sensor[0, mate], L.target[0, mate] = last, guess  # the replica guessed another sensor
     # the same bend from another predecessor names nothing: the guess stands
     L.last_sensor[0, mate] = last + 1
     rt.on_teammate_target(0.5, mate, (40.0, -20.0))
     rt._adopt_reported_targets(0.6)
     assert int(L.target[0, mate]) == guess and rt.counters["teammate_targets_adopted"] == 0
     L.last_sensor[0, mate] = last
-    rt.on_teammate_target(0.7, mate, (60.0, -35.0))             # its second bend
+    rt.on_teammate_target(0.7, mate, (60.0, -35.0))  # its second bend
     rt._adopt_reported_targets(0.8)
     assert int(L.target[0, mate]) == real and rt.counters["teammate_targets_adopted"] == 1
     assert int(L.route_k[0, mate]) == 1 and bool(L.via_active[0, mate])
@@ -374,7 +395,7 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
 
 def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
     sc = make_scenario()
-    rt = FleetRuntime(None, sc, 0, EXACT)            # the tour teacher
+    rt = FleetRuntime(None, sc, 0, EXACT)  # the tour teacher
     pos = rt.model.start_pos_m.copy()
     lost_s = rt.cfg.teammate_lost_s
     for slot in range(3):
@@ -383,11 +404,11 @@ def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
     assert rt.fleet_alive[0].all() and rt.driver.respaced == 0
     quiet = int(lost_s) + 3
     for slot in range(3, 3 + quiet):
-        _feed(rt, float(slot), pos, silent=(2,))      # teammate 2's reports stop after slot 2
+        _feed(rt, float(slot), pos, silent=(2,))  # teammate 2's reports stop after slot 2
         rt.decide(float(slot), slot)
         assert rt.fleet_alive[0, 2] == (slot - 2.0 <= lost_s)
     assert rt.counters["teammates_lost"] == 1 and rt.driver.respaced == 1
     slot = 3 + quiet
-    _feed(rt, float(slot), pos)                   # heard again: back in the fleet, re-spaced again
+    _feed(rt, float(slot), pos)  # heard again: back in the fleet, re-spaced again
     rt.decide(float(slot), slot)
     assert rt.fleet_alive[0].all() and rt.driver.respaced == 2

@@ -16,9 +16,11 @@ def test_a_frame_whose_handler_fails_is_counted_and_its_traceback_logged_at_debu
 
     def broken(sysid, msg):
         raise RuntimeError("a field no check foresaw")
+
     decoder.handle = broken
     frame = m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 4, 4, 3).pack(
-        m.MAVLink(None, srcSystem=1, srcComponent=1))
+        m.MAVLink(None, srcSystem=1, srcComponent=1)
+    )
     with caplog.at_level(logging.DEBUG, logger="policy_runtime.telemetry"):
         decoder.handle_sample(frame)
     assert counters["bad_frames"] == 1 and counters["frames_in"] == 1

@@ -78,12 +78,17 @@ def test_the_runtime_process_loads_the_plan_and_refuses_another_missions(fleet, 
     pilot = Pilot(cfg.validate(), _NoTransport(), clock="world")
     assert pilot.rt.tour is not None and pilot.rt.tour.source.startswith("tspn")
     assert cfg.jit_mode() == "python"
-    other = RuntimeProcessConfig(policy=str(path), sysid=2, plan=str(plan),
-                                 scenario=ScenarioRef(path=str(PAPER_TOML), overrides=("sensors.layout_seed=9",)))
+    other = RuntimeProcessConfig(
+        policy=str(path),
+        sysid=2,
+        plan=str(plan),
+        scenario=ScenarioRef(path=str(PAPER_TOML), overrides=("sensors.layout_seed=9",)),
+    )
     with pytest.raises(ValueError, match=rf"{plan} was planned for another scenario .*sensors.layout_seed"):
         Pilot(other.validate(), _NoTransport(), clock="world")
-    with pytest.raises(ValueError, match="plan = .*only a fleet policy, heuristic:tour-targets or heuristic:cycle "
-                                         "flies a plan file"):
+    with pytest.raises(
+        ValueError, match="plan = .*only a fleet policy, heuristic:tour-targets or heuristic:cycle flies a plan file"
+    ):
         RuntimeProcessConfig(policy=FLAT, sysid=1, plan=str(plan)).validate()
     with pytest.raises(ValueError, match="plan = .*file not found"):
         RuntimeProcessConfig(policy=str(path), sysid=1, plan=str(tmp_path / "none.json")).validate()
@@ -102,14 +107,16 @@ def test_auto_compiles_only_a_runtime_that_plans_at_start(fleet):
 
 def test_a_fleet_runtime_flying_its_plan_loads_no_numba(fleet):
     path, plan = fleet
-    with socket.socket() as s:           # a port nobody listens on: the runtime starts, finds no world
+    with socket.socket() as s:  # a port nobody listens on: the runtime starts, finds no world
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    code = ("import sys\nfrom lbdsil.cli import main\n"
-            f"rc = main(['runtime', '--policy', {str(path)!r}, '--scenario', {str(PAPER_TOML)!r}, '--plan', "
-            f"{str(plan)!r}, '--sysid', '1', '--connect', 'tcp/127.0.0.1:{port}', '--session', 'plan-test', "
-            "'--max-wall', '1'])\n"
-            "print(rc, 'numba' in sys.modules)")
+    code = (
+        "import sys\nfrom lbdsil.cli import main\n"
+        f"rc = main(['runtime', '--policy', {str(path)!r}, '--scenario', {str(PAPER_TOML)!r}, '--plan', "
+        f"{str(plan)!r}, '--sysid', '1', '--connect', 'tcp/127.0.0.1:{port}', '--session', 'plan-test', "
+        "'--max-wall', '1'])\n"
+        "print(rc, 'numba' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "0 False", out.stdout + out.stderr
@@ -119,11 +126,12 @@ def test_a_fleet_runtime_flying_its_plan_loads_no_numba(fleet):
 def test_lbdsil_plan_writes_the_tour_teachers_plan_and_names_a_policy_without_a_tour(tmp_path, capsys):
     from lbdsil.cli import main
     from planning.fleet_driver import TEACHER_TARGETS
+
     out = tmp_path / "teacher-plan.json"
     small = ["--set", "sensors.count=30", "--set", "time.episode_slots=100"]
     assert main(["plan", "--policy", "heuristic:tour-targets", "--scenario", str(PAPER_TOML), *small, "-o", str(out)]) == 0
     sc = ScenarioRef(str(PAPER_TOML), ("sensors.count=30", "time.episode_slots=100")).load()
-    tour = load_plan(str(out), sc, TEACHER_TARGETS)        # what a heuristic:tour-targets runtime flies
+    tour = load_plan(str(out), sc, TEACHER_TARGETS)  # what a heuristic:tour-targets runtime flies
     expected = mission_tour(WorldModel.from_scenario(sc), TEACHER_TARGETS)
     np.testing.assert_array_equal(tour.tour_pos, expected.tour_pos)
     assert tour.entries.tolist() == expected.entries.tolist()
@@ -140,19 +148,32 @@ def test_a_cycle_plan_file_is_the_plan_the_runtime_computes_and_other_settings_a
 
     from lbdsil.cli import main
     from policy_runtime.planner import PlannerRuntime
+
     out = tmp_path / "cycle-plan.json"
     overrides = ("sensors.count=30", "time.episode_slots=100")
     ref = ScenarioRef(str(PAPER_TOML), overrides)
-    assert main(["plan", "--policy", "heuristic:cycle", "--scenario", str(PAPER_TOML),
-                 *[a for o in overrides for a in ("--set", o)], "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "plan",
+                "--policy",
+                "heuristic:cycle",
+                "--scenario",
+                str(PAPER_TOML),
+                *[a for o in overrides for a in ("--set", o)],
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     cfg = RuntimeProcessConfig(policy="heuristic:cycle", sysid=2, scenario=ref, plan=str(out)).validate()
-    assert cfg.jit_mode() == "python"          # nothing to plan at start: no numba
+    assert cfg.jit_mode() == "python"  # nothing to plan at start: no numba
     flown = Pilot(cfg, _NoTransport(), clock="world").rt.plan
     computed = PlannerRuntime("heuristic:cycle", ref.load(), 1).plan
     for name in ("cycle_m", "entries_m", "entry_next", "virtual_arc_m"):
         np.testing.assert_array_equal(getattr(flown, name), getattr(computed, name))
-    for name in ("period_s", "predicted_peak_s", "length_m", "margin_m", "variant", "simulated_peak_s",
-                 "simulated_deaths"):
+    for name in ("period_s", "predicted_peak_s", "length_m", "margin_m", "variant", "simulated_peak_s", "simulated_deaths"):
         assert getattr(flown, name) == getattr(computed, name), name
     noisy = dataclasses.replace(cfg, runtime=RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=5.0)))
     with pytest.raises(ValueError, match=r"planned with other planner settings than the runtime's: .*margins_m"):

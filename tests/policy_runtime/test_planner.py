@@ -19,6 +19,7 @@ def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
     once here for the four: the same arguments give the same plan), fly the env's moves slot for
     slot; `evaluate` computes the plan on its own and scores what they flew."""
     import policy_runtime.planner as planner_mod
+
     real, memo = planner_mod.plan_fleet, {}
 
     def plan_once(scenario, sensor_pos_m, start_pos_m, cfg):
@@ -26,6 +27,7 @@ def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
         if key not in memo:
             memo[key] = real(scenario, sensor_pos_m, start_pos_m, cfg)
         return memo[key]
+
     monkeypatch.setattr(planner_mod, "plan_fleet", plan_once)
     sc = make_scenario(*SHORT)
     rts = [PlannerRuntime("heuristic:cycle", sc, u, NOISE_FREE) for u in range(sc.uav.count)]
@@ -37,7 +39,7 @@ def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
         cmds = [rt.decide(float(slot), slot) for rt in rts]
         assert all(c.reason == "planner" and c.kind == "move" for c in cmds), cmds
         env.step(np.array([[c.action for c in cmds]]))
-        for u, c in enumerate(cmds):        # the waypoint is where the env moved the UAV
+        for u, c in enumerate(cmds):  # the waypoint is where the env moved the UAV
             np.testing.assert_array_equal(c.target_m, env.world.uav_pos_m[0, u])
     report = evaluate(make_heuristic("heuristic:cycle"), sc, episodes=1)
     assert float(env.world.peak_aoi_s[0]) == report["peak_aoi_s"]["mean"]
@@ -50,7 +52,7 @@ def test_planner_runtime_restarted_mid_mission_rejoins_its_schedule():
     rt.on_fix(120.0, [-150.0, 200.0])
     rt.on_battery(120.0, 15000.0)
     first = rt.decide(120.0, 120)
-    target = rt.controller.followers[1].b           # the scheduled point it heads for, on the cycle
+    target = rt.controller.followers[1].b  # the scheduled point it heads for, on the cycle
     a, b = rt.plan.cycle_m, np.roll(rt.plan.cycle_m, -1, axis=0)
     f = np.clip(np.einsum("ij,ij->i", target - a, b - a) / np.maximum(np.einsum("ij,ij->i", b - a, b - a), 1e-12), 0, 1)
     assert first.kind == "move" and np.hypot(*(a + f[:, None] * (b - a) - target).T).min() < 1e-6
@@ -66,9 +68,10 @@ def _square_plan(sc, start_pos_m, cfg=None):
     """A plan on a 600 m square cycle, each UAV entering at its own corner: built in milliseconds
     (the start logic and the waypoints are tested, not the planner)."""
     from planning.cycle import _arc_table, entries_plan
+
     cycle = np.array([[300.0, 300.0], [300.0, -300.0], [-300.0, -300.0], [-300.0, 300.0]])
     table = _arc_table(cycle)
-    per_uav = np.array([np.argmin(np.hypot(*(table[1] - c).T)) for c in cycle])[:len(start_pos_m)]
+    per_uav = np.array([np.argmin(np.hypot(*(table[1] - c).T)) for c in cycle])[: len(start_pos_m)]
     return entries_plan(cycle, start_pos_m, per_uav, table, sc.uav.speed_mps, 3.0, "square")
 
 
@@ -80,6 +83,7 @@ def square(monkeypatch):
     def plan(scenario, sensor_pos_m, start_pos_m, cfg):
         asked.append(cfg)
         return _square_plan(scenario, start_pos_m)
+
     monkeypatch.setattr("policy_runtime.planner.plan_fleet", plan)
     return asked
 
@@ -122,6 +126,7 @@ def test_a_planner_runtime_planned_for_a_ground_start_counts_its_schedule_as_the
     def act_one(self, u, pos, energy, slot):
         seen.append(slot)
         return real(self, u, pos, energy, slot)
+
     monkeypatch.setattr(FleetController, "act_one", act_one)
     for begin in (20, 23):
         seen.clear()
@@ -142,6 +147,7 @@ def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(squa
     import dataclasses
 
     from policy_runtime.planner import LOOKAHEAD_STEPS
+
     sc = make_scenario(*SHORT)
     start = WorldModel.from_scenario(sc).start_pos_m
     slot_rt = PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE)
@@ -151,8 +157,8 @@ def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(squa
     np.testing.assert_allclose(ahead - start[0], LOOKAHEAD_STEPS * (one - start[0]))
     R = sc.area.radius_m
     edge = np.array([R - 7.0, 0.0])
-    np.testing.assert_allclose(ahead_rt._ahead(edge, edge + [5.0, 0.0]), edge + [5.0, 0.0])   # one move: 2 m inside
-    np.testing.assert_allclose(ahead_rt._ahead(edge - [5.0, 0.0], edge), edge + [5.0, 0.0])   # two fit
+    np.testing.assert_allclose(ahead_rt._ahead(edge, edge + [5.0, 0.0]), edge + [5.0, 0.0])  # one move: 2 m inside
+    np.testing.assert_allclose(ahead_rt._ahead(edge - [5.0, 0.0], edge), edge + [5.0, 0.0])  # two fit
 
 
 def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(square):
@@ -163,6 +169,7 @@ def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(s
 
     from planning.cycle import CycleConfig
     from policy_runtime.estimator import EstimatorConfig
+
     sc = make_scenario(*SHORT)
     noisy = dataclasses.replace(NOISE_FREE, estimator=EstimatorConfig(fix_sigma_m=2.0))
     PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE)
@@ -175,8 +182,11 @@ def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(s
 def test_a_planner_runtime_budgets_the_wind_it_is_given(square):
     """`guard_wind_mps`: the plan and the runtime's energy rule both budget the way home for it."""
     import dataclasses
+
     sc = make_scenario(*SHORT)
     rt = PlannerRuntime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, guard_wind_mps=6.0))
     assert square[-1].guard.wind_mps == 6.0 and rt.plan_cfg.guard.wind_mps == 6.0
-    assert rt.controller.rules[0].guard.j_per_m > PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE) \
-        .controller.rules[0].guard.j_per_m
+    assert (
+        rt.controller.rules[0].guard.j_per_m
+        > PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE).controller.rules[0].guard.j_per_m
+    )

@@ -25,10 +25,19 @@ def pilot():
 def test_bad_or_implausible_clock_samples_are_counted_and_change_nothing(pilot):
     pilot.restart("test")
     resets = pilot.counters["resets"]
-    bad = [None, [], {"slot": float("inf")}, {"slot": float("nan")}, {"slot": "3"}, {"slot": True},
-           {"slot": 10 ** 12}, {"slot": -1}, {"slot": 2, "clock": "fast"},
-           {"slot": 600},      # the end, while the vehicle's own time says slot -1
-           {"slot": 5}]        # far ahead of the vehicle's time
+    bad = [
+        None,
+        [],
+        {"slot": float("inf")},
+        {"slot": float("nan")},
+        {"slot": "3"},
+        {"slot": True},
+        {"slot": 10**12},
+        {"slot": -1},
+        {"slot": 2, "clock": "fast"},
+        {"slot": 600},  # the end, while the vehicle's own time says slot -1
+        {"slot": 5},
+    ]  # far ahead of the vehicle's time
     before = pilot.counters["bad_clock"]
     for tick in bad:
         pilot.handle_tick(tick)
@@ -42,11 +51,11 @@ def test_a_clock_the_vehicle_agrees_with_is_followed(pilot):
     before = pilot.counters["bad_clock"]
     pilot.handle_tick({"slot": 0, "clock": "x20"})
     assert pilot.tick_slot == 0 and pilot.wait_s == pytest.approx(min(0.25, 0.3 * 1.0 / 20))
-    pilot.v.last_time_ms = 41_000                       # the vehicle's telemetry is at slot 41
+    pilot.v.last_time_ms = 41_000  # the vehicle's telemetry is at slot 41
     pilot.handle_tick({"slot": 42, "clock": "lockstep"})
     assert pilot.tick_slot == 42
     pilot.v.decided_slot = 42
-    pilot.handle_tick({"slot": 3})                      # the clock went back: ignored, no reset
+    pilot.handle_tick({"slot": 3})  # the clock went back: ignored, no reset
     assert pilot.tick_slot == 42 and pilot.counters["bad_clock"] - before == 1
     pilot.v.last_time_ms = 599_000
     pilot.handle_tick({"slot": 600})
@@ -58,11 +67,12 @@ def test_peak_rss_is_the_runtimes_own_not_its_launchers():
     ru_maxrss keeps the parent's size across fork + exec on Linux, VmHWM does not."""
     import subprocess
     import sys
-    ballast = b"\x01" * (600 * 2**20)        # this process: 600 MB more, resident
+
+    ballast = b"\x01" * (600 * 2**20)  # this process: 600 MB more, resident
     code = "from policy_runtime.process import peak_rss_mb; print(peak_rss_mb())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     own = float(out.stdout.strip())
-    assert 20 < own < 400, own             # the imports of a runtime: ~100 MB, never the parent's 600+
+    assert 20 < own < 400, own  # the imports of a runtime: ~100 MB, never the parent's 600+
     assert len(ballast) == 600 * 2**20
 
 
@@ -70,29 +80,29 @@ def _fixes(pilot, stamps_ms):
     """LOCAL_POSITION_NED frames of vehicle 1 with these time_boot_ms, parsed as the runtime parses them."""
     m = pilot.m
     tx, rx = m.MAVLink(None, srcSystem=1, srcComponent=1), m.MAVLink(None)
-    return [rx.parse_char(m.MAVLink_local_position_ned_message(int(t), 10.0, 20.0, -80.0, 0, 0, 0).pack(tx))
-            for t in stamps_ms]
+    return [rx.parse_char(m.MAVLink_local_position_ned_message(int(t), 10.0, 20.0, -80.0, 0, 0, 0).pack(tx)) for t in stamps_ms]
 
 
 def test_a_stray_vehicle_time_neither_resets_the_runtime_nor_moves_its_clock(pilot):
     """Junk with random time_boot_ms among the vehicle's frames (an unsigned link) is left out and
     counted; a real jump (a restarted world: three frames in a row on a new timeline) still resets."""
     import random
+
     pilot.restart("test")
     resets = pilot.counters["resets"]
     ignored = pilot.counters.get("time_jumps_ignored", 0)
     rng = random.Random(5)
     stamps = []
-    for k in range(100):                           # 10 s of fixes at 10 Hz, a junk frame after each
-        stamps += [100_000 + 100 * k, rng.choice([rng.randrange(0, 98_000), rng.randrange(140_000, 2 ** 32)])]
+    for k in range(100):  # 10 s of fixes at 10 Hz, a junk frame after each
+        stamps += [100_000 + 100 * k, rng.choice([rng.randrange(0, 98_000), rng.randrange(140_000, 2**32)])]
     for msg in _fixes(pilot, stamps):
         pilot.telemetry.handle(1, msg)
     assert pilot.counters["resets"] == resets and pilot.v.last_time_ms == 109_900
     assert pilot.counters["time_jumps_ignored"] - ignored == 100
-    for msg in _fixes(pilot, [200, 300]):          # the world restarted: two frames are not enough ...
+    for msg in _fixes(pilot, [200, 300]):  # the world restarted: two frames are not enough ...
         pilot.telemetry.handle(1, msg)
     assert pilot.counters["resets"] == resets and pilot.v.last_time_ms == 109_900
-    for msg in _fixes(pilot, [400]):               # ... the third is
+    for msg in _fixes(pilot, [400]):  # ... the third is
         pilot.telemetry.handle(1, msg)
     assert pilot.counters["resets"] == resets + 1 and pilot.v.last_time_ms == 400
 
@@ -111,25 +121,32 @@ def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(
 
         def send(self, frame: bytes) -> None:
             pass
+
     key_path = tmp_path / "k"
     key = create_key_file(key_path)
     m = dialect.load()
     window = ReplayWindow()
     feed = TeammateFeed(m, Verifier(key, window))
-    pilot = Pilot(RuntimeProcessConfig(policy=POLICY, sysid=1, mavlink_key=str(key_path)), _Channel(), clock="world",
-                  feed=feed, window=window)
+    pilot = Pilot(
+        RuntimeProcessConfig(policy=POLICY, sysid=1, mavlink_key=str(key_path)),
+        _Channel(),
+        clock="world",
+        feed=feed,
+        window=window,
+    )
     assert pilot.telemetry.verifier is not None and pilot.telemetry.verifier.window is window
 
     def signed_fixes(sysid, stamps, link_id=None):
         tx = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
         sign_outgoing(tx, key, link_id=sysid if link_id is None else link_id)
         return b"".join(m.MAVLink_local_position_ned_message(t, 1.0, 2.0, -80.0, 0, 0, 0).pack(tx) for t in stamps)
+
     assert pilot.handle_sample(signed_fixes(2, range(0, 1000, 100))) == []
     assert pilot.counters["rejected_foreign"] == 10 and 1 not in pilot.telemetry.mate_pos
     own = signed_fixes(1, range(0, 500, 100))
     assert len(pilot.handle_sample(own)) == 5 and pilot.v.last_time_ms == 400
-    assert feed.parse(own, sysid=1) == []                       # the vehicle's own stream is no fleet copy
-    assert feed.parse(signed_fixes(2, [100]), sysid=2) == []     # neither is a teammate's
+    assert feed.parse(own, sysid=1) == []  # the vehicle's own stream is no fleet copy
+    assert feed.parse(signed_fixes(2, [100]), sysid=2) == []  # neither is a teammate's
     assert feed.counters["rejected_foreign"] == 6
     copies = signed_fixes(2, [200, 300], link_id=FLEET_LINK_ID)
     assert feed.parse(copies, sysid=3) == [] and feed.counters["rejected_foreign"] == 8

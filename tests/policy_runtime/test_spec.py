@@ -16,7 +16,7 @@ def test_each_kind_of_policy_argument():
     assert fleet.kind is PolicyKind.FLEET_ARTIFACT and fleet.is_fleet and fleet.is_artifact
     assert paper.kind is PolicyKind.PAPER_ARTIFACT and not paper.is_fleet and paper.is_artifact
     assert PolicySpec.parse("runs/some-run").kind is PolicyKind.RUN
-    assert PolicySpec.parse("missing.lbdpolicy").kind is PolicyKind.PAPER_ARTIFACT    # its loader says it is missing
+    assert PolicySpec.parse("missing.lbdpolicy").kind is PolicyKind.PAPER_ARTIFACT  # its loader says it is missing
 
 
 def test_the_kind_follows_the_file_as_it_changes(tmp_path):
@@ -25,7 +25,7 @@ def test_the_kind_follows_the_file_as_it_changes(tmp_path):
     assert not is_fleet_artifact(path) and PolicySpec.parse(path).kind is PolicyKind.PAPER_ARTIFACT
     shutil.copy(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy", path)
     assert is_fleet_artifact(path)
-    with zipfile.ZipFile(path, "w") as z:                # another file at the same path: read again
+    with zipfile.ZipFile(path, "w") as z:  # another file at the same path: read again
         z.writestr("manifest.json", '{"kind": "paper"}')
     assert not is_fleet_artifact(path)
 
@@ -48,7 +48,8 @@ def test_the_backend_is_chosen_in_one_place():
     import pytest
 
     from policy_runtime.actor_session import choose_backend, onnxruntime_available
-    assert onnxruntime_available()                      # the runtime extra is installed in the tests
+
+    assert onnxruntime_available()  # the runtime extra is installed in the tests
     assert choose_backend("auto", True, "a") == "onnxruntime" and choose_backend("auto", False, "a") == "torchscript"
     assert choose_backend("torchscript", True, "a") == "torchscript"
     with pytest.raises(ValueError, match="a.lbdpolicy has no ONNX actor"):

@@ -36,10 +36,11 @@ def test_the_scenarios_wind_becomes_arducopters():
     from sil.sitl_world import sitl_wind
     from world_model.disturbance import draw
     from world_model.dynamics import WorldModel
+
     sc = make_scenario("wind.speed_mps=6.0", "wind.from_deg=270.0", "wind.gust_std_mps=1.5")
     (speed, from_deg, turb), en = sitl_wind(sc, draw(WorldModel.from_scenario(sc), 1, 0).wind_mean_mps)
     assert (speed, turb) == (6.0, 1.5) and from_deg == pytest.approx(270.0)
-    np.testing.assert_allclose(en, (6.0, 0.0), atol=1e-12)        # from the west: the air moves east
+    np.testing.assert_allclose(en, (6.0, 0.0), atol=1e-12)  # from the west: the air moves east
     # a random direction is the episode's draw, the same the env flies
     sc = make_scenario("wind.speed_mps=4.0", "wind.random_direction=true")
     mean = draw(WorldModel.from_scenario(sc), 1, 5).wind_mean_mps
@@ -79,19 +80,27 @@ def test_refusals():
 
 
 def test_sitl_parameters_carry_the_scenario():
-    p = sitl_params(altitude_m=80.0, speed_mps=5.0, climb_mps=2.5, failsafe_fraction=0.15, initial_fraction=0.6,
-                    companion_sysid=191, companion_timeout_s=5.0, wind=(6.0, 270.0, 1.0))
+    p = sitl_params(
+        altitude_m=80.0,
+        speed_mps=5.0,
+        climb_mps=2.5,
+        failsafe_fraction=0.15,
+        initial_fraction=0.6,
+        companion_sysid=191,
+        companion_timeout_s=5.0,
+        wind=(6.0, 270.0, 1.0),
+    )
     assert p["WPNAV_SPEED"] == 500.0 and p["RTL_ALT"] == 8000.0 and p["RTL_ALT_FINAL"] == 8000.0
     # 4 cells, 3.5 V empty, 4.2 V full: 15 % -> 14.42 V, 60 % -> 15.68 V, 5 % -> 14.14 V
     assert p["BATT_LOW_VOLT"] == pytest.approx(14.42) and p["SIM_BATT_VOLTAGE"] == pytest.approx(15.68)
     assert p["BATT_CRT_VOLT"] == pytest.approx(14.14)
-    assert p["BATT_LOW_MAH"] == 0 and p["BATT_FS_LOW_ACT"] == 2       # voltage only; low -> RTL
+    assert p["BATT_LOW_MAH"] == 0 and p["BATT_FS_LOW_ACT"] == 2  # voltage only; low -> RTL
     assert p["MAV_GCS_SYSID"] == 191 and p["FS_GCS_ENABLE"] == 1 and p["FS_GCS_TIMEOUT"] == 5.0
     assert (p["SIM_WIND_SPD"], p["SIM_WIND_DIR"], p["SIM_WIND_TURB"]) == (6.0, 270.0, 1.0)
     off = sitl_params(80.0, 5.0, 2.5, 0.0, 0.6, 191, 0.0, (0.0, 0.0, 0.0))
     assert off["BATT_LOW_VOLT"] == 0 and off["FS_GCS_ENABLE"] == 0
     fast = sitl_params(80.0, 5.0, 2.5, 0.15, 0.6, 191, 5.0, (0.0, 0.0, 0.0), cruise_factor=1.06)
-    assert fast["WPNAV_SPEED"] == pytest.approx(530.0) and fast["RTL_SPEED"] == 500.0     # the cruise only
+    assert fast["WPNAV_SPEED"] == pytest.approx(530.0) and fast["RTL_SPEED"] == 500.0  # the cruise only
     with pytest.raises(ValueError, match="cruise_factor = 0.9"):
         ArduCopterConfig(cruise_factor=0.9).validate()
 
@@ -104,6 +113,7 @@ def test_the_runtimes_lead_their_targets_only_on_arducopter_and_budget_the_scena
     from sil.launch import LaunchConfig, runtime_config
     from world_model.dynamics import WorldModel
     from world_model.physics import worst_wind_j_per_m
+
     policy = str(Path(SCENARIO).parents[1] / "policies" / "fleet_mappo_tm.lbdpolicy")
     backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=sitl_binary())
     assert sitl_params(80.0, 5.0, 2.5, 0.15, 0.6, 191, 5.0, (0.0, 0.0, 0.0))["WPNAV_ACCEL"] == 250.0
@@ -123,10 +133,11 @@ def test_a_ground_launch_plans_the_tour_for_the_autopilots_takeoff(tmp_path):
     the paper scenario; airborne, a policy without a plan, or the user's own value: unchanged. An airborne
     launch with takeoff_slots set is refused (it flies from t = 0)."""
     from sil.launch import LaunchConfig, planned_for_the_ground
+
     policy = str(Path(SCENARIO).parents[1] / "policies" / "fleet_mappo_tm.lbdpolicy")
     assert ArduCopterConfig().takeoff_slots(80.0, 2.5, 1.0) == 36
     assert ArduCopterConfig(autopilot="arducopter").takeoff_slots(80.0, 2.5, 1.0) == 38
-    assert ArduCopterConfig().takeoff_slots(81.0, 2.5, 2.0) == 17 + 4            # 16.2 slots of climb
+    assert ArduCopterConfig().takeoff_slots(81.0, 2.5, 2.0) == 17 + 4  # 16.2 slots of climb
     backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=sitl_binary())
     for vehicles, slots in ((ArduCopterConfig(), 36), (backend, 38)):
         for pol in (policy, "heuristic:tour-targets", "heuristic:cycle"):
@@ -134,9 +145,11 @@ def test_a_ground_launch_plans_the_tour_for_the_autopilots_takeoff(tmp_path):
             got = planned_for_the_ground(cfg.validate()).scenario
             assert got.overrides == ("sensors.count=30", f"uav.takeoff_slots={slots}")
             assert got.load().uav.takeoff_slots == slots
-    unchanged = [LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy, airborne=True),
-                 LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy.replace("fleet_", "paper_")),
-                 LaunchConfig(scenario=ScenarioRef(SCENARIO, ("uav.takeoff_slots=40",)), policy=policy)]
+    unchanged = [
+        LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy, airborne=True),
+        LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy.replace("fleet_", "paper_")),
+        LaunchConfig(scenario=ScenarioRef(SCENARIO, ("uav.takeoff_slots=40",)), policy=policy),
+    ]
     for cfg in unchanged:
         assert planned_for_the_ground(cfg.validate()) == cfg
     with pytest.raises(ValueError, match="takeoff_slots = 40 with airborne"):
@@ -155,10 +168,18 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
     sent as a runtime sends them (session frame); the runtimes hear it in the session frame on the
     world's clock, and the battery ArduPilot reports follows the ledger, which the beam raises."""
     from sil.sitl_world import SitlWorld
+
     binary = sitl_binary()
     start = (30.0, -20.0)
-    sc = ScenarioRef(SCENARIO, ("uav.count=1", f"uav.start_positions_m=[[{start[0]}, {start[1]}]]",
-                                "uav.altitude_m=20", "uav.initial_energy_fraction=0.5")).load()
+    sc = ScenarioRef(
+        SCENARIO,
+        (
+            "uav.count=1",
+            f"uav.start_positions_m=[[{start[0]}, {start[1]}]]",
+            "uav.altitude_m=20",
+            "uav.initial_energy_fraction=0.5",
+        ),
+    ).load()
     world = SitlWorld(sc, WorldConfig(), ArduCopterConfig(autopilot="arducopter", sitl_binary=binary), 10.0, tmp_path)
     m = world.mav.m
     runtime = m.MAVLink(None, srcSystem=191, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -171,13 +192,16 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
         send(m.MAVLink_command_long_message(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params)))))
 
     def goto(east: float, north: float) -> None:
-        send(m.MAVLink_set_position_target_local_ned_message(world.slot_stamp_ms(), 1, 1, m.MAV_FRAME_LOCAL_NED,
-                                                             0b110111111000, north, east, -20.0, 0, 0, 0, 0, 0, 0, 0, 0))
+        send(
+            m.MAVLink_set_position_target_local_ned_message(
+                world.slot_stamp_ms(), 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, north, east, -20.0, 0, 0, 0, 0, 0, 0, 0, 0
+            )
+        )
 
     targets = [(60.0, 10.0), (0.0, 40.0)]
     try:
         world.start()
-        np.testing.assert_allclose(world.origin_en[0], start, atol=1.0)     # its EKF origin: where it stands
+        np.testing.assert_allclose(world.origin_en[0], start, atol=1.0)  # its EKF origin: where it stands
         np.testing.assert_allclose(world.pos[0], start, atol=1.0)
         heard, acks, reached, volts = [], [], [], []
         phase, t0, sent = "guided", time.monotonic(), -1e9
@@ -186,22 +210,21 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
                 time.sleep(0.001)
                 world.idle()
             msgs = _decode(m, world.step()[0])
-            heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS",
-                                                          "POSITION_TARGET_LOCAL_NED")]
+            heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS", "POSITION_TARGET_LOCAL_NED")]
             acks += [(x.command, x.result) for x in msgs if x.get_type() == "COMMAND_ACK"]
             r = world.vehicles[0].report
-            if world.substep == 0:      # the companion's heartbeat, once a slot
+            if world.substep == 0:  # the companion's heartbeat, once a slot
                 send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
-            retry = time.monotonic() - sent > 1.0      # as the runtime does: again until the vehicle shows it
+            retry = time.monotonic() - sent > 1.0  # as the runtime does: again until the vehicle shows it
             before = phase
             if phase == "guided" and r.mode == 4:
                 phase = "arm"
             elif phase == "arm" and r.armed:
                 phase = "takeoff"
-            elif phase == "takeoff" and not r.armed:     # ArduCopter disarms a landed vehicle after 10 s
+            elif phase == "takeoff" and not r.armed:  # ArduCopter disarms a landed vehicle after 10 s
                 phase = "arm"
             if phase != before:
-                sent = -1e9                              # the next command at once
+                sent = -1e9  # the next command at once
             if phase == "guided" and retry:
                 command(m.MAV_CMD_DO_SET_MODE, 1, 4)
                 sent = time.monotonic()
@@ -222,8 +245,10 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
             for x in msgs:
                 if x.get_type() == "BATTERY_STATUS":
                     volts.append((x.voltages[0] / 1000.0, float(world.state.uav_energy_j[0, 0] / sc.uav.capacity_j)))
-        assert len(reached) == 2, (f"reached {len(reached)} of 2 targets (phase {phase}, at {world.pos[0]}, "
-                                   f"ArduPilot said {list(world.vehicles[0].texts)})")
+        assert len(reached) == 2, (
+            f"reached {len(reached)} of 2 targets (phase {phase}, at {world.pos[0]}, "
+            f"ArduPilot said {list(world.vehicles[0].texts)})"
+        )
         assert (m.MAV_CMD_DO_SET_MODE, 0) in acks and (m.MAV_CMD_COMPONENT_ARM_DISARM, 0) in acks
         assert (m.MAV_CMD_NAV_TAKEOFF, 0) in acks
         # what the runtimes hear: the session frame (NED: x north, y east) and the world's clock
@@ -240,8 +265,8 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
         # the ledger's charge in ArduPilot's own battery report (voltage) and in battery_remaining
         batt = [x for x in heard if x.get_type() == "BATTERY_STATUS"][-1]
         frac = float(world.state.uav_energy_j[0, 0] / sc.uav.capacity_j)
-        assert abs(batt.battery_remaining - 100 * frac) <= 2.0       # (relayed up to a slot or two ago)
-        late = [(v, f) for v, f in volts[len(volts) // 2:]]
+        assert abs(batt.battery_remaining - 100 * frac) <= 2.0  # (relayed up to a slot or two ago)
+        late = [(v, f) for v, f in volts[len(volts) // 2 :]]
         assert all(abs(v - battery_voltage_v(f)) < 0.05 for v, f in late[-3:]), late[-3:]
         # inside R_c the beam charges faster than the vehicle spends: the ledger and the voltage rose
         assert world.episode.energy_received_j[0].sum() > 0
@@ -250,16 +275,22 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
         assert report["version"].startswith("ArduCopter ") and report["vehicles"][0]["armed"]
     finally:
         world.close()
-    assert world.vehicles[0].proc.poll() is not None           # stopped
+    assert world.vehicles[0].proc.poll() is not None  # stopped
 
 
 def test_a_dead_sitl_ends_the_world_naming_the_vehicle(tmp_path):
     from sil.arducopter import SitlError
     from sil.sitl_world import SitlWorld
+
     binary = sitl_binary()
     sc = ScenarioRef(SCENARIO, ("uav.count=1",)).load()
-    world = SitlWorld(sc, WorldConfig(), ArduCopterConfig(autopilot="arducopter", sitl_binary=binary,
-                                                           sitl_silence_timeout_s=1.0), 10.0, tmp_path)
+    world = SitlWorld(
+        sc,
+        WorldConfig(),
+        ArduCopterConfig(autopilot="arducopter", sitl_binary=binary, sitl_silence_timeout_s=1.0),
+        10.0,
+        tmp_path,
+    )
     try:
         world.start()
         world.vehicles[0].proc.kill()

@@ -16,13 +16,13 @@ def fleet(*extra):
 def test_arm_guided_takeoff_and_fly_at_the_scenario_speed():
     f, sc = fleet()
     p = np.array(sc.uav.start_positions_m, dtype=np.float64)
-    assert not f.takeoff(0, 80.0, p[0]).ok                      # not armed
+    assert not f.takeoff(0, 80.0, p[0]).ok  # not armed
     assert f.arm(0, True, p[0]).ok
     assert f.takeoff(0, 80.0, p[0]).reason == "takeoff needs GUIDED mode"
     assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.takeoff(0, 80.0, p[0]).ok
     assert f.vehicles[0].landed == Landed.TAKEOFF
-    assert f.goto(0, np.array([100.0, 0.0])).ok          # kept; flown once at altitude
-    for _ in range(40):                                          # 80 m at 2.5 m/s: 32 s
+    assert f.goto(0, np.array([100.0, 0.0])).ok  # kept; flown once at altitude
+    for _ in range(40):  # 80 m at 2.5 m/s: 32 s
         p = f.move(p, 1.0)
     v = f.vehicles[0]
     assert v.alt_m == 80.0 and v.landed == Landed.IN_AIR and f.at_altitude().tolist() == [True, False, False, False]
@@ -32,7 +32,7 @@ def test_arm_guided_takeoff_and_fly_at_the_scenario_speed():
     assert np.hypot(*(p[0] - start)) == pytest.approx(5.0) and v.speed_mps == pytest.approx(5.0)
     for _ in range(30):
         p = f.move(p, 0.5)
-    assert p[0].tolist() == [101.0, 0.0]                         # arrives exactly, no overshoot
+    assert p[0].tolist() == [101.0, 0.0]  # arrives exactly, no overshoot
 
 
 def test_command_refusals_name_the_reason():
@@ -56,7 +56,7 @@ def test_battery_failsafe_switches_to_rtl_into_the_charging_area():
     assert events == [(0, "battery failsafe: RTL to the charging area")]
     v = f.vehicles[0]
     assert v.mode == Mode.RTL and v.failsafe
-    assert v.target_xy.tolist() == pytest.approx([230.0, 0.0])   # R_c - margin, toward the site
+    assert v.target_xy.tolist() == pytest.approx([230.0, 0.0])  # R_c - margin, toward the site
     assert f.set_mode(0, Mode.GUIDED, p[0]).reason == "battery failsafe active"
     assert f.after_slot(p, energy, np.array([False, True, True, True])) == [(0, "battery exhausted: vehicle down")]
     assert f.vehicles[0].dead and f.goto(0, np.zeros(2)).reason == "vehicle is out of energy"
@@ -86,12 +86,12 @@ def test_guided_waypoints_reproduce_the_batched_env_exactly():
         a = rng.integers(0, 8, size=(1, 4))
         pos = w.uav_pos_m[0]
         for u in range(4):
-            f.goto(u, pos[u] + model.step_m * ACTION_DIRECTIONS[a[0, u]])   # refused outside the fence
+            f.goto(u, pos[u] + model.step_m * ACTION_DIRECTIONS[a[0, u]])  # refused outside the fence
         p = pos.copy()
         speed = np.zeros(4)
         for _ in range(10):
             p = f.move(p, sc.time.slot_s / 10)
-            speed += np.array([v.speed_mps for v in f.vehicles]) / 10    # slot-mean speed for eq. (4)
+            speed += np.array([v.speed_mps for v in f.vehicles]) / 10  # slot-mean speed for eq. (4)
         advance_slot(model, w, p[None], speed[None], flying=f.at_altitude()[None])
         f.after_slot(w.uav_pos_m[0], w.uav_energy_j[0], w.uav_alive[0])
         res = env.step(a)
@@ -105,9 +105,9 @@ def test_hold_modes_stop_where_the_vehicle_is_and_the_same_mode_changes_nothing(
     f, sc = fleet()
     p = np.array(sc.uav.start_positions_m, dtype=np.float64)
     f.start_airborne(p)
-    for mode in (Mode.BRAKE, Mode.LOITER, Mode.POSHOLD):     # MAVSDK hold(), QGroundControl pause, a pilot
+    for mode in (Mode.BRAKE, Mode.LOITER, Mode.POSHOLD):  # MAVSDK hold(), QGroundControl pause, a pilot
         assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.goto(0, np.array([100.0, 0.0]), 60.0).ok
-        p = f.move(p, 1.0)                                     # under way: 5 m east, 2.5 m down
+        p = f.move(p, 1.0)  # under way: 5 m east, 2.5 m down
         assert f.set_mode(0, mode, p[0]).ok
         v = f.vehicles[0]
         held, held_alt = p[0].copy(), v.alt_m
@@ -115,10 +115,10 @@ def test_hold_modes_stop_where_the_vehicle_is_and_the_same_mode_changes_nothing(
             p = f.move(p, 1.0)
         assert p[0].tolist() == held.tolist() and v.alt_m == held_alt and v.speed_mps == 0.0, mode
     assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.goto(0, np.array([100.0, 0.0])).ok
-    assert f.set_mode(0, Mode.GUIDED, p[0]).ok                 # already GUIDED: the target is kept
+    assert f.set_mode(0, Mode.GUIDED, p[0]).ok  # already GUIDED: the target is kept
     assert f.vehicles[0].target_xy.tolist() == [100.0, 0.0]
     assert "no mission" in f.set_mode(0, Mode.AUTO, p[0]).reason
-    assert "not emulated" in f.set_mode(0, 7, p[0]).reason        # CIRCLE
+    assert "not emulated" in f.set_mode(0, 7, p[0]).reason  # CIRCLE
     assert f.set_mode(0, Mode.STABILIZE, p[0]).reason == "STABILIZE in flight: no RC is emulated"
 
 
@@ -141,13 +141,13 @@ def test_velocity_targets_fly_for_three_seconds_and_stop_at_the_fence():
     f, sc = fleet("uav.count=1", "uav.start_positions_m=[[490,0]]")
     p = np.array([[490.0, 0.0]])
     f.start_airborne(p)
-    assert f.velocity(0, (-2.0, 0.0, 1.0)).ok                   # west 2 m/s, climbing 1 m/s
+    assert f.velocity(0, (-2.0, 0.0, 1.0)).ok  # west 2 m/s, climbing 1 m/s
     for _ in range(10):
         p = f.move(p, 0.5)
     v = f.vehicles[0]
-    assert p[0].tolist() == pytest.approx([484.0, 0.0]) and v.alt_m == pytest.approx(83.0)   # 3 s, then stopped
+    assert p[0].tolist() == pytest.approx([484.0, 0.0]) and v.alt_m == pytest.approx(83.0)  # 3 s, then stopped
     assert v.velocity_cmd is None and v.target_xy.tolist() == pytest.approx([484.0, 0.0])
-    assert f.velocity(0, (9.0, 0.0, 0.0)).ok                    # east, over the edge: capped at v, held at the fence
+    assert f.velocity(0, (9.0, 0.0, 0.0)).ok  # east, over the edge: capped at v, held at the fence
     for _ in range(6):
         p = f.move(p, 0.5)
     assert np.hypot(*p[0]) <= sc.area.radius_m and p[0][0] > 495.0
@@ -161,19 +161,19 @@ def test_change_speed_heading_and_rtl_climbing_first():
     assert f.set_speed(0, 1, 8.0).ok and f.goto(0, p[0] + np.array([0.0, 100.0])).ok
     p = f.move(p, 1.0)
     v = f.vehicles[0]
-    assert v.speed_mps == 8.0 and v.vel_en_mps == (0.0, 8.0) and v.heading_deg == 0.0      # north
-    assert f.goto(0, p[0] + np.array([-100.0, 0.0])).ok                                    # now west
+    assert v.speed_mps == 8.0 and v.vel_en_mps == (0.0, 8.0) and v.heading_deg == 0.0  # north
+    assert f.goto(0, p[0] + np.array([-100.0, 0.0])).ok  # now west
     p = f.move(p, 1.0)
-    assert v.heading_deg == 300.0 and v.yaw_rate_dps == -60.0                           # turning at 60 deg/s
+    assert v.heading_deg == 300.0 and v.yaw_rate_dps == -60.0  # turning at 60 deg/s
     p = f.move(p, 1.0)
     assert v.heading_deg == 270.0
     assert f.set_speed(0, 1, 50.0).reason.startswith("change speed: 50 m/s outside")
-    assert f.set_speed(0, 1, -2.0).ok and v.speed_limit_mps is None                         # back to the default
+    assert f.set_speed(0, 1, -2.0).ok and v.speed_limit_mps is None  # back to the default
     assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.goto(0, np.array([400.0, 0.0]), 40.0).ok
     for _ in range(90):
         p = f.move(p, 1.0)
     assert v.alt_m == 40.0 and p[0].tolist() == [400.0, 0.0]
-    assert f.rtl(0, p[0]).ok and v.climb_first                   # below the return altitude: climb first
+    assert f.rtl(0, p[0]).ok and v.climb_first  # below the return altitude: climb first
     start = p[0].copy()
     for _ in range(15):
         p = f.move(p, 1.0)
@@ -185,16 +185,21 @@ def test_change_speed_heading_and_rtl_climbing_first():
 
 def test_auto_flies_takeoff_speed_change_waypoints_with_a_hold_and_rtl_then_holds():
     from sil.mission import DO_CHANGE_SPEED, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_WAYPOINT, Step
+
     f, sc = fleet()
     p = np.array(sc.uav.start_positions_m, dtype=np.float64)
     v = f.vehicles[0]
-    steps = [Step(1, NAV_TAKEOFF, alt_m=20.0), Step(2, DO_CHANGE_SPEED, speed_mps=8.0),
-             Step(3, NAV_WAYPOINT, (1.0, 40.0), 20.0, hold_s=2.0), Step(4, NAV_WAYPOINT, (41.0, 40.0), None),
-             Step(5, NAV_RETURN_TO_LAUNCH)]
-    assert f.set_mode(0, Mode.AUTO, p[0]).ok and v.mode == Mode.AUTO     # disarmed: entered, it waits
-    assert f.arm(0, True, p[0]).reason and not v.armed                     # arming is refused in AUTO
+    steps = [
+        Step(1, NAV_TAKEOFF, alt_m=20.0),
+        Step(2, DO_CHANGE_SPEED, speed_mps=8.0),
+        Step(3, NAV_WAYPOINT, (1.0, 40.0), 20.0, hold_s=2.0),
+        Step(4, NAV_WAYPOINT, (41.0, 40.0), None),
+        Step(5, NAV_RETURN_TO_LAUNCH),
+    ]
+    assert f.set_mode(0, Mode.AUTO, p[0]).ok and v.mode == Mode.AUTO  # disarmed: entered, it waits
+    assert f.arm(0, True, p[0]).reason and not v.armed  # arming is refused in AUTO
     assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.arm(0, True, p[0]).ok
-    assert f.set_mode(0, Mode.AUTO, p[0]).reason == "AUTO: no mission uploaded"     # armed: a mission is needed
+    assert f.set_mode(0, Mode.AUTO, p[0]).reason == "AUTO: no mission uploaded"  # armed: a mission is needed
     assert f.arm(0, False, p[0]).ok
     f.set_mission(0, steps, 6, p[0])
     assert f.set_mode(0, Mode.GUIDED, p[0]).ok and f.arm(0, True, p[0]).ok and f.set_mode(0, Mode.AUTO, p[0]).ok
@@ -208,26 +213,33 @@ def test_auto_flies_takeoff_speed_change_waypoints_with_a_hold_and_rtl_then_hold
     reached = [n[1] for n in v.notices if n[0] == "reached"]
     # a DO_ item is done at once, never "reached" (ArduCopter's verify_command)
     assert reached == [1, 3, 4, 5] and v.mode == Mode.AUTO and ("text", "mission complete") in v.notices
-    assert max(speeds) == pytest.approx(8.0)                      # DO_CHANGE_SPEED; RTL at v afterwards
-    assert at_wp3 >= 20                                           # held 2 s at the waypoint
-    assert p[0].tolist() == pytest.approx(f.rtl_point(p[0]).tolist()) and v.alt_m == 80.0   # RTL_ALT = H
+    assert max(speeds) == pytest.approx(8.0)  # DO_CHANGE_SPEED; RTL at v afterwards
+    assert at_wp3 >= 20  # held 2 s at the waypoint
+    assert p[0].tolist() == pytest.approx(f.rtl_point(p[0]).tolist()) and v.alt_m == 80.0  # RTL_ALT = H
 
 
 def test_tuning_defaults_change_nothing_and_fence_zones_stop_velocity_targets():
     from sil.mission import Zones
+
     f, sc = fleet()
     t = f.vehicles[0].tuning
-    assert (t.rtl_alt_m, t.failsafe_fraction, t.companion_timeout_s, t.fence_radius_m, t.alt_max_m, t.wpnav_speed_mps) \
-        == (sc.uav.altitude_m, f.cfg.failsafe_fraction, f.cfg.companion_timeout_s, sc.area.radius_m, f.alt_max_m, None)
+    assert (t.rtl_alt_m, t.failsafe_fraction, t.companion_timeout_s, t.fence_radius_m, t.alt_max_m, t.wpnav_speed_mps) == (
+        sc.uav.altitude_m,
+        f.cfg.failsafe_fraction,
+        f.cfg.companion_timeout_s,
+        sc.area.radius_m,
+        f.alt_max_m,
+        None,
+    )
     p = np.zeros((4, 2))
     f.start_airborne(p)
     t.zones = Zones(exclude_circles=((0.0, 15.0, 5.0),))
     assert "exclusion circle" in f.goto(0, np.array([0.0, 15.0])).reason
-    assert f.goto(1, np.array([0.0, 15.0])).ok                      # another vehicle's fence is its own
+    assert f.goto(1, np.array([0.0, 15.0])).ok  # another vehicle's fence is its own
     assert f.velocity(0, (0.0, 5.0, 0.0)).ok
     for _ in range(60):
         p = f.move(p, 0.1)
-    assert 9.5 < p[0][1] <= 10.0 + 1e-9                              # stopped at the circle's edge
+    assert 9.5 < p[0][1] <= 10.0 + 1e-9  # stopped at the circle's edge
     t.fence_enable = False
     assert f.goto(0, np.array([0.0, 15.0])).ok
 
@@ -263,12 +275,13 @@ def test_a_vehicle_the_fence_closes_round_breaches_and_returns_one_never_inside_
     (FENCE_RADIUS shrunk under it, or a straight leg across an uploaded exclusion circle) switches to
     RTL with a STATUSTEXT; the conformance suite found ArduCopter doing so (fence_enabled_while_outside)."""
     from sil.mission import Zones
+
     f, _sc = fleet()
     p = np.array([[80.0, 0.0], [0.0, 1.0], [0.0, -1.0], [-1.0, 0.0]])
     f.start_airborne(p)
     p = f.move(p, 0.1)
     assert all(v.mode == Mode.GUIDED for v in f.vehicles)
-    f.vehicles[0].tuning.fence_radius_m = 50.0                  # vehicle 0 is 80 m out: breached
+    f.vehicles[0].tuning.fence_radius_m = 50.0  # vehicle 0 is 80 m out: breached
     p = f.move(p, 0.1)
     v = f.vehicles[0]
     assert v.mode == Mode.RTL and ("text", "geofence breached (outside the flight area): RTL") in v.notices

@@ -47,12 +47,26 @@ class Gcs:
         p = list(params) + [0.0] * (7 - len(params))
         return self.send(self.m.MAVLink_command_long_message(u + 1, 1, cmd, 0, *p), u)
 
-    def item(self, seq: int, command: int, lat: float = 0.0, lon: float = 0.0, alt: float = 0.0, kind: int = MISSION,
-             frame: int | None = None, param1: float = 0.0, u: int = 0) -> list:
+    def item(
+        self,
+        seq: int,
+        command: int,
+        lat: float = 0.0,
+        lon: float = 0.0,
+        alt: float = 0.0,
+        kind: int = MISSION,
+        frame: int | None = None,
+        param1: float = 0.0,
+        u: int = 0,
+    ) -> list:
         m = self.m
         frame = m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT if frame is None else frame
-        return self.send(m.MAVLink_mission_item_int_message(u + 1, 1, seq, frame, command, 0, 1, param1, 0, 0, 0,
-                                                            int(round(lat * 1e7)), int(round(lon * 1e7)), alt, kind), u)
+        return self.send(
+            m.MAVLink_mission_item_int_message(
+                u + 1, 1, seq, frame, command, 0, 1, param1, 0, 0, 0, int(round(lat * 1e7)), int(round(lon * 1e7)), alt, kind
+            ),
+            u,
+        )
 
     def upload(self, items: list[tuple], kind: int = MISSION, u: int = 0):
         """MISSION_COUNT, then each item the vehicle asks for; returns the final MISSION_ACK."""
@@ -70,8 +84,7 @@ class Gcs:
     def download(self, kind: int = MISSION, u: int = 0) -> list:
         (count,) = self.send(self.m.MAVLink_mission_request_list_message(u + 1, 1, kind), u)
         assert count.get_type() == "MISSION_COUNT" and count.mission_type == kind
-        items = [self.send(self.m.MAVLink_mission_request_int_message(u + 1, 1, k, kind), u)[0]
-                 for k in range(count.count)]
+        items = [self.send(self.m.MAVLink_mission_request_int_message(u + 1, 1, k, kind), u)[0] for k in range(count.count)]
         assert self.send(self.m.MAVLink_mission_ack_message(u + 1, 1, 0, kind), u) == []
         return items
 
@@ -88,19 +101,27 @@ def geodetic(gcs: Gcs, x_east_m: float, y_north_m: float) -> tuple[float, float]
 
 def test_sequence_numbers_increment_per_vehicle_and_every_command_gets_exactly_one_ack(gcs):
     m = gcs.m
-    commands = [(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED), (m.MAV_CMD_COMPONENT_ARM_DISARM, 1),
-                (m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20), (m.MAV_CMD_MISSION_START,),
-                (m.MAV_CMD_DO_SET_MISSION_CURRENT, 3), (m.MAV_CMD_DO_FENCE_ENABLE, 7), (m.MAV_CMD_DO_SET_MODE, 1, 99),
-                (m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION), (31337,), (m.MAV_CMD_DO_SET_HOME,),
-                (m.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan), (m.MAV_CMD_CONDITION_YAW, math.inf),
-                (m.MAV_CMD_DO_SET_MODE, 1, Mode.AUTO)]
+    commands = [
+        (m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED),
+        (m.MAV_CMD_COMPONENT_ARM_DISARM, 1),
+        (m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20),
+        (m.MAV_CMD_MISSION_START,),
+        (m.MAV_CMD_DO_SET_MISSION_CURRENT, 3),
+        (m.MAV_CMD_DO_FENCE_ENABLE, 7),
+        (m.MAV_CMD_DO_SET_MODE, 1, 99),
+        (m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+        (31337,),
+        (m.MAV_CMD_DO_SET_HOME,),
+        (m.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan),
+        (m.MAV_CMD_CONDITION_YAW, math.inf),
+        (m.MAV_CMD_DO_SET_MODE, 1, Mode.AUTO),
+    ]
     for u in (0, 1):
         for c in commands:
             replies = gcs.command(*c, u=u)
             acks = [x for x in replies if x.get_type() == "COMMAND_ACK"]
             assert len(acks) == 1 and acks[0].command == c[0] and acks[0].target_system == 255, (c, replies)
-        cmd_int = m.MAVLink_command_int_message(u + 1, 1, 0, m.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, math.nan,
-                                                0, 0, math.nan)
+        cmd_int = m.MAVLink_command_int_message(u + 1, 1, 0, m.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, math.nan, 0, 0, math.nan)
         assert [x.get_type() for x in gcs.send(cmd_int, u)].count("COMMAND_ACK") == 1
         gcs.upload([(16, 0, 0, 0), (16, *geodetic(gcs, 10, 10), 20)], u=u)
         gcs.download(u=u)
@@ -118,9 +139,9 @@ def test_upload_download_clear_partial_lists_and_types_apart(gcs):
     got = gcs.download()
     assert [(x.seq, x.command, x.mission_type) for x in got] == [(k, c[0], MISSION) for k, c in enumerate(mission)]
     assert got[2].x == int(round(lat * 1e7)) and got[2].z == 30.0 and got[2].get_type() == "MISSION_ITEM_INT"
-    legacy = gcs.send(m.MAVLink_mission_request_message(1, 1, 2, MISSION))[0]     # MISSION_REQUEST: float lat/lon
-    assert legacy.get_type() == "MISSION_ITEM" and legacy.x == pytest.approx(lat, abs=1e-5)   # float32
-    assert gcs.download(FENCE) == [] and gcs.download(RALLY) == []                     # other lists: their own
+    legacy = gcs.send(m.MAVLink_mission_request_message(1, 1, 2, MISSION))[0]  # MISSION_REQUEST: float lat/lon
+    assert legacy.get_type() == "MISSION_ITEM" and legacy.x == pytest.approx(lat, abs=1e-5)  # float32
+    assert gcs.download(FENCE) == [] and gcs.download(RALLY) == []  # other lists: their own
     part = gcs.send(m.MAVLink_mission_request_partial_list_message(1, 1, 1, 2, MISSION))
     assert [(x.get_type(), x.seq) for x in part] == [("MISSION_ITEM_INT", 1), ("MISSION_ITEM_INT", 2)]
     (req,) = gcs.send(m.MAVLink_mission_write_partial_list_message(1, 1, 2, 2, MISSION))
@@ -157,7 +178,7 @@ def test_mission_errors_are_answered_with_the_spec_results(gcs):
     assert ack.type == m.MAV_MISSION_UNSUPPORTED
     gcs.send(m.MAVLink_mission_count_message(1, 1, 2, MISSION))
     gcs.item(0, 16)
-    (ack, _) = gcs.item(1, 16, *geodetic(gcs, 1, 1), 400.0, frame=m.MAV_FRAME_GLOBAL_INT)   # 400 m AMSL: underground
+    (ack, _) = gcs.item(1, 16, *geodetic(gcs, 1, 1), 400.0, frame=m.MAV_FRAME_GLOBAL_INT)  # 400 m AMSL: underground
     assert ack.type == m.MAV_MISSION_INVALID_PARAM7
     (ack, _) = gcs.send(m.MAVLink_mission_request_int_message(1, 1, 5, MISSION))
     assert ack.type == m.MAV_MISSION_INVALID_SEQUENCE
@@ -173,7 +194,7 @@ def test_mission_errors_are_answered_with_the_spec_results(gcs):
         if acks:
             break
     assert asked == [0] * 5 and acks[0].type == m.MAV_MISSION_OPERATION_CANCELLED and acks[0].mission_type == RALLY
-    assert gcs.download() == [] and gcs.download(RALLY) == []           # nothing half-uploaded
+    assert gcs.download() == [] and gcs.download(RALLY) == []  # nothing half-uploaded
 
 
 def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
@@ -181,18 +202,18 @@ def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
 
     def set_(name: str, value: float, u: int = 0):
         return gcs.send(m.MAVLink_param_set_message(u + 1, 1, name.encode(), value, m.MAV_PARAM_TYPE_REAL32), u)
+
     (p,) = set_("WPNAV_SPEED", 600.0)
-    assert (p.param_id, p.param_value, p.param_count, p.param_type) == ("WPNAV_SPEED", 600.0, 10,
-                                                                      m.MAV_PARAM_TYPE_REAL32)
+    assert (p.param_id, p.param_value, p.param_count, p.param_type) == ("WPNAV_SPEED", 600.0, 10, m.MAV_PARAM_TYPE_REAL32)
     (p,) = gcs.send(m.MAVLink_param_request_read_message(1, 1, b"WPNAV_SPEED", -1))
-    assert p.param_value == 600.0                                       # kept for the session
+    assert p.param_value == 600.0  # kept for the session
     (p,) = gcs.send(m.MAVLink_param_request_read_message(2, 1, b"WPNAV_SPEED", -1), 1)
-    assert p.param_value == 500.0                                       # each autopilot has its own
+    assert p.param_value == 500.0  # each autopilot has its own
     p, txt = set_("LBD_RADIUS", 10.0)
     assert p.param_value == 250.0 and "read-only" in txt.text
     p, txt = set_("BATT_CAPACITY_J", 1.0)
     assert p.param_value == gcs.world.scenario.uav.capacity_j and "read-only" in txt.text
-    p, txt = set_("FENCE_ALT_MAX", 10.0)                                # below H
+    p, txt = set_("FENCE_ALT_MAX", 10.0)  # below H
     assert p.param_value == 120.0 and "FENCE_ALT_MAX" in txt.text
     (txt,) = set_("NO_SUCH", 1.0)
     assert "unknown parameter" in txt.text
@@ -204,12 +225,24 @@ def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
     p, txt = set_("MAV_SYSID", 7.0)
     assert p.param_value == 1.0 and "read-only" in txt.text
     v, t = gcs.world.fleet.vehicles[0], gcs.world.fleet.vehicles[0].tuning
-    for name, value in (("RTL_ALT", 9000.0), ("BATT_LOW_PCT", 30.0), ("FENCE_RADIUS", 300.0), ("FENCE_ALT_MAX", 150.0),
-                        ("FS_COMP_TIMEOUT", 2.0), ("FENCE_ENABLE", 0.0)):
+    for name, value in (
+        ("RTL_ALT", 9000.0),
+        ("BATT_LOW_PCT", 30.0),
+        ("FENCE_RADIUS", 300.0),
+        ("FENCE_ALT_MAX", 150.0),
+        ("FS_COMP_TIMEOUT", 2.0),
+        ("FENCE_ENABLE", 0.0),
+    ):
         (p,) = set_(name, value)
         assert p.param_value == value
-    assert (t.rtl_alt_m, t.failsafe_fraction, t.fence_radius_m, t.alt_max_m, t.companion_timeout_s, t.fence_enable) \
-        == (90.0, 0.3, 300.0, 150.0, 2.0, False)
+    assert (t.rtl_alt_m, t.failsafe_fraction, t.fence_radius_m, t.alt_max_m, t.companion_timeout_s, t.fence_enable) == (
+        90.0,
+        0.3,
+        300.0,
+        150.0,
+        2.0,
+        False,
+    )
     params = gcs.send(m.MAVLink_param_request_list_message(1, 1))
     assert [x.param_index for x in params] == list(range(10)) and params[1].param_value == 9000.0
     # they take effect: FENCE_RADIUS 300 m refuses a target 400 m out, BATT_LOW_PCT the failsafe, RTL_ALT its height
@@ -221,11 +254,11 @@ def test_params_set_take_effect_echo_and_read_only_ones_are_refused(gcs):
     lat, lon = geodetic(gcs, 0.0, 400.0)
     ack, txt = gcs.command(m.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, lat, lon, 0.0)
     assert ack.result == m.MAV_RESULT_FAILED and "outside the flight area" in txt.text
-    set_("BATT_LOW_PCT", 70.0)              # above the 60 % the vehicles start with: the failsafe's RTL
+    set_("BATT_LOW_PCT", 70.0)  # above the 60 % the vehicles start with: the failsafe's RTL
     got = gcs.step(10)[0]
     assert v.mode == Mode.RTL and any("battery failsafe" in getattr(x, "text", "") for x in got)
-    gcs.step(290)                           # 70 m at 2.5 m/s
-    assert v.alt_m == 90.0                  # RTL_ALT
+    gcs.step(290)  # 70 m at 2.5 m/s
+    assert v.alt_m == 90.0  # RTL_ALT
 
 
 def test_auto_flies_an_uploaded_mission_at_wpnav_speed_and_reports_its_progress(gcs):
@@ -233,11 +266,14 @@ def test_auto_flies_an_uploaded_mission_at_wpnav_speed_and_reports_its_progress(
     v = world.fleet.vehicles[0]
     start = world.pos[0].copy()
     legs = [start + d for d in ([0.0, 60.0], [60.0, 60.0], [60.0, 0.0])]
-    mission = [(16, 0.0, 0.0, 0.0), (22, 0.0, 0.0, 30.0)] + [(16, *geodetic(gcs, *xy), 30.0) for xy in legs[:2]] + \
-        [(21, *geodetic(gcs, *legs[2]), 0.0)]
+    mission = (
+        [(16, 0.0, 0.0, 0.0), (22, 0.0, 0.0, 30.0)]
+        + [(16, *geodetic(gcs, *xy), 30.0) for xy in legs[:2]]
+        + [(21, *geodetic(gcs, *legs[2]), 0.0)]
+    )
     assert gcs.upload(mission).type == m.MAV_MISSION_ACCEPTED
     (ack,) = [x for x in gcs.command(m.MAV_CMD_MISSION_START) if x.get_type() == "COMMAND_ACK"]
-    assert ack.result == m.MAV_RESULT_ACCEPTED and v.mode == Mode.AUTO and not v.armed   # disarmed: AUTO, waiting
+    assert ack.result == m.MAV_RESULT_ACCEPTED and v.mode == Mode.AUTO and not v.armed  # disarmed: AUTO, waiting
     assert gcs.send(m.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 600.0, 9))[0].param_value == 600.0
     gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED)
     gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -257,8 +293,8 @@ def test_auto_flies_an_uploaded_mission_at_wpnav_speed_and_reports_its_progress(
         if not v.armed:
             break
     assert reached == [1, 2, 3, 4] and not v.armed and v.alt_m == 0.0
-    assert world.pos[0] == pytest.approx(legs[2], abs=0.02)      # degE7: about a centimetre
-    assert max(speeds) == pytest.approx(6.0)                              # WPNAV_SPEED 600 cm/s
+    assert world.pos[0] == pytest.approx(legs[2], abs=0.02)  # degE7: about a centimetre
+    assert max(speeds) == pytest.approx(6.0)  # WPNAV_SPEED 600 cm/s
     assert [c[0] for c in current][:1] == [1] and {c[1] for c in current} == {5}
     assert current[-1][2] == m.MISSION_STATE_COMPLETE and "mission complete" in texts
     assert v.mode == Mode.AUTO
@@ -266,7 +302,7 @@ def test_auto_flies_an_uploaded_mission_at_wpnav_speed_and_reports_its_progress(
     (cur,) = gcs.send(m.MAVLink_mission_set_current_message(1, 1, 2))
     assert cur.get_type() == "MISSION_CURRENT" and cur.seq == 2
     ack, txt = gcs.command(m.MAV_CMD_DO_SET_MISSION_CURRENT, 9)
-    assert ack.result == m.MAV_RESULT_DENIED and "no item 9" in txt.text      # a bad parameter, as ArduCopter says
+    assert ack.result == m.MAV_RESULT_DENIED and "no item 9" in txt.text  # a bad parameter, as ArduCopter says
 
 
 def test_auto_on_the_ground_needs_a_takeoff_and_an_uploaded_fence_fences(gcs):
@@ -275,7 +311,7 @@ def test_auto_on_the_ground_needs_a_takeoff_and_an_uploaded_fence_fences(gcs):
     gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.GUIDED)
     gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     ack, txt = gcs.command(m.MAV_CMD_DO_SET_MODE, 1, Mode.AUTO)
-    assert ack.result == m.MAV_RESULT_FAILED and "no mission" in txt.text      # armed: AUTO needs a mission
+    assert ack.result == m.MAV_RESULT_FAILED and "no mission" in txt.text  # armed: AUTO needs a mission
     gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     start = world.pos[0].copy()
     inside, blocked = start + [0.0, 50.0], start + [0.0, 150.0]
@@ -319,14 +355,15 @@ def test_rtl_goes_to_a_rally_point_the_beam_reaches_and_companion_targets_keep_t
     good, far = site + [30.0, 0.0], f.model.center_m + [0.0, 480.0]
     assert gcs.upload([(5100, *geodetic(gcs, *far), 80.0), (5100, *geodetic(gcs, *good), 80.0)], RALLY).type == 0
     assert f.rtl_point(world.pos[0] + [5.0, 5.0], 0).tolist() == pytest.approx(good.tolist(), abs=0.02)
-    assert f.rtl_point(world.pos[1], 1).tolist() == pytest.approx(f.rtl_point(world.pos[1]).tolist())   # vehicle 2: none
+    assert f.rtl_point(world.pos[1], 1).tolist() == pytest.approx(f.rtl_point(world.pos[1]).tolist())  # vehicle 2: none
     # WPNAV_SPEED set by a ground station: its targets fly at it, the companion's at v (the env's moves)
     gcs.send(m.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 900.0, 9))
     f.start_airborne(world.pos)
     companion = m.MAVLink(None, srcSystem=191, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER)
     north, east = world.pos[0][1] + 40.0, world.pos[0][0]
-    target = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, north, east,
-                                                             -80.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    target = m.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, north, east, -80.0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
     world.receive(0, target.pack(companion))
     gcs.step(2)
     assert f.vehicles[0].speed_mps == pytest.approx(world.scenario.uav.speed_mps)
@@ -343,7 +380,8 @@ def test_ftp_requests_are_answered_so_that_a_client_falls_back_at_once(gcs):
         (reply,) = gcs.send(m.MAVLink_file_transfer_protocol_message(0, 1, 1, list(payload.ljust(251, b"\0"))))
         assert reply.get_type() == "FILE_TRANSFER_PROTOCOL" and reply.target_system == 255
         return bytes(reply.payload)
-    nak = ftp(4)                                                   # OpenFileRO
-    assert (nak[0], nak[3], nak[4], nak[5], nak[12]) == (8, 129, 1, 4, 10)     # seq + 1, NAK FileNotFound
-    assert ftp(5)[12] == 4                                         # ReadFile: InvalidSession
-    assert ftp(2)[3] == 128                                        # ResetSessions: ACK
+
+    nak = ftp(4)  # OpenFileRO
+    assert (nak[0], nak[3], nak[4], nak[5], nak[12]) == (8, 129, 1, 4, 10)  # seq + 1, NAK FileNotFound
+    assert ftp(5)[12] == 4  # ReadFile: InvalidSession
+    assert ftp(2)[3] == 128  # ResetSessions: ACK

@@ -15,7 +15,7 @@ from wire.frames import Intake
 from wire.signing import keep_time
 
 POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
-SAMPLES_PER_PARSER = 55_000          # > 10^5 samples in all, many of them holding several frames
+SAMPLES_PER_PARSER = 55_000  # > 10^5 samples in all, many of them holding several frames
 
 
 def test_fuzzed_frames_into_the_world_raise_nothing_and_every_piece_is_counted():
@@ -26,12 +26,12 @@ def test_fuzzed_frames_into_the_world_raise_nothing_and_every_piece_is_counted()
     for k in range(SAMPLES_PER_PARSER):
         sysid, data = next(fuzz)
         intake = Intake()
-        world.receive(sysid - 1, data, intake=intake)       # must not raise, whatever the bytes
+        world.receive(sysid - 1, data, intake=intake)  # must not raise, whatever the bytes
         assert data == b"" or intake.accepted or intake.rejected, data.hex()
         accepted += len(intake.accepted)
         rejected += len(intake.rejected)
         if k % 500 == 0:
-            world.step()                           # time passes: replay windows, failsafes, telemetry
+            world.step()  # time passes: replay windows, failsafes, telemetry
     links = world.mav.links
     assert sum(lk.stats.received for lk in links) == accepted > 1000
     assert sum(lk.stats.bad_frames for lk in links) + world.mav.rejections().total() == rejected > 10_000
@@ -39,7 +39,7 @@ def test_fuzzed_frames_into_the_world_raise_nothing_and_every_piece_is_counted()
     # still a working vehicle: a clean, fresh command is obeyed
     m = world.mav.m
     tx = companion_tx(m, 1)
-    keep_time(tx)       # later than every fuzzed frame: not a replay
+    keep_time(tx)  # later than every fuzzed frame: not a replay
     world.receive(0, m.MAVLink_command_long_message(1, 1, m.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx))
     assert world.fleet.vehicles[0].mode.name == "LAND"
 
@@ -62,11 +62,11 @@ def test_fuzzed_telemetry_into_a_runtime_raises_nothing_and_every_sample_is_coun
     before = sum(pilot.counters[k] for k in names)
     for _ in range(SAMPLES_PER_PARSER):
         _, data = next(fuzz)
-        pilot.handle_sample(data)                  # must not raise
+        pilot.handle_sample(data)  # must not raise
         pilot.step()
         pilot.poll()
         after = sum(pilot.counters[k] for k in names)
-        assert after > before or data == b"", data.hex()    # every sample leaves a trace in the counters
+        assert after > before or data == b"", data.hex()  # every sample leaves a trace in the counters
         before = after
     c = pilot.counters
     assert c["frames_in"] > 1000 and c["bad_frames"] > 10_000 and c["rejected_replay"] > 0

@@ -19,25 +19,39 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     doc = json.loads(json.dumps(world.metrics() | {"runtimes": {"1": {"phase": "mission"}}}))
     assert _metrics_ok(doc)
     assert "slot    1" in render_status(doc, {1: {"phase": "mission"}})
-    for fake in ({"slot": 1}, [], None, "x", {**doc, "slot": "1"}, {**doc, "uavs": [{"sysid": 1}]},
-                 {**doc, "runtimes": {"one": {}}}, {**doc, "peak_aoi_s": True}, {**doc, "collisions": "0"},
-                 {**doc, "uavs": [{k: v for k, v in u.items() if k != "alt_m"} for u in doc["uavs"]]},
-                 {k: v for k, v in doc.items() if k != "sensors"}):
+    for fake in (
+        {"slot": 1},
+        [],
+        None,
+        "x",
+        {**doc, "slot": "1"},
+        {**doc, "uavs": [{"sysid": 1}]},
+        {**doc, "runtimes": {"one": {}}},
+        {**doc, "peak_aoi_s": True},
+        {**doc, "collisions": "0"},
+        {**doc, "uavs": [{k: v for k, v in u.items() if k != "alt_m"} for u in doc["uavs"]]},
+        {k: v for k, v in doc.items() if k != "sensors"},
+    ):
         assert not _metrics_ok(fake), fake
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["launch", "--duration", "-5"], "--duration: duration_s = -5.0: must be a finite number >= 0"),
-    (["launch", "--latency", "inf"], "--latency: latency_s = inf: must be a finite number >= 0"),
-    (["launch", "--drop-rate", "1"], "--drop-rate: drop_rate = 1"),
-    (["world", "--lockstep-timeout", "nan"], "--lockstep-timeout: lockstep_timeout_s = nan: must be a finite number > 0"),
-    (["world", "--start-timeout", "0"], "--start-timeout: start_timeout_s = 0.0: must be a finite number > 0"),
-    (["closed-loop", "--gps-noise", "-1"], "--gps-noise: gps_noise_m = -1.0: must be a finite number >= 0"),
-    (["launch", "--autopilot", "arducopter", "--set", "dynamics.model=arducopter"],
-     "dynamics.model = 'arducopter' models the emulated autopilot: with --autopilot arducopter"),
-    (["launch", "--port", "7447", "--router", "tcp/127.0.0.1:7448"], "with a router the world listens nowhere"),
-    (["launch", "--router", "tcp/127.0.0.1:99999"], "99999"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["launch", "--duration", "-5"], "--duration: duration_s = -5.0: must be a finite number >= 0"),
+        (["launch", "--latency", "inf"], "--latency: latency_s = inf: must be a finite number >= 0"),
+        (["launch", "--drop-rate", "1"], "--drop-rate: drop_rate = 1"),
+        (["world", "--lockstep-timeout", "nan"], "--lockstep-timeout: lockstep_timeout_s = nan: must be a finite number > 0"),
+        (["world", "--start-timeout", "0"], "--start-timeout: start_timeout_s = 0.0: must be a finite number > 0"),
+        (["closed-loop", "--gps-noise", "-1"], "--gps-noise: gps_noise_m = -1.0: must be a finite number >= 0"),
+        (
+            ["launch", "--autopilot", "arducopter", "--set", "dynamics.model=arducopter"],
+            "dynamics.model = 'arducopter' models the emulated autopilot: with --autopilot arducopter",
+        ),
+        (["launch", "--port", "7447", "--router", "tcp/127.0.0.1:7448"], "with a router the world listens nowhere"),
+        (["launch", "--router", "tcp/127.0.0.1:99999"], "99999"),
+    ],
+)
 def test_bad_numbers_on_the_command_line_name_the_flag(argv, message, capsys, tmp_path):
     assert main(argv + (["--out", str(tmp_path / "run")] if argv[0] == "launch" else [])) == 2
     assert message in capsys.readouterr().err
@@ -58,23 +72,30 @@ def test_a_child_whose_named_parent_is_gone_exits_at_once():
     import sys
 
     from wire.supervision import PARENT_PID_ENV
-    gone = "1" if os.getppid() != 1 else "2"      # not our parent: as if the launcher had died
+
+    gone = "1" if os.getppid() != 1 else "2"  # not our parent: as if the launcher had died
     code = "from wire.supervision import exit_with_parent; exit_with_parent(); print('still here')"
-    p = subprocess.run([sys.executable, "-c", code], env=os.environ | {PARENT_PID_ENV: gone}, capture_output=True,
-                       text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-c", code], env=os.environ | {PARENT_PID_ENV: gone}, capture_output=True, text=True, timeout=60
+    )
     assert p.returncode == 1 and f"parent process {gone} is gone" in p.stderr and "still here" not in p.stdout
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert p.returncode == 0 and "still here" in p.stdout       # no parent named: nothing to watch
+    assert p.returncode == 0 and "still here" in p.stdout  # no parent named: nothing to watch
 
 
 def test_a_zenoh_config_reaches_every_process_of_the_session_by_role(tmp_path):
     from sil.launch import LaunchConfig, runtime_config, world_config
     from world_model.scenario import ScenarioRef
+
     for role in ("observer", "uav1", "uav2", "uav3", "uav4"):
         (tmp_path / f"{role}.json5").write_text('{ mode: "client", connect: { endpoints: ["tcp/192.0.2.1:7447"] } }')
     (tmp_path / "world.json5").write_text('{ mode: "client" }')
-    cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml"), policy="heuristic:cycle",
-                       zenoh_config=str(tmp_path / "{role}.json5"), out=str(tmp_path / "run")).validate()
+    cfg = LaunchConfig(
+        scenario=ScenarioRef("scenarios/paper.toml"),
+        policy="heuristic:cycle",
+        zenoh_config=str(tmp_path / "{role}.json5"),
+        out=str(tmp_path / "run"),
+    ).validate()
     ep = "tcp/127.0.0.1:7000"
     world = world_config(cfg, ep, 4, tmp_path).link
     rt3 = runtime_config(cfg, ep, 3, tmp_path).link
@@ -95,10 +116,13 @@ def test_a_stopped_process_ends_after_two_quick_signals_and_within_its_stop_dead
     import subprocess
     import sys
     import time
-    code = ("import sys, time; from wire.supervision import stop_on_signals\n"
-            "stop = stop_on_signals(1.0); print('ready', flush=True)\n"
-            "while not stop.wait(0.01): pass\n"
-            f"time.sleep({shutdown_s}); print('closed', flush=True)")
+
+    code = (
+        "import sys, time; from wire.supervision import stop_on_signals\n"
+        "stop = stop_on_signals(1.0); print('ready', flush=True)\n"
+        "while not stop.wait(0.01): pass\n"
+        f"time.sleep({shutdown_s}); print('closed', flush=True)"
+    )
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert p.stdout.readline().strip() == "ready"
@@ -115,14 +139,21 @@ def test_a_stopped_process_ends_after_two_quick_signals_and_within_its_stop_dead
 
 def test_an_earlier_sessions_files_move_aside_whole_and_nothing_else_moves(tmp_path):
     from sil.launch import archive_previous_session
+
     out = tmp_path / "run"
     out.mkdir()
-    assert archive_previous_session(out) is None          # an empty directory: nothing to move
-    written = {"session.tlog": b"\x00" * 8, "summary.json": b"{}", "runtime-3.jsonl": b"{}\n",
-               "runtime-1-4.out": b"x", "world.config.json": b"{}", "rejected.log": b""}
+    assert archive_previous_session(out) is None  # an empty directory: nothing to move
+    written = {
+        "session.tlog": b"\x00" * 8,
+        "summary.json": b"{}",
+        "runtime-3.jsonl": b"{}\n",
+        "runtime-1-4.out": b"x",
+        "world.config.json": b"{}",
+        "rejected.log": b"",
+    }
     for name, data in written.items():
         (out / name).write_bytes(data)
-    (out / "mine.toml").write_text("[uav]\n")             # not a session's file: it stays
+    (out / "mine.toml").write_text("[uav]\n")  # not a session's file: it stays
     first = archive_previous_session(out)
     assert first is not None and first.parent == out / "previous"
     assert {f.name: f.read_bytes() for f in first.iterdir()} == written
@@ -130,7 +161,7 @@ def test_an_earlier_sessions_files_move_aside_whole_and_nothing_else_moves(tmp_p
     os.utime(out / "mine.toml")
     (out / "session.tlog").write_bytes(b"\x01" * 8)
     os.utime(out / "session.tlog", (first.stat().st_mtime, (first / "session.tlog").stat().st_mtime))
-    second = archive_previous_session(out)                # same start second: a folder of its own
+    second = archive_previous_session(out)  # same start second: a folder of its own
     assert second != first and second.name.startswith(first.name)
     assert (second / "session.tlog").read_bytes() == b"\x01" * 8
     assert (first / "session.tlog").read_bytes() == b"\x00" * 8
@@ -142,6 +173,7 @@ def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
     import sys
 
     from sil.launch import Proc
+
     code = "import sys, time; time.sleep(0.5); print('lbdsil world: error: the tlog cannot be written', file=sys.stderr)"
     p = Proc("world", [sys.executable, "-c", code + "; sys.exit(3)"], tmp_path)
     p.stderr.close()
@@ -157,9 +189,9 @@ def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
 def test_the_summary_carries_the_worlds_gcs_and_security_counters_and_the_dynamics(tmp_path):
     from sil.launch import LaunchConfig, _summarise
     from world_model.scenario import ScenarioRef
+
     gcs = {"sent": 12, "received": 3, "rejected_peer": 1, "rejected_unsigned": 2}
     (tmp_path / "world.json").write_text(json.dumps({"gcs": gcs, "security": {"signing": True}}))
-    cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml", ("dynamics.model=arducopter",)),
-                       policy="heuristic:cycle")
+    cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml", ("dynamics.model=arducopter",)), policy="heuristic:cycle")
     summary = _summarise(cfg, cfg.scenario.load(), tmp_path, {}, {}, 1.0, False, {})
     assert summary["gcs"] == gcs and summary["security"] == {"signing": True} and summary["dynamics"] == "arducopter"

@@ -18,11 +18,13 @@ def _tlog(path, slots: int, cut: int = 0) -> None:
     out = bytearray()
     for k in range(slots):
         ms = 1000 * k
-        for msg in (m.MAVLink_lbdsil_energy_status_message(ms, 1000.0 - k, 2000.0, 1),
-                    m.MAVLink_lbdsil_sensor_beacon_message(ms, 0, 10.0, 20.0, float(k), 0, 0),
-                    m.MAVLink_lbdsil_sensor_beacon_message(ms, 1, -5.0, 7.0, 2.0 * k, 0, 1)):
+        for msg in (
+            m.MAVLink_lbdsil_energy_status_message(ms, 1000.0 - k, 2000.0, 1),
+            m.MAVLink_lbdsil_sensor_beacon_message(ms, 0, 10.0, 20.0, float(k), 0, 0),
+            m.MAVLink_lbdsil_sensor_beacon_message(ms, 1, -5.0, 7.0, 2.0 * k, 0, 1),
+        ):
             out += struct.pack(">Q", 10**6 * k) + msg.pack(tx)
-    path.write_bytes(bytes(out[:len(out) - cut]))
+    path.write_bytes(bytes(out[: len(out) - cut]))
 
 
 def _read(path):
@@ -31,14 +33,14 @@ def _read(path):
 
 
 def test_every_slot_becomes_one_age_table_and_a_cut_record_is_left_out(tmp_path):
-    _tlog(tmp_path / "session.tlog", slots=5, cut=7)       # the last beacon is cut short
+    _tlog(tmp_path / "session.tlog", slots=5, cut=7)  # the last beacon is cut short
     got = export_mcap(tmp_path, tmp_path / "s.mcap")
     assert not got["tlog_whole"] and got["records"] == 14
     msgs = _read(tmp_path / "s.mcap")
     ages = [d for t, d in msgs if t == "/sensors/ages"]
     assert [a["slot"] for a in ages] == [0, 1, 2, 3, 4]
     assert ages[3]["age_s"] == [3.0, 6.0] and ages[3]["peak_age_s"] == 6.0 and ages[3]["x_m"] == [20.0, 7.0]
-    assert ages[4]["sensor_id"] == [0]                     # sensor 1's last beacon was the cut record
+    assert ages[4]["sensor_id"] == [0]  # sensor 1's last beacon was the cut record
     batt = [d for t, d in msgs if t == "/uav1/battery"]
     assert [b["fraction"] for b in batt] == [(1000.0 - k) / 2000.0 for k in range(5)]
     assert sum(t == "/mavlink" for t, _ in msgs) == 14

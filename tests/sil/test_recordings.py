@@ -32,16 +32,16 @@ def test_the_inbox_hands_out_at_most_max_items_and_accounts_for_every_sample():
     box = Inbox(maxlen=5, max_bytes=10_000, max_sample_bytes=100)
     for i in range(8):
         box.push(("k", bytes([i]) * 10))
-    box.push(("k", b"x" * 101))                    # oversize
-    assert box.reject_oversize(5000) and not box.reject_oversize(100)   # counted without a copy
-    assert [d[0] for _, d in box.drain(max_items=2)] == [3, 4]          # the oldest that were kept
+    box.push(("k", b"x" * 101))  # oversize
+    assert box.reject_oversize(5000) and not box.reject_oversize(100)  # counted without a copy
+    assert [d[0] for _, d in box.drain(max_items=2)] == [3, 4]  # the oldest that were kept
     assert box.queued() == 3 and box.drain(max_items=0) == []
     acc = box.accounting()
     assert acc == {"received": 10, "taken": 2, "queued": 3, "max_queued": 5, "dropped_full": 3, "dropped_oversize": 2}
     assert acc["received"] == acc["taken"] + acc["queued"] + acc["dropped_full"] + acc["dropped_oversize"]
     assert len(box.drain()) == 3 and box.queued() == 0
     box.push(("k", b"y" * 60))
-    box.push(("k", b"z" * 60))                     # the byte bound still holds after partial drains
+    box.push(("k", b"z" * 60))  # the byte bound still holds after partial drains
     assert box.drain(max_items=1) == [("k", b"y" * 60)] and box._bytes == 60
 
 
@@ -61,8 +61,8 @@ def test_an_intake_keeps_the_frames_that_parsed_and_names_the_cause_of_the_rest(
     intake = Intake()
     assert parse_sample(parser, m, bytes(unknown), intake=intake, known_only=True) == ([], 1)
     assert intake.cause == "unknown_message" and intake.rejected[0][1] == bytes(unknown)
-    assert len(parse_sample(parser, m, bytes(unknown))[0]) == 1                  # default: as before
-    intake = Intake()                                                              # signing: the verifier's cause
+    assert len(parse_sample(parser, m, bytes(unknown))[0]) == 1  # default: as before
+    intake = Intake()  # signing: the verifier's cause
     assert parse_sample(parser, m, good, Verifier(os.urandom(32)), intake) == ([], 0) and intake.cause == "unsigned"
     assert intake.accepted == [] and intake.rejected == [("unsigned", good)]
 
@@ -79,15 +79,16 @@ def test_a_short_write_is_cut_back_to_the_last_whole_record(tmp_path, monkeypatc
     def full_disk(fd, data):
         calls.append(len(data))
         if len(calls) == 1:
-            return real_write(fd, bytes(data[: len(data) // 2 + 5]))   # the disk fills mid-batch
+            return real_write(fd, bytes(data[: len(data) // 2 + 5]))  # the disk fills mid-batch
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
     monkeypatch.setattr("sil.recordings.os.write", full_disk)
     for i in range(3, 9):
         tlog.write(float(i), frame)
     with pytest.raises(RecordingError, match=r"cannot write .*s\.tlog: No space left on device \(ENOSPC\)") as exc:
         tlog.flush()
     assert exc.value.errno == errno.ENOSPC and exc.value.path == path
-    tlog.write(9.0, frame)                        # after the error: counted as lost, not written
+    tlog.write(9.0, frame)  # after the error: counted as lost, not written
     tlog.close()
     st, rec = check_tlog(path), 8 + len(frame)
     assert st["whole"] and st["records"] == 3 + 3 == tlog.frames and st["bytes"] == 6 * rec
@@ -101,8 +102,14 @@ def test_check_tlog_finds_where_the_framing_breaks(tmp_path, m):
     path = tmp_path / "x.tlog"
     good = (1).to_bytes(8, "big") + heartbeat(m)
     path.write_bytes(good * 2 + good[:11])
-    assert check_tlog(str(path)) | {"first_us": 0} == {"records": 2, "bytes": 2 * len(good) + 11, "whole": False,
-                                                        "broken_at": 2 * len(good), "first_us": 0, "last_us": 1}
+    assert check_tlog(str(path)) | {"first_us": 0} == {
+        "records": 2,
+        "bytes": 2 * len(good) + 11,
+        "whole": False,
+        "broken_at": 2 * len(good),
+        "first_us": 0,
+        "last_us": 1,
+    }
     path.write_bytes(b"")
     assert check_tlog(str(path))["whole"]
 
@@ -127,10 +134,11 @@ def test_json_is_written_atomically_and_failures_name_the_path(tmp_path, monkeyp
 
     def no_space(fd):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
     monkeypatch.setattr("sil.recordings.os.fsync", no_space)
     with pytest.raises(RecordingError, match="summary.json: No space left on device"):
         write_json_atomic(str(path), {"a": 2})
-    assert json.loads(path.read_text()) == {"a": 1} and os.listdir(tmp_path) == ["summary.json"]   # old one kept
+    assert json.loads(path.read_text()) == {"a": 1} and os.listdir(tmp_path) == ["summary.json"]  # old one kept
     monkeypatch.undo()
     plain = tmp_path / "plain"
     plain.write_text("")
@@ -146,8 +154,20 @@ def test_json_is_written_atomically_and_failures_name_the_path(tmp_path, monkeyp
 def _world(procs: Procs, name: str, tmp_path, clock: str = "x20"):
     out = tmp_path / name
     out.mkdir()
-    args = ["world", "--clock", clock, "--airborne", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--session", name,
-            "--tlog", str(out / "s.tlog"), "--summary", str(out / "summary.json")]
+    args = [
+        "world",
+        "--clock",
+        clock,
+        "--airborne",
+        "--listen",
+        f"tcp/127.0.0.1:{free_tcp_port()}",
+        "--session",
+        name,
+        "--tlog",
+        str(out / "s.tlog"),
+        "--summary",
+        str(out / "summary.json"),
+    ]
     return procs.start(name, args), out
 
 
@@ -180,11 +200,18 @@ def test_a_world_killed_at_any_point_leaves_a_readable_tlog_and_no_partial_summa
         early, early_out = _world(procs, "early", tmp_path)
         late, late_out = _world(procs, "late", tmp_path)
         time.sleep(0.3)
-        procs.stop(early, signal.SIGKILL)           # while it starts
+        procs.stop(early, signal.SIGKILL)  # while it starts
         # a few simulated seconds on the tlog (flushed once per simulated second), then the kill
-        wait_for(lambda: (late_out / "s.tlog").exists() and check_tlog(str(late_out / "s.tlog"))["last_us"] is not None
-                 and check_tlog(str(late_out / "s.tlog"))["last_us"] - check_tlog(str(late_out / "s.tlog"))["first_us"]
-                 >= 3_000_000, 30, "3 simulated seconds in the tlog")
+        wait_for(
+            lambda: (
+                (late_out / "s.tlog").exists()
+                and check_tlog(str(late_out / "s.tlog"))["last_us"] is not None
+                and check_tlog(str(late_out / "s.tlog"))["last_us"] - check_tlog(str(late_out / "s.tlog"))["first_us"]
+                >= 3_000_000
+            ),
+            30,
+            "3 simulated seconds in the tlog",
+        )
         assert late.poll() is None
         assert procs.stop(late, signal.SIGKILL) == -signal.SIGKILL
     assert _assert_readable(early_out, started) >= 0
@@ -196,8 +223,20 @@ def test_world_cli_names_an_unwritable_output_in_one_line(tmp_path):
     plain = tmp_path / "plain"
     plain.write_text("")
     with Procs(tmp_path) as procs:
-        p = procs.start("bad", ["world", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--session", "bad",
-                                "--tlog", str(plain / "s.tlog"), "--duration", "1"])
+        p = procs.start(
+            "bad",
+            [
+                "world",
+                "--listen",
+                f"tcp/127.0.0.1:{free_tcp_port()}",
+                "--session",
+                "bad",
+                "--tlog",
+                str(plain / "s.tlog"),
+                "--duration",
+                "1",
+            ],
+        )
         assert p.wait(60) == 1
     err = (tmp_path / "bad.log").read_text().strip().splitlines()
     assert err == [f"lbdsil world: error: cannot write {plain / 's.tlog'}: Not a directory (ENOTDIR)"], err
@@ -205,6 +244,7 @@ def test_world_cli_names_an_unwritable_output_in_one_line(tmp_path):
 
 def test_bad_input_pool_is_all_refused(m):
     from benchmarks.flood import bad_input_pool
+
     parser = new_parser(m)
     pool = bad_input_pool(4)
     for sysid, data in pool[:1000]:

@@ -20,9 +20,10 @@ def report():
 def test_the_emulated_vehicle_answers_as_arducopter_outside_the_deliberate_list(report):
     assert report["cases"] == len(CASES) >= 50
     assert report["mismatch"] == [], "\n".join(
-        f"{d['case']}.{d['key']}: ArduCopter {d['sitl']!r}, emulated {d['emulated']!r}" for d in report["mismatch"])
+        f"{d['case']}.{d['key']}: ArduCopter {d['sitl']!r}, emulated {d['emulated']!r}" for d in report["mismatch"]
+    )
     assert report["match"] + len({d["case"] for d in report["deliberate"]}) >= report["cases"]
-    for d in report["deliberate"]:          # each one is real: ArduCopter did answer otherwise
+    for d in report["deliberate"]:  # each one is real: ArduCopter did answer otherwise
         assert d["sitl"] != d["emulated"] and d["why"]
 
 
@@ -31,16 +32,20 @@ def test_a_changed_emulation_makes_cases_fail(report, monkeypatch):
     """The emulation answering a refused command with DENIED (as it did before the suite found that
     ArduCopter says FAILED) is caught by the cases that refuse something."""
     from sil.vehicle import MavlinkFleet
+
     ack = MavlinkFleet._ack
 
     def denying_ack(self, u, cmd, result, *rest):
         return ack(self, u, cmd, self.m.MAV_RESULT_DENIED if result == self.m.MAV_RESULT_FAILED else result, *rest)
+
     monkeypatch.setattr(MavlinkFleet, "_ack", denying_ack)
     names = ("takeoff_not_armed", "disarm_in_the_air", "unknown_mode_number", "takeoff_outside_guided")
     emulated = play(EmulatedLink, [c for c in CASES if c.name in names])
     diff = compare({n: report["observations"]["sitl"][n] for n in names}, emulated)
     assert diff["match"] == 0 and {(d["case"], d["sitl"], d["emulated"]) for d in diff["mismatch"]} >= {
-        ("takeoff_not_armed", "FAILED", "DENIED"), ("disarm_in_the_air", "FAILED", "DENIED")}
+        ("takeoff_not_armed", "FAILED", "DENIED"),
+        ("disarm_in_the_air", "FAILED", "DENIED"),
+    }
 
 
 def test_compare_keeps_deliberate_differences_apart_and_ignores_notes():
@@ -55,5 +60,6 @@ def test_compare_keeps_deliberate_differences_apart_and_ignores_notes():
 
 def test_the_cli_names_an_unknown_case(capsys):
     from lbdsil.cli import main
+
     assert main(["conformance", "--cases", "takeoff_in_guided,no_such_case"]) == 2
     assert "unknown case(s) no_such_case" in capsys.readouterr().err

@@ -36,7 +36,7 @@ def world_docs():
     world = World(sc, WorldConfig(seed=1), airborne=True)
     docs = [world.metrics()]
     for slot in (1, 2, 3):
-        while world.slot < slot:        # sub-steps up to the next slot boundary
+        while world.slot < slot:  # sub-steps up to the next slot boundary
             world.step()
         docs.append(world.metrics())
     return sc, world, docs
@@ -44,7 +44,7 @@ def world_docs():
 
 def test_a_world_metrics_document_becomes_the_frame_the_page_draws(world_docs):
     sc, world, docs = world_docs
-    frame = view_frame(json.loads(json.dumps(docs[-1])))         # as it crosses the wire
+    frame = view_frame(json.loads(json.dumps(docs[-1])))  # as it crosses the wire
     st = world.state
     assert frame["slot"] == 3 and len(frame["uavs"]) == 4 and len(frame["sensors"]["x_m"]) == 50
     np.testing.assert_allclose(frame["sensors"]["age_s"], st.sensor_age_s[0], atol=1e-3)
@@ -61,16 +61,19 @@ def test_a_world_metrics_document_becomes_the_frame_the_page_draws(world_docs):
     assert len(layout["lbds_m"]) == sc.laser.count and layout["area"]["radius_m"] == sc.area.radius_m
 
 
-@pytest.mark.parametrize("path, value, names", [
-    (("slot",), -1, "slot"),
-    (("slot",), True, "slot"),
-    (("peak_aoi_s",), "high", "peak_aoi_s"),
-    (("uavs", 0, "pos_m"), [1.0], "uavs[0].pos_m"),
-    (("uavs", 1, "battery_fraction"), None, "uavs[1].battery_fraction"),
-    (("uavs", 2, "sysid"), "2", "uavs[2]"),
-    (("sensors", "age_s"), [1.0, 2.0], "sensors"),
-    (("sensors", "x_m", 3), "x", "sensors.x_m"),
-])
+@pytest.mark.parametrize(
+    "path, value, names",
+    [
+        (("slot",), -1, "slot"),
+        (("slot",), True, "slot"),
+        (("peak_aoi_s",), "high", "peak_aoi_s"),
+        (("uavs", 0, "pos_m"), [1.0], "uavs[0].pos_m"),
+        (("uavs", 1, "battery_fraction"), None, "uavs[1].battery_fraction"),
+        (("uavs", 2, "sysid"), "2", "uavs[2]"),
+        (("sensors", "age_s"), [1.0, 2.0], "sensors"),
+        (("sensors", "x_m", 3), "x", "sensors.x_m"),
+    ],
+)
 def test_a_bad_metrics_document_is_refused_naming_the_field(world_docs, path, value, names):
     doc = copy.deepcopy(world_docs[2][-1])
     node = doc
@@ -88,7 +91,7 @@ def test_nan_becomes_null_and_history_pages_from_since(world_docs):
     state = ViewState({}, max_history=3)
     nan_doc = copy.deepcopy(docs[1])
     nan_doc["sensors"]["age_s"][0] = math.nan
-    for d in [docs[0], nan_doc, docs[1], docs[2], docs[3]]:     # slot 1 twice: replaced, not appended
+    for d in [docs[0], nan_doc, docs[1], docs[2], docs[3]]:  # slot 1 twice: replaced, not appended
         assert state.push(d)
     snap = state.snapshot(0)
     assert [h["slot"] for h in snap["history"]] == [1, 2, 3] and snap["from"] == 1 and snap["next"] == 4
@@ -99,8 +102,15 @@ def test_nan_becomes_null_and_history_pages_from_since(world_docs):
     assert state2.snapshot(0)["latest"]["sensors"]["age_s"][0] is None
 
 
-@pytest.mark.parametrize("text, want", [("127.0.0.1:8765", ("127.0.0.1", 8765)), ("localhost:0", ("localhost", 0)),
-                                        ("[::1]:9000", ("::1", 9000)), ("0.0.0.0:80", ("0.0.0.0", 80))])
+@pytest.mark.parametrize(
+    "text, want",
+    [
+        ("127.0.0.1:8765", ("127.0.0.1", 8765)),
+        ("localhost:0", ("localhost", 0)),
+        ("[::1]:9000", ("::1", 9000)),
+        ("0.0.0.0:80", ("0.0.0.0", 80)),
+    ],
+)
 def test_view_addresses(text, want):
     assert parse_address(text) == want
 
@@ -157,13 +167,20 @@ def test_the_server_serves_the_page_and_the_state_and_only_that(server):
     assert json.loads(_request(port, path="/layout.json")[2])["n_sensor"] == 50
     for path in ("/nothing", "/state.json/x", "/../etc/passwd", "/view_page.html"):
         assert _request(port, path=path)[0] == 404, path
-    for path in ("/state.json?since=abc", "/state.json?since=-1", "/state.json?since=1&x=2", "/state.json?since=1&since=2",
-                 "/state.json?since", "/?x=1", "/state.json?since=" + "9" * 13):
+    for path in (
+        "/state.json?since=abc",
+        "/state.json?since=-1",
+        "/state.json?since=1&x=2",
+        "/state.json?since=1&since=2",
+        "/state.json?since",
+        "/?x=1",
+        "/state.json?since=" + "9" * 13,
+    ):
         assert _request(port, path=path)[0] == 400, path
     for method in ("POST", "PUT", "DELETE", "HEAD", "OPTIONS", "PATCH", "TRACE", "BREW"):
         status, headers, _ = _request(port, method=method)
         assert status == 405 and headers.get("Allow") == "GET", method
-    assert _request(port, host="attacker.example:80")[0] == 403        # DNS rebinding onto a loopback view
+    assert _request(port, host="attacker.example:80")[0] == 403  # DNS rebinding onto a loopback view
     assert _request(port, host=f"localhost:{port}")[0] == 200 and _request(port, host=f"127.0.0.1:{port}")[0] == 200
     assert _raw(port, b"GARBAGE\r\n\r\n").split(b" ")[1] == b"400"
     assert _raw(port, b"GET / HTTP/9.9\r\n\r\n").split(b" ")[1] == b"400"
@@ -175,10 +192,10 @@ def test_the_server_serves_the_page_and_the_state_and_only_that(server):
 def test_the_server_binds_only_where_it_is_told(server):
     port = server.httpd.server_address[1]
     assert server.httpd.server_address == ("127.0.0.1", port) and server.url == f"http://127.0.0.1:{port}/"
-    with pytest.raises(ConnectionRefusedError):          # another loopback address of this host: nobody there
+    with pytest.raises(ConnectionRefusedError):  # another loopback address of this host: nobody there
         socket.create_connection(("127.0.0.2", port), timeout=2).close()
     with pytest.raises(OSError, match="cannot listen on"):
-        ViewServer(ViewState({}), f"127.0.0.1:{port}")      # taken
+        ViewServer(ViewState({}), f"127.0.0.1:{port}")  # taken
 
 
 def test_more_clients_than_it_serves_at_once_are_closed_and_counted(server):
@@ -186,17 +203,17 @@ def test_more_clients_than_it_serves_at_once_are_closed_and_counted(server):
     idle = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(MAX_CLIENTS)]
     try:
         deadline = time.monotonic() + 5
-        while server.httpd.slots._value > 0 and time.monotonic() < deadline:     # each idle one holds a slot
+        while server.httpd.slots._value > 0 and time.monotonic() < deadline:  # each idle one holds a slot
             time.sleep(0.02)
         with socket.create_connection(("127.0.0.1", port), timeout=5) as extra:
             extra.sendall(b"GET / HTTP/1.0\r\n\r\n")
-            assert extra.recv(100) == b""                          # closed unanswered
+            assert extra.recv(100) == b""  # closed unanswered
         assert server.counters["busy"] == 1
     finally:
         for s in idle:
             s.close()
     deadline = time.monotonic() + 5
-    while time.monotonic() < deadline:                             # the slots come back
+    while time.monotonic() < deadline:  # the slots come back
         try:
             if _request(port)[0] == 200:
                 break
@@ -217,15 +234,18 @@ def test_the_metrics_recording_is_strict_json_lines_and_replays(tmp_path, world_
         log.write(d)
     log.close()
     with open(run / "metrics.jsonl", "ab") as f:
-        f.write(b'{"slot": 4, "cut')              # a session cut off mid-line
+        f.write(b'{"slot": 4, "cut')  # a session cut off mid-line
     lines = (run / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 6 and "Infinity" not in lines[2] and json.loads(lines[2])["peak_aoi_s"] is None
     layout, got, skipped = read_recording(run)
     assert layout["n_sensor"] == 50 and [d["slot"] for d in got] == [0, 1, 2, 3] and skipped == 1
     stop, urls = threading.Event(), []
     result: dict = {}
-    t = threading.Thread(target=lambda: result.update(replay(
-        ViewConfig(session_dir=str(run), address="127.0.0.1:0", rate_hz=0.0), stop, on_serving=urls.append)))
+    t = threading.Thread(
+        target=lambda: result.update(
+            replay(ViewConfig(session_dir=str(run), address="127.0.0.1:0", rate_hz=0.0), stop, on_serving=urls.append)
+        )
+    )
     t.start()
     try:
         deadline = time.monotonic() + 10
@@ -238,7 +258,7 @@ def test_the_metrics_recording_is_strict_json_lines_and_replays(tmp_path, world_
                 break
             time.sleep(0.05)
         assert doc["done"] and [h["slot"] for h in doc["history"]] == [0, 2, 3] and doc["latest"]["slot"] == 3
-        assert doc["rejected"] == 1            # the infinite peak: refused by the view, counted
+        assert doc["rejected"] == 1  # the infinite peak: refused by the view, counted
     finally:
         stop.set()
         t.join(10)
@@ -257,6 +277,7 @@ def test_launch_takes_view_alone_or_with_an_address():
 
     def parsed(*argv):
         return config_from_args(LaunchConfig, build_parser("launch").parse_args(["launch", *argv]))
+
     assert parsed().view == "" and parsed("--view").view == "127.0.0.1:8765"
     assert parsed("--view", "127.0.0.1:9001").view == "127.0.0.1:9001"
     with pytest.raises(ValueError, match="view address"):

@@ -27,7 +27,6 @@ class WorldThread(InThread):
         self.thread = threading.Thread(target=lambda: self.result.update(run(cfg, self.stop)), daemon=True)
 
 
-
 def client(port, session):
     cfg = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session=session)
     return cfg, zenoh.open(cfg.zenoh_config())
@@ -51,8 +50,9 @@ def handshake(link, ccfg, inboxes, m, tx, timeout_s=10.0):
     pending, deadline = set(range(len(inboxes))), time.monotonic() + timeout_s
     while pending and time.monotonic() < deadline:
         for u in pending:
-            ping = m.MAVLink_command_long_message(u + 1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0,
-                                                  m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0).pack(tx)
+            ping = m.MAVLink_command_long_message(
+                u + 1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0
+            ).pack(tx)
             link.publish(ccfg.vehicle_in(u + 1), ping)
         time.sleep(0.05)
         for u in list(pending):
@@ -72,9 +72,14 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
     port = free_tcp_port()
     T = 30
     overrides = (f"time.episode_slots={T}",)
-    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), tuple(overrides)), clock="lockstep", airborne=True,
-                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="lp"),
-                              world=WorldConfig(substeps=4), tlog=str(tmp_path / "s.tlog"))
+    wcfg = WorldProcessConfig(
+        scenario=ScenarioRef(str(PAPER_TOML), tuple(overrides)),
+        clock="lockstep",
+        airborne=True,
+        link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="lp"),
+        world=WorldConfig(substeps=4),
+        tlog=str(tmp_path / "s.tlog"),
+    )
     sc = make_scenario(*overrides)
     env = BatchedEnv(sc, 1)
     env.reset(0)
@@ -95,12 +100,12 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
             for u in range(4):
                 x, y = env.world.uav_pos_m[0, u] + env.model.step_m * ACTION_DIRECTIONS[a[0, u]]
                 frame = m.MAVLink_set_position_target_local_ned_message(
-                    int(slot * 1000), u + 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, y, x, -80.0,
-                    0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+                    int(slot * 1000), u + 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, y, x, -80.0, 0, 0, 0, 0, 0, 0, 0, 0
+                ).pack(tx)
                 link.publish(ccfg.vehicle_in(u + 1), frame)
             env.step(a)
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:   # wait for the world's clock to pass this slot
+            while time.monotonic() < deadline:  # wait for the world's clock to pass this slot
                 ticks = [int(__import__("json").loads(d)["slot"]) for _, d in clock.drain()]
                 if ticks and max(ticks) >= slot + 1:
                     break
@@ -115,21 +120,26 @@ def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
     counts: dict[str, int] = {}
     while (msg := log.recv_match()) is not None:
         counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
-    assert counts["SET_POSITION_TARGET_LOCAL_NED"] == 4 * T          # what the client sent
-    assert counts["HEARTBEAT"] == 4 * (T + 1)              # 1 Hz per vehicle, T s, plus the start snapshot
-    assert counts["GLOBAL_POSITION_INT"] == 4 * (T * 4 + 1)   # 10 Hz asked, capped by the 4 sub-steps per slot
-    assert sum(counts.values()) <= res["tlog_frames"]                 # custom-dialect frames come on top
+    assert counts["SET_POSITION_TARGET_LOCAL_NED"] == 4 * T  # what the client sent
+    assert counts["HEARTBEAT"] == 4 * (T + 1)  # 1 Hz per vehicle, T s, plus the start snapshot
+    assert counts["GLOBAL_POSITION_INT"] == 4 * (T * 4 + 1)  # 10 Hz asked, capped by the 4 sub-steps per slot
+    assert sum(counts.values()) <= res["tlog_frames"]  # custom-dialect frames come on top
 
 
 def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
     """... and the .tlog holds each of its commands before the COMMAND_ACK that answers it."""
     from wire.link import free_tcp_port as free_port
-    udp_port = free_port()          # a free port number; the GCS listens on it over UDP
+
+    udp_port = free_port()  # a free port number; the GCS listens on it over UDP
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, dialect="common")
     try:
-        wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
-                                  clock="x40", gcs=f"udpout:127.0.0.1:{udp_port}", tlog=str(tmp_path / "gcs.tlog"),
-                                  link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="gcs"))
+        wcfg = WorldProcessConfig(
+            scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
+            clock="x40",
+            gcs=f"udpout:127.0.0.1:{udp_port}",
+            tlog=str(tmp_path / "gcs.tlog"),
+            link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="gcs"),
+        )
         with WorldThread(wcfg):
             hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
             assert hb is not None and hb.get_srcSystem() == 1 and hb.type == mavutil.mavlink.MAV_TYPE_QUADROTOR
@@ -137,7 +147,7 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
             gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
             ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
             assert ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
-            gcs.mav.set_mode_send(1, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4)   # GUIDED, as MAVProxy does
+            gcs.mav.set_mode_send(1, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4)  # GUIDED, as MAVProxy does
             ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
             assert ack.command == mavutil.mavlink.MAVLINK_MSG_ID_SET_MODE and ack.result == 0
             gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 80)
@@ -149,16 +159,17 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
                 gp = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
                 alt = gp.relative_alt / 1000.0
             assert alt >= 79.5
-            gcs.mav.set_position_target_local_ned_send(0, 1, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                       0.0, 100.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0)
+            gcs.mav.set_position_target_local_ned_send(
+                0, 1, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000, 0.0, 100.0, -80.0, 0, 0, 0, 0, 0, 0, 0, 0
+            )
             first = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
-            while abs(first.y) < 1.0:                 # skip samples from before the target arrived
+            while abs(first.y) < 1.0:  # skip samples from before the target arrived
                 first = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
             later = first
             while later.time_boot_ms < first.time_boot_ms + 4000:
                 later = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
             v = (later.y - first.y) / ((later.time_boot_ms - first.time_boot_ms) / 1000.0)
-            assert v == pytest.approx(5.0, rel=0.05)   # flies east at the scenario speed
+            assert v == pytest.approx(5.0, rel=0.05)  # flies east at the scenario speed
     finally:
         gcs.close()
     log = mavutil.mavlink_connection(str(tmp_path / "gcs.tlog"), dialect="common")
@@ -176,8 +187,12 @@ def test_gcs_bridge_pymavlink_client_arms_takes_off_and_flies(tmp_path):
 
 def test_world_process_survives_garbage_on_the_link():
     port = free_tcp_port()
-    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML)), clock="x10", duration_s=30.0,
-                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="junk"))
+    wcfg = WorldProcessConfig(
+        scenario=ScenarioRef(str(PAPER_TOML)),
+        clock="x10",
+        duration_s=30.0,
+        link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="junk"),
+    )
     ccfg, session = client(port, "junk")
     rng = np.random.default_rng(1)
     with session, WorldThread(wcfg) as wt:
@@ -188,7 +203,7 @@ def test_world_process_survives_garbage_on_the_link():
         assert collect(inbox, dialect.load(), lambda ms: any(x.get_type() == "HEARTBEAT" for x in ms))
         for i in range(200):
             link.publish(ccfg.vehicle_in(1 + i % 4), rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes())
-            link.publish(ccfg.key("uav", "99", "mav", "in"), b"\xfd\x01")          # no such vehicle
+            link.publish(ccfg.key("uav", "99", "mav", "in"), b"\xfd\x01")  # no such vehicle
             time.sleep(0.001)
         assert collect(inbox, dialect.load(), lambda ms: sum(x.get_type() == "HEARTBEAT" for x in ms) >= 2)
         wt.thread.join(timeout=20)
@@ -204,25 +219,33 @@ def test_a_full_disk_ends_the_run_with_the_path_and_a_tlog_of_whole_records(tmp_
     import os
 
     from sil.recordings import RecordingError, check_tlog
+
     real_write, calls = os.write, []
 
-    def filling_disk(fd, data):        # the fourth batch only half fits, then nothing does
+    def filling_disk(fd, data):  # the fourth batch only half fits, then nothing does
         calls.append(len(data))
         if len(calls) < 4:
             return real_write(fd, data)
         if len(calls) == 4:
             return real_write(fd, bytes(data[: len(data) // 2 + 3]))
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
     monkeypatch.setattr("sil.recordings.os.write", filling_disk)
     tlog, summary = tmp_path / "s.tlog", tmp_path / "summary.json"
-    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
-                              clock="x100", duration_s=60.0, airborne=True, tlog=str(tlog), summary=str(summary),
-                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="full"))
+    wcfg = WorldProcessConfig(
+        scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
+        clock="x100",
+        duration_s=60.0,
+        airborne=True,
+        tlog=str(tlog),
+        summary=str(summary),
+        link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="full"),
+    )
     with pytest.raises(RecordingError, match=f"cannot write {tlog}: No space left on device") as exc:
         run(wcfg)
     st = check_tlog(str(tlog))
     assert st["whole"] and st["records"] == exc.value.summary["tlog_frames"] > 0
-    doc = json.loads(summary.read_text())                      # what could be saved was saved
+    doc = json.loads(summary.read_text())  # what could be saved was saved
     assert doc["error"] == str(exc.value) and doc["sim_time_s"] < 60.0 and doc["recordings"]["tlog"]["lost"] > 0
 
 
@@ -232,18 +255,25 @@ def test_a_read_only_summary_path_at_the_end_still_leaves_the_whole_tlog(tmp_pat
     import tempfile
 
     from sil.recordings import RecordingError, check_tlog
+
     real_mkstemp, calls = tempfile.mkstemp, []
 
-    def read_only_later(*args, **kwargs):     # the start-up probe passes, the summary at the end does not
+    def read_only_later(*args, **kwargs):  # the start-up probe passes, the summary at the end does not
         calls.append(1)
         if len(calls) > 1:
             raise OSError(errno.EROFS, os.strerror(errno.EROFS))
         return real_mkstemp(*args, **kwargs)
+
     monkeypatch.setattr("sil.recordings.tempfile.mkstemp", read_only_later)
     tlog, summary = tmp_path / "s.tlog", tmp_path / "summary.json"
-    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
-                              clock="x100", duration_s=5.0, tlog=str(tlog), summary=str(summary),
-                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="ro"))
+    wcfg = WorldProcessConfig(
+        scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=1", "uav.start_positions_m=[[0,0]]")),
+        clock="x100",
+        duration_s=5.0,
+        tlog=str(tlog),
+        summary=str(summary),
+        link=LinkConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), session="ro"),
+    )
     with pytest.raises(RecordingError, match=f"cannot write {summary}: Read-only file system \\(EROFS\\)") as exc:
         run(wcfg)
     assert exc.value.summary["sim_time_s"] == 5.0 and not summary.exists()
@@ -259,16 +289,23 @@ def test_a_flood_of_bad_input_neither_stalls_the_clock_nor_reaches_the_tlog(tmp_
 
     from benchmarks.flood import bad_input_pool
     from sil.recordings import check_tlog
+
     port = free_tcp_port()
     tlog = tmp_path / "s.tlog"
-    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=2", "uav.start_positions_m=[[0,0],[20,0]]")),
-                              clock="x4", duration_s=24.0, airborne=True, tlog=str(tlog),
-                              summary=str(tmp_path / "summary.json"),
-                              link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="flood"))
+    wcfg = WorldProcessConfig(
+        scenario=ScenarioRef(str(PAPER_TOML), ("uav.count=2", "uav.start_positions_m=[[0,0],[20,0]]")),
+        clock="x4",
+        duration_s=24.0,
+        airborne=True,
+        tlog=str(tlog),
+        summary=str(tmp_path / "summary.json"),
+        link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="flood"),
+    )
     m = dialect.load()
     tx = m.MAVLink(None, srcSystem=255, srcComponent=190)
-    good = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_HEARTBEAT,
-                                          0, 0, 0, 0, 0, 0).pack(tx)
+    good = m.MAVLink_command_long_message(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0).pack(
+        tx
+    )
     pool = [(s if s == 99 else 1 + s % 2, d) for s, d in bad_input_pool(2)]
     ccfg, session = client(port, "flood")
     sent = good_sent = 0
@@ -281,7 +318,7 @@ def test_a_flood_of_bad_input_neither_stalls_the_clock_nor_reaches_the_tlog(tmp_
             time.sleep(0.01)
         start = time.monotonic()
         while time.monotonic() - start < 4.0 and wt.thread.is_alive():
-            for sysid, data in pool[sent % len(pool): sent % len(pool) + 50]:
+            for sysid, data in pool[sent % len(pool) : sent % len(pool) + 50]:
                 pubs[sysid].put(data)
                 sent += 1
             if sent % 1000 < 50:
@@ -296,10 +333,11 @@ def test_a_flood_of_bad_input_neither_stalls_the_clock_nor_reaches_the_tlog(tmp_
     ticks = res["clock"]
     assert ticks["ticks"] >= 24 and ticks["interval_error_ms"]["p99"] <= ticks["nominal_interval_ms"]
     box = res["inbox"]["mav_in"]
-    assert box["received"] == (box["parsed"] + sum(box["rejected"].values()) + box["dropped_full"]
-                               + box["dropped_oversize"] + box["queued"])
+    assert box["received"] == (
+        box["parsed"] + sum(box["rejected"].values()) + box["dropped_full"] + box["dropped_oversize"] + box["queued"]
+    )
     assert box["rejected"]["unknown_vehicle"] > 0 and box["rejected"]["bad_crc"] > 0 and box["dropped_oversize"] > 0
-    assert 0 < box["parsed"] <= good_sent                        # only the good commands parsed
+    assert 0 < box["parsed"] <= good_sent  # only the good commands parsed
     st = check_tlog(str(tlog))
     assert st["whole"] and st["records"] == res["tlog_frames"]
     log = mavutil.mavlink_connection(str(tlog), dialect="common")
@@ -311,8 +349,9 @@ def test_a_flood_of_bad_input_neither_stalls_the_clock_nor_reaches_the_tlog(tmp_
         counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
     assert sum(counts.values()) == st["records"] and "BAD_DATA" not in counts
     assert counts["COMMAND_LONG"] == box["parsed"] and counts["COMMAND_ACK"] == box["parsed"]
-    assert not any(t.startswith("UNKNOWN_") and t not in ("UNKNOWN_53100", "UNKNOWN_53101", "UNKNOWN_53102")
-                   for t in counts)                           # the dialect's own messages, nothing else
+    assert not any(
+        t.startswith("UNKNOWN_") and t not in ("UNKNOWN_53100", "UNKNOWN_53101", "UNKNOWN_53102") for t in counts
+    )  # the dialect's own messages, nothing else
     rejected = res["recordings"]["rejected_log"]
     lines = (tmp_path / "rejected.log").read_text().splitlines()
     assert len(lines) == rejected["lines"] > 0 and rejected["lines"] + rejected["not_logged"] >= sum(box["rejected"].values())
@@ -325,11 +364,16 @@ def test_the_fleet_state_key_carries_the_newest_frames_a_teammate_reads_once_per
     the newest frame of each type a teammate's runtime reads: the last frames of those types in
     its `mav/out` stream up to that report's sample, nothing else, at most one per type."""
     from wire.frames import FLEET_STATE_MESSAGES, fleet_state_ids, frame_msgid
+
     port = free_tcp_port()
     T = 16
-    wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), (f"time.episode_slots={T}",)), clock="x4",
-                              airborne=True, link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="fs"),
-                              world=WorldConfig(substeps=4))
+    wcfg = WorldProcessConfig(
+        scenario=ScenarioRef(str(PAPER_TOML), (f"time.episode_slots={T}",)),
+        clock="x4",
+        airborne=True,
+        link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="fs"),
+        world=WorldConfig(substeps=4),
+    )
     m = dialect.load()
     ids = fleet_state_ids(m)
     assert len(ids) == len(FLEET_STATE_MESSAGES) == 4
@@ -358,12 +402,12 @@ def test_the_fleet_state_key_carries_the_newest_frames_a_teammate_reads_once_per
             types = [frame_msgid(f) for f in sample]
             assert set(types) <= ids and len(types) == len(set(types)), f"vehicle {u + 1}"
             if not all(f in where for f in sample):
-                continue              # its out sample came before the subscription was routed
+                continue  # its out sample came before the subscription was routed
             # the boundary report is in it; each copy is the newest of its type up to that sample's end
             assert energy in types
             end = max(where[f] for f in sample)
             for f in sample:
-                later = [g for g in flat[where[f] + 1:end + 1] if frame_msgid(g) == frame_msgid(f)]
+                later = [g for g in flat[where[f] + 1 : end + 1] if frame_msgid(g) == frame_msgid(f)]
                 assert not later, f"vehicle {u + 1}: a newer frame of that type was left out"
             checked += 1
         assert checked >= T // 2, f"vehicle {u + 1}: {checked} fleet samples checked"
@@ -383,6 +427,7 @@ def test_fleets_beyond_the_mavlink_system_ids_are_refused_naming_the_count():
     def fleet(n):
         pts = [[float(2 * (k % 20)), float(2 * (k // 20))] for k in range(n)]
         return ScenarioRef(str(PAPER_TOML), (f"uav.count={n}", "uav.start_positions_m=" + _json.dumps(pts).replace(" ", "")))
+
     with pytest.raises(ValueError, match="uav.count = 255: a session holds at most 254 vehicles"):
         run(WorldProcessConfig(scenario=fleet(255), link=LinkConfig(listen=("tcp/127.0.0.1:1",))))
     with pytest.raises(ValueError, match="uav.count = 65: a session runs one runtime per UAV, at most 64"):
@@ -396,13 +441,20 @@ def test_a_keyless_peers_runtime_status_does_not_open_a_signed_worlds_start_gate
     timeout, naming runtime 1 as missing. A status sealed with the session key opens it."""
     from wire.json_seal import JsonSeal
     from wire.signing import create_key_file
+
     key_path = tmp_path / "session.key"
     key = create_key_file(key_path)
     for genuine in (False, True):
         port = free_tcp_port()
-        wcfg = WorldProcessConfig(scenario=ScenarioRef(str(PAPER_TOML), ("time.episode_slots=3",)), clock="lockstep",
-                                  airborne=True, link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="gate"),
-                                  mavlink_key=str(key_path), wait_for=(1,), start_timeout_s=3.0)
+        wcfg = WorldProcessConfig(
+            scenario=ScenarioRef(str(PAPER_TOML), ("time.episode_slots=3",)),
+            clock="lockstep",
+            airborne=True,
+            link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="gate"),
+            mavlink_key=str(key_path),
+            wait_for=(1,),
+            start_timeout_s=3.0,
+        )
         ccfg, session = client(port, "gate")
         with session, WorldThread(wcfg) as wt:
             link = FrameLink(session, ccfg)

@@ -26,11 +26,12 @@ def test_actor_is_equivariant_over_sensors_and_invariant_over_teammates():
         perm_allowed = torch.cat([allowed[:, :9][:, ps], allowed[:, 9:]], 1)
         got, h2, _ = actor(own, sens[:, ps], smask[:, ps], mates[:, pm], mmask[:, pm], perm_allowed, h, c)
     ok = perm_allowed
-    torch.testing.assert_close(torch.where(ok, got, 0.0), torch.where(ok, torch.cat([base[:, :9][:, ps], base[:, 9:]], 1), 0.0),
-                               atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        torch.where(ok, got, 0.0), torch.where(ok, torch.cat([base[:, :9][:, ps], base[:, 9:]], 1), 0.0), atol=1e-5, rtol=1e-5
+    )
     torch.testing.assert_close(h1, h2, atol=1e-5, rtol=1e-5)
-    assert torch.all(base[~allowed] == -1e9)                 # forbidden targets can never be drawn
-    with torch.no_grad():                                     # other sizes, same weights
+    assert torch.all(base[~allowed] == -1e9)  # forbidden targets can never be drawn
+    with torch.no_grad():  # other sizes, same weights
         out, _, _ = actor(*example_inputs(actor, 2, 40, 0))
     assert out.shape == (2, 41)
     with pytest.raises(ValueError, match="allowed has shape"):
@@ -42,8 +43,9 @@ SMALL = WorldRanges(uavs=(2, 3), sensors=(30, 34), area_radius_m=(450.0, 500.0),
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    cfg = FleetTrainConfig(num_envs=2, imitation_iters=2, ppo_iters=1, epochs=1, minibatches=2, embed=16,
-                           lstm_hidden=16, ranges=SMALL)
+    cfg = FleetTrainConfig(
+        num_envs=2, imitation_iters=2, ppo_iters=1, epochs=1, minibatches=2, embed=16, lstm_hidden=16, ranges=SMALL
+    )
     tr = FleetTrainer(make_scenario(), cfg, seed=3)
     rows = []
     tr.train(log=rows.append)
@@ -66,6 +68,7 @@ def test_semi_mdp_rewards_discount_by_elapsed_slots():
     from evaluation.fleet_policy import FleetPolicy
     from training.fleet_rollout import NetChooser, rollout, slot_reward  # noqa: F401
     from world_model import BatchedEnv
+
     sc = make_scenario("uav.count=2", "uav.start_positions_m=[[2,0],[-2,0]]", "sensors.count=30")
     env = BatchedEnv(sc, 1)
     ch = NetChooser(FleetActor(16, 16), deterministic=True, record=True)
@@ -75,12 +78,12 @@ def test_semi_mdp_rewards_discount_by_elapsed_slots():
     assert k == len(slots)
     gaps = np.diff(slots + [600])
     np.testing.assert_allclose(seq["discount"][0, : k - 1].numpy(), 0.9 ** gaps[:-1], rtol=1e-5)
-    assert seq["discount"][0, k - 1] == 0.0            # the last decision runs to the episode end
+    assert seq["discount"][0, k - 1] == 0.0  # the last decision runs to the episode end
 
 
 def test_checkpoint_loads_without_pickle_and_refuses_worlds_outside_its_ranges(trained, tmp_path):
     _, _, path = trained
-    payload = torch.load(path, weights_only=True)      # plain tensors only: no code runs on load
+    payload = torch.load(path, weights_only=True)  # plain tensors only: no code runs on load
     assert payload["kind"] == "fleet" and tuple(payload["ranges"]["uavs"]) == (2, 3)
     sc = make_scenario("uav.count=2", "uav.start_positions_m=[[2,0],[-2,0]]", "sensors.count=32")
     pol = load_policy(str(path), sc)
@@ -96,8 +99,7 @@ def test_artifact_flies_as_the_checkpoint_and_refuses_tampering(trained, tmp_pat
     manifest = export_fleet(path, art)
     assert manifest["kind"] == "fleet" and manifest["onnx"]["max_abs_diff"] < 1e-4
     assert set(manifest["members"]) == {"actor.pt", "actor.onnx"}
-    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=30",
-                       "sensors.layout_seed=11")
+    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=30", "sensors.layout_seed=11")
     a = evaluate(load_policy(str(path), sc), sc, episodes=1)
     b = evaluate(load_policy(str(art), sc), sc, episodes=1)
     assert a["peak_aoi_s"]["mean"] == b["peak_aoi_s"]["mean"] and a["mean_aoi_s"] == b["mean_aoi_s"]
@@ -127,6 +129,7 @@ def test_training_worlds_of_large_fleets_are_valid_and_drawn_as_asked():
     """Fleets up to 64: the start ring keeps neighbours 1.5 separations apart, the beams grow with
     the fleet, and log-uniform draws give small fleets their share."""
     from training.fleet_train import sample_world
+
     base = make_scenario()
     rng = np.random.default_rng(0)
     ranges = WorldRanges(uavs=(2, 64), log_uavs=True, beams_per_uav=2.5)
@@ -138,7 +141,7 @@ def test_training_worlds_of_large_fleets_are_valid_and_drawn_as_asked():
         assert 2 <= U <= 64 and sc.laser.count == max(base.laser.count, int(np.ceil(2.5 * U)))
         starts = np.asarray(sc.uav.start_positions_m)
         gaps = np.linalg.norm(starts[:, None] - starts[None], axis=-1)[~np.eye(U, dtype=bool)]
-        assert gaps.min() >= 1.5 * sc.uav.min_separation_m - 1e-9 or U <= 9     # (2 m ring: as before)
+        assert gaps.min() >= 1.5 * sc.uav.min_separation_m - 1e-9 or U <= 9  # (2 m ring: as before)
     sizes = np.array(sizes)
     # log-uniform over [2, 65): P(U < 8) = log(4) / log(32.5) ~ 0.40, P(U >= 32) ~ 0.20
     assert 0.32 < np.mean(sizes < 8) < 0.48 and 0.13 < np.mean(sizes >= 32) < 0.27
@@ -155,10 +158,20 @@ def test_train_config_names_bad_fields():
 
 def test_fleet_train_run_continues_a_checkpoint_with_ppo(trained, tmp_path):
     from training.fleet_train import run
+
     _, _, path = trained
     rows = []
-    sets = ["num_envs=2", "imitation_iters=2", "ppo_iters=1", "epochs=1", "embed=16", "lstm_hidden=16",
-            "ranges.uavs=[2,3]", "ranges.sensors=[30,34]", "ranges.area_radius_m=[450.0,500.0]"]
+    sets = [
+        "num_envs=2",
+        "imitation_iters=2",
+        "ppo_iters=1",
+        "epochs=1",
+        "embed=16",
+        "lstm_hidden=16",
+        "ranges.uavs=[2,3]",
+        "ranges.sensors=[30,34]",
+        "ranges.area_radius_m=[450.0,500.0]",
+    ]
     run(make_scenario(), sets, tmp_path / "run", seed=1, log=rows.append, init=path)
     assert [r["phase"] for r in rows] == ["ppo"]
     assert (tmp_path / "run" / "checkpoint.pt").exists() and (tmp_path / "run" / "log.jsonl").exists()
@@ -168,16 +181,24 @@ def test_fleet_train_run_continues_a_checkpoint_with_ppo(trained, tmp_path):
 
 def test_fleet_train_run_goes_on_imitating_a_checkpoint_on_wider_ranges(trained, tmp_path):
     from training.fleet_train import run
-    _, _, path = trained        # 3 iterations: 2 imitation, 1 PPO
+
+    _, _, path = trained  # 3 iterations: 2 imitation, 1 PPO
     rows = []
-    sets = ["num_envs=2", "imitation_iters=5", "ppo_iters=0", "embed=16", "lstm_hidden=16",
-            "ranges.uavs=[4,5]", "ranges.sensors=[30,34]", "ranges.area_radius_m=[450.0,500.0]"]
+    sets = [
+        "num_envs=2",
+        "imitation_iters=5",
+        "ppo_iters=0",
+        "embed=16",
+        "lstm_hidden=16",
+        "ranges.uavs=[4,5]",
+        "ranges.sensors=[30,34]",
+        "ranges.area_radius_m=[450.0,500.0]",
+    ]
     run(make_scenario(), sets, tmp_path / "run", seed=1, log=rows.append, init=path, init_phase="imitation")
     assert [(r["iteration"], r["phase"]) for r in rows] == [(3, "imitation"), (4, "imitation")]
-    assert all(4 <= r["uavs"] <= 5 for r in rows)       # the new ranges
+    assert all(4 <= r["uavs"] <= 5 for r in rows)  # the new ranges
     assert json.loads((tmp_path / "run" / "config.json").read_text())["init_phase"] == "imitation"
     with pytest.raises(ValueError, match="already at iteration 3; --init-phase imitation needs imitation_iters above it"):
-        run(make_scenario(), sets[:1] + ["imitation_iters=3"] + sets[2:], tmp_path / "run2", init=path,
-            init_phase="imitation")
+        run(make_scenario(), sets[:1] + ["imitation_iters=3"] + sets[2:], tmp_path / "run2", init=path, init_phase="imitation")
     with pytest.raises(ValueError, match="--init-phase 'dagger'"):
         run(make_scenario(), sets, tmp_path / "run3", init=path, init_phase="dagger")

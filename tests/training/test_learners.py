@@ -17,9 +17,12 @@ from training.train import TrainConfig, run
 from world_model.scenario import ScenarioRef
 
 SMALL = ("time.episode_slots=30", "sensors.count=8")
-SMALL_ALGO = {"mappo-tm": {"num_envs": 2, "chunk_len": 10}, "mappo": {"num_envs": 2},
-              "matd3": {"num_envs": 2, "learning_starts": 40, "batch_size": 32, "update_every": 1},
-              "maddpg": {"num_envs": 2, "learning_starts": 40, "batch_size": 32, "update_every": 1}}
+SMALL_ALGO = {
+    "mappo-tm": {"num_envs": 2, "chunk_len": 10},
+    "mappo": {"num_envs": 2},
+    "matd3": {"num_envs": 2, "learning_starts": 40, "batch_size": 32, "update_every": 1},
+    "maddpg": {"num_envs": 2, "learning_starts": 40, "batch_size": 32, "update_every": 1},
+}
 
 
 @pytest.mark.parametrize("algo", sorted(ALGORITHMS))
@@ -45,9 +48,16 @@ def test_unknown_algorithm_and_bad_config_are_errors():
 
 
 def _train(tmp_path, algo="mappo-tm", steps=120, **kw):
-    cfg = TrainConfig(algo=algo, scenario=ScenarioRef(str(PAPER_TOML), SMALL),
-                      algo_overrides=tuple(f"{k}={v}" for k, v in SMALL_ALGO[algo].items()),
-                      env_steps=steps, out=str(tmp_path / "run"), eval_every=1, progress=False, **kw)
+    cfg = TrainConfig(
+        algo=algo,
+        scenario=ScenarioRef(str(PAPER_TOML), SMALL),
+        algo_overrides=tuple(f"{k}={v}" for k, v in SMALL_ALGO[algo].items()),
+        env_steps=steps,
+        out=str(tmp_path / "run"),
+        eval_every=1,
+        progress=False,
+        **kw,
+    )
     return run(cfg), cfg
 
 
@@ -56,8 +66,16 @@ def test_train_writes_metrics_checkpoints_and_resumes(tmp_path):
     out = tmp_path / "run"
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in rows] == [60, 120]
-    for key in ("return", "aoi_reward", "energy_reward", "collection_reward", "peak_aoi_s", "mean_aoi_s",
-                "deaths", "eval_peak_aoi_s"):
+    for key in (
+        "return",
+        "aoi_reward",
+        "energy_reward",
+        "collection_reward",
+        "peak_aoi_s",
+        "mean_aoi_s",
+        "deaths",
+        "eval_peak_aoi_s",
+    ):
         assert np.isfinite(rows[-1][key]), key
     assert (out / "metrics.csv").read_text().count("\n") == 3
     assert report["env_steps"] == 120 and (out / "checkpoint.pt").exists() and (out / "best.pt").exists()
@@ -90,7 +108,7 @@ def test_heuristics_never_let_a_uav_die_on_the_paper_scenario():
     for name in ("heuristic:greedy", "heuristic:tour"):
         report = evaluate(make_heuristic(name), sc, episodes=1, layout_seeds=(0, 101))
         assert report["dead_uavs"] == 0, name
-        assert report["peak_aoi_s"]["mean"] < 500, name     # both visit every sensor
+        assert report["peak_aoi_s"]["mean"] < 500, name  # both visit every sensor
         assert report["min_battery_fraction"] > 0.02, name
 
 
@@ -112,10 +130,17 @@ class RandomPolicy:
         return self.rng.integers(0, env.n_actions, size=(env.num_envs, env.n_uav))
 
 
-LOOP_WORLD = ("uav.count=1", "uav.start_positions_m=[[0,0]]", "sensors.count=4",
-              "sensors.positions_m=[[80,0],[0,80],[-80,0],[0,-80]]", "area.radius_m=150",
-              "laser.charging_radius_m=50", "time.episode_slots=200", "sensors.update_bits=9.9e6",
-              "observation.radius_m=100")
+LOOP_WORLD = (
+    "uav.count=1",
+    "uav.start_positions_m=[[0,0]]",
+    "sensors.count=4",
+    "sensors.positions_m=[[80,0],[0,80],[-80,0],[0,-80]]",
+    "area.radius_m=150",
+    "laser.charging_radius_m=50",
+    "time.episode_slots=200",
+    "sensors.update_bits=9.9e6",
+    "observation.radius_m=100",
+)
 
 
 def test_mappo_tm_learns_to_beat_random_on_a_tiny_world():
@@ -127,7 +152,7 @@ def test_mappo_tm_learns_to_beat_random_on_a_tiny_world():
     torch.set_num_threads(1)
     try:
         learner, _ = make_learner("mappo-tm", sc, {"chunk_len": 20}, seed=0)
-        for _ in range(35):      # about 35 s on one free core; seeds 0-2 reach 87-122 s by 30
+        for _ in range(35):  # about 35 s on one free core; seeds 0-2 reach 87-122 s by 30
             learner.iterate()
     finally:
         torch.set_num_threads(threads)
@@ -137,6 +162,7 @@ def test_mappo_tm_learns_to_beat_random_on_a_tiny_world():
 
 def test_kept_paper_checkpoint_loads_and_flies_the_paper_scenario():
     from tests.conftest import ROOT
+
     sc = make_scenario()
     policy = load_policy(str(ROOT / "checkpoints" / "paper_mappo_tm.pt"), sc)
     report = evaluate(policy, sc, episodes=1)
@@ -147,6 +173,7 @@ def test_kept_paper_checkpoint_loads_and_flies_the_paper_scenario():
 
 def test_per_agent_actor_checkpoint_round_trip(tmp_path):
     from training.learner import actor_from_checkpoint, save_checkpoint
+
     sc = make_scenario(*SMALL)
     learner, _ = make_learner("mappo-tm", sc, {"num_envs": 2, "chunk_len": 10, "share_actor": False}, seed=0)
     learner.iterate()
@@ -154,7 +181,7 @@ def test_per_agent_actor_checkpoint_round_trip(tmp_path):
     save_checkpoint(path, "mappo-tm", learner, sc)
     actor = actor_from_checkpoint(load_checkpoint(path), sc, path)
     obs = torch.randn(3, 8, learner.env.obs_dim)
-    obs[..., -4:] = torch.eye(4).repeat(2, 1)          # rows 0..7 are UAVs 0..3, twice
+    obs[..., -4:] = torch.eye(4).repeat(2, 1)  # rows 0..7 are UAVs 0..3, twice
     h, c = actor.initial_state(8)
     torch.testing.assert_close(actor(obs, h, c)[0], learner.actor(obs, h, c)[0])
 
@@ -162,13 +189,21 @@ def test_per_agent_actor_checkpoint_round_trip(tmp_path):
 def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
     from training.experiment import ExperimentConfig, yardsticks
     from training.experiment import run as run_experiment
-    cfg = ExperimentConfig(algos=("mappo-tm", "mappo"), seeds=(0, 1), env_steps=60, parallel=2,
-                           unseen_layouts=(101,), out=str(tmp_path / "exp"), scenario=ScenarioRef(str(PAPER_TOML), SMALL),
-                           algo_overrides=("lr_actor=1e-4",))
+
+    cfg = ExperimentConfig(
+        algos=("mappo-tm", "mappo"),
+        seeds=(0, 1),
+        env_steps=60,
+        parallel=2,
+        unseen_layouts=(101,),
+        out=str(tmp_path / "exp"),
+        scenario=ScenarioRef(str(PAPER_TOML), SMALL),
+        algo_overrides=("lr_actor=1e-4",),
+    )
     summary = run_experiment(cfg)
     assert set(summary["results"]) == {"mappo-tm", "mappo"}
     assert set(summary["baselines"]) == {"heuristic:cycle", "heuristic:greedy", "heuristic:tour", "heuristic:lead"}
-    lb = summary["lower_bound"]           # the proven bound sits below every controller
+    lb = summary["lower_bound"]  # the proven bound sits below every controller
     assert 0 < lb["peak"] <= min(b["peak"] for b in summary["baselines"].values())
     assert lb["peak_unseen"] <= min(b["peak_unseen"] for b in summary["baselines"].values())
     assert set(summary["runs"]) == {"mappo-tm-s0", "mappo-tm-s1", "mappo-s0", "mappo-s1"}
@@ -176,12 +211,12 @@ def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
     run = summary["runs"]["mappo-s1"]
     assert run["env_steps"] >= 60 and run["final"]["peak_unseen_per_layout"].keys() == {"101"}
     cfg_json = json.loads((tmp_path / "exp" / "mappo-s1" / "config.json").read_text())
-    assert cfg_json["algo_config"]["lr_actor"] == 1e-4          # --algo-set reached every run
+    assert cfg_json["algo_config"]["lr_actor"] == 1e-4  # --algo-set reached every run
     md = (tmp_path / "exp" / "summary.md").read_text()
     assert md.count("| mappo-tm-s") == 2 and "heuristic:lead" in md and "(final)" in md and "lower bound" in md
     kept = json.loads((tmp_path / "exp" / "baselines.json").read_text())
     assert kept["baselines"] == summary["baselines"] and kept["bounds"] == lb["per_layout"]
-    again = run_experiment(cfg)              # complete runs are kept, not retrained; baselines not re-evaluated
+    again = run_experiment(cfg)  # complete runs are kept, not retrained; baselines not re-evaluated
     assert again["baselines"] == summary["baselines"]
     assert again["results"]["mappo-tm"]["final"]["mean"] == summary["results"]["mappo-tm"]["final"]["mean"]
     assert again["runs"]["mappo-s0"]["wall_s"] == run_experiment(cfg)["runs"]["mappo-s0"]["wall_s"]
@@ -192,6 +227,7 @@ def test_experiment_runs_every_algorithm_and_seed_then_summarises(tmp_path):
 
 def test_experiment_config_rejects_bad_settings():
     from training.experiment import ExperimentConfig
+
     with pytest.raises(ValueError, match="parallel = 0"):
         ExperimentConfig(parallel=0).validate()
     with pytest.raises(ValueError, match="matd3"):
@@ -200,15 +236,22 @@ def test_experiment_config_rejects_bad_settings():
 
 def test_run_timing_adds_resumed_segments_and_finds_the_first_beating_evaluation(tmp_path):
     from training.experiment import run_timing
+
     nan = float("nan")
-    rows = [(100, 10.0, 600.0, 0.0), (200, 20.0, nan, nan), (300, 5.0, 340.0, 1.0),   # resumed: wall restarts
-            (400, 10.0, 330.0, 0.0), (500, 15.0, 300.0, 0.0)]
+    rows = [
+        (100, 10.0, 600.0, 0.0),
+        (200, 20.0, nan, nan),
+        (300, 5.0, 340.0, 1.0),  # resumed: wall restarts
+        (400, 10.0, 330.0, 0.0),
+        (500, 15.0, 300.0, 0.0),
+    ]
     (tmp_path / "config.json").write_text("{}")
-    (tmp_path / "metrics.jsonl").write_text("".join(
-        json.dumps({"env_steps": e, "wall_s": w, "eval_peak_aoi_s": p, "eval_deaths": d}) + "\n" for e, w, p, d in rows))
+    (tmp_path / "metrics.jsonl").write_text(
+        "".join(json.dumps({"env_steps": e, "wall_s": w, "eval_peak_aoi_s": p, "eval_deaths": d}) + "\n" for e, w, p, d in rows)
+    )
     t = run_timing(tmp_path, target_peak_s=344.0)
     assert t["wall_s"] == 35.0 and t["warm_start_s"] == 0.0
-    assert t["time_to_beat_s"] == 30.0                 # 340 s had a death; 330 s at 20 + 10 s
+    assert t["time_to_beat_s"] == 30.0  # 340 s had a death; 330 s at 20 + 10 s
     assert t["env_steps_per_s"] == pytest.approx(500 / 35.0, abs=0.1)
     assert run_timing(tmp_path, target_peak_s=100.0)["time_to_beat_s"] is None
     (tmp_path / "warm_start.json").write_text(json.dumps({"wall_s": 12.5}))

@@ -35,8 +35,9 @@ def test_gae_matches_a_plain_loop():
 
 
 def test_gae_single_step_by_hand():
-    adv = compute_gae(torch.tensor([[1.0], [2.0]]), torch.tensor([[0.5], [0.25]]),
-                      torch.tensor([[False], [True]]), gamma=0.9, lam=0.5)
+    adv = compute_gae(
+        torch.tensor([[1.0], [2.0]]), torch.tensor([[0.5], [0.25]]), torch.tensor([[False], [True]]), gamma=0.9, lam=0.5
+    )
     d1 = 2.0 - 0.25
     d0 = 1.0 + 0.9 * 0.25 - 0.5
     assert adv[:, 0].tolist() == pytest.approx([d0 + 0.9 * 0.5 * d1, d1])
@@ -74,8 +75,10 @@ def test_coordination_weights_receive_gradients_and_change():
     w_l, w_g = learner.critic.w_l.item(), learner.critic.w_g.item()
     buf = learner.collect()
     grads = {}
-    hooks = [learner.critic.w_l.register_hook(lambda g: grads.setdefault("w_l", g.clone())),
-             learner.critic.w_g.register_hook(lambda g: grads.setdefault("w_g", g.clone()))]
+    hooks = [
+        learner.critic.w_l.register_hook(lambda g: grads.setdefault("w_l", g.clone())),
+        learner.critic.w_g.register_hook(lambda g: grads.setdefault("w_g", g.clone())),
+    ]
     learner.update(buf)
     for h in hooks:
         h.remove()
@@ -95,7 +98,7 @@ def test_dead_uavs_are_masked_out_of_the_loss():
     sc = tiny("uav.initial_energy_fraction=0.002", "uav.start_positions_m=[[400,0],[-400,0],[0,400],[0,-400]]")
     learner = MappoTm(BatchedEnv(sc, 2), MappoTmConfig(num_envs=2, chunk_len=8), seed=0)
     buf = learner.collect()
-    assert (~buf["alive"]).any()          # they die within a few slots
+    assert (~buf["alive"]).any()  # they die within a few slots
     losses = learner.update(buf)
     assert all(np.isfinite(v) for v in losses.values())
 
@@ -116,8 +119,8 @@ def test_per_agent_actors_route_rows_by_agent_id_and_replay_exactly():
     obs = torch.from_numpy(res.obs).view(1, 12, -1)
     h, c = actor.initial_state(12)
     logits, _, _ = actor(obs, h, c)
-    for n in range(12):   # row n is UAV n % 4: its own network, run alone, gives the same logits
-        own, _, _ = actor.agents[n % 4](obs[:, n:n + 1], h[:, n:n + 1], c[:, n:n + 1])
+    for n in range(12):  # row n is UAV n % 4: its own network, run alone, gives the same logits
+        own, _, _ = actor.agents[n % 4](obs[:, n : n + 1], h[:, n : n + 1], c[:, n : n + 1])
         torch.testing.assert_close(logits[:, n], own[:, 0])
     buf = learner.collect()
     T, N = buf["reward"].shape

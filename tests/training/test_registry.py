@@ -35,7 +35,7 @@ def test_the_registry_lists_the_four_algorithms_with_consistent_specs():
     assert tuple(registry.ALGORITHMS) == registry.names()
     for name in registry.names():
         spec = registry.get(name)
-        assert spec.name == name and spec.learner_cls.name == name   # checkpoints store the learner's name
+        assert spec.name == name and spec.learner_cls.name == name  # checkpoints store the learner's name
         assert spec.description and "\n" not in spec.description
     assert registry.names(warm_start=True) == ("mappo-tm", "mappo")
     assert registry.names(on_policy=False) == ("matd3", "maddpg")
@@ -53,13 +53,14 @@ def test_capabilities_match_what_the_learner_does(name):
     assert (learner.actor.lstm is not None) == caps.recurrent == learner.actor.recurrent
     assert isinstance(learner, ChunkedLearner) == caps.warm_start
     if not caps.on_policy:
-        learner.iterate()                     # 2 envs x 30 slots = 60 >= learning_starts (40)
+        learner.iterate()  # 2 envs x 30 slots = 60 >= learning_starts (40)
         assert learner.replay.size == 60
 
 
 @pytest.mark.parametrize("name", registry.names(warm_start=True))
 def test_warm_start_capable_learners_can_be_warm_started(name):
     from training.imitation import ImitationConfig, warm_start
+
     learner = _learner(name, *LEAD)
     info = warm_start(learner, ImitationConfig(rounds=1, epochs=1), log=lambda _: None)
     assert 0 <= info["agreement"] <= 1
@@ -73,6 +74,7 @@ def test_unknown_names_are_clear_errors():
     with pytest.raises(ValueError, match=r"unknown capabilities \['lstm'\]"):
         registry.names(lstm=True)
     from training.experiment import ExperimentConfig
+
     with pytest.raises(ValueError, match="unknown algorithm 'ppo2'"):
         ExperimentConfig(algos=("mappo", "ppo2")).validate()
     assert ExperimentConfig().algos == registry.names()
@@ -81,12 +83,16 @@ def test_unknown_names_are_clear_errors():
 
 
 CONFIGS = [LearnerConfig, PPOConfig, OffPolicyConfig, *(registry.get(n).config_cls for n in registry.names())]
-BASE_BAD = [("num_envs", 0, "num_envs = 0: must be >= 1"), ("hidden", -2, "hidden = -2: must be >= 1"),
-            ("lr_actor", 0.0, r"lr_actor = 0.0: must be > 0"), ("lr_critic", -1e-3, r"lr_critic = -0.001: must be > 0"),
-            ("max_grad_norm", float("nan"), "max_grad_norm = nan: must be > 0"),
-            ("gamma", 1.5, r"gamma = 1.5: must lie in \[0, 1\]"),
-            ("random_starts", -0.5, r"random_starts = -0.5: must lie in \[0, 1\]"),
-            ("obs_position_noise_m", float("inf"), "obs_position_noise_m = inf: must be a finite number >= 0")]
+BASE_BAD = [
+    ("num_envs", 0, "num_envs = 0: must be >= 1"),
+    ("hidden", -2, "hidden = -2: must be >= 1"),
+    ("lr_actor", 0.0, r"lr_actor = 0.0: must be > 0"),
+    ("lr_critic", -1e-3, r"lr_critic = -0.001: must be > 0"),
+    ("max_grad_norm", float("nan"), "max_grad_norm = nan: must be > 0"),
+    ("gamma", 1.5, r"gamma = 1.5: must lie in \[0, 1\]"),
+    ("random_starts", -0.5, r"random_starts = -0.5: must lie in \[0, 1\]"),
+    ("obs_position_noise_m", float("inf"), "obs_position_noise_m = inf: must be a finite number >= 0"),
+]
 
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
@@ -106,9 +112,14 @@ def test_every_config_validates_its_defaults_and_documents_every_field(cls):
         if not dataclasses.is_dataclass(klass):
             continue
         body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
-        documented |= {node.target.id for node, nxt in itertools.pairwise(body)
-                       if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr)
-                       and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)}
+        documented |= {
+            node.target.id
+            for node, nxt in itertools.pairwise(body)
+            if isinstance(node, ast.AnnAssign)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        }
     assert {f.name for f in dataclasses.fields(cls)} <= documented
 
 
@@ -123,8 +134,10 @@ def test_the_families_keep_their_own_defaults_and_checks():
 
 def test_listing_the_algorithms_loads_neither_torch_nor_the_simulator():
     # the CLI builds its parser from names(): that must stay cheap
-    code = ("import sys, training.registry as r\nr.names(); r.get('mappo')\n"
-            "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'world_model'))))")
+    code = (
+        "import sys, training.registry as r\nr.names(); r.get('mappo')\n"
+        "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'world_model'))))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""

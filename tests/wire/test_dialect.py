@@ -40,8 +40,9 @@ def test_generated_module_includes_common_and_round_trips(mav_module):
     assert m.MAVLINK_MSG_ID_HEARTBEAT == 0 and m.MAVLINK_MSG_ID_LBDSIL_SENSOR_BEACON == 53100
     tx = m.MAVLink(None, srcSystem=3, srcComponent=1)
     tx.robust_parsing = False
-    frame = m.MAVLink_lbdsil_sensor_beacon_message(12345, 7, 120.5, -33.25, 42.0,
-                                                   m.LBDSIL_SENSOR_STATUS_OK, m.LBDSIL_BEACON_SOURCE_RADIO).pack(tx)
+    frame = m.MAVLink_lbdsil_sensor_beacon_message(
+        12345, 7, 120.5, -33.25, 42.0, m.LBDSIL_SENSOR_STATUS_OK, m.LBDSIL_BEACON_SOURCE_RADIO
+    ).pack(tx)
     assert frame[0] == 0xFD  # MAVLink2
     rx = m.MAVLink(None)
     msgs = rx.parse_buffer(frame)

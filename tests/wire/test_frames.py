@@ -12,11 +12,13 @@ def _frames(signed: bool) -> tuple[object, list[bytes]]:
     mav = m.MAVLink(None, srcSystem=1, srcComponent=1)
     if signed:
         sign_outgoing(mav, KEY, link_id=1)
-    msgs = [m.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3),
-            m.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0),
-            m.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0),
-            m.MAVLink_vfr_hud_message(5.0, 5.0, 90, 50, 30.0, 0.0),
-            m.MAVLink_statustext_message(6, b"battery failsafe")]
+    msgs = [
+        m.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3),
+        m.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0),
+        m.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0),
+        m.MAVLink_vfr_hud_message(5.0, 5.0, 90, 50, 30.0, 0.0),
+        m.MAVLink_statustext_message(6, b"battery failsafe"),
+    ]
     return m, [msg.pack(mav) for msg in msgs]
 
 
@@ -35,8 +37,8 @@ def test_a_sample_that_is_no_clean_run_of_frames_is_left_to_the_full_parser():
     m, frames = _frames(True)
     wanted = frozenset({m.MAVLINK_MSG_ID_HEARTBEAT})
     sample = b"".join(frames)
-    assert keep_frames(sample[:-1], wanted) is None               # truncated last frame
-    assert keep_frames(b"\x00" + sample, wanted) is None          # garbage before a frame
-    assert keep_frames(sample[:5], wanted) is None                # a header cut short
-    assert keep_frames(frames[0] + bytes([0xFE]) + bytes(20), wanted) is None    # not MAVLink2
+    assert keep_frames(sample[:-1], wanted) is None  # truncated last frame
+    assert keep_frames(b"\x00" + sample, wanted) is None  # garbage before a frame
+    assert keep_frames(sample[:5], wanted) is None  # a header cut short
+    assert keep_frames(frames[0] + bytes([0xFE]) + bytes(20), wanted) is None  # not MAVLink2
     assert keep_frames(b"", wanted) == (b"", 0)

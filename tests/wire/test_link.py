@@ -29,7 +29,7 @@ def test_vehicle_frames_cross_two_loopback_sessions():
         runtime.subscribe(rt_cfg.vehicle_out(2), inbox)
         other = Inbox()
         runtime.subscribe(rt_cfg.vehicle_out(3), other)
-        time.sleep(0.3)                     # let the subscription reach the other peer
+        time.sleep(0.3)  # let the subscription reach the other peer
         deadline = time.monotonic() + 5.0
         got = []
         while len(got) < 3 and time.monotonic() < deadline:
@@ -48,12 +48,15 @@ def test_inbox_drops_oldest_when_full():
     assert box.drain() == [2, 3, 4] and box.dropped == 2 and box.drain() == []
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"mode": "mesh"}, "mode = 'mesh'"),
-    ({"listen": ("127.0.0.1:7447",)}, "expected <proto>/<address>"),
-    ({"session": "a/b"}, "session = 'a/b'"),
-    ({"mode": "client"}, "client mode needs at least one connect endpoint"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"mode": "mesh"}, "mode = 'mesh'"),
+        ({"listen": ("127.0.0.1:7447",)}, "expected <proto>/<address>"),
+        ({"session": "a/b"}, "session = 'a/b'"),
+        ({"mode": "client"}, "client mode needs at least one connect endpoint"),
+    ],
+)
 def test_bad_link_config_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         LinkConfig(**kwargs).validate()
@@ -67,16 +70,17 @@ def test_key_expressions():
 
 def test_the_inbox_is_bounded_in_samples_bytes_and_sample_size_and_counts_every_drop():
     from wire.link import MAX_SAMPLE_BYTES, Inbox
+
     box = Inbox(maxlen=4, max_bytes=1000)
-    box.push(("k", b"x" * (MAX_SAMPLE_BYTES + 1)))          # one oversize sample (e.g. 14 MB from a peer)
+    box.push(("k", b"x" * (MAX_SAMPLE_BYTES + 1)))  # one oversize sample (e.g. 14 MB from a peer)
     for i in range(6):
-        box.push(("k", bytes([i]) * 300))                    # 6 x 300 B into 1000 B: the oldest go
+        box.push(("k", bytes([i]) * 300))  # 6 x 300 B into 1000 B: the oldest go
     got = box.drain()
     assert [d[0] for _, d in got] == [3, 4, 5]
     assert box.counters() == {"dropped_full": 3, "dropped_oversize": 1}
     assert len(got) + sum(box.counters().values()) == 1 + 6  # every sample accounted for
     for i in range(6):
-        box.push(("k", b"%d" % i))                           # the sample count bound
+        box.push(("k", b"%d" % i))  # the sample count bound
     assert len(box.drain()) == 4 and box.dropped == 5
 
 
@@ -109,10 +113,11 @@ def test_the_fields_that_are_set_go_on_top_of_the_zenoh_config_file(tmp_path):
     kept = LinkConfig(zenoh_config_file=str(f)).zenoh_config()
     assert _get(kept, "mode") == "client" and _get(kept, "connect/endpoints") == ["tls/ground.example:7448"]
     assert _get(kept, "listen/endpoints") == ["tcp/127.0.0.1:7001"]
-    assert _get(kept, "scouting/multicast/enabled") is False           # forced off whatever the file says
+    assert _get(kept, "scouting/multicast/enabled") is False  # forced off whatever the file says
     assert _get(kept, "transport/link/tls/root_ca_certificate") == "/etc/lbdsil/tls/ca.pem"
-    over = LinkConfig(zenoh_config_file=str(f), mode="peer", listen=("tcp/127.0.0.1:7002",),
-                      connect=("tcp/127.0.0.1:7003",)).zenoh_config()
+    over = LinkConfig(
+        zenoh_config_file=str(f), mode="peer", listen=("tcp/127.0.0.1:7002",), connect=("tcp/127.0.0.1:7003",)
+    ).zenoh_config()
     assert _get(over, "mode") == "peer" and _get(over, "listen/endpoints") == ["tcp/127.0.0.1:7002"]
     assert _get(over, "connect/endpoints") == ["tcp/127.0.0.1:7003"]
     assert _get(over, "transport/link/tls/root_ca_certificate") == "/etc/lbdsil/tls/ca.pem"
@@ -122,15 +127,22 @@ def test_the_fields_that_are_set_go_on_top_of_the_zenoh_config_file(tmp_path):
 def test_no_mode_means_peer_and_a_file_without_listen_listens_nowhere(tmp_path):
     assert LinkConfig().effective_mode() == "peer" and _get(LinkConfig().zenoh_config(), "mode") == "peer"
     f = tmp_path / "z.json5"
-    f.write_text('{ transport: { link: { tls: { enable_mtls: true } } } }')
+    f.write_text("{ transport: { link: { tls: { enable_mtls: true } } } }")
     c = LinkConfig(zenoh_config_file=str(f)).zenoh_config()
     # zenoh's own default would be a peer listening on every interface
     assert _get(c, "mode") == "peer" and _get(c, "listen/endpoints") == [] and _get(c, "connect/endpoints") == []
     assert _get(c, "transport/link/tls/enable_mtls") is True
 
 
-@pytest.mark.parametrize("name, cert", [("client-world.json5", "world"), ("client-runtime.json5", "uav1"),
-                                        ("client-observer.json5", "observer"), ("client.json5", None)])
+@pytest.mark.parametrize(
+    "name, cert",
+    [
+        ("client-world.json5", "world"),
+        ("client-runtime.json5", "uav1"),
+        ("client-observer.json5", "observer"),
+        ("client.json5", None),
+    ],
+)
 def test_the_shipped_client_configs_load_as_clients(name, cert):
     cfg = LinkConfig(zenoh_config_file=str(DEPLOY / name))
     c = cfg.zenoh_config()
@@ -144,6 +156,7 @@ def test_the_shipped_client_configs_load_as_clients(name, cert):
 
 def test_zenoh_config_is_a_flag_and_a_missing_file_names_it():
     from lbdsil.args import add_config_args, config_from_args
+
     parser = argparse.ArgumentParser()
     add_config_args(parser, LinkConfig, config_file=False)
     cfg = config_from_args(LinkConfig, parser.parse_args(["--zenoh-config", str(DEPLOY / "client-world.json5")]))
@@ -162,7 +175,7 @@ def test_a_screened_inbox_keeps_every_screened_sample_under_a_flood_of_junk():
     got = [d for _, d in inbox.drain()]
     genuine = [d for d in got if d.startswith(b"ok")]
     assert genuine == [b"ok%04d" % k for k in range(7, 2000, 100)]
-    assert [int(d[-4:]) for d in got] == sorted(int(d[-4:]) for d in got)      # arrival order
+    assert [int(d[-4:]) for d in got] == sorted(int(d[-4:]) for d in got)  # arrival order
     acc = inbox.accounting()
     assert acc["dropped_full"] == acc["dropped_unscreened"] == 2000 - 50
     assert acc["received"] == acc["taken"] + acc["dropped_full"] + acc["dropped_oversize"] + acc["queued"]
@@ -176,6 +189,7 @@ def test_a_screened_inbox_keeps_every_screened_sample_under_a_flood_of_junk():
 def test_the_intake_screen_passes_frames_signed_with_the_key_only():
     from wire import dialect
     from wire.signing import first_frame_signed, sign_outgoing
+
     m = dialect.load()
     key, other = bytes(range(32)), bytes(32)
     tx = m.MAVLink(None, srcSystem=191, srcComponent=191)
@@ -192,15 +206,28 @@ def test_the_intake_screen_passes_frames_signed_with_the_key_only():
 
 def test_session_keys_are_built_and_parsed_in_one_place():
     from wire.link import SessionKey
+
     cfg = LinkConfig(prefix="lbdsil", session="s1")
-    for key, want in ((cfg.vehicle_in(3), SessionKey("vehicle_in", 3)),
-                      (cfg.vehicle_out(12), SessionKey("vehicle_out", 12)),
-                      (cfg.vehicle_fleet(1), SessionKey("vehicle_fleet", 1)),
-                      (cfg.runtime_status(4), SessionKey("runtime_status", 4)),
-                      (cfg.clock_key(), SessionKey("clock")), (cfg.metrics_key(), SessionKey("metrics"))):
+    for key, want in (
+        (cfg.vehicle_in(3), SessionKey("vehicle_in", 3)),
+        (cfg.vehicle_out(12), SessionKey("vehicle_out", 12)),
+        (cfg.vehicle_fleet(1), SessionKey("vehicle_fleet", 1)),
+        (cfg.runtime_status(4), SessionKey("runtime_status", 4)),
+        (cfg.clock_key(), SessionKey("clock")),
+        (cfg.metrics_key(), SessionKey("metrics")),
+    ):
         assert cfg.parse_key(key) == want, key
     assert cfg.vehicle_in() == "lbdsil/s1/uav/*/mav/in" and cfg.runtime_status() == "lbdsil/s1/runtime/*/status"
-    for foreign in ("lbdsil/s2/uav/3/mav/in", "other/s1/clock", "lbdsil/s1/uav/x/mav/in", "lbdsil/s1/uav/3/mav/up",
-                    "lbdsil/s1/uav/3/mav/in/extra", "lbdsil/s1/runtime/-1/status", "lbdsil/s1/uav/9999999/mav/in",
-                    "lbdsil/s1", "", "lbdsil/s1/clock/x"):
+    for foreign in (
+        "lbdsil/s2/uav/3/mav/in",
+        "other/s1/clock",
+        "lbdsil/s1/uav/x/mav/in",
+        "lbdsil/s1/uav/3/mav/up",
+        "lbdsil/s1/uav/3/mav/in/extra",
+        "lbdsil/s1/runtime/-1/status",
+        "lbdsil/s1/uav/9999999/mav/in",
+        "lbdsil/s1",
+        "",
+        "lbdsil/s1/clock/x",
+    ):
         assert cfg.parse_key(foreign) is None, foreign

@@ -15,14 +15,17 @@ from wire.router import RouterConfig, add_router_parser, run_router, zenoh_confi
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"listen": ()}, r"listen = \(\)"),
-    ({"listen": ("127.0.0.1:7447",)}, "listen endpoint '127.0.0.1:7447'"),
-    ({"connect": ("tcp",)}, "connect endpoint 'tcp'"),
-    ({"status_every_s": -1.0}, "status_every_s = -1.0"),
-    ({"status_every_s": float("nan")}, "status_every_s = nan"),
-    ({"config_file": "/nonexistent/router.json5"}, "config_file = '/nonexistent/router.json5'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"listen": ()}, r"listen = \(\)"),
+        ({"listen": ("127.0.0.1:7447",)}, "listen endpoint '127.0.0.1:7447'"),
+        ({"connect": ("tcp",)}, "connect endpoint 'tcp'"),
+        ({"status_every_s": -1.0}, "status_every_s = -1.0"),
+        ({"status_every_s": float("nan")}, "status_every_s = nan"),
+        ({"config_file": "/nonexistent/router.json5"}, "config_file = '/nonexistent/router.json5'"),
+    ],
+)
 def test_bad_router_config_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         RouterConfig(**kwargs).validate()
@@ -50,13 +53,18 @@ def test_the_shipped_acl_config_keeps_its_tls_listener_and_denies_by_default():
     acl = json.loads(c.get_json("access_control"))
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]} == {
-        "world": ["world"], "uav1": ["uav1"], "uav2": ["uav2"], "uav3": ["uav3"], "uav4": ["uav4"],
-        "observer": ["observer"]}
+        "world": ["world"],
+        "uav1": ["uav1"],
+        "uav2": ["uav2"],
+        "uav3": ["uav3"],
+        "uav4": ["uav4"],
+        "observer": ["observer"],
+    }
     rules = {r["id"]: r for r in acl["rules"]}
     subjects = {s["id"] for s in acl["subjects"]}
-    for p in acl["policies"]:       # every policy names rules and subjects that exist
+    for p in acl["policies"]:  # every policy names rules and subjects that exist
         assert set(p["rules"]) <= set(rules) and set(p["subjects"]) <= subjects
-    for k in range(1, 5):           # runtime k puts its own two keys, nothing else
+    for k in range(1, 5):  # runtime k puts its own two keys, nothing else
         assert rules[f"uav{k} sends"]["key_exprs"] == [f"lbdsil/*/uav/{k}/mav/in", f"lbdsil/*/runtime/{k}/status"]
         assert rules[f"uav{k} sends"]["flows"] == ["ingress"] and rules[f"uav{k} sends"]["messages"] == ["put"]
     tls = json.loads(c.get_json("transport/link/tls"))
@@ -91,9 +99,10 @@ def router():
 
     def target() -> None:
         try:
-            result["summary"] = run_router(RouterConfig(listen=(endpoint,), status_every_s=0.3), stop,
-                                           on_ready=lambda info: ready.set())
-        except BaseException as exc:   # surface in the test instead of dying silently
+            result["summary"] = run_router(
+                RouterConfig(listen=(endpoint,), status_every_s=0.3), stop, on_ready=lambda info: ready.set()
+            )
+        except BaseException as exc:  # surface in the test instead of dying silently
             result["error"] = exc
             ready.set()
 
@@ -138,8 +147,10 @@ def test_router_summary_after_stop():
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     stop = threading.Event()
     seen = {}
-    thread = threading.Thread(target=lambda: seen.update(run_router(
-        RouterConfig(listen=(endpoint,), status_every_s=0.2), stop, on_ready=seen.update)), daemon=True)
+    thread = threading.Thread(
+        target=lambda: seen.update(run_router(RouterConfig(listen=(endpoint,), status_every_s=0.2), stop, on_ready=seen.update)),
+        daemon=True,
+    )
     thread.start()
     try:
         deadline = time.monotonic() + 5.0
@@ -147,7 +158,7 @@ def test_router_summary_after_stop():
             time.sleep(0.02)
         assert seen.get("listen") == [endpoint]
         with zenoh.open(LinkConfig(mode="client", connect=(endpoint,)).zenoh_config()):
-            time.sleep(0.6)     # a few status polls with one client connected
+            time.sleep(0.6)  # a few status polls with one client connected
     finally:
         stop.set()
         thread.join(5.0)

@@ -51,8 +51,8 @@ def test_create_key_file_is_private_atomic_and_loads_back(tmp_path):
     assert len(key) == 32 and path.read_bytes() == key
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
     assert load_key(path) == key
-    assert create_key_file(path) != key                   # a new key replaces the old one whole
-    assert [p.name for p in tmp_path.iterdir()] == ["session.key"]   # no temporary file left
+    assert create_key_file(path) != key  # a new key replaces the old one whole
+    assert [p.name for p in tmp_path.iterdir()] == ["session.key"]  # no temporary file left
 
 
 def test_hex_key_files_load_and_bad_ones_are_refused_by_name(tmp_path):
@@ -93,8 +93,12 @@ def test_signed_frames_round_trip_and_the_rest_is_refused_by_cause(m):
     assert parse_sample(parser, m, land(m, sender(m, key=os.urandom(32))), ver) == ([], 0)
     assert parse_sample(parser, m, first, ver) == ([], 0)
     assert (ver.rejected.unsigned, ver.rejected.bad_signature, ver.rejected.replay) == (1, 1, 1)
-    assert ver.rejected.as_dict() == {"rejected_unsigned": 1, "rejected_bad_signature": 1, "rejected_replay": 1,
-                                      "rejected_foreign": 0}
+    assert ver.rejected.as_dict() == {
+        "rejected_unsigned": 1,
+        "rejected_bad_signature": 1,
+        "rejected_replay": 1,
+        "rejected_foreign": 0,
+    }
     # a changed signature is a bad one; a changed payload already fails the CRC (bad, as before)
     tampered = bytearray(land(m, tx))
     tampered[-1] ^= 0xFF
@@ -102,7 +106,7 @@ def test_signed_frames_round_trip_and_the_rest_is_refused_by_cause(m):
     tampered = bytearray(land(m, tx))
     tampered[12] ^= 0xFF
     assert parse_sample(parser, m, bytes(tampered), ver) == ([], 1)
-    assert len(parse_sample(parser, m, land(m, tx), ver)[0]) == 1     # genuine frames still pass
+    assert len(parse_sample(parser, m, land(m, tx), ver)[0]) == 1  # genuine frames still pass
     # MAVLink1 cannot be signed
     v1 = m.MAVLink_heartbeat_message(2, 3, 0, 0, 0, 3).pack(sender(m, key=None), force_mavlink1=True)
     assert parse_sample(parser, m, v1, ver) == ([], 0) and ver.rejected.unsigned == 2
@@ -130,7 +134,7 @@ def test_a_new_stream_older_than_a_minute_is_a_replay(m):
 def test_streams_are_kept_apart_by_link_system_and_component(m):
     ver, parser = Verifier(KEY), new_parser(m)
     a, b = sender(m, link_id=1), sender(m, link_id=2)
-    b.signing.timestamp = a.signing.timestamp - 10      # older, but another stream
+    b.signing.timestamp = a.signing.timestamp - 10  # older, but another stream
     assert len(parse_sample(parser, m, land(m, a) + land(m, b), ver)[0]) == 2
 
 
@@ -174,10 +178,10 @@ def test_a_signing_world_refuses_an_unsigned_land_and_obeys_a_signed_one(m):
     assert world.fleet.vehicles[1].mode == Mode.GUIDED and stats.rejected_foreign == 1
     replies = world.receive(1, land(m, sender(m, link_id=2)))
     assert world.fleet.vehicles[1].mode == Mode.LAND
-    ver, parser = Verifier(KEY), new_parser(m)        # the ACK is signed by vehicle 2 as link id 2
+    ver, parser = Verifier(KEY), new_parser(m)  # the ACK is signed by vehicle 2 as link id 2
     acks, _ = parse_sample(parser, m, b"".join(replies), ver)
     assert [x.get_type() for x in acks] == ["COMMAND_ACK"] and acks[0].get_msgbuf()[-13] == 2
-    for frames in world.snapshot().values():          # so is its telemetry
+    for frames in world.snapshot().values():  # so is its telemetry
         assert parse_sample(parser, m, b"".join(frames), ver)[0] and ver.rejected.total() == 0
 
 
@@ -188,7 +192,7 @@ class _Brain:
     def on_fix(self, t_s, pos):
         self.fixes.append(pos)
 
-    def __getattr__(self, name):          # on_battery, on_beacon, on_teammate...: ignored here
+    def __getattr__(self, name):  # on_battery, on_beacon, on_teammate...: ignored here
         return lambda *a, **k: None
 
 
@@ -199,6 +203,7 @@ class _Listener:
 
 def test_the_runtime_refuses_spoofed_telemetry_and_counts_it(m):
     from policy_runtime.telemetry import TelemetryDecoder
+
     counters = {"frames_in": 0, "bad_frames": 0}
     brain = _Brain()
     dec = TelemetryDecoder(m, 2, 4, 1.0, 30000.0, brain, _Listener(), counters, Verifier(KEY))
@@ -243,6 +248,7 @@ def test_a_session_nonce_gives_each_session_a_key_of_its_own():
     fresh their timestamps; without a nonce the key file's key is used as it is."""
     from wire import dialect
     from wire.signing import Verifier, check_session_nonce, session_key, sign_outgoing
+
     secret = bytes(range(32))
     a, b = "ab" * 16, "cd" * 16
     assert session_key(secret) == secret and session_key(secret, a) != session_key(secret, b) != secret

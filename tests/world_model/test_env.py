@@ -38,15 +38,20 @@ def test_same_seed_and_actions_give_identical_trajectories():
 
 
 def test_batched_equals_loop_of_single_envs():
-    sc = make_scenario("time.episode_slots=150", "sensors.layout=per_episode", "actions.allow_hold=true",
-                       "uav.initial_energy_fraction=0.05", "uav.start_positions_m=[[400,0],[-400,0],[0,400],[0,-30]]")
+    sc = make_scenario(
+        "time.episode_slots=150",
+        "sensors.layout=per_episode",
+        "actions.allow_hold=true",
+        "uav.initial_energy_fraction=0.05",
+        "uav.start_positions_m=[[400,0],[-400,0],[0,400],[0,-30]]",
+    )
     B = 4
     batched = BatchedEnv(sc, B)
     acts = random_actions(batched, 150, seed=2)
     big = rollout(batched, 100, acts)
     assert big[-1].info["dead"].any()  # low start energy: the death path is exercised too
     for b in range(B):
-        single = rollout(BatchedEnv(sc, 1), 100 + b, [a[b: b + 1] for a in acts])
+        single = rollout(BatchedEnv(sc, 1), 100 + b, [a[b : b + 1] for a in acts])
         for t, (x, y) in enumerate(zip(big, single, strict=True)):
             np.testing.assert_array_equal(x.obs[b], y.obs[0], err_msg=f"env {b} slot {t}")
             np.testing.assert_array_equal(x.state[b], y.state[0])
@@ -84,8 +89,7 @@ def test_step_contract_shapes_rewards_and_done():
     assert res.done.all()
     w = env.world
     ok = env.model.sensor_operational(w)
-    direct = encode_observations(env.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot,
-                                 w.sensor_pos_m, w.sensor_age_s, ok)
+    direct = encode_observations(env.layout, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok)
     np.testing.assert_array_equal(res.obs, direct)  # the env uses the one encoder, nothing else
     with pytest.raises(RuntimeError, match="episode is over"):
         env.step(np.zeros((2, 4), dtype=np.int64))
@@ -116,15 +120,21 @@ def test_aoi_reward_mean_part_is_the_normalised_mean_age():
 
 def test_aoi_reward_excess_part_sums_ages_above_the_threshold():
     T = 20
-    sc = make_scenario(f"time.episode_slots={T}", "reward.aoi_peak_weight=0.0", "reward.aoi_excess_weight=2.0",
-                       "reward.aoi_excess_threshold_s=12", "sensors.faulty_ids=[3]", "sensors.faulty_from_slot=[0]")
+    sc = make_scenario(
+        f"time.episode_slots={T}",
+        "reward.aoi_peak_weight=0.0",
+        "reward.aoi_excess_weight=2.0",
+        "reward.aoi_excess_threshold_s=12",
+        "sensors.faulty_ids=[3]",
+        "sensors.faulty_from_slot=[0]",
+    )
     env = BatchedEnv(sc, 1)
     env.reset(0)
     for _ in range(T):
         res = env.step(np.zeros((1, 4), dtype=np.int64))
     ages = env.world.sensor_age_s[0]
     ok = np.ones(len(ages), dtype=bool)
-    ok[3] = False                                        # the faulty sensor does not count
+    ok[3] = False  # the faulty sensor does not count
     excess = np.maximum(ages[ok] - 12.0, 0.0).sum()
     assert excess > 0
     want = -(ages[ok].mean() / T + 2.0 * excess / T) / T
@@ -161,16 +171,21 @@ def test_results_of_earlier_steps_are_not_mutated_by_later_steps():
 
 def test_staleness_shaping_is_potential_based_and_points_at_stale_sensors():
     T = 40
-    extra = (f"time.episode_slots={T}", "uav.count=1", "uav.start_positions_m=[[0,0]]", "sensors.count=2",
-             "sensors.positions_m=[[300,0],[-100,0]]")
+    extra = (
+        f"time.episode_slots={T}",
+        "uav.count=1",
+        "uav.start_positions_m=[[0,0]]",
+        "sensors.count=2",
+        "sensors.positions_m=[[300,0],[-100,0]]",
+    )
     shaped = BatchedEnv(make_scenario(*extra, "reward.staleness_shaping=50"), 1)
     plain = BatchedEnv(make_scenario(*extra), 1)
     shaped.reset(0), plain.reset(0)
     diff = []
     for t in range(T):
-        a = np.array([[2 if t < 20 else 6]])              # 20 slots east, then back west
+        a = np.array([[2 if t < 20 else 6]])  # 20 slots east, then back west
         diff.append(float(shaped.step(a).reward[0, 0] - plain.step(a).reward[0, 0]))
-    assert sum(diff) == pytest.approx(0.0, abs=1e-9)       # telescopes: Phi(s_0) = 0 = Phi(s_T)
+    assert sum(diff) == pytest.approx(0.0, abs=1e-9)  # telescopes: Phi(s_0) = 0 = Phi(s_T)
     # Phi after slot 1 by hand: ages 1 s, the UAV 5 m east: distances 295 m and 105 m
     w = (1 / T) ** 2
     assert diff[0] == pytest.approx(50 * -(w * 295 + w * 105) / 1000, rel=1e-9)
@@ -187,13 +202,21 @@ def test_observation_noise_perturbs_only_the_observed_uav_positions():
         results.append((exact.step(a), noisy.step(a)))
         w = noisy.world
         if len(results) == 2:
-            draws.normal(0.0, 2.0, w.uav_pos_m.shape)        # the draw of reset()
+            draws.normal(0.0, 2.0, w.uav_pos_m.shape)  # the draw of reset()
         seen = w.uav_pos_m + draws.normal(0.0, 2.0, w.uav_pos_m.shape)
-        expected = encode_observations(noisy.layout, seen, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
-                                       w.sensor_age_s, results[-1][1].info["sensor_ok"])
+        expected = encode_observations(
+            noisy.layout,
+            seen,
+            w.uav_energy_j,
+            w.uav_alive,
+            w.slot,
+            w.sensor_pos_m,
+            w.sensor_age_s,
+            results[-1][1].info["sensor_ok"],
+        )
         np.testing.assert_array_equal(results[-1][1].obs, expected)
     for e, n in results:
-        np.testing.assert_array_equal(e.state, n.state)         # the critic, dynamics and rewards see the truth
+        np.testing.assert_array_equal(e.state, n.state)  # the critic, dynamics and rewards see the truth
         np.testing.assert_array_equal(e.reward, n.reward)
         np.testing.assert_array_equal(e.info["energy_j"], n.info["energy_j"])
     changed = np.mean([np.any(e.obs != n.obs) for e, n in results])
@@ -212,7 +235,7 @@ def test_takeoff_slots_hold_every_uav_on_the_ground_then_the_mission_starts():
     env.reset(0)
     air.reset(0)
     start_pos, start_energy = env.world.uav_pos_m.copy(), env.world.uav_energy_j.copy()
-    north = np.full((2, env.n_uav), 0)      # action 0 every slot
+    north = np.full((2, env.n_uav), 0)  # action 0 every slot
     for k in range(3):
         env.step(north)
         np.testing.assert_array_equal(env.world.uav_pos_m, start_pos)
@@ -221,7 +244,7 @@ def test_takeoff_slots_hold_every_uav_on_the_ground_then_the_mission_starts():
         np.testing.assert_allclose(env.world.sensor_age_s, (k + 1) * sc.time.slot_s)
     env.step(north)
     air.step(north)
-    np.testing.assert_allclose(env.world.uav_pos_m, air.world.uav_pos_m)     # the first move, as from t = 0
+    np.testing.assert_allclose(env.world.uav_pos_m, air.world.uav_pos_m)  # the first move, as from t = 0
     for bad in ("-1", "1.5", "true"):
         with pytest.raises(ValueError, match="uav.takeoff_slots"):
             make_scenario(f"uav.takeoff_slots={bad}")

@@ -15,6 +15,7 @@ from world_model.geometry import nearest_uav_in_range
 @pytest.fixture
 def both_modes():
     """Run `f()` once compiled and once as plain Python; the process's mode is restored."""
+
     def run(f):
         previous = jit.current_mode()
         try:
@@ -25,6 +26,7 @@ def both_modes():
             return out["numba"], out["python"]
         finally:
             jit.use(previous)
+
     return run
 
 
@@ -34,7 +36,7 @@ def _equal(a, b):
     for x, y in zip(a, b, strict=True):
         x, y = np.asarray(x), np.asarray(y)
         assert x.dtype == y.dtype and x.shape == y.shape
-        np.testing.assert_array_equal(x, y)      # bit for bit (NaN == NaN here)
+        np.testing.assert_array_equal(x, y)  # bit for bit (NaN == NaN here)
 
 
 def test_the_observation_encoder_is_the_same_in_both_modes(both_modes):
@@ -52,8 +54,10 @@ def test_the_observation_encoder_is_the_same_in_both_modes(both_modes):
     known = rng.random((3, sc.uav.count, sc.sensors.count)) < 0.7
 
     def encode():
-        return encode_observations(lay, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m,
-                                   w.sensor_age_s, ok, sensor_known=known)
+        return encode_observations(
+            lay, w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok, sensor_known=known
+        )
+
     compiled, python = both_modes(encode)
     assert compiled.dtype == np.float32 and np.count_nonzero(compiled) > compiled.size // 4
     _equal(compiled, python)
@@ -80,8 +84,7 @@ def test_planning_kernels_are_the_same_in_both_modes(both_modes):
     order = rng.permutation(12).astype(np.int64)
     _equal(*both_modes(lambda: tspn._optimise_touch_points(order, centers, radii, 450.0, 2)))
     paths = rng.uniform(-200, 200, (3, 50, 2))
-    _equal(*both_modes(lambda: kinematic.score_paths(paths, centers, 60.0, np.zeros(2), 100.0, 1e4, 2e4, 50.0,
-                                                     80.0, 1.0)))
+    _equal(*both_modes(lambda: kinematic.score_paths(paths, centers, 60.0, np.zeros(2), 100.0, 1e4, 2e4, 50.0, 80.0, 1.0)))
 
 
 def test_modes_are_checked_and_restored():
@@ -97,14 +100,16 @@ def test_modes_are_checked_and_restored():
 
 
 def test_importing_and_running_kernels_as_python_loads_no_numba():
-    code = ("import sys, numpy as np\n"
-            "import world_model, planning.fleet_driver, planning.bound\n"
-            "from world_model import jit\n"
-            "assert 'numba' not in sys.modules, 'importing the kernels loaded numba'\n"
-            "jit.use('python')\n"
-            "from world_model.geometry import nearest_uav_in_range\n"
-            "nearest_uav_in_range(np.zeros((1, 2, 2)), np.ones((1, 2), bool), np.ones((1, 3, 2)), 5.0)\n"
-            "print('numba' in sys.modules)")
+    code = (
+        "import sys, numpy as np\n"
+        "import world_model, planning.fleet_driver, planning.bound\n"
+        "from world_model import jit\n"
+        "assert 'numba' not in sys.modules, 'importing the kernels loaded numba'\n"
+        "jit.use('python')\n"
+        "from world_model.geometry import nearest_uav_in_range\n"
+        "nearest_uav_in_range(np.zeros((1, 2, 2)), np.ones((1, 2), bool), np.ones((1, 3, 2)), 5.0)\n"
+        "print('numba' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"

@@ -20,7 +20,7 @@ def test_the_braking_curve_is_linear_near_the_target_and_a_square_root_beyond_an
     assert braking_speed(np.array([0.0, 0.5 * linear_m]), k, a).tolist() == [0.0, 0.5 * linear_m * k]
     far = 10.0
     assert float(braking_speed(np.array(far), k, a)) == pytest.approx(math.sqrt(2 * a * (far - linear_m / 2)))
-    eps = 1e-6                               # value and slope agree where the pieces meet
+    eps = 1e-6  # value and slope agree where the pieces meet
     below, at, above = braking_speed(np.array([linear_m - eps, linear_m, linear_m + eps]), k, a)
     assert above - at == pytest.approx(at - below, rel=1e-3) and at == pytest.approx(k * linear_m)
 
@@ -35,12 +35,12 @@ def test_a_straight_leg_respects_speed_acceleration_and_jerk_and_stops_on_the_ta
         vel.append(m.vel_mps[0].copy())
         acc.append(m.acc_mps2[0].copy())
     speed, acc = np.hypot(*np.array(vel).T), np.array(acc)
-    assert speed.max() <= v * 1.06                # the velocity loop overshoots the cruise a little, as ArduCopter's
+    assert speed.max() <= v * 1.06  # the velocity loop overshoots the cruise a little, as ArduCopter's
     assert np.hypot(*acc.T).max() <= cfg.accel_mps2 + 1e-9
     assert np.hypot(*np.diff(acc, axis=0).T).max() <= cfg.jerk_mps3 * h + 1e-9
     assert abs(m.pos_m[0, 0] - 100.0) < 0.05 and speed[-1] < 0.01 and abs(m.pos_m[0, 1]) < 1e-9
     reached = int(np.argmax(np.hypot(*(np.cumsum(np.array(vel), axis=0) * h - target[0]).T) < 2.0))
-    assert 100.0 / v + 1.0 < reached * h < 100.0 / v + 6.0     # slower than a kinematic point by its turns at the ends
+    assert 100.0 / v + 1.0 < reached * h < 100.0 / v + 6.0  # slower than a kinematic point by its turns at the ends
 
 
 def _replay(doc: dict, cfg: MotionConfig | None) -> tuple[float, int]:
@@ -102,24 +102,30 @@ def test_the_env_flies_its_moves_with_the_arducopter_model():
     from tests.conftest import make_scenario
     from world_model import BatchedEnv
     from world_model.physics import propulsion_power_w
-    sc = make_scenario("uav.count=1", "uav.start_positions_m=[[300.0, 0.0]]", "actions.allow_hold=true",
-                       "dynamics.model=arducopter", "uav.rx_energy_per_update_j=0.0")
+
+    sc = make_scenario(
+        "uav.count=1",
+        "uav.start_positions_m=[[300.0, 0.0]]",
+        "actions.allow_hold=true",
+        "dynamics.model=arducopter",
+        "uav.rx_energy_per_update_j=0.0",
+    )
     env = BatchedEnv(sc, 1)
     env.reset(0)
     track, energy = [env.world.uav_pos_m[0, 0].copy()], []
-    for a in [2] * 30 + [0] * 30 + [8] * 15:          # east, then north, then hold
+    for a in [2] * 30 + [0] * 30 + [8] * 15:  # east, then north, then hold
         e0 = env.world.uav_energy_j[0, 0]
         env.step(np.array([[a]]))
         track.append(env.world.uav_pos_m[0, 0].copy())
         energy.append((e0 - env.world.uav_energy_j[0, 0], env.shaped.mean_airspeed_mps[0, 0]))
     step = np.linalg.norm(np.diff(np.array(track), axis=0), axis=1)
-    assert step[0] < 2.5                               # from rest: ~1.2 m in the first second
-    assert (step <= 5.0 * 1.02).all()                  # never much above the cruise speed (a turn's correction)
-    assert step[10:30] == pytest.approx(np.full(20, 5.0), abs=0.05)   # cruising east
-    assert step[30:35].min() < 4.5                     # the turn north costs speed
-    assert step[45:60] == pytest.approx(np.full(15, 5.0), abs=0.05)   # cruising north
-    assert step[-3:].max() < 0.05                      # stopped on hold
-    assert track[60][0] - track[30][0] < 20.0          # the turn's overshoot east is bounded
+    assert step[0] < 2.5  # from rest: ~1.2 m in the first second
+    assert (step <= 5.0 * 1.02).all()  # never much above the cruise speed (a turn's correction)
+    assert step[10:30] == pytest.approx(np.full(20, 5.0), abs=0.05)  # cruising east
+    assert step[30:35].min() < 4.5  # the turn north costs speed
+    assert step[45:60] == pytest.approx(np.full(15, 5.0), abs=0.05)  # cruising north
+    assert step[-3:].max() < 0.05  # stopped on hold
+    assert track[60][0] - track[30][0] < 20.0  # the turn's overshoot east is bounded
     for used_j, air in energy:
         assert used_j == pytest.approx(float(propulsion_power_w(air, sc.rotor)) * sc.time.slot_s)
     assert energy[20][1] == pytest.approx(5.0, abs=0.05) and energy[-1][1] < 0.05

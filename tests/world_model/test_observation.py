@@ -21,8 +21,9 @@ def encode(lay, uav_xy, sensor_xy, ages=None, ok=None, energy=15000.0, slot=30, 
     U, S = uav.shape[1], sens.shape[1]
     ages = np.zeros((1, S)) if ages is None else np.asarray(ages, dtype=np.float64)[None]
     ok = np.ones((1, S), dtype=bool) if ok is None else np.asarray(ok)[None]
-    return encode_observations(lay, uav, np.full((1, U), energy), np.ones((1, U), dtype=bool),
-                               np.array([slot]), sens, ages, ok, **kw)
+    return encode_observations(
+        lay, uav, np.full((1, U), energy), np.ones((1, U), dtype=bool), np.array([slot]), sens, ages, ok, **kw
+    )
 
 
 def test_layout_dimension_and_names():
@@ -31,8 +32,17 @@ def test_layout_dimension_and_names():
     assert lay.dim == 5 + 4 + 10 * 5 + 5 * 5 + 3 * 4 + 4 == 100
     names = lay.feature_names()
     assert len(names) == lay.dim
-    assert names[:9] == ["own.x", "own.y", "own.energy", "own.alive", "own.time",
-                         "charge.site_dx", "charge.site_dy", "charge.boundary_dist", "charge.inside"]
+    assert names[:9] == [
+        "own.x",
+        "own.y",
+        "own.energy",
+        "own.alive",
+        "own.time",
+        "charge.site_dx",
+        "charge.site_dy",
+        "charge.boundary_dist",
+        "charge.inside",
+    ]
     assert names[9:14] == ["sensor0.dx", "sensor0.dy", "sensor0.age", "sensor0.ok", "sensor0.present"]
     assert names[59:64] == ["stale0.dx", "stale0.dy", "stale0.age", "stale0.dist", "stale0.present"]
     assert names[84:88] == ["mate0.dx", "mate0.dy", "mate0.energy", "mate0.alive"]
@@ -112,22 +122,32 @@ def test_stale_lead_says_how_much_nearer_this_uav_is_than_its_nearest_alive_team
     sensors = np.array([[[400.0, 0.0], [0.0, 200.0]]])
     ages = np.array([[500.0, 400.0]])
     alive = np.array([[True, True, True, False]])  # UAV 3 is dead: it claims nothing
-    obs = encode_observations(lay, fleet, np.full((1, 4), 15000.0), alive, np.array([0]), sensors, ages,
-                              np.ones((1, 2), dtype=bool))
+    obs = encode_observations(
+        lay, fleet, np.full((1, 4), 15000.0), alive, np.array([0]), sensors, ages, np.ones((1, 2), dtype=bool)
+    )
     lead = obs[0, :, [64, 70]].T  # (UAV, stale entry)
     d = np.hypot(*(sensors[0][None, :, :] - fleet[0][:, None, :]).transpose(2, 0, 1))  # (U, S) distances
     for u in range(4):
         mates = [v for v in range(3) if v != u]
         want = [(min(d[v, s] for v in mates) - d[u, s]) / 1000.0 for s in range(2)]
         assert lead[u].tolist() == pytest.approx(want, abs=1e-6)
-    assert lead[1, 0] == pytest.approx((400 - 100) / 1000)   # UAV 1 is 100 m from sensor 0, UAV 0 400 m
-    alone = encode_observations(lay, fleet, np.full((1, 4), 15000.0), np.array([[True, False, False, False]]),
-                                np.array([0]), sensors, ages, np.ones((1, 2), dtype=bool))
-    assert alone[0, 0, [64, 70]].tolist() == [1.0, 1.0]      # no alive teammate: the sensor is this UAV's
+    assert lead[1, 0] == pytest.approx((400 - 100) / 1000)  # UAV 1 is 100 m from sensor 0, UAV 0 400 m
+    alone = encode_observations(
+        lay,
+        fleet,
+        np.full((1, 4), 15000.0),
+        np.array([[True, False, False, False]]),
+        np.array([0]),
+        sensors,
+        ages,
+        np.ones((1, 2), dtype=bool),
+    )
+    assert alone[0, 0, [64, 70]].tolist() == [1.0, 1.0]  # no alive teammate: the sensor is this UAV's
 
 
 def test_a_saved_v2_layout_reads_as_v3_without_the_lead_column():
     from world_model.interface import check_interface, policy_interface
+
     sc = make_scenario(*BASE)
     saved = policy_interface(sc)
     v2 = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k != "stale_lead"} | {"version": 2}}
@@ -150,8 +170,9 @@ def test_teammates_block_in_index_order_without_self():
     uav = np.asarray(fleet)[None]
     energy = np.array([[30000.0, 15000.0, 3000.0, 0.0]])
     alive = np.array([[True, True, True, False]])
-    obs = encode_observations(lay, uav, energy, alive, np.array([0]), np.zeros((1, 1, 2)), np.zeros((1, 1)),
-                              np.ones((1, 1), dtype=bool))
+    obs = encode_observations(
+        lay, uav, energy, alive, np.array([0]), np.zeros((1, 1, 2)), np.zeros((1, 1)), np.ones((1, 1), dtype=bool)
+    )
     mates_of_1 = obs[0, 1, 84:96].reshape(3, 4)
     np.testing.assert_allclose(mates_of_1, [[-0.2, 0, 1.0, 1], [-0.2, -0.5, 0.1, 1], [-0.1, 0.1, 0.0, 0]], atol=1e-6)
 
@@ -173,9 +194,16 @@ def test_global_state_blocks():
     lay = layout()
     uav = np.array([[[100.0, 0.0], [0.0, -250.0], [0, 0], [0, 0]]])
     sens = np.array([[[500.0, 0.0], [0.0, 50.0]]])
-    st = encode_global_state(lay, uav, np.array([[30000.0, 0.0, 15000.0, 3000.0]]),
-                             np.array([[True, False, True, True]]), np.array([300]), sens,
-                             np.array([[60.0, 0.0]]), np.array([[True, False]]))
+    st = encode_global_state(
+        lay,
+        uav,
+        np.array([[30000.0, 0.0, 15000.0, 3000.0]]),
+        np.array([[True, False, True, True]]),
+        np.array([300]),
+        sens,
+        np.array([[60.0, 0.0]]),
+        np.array([[True, False]]),
+    )
     assert st.shape == (1, 4 * 4 + 4 * 2 + 1)
     assert st[0, :8].tolist() == pytest.approx([0.2, 0, 0, -0.5, 0, 0, 0, 0])
     assert st[0, 8:12].tolist() == pytest.approx([1.0, 0.0, 0.5, 0.1])
@@ -189,15 +217,17 @@ def test_global_state_blocks():
 def test_hint_points_at_the_best_stale_sensor_this_uav_leads():
     lay = layout("observation.stale_sensors=2", "observation.stale_lead=true", "observation.stale_hint=true")
     assert lay.feature_names()[-6:-4] == ["hint.dx", "hint.dy"] and lay.dim == 100 - 15 + 2 + 2
-    sensors = np.array([[[400.0, 0.0], [0.0, 100.0]]])   # A: 400 m east, B: 100 m north of UAV 0
-    ages = np.array([[500.0, 400.0]])                      # scores for UAV 0: A 500 - 80 = 420, B 400 - 20 = 380
+    sensors = np.array([[[400.0, 0.0], [0.0, 100.0]]])  # A: 400 m east, B: 100 m north of UAV 0
+    ages = np.array([[500.0, 400.0]])  # scores for UAV 0: A 500 - 80 = 420, B 400 - 20 = 380
     energy, ok = np.full((1, 4), 15000.0), np.ones((1, 2), dtype=bool)
 
     def hint(fleet, alive):
-        obs = encode_observations(lay, np.array([fleet], dtype=float), energy, np.array([alive]), np.array([0]),
-                                  sensors, ages, ok)
+        obs = encode_observations(
+            lay, np.array([fleet], dtype=float), energy, np.array([alive]), np.array([0]), sensors, ages, ok
+        )
         return obs[0, 0, -6:-4].tolist()
-    assert hint([[0, 0], [0, -300], [-300, 0], [0, -400]], [True] * 4) == pytest.approx([1.0, 0.0])   # A
+
+    assert hint([[0, 0], [0, -300], [-300, 0], [0, -400]], [True] * 4) == pytest.approx([1.0, 0.0])  # A
     # a teammate is nearer to A: UAV 0 takes B
     assert hint([[0, 0], [350, 0], [-300, 0], [0, -400]], [True] * 4) == pytest.approx([0.0, 1.0])
     # ... unless that teammate is dead
@@ -206,10 +236,14 @@ def test_hint_points_at_the_best_stale_sensor_this_uav_leads():
 
 def test_a_saved_v3_layout_without_the_hint_reads_with_the_hint_off():
     from world_model.interface import check_interface, policy_interface
+
     sc = make_scenario(*BASE)
     saved = policy_interface(sc)
-    old = {**saved, "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k not in ("stale_hint", "hint_speed_mps")}
-           | {"version": 3}}
+    old = {
+        **saved,
+        "obs_layout": {k: v for k, v in saved["obs_layout"].items() if k not in ("stale_hint", "hint_speed_mps")}
+        | {"version": 3},
+    }
     check_interface(old, sc)
     with pytest.raises(ValueError, match="obs_layout.stale_hint: saved False, here True"):
         check_interface(old, make_scenario(*BASE, "observation.stale_hint=true"))
@@ -218,17 +252,28 @@ def test_a_saved_v3_layout_without_the_hint_reads_with_the_hint_off():
 # --- the layout's names are the encoder's columns ----------------------------------------------
 
 # every block on, small: U = 3, K = 2, M = 2 with lead, hint
-FULL = ("uav.count=3", "uav.start_positions_m=[[0,0],[300,-300],[-100,-400]]", "observation.max_sensors=2",
-        "observation.stale_sensors=2", "observation.stale_lead=true", "observation.stale_hint=true")
+FULL = (
+    "uav.count=3",
+    "uav.start_positions_m=[[0,0],[300,-300],[-100,-400]]",
+    "observation.max_sensors=2",
+    "observation.stale_sensors=2",
+    "observation.stale_lead=true",
+    "observation.stale_hint=true",
+)
 
 
 def full_inputs():
     """UAV 0 at the origin; s0 in its radio range and the youngest; s1 (500 s) and s2 (400 s) far
     and stalest (UAV 0 is the nearest UAV to both); teammates far from every sensor."""
-    return {"uav": np.array([[[0.0, 0.0], [300.0, -300.0], [-100.0, -400.0]]]),
-            "energy": np.array([[15000.0, 20000.0, 25000.0]]), "alive": np.ones((1, 3), dtype=bool),
-            "slot": np.array([30]), "sensors": np.array([[[100.0, 0.0], [-400.0, 0.0], [0.0, 250.0]]]),
-            "ages": np.array([[10.0, 500.0, 400.0]]), "ok": np.ones((1, 3), dtype=bool)}
+    return {
+        "uav": np.array([[[0.0, 0.0], [300.0, -300.0], [-100.0, -400.0]]]),
+        "energy": np.array([[15000.0, 20000.0, 25000.0]]),
+        "alive": np.ones((1, 3), dtype=bool),
+        "slot": np.array([30]),
+        "sensors": np.array([[[100.0, 0.0], [-400.0, 0.0], [0.0, 250.0]]]),
+        "ages": np.array([[10.0, 500.0, 400.0]]),
+        "ok": np.ones((1, 3), dtype=bool),
+    }
 
 
 def encode_full(lay, x):
@@ -280,8 +325,19 @@ def test_each_input_moves_exactly_the_columns_named_for_it():
     assert changed(lay, base, after(slot=(0, 90))) == {"own.time"}
     # own x: every offset from this UAV along x, its distances and leads, nothing along y
     assert changed(lay, base, after(uav=((0, 0, 0), 1.0))) == {
-        "own.x", "charge.site_dx", "charge.boundary_dist", "sensor0.dx", "stale0.dx", "stale0.dist",
-        "stale0.lead", "stale1.dx", "stale1.dist", "stale1.lead", "mate0.dx", "mate1.dx"}
+        "own.x",
+        "charge.site_dx",
+        "charge.boundary_dist",
+        "sensor0.dx",
+        "stale0.dx",
+        "stale0.dist",
+        "stale0.lead",
+        "stale1.dx",
+        "stale1.dist",
+        "stale1.lead",
+        "mate0.dx",
+        "mate1.dx",
+    }
     # a sensor's age: radio entry (s0) or stale entry (s2, still second stalest)
     assert changed(lay, base, after(ages=((0, 0), 20.0))) == {"sensor0.age"}
     assert changed(lay, base, after(ages=((0, 2), 410.0))) == {"stale1.age"}
@@ -303,6 +359,7 @@ def test_each_input_moves_exactly_the_columns_named_for_it():
 
 def test_the_encoder_writes_by_name_and_refuses_a_name_nothing_writes(monkeypatch):
     from world_model import observation
+
     lay = layout(*FULL)
     want = encode_full(lay, full_inputs())
     # a reordered feature tuple moves each value with its name
@@ -322,7 +379,7 @@ def test_the_encoder_writes_by_name_and_refuses_a_name_nothing_writes(monkeypatc
 def test_the_agent_id_is_always_the_last_columns(monkeypatch):
     for extra in ((), FULL, ("observation.include_teammates=false",), ("uav.count=1", "uav.start_positions_m=[[0,0]]")):
         lay = layout(*extra)
-        assert lay.feature_names()[-lay.n_uav:] == [f"agent_id.{i}" for i in range(lay.n_uav)]
+        assert lay.feature_names()[-lay.n_uav :] == [f"agent_id.{i}" for i in range(lay.n_uav)]
         assert lay.slice("agent_id") == slice(lay.dim - lay.n_uav, lay.dim)
     # a block placed after the agent id is refused when the layout is built
     blocks = ObservationLayout.blocks
@@ -334,16 +391,17 @@ def test_the_agent_id_is_always_the_last_columns(monkeypatch):
 def test_a_saved_v3_layout_reads_as_v4_and_a_different_one_is_refused_naming_the_field():
     from world_model.interface import check_interface, policy_interface
     from world_model.observation import upgrade_layout_dict
+
     sc = make_scenario(*FULL)
     saved = policy_interface(sc)
-    v3 = {**saved, "obs_layout": saved["obs_layout"] | {"version": 3}}   # as the shipped artifacts record it
+    v3 = {**saved, "obs_layout": saved["obs_layout"] | {"version": 3}}  # as the shipped artifacts record it
     assert upgrade_layout_dict(v3["obs_layout"]) == saved["obs_layout"]
     check_interface(v3, sc)
     with pytest.raises(ValueError, match="obs_layout.stale_sensors: saved 2, here 3"):
         check_interface(v3, make_scenario(*FULL, "observation.stale_sensors=3"))
     with pytest.raises(ValueError, match="obs_layout.stale_hint: saved True, here False"):
         check_interface(v3, make_scenario(*FULL, "observation.stale_hint=false"))
-    odd = {**v3, "obs_layout": v3["obs_layout"] | {"stale_extra": True}}   # a field v4 does not have
+    odd = {**v3, "obs_layout": v3["obs_layout"] | {"stale_extra": True}}  # a field v4 does not have
     with pytest.raises(ValueError, match="obs_layout.stale_extra: saved True, here None"):
         check_interface(odd, sc)
     newer = {**saved, "obs_layout": saved["obs_layout"] | {"version": 5}}

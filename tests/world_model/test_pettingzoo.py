@@ -15,13 +15,13 @@ SHORT = {"time.episode_slots": 60, "uav.count": 3, "events.uav_lost": [[1, 20]]}
 
 
 def test_pettingzoos_parallel_api_and_seed_tests_pass():
-    parallel_api_test(parallel_env(SCENARIO, **SHORT), num_cycles=100)      # to the end: a loss, then truncation
+    parallel_api_test(parallel_env(SCENARIO, **SHORT), num_cycles=100)  # to the end: a loss, then truncation
     parallel_seed_test(lambda: parallel_env(SCENARIO, **SHORT), num_cycles=100)
 
 
 def test_the_aec_form_passes_pettingzoos_api_test():
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")          # it finds unbounded observation boxes "probably too wide"
+        warnings.simplefilter("ignore")  # it finds unbounded observation boxes "probably too wide"
         api_test(env(SCENARIO, **SHORT), num_cycles=100)
 
 
@@ -69,7 +69,7 @@ def test_keyword_overrides_reach_the_scenario_and_bad_input_is_named():
 def test_the_frame_shows_the_uavs_where_they_are():
     pz = parallel_env(SCENARIO, render_mode="rgb_array", **SHORT)
     pz.reset(seed=1)
-    for _ in range(30):             # UAV 1 is down by now
+    for _ in range(30):  # UAV 1 is down by now
         pz.step({a: 2 for a in pz.agents})
     img = pz.render()
     assert img.shape == (RENDER_PX, RENDER_PX, 3) and img.dtype == np.uint8

@@ -8,9 +8,16 @@ import pytest
 from world_model import physics
 from world_model.scenario import ChannelConfig, LaserConfig, RotorConfig
 
-ZENG_2019 = RotorConfig(blade_profile_power_w=79.86, induced_power_w=88.63, tip_speed_mps=120.0,
-                        mean_induced_velocity_mps=4.03, fuselage_drag_ratio=0.6, air_density_kgpm3=1.225,
-                        rotor_solidity=0.05, rotor_disc_area_m2=0.503)
+ZENG_2019 = RotorConfig(
+    blade_profile_power_w=79.86,
+    induced_power_w=88.63,
+    tip_speed_mps=120.0,
+    mean_induced_velocity_mps=4.03,
+    fuselage_drag_ratio=0.6,
+    air_density_kgpm3=1.225,
+    rotor_solidity=0.05,
+    rotor_disc_area_m2=0.503,
+)
 
 
 def test_propulsion_power_table_iii():
@@ -57,7 +64,7 @@ def test_rate_directly_below_uav_by_hand():
     ch = ChannelConfig()
     # h = 0: d = H = 80 m, elevation 90 deg
     p_los = 1 / (1 + 9.61 * math.exp(-0.16 * (90 - 9.61)))
-    gain = p_los * 10 ** -0.1 + (1 - p_los) * 10 ** -2.0
+    gain = p_los * 10**-0.1 + (1 - p_los) * 10**-2.0
     expected = 1e6 * math.log2(1 + 1e8 * 0.1 * gain / 80**2)
     assert float(physics.rate_bps(np.float64(0.0), 80.0, 0.1, ch)) == pytest.approx(expected, rel=1e-12)
 

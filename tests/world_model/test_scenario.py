@@ -17,17 +17,24 @@ def test_paper_toml_reproduces_table_iii():
     assert sc.laser.power_w == 1000.0 and sc.laser.efficiency == 0.15 and sc.laser.attenuation_per_m == 1e-6
     assert sc.channel.snr_ref_db == 80.0
     r = sc.rotor
-    assert (r.rotor_disc_area_m2, r.fuselage_drag_ratio, r.air_density_kgpm3, r.rotor_solidity) == \
-        (0.1256, 0.5009, 1.225, 0.1248)
-    assert (r.blade_profile_power_w, r.induced_power_w, r.tip_speed_mps, r.mean_induced_velocity_mps) == \
-        (14.7517, 41.5409, 80.0, 5.0463)
+    assert (r.rotor_disc_area_m2, r.fuselage_drag_ratio, r.air_density_kgpm3, r.rotor_solidity) == (0.1256, 0.5009, 1.225, 0.1248)
+    assert (r.blade_profile_power_w, r.induced_power_w, r.tip_speed_mps, r.mean_induced_velocity_mps) == (
+        14.7517,
+        41.5409,
+        80.0,
+        5.0463,
+    )
     assert sc.area.radius_m == 2 * sc.laser.charging_radius_m  # constraint (f)
     assert len(sc.laser.lbd_positions_m()) == 10
 
 
 def test_overrides_apply_and_parse_toml_literals():
-    sc = make_scenario("laser.efficiency=0.25", "sensors.layout=per_episode", "actions.allow_hold=true",
-                       "uav.start_positions_m=[[0,0],[10,0],[0,10],[10,10]]")
+    sc = make_scenario(
+        "laser.efficiency=0.25",
+        "sensors.layout=per_episode",
+        "actions.allow_hold=true",
+        "uav.start_positions_m=[[0,0],[10,0],[0,10],[10,10]]",
+    )
     assert sc.laser.efficiency == 0.25
     assert sc.sensors.layout == "per_episode"
     assert sc.actions.allow_hold is True
@@ -63,22 +70,25 @@ def test_a_new_fleet_size_without_starts_flies_from_the_training_ring():
         scenario_from_dict(bad, ["uav.count=6"])
 
 
-@pytest.mark.parametrize("override, message", [
-    ("uav.speed_mps=-1", "uav.speed_mps = -1.0"),
-    ("laser.efficiency=0", "laser.efficiency = 0.0"),
-    ("laser.efficiency=1.5", "laser.efficiency = 1.5"),
-    ("uav.count=3;uav.start_positions_m=[[1.0,0.0]]", "uav.start_positions_m = ((1.0, 0.0),): needs one"),
-    ("sensors.layout=grid", "sensors.layout = 'grid'"),
-    ("uav.min_separation_m=1.5", "UAVs 0 and 2 start only 1.414 m apart"),
-    ("time.episode_slots=0", "time.episode_slots = 0"),
-    ("sensors.faulty_ids=[3]", "sensors.faulty_from_slot"),
-    ("sensors.faulty_ids=[50];sensors.faulty_from_slot=[0]", "sensors.faulty_ids[0] = 50"),
-    ("sensors.faulty_ids=[1];sensors.faulty_from_slot=[601]", "sensors.faulty_from_slot[0] = 601"),
-    ("uav.capacity_j=nan", "uav.capacity_j = nan"),
-    ("uav.speed_mps=fast", "uav.speed_mps = 'fast': must be a number"),
-    ("uav.count=true", "uav.count = True: must be an integer"),
-    ("rotor.tip_speed_mps=0", "rotor.tip_speed_mps = 0.0"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("uav.speed_mps=-1", "uav.speed_mps = -1.0"),
+        ("laser.efficiency=0", "laser.efficiency = 0.0"),
+        ("laser.efficiency=1.5", "laser.efficiency = 1.5"),
+        ("uav.count=3;uav.start_positions_m=[[1.0,0.0]]", "uav.start_positions_m = ((1.0, 0.0),): needs one"),
+        ("sensors.layout=grid", "sensors.layout = 'grid'"),
+        ("uav.min_separation_m=1.5", "UAVs 0 and 2 start only 1.414 m apart"),
+        ("time.episode_slots=0", "time.episode_slots = 0"),
+        ("sensors.faulty_ids=[3]", "sensors.faulty_from_slot"),
+        ("sensors.faulty_ids=[50];sensors.faulty_from_slot=[0]", "sensors.faulty_ids[0] = 50"),
+        ("sensors.faulty_ids=[1];sensors.faulty_from_slot=[601]", "sensors.faulty_from_slot[0] = 601"),
+        ("uav.capacity_j=nan", "uav.capacity_j = nan"),
+        ("uav.speed_mps=fast", "uav.speed_mps = 'fast': must be a number"),
+        ("uav.count=true", "uav.count = True: must be an integer"),
+        ("rotor.tip_speed_mps=0", "rotor.tip_speed_mps = 0.0"),
+    ],
+)
 def test_invalid_values_name_the_field(override, message):
     with pytest.raises(ValueError) as err:
         make_scenario(*override.split(";"))

@@ -18,7 +18,7 @@ def test_torchrls_spec_check_passes_and_a_rollout_crosses_an_episode_end():
     td = env.rollout(25, break_when_any_done=False)
     assert td["next", "agents", "reward"].shape == (4, 25, 3, 1)
     done = td["next", "done"][..., 0]
-    assert done[:, 19].all() and done.sum() == 4            # every world ends at slot 20, then starts again
+    assert done[:, 19].all() and done.sum() == 4  # every world ends at slot 20, then starts again
     assert not td["next", "terminated"].any() and td["next", "truncated"][:, 19].all()
 
 

@@ -46,8 +46,7 @@ def generate(out_py: Path) -> Path:
             shutil.copy(defs / name, Path(tmp) / name)
         xml = Path(tmp) / XML.name
         shutil.copy(XML, xml)
-        opts = mavgen.Opts(str(Path(tmp) / "lbdsil"), wire_protocol=mavparse.PROTOCOL_2_0, language="Python3",
-                           validate=True)
+        opts = mavgen.Opts(str(Path(tmp) / "lbdsil"), wire_protocol=mavparse.PROTOCOL_2_0, language="Python3", validate=True)
         log = io.StringIO()
         with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
             ok = mavgen.mavgen(opts, [str(xml)])

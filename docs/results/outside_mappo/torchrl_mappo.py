@@ -47,30 +47,42 @@ def main() -> None:
     actor_net = nn.Sequential(MultiAgentMLP(D, A, U, centralized=False, share_params=True, depth=2, num_cells=128))
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=[("agents", "observation")], out_keys=[("agents", "logits")]),
-        in_keys={"logits": ("agents", "logits")}, out_keys=[("agents", "action")],
-        distribution_class=torch.distributions.Categorical, return_log_prob=True,
-        log_prob_key=("agents", "sample_log_prob"))
-    critic = TensorDictModule(MultiAgentMLP(D, 1, U, centralized=True, share_params=True, depth=2, num_cells=128),
-                              in_keys=[("agents", "observation")], out_keys=[("agents", "state_value")])
-    loss = ClipPPOLoss(actor_network=actor, critic_network=critic, clip_epsilon=0.2, entropy_coeff=0.01,
-                       normalize_advantage=False)
-    loss.set_keys(reward=("agents", "reward"), action=("agents", "action"), value=("agents", "state_value"),
-                  sample_log_prob=("agents", "sample_log_prob"), done=("agents", "done"),
-                  terminated=("agents", "terminated"))
+        in_keys={"logits": ("agents", "logits")},
+        out_keys=[("agents", "action")],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+        log_prob_key=("agents", "sample_log_prob"),
+    )
+    critic = TensorDictModule(
+        MultiAgentMLP(D, 1, U, centralized=True, share_params=True, depth=2, num_cells=128),
+        in_keys=[("agents", "observation")],
+        out_keys=[("agents", "state_value")],
+    )
+    loss = ClipPPOLoss(
+        actor_network=actor, critic_network=critic, clip_epsilon=0.2, entropy_coeff=0.01, normalize_advantage=False
+    )
+    loss.set_keys(
+        reward=("agents", "reward"),
+        action=("agents", "action"),
+        value=("agents", "state_value"),
+        sample_log_prob=("agents", "sample_log_prob"),
+        done=("agents", "done"),
+        terminated=("agents", "terminated"),
+    )
     loss.make_value_estimator(ValueEstimators.GAE, gamma=0.99, lmbda=0.95)
     opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    frames_per_batch = args.envs * T          # one episode per world and iteration
+    frames_per_batch = args.envs * T  # one episode per world and iteration
     collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1)
 
     start, history = time.perf_counter(), []
     for it, batch in enumerate(collector):
         nxt = batch.get("next")
-        for key in ("done", "terminated"):         # the root flags, per agent, as the loss reads them
+        for key in ("done", "terminated"):  # the root flags, per agent, as the loss reads them
             nxt.set(("agents", key), nxt.get(key).unsqueeze(-1).expand(nxt.get(("agents", "reward")).shape))
         with torch.no_grad():
             loss.value_estimator(batch, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
         flat = batch.reshape(-1)
-        for _ in range(4):                          # epochs
+        for _ in range(4):  # epochs
             for idx in torch.randperm(flat.shape[0]).split(flat.shape[0] // 8):
                 parts = loss(flat[idx])
                 total = parts["loss_objective"] + parts["loss_critic"] + parts["loss_entropy"]
@@ -80,8 +92,14 @@ def main() -> None:
                 opt.step()
         collector.update_policy_weights_()
         ret = float(nxt.get(("agents", "reward")).sum(dim=1).mean())
-        history.append({"iteration": it, "frames": (it + 1) * frames_per_batch, "episode_return": ret,
-                        "wall_s": round(time.perf_counter() - start, 1)})
+        history.append(
+            {
+                "iteration": it,
+                "frames": (it + 1) * frames_per_batch,
+                "episode_return": ret,
+                "wall_s": round(time.perf_counter() - start, 1),
+            }
+        )
         print(json.dumps(history[-1]), flush=True)
         if time.perf_counter() - start > 60 * args.minutes:
             break
@@ -95,12 +113,21 @@ def main() -> None:
         while not res.done.all():
             logits = actor_net(torch.as_tensor(res.obs, dtype=torch.float32))
             res = ref.step(logits.argmax(-1).numpy().astype(np.int64))
-    out = {"implementation": "TorchRL components (MultiAgentMLP, ClipPPOLoss, GAE, Collector)",
-           "torchrl": __import__("torchrl").__version__, "seed": args.seed, "envs": args.envs,
-           "iterations": len(history), "env_steps": len(history) * frames_per_batch,
-           "wall_s": history[-1]["wall_s"] if history else 0.0, "history": history,
-           "paper_layout": {"peak_aoi_s": float(res.info["peak_aoi_s"][0]), "mean_aoi_s": float(res.info["mean_aoi_s"][0]),
-                            "dead_uavs": int(res.info["dead"][0].sum())}}
+    out = {
+        "implementation": "TorchRL components (MultiAgentMLP, ClipPPOLoss, GAE, Collector)",
+        "torchrl": __import__("torchrl").__version__,
+        "seed": args.seed,
+        "envs": args.envs,
+        "iterations": len(history),
+        "env_steps": len(history) * frames_per_batch,
+        "wall_s": history[-1]["wall_s"] if history else 0.0,
+        "history": history,
+        "paper_layout": {
+            "peak_aoi_s": float(res.info["peak_aoi_s"][0]),
+            "mean_aoi_s": float(res.info["mean_aoi_s"][0]),
+            "dead_uavs": int(res.info["dead"][0].sum()),
+        },
+    }
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps(out["paper_layout"]))
 
