@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from world_model.entities import SENSOR_FEATURES, encode_entities, tour_positions
+from world_model.entities import SENSOR_FEATURES, EntityInputs, encode_entities, tour_positions
 
 from .respace import respace
 from .targets import TargetConfig, TargetLayer
@@ -171,7 +171,7 @@ class FleetDriver:
         tgt_sensor = np.where((t >= 0) & (t < self.S), t, -1)
         tgt_pos = L.goals(pos_m, sensor_pos_m)
         tgt_pos = np.where((t >= 0)[..., None], tgt_pos, pos_m)
-        return encode_entities(
+        inputs = EntityInputs(
             uav_pos_m=pos_m,
             uav_energy_j=energy_j,
             uav_alive=alive,
@@ -189,9 +189,9 @@ class FleetDriver:
             allowed=allowed[..., : self.S],
             entry_sensor=np.where(L.last_sensor < 0, self.entry_sensor, -1),
             open_mask=self.open_mask(pos_m, sensor_pos_m, sensor_ok, allowed),
-            rows=rows,
             **self.geometry,
         )
+        return encode_entities(inputs, rows=rows)
 
     def open_mask(self, pos_m, sensor_pos_m, sensor_ok, allowed) -> np.ndarray:
         """(B, U, S) sensors worth flying to, energy aside: operational and not yet in reach; while

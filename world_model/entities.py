@@ -27,6 +27,7 @@ knowledge every UAV computes from the layout and the start positions.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -63,43 +64,91 @@ def _others(U: int) -> np.ndarray:
     return idx
 
 
-def encode_entities(
-    *,
-    uav_pos_m: np.ndarray,
-    uav_energy_j: np.ndarray,
-    uav_alive: np.ndarray,
-    slot: np.ndarray,
-    sensor_pos_m: np.ndarray,
-    sensor_age_s: np.ndarray,
-    sensor_ok: np.ndarray,
-    tour_pos: np.ndarray,
-    tour_len_m: np.ndarray,
-    last_sensor: np.ndarray,
-    target_pos_m: np.ndarray,
-    target_sensor: np.ndarray,
-    charging: np.ndarray,
-    spare_j: np.ndarray,
-    allowed: np.ndarray,
-    entry_sensor: np.ndarray,
-    open_mask: np.ndarray,
-    center_m: np.ndarray,
-    area_radius_m: float,
-    site_xy_m: np.ndarray,
-    home_radius_m: float,
-    capacity_j: float,
-    episode_slots: int,
-    rows: np.ndarray | None = None,
-) -> dict[str, np.ndarray]:
+@dataclass(frozen=True)
+class EntityInputs:
+    """What the tokens of B fleets of U UAVs over S sensors are encoded from (arrays batch-first)."""
+
+    uav_pos_m: np.ndarray
+    """(B,U,2) the fleet's positions as this UAV's estimate sees them."""
+    uav_energy_j: np.ndarray
+    """(B,U) batteries."""
+    uav_alive: np.ndarray
+    """(B,U) bool."""
+    slot: np.ndarray
+    """(B,) the current slot."""
+    sensor_pos_m: np.ndarray
+    """(B,S,2)."""
+    sensor_age_s: np.ndarray
+    """(B,S) the shared age table."""
+    sensor_ok: np.ndarray
+    """(B,S) operational and present."""
+    tour_pos: np.ndarray
+    """(B,S) each sensor's arc fraction along the shared tour, in [0, 1)."""
+    tour_len_m: np.ndarray
+    """(B,) the tour's length."""
+    last_sensor: np.ndarray
+    """(B,U) each UAV's last reached sensor (-1: none; then its entry sensor, or the nearest
+    sensor, stands in)."""
+    target_pos_m: np.ndarray
+    """(B,U,2) where each UAV is heading."""
+    target_sensor: np.ndarray
+    """(B,U) its sensor (-1: none or the charging area)."""
+    charging: np.ndarray
+    """(B,U) held by the energy guard."""
+    spare_j: np.ndarray
+    """(B,U) energy beyond the way home and the reserve."""
+    allowed: np.ndarray
+    """(B,U,S) the sensors the guard allows."""
+    entry_sensor: np.ndarray
+    """(B,U) the sensor each UAV joins the tour at (-1 once joined)."""
+    open_mask: np.ndarray
+    """(B,U,S) sensors worth flying to (operational, not yet in reach; energy aside)."""
+    center_m: np.ndarray
+    """(2,) the area's centre."""
+    area_radius_m: float
+    """Every length is divided by it."""
+    site_xy_m: np.ndarray
+    """(L,2) the laser beam directors."""
+    home_radius_m: float
+    """The charging radius."""
+    capacity_j: float
+    """Battery capacity (energies are divided by it)."""
+    episode_slots: int
+    """Slots per episode (the time feature is slot / episode_slots)."""
+
+    def check(self) -> tuple[int, int, int]:
+        """(B, U, S), after checking every array's shape (naming the first that is wrong)."""
+        B, U = self.uav_energy_j.shape
+        S = self.sensor_age_s.shape[1]
+        dims = {"B": B, "U": U, "S": S, "2": 2}
+        for name, shape in _SHAPES.items():
+            check_shape(name, np.asarray(getattr(self, name)), tuple(dims[d] for d in shape))
+        return B, U, S
+
+
+# the shape of each array input, by dimension: fleets B, UAVs U, sensors S, and x, y
+_SHAPES = {
+    "uav_pos_m": "BU2",
+    "uav_alive": "BU",
+    "slot": "B",
+    "sensor_pos_m": "BS2",
+    "sensor_ok": "BS",
+    "tour_pos": "BS",
+    "tour_len_m": "B",
+    "last_sensor": "BU",
+    "target_pos_m": "BU2",
+    "target_sensor": "BU",
+    "charging": "BU",
+    "spare_j": "BU",
+    "allowed": "BUS",
+    "entry_sensor": "BU",
+    "open_mask": "BUS",
+}
+
+
+def encode_entities(x: EntityInputs, rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Tokens of every UAV of B fleets of U UAVs over S sensors.
 
-    Fleet: uav_pos_m (B,U,2) as this UAV's estimate sees them, uav_energy_j, uav_alive (B,U),
-    slot (B,). Sensors: sensor_pos_m (B,S,2), sensor_age_s (B,S) the shared age table,
-    sensor_ok (B,S). Tour: tour_pos (B,S) in [0,1), last_sensor (B,U) index of each UAV's last
-    reached sensor (-1: none; then its entry sensor, or the nearest sensor, stands in). Targets: target_pos_m (B,U,2) where
-    each UAV is heading, target_sensor (B,U) its sensor (-1: none or the charging area). Guard:
-    charging (B,U), spare_j (B,U) energy beyond the way home and reserve, allowed (B,U,S) sensors
-    the guard allows. entry_sensor (B,U): the sensor each UAV joins the tour at (-1 once joined).
-    open_mask (B,U,S): sensors worth flying to (operational, not yet in reach; energy aside).
     rows: the UAV indices whose tokens are wanted (those deciding); the other UAVs' tokens are
     zeros. A runtime's replica of a large fleet has a few deciders per slot: it pays for theirs,
     not the fleet's (the wanted rows are the very values of the full encoding).
@@ -107,127 +156,44 @@ def encode_entities(
     Returns own (B,U,Fo), sensors (B,U,S,Fs), sensor_mask (B,U,S) (operational and present),
     mates (B,U,U-1,Fm) (the other UAVs in index order), mate_mask (B,U,U-1) (alive), float32/bool.
     """
-    B, U = uav_energy_j.shape
-    S = sensor_age_s.shape[1]
-    for name, arr, shape in (
-        ("uav_pos_m", uav_pos_m, (B, U, 2)),
-        ("uav_alive", uav_alive, (B, U)),
-        ("slot", slot, (B,)),
-        ("sensor_pos_m", sensor_pos_m, (B, S, 2)),
-        ("sensor_ok", sensor_ok, (B, S)),
-        ("tour_pos", tour_pos, (B, S)),
-        ("tour_len_m", tour_len_m, (B,)),
-        ("last_sensor", last_sensor, (B, U)),
-        ("target_pos_m", target_pos_m, (B, U, 2)),
-        ("target_sensor", target_sensor, (B, U)),
-        ("charging", charging, (B, U)),
-        ("spare_j", spare_j, (B, U)),
-        ("allowed", allowed, (B, U, S)),
-        ("entry_sensor", entry_sensor, (B, U)),
-        ("open_mask", open_mask, (B, U, S)),
-    ):
-        check_shape(name, np.asarray(arr), shape)
-    idx_rows = np.arange(U) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
-    if idx_rows.size and not (idx_rows.min() >= 0 and idx_rows.max() < U):
-        raise ValueError(f"rows must index the {U} UAVs, got {idx_rows.tolist()}")
-    Iw, n = idx_rows, len(idx_rows)
-    R = float(area_radius_m)
-    pos_i = uav_pos_m[:, Iw]
-    rel = (pos_i - center_m) / R
-    d_site = np.min(np.linalg.norm(pos_i[..., None, :] - site_xy_m, axis=-1), axis=-1)
-    own = np.stack(
-        [
-            rel[..., 0],
-            rel[..., 1],
-            uav_energy_j[:, Iw] / capacity_j,
-            np.broadcast_to((slot / episode_slots)[:, None], (B, n)),
-            charging[:, Iw].astype(np.float64),
-            (d_site - home_radius_m) / R,
-            spare_j[:, Iw] / capacity_j,
-            (d_site <= home_radius_m).astype(np.float64),
-            np.broadcast_to(uav_alive.sum(axis=1, keepdims=True) / MAX_FLEET, (B, n)),
-        ],
-        axis=-1,
-    )
-
-    off_all = sensor_pos_m[:, None, :, :] - uav_pos_m[:, :, None, :]  # (B,U,S,2)
-    dist_all = np.linalg.norm(off_all, axis=-1)  # (B,U,S)
-    off, dist = off_all[:, Iw], dist_all[:, Iw]
-    # lead: nearest other alive UAV's distance minus mine (positive: I am nearer)
-    # (the nearest alive UAV but i: the nearest of all, or the second nearest where i is the nearest)
-    alive_d = np.where(uav_alive[:, :, None], dist_all, np.inf)  # (B,U,S)
-    first = np.argmin(alive_d, axis=1)  # (B,S)
-    best = np.take_along_axis(alive_d, first[:, None, :], axis=1)[:, 0]
-    without = alive_d.copy()
-    np.put_along_axis(without, first[:, None, :], np.inf, axis=1)
-    second = without.min(axis=1)
-    nearest_other = np.where(first[:, None, :] == Iw[None, :, None], second[:, None, :], best[:, None, :])  # (B,n,S)
-    lead = np.clip(np.where(np.isfinite(nearest_other), nearest_other - dist, 2 * R) / R, -2.0, 2.0)
-    nearest_sensor = np.argmin(dist_all, axis=-1)
+    B, U, S = x.check()
+    Iw = np.arange(U) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+    if Iw.size and not (Iw.min() >= 0 and Iw.max() < U):
+        raise ValueError(f"rows must index the {U} UAVs, got {Iw.tolist()}")
+    R = float(x.area_radius_m)
+    own = _own_tokens(x, Iw, R)
+    dist_all = np.linalg.norm(x.sensor_pos_m[:, None, :, :] - x.uav_pos_m[:, :, None, :], axis=-1)  # (B,U,S)
     # tour reference: the last sensor reached; before that the entry sensor (or the nearest one)
-    ref = np.where(last_sensor >= 0, last_sensor, np.where(entry_sensor >= 0, entry_sensor, nearest_sensor))
-    my_tour = np.take_along_axis(tour_pos, ref, axis=1)[:, Iw]  # (B,n)
-    ahead = (tour_pos[:, None, :] - my_tour[..., None]) % 1.0
-    d_home = np.min(np.linalg.norm(sensor_pos_m[..., None, :] - site_xy_m, axis=-1), axis=-1)  # (B,S)
-    inside = np.broadcast_to((d_home <= home_radius_m)[:, None, :], (B, n, S))
-    live_target = np.where(uav_alive, target_sensor, -1)
-    claims = np.zeros((B, S + 1))
-    np.add.at(claims, (np.repeat(np.arange(B), U), np.where(live_target >= 0, live_target, S).ravel()), 1.0)
-    claims = claims[:, :S]
-    mine = (live_target[:, Iw, None] == np.arange(S)).astype(np.float64)
-    claimed = claims[:, None, :] - mine  # teammates heading there
-    # k-th open sensor ahead on the tour (the last one reached counts as a full lap away)
-    eff = np.where((ahead == 0) & (last_sensor[:, Iw] >= 0)[..., None], 1.0, ahead)
-    cand = open_mask[:, Iw]
-    key = np.where(cand, eff, np.inf)
-    rank = np.argsort(np.argsort(key, axis=-1, kind="stable"), axis=-1, kind="stable")
-    tour_rank = np.where(cand, np.minimum(rank / RANK_SCALE, 1.0), 1.0)
+    nearest_sensor = np.argmin(dist_all, axis=-1)
+    ref = np.where(x.last_sensor >= 0, x.last_sensor, np.where(x.entry_sensor >= 0, x.entry_sensor, nearest_sensor))
+    my_tour = np.take_along_axis(x.tour_pos, ref, axis=1)[:, Iw]  # (B,n)
+    ahead = (x.tour_pos[:, None, :] - my_tour[..., None]) % 1.0
+    dx, dy, dist, lead = _sensor_geometry(x.sensor_pos_m, x.uav_pos_m, x.uav_alive, dist_all, Iw, R)
     sensors = np.stack(
         [
-            off[..., 0] / R,
-            off[..., 1] / R,
-            dist / R,
-            np.broadcast_to(sensor_age_s[:, None, :] / AGE_SCALE_S, (B, n, S)),
-            np.broadcast_to(sensor_ok[:, None, :], (B, n, S)).astype(np.float64),
+            dx,
+            dy,
+            dist,
+            np.broadcast_to(x.sensor_age_s[:, None, :] / AGE_SCALE_S, (B, len(Iw), S)),
+            np.broadcast_to(x.sensor_ok[:, None, :], (B, len(Iw), S)).astype(np.float64),
             lead,
-            ahead,
-            ahead * tour_len_m[:, None, None] / R,
-            inside.astype(np.float64),
-            claimed,
-            allowed[:, Iw].astype(np.float64),
-            (entry_sensor[:, Iw, None] == np.arange(S)).astype(np.float64),
-            tour_rank,
+            *_sensor_tour(x.sensor_pos_m, x.site_xy_m, x.home_radius_m, ahead, x.tour_len_m, R),
+            _claimed(x.uav_alive, x.target_sensor, Iw, S),
+            x.allowed[:, Iw].astype(np.float64),
+            (x.entry_sensor[:, Iw, None] == np.arange(S)).astype(np.float64),
+            _tour_rank(ahead, x.last_sensor[:, Iw], x.open_mask[:, Iw]),
         ],
         axis=-1,
     )
-    sensor_mask = np.broadcast_to(sensor_ok[:, None, :], (B, n, S)).copy()
-
+    sensor_mask = np.broadcast_to(x.sensor_ok[:, None, :], (B, len(Iw), S)).copy()
     idx = _others(U)[Iw]  # (n,U-1)
-    m_off = uav_pos_m[:, idx, :] - pos_i[:, :, None, :]  # (B,n,U-1,2)
-    m_tgt = target_pos_m[:, idx, :] - pos_i[:, :, None, :]
-    mate_ref = ref[:, idx]
-    mate_tour = np.take_along_axis(tour_pos, mate_ref.reshape(B, -1), axis=1).reshape(B, n, max(U - 1, 0))
-    m_ahead = (mate_tour - my_tour[..., None]) % 1.0
-    mates = np.stack(
-        [
-            m_off[..., 0] / R,
-            m_off[..., 1] / R,
-            np.linalg.norm(m_off, axis=-1) / R,
-            uav_energy_j[:, idx] / capacity_j,
-            m_tgt[..., 0] / R,
-            m_tgt[..., 1] / R,
-            m_ahead,
-            m_ahead * tour_len_m[:, None, None] / R,
-        ],
-        axis=-1,
-    )
-    mate_mask = uav_alive[:, idx]
+    mates = _mate_tokens(x, Iw, ref, my_tour, R)
     out = {
         "own": own.astype(np.float32),
         "sensors": sensors.astype(np.float32),
         "sensor_mask": sensor_mask,
         "mates": mates.astype(np.float32),
-        "mate_mask": mate_mask.copy(),
+        "mate_mask": x.uav_alive[:, idx].copy(),
     }
     if rows is None:
         return out
@@ -237,6 +203,95 @@ def encode_entities(
         a[:, Iw] = v
         full[k] = a
     return full
+
+
+def _own_tokens(x: EntityInputs, Iw: np.ndarray, R: float) -> np.ndarray:
+    """(B,n,Fo): the deciding UAVs' own features (OWN_FEATURES)."""
+    B, n = x.uav_energy_j.shape[0], len(Iw)
+    pos_i = x.uav_pos_m[:, Iw]
+    rel = (pos_i - x.center_m) / R
+    d_site = np.min(np.linalg.norm(pos_i[..., None, :] - x.site_xy_m, axis=-1), axis=-1)
+    home_radius_m, capacity_j = x.home_radius_m, x.capacity_j
+    return np.stack(
+        [
+            rel[..., 0],
+            rel[..., 1],
+            x.uav_energy_j[:, Iw] / capacity_j,
+            np.broadcast_to((x.slot / x.episode_slots)[:, None], (B, n)),
+            x.charging[:, Iw].astype(np.float64),
+            (d_site - home_radius_m) / R,
+            x.spare_j[:, Iw] / capacity_j,
+            (d_site <= home_radius_m).astype(np.float64),
+            np.broadcast_to(x.uav_alive.sum(axis=1, keepdims=True) / MAX_FLEET, (B, n)),
+        ],
+        axis=-1,
+    )
+
+
+def _sensor_geometry(sensor_pos_m, uav_pos_m, uav_alive, dist_all, Iw, R):
+    """dx, dy, dist and lead (B,n,S): the nearest other alive UAV's distance minus mine, positive
+    where this UAV is nearer (the nearest of all, or the second nearest where i is the nearest)."""
+    off = (sensor_pos_m[:, None, :, :] - uav_pos_m[:, :, None, :])[:, Iw]
+    dist = dist_all[:, Iw]
+    alive_d = np.where(uav_alive[:, :, None], dist_all, np.inf)  # (B,U,S)
+    first = np.argmin(alive_d, axis=1)  # (B,S)
+    best = np.take_along_axis(alive_d, first[:, None, :], axis=1)[:, 0]
+    without = alive_d.copy()
+    np.put_along_axis(without, first[:, None, :], np.inf, axis=1)
+    second = without.min(axis=1)
+    nearest_other = np.where(first[:, None, :] == Iw[None, :, None], second[:, None, :], best[:, None, :])  # (B,n,S)
+    lead = np.clip(np.where(np.isfinite(nearest_other), nearest_other - dist, 2 * R) / R, -2.0, 2.0)
+    return off[..., 0] / R, off[..., 1] / R, dist / R, lead
+
+
+def _sensor_tour(sensor_pos_m, site_xy_m, home_radius_m, ahead, tour_len_m, R):
+    """tour_ahead, tour_ahead_r and inside_home (B,n,S)."""
+    d_home = np.min(np.linalg.norm(sensor_pos_m[..., None, :] - site_xy_m, axis=-1), axis=-1)  # (B,S)
+    inside = np.broadcast_to((d_home <= home_radius_m)[:, None, :], ahead.shape)
+    return ahead, ahead * tour_len_m[:, None, None] / R, inside.astype(np.float64)
+
+
+def _claimed(uav_alive, target_sensor, Iw, S):
+    """(B,n,S): how many teammates are heading to each sensor."""
+    B, U = uav_alive.shape
+    live_target = np.where(uav_alive, target_sensor, -1)
+    claims = np.zeros((B, S + 1))
+    np.add.at(claims, (np.repeat(np.arange(B), U), np.where(live_target >= 0, live_target, S).ravel()), 1.0)
+    mine = (live_target[:, Iw, None] == np.arange(S)).astype(np.float64)
+    return claims[:, None, :S] - mine
+
+
+def _tour_rank(ahead, last_sensor, open_mask):
+    """(B,n,S): k / RANK_SCALE (capped at 1) for the k-th open sensor ahead on the tour, 1 for the
+    others (the last one reached counts as a full lap away)."""
+    eff = np.where((ahead == 0) & (last_sensor >= 0)[..., None], 1.0, ahead)
+    key = np.where(open_mask, eff, np.inf)
+    rank = np.argsort(np.argsort(key, axis=-1, kind="stable"), axis=-1, kind="stable")
+    return np.where(open_mask, np.minimum(rank / RANK_SCALE, 1.0), 1.0)
+
+
+def _mate_tokens(x: EntityInputs, Iw: np.ndarray, ref: np.ndarray, my_tour: np.ndarray, R: float) -> np.ndarray:
+    """(B,n,U-1,Fm): the teammates of each deciding UAV, in index order (MATE_FEATURES)."""
+    B, n = my_tour.shape
+    idx = _others(x.uav_alive.shape[1])[Iw]  # (n,U-1)
+    pos_i = x.uav_pos_m[:, Iw]
+    m_off = x.uav_pos_m[:, idx, :] - pos_i[:, :, None, :]  # (B,n,U-1,2)
+    m_tgt = x.target_pos_m[:, idx, :] - pos_i[:, :, None, :]
+    mate_tour = np.take_along_axis(x.tour_pos, ref[:, idx].reshape(B, -1), axis=1).reshape(B, n, idx.shape[1])
+    m_ahead = (mate_tour - my_tour[..., None]) % 1.0
+    return np.stack(
+        [
+            m_off[..., 0] / R,
+            m_off[..., 1] / R,
+            np.linalg.norm(m_off, axis=-1) / R,
+            x.uav_energy_j[:, idx] / x.capacity_j,
+            m_tgt[..., 0] / R,
+            m_tgt[..., 1] / R,
+            m_ahead,
+            m_ahead * x.tour_len_m[:, None, None] / R,
+        ],
+        axis=-1,
+    )
 
 
 def tour_positions(order: np.ndarray, points_m: np.ndarray) -> np.ndarray:

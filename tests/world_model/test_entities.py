@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from world_model.entities import AGE_SCALE_S, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES, encode_entities, tour_positions
+from world_model.entities import (
+    AGE_SCALE_S,
+    MATE_FEATURES,
+    OWN_FEATURES,
+    SENSOR_FEATURES,
+    EntityInputs,
+    encode_entities,
+    tour_positions,
+)
 
 
 def _inputs(**over):
@@ -37,7 +45,7 @@ def _inputs(**over):
 
 
 def test_features_equal_hand_computed_values():
-    out = encode_entities(**_inputs())
+    out = encode_entities(EntityInputs(**_inputs()))
     own, s, m = out["own"], out["sensors"], out["mates"]
     assert own.shape == (1, 3, len(OWN_FEATURES)) and s.shape == (1, 3, 4, len(SENSOR_FEATURES))
     assert m.shape == (1, 3, 2, len(MATE_FEATURES))
@@ -77,12 +85,12 @@ def test_features_equal_hand_computed_values():
 
 
 def test_features_scale_with_the_area():
-    a = encode_entities(**_inputs())
+    a = encode_entities(EntityInputs(**_inputs()))
     scaled = _inputs()
     for k in ("uav_pos_m", "sensor_pos_m", "target_pos_m"):
         scaled[k] = scaled[k] * 1.4
     scaled.update(area_radius_m=700.0, home_radius_m=240.0 * 1.4, tour_len_m=scaled["tour_len_m"] * 1.4)
-    b = encode_entities(**scaled)
+    b = encode_entities(EntityInputs(**scaled))
     for k in ("sensors", "mates"):
         np.testing.assert_allclose(a[k], b[k], atol=1e-6)
 
@@ -121,9 +129,9 @@ def test_the_rows_of_a_few_uavs_are_exactly_those_of_the_whole_fleet():
     rng = np.random.default_rng(5)
     for B, U, S in ((1, 64, 50), (3, 7, 30), (1, 2, 5)):
         d = _random_fleet(rng, B, U, S)
-        whole = encode_entities(**d)
+        whole = encode_entities(EntityInputs(**d))
         rows = np.sort(rng.choice(U, size=max(1, U // 5), replace=False))
-        part = encode_entities(**d, rows=rows)
+        part = encode_entities(EntityInputs(**d), rows=rows)
         others = np.setdiff1d(np.arange(U), rows)
         for k in whole:
             assert part[k].shape == whole[k].shape and part[k].dtype == whole[k].dtype
@@ -136,15 +144,15 @@ def test_the_rows_of_a_few_uavs_are_exactly_those_of_the_whole_fleet():
         )
         lead = np.clip(np.where(np.isfinite(other), other - dist, 1000.0) / 500.0, -2.0, 2.0).astype(np.float32)
         np.testing.assert_array_equal(whole["sensors"][..., SENSOR_FEATURES.index("lead")], lead)
-        none = encode_entities(**d, rows=np.array([], dtype=np.int64))
+        none = encode_entities(EntityInputs(**d), rows=np.array([], dtype=np.int64))
         assert all(not v.any() for v in none.values())
     with pytest.raises(ValueError, match="rows must index the 2 UAVs"):
-        encode_entities(**d, rows=np.array([2]))
+        encode_entities(EntityInputs(**d), rows=np.array([2]))
 
 
 def test_bad_shapes_are_named():
     with pytest.raises(ValueError, match="tour_pos has shape"):
-        encode_entities(**_inputs(tour_pos=np.zeros((1, 3))))
+        encode_entities(EntityInputs(**_inputs(tour_pos=np.zeros((1, 3)))))
 
 
 def test_tour_positions_are_arc_fractions_and_keep_ties_in_order():
