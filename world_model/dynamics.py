@@ -263,55 +263,25 @@ def advance_slot(
     """
     sc = model.scenario
     t_d = sc.time.slot_s
-    B, U = state.uav_alive.shape
-    dist = state.disturbances
-    if dist.losses:
-        gone = state.uav_alive & (dist.uav_lost_slot <= state.slot[:, None])  # lost or sent home at the slot start
-        state.uav_lost = state.uav_lost | gone
-        state.uav_alive = state.uav_alive & ~gone
+    _apply_losses(state)
     live = state.uav_alive
     alive = live if flying is None else live & flying  # the UAVs that take part in this slot
     pos = np.ascontiguousarray(np.where(live[..., None], new_pos_m, state.uav_pos_m))
     state.uav_pos_m = pos
 
-    # --- collection and AoI (eq. 1, generate-at-will) ---
     operational = model.sensor_operational(state)
-    # The rate of eq. (1) falls strictly with horizontal distance at a fixed altitude, so
-    # "rate * t_d >= V" is "distance <= comm_range_m" and the best UAV is the nearest one.
-    nearest, best_d2 = nearest_uav_in_range(pos, alive, state.sensor_pos_m, model.comm_range_m)
-    collected = (nearest >= 0) & operational
-    collector = np.where(collected, nearest, -1)
-
-    # a sensor that has not appeared yet has no age
-    ages_before = state.sensor_age_s + t_d
-    if dist.arrivals:
-        ages_before = np.where(dist.sensor_from_slot <= state.slot[:, None], ages_before, 0.0)
-    peak_now = np.max(np.where(operational, ages_before, 0.0), axis=1)
     peak_before = state.peak_aoi_s
-    state.peak_aoi_s = np.maximum(peak_before, peak_now)
-    state.sensor_age_s = np.where(collected, 0.0, ages_before)
+    collected, collector, ages_before = _collect_and_age(model, state, pos, alive, operational)
     ages_ok = np.where(operational, state.sensor_age_s, 0.0)
     n_operational = operational.sum(axis=1)
     age_sum = ages_ok.sum(axis=1)
     state.aoi_sum_s = state.aoi_sum_s + age_sum
     state.aoi_count = state.aoi_count + n_operational
-
-    # Sensor transmit energy: P_i for the time on air V_i / R (<= t_d by the collection rule).
-    rate = physics.rate_bps(np.sqrt(best_d2[collected]), sc.uav.altitude_m, sc.sensors.tx_power_w, sc.channel)
-    energy_s = state.sensor_energy_j.copy()
-    energy_s[collected] -= sc.sensors.tx_power_w * sc.sensors.update_bits / rate
-    state.sensor_energy_j = energy_s
-
-    flat = (np.arange(B)[:, None] * U + collector)[collected]
-    collected_count = np.bincount(flat, minlength=B * U).reshape(B, U)
-    collected_age = np.bincount(flat, weights=ages_before[collected], minlength=B * U).reshape(B, U)
-    p = sc.reward.collection_age_exponent
-    horizon_s = sc.time.episode_slots * t_d
-    collected_score = np.bincount(flat, weights=(ages_before[collected] / horizon_s) ** p, minlength=B * U).reshape(B, U)
+    collected_count, collected_age, collected_score = _tally_collections(sc, live.shape[1], collected, collector, ages_before)
 
     # --- laser charging (eq. 2), one beam per UAV, limited beams per LBD ---
     site, lbd, dist_h = physics.assign_beams(
-        pos, alive, model.site_pos_m, sc.laser.charging_radius_m, model.site_lbd_ids, dist.lbd_up(state.slot)
+        pos, alive, model.site_pos_m, sc.laser.charging_radius_m, model.site_lbd_ids, state.disturbances.lbd_up(state.slot)
     )
     charged = site >= 0
     dz = sc.uav.altitude_m - model.site_pos_m[np.where(charged, site, 0), 2]
@@ -346,3 +316,52 @@ def advance_slot(
         separation=separation,
         died=died,
     )
+
+
+def _apply_losses(state: WorldState) -> None:
+    """UAVs lost or sent home for good at the slot start leave the fleet (disturbance events)."""
+    if state.disturbances.losses:
+        gone = state.uav_alive & (state.disturbances.uav_lost_slot <= state.slot[:, None])
+        state.uav_lost = state.uav_lost | gone
+        state.uav_alive = state.uav_alive & ~gone
+
+
+def _collect_and_age(model: WorldModel, state: WorldState, pos, alive, operational):
+    """Collection and AoI (eq. 1, generate-at-will), in place: ages grow by t_d, the peak takes the
+    ages before collection, collected sensors reset to 0 and pay their transmit energy.
+    Returns (collected (B,S), collector (B,S) or -1, ages before collection (B,S))."""
+    sc = model.scenario
+    t_d = sc.time.slot_s
+    # The rate of eq. (1) falls strictly with horizontal distance at a fixed altitude, so
+    # "rate * t_d >= V" is "distance <= comm_range_m" and the best UAV is the nearest one.
+    nearest, best_d2 = nearest_uav_in_range(pos, alive, state.sensor_pos_m, model.comm_range_m)
+    collected = (nearest >= 0) & operational
+    collector = np.where(collected, nearest, -1)
+
+    # a sensor that has not appeared yet has no age
+    ages_before = state.sensor_age_s + t_d
+    if state.disturbances.arrivals:
+        ages_before = np.where(state.disturbances.sensor_from_slot <= state.slot[:, None], ages_before, 0.0)
+    peak_now = np.max(np.where(operational, ages_before, 0.0), axis=1)
+    state.peak_aoi_s = np.maximum(state.peak_aoi_s, peak_now)
+    state.sensor_age_s = np.where(collected, 0.0, ages_before)
+
+    # Sensor transmit energy: P_i for the time on air V_i / R (<= t_d by the collection rule).
+    rate = physics.rate_bps(np.sqrt(best_d2[collected]), sc.uav.altitude_m, sc.sensors.tx_power_w, sc.channel)
+    energy_s = state.sensor_energy_j.copy()
+    energy_s[collected] -= sc.sensors.tx_power_w * sc.sensors.update_bits / rate
+    state.sensor_energy_j = energy_s
+    return collected, collector, ages_before
+
+
+def _tally_collections(sc, n_uav: int, collected, collector, ages_before):
+    """Per UAV (B,U): updates collected this slot, the sum of their ages and the reward's
+    collection score (the sum of (age / horizon)^p)."""
+    B, U = collected.shape[0], n_uav
+    flat = (np.arange(B)[:, None] * U + collector)[collected]
+    count = np.bincount(flat, minlength=B * U).reshape(B, U)
+    age = np.bincount(flat, weights=ages_before[collected], minlength=B * U).reshape(B, U)
+    p = sc.reward.collection_age_exponent
+    horizon_s = sc.time.episode_slots * sc.time.slot_s
+    score = np.bincount(flat, weights=(ages_before[collected] / horizon_s) ** p, minlength=B * U).reshape(B, U)
+    return count, age, score
