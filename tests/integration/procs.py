@@ -19,15 +19,13 @@ class Procs:
         self.tmp, self.procs = tmp, []
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        """`lbdsil ARGS`, its output in `<tmp>/<name>.log`."""
+        return self.spawn(name, CLI + args, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+
+    def spawn(self, name: str, argv: list[str], cwd: Path = ROOT, env: dict | None = None) -> subprocess.Popen:
+        """Any command, in a session of its own, its output in `<tmp>/<name>.log`."""
         out = open(self.tmp / f"{name}.log", "w")  # noqa: SIM115 (the child writes it while it runs)
-        p = subprocess.Popen(
-            CLI + args,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            cwd=ROOT,
-            start_new_session=True,
-            env=os.environ | {"PYTHONUNBUFFERED": "1"},
-        )
+        p = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, cwd=cwd, start_new_session=True, env=env)
         self.procs.append(p)
         return p
 

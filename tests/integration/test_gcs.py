@@ -10,13 +10,12 @@ carries a pymavlink station's arm, takeoff, mode changes, PARAM_SET and mission 
 the world, MAVProxy and the client are processes this test starts and always stops; every step of a
 client is bounded in time.
 
-Run by hand: `python -m tests.integration.test_gcs PORT REPORT` flies a world whose --gcs is
-udpout:127.0.0.1:PORT and writes one JSON line per step to REPORT.
+The MAVSDK client is tests/integration/mavsdk_flight.py; the MAVProxy router's ground station is
+tests/integration/gcs_router.py.
 """
 
 from __future__ import annotations
 
-import asyncio
 import itertools
 import json
 import math
@@ -30,7 +29,8 @@ import pytest
 
 from sil.world_process import GcsBridge
 from tests.conftest import ROOT
-from tests.integration.mavsdk_calls import until
+from tests.integration.gcs_router import RouterClient
+from tests.integration.mavsdk_flight import GOTO_M, HOME_ALT_M, NORTH_M, SPEED_MPS, TAKEOFF_M, WPNAV_CMPS
 from tests.integration.procs import Procs
 from wire import dialect
 from wire.link import free_tcp_port
@@ -39,12 +39,6 @@ SCENARIO = str(ROOT / "scenarios" / "paper.toml")
 CLOCK = "x5"
 """MAVSDK keeps up with an accelerated world (its timeouts are wall time, the world answers at once)."""
 CLIENT_TIMEOUT_S = 80.0
-HOME_ALT_M = 488.0  # sil.vehicle.Home's default
-TAKEOFF_M, GOTO_M, NORTH_M, SPEED_MPS = 30.0, 40.0, 100.0, 8.0
-WPNAV_CMPS = 600.0  # set_param_float: the AUTO legs' speed
-MISSION_M = 40.0  # the mission's waypoints: above home
-WAYPOINTS_NE_M = ((60.0, 0.0), (60.0, 60.0), (0.0, 60.0))
-FENCE_NE_M, FENCE_RADIUS_M = (-80.0, -80.0), 30.0  # an exclusion circle, away from the waypoints
 
 
 # --- the bridge's link rules, without processes -----------------------------------------------
@@ -145,6 +139,31 @@ def test_a_mavlink1_ground_station_is_answered_in_mavlink1_until_it_speaks_mavli
         rx.close()
 
 
+# --- processes: the world, MAVProxy, a client ---------------------------------------------------
+def _start_world(procs: Procs, gcs_port: int, session: str, summary: Path, *extra: str) -> subprocess.Popen:
+    """`lbdsil world` on the paper scenario, its GCS link udpout to `gcs_port`; `extra`: more options."""
+    args = ["world", "--scenario", SCENARIO, *extra, "--gcs", f"udpout:127.0.0.1:{gcs_port}"]
+    args += ["--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--session", session, "--summary", str(summary)]
+    return procs.start("world", args)
+
+
+def _start_mavproxy(procs: Procs, master: int, out: int, *extra: str) -> subprocess.Popen:
+    """MAVProxy routing the world's GCS link (udpin `master`) to a ground station (udpout `out`)."""
+    argv = [str(Path(sys.executable).parent / "mavproxy.py"), "--master", f"udpin:127.0.0.1:{master}"]
+    argv += ["--out", f"udpout:127.0.0.1:{out}", *extra, "--daemon", "--non-interactive"]
+    return procs.spawn("mavproxy", argv, cwd=procs.tmp)
+
+
+def _run_client(procs: Procs, module: str, timeout_s: float, *args: str) -> int | None:
+    """`python -m module ARGS` (output in client.log), stopped with the world whatever happens;
+    its return code, or None if it did not end within `timeout_s`."""
+    client = procs.spawn("client", [sys.executable, "-m", module, *args])
+    try:
+        return client.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        return None
+
+
 # --- MAVSDK against the world ---------------------------------------------------------------
 def _report(path: Path) -> dict[str, dict]:
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
@@ -160,41 +179,9 @@ def test_mavsdk_discovers_arms_takes_off_flies_to_a_latlon_holds_returns_and_lan
     report, summary = tmp_path / "mavsdk.jsonl", tmp_path / "world.json"
     started = time.monotonic()
     with Procs(tmp_path) as procs:
-        world = procs.start(
-            "world",
-            [
-                "world",
-                "--scenario",
-                SCENARIO,
-                "--clock",
-                CLOCK,
-                "--duration",
-                "500",
-                "--gcs",
-                f"udpout:127.0.0.1:{udp}",
-                "--listen",
-                f"tcp/127.0.0.1:{free_tcp_port()}",
-                "--session",
-                "mavsdk",
-                "--summary",
-                str(summary),
-                "--tlog",
-                str(tmp_path / "world.tlog"),
-            ],
-        )
-        with open(tmp_path / "client.log", "w") as log:
-            client = subprocess.Popen(
-                [sys.executable, "-m", "tests.integration.test_gcs", str(udp), str(report)],
-                cwd=ROOT,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        procs.procs.append(client)  # stopped with the world, whatever happens
-        try:
-            rc = client.wait(CLIENT_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            rc = None
+        opts = ("--clock", CLOCK, "--duration", "500", "--tlog", str(tmp_path / "world.tlog"))
+        world = _start_world(procs, udp, "mavsdk", summary, *opts)
+        rc = _run_client(procs, "tests.integration.mavsdk_flight", CLIENT_TIMEOUT_S, str(udp), str(report))
         assert world.poll() is None, (tmp_path / "world.log").read_text()[-2000:]
         procs.stop(world)
     steps = _report(report)
@@ -242,74 +229,22 @@ def test_mavsdk_discovers_arms_takes_off_flies_to_a_latlon_holds_returns_and_lan
 
 
 # --- MAVProxy as a router in front of the world ---------------------------------------------------
-class RouterClient:
-    """A pymavlink ground station (system 245) on UDP port `port`, behind MAVProxy's `--out udpout:`.
-    Every wait is bounded by its own deadline."""
-
-    def __init__(self, port: int):
-        self.m = dialect.load()
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # a starved reader loses less
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.settimeout(0.1)
-        self.tx = self.m.MAVLink(None, srcSystem=245, srcComponent=190)
-        self.rx = self.m.MAVLink(None)
-        self.peer: tuple[str, int] | None = None
-        self.vehicle_seqs: list[int] = []
-        self.acks: dict[int, int] = {}
-        self.sent: dict[int, int] = {}
-        self.texts: list[str] = []
-
-    def _receive(self) -> list:
-        try:
-            data, self.peer = self.sock.recvfrom(65535)
-        except TimeoutError:
-            return []
-        msgs = [x for x in (self.rx.parse_buffer(data) or []) if x.get_type() != "BAD_DATA"]
-        for x in msgs:
-            if (x.get_srcSystem(), x.get_srcComponent()) == (1, 1):
-                self.vehicle_seqs.append(x.get_seq())
-                if x.get_type() == "COMMAND_ACK" and x.target_system == 245:
-                    self.acks[x.command] = self.acks.get(x.command, 0) + 1
-                if x.get_type() == "STATUSTEXT":
-                    self.texts.append(x.text)
-        return msgs
-
-    def wait(self, what: str, pred, timeout_s: float = 10.0):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for x in self._receive():
-                if x.get_srcSystem() == 1 and pred(x):
-                    return x
-        raise AssertionError(f"through MAVProxy: no {what} within {timeout_s:g} s")
-
-    def send(self, msg) -> None:
-        assert self.peer is not None, "nothing heard from MAVProxy yet"
-        self.sock.sendto(msg.pack(self.tx), self.peer)
-
-    def request(self, msg, what: str, pred, attempts: int = 3, timeout_s: float = 4.0):
-        """Send `msg` and wait for its answer, resending on silence as ground stations do: UDP through a
-        router on a loaded machine can lose a datagram either way."""
-        cmd = msg.command if msg.get_type() == "COMMAND_LONG" else msg.get_msgId()
-        for attempt in range(attempts):
-            self.send(msg)
-            self.sent[cmd] = self.sent.get(cmd, 0) + 1
-            try:
-                return self.wait(what, pred, timeout_s)
-            except AssertionError:
-                if attempt == attempts - 1:
-                    raise
-
-    def command(self, cmd: int, *params: float):
-        p = list(params) + [0.0] * (7 - len(params))
-        return self.request(
-            self.m.MAVLink_command_long_message(1, 1, cmd, 0, *p),
-            f"COMMAND_ACK {cmd}",
-            lambda x: x.get_type() == "COMMAND_ACK" and x.command == cmd and x.target_system == 245,
+def _take_off_through_the_router(client: RouterClient) -> None:
+    """GUIDED, armed, taken off to 20 m: every command ACKed as accepted (or, for a resent takeoff,
+    refused as already flying)."""
+    m = client.m
+    assert client.command(m.MAV_CMD_DO_SET_MODE, 1, 4).result == m.MAV_RESULT_ACCEPTED  # GUIDED
+    assert client.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
+    takeoff = client.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
+    # a resend after a lost ACK meets a vehicle that is already climbing, and is refused as such
+    if takeoff.result != m.MAV_RESULT_ACCEPTED:
+        assert client.sent[m.MAV_CMD_NAV_TAKEOFF] > 1, takeoff.result
+        client.wait(
+            "the refusal's reason",
+            lambda x: x.get_type() == "STATUSTEXT" and x.text == "takeoff: already flying",
+            5.0,
         )
-
-    def close(self) -> None:
-        self.sock.close()
+    client.wait("20 m above home", lambda x: x.get_type() == "GLOBAL_POSITION_INT" and x.relative_alt >= 19_900, 15.0)
 
 
 def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uploads_a_mission(tmp_path):
@@ -324,59 +259,12 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
     m = client.m
     try:
         with Procs(tmp_path) as procs:
-            world = procs.start(
-                "world",
-                [
-                    "world",
-                    "--scenario",
-                    SCENARIO,
-                    "--clock",
-                    CLOCK,
-                    "--duration",
-                    "300",
-                    "--gcs",
-                    f"udpout:127.0.0.1:{master}",
-                    "--listen",
-                    f"tcp/127.0.0.1:{free_tcp_port()}",
-                    "--session",
-                    "mavproxy",
-                    "--summary",
-                    str(summary),
-                    "--tlog",
-                    str(tmp_path / "world.tlog"),
-                ],
-            )
-            with open(tmp_path / "mavproxy.log", "w") as log:
-                router = subprocess.Popen(
-                    [
-                        str(Path(sys.executable).parent / "mavproxy.py"),
-                        "--master",
-                        f"udpin:127.0.0.1:{master}",
-                        "--out",
-                        f"udpout:127.0.0.1:{out}",
-                        "--daemon",
-                        "--non-interactive",
-                    ],
-                    cwd=tmp_path,
-                    stdout=log,
-                    stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                )
-            procs.procs.append(router)  # stopped with the world, whatever happens
+            opts = ("--clock", CLOCK, "--duration", "300", "--tlog", str(tmp_path / "world.tlog"))
+            world = _start_world(procs, master, "mavproxy", summary, *opts)
+            router = _start_mavproxy(procs, master, out)  # stopped with the world, whatever happens
             try:
                 client.wait("HEARTBEAT of vehicle 1", lambda x: x.get_type() == "HEARTBEAT", 30.0)
-                assert client.command(m.MAV_CMD_DO_SET_MODE, 1, 4).result == m.MAV_RESULT_ACCEPTED  # GUIDED
-                assert client.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
-                takeoff = client.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
-                # a resend after a lost ACK meets a vehicle that is already climbing, and is refused as such
-                if takeoff.result != m.MAV_RESULT_ACCEPTED:
-                    assert client.sent[m.MAV_CMD_NAV_TAKEOFF] > 1, takeoff.result
-                    client.wait(
-                        "the refusal's reason",
-                        lambda x: x.get_type() == "STATUSTEXT" and x.text == "takeoff: already flying",
-                        5.0,
-                    )
-                client.wait("20 m above home", lambda x: x.get_type() == "GLOBAL_POSITION_INT" and x.relative_alt >= 19_900, 15.0)
+                _take_off_through_the_router(client)
                 ack = client.request(
                     m.MAVLink_set_mode_message(1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5),  # LOITER
                     "SET_MODE's ACK",
@@ -390,45 +278,17 @@ def test_mavproxy_as_a_router_arms_takes_off_changes_modes_sets_a_param_and_uplo
                     lambda x: x.get_type() == "PARAM_VALUE" and x.param_id == "WPNAV_SPEED" and x.param_value == 700.0,
                 )
                 assert p.param_count == 10
-
-                def upload(timeout_s: float = 20.0):
-                    """As ground stations upload: send the count, answer whichever item the vehicle asks
-                    for (again, if it asks again) until its MISSION_ACK; the count is sent again only while
-                    nothing was asked (a repeated count restarts the upload, as on ArduCopter). Under load
-                    a copy of an item can arrive late: refused as out of sequence, the upload goes on."""
-                    items = [
-                        m.MAVLink_mission_item_int_message(1, 1, seq, 6, 16, 0, 1, 0, 0, 0, 0, 473980000, 85456000, 30.0, 0)
-                        for seq in (0, 1)
-                    ]
-                    count, asked = m.MAVLink_mission_count_message(1, 1, len(items), 0), False
-                    deadline = time.monotonic() + timeout_s
-                    while time.monotonic() < deadline:
-                        if not asked:
-                            client.send(count)
-                        try:
-                            x = client.wait(
-                                "the vehicle's next mission message",
-                                lambda x: x.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK") and x.target_system == 245,
-                                4.0,
-                            )
-                        except AssertionError:
-                            continue
-                        if x.get_type() == "MISSION_ACK":
-                            if x.type == m.MAV_MISSION_INVALID_SEQUENCE:  # a late copy; the vehicle asks again
-                                continue
-                            return x
-                        asked = True
-                        if 0 <= x.seq < len(items):
-                            client.send(items[x.seq])
-                    raise AssertionError(f"through MAVProxy: the mission upload did not end within {timeout_s:g} s")
-
-                ack = upload()
+                items = [
+                    m.MAVLink_mission_item_int_message(1, 1, seq, 6, 16, 0, 1, 0, 0, 0, 0, 473980000, 85456000, 30.0, 0)
+                    for seq in (0, 1)
+                ]
+                ack = client.upload_mission(items)
                 if ack.type != m.MAV_MISSION_ACCEPTED:
                     # the world gives an upload up after 5 re-requests 1.5 s apart in its time, 1.8 s of wall
                     # time at x5: a loaded machine can take longer to route an item both ways. A ground
                     # station then uploads again; only that reason is let through.
                     assert any("upload: no item" in t and "cancelled" in t for t in client.texts), (ack, client.texts)
-                    ack = upload()
+                    ack = client.upload_mission(items)
                 assert ack.type == m.MAV_MISSION_ACCEPTED
                 assert client.command(m.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == m.MAV_RESULT_ACCEPTED
                 client.wait("HEARTBEAT in RTL", lambda x: x.get_type() == "HEARTBEAT" and x.custom_mode == 6)
@@ -464,68 +324,20 @@ def test_mavsdk_behind_a_signing_mavproxy_flies_a_signed_world(tmp_path):
     master, out = free_tcp_port(), free_tcp_port()
     summary, report = tmp_path / "world.json", tmp_path / "flight.jsonl"
     with Procs(tmp_path) as procs:
-        world = procs.start(
-            "world",
-            [
-                "world",
-                "--scenario",
-                SCENARIO,
-                "--set",
-                "uav.count=1",
-                "--set",
-                "uav.start_positions_m=[[0,0]]",
-                "--clock",
-                "x10",
-                "--duration",
-                "2000",
-                "--gcs",
-                f"udpout:127.0.0.1:{master}",
-                "--mavlink-key",
-                str(key),
-                "--listen",
-                f"tcp/127.0.0.1:{free_tcp_port()}",
-                "--session",
-                "mavproxy-signed",
-                "--summary",
-                str(summary),
-            ],
+        one_uav = ("--set", "uav.count=1", "--set", "uav.start_positions_m=[[0,0]]")
+        world = _start_world(
+            procs, master, "mavproxy-signed", summary, *one_uav, "--clock", "x10", "--duration", "2000", "--mavlink-key", str(key)
         )
-        with open(tmp_path / "mavproxy.log", "w") as log:
-            router = subprocess.Popen(
-                [
-                    str(Path(sys.executable).parent / "mavproxy.py"),
-                    "--master",
-                    f"udpin:127.0.0.1:{master}",
-                    "--out",
-                    f"udpout:127.0.0.1:{out}",
-                    "--source-system",
-                    "245",
-                    "--source-component",
-                    "190",
-                    "--cmd",
-                    f"module load signing; signing key {passphrase}",
-                    "--daemon",
-                    "--non-interactive",
-                ],
-                cwd=tmp_path,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        procs.procs.append(router)
-        with open(tmp_path / "client.log", "w") as log:
-            client = subprocess.Popen(
-                [sys.executable, "-m", "tests.integration.mavsdk_calls", str(out), str(report), "flight"],
-                cwd=ROOT,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        procs.procs.append(client)
-        try:
-            rc = client.wait(CLIENT_TIMEOUT_S + 60)
-        except subprocess.TimeoutExpired:
-            rc = None
+        signing = (
+            "--source-system",
+            "245",
+            "--source-component",
+            "190",
+            "--cmd",
+            f"module load signing; signing key {passphrase}",
+        )
+        _start_mavproxy(procs, master, out, *signing)
+        rc = _run_client(procs, "tests.integration.mavsdk_calls", CLIENT_TIMEOUT_S + 60, str(out), str(report), "flight")
         assert world.poll() is None, (tmp_path / "world.log").read_text()[-2000:]
         procs.stop(world)
     rows = [json.loads(line) for line in report.read_text().splitlines()] if report.exists() else []
@@ -539,243 +351,3 @@ def test_mavsdk_behind_a_signing_mavproxy_flies_a_signed_world(tmp_path):
     doc = json.loads(summary.read_text())
     assert doc["security"]["signing"] and doc["gcs"]["received"] > 20
     assert doc["security"]["rejected_unsigned"] == doc["security"]["rejected_bad_signature"] == 0
-
-
-# --- the client, in a process of its own ------------------------------------------------------
-async def fly(port: int, out) -> None:
-    from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
-    from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-
-    def log(step: str, **data) -> None:
-        out.write(json.dumps({"step": step, "t_s": round(time.monotonic() - t0, 2), **data}) + "\n")
-        out.flush()
-
-    async def step(coro, timeout_s: float = 10.0):
-        return await asyncio.wait_for(coro, timeout_s)
-
-    t0 = time.monotonic()
-    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-    try:
-        await step(sdk.add_any_connection(f"udpin://127.0.0.1:{port}"))
-
-        async def system_1():
-            for s in await sdk.get_systems():
-                if await s.get_system_id() == 1 and await s.is_connected():
-                    return s
-            return None
-
-        system = await until(system_1, 20.0, "system 1 discovered")
-        log("connected", autopilot=Autopilot(int(await system.autopilot_type())).name)
-        tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
-
-        async def healthy():
-            h = await tel.health()
-            return h if await tel.health_all_ok() and h.is_armable else None
-
-        health = await until(healthy, 15.0, "health all OK and armable")
-        gps, heading = await tel.gps_info(), await tel.heading()
-        log(
-            "health",
-            health={k: bool(getattr(health, k)) for k in dir(health) if k.startswith("is_")},
-            all_ok=await tel.health_all_ok(),
-            fix=gps.fix_type.name,
-            satellites=gps.num_satellites,
-            heading_deg=heading.heading_deg,
-        )
-        home = await tel.home()
-
-        await step(action.set_takeoff_altitude(TAKEOFF_M))
-        await step(action.arm())
-        await step(action.takeoff())
-
-        async def at_height(alt_m: float):
-            p = await tel.position()
-            return p if abs(p.relative_altitude_m - alt_m) < 0.3 else None
-
-        p = await until(lambda: at_height(TAKEOFF_M), 20.0, "takeoff altitude")
-        log("takeoff", relative_alt_m=p.relative_altitude_m)
-
-        await step(action.set_current_speed(SPEED_MPS))
-        lat = home.latitude_deg + math.degrees(NORTH_M / 6378137.0)
-        await step(action.goto_location(lat, home.longitude_deg, HOME_ALT_M + GOTO_M, 0.0))
-        max_north, ground_speed = 0.0, 0.0
-
-        async def arrived():
-            nonlocal max_north, ground_speed
-            pv = await tel.position_velocity_ned()
-            max_north = max(max_north, pv.velocity.north_m_s)
-            ground_speed = max(ground_speed, (await tel.raw_gps()).velocity_m_s)
-            close = abs(pv.position.north_m - NORTH_M) < 0.5 and abs(pv.position.down_m + GOTO_M) < 0.3
-            return pv if close else None
-
-        pv = await until(arrived, 20.0, "goto_location target")
-        p = await tel.position()
-        log(
-            "goto_location",
-            north_m=pv.position.north_m,
-            east_m=pv.position.east_m,
-            relative_alt_m=p.relative_altitude_m,
-            absolute_alt_m=p.absolute_altitude_m,
-            max_north_mps=max_north,
-            ground_speed_mps=ground_speed,
-            heading_deg=(await tel.heading()).heading_deg,
-            mode=(await tel.flight_mode()).name,
-        )
-
-        await step(action.hold())
-
-        async def mode_is(name: str):
-            return (await tel.flight_mode()).name == name
-
-        await until(lambda: mode_is("HOLD"), 5.0, "HOLD mode")
-        before = (await tel.position_velocity_ned()).position
-        await asyncio.sleep(1.0)  # 5 s of the world's time
-        pv = await tel.position_velocity_ned()
-        drift = math.hypot(pv.position.north_m - before.north_m, pv.position.east_m - before.east_m)
-        log(
-            "hold",
-            mode=(await tel.flight_mode()).name,
-            drift_m=drift,
-            speed_mps=math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s),
-        )
-
-        await step(offboard.set_position_ned(PositionNedYaw(NORTH_M, 30.0, -GOTO_M, 90.0)))
-        await step(offboard.start())
-
-        async def offboard_there():
-            pv = await tel.position_velocity_ned()
-            h = (await tel.heading()).heading_deg
-            return pv if abs(pv.position.east_m - 30.0) < 0.3 and abs(h - 90.0) < 2.0 else None
-
-        pv = await until(offboard_there, 15.0, "offboard position target")
-        log(
-            "offboard",
-            east_m=pv.position.east_m,
-            heading_deg=(await tel.heading()).heading_deg,
-            mode=(await tel.flight_mode()).name,
-        )
-        await step(offboard.stop())
-        await until(lambda: mode_is("HOLD"), 5.0, "HOLD after offboard stop")
-        log("offboard_stop", mode=(await tel.flight_mode()).name)
-
-        await step(action.return_to_launch())
-        p = await until(lambda: at_height(80.0), 20.0, "RTL climb to the mission altitude")
-        log("rtl", mode=(await tel.flight_mode()).name, relative_alt_m=p.relative_altitude_m)
-
-        await fly_mission(system, tel, action, home, log, step, mode_is)
-
-        await step(action.land())
-
-        async def landed():
-            return not await tel.armed() and not await tel.in_air()
-
-        await until(landed, 25.0, "landed and disarmed")
-        log("land", armed=await tel.armed(), in_air=await tel.in_air())
-        log("done")
-    except Exception as exc:  # the test shows the failing step
-        log("error", error=f"{type(exc).__name__}: {exc}")
-        raise
-    finally:
-        sdk.destroy()
-
-
-def _ne_to_latlon(home, north_m: float, east_m: float) -> tuple[float, float]:
-    lat = home.latitude_deg + math.degrees(north_m / 6378137.0)
-    lon = home.longitude_deg + math.degrees(east_m / (6378137.0 * math.cos(math.radians(home.latitude_deg))))
-    return lat, lon
-
-
-async def fly_mission(system, tel, action, home, log, step, mode_is) -> None:
-    """Params, a MissionRaw upload / download, the mission flown in AUTO at WPNAV_SPEED, a geofence that
-    refuses a goto, the mission cleared."""
-    from mavsdk.asyncio.plugins.geofence import GeofenceAsync
-    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
-    from mavsdk.asyncio.plugins.param import ParamAsync
-    from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point
-    from mavsdk.plugins.mission_raw import MissionItem
-
-    param, mission, geofence = ParamAsync(system), MissionRawAsync(system), GeofenceAsync(system)
-    await step(param.set_param_float("WPNAV_SPEED", WPNAV_CMPS))
-    wpnav = await step(param.get_param_float("WPNAV_SPEED"))
-    try:  # physics: the echo keeps the value, MAVSDK reports an error
-        await step(param.set_param_float("LBD_RADIUS", 5.0), 15.0)
-        read_only_error = ""
-    except Exception as exc:
-        read_only_error = f"{type(exc).__name__}: {exc}"
-    log("params", wpnav_speed=wpnav, read_only_error=read_only_error, lbd_radius=await step(param.get_param_float("LBD_RADIUS")))
-
-    rel, nav = 6, 16  # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT
-    hx, hy = int(round(home.latitude_deg * 1e7)), int(round(home.longitude_deg * 1e7))
-    items = [
-        MissionItem(0, 0, nav, 0, 1, 0.0, 0.0, 0.0, 0.0, hx, hy, 0.0, 0),  # ArduPilot's item 0: home
-        MissionItem(1, rel, 22, 1, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, TAKEOFF_M, 0),
-    ]  # NAV_TAKEOFF (flying: done)
-    for k, (n, e) in enumerate(WAYPOINTS_NE_M):
-        lat, lon = _ne_to_latlon(home, n, e)
-        items.append(
-            MissionItem(
-                2 + k, rel, nav, 0, 1, 0.0, 0.0, 0.0, float("nan"), int(round(lat * 1e7)), int(round(lon * 1e7)), MISSION_M, 0
-            )
-        )
-    items.append(MissionItem(5, 2, 20, 0, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0))  # NAV_RETURN_TO_LAUNCH
-    await step(mission.upload_mission(items))
-    got = await step(mission.download_mission())
-
-    def key(it):
-        return [it.seq, it.frame, it.command, it.x, it.y, round(it.z, 3)]
-
-    log("mission_upload", uploaded=[key(it) for it in items], downloaded=[key(it) for it in got])
-
-    await step(mission.start_mission())
-    await until(lambda: mode_is("MISSION"), 5.0, "MISSION (AUTO) mode")
-    targets = [_ne_to_latlon(home, n, e) for n, e in WAYPOINTS_NE_M]
-    visited, max_speed, current_max, total = [False] * 3, 0.0, 0, 0
-
-    async def finished():
-        nonlocal max_speed, current_max, total
-        pv = await tel.position_velocity_ned()
-        for k, (n, e) in enumerate(WAYPOINTS_NE_M):
-            visited[k] |= math.hypot(pv.position.north_m - n, pv.position.east_m - e) < 1.0
-        max_speed = max(max_speed, math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s))
-        progress = await mission.mission_progress()
-        current_max, total = max(current_max, progress.current), progress.total
-        return await mission.is_mission_finished()
-
-    await until(finished, 30.0, "mission finished")
-    log(
-        "mission_flown",
-        finished=True,
-        visited=visited,
-        max_speed_mps=max_speed,
-        progress_current_max=current_max,
-        progress_total=total,
-        mode=(await tel.flight_mode()).name,
-        waypoints=targets,
-    )
-
-    lat, lon = _ne_to_latlon(home, *FENCE_NE_M)
-    circle = Circle(Point(lat, lon), FENCE_RADIUS_M, FenceType.EXCLUSION)
-    await step(geofence.upload_geofence(GeofenceData([], [circle])))
-    try:
-        await step(action.goto_location(lat, lon, HOME_ALT_M + MISSION_M, 0.0))
-        inside = "accepted"
-    except Exception as exc:
-        inside = f"{type(exc).__name__}: {exc}"
-    lat2, lon2 = _ne_to_latlon(home, FENCE_NE_M[0], FENCE_NE_M[1] + 3 * FENCE_RADIUS_M)
-    await step(action.goto_location(lat2, lon2, HOME_ALT_M + MISSION_M, 0.0))
-    log("geofence", goto_inside_exclusion=inside, goto_outside_ok=True)
-
-    await step(mission.clear_mission())
-    try:
-        left: int | str = len(await step(mission.download_mission()))
-    except Exception as exc:  # MAVSDK may call an empty list an error
-        left = f"{type(exc).__name__}: {exc}"
-    log("mission_clear", downloaded=left)
-    await step(geofence.clear_geofence())
-
-
-if __name__ == "__main__":
-    with open(sys.argv[2], "w") as report:
-        asyncio.run(fly(int(sys.argv[1]), report))
