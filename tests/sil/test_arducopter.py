@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,108 @@ def _decode(m, frames: list[bytes]) -> list:
     return [x for f in frames for x in (parser.parse_buffer(f) or []) if x.get_type() != "BAD_DATA"]
 
 
+@dataclass
+class _Flight:
+    """What a flight to the targets heard and reached."""
+
+    heard: list = field(default_factory=list)
+    """LOCAL_POSITION_NED, BATTERY_STATUS and POSITION_TARGET_LOCAL_NED, as the runtimes hear them."""
+    acks: list[tuple[int, int]] = field(default_factory=list)
+    """(command, result) of every COMMAND_ACK."""
+    reached: list = field(default_factory=list)
+    """(world seconds, position) at each target reached."""
+    volts: list[tuple[float, float]] = field(default_factory=list)
+    """(ArduPilot's battery voltage, the ledger's charge fraction) at every BATTERY_STATUS."""
+    phase: str = "guided"
+    """guided, arm, takeoff, first, second: where the flight is."""
+
+
+class _Runtime:
+    """Sends to the world's vehicle 1 as a policy runtime does (system 191, the companion)."""
+
+    def __init__(self, world):
+        self.world, self.m = world, world.mav.m
+        self.tx = self.m.MAVLink(None, srcSystem=191, srcComponent=self.m.MAV_COMP_ID_ONBOARD_COMPUTER)
+
+    def send(self, msg) -> None:
+        self.world.receive(0, msg.pack(self.tx))
+        self.tx.seq = (self.tx.seq + 1) % 256
+
+    def command(self, cmd: int, *params: float) -> None:
+        self.send(self.m.MAVLink_command_long_message(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params)))))
+
+    def goto(self, east: float, north: float) -> None:
+        m = self.m
+        self.send(
+            m.MAVLink_set_position_target_local_ned_message(
+                self.world.slot_stamp_ms(),
+                1,
+                1,
+                m.MAV_FRAME_LOCAL_NED,
+                0b110111111000,
+                north,
+                east,
+                -20.0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
+
+
+def _fly_to(world, targets: list[tuple[float, float]], capacity_j: float, timeout_s: float = 90.0) -> _Flight:
+    """GUIDED, armed, taken off (each command again every second until the vehicle shows it), then
+    flown to the first and the second target (east, north; session frame), each until within 1 m."""
+    m, rt, f = world.mav.m, _Runtime(world), _Flight()
+    t0, sent = time.monotonic(), -1e9
+    while time.monotonic() - t0 < timeout_s and len(f.reached) < len(targets):
+        while not world.can_step():
+            time.sleep(0.001)
+            world.idle()
+        msgs = _decode(m, world.step()[0])
+        f.heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS", "POSITION_TARGET_LOCAL_NED")]
+        f.acks += [(x.command, x.result) for x in msgs if x.get_type() == "COMMAND_ACK"]
+        r = world.vehicles[0].report
+        if world.substep == 0:  # the companion's heartbeat, once a slot
+            rt.send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
+        retry = time.monotonic() - sent > 1.0  # as the runtime does: again until the vehicle shows it
+        before = f.phase
+        if f.phase == "guided" and r.mode == 4:
+            f.phase = "arm"
+        elif f.phase == "arm" and r.armed:
+            f.phase = "takeoff"
+        elif f.phase == "takeoff" and not r.armed:  # ArduCopter disarms a landed vehicle after 10 s
+            f.phase = "arm"
+        if f.phase != before:
+            sent = -1e9  # the next command at once
+        if f.phase == "guided" and retry:
+            rt.command(m.MAV_CMD_DO_SET_MODE, 1, 4)
+            sent = time.monotonic()
+        elif f.phase == "arm" and retry:
+            rt.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            sent = time.monotonic()
+        elif f.phase == "takeoff" and retry and world.alt_m[0] < 1.0:
+            rt.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
+            sent = time.monotonic()
+        elif f.phase == "takeoff" and world.fleet.at_altitude()[0]:
+            rt.goto(*targets[0])
+            f.phase = "first"
+        elif f.phase in ("first", "second") and np.hypot(*(world.pos[0] - targets[len(f.reached)])) < 1.0:
+            f.reached.append((world.now_s, world.pos[0].copy()))
+            if f.phase == "first":
+                rt.goto(*targets[1])
+            f.phase = "second"
+        for x in msgs:
+            if x.get_type() == "BATTERY_STATUS":
+                f.volts.append((x.voltages[0] / 1000.0, float(world.state.uav_energy_j[0, 0] / capacity_j)))
+    return f
+
+
 def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
     """One ArduCopter, started off the session's origin: armed, taken off and flown to two targets
     sent as a runtime sends them (session frame); the runtimes hear it in the session frame on the
@@ -182,71 +285,15 @@ def test_world_flies_a_real_arducopter_to_two_targets(tmp_path):
     ).load()
     world = SitlWorld(sc, WorldConfig(), ArduCopterConfig(autopilot="arducopter", sitl_binary=binary), 10.0, tmp_path)
     m = world.mav.m
-    runtime = m.MAVLink(None, srcSystem=191, srcComponent=m.MAV_COMP_ID_ONBOARD_COMPUTER)
-
-    def send(msg) -> None:
-        world.receive(0, msg.pack(runtime))
-        runtime.seq = (runtime.seq + 1) % 256
-
-    def command(cmd: int, *params: float) -> None:
-        send(m.MAVLink_command_long_message(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params)))))
-
-    def goto(east: float, north: float) -> None:
-        send(
-            m.MAVLink_set_position_target_local_ned_message(
-                world.slot_stamp_ms(), 1, 1, m.MAV_FRAME_LOCAL_NED, 0b110111111000, north, east, -20.0, 0, 0, 0, 0, 0, 0, 0, 0
-            )
-        )
-
     targets = [(60.0, 10.0), (0.0, 40.0)]
     try:
         world.start()
         np.testing.assert_allclose(world.origin_en[0], start, atol=1.0)  # its EKF origin: where it stands
         np.testing.assert_allclose(world.pos[0], start, atol=1.0)
-        heard, acks, reached, volts = [], [], [], []
-        phase, t0, sent = "guided", time.monotonic(), -1e9
-        while time.monotonic() - t0 < 90 and len(reached) < 2:
-            while not world.can_step():
-                time.sleep(0.001)
-                world.idle()
-            msgs = _decode(m, world.step()[0])
-            heard += [x for x in msgs if x.get_type() in ("LOCAL_POSITION_NED", "BATTERY_STATUS", "POSITION_TARGET_LOCAL_NED")]
-            acks += [(x.command, x.result) for x in msgs if x.get_type() == "COMMAND_ACK"]
-            r = world.vehicles[0].report
-            if world.substep == 0:  # the companion's heartbeat, once a slot
-                send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
-            retry = time.monotonic() - sent > 1.0  # as the runtime does: again until the vehicle shows it
-            before = phase
-            if phase == "guided" and r.mode == 4:
-                phase = "arm"
-            elif phase == "arm" and r.armed:
-                phase = "takeoff"
-            elif phase == "takeoff" and not r.armed:  # ArduCopter disarms a landed vehicle after 10 s
-                phase = "arm"
-            if phase != before:
-                sent = -1e9  # the next command at once
-            if phase == "guided" and retry:
-                command(m.MAV_CMD_DO_SET_MODE, 1, 4)
-                sent = time.monotonic()
-            elif phase == "arm" and retry:
-                command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-                sent = time.monotonic()
-            elif phase == "takeoff" and retry and world.alt_m[0] < 1.0:
-                command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20)
-                sent = time.monotonic()
-            elif phase == "takeoff" and world.fleet.at_altitude()[0]:
-                goto(*targets[0])
-                phase = "first"
-            elif phase in ("first", "second") and np.hypot(*(world.pos[0] - targets[len(reached)])) < 1.0:
-                reached.append((world.now_s, world.pos[0].copy()))
-                if phase == "first":
-                    goto(*targets[1])
-                phase = "second"
-            for x in msgs:
-                if x.get_type() == "BATTERY_STATUS":
-                    volts.append((x.voltages[0] / 1000.0, float(world.state.uav_energy_j[0, 0] / sc.uav.capacity_j)))
+        flight = _fly_to(world, targets, sc.uav.capacity_j)
+        heard, acks, reached, volts = flight.heard, flight.acks, flight.reached, flight.volts
         assert len(reached) == 2, (
-            f"reached {len(reached)} of 2 targets (phase {phase}, at {world.pos[0]}, "
+            f"reached {len(reached)} of 2 targets (phase {flight.phase}, at {world.pos[0]}, "
             f"ArduPilot said {list(world.vehicles[0].texts)})"
         )
         assert (m.MAV_CMD_DO_SET_MODE, 0) in acks and (m.MAV_CMD_COMPONENT_ARM_DISARM, 0) in acks
