@@ -20,6 +20,7 @@ import json
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -100,17 +101,44 @@ def _jitter(ticks: list[tuple[float, int]], nominal_s: float, start: float, end:
     }
 
 
-def bench_flood(
-    scenario: ScenarioRef,
-    clock: str = "x4",
-    rate_hz: float = 20_000.0,
-    flood_s: float = 10.0,
-    quiet_s: float = 3.0,
-    start_timeout_s: float = 60.0,
-    pool: str = "bad",
-) -> dict:
-    """`pool`: "bad" (the pool above) or "fuzz" (`benchmarks.fuzz.Fuzzer`'s mutated, signed companion
-    frames, generated as they are sent; the world then signs and checks signatures)."""
+class _RssWatcher:
+    """Samples a process's RSS every 0.1 s on a thread of its own: (monotonic time, MB)."""
+
+    def __init__(self, pid: int):
+        self.pid, self.samples = pid, []
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while not self._done.wait(0.1):
+            v = _rss_mb(self.pid)
+            if v is not None:
+                self.samples.append((time.monotonic(), v))
+
+    def stop(self) -> None:
+        self._done.set()
+        self._thread.join(5)
+
+
+@dataclass
+class _Phases:
+    """When each phase began (monotonic seconds) and how many bad samples the flood sent."""
+
+    primer_at: float
+    """The first oversize primer sample."""
+    quiet_start: float
+    """The quiet phase, after the primer."""
+    flood_start: float
+    """The flood."""
+    flood_end: float
+    """The flood's last sample."""
+    sent: int
+    """Bad samples sent."""
+
+
+def _check(scenario: ScenarioRef, clock: str, rate_hz: float, flood_s: float, quiet_s: float, pool: str):
+    """The scenario and the nominal wall seconds per clock tick; ValueError for settings that cannot run."""
     if pool not in ("bad", "fuzz"):
         raise ValueError(f"pool = {pool!r}: choose bad or fuzz")
     speed = parse_clock(clock)
@@ -125,20 +153,83 @@ def bench_flood(
             f"quiet {quiet_s:g} s + flood {flood_s:g} s: longer than the episode at {clock} "
             f"({sc.time.episode_slots * nominal_s:g} s wall)"
         )
+    return sc, nominal_s
+
+
+def _world_args(scenario: ScenarioRef, clock: str, port: int, session: str, tmp: Path, key_file: Path | None) -> list[str]:
+    """`lbdsil world`, airborne, connecting to this process's listener; .tlog and summary in `tmp`."""
+    return [
+        "world",
+        "--scenario",
+        scenario.path,
+        *[a for o in scenario.overrides for a in ("--set", o)],
+        "--clock",
+        clock,
+        "--airborne",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        "--session",
+        session,
+        "--tlog",
+        str(tmp / "flood.tlog"),
+        "--summary",
+        str(tmp / "summary.json"),
+        *(["--mavlink-key", str(key_file)] if key_file else []),
+    ]
+
+
+def _flood(pubs: dict, next_sample, rate_hz: float, flood_s: float, quiet_s: float) -> _Phases:
+    """The primer, the quiet phase, then `next_sample()` published at `rate_hz` for `flood_s`."""
+    # zenoh's receiving side takes ~20 MB once, after its first few large samples: a primer
+    # of oversize ones keeps that one-time library cost (reported apart) out of the growth
+    # the flood causes
+    time.sleep(0.5)
+    primer_at = time.monotonic()
+    for _ in range(5):
+        pubs[1].put(bytes(70_000))
+        time.sleep(0.1)
+    quiet_start = time.monotonic()
+    time.sleep(quiet_s)
+    flood_start = time.monotonic()
+    chunk = max(1, int(rate_hz / 1000))  # a chunk per millisecond
+    sent = 0
+    while time.monotonic() < flood_start + flood_s:
+        for _ in range(chunk):
+            sysid, data = next_sample()
+            pubs[sysid].put(data)
+        sent += chunk
+        ahead = flood_start + sent / rate_hz - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
+    return _Phases(primer_at, quiet_start, flood_start, time.monotonic(), sent)
+
+
+def bench_flood(
+    scenario: ScenarioRef,
+    clock: str = "x4",
+    rate_hz: float = 20_000.0,
+    flood_s: float = 10.0,
+    quiet_s: float = 3.0,
+    start_timeout_s: float = 60.0,
+    pool: str = "bad",
+) -> dict:
+    """`pool`: "bad" (the pool above) or "fuzz" (`benchmarks.fuzz.Fuzzer`'s mutated, signed companion
+    frames, generated as they are sent; the world then signs and checks signatures)."""
+    sc, nominal_s = _check(scenario, clock, rate_hz, flood_s, quiet_s, pool)
     port = free_tcp_port()
     session_name = f"flood{port}"
     clink = LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session=session_name)
     ticks: list[tuple[float, int]] = []
-    key_file = None
     if pool == "fuzz":
         fuzzer = Fuzzer(sc.uav.count, seed=0)
-        samples: list[tuple[int, bytes]] = []
+        next_sample = fuzzer.__next__
         sysids = set(range(1, sc.uav.count + 1)) | {1}
     else:
         samples = bad_input_pool(sc.uav.count)
+        next_sample = itertools.cycle(samples).__next__
         sysids = {s for s, _ in samples}
-    with tempfile.TemporaryDirectory(prefix="lbdsil-flood-") as tmp, zenoh.open(clink.zenoh_config()) as session:
-        summary_path, tlog_path = Path(tmp) / "summary.json", Path(tmp) / "flood.tlog"
+    with tempfile.TemporaryDirectory(prefix="lbdsil-flood-") as tmp_dir, zenoh.open(clink.zenoh_config()) as session:
+        tmp = Path(tmp_dir)
 
         def on_clock(sample: zenoh.Sample) -> None:
             with contextlib.suppress(ValueError, KeyError, TypeError):
@@ -146,85 +237,49 @@ def bench_flood(
 
         sub = session.declare_subscriber(clink.clock_key(), on_clock)
         pubs = {sysid: session.declare_publisher(clink.vehicle_in(sysid)) for sysid in sysids}
+        key_file = None
         if pool == "fuzz":
-            key_file = Path(tmp) / "fuzz.key"
+            key_file = tmp / "fuzz.key"
             key_file.write_bytes(KEY)
             key_file.chmod(0o600)
-        args = [
-            "world",
-            "--scenario",
-            scenario.path,
-            *[a for o in scenario.overrides for a in ("--set", o)],
-            "--clock",
-            clock,
-            "--airborne",
-            "--connect",
-            f"tcp/127.0.0.1:{port}",
-            "--session",
-            session_name,
-            "--tlog",
-            str(tlog_path),
-            "--summary",
-            str(summary_path),
-            *(["--mavlink-key", str(key_file)] if key_file else []),
-        ]
-        world = start_cli(args, Path(tmp) / "world.log")
-        rss: list[tuple[float, float]] = []
-        done = threading.Event()
-
-        def watch_rss() -> None:
-            while not done.wait(0.1):
-                v = _rss_mb(world.pid)
-                if v is not None:
-                    rss.append((time.monotonic(), v))
-
-        watcher = threading.Thread(target=watch_rss, daemon=True)
-        watcher.start()
-        sent = 0
+        world = start_cli(_world_args(scenario, clock, port, session_name, tmp, key_file), tmp / "world.log")
+        rss = _RssWatcher(world.pid)
         try:
             deadline = time.monotonic() + start_timeout_s
             while len(ticks) < 3 and time.monotonic() < deadline and world.poll() is None:
                 time.sleep(0.05)
             if len(ticks) < 3:
                 raise RuntimeError(
-                    f"the world did not tick within {start_timeout_s:g} s:\n" + (Path(tmp) / "world.log").read_text()[-2000:]
+                    f"the world did not tick within {start_timeout_s:g} s:\n" + (tmp / "world.log").read_text()[-2000:]
                 )
-            # zenoh's receiving side takes ~20 MB once, after its first few large samples: a primer
-            # of oversize ones keeps that one-time library cost (reported apart) out of the growth
-            # the flood causes
-            time.sleep(0.5)
-            primer_at = time.monotonic()
-            for _ in range(5):
-                pubs[1].put(bytes(70_000))
-                time.sleep(0.1)
-            quiet_start = time.monotonic()
-            time.sleep(quiet_s)
-            flood_start = time.monotonic()
-            chunk = max(1, int(rate_hz / 1000))  # a chunk per millisecond
-            i = 0
-            while time.monotonic() < flood_start + flood_s:
-                for _ in range(chunk):
-                    sysid, data = next(fuzzer) if pool == "fuzz" else samples[i % len(samples)]
-                    pubs[sysid].put(data)
-                    i += 1
-                sent += chunk
-                ahead = flood_start + sent / rate_hz - time.monotonic()
-                if ahead > 0:
-                    time.sleep(ahead)
-            flood_end = time.monotonic()
+            phases = _flood(pubs, next_sample, rate_hz, flood_s, quiet_s)
             time.sleep(1.0)  # the world works off its backlog
         finally:
             stop(world)
-            done.set()
-            watcher.join(5)
+            rss.stop()
             sub.undeclare()
             for pub in pubs.values():
                 pub.undeclare()
-        if world.returncode != 0 or not summary_path.exists():
-            raise RuntimeError(f"the world exited with {world.returncode}:\n" + (Path(tmp) / "world.log").read_text()[-2000:])
-        summary = json.loads(summary_path.read_text())
-        tlog = check_tlog(str(tlog_path))
-        rejected_log = summary["recordings"]["rejected_log"]
+        if world.returncode != 0 or not (tmp / "summary.json").exists():
+            raise RuntimeError(f"the world exited with {world.returncode}:\n" + (tmp / "world.log").read_text()[-2000:])
+        summary = json.loads((tmp / "summary.json").read_text())
+        tlog = check_tlog(str(tmp / "flood.tlog"))
+    head = {"benchmark": "flood", "pool": pool, "clock": clock, "scenario": sc.name, "uavs": sc.uav.count}
+    return head | _report(summary, tlog, ticks, rss.samples, phases, nominal_s, rate_hz, flood_s, quiet_s)
+
+
+def _report(
+    summary: dict,
+    tlog: dict,
+    ticks: list,
+    rss: list,
+    ph: _Phases,
+    nominal_s: float,
+    rate_hz: float,
+    flood_s: float,
+    quiet_s: float,
+) -> dict:
+    """The jitter of each phase, the RSS before and under the flood, the world's inbox ledger."""
     mav_in = summary["inbox"]["mav_in"]
     accounted = mav_in["received"] == (
         mav_in["parsed"]
@@ -233,25 +288,21 @@ def bench_flood(
         + mav_in["dropped_oversize"]
         + mav_in["queued"]
     )
-    unprimed = [v for t, v in rss if t < primer_at]
-    before = [v for t, v in rss if quiet_start + quiet_s / 2 <= t < flood_start]
-    during = [v for t, v in rss if flood_start <= t]
+    unprimed = [v for t, v in rss if t < ph.primer_at]
+    before = [v for t, v in rss if ph.quiet_start + quiet_s / 2 <= t < ph.flood_start]
+    during = [v for t, v in rss if ph.flood_start <= t]
     base = float(np.median(before)) if before else None
     peak = max(during) if during else None
+    rejected_log = summary["recordings"]["rejected_log"]
     return {
-        "benchmark": "flood",
-        "pool": pool,
-        "clock": clock,
-        "scenario": sc.name,
-        "uavs": sc.uav.count,
         "nominal_tick_ms": round(nominal_s * 1e3, 3),
         "rate_target_hz": rate_hz,
-        "rate_sent_hz": round(sent / (flood_end - flood_start)),
-        "samples_sent": sent,
+        "rate_sent_hz": round(ph.sent / (ph.flood_end - ph.flood_start)),
+        "samples_sent": ph.sent,
         "flood_s": flood_s,
         "results": [
-            {"phase": "quiet", **_jitter(ticks, nominal_s, quiet_start, flood_start)},
-            {"phase": "flood", **_jitter(ticks, nominal_s, flood_start, flood_end)},
+            {"phase": "quiet", **_jitter(ticks, nominal_s, ph.quiet_start, ph.flood_start)},
+            {"phase": "flood", **_jitter(ticks, nominal_s, ph.flood_start, ph.flood_end)},
         ],
         "rss_mb": {
             "before_flood": round(base, 1) if base else None,

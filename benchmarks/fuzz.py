@@ -115,17 +115,19 @@ def _rss_mb() -> float:
 def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/paper_mappo_tm.lbdpolicy") -> dict:
     """`frames` mutated samples through the world's vehicles (signing on) and as many through a policy
     runtime's telemetry decoder; exceptions that escaped, the ledger and the RSS growth of each."""
-    import tempfile
-
-    from policy_runtime.process import Pilot, RuntimeProcessConfig
-    from sil.world import World, WorldConfig
-    from wire.frames import Intake
     from world_model.scenario import DEFAULT_SCENARIO, ScenarioRef
 
     if not 1 <= frames <= 10**8:
         raise ValueError(f"frames = {frames}: must lie in [1, 1e8]")
     sc = ScenarioRef(DEFAULT_SCENARIO).load()
-    results = []
+    results = [_fuzz_world(sc, frames, seed), _fuzz_runtime(sc, frames, seed, policy)]
+    return {"benchmark": "fuzz", "seed": seed, "results": results}
+
+
+def _fuzz_world(sc, frames: int, seed: int) -> dict:
+    """The world's vehicles (signing on): every sample's pieces accepted or rejected, the ledger agreeing."""
+    from sil.world import World, WorldConfig
+    from wire.frames import Intake
 
     world = World(sc, WorldConfig(seed=seed), airborne=True)
     world.mav.enable_signing(KEY)
@@ -153,34 +155,45 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
         sum(lk.stats.received for lk in links) == accepted
         and sum(lk.stats.bad_frames for lk in links) + world.mav.rejections().total() == rejected
     )
-    results.append(
-        {
-            "parser": "world",
-            "samples": frames,
-            "escaped_exceptions": escaped,
-            "frames_accepted": accepted,
-            "pieces_rejected": rejected,
-            "empty_samples": empty,
-            "samples_without_outcome": traceless,
-            "ledger_ok": ledger_ok,
-            "samples_per_s": round(frames / wall),
-            "rss_growth_mb": round(_rss_mb() - rss0, 1),
-        }
-    )
+    return {
+        "parser": "world",
+        "samples": frames,
+        "escaped_exceptions": escaped,
+        "frames_accepted": accepted,
+        "pieces_rejected": rejected,
+        "empty_samples": empty,
+        "samples_without_outcome": traceless,
+        "ledger_ok": ledger_ok,
+        "samples_per_s": round(frames / wall),
+        "rss_growth_mb": round(_rss_mb() - rss0, 1),
+    }
+
+
+def _pilot(policy: str):
+    """A policy runtime's Pilot on the world's clock, checking signatures with KEY, sending nowhere."""
+    import os
+    import tempfile
+
+    from policy_runtime.process import Pilot, RuntimeProcessConfig
+
+    class _Sink:
+        def send(self, frame: bytes) -> None:
+            pass
 
     with tempfile.TemporaryDirectory() as tmp:
         key = f"{tmp}/key"
         with open(key, "wb") as f:
             f.write(KEY)
-        import os
-
         os.chmod(key, 0o600)
+        return Pilot(RuntimeProcessConfig(policy=policy, sysid=1, mavlink_key=key), _Sink(), clock="world")
 
-        class _Sink:
-            def send(self, frame: bytes) -> None:
-                pass
 
-        pilot = Pilot(RuntimeProcessConfig(policy=policy, sysid=1, mavlink_key=key), _Sink(), clock="world")
+def _fuzz_runtime(sc, frames: int, seed: int, policy: str) -> dict:
+    """A runtime's telemetry decoder, on mutated frames of a world's telemetry: every sample leaves a
+    trace in its counters."""
+    from sil.world import World, WorldConfig
+
+    pilot = _pilot(policy)
     telemetry = World(sc, WorldConfig(seed=seed + 1), airborne=True)
     telemetry.mav.enable_signing(KEY)
     fuzz = Fuzzer(1, seed + 1, corpus=lambda _: [f for frames_ in telemetry.step().values() for f in frames_])
@@ -200,16 +213,14 @@ def bench_fuzz(frames: int = 1_000_000, seed: int = 0, policy: str = "policies/p
         traceless += after == before and data != b""
         before = after
     wall = time.perf_counter() - t0
-    results.append(
-        {
-            "parser": "runtime",
-            "samples": frames,
-            "escaped_exceptions": escaped,
-            "samples_without_trace": traceless,
-            **{k: pilot.counters[k] for k in names},
-            "samples_per_s": round(frames / wall),
-            "rss_growth_mb": round(_rss_mb() - rss0, 1),
-        }
-    )
+    result = {
+        "parser": "runtime",
+        "samples": frames,
+        "escaped_exceptions": escaped,
+        "samples_without_trace": traceless,
+        **{k: pilot.counters[k] for k in names},
+        "samples_per_s": round(frames / wall),
+        "rss_growth_mb": round(_rss_mb() - rss0, 1),
+    }
     pilot.close()
-    return {"benchmark": "fuzz", "seed": seed, "results": results}
+    return result

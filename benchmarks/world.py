@@ -37,7 +37,6 @@ def _run_world(cfg: WorldProcessConfig):
 
 def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.0, rtt_samples: int = 200) -> dict:
     """`scenario`'s fleet is replaced by n UAVs for each n in `uavs`."""
-    m = dialect.load()
     results = []
     for n in uavs:
         fleet = ScenarioRef(
@@ -51,64 +50,8 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
         wlink = LinkConfig(connect=(f"tcp/127.0.0.1:{port}",), session=f"bench{n}")
         with zenoh.open(clink.zenoh_config()) as session:
             link = FrameLink(session, clink)
-            sink = Inbox(maxlen=1_000_000)
-            link.subscribe(clink.vehicle_out(), sink)
-            time.sleep(0.3)
-            # 1) accelerated: as fast as possible, every frame published and received
-            cfg = WorldProcessConfig(
-                scenario=fleet,
-                clock="x1000000",
-                airborne=True,
-                duration_s=sim_seconds,
-                link=wlink,
-                world=WorldConfig(substeps=10, fleet_beacons=False),
-            )
-            stop, th, res = _run_world(cfg)
-            th.join(timeout=600)
-            stop.set()
-            counter = m.MAVLink(None)
-            received, quiet_since = 0, time.monotonic()
-            while time.monotonic() - quiet_since < 1.0:  # let samples still in flight arrive
-                batch = sink.drain()
-                if batch:
-                    quiet_since = time.monotonic()
-                received += sum(len(counter.parse_buffer(data) or []) for _, data in batch)
-                time.sleep(0.01)
-            # 2) command round trip in real time
-            cfg_rt = WorldProcessConfig(
-                scenario=fleet,
-                clock="realtime",
-                airborne=True,
-                duration_s=3600.0,
-                link=wlink,
-                world=WorldConfig(substeps=10, fleet_beacons=False),
-            )
-            stop, th, _ = _run_world(cfg_rt)
-            inbox = Inbox()
-            link.subscribe(clink.vehicle_out(1), inbox)
-            tx = m.MAVLink(None, srcSystem=255, srcComponent=190)
-            rx = m.MAVLink(None)
-            rtts = []
-            deadline = time.monotonic() + 60.0
-            time.sleep(0.5)
-            while len(rtts) < rtt_samples and time.monotonic() < deadline:
-                inbox.drain()
-                frame = m.MAVLink_command_long_message(
-                    1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0
-                ).pack(tx)
-                t0 = time.perf_counter()
-                link.publish(clink.vehicle_in(1), frame)
-                got = False
-                while not got and time.perf_counter() - t0 < 1.0:
-                    for _, data in inbox.drain():
-                        if any(x.get_type() == "COMMAND_ACK" for x in rx.parse_buffer(data) or []):
-                            got = True
-                    if not got:
-                        time.sleep(0.0001)
-                if got:
-                    rtts.append((time.perf_counter() - t0) * 1e6)
-            stop.set()
-            th.join(timeout=30)
+            res, received = _accelerated(link, clink, wlink, fleet, sim_seconds)
+            rtts = _command_rtts(link, clink, wlink, fleet, rtt_samples)
             link.close()
         results.append(
             {
@@ -123,3 +66,72 @@ def bench_world(scenario: ScenarioRef, uavs: list[int], sim_seconds: float = 60.
             }
         )
     return {"benchmark": "world", "sim_seconds": sim_seconds, "results": results}
+
+
+def _accelerated(link: FrameLink, clink: LinkConfig, wlink: LinkConfig, fleet: ScenarioRef, sim_seconds: float):
+    """The world as fast as possible, every frame published and received: its run summary and the
+    frames the client parsed."""
+    m = dialect.load()
+    sink = Inbox(maxlen=1_000_000)
+    link.subscribe(clink.vehicle_out(), sink)
+    time.sleep(0.3)
+    cfg = WorldProcessConfig(
+        scenario=fleet,
+        clock="x1000000",
+        airborne=True,
+        duration_s=sim_seconds,
+        link=wlink,
+        world=WorldConfig(substeps=10, fleet_beacons=False),
+    )
+    stop, th, res = _run_world(cfg)
+    th.join(timeout=600)
+    stop.set()
+    counter = m.MAVLink(None)
+    received, quiet_since = 0, time.monotonic()
+    while time.monotonic() - quiet_since < 1.0:  # let samples still in flight arrive
+        batch = sink.drain()
+        if batch:
+            quiet_since = time.monotonic()
+        received += sum(len(counter.parse_buffer(data) or []) for _, data in batch)
+        time.sleep(0.01)
+    return res, received
+
+
+def _command_rtts(link: FrameLink, clink: LinkConfig, wlink: LinkConfig, fleet: ScenarioRef, rtt_samples: int) -> list[float]:
+    """The world in real time: COMMAND_LONG -> COMMAND_ACK round trips to vehicle 1, in microseconds."""
+    m = dialect.load()
+    cfg_rt = WorldProcessConfig(
+        scenario=fleet,
+        clock="realtime",
+        airborne=True,
+        duration_s=3600.0,
+        link=wlink,
+        world=WorldConfig(substeps=10, fleet_beacons=False),
+    )
+    stop, th, _ = _run_world(cfg_rt)
+    inbox = Inbox()
+    link.subscribe(clink.vehicle_out(1), inbox)
+    tx = m.MAVLink(None, srcSystem=255, srcComponent=190)
+    rx = m.MAVLink(None)
+    rtts = []
+    deadline = time.monotonic() + 60.0
+    time.sleep(0.5)
+    while len(rtts) < rtt_samples and time.monotonic() < deadline:
+        inbox.drain()
+        frame = m.MAVLink_command_long_message(
+            1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0
+        ).pack(tx)
+        t0 = time.perf_counter()
+        link.publish(clink.vehicle_in(1), frame)
+        got = False
+        while not got and time.perf_counter() - t0 < 1.0:
+            for _, data in inbox.drain():
+                if any(x.get_type() == "COMMAND_ACK" for x in rx.parse_buffer(data) or []):
+                    got = True
+            if not got:
+                time.sleep(0.0001)
+        if got:
+            rtts.append((time.perf_counter() - t0) * 1e6)
+    stop.set()
+    th.join(timeout=30)
+    return rtts
