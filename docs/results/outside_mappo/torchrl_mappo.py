@@ -30,21 +30,21 @@ from world_model.torchrl import LbdsilTorchRLEnv
 ROOT = Path(__file__).resolve().parents[3]
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=20.0, help="wall-clock training budget")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--out", default=str(Path(__file__).with_name("result.json")))
-    args = ap.parse_args()
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(1)
-    scenario = ROOT / "scenarios" / "paper.toml"
-    env = LbdsilTorchRLEnv(scenario, num_envs=args.envs, seed=1000 * args.seed)
-    U, D, A = env.batched.n_uav, env.batched.obs_dim, env.batched.n_actions
-    T = env.scenario.time.episode_slots
+    return ap.parse_args(argv)
 
-    actor_net = nn.Sequential(MultiAgentMLP(D, A, U, centralized=False, share_params=True, depth=2, num_cells=128))
+
+def actor_critic(n_uav: int, obs_dim: int, n_actions: int):
+    """The tutorial's pair: a shared-parameter actor on each UAV's observation (its net, for the
+    greedy flight, and the sampling actor) and a centralised critic."""
+    actor_net = nn.Sequential(
+        MultiAgentMLP(obs_dim, n_actions, n_uav, centralized=False, share_params=True, depth=2, num_cells=128)
+    )
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=[("agents", "observation")], out_keys=[("agents", "logits")]),
         in_keys={"logits": ("agents", "logits")},
@@ -54,10 +54,15 @@ def main() -> None:
         log_prob_key=("agents", "sample_log_prob"),
     )
     critic = TensorDictModule(
-        MultiAgentMLP(D, 1, U, centralized=True, share_params=True, depth=2, num_cells=128),
+        MultiAgentMLP(obs_dim, 1, n_uav, centralized=True, share_params=True, depth=2, num_cells=128),
         in_keys=[("agents", "observation")],
         out_keys=[("agents", "state_value")],
     )
+    return actor_net, actor, critic
+
+
+def ppo_loss(actor, critic) -> ClipPPOLoss:
+    """ClipPPOLoss on the per-agent keys, with GAE."""
     loss = ClipPPOLoss(
         actor_network=actor, critic_network=critic, clip_epsilon=0.2, entropy_coeff=0.01, normalize_advantage=False
     )
@@ -70,10 +75,12 @@ def main() -> None:
         terminated=("agents", "terminated"),
     )
     loss.make_value_estimator(ValueEstimators.GAE, gamma=0.99, lmbda=0.95)
-    opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    frames_per_batch = args.envs * T  # one episode per world and iteration
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1)
+    return loss
 
+
+def train(collector: Collector, loss: ClipPPOLoss, frames_per_batch: int, minutes: float) -> list[dict]:
+    """PPO iterations (one collected batch each) until `minutes` of wall clock; a row per iteration."""
+    opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
     start, history = time.perf_counter(), []
     for it, batch in enumerate(collector):
         nxt = batch.get("next")
@@ -101,18 +108,36 @@ def main() -> None:
             }
         )
         print(json.dumps(history[-1]), flush=True)
-        if time.perf_counter() - start > 60 * args.minutes:
+        if time.perf_counter() - start > 60 * minutes:
             break
     collector.shutdown()
+    return history
 
-    # the greedy policy on the paper layout, through BatchedEnv (the evaluation's env)
-    sc = load_scenario(scenario)
-    ref = BatchedEnv(sc, 1)
+
+def fly_greedy(actor_net: nn.Module, scenario: Path):
+    """The greedy policy on the paper layout, through BatchedEnv (the evaluation's env): the last step."""
+    ref = BatchedEnv(load_scenario(scenario), 1)
     res = ref.reset(0)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         while not res.done.all():
             logits = actor_net(torch.as_tensor(res.obs, dtype=torch.float32))
             res = ref.step(logits.argmax(-1).numpy().astype(np.int64))
+    return res
+
+
+def main() -> None:
+    args = parse_args()
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)
+    scenario = ROOT / "scenarios" / "paper.toml"
+    env = LbdsilTorchRLEnv(scenario, num_envs=args.envs, seed=1000 * args.seed)
+    actor_net, actor, critic = actor_critic(env.batched.n_uav, env.batched.obs_dim, env.batched.n_actions)
+    loss = ppo_loss(actor, critic)
+    frames_per_batch = args.envs * env.scenario.time.episode_slots  # one episode per world and iteration
+    history = train(
+        Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1), loss, frames_per_batch, args.minutes
+    )
+    res = fly_greedy(actor_net, scenario)
     out = {
         "implementation": "TorchRL components (MultiAgentMLP, ClipPPOLoss, GAE, Collector)",
         "torchrl": __import__("torchrl").__version__,
