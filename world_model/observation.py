@@ -25,6 +25,7 @@ import functools
 import hashlib
 import json
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -206,6 +207,25 @@ class ObservationLayout:
     def _write_columns(self) -> _WriteColumns:  # cached: looked up once per layout, not per call
         return _encoder_columns(self)
 
+    @functools.cached_property
+    def _geometry(self) -> _EncoderGeometry:
+        f64 = np.float64
+        return _EncoderGeometry(
+            center_m=np.asarray(self.area_center_m, dtype=f64),
+            area_radius_m=float(self.area_radius_m),
+            site_xy_m=np.asarray(self.site_pos_m, dtype=f64).reshape(-1, 2),
+            charging_radius_m=float(self.charging_radius_m),
+            capacity_j=float(self.capacity_j),
+            episode_slots=int(self.episode_slots),
+            slot_s=float(self.slot_s),
+            radius_m=float(self.radius_m),
+            stale_lead=bool(self.stale_lead),
+            stale_hint=bool(self.stale_hint),
+            hint_speed_mps=float(self.hint_speed_mps),
+            include_teammates=bool(self.include_teammates),
+            include_agent_id=bool(self.include_agent_id),
+        )
+
 
 # Fields each older version lacks, with the value under which that version's columns are
 # exactly v4's: v3 gained the hint fields before the version was bumped for them (a v3 layout
@@ -240,8 +260,9 @@ _MATE_WRITES = ("dx", "dy", "energy", "alive")
 _HINT_WRITES = ("dx", "dy")
 
 
-@dataclass(frozen=True)
-class _WriteColumns:
+class _WriteColumns(NamedTuple):
+    """Where `_encode` writes each quantity (a named tuple: the compiled kernel takes it whole)."""
+
     own: np.ndarray  # (5,)
     charge: np.ndarray  # (4,)
     sensor: np.ndarray  # (K, 5)
@@ -250,6 +271,24 @@ class _WriteColumns:
     mate: np.ndarray  # (U - 1 or 0, 4)
     hint: np.ndarray  # (2,) or (0,)
     agent_id: np.ndarray  # (U,) or (0,): column of UAV u's one
+
+
+class _EncoderGeometry(NamedTuple):
+    """The layout's scalars and sites as `_encode` reads them."""
+
+    center_m: np.ndarray  # (2,)
+    area_radius_m: float
+    site_xy_m: np.ndarray  # (L, 2)
+    charging_radius_m: float
+    capacity_j: float
+    episode_slots: int
+    slot_s: float
+    radius_m: float
+    stale_lead: bool
+    stale_hint: bool
+    hint_speed_mps: float
+    include_teammates: bool
+    include_agent_id: bool
 
 
 def _encoder_columns(lay: ObservationLayout) -> _WriteColumns:
@@ -265,7 +304,7 @@ def _encoder_columns(lay: ObservationLayout) -> _WriteColumns:
         hint=lay.columns("hint", _HINT_WRITES).reshape(-1),
         agent_id=lay.columns(AGENT_ID_BLOCK).reshape(-1),
     )
-    written = np.concatenate([a.reshape(-1) for a in dataclasses.astuple(cols)])
+    written = np.concatenate([a.reshape(-1) for a in cols])
     written = written[written >= 0]
     if len(written) != lay.dim or set(written.tolist()) != set(range(lay.dim)):
         unwritten = [n for i, n in enumerate(lay.feature_names()) if i not in set(written.tolist())]
@@ -318,7 +357,6 @@ def encode_observations(
     else:
         sensor_known = np.ones((1, 1, 1), dtype=bool)  # placeholder: every sensor is heard
     out = np.zeros((B, R, layout.dim), dtype=np.float32)
-    cols = layout._write_columns
     f64 = np.float64
     _encode(
         np.ascontiguousarray(uav_pos_m, dtype=f64),
@@ -331,27 +369,8 @@ def encode_observations(
         np.ascontiguousarray(sensor_known, dtype=np.bool_),
         use_known,
         np.ascontiguousarray(agent_index, dtype=np.int64),
-        np.asarray(layout.area_center_m, dtype=f64),
-        float(layout.area_radius_m),
-        np.asarray(layout.site_pos_m, dtype=f64).reshape(-1, 2),
-        float(layout.charging_radius_m),
-        float(layout.capacity_j),
-        int(layout.episode_slots),
-        float(layout.slot_s),
-        float(layout.radius_m),
-        bool(layout.stale_lead),
-        bool(layout.stale_hint),
-        float(layout.hint_speed_mps),
-        bool(layout.include_teammates),
-        bool(layout.include_agent_id),
-        cols.own,
-        cols.charge,
-        cols.sensor,
-        cols.stale,
-        cols.lead,
-        cols.mate,
-        cols.hint,
-        cols.agent_id,
+        layout._geometry,
+        layout._write_columns,
         out,
     )
     return out
@@ -386,27 +405,8 @@ def _encode(
     sensor_known,
     use_known,
     agent_index,
-    center_m,
-    area_radius_m,
-    site_pos_m,
-    charging_radius_m,
-    capacity_j,
-    episode_slots,
-    slot_s,
-    radius_m,
-    stale_lead,
-    stale_hint,
-    hint_speed_mps,
-    include_teammates,
-    include_agent_id,
-    c_own,
-    c_charge,
-    c_sensor,
-    c_stale,
-    c_lead,
-    c_mate,
-    c_hint,
-    c_id,
+    geo,
+    cols,
     out,
 ):  # pragma: no cover - compiled
     """Fill out (B, R, dim); each value goes to the column `_encoder_columns` found for its name
@@ -424,6 +424,11 @@ def _encode(
              those this UAV leads (lead > 0; any, if it leads none), if enabled; 0 without one;
     agent id one-hot UAV index, if enabled.
     """
+    center_m, area_radius_m, site_pos_m = geo.center_m, geo.area_radius_m, geo.site_xy_m
+    charging_radius_m, capacity_j, episode_slots, slot_s = geo.charging_radius_m, geo.capacity_j, geo.episode_slots, geo.slot_s
+    radius_m, stale_lead, stale_hint, hint_speed_mps = geo.radius_m, geo.stale_lead, geo.stale_hint, geo.hint_speed_mps
+    include_teammates, include_agent_id = geo.include_teammates, geo.include_agent_id
+    c_own, c_charge, c_sensor, c_stale, c_lead, c_mate, c_hint, c_id = cols
     B, R = agent_index.shape
     U = uav_energy_j.shape[1]
     S = sensor_pos_m.shape[1]
