@@ -34,7 +34,7 @@ from wire.ardupilot import Mode
 from wire.frames import new_parser
 from world_model.motion import guided_lead_m
 
-from .vehicle import battery_voltage_v
+from .telemetry import battery_voltage_v
 
 SITL_BINARY_ENV = "LBDSIL_SITL_BINARY"
 """Environment variable naming the ArduCopter SITL binary (when --sitl-binary is not given)."""

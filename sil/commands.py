@@ -1,7 +1,7 @@
 """The emulated vehicle's COMMAND_LONG / COMMAND_INT handlers, as a dispatch table keyed by MAV_CMD.
 
-`sil.vehicle.MavlinkFleet` decodes a command into a `Call` (the seven parameters, the frame a
-location is given in) and looks its MAV_CMD up in `HANDLERS`. A handler returns a `Result` (the
+`command` decodes a command into a `Call` (the seven parameters, the frame a location is given in)
+and looks its MAV_CMD up in `HANDLERS`. A handler returns a `Result` (the
 vehicle's usual answer: ACCEPTED, or FAILED with the reason as STATUSTEXT, counted by kind) or the
 frames of a complete answer of its own (a DENIED, a requested message). Commands not in the table
 are UNSUPPORTED (those in `REFUSED` with the reason). Each answer is ArduCopter's (`lbdsil conformance`).
@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from .autopilot import Mode, Result
+from . import guided
+from .autopilot import Mode, Refusal, Result
 
 MavlinkFleet = Any
 """`sil.vehicle.MavlinkFleet`, which imports this table (so this module does not import it)."""
@@ -50,7 +51,10 @@ class Call:
         return [mf._ack(self.u, self.cmd, result, self.msg.get_srcSystem(), self.msg.get_srcComponent())]
 
     def deny(self, mf: MavlinkFleet, reason: str, result: int | None = None) -> list[bytes]:
-        return mf._deny(self.u, self.cmd, self.msg, reason, result)
+        """A refused command: COMMAND_ACK FAILED (ArduCopter's answer when it will not do what is asked:
+        an unknown mode, a takeoff not armed, a disarm in the air; `lbdsil conformance`) and the reason."""
+        mf.links[self.u].stats.rejected_commands += 1
+        return self.ack(mf, mf.m.MAV_RESULT_FAILED if result is None else result) + [mf.statustext(self.u, reason)]
 
 
 Answer = Result | list[bytes]
@@ -94,13 +98,13 @@ def _reposition(mf: MavlinkFleet, c: Call) -> Answer:
     if v.mode != Mode.GUIDED and not change_mode:
         return c.deny(mf, "reposition needs GUIDED or the change-mode flag")
     if v.mode == Mode.GUIDED:
-        return mf._global_goto(c.u, c.frame, p[4], p[5], p[6], c.pos_xy, yaw_param_deg(p[3]))
+        return guided.global_goto(mf, c.u, c.frame, p[4], p[5], p[6], c.pos_xy, yaw_param_deg(p[3]))
     # ArduCopter checks the target before it changes the mode: a refused target leaves the mode alone
     if v.dead or not v.armed or v.alt_m <= 0.0:
         return c.deny(mf, "reposition: not flying")
     before = v.mode, v.target_xy, v.target_alt_m
     f.set_mode(c.u, Mode.GUIDED, c.pos_xy)
-    res = mf._global_goto(c.u, c.frame, p[4], p[5], p[6], c.pos_xy, yaw_param_deg(p[3]))
+    res = guided.global_goto(mf, c.u, c.frame, p[4], p[5], p[6], c.pos_xy, yaw_param_deg(p[3]))
     if not res.ok:
         f.set_mode(c.u, before[0], c.pos_xy)
         v.target_xy, v.target_alt_m = before[1], before[2]
@@ -229,3 +233,44 @@ HANDLERS: dict[str, Handler] = {
 
 def handlers_by_id(m) -> dict[int, Handler]:
     return {int(getattr(m, name)): handler for name, handler in HANDLERS.items()}
+
+
+def command(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+    """Every COMMAND_LONG/INT gets a COMMAND_ACK, also one whose fields no check foresaw."""
+    try:
+        return _command_checked(mf, u, msg, pos_xy)
+    except (ValueError, OverflowError, TypeError, KeyError, IndexError) as exc:
+        mf.links[u].stats.rejected_commands += 1
+        return [
+            mf._ack(u, msg.command, mf.m.MAV_RESULT_DENIED, msg.get_srcSystem(), msg.get_srcComponent()),
+            mf.statustext(u, f"command {msg.command}: bad field ({type(exc).__name__})"),
+        ]
+
+
+def _command_checked(mf: MavlinkFleet, u: int, msg, pos_xy: np.ndarray) -> list[bytes]:
+    """Decode the command and answer it through the dispatch table."""
+    m = mf.m
+    p = [msg.param1, msg.param2, msg.param3, msg.param4]
+    if msg.get_type() == "COMMAND_LONG":
+        # ArduPilot takes a COMMAND_LONG's location as GLOBAL_RELATIVE_ALT (try_command_long_as_command_int)
+        frame = m.MAV_FRAME_GLOBAL_RELATIVE_ALT
+        p += [msg.param5, msg.param6, msg.param7]
+    else:
+        frame = msg.frame
+        geodetic = frame in guided.global_frames(m)
+        p += [msg.x / 1e7 if geodetic else float(msg.x), msg.y / 1e7 if geodetic else float(msg.y), msg.z]
+    call = Call(u, msg, msg.command, p, frame, pos_xy)
+    handler = mf.command_handlers.get(call.cmd)
+    if handler is None:
+        mf.links[u].stats.unknown_commands += 1
+        if call.cmd in REFUSED:
+            return call.deny(mf, REFUSED[call.cmd], m.MAV_RESULT_UNSUPPORTED)
+        return call.ack(mf, m.MAV_RESULT_UNSUPPORTED)
+    res = handler(mf, call)
+    if not isinstance(res, Result):  # the handler's own answer
+        return res
+    if not res.ok:
+        mf.links[u].stats.rejected_commands += 1
+        mf.links[u].stats.geofence_refusals += res.kind is Refusal.GEOFENCE
+        return call.ack(mf, m.MAV_RESULT_FAILED) + [mf.statustext(u, res.reason)]
+    return call.ack(mf, m.MAV_RESULT_ACCEPTED)

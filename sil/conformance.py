@@ -158,7 +158,7 @@ class SitlLink(Link):
 
     def set_battery(self, fraction: float) -> None:
         """SIM_BATT_VOLTAGE: what the world does with the ledger's charge (sil.arducopter)."""
-        from sil.arducopter import battery_voltage_v
+        from sil.telemetry import battery_voltage_v
 
         self._set_param("SIM_BATT_VOLTAGE", battery_voltage_v(fraction))
 

@@ -62,7 +62,7 @@ class WorldConfig:
         if self.gps_noise_m < 0 or self.battery_noise_fraction < 0:
             raise ValueError("gps_noise_m and battery_noise_fraction must be >= 0")
         self.autopilot.validate()
-        from .vehicle import DEFAULT_INTERVALS_S
+        from .telemetry import DEFAULT_INTERVALS_S
 
         for name, hz in self.rates_hz:
             if name not in DEFAULT_INTERVALS_S:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from sil.arducopter import ArduCopterConfig, resolve_sitl_binary, sitl_params
-from sil.vehicle import battery_voltage_v
+from sil.telemetry import battery_voltage_v
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig
 from tests.conftest import make_scenario

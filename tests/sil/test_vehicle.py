@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from sil.autopilot import Fleet, Mode
-from sil.vehicle import Home, MavlinkFleet, battery_voltage_v
+from sil.telemetry import battery_voltage_v
+from sil.vehicle import Home, MavlinkFleet
 from tests.conftest import make_scenario
 from wire import dialect
 from world_model import WorldModel
