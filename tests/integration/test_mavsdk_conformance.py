@@ -66,7 +66,7 @@ def differences(sitl: dict[str, dict], emulated: dict[str, dict]) -> list[str]:
 
 
 def _against_arducopter(tmp: Path) -> dict[str, dict]:
-    from sil.conformance import SitlLink
+    from sil.conformance_link import SitlLink
 
     port = free_tcp_port()  # a free port number: MAVSDK listens on it over UDP
     link = SitlLink(BINARY, tmp / "sitl", speedup=SPEEDUP, serial1=f"udpclient:127.0.0.1:{port}")

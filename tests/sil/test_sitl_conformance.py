@@ -5,7 +5,8 @@ against the emulated vehicle; no difference outside the documented deliberate li
 import pytest
 
 from sil.arducopter import checkout_sitl_binary
-from sil.conformance import CASES, DELIBERATE, EmulatedLink, compare, play, run_suite
+from sil.conformance import CASES, DELIBERATE, compare, play, run_suite
+from sil.conformance_link import EmulatedLink
 
 BINARY = checkout_sitl_binary()
 needs_sitl = pytest.mark.skipif(not BINARY.is_file(), reason=f"no ArduCopter SITL binary at {BINARY}")
