@@ -6,31 +6,26 @@ sub-step of simulated time and `after_slot` after each physics slot, and turns t
 MAVLink. Mode numbers follow ArduCopter (STABILIZE 0, AUTO 3, GUIDED 4, LOITER 5, RTL 6, LAND 9,
 POSHOLD 16, BRAKE 17) so that ground stations and SDKs that know ArduPilot name them correctly.
 
-Motion: horizontal flight toward the target at the scenario speed v (or a DO_CHANGE_SPEED), vertical
-at a climb rate, both at once (a takeoff, and RTL from below, climb first); a vehicle arrives exactly
-on its target (no overshoot), which makes a lockstep session with one waypoint of v t_d per slot
-reproduce the batched env's moves. With the scenario's `dynamics.model = "arducopter"` a
-position target is flown as ArduCopter's position controller flies it instead
-(`world_model.motion.ShapedMotion`: jerk-limited, accelerating out of each turn and braking at
-each target; velocity commands and the vertical stay as above). A guided velocity is flown for 3 s unless renewed. The nose
-follows the direction of travel, or a commanded heading, turning at 60 deg/s. RTL flies to the nearest point
-inside a charging area (margin inside R_c) and holds there while the beam charges it.
+The motion model is `sil.flight.Flight`, AUTO's mission stepping `sil.auto_mission.AutoMission`, the
+state they change `sil.autopilot_state`; this module holds the commands, the mode changes, the fence
+and the failsafes. RTL flies to the nearest point inside a charging area (margin inside R_c) and holds
+there while the beam charges it.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 
-from wire.ardupilot import HOLD_MODES, Landed, Mode
-from world_model.disturbance import wind_moves
+from wire.ardupilot import HOLD_MODES, Mode
 from world_model.dynamics import WorldModel
 from world_model.motion import ShapedMotion
 
-from .mission import DO_CHANGE_SPEED, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_WAYPOINT, Step, Zones
+from .auto_mission import AutoMission
+from .autopilot_state import Result, Tuning, Vehicle
+from .flight import Flight
 
 
 @dataclass(frozen=True)
@@ -60,14 +55,10 @@ class AutopilotConfig:
         return self
 
 
-YAW_SLEW_DPS = 60.0
-"""How fast the emulated multicopter turns toward a commanded heading (ArduCopter's ATC_SLEW_YAW: 60 deg/s)."""
 VELOCITY_TIMEOUT_S = 3.0
 """A guided velocity target is flown this long, then the vehicle stops (ArduCopter's GUID_TIMEOUT)."""
 MAX_SPEED_MPS = 20.0
 """Fastest horizontal speed DO_CHANGE_SPEED may ask for (ArduCopter's WPNAV_SPEED upper bound)."""
-MIN_VELOCITY_ALT_M = 1.0
-"""Under velocity control the vehicle does not descend below this height (it never lands by a velocity)."""
 ARDUCOPTER_MODES = {
     1: "ACRO",
     2: "ALT_HOLD",
@@ -94,103 +85,7 @@ NO_ARMING_MODES = (Mode.AUTO, Mode.RTL, Mode.LAND, Mode.BRAKE)
 
 
 @dataclass
-class Tuning:
-    """One autopilot's writable parameters (sil.vehicle maps them to ArduPilot's names). The defaults
-    leave everything as the scenario and `AutopilotConfig` say: a session that sets none flies as before."""
-
-    rtl_alt_m: float  # RTL_ALT: the return altitude (default H: the beam charges at H only)
-    failsafe_fraction: float  # BATT_LOW_PCT / 100
-    companion_timeout_s: float  # FS_COMP_TIMEOUT, 0 = off
-    fence_radius_m: float  # FENCE_RADIUS: circle around the area centre, at most the area's
-    alt_max_m: float  # FENCE_ALT_MAX
-    wpnav_speed_mps: float | None = None  # WPNAV_SPEED; None = the scenario speed v. Ground-station targets and
-    # AUTO legs only: the companion's per-slot targets keep v (the env's moves of v t_d)
-    fence_enable: bool = True  # FENCE_ENABLE: the uploaded zones (the flight area is always on)
-    zones: Zones = field(default_factory=Zones)
-    rally_xy: tuple[tuple[float, float], ...] = ()
-
-
-@dataclass
-class Vehicle:
-    index: int
-    tuning: Tuning
-    armed: bool = False
-    mode: Mode = Mode.STABILIZE
-    alt_m: float = 0.0  # height above ground (= above home: flat terrain), up positive
-    target_xy: np.ndarray | None = None  # horizontal target (x east, y north), metres
-    target_alt_m: float | None = None
-    failsafe: bool = False  # battery failsafe active
-    companion_lost: bool = False  # companion failsafe active (cleared when the companion is heard)
-    companion_rtl: bool = False  # the current RTL is the companion failsafe's (cleared by the next mode change)
-    inside_fence: bool | None = None  # inside its fence at the last sub-step (None: not yet looked at)
-    dead: bool = False
-    speed_mps: float = 0.0  # horizontal speed in the last sub-step
-    climb_mps: float = 0.0  # vertical speed in the last sub-step (up positive)
-    vel_en_mps: tuple[float, float] = (0.0, 0.0)  # horizontal velocity (east, north) in the last sub-step
-    airspeed_mps: float = 0.0  # |velocity - wind| in the last sub-step (eq. 4 is evaluated at it)
-    heading_deg: float = 0.0  # where the nose points: 0 north, 90 east
-    yaw_rate_dps: float = 0.0  # turn rate in the last sub-step (clockwise positive)
-    yaw_target_deg: float | None = None  # commanded heading (None: face the direction of travel)
-    yaw_rate_cmd_dps: float | None = None  # commanded turn rate (SET_POSITION_TARGET_* yaw_rate)
-    climb_first: bool = False  # takeoff / RTL: reach the target altitude before moving sideways
-    speed_limit_mps: float | None = None  # DO_CHANGE_SPEED (None: the scenario speed v); reset by a mode change
-    climb_limit_mps: float | None = None  # DO_CHANGE_SPEED climb / descent rate (None: AutopilotConfig's)
-    velocity_cmd: tuple[float, float, float] | None = None  # guided velocity target (east, north, up), m/s
-    velocity_left_s: float = 0.0  # ... flown for this much longer
-    paused: tuple[np.ndarray | None, float | None] | None = None  # DO_PAUSE_CONTINUE: the target to resume
-    cruise_mps: float | None = None  # WPNAV_SPEED of the leg being flown (None: the scenario speed v)
-    mission: dict[int, Step] = field(default_factory=dict)  # the uploaded mission by seq (item 0, home, left out)
-    mission_total: int = 0  # items in the uploaded list (home included), MISSION_CURRENT's total
-    mission_seq: int = 0  # the current item
-    mission_done: bool = False  # AUTO flew past the last item
-    hold_left_s: float = 0.0  # a waypoint's hold time still to wait
-    land_after: bool = False  # NAV_LAND with a location: descend once there
-    notices: list[tuple[str, int | str]] = field(default_factory=list)
-    """What the MAVLink side tells: ("reached", seq), ("current", seq), ("text", why); drained by it."""
-
-    @property
-    def landed(self) -> Landed:
-        if self.armed and self.climb_first and self.mode == Mode.GUIDED:
-            return Landed.TAKEOFF
-        if self.alt_m <= 0.0:
-            return Landed.ON_GROUND
-        if self.mode == Mode.LAND:
-            return Landed.LANDING
-        return Landed.IN_AIR
-
-    @property
-    def in_failsafe(self) -> bool:
-        """A failsafe put the vehicle where it is: HEARTBEAT says MAV_STATE_CRITICAL (as ArduPilot does)."""
-        return self.failsafe or self.companion_rtl
-
-
-class Refusal(Enum):
-    """What kind of refusal a `Result` is: counters and replies read the kind, never the text."""
-
-    NONE = "none"
-    GEOFENCE = "geofence"
-    """A target outside the flight area or an uploaded fence, or above FENCE_ALT_MAX."""
-    OTHER = "other"
-
-
-@dataclass(frozen=True)
-class Result:
-    ok: bool
-    reason: str = ""
-    """What STATUSTEXT tells the ground station."""
-    kind: Refusal = Refusal.NONE
-
-    def __post_init__(self) -> None:
-        if not self.ok and self.kind is Refusal.NONE:
-            object.__setattr__(self, "kind", Refusal.OTHER)
-
-    @classmethod
-    def fence(cls, why: str) -> Result:
-        return cls(False, f"geofence: {why}", Refusal.GEOFENCE)
-
-
-@dataclass
-class Fleet:
+class Fleet(AutoMission, Flight):
     """The autopilots of one world (B = 1 batch row of the WorldState)."""
 
     model: WorldModel
@@ -226,7 +121,6 @@ class Fleet:
             v.armed, v.mode, v.alt_m = True, Mode.GUIDED, self.mission_alt_m
             v.target_alt_m, v.target_xy = self.mission_alt_m, np.array(pos_xy[v.index], dtype=np.float64)
 
-    # --- commands -------------------------------------------------------------------------------
     def arm(self, i: int, arm: bool, pos_xy: np.ndarray) -> Result:
         v = self.vehicles[i]
         if v.dead:
@@ -461,236 +355,6 @@ class Fleet:
             return p.copy()
         return sites[k] + d / r * inner
 
-    # --- AUTO: the uploaded mission --------------------------------------------------------------
-    def set_mission(self, i: int, steps: list[Step], total: int, pos_xy: np.ndarray) -> None:
-        """A new mission (its steps by seq, item 0 = home left out; `total` items in the list). In AUTO the
-        current item starts again from the new list; an empty list ends the mission (hold)."""
-        v = self.vehicles[i]
-        v.mission, v.mission_total = {s.seq: s for s in steps}, total
-        first = min(v.mission, default=0)
-        v.mission_seq = v.mission_seq if v.mission_seq in v.mission else first
-        v.mission_done = False
-        if v.mode == Mode.AUTO:
-            self._start_step(v, pos_xy)
-
-    def set_mission_current(self, i: int, seq: int, pos_xy: np.ndarray) -> Result:
-        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT: fly item `seq` next (0 = the first, as ArduPilot)."""
-        v = self.vehicles[i]
-        if not v.mission:
-            return Result(False, "set current: no mission")
-        seq = min(v.mission) if seq == 0 else seq
-        if seq not in v.mission:
-            return Result(False, f"set current: no item {seq} (mission has {v.mission_total})")
-        v.mission_seq, v.mission_done = seq, False
-        v.notices.append(("current", seq))
-        if v.mode == Mode.AUTO:
-            self._start_step(v, pos_xy)
-        return Result(True)
-
-    def _auto(self, i: int, pos_xy: np.ndarray) -> Result:
-        """AUTO as ArduCopter enters it: armed, a mission is needed, and on the ground it must start with
-        NAV_TAKEOFF ("Missing Takeoff Cmd"); it starts at once (no RC throttle: AUTO_OPTIONS' take off
-        without raising the throttle). Disarmed it is entered with or without a mission and waits
-        (arming is refused in AUTO, as in ArduCopter, which skips AUTO's checks while disarmed)."""
-        v = self.vehicles[i]
-        if not v.mission:
-            if v.armed:
-                return Result(False, "AUTO: no mission uploaded")
-            self._enter(v, Mode.AUTO)
-            return Result(True)
-        if v.mission_done or v.mission_seq not in v.mission:
-            v.mission_seq, v.mission_done = min(v.mission), False
-        if v.armed and v.alt_m <= 0.0 and v.mission[v.mission_seq].command != NAV_TAKEOFF:
-            return Result(False, "AUTO: missing takeoff command")
-        self._enter(v, Mode.AUTO)
-        v.notices.append(("current", v.mission_seq))
-        if v.armed:
-            self._start_step(v, pos_xy)
-        return Result(True)
-
-    def _start_step(self, v: Vehicle, pos_xy: np.ndarray) -> None:
-        """Begin the current item; DO_CHANGE_SPEED items take effect and are passed at once."""
-        here = np.array(pos_xy, dtype=np.float64)
-        v.hold_left_s, v.land_after, v.climb_first = 0.0, False, False
-        v.cruise_mps = v.tuning.wpnav_speed_mps
-        step: Step | None = None
-        for _ in range(len(v.mission) + 1):  # bounded: every pass moves one item on or returns
-            step = v.mission.get(v.mission_seq)
-            if step is None:
-                self._mission_complete(v, here)
-                return
-            if step.command != DO_CHANGE_SPEED:
-                break
-            if step.speed_mps is not None:
-                v.speed_limit_mps = None if step.speed_mps < 0 else step.speed_mps
-            self._next_item(v)
-        if step is None or step.command == DO_CHANGE_SPEED:
-            return
-        if step.command == NAV_TAKEOFF:
-            climb_m = step.alt_m if step.alt_m else self.mission_alt_m
-            if climb_m > v.tuning.alt_max_m:
-                self._fence_stop(v, here, f"item {step.seq} above FENCE_ALT_MAX")
-                return
-            v.target_xy, v.target_alt_m = here, max(climb_m, v.alt_m)
-            v.climb_first = v.alt_m < climb_m
-        elif step.command in (NAV_WAYPOINT, NAV_LAND):
-            xy = here if step.xy is None else np.array(step.xy, dtype=np.float64)
-            alt = step.alt_m if step.alt_m is not None and step.command == NAV_WAYPOINT else None
-            why = self.fence_reason(v.index, xy) or (
-                "above FENCE_ALT_MAX" if alt is not None and alt > v.tuning.alt_max_m else ""
-            )
-            if why:
-                self._fence_stop(v, here, f"item {step.seq} {why}")
-                return
-            v.target_xy = xy
-            if alt is not None:
-                v.target_alt_m = alt
-            if step.command == NAV_LAND:
-                v.land_after = True
-                if step.xy is None:
-                    v.target_alt_m = 0.0
-        elif step.command == NAV_RETURN_TO_LAUNCH:
-            self._return(v, here)
-            v.cruise_mps = None  # RTL flies at v, as a failsafe RTL does
-
-    def _auto_progress(self, v: Vehicle, pos: np.ndarray, dt_s: float) -> None:
-        step = v.mission.get(v.mission_seq)
-        if step is None or v.mission_done or (not v.armed and step.command != NAV_LAND):
-            return
-        there = v.target_xy is not None and bool(np.array_equal(pos, v.target_xy)) and v.alt_m == v.target_alt_m
-        if step.command == NAV_TAKEOFF:
-            done = not v.climb_first and v.alt_m == v.target_alt_m
-        elif step.command == NAV_LAND:
-            if v.land_after and there and v.target_alt_m != 0.0:
-                v.target_alt_m = 0.0  # over the landing point: descend
-            done = not v.armed
-        elif step.command == NAV_WAYPOINT:
-            if not there:
-                return
-            if v.hold_left_s == 0.0 and step.hold_s > 0:
-                v.hold_left_s = step.hold_s
-            v.hold_left_s -= dt_s
-            done = v.hold_left_s <= 1e-9
-        else:
-            done = there
-        if done:
-            v.notices.append(("reached", step.seq))
-            self._next_item(v)
-            if v.armed:
-                self._start_step(v, pos)
-            elif v.mission_seq not in v.mission:  # landed by the last item
-                self._mission_complete(v, pos)
-
-    def _next_item(self, v: Vehicle) -> None:
-        later = [s for s in v.mission if s > v.mission_seq]
-        v.mission_seq = min(later) if later else v.mission_total
-        if later:
-            v.notices.append(("current", v.mission_seq))
-
-    def _mission_complete(self, v: Vehicle, pos: np.ndarray) -> None:
-        """Past the last item: hold where it is, in AUTO (ArduCopter's mission-complete loiter)."""
-        v.mission_done = True
-        v.mission_seq = max(v.mission, default=0)
-        if v.armed and v.alt_m > 0.0:
-            self._hold_here(v, pos)
-        v.notices += [("current", v.mission_seq), ("text", "mission complete")]
-
-    def _fence_stop(self, v: Vehicle, pos: np.ndarray, why: str) -> None:
-        """AUTO would leave the fence: the mission stops and the vehicle holds in LOITER."""
-        self._enter(v, Mode.LOITER)
-        self._hold_here(v, pos)
-        v.notices.append(("text", f"geofence: {why}: LOITER"))
-
-    # --- time -----------------------------------------------------------------------------------
-    def move(self, pos_xy: np.ndarray, dt_s: float, wind_mps: np.ndarray | None = None) -> np.ndarray:
-        """Advance every vehicle's motion by dt_s; pos_xy (U, 2) -> new positions (U, 2). In the wind
-        `wind_mps` (2,) a position target is flown at the ground speed the airspeed limit allows
-        (`world_model.disturbance.wind_moves`, the env's rule) and `airspeed_mps` is |velocity - wind|."""
-        v_max = self.model.scenario.uav.speed_mps
-        out = np.array(pos_xy, dtype=np.float64)
-        for v in self.vehicles:
-            self._move_one(v, out, dt_s, v_max, wind_mps)
-            v.airspeed_mps = (
-                v.speed_mps
-                if wind_mps is None
-                else min(
-                    float(np.hypot(v.vel_en_mps[0] - wind_mps[0], v.vel_en_mps[1] - wind_mps[1])),
-                    self.model.scenario.uav.max_airspeed_mps,
-                )
-            )
-        for v in self.vehicles:
-            self._watch_fence(v, out[v.index])
-        return out
-
-    def _move_one(self, v: Vehicle, out: np.ndarray, dt_s: float, v_max: float, wind_mps: np.ndarray | None) -> None:
-        """One vehicle's sub-step of `move` (its position in `out`, updated in place)."""
-        v.speed_mps = v.climb_mps = 0.0
-        v.vel_en_mps = (0.0, 0.0)
-        start = out[v.index].copy()
-        shaped = self.shaped[v.index] if self.shaped is not None else None
-        if shaped is not None and (
-            v.dead or not v.armed or v.velocity_cmd is not None or v.alt_m <= 0.0 or v.target_xy is None or v.climb_first
-        ):
-            shaped.stop()  # not flying a position target: the next one starts from rest
-        if v.dead or not v.armed:
-            v.yaw_rate_dps = 0.0
-            return
-        climb_rate = v.climb_limit_mps or self.cfg.climb_rate_mps
-        if v.velocity_cmd is not None:
-            self._fly_velocity(v, out, dt_s, v.speed_limit_mps or v_max, climb_rate)
-            self._turn(v, out[v.index] - start, dt_s)
-            return
-        if v.target_alt_m is not None:
-            dz = v.target_alt_m - v.alt_m
-            step = min(abs(dz), climb_rate * dt_s)
-            v.alt_m = v.target_alt_m if step == abs(dz) else v.alt_m + math.copysign(step, dz)
-            v.climb_mps = math.copysign(step / dt_s, dz) if step else 0.0
-            if v.alt_m == v.target_alt_m:
-                v.climb_first = False
-            if v.alt_m <= 0.0 and (v.mode == Mode.LAND or (v.mode == Mode.AUTO and v.target_alt_m == 0.0)):
-                v.alt_m, v.armed, v.target_alt_m = 0.0, False, None
-        if v.alt_m <= 0.0 or v.target_xy is None or v.climb_first:
-            self._turn(v, np.zeros(2), dt_s)
-            if v.mode == Mode.AUTO:
-                self._auto_progress(v, out[v.index], dt_s)
-            return
-        d = v.target_xy - out[v.index]
-        dist = float(np.hypot(*d))
-        speed = v.speed_limit_mps or v.cruise_mps or v_max
-        if wind_mps is not None and dist > 0.0:  # the ground speed the airspeed limit allows
-            speed = float(
-                wind_moves(
-                    (d / dist)[None, None],
-                    np.ones((1, 1), dtype=bool),
-                    wind_mps[None],
-                    speed,
-                    self.model.scenario.uav.max_airspeed_mps,
-                )[0][0, 0]
-            )
-        reach = speed * dt_s
-        if shaped is not None:
-            shaped.pos_m = out[v.index].copy()  # where the world has it
-            out[v.index] = shaped.step(v.target_xy, speed, dt_s)
-            v.speed_mps = float(np.hypot(*(out[v.index] - start))) / dt_s
-        elif dist <= reach * (1.0 + 1e-9):
-            # arrive exactly on the target (lockstep parity with the env); a last piece that
-            # differs from a full step only by rounding counts as flown at full speed
-            out[v.index] = v.target_xy
-            v.speed_mps = speed if dist >= reach * (1.0 - 1e-9) else dist / dt_s
-        else:
-            out[v.index] = out[v.index] + d / dist * reach
-            v.speed_mps = speed
-        if v.mode == Mode.AUTO and not self.inside(out[v.index], v.index) and self.inside(start, v.index):
-            # an AUTO leg stops where it would leave the fence (ArduPilot's breach: here a hold)
-            out[v.index] = start
-            v.speed_mps = 0.0
-            self._fence_stop(v, start, f"item {v.mission_seq} leg stopped at the fence")
-        moved = out[v.index] - start
-        v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
-        self._turn(v, moved, dt_s)
-        if v.mode == Mode.AUTO:
-            self._auto_progress(v, out[v.index], dt_s)
-
     def _watch_fence(self, v: Vehicle, pos: np.ndarray) -> None:
         """A vehicle in flight that was inside its fence and is now outside (the fence shrank or was
         enabled round it, a leg crossed an uploaded zone) breaches: RTL with a STATUSTEXT, as
@@ -701,43 +365,6 @@ class Fleet:
             self._return(v, pos)
             v.notices.append(("text", f"geofence breached ({why}): RTL"))
         v.inside_fence = not why
-
-    def _fly_velocity(self, v: Vehicle, out: np.ndarray, dt_s: float, speed_max: float, climb_rate: float) -> None:
-        ve, vn, vu = v.velocity_cmd or (0.0, 0.0, 0.0)  # the caller flies velocity only while one is set
-        horizontal = math.hypot(ve, vn)
-        if horizontal > speed_max:
-            ve, vn = ve * speed_max / horizontal, vn * speed_max / horizontal
-        p = out[v.index] + np.array([ve, vn]) * dt_s
-        if not self.inside(p, v.index):  # the fence stops it at the edge of the flight area
-            p = out[v.index]
-        moved = p - out[v.index]
-        out[v.index] = p
-        v.speed_mps = float(np.hypot(*moved)) / dt_s
-        v.vel_en_mps = (float(moved[0]) / dt_s, float(moved[1]) / dt_s)
-        floor_m = min(v.alt_m, MIN_VELOCITY_ALT_M)  # (one still below the floor does not jump up)
-        alt = min(max(v.alt_m + max(-climb_rate, min(climb_rate, vu)) * dt_s, floor_m), max(v.tuning.alt_max_m, v.alt_m))
-        v.climb_mps = (alt - v.alt_m) / dt_s
-        v.alt_m = v.target_alt_m = alt
-        v.velocity_left_s -= dt_s
-        if v.velocity_left_s <= 1e-9:  # no new velocity in time: stop and hold, as ArduCopter does
-            v.velocity_cmd = None
-            v.target_xy = out[v.index].copy()
-
-    @staticmethod
-    def _turn(v: Vehicle, moved_en_m: np.ndarray, dt_s: float) -> None:
-        """Heading: a commanded rate, else toward the commanded heading, else the direction of travel."""
-        before = v.heading_deg
-        if v.yaw_rate_cmd_dps is not None:
-            v.heading_deg = (v.heading_deg + max(-YAW_SLEW_DPS, min(YAW_SLEW_DPS, v.yaw_rate_cmd_dps)) * dt_s) % 360.0
-        else:
-            want = v.yaw_target_deg
-            if want is None and float(np.hypot(*moved_en_m)) > 1e-6:
-                want = math.degrees(math.atan2(moved_en_m[0], moved_en_m[1])) % 360.0
-            if want is not None:
-                diff = (want - v.heading_deg + 180.0) % 360.0 - 180.0
-                step = max(-YAW_SLEW_DPS * dt_s, min(YAW_SLEW_DPS * dt_s, diff))
-                v.heading_deg = (v.heading_deg + step) % 360.0
-        v.yaw_rate_dps = ((v.heading_deg - before + 180.0) % 360.0 - 180.0) / dt_s
 
     def at_altitude(self) -> np.ndarray:
         """(U,) bool: airborne at the mission altitude (these take part in the physics slot)."""

@@ -16,8 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from wire.ardupilot import Mode
+
 from . import guided
-from .autopilot import Mode, Refusal, Result
+from .autopilot_state import Refusal, Result
 
 MavlinkFleet = Any
 """`sil.vehicle.MavlinkFleet`, which imports this table (so this module does not import it)."""

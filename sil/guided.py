@@ -11,7 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from .autopilot import Mode, Result
+from wire.ardupilot import Mode
+
+from .autopilot_state import Result
 
 MavlinkFleet = Any
 """`sil.vehicle.MavlinkFleet`, which imports these handlers (so this module does not import it)."""

@@ -11,9 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from wire.ardupilot import Mode
+
 from . import guided, telemetry
 from . import mission as ms
-from .autopilot import Mode, Refusal, Result
+from .autopilot_state import Refusal, Result
 
 MavlinkFleet = Any
 """`sil.vehicle.MavlinkFleet`, which imports these handlers (so this module does not import it)."""

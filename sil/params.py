@@ -8,8 +8,10 @@ from typing import Any
 
 import numpy as np
 
+from wire.ardupilot import Mode
+
 from . import mission as ms
-from .autopilot import MAX_SPEED_MPS, Fleet, Mode
+from .autopilot import MAX_SPEED_MPS, Fleet
 
 MavlinkFleet = Any
 """`sil.vehicle.MavlinkFleet`, which imports these handlers (so this module does not import it)."""

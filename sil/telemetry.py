@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from wire.ardupilot import Mode
 from world_model.physics import propulsion_power_w
 
-from .autopilot import Mode, Vehicle
+from .autopilot_state import Vehicle
 
 MavlinkFleet = Any
 """`sil.vehicle.MavlinkFleet`, which imports this table (so this module does not import it)."""

@@ -32,7 +32,8 @@ from world_model.physics import propulsion_power_w
 
 from . import mission as ms
 from . import mission_link, params, telemetry
-from .autopilot import Fleet, Refusal
+from .autopilot import Fleet
+from .autopilot_state import Refusal
 from .commands import handlers_by_id
 from .messages import HANDLERS
 from .telemetry import DEFAULT_INTERVALS_S

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from sil.autopilot import AutopilotConfig, Fleet, Landed, Mode
+from sil.autopilot import AutopilotConfig, Fleet
 from tests.conftest import make_scenario
+from wire.ardupilot import Landed, Mode
 from world_model import ACTION_DIRECTIONS, BatchedEnv, WorldModel, WorldState, advance_slot
 
 
