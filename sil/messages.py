@@ -1,7 +1,7 @@
 """What the emulated autopilot does with each message a client sends: a dispatch table keyed by
 message name (`HANDLERS`), with the small services that need no module of their own (SET_MODE,
-TIMESYNC, MAVLink FTP, the control streams it cannot fly). Messages not in the table are ignored,
-as ArduCopter ignores what it does not handle (a ground station's HEARTBEAT, say)."""
+TIMESYNC, MAVLink FTP, the control streams it cannot fly). A message not in the table gets no
+answer (a ground station's HEARTBEAT, say)."""
 
 from __future__ import annotations
 
