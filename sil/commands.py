@@ -194,16 +194,12 @@ def _get_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
 def _request_message(mf: MavlinkFleet, c: Call) -> Answer:
     """REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES and GET_HOME_POSITION: the message once, soon."""
     m = mf.m
-    msg_id = (
-        m.MAVLINK_MSG_ID_AUTOPILOT_VERSION
-        if c.cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
-        else m.MAVLINK_MSG_ID_HOME_POSITION
-        if c.cmd == m.MAV_CMD_GET_HOME_POSITION
-        else int(c.p[0])
-        if math.isfinite(c.p[0])
-        else -1
-    )
-    name = m.mavlink_map[msg_id].msgname if msg_id in m.mavlink_map else None
+    if c.cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+        name: str | None = "AUTOPILOT_VERSION"
+    elif c.cmd == m.MAV_CMD_GET_HOME_POSITION:
+        name = "HOME_POSITION"
+    else:
+        name = _message_name(mf, c.p[0])
     if name not in set(mf.default_intervals_s) | {"AUTOPILOT_VERSION"}:
         return c.ack(mf, m.MAV_RESULT_FAILED)  # ArduCopter's answer for a message it cannot send
     mf._pending_requests.add((c.u, name))

@@ -19,10 +19,9 @@ The session's summary.json rides along as the metadata record "lbdsil.summary".
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
-from .recordings import tlog_records
+from .recordings import finite, tlog_records
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
 _XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
@@ -103,14 +102,10 @@ def _stamp(ms: int) -> dict:
 
 
 def _plain(v):
-    """A MAVLink field as JSON: NaN and infinities as null, bytes as text, arrays as lists."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
+    """A MAVLink field as JSON: bytes as text, then NaN and infinities as null (`finite`)."""
     if isinstance(v, (bytes, bytearray)):
         return v.decode(errors="replace").rstrip("\x00")
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    return v
+    return finite(v)
 
 
 def _vehicle_topic(msg) -> tuple[str, str, dict] | None:
