@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pytest
 
-from sil.world_process import GcsBridge
+from sil.gcs_bridge import GcsBridge
 from tests.conftest import ROOT
 from tests.integration.mavsdk_calls import until
 from tests.integration.procs import Procs

@@ -16,7 +16,8 @@ import pytest
 import zenoh
 
 from policy_runtime.process import RuntimeProcessConfig
-from sil.world_process import GcsBridge, WorldProcessConfig
+from sil.gcs_bridge import GcsBridge
+from sil.world_process import WorldProcessConfig
 from tests.conftest import ROOT, InThread, make_scenario
 from tests.integration.procs import Procs, wait_for
 from training.loading import load_policy
