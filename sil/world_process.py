@@ -17,10 +17,8 @@ A file that cannot be written (disk full, read-only, not a directory) ends the r
 from __future__ import annotations
 
 import copy
-import heapq
 import itertools
 import logging
-import math
 import os
 import sys
 import tempfile
@@ -32,15 +30,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from wire import dialect
 from wire.addresses import parse_clock, parse_udp
 from wire.ardupilot import MAX_VEHICLES
-from wire.frames import Intake, fleet_state_ids, frame_msgid
+from wire.frames import Intake, fleet_state_ids
 from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
 from wire.signing import (
-    FLEET_LINK_ID,
-    Signer,
     check_exposure,
     check_session_nonce,
     first_frame_signed,
@@ -55,10 +50,12 @@ from world_model.scenario import ScenarioRef
 
 from .arducopter import ArduCopterConfig, SitlError
 from .gcs_bridge import GcsBridge
+from .outbox import Outbox
 from .recordings import MetricsLog, RecordingError, RejectedLog, TlogWriter, check_writable, write_json_atomic
 from .sitl_world import SitlWorld
 from .view import view_layout
 from .world import World, WorldConfig
+from .world_counters import Ledger, WorldCounters
 
 log = logging.getLogger(__name__)
 
@@ -202,29 +199,6 @@ class WorldProcessConfig:
         return self
 
 
-@dataclass
-class Ledger:
-    """What became of the samples one source handed the world: `parsed` (at least one frame parsed;
-    `partial` of them had bad bytes too) or rejected, by the cause of the first refused piece."""
-
-    parsed: int = 0
-    partial: int = 0
-    frames: int = 0
-    """Frames in the parsed samples (what reached the vehicles and the .tlog)."""
-    rejected: dict[str, int] = field(default_factory=dict)
-
-    def reject(self, cause: str) -> None:
-        self.rejected[cause] = self.rejected.get(cause, 0) + 1
-
-    def as_dict(self) -> dict:
-        return {
-            "parsed": self.parsed,
-            "partial": self.partial,
-            "frames": self.frames,
-            "rejected": dict(sorted(self.rejected.items())),
-        }
-
-
 def _pass_budget_s(speed: float, substep_s: float) -> float:
     """Wall time one pass of the loop may always spend parsing input: a tenth of a sub-step's wall
     time (0.5 to 5 ms); a free-running clock parses in its idle time before each sub-step too."""
@@ -316,16 +290,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
         tlog.close()
         rejected.close()
         raise
-    stats: dict = {
-        "frames_in": 0,
-        "frames_out": 0,
-        "samples_out": 0,
-        "fleet_frames_out": 0,
-        "dropped": 0,
-        "bad_samples": 0,
-        "lockstep_timeouts": 0,
-        "handler_errors": 0,
-    }
+    stats = WorldCounters()
     mav_in, from_gcs = Ledger(), Ledger()
     seal = JsonSeal(cfg.signing_key())  # clock, metrics, runtime status
     budget_stops = 0  # passes that ended on their budget with samples still queued
@@ -349,7 +314,18 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             link = FrameLink(session, cfg.link)
             m = world.mav.m
             out = Outbox(
-                link, cfg, tlog, gcs, stats, fleet_state_ids(m), m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS, world.scenario.time.slot_s
+                link,
+                tlog,
+                gcs,
+                stats,
+                drop_rate=cfg.drop_rate,
+                latency_s=cfg.latency_s,
+                jitter_s=cfg.jitter_s,
+                seed=cfg.world.seed + 1,
+                signing_key=cfg.signing_key(),
+                fleet_ids=fleet_state_ids(m),
+                boundary_id=m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS,
+                slot_s=world.scenario.time.slot_s,
             )
             signing_key = cfg.signing_key() or b""
             # signed session: a keyless flood on mav/in displaces only unsigned samples, never the runtimes'
@@ -362,9 +338,9 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
             link.subscribe(cfg.link.vehicle_in(), inbox)
             status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
             link.subscribe(cfg.link.runtime_status(), status_inbox)
-            stats["runtimes_missing_at_start"] = _wait_for_runtimes(cfg, status_inbox, stop, world.idle, seal)
+            stats.runtimes_missing_at_start = _wait_for_runtimes(cfg, status_inbox, stop, world.idle, seal)
             # lockstep from the ground: t = 0 waits for the takeoff of every vehicle whose runtime came
-            expected = [s - 1 for s in cfg.wait_for if s not in stats["runtimes_missing_at_start"]]
+            expected = [s - 1 for s in cfg.wait_for if s not in stats.runtimes_missing_at_start]
             wait_since = None
             clock_wall: dict[int, float] = {}  # slot -> wall time its clock tick went out
             target_delay_s: list[float] = []
@@ -409,7 +385,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 try:
                     replies = world.receive(u, data, verified, intake)
                 except Exception:  # a message no check foresaw must not stop the world
-                    stats["handler_errors"] += 1
+                    stats.handler_errors += 1
                     log.debug("vehicle %d: a sample's handler failed", u + 1, exc_info=True)
                     return None
                 if (
@@ -457,7 +433,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                     named = cfg.link.parse_key(key)
                     u = named.sysid - 1 if named is not None and named.kind == "vehicle_in" else -1
                     if not 0 <= u < world.model.n_uav:
-                        stats["bad_samples"] += 1
+                        stats.bad_samples += 1
                         record(mav_in, key, data, Intake(), "unknown_vehicle")
                         continue
                     intake = Intake()
@@ -492,7 +468,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                     if time.monotonic() - last_report > 5.0:  # bad input: one line per 5 s at most
                         # (frames for another vehicle are not bad: a GCS talking to one vehicle reaches them all)
                         bad = (
-                            stats["bad_samples"]
+                            stats.bad_samples
                             + world.mav.rejections().total()
                             + sum(lk.stats.bad_frames + lk.stats.rejected_commands for lk in world.mav.links)
                         )
@@ -509,7 +485,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                             out.flush()
                             time.sleep(0.0005)
                             continue
-                        stats["lockstep_timeouts"] += 1
+                        stats.lockstep_timeouts += 1
                     wait_since = None
                     for u, frames in world.step().items():
                         for frame in frames:
@@ -547,7 +523,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
                 rec.close()
             except RecordingError as exc:
                 failure = failure or exc
-    stats["frames_in"] = mav_in.parsed  # samples, as always (the launcher's "messages received")
+    stats.frames_in = mav_in.parsed  # samples, as always (the launcher's "messages received")
     wall = time.time() - start_wall
     delays = np.array(target_delay_s) * 1e6
     summary = {
@@ -576,7 +552,7 @@ def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: th
         },
         "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
         "gcs": gcs.summary() | from_gcs.as_dict() if gcs else None,
-        **stats,
+        **stats.as_dict(),
         "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict(), "status_rejected": dict(seal.rejected)},
         "error": str(failure) if failure else None,
         "autopilot": cfg.vehicles.autopilot,
@@ -628,99 +604,3 @@ def _wait_for_runtimes(
             file=sys.stderr,
         )
     return sorted(missing)
-
-
-class Outbox:
-    """Outgoing vehicle traffic: every frame to the .tlog and the GCS as it is; on the link, the
-    frames a vehicle produced in one step travel as one sample (fewer, larger samples), after the
-    configured loss (per frame) and delay (per sample). Once per slot, with the slot's boundary
-    report (LBDSIL_ENERGY_STATUS), the newest frame of each type a teammate's runtime reads
-    (`wire.frames.FLEET_STATE_MESSAGES`) goes, as sent and in its own sample, to the vehicle's
-    `mav/fleet` key: a runtime's input then grows by four frames per teammate and slot, not by a
-    teammate's whole stream, and its picture at the decision is the one the full stream gives."""
-
-    def __init__(
-        self,
-        link: FrameLink,
-        cfg: WorldProcessConfig,
-        tlog: TlogWriter,
-        gcs: GcsBridge | None,
-        stats: dict,
-        fleet_ids: frozenset[int] = frozenset(),
-        boundary_id: int = -1,
-        slot_s: float = 1.0,
-    ):
-        self.link, self.cfg, self.tlog, self.gcs, self.stats = link, cfg, tlog, gcs, stats
-        self.fleet_ids, self.boundary_id, self.slot_s = fleet_ids, boundary_id, slot_s
-        self.rng = np.random.default_rng(cfg.world.seed + 1)
-        self.pending: dict[int, list[bytes]] = {}
-        self.fleet_latest: dict[int, dict[int, bytes]] = {}  # vehicle -> msgid -> newest frame, in arrival order
-        self.fleet_due: set[int] = set()
-        self.fleet_sent_s: dict[int, float] = {}
-        self.delayed: list[tuple[float, int, str, bytes, int]] = []
-        self.seq = 0
-        # signed frames must arrive in order (a receiver drops an older timestamp as a replay), so
-        # with signing a vehicle's delayed samples keep their order, as on a real radio link
-        self.fifo = bool(cfg.mavlink_key)
-        key = cfg.signing_key()
-        # the fleet copies are re-signed as a link of their own: moved to a vehicle's key (or back), they never verify
-        self.fleet_signer = Signer(dialect.load(), key, FLEET_LINK_ID) if key is not None else None
-        self.last_release: dict[str, float] = {}
-
-    def queue(self, u: int, frame: bytes, sim_s: float) -> None:
-        self.tlog.write(sim_s, frame)
-        if self.gcs is not None:
-            self.gcs.send(frame)  # the ground station sees the unimpaired stream
-        if self.cfg.drop_rate and self.rng.random() < self.cfg.drop_rate:
-            self.stats["dropped"] += 1
-            return
-        self.pending.setdefault(u, []).append(frame)
-        msgid = frame_msgid(frame)
-        if msgid in self.fleet_ids:
-            latest = self.fleet_latest.setdefault(u, {})
-            latest.pop(msgid, None)
-            latest[msgid] = frame
-            # with the slot's boundary report, or at least once per slot (a vehicle that sends none)
-            if msgid == self.boundary_id or sim_s - self.fleet_sent_s.get(u, -math.inf) >= self.slot_s:
-                self.fleet_due.add(u)
-                self.fleet_sent_s[u] = sim_s
-
-    def commit(self) -> None:
-        """Turn what each vehicle queued into one sample (and a fleet-state sample when one is due),
-        sent now or after the configured delay."""
-        link = self.cfg.link
-        samples = [(link.vehicle_out(u + 1), frames) for u, frames in self.pending.items()]
-        for u in sorted(self.fleet_due):
-            copies = list(self.fleet_latest.pop(u, {}).values())
-            if self.fleet_signer is not None:
-                copies = [self.fleet_signer.sign(f) for f in copies]
-            samples.append((link.vehicle_fleet(u + 1), copies))
-        delay = self.cfg.latency_s or self.cfg.jitter_s
-        for key, frames in samples:
-            if not frames:
-                continue
-            payload = b"".join(frames)
-            if delay:
-                release = time.monotonic() + self.cfg.latency_s + self.rng.uniform(0.0, self.cfg.jitter_s)
-                if self.fifo:
-                    release = self.last_release[key] = max(release, self.last_release.get(key, 0.0))
-                heapq.heappush(self.delayed, (release, self.seq, key, payload, len(frames)))
-                self.seq += 1
-            else:
-                self._publish(key, payload, len(frames))
-        self.pending.clear()
-        self.fleet_due.clear()
-
-    def flush(self, everything: bool = False) -> None:
-        """Publish delayed samples that are due (all of them if `everything`)."""
-        if everything:
-            self.commit()
-        now = time.monotonic()
-        while self.delayed and (everything or self.delayed[0][0] <= now):
-            _, _, key, payload, n = heapq.heappop(self.delayed)
-            self._publish(key, payload, n)
-
-    def _publish(self, key: str, payload: bytes, n_frames: int) -> None:
-        self.link.publish(key, payload)
-        self.stats["fleet_frames_out" if key.endswith("/fleet") else "frames_out"] += n_frames
-        self.stats["samples_out"] += 1
