@@ -1,4 +1,5 @@
-"""The world-model process: runs a `World` against a Zenoh session, paces the clock, records a .tlog.
+"""The world-model process: runs a `World` against a Zenoh session (`WorldServer`), paces the clock,
+records a .tlog; `run` is its entry point and `WorldProcessConfig` (sil/world_config.py) its settings.
 
 Clock modes: `lockstep` (a slot runs once every live vehicle at altitude has sent its target for
 it, or after `lockstep_timeout_s`), `realtime`, and `x<k>` (k times faster than real time).
@@ -6,10 +7,10 @@ Outgoing vehicle traffic can be impaired (drop, latency, jitter; seeded). Every 
 in either direction, goes to the .tlog (sil/recordings.py: 8-byte big-endian microsecond timestamp +
 frame, as pymavlink writes and mavlogdump.py reads them); input that did not parse goes to a bounded
 rejected.log next to it. A bad sample never stops the loop, and a flood of them cannot stall the
-clock: each pass of the loop parses incoming samples only within a time budget (`_pass_budget_s`;
-in a free-running clock also the idle time until the next sub-step is due), and what is left waits
-in the bounded inbox. Every sample is accounted for in the summary's `inbox.mav_in`:
-received = parsed + rejected (by cause) + dropped_full + dropped_oversize + queued.
+clock: each pass of the loop parses incoming samples only within a time budget (the clock's
+`budget_s`, sil/world_clock.py; a free-running clock also parses in the idle time until the next
+sub-step is due), and what is left waits in the bounded inbox. Every sample is accounted for in
+the summary's `inbox.mav_in`: received = parsed + rejected (by cause) + dropped_full + dropped_oversize + queued.
 A file that cannot be written (disk full, read-only, not a directory) ends the run with
 `RecordingError` naming the path, after saving what it can.
 """
@@ -17,44 +18,35 @@ A file that cannot be written (disk full, read-only, not a directory) ends the r
 from __future__ import annotations
 
 import copy
-import itertools
 import logging
 import os
 import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from wire.addresses import parse_clock, parse_udp
+from wire.addresses import parse_clock
 from wire.ardupilot import MAX_VEHICLES
 from wire.frames import Intake, fleet_state_ids
 from wire.json_seal import JsonSeal
-from wire.link import JSON_ENCODING, FrameLink, Inbox, LinkConfig
-from wire.signing import (
-    check_exposure,
-    check_session_nonce,
-    first_frame_signed,
-    is_loopback_host,
-    load_key,
-    session_key,
-    warn_exposure,
-)
+from wire.link import JSON_ENCODING, FrameLink, Inbox
+from wire.signing import first_frame_signed, load_key, warn_exposure
 from world_model import advance_slot
-from world_model.checks import check_number
-from world_model.scenario import ScenarioRef
+from world_model.scenario import Scenario
 
-from .arducopter import ArduCopterConfig, SitlError
+from .arducopter import SitlError
 from .gcs_bridge import GcsBridge
 from .outbox import Outbox
 from .recordings import MetricsLog, RecordingError, RejectedLog, TlogWriter, check_writable, write_json_atomic
 from .sitl_world import SitlWorld
 from .view import view_layout
-from .world import World, WorldConfig
+from .world import World
+from .world_clock import make_clock
+from .world_config import WorldProcessConfig
 from .world_counters import Ledger, WorldCounters
 
 log = logging.getLogger(__name__)
@@ -70,169 +62,17 @@ STATUS_MAX_SAMPLE_BYTES = 16 * 1024
 STATUS_PER_TICK = 64
 """Runtime status samples read per clock tick (the rest wait for the next tick)."""
 GCS_DATAGRAMS_PER_PASS = 64
-LOCKSTEP_PASS_BUDGET_S = 0.005
-"""Lockstep: wall time one pass of the loop may spend parsing input (it then checks the slot)."""
-
-
-@dataclass(frozen=True)
-class WorldProcessConfig:
-    scenario: ScenarioRef = field(default_factory=ScenarioRef)
-    """The scenario: TOML file and overrides."""
-    link: LinkConfig = field(default_factory=LinkConfig)
-    """Zenoh session and keys."""
-    clock: str = "lockstep"
-    """lockstep, realtime or x<k>."""
-    lockstep_timeout_s: float = 2.0
-    """Lockstep: wall seconds to wait for missing targets before running the slot anyway."""
-    duration_s: float = 0.0
-    """Stop after this much simulated time (0 = at the episode end)."""
-    airborne: bool = False
-    """Start every vehicle armed in GUIDED at the mission altitude (the batched env's t = 0)."""
-    world: WorldConfig = field(default_factory=WorldConfig)
-    """Sub-steps, noise and autopilot settings."""
-    drop_rate: float = 0.0
-    """Fraction of outgoing vehicle frames dropped."""
-    latency_s: float = 0.0
-    """Extra wall-clock delay of outgoing vehicle frames."""
-    jitter_s: float = 0.0
-    """Uniform jitter added to that delay."""
-    tlog: str = ""
-    """Path of the telemetry log ('' = none): every frame that parsed, in and out."""
-    metrics_log: str = ""
-    """Path of the metrics recording ('' = none): a header line (the area, LBDs and fleet size),
-    then each slot's metrics document as published, one JSON line each (`lbdsil view` replays it)."""
-    rejected_log: str = ""
-    """Where input that did not parse is logged, one line per sample, at most 4 MB ('' = rejected.log
-    next to the tlog; none without a tlog)."""
-    gcs: str = ""
-    """Ground-station bridge 'udpout:HOST:PORT': all vehicle traffic is sent there as MAVLink over UDP,
-    and what comes back is handed to the vehicles ('' = none)."""
-    wait_for: tuple[int, ...] = field(default=(), metadata={"metavar": "SYSIDS"})
-    """System ids of policy runtimes to wait for (their status key) before the first slot, so
-    that none of them misses the start; the launcher passes every UAV. In lockstep, t = 0 also waits
-    (up to lockstep_timeout_s) until each of their vehicles on the ground has its takeoff under way."""
-    start_timeout_s: float = 60.0
-    """Give up waiting for `wait_for` after this many wall seconds and start anyway."""
-    summary: str = ""
-    """Write the summary (with the trajectory) as JSON to this path at the end ('' = none)."""
-    mavlink_key: str = ""
-    """MAVLink2 signing key file (32 raw bytes or 64 hex digits, mode 0600): every frame the world
-    sends is signed, and the vehicles accept only frames signed with it ('' = no signing)."""
-    session_nonce: str = ""
-    """32 hex digits given by the launcher: the session's signing key is derived from the key file
-    and this nonce (`wire.signing.session_key`), so frames of another session never verify ('' = the
-    key file's key as it is, for processes started by hand)."""
-    insecure: bool = False
-    """Allow unsigned MAVLink (no --mavlink-key) on a non-loopback endpoint (still warned about)."""
-    gcs_accept_any: bool = False
-    """GCS bridge: hand on datagrams from any sender, not only from the --gcs HOST:PORT."""
-    gcs_key: str = ""
-    """GCS bridge: key file of the GCS (MAVProxy: SHA-256 of its signing passphrase). Only GCS
-    frames signed with it reach the vehicles, and what the bridge sends the GCS is signed with it
-    ('' = GCS frames are checked like any other, with --mavlink-key if given)."""
-    gcs_beacons: bool = False
-    """GCS bridge: send the ground station the lbdsil messages too (LBDSIL_SENSOR_BEACON, most of the
-    vehicles' traffic, and the charging and energy reports: ids no ground station knows; a runtime
-    flying over `--mavlink udpin:` through the bridge needs them; the Zenoh runtimes always get them)."""
-    gcs_unsigned: bool = False
-    """GCS bridge: in a signed session, hand the vehicles the ground station's unsigned frames as
-    trusted (a local MAVSDK or QGroundControl cannot sign). Only for a GCS on loopback, refused for
-    any other address, and counted in the summary (`gcs.unsigned_trusted`)."""
-    vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
-    """What flies the UAVs: the emulated autopilot or real ArduCopter SITL processes (sil/arducopter.py)."""
-    sitl_dir: str = ""
-    """ArduCopter: where each SITL's scratch directory (eeprom, logs, its output) goes ('' = sitl/ next to
-    the summary or tlog, else a temporary directory)."""
-
-    def signing_key(self) -> bytes | None:
-        """The session's MAVLink signing key (None: no signing)."""
-        return session_key(load_key(self.mavlink_key), self.session_nonce) if self.mavlink_key else None
-
-    def validate(self) -> WorldProcessConfig:
-        parse_clock(self.clock)
-        self.vehicles.validate()
-        if self.vehicles.arducopter and parse_clock(self.clock) == 0.0:
-            raise ValueError(
-                "clock lockstep is not available with --autopilot arducopter: ArduPilot's physics keeps "
-                "its own time (use --clock realtime or x<k>)"
-            )
-        if self.vehicles.arducopter and self.airborne:
-            raise ValueError(
-                "airborne is not available with --autopilot arducopter: a real ArduCopter starts on the "
-                "ground (its runtime arms it and takes off)"
-            )
-        self.scenario.validate()
-        dynamics = self.scenario.load().dynamics.model
-        if self.vehicles.arducopter and dynamics != "kinematic":
-            raise ValueError(
-                f"dynamics.model = {dynamics!r} models the emulated autopilot: with --autopilot "
-                "arducopter, ArduCopter's own physics flies the vehicles"
-            )
-        self.link.validate()
-        check_exposure(self.link.listen + self.link.connect, self.mavlink_key, self.insecure)
-        if self.mavlink_key:
-            load_key(self.mavlink_key)  # a missing, open or malformed key fails here, not mid-run
-        check_session_nonce(self.session_nonce)
-        self.world.validate()
-        if self.gcs:
-            parse_udp(self.gcs, "gcs", "udpout")
-        if self.gcs_key:
-            if not self.gcs:
-                raise ValueError("gcs_key needs a GCS bridge (--gcs udpout:HOST:PORT)")
-            load_key(self.gcs_key)
-        if self.gcs_unsigned:
-            if not self.gcs or self.gcs_key:
-                raise ValueError("gcs_unsigned needs a GCS bridge (--gcs udpout:HOST:PORT) and no --gcs-key")
-            if not is_loopback_host(parse_udp(self.gcs, "gcs", "udpout")[0]) or self.gcs_accept_any:
-                raise ValueError(
-                    f"gcs_unsigned: the GCS {self.gcs} is not on loopback (or --gcs-accept-any is "
-                    "given): unsigned commands are trusted only from this host's own ground station"
-                )
-        check_number("start_timeout_s", self.start_timeout_s, 0, low_open=True)
-        check_number("lockstep_timeout_s", self.lockstep_timeout_s, 0, low_open=True)
-        check_number("duration_s", self.duration_s, 0)
-        check_number("drop_rate", self.drop_rate, 0, 1)
-        if self.drop_rate == 1:
-            raise ValueError("drop_rate = 1: must be < 1 (every frame lost)")
-        check_number("latency_s", self.latency_s, 0)
-        check_number("jitter_s", self.jitter_s, 0)
-        return self
-
-
-def _pass_budget_s(speed: float, substep_s: float) -> float:
-    """Wall time one pass of the loop may always spend parsing input: a tenth of a sub-step's wall
-    time (0.5 to 5 ms); a free-running clock parses in its idle time before each sub-step too."""
-    if speed == 0.0:
-        return LOCKSTEP_PASS_BUDGET_S
-    return min(max(0.1 * substep_s / speed, 0.0005), 0.005)
-
-
-def _percentiles_ms(values_s: list[float]) -> dict:
-    if not values_s:
-        return {"p50": None, "p99": None, "max": None}
-    a = np.array(values_s) * 1e3
-    return {
-        "p50": round(float(np.percentile(a, 50)), 3),
-        "p99": round(float(np.percentile(a, 99)), 3),
-        "max": round(float(a.max()), 3),
-    }
-
-
-def _clock_stats(clock_wall: dict[int, float], t0: float, slot_s: float, substep_s: float, speed: float) -> dict:
-    """How evenly the clock ticked (free-running clocks): |interval between consecutive ticks - the
-    nominal one|, and how late each tick went out after its slot's last sub-step was due."""
-    doc: dict = {"ticks": len(clock_wall)}
-    if speed > 0:
-        slots = sorted(clock_wall)
-        nominal_s = slot_s / speed
-        errors = [abs(clock_wall[b] - clock_wall[a] - nominal_s * (b - a)) for a, b in itertools.pairwise(slots)]
-        late = [max(clock_wall[k] - (t0 + (k * slot_s - substep_s) / speed), 0.0) for k in slots if k > 0]
-        doc |= {
-            "nominal_interval_ms": round(nominal_s * 1e3, 3),
-            "interval_error_ms": _percentiles_ms(errors),
-            "late_ms": _percentiles_ms(late),
-        }
-    return doc
+RUNTIME_STATUS_FIELDS = (
+    "phase",
+    "slot",
+    "targets_sent",
+    "resets",
+    "rejected_unsigned",
+    "rejected_bad_signature",
+    "rejected_replay",
+    "rejected_foreign",
+)
+"""What the metrics carry of each runtime's status."""
 
 
 def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
@@ -256,7 +96,7 @@ def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
     else:
         world = World(scenario, cfg.world, airborne=cfg.airborne)
     try:
-        return _run(cfg, scenario, world, speed, stop)
+        return WorldServer(cfg, scenario, world, stop).run()
     finally:
         if isinstance(world, SitlWorld):
             world.close()
@@ -269,305 +109,382 @@ def _sitl_dir(cfg: WorldProcessConfig) -> str:
     return os.path.join(os.path.dirname(os.path.abspath(near)), "sitl") if near else tempfile.mkdtemp(prefix="lbdsil-sitl-")
 
 
-def _run(cfg: WorldProcessConfig, scenario, world: World, speed: float, stop: threading.Event) -> dict:
-    if cfg.mavlink_key:
-        world.mav.enable_signing(cfg.signing_key() or b"")
-    else:
-        warn_exposure("lbdsil world", cfg.link.listen + cfg.link.connect, cfg.mavlink_key)
-    end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
-    start_wall = time.time()
-    _warm_up(world)
-    rejected_path = cfg.rejected_log or (os.path.join(os.path.dirname(cfg.tlog), "rejected.log") if cfg.tlog else "")
-    tlog = TlogWriter(cfg.tlog, start_wall)
-    try:
-        rejected = RejectedLog(rejected_path)
-    except RecordingError:
-        tlog.close()
-        raise
-    try:
-        metrics_log = MetricsLog(cfg.metrics_log, {"layout": view_layout(scenario)})
-    except RecordingError:
-        tlog.close()
-        rejected.close()
-        raise
-    stats = WorldCounters()
-    mav_in, from_gcs = Ledger(), Ledger()
-    seal = JsonSeal(cfg.signing_key())  # clock, metrics, runtime status
-    budget_stops = 0  # passes that ended on their budget with samples still queued
-    budget_s = _pass_budget_s(speed, world.dt_s)
-    failure: RecordingError | SitlError | None = None
-    gcs = (
-        GcsBridge(
-            cfg.gcs,
-            cfg.gcs_accept_any,
-            load_key(cfg.gcs_key) if cfg.gcs_key else None,
-            beacons=cfg.gcs_beacons,
-            relay_key=cfg.signing_key(),
-            trusted=cfg.gcs_unsigned,
-        )
-        if cfg.gcs
-        else None
-    )
-    gcs_source = f"gcs:{cfg.gcs}"
-    try:
-        with zenoh.open(cfg.link.zenoh_config()) as session:
-            link = FrameLink(session, cfg.link)
-            m = world.mav.m
-            out = Outbox(
-                link,
-                tlog,
-                gcs,
-                stats,
-                drop_rate=cfg.drop_rate,
-                latency_s=cfg.latency_s,
-                jitter_s=cfg.jitter_s,
-                seed=cfg.world.seed + 1,
-                signing_key=cfg.signing_key(),
-                fleet_ids=fleet_state_ids(m),
-                boundary_id=m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS,
-                slot_s=world.scenario.time.slot_s,
-            )
-            signing_key = cfg.signing_key() or b""
-            # signed session: a keyless flood on mav/in displaces only unsigned samples, never the runtimes'
-            inbox = Inbox(
-                maxlen=MAV_IN_MAXLEN,
-                max_bytes=MAV_IN_MAX_BYTES,
-                max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES,
-                screen=(lambda item: first_frame_signed(signing_key, item[1])) if signing_key else None,
-            )
-            link.subscribe(cfg.link.vehicle_in(), inbox)
-            status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
-            link.subscribe(cfg.link.runtime_status(), status_inbox)
-            stats.runtimes_missing_at_start = _wait_for_runtimes(cfg, status_inbox, stop, world.idle, seal)
-            # lockstep from the ground: t = 0 waits for the takeoff of every vehicle whose runtime came
-            expected = [s - 1 for s in cfg.wait_for if s not in stats.runtimes_missing_at_start]
-            wait_since = None
-            clock_wall: dict[int, float] = {}  # slot -> wall time its clock tick went out
-            target_delay_s: list[float] = []
+class WorldServer:
+    """One run of a `World` on a Zenoh session. It owns the link (the mav/in and runtime status
+    inboxes, the outbox), the GCS bridge, the recordings, the counters and the clock (one of
+    sil/world_clock.py, chosen from `cfg.clock`); `run` serves the episode and returns the summary."""
 
-            runtime_status: dict[str, dict] = {}
+    tlog: TlogWriter
+    rejected: RejectedLog
+    metrics_log: MetricsLog
+    link: FrameLink
+    out: Outbox
+    inbox: Inbox
+    """mav/in: the vehicles' input."""
+    status_inbox: Inbox
+    """The runtimes' status keys."""
 
-            def tick() -> None:
-                """Clock and metrics of the slot that starts now (after the slot's frames). The metrics
-                carry the runtimes' latest status too: a peer that only connects to the world (the
-                launcher's view) does not hear the runtimes directly."""
-                clock_wall[world.slot] = time.monotonic()
-                link.publish(
-                    cfg.link.clock_key(),
-                    seal.seal(cfg.link.clock_key(), {"slot": world.slot, "sim_time_s": world.now_s, "clock": cfg.clock}),
-                    JSON_ENCODING,
-                )
-                for key, data in status_inbox.drain(max_items=STATUS_PER_TICK):
-                    named = cfg.link.parse_key(key)
-                    doc = seal.open(key, data)  # signed session: only the runtimes' own, sealed
-                    if named is not None and named.kind == "runtime_status" and doc is not None:
-                        runtime_status[str(named.sysid)] = {
-                            k: doc.get(k)
-                            for k in (
-                                "phase",
-                                "slot",
-                                "targets_sent",
-                                "resets",
-                                "rejected_unsigned",
-                                "rejected_bad_signature",
-                                "rejected_replay",
-                                "rejected_foreign",
-                            )
-                        }
-                doc = world.metrics() | {"runtimes": runtime_status}
-                link.publish(cfg.link.metrics_key(), seal.seal(cfg.link.metrics_key(), doc), JSON_ENCODING)
-                metrics_log.write(doc)
+    def __init__(self, cfg: WorldProcessConfig, scenario: Scenario, world: World, stop: threading.Event):
+        self.cfg, self.scenario, self.world, self.stop = cfg, scenario, world, stop
+        self.signing_key = cfg.signing_key()
+        self.counters = WorldCounters()
+        self.mav_in, self.from_gcs = Ledger(), Ledger()
+        self.seal = JsonSeal(self.signing_key)  # clock, metrics, runtime status
+        self.clock = make_clock(cfg.clock, world.dt_s, cfg.lockstep_timeout_s, self.counters)
+        self.end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
+        self.gcs: GcsBridge | None = None
+        self.gcs_source = f"gcs:{cfg.gcs}"
+        self.expected: list[int] = []
+        """Vehicles whose runtime came: in lockstep from the ground, t = 0 waits for their takeoff."""
+        self.runtime_status: dict[str, dict] = {}  # sysid -> the runtime's latest status fields
+        self.target_delay_s: list[float] = []  # each slot's waypoint: wall time after the slot's tick
+        self.budget_stops = 0  # passes that ended on their budget with samples still queued
+        self.start_wall_s = 0.0
+        self._last_report_s, self._bad_reported = 0.0, 0
 
-            def deliver(u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list | None:
-                """Hand a sample to vehicle u; its replies (to be queued once the sample is recorded,
-                so the .tlog holds each command before its answer), None if its handler failed."""
-                before = world.mav.last_target_ms[u]
-                try:
-                    replies = world.receive(u, data, verified, intake)
-                except Exception:  # a message no check foresaw must not stop the world
-                    stats.handler_errors += 1
-                    log.debug("vehicle %d: a sample's handler failed", u + 1, exc_info=True)
-                    return None
-                if (
-                    world.mav.last_target_ms[u] != before
-                    and world.mav.last_target_ms[u] == world.slot_stamp_ms()
-                    and world.slot in clock_wall
-                ):  # the slot's waypoint: how long after its tick
-                    target_delay_s.append(time.monotonic() - clock_wall[world.slot])
-                return [(u, reply) for reply in replies]
+    def run(self) -> dict:
+        """Serve the episode; returns the summary (or raises the failure that ended it, with the
+        summary attached)."""
+        self._secure()
+        self.start_wall_s = time.time()
+        _warm_up(self.world)
+        self._open_recordings()
+        failure: RecordingError | SitlError | None = None
+        try:
+            self.gcs = self._gcs_bridge()
+            with zenoh.open(self.cfg.link.zenoh_config()) as session:
+                self._connect(session)
+                self._start()
+                failure = self._serve()
+        finally:
+            failure = self._close_recordings(failure)
+        return self._finish(failure)
 
-            def record(ledger: Ledger, source: str, data: bytes, intake: Intake, cause: str | None = None) -> None:
-                """The sample's parsed frames to the .tlog, anything refused to rejected.log, and its count."""
-                if cause is None and not intake.accepted:
-                    cause = intake.cause or "empty"
-                if cause is not None:
-                    ledger.reject(cause)
-                    rejected.add(world.now_s, source, cause, data)
-                    return
-                ledger.parsed += 1
-                ledger.frames += len(intake.accepted)
-                for frame in intake.accepted:
-                    tlog.write(world.now_s, frame)
-                if intake.rejected:
-                    ledger.partial += 1
-                    rejected.add(world.now_s, source, str(intake.cause), data, f"partial frames_ok={len(intake.accepted)}")
+    def _secure(self) -> None:
+        """Signed session: the vehicles take only frames signed with its key; else a warning when
+        the link is reachable from other hosts."""
+        cfg = self.cfg
+        if cfg.mavlink_key:
+            self.world.mav.enable_signing(self.signing_key or b"")
+        else:
+            warn_exposure("lbdsil world", cfg.link.listen + cfg.link.connect, cfg.mavlink_key)
 
-            def serve_incoming(until: float) -> None:
-                """Parse and act on incoming samples until the wall time `until` (monotonic s); what is
-                left stays queued for the next pass."""
-                nonlocal budget_stops
-                for data in gcs.receive(GCS_DATAGRAMS_PER_PASS) if gcs else ():
-                    intake, verified = Intake(), gcs is not None and gcs.verified
-                    ok, replies = True, []
-                    for u in range(world.model.n_uav):  # each vehicle drops what is not for it
-                        got = deliver(u, data, verified, intake if u == 0 else None)
-                        ok, replies = ok and got is not None, replies + (got or [])
-                    record(from_gcs, gcs_source, data, intake, None if ok else "handler_error")
-                    for dst, reply in replies:
-                        out.queue(dst, reply, world.now_s)
-                while time.monotonic() < until:
-                    batch = inbox.drain(max_items=1)  # one at a time: the budget is checked per sample
-                    if not batch:
-                        break
-                    key, data = batch[0]
-                    named = cfg.link.parse_key(key)
-                    u = named.sysid - 1 if named is not None and named.kind == "vehicle_in" else -1
-                    if not 0 <= u < world.model.n_uav:
-                        stats.bad_samples += 1
-                        record(mav_in, key, data, Intake(), "unknown_vehicle")
-                        continue
-                    intake = Intake()
-                    got = deliver(u, data, intake=intake)
-                    record(mav_in, key, data, intake, None if got is not None else "handler_error")
-                    for dst, reply in got or ():
-                        out.queue(dst, reply, world.now_s)
-                else:
-                    if inbox.queued():
-                        budget_stops += 1
-                out.commit()
+    def _open_recordings(self) -> None:
+        """The .tlog, rejected.log and metrics recording (each '' = none); if one cannot be
+        opened, the ones already open are closed."""
+        cfg = self.cfg
+        rejected_path = cfg.rejected_log or (os.path.join(os.path.dirname(cfg.tlog), "rejected.log") if cfg.tlog else "")
+        self.tlog = TlogWriter(cfg.tlog, self.start_wall_s)
+        try:
+            self.rejected = RejectedLog(rejected_path)
+        except RecordingError:
+            self.tlog.close()
+            raise
+        try:
+            self.metrics_log = MetricsLog(cfg.metrics_log, {"layout": view_layout(self.scenario)})
+        except RecordingError:
+            self.tlog.close()
+            self.rejected.close()
+            raise
 
-            def save() -> None:
-                """Records to disk at least once per simulated (and wall) second."""
-                if tlog.due(world.now_s, time.monotonic()):
-                    tlog.flush()
-                    rejected.flush()
-                    metrics_log.flush()
-
-            for u, frames in world.snapshot().items():  # the start state, then the first tick
-                for frame in frames:
-                    out.queue(u, frame, world.now_s)
-            out.commit()
-            tick()
-            out.flush()
-            t0 = time.monotonic()
-            try:
-                last_report, reported = time.monotonic(), 0
-                while not stop.is_set() and world.now_s < end_s - 1e-9 and not world.done:
-                    serve_incoming(time.monotonic() + budget_s)
-                    save()
-                    if time.monotonic() - last_report > 5.0:  # bad input: one line per 5 s at most
-                        # (frames for another vehicle are not bad: a GCS talking to one vehicle reaches them all)
-                        bad = (
-                            stats.bad_samples
-                            + world.mav.rejections().total()
-                            + sum(lk.stats.bad_frames + lk.stats.rejected_commands for lk in world.mav.links)
-                        )
-                        if bad > reported:
-                            print(
-                                f"lbdsil world: {bad - reported} bad or rejected MAVLink inputs in the last 5 s ({bad} in all)",
-                                file=sys.stderr,
-                            )
-                            reported = bad
-                        last_report = time.monotonic()
-                    if speed == 0.0 and world.substep == 0 and world.waiting_for(expected):
-                        wait_since = wait_since or time.monotonic()
-                        if time.monotonic() - wait_since < cfg.lockstep_timeout_s:
-                            out.flush()
-                            time.sleep(0.0005)
-                            continue
-                        stats.lockstep_timeouts += 1
-                    wait_since = None
-                    for u, frames in world.step().items():
-                        for frame in frames:
-                            out.queue(u, frame, world.now_s)
-                    out.commit()
-                    if world.substep == 0:
-                        tick()
-                    out.flush()
-                    # free-running: wait for the wall clock, answering commands meanwhile (low round trip);
-                    # parsing stops when the next sub-step is due, whatever is still queued
-                    while speed > 0 and not stop.is_set():
-                        due = t0 + world.now_s / speed
-                        ahead = due - time.monotonic()
-                        if ahead <= 0:
-                            break
-                        time.sleep(min(ahead, 0.0005))
-                        serve_incoming(due)
-                        out.flush()
-                    while not world.can_step() and not stop.is_set():  # real autopilots set the pace
-                        time.sleep(0.0005)
-                        world.idle()
-                        serve_incoming(time.monotonic() + budget_s)
-                        out.flush()
-                save()
-            except (RecordingError, SitlError) as exc:
-                failure = exc
-            finally:
-                out.flush(everything=True)
-                link.close()
-                if gcs is not None:
-                    gcs.close()
-    finally:
-        for rec in (tlog, rejected, metrics_log):  # what is in memory goes out, also after an error elsewhere
+    def _close_recordings(self, failure: RecordingError | SitlError | None) -> RecordingError | SitlError | None:
+        """What is in memory goes out, also after an error elsewhere; returns the first failure."""
+        for rec in (self.tlog, self.rejected, self.metrics_log):
             try:
                 rec.close()
             except RecordingError as exc:
                 failure = failure or exc
-    stats.frames_in = mav_in.parsed  # samples, as always (the launcher's "messages received")
-    wall = time.time() - start_wall
-    delays = np.array(target_delay_s) * 1e6
-    summary = {
-        "slots": world.slot,
-        "sim_time_s": world.now_s,
-        "wall_time_s": wall,
-        "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
-        **world.episode_stats().to_dict(),
-        "events": [{"sysid": u + 1, "text": text} for u, text in world.events],
-        "command_latency_us": {
-            "p50": float(np.percentile(delays, 50)) if len(delays) else None,
-            "p99": float(np.percentile(delays, 99)) if len(delays) else None,
-            "samples": len(delays),
-        },
-        "clock": _clock_stats(clock_wall, t0, scenario.time.slot_s, world.dt_s, speed),
-        "tlog_frames": tlog.frames,
-        "recordings": {"tlog": tlog.stats(), "rejected_log": rejected.stats(), "metrics_log": metrics_log.stats()},
-        "inbox": {
-            "mav_in": {
-                **inbox.accounting(),
-                **mav_in.as_dict(),
-                "budget_stops": budget_stops,
-                "pass_budget_ms": round(budget_s * 1e3, 3),
-            },
-            "runtime_status": status_inbox.counters(),
-        },
-        "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
-        "gcs": gcs.summary() | from_gcs.as_dict() if gcs else None,
-        **stats.as_dict(),
-        "security": {"signing": world.mav.signing, **world.mav.rejections().as_dict(), "status_rejected": dict(seal.rejected)},
-        "error": str(failure) if failure else None,
-        "autopilot": cfg.vehicles.autopilot,
-        **({"arducopter": world.sitl_report()} if isinstance(world, SitlWorld) else {}),
-        "trajectory_m": np.array(world.trajectory_m).round(6).tolist(),
-    }
-    if cfg.summary:
+        return failure
+
+    def _gcs_bridge(self) -> GcsBridge | None:
+        cfg = self.cfg
+        if not cfg.gcs:
+            return None
+        return GcsBridge(
+            cfg.gcs,
+            cfg.gcs_accept_any,
+            load_key(cfg.gcs_key) if cfg.gcs_key else None,
+            beacons=cfg.gcs_beacons,
+            relay_key=self.signing_key,
+            trusted=cfg.gcs_unsigned,
+        )
+
+    def _connect(self, session: zenoh.Session) -> None:
+        cfg, m = self.cfg, self.world.mav.m
+        self.link = FrameLink(session, cfg.link)
+        self.out = Outbox(
+            self.link,
+            self.tlog,
+            self.gcs,
+            self.counters,
+            drop_rate=cfg.drop_rate,
+            latency_s=cfg.latency_s,
+            jitter_s=cfg.jitter_s,
+            seed=cfg.world.seed + 1,
+            signing_key=self.signing_key,
+            fleet_ids=fleet_state_ids(m),
+            boundary_id=m.MAVLINK_MSG_ID_LBDSIL_ENERGY_STATUS,
+            slot_s=self.scenario.time.slot_s,
+        )
+        key = self.signing_key or b""
+        # signed session: a keyless flood on mav/in displaces only unsigned samples, never the runtimes'
+        self.inbox = Inbox(
+            maxlen=MAV_IN_MAXLEN,
+            max_bytes=MAV_IN_MAX_BYTES,
+            max_sample_bytes=MAV_IN_MAX_SAMPLE_BYTES,
+            screen=(lambda item: first_frame_signed(key, item[1])) if key else None,
+        )
+        self.link.subscribe(cfg.link.vehicle_in(), self.inbox)
+        self.status_inbox = Inbox(maxlen=1024, max_sample_bytes=STATUS_MAX_SAMPLE_BYTES)
+        self.link.subscribe(cfg.link.runtime_status(), self.status_inbox)
+
+    def _start(self) -> None:
+        """Wait for the runtimes, send the start state, then the first tick; the clock starts."""
+        cfg = self.cfg
+        missing = _wait_for_runtimes(cfg, self.status_inbox, self.stop, self.world.idle, self.seal)
+        self.counters.runtimes_missing_at_start = missing
+        self.expected = [s - 1 for s in cfg.wait_for if s not in missing]
+        self._queue(self.world.snapshot())
+        self.out.commit()
+        self._tick()
+        self.out.flush()
+        self.clock.start()
+
+    def _serve(self) -> RecordingError | SitlError | None:
+        """The loop to the end; a recording or SITL failure ends it and is returned."""
         try:
-            write_json_atomic(cfg.summary, summary)
-        except RecordingError as exc:
-            failure = failure or exc
-    if failure is not None:
-        failure.summary = summary
-        raise failure
-    return summary
+            self._loop()
+        except (RecordingError, SitlError) as exc:
+            return exc
+        finally:
+            self.out.flush(everything=True)
+            self.link.close()
+            if self.gcs is not None:
+                self.gcs.close()
+        return None
+
+    def _loop(self) -> None:
+        world, stop = self.world, self.stop
+        self._last_report_s = time.monotonic()
+        while not stop.is_set() and world.now_s < self.end_s - 1e-9 and not world.done:
+            self._serve_incoming(time.monotonic() + self.clock.budget_s)
+            self._save()
+            self._report_bad_input()
+            if self.clock.hold(world, self.expected):
+                self.out.flush()
+                time.sleep(0.0005)
+                continue
+            self._step()
+            self.clock.pace(world, stop, self._serve_and_flush)
+            self._wait_for_autopilots()
+        self._save()
+
+    def _step(self) -> None:
+        """One sub-step: its frames go out, after the clock tick when a slot starts."""
+        self._queue(self.world.step())
+        self.out.commit()
+        if self.world.substep == 0:
+            self._tick()
+        self.out.flush()
+
+    def _wait_for_autopilots(self) -> None:
+        """Real autopilots set the pace: serve input until they are ready for the next sub-step."""
+        while not self.world.can_step() and not self.stop.is_set():
+            time.sleep(0.0005)
+            self.world.idle()
+            self._serve_and_flush(time.monotonic() + self.clock.budget_s)
+
+    def _queue(self, frames_by_vehicle: dict[int, list[bytes]]) -> None:
+        for u, frames in frames_by_vehicle.items():
+            for frame in frames:
+                self.out.queue(u, frame, self.world.now_s)
+
+    def _tick(self) -> None:
+        """Clock and metrics of the slot that starts now (after the slot's frames). The metrics carry
+        the runtimes' latest status too: a peer that only connects to the world (the launcher's
+        view) does not hear the runtimes directly."""
+        world, keys = self.world, self.cfg.link
+        self.clock.tick_wall_s[world.slot] = time.monotonic()
+        clock_doc = {"slot": world.slot, "sim_time_s": world.now_s, "clock": self.cfg.clock}
+        self.link.publish(keys.clock_key(), self.seal.seal(keys.clock_key(), clock_doc), JSON_ENCODING)
+        self._read_runtime_status()
+        doc = world.metrics() | {"runtimes": self.runtime_status}
+        self.link.publish(keys.metrics_key(), self.seal.seal(keys.metrics_key(), doc), JSON_ENCODING)
+        self.metrics_log.write(doc)
+
+    def _read_runtime_status(self) -> None:
+        for key, data in self.status_inbox.drain(max_items=STATUS_PER_TICK):
+            named = self.cfg.link.parse_key(key)
+            doc = self.seal.open(key, data)  # signed session: only the runtimes' own, sealed
+            if named is not None and named.kind == "runtime_status" and doc is not None:
+                self.runtime_status[str(named.sysid)] = {k: doc.get(k) for k in RUNTIME_STATUS_FIELDS}
+
+    def _serve_and_flush(self, until: float) -> None:
+        self._serve_incoming(until)
+        self.out.flush()
+
+    def _serve_incoming(self, until: float) -> None:
+        """Parse and act on incoming samples until the wall time `until` (monotonic s); what is left
+        stays queued for the next pass."""
+        if self.gcs is not None:
+            self._serve_gcs(self.gcs)
+        self._serve_mav_in(until)
+        self.out.commit()
+
+    def _serve_gcs(self, gcs: GcsBridge) -> None:
+        for data in gcs.receive(GCS_DATAGRAMS_PER_PASS):
+            intake, ok = Intake(), True
+            replies: list[tuple[int, bytes]] = []
+            for u in range(self.world.model.n_uav):  # each vehicle drops what is not for it
+                got = self._deliver(u, data, gcs.verified, intake if u == 0 else None)
+                ok, replies = ok and got is not None, replies + (got or [])
+            self._record(self.from_gcs, self.gcs_source, data, intake, None if ok else "handler_error")
+            for dst, reply in replies:
+                self.out.queue(dst, reply, self.world.now_s)
+
+    def _serve_mav_in(self, until: float) -> None:
+        n_uav = self.world.model.n_uav
+        while time.monotonic() < until:
+            batch = self.inbox.drain(max_items=1)  # one at a time: the budget is checked per sample
+            if not batch:
+                break
+            key, data = batch[0]
+            named = self.cfg.link.parse_key(key)
+            u = named.sysid - 1 if named is not None and named.kind == "vehicle_in" else -1
+            if not 0 <= u < n_uav:
+                self.counters.bad_samples += 1
+                self._record(self.mav_in, key, data, Intake(), "unknown_vehicle")
+                continue
+            intake = Intake()
+            got = self._deliver(u, data, intake=intake)
+            self._record(self.mav_in, key, data, intake, None if got is not None else "handler_error")
+            for dst, reply in got or ():
+                self.out.queue(dst, reply, self.world.now_s)
+        else:
+            if self.inbox.queued():
+                self.budget_stops += 1
+
+    def _deliver(self, u: int, data: bytes, verified: bool = False, intake: Intake | None = None) -> list | None:
+        """Hand a sample to vehicle u; its replies (to be queued once the sample is recorded, so the
+        .tlog holds each command before its answer), None if its handler failed."""
+        world, tick_wall_s = self.world, self.clock.tick_wall_s
+        before = world.mav.last_target_ms[u]
+        try:
+            replies = world.receive(u, data, verified, intake)
+        except Exception:  # a message no check foresaw must not stop the world
+            self.counters.handler_errors += 1
+            log.debug("vehicle %d: a sample's handler failed", u + 1, exc_info=True)
+            return None
+        if (
+            world.mav.last_target_ms[u] != before
+            and world.mav.last_target_ms[u] == world.slot_stamp_ms()
+            and world.slot in tick_wall_s
+        ):  # the slot's waypoint: how long after its tick
+            self.target_delay_s.append(time.monotonic() - tick_wall_s[world.slot])
+        return [(u, reply) for reply in replies]
+
+    def _record(self, ledger: Ledger, source: str, data: bytes, intake: Intake, cause: str | None = None) -> None:
+        """The sample's parsed frames to the .tlog, anything refused to rejected.log, and its count."""
+        now_s = self.world.now_s
+        if cause is None and not intake.accepted:
+            cause = intake.cause or "empty"
+        if cause is not None:
+            ledger.reject(cause)
+            self.rejected.add(now_s, source, cause, data)
+            return
+        ledger.parsed += 1
+        ledger.frames += len(intake.accepted)
+        for frame in intake.accepted:
+            self.tlog.write(now_s, frame)
+        if intake.rejected:
+            ledger.partial += 1
+            self.rejected.add(now_s, source, str(intake.cause), data, f"partial frames_ok={len(intake.accepted)}")
+
+    def _save(self) -> None:
+        """Records to disk at least once per simulated (and wall) second."""
+        if self.tlog.due(self.world.now_s, time.monotonic()):
+            self.tlog.flush()
+            self.rejected.flush()
+            self.metrics_log.flush()
+
+    def _report_bad_input(self) -> None:
+        """One line on stderr per 5 s at most while bad input comes (frames for another vehicle are
+        not bad: a GCS talking to one vehicle reaches them all)."""
+        if time.monotonic() - self._last_report_s <= 5.0:
+            return
+        mav = self.world.mav
+        bad = (
+            self.counters.bad_samples
+            + mav.rejections().total()
+            + sum(lk.stats.bad_frames + lk.stats.rejected_commands for lk in mav.links)
+        )
+        if bad > self._bad_reported:
+            print(
+                f"lbdsil world: {bad - self._bad_reported} bad or rejected MAVLink inputs in the last 5 s ({bad} in all)",
+                file=sys.stderr,
+            )
+            self._bad_reported = bad
+        self._last_report_s = time.monotonic()
+
+    def _finish(self, failure: RecordingError | SitlError | None) -> dict:
+        """The summary, written if asked for; a failure is raised with it attached."""
+        self.counters.frames_in = self.mav_in.parsed  # samples, as always (the launcher's "messages received")
+        summary = self._summary(failure)
+        if self.cfg.summary:
+            try:
+                write_json_atomic(self.cfg.summary, summary)
+            except RecordingError as exc:
+                failure = failure or exc
+        if failure is not None:
+            failure.summary = summary
+            raise failure
+        return summary
+
+    def _summary(self, failure: RecordingError | SitlError | None) -> dict:
+        world, gcs = self.world, self.gcs
+        wall = time.time() - self.start_wall_s
+        delays = np.array(self.target_delay_s) * 1e6
+        return {
+            "slots": world.slot,
+            "sim_time_s": world.now_s,
+            "wall_time_s": wall,
+            "real_time_factor": world.now_s / wall if wall > 0 else float("inf"),
+            **world.episode_stats().to_dict(),
+            "events": [{"sysid": u + 1, "text": text} for u, text in world.events],
+            "command_latency_us": {
+                "p50": float(np.percentile(delays, 50)) if len(delays) else None,
+                "p99": float(np.percentile(delays, 99)) if len(delays) else None,
+                "samples": len(delays),
+            },
+            "clock": self.clock.stats(self.scenario.time.slot_s),
+            "tlog_frames": self.tlog.frames,
+            "recordings": {
+                "tlog": self.tlog.stats(),
+                "rejected_log": self.rejected.stats(),
+                "metrics_log": self.metrics_log.stats(),
+            },
+            "inbox": {
+                "mav_in": {
+                    **self.inbox.accounting(),
+                    **self.mav_in.as_dict(),
+                    "budget_stops": self.budget_stops,
+                    "pass_budget_ms": round(self.clock.budget_s * 1e3, 3),
+                },
+                "runtime_status": self.status_inbox.counters(),
+            },
+            "link": {u + 1: vars(lk.stats) for u, lk in enumerate(world.mav.links)},
+            "gcs": gcs.summary() | self.from_gcs.as_dict() if gcs else None,
+            **self.counters.as_dict(),
+            "security": {
+                "signing": world.mav.signing,
+                **world.mav.rejections().as_dict(),
+                "status_rejected": dict(self.seal.rejected),
+            },
+            "error": str(failure) if failure else None,
+            "autopilot": self.cfg.vehicles.autopilot,
+            **({"arducopter": world.sitl_report()} if isinstance(world, SitlWorld) else {}),
+            "trajectory_m": np.array(world.trajectory_m).round(6).tolist(),
+        }
 
 
 def _warm_up(world: World) -> None:

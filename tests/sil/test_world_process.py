@@ -68,6 +68,40 @@ def test_clock_parsing():
         parse_clock("fast")
 
 
+def test_the_clock_mode_picks_the_pacing_once():
+    """lockstep holds a slot's first sub-step while a target is missing, up to its timeout (then
+    counts it); realtime and x<k> never hold, and parse input in a tenth of a sub-step's wall time."""
+    from sil.world_clock import FreeRunningClock, LockstepClock, make_clock
+    from sil.world_counters import WorldCounters
+
+    class Waiting:  # a world at a slot boundary whose vehicle 0 has not sent its target
+        substep = 0
+
+        def waiting_for(self, expected):
+            return [0]
+
+    counters = WorldCounters()
+    lockstep = make_clock("lockstep", 0.25, 0.05, counters)
+    assert isinstance(lockstep, LockstepClock) and lockstep.budget_s == 0.005
+    assert lockstep.hold(Waiting(), [0]) and counters.lockstep_timeouts == 0
+    time.sleep(0.06)
+    assert not lockstep.hold(Waiting(), [0]) and counters.lockstep_timeouts == 1
+    for mode, speed, budget_s in (("realtime", 1.0, 0.005), ("x10", 10.0, 0.0025), ("x1000", 1000.0, 0.0005)):
+        clock = make_clock(mode, 0.25, 0.05, counters)
+        assert isinstance(clock, FreeRunningClock) and clock.speed == speed and clock.budget_s == pytest.approx(budget_s)
+        assert not clock.hold(Waiting(), [0])
+    assert list(counters.as_dict())[:8] == [
+        "frames_in",
+        "frames_out",
+        "samples_out",
+        "fleet_frames_out",
+        "dropped",
+        "bad_samples",
+        "lockstep_timeouts",
+        "handler_errors",
+    ]
+
+
 def test_lockstep_parity_over_zenoh_and_tlog(tmp_path):
     port = free_tcp_port()
     T = 30
