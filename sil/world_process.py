@@ -264,6 +264,8 @@ class WorldServer:
         return None
 
     def _loop(self) -> None:
+        """To the episode's (or duration's) end or `stop`: serve input, save, and run the next
+        sub-step when the clock lets it, paced by the clock and by real autopilots."""
         world, stop = self.world, self.stop
         self._last_report_s = time.monotonic()
         while not stop.is_set() and world.now_s < self.end_s - 1e-9 and not world.done:
