@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from sil.world_process import GcsBridge
+from sil.gcs_bridge import GcsBridge
 from tests.conftest import ROOT
 from tests.integration.gcs_router import RouterClient
 from tests.integration.mavsdk_flight import GOTO_M, HOME_ALT_M, NORTH_M, SPEED_MPS, TAKEOFF_M, WPNAV_CMPS
