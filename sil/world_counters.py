@@ -26,6 +26,8 @@ class WorldCounters:
     """Lockstep slots started without every target (the wait of lockstep_timeout_s ran out)."""
     handler_errors: int = 0
     """Samples whose vehicle handler raised (the world went on)."""
+    bad_status: int = 0
+    """Runtime status samples that opened but are not a runtime's status (wire.messages refused them)."""
     runtimes_missing_at_start: list[int] = field(default_factory=list)
     """System ids of awaited runtimes not heard before the first slot."""
 

@@ -34,6 +34,7 @@ from wire.ardupilot import MAX_VEHICLES
 from wire.frames import Intake, fleet_state_ids
 from wire.json_seal import JsonSeal
 from wire.link import JSON_ENCODING, FrameLink, Inbox
+from wire.messages import ClockTick, MessageError, RuntimeReport
 from wire.signing import first_frame_signed, load_key, warn_exposure
 from world_model import advance_slot
 from world_model.scenario import Scenario
@@ -62,17 +63,6 @@ STATUS_MAX_SAMPLE_BYTES = 16 * 1024
 STATUS_PER_TICK = 64
 """Runtime status samples read per clock tick (the rest wait for the next tick)."""
 GCS_DATAGRAMS_PER_PASS = 64
-RUNTIME_STATUS_FIELDS = (
-    "phase",
-    "slot",
-    "targets_sent",
-    "resets",
-    "rejected_unsigned",
-    "rejected_bad_signature",
-    "rejected_replay",
-    "rejected_foreign",
-)
-"""What the metrics carry of each runtime's status."""
 
 
 def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
@@ -307,7 +297,7 @@ class WorldServer:
         view) does not hear the runtimes directly."""
         world, keys = self.world, self.cfg.link
         self.clock.tick_wall_s[world.slot] = time.monotonic()
-        clock_doc = {"slot": world.slot, "sim_time_s": world.now_s, "clock": self.cfg.clock}
+        clock_doc = ClockTick(slot=world.slot, sim_time_s=world.now_s, clock=self.cfg.clock).encode()
         self.link.publish(keys.clock_key(), self.seal.seal(keys.clock_key(), clock_doc), JSON_ENCODING)
         self._read_runtime_status()
         doc = world.metrics() | {"runtimes": self.runtime_status}
@@ -318,8 +308,13 @@ class WorldServer:
         for key, data in self.status_inbox.drain(max_items=STATUS_PER_TICK):
             named = self.cfg.link.parse_key(key)
             doc = self.seal.open(key, data)  # signed session: only the runtimes' own, sealed
-            if named is not None and named.kind == "runtime_status" and doc is not None:
-                self.runtime_status[str(named.sysid)] = {k: doc.get(k) for k in RUNTIME_STATUS_FIELDS}
+            if named is None or named.kind != "runtime_status" or doc is None:
+                continue
+            try:
+                self.runtime_status[str(named.sysid)] = RuntimeReport.from_status(doc).encode()
+            except MessageError:
+                self.counters.bad_status += 1
+                log.debug("runtime status on %s refused", key, exc_info=True)
 
     def _serve_and_flush(self, until: float) -> None:
         self._serve_incoming(until)
