@@ -245,7 +245,10 @@ def _pdeathsig_preexec() -> None:  # fallback without setpriv: the SITLs start b
 
 
 class SitlError(RuntimeError):
-    """An ArduCopter SITL process died, stopped answering or never became ready."""
+    """An ArduCopter SITL process died, stopped answering or never became ready. `summary`: what the
+    world process had to say when it stopped (set by it)."""
+
+    summary: dict | None = None
 
 
 @dataclass
