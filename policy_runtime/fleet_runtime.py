@@ -1,4 +1,4 @@
-"""A runtime that flies the learned fleet policy (a `.lbdpolicy` of kind "fleet").
+"""The brain that flies the learned fleet policy (a `.lbdpolicy` of kind "fleet") or its tour teacher.
 
 The fleet policy decides at the level of targets (`planning.targets`): a UAV picks a sensor or
 the charging area and flies there over several slots. Its tokens hold the teammates' targets and
@@ -35,13 +35,13 @@ from .runtime import Command, PolicyRuntime, RuntimeConfig
 RESYNC_SLOTS = 3
 YIELD_HORIZON_SLOTS = 2.0
 """With target waypoints, a UAV gives way to a teammate of lower index whose closest approach within
-this many slots would be nearer than `FleetRuntime.protect_m` (`FleetRuntime._give_way`)."""
+this many slots would be nearer than `FleetBrain.protect_m` (`FleetBrain._give_way`)."""
 GIVE_WAY_SLOTS = 3
 """A UAV gives way for at most this many slots in a row, then flies on (a teammate hovering on its
 line may be one that has not begun yet: it is not waited for)."""
 ENTRY_TOLERANCE_STEPS = 4.0
 """At a runtime's first decision, a UAV within this many moves (v t_d) of its way onto the tour
-(start, entry route, entry sensor) is still joining it (`FleetRuntime._take_up_tour`); the compass
+(start, entry route, entry sensor) is still joining it (`FleetBrain._take_up_tour`); the compass
 path and the position noise stay well inside it."""
 
 
@@ -56,38 +56,31 @@ def led_point(goal_m: np.ndarray, unit: np.ndarray, lead_m: float, center_m: np.
     return np.array(goal_m, dtype=np.float64)
 
 
-class _TeacherActor:
-    name = "tour-teacher"
+class FleetBrain:
+    """The fleet policy's move for this UAV from a replica of the fleet's target state: its
+    artifact's actor choosing the targets, or with `artifact=None` the tour teacher
+    (`heuristic:tour-targets`)."""
 
-
-class FleetRuntime(PolicyRuntime):
-    """`PolicyRuntime` whose decision is the fleet policy's move for this UAV (the artifact's actor,
-    or with `artifact=None` the tour teacher, `heuristic:tour-targets`)."""
-
-    def __init__(
-        self,
-        artifact: FleetArtifact | None,
-        scenario: Scenario,
-        uav_index: int,
-        cfg: RuntimeConfig = RuntimeConfig(),
-        tour: FleetTour | None = None,
-    ):
+    def __init__(self, artifact: FleetArtifact | None, scenario: Scenario, tour: FleetTour | None = None):
         """`tour`: the mission's tour planned off the vehicle (`planning.plan_file.load_plan` checks
         that it is this mission's); None: planned here at `warm_up`."""
         if artifact is not None:
             artifact.check(scenario)
+        self.artifact, self.scenario = artifact, scenario
         self.tour = tour
         self.tour_from_plan = tour is not None  # (status: a plan file, or planned here)
-        self._init_inputs(scenario, uav_index, cfg)
-        self.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0, teammates_lost=0)
-        self.artifact = artifact
+
+    def bind(self, rt: PolicyRuntime) -> None:
+        cfg = rt.cfg
+        self.rt, self.model, self.cfg, self.uav = rt, rt.model, cfg, rt.uav
+        rt.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0, teammates_lost=0)
         self.chooser: ArtifactChooser | TourTeacher
-        if artifact is None:
-            self.targets, self.chooser, self.step = TEACHER_TARGETS, TourTeacher(), _TeacherActor()
+        if self.artifact is None:
+            self.targets, self.chooser, self.backend = TEACHER_TARGETS, TourTeacher(), "tour-teacher"
         else:
-            self.targets = artifact.targets
-            self.chooser = ArtifactChooser(artifact, backend=cfg.backend, deterministic=cfg.deterministic, seed=cfg.seed)
-            self.step = self.chooser.actor
+            self.targets = self.artifact.targets
+            self.chooser = ArtifactChooser(self.artifact, backend=cfg.backend, deterministic=cfg.deterministic, seed=cfg.seed)
+            self.backend = self.chooser.actor.name
         self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
         self.driver = FleetDriver(self.model, 1, self.targets)
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
@@ -96,9 +89,9 @@ class FleetRuntime(PolicyRuntime):
         # sensor positions come from the mission (the scenario's layout), not from beacons: the tour
         # is planned before every beacon has arrived, and a beacon cannot move a sensor
         self.layout_m = self.model.sensor_layout()[None]
-        self.reset_memory()
+        self.reset()
 
-    def reset_memory(self) -> None:
+    def reset(self) -> None:
         """A new mission or a reconnect: targets, tour and memories are rebuilt at the next decision;
         the teammates' reported targets are forgotten."""
         self._started = False
@@ -140,7 +133,7 @@ class FleetRuntime(PolicyRuntime):
         except (TypeError, ValueError):
             x = y = math.nan
         if not (0 <= index < self.model.n_uav and index != self.uav and math.isfinite(x) and math.isfinite(y)):
-            self.counters["bad_teammates"] += 1
+            self.rt.counters["bad_teammates"] += 1
             return False
         self.mate_target[index] = (float(t_s), (x, y))
         return True
@@ -185,7 +178,7 @@ class FleetRuntime(PolicyRuntime):
                 bend = int(np.flatnonzero(on_bend[i, new])[0])
             if L.target[0, v] != new:
                 L.target[0, v], L.since[0, v] = new, 0
-                self.counters["teammate_targets_adopted"] += 1
+                self.rt.counters["teammate_targets_adopted"] += 1
                 # the route it flies now: from the reported bend on, or none (it heads straight there)
                 L.route[0, v] = np.nan
                 if bend is not None:
@@ -193,23 +186,20 @@ class FleetRuntime(PolicyRuntime):
                     L.route_k[0, v] = bend
 
     def _picture(self, t_s: float):
-        pos, _ = self.est.position(t_s)
-        u = self.uav
-        self.fleet_pos[0, u] = pos
-        self.fleet_energy[0, u] = self.est.energy_j(t_s)
-        self.fleet_alive[0, u] = True
+        rt, u = self.rt, self.uav
+        rt.own_state(t_s)
         # a teammate silent too long is lost to the fleet (the world's POWEROFF may never come)
-        silent = (t_s - self.mate_heard_s > self.cfg.teammate_lost_s) & np.isfinite(self.mate_heard_s)
+        silent = (t_s - rt.mate_heard_s > self.cfg.teammate_lost_s) & np.isfinite(rt.mate_heard_s)
         silent[u] = False
-        self.counters["teammates_lost"] += int((silent & self.fleet_alive[0]).sum())
-        self.fleet_alive[0, silent] = False
-        age = self.sensor_age + (t_s - self.sensor_age_t)[None]  # never heard of: the time since t = 0
+        rt.counters["teammates_lost"] += int((silent & rt.fleet_alive[0]).sum())
+        rt.fleet_alive[0, silent] = False
+        age = rt.sensor_age + (t_s - rt.sensor_age_t)[None]  # never heard of: the time since t = 0
         # a sensor not heard from yet (its first beacons lost) is on the mission's layout all the
         # same: it counts as operational, or the UAV whose entry it is would skip it for a lap
-        ok = np.where(self.sensor_seen[None], self.sensor_ok, True)
+        ok = np.where(rt.sensor_seen[None], rt.sensor_ok, True)
         return age, ok
 
-    def _choose(self, t_s: float, slot: int) -> Command:
+    def choose(self, t_s: float, slot: int) -> Command:
         cmd = self._command(t_s, slot)
         return replace(cmd, decided=DECIDE_CAUSES[int(self.driver.layer.cause[0, self.uav])])
 
@@ -223,10 +213,12 @@ class FleetRuntime(PolicyRuntime):
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)
-        moves = self.driver.step(self.fleet_pos, self.fleet_energy, self.fleet_alive, np.array([slot]), self.layout_m, age, ok)
+        moves = self.driver.step(
+            self.rt.fleet_pos, self.rt.fleet_energy, self.rt.fleet_alive, np.array([slot]), self.layout_m, age, ok
+        )
         self._resync_teammates()
         action = int(moves[0, self.uav])
-        here = self.fleet_pos[:, self.uav : self.uav + 1]
+        here = self.rt.fleet_pos[:, self.uav : self.uav + 1]
         L = self.driver.layer
         t = int(L.target[0, self.uav])
         if self.cfg.waypoints == "target" and (t < L.S or not L.guard.inside_home(here[0, 0])):
@@ -236,7 +228,7 @@ class FleetRuntime(PolicyRuntime):
                 goal = self._led(here[0, 0], goal)
             goal, reason = self._give_way(t_s, here[0, 0], goal)
             return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, reason)
-        return self._move_command(slot, here, action, "policy")
+        return self.rt._move_command(slot, here, action, "policy")
 
     @property
     def protect_m(self) -> float:
@@ -264,8 +256,8 @@ class FleetRuntime(PolicyRuntime):
         L = self.driver.layer
         mates = []
         for k in range(self.uav):
-            p = self.fleet_pos[0, k]
-            if not self.fleet_alive[0, k] or np.hypot(*(p - pos_m)) > protect + 2.0 * v * horizon:
+            p = self.rt.fleet_pos[0, k]
+            if not self.rt.fleet_alive[0, k] or np.hypot(*(p - pos_m)) > protect + 2.0 * v * horizon:
                 continue
             # where it flies: its replica's goal (decided this slot on this picture, as it decides
             # itself: two UAVs that begin in one slot see each other's departure), else the target
@@ -304,7 +296,7 @@ class FleetRuntime(PolicyRuntime):
             self._given_way = 0
             return goal_m, "policy"
         self._given_way += 1
-        self.counters["give_way"] += 1
+        self.rt.counters["give_way"] += 1
         return pos_m.copy(), "give way"
 
     def _led(self, pos_m: np.ndarray, goal_m: np.ndarray) -> np.ndarray:
@@ -342,7 +334,7 @@ class FleetRuntime(PolicyRuntime):
         once a teammate had left its start sent a runtime that began 4-8 slots late to the nearest
         sensor instead of its entry: it fell in behind a teammate and the two flew as a pair.)"""
         L = self.driver.layer
-        pos = self.fleet_pos[0]
+        pos = self.rt.fleet_pos[0]
         on_way, next_via = entry_progress(
             self.mission_tour(),
             self.model.start_pos_m,
@@ -350,7 +342,7 @@ class FleetRuntime(PolicyRuntime):
             ENTRY_TOLERANCE_STEPS * self.model.step_m,
             self.scenario.uav.speed_mps * t_s,
         )
-        on_way |= ~self.fleet_alive[0]  # a teammate not heard from yet: where the mission starts it
+        on_way |= ~self.rt.fleet_alive[0]  # a teammate not heard from yet: where the mission starts it
         L.route_k[0] = np.where(on_way & L.joining[0], next_via, L.route_k[0])
         off = ~on_way
         if off.any():
@@ -368,7 +360,7 @@ class FleetRuntime(PolicyRuntime):
         is untouched."""
         L = self.driver.layer
         goal = L.flight_goal[0]  # the point each flies at now (a route's bend, or the target)
-        d = np.hypot(*(goal - self.fleet_pos[0]).T)
+        d = np.hypot(*(goal - self.rt.fleet_pos[0]).T)
         sensor_target = (L.target[0] >= 0) & (L.target[0] < L.S)
         closing = d < self._last_d - 1e-6
         moved_on = ~np.all(goal == self._last_goal, axis=1)  # a new target or the next bend: count afresh
@@ -377,7 +369,7 @@ class FleetRuntime(PolicyRuntime):
         stuck = self._stuck >= RESYNC_SLOTS
         if stuck.any():
             L.since[0, stuck] = self.targets.max_slots
-            self.counters["teammate_resyncs"] += int(stuck.sum())
+            self.rt.counters["teammate_resyncs"] += int(stuck.sum())
             self._stuck[stuck] = 0
         self._last_d, self._last_goal = d, goal.copy()
 
@@ -385,14 +377,22 @@ class FleetRuntime(PolicyRuntime):
         L = self.driver.layer
         tgt = int(L.target[0, self.uav]) if self._started else -1
         return {
-            "uav": self.uav,
-            "stale_telemetry": self.stale,
-            "fixes_rejected": self.est.rejected_total,
-            "backend": self.step.name,
+            "backend": self.backend,
             "target": tgt,
             "charging": bool(L.charging[0, self.uav]),
             "fleet_decisions": int(L.decisions),
             "respaced": self.driver.respaced,
             "tour_from_plan": self.tour_from_plan,
-            **self.counters,
         }
+
+
+def FleetRuntime(
+    artifact: FleetArtifact | None,
+    scenario: Scenario,
+    uav_index: int,
+    cfg: RuntimeConfig = RuntimeConfig(),
+    tour: FleetTour | None = None,
+) -> PolicyRuntime:
+    """The runtime of UAV `uav_index` flying the fleet policy, or its tour teacher with
+    `artifact=None` (`FleetBrain`)."""
+    return PolicyRuntime(FleetBrain(artifact, scenario, tour), uav_index, cfg)

@@ -1,10 +1,11 @@
-"""A runtime that flies a non-learned planner (`heuristic:cycle`) instead of an exported actor.
+"""The brain that flies a non-learned planner (`heuristic:cycle`) instead of an exported actor.
 
 The plan is a deterministic function of the scenario (sensor layout, start positions, physics),
 so every runtime process computes the same fleet plan the evaluation computes (or loads it from a
 plan file computed once off the vehicle, `lbdsil plan`, as `lbdsil launch` does), and then flies its
 own UAV's part from its filtered position, its battery and the slot: no plan on the wire, no
-teammate telemetry needed. Inputs, estimator and commands are those of `PolicyRuntime`.
+teammate telemetry needed. `CycleBrain` decides; inputs, estimator and commands are those of its
+`PolicyRuntime`.
 """
 
 from __future__ import annotations
@@ -45,13 +46,6 @@ def noise_margins(plan_cfg: CycleConfig, fix_sigma_m: float) -> CycleConfig:
     return dataclasses.replace(plan_cfg, margins_m=tuple(m + MARGIN_SIGMAS * fix_sigma_m for m in plan_cfg.margins_m))
 
 
-class _NoActor:
-    name = "planner"
-
-    def reset(self) -> None:
-        pass
-
-
 def planner_settings(cfg: RuntimeConfig, plan_cfg: CycleConfig | None = None) -> CycleConfig:
     """The planner's settings a runtime with `cfg` plans with: `plan_cfg` (None: the defaults with
     the discs shrunk by the fix noise too, `noise_margins`), its energy guard budgeted for the wind.
@@ -67,80 +61,78 @@ def mission_plan(scenario: Scenario, plan_cfg: CycleConfig) -> FleetPlan:
     return plan_fleet(scenario, model.sensor_layout(), model.start_pos_m, plan_cfg)
 
 
-class PlannerRuntime(PolicyRuntime):
-    """`PolicyRuntime` whose decision is the planner's move for this UAV."""
+class CycleBrain:
+    """The `heuristic:cycle` planner's move for this UAV, from the fleet plan of the mission."""
 
-    def __init__(
-        self,
-        planner: str,
-        scenario: Scenario,
-        uav_index: int,
-        cfg: RuntimeConfig = RuntimeConfig(),
-        plan_cfg: CycleConfig | None = None,
-        plan: FleetPlan | None = None,
-    ):
-        """`plan_cfg`: the planner's settings (`planner_settings`); `plan`: the fleet plan computed
-        with them off the vehicle (a plan file), None: computed here."""
-        plan_cfg = planner_settings(cfg, plan_cfg)
+    def __init__(self, planner: str, scenario: Scenario, plan_cfg: CycleConfig | None = None, plan: FleetPlan | None = None):
+        """`plan_cfg`: the planner's settings (None: `planner_settings`' defaults for the runtime's
+        estimator and wind); `plan`: the fleet plan computed with them off the vehicle (a plan
+        file), None: computed when bound to its runtime."""
         if planner not in PLANNERS:
             raise ValueError(f"planner {planner!r}: a runtime can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
-        self._init_inputs(scenario, uav_index, cfg)
-        self.artifact = None
-        self.step = _NoActor()
-        self.planner, self.plan_cfg = planner, plan_cfg
-        self.start_pos_m = self.model.start_pos_m.copy()
-        self.plan = plan if plan is not None else mission_plan(scenario, plan_cfg)
-        self._new_controller()
+        self.planner, self.scenario = planner, scenario
+        self._plan_cfg, self._plan = plan_cfg, plan
 
-    def _new_controller(self) -> None:
+    def bind(self, rt: PolicyRuntime) -> None:
+        self.rt, self.model = rt, rt.model
+        self.plan_cfg = planner_settings(rt.cfg, self._plan_cfg)
+        self.start_pos_m = self.model.start_pos_m.copy()
+        self.plan = self._plan if self._plan is not None else mission_plan(self.scenario, self.plan_cfg)
+        self.reset()
+
+    def reset(self) -> None:
+        """A new mission or a reconnect: fly the plan from its start again."""
         self.controller = FleetController(self.plan, self.model, self.start_pos_m, self.plan_cfg)
         self._fresh = True
         self.begin_slot = self.scenario.uav.takeoff_slots  # the slot this UAV's schedule counts from
 
-    def reset_memory(self) -> None:
-        """A new mission or a reconnect: fly the plan from its start again."""
-        self._new_controller()
-
     def warm_up(self) -> None:
-        self._new_controller()  # the plan was computed (and its code compiled) in __init__
+        self.reset()  # the plan was computed (and its code compiled) when bound
 
-    def _choose(self, t_s: float, slot: int) -> Command:
-        pos = np.asarray(self.est.position(t_s)[0], dtype=np.float64)
-        energy = self.est.energy_j(t_s)
+    def choose(self, t_s: float, slot: int) -> Command:
+        rt, u = self.rt, self.rt.uav
+        pos = np.asarray(rt.est.position(t_s)[0], dtype=np.float64)
+        energy = rt.est.energy_j(t_s)
         if self._fresh and slot > 0:
-            if np.hypot(*(pos - self.start_pos_m[self.uav])) <= AT_START_STEPS * self.model.step_m:
+            if np.hypot(*(pos - self.start_pos_m[u])) <= AT_START_STEPS * self.model.step_m:
                 # not begun (from the ground, the mission begins at H): the plan's join from the
                 # start, its schedule counted from now. Rejoining the schedule of slot 0 instead sent
                 # each UAV chasing a point ~30 s of flight ahead (298 s against 239 s in the model).
                 self.begin_slot = int(slot)
             else:  # restarted mid-mission: rejoin the schedule, not the start
-                self.controller.followers[self.uav] = self.controller.rejoin(self.uav, pos, int(slot))
+                self.controller.followers[u] = self.controller.rejoin(u, pos, int(slot))
         self._fresh = False
         # the env's slot had the UAV begun when the plan says (uav.takeoff_slots, whose schedule the
         # controller counts from), however late its own start really was
         plan_slot = int(slot) - self.begin_slot + self.scenario.uav.takeoff_slots
-        action = self.controller.act_one(self.uav, pos, float(energy), plan_slot)
-        ahead = (lambda goal: self._ahead(pos, goal)) if self.cfg.waypoints == "target" else None
-        return self._move_command(slot, pos.reshape(1, 1, 2), action, "planner", ahead=ahead)
+        action = self.controller.act_one(u, pos, float(energy), plan_slot)
+        ahead = (lambda goal: self._ahead(pos, goal)) if rt.cfg.waypoints == "target" else None
+        return rt._move_command(slot, pos.reshape(1, 1, 2), action, "planner", ahead=ahead)
 
     def _ahead(self, pos_m: np.ndarray, step_target_m: np.ndarray) -> np.ndarray:
         """The one-move waypoint carried `LOOKAHEAD_STEPS` moves ahead, as far as it stays inside
         the flight area (the autopilot refuses a waypoint outside it)."""
         step = step_target_m - pos_m
-        sc = self.scenario
         for k in range(LOOKAHEAD_STEPS, 1, -1):
             p = pos_m + k * step
-            if inside_area(p, self.model.center_m, sc.area.radius_m):
+            if inside_area(p, self.model.center_m, self.scenario.area.radius_m):
                 return p
         return step_target_m
 
+    def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
+        return True  # the plan needs no teammate telemetry
+
     def status(self) -> dict:
-        return {
-            "uav": self.uav,
-            "stale_telemetry": self.stale,
-            "fixes_rejected": self.est.rejected_total,
-            "planner": self.planner,
-            "plan_peak_s": self.plan.simulated_peak_s,
-            "backend": "planner",
-            **self.counters,
-        }
+        return {"planner": self.planner, "plan_peak_s": self.plan.simulated_peak_s, "backend": "planner"}
+
+
+def PlannerRuntime(
+    planner: str,
+    scenario: Scenario,
+    uav_index: int,
+    cfg: RuntimeConfig = RuntimeConfig(),
+    plan_cfg: CycleConfig | None = None,
+    plan: FleetPlan | None = None,
+) -> PolicyRuntime:
+    """The runtime of UAV `uav_index` flying `planner` (`CycleBrain`)."""
+    return PolicyRuntime(CycleBrain(planner, scenario, plan_cfg, plan), uav_index, cfg)

@@ -1,9 +1,10 @@
-"""The brain of one UAV's policy runtime, without I/O.
+"""The control loop of one UAV's policy runtime, without I/O, and the `Brain` it decides through.
 
 A transport (sil/ or a real autopilot link) feeds it timestamped telemetry and asks for one
 command per slot:
 
     rt = PolicyRuntime(load_artifact("policies/paper_mappo_tm.lbdpolicy", scenario), uav_index=0)
+    rt = PolicyRuntime(make_brain(PolicySpec.parse(policy), scenario, cfg), uav_index=0, cfg=cfg)  # any policy
     rt.on_fix(t_s, pos_m)                       # position fixes (scenario frame: x east, y north)
     rt.on_battery(t_s, energy_j)
     rt.on_beacon(t_s, sensor_id, pos_m, age_s, ok, radio=True)   # heard directly
@@ -11,27 +12,30 @@ command per slot:
     rt.on_teammate(t_s, index, pos_m, energy_j, alive)
     cmd = rt.decide(t_s, slot)                  # Command: move to cmd.target_m or hold
 
-The observation comes from `world_model.encode_observations`, the same function the env uses,
-fed with the filtered own state, the teammates' last reports and the runtime's sensor table; the
-waypoint from `world_model.dynamics.compass_moves`, the env's move rule.
+The runtime keeps what every policy decides on (the filtered own state, the teammates' last
+reports, the sensor table), holds the UAV while its telemetry is stale, and asks its brain for the
+slot's command otherwise: `PaperBrain` here (the paper's per-UAV LSTM actor on the observation of
+`world_model.encode_observations`, the function the env uses), `FleetBrain` (the fleet policy or
+its tour teacher, `policy_runtime.fleet_runtime`) or `CycleBrain` (`heuristic:cycle`,
+`policy_runtime.planner`). Every brain's compass move becomes a command through one path
+(`PolicyRuntime._move_command`, the env's move rule `world_model.dynamics.compass_moves`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Protocol
 
 import numpy as np
 
-from world_model import HOLD_ACTION, ObservationLayout, WorldModel, encode_observations
+from world_model import HOLD_ACTION, ObservationLayout, Scenario, WorldModel, encode_observations
 from world_model.dynamics import compass_moves
 
+from .artifact import PolicyArtifact
 from .backends import BACKENDS, make_step
 from .estimator import EstimatorConfig, UavEstimator
-
-if TYPE_CHECKING:
-    from .artifact import PolicyArtifact
 
 
 @dataclass(frozen=True)
@@ -101,7 +105,7 @@ class Command:
     """Action index of the policy (None when the policy was not asked)."""
     reason: str
     """"policy", "geofence" (the move would leave the area), "stale telemetry", "no battery reading",
-    "give way" (a teammate with the right of way crosses the UAV's line, `FleetRuntime._give_way`),
+    "give way" (a teammate with the right of way crosses the UAV's line, `FleetBrain._give_way`),
     "takeoff" (at H before the slot the mission's plan begins, `uav.takeoff_slots`: held over its start)."""
     logits: np.ndarray | None = None
     """The actor's logits for this decision."""
@@ -110,19 +114,40 @@ class Command:
     "" = it kept its target), for the decision log."""
 
 
+class Brain(Protocol):
+    """What decides for a `PolicyRuntime`: made for a mission (`make_brain`), then bound to the one
+    runtime whose picture it reads and whose `_move_command` its moves go through."""
+
+    scenario: Scenario
+    """The mission it flies (the runtime's scenario)."""
+
+    def bind(self, rt: PolicyRuntime) -> None:
+        """Take up the runtime it decides for (once, when the runtime is made)."""
+
+    def reset(self) -> None:
+        """A new mission or a reconnect: forget what it remembers (LSTM state, plan progress, targets)."""
+
+    def warm_up(self) -> None:
+        """Compute or run once what the first decision would otherwise wait for, then forget it."""
+
+    def choose(self, t_s: float, slot: int) -> Command:
+        """The slot's command, with the runtime's telemetry fresh (own fix and battery)."""
+
+    def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
+        """Where another UAV's autopilot is flying to; False if the report is refused."""
+
+    def status(self) -> dict:
+        """What it shows in the runtime's status (its "backend" among it)."""
+
+
 class PolicyRuntime:
-    artifact: Any
-    """What the runtime flies: a PolicyArtifact here; a FleetArtifact (FleetRuntime) or None (PlannerRuntime)."""
+    """The control loop of one UAV: inputs, estimator, stale-telemetry holds, one command per slot
+    from its `brain`."""
 
-    def __init__(self, artifact: PolicyArtifact, uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
-        self._init_inputs(artifact.scenario, uav_index, cfg)
-        self.artifact = artifact
-        if self.layout.dim != artifact.obs_dim:
-            raise ValueError(f"observation layout has {self.layout.dim} features, the policy expects {artifact.obs_dim}")
-        self.step = make_step(artifact, uav_index, cfg.backend)
-
-    def _init_inputs(self, sc, uav_index: int, cfg: RuntimeConfig) -> None:
-        """Estimator, sensor table and teammates: what every runtime keeps, whatever decides."""
+    def __init__(self, brain: Brain | PolicyArtifact, uav_index: int, cfg: RuntimeConfig = RuntimeConfig()):
+        """`brain`: what decides (`make_brain`); a paper-policy artifact flies its actor (`PaperBrain`)."""
+        self.brain: Brain = PaperBrain(brain) if isinstance(brain, PolicyArtifact) else brain
+        sc = self.brain.scenario
         self.cfg = cfg.validate()
         self.scenario = sc
         self.model = WorldModel.from_scenario(sc)
@@ -144,18 +169,18 @@ class PolicyRuntime:
         self.sensor_seen = np.zeros(S, dtype=bool)  # any beacon (radio or fleet) so far
         self.heard_t = np.full(S, -np.inf)  # time of the last radio beacon
         self.agent_index = np.array([[uav_index]])
-        self.rng = np.random.default_rng(cfg.seed)
         self._alive_one = np.ones((1, 1), dtype=bool)
         self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0, "bad_battery": 0}
         self.stale = False
+        self.brain.bind(self)
 
     # --- lifecycle ----------------------------------------------------------------------------
     def reset_memory(self) -> None:
-        """Zero the LSTM state: at mission start and after a reconnect."""
-        self.step.reset()
+        """At mission start and after a reconnect: the brain forgets (LSTM state, plan, targets)."""
+        self.brain.reset()
 
     def reset(self) -> None:
-        """Forget everything (new mission): LSTM state, estimator, sensor table, teammates."""
+        """Forget everything (new mission): the brain's memory, estimator, sensor table, teammates."""
         self.reset_memory()
         self.est.reset()
         self.sensor_seen[:] = False
@@ -165,23 +190,8 @@ class PolicyRuntime:
         self.mate_heard_s[:] = -np.inf
 
     def warm_up(self) -> None:
-        """Run the encoder and the actor once on a blank picture, then forget it: the first real
-        decision must not pay for the encoder's JIT compilation or the backend's first call (a
-        lockstep world would time out on it)."""
-        saved = (self.fleet_pos.copy(), self.fleet_energy.copy(), self.fleet_alive.copy())
-        self.step(
-            encode_observations(
-                self.layout,
-                *saved,
-                np.array([0]),
-                self.sensor_pos,
-                self.sensor_age,
-                self.sensor_ok,
-                agent_index=self.agent_index,
-                sensor_known=np.zeros((1, 1, self.sensor_age.shape[1]), dtype=bool),
-            )
-        )
-        self.reset_memory()
+        """Before the first decision (a lockstep world would time out on a slow first one)."""
+        self.brain.warm_up()
 
     # --- inputs -------------------------------------------------------------------------------
     def on_fix(self, t_s: float, pos_m, vel_mps=None) -> bool:
@@ -235,17 +245,21 @@ class PolicyRuntime:
 
     def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
         """Where another UAV's autopilot is flying to (POSITION_TARGET_LOCAL_NED); only
-        target-level policies use it."""
-        return True
+        target-level brains use it."""
+        return self.brain.on_teammate_target(t_s, index, target_m)
 
     # --- decision -----------------------------------------------------------------------------
-    def observation(self, t_s: float, slot: int) -> np.ndarray:
-        """The encoder's (1, 1, D) observation of this UAV at t_s."""
+    def own_state(self, t_s: float) -> None:
+        """The filtered own position and battery at t_s into the fleet arrays."""
         pos, _ = self.est.position(t_s)
         u = self.uav
         self.fleet_pos[0, u] = pos
         self.fleet_energy[0, u] = self.est.energy_j(t_s)
         self.fleet_alive[0, u] = True
+
+    def observation(self, t_s: float, slot: int) -> np.ndarray:
+        """The encoder's (1, 1, D) observation of this UAV at t_s."""
+        self.own_state(t_s)
         age = self.sensor_age + (t_s - self.sensor_age_t)[None]  # ages grow with time between reports
         known = ((t_s - self.heard_t) <= self.cfg.heard_timeout_s)[None, None]
         return encode_observations(
@@ -275,19 +289,7 @@ class PolicyRuntime:
         self.stale = False
         if math.isnan(self.est.energy_j(t_s)):
             return self._hold(slot, "no battery reading", self.est.position(t_s)[0])
-        return self._choose(t_s, slot)
-
-    def _choose(self, t_s: float, slot: int) -> Command:
-        """The actor's move, once the telemetry is fresh."""
-        lg = self.step(self.observation(t_s, slot))
-        if self.cfg.deterministic:
-            action = int(lg.argmax())
-        else:
-            p = np.exp(lg - lg.max())
-            action = int(self.rng.choice(len(p), p=p / p.sum()))
-        return self._move_command(
-            slot, self.fleet_pos[:, self.uav : self.uav + 1], action, "policy", lg.copy(), hold_action_holds=True
-        )
+        return self.brain.choose(t_s, slot)
 
     def _move_command(
         self,
@@ -297,7 +299,7 @@ class PolicyRuntime:
         reason: str,
         logits: np.ndarray | None = None,
         hold_action_holds: bool = False,
-        ahead=None,
+        ahead: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> Command:
         """One compass move from `here` (1, 1, 2) as the slot's command, the one path every brain's
         move takes: a move the flight area refuses holds where the move rule leaves the UAV
@@ -316,7 +318,61 @@ class PolicyRuntime:
             "uav": self.uav,
             "stale_telemetry": self.stale,
             "fixes_rejected": self.est.rejected_total,
-            "sensors_known": int(self.sensor_seen.sum()),
-            "backend": self.step.name,
+            **self.brain.status(),
             **self.counters,
         }
+
+
+class PaperBrain:
+    """The paper policy: the artifact's per-UAV LSTM actor on the encoder's observation."""
+
+    def __init__(self, artifact: PolicyArtifact):
+        self.artifact = artifact
+        self.scenario = artifact.scenario
+
+    def bind(self, rt: PolicyRuntime) -> None:
+        if rt.layout.dim != self.artifact.obs_dim:
+            raise ValueError(f"observation layout has {rt.layout.dim} features, the policy expects {self.artifact.obs_dim}")
+        self.rt = rt
+        self.step = make_step(self.artifact, rt.uav, rt.cfg.backend)
+        self.rng = np.random.default_rng(rt.cfg.seed)
+
+    def reset(self) -> None:
+        """Zero the LSTM state."""
+        self.step.reset()
+
+    def warm_up(self) -> None:
+        """Run the encoder and the actor once on a blank picture, then forget it: the first real
+        decision must not pay for the encoder's JIT compilation or the backend's first call."""
+        rt = self.rt
+        saved = (rt.fleet_pos.copy(), rt.fleet_energy.copy(), rt.fleet_alive.copy())
+        self.step(
+            encode_observations(
+                rt.layout,
+                *saved,
+                np.array([0]),
+                rt.sensor_pos,
+                rt.sensor_age,
+                rt.sensor_ok,
+                agent_index=rt.agent_index,
+                sensor_known=np.zeros((1, 1, rt.sensor_age.shape[1]), dtype=bool),
+            )
+        )
+        self.reset()
+
+    def choose(self, t_s: float, slot: int) -> Command:
+        """The actor's move."""
+        rt = self.rt
+        lg = self.step(rt.observation(t_s, slot))
+        if rt.cfg.deterministic:
+            action = int(lg.argmax())
+        else:
+            p = np.exp(lg - lg.max())
+            action = int(self.rng.choice(len(p), p=p / p.sum()))
+        return rt._move_command(slot, rt.fleet_pos[:, rt.uav : rt.uav + 1], action, "policy", lg.copy(), hold_action_holds=True)
+
+    def on_teammate_target(self, t_s: float, index: int, target_m) -> bool:
+        return True  # a per-slot policy: where a teammate flies to is not in its observation
+
+    def status(self) -> dict:
+        return {"sensors_known": int(self.rt.sensor_seen.sum()), "backend": self.step.name}

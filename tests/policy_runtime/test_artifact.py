@@ -244,7 +244,8 @@ def test_a_changed_or_added_member_or_an_edited_scenario_is_refused_everywhere(e
         assert main(["evaluate", "--policy", str(path), "--episodes", "1", "--no-bound"]) == 2, name
         assert re.search(match, capsys.readouterr().err), name
     # the runtime refuses it too, before it flies
-    from policy_runtime.process import Pilot, RuntimeProcessConfig
+    from policy_runtime.pilot import Pilot
+    from policy_runtime.process_config import RuntimeProcessConfig
 
     with pytest.raises(ValueError, match="member actor.onnx does not match"):
         Pilot(RuntimeProcessConfig(policy=str(cases["actor.onnx"][0]), sysid=1), transport=None, clock="world")

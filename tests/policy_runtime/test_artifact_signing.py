@@ -268,7 +268,8 @@ def test_evaluate_cli_with_a_trusted_key_refuses_an_unsigned_artifact_and_a_chec
 
 def test_the_runtime_takes_a_trusted_key(keys, signed, capsys):
     from lbdsil.cli import main
-    from policy_runtime.process import Pilot, RuntimeProcessConfig
+    from policy_runtime.pilot import Pilot
+    from policy_runtime.process_config import RuntimeProcessConfig
 
     with pytest.raises(SystemExit):
         main(["runtime", "--help"])

@@ -65,7 +65,7 @@ def test_target_waypoints_send_the_goal_itself(artifact):
     for mode in ("target", "slot"):
         cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints=mode)
         rt = FleetRuntime(art, sc, 0, cfg)
-        rt.chooser = TourTeacher()  # a known chooser: the waypoint logic is what is tested
+        rt.brain.chooser = TourTeacher()  # a known chooser: the waypoint logic is what is tested
         model = rt.model
         cmds = []
         pos = model.start_pos_m.copy()
@@ -85,9 +85,9 @@ def test_target_waypoints_send_the_goal_itself(artifact):
             )
         out[mode] = (cmds, rt)
     cmds, rt = out["target"]
-    tgt = int(rt.driver.layer.target[0, 0])
+    tgt = int(rt.brain.driver.layer.target[0, 0])
     assert tgt < rt.model.n_sensor
-    goal = rt.driver.layer.goal_m[0, tgt]
+    goal = rt.brain.driver.layer.goal_m[0, tgt]
     assert all(np.allclose(c.target_m, goal) for c in cmds)
     assert np.hypot(*(goal - rt.model.start_pos_m[0])) > 20.0
     steps = [c.target_m for c in out["slot"][0]]
@@ -102,14 +102,14 @@ def test_a_guided_target_is_led_beyond_its_touch_point(artifact):
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target", target_lead_m=10.0)
     rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 0, cfg)
     goal = np.array([100.0, 50.0])
-    assert np.array_equal(rt._led(goal - [30.0, 0.0], goal), goal)
-    assert np.allclose(rt._led(goal - [8.0, 0.0], goal), goal + [10.0, 0.0])
-    assert np.allclose(rt._led(goal - [3.0, 1.5], goal), goal + [10.0, 0.0])  # fixed for this goal
-    assert np.allclose(rt._led(goal + [4.0, 0.0], goal), goal + [10.0, 0.0])
-    assert np.array_equal(rt._led(goal + [6.0, 0.0], goal), goal)  # past: back to it
-    assert np.array_equal(rt._led(goal - [2.0, 0.0], goal), goal)  # ... for good
+    assert np.array_equal(rt.brain._led(goal - [30.0, 0.0], goal), goal)
+    assert np.allclose(rt.brain._led(goal - [8.0, 0.0], goal), goal + [10.0, 0.0])
+    assert np.allclose(rt.brain._led(goal - [3.0, 1.5], goal), goal + [10.0, 0.0])  # fixed for this goal
+    assert np.allclose(rt.brain._led(goal + [4.0, 0.0], goal), goal + [10.0, 0.0])
+    assert np.array_equal(rt.brain._led(goal + [6.0, 0.0], goal), goal)  # past: back to it
+    assert np.array_equal(rt.brain._led(goal - [2.0, 0.0], goal), goal)  # ... for good
     edge = np.array([sc.area.radius_m - 10.0, 0.0])  # 10 m inside the area
-    sent = rt._led(edge - [6.0, 0.0], edge)
+    sent = rt.brain._led(edge - [6.0, 0.0], edge)
     assert np.allclose(sent, edge + [5.0, 0.0])  # half the lead: 5 m inside, past the 4 m margin
     with pytest.raises(ValueError, match="target_lead_m needs waypoints = target"):
         RuntimeConfig(target_lead_m=10.0).validate()
@@ -127,30 +127,30 @@ def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact
     sc = make_scenario()
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
     rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 2, cfg)
-    assert rt.protect_m == pytest.approx(sc.uav.min_separation_m + 2.0)
+    assert rt.brain.protect_m == pytest.approx(sc.uav.min_separation_m + 2.0)
     pos, goal = np.array([0.0, -1.0]), np.array([200.0, -1.0])  # due east
     rt.fleet_alive[0] = True
     rt.fleet_pos[0] = [[300.0, 300.0], [-300.0, 300.0], pos, [-300.0, -300.0]]
-    assert rt._give_way(0.0, pos, goal) == (goal, "policy")  # nobody near
+    assert rt.brain._give_way(0.0, pos, goal) == (goal, "policy")  # nobody near
     rt.fleet_pos[0, 1] = [2.0, -0.5]  # UAV 1 hovers 2 m ahead, on the line
     for _ in range(GIVE_WAY_SLOTS):
-        target, reason = rt._give_way(0.0, pos, goal)
+        target, reason = rt.brain._give_way(0.0, pos, goal)
         assert reason == "give way" and np.array_equal(target, pos)
-    assert rt._give_way(0.0, pos, goal)[1] == "policy"  # then it flies on
+    assert rt.brain._give_way(0.0, pos, goal)[1] == "policy"  # then it flies on
     rt.fleet_pos[0, 1] = [300.0, 300.0]
     rt.fleet_pos[0, 3] = [2.0, -0.5]  # a higher index: its business
-    assert rt._give_way(0.0, pos, goal)[1] == "policy"
+    assert rt.brain._give_way(0.0, pos, goal)[1] == "policy"
     rt.fleet_pos[0, 3] = [-300.0, -300.0]
     rt.fleet_pos[0, 0] = [6.0, -1.0]  # UAV 0 heads west, through this one
     rt.on_teammate_target(0.0, 0, [-200.0, -1.0])
-    assert rt._give_way(0.0, pos, goal) == (pytest.approx(pos), "give way")  # it hovers
-    rt.mate_target.clear()  # the same from its replica's goal
-    L = rt.driver.layer
+    assert rt.brain._give_way(0.0, pos, goal) == (pytest.approx(pos), "give way")  # it hovers
+    rt.brain.mate_target.clear()  # the same from its replica's goal
+    L = rt.brain.driver.layer
     L.target[0, 0], L.flight_goal = 5, np.tile([-200.0, -1.0], (1, 4, 1))
-    assert rt._give_way(0.0, pos, goal)[1] == "give way"
+    assert rt.brain._give_way(0.0, pos, goal)[1] == "give way"
     L.target[0, 0] = -1
     rt.fleet_pos[0, 0] = [1.0, 0.5]  # hovering beside it, no target
-    assert rt._give_way(0.0, pos, np.array([-200.0, -1.0]))[1] == "policy"  # flying away from it
+    assert rt.brain._give_way(0.0, pos, np.array([-200.0, -1.0]))[1] == "policy"  # flying away from it
 
 
 def test_runtime_refuses_a_world_outside_the_ranges(artifact):
@@ -191,10 +191,10 @@ def test_a_runtime_restarted_mid_mission_takes_up_the_fleets_tour_where_it_is(ar
             rt.on_teammate(t, v, p[v], 20000.0, True)
         rt.decide(t, slot)
     # the same tour as a runtime that started with the mission, entered at the nearest sensors
-    np.testing.assert_array_equal(late.driver.tour_pos, fresh.driver.tour_pos)
-    np.testing.assert_array_equal(late.driver.entry_sensor, fresh.driver.entry_sensor)
+    np.testing.assert_array_equal(late.brain.driver.tour_pos, fresh.brain.driver.tour_pos)
+    np.testing.assert_array_equal(late.brain.driver.entry_sensor, fresh.brain.driver.entry_sensor)
     near = np.argmin(np.hypot(*(model.sensor_layout()[None] - pos[:, None]).transpose(2, 0, 1)), axis=1)
-    np.testing.assert_array_equal(late.driver.layer.last_sensor[0], near)
+    np.testing.assert_array_equal(late.brain.driver.layer.last_sensor[0], near)
 
 
 def _feed(rt, t: float, pos: np.ndarray, silent: tuple[int, ...] = ()) -> None:
@@ -220,12 +220,12 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
 
     on_time, late = FleetRuntime(art, sc, 1, EXACT), FleetRuntime(art, sc, 1, EXACT)
     for rt, slot in ((on_time, 0), (late, first_slot)):
-        rt.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
+        rt.brain.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
         _feed(rt, float(slot), rt.model.start_pos_m)
         rt.decide(float(slot), slot)
-    np.testing.assert_array_equal(late.driver.layer.last_sensor, on_time.driver.layer.last_sensor)
-    np.testing.assert_array_equal(late.driver.layer.target, on_time.driver.layer.target)
-    assert len(set(late.driver.layer.target[0].tolist())) == 4  # four UAVs, four targets
+    np.testing.assert_array_equal(late.brain.driver.layer.last_sensor, on_time.brain.driver.layer.last_sensor)
+    np.testing.assert_array_equal(late.brain.driver.layer.target, on_time.brain.driver.layer.target)
+    assert len(set(late.brain.driver.layer.target[0].tolist())) == 4  # four UAVs, four targets
 
 
 def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(artifact):
@@ -241,7 +241,7 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     base = FleetRuntime(art, sc, 2, EXACT)
-    tour = base.mission_tour()
+    tour = base.brain.mission_tour()
     start = base.model.start_pos_m
     goal = tour.goal_m[tour.entries]
     # an entry route of one bend each: 60 m off the straight way, half way there
@@ -255,10 +255,10 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
     runs = {}
     for name, slot, where in (("with them", 34, start), ("late", 40, pos)):
         rt = FleetRuntime(art, sc, 2, EXACT, tour=tour)
-        rt.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
+        rt.brain.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
         _feed(rt, float(slot), where)
         rt.decide(float(slot), slot)
-        runs[name] = rt.driver.layer
+        runs[name] = rt.brain.driver.layer
     L, ref = runs["late"], runs["with them"]
     np.testing.assert_array_equal(L.target, ref.target)
     np.testing.assert_array_equal(L.target[0], tour.entries)  # everyone flies to its entry
@@ -279,18 +279,18 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
     for me, mate in ((1, 0), (0, 1)):
         rt = FleetRuntime(art, sc, me, cfg)
-        rt.chooser = TourTeacher()
+        rt.brain.chooser = TourTeacher()
         pos = rt.model.start_pos_m.copy()
         _feed(rt, 0.0, pos)
         first = rt.decide(0.0, 0)
-        mine = int(rt.driver.layer.target[0, me])
+        mine = int(rt.brain.driver.layer.target[0, me])
         assert mine < rt.model.n_sensor
         # the teammate flies to the same point (the touch point: this UAV's own command may be to
         # give way, the teammates starting 2 m apart)
-        rt.on_teammate_target(0.5, mate, rt.driver.layer.goal_m[0, mine])
+        rt.on_teammate_target(0.5, mate, rt.brain.driver.layer.goal_m[0, mine])
         _feed(rt, 1.0, pos)
         second = rt.decide(1.0, 1)
-        assert int(rt.driver.layer.target[0, me]) == mine and int(rt.driver.layer.target[0, mate]) == mine
+        assert int(rt.brain.driver.layer.target[0, me]) == mine and int(rt.brain.driver.layer.target[0, mate]) == mine
         np.testing.assert_array_equal(second.target_m, first.target_m)
         assert rt.counters["teammate_targets_adopted"] == 1
 
@@ -305,7 +305,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
     got = {}
     for lost in (False, True):
         rt = FleetRuntime(art, sc, 1, EXACT)
-        rt.chooser = TourTeacher()
+        rt.brain.chooser = TourTeacher()
         pos = rt.model.start_pos_m
         rt.on_fix(0.0, pos[1])
         rt.on_battery(0.0, 20000.0)
@@ -319,7 +319,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
             entry = got[False]
             rt.sensor_seen[entry] = False
         rt.decide(0.0, 0)
-        got[lost] = int(rt.driver.layer.target[0, 1])
+        got[lost] = int(rt.brain.driver.layer.target[0, 1])
     assert got[True] == got[False] < sc.sensors.count
 
 
@@ -358,11 +358,11 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
     rt = FleetRuntime(art, sc, 1, cfg)
-    rt.chooser = TourTeacher()
+    rt.brain.chooser = TourTeacher()
     pos = rt.model.start_pos_m.copy()
     _feed(rt, 0.0, pos)
     rt.decide(0.0, 0)
-    L = rt.driver.layer
+    L = rt.brain.driver.layer
     mate, last, real, guess = 2, 7, 12, 30
     # a bent route into sensor `real` from `last`, two bends (NaN-padded to the layer's K)
     K = max(L.via_m.shape[2], 2)
@@ -379,17 +379,17 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     # the same bend from another predecessor names nothing: the guess stands
     L.last_sensor[0, mate] = last + 1
     rt.on_teammate_target(0.5, mate, (40.0, -20.0))
-    rt._adopt_reported_targets(0.6)
+    rt.brain._adopt_reported_targets(0.6)
     assert int(L.target[0, mate]) == guess and rt.counters["teammate_targets_adopted"] == 0
     L.last_sensor[0, mate] = last
     rt.on_teammate_target(0.7, mate, (60.0, -35.0))  # its second bend
-    rt._adopt_reported_targets(0.8)
+    rt.brain._adopt_reported_targets(0.8)
     assert int(L.target[0, mate]) == real and rt.counters["teammate_targets_adopted"] == 1
     assert int(L.route_k[0, mate]) == 1 and bool(L.via_active[0, mate])
     np.testing.assert_array_equal(L.route[0, mate, :2], [[40.0, -20.0], [60.0, -35.0]])
     # then its touch point: straight there, no route left
     rt.on_teammate_target(0.9, mate, L.goal_m[0, 5])
-    rt._adopt_reported_targets(1.0)
+    rt.brain._adopt_reported_targets(1.0)
     assert int(L.target[0, mate]) == 5 and not bool(L.via_active[0, mate])
 
 
@@ -401,14 +401,14 @@ def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
     for slot in range(3):
         _feed(rt, float(slot), pos)
         rt.decide(float(slot), slot)
-    assert rt.fleet_alive[0].all() and rt.driver.respaced == 0
+    assert rt.fleet_alive[0].all() and rt.brain.driver.respaced == 0
     quiet = int(lost_s) + 3
     for slot in range(3, 3 + quiet):
         _feed(rt, float(slot), pos, silent=(2,))  # teammate 2's reports stop after slot 2
         rt.decide(float(slot), slot)
         assert rt.fleet_alive[0, 2] == (slot - 2.0 <= lost_s)
-    assert rt.counters["teammates_lost"] == 1 and rt.driver.respaced == 1
+    assert rt.counters["teammates_lost"] == 1 and rt.brain.driver.respaced == 1
     slot = 3 + quiet
     _feed(rt, float(slot), pos)  # heard again: back in the fleet, re-spaced again
     rt.decide(float(slot), slot)
-    assert rt.fleet_alive[0].all() and rt.driver.respaced == 2
+    assert rt.fleet_alive[0].all() and rt.brain.driver.respaced == 2

@@ -14,7 +14,8 @@ from planning.plan_file import load_plan, write_plan
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from policy_runtime.fleet_runtime import FleetRuntime
-from policy_runtime.process import Pilot, RuntimeProcessConfig
+from policy_runtime.pilot import Pilot
+from policy_runtime.process_config import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from tests.conftest import PAPER_TOML, ROOT, make_scenario
 from training.export import export_fleet
@@ -67,7 +68,7 @@ def test_a_runtime_with_the_plan_decides_as_one_without(fleet):
         assert (a.kind, a.action, a.reason) == (b.kind, b.action, b.reason)
         np.testing.assert_array_equal(a.target_m, b.target_m)
         pos[1] = a.target_m
-    np.testing.assert_array_equal(given.driver.layer.target, own.driver.layer.target)
+    np.testing.assert_array_equal(given.brain.driver.layer.target, own.brain.driver.layer.target)
     assert given.status()["fleet_decisions"] == own.status()["fleet_decisions"] > 0
     assert given.status()["tour_from_plan"] and not own.status()["tour_from_plan"]
 
@@ -76,7 +77,7 @@ def test_the_runtime_process_loads_the_plan_and_refuses_another_missions(fleet, 
     path, plan = fleet
     cfg = RuntimeProcessConfig(policy=str(path), sysid=2, scenario=ScenarioRef(path=str(PAPER_TOML)), plan=str(plan))
     pilot = Pilot(cfg.validate(), _NoTransport(), clock="world")
-    assert pilot.rt.tour is not None and pilot.rt.tour.source.startswith("tspn")
+    assert pilot.rt.brain.tour is not None and pilot.rt.brain.tour.source.startswith("tspn")
     assert cfg.jit_mode() == "python"
     other = RuntimeProcessConfig(
         policy=str(path),
@@ -169,8 +170,8 @@ def test_a_cycle_plan_file_is_the_plan_the_runtime_computes_and_other_settings_a
     )
     cfg = RuntimeProcessConfig(policy="heuristic:cycle", sysid=2, scenario=ref, plan=str(out)).validate()
     assert cfg.jit_mode() == "python"  # nothing to plan at start: no numba
-    flown = Pilot(cfg, _NoTransport(), clock="world").rt.plan
-    computed = PlannerRuntime("heuristic:cycle", ref.load(), 1).plan
+    flown = Pilot(cfg, _NoTransport(), clock="world").rt.brain.plan
+    computed = PlannerRuntime("heuristic:cycle", ref.load(), 1).brain.plan
     for name in ("cycle_m", "entries_m", "entry_next", "virtual_arc_m"):
         np.testing.assert_array_equal(getattr(flown, name), getattr(computed, name))
     for name in ("period_s", "predicted_peak_s", "length_m", "margin_m", "variant", "simulated_peak_s", "simulated_deaths"):

@@ -52,8 +52,8 @@ def test_planner_runtime_restarted_mid_mission_rejoins_its_schedule():
     rt.on_fix(120.0, [-150.0, 200.0])
     rt.on_battery(120.0, 15000.0)
     first = rt.decide(120.0, 120)
-    target = rt.controller.followers[1].b  # the scheduled point it heads for, on the cycle
-    a, b = rt.plan.cycle_m, np.roll(rt.plan.cycle_m, -1, axis=0)
+    target = rt.brain.controller.followers[1].b  # the scheduled point it heads for, on the cycle
+    a, b = rt.brain.plan.cycle_m, np.roll(rt.brain.plan.cycle_m, -1, axis=0)
     f = np.clip(np.einsum("ij,ij->i", target - a, b - a) / np.maximum(np.einsum("ij,ij->i", b - a, b - a), 1e-12), 0, 1)
     assert first.kind == "move" and np.hypot(*(a + f[:, None] * (b - a) - target).T).min() < 1e-6
     assert np.hypot(*(first.target_m - np.array([-150.0, 200.0]))) == pytest.approx(5.0)
@@ -109,7 +109,7 @@ def test_a_planner_runtime_that_begins_at_its_start_flies_the_plans_join_from_th
     start = WorldModel.from_scenario(sc).start_pos_m
     on_time, late = (PlannerRuntime("heuristic:cycle", sc, 1, NOISE_FREE) for _ in range(2))
     np.testing.assert_array_equal(_fly(late, start[1], range(34, 94)), _fly(on_time, start[1], range(60)))
-    assert late.begin_slot == 34 and on_time.begin_slot == 0
+    assert late.brain.begin_slot == 34 and on_time.brain.begin_slot == 0
 
 
 def test_a_planner_runtime_planned_for_a_ground_start_counts_its_schedule_as_the_env(square, monkeypatch):
@@ -132,11 +132,11 @@ def test_a_planner_runtime_planned_for_a_ground_start_counts_its_schedule_as_the
         seen.clear()
         rt = PlannerRuntime("heuristic:cycle", ground, 1, NOISE_FREE)
         np.testing.assert_array_equal(_fly(rt, start[1], range(begin, begin + 40)), airborne)
-        assert seen == list(range(20, 60)) and rt.begin_slot == begin
+        assert seen == list(range(20, 60)) and rt.brain.begin_slot == begin
     restarted = PlannerRuntime("heuristic:cycle", ground, 1, NOISE_FREE)
     seen.clear()
     _fly(restarted, np.array([-150.0, 200.0]), [120])
-    assert seen == [120] and restarted.begin_slot == 20
+    assert seen == [120] and restarted.brain.begin_slot == 20
 
 
 def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(square):
@@ -157,8 +157,8 @@ def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(squa
     np.testing.assert_allclose(ahead - start[0], LOOKAHEAD_STEPS * (one - start[0]))
     R = sc.area.radius_m
     edge = np.array([R - 7.0, 0.0])
-    np.testing.assert_allclose(ahead_rt._ahead(edge, edge + [5.0, 0.0]), edge + [5.0, 0.0])  # one move: 2 m inside
-    np.testing.assert_allclose(ahead_rt._ahead(edge - [5.0, 0.0], edge), edge + [5.0, 0.0])  # two fit
+    np.testing.assert_allclose(ahead_rt.brain._ahead(edge, edge + [5.0, 0.0]), edge + [5.0, 0.0])  # one move: 2 m inside
+    np.testing.assert_allclose(ahead_rt.brain._ahead(edge - [5.0, 0.0], edge), edge + [5.0, 0.0])  # two fit
 
 
 def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(square):
@@ -185,8 +185,8 @@ def test_a_planner_runtime_budgets_the_wind_it_is_given(square):
 
     sc = make_scenario(*SHORT)
     rt = PlannerRuntime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, guard_wind_mps=6.0))
-    assert square[-1].guard.wind_mps == 6.0 and rt.plan_cfg.guard.wind_mps == 6.0
+    assert square[-1].guard.wind_mps == 6.0 and rt.brain.plan_cfg.guard.wind_mps == 6.0
     assert (
-        rt.controller.rules[0].guard.j_per_m
-        > PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE).controller.rules[0].guard.j_per_m
+        rt.brain.controller.rules[0].guard.j_per_m
+        > PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE).brain.controller.rules[0].guard.j_per_m
     )

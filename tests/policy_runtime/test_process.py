@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from policy_runtime.mission import Phase
-from policy_runtime.process import Pilot, RuntimeProcessConfig
+from policy_runtime.pilot import Pilot
+from policy_runtime.process_config import RuntimeProcessConfig
 from tests.conftest import ROOT
 
 POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
@@ -69,7 +70,7 @@ def test_peak_rss_is_the_runtimes_own_not_its_launchers():
     import sys
 
     ballast = b"\x01" * (600 * 2**20)  # this process: 600 MB more, resident
-    code = "from policy_runtime.process import peak_rss_mb; print(peak_rss_mb())"
+    code = "from policy_runtime.pilot import peak_rss_mb; print(peak_rss_mb())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     own = float(out.stdout.strip())
     assert 20 < own < 400, own  # the imports of a runtime: ~100 MB, never the parent's 600+

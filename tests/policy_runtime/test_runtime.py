@@ -211,9 +211,9 @@ def test_reset_memory_zeroes_the_lstm_state():
     rt = PolicyRuntime(load_artifact(SHIPPED, sc), 0, NOISE_FREE)
     _ready(rt, 0.0, [0.0, 0.0])
     rt.decide(0.0, 0)
-    assert rt.step.state_norm() > 0
+    assert rt.brain.step.state_norm() > 0
     rt.reset_memory()
-    assert rt.step.state_norm() == 0
+    assert rt.brain.step.state_norm() == 0
 
 
 def test_bench_runtime_reports_latency_percentiles():
@@ -245,4 +245,4 @@ def test_warm_up_leaves_no_trace():
     sc = make_scenario()
     rt = PolicyRuntime(load_artifact(SHIPPED, sc), 0, NOISE_FREE)
     rt.warm_up()
-    assert rt.step.state_norm() == 0 and rt.status()["decisions"] == 0 and not rt.est.initialised
+    assert rt.brain.step.state_norm() == 0 and rt.status()["decisions"] == 0 and not rt.est.initialised
