@@ -23,6 +23,7 @@ import numpy as np
 from wire import dialect
 from wire.addresses import parse_clock
 from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
+from wire.messages import MESSAGE_VERSION, ClockTick
 from wire.signing import ReplayWindow, Verifier, keep_time, sign_outgoing
 from world_model import jit
 
@@ -198,7 +199,7 @@ class Pilot:
         if entry is not None:
             self.mission.on_ack(entry.name, self.v)
 
-    def handle_tick(self, tick: dict) -> None:
+    def handle_tick(self, tick: object) -> None:
         """The world's clock: episode end and a fallback trigger if our report of the slot was lost.
         (Ticks and frames come through different subscriptions, so a tick may overtake the slot's
         frames: it never triggers a decision on its own straight away.)
@@ -208,14 +209,15 @@ class Pilot:
         the vehicle's time; the episode ends only when the vehicle's time has reached it too; a clock
         that goes back is ignored (a restarted world shows in the vehicle's time, which restarts the
         runtime). Anything else is counted in `bad_clock`, never fatal."""
-        slot = tick.get("slot") if isinstance(tick, dict) else None
-        speed = tick.get("clock", "lockstep") if isinstance(tick, dict) else None
         T = self.sc.time.episode_slots
         try:
-            factor = parse_clock(str(speed))
-        except ValueError:
-            factor = None
-        if isinstance(slot, bool) or not isinstance(slot, int) or not 0 <= slot <= T or factor is None:
+            decoded = ClockTick.decode(tick)
+            factor = parse_clock(decoded.clock)
+        except ValueError:  # MessageError too: not a clock tick, or a clock mode we do not know
+            self.counters["bad_clock"] += 1
+            return
+        slot = decoded.slot
+        if slot > T:
             self.counters["bad_clock"] += 1
             return
         own = self.telemetry.slot_of(self.v.last_time_ms) if self.v.last_time_ms >= 0 else -1
@@ -399,6 +401,7 @@ class Pilot:
         lat = np.array(self.latency_us) if self.latency_us else np.zeros(1)
         bf = self.v.battery_fraction
         return {
+            "v": MESSAGE_VERSION,  # wire.messages: the world reads a RuntimeReport out of it
             "sysid": self.cfg.sysid,
             "phase": self.phase.value,
             "signing": bool(self.cfg.mavlink_key),

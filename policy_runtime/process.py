@@ -244,7 +244,7 @@ def _loop(
                     if item is not None:  # only what is believed keeps the world alive: junk on the key does not
                         heard = time.monotonic()
                     for p in pilots.values():
-                        p.handle_tick(item)  # type: ignore[arg-type]
+                        p.handle_tick(item)
                     continue
                 if kind == "own":
                     msgs = pilots[sysid].handle_sample(item)  # type: ignore[arg-type]

@@ -9,6 +9,7 @@ from policy_runtime.mission import Phase
 from policy_runtime.pilot import Pilot
 from policy_runtime.process_config import RuntimeProcessConfig
 from tests.conftest import ROOT
+from wire.messages import MESSAGE_VERSION, ClockTick, RuntimeReport
 
 POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
 
@@ -16,6 +17,9 @@ POLICY = str(ROOT / "policies" / "paper_mappo_tm.lbdpolicy")
 class _NoTransport:
     def send(self, frame: bytes) -> None:
         raise AssertionError("nothing is sent in these tests")
+
+    def inbox_counters(self) -> dict[str, int]:
+        return {}
 
 
 @pytest.fixture(scope="module")
@@ -26,18 +30,21 @@ def pilot():
 def test_bad_or_implausible_clock_samples_are_counted_and_change_nothing(pilot):
     pilot.restart("test")
     resets = pilot.counters["resets"]
+    ok = {"v": MESSAGE_VERSION, "slot": 0, "sim_time_s": 0.0, "clock": "lockstep"}
     bad = [
         None,
         [],
-        {"slot": float("inf")},
-        {"slot": float("nan")},
-        {"slot": "3"},
-        {"slot": True},
-        {"slot": 10**12},
-        {"slot": -1},
-        {"slot": 2, "clock": "fast"},
-        {"slot": 600},  # the end, while the vehicle's own time says slot -1
-        {"slot": 5},
+        ok | {"slot": float("inf")},
+        ok | {"slot": float("nan")},
+        ok | {"slot": "3"},
+        ok | {"slot": True},
+        ok | {"slot": 10**12},
+        ok | {"slot": -1},
+        ok | {"slot": 2, "clock": "fast"},
+        ok | {"v": 2},  # another version of the message
+        {"slot": 2, "clock": "lockstep"},  # no version, no time
+        ok | {"slot": 600},  # the end, while the vehicle's own time says slot -1
+        ok | {"slot": 5},
     ]  # far ahead of the vehicle's time
     before = pilot.counters["bad_clock"]
     for tick in bad:
@@ -50,17 +57,27 @@ def test_bad_or_implausible_clock_samples_are_counted_and_change_nothing(pilot):
 def test_a_clock_the_vehicle_agrees_with_is_followed(pilot):
     pilot.restart("test")
     before = pilot.counters["bad_clock"]
-    pilot.handle_tick({"slot": 0, "clock": "x20"})
+    pilot.handle_tick(ClockTick(0, 0.0, "x20").encode())
     assert pilot.tick_slot == 0 and pilot.wait_s == pytest.approx(min(0.25, 0.3 * 1.0 / 20))
     pilot.v.last_time_ms = 41_000  # the vehicle's telemetry is at slot 41
-    pilot.handle_tick({"slot": 42, "clock": "lockstep"})
+    pilot.handle_tick(ClockTick(42, 42.0, "lockstep").encode())
     assert pilot.tick_slot == 42
     pilot.v.decided_slot = 42
-    pilot.handle_tick({"slot": 3})  # the clock went back: ignored, no reset
+    pilot.handle_tick(ClockTick(3, 3.0, "lockstep").encode())  # the clock went back: ignored, no reset
     assert pilot.tick_slot == 42 and pilot.counters["bad_clock"] - before == 1
     pilot.v.last_time_ms = 599_000
-    pilot.handle_tick({"slot": 600})
+    pilot.handle_tick(ClockTick(600, 600.0, "lockstep").encode())
     assert pilot.ended
+
+
+def test_the_status_a_pilot_publishes_is_what_the_world_reads_as_its_report(pilot):
+    pilot.restart("test")
+    pilot.counters["targets_sent"], pilot.counters["rejected_replay"] = 7, 2
+    status = pilot.status()
+    report = RuntimeReport.from_status(status)
+    assert status["v"] == MESSAGE_VERSION
+    resets = pilot.counters["resets"]
+    assert report == RuntimeReport(phase=pilot.phase.value, slot=-1, targets_sent=7, resets=resets, rejected_replay=2)
 
 
 def test_peak_rss_is_the_runtimes_own_not_its_launchers():
