@@ -31,7 +31,6 @@ from .brains import make_brain
 from .mission import Event, Mission, MissionConfig, Phase
 from .process_config import RuntimeProcessConfig
 from .runtime import Command, PolicyRuntime
-from .spec import PolicySpec
 from .telemetry import TeammateFeed, TelemetryDecoder, VehicleState
 
 HEARTBEAT_PERIOD_MS = 1000
@@ -92,7 +91,7 @@ class Pilot:
         self.cfg, self.tx = cfg, transport
         self.feed, self.runtimes_in_process = feed, runtimes_in_process
         brain = make_brain(
-            PolicySpec.parse(cfg.policy),
+            cfg.spec,
             cfg.scenario.load() if cfg.scenario.given else None,
             cfg.runtime,
             plan=cfg.plan,

@@ -3,6 +3,7 @@ with which signing, for how long."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -88,12 +89,16 @@ class RuntimeProcessConfig:
     simulator) or "auto" (python, unless the runtime plans at start: heuristic:cycle, or a fleet
     policy without `plan`)."""
 
+    @functools.cached_property
+    def spec(self) -> PolicySpec:
+        """`policy` parsed once (policy_runtime.spec): the kind of policy it names."""
+        return PolicySpec.parse(self.policy)
+
     def plans_at_start(self) -> bool:
         """Whether the runtime computes a plan before it flies (heuristic:cycle; a fleet policy without `plan`)."""
         if self.plan:
             return False
-        spec = PolicySpec.parse(self.policy)
-        return spec.is_heuristic or spec.is_fleet
+        return self.spec.is_heuristic or self.spec.is_fleet
 
     def jit_mode(self) -> str:
         """The mode `jit` selects: "auto" compiles only when the runtime plans at start (and numba is there)."""
@@ -151,13 +156,13 @@ class RuntimeProcessConfig:
             load_key(self.mavlink_key)  # a missing, open or malformed key fails here, not in flight
         check_session_nonce(self.session_nonce)
         if self.trusted_key:
-            if PolicySpec.parse(self.policy).is_heuristic:
+            if self.spec.is_heuristic:
                 raise ValueError(f"trusted_key = {self.trusted_key!r}: policy {self.policy} is no artifact to verify")
             from .artifact_signing import load_public_key
 
             load_public_key(self.trusted_key)
         if self.plan:
-            if not (self.policy == TEACHER_POLICY or self.policy in PLANNERS or PolicySpec.parse(self.policy).is_fleet):
+            if not (self.policy == TEACHER_POLICY or self.policy in PLANNERS or self.spec.is_fleet):
                 raise ValueError(
                     f"plan = {self.plan!r}: only a fleet policy, {TEACHER_POLICY} or "
                     f"{', '.join(PLANNERS)} flies a plan file, not {self.policy}"
