@@ -13,7 +13,8 @@ positions, so a policy runtime computes the same plan as the evaluation):
    P = (L / v + sum_k t_k) / U: the patrol period L / (U v) plus the *mean* join time. The
    entries are the fixed point a_{k+1} = a_k + v (P - t_k) for the best rotation a_1 and UAV order.
 3. A few candidate plans (tracking margins, cycle variants) are flown in the deterministic model
-   (`world_model.BatchedEnv`) and the one with the lowest peak AoI and no death is kept.
+   (`world_model.stepper.SlotStepper`: the physics without observations or rewards) and the one
+   with the lowest peak AoI and no death is kept.
 4. Energy: `planning.safety.EnergyGuard` watches each UAV; if the battery would not last to
    the next pass through the charging area, the UAV detours there, charges and rejoins its
    scheduled place on the cycle.
@@ -542,17 +543,17 @@ def simulate_plan(
     plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: CycleConfig
 ) -> tuple[float, int]:
     """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs)."""
-    # the env only where a plan is flown (a runtime may never fly one)
-    from world_model import BatchedEnv
+    # the physics only: a plan's score is its peak and its deaths, no observation or reward
+    from world_model.stepper import SlotStepper
 
-    env = BatchedEnv(pinned_scenario(scenario, sensor_pos_m, start_pos_m), 1)
-    res = env.reset(0)
-    ctl = FleetController(plan, env.model, start_pos_m, cfg)
-    U = env.n_uav
-    while not res.done.all():
-        w = env.world
+    model = WorldModel.from_scenario(pinned_scenario(scenario, sensor_pos_m, start_pos_m))
+    stepper = SlotStepper(model)
+    w = stepper.reset(stepper.layouts_for(1, 0), seed=0)
+    ctl = FleetController(plan, model, start_pos_m, cfg)
+    U = model.n_uav
+    while not stepper.done:
         acts = np.array(
             [[ctl.act_one(u, w.uav_pos_m[0, u], float(w.uav_energy_j[0, u]), int(w.slot[0])) for u in range(U)]], dtype=np.int64
         )
-        res = env.step(acts)
-    return float(res.info["peak_aoi_s"][0]), int(res.info["dead"][0].sum())
+        stepper.step(acts)
+    return float(w.peak_aoi_s[0]), int((~w.uav_alive[0] & ~w.uav_lost[0]).sum())

@@ -486,26 +486,23 @@ def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour
     formula's best entries) on which the tour teacher, flown in the deterministic model, loses
     no UAV and has the lowest peak AoI: the network imitates that teacher, so the tour that suits
     the teacher suits it. All candidates fly at once, one env copy each."""
-    from world_model import BatchedEnv
+    from world_model import WorldModel
+    from world_model.stepper import SlotStepper
 
     from .cycle import pinned_scenario
 
     cands = _plan_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries)
     cands += _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, both_ways=True)
-    env = BatchedEnv(pinned_scenario(model.scenario, sensor_pos_m, start_pos_m), len(cands))
-    res = env.reset(0)
-    driver = FleetDriver(env.model, len(cands), dataclasses.replace(cfg, tour="tspn"))
+    pinned = WorldModel.from_scenario(pinned_scenario(model.scenario, sensor_pos_m, start_pos_m))
+    stepper = SlotStepper(pinned)
+    w = stepper.reset(stepper.layouts_for(len(cands), 0), seed=0)
+    driver = FleetDriver(pinned, len(cands), dataclasses.replace(cfg, tour="tspn"))
     driver.reset_tours(cands, TourTeacher())
-    while not res.done.all():
-        w = env.world
-        ok = env.model.sensor_operational(w)
-        res = env.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
-    score = [
-        (int(d), float(p), float(m), k)
-        for k, (d, p, m) in enumerate(
-            zip(res.info["dead"].sum(axis=1), res.info["peak_aoi_s"], res.info["mean_aoi_s"], strict=True)
-        )
-    ]
+    while not stepper.done:
+        ok = pinned.sensor_operational(w)
+        stepper.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
+    dead = (~w.uav_alive & ~w.uav_lost).sum(axis=1)
+    score = [(int(d), float(p), float(m), k) for k, (d, p, m) in enumerate(zip(dead, w.peak_aoi_s, w.mean_aoi_s(), strict=True))]
     return cands[min(score)[3]]
 
 

@@ -125,13 +125,29 @@ def _optimise_touch_points(order, centers, radii, area_r, sweeps):  # pragma: no
     return pts
 
 
+_LKH_CACHE: dict[tuple[bytes, int, int], list[int]] = {}
+_LKH_CACHE_SIZE = 1024
+
+
+def _solve_tsp(d_m: np.ndarray, runs: int) -> list[int]:
+    """LKH's closed tour (elkai) over the distance matrix d_m (n, n), in centimetres. Memoised: a plan
+    search asks for the same sub-tour many times (each rosette rotation and portal choice rebuilds
+    its petals), and LKH is deterministic for one matrix."""
+    d_cm = np.rint(d_m * 100.0).astype(np.int64)
+    key = (d_cm.tobytes(), len(d_cm), runs)
+    if key not in _LKH_CACHE:
+        if len(_LKH_CACHE) >= _LKH_CACHE_SIZE:
+            del _LKH_CACHE[next(iter(_LKH_CACHE))]
+        _LKH_CACHE[key] = elkai.DistanceMatrix(d_cm.tolist()).solve_tsp(runs=runs)
+    return list(_LKH_CACHE[key])
+
+
 def _lkh_order(points_m: np.ndarray, runs: int) -> np.ndarray:
     n = len(points_m)
     if n <= 3:
         return np.arange(n)
     d = octagonal_length(points_m[:, None, :] - points_m[None, :, :])
-    tour = elkai.DistanceMatrix(np.rint(d * 100.0).astype(np.int64).tolist()).solve_tsp(runs=runs)
-    return np.asarray(tour[:-1], dtype=np.int64)
+    return np.asarray(_solve_tsp(d, runs)[:-1], dtype=np.int64)
 
 
 def tspn_cycle(
@@ -176,7 +192,7 @@ def tspn_path(start_m: np.ndarray, end_m: np.ndarray, centers_m: np.ndarray, run
     d[:2, 2:] += big  # the tour must use the edge start-end; cut there it is the path
     d[2:, :2] += big
     d[0, 1] = d[1, 0] = 0.0
-    tour = elkai.DistanceMatrix(np.rint(d * 100.0).astype(np.int64).tolist()).solve_tsp(runs=runs)[:-1]
+    tour = _solve_tsp(d, runs)[:-1]
     k = tour.index(0)
     tour = tour[k:] + tour[:k]
     if tour[1] == 1:  # 0 -> 1 -> ... : walk the other way round

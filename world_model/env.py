@@ -10,12 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import WorldModel, WorldState, advance_slot, apply_moves
+from .dynamics import WorldModel, WorldState
 from .metrics import EpisodeMetrics
-from .motion import ShapedMotion, cruise_lead_m
+from .motion import ShapedMotion
 from .observation import ObservationLayout, encode_global_state, encode_observations, global_state_dim, normalised_sensor_xy
 from .rewards import RewardParts, compute_rewards, staleness_potential
 from .scenario import Scenario
+from .stepper import SlotStepper
 
 
 @dataclass
@@ -43,8 +44,7 @@ class BatchedEnv:
         self.n_actions = self.model.n_actions
         self.obs_dim = self.layout.dim
         self.state_dim = global_state_dim(self.model.n_uav, self.model.n_sensor)
-        self.world: WorldState | None = None
-        self.shaped: ShapedMotion | None = None  # dynamics.model = "arducopter": the UAVs' velocities
+        self.stepper = SlotStepper(self.model)  # the physics; this class adds observations and rewards
         self.obs_position_noise_m = 0.0
         self._noise_rng = np.random.default_rng(0)
 
@@ -61,16 +61,12 @@ class BatchedEnv:
 
     def layouts_for(self, seed: int) -> np.ndarray:
         """(B, S, 2) sensor positions for a reset with `seed` (env b uses seed + b if per-episode)."""
-        if self.scenario.sensors.layout == "per_episode":
-            return np.stack([self.model.sensor_layout(seed + b) for b in range(self.num_envs)])
-        return np.broadcast_to(self.model.sensor_layout(), (self.num_envs, self.model.n_sensor, 2))
+        return self.stepper.layouts_for(self.num_envs, seed)
 
     def reset(self, seed: int = 0, start_pos_m: np.ndarray | None = None) -> StepResult:
         """Start a new episode in every env. `start_pos_m` (B, U, 2) replaces the scenario's start
         positions (training-time exploring starts); evaluation leaves it None."""
-        self.world = WorldState.initial(self.model, self.layouts_for(seed), start_pos_m, seed=seed)
-        if self.scenario.dynamics.model == "arducopter":
-            self.shaped = ShapedMotion(self.scenario.dynamics, self.world.uav_pos_m)
+        self.stepper.reset(self.layouts_for(seed), start_pos_m, seed=seed)
         self._sensor_xy = normalised_sensor_xy(self.layout, self.world.sensor_pos_m)
         self.metrics = EpisodeMetrics(self.world)
         self._shaping = self.scenario.reward.staleness_shaping > 0
@@ -83,20 +79,9 @@ class BatchedEnv:
         w = self.world
         if w is None:
             raise RuntimeError("call reset() before step()")
-        if np.any(w.slot >= self.scenario.time.episode_slots):
-            raise RuntimeError("episode is over: call reset()")
-        actions = np.asarray(actions)
         alive_before = w.uav_alive
         energy_before = w.uav_energy_j
-        new_pos, speed, refused = apply_moves(self.model, w, actions)
-        flying = None
-        if self.scenario.uav.takeoff_slots:  # still on the ground or climbing: no move, no part in the slot
-            flying = np.broadcast_to((w.slot >= self.scenario.uav.takeoff_slots)[:, None], w.uav_alive.shape)
-            new_pos = np.where(flying[..., None], new_pos, w.uav_pos_m)
-            refused = refused & flying
-        if self.shaped is not None:
-            new_pos, speed = self._fly_shaped(w, new_pos, flying)
-        ev = advance_slot(self.model, w, new_pos, speed, flying=flying)
+        ev, refused = self.stepper.step(actions)
         shaping = None
         if self._shaping:  # potential-based: Phi(s') - Phi(s), with Phi = 0 after the last slot
             last = w.slot >= self.scenario.time.episode_slots
@@ -115,26 +100,15 @@ class BatchedEnv:
         }
         return self._result(parts, extra=extra)
 
-    def _fly_shaped(self, w: WorldState, move_to_m: np.ndarray, flying: np.ndarray | None):
-        """Each move's kinematic target flown as a guided target by `ShapedMotion`, carried
-        `cruise_lead_m` further along the move (so that a UAV on a straight line keeps v to the
-        slot's end, as a runtime leads a vehicle that brakes at its targets); a hold, a refused move
-        and a UAV on the ground or lost stop where they are. Returns the positions after the slot
-        and the mean airspeeds."""
-        sc = self.scenario
-        t_d, v = sc.time.slot_s, sc.uav.speed_mps
-        step = move_to_m - w.uav_pos_m
-        length = np.linalg.norm(step, axis=-1)
-        unit = np.divide(step, length[..., None], out=np.zeros_like(step), where=length[..., None] > 1e-9)
-        lead = cruise_lead_m(v, sc.dynamics)
-        target = np.where((length > 1e-9)[..., None], move_to_m + lead * unit, self.shaped.pos_m)
-        still = ~w.uav_alive if flying is None else ~(w.uav_alive & flying)
-        self.shaped.stop(still)
-        target = np.where(still[..., None], self.shaped.pos_m, target)
-        cruise = np.where(length > 1e-9, length / t_d, v)
-        wind = w.disturbances.wind_at(w.slot)
-        self.shaped.step(target, cruise, t_d, None if wind is None else wind[:, None, :])
-        return self.shaped.pos_m.copy(), self.shaped.mean_airspeed_mps
+    @property
+    def world(self) -> WorldState | None:
+        """The state of the B episodes (None before the first reset)."""
+        return self.stepper.world
+
+    @property
+    def shaped(self) -> ShapedMotion | None:
+        """dynamics.model = "arducopter": the UAVs' velocities."""
+        return self.stepper.shaped
 
     def _result(self, parts: RewardParts, extra: dict) -> StepResult:
         w = self.world
