@@ -386,7 +386,7 @@ class FleetBrain:
         }
 
 
-def FleetRuntime(
+def fleet_policy_runtime(
     artifact: FleetArtifact | None,
     scenario: Scenario,
     uav_index: int,

@@ -126,7 +126,7 @@ class CycleBrain:
         return {"planner": self.planner, "plan_peak_s": self.plan.simulated_peak_s, "backend": "planner"}
 
 
-def PlannerRuntime(
+def planner_policy_runtime(
     planner: str,
     scenario: Scenario,
     uav_index: int,

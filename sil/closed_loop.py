@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from policy_runtime.fleet_artifact import FleetArtifact
-from policy_runtime.fleet_runtime import FleetRuntime
+from policy_runtime.fleet_runtime import fleet_policy_runtime
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
 from world_model.checks import check_number
 from world_model.metrics import EpisodeStats
@@ -72,7 +72,9 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
     world = World(sc, WorldConfig(substeps=substeps, seed=cfg.seed, snap_moves_m=0.0, autopilot=cfg.autopilot), airborne=True)
     rng = np.random.default_rng(cfg.seed)
     U = world.model.n_uav
-    rts = [FleetRuntime(artifact, sc, u, cfg.runtime) if fleet else PolicyRuntime(artifact, u, cfg.runtime) for u in range(U)]
+    rts = [
+        fleet_policy_runtime(artifact, sc, u, cfg.runtime) if fleet else PolicyRuntime(artifact, u, cfg.runtime) for u in range(U)
+    ]
     fix_err, est_err = [], []
 
     def noisy_fixes(t_s: float) -> np.ndarray:

@@ -6,7 +6,7 @@ import pytest
 from evaluation.evaluate import evaluate
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact
-from policy_runtime.fleet_runtime import FleetRuntime
+from policy_runtime.fleet_runtime import fleet_policy_runtime
 from policy_runtime.runtime import RuntimeConfig
 from sil.autopilot import AutopilotConfig
 from sil.closed_loop import ClosedLoopConfig, run_closed_loop
@@ -64,7 +64,7 @@ def test_target_waypoints_send_the_goal_itself(artifact):
     out = {}
     for mode in ("target", "slot"):
         cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints=mode)
-        rt = FleetRuntime(art, sc, 0, cfg)
+        rt = fleet_policy_runtime(art, sc, 0, cfg)
         rt.brain.chooser = TourTeacher()  # a known chooser: the waypoint logic is what is tested
         model = rt.model
         cmds = []
@@ -100,7 +100,7 @@ def test_a_guided_target_is_led_beyond_its_touch_point(artifact):
     half the lead past it; inside the flight area near its edge."""
     sc = make_scenario()
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target", target_lead_m=10.0)
-    rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 0, cfg)
+    rt = fleet_policy_runtime(load_fleet_artifact(artifact, sc), sc, 0, cfg)
     goal = np.array([100.0, 50.0])
     assert np.array_equal(rt.brain._led(goal - [30.0, 0.0], goal), goal)
     assert np.allclose(rt.brain._led(goal - [8.0, 0.0], goal), goal + [10.0, 0.0])
@@ -126,7 +126,7 @@ def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact
 
     sc = make_scenario()
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
-    rt = FleetRuntime(load_fleet_artifact(artifact, sc), sc, 2, cfg)
+    rt = fleet_policy_runtime(load_fleet_artifact(artifact, sc), sc, 2, cfg)
     assert rt.brain.protect_m == pytest.approx(sc.uav.min_separation_m + 2.0)
     pos, goal = np.array([0.0, -1.0]), np.array([200.0, -1.0])  # due east
     rt.fleet_alive[0] = True
@@ -156,7 +156,7 @@ def test_a_uav_gives_way_to_a_teammate_of_lower_index_crossing_its_line(artifact
 def test_runtime_refuses_a_world_outside_the_ranges(artifact):
     sc = make_scenario("laser.efficiency=0.4")
     with pytest.raises(ValueError, match="laser.efficiency = 0.4 is outside"):
-        FleetRuntime(load_fleet_artifact(artifact), sc, 0)
+        fleet_policy_runtime(load_fleet_artifact(artifact), sc, 0)
     with pytest.raises(ValueError, match="runtime.waypoints"):
         RuntimeConfig(waypoints="wherever").validate()
 
@@ -177,8 +177,8 @@ def test_the_fleet_runtime_imports_no_torch_no_training_no_simulator():
 def test_a_runtime_restarted_mid_mission_takes_up_the_fleets_tour_where_it_is(artifact):
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
-    fresh = FleetRuntime(art, sc, 0, EXACT)
-    late = FleetRuntime(art, sc, 0, EXACT)
+    fresh = fleet_policy_runtime(art, sc, 0, EXACT)
+    late = fleet_policy_runtime(art, sc, 0, EXACT)
     model = late.model
     pos = np.array([[100.0, 50.0], [-200.0, 10.0], [0.0, 300.0], [50.0, -250.0]])
     for rt, p, slot in ((fresh, model.start_pos_m, 0), (late, pos, 300)):
@@ -218,7 +218,7 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
     art = load_fleet_artifact(artifact, sc)
     from planning.fleet_driver import TourTeacher
 
-    on_time, late = FleetRuntime(art, sc, 1, EXACT), FleetRuntime(art, sc, 1, EXACT)
+    on_time, late = fleet_policy_runtime(art, sc, 1, EXACT), fleet_policy_runtime(art, sc, 1, EXACT)
     for rt, slot in ((on_time, 0), (late, first_slot)):
         rt.brain.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
         _feed(rt, float(slot), rt.model.start_pos_m)
@@ -240,7 +240,7 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
 
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
-    base = FleetRuntime(art, sc, 2, EXACT)
+    base = fleet_policy_runtime(art, sc, 2, EXACT)
     tour = base.brain.mission_tour()
     start = base.model.start_pos_m
     goal = tour.goal_m[tour.entries]
@@ -254,7 +254,7 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
     pos[3] = bend[3] + 20.0 * (goal - bend)[3] / np.hypot(*(goal - bend)[3])
     runs = {}
     for name, slot, where in (("with them", 34, start), ("late", 40, pos)):
-        rt = FleetRuntime(art, sc, 2, EXACT, tour=tour)
+        rt = fleet_policy_runtime(art, sc, 2, EXACT, tour=tour)
         rt.brain.chooser = TourTeacher()  # a chooser that ignores the clock: the start logic is tested
         _feed(rt, float(slot), where)
         rt.decide(float(slot), slot)
@@ -278,7 +278,7 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
     for me, mate in ((1, 0), (0, 1)):
-        rt = FleetRuntime(art, sc, me, cfg)
+        rt = fleet_policy_runtime(art, sc, me, cfg)
         rt.brain.chooser = TourTeacher()
         pos = rt.model.start_pos_m.copy()
         _feed(rt, 0.0, pos)
@@ -304,7 +304,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
     art = load_fleet_artifact(artifact, sc)
     got = {}
     for lost in (False, True):
-        rt = FleetRuntime(art, sc, 1, EXACT)
+        rt = fleet_policy_runtime(art, sc, 1, EXACT)
         rt.brain.chooser = TourTeacher()
         pos = rt.model.start_pos_m
         rt.on_fix(0.0, pos[1])
@@ -357,7 +357,7 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
     cfg = RuntimeConfig(estimator=EstimatorConfig(fix_sigma_m=0.0, battery_sigma_j=0.0), waypoints="target")
-    rt = FleetRuntime(art, sc, 1, cfg)
+    rt = fleet_policy_runtime(art, sc, 1, cfg)
     rt.brain.chooser = TourTeacher()
     pos = rt.model.start_pos_m.copy()
     _feed(rt, 0.0, pos)
@@ -395,7 +395,7 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
 
 def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
     sc = make_scenario()
-    rt = FleetRuntime(None, sc, 0, EXACT)  # the tour teacher
+    rt = fleet_policy_runtime(None, sc, 0, EXACT)  # the tour teacher
     pos = rt.model.start_pos_m.copy()
     lost_s = rt.cfg.teammate_lost_s
     for slot in range(3):

@@ -13,7 +13,7 @@ from planning.fleet_driver import mission_tour
 from planning.plan_file import load_plan, write_plan
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact
-from policy_runtime.fleet_runtime import FleetRuntime
+from policy_runtime.fleet_runtime import fleet_policy_runtime
 from policy_runtime.pilot import Pilot
 from policy_runtime.process_config import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
@@ -48,8 +48,8 @@ def test_a_runtime_with_the_plan_decides_as_one_without(fleet):
     path, plan = fleet
     sc = make_scenario()
     art = load_fleet_artifact(path, sc)
-    given = FleetRuntime(art, sc, 1, EXACT, tour=load_plan(plan, sc, art.targets))
-    own = FleetRuntime(art, sc, 1, EXACT)
+    given = fleet_policy_runtime(art, sc, 1, EXACT, tour=load_plan(plan, sc, art.targets))
+    own = fleet_policy_runtime(art, sc, 1, EXACT)
     for rt in (given, own):
         rt.warm_up()
     pos = own.model.start_pos_m.copy()
@@ -148,7 +148,7 @@ def test_a_cycle_plan_file_is_the_plan_the_runtime_computes_and_other_settings_a
     import json
 
     from lbdsil.cli import main
-    from policy_runtime.planner import PlannerRuntime
+    from policy_runtime.planner import planner_policy_runtime
 
     out = tmp_path / "cycle-plan.json"
     overrides = ("sensors.count=30", "time.episode_slots=100")
@@ -171,7 +171,7 @@ def test_a_cycle_plan_file_is_the_plan_the_runtime_computes_and_other_settings_a
     cfg = RuntimeProcessConfig(policy="heuristic:cycle", sysid=2, scenario=ref, plan=str(out)).validate()
     assert cfg.jit_mode() == "python"  # nothing to plan at start: no numba
     flown = Pilot(cfg, _NoTransport(), clock="world").rt.brain.plan
-    computed = PlannerRuntime("heuristic:cycle", ref.load(), 1).brain.plan
+    computed = planner_policy_runtime("heuristic:cycle", ref.load(), 1).brain.plan
     for name in ("cycle_m", "entries_m", "entry_next", "virtual_arc_m"):
         np.testing.assert_array_equal(getattr(flown, name), getattr(computed, name))
     for name in ("period_s", "predicted_peak_s", "length_m", "margin_m", "variant", "simulated_peak_s", "simulated_deaths"):

@@ -6,7 +6,7 @@ import pytest
 from evaluation.evaluate import evaluate
 from evaluation.heuristics import make_heuristic
 from planning.cycle import FleetController
-from policy_runtime.planner import PlannerRuntime
+from policy_runtime.planner import planner_policy_runtime
 from tests.conftest import make_scenario
 from tests.policy_runtime.test_runtime import NOISE_FREE, feed_from_env
 from world_model import BatchedEnv, WorldModel
@@ -30,7 +30,7 @@ def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
 
     monkeypatch.setattr(planner_mod, "plan_fleet", plan_once)
     sc = make_scenario(*SHORT)
-    rts = [PlannerRuntime("heuristic:cycle", sc, u, NOISE_FREE) for u in range(sc.uav.count)]
+    rts = [planner_policy_runtime("heuristic:cycle", sc, u, NOISE_FREE) for u in range(sc.uav.count)]
     assert len(memo) == 1
     env = BatchedEnv(sc, 1)
     env.reset(0)
@@ -48,7 +48,7 @@ def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
 
 def test_planner_runtime_restarted_mid_mission_rejoins_its_schedule():
     sc = make_scenario(*SHORT)
-    rt = PlannerRuntime("heuristic:cycle", sc, 1, NOISE_FREE)
+    rt = planner_policy_runtime("heuristic:cycle", sc, 1, NOISE_FREE)
     rt.on_fix(120.0, [-150.0, 200.0])
     rt.on_battery(120.0, 15000.0)
     first = rt.decide(120.0, 120)
@@ -61,7 +61,7 @@ def test_planner_runtime_restarted_mid_mission_rejoins_its_schedule():
 
 def test_planner_runtime_refuses_unknown_planners():
     with pytest.raises(ValueError, match="heuristic:cycle"):
-        PlannerRuntime("heuristic:greedy", make_scenario(*SHORT), 0, NOISE_FREE)
+        planner_policy_runtime("heuristic:greedy", make_scenario(*SHORT), 0, NOISE_FREE)
 
 
 def _square_plan(sc, start_pos_m, cfg=None):
@@ -77,7 +77,7 @@ def _square_plan(sc, start_pos_m, cfg=None):
 
 @pytest.fixture
 def square(monkeypatch):
-    """PlannerRuntime with the square plan; the planner settings it asked for are kept in `asked`."""
+    """planner_policy_runtime with the square plan; the planner settings it asked for are kept in `asked`."""
     asked = []
 
     def plan(scenario, sensor_pos_m, start_pos_m, cfg):
@@ -107,7 +107,7 @@ def test_a_planner_runtime_that_begins_at_its_start_flies_the_plans_join_from_th
     flight ahead: 298 s against 239 s on the paper layout in the model)."""
     sc = make_scenario(*SHORT)
     start = WorldModel.from_scenario(sc).start_pos_m
-    on_time, late = (PlannerRuntime("heuristic:cycle", sc, 1, NOISE_FREE) for _ in range(2))
+    on_time, late = (planner_policy_runtime("heuristic:cycle", sc, 1, NOISE_FREE) for _ in range(2))
     np.testing.assert_array_equal(_fly(late, start[1], range(34, 94)), _fly(on_time, start[1], range(60)))
     assert late.brain.begin_slot == 34 and on_time.brain.begin_slot == 0
 
@@ -119,7 +119,7 @@ def test_a_planner_runtime_planned_for_a_ground_start_counts_its_schedule_as_the
     at the env's slot itself."""
     sc, ground = make_scenario(*SHORT), make_scenario(*SHORT, "uav.takeoff_slots=20")
     start = WorldModel.from_scenario(sc).start_pos_m
-    airborne = _fly(PlannerRuntime("heuristic:cycle", sc, 1, NOISE_FREE), start[1], range(40))
+    airborne = _fly(planner_policy_runtime("heuristic:cycle", sc, 1, NOISE_FREE), start[1], range(40))
     seen = []
     real = FleetController.act_one
 
@@ -130,10 +130,10 @@ def test_a_planner_runtime_planned_for_a_ground_start_counts_its_schedule_as_the
     monkeypatch.setattr(FleetController, "act_one", act_one)
     for begin in (20, 23):
         seen.clear()
-        rt = PlannerRuntime("heuristic:cycle", ground, 1, NOISE_FREE)
+        rt = planner_policy_runtime("heuristic:cycle", ground, 1, NOISE_FREE)
         np.testing.assert_array_equal(_fly(rt, start[1], range(begin, begin + 40)), airborne)
         assert seen == list(range(20, 60)) and rt.brain.begin_slot == begin
-    restarted = PlannerRuntime("heuristic:cycle", ground, 1, NOISE_FREE)
+    restarted = planner_policy_runtime("heuristic:cycle", ground, 1, NOISE_FREE)
     seen.clear()
     _fly(restarted, np.array([-150.0, 200.0]), [120])
     assert seen == [120] and restarted.brain.begin_slot == 20
@@ -150,8 +150,8 @@ def test_a_planner_runtime_with_target_waypoints_sends_its_move_moves_ahead(squa
 
     sc = make_scenario(*SHORT)
     start = WorldModel.from_scenario(sc).start_pos_m
-    slot_rt = PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE)
-    ahead_rt = PlannerRuntime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, waypoints="target"))
+    slot_rt = planner_policy_runtime("heuristic:cycle", sc, 0, NOISE_FREE)
+    ahead_rt = planner_policy_runtime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, waypoints="target"))
     one, ahead = _fly(slot_rt, start[0], [0])[0], _fly(ahead_rt, start[0], [0])[0]
     assert np.hypot(*(one - start[0])) == pytest.approx(sc.uav.speed_mps)
     np.testing.assert_allclose(ahead - start[0], LOOKAHEAD_STEPS * (one - start[0]))
@@ -172,9 +172,9 @@ def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(s
 
     sc = make_scenario(*SHORT)
     noisy = dataclasses.replace(NOISE_FREE, estimator=EstimatorConfig(fix_sigma_m=2.0))
-    PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE)
-    PlannerRuntime("heuristic:cycle", sc, 0, noisy)
-    PlannerRuntime("heuristic:cycle", sc, 0, noisy, CycleConfig(margins_m=(3.0, 4.0)))
+    planner_policy_runtime("heuristic:cycle", sc, 0, NOISE_FREE)
+    planner_policy_runtime("heuristic:cycle", sc, 0, noisy)
+    planner_policy_runtime("heuristic:cycle", sc, 0, noisy, CycleConfig(margins_m=(3.0, 4.0)))
     assert [c.margins_m for c in square] == [(3.0,), (7.0,), (3.0, 4.0)]
     assert square[0] == CycleConfig()
 
@@ -184,9 +184,9 @@ def test_a_planner_runtime_budgets_the_wind_it_is_given(square):
     import dataclasses
 
     sc = make_scenario(*SHORT)
-    rt = PlannerRuntime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, guard_wind_mps=6.0))
+    rt = planner_policy_runtime("heuristic:cycle", sc, 0, dataclasses.replace(NOISE_FREE, guard_wind_mps=6.0))
     assert square[-1].guard.wind_mps == 6.0 and rt.brain.plan_cfg.guard.wind_mps == 6.0
     assert (
         rt.brain.controller.rules[0].guard.j_per_m
-        > PlannerRuntime("heuristic:cycle", sc, 0, NOISE_FREE).brain.controller.rules[0].guard.j_per_m
+        > planner_policy_runtime("heuristic:cycle", sc, 0, NOISE_FREE).brain.controller.rules[0].guard.j_per_m
     )
