@@ -22,12 +22,15 @@ from __future__ import annotations
 
 import math
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from planning.fleet_driver import TEACHER_POLICY
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from sil.arducopter import ArduCopterConfig
-from sil.launch import LaunchConfig, run_launch
+from sil.autopilot import AutopilotConfig
+from sil.launch import SESSION_RUNTIME, SESSION_WORLD, LaunchConfig, run_launch
+from sil.world import WorldConfig
 from world_model.scenario import ScenarioRef
 
 from .world import grid_start_positions
@@ -83,16 +86,20 @@ def bench_session(
             scenario=sc_ref,
             policy=flown,
             clock=clock,
-            airborne=not vehicles.arducopter,
-            failsafe=None if vehicles.arducopter else 0.0,
-            vehicles=vehicles,
+            world=replace(
+                SESSION_WORLD,
+                airborne=not vehicles.arducopter,
+                world=WorldConfig(
+                    autopilot=AutopilotConfig() if vehicles.arducopter else AutopilotConfig(failsafe_fraction=0.0),
+                    fleet_beacon_refresh_slots=fleet_beacon_refresh_slots,
+                ),
+                vehicles=vehicles,
+                start_timeout_s=max(90.0, 6.0 * n),
+            ),
+            runtime=replace(SESSION_RUNTIME, teammates=teammates),
             status_every_s=0.0,
             out=str(root / f"uavs{n}"),
-            teammates=teammates,
-            start_timeout_s=max(90.0, 6.0 * n),
-            duration_s=0.0,
             runtimes_per_process=runtimes_per_process,
-            fleet_beacon_refresh_slots=fleet_beacon_refresh_slots,
         )
         summary = run_launch(cfg)
         rts = [r for r in summary["runtimes"].values() if r]

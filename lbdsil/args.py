@@ -15,7 +15,13 @@ bool (store_true; `--no-X` when the default is true), int, float, str, `X | None
 (repeatable; a comma list with `metadata={"csv": True}`),
 `tuple[int, ...]` (comma list) and `tuple[tuple[str, float], ...]` (repeatable
 NAME=VALUE). `metadata={"choices": (...)}` restricts a value; `metadata={"const": V}` lets the flag
-stand alone for V (its value optional).
+stand alone for V (its value optional); `metadata={"aliases": ("--old",)}` adds other names.
+
+A nested config that is a template of a child's config (the launcher's world and runtimes) names in
+its field's metadata what the parent sets itself (`"parent_sets": ("link", "log", ...)`, dotted
+paths inside it: no flag) and which of its flags it renames (`"flags": {"runtime.seed":
+"--runtime-seed"}`). Its default instance is the base its flags change: the parsed config keeps
+what the template sets and the flags do not.
 """
 
 from __future__ import annotations
@@ -106,19 +112,28 @@ def _optional(tp: Any) -> Any:
     return None
 
 
-def _walk(cls: type, path: tuple[str, ...] = (), defaults: Any = None):
-    """(field, type, owner class, dotted path, default) of every leaf field of a nested config
-    dataclass; defaults come from the enclosing field's default instance when there is one."""
+def _walk(cls: type, path: tuple[str, ...] = (), defaults: Any = None, flags: dict | None = None):
+    """(field, type, owner class, dotted path, default, flag) of every leaf field of a nested config
+    dataclass that gets a flag; defaults come from the enclosing field's default instance when there
+    is one, flag renames from the metadata of the fields above (`flags`: dotted path -> flag)."""
     hints = typing.get_type_hints(cls)
+    flags = flags or {}
     for f in dataclasses.fields(cls):
         if f.name.startswith("_") or f.metadata.get("cli") is False:
             continue
         tp = hints[f.name]
+        here = path + (f.name,)
         default = _default(f) if defaults is None else getattr(defaults, f.name)
         if dataclasses.is_dataclass(tp) and not f.metadata.get("flag"):
-            yield from _walk(tp, path + (f.name,), None if default is dataclasses.MISSING else default)
+            inner = dict(flags)
+            inner.update({".".join(here) + "." + k: v for k, v in f.metadata.get("flags", {}).items()})
+            skipped = tuple(".".join(here) + "." + k for k in f.metadata.get("parent_sets", ()))
+            for leaf in _walk(tp, here, None if default is dataclasses.MISSING else default, inner):
+                dotted = ".".join(leaf[3])
+                if not any(dotted == s or dotted.startswith(s + ".") for s in skipped):
+                    yield leaf
         else:
-            yield f, tp, cls, path + (f.name,), default
+            yield f, tp, cls, here, default, flags.get(".".join(here), flag_name(f))
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -140,11 +155,10 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
             help=f"a JSON or TOML file of {cls.__name__} fields; flags given as well override it",
         )
     seen: dict[str, str] = {}
-    for f, tp, owner, path, default in _walk(cls):
+    for f, tp, owner, path, default, flag in _walk(cls):
         dotted = ".".join(path)
         if dotted in exclude:
             continue
-        flag = flag_name(f)
         if flag in seen:
             raise ValueError(f"{cls.__name__}: fields {seen[flag]} and {dotted} both want the flag {flag}")
         seen[flag] = dotted
@@ -181,7 +195,7 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
         shown = "" if default is dataclasses.MISSING or default in ("", (), None) or tp is bool else f" (default: {default})"
         required = default is dataclasses.MISSING
         kw["help"] = (doc + shown + (" (required)" if required else "")).replace("%", "%%")
-        parser.add_argument(flag, **kw)
+        parser.add_argument(flag, *f.metadata.get("aliases", ()), **kw)
 
 
 def read_config_file(path: str) -> dict:
@@ -210,9 +224,10 @@ def config_from_args(cls: type, ns: argparse.Namespace, **fixed: Any):
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = list(value) if isinstance(value, tuple) else value
+    data = _on_templates(cls, data)
     missing = [
-        flag_name(f)
-        for f, _, _, path, default in _walk(cls)
+        flag
+        for f, _, _, path, default, flag in _walk(cls)
         if len(path) == 1 and default is dataclasses.MISSING and f.name not in data
     ]
     if missing:
@@ -224,7 +239,42 @@ def config_from_args(cls: type, ns: argparse.Namespace, **fixed: Any):
         return cfg.validate()
     except ValueError as exc:  # "latency_s = -1.0: ..." -> "--latency: latency_s = -1.0: ..."
         field = re.match(r"([\w.]+) = ", str(exc))
-        flags = {p[-1]: flag_name(f) for f, _, _, p, _ in _walk(cls)}
-        if field and field.group(1).split(".")[-1] in flags:
-            raise ValueError(f"{flags[field.group(1).split('.')[-1]]}: {exc}") from None
+        flags = {p[-1]: flag for _, _, _, p, _, flag in _walk(cls)}
+        flags |= {".".join(p): flag for _, _, _, p, _, flag in _walk(cls)}
+        name = field.group(1) if field else ""
+        flag = flags.get(name) or flags.get(name.split(".")[-1])
+        if flag:
+            raise ValueError(f"{flag}: {exc}") from None
         raise
+
+
+def _on_templates(cls: type, data: dict) -> dict:
+    """`data` over the default instances of `cls`'s nested configs where they differ from their
+    class's defaults (a template: the launcher's world waits longer than a world's defaults)."""
+    hints = typing.get_type_hints(cls)
+    out = dict(data)
+    for f in dataclasses.fields(cls):
+        tp, default = hints[f.name], _default(f)
+        if not dataclasses.is_dataclass(tp) or default is dataclasses.MISSING:
+            continue
+        given = out.get(f.name, {})
+        if not isinstance(given, dict):
+            continue  # build_dataclass says what is wrong with it
+        try:
+            plain = default == tp()
+        except TypeError:  # required fields: the default instance is the only base
+            plain = False
+        base = {} if plain else _plain(default)
+        out[f.name] = _merge(base, _on_templates(tp, given))
+    return out
+
+
+def _plain(cfg: Any) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out

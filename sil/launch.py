@@ -28,13 +28,12 @@ import zenoh
 
 from planning.fleet_driver import TEACHER_POLICY
 from policy_runtime.artifact import load_artifact
-from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact, tour_settings
 from policy_runtime.planner import PLANNERS
 from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from policy_runtime.spec import PolicySpec
-from wire.addresses import check_port, parse_clock, parse_udp
+from wire.addresses import check_port, parse_clock
 from wire.ardupilot import MAX_COMPANION_VEHICLES
 from wire.json_seal import JsonSeal
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
@@ -45,18 +44,77 @@ from world_model.metrics import EPISODE_KEYS
 from world_model.motion import guided_lead_m
 from world_model.scenario import ScenarioRef, to_plain_dict
 
-from .arducopter import ArduCopterConfig
-from .autopilot import AutopilotConfig
 from .recordings import write_json_atomic
 from .view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
 from .view import RECORDING as METRICS_RECORDING
 from .view import RecordingTail, ViewServer, ViewState, view_frame, view_layout
 from .view import parse_address as parse_view_address
-from .world import WorldConfig
 from .world_process import WorldProcessConfig
 
 SESSION_PLANNERS = (*PLANNERS, TEACHER_POLICY)
 """The non-learned policies a session flies: the cycle planner and the fleet policy's tour teacher."""
+
+
+SESSION_WORLD = WorldProcessConfig(lockstep_timeout_s=5.0, start_timeout_s=90.0)
+"""The template of a session's world: a world's defaults but for two waits. Its runtimes start with it
+on the same cores (each imports and loads its policy), so it waits longer for them to announce
+themselves, and in lockstep t = 0 waits until every vehicle on the ground has its takeoff under way
+(arming, GUIDED and the takeoff command, each retried), longer than one slot's targets take."""
+
+SESSION_RUNTIME = RuntimeProcessConfig(policy="", sysid=1)
+"""The template of a session's runtimes: a runtime's defaults (its policy and system id are the
+launcher's)."""
+
+SESSION_LINK = LinkConfig(session="sil")
+"""The Zenoh side every process of a session shares: a session's keys apart from those of processes
+started by hand (session "default")."""
+
+WORLD_SET_BY_LAUNCHER = {
+    "scenario": "scenario",
+    "link": "link, port and router (the world listens, or is the router's client)",
+    "clock": "clock",
+    "latency_s": "sim_latency_s in wall seconds",
+    "jitter_s": "sim_jitter_s in wall seconds",
+    "tlog": "<out>/session.tlog",
+    "metrics_log": "<out>/metrics.jsonl",
+    "rejected_log": "'': <out>/rejected.log, next to the tlog",
+    "summary": "<out>/world.json",
+    "sitl_dir": "'': <out>/sitl, next to the summary",
+    "wait_for": "every UAV",
+    "mavlink_key": "mavlink_key, or <out>/session.key",
+    "session_nonce": "a new one per session",
+    "insecure": "False: every session is signed",
+}
+"""What the launcher sets in its world (no flag): template field -> what it is set from."""
+
+RUNTIME_SET_BY_LAUNCHER = {
+    "policy": "policy",
+    "sysid": "the vehicle",
+    "sysids": "runtimes_per_process",
+    "link": "link, port and router",
+    "mavlink": "'': a session's runtimes talk over Zenoh",
+    "scenario": "scenario",
+    "allow_scenario_change": "scenario (its overrides)",
+    "runtime.estimator.fix_sigma_m": "world.world.gps_noise_m",
+    "runtime.estimator.battery_sigma_j": "world.world.gps_noise_m (0 without noise)",
+    "runtime.waypoints": "waypoints",
+    "runtime.target_lead_m": "world.vehicles and the scenario",
+    "log": "<out>/runtime-{sysid}.jsonl",
+    "keep_running": "False: a session ends with its episode",
+    "mavlink_key": "mavlink_key, or <out>/session.key",
+    "session_nonce": "a new one per session",
+    "insecure": "False: every session is signed",
+    "plan": "<out>/plan.json (planned once by the launcher)",
+}
+"""What the launcher sets in every runtime (no flag). It also raises `resume_fraction` above the
+failsafe and `orphan_timeout_s` by the SITLs' boot time (`runtime_config`)."""
+
+LINK_SET_BY_LAUNCHER = {
+    "mode": "router (peer, or client of the router)",
+    "listen": "port (the world's listener)",
+    "connect": "port or router",
+}
+"""What the launcher sets in each process's link (no flag)."""
 
 
 @dataclass(frozen=True)
@@ -69,37 +127,21 @@ class LaunchConfig:
     policy's tour teacher: any fleet size; its tour is planned once, as a fleet policy's)."""
     clock: str = "x20"
     """lockstep, realtime or x<k>."""
-    duration_s: float = 0.0
-    """Simulated seconds (0 = one episode)."""
-    airborne: bool = False
-    """Start the vehicles in the air in GUIDED (the batched env's t = 0; needed for parity with
-    `lbdsil evaluate`). Otherwise each runtime arms and takes off."""
-    gps_noise_m: float = 0.0
-    """Std of the reported position noise; the runtimes' filter is told the same."""
-    drop_rate: float = 0.0
-    """Fraction of vehicle frames lost on the link."""
-    latency_s: float = 0.0
-    """Extra delay of vehicle frames in simulated seconds (the world gets it in wall seconds:
-    divided by k for a clock x<k>)."""
-    jitter_s: float = 0.0
-    """Uniform jitter on that delay, simulated seconds."""
-    failsafe: float | None = None
-    """Battery failsafe fraction of the emulated autopilots (None = their default, 0 = off)."""
-    gcs: str = ""
-    """Ground-station bridge udpout:HOST:PORT."""
-    gcs_beacons: bool = False
-    """Send the lbdsil messages (sensor beacons, charging and energy reports) to the ground station
-    too (ids no ground station knows; a runtime flying over `--mavlink` through the bridge needs them)."""
-    gcs_key: str = field(default="", metadata={"metavar": "FILE"})
-    """The ground station's own key file (WorldProcessConfig.gcs_key: only GCS frames signed with it
-    reach the vehicles)."""
-    gcs_unsigned: bool = False
-    """Trust a loopback ground station's unsigned frames in this signed session (MAVSDK, QGroundControl:
-    WorldProcessConfig.gcs_unsigned); refused for a GCS on any other address."""
+    sim_latency_s: float = 0.0
+    """Extra delay of vehicle frames in simulated seconds (the world's `latency_s` is wall seconds: this
+    divided by k for a clock x<k>; in lockstep, which has no wall pace, taken as wall seconds)."""
+    sim_jitter_s: float = 0.0
+    """Uniform jitter on that delay, simulated seconds (likewise)."""
+    waypoints: str = field(default="auto", metadata={"choices": ("auto", "slot", "target"), "metavar": "{auto,slot,target}"})
+    """Fleet policies: "slot" (the move rule's waypoint each slot, what lockstep parity needs),
+    "target" (the target as one guided waypoint: a lost frame costs nothing, the autopilot keeps
+    flying there) or "auto" (slot in lockstep, target on a free-running clock)."""
+    mavlink_key: str = field(default="", metadata={"metavar": "FILE"})
+    """MAVLink2 signing key file for the session (32 raw bytes or 64 hex digits, mode 0600); '' =
+    a new random key per session, written to <out>/session.key (mode 0600). The world and every
+    runtime sign what they send and accept only signed frames."""
     out: str = "runs/sil"
     """Output directory: one session's files; an earlier session's are moved to previous/<start time>/."""
-    session: str = "sil"
-    """Zenoh session name (key chunk)."""
     port: int = 0
     """TCP port of the world's endpoint on 127.0.0.1 (0 = a free one)."""
     router: str = field(default="", metadata={"metavar": "ENDPOINT"})
@@ -113,45 +155,30 @@ class LaunchConfig:
     plot; sil/view.py) on this address; `--view` alone serves it on 127.0.0.1:8765 ('' = none)."""
     grace_s: float = 10.0
     """Wall seconds a process gets to exit after SIGTERM before SIGKILL."""
-    start_timeout_s: float = 90.0
-    """How long the world waits for every runtime before starting without the missing ones."""
-    seed: int = 0
-    """Seed of the world's noise and impairments."""
-    waypoints: str = "auto"
-    """Fleet policies: "slot" (the move rule's waypoint each slot, what lockstep parity needs),
-    "target" (the target as one guided waypoint: a lost frame costs nothing, the autopilot keeps
-    flying there) or "auto" (slot in lockstep, target on a free-running clock)."""
-    teammates: str = field(default="fleet", metadata={"choices": ("fleet", "telemetry"), "metavar": "{fleet,telemetry}"})
-    """Where each runtime takes its teammates' state from: their `mav/fleet` keys (a few frames
-    each) or their whole telemetry streams (RuntimeProcessConfig.teammates)."""
-    mavlink_key: str = ""
-    """MAVLink2 signing key file for the session (32 raw bytes or 64 hex digits, mode 0600); '' =
-    a new random key per session, written to <out>/session.key (mode 0600). The world and every
-    runtime sign what they send and accept only signed frames."""
-
-    zenoh_config: str = field(default="", metadata={"metavar": "FILE.json5"})
-    """A zenoh JSON5 config (deploy/zenoh/) under every process of the session and the launcher's own
-    view; "{role}" in the path becomes world, uav<k> or observer (per-role certificates). The session
-    endpoint, peer mode and scouting off are applied on top (leave endpoints out of the file).
-    Per-role access control is enforced by a router: deploy/README.md, section 5."""
-    trusted_key: str = field(default="", metadata={"metavar": "FILE"})
-    """Ed25519 public key (PEM): every runtime flies the artifact only if it is signed by this key
-    ('' = no signature needed)."""
-    fleet_beacon_refresh_slots: int = 1
-    """The world's fleet age-table beacons: every sensor every slot (1), or to each vehicle only
-    what changed plus a round-robin refresh every k slots (WorldConfig.fleet_beacon_refresh_slots:
-    dense fleets; a lost beacon stays wrong until the next refresh)."""
-    vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
-    """What flies the UAVs: the emulated autopilot or one real ArduCopter SITL per UAV (the world's
-    `--autopilot`, `--sitl-binary`; the wind is the scenario's)."""
     runtimes_per_process: int = 1
     """Runtimes one process runs (`lbdsil runtime --sysids`): dense fleets on few cores. Each is
     still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
     the runtimes of a process share its Zenoh session and one parse of the teammates' state."""
+    link: LinkConfig = field(default_factory=lambda: SESSION_LINK, metadata={"parent_sets": tuple(LINK_SET_BY_LAUNCHER)})
+    """The Zenoh side of every process of the session and the launcher's own view (SESSION_LINK);
+    "{role}" in its zenoh_config_file becomes world, uav<k> or observer (per-role certificates). The
+    session endpoint, peer mode and scouting off are applied on top (leave endpoints out of the
+    file). Per-role access control is enforced by a router: deploy/README.md, section 5."""
+    world: WorldProcessConfig = field(
+        default_factory=lambda: SESSION_WORLD, metadata={"parent_sets": tuple(WORLD_SET_BY_LAUNCHER)}
+    )
+    """The world process (SESSION_WORLD, flags of its own; what the launcher sets:
+    WORLD_SET_BY_LAUNCHER). Its GPS noise is told to every runtime's filter."""
+    runtime: RuntimeProcessConfig = field(
+        default_factory=lambda: SESSION_RUNTIME,
+        metadata={"parent_sets": tuple(RUNTIME_SET_BY_LAUNCHER), "flags": {"runtime.seed": "--runtime-seed"}},
+    )
+    """Every runtime process (SESSION_RUNTIME; what the launcher sets: RUNTIME_SET_BY_LAUNCHER)."""
 
     def validate(self) -> LaunchConfig:
         parse_clock(self.clock)
         check_port(self.port)
+        self._check_templates()
         if self.router:
             if self.port:
                 raise ValueError(
@@ -159,10 +186,9 @@ class LaunchConfig:
                 )
             LinkConfig(connect=(self.router,)).validate()
         self.scenario.validate()
-        if self.gcs_unsigned or self.gcs_key:  # the world's rules for them, checked before anything starts
-            WorldProcessConfig(gcs=self.gcs, gcs_key=self.gcs_key, gcs_unsigned=self.gcs_unsigned).validate()
+        w = self.world
         mission = self.scenario.load()
-        if self.vehicles.arducopter and mission.dynamics.model != "kinematic":
+        if w.vehicles.arducopter and mission.dynamics.model != "kinematic":
             raise ValueError(
                 f"dynamics.model = {mission.dynamics.model!r} models the emulated autopilot: with "
                 "--autopilot arducopter, ArduCopter's own physics flies the vehicles"
@@ -173,68 +199,85 @@ class LaunchConfig:
                 f"uav.count = {count}: a session runs one runtime per UAV, at most "
                 f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)"
             )
-        if self.gcs:
-            parse_udp(self.gcs, "gcs", "udpout")
-        if self.airborne and mission.uav.takeoff_slots:
+        if w.airborne and mission.uav.takeoff_slots:
             raise ValueError(
                 f"uav.takeoff_slots = {mission.uav.takeoff_slots} with airborne: an airborne launch "
                 "flies from t = 0 (takeoff_slots models a start from the ground)"
             )
-        spec = PolicySpec.parse(self.policy)
-        if spec.is_heuristic:
-            if self.policy not in SESSION_PLANNERS:
-                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} or a .lbdpolicy file")
-        elif not Path(self.policy).is_file():
-            raise ValueError(f"policy artifact not found: {self.policy}")
-        if not spec.is_heuristic:
-            # verified here (member digests, and that it fits the mission), not first in every runtime
-            trusted = self.trusted_key or None
-            if spec.is_fleet:
-                load_fleet_artifact(self.policy, mission, trusted_key=trusted)
-            else:
-                load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides), trusted_key=trusted)
-        elif self.trusted_key:
-            raise ValueError(f"trusted_key = {self.trusted_key!r}: a {self.policy} session has no artifact to verify")
-        for name in ("gps_noise_m", "latency_s", "jitter_s", "duration_s", "start_timeout_s"):
-            check_number(name, getattr(self, name), 0, low_open=name == "start_timeout_s")
-        check_number("drop_rate", self.drop_rate, 0, 1)
-        if self.drop_rate == 1:
-            raise ValueError("drop_rate = 1: must be < 1 (every frame lost)")
-        if self.failsafe is not None:
-            check_number("failsafe", self.failsafe, 0, 1)
-        if self.waypoints not in ("auto", "slot", "target"):
-            raise ValueError(f"waypoints = {self.waypoints!r}: choose auto, slot or target")
+        self._check_policy(mission)
+        for name, value in (
+            ("gps_noise_m", w.world.gps_noise_m),
+            ("sim_latency_s", self.sim_latency_s),
+            ("sim_jitter_s", self.sim_jitter_s),
+            ("duration_s", w.duration_s),
+        ):
+            check_number(name, value, 0)
         check_number("grace_s", self.grace_s, 0, low_open=True)
         check_number("status_every_s", self.status_every_s, 0)
         if self.mavlink_key:
             load_key(self.mavlink_key)
         if self.view:
             parse_view_address(self.view)
-        if self.fleet_beacon_refresh_slots < 1:
-            raise ValueError(f"fleet_beacon_refresh_slots = {self.fleet_beacon_refresh_slots}: must be >= 1")
         if not 1 <= self.runtimes_per_process <= MAX_COMPANION_VEHICLES:
             raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: must lie in [1, {MAX_COMPANION_VEHICLES}]")
-        if self.runtimes_per_process > 1 and "{role}" in self.zenoh_config:
+        if self.runtimes_per_process > 1 and "{role}" in self.link.zenoh_config_file:
             raise ValueError(
                 f"runtimes_per_process = {self.runtimes_per_process}: per-role Zenoh configs "
-                f"({self.zenoh_config}) give each UAV's runtime a process of its own"
+                f"({self.link.zenoh_config_file}) give each UAV's runtime a process of its own"
             )
-        if self.zenoh_config:
-            for role in ("world", "observer", *(f"uav{k}" for k in range(1, self.scenario.load().uav.count + 1))):
+        if self.link.zenoh_config_file:
+            for role in ("world", "observer", *(f"uav{k}" for k in range(1, count + 1))):
                 _link(self, "tcp/127.0.0.1:0", role, listen=role == "world").validate()
+        # the children's own rules, before anything starts (the session's key is made at its start)
+        endpoint, out = self.router or "tcp/127.0.0.1:0", Path(self.out)
+        world_config(self, endpoint, count, out, insecure=True)
+        runtime_config(self, endpoint, 1, out, insecure=True)
         return self
+
+    def _check_templates(self) -> None:
+        """A value the launcher sets itself, given in a --config file, would be lost: refused."""
+        for name, template, sets in (
+            ("link", self.link, LINK_SET_BY_LAUNCHER),
+            ("world", self.world, WORLD_SET_BY_LAUNCHER),
+            ("runtime", self.runtime, RUNTIME_SET_BY_LAUNCHER),
+        ):
+            base = {"link": SESSION_LINK, "world": SESSION_WORLD, "runtime": SESSION_RUNTIME}[name]
+            for path, source in sets.items():
+                if _get(template, path) != _get(base, path):
+                    raise ValueError(f"{name}.{path} = {_get(template, path)!r}: the launcher sets it ({source})")
+
+    def _check_policy(self, mission) -> None:
+        spec = PolicySpec.parse(self.policy)
+        trusted = self.runtime.trusted_key or None
+        if spec.is_heuristic:
+            if self.policy not in SESSION_PLANNERS:
+                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} or a .lbdpolicy file")
+            if trusted:
+                raise ValueError(f"trusted_key = {trusted!r}: a {self.policy} session has no artifact to verify")
+        elif not Path(self.policy).is_file():
+            raise ValueError(f"policy artifact not found: {self.policy}")
+        elif spec.is_fleet:  # verified here (member digests, and that it fits the mission), not first in every runtime
+            load_fleet_artifact(self.policy, mission, trusted_key=trusted)
+        else:
+            load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides), trusted_key=trusted)
+
+
+def _get(cfg, dotted: str):
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
 
 
 def _link(cfg: LaunchConfig, endpoint: str, role: str, listen: bool = False) -> LinkConfig:
     """The Zenoh side of one process of the session: the world listens, everyone else connects."""
-    file = cfg.zenoh_config.replace("{role}", role)
+    file = cfg.link.zenoh_config_file.replace("{role}", role)
     if cfg.router:  # everyone, the world too, is the router's client (it forwards to clients, not peers)
-        return LinkConfig(mode="client", connect=(cfg.router,), session=cfg.session, zenoh_config_file=file)
-    return LinkConfig(
+        return replace(cfg.link, mode="client", connect=(cfg.router,), zenoh_config_file=file)
+    return replace(
+        cfg.link,
         mode="peer",
         listen=(endpoint,) if listen else (),
         connect=() if listen else (endpoint,),
-        session=cfg.session,
         zenoh_config_file=file,
     )
 
@@ -243,37 +286,25 @@ def _cli() -> list[str]:
     return [sys.executable, "-m", "lbdsil.cli"]
 
 
-def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
-    """The world process of the session, as the config file it is started with."""
+def world_config(
+    cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "", insecure: bool = False
+) -> WorldProcessConfig:
+    """The world process of the session, as the config file it is started with (`insecure`: only to
+    check the rest before the session's key exists)."""
     factor = parse_clock(cfg.clock) or 1.0  # lockstep: take latency and jitter as wall seconds
-    autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
-    return WorldProcessConfig(
+    return replace(
+        cfg.world,
         scenario=cfg.scenario,
         link=_link(cfg, endpoint, "world", listen=True),
         clock=cfg.clock,
-        lockstep_timeout_s=5.0,
-        duration_s=cfg.duration_s,
-        airborne=cfg.airborne,
-        world=WorldConfig(
-            seed=cfg.seed,
-            gps_noise_m=cfg.gps_noise_m,
-            autopilot=autopilot,
-            fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots,
-        ),
-        drop_rate=cfg.drop_rate,
-        latency_s=cfg.latency_s / factor,
-        jitter_s=cfg.jitter_s / factor,
+        latency_s=cfg.sim_latency_s / factor,
+        jitter_s=cfg.sim_jitter_s / factor,
         tlog=str(out / "session.tlog"),
         metrics_log=str(out / METRICS_RECORDING),
-        gcs=cfg.gcs,
-        gcs_beacons=cfg.gcs_beacons,
-        gcs_key=cfg.gcs_key,
-        gcs_unsigned=cfg.gcs_unsigned,
         wait_for=tuple(range(1, n_uav + 1)),
-        start_timeout_s=cfg.start_timeout_s,
         summary=str(out / "world.json"),
         mavlink_key=key,
-        vehicles=cfg.vehicles,
+        insecure=insecure,
     ).validate()
 
 
@@ -295,25 +326,33 @@ def process_name(sysids: tuple[int, ...]) -> str:
 
 def runtime_settings(cfg: LaunchConfig) -> RuntimeConfig:
     """What every runtime of the session runs with: its estimator for the session's GPS noise, its
-    waypoints for the clock, its guard for the wind and its target lead for the autopilot."""
-    noisy = cfg.gps_noise_m > 0
-    estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
+    waypoints for the clock and its target lead for the autopilot."""
+    noise_m = cfg.world.world.gps_noise_m
+    rt = cfg.runtime.runtime
+    estimator = replace(rt.estimator, fix_sigma_m=noise_m, battery_sigma_j=300.0 if noise_m > 0 else 0.0)
     waypoints, sc = _waypoints(cfg), cfg.scenario.load()
     lead_m = 0.0
     if waypoints == "target":  # a vehicle that brakes at each target is sent past it
-        lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s)
+        lead_m = cfg.world.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s)
         if sc.dynamics.model == "arducopter":
             lead_m = guided_lead_m(sc.uav.speed_mps, sc.time.slot_s, sc.dynamics.accel_mps2)
-    return RuntimeConfig(estimator=estimator, waypoints=waypoints, target_lead_m=lead_m)
+    return replace(rt, estimator=estimator, waypoints=waypoints, target_lead_m=lead_m)
 
 
 def runtime_config(
-    cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "", plan: str = ""
+    cfg: LaunchConfig,
+    endpoint: str,
+    sysids: int | tuple[int, ...],
+    out: Path,
+    key: str = "",
+    plan: str = "",
+    insecure: bool = False,
 ) -> RuntimeProcessConfig:
     """The runtime process of the UAVs `sysids` (one, usually), as the config file it is started with."""
     group = (sysids,) if isinstance(sysids, int) else tuple(sysids)
     sysid = group[0]
-    rc = RuntimeProcessConfig(
+    rc = replace(
+        cfg.runtime,
         policy=cfg.policy,
         sysid=sysid,
         sysids=group if len(group) > 1 else (),
@@ -321,13 +360,14 @@ def runtime_config(
         runtime=runtime_settings(cfg),
         log=str(out / "runtime-{sysid}.jsonl"),
         mavlink_key=key,
-        trusted_key=cfg.trusted_key,
-        teammates=cfg.teammates,
+        insecure=insecure,
     )
-    if cfg.vehicles.arducopter:  # the world is silent while its SITLs boot and their EKFs settle
-        rc = replace(rc, orphan_timeout_s=rc.orphan_timeout_s + cfg.vehicles.sitl_ready_timeout_s)
-    if cfg.failsafe:  # take GUIDED back only well above the failsafe threshold (no flapping)
-        rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
+    vehicles = cfg.world.vehicles
+    if vehicles.arducopter:  # the world is silent while its SITLs boot and their EKFs settle
+        rc = replace(rc, orphan_timeout_s=rc.orphan_timeout_s + vehicles.sitl_ready_timeout_s)
+    # take GUIDED back only well above the failsafe threshold (no flapping)
+    failsafe = cfg.world.world.autopilot.failsafe_fraction
+    rc = replace(rc, resume_fraction=max(rc.resume_fraction, min(failsafe + 0.15, 0.95)))
     if cfg.policy in PLANNERS or flies_a_tour(cfg.policy):  # the mission's scenario, and its plan made once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
@@ -643,10 +683,10 @@ def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
     slot 36, as `evaluate --set uav.takeoff_slots=36`). The session's scenario gets the override, so
     the plan, the runtimes and summary.json agree on it; a `uav.takeoff_slots` given by the user stands."""
     sc = cfg.scenario.load()
-    if cfg.airborne or sc.uav.takeoff_slots or not plans_its_start(cfg.policy):
+    if cfg.world.airborne or sc.uav.takeoff_slots or not plans_its_start(cfg.policy):
         return cfg
-    ap = AutopilotConfig()
-    k = cfg.vehicles.takeoff_slots(sc.uav.altitude_m, ap.climb_rate_mps, sc.time.slot_s)
+    climb_mps = cfg.world.world.autopilot.climb_rate_mps
+    k = cfg.world.vehicles.takeoff_slots(sc.uav.altitude_m, climb_mps, sc.time.slot_s)
     return replace(cfg, scenario=replace(cfg.scenario, overrides=(*cfg.scenario.overrides, f"uav.takeoff_slots={k}")))
 
 
@@ -665,7 +705,7 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
         plan_cfg = planner_settings(runtime_settings(cfg))
         write_cycle_plan(path, sc, plan_cfg, mission_plan(sc, plan_cfg), policy=cfg.policy)
         return path
-    settings = tour_settings(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
+    settings = tour_settings(cfg.policy, sc, trusted_key=cfg.runtime.trusted_key or None)
     if settings is None:
         return ""
     targets, name = settings
@@ -805,7 +845,7 @@ def _summarise(
         from evaluation.plot import draw_trajectories
         from world_model import WorldModel
 
-        sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.seed)
+        sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.world.world.seed)
         peak = summary["peak_aoi_s"]
         finite = isinstance(peak, (int, float)) and math.isfinite(peak)
         title = f"SIL session ({cfg.clock}); peak AoI {peak:.0f} s" if finite else "SIL session"

@@ -10,7 +10,7 @@ import time
 from dataclasses import replace
 
 from sil import launch as launch_mod
-from sil.launch import LaunchConfig, run_launch
+from sil.launch import SESSION_WORLD, LaunchConfig, run_launch
 from sil.recordings import check_tlog
 from tests.integration.procs import Procs, wait_for
 from tests.integration.test_session import POLICY, SCENARIO, decisions, launch, world_slot
@@ -64,10 +64,9 @@ def test_launcher_fails_fast_with_the_runtimes_own_error_when_a_runtime_cannot_l
         scenario=ScenarioRef(SCENARIO),
         policy=POLICY,
         clock="x20",
-        airborne=True,
+        world=replace(SESSION_WORLD, airborne=True, start_timeout_s=90),
         out=str(tmp_path / "run"),
         status_every_s=0,
-        start_timeout_s=90,
     )
     t0 = time.monotonic()
     result = run_launch(cfg)

@@ -154,7 +154,7 @@ def test_accelerated_session_with_noise_loss_and_latency_stays_close(tmp_path, l
             "2",
             "--drop-rate",
             "0.05",
-            "--latency",
+            "--sim-latency",
             "0.05",
             "--seed",
             "1",

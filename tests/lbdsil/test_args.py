@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import pytest
@@ -13,7 +13,7 @@ import pytest
 from lbdsil.args import add_config_args, config_from_args, field_docs, flag_name
 from policy_runtime.process import RuntimeProcessConfig
 from sil.autopilot import AutopilotConfig
-from sil.launch import LaunchConfig, runtime_config, world_config
+from sil.launch import SESSION_WORLD, LaunchConfig, runtime_config, world_config
 from sil.world import WorldConfig
 from sil.world_process import WorldProcessConfig
 from wire.link import LinkConfig
@@ -205,9 +205,8 @@ def test_the_launchers_child_configs_read_back_exactly(tmp_path):
     cfg = LaunchConfig(
         scenario=ScenarioRef(PAPER, ("laser.efficiency=0.1",)),
         clock="x10",
-        gps_noise_m=2.0,
-        latency_s=0.5,
-        failsafe=0.3,
+        world=replace(SESSION_WORLD, world=WorldConfig(gps_noise_m=2.0, autopilot=AutopilotConfig(failsafe_fraction=0.3))),
+        sim_latency_s=0.5,
         policy=str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy"),
     )
     w = world_config(cfg, "tcp/127.0.0.1:7447", 4, tmp_path)

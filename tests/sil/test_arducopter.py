@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +111,7 @@ def test_the_runtimes_lead_their_targets_only_on_arducopter_and_budget_the_scena
     emulated autopilot gets none. The guard's wind is the scenario's (speed + one gust deviation),
     taken by every runtime's guard from the scenario itself (no runtime setting)."""
     from planning.safety import EnergyGuard, EnergyGuardConfig
-    from sil.launch import LaunchConfig, runtime_config
+    from sil.launch import SESSION_WORLD, LaunchConfig, runtime_config
     from world_model.dynamics import WorldModel
     from world_model.physics import worst_wind_j_per_m
 
@@ -119,7 +120,8 @@ def test_the_runtimes_lead_their_targets_only_on_arducopter_and_budget_the_scena
     assert sitl_params(80.0, 5.0, 2.5, 0.15, 0.6, 191, 5.0, (0.0, 0.0, 0.0))["WPNAV_ACCEL"] == 250.0
     windy = ("wind.speed_mps=6.0", "wind.from_deg=270.0", "wind.gust_std_mps=2.0")
     for vehicles, lead in ((backend, 10.0), (ArduCopterConfig(), 0.0)):
-        cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO, windy), clock="x5", policy=policy, vehicles=vehicles)
+        world = replace(SESSION_WORLD, vehicles=vehicles)
+        cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO, windy), clock="x5", policy=policy, world=world)
         r = runtime_config(cfg, "tcp/127.0.0.1:7447", 1, tmp_path).runtime
         assert (r.waypoints, r.target_lead_m, r.guard_wind_mps) == ("target", pytest.approx(lead), 0.0)
     sc = make_scenario(*windy)
@@ -132,7 +134,7 @@ def test_a_ground_launch_plans_the_tour_for_the_autopilots_takeoff(tmp_path):
     runtimes begin: ceil(H / climb / slot) + the handshake = 32 + 4 (emulated) or + 6 (ArduCopter) on
     the paper scenario; airborne, a policy without a plan, or the user's own value: unchanged. An airborne
     launch with takeoff_slots set is refused (it flies from t = 0)."""
-    from sil.launch import LaunchConfig, planned_for_the_ground
+    from sil.launch import SESSION_WORLD, LaunchConfig, planned_for_the_ground
 
     policy = str(Path(SCENARIO).parents[1] / "policies" / "fleet_mappo_tm.lbdpolicy")
     assert ArduCopterConfig().takeoff_slots(80.0, 2.5, 1.0) == 36
@@ -141,19 +143,21 @@ def test_a_ground_launch_plans_the_tour_for_the_autopilots_takeoff(tmp_path):
     backend = ArduCopterConfig(autopilot="arducopter", sitl_binary=sitl_binary())
     for vehicles, slots in ((ArduCopterConfig(), 36), (backend, 38)):
         for pol in (policy, "heuristic:tour-targets", "heuristic:cycle"):
-            cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO, ("sensors.count=30",)), policy=pol, vehicles=vehicles)
+            world = replace(SESSION_WORLD, vehicles=vehicles)
+            cfg = LaunchConfig(scenario=ScenarioRef(SCENARIO, ("sensors.count=30",)), policy=pol, world=world)
             got = planned_for_the_ground(cfg.validate()).scenario
             assert got.overrides == ("sensors.count=30", f"uav.takeoff_slots={slots}")
             assert got.load().uav.takeoff_slots == slots
     unchanged = [
-        LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy, airborne=True),
+        LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy, world=replace(SESSION_WORLD, airborne=True)),
         LaunchConfig(scenario=ScenarioRef(SCENARIO), policy=policy.replace("fleet_", "paper_")),
         LaunchConfig(scenario=ScenarioRef(SCENARIO, ("uav.takeoff_slots=40",)), policy=policy),
     ]
     for cfg in unchanged:
         assert planned_for_the_ground(cfg.validate()) == cfg
     with pytest.raises(ValueError, match="takeoff_slots = 40 with airborne"):
-        LaunchConfig(scenario=ScenarioRef(SCENARIO, ("uav.takeoff_slots=40",)), policy=policy, airborne=True).validate()
+        airborne = replace(SESSION_WORLD, airborne=True)
+        LaunchConfig(scenario=ScenarioRef(SCENARIO, ("uav.takeoff_slots=40",)), policy=policy, world=airborne).validate()
 
 
 # --- a real ArduCopter behind the world -------------------------------------------------------------

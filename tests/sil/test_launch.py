@@ -7,7 +7,7 @@ from dataclasses import replace
 import pytest
 
 from lbdsil.cli import main
-from sil.launch import _metrics_ok, render_status
+from sil.launch import LaunchConfig, _metrics_ok, render_status
 from sil.world import World
 from tests.conftest import make_scenario
 
@@ -39,7 +39,7 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     "argv, message",
     [
         (["launch", "--duration", "-5"], "--duration: duration_s = -5.0: must be a finite number >= 0"),
-        (["launch", "--latency", "inf"], "--latency: latency_s = inf: must be a finite number >= 0"),
+        (["launch", "--sim-latency", "inf"], "--sim-latency: sim_latency_s = inf: must be a finite number >= 0"),
         (["launch", "--drop-rate", "1"], "--drop-rate: drop_rate = 1"),
         (["world", "--lockstep-timeout", "nan"], "--lockstep-timeout: lockstep_timeout_s = nan: must be a finite number > 0"),
         (["world", "--start-timeout", "0"], "--start-timeout: start_timeout_s = 0.0: must be a finite number > 0"),
@@ -84,7 +84,7 @@ def test_a_child_whose_named_parent_is_gone_exits_at_once():
 
 
 def test_a_zenoh_config_reaches_every_process_of_the_session_by_role(tmp_path):
-    from sil.launch import LaunchConfig, runtime_config, world_config
+    from sil.launch import SESSION_LINK, LaunchConfig, runtime_config, world_config
     from world_model.scenario import ScenarioRef
 
     for role in ("observer", "uav1", "uav2", "uav3", "uav4"):
@@ -93,7 +93,7 @@ def test_a_zenoh_config_reaches_every_process_of_the_session_by_role(tmp_path):
     cfg = LaunchConfig(
         scenario=ScenarioRef("scenarios/paper.toml"),
         policy="heuristic:cycle",
-        zenoh_config=str(tmp_path / "{role}.json5"),
+        link=replace(SESSION_LINK, zenoh_config_file=str(tmp_path / "{role}.json5")),
         out=str(tmp_path / "run"),
     ).validate()
     ep = "tcp/127.0.0.1:7000"
@@ -195,3 +195,94 @@ def test_the_summary_carries_the_worlds_gcs_and_security_counters_and_the_dynami
     cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml", ("dynamics.model=arducopter",)), policy="heuristic:cycle")
     summary = _summarise(cfg, cfg.scenario.load(), tmp_path, {}, {}, 1.0, False, {})
     assert summary["gcs"] == gcs and summary["security"] == {"signing": True} and summary["dynamics"] == "arducopter"
+
+
+def _leaves(cls, path=()):
+    """Dotted paths of every leaf field of a (nested) config dataclass."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]) and not f.metadata.get("flag"):
+            yield from _leaves(hints[f.name], (*path, f.name))
+        else:
+            yield ".".join((*path, f.name))
+
+
+def _get(cfg, dotted):
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def test_every_child_field_is_a_launch_flag_or_set_by_the_launcher_and_the_defaults_agree(tmp_path):
+    """The launcher composes its children's configs: each field of the world's, the runtimes' and their
+    links' configs is a `launch` flag or set by the launcher (listed in sil/launch.py), and a flag's
+    default is the child's own, but for the waits of SESSION_WORLD and the session name of SESSION_LINK."""
+    from lbdsil.args import config_from_args
+    from lbdsil.cli import build_parser
+    from policy_runtime.process import RuntimeProcessConfig
+    from sil import launch
+    from sil.world_process import WorldProcessConfig
+    from wire.link import LinkConfig
+
+    parser = build_parser("launch")
+    flags = {a.dest[4:] for a in parser._subparsers._group_actions[0].choices["launch"]._actions if a.dest.startswith("cfg:")}
+    children = {
+        "world": (WorldProcessConfig, launch.WORLD_SET_BY_LAUNCHER),
+        "runtime": (RuntimeProcessConfig, launch.RUNTIME_SET_BY_LAUNCHER),
+        "link": (LinkConfig, launch.LINK_SET_BY_LAUNCHER),
+    }
+    for name, (cls, sets) in children.items():
+        for leaf in _leaves(cls):
+            set_here = any(leaf == s or leaf.startswith(s + ".") for s in sets)
+            assert (f"{name}.{leaf}" in flags) != set_here, f"{name}.{leaf}: a flag xor set by the launcher"
+        assert all(any(leaf == s or leaf.startswith(s + ".") for leaf in _leaves(cls)) for s in sets)  # no stale entries
+    # the world's and the runtimes' links are the session's link, set per process by the launcher
+    assert "link" in launch.WORLD_SET_BY_LAUNCHER and "link" in launch.RUNTIME_SET_BY_LAUNCHER
+
+    cfg = config_from_args(launch.LaunchConfig, parser.parse_args(["launch", "--policy", "heuristic:cycle"]))
+    assert cfg == launch.LaunchConfig(policy="heuristic:cycle")
+    bases = {"world": WorldProcessConfig(), "runtime": RuntimeProcessConfig(policy="", sysid=1), "link": LinkConfig()}
+    differ = {f for f in flags if f.split(".")[0] in bases and _get(cfg, f) != _get(bases[f.split(".")[0]], f.split(".", 1)[1])}
+    assert differ == {"world.lockstep_timeout_s", "world.start_timeout_s", "link.session"}
+    # and what the flags say is what the children get
+    world = launch.world_config(cfg, "tcp/127.0.0.1:7000", 4, tmp_path)
+    runtime = launch.runtime_config(cfg, "tcp/127.0.0.1:7000", 1, tmp_path)
+    for f in flags:
+        name, _, leaf = f.partition(".")
+        if name in ("world", "runtime"):
+            assert _get({"world": world, "runtime": runtime}[name], leaf) == _get(cfg, f), f
+        elif name == "link":
+            assert _get(world.link, leaf) == _get(runtime.link, leaf) == _get(cfg, f), f
+
+
+def test_one_name_one_meaning_between_the_launcher_and_its_children():
+    """A field of the launcher's own that a child has too is handed to it (scenario, clock, policy) or
+    says how the launcher picks the child's (mavlink_key: '' = a new key; waypoints: auto); delays in
+    simulated seconds have names of their own (the world's latency_s is wall seconds)."""
+    import dataclasses
+
+    from policy_runtime.process import RuntimeProcessConfig
+    from policy_runtime.runtime import RuntimeConfig
+    from sil.launch import LaunchConfig
+    from sil.world_process import WorldProcessConfig
+
+    own = {f.name for f in dataclasses.fields(LaunchConfig)} - {"world", "runtime", "link"}
+    child = {f.name for cls in (WorldProcessConfig, RuntimeProcessConfig, RuntimeConfig) for f in dataclasses.fields(cls)}
+    assert own & child == {"scenario", "clock", "policy", "mavlink_key", "waypoints"}
+    assert {"sim_latency_s", "sim_jitter_s"} <= own
+
+
+def test_a_value_the_launcher_sets_is_refused_in_a_config_file(tmp_path):
+    from lbdsil.args import config_from_args
+    from lbdsil.cli import build_parser
+
+    f = tmp_path / "launch.json"
+    f.write_text(json.dumps({"policy": "heuristic:cycle", "world": {"tlog": "elsewhere.tlog", "airborne": True}}))
+    with pytest.raises(ValueError, match=r"world.tlog = 'elsewhere.tlog': the launcher sets it \(<out>/session.tlog\)"):
+        config_from_args(LaunchConfig, build_parser("launch").parse_args(["launch", "--config", str(f)]))
+    f.write_text(json.dumps({"policy": "heuristic:cycle", "world": {"airborne": True}}))
+    cfg = config_from_args(LaunchConfig, build_parser("launch").parse_args(["launch", "--config", str(f), "--drop-rate", "0.1"]))
+    assert cfg.world.airborne and cfg.world.drop_rate == 0.1 and cfg.world.lockstep_timeout_s == 5.0
