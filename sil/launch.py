@@ -7,24 +7,21 @@ shows a status view from the session's metrics and runtime-status keys, and at t
 over, Ctrl-C or SIGTERM) stops the processes in order (world, then runtimes: SIGTERM, then
 SIGKILL after a grace period) and writes `summary.json`, `trajectories.png`, the .tlog and one
 decision log per UAV into the output directory.
+
+`LaunchConfig` holds the launcher's own settings and templates of its children's configs (the world,
+the runtimes and the Zenoh link they share): their fields are `launch` flags, but for what the
+launcher sets per child (`WORLD_SET_BY_LAUNCHER`, `RUNTIME_SET_BY_LAUNCHER`, `LINK_SET_BY_LAUNCHER`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
-import math
 import os
-import subprocess
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-
-import numpy as np
-import zenoh
 
 from planning.fleet_driver import TEACHER_POLICY
 from policy_runtime.artifact import load_artifact
@@ -35,19 +32,19 @@ from policy_runtime.runtime import RuntimeConfig
 from policy_runtime.spec import PolicySpec
 from wire.addresses import check_port, parse_clock
 from wire.ardupilot import MAX_COMPANION_VEHICLES
-from wire.json_seal import JsonSeal
-from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from wire.link import LinkConfig, free_tcp_port
 from wire.signing import SESSION_NONCE_BYTES, create_key_file, load_key, session_key
-from wire.supervision import PARENT_PID_ENV
 from world_model.checks import check_number
-from world_model.metrics import EPISODE_KEYS
 from world_model.motion import guided_lead_m
 from world_model.scenario import ScenarioRef, to_plain_dict
 
+from .children import Proc, stop_children
 from .recordings import write_json_atomic
+from .session_dir import archive_previous_session, output_dir, summarise
+from .session_watch import Watch, watch_session
 from .view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
 from .view import RECORDING as METRICS_RECORDING
-from .view import RecordingTail, ViewServer, ViewState, view_frame, view_layout
+from .view import RecordingTail, ViewServer, ViewState, view_layout
 from .view import parse_address as parse_view_address
 from .world_process import WorldProcessConfig
 
@@ -381,195 +378,24 @@ def _started_with(command: str, cfg, path: Path) -> list[str]:
     return _cli() + [command, "--config", str(path)]
 
 
-class Proc:
-    """A child process with its output in the run directory. Its stderr passes through the launcher,
-    which keeps the last lines in memory too: the child's reason survives a run directory that can
-    no longer be written (a full disk)."""
-
-    TAIL_LINES = 200
-
-    def __init__(self, name: str, cmd: list[str], out: Path):
-        self.name, self.cmd = name, cmd
-        self.stdout = open(out / f"{name}.out", "w")  # noqa: SIM115 (the child's life; closed in stop())
-        self.stderr = open(out / f"{name}.err", "w")  # noqa: SIM115
-        self.err_path = out / f"{name}.err"
-        self.stderr_tail: deque[str] = deque(maxlen=self.TAIL_LINES)
-        self.stderr_lost = 0  # lines that could not be written to the .err file
-        # own process group: a Ctrl-C in the terminal reaches the launcher only, which then stops
-        # the children in order
-        # the child ends with the launcher, even if the launcher is killed (wire.supervision)
-        self.p = subprocess.Popen(
-            cmd,
-            stdout=self.stdout,
-            stderr=subprocess.PIPE,
-            start_new_session=True,
-            env=os.environ | {"PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())},
-        )
-        self._pump = threading.Thread(target=self._pump_stderr, name=f"{name}-stderr", daemon=True)
-        self._pump.start()
-
-    def _pump_stderr(self) -> None:
-        if self.p.stderr is None:  # started without a pipe: nothing to pump
-            return
-        for raw in iter(self.p.stderr.readline, b""):
-            line = raw.decode(errors="replace")
-            self.stderr_tail.append(line.rstrip("\n"))
-            try:
-                self.stderr.write(line)
-                self.stderr.flush()
-            except (OSError, ValueError):  # disk full, or the file already closed
-                self.stderr_lost += 1
-
-    @property
-    def running(self) -> bool:
-        return self.p.poll() is None
-
-    def error(self) -> str:
-        """The child's own error: its `error:` line, else the last line it wrote to stderr."""
-        if not self.running:
-            self._pump.join(2.0)  # its last lines may still be in the pipe
-        lines = [ln.strip() for ln in list(self.stderr_tail) if ln.strip()]
-        return next((ln for ln in reversed(lines) if "error:" in ln), lines[-1] if lines else "")[:500]
-
-    def stop(self, grace_s: float) -> int:
-        if self.running:
-            self.p.terminate()
-            try:
-                self.p.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._pump.join(5.0)  # the child is gone: its stderr ends
-        for f in (self.stdout, self.stderr):
-            with contextlib.suppress(OSError):  # what a full disk did not take stays lost; the tail is in memory
-                f.close()
-        return self.p.returncode
+def _session_key(cfg: LaunchConfig, out: Path) -> str:
+    """The session's key file: the given one, or a fresh one of its own (signing is on in every session)."""
+    if cfg.mavlink_key:
+        return cfg.mavlink_key
+    key = str((out / "session.key").resolve())
+    create_key_file(key)
+    return key
 
 
-def _final_statuses(path: Path) -> dict[int, dict]:
-    """sysid -> the last status line a runtime process printed for it (one per runtime it ran)."""
-    found: dict[int, dict] = {}
-    try:
-        lines = [ln for ln in path.read_text().splitlines() if ln.startswith("{")]
-    except OSError:
-        return found
-    for ln in lines:
-        try:
-            doc = json.loads(ln)
-        except ValueError:
-            continue
-        if isinstance(doc, dict) and isinstance(doc.get("sysid"), int):
-            found[doc["sysid"]] = doc
-    return found
-
-
-def _metrics_ok(doc) -> bool:
-    """A metrics sample the status view and the session view can show (`sil.view.view_frame` checks
-    it field by field), with a runtimes table of int keys."""
-    try:
-        view_frame(doc)
-    except ValueError:
-        return False
-    rts = doc.get("runtimes", {})
-    return isinstance(rts, dict) and all(isinstance(k, str) and k.isdigit() and isinstance(v, dict) for k, v in rts.items())
-
-
-def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
-    if not metrics:
-        return "waiting for the world ..."
-    lines = [
-        f"slot {metrics['slot']:>4}  peak AoI {metrics['peak_aoi_s']:6.1f} s  mean AoI {metrics['mean_aoi_s']:6.1f} s"
-        f"  oldest {metrics['max_age_s']:6.1f} s  dead {metrics['dead_uavs']}  collisions {metrics['collisions']}"
-    ]
-    for v in metrics["uavs"]:
-        rt = runtimes.get(v["sysid"], {})
-        lines.append(
-            f"  UAV {v['sysid']}: {v['mode']:<9} battery {v['battery_fraction']:6.1%}  "
-            f"pos ({v['pos_m'][0]:7.1f}, {v['pos_m'][1]:7.1f}) m  alt {v['alt_m']:5.1f} m"
-            f"{'  charging' if v['charging'] else '          '}  runtime {rt.get('phase', '-')}"
-        )
-    return "\n".join(lines)
-
-
-@dataclass
-class _Watch:
-    """What the launcher saw while the session flew."""
-
-    metrics: dict | None = None
-    """The world's last metrics document that verified."""
-    statuses: dict[int, dict] = field(default_factory=dict)
-    """Each runtime's last status, as the world's metrics carry it."""
-    bad_metrics: int = 0
-    """Samples on the metrics key that did not verify or parse (counted, never fatal)."""
-    gone: dict[int, float] = field(default_factory=dict)
-    """Vehicle -> wall seconds after the start when its runtime process ended."""
-    failure: str = ""
-
-
-def _watch(
-    cfg: LaunchConfig,
-    link: LinkConfig,
-    seal_key: bytes,
-    world: Proc,
-    runtimes: dict[int, Proc],
-    started: float,
-    view: ViewServer | None,
-    tail: RecordingTail,
-    stop: threading.Event,
-) -> _Watch:
-    """Follow the session until the world ends, `stop` is set or a runtime fails before the start:
-    the world's sealed metrics for the status view, the recording for the session view."""
-    w = _Watch()
-    with zenoh.open(link.zenoh_config()) as session:  # opened only after every spawn
-        fl = FrameLink(session, link)
-        inbox = Inbox()
-        fl.subscribe(link.metrics_key(), inbox)
-        seal = JsonSeal(seal_key)  # the world's metrics, sealed with the session key
-        last_view = 0.0
-        try:
-            while not stop.is_set() and world.running:
-                for key_expr, data in inbox.drain():
-                    doc = seal.open(key_expr, data)
-                    named = link.parse_key(key_expr)
-                    if doc is not None and named is not None and named.kind == "metrics" and _metrics_ok(doc):
-                        w.metrics = doc
-                        w.statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
-                    else:  # unsigned JSON from anyone on the network: counted, never fatal
-                        w.bad_metrics += 1
-                for sysid, p in runtimes.items():
-                    if not p.running and sysid not in w.gone:
-                        w.gone[sysid] = time.monotonic() - started
-                        if p.p.returncode != 0 and w.metrics is None:  # it never flew: fail fast
-                            w.failure = f"runtime {sysid} exited with rc {p.p.returncode} before the session started: {p.error()}"
-                if w.failure:
-                    break
-                if view is not None:  # from the world's recording: every slot, none lost on the way
-                    for doc in tail.read():
-                        view.state.push(doc)
-                now = time.monotonic()
-                if cfg.status_every_s and now - last_view >= cfg.status_every_s:
-                    lines = render_status(w.metrics, w.statuses) + (f"\nview: {view.url}" if view is not None else "")
-                    if sys.stdout.isatty():
-                        sys.stdout.write("\x1b[2J\x1b[H" + lines + "\n")
-                    else:
-                        print(lines, flush=True)
-                    last_view = now
-                time.sleep(0.05)
-        finally:
-            fl.close()
-    return w
-
-
-def _stop_children(cfg: LaunchConfig, world: Proc, procs: dict, ended: bool) -> dict[str, int | None]:
-    """Stop the world, then the runtimes (after an episode that `ended`, each gets the grace period
-    to leave by itself first); their exit codes."""
-    exits: dict[str, int | None] = {"world": world.stop(cfg.grace_s)}
-    deadline = time.monotonic() + (cfg.grace_s if ended and exits["world"] == 0 else 0.0)
-    for name, (_, p) in procs.items():
-        while p.running and time.monotonic() < deadline:
-            time.sleep(0.05)
-        exits[name] = p.stop(cfg.grace_s)
-    return exits
+def _spawn(cfg: LaunchConfig, n_uav: int, out: Path, endpoint: str, key: str, nonce: str, plan: str):
+    """Start the runtime processes, then the world: ({name: (sysids, Proc)}, the world's Proc)."""
+    procs = {}
+    for g in runtime_groups(cfg, n_uav):
+        name = process_name(g)
+        rc = replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce)
+        procs[name] = (g, Proc(name, _started_with("runtime", rc, out / f"{name}.config.json"), out))
+    wc = replace(world_config(cfg, endpoint, n_uav, out, key), session_nonce=nonce)
+    return procs, Proc("world", _started_with("world", wc, out / "world.config.json"), out)
 
 
 def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_started=None) -> dict:
@@ -577,15 +403,11 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     cfg = planned_for_the_ground(cfg.validate())
     stop = stop or threading.Event()
     sc = cfg.scenario.load()
-    out = _output_dir(cfg.out)
+    out = output_dir(cfg.out)
     previous = archive_previous_session(out)
     plan = _plan(cfg, sc, out)
     endpoint = cfg.router or f"tcp/127.0.0.1:{cfg.port or free_tcp_port()}"
-    n = sc.uav.count
-    key = cfg.mavlink_key
-    if not key:  # signing is on in every session: a fresh key of its own
-        key = str((out / "session.key").resolve())
-        create_key_file(key)
+    key = _session_key(cfg, out)
     # the session's signing key is the key file's derived with a nonce of this session: frames of
     # another session with the same key file never verify in this one
     nonce = os.urandom(SESSION_NONCE_BYTES).hex()
@@ -593,69 +415,49 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     view = ViewServer(ViewState(view_layout(sc)), cfg.view) if cfg.view else None
     tail = RecordingTail(out / METRICS_RECORDING)
     started = time.monotonic()
-    procs = {
-        process_name(g): (
-            g,
-            Proc(
-                process_name(g),
-                _started_with(
-                    "runtime",
-                    replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce),
-                    out / f"{process_name(g)}.config.json",
-                ),
-                out,
-            ),
-        )
-        for g in runtime_groups(cfg, n)
-    }
+    procs, world = _spawn(cfg, sc.uav.count, out, endpoint, key, nonce, plan)
     runtimes = {k: p for g, p in procs.values() for k in g}  # vehicle -> the process flying it
-    world = Proc(
-        "world",
-        _started_with("world", replace(world_config(cfg, endpoint, n, out, key), session_nonce=nonce), out / "world.config.json"),
-        out,
-    )
+    pids = {"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint}
     if on_started:
-        on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
-    (out / "pids.json").write_text(
-        json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
-    )
-    watch = _Watch()
+        on_started(pids)
+    (out / "pids.json").write_text(json.dumps(pids))
+    watch = Watch()
     link = _link(cfg, endpoint, "observer")
     try:
         if view is not None:
             view.__enter__()
             print(f"view: {view.url}", flush=True)
-        watch = _watch(cfg, link, session_key(load_key(key), nonce), world, runtimes, started, view, tail, stop)
+        seal_key = session_key(load_key(key), nonce)
+        watch = watch_session(cfg.status_every_s, link, seal_key, world, runtimes, started, view, tail, stop)
         world_rc = world.p.poll()
         if not watch.failure and world_rc not in (None, 0) and not stop.is_set():
             watch.failure = f"world exited with rc {world_rc}: {world.error()}"
     finally:
-        exits = _stop_children(cfg, world, procs, ended=not watch.failure and not stop.is_set())
+        exits = stop_children(cfg.grace_s, world, procs, ended=not watch.failure and not stop.is_set())
         if view is not None:
             for doc in tail.read():  # the last slots, written as the world ended
                 view.state.push(doc)
             view.state.finish()
             view.close()
-    failure, metrics, gone = watch.failure, watch.metrics, watch.gone
-    if not failure and not (out / "world.json").is_file():
-        failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
-    if failure:
+    if not watch.failure and not (out / "world.json").is_file():
+        watch.failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
+    if watch.failure:
         doc = {
-            "error": failure,
+            "error": watch.failure,
             "exit_codes": exits,
-            "last_metrics": metrics,
+            "last_metrics": watch.metrics,
             "previous_session": str(previous) if previous else None,
-            "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
+            "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in watch.gone.items()},
             "wall_time_s": round(time.monotonic() - started, 2),
         }
         write_json_atomic(str(out / "error.json"), doc, indent=2)
         return doc
-    return _summarise(
+    return summarise(
         cfg,
         sc,
         out,
         exits,
-        gone,
+        watch.gone,
         time.monotonic() - started,
         interrupted=stop.is_set(),
         processes={name: g for name, (g, _) in procs.items()},
@@ -711,143 +513,3 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     targets, name = settings
     write_plan(path, sc, targets, mission_tour(WorldModel.from_scenario(sc), targets), policy=name)
     return path
-
-
-SESSION_FILES = (
-    "summary.json",
-    "error.json",
-    "world.json",
-    "plan.json",
-    "pids.json",
-    "session.key",
-    "session.tlog",
-    METRICS_RECORDING,
-    "rejected.log",
-    "trajectories.png",
-    "world.config.json",
-    "world.out",
-    "world.err",
-    "runtime-*.config.json",
-    "runtime-*.out",
-    "runtime-*.err",
-    "runtime-*.jsonl",
-)
-"""What a session writes into its output directory (`previous/` holds earlier sessions)."""
-
-
-def archive_previous_session(out: Path) -> Path | None:
-    """Move an earlier session's files out of the way, into `out/previous/<its start time>/`, so
-    that the directory holds one session: the .tlog and decision logs append, the stdout logs are
-    rewritten, and two sessions in one file (or a lost one) would mislead whoever reads them.
-    Files a session does not write (a scenario kept there, say) stay. Returns the new folder."""
-    files = sorted({f for pattern in SESSION_FILES for f in out.glob(pattern) if f.is_file()})
-    if not files:
-        return None
-    started = min(f.stat().st_mtime for f in files)
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(started))
-    dest = out / "previous" / stamp
-    k = 1
-    while dest.exists():
-        k += 1
-        dest = out / "previous" / f"{stamp}-{k}"
-    try:
-        dest.mkdir(parents=True)
-        for f in files:
-            f.rename(dest / f.name)
-    except OSError as exc:
-        raise ValueError(
-            f"out = {str(out)!r}: an earlier session's files could not be moved to {dest} ({exc.strerror or exc})"
-        ) from None
-    return dest
-
-
-def _output_dir(path: str) -> Path:
-    """The output directory, created; a clear error if it cannot be (a file, read-only, ...)."""
-    out = Path(path)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".lbdsil-write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise ValueError(f"out = {path!r}: not a writable directory ({exc.strerror or exc})") from None
-    return out
-
-
-def _summarise(
-    cfg: LaunchConfig,
-    sc,
-    out: Path,
-    exits: dict,
-    gone: dict,
-    wall_s: float,
-    interrupted: bool,
-    processes: dict[str, tuple[int, ...]],
-    bad_metrics: int = 0,
-    previous: Path | None = None,
-) -> dict:
-    world = {}
-    with contextlib.suppress(OSError, ValueError):
-        world = json.loads((out / "world.json").read_text())
-    trajectory = world.pop("trajectory_m", None)
-    final = {k: v for name, g in processes.items() for k, v in _final_statuses(out / f"{name}.out").items() if k in g}
-    rts = {sysid: final.get(sysid) for sysid in range(1, sc.uav.count + 1)}
-    lat = [r["decision_latency_us"] for r in rts.values() if r]
-    summary = {
-        "scenario": sc.name,
-        "scenario_overrides": list(cfg.scenario.overrides),
-        "policy": cfg.policy,
-        "clock": cfg.clock,
-        "interrupted": interrupted,
-        "takeoff_slots": sc.uav.takeoff_slots,  # what the plan allowed for the takeoff (0: airborne)
-        **{k: world.get(k) for k in EPISODE_KEYS},  # None when the world wrote no summary
-        **{
-            k: world.get(k)
-            for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts", "command_latency_us", "events", "autopilot")
-        },
-        # ArduCopter: its version, the wind, per vehicle its failsafe events and SITL pace
-        **({"arducopter": world["arducopter"]} if "arducopter" in world else {}),
-        "messages": {
-            "sent": world.get("frames_out"),
-            "fleet_state_sent": world.get("fleet_frames_out"),
-            "received": world.get("frames_in"),
-            "dropped": world.get("dropped"),
-            "samples_out": world.get("samples_out"),
-            "bad_samples": world.get("bad_samples"),
-        },
-        "security": world.get("security"),
-        "gcs": world.get("gcs"),  # the ground-station bridge's counters (None: no --gcs)
-        "dynamics": sc.dynamics.model,
-        "decision_latency_us": {
-            "p50_max": max((x["p50"] for x in lat), default=None),
-            "p99_max": max((x["p99"] for x in lat), default=None),
-        },
-        "runtimes": rts,
-        "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
-        "exit_codes": exits,
-        "runtime_processes": {name: list(g) for name, g in processes.items()},
-        "wall_time_s": round(wall_s, 2),
-        # only what exists (the trajectory plot is drawn after this summary is written)
-        "outputs": {
-            "summary": str(out / "summary.json"),
-            "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,
-            "metrics": str(out / METRICS_RECORDING) if (out / METRICS_RECORDING).is_file() else None,
-            "trajectories": str(out / "trajectories.png") if trajectory else None,
-            "decision_logs": [
-                str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1) if (out / f"runtime-{u}.jsonl").is_file()
-            ],
-            "previous_session": str(previous) if previous else None,
-        },
-    }
-    summary["bad_metrics_samples"] = bad_metrics
-    write_json_atomic(str(out / "summary.json"), summary, indent=2)
-    if trajectory:
-        from evaluation.plot import draw_trajectories
-        from world_model import WorldModel
-
-        sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.world.world.seed)
-        peak = summary["peak_aoi_s"]
-        finite = isinstance(peak, (int, float)) and math.isfinite(peak)
-        title = f"SIL session ({cfg.clock}); peak AoI {peak:.0f} s" if finite else "SIL session"
-        draw_trajectories(sc, np.array(trajectory), sensors, title, out / "trajectories.png")
-    return summary

@@ -7,7 +7,8 @@ from dataclasses import replace
 import pytest
 
 from lbdsil.cli import main
-from sil.launch import LaunchConfig, _metrics_ok, render_status
+from sil.launch import LaunchConfig
+from sil.session_watch import metrics_ok, render_status
 from sil.world import World
 from tests.conftest import make_scenario
 
@@ -17,7 +18,7 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     for _ in range(world.cfg.substeps):
         world.step()
     doc = json.loads(json.dumps(world.metrics() | {"runtimes": {"1": {"phase": "mission"}}}))
-    assert _metrics_ok(doc)
+    assert metrics_ok(doc)
     assert "slot    1" in render_status(doc, {1: {"phase": "mission"}})
     for fake in (
         {"slot": 1},
@@ -32,7 +33,7 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
         {**doc, "uavs": [{k: v for k, v in u.items() if k != "alt_m"} for u in doc["uavs"]]},
         {k: v for k, v in doc.items() if k != "sensors"},
     ):
-        assert not _metrics_ok(fake), fake
+        assert not metrics_ok(fake), fake
 
 
 @pytest.mark.parametrize(
@@ -138,7 +139,7 @@ def test_a_stopped_process_ends_after_two_quick_signals_and_within_its_stop_dead
 
 
 def test_an_earlier_sessions_files_move_aside_whole_and_nothing_else_moves(tmp_path):
-    from sil.launch import archive_previous_session
+    from sil.session_dir import archive_previous_session
 
     out = tmp_path / "run"
     out.mkdir()
@@ -172,7 +173,7 @@ def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
     full (/dev/full: every write fails with ENOSPC) the child's reason is still what error() says."""
     import sys
 
-    from sil.launch import Proc
+    from sil.children import Proc
 
     code = "import sys, time; time.sleep(0.5); print('lbdsil world: error: the tlog cannot be written', file=sys.stderr)"
     p = Proc("world", [sys.executable, "-c", code + "; sys.exit(3)"], tmp_path)
@@ -187,13 +188,13 @@ def test_a_childs_error_survives_an_err_file_that_cannot_be_written(tmp_path):
 
 
 def test_the_summary_carries_the_worlds_gcs_and_security_counters_and_the_dynamics(tmp_path):
-    from sil.launch import LaunchConfig, _summarise
+    from sil.session_dir import summarise
     from world_model.scenario import ScenarioRef
 
     gcs = {"sent": 12, "received": 3, "rejected_peer": 1, "rejected_unsigned": 2}
     (tmp_path / "world.json").write_text(json.dumps({"gcs": gcs, "security": {"signing": True}}))
     cfg = LaunchConfig(scenario=ScenarioRef("scenarios/paper.toml", ("dynamics.model=arducopter",)), policy="heuristic:cycle")
-    summary = _summarise(cfg, cfg.scenario.load(), tmp_path, {}, {}, 1.0, False, {})
+    summary = summarise(cfg, cfg.scenario.load(), tmp_path, {}, {}, 1.0, False, {})
     assert summary["gcs"] == gcs and summary["security"] == {"signing": True} and summary["dynamics"] == "arducopter"
 
 
