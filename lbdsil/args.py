@@ -14,7 +14,8 @@ flags of their own; two fields with one flag are an error when the parser is bui
 bool (store_true; `--no-X` when the default is true), int, float, str, `X | None`, `tuple[str, ...]`
 (repeatable; a comma list with `metadata={"csv": True}`),
 `tuple[int, ...]` (comma list) and `tuple[tuple[str, float], ...]` (repeatable
-NAME=VALUE). `metadata={"choices": (...)}` restricts a value; `metadata={"const": V}` lets the flag
+NAME=VALUE). `metadata={"type": f}` parses a value with f (an argparse type), `metadata={"choices":
+(...)}` restricts it; `metadata={"const": V}` lets the flag
 stand alone for V (its value optional); `metadata={"aliases": ("--old",)}` adds other names.
 
 A nested config that is a template of a child's config (the launcher's world and runtimes) names in
@@ -188,6 +189,8 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
             kw.update(type=inner or tp, metavar=f.metadata.get("metavar", fallback))
         else:
             raise TypeError(f"{dotted}: no flag for type {tp!r}")
+        if "type" in f.metadata:  # a stricter parse of the value (positive integers, known names)
+            kw["type"] = f.metadata["type"]
         if "choices" in f.metadata:
             kw["choices"] = f.metadata["choices"]
         if "const" in f.metadata:  # the flag alone means this value (`--view` = the default address)

@@ -1,4 +1,4 @@
-"""The SIL subcommands of `lbdsil`: world, runtime, launch, closed-loop, conformance, view (and router)."""
+"""The SIL subcommands of `lbdsil`: world, runtime, launch, closed-loop, conformance, view and router."""
 
 from __future__ import annotations
 
@@ -120,6 +120,41 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from wire.router import RouterConfig, run_router
+
+    # a --zenoh-config without --listen keeps the file's listen endpoints
+    given = vars(args)
+    fixed = {"listen": ()} if "cfg:config_file" in given and "cfg:listen" not in given else {}
+    cfg = config_from_args(RouterConfig, args, **fixed)
+    if hasattr(zenoh, "try_init_log_from_env"):
+        zenoh.try_init_log_from_env()  # RUST_LOG=info shows zenoh's own connection log
+    stop = threading.Event()
+    signalled: list[int] = []
+
+    def on_signal(signum: int, _frame) -> None:
+        if not signalled:  # once: a second signal inside the first's Event.set would deadlock on its lock
+            signalled.append(signum)
+            stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summary = run_router(cfg, stop)
+    except zenoh.ZError as exc:  # e.g. port in use: exit non-zero so systemd retries
+        print(f"lbdsil router: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(json.dumps(summary))
+    return 0
+
+
 def _config_class(command: str):
     if command == "world":
         from sil.world_process import WorldProcessConfig
@@ -188,6 +223,9 @@ def add_sil_parsers(sub, command: str | None = None) -> None:
         add_config_args(p, ViewConfig, exclude=("session_dir",))
     p.set_defaults(func=cmd_view)
 
-    from wire.router import add_router_parser
+    p = sub.add_parser("router", help="run a Zenoh router for multi-host sessions (stops on SIGINT/SIGTERM)")
+    if command == "router":
+        from wire.router import RouterConfig
 
-    add_router_parser(sub)
+        add_config_args(p, RouterConfig, config_file=False)
+    p.set_defaults(func=cmd_router)

@@ -9,16 +9,14 @@ given listen/connect endpoints, optionally on top of a full JSON5 zenoh config f
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import zenoh
 
@@ -31,14 +29,16 @@ _POLL_S = 0.2  # how fast a set stop event is noticed
 
 @dataclass(frozen=True)
 class RouterConfig:
-    listen: tuple[str, ...] = (DEFAULT_LISTEN,)
-    """Endpoints to listen on, e.g. ("tcp/0.0.0.0:7447",) or ("tls/0.0.0.0:7448",). May be empty only
-    with `config_file`, whose listen endpoints are then kept."""
-    connect: tuple[str, ...] = ()
-    """Other routers to connect to (a router mesh across sites); empty keeps the file's, if any."""
-    config_file: str = ""
-    """Optional full JSON5 zenoh config file (`--zenoh-config`: TLS, access control, ...); the fields
-    above are applied on top, mode router and multicast scouting off are forced."""
+    listen: tuple[str, ...] = field(default=(DEFAULT_LISTEN,), metadata={"metavar": "ENDPOINT"})
+    """Endpoints to listen on, e.g. ("tcp/0.0.0.0:7447",) or ("tls/0.0.0.0:7448",) (repeatable). May be
+    empty only with `config_file`, whose listen endpoints are then kept (on the command line: a
+    --zenoh-config without --listen)."""
+    connect: tuple[str, ...] = field(default=(), metadata={"metavar": "ENDPOINT"})
+    """Other routers to connect to (a router mesh across sites; repeatable); empty keeps the file's, if any."""
+    # --config: the flag's earlier name, still in installed units
+    config_file: str = field(default="", metadata={"flag": "--zenoh-config", "aliases": ("--config",), "metavar": "FILE.json5"})
+    """Optional full JSON5 zenoh config file (TLS, access control: deploy/zenoh/router-acl.json5); the
+    fields above are applied on top, mode router and multicast scouting off are forced."""
     status_every_s: float = 10.0
     """At most one status line (connected clients, peers, routers) per this many seconds, printed
     when the counts change; 0 turns status lines off."""
@@ -145,66 +145,3 @@ def run_router(cfg: RouterConfig, stop: threading.Event | None = None, on_ready:
                     )
                     last_counts = counts
     return {"zid": zid, "uptime_s": round(time.monotonic() - t0, 3), "listen": listen, **{f"max_{k}": v for k, v in peak.items()}}
-
-
-def cmd_router(args: argparse.Namespace) -> int:
-    cfg = RouterConfig(
-        listen=tuple(args.listen or (() if args.zenoh_config else (DEFAULT_LISTEN,))),
-        connect=tuple(args.connect),
-        config_file=args.zenoh_config,
-        status_every_s=args.status_every,
-    )
-    cfg.validate()
-    if hasattr(zenoh, "try_init_log_from_env"):
-        zenoh.try_init_log_from_env()  # RUST_LOG=info shows zenoh's own connection log
-    stop = threading.Event()
-    signalled: list[int] = []
-
-    def on_signal(signum: int, _frame) -> None:
-        if not signalled:  # once: a second signal inside the first's Event.set would deadlock on its lock
-            signalled.append(signum)
-            stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        summary = run_router(cfg, stop)
-    except zenoh.ZError as exc:  # e.g. port in use: exit non-zero so systemd retries
-        print(f"lbdsil router: error: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    print(json.dumps(summary))
-    return 0
-
-
-def add_router_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add `router` to the `lbdsil` subcommands."""
-    p = sub.add_parser("router", help="run a Zenoh router for multi-host sessions (stops on SIGINT/SIGTERM)")
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help=f"endpoint to listen on, repeatable (default: {DEFAULT_LISTEN}, or the file's when --zenoh-config is given)",
-    )
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to connect to, repeatable")
-    # --config: the flag's earlier name, still in installed units
-    p.add_argument(
-        "--zenoh-config",
-        "--config",
-        dest="zenoh_config",
-        default="",
-        metavar="FILE.json5",
-        help="full zenoh JSON5 config (TLS, access control: deploy/zenoh/router-acl.json5); "
-        "--listen/--connect apply on top, mode router and multicast scouting off are forced",
-    )
-    p.add_argument(
-        "--status-every",
-        type=float,
-        default=10.0,
-        metavar="S",
-        help="seconds between status lines at most (0 = none; default: %(default)s)",
-    )
-    p.set_defaults(func=cmd_router)
-    return p

@@ -161,3 +161,60 @@ def test_a_launch_that_cannot_write_its_files_is_a_clear_error(monkeypatch, caps
     err = capsys.readouterr().err
     assert f"cannot write the session's files in {tmp_path / 'run'}" in err and "No space left on device" in err
     assert "Traceback" not in err
+
+
+def test_router_flags_build_its_config():
+    """`lbdsil router`: flags from RouterConfig; the default listen endpoint unless a --zenoh-config
+    (or --config, its earlier name, still in installed units) names its own."""
+    from lbdsil.args import config_from_args
+    from lbdsil.cli import build_parser
+    from wire.router import DEFAULT_LISTEN, RouterConfig
+
+    def parsed(*argv):
+        args = build_parser("router").parse_args(["router", *argv])
+        assert args.func.__name__ == "cmd_router"
+        given = vars(args)
+        fixed = {"listen": ()} if "cfg:config_file" in given and "cfg:listen" not in given else {}
+        return config_from_args(RouterConfig, args, **fixed)
+
+    assert parsed("--connect", "tcp/10.0.0.2:7447") == RouterConfig(listen=(DEFAULT_LISTEN,), connect=("tcp/10.0.0.2:7447",))
+    for flag in ("--zenoh-config", "--config"):
+        assert parsed(flag, "deploy/zenoh/router.json5") == RouterConfig(listen=(), config_file="deploy/zenoh/router.json5")
+    assert parsed("--listen", "tcp/127.0.0.1:7999", "--status-every", "0").listen == ("tcp/127.0.0.1:7999",)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["bench", "session", "--uavs", "0"], "expected positive integers, got '0'"),
+        (["bench", "train", "--algo", "nope"], "unknown algorithm(s) ['nope']"),
+        (["bench", "zipbomb", "--uavs", "4"], "unrecognized arguments: --uavs 4"),
+        (["fleet-train", "--seed", "1"], None),
+    ],
+)
+def test_bench_and_fleet_train_flags_are_checked(argv, message, capsys):
+    if message is None:
+        assert main(argv) == 2 and "--out is required" in capsys.readouterr().err
+        return
+    with pytest.raises(SystemExit):
+        main(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_every_bench_default_is_its_benchmarks_own():
+    """A bench config's field defaults agree with the benchmark function's keyword defaults of the same
+    name (the flags restate no default of their own), but where the CLI measures shorter."""
+    import dataclasses
+    import importlib
+    import inspect
+
+    from lbdsil.bench import BENCHES
+
+    shorter = {("attack", "flood_s")}  # the CLI floods 10 s, the function's default 30 s
+    for name, (cls, _) in BENCHES.items():
+        fn = getattr(importlib.import_module(f"benchmarks.{name}"), f"bench_{name}")
+        params = inspect.signature(fn).parameters
+        for f in dataclasses.fields(cls):
+            p = params.get({"sim_s": "sim_seconds"}.get(f.name, f.name))
+            if p is not None and p.default is not inspect.Parameter.empty and (name, f.name) not in shorter:
+                assert tuple(p.default) == f.default if isinstance(p.default, list) else p.default == f.default, (name, f.name)

@@ -1,6 +1,5 @@
 """The Python Zenoh router: config checks, and two loopback clients talking through it."""
 
-import argparse
 import json
 import threading
 import time
@@ -10,7 +9,7 @@ import pytest
 import zenoh
 
 from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
-from wire.router import RouterConfig, add_router_parser, run_router, zenoh_config
+from wire.router import RouterConfig, run_router, zenoh_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 
@@ -78,17 +77,6 @@ def test_a_config_file_without_listen_endpoints_needs_listen(tmp_path):
         zenoh_config(RouterConfig(listen=(), config_file=str(f)))
     c = zenoh_config(RouterConfig(listen=("tcp/127.0.0.1:7999",), config_file=str(f)))
     assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
-
-
-def test_cli_parser_defaults():
-    parser = argparse.ArgumentParser()
-    add_router_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["router", "--connect", "tcp/10.0.0.2:7447"])
-    assert args.listen == [] and args.connect == ["tcp/10.0.0.2:7447"] and args.zenoh_config == ""
-    assert args.func.__name__ == "cmd_router"
-    # --config, the earlier name, still works (installed units use it)
-    for flag in ("--zenoh-config", "--config"):
-        assert parser.parse_args(["router", flag, "r.json5"]).zenoh_config == "r.json5"
 
 
 @pytest.fixture

@@ -1,0 +1,7 @@
+"""`python -m lbdsil`: the `lbdsil` console script."""
+
+import sys
+
+from lbdsil.cli import main
+
+sys.exit(main())
