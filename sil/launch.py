@@ -233,12 +233,11 @@ class LaunchConfig:
 
     def _check_templates(self) -> None:
         """A value the launcher sets itself, given in a --config file, would be lost: refused."""
-        for name, template, sets in (
-            ("link", self.link, LINK_SET_BY_LAUNCHER),
-            ("world", self.world, WORLD_SET_BY_LAUNCHER),
-            ("runtime", self.runtime, RUNTIME_SET_BY_LAUNCHER),
+        for name, template, base, sets in (
+            ("link", self.link, SESSION_LINK, LINK_SET_BY_LAUNCHER),
+            ("world", self.world, SESSION_WORLD, WORLD_SET_BY_LAUNCHER),
+            ("runtime", self.runtime, SESSION_RUNTIME, RUNTIME_SET_BY_LAUNCHER),
         ):
-            base = {"link": SESSION_LINK, "world": SESSION_WORLD, "runtime": SESSION_RUNTIME}[name]
             for path, source in sets.items():
                 if _get(template, path) != _get(base, path):
                     raise ValueError(f"{name}.{path} = {_get(template, path)!r}: the launcher sets it ({source})")
