@@ -225,10 +225,11 @@ class LaunchConfig:
         if self.link.zenoh_config_file:
             for role in ("world", "observer", *(f"uav{k}" for k in range(1, count + 1))):
                 _link(self, "tcp/127.0.0.1:0", role, listen=role == "world").validate()
-        # the children's own rules, before anything starts (the session's key is made at its start)
+        # the children's own rules, before anything starts (the session's key is made at its start,
+        # so none is needed here)
         endpoint, out = self.router or "tcp/127.0.0.1:0", Path(self.out)
-        world_config(self, endpoint, count, out, insecure=True)
-        runtime_config(self, endpoint, 1, out, insecure=True)
+        replace(_world(self, endpoint, count, out), insecure=True).validate()
+        replace(_runtime(self, endpoint, 1, out), insecure=True).validate()
         return self
 
     def _check_templates(self) -> None:
@@ -282,11 +283,12 @@ def _cli() -> list[str]:
     return [sys.executable, "-m", "lbdsil.cli"]
 
 
-def world_config(
-    cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "", insecure: bool = False
-) -> WorldProcessConfig:
-    """The world process of the session, as the config file it is started with (`insecure`: only to
-    check the rest before the session's key exists)."""
+def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
+    """The world process of the session, as the config file it is started with."""
+    return _world(cfg, endpoint, n_uav, out, key).validate()
+
+
+def _world(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
     factor = parse_clock(cfg.clock) or 1.0  # lockstep: take latency and jitter as wall seconds
     return replace(
         cfg.world,
@@ -300,8 +302,7 @@ def world_config(
         wait_for=tuple(range(1, n_uav + 1)),
         summary=str(out / "world.json"),
         mavlink_key=key,
-        insecure=insecure,
-    ).validate()
+    )
 
 
 def _waypoints(cfg: LaunchConfig) -> str:
@@ -336,15 +337,15 @@ def runtime_settings(cfg: LaunchConfig) -> RuntimeConfig:
 
 
 def runtime_config(
-    cfg: LaunchConfig,
-    endpoint: str,
-    sysids: int | tuple[int, ...],
-    out: Path,
-    key: str = "",
-    plan: str = "",
-    insecure: bool = False,
+    cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "", plan: str = ""
 ) -> RuntimeProcessConfig:
     """The runtime process of the UAVs `sysids` (one, usually), as the config file it is started with."""
+    return _runtime(cfg, endpoint, sysids, out, key, plan).validate()
+
+
+def _runtime(
+    cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "", plan: str = ""
+) -> RuntimeProcessConfig:
     group = (sysids,) if isinstance(sysids, int) else tuple(sysids)
     sysid = group[0]
     rc = replace(
@@ -356,7 +357,6 @@ def runtime_config(
         runtime=runtime_settings(cfg),
         log=str(out / "runtime-{sysid}.jsonl"),
         mavlink_key=key,
-        insecure=insecure,
     )
     vehicles = cfg.world.vehicles
     if vehicles.arducopter:  # the world is silent while its SITLs boot and their EKFs settle
@@ -368,7 +368,7 @@ def runtime_config(
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
-    return rc.validate()
+    return rc
 
 
 def _started_with(command: str, cfg, path: Path) -> list[str]:
