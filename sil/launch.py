@@ -7,56 +7,111 @@ shows a status view from the session's metrics and runtime-status keys, and at t
 over, Ctrl-C or SIGTERM) stops the processes in order (world, then runtimes: SIGTERM, then
 SIGKILL after a grace period) and writes `summary.json`, `trajectories.png`, the .tlog and one
 decision log per UAV into the output directory.
+
+`LaunchConfig` holds the launcher's own settings and templates of its children's configs (the world,
+the runtimes and the Zenoh link they share): their fields are `launch` flags, but for what the
+launcher sets per child (`WORLD_SET_BY_LAUNCHER`, `RUNTIME_SET_BY_LAUNCHER`, `LINK_SET_BY_LAUNCHER`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
-import math
 import os
-import subprocess
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
-import zenoh
-
 from planning.fleet_driver import TEACHER_POLICY
 from policy_runtime.artifact import load_artifact
-from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact, tour_settings
 from policy_runtime.planner import PLANNERS
 from policy_runtime.process import RuntimeProcessConfig
 from policy_runtime.runtime import RuntimeConfig
 from policy_runtime.spec import PolicySpec
-from wire.addresses import check_port, parse_clock, parse_udp
+from wire.addresses import check_port, parse_clock
 from wire.ardupilot import MAX_COMPANION_VEHICLES
-from wire.json_seal import JsonSeal
-from wire.link import FrameLink, Inbox, LinkConfig, free_tcp_port
+from wire.link import LinkConfig, free_tcp_port
 from wire.signing import SESSION_NONCE_BYTES, create_key_file, load_key, session_key
-from wire.supervision import PARENT_PID_ENV
 from world_model.checks import check_number
-from world_model.metrics import EPISODE_KEYS
 from world_model.motion import guided_lead_m
 from world_model.scenario import ScenarioRef, to_plain_dict
 
-from .arducopter import ArduCopterConfig
-from .autopilot import AutopilotConfig
+from .children import Proc, stop_children
 from .recordings import write_json_atomic
+from .session_dir import archive_previous_session, output_dir, summarise
+from .session_watch import Watch, watch_session
 from .view import DEFAULT_ADDRESS as DEFAULT_VIEW_ADDRESS
 from .view import RECORDING as METRICS_RECORDING
-from .view import RecordingTail, ViewServer, ViewState, view_frame, view_layout
+from .view import RecordingTail, ViewServer, ViewState, view_layout
 from .view import parse_address as parse_view_address
-from .world import WorldConfig
 from .world_process import WorldProcessConfig
 
 SESSION_PLANNERS = (*PLANNERS, TEACHER_POLICY)
 """The non-learned policies a session flies: the cycle planner and the fleet policy's tour teacher."""
+
+
+SESSION_WORLD = WorldProcessConfig(lockstep_timeout_s=5.0, start_timeout_s=90.0)
+"""The template of a session's world: a world's defaults but for two waits. Its runtimes start with it
+on the same cores (each imports and loads its policy), so it waits longer for them to announce
+themselves, and in lockstep t = 0 waits until every vehicle on the ground has its takeoff under way
+(arming, GUIDED and the takeoff command, each retried), longer than one slot's targets take."""
+
+SESSION_RUNTIME = RuntimeProcessConfig(policy="", sysid=1)
+"""The template of a session's runtimes: a runtime's defaults (its policy and system id are the
+launcher's)."""
+
+SESSION_LINK = LinkConfig(session="sil")
+"""The Zenoh side every process of a session shares: a session's keys apart from those of processes
+started by hand (session "default")."""
+
+WORLD_SET_BY_LAUNCHER = {
+    "scenario": "scenario",
+    "link": "link, port and router (the world listens, or is the router's client)",
+    "clock": "clock",
+    "latency_s": "sim_latency_s in wall seconds",
+    "jitter_s": "sim_jitter_s in wall seconds",
+    "tlog": "<out>/session.tlog",
+    "metrics_log": "<out>/metrics.jsonl",
+    "rejected_log": "'': <out>/rejected.log, next to the tlog",
+    "summary": "<out>/world.json",
+    "sitl_dir": "'': <out>/sitl, next to the summary",
+    "wait_for": "every UAV",
+    "mavlink_key": "mavlink_key, or <out>/session.key",
+    "session_nonce": "a new one per session",
+    "insecure": "False: every session is signed",
+}
+"""What the launcher sets in its world (no flag): template field -> what it is set from."""
+
+RUNTIME_SET_BY_LAUNCHER = {
+    "policy": "policy",
+    "sysid": "the vehicle",
+    "sysids": "runtimes_per_process",
+    "link": "link, port and router",
+    "mavlink": "'': a session's runtimes talk over Zenoh",
+    "scenario": "scenario",
+    "allow_scenario_change": "scenario (its overrides)",
+    "runtime.estimator.fix_sigma_m": "world.world.gps_noise_m",
+    "runtime.estimator.battery_sigma_j": "world.world.gps_noise_m (0 without noise)",
+    "runtime.waypoints": "waypoints",
+    "runtime.target_lead_m": "world.vehicles and the scenario",
+    "log": "<out>/runtime-{sysid}.jsonl",
+    "keep_running": "False: a session ends with its episode",
+    "mavlink_key": "mavlink_key, or <out>/session.key",
+    "session_nonce": "a new one per session",
+    "insecure": "False: every session is signed",
+    "plan": "<out>/plan.json (planned once by the launcher)",
+}
+"""What the launcher sets in every runtime (no flag). It also raises `resume_fraction` above the
+failsafe and `orphan_timeout_s` by the SITLs' boot time (`runtime_config`)."""
+
+LINK_SET_BY_LAUNCHER = {
+    "mode": "router (peer, or client of the router)",
+    "listen": "port (the world's listener)",
+    "connect": "port or router",
+}
+"""What the launcher sets in each process's link (no flag)."""
 
 
 @dataclass(frozen=True)
@@ -69,37 +124,21 @@ class LaunchConfig:
     policy's tour teacher: any fleet size; its tour is planned once, as a fleet policy's)."""
     clock: str = "x20"
     """lockstep, realtime or x<k>."""
-    duration_s: float = 0.0
-    """Simulated seconds (0 = one episode)."""
-    airborne: bool = False
-    """Start the vehicles in the air in GUIDED (the batched env's t = 0; needed for parity with
-    `lbdsil evaluate`). Otherwise each runtime arms and takes off."""
-    gps_noise_m: float = 0.0
-    """Std of the reported position noise; the runtimes' filter is told the same."""
-    drop_rate: float = 0.0
-    """Fraction of vehicle frames lost on the link."""
-    latency_s: float = 0.0
-    """Extra delay of vehicle frames in simulated seconds (the world gets it in wall seconds:
-    divided by k for a clock x<k>)."""
-    jitter_s: float = 0.0
-    """Uniform jitter on that delay, simulated seconds."""
-    failsafe: float | None = None
-    """Battery failsafe fraction of the emulated autopilots (None = their default, 0 = off)."""
-    gcs: str = ""
-    """Ground-station bridge udpout:HOST:PORT."""
-    gcs_beacons: bool = False
-    """Send the lbdsil messages (sensor beacons, charging and energy reports) to the ground station
-    too (ids no ground station knows; a runtime flying over `--mavlink` through the bridge needs them)."""
-    gcs_key: str = field(default="", metadata={"metavar": "FILE"})
-    """The ground station's own key file (WorldProcessConfig.gcs_key: only GCS frames signed with it
-    reach the vehicles)."""
-    gcs_unsigned: bool = False
-    """Trust a loopback ground station's unsigned frames in this signed session (MAVSDK, QGroundControl:
-    WorldProcessConfig.gcs_unsigned); refused for a GCS on any other address."""
+    sim_latency_s: float = 0.0
+    """Extra delay of vehicle frames in simulated seconds (the world's `latency_s` is wall seconds: this
+    divided by k for a clock x<k>; in lockstep, which has no wall pace, taken as wall seconds)."""
+    sim_jitter_s: float = 0.0
+    """Uniform jitter on that delay, simulated seconds (likewise)."""
+    waypoints: str = field(default="auto", metadata={"choices": ("auto", "slot", "target"), "metavar": "{auto,slot,target}"})
+    """Fleet policies: "slot" (the move rule's waypoint each slot, what lockstep parity needs),
+    "target" (the target as one guided waypoint: a lost frame costs nothing, the autopilot keeps
+    flying there) or "auto" (slot in lockstep, target on a free-running clock)."""
+    mavlink_key: str = field(default="", metadata={"metavar": "FILE"})
+    """MAVLink2 signing key file for the session (32 raw bytes or 64 hex digits, mode 0600); '' =
+    a new random key per session, written to <out>/session.key (mode 0600). The world and every
+    runtime sign what they send and accept only signed frames."""
     out: str = "runs/sil"
     """Output directory: one session's files; an earlier session's are moved to previous/<start time>/."""
-    session: str = "sil"
-    """Zenoh session name (key chunk)."""
     port: int = 0
     """TCP port of the world's endpoint on 127.0.0.1 (0 = a free one)."""
     router: str = field(default="", metadata={"metavar": "ENDPOINT"})
@@ -113,45 +152,30 @@ class LaunchConfig:
     plot; sil/view.py) on this address; `--view` alone serves it on 127.0.0.1:8765 ('' = none)."""
     grace_s: float = 10.0
     """Wall seconds a process gets to exit after SIGTERM before SIGKILL."""
-    start_timeout_s: float = 90.0
-    """How long the world waits for every runtime before starting without the missing ones."""
-    seed: int = 0
-    """Seed of the world's noise and impairments."""
-    waypoints: str = "auto"
-    """Fleet policies: "slot" (the move rule's waypoint each slot, what lockstep parity needs),
-    "target" (the target as one guided waypoint: a lost frame costs nothing, the autopilot keeps
-    flying there) or "auto" (slot in lockstep, target on a free-running clock)."""
-    teammates: str = field(default="fleet", metadata={"choices": ("fleet", "telemetry"), "metavar": "{fleet,telemetry}"})
-    """Where each runtime takes its teammates' state from: their `mav/fleet` keys (a few frames
-    each) or their whole telemetry streams (RuntimeProcessConfig.teammates)."""
-    mavlink_key: str = ""
-    """MAVLink2 signing key file for the session (32 raw bytes or 64 hex digits, mode 0600); '' =
-    a new random key per session, written to <out>/session.key (mode 0600). The world and every
-    runtime sign what they send and accept only signed frames."""
-
-    zenoh_config: str = field(default="", metadata={"metavar": "FILE.json5"})
-    """A zenoh JSON5 config (deploy/zenoh/) under every process of the session and the launcher's own
-    view; "{role}" in the path becomes world, uav<k> or observer (per-role certificates). The session
-    endpoint, peer mode and scouting off are applied on top (leave endpoints out of the file).
-    Per-role access control is enforced by a router: deploy/README.md, section 5."""
-    trusted_key: str = field(default="", metadata={"metavar": "FILE"})
-    """Ed25519 public key (PEM): every runtime flies the artifact only if it is signed by this key
-    ('' = no signature needed)."""
-    fleet_beacon_refresh_slots: int = 1
-    """The world's fleet age-table beacons: every sensor every slot (1), or to each vehicle only
-    what changed plus a round-robin refresh every k slots (WorldConfig.fleet_beacon_refresh_slots:
-    dense fleets; a lost beacon stays wrong until the next refresh)."""
-    vehicles: ArduCopterConfig = field(default_factory=ArduCopterConfig)
-    """What flies the UAVs: the emulated autopilot or one real ArduCopter SITL per UAV (the world's
-    `--autopilot`, `--sitl-binary`; the wind is the scenario's)."""
     runtimes_per_process: int = 1
     """Runtimes one process runs (`lbdsil runtime --sysids`): dense fleets on few cores. Each is
     still an independent runtime with its own vehicle keys, signed stream and replica of the fleet;
     the runtimes of a process share its Zenoh session and one parse of the teammates' state."""
+    link: LinkConfig = field(default_factory=lambda: SESSION_LINK, metadata={"parent_sets": tuple(LINK_SET_BY_LAUNCHER)})
+    """The Zenoh side of every process of the session and the launcher's own view (SESSION_LINK);
+    "{role}" in its zenoh_config_file becomes world, uav<k> or observer (per-role certificates). The
+    session endpoint, peer mode and scouting off are applied on top (leave endpoints out of the
+    file). Per-role access control is enforced by a router: deploy/README.md, section 5."""
+    world: WorldProcessConfig = field(
+        default_factory=lambda: SESSION_WORLD, metadata={"parent_sets": tuple(WORLD_SET_BY_LAUNCHER)}
+    )
+    """The world process (SESSION_WORLD, flags of its own; what the launcher sets:
+    WORLD_SET_BY_LAUNCHER). Its GPS noise is told to every runtime's filter."""
+    runtime: RuntimeProcessConfig = field(
+        default_factory=lambda: SESSION_RUNTIME,
+        metadata={"parent_sets": tuple(RUNTIME_SET_BY_LAUNCHER), "flags": {"runtime.seed": "--runtime-seed"}},
+    )
+    """Every runtime process (SESSION_RUNTIME; what the launcher sets: RUNTIME_SET_BY_LAUNCHER)."""
 
     def validate(self) -> LaunchConfig:
         parse_clock(self.clock)
         check_port(self.port)
+        self._check_templates()
         if self.router:
             if self.port:
                 raise ValueError(
@@ -159,10 +183,9 @@ class LaunchConfig:
                 )
             LinkConfig(connect=(self.router,)).validate()
         self.scenario.validate()
-        if self.gcs_unsigned or self.gcs_key:  # the world's rules for them, checked before anything starts
-            WorldProcessConfig(gcs=self.gcs, gcs_key=self.gcs_key, gcs_unsigned=self.gcs_unsigned).validate()
+        w = self.world
         mission = self.scenario.load()
-        if self.vehicles.arducopter and mission.dynamics.model != "kinematic":
+        if w.vehicles.arducopter and mission.dynamics.model != "kinematic":
             raise ValueError(
                 f"dynamics.model = {mission.dynamics.model!r} models the emulated autopilot: with "
                 "--autopilot arducopter, ArduCopter's own physics flies the vehicles"
@@ -173,68 +196,85 @@ class LaunchConfig:
                 f"uav.count = {count}: a session runs one runtime per UAV, at most "
                 f"{MAX_COMPANION_VEHICLES} (each runtime's system id is 190 + the vehicle's)"
             )
-        if self.gcs:
-            parse_udp(self.gcs, "gcs", "udpout")
-        if self.airborne and mission.uav.takeoff_slots:
+        if w.airborne and mission.uav.takeoff_slots:
             raise ValueError(
                 f"uav.takeoff_slots = {mission.uav.takeoff_slots} with airborne: an airborne launch "
                 "flies from t = 0 (takeoff_slots models a start from the ground)"
             )
-        spec = PolicySpec.parse(self.policy)
-        if spec.is_heuristic:
-            if self.policy not in SESSION_PLANNERS:
-                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} or a .lbdpolicy file")
-        elif not Path(self.policy).is_file():
-            raise ValueError(f"policy artifact not found: {self.policy}")
-        if not spec.is_heuristic:
-            # verified here (member digests, and that it fits the mission), not first in every runtime
-            trusted = self.trusted_key or None
-            if spec.is_fleet:
-                load_fleet_artifact(self.policy, mission, trusted_key=trusted)
-            else:
-                load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides), trusted_key=trusted)
-        elif self.trusted_key:
-            raise ValueError(f"trusted_key = {self.trusted_key!r}: a {self.policy} session has no artifact to verify")
-        for name in ("gps_noise_m", "latency_s", "jitter_s", "duration_s", "start_timeout_s"):
-            check_number(name, getattr(self, name), 0, low_open=name == "start_timeout_s")
-        check_number("drop_rate", self.drop_rate, 0, 1)
-        if self.drop_rate == 1:
-            raise ValueError("drop_rate = 1: must be < 1 (every frame lost)")
-        if self.failsafe is not None:
-            check_number("failsafe", self.failsafe, 0, 1)
-        if self.waypoints not in ("auto", "slot", "target"):
-            raise ValueError(f"waypoints = {self.waypoints!r}: choose auto, slot or target")
+        self._check_policy(mission)
+        for name, value in (
+            ("gps_noise_m", w.world.gps_noise_m),
+            ("sim_latency_s", self.sim_latency_s),
+            ("sim_jitter_s", self.sim_jitter_s),
+            ("duration_s", w.duration_s),
+        ):
+            check_number(name, value, 0)
         check_number("grace_s", self.grace_s, 0, low_open=True)
         check_number("status_every_s", self.status_every_s, 0)
         if self.mavlink_key:
             load_key(self.mavlink_key)
         if self.view:
             parse_view_address(self.view)
-        if self.fleet_beacon_refresh_slots < 1:
-            raise ValueError(f"fleet_beacon_refresh_slots = {self.fleet_beacon_refresh_slots}: must be >= 1")
         if not 1 <= self.runtimes_per_process <= MAX_COMPANION_VEHICLES:
             raise ValueError(f"runtimes_per_process = {self.runtimes_per_process}: must lie in [1, {MAX_COMPANION_VEHICLES}]")
-        if self.runtimes_per_process > 1 and "{role}" in self.zenoh_config:
+        if self.runtimes_per_process > 1 and "{role}" in self.link.zenoh_config_file:
             raise ValueError(
                 f"runtimes_per_process = {self.runtimes_per_process}: per-role Zenoh configs "
-                f"({self.zenoh_config}) give each UAV's runtime a process of its own"
+                f"({self.link.zenoh_config_file}) give each UAV's runtime a process of its own"
             )
-        if self.zenoh_config:
-            for role in ("world", "observer", *(f"uav{k}" for k in range(1, self.scenario.load().uav.count + 1))):
+        if self.link.zenoh_config_file:
+            for role in ("world", "observer", *(f"uav{k}" for k in range(1, count + 1))):
                 _link(self, "tcp/127.0.0.1:0", role, listen=role == "world").validate()
+        # the children's own rules, before anything starts (the session's key is made at its start,
+        # so none is needed here)
+        endpoint, out = self.router or "tcp/127.0.0.1:0", Path(self.out)
+        replace(_world(self, endpoint, count, out), insecure=True).validate()
+        replace(_runtime(self, endpoint, 1, out), insecure=True).validate()
         return self
+
+    def _check_templates(self) -> None:
+        """A value the launcher sets itself, given in a --config file, would be lost: refused."""
+        for name, template, base, sets in (
+            ("link", self.link, SESSION_LINK, LINK_SET_BY_LAUNCHER),
+            ("world", self.world, SESSION_WORLD, WORLD_SET_BY_LAUNCHER),
+            ("runtime", self.runtime, SESSION_RUNTIME, RUNTIME_SET_BY_LAUNCHER),
+        ):
+            for path, source in sets.items():
+                if _get(template, path) != _get(base, path):
+                    raise ValueError(f"{name}.{path} = {_get(template, path)!r}: the launcher sets it ({source})")
+
+    def _check_policy(self, mission) -> None:
+        spec = PolicySpec.parse(self.policy)
+        trusted = self.runtime.trusted_key or None
+        if spec.is_heuristic:
+            if self.policy not in SESSION_PLANNERS:
+                raise ValueError(f"policy {self.policy!r}: a session can fly {', '.join(SESSION_PLANNERS)} or a .lbdpolicy file")
+            if trusted:
+                raise ValueError(f"trusted_key = {trusted!r}: a {self.policy} session has no artifact to verify")
+        elif not Path(self.policy).is_file():
+            raise ValueError(f"policy artifact not found: {self.policy}")
+        elif spec.is_fleet:  # verified here (member digests, and that it fits the mission), not first in every runtime
+            load_fleet_artifact(self.policy, mission, trusted_key=trusted)
+        else:
+            load_artifact(self.policy, mission, allow_scenario_change=bool(self.scenario.overrides), trusted_key=trusted)
+
+
+def _get(cfg, dotted: str):
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
 
 
 def _link(cfg: LaunchConfig, endpoint: str, role: str, listen: bool = False) -> LinkConfig:
     """The Zenoh side of one process of the session: the world listens, everyone else connects."""
-    file = cfg.zenoh_config.replace("{role}", role)
+    file = cfg.link.zenoh_config_file.replace("{role}", role)
     if cfg.router:  # everyone, the world too, is the router's client (it forwards to clients, not peers)
-        return LinkConfig(mode="client", connect=(cfg.router,), session=cfg.session, zenoh_config_file=file)
-    return LinkConfig(
+        return replace(cfg.link, mode="client", connect=(cfg.router,), zenoh_config_file=file)
+    return replace(
+        cfg.link,
         mode="peer",
         listen=(endpoint,) if listen else (),
         connect=() if listen else (endpoint,),
-        session=cfg.session,
         zenoh_config_file=file,
     )
 
@@ -245,36 +285,24 @@ def _cli() -> list[str]:
 
 def world_config(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
     """The world process of the session, as the config file it is started with."""
+    return _world(cfg, endpoint, n_uav, out, key).validate()
+
+
+def _world(cfg: LaunchConfig, endpoint: str, n_uav: int, out: Path, key: str = "") -> WorldProcessConfig:
     factor = parse_clock(cfg.clock) or 1.0  # lockstep: take latency and jitter as wall seconds
-    autopilot = AutopilotConfig() if cfg.failsafe is None else AutopilotConfig(failsafe_fraction=cfg.failsafe)
-    return WorldProcessConfig(
+    return replace(
+        cfg.world,
         scenario=cfg.scenario,
         link=_link(cfg, endpoint, "world", listen=True),
         clock=cfg.clock,
-        lockstep_timeout_s=5.0,
-        duration_s=cfg.duration_s,
-        airborne=cfg.airborne,
-        world=WorldConfig(
-            seed=cfg.seed,
-            gps_noise_m=cfg.gps_noise_m,
-            autopilot=autopilot,
-            fleet_beacon_refresh_slots=cfg.fleet_beacon_refresh_slots,
-        ),
-        drop_rate=cfg.drop_rate,
-        latency_s=cfg.latency_s / factor,
-        jitter_s=cfg.jitter_s / factor,
+        latency_s=cfg.sim_latency_s / factor,
+        jitter_s=cfg.sim_jitter_s / factor,
         tlog=str(out / "session.tlog"),
         metrics_log=str(out / METRICS_RECORDING),
-        gcs=cfg.gcs,
-        gcs_beacons=cfg.gcs_beacons,
-        gcs_key=cfg.gcs_key,
-        gcs_unsigned=cfg.gcs_unsigned,
         wait_for=tuple(range(1, n_uav + 1)),
-        start_timeout_s=cfg.start_timeout_s,
         summary=str(out / "world.json"),
         mavlink_key=key,
-        vehicles=cfg.vehicles,
-    ).validate()
+    )
 
 
 def _waypoints(cfg: LaunchConfig) -> str:
@@ -295,25 +323,33 @@ def process_name(sysids: tuple[int, ...]) -> str:
 
 def runtime_settings(cfg: LaunchConfig) -> RuntimeConfig:
     """What every runtime of the session runs with: its estimator for the session's GPS noise, its
-    waypoints for the clock, its guard for the wind and its target lead for the autopilot."""
-    noisy = cfg.gps_noise_m > 0
-    estimator = EstimatorConfig(fix_sigma_m=cfg.gps_noise_m, battery_sigma_j=300.0 if noisy else 0.0)
+    waypoints for the clock and its target lead for the autopilot."""
+    noise_m = cfg.world.world.gps_noise_m
+    rt = cfg.runtime.runtime
+    estimator = replace(rt.estimator, fix_sigma_m=noise_m, battery_sigma_j=300.0 if noise_m > 0 else 0.0)
     waypoints, sc = _waypoints(cfg), cfg.scenario.load()
     lead_m = 0.0
     if waypoints == "target":  # a vehicle that brakes at each target is sent past it
-        lead_m = cfg.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s)
+        lead_m = cfg.world.vehicles.guided_lead_m(sc.uav.speed_mps, sc.time.slot_s)
         if sc.dynamics.model == "arducopter":
             lead_m = guided_lead_m(sc.uav.speed_mps, sc.time.slot_s, sc.dynamics.accel_mps2)
-    return RuntimeConfig(estimator=estimator, waypoints=waypoints, target_lead_m=lead_m)
+    return replace(rt, estimator=estimator, waypoints=waypoints, target_lead_m=lead_m)
 
 
 def runtime_config(
     cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "", plan: str = ""
 ) -> RuntimeProcessConfig:
     """The runtime process of the UAVs `sysids` (one, usually), as the config file it is started with."""
+    return _runtime(cfg, endpoint, sysids, out, key, plan).validate()
+
+
+def _runtime(
+    cfg: LaunchConfig, endpoint: str, sysids: int | tuple[int, ...], out: Path, key: str = "", plan: str = ""
+) -> RuntimeProcessConfig:
     group = (sysids,) if isinstance(sysids, int) else tuple(sysids)
     sysid = group[0]
-    rc = RuntimeProcessConfig(
+    rc = replace(
+        cfg.runtime,
         policy=cfg.policy,
         sysid=sysid,
         sysids=group if len(group) > 1 else (),
@@ -321,18 +357,18 @@ def runtime_config(
         runtime=runtime_settings(cfg),
         log=str(out / "runtime-{sysid}.jsonl"),
         mavlink_key=key,
-        trusted_key=cfg.trusted_key,
-        teammates=cfg.teammates,
     )
-    if cfg.vehicles.arducopter:  # the world is silent while its SITLs boot and their EKFs settle
-        rc = replace(rc, orphan_timeout_s=rc.orphan_timeout_s + cfg.vehicles.sitl_ready_timeout_s)
-    if cfg.failsafe:  # take GUIDED back only well above the failsafe threshold (no flapping)
-        rc = replace(rc, resume_fraction=min(cfg.failsafe + 0.15, 0.95))
+    vehicles = cfg.world.vehicles
+    if vehicles.arducopter:  # the world is silent while its SITLs boot and their EKFs settle
+        rc = replace(rc, orphan_timeout_s=rc.orphan_timeout_s + vehicles.sitl_ready_timeout_s)
+    # take GUIDED back only well above the failsafe threshold (no flapping)
+    failsafe = cfg.world.world.autopilot.failsafe_fraction
+    rc = replace(rc, resume_fraction=max(rc.resume_fraction, min(failsafe + 0.15, 0.95)))
     if cfg.policy in PLANNERS or flies_a_tour(cfg.policy):  # the mission's scenario, and its plan made once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
-    return rc.validate()
+    return rc
 
 
 def _started_with(command: str, cfg, path: Path) -> list[str]:
@@ -341,195 +377,24 @@ def _started_with(command: str, cfg, path: Path) -> list[str]:
     return _cli() + [command, "--config", str(path)]
 
 
-class Proc:
-    """A child process with its output in the run directory. Its stderr passes through the launcher,
-    which keeps the last lines in memory too: the child's reason survives a run directory that can
-    no longer be written (a full disk)."""
-
-    TAIL_LINES = 200
-
-    def __init__(self, name: str, cmd: list[str], out: Path):
-        self.name, self.cmd = name, cmd
-        self.stdout = open(out / f"{name}.out", "w")  # noqa: SIM115 (the child's life; closed in stop())
-        self.stderr = open(out / f"{name}.err", "w")  # noqa: SIM115
-        self.err_path = out / f"{name}.err"
-        self.stderr_tail: deque[str] = deque(maxlen=self.TAIL_LINES)
-        self.stderr_lost = 0  # lines that could not be written to the .err file
-        # own process group: a Ctrl-C in the terminal reaches the launcher only, which then stops
-        # the children in order
-        # the child ends with the launcher, even if the launcher is killed (wire.supervision)
-        self.p = subprocess.Popen(
-            cmd,
-            stdout=self.stdout,
-            stderr=subprocess.PIPE,
-            start_new_session=True,
-            env=os.environ | {"PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())},
-        )
-        self._pump = threading.Thread(target=self._pump_stderr, name=f"{name}-stderr", daemon=True)
-        self._pump.start()
-
-    def _pump_stderr(self) -> None:
-        if self.p.stderr is None:  # started without a pipe: nothing to pump
-            return
-        for raw in iter(self.p.stderr.readline, b""):
-            line = raw.decode(errors="replace")
-            self.stderr_tail.append(line.rstrip("\n"))
-            try:
-                self.stderr.write(line)
-                self.stderr.flush()
-            except (OSError, ValueError):  # disk full, or the file already closed
-                self.stderr_lost += 1
-
-    @property
-    def running(self) -> bool:
-        return self.p.poll() is None
-
-    def error(self) -> str:
-        """The child's own error: its `error:` line, else the last line it wrote to stderr."""
-        if not self.running:
-            self._pump.join(2.0)  # its last lines may still be in the pipe
-        lines = [ln.strip() for ln in list(self.stderr_tail) if ln.strip()]
-        return next((ln for ln in reversed(lines) if "error:" in ln), lines[-1] if lines else "")[:500]
-
-    def stop(self, grace_s: float) -> int:
-        if self.running:
-            self.p.terminate()
-            try:
-                self.p.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._pump.join(5.0)  # the child is gone: its stderr ends
-        for f in (self.stdout, self.stderr):
-            with contextlib.suppress(OSError):  # what a full disk did not take stays lost; the tail is in memory
-                f.close()
-        return self.p.returncode
+def _session_key(cfg: LaunchConfig, out: Path) -> str:
+    """The session's key file: the given one, or a fresh one of its own (signing is on in every session)."""
+    if cfg.mavlink_key:
+        return cfg.mavlink_key
+    key = str((out / "session.key").resolve())
+    create_key_file(key)
+    return key
 
 
-def _final_statuses(path: Path) -> dict[int, dict]:
-    """sysid -> the last status line a runtime process printed for it (one per runtime it ran)."""
-    found: dict[int, dict] = {}
-    try:
-        lines = [ln for ln in path.read_text().splitlines() if ln.startswith("{")]
-    except OSError:
-        return found
-    for ln in lines:
-        try:
-            doc = json.loads(ln)
-        except ValueError:
-            continue
-        if isinstance(doc, dict) and isinstance(doc.get("sysid"), int):
-            found[doc["sysid"]] = doc
-    return found
-
-
-def _metrics_ok(doc) -> bool:
-    """A metrics sample the status view and the session view can show (`sil.view.view_frame` checks
-    it field by field), with a runtimes table of int keys."""
-    try:
-        view_frame(doc)
-    except ValueError:
-        return False
-    rts = doc.get("runtimes", {})
-    return isinstance(rts, dict) and all(isinstance(k, str) and k.isdigit() and isinstance(v, dict) for k, v in rts.items())
-
-
-def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
-    if not metrics:
-        return "waiting for the world ..."
-    lines = [
-        f"slot {metrics['slot']:>4}  peak AoI {metrics['peak_aoi_s']:6.1f} s  mean AoI {metrics['mean_aoi_s']:6.1f} s"
-        f"  oldest {metrics['max_age_s']:6.1f} s  dead {metrics['dead_uavs']}  collisions {metrics['collisions']}"
-    ]
-    for v in metrics["uavs"]:
-        rt = runtimes.get(v["sysid"], {})
-        lines.append(
-            f"  UAV {v['sysid']}: {v['mode']:<9} battery {v['battery_fraction']:6.1%}  "
-            f"pos ({v['pos_m'][0]:7.1f}, {v['pos_m'][1]:7.1f}) m  alt {v['alt_m']:5.1f} m"
-            f"{'  charging' if v['charging'] else '          '}  runtime {rt.get('phase', '-')}"
-        )
-    return "\n".join(lines)
-
-
-@dataclass
-class _Watch:
-    """What the launcher saw while the session flew."""
-
-    metrics: dict | None = None
-    """The world's last metrics document that verified."""
-    statuses: dict[int, dict] = field(default_factory=dict)
-    """Each runtime's last status, as the world's metrics carry it."""
-    bad_metrics: int = 0
-    """Samples on the metrics key that did not verify or parse (counted, never fatal)."""
-    gone: dict[int, float] = field(default_factory=dict)
-    """Vehicle -> wall seconds after the start when its runtime process ended."""
-    failure: str = ""
-
-
-def _watch(
-    cfg: LaunchConfig,
-    link: LinkConfig,
-    seal_key: bytes,
-    world: Proc,
-    runtimes: dict[int, Proc],
-    started: float,
-    view: ViewServer | None,
-    tail: RecordingTail,
-    stop: threading.Event,
-) -> _Watch:
-    """Follow the session until the world ends, `stop` is set or a runtime fails before the start:
-    the world's sealed metrics for the status view, the recording for the session view."""
-    w = _Watch()
-    with zenoh.open(link.zenoh_config()) as session:  # opened only after every spawn
-        fl = FrameLink(session, link)
-        inbox = Inbox()
-        fl.subscribe(link.metrics_key(), inbox)
-        seal = JsonSeal(seal_key)  # the world's metrics, sealed with the session key
-        last_view = 0.0
-        try:
-            while not stop.is_set() and world.running:
-                for key_expr, data in inbox.drain():
-                    doc = seal.open(key_expr, data)
-                    named = link.parse_key(key_expr)
-                    if doc is not None and named is not None and named.kind == "metrics" and _metrics_ok(doc):
-                        w.metrics = doc
-                        w.statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
-                    else:  # unsigned JSON from anyone on the network: counted, never fatal
-                        w.bad_metrics += 1
-                for sysid, p in runtimes.items():
-                    if not p.running and sysid not in w.gone:
-                        w.gone[sysid] = time.monotonic() - started
-                        if p.p.returncode != 0 and w.metrics is None:  # it never flew: fail fast
-                            w.failure = f"runtime {sysid} exited with rc {p.p.returncode} before the session started: {p.error()}"
-                if w.failure:
-                    break
-                if view is not None:  # from the world's recording: every slot, none lost on the way
-                    for doc in tail.read():
-                        view.state.push(doc)
-                now = time.monotonic()
-                if cfg.status_every_s and now - last_view >= cfg.status_every_s:
-                    lines = render_status(w.metrics, w.statuses) + (f"\nview: {view.url}" if view is not None else "")
-                    if sys.stdout.isatty():
-                        sys.stdout.write("\x1b[2J\x1b[H" + lines + "\n")
-                    else:
-                        print(lines, flush=True)
-                    last_view = now
-                time.sleep(0.05)
-        finally:
-            fl.close()
-    return w
-
-
-def _stop_children(cfg: LaunchConfig, world: Proc, procs: dict, ended: bool) -> dict[str, int | None]:
-    """Stop the world, then the runtimes (after an episode that `ended`, each gets the grace period
-    to leave by itself first); their exit codes."""
-    exits: dict[str, int | None] = {"world": world.stop(cfg.grace_s)}
-    deadline = time.monotonic() + (cfg.grace_s if ended and exits["world"] == 0 else 0.0)
-    for name, (_, p) in procs.items():
-        while p.running and time.monotonic() < deadline:
-            time.sleep(0.05)
-        exits[name] = p.stop(cfg.grace_s)
-    return exits
+def _spawn(cfg: LaunchConfig, n_uav: int, out: Path, endpoint: str, key: str, nonce: str, plan: str):
+    """Start the runtime processes, then the world: ({name: (sysids, Proc)}, the world's Proc)."""
+    procs = {}
+    for g in runtime_groups(cfg, n_uav):
+        name = process_name(g)
+        rc = replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce)
+        procs[name] = (g, Proc(name, _started_with("runtime", rc, out / f"{name}.config.json"), out))
+    wc = replace(world_config(cfg, endpoint, n_uav, out, key), session_nonce=nonce)
+    return procs, Proc("world", _started_with("world", wc, out / "world.config.json"), out)
 
 
 def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_started=None) -> dict:
@@ -537,15 +402,11 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     cfg = planned_for_the_ground(cfg.validate())
     stop = stop or threading.Event()
     sc = cfg.scenario.load()
-    out = _output_dir(cfg.out)
+    out = output_dir(cfg.out)
     previous = archive_previous_session(out)
     plan = _plan(cfg, sc, out)
     endpoint = cfg.router or f"tcp/127.0.0.1:{cfg.port or free_tcp_port()}"
-    n = sc.uav.count
-    key = cfg.mavlink_key
-    if not key:  # signing is on in every session: a fresh key of its own
-        key = str((out / "session.key").resolve())
-        create_key_file(key)
+    key = _session_key(cfg, out)
     # the session's signing key is the key file's derived with a nonce of this session: frames of
     # another session with the same key file never verify in this one
     nonce = os.urandom(SESSION_NONCE_BYTES).hex()
@@ -553,69 +414,49 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     view = ViewServer(ViewState(view_layout(sc)), cfg.view) if cfg.view else None
     tail = RecordingTail(out / METRICS_RECORDING)
     started = time.monotonic()
-    procs = {
-        process_name(g): (
-            g,
-            Proc(
-                process_name(g),
-                _started_with(
-                    "runtime",
-                    replace(runtime_config(cfg, endpoint, g, out, key, plan), session_nonce=nonce),
-                    out / f"{process_name(g)}.config.json",
-                ),
-                out,
-            ),
-        )
-        for g in runtime_groups(cfg, n)
-    }
+    procs, world = _spawn(cfg, sc.uav.count, out, endpoint, key, nonce, plan)
     runtimes = {k: p for g, p in procs.values() for k in g}  # vehicle -> the process flying it
-    world = Proc(
-        "world",
-        _started_with("world", replace(world_config(cfg, endpoint, n, out, key), session_nonce=nonce), out / "world.config.json"),
-        out,
-    )
+    pids = {"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint}
     if on_started:
-        on_started({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
-    (out / "pids.json").write_text(
-        json.dumps({"world": world.p.pid, "runtimes": {k: v.p.pid for k, v in runtimes.items()}, "endpoint": endpoint})
-    )
-    watch = _Watch()
+        on_started(pids)
+    (out / "pids.json").write_text(json.dumps(pids))
+    watch = Watch()
     link = _link(cfg, endpoint, "observer")
     try:
         if view is not None:
             view.__enter__()
             print(f"view: {view.url}", flush=True)
-        watch = _watch(cfg, link, session_key(load_key(key), nonce), world, runtimes, started, view, tail, stop)
+        seal_key = session_key(load_key(key), nonce)
+        watch = watch_session(cfg.status_every_s, link, seal_key, world, runtimes, started, view, tail, stop)
         world_rc = world.p.poll()
         if not watch.failure and world_rc not in (None, 0) and not stop.is_set():
             watch.failure = f"world exited with rc {world_rc}: {world.error()}"
     finally:
-        exits = _stop_children(cfg, world, procs, ended=not watch.failure and not stop.is_set())
+        exits = stop_children(cfg.grace_s, world, procs, ended=not watch.failure and not stop.is_set())
         if view is not None:
             for doc in tail.read():  # the last slots, written as the world ended
                 view.state.push(doc)
             view.state.finish()
             view.close()
-    failure, metrics, gone = watch.failure, watch.metrics, watch.gone
-    if not failure and not (out / "world.json").is_file():
-        failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
-    if failure:
+    if not watch.failure and not (out / "world.json").is_file():
+        watch.failure = f"the world wrote no summary (exit code {exits['world']}): {world.error()}"
+    if watch.failure:
         doc = {
-            "error": failure,
+            "error": watch.failure,
             "exit_codes": exits,
-            "last_metrics": metrics,
+            "last_metrics": watch.metrics,
             "previous_session": str(previous) if previous else None,
-            "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
+            "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in watch.gone.items()},
             "wall_time_s": round(time.monotonic() - started, 2),
         }
         write_json_atomic(str(out / "error.json"), doc, indent=2)
         return doc
-    return _summarise(
+    return summarise(
         cfg,
         sc,
         out,
         exits,
-        gone,
+        watch.gone,
         time.monotonic() - started,
         interrupted=stop.is_set(),
         processes={name: g for name, (g, _) in procs.items()},
@@ -643,10 +484,10 @@ def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
     slot 36, as `evaluate --set uav.takeoff_slots=36`). The session's scenario gets the override, so
     the plan, the runtimes and summary.json agree on it; a `uav.takeoff_slots` given by the user stands."""
     sc = cfg.scenario.load()
-    if cfg.airborne or sc.uav.takeoff_slots or not plans_its_start(cfg.policy):
+    if cfg.world.airborne or sc.uav.takeoff_slots or not plans_its_start(cfg.policy):
         return cfg
-    ap = AutopilotConfig()
-    k = cfg.vehicles.takeoff_slots(sc.uav.altitude_m, ap.climb_rate_mps, sc.time.slot_s)
+    climb_mps = cfg.world.world.autopilot.climb_rate_mps
+    k = cfg.world.vehicles.takeoff_slots(sc.uav.altitude_m, climb_mps, sc.time.slot_s)
     return replace(cfg, scenario=replace(cfg.scenario, overrides=(*cfg.scenario.overrides, f"uav.takeoff_slots={k}")))
 
 
@@ -665,149 +506,9 @@ def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
         plan_cfg = planner_settings(runtime_settings(cfg))
         write_cycle_plan(path, sc, plan_cfg, mission_plan(sc, plan_cfg), policy=cfg.policy)
         return path
-    settings = tour_settings(cfg.policy, sc, trusted_key=cfg.trusted_key or None)
+    settings = tour_settings(cfg.policy, sc, trusted_key=cfg.runtime.trusted_key or None)
     if settings is None:
         return ""
     targets, name = settings
     write_plan(path, sc, targets, mission_tour(WorldModel.from_scenario(sc), targets), policy=name)
     return path
-
-
-SESSION_FILES = (
-    "summary.json",
-    "error.json",
-    "world.json",
-    "plan.json",
-    "pids.json",
-    "session.key",
-    "session.tlog",
-    METRICS_RECORDING,
-    "rejected.log",
-    "trajectories.png",
-    "world.config.json",
-    "world.out",
-    "world.err",
-    "runtime-*.config.json",
-    "runtime-*.out",
-    "runtime-*.err",
-    "runtime-*.jsonl",
-)
-"""What a session writes into its output directory (`previous/` holds earlier sessions)."""
-
-
-def archive_previous_session(out: Path) -> Path | None:
-    """Move an earlier session's files out of the way, into `out/previous/<its start time>/`, so
-    that the directory holds one session: the .tlog and decision logs append, the stdout logs are
-    rewritten, and two sessions in one file (or a lost one) would mislead whoever reads them.
-    Files a session does not write (a scenario kept there, say) stay. Returns the new folder."""
-    files = sorted({f for pattern in SESSION_FILES for f in out.glob(pattern) if f.is_file()})
-    if not files:
-        return None
-    started = min(f.stat().st_mtime for f in files)
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(started))
-    dest = out / "previous" / stamp
-    k = 1
-    while dest.exists():
-        k += 1
-        dest = out / "previous" / f"{stamp}-{k}"
-    try:
-        dest.mkdir(parents=True)
-        for f in files:
-            f.rename(dest / f.name)
-    except OSError as exc:
-        raise ValueError(
-            f"out = {str(out)!r}: an earlier session's files could not be moved to {dest} ({exc.strerror or exc})"
-        ) from None
-    return dest
-
-
-def _output_dir(path: str) -> Path:
-    """The output directory, created; a clear error if it cannot be (a file, read-only, ...)."""
-    out = Path(path)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".lbdsil-write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise ValueError(f"out = {path!r}: not a writable directory ({exc.strerror or exc})") from None
-    return out
-
-
-def _summarise(
-    cfg: LaunchConfig,
-    sc,
-    out: Path,
-    exits: dict,
-    gone: dict,
-    wall_s: float,
-    interrupted: bool,
-    processes: dict[str, tuple[int, ...]],
-    bad_metrics: int = 0,
-    previous: Path | None = None,
-) -> dict:
-    world = {}
-    with contextlib.suppress(OSError, ValueError):
-        world = json.loads((out / "world.json").read_text())
-    trajectory = world.pop("trajectory_m", None)
-    final = {k: v for name, g in processes.items() for k, v in _final_statuses(out / f"{name}.out").items() if k in g}
-    rts = {sysid: final.get(sysid) for sysid in range(1, sc.uav.count + 1)}
-    lat = [r["decision_latency_us"] for r in rts.values() if r]
-    summary = {
-        "scenario": sc.name,
-        "scenario_overrides": list(cfg.scenario.overrides),
-        "policy": cfg.policy,
-        "clock": cfg.clock,
-        "interrupted": interrupted,
-        "takeoff_slots": sc.uav.takeoff_slots,  # what the plan allowed for the takeoff (0: airborne)
-        **{k: world.get(k) for k in EPISODE_KEYS},  # None when the world wrote no summary
-        **{
-            k: world.get(k)
-            for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts", "command_latency_us", "events", "autopilot")
-        },
-        # ArduCopter: its version, the wind, per vehicle its failsafe events and SITL pace
-        **({"arducopter": world["arducopter"]} if "arducopter" in world else {}),
-        "messages": {
-            "sent": world.get("frames_out"),
-            "fleet_state_sent": world.get("fleet_frames_out"),
-            "received": world.get("frames_in"),
-            "dropped": world.get("dropped"),
-            "samples_out": world.get("samples_out"),
-            "bad_samples": world.get("bad_samples"),
-        },
-        "security": world.get("security"),
-        "gcs": world.get("gcs"),  # the ground-station bridge's counters (None: no --gcs)
-        "dynamics": sc.dynamics.model,
-        "decision_latency_us": {
-            "p50_max": max((x["p50"] for x in lat), default=None),
-            "p99_max": max((x["p99"] for x in lat), default=None),
-        },
-        "runtimes": rts,
-        "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in gone.items()},
-        "exit_codes": exits,
-        "runtime_processes": {name: list(g) for name, g in processes.items()},
-        "wall_time_s": round(wall_s, 2),
-        # only what exists (the trajectory plot is drawn after this summary is written)
-        "outputs": {
-            "summary": str(out / "summary.json"),
-            "tlog": str(out / "session.tlog") if (out / "session.tlog").is_file() else None,
-            "metrics": str(out / METRICS_RECORDING) if (out / METRICS_RECORDING).is_file() else None,
-            "trajectories": str(out / "trajectories.png") if trajectory else None,
-            "decision_logs": [
-                str(out / f"runtime-{u}.jsonl") for u in range(1, sc.uav.count + 1) if (out / f"runtime-{u}.jsonl").is_file()
-            ],
-            "previous_session": str(previous) if previous else None,
-        },
-    }
-    summary["bad_metrics_samples"] = bad_metrics
-    write_json_atomic(str(out / "summary.json"), summary, indent=2)
-    if trajectory:
-        from evaluation.plot import draw_trajectories
-        from world_model import WorldModel
-
-        sensors = WorldModel.from_scenario(sc).sensor_layout(None if sc.sensors.layout == "fixed" else cfg.seed)
-        peak = summary["peak_aoi_s"]
-        finite = isinstance(peak, (int, float)) and math.isfinite(peak)
-        title = f"SIL session ({cfg.clock}); peak AoI {peak:.0f} s" if finite else "SIL session"
-        draw_trajectories(sc, np.array(trajectory), sensors, title, out / "trajectories.png")
-    return summary
