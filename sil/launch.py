@@ -52,19 +52,16 @@ SESSION_PLANNERS = (*PLANNERS, TEACHER_POLICY)
 """The non-learned policies a session flies: the cycle planner and the fleet policy's tour teacher."""
 
 
-SESSION_WORLD = WorldProcessConfig(lockstep_timeout_s=5.0, start_timeout_s=90.0)
-"""The template of a session's world: a world's defaults but for two waits. Its runtimes start with it
-on the same cores (each imports and loads its policy), so it waits longer for them to announce
-themselves, and in lockstep t = 0 waits until every vehicle on the ground has its takeoff under way
-(arming, GUIDED and the takeoff command, each retried), longer than one slot's targets take."""
+SESSION_WORLD = WorldProcessConfig()
+"""The template of a session's world: a world's own defaults (a test holds that the launcher's flags
+start from them)."""
 
 SESSION_RUNTIME = RuntimeProcessConfig(policy="", sysid=1)
 """The template of a session's runtimes: a runtime's defaults (its policy and system id are the
 launcher's)."""
 
-SESSION_LINK = LinkConfig(session="sil")
-"""The Zenoh side every process of a session shares: a session's keys apart from those of processes
-started by hand (session "default")."""
+SESSION_LINK = LinkConfig()
+"""The Zenoh side every process of a session shares (its defaults: session "sil")."""
 
 WORLD_SET_BY_LAUNCHER = {
     "scenario": "scenario",

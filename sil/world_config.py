@@ -23,8 +23,9 @@ class WorldProcessConfig:
     """Zenoh session and keys."""
     clock: str = "lockstep"
     """lockstep, realtime or x<k>."""
-    lockstep_timeout_s: float = 2.0
-    """Lockstep: wall seconds to wait for missing targets before running the slot anyway."""
+    lockstep_timeout_s: float = 5.0
+    """Lockstep: wall seconds to wait for missing targets before running the slot anyway (a ground
+    start on two busy cores needs seconds for the first slots)."""
     duration_s: float = 0.0
     """Stop after this much simulated time (0 = at the episode end)."""
     airborne: bool = False
@@ -52,8 +53,9 @@ class WorldProcessConfig:
     """System ids of policy runtimes to wait for (their status key) before the first slot, so
     that none of them misses the start; the launcher passes every UAV. In lockstep, t = 0 also waits
     (up to lockstep_timeout_s) until each of their vehicles on the ground has its takeoff under way."""
-    start_timeout_s: float = 60.0
-    """Give up waiting for `wait_for` after this many wall seconds and start anyway."""
+    start_timeout_s: float = 90.0
+    """Give up waiting for `wait_for` after this many wall seconds and start anyway (runtimes that plan
+    at start take tens of seconds on a loaded machine)."""
     summary: str = ""
     """Write the summary (with the trajectory) as JSON to this path at the end ('' = none)."""
     mavlink_key: str = ""

@@ -49,7 +49,7 @@ class LinkConfig:
     """Multicast scouting (off: it stalls in containers and leaks beyond loopback)."""
     prefix: str = "lbdsil"
     """First key-expression chunk."""
-    session: str = "default"
+    session: str = "sil"
     """Session name: several SIL sessions can share a Zenoh network."""
     block_when_congested: bool = True
     """Publishers wait for the network instead of dropping samples (a SIL run must not lose

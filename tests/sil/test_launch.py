@@ -247,7 +247,7 @@ def test_every_child_field_is_a_launch_flag_or_set_by_the_launcher_and_the_defau
     assert cfg == launch.LaunchConfig(policy="heuristic:cycle")
     bases = {"world": WorldProcessConfig(), "runtime": RuntimeProcessConfig(policy="", sysid=1), "link": LinkConfig()}
     differ = {f for f in flags if f.split(".")[0] in bases and _get(cfg, f) != _get(bases[f.split(".")[0]], f.split(".", 1)[1])}
-    assert differ == {"world.lockstep_timeout_s", "world.start_timeout_s", "link.session"}
+    assert differ == set()  # a session flies its children with their own defaults
     # and what the flags say is what the children get
     world = launch.world_config(cfg, "tcp/127.0.0.1:7000", 4, tmp_path)
     runtime = launch.runtime_config(cfg, "tcp/127.0.0.1:7000", 1, tmp_path)
