@@ -16,7 +16,8 @@ from world_model import Scenario, WorldModel
 
 def bench_plan(scenario: Scenario, layout_seeds: list[int]) -> dict:
     model = WorldModel.from_scenario(scenario)
-    plan_fleet(scenario, model.sensor_layout(layout_seeds[0]))  # compile, warm caches
+    # compile on a layout that is not measured (the planner memoises LKH tours per distance matrix)
+    plan_fleet(scenario, model.sensor_layout(max(layout_seeds) + 1))
     results = []
     for seed in layout_seeds:
         sc = dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=seed)).validate()
