@@ -15,6 +15,7 @@ launcher sets per child (`WORLD_SET_BY_LAUNCHER`, `RUNTIME_SET_BY_LAUNCHER`, `LI
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -240,8 +241,13 @@ class LaunchConfig:
                 if _get(template, path) != _get(base, path):
                     raise ValueError(f"{name}.{path} = {_get(template, path)!r}: the launcher sets it ({source})")
 
+    @functools.cached_property
+    def spec(self) -> PolicySpec:
+        """`policy` parsed once (policy_runtime.spec): the kind of policy the session flies."""
+        return PolicySpec.parse(self.policy)
+
     def _check_policy(self, mission) -> None:
-        spec = PolicySpec.parse(self.policy)
+        spec = self.spec
         trusted = self.runtime.trusted_key or None
         if spec.is_heuristic:
             if self.policy not in SESSION_PLANNERS:
@@ -361,7 +367,7 @@ def _runtime(
     # take GUIDED back only well above the failsafe threshold (no flapping)
     failsafe = cfg.world.world.autopilot.failsafe_fraction
     rc = replace(rc, resume_fraction=max(rc.resume_fraction, min(failsafe + 0.15, 0.95)))
-    if cfg.policy in PLANNERS or flies_a_tour(cfg.policy):  # the mission's scenario, and its plan made once (`plan`)
+    if cfg.policy in PLANNERS or flies_a_tour(cfg.spec):  # the mission's scenario, and its plan made once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
@@ -462,15 +468,15 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
     )
 
 
-def flies_a_tour(policy: str) -> bool:
+def flies_a_tour(spec: PolicySpec) -> bool:
     """A fleet artifact or its tour teacher: the fleet flies one shared tour, planned once (`_plan`)."""
-    return policy == TEACHER_POLICY or PolicySpec.parse(policy).is_fleet
+    return spec.text == TEACHER_POLICY or spec.is_fleet
 
 
-def plans_its_start(policy: str) -> bool:
+def plans_its_start(spec: PolicySpec) -> bool:
     """A policy that plans the fleet's mission from its start (the tour, or the cycle planner's joins):
     a start later than planned, or skewed between vehicles, breaks the plan's timing."""
-    return policy in PLANNERS or flies_a_tour(policy)
+    return spec.text in PLANNERS or flies_a_tour(spec)
 
 
 def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
@@ -481,7 +487,7 @@ def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
     slot 36, as `evaluate --set uav.takeoff_slots=36`). The session's scenario gets the override, so
     the plan, the runtimes and summary.json agree on it; a `uav.takeoff_slots` given by the user stands."""
     sc = cfg.scenario.load()
-    if cfg.world.airborne or sc.uav.takeoff_slots or not plans_its_start(cfg.policy):
+    if cfg.world.airborne or sc.uav.takeoff_slots or not plans_its_start(cfg.spec):
         return cfg
     climb_mps = cfg.world.world.autopilot.climb_rate_mps
     k = cfg.world.vehicles.takeoff_slots(sc.uav.altitude_m, climb_mps, sc.time.slot_s)
