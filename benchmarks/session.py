@@ -25,7 +25,7 @@ import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-from planning.fleet_driver import TEACHER_POLICY
+from fleet_brain.teacher import TEACHER_POLICY
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from sil.arducopter import ArduCopterConfig
 from sil.autopilot import AutopilotConfig

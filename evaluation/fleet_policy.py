@@ -1,12 +1,14 @@
 """The fleet policy as a slot-level `Policy`: any target-level chooser (the learned actor of an
-artifact, a network in training, the tour teacher) flown through `planning.fleet_driver.FleetDriver`."""
+artifact, a network in training, the tour teacher) flown through `fleet_brain.driver.FleetDriver`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from planning.fleet_driver import FleetDriver, TourTeacher
-from planning.targets import TargetConfig
+from fleet_brain.driver import FleetDriver
+from fleet_brain.targets import TargetConfig
+from fleet_brain.teacher import TourTeacher
+from planning.tours import layout_tours
 from world_model import BatchedEnv, StepResult
 
 
@@ -22,7 +24,8 @@ class FleetPolicy:
 
     def reset(self, env: BatchedEnv) -> None:
         self.driver = FleetDriver(env.model, env.num_envs, self.cfg)
-        self.driver.reset(env.world.sensor_pos_m, self.chooser, env.world.uav_pos_m)
+        tours = layout_tours(env.model, env.world.sensor_pos_m, env.world.uav_pos_m, self.cfg)
+        self.driver.reset_tours(tours, self.chooser)
 
     def act(self, env: BatchedEnv, res: StepResult) -> np.ndarray:
         w = env.world

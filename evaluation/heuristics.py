@@ -1,7 +1,7 @@
 """Non-learned planners: the yardsticks a learned policy has to beat.
 
 Both see the whole world state (every sensor's age and status, every battery), i.e. more than a
-UAV's local observation, and both obey the shared energy rule (`planning.safety.EnergyGuard`):
+UAV's local observation, and both obey the shared energy rule (`fleet_brain.safety.EnergyGuard`):
 leave for the charging area while the energy left still covers the way back plus a reserve,
 recharge there, then resume. (`heuristic:lead` sees only the observation and keeps its own
 observation-level version of the rule.)
@@ -18,14 +18,15 @@ from __future__ import annotations
 import networkx as nx
 import numpy as np
 
-from planning.cycle import CycleConfig, FleetController, plan_fleet
-from planning.safety import EnergyGuard, EnergyGuardConfig
+from fleet_brain.cycle_flight import CycleConfig, FleetController
+from fleet_brain.safety import EnergyGuard, EnergyGuardConfig
+from planning.cycle import plan_fleet
 from policy_runtime.spec import PolicySpec
 from world_model import BatchedEnv, StepResult
 
 from .policy import heading_action
 
-# the greedy and tour planners' setting of the shared energy rule (planning.safety)
+# the greedy and tour planners' setting of the shared energy rule (fleet_brain.safety)
 PLANNER_GUARD = EnergyGuardConfig(reserve_fraction=0.06, resume_fraction=0.95, home_margin_m=15.0)
 
 
@@ -272,10 +273,10 @@ class CyclePlanner:
 
 
 def TourTargets():
-    """`heuristic:tour-targets`: the fleet policy's imitation teacher (`planning.fleet_driver.TourTeacher`)
+    """`heuristic:tour-targets`: the fleet policy's imitation teacher (`fleet_brain.teacher.TourTeacher`)
     flown through the same target-level driver as the learned fleet policy, on the tour the
     shipped artifact flies (`targets.tour = best`; it trains on the TSPN tour)."""
-    from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
+    from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS
 
     from .fleet_policy import teacher_policy
 

@@ -105,21 +105,23 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_plan(args: argparse.Namespace) -> int:
     import time
 
-    from planning.fleet_driver import mission_tour
-    from planning.plan_file import write_plan
+    from fleet_brain.plan_file import write_plan
+    from planning.mission import SearchPlanner
     from policy_runtime.fleet_artifact import tour_settings
     from policy_runtime.planner import PLANNERS
     from world_model import WorldModel
 
+    planner = SearchPlanner()  # what every runtime planning at its start would compute
+
     sc = _scenario(args)
     if args.policy in PLANNERS:  # the cycle planner's fleet plan, for a runtime of default settings
-        from planning.plan_file import write_cycle_plan
-        from policy_runtime.planner import mission_plan, planner_settings
+        from fleet_brain.plan_file import write_cycle_plan
+        from policy_runtime.planner import planner_settings
         from policy_runtime.runtime import RuntimeConfig
 
         started = time.perf_counter()
         plan_cfg = planner_settings(RuntimeConfig())
-        plan = mission_plan(sc, plan_cfg)
+        plan = planner.cycle_plan(sc, plan_cfg)
         doc = write_cycle_plan(args.output, sc, plan_cfg, plan, policy=args.policy)
         print(
             f"{args.output}: {plan.variant} cycle of {plan.length_m:.0f} m, simulated peak AoI "
@@ -135,7 +137,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         )
     targets, name = settings
     started = time.perf_counter()
-    tour = mission_tour(WorldModel.from_scenario(sc), targets)  # what every runtime would compute
+    tour = planner.tour(WorldModel.from_scenario(sc), targets)
     doc = write_plan(args.output, sc, targets, tour, policy=name)
     print(
         f"{args.output}: {targets.tour} tour of {len(tour.tour_pos)} sensors ({tour.source}), "

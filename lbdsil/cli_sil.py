@@ -29,9 +29,12 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 def cmd_runtime(args: argparse.Namespace) -> int:
+    from planning.mission import SearchPlanner
     from policy_runtime.process import RuntimeProcessConfig, run
 
-    for status in run(config_from_args(RuntimeProcessConfig, args), stop_on_signals(STOP_DEADLINE_S)):
+    # without --plan the runtime plans its mission at its start with the searches (imported only then)
+    planner = SearchPlanner()
+    for status in run(config_from_args(RuntimeProcessConfig, args), stop_on_signals(STOP_DEADLINE_S), planner):
         print(json.dumps(status))  # one line per runtime of the process
     return 0
 

@@ -1,7 +1,8 @@
-"""Yardsticks for every controller: the shared-cycle planner and a proven lower bound on peak AoI.
+"""Yardsticks for every controller, and the searches the fleet brain's plans come from: the
+shared-cycle planner (`cycle`), the fleet's tour search (`tours`), a proven lower bound on peak AoI
+(`bound`).
 
-Pure numpy (its loops compiled by numba through `world_model.jit`) plus a TSP solver (elkai);
-imports nothing from training/ or sil/, so the policy runtime can fly the planner and the
-evaluation can print the bound beside every policy. `plan_file` carries a fleet tour planned off
-the vehicle to the runtimes.
+Pure numpy (its loops compiled by numba through `world_model.jit`) plus a TSP solver (elkai). What
+flies these plans is `fleet_brain`, a layer below: the policy runtime imports the brain, never
+this package; a runtime that plans at its start is handed `mission.SearchPlanner` by its caller.
 """

@@ -21,6 +21,7 @@ import math
 import elkai
 import numpy as np
 
+from world_model.geometry import cycle_length_m, octagonal_length
 from world_model.jit import njit
 
 # Kernels take scalar cos, sin and atan2 from `math`: numba compiles both `math` and numpy's to the
@@ -36,17 +37,6 @@ def _oct(dx, dy):  # pragma: no cover - compiled
     ax, ay = abs(dx), abs(dy)
     hi, lo = (ax, ay) if ax >= ay else (ay, ax)
     return hi + (np.sqrt(2.0) - 1.0) * lo
-
-
-def octagonal_length(delta_m: np.ndarray) -> np.ndarray:
-    """(..., 2) displacements -> (...) metres of compass-move flight (the L_inf/L_1 octagon norm)."""
-    a = np.abs(np.asarray(delta_m, dtype=np.float64))
-    return np.maximum(a[..., 0], a[..., 1]) + (np.sqrt(2.0) - 1.0) * np.minimum(a[..., 0], a[..., 1])
-
-
-def cycle_length_m(points_m: np.ndarray) -> float:
-    """Octagonal length of the closed polyline through `points_m` (n, 2)."""
-    return float(octagonal_length(np.roll(points_m, -1, axis=0) - points_m).sum())
 
 
 @njit(cache=True)

@@ -4,7 +4,7 @@ The loader checks the manifest (format, entity layout, ranges) and every member'
 against the manifest before anything runs, and first, given a trusted key, the manifest's
 signature. The actor runs under ONNX Runtime when the artifact has an ONNX member and onnxruntime
 is installed (no torch needed), else as TorchScript (torch is imported only then).
-`ArtifactChooser` is the `planning.fleet_driver.Chooser` both the policy runtime and `lbdsil evaluate`
+`ArtifactChooser` is the `fleet_brain.driver.Chooser` both the policy runtime and `lbdsil evaluate`
 use for a fleet artifact, so evaluation scores the member that flies.
 """
 
@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planning.fleet_driver import WorldRanges, distinct_picks
-from planning.targets import TargetConfig
+from fleet_brain.ranges import WorldRanges
+from fleet_brain.targets import TargetConfig
+from fleet_brain.teacher import distinct_picks
 from world_model.entities import ENTITY_LAYOUT_VERSION, MATE_FEATURES, OWN_FEATURES, SENSOR_FEATURES
 
 from .actor_session import choose_backend, load_torchscript, onnx_session
@@ -53,7 +54,7 @@ def tour_settings(policy: str, scenario, trusted_key: str | Path | None = None) 
     """The target settings a fleet runtime plans its mission's tour with, and the policy's name:
     the fleet artifact's (checked against the scenario), or the tour teacher's for
     heuristic:tour-targets; None for any other policy (it flies no tour)."""
-    from planning.fleet_driver import TEACHER_POLICY, TEACHER_TARGETS
+    from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS
 
     if policy == TEACHER_POLICY:
         return TEACHER_TARGETS, TEACHER_POLICY
@@ -142,7 +143,7 @@ def make_actor(art: FleetArtifact, backend: str = "auto"):
 
 
 class ArtifactChooser:
-    """`planning.fleet_driver.Chooser` over an artifact's actor: memory per UAV, argmax (or sampled) targets.
+    """`fleet_brain.driver.Chooser` over an artifact's actor: memory per UAV, argmax (or sampled) targets.
 
     `only` (a UAV index) restricts the decisions taken to that UAV's (a runtime replays its
     teammates' decisions from their reports instead; see policy_runtime.fleet_runtime)."""

@@ -1,16 +1,16 @@
 """The brain that flies the learned fleet policy (a `.lbdpolicy` of kind "fleet") or its tour teacher.
 
-The fleet policy decides at the level of targets (`planning.targets`): a UAV picks a sensor or
+The fleet policy decides at the level of targets (`fleet_brain.targets`): a UAV picks a sensor or
 the charging area and flies there over several slots. Its tokens hold the teammates' targets and
 places on the shared tour, so a runtime keeps a replica of the whole fleet's target state:
-`planning.fleet_driver.FleetDriver` over its picture of the fleet (its own filtered state, the
+`fleet_brain.driver.FleetDriver` over its picture of the fleet (its own filtered state, the
 teammates' reports, the fleet's age table), with every UAV's decisions taken by the same actor on
 the same picture. In a lockstep session that picture equals the env's state, so the replica is the
 env's driver and the runtime's own moves are the evaluation's, bit for bit. The shared tour and
 the entries are computed from the scenario's layout and start positions, as in the evaluation:
-by the runtime at its start (seconds, with numba), or once off the vehicle (`lbdsil plan`, a
-`planning.plan_file`) and given to every runtime (`tour`, `lbdsil runtime --plan`), which then
-plans nothing and needs no numba.
+by the runtime at its start with the planner its caller hands it (`fleet_brain.mission`; seconds,
+with numba), or once off the vehicle (`lbdsil plan`, a `fleet_brain.plan_file`) and given to every
+runtime (`tour`, `lbdsil runtime --plan`), which then plans nothing and needs no numba.
 
 Commands are the move rule's per-slot compass waypoints, as for the other runtimes (lockstep
 parity needs them), or with `RuntimeConfig.waypoints = "target"` the target itself as one guided
@@ -24,8 +24,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from planning.fleet_driver import TEACHER_TARGETS, FleetDriver, FleetTour, TourTeacher, entry_progress, mission_tour
-from planning.targets import DECIDE_CAUSES
+from fleet_brain.driver import FleetDriver, FleetTour, entry_progress
+from fleet_brain.mission import MissionPlanner, no_plan_error
+from fleet_brain.targets import DECIDE_CAUSES
+from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS, TourTeacher
 from world_model import Scenario
 from world_model.physics import inside_area
 
@@ -61,13 +63,22 @@ class FleetBrain:
     artifact's actor choosing the targets, or with `artifact=None` the tour teacher
     (`heuristic:tour-targets`)."""
 
-    def __init__(self, artifact: FleetArtifact | None, scenario: Scenario, tour: FleetTour | None = None):
-        """`tour`: the mission's tour planned off the vehicle (`planning.plan_file.load_plan` checks
-        that it is this mission's); None: planned here at `warm_up`."""
+    def __init__(
+        self,
+        artifact: FleetArtifact | None,
+        scenario: Scenario,
+        tour: FleetTour | None = None,
+        planner: MissionPlanner | None = None,
+    ):
+        """`tour`: the mission's tour planned off the vehicle (`fleet_brain.plan_file.load_plan` checks
+        that it is this mission's); None: planned at `warm_up` by `planner` (an error without one)."""
         if artifact is not None:
             artifact.check(scenario)
+        self.policy = TEACHER_POLICY if artifact is None else artifact.name
+        if tour is None and planner is None:
+            raise no_plan_error(self.policy)
         self.artifact, self.scenario = artifact, scenario
-        self.tour = tour
+        self.tour, self.planner = tour, planner
         self.tour_from_plan = tour is not None  # (status: a plan file, or planned here)
 
     def bind(self, rt: PolicyRuntime) -> None:
@@ -105,7 +116,9 @@ class FleetBrain:
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
         if self.tour is None:
-            self.tour = mission_tour(self.model, self.targets)
+            if self.planner is None:
+                raise no_plan_error(self.policy)
+            self.tour = self.planner.tour(self.model, self.targets)
         return self.tour
 
     def warm_up(self) -> None:
@@ -328,7 +341,7 @@ class FleetBrain:
         begin together: from the ground each vehicle begins once it reaches H, and a lost startup
         command delays one by seconds more, so a runtime that begins late finds its teammates on
         their entry routes while its own UAV is still at its start. Every UAV on its way onto the
-        tour (`planning.fleet_driver.entry_progress`) keeps its join, from the route point it has reached:
+        tour (`fleet_brain.driver.entry_progress`) keeps its join, from the route point it has reached:
         the entries' timing is what spaces the fleet on the tour. The others (a runtime restarted
         mid-mission) take up the tour at their nearest sensor. (Taking the whole fleet for restarted
         once a teammate had left its start sent a runtime that began 4-8 slots late to the nearest
@@ -392,7 +405,8 @@ def fleet_policy_runtime(
     uav_index: int,
     cfg: RuntimeConfig = RuntimeConfig(),
     tour: FleetTour | None = None,
+    planner: MissionPlanner | None = None,
 ) -> PolicyRuntime:
     """The runtime of UAV `uav_index` flying the fleet policy, or its tour teacher with
-    `artifact=None` (`FleetBrain`)."""
-    return PolicyRuntime(FleetBrain(artifact, scenario, tour), uav_index, cfg)
+    `artifact=None` (`FleetBrain`): the tour given, or planned by `planner`."""
+    return PolicyRuntime(FleetBrain(artifact, scenario, tour, planner), uav_index, cfg)

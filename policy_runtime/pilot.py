@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from fleet_brain.mission import MissionPlanner
 from wire import dialect
 from wire.addresses import parse_clock
 from wire.ardupilot import COMPANION_SYSID_BASE, POSITION_ONLY_MASK
@@ -83,11 +84,13 @@ class Pilot:
         feed: TeammateFeed | None = None,
         runtimes_in_process: int = 1,
         window: ReplayWindow | None = None,
+        planner: MissionPlanner | None = None,
     ):
         """`transport`: what sends (`send(frame)`, `status(doc)`: a `VehicleChannel`); `feed`: the
         process's shared parse of the teammates' frames (its counters are shown in the status);
         `window`: the process's one replay window (a frame taken on one key is a replay on all), given
-        to the feed's verifier too; a window of its own when None."""
+        to the feed's verifier too; a window of its own when None; `planner`: plans the mission
+        at the start when `cfg.plan` names no plan file."""
         self.cfg, self.tx = cfg, transport
         self.feed, self.runtimes_in_process = feed, runtimes_in_process
         brain = make_brain(
@@ -97,6 +100,7 @@ class Pilot:
             plan=cfg.plan,
             trusted_key=cfg.trusted_key or None,
             allow_scenario_change=cfg.allow_scenario_change,
+            planner=planner,
         )
         self.rt = PolicyRuntime(brain, cfg.sysid - 1, cfg.runtime)
         self.sc = self.rt.scenario

@@ -1,8 +1,9 @@
 """The brain that flies a non-learned planner (`heuristic:cycle`) instead of an exported actor.
 
 The plan is a deterministic function of the scenario (sensor layout, start positions, physics),
-so every runtime process computes the same fleet plan the evaluation computes (or loads it from a
-plan file computed once off the vehicle, `lbdsil plan`, as `lbdsil launch` does), and then flies its
+so every runtime process computes the same fleet plan the evaluation computes (with the planner its
+caller hands it, `fleet_brain.mission`), or loads it from a plan file computed once off the vehicle
+(`lbdsil plan`, as `lbdsil launch` does), and then flies its
 own UAV's part from its filtered position, its battery and the slot: no plan on the wire, no
 teammate telemetry needed. `CycleBrain` decides; inputs, estimator and commands are those of its
 `PolicyRuntime`.
@@ -14,8 +15,9 @@ import dataclasses
 
 import numpy as np
 
-from planning.cycle import CycleConfig, FleetController, FleetPlan, plan_fleet
-from world_model import Scenario, WorldModel
+from fleet_brain.cycle_flight import CycleConfig, FleetController, FleetPlan
+from fleet_brain.mission import MissionPlanner, no_plan_error
+from world_model import Scenario
 from world_model.physics import inside_area
 
 from .runtime import Command, PolicyRuntime, RuntimeConfig
@@ -55,29 +57,37 @@ def planner_settings(cfg: RuntimeConfig, plan_cfg: CycleConfig | None = None) ->
     return dataclasses.replace(plan_cfg, guard=plan_cfg.guard.in_wind(cfg.guard_wind_mps))
 
 
-def mission_plan(scenario: Scenario, plan_cfg: CycleConfig) -> FleetPlan:
-    """The fleet plan of the mission: what every runtime of it computes, or loads from a plan file."""
-    model = WorldModel.from_scenario(scenario)
-    return plan_fleet(scenario, model.sensor_layout(), model.start_pos_m, plan_cfg)
-
-
 class CycleBrain:
     """The `heuristic:cycle` planner's move for this UAV, from the fleet plan of the mission."""
 
-    def __init__(self, planner: str, scenario: Scenario, plan_cfg: CycleConfig | None = None, plan: FleetPlan | None = None):
-        """`plan_cfg`: the planner's settings (None: `planner_settings`' defaults for the runtime's
-        estimator and wind); `plan`: the fleet plan computed with them off the vehicle (a plan
-        file), None: computed when bound to its runtime."""
-        if planner not in PLANNERS:
-            raise ValueError(f"planner {planner!r}: a runtime can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
-        self.planner, self.scenario = planner, scenario
-        self._plan_cfg, self._plan = plan_cfg, plan
+    def __init__(
+        self,
+        policy: str,
+        scenario: Scenario,
+        plan_cfg: CycleConfig | None = None,
+        plan: FleetPlan | None = None,
+        planner: MissionPlanner | None = None,
+    ):
+        """`policy`: the planner's name; `plan_cfg`: its settings (None: `planner_settings`' defaults
+        for the runtime's estimator and wind); `plan`: the fleet plan computed with them off the
+        vehicle (a plan file), None: computed by `planner` when bound to its runtime."""
+        if policy not in PLANNERS:
+            raise ValueError(f"planner {policy!r}: a runtime can fly {', '.join(PLANNERS)} or a .lbdpolicy file")
+        if plan is None and planner is None:
+            raise no_plan_error(policy)
+        self.policy, self.scenario = policy, scenario
+        self._plan_cfg, self._plan, self._planner = plan_cfg, plan, planner
 
     def bind(self, rt: PolicyRuntime) -> None:
         self.rt, self.model = rt, rt.model
         self.plan_cfg = planner_settings(rt.cfg, self._plan_cfg)
         self.start_pos_m = self.model.start_pos_m.copy()
-        self.plan = self._plan if self._plan is not None else mission_plan(self.scenario, self.plan_cfg)
+        if self._plan is not None:
+            self.plan = self._plan
+        elif self._planner is not None:
+            self.plan = self._planner.cycle_plan(self.scenario, self.plan_cfg)
+        else:
+            raise no_plan_error(self.policy)
         self.reset()
 
     def reset(self) -> None:
@@ -123,16 +133,18 @@ class CycleBrain:
         return True  # the plan needs no teammate telemetry
 
     def status(self) -> dict:
-        return {"planner": self.planner, "plan_peak_s": self.plan.simulated_peak_s, "backend": "planner"}
+        return {"planner": self.policy, "plan_peak_s": self.plan.simulated_peak_s, "backend": "planner"}
 
 
 def planner_policy_runtime(
-    planner: str,
+    policy: str,
     scenario: Scenario,
     uav_index: int,
     cfg: RuntimeConfig = RuntimeConfig(),
     plan_cfg: CycleConfig | None = None,
     plan: FleetPlan | None = None,
+    planner: MissionPlanner | None = None,
 ) -> PolicyRuntime:
-    """The runtime of UAV `uav_index` flying `planner` (`CycleBrain`)."""
-    return PolicyRuntime(CycleBrain(planner, scenario, plan_cfg, plan), uav_index, cfg)
+    """The runtime of UAV `uav_index` flying the planner `policy` (`CycleBrain`): the plan given, or
+    computed by `planner`."""
+    return PolicyRuntime(CycleBrain(policy, scenario, plan_cfg, plan, planner), uav_index, cfg)

@@ -25,6 +25,7 @@ import time
 
 import zenoh
 
+from fleet_brain.mission import MissionPlanner
 from wire import dialect
 from wire.addresses import parse_udp
 from wire.json_seal import JsonSeal
@@ -175,9 +176,11 @@ class VehicleChannel:
         return self.transport.own_key_per_vehicle
 
 
-def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[dict]:
+def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None, planner: MissionPlanner | None = None) -> list[dict]:
     """Fly until the episode ends (world clock), `stop` is set or max_wall_s passes; returns the
-    status of each runtime (one per vehicle of `cfg.vehicles()`)."""
+    status of each runtime (one per vehicle of `cfg.vehicles()`). `planner`: plans the mission at
+    the start when `cfg.plan` names no plan file (`lbdsil runtime` hands `planning.mission.
+    SearchPlanner` in; the runtime never imports the search)."""
     cfg.validate()
     jit.use(cfg.jit_mode())  # process-wide, before the first kernel runs (the runtime's warm-up)
     if cfg.jit == "auto" and cfg.plans_at_start() and not jit.numba_installed():
@@ -192,26 +195,28 @@ def run(cfg: RuntimeProcessConfig, stop: threading.Event | None = None) -> list[
     if cfg.mavlink:
         udp = UdpTransport(cfg.mavlink, cfg.sysid)
         try:
-            return _loop(cfg, _pilots(cfg, udp, "vehicle"), udp, stop, started)
+            return _loop(cfg, _pilots(cfg, udp, "vehicle", planner), udp, stop, started)
         finally:
             udp.close()
     with zenoh.open(cfg.link.zenoh_config()) as session:
         key = cfg.signing_key()
         transport = ZenohTransport(session, cfg.link, cfg.vehicles(), cfg.teammates, key)
         try:
-            return _loop(cfg, _pilots(cfg, transport, "world"), transport, stop, started)
+            return _loop(cfg, _pilots(cfg, transport, "world", planner), transport, stop, started)
         finally:
             transport.close()
 
 
-def _pilots(cfg: RuntimeProcessConfig, transport: ZenohTransport | UdpTransport, clock: str) -> dict[int, Pilot]:
+def _pilots(
+    cfg: RuntimeProcessConfig, transport: ZenohTransport | UdpTransport, clock: str, planner: MissionPlanner | None
+) -> dict[int, Pilot]:
     m = dialect.load()
     # the teammates' frames are checked with the session key like every frame, once for all runtimes
     key = cfg.signing_key()
     window = ReplayWindow()  # one per process: a frame taken on one key is a replay on all
     feed = TeammateFeed(m, Verifier(key, window) if key else None, fleet_copies=cfg.teammates == "fleet")
     n = len(cfg.vehicles())
-    return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n, window) for k in cfg.vehicles()}
+    return {k: Pilot(cfg.for_vehicle(k), VehicleChannel(transport, k), clock, feed, n, window, planner) for k in cfg.vehicles()}
 
 
 def _loop(

@@ -8,7 +8,7 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from planning.fleet_driver import TEACHER_POLICY
+from fleet_brain.teacher import TEACHER_POLICY
 from wire.addresses import parse_udp
 from wire.ardupilot import COMPANION_SYSID_BASE, MAX_COMPANION_VEHICLES
 from wire.link import LinkConfig

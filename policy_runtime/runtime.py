@@ -48,7 +48,7 @@ class RuntimeConfig:
     """A sensor counts as heard (radio block) if a radio beacon came within this time."""
     teammate_lost_s: float = 10.0
     """A teammate heard from before and silent for longer than this counts as lost: the fleet
-    policy re-spaces the fleet without it (`planning.respace`), and again when it is heard again."""
+    policy re-spaces the fleet without it (`fleet_brain.respace`), and again when it is heard again."""
     deterministic: bool = True
     """Greedy (argmax) actions; False samples from the policy."""
     seed: int = 0
@@ -69,7 +69,7 @@ class RuntimeConfig:
     autopilot arrives at speed). (`heuristic:cycle` sends its moves ahead whatever the lead.)"""
     guard_wind_mps: float = 0.0
     """Steady wind (m/s) the energy guard budgets the way home for, from its worst direction
-    (`EnergyGuardConfig.wind_mps` in `planning.safety`); replaces the policy's or planner's own
+    (`EnergyGuardConfig.wind_mps` in `fleet_brain.safety`); replaces the policy's or planner's own
     setting when > 0."""
 
     def validate(self) -> RuntimeConfig:
@@ -110,7 +110,7 @@ class Command:
     logits: np.ndarray | None = None
     """The actor's logits for this decision."""
     decided: str = ""
-    """Fleet runtimes: why the UAV took a new target in this slot (`planning.targets.DECIDE_CAUSES`;
+    """Fleet runtimes: why the UAV took a new target in this slot (`fleet_brain.targets.DECIDE_CAUSES`;
     "" = it kept its target), for the decision log."""
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planning.mission import SearchPlanner
 from policy_runtime.fleet_artifact import FleetArtifact
 from policy_runtime.fleet_runtime import fleet_policy_runtime
 from policy_runtime.runtime import Command, PolicyRuntime, RuntimeConfig
@@ -72,8 +73,10 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
     world = World(sc, WorldConfig(substeps=substeps, seed=cfg.seed, snap_moves_m=0.0, autopilot=cfg.autopilot), airborne=True)
     rng = np.random.default_rng(cfg.seed)
     U = world.model.n_uav
+    planner = SearchPlanner()  # each fleet runtime plans the mission's tour at its start, as in a session
     rts = [
-        fleet_policy_runtime(artifact, sc, u, cfg.runtime) if fleet else PolicyRuntime(artifact, u, cfg.runtime) for u in range(U)
+        fleet_policy_runtime(artifact, sc, u, cfg.runtime, planner=planner) if fleet else PolicyRuntime(artifact, u, cfg.runtime)
+        for u in range(U)
     ]
     fix_err, est_err = [], []
 

@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from planning.fleet_driver import TEACHER_POLICY
+from fleet_brain.teacher import TEACHER_POLICY
 from policy_runtime.artifact import load_artifact
 from policy_runtime.fleet_artifact import load_fleet_artifact, tour_settings
 from policy_runtime.planner import PLANNERS
@@ -497,21 +497,23 @@ def planned_for_the_ground(cfg: LaunchConfig) -> LaunchConfig:
 def _plan(cfg: LaunchConfig, sc, out: Path) -> str:
     """A fleet policy's tour or the cycle planner's fleet plan, planned once here (numba; seconds)
     rather than in every runtime at its start: each runtime then flies it from `plan.json` without
-    numba (planning.plan_file). Eight cycle runtimes planning at once on 2 cores missed the world's
+    numba (fleet_brain.plan_file). Eight cycle runtimes planning at once on 2 cores missed the world's
     start gate (90 s)."""
-    from planning.fleet_driver import mission_tour
-    from planning.plan_file import write_cycle_plan, write_plan
-    from policy_runtime.planner import mission_plan, planner_settings
+    from fleet_brain.plan_file import write_cycle_plan, write_plan
+    from planning.mission import SearchPlanner
+    from policy_runtime.planner import planner_settings
     from world_model import WorldModel
+
+    planner = SearchPlanner()
 
     path = str((out / "plan.json").resolve())
     if cfg.policy in PLANNERS:
         plan_cfg = planner_settings(runtime_settings(cfg))
-        write_cycle_plan(path, sc, plan_cfg, mission_plan(sc, plan_cfg), policy=cfg.policy)
+        write_cycle_plan(path, sc, plan_cfg, planner.cycle_plan(sc, plan_cfg), policy=cfg.policy)
         return path
     settings = tour_settings(cfg.policy, sc, trusted_key=cfg.runtime.trusted_key or None)
     if settings is None:
         return ""
     targets, name = settings
-    write_plan(path, sc, targets, mission_tour(WorldModel.from_scenario(sc), targets), policy=name)
+    write_plan(path, sc, targets, planner.tour(WorldModel.from_scenario(sc), targets), policy=name)
     return path

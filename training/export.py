@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from planning.fleet_driver import WorldRanges
+from fleet_brain.ranges import WorldRanges
 from policy_runtime.actor_session import onnx_session
 from policy_runtime.artifact import ACTOR, ARTIFACT_FORMAT, MANIFEST, load_artifact, onnx_member, sha256_hex
 from policy_runtime.artifact_signing import SIGNATURE, load_private_key, sign_manifest
@@ -357,7 +357,7 @@ def export_fleet(
 def _targets(saved: dict, tour: str | None) -> dict:
     import dataclasses
 
-    from planning.targets import TargetConfig
+    from fleet_brain.targets import TargetConfig
 
     return dataclasses.asdict(TargetConfig.from_dict({**saved, **({"tour": tour} if tour else {})}))
 

@@ -1,7 +1,7 @@
 """The fleet policy: target-level MAPPO-TM with an entity encoder, warm-started by imitation.
 
-- `FleetPolicy` flies any chooser (the network or `planning.fleet_driver.TourTeacher`) through the shared
-  `planning.fleet_driver.FleetDriver`, so `evaluate` scores it like every other controller.
+- `FleetPolicy` flies any chooser (the network or `fleet_brain.teacher.TourTeacher`) through the shared
+  `fleet_brain.driver.FleetDriver`, so `evaluate` scores it like every other controller.
 - `NetChooser` runs the `FleetActor` at the decisions only; with `record` it keeps, per UAV, the
   sequence of decisions (tokens, allowed targets, action, log-probability, slot, teacher label)
   and the team reward between them: the semi-MDP the learner trains on.
@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from evaluation.fleet_policy import FleetPolicy
-from planning.fleet_driver import FleetDriver
-from planning.targets import TargetConfig
+from fleet_brain.driver import FleetDriver
+from fleet_brain.targets import TargetConfig
 from world_model import BatchedEnv, StepResult
 
 from .fleet_net import FleetActor
@@ -180,7 +180,7 @@ def read_fleet_checkpoint(path) -> dict | None:
 def fleet_policy_from_checkpoint(payload: dict, scenario, name: str, deterministic: bool = True) -> FleetPolicy:
     """The checkpoint's actor flying `scenario`, refused (ValueError naming the field) when the
     scenario lies outside the ranges it was trained for."""
-    from planning.fleet_driver import WorldRanges
+    from fleet_brain.ranges import WorldRanges
     from world_model.entities import ENTITY_LAYOUT_VERSION
 
     if payload.get("entity_layout") != ENTITY_LAYOUT_VERSION:

@@ -17,8 +17,9 @@ import numpy as np
 import torch
 
 from evaluation.fleet_policy import FleetPolicy
-from planning.fleet_driver import TourTeacher, WorldRanges
-from planning.targets import TargetConfig
+from fleet_brain.ranges import WorldRanges
+from fleet_brain.targets import TargetConfig
+from fleet_brain.teacher import TourTeacher
 from world_model import BatchedEnv, Scenario
 from world_model.entities import ENTITY_LAYOUT_VERSION
 from world_model.scenario import ring_start_positions

@@ -1,7 +1,8 @@
-"""Compiled geometry loop: the nearest live UAV of every sensor.
+"""Geometry: the nearest live UAV of every sensor, and the octagonal length of compass-move flight
+(eight moves of one step each: the metric every tour and plan is measured in).
 
-numpy can only express this per-row selection with (B, U, S) temporaries and strided
-reductions; compiled it is several times faster. Only distances and selection live here; every
+The nearest-UAV search is a compiled loop: numpy can only express this per-row selection with
+(B, U, S) temporaries and strided reductions; compiled it is several times faster. Only distances and selection live here; every
 equation of the system model stays in `physics.py`. The loop runs in a fixed order, so results
 are bit-identical for any batch size. Compiled with numba (cached on disk after the first call),
 or run as plain Python with the same results (`world_model.jit`).
@@ -41,3 +42,14 @@ def nearest_uav_in_range(uav_pos_m, uav_alive, sensor_pos_m, range_m):  # pragma
                     best[b, s] = d2
                     nearest[b, s] = u
     return nearest, best
+
+
+def octagonal_length(delta_m: np.ndarray) -> np.ndarray:
+    """(..., 2) displacements -> (...) metres of compass-move flight (the L_inf/L_1 octagon norm)."""
+    a = np.abs(np.asarray(delta_m, dtype=np.float64))
+    return np.maximum(a[..., 0], a[..., 1]) + (np.sqrt(2.0) - 1.0) * np.minimum(a[..., 0], a[..., 1])
+
+
+def cycle_length_m(points_m: np.ndarray) -> float:
+    """Octagonal length of the closed polyline through `points_m` (n, 2)."""
+    return float(octagonal_length(np.roll(points_m, -1, axis=0) - points_m).sum())

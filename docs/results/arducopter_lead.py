@@ -22,7 +22,8 @@ from tempfile import TemporaryDirectory
 import numpy as np
 from sitl_script import GuidedScript  # this folder
 
-from planning.fleet_driver import TEACHER_TARGETS, mission_tour
+from fleet_brain.teacher import TEACHER_TARGETS
+from planning.tours import mission_tour
 from sil.arducopter import ArduCopterConfig
 from sil.sitl_world import SitlWorld
 from sil.world import WorldConfig

@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parents[2]
 # share a level and import neither each other)
 LAYERS = {
     "world_model": 0,
-    "planning": 1,
+    "fleet_brain": 1,
+    "planning": 2,
     "wire": 1,
     "policy_runtime": 2,
     "evaluation": 3,
@@ -76,15 +77,17 @@ def test_the_graph_is_real_and_has_no_import_cycles():
     # the check sees the imports it should (so that it could fail)
     assert g.has_edge("policy_runtime.process", "wire.link")
     assert g.has_edge("sil.world", "world_model.metrics")
+    assert g.has_edge("policy_runtime.fleet_runtime", "fleet_brain.driver")
     cycles = list(nx.simple_cycles(g))
     assert not cycles, f"import cycles: {cycles[:5]}"
 
 
 def test_the_runtime_process_loads_no_simulator_training_code_or_torch():
-    """Nor the RL env and its rewards (world_model exports them lazily)."""
+    """Nor the RL env and its rewards (world_model exports them lazily), nor the yardsticks' searches
+    (`planning`: the runtime flies the fleet brain, `fleet_brain`)."""
     code = (
         "import sys, policy_runtime.process, policy_runtime.fleet_artifact, policy_runtime.artifact\n"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sil', 'training', 'evaluation', 'torch',"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sil', 'training', 'evaluation', 'planning', 'torch',"
         " 'matplotlib', 'numba', 'llvmlite') or m in ('world_model.env', 'world_model.rewards'))\n"
         "import world_model\nassert world_model.BatchedEnv.__name__ == 'BatchedEnv'   # there when asked for\n"
         "print(','.join(bad))"

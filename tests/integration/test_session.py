@@ -501,7 +501,7 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
 
 def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does(tmp_path):
     """A UAV lost mid-mission (a scenario event): the world takes it down, every runtime's replica
-    sees it go and re-spaces the survivors on the tour (`planning.respace`) as the env's driver
+    sees it go and re-spaces the survivors on the tour (`fleet_brain.respace`) as the env's driver
     does; the lockstep session of the shipped fleet policy reproduces `lbdsil evaluate` exactly."""
     art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
     overrides = [

@@ -5,11 +5,13 @@ import pytest
 
 from evaluation.evaluate import evaluate
 from evaluation.heuristics import make_heuristic
-from planning.cycle import CycleConfig, FleetController, InfeasiblePlan, check_feasible, plan_fleet
-from planning.track import MOVES, PolylineFollower
-from planning.tspn import cycle_length_m, octagonal_length, tspn_cycle
+from fleet_brain.cycle_flight import CycleConfig, FleetController
+from fleet_brain.track import MOVES, PolylineFollower
+from planning.cycle import InfeasiblePlan, check_feasible, plan_fleet
+from planning.tspn import tspn_cycle
 from tests.conftest import make_scenario
 from world_model import ACTION_DIRECTIONS, WorldModel
+from world_model.geometry import cycle_length_m, octagonal_length
 
 
 def test_octagonal_length_is_the_compass_move_flight_length():
@@ -129,7 +131,7 @@ def test_bad_planner_config_is_named():
     with pytest.raises(ValueError, match="cycle.margins_m"):
         CycleConfig(margins_m=()).validate()
     with pytest.raises(ValueError, match="guard.resume_fraction"):
-        CycleConfig(guard=__import__("planning.safety", fromlist=["x"]).EnergyGuardConfig(resume_fraction=0.01)).validate()
+        CycleConfig(guard=__import__("fleet_brain.safety", fromlist=["x"]).EnergyGuardConfig(resume_fraction=0.01)).validate()
 
 
 def test_eight_uavs_from_the_ground_fly_at_most_the_airborne_plan_flown_late():

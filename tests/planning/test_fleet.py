@@ -6,7 +6,11 @@ import pytest
 from evaluation.evaluate import evaluate
 from evaluation.fleet_policy import teacher_policy
 from evaluation.heuristics import make_heuristic
-from planning.fleet_driver import FleetDriver, TourTeacher, WorldRanges
+from fleet_brain.driver import FleetDriver, FleetTour
+from fleet_brain.ranges import WorldRanges
+from fleet_brain.targets import TargetConfig
+from fleet_brain.teacher import TourTeacher
+from planning.tours import layout_tours
 from tests.conftest import make_scenario
 from world_model import BatchedEnv, WorldModel
 
@@ -32,7 +36,7 @@ def _fly(sc, chooser, num_envs=1, seed=0):
     env = BatchedEnv(sc, num_envs)
     res = env.reset(seed)
     d = FleetDriver(env.model, num_envs)
-    d.reset(env.world.sensor_pos_m, chooser, env.world.uav_pos_m)
+    d.reset_tours(layout_tours(d.model, env.world.sensor_pos_m, env.world.uav_pos_m, d.cfg), chooser)
     while not res.done.all():
         w = env.world
         ok = env.model.sensor_operational(w)
@@ -93,8 +97,6 @@ def test_the_guard_keeps_every_uav_alive_at_low_laser_efficiency(overrides, serv
 
 def test_teacher_policy_runs_in_evaluate_like_any_controller():
     sc = make_scenario("sensors.layout_seed=101")
-    from planning.targets import TargetConfig
-
     a = evaluate(teacher_policy(TargetConfig(tour="best")), sc, episodes=2)
     b = evaluate(make_heuristic("heuristic:tour-targets"), sc, episodes=1)  # the shipped tour
     assert a["peak_aoi_s"]["per_episode"][0] == a["peak_aoi_s"]["per_episode"][1] == b["peak_aoi_s"]["mean"]
@@ -113,21 +115,28 @@ def test_ranges_refuse_worlds_outside_them_naming_the_field():
         WorldRanges.from_dict({"uavs": [2, 8], "colour": "red"})
 
 
-def test_driver_refuses_mismatched_shapes():
+def test_driver_and_tour_search_refuse_mismatched_shapes():
     sc = make_scenario()
-    d = FleetDriver(WorldModel.from_scenario(sc), 2)
+    model = WorldModel.from_scenario(sc)
     with pytest.raises(ValueError, match="sensor_pos_m has shape"):
-        d.reset(np.zeros((1, 50, 2)), TourTeacher(), np.zeros((2, 4, 2)))
+        layout_tours(model, np.zeros((1, 49, 2)), np.zeros((1, 4, 2)), TargetConfig())
+    with pytest.raises(ValueError, match="start_pos_m has shape"):
+        layout_tours(model, np.zeros((1, 50, 2)), np.zeros((2, 4, 2)), TargetConfig())
+    d = FleetDriver(model, 2)
+    tour = layout_tours(model, model.sensor_layout()[None], model.start_pos_m[None], TargetConfig(tour="tspn"))[0]
+    with pytest.raises(ValueError, match="1 tours for 2 env copies"):
+        d.reset_tours([tour], TourTeacher())
+    with pytest.raises(ValueError, match="tour 1 is of 49 sensors and 4 UAVs"):
+        short = FleetTour(tour.tour_pos[:49], tour.length_m, tour.goal_m[:49], tour.entries)
+        d.reset_tours([tour, short], TourTeacher())
 
 
 def test_the_cycle_planners_tour_serves_every_sensor_and_comes_from_its_plan():
-    from planning.targets import TargetConfig
-
     sc = make_scenario("sensors.layout_seed=101")
     env = BatchedEnv(sc, 1)
     res = env.reset(0)
     d = FleetDriver(env.model, 1, TargetConfig(tour="cycle"))
-    d.reset(env.world.sensor_pos_m, TourTeacher(), env.world.uav_pos_m)
+    d.reset_tours(layout_tours(d.model, env.world.sensor_pos_m, env.world.uav_pos_m, d.cfg), TourTeacher())
     # every goal lies in its sensor's collection disc, tour positions are distinct, entries distinct
     reach = env.model.comm_range_m
     assert np.all(np.hypot(*(d.layer.goal_m[0] - env.world.sensor_pos_m[0]).T) <= reach)
@@ -145,8 +154,7 @@ def test_the_cycle_planners_tour_serves_every_sensor_and_comes_from_its_plan():
 def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
     """tour = "best" picks among the cycle plan's tour and the TSPN tour (both ways, several
     entries); flown on their own, neither "cycle" nor "tspn" beats it, and it is reproducible."""
-    from planning.fleet_driver import fleet_tour
-    from planning.targets import TargetConfig
+    from planning.tours import fleet_tour
 
     sc = make_scenario(
         "sensors.layout_seed=7", "sensors.count=30", "uav.count=3", "uav.start_positions_m=[[2,0],[-1,1.7],[-1,-1.7]]"
@@ -156,7 +164,7 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
         env = BatchedEnv(sc, 1)
         res = env.reset(0)
         d = FleetDriver(env.model, 1, TargetConfig(tour=tour))
-        d.reset(env.world.sensor_pos_m, TourTeacher(), env.world.uav_pos_m)
+        d.reset_tours(layout_tours(d.model, env.world.sensor_pos_m, env.world.uav_pos_m, d.cfg), TourTeacher())
         while not res.done.all():
             w = env.world
             ok = env.model.sensor_operational(w)
@@ -168,9 +176,9 @@ def test_the_best_tour_is_the_candidate_the_teacher_flies_best():
     model = WorldModel.from_scenario(sc)
     cfg = TargetConfig(tour="best")
     t = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
-    import planning.fleet_driver
+    import planning.tours
 
-    planning.fleet_driver._TOUR_CACHE.clear()  # planned afresh (a runtime in another process)
+    planning.tours._TOUR_CACHE.clear()  # planned afresh (a runtime in another process)
     again = fleet_tour(model, model.sensor_layout(), model.start_pos_m, cfg)
     np.testing.assert_array_equal(t.tour_pos, again.tour_pos)
     np.testing.assert_array_equal(t.entries, again.entries)
@@ -209,8 +217,7 @@ def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
     on the way), passes its entry point, and the fleet keeps the plan's spacing, so the teacher is
     no worse than the plan it follows (the planner's own simulated peak)."""
     from planning.cycle import plan_candidates
-    from planning.fleet_driver import _plan_tours
-    from planning.targets import TargetConfig
+    from planning.tours import _plan_tours
 
     sc = make_scenario("sensors.layout_seed=202")
     model = WorldModel.from_scenario(sc)
@@ -243,7 +250,7 @@ def test_entry_progress_finds_who_is_on_its_way_onto_the_tour_and_how_far():
     """A UAV at its start, or on its way start -> entry route -> entry sensor, is joining (and has
     passed the route points behind it); one elsewhere, or farther along than it can have flown
     since the mission began, is not."""
-    from planning.fleet_driver import FleetTour, entry_progress
+    from fleet_brain.driver import FleetTour, entry_progress
 
     goal = np.array([[200.0, 0.0], [0.0, 200.0], [-150.0, 0.0]])
     via = np.full((3, 2, 2), np.nan)

@@ -1,12 +1,16 @@
 """The fleet policy's runtime: replica driver, commands, refusal of worlds outside the ranges."""
 
+import functools
+
 import numpy as np
 import pytest
 
 from evaluation.evaluate import evaluate
+from planning.mission import SearchPlanner
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact
-from policy_runtime.fleet_runtime import fleet_policy_runtime
+from policy_runtime.fleet_runtime import FleetBrain
+from policy_runtime.fleet_runtime import fleet_policy_runtime as runtime_of
 from policy_runtime.runtime import RuntimeConfig
 from sil.autopilot import AutopilotConfig
 from sil.closed_loop import ClosedLoopConfig, run_closed_loop
@@ -14,6 +18,9 @@ from tests.conftest import make_scenario
 from training.export import export_fleet
 from training.fleet_train import FleetTrainConfig, FleetTrainer
 from training.loading import load_policy
+
+# these runtimes plan their mission's tour at their start, as `lbdsil runtime` without --plan does
+fleet_policy_runtime = functools.partial(runtime_of, planner=SearchPlanner())
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +64,7 @@ def test_closed_loop_equals_evaluate_when_a_uav_is_lost_and_the_fleet_re_spaces(
 def test_target_waypoints_send_the_goal_itself(artifact):
     """With waypoints = "target" the command is the target's touch point, the same over the slots
     of one target; with "slot" it is the move rule's 5 m step toward it."""
-    from planning.fleet_driver import TourTeacher
+    from fleet_brain.teacher import TourTeacher
 
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
@@ -216,7 +223,7 @@ def test_a_late_first_decision_still_joins_the_tour_at_the_entries(artifact, fir
     the tour at the same nearest sensor and flew it together.)"""
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
-    from planning.fleet_driver import TourTeacher
+    from fleet_brain.teacher import TourTeacher
 
     on_time, late = fleet_policy_runtime(art, sc, 1, EXACT), fleet_policy_runtime(art, sc, 1, EXACT)
     for rt, slot in ((on_time, 0), (late, first_slot)):
@@ -236,7 +243,7 @@ def test_a_runtime_that_begins_after_its_teammates_still_joins_at_its_entry(arti
     sensor (which sent the late UAV after a teammate, the two flying on as a pair)."""
     import dataclasses
 
-    from planning.fleet_driver import TourTeacher
+    from fleet_brain.teacher import TourTeacher
 
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
@@ -272,7 +279,7 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
     """Two UAVs heading for one sensor is the teacher's rule (the one behind keeps its place on the
     tour, as in the simulator): a teammate's autopilot reporting this UAV's target as its own makes
     neither runtime give its sensor up."""
-    from planning.fleet_driver import TourTeacher
+    from fleet_brain.teacher import TourTeacher
 
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
@@ -298,7 +305,7 @@ def test_a_teammate_reported_flying_to_this_uavs_sensor_changes_nothing_here(art
 def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
     """The layout comes with the mission: a UAV whose entry sensor has not been heard from yet
     (lost beacons) still chooses it, as it would with every beacon in."""
-    from planning.fleet_driver import TourTeacher
+    from fleet_brain.teacher import TourTeacher
 
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
@@ -326,7 +333,7 @@ def test_a_sensor_whose_first_beacons_were_lost_is_still_flown_to(artifact):
 def test_uavs_deciding_in_the_same_slot_take_different_sensors():
     """The lower index keeps its pick; the next one takes its best sensor left (by its own
     logits), the charging area when none is; other envs and the charging area never clash."""
-    from planning.fleet_driver import distinct_picks
+    from fleet_brain.teacher import distinct_picks
 
     S = 3
     inf = -np.inf
@@ -352,7 +359,7 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     bend before the touch point. The bend names the sensor (the route of that sensor, flown from
     its tour predecessor): the replica takes it over its own guess and flies that route from the
     bend, so nobody leaves the real target unserved as claimed."""
-    from planning.fleet_driver import TourTeacher
+    from fleet_brain.teacher import TourTeacher
 
     sc = make_scenario()
     art = load_fleet_artifact(artifact, sc)
@@ -412,3 +419,12 @@ def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
     _feed(rt, float(slot), pos)  # heard again: back in the fleet, re-spaced again
     rt.decide(float(slot), slot)
     assert rt.fleet_alive[0].all() and rt.brain.driver.respaced == 2
+
+
+def test_a_fleet_runtime_without_plan_or_planner_says_what_it_needs():
+    """The runtime never plans its tour by itself: without a plan file it must be handed a planner."""
+    sc = make_scenario()
+    with pytest.raises(ValueError, match=r"heuristic:tour-targets: no plan for this mission: give a plan file"):
+        FleetBrain(None, sc)
+    with pytest.raises(ValueError, match="no plan for this mission"):
+        runtime_of(None, sc, 0, EXACT)

@@ -9,8 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from planning.fleet_driver import mission_tour
-from planning.plan_file import load_plan, write_plan
+from fleet_brain.plan_file import load_plan, write_plan
+from planning.mission import SearchPlanner
+from planning.tours import mission_tour
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from policy_runtime.fleet_runtime import fleet_policy_runtime
@@ -49,7 +50,7 @@ def test_a_runtime_with_the_plan_decides_as_one_without(fleet):
     sc = make_scenario()
     art = load_fleet_artifact(path, sc)
     given = fleet_policy_runtime(art, sc, 1, EXACT, tour=load_plan(plan, sc, art.targets))
-    own = fleet_policy_runtime(art, sc, 1, EXACT)
+    own = fleet_policy_runtime(art, sc, 1, EXACT, planner=SearchPlanner())
     for rt in (given, own):
         rt.warm_up()
     pos = own.model.start_pos_m.copy()
@@ -125,8 +126,8 @@ def test_a_fleet_runtime_flying_its_plan_loads_no_numba(fleet):
 
 
 def test_lbdsil_plan_writes_the_tour_teachers_plan_and_names_a_policy_without_a_tour(tmp_path, capsys):
+    from fleet_brain.teacher import TEACHER_TARGETS
     from lbdsil.cli import main
-    from planning.fleet_driver import TEACHER_TARGETS
 
     out = tmp_path / "teacher-plan.json"
     small = ["--set", "sensors.count=30", "--set", "time.episode_slots=100"]
@@ -171,7 +172,7 @@ def test_a_cycle_plan_file_is_the_plan_the_runtime_computes_and_other_settings_a
     cfg = RuntimeProcessConfig(policy="heuristic:cycle", sysid=2, scenario=ref, plan=str(out)).validate()
     assert cfg.jit_mode() == "python"  # nothing to plan at start: no numba
     flown = Pilot(cfg, _NoTransport(), clock="world").rt.brain.plan
-    computed = planner_policy_runtime("heuristic:cycle", ref.load(), 1).brain.plan
+    computed = planner_policy_runtime("heuristic:cycle", ref.load(), 1, planner=SearchPlanner()).brain.plan
     for name in ("cycle_m", "entries_m", "entry_next", "virtual_arc_m"):
         np.testing.assert_array_equal(getattr(flown, name), getattr(computed, name))
     for name in ("period_s", "predicted_peak_s", "length_m", "margin_m", "variant", "simulated_peak_s", "simulated_deaths"):

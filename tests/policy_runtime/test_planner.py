@@ -1,15 +1,22 @@
 """A runtime flying heuristic:cycle: the plan it computes is the evaluation's, and so are its moves."""
 
+import functools
+
 import numpy as np
 import pytest
 
 from evaluation.evaluate import evaluate
 from evaluation.heuristics import make_heuristic
-from planning.cycle import FleetController
-from policy_runtime.planner import planner_policy_runtime
+from fleet_brain.cycle_flight import FleetController
+from planning.mission import SearchPlanner
+from policy_runtime.planner import CycleBrain
+from policy_runtime.planner import planner_policy_runtime as runtime_of
 from tests.conftest import make_scenario
 from tests.policy_runtime.test_runtime import NOISE_FREE, feed_from_env
 from world_model import BatchedEnv, WorldModel
+
+# these runtimes plan their mission at their start, as `lbdsil runtime` without --plan does
+planner_policy_runtime = functools.partial(runtime_of, planner=SearchPlanner())
 
 SHORT = ("time.episode_slots=240",)
 
@@ -18,7 +25,7 @@ def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
     """Four runtimes, each with its own controller of the plan it computed from the scenario (computed
     once here for the four: the same arguments give the same plan), fly the env's moves slot for
     slot; `evaluate` computes the plan on its own and scores what they flew."""
-    import policy_runtime.planner as planner_mod
+    import planning.cycle as planner_mod
 
     real, memo = planner_mod.plan_fleet, {}
 
@@ -59,6 +66,15 @@ def test_planner_runtime_restarted_mid_mission_rejoins_its_schedule():
     assert np.hypot(*(first.target_m - np.array([-150.0, 200.0]))) == pytest.approx(5.0)
 
 
+def test_a_planner_runtime_without_plan_or_planner_says_what_it_needs():
+    """The runtime never plans by itself: without a plan file it must be handed a planner."""
+    sc = make_scenario(*SHORT)
+    with pytest.raises(ValueError, match=r"heuristic:cycle: no plan for this mission: give a plan file"):
+        CycleBrain("heuristic:cycle", sc)
+    with pytest.raises(ValueError, match="no plan for this mission"):
+        runtime_of("heuristic:cycle", sc, 0, NOISE_FREE)
+
+
 def test_planner_runtime_refuses_unknown_planners():
     with pytest.raises(ValueError, match="heuristic:cycle"):
         planner_policy_runtime("heuristic:greedy", make_scenario(*SHORT), 0, NOISE_FREE)
@@ -67,10 +83,11 @@ def test_planner_runtime_refuses_unknown_planners():
 def _square_plan(sc, start_pos_m, cfg=None):
     """A plan on a 600 m square cycle, each UAV entering at its own corner: built in milliseconds
     (the start logic and the waypoints are tested, not the planner)."""
-    from planning.cycle import _arc_table, entries_plan
+    from fleet_brain.cycle_flight import arc_table
+    from planning.cycle import entries_plan
 
     cycle = np.array([[300.0, 300.0], [300.0, -300.0], [-300.0, -300.0], [-300.0, 300.0]])
-    table = _arc_table(cycle)
+    table = arc_table(cycle)
     per_uav = np.array([np.argmin(np.hypot(*(table[1] - c).T)) for c in cycle])[: len(start_pos_m)]
     return entries_plan(cycle, start_pos_m, per_uav, table, sc.uav.speed_mps, 3.0, "square")
 
@@ -84,7 +101,7 @@ def square(monkeypatch):
         asked.append(cfg)
         return _square_plan(scenario, start_pos_m)
 
-    monkeypatch.setattr("policy_runtime.planner.plan_fleet", plan)
+    monkeypatch.setattr("planning.cycle.plan_fleet", plan)  # what SearchPlanner runs
     return asked
 
 
@@ -167,7 +184,7 @@ def test_a_planner_runtime_on_noisy_fixes_plans_with_discs_shrunk_by_the_noise(s
     the plan is the evaluated one; settings given explicitly are flown as given."""
     import dataclasses
 
-    from planning.cycle import CycleConfig
+    from fleet_brain.cycle_flight import CycleConfig
     from policy_runtime.estimator import EstimatorConfig
 
     sc = make_scenario(*SHORT)

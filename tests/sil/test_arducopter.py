@@ -110,7 +110,7 @@ def test_the_runtimes_lead_their_targets_only_on_arducopter_and_budget_the_scena
     """The launcher derives the lead from the vehicle: v t_d + v^2 / 2 WPNAV_ACCEL (5 + 25/5 m); the
     emulated autopilot gets none. The guard's wind is the scenario's (speed + one gust deviation),
     taken by every runtime's guard from the scenario itself (no runtime setting)."""
-    from planning.safety import EnergyGuard, EnergyGuardConfig
+    from fleet_brain.safety import EnergyGuard, EnergyGuardConfig
     from sil.launch import SESSION_WORLD, LaunchConfig, runtime_config
     from world_model.dynamics import WorldModel
     from world_model.physics import worst_wind_j_per_m

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from evaluation.evaluate import evaluate
-from planning.fleet_driver import WorldRanges
+from fleet_brain.ranges import WorldRanges
 from tests.conftest import make_scenario
 from training.export import example_inputs, export_fleet
 from training.fleet_net import FleetActor

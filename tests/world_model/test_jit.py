@@ -102,7 +102,7 @@ def test_modes_are_checked_and_restored():
 def test_importing_and_running_kernels_as_python_loads_no_numba():
     code = (
         "import sys, numpy as np\n"
-        "import world_model, planning.fleet_driver, planning.bound\n"
+        "import world_model, fleet_brain.driver, planning.tours, planning.bound\n"
         "from world_model import jit\n"
         "assert 'numba' not in sys.modules, 'importing the kernels loaded numba'\n"
         "jit.use('python')\n"

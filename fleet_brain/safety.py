@@ -81,11 +81,11 @@ class EnergyGuard:
     def home_cost_j(self, pos_m: np.ndarray) -> np.ndarray:
         return home_cost_j(self.site_xy, self.home_r, self.j_per_m, np.asarray(pos_m, dtype=np.float64))
 
-    def spare_j(self, pos_m: np.ndarray, energy_j: np.ndarray) -> np.ndarray:
+    def spare_j(self, pos_m: np.ndarray, energy_j: np.ndarray | float) -> np.ndarray:
         """Energy beyond the way home, two slots and the reserve (negative: must go home now)."""
         return energy_j - self.home_cost_j(pos_m) - 2 * self.step_j - self.reserve_j
 
-    def update(self, charging: np.ndarray, pos_m: np.ndarray, energy_j: np.ndarray) -> np.ndarray:
+    def update(self, charging: np.ndarray, pos_m: np.ndarray, energy_j: np.ndarray | float) -> np.ndarray:
         """New charging flags (...) from the old ones: resume once recharged, go once the spare is gone."""
         charging = np.asarray(charging, dtype=bool) & (energy_j < self.cfg.resume_fraction * self.capacity)
         return charging | (self.spare_j(pos_m, energy_j) <= 0.0)

@@ -20,7 +20,7 @@ The score is the larger of the two peaks; among choices within `TIE_FRACTION` of
 lowest steady-state peak wins (the first round's peak is set by the gap the loss left, and
 waiting can leave it as it is while the steady state drops to T/n). Waiting costs battery (a
 2-minute hover is a quarter of it): the driver spends a wait the battery cannot spare inside the
-charging area instead, where it costs nothing, which delays it (`planning.fleet_driver.
+charging area instead, where it costs nothing, which delays it (`fleet_brain.driver.
 WAIT_ANYWHERE_FRACTION`). Numpy only: the evaluation and every fleet runtime compute the same waits.
 """
 
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .tspn import octagonal_length
+from world_model.geometry import octagonal_length
 
 TIE_FRACTION = 0.01
 """Choices whose score lies within this fraction of the best one tie; the steady state decides."""

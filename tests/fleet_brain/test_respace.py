@@ -3,11 +3,13 @@
 import numpy as np
 import pytest
 
-from planning.fleet_driver import FleetDriver, TourTeacher
-from planning.respace import _scores, respace
-from planning.tspn import octagonal_length
+from fleet_brain.driver import FleetDriver
+from fleet_brain.respace import _scores, respace
+from fleet_brain.teacher import TourTeacher
+from planning.tours import layout_tours
 from tests.conftest import make_scenario
 from world_model import BatchedEnv
+from world_model.geometry import octagonal_length
 
 V_MPS = 5.0
 S = 24
@@ -102,7 +104,7 @@ def _fly_loss(sc, keep: bool, monkeypatch):
     env = BatchedEnv(sc, 1)
     res = env.reset(0)
     d = FleetDriver(env.model, 1)
-    d.reset(env.world.sensor_pos_m, TourTeacher(), env.world.uav_pos_m)
+    d.reset_tours(layout_tours(d.model, env.world.sensor_pos_m, env.world.uav_pos_m, d.cfg), TourTeacher())
     held = 0
     while not res.done.all():
         w = env.world
@@ -138,7 +140,7 @@ def test_the_fleet_re_spaces_after_a_loss_and_flies_the_survivors_tour_time(monk
 
 
 def test_a_wait_the_battery_cannot_spare_is_spent_inside_the_charging_area():
-    from planning.targets import TargetLayer
+    from fleet_brain.targets import TargetLayer
     from world_model import WorldModel
 
     model = WorldModel.from_scenario(make_scenario("uav.count=2", "uav.start_positions_m=[[1,0],[-1,0]]"))

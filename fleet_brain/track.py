@@ -65,7 +65,7 @@ class PolylineFollower:
         cycle_start: int = 0,
     ):
         self.route = np.asarray(route_m, dtype=np.float64).reshape(-1, 2)
-        self.cycle = None if cycle_m is None else np.asarray(cycle_m, dtype=np.float64)
+        self.cycle: np.ndarray | None = None if cycle_m is None else np.asarray(cycle_m, dtype=np.float64)
         self.step, self.center, self.R = float(step_m), np.asarray(center_m, dtype=np.float64), float(area_radius_m)
         self.k = 1  # index of the segment's end in route, then in the cycle
         self.on_cycle = False
@@ -83,8 +83,11 @@ class PolylineFollower:
             if self.cycle is None:
                 return False
             self.on_cycle, self.k = True, self.cycle_start
-        else:
-            self.k = (self.k + 1) % len(self.cycle)
+            self.b = self.cycle[self.k].copy()
+            return True
+        if self.cycle is None:  # (on_cycle is only ever set with a cycle)
+            return False
+        self.k = (self.k + 1) % len(self.cycle)
         self.b = self.cycle[self.k].copy()
         return True
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from planning.safety import OCT_WORST, EnergyGuard, EnergyGuardConfig, EnergyRule
-from planning.targets import TargetConfig, TargetLayer, steer
-from planning.track import MOVES
+from fleet_brain.safety import OCT_WORST, EnergyGuard, EnergyGuardConfig, EnergyRule
+from fleet_brain.targets import TargetConfig, TargetLayer, steer
+from fleet_brain.track import MOVES
 from tests.conftest import make_scenario
 from world_model import WorldModel
 
@@ -166,7 +166,7 @@ def test_a_via_point_is_flown_through_only_when_coming_from_its_predecessor():
 
 def test_confirm_served_keeps_a_uav_on_its_sensor_until_the_age_table_shows_the_data_in():
     """... and `cause` says why each UAV decided."""
-    from planning.targets import CONFIRM_SLOTS, DECIDE_CAUSES
+    from fleet_brain.targets import CONFIRM_SLOTS, DECIDE_CAUSES
 
     sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])
     ok = np.ones((1, 3), dtype=bool)
@@ -276,7 +276,7 @@ def test_a_target_a_teammate_serves_from_afar_keeps_the_uav_on_it_and_its_own_vi
     """The UAV ahead on a shared tour serves what the one behind heads for: the follower keeps its
     target and its place on the tour (no decision, no new last sensor). Shown served with the UAV
     itself in range (a runtime's estimate, a metre short of the disc), it has been there."""
-    from planning.targets import SERVED_NEAR_M
+    from fleet_brain.targets import SERVED_NEAR_M
 
     layer, model = _layer()
     sensors = np.array([[[200.0, 0.0], [0.0, -300.0], [-200.0, 0.0]]])

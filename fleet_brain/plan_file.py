@@ -1,6 +1,6 @@
 """The fleet's shared plan as a file: planned once off the vehicle, flown by every runtime.
 
-A fleet runtime plans the tour of its mission at its start (`planning.fleet_driver.mission_tour`: a few
+A fleet runtime plans the tour of its mission at its start (`planning.tours.mission_tour`: a few
 seconds with numba, minutes as plain Python). `lbdsil plan` computes it once and writes it here;
 `lbdsil runtime --plan FILE` loads it instead, checks that it was planned for this mission and
 flies it: the same tour, bit for bit (floats are written as Python's shortest round-trip repr).
@@ -43,8 +43,8 @@ import numpy as np
 from world_model import Scenario, WorldModel
 from world_model.interface import dict_diff, scenario_digest
 
-from .cycle import CycleConfig, FleetPlan
-from .fleet_driver import FleetTour
+from .cycle_flight import CycleConfig, FleetPlan
+from .driver import FleetTour
 from .targets import TargetConfig
 
 PLAN_FORMAT = 2

@@ -12,7 +12,7 @@ fly as one (docs/results.md, "Design rules, measured"). On the way to a target i
 first (the bends of the tour it follows); a UAV joining the tour flies its entry route and then to
 its entry sensor without deciding.
 
-The energy guard (`planning.safety.EnergyGuard`) is part of the rule, not of the policy: a UAV
+The energy guard (`fleet_brain.safety.EnergyGuard`) is part of the rule, not of the policy: a UAV
 whose battery only covers the way home plus the reserve is sent home; at home it may pick among
 the sensors inside the charging area (or stay), until recharged. With `afford = "trip"` sensors it
 could not reach and still get home from are masked out as well. Everything here is numpy over (B, U) batches; the batched

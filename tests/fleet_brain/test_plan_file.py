@@ -6,9 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from planning.fleet_driver import FleetDriver, FleetTour, TourTeacher, mission_tour
-from planning.plan_file import load_plan, tour_from_dict, tour_to_dict, write_plan
-from planning.targets import TargetConfig
+from fleet_brain.driver import FleetDriver, FleetTour
+from fleet_brain.plan_file import load_plan, tour_from_dict, tour_to_dict, write_plan
+from fleet_brain.targets import TargetConfig
+from fleet_brain.teacher import TourTeacher
+from planning.tours import layout_tours, mission_tour
 from tests.conftest import make_scenario
 from world_model import WorldModel
 
@@ -77,7 +79,7 @@ def test_the_mission_tour_is_the_one_the_driver_plans(planned):
     sc, tour, _ = planned
     model = WorldModel.from_scenario(sc)
     d = FleetDriver(model, 1, TSPN)
-    d.reset(model.sensor_layout()[None], TourTeacher(), model.start_pos_m[None])
+    d.reset_tours(layout_tours(model, model.sensor_layout()[None], model.start_pos_m[None], TSPN), TourTeacher())
     np.testing.assert_array_equal(d.tour_pos[0], tour.tour_pos)
     np.testing.assert_array_equal(d.entry_sensor[0], tour.entries)
     np.testing.assert_array_equal(d.layer.goal_m[0], tour.goal_m)
