@@ -447,7 +447,7 @@ def run_launch(cfg: LaunchConfig, stop: threading.Event | None = None, on_starte
         doc = {
             "error": watch.failure,
             "exit_codes": exits,
-            "last_metrics": watch.metrics,
+            "last_metrics": watch.metrics.encode() if watch.metrics else None,
             "previous_session": str(previous) if previous else None,
             "runtime_lost_at_wall_s": {str(k): round(v, 2) for k, v in watch.gone.items()},
             "wall_time_s": round(time.monotonic() - started, 2),

@@ -12,35 +12,36 @@ import zenoh
 
 from wire.json_seal import JsonSeal
 from wire.link import FrameLink, Inbox, LinkConfig
+from wire.messages import MessageError, RuntimeReport
+from wire.metrics_message import SlotMetrics
 
 from .children import Proc
-from .view import RecordingTail, ViewServer, view_frame
+from .view import RecordingTail, ViewServer
 
 
-def metrics_ok(doc) -> bool:
-    """A metrics sample the status view and the session view can show (`sil.view.view_frame` checks
-    it field by field), with a runtimes table of int keys."""
+def decode_metrics(doc) -> SlotMetrics | None:
+    """A metrics sample as the world sent it, or None if it is not one (another version, a field
+    missing or of the wrong type or size: `wire.metrics_message`)."""
     try:
-        view_frame(doc)
-    except ValueError:
-        return False
-    rts = doc.get("runtimes", {})
-    return isinstance(rts, dict) and all(isinstance(k, str) and k.isdigit() and isinstance(v, dict) for k, v in rts.items())
+        return SlotMetrics.decode(doc)
+    except MessageError:
+        return None
 
 
-def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
-    if not metrics:
+def render_status(metrics: SlotMetrics | None, runtimes: dict[int, RuntimeReport]) -> str:
+    if metrics is None:
         return "waiting for the world ..."
+    ep = metrics.episode
     lines = [
-        f"slot {metrics['slot']:>4}  peak AoI {metrics['peak_aoi_s']:6.1f} s  mean AoI {metrics['mean_aoi_s']:6.1f} s"
-        f"  oldest {metrics['max_age_s']:6.1f} s  dead {metrics['dead_uavs']}  collisions {metrics['collisions']}"
+        f"slot {metrics.slot:>4}  peak AoI {ep.peak_aoi_s:6.1f} s  mean AoI {ep.mean_aoi_s:6.1f} s"
+        f"  oldest {metrics.max_age_s:6.1f} s  dead {ep.dead_uavs}  collisions {ep.collisions}"
     ]
-    for v in metrics["uavs"]:
-        rt = runtimes.get(v["sysid"], {})
+    for v in metrics.uavs:
+        rt = runtimes.get(v.sysid)
         lines.append(
-            f"  UAV {v['sysid']}: {v['mode']:<9} battery {v['battery_fraction']:6.1%}  "
-            f"pos ({v['pos_m'][0]:7.1f}, {v['pos_m'][1]:7.1f}) m  alt {v['alt_m']:5.1f} m"
-            f"{'  charging' if v['charging'] else '          '}  runtime {rt.get('phase', '-')}"
+            f"  UAV {v.sysid}: {v.mode:<9} battery {v.battery_fraction:6.1%}  "
+            f"pos ({v.pos_m[0]:7.1f}, {v.pos_m[1]:7.1f}) m  alt {v.alt_m:5.1f} m"
+            f"{'  charging' if v.charging else '          '}  runtime {rt.phase if rt else '-'}"
         )
     return "\n".join(lines)
 
@@ -49,12 +50,12 @@ def render_status(metrics: dict | None, runtimes: dict[int, dict]) -> str:
 class Watch:
     """What the launcher saw while the session flew."""
 
-    metrics: dict | None = None
-    """The world's last metrics document that verified."""
-    statuses: dict[int, dict] = field(default_factory=dict)
-    """Each runtime's last status, as the world's metrics carry it."""
+    metrics: SlotMetrics | None = None
+    """The world's last metrics that verified and decoded."""
+    statuses: dict[int, RuntimeReport] = field(default_factory=dict)
+    """Each runtime's last report, as the world's metrics carry it."""
     bad_metrics: int = 0
-    """Samples on the metrics key that did not verify or parse (counted, never fatal)."""
+    """Samples on the metrics key that did not verify or decode (counted, never fatal)."""
     gone: dict[int, float] = field(default_factory=dict)
     """Vehicle -> wall seconds after the start when its runtime process ended."""
     failure: str = ""
@@ -85,9 +86,10 @@ def watch_session(
                 for key_expr, data in inbox.drain():
                     doc = seal.open(key_expr, data)
                     named = link.parse_key(key_expr)
-                    if doc is not None and named is not None and named.kind == "metrics" and metrics_ok(doc):
-                        w.metrics = doc
-                        w.statuses.update({int(k): v for k, v in doc.get("runtimes", {}).items()})
+                    m = decode_metrics(doc) if doc is not None and named is not None and named.kind == "metrics" else None
+                    if m is not None:
+                        w.metrics = m
+                        w.statuses.update(m.runtimes)
                     else:  # unsigned JSON from anyone on the network: counted, never fatal
                         w.bad_metrics += 1
                 for sysid, p in runtimes.items():

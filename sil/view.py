@@ -1,9 +1,10 @@
 """The session view: a web page of the area, the LBDs and their charging radius, the sensors
 coloured by age, the fleet (track, battery, mode, target) and the peak / mean AoI over time.
 
-`lbdsil launch --view [HOST:PORT]` serves it live from the world's sealed metrics (one document
-per slot, `sil.world.World.metrics`); `lbdsil view SESSION_DIR` replays a finished session from
-its metrics recording (`metrics.jsonl`, written by the world: `sil.recordings.MetricsLog`). The
+`lbdsil launch --view [HOST:PORT]` serves it live from the world's metrics (one document per
+slot, `sil.world.World.metrics`, a `wire.metrics_message.SlotMetrics`) as the world records them;
+`lbdsil view SESSION_DIR` replays a finished session from that recording (`metrics.jsonl`,
+written by the world: `sil.recordings.MetricsLog`). The
 page (`view_page.html`) is one self-contained file, no external assets (it works offline), that
 polls `state.json`.
 
@@ -30,6 +31,8 @@ from importlib import resources
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
+from wire.metrics_message import SlotMetrics
+
 from .recordings import finite
 
 DEFAULT_ADDRESS = "127.0.0.1:8765"
@@ -40,8 +43,6 @@ MAX_BATCH = 2000
 """Slots of history one state.json answer carries (the page asks again from `next`)."""
 MAX_HISTORY = 100_000
 """Slots of history kept (the oldest go first)."""
-MAX_UAVS, MAX_SENSORS = 1024, 100_000
-"""A metrics document with more is refused (a view is no place for an unbounded peer)."""
 RECORDING = "metrics.jsonl"
 """The metrics recording in a session directory."""
 VERSION = 1
@@ -80,70 +81,38 @@ def view_layout(scenario) -> dict:
     }
 
 
-def _number(v, what: str, optional: bool = False) -> float | None:
-    if v is None and optional:
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ValueError(f"{what}: {v!r} is not a number")
-    return float(v) if math.isfinite(v) else None
-
-
-def _xy(v, what: str) -> list | None:
-    if v is None:
-        return None
-    if not isinstance(v, list) or len(v) != 2:
-        raise ValueError(f"{what}: {v!r} is not [x, y]")
-    return [_number(v[0], what), _number(v[1], what)]
-
-
-def view_frame(metrics: dict) -> dict:
-    """The part of one metrics document the page shows, checked field by field (ValueError names
-    what is wrong): a view never draws what it did not understand."""
-    if not isinstance(metrics, dict):
-        raise ValueError("metrics: not an object")
-    slot = metrics.get("slot")
-    if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0:
-        raise ValueError(f"slot: {slot!r} is not a slot number")
-    frame = {
-        "slot": slot,
-        **{k: _number(metrics.get(k), k) for k in ("sim_time_s", "peak_aoi_s", "mean_aoi_s", "max_age_s")},
-        "mean_age_s": _number(metrics.get("mean_age_s"), "mean_age_s", optional=True),
-        **{k: int(_number(metrics.get(k), k) or 0) for k in ("dead_uavs", "collisions")},
-    }
-    uavs = metrics.get("uavs")
-    if not isinstance(uavs, list) or len(uavs) > MAX_UAVS:
-        raise ValueError(f"uavs: not a list of at most {MAX_UAVS}")
-    frame["uavs"] = []
-    for k, u in enumerate(uavs):
-        if not isinstance(u, dict) or not isinstance(u.get("sysid"), int) or not isinstance(u.get("mode"), str):
-            raise ValueError(f"uavs[{k}]: needs an int sysid and a mode")
-        frame["uavs"].append(
+def view_frame(doc: dict) -> dict:
+    """The part of one metrics document the page shows; the document is decoded as
+    `wire.metrics_message.SlotMetrics` first (a `MessageError`, a ValueError, names what is wrong:
+    a view never draws what it did not understand). A document without a version is read as
+    version 1: a recording of a world older than the version field."""
+    m = SlotMetrics.decode(doc, allow_unversioned=True)
+    ep = m.episode
+    return {
+        "slot": m.slot,
+        "sim_time_s": m.sim_time_s,
+        "peak_aoi_s": ep.peak_aoi_s,
+        "mean_aoi_s": ep.mean_aoi_s,
+        "max_age_s": m.max_age_s,
+        "mean_age_s": m.mean_age_s,
+        "dead_uavs": ep.dead_uavs,
+        "collisions": ep.collisions,
+        "uavs": [
             {
-                "sysid": u["sysid"],
-                "mode": u["mode"][:32],
-                "pos_m": _xy(u.get("pos_m"), f"uavs[{k}].pos_m"),
-                "battery_fraction": _number(u.get("battery_fraction"), f"uavs[{k}].battery_fraction"),
-                "alive": bool(u.get("alive")),
-                "charging": bool(u.get("charging")),
-                "armed": bool(u.get("armed")),
-                "alt_m": _number(u.get("alt_m"), f"uavs[{k}].alt_m"),
-                "target_m": _xy(u.get("target_m"), f"uavs[{k}].target_m"),
+                "sysid": u.sysid,
+                "mode": u.mode,
+                "pos_m": list(u.pos_m),
+                "battery_fraction": u.battery_fraction,
+                "alive": u.alive,
+                "charging": u.charging,
+                "armed": u.armed,
+                "alt_m": u.alt_m,
+                "target_m": None if u.target_m is None else list(u.target_m),
             }
-        )
-    sensors = metrics.get("sensors")
-    if not isinstance(sensors, dict):
-        raise ValueError("sensors: missing (a world older than the view?)")
-    cols = {k: sensors.get(k) for k in ("x_m", "y_m", "age_s", "ok")}
-    n = len(cols["x_m"]) if isinstance(cols["x_m"], list) else -1
-    if n < 0 or n > MAX_SENSORS or any(not isinstance(c, list) or len(c) != n for c in cols.values()):
-        raise ValueError(f"sensors: x_m, y_m, age_s and ok must be lists of one length <= {MAX_SENSORS}")
-    frame["sensors"] = {
-        "x_m": [_number(v, "sensors.x_m") for v in cols["x_m"]],
-        "y_m": [_number(v, "sensors.y_m") for v in cols["y_m"]],
-        "age_s": [_number(v, "sensors.age_s") for v in cols["age_s"]],
-        "ok": [bool(v) for v in cols["ok"]],
+            for u in m.uavs
+        ],
+        "sensors": m.sensors.encode(),
     }
-    return frame
 
 
 class ViewState:
@@ -162,12 +131,15 @@ class ViewState:
         self.frames = 0
         self.rejected = 0
         """Metrics documents refused by `view_frame` (counted, never fatal)."""
+        self.last_refusal = ""
+        """Why the last of them was refused (e.g. a recording of another version)."""
 
     def push(self, metrics: dict) -> bool:
         try:
             frame = view_frame(metrics)
-        except ValueError:
+        except ValueError as exc:
             self.rejected += 1
+            self.last_refusal = str(exc)
             return False
         light = {k: frame[k] for k in ("slot", "sim_time_s", "peak_aoi_s", "mean_aoi_s", "max_age_s", "mean_age_s")}
         light["uav_xy"] = [u["pos_m"] for u in frame["uavs"]]
@@ -457,6 +429,7 @@ def replay(cfg: ViewConfig, stop: threading.Event | None = None, on_serving=None
             "slots": len(docs),
             "shown": state.frames,
             "rejected": state.rejected,
+            "last_refusal": state.last_refusal or None,
             "skipped_lines": skipped,
             "requests": view.counters,
         }

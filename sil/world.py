@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wire.frames import Intake
+from wire.messages import RuntimeReport
+from wire.metrics_message import SensorMetrics, SlotMetrics, UavMetrics
 from world_model import ACTION_DIRECTIONS, N_MOVES, Scenario, WorldModel, WorldState, advance_slot
 from world_model.metrics import EpisodeMetrics, EpisodeStats
 
@@ -203,39 +205,41 @@ class World:
         refused = sum(lk.stats.geofence_refusals for lk in self.mav.links)
         return self.episode.stats(self.state, self.scenario.uav.capacity_j, geofence_refusals=refused)
 
-    def metrics(self) -> dict:
-        """Fleet metrics of the session so far: the episode schema plus the live view."""
+    def metrics(self, runtimes: dict[int, RuntimeReport] | None = None) -> SlotMetrics:
+        """Fleet metrics of the session so far: the episode schema plus the live view (and the
+        runtimes' reports the process heard)."""
         st, cap = self.state, self.scenario.uav.capacity_j
         ok = self.model.sensor_operational(st)[0]
         ages = st.sensor_age_s[0]
         xy = st.sensor_pos_m[0]
-        return {
-            "slot": self.slot,
-            "sim_time_s": self.now_s,
-            **self.episode_stats().to_dict(),
-            "max_age_s": float(ages[ok].max()) if ok.any() else 0.0,
-            "mean_age_s": float(ages[ok].mean()) if ok.any() else 0.0,
-            "uavs": [
-                {
-                    "sysid": u + 1,
-                    "mode": v.mode.name,
-                    "armed": v.armed,
-                    "alt_m": round(v.alt_m, 2),
-                    "battery_fraction": float(st.uav_energy_j[0, u] / cap),
-                    "pos_m": self.pos[u].round(2).tolist(),
-                    "charging": bool(self.charging[0][u] >= 0),
-                    "alive": bool(st.uav_alive[0, u]),
-                    "target_m": None if v.target_xy is None else np.round(v.target_xy, 2).tolist(),
-                }
+        return SlotMetrics(
+            slot=self.slot,
+            sim_time_s=self.now_s,
+            episode=self.episode_stats(),
+            max_age_s=float(ages[ok].max()) if ok.any() else 0.0,
+            mean_age_s=float(ages[ok].mean()) if ok.any() else 0.0,
+            uavs=tuple(
+                UavMetrics(
+                    sysid=u + 1,
+                    mode=v.mode.name,
+                    armed=v.armed,
+                    alt_m=round(v.alt_m, 2),
+                    battery_fraction=float(st.uav_energy_j[0, u] / cap),
+                    pos_m=tuple(self.pos[u].round(2).tolist()),
+                    charging=bool(self.charging[0][u] >= 0),
+                    alive=bool(st.uav_alive[0, u]),
+                    target_m=None if v.target_xy is None else tuple(np.round(v.target_xy, 2).tolist()),
+                )
                 for u, v in enumerate(self.fleet.vehicles)
-            ],
-            "sensors": {
-                "x_m": xy[:, 0].round(2).tolist(),
-                "y_m": xy[:, 1].round(2).tolist(),
-                "age_s": ages.round(3).tolist(),
-                "ok": ok.tolist(),
-            },
-        }
+            ),
+            sensors=SensorMetrics(
+                x_m=tuple(xy[:, 0].round(2).tolist()),
+                y_m=tuple(xy[:, 1].round(2).tolist()),
+                age_s=tuple(ages.round(3).tolist()),
+                ok=tuple(ok.tolist()),
+            ),
+            runtimes=dict(runtimes or {}),
+        )
 
     def _lbd_distance(self, lbd: np.ndarray) -> np.ndarray:
         lbd_pos = np.asarray(self.scenario.laser.lbd_positions_m())

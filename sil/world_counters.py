@@ -27,7 +27,8 @@ class WorldCounters:
     handler_errors: int = 0
     """Samples whose vehicle handler raised (the world went on)."""
     bad_status: int = 0
-    """Runtime status samples that opened but are not a runtime's status (wire.messages refused them)."""
+    """Runtime status samples that opened but are not a runtime's status (wire.messages refused them)
+    or are on the key of no vehicle of this world."""
     runtimes_missing_at_start: list[int] = field(default_factory=list)
     """System ids of awaited runtimes not heard before the first slot."""
 

@@ -126,7 +126,7 @@ class WorldServer:
         self.gcs_source = f"gcs:{cfg.gcs}"
         self.expected: list[int] = []
         """Vehicles whose runtime came: in lockstep from the ground, t = 0 waits for their takeoff."""
-        self.runtime_status: dict[str, dict] = {}  # sysid -> the runtime's latest status fields
+        self.runtime_status: dict[int, RuntimeReport] = {}  # sysid -> the runtime's latest report
         self.target_delay_s: list[float] = []  # each slot's waypoint: wall time after the slot's tick
         self.budget_stops = 0  # passes that ended on their budget with samples still queued
         self.start_wall_s = 0.0
@@ -300,7 +300,7 @@ class WorldServer:
         clock_doc = ClockTick(slot=world.slot, sim_time_s=world.now_s, clock=self.cfg.clock).encode()
         self.link.publish(keys.clock_key(), self.seal.seal(keys.clock_key(), clock_doc), JSON_ENCODING)
         self._read_runtime_status()
-        doc = world.metrics() | {"runtimes": self.runtime_status}
+        doc = world.metrics(self.runtime_status).encode()
         self.link.publish(keys.metrics_key(), self.seal.seal(keys.metrics_key(), doc), JSON_ENCODING)
         self.metrics_log.write(doc)
 
@@ -311,7 +311,9 @@ class WorldServer:
             if named is None or named.kind != "runtime_status" or doc is None:
                 continue
             try:
-                self.runtime_status[str(named.sysid)] = RuntimeReport.from_status(doc).encode()
+                if not 1 <= named.sysid <= self.world.model.n_uav:  # the metrics carry this fleet's runtimes only
+                    raise MessageError(f"runtime status: sysid {named.sysid} is no vehicle of this world")
+                self.runtime_status[named.sysid] = RuntimeReport.from_status(doc)
             except MessageError:
                 self.counters.bad_status += 1
                 log.debug("runtime status on %s refused", key, exc_info=True)

@@ -1,9 +1,11 @@
-"""The session's JSON control messages as types: the world's clock tick and what a runtime reports.
+"""The session's JSON control messages as types: the world's clock tick and what a runtime reports
+(the world's per-slot metrics, which carry these reports: wire/metrics_message.py).
 
 Both sides build and read these through the dataclasses below, never through dicts whose key lists
-are copied between processes. Each encoded object carries `"v": MESSAGE_VERSION`; `decode` refuses
-another version, a missing field or a field of the wrong type with a `MessageError` that names it
-(a running process counts such a sample and drops it). The samples are sealed on the wire by
+are copied between processes. Each encoded sample carries `"v": MESSAGE_VERSION` (a part nested in
+one, like the metrics' runtime reports, goes by the sample's); `decode` refuses another version, a
+missing field or a field of the wrong type with a `MessageError` that names it (a running process
+counts such a sample and drops it). The samples are sealed on the wire by
 `wire.json_seal` (which adds and removes its own `_seal` field).
 """
 
@@ -85,12 +87,23 @@ class RuntimeReport:
     @classmethod
     def from_status(cls, status: Any) -> RuntimeReport:
         """The report within a runtime's full status document (the runtime's own `status()`)."""
-        doc = _check_version("runtime status", status)
+        return cls._read("runtime status", _check_version("runtime status", status))
+
+    @classmethod
+    def decode(cls, doc: Any, where: str = "runtime report") -> RuntimeReport:
+        """A report as `encode` wrote it, inside a versioned document (it carries no version of its
+        own); errors name the field under `where`, e.g. `metrics.runtimes[2].slot`."""
+        if not isinstance(doc, dict):
+            raise MessageError(f"{where}: not a JSON object")
+        return cls._read(where, doc)
+
+    @classmethod
+    def _read(cls, where: str, doc: dict) -> RuntimeReport:
         phase = doc.get("phase")
         if not isinstance(phase, str) or not 0 < len(phase) <= 32:
-            raise MessageError(f"runtime status.phase: {phase!r} is not a phase name")
-        slot = _int("runtime status", doc, "slot", minimum=-1)
-        counters = {f.name: _int("runtime status", doc, f.name) for f in fields(cls) if f.name not in ("phase", "slot")}
+            raise MessageError(f"{where}.phase: {phase!r} is not a phase name")
+        slot = _int(where, doc, "slot", minimum=-1)
+        counters = {f.name: _int(where, doc, f.name) for f in fields(cls) if f.name not in ("phase", "slot")}
         return cls(phase=phase, slot=slot, **counters)
 
     def encode(self) -> dict:

@@ -8,32 +8,40 @@ import pytest
 
 from lbdsil.cli import main
 from sil.launch import LaunchConfig
-from sil.session_watch import metrics_ok, render_status
+from sil.session_watch import decode_metrics, render_status
 from sil.world import World
 from tests.conftest import make_scenario
+from wire.messages import RuntimeReport
 
 
 def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
     world = World(make_scenario(), airborne=True)
     for _ in range(world.cfg.substeps):
         world.step()
-    doc = json.loads(json.dumps(world.metrics() | {"runtimes": {"1": {"phase": "mission"}}}))
-    assert metrics_ok(doc)
-    assert "slot    1" in render_status(doc, {1: {"phase": "mission"}})
+    report = RuntimeReport("mission", 0, targets_sent=1)
+    doc = json.loads(json.dumps(world.metrics({1: report}).encode()))
+    m = decode_metrics(doc)
+    assert m is not None and m.runtimes == {1: report} and m.slot == 1
+    text = render_status(m, m.runtimes)
+    assert "slot    1" in text and "UAV 1: GUIDED" in text and text.count("runtime mission") == 1
+    assert text.count("runtime -") == 3  # the other three runtimes were never heard
     for fake in (
         {"slot": 1},
         [],
         None,
         "x",
+        {k: v for k, v in doc.items() if k != "v"},  # on the wire the version is required
+        {**doc, "v": 2},
         {**doc, "slot": "1"},
         {**doc, "uavs": [{"sysid": 1}]},
         {**doc, "runtimes": {"one": {}}},
+        {**doc, "runtimes": {"1": {"phase": "mission"}}},
         {**doc, "peak_aoi_s": True},
         {**doc, "collisions": "0"},
         {**doc, "uavs": [{k: v for k, v in u.items() if k != "alt_m"} for u in doc["uavs"]]},
         {k: v for k, v in doc.items() if k != "sensors"},
     ):
-        assert not metrics_ok(fake), fake
+        assert decode_metrics(fake) is None, fake
 
 
 @pytest.mark.parametrize(

@@ -34,11 +34,11 @@ def world_docs():
     """Metrics documents of a real emulated world: the start and three slots."""
     sc = make_scenario()
     world = World(sc, WorldConfig(seed=1), airborne=True)
-    docs = [world.metrics()]
+    docs = [world.metrics().encode()]
     for slot in (1, 2, 3):
         while world.slot < slot:  # sub-steps up to the next slot boundary
             world.step()
-        docs.append(world.metrics())
+        docs.append(world.metrics().encode())
     return sc, world, docs
 
 
@@ -64,14 +64,16 @@ def test_a_world_metrics_document_becomes_the_frame_the_page_draws(world_docs):
 @pytest.mark.parametrize(
     "path, value, names",
     [
-        (("slot",), -1, "slot"),
-        (("slot",), True, "slot"),
-        (("peak_aoi_s",), "high", "peak_aoi_s"),
-        (("uavs", 0, "pos_m"), [1.0], "uavs[0].pos_m"),
-        (("uavs", 1, "battery_fraction"), None, "uavs[1].battery_fraction"),
-        (("uavs", 2, "sysid"), "2", "uavs[2]"),
-        (("sensors", "age_s"), [1.0, 2.0], "sensors"),
-        (("sensors", "x_m", 3), "x", "sensors.x_m"),
+        (("slot",), -1, "metrics.slot"),
+        (("slot",), True, "metrics.slot"),
+        (("peak_aoi_s",), "high", "metrics.peak_aoi_s"),
+        (("uavs", 0, "pos_m"), [1.0], "metrics.uavs[0].pos_m"),
+        (("uavs", 1, "battery_fraction"), None, "metrics.uavs[1].battery_fraction"),
+        (("uavs", 2, "sysid"), "2", "metrics.uavs[2].sysid"),
+        (("sensors", "age_s"), [1.0, 2.0], "metrics.sensors.age_s"),
+        (("sensors", "x_m", 3), "x", "metrics.sensors.x_m[3]"),
+        (("sensors", "age_s", 0), math.nan, "metrics.sensors.age_s[0]"),
+        (("v",), 2, "metrics: version 2"),
     ],
 )
 def test_a_bad_metrics_document_is_refused_naming_the_field(world_docs, path, value, names):
@@ -84,22 +86,27 @@ def test_a_bad_metrics_document_is_refused_naming_the_field(world_docs, path, va
         view_frame(doc)
     state = ViewState({})
     assert not state.push(doc) and state.rejected == 1 and state.snapshot(0)["latest"] is None
+    assert state.last_refusal.startswith(names)
 
 
-def test_nan_becomes_null_and_history_pages_from_since(world_docs):
+def test_history_pages_from_since(world_docs):
     docs = world_docs[2]
     state = ViewState({}, max_history=3)
-    nan_doc = copy.deepcopy(docs[1])
-    nan_doc["sensors"]["age_s"][0] = math.nan
-    for d in [docs[0], nan_doc, docs[1], docs[2], docs[3]]:  # slot 1 twice: replaced, not appended
+    for d in [docs[0], docs[1], docs[1], docs[2], docs[3]]:  # slot 1 twice: replaced, not appended
         assert state.push(d)
     snap = state.snapshot(0)
     assert [h["slot"] for h in snap["history"]] == [1, 2, 3] and snap["from"] == 1 and snap["next"] == 4
     assert state.snapshot(3)["history"][0]["slot"] == 3 and state.snapshot(4)["history"] == []
     assert snap["latest"]["slot"] == 3 and snap["frames"] == 5
-    state2 = ViewState({})
-    state2.push(nan_doc)
-    assert state2.snapshot(0)["latest"]["sensors"]["age_s"][0] is None
+
+
+def test_a_recording_older_than_the_version_field_is_shown(world_docs):
+    """metrics.jsonl of a world before the metrics carried "v": version 1's fields, read as such."""
+    doc = world_docs[2][2]
+    old = {k: v for k, v in doc.items() if k != "v"}
+    assert "v" in doc and view_frame(old) == view_frame(doc)
+    state = ViewState({})
+    assert state.push(old) and state.snapshot(0)["latest"]["slot"] == 2 and state.rejected == 0
 
 
 @pytest.mark.parametrize(
@@ -263,6 +270,7 @@ def test_the_metrics_recording_is_strict_json_lines_and_replays(tmp_path, world_
         stop.set()
         t.join(10)
     assert result["slots"] == 4 and result["shown"] == 3 and result["skipped_lines"] == 1
+    assert result["last_refusal"] == "metrics.peak_aoi_s: None is not a finite number"  # inf, written as null
     with pytest.raises(ValueError, match="no metrics.jsonl"):
         read_recording(tmp_path)
     with pytest.raises(RecordingError, match="cannot write"):

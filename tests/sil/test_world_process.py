@@ -507,3 +507,41 @@ def test_a_keyless_peers_runtime_status_does_not_open_a_signed_worlds_start_gate
         if not genuine:
             rej = res["security"]["status_rejected"]
             assert rej["unsigned"] >= 10 and rej["bad_seal"] >= 10 and rej["replay"] == 0
+
+
+def test_the_recorded_metrics_decode_and_carry_only_this_fleets_runtimes(tmp_path):
+    """Every line of metrics.jsonl after the header is a `SlotMetrics`; a runtime's status reaches
+    them as its report, while a status on the key of no vehicle of this world (sysid 99) or one
+    that is not a status (sysid 2) is counted in bad_status and left out."""
+    import json
+
+    from wire.messages import MESSAGE_VERSION, RuntimeReport
+    from wire.metrics_message import SlotMetrics
+
+    port = free_tcp_port()
+    wcfg = WorldProcessConfig(
+        scenario=ScenarioRef(str(PAPER_TOML), ("time.episode_slots=20",)),
+        clock="x10",
+        airborne=True,
+        metrics_log=str(tmp_path / "metrics.jsonl"),
+        link=LinkConfig(listen=(f"tcp/127.0.0.1:{port}",), session="mstat"),
+    )
+    status = {"v": MESSAGE_VERSION, "phase": "mission", "slot": 3, "targets_sent": 4}
+    status |= {k: 0 for k in ("resets", "rejected_unsigned", "rejected_bad_signature", "rejected_replay", "rejected_foreign")}
+    ccfg, session = client(port, "mstat")
+    with session, WorldThread(wcfg) as wt:
+        link = FrameLink(session, ccfg)
+        while wt.thread.is_alive():
+            link.publish(ccfg.runtime_status(1), json.dumps(status).encode())
+            link.publish(ccfg.runtime_status(99), json.dumps(status).encode())
+            link.publish(ccfg.runtime_status(2), json.dumps(status | {"slot": "3"}).encode())
+            time.sleep(0.05)
+        link.close()
+    res = wt.result
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert json.loads(lines[0])["layout"]["n_uav"] == 4
+    slots = [SlotMetrics.decode(json.loads(line)) for line in lines[1:]]
+    assert [m.slot for m in slots] == list(range(len(slots))) and slots[-1].slot == res["slots"] == 20
+    assert slots[-1].runtimes == {1: RuntimeReport("mission", 3, targets_sent=4)}
+    assert len(slots[-1].uavs) == 4 and len(slots[-1].sensors.ok) == 50
+    assert res["bad_status"] >= 2
