@@ -10,6 +10,7 @@ import numpy as np
 from world_model import BatchedEnv, Scenario, StepResult
 from world_model.metrics import EpisodeStats
 
+from .config import EvaluationConfig
 from .policy import Policy
 
 
@@ -108,11 +109,8 @@ def evaluate(
 
     With `bound`, the report also holds the proven lower bound on peak AoI of every layout flown
     (`planning.bound`), its mean `lower_bound_s` and the policy's `ratio_to_bound` (mean peak /
-    mean bound; 1 would be optimal)."""
-    if episodes < 1:
-        raise ValueError(f"episodes = {episodes}: must be >= 1")
-    if not seeds:
-        raise ValueError("seeds: give at least one seed")
+    mean bound; 1 would be optimal). The arguments are checked as an `EvaluationConfig`."""
+    EvaluationConfig(episodes, tuple(seeds), tuple(layout_seeds or ()), bound, peak_from_slot).validate()
     if peak_from_slot is not None and not 0 <= peak_from_slot < scenario.time.episode_slots:
         raise ValueError(f"peak_from_slot = {peak_from_slot}: must lie in [0, {scenario.time.episode_slots})")
     layouts = [None] if not layout_seeds else list(layout_seeds)

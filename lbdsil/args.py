@@ -18,6 +18,13 @@ NAME=VALUE). `metadata={"type": f}` parses a value with f (an argparse type), `m
 (...)}` restricts it; `metadata={"const": V}` lets the flag
 stand alone for V (its value optional); `metadata={"aliases": ("--old",)}` adds other names.
 
+`metadata={"positional": True}` makes a `str` or `tuple[str, ...]` field a positional argument, in
+field order: a str without a default is one required value, with a default an optional one; a
+tuple takes any number of values (at least one without a default). Its name in usage and errors is
+`metadata["metavar"]`, else the field name in capitals (`{a,b}` for a field with choices); choices
+are checked by its argparse type. A positional that is absent stays unset, so a `--config` file's
+value stands.
+
 A nested config that is a template of a child's config (the launcher's world and runtimes) names in
 its field's metadata what the parent sets itself (`"parent_sets": ("link", "log", ...)`, dotted
 paths inside it: no flag) and which of its flags it renames (`"flags": {"runtime.seed":
@@ -72,6 +79,9 @@ def field_docs(cls: type) -> dict[str, str]:
 
 
 def flag_name(f: dataclasses.Field) -> str:
+    """`--name` of a field's flag (a positional: its name in usage, e.g. SESSION_DIR)."""
+    if f.metadata.get("positional"):
+        return f.metadata.get("metavar", f.name.upper())
     if "flag" in f.metadata:
         return f.metadata["flag"]
     name = f.name
@@ -145,9 +155,9 @@ def _default(f: dataclasses.Field) -> Any:
     return dataclasses.MISSING
 
 
-def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[str, ...] = (), config_file: bool = True) -> None:
-    """One flag per field of `cls` (see the module docstring); `exclude` = dotted field paths
-    the command sets itself."""
+def add_config_args(parser: argparse.ArgumentParser, cls: type, config_file: bool = True) -> None:
+    """One flag (or positional) per field of `cls` (see the module docstring); `config_file`: a
+    `--config FILE` of its fields too."""
     if config_file:
         parser.add_argument(
             "--config",
@@ -158,12 +168,13 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
     seen: dict[str, str] = {}
     for f, tp, owner, path, default, flag in _walk(cls):
         dotted = ".".join(path)
-        if dotted in exclude:
-            continue
         if flag in seen:
             raise ValueError(f"{cls.__name__}: fields {seen[flag]} and {dotted} both want the flag {flag}")
         seen[flag] = dotted
         doc = field_docs(owner).get(f.name, "")
+        if f.metadata.get("positional"):
+            parser.add_argument("cfg:" + dotted, **_positional(f, tp, default, dotted, flag, doc))
+            continue
         kw: dict[str, Any] = {"dest": "cfg:" + dotted, "default": argparse.SUPPRESS}
         inner = _optional(tp)
         if tp is bool:
@@ -195,10 +206,46 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, exclude: tuple[s
             kw["choices"] = f.metadata["choices"]
         if "const" in f.metadata:  # the flag alone means this value (`--view` = the default address)
             kw.update(nargs="?", const=f.metadata["const"])
-        shown = "" if default is dataclasses.MISSING or default in ("", (), None) or tp is bool else f" (default: {default})"
+        shown = (
+            "" if default is dataclasses.MISSING or default in ("", (), None) or tp is bool else f" (default: {_shown(default)})"
+        )
         required = default is dataclasses.MISSING
         kw["help"] = (doc + shown + (" (required)" if required else "")).replace("%", "%%")
         parser.add_argument(flag, *f.metadata.get("aliases", ()), **kw)
+
+
+def _shown(default: Any) -> str:
+    """A default as the flag takes it: a tuple of values as a comma list."""
+    if isinstance(default, tuple) and all(isinstance(v, (int, float, str)) for v in default):
+        return ",".join(map(str, default))
+    return str(default)
+
+
+def _positional(f: dataclasses.Field, tp: Any, default: Any, dotted: str, name: str, doc: str) -> dict:
+    """argparse keywords of a positional field (see the module docstring)."""
+    many = typing.get_origin(tp) is tuple
+    if not (tp is str or (many and typing.get_args(tp) == (str, Ellipsis))):
+        raise TypeError(f"{dotted}: a positional is a str or tuple[str, ...], not {tp!r}")
+    required = default is dataclasses.MISSING
+    choices = f.metadata.get("choices")
+    base = f.metadata.get("type", str)
+
+    def parse(text: str) -> Any:
+        if text is argparse.SUPPRESS:  # argparse passes an absent optional positional's default through its type
+            return text
+        value = base(text)
+        if choices is not None and value not in choices:
+            raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(choices)})")
+        return value
+
+    shown = "" if required or default in ("", ()) else f" (default: {_shown(default)})"
+    return {
+        "metavar": "{" + ",".join(choices) + "}" if choices and "metavar" not in f.metadata else name,
+        "nargs": ("+" if required else "*") if many else (None if required else "?"),
+        "type": parse,
+        "default": argparse.SUPPRESS,
+        "help": (doc + shown).replace("%", "%%"),
+    }
 
 
 def read_config_file(path: str) -> dict:

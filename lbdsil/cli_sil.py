@@ -1,4 +1,5 @@
-"""The SIL subcommands of `lbdsil`: world, runtime, launch, closed-loop, conformance, view and router."""
+"""The SIL subcommands of `lbdsil`: world, runtime, launch, closed-loop, conformance, view and router
+(one config dataclass each: its flags, lbdsil/args.py)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import json
 import math
 import os
 import sys
+from dataclasses import dataclass, field
 
 from wire.supervision import STOP_DEADLINE_S, stop_on_signals
 
@@ -71,18 +73,40 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return 0 if summary.get("peak_aoi_s") is not None else 1
 
 
+@dataclass(frozen=True)
+class ConformanceCommand:
+    """`lbdsil conformance`: scripted MAVLink conversations played against a real ArduCopter SITL and
+    the emulated vehicle (sil/conformance.py), and where they differ."""
+
+    sitl_binary: str = field(default="", metadata={"metavar": "PATH"})
+    """ArduCopter SITL binary ('' = $LBDSIL_SITL_BINARY, else ../shared/sitl/arducopter of the checkout;
+    ArduCopterConfig.sitl_binary)."""
+    speedup: float = 10.0
+    """SITL speedup (simulated seconds per wall second), in (0, 50]."""
+    cases: tuple[str, ...] = field(default=(), metadata={"csv": True, "metavar": "A,B,..."})
+    """Only these cases (sil.conformance.CASES; empty: all)."""
+    json: bool = False
+    """Print the report as JSON."""
+
+    def validate(self) -> ConformanceCommand:
+        from sil.conformance import CASES
+
+        if not (math.isfinite(self.speedup) and 0 < self.speedup <= 50):
+            raise ValueError(f"speedup = {self.speedup}: must lie in (0, 50]")
+        known = [c.name for c in CASES]
+        unknown = sorted(set(self.cases) - set(known))
+        if unknown:
+            raise ValueError(f"cases = {','.join(self.cases)}: unknown case(s) {', '.join(unknown)} (known: {', '.join(known)})")
+        return self
+
+
 def cmd_conformance(args: argparse.Namespace) -> int:
     from sil.arducopter import resolve_sitl_binary
-    from sil.conformance import CASES, run_suite
+    from sil.conformance import run_suite
 
-    names = [n for n in args.cases.split(",") if n] or None
-    unknown = sorted(set(names or ()) - {c.name for c in CASES})
-    if unknown:
-        raise ValueError(f"--cases: unknown case(s) {', '.join(unknown)} (known: {', '.join(c.name for c in CASES)})")
-    if not (math.isfinite(args.speedup) and 0 < args.speedup <= 50):
-        raise ValueError(f"--speedup {args.speedup}: must lie in (0, 50]")
-    report = run_suite(resolve_sitl_binary(args.sitl_binary), args.speedup, names)
-    if args.json:
+    cfg = config_from_args(ConformanceCommand, args)
+    report = run_suite(resolve_sitl_binary(cfg.sitl_binary), cfg.speedup, list(cfg.cases) or None)
+    if cfg.json:
         print(json.dumps({k: v for k, v in report.items() if k != "observations"} | {"observations": report["observations"]}))
     else:
         print(
@@ -110,7 +134,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
 def cmd_view(args: argparse.Namespace) -> int:
     from sil.view import ViewConfig, replay
 
-    cfg = config_from_args(ViewConfig, args, session_dir=args.session_dir)
+    cfg = config_from_args(ViewConfig, args)
     try:
         report = replay(cfg, stop_on_signals(None), on_serving=lambda url: print(f"view: {url}", flush=True))
     except OSError as exc:  # the address is taken, or not this host's
@@ -170,8 +194,9 @@ def _config_class(command: str):
 
 
 def add_sil_parsers(sub, command: str | None = None) -> None:
-    """world, runtime, launch and closed-loop take every flag from their config dataclass
-    (lbdsil/args.py); only the one about to run is imported (a runtime loads no simulator code to
+    """world, runtime, launch, closed-loop, conformance, view and router take their flags (and view
+    its SESSION_DIR) from their config dataclasses (lbdsil/args.py; closed-loop's --json is the
+    command's own); only the one about to run is imported (a runtime loads no simulator code to
     parse its flags)."""
     for name, func, text in (
         ("world", cmd_world, "run the world-model process (emulated autopilots over MAVLink/Zenoh)"),
@@ -200,15 +225,7 @@ def add_sil_parsers(sub, command: str | None = None) -> None:
         help="play scripted MAVLink conversations against a real ArduCopter SITL and "
         "the emulated vehicle, and list where they differ",
     )
-    p.add_argument(
-        "--sitl-binary",
-        default="",
-        metavar="PATH",
-        help="ArduCopter SITL binary (default: $LBDSIL_SITL_BINARY, else ../shared/sitl/arducopter)",
-    )
-    p.add_argument("--speedup", type=float, default=10.0, help="SITL speedup (default: %(default)s)")
-    p.add_argument("--cases", default="", metavar="A,B,...", help="only these cases (default: all)")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_config_args(p, ConformanceCommand)
     p.set_defaults(func=cmd_conformance)
 
     p = sub.add_parser(
@@ -216,11 +233,10 @@ def add_sil_parsers(sub, command: str | None = None) -> None:
         help="replay a finished session in the session view (a web page)",
         description="replay a finished session (its metrics.jsonl) in the session view",
     )
-    p.add_argument("session_dir", metavar="SESSION_DIR", help="a session directory of lbdsil launch")
     if command == "view":
         from sil.view import ViewConfig
 
-        add_config_args(p, ViewConfig, exclude=("session_dir",))
+        add_config_args(p, ViewConfig)
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("router", help="run a Zenoh router for multi-host sessions (stops on SIGINT/SIGTERM)")

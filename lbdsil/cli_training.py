@@ -96,53 +96,122 @@ def _load_signed(path: str, trusted_key: str):
     return (load_fleet_artifact if spec.is_fleet else load_artifact)(path, trusted_key=trusted_key)
 
 
-def _export_mcap(args: argparse.Namespace) -> int:
+FLEET_TOURS = ("tspn", "cycle", "best")
+"""The tours a fleet artifact can fly (planning.targets.TargetConfig.tour)."""
+
+
+@dataclass(frozen=True)
+class ExportCommand:
+    """`lbdsil export SOURCE -o F`: a run's actor as a self-contained .lbdpolicy artifact, a signed copy
+    of an artifact, or (`export mcap SESSION_DIR -o F.mcap`) a session's recording as MCAP."""
+
+    source: str = field(metadata={"positional": True})
+    """runs/NAME (its best.pt) or path/to/checkpoint.pt; or X.lbdpolicy with --sign (a signed copy of
+    an exported artifact); or mcap (a session's recording, SESSION the session directory)."""
+    output: str = field(metadata={"aliases": ("-o",), "metavar": "FILE"})
+    """Artifact path, e.g. policies/NAME.lbdpolicy (or F.mcap)."""
+    session: str = field(default="", metadata={"positional": True})
+    """With 'mcap': the session directory (lbdsil launch --out)."""
+    onnx: bool = False
+    """Also store the actor as ONNX (needs onnx, onnxruntime)."""
+    fleet_tour: str = field(default="", metadata={"choices": FLEET_TOURS, "metavar": "{tspn,cycle,best}"})
+    """Fleet checkpoints: the shared tour the artifact flies (targets.tour; '' = the checkpoint's)."""
+    sign: str = field(default="", metadata={"metavar": "KEY.pem"})
+    """Sign the artifact with this Ed25519 private key (PEM, mode 0600; see lbdsil keygen)."""
+    trusted_key: str = field(default="", metadata={"metavar": "FILE"})
+    """With --sign: the public key (PEM) the vehicles trust; a signing key that is not its pair is
+    refused, and the written artifact is verified with it."""
+
+    @property
+    def mcap(self) -> bool:
+        return self.source == "mcap"
+
+    def validate(self) -> ExportCommand:
+        if not self.source:
+            raise ValueError("source = '': give the run, checkpoint or artifact to export (or mcap)")
+        if not self.output:
+            raise ValueError("output = '': give the file to write (-o)")
+        if self.fleet_tour not in ("", *FLEET_TOURS):
+            raise ValueError(f"fleet_tour = {self.fleet_tour!r}: one of {', '.join(FLEET_TOURS)}")
+        if self.mcap:
+            if not self.session:
+                raise ValueError("session = '': give the session directory (export mcap SESSION_DIR -o F.mcap)")
+            for name in ("onnx", "fleet_tour", "sign", "trusted_key"):
+                if getattr(self, name):
+                    raise ValueError(f"{name} = {getattr(self, name)!r}: applies to policy exports, not to export mcap")
+            return self
+        if self.session:
+            raise ValueError(f"session = {self.session!r}: a second path is only for 'export mcap SESSION_DIR'")
+        if self.trusted_key and not self.sign:
+            raise ValueError(
+                f"trusted_key = {self.trusted_key!r}: the written artifact is checked against it, so give --sign KEY.pem too"
+            )
+        if self.source.endswith(".lbdpolicy"):
+            if not self.sign:
+                raise ValueError(
+                    f"source = {self.source!r}: already an artifact: give --sign KEY.pem to write a signed copy of it"
+                )
+            for name in ("onnx", "fleet_tour"):
+                if getattr(self, name):
+                    raise ValueError(
+                        f"{name} = {getattr(self, name)!r}: {self.source} is already an artifact (applies to checkpoints)"
+                    )
+        return self
+
+
+@dataclass(frozen=True)
+class KeygenCommand:
+    """`lbdsil keygen PRIVATE.pem`: a new Ed25519 key pair for signing artifacts."""
+
+    private: str = field(metadata={"positional": True, "metavar": "PRIVATE.pem"})
+    """Private key to write (mode 0600); the public key goes next to it as PRIVATE.pub.pem."""
+
+    def validate(self) -> KeygenCommand:
+        if not self.private:
+            raise ValueError("private = '': give the private key file to write")
+        return self
+
+
+def _export_mcap(cfg: ExportCommand) -> int:
     from sil.mcap_export import export_mcap
 
-    if not args.session:
-        raise ValueError("export mcap: give the session directory (export mcap SESSION_DIR -o F.mcap)")
-    if args.onnx or args.fleet_tour or args.sign or args.trusted_key:
-        raise ValueError("export mcap: --onnx, --fleet-tour, --sign and --trusted-key apply to policy exports")
-    got = export_mcap(args.session, args.output)
+    got = export_mcap(cfg.session, cfg.output)
     topics = ", ".join(f"{t} {n}" for t, n in sorted(got["messages"].items()) if t != "/mavlink")
-    print(f"{args.output}: {got['messages'].get('/mavlink', 0)} MAVLink frames of {got['records']} records; {topics}")
+    print(f"{cfg.output}: {got['messages'].get('/mavlink', 0)} MAVLink frames of {got['records']} records; {topics}")
     return 0
 
 
+def _check_signing_key(cfg: ExportCommand) -> None:
+    """Before the export's work: an artifact signed by a key that is not the trusted one's pair would be
+    refused where that key is trusted."""
+    from policy_runtime.artifact_signing import fingerprint, load_private_key, load_public_key
+
+    have, want = fingerprint(load_private_key(cfg.sign).public_key()), fingerprint(load_public_key(cfg.trusted_key))
+    if have != want:
+        raise ValueError(f"--sign {cfg.sign} is the key {have}, not the trusted key {cfg.trusted_key} ({want})")
+
+
 def cmd_export(args: argparse.Namespace) -> int:
-    if args.source == "mcap":
-        return _export_mcap(args)
-    if args.session:
-        raise ValueError(f"export {args.source} {args.session}: a second path is only for 'export mcap SESSION_DIR'")
+    cfg = config_from_args(ExportCommand, args)
+    if cfg.mcap:
+        return _export_mcap(cfg)
     from training.fleet_rollout import read_fleet_checkpoint
     from training.loading import checkpoint_path
 
-    if args.trusted_key:
-        if not args.sign:
-            raise ValueError(
-                f"--trusted-key {args.trusted_key}: the written artifact is checked against it, so give --sign KEY.pem too"
-            )
-        from policy_runtime.artifact_signing import fingerprint, load_private_key, load_public_key
-
-        have, want = fingerprint(load_private_key(args.sign).public_key()), fingerprint(load_public_key(args.trusted_key))
-        if have != want:  # before the export's work: this artifact would be refused where that key is trusted
-            raise ValueError(f"--sign {args.sign} is the key {have}, not the trusted key {args.trusted_key} ({want})")
-    if args.source.endswith(".lbdpolicy"):
-        if not args.sign:
-            raise ValueError(f"{args.source} is already an artifact: give --sign KEY.pem to write a signed copy of it")
-        if args.onnx or args.fleet_tour:
-            raise ValueError(f"{args.source} is already an artifact: --onnx and --fleet-tour apply to checkpoints")
+    if cfg.trusted_key:
+        _check_signing_key(cfg)
+    if cfg.source.endswith(".lbdpolicy"):
         from training.export import sign_artifact
 
-        manifest = sign_artifact(args.source, args.output, args.sign)
-        print(f"{args.output}: signed copy of {args.source} ({manifest['algorithm']}; manifest and members unchanged)")
-    elif read_fleet_checkpoint(checkpoint_path(args.source)) is not None:
+        manifest = sign_artifact(cfg.source, cfg.output, cfg.sign)
+        print(f"{cfg.output}: signed copy of {cfg.source} ({manifest['algorithm']}; manifest and members unchanged)")
+    elif read_fleet_checkpoint(checkpoint_path(cfg.source)) is not None:
         from training.export import export_fleet
 
-        manifest = export_fleet(checkpoint_path(args.source), args.output, tour=args.fleet_tour or None, sign=args.sign or None)
+        manifest = export_fleet(checkpoint_path(cfg.source), cfg.output, tour=cfg.fleet_tour or None, sign=cfg.sign or None)
         r = manifest["ranges"]
         print(
-            f"{args.output}: fleet policy (entity layout v{manifest['entity_layout']['version']}) for "
+            f"{cfg.output}: fleet policy (entity layout v{manifest['entity_layout']['version']}) for "
             f"{r['uavs'][0]}-{r['uavs'][1]} UAVs, {r['sensors'][0]}-{r['sensors'][1]} sensors, area radius "
             f"{r['area_radius_m'][0]:g}-{r['area_radius_m'][1]:g} m, eta_le {r['eta_le'][0]:g}-{r['eta_le'][1]:g}; "
             f"tour {manifest['targets']['tour']}; "
@@ -151,28 +220,28 @@ def cmd_export(args: argparse.Namespace) -> int:
     else:
         from training.export import export_policy
 
-        manifest = export_policy(args.source, args.output, onnx=args.onnx, sign=args.sign or None)
+        manifest = export_policy(cfg.source, cfg.output, onnx=cfg.onnx, sign=cfg.sign or None)
         print(
-            f"{args.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
+            f"{cfg.output}: {manifest['algorithm']} actor, obs layout v{manifest['obs_layout']['version']} "
             f"({manifest['obs_dim']} features), {len(manifest['actions']['names'])} actions, "
             f"scenario {manifest['scenario']['name']} (digest {manifest['scenario_digest']}), "
             f"from {manifest['source']['checkpoint']}"
             + (f"; ONNX too (max |logit diff| {manifest['onnx']['max_abs_diff']:.1e})" if "onnx" in manifest else "")
         )
-    if args.sign:
+    if cfg.sign:
         from policy_runtime.artifact_signing import fingerprint, load_private_key
 
-        fp = fingerprint(load_private_key(args.sign).public_key())
-        if args.trusted_key:
-            _load_signed(args.output, args.trusted_key)  # read back as a vehicle trusting that key would
-        print(f"  signed by {fp} (manifest.sig)" + (f"; verified with {args.trusted_key}" if args.trusted_key else ""))
+        fp = fingerprint(load_private_key(cfg.sign).public_key())
+        if cfg.trusted_key:
+            _load_signed(cfg.output, cfg.trusted_key)  # read back as a vehicle trusting that key would
+        print(f"  signed by {fp} (manifest.sig)" + (f"; verified with {cfg.trusted_key}" if cfg.trusted_key else ""))
     return 0
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
     from policy_runtime.artifact_signing import write_key_pair
 
-    priv, pub, fp = write_key_pair(args.private)
+    priv, pub, fp = write_key_pair(config_from_args(KeygenCommand, args).private)
     print(f"{priv}: Ed25519 private key (mode 0600) for `lbdsil export --sign`; keep it off the vehicles")
     print(f"{pub}: its public key {fp}, for `--trusted-key` where artifacts are loaded")
     return 0
@@ -211,45 +280,15 @@ def add_training_parsers(sub, command: str | None) -> None:
 
 
 def _add_export_parsers(sub) -> None:
-    """export, keygen."""
+    """export, keygen: every flag and positional from their configs."""
     p = sub.add_parser(
         "export",
         help="export a run's actor to a self-contained .lbdpolicy artifact; "
         "'export mcap SESSION_DIR -o F.mcap': a session's recording as MCAP",
     )
-    p.add_argument(
-        "source",
-        help="runs/NAME (its best.pt) or path/to/checkpoint.pt; or X.lbdpolicy with --sign "
-        "(a signed copy of an exported artifact); or mcap",
-    )
-    p.add_argument("session", nargs="?", default="", help="with 'mcap': the session directory (lbdsil launch --out)")
-    p.add_argument("-o", "--output", required=True, help="artifact path, e.g. policies/NAME.lbdpolicy (or F.mcap)")
-    p.add_argument("--onnx", action="store_true", help="also store the actor as ONNX (needs onnx, onnxruntime)")
-    p.add_argument(
-        "--fleet-tour",
-        choices=["tspn", "cycle", "best"],
-        default="",
-        help="fleet checkpoints: the shared tour the artifact flies (targets.tour; default: the checkpoint's)",
-    )
-    p.add_argument(
-        "--sign",
-        default="",
-        metavar="KEY.pem",
-        help="sign the artifact with this Ed25519 private key (PEM, mode 0600; see lbdsil keygen)",
-    )
-    p.add_argument(
-        "--trusted-key",
-        default="",
-        metavar="FILE",
-        help="with --sign: the public key (PEM) the vehicles trust; a signing key that is not its pair "
-        "is refused, and the written artifact is verified with it",
-    )
+    add_config_args(p, ExportCommand)
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("keygen", help="write a new Ed25519 key pair for signing artifacts")
-    p.add_argument(
-        "private",
-        metavar="PRIVATE.pem",
-        help="private key to write (mode 0600); the public key goes next to it as PRIVATE.pub.pem",
-    )
+    add_config_args(p, KeygenCommand, config_file=False)
     p.set_defaults(func=cmd_keygen)

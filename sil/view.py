@@ -23,7 +23,7 @@ import math
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
@@ -414,7 +414,7 @@ def read_recording(session_dir: str | Path) -> tuple[dict, list[dict], int]:
 class ViewConfig:
     """`lbdsil view SESSION_DIR`: replay a finished session in the view."""
 
-    session_dir: str = ""
+    session_dir: str = field(default="", metadata={"positional": True, "metavar": "SESSION_DIR"})
     """A session directory of `lbdsil launch` (its metrics.jsonl)."""
     address: str = DEFAULT_ADDRESS
     """HOST:PORT the page is served on (an IP address or localhost; port 0 = a free one)."""
@@ -425,7 +425,7 @@ class ViewConfig:
 
     def validate(self) -> ViewConfig:
         if not self.session_dir:
-            raise ValueError("session_dir: a session directory is needed")
+            raise ValueError("session_dir = '': a session directory is needed (lbdsil view SESSION_DIR)")
         parse_address(self.address)
         if not (math.isfinite(self.rate_hz) and self.rate_hz >= 0):
             raise ValueError(f"rate_hz = {self.rate_hz!r}: must be >= 0")

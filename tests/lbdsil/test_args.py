@@ -255,3 +255,65 @@ def test_launch_refuses_a_policy_that_does_not_fit_the_mission(tmp_path):
         LaunchConfig(policy=fleet, scenario=fleet_of(most + 1), out=str(tmp_path / "r")).validate()
     LaunchConfig(policy=fleet, scenario=fleet_of(6), out=str(tmp_path / "r")).validate()  # inside: fine
     assert not (tmp_path / "r").exists()
+
+
+@dataclass(frozen=True)
+class _Paths:
+    kind: str = field(metadata={"positional": True, "choices": ("copy", "move")})
+    """What to do."""
+    out: str = field(metadata={"aliases": ("-o",)})
+    """Where to."""
+    second: str = field(default="", metadata={"positional": True, "metavar": "SECOND_PATH"})
+    """An optional second path."""
+    level: int = 1
+    """How hard."""
+
+    def validate(self):
+        if self.second == "bad":
+            raise ValueError(f"second = {self.second!r}: not that one")
+        return self
+
+
+@dataclass(frozen=True)
+class _Many:
+    out: str = field(metadata={"aliases": ("-o",)})
+    """Where to."""
+    inputs: tuple[str, ...] = field(default=(), metadata={"positional": True})
+    """Files to read."""
+
+
+def test_positional_fields_are_positional_arguments_in_field_order(tmp_path, capsys):
+    assert _parse(_Paths, ["copy", "-o", "f"]) == _Paths("copy", "f")
+    assert _parse(_Paths, ["move", "b", "--out", "f", "--level", "3"]) == _Paths("move", "f", "b", 3)
+    assert _parse(_Many, ["-o", "f"]) == _Many("f") and _parse(_Many, ["x", "y", "-o", "f"]) == _Many("f", ("x", "y"))
+    p = argparse.ArgumentParser()
+    add_config_args(p, _Paths)
+    usage = p.format_usage()
+    assert "{copy,move} [SECOND_PATH]" in usage
+    helps = {a.metavar: a.help for a in p._actions if not a.option_strings and a.dest != "help"}
+    assert helps == {"{copy,move}": "What to do.", "SECOND_PATH": "An optional second path."}
+    # an absent positional keeps the config file's value; one given overrides it
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"kind": "move", "out": "g", "second": "from-file"}))
+    assert _parse(_Paths, ["copy", "--config", str(f)]) == _Paths("copy", "g", "from-file")
+    assert _parse(_Paths, ["copy", "other", "--config", str(f)]).second == "other"
+
+
+def test_bad_positionals_are_errors_that_name_them(capsys):
+    with pytest.raises(SystemExit):
+        _parse(_Paths, ["copy2", "-o", "f"])
+    assert "argument {copy,move}: invalid choice: 'copy2' (choose from copy, move)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _parse(_Paths, ["-o", "f"])
+    assert "the following arguments are required: {copy,move}" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"^SECOND_PATH: second = 'bad': not that one$"):
+        _parse(_Paths, ["copy", "bad", "-o", "f"])
+    assert flag_name(_Paths.__dataclass_fields__["second"]) == "SECOND_PATH"
+    assert flag_name(_Many.__dataclass_fields__["inputs"]) == "INPUTS"
+
+    @dataclass(frozen=True)
+    class Count:
+        n: int = field(default=0, metadata={"positional": True})
+
+    with pytest.raises(TypeError, match=r"n: a positional is a str or tuple\[str, ...\]"):
+        add_config_args(argparse.ArgumentParser(), Count)

@@ -40,7 +40,7 @@ def test_scenario_command_prints_derived_values(capsys):
         (["scenario", "--set", "uav.speed_mps=-2"], "uav.speed_mps = -2.0: must be a finite number > 0"),
         (["scenario", "--scenario", "missing.toml"], "scenario file not found: missing.toml"),
         (["rollout", "--policy", "hold"], "needs the hold action"),
-        (["rollout", "--episodes", "0"], "--episodes = 0"),
+        (["rollout", "--episodes", "0"], "--episodes: episodes = 0: must be >= 1"),
         (
             [
                 "evaluate",
