@@ -41,6 +41,10 @@ DECIDE_CAUSES = ("", "no target", "reached", "served", "charged", "not allowed",
 first that holds, in this order)."""
 
 
+TOURS = ("tspn", "cycle", "best")
+"""The kinds of shared tour (`TargetConfig.tour`)."""
+
+
 @dataclass(frozen=True)
 class TargetConfig:
     max_slots: int = 150
@@ -87,8 +91,8 @@ class TargetConfig:
             raise ValueError(f"targets.max_slots = {self.max_slots}: must lie in [1, 1000]")
         if not 0 <= self.arrive_margin_m < 30:
             raise ValueError(f"targets.arrive_margin_m = {self.arrive_margin_m}: must lie in [0, 30) m")
-        if self.tour not in ("tspn", "cycle", "best"):
-            raise ValueError(f"targets.tour = {self.tour!r}: choose tspn, cycle or best")
+        if self.tour not in TOURS:
+            raise ValueError(f"targets.tour = {self.tour!r}: choose {', '.join(TOURS)}")
         if self.afford not in ("guard", "trip"):
             raise ValueError(f"targets.afford = {self.afford!r}: choose guard or trip")
         if not 1 <= self.tour_plans <= 20:
