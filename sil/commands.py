@@ -20,9 +20,7 @@ from wire.ardupilot import Mode
 
 from . import guided
 from .autopilot_state import Refusal, Result
-
-MavlinkFleet = Any
-"""`sil.vehicle.MavlinkFleet`, which imports this table (so this module does not import it)."""
+from .fleet_view import FleetView
 
 MIN_INTERVAL_US = 10_000
 """Fastest telemetry interval a client may ask for (100 Hz)."""
@@ -41,7 +39,8 @@ class Call:
     """One decoded command to vehicle `u`."""
 
     u: int
-    msg: object
+    msg: Any
+    """The COMMAND_LONG or COMMAND_INT (a dialect message)."""
     cmd: int
     p: list[float]
     """param1..param7 (COMMAND_INT: x and y in degrees for a global frame)."""
@@ -49,10 +48,10 @@ class Call:
     """The frame of a location (a COMMAND_LONG's is GLOBAL_RELATIVE_ALT, as ArduPilot takes it)."""
     pos_xy: np.ndarray
 
-    def ack(self, mf: MavlinkFleet, result: int) -> list[bytes]:
+    def ack(self, mf: FleetView, result: int) -> list[bytes]:
         return [mf._ack(self.u, self.cmd, result, self.msg.get_srcSystem(), self.msg.get_srcComponent())]
 
-    def deny(self, mf: MavlinkFleet, reason: str, result: int | None = None) -> list[bytes]:
+    def deny(self, mf: FleetView, reason: str, result: int | None = None) -> list[bytes]:
         """A refused command: COMMAND_ACK FAILED (ArduCopter's answer when it will not do what is asked:
         an unknown mode, a takeoff not armed, a disarm in the air; `lbdsil conformance`) and the reason."""
         mf.links[self.u].stats.rejected_commands += 1
@@ -60,7 +59,7 @@ class Call:
 
 
 Answer = Result | list[bytes]
-Handler = Callable[["MavlinkFleet", Call], Answer]
+Handler = Callable[[FleetView, Call], Answer]
 
 
 def yaw_param_deg(yaw: float) -> float | None:
@@ -68,20 +67,20 @@ def yaw_param_deg(yaw: float) -> float | None:
     return math.degrees(yaw) if math.isfinite(yaw) else None
 
 
-def _arm(mf: MavlinkFleet, c: Call) -> Answer:
+def _arm(mf: FleetView, c: Call) -> Answer:
     if not math.isfinite(c.p[0]):
         return c.deny(mf, "arm/disarm: param1 is not a number")
     return mf.fleet.arm(c.u, c.p[0] > 0.5, c.pos_xy)
 
 
-def _takeoff(mf: MavlinkFleet, c: Call) -> Answer:
+def _takeoff(mf: FleetView, c: Call) -> Answer:
     alt = c.p[6]
     if math.isnan(alt) or alt < 0:  # never "some altitude": NaN and below-ground are refused
         return c.deny(mf, f"takeoff: altitude {alt:.4g} m is not above the ground")
     return mf.fleet.takeoff(c.u, alt if alt > 0 else mf.fleet.mission_alt_m, c.pos_xy)  # 0: the mission altitude
 
 
-def _set_mode(mf: MavlinkFleet, c: Call) -> Answer:
+def _set_mode(mf: FleetView, c: Call) -> Answer:
     if not (math.isfinite(c.p[0]) and math.isfinite(c.p[1])):
         return c.deny(mf, "set mode: mode is not a finite number")
     if not int(c.p[0]) & mf.m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -94,7 +93,7 @@ def _mode(mode: Mode) -> Handler:
     return lambda mf, c: mf.fleet.set_mode(c.u, mode, c.pos_xy)
 
 
-def _reposition(mf: MavlinkFleet, c: Call) -> Answer:
+def _reposition(mf: FleetView, c: Call) -> Answer:
     f, v, p = mf.fleet, mf.fleet.vehicles[c.u], c.p
     change_mode = math.isfinite(p[1]) and int(p[1]) & mf.m.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
     if v.mode != Mode.GUIDED and not change_mode:
@@ -113,13 +112,13 @@ def _reposition(mf: MavlinkFleet, c: Call) -> Answer:
     return res
 
 
-def _change_speed(mf: MavlinkFleet, c: Call) -> Answer:
+def _change_speed(mf: FleetView, c: Call) -> Answer:
     if not (math.isfinite(c.p[0]) and math.isfinite(c.p[1])):
         return c.deny(mf, "change speed: speed type and speed must be numbers")
     return mf.fleet.set_speed(c.u, int(c.p[0]), c.p[1])
 
 
-def _yaw(mf: MavlinkFleet, c: Call) -> Answer:
+def _yaw(mf: FleetView, c: Call) -> Answer:
     p, v = c.p, mf.fleet.vehicles[c.u]
     if not math.isfinite(p[0]):
         return c.deny(mf, "yaw: angle is not a number")
@@ -128,11 +127,11 @@ def _yaw(mf: MavlinkFleet, c: Call) -> Answer:
     return mf.fleet.set_yaw(c.u, heading % 360.0)
 
 
-def _pause(mf: MavlinkFleet, c: Call) -> Answer:
+def _pause(mf: FleetView, c: Call) -> Answer:
     return mf.fleet.pause(c.u, not (math.isfinite(c.p[0]) and c.p[0] > 0.5), c.pos_xy)
 
 
-def _fence_enable(mf: MavlinkFleet, c: Call) -> Answer:
+def _fence_enable(mf: FleetView, c: Call) -> Answer:
     """FENCE_ENABLE: the uploaded fence on/off; the flight area stays (the physics' constraint (f))."""
     m, p = mf.m, c.p
     if not (math.isfinite(p[0]) and p[0] in (0.0, 1.0)):
@@ -145,7 +144,7 @@ def _fence_enable(mf: MavlinkFleet, c: Call) -> Answer:
     return c.ack(mf, m.MAV_RESULT_ACCEPTED)
 
 
-def _mission_start(mf: MavlinkFleet, c: Call) -> Answer:
+def _mission_start(mf: FleetView, c: Call) -> Answer:
     """ArduPilot: start (or resume) the mission in AUTO; param1 = first item (0: from the current one).
     Disarmed it only switches to AUTO, which waits (ArduCopter accepts it there, mission or not)."""
     first = int(c.p[0]) if math.isfinite(c.p[0]) else 0
@@ -156,7 +155,7 @@ def _mission_start(mf: MavlinkFleet, c: Call) -> Answer:
     return mf.fleet.set_mode(c.u, Mode.AUTO, c.pos_xy)
 
 
-def _set_mission_current(mf: MavlinkFleet, c: Call) -> Answer:
+def _set_mission_current(mf: FleetView, c: Call) -> Answer:
     if not math.isfinite(c.p[0]):
         return c.deny(mf, "set current: seq is not a number")
     res = mf.fleet.set_mission_current(c.u, int(c.p[0]), c.pos_xy)
@@ -165,12 +164,12 @@ def _set_mission_current(mf: MavlinkFleet, c: Call) -> Answer:
     return res
 
 
-def _message_name(mf: MavlinkFleet, value: float) -> str | None:
+def _message_name(mf: FleetView, value: float) -> str | None:
     m = mf.m
     return m.mavlink_map[int(value)].msgname if math.isfinite(value) and int(value) in m.mavlink_map else None
 
 
-def _set_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
+def _set_message_interval(mf: FleetView, c: Call) -> Answer:
     m, intervals = mf.m, mf.links[c.u].intervals_s
     name = _message_name(mf, c.p[0])
     if name is None or (name not in intervals and name != "AUTOPILOT_VERSION"):
@@ -184,14 +183,14 @@ def _set_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
     return c.ack(mf, m.MAV_RESULT_ACCEPTED)
 
 
-def _get_message_interval(mf: MavlinkFleet, c: Call) -> Answer:
+def _get_message_interval(mf: FleetView, c: Call) -> Answer:
     m = mf.m
     interval = mf.links[c.u].intervals_s.get(_message_name(mf, c.p[0]) or "", None)
     us = 0 if interval is None else (-1 if interval <= 0 else int(round(interval * 1e6)))
     return c.ack(mf, m.MAV_RESULT_ACCEPTED) + [mf._pack(c.u, m.MAVLink_message_interval_message(int(c.p[0]), us))]
 
 
-def _request_message(mf: MavlinkFleet, c: Call) -> Answer:
+def _request_message(mf: FleetView, c: Call) -> Answer:
     """REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES and GET_HOME_POSITION: the message once, soon."""
     m = mf.m
     if c.cmd == m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -233,7 +232,7 @@ def handlers_by_id(m) -> dict[int, Handler]:
     return {int(getattr(m, name)): handler for name, handler in HANDLERS.items()}
 
 
-def command(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def command(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """Every COMMAND_LONG/INT gets a COMMAND_ACK, also one whose fields no check foresaw."""
     try:
         return _command_checked(mf, u, msg, pos_xy)
@@ -245,7 +244,7 @@ def command(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> 
         ]
 
 
-def _command_checked(mf: MavlinkFleet, u: int, msg, pos_xy: np.ndarray) -> list[bytes]:
+def _command_checked(mf: FleetView, u: int, msg, pos_xy: np.ndarray) -> list[bytes]:
     """Decode the command and answer it through the dispatch table."""
     m = mf.m
     p = [msg.param1, msg.param2, msg.param3, msg.param4]

@@ -7,16 +7,13 @@ The terrain is flat at the home's altitude, so terrain-relative altitudes are ho
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
 from wire.ardupilot import Mode
 
 from .autopilot_state import Result
-
-MavlinkFleet = Any
-"""`sil.vehicle.MavlinkFleet`, which imports these handlers (so this module does not import it)."""
+from .fleet_view import FleetView
 
 # SET_POSITION_TARGET_* type_mask bits
 _IGNORE_POS, _IGNORE_Z, _IGNORE_VEL, _IGNORE_ACC = 0b111, 0b100, 0b111000, 0b111000000
@@ -34,7 +31,7 @@ def global_frames(m) -> tuple[int, ...]:
     )
 
 
-def height(mf: MavlinkFleet, frame: int, alt: float) -> tuple[float | None, str]:
+def height(mf: FleetView, frame: int, alt: float) -> tuple[float | None, str]:
     """A global frame's altitude as height above home (None = keep the altitude), or a refusal.
     0 means "no altitude given" (ArduPilot's Location::sanitize); NaN likewise."""
     m = mf.m
@@ -58,7 +55,7 @@ def height(mf: MavlinkFleet, frame: int, alt: float) -> tuple[float | None, str]
 
 
 def global_goto(
-    mf: MavlinkFleet,
+    mf: FleetView,
     u: int,
     frame: int,
     lat_deg: float,
@@ -79,7 +76,7 @@ def global_goto(
     return mf.fleet.goto(u, xy, above_home_m, yaw_deg, mf._cruise(u))
 
 
-def position_target(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def position_target(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT: outside GUIDED they are ignored; a position (with or
     without a velocity) is flown to, a velocity alone is flown for VELOCITY_TIMEOUT_S, an acceleration
     alone is refused; yaw and yaw rate when not masked."""
@@ -100,7 +97,7 @@ def position_target(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndar
 
 
 def _local_target(
-    mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray, yaw: float | None, yaw_rate: float | None
+    mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray, yaw: float | None, yaw_rate: float | None
 ) -> Result | list[bytes]:
     m, v, frame, mask = mf.m, mf.fleet.vehicles[u], msg.coordinate_frame, msg.type_mask
     local = (
@@ -140,7 +137,7 @@ def _local_target(
 
 
 def _global_target(
-    mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray, yaw: float | None, yaw_rate: float | None
+    mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray, yaw: float | None, yaw_rate: float | None
 ) -> Result | list[bytes]:
     mask = msg.type_mask
     if mask & _IGNORE_POS != _IGNORE_POS:
@@ -151,9 +148,7 @@ def _global_target(
     return _yaw_only(mf, u, mask, now_s, yaw, yaw_rate)
 
 
-def _yaw_only(
-    mf: MavlinkFleet, u: int, mask: int, now_s: float, yaw: float | None, yaw_rate: float | None
-) -> Result | list[bytes]:
+def _yaw_only(mf: FleetView, u: int, mask: int, now_s: float, yaw: float | None, yaw_rate: float | None) -> Result | list[bytes]:
     """A target with neither position nor velocity: an acceleration is refused, a yaw is turned to."""
     if mask & _IGNORE_ACC != _IGNORE_ACC:
         return mf._reject(u, "acceleration targets are not emulated", now_s)

@@ -12,11 +12,9 @@ from typing import Any
 import numpy as np
 
 from . import commands, guided, mission_link, params
+from .fleet_view import FleetView
 
-MavlinkFleet = Any
-"""`sil.vehicle.MavlinkFleet`, which imports this table (so this module does not import it)."""
-
-Handler = Callable[[MavlinkFleet, int, Any, float, np.ndarray], list[bytes]]
+Handler = Callable[[FleetView, int, Any, float, np.ndarray], list[bytes]]
 """(fleet, vehicle index, message, simulated time s, reported position) -> the reply frames."""
 
 _FTP_ACK, _FTP_NAK = 128, 129
@@ -29,7 +27,7 @@ _NO_CONTROL = {
 """Control streams (MAVSDK's offboard attitude, a joystick) the motion model has no input for."""
 
 
-def _set_mode(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def _set_mode(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """The legacy message MAVProxy and QGroundControl send; ACKed like ArduPilot does."""
     m = mf.m
     if not msg.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -45,19 +43,19 @@ def _set_mode(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -
     return [ack] if res.ok else [ack, mf.statustext(u, res.reason)]
 
 
-def _timesync(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def _timesync(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """A request (tc1 = 0) is answered with the vehicle's boot time in ns, as ArduPilot does."""
     if msg.tc1 != 0:
         return []
     return [mf._pack(u, mf.m.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))]
 
 
-def _no_control(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def _no_control(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """Setpoint streams the emulation cannot fly: told once a second."""
     return mf._reject(u, _NO_CONTROL[msg.get_type()], now_s)
 
 
-def _request_data_stream(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def _request_data_stream(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """The world's rates are per message and shared by every link (the runtimes' too): said once."""
     if mf._told_data_stream[u]:
         return []
@@ -65,7 +63,7 @@ def _request_data_stream(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np
     return [mf.statustext(u, "REQUEST_DATA_STREAM ignored: SET_MESSAGE_INTERVAL", mf.m.MAV_SEVERITY_INFO)]
 
 
-def _ftp(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def _ftp(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """MAVLink FTP is not emulated (there are no files): a session reset or end is ACKed, a read or write
     without a session is NAKed InvalidSession, anything else (opening @PARAM/param.pck, listing) NAKed
     FileNotFound, so that MAVProxy's parameter fetch falls back to PARAM_REQUEST_LIST at once."""

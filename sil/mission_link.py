@@ -16,9 +16,7 @@ from wire.ardupilot import Mode
 from . import guided, telemetry
 from . import mission as ms
 from .autopilot_state import Refusal, Result
-
-MavlinkFleet = Any
-"""`sil.vehicle.MavlinkFleet`, which imports these handlers (so this module does not import it)."""
+from .fleet_view import FleetView
 
 
 def item_from(msg) -> ms.Item:
@@ -46,7 +44,7 @@ def item_from(msg) -> ms.Item:
     )
 
 
-def mission_item(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def mission_item(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """An upload's MISSION_ITEM(_INT), or ArduPilot's guided waypoint (MAVProxy `guided`, Mission Planner
     "fly to here"): current = 2 flies there in GUIDED, current = 3 changes the altitude only; answered
     with MISSION_ACK."""
@@ -68,7 +66,7 @@ def mission_item(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray
     return [ack(m.MAV_MISSION_ERROR), mf.statustext(u, res.reason)]
 
 
-def _guided_waypoint(mf: MavlinkFleet, u: int, msg, pos_xy: np.ndarray) -> Result:
+def _guided_waypoint(mf: FleetView, u: int, msg, pos_xy: np.ndarray) -> Result:
     m, v = mf.m, mf.fleet.vehicles[u]
     if msg.current == 3:  # change the altitude of the current target
         above_home_m, why = guided.height(mf, msg.frame, msg.z)
@@ -104,14 +102,14 @@ _STORE_CALLS: dict[str, StoreCall] = {
 """The list-protocol messages, each as its call on the vehicle's `MissionStore`."""
 
 
-def list_message(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def list_message(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     partner = (msg.get_srcSystem(), msg.get_srcComponent())
     kind = getattr(msg, "mission_type", ms.MissionType.MISSION)
     outs = _STORE_CALLS[msg.get_type()](mf.missions[u], kind, msg, partner, now_s)
     return mission_out(mf, u, outs) + apply_lists(mf, u, pos_xy)
 
 
-def set_current(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def set_current(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     """MISSION_SET_CURRENT: answered with MISSION_CURRENT, as ArduPilot does."""
     res = mf.fleet.set_mission_current(u, msg.seq, pos_xy)
     if not res.ok:
@@ -121,7 +119,7 @@ def set_current(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray)
     return [mf._pack(u, telemetry.message(mf, u, "MISSION_CURRENT", now_s, pos_xy, 0.0, 0.0, -1, math.nan))]
 
 
-def mission_out(mf: MavlinkFleet, u: int, outs: list[ms.Out]) -> list[bytes]:
+def mission_out(mf: FleetView, u: int, outs: list[ms.Out]) -> list[bytes]:
     """The store's answers as frames (a refused upload's reason also as STATUSTEXT)."""
     m, frames = mf.m, []
     for o in outs:
@@ -136,6 +134,8 @@ def mission_out(mf: MavlinkFleet, u: int, outs: list[ms.Out]) -> list[bytes]:
                 frames.append(mf.statustext(u, o.reason[:50]))
         else:
             it = o.item
+            x: float  # degE7 (int) for MISSION_ITEM_INT, degrees or m for MISSION_ITEM
+            y: float
             if o.as_int:
                 make, x, y = m.MAVLink_mission_item_int_message, it.x, it.y
             else:
@@ -146,7 +146,7 @@ def mission_out(mf: MavlinkFleet, u: int, outs: list[ms.Out]) -> list[bytes]:
     return frames
 
 
-def check_height(mf: MavlinkFleet, item: ms.Item) -> tuple[ms.Result, str]:
+def check_height(mf: FleetView, item: ms.Item) -> tuple[ms.Result, str]:
     """A mission location's altitude against home's (at or below the ground is refused)."""
     if (
         item.mission_type != ms.MissionType.MISSION
@@ -159,7 +159,7 @@ def check_height(mf: MavlinkFleet, item: ms.Item) -> tuple[ms.Result, str]:
     return (ms.Result.INVALID_PARAM7, f"item {item.seq}: {why}") if why else (ms.Result.ACCEPTED, "")
 
 
-def apply_lists(mf: MavlinkFleet, u: int, pos_xy: np.ndarray) -> list[bytes]:
+def apply_lists(mf: FleetView, u: int, pos_xy: np.ndarray) -> list[bytes]:
     """A list that changed takes effect: the mission AUTO flies, the fence, the rally points."""
     store, v = mf.missions[u], mf.fleet.vehicles[u]
     for kind in sorted(store.changed):
@@ -174,7 +174,7 @@ def apply_lists(mf: MavlinkFleet, u: int, pos_xy: np.ndarray) -> list[bytes]:
     return []
 
 
-def _step(mf: MavlinkFleet, it: ms.Item) -> ms.Step:
+def _step(mf: FleetView, it: ms.Item) -> ms.Step:
     if it.command in ms.LOCATION_FREE:
         return ms.Step(it.seq, it.command, speed_mps=it.param2 if it.command == ms.DO_CHANGE_SPEED else None)
     xy = None if it.x == 0 and it.y == 0 else mf.home.to_local(it.lat_deg, it.lon_deg)

@@ -4,7 +4,6 @@ and the PARAM_* messages that read and write them (PARAM_VALUE answers, a STATUS
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
@@ -12,9 +11,7 @@ from wire.ardupilot import Mode
 
 from . import mission as ms
 from .autopilot import MAX_SPEED_MPS, Fleet
-
-MavlinkFleet = Any
-"""`sil.vehicle.MavlinkFleet`, which imports these handlers (so this module does not import it)."""
+from .fleet_view import FleetView
 
 PARAM_NAMES = (
     "WPNAV_SPEED",
@@ -107,7 +104,7 @@ def _param_name(param_id) -> str:
     return (param_id if isinstance(param_id, str) else param_id.decode(errors="replace")).rstrip("\x00")
 
 
-def param_value(mf: MavlinkFleet, u: int, name: str) -> bytes:
+def param_value(mf: FleetView, u: int, name: str) -> bytes:
     """PARAM_VALUE of one of vehicle u's parameters."""
     kind = getattr(mf.m, f"MAV_PARAM_TYPE_{INT_PARAMS.get(name, 'REAL32')}")
     return mf._pack(
@@ -118,11 +115,11 @@ def param_value(mf: MavlinkFleet, u: int, name: str) -> bytes:
     )
 
 
-def request_list(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def request_list(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     return [param_value(mf, u, name) for name in PARAM_NAMES]
 
 
-def request_read(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def request_read(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     name = _param_name(msg.param_id)
     name = PARAM_NAMES[msg.param_index] if 0 <= msg.param_index < len(PARAM_NAMES) else name
     if name not in PARAM_NAMES:  # ArduPilot stays silent; a STATUSTEXT says why nothing comes
@@ -130,7 +127,7 @@ def request_read(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray
     return [param_value(mf, u, name)]
 
 
-def param_set(mf: MavlinkFleet, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
+def param_set(mf: FleetView, u: int, msg, now_s: float, pos_xy: np.ndarray) -> list[bytes]:
     name = _param_name(msg.param_id)
     why = set_param(mf.fleet, u, name, float(msg.param_value))
     if name not in PARAM_NAMES:

@@ -19,9 +19,7 @@ from wire.ardupilot import Mode
 from world_model.physics import propulsion_power_w
 
 from .autopilot_state import Vehicle
-
-MavlinkFleet = Any
-"""`sil.vehicle.MavlinkFleet`, which imports this table (so this module does not import it)."""
+from .fleet_view import FleetView
 
 DEFAULT_INTERVALS_S = {
     "HEARTBEAT": 1.0,
@@ -78,7 +76,7 @@ def sensor_mask(m) -> int:
     )
 
 
-def sensor_bits(mf: MavlinkFleet, u: int, pos_xy: np.ndarray) -> tuple[int, int, int]:
+def sensor_bits(mf: FleetView, u: int, pos_xy: np.ndarray) -> tuple[int, int, int]:
     """SYS_STATUS (present, enabled, health) as ArduCopter fills them: every sensor healthy but the
     battery below the failsafe level, the geofence when breached, the pre-arm check while arming would
     be refused for the battery; nothing healthy once the vehicle is down."""
@@ -121,10 +119,10 @@ class Sample:
         return float(self.pos_xy[0]), float(self.pos_xy[1])
 
 
-Builder = Callable[[MavlinkFleet, Sample], Any]
+Builder = Callable[[FleetView, Sample], Any]
 
 
-def message(mf: MavlinkFleet, u: int, name: str, now_s: float, pos_xy, frac, received_w, lbd, lbd_distance_m):
+def message(mf: FleetView, u: int, name: str, now_s: float, pos_xy, frac, received_w, lbd, lbd_distance_m):
     """The message `name` of vehicle u, unpacked."""
     builder = MESSAGES.get(name)
     if builder is None:
@@ -132,7 +130,7 @@ def message(mf: MavlinkFleet, u: int, name: str, now_s: float, pos_xy, frac, rec
     return builder(mf, Sample(u, mf.fleet.vehicles[u], now_s, pos_xy, frac, received_w, lbd, lbd_distance_m))
 
 
-def _heartbeat(mf: MavlinkFleet, s: Sample):
+def _heartbeat(mf: FleetView, s: Sample):
     m, v = mf.m, s.v
     base = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (m.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
     # CRITICAL while a failsafe put the vehicle where it is (ArduPilot's any_failsafe_triggered)
@@ -144,13 +142,13 @@ def _heartbeat(mf: MavlinkFleet, s: Sample):
     return m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA, base, int(v.mode), state, 3)
 
 
-def _sys_status(mf: MavlinkFleet, s: Sample):
+def _sys_status(mf: FleetView, s: Sample):
     volt_mv = int(battery_voltage_v(s.frac) * 1000)
     present, enabled, health = sensor_bits(mf, s.u, s.pos_xy)
     return mf.m.MAVLink_sys_status_message(present, enabled, health, 0, volt_mv, -1, int(round(s.frac * 100)), 0, 0, 0, 0, 0, 0)
 
 
-def _battery_status(mf: MavlinkFleet, s: Sample):
+def _battery_status(mf: FleetView, s: Sample):
     m, frac = mf.m, s.frac
     volt_mv = int(battery_voltage_v(frac) * 1000)
     charge = (
@@ -176,7 +174,7 @@ def _battery_status(mf: MavlinkFleet, s: Sample):
     )
 
 
-def _global_position_int(mf: MavlinkFleet, s: Sample):
+def _global_position_int(mf: FleetView, s: Sample):
     v = s.v
     ve, vn = v.vel_en_mps
     lat, lon = mf.home.to_geodetic(*s.east_north_m)
@@ -193,14 +191,14 @@ def _global_position_int(mf: MavlinkFleet, s: Sample):
     )
 
 
-def _local_position_ned(mf: MavlinkFleet, s: Sample):
+def _local_position_ned(mf: FleetView, s: Sample):
     v = s.v
     ve, vn = v.vel_en_mps
     x_east, y_north = s.east_north_m
     return mf.m.MAVLink_local_position_ned_message(s.time_ms, y_north, x_east, -v.alt_m, vn, ve, -v.climb_mps)
 
 
-def _gps_raw_int(mf: MavlinkFleet, s: Sample):
+def _gps_raw_int(mf: FleetView, s: Sample):
     m, v = mf.m, s.v
     ve, vn = v.vel_en_mps
     lat, lon = mf.home.to_geodetic(*s.east_north_m)
@@ -227,14 +225,14 @@ def _gps_raw_int(mf: MavlinkFleet, s: Sample):
     )
 
 
-def _attitude(mf: MavlinkFleet, s: Sample):
+def _attitude(mf: FleetView, s: Sample):
     """Level flight (the motion model has no tilt); yaw = the heading."""
     v = s.v
     yaw = math.radians((v.heading_deg + 180.0) % 360.0 - 180.0)
     return mf.m.MAVLink_attitude_message(s.time_ms, 0.0, 0.0, yaw, 0.0, 0.0, math.radians(v.yaw_rate_dps))
 
 
-def _vfr_hud(mf: MavlinkFleet, s: Sample):
+def _vfr_hud(mf: FleetView, s: Sample):
     """Air speed (= ground speed in still air); throttle 50 % in a hover, eq. (4) scaled."""
     v = s.v
     flying = v.armed and v.alt_m > 0.0
@@ -245,11 +243,11 @@ def _vfr_hud(mf: MavlinkFleet, s: Sample):
     )
 
 
-def _system_time(mf: MavlinkFleet, s: Sample):
+def _system_time(mf: FleetView, s: Sample):
     return mf.m.MAVLink_system_time_message(mf.epoch_unix_us + int(s.now_s * 1e6), s.time_ms)
 
 
-def _position_target_local_ned(mf: MavlinkFleet, s: Sample):
+def _position_target_local_ned(mf: FleetView, s: Sample):
     m, v = mf.m, s.v
     t = v.target_xy if v.target_xy is not None else s.pos_xy
     return m.MAVLink_position_target_local_ned_message(
@@ -270,11 +268,11 @@ def _position_target_local_ned(mf: MavlinkFleet, s: Sample):
     )
 
 
-def _extended_sys_state(mf: MavlinkFleet, s: Sample):
+def _extended_sys_state(mf: FleetView, s: Sample):
     return mf.m.MAVLink_extended_sys_state_message(mf.m.MAV_VTOL_STATE_UNDEFINED, int(s.v.landed))
 
 
-def _home_position(mf: MavlinkFleet, s: Sample):
+def _home_position(mf: FleetView, s: Sample):
     home = mf.home
     return mf.m.MAVLink_home_position_message(
         int(round(home.lat_deg * 1e7)),
@@ -291,7 +289,7 @@ def _home_position(mf: MavlinkFleet, s: Sample):
     )
 
 
-def _charging_status(mf: MavlinkFleet, s: Sample):
+def _charging_status(mf: FleetView, s: Sample):
     model = mf.fleet.model
     radius_m = model.scenario.laser.charging_radius_m
     inside = bool(np.min(np.hypot(*(model.site_pos_m[:, :2] - s.pos_xy).T)) <= radius_m)
@@ -300,7 +298,7 @@ def _charging_status(mf: MavlinkFleet, s: Sample):
     )
 
 
-def _mission_current(mf: MavlinkFleet, s: Sample):
+def _mission_current(mf: FleetView, s: Sample):
     m, v = mf.m, s.v
     state = (
         m.MISSION_STATE_NO_MISSION
@@ -314,7 +312,7 @@ def _mission_current(mf: MavlinkFleet, s: Sample):
     return m.MAVLink_mission_current_message(v.mission_seq, v.mission_total, state, 1 if v.mode == Mode.AUTO else 2)
 
 
-def _autopilot_version(mf: MavlinkFleet, s: Sample):
+def _autopilot_version(mf: FleetView, s: Sample):
     m = mf.m
     caps = (
         m.MAV_PROTOCOL_CAPABILITY_MISSION_INT

@@ -208,7 +208,7 @@ class MavlinkFleet:
             # a due frame keeps the stream's phase: at 4 Hz on 0.1 s sub-steps 0.3 s + 0.2 s + ..., 4 a
             # second, not one every 0.3 s (3.3 Hz); after a gap, or when sent on request, it counts from now
             keep_phase = due and last is not None and now_s - last < 2 * interval
-            link.last_sent_s[name] = last + interval if keep_phase else now_s
+            link.last_sent_s[name] = last + interval if keep_phase and last is not None else now_s
             msg = telemetry.message(self, u, name, now_s, pos_xy, frac, received_w, lbd, lbd_distance_m)
             out.append(self._pack(u, msg))
         return out
