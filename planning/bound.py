@@ -15,13 +15,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from world_model import Scenario, WorldModel
 from world_model.jit import njit
 
-from .octagon import oct_disc_dist, oct_subgradient, triple_lb
+from .octagon import Disc, oct_disc_dist, oct_subgradient, triple_lb
 
 _RANGE_PAD_M = 1e-6  # collection discs are enlarged by this (rounding of d^2 <= r^2)
 _SLOT_TOL = 1e-7  # slots = ceil(metres / step - tol): rounding may only lower a bound
@@ -36,6 +37,40 @@ class BoundResult:
     lower_bound_s: float  # seconds (slots * slot_s), already min(..., T * slot_s)
     method: str  # short human text
     subset: tuple[int, ...]  # sensor ids the bound uses
+
+
+class _Pool(NamedTuple):
+    """A sensor pool's geometry as the kernels read it (named tuples: numba takes them whole)."""
+
+    sensors_m: np.ndarray  # (n, 2) disc centres
+    starts_m: np.ndarray  # (U, 2) UAV starts
+    r_m: float  # disc radius (the collection range, padded)
+    step_m: float  # octagonal reach of a UAV per slot
+
+
+class _TripleSlots(NamedTuple):
+    """The pool-wide caches `_fill_triples` fills (int32, -1: not computed yet)."""
+
+    between: np.ndarray  # (n, n, n): slots from first-collecting i to k with j collected in between
+    from_start: np.ndarray  # (U, n, n): slots from UAV u's start to k with j collected first
+
+
+class _LegTerms(NamedTuple):
+    """A subset's terms between its discs, as `_first_cover_table` reads them."""
+
+    leg_slots: np.ndarray  # (n, n) int32: slots between first-collecting i and then j
+    tri_slots: np.ndarray  # (n, n, n) int32: i to k with j in between (`_TripleSlots.between`)
+    dual: np.ndarray  # (n, n, 2): dual vector y of leg i -> j (`_chain_terms`)
+    dual_m: np.ndarray  # (n, n): its leg term y.(c_j - c_i), metres
+
+
+class _StartTerms(NamedTuple):
+    """The terms from one UAV's start (merged: valid for every start) to a subset's discs."""
+
+    reach_slots: np.ndarray  # (n,) int32: first slot in which the UAV can collect j
+    tri_slots: np.ndarray  # (n, n) int32: slots to k with j collected first
+    dual: np.ndarray  # (n, 2): dual vector of the first leg to j
+    dual_m: np.ndarray  # (n,): its leg term, metres
 
 
 # --- slot matrices --------------------------------------------------------------------------------
@@ -65,10 +100,17 @@ def _leg_reach(sensors, starts, r, step_m):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cover - compiled
-    """Fill the entries of the pool-wide caches that the subset `sub` needs and that are still -1:
-    tri[i, j, k], slots between first-collecting i and k with j collected in between, and
-    tri0[u, j, k], slots from UAV u's start to k with j collected first. Returns the count."""
+def _disc(points_m, i, r_m):  # pragma: no cover - compiled
+    """The `Disc` of radius r_m around point i of points_m (k, 2)."""
+    return Disc(points_m[i, 0], points_m[i, 1], r_m)
+
+
+@njit(cache=True, nogil=True)
+def _fill_triples(pool, sub, cache):  # pragma: no cover - compiled
+    """Fill the entries of the `_TripleSlots` cache that the subset `sub` (pool indices) needs and
+    that are still -1, from the `_Pool`'s discs. Returns the count."""
+    sensors, starts, r, step_m = pool
+    tri, tri0 = cache
     m = sub.shape[0]
     U = starts.shape[0]
     done = 0
@@ -82,10 +124,7 @@ def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cov
                 j = sub[y]
                 if j in (i, k) or tri[i, j, k] >= 0:
                     continue
-                v = _slots(
-                    triple_lb(sensors[i, 0], sensors[i, 1], r, sensors[j, 0], sensors[j, 1], r, sensors[k, 0], sensors[k, 1], r),
-                    step_m,
-                )
+                v = _slots(triple_lb(_disc(sensors, i, r), _disc(sensors, j, r), _disc(sensors, k, r)), step_m)
                 tri[i, j, k] = v  # the reversed path is as long
                 tri[k, j, i] = v
                 done += 1
@@ -96,10 +135,7 @@ def _fill_triples(sensors, starts, r, step_m, sub, tri, tri0):  # pragma: no cov
                 k = sub[z]
                 if j == k or tri0[u, j, k] >= 0:
                     continue
-                tri0[u, j, k] = _slots(
-                    triple_lb(starts[u, 0], starts[u, 1], 0.0, sensors[j, 0], sensors[j, 1], r, sensors[k, 0], sensors[k, 1], r),
-                    step_m,
-                )
+                tri0[u, j, k] = _slots(triple_lb(_disc(starts, u, 0.0), _disc(sensors, j, r), _disc(sensors, k, r)), step_m)
                 done += 1
     return done
 
@@ -135,9 +171,11 @@ def _chain_terms(sensors, starts, r):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _first_cover_table(reach, leg, tri, tri0u, y, y0u, lt, lt0u, r, step_m, cap):  # pragma: no cover - compiled
+def _first_cover_table(legs, start, r_m, step_m, cap_slots):  # pragma: no cover - compiled
     """f[S] = min(cap, bound on the slot by which one UAV has first-collected exactly the discs S),
-    minimised over the orders of S (f[empty] = 0). Along an order j_1, j_2, ... the slots obey
+    minimised over the orders of S (f[empty] = 0), from the subset's `_LegTerms` and the UAV's
+    `_StartTerms`; discs of radius r = r_m, step_m per slot, cap = cap_slots. In short names
+    (leg, tri, y, lt; reach, tri0u, y0u, lt0u), along an order j_1, j_2, ... the slots obey
 
       t_1 >= reach[j_1],  t_{k+1} >= t_k + leg[j_k, j_{k+1}],  t_k >= reach[j_k],
       t_{k+2} >= t_k + tri[j_k, j_{k+1}, j_{k+2}]        (t_0 = 0 at the start: tri0u),
@@ -149,28 +187,30 @@ def _first_cover_table(reach, leg, tri, tri0u, y, y0u, lt, lt0u, r, step_m, cap)
     lower bound on t_i of an order ending (i, j). Every update is monotone in what it reads, so each
     stored value is at most the recursion's value for each order it stands for. Bounds only grow
     along an order, so states at or above `cap` are not expanded. Returns (f, work)."""
+    leg, tri, y, lt = legs
+    reach, tri0u, y0u, lt0u = start
     n = reach.shape[0]
     N = 1 << n
-    B = np.full((N, n + 1, n), cap, dtype=np.int32)
+    B = np.full((N, n + 1, n), cap_slots, dtype=np.int32)
     V = np.full((N, n + 1, n), 1e300)
-    last = np.full((N, n), cap, dtype=np.int32)
-    best = np.full(N, cap, dtype=np.int32)
+    last = np.full((N, n), cap_slots, dtype=np.int32)
+    best = np.full(N, cap_slots, dtype=np.int32)
     best[0] = 0
     work = 0
     for j in range(n):
         V[1 << j, n, j] = lt0u[j]
-        e = r * np.sqrt(y0u[j, 0] ** 2 + y0u[j, 1] ** 2)
-        B[1 << j, n, j] = min(cap, max(reach[j], _slots(lt0u[j] - e, step_m)))
+        e = r_m * np.sqrt(y0u[j, 0] ** 2 + y0u[j, 1] ** 2)
+        B[1 << j, n, j] = min(cap_slots, max(reach[j], _slots(lt0u[j] - e, step_m)))
     for S in range(1, N):
-        b = cap
+        b = cap_slots
         for j in range(n):
             if not (S >> j) & 1:
                 continue
             R = S ^ (1 << j)
-            lj = cap
+            lj = cap_slots
             for i in range(n + 1):
                 v = B[S, i, j]
-                if v >= cap:
+                if v >= cap_slots:
                     continue
                 if v < lj:
                     lj = v
@@ -187,8 +227,8 @@ def _first_cover_table(reach, leg, tri, tri0u, y, y0u, lt, lt0u, r, step_m, cap)
                     if g > w:
                         w = g
                     dx, dy = yix - y[j, k, 0], yiy - y[j, k, 1]
-                    nv = vv + lt[j, k] - r * np.sqrt(dx * dx + dy * dy)
-                    h = _slots(nv - r * np.sqrt(y[j, k, 0] ** 2 + y[j, k, 1] ** 2), step_m)
+                    nv = vv + lt[j, k] - r_m * np.sqrt(dx * dx + dy * dy)
+                    h = _slots(nv - r_m * np.sqrt(y[j, k, 0] ** 2 + y[j, k, 1] ** 2), step_m)
                     if h > w:
                         w = h
                     T = S | (1 << k)
@@ -305,8 +345,8 @@ class _Evaluator:
         self.r, self.step, self.cap = float(r_m), float(step_m), int(cap)
         n, self.U = len(self.sensors), len(self.starts)
         self.leg, self.reach = _leg_reach(self.sensors, self.starts, self.r, self.step)
-        self.tri = np.full((n, n, n), -1, dtype=np.int32)
-        self.tri0 = np.full((self.U, n, n), -1, dtype=np.int32)
+        self.pool = _Pool(self.sensors, self.starts, self.r, self.step)
+        self.triples = _TripleSlots(np.full((n, n, n), -1, dtype=np.int32), np.full((self.U, n, n), -1, dtype=np.int32))
         self.y, self.y0, self.lt, self.lt0 = _chain_terms(self.sensors, self.starts, self.r)
         centroid = self.starts.mean(axis=0, keepdims=True)
         self.y0m = _chain_terms(self.sensors, centroid, self.r)[1][0]
@@ -325,32 +365,24 @@ class _Evaluator:
         a = np.array(key[0], dtype=np.int64)
         if len(a) == 0:
             return 0
-        self.work += 20000 + 3000 * _fill_triples(self.sensors, self.starts, self.r, self.step, a, self.tri, self.tri0)
-        leg = np.ascontiguousarray(self.leg[np.ix_(a, a)])
-        tri = np.ascontiguousarray(self.tri[np.ix_(a, a, a)])
-        y = np.ascontiguousarray(self.y[np.ix_(a, a)])
-        lt = np.ascontiguousarray(self.lt[np.ix_(a, a)])
+        self.work += 20000 + 3000 * _fill_triples(self.pool, a, self.triples)
+        legs = _LegTerms(
+            np.ascontiguousarray(self.leg[np.ix_(a, a)]),
+            np.ascontiguousarray(self.triples.between[np.ix_(a, a, a)]),
+            np.ascontiguousarray(self.y[np.ix_(a, a)]),
+            np.ascontiguousarray(self.lt[np.ix_(a, a)]),
+        )
         reach = self.reach[:, a]
-        tri0 = self.tri0[:, a][:, :, a]
+        tri0 = self.triples.from_start[:, a][:, :, a]
         if merged:
             fleets = [(reach.min(axis=0), tri0.min(axis=0), self.y0m[a], self.lt0m[a])]
         else:
             fleets = [(reach[u], tri0[u], self.y0[u, a], self.lt0[u, a]) for u in range(self.U)]
         F = []
         for rch, t0, y0, lt0 in fleets:
-            f, w = _first_cover_table(
-                np.ascontiguousarray(rch, dtype=np.int32),
-                leg,
-                tri,
-                np.ascontiguousarray(t0, dtype=np.int32),
-                y,
-                np.ascontiguousarray(y0),
-                lt,
-                np.ascontiguousarray(lt0),
-                self.r,
-                self.step,
-                np.int32(cap),
-            )
+            i32, c = np.int32, np.ascontiguousarray
+            start = _StartTerms(c(rch, dtype=i32), c(t0, dtype=i32), c(y0), c(lt0))
+            f, w = _first_cover_table(legs, start, self.r, self.step, np.int32(cap))
             F.append(f)
             self.work += int(w)
         if len(F) == 1:

@@ -35,7 +35,7 @@ from world_model import Scenario, WorldModel
 from world_model.disturbance import EventsConfig
 from world_model.geometry import octagonal_length
 
-from .kinematic import sample_route, score_paths
+from .kinematic import ScoringRules, sample_route, score_paths
 from .tspn import optimise_cycle, tspn_cycle, tspn_path
 
 
@@ -136,8 +136,19 @@ def design_entries(
     T, dt = sc.time.episode_slots, sc.time.slot_s
     e0 = sc.uav.capacity_j * sc.uav.initial_energy_fraction
     gain = float(sc.laser.power_w * sc.laser.efficiency) * dt
-    site = model.site_pos_m[0, :2].copy()
+    site = model.site_pos_m[0, :2]
     sens = np.ascontiguousarray(sensor_pos_m)
+    rules = ScoringRules(
+        model.comm_range_m - 1.0,
+        float(site[0]),
+        float(site[1]),
+        float(sc.laser.charging_radius_m),
+        float(e0),
+        float(sc.uav.capacity_j),
+        model.move_power_w * dt,
+        gain,
+        dt,
+    )
     reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
     routes: dict[tuple[int, int], np.ndarray] = {}
 
@@ -152,18 +163,7 @@ def design_entries(
                 flown = sample_route(start_pos_m[u], pts[i], arc, pts, L, arc[i], model.step_m, T - k)
                 routes[(u, i)] = np.concatenate([np.full((k, 2), np.nan), flown])
         pos = np.stack([routes[(u, int(per_uav[u]))] for u in range(U)])
-        peak, e_min = score_paths(
-            pos,
-            sens,
-            model.comm_range_m - 1.0,
-            site,
-            sc.laser.charging_radius_m,
-            e0,
-            sc.uav.capacity_j,
-            model.move_power_w * dt,
-            gain,
-            dt,
-        )
+        peak, e_min = score_paths(pos, sens, rules)
         return float(peak) + (1e4 if e_min < reserve else 0.0), float(e_min)
 
     scored = sorted(((*score(per_uav), per_uav) for _, per_uav in cands[: cfg.top_formula]), key=lambda c: (c[0], -c[1]))

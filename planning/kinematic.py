@@ -9,17 +9,33 @@ chosen few are then flown for real in the env with the compass tracker.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from world_model.jit import njit
 
 
+class ScoringRules(NamedTuple):
+    """The slot rules `score_paths` applies (a named tuple of floats: the compiled kernel takes it whole)."""
+
+    range_m: float  # a sensor within this distance of a UAV is collected
+    site_x_m: float  # the LBD site (charging centre)
+    site_y_m: float
+    charging_radius_m: float  # a UAV within this distance of the site is charged
+    energy0_j: float  # every UAV's battery at the start
+    capacity_j: float  # battery capacity (charging clamps here)
+    move_j: float  # energy a flying UAV draws per slot
+    gain_j: float  # energy the laser delivers per slot inside the charging radius
+    slot_s: float  # slot length
+
+
 @njit(cache=True)
-def score_paths(
-    pos_m, sensor_pos_m, range_m, site_xy, charge_r_m, energy0_j, capacity_j, move_j, gain_j, slot_s
-):  # pragma: no cover - compiled
-    """pos_m (U, T, 2) positions after each slot's move -> (peak AoI s, min battery J over the fleet).
-    A NaN position is a UAV still on the ground: it collects nothing and draws no power."""
+def score_paths(pos_m, sensor_pos_m, rules):  # pragma: no cover - compiled
+    """pos_m (U, T, 2) positions after each slot's move, sensors (S, 2), `ScoringRules` -> (peak
+    AoI s, min battery J over the fleet). A NaN position is a UAV still on the ground: it collects
+    nothing and draws no power."""
+    range_m, site_x_m, site_y_m, charge_r_m, energy0_j, capacity_j, move_j, gain_j, slot_s = rules
     U, T, _ = pos_m.shape
     S = sensor_pos_m.shape[0]
     r2 = range_m * range_m
@@ -44,8 +60,8 @@ def score_paths(
         for u in range(U):
             if np.isnan(pos_m[u, t, 0]):  # not yet flying (a start from the ground): no power drawn
                 continue
-            dx = pos_m[u, t, 0] - site_xy[0]
-            dy = pos_m[u, t, 1] - site_xy[1]
+            dx = pos_m[u, t, 0] - site_x_m
+            dy = pos_m[u, t, 1] - site_y_m
             e = energy[u] - move_j
             if dx * dx + dy * dy <= c2:
                 e += gain_j

@@ -9,6 +9,7 @@ consecutive discs (`triple_lb`), and the subgradient a dual chain bound is built
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -19,6 +20,15 @@ _H = math.sqrt(0.5)
 # Compass unit vectors (the vertices of the octagonal unit ball), counter-clockwise from east.
 _EX = np.array([1.0, _H, 0.0, -_H, -1.0, -_H, 0.0, _H])
 _EY = np.array([0.0, _H, 1.0, _H, 0.0, -_H, -1.0, -_H])
+
+
+class Disc(NamedTuple):
+    """A Euclidean disc: centre (x_m, y_m) and radius r_m, in metres. A named tuple: the compiled
+    kernels take it whole (numba passes it by value, as three floats)."""
+
+    x_m: float
+    y_m: float
+    r_m: float
 
 
 @njit(cache=True, nogil=True)
@@ -81,9 +91,15 @@ def _dual_families(cx, cy, R, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
-    """Weak duality: for y_a, y_c in the dual octagon, every path disc A -> disc B -> disc C has
-    octagonal length >= y_a.(a - b) + y_c.(c - b) - ra|y_a| - rc|y_c| - rb|y_a + y_c|."""
+def _dual_lb(ya, yc, a, b, c):  # pragma: no cover - compiled
+    """Weak duality: for dual vectors y_a, y_c ((x, y) tuples in the dual octagon), every path
+    disc A -> disc B -> disc C has octagonal length (m)
+    >= y_a.(a - b) + y_c.(c - b) - r_a|y_a| - r_c|y_c| - r_b|y_a + y_c|."""
+    yax, yay = ya
+    ycx, ycy = yc
+    ax, ay, ra = a
+    bx, by, rb = b
+    cx, cy, rc = c
     gx, gy = yax + ycx, yay + ycy
     return (
         yax * (ax - bx)
@@ -97,28 +113,40 @@ def _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma:
 
 
 @njit(cache=True, nogil=True)
-def _segment_lb(fa, fc, ia, ic, wa, wc, ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
-    yax = fa[ia, 0] + wa * (fa[ia, 2] - fa[ia, 0])
-    yay = fa[ia, 1] + wa * (fa[ia, 3] - fa[ia, 1])
-    ycx = fc[ic, 0] + wc * (fc[ic, 2] - fc[ic, 0])
-    ycy = fc[ic, 1] + wc * (fc[ic, 3] - fc[ic, 1])
-    return _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc)
+def _on_segment(families, i, w):  # pragma: no cover - compiled
+    """The dual vector (x, y) at parameter w in [0, 1] of segment i of `_dual_families`' output."""
+    return (
+        families[i, 0] + w * (families[i, 2] - families[i, 0]),
+        families[i, 1] + w * (families[i, 3] - families[i, 1]),
+    )
 
 
 @njit(cache=True, nogil=True)
-def _phi(px, py, ax, ay, ra, cx, cy, rc):  # pragma: no cover - compiled
-    return oct_disc_dist(ax - px, ay - py, ra) + oct_disc_dist(cx - px, cy - py, rc)
+def _on_circle(d, angle_rad):  # pragma: no cover - compiled
+    """The point (x_m, y_m) of the boundary of disc d at `angle_rad` from east."""
+    return d.x_m + d.r_m * math.cos(angle_rad), d.y_m + d.r_m * math.sin(angle_rad)
 
 
 @njit(cache=True, nogil=True)
-def triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compiled
-    """Lower bound on the octagonal length of any path that meets disc A, then B, then C.
+def _phi(p, a, c):  # pragma: no cover - compiled
+    """d(p, A) + d(p, C) (m): the shortest path from disc A through the point p (x_m, y_m) to disc C."""
+    px, py = p
+    return oct_disc_dist(a.x_m - px, a.y_m - py, a.r_m) + oct_disc_dist(c.x_m - px, c.y_m - py, c.r_m)
+
+
+@njit(cache=True, nogil=True)
+def triple_lb(a, b, c):  # pragma: no cover - compiled
+    """Lower bound (m) on the octagonal length of any path that meets disc A, then B, then C
+    (`Disc`s).
 
     The shortest one is min over p in B of d(p, A) + d(p, C) (convex). d(A, C) and
     d(A, B) + d(B, C) bound it below; so does `_dual_lb` for every dual pair, which is searched
     near the subgradients at a near-minimiser p (boundary scan plus golden section). Only the
     dual values are returned, so an inexact p can only make the bound weaker, never unsound.
     """
+    ax, ay, ra = a
+    bx, by, rb = b
+    cx, cy, rc = c
     best = max(
         oct_disc_dist(cx - ax, cy - ay, ra + rc),
         oct_disc_dist(bx - ax, by - ay, ra + rb) + oct_disc_dist(cx - bx, cy - by, rb + rc),
@@ -126,8 +154,7 @@ def triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compile
     n = 48
     k_best, f_best = 0, 1e300
     for k in range(n):
-        th = 2.0 * np.pi * k / n
-        f = _phi(bx + rb * math.cos(th), by + rb * math.sin(th), ax, ay, ra, cx, cy, rc)
+        f = _phi(_on_circle(b, 2.0 * np.pi * k / n), a, c)
         if f < f_best:
             f_best, k_best = f, k
     lo = 2.0 * np.pi * (k_best - 1) / n
@@ -136,14 +163,11 @@ def triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compile
     for _ in range(30):
         m1 = hi - gr * (hi - lo)
         m2 = lo + gr * (hi - lo)
-        if _phi(bx + rb * math.cos(m1), by + rb * math.sin(m1), ax, ay, ra, cx, cy, rc) <= _phi(
-            bx + rb * math.cos(m2), by + rb * math.sin(m2), ax, ay, ra, cx, cy, rc
-        ):
+        if _phi(_on_circle(b, m1), a, c) <= _phi(_on_circle(b, m2), a, c):
             hi = m2
         else:
             lo = m1
-    th = 0.5 * (lo + hi)
-    qx, qy = bx + rb * math.cos(th), by + rb * math.sin(th)
+    qx, qy = _on_circle(b, 0.5 * (lo + hi))
     fa = np.empty((2, 4))
     fc = np.empty((2, 4))
     _dual_families(ax - qx, ay - qy, ra, fa)
@@ -155,13 +179,10 @@ def triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compile
             bwa, bwc, bv = 0.0, 0.0, -1e300
             for i in range(m + 1):
                 wa = i / m
-                yax = fa[ia, 0] + wa * (fa[ia, 2] - fa[ia, 0])
-                yay = fa[ia, 1] + wa * (fa[ia, 3] - fa[ia, 1])
+                ya = _on_segment(fa, ia, wa)
                 for j in range(m + 1):
                     wc = j / m
-                    ycx = fc[ic, 0] + wc * (fc[ic, 2] - fc[ic, 0])
-                    ycy = fc[ic, 1] + wc * (fc[ic, 3] - fc[ic, 1])
-                    v = _dual_lb(yax, yay, ycx, ycy, ax, ay, ra, bx, by, rb, cx, cy, rc)
+                    v = _dual_lb(ya, _on_segment(fc, ic, wc), a, b, c)
                     if v > bv:
                         bv, bwa, bwc = v, wa, wc
             for _r in range(2):
@@ -172,40 +193,10 @@ def triple_lb(ax, ay, ra, bx, by, rb, cx, cy, rc):  # pragma: no cover - compile
                     for _ in range(16):
                         w1 = hi_w - gr * (hi_w - lo_w)
                         w2 = lo_w + gr * (hi_w - lo_w)
-                        v1 = _segment_lb(
-                            fa,
-                            fc,
-                            ia,
-                            ic,
-                            w1 if coord == 0 else bwa,
-                            bwc if coord == 0 else w1,
-                            ax,
-                            ay,
-                            ra,
-                            bx,
-                            by,
-                            rb,
-                            cx,
-                            cy,
-                            rc,
-                        )
-                        v2 = _segment_lb(
-                            fa,
-                            fc,
-                            ia,
-                            ic,
-                            w2 if coord == 0 else bwa,
-                            bwc if coord == 0 else w2,
-                            ax,
-                            ay,
-                            ra,
-                            bx,
-                            by,
-                            rb,
-                            cx,
-                            cy,
-                            rc,
-                        )
+                        wa1, wc1 = (w1, bwc) if coord == 0 else (bwa, w1)  # one of w_a, w_c moves
+                        wa2, wc2 = (w2, bwc) if coord == 0 else (bwa, w2)
+                        v1 = _dual_lb(_on_segment(fa, ia, wa1), _on_segment(fc, ic, wc1), a, b, c)
+                        v2 = _dual_lb(_on_segment(fa, ia, wa2), _on_segment(fc, ic, wc2), a, b, c)
                         if v1 >= v2:
                             hi_w = w2
                         else:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from planning.bound import BoundResult, counted_sensors, lower_bounds, peak_aoi_lower_bound
+from planning.octagon import Disc, oct_disc_dist, triple_lb
 from tests.conftest import make_scenario
 from world_model import WorldModel, WorldState, advance_slot
 from world_model.dynamics import compass_moves
@@ -153,6 +154,28 @@ def test_two_sensors_on_opposite_sides_follow_the_ceil_formula():
     first = max(1, math.ceil((50 - r) / 5))
     cross = math.ceil((100 - 2 * r) / 5)
     assert bound_slots(sc) == first + cross == 26
+
+
+def test_three_disc_bound_is_between_the_leg_bounds_and_the_shortest_path():
+    """`triple_lb` (three `Disc`s, metres): on a straight line it is the line's length; on random
+    triples never above a path A -> p -> C through sampled points p of B (so it is sound) and on
+    most of them well above the sum of the two leg bounds (so it earns its cost)."""
+    line = triple_lb(Disc(0.0, 0.0, 0.0), Disc(100.0, 0.0, 10.0), Disc(200.0, 0.0, 0.0))
+    assert line == pytest.approx(200.0, abs=1e-9)
+    rng = np.random.default_rng(2)
+    angles = np.linspace(0.0, 2.0 * np.pi, 361)
+    tighter = 0
+    for _ in range(40):
+        a, b, c = (Disc(*rng.uniform(-300.0, 300.0, 2), 40.0) for _ in range(3))
+        lb = triple_lb(a, b, c)
+        path = min(
+            oct_disc_dist(a.x_m - px, a.y_m - py, a.r_m) + oct_disc_dist(c.x_m - px, c.y_m - py, c.r_m)
+            for px, py in zip(b.x_m + b.r_m * np.cos(angles), b.y_m + b.r_m * np.sin(angles), strict=True)
+        )
+        legs = oct_disc_dist(b.x_m - a.x_m, b.y_m - a.y_m, 80.0) + oct_disc_dist(c.x_m - b.x_m, c.y_m - b.y_m, 80.0)
+        assert lb <= path + 1e-9
+        tighter += lb > legs + 1.0
+    assert tighter >= 20
 
 
 def test_single_sensor_within_range_counts_one_slot():

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from planning import kinematic, tspn
+from planning import bound, kinematic, tspn
 from tests.conftest import ROOT, make_scenario
 from world_model import BatchedEnv, ObservationLayout, encode_observations, jit, physics
 from world_model.geometry import nearest_uav_in_range
@@ -84,7 +84,38 @@ def test_planning_kernels_are_the_same_in_both_modes(both_modes):
     order = rng.permutation(12).astype(np.int64)
     _equal(*both_modes(lambda: tspn._optimise_touch_points(order, centers, radii, 450.0, 2)))
     paths = rng.uniform(-200, 200, (3, 50, 2))
-    _equal(*both_modes(lambda: kinematic.score_paths(paths, centers, 60.0, np.zeros(2), 100.0, 1e4, 2e4, 50.0, 80.0, 1.0)))
+    paths[1, :5] = np.nan  # a UAV still on the ground
+    rules = kinematic.ScoringRules(60.0, 0.0, 0.0, 100.0, 1e4, 2e4, 50.0, 80.0, 1.0)
+    _equal(*both_modes(lambda: kinematic.score_paths(paths, centers, rules)))
+
+
+def test_bound_kernels_are_the_same_in_both_modes(both_modes):
+    """The bound's kernels take named tuples (`_Pool`, `_TripleSlots`, `_LegTerms`, `_StartTerms`,
+    the octagon's `Disc`s): the triples (`triple_lb` through `_fill_triples`) and a first-cover DP
+    table come out the same compiled and in plain Python."""
+    rng = np.random.default_rng(4)
+    n, U, r_m, step_m = 5, 2, 40.0, 20.0
+    sensors, starts = rng.uniform(-300, 300, (n, 2)), rng.uniform(-50, 50, (U, 2))
+
+    def tables():
+        cache = bound._TripleSlots(np.full((n, n, n), -1, np.int32), np.full((U, n, n), -1, np.int32))
+        done = bound._fill_triples(bound._Pool(sensors, starts, r_m, step_m), np.arange(n), cache)
+        leg, reach = bound._leg_reach(sensors, starts, r_m, step_m)
+        y, y0, lt, lt0 = bound._chain_terms(sensors, starts, r_m)
+        legs = bound._LegTerms(leg, cache.between, y, lt)
+        start = bound._StartTerms(reach[0].copy(), cache.from_start[0].copy(), y0[0].copy(), lt0[0].copy())
+        f, work = bound._first_cover_table(legs, start, r_m, step_m, np.int32(600))
+        return np.int64(done), cache.between, cache.from_start, reach, f, np.int64(work)
+
+    compiled, python = both_modes(tables)
+    done, between, from_start, reach, f, _ = compiled
+    assert done == n * (n - 1) * (n - 2) // 2 + U * n * (n - 1)  # every triple once (and its reverse)
+    distinct = np.array([[[len({i, j, k}) == 3 for k in range(n)] for j in range(n)] for i in range(n)])
+    assert np.all(between[distinct] >= 1) and np.all(between[~distinct] == -1)
+    assert np.all(from_start[:, ~np.eye(n, dtype=bool)] >= 1) and np.all(from_start[:, np.eye(n, dtype=bool)] == -1)
+    # f[S]: a UAV has first-collected S no earlier than it can reach each disc of S
+    assert f[0] == 0 and np.all(f[1:] >= 1) and f[-1] >= reach[0].max()
+    _equal(compiled, python)
 
 
 def test_modes_are_checked_and_restored():
