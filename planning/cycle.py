@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,6 +35,7 @@ from fleet_brain.cycle_flight import CycleConfig, FleetController, FleetPlan, ar
 from world_model import Scenario, WorldModel
 from world_model.disturbance import EventsConfig
 from world_model.geometry import octagonal_length
+from world_model.jit import njit
 
 from .kinematic import ScoringRules, sample_route, score_paths
 from .tspn import optimise_cycle, tspn_cycle, tspn_path
@@ -68,6 +70,41 @@ def check_feasible(model: WorldModel, sensor_pos_m: np.ndarray) -> None:
         )
 
 
+class _JoinTable(NamedTuple):
+    """The cycle's arc table and the UAVs' join times, as the join walk reads them."""
+
+    arc_m: np.ndarray  # (M,) ascending arc of the table's points
+    join_s: np.ndarray  # (U, M) flight time of each UAV from its start to each point
+    length_m: float  # the cycle's length
+    speed_mps: float
+
+
+@njit(cache=True)
+def _join_walk(table, who, start_m, period_s, idx, join_s):  # pragma: no cover - compiled
+    """One pass of the fixed point for every row: the k-th UAV of the row's order (`who`) joins at
+    the table point at or before a_k (a_1 = `start_m`), a_{k+1} = a_k + v (P - t_k). Writes the
+    points (`idx`) and join times (`join_s`) in place; the arithmetic is numpy's, element for
+    element (`searchsorted(..., side="right") - 1`, the remainder by the length)."""
+    arc, t, L, v = table.arc_m, table.join_s, table.length_m, table.speed_mps
+    M = arc.shape[0]
+    for r in range(who.shape[0]):
+        a = start_m[r]
+        for k in range(who.shape[1]):
+            x = a % L
+            lo, hi = 0, M  # the first point beyond x (a NaN is beyond all, as numpy sorts it)
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if x < arc[mid]:
+                    hi = mid
+                else:
+                    lo = mid + 1
+            ik = lo - 1
+            idx[r, k] = ik
+            tk = t[who[r, k], ik]
+            join_s[r, k] = tk
+            a = a + v * (period_s[r] - tk)
+
+
 def _fixed_point_entries(arc, t, L, v, orders, first):
     """For every UAV order in `orders` (O, U) and first-entry grid index in `first` (A,), the entries
     of the join formula's fixed point, all orders at once (each row's arithmetic is the one it has
@@ -75,19 +112,16 @@ def _fixed_point_entries(arc, t, L, v, orders, first):
     orders = np.asarray(orders)
     n_orders, U = orders.shape
     A = len(first)
-    who = np.repeat(orders, A, axis=0)  # (n_orders A, U): row o A + j is order o, first entry j
+    # (n_orders A, U): row o A + j is order o, first entry j
+    who = np.ascontiguousarray(np.repeat(orders, A, axis=0), dtype=np.int64)
     start = np.tile(arc[first], n_orders)
-    idx = np.tile(np.repeat(first[:, None], U, axis=1), (n_orders, 1))
+    idx = np.ascontiguousarray(np.tile(np.repeat(first[:, None], U, axis=1), (n_orders, 1)), dtype=np.int64)
     P = np.full(n_orders * A, L / (U * v))
     ts = np.zeros((n_orders * A, U))
+    table = _JoinTable(np.ascontiguousarray(arc, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64), float(L), float(v))
     for _ in range(40):
-        a = start.copy()
-        for k in range(U):
-            ik = np.searchsorted(arc, a % L, side="right") - 1
-            idx[:, k] = ik
-            ts[:, k] = t[who[:, k], ik]
-            a = a + v * (P - ts[:, k])
-        P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U
+        _join_walk(table, who, start, P, idx, ts)
+        P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U  # numpy's sum: its rounding is the plan's
     a_k = arc[idx]
     a_k = a_k + L * np.cumsum(np.diff(a_k, axis=1, prepend=a_k[:, :1]) < 0, axis=1)  # unwrap
     b = a_k - v * ts

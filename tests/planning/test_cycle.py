@@ -147,3 +147,61 @@ def test_eight_uavs_from_the_ground_fly_at_most_the_airborne_plan_flown_late():
     planned = plan_fleet(late, m.sensor_layout(), m.start_pos_m)
     assert deaths == 0 == planned.simulated_deaths
     assert planned.simulated_peak_s <= flown_late
+
+
+def _fixed_point_in_numpy(arc, t, L, v, orders, first):
+    """The join formula's fixed-point passes as numpy array operations (the form the compiled walk
+    replaced): the reference its results must equal bit for bit."""
+    n_orders, U = orders.shape
+    A = len(first)
+    who = np.repeat(orders, A, axis=0)
+    start = np.tile(arc[first], n_orders)
+    idx = np.tile(np.repeat(first[:, None], U, axis=1), (n_orders, 1))
+    P = np.full(n_orders * A, L / (U * v))
+    ts = np.zeros((n_orders * A, U))
+    for _ in range(40):
+        a = start.copy()
+        for k in range(U):
+            ik = np.searchsorted(arc, a % L, side="right") - 1
+            idx[:, k] = ik
+            ts[:, k] = t[who[:, k], ik]
+            a = a + v * (P - ts[:, k])
+        P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U
+    return idx, ts, P
+
+
+@pytest.mark.parametrize("mode", ["numba", "python"])
+@pytest.mark.parametrize("uavs", [2, 4, 9])
+def test_the_compiled_join_walk_is_the_numpy_fixed_point_bit_for_bit(mode, uavs):
+    import itertools
+
+    from fleet_brain.cycle_flight import arc_table
+    from planning.cycle import _fixed_point_entries
+    from world_model import jit
+
+    rng = np.random.default_rng(uavs)
+    ang = np.sort(rng.uniform(0, 2 * np.pi, 40))
+    cycle = np.stack([300 * np.cos(ang), 260 * np.sin(ang)], axis=1)
+    arc, pts, _, L = arc_table(cycle)
+    starts = rng.uniform(-50, 50, (uavs, 2))
+    v = 10.0
+    t = octagonal_length(pts[None, :, :] - starts[:, None, :]) / v
+    orders = np.array(list(itertools.islice(itertools.permutations(range(uavs)), 12)), dtype=np.int64)
+    first = np.arange(0, len(arc), 7)
+    previous = jit.use(mode)
+    try:
+        idx, P = _fixed_point_entries(arc, t, L, v, orders, first)
+    finally:
+        jit.use(previous)
+    ref_idx, ref_ts, ref_P = _fixed_point_in_numpy(arc, t, L, v, orders, first)
+    np.testing.assert_array_equal(idx.reshape(-1, uavs), ref_idx)
+    assert np.isfinite(P).any()  # some rows are feasible plans: the check compares real entries
+    # the final P is computed from the walk's join times by the same numpy code: equal entries and
+    # the reference's P through that code give the same P
+    a_k = arc[ref_idx]
+    a_k = a_k + L * np.cumsum(np.diff(a_k, axis=1, prepend=a_k[:, :1]) < 0, axis=1)
+    b = a_k - v * ref_ts
+    gaps = np.diff(np.concatenate([b, b[:, :1] + L], axis=1), axis=1)
+    ok = (a_k[:, -1] - a_k[:, 0] < L) & (gaps >= 0).all(axis=1)
+    np.testing.assert_array_equal(P.reshape(-1), np.where(ok, (np.roll(ref_ts, -1, axis=1) + gaps / v).max(axis=1), np.inf))
+    assert not np.array_equal(ref_P, np.full_like(ref_P, L / (uavs * v)))  # the passes moved P
