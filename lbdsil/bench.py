@@ -34,8 +34,15 @@ def _bench_algos(text: str) -> list[str]:
     return algo_list(text, frozenset({*registry.names(), "fleet"}))
 
 
+@dataclass(frozen=True)
 class _Bench:
-    """What every benchmark config does with its report: one line per result."""
+    """What every benchmark takes besides its own settings, and what it does with its report: one
+    line per result (or one JSON object)."""
+
+    json: bool = False
+    """Print the report as one JSON object."""
+    default_allocator: bool = False
+    """Measure with glibc's default malloc settings (see lbdsil/perf.py)."""
 
     def run(self) -> dict:
         raise NotImplementedError
@@ -320,10 +327,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from lbdsil.perf import tune_allocator
 
     cfg = config_from_args(BENCHES[args.what][0], args)
+    tuned = False if cfg.default_allocator else tune_allocator()
     report = cfg.run()
     if args.what == "env":
-        report["allocator_tuned"] = tune_allocator() if not args.default_allocator else False
-    if args.json:
+        report["allocator_tuned"] = tuned
+    if cfg.json:
         print(json.dumps(report))
     else:
         cfg.show(report)
@@ -336,8 +344,4 @@ def add_bench_parser(sub) -> None:
     for name, (cls, text) in BENCHES.items():
         q = what.add_parser(name, help=text, description=text)
         add_config_args(q, cls, config_file=False)
-        q.add_argument("--json", action="store_true", help="print one JSON object")
-        q.add_argument(
-            "--default-allocator", action="store_true", help="measure with glibc's default malloc settings (see lbdsil/perf.py)"
-        )
-    p.set_defaults(func=cmd_bench)
+    p.set_defaults(func=cmd_bench, tunes_allocator=True)  # as its --default-allocator says

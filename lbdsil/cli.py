@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     from lbdsil.logs import configure_logging
 
     configure_logging(args.command)
-    if not getattr(args, "default_allocator", False):
+    if not getattr(args, "tunes_allocator", False):  # bench measures either way
         tune_allocator()
     try:
         return args.func(args)

@@ -126,11 +126,12 @@ def cmd_conformance(args: argparse.Namespace) -> int:
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     from sil.closed_loop import ClosedLoopStudy
 
-    report = config_from_args(ClosedLoopStudy, args).run()
-    if not args.json:
+    study = config_from_args(ClosedLoopStudy, args)
+    report = study.run()
+    if not study.json:
         for run in report["runs"]:
             print(json.dumps(run))
-    print(json.dumps(report, indent=2 if args.json else None))
+    print(json.dumps(report, indent=2 if study.json else None))
     return 0
 
 
@@ -198,9 +199,8 @@ def _config_class(command: str):
 
 def add_sil_parsers(sub, command: str | None = None) -> None:
     """world, runtime, launch, closed-loop, conformance, view and router take their flags (and view
-    its SESSION_DIR) from their config dataclasses (lbdsil/args.py; closed-loop's --json is the
-    command's own); only the one about to run is imported (a runtime loads no simulator code to
-    parse its flags)."""
+    its SESSION_DIR) from their config dataclasses (lbdsil/args.py); only the one about to run is
+    imported (a runtime loads no simulator code to parse its flags)."""
     for name, func, text in (
         ("world", cmd_world, "run the world-model process (emulated autopilots over MAVLink/Zenoh)"),
         ("runtime", cmd_runtime, "fly one UAV with an exported policy (MAVLink over Zenoh or UDP)"),
@@ -220,7 +220,6 @@ def add_sil_parsers(sub, command: str | None = None) -> None:
         from sil.closed_loop import ClosedLoopStudy
 
         add_config_args(p, ClosedLoopStudy)
-        p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_closed_loop)
 
     p = sub.add_parser(

@@ -161,6 +161,8 @@ class ClosedLoopStudy:
     waypoints: str = field(default="target", metadata={"choices": ("slot", "target")})
     """Fleet policies: the target as one guided waypoint (what flies), or per-slot move waypoints
     (noise-free, equal to evaluate)."""
+    json: bool = False
+    """Print the report as one indented JSON object (else one line per run, then the report)."""
 
     def validate(self) -> ClosedLoopStudy:
         self.scenario.validate()

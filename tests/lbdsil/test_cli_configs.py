@@ -1,5 +1,5 @@
-"""The flags of evaluate, plan, bound, plot, scenario, rollout, export, keygen, conformance and view
-come from their config dataclasses, keep the spellings the docs use, and name what is wrong."""
+"""The flags of evaluate, plan, bound, plot, scenario, rollout, export, keygen, conformance, view,
+closed-loop and every bench come from their config dataclasses, keep the spellings the docs use, and name what is wrong."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import pytest
 
 from evaluation.config import EvaluationConfig
 from lbdsil.args import config_from_args, field_docs, flag_name
+from lbdsil.bench import BENCHES
 from lbdsil.cli import build_parser, main
 from lbdsil.cli_evaluation import (
     BoundCommand,
@@ -24,6 +25,7 @@ from lbdsil.cli_evaluation import (
 )
 from lbdsil.cli_sil import ConformanceCommand
 from lbdsil.cli_training import ExportCommand, KeygenCommand
+from sil.closed_loop import ClosedLoopStudy
 from sil.view import ViewConfig
 from tests.conftest import PAPER_TOML
 from world_model.scenario import ScenarioRef
@@ -40,6 +42,7 @@ CONFIGS = {
     "keygen": KeygenCommand,
     "conformance": ConformanceCommand,
     "view": ViewConfig,
+    "closed-loop": ClosedLoopStudy,
 }
 
 
@@ -63,14 +66,12 @@ def _leaves(cls: type, prefix: str = "") -> dict[str, tuple[dataclasses.Field, t
 
 def _parsed(*argv: str):
     args = build_parser(argv[0]).parse_args(list(argv))
-    assert args.func.__name__ == "cmd_" + argv[0]
+    assert args.func.__name__ == "cmd_" + argv[0].replace("-", "_")
     return config_from_args(CONFIGS[argv[0]], args)
 
 
-@pytest.mark.parametrize("command", sorted(CONFIGS))
-def test_every_flag_and_positional_is_a_field_of_the_commands_config(command):
-    cls = CONFIGS[command]
-    actions = [a for a in _subparser(command)._actions if not isinstance(a, argparse._HelpAction)]
+def _assert_flags_are_fields(parser: argparse.ArgumentParser, cls: type) -> list[argparse.Action]:
+    actions = [a for a in parser._actions if not isinstance(a, argparse._HelpAction)]
     by_field = {a.dest.removeprefix("cfg:"): a for a in actions if a.dest != "config"}
     assert all(a.dest.startswith("cfg:") for a in by_field.values()), [a.dest for a in by_field.values()]
     leaves = _leaves(cls)
@@ -80,7 +81,25 @@ def test_every_flag_and_positional_is_a_field_of_the_commands_config(command):
         name = action.option_strings[0] if action.option_strings else action.metavar
         assert name == flag_name(f) or (f.metadata.get("choices") and name.startswith("{")), (dotted, name)
         assert action.help.startswith(field_docs(owner)[f.name]), dotted
+    return actions
+
+
+@pytest.mark.parametrize("command", sorted(CONFIGS))
+def test_every_flag_and_positional_is_a_field_of_the_commands_config(command):
+    actions = _assert_flags_are_fields(_subparser(command), CONFIGS[command])
     assert ("config" in {a.dest for a in actions}) == (command not in ("scenario", "keygen"))
+
+
+@pytest.mark.parametrize("what", sorted(BENCHES))
+def test_every_flag_of_a_benchmark_is_a_field_of_its_config(what):
+    bench = next(a for a in _subparser("bench")._actions if isinstance(a, argparse._SubParsersAction))
+    _assert_flags_are_fields(bench.choices[what], BENCHES[what][0])
+    args = build_parser("bench").parse_args(["bench", what, "--json", "--default-allocator"])
+    cfg = config_from_args(BENCHES[what][0], args)
+    assert (cfg.json, cfg.default_allocator) == (True, True)
+    assert args.tunes_allocator  # the entry point leaves the allocator to the benchmark's flag
+    plain = config_from_args(BENCHES[what][0], build_parser("bench").parse_args(["bench", what]))
+    assert (plain.json, plain.default_allocator) == (False, False)
 
 
 def test_the_old_spellings_parse_to_the_old_values():
