@@ -77,28 +77,39 @@ class _JoinTable(NamedTuple):
     join_s: np.ndarray  # (U, M) flight time of each UAV from its start to each point
     length_m: float  # the cycle's length
     speed_mps: float
+    bucket_m: float  # width of the buckets of `bucket_start`
+    bucket_start: np.ndarray  # (B,) points of the table before bucket b's start (b bucket_m)
 
 
-@njit(cache=True)
+def _join_table(arc, t, L, v) -> _JoinTable:
+    arc = np.ascontiguousarray(arc, dtype=np.float64)
+    h = float(L) / max(len(arc), 1)  # buckets as wide as the table's mean spacing: ~1 point each
+    starts = np.searchsorted(arc, h * np.arange(len(arc) + 2), side="left").astype(np.int64)
+    return _JoinTable(arc, np.ascontiguousarray(t, dtype=np.float64), float(L), float(v), h, starts)
+
+
+@njit(cache=True, nogil=True)
 def _join_walk(table, who, start_m, period_s, idx, join_s):  # pragma: no cover - compiled
     """One pass of the fixed point for every row: the k-th UAV of the row's order (`who`) joins at
     the table point at or before a_k (a_1 = `start_m`), a_{k+1} = a_k + v (P - t_k). Writes the
     points (`idx`) and join times (`join_s`) in place; the arithmetic is numpy's, element for
     element (`searchsorted(..., side="right") - 1`, the remainder by the length)."""
     arc, t, L, v = table.arc_m, table.join_s, table.length_m, table.speed_mps
-    M = arc.shape[0]
+    h, bucket_start = table.bucket_m, table.bucket_start
+    M, B = arc.shape[0], bucket_start.shape[0]
     for r in range(who.shape[0]):
         a = start_m[r]
         for k in range(who.shape[1]):
+            # the last point at or before x, found from x's bucket: every point before the start
+            # of the bucket below x's lies before x, so the scan on from there is exact (a NaN
+            # lies beyond all points, as numpy sorts it); inline: a call per lookup costs 2x
             x = a % L
-            lo, hi = 0, M  # the first point beyond x (a NaN is beyond all, as numpy sorts it)
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if x < arc[mid]:
-                    hi = mid
-                else:
-                    lo = mid + 1
-            ik = lo - 1
+            i = M
+            if x == x:
+                i = bucket_start[min(int(x / h) - 1, B - 1)] if x >= h else 0
+                while i < M and not x < arc[i]:
+                    i += 1
+            ik = i - 1
             idx[r, k] = ik
             tk = t[who[r, k], ik]
             join_s[r, k] = tk
@@ -118,7 +129,7 @@ def _fixed_point_entries(arc, t, L, v, orders, first):
     idx = np.ascontiguousarray(np.tile(np.repeat(first[:, None], U, axis=1), (n_orders, 1)), dtype=np.int64)
     P = np.full(n_orders * A, L / (U * v))
     ts = np.zeros((n_orders * A, U))
-    table = _JoinTable(np.ascontiguousarray(arc, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64), float(L), float(v))
+    table = _join_table(arc, t, L, v)
     for _ in range(40):
         _join_walk(table, who, start, P, idx, ts)
         P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U  # numpy's sum: its rounding is the plan's

@@ -171,8 +171,8 @@ def _fixed_point_in_numpy(arc, t, L, v, orders, first):
 
 
 @pytest.mark.parametrize("mode", ["numba", "python"])
-@pytest.mark.parametrize("uavs", [2, 4, 9])
-def test_the_compiled_join_walk_is_the_numpy_fixed_point_bit_for_bit(mode, uavs):
+@pytest.mark.parametrize("uavs,short_legs", [(2, False), (4, False), (9, False), (4, True)])
+def test_the_compiled_join_walk_is_the_numpy_fixed_point_bit_for_bit(mode, uavs, short_legs):
     import itertools
 
     from fleet_brain.cycle_flight import arc_table
@@ -182,6 +182,8 @@ def test_the_compiled_join_walk_is_the_numpy_fixed_point_bit_for_bit(mode, uavs)
     rng = np.random.default_rng(uavs)
     ang = np.sort(rng.uniform(0, 2 * np.pi, 40))
     cycle = np.stack([300 * np.cos(ang), 260 * np.sin(ang)], axis=1)
+    if short_legs:  # legs of centimetres: several table points share one bucket of the lookup
+        cycle = np.repeat(cycle, 3, axis=0) + rng.uniform(-0.02, 0.02, (3 * len(cycle), 2))
     arc, pts, _, L = arc_table(cycle)
     starts = rng.uniform(-50, 50, (uavs, 2))
     v = 10.0
