@@ -35,7 +35,7 @@ from fleet_brain.cycle_flight import CycleConfig, FleetController, FleetPlan, ar
 from world_model import Scenario, WorldModel
 from world_model.disturbance import EventsConfig
 from world_model.geometry import octagonal_length
-from world_model.jit import njit
+from world_model.jit import njit, prange
 
 from .kinematic import ScoringRules, sample_route, score_paths
 from .tspn import optimise_cycle, tspn_cycle, tspn_path
@@ -88,16 +88,17 @@ def _join_table(arc, t, L, v) -> _JoinTable:
     return _JoinTable(arc, np.ascontiguousarray(t, dtype=np.float64), float(L), float(v), h, starts)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _join_walk(table, who, start_m, period_s, idx, join_s):  # pragma: no cover - compiled
     """One pass of the fixed point for every row: the k-th UAV of the row's order (`who`) joins at
     the table point at or before a_k (a_1 = `start_m`), a_{k+1} = a_k + v (P - t_k). Writes the
     points (`idx`) and join times (`join_s`) in place; the arithmetic is numpy's, element for
-    element (`searchsorted(..., side="right") - 1`, the remainder by the length)."""
+    element (`searchsorted(..., side="right") - 1`, the remainder by the length). Rows are
+    independent: they are split over the cores, each computed as alone."""
     arc, t, L, v = table.arc_m, table.join_s, table.length_m, table.speed_mps
     h, bucket_start = table.bucket_m, table.bucket_start
     M, B = arc.shape[0], bucket_start.shape[0]
-    for r in range(who.shape[0]):
+    for r in prange(who.shape[0]):
         a = start_m[r]
         for k in range(who.shape[1]):
             # the last point at or before x, found from x's bucket: every point before the start

@@ -101,10 +101,18 @@ class Kernel:
             for name, value in glob.items():  # kernels it calls: as dispatchers (set first: recursion)
                 if isinstance(value, Kernel):
                     glob[name] = value.dispatcher()
+                elif value is prange:  # numba's, which `parallel=True` splits over threads
+                    glob[name] = numba.prange
         return self._dispatcher
 
     def __repr__(self) -> str:
         return f"<Kernel {self.__module__}.{self.__qualname__} ({current_mode()})>"
+
+
+def prange(*args: int) -> range:
+    """`range` for a loop whose iterations are independent: numba's `prange` in a kernel compiled with
+    `parallel=True` (its iterations split over threads), `range` itself in Python mode."""
+    return range(*args)
 
 
 def njit(*args: Any, **options: Any) -> Any:
