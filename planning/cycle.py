@@ -349,10 +349,29 @@ def plan_fleet(
     scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, cfg: CycleConfig = CycleConfig()
 ) -> FleetPlan:
     """The best candidate plan for one layout, chosen by flying each in the deterministic model."""
-    plan = plan_candidates(scenario, sensor_pos_m, start_pos_m, cfg)[0]
+    plan = best_candidate(scenario, sensor_pos_m, start_pos_m, cfg)
     if plan.simulated_deaths > 0:
         raise InfeasiblePlan(_energy_message(WorldModel.from_scenario(scenario), plan))
     return plan
+
+
+def best_candidate(
+    scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, cfg: CycleConfig = CycleConfig()
+) -> FleetPlan:
+    """`plan_candidates(...)[0]`, flown whole, without flying the others to their end: each is flown in
+    rank order and given up once its deaths and peak so far reach the best one's final ones (both only
+    grow, and a tie keeps the earlier rank), so the plan and its figures are the same."""
+    sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
+    start = WorldModel.from_scenario(scenario).start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
+    best: FleetPlan | None = None
+    for plan in plan_candidates(scenario, sensor_pos_m, start, cfg, simulate=False):
+        beat = None if best is None else (best.simulated_deaths, best.simulated_peak_s)
+        flown = simulate_plan(plan, scenario, sensor_pos_m, start, cfg, give_up_at=beat)
+        if flown is not None:
+            best = dataclasses.replace(plan, simulated_peak_s=flown[0], simulated_deaths=flown[1])
+    if best is None:
+        raise InfeasiblePlan(f"no candidate plan: no cycle gave an entry choice to refine (cycle.refine_top = {cfg.refine_top})")
+    return best
 
 
 def plan_candidates(
@@ -443,9 +462,15 @@ def pinned_scenario(scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: n
 
 
 def simulate_plan(
-    plan: FleetPlan, scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: CycleConfig
-) -> tuple[float, int]:
-    """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs)."""
+    plan: FleetPlan,
+    scenario: Scenario,
+    sensor_pos_m: np.ndarray,
+    start_pos_m: np.ndarray,
+    cfg: CycleConfig,
+    give_up_at: tuple[int, float] | None = None,
+) -> tuple[float, int] | None:
+    """Fly the plan for one episode in the deterministic model: (peak AoI s, dead UAVs). With
+    `give_up_at` (deaths, peak): None as soon as the flight's (dead UAVs, peak) so far reach it."""
     # the physics only: a plan's score is its peak and its deaths, no observation or reward
     from world_model.stepper import SlotStepper
 
@@ -459,4 +484,6 @@ def simulate_plan(
             [[ctl.act_one(u, w.uav_pos_m[0, u], float(w.uav_energy_j[0, u]), int(w.slot[0])) for u in range(U)]], dtype=np.int64
         )
         stepper.step(acts)
+        if give_up_at is not None and (int((~w.uav_alive[0] & ~w.uav_lost[0]).sum()), float(w.peak_aoi_s[0])) >= give_up_at:
+            return None
     return float(w.peak_aoi_s[0]), int((~w.uav_alive[0] & ~w.uav_lost[0]).sum())

@@ -21,7 +21,7 @@ from fleet_brain.teacher import TourTeacher
 from world_model.entities import tour_positions
 from world_model.geometry import cycle_length_m
 
-from .cycle import CycleConfig, InfeasiblePlan, design_entries, pinned_scenario, plan_candidates
+from .cycle import CycleConfig, InfeasiblePlan, best_candidate, design_entries, pinned_scenario, plan_candidates
 from .tspn import tspn_cycle
 
 _TOUR_CACHE: dict[bytes, FleetTour] = {}
@@ -119,7 +119,7 @@ def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: T
                 simulate=False,
             )
         else:
-            plans = plan_candidates(model.scenario, sensor_pos_m, start_pos_m)[:1]
+            plans = [best_candidate(model.scenario, sensor_pos_m, start_pos_m)]
     except InfeasiblePlan:
         return []
     tours = []

@@ -127,6 +127,32 @@ def test_unreachable_sensor_and_hopeless_energy_are_named():
         plan_fleet(weak, WorldModel.from_scenario(weak).sensor_layout(), cfg=CycleConfig(gates=(0,), portal_fractions=()))
 
 
+@pytest.mark.parametrize("efficiency,finalists", [(0.04, "deaths differ"), (0.05, "all tied"), (0.08, "peaks differ")])
+def test_the_best_candidate_is_the_first_of_all_candidates_flown_whole(efficiency, finalists):
+    """best_candidate gives up on a finalist once it cannot come first; the plan it returns, and its
+    figures, are those of flying every finalist whole. The three worlds: finalists with 1, 1 and 2
+    dead UAVs; three tied at (0 dead, 600 s), where the first keeps its rank; and distinct peaks."""
+    import dataclasses
+
+    from planning.cycle import best_candidate, plan_candidates
+
+    sc = make_scenario(f"laser.efficiency={efficiency}", "uav.initial_energy_fraction=0.5", "uav.count=2", "sensors.count=30")
+    layout = WorldModel.from_scenario(sc).sensor_layout()
+    every = plan_candidates(sc, layout)
+    best = best_candidate(sc, layout)
+    deaths, peaks = [p.simulated_deaths for p in every], [p.simulated_peak_s for p in every]
+    assert len(every) == 3
+    assert {
+        "deaths differ": len(set(deaths)) > 1,
+        "all tied": len(set(zip(deaths, peaks, strict=True))) == 1,
+        "peaks differ": len(set(peaks)) == 3 and set(deaths) == {0},
+    }[finalists], (deaths, peaks)
+    for f in dataclasses.fields(best):
+        np.testing.assert_array_equal(np.asarray(getattr(best, f.name)), np.asarray(getattr(every[0], f.name)), err_msg=f.name)
+    with pytest.raises(InfeasiblePlan, match="cycle.refine_top = 0"):
+        best_candidate(sc, layout, cfg=CycleConfig(refine_top=0))
+
+
 def test_bad_planner_config_is_named():
     with pytest.raises(ValueError, match="cycle.margins_m"):
         CycleConfig(margins_m=()).validate()
