@@ -30,7 +30,21 @@ _LABEL = b"lbdsil json seal v1"
 
 
 def canonical(doc: dict) -> bytes:
-    return json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    """The object in canonical form (sorted keys, no spaces); ValueError for NaN, infinity or
+    nesting too deep to encode."""
+    try:
+        return json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    except RecursionError:
+        raise ValueError("nested too deep") from None
+
+
+def loads(data: bytes | str):
+    """JSON from the network: ValueError for anything that is not JSON, nesting too deep to decode
+    included (`[` repeated some thousand times makes the decoder raise RecursionError)."""
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise ValueError("nested too deep") from None
 
 
 class JsonSeal:
@@ -69,7 +83,7 @@ class JsonSeal:
         if self.key is None:
             return True
         try:
-            doc = json.loads(data)
+            doc = loads(data)
             seal = doc.pop(SEAL_FIELD)
             n, mac = seal["n"], seal["mac"]
             return (
@@ -85,7 +99,7 @@ class JsonSeal:
         """The object of a sample, or None if it is not JSON, not an object or (with a key) its seal
         does not verify (counted in `rejected`)."""
         try:
-            doc = json.loads(data)
+            doc = loads(data)
         except ValueError:
             return None
         if not isinstance(doc, dict):

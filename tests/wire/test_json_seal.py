@@ -79,3 +79,17 @@ def test_the_stateless_screen_passes_sealed_samples_only_and_keeps_no_state():
     assert not rx.authentic(CLOCK, b"junk") and not rx.authentic(CLOCK, b"[]")
     assert rx.open(CLOCK, data) == {"slot": 1}  # the screen did not consume it
     assert JsonSeal(None).authentic(CLOCK, b"anything")
+
+
+@pytest.mark.parametrize("key", [KEY, None], ids=["keyed", "keyless"])
+@pytest.mark.parametrize("depth", [900, 20_000])
+def test_json_nested_too_deep_is_refused_not_raised(key, depth):
+    """Some thousand `[` make json's decoder raise RecursionError, which is not a ValueError: a sample
+    like that is refused as not JSON, and an object nested as deep as the decoder allows, sealed or
+    not, neither raises."""
+    rx = JsonSeal(key)
+    nested = b"[" * depth + b"]" * depth
+    seal = b', "_seal": {"n": 1, "mac": "00"}' if key else b""
+    for data in (b"[" * depth, nested, b'{"x": ' + nested + seal + b"}"):
+        assert rx.open(CLOCK, data) is None or (key is None and depth == 900)
+        assert rx.authentic(CLOCK, data) is (key is None)
