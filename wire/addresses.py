@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 
 _CLOCK_RE = re.compile(r"x(\d+(?:\.\d+)?)")
+CLOCK_NAME_MAX = 16
+"""Longest clock name (the clock tick carries it; `wire.messages.ClockTick` refuses longer ones)."""
 _UDP_RE = re.compile(r"(udp|udpin|udpout):([^:]+):(\d+)")
 _UDP_DOES = {"udpout": "sends to that address", "udpin": "listens there"}
 
@@ -16,8 +18,8 @@ def parse_clock(text: str) -> float:
     if text == "realtime":
         return 1.0
     m = _CLOCK_RE.fullmatch(str(text))
-    if not m or not float(m.group(1)) > 0:
-        raise ValueError(f"clock {text!r}: use lockstep, realtime or x<factor> (e.g. x20)")
+    if not m or not float(m.group(1)) > 0 or len(text) > CLOCK_NAME_MAX:
+        raise ValueError(f"clock {text!r}: use lockstep, realtime or x<factor> (e.g. x20; {CLOCK_NAME_MAX} characters at most)")
     return float(m.group(1))
 
 

@@ -15,6 +15,8 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any, ClassVar
 
+from .addresses import CLOCK_NAME_MAX
+
 MESSAGE_VERSION = 1
 """Of every message below; bumped when a field changes meaning or goes."""
 
@@ -60,7 +62,7 @@ class ClockTick:
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
             raise MessageError(f"clock.sim_time_s: {t!r} is not a time >= 0")
         clock = doc.get("clock")
-        if not isinstance(clock, str) or not 0 < len(clock) <= 16:
+        if not isinstance(clock, str) or not 0 < len(clock) <= CLOCK_NAME_MAX:
             raise MessageError(f"clock.clock: {clock!r} is not a clock mode")
         return cls(slot=_int(cls.KIND, doc, "slot"), sim_time_s=float(t), clock=clock)
 

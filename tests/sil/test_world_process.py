@@ -66,6 +66,13 @@ def test_clock_parsing():
     assert (parse_clock("lockstep"), parse_clock("realtime"), parse_clock("x50")) == (0.0, 1.0, 50.0)
     with pytest.raises(ValueError, match="clock 'fast'"):
         parse_clock("fast")
+    # every clock the world takes is one its ticks can carry (the runtimes refuse longer names)
+    from wire.messages import ClockTick
+
+    longest = "x2.5" + "0" * 12
+    assert ClockTick.decode(ClockTick(0, 0.0, longest).encode()).clock == longest and parse_clock(longest) == 2.5
+    with pytest.raises(ValueError, match="16 characters at most"):
+        parse_clock(longest + "0")
 
 
 def test_the_clock_mode_picks_the_pacing_once():
