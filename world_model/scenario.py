@@ -569,6 +569,8 @@ class ScenarioRef:
     def validate(self) -> ScenarioRef:
         if self.path and not Path(self.path).is_file():
             raise ValueError(f"scenario file not found: {self.path}")
+        if self.overrides and not self.path:  # (a runtime without --scenario flies its artifact's own)
+            raise ValueError(f"scenario overrides {list(self.overrides)} without a scenario file: give --scenario")
         for item in self.overrides:
             parse_override(item)
         return self

@@ -218,3 +218,14 @@ def test_every_bench_default_is_its_benchmarks_own():
             p = params.get({"sim_s": "sim_seconds"}.get(f.name, f.name))
             if p is not None and p.default is not inspect.Parameter.empty and (name, f.name) not in shorter:
                 assert tuple(p.default) == f.default if isinstance(p.default, list) else p.default == f.default, (name, f.name)
+
+
+def test_scenario_overrides_without_a_scenario_file_are_refused(capsys):
+    """A runtime without --scenario flies its artifact's own scenario: a --set there would be dropped
+    unseen, so it is an error naming the overrides."""
+    from world_model.scenario import ScenarioRef
+
+    argv = ["runtime", "--policy", "policies/paper_mappo_tm.lbdpolicy", "--sysid", "1", "--set", "laser.efficiency=0.1"]
+    assert main(argv) == 2
+    assert "overrides ['laser.efficiency=0.1'] without a scenario file: give --scenario" in capsys.readouterr().err
+    assert ScenarioRef("", ()).validate() == ScenarioRef("", ())  # no file and nothing to override: the artifact's own
