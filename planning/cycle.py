@@ -358,13 +358,14 @@ def plan_fleet(
 def best_candidate(
     scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, cfg: CycleConfig = CycleConfig()
 ) -> FleetPlan:
-    """`plan_candidates(...)[0]`, flown whole, without flying the others to their end: each is flown in
-    rank order and given up once its deaths and peak so far reach the best one's final ones (both only
-    grow, and a tie keeps the earlier rank), so the plan and its figures are the same."""
+    """The finalist (`plan_candidates`) with the fewest dead UAVs, then the lowest peak AoI, flown in
+    the deterministic model (a tie keeps the better rank). Each is flown in rank order and given up
+    once its deaths and peak so far reach the best one's final ones: both only grow, so a finalist
+    given up could not have come first."""
     sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
     start = WorldModel.from_scenario(scenario).start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     best: FleetPlan | None = None
-    for plan in plan_candidates(scenario, sensor_pos_m, start, cfg, simulate=False):
+    for plan in plan_candidates(scenario, sensor_pos_m, start, cfg):
         beat = None if best is None else (best.simulated_deaths, best.simulated_peak_s)
         flown = simulate_plan(plan, scenario, sensor_pos_m, start, cfg, give_up_at=beat)
         if flown is not None:
@@ -379,11 +380,10 @@ def plan_candidates(
     sensor_pos_m: np.ndarray,
     start_pos_m: np.ndarray | None = None,
     cfg: CycleConfig = CycleConfig(),
-    simulate: bool = True,
 ) -> list[FleetPlan]:
-    """The `simulate_top` candidate plans flown in the deterministic model, best (fewest deaths,
-    then lowest peak) first; with `simulate=False` not flown, in the join formula's order (their
-    `simulated_*` fields stay unset: a caller that flies them its own way)."""
+    """The finalists, best ranked first: each ranking's (airborne start, start from the ground)
+    `simulate_top` best after refinement, not flown (their `simulated_*` fields stay unset):
+    `best_candidate` flies them, `planning.tours` flies their tours."""
     cfg.validate()
     model = WorldModel.from_scenario(scenario)
     sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
@@ -423,17 +423,8 @@ def plan_candidates(
             refined.append((s, -e, margin, name, cycle, table, per_uav))
         refined.sort(key=lambda r: r[:2])
         chosen += [r for r in refined[: cfg.simulate_top] if not any(r[3] == c[3] and np.array_equal(r[6], c[6]) for c in chosen)]
-    flown = []
-    for _, _, margin, name, cycle, table, per_uav in chosen:
-        plan = entries_plan(cycle, start, per_uav, table, scenario.uav.speed_mps, margin, name)
-        if not simulate:
-            flown.append(plan)
-            continue
-        peak, deaths = simulate_plan(plan, scenario, sensor_pos_m, start, cfg)
-        flown.append(dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=deaths))
-    if not simulate:
-        return flown
-    return sorted(flown, key=lambda p: (p.simulated_deaths, p.simulated_peak_s))  # stable: ties keep rank
+    v = scenario.uav.speed_mps
+    return [entries_plan(cycle, start, per_uav, table, v, margin, name) for _, _, margin, name, cycle, table, per_uav in chosen]
 
 
 def _energy_message(model: WorldModel, plan: FleetPlan) -> str:

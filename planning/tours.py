@@ -116,7 +116,6 @@ def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: T
                 sensor_pos_m,
                 start_pos_m,
                 CycleConfig(simulate_top=cfg.tour_plans, refine_top=max(8, cfg.tour_plans)),
-                simulate=False,
             )
         else:
             plans = [best_candidate(model.scenario, sensor_pos_m, start_pos_m)]

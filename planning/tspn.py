@@ -16,6 +16,7 @@ takes |d| (sin(45 deg - beta) + sin beta) / sin 45 deg metres of flight (up to 8
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import elkai
@@ -124,7 +125,7 @@ def _solve_tsp(d_m: np.ndarray, runs: int) -> list[int]:
     search asks for the same sub-tour many times (each rosette rotation and portal choice rebuilds
     its petals), and LKH is deterministic for one matrix."""
     d_cm = np.rint(d_m * 100.0).astype(np.int64)
-    key = (d_cm.tobytes(), len(d_cm), runs)
+    key = (hashlib.blake2b(d_cm.tobytes(), digest_size=32).digest(), len(d_cm), runs)  # 32 bytes, not the matrix
     if key not in _LKH_CACHE:
         if len(_LKH_CACHE) >= _LKH_CACHE_SIZE:
             del _LKH_CACHE[next(iter(_LKH_CACHE))]

@@ -4,7 +4,9 @@ A transport (sil/ or a real autopilot link) feeds it timestamped telemetry and a
 command per slot:
 
     rt = PolicyRuntime(load_artifact("policies/paper_mappo_tm.lbdpolicy", scenario), uav_index=0)
-    rt = PolicyRuntime(make_brain(PolicySpec.parse(policy), scenario, cfg), uav_index=0, cfg=cfg)  # any policy
+    rt = PolicyRuntime(make_brain(PolicySpec.parse(policy), scenario, cfg, plan="plan.json"), uav_index=0, cfg=cfg)
+    # any policy; a fleet policy or a planner flies a plan file (`lbdsil plan`) or, with
+    # make_brain(..., planner=planning.mission.SearchPlanner()), plans at its start
     rt.on_fix(t_s, pos_m)                       # position fixes (scenario frame: x east, y north)
     rt.on_battery(t_s, energy_j)
     rt.on_beacon(t_s, sensor_id, pos_m, age_s, ok, radio=True)   # heard directly

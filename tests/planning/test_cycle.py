@@ -134,11 +134,16 @@ def test_the_best_candidate_is_the_first_of_all_candidates_flown_whole(efficienc
     dead UAVs; three tied at (0 dead, 600 s), where the first keeps its rank; and distinct peaks."""
     import dataclasses
 
-    from planning.cycle import best_candidate, plan_candidates
+    from planning.cycle import best_candidate, plan_candidates, simulate_plan
 
     sc = make_scenario(f"laser.efficiency={efficiency}", "uav.initial_energy_fraction=0.5", "uav.count=2", "sensors.count=30")
-    layout = WorldModel.from_scenario(sc).sensor_layout()
-    every = plan_candidates(sc, layout)
+    model = WorldModel.from_scenario(sc)
+    layout = model.sensor_layout()
+    every = []
+    for plan in plan_candidates(sc, layout):  # each flown whole
+        peak, dead = simulate_plan(plan, sc, layout, model.start_pos_m, CycleConfig())
+        every.append(dataclasses.replace(plan, simulated_peak_s=peak, simulated_deaths=dead))
+    every.sort(key=lambda p: (p.simulated_deaths, p.simulated_peak_s))  # stable: a tie keeps the rank
     best = best_candidate(sc, layout)
     deaths, peaks = [p.simulated_deaths for p in every], [p.simulated_peak_s for p in every]
     assert len(every) == 3

@@ -216,13 +216,13 @@ def test_on_the_cycle_plans_tour_the_teacher_joins_and_flies_as_the_plan():
     every UAV flies its entry route whole (no decision before its entry sensor, whatever it serves
     on the way), passes its entry point, and the fleet keeps the plan's spacing, so the teacher is
     no worse than the plan it follows (the planner's own simulated peak)."""
-    from planning.cycle import plan_candidates
+    from planning.cycle import best_candidate
     from planning.tours import _plan_tours
 
     sc = make_scenario("sensors.layout_seed=202")
     model = WorldModel.from_scenario(sc)
     layout, start = np.asarray(model.sensor_layout(), float), np.asarray(model.start_pos_m, float)
-    plan = plan_candidates(sc, layout, start)[0]
+    plan = best_candidate(sc, layout, start)
     tour = _plan_tours(model, layout, start, TargetConfig(tour="cycle"))[0]
     np.testing.assert_array_equal(tour.entry_via_m[:, 0], plan.entries_m)
     env = BatchedEnv(sc, 1)
