@@ -214,6 +214,8 @@ def test_the_launchers_child_configs_read_back_exactly(tmp_path):
     r = runtime_config(cfg, "tcp/127.0.0.1:7447", 2, tmp_path)
     assert (r.runtime.waypoints, r.runtime.estimator.battery_sigma_j) == ("target", 300.0)
     assert r.resume_fraction == pytest.approx(0.45)  # failsafe + 0.15: no flapping at the threshold
+    low = replace(cfg, world=replace(SESSION_WORLD, world=WorldConfig(autopilot=AutopilotConfig(failsafe_fraction=0.05))))
+    assert runtime_config(low, "tcp/127.0.0.1:7447", 2, tmp_path).resume_fraction == 0.4  # the runtime's own, never lowered
     assert r.scenario == cfg.scenario  # a fleet policy takes the mission's scenario
     for c in (w, r):
         f = tmp_path / "c.json"
