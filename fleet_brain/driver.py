@@ -18,7 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
-from world_model.entities import EntityInputs, encode_entities
+from world_model.entities import EntityInputs, encode_entities, encode_tour_rank
 
 from .respace import respace
 from .targets import TargetConfig, TargetLayer
@@ -29,6 +29,10 @@ inside the charging area (`FleetDriver._respace`)."""
 
 
 class Chooser(Protocol):
+    """Picks the deciding UAVs' targets from their entity tokens. A chooser that reads nothing but
+    the tokens' `tour_rank` column (the tour teacher) says so with a class attribute
+    `reads = "tour_rank"`: the driver then hands it {"tour_rank": (B, U, S)} alone, the very column."""
+
     def reset(self, driver: FleetDriver) -> None:
         """Called at the start of an episode."""
 
@@ -115,6 +119,13 @@ class FleetDriver:
         )
         return encode_entities(inputs, rows=rows)
 
+    def tour_rank(self, pos_m, sensor_pos_m, sensor_ok, allowed, rows: np.ndarray | None = None) -> np.ndarray:
+        """The `tour_rank` column of `tokens` alone (B, U, S), from the same inputs."""
+        L = self.layer
+        entry = np.where(L.last_sensor < 0, self.entry_sensor, -1)
+        mask = self.open_mask(pos_m, sensor_pos_m, sensor_ok, allowed)
+        return encode_tour_rank(pos_m, sensor_pos_m, self.tour_pos, L.last_sensor, entry, mask, rows=rows)
+
     def open_mask(self, pos_m, sensor_pos_m, sensor_ok, allowed) -> np.ndarray:
         """(B, U, S) sensors worth flying to, energy aside: operational and not yet in reach; while
         the guard holds a UAV, what it allows."""
@@ -135,18 +146,11 @@ class FleetDriver:
         self.last_decide, self.last_allowed = decide, allowed
         if decide.any():
             # the tokens of the UAVs deciding in some env copy: every chooser reads only theirs
-            tok = self.tokens(
-                seen,
-                energy_j,
-                alive,
-                slot,
-                sensor_pos_m,
-                sensor_age_s,
-                sensor_ok,
-                allowed,
-                rows=np.flatnonzero(decide.any(axis=0)),
-            )
-            self.last_tokens = tok
+            rows = np.flatnonzero(decide.any(axis=0))
+            if getattr(self.chooser, "reads", "tokens") == "tour_rank":
+                tok = {"tour_rank": self.tour_rank(seen, sensor_pos_m, sensor_ok, allowed, rows=rows)}
+            else:
+                tok = self.tokens(seen, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed, rows=rows)
             chosen = self.chooser.choose(self, tok, allowed, decide)
             chosen = np.where(decide, chosen, 0)
             ok = np.take_along_axis(allowed, chosen[..., None], axis=-1)[..., 0]

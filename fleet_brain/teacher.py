@@ -31,12 +31,14 @@ class TourTeacher:
     the two leapfrog on as a pair, the gap behind them growing (docs/results.md, "Design rules,
     measured")."""
 
+    reads = "tour_rank"  # the one token column it decides on (`fleet_brain.driver.Chooser`)
+
     def reset(self, driver: FleetDriver) -> None:
         pass
 
     def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
         S = driver.S
-        rank = tokens["sensors"][..., _RANK]
+        rank = tokens["tour_rank"] if "tour_rank" in tokens else tokens["sensors"][..., _RANK]  # the same column
         # the next open sensor on the tour (rank 0); if the battery cannot afford it, charge first
         # (the UAV keeps its place on the tour instead of skipping ahead of its teammates)
         pick = np.where(rank.min(-1) < 1.0, np.argmin(rank, -1), S)

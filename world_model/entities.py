@@ -162,12 +162,7 @@ def encode_entities(x: EntityInputs, rows: np.ndarray | None = None) -> dict[str
         raise ValueError(f"rows must index the {U} UAVs, got {Iw.tolist()}")
     R = float(x.area_radius_m)
     own = _own_tokens(x, Iw, R)
-    dist_all = np.linalg.norm(x.sensor_pos_m[:, None, :, :] - x.uav_pos_m[:, :, None, :], axis=-1)  # (B,U,S)
-    # tour reference: the last sensor reached; before that the entry sensor (or the nearest one)
-    nearest_sensor = np.argmin(dist_all, axis=-1)
-    ref = np.where(x.last_sensor >= 0, x.last_sensor, np.where(x.entry_sensor >= 0, x.entry_sensor, nearest_sensor))
-    my_tour = np.take_along_axis(x.tour_pos, ref, axis=1)[:, Iw]  # (B,n)
-    ahead = (x.tour_pos[:, None, :] - my_tour[..., None]) % 1.0
+    dist_all, ref, my_tour, ahead = _tour_place(x.uav_pos_m, x.sensor_pos_m, x.tour_pos, x.last_sensor, x.entry_sensor, Iw)
     dx, dy, dist, lead = _sensor_geometry(x.sensor_pos_m, x.uav_pos_m, x.uav_alive, dist_all, Iw, R)
     sensors = np.stack(
         [
@@ -203,6 +198,30 @@ def encode_entities(x: EntityInputs, rows: np.ndarray | None = None) -> dict[str
         a[:, Iw] = v
         full[k] = a
     return full
+
+
+def encode_tour_rank(uav_pos_m, sensor_pos_m, tour_pos, last_sensor, entry_sensor, open_mask, rows=None) -> np.ndarray:
+    """(B,U,S) float32: the `tour_rank` column of `encode_entities`' sensor tokens alone, of the UAVs
+    in `rows` (zeros for the others), from the same arrays: what the tour teacher reads, without
+    the rest of the encoding."""
+    B, U, S = open_mask.shape
+    Iw = np.arange(U) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+    _, _, _, ahead = _tour_place(uav_pos_m, sensor_pos_m, tour_pos, last_sensor, entry_sensor, Iw)
+    rank = np.zeros((B, U, S), dtype=np.float32)
+    rank[:, Iw] = _tour_rank(ahead, last_sensor[:, Iw], open_mask[:, Iw])
+    return rank
+
+
+def _tour_place(uav_pos_m, sensor_pos_m, tour_pos, last_sensor, entry_sensor, Iw):
+    """dist_all (B,U,S), the tour reference ref (B,U) (the last sensor reached; before that the entry
+    sensor, or the nearest one), its tour fraction my_tour (B,n) and each sensor's fraction ahead of
+    it (B,n,S), for the UAVs Iw."""
+    dist_all = np.linalg.norm(sensor_pos_m[:, None, :, :] - uav_pos_m[:, :, None, :], axis=-1)
+    nearest_sensor = np.argmin(dist_all, axis=-1)
+    ref = np.where(last_sensor >= 0, last_sensor, np.where(entry_sensor >= 0, entry_sensor, nearest_sensor))
+    my_tour = np.take_along_axis(tour_pos, ref, axis=1)[:, Iw]
+    ahead = (tour_pos[:, None, :] - my_tour[..., None]) % 1.0
+    return dist_all, ref, my_tour, ahead
 
 
 def _own_tokens(x: EntityInputs, Iw: np.ndarray, R: float) -> np.ndarray:

@@ -44,6 +44,24 @@ def _fly(sc, chooser, num_envs=1, seed=0):
     return env, d, res
 
 
+class _OnWholeTokens(_Recorder):
+    """The teacher handed the whole tokens (as the imitation's student chooser hands them to it)."""
+
+    reads = "tokens"
+
+
+def test_the_teacher_decides_the_same_on_its_rank_column_alone_as_on_the_whole_tokens():
+    """The driver hands the tour teacher its one column (`reads = "tour_rank"`): the flight, every
+    choice and every figure are those of the teacher reading the whole tokens."""
+    sc = make_scenario("uav.count=3", "sensors.count=30", "time.episode_slots=300", "events.uav_lost=[[1, 120]]")
+    flights = [_fly(sc, chooser, num_envs=2) for chooser in (_Recorder(), _OnWholeTokens())]
+    (env_a, _, res_a), (env_b, _, res_b) = flights
+    assert flights[0][1].chooser.first == flights[1][1].chooser.first and len(flights[0][1].chooser.first) == 6
+    np.testing.assert_array_equal(env_a.world.uav_pos_m, env_b.world.uav_pos_m)
+    np.testing.assert_array_equal(res_a.info["peak_aoi_s"], res_b.info["peak_aoi_s"])
+    np.testing.assert_array_equal(env_a.world.sensor_age_s, env_b.world.sensor_age_s)
+
+
 def test_teacher_follows_the_shared_tour_from_its_entries_and_beats_the_wedge_tours():
     sc = make_scenario()
     rec = _Recorder()

@@ -10,6 +10,7 @@ from world_model.entities import (
     SENSOR_FEATURES,
     EntityInputs,
     encode_entities,
+    encode_tour_rank,
     tour_positions,
 )
 
@@ -148,6 +149,23 @@ def test_the_rows_of_a_few_uavs_are_exactly_those_of_the_whole_fleet():
         assert all(not v.any() for v in none.values())
     with pytest.raises(ValueError, match="rows must index the 2 UAVs"):
         encode_entities(EntityInputs(**d), rows=np.array([2]))
+
+
+def test_the_tour_rank_alone_is_the_tokens_column():
+    """What the tour teacher reads (`encode_tour_rank`) is the `tour_rank` column of the full tokens,
+    bit for bit, for the whole fleet and for a few rows (zeros elsewhere, as in the tokens)."""
+    rng = np.random.default_rng(9)
+    col = SENSOR_FEATURES.index("tour_rank")
+    for B, U, S in ((1, 16, 50), (3, 7, 30), (2, 2, 5)):
+        d = _random_fleet(rng, B, U, S)
+        d["tour_pos"][:, :2] = d["tour_pos"][:, 2:3]  # ties on the tour, and sensors at the reference itself
+        keys = ("uav_pos_m", "sensor_pos_m", "tour_pos", "last_sensor", "entry_sensor", "open_mask")
+        for rows in (None, np.sort(rng.choice(U, size=max(1, U // 3), replace=False))):
+            tokens = encode_entities(EntityInputs(**d), rows=rows)["sensors"][..., col]
+            alone = encode_tour_rank(*(d[k] for k in keys), rows=rows)
+            assert alone.dtype == tokens.dtype
+            np.testing.assert_array_equal(alone, tokens)
+        assert (tokens < 1.0).any() and (tokens == 1.0).any()  # open sensors ahead and the rest
 
 
 def test_bad_shapes_are_named():
