@@ -16,6 +16,9 @@ from .cycle_flight import CycleConfig, FleetPlan
 from .driver import FleetTour
 from .targets import TargetConfig
 
+PLANNERS = ("heuristic:cycle",)
+"""The planners a runtime flies by name (each flies its fleet plan: a plan file or planned at its start)."""
+
 
 class MissionPlanner(Protocol):
     def tour(self, model: WorldModel, targets: TargetConfig) -> FleetTour:

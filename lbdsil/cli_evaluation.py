@@ -238,10 +238,10 @@ def _print_evaluation(report: dict) -> None:
 def cmd_plan(args: argparse.Namespace) -> int:
     import time
 
+    from fleet_brain.mission import PLANNERS  # (not through policy_runtime.planner: filterpy, scipy.stats)
     from fleet_brain.plan_file import write_plan
     from planning.mission import SearchPlanner
     from policy_runtime.fleet_artifact import tour_settings
-    from policy_runtime.planner import PLANNERS
     from world_model import WorldModel
 
     planner = SearchPlanner()  # what every runtime planning at its start would compute

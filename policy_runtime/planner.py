@@ -16,13 +16,12 @@ import dataclasses
 import numpy as np
 
 from fleet_brain.cycle_flight import CycleConfig, FleetController, FleetPlan
-from fleet_brain.mission import MissionPlanner, no_plan_error
+from fleet_brain.mission import PLANNERS, MissionPlanner, no_plan_error
 from world_model import Scenario
 from world_model.physics import inside_area
 
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 
-PLANNERS = ("heuristic:cycle",)
 LOOKAHEAD_STEPS = 3
 """`RuntimeConfig.waypoints = "target"` (a free-running clock): each slot's compass move is sent as
 a waypoint this many moves ahead in its direction, so that the autopilot flies the whole slot at v.
