@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+import threading
 import types
 from collections.abc import Callable
 from typing import Any
@@ -31,6 +32,7 @@ MODES = ("numba", "python")
 
 _mode: str | None = None  # None: not taken yet (the first call takes the default)
 _kernels: list[Kernel] = []
+_PARALLEL_LOCK = threading.Lock()
 
 
 def numba_installed() -> bool:
@@ -86,6 +88,11 @@ class Kernel:
             global _mode
             _mode = current_mode()
             fn = self._fn = self.py_func if _mode == "python" else self.dispatcher()
+        if self.options.get("parallel"):
+            # numba's fallback threading layer (workqueue, where neither TBB nor OpenMP loads)
+            # aborts the process when two threads run parallel kernels at once: one at a time
+            with _PARALLEL_LOCK:
+                return fn(*args)
         return fn(*args)
 
     def dispatcher(self) -> Any:

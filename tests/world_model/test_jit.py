@@ -1,5 +1,6 @@
 """The numba shim: one implementation of every kernel, compiled or as plain Python, same results."""
 
+import os
 import subprocess
 import sys
 
@@ -144,3 +145,35 @@ def test_importing_and_running_kernels_as_python_loads_no_numba():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_parallel_kernels_from_several_threads_run_one_at_a_time():
+    """numba's fallback threading layer (workqueue) aborts a process whose threads run parallel
+    kernels at once; Kernel calls of a parallel=True kernel take a lock: three threads planning
+    join walks under workqueue finish, with the single thread's results."""
+    code = (
+        "import itertools, threading, numpy as np, numba\n"
+        "from fleet_brain.cycle_flight import arc_table\n"
+        "from planning.cycle import _fixed_point_entries\n"
+        "from world_model.geometry import octagonal_length\n"
+        "ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)\n"
+        "arc, pts, _, L = arc_table(np.stack([300 * np.cos(ang), 260 * np.sin(ang)], 1))\n"
+        "starts = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])\n"
+        "t = octagonal_length(pts[None] - starts[:, None]) / 5.0\n"
+        "orders, first = np.array(list(itertools.permutations(range(3)))), np.arange(0, len(arc), 3)\n"
+        "alone = _fixed_point_entries(arc, t, L, 5.0, orders, first)\n"
+        "assert numba.threading_layer() == 'workqueue'\n"
+        "out = []\n"
+        "def plan():\n"
+        "    for _ in range(5):\n"
+        "        out.append(_fixed_point_entries(arc, t, L, 5.0, orders, first))\n"
+        "threads = [threading.Thread(target=plan) for _ in range(3)]\n"
+        "[th.start() for th in threads]\n"
+        "[th.join() for th in threads]\n"
+        "assert len(out) == 15 and all(np.array_equal(o[0], alone[0]) and np.array_equal(o[1], alone[1]) for o in out)\n"
+        "print('ok')"
+    )
+    env = {**os.environ, "NUMBA_THREADING_LAYER": "workqueue"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "ok"
