@@ -26,6 +26,7 @@ from world_model.scenario import ring_start_positions
 
 from .fleet_net import FleetActor, FleetCritic
 from .fleet_rollout import TOKEN_KEYS, NetChooser, rollout
+from .ppo import clipped_surrogate, gae
 
 
 def sample_world(base: Scenario, ranges: WorldRanges, rng: np.random.Generator) -> tuple[Scenario, float, bool]:
@@ -205,15 +206,12 @@ class FleetTrainer:
             values = (
                 torch.stack([self.critic(*(seq[key][:, k] for key in TOKEN_KEYS), seq["h"][:, k]) for k in range(K)], 1) * valid
             )
-        adv = torch.zeros(N, K)
-        last = torch.zeros(N)
-        for k in range(K - 1, -1, -1):
-            nxt = values[:, k + 1] if k + 1 < K else torch.zeros(N)
-            nxt = torch.where(valid[:, k + 1] if k + 1 < K else torch.zeros(N, dtype=torch.bool), nxt, torch.zeros(N))
-            d = seq["discount"][:, k]
-            delta = seq["reward"][:, k] + d * nxt - values[:, k]
-            last = delta + d * cfg.gae_lambda * last * (d > 0)
-            adv[:, k] = last * valid[:, k]
+        # decisions are the steps (axis 1): each bootstraps from the next one, discounted by
+        # gamma^(slots it took); no bootstrap past a UAV's last decision
+        after = torch.cat([valid[:, 1:], torch.zeros(N, 1, dtype=torch.bool)], 1)
+        nxt = torch.where(after, torch.cat([values[:, 1:], torch.zeros(N, 1)], 1), torch.zeros(N, K))
+        d = seq["discount"]
+        adv = gae(seq["reward"].T, values.T, nxt.T, d.T, (d * cfg.gae_lambda * (d > 0)).T).T * valid
         ret = adv + values
         a_valid = adv[valid]
         adv = (adv - a_valid.mean()) / (a_valid.std() + 1e-8)
@@ -226,7 +224,7 @@ class FleetTrainer:
                 logp = logp_all.gather(-1, seq["action"][mb][..., None]).squeeze(-1)
                 ratio = torch.exp(logp - seq["logp"][mb])
                 a = adv[mb]
-                pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)[v].mean()
+                pg = -clipped_surrogate(ratio, a, cfg.clip)[v].mean()
                 p = logp_all.exp()
                 ent = -(torch.where(p > 0, p * logp_all, torch.zeros_like(p))).sum(-1)[v].mean()
                 loss = pg - cfg.entropy * ent

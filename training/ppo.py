@@ -65,18 +65,32 @@ class PPOConfig(LearnerConfig):
         return self
 
 
-def compute_gae(rewards: torch.Tensor, values: torch.Tensor, terminal: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
-    """Advantages (T, N). terminal[t] = the agent's episode ends after step t (no bootstrap)."""
-    T = rewards.shape[0]
+def gae(
+    rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, discount: torch.Tensor, lam_discount: torch.Tensor
+) -> torch.Tensor:
+    """Generalised advantages over the leading (step) axis, for steps of any length:
+    A_t = delta_t + lam_discount_t A_{t+1}, delta_t = r_t + discount_t next_values_t - values_t.
+    The per-slot learners pass discount gamma (0 where the episode ends) and lam_discount
+    gamma lambda (`compute_gae`); the fleet policy's semi-MDP gamma^(slots its decision took)."""
     adv = torch.zeros_like(rewards)
     last = torch.zeros_like(rewards[0])
-    for t in reversed(range(T)):
-        nonterm = (~terminal[t]).to(rewards.dtype)
-        next_v = values[t + 1] if t + 1 < T else torch.zeros_like(values[0])
-        delta = rewards[t] + gamma * next_v * nonterm - values[t]
-        last = delta + gamma * lam * nonterm * last
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + discount[t] * next_values[t] - values[t]
+        last = delta + lam_discount[t] * last
         adv[t] = last
     return adv
+
+
+def compute_gae(rewards: torch.Tensor, values: torch.Tensor, terminal: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """Advantages (T, N). terminal[t] = the agent's episode ends after step t (no bootstrap)."""
+    nonterm = (~terminal).to(rewards.dtype)
+    next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
+    return gae(rewards, values, next_values, gamma * nonterm, gamma * lam * nonterm)
+
+
+def clipped_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """PPO's clipped surrogate, eq. (14): min(r A, clip(r, 1 - eps, 1 + eps) A), per sample."""
+    return torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv)
 
 
 class ValueNorm(nn.Module):
@@ -217,7 +231,7 @@ class PPOLearner:
                 msum = m.sum().clamp(min=1.0)
                 ratio = torch.exp(logp - buf["logp"][tt, n])
                 a = adv[tt, n]
-                surr = torch.min(ratio * a, torch.clamp(ratio, 1 - cfg.clip, 1 + cfg.clip) * a)
+                surr = clipped_surrogate(ratio, a, cfg.clip)
                 entropy = (dist.entropy() * m).sum() / msum
                 policy_loss = -(surr * m).sum() / msum
                 self.actor_opt.zero_grad()

@@ -7,7 +7,7 @@ import torch
 from tests.conftest import make_scenario
 from training.mappo import Mappo, MappoConfig
 from training.mappo_tm import MappoTm, MappoTmConfig
-from training.ppo import chunk_length, compute_gae
+from training.ppo import chunk_length, clipped_surrogate, compute_gae, gae
 from world_model import BatchedEnv
 
 
@@ -41,6 +41,32 @@ def test_gae_single_step_by_hand():
     d1 = 2.0 - 0.25
     d0 = 1.0 + 0.9 * 0.25 - 0.5
     assert adv[:, 0].tolist() == pytest.approx([d0 + 0.9 * 0.5 * d1, d1])
+
+
+def test_gae_of_steps_of_different_lengths_by_hand():
+    """The fleet policy's semi-MDP: each decision discounted by gamma^(slots it took), lambda on top;
+    no bootstrap after the last one (discount 0)."""
+    gamma, lam = 0.99, 0.95
+    r, v = [1.0, -2.0, 0.5], [0.3, 0.2, 0.1]
+    slots = [4, 10]  # the first two decisions took 4 and 10 slots; the last ends the episode
+    disc = [gamma ** slots[0], gamma ** slots[1], 0.0]
+    nxt = [v[1], v[2], 0.0]
+    d2 = r[2] - v[2]
+    d1 = r[1] + disc[1] * v[2] - v[1]
+    d0 = r[0] + disc[0] * v[1] - v[0]
+    want = [d0 + disc[0] * lam * (d1 + disc[1] * lam * d2), d1 + disc[1] * lam * d2, d2]
+
+    def col(xs):
+        return torch.tensor(xs, dtype=torch.float64)[:, None]
+
+    got = gae(col(r), col(v), col(nxt), col(disc), col([x * lam for x in disc]))
+    assert got[:, 0].tolist() == pytest.approx(want, abs=1e-12)
+
+
+def test_the_clipped_surrogate_is_eq_14():
+    ratio, adv = torch.tensor([0.5, 1.1, 1.5, 0.7]), torch.tensor([1.0, 1.0, 1.0, -1.0])
+    # r A unless r leaves [0.8, 1.2] in the direction that would raise the objective
+    assert clipped_surrogate(ratio, adv, 0.2).tolist() == pytest.approx([0.5, 1.1, 1.2, -0.8])
 
 
 def test_chunk_length_divides_the_episode():
