@@ -15,10 +15,9 @@ from world_model import Scenario
 def bench_fleet(scenario: Scenario, iterations: int, seed: int) -> list[dict]:
     """The fleet policy's trainer, imitation and PPO iterations timed apart. Worlds are drawn from
     the default ranges (2-8 UAVs, 30-100 sensors): a decision is one UAV choosing its next target."""
-    from training.fleet_train import FleetTrainConfig, FleetTrainer
-
-    cfg = FleetTrainConfig(imitation_iters=iterations, ppo_iters=iterations)
-    tr = FleetTrainer(scenario, cfg, seed)
+    spec = registry.get("fleet")
+    cfg = spec.config_cls(imitation_iters=iterations, ppo_iters=iterations)
+    tr = spec.learner_cls(scenario, cfg, seed)
     tr.imitation_step()  # compile and warm up the encoder and the tour solver
     out = []
     for phase, step in (("imitation", tr.imitation_step), ("ppo", tr.ppo_step)):
@@ -47,7 +46,7 @@ def bench_fleet(scenario: Scenario, iterations: int, seed: int) -> list[dict]:
 def bench_train(scenario: Scenario, algos: list[str], iterations: int = 2, seed: int = 0) -> dict:
     results = []
     for algo in algos:
-        if algo == "fleet":
+        if registry.get(algo).capabilities.target_level:
             results += bench_fleet(scenario, iterations, seed)
             continue
         learner, cfg = registry.make_learner(algo, scenario, None, seed)

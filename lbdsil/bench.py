@@ -23,15 +23,12 @@ def positive_ints(text: str) -> list[int]:
 
 
 def algo_list(text: str, known: frozenset = frozenset(registry.names())) -> list[str]:
+    """Comma-separated registry names (the fleet trainer's included: `bench train` times it too)."""
     algos = [a.strip() for a in text.split(",") if a.strip()]
     bad = [a for a in algos if a not in known]
     if bad or not algos:
         raise argparse.ArgumentTypeError(f"unknown algorithm(s) {bad or text!r}: choose from {', '.join(sorted(known))}")
     return algos
-
-
-def _bench_algos(text: str) -> list[str]:
-    return algo_list(text, frozenset({*registry.names(), "fleet"}))
 
 
 @dataclass(frozen=True)
@@ -80,7 +77,7 @@ class EnvBench(_Bench):
 class TrainBench(_Bench):
     scenario: ScenarioRef = field(default_factory=ScenarioRef)
     """The scenario: TOML file and overrides."""
-    algo: tuple[str, ...] = field(default=tuple(registry.names()), metadata={"type": _bench_algos, "csv": True})
+    algo: tuple[str, ...] = field(default=registry.names(target_level=False), metadata={"type": algo_list, "csv": True})
     """Comma-separated algorithms (fleet: the fleet policy's trainer)."""
     iterations: int = 2
     """Timed iterations per algorithm."""

@@ -41,8 +41,8 @@ from .train import TrainConfig
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    algos: tuple[str, ...] = field(default=names(), metadata={"csv": True, "metavar": "ALGO,ALGO,..."})
-    """Algorithms to compare (training.registry names; default: all)."""
+    algos: tuple[str, ...] = field(default=names(target_level=False), metadata={"csv": True, "metavar": "ALGO,ALGO,..."})
+    """Algorithms to compare (training.registry names; default: all but the target-level fleet trainer)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Seeds per algorithm."""
     env_steps: int = 6_000_000
@@ -90,8 +90,9 @@ class ExperimentConfig:
             raise ValueError(f"env_steps = {self.env_steps}: must be >= 1")
         if not self.algos or not self.seeds:
             raise ValueError("give at least one algorithm and one seed")
-        for algo in self.algos:
-            get(algo)  # an unknown name fails here, not in a training process after other runs
+        for algo in self.algos:  # an unknown name fails here, not in a training process after other runs
+            if get(algo).capabilities.target_level:
+                raise ValueError(f"algos: {algo} is trained with lbdsil fleet-train, not in an experiment")
         if self.warm_start and (bad := sorted({a for a in self.algos if not get(a).capabilities.warm_start})):
             raise ValueError(f"warm_start works with {' and '.join(names(warm_start=True))} only, not {bad}")
         if self.warm_start_rounds < 1:

@@ -8,9 +8,11 @@ Adding an algorithm touches two files only:
 2. one `AlgorithmSpec` entry in `ALGORITHMS` below, stating its capabilities.
 
 Everything else reads this module: the CLI's algorithm choices and defaults and the experiment's
-algorithm list (`names()`), the warm-start checks (`names(warm_start=True)`,
+algorithm list (`names(target_level=False)`), the warm-start checks (`names(warm_start=True)`,
 `get(name).capabilities`), the benchmarks. Never branch on an algorithm's name or probe a learner
-with hasattr: add a field to `Capabilities` instead.
+with hasattr: add a field to `Capabilities` instead. The fleet policy's trainer ("fleet") is here
+too, as a `target_level` learner: it has its own loop (`lbdsil fleet-train`), not the `Learner`
+protocol, and `make_learner` refuses it.
 
 Learner and config classes are given as "module:Class" and imported on first use, so that listing
 the algorithms (the CLI builds its parser from `names()`) loads neither torch nor the simulator.
@@ -41,6 +43,13 @@ class Capabilities:
     warm_start: bool
     """Supports the imitation (DAgger) warm start before training, training/imitation.py (the
     learner is a training.learner.ChunkedLearner)."""
+    target_level: bool
+    """Decides each UAV's next target (a sensor or the charging area) when it arrives, with the
+    entity network, over a new world (fleet, field, start) every iteration: the fleet policy,
+    trained by `lbdsil fleet-train` (training/fleet_train.py, its own loop: imitation of the tour
+    teacher, then semi-MDP PPO from the shared pieces of training/ppo.py). False: a compass move
+    per UAV and slot on one scenario's env, through the `Learner` protocol (`lbdsil train`,
+    `experiment`)."""
 
 
 @dataclass(frozen=True)
@@ -77,29 +86,36 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             "mappo-tm",
             "training.mappo_tm:MappoTm",
             "training.mappo_tm:MappoTmConfig",
-            Capabilities(on_policy=True, recurrent=True, warm_start=True),
+            Capabilities(on_policy=True, recurrent=True, warm_start=True, target_level=False),
             "MAPPO with temporal memory (LSTM actor) and the coordinated value (paper Sec. IV-F)",
         ),
         AlgorithmSpec(
             "mappo",
             "training.mappo:Mappo",
             "training.mappo:MappoConfig",
-            Capabilities(on_policy=True, recurrent=False, warm_start=True),
+            Capabilities(on_policy=True, recurrent=False, warm_start=True, target_level=False),
             "MAPPO (Yu et al. 2022): feed-forward actor, centralised critic V(s)",
         ),
         AlgorithmSpec(
             "matd3",
             "training.matd3:Matd3",
             "training.matd3:Matd3Config",
-            Capabilities(on_policy=False, recurrent=False, warm_start=False),
+            Capabilities(on_policy=False, recurrent=False, warm_start=False, target_level=False),
             "MATD3 (Ackermann et al. 2019): twin critics, delayed actor, target smoothing",
         ),
         AlgorithmSpec(
             "maddpg",
             "training.maddpg:Maddpg",
             "training.maddpg:MaddpgConfig",
-            Capabilities(on_policy=False, recurrent=False, warm_start=False),
+            Capabilities(on_policy=False, recurrent=False, warm_start=False, target_level=False),
             "MADDPG (Lowe et al. 2017) with Gumbel-softmax actors",
+        ),
+        AlgorithmSpec(
+            "fleet",
+            "training.fleet_train:FleetTrainer",
+            "training.fleet_train:FleetTrainConfig",
+            Capabilities(on_policy=True, recurrent=True, warm_start=False, target_level=True),
+            "the fleet policy: entity encoder, LSTM over decisions, pointer head; DAgger on the tour teacher, then PPO",
         ),
     )
 }
@@ -130,5 +146,7 @@ def make_learner(algo: str, scenario: Scenario, config: dict | None = None, seed
     from world_model.scenario import build_dataclass
 
     spec = get(algo)
+    if spec.capabilities.target_level:
+        raise ValueError(f"{algo} learns target-level decisions over drawn worlds: train it with lbdsil fleet-train")
     cfg = build_dataclass(spec.config_cls, config or {}, prefix=algo).validate()
     return spec.learner_cls(BatchedEnv(scenario, cfg.num_envs), cfg, seed), cfg

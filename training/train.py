@@ -32,7 +32,7 @@ from .learner import load_checkpoint, save_checkpoint
 @dataclass(frozen=True)
 class TrainConfig:
     algo: str = field(metadata={"metavar": "ALGO"})
-    """Algorithm name, one of training.registry.names()."""
+    """Algorithm name, one of training.registry.names(target_level=False)."""
     scenario: ScenarioRef = field(default_factory=ScenarioRef)
     """The scenario: TOML file and overrides."""
     algo_overrides: tuple[str, ...] = field(default=(), metadata={"flag": "--algo-set", "metavar": "KEY=VALUE"})
@@ -62,7 +62,8 @@ class TrainConfig:
     """DAgger rounds of the warm start."""
 
     def validate(self) -> TrainConfig:
-        registry.get(self.algo)
+        if registry.get(self.algo).capabilities.target_level:
+            raise ValueError(f"algo = {self.algo!r}: a target-level learner, trained with lbdsil fleet-train")
         self.scenario.validate()
         if self.env_steps < 1:
             raise ValueError(f"env_steps = {self.env_steps}: must be >= 1")

@@ -12,7 +12,7 @@ from evaluation.heuristics import make_heuristic
 from tests.conftest import PAPER_TOML, make_scenario
 from training.learner import load_checkpoint
 from training.loading import load_policy
-from training.registry import ALGORITHMS, make_learner
+from training.registry import make_learner, names
 from training.train import TrainConfig, run
 from world_model.scenario import ScenarioRef
 
@@ -25,7 +25,7 @@ SMALL_ALGO = {
 }
 
 
-@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+@pytest.mark.parametrize("algo", sorted(names(target_level=False)))  # the fleet trainer: test_fleet.py
 def test_each_algorithm_updates_with_finite_losses(algo):
     learner, _ = make_learner(algo, make_scenario(*SMALL), SMALL_ALGO[algo], seed=0)
     before = [p.detach().clone() for p in learner.actor.parameters()]

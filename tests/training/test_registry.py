@@ -30,19 +30,43 @@ def _learner(name: str, *overrides: str):
     return learner
 
 
-def test_the_registry_lists_the_four_algorithms_with_consistent_specs():
-    assert registry.names() == ("mappo-tm", "mappo", "matd3", "maddpg")
+def test_the_registry_lists_the_four_algorithms_and_the_fleet_trainer_with_consistent_specs():
+    assert registry.names() == ("mappo-tm", "mappo", "matd3", "maddpg", "fleet")
+    assert registry.names(target_level=False) == ("mappo-tm", "mappo", "matd3", "maddpg")
     assert tuple(registry.ALGORITHMS) == registry.names()
-    for name in registry.names():
+    for name in registry.names(target_level=False):
         spec = registry.get(name)
         assert spec.name == name and spec.learner_cls.name == name  # checkpoints store the learner's name
-        assert spec.description and "\n" not in spec.description
+    for name in registry.names():
+        assert registry.get(name).description and "\n" not in registry.get(name).description
     assert registry.names(warm_start=True) == ("mappo-tm", "mappo")
     assert registry.names(on_policy=False) == ("matd3", "maddpg")
-    assert registry.names(recurrent=True, on_policy=True) == ("mappo-tm",)
+    assert registry.names(recurrent=True, on_policy=True) == ("mappo-tm", "fleet")
 
 
-@pytest.mark.parametrize("name", registry.names())
+def test_the_fleet_trainer_is_the_registrys_target_level_learner():
+    """`fleet` names the fleet policy's trainer and its config; the per-slot paths refuse it, naming
+    the command that trains it."""
+    from lbdsil.cli import main
+    from training.experiment import ExperimentConfig
+    from training.fleet_train import FleetTrainConfig, FleetTrainer
+    from training.train import TrainConfig
+
+    spec = registry.get("fleet")
+    assert (spec.learner_cls, spec.config_cls) == (FleetTrainer, FleetTrainConfig)
+    caps = spec.capabilities
+    assert caps.target_level and caps.on_policy and caps.recurrent and not caps.warm_start
+    assert registry.names(target_level=True) == ("fleet",)
+    with pytest.raises(ValueError, match="train it with lbdsil fleet-train"):
+        registry.make_learner("fleet", make_scenario(*SMALL))
+    with pytest.raises(ValueError, match="trained with lbdsil fleet-train"):
+        TrainConfig(algo="fleet").validate()
+    with pytest.raises(ValueError, match="fleet is trained with lbdsil fleet-train"):
+        ExperimentConfig(algos=("mappo", "fleet")).validate()
+    assert main(["train", "--algo", "fleet", "--out", "/nonexistent/never-written"]) == 2
+
+
+@pytest.mark.parametrize("name", registry.names(target_level=False))
 def test_capabilities_match_what_the_learner_does(name):
     caps = registry.get(name).capabilities
     learner = _learner(name)
@@ -67,7 +91,7 @@ def test_warm_start_capable_learners_can_be_warm_started(name):
 
 
 def test_unknown_names_are_clear_errors():
-    with pytest.raises(ValueError, match=r"unknown algorithm 'ppo2': choose one of mappo-tm, mappo, matd3, maddpg"):
+    with pytest.raises(ValueError, match=r"unknown algorithm 'ppo2': choose one of mappo-tm, mappo, matd3, maddpg, fleet"):
         registry.get("ppo2")
     with pytest.raises(ValueError, match="unknown algorithm 'ppo2'"):
         registry.make_learner("ppo2", make_scenario(*SMALL))
@@ -77,12 +101,12 @@ def test_unknown_names_are_clear_errors():
 
     with pytest.raises(ValueError, match="unknown algorithm 'ppo2'"):
         ExperimentConfig(algos=("mappo", "ppo2")).validate()
-    assert ExperimentConfig().algos == registry.names()
+    assert ExperimentConfig().algos == registry.names(target_level=False)
     with pytest.raises(ValueError, match=r"warm_start works with mappo-tm and mappo only, not \['maddpg', 'matd3'\]"):
         ExperimentConfig(algos=("matd3", "mappo", "maddpg", "matd3"), warm_start="heuristic:lead").validate()
 
 
-CONFIGS = [LearnerConfig, PPOConfig, OffPolicyConfig, *(registry.get(n).config_cls for n in registry.names())]
+CONFIGS = [LearnerConfig, PPOConfig, OffPolicyConfig, *(registry.get(n).config_cls for n in registry.names(target_level=False))]
 BASE_BAD = [
     ("num_envs", 0, "num_envs = 0: must be >= 1"),
     ("hidden", -2, "hidden = -2: must be >= 1"),
