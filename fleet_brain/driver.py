@@ -49,6 +49,7 @@ class FleetDriver:
         self.B, self.U, self.S = num_envs, model.n_uav, model.n_sensor
         self.confirm_served = False  # a runtime on estimates waits for the age table (`TargetLayer.decide_mask`)
         self.respaced = 0  # re-spacings in this episode (env copies x changes of the fleet)
+        self.last_tokens: dict = {}  # the tokens the chooser was last given (of the UAVs deciding then)
         g = self.layer.guard
         self.geometry = dict(
             center_m=model.center_m,
@@ -151,6 +152,7 @@ class FleetDriver:
                 tok = {"tour_rank": self.tour_rank(seen, sensor_pos_m, sensor_ok, allowed, rows=rows)}
             else:
                 tok = self.tokens(seen, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok, allowed, rows=rows)
+            self.last_tokens = tok  # (a runtime's decision log compares its chooser with the tour rule)
             chosen = self.chooser.choose(self, tok, allowed, decide)
             chosen = np.where(decide, chosen, 0)
             ok = np.take_along_axis(allowed, chosen[..., None], axis=-1)[..., 0]

@@ -94,6 +94,7 @@ class FleetBrain:
             self.backend = self.chooser.actor.name
         self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
         self.driver = FleetDriver(self.model, 1, self.targets)
+        self._rule = TourTeacher()
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
         # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)
         self.driver.confirm_served = cfg.waypoints == "target"
@@ -214,7 +215,12 @@ class FleetBrain:
 
     def choose(self, t_s: float, slot: int) -> Command:
         cmd = self._command(t_s, slot)
-        return replace(cmd, decided=DECIDE_CAUSES[int(self.driver.layer.cause[0, self.uav])])
+        L, u = self.driver.layer, self.uav
+        rule = None
+        if L.cause[0, u]:  # it decided: what the tour rule picks on the same tokens
+            d = self.driver
+            rule = int(self._rule.choose(d, d.last_tokens, d.last_allowed, d.last_decide)[0, u])
+        return replace(cmd, decided=DECIDE_CAUSES[int(L.cause[0, u])], fleet_target=int(L.target[0, u]), rule_target=rule)
 
     def _command(self, t_s: float, slot: int) -> Command:
         age, ok = self._picture(t_s)

@@ -369,6 +369,8 @@ class Pilot:
                         "latency_us": round(self.latency_us[-1], 1),
                     }
                     | ({"decided": cmd.decided} if cmd.decided else {})
+                    | ({"fleet_target": cmd.fleet_target} if cmd.fleet_target is not None else {})
+                    | ({"rule_target": cmd.rule_target} if cmd.rule_target is not None else {})
                 )
                 + "\n"
             )

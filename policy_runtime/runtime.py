@@ -114,6 +114,12 @@ class Command:
     decided: str = ""
     """Fleet runtimes: why the UAV took a new target in this slot (`fleet_brain.targets.DECIDE_CAUSES`;
     "" = it kept its target), for the decision log."""
+    fleet_target: int | None = None
+    """Fleet runtimes: the target the UAV flies to (a sensor index; the sensor count = the charging
+    area), for the decision log."""
+    rule_target: int | None = None
+    """Fleet runtimes, in a slot the UAV decided: the target the tour teacher's rule picks on the same
+    tokens (where a network's `fleet_target` differs, the network overruled the rule), for the log."""
 
 
 class Brain(Protocol):

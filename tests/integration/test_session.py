@@ -3,6 +3,7 @@
 Every process a test starts is stopped by it (also on failure); all traffic is on 127.0.0.1.
 """
 
+import itertools
 import json
 import math
 import os
@@ -456,6 +457,16 @@ def test_lockstep_session_of_a_fleet_policy_equals_evaluate(tmp_path):
     assert summary["lockstep_timeouts"] == 0 and summary["slots"] == 600
     rows = decisions(tmp_path / "run" / "runtime-3.jsonl")
     assert len(rows) == 600 and {r["reason"] for r in rows} <= {"policy", "geofence"}
+    # the decision log names every slot's target (a sensor, 40 = the charging area) and why it changed
+    targets = [r["fleet_target"] for r in rows]
+    assert set(targets) <= set(range(41)) and len(set(targets)) >= 2
+    changed = [r for a, r in itertools.pairwise(rows) if r["fleet_target"] != a["fleet_target"]]
+    assert changed and all(r.get("decided") for r in changed), changed[:3]
+    # ... and, where it decided, what the tour rule picks on the same tokens (this untrained network
+    # follows it nowhere in particular: the two are compared, not assumed equal)
+    decided = [r for r in rows if r.get("decided")]
+    assert decided and all(0 <= r["rule_target"] <= 40 for r in decided)
+    assert all("rule_target" not in r for r in rows if not r.get("decided"))
     # the tour was planned once by the launcher; the runtimes flew it from plan.json, without numba
     assert (tmp_path / "run" / "plan.json").is_file()
     status = summary["runtimes"]["3"]
@@ -497,6 +508,9 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
         assert 3.5 * n <= feed["frames"] / 120 <= 4.5 * n and feed["bad_frames"] == 0, feed
         assert status["targets_sent"] >= 100 and status["slot"] == 119
     assert (tmp_path / "run" / "plan.json").is_file()
+    # the shipped network picks what its tour rule picks, decision by decision, in this session too
+    decided = [r for u in range(1, n + 1) for r in decisions(tmp_path / "run" / f"runtime-{u}.jsonl") if r.get("decided")]
+    assert len(decided) >= 2 * n and all(r["rule_target"] == r["fleet_target"] for r in decided)
 
 
 def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does(tmp_path):
