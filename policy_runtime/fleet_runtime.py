@@ -216,11 +216,19 @@ class FleetBrain:
     def choose(self, t_s: float, slot: int) -> Command:
         cmd = self._command(t_s, slot)
         L, u = self.driver.layer, self.uav
-        rule = None
+        rule, mates = None, ()
         if L.cause[0, u]:  # it decided: what the tour rule picks on the same tokens
             d = self.driver
             rule = int(self._rule.choose(d, d.last_tokens, d.last_allowed, d.last_decide)[0, u])
-        return replace(cmd, decided=DECIDE_CAUSES[int(L.cause[0, u])], fleet_target=int(L.target[0, u]), rule_target=rule)
+            # replica teammates deciding in the same slot: a lower index's pick is not this UAV's to take
+            mates = tuple((int(k) + 1, int(L.target[0, k])) for k in np.flatnonzero(d.last_decide[0]) if k != u)
+        return replace(
+            cmd,
+            decided=DECIDE_CAUSES[int(L.cause[0, u])],
+            fleet_target=int(L.target[0, u]),
+            rule_target=rule,
+            mates_deciding=mates,
+        )
 
     def _command(self, t_s: float, slot: int) -> Command:
         age, ok = self._picture(t_s)

@@ -371,6 +371,7 @@ class Pilot:
                     | ({"decided": cmd.decided} if cmd.decided else {})
                     | ({"fleet_target": cmd.fleet_target} if cmd.fleet_target is not None else {})
                     | ({"rule_target": cmd.rule_target} if cmd.rule_target is not None else {})
+                    | ({"mates_deciding": [list(m) for m in cmd.mates_deciding]} if cmd.mates_deciding else {})
                 )
                 + "\n"
             )

@@ -120,6 +120,10 @@ class Command:
     rule_target: int | None = None
     """Fleet runtimes, in a slot the UAV decided: the target the tour teacher's rule picks on the same
     tokens (where a network's `fleet_target` differs, the network overruled the rule), for the log."""
+    mates_deciding: tuple[tuple[int, int], ...] = ()
+    """Fleet runtimes, in a slot the UAV decided: (sysid, target) of each teammate that decided in
+    the same slot in this runtime's replica of the fleet (two deciding at once take different
+    sensors, the lower sysid first), for the log."""
 
 
 class Brain(Protocol):

@@ -509,8 +509,14 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
         assert status["targets_sent"] >= 100 and status["slot"] == 119
     assert (tmp_path / "run" / "plan.json").is_file()
     # the shipped network picks what its tour rule picks, decision by decision, in this session too
-    decided = [r for u in range(1, n + 1) for r in decisions(tmp_path / "run" / f"runtime-{u}.jsonl") if r.get("decided")]
+    logs = {u: decisions(tmp_path / "run" / f"runtime-{u}.jsonl") for u in range(1, n + 1)}
+    decided = [r for rows in logs.values() for r in rows if r.get("decided")]
     assert len(decided) >= 2 * n and all(r["rule_target"] == r["fleet_target"] for r in decided)
+    # a teammate a replica saw deciding in the same slot decided then, on that target (lockstep:
+    # every replica is the fleet itself)
+    real = {(u, r["slot"]): r["fleet_target"] for u, rows in logs.items() for r in rows if r.get("decided")}
+    seen = [(k, r["slot"], t) for r in decided for k, t in r.get("mates_deciding", [])]
+    assert seen and all(real.get((k, slot)) == t for k, slot, t in seen), seen[:5]
 
 
 def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does(tmp_path):
