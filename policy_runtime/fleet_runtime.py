@@ -216,7 +216,8 @@ class FleetBrain:
     def choose(self, t_s: float, slot: int) -> Command:
         cmd = self._command(t_s, slot)
         L, u = self.driver.layer, self.uav
-        rule, mates = None, ()
+        rule: int | None = None
+        mates: tuple[tuple[int, int], ...] = ()
         if L.cause[0, u]:  # it decided: what the tour rule picks on the same tokens
             d = self.driver
             rule = int(self._rule.choose(d, d.last_tokens, d.last_allowed, d.last_decide)[0, u])

@@ -72,6 +72,38 @@ def peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 
 
+def _plain(o):
+    """A numpy scalar or array as its Python value (json's fallback): a field of a numpy type must not
+    stop the decision log, let alone the runtime."""
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    return repr(o)
+
+
+def decision_record(cmd: Command, now_s: float, battery_fraction: float, latency_us: float) -> str:
+    """One line of the decision log (JSON): the command of a slot, and for fleet runtimes why and what
+    the UAV decided."""
+    row = {
+        "slot": cmd.slot,
+        "t_s": now_s,
+        "kind": cmd.kind,
+        "action": cmd.action,
+        "reason": cmd.reason,
+        "target_m": None if cmd.target_m is None else [round(float(v), 4) for v in cmd.target_m],
+        "battery_fraction": None if math.isnan(battery_fraction) else round(battery_fraction, 4),
+        "latency_us": round(latency_us, 1),
+    }
+    if cmd.decided:
+        row["decided"] = cmd.decided
+    if cmd.fleet_target is not None:
+        row["fleet_target"] = cmd.fleet_target
+    if cmd.rule_target is not None:
+        row["rule_target"] = cmd.rule_target
+    if cmd.mates_deciding:
+        row["mates_deciding"] = [list(m) for m in cmd.mates_deciding]
+    return json.dumps(row, default=_plain)
+
+
 class Pilot:
     """The runtime's side of one vehicle: telemetry (`TelemetryDecoder`), the startup and failsafe
     sequence (`Mission`) and the decisions of the runtime brain, one per slot."""
@@ -355,26 +387,7 @@ class Pilot:
             self._target(cmd)
         self.latency_us.append((time.perf_counter_ns() - start) / 1000.0)
         if self.log:
-            bf = self.v.battery_fraction
-            self.log.write(
-                json.dumps(
-                    {
-                        "slot": slot,
-                        "t_s": now_s,
-                        "kind": cmd.kind,
-                        "action": cmd.action,
-                        "reason": cmd.reason,
-                        "target_m": None if cmd.target_m is None else [round(float(v), 4) for v in cmd.target_m],
-                        "battery_fraction": None if math.isnan(bf) else round(bf, 4),
-                        "latency_us": round(self.latency_us[-1], 1),
-                    }
-                    | ({"decided": cmd.decided} if cmd.decided else {})
-                    | ({"fleet_target": cmd.fleet_target} if cmd.fleet_target is not None else {})
-                    | ({"rule_target": cmd.rule_target} if cmd.rule_target is not None else {})
-                    | ({"mates_deciding": [list(m) for m in cmd.mates_deciding]} if cmd.mates_deciding else {})
-                )
-                + "\n"
-            )
+            self.log.write(decision_record(cmd, now_s, self.v.battery_fraction, self.latency_us[-1]) + "\n")
 
     def _target(self, cmd: Command) -> None:
         if cmd.target_m is None:

@@ -171,3 +171,44 @@ def test_a_teammates_signed_frames_replayed_onto_this_vehicles_key_are_left_out(
     assert len(feed.parse(copies, sysid=2)) == 2
     assert feed.parse(copies, sysid=2) == [] and feed.counters["rejected_replay"] == 2
     assert pilot.handle_sample(own) == [] and pilot.counters["rejected_replay"] == 5
+
+
+def test_a_decision_log_line_takes_numpy_values_and_names_what_the_fleet_decided():
+    """The decision log is written in the control loop: a field that happens to be a numpy integer
+    (a replica's index, a target read from an array) is written as its number, never raised."""
+    import json
+
+    import numpy as np
+
+    from policy_runtime.pilot import decision_record
+    from policy_runtime.runtime import Command
+
+    cmd = Command(
+        7,
+        "move",
+        np.array([1.23456, -2.0]),
+        80.0,
+        np.int64(3),
+        "policy",
+        decided="served",
+        fleet_target=np.int64(12),
+        rule_target=12,
+        mates_deciding=((np.int64(2), np.int64(40)),),
+    )
+    row = json.loads(decision_record(cmd, 7.0, 0.51234, 812.345))
+    assert row == {
+        "slot": 7,
+        "t_s": 7.0,
+        "kind": "move",
+        "action": 3,
+        "reason": "policy",
+        "target_m": [1.2346, -2.0],
+        "battery_fraction": 0.5123,
+        "latency_us": 812.3,
+        "decided": "served",
+        "fleet_target": 12,
+        "rule_target": 12,
+        "mates_deciding": [[2, 40]],
+    }
+    plain = json.loads(decision_record(Command(8, "hold", None, 80.0, None, "takeoff"), 8.0, float("nan"), 1.0))
+    assert plain["target_m"] is None and plain["battery_fraction"] is None and "decided" not in plain

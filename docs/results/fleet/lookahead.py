@@ -102,11 +102,11 @@ def driver_rank_column() -> int:
     return SENSOR_FEATURES.index("tour_rank")
 
 
-def fly(scenario: Scenario, chooser) -> dict:
+def fly(scenario: Scenario, chooser, seed: int = 0) -> dict:
     """One episode of the scenario's layout with this chooser on the tour teacher's tour."""
     model = WorldModel.from_scenario(scenario)
     st = SlotStepper(model)
-    w = st.reset(st.layouts_for(1, 0), seed=0)
+    w = st.reset(st.layouts_for(1, 0), seed=seed)
     driver = FleetDriver(model, 1, TEACHER_TARGETS)
     driver.reset_tours(layout_tours(model, w.sensor_pos_m, w.uav_pos_m, TEACHER_TARGETS), chooser)
     peak_slot = 0
@@ -131,24 +131,27 @@ def fly(scenario: Scenario, chooser) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="scenarios/paper.toml")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="scenario overrides, as evaluate's")
+    ap.add_argument("--seed", type=int, default=0, help="the episode's seed (wind direction and gusts)")
     ap.add_argument("--layout-seeds", default="0,101,102,103")
     ap.add_argument("--candidates", type=int, default=3, help="the rule's best sensors tried per decision")
     ap.add_argument("--horizon", type=int, default=600, help="slots flown on with the rule per trial (600: to the end)")
     a = ap.parse_args()
-    base = load_scenario(a.scenario)
+    base = load_scenario(a.scenario, a.set)
     rows = []
     for seed in (int(s) for s in a.layout_seeds.split(",")):
         sc = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, layout_seed=seed)).validate()
         t0 = time.perf_counter()
-        rule = fly(sc, TourTeacher())
+        rule = fly(sc, TourTeacher(), a.seed)
         look = Lookahead(a.candidates, a.horizon)
-        ahead = fly(sc, look)
+        ahead = fly(sc, look, a.seed)
         row = {"layout_seed": seed, "rule": rule, "lookahead": ahead, "decisions_searched": look.tried}
         row |= {"decisions_changed": look.changed, "wall_s": round(time.perf_counter() - t0, 1)}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)
     mean = {k: float(np.mean([r[k]["peak_aoi_s"] for r in rows])) for k in ("rule", "lookahead")}
-    print(json.dumps({"candidates": a.candidates, "horizon": a.horizon, "mean_peak_aoi_s": mean, "layouts": rows}, indent=1))
+    head = {"overrides": a.set, "seed": a.seed, "candidates": a.candidates, "horizon": a.horizon}
+    print(json.dumps(head | {"mean_peak_aoi_s": mean, "layouts": rows}, indent=1))
 
 
 if __name__ == "__main__":
