@@ -220,7 +220,10 @@ class FleetBrain:
         mates: tuple[tuple[int, int], ...] = ()
         if L.cause[0, u]:  # it decided: what the tour rule picks on the same tokens
             d = self.driver
-            rule = int(self._rule.choose(d, d.last_tokens, d.last_allowed, d.last_decide)[0, u])
+            if isinstance(self.chooser, TourTeacher):  # the teacher flown as the policy is the rule
+                rule = int(L.target[0, u])
+            else:
+                rule = int(self._rule.choose(d, d.last_tokens, d.last_allowed, d.last_decide)[0, u])
             # replica teammates deciding in the same slot: a lower index's pick is not this UAV's to take
             mates = tuple((int(k) + 1, int(L.target[0, k])) for k in np.flatnonzero(d.last_decide[0]) if k != u)
         return replace(

@@ -32,8 +32,11 @@ from fleet_brain.driver import FleetDriver
 from fleet_brain.teacher import TEACHER_TARGETS, TourTeacher
 from planning.tours import layout_tours
 from world_model import Scenario, WorldModel
+from world_model.entities import SENSOR_FEATURES
 from world_model.scenario import load_scenario
 from world_model.stepper import SlotStepper
+
+RANK = SENSOR_FEATURES.index("tour_rank")  # the token column the tour rule ranks by
 
 
 class Lookahead:
@@ -52,7 +55,7 @@ class Lookahead:
 
     def choose(self, driver: FleetDriver, tokens: dict, allowed: np.ndarray, decide: np.ndarray) -> np.ndarray:
         pick = self.rule.choose(driver, tokens, allowed, decide)
-        rank = tokens["sensors"][..., driver_rank_column()]
+        rank = tokens["sensors"][..., RANK]
         for u in np.flatnonzero(decide[0]):
             order = np.argsort(rank[0, u], kind="stable")
             cands = [int(s) for s in order[: self.candidates] if rank[0, u, s] < 1.0 and allowed[0, u, s]]
@@ -94,12 +97,6 @@ class Lookahead:
         deaths = int((~w.uav_alive & ~w.uav_lost).sum())
         peak = max(float(w.peak_aoi_s[0]), float(w.sensor_age_s.max()))
         return deaths, peak, float(w.mean_aoi_s()[0])
-
-
-def driver_rank_column() -> int:
-    from world_model.entities import SENSOR_FEATURES
-
-    return SENSOR_FEATURES.index("tour_rank")
 
 
 def fly(scenario: Scenario, chooser, seed: int = 0) -> dict:
