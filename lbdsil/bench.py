@@ -222,15 +222,24 @@ class PlanBench(_Bench):
     """The scenario: TOML file and overrides."""
     layout_seeds: tuple[int, ...] = (0, 101, 102, 103)
     """Sensor layouts."""
+    processes: int = 2
+    """Processes that share each plan search (`planning.workers.PlanWorkers`); each layout is also
+    planned by one process alone, and the two plans must be the same."""
+
+    def validate(self) -> PlanBench:
+        if self.processes < 1:
+            raise ValueError(f"processes = {self.processes}: must be >= 1")
+        return self
 
     def run(self) -> dict:
         from benchmarks.plan import bench_plan
 
-        return bench_plan(self.scenario.load(), list(self.layout_seeds))
+        return bench_plan(self.scenario.load(), list(self.layout_seeds), self.processes)
 
     def line(self, r: dict, report: dict) -> str:
         return (
-            f"layout {r['layout_seed']:>4}: plan {r['plan_s']:.2f} s (peak AoI "
+            f"layout {r['layout_seed']:>4}: plan {r['plan_s']:.2f} s with {report['processes']} processes, "
+            f"{r['plan_one_process_s']:.2f} s with one (peak AoI "
             f"{r['peak_aoi_s']:.0f} s, {r['variant']}), bound {r['bound_s']:.2f} s ({r['lower_bound_s']:.0f} s)"
         )
 

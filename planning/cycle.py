@@ -39,6 +39,7 @@ from world_model.jit import njit, prange
 
 from .kinematic import ScoringRules, sample_route, score_paths
 from .tspn import optimise_cycle, tspn_cycle, tspn_path
+from .workers import PlanWorkers, share
 
 
 class InfeasiblePlan(ValueError):
@@ -98,23 +99,33 @@ def _join_walk(table, who, start_m, period_s, idx, join_s):  # pragma: no cover 
     arc, t, L, v = table.arc_m, table.join_s, table.length_m, table.speed_mps
     h, bucket_start = table.bucket_m, table.bucket_start
     M, B = arc.shape[0], bucket_start.shape[0]
-    for r in prange(who.shape[0]):
-        a = start_m[r]
-        for k in range(who.shape[1]):
-            # the last point at or before x, found from x's bucket: every point before the start
-            # of the bucket below x's lies before x, so the scan on from there is exact (a NaN
-            # lies beyond all points, as numpy sorts it); inline: a call per lookup costs 2x
-            x = a % L
-            i = M
-            if x == x:
-                i = bucket_start[min(int(x / h) - 1, B - 1)] if x >= h else 0
-                while i < M and not x < arc[i]:
-                    i += 1
-            ik = i - 1
-            idx[r, k] = ik
-            tk = t[who[r, k], ik]
-            join_s[r, k] = tk
-            a = a + v * (period_s[r] - tk)
+    R, U = who.shape
+    W = 8  # rows walked side by side: their steps are independent, so the core overlaps them
+    for c in prange((R + W - 1) // W):
+        lo = c * W
+        n = min(W, R - lo)
+        a = np.empty(W)
+        for j in range(n):
+            a[j] = start_m[lo + j]
+        for k in range(U):
+            for j in range(n):
+                r = lo + j
+                # the last point at or before x, found from x's bucket: every point before the
+                # start of the bucket below x's lies before x, so the scan on from there is exact
+                # (a NaN lies beyond all points, as numpy sorts it); inline: a call per lookup
+                # costs 2x. x = a % L, exact: a - L is exact for L <= a < 2 L (Sterbenz)
+                aj = a[j]
+                x = aj if 0.0 <= aj < L else (aj - L if L <= aj < 2.0 * L else aj % L)
+                i = M
+                if x == x:
+                    i = bucket_start[min(int(x / h) - 1, B - 1)] if x >= h else 0
+                    while i < M and not x < arc[i]:
+                        i += 1
+                ik = i - 1
+                idx[r, k] = ik
+                tk = t[who[r, k], ik]
+                join_s[r, k] = tk
+                a[j] = aj + v * (period_s[r] - tk)
 
 
 def _fixed_point_entries(arc, t, L, v, orders, first):
@@ -179,6 +190,20 @@ def design_entries(
                 per_uav[order] = idx[j]
                 cands.append((float(P[j]), per_uav))
     cands.sort(key=lambda c: c[0])
+    score = entry_scorer((arc, pts, seg, L), start_pos_m, model, sensor_pos_m, cfg, takeoff_slots)
+    scored = sorted(((*score(per_uav), per_uav) for _, per_uav in cands[: cfg.top_formula]), key=lambda c: (c[0], -c[1]))
+    return scored[:top], (arc, pts, seg, L), score
+
+
+def entry_scorer(
+    table, start_pos_m: np.ndarray, model: WorldModel, sensor_pos_m: np.ndarray, cfg: CycleConfig, takeoff_slots=None
+):
+    """The kinematic score of an entry choice (U,) grid indices of the arc `table` on this cycle:
+    (peak AoI s, plus 1e4 if a battery falls below the reserve; min battery J). Each UAV's flight
+    to an entry and round the cycle is sampled once and kept."""
+    arc, pts, _, L = table
+    sc = model.scenario
+    U = len(start_pos_m)
     T, dt = sc.time.episode_slots, sc.time.slot_s
     e0 = sc.uav.capacity_j * sc.uav.initial_energy_fraction
     gain = float(sc.laser.power_w * sc.laser.efficiency) * dt
@@ -197,10 +222,9 @@ def design_entries(
     )
     reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
     routes: dict[tuple[int, int], np.ndarray] = {}
-
+    # a start from the ground: no part in the first k slots (NaN: nothing collected, no power
+    # drawn, as in the env)
     k = min(sc.uav.takeoff_slots if takeoff_slots is None else takeoff_slots, T)
-    # a start from the ground: no part in the first k slots (NaN:
-    # nothing collected, no power drawn, as in the env)
 
     def score(per_uav: np.ndarray) -> tuple[float, float]:
         for u in range(U):
@@ -212,8 +236,7 @@ def design_entries(
         peak, e_min = score_paths(pos, sens, rules)
         return float(peak) + (1e4 if e_min < reserve else 0.0), float(e_min)
 
-    scored = sorted(((*score(per_uav), per_uav) for _, per_uav in cands[: cfg.top_formula]), key=lambda c: (c[0], -c[1]))
-    return scored[:top], (arc, pts, seg, L), score
+    return score
 
 
 def refine_entries(score, per_uav: np.ndarray, n_grid: int, sweeps: int = 4) -> tuple[float, float, np.ndarray]:
@@ -346,17 +369,26 @@ def rosette_cycle(
 
 
 def plan_fleet(
-    scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, cfg: CycleConfig = CycleConfig()
+    scenario: Scenario,
+    sensor_pos_m: np.ndarray,
+    start_pos_m: np.ndarray | None = None,
+    cfg: CycleConfig = CycleConfig(),
+    workers: PlanWorkers | None = None,
 ) -> FleetPlan:
-    """The best candidate plan for one layout, chosen by flying each in the deterministic model."""
-    plan = best_candidate(scenario, sensor_pos_m, start_pos_m, cfg)
+    """The best candidate plan for one layout, chosen by flying each in the deterministic model.
+    `workers`: processes that share the search (the plan is the same without them)."""
+    plan = best_candidate(scenario, sensor_pos_m, start_pos_m, cfg, workers)
     if plan.simulated_deaths > 0:
         raise InfeasiblePlan(_energy_message(WorldModel.from_scenario(scenario), plan))
     return plan
 
 
 def best_candidate(
-    scenario: Scenario, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, cfg: CycleConfig = CycleConfig()
+    scenario: Scenario,
+    sensor_pos_m: np.ndarray,
+    start_pos_m: np.ndarray | None = None,
+    cfg: CycleConfig = CycleConfig(),
+    workers: PlanWorkers | None = None,
 ) -> FleetPlan:
     """The finalist (`plan_candidates`) with the fewest dead UAVs, then the lowest peak AoI, flown in
     the deterministic model (a tie keeps the better rank). Each is flown in rank order and given up
@@ -365,7 +397,7 @@ def best_candidate(
     sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
     start = WorldModel.from_scenario(scenario).start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     best: FleetPlan | None = None
-    for plan in plan_candidates(scenario, sensor_pos_m, start, cfg):
+    for plan in plan_candidates(scenario, sensor_pos_m, start, cfg, workers):
         beat = None if best is None else (best.simulated_deaths, best.simulated_peak_s)
         flown = simulate_plan(plan, scenario, sensor_pos_m, start, cfg, give_up_at=beat)
         if flown is not None:
@@ -375,56 +407,109 @@ def best_candidate(
     return best
 
 
+class _CycleJob(NamedTuple):
+    """One candidate cycle to build and rank entries on: a free cycle through `gates` charging
+    gates (`petals` 0) or a rosette of `petals` petals."""
+
+    scenario: Scenario
+    sensor_pos_m: np.ndarray
+    start_pos_m: np.ndarray
+    cfg: CycleConfig
+    takeoffs: tuple[int, ...]  # takeoff slots the entries are scored for
+    margin_m: float
+    name: str
+    gates: int = 0
+    petals: int = 0
+    portal_m: float = 0.0
+    rotation: float = 0.0
+
+
+class _Designed(NamedTuple):
+    """A candidate cycle and, per takeoff, the best entry choices on it (`design_entries`)."""
+
+    margin_m: float
+    name: str
+    cycle_m: np.ndarray
+    table: tuple
+    top: dict[int, list]
+
+
+def _design_cycle(job: _CycleJob) -> list[_Designed]:
+    """The job's cycle (and, with `cfg.reverse`, the same flown the other way round: it joins
+    differently) with its entry choices. A pure function of the job: any process may run it."""
+    model = WorldModel.from_scenario(job.scenario)
+    cfg = job.cfg
+    if job.petals:
+        cycle = rosette_cycle(model, job.sensor_pos_m, job.petals, job.portal_m, job.margin_m, cfg, rotation=job.rotation)
+    else:
+        cycle = build_cycle(model, job.sensor_pos_m, job.margin_m, cfg, job.gates)
+    operational = job.sensor_pos_m[_operational_sensors(model)]
+    out = []
+    for name, c in ((job.name, cycle), (job.name + ", reversed", cycle[::-1].copy()))[: 2 if cfg.reverse else 1]:
+        top, table = {}, None
+        for k in job.takeoffs:
+            top[k], table, _ = design_entries(c, job.start_pos_m, model, operational, cfg, top=2, takeoff_slots=k)
+        out.append(_Designed(job.margin_m, name, c, table, top))
+    return out
+
+
 def plan_candidates(
     scenario: Scenario,
     sensor_pos_m: np.ndarray,
     start_pos_m: np.ndarray | None = None,
     cfg: CycleConfig = CycleConfig(),
+    workers: PlanWorkers | None = None,
 ) -> list[FleetPlan]:
     """The finalists, best ranked first: each ranking's (airborne start, start from the ground)
     `simulate_top` best after refinement, not flown (their `simulated_*` fields stay unset):
-    `best_candidate` flies them, `planning.tours` flies their tours."""
+    `best_candidate` flies them, `planning.tours` flies their tours. The candidate cycles are
+    built and ranked by `workers` if given (the same finalists either way)."""
     cfg.validate()
     model = WorldModel.from_scenario(scenario)
     sensor_pos_m = np.asarray(sensor_pos_m, dtype=np.float64)
     start = model.start_pos_m if start_pos_m is None else np.asarray(start_pos_m, dtype=np.float64)
     check_feasible(model, sensor_pos_m)
-    cycles = [
-        (margin, f"free, {gates} charging gates", build_cycle(model, sensor_pos_m, margin, cfg, gates))
+    # a start from the ground: entries scored for it and for an airborne start, each ranking's best
+    # flown (the simulation, which models the takeoff, decides): the score with the takeoff alone
+    # ranked 8 UAVs' plans badly (192 s flown against 180 s for the airborne plan flown late)
+    takeoffs = tuple(sorted({0, scenario.uav.takeoff_slots}))
+    common = (scenario, sensor_pos_m, start, cfg, takeoffs)
+    jobs = [
+        _CycleJob(*common, margin, f"free, {gates} charging gates", gates=gates)
         for margin, gates in itertools.product(cfg.margins_m, cfg.gates)
     ]
     U = len(start)
     petals = [U] + ([U // 2] if U % 2 == 0 and U >= 4 else [])
     radii = [f * scenario.laser.charging_radius_m for f in cfg.portal_fractions]
     for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
-        cycles.append(
-            (
-                margin,
-                f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}",
-                rosette_cycle(model, sensor_pos_m, n_p, rho, margin, cfg, rotation=2 * np.pi * rot / (n_p * cfg.rotations)),
-            )
-        )
-    if cfg.reverse:  # the same cycles flown the other way round join differently
-        cycles += [(margin, name + ", reversed", cycle[::-1].copy()) for margin, name, cycle in cycles]
+        name = f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}"
+        jobs.append(_CycleJob(*common, margin, name, petals=n_p, portal_m=rho, rotation=2 * np.pi * rot / (n_p * cfg.rotations)))
+    designed = share(_design_cycle, jobs, workers)
+    # every cycle, then every reversed one: the order ties are ranked in
+    cycles = [d[0] for d in designed] + [d[1] for d in designed if len(d) > 1]
     operational = sensor_pos_m[_operational_sensors(model)]
-    # a start from the ground: entries scored for it and for an airborne start, each ranking's best
-    # flown (the simulation, which models the takeoff, decides): the score with the takeoff alone
-    # ranked 8 UAVs' plans badly (192 s flown against 180 s for the airborne plan flown late)
     chosen = []
-    for k in sorted({0, scenario.uav.takeoff_slots}):
-        ranked = []
-        for margin, name, cycle in cycles:
-            top, table, score = design_entries(cycle, start, model, operational, cfg, top=2, takeoff_slots=k)
-            ranked += [(s, -e, margin, name, cycle, table, per_uav, score) for s, e, per_uav in top]
+    for k in takeoffs:
+        ranked = [(s, -e, d, per_uav) for d in cycles for s, e, per_uav in d.top[k]]
         ranked.sort(key=lambda r: r[:2])
         refined = []
-        for _, _, margin, name, cycle, table, per_uav, score in ranked[: cfg.refine_top]:
-            s, e, per_uav = refine_entries(score, per_uav, len(table[0]))
-            refined.append((s, -e, margin, name, cycle, table, per_uav))
+        for _, _, d, per_uav in ranked[: cfg.refine_top]:
+            score = entry_scorer(d.table, start, model, operational, cfg, takeoff_slots=k)
+            s, e, per_uav = refine_entries(score, per_uav, len(d.table[0]))
+            refined.append((s, -e, d, per_uav))
         refined.sort(key=lambda r: r[:2])
-        chosen += [r for r in refined[: cfg.simulate_top] if not any(r[3] == c[3] and np.array_equal(r[6], c[6]) for c in chosen)]
+        chosen += [
+            r
+            for r in refined[: cfg.simulate_top]
+            if not any(r[2].name == c[2].name and np.array_equal(r[3], c[3]) for c in chosen)
+        ]
     v = scenario.uav.speed_mps
-    return [entries_plan(cycle, start, per_uav, table, v, margin, name) for _, _, margin, name, cycle, table, per_uav in chosen]
+    return [entries_plan(d.cycle_m, start, per_uav, d.table, v, d.margin_m, d.name) for _, _, d, per_uav in chosen]
+
+
+def _same_entries(a, b) -> bool:
+    """Two refined candidates (score, -battery, designed cycle, entries) are one plan."""
+    return a[2].name == b[2].name and np.array_equal(a[3], b[3])
 
 
 def _energy_message(model: WorldModel, plan: FleetPlan) -> str:
