@@ -190,20 +190,24 @@ def _fixed_point_in_numpy(arc, t, L, v, orders, first):
     idx = np.tile(np.repeat(first[:, None], U, axis=1), (n_orders, 1))
     P = np.full(n_orders * A, L / (U * v))
     ts = np.zeros((n_orders * A, U))
+    seen = [np.inf, -np.inf]  # the range of a the passes reach
     for _ in range(40):
         a = start.copy()
         for k in range(U):
+            seen = [min(seen[0], a.min()), max(seen[1], a.max())]
             ik = np.searchsorted(arc, a % L, side="right") - 1
             idx[:, k] = ik
             ts[:, k] = t[who[:, k], ik]
             a = a + v * (P - ts[:, k])
         P = 0.5 * P + 0.5 * (L / v + ts.sum(axis=1)) / U
-    return idx, ts, P
+    return idx, ts, P, seen
 
 
 @pytest.mark.parametrize("mode", ["numba", "python"])
-@pytest.mark.parametrize("uavs,short_legs", [(2, False), (4, False), (9, False), (4, True)])
-def test_the_compiled_join_walk_is_the_numpy_fixed_point_bit_for_bit(mode, uavs, short_legs):
+@pytest.mark.parametrize(
+    "uavs,short_legs,far", [(2, False, False), (4, False, False), (9, False, False), (4, True, False), (3, False, True)]
+)
+def test_the_compiled_join_walk_is_the_numpy_fixed_point_bit_for_bit(mode, uavs, short_legs, far):
     import itertools
 
     from fleet_brain.cycle_flight import arc_table
@@ -217,18 +221,24 @@ def test_the_compiled_join_walk_is_the_numpy_fixed_point_bit_for_bit(mode, uavs,
         cycle = np.repeat(cycle, 3, axis=0) + rng.uniform(-0.02, 0.02, (3 * len(cycle), 2))
     arc, pts, _, L = arc_table(cycle)
     starts = rng.uniform(-50, 50, (uavs, 2))
+    if far:  # joins longer than a lap: the walk's arc a leaves [0, 2 L) (both ways)
+        starts[0] += 2500.0
     v = 10.0
     t = octagonal_length(pts[None, :, :] - starts[:, None, :]) / v
     orders = np.array(list(itertools.islice(itertools.permutations(range(uavs)), 12)), dtype=np.int64)
     first = np.arange(0, len(arc), 7)
+    if len(orders) * len(first) % 8 == 0:
+        first = first[:-1]  # rows the walk does not step eight at a time
     previous = jit.use(mode)
     try:
         idx, P = _fixed_point_entries(arc, t, L, v, orders, first)
     finally:
         jit.use(previous)
-    ref_idx, ref_ts, ref_P = _fixed_point_in_numpy(arc, t, L, v, orders, first)
+    ref_idx, ref_ts, ref_P, (a_lo, a_hi) = _fixed_point_in_numpy(arc, t, L, v, orders, first)
+    if far:
+        assert a_lo < 0 and a_hi >= 2 * L  # the walk's exact shortcut for a % L does not apply there
     np.testing.assert_array_equal(idx.reshape(-1, uavs), ref_idx)
-    assert np.isfinite(P).any()  # some rows are feasible plans: the check compares real entries
+    assert far or np.isfinite(P).any()  # some rows are feasible plans: the check compares real entries
     # the final P is computed from the walk's join times by the same numpy code: equal entries and
     # the reference's P through that code give the same P
     a_k = arc[ref_idx]
