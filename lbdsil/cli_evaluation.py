@@ -61,10 +61,15 @@ class PlanCommand:
     """The mission's scenario: TOML file and overrides."""
     trusted_key: str = field(default="", metadata=TRUSTED_KEY)
     """Ed25519 public key (PEM): plan only with an artifact signed by this key."""
+    processes: int = 2
+    """Processes that share the search (`planning.workers.PlanWorkers`; 1 = this one alone): the plan
+    is the same for any number."""
 
     def validate(self) -> PlanCommand:
         _nonempty("policy", self.policy, "the policy to plan for")
         _nonempty("output", self.output, "the plan file to write")
+        if isinstance(self.processes, bool) or self.processes < 1:
+            raise ValueError(f"processes = {self.processes}: must be >= 1 (1 = no worker process)")
         self.scenario.validate()
         return self
 
@@ -236,6 +241,14 @@ def _print_evaluation(report: dict) -> None:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    from planning.workers import PlanWorkers
+
+    cfg = config_from_args(PlanCommand, args)
+    with PlanWorkers(cfg.processes) as workers:
+        return _plan(cfg, workers)
+
+
+def _plan(cfg: PlanCommand, workers) -> int:
     import time
 
     from fleet_brain.mission import PLANNERS  # (not through policy_runtime.planner: filterpy, scipy.stats)
@@ -244,9 +257,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from policy_runtime.fleet_artifact import tour_settings
     from world_model import WorldModel
 
-    planner = SearchPlanner()  # what every runtime planning at its start would compute
-
-    cfg = config_from_args(PlanCommand, args)
+    planner = SearchPlanner(workers)  # what every runtime planning at its start would compute
     sc = cfg.scenario.load()
     if cfg.policy in PLANNERS:  # the cycle planner's fleet plan, for a runtime of default settings
         from fleet_brain.plan_file import write_cycle_plan

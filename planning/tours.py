@@ -11,6 +11,7 @@ tour teacher, flown in the deterministic model, loses no UAV and has the lowest 
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,38 +19,42 @@ from fleet_brain.cycle_flight import arc_table
 from fleet_brain.driver import FleetDriver, FleetTour
 from fleet_brain.targets import TargetConfig
 from fleet_brain.teacher import TourTeacher
+from world_model import Scenario
 from world_model.entities import tour_positions
 from world_model.geometry import cycle_length_m
 
 from .cycle import CycleConfig, InfeasiblePlan, best_candidate, design_entries, pinned_scenario, plan_candidates
 from .tspn import tspn_cycle
+from .workers import PlanWorkers, share
 
 _TOUR_CACHE: dict[bytes, FleetTour] = {}
 _TOUR_CACHE_SIZE = 256  # planned tours kept (a runtime needs one; an evaluation one per layout)
 
 
-def mission_tour(model, cfg: TargetConfig) -> FleetTour:
+def mission_tour(model, cfg: TargetConfig, workers: PlanWorkers | None = None) -> FleetTour:
     """The tour of a mission: the scenario's own layout, flown from its start positions. What each
     fleet runtime plans at its start and what `lbdsil plan` writes (`fleet_brain.plan_file`) instead."""
-    return fleet_tour(
-        model, np.asarray(model.sensor_layout(), dtype=np.float64), np.asarray(model.start_pos_m, dtype=np.float64), cfg
-    )
+    layout, start = np.asarray(model.sensor_layout(), dtype=np.float64), np.asarray(model.start_pos_m, dtype=np.float64)
+    return fleet_tour(model, layout, start, cfg, workers)
 
 
-def fleet_tour(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig) -> FleetTour:
+def fleet_tour(
+    model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig, workers: PlanWorkers | None = None
+) -> FleetTour:
     """The shared tour `cfg.tour` names, a deterministic function of the scenario, the layout and
-    the start positions, so every runtime computes the one the evaluation flies. Cached."""
+    the start positions, so every runtime computes the one the evaluation flies. Cached. The
+    search is shared with `workers` if given (the same tour either way)."""
     if cfg.tour == "tspn":  # milliseconds; training draws new layouts all the time
         return _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1)[0]
     key = repr(model.scenario.to_dict()).encode() + sensor_pos_m.tobytes() + start_pos_m.tobytes() + repr(cfg).encode()
     if key not in _TOUR_CACHE:
         if cfg.tour == "cycle":
             tour = (
-                _plan_tours(model, sensor_pos_m, start_pos_m, cfg)  # no feasible plan: TSPN
+                _plan_tours(model, sensor_pos_m, start_pos_m, cfg, workers=workers)  # no feasible plan: TSPN
                 or _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=1)
             )[0]
         else:
-            tour = _best_tour(model, sensor_pos_m, start_pos_m, cfg)
+            tour = _best_tour(model, sensor_pos_m, start_pos_m, cfg, workers)
         if len(_TOUR_CACHE) >= _TOUR_CACHE_SIZE:
             del _TOUR_CACHE[next(iter(_TOUR_CACHE))]
         _TOUR_CACHE[key] = tour
@@ -104,7 +109,9 @@ def _tspn_tours(model, sensor_pos_m, start_pos_m, cfg: TargetConfig, top: int, b
     return out
 
 
-def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig, top: int = 0) -> list[FleetTour]:
+def _plan_tours(
+    model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: TargetConfig, top: int = 0, workers: PlanWorkers | None = None
+) -> list[FleetTour]:
     """The tour of `heuristic:cycle`'s plan: each sensor at the first point of the plan's cycle
     inside its disc (shrunk by the margin), in that order; each UAV's entry is the first sensor
     after its entry point. With `top`, the tours of every plan the planner flew, each also with
@@ -116,9 +123,10 @@ def _plan_tours(model, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray, cfg: T
                 sensor_pos_m,
                 start_pos_m,
                 CycleConfig(simulate_top=cfg.tour_plans, refine_top=max(8, cfg.tour_plans)),
+                workers,
             )
         else:
-            plans = [best_candidate(model.scenario, sensor_pos_m, start_pos_m)]
+            plans = [best_candidate(model.scenario, sensor_pos_m, start_pos_m, workers=workers)]
     except InfeasiblePlan:
         return []
     tours = []
@@ -186,24 +194,44 @@ def _rows(paths: list) -> np.ndarray:
     return out
 
 
-def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> FleetTour:
+def _best_tour(model, sensor_pos_m, start_pos_m, cfg: TargetConfig, workers: PlanWorkers | None = None) -> FleetTour:
     """The candidate tour (the cycle plan's and the TSPN tour both ways, each with the join
     formula's best entries) on which the tour teacher, flown in the deterministic model, loses
     no UAV and has the lowest peak AoI: the network imitates that teacher, so the tour that suits
-    the teacher suits it. All candidates fly at once, one env copy each."""
+    the teacher suits it. The candidates fly at once, one env copy each (in as many batches as
+    `workers` has processes: each copy flies as it would alone, in the wind of its place in the whole)."""
+    cands = _plan_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, workers=workers)
+    cands += _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, both_ways=True)
+    pinned = pinned_scenario(model.scenario, sensor_pos_m, start_pos_m)
+    batches = min(workers.processes if workers is not None and workers.active else 1, len(cands))
+    parts = np.array_split(np.arange(len(cands)), batches)
+    jobs = [_TourFlight(pinned, [cands[i] for i in p], cfg, int(p[0])) for p in parts]
+    flown = [r for rows in share(_fly_tours, jobs, workers) for r in rows]
+    return cands[min((*r, k) for k, r in enumerate(flown))[3]]
+
+
+class _TourFlight(NamedTuple):
+    """Candidate tours to fly with the tour teacher in the world of `scenario` (layout and starts
+    pinned), as env copies `first`, `first` + 1, ... of the whole batch (their gusts)."""
+
+    scenario: Scenario
+    tours: list[FleetTour]
+    cfg: TargetConfig
+    first: int = 0
+
+
+def _fly_tours(job: _TourFlight) -> list[tuple[int, float, float]]:
+    """(dead UAVs, peak AoI s, mean AoI s) of each tour flown by the tour teacher, one env copy each."""
     from world_model import WorldModel
     from world_model.stepper import SlotStepper
 
-    cands = _plan_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries)
-    cands += _tspn_tours(model, sensor_pos_m, start_pos_m, cfg, top=cfg.tour_entries, both_ways=True)
-    pinned = WorldModel.from_scenario(pinned_scenario(model.scenario, sensor_pos_m, start_pos_m))
+    pinned = WorldModel.from_scenario(job.scenario)
     stepper = SlotStepper(pinned)
-    w = stepper.reset(stepper.layouts_for(len(cands), 0), seed=0)
-    driver = FleetDriver(pinned, len(cands), dataclasses.replace(cfg, tour="tspn"))
-    driver.reset_tours(cands, TourTeacher())
+    w = stepper.reset(stepper.layouts_for(len(job.tours), 0), seed=0, first_episode=job.first)
+    driver = FleetDriver(pinned, len(job.tours), dataclasses.replace(job.cfg, tour="tspn"))
+    driver.reset_tours(job.tours, TourTeacher())
     while not stepper.done:
         ok = pinned.sensor_operational(w)
         stepper.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
     dead = (~w.uav_alive & ~w.uav_lost).sum(axis=1)
-    score = [(int(d), float(p), float(m), k) for k, (d, p, m) in enumerate(zip(dead, w.peak_aoi_s, w.mean_aoi_s(), strict=True))]
-    return cands[min(score)[3]]
+    return [(int(d), float(p), float(m)) for d, p, m in zip(dead, w.peak_aoi_s, w.mean_aoi_s(), strict=True)]

@@ -208,8 +208,9 @@ def gust_series(rng: np.random.Generator, slots: int, dt_s: float, std_mps: floa
     return out
 
 
-def draw(model, B: int, seed: int) -> Disturbances:
-    """The disturbances of B episodes started with `seed` (episode b from (seed, b))."""
+def draw(model, B: int, seed: int, first_episode: int = 0) -> Disturbances:
+    """The disturbances of B episodes started with `seed` (episode b from (seed, first_episode + b):
+    episodes k..k+B-1 of a batch are drawn alike whether the batch is drawn whole or in parts)."""
     sc = model.scenario
     wind, ev = sc.wind, sc.events
     T, U, S = sc.time.episode_slots, model.n_uav, model.n_sensor
@@ -225,7 +226,7 @@ def draw(model, B: int, seed: int) -> Disturbances:
     site_of = site_of.reshape(-1)
     lo, hi = ev.window_slots
     for b in range(B):
-        rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, b, 0x5EED])
+        rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, first_episode + b, 0x5EED])
         if gusts is not None:
             from_deg = rng.uniform(0.0, 360.0) if wind.random_direction else wind.from_deg
             gusts[b] = mean[b] = wind_vector_mps(wind.speed_mps, from_deg)

@@ -124,11 +124,16 @@ class WorldState:
 
     @classmethod
     def initial(
-        cls, model: WorldModel, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, seed: int = 0
+        cls,
+        model: WorldModel,
+        sensor_pos_m: np.ndarray,
+        start_pos_m: np.ndarray | None = None,
+        seed: int = 0,
+        first_episode: int = 0,
     ) -> WorldState:
         """Episode start: UAVs at their start positions (the scenario's, or `start_pos_m` (B, U, 2))
         with the initial energy, all ages 0; the scenario's wind and events drawn from `seed`
-        (`world_model.disturbance.draw`)."""
+        (`world_model.disturbance.draw`; copy b as episode first_episode + b)."""
         sc = model.scenario
         if sensor_pos_m.ndim != 3 or sensor_pos_m.shape[1:] != (model.n_sensor, 2):
             raise ValueError(f"sensor_pos_m has shape {sensor_pos_m.shape}, expected (B, {model.n_sensor}, 2)")
@@ -149,7 +154,7 @@ class WorldState:
             aoi_sum_s=np.zeros(B),
             aoi_count=np.zeros(B, dtype=np.int64),
             uav_lost=np.zeros((B, model.n_uav), dtype=bool),
-            disturbances=disturbance.draw(model, B, seed),
+            disturbances=disturbance.draw(model, B, seed, first_episode),
         )
 
     def copy(self) -> WorldState:

@@ -30,9 +30,12 @@ class SlotStepper:
             return np.stack([self.model.sensor_layout(seed + b) for b in range(num_envs)])
         return np.broadcast_to(self.model.sensor_layout(), (num_envs, self.model.n_sensor, 2))
 
-    def reset(self, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, seed: int = 0) -> WorldState:
-        """A new episode in every copy: sensor_pos_m (B, S, 2); start_pos_m (B, U, 2) or the scenario's."""
-        self.world = WorldState.initial(self.model, sensor_pos_m, start_pos_m, seed=seed)
+    def reset(
+        self, sensor_pos_m: np.ndarray, start_pos_m: np.ndarray | None = None, seed: int = 0, first_episode: int = 0
+    ) -> WorldState:
+        """A new episode in every copy: sensor_pos_m (B, S, 2); start_pos_m (B, U, 2) or the scenario's;
+        copy b's wind and events those of episode first_episode + b of `seed` (a batch flown in parts)."""
+        self.world = WorldState.initial(self.model, sensor_pos_m, start_pos_m, seed=seed, first_episode=first_episode)
         self.shaped = None
         if self.scenario.dynamics.model == "arducopter":
             self.shaped = ShapedMotion(self.scenario.dynamics, self.world.uav_pos_m)

@@ -100,3 +100,31 @@ def test_a_shared_plan_search_chooses_the_plan_of_one_process(workers, overrides
     assert len(alone) >= 2
     assert [cycle_plan_to_dict(p) for p in shared] == [cycle_plan_to_dict(p) for p in alone]
     assert cycle_plan_to_dict(plan_fleet(sc, layout, start, workers=workers)) == cycle_plan_to_dict(plan_fleet(sc, layout, start))
+
+
+def test_tours_flown_in_batches_score_as_flown_in_one(workers):
+    """The tour search flies its candidates in one batch per process: each env copy flies as
+    it would alone, in the gusts of its place in the whole batch, so the scores (and the tour
+    chosen) are those of one batch."""
+    import numpy as np
+
+    from fleet_brain.plan_file import tour_to_dict
+    from fleet_brain.targets import TargetConfig
+    from planning.cycle import pinned_scenario
+    from planning.tours import _best_tour, _fly_tours, _plan_tours, _TourFlight, _tspn_tours
+
+    sc = load_scenario(
+        PAPER_TOML, ["sensors.layout_seed=7", "uav.count=3", "sensors.count=30", "wind.speed_mps=4", "wind.gust_std_mps=1"]
+    )
+    m = WorldModel.from_scenario(sc)
+    layout, start = m.sensor_layout(), m.start_pos_m
+    cfg = TargetConfig(tour="best")
+    cands = _plan_tours(m, layout, start, cfg, top=cfg.tour_entries) + _tspn_tours(m, layout, start, cfg, top=2, both_ways=True)
+    assert len(cands) >= 4
+    pinned = pinned_scenario(sc, layout, start)
+    whole = _fly_tours(_TourFlight(pinned, cands, cfg))
+    split = np.array_split(np.arange(len(cands)), 3)
+    parts = [_fly_tours(_TourFlight(pinned, [cands[i] for i in p], cfg, int(p[0]))) for p in split]
+    assert [r for rows in parts for r in rows] == whole
+    assert len({r[1] for r in whole}) > 1  # the candidates differ: the comparison means something
+    assert tour_to_dict(_best_tour(m, layout, start, cfg, workers)) == tour_to_dict(_best_tour(m, layout, start, cfg))

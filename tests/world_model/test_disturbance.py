@@ -100,9 +100,10 @@ def test_draws_are_per_episode_and_independent_of_the_batch_size():
         "events.site_outages=1",
     )
     m = WorldModel.from_scenario(sc)
-    four, two = draw(m, 4, seed=9), draw(m, 2, seed=9)
+    four, two, last_two = draw(m, 4, seed=9), draw(m, 2, seed=9), draw(m, 2, seed=9, first_episode=2)
     for f in ("wind_mps", "uav_lost_slot", "sensor_from_slot", "sensor_until_slot", "lbd_down_from"):
         np.testing.assert_array_equal(getattr(four, f)[:2], getattr(two, f), err_msg=f)
+        np.testing.assert_array_equal(getattr(four, f)[2:], getattr(last_two, f), err_msg=f)  # a batch in parts
     assert not np.array_equal(four.wind_mps[0], four.wind_mps[1])  # another episode, another wind
     assert not np.array_equal(draw(m, 1, seed=10).wind_mps[0], four.wind_mps[0])
     assert ((four.uav_lost_slot < NEVER).sum(axis=1) == 1).all()
