@@ -484,7 +484,13 @@ def plan_candidates(
     for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
         name = f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}"
         jobs.append(_CycleJob(*common, margin, name, petals=n_p, portal_m=rho, rotation=2 * np.pi * rot / (n_p * cfg.rotations)))
-    designed = share(_design_cycle, jobs, workers)
+    # shared from both ends: the free cycles (LKH on every disc, the longest jobs) half at each,
+    # so that the jobs left when the ends meet are short rosettes
+    n_free = len(cfg.margins_m) * len(cfg.gates)
+    order = [*range(n_free // 2), *range(n_free, len(jobs)), *range(n_free // 2, n_free)]
+    designed: list[list[_Designed]] = [[] for _ in jobs]
+    for i, d in zip(order, share(_design_cycle, [jobs[i] for i in order], workers), strict=True):
+        designed[i] = d
     # every cycle, then every reversed one: the order ties are ranked in
     cycles = [d[0] for d in designed] + [d[1] for d in designed if len(d) > 1]
     operational = sensor_pos_m[_operational_sensors(model)]
