@@ -31,4 +31,4 @@ class SearchPlanner:
         from .cycle import plan_fleet
 
         model = WorldModel.from_scenario(scenario)
-        return plan_fleet(scenario, model.sensor_layout(), model.start_pos_m, plan_cfg, self.workers)
+        return plan_fleet(scenario, model.sensor_layout(), model.start_pos_m, plan_cfg, workers=self.workers)

@@ -29,7 +29,8 @@ def test_planner_runtimes_fly_exactly_the_evaluated_plan(monkeypatch):
 
     real, memo = planner_mod.plan_fleet, {}
 
-    def plan_once(scenario, sensor_pos_m, start_pos_m, cfg):
+    def plan_once(scenario, sensor_pos_m, start_pos_m, cfg, workers=None):
+        assert workers is None  # a runtime that plans at its start plans alone: no helper process beside a flight
         key = (scenario, np.asarray(sensor_pos_m).tobytes(), np.asarray(start_pos_m).tobytes(), cfg)
         if key not in memo:
             memo[key] = real(scenario, sensor_pos_m, start_pos_m, cfg)
@@ -97,7 +98,8 @@ def square(monkeypatch):
     """planner_policy_runtime with the square plan; the planner settings it asked for are kept in `asked`."""
     asked = []
 
-    def plan(scenario, sensor_pos_m, start_pos_m, cfg):
+    def plan(scenario, sensor_pos_m, start_pos_m, cfg, workers=None):
+        assert workers is None  # (as above)
         asked.append(cfg)
         return _square_plan(scenario, start_pos_m)
 
