@@ -47,8 +47,9 @@ def _select(st: WorldState, idx: np.ndarray, layout: np.ndarray) -> WorldState:
     )
 
 
-def reachable(sc, peak_slots: int, beam: int | None = None) -> bool:
+def reachable(sc, peak_slots: int, beam: int | None = None, ages_s=None) -> bool:
     """Does some sequence of joint compass actions keep the episode's peak AoI <= peak_slots?
+    (`ages_s` (S,): the sensors' ages at the start instead of 0, a state mid-episode.)
 
     Breadth-first over every joint action of every UAV, stepped with the real `compass_moves` and
     `advance_slot`; states with equal UAV positions and ages are merged (the future depends on
@@ -62,6 +63,8 @@ def reachable(sc, peak_slots: int, beam: int | None = None) -> bool:
     layout = model.sensor_layout()
     joint = np.array(list(itertools.product(range(model.n_actions), repeat=U)), dtype=np.int64)
     st = WorldState.initial(model, layout[None])
+    if ages_s is not None:
+        st.sensor_age_s[:] = ages_s
     for t in range(T):
         F = len(st.slot)
         st = _select(st, np.repeat(np.arange(F), len(joint)), layout)
