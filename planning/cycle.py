@@ -95,7 +95,7 @@ def _join_walk(table, who, start_m, period_s, idx, join_s):  # pragma: no cover 
     the table point at or before a_k (a_1 = `start_m`), a_{k+1} = a_k + v (P - t_k). Writes the
     points (`idx`) and join times (`join_s`) in place; the arithmetic is numpy's, element for
     element (`searchsorted(..., side="right") - 1`, the remainder by the length). Rows are
-    independent: they are split over the cores, each computed as alone."""
+    independent: they are split over the cores in chunks of 8, each row computed as alone."""
     arc, t, L, v = table.arc_m, table.join_s, table.length_m, table.speed_mps
     h, bucket_start = table.bucket_m, table.bucket_start
     M, B = arc.shape[0], bucket_start.shape[0]

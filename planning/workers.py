@@ -73,7 +73,8 @@ def _work(fn: Callable[[Any], Any], jobs: Sequence[Any]) -> list[tuple[int, Any,
 
 class PlanWorkers:
     """`processes - 1` worker processes beside the calling one, for `share`. Use as a context
-    manager (the workers stop at its end); `processes=1` runs everything in the caller."""
+    manager (the workers stop at its end); `processes=1` runs everything in the caller. One
+    `share` at a time per process (the job counters are the process's)."""
 
     def __init__(self, processes: int = 2):
         if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
