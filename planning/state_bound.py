@@ -6,9 +6,17 @@ one from any state: after a UAV is lost, say, the ages the sensors already have 
 survivors stand in. Sensor s with age a_s, the nearest survivor d_oct(p_u, D_s) from its collection
 disc: no survivor is in range before k_s = max(1, ceil(d / reach)) more slots (a UAV covers at most
 `reach` per slot in the octagonal norm, and collection follows the slot's move), so its age reaches
-a_s + k_s t_d first, or a_s + (T - t) t_d at the episode's end. The bound is the largest of these
-over the sensors that stay operational. It is a bound for every controller flying on from this
-state; another flight before the state would have left another state.
+a_s + k_s t_d first, or a_s + (T - t) t_d at the episode's end. The largest of these over the
+sensors that stay operational is the one-sensor bound.
+
+One survivor cannot be at two sensors at once. For a subset Q of the most urgent sensors and a
+peak P, sensor j must be first collected within D_j = P - a_j slots (unless it can wait out the
+episode); the survivor that collects a set first does so in some order, each at least its reach
+and each after the one before by at least the disc-to-disc distance (docs/bounds.md). If no split
+of Q among the survivors meets every deadline, the peak exceeds P: an exact check by a Held-Karp
+DP per survivor (earliest arrivals under deadlines) and a subset cover. The smallest P that
+passes bounds the peak. It is a bound for every controller flying on from this state; another
+flight before the state would have left another state.
 """
 
 from __future__ import annotations
@@ -24,8 +32,9 @@ from .octagon import oct_disc_dist
 
 
 def state_lower_bound(model: WorldModel, state: WorldState, b: int = 0) -> tuple[float, int]:
-    """(seconds, sensor): a peak AoI that env copy b reaches or exceeds in the slots after `state`,
-    whatever its UAVs do from there, and the sensor that sets it (-1: none counted, bound 0)."""
+    """(seconds, sensor): the one-sensor bound (module doc) on the peak AoI that env copy b reaches
+    or exceeds in the slots after `state`, whatever its UAVs do from there, and the sensor that
+    sets it (-1: none counted, bound 0)."""
     sc = model.scenario
     T, t_d = sc.time.episode_slots, sc.time.slot_s
     slot = int(state.slot[b])
@@ -51,3 +60,92 @@ def state_lower_bound(model: WorldModel, state: WorldState, b: int = 0) -> tuple
         if age > best:
             best, who = age, int(s)
     return best, who
+
+
+def state_lower_bound_subset(model: WorldModel, state: WorldState, b: int = 0, subset: int = 10) -> tuple[float, list[int]]:
+    """(seconds, sensors): the subset bound (module doc) over the `subset` sensors of the highest
+    one-sensor values, and never below the one-sensor bound. The ages are taken in whole slots."""
+    sc = model.scenario
+    T, t_d = sc.time.episode_slots, sc.time.slot_s
+    one, who = state_lower_bound(model, state, b)
+    left = T - int(state.slot[b])
+    reach = slot_reach_m(sc)
+    r = model.comm_range_m + 1e-6
+    d = state.disturbances
+    counted = model.sensor_operational(state)[b] & (model.faulty_from_slot >= T) & (d.sensor_until_slot[b] >= T)
+    survivors = state.uav_pos_m[b, state.uav_alive[b]]
+    ids = np.flatnonzero(counted)
+    if len(ids) == 0 or len(survivors) == 0:
+        return one, [who] if who >= 0 else []
+    pos = state.sensor_pos_m[b, ids]
+    age = np.floor(state.sensor_age_s[b, ids] / t_d + 1e-6).astype(np.int64)  # whole slots (rounded down)
+    dist = np.array([[oct_disc_dist(float(c[0] - p[0]), float(c[1] - p[1]), r) for c in pos] for p in survivors])
+    reach_slots = np.maximum(1, np.ceil(dist / reach - 1e-9)).astype(np.int64)  # (U, n)
+    single = age + np.minimum(reach_slots.min(axis=0), left)
+    q = np.argsort(-single, kind="stable")[:subset]
+    legs = np.array(
+        [
+            [
+                math.ceil(oct_disc_dist(float(pos[j, 0] - pos[i, 0]), float(pos[j, 1] - pos[i, 1]), 2 * r) / reach - 1e-9)
+                for j in q
+            ]
+            for i in q
+        ]
+    )
+    # the smallest P whose deadlines some split meets (looser deadlines only help: bisect); at
+    # max age + left every sensor can wait out the episode
+    lo, hi = int(round(one / t_d)), int(age[q].max()) + left
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _split_meets_deadlines(mid - age[q], reach_slots[:, q], legs, left):
+            hi = mid
+        else:
+            lo = mid + 1
+    return max(one, lo * t_d), [int(ids[j]) for j in q]
+
+
+def _split_meets_deadlines(deadline: np.ndarray, reach: np.ndarray, legs: np.ndarray, left: int) -> bool:
+    """Can the survivors first-collect every sensor that cannot wait out the episode (deadline <
+    left) within its deadline (slots), each survivor in some order, at least `reach` (U, n) slots
+    from its start and `legs` (n, n) slots after the one before?"""
+    must = [j for j in range(len(deadline)) if deadline[j] < left]
+    if any(deadline[j] < 1 for j in must):
+        return False
+    n = len(must)
+    full = (1 << n) - 1
+    covered = np.zeros(1 << n, dtype=bool)  # sets some split among the survivors so far meets
+    covered[0] = True
+    for u in range(reach.shape[0]):
+        alone = _one_survivor(deadline[must], reach[u, must], legs[np.ix_(must, must)])
+        grown = covered.copy()
+        for m in np.flatnonzero(alone):
+            grown[np.flatnonzero(covered) | m] = True  # (disjointness is not needed: a superset is fine)
+        covered = grown
+        if covered[full]:
+            return True
+    return bool(covered[full])
+
+
+def _one_survivor(deadline: np.ndarray, reach: np.ndarray, legs: np.ndarray) -> np.ndarray:
+    """(2^n,) bool: which sets one survivor can first-collect in some order within their deadlines
+    (Held-Karp over (set, last) of the earliest arrival; with deadlines only, earliest is best)."""
+    n = len(deadline)
+    INF = np.iinfo(np.int64).max // 4
+    E = np.full((1 << n, n), INF, dtype=np.int64)
+    for j in range(n):
+        if reach[j] <= deadline[j]:
+            E[1 << j, j] = reach[j]
+    for m in range(1, 1 << n):
+        for i in range(n):
+            t = E[m, i]
+            if t >= INF:
+                continue
+            for j in range(n):
+                if m >> j & 1:
+                    continue
+                a = max(t + legs[i, j], reach[j])
+                if a <= deadline[j] and a < E[m | 1 << j, j]:
+                    E[m | 1 << j, j] = a
+    ok = (E < INF).any(axis=1)
+    ok[0] = True
+    return ok

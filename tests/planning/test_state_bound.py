@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from planning.octagon import oct_disc_dist
-from planning.state_bound import state_lower_bound
+from planning.state_bound import state_lower_bound, state_lower_bound_subset
 from tests.planning.test_bound import reachable, tiny
 from world_model import WorldModel, WorldState
 
@@ -51,13 +51,26 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_no_flight_from_the_state_beats_the_bound(name):
+def test_no_flight_from_the_state_beats_either_bound(name):
     uavs, sensors, ages, slots = CASES[name]
     sc = tiny(uavs, sensors, slots)
-    bound_s, _ = state_lower_bound(*_state(sc, ages))
-    b = round(bound_s / sc.time.slot_s)
-    assert b > max(ages)  # the bound says more than the ages already there
-    assert not reachable(sc, b - 1, ages_s=np.array(ages))
+    one_s, _ = state_lower_bound(*_state(sc, ages))
+    subset_s, _ = state_lower_bound_subset(*_state(sc, ages))
+    assert subset_s >= one_s > max(ages)  # each says more than the ages already there
+    assert not reachable(sc, round(subset_s) - 1, ages_s=np.array(ages))
+
+
+def test_one_survivor_for_two_sensors_on_opposite_sides():
+    # 20 m either side: 3 moves to the first disc, then 5 across (40 m less both ranges): the older
+    # first at slot 3 (8 + 3), the other at slot 8 (5 + 8 = 13): what the best flight does
+    sc = tiny([(0, 0)], [(20, 0), (-20, 0)], 14)
+    model, st = _state(sc, [5.0, 8.0])
+    assert state_lower_bound(model, st)[0] == 11.0
+    bound_s, subset = state_lower_bound_subset(model, st)
+    assert bound_s == 13.0 and sorted(subset) == [0, 1]
+    assert reachable(sc, 13, ages_s=np.array([5.0, 8.0])) and not reachable(sc, 12, ages_s=np.array([5.0, 8.0]))
+    two = tiny([(0, 3), (0, -3)], [(20, 0), (-20, 0)], 14)  # a second survivor takes the other side
+    assert state_lower_bound_subset(*_state(two, [5.0, 8.0]))[0] == 11.0
 
 
 def test_tight_on_one_sensor():

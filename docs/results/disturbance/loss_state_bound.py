@@ -12,7 +12,7 @@ import json
 import math
 
 from evaluation.heuristics import make_heuristic
-from planning.state_bound import state_lower_bound
+from planning.state_bound import state_lower_bound, state_lower_bound_subset
 from world_model import BatchedEnv, WorldModel
 from world_model.scenario import load_scenario
 
@@ -35,14 +35,26 @@ def main() -> None:
         policy = make_heuristic(a.policy)
         res = env.reset(a.seed)
         policy.reset(env)
-        bound, sensor, at = math.nan, -1, -1
+        bound, sensor, at, subset_bound, subset = math.nan, -1, -1, math.nan, []
         while not res.done.all():
             res = env.step(policy.act(env, res))
             if at < 0 and env.world.uav_lost[0, u]:  # the first state without the lost UAV
                 at = int(env.world.slot[0])
                 bound, sensor = state_lower_bound(model, env.world)
-        rows.append({"layout_seed": layout, "state_bound_s": bound, "sensor": sensor, "from_slot": at})
-        print(f"layout {layout}: bound from the state after slot {at}: {bound:.0f} s (sensor {sensor})", flush=True)
+                subset_bound, subset = state_lower_bound_subset(model, env.world)
+        rows.append(
+            {
+                "layout_seed": layout,
+                "state_bound_s": bound,
+                "sensor": sensor,
+                "subset_bound_s": subset_bound,
+                "subset": subset,
+                "from_slot": at,
+            }
+        )
+        print(
+            f"layout {layout}: from the state after slot {at}: {bound:.0f} s one sensor, {subset_bound:.0f} s subset", flush=True
+        )
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"policy": a.policy, "lost": [u, t0], "seed": a.seed, "rows": rows}, f, indent=1)
