@@ -63,8 +63,10 @@ def state_lower_bound(model: WorldModel, state: WorldState, b: int = 0) -> tuple
 
 
 def state_lower_bound_subset(model: WorldModel, state: WorldState, b: int = 0, subset: int = 10) -> tuple[float, list[int]]:
-    """(seconds, sensors): the subset bound (module doc) over the `subset` sensors of the highest
-    one-sensor values, and never below the one-sensor bound. The ages are taken in whole slots."""
+    """(seconds, sensors): the subset bound (module doc), the best of three subsets of `subset`
+    sensors (the highest one-sensor values; the oldest; the highest values at least a disc
+    apart, so that apart clusters of old sensors are in), and never below the one-sensor bound.
+    The ages are taken in whole slots."""
     sc = model.scenario
     T, t_d = sc.time.episode_slots, sc.time.slot_s
     one, who = state_lower_bound(model, state, b)
@@ -81,27 +83,45 @@ def state_lower_bound_subset(model: WorldModel, state: WorldState, b: int = 0, s
     age = np.floor(state.sensor_age_s[b, ids] / t_d + 1e-6).astype(np.int64)  # whole slots (rounded down)
     dist = np.array([[oct_disc_dist(float(c[0] - p[0]), float(c[1] - p[1]), r) for c in pos] for p in survivors])
     reach_slots = np.maximum(1, np.ceil(dist / reach - 1e-9)).astype(np.int64)  # (U, n)
-    single = age + np.minimum(reach_slots.min(axis=0), left)
-    q = np.argsort(-single, kind="stable")[:subset]
+    n = len(ids)
     legs = np.array(
         [
             [
                 math.ceil(oct_disc_dist(float(pos[j, 0] - pos[i, 0]), float(pos[j, 1] - pos[i, 1]), 2 * r) / reach - 1e-9)
-                for j in q
+                for j in range(n)
             ]
-            for i in q
-        ]
+            for i in range(n)
+        ],
+        dtype=np.int64,
     )
-    # the smallest P whose deadlines some split meets (looser deadlines only help: bisect); at
-    # max age + left every sensor can wait out the episode
-    lo, hi = int(round(one / t_d)), int(age[q].max()) + left
+    single = age + np.minimum(reach_slots.min(axis=0), left)
+    by_value = np.argsort(-single, kind="stable")
+    apart: list[int] = []
+    for j in by_value:  # the highest values, each at least a leg of one slot from those taken
+        if all(legs[i, j] >= 1 for i in apart):
+            apart.append(int(j))
+        if len(apart) == subset:
+            break
+    best, best_q = one, [who]
+    for q in (by_value[:subset], np.argsort(-age, kind="stable")[:subset], np.array(apart, dtype=np.int64)):
+        v = _smallest_peak(int(round(one / t_d)), age[q], reach_slots[:, q], legs[np.ix_(q, q)], left) * t_d
+        if v > best:
+            best, best_q = v, [int(ids[j]) for j in q]
+    return best, best_q
+
+
+def _smallest_peak(lo: int, age: np.ndarray, reach: np.ndarray, legs: np.ndarray, left: int) -> int:
+    """The smallest peak (slots, >= lo) whose deadlines some split among the survivors meets:
+    looser deadlines only help, so bisect; at the largest age + `left` every sensor can wait out
+    the episode."""
+    hi = max(lo, int(age.max()) + left)
     while lo < hi:
         mid = (lo + hi) // 2
-        if _split_meets_deadlines(mid - age[q], reach_slots[:, q], legs, left):
+        if _split_meets_deadlines(mid - age, reach, legs, left):
             hi = mid
         else:
             lo = mid + 1
-    return max(one, lo * t_d), [int(ids[j]) for j in q]
+    return lo
 
 
 def _split_meets_deadlines(deadline: np.ndarray, reach: np.ndarray, legs: np.ndarray, left: int) -> bool:
