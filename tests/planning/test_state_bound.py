@@ -50,12 +50,14 @@ CASES = {
 }
 
 
+@pytest.mark.parametrize("subset", [2, 10])  # 2: fewer than the sensors, so the subsets differ
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_no_flight_from_the_state_beats_either_bound(name):
+def test_no_flight_from_the_state_beats_either_bound(name, subset):
     uavs, sensors, ages, slots = CASES[name]
     sc = tiny(uavs, sensors, slots)
     one_s, _ = state_lower_bound(*_state(sc, ages))
-    subset_s, _ = state_lower_bound_subset(*_state(sc, ages))
+    subset_s, chosen = state_lower_bound_subset(*_state(sc, ages), subset=subset)
+    assert len(chosen) <= subset
     assert subset_s >= one_s > max(ages)  # each says more than the ages already there
     assert not reachable(sc, round(subset_s) - 1, ages_s=np.array(ages))
 
