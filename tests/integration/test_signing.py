@@ -342,7 +342,7 @@ def test_a_local_gcs_that_cannot_sign_commands_a_signed_world_only_with_gcs_unsi
                     "x5",
                     "--airborne",
                     "--duration",
-                    "20",
+                    "40",  # simulated: 8 s of wall time at x5, counted from the world's start
                     "--listen",
                     f"tcp/127.0.0.1:{free_tcp_port()}",
                     "--mavlink-key",
@@ -354,18 +354,21 @@ def test_a_local_gcs_that_cannot_sign_commands_a_signed_world_only_with_gcs_unsi
                     *(["--gcs-unsigned"] if trusted else []),
                 ],
             )
-            bridge, acks, deadline = None, [], time.monotonic() + 30.0
+            bridge, acks, deadline, heard = None, [], time.monotonic() + 30.0, None
             while time.monotonic() < deadline and not acks:
                 try:
                     data, bridge = gcs.recvfrom(65535)
                 except OSError:
                     continue
+                heard = heard or time.monotonic()
                 acks += [
                     x
                     for x in (rx.parse_buffer(data) or [])
                     if x.get_type() == "COMMAND_ACK" and x.command == m.MAV_CMD_DO_SET_MODE
                 ]
-                if bridge is not None and time.monotonic() + 25.0 > deadline:  # after ~5 s of telemetry
+                # after 1 s of telemetry: timed from the world's first packet, not from the test's
+                # start (a world that started fast had ended before a send timed from the start)
+                if time.monotonic() > heard + 1.0:
                     gcs.sendto(
                         m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0, 0).pack(mav), bridge
                     )
