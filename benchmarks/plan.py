@@ -13,13 +13,9 @@ import time
 from fleet_brain.plan_file import cycle_plan_to_dict
 from planning.bound import peak_aoi_lower_bound
 from planning.cycle import plan_fleet
-from planning.tspn import _LKH_CACHE
+from planning.tspn import forget_tours
 from planning.workers import PlanWorkers
 from world_model import Scenario, WorldModel
-
-
-def _forget_tours() -> None:
-    _LKH_CACHE.clear()  # each layout's search starts with an empty memo of LKH tours
 
 
 def bench_plan(scenario: Scenario, layout_seeds: list[int], processes: int = 2) -> dict:
@@ -31,11 +27,11 @@ def bench_plan(scenario: Scenario, layout_seeds: list[int], processes: int = 2) 
         for seed in layout_seeds:
             sc = dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors, layout_seed=seed)).validate()
             sensors = model.sensor_layout(seed)
-            _forget_tours()
+            forget_tours()  # each layout's search starts with an empty memo of LKH tours
             t0 = time.perf_counter()
             alone = plan_fleet(sc, sensors)
             t1 = time.perf_counter()
-            workers.everywhere(_forget_tours)
+            workers.everywhere(forget_tours)
             t2 = time.perf_counter()
             plan = plan_fleet(sc, sensors, workers=workers)
             t3 = time.perf_counter()

@@ -227,8 +227,9 @@ class PlanBench(_Bench):
     planned by one process alone, and the two plans must be the same."""
 
     def validate(self) -> PlanBench:
-        if self.processes < 1:
-            raise ValueError(f"processes = {self.processes}: must be >= 1")
+        from planning.workers import check_processes
+
+        check_processes(self.processes)
         return self
 
     def run(self) -> dict:

@@ -68,8 +68,9 @@ class PlanCommand:
     def validate(self) -> PlanCommand:
         _nonempty("policy", self.policy, "the policy to plan for")
         _nonempty("output", self.output, "the plan file to write")
-        if isinstance(self.processes, bool) or self.processes < 1:
-            raise ValueError(f"processes = {self.processes}: must be >= 1 (1 = no worker process)")
+        from planning.workers import check_processes
+
+        check_processes(self.processes)
         self.scenario.validate()
         return self
 

@@ -31,26 +31,28 @@ from .bound import slot_reach_m
 from .octagon import oct_disc_dist
 
 
+def _setting(model: WorldModel, state: WorldState, b: int):
+    """(counted sensors, survivors' positions (n, 2), slots left, reach per slot (m), disc radius
+    (m)) of env copy b's state: the sensors operational until their first collection (present
+    now, never faulty nor failing later; a sensor's energy changes only when it is collected)."""
+    sc = model.scenario
+    T = sc.time.episode_slots
+    slot = int(state.slot[b])
+    if not 0 <= slot < T:
+        raise ValueError(f"state.slot = {slot}: the episode has no slot left (episode_slots = {T})")
+    counted = model.sensor_operational(state)[b] & (model.faulty_from_slot >= T) & (state.disturbances.sensor_until_slot[b] >= T)
+    r = model.comm_range_m + 1e-6  # (as planning.bound: never below the model's d^2 <= r^2)
+    return np.flatnonzero(counted), state.uav_pos_m[b, state.uav_alive[b]], T - slot, slot_reach_m(sc), r
+
+
 def state_lower_bound(model: WorldModel, state: WorldState, b: int = 0) -> tuple[float, int]:
     """(seconds, sensor): the one-sensor bound (module doc) on the peak AoI that env copy b reaches
     or exceeds in the slots after `state`, whatever its UAVs do from there, and the sensor that
     sets it (-1: none counted, bound 0)."""
-    sc = model.scenario
-    T, t_d = sc.time.episode_slots, sc.time.slot_s
-    slot = int(state.slot[b])
-    if not 0 <= slot < T:
-        raise ValueError(f"state.slot = {slot}: the episode has no slot left (episode_slots = {T})")
-    left = T - slot
-    reach = slot_reach_m(sc)
-    r = model.comm_range_m + 1e-6  # (as planning.bound: never below the model's d^2 <= r^2)
-    d = state.disturbances
-    operational = model.sensor_operational(state)[b]
-    # operational until their first collection: present now, never faulty nor failing later (a
-    # sensor's energy changes only when it is collected)
-    counted = operational & (model.faulty_from_slot >= T) & (d.sensor_until_slot[b] >= T)
-    survivors = state.uav_pos_m[b, state.uav_alive[b]]
+    t_d = model.scenario.time.slot_s
+    ids, survivors, left, reach, r = _setting(model, state, b)
     best, who = 0.0, -1
-    for s in np.flatnonzero(counted):
+    for s in ids:
         c = state.sensor_pos_m[b, s]
         dist = min((oct_disc_dist(float(c[0] - p[0]), float(c[1] - p[1]), r) for p in survivors), default=math.inf)
         k = left if not math.isfinite(dist) else min(max(1, math.ceil(dist / reach - 1e-9)), left)
@@ -67,16 +69,9 @@ def state_lower_bound_subset(model: WorldModel, state: WorldState, b: int = 0, s
     sensors (the highest one-sensor values; the oldest; the highest values at least a disc
     apart, so that apart clusters of old sensors are in), and never below the one-sensor bound.
     The ages are taken in whole slots."""
-    sc = model.scenario
-    T, t_d = sc.time.episode_slots, sc.time.slot_s
+    t_d = model.scenario.time.slot_s
     one, who = state_lower_bound(model, state, b)
-    left = T - int(state.slot[b])
-    reach = slot_reach_m(sc)
-    r = model.comm_range_m + 1e-6
-    d = state.disturbances
-    counted = model.sensor_operational(state)[b] & (model.faulty_from_slot >= T) & (d.sensor_until_slot[b] >= T)
-    survivors = state.uav_pos_m[b, state.uav_alive[b]]
-    ids = np.flatnonzero(counted)
+    ids, survivors, left, reach, r = _setting(model, state, b)
     if len(ids) == 0 or len(survivors) == 0:
         return one, [who] if who >= 0 else []
     pos = state.sensor_pos_m[b, ids]

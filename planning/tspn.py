@@ -133,6 +133,11 @@ def _solve_tsp(d_m: np.ndarray, runs: int) -> list[int]:
     return list(_LKH_CACHE[key])
 
 
+def forget_tours() -> None:
+    """Empty the memo of LKH tours (a measurement of a search from scratch)."""
+    _LKH_CACHE.clear()
+
+
 def _lkh_order(points_m: np.ndarray, runs: int) -> np.ndarray:
     n = len(points_m)
     if n <= 3:

@@ -60,15 +60,27 @@ def _take(end: str) -> int:
         return back.value + 1
 
 
+def _attempt(fn: Callable[[Any], Any], job: Any) -> tuple[Any, Exception | None]:
+    """(result, None) or (None, the job's own error): raised in the caller, as a serial run would."""
+    try:
+        return fn(job), None
+    except Exception as e:
+        return None, e
+
+
 def _work(fn: Callable[[Any], Any], jobs: Sequence[Any]) -> list[tuple[int, Any, Exception | None]]:
     """A worker's part of `share`: jobs from the front until none is left, (index, result, error)."""
     done = []
     while (i := _take("front")) >= 0:
-        try:
-            done.append((i, fn(jobs[i]), None))
-        except Exception as e:  # the job's own error: raised in the caller, as a serial run would
-            done.append((i, None, e))
+        done.append((i, *_attempt(fn, jobs[i])))
     return done
+
+
+def check_processes(processes: Any) -> int:
+    """`processes` if it is a whole number >= 1, else a ValueError that names it."""
+    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+        raise ValueError(f"processes = {processes!r}: give a whole number >= 1 (1 = no worker process)")
+    return processes
 
 
 class PlanWorkers:
@@ -77,9 +89,7 @@ class PlanWorkers:
     `share` at a time per process (the job counters are the process's)."""
 
     def __init__(self, processes: int = 2):
-        if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
-            raise ValueError(f"processes = {processes!r}: give a whole number >= 1 (1 = no worker process)")
-        self.processes = processes
+        self.processes = check_processes(processes)
         self._pool: ProcessPoolExecutor | None = None
         self._counters: tuple[Any, Any, Any] | None = None
         self.broken = False  # a worker died: the caller runs everything from then on
@@ -124,10 +134,7 @@ class PlanWorkers:
         done: dict[int, tuple[Any, Exception | None]] = {}
         with _one_thread():
             while (i := _take("back")) >= 0:
-                try:
-                    done[i] = (fn(jobs[i]), None)
-                except Exception as e:
-                    done[i] = (None, e)
+                done[i] = _attempt(fn, jobs[i])
         for f in futures:
             try:
                 done.update((i, (r, e)) for i, r, e in f.result())
@@ -136,10 +143,7 @@ class PlanWorkers:
                 self.broken = True
         for i in range(len(jobs)):  # those of a worker that died
             if i not in done:
-                try:
-                    done[i] = (fn(jobs[i]), None)
-                except Exception as e:
-                    done[i] = (None, e)
+                done[i] = _attempt(fn, jobs[i])
         errors = [e for i in range(len(jobs)) if (e := done[i][1]) is not None]
         if errors:
             raise errors[0]
