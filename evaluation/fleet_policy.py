@@ -8,6 +8,7 @@ import numpy as np
 from fleet_brain.driver import FleetDriver
 from fleet_brain.targets import TargetConfig
 from fleet_brain.teacher import TourTeacher
+from planning.replan import TourReplanner
 from planning.tours import layout_tours
 from world_model import BatchedEnv, StepResult
 
@@ -23,7 +24,8 @@ class FleetPolicy:
         self.rng = np.random.default_rng(seed)
 
     def reset(self, env: BatchedEnv) -> None:
-        self.driver = FleetDriver(env.model, env.num_envs, self.cfg)
+        # a loss mid-episode: the survivors fly a tour planned from the state then (planning.replan)
+        self.driver = FleetDriver(env.model, env.num_envs, self.cfg, replanner=TourReplanner(self.cfg))
         tours = layout_tours(env.model, env.world.sensor_pos_m, env.world.uav_pos_m, self.cfg)
         self.driver.reset_tours(tours, self.chooser)
 

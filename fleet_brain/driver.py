@@ -40,15 +40,35 @@ class Chooser(Protocol):
         """(B, U) targets in [0, S] for the deciding UAVs (others are ignored)."""
 
 
-class FleetDriver:
-    """Target-level control of B envs x U UAVs of one scenario."""
+class Replanner(Protocol):
+    """Plans a new tour for a fleet that lost a UAV, from the state it is in
+    (`planning.replan.TourReplanner`; the searches stay out of what flies, which knows only this)."""
 
-    def __init__(self, model, num_envs: int, cfg: TargetConfig = TargetConfig()):
-        self.model, self.cfg = model, cfg
+    def __call__(
+        self,
+        model,
+        sensor_pos_m: np.ndarray,
+        pos_m: np.ndarray,
+        energy_j: np.ndarray,
+        age_s: np.ndarray,
+        sensor_ok: np.ndarray,
+        slots_left: int,
+    ) -> FleetTour | None:
+        """The survivors' tour (entries (n,) in the order of `pos_m` (n, 2)), or None: re-space on the old one."""
+
+
+class FleetDriver:
+    """Target-level control of B envs x U UAVs of one scenario. With a `replanner`, survivors of a
+    loss take the tour it plans from the state (positions, batteries, ages) instead of re-spacing
+    on the old one."""
+
+    def __init__(self, model, num_envs: int, cfg: TargetConfig = TargetConfig(), replanner: Replanner | None = None):
+        self.model, self.cfg, self.replanner = model, cfg, replanner
         self.layer = TargetLayer(model, num_envs, cfg)
         self.B, self.U, self.S = num_envs, model.n_uav, model.n_sensor
         self.confirm_served = False  # a runtime on estimates waits for the age table (`TargetLayer.decide_mask`)
         self.respaced = 0  # re-spacings in this episode (env copies x changes of the fleet)
+        self.replanned = 0  # new tours after a loss in this episode (env copies x losses)
         self.last_tokens: dict = {}  # the tokens the chooser was last given (of the UAVs deciding then)
         g = self.layer.guard
         self.geometry = dict(
@@ -84,7 +104,7 @@ class FleetDriver:
         self.layer.start_join(self.entry_sensor)
         self.alive_was: np.ndarray | None = None  # (B, U) the fleet at the last step
         self.gone = np.zeros((self.B, self.U), dtype=bool)  # left the fleet after the start
-        self.respaced = 0
+        self.respaced = self.replanned = 0
         self.chooser = chooser
         chooser.reset(self)
 
@@ -140,7 +160,7 @@ class FleetDriver:
         observations are encoded from (noisy estimates); the truth flies the moves."""
         L = self.layer
         seen = pos_m if seen_pos_m is None else seen_pos_m
-        self._follow_fleet(seen, energy_j, np.asarray(alive, dtype=bool), sensor_age_s, sensor_ok)
+        self._follow_fleet(seen, energy_j, np.asarray(alive, dtype=bool), slot, sensor_pos_m, sensor_age_s, sensor_ok)
         decide, allowed = L.decide_mask(
             pos_m, energy_j, alive, sensor_pos_m, sensor_age_s, sensor_ok, confirm_served=self.confirm_served
         )
@@ -160,17 +180,42 @@ class FleetDriver:
             L.set_targets(decide, chosen)
         return L.moves(pos_m, sensor_pos_m, slot)
 
-    def _follow_fleet(self, pos_m, energy_j, alive, sensor_age_s, sensor_ok) -> None:
-        """Re-space the survivors (`fleet_brain.respace`) in every env copy whose fleet changed since
-        the last step: a UAV lost, or one lost before back. (A teammate first heard from is no
+    def _follow_fleet(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok) -> None:
+        """In every env copy whose fleet changed since the last step: after a loss, the survivors
+        take the replanner's tour if there is one; otherwise (and when a UAV lost before is back)
+        they re-space on the tour (`fleet_brain.respace`). (A teammate first heard from is no
         change: the runtime's replica begins with the teammates it has not heard yet.)"""
         if self.alive_was is not None:
-            changed = (self.alive_was & ~alive) | (self.gone & alive)
-            self.gone |= self.alive_was & ~alive
+            lost = self.alive_was & ~alive
+            changed = lost | (self.gone & alive)
+            self.gone |= lost
             self.gone &= ~alive
-            for b in np.flatnonzero(changed.any(axis=1)):
-                self._respace(int(b), pos_m[b], energy_j[b], alive[b], sensor_age_s[b], sensor_ok[b])
+            T = self.model.scenario.time.episode_slots
+            for i in np.flatnonzero(changed.any(axis=1)):
+                b = int(i)
+                surv = np.flatnonzero(alive[b])
+                left = T - int(np.broadcast_to(np.asarray(slot), (self.B,))[b])
+                tour = None
+                if self.replanner is not None and self.cfg.replan_after_loss and lost[b].any() and len(surv) and left > 0:
+                    tour = self.replanner(
+                        self.model, sensor_pos_m[b], pos_m[b, surv], energy_j[b, surv], sensor_age_s[b], sensor_ok[b], left
+                    )
+                if tour is None:
+                    self._respace(b, pos_m[b], energy_j[b], alive[b], sensor_age_s[b], sensor_ok[b])
+                else:
+                    self._retour(b, surv, tour)
         self.alive_was = alive.copy()
+
+    def _retour(self, b: int, surv: np.ndarray, tour: FleetTour) -> None:
+        """Env copy b's survivors `surv` (n,) fly `tour` from now on, each joining at its entry."""
+        if tour.tour_pos.shape != (self.S,) or tour.entries.shape != (len(surv),):
+            raise ValueError(
+                f"replanned tour of {len(tour.tour_pos)} sensors and {len(tour.entries)} entries for {len(surv)} survivors"
+            )
+        self.tour_pos[b], self.tour_len_m[b] = tour.tour_pos, tour.length_m
+        self.entry_sensor[b, surv] = tour.entries
+        self.layer.retour(b, surv, tour.goal_m, tour.via_m, tour.via_from, tour.entry_via_m, tour.entries)
+        self.replanned += 1
 
     def _respace(self, b: int, pos_m, energy_j, alive, sensor_age_s, sensor_ok) -> None:
         """Even out the gaps between env copy b's survivors on the tour (`fleet_brain.respace`): each

@@ -77,6 +77,10 @@ class TargetConfig:
     """Re-orderings of the tour's touch points."""
     stay_slots: int = 6
     """Choosing the charging area while inside it shuttles there this many slots, then decides."""
+    replan_after_loss: bool = True
+    """After a loss, the survivors take a new tour planned from the state they are in (positions,
+    batteries, ages; `planning.replan`) when the driver has a replanner; else, and without one,
+    they re-space on the old tour (`fleet_brain.respace`)."""
     guard: EnergyGuardConfig = EnergyGuardConfig()
     """The energy safety rule."""
 
@@ -117,6 +121,15 @@ def _as_path(arr, name: str, lead: tuple[int, int]) -> np.ndarray | None:
     if arr.ndim != 4 or arr.shape[:2] != lead or arr.shape[3] != 2 or arr.shape[2] < 1:
         raise ValueError(f"{name} has shape {arr.shape}, expected {lead + (2,)} or {lead + ('K', 2)}")
     return arr
+
+
+def _pad_points(arr: np.ndarray, K: int) -> np.ndarray:
+    """(B, N, k, 2) NaN-padded points -> (B, N, K, 2), K >= k."""
+    if arr.shape[2] >= K:
+        return arr
+    out = np.full(arr.shape[:2] + (K, 2), np.nan)
+    out[:, :, : arr.shape[2]] = arr
+    return out
 
 
 def steer(pos_m: np.ndarray, goal_m: np.ndarray, step_m: float, center_m: np.ndarray, area_radius_m: float) -> np.ndarray:
@@ -204,6 +217,52 @@ class TargetLayer:
         self.joining &= ~mask
         self.route[mask] = np.nan
         self.target = np.where(mask, -1, self.target)
+
+    def retour(
+        self,
+        b: int,
+        rows: np.ndarray,
+        goal_m: np.ndarray,
+        via_m: np.ndarray | None,
+        via_from: np.ndarray | None,
+        entry_via_m: np.ndarray | None,
+        entry_sensor: np.ndarray,
+    ) -> None:
+        """Env copy b's fleet takes a new tour mid-mission (a re-plan after a loss): its goals and
+        bends (as in `reset`, for this copy), and the UAVs `rows` (n,) join it at `entry_sensor`
+        (n,) through `entry_via_m` (n, K, 2), as at a start. One the guard holds keeps its charging
+        target and decides on the new tour once recharged."""
+        rows = np.asarray(rows, dtype=np.int64)
+        S, n = self.S, len(rows)
+        if np.shape(goal_m) != (S, 2) or np.shape(entry_sensor) != (n,):
+            raise ValueError(
+                f"retour: goal_m {np.shape(goal_m)} and entry_sensor {np.shape(entry_sensor)} must be ({S}, 2) and ({n},)"
+            )
+        if self.goal_m is None:
+            raise RuntimeError("retour needs the tour's goal points: reset with goal_m first")
+        via = _as_path(None if via_m is None else np.asarray(via_m)[None], "via_m", (1, S))
+        via = np.full((1, S, 1, 2), np.nan) if via is None else via
+        entry = _as_path(None if entry_via_m is None else np.asarray(entry_via_m)[None], "entry_via_m", (1, n))
+        entry = np.full((1, n, 1, 2), np.nan) if entry is None else entry
+        K = max(self.via_m.shape[2], self.route.shape[2], via.shape[2], entry.shape[2])
+        self.via_m, self.route = _pad_points(self.via_m, K), _pad_points(self.route, K)
+        self.goal_m[b] = goal_m
+        self.via_m[b] = np.nan
+        self.via_m[b, :, : via.shape[2]] = via[0]
+        self.via_from[b] = -1 if via_from is None else np.asarray(via_from, dtype=np.int64)
+        free = ~self.charging[b, rows]
+        joins = rows[free]
+        self.route[b, rows] = np.nan
+        self.route[b, joins, : entry.shape[2]] = entry[0, free]
+        self.route_k[b, rows] = 0
+        self.joining[b, rows] = False
+        self.joining[b, joins] = np.isfinite(self.route[b, joins, 0, 0])
+        self.target[b, joins] = np.where(self.joining[b, joins], np.asarray(entry_sensor, dtype=np.int64)[free], -1)
+        self.since[b, rows] = 0
+        self.last_sensor[b, rows] = -1
+        self.in_reach[b, rows] = 0
+        self.hold[b, rows] = 0
+        self.hold_anywhere[b, rows] = False
 
     def home_point(self, pos_m: np.ndarray) -> np.ndarray:
         """(..., 2) the nearest site of each position (the goal of the charging target)."""

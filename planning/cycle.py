@@ -214,13 +214,13 @@ def entry_scorer(
         float(site[0]),
         float(site[1]),
         float(sc.laser.charging_radius_m),
-        float(e0),
         float(sc.uav.capacity_j),
         model.move_power_w * dt,
         gain,
         dt,
     )
     reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
+    age0, energy0 = np.zeros(len(sens)), np.full(U, float(e0))
     routes: dict[tuple[int, int], np.ndarray] = {}
     # a start from the ground: no part in the first k slots (NaN: nothing collected, no power
     # drawn, as in the env)
@@ -233,7 +233,7 @@ def entry_scorer(
                 flown = sample_route(start_pos_m[u], pts[i], arc, pts, L, arc[i], model.step_m, T - k)
                 routes[(u, i)] = np.concatenate([np.full((k, 2), np.nan), flown])
         pos = np.stack([routes[(u, int(per_uav[u]))] for u in range(U)])
-        peak, e_min = score_paths(pos, sens, rules)
+        peak, e_min = score_paths(pos, sens, rules, age0, energy0)
         return float(peak) + (1e4 if e_min < reserve else 0.0), float(e_min)
 
     return score

@@ -23,7 +23,6 @@ class ScoringRules(NamedTuple):
     site_x_m: float  # the LBD site (charging centre)
     site_y_m: float
     charging_radius_m: float  # a UAV within this distance of the site is charged
-    energy0_j: float  # every UAV's battery at the start
     capacity_j: float  # battery capacity (charging clamps here)
     move_j: float  # energy a flying UAV draws per slot
     gain_j: float  # energy the laser delivers per slot inside the charging radius
@@ -31,21 +30,20 @@ class ScoringRules(NamedTuple):
 
 
 @njit(cache=True)
-def score_paths(pos_m, sensor_pos_m, rules):  # pragma: no cover - compiled
-    """pos_m (U, T, 2) positions after each slot's move, sensors (S, 2), `ScoringRules` -> (peak
-    AoI s, min battery J over the fleet). A NaN position is a UAV still on the ground: it collects
-    nothing and draws no power."""
-    range_m, site_x_m, site_y_m, charge_r_m, energy0_j, capacity_j, move_j, gain_j, slot_s = rules
+def score_paths(pos_m, sensor_pos_m, rules, age0_s, energy0_j):  # pragma: no cover - compiled
+    """pos_m (U, T, 2) positions after each slot's move, sensors (S, 2), `ScoringRules`, the ages
+    (S,) and batteries (U,) when the paths begin -> (peak AoI s, min battery J over the fleet). A NaN
+    position is a UAV still on the ground: it collects nothing and draws no power."""
+    range_m, site_x_m, site_y_m, charge_r_m, capacity_j, move_j, gain_j, slot_s = rules
     U, T, _ = pos_m.shape
-    S = sensor_pos_m.shape[0]
     r2 = range_m * range_m
     c2 = charge_r_m * charge_r_m
-    age = np.zeros(S)
+    age = age0_s.copy()
     peak = 0.0
-    energy = np.full(U, energy0_j)
-    e_min = energy0_j
+    energy = energy0_j.copy()
+    e_min = energy0_j.min()  # (as the batteries start)
     for t in range(T):
-        for s in range(S):
+        for s in range(age.shape[0]):
             a = age[s] + slot_s
             if a > peak:
                 peak = a

@@ -133,14 +133,14 @@ def _plan_tours(
     for plan in plans:  # a plan that loses a UAV in the planner's own flight is no tour
         if plan.simulated_deaths > 0:
             continue
-        tour, order = _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg)
+        tour, order = tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg)
         tours.append(tour)
         for k, e in enumerate(_entry_sensors(model, order, tour.goal_m, sensor_pos_m, start_pos_m, top) if top else []):
             tours.append(dataclasses.replace(tour, entries=e, entry_via_m=None, source=f"{tour.source}, entries {k}"))
     return tours
 
 
-def _tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> tuple[FleetTour, np.ndarray]:
+def tour_of_plan(model, plan, sensor_pos_m, start_pos_m, cfg: TargetConfig) -> tuple[FleetTour, np.ndarray]:
     """One plan's tour (see `_plan_tours`) and its visiting order. The legs between touch points
     follow the plan's cycle (its bends, the rosettes' dips into the charging area) and every UAV
     joins through its plan entry point, so the fleet keeps the plan's spacing and charging."""

@@ -93,7 +93,10 @@ class FleetBrain:
             self.chooser = ArtifactChooser(self.artifact, backend=cfg.backend, deterministic=cfg.deterministic, seed=cfg.seed)
             self.backend = self.chooser.actor.name
         self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
-        self.driver = FleetDriver(self.model, 1, self.targets)
+        # after a loss the survivors re-plan from what this runtime knows, with the planner's search
+        # (imported when first needed); without a planner they re-space on the tour
+        replanner = getattr(self.planner, "replanner", None)
+        self.driver = FleetDriver(self.model, 1, self.targets, replanner=replanner(self.targets) if replanner else None)
         self._rule = TourTeacher()
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
         # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)

@@ -409,16 +409,20 @@ def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
         _feed(rt, float(slot), pos)
         rt.decide(float(slot), slot)
     assert rt.fleet_alive[0].all() and rt.brain.driver.respaced == 0
+    tour_before = rt.brain.driver.tour_pos.copy()
     quiet = int(lost_s) + 3
     for slot in range(3, 3 + quiet):
         _feed(rt, float(slot), pos, silent=(2,))  # teammate 2's reports stop after slot 2
         rt.decide(float(slot), slot)
         assert rt.fleet_alive[0, 2] == (slot - 2.0 <= lost_s)
-    assert rt.counters["teammates_lost"] == 1 and rt.brain.driver.respaced == 1
+    # lost: the survivors take a tour planned from what this runtime knows (its planner's search)
+    d = rt.brain.driver
+    assert rt.counters["teammates_lost"] == 1 and (d.replanned, d.respaced) == (1, 0)
+    assert not np.array_equal(d.tour_pos, tour_before)  # a tour for 3, not the one planned for 4
     slot = 3 + quiet
-    _feed(rt, float(slot), pos)  # heard again: back in the fleet, re-spaced again
+    _feed(rt, float(slot), pos)  # heard again: back in the fleet, re-spaced on the new tour
     rt.decide(float(slot), slot)
-    assert rt.fleet_alive[0].all() and rt.brain.driver.respaced == 2
+    assert rt.fleet_alive[0].all() and (d.replanned, d.respaced) == (1, 1)
 
 
 def test_a_fleet_runtime_without_plan_or_planner_says_what_it_needs():

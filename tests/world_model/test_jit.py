@@ -86,8 +86,9 @@ def test_planning_kernels_are_the_same_in_both_modes(both_modes):
     _equal(*both_modes(lambda: tspn._optimise_touch_points(order, centers, radii, 450.0, 2)))
     paths = rng.uniform(-200, 200, (3, 50, 2))
     paths[1, :5] = np.nan  # a UAV still on the ground
-    rules = kinematic.ScoringRules(60.0, 0.0, 0.0, 100.0, 1e4, 2e4, 50.0, 80.0, 1.0)
-    _equal(*both_modes(lambda: kinematic.score_paths(paths, centers, rules)))
+    rules = kinematic.ScoringRules(60.0, 0.0, 0.0, 100.0, 2e4, 50.0, 80.0, 1.0)
+    ages, energy = rng.uniform(0.0, 90.0, 12), np.array([1e4, 1.5e4, 8e3])
+    _equal(*both_modes(lambda: kinematic.score_paths(paths, centers, rules, ages, energy)))
 
 
 def test_bound_kernels_are_the_same_in_both_modes(both_modes):

@@ -1,0 +1,241 @@
+"""Re-planning a shared-tour fleet when it loses a UAV mid-mission, from the state it is in.
+
+Survivors that keep flying the old tour cannot do better than twice the old spacing in the round
+after a loss (docs/bounds.md "After a loss"): the sensors ahead of the lost UAV are as old as the
+spacing and nobody is near them. `replan_tour` leaves the old tour: it plans the cycles a fleet
+of the survivors' size would fly (`planning.cycle`: free cycles through the collection discs,
+with charging gates, and rosettes; each both ways) and chooses where each survivor joins one, by
+flying every choice on ideal kinematics (`planning.kinematic.score_paths`) from the sensors' ages
+and the batteries now, to the end of the episode. A choice is scored by its peak AoI over that
+rest, and by its lowest battery (one below the guard's reserve loses to every choice that keeps it).
+The cycles depend on the layout and the fleet's size only, so they are built once per
+(scenario, layout, size) and kept; the entries are searched at each change (random choices on a
+coarse grid of the cycle, then coordinate descent from the best few), from a fixed seed, so every
+runtime that knows the same state computes the same tour.
+
+The plan's tour is flown like any other (`planning.tours.tour_of_plan`): the fleet driver
+(`fleet_brain.driver.FleetDriver`) takes it through the `replanner` it is given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from typing import NamedTuple
+
+import numpy as np
+
+from fleet_brain.cycle_flight import CycleConfig, arc_table
+from fleet_brain.driver import FleetDriver, FleetTour
+from fleet_brain.targets import TargetConfig
+from fleet_brain.teacher import TourTeacher
+from world_model import WorldModel
+
+from .cycle import InfeasiblePlan, build_cycle, entries_plan, pinned_scenario, rosette_cycle
+from .kinematic import ScoringRules, sample_route, score_paths
+from .tours import tour_of_plan
+
+TRIALS = 600
+"""Random entry choices scored per cycle before the descent."""
+DESCENTS = 4
+"""The best random choices per cycle refined by coordinate descent."""
+GRID = 60
+"""Entry points per cycle the random choices are drawn from (evenly along it)."""
+STEPS = (-64, -32, -16, -8, -4, -2, -1, 1, 2, 4, 8, 16, 32, 64)
+"""Moves of one survivor's entry along the cycle in the descent (points of the arc table, ~2.5 m)."""
+FLOWN = 6
+"""The best cycles (each with its best entries by ideal kinematics) flown in the model from the state."""
+SWEEPS = 6
+"""Rounds of the descent at most (each tries every survivor and move)."""
+
+_CYCLES: dict[bytes, list[tuple[str, float, np.ndarray]]] = {}
+_CYCLES_SIZE = 64
+
+
+class Replanned(NamedTuple):
+    """The survivors' new tour and what ideal kinematics predict for it."""
+
+    tour: FleetTour  # entries: one per survivor, in the order given
+    flown_peak_s: float  # peak AoI over the rest of the episode, the tour flown in the model (`fly_from_state`)
+    kinematic_peak_s: float  # the same on ideal kinematics (plus 1e4 if a battery falls below the reserve)
+    kinematic_min_battery_j: float
+    variant: str  # the cycle it is on
+
+
+def survivor_scenario(model: WorldModel, sensor_pos_m: np.ndarray, pos_m: np.ndarray):
+    """The mission's scenario for a fleet of the survivors (their count and positions), the layout
+    pinned and without events (a plan is made for the world known now)."""
+    sc = model.scenario
+    sc = dataclasses.replace(sc, uav=dataclasses.replace(sc.uav, count=len(pos_m), takeoff_slots=0))
+    return pinned_scenario(sc, sensor_pos_m, pos_m)
+
+
+def survivor_cycles(model: WorldModel, cfg: CycleConfig) -> list[tuple[str, float, np.ndarray]]:
+    """(name, margin m, cycle (k, 2)) of every candidate cycle for a fleet of `model`'s size on its
+    layout, each also reversed. Cached."""
+    sc = model.scenario
+    sensors = np.asarray(model.sensor_layout(), dtype=np.float64)
+    key = repr(dataclasses.replace(sc, uav=dataclasses.replace(sc.uav, start_positions_m=()))).encode() + repr(cfg).encode()
+    key += sensors.tobytes()
+    if key in _CYCLES:
+        return _CYCLES[key]
+    out = []
+    for margin, gates in itertools.product(cfg.margins_m, cfg.gates):
+        out.append((f"free, {gates} charging gates", margin, build_cycle(model, sensors, margin, cfg, gates)))
+    U = model.n_uav
+    petals = [U] + ([U // 2] if U % 2 == 0 and U >= 4 else [])
+    radii = [f * sc.laser.charging_radius_m for f in cfg.portal_fractions]
+    for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
+        if n_p < 2:
+            continue
+        try:
+            c = rosette_cycle(model, sensors, n_p, rho, margin, cfg, rotation=2 * np.pi * rot / (n_p * cfg.rotations))
+        except InfeasiblePlan:
+            continue
+        out.append((f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}", margin, c))
+    if cfg.reverse:
+        out += [(name + ", reversed", m, c[::-1].copy()) for name, m, c in out]
+    if len(_CYCLES) >= _CYCLES_SIZE:
+        del _CYCLES[next(iter(_CYCLES))]
+    _CYCLES[key] = out
+    return out
+
+
+def replan_tour(
+    model: WorldModel,
+    sensor_pos_m: np.ndarray,
+    pos_m: np.ndarray,
+    energy_j: np.ndarray,
+    age_s: np.ndarray,
+    sensor_ok: np.ndarray,
+    slots_left: int,
+    targets: TargetConfig,
+    cfg: CycleConfig = CycleConfig(),
+    seed: int = 0,
+) -> Replanned:
+    """The tour of the layout `sensor_pos_m` (S, 2) for the survivors at `pos_m` (n, 2) with
+    batteries `energy_j` (n,), the sensors' ages `age_s` (S,) now (`sensor_ok` (S,): those that
+    count), `slots_left` slots to fly: each candidate cycle's best entries by ideal kinematics, the
+    `FLOWN` best of them flown in the model from this state (`fly_from_state`), the one with the
+    fewest deaths, then the lowest peak AoI over those slots."""
+    pos_m, energy_j = np.asarray(pos_m, dtype=np.float64), np.asarray(energy_j, dtype=np.float64)
+    n, S = len(pos_m), model.n_sensor
+    if n < 1 or pos_m.shape != (n, 2) or energy_j.shape != (n,):
+        raise ValueError(f"replan_tour: pos_m {pos_m.shape} and energy_j {energy_j.shape} must be (n, 2) and (n,), n >= 1")
+    if np.shape(age_s) != (S,) or np.shape(sensor_ok) != (S,):
+        raise ValueError(f"replan_tour: age_s and sensor_ok must have shape ({S},)")
+    if slots_left < 1:
+        raise ValueError(f"replan_tour: slots_left = {slots_left}, must be >= 1")
+    sensors = np.asarray(sensor_pos_m, dtype=np.float64)
+    if sensors.shape != (S, 2):
+        raise ValueError(f"replan_tour: sensor_pos_m has shape {sensors.shape}, expected ({S}, 2)")
+    model_n = WorldModel.from_scenario(survivor_scenario(model, sensors, pos_m))
+    sc = model_n.scenario
+    ok = np.asarray(sensor_ok, dtype=bool)
+    counted = np.ascontiguousarray(sensors[ok])
+    ages = np.ascontiguousarray(np.asarray(age_s, dtype=np.float64)[ok])
+    dt = sc.time.slot_s
+    site = model_n.site_pos_m[0, :2]
+    rules = ScoringRules(
+        model_n.comm_range_m - 1.0,
+        float(site[0]),
+        float(site[1]),
+        float(sc.laser.charging_radius_m),
+        float(sc.uav.capacity_j),
+        model_n.move_power_w * dt,
+        float(sc.laser.power_w * sc.laser.efficiency) * dt,
+        dt,
+    )
+    reserve_j = targets.guard.reserve_fraction * sc.uav.capacity_j
+    rng = np.random.default_rng(seed)
+    finalists = []  # each cycle's best entry choice: (kinematic key, name, margin, cycle, table, entries)
+    for name, margin, cycle in survivor_cycles(model_n, cfg):
+        table = arc_table(cycle)
+        key, per = _best_entries(table, model_n.step_m, pos_m, energy_j, counted, ages, rules, reserve_j, slots_left, rng)
+        finalists.append((key, name, margin, cycle, table, per))
+    if not finalists:
+        raise InfeasiblePlan("replan_tour: no candidate cycle for the survivors")
+    finalists.sort(key=lambda f: f[0])
+    finalists = finalists[:FLOWN]
+    tours = []
+    for _, name, margin, cycle, table, per in finalists:
+        plan = entries_plan(cycle, pos_m, per, table, sc.uav.speed_mps, margin, name)
+        tours.append(tour_of_plan(model_n, plan, sensors, pos_m, targets)[0])
+    flown = fly_from_state(model_n, tours, pos_m, energy_j, age_s, sensor_ok, slots_left, targets)
+    k = min(range(len(tours)), key=lambda i: (*flown[i], finalists[i][0]))
+    (peak, neg_e), name = finalists[k][0], finalists[k][1]
+    return Replanned(tours[k], flown[k][1], peak, -neg_e, name)
+
+
+def _best_entries(table, step_m, pos_m, energy_j, counted, ages, rules, reserve_j, slots_left, rng):
+    """The best entries (n,) on one cycle by ideal kinematics and their key (peak s, -min battery J):
+    `TRIALS` random choices on a grid of `GRID` points, then coordinate descent from the best `DESCENTS`."""
+    arc, pts, _, L = table
+    n = len(pos_m)
+    routes: dict[tuple[int, int], np.ndarray] = {}
+
+    def key(per: np.ndarray) -> tuple[float, float]:
+        for u in range(n):
+            i = int(per[u])
+            if (u, i) not in routes:
+                routes[(u, i)] = sample_route(pos_m[u], pts[i], arc, pts, L, arc[i], step_m, slots_left)
+        peak, e_min = score_paths(np.stack([routes[(u, int(per[u]))] for u in range(n)]), counted, rules, ages, energy_j)
+        return float(peak) + (1e4 if e_min < reserve_j else 0.0), -float(e_min)
+
+    M = len(arc)
+    trials = rng.choice(np.arange(0, M, max(1, M // GRID)), (TRIALS, n))
+    best = None
+    for k0, i in sorted((key(p), i) for i, p in enumerate(trials))[:DESCENTS]:
+        per, k = trials[i].copy(), k0
+        for _ in range(SWEEPS):  # coordinate descent: each survivor's entry, in steps of both signs
+            improved = False
+            for u, d in itertools.product(range(n), STEPS):
+                trial = per.copy()
+                trial[u] = (trial[u] + d) % M
+                k2 = key(trial)
+                if k2 < k:
+                    per, k, improved = trial, k2, True
+            if not improved:
+                break
+        if best is None or k < best[0]:
+            best = (k, per)
+    return best
+
+
+def fly_from_state(model_n: WorldModel, tours, pos_m, energy_j, age_s, sensor_ok, slots_left, targets: TargetConfig):
+    """(dead UAVs, peak AoI s over the rest) of each tour flown by the tour teacher in the
+    deterministic model from this state (the survivors' positions and batteries, the ages), one
+    env copy each: the kinematic score flies the cycle itself, the fleet flies its tour (targets
+    reached at the disc's edge, route points retired a little early), and the two can differ."""
+    from world_model.stepper import SlotStepper
+
+    K, n = len(tours), len(pos_m)
+    stepper = SlotStepper(model_n)
+    sensors = np.broadcast_to(np.asarray(model_n.sensor_layout()), (K, model_n.n_sensor, 2))
+    w = stepper.reset(sensors, np.broadcast_to(pos_m, (K, n, 2)).copy(), seed=0)
+    w.uav_energy_j[:] = energy_j
+    w.sensor_age_s[:] = np.where(np.asarray(sensor_ok, dtype=bool), np.asarray(age_s, dtype=np.float64), 0.0)
+    w.slot[:] = model_n.scenario.time.episode_slots - slots_left
+    driver = FleetDriver(model_n, K, targets)
+    driver.reset_tours(tours, TourTeacher())
+    while not stepper.done:
+        ok = model_n.sensor_operational(w)
+        stepper.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))
+    dead = (~w.uav_alive & ~w.uav_lost).sum(axis=1)
+    return [(int(d), float(p)) for d, p in zip(dead, w.peak_aoi_s, strict=True)]
+
+
+class TourReplanner:
+    """`replan_tour` as the fleet driver's `Replanner` (`fleet_brain.driver`); `last` keeps the
+    latest `Replanned` (what it predicted)."""
+
+    def __init__(self, targets: TargetConfig, cfg: CycleConfig = CycleConfig()):
+        self.targets, self.cfg = targets, cfg
+        self.last: Replanned | None = None
+
+    def __call__(self, model, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left) -> FleetTour | None:
+        try:
+            self.last = replan_tour(model, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left, self.targets, self.cfg)
+        except InfeasiblePlan:
+            return None  # (the driver re-spaces on the old tour)
+        return self.last.tour
