@@ -30,10 +30,12 @@ class ScoringRules(NamedTuple):
 
 
 @njit(cache=True)
-def score_paths(pos_m, sensor_pos_m, rules, age0_s, energy0_j):  # pragma: no cover - compiled
+def score_paths(pos_m, sensor_pos_m, rules, age0_s, energy0_j, cap_s=np.inf):  # pragma: no cover - compiled
     """pos_m (U, T, 2) positions after each slot's move, sensors (S, 2), `ScoringRules`, the ages
     (S,) and batteries (U,) when the paths begin -> (peak AoI s, min battery J over the fleet). A NaN
-    position is a UAV still on the ground: it collects nothing and draws no power."""
+    position is a UAV still on the ground: it collects nothing and draws no power. With `cap_s` it
+    stops at the first slot whose peak exceeds it (a search that needs only to know that this
+    choice loses): the peak it returns is then above `cap_s` but not the whole one."""
     range_m, site_x_m, site_y_m, charge_r_m, capacity_j, move_j, gain_j, slot_s = rules
     U, T, _ = pos_m.shape
     r2 = range_m * range_m
@@ -55,6 +57,8 @@ def score_paths(pos_m, sensor_pos_m, rules, age0_s, energy0_j):  # pragma: no co
                     hit = True
                     break
             age[s] = 0.0 if hit else a
+        if peak > cap_s:
+            break
         for u in range(U):
             if np.isnan(pos_m[u, t, 0]):  # not yet flying (a start from the ground): no power drawn
                 continue
@@ -94,4 +98,48 @@ def sample_route(
     span = np.where(j > i, arc[j] - arc[i], length_m - arc[i])
     f = np.where(span > 0, (x - arc[i]) / np.maximum(span, 1e-12), 0.0)
     out[~on] = pts[i] + f[:, None] * (pts[j] - pts[i])
+    return out
+
+
+@njit(cache=True)
+def route_hits(pos_m, sensor_pos_m, range_m):  # pragma: no cover - compiled
+    """(S, T) bool: which sensors one UAV's path (T, 2) has within `range_m` after each slot's move
+    (a NaN position, on the ground, none). With each UAV's path scored once this way, a fleet's
+    choice of paths is scored by `score_hits` without a distance in it."""
+    T, S = pos_m.shape[0], sensor_pos_m.shape[0]
+    r2 = range_m * range_m
+    out = np.zeros((S, T), dtype=np.bool_)
+    for t in range(T):
+        for s in range(S):
+            dx = pos_m[t, 0] - sensor_pos_m[s, 0]
+            dy = pos_m[t, 1] - sensor_pos_m[s, 1]
+            out[s, t] = dx * dx + dy * dy <= r2  # (False for NaN)
+    return out
+
+
+@njit(cache=True)
+def score_hits(hits, choices, age0_s, slot_s, cap_s):  # pragma: no cover - compiled
+    """Peak AoI (C,) of C choices (C, n) of n paths each, rows of `hits` (R, S, T) (`route_hits`):
+    the peak of `score_paths` with those paths, from the ages `age0_s` (S,). A choice whose peak
+    passes `cap_s` stops there (its value is then above `cap_s`, not its whole peak)."""
+    C, n = choices.shape
+    _, S, T = hits.shape
+    out = np.empty(C)
+    for c in range(C):
+        peak = 0.0
+        for s in range(S):
+            age = age0_s[s]
+            for t in range(T):
+                a = age + slot_s
+                if a > peak:
+                    peak = a
+                hit = False
+                for k in range(n):
+                    if hits[choices[c, k], s, t]:
+                        hit = True
+                        break
+                age = 0.0 if hit else a
+            if peak > cap_s:
+                break
+        out[c] = peak
     return out

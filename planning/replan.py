@@ -11,7 +11,10 @@ rest, and by its lowest battery (one below the guard's reserve loses to every ch
 The cycles depend on the layout and the fleet's size only, so they are built once per
 (scenario, layout, size) and kept; the entries are searched at each change (random choices on a
 coarse grid of the cycle, then coordinate descent from the best few), from a fixed seed, so every
-runtime that knows the same state computes the same tour.
+runtime that knows the same state computes the same tour. The best few cycles, each with its
+entries, are then flown in the deterministic model from the state (`fly_from_state`): the fleet
+flies a tour of targets, not the cycle itself (a target counts as reached at its disc's edge, a
+route point a little early), and the cycle that flies best is kept.
 
 The plan's tour is flown like any other (`planning.tours.tour_of_plan`): the fleet driver
 (`fleet_brain.driver.FleetDriver`) takes it through the `replanner` it is given.
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -32,21 +36,54 @@ from fleet_brain.teacher import TourTeacher
 from world_model import WorldModel
 
 from .cycle import InfeasiblePlan, build_cycle, entries_plan, pinned_scenario, rosette_cycle
-from .kinematic import ScoringRules, sample_route, score_paths
+from .kinematic import ScoringRules, route_hits, sample_route, score_hits, score_paths
 from .tours import tour_of_plan
 
-TRIALS = 600
-"""Random entry choices scored per cycle before the descent."""
-DESCENTS = 4
-"""The best random choices per cycle refined by coordinate descent."""
-GRID = 60
-"""Entry points per cycle the random choices are drawn from (evenly along it)."""
 STEPS = (-64, -32, -16, -8, -4, -2, -1, 1, 2, 4, 8, 16, 32, 64)
 """Moves of one survivor's entry along the cycle in the descent (points of the arc table, ~2.5 m)."""
-FLOWN = 6
-"""The best cycles (each with its best entries by ideal kinematics) flown in the model from the state."""
-SWEEPS = 6
-"""Rounds of the descent at most (each tries every survivor and move)."""
+TRIAL_CHUNK = 250
+"""Random choices scored per call: the cut-off of the next chunk is the best kept so far."""
+
+
+@dataclass(frozen=True)
+class ReplanConfig:
+    rotations: int = 8
+    """Rosettes: sector rotations tried (the planner's default is 4: a re-plan starts from
+    survivors spread over the area, and more rosettes gave it 11 s of peak on the 24 yardstick layouts)."""
+    portal_fractions: tuple[float, ...] = (0.5, 0.72, 0.9)
+    """Rosettes: portal distances from the LBD site, as fractions of the charging radius."""
+    trials: int = 2000
+    """Random entry choices scored per cycle before the descent."""
+    descents: int = 8
+    """The best random choices per cycle refined by coordinate descent."""
+    grid: int = 60
+    """Entry points per cycle the random choices are drawn from (evenly along it)."""
+    descent_steps: int = 40
+    """Steps of each descent at most (each scores every survivor's every move and takes the best)."""
+    refined: int = 64
+    """The cycles with the best random choices whose entries are refined by the descents (64: all
+    of them for fleets up to 16; 16 saved 2.6 s of the 12 s a re-plan takes and lost 2.3 s of
+    peak on the 24 yardstick layouts)."""
+    flown: int = 12
+    """The best cycles (each with its best entries by ideal kinematics) flown in the model from the state."""
+    seed: int = 0
+    """Seed of the random entry choices (the same state gives the same tour in every runtime)."""
+
+    def validate(self) -> ReplanConfig:
+        if self.rotations < 1 or not self.portal_fractions or any(not 0 <= f <= 1 for f in self.portal_fractions):
+            raise ValueError(
+                f"replan.rotations = {self.rotations}, portal_fractions = {self.portal_fractions}: "
+                "need rotations >= 1 and fractions of the charging radius in [0, 1]"
+            )
+        for name in ("trials", "descents", "grid", "descent_steps", "refined", "flown"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"replan.{name} = {getattr(self, name)}: must be >= 1")
+        return self
+
+    def cycles(self) -> CycleConfig:
+        """The cycle planner's settings the candidate cycles are built with."""
+        return dataclasses.replace(CycleConfig(), rotations=self.rotations, portal_fractions=self.portal_fractions)
+
 
 _CYCLES: dict[bytes, list[tuple[str, float, np.ndarray]]] = {}
 _CYCLES_SIZE = 64
@@ -110,13 +147,12 @@ def replan_tour(
     sensor_ok: np.ndarray,
     slots_left: int,
     targets: TargetConfig,
-    cfg: CycleConfig = CycleConfig(),
-    seed: int = 0,
+    cfg: ReplanConfig = ReplanConfig(),
 ) -> Replanned:
     """The tour of the layout `sensor_pos_m` (S, 2) for the survivors at `pos_m` (n, 2) with
     batteries `energy_j` (n,), the sensors' ages `age_s` (S,) now (`sensor_ok` (S,): those that
     count), `slots_left` slots to fly: each candidate cycle's best entries by ideal kinematics, the
-    `FLOWN` best of them flown in the model from this state (`fly_from_state`), the one with the
+    `cfg.flown` best of them flown in the model from this state (`fly_from_state`), the one with the
     fewest deaths, then the lowest peak AoI over those slots."""
     pos_m, energy_j = np.asarray(pos_m, dtype=np.float64), np.asarray(energy_j, dtype=np.float64)
     n, S = len(pos_m), model.n_sensor
@@ -147,16 +183,22 @@ def replan_tour(
         dt,
     )
     reserve_j = targets.guard.reserve_fraction * sc.uav.capacity_j
-    rng = np.random.default_rng(seed)
-    finalists = []  # each cycle's best entry choice: (kinematic key, name, margin, cycle, table, entries)
-    for name, margin, cycle in survivor_cycles(model_n, cfg):
+    cfg.validate()
+    rng = np.random.default_rng(cfg.seed)
+    sampled = []  # per cycle: (its best random choice's key, name, margin, cycle, table, search)
+    for name, margin, cycle in survivor_cycles(model_n, cfg.cycles()):
         table = arc_table(cycle)
-        key, per = _best_entries(table, model_n.step_m, pos_m, energy_j, counted, ages, rules, reserve_j, slots_left, rng)
-        finalists.append((key, name, margin, cycle, table, per))
-    if not finalists:
+        search = _EntrySearch(table, model_n.step_m, pos_m, energy_j, counted, ages, rules, reserve_j, slots_left, cfg)
+        sampled.append((search.sample(rng), name, margin, cycle, table, search))
+    if not sampled:
         raise InfeasiblePlan("replan_tour: no candidate cycle for the survivors")
+    sampled.sort(key=lambda f: f[0])
+    finalists = []  # the refined cycles' best entries: (kinematic key, name, margin, cycle, table, entries)
+    for _, name, margin, cycle, table, search in sampled[: cfg.refined]:
+        key, per = search.descend()
+        finalists.append((key, name, margin, cycle, table, per))
     finalists.sort(key=lambda f: f[0])
-    finalists = finalists[:FLOWN]
+    finalists = finalists[: cfg.flown]
     tours = []
     for _, name, margin, cycle, table, per in finalists:
         plan = entries_plan(cycle, pos_m, per, table, sc.uav.speed_mps, margin, name)
@@ -167,39 +209,90 @@ def replan_tour(
     return Replanned(tours[k], flown[k][1], peak, -neg_e, name)
 
 
-def _best_entries(table, step_m, pos_m, energy_j, counted, ages, rules, reserve_j, slots_left, rng):
-    """The best entries (n,) on one cycle by ideal kinematics and their key (peak s, -min battery J):
-    `TRIALS` random choices on a grid of `GRID` points, then coordinate descent from the best `DESCENTS`."""
-    arc, pts, _, L = table
-    n = len(pos_m)
-    routes: dict[tuple[int, int], np.ndarray] = {}
+class _Routes:
+    """Each survivor's flight to one entry point and round the cycle, scored once (`route_hits`, its
+    lowest battery), and kept in one array for `score_hits`."""
 
-    def key(per: np.ndarray) -> tuple[float, float]:
-        for u in range(n):
-            i = int(per[u])
-            if (u, i) not in routes:
-                routes[(u, i)] = sample_route(pos_m[u], pts[i], arc, pts, L, arc[i], step_m, slots_left)
-        peak, e_min = score_paths(np.stack([routes[(u, int(per[u]))] for u in range(n)]), counted, rules, ages, energy_j)
-        return float(peak) + (1e4 if e_min < reserve_j else 0.0), -float(e_min)
+    def __init__(self, table, step_m, pos_m, energy_j, counted, rules, slots_left):
+        self.table, self.step_m, self.pos_m, self.energy_j = table, step_m, pos_m, energy_j
+        self.counted, self.rules, self.slots_left = counted, rules, slots_left
+        self.index: dict[tuple[int, int], int] = {}
+        self.hits = np.zeros((64, len(counted), slots_left), dtype=np.bool_)
+        self.e_min = np.zeros(64)
 
-    M = len(arc)
-    trials = rng.choice(np.arange(0, M, max(1, M // GRID)), (TRIALS, n))
-    best = None
-    for k0, i in sorted((key(p), i) for i, p in enumerate(trials))[:DESCENTS]:
-        per, k = trials[i].copy(), k0
-        for _ in range(SWEEPS):  # coordinate descent: each survivor's entry, in steps of both signs
-            improved = False
-            for u, d in itertools.product(range(n), STEPS):
-                trial = per.copy()
-                trial[u] = (trial[u] + d) % M
-                k2 = key(trial)
-                if k2 < k:
-                    per, k, improved = trial, k2, True
-            if not improved:
-                break
-        if best is None or k < best[0]:
-            best = (k, per)
-    return best
+    def rows(self, choices: np.ndarray) -> np.ndarray:
+        """(C, n) entry points (arc-table indices) -> (C, n) rows of `hits`."""
+        arc, pts, _, L = self.table
+        out = np.empty(choices.shape, dtype=np.int64)
+        for c, u in itertools.product(range(choices.shape[0]), range(choices.shape[1])):
+            key = (u, int(choices[c, u]))
+            if key not in self.index:
+                i = key[1]
+                path = sample_route(self.pos_m[u], pts[i], arc, pts, L, arc[i], self.step_m, self.slots_left)
+                k = len(self.index)
+                if k == len(self.e_min):  # grow both by half
+                    extra = k // 2
+                    self.hits = np.concatenate([self.hits, np.zeros((extra,) + self.hits.shape[1:], dtype=np.bool_)])
+                    self.e_min = np.concatenate([self.e_min, np.zeros(extra)])
+                self.hits[k] = route_hits(path, self.counted, self.rules.range_m)
+                no_sensor = np.empty((0, 2))
+                self.e_min[k] = score_paths(path[None], no_sensor, self.rules, np.empty(0), self.energy_j[u : u + 1])[1]
+                self.index[key] = k
+            out[c, u] = self.index[key]
+        return out
+
+
+class _EntrySearch:
+    """The entries (n,) on one cycle by ideal kinematics, keyed (peak s, -min battery J): `sample`
+    scores `cfg.trials` random choices on a grid of `cfg.grid` points and keeps the best
+    `cfg.descents`; `descend` runs a steepest descent from each (a step scores every survivor's
+    every move in `STEPS` and takes the best)."""
+
+    def __init__(self, table, step_m, pos_m, energy_j, counted, ages, rules, reserve_j, slots_left, cfg: ReplanConfig):
+        self.M, self.n, self.cfg, self.reserve_j, self.slot_s = len(table[0]), len(pos_m), cfg, reserve_j, rules.slot_s
+        oldest = np.argsort(-ages, kind="stable")  # scored first: a losing choice is cut short sooner
+        self.ages = ages[oldest]
+        self.routes = _Routes(table, step_m, pos_m, energy_j, counted[oldest], rules, slots_left)
+        self.top: list[tuple[tuple[float, float], np.ndarray]] = []
+
+    def keys(self, choices: np.ndarray, cap_s: float) -> list[tuple[float, float]]:
+        rows = self.routes.rows(choices)
+        peaks = score_hits(self.routes.hits, rows, self.ages, self.slot_s, cap_s)
+        e_min = self.routes.e_min[rows].min(axis=1)
+        return [(float(p) + (1e4 if e < self.reserve_j else 0.0), -float(e)) for p, e in zip(peaks, e_min, strict=True)]
+
+    def sample(self, rng: np.random.Generator) -> tuple[float, float]:
+        """The best random choice's key."""
+        cfg = self.cfg
+        trials = rng.choice(np.arange(0, self.M, max(1, self.M // cfg.grid)), (cfg.trials, self.n))
+        # in chunks: a choice whose peak passes the worst of those kept so far is cut short (a peak
+        # only grows), which keeps the same choices as scoring each whole
+        top: list[tuple[tuple[float, float], int]] = []
+        for lo in range(0, len(trials), TRIAL_CHUNK):
+            cap = top[-1][0][0] if len(top) == cfg.descents else np.inf
+            top = sorted([*top, *((k, lo + j) for j, k in enumerate(self.keys(trials[lo : lo + TRIAL_CHUNK], cap)))])
+            top = top[: cfg.descents]
+        self.top = [(k, trials[i]) for k, i in top]
+        return self.top[0][0]
+
+    def descend(self) -> tuple[tuple[float, float], np.ndarray]:
+        """The best key and entries after the descents."""
+        moves = list(itertools.product(range(self.n), STEPS))
+        best = None
+        for k, per in self.top:
+            for _ in range(self.cfg.descent_steps):
+                cand = np.repeat(per[None], len(moves), axis=0)
+                for j, (u, d) in enumerate(moves):
+                    cand[j, u] = (cand[j, u] + d) % self.M
+                ks = self.keys(cand, k[0])
+                j = min(range(len(ks)), key=lambda j: (ks[j], j))
+                if not ks[j] < k:
+                    break
+                per, k = cand[j], ks[j]
+            if best is None or k < best[0]:
+                best = (k, per)
+        assert best is not None  # (`sample` keeps at least one choice)
+        return best
 
 
 def fly_from_state(model_n: WorldModel, tours, pos_m, energy_j, age_s, sensor_ok, slots_left, targets: TargetConfig):
@@ -229,8 +322,8 @@ class TourReplanner:
     """`replan_tour` as the fleet driver's `Replanner` (`fleet_brain.driver`); `last` keeps the
     latest `Replanned` (what it predicted)."""
 
-    def __init__(self, targets: TargetConfig, cfg: CycleConfig = CycleConfig()):
-        self.targets, self.cfg = targets, cfg
+    def __init__(self, targets: TargetConfig, cfg: ReplanConfig = ReplanConfig()):
+        self.targets, self.cfg = targets, cfg.validate()
         self.last: Replanned | None = None
 
     def __call__(self, model, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left) -> FleetTour | None:

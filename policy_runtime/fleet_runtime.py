@@ -28,7 +28,7 @@ from fleet_brain.driver import FleetDriver, FleetTour, entry_progress
 from fleet_brain.mission import MissionPlanner, no_plan_error
 from fleet_brain.targets import DECIDE_CAUSES
 from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS, TourTeacher
-from world_model import Scenario
+from world_model import Scenario, jit
 from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
@@ -94,9 +94,12 @@ class FleetBrain:
             self.backend = self.chooser.actor.name
         self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
         # after a loss the survivors re-plan from what this runtime knows, with the planner's search
-        # (imported when first needed); without a planner they re-space on the tour
-        replanner = getattr(self.planner, "replanner", None)
-        self.driver = FleetDriver(self.model, 1, self.targets, replanner=replanner(self.targets) if replanner else None)
+        # (imported when first needed); without a planner, or without compiled kernels (as plain
+        # Python a re-plan would hold the runtime for minutes), they re-space on the tour
+        make = getattr(self.planner, "replanner", None)
+        self.replan_mode = "replan" if make and jit.current_mode() == "numba" else "re-space"
+        replanner = make(self.targets) if make and self.replan_mode == "replan" else None
+        self.driver = FleetDriver(self.model, 1, self.targets, replanner=replanner)
         self._rule = TourTeacher()
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
         # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)
@@ -416,6 +419,8 @@ class FleetBrain:
             "charging": bool(L.charging[0, self.uav]),
             "fleet_decisions": int(L.decisions),
             "respaced": self.driver.respaced,
+            "replanned": self.driver.replanned,
+            "after_loss": self.replan_mode,
             "tour_from_plan": self.tour_from_plan,
         }
 

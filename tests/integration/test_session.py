@@ -519,10 +519,11 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
     assert seen and all(real.get((k, slot)) == t for k, slot, t in seen), seen[:5]
 
 
-def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does(tmp_path):
+def test_a_lockstep_session_that_loses_a_uav_re_plans_as_evaluate_does(tmp_path):
     """A UAV lost mid-mission (a scenario event): the world takes it down, every runtime's replica
-    sees it go and re-spaces the survivors on the tour (`fleet_brain.respace`) as the env's driver
-    does; the lockstep session of the shipped fleet policy reproduces `lbdsil evaluate` exactly."""
+    sees it go and plans the survivors' new tour from its picture of the state (`planning.replan`)
+    as the env's driver does; the lockstep session of the shipped fleet policy reproduces
+    `lbdsil evaluate` exactly."""
     art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
     overrides = [
         "uav.count=3",
@@ -542,7 +543,8 @@ def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does(tmp_path
     # the lost UAV (sysid 2) is commanded until its vehicle goes down at slot 90, the others to the end
     assert [r["slot"] for r in decisions(tmp_path / "run" / "runtime-2.jsonl")] == list(range(91))
     assert len(decisions(tmp_path / "run" / "runtime-3.jsonl")) == 240
-    assert summary["runtimes"]["3"]["runtime"]["respaced"] == 1
+    survivor = summary["runtimes"]["3"]["runtime"]
+    assert (survivor["replanned"], survivor["respaced"], survivor["after_loss"]) == (1, 0, "replan")
 
 
 def test_a_lockstep_launch_from_the_ground_flies_what_evaluate_flies_with_the_takeoff_modelled(tmp_path):

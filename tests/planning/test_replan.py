@@ -10,7 +10,7 @@ from evaluation.fleet_policy import FleetPolicy
 from fleet_brain.driver import FleetDriver
 from fleet_brain.targets import TargetConfig, TargetLayer
 from fleet_brain.teacher import TourTeacher
-from planning.kinematic import ScoringRules, score_paths
+from planning.kinematic import ScoringRules, route_hits, score_hits, score_paths
 from planning.replan import replan_tour
 from planning.tours import layout_tours
 from tests.conftest import make_scenario
@@ -42,6 +42,26 @@ def test_the_kinematic_score_starts_from_the_given_ages_and_batteries():
     # a second UAV still on the ground (NaN) collects nothing and draws nothing
     two = np.concatenate([path, np.full((1, 3, 2), np.nan)])
     assert score_paths(two, sensors, rules, np.array([50.0, 7.0]), np.array([1000.0, 500.0])) == (53.0, 500.0)
+
+
+def test_scoring_each_path_once_gives_the_fleets_peak():
+    """`score_hits` over per-path hit tables (`route_hits`) equals `score_paths` of the paths
+    flown together, for every choice of paths; with a cap it stops above the cap, never below."""
+    rng = np.random.default_rng(7)
+    sensors = rng.uniform(-200, 200, (15, 2))
+    paths = rng.uniform(-220, 220, (6, 80, 2))
+    paths[2, :10] = np.nan  # on the ground for 10 slots
+    ages = rng.uniform(0, 60, 15)
+    rules = ScoringRules(45.0, 0.0, 0.0, 100.0, 2e4, 50.0, 80.0, 1.0)
+    hits = np.stack([route_hits(p, sensors, 45.0) for p in paths])
+    assert not hits[2, :, :10].any() and hits.any()
+    choices = np.array([[0, 1, 2], [3, 4, 5], [2, 2, 5], [5, 0, 1]])
+    whole = [score_paths(paths[c], sensors, rules, ages, np.full(3, 1e4))[0] for c in choices]
+    np.testing.assert_array_equal(score_hits(hits, choices, ages, 1.0, np.inf), whole)
+    cap = float(np.median(whole))
+    capped = score_hits(hits, choices, ages, 1.0, cap)
+    for got, full in zip(capped, whole, strict=True):
+        assert got == full if full <= cap else cap < got <= full
 
 
 def test_the_layer_puts_the_survivors_of_one_copy_on_a_new_tour():

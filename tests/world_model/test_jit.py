@@ -89,6 +89,9 @@ def test_planning_kernels_are_the_same_in_both_modes(both_modes):
     rules = kinematic.ScoringRules(60.0, 0.0, 0.0, 100.0, 2e4, 50.0, 80.0, 1.0)
     ages, energy = rng.uniform(0.0, 90.0, 12), np.array([1e4, 1.5e4, 8e3])
     _equal(*both_modes(lambda: kinematic.score_paths(paths, centers, rules, ages, energy)))
+    hits = np.stack([kinematic.route_hits(p, centers, 60.0) for p in paths])
+    _equal(*both_modes(lambda: np.stack([kinematic.route_hits(p, centers, 60.0) for p in paths])))
+    _equal(*both_modes(lambda: kinematic.score_hits(hits, np.array([[0, 1], [2, 0]]), ages, 1.0, np.inf)))
 
 
 def test_bound_kernels_are_the_same_in_both_modes(both_modes):
