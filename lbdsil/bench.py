@@ -315,12 +315,44 @@ class SessionBench(_Bench):
         )
 
 
+@dataclass(frozen=True)
+class ReplanBench(_Bench):
+    scenario: ScenarioRef = field(default_factory=ScenarioRef)
+    """The scenario: TOML file and overrides."""
+    layout_seeds: tuple[int, ...] = (0, 101, 102, 103)
+    """Sensor layouts."""
+    lost_slot: int = 200
+    """The slot after which a UAV is taken out of the fleet."""
+    lost_uav: int = 0
+    """The UAV taken out."""
+
+    def validate(self) -> ReplanBench:
+        n_uav = self.scenario.load().uav.count
+        if not 0 <= self.lost_uav < n_uav or n_uav < 2:
+            raise ValueError(f"--lost-uav {self.lost_uav}: the scenario's fleet has UAVs 0..{n_uav - 1} (and needs 2 or more)")
+        if not 0 < self.lost_slot < self.scenario.load().time.episode_slots:
+            raise ValueError(f"--lost-slot {self.lost_slot}: must lie inside the episode")
+        return self
+
+    def run(self) -> dict:
+        from benchmarks.replan import bench_replan
+
+        return bench_replan(self.scenario.load(), list(self.layout_seeds), self.lost_slot, self.lost_uav)
+
+    def line(self, r: dict, report: dict) -> str:
+        return (
+            f"layout {r['layout_seed']:>4}: re-plan {r['replan_s']:.2f} s, {r['replan_cycles_built_s']:.2f} s with the "
+            f"cycles built (peak AoI {r['flown_peak_s']:.0f} s over the rest, {r['variant']})"
+        )
+
+
 BENCHES: dict[str, tuple[type, str]] = {
     "env": (EnvBench, "env and bare-kernel throughput"),
     "train": (TrainBench, "training throughput (fleet: decisions/s too)"),
     "world": (WorldBench, "the world's real-time factor and command round trip"),
     "runtime": (RuntimeBench, "per-decision latency of a runtime"),
     "plan": (PlanBench, "planning time of heuristic:cycle and of the bound"),
+    "replan": (ReplanBench, "time of the survivors' re-plan after a loss"),
     "flood": (FloodBench, "the world's clock under a flood of bad input"),
     "fuzz": (FuzzBench, "mutated MAVLink through the world's and the runtime's parsers"),
     "session": (SessionBench, "accelerated sessions per fleet size: real-time factor, runtime memory"),

@@ -35,6 +35,20 @@ class SearchPlanner:
         return plan_fleet(scenario, model.sensor_layout(), model.start_pos_m, plan_cfg, workers=self.workers)
 
     def replanner(self, targets: TargetConfig) -> Replanner:
-        from .replan import TourReplanner
+        return _FirstLossImport(targets)
 
-        return TourReplanner(targets)
+
+class _FirstLossImport:
+    """`planning.replan.TourReplanner`, imported at the first loss: a runtime that never loses a
+    teammate never loads the searches (nor numba)."""
+
+    def __init__(self, targets: TargetConfig):
+        self.targets = targets
+        self.replanner: Replanner | None = None
+
+    def __call__(self, *args) -> FleetTour | None:
+        if self.replanner is None:
+            from .replan import TourReplanner
+
+            self.replanner = TourReplanner(self.targets)
+        return self.replanner(*args)

@@ -89,6 +89,11 @@ _CYCLES: dict[bytes, list[tuple[str, float, np.ndarray]]] = {}
 _CYCLES_SIZE = 64
 
 
+def forget_cycles() -> None:
+    """Drop the kept candidate cycles (a benchmark times a re-plan that builds them)."""
+    _CYCLES.clear()
+
+
 class Replanned(NamedTuple):
     """The survivors' new tour and what ideal kinematics predict for it."""
 

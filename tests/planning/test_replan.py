@@ -154,3 +154,13 @@ def test_bad_states_are_refused_by_name():
         replan_tour(model, sensors, np.zeros((2, 2)), np.ones(2), ages, ok, 0, t)
     with pytest.raises(ValueError, match="sensor_pos_m"):
         replan_tour(model, sensors[:-1], np.zeros((2, 2)), np.ones(2), ages, ok, 100, t)
+
+
+def test_the_replan_benchmark_refuses_a_uav_or_slot_outside_the_mission():
+    from lbdsil.bench import ReplanBench
+
+    with pytest.raises(ValueError, match="--lost-uav 4"):
+        ReplanBench(lost_uav=4).validate()
+    with pytest.raises(ValueError, match="--lost-slot 600"):
+        ReplanBench(lost_slot=600).validate()
+    assert ReplanBench(lost_uav=3, lost_slot=599).validate().lost_uav == 3

@@ -24,7 +24,8 @@ run loss-cycle --policy heuristic:cycle --episodes 1 --seeds 1 $LOSS &
 run loss-cycle-3uav --policy heuristic:cycle --episodes 1 --seeds 1 --set uav.count=3 --peak-from-slot 200
 wait
 # the loss in 1000-slot episodes, the peak over slots 600-1000 (loss-long-keep.json was measured with
-# commit 7cd0c5d, before re-spacing: git worktree add /tmp/keep 7cd0c5d, and this line run there)
+# commit 7cd0c5d, before re-spacing: git worktree add /tmp/keep 7cd0c5d, and this line run there;
+# the loss-*respace-*.json files with commit 1b6e073, before re-planning, the same way)
 LONG="--set time.episode_slots=1000 --peak-from-slot 600"
 run loss-long-tour-targets --policy heuristic:tour-targets --episodes 1 --seeds 1 --set 'events.uav_lost=[[3,200]]' $LONG &
 run loss-long-cycle-3uav --policy heuristic:cycle --episodes 1 --seeds 1 --set uav.count=3 $LONG

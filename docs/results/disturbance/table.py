@@ -50,8 +50,10 @@ def main() -> None:
         [
             ("heuristic:cycle, 3 UAVs from the start", "loss-cycle-3uav"),
             ("heuristic:cycle, 4 UAVs, one lost", "loss-cycle"),
-            ("heuristic:tour-targets, one lost", "loss-tour-targets"),
-            ("fleet policy, one lost", "loss-fleet"),
+            ("heuristic:tour-targets, one lost, survivors re-space on the tour (1b6e073)", "loss-respace-tour-targets"),
+            ("fleet policy, one lost, survivors re-space on the tour (1b6e073)", "loss-respace-fleet"),
+            ("heuristic:tour-targets, one lost, survivors re-plan", "loss-tour-targets"),
+            ("fleet policy, one lost, survivors re-plan", "loss-fleet"),
         ],
     )
     loss_table(
@@ -60,7 +62,8 @@ def main() -> None:
         [
             ("heuristic:cycle, 3 UAVs from the start", "loss-long-cycle-3uav"),
             ("heuristic:tour-targets, one lost, survivors keep their places (7cd0c5d)", "loss-long-keep"),
-            ("heuristic:tour-targets, one lost, survivors re-space", "loss-long-tour-targets"),
+            ("heuristic:tour-targets, one lost, survivors re-space (1b6e073)", "loss-long-respace-tour-targets"),
+            ("heuristic:tour-targets, one lost, survivors re-plan", "loss-long-tour-targets"),
         ],
     )
 
