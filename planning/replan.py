@@ -221,30 +221,31 @@ class _Routes:
     def __init__(self, table, step_m, pos_m, energy_j, counted, rules, slots_left):
         self.table, self.step_m, self.pos_m, self.energy_j = table, step_m, pos_m, energy_j
         self.counted, self.rules, self.slots_left = counted, rules, slots_left
-        self.index: dict[tuple[int, int], int] = {}
+        self.M = len(table[0])
+        self.row = np.full(len(pos_m) * self.M, -1, dtype=np.int64)  # (survivor, entry) -> row, -1: not yet
+        self.count = 0
         self.hits = np.zeros((64, len(counted), slots_left), dtype=np.bool_)
         self.e_min = np.zeros(64)
 
     def rows(self, choices: np.ndarray) -> np.ndarray:
         """(C, n) entry points (arc-table indices) -> (C, n) rows of `hits`."""
+        flat = np.arange(choices.shape[1])[None, :] * self.M + choices
+        for key in np.unique(flat[self.row[flat] < 0]):
+            self._add(int(key) // self.M, int(key) % self.M, int(key))
+        return self.row[flat]
+
+    def _add(self, u: int, i: int, key: int) -> None:
         arc, pts, _, L = self.table
-        out = np.empty(choices.shape, dtype=np.int64)
-        for c, u in itertools.product(range(choices.shape[0]), range(choices.shape[1])):
-            key = (u, int(choices[c, u]))
-            if key not in self.index:
-                i = key[1]
-                path = sample_route(self.pos_m[u], pts[i], arc, pts, L, arc[i], self.step_m, self.slots_left)
-                k = len(self.index)
-                if k == len(self.e_min):  # grow both by half
-                    extra = k // 2
-                    self.hits = np.concatenate([self.hits, np.zeros((extra,) + self.hits.shape[1:], dtype=np.bool_)])
-                    self.e_min = np.concatenate([self.e_min, np.zeros(extra)])
-                self.hits[k] = route_hits(path, self.counted, self.rules.range_m)
-                no_sensor = np.empty((0, 2))
-                self.e_min[k] = score_paths(path[None], no_sensor, self.rules, np.empty(0), self.energy_j[u : u + 1])[1]
-                self.index[key] = k
-            out[c, u] = self.index[key]
-        return out
+        path = sample_route(self.pos_m[u], pts[i], arc, pts, L, arc[i], self.step_m, self.slots_left)
+        k = self.count
+        if k == len(self.e_min):  # grow both by half
+            extra = k // 2
+            self.hits = np.concatenate([self.hits, np.zeros((extra,) + self.hits.shape[1:], dtype=np.bool_)])
+            self.e_min = np.concatenate([self.e_min, np.zeros(extra)])
+        self.hits[k] = route_hits(path, self.counted, self.rules.range_m)
+        self.e_min[k] = score_paths(path[None], np.empty((0, 2)), self.rules, np.empty(0), self.energy_j[u : u + 1])[1]
+        self.row[key] = k
+        self.count += 1
 
 
 class _EntrySearch:
