@@ -25,7 +25,7 @@ from .targets import TargetConfig, TargetLayer
 
 WAIT_ANYWHERE_FRACTION = 0.5
 """A re-spacing wait is spent where the UAV is if this much of its battery is left after it, else
-inside the charging area (`FleetDriver._respace`)."""
+inside the charging area (`FleetDriver.respace`)."""
 
 
 class Chooser(Protocol):
@@ -200,10 +200,10 @@ class FleetDriver:
                     tour = self.replanner(
                         self.model, sensor_pos_m[b], pos_m[b, surv], energy_j[b, surv], sensor_age_s[b], sensor_ok[b], left
                     )
-                if tour is None:
-                    self._respace(b, pos_m[b], energy_j[b], alive[b], sensor_age_s[b], sensor_ok[b])
-                else:
+                if tour is not None:
                     self._retour(b, surv, tour)
+                if tour is None or self.cfg.respace_after_replan:  # (on the new tour, if there is one)
+                    self.respace(b, pos_m[b], energy_j[b], alive[b], sensor_age_s[b], sensor_ok[b])
         self.alive_was = alive.copy()
 
     def _retour(self, b: int, surv: np.ndarray, tour: FleetTour) -> None:
@@ -217,7 +217,7 @@ class FleetDriver:
         self.layer.retour(b, surv, tour.goal_m, tour.via_m, tour.via_from, tour.entry_via_m, tour.entries)
         self.replanned += 1
 
-    def _respace(self, b: int, pos_m, energy_j, alive, sensor_age_s, sensor_ok) -> None:
+    def respace(self, b: int, pos_m, energy_j, alive, sensor_age_s, sensor_ok) -> None:
         """Even out the gaps between env copy b's survivors on the tour (`fleet_brain.respace`): each
         waits for its share, then flies on to the sensor it was heading for. It waits where it is
         if its battery stays at `WAIT_ANYWHERE_FRACTION` or more after the wait, else once it is

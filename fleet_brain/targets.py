@@ -81,6 +81,9 @@ class TargetConfig:
     """After a loss, the survivors take a new tour planned from the state they are in (positions,
     batteries, ages; `planning.replan`) when the driver has a replanner; else, and without one,
     they re-space on the old tour (`fleet_brain.respace`)."""
+    respace_after_replan: bool = False
+    """After a re-plan, also give the survivors the waits that even out their gaps on the new tour
+    (`fleet_brain.respace`), where they do not raise the first round's peak."""
     guard: EnergyGuardConfig = EnergyGuardConfig()
     """The energy safety rule."""
 

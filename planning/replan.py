@@ -317,6 +317,10 @@ def fly_from_state(model_n: WorldModel, tours, pos_m, energy_j, age_s, sensor_ok
     w.slot[:] = model_n.scenario.time.episode_slots - slots_left
     driver = FleetDriver(model_n, K, targets)
     driver.reset_tours(tours, TourTeacher())
+    if targets.respace_after_replan:  # as the fleet's driver does right after it takes the tour
+        ok = model_n.sensor_operational(w)
+        for b in range(K):
+            driver.respace(b, w.uav_pos_m[b], w.uav_energy_j[b], w.uav_alive[b], w.sensor_age_s[b], ok[b])
     while not stepper.done:
         ok = model_n.sensor_operational(w)
         stepper.step(driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ok))

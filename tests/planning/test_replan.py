@@ -115,6 +115,11 @@ def test_the_survivors_fly_in_the_env_what_the_re_plan_flew_for_them_and_beat_re
     respaced, _, _, kept = _fly(sc, kept)
     assert (kept.driver.replanned, kept.driver.respaced) == (0, 1)
     assert replanned < respaced
+    # re-spaced on the new tour as well: the model's flight from the state holds the waits too
+    both = FleetPolicy(TourTeacher(), cfg=dataclasses.replace(TargetConfig(), respace_after_replan=True))
+    peak, _, _, both = _fly(sc, both)
+    assert (both.driver.replanned, both.driver.respaced) == (1, 1)
+    assert peak == both.driver.replanner.last.flown_peak_s
 
 
 class _Refuses:
