@@ -5,12 +5,13 @@ after a loss (docs/bounds.md "After a loss"): the sensors ahead of the lost UAV 
 spacing and nobody is near them. `replan_tour` leaves the old tour: it plans the cycles a fleet
 of the survivors' size would fly (`planning.cycle`: free cycles through the collection discs,
 with charging gates, and rosettes; each both ways) and chooses where each survivor joins one, by
-flying every choice on ideal kinematics (`planning.kinematic.score_paths`) from the sensors' ages
-and the batteries now, to the end of the episode. A choice is scored by its peak AoI over that
-rest, and by its lowest battery (one below the guard's reserve loses to every choice that keeps it).
-The cycles depend on the layout and the fleet's size only, so they are built once per
+flying every choice on ideal kinematics (`planning.kinematic`: each survivor's path checked against
+the sensors once, `route_hits`, and a fleet's choice of paths scored from those tables,
+`score_hits`) from the sensors' ages and the batteries now, to the end of the episode. A choice
+is scored by its peak AoI over that rest, and by its lowest battery (one below the guard's reserve
+loses to every choice that keeps it). The cycles depend on the layout and the fleet's size only, so they are built once per
 (scenario, layout, size) and kept; the entries are searched at each change (random choices on a
-coarse grid of the cycle, then coordinate descent from the best few), from a fixed seed, so every
+coarse grid of the cycle, then steepest descents from the best few), from a fixed seed, so every
 runtime that knows the same state computes the same tour. The best few cycles, each with its
 entries, are then flown in the deterministic model from the state (`fly_from_state`): the fleet
 flies a tour of targets, not the cycle itself (a target counts as reached at its disc's edge, a
@@ -55,15 +56,15 @@ class ReplanConfig:
     trials: int = 2000
     """Random entry choices scored per cycle before the descent."""
     descents: int = 8
-    """The best random choices per cycle refined by coordinate descent."""
+    """The best random choices per cycle refined by steepest descent."""
     grid: int = 60
     """Entry points per cycle the random choices are drawn from (evenly along it)."""
     descent_steps: int = 40
     """Steps of each descent at most (each scores every survivor's every move and takes the best)."""
     refined: int = 64
     """The cycles with the best random choices whose entries are refined by the descents (64: all
-    of them for fleets up to 16; 16 saved 2.6 s of the 12 s a re-plan takes and lost 2.3 s of
-    peak on the 24 yardstick layouts)."""
+    of them for fleets up to 16; 16 saved 2.6 s of the 12 s a re-plan took beside another process,
+    and lost 2.3 s of peak on the 24 yardstick layouts)."""
     flown: int = 12
     """The best cycles (each with its best entries by ideal kinematics) flown in the model from the state."""
     seed: int = 0
@@ -95,7 +96,7 @@ def forget_cycles() -> None:
 
 
 class Replanned(NamedTuple):
-    """The survivors' new tour and what ideal kinematics predict for it."""
+    """The survivors' new tour and what the re-plan predicted for it."""
 
     tour: FleetTour  # entries: one per survivor, in the order given
     flown_peak_s: float  # peak AoI over the rest of the episode, the tour flown in the model (`fly_from_state`)
