@@ -160,7 +160,10 @@ def replan_tour(
     count), `slots_left` slots to fly: each candidate cycle's best entries by ideal kinematics, the
     `cfg.flown` best of them flown in the model from this state (`fly_from_state`), the one with the
     fewest deaths, then the lowest peak AoI over those slots."""
-    pos_m, energy_j = np.asarray(pos_m, dtype=np.float64), np.asarray(energy_j, dtype=np.float64)
+    # the state as the wire carries it (MAVLink float32 positions, batteries and ages): a runtime's
+    # replica and the env then plan from the same numbers, and in lockstep fly the same tour
+    pos_m, energy_j = _as_sent(pos_m), _as_sent(energy_j)
+    age_s = _as_sent(age_s)
     n, S = len(pos_m), model.n_sensor
     if n < 1 or pos_m.shape != (n, 2) or energy_j.shape != (n,):
         raise ValueError(f"replan_tour: pos_m {pos_m.shape} and energy_j {energy_j.shape} must be (n, 2) and (n,), n >= 1")
@@ -213,6 +216,11 @@ def replan_tour(
     k = min(range(len(tours)), key=lambda i: (*flown[i], finalists[i][0]))
     (peak, neg_e), name = finalists[k][0], finalists[k][1]
     return Replanned(tours[k], flown[k][1], peak, -neg_e, name)
+
+
+def _as_sent(values) -> np.ndarray:
+    """float64 values rounded to float32 (what a MAVLink float field holds)."""
+    return np.asarray(values, dtype=np.float64).astype(np.float32).astype(np.float64)
 
 
 class _Routes:

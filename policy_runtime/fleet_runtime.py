@@ -94,8 +94,9 @@ class FleetBrain:
             self.backend = self.chooser.actor.name
         self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
         # after a loss the survivors re-plan from what this runtime knows, with the planner's search
-        # (imported when first needed); without a planner, or without compiled kernels (as plain
-        # Python a re-plan would hold the runtime for minutes), they re-space on the tour
+        # (imported at the first loss), if the process runs compiled kernels (it planned at its
+        # start, or --jit numba); a runtime flying a plan file runs plain Python and loads no numba
+        # (its memory budget): as plain Python a re-plan would hold it for minutes, so it re-spaces
         make = getattr(self.planner, "replanner", None)
         self.replan_mode = "replan" if make and jit.current_mode() == "numba" else "re-space"
         replanner = make(self.targets) if make and self.replan_mode == "replan" else None

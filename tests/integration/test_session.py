@@ -3,6 +3,7 @@
 Every process a test starts is stopped by it (also on failure); all traffic is on 127.0.0.1.
 """
 
+import dataclasses
 import itertools
 import json
 import math
@@ -519,11 +520,13 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
     assert seen and all(real.get((k, slot)) == t for k, slot, t in seen), seen[:5]
 
 
-def test_a_lockstep_session_that_loses_a_uav_re_plans_as_evaluate_does(tmp_path):
-    """A UAV lost mid-mission (a scenario event): the world takes it down, every runtime's replica
-    sees it go and plans the survivors' new tour from its picture of the state (`planning.replan`)
-    as the env's driver does; the lockstep session of the shipped fleet policy reproduces
-    `lbdsil evaluate` exactly."""
+def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does_without_a_re_plan(tmp_path):
+    """A UAV lost mid-mission (a scenario event): the world takes it down, and every runtime's
+    replica sees it go. The runtimes fly the launcher's plan file and run their loops as plain
+    Python, so they do not re-plan (`planning.replan` needs the compiled kernels): they re-space
+    the survivors on the tour (`fleet_brain.respace`), and the lockstep session of the shipped
+    fleet policy reproduces `lbdsil evaluate` of the same policy with the re-plan off, exactly.
+    (Runtimes that re-plan equal `evaluate` in the closed loop: tests/policy_runtime.)"""
     art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
     overrides = [
         "uav.count=3",
@@ -533,7 +536,9 @@ def test_a_lockstep_session_that_loses_a_uav_re_plans_as_evaluate_does(tmp_path)
         "events.uav_lost=[[1,90]]",
     ]
     sc = make_scenario(*overrides)
-    report = evaluate(load_policy(art, sc), sc, episodes=1)
+    policy = load_policy(art, sc)
+    policy.cfg = dataclasses.replace(policy.cfg, replan_after_loss=False)
+    report = evaluate(policy, sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
     summary = lockstep_launch(tmp_path, [*sets, "--policy", art])
     assert report["lost_uavs"] == 1 and report["dead_uavs"] == 0
@@ -544,7 +549,7 @@ def test_a_lockstep_session_that_loses_a_uav_re_plans_as_evaluate_does(tmp_path)
     assert [r["slot"] for r in decisions(tmp_path / "run" / "runtime-2.jsonl")] == list(range(91))
     assert len(decisions(tmp_path / "run" / "runtime-3.jsonl")) == 240
     survivor = summary["runtimes"]["3"]["runtime"]
-    assert (survivor["replanned"], survivor["respaced"], survivor["after_loss"]) == (1, 0, "replan")
+    assert (survivor["replanned"], survivor["respaced"], survivor["after_loss"]) == (0, 1, "re-space")
 
 
 def test_a_lockstep_launch_from_the_ground_flies_what_evaluate_flies_with_the_takeoff_modelled(tmp_path):
