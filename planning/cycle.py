@@ -37,7 +37,7 @@ from world_model.disturbance import EventsConfig
 from world_model.geometry import octagonal_length
 from world_model.jit import njit, prange
 
-from .kinematic import ScoringRules, sample_route, score_paths
+from .kinematic import sample_route, score_paths, scoring_rules
 from .tspn import optimise_cycle, tspn_cycle, tspn_path
 from .workers import PlanWorkers, share
 
@@ -204,21 +204,10 @@ def entry_scorer(
     arc, pts, _, L = table
     sc = model.scenario
     U = len(start_pos_m)
-    T, dt = sc.time.episode_slots, sc.time.slot_s
+    T = sc.time.episode_slots
     e0 = sc.uav.capacity_j * sc.uav.initial_energy_fraction
-    gain = float(sc.laser.power_w * sc.laser.efficiency) * dt
-    site = model.site_pos_m[0, :2]
     sens = np.ascontiguousarray(sensor_pos_m)
-    rules = ScoringRules(
-        model.comm_range_m - 1.0,
-        float(site[0]),
-        float(site[1]),
-        float(sc.laser.charging_radius_m),
-        float(sc.uav.capacity_j),
-        model.move_power_w * dt,
-        gain,
-        dt,
-    )
+    rules = scoring_rules(model)
     reserve = cfg.guard.reserve_fraction * sc.uav.capacity_j
     age0, energy0 = np.zeros(len(sens)), np.full(U, float(e0))
     routes: dict[tuple[int, int], np.ndarray] = {}
@@ -407,9 +396,40 @@ def best_candidate(
     return best
 
 
+class CycleSpec(NamedTuple):
+    """One candidate cycle: a free cycle through `gates` charging gates (`petals` 0) or a rosette
+    of `petals` petals, portals `portal_m` from the site, sectors turned by `rotation` rad."""
+
+    margin_m: float
+    name: str
+    gates: int = 0
+    petals: int = 0
+    portal_m: float = 0.0
+    rotation: float = 0.0
+
+
+def cycle_specs(scenario: Scenario, n_uav: int, cfg: CycleConfig) -> list[CycleSpec]:
+    """The candidate cycles of a fleet of `n_uav`: free cycles (every margin and gate count), then
+    rosettes of U petals (and U / 2 for an even fleet of 4 or more), every portal radius and rotation."""
+    specs = [CycleSpec(m, f"free, {g} charging gates", gates=g) for m, g in itertools.product(cfg.margins_m, cfg.gates)]
+    petals = [n_uav] + ([n_uav // 2] if n_uav % 2 == 0 and n_uav >= 4 else [])
+    radii = [f * scenario.laser.charging_radius_m for f in cfg.portal_fractions]
+    for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
+        name = f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}"
+        specs.append(CycleSpec(margin, name, petals=n_p, portal_m=rho, rotation=2 * np.pi * rot / (n_p * cfg.rotations)))
+    return specs
+
+
+def build_spec(model: WorldModel, sensor_pos_m: np.ndarray, spec: CycleSpec, cfg: CycleConfig) -> np.ndarray:
+    """The cycle `spec` names, through the layout's collection discs."""
+    if spec.petals:
+        return rosette_cycle(model, sensor_pos_m, spec.petals, spec.portal_m, spec.margin_m, cfg, rotation=spec.rotation)
+    return build_cycle(model, sensor_pos_m, spec.margin_m, cfg, spec.gates)
+
+
 class _CycleJob(NamedTuple):
-    """One candidate cycle to build and rank entries on: a free cycle through `gates` charging
-    gates (`petals` 0) or a rosette of `petals` petals."""
+    """One candidate cycle (the fields of a `CycleSpec`, after the common ones) to build and rank
+    entries on."""
 
     scenario: Scenario
     sensor_pos_m: np.ndarray
@@ -439,10 +459,7 @@ def _design_cycle(job: _CycleJob) -> list[_Designed]:
     differently) with its entry choices. A pure function of the job: any process may run it."""
     model = WorldModel.from_scenario(job.scenario)
     cfg = job.cfg
-    if job.petals:
-        cycle = rosette_cycle(model, job.sensor_pos_m, job.petals, job.portal_m, job.margin_m, cfg, rotation=job.rotation)
-    else:
-        cycle = build_cycle(model, job.sensor_pos_m, job.margin_m, cfg, job.gates)
+    cycle = build_spec(model, job.sensor_pos_m, CycleSpec(*job[5:]), cfg)
     operational = job.sensor_pos_m[_operational_sensors(model)]
     out = []
     for name, c in ((job.name, cycle), (job.name + ", reversed", cycle[::-1].copy()))[: 2 if cfg.reverse else 1]:
@@ -474,16 +491,7 @@ def plan_candidates(
     # ranked 8 UAVs' plans badly (192 s flown against 180 s for the airborne plan flown late)
     takeoffs = tuple(sorted({0, scenario.uav.takeoff_slots}))
     common = (scenario, sensor_pos_m, start, cfg, takeoffs)
-    jobs = [
-        _CycleJob(*common, margin, f"free, {gates} charging gates", gates=gates)
-        for margin, gates in itertools.product(cfg.margins_m, cfg.gates)
-    ]
-    U = len(start)
-    petals = [U] + ([U // 2] if U % 2 == 0 and U >= 4 else [])
-    radii = [f * scenario.laser.charging_radius_m for f in cfg.portal_fractions]
-    for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
-        name = f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}"
-        jobs.append(_CycleJob(*common, margin, name, petals=n_p, portal_m=rho, rotation=2 * np.pi * rot / (n_p * cfg.rotations)))
+    jobs = [_CycleJob(*common, *spec) for spec in cycle_specs(scenario, len(start), cfg)]
     # shared from both ends: the free cycles (LKH on every disc, the longest jobs) half at each,
     # so that the jobs left when the ends meet are short rosettes
     n_free = len(cfg.margins_m) * len(cfg.gates)

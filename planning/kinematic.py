@@ -29,6 +29,23 @@ class ScoringRules(NamedTuple):
     slot_s: float  # slot length
 
 
+def scoring_rules(model) -> ScoringRules:
+    """The slot rules of `model`'s scenario (a `world_model.WorldModel`); collection 1 m inside the
+    range, so that a scored flight does not hang on a disc's very edge."""
+    sc, dt = model.scenario, model.scenario.time.slot_s
+    site = model.site_pos_m[0, :2]
+    return ScoringRules(
+        model.comm_range_m - 1.0,
+        float(site[0]),
+        float(site[1]),
+        float(sc.laser.charging_radius_m),
+        float(sc.uav.capacity_j),
+        model.move_power_w * dt,
+        float(sc.laser.power_w * sc.laser.efficiency) * dt,
+        dt,
+    )
+
+
 @njit(cache=True)
 def score_paths(pos_m, sensor_pos_m, rules, age0_s, energy0_j, cap_s=np.inf):  # pragma: no cover - compiled
     """pos_m (U, T, 2) positions after each slot's move, sensors (S, 2), `ScoringRules`, the ages

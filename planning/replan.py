@@ -36,8 +36,8 @@ from fleet_brain.targets import TargetConfig
 from fleet_brain.teacher import TourTeacher
 from world_model import WorldModel
 
-from .cycle import InfeasiblePlan, build_cycle, entries_plan, pinned_scenario, rosette_cycle
-from .kinematic import ScoringRules, route_hits, sample_route, score_hits, score_paths
+from .cycle import InfeasiblePlan, build_spec, cycle_specs, entries_plan, pinned_scenario
+from .kinematic import route_hits, sample_route, score_hits, score_paths, scoring_rules
 from .tours import tour_of_plan
 
 STEPS = (-64, -32, -16, -8, -4, -2, -1, 1, 2, 4, 8, 16, 32, 64)
@@ -123,19 +123,13 @@ def survivor_cycles(model: WorldModel, cfg: CycleConfig) -> list[tuple[str, floa
     if key in _CYCLES:
         return _CYCLES[key]
     out = []
-    for margin, gates in itertools.product(cfg.margins_m, cfg.gates):
-        out.append((f"free, {gates} charging gates", margin, build_cycle(model, sensors, margin, cfg, gates)))
-    U = model.n_uav
-    petals = [U] + ([U // 2] if U % 2 == 0 and U >= 4 else [])
-    radii = [f * sc.laser.charging_radius_m for f in cfg.portal_fractions]
-    for margin, n_p, rho, rot in itertools.product(cfg.margins_m, petals, radii, range(cfg.rotations)):
-        if n_p < 2:
+    for spec in cycle_specs(sc, model.n_uav, cfg):
+        if spec.petals == 1:  # (one survivor: its free cycles)
             continue
         try:
-            c = rosette_cycle(model, sensors, n_p, rho, margin, cfg, rotation=2 * np.pi * rot / (n_p * cfg.rotations))
+            out.append((spec.name, spec.margin_m, build_spec(model, sensors, spec, cfg)))
         except InfeasiblePlan:
             continue
-        out.append((f"rosette, {n_p} petals, portals at {rho:.0f} m, rotation {rot}", margin, c))
     if cfg.reverse:
         out += [(name + ", reversed", m, c[::-1].copy()) for name, m, c in out]
     if len(_CYCLES) >= _CYCLES_SIZE:
@@ -179,18 +173,7 @@ def replan_tour(
     ok = np.asarray(sensor_ok, dtype=bool)
     counted = np.ascontiguousarray(sensors[ok])
     ages = np.ascontiguousarray(np.asarray(age_s, dtype=np.float64)[ok])
-    dt = sc.time.slot_s
-    site = model_n.site_pos_m[0, :2]
-    rules = ScoringRules(
-        model_n.comm_range_m - 1.0,
-        float(site[0]),
-        float(site[1]),
-        float(sc.laser.charging_radius_m),
-        float(sc.uav.capacity_j),
-        model_n.move_power_w * dt,
-        float(sc.laser.power_w * sc.laser.efficiency) * dt,
-        dt,
-    )
+    rules = scoring_rules(model_n)
     reserve_j = targets.guard.reserve_fraction * sc.uav.capacity_j
     cfg.validate()
     rng = np.random.default_rng(cfg.seed)
