@@ -180,33 +180,56 @@ class FleetDriver:
             L.set_targets(decide, chosen)
         return L.moves(pos_m, sensor_pos_m, slot)
 
+    def replan_requests(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok) -> dict[int, tuple]:
+        """What the next `step` with these inputs asks its replanner, by env copy: the copies that
+        lost a UAV since the last step, each with the `Replanner`'s arguments after the model (the
+        survivors' rows). Empty without a replanner, with the re-plan off, or without a loss. A
+        runtime asks its helper process for these ahead of the step (`policy_runtime.fleet_runtime`)."""
+        if self.alive_was is None or self.replanner is None or not self.cfg.replan_after_loss:
+            return {}
+        alive = np.asarray(alive, dtype=bool)
+        lost = self.alive_was & ~alive
+        slots = np.broadcast_to(np.asarray(slot), (self.B,))
+        T = self.model.scenario.time.episode_slots
+        out = {}
+        for i in np.flatnonzero(lost.any(axis=1)):
+            b = int(i)
+            surv = np.flatnonzero(alive[b])
+            left = T - int(slots[b])
+            if len(surv) and left > 0:
+                out[b] = (sensor_pos_m[b], pos_m[b, surv], energy_j[b, surv], sensor_age_s[b], sensor_ok[b], left)
+        return out
+
     def _follow_fleet(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok) -> None:
         """In every env copy whose fleet changed since the last step: after a loss, the survivors
         take the replanner's tour if there is one; otherwise (and when a UAV lost before is back)
         they re-space on the tour (`fleet_brain.respace`). (A teammate first heard from is no
         change: the runtime's replica begins with the teammates it has not heard yet.)"""
         if self.alive_was is not None:
+            asks = self.replan_requests(pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok)
             lost = self.alive_was & ~alive
             changed = lost | (self.gone & alive)
             self.gone |= lost
             self.gone &= ~alive
-            T = self.model.scenario.time.episode_slots
             for i in np.flatnonzero(changed.any(axis=1)):
                 b = int(i)
-                surv = np.flatnonzero(alive[b])
-                left = T - int(np.broadcast_to(np.asarray(slot), (self.B,))[b])
                 tour = None
-                if self.replanner is not None and self.cfg.replan_after_loss and lost[b].any() and len(surv) and left > 0:
-                    tour = self.replanner(
-                        self.model, sensor_pos_m[b], pos_m[b, surv], energy_j[b, surv], sensor_age_s[b], sensor_ok[b], left
-                    )
+                if b in asks and self.replanner is not None:
+                    tour = self.replanner(self.model, *asks[b])
                 if tour is not None:
-                    self._retour(b, surv, tour)
-                if tour is None or self.cfg.respace_after_replan:  # (on the new tour, if there is one)
+                    self.adopt_tour(b, tour, pos_m[b], energy_j[b], alive[b], sensor_age_s[b], sensor_ok[b])
+                else:
                     self.respace(b, pos_m[b], energy_j[b], alive[b], sensor_age_s[b], sensor_ok[b])
         self.alive_was = alive.copy()
 
-    def _retour(self, b: int, surv: np.ndarray, tour: FleetTour) -> None:
+    def adopt_tour(self, b: int, tour: FleetTour, pos_m, energy_j, alive, sensor_age_s, sensor_ok) -> None:
+        """Env copy b's survivors (`alive`) fly a re-plan's `tour` from now on (`retour`), re-spaced
+        on it too with `respace_after_replan`."""
+        self.retour(b, np.flatnonzero(alive), tour)
+        if self.cfg.respace_after_replan:
+            self.respace(b, pos_m, energy_j, alive, sensor_age_s, sensor_ok)
+
+    def retour(self, b: int, surv: np.ndarray, tour: FleetTour) -> None:
         """Env copy b's survivors `surv` (n,) fly `tour` from now on, each joining at its entry."""
         if tour.tour_pos.shape != (self.S,) or tour.entries.shape != (len(surv),):
             raise ValueError(

@@ -13,7 +13,7 @@ from typing import Protocol
 from world_model import Scenario, WorldModel
 
 from .cycle_flight import CycleConfig, FleetPlan
-from .driver import FleetTour, Replanner
+from .driver import FleetTour
 from .targets import TargetConfig
 
 PLANNERS = ("heuristic:cycle",)
@@ -26,9 +26,6 @@ class MissionPlanner(Protocol):
 
     def cycle_plan(self, scenario: Scenario, plan_cfg: CycleConfig) -> FleetPlan:
         """The cycle planner's fleet plan of the mission with these settings."""
-
-    def replanner(self, targets: TargetConfig) -> Replanner:
-        """What plans the survivors' tour after a loss, from the state then (`fleet_brain.driver`)."""
 
 
 def no_plan_error(policy: str) -> ValueError:

@@ -8,7 +8,7 @@ The searches are imported when first asked, so a runtime that flies a plan file 
 from __future__ import annotations
 
 from fleet_brain.cycle_flight import CycleConfig, FleetPlan
-from fleet_brain.driver import FleetTour, Replanner
+from fleet_brain.driver import FleetTour
 from fleet_brain.targets import TargetConfig
 from world_model import Scenario, WorldModel
 
@@ -16,8 +16,7 @@ from .workers import PlanWorkers
 
 
 class SearchPlanner:
-    """The tour search (`planning.tours.mission_tour`), the cycle planner (`planning.cycle.plan_fleet`)
-    and the re-plan after a loss (`planning.replan`),
+    """The tour search (`planning.tours.mission_tour`) and the cycle planner (`planning.cycle.plan_fleet`),
     shared with `workers` (`planning.workers.PlanWorkers`) if given: the same results either way."""
 
     def __init__(self, workers: PlanWorkers | None = None):
@@ -33,22 +32,3 @@ class SearchPlanner:
 
         model = WorldModel.from_scenario(scenario)
         return plan_fleet(scenario, model.sensor_layout(), model.start_pos_m, plan_cfg, workers=self.workers)
-
-    def replanner(self, targets: TargetConfig) -> Replanner:
-        return _FirstLossImport(targets)
-
-
-class _FirstLossImport:
-    """`planning.replan.TourReplanner`, imported at the first loss: a runtime that never loses a
-    teammate never loads the searches (nor numba)."""
-
-    def __init__(self, targets: TargetConfig):
-        self.targets = targets
-        self.replanner: Replanner | None = None
-
-    def __call__(self, *args) -> FleetTour | None:
-        if self.replanner is None:
-            from .replan import TourReplanner
-
-            self.replanner = TourReplanner(self.targets)
-        return self.replanner(*args)

@@ -19,8 +19,10 @@ waypoint, which the autopilot flies straight.
 
 from __future__ import annotations
 
+import itertools
 import math
-from dataclasses import replace
+import time
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -28,10 +30,11 @@ from fleet_brain.driver import FleetDriver, FleetTour, entry_progress
 from fleet_brain.mission import MissionPlanner, no_plan_error
 from fleet_brain.targets import DECIDE_CAUSES
 from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS, TourTeacher
-from world_model import Scenario, jit
+from world_model import Scenario
 from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
+from .replan_helper import ReplanHelper
 from .runtime import Command, PolicyRuntime, RuntimeConfig
 
 RESYNC_SLOTS = 3
@@ -93,14 +96,17 @@ class FleetBrain:
             self.chooser = ArtifactChooser(self.artifact, backend=cfg.backend, deterministic=cfg.deterministic, seed=cfg.seed)
             self.backend = self.chooser.actor.name
         self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
-        # after a loss the survivors re-plan from what this runtime knows, with the planner's search
-        # (imported at the first loss), if the process runs compiled kernels (it planned at its
-        # start, or --jit numba); a runtime flying a plan file runs plain Python and loads no numba
-        # (its memory budget): as plain Python a re-plan would hold it for minutes, so it re-spaces
-        make = getattr(self.planner, "replanner", None)
-        self.replan_mode = "replan" if make and jit.current_mode() == "numba" else "re-space"
-        replanner = make(self.targets) if make and self.replan_mode == "replan" else None
-        self.driver = FleetDriver(self.model, 1, self.targets, replanner=replanner)
+        # after a loss the survivors re-plan from what this runtime knows, in a helper process (the
+        # search's compiled kernels and memory stay out of the runtime, whose loop goes on meanwhile)
+        replan = cfg.replan_after_loss and self.targets.replan_after_loss
+        self.helper = ReplanHelper(self.model, self.targets) if replan else None
+        self.replan_mode = "replan" if replan else "re-space"
+        self.driver = FleetDriver(self.model, 1, self.targets, replanner=self._replanned_tour if replan else None)
+        self._keys = itertools.count()
+        self._pending: _PendingReplan | None = None
+        self._ready: FleetTour | None = None  # the tour the driver's next step takes after a loss
+        self.replan_holds = 0  # slots held for a re-plan (lockstep)
+        self.replan_failed = ""  # why the last re-plan gave no tour ("" = it did, or none yet)
         self._rule = TourTeacher()
         # flying to the target itself on a filtered estimate, a UAV leaves a sensor only once the
         # age table shows it served (per-slot waypoints keep the env's rule: lockstep parity)
@@ -120,6 +126,7 @@ class FleetBrain:
         self.mate_target: dict[int, tuple[float, tuple[float, float]]] = {}  # teammate -> (t_s, reported target xy)
         self._lead: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (goal, unit approach, point sent)
         self._given_way = 0  # slots in a row this UAV gave way
+        self._pending, self._ready = None, None  # (a re-plan asked for before is not this mission's)
 
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
@@ -251,9 +258,11 @@ class FleetBrain:
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)
-        moves = self.driver.step(
-            self.rt.fleet_pos, self.rt.fleet_energy, self.rt.fleet_alive, np.array([slot]), self.layout_m, age, ok
-        )
+        inputs = (self.rt.fleet_pos, self.rt.fleet_energy, self.rt.fleet_alive, np.array([slot]), self.layout_m, age, ok)
+        if self.helper is not None and self._await_replan(slot, inputs):
+            return Command(slot, "wait", None, self.scenario.uav.altitude_m, None, "re-planning")
+        moves = self.driver.step(*inputs)
+        self._take_late_replan(inputs)
         self._resync_teammates()
         action = int(moves[0, self.uav])
         here = self.rt.fleet_pos[:, self.uav : self.uav + 1]
@@ -267,6 +276,74 @@ class FleetBrain:
             goal, reason = self._give_way(t_s, here[0, 0], goal)
             return Command(slot, "move", goal, self.scenario.uav.altitude_m, action, reason)
         return self.rt._move_command(slot, here, action, "policy")
+
+    @property
+    def replanning(self) -> bool:
+        """A re-plan asked for and not answered yet."""
+        return self._pending is not None
+
+    def _await_replan(self, slot: int, inputs: tuple) -> bool:
+        """Before a step that loses a UAV: ask the helper for the survivors' tour from this picture
+        (once per loss). In lockstep, True (hold the slot) until the tour has come or
+        `replan_timeout_s` has passed: the step then takes it, as the evaluation's driver does in
+        the same slot. On a free-running clock the step re-spaces, and a later step takes the tour
+        (`_take_late_replan`)."""
+        asks = self.driver.replan_requests(*inputs)
+        self._ready = None
+        helper = self.helper
+        if 0 not in asks or helper is None:
+            return False
+        alive = np.asarray(inputs[2][0], dtype=bool)
+        p = self._pending
+        if p is None or p.slot != slot or not np.array_equal(p.alive, alive):
+            p = self._pending = _PendingReplan(next(self._keys), slot, alive.copy(), time.monotonic())
+            helper.request(p.key, *asks[0])
+        if not self.rt.lockstep:
+            return False
+        if p.reply is None:
+            p.reply = helper.reply(p.key)
+        if p.reply is None and time.monotonic() - p.asked_wall_s < self.cfg.replan_timeout_s:
+            if p.held_slot != slot:
+                p.held_slot = slot
+                self.replan_holds += 1
+            return True
+        self._ready = self._settle(p)
+        return False
+
+    def _take_late_replan(self, inputs: tuple) -> None:
+        """Free-running: the tour of a re-plan asked for at an earlier step, once it has come, if the
+        fleet is still the one it was planned for (else it is dropped: a new loss asks again)."""
+        p = self._pending
+        if p is None:  # (in lockstep the loss's own step settled it)
+            return
+        if p.reply is None:
+            p.reply = self.helper.reply(p.key) if self.helper is not None else None
+        timed_out = time.monotonic() - p.asked_wall_s >= self.cfg.replan_timeout_s
+        if p.reply is None and not timed_out:
+            return
+        tour = self._settle(p)
+        pos, energy, alive, _, _, age, ok = inputs
+        if tour is not None and np.array_equal(alive[0], p.alive):
+            self.driver.adopt_tour(0, tour, pos[0], energy[0], alive[0], age[0], ok[0])
+
+    def _settle(self, p: _PendingReplan) -> FleetTour | None:
+        """The pending re-plan's tour (None: none, or none in time; `replan_failed` says why); done."""
+        self._pending = None
+        if p.reply is None:
+            self.replan_failed = f"no re-plan within {self.cfg.replan_timeout_s:g} s"
+            return None
+        tour, why = p.reply
+        self.replan_failed = "" if tour is not None else why
+        return tour
+
+    def _replanned_tour(self, model, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left) -> FleetTour | None:
+        """The driver's `Replanner`: the tour the helper planned for this step's loss, if it came."""
+        tour, self._ready = self._ready, None
+        return tour
+
+    def close(self) -> None:
+        if self.helper is not None:
+            self.helper.close()
 
     @property
     def protect_m(self) -> float:
@@ -422,8 +499,22 @@ class FleetBrain:
             "respaced": self.driver.respaced,
             "replanned": self.driver.replanned,
             "after_loss": self.replan_mode,
+            "replanning": self.replanning,
+            "replan_holds": self.replan_holds,
+            "replan_s": [round(x, 2) for x in self.helper.seconds] if self.helper is not None else [],
+            "replan_failed": self.replan_failed,
             "tour_from_plan": self.tour_from_plan,
         }
+
+
+@dataclass
+class _PendingReplan:
+    key: int
+    slot: int  # the slot of the loss
+    alive: np.ndarray  # (U,) the fleet it plans for
+    asked_wall_s: float
+    reply: tuple[FleetTour | None, str] | None = None
+    held_slot: int = -1  # the slot last counted in replan_holds
 
 
 def fleet_policy_runtime(

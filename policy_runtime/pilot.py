@@ -267,6 +267,7 @@ class Pilot:
             return
         if slot > self.tick_slot:
             self.tick_slot, self.tick_wall = slot, time.monotonic()
+        self.rt.lockstep = factor == 0
         self.wait_s = (
             self.cfg.teammate_wait_s if factor == 0 else min(self.cfg.teammate_wait_s, 0.3 * self.sc.time.slot_s / factor)
         )
@@ -345,6 +346,10 @@ class Pilot:
         now = time.monotonic()
         self._heartbeat(now)
         self._request_streams(now)
+        if self.rt.lockstep and self.rt.replanning and self.v.last_heartbeat_s is not None:
+            # a lockstep world sends nothing while it waits for this runtime's re-plan: the link's
+            # silence is that wait, counted from its end
+            self.v.last_heartbeat_s = now
         cmd, event = self.mission.step(self.v, now)
         if event == Event.LINK_LOST:
             self.counters["link_losses"] += 1
@@ -382,6 +387,8 @@ class Pilot:
             cmd = Command(slot, "hold", here, self.sc.uav.altitude_m, None, "takeoff")
         else:
             cmd = self.rt.decide(now_s, slot)
+            if cmd.kind == "wait":  # (the brain re-plans: asked again at the next pass)
+                return
         self.v.decided_slot = slot
         if cmd.target_m is not None:
             self._target(cmd)
@@ -427,6 +434,7 @@ class Pilot:
             "orphaned": self.orphaned,
             "mode": self.v.mode,
             "slot": self.v.decided_slot,
+            "replanning": self.rt.replanning,  # (wire.messages.RuntimeReport: a lockstep world waits longer)
             "battery_fraction": None if math.isnan(bf) else round(bf, 4),
             "decision_latency_us": {
                 "p50": round(float(np.percentile(lat, 50)), 1),
@@ -445,5 +453,6 @@ class Pilot:
         }
 
     def close(self) -> None:
+        self.rt.close()
         if self.log:
             self.log.close()

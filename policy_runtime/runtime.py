@@ -74,13 +74,23 @@ class RuntimeConfig:
     (`EnergyGuardConfig.wind_mps` in `fleet_brain.safety`); replaces the policy's or planner's own
     setting when > 0."""
 
+    replan_after_loss: bool = True
+    """Fleet policies: after a teammate is lost, re-plan the survivors' tour from this runtime's
+    picture in a helper process started then (`policy_runtime.replan_helper`: numba, about 1 GB at
+    its peak and 10-15 s for the paper scenario). False, or the policy's own
+    `targets.replan_after_loss` off: re-space on the old tour (a vehicle without that memory)."""
+    replan_timeout_s: float = 60.0
+    """How long a runtime waits for its re-plan before it re-spaces on the old tour instead. In
+    lockstep its slot waits for the tour (the world waits while the runtime says it is re-planning);
+    on a free-running clock the fleet re-spaces meanwhile and takes the tour when it comes."""
+
     def validate(self) -> RuntimeConfig:
         self.estimator.validate()
         if self.waypoints not in ("slot", "target"):
             raise ValueError(f"runtime.waypoints = {self.waypoints!r}: choose slot or target")
         if self.backend not in BACKENDS:
             raise ValueError(f"runtime.backend = {self.backend!r}: choose from {', '.join(BACKENDS)}")
-        for name in ("stale_fix_s", "heard_timeout_s", "teammate_lost_s"):
+        for name in ("stale_fix_s", "heard_timeout_s", "teammate_lost_s", "replan_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"runtime.{name} = {v}: must be a finite value > 0")
@@ -98,7 +108,9 @@ class Command:
     slot: int
     """The slot this command is for (transports stamp it on the position target)."""
     kind: str
-    """"move" (fly to target_m) or "hold" (stay; target_m is the position to hold, or None if unknown)."""
+    """"move" (fly to target_m), "hold" (stay; target_m is the position to hold, or None if unknown)
+    or "wait" (no command yet: the slot is decided once the brain is ready, `FleetBrain`'s re-plan
+    in lockstep; target_m is None)."""
     target_m: np.ndarray | None
     """Horizontal waypoint in the scenario frame (x east, y north), m."""
     altitude_m: float
@@ -184,7 +196,19 @@ class PolicyRuntime:
         self._alive_one = np.ones((1, 1), dtype=bool)
         self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0, "bad_battery": 0}
         self.stale = False
+        self.lockstep = False  # the world's clock waits for every command (its transport says so)
         self.brain.bind(self)
+
+    @property
+    def replanning(self) -> bool:
+        """Whether the brain is re-planning the fleet (a lockstep world waits for it longer)."""
+        return bool(getattr(self.brain, "replanning", False))
+
+    def close(self) -> None:
+        """Stop what the brain runs beside the runtime (a fleet brain's re-plan helper)."""
+        close = getattr(self.brain, "close", None)
+        if close is not None:
+            close()
 
     # --- lifecycle ----------------------------------------------------------------------------
     def reset_memory(self) -> None:
@@ -292,8 +316,14 @@ class PolicyRuntime:
         return Command(slot, "hold", target, self.scenario.uav.altitude_m, None, reason)
 
     def decide(self, t_s: float, slot: int) -> Command:
-        """The command for `slot`, decided at time t_s (normally the slot's start)."""
-        self.counters["decisions"] += 1
+        """The command for `slot`, decided at time t_s (normally the slot's start); of kind "wait"
+        while the brain is not ready for it (ask again)."""
+        cmd = self._decide(t_s, slot)
+        if cmd.kind != "wait":
+            self.counters["decisions"] += 1
+        return cmd
+
+    def _decide(self, t_s: float, slot: int) -> Command:
         if not self.est.initialised or self.est.fix_age_s(t_s) > self.cfg.stale_fix_s:
             self.stale = True
             self.counters["stale_holds"] += 1

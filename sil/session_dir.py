@@ -107,7 +107,16 @@ def summarise(
         **{k: world.get(k) for k in EPISODE_KEYS},  # None when the world wrote no summary
         **{
             k: world.get(k)
-            for k in ("real_time_factor", "slots", "sim_time_s", "lockstep_timeouts", "command_latency_us", "events", "autopilot")
+            for k in (
+                "real_time_factor",
+                "slots",
+                "sim_time_s",
+                "lockstep_timeouts",
+                "replan_waits",
+                "command_latency_us",
+                "events",
+                "autopilot",
+            )
         },
         # ArduCopter: its version, the wind, per vehicle its failsafe events and SITL pace
         **({"arducopter": world["arducopter"]} if "arducopter" in world else {}),

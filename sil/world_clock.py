@@ -37,8 +37,9 @@ class WorldClock:
     def start(self) -> None:
         self.t0 = time.monotonic()
 
-    def hold(self, world: World, expected: list[int]) -> bool:
-        """True: the next sub-step must wait (the loop serves input meanwhile and asks again)."""
+    def hold(self, world: World, expected: list[int], replanning: Callable[[], frozenset[int]] = frozenset) -> bool:
+        """True: the next sub-step must wait (the loop serves input meanwhile and asks again).
+        `replanning()`: the vehicles whose runtime says it is re-planning (asked only when it matters)."""
         return False
 
     def pace(self, world: World, stop: threading.Event, serve: Callable[[float], None]) -> None:
@@ -50,20 +51,33 @@ class WorldClock:
 
 class LockstepClock(WorldClock):
     """A slot starts once every expected vehicle has sent its target for it, or after `timeout_s`
-    of wall time (counted in `counters.lockstep_timeouts`); the sub-steps run back to back."""
+    of wall time (counted in `counters.lockstep_timeouts`); `replan_wait_s` instead while every
+    vehicle it waits for has a runtime that says it is re-planning (a loss: the slot's targets come
+    with the survivors' new tour, as in the evaluation; counted in `counters.replan_waits`). The
+    sub-steps run back to back."""
 
-    def __init__(self, substep_s: float, timeout_s: float, counters: WorldCounters):
+    def __init__(self, substep_s: float, timeout_s: float, counters: WorldCounters, replan_wait_s: float = 0.0):
         super().__init__(substep_s, LOCKSTEP_PASS_BUDGET_S)
         self.timeout_s, self.counters = timeout_s, counters
+        self.replan_wait_s = max(replan_wait_s, timeout_s)
         self._wait_since_s: float | None = None
+        self._replan_counted = False
 
-    def hold(self, world: World, expected: list[int]) -> bool:
-        if world.substep == 0 and world.waiting_for(expected):
+    def hold(self, world: World, expected: list[int], replanning: Callable[[], frozenset[int]] = frozenset) -> bool:
+        waiting = world.waiting_for(expected) if world.substep == 0 else []
+        if waiting:
             self._wait_since_s = self._wait_since_s or time.monotonic()
-            if time.monotonic() - self._wait_since_s < self.timeout_s:
+            waited = time.monotonic() - self._wait_since_s
+            if waited < self.timeout_s:
+                return True
+            if waited < self.replan_wait_s and set(waiting) <= replanning():
+                if not self._replan_counted:
+                    self.counters.replan_waits += 1
+                    self._replan_counted = True
                 return True
             self.counters.lockstep_timeouts += 1
         self._wait_since_s = None
+        self._replan_counted = False
         return False
 
 
@@ -101,11 +115,13 @@ class FreeRunningClock(WorldClock):
         }
 
 
-def make_clock(mode: str, substep_s: float, lockstep_timeout_s: float, counters: WorldCounters) -> WorldClock:
+def make_clock(
+    mode: str, substep_s: float, lockstep_timeout_s: float, counters: WorldCounters, replan_wait_s: float = 0.0
+) -> WorldClock:
     """The clock of `mode` (lockstep, realtime or x<k>; `wire.addresses.parse_clock`)."""
     speed = parse_clock(mode)
     if speed == 0.0:
-        return LockstepClock(substep_s, lockstep_timeout_s, counters)
+        return LockstepClock(substep_s, lockstep_timeout_s, counters, replan_wait_s)
     return FreeRunningClock(substep_s, speed)
 
 

@@ -26,6 +26,9 @@ class WorldProcessConfig:
     lockstep_timeout_s: float = 5.0
     """Lockstep: wall seconds to wait for missing targets before running the slot anyway (a ground
     start on two busy cores needs seconds for the first slots)."""
+    replan_wait_s: float = 120.0
+    """Lockstep: wall seconds a slot waits instead for a vehicle whose runtime says it is re-planning
+    the fleet after a loss (its status; the runtime gives up after its own replan_timeout_s)."""
     duration_s: float = 0.0
     """Stop after this much simulated time (0 = at the episode end)."""
     airborne: bool = False
@@ -133,6 +136,7 @@ class WorldProcessConfig:
                 )
         check_number("start_timeout_s", self.start_timeout_s, 0, low_open=True)
         check_number("lockstep_timeout_s", self.lockstep_timeout_s, 0, low_open=True)
+        check_number("replan_wait_s", self.replan_wait_s, 0, low_open=True)
         check_number("duration_s", self.duration_s, 0)
         check_number("drop_rate", self.drop_rate, 0, 1)
         if self.drop_rate == 1:

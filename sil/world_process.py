@@ -120,7 +120,7 @@ class WorldServer:
         self.counters = WorldCounters()
         self.mav_in, self.from_gcs = Ledger(), Ledger()
         self.seal = JsonSeal(self.signing_key)  # clock, metrics, runtime status
-        self.clock = make_clock(cfg.clock, world.dt_s, cfg.lockstep_timeout_s, self.counters)
+        self.clock = make_clock(cfg.clock, world.dt_s, cfg.lockstep_timeout_s, self.counters, cfg.replan_wait_s)
         self.end_s = cfg.duration_s or scenario.time.episode_slots * scenario.time.slot_s
         self.gcs: GcsBridge | None = None
         self.gcs_source = f"gcs:{cfg.gcs}"
@@ -262,7 +262,7 @@ class WorldServer:
             self._serve_incoming(time.monotonic() + self.clock.budget_s)
             self._save()
             self._report_bad_input()
-            if self.clock.hold(world, self.expected):
+            if self.clock.hold(world, self.expected, self._replanning):
                 self.out.flush()
                 time.sleep(0.0005)
                 continue
@@ -303,6 +303,12 @@ class WorldServer:
         doc = world.metrics(self.runtime_status).encode()
         self.link.publish(keys.metrics_key(), self.seal.seal(keys.metrics_key(), doc), JSON_ENCODING)
         self.metrics_log.write(doc)
+
+    def _replanning(self) -> frozenset[int]:
+        """Vehicles whose runtime's latest status says it is re-planning (the clock asks while a slot
+        waits beyond lockstep_timeout_s; the status is otherwise read once per tick)."""
+        self._read_runtime_status()
+        return frozenset(sysid - 1 for sysid, r in self.runtime_status.items() if r.replanning)
 
     def _read_runtime_status(self) -> None:
         for key, data in self.status_inbox.drain(max_items=STATUS_PER_TICK):

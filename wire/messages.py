@@ -77,6 +77,8 @@ class RuntimeReport:
     """The runtime's phase (policy_runtime.mission.Phase value)."""
     slot: int
     """The last slot it decided (-1 before the first)."""
+    replanning: bool = False
+    """It is re-planning the fleet after a loss (a lockstep world waits for it longer)."""
     targets_sent: int = 0
     resets: int = 0
     """Episode resets (a new clock or a world restart)."""
@@ -105,8 +107,11 @@ class RuntimeReport:
         if not isinstance(phase, str) or not 0 < len(phase) <= 32:
             raise MessageError(f"{where}.phase: {phase!r} is not a phase name")
         slot = _int(where, doc, "slot", minimum=-1)
-        counters = {f.name: _int(where, doc, f.name) for f in fields(cls) if f.name not in ("phase", "slot")}
-        return cls(phase=phase, slot=slot, **counters)
+        replanning = doc.get("replanning")
+        if not isinstance(replanning, bool):
+            raise MessageError(f"{where}.replanning: {replanning!r} is not true or false")
+        counters = {f.name: _int(where, doc, f.name) for f in fields(cls) if f.name not in ("phase", "slot", "replanning")}
+        return cls(phase=phase, slot=slot, replanning=replanning, **counters)
 
     def encode(self) -> dict:
         return asdict(self)

@@ -3,7 +3,6 @@
 Every process a test starts is stopped by it (also on failure); all traffic is on 127.0.0.1.
 """
 
-import dataclasses
 import itertools
 import json
 import math
@@ -520,13 +519,12 @@ def test_a_ten_uav_fleet_flies_the_shipped_fleet_policy_and_equals_evaluate(tmp_
     assert seen and all(real.get((k, slot)) == t for k, slot, t in seen), seen[:5]
 
 
-def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does_without_a_re_plan(tmp_path):
+def test_a_lockstep_session_that_loses_a_uav_re_plans_as_evaluate_does(tmp_path):
     """A UAV lost mid-mission (a scenario event): the world takes it down, and every runtime's
-    replica sees it go. The runtimes fly the launcher's plan file and run their loops as plain
-    Python, so they do not re-plan (`planning.replan` needs the compiled kernels): they re-space
-    the survivors on the tour (`fleet_brain.respace`), and the lockstep session of the shipped
-    fleet policy reproduces `lbdsil evaluate` of the same policy with the re-plan off, exactly.
-    (Runtimes that re-plan equal `evaluate` in the closed loop: tests/policy_runtime.)"""
+    replica sees it go. Each survivor's runtime (flying the launcher's plan file, as plain Python)
+    re-plans the survivors' tour in a helper process while its slot waits, and the world waits for
+    them: the lockstep session of the shipped fleet policy reproduces `lbdsil evaluate` of the
+    same policy, whose driver re-plans in the same slot, exactly."""
     art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
     overrides = [
         "uav.count=3",
@@ -536,9 +534,7 @@ def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does_without_
         "events.uav_lost=[[1,90]]",
     ]
     sc = make_scenario(*overrides)
-    policy = load_policy(art, sc)
-    policy.cfg = dataclasses.replace(policy.cfg, replan_after_loss=False)
-    report = evaluate(policy, sc, episodes=1)
+    report = evaluate(load_policy(art, sc), sc, episodes=1)
     sets = [a for o in overrides for a in ("--set", o)]
     summary = lockstep_launch(tmp_path, [*sets, "--policy", art])
     assert report["lost_uavs"] == 1 and report["dead_uavs"] == 0
@@ -548,8 +544,12 @@ def test_a_lockstep_session_that_loses_a_uav_re_spaces_as_evaluate_does_without_
     # the lost UAV (sysid 2) is commanded until its vehicle goes down at slot 90, the others to the end
     assert [r["slot"] for r in decisions(tmp_path / "run" / "runtime-2.jsonl")] == list(range(91))
     assert len(decisions(tmp_path / "run" / "runtime-3.jsonl")) == 240
-    survivor = summary["runtimes"]["3"]["runtime"]
-    assert (survivor["replanned"], survivor["respaced"], survivor["after_loss"]) == (0, 1, "re-space")
+    for sysid in ("1", "3"):
+        survivor = summary["runtimes"][sysid]["runtime"]
+        assert (survivor["replanned"], survivor["respaced"], survivor["after_loss"]) == (1, 0, "replan")
+        assert survivor["replan_holds"] == 1 and len(survivor["replan_s"]) == 1 and survivor["replan_failed"] == ""
+    # the runtime itself stays plain Python: the search and numba ran in the helper
+    assert not summary["runtimes"]["3"]["numba_loaded"]
 
 
 def test_a_lockstep_launch_from_the_ground_flies_what_evaluate_flies_with_the_takeoff_modelled(tmp_path):

@@ -1,12 +1,15 @@
 """The fleet policy's runtime: replica driver, commands, refusal of worlds outside the ranges."""
 
 import functools
+import sys
+import time
 
 import numpy as np
 import pytest
 
 from evaluation.evaluate import evaluate
 from planning.mission import SearchPlanner
+from planning.replan import TourReplanner
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from policy_runtime.fleet_runtime import FleetBrain
@@ -400,29 +403,119 @@ def test_a_teammate_reporting_the_bend_of_a_route_is_taken_to_fly_to_that_routes
     assert int(L.target[0, mate]) == 5 and not bool(L.via_active[0, mate])
 
 
-def test_a_teammate_silent_too_long_is_lost_to_the_fleet_and_back_when_heard():
-    sc = make_scenario()
-    rt = fleet_policy_runtime(None, sc, 0, EXACT)  # the tour teacher
-    pos = rt.model.start_pos_m.copy()
-    lost_s = rt.cfg.teammate_lost_s
-    for slot in range(3):
+SMALL = ("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=30")
+
+
+def _lose_teammate(rt, pos, first_slot: int = 3) -> int:
+    """Teammate 2 reports for `first_slot` slots, then falls silent until it is lost; the slot of the
+    loss (its first decision without teammate 2)."""
+    for slot in range(first_slot):
         _feed(rt, float(slot), pos)
-        rt.decide(float(slot), slot)
-    assert rt.fleet_alive[0].all() and rt.brain.driver.respaced == 0
-    tour_before = rt.brain.driver.tour_pos.copy()
-    quiet = int(lost_s) + 3
-    for slot in range(3, 3 + quiet):
-        _feed(rt, float(slot), pos, silent=(2,))  # teammate 2's reports stop after slot 2
-        rt.decide(float(slot), slot)
-        assert rt.fleet_alive[0, 2] == (slot - 2.0 <= lost_s)
-    # lost: the survivors take a tour planned from what this runtime knows (its planner's search)
-    d = rt.brain.driver
-    assert rt.counters["teammates_lost"] == 1 and (d.replanned, d.respaced) == (1, 0)
-    assert not np.array_equal(d.tour_pos, tour_before)  # a tour for 3, not the one planned for 4
-    slot = 3 + quiet
-    _feed(rt, float(slot), pos)  # heard again: back in the fleet, re-spaced on the new tour
-    rt.decide(float(slot), slot)
-    assert rt.fleet_alive[0].all() and (d.replanned, d.respaced) == (1, 1)
+        assert rt.decide(float(slot), slot).kind != "wait"
+    slot = first_slot
+    while True:
+        _feed(rt, float(slot), pos, silent=(2,))
+        cmd = rt.decide(float(slot), slot)
+        if not rt.fleet_alive[0, 2]:
+            return slot, cmd
+        assert slot - (first_slot - 1.0) <= rt.cfg.teammate_lost_s
+        slot += 1
+
+
+def _until(done, rt, feed, timeout_s: float = 240.0):
+    """Call `feed()` (one slot's inputs and decision) until `done()`, for `timeout_s` of wall time at most."""
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        assert time.monotonic() < deadline, f"no re-plan within {timeout_s} s: {rt.status()}"
+        feed()
+        time.sleep(0.05)
+
+
+def _expected_tour(rt, request_args):
+    return TourReplanner(rt.brain.targets)(rt.model, *request_args)
+
+
+def test_a_teammate_silent_too_long_is_lost_and_the_survivors_re_plan_in_a_helper_while_they_fly():
+    """Free-running: at the loss the survivors re-space at once and a helper process re-plans from
+    this runtime's picture; the tour it sends is taken when it comes, and it is the tour
+    `planning.replan` plans from that picture. A teammate heard again re-spaces the fleet on it."""
+    sc = make_scenario(*SMALL)
+    rt = fleet_policy_runtime(None, sc, 0, EXACT)  # the tour teacher
+    try:
+        pos = rt.model.start_pos_m.copy()
+        d = rt.brain.driver
+        asked = []
+        real_request = rt.brain.helper.request
+        rt.brain.helper.request = lambda key, *a: (asked.append(a), real_request(key, *a))[1]
+        loss, cmd = _lose_teammate(rt, pos)
+        assert cmd.kind == "move" and rt.counters["teammates_lost"] == 1
+        assert (d.replanned, d.respaced) == (0, 1) and rt.replanning and len(asked) == 1
+        tour_before = d.tour_pos.copy()
+        slot = [loss]
+
+        def fly():
+            slot[0] += 1
+            _feed(rt, float(slot[0]), pos, silent=(2,))
+            assert rt.decide(float(slot[0]), slot[0]).kind != "wait"
+
+        _until(lambda: not rt.replanning, rt, fly)
+        assert (d.replanned, d.respaced) == (1, 1) and rt.brain.replan_failed == ""
+        want = _expected_tour(rt, asked[0])
+        np.testing.assert_array_equal(d.tour_pos[0], want.tour_pos)
+        np.testing.assert_array_equal(d.entry_sensor[0, [0, 1]], want.entries)
+        assert not np.array_equal(d.tour_pos, tour_before)  # a tour for 2, not the one planned for 3
+        assert rt.brain.helper.started == 1 and rt.brain.status()["replan_s"]
+        slot[0] += 1
+        _feed(rt, float(slot[0]), pos)  # heard again: back in the fleet, re-spaced on the new tour
+        rt.decide(float(slot[0]), slot[0])
+        assert rt.fleet_alive[0].all() and (d.replanned, d.respaced) == (1, 2) and not rt.replanning
+    finally:
+        rt.close()
+    assert rt.brain.helper._proc is None
+
+
+def test_in_lockstep_the_slot_of_the_loss_waits_for_the_re_plan_and_takes_it_as_the_evaluation_does():
+    """Lockstep: the decision of the loss's slot is "wait" (no command, no decision counted, the
+    status says re-planning) until the helper's tour has come; that slot then takes it, with no
+    re-spacing, as the evaluation's driver does in the same slot."""
+    sc = make_scenario(*SMALL)
+    rt = fleet_policy_runtime(None, sc, 0, EXACT)
+    rt.lockstep = True
+    try:
+        pos = rt.model.start_pos_m.copy()
+        d = rt.brain.driver
+        loss, cmd = _lose_teammate(rt, pos)
+        decisions = rt.counters["decisions"]
+        assert cmd.kind == "wait" and cmd.target_m is None and rt.replanning and d.respaced == 0
+        waits = [cmd]
+
+        def again():
+            waits.append(rt.decide(float(loss), loss))
+
+        _until(lambda: waits[-1].kind != "wait", rt, again)
+        assert waits[-1].kind == "move" and rt.counters["decisions"] == decisions + 1
+        assert (d.replanned, d.respaced) == (1, 0) and not rt.replanning and rt.brain.replan_holds == 1
+    finally:
+        rt.close()
+
+
+def test_a_re_plan_helper_that_dies_or_is_missing_leaves_the_survivors_re_spaced(tmp_path):
+    """A helper that cannot start or exits answers with no tour and why: lockstep stops waiting and
+    the slot re-spaces; the runtime goes on."""
+    sc = make_scenario(*SMALL)
+    rt = fleet_policy_runtime(None, sc, 0, EXACT)
+    rt.lockstep = True
+    rt.brain.helper.command = (sys.executable, "-c", "import sys; sys.stdin.buffer.read(8); sys.exit(3)")
+    try:
+        pos = rt.model.start_pos_m.copy()
+        d = rt.brain.driver
+        loss, cmd = _lose_teammate(rt, pos)
+        cmds = [cmd]
+        _until(lambda: cmds[-1].kind != "wait", rt, lambda: cmds.append(rt.decide(float(loss), loss)), 30.0)
+        assert (d.replanned, d.respaced) == (0, 1)
+        assert "exited" in rt.brain.replan_failed and "code 3" in rt.brain.replan_failed
+    finally:
+        rt.close()
 
 
 def test_a_fleet_runtime_without_plan_or_planner_says_what_it_needs():

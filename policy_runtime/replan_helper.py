@@ -1,0 +1,124 @@
+"""A runtime's re-plan after a loss, computed in a child process (`planning.replan_service`).
+
+The runtime never imports the search: at its first loss it starts `python -m planning.replan_service`,
+hands it the mission once and then each state it wants a tour for, and reads the replies on a
+thread of its own, so its loop goes on serving the link (and, in lockstep, telling the world that
+it is re-planning) while the child plans. The child is started at the first request, not before: a
+mission without a loss never pays for it. It ends when the runtime closes its input (or dies).
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from fleet_brain.driver import FleetTour
+from fleet_brain.replan_frames import Mission, Reply, Request, read_frame, write_frame
+
+log = logging.getLogger(__name__)
+
+SERVICE_COMMAND = (sys.executable, "-m", "planning.replan_service")
+"""What starts the child (the interpreter this runtime runs on, so the same installation)."""
+
+
+class ReplanHelper:
+    """One re-plan at a time: a request supersedes those before it (their replies are dropped), and
+    `reply(key)` is None until the child has answered `key`, then (tour or None, why not), once. A
+    child that exits, or a reply that does not parse, answers the open request with None and the
+    reason; the next request starts a new child."""
+
+    def __init__(self, model, targets, command: tuple[str, ...] = SERVICE_COMMAND):
+        self.model, self.targets, self.command = model, targets, command
+        self._proc: subprocess.Popen | None = None
+        self._lock = threading.Lock()
+        self._replies: dict[int, tuple[FleetTour | None, str]] = {}
+        self._open: set[int] = set()
+        self.started = 0  # children started
+        self.seconds: list[float] = []  # wall time of each re-plan, as the child measured it
+        self.last_peak_s = float("nan")  # what the last tour's re-plan predicted (flown in the model)
+
+    def request(self, key: int, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left: int) -> None:
+        req = Request(
+            key,
+            np.asarray(sensor_pos_m, dtype=np.float64).copy(),
+            np.asarray(pos_m, dtype=np.float64).copy(),
+            np.asarray(energy_j, dtype=np.float64).copy(),
+            np.asarray(age_s, dtype=np.float64).copy(),
+            np.asarray(sensor_ok, dtype=bool).copy(),
+            int(slots_left),
+        )
+        with self._lock:
+            self._open = {key}
+            self._replies.clear()
+        try:
+            self._send(req)
+        except (OSError, ValueError) as exc:  # the child is gone: no tour
+            self._fail(f"re-plan helper unreachable: {exc}")
+
+    def reply(self, key: int) -> tuple[FleetTour | None, str] | None:
+        with self._lock:
+            return self._replies.pop(key, None)
+
+    def close(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        try:
+            if proc.stdin is not None:
+                proc.stdin.close()  # the child's input ends: it exits
+            proc.wait(timeout=5.0)
+        except (OSError, subprocess.TimeoutExpired):
+            proc.kill()
+            proc.wait(timeout=5.0)
+
+    def _send(self, req) -> None:
+        proc = self._proc
+        if proc is None or proc.poll() is not None:
+            proc = self._proc = subprocess.Popen(self.command, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+            self.started += 1
+            threading.Thread(target=self._read, args=(proc,), name="replan-helper", daemon=True).start()
+            assert proc.stdin is not None
+            write_frame(proc.stdin, Mission(self.model, self.targets))
+        assert proc.stdin is not None
+        write_frame(proc.stdin, req)
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        why = "the re-plan helper exited"
+        assert proc.stdout is not None
+        try:
+            while (rep := read_frame(proc.stdout)) is not None:
+                if not isinstance(rep, Reply):
+                    raise ValueError(f"a {type(rep).__name__} is no Reply")
+                with self._lock:
+                    if rep.key in self._open:
+                        self._open.discard(rep.key)
+                        self._replies[rep.key] = (rep.tour, rep.error)
+                        self.seconds.append(rep.seconds)
+                        if rep.tour is not None:
+                            self.last_peak_s = rep.flown_peak_s
+        except Exception as exc:  # a reply that does not parse: this child is no use any more
+            why = f"the re-plan helper's reply did not parse: {exc}"
+            log.warning(why)
+            proc.kill()
+        self._fail(f"{why} (code {proc.wait()})")
+
+    def _fail(self, why: str) -> None:
+        with self._lock:
+            for key in self._open:
+                self._replies[key] = (None, why)
+            self._open.clear()
+
+
+def wait_for_reply(helper: ReplanHelper, key: int, timeout_s: float) -> tuple[FleetTour | None, str]:
+    """`key`'s reply, waited for up to `timeout_s` (tests and tools; a runtime polls instead)."""
+    deadline = time.monotonic() + timeout_s
+    while (rep := helper.reply(key)) is None:
+        if time.monotonic() > deadline:
+            return None, f"no reply within {timeout_s:g} s"
+        time.sleep(0.01)
+    return rep
