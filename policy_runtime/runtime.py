@@ -79,7 +79,7 @@ class RuntimeConfig:
     picture in a helper process started then (`policy_runtime.replan_helper`: numba, about 1 GB at
     its peak and 10-15 s for the paper scenario). False, or the policy's own
     `targets.replan_after_loss` off: re-space on the old tour (a vehicle without that memory)."""
-    replan_timeout_s: float = 60.0
+    replan_timeout_s: float = 120.0
     """How long a runtime waits for its re-plan before it re-spaces on the old tour instead. In
     lockstep its slot waits for the tour (the world waits while the runtime says it is re-planning);
     on a free-running clock the fleet re-spaces meanwhile and takes the tour when it comes."""

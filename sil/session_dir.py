@@ -77,6 +77,19 @@ def output_dir(path: str) -> Path:
     return out
 
 
+SESSION_KEYS = (
+    "real_time_factor",
+    "slots",
+    "sim_time_s",
+    "lockstep_timeouts",
+    "replan_waits",
+    "command_latency_us",
+    "events",
+    "autopilot",
+)
+"""What the summary takes over from the world's own summary, besides the episode's figures."""
+
+
 def summarise(
     cfg,
     sc,
@@ -105,19 +118,7 @@ def summarise(
         "interrupted": interrupted,
         "takeoff_slots": sc.uav.takeoff_slots,  # what the plan allowed for the takeoff (0: airborne)
         **{k: world.get(k) for k in EPISODE_KEYS},  # None when the world wrote no summary
-        **{
-            k: world.get(k)
-            for k in (
-                "real_time_factor",
-                "slots",
-                "sim_time_s",
-                "lockstep_timeouts",
-                "replan_waits",
-                "command_latency_us",
-                "events",
-                "autopilot",
-            )
-        },
+        **{k: world.get(k) for k in SESSION_KEYS},
         # ArduCopter: its version, the wind, per vehicle its failsafe events and SITL pace
         **({"arducopter": world["arducopter"]} if "arducopter" in world else {}),
         "messages": {

@@ -26,7 +26,7 @@ class WorldProcessConfig:
     lockstep_timeout_s: float = 5.0
     """Lockstep: wall seconds to wait for missing targets before running the slot anyway (a ground
     start on two busy cores needs seconds for the first slots)."""
-    replan_wait_s: float = 120.0
+    replan_wait_s: float = 180.0
     """Lockstep: wall seconds a slot waits instead for a vehicle whose runtime says it is re-planning
     the fleet after a loss (its status; the runtime gives up after its own replan_timeout_s)."""
     duration_s: float = 0.0

@@ -24,13 +24,13 @@ class WorldCounters:
     """mav/in samples on the key of no vehicle of this world."""
     lockstep_timeouts: int = 0
     """Lockstep slots started without every target (the wait of lockstep_timeout_s ran out)."""
-    replan_waits: int = 0
-    """Lockstep slots that waited past lockstep_timeout_s for runtimes re-planning after a loss."""
     handler_errors: int = 0
     """Samples whose vehicle handler raised (the world went on)."""
     bad_status: int = 0
     """Runtime status samples that opened but are not a runtime's status (wire.messages refused them)
     or are on the key of no vehicle of this world."""
+    replan_waits: int = 0
+    """Lockstep slots that waited past lockstep_timeout_s for runtimes re-planning after a loss."""
     runtimes_missing_at_start: list[int] = field(default_factory=list)
     """System ids of awaited runtimes not heard before the first slot."""
 

@@ -77,8 +77,6 @@ class RuntimeReport:
     """The runtime's phase (policy_runtime.mission.Phase value)."""
     slot: int
     """The last slot it decided (-1 before the first)."""
-    replanning: bool = False
-    """It is re-planning the fleet after a loss (a lockstep world waits for it longer)."""
     targets_sent: int = 0
     resets: int = 0
     """Episode resets (a new clock or a world restart)."""
@@ -87,6 +85,9 @@ class RuntimeReport:
     rejected_replay: int = 0
     rejected_foreign: int = 0
     """Frames refused by cause (signing)."""
+    replanning: bool = False
+    """It is re-planning the fleet after a loss (a lockstep world waits for it longer; absent in
+    the reports of recordings made before it existed: false)."""
 
     @classmethod
     def from_status(cls, status: Any) -> RuntimeReport:
@@ -107,7 +108,7 @@ class RuntimeReport:
         if not isinstance(phase, str) or not 0 < len(phase) <= 32:
             raise MessageError(f"{where}.phase: {phase!r} is not a phase name")
         slot = _int(where, doc, "slot", minimum=-1)
-        replanning = doc.get("replanning")
+        replanning = doc.get("replanning", False)
         if not isinstance(replanning, bool):
             raise MessageError(f"{where}.replanning: {replanning!r} is not true or false")
         counters = {f.name: _int(where, doc, f.name) for f in fields(cls) if f.name not in ("phase", "slot", "replanning")}

@@ -93,6 +93,26 @@ def test_the_clock_mode_picks_the_pacing_once():
     assert lockstep.hold(Waiting(), [0]) and counters.lockstep_timeouts == 0
     time.sleep(0.06)
     assert not lockstep.hold(Waiting(), [0]) and counters.lockstep_timeouts == 1
+    # a vehicle whose runtime says it re-plans is waited for up to replan_wait_s instead (asked
+    # only once the normal timeout has run out), one counted wait per slot
+    asked = []
+
+    def replanning(who=frozenset({0})):
+        asked.append(1)
+        return who
+
+    patient = make_clock("lockstep", 0.25, 0.05, counters, replan_wait_s=0.2)
+    assert patient.hold(Waiting(), [0], replanning) and not asked
+    time.sleep(0.06)
+    assert patient.hold(Waiting(), [0], replanning) and patient.hold(Waiting(), [0], replanning)
+    assert len(asked) == 2 and counters.replan_waits == 1 and counters.lockstep_timeouts == 1
+    time.sleep(0.15)
+    assert not patient.hold(Waiting(), [0], replanning) and counters.lockstep_timeouts == 2
+    # a runtime that does not say so is not waited for past the timeout
+    assert patient.hold(Waiting(), [0], lambda: frozenset({1}))
+    time.sleep(0.06)
+    assert not patient.hold(Waiting(), [0], lambda: frozenset({1})) and counters.lockstep_timeouts == 3
+    assert counters.replan_waits == 1
     for mode, speed, budget_s in (("realtime", 1.0, 0.005), ("x10", 10.0, 0.0025), ("x1000", 1000.0, 0.0005)):
         clock = make_clock(mode, 0.25, 0.05, counters)
         assert isinstance(clock, FreeRunningClock) and clock.speed == speed and clock.budget_s == pytest.approx(budget_s)

@@ -78,8 +78,14 @@ def test_the_report_of_a_status_is_its_phase_slot_and_counters():
         "rejected_bad_signature": 1,
         "rejected_replay": 0,
         "rejected_foreign": 7,
+        "replanning": False,
     }
     assert RuntimeReport.from_status(_status(slot=-1)).slot == -1  # before its first decision
+    # re-planning after a loss (a lockstep world waits for it); a report without it is not
+    assert RuntimeReport.from_status(_status(replanning=True)).replanning
+    old = report.encode()
+    del old["replanning"]
+    assert RuntimeReport.decode(old) == report
 
 
 @pytest.mark.parametrize(
@@ -89,6 +95,7 @@ def test_the_report_of_a_status_is_its_phase_slot_and_counters():
         ({"slot": -2}, "runtime status.slot"),
         ({"targets_sent": "41"}, "runtime status.targets_sent"),
         ({"rejected_replay": -1}, "runtime status.rejected_replay"),
+        ({"replanning": 1}, "runtime status.replanning: 1 is not true or false"),
         ({"v": 0}, "version 0"),
     ],
 )

@@ -1,0 +1,120 @@
+"""The re-plan helper process's protocol (`planning.replan_service`, `fleet_brain.replan_frames`):
+frames, what it answers to bad input, and the same tour as `planning.replan` in the process."""
+
+import io
+import pickle
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fleet_brain.replan_frames import MAX_FRAME_BYTES, Mission, Reply, Request, read_frame, write_frame
+from fleet_brain.teacher import TEACHER_TARGETS
+from planning.replan_service import serve
+from tests.conftest import make_scenario
+from world_model import WorldModel
+
+
+def _frames(*objs) -> io.BytesIO:
+    buf = io.BytesIO()
+    for o in objs:
+        write_frame(buf, o)
+    buf.seek(0)
+    return buf
+
+
+def _replies(out: io.BytesIO) -> list:
+    out.seek(0)
+    got = []
+    while (r := read_frame(out)) is not None:
+        got.append(r)
+    return got
+
+
+def test_frames_round_trip_and_bad_frames_are_refused():
+    a = {"x": np.arange(3)}
+    back = read_frame(_frames(a, "b"))
+    np.testing.assert_array_equal(back["x"], a["x"])
+    assert read_frame(io.BytesIO()) is None  # the end of the stream
+    with pytest.raises(ValueError, match="header cut short"):
+        read_frame(io.BytesIO(b"\x01\x02"))
+    with pytest.raises(ValueError, match=f"more than {MAX_FRAME_BYTES}"):
+        read_frame(io.BytesIO(struct.pack("<Q", MAX_FRAME_BYTES + 1)))
+    with pytest.raises(ValueError, match="3 of 10 bytes"):
+        read_frame(io.BytesIO(struct.pack("<Q", 10) + b"abc"))
+
+
+def test_the_service_answers_bad_requests_with_the_reason_and_goes_on():
+    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
+    model = WorldModel.from_scenario(sc)
+    S = model.n_sensor
+    good = dict(
+        sensor_pos_m=model.sensor_layout(),
+        pos_m=model.start_pos_m[:2],
+        energy_j=np.full(2, sc.uav.capacity_j),
+        age_s=np.full(S, 30.0),
+        sensor_ok=np.ones(S, dtype=bool),
+    )
+    out = io.BytesIO()
+    rc = serve(
+        _frames(
+            Mission(model, TEACHER_TARGETS),
+            "not a request",
+            Request(4, **(good | {"pos_m": np.zeros((2, 3))}), slots_left=100),
+            Request(5, **good, slots_left=0),
+        ),
+        out,
+    )
+    r = _replies(out)
+    assert rc == 0 and [x.key for x in r] == [-1, 4, 5] and all(x.tour is None for x in r)
+    assert "str is no Request" in r[0].error
+    assert r[1].error.startswith("ValueError") and "pos_m" in r[1].error
+    assert "slots_left = 0" in r[2].error
+    # a stream that does not begin with the mission is refused as a whole
+    assert serve(_frames(Request(1, **good, slots_left=10)), io.BytesIO()) == 2
+
+
+# the service as `python -m planning.replan_service` runs it, with a library that prints while it plans
+NOISY_SERVICE = """
+import sys
+from planning import replan_service as s
+serve = s.serve
+s.serve = lambda inp, out: (print("noise"), serve(inp, out))[1]
+sys.exit(s.main())
+"""
+
+
+def test_the_service_process_plans_the_tour_planning_replan_plans(tmp_path):
+    """Run as its own process, through its pipes: the reply's tour is the one `replan_tour` gives in
+    this process for the same state, and what the search prints never lands among the frames."""
+    from planning.replan import TourReplanner
+
+    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
+    model = WorldModel.from_scenario(sc)
+    S = model.n_sensor
+    rng = np.random.default_rng(3)
+    state = (
+        model.sensor_layout(),
+        rng.uniform(-150, 150, (2, 2)),
+        np.array([0.6, 0.8]) * sc.uav.capacity_j,
+        rng.uniform(0, 120, S),
+        np.ones(S, dtype=bool),
+        200,
+    )
+    inp = _frames(Mission(model, TEACHER_TARGETS), Request(9, *state))
+    done = subprocess.run(
+        [sys.executable, "-c", NOISY_SERVICE],
+        input=inp.getvalue(),
+        capture_output=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    assert b"noise" in done.stderr
+    (reply,) = _replies(io.BytesIO(done.stdout))
+    assert isinstance(reply, Reply) and reply.key == 9 and reply.error == "" and reply.seconds > 0
+    want = TourReplanner(TEACHER_TARGETS)(model, *state)
+    np.testing.assert_array_equal(reply.tour.tour_pos, want.tour_pos)
+    np.testing.assert_array_equal(reply.tour.entries, want.entries)
+    assert pickle.dumps(reply.tour.goal_m) == pickle.dumps(want.goal_m)
