@@ -13,6 +13,7 @@ file (`fleet_brain.plan_file`).
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -179,6 +180,16 @@ class FleetDriver:
             chosen = np.where(ok, chosen, L.charge)  # a forbidden choice becomes the charging area
             L.set_targets(decide, chosen)
         return L.moves(pos_m, sensor_pos_m, slot)
+
+    def replica(self, chooser: Chooser) -> FleetDriver:
+        """A copy of this driver's state that chooses with `chooser` and has no replanner: what a
+        re-plan helper flies ahead from the state of a loss (`fleet_brain.replan_frames.Ahead`)."""
+        keep = self.replanner, self.chooser, self.last_tokens
+        self.replanner, self.chooser, self.last_tokens = None, chooser, {}
+        try:
+            return copy.deepcopy(self)
+        finally:
+            self.replanner, self.chooser, self.last_tokens = keep
 
     def replan_requests(self, pos_m, energy_j, alive, slot, sensor_pos_m, sensor_age_s, sensor_ok) -> dict[int, tuple]:
         """What the next `step` with these inputs asks its replanner, by env copy: the copies that

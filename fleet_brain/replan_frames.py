@@ -14,7 +14,7 @@ import numpy as np
 
 from world_model import WorldModel
 
-from .driver import FleetTour
+from .driver import FleetDriver, FleetTour
 from .targets import TargetConfig
 
 MAX_FRAME_BYTES = 64 << 20
@@ -41,6 +41,23 @@ class Request:
     age_s: np.ndarray
     sensor_ok: np.ndarray
     slots_left: int
+    ahead: Ahead | None = None
+    """None: a tour for this state; else one for the state `ahead.slots` slots later."""
+
+
+@dataclass(frozen=True)
+class Ahead:
+    """A re-plan for a later slot: the fleet as the runtime's replica left it after the loss's step
+    (every UAV's row), flown on `slots` slots in the model by `driver` (a copy of the replica with
+    the tour teacher for its chooser), and planned from where that leaves it. A free-running
+    runtime asks for the slot its re-plan is expected to come at (`RuntimeConfig.replan_lead_s`)."""
+
+    driver: FleetDriver
+    pos_m: np.ndarray  # (U, 2)
+    energy_j: np.ndarray  # (U,)
+    alive: np.ndarray  # (U,)
+    slot: int  # the slot of the state (the loss's)
+    slots: int  # flown ahead
 
 
 @dataclass(frozen=True)

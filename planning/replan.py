@@ -320,6 +320,31 @@ def fly_from_state(model_n: WorldModel, tours, pos_m, energy_j, age_s, sensor_ok
     return [(int(d), float(p)) for d, p in zip(dead, w.peak_aoi_s, strict=True)]
 
 
+def fly_ahead(model: WorldModel, ahead, age_s, sensor_ok) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The fleet's state `ahead.slots` slots after `ahead`'s (`fleet_brain.replan_frames.Ahead`): its
+    driver flown on in the deterministic model without the scenario's events (nobody foresees the
+    next loss), from the UAVs' positions and batteries, the ages and the operational sensors given.
+    (positions (U, 2), batteries (U,), ages (S,), alive (U,)): a UAV that dies on the way is no
+    longer alive."""
+    from world_model.stepper import SlotStepper
+
+    sc = dataclasses.replace(model.scenario, events=type(model.scenario.events)())
+    model_f = WorldModel.from_scenario(sc) if sc != model.scenario else model
+    stepper = SlotStepper(model_f)
+    sensors = np.asarray(model.sensor_layout(), dtype=np.float64)[None]
+    w = stepper.reset(sensors, np.asarray(ahead.pos_m, dtype=np.float64)[None].copy(), seed=0)
+    alive = np.asarray(ahead.alive, dtype=bool)
+    w.uav_energy_j[0] = ahead.energy_j
+    w.uav_alive[0], w.uav_lost[0] = alive, ~alive
+    ok = np.asarray(sensor_ok, dtype=bool)
+    w.sensor_age_s[0] = np.where(ok, np.asarray(age_s, dtype=np.float64), 0.0)
+    w.slot[:] = ahead.slot
+    for _ in range(min(ahead.slots, sc.time.episode_slots - ahead.slot)):
+        ops = model_f.sensor_operational(w)
+        stepper.step(ahead.driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ops))
+    return w.uav_pos_m[0].copy(), w.uav_energy_j[0].copy(), w.sensor_age_s[0].copy(), w.uav_alive[0].copy()
+
+
 class TourReplanner:
     """`replan_tour` as the fleet driver's `Replanner` (`fleet_brain.driver`); `last` keeps the
     latest `Replanned` (what it predicted)."""

@@ -23,6 +23,8 @@ import sys
 import time
 from typing import IO
 
+import numpy as np
+
 from fleet_brain.replan_frames import Mission, Reply, Request, read_frame, write_frame
 from world_model import jit
 
@@ -45,29 +47,37 @@ def serve(inp: IO[bytes], out: IO[bytes]) -> int:
         if unavailable:
             write_frame(out, Reply(req.key, None, error=unavailable))
             continue
-        start = time.perf_counter()
-        try:
-            if replanner is None:
-                from .replan import TourReplanner
+        if replanner is None:
+            from .replan import TourReplanner
 
-                replanner = TourReplanner(mission.targets)
-            tour = replanner(mission.model, req.sensor_pos_m, req.pos_m, req.energy_j, req.age_s, req.sensor_ok, req.slots_left)
-        except Exception as exc:  # a bad state: said in the reply, the service goes on
-            write_frame(out, Reply(req.key, None, error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - start))
-            continue
-        last = replanner.last
-        write_frame(
-            out,
-            Reply(
-                req.key,
-                tour,
-                error="" if tour is not None else "no feasible tour for the survivors",
-                flown_peak_s=last.flown_peak_s if last is not None and tour is not None else float("nan"),
-                variant=last.variant if last is not None and tour is not None else "",
-                seconds=time.perf_counter() - start,
-            ),
-        )
+            replanner = TourReplanner(mission.targets)
+        write_frame(out, answer(mission, replanner, req))
     return 0
+
+
+def answer(mission: Mission, replanner, req: Request) -> Reply:
+    """The reply to one request (`replanner`: a `planning.replan.TourReplanner`): the tour for its
+    state, or for the state its `ahead` leads to; a bad state is said in the reply."""
+    from .replan import fly_ahead
+
+    start = time.perf_counter()
+    try:
+        pos, energy, age, slots_left = req.pos_m, req.energy_j, req.age_s, req.slots_left
+        if req.ahead is not None:
+            a = req.ahead
+            if len(a.pos_m) != mission.model.n_uav or a.slots < 0:
+                raise ValueError(f"ahead: {len(a.pos_m)} UAVs for a fleet of {mission.model.n_uav}, {a.slots} slots")
+            pos_u, energy_u, age, alive = fly_ahead(mission.model, a, req.age_s, req.sensor_ok)
+            if not np.array_equal(alive, a.alive):
+                return Reply(req.key, None, error="a survivor dies in the flight ahead", seconds=time.perf_counter() - start)
+            pos, energy, slots_left = pos_u[alive], energy_u[alive], req.slots_left - a.slots
+        tour = replanner(mission.model, req.sensor_pos_m, pos, energy, age, req.sensor_ok, slots_left)
+    except Exception as exc:  # a bad state: said in the reply, the service goes on
+        return Reply(req.key, None, error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - start)
+    last = replanner.last
+    if tour is None or last is None:
+        return Reply(req.key, None, error="no feasible tour for the survivors", seconds=time.perf_counter() - start)
+    return Reply(req.key, tour, flown_peak_s=last.flown_peak_s, variant=last.variant, seconds=time.perf_counter() - start)
 
 
 def main() -> int:

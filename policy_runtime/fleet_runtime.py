@@ -19,6 +19,7 @@ waypoint, which the autopilot flies straight.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import math
 import time
@@ -28,6 +29,7 @@ import numpy as np
 
 from fleet_brain.driver import FleetDriver, FleetTour, entry_progress
 from fleet_brain.mission import MissionPlanner, no_plan_error
+from fleet_brain.replan_frames import Ahead
 from fleet_brain.targets import DECIDE_CAUSES
 from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS, TourTeacher
 from world_model import Scenario
@@ -286,8 +288,8 @@ class FleetBrain:
         """Before a step that loses a UAV: ask the helper for the survivors' tour from this picture
         (once per loss). In lockstep, True (hold the slot) until the tour has come or
         `replan_timeout_s` has passed: the step then takes it, as the evaluation's driver does in
-        the same slot. On a free-running clock the step re-spaces, and a later step takes the tour
-        (`_take_late_replan`)."""
+        the same slot. On a free-running clock the tour is asked for the slot it is expected at
+        (`_ahead`), the step re-spaces, and a later step takes the tour (`_take_late_replan`)."""
         asks = self.driver.replan_requests(*inputs)
         self._ready = None
         helper = self.helper
@@ -296,8 +298,11 @@ class FleetBrain:
         alive = np.asarray(inputs[2][0], dtype=bool)
         p = self._pending
         if p is None or p.slot != slot or not np.array_equal(p.alive, alive):
-            p = self._pending = _PendingReplan(next(self._keys), slot, alive.copy(), time.monotonic())
-            helper.request(p.key, *asks[0])
+            sensor_pos, pos, energy, age, ok, left = asks[0]
+            ahead = None if self.rt.lockstep else self._ahead(inputs, left)
+            p = _PendingReplan(next(self._keys), slot, alive.copy(), time.monotonic(), slot + (ahead.slots if ahead else 0))
+            self._pending = p
+            helper.request(p.key, sensor_pos, pos, energy, age, ok, left, ahead=ahead)
         if not self.rt.lockstep:
             return False
         if p.reply is None:
@@ -310,6 +315,16 @@ class FleetBrain:
         self._ready = self._settle(p)
         return False
 
+    def _ahead(self, inputs: tuple, slots_left: int) -> Ahead | None:
+        """What the helper flies ahead to plan for the slot the tour is expected at
+        (`RuntimeConfig.replan_lead_s` of wall time on this clock); None for no lead."""
+        lead = math.ceil(self.cfg.replan_lead_s * self.rt.clock_speed / self.scenario.time.slot_s)
+        lead = min(lead, slots_left - 1)
+        if lead <= 0:
+            return None
+        pos, energy, alive, slot = inputs[0][0], inputs[1][0], inputs[2][0], int(inputs[3][0])
+        return Ahead(self.driver.replica(TourTeacher()), pos.copy(), energy.copy(), alive.copy(), slot, lead)
+
     def _take_late_replan(self, inputs: tuple) -> None:
         """Free-running: the tour of a re-plan asked for at an earlier step, once it has come, if the
         fleet is still the one it was planned for (else it is dropped: a new loss asks again)."""
@@ -321,6 +336,8 @@ class FleetBrain:
         timed_out = time.monotonic() - p.asked_wall_s >= self.cfg.replan_timeout_s
         if p.reply is None and not timed_out:
             return
+        if p.reply is not None and int(inputs[3][0]) < p.apply_slot:
+            return  # planned for the state at its slot: taken then
         tour = self._settle(p)
         pos, energy, alive, _, _, age, ok = inputs
         if tour is not None and np.array_equal(alive[0], p.alive):
@@ -344,6 +361,12 @@ class FleetBrain:
     def close(self) -> None:
         if self.helper is not None:
             self.helper.close()
+
+    def tour_digest(self) -> str:
+        """8 hex digits of the tour the replica flies and its entries: runtimes whose replicas agree
+        show the same (free-running, each re-plans from its own picture and may not)."""
+        d = self.driver
+        return hashlib.sha256(d.tour_pos[0].tobytes() + d.entry_sensor[0].tobytes()).hexdigest()[:8]
 
     @property
     def protect_m(self) -> float:
@@ -503,6 +526,7 @@ class FleetBrain:
             "replan_holds": self.replan_holds,
             "replan_s": [round(x, 2) for x in self.helper.seconds] if self.helper is not None else [],
             "replan_failed": self.replan_failed,
+            "tour_digest": self.tour_digest() if self._started else "",
             "tour_from_plan": self.tour_from_plan,
         }
 
@@ -513,6 +537,7 @@ class _PendingReplan:
     slot: int  # the slot of the loss
     alive: np.ndarray  # (U,) the fleet it plans for
     asked_wall_s: float
+    apply_slot: int  # the slot the tour is planned for (the loss's, or later with a lead)
     reply: tuple[FleetTour | None, str] | None = None
     held_slot: int = -1  # the slot last counted in replan_holds
 

@@ -267,7 +267,7 @@ class Pilot:
             return
         if slot > self.tick_slot:
             self.tick_slot, self.tick_wall = slot, time.monotonic()
-        self.rt.lockstep = factor == 0
+        self.rt.clock_speed = factor
         self.wait_s = (
             self.cfg.teammate_wait_s if factor == 0 else min(self.cfg.teammate_wait_s, 0.3 * self.sc.time.slot_s / factor)
         )

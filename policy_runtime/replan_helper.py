@@ -42,7 +42,9 @@ class ReplanHelper:
         self.seconds: list[float] = []  # wall time of each re-plan, as the child measured it
         self.last_peak_s = float("nan")  # what the last tour's re-plan predicted (flown in the model)
 
-    def request(self, key: int, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left: int) -> None:
+    def request(self, key: int, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left: int, ahead=None) -> None:
+        """Ask for the survivors' tour from this state (`fleet_brain.driver.Replanner`'s arguments),
+        or from the state `ahead` leads to (`fleet_brain.replan_frames.Ahead`)."""
         req = Request(
             key,
             np.asarray(sensor_pos_m, dtype=np.float64).copy(),
@@ -51,6 +53,7 @@ class ReplanHelper:
             np.asarray(age_s, dtype=np.float64).copy(),
             np.asarray(sensor_ok, dtype=bool).copy(),
             int(slots_left),
+            ahead,
         )
         with self._lock:
             self._open = {key}

@@ -79,6 +79,11 @@ class RuntimeConfig:
     picture in a helper process started then (`policy_runtime.replan_helper`: numba, about 1 GB at
     its peak and 10-15 s for the paper scenario). False, or the policy's own
     `targets.replan_after_loss` off: re-space on the old tour (a vehicle without that memory)."""
+    replan_lead_s: float = 30.0
+    """Free-running: the wall time a re-plan is expected to take. The helper plans for the state the
+    model predicts that far ahead (in the clock's slots: `x<k>` makes it k times as many), flying the
+    replica on with the tour rule, and the survivors take the tour at that slot, or when it comes
+    if later. 0: a tour for the state at the loss, taken when it comes. (Lockstep waits instead.)"""
     replan_timeout_s: float = 120.0
     """How long a runtime waits for its re-plan before it re-spaces on the old tour instead. In
     lockstep its slot waits for the tour (the world waits while the runtime says it is re-planning);
@@ -90,6 +95,8 @@ class RuntimeConfig:
             raise ValueError(f"runtime.waypoints = {self.waypoints!r}: choose slot or target")
         if self.backend not in BACKENDS:
             raise ValueError(f"runtime.backend = {self.backend!r}: choose from {', '.join(BACKENDS)}")
+        if not (math.isfinite(self.replan_lead_s) and 0 <= self.replan_lead_s <= 3600):
+            raise ValueError(f"runtime.replan_lead_s = {self.replan_lead_s}: must lie in [0, 3600] s")
         for name in ("stale_fix_s", "heard_timeout_s", "teammate_lost_s", "replan_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -196,8 +203,13 @@ class PolicyRuntime:
         self._alive_one = np.ones((1, 1), dtype=bool)
         self.counters = {"decisions": 0, "holds": 0, "stale_holds": 0, "bad_beacons": 0, "bad_teammates": 0, "bad_battery": 0}
         self.stale = False
-        self.lockstep = False  # the world's clock waits for every command (its transport says so)
+        self.clock_speed = 1.0  # simulated seconds per wall second (0: lockstep; the transport says)
         self.brain.bind(self)
+
+    @property
+    def lockstep(self) -> bool:
+        """The world's clock waits for every command."""
+        return self.clock_speed == 0.0
 
     @property
     def replanning(self) -> bool:

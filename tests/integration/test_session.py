@@ -550,6 +550,9 @@ def test_a_lockstep_session_that_loses_a_uav_re_plans_as_evaluate_does(tmp_path)
         assert survivor["replan_holds"] == 1 and len(survivor["replan_s"]) == 1 and survivor["replan_failed"] == ""
     # the runtime itself stays plain Python: the search and numba ran in the helper
     assert not summary["runtimes"]["3"]["numba_loaded"]
+    # both survivors fly the same new tour (the lost UAV's runtime stopped on the old one)
+    digests = {k: summary["runtimes"][k]["runtime"]["tour_digest"] for k in ("1", "2", "3")}
+    assert digests["1"] == digests["3"] != digests["2"]
 
 
 def test_a_lockstep_launch_from_the_ground_flies_what_evaluate_flies_with_the_takeoff_modelled(tmp_path):

@@ -1,5 +1,6 @@
 """The fleet policy's runtime: replica driver, commands, refusal of worlds outside the ranges."""
 
+import dataclasses
 import functools
 import sys
 import time
@@ -8,8 +9,10 @@ import numpy as np
 import pytest
 
 from evaluation.evaluate import evaluate
+from fleet_brain.replan_frames import Mission, Request
 from planning.mission import SearchPlanner
 from planning.replan import TourReplanner
+from planning.replan_service import answer
 from policy_runtime.estimator import EstimatorConfig
 from policy_runtime.fleet_artifact import load_fleet_artifact
 from policy_runtime.fleet_runtime import FleetBrain
@@ -431,47 +434,48 @@ def _until(done, rt, feed, timeout_s: float = 240.0):
         time.sleep(0.05)
 
 
-def _expected_tour(rt, request_args):
-    return TourReplanner(rt.brain.targets)(rt.model, *request_args)
-
-
 def test_a_teammate_silent_too_long_is_lost_and_the_survivors_re_plan_in_a_helper_while_they_fly():
-    """Free-running: at the loss the survivors re-space at once and a helper process re-plans from
-    this runtime's picture; the tour it sends is taken when it comes, and it is the tour
-    `planning.replan` plans from that picture. A teammate heard again re-spaces the fleet on it."""
+    """Free-running: at the loss the survivors re-space at once, and a helper process re-plans for
+    the slot the tour is expected at (`replan_lead_s` ahead: the replica flown on in the model).
+    The tour is the service's answer to that request, and it is taken at that slot, not before,
+    even when it comes sooner. A teammate heard again re-spaces the fleet on it."""
     sc = make_scenario(*SMALL)
-    rt = fleet_policy_runtime(None, sc, 0, EXACT)  # the tour teacher
+    rt = fleet_policy_runtime(None, sc, 0, dataclasses.replace(EXACT, replan_lead_s=12.0))
     try:
         pos = rt.model.start_pos_m.copy()
-        d = rt.brain.driver
+        d, helper = rt.brain.driver, rt.brain.helper
         asked = []
-        real_request = rt.brain.helper.request
-        rt.brain.helper.request = lambda key, *a: (asked.append(a), real_request(key, *a))[1]
+        real_request = helper.request
+        helper.request = lambda key, *a, ahead: (asked.append((a, ahead)), real_request(key, *a, ahead=ahead))[1]
         loss, cmd = _lose_teammate(rt, pos)
         assert cmd.kind == "move" and rt.counters["teammates_lost"] == 1
         assert (d.replanned, d.respaced) == (0, 1) and rt.replanning and len(asked) == 1
-        tour_before = d.tour_pos.copy()
-        slot = [loss]
-
-        def fly():
-            slot[0] += 1
-            _feed(rt, float(slot[0]), pos, silent=(2,))
-            assert rt.decide(float(slot[0]), slot[0]).kind != "wait"
-
-        _until(lambda: not rt.replanning, rt, fly)
-        assert (d.replanned, d.respaced) == (1, 1) and rt.brain.replan_failed == ""
-        want = _expected_tour(rt, asked[0])
-        np.testing.assert_array_equal(d.tour_pos[0], want.tour_pos)
-        np.testing.assert_array_equal(d.entry_sensor[0, [0, 1]], want.entries)
+        (state, ahead), tour_before = asked[0], d.tour_pos.copy()
+        assert (ahead.slot, ahead.slots) == (loss, 12) and list(ahead.alive) == [True, True, False]
+        assert ahead.driver is not d and ahead.driver.replanner is None
+        deadline = time.monotonic() + 240.0
+        while not helper.seconds:  # the reply is in before the slot it is for
+            assert time.monotonic() < deadline, rt.status()
+            time.sleep(0.05)
+        for slot in range(loss + 1, loss + 12):
+            _feed(rt, float(slot), pos, silent=(2,))
+            assert rt.decide(float(slot), slot).kind == "move"
+            assert d.replanned == 0 and rt.replanning
+        _feed(rt, float(loss + 12), pos, silent=(2,))
+        rt.decide(float(loss + 12), loss + 12)
+        assert (d.replanned, d.respaced) == (1, 1) and rt.brain.replan_failed == "" and not rt.replanning
+        want = answer(Mission(rt.model, rt.brain.targets), TourReplanner(rt.brain.targets), Request(0, *state, ahead=ahead))
+        np.testing.assert_array_equal(d.tour_pos[0], want.tour.tour_pos)
+        np.testing.assert_array_equal(d.entry_sensor[0, [0, 1]], want.tour.entries)
         assert not np.array_equal(d.tour_pos, tour_before)  # a tour for 2, not the one planned for 3
-        assert rt.brain.helper.started == 1 and rt.brain.status()["replan_s"]
-        slot[0] += 1
-        _feed(rt, float(slot[0]), pos)  # heard again: back in the fleet, re-spaced on the new tour
-        rt.decide(float(slot[0]), slot[0])
-        assert rt.fleet_alive[0].all() and (d.replanned, d.respaced) == (1, 2) and not rt.replanning
+        assert helper.started == 1 and rt.brain.status()["replan_s"]
+        slot = loss + 13
+        _feed(rt, float(slot), pos)  # heard again: back in the fleet, re-spaced on the new tour
+        rt.decide(float(slot), slot)
+        assert rt.fleet_alive[0].all() and (d.replanned, d.respaced) == (1, 2)
     finally:
         rt.close()
-    assert rt.brain.helper._proc is None
+    assert helper._proc is None
 
 
 def test_in_lockstep_the_slot_of_the_loss_waits_for_the_re_plan_and_takes_it_as_the_evaluation_does():
@@ -480,7 +484,7 @@ def test_in_lockstep_the_slot_of_the_loss_waits_for_the_re_plan_and_takes_it_as_
     re-spacing, as the evaluation's driver does in the same slot."""
     sc = make_scenario(*SMALL)
     rt = fleet_policy_runtime(None, sc, 0, EXACT)
-    rt.lockstep = True
+    rt.clock_speed = 0.0  # lockstep
     try:
         pos = rt.model.start_pos_m.copy()
         d = rt.brain.driver
@@ -504,7 +508,7 @@ def test_a_re_plan_helper_that_dies_or_is_missing_leaves_the_survivors_re_spaced
     the slot re-spaces; the runtime goes on."""
     sc = make_scenario(*SMALL)
     rt = fleet_policy_runtime(None, sc, 0, EXACT)
-    rt.lockstep = True
+    rt.clock_speed = 0.0  # lockstep
     rt.brain.helper.command = (sys.executable, "-c", "import sys; sys.stdin.buffer.read(8); sys.exit(3)")
     try:
         pos = rt.model.start_pos_m.copy()
