@@ -32,7 +32,7 @@ from fleet_brain.mission import MissionPlanner, no_plan_error
 from fleet_brain.replan_frames import Ahead
 from fleet_brain.targets import DECIDE_CAUSES
 from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS, TourTeacher
-from world_model import Scenario
+from world_model import Scenario, jit
 from world_model.physics import inside_area
 
 from .fleet_artifact import ArtifactChooser, FleetArtifact
@@ -99,8 +99,9 @@ class FleetBrain:
             self.backend = self.chooser.actor.name
         self.targets = replace(self.targets, guard=self.targets.guard.in_wind(cfg.guard_wind_mps))
         # after a loss the survivors re-plan from what this runtime knows, in a helper process (the
-        # search's compiled kernels and memory stay out of the runtime, whose loop goes on meanwhile)
-        replan = cfg.replan_after_loss and self.targets.replan_after_loss
+        # search's compiled kernels and memory stay out of the runtime, whose loop goes on meanwhile);
+        # the search needs numba there (a companion installed without the jit extra re-spaces)
+        replan = cfg.replan_after_loss and self.targets.replan_after_loss and jit.numba_installed()
         self.helper = ReplanHelper(self.model, self.targets) if replan else None
         self.replan_mode = "replan" if replan else "re-space"
         self.driver = FleetDriver(self.model, 1, self.targets, replanner=self._replanned_tour if replan else None)

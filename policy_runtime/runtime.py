@@ -50,7 +50,7 @@ class RuntimeConfig:
     """A sensor counts as heard (radio block) if a radio beacon came within this time."""
     teammate_lost_s: float = 10.0
     """A teammate heard from before and silent for longer than this counts as lost: the fleet
-    policy re-spaces the fleet without it (`fleet_brain.respace`), and again when it is heard again."""
+    policy re-plans the fleet without it (`replan_after_loss`), and re-spaces it when it is heard again."""
     deterministic: bool = True
     """Greedy (argmax) actions; False samples from the policy."""
     seed: int = 0
@@ -76,9 +76,9 @@ class RuntimeConfig:
 
     replan_after_loss: bool = True
     """Fleet policies: after a teammate is lost, re-plan the survivors' tour from this runtime's
-    picture in a helper process started then (`policy_runtime.replan_helper`: numba, about 1 GB at
-    its peak and 10-15 s for the paper scenario). False, or the policy's own
-    `targets.replan_after_loss` off: re-space on the old tour (a vehicle without that memory)."""
+    picture in a helper process started then (`policy_runtime.replan_helper`: it needs numba, the
+    `jit` extra, and takes about 1 GB at its peak and 10-15 s for the paper scenario). False, the
+    policy's own `targets.replan_after_loss` off, or no numba installed: re-space on the old tour."""
     replan_lead_s: float = 30.0
     """Free-running: the wall time a re-plan is expected to take. The helper plans for the state the
     model predicts that far ahead (in the clock's slots: `x<k>` makes it k times as many), flying the
