@@ -67,10 +67,14 @@ def answer(mission: Mission, replanner, req: Request) -> Reply:
             a = req.ahead
             if len(a.pos_m) != mission.model.n_uav or a.slots < 0:
                 raise ValueError(f"ahead: {len(a.pos_m)} UAVs for a fleet of {mission.model.n_uav}, {a.slots} slots")
-            pos_u, energy_u, age, alive = fly_ahead(mission.model, a, req.age_s, req.sensor_ok)
+            pos_u, energy_u, _, alive = fly_ahead(mission.model, a, req.age_s, req.sensor_ok)
             if not np.array_equal(alive, a.alive):
                 return Reply(req.key, None, error="a survivor dies in the flight ahead", seconds=time.perf_counter() - start)
             pos, energy, slots_left = pos_u[alive], energy_u[alive], req.slots_left - a.slots
+            # the ages as if nobody collected on the way: the prediction of who is where holds
+            # better than of which sensor is reached in time (a sensor taken as served that is not
+            # would be planned as fresh, and wait a round)
+            age = np.asarray(req.age_s, dtype=np.float64) + a.slots * mission.model.scenario.time.slot_s
         tour = replanner(mission.model, req.sensor_pos_m, pos, energy, age, req.sensor_ok, slots_left)
     except Exception as exc:  # a bad state: said in the reply, the service goes on
         return Reply(req.key, None, error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - start)

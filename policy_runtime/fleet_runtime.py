@@ -107,6 +107,7 @@ class FleetBrain:
         self.driver = FleetDriver(self.model, 1, self.targets, replanner=self._replanned_tour if replan else None)
         self._keys = itertools.count()
         self._pending: _PendingReplan | None = None
+        self._replanned: tuple[int, FleetTour] | None = None  # (slot, the fleet's tour since then, all U entries)
         self._ready: FleetTour | None = None  # the tour the driver's next step takes after a loss
         self.replan_holds = 0  # slots held for a re-plan (lockstep)
         self.replan_failed = ""  # why the last re-plan gave no tour ("" = it did, or none yet)
@@ -129,7 +130,7 @@ class FleetBrain:
         self.mate_target: dict[int, tuple[float, tuple[float, float]]] = {}  # teammate -> (t_s, reported target xy)
         self._lead: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (goal, unit approach, point sent)
         self._given_way = 0  # slots in a row this UAV gave way
-        self._pending, self._ready = None, None  # (a re-plan asked for before is not this mission's)
+        self._ready = None  # (a pending re-plan and a tour re-planned stay: a reconnect mid-mission)
 
     def mission_tour(self) -> FleetTour:
         """The fleet's tour: the given one, else planned from the mission (once; seconds)."""
@@ -256,8 +257,15 @@ class FleetBrain:
         if not self._started:
             # the fleet's tour and entries come from the layout and the mission's start positions,
             # so a runtime restarted mid-mission flies the same tour as its teammates
-            self.driver.reset_tours([self.mission_tour()], self.chooser)
-            self._take_up_tour(t_s)
+            # (after a re-plan, a runtime reconnecting mid-mission takes up the re-planned tour its
+            # teammates fly; a new mission, from before that slot, the mission's)
+            if self._replanned is not None and slot < self._replanned[0]:
+                self._replanned = None
+            if self._pending is not None and slot < self._pending.slot:
+                self._pending = None
+            tour = self._replanned[1] if self._replanned is not None else self.mission_tour()
+            self.driver.reset_tours([tour], self.chooser)
+            self._take_up_tour(t_s, tour)
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)
@@ -340,9 +348,10 @@ class FleetBrain:
         if p.reply is not None and int(inputs[3][0]) < p.apply_slot:
             return  # planned for the state at its slot: taken then
         tour = self._settle(p)
-        pos, energy, alive, _, _, age, ok = inputs
+        pos, energy, alive, slot, _, age, ok = inputs
         if tour is not None and np.array_equal(alive[0], p.alive):
             self.driver.adopt_tour(0, tour, pos[0], energy[0], alive[0], age[0], ok[0])
+            self._remember(int(slot[0]), tour, p.alive)
 
     def _settle(self, p: _PendingReplan) -> FleetTour | None:
         """The pending re-plan's tour (None: none, or none in time; `replan_failed` says why); done."""
@@ -357,7 +366,21 @@ class FleetBrain:
     def _replanned_tour(self, model, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left) -> FleetTour | None:
         """The driver's `Replanner`: the tour the helper planned for this step's loss, if it came."""
         tour, self._ready = self._ready, None
+        if tour is not None and len(tour.entries) == len(pos_m):  # (the driver refuses any other)
+            alive = np.asarray(self.rt.fleet_alive[0], dtype=bool)
+            self._remember(self.model.scenario.time.episode_slots - int(slots_left), tour, alive)
         return tour
+
+    def _remember(self, slot: int, tour: FleetTour, alive: np.ndarray) -> None:
+        """The tour the fleet flies from `slot` on, with the entries of every UAV (the survivors'
+        from the re-plan, the others' as they were), for a runtime that reconnects later."""
+        entries = self.driver.entry_sensor[0].copy()
+        entries[alive] = tour.entries
+        via = None
+        if tour.entry_via_m is not None:
+            via = np.full((self.model.n_uav, *tour.entry_via_m.shape[1:]), np.nan)
+            via[alive] = tour.entry_via_m
+        self._replanned = (slot, replace(tour, entries=entries, entry_via_m=via))
 
     def close(self) -> None:
         if self.helper is not None:
@@ -462,7 +485,7 @@ class FleetBrain:
         self._lead = (goal_m.copy(), u, sent)
         return sent
 
-    def _take_up_tour(self, t_s: float) -> None:
+    def _take_up_tour(self, t_s: float, tour: FleetTour) -> None:
         """The first decision: where each UAV of the replica is on the mission. The fleet does not
         begin together: from the ground each vehicle begins once it reaches H, and a lost startup
         command delays one by seconds more, so a runtime that begins late finds its teammates on
@@ -475,7 +498,7 @@ class FleetBrain:
         L = self.driver.layer
         pos = self.rt.fleet_pos[0]
         on_way, next_via = entry_progress(
-            self.mission_tour(),
+            tour,
             self.model.start_pos_m,
             pos,
             ENTRY_TOLERANCE_STEPS * self.model.step_m,

@@ -8,10 +8,11 @@ import pytest
 
 from evaluation.fleet_policy import FleetPolicy
 from fleet_brain.driver import FleetDriver
+from fleet_brain.replan_frames import Ahead
 from fleet_brain.targets import TargetConfig, TargetLayer
 from fleet_brain.teacher import TourTeacher
 from planning.kinematic import ScoringRules, route_hits, score_hits, score_paths
-from planning.replan import replan_tour
+from planning.replan import fly_ahead, replan_tour
 from planning.tours import layout_tours
 from tests.conftest import make_scenario
 from world_model import BatchedEnv, WorldModel
@@ -120,6 +121,33 @@ def test_the_survivors_fly_in_the_env_what_the_re_plan_flew_for_them_and_beat_re
     peak, _, _, both = _fly(sc, both)
     assert (both.driver.replanned, both.driver.respaced) == (1, 1)
     assert peak == both.driver.replanner.last.flown_peak_s
+
+
+def test_flying_ahead_from_a_state_gives_the_state_the_env_reaches():
+    """`fly_ahead` (what a free-running runtime's re-plan helper flies before it plans): the
+    driver's replica flown on from the state at a slot after the loss reaches, 25 slots later, the
+    positions, batteries and ages the env reaches with the driver itself."""
+    sc = _small()
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    policy = FleetPolicy(TourTeacher(), cfg=dataclasses.replace(TargetConfig(), replan_after_loss=False))
+    policy.reset(env)
+    start, k = LOST_SLOT + 20, 25
+    while int(env.world.slot[0]) < start:
+        res = env.step(policy.act(env, res))
+    w = env.world
+    ahead = Ahead(
+        policy.driver.replica(TourTeacher()), w.uav_pos_m[0].copy(), w.uav_energy_j[0].copy(), w.uav_alive[0].copy(), start, k
+    )
+    age0, ok0 = w.sensor_age_s[0].copy(), env.model.sensor_operational(w)[0].copy()
+    for _ in range(k):
+        res = env.step(policy.act(env, res))
+    pos, energy, age, alive = fly_ahead(env.model, ahead, age0, ok0)
+    assert not ahead.alive[1] and np.array_equal(alive, ahead.alive)
+    np.testing.assert_allclose(pos, env.world.uav_pos_m[0], atol=1e-9)
+    np.testing.assert_allclose(energy, env.world.uav_energy_j[0], atol=1e-6)
+    np.testing.assert_allclose(age, env.world.sensor_age_s[0], atol=1e-9)
+    assert np.abs(pos - ahead.pos_m).max() > 50.0  # (they did fly)
 
 
 class _Refuses:

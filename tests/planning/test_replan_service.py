@@ -12,7 +12,7 @@ import pytest
 
 from fleet_brain.replan_frames import MAX_FRAME_BYTES, Mission, Reply, Request, read_frame, write_frame
 from fleet_brain.teacher import TEACHER_TARGETS
-from planning.replan_service import serve
+from planning.replan_service import answer, serve
 from tests.conftest import make_scenario
 from world_model import WorldModel
 
@@ -118,3 +118,37 @@ def test_the_service_process_plans_the_tour_planning_replan_plans(tmp_path):
     np.testing.assert_array_equal(reply.tour.tour_pos, want.tour_pos)
     np.testing.assert_array_equal(reply.tour.entries, want.entries)
     assert pickle.dumps(reply.tour.goal_m) == pickle.dumps(want.goal_m)
+
+
+def test_a_request_ahead_is_planned_from_the_flight_ahead_with_the_ages_uncollected():
+    """With `ahead`, the survivors' positions and batteries are those the replica's flight ahead
+    reaches (`fly_ahead`), and the ages those of the request plus the slots ahead: nobody is
+    taken to have collected on the way (a sensor taken as served that is not would wait a round)."""
+    from evaluation.fleet_policy import FleetPolicy
+    from fleet_brain.replan_frames import Ahead
+    from fleet_brain.teacher import TourTeacher
+    from planning.replan import TourReplanner, fly_ahead
+    from world_model import BatchedEnv
+
+    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
+    env = BatchedEnv(sc, 1)
+    res = env.reset(0)
+    policy = FleetPolicy(TourTeacher(), cfg=TEACHER_TARGETS)
+    policy.reset(env)
+    for _ in range(60):
+        res = env.step(policy.act(env, res))
+    w = env.world
+    alive = np.array([True, False, True])  # UAV 1 lost now
+    state = (w.sensor_pos_m[0], w.uav_pos_m[0, alive], w.uav_energy_j[0, alive], w.sensor_age_s[0], np.ones(20, bool), 540)
+
+    def ahead():
+        return Ahead(policy.driver.replica(TourTeacher()), w.uav_pos_m[0].copy(), w.uav_energy_j[0].copy(), alive, 60, 20)
+
+    model = env.model
+    reply = answer(Mission(model, TEACHER_TARGETS), TourReplanner(TEACHER_TARGETS), Request(1, *state, ahead=ahead()))
+    pos, energy, flown_age, _ = fly_ahead(model, ahead(), state[3], state[4])
+    assert (flown_age < state[3] + 20.0).any()  # (the flight ahead collects)
+    want = TourReplanner(TEACHER_TARGETS)(model, state[0], pos[alive], energy[alive], state[3] + 20.0, state[4], 520)
+    assert reply.error == "" and reply.key == 1
+    np.testing.assert_array_equal(reply.tour.tour_pos, want.tour_pos)
+    np.testing.assert_array_equal(reply.tour.entries, want.entries)

@@ -499,6 +499,18 @@ def test_in_lockstep_the_slot_of_the_loss_waits_for_the_re_plan_and_takes_it_as_
         _until(lambda: waits[-1].kind != "wait", rt, again)
         assert waits[-1].kind == "move" and rt.counters["decisions"] == decisions + 1
         assert (d.replanned, d.respaced) == (1, 0) and not rt.replanning and rt.brain.replan_holds == 1
+        replanned = d.tour_pos.copy()
+        # a reconnect mid-mission takes up the re-planned tour its teammates fly, not the mission's
+        rt.reset_memory()
+        _feed(rt, float(loss + 1), pos, silent=(2,))
+        rt.decide(float(loss + 1), loss + 1)
+        np.testing.assert_array_equal(rt.brain.driver.tour_pos, replanned)
+        assert rt.brain.driver.replanned == 0 and rt.brain.helper.started == 1  # (no second re-plan)
+        # a new mission, from its start: the mission's tour again
+        rt.reset_memory()
+        _feed(rt, 0.0, pos)
+        rt.decide(0.0, 0)
+        assert not np.array_equal(rt.brain.driver.tour_pos, replanned) and rt.brain._replanned is None
     finally:
         rt.close()
 
