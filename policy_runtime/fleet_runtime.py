@@ -308,7 +308,11 @@ class FleetBrain:
         p = self._pending
         if p is None or p.slot != slot or not np.array_equal(p.alive, alive):
             sensor_pos, pos, energy, age, ok, left = asks[0]
-            ahead = None if self.rt.lockstep else self._ahead(inputs, left)
+            lead = 0 if self.rt.lockstep else self._lead_slots()
+            if lead >= left:  # it would come after the episode's end: re-space, and spare the cores
+                self.replan_failed = f"a re-plan ({self.cfg.replan_lead_s:g} s) would come after the episode's end"
+                return False
+            ahead = self._ahead(inputs, lead) if lead > 0 else None
             p = _PendingReplan(next(self._keys), slot, alive.copy(), time.monotonic(), slot + (ahead.slots if ahead else 0))
             self._pending = p
             helper.request(p.key, sensor_pos, pos, energy, age, ok, left, ahead=ahead)
@@ -324,13 +328,12 @@ class FleetBrain:
         self._ready = self._settle(p)
         return False
 
-    def _ahead(self, inputs: tuple, slots_left: int) -> Ahead | None:
-        """What the helper flies ahead to plan for the slot the tour is expected at
-        (`RuntimeConfig.replan_lead_s` of wall time on this clock); None for no lead."""
-        lead = math.ceil(self.cfg.replan_lead_s * self.rt.clock_speed / self.scenario.time.slot_s)
-        lead = min(lead, slots_left - 1)
-        if lead <= 0:
-            return None
+    def _lead_slots(self) -> int:
+        """Slots of this clock in `RuntimeConfig.replan_lead_s` of wall time: when the tour is expected."""
+        return math.ceil(self.cfg.replan_lead_s * self.rt.clock_speed / self.scenario.time.slot_s - 1e-9)
+
+    def _ahead(self, inputs: tuple, lead: int) -> Ahead:
+        """What the helper flies `lead` slots ahead to plan for the slot the tour is expected at."""
         pos, energy, alive, slot = inputs[0][0], inputs[1][0], inputs[2][0], int(inputs[3][0])
         return Ahead(self.driver.replica(TourTeacher()), pos.copy(), energy.copy(), alive.copy(), slot, lead)
 

@@ -83,7 +83,9 @@ class RuntimeConfig:
     """Free-running: the wall time a re-plan is expected to take. The helper plans for the state the
     model predicts that far ahead (in the clock's slots: `x<k>` makes it k times as many), flying the
     replica on with the tour rule, and the survivors take the tour at that slot, or when it comes
-    if later. 0: a tour for the state at the loss, taken when it comes. (Lockstep waits instead.)"""
+    if later. 0: a tour for the state at the loss, taken when it comes. A re-plan expected after
+    the episode's end is not asked for (at `--clock x20`, 30 s are 600 slots). (Lockstep waits
+    instead.)"""
     replan_timeout_s: float = 120.0
     """How long a runtime waits for its re-plan before it re-spaces on the old tour instead. In
     lockstep its slot waits for the tour (the world waits while the runtime says it is re-planning);

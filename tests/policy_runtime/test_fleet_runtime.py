@@ -541,3 +541,17 @@ def test_a_fleet_runtime_without_plan_or_planner_says_what_it_needs():
         FleetBrain(None, sc)
     with pytest.raises(ValueError, match="no plan for this mission"):
         runtime_of(None, sc, 0, EXACT)
+
+
+def test_a_re_plan_that_would_come_after_the_end_is_not_asked_for():
+    """On a fast clock (x100: the 30 s a re-plan is expected to take are 3000 slots) the survivors
+    re-space and no helper is started."""
+    rt = fleet_policy_runtime(None, make_scenario(*SMALL), 0, EXACT)
+    rt.clock_speed = 100.0
+    try:
+        _, cmd = _lose_teammate(rt, rt.model.start_pos_m.copy())
+        d = rt.brain.driver
+        assert cmd.kind == "move" and (d.replanned, d.respaced) == (0, 1) and not rt.replanning
+        assert rt.brain.helper.started == 0 and "after the episode's end" in rt.brain.replan_failed
+    finally:
+        rt.close()
