@@ -320,12 +320,12 @@ def fly_from_state(model_n: WorldModel, tours, pos_m, energy_j, age_s, sensor_ok
     return [(int(d), float(p)) for d, p in zip(dead, w.peak_aoi_s, strict=True)]
 
 
-def fly_ahead(model: WorldModel, ahead, age_s, sensor_ok) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def fly_ahead(model: WorldModel, ahead, age_s, sensor_ok) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """The fleet's state `ahead.slots` slots after `ahead`'s (`fleet_brain.replan_frames.Ahead`): its
     driver flown on in the deterministic model without the scenario's events (nobody foresees the
     next loss), from the UAVs' positions and batteries, the ages and the operational sensors given.
-    (positions (U, 2), batteries (U,), ages (S,), alive (U,)): a UAV that dies on the way is no
-    longer alive."""
+    (positions (U, 2), batteries (U,), ages (S,), alive (U,): a UAV that dies on the way is no
+    longer alive; the peak AoI of that flight, s.)"""
     from world_model.stepper import SlotStepper
 
     sc = dataclasses.replace(model.scenario, events=type(model.scenario.events)())
@@ -342,7 +342,34 @@ def fly_ahead(model: WorldModel, ahead, age_s, sensor_ok) -> tuple[np.ndarray, n
     for _ in range(min(ahead.slots, sc.time.episode_slots - ahead.slot)):
         ops = model_f.sensor_operational(w)
         stepper.step(ahead.driver.step(w.uav_pos_m, w.uav_energy_j, w.uav_alive, w.slot, w.sensor_pos_m, w.sensor_age_s, ops))
-    return w.uav_pos_m[0].copy(), w.uav_energy_j[0].copy(), w.sensor_age_s[0].copy(), w.uav_alive[0].copy()
+    return (
+        w.uav_pos_m[0].copy(),
+        w.uav_energy_j[0].copy(),
+        w.sensor_age_s[0].copy(),
+        w.uav_alive[0].copy(),
+        float(w.peak_aoi_s[0]),
+    )
+
+
+def switch_or_stay(model: WorldModel, ahead, tour: FleetTour, state, sensor_ok, targets: TargetConfig) -> tuple[bool, str]:
+    """Whether the survivors should leave the tour they were re-spaced on for the re-plan's `tour`
+    at the slot `ahead` was flown to: both flown to the end in the model from the state the flight
+    ahead reached (`state`: `fly_ahead`'s positions, batteries, ages, alive; its driver, re-spaced,
+    flies on). (switch, why): the tour must fly fewer deaths, or as few and a lower peak. A re-plan
+    that comes late can cost more than the re-spacing it ends (paper layout 202, 40 slots late: 332 s
+    against 326 s re-spaced)."""
+    pos, energy, age, alive, _ = state
+    slot = ahead.slot + ahead.slots
+    left = model.scenario.time.episode_slots - slot
+    ok = np.asarray(sensor_ok, dtype=bool)
+    keep = dataclasses.replace(ahead, pos_m=pos, energy_j=energy, alive=alive, slot=slot, slots=left)
+    *_, kept_alive, kept_peak = fly_ahead(model, keep, age, ok)
+    kept = (int((alive & ~kept_alive).sum()), kept_peak)
+    sensors = model.sensor_layout()
+    model_n = WorldModel.from_scenario(survivor_scenario(model, sensors, pos[alive]))
+    new = fly_from_state(model_n, [tour], pos[alive], energy[alive], age, ok, left, targets)[0]
+    why = f"from slot {slot}: re-planned {new[1]:.0f} s ({new[0]} dead), re-spaced {kept[1]:.0f} s ({kept[0]} dead)"
+    return new < kept, why
 
 
 class TourReplanner:

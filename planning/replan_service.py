@@ -58,16 +58,17 @@ def serve(inp: IO[bytes], out: IO[bytes]) -> int:
 def answer(mission: Mission, replanner, req: Request) -> Reply:
     """The reply to one request (`replanner`: a `planning.replan.TourReplanner`): the tour for its
     state, or for the state its `ahead` leads to; a bad state is said in the reply."""
-    from .replan import fly_ahead
+    from .replan import fly_ahead, switch_or_stay
 
     start = time.perf_counter()
     try:
         pos, energy, age, slots_left = req.pos_m, req.energy_j, req.age_s, req.slots_left
+        flown = None
         if req.ahead is not None:
             a = req.ahead
             if len(a.pos_m) != mission.model.n_uav or a.slots < 0:
                 raise ValueError(f"ahead: {len(a.pos_m)} UAVs for a fleet of {mission.model.n_uav}, {a.slots} slots")
-            pos_u, energy_u, _, alive = fly_ahead(mission.model, a, req.age_s, req.sensor_ok)
+            flown = pos_u, energy_u, _, alive, _ = fly_ahead(mission.model, a, req.age_s, req.sensor_ok)
             if not np.array_equal(alive, a.alive):
                 return Reply(req.key, None, error="a survivor dies in the flight ahead", seconds=time.perf_counter() - start)
             pos, energy, slots_left = pos_u[alive], energy_u[alive], req.slots_left - a.slots
@@ -76,11 +77,15 @@ def answer(mission: Mission, replanner, req: Request) -> Reply:
             # would be planned as fresh, and wait a round)
             age = np.asarray(req.age_s, dtype=np.float64) + a.slots * mission.model.scenario.time.slot_s
         tour = replanner(mission.model, req.sensor_pos_m, pos, energy, age, req.sensor_ok, slots_left)
+        last = replanner.last
+        if tour is None or last is None:
+            return Reply(req.key, None, error="no feasible tour for the survivors", seconds=time.perf_counter() - start)
+        if req.ahead is not None and flown is not None:  # late: only if it beats the re-spacing it ends
+            switch, why = switch_or_stay(mission.model, req.ahead, tour, flown, req.sensor_ok, mission.targets)
+            if not switch:
+                return Reply(req.key, None, error=f"re-spacing flies better {why}", seconds=time.perf_counter() - start)
     except Exception as exc:  # a bad state: said in the reply, the service goes on
         return Reply(req.key, None, error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - start)
-    last = replanner.last
-    if tour is None or last is None:
-        return Reply(req.key, None, error="no feasible tour for the survivors", seconds=time.perf_counter() - start)
     return Reply(req.key, tour, flown_peak_s=last.flown_peak_s, variant=last.variant, seconds=time.perf_counter() - start)
 
 

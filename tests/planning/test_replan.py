@@ -142,7 +142,7 @@ def test_flying_ahead_from_a_state_gives_the_state_the_env_reaches():
     age0, ok0 = w.sensor_age_s[0].copy(), env.model.sensor_operational(w)[0].copy()
     for _ in range(k):
         res = env.step(policy.act(env, res))
-    pos, energy, age, alive = fly_ahead(env.model, ahead, age0, ok0)
+    pos, energy, age, alive, _ = fly_ahead(env.model, ahead, age0, ok0)
     assert not ahead.alive[1] and np.array_equal(alive, ahead.alive)
     np.testing.assert_allclose(pos, env.world.uav_pos_m[0], atol=1e-9)
     np.testing.assert_allclose(energy, env.world.uav_energy_j[0], atol=1e-6)

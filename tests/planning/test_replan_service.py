@@ -146,7 +146,7 @@ def test_a_request_ahead_is_planned_from_the_flight_ahead_with_the_ages_uncollec
 
     model = env.model
     reply = answer(Mission(model, TEACHER_TARGETS), TourReplanner(TEACHER_TARGETS), Request(1, *state, ahead=ahead()))
-    pos, energy, flown_age, _ = fly_ahead(model, ahead(), state[3], state[4])
+    pos, energy, flown_age, _, _ = fly_ahead(model, ahead(), state[3], state[4])
     assert (flown_age < state[3] + 20.0).any()  # (the flight ahead collects)
     want = TourReplanner(TEACHER_TARGETS)(model, state[0], pos[alive], energy[alive], state[3] + 20.0, state[4], 520)
     assert reply.error == "" and reply.key == 1
