@@ -10,6 +10,7 @@ Used to check the runtime against the batched env (parity, noise) and to benchma
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,6 +79,26 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
         fleet_policy_runtime(artifact, sc, u, cfg.runtime, planner=planner) if fleet else PolicyRuntime(artifact, u, cfg.runtime)
         for u in range(U)
     ]
+    for rt in rts:
+        rt.clock_speed = 0.0  # lockstep: every slot is decided before its physics runs
+    try:
+        return _fly(world, rts, cfg, rng, sc, U, substeps)
+    finally:
+        for rt in rts:
+            rt.close()  # (a fleet runtime's re-plan helper)
+
+
+def _decide(rt: PolicyRuntime, t_s: float, slot: int) -> Command:
+    """The runtime's command for the slot, asked again while it re-plans (its own
+    `replan_timeout_s` bounds the wait)."""
+    cmd = rt.decide(t_s, slot)
+    while cmd.kind == "wait":
+        time.sleep(0.01)
+        cmd = rt.decide(t_s, slot)
+    return cmd
+
+
+def _fly(world: World, rts: list[PolicyRuntime], cfg: ClosedLoopConfig, rng, sc, U: int, substeps: int) -> ClosedLoopResult:
     fix_err, est_err = [], []
 
     def noisy_fixes(t_s: float) -> np.ndarray:
@@ -115,7 +136,7 @@ def run_closed_loop(artifact, cfg: ClosedLoopConfig = ClosedLoopConfig(), scenar
         slot = world.slot
         row = []
         for u, rt in enumerate(rts):
-            cmd = rt.decide(t, slot) if world.state.uav_alive[0, u] else None
+            cmd = _decide(rt, t, slot) if world.state.uav_alive[0, u] else None
             row.append(cmd)
             if cmd is not None and cmd.target_m is not None:
                 world.fleet.goto(u, cmd.target_m)
