@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import logging
 import math
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -35,9 +37,13 @@ from fleet_brain.teacher import TEACHER_POLICY, TEACHER_TARGETS, TourTeacher
 from world_model import Scenario, jit
 from world_model.physics import inside_area
 
+from . import tour_memory
 from .fleet_artifact import ArtifactChooser, FleetArtifact
 from .replan_helper import ReplanHelper
 from .runtime import Command, PolicyRuntime, RuntimeConfig
+from .tour_memory import ReplannedTour
+
+log = logging.getLogger(__name__)
 
 RESYNC_SLOTS = 3
 YIELD_HORIZON_SLOTS = 2.0
@@ -74,9 +80,12 @@ class FleetBrain:
         scenario: Scenario,
         tour: FleetTour | None = None,
         planner: MissionPlanner | None = None,
+        state_file: str = "",
     ):
         """`tour`: the mission's tour planned off the vehicle (`fleet_brain.plan_file.load_plan` checks
-        that it is this mission's); None: planned at `warm_up` by `planner` (an error without one)."""
+        that it is this mission's); None: planned at `warm_up` by `planner` (an error without one).
+        `state_file`: where the tour re-planned after a loss is kept for a restarted process
+        (`policy_runtime.tour_memory`; '' = in memory only)."""
         if artifact is not None:
             artifact.check(scenario)
         self.policy = TEACHER_POLICY if artifact is None else artifact.name
@@ -85,11 +94,17 @@ class FleetBrain:
         self.artifact, self.scenario = artifact, scenario
         self.tour, self.planner = tour, planner
         self.tour_from_plan = tour is not None  # (status: a plan file, or planned here)
+        if state_file and not Path(state_file).parent.is_dir():  # (a launcher makes its session directory first)
+            raise ValueError(f"state file {state_file!r}: its directory does not exist")
+        self.state_file = state_file
+        self._state_read = False  # the state file is read once, at this process's first decision
+        self.resumed = False  # this process took up a re-planned tour from the state file (and flew it)
+        self.state_file_error = ""  # why the state file could not be read or written ("" = it could)
 
     def bind(self, rt: PolicyRuntime) -> None:
         cfg = rt.cfg
         self.rt, self.model, self.cfg, self.uav = rt, rt.model, cfg, rt.uav
-        rt.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0, teammates_lost=0)
+        rt.counters.update(teammate_targets_adopted=0, teammate_resyncs=0, give_way=0, teammates_lost=0, state_file_errors=0)
         self.chooser: ArtifactChooser | TourTeacher
         if self.artifact is None:
             self.targets, self.chooser, self.backend = TEACHER_TARGETS, TourTeacher(), "tour-teacher"
@@ -107,7 +122,7 @@ class FleetBrain:
         self.driver = FleetDriver(self.model, 1, self.targets, replanner=self._replanned_tour if replan else None)
         self._keys = itertools.count()
         self._pending: _PendingReplan | None = None
-        self._replanned: tuple[int, FleetTour] | None = None  # (slot, the fleet's tour since then, all U entries)
+        self._replanned: ReplannedTour | None = None  # the fleet's tour since a loss (all U entries)
         self._ready: FleetTour | None = None  # the tour the driver's next step takes after a loss
         self.replan_holds = 0  # slots held for a re-plan (lockstep)
         self.replan_failed = ""  # why the last re-plan gave no tour ("" = it did, or none yet)
@@ -259,13 +274,21 @@ class FleetBrain:
             # so a runtime restarted mid-mission flies the same tour as its teammates
             # (after a re-plan, a runtime reconnecting mid-mission takes up the re-planned tour its
             # teammates fly; a new mission, from before that slot, the mission's)
-            if self._replanned is not None and slot < self._replanned[0]:
-                self._replanned = None
+            self._read_state(slot)
+            if self._replanned is not None and slot < self._replanned.slot:
+                self._forget_replan()
             if self._pending is not None and slot < self._pending.slot:
                 self._pending = None
-            tour = self._replanned[1] if self._replanned is not None else self.mission_tour()
-            self.driver.reset_tours([tour], self.chooser)
-            self._take_up_tour(t_s, tour)
+            rec = self._replanned
+            if rec is None:
+                tour = self.mission_tour()
+                self.driver.reset_tours([tour], self.chooser)
+                self._take_up_tour(t_s, tour, self.model.start_pos_m, t_s)
+            else:  # its ways onto the tour begin where the fleet stood when it took it
+                self.driver.reset_tours([rec.tour], self.chooser)
+                self._take_up_tour(t_s, rec.tour, rec.pos_m, t_s - rec.slot * self.scenario.time.slot_s)
+                # a UAV lost before and not heard from yet: heard again, the fleet re-spaces as its teammates did
+                self.driver.gone[0] = ~rec.alive & ~self.rt.fleet_alive[0]
             self._started = True
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)
@@ -376,14 +399,62 @@ class FleetBrain:
 
     def _remember(self, slot: int, tour: FleetTour, alive: np.ndarray) -> None:
         """The tour the fleet flies from `slot` on, with the entries of every UAV (the survivors'
-        from the re-plan, the others' as they were), for a runtime that reconnects later."""
+        from the re-plan, the others' as they were), for a runtime that reconnects later (and, in
+        the state file, for this runtime's process restarted)."""
         entries = self.driver.entry_sensor[0].copy()
         entries[alive] = tour.entries
         via = None
         if tour.entry_via_m is not None:
             via = np.full((self.model.n_uav, *tour.entry_via_m.shape[1:]), np.nan)
             via[alive] = tour.entry_via_m
-        self._replanned = (slot, replace(tour, entries=entries, entry_via_m=via))
+        full = replace(tour, entries=entries, entry_via_m=via)
+        self._replanned = ReplannedTour(slot, np.array(alive, dtype=bool), self.rt.fleet_pos[0].copy(), full)
+        if self.state_file:
+            try:
+                tour_memory.save(self.state_file, self._mission(), self._replanned)
+                self.state_file_error = ""
+            except (OSError, ValueError) as exc:  # flying goes on; a restart would fly the plan's tour
+                self._state_trouble(f"state file not written: {exc}")
+
+    def _mission(self) -> str:
+        return tour_memory.mission_digest(self.scenario, self.mission_tour())
+
+    def _read_state(self, slot: int) -> None:
+        """At this process's first decision: the tour a previous process of this runtime re-planned
+        this mission to (`policy_runtime.tour_memory`), unless it knows one already; one from after
+        `slot` is a former mission's, and goes."""
+        if self._state_read or not self.state_file:
+            return
+        self._state_read = True
+        try:
+            rec = tour_memory.load(self.state_file, self._mission(), self.model.n_sensor, self.model.n_uav)
+        except ValueError as exc:  # a bad file is never fatal: the plan's tour is flown
+            self._state_trouble(f"state file not read: {exc}")
+            return
+        if rec is None or self._replanned is not None:
+            return
+        if slot < rec.slot:
+            self._forget_replan()
+        else:
+            self._replanned, self.resumed = rec, True
+
+    def _state_trouble(self, why: str) -> None:
+        self.state_file_error = why
+        self.rt.counters["state_file_errors"] += 1
+        log.warning(why)
+
+    def _forget_replan(self) -> None:
+        """A new mission (or the episode's end): the re-planned tour is no longer the fleet's."""
+        self._replanned = None
+        if self.state_file:
+            try:
+                tour_memory.forget(self.state_file)
+            except OSError as exc:
+                self._state_trouble(f"state file not removed: {exc}")
+
+    def end_mission(self) -> None:
+        """The episode is over: the next one starts on the mission's tour."""
+        self._forget_replan()
 
     def close(self) -> None:
         if self.helper is not None:
@@ -488,7 +559,7 @@ class FleetBrain:
         self._lead = (goal_m.copy(), u, sent)
         return sent
 
-    def _take_up_tour(self, t_s: float, tour: FleetTour) -> None:
+    def _take_up_tour(self, t_s: float, tour: FleetTour, start_pos_m: np.ndarray, since_s: float) -> None:
         """The first decision: where each UAV of the replica is on the mission. The fleet does not
         begin together: from the ground each vehicle begins once it reaches H, and a lost startup
         command delays one by seconds more, so a runtime that begins late finds its teammates on
@@ -497,15 +568,17 @@ class FleetBrain:
         the entries' timing is what spaces the fleet on the tour. The others (a runtime restarted
         mid-mission) take up the tour at their nearest sensor. (Taking the whole fleet for restarted
         once a teammate had left its start sent a runtime that began 4-8 slots late to the nearest
-        sensor instead of its entry: it fell in behind a teammate and the two flew as a pair.)"""
+        sensor instead of its entry: it fell in behind a teammate and the two flew as a pair.)
+        The ways onto the tour begin at `start_pos_m`, `since_s` ago: the mission's start, or where
+        the fleet stood when it took a re-planned tour."""
         L = self.driver.layer
         pos = self.rt.fleet_pos[0]
         on_way, next_via = entry_progress(
             tour,
-            self.model.start_pos_m,
+            start_pos_m,
             pos,
             ENTRY_TOLERANCE_STEPS * self.model.step_m,
-            self.scenario.uav.speed_mps * t_s,
+            self.scenario.uav.speed_mps * max(since_s, 0.0),
         )
         on_way |= ~self.rt.fleet_alive[0]  # a teammate not heard from yet: where the mission starts it
         L.route_k[0] = np.where(on_way & L.joining[0], next_via, L.route_k[0])
@@ -552,9 +625,12 @@ class FleetBrain:
             "replanning": self.replanning,
             "replan_holds": self.replan_holds,
             "replan_s": [round(x, 2) for x in self.helper.seconds] if self.helper is not None else [],
+            "replans_superseded": self.helper.superseded if self.helper is not None else 0,
             "replan_failed": self.replan_failed,
             "tour_digest": self.tour_digest() if self._started else "",
             "tour_from_plan": self.tour_from_plan,
+            "resumed_tour": self.resumed,
+            "state_file_error": self.state_file_error,
         }
 
 
@@ -576,7 +652,8 @@ def fleet_policy_runtime(
     cfg: RuntimeConfig = RuntimeConfig(),
     tour: FleetTour | None = None,
     planner: MissionPlanner | None = None,
+    state_file: str = "",
 ) -> PolicyRuntime:
     """The runtime of UAV `uav_index` flying the fleet policy, or its tour teacher with
     `artifact=None` (`FleetBrain`): the tour given, or planned by `planner`."""
-    return PolicyRuntime(FleetBrain(artifact, scenario, tour, planner), uav_index, cfg)
+    return PolicyRuntime(FleetBrain(artifact, scenario, tour, planner, state_file), uav_index, cfg)

@@ -130,6 +130,7 @@ class Pilot:
             cfg.scenario.load() if cfg.scenario.given else None,
             cfg.runtime,
             plan=cfg.plan,
+            state_file=cfg.state_file,
             trusted_key=cfg.trusted_key or None,
             allow_scenario_change=cfg.allow_scenario_change,
             planner=planner,
@@ -258,6 +259,8 @@ class Pilot:
         own = self.telemetry.slot_of(self.v.last_time_ms) if self.v.last_time_ms >= 0 else -1
         if slot >= T:
             if own >= T - 1:
+                if not self.ended:
+                    self.rt.end_mission()
                 self.ended = True
             else:
                 self.counters["bad_clock"] += 1

@@ -83,6 +83,11 @@ class RuntimeProcessConfig:
     by `lbdsil plan` (refused unless it was planned for this scenario and the policy's target
     settings, or the planner settings this runtime's estimator and wind give); '' = plan it at
     start (seconds with numba)."""
+    state_file: str = field(default="", metadata={"metavar": "FILE"})
+    """Where a fleet runtime (fleet policy, tour teacher) keeps the tour its fleet re-planned to
+    after a loss (`policy_runtime.tour_memory`), so that its process, restarted mid-mission, flies
+    the tour its teammates fly and not the plan's ('' = kept in memory only; other policies keep
+    nothing); '{sysid}' in it becomes the vehicle's system id."""
     jit: str = field(default="auto", metadata={"choices": ("auto", "python", "numba"), "metavar": "{auto,python,numba}"})
     """How the world model's loops run (world_model.jit): "python" (numba is never imported: about
     100 MB less memory, decisions up to a millisecond slower), "numba" (compiled, as in the
@@ -116,7 +121,10 @@ class RuntimeProcessConfig:
 
     def for_vehicle(self, sysid: int) -> RuntimeProcessConfig:
         """The config of the one runtime of vehicle `sysid` among `vehicles()`."""
-        return replace(self, sysid=sysid, sysids=(), log=self.log.replace("{sysid}", str(sysid)))
+        k = str(sysid)
+        return replace(
+            self, sysid=sysid, sysids=(), log=self.log.replace("{sysid}", k), state_file=self.state_file.replace("{sysid}", k)
+        )
 
     def signing_key(self) -> bytes | None:
         """The session's MAVLink signing key (None: no signing)."""
@@ -138,6 +146,8 @@ class RuntimeProcessConfig:
                 raise ValueError(f"sysids = {list(self.sysids)}: a --mavlink UDP link flies one vehicle")
             if len(self.sysids) > 1 and self.log and "{sysid}" not in self.log:
                 raise ValueError(f"log = {self.log!r}: with several sysids it needs '{{sysid}}' (one decision log per runtime)")
+            if len(self.sysids) > 1 and self.state_file and "{sysid}" not in self.state_file:
+                raise ValueError(f"state_file = {self.state_file!r}: with several sysids it needs '{{sysid}}' (one per runtime)")
         self.scenario.validate()
         if self.mavlink:
             parse_udp(self.mavlink, "mavlink", "udpin")

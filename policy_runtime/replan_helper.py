@@ -27,18 +27,20 @@ SERVICE_COMMAND = (sys.executable, "-m", "planning.replan_service")
 
 
 class ReplanHelper:
-    """One re-plan at a time: a request supersedes those before it (their replies are dropped), and
-    `reply(key)` is None until the child has answered `key`, then (tour or None, why not), once. A
-    child that exits, or a reply that does not parse, answers the open request with None and the
-    reason; the next request starts a new child."""
+    """One re-plan at a time: a request supersedes those before it (their replies are dropped; a
+    child still busy with one is stopped and a new one started, so that a second loss does not
+    wait for the first's re-plan), and `reply(key)` is None until the child has answered `key`,
+    then (tour or None, why not), once. A child that exits, or a reply that does not parse,
+    answers the open request with None and the reason; the next request starts a new child."""
 
     def __init__(self, model, targets, command: tuple[str, ...] = SERVICE_COMMAND):
         self.model, self.targets, self.command = model, targets, command
         self._proc: subprocess.Popen | None = None
         self._lock = threading.Lock()
         self._replies: dict[int, tuple[FleetTour | None, str]] = {}
-        self._open: set[int] = set()
+        self._open: dict[int, subprocess.Popen] = {}  # the request not answered yet -> the child asked
         self.started = 0  # children started
+        self.superseded = 0  # children stopped busy with a request a newer one replaced
         self.seconds: list[float] = []  # wall time of each re-plan, as the child measured it
         self.last_peak_s = float("nan")  # what the last tour's re-plan predicted (flown in the model)
 
@@ -56,12 +58,19 @@ class ReplanHelper:
             ahead,
         )
         with self._lock:
-            self._open = {key}
+            busy = bool(self._open)
+            self._open.clear()
             self._replies.clear()
+        if busy and self._proc is not None:  # planning for a fleet that is no more: start afresh
+            self._stop(self._proc, kill=True)
+            self._proc = None
+            self.superseded += 1
         try:
             self._send(req)
         except (OSError, ValueError) as exc:  # the child is gone: no tour
-            self._fail(f"re-plan helper unreachable: {exc}")
+            with self._lock:
+                self._open[key] = self._proc  # type: ignore[assignment]
+            self._fail(self._proc, f"re-plan helper unreachable: {exc}")
 
     def reply(self, key: int) -> tuple[FleetTour | None, str] | None:
         with self._lock:
@@ -69,10 +78,15 @@ class ReplanHelper:
 
     def close(self) -> None:
         proc, self._proc = self._proc, None
-        if proc is None:
-            return
+        if proc is not None:
+            self._stop(proc, kill=False)
+
+    @staticmethod
+    def _stop(proc: subprocess.Popen, kill: bool) -> None:
         try:
-            if proc.stdin is not None:
+            if kill:
+                proc.kill()
+            elif proc.stdin is not None:
                 proc.stdin.close()  # the child's input ends: it exits
             proc.wait(timeout=5.0)
         except (OSError, subprocess.TimeoutExpired):
@@ -87,6 +101,8 @@ class ReplanHelper:
             threading.Thread(target=self._read, args=(proc,), name="replan-helper", daemon=True).start()
             assert proc.stdin is not None
             write_frame(proc.stdin, Mission(self.model, self.targets))
+        with self._lock:
+            self._open[req.key] = proc
         assert proc.stdin is not None
         write_frame(proc.stdin, req)
 
@@ -98,8 +114,8 @@ class ReplanHelper:
                 if not isinstance(rep, Reply):
                     raise ValueError(f"a {type(rep).__name__} is no Reply")
                 with self._lock:
-                    if rep.key in self._open:
-                        self._open.discard(rep.key)
+                    if self._open.get(rep.key) is proc:
+                        del self._open[rep.key]
                         self._replies[rep.key] = (rep.tour, rep.error)
                         self.seconds.append(rep.seconds)
                         if rep.tour is not None:
@@ -108,13 +124,14 @@ class ReplanHelper:
             why = f"the re-plan helper's reply did not parse: {exc}"
             log.warning(why)
             proc.kill()
-        self._fail(f"{why} (code {proc.wait()})")
+        self._fail(proc, f"{why} (code {proc.wait()})")
 
-    def _fail(self, why: str) -> None:
+    def _fail(self, proc: subprocess.Popen | None, why: str) -> None:
+        """The requests open with `proc` get no tour, and `why`."""
         with self._lock:
-            for key in self._open:
+            for key in [k for k, p in self._open.items() if p is proc]:
                 self._replies[key] = (None, why)
-            self._open.clear()
+                del self._open[key]
 
 
 def wait_for_reply(helper: ReplanHelper, key: int, timeout_s: float) -> tuple[FleetTour | None, str]:

@@ -218,6 +218,12 @@ class PolicyRuntime:
         """Whether the brain is re-planning the fleet (a lockstep world waits for it longer)."""
         return bool(getattr(self.brain, "replanning", False))
 
+    def end_mission(self) -> None:
+        """The world's episode is over: what the brain kept for a restart mid-mission goes."""
+        end = getattr(self.brain, "end_mission", None)
+        if end is not None:
+            end()
+
     def close(self) -> None:
         """Stop what the brain runs beside the runtime (a fleet brain's re-plan helper)."""
         close = getattr(self.brain, "close", None)

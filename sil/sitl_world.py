@@ -376,6 +376,9 @@ class SitlWorld(World):
     def _telemetry(self, u: int) -> list[bytes]:
         return []  # ArduPilot's own telemetry is relayed instead
 
+    def heartbeats(self) -> dict[int, list[bytes]]:
+        return {}  # ArduPilot's own (and its clock is never held)
+
     def waiting_for(self, starting: tuple[int, ...] | list[int] = ()) -> list[int]:
         return []  # no lockstep with ArduPilot's clock
 

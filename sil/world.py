@@ -22,6 +22,7 @@ from wire.metrics_message import SensorMetrics, SlotMetrics, UavMetrics
 from world_model import ACTION_DIRECTIONS, N_MOVES, Scenario, WorldModel, WorldState, advance_slot
 from world_model.metrics import EpisodeMetrics, EpisodeStats
 
+from . import telemetry
 from .autopilot import AutopilotConfig, Fleet, Mode
 from .vehicle import Home, MavlinkFleet
 
@@ -193,6 +194,16 @@ class World:
             # mission transfers' re-requests and what AUTO did come before the telemetry of the sub-step
             out[u] += self.mav.tick(u, self.now_s) + self._telemetry(u)
         return out
+
+    def heartbeats(self) -> dict[int, list[bytes]]:
+        """Each vehicle's HEARTBEAT now, time not advanced: what a lockstep world sends while it holds
+        a slot, as an autopilot beats at 1 Hz whatever its simulation does (a runtime takes a link
+        silent for `link_timeout_s` for lost; a ground station shows the vehicle gone)."""
+        beat = {
+            u: telemetry.message(self.mav, u, "HEARTBEAT", self.now_s, self.pos[u], 0.0, 0.0, -1, 0.0)
+            for u in range(self.model.n_uav)
+        }
+        return {u: [self.mav._pack(u, msg)] for u, msg in beat.items()}
 
     def snapshot(self) -> dict[int, list[bytes]]:
         """What a vehicle hears at a slot boundary (beacons, energy, telemetry), for the current

@@ -61,6 +61,8 @@ MAV_IN_MAXLEN = 4096
 """mav/in holds at most this many samples and bytes while the loop is busy (then the oldest go)."""
 STATUS_MAX_SAMPLE_BYTES = 16 * 1024
 STATUS_PER_TICK = 64
+HELD_HEARTBEAT_S = 1.0
+"""Wall seconds between the vehicles' heartbeats while a lockstep slot waits (ArduPilot beats at 1 Hz)."""
 """Runtime status samples read per clock tick (the rest wait for the next tick)."""
 GCS_DATAGRAMS_PER_PASS = 64
 
@@ -257,12 +259,13 @@ class WorldServer:
         """To the episode's (or duration's) end or `stop`: serve input, save, and run the next
         sub-step when the clock lets it, paced by the clock and by real autopilots."""
         world, stop = self.world, self.stop
-        self._last_report_s = time.monotonic()
+        self._last_report_s = self._beat_wall = time.monotonic()
         while not stop.is_set() and world.now_s < self.end_s - 1e-9 and not world.done:
             self._serve_incoming(time.monotonic() + self.clock.budget_s)
             self._save()
             self._report_bad_input()
             if self.clock.hold(world, self.expected, self._replanning):
+                self._beat_while_held()
                 self.out.flush()
                 time.sleep(0.0005)
                 continue
@@ -271,8 +274,16 @@ class WorldServer:
             self._wait_for_autopilots()
         self._save()
 
+    def _beat_while_held(self) -> None:
+        """The vehicles' heartbeats at 1 Hz of wall time while the lockstep clock holds a slot."""
+        now = time.monotonic()
+        if now - self._beat_wall >= HELD_HEARTBEAT_S:
+            self._beat_wall = now
+            self._queue(self.world.heartbeats())
+
     def _step(self) -> None:
         """One sub-step: its frames go out, after the clock tick when a slot starts."""
+        self._beat_wall = time.monotonic()
         self._queue(self.world.step())
         self.out.commit()
         if self.world.substep == 0:

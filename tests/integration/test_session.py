@@ -555,6 +555,51 @@ def test_a_lockstep_session_that_loses_a_uav_re_plans_as_evaluate_does(tmp_path)
     assert digests["1"] == digests["3"] != digests["2"]
 
 
+def test_a_runtime_killed_after_a_re_plan_and_started_again_flies_the_fleets_new_tour(tmp_path):
+    """After a loss the survivors fly a re-planned tour. One survivor's runtime process is killed
+    then and started again from the launcher's config for it: it takes the tour up from its state
+    file (the launcher gives each fleet runtime one) and flies the tour its teammate flies, not the
+    plan file's, with no re-plan of its own; the episode's end removes the file. Its teammate's
+    link stays up while the world holds slots for the dead runtime: the vehicles beat at 1 Hz."""
+    from sil.session_dir import final_statuses
+
+    art = str(ROOT / "policies" / "fleet_mappo_tm.lbdpolicy")
+    overrides = [
+        "uav.count=3",
+        "uav.start_positions_m=[[2.0,0.0],[-2.0,0.0],[0.0,2.0]]",
+        "sensors.count=30",
+        "time.episode_slots=200",
+        "events.uav_lost=[[1,60]]",
+    ]
+    sets = [a for o in overrides for a in ("--set", o)]
+    run, again_log = tmp_path / "run", tmp_path / "runtime-3-again.jsonl"
+    state = run / "runtime-3.state.json"
+    with Procs(tmp_path) as procs:
+        args = ["launch", "--scenario", SCENARIO, *sets, "--policy", art, "--out", str(run), "--status-every", "0"]
+        p = procs.start("launch", [*args, "--clock", "lockstep", "--failsafe", "0", "--airborne"])
+        pids = wait_for(
+            lambda: (run / "pids.json").exists() and json.loads((run / "pids.json").read_text()), 60, "the launcher's pid file"
+        )
+        wait_for(lambda: state.exists() and len(decisions(run / "runtime-3.jsonl")) > 70, 240, "UAV 3's re-plan")
+        os.kill(pids["runtimes"]["3"], signal.SIGKILL)
+        killed_at = decisions(run / "runtime-3.jsonl")[-1]["slot"]
+        again = procs.start(
+            "runtime-3-again", ["runtime", "--config", str(run / "runtime-3.config.json"), "--log", str(again_log)]
+        )
+        assert p.wait(300) == 0, (tmp_path / "launch.log").read_text()[-2000:]
+        assert again.wait(60) == 0, (tmp_path / "runtime-3-again.log").read_text()[-2000:]
+    summary = json.loads((run / "summary.json").read_text())
+    mate = summary["runtimes"]["1"]["runtime"]
+    restarted = final_statuses(tmp_path / "runtime-3-again.log")[3]["runtime"]
+    assert len(mate["replan_s"]) == 1 and mate["replan_failed"] == ""
+    # the world held slots for the dead runtime (lockstep_timeout_s each) and beat meanwhile: no link lost
+    assert summary["lockstep_timeouts"] >= 1 and summary["runtimes"]["1"]["link_losses"] == 0
+    assert restarted["resumed_tour"] and restarted["state_file_error"] == "" and restarted["replan_s"] == []
+    assert restarted["tour_digest"] == mate["tour_digest"]
+    assert decisions(again_log)[0]["slot"] > killed_at and decisions(again_log)[-1]["slot"] == 199
+    assert summary["dead_uavs"] == 0 and not state.exists()
+
+
 def test_a_lockstep_launch_from_the_ground_flies_what_evaluate_flies_with_the_takeoff_modelled(tmp_path):
     """From the ground every runtime arms, takes off and climbs to H; the launcher plans the fleet's
     tour for the slot they begin (ceil(H / 2.5 m/s) + 4 = 16 at H = 30 m) and a vehicle at H sooner

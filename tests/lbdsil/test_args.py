@@ -195,6 +195,12 @@ def test_world_and_runtime_flags_build_the_same_configs_as_code():
     assert r.scenario == ScenarioRef(PAPER) and not ScenarioRef("").given
     with pytest.raises(ValueError, match="sysid = 70: must lie in"):
         _parse(RuntimeProcessConfig, ["--policy", "heuristic:cycle", "--sysid", "70"])
+    # the state file: one per vehicle of a process, in a directory that exists
+    base = ["--policy", "heuristic:tour-targets", "--sysid", "1", "--scenario", PAPER]
+    r = _parse(RuntimeProcessConfig, [*base, "--sysids", "1,2", "--state-file", "/tmp/uav{sysid}.json"])
+    assert [r.for_vehicle(k).state_file for k in r.vehicles()] == ["/tmp/uav1.json", "/tmp/uav2.json"]
+    with pytest.raises(ValueError, match=r"state_file = '/tmp/uav.json': with several sysids it needs '\{sysid\}'"):
+        _parse(RuntimeProcessConfig, [*base, "--sysids", "1,2", "--state-file", "/tmp/uav.json"])
     with pytest.raises(ValueError, match="scenario file not found: nowhere.toml"):
         _parse(WorldProcessConfig, ["--scenario", "nowhere.toml"])
     assert field_docs(WorldConfig)["gps_noise_m"].startswith("Std of the Gaussian noise")

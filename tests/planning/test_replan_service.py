@@ -152,3 +152,43 @@ def test_a_request_ahead_is_planned_from_the_flight_ahead_with_the_ages_uncollec
     assert reply.error == "" and reply.key == 1
     np.testing.assert_array_equal(reply.tour.tour_pos, want.tour_pos)
     np.testing.assert_array_equal(reply.tour.entries, want.entries)
+
+
+# a stand-in service: answers every request at once, except key 0, which it never answers
+_STALLING_SERVICE = """
+import sys, time
+from fleet_brain.replan_frames import Reply, read_frame, write_frame
+inp, out = sys.stdin.buffer, sys.stdout.buffer
+read_frame(inp)  # the mission
+while (req := read_frame(inp)) is not None:
+    if req.key == 0:
+        time.sleep(600)
+    write_frame(out, Reply(req.key, None, f"answered {req.key}"))
+    out.flush()
+"""
+
+
+def test_a_request_that_supersedes_a_busy_one_stops_its_child_and_is_answered_by_a_new_one():
+    """A second loss while the child still plans for the first: the child is stopped (its reply
+    would be dropped anyway) and a new one answers the new request, not after the old one."""
+    from policy_runtime.replan_helper import ReplanHelper, wait_for_reply
+
+    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
+    model = WorldModel.from_scenario(sc)
+    S = model.n_sensor
+    state = (model.sensor_layout(), np.zeros((2, 2)), np.full(2, 1e4), np.zeros(S), np.ones(S, dtype=bool), 100)
+    helper = ReplanHelper(model, TEACHER_TARGETS, command=(sys.executable, "-c", _STALLING_SERVICE))
+    try:
+        helper.request(0, *state)
+        first = helper._proc
+        assert wait_for_reply(helper, 0, 1.0) == (None, "no reply within 1 s")  # busy for good
+        helper.request(1, *state[:1], np.zeros((1, 2)), np.full(1, 1e4), *state[3:])
+        assert wait_for_reply(helper, 1, 60.0) == (None, "answered 1")
+        assert first.poll() is not None and helper._proc is not first
+        assert (helper.started, helper.superseded) == (2, 1) and helper.reply(0) is None  # the old one: never
+        # an answered request is no reason to stop the child
+        helper.request(2, *state)
+        assert wait_for_reply(helper, 2, 60.0) == (None, "answered 2") and (helper.started, helper.superseded) == (2, 1)
+    finally:
+        helper.close()
+    assert first.poll() is not None

@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import json
 import sys
 import time
 
@@ -541,6 +542,8 @@ def test_a_fleet_runtime_without_plan_or_planner_says_what_it_needs():
         FleetBrain(None, sc)
     with pytest.raises(ValueError, match="no plan for this mission"):
         runtime_of(None, sc, 0, EXACT)
+    with pytest.raises(ValueError, match="state file '/nowhere/s.json': its directory does not exist"):
+        FleetBrain(None, sc, planner=SearchPlanner(), state_file="/nowhere/s.json")
 
 
 def test_a_re_plan_that_would_come_after_the_end_is_not_asked_for():
@@ -555,3 +558,100 @@ def test_a_re_plan_that_would_come_after_the_end_is_not_asked_for():
         assert rt.brain.helper.started == 0 and "after the episode's end" in rt.brain.replan_failed
     finally:
         rt.close()
+
+
+def test_a_runtime_process_restarted_after_a_re_plan_flies_the_re_planned_tour_from_its_state_file(tmp_path):
+    """The state file keeps the tour the fleet took after a loss: a new process of the runtime (its
+    supervisor restarted it) takes it up, and decides what the runtime that went on decides, with
+    no re-plan of its own. A new mission (a slot before the loss) and the episode's end remove the
+    file; another mission's file is not taken; a broken one is reported and the plan's tour flown."""
+    from policy_runtime import tour_memory
+
+    sc = make_scenario(*SMALL)
+    state = tmp_path / "uav1.state.json"
+    rt = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
+    rt.clock_speed = 0.0  # lockstep: the loss's slot takes the tour
+    restarted = []
+    try:
+        pos = rt.model.start_pos_m.copy()
+        loss, cmd = _lose_teammate(rt, pos)
+        cmds = [cmd]
+        _until(lambda: cmds[-1].kind != "wait", rt, lambda: cmds.append(rt.decide(float(loss), loss)))
+        assert rt.brain.driver.replanned == 1 and state.is_file() and not rt.brain.resumed
+        mission = tour_memory.mission_digest(sc, rt.brain.mission_tour())
+        rec = tour_memory.load(state, mission, rt.model.n_sensor, rt.model.n_uav)
+        assert rec.slot == loss and list(rec.alive) == [True, True, False]
+        np.testing.assert_array_equal(rec.tour.tour_pos, rt.brain.driver.tour_pos[0])
+        np.testing.assert_array_equal(rec.tour.entries, rt.brain.driver.entry_sensor[0])
+        np.testing.assert_array_equal(rec.pos_m, pos)
+        assert tour_memory.load(state, "0" * 16, rt.model.n_sensor, rt.model.n_uav) is None  # another mission's
+
+        new = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
+        restarted.append(new)
+        new.clock_speed = 0.0
+        for r in (rt, new):
+            _feed(r, float(loss + 1), pos, silent=(2,))
+        went_on, came_back = rt.decide(float(loss + 1), loss + 1), new.decide(float(loss + 1), loss + 1)
+        assert new.brain.resumed and new.brain.status()["resumed_tour"] and new.brain.tour_digest() == rt.brain.tour_digest()
+        assert (came_back.kind, came_back.action) == (went_on.kind, went_on.action)
+        np.testing.assert_array_equal(came_back.target_m, went_on.target_m)
+        assert new.brain.helper.started == 0 and new.brain.driver.replanned == 0  # no re-plan of its own
+        # without the file, a restarted process flies the plan's tour among teammates on another
+        plain = fleet_policy_runtime(None, sc, 0, EXACT)
+        restarted.append(plain)
+        _feed(plain, float(loss + 1), pos, silent=(2,))
+        plain.decide(float(loss + 1), loss + 1)
+        assert plain.brain.tour_digest() != rt.brain.tour_digest()
+
+        # a broken file: said, counted, and the plan's tour flown
+        state.write_text(json.dumps({"format": 1, "kind": "fleet_replan", "mission": mission, "slot": "x"}))
+        broken = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
+        restarted.append(broken)
+        _feed(broken, float(loss + 1), pos, silent=(2,))
+        broken.decide(float(loss + 1), loss + 1)
+        assert "slot" in broken.brain.state_file_error and broken.counters["state_file_errors"] == 1
+        assert not broken.brain.resumed and broken.brain.tour_digest() == plain.brain.tour_digest()
+
+        # a new mission removes it; so does the end of the episode
+        tour_memory.save(state, mission, rec)
+        fresh = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
+        restarted.append(fresh)
+        _feed(fresh, 0.0, pos)
+        fresh.decide(0.0, 0)
+        assert not state.exists() and not fresh.brain.resumed
+        tour_memory.save(state, mission, rec)
+        rt.end_mission()
+        assert not state.exists() and rt.brain._replanned is None
+    finally:
+        for r in (rt, *restarted):
+            r.close()
+
+
+def test_a_state_file_with_bad_content_is_refused_by_name(tmp_path):
+    from policy_runtime import tour_memory
+
+    path = tmp_path / "s.json"
+    assert tour_memory.load(path, "m", 5, 2) is None  # none yet
+    good = {"format": 1, "kind": "fleet_replan", "mission": "m", "slot": 4, "alive": [True, False], "pos_m": [[0, 0], [1, 1]]}
+    tour = {"source": "", "length_m": 10.0, "tour_pos": [0.0, 0.2, 0.4, 0.6, 0.8], "goal_m": [[0, 0]] * 5, "entries": [0, 2]}
+    tour.update(via_m=None, via_from=None, entry_via_m=None)
+    cases = [
+        ("not json", "not a state file"),
+        ({**good, "kind": "fleet_tour"}, "not a state file of format 1"),
+        ({**good, "slot": -1, "tour": tour}, "slot = -1"),
+        ({**good, "alive": [True], "tour": tour}, "alive must be 2 booleans"),
+        ({**good, "pos_m": [[0, "x"], [1, 1]], "tour": tour}, "pos_m is not numeric"),
+        ({**good, "pos_m": [[0, float("nan")], [1, 1]], "tour": tour}, "finite"),
+        ({**good, "tour": {**tour, "entries": [0, 9]}}, "tour.entries must be sensor indices"),
+        ({**good}, "tour.tour_pos is missing"),
+    ]
+    for doc, why in cases:
+        path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+        with pytest.raises(ValueError, match=why):
+            tour_memory.load(path, "m", 5, 2)
+    path.write_text(json.dumps({**good, "tour": tour}))
+    rec = tour_memory.load(path, "m", 5, 2)
+    assert rec.slot == 4 and list(rec.alive) == [True, False] and list(rec.tour.entries) == [0, 2]
+    path.write_bytes(b" " * (tour_memory.MAX_BYTES + 1))
+    with pytest.raises(ValueError, match="more than a state file's"):
+        tour_memory.load(path, "m", 5, 2)

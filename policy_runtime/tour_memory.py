@@ -1,0 +1,107 @@
+"""The fleet's re-planned tour on disk, for a runtime process restarted mid-mission.
+
+After a loss the survivors fly a tour re-planned from the state of the loss (`FleetBrain`). A
+runtime that reconnects keeps it in memory; a runtime whose process is restarted (by its supervisor,
+after a crash) would take up its plan file's tour, which its teammates no longer fly, and fly it
+among them. With `--state-file` the runtime writes down the tour it took, the slot it took it at
+and where each UAV stood then. A restarted runtime takes it up instead of the plan's if it is this
+mission's (the same scenario and mission tour) and the slot it resumes at is not before it; a slot
+before it (a new mission) or the episode's end removes the file.
+
+The file is JSON: format 1, kind "fleet_replan", `mission` (`mission_digest`), `slot`, `alive` (U
+booleans: the fleet it was planned for), `pos_m` (U x [x, y]) and `tour` (as in a plan file, with
+every UAV's entry). It is written under a temporary name and renamed over the old one, so a crash
+while writing leaves the last whole file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fleet_brain.driver import FleetTour
+from fleet_brain.plan_file import tour_from_dict, tour_to_dict
+from world_model import Scenario
+from world_model.interface import scenario_digest
+
+FORMAT = 1
+KIND = "fleet_replan"
+MAX_BYTES = 4 << 20
+"""A state file larger than this is refused unread (a tour of 1000 sensors takes ~0.2 MB)."""
+
+
+@dataclass(frozen=True)
+class ReplannedTour:
+    """The tour the fleet flies since `slot`, with the entries of all U UAVs."""
+
+    slot: int
+    alive: np.ndarray  # (U,) the UAVs it was planned for
+    pos_m: np.ndarray  # (U, 2) where each UAV stood when it was taken: where its way onto it begins
+    tour: FleetTour
+
+
+def mission_digest(scenario: Scenario, tour: FleetTour) -> str:
+    """16 hex digits naming the mission: its scenario and the tour it was planned with."""
+    h = hashlib.sha256(scenario_digest(scenario).encode())
+    h.update(np.ascontiguousarray(tour.tour_pos, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(tour.entries, dtype=np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def save(path: str | Path, mission: str, rec: ReplannedTour) -> None:
+    """Write `rec` for `mission` (OSError if it cannot be written)."""
+    path = Path(path)
+    doc = {
+        "format": FORMAT,
+        "kind": KIND,
+        "mission": mission,
+        "slot": int(rec.slot),
+        "alive": [bool(a) for a in rec.alive],
+        "pos_m": [[float(x), float(y)] for x, y in rec.pos_m],
+        "tour": tour_to_dict(rec.tour),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def load(path: str | Path, mission: str, n_sensor: int, n_uav: int) -> ReplannedTour | None:
+    """The record at `path` if it is `mission`'s; None if there is none or it is another mission's;
+    ValueError naming the file and what is wrong with it."""
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_BYTES:
+            raise ValueError(f"{path}: {path.stat().st_size} bytes, more than a state file's {MAX_BYTES}")
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a state file ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("kind") != KIND or doc.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a state file of format {FORMAT} (kind {KIND!r})")
+    if doc.get("mission") != mission:
+        return None
+    slot = doc.get("slot")
+    if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0:
+        raise ValueError(f"{path}: slot = {slot!r}: must be an integer >= 0")
+    alive = doc.get("alive")
+    if not (isinstance(alive, list) and len(alive) == n_uav and all(isinstance(a, bool) for a in alive)):
+        raise ValueError(f"{path}: alive must be {n_uav} booleans")
+    try:
+        pos = np.asarray(doc.get("pos_m"), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: pos_m is not numeric") from None
+    if pos.shape != (n_uav, 2) or not np.isfinite(pos).all():
+        raise ValueError(f"{path}: pos_m must be {n_uav} finite [x, y] points")
+    tour = tour_from_dict(doc.get("tour") or {}, n_sensor, n_uav, what=str(path))
+    return ReplannedTour(slot, np.array(alive, dtype=bool), pos, tour)
+
+
+def forget(path: str | Path) -> None:
+    """Remove the record (nothing if there is none)."""
+    Path(path).unlink(missing_ok=True)
