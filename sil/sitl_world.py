@@ -5,8 +5,12 @@ with wind); the world keeps what ArduPilot does not model, through the same `adv
 batched env: the LBD beams and charging (eq. 2), the energy ledger (eq. 4 at the vehicle's airspeed:
 its ground velocity minus the mean wind), the IoT sensors, collection and AoI, separation and the
 metrics. Each slot the ledger's charge goes to ArduPilot's simulated battery (SIM_BATT_VOLTAGE),
-so ArduPilot's own battery failsafe acts on it; a UAV whose ledger reaches zero has its motors
-stopped (forced disarm).
+so ArduPilot's own battery failsafe acts on it; a UAV whose ledger reaches zero, or that the
+scenario's events take out (`events.uav_lost`), has its motors stopped (forced disarm), and the
+world answers for it from then on: commands that would fly it again (arming, modes, NAV_* and DO_*,
+MISSION_START) are refused with COMMAND_ACK FAILED, position targets and SET_MODE dropped, all
+counted (`commands_refused_down`). The other events (sensors failing or appearing, LBD outages)
+are the world's own and play as in the emulated world.
 
 The relay, per vehicle: ArduPilot's frames go to the runtimes re-stamped with the world's mission
 clock (time_boot_ms: one time base per stream, whatever each SITL's boot time), positions moved
@@ -107,11 +111,6 @@ class SitlWorld(World):
     ready to arm; `close()` stops them. `speedup`: the session clock's factor (SITL runs at it)."""
 
     def __init__(self, scenario: Scenario, cfg: WorldConfig, backend: ArduCopterConfig, speedup: float, workdir: Path):
-        if scenario.events.enabled:
-            raise ValueError(
-                "events.*: a session of real ArduCopters does not play the scenario's events yet; "
-                "fly them with the emulated autopilot or in the env"
-            )
         super().__init__(scenario, cfg, airborne=False)
         self.backend = backend.validate()
         self.speedup, self.workdir = speedup, Path(workdir)
@@ -126,7 +125,8 @@ class SitlWorld(World):
         self.vel_en = np.zeros((n, 2))
         self.failsafe_events: list[list[dict]] = [[] for _ in range(n)]
         self.superseded_fixes = [0] * n  # older LOCAL_POSITION_NED of a sub-step, not relayed
-        self.stopped = np.zeros(n, bool)  # motors stopped by the world (ledger empty)
+        self.stopped = np.zeros(n, bool)  # motors stopped by the world (ledger empty, or lost)
+        self.refused_down = [0] * n  # frames that would have flown a stopped vehicle again
         self._fwd: dict[tuple[int, int], object] = {}
         self._pending: list[list] = [[] for _ in range(n)]
         self.guided_target: list[tuple[float, float, float] | None] = [None] * n  # (x north, y east, z down), session frame
@@ -238,12 +238,20 @@ class SitlWorld(World):
         link.stats.bad_frames += bad
         if link.verifier is not None:
             link.stats.take_rejections(link.verifier.rejected)
+        replies = []
         for msg in msgs:
             link.stats.received += 1
             if getattr(msg, "target_system", None) not in (None, 0, u + 1):
                 link.stats.foreign += 1
                 continue
             t = msg.get_type()
+            if self.stopped[u] and _flies(m, msg):  # down for good: the world answers for it
+                self.refused_down[u] += 1
+                if t in ("COMMAND_LONG", "COMMAND_INT"):
+                    replies.append(
+                        self.mav._ack(u, msg.command, m.MAV_RESULT_FAILED, msg.get_srcSystem(), msg.get_srcComponent())
+                    )
+                continue
             if t.startswith("SET_POSITION_TARGET_"):
                 self.mav.last_target_ms[u] = msg.time_boot_ms
             if t == "SET_POSITION_TARGET_LOCAL_NED" and msg.coordinate_frame == m.MAV_FRAME_LOCAL_NED:
@@ -254,7 +262,7 @@ class SitlWorld(World):
                 sv.send(self._forward_pack(msg))
             else:
                 sv.send(bytes(msg.get_msgbuf()))
-        return []
+        return replies
 
     def _forward_pack(self, msg) -> bytes:
         """A changed frame re-encoded as its sender's (same ids and sequence number; unsigned: the
@@ -311,7 +319,12 @@ class SitlWorld(World):
                 if was_alive[u] and not self.state.uav_alive[0, u] and not self.stopped[u]:
                     self.stopped[u] = True
                     sv.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM)
-                    text = "battery empty (energy ledger): motors stopped"
+                    lost = bool(self.state.uav_lost[0, u])
+                    text = (
+                        "vehicle lost (scenario event): motors stopped"
+                        if lost
+                        else "battery empty (energy ledger): motors stopped"
+                    )
                     self.events.append((u, text))
                     out[u].append(self.mav.statustext(u, text, m.MAV_SEVERITY_CRITICAL))
                 elif not self.stopped[u]:
@@ -401,6 +414,7 @@ class SitlWorld(World):
                     "fixes_superseded": self.superseded_fixes[u],
                     "sitl_time_factor": round(factor, 3),
                     "motors_stopped_by_ledger": bool(self.stopped[u]),
+                    "commands_refused_down": self.refused_down[u],
                     "last_statustext": list(sv.texts)[-5:],
                 }
             )
@@ -416,3 +430,16 @@ class SitlWorld(World):
 
 def _text(value) -> str:
     return value if isinstance(value, str) else bytes(value).decode(errors="replace").rstrip("\0")
+
+
+def _flies(m, msg) -> bool:
+    """Whether a frame would make a vehicle fly (arm, change mode, take off, move): what a stopped
+    vehicle is refused. Disarming, requests and parameters pass."""
+    t = msg.get_type()
+    if t.startswith("SET_POSITION_TARGET_") or t == "SET_MODE":
+        return True
+    if t not in ("COMMAND_LONG", "COMMAND_INT"):
+        return False
+    if msg.command == m.MAV_CMD_COMPONENT_ARM_DISARM:
+        return msg.param1 != 0
+    return msg.command < 300 or msg.command == m.MAV_CMD_MISSION_START  # NAV_*, CONDITION_*, DO_*, PREFLIGHT_*

@@ -94,6 +94,28 @@ def test_launch_flies_the_fleet_policy_on_real_arducopters(tmp_path, binary):
     assert not sitl_pids(run)  # every SITL stopped with the world
 
 
+def test_a_uav_lost_on_real_arducopters_is_stopped_for_good_and_its_teammate_flies_on(tmp_path, binary):
+    """The scenario's loss on a real ArduCopter: the world stops its motors (forced disarm) and
+    answers for it from then on, so its runtime's attempts to fly it again are refused; its
+    teammate's runtime sees it leave the fleet and goes on alone."""
+    run = tmp_path / "run"
+    with Procs(tmp_path) as procs:
+        p = launch_two(procs, run, binary, "--duration", "90", "--set", "events.uav_lost=[[1,60]]")
+        assert p.wait(240) == 0, (tmp_path / "launch.log").read_text()[-3000:]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["lost_uavs"] == 1 and summary["dead_uavs"] == 0 and summary["slots"] == 90
+    lost, mate = summary["arducopter"]["vehicles"][1], summary["arducopter"]["vehicles"][0]
+    assert lost["motors_stopped_by_ledger"] and not lost["armed"] and not mate["motors_stopped_by_ledger"] and mate["armed"]
+    texts = [e["text"] for e in summary["events"] if e["sysid"] == 2]
+    assert "vehicle lost (scenario event): motors stopped" in texts, summary["events"]
+    assert lost["commands_refused_down"] > 0  # its runtime kept asking (GUIDED, arm, targets)
+    assert summary["runtimes"]["1"]["runtime"]["respaced"] == 1  # the survivor's replica saw it go
+    path = np.array(json.loads((run / "world.json").read_text())["trajectory_m"])
+    assert np.ptp(path[62:, 1], axis=0).max() < 1e-9  # the lost one stays where it went down
+    assert np.hypot(*(path[-1, 0] - path[62, 0])) > 20  # its teammate flies on
+    assert not sitl_pids(run)
+
+
 def test_a_launcher_killed_by_sigkill_leaves_no_sitl_behind(tmp_path, binary):
     run = tmp_path / "run"
     with Procs(tmp_path) as procs:
