@@ -125,7 +125,7 @@ def tour_from_dict(d: dict, n_sensor: int, n_uav: int, what: str = "plan") -> Fl
             )
         if not np.isfinite(a).all():
             raise ValueError(f"{what}: tour.{key} holds a value that is not finite")
-        if dtype is np.int64 and not np.array_equal(a, np.round(a)):
+        if dtype is np.int64 and not (np.array_equal(a, np.round(a)) and np.all(np.abs(a) < 2**53)):
             raise ValueError(f"{what}: tour.{key} must hold integers (sensor indices)")
         return a.astype(dtype)
 

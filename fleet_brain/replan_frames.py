@@ -15,6 +15,7 @@ import numpy as np
 from world_model import WorldModel
 
 from .driver import FleetDriver, FleetTour
+from .plan_file import tour_from_dict, tour_to_dict
 from .targets import TargetConfig
 
 MAX_FRAME_BYTES = 64 << 20
@@ -94,3 +95,16 @@ def read_frame(inp: IO[bytes]) -> object | None:
     if len(data) != n:
         raise ValueError(f"re-plan frame: {len(data)} of {n} bytes")
     return pickle.loads(data)
+
+
+def tour_problem(tour: object, n_sensor: int, n_uav: int) -> str:
+    """What makes a reply's tour unfit for a driver of `n_sensor` sensors and `n_uav` survivors ("" =
+    nothing): the plan file's checks (`fleet_brain.plan_file.tour_from_dict`: shapes, finite values,
+    sensor indices), so a faulty child cannot hand the runtime a tour that breaks it."""
+    if not isinstance(tour, FleetTour):
+        return f"a {type(tour).__name__} is no FleetTour"
+    try:
+        tour_from_dict(tour_to_dict(tour), n_sensor, n_uav, what="re-planned tour")
+    except (ValueError, TypeError, OverflowError) as exc:
+        return str(exc)
+    return ""

@@ -295,8 +295,8 @@ class FleetBrain:
         inputs = (self.rt.fleet_pos, self.rt.fleet_energy, self.rt.fleet_alive, np.array([slot]), self.layout_m, age, ok)
         if self.helper is not None and self._await_replan(slot, inputs):
             return Command(slot, "wait", None, self.scenario.uav.altitude_m, None, "re-planning")
+        self._take_late_replan(inputs)  # (before the step: the tour is planned for this slot's state)
         moves = self.driver.step(*inputs)
-        self._take_late_replan(inputs)
         self._resync_teammates()
         action = int(moves[0, self.uav])
         here = self.rt.fleet_pos[:, self.uav : self.uav + 1]
@@ -392,9 +392,10 @@ class FleetBrain:
     def _replanned_tour(self, model, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left) -> FleetTour | None:
         """The driver's `Replanner`: the tour the helper planned for this step's loss, if it came."""
         tour, self._ready = self._ready, None
-        if tour is not None and len(tour.entries) == len(pos_m):  # (the driver refuses any other)
-            alive = np.asarray(self.rt.fleet_alive[0], dtype=bool)
-            self._remember(self.model.scenario.time.episode_slots - int(slots_left), tour, alive)
+        if tour is None or len(tour.entries) != len(pos_m):  # (the driver would refuse it: re-space)
+            return None
+        alive = np.asarray(self.rt.fleet_alive[0], dtype=bool)
+        self._remember(self.model.scenario.time.episode_slots - int(slots_left), tour, alive)
         return tour
 
     def _remember(self, slot: int, tour: FleetTour, alive: np.ndarray) -> None:
@@ -453,8 +454,12 @@ class FleetBrain:
                 self._state_trouble(f"state file not removed: {exc}")
 
     def end_mission(self) -> None:
-        """The episode is over: the next one starts on the mission's tour."""
+        """The episode is over: the next one starts on the mission's tour, and a re-plan still
+        running is of no use (its child, ~1 GB and a core, is stopped)."""
         self._forget_replan()
+        self._pending = None
+        if self.helper is not None:
+            self.helper.close()
 
     def close(self) -> None:
         if self.helper is not None:

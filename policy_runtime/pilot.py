@@ -349,10 +349,6 @@ class Pilot:
         now = time.monotonic()
         self._heartbeat(now)
         self._request_streams(now)
-        if self.rt.lockstep and self.rt.replanning and self.v.last_heartbeat_s is not None:
-            # a lockstep world sends nothing while it waits for this runtime's re-plan: the link's
-            # silence is that wait, counted from its end
-            self.v.last_heartbeat_s = now
         cmd, event = self.mission.step(self.v, now)
         if event == Event.LINK_LOST:
             self.counters["link_losses"] += 1

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from fleet_brain.driver import FleetTour
-from fleet_brain.replan_frames import Mission, Reply, Request, read_frame, write_frame
+from fleet_brain.replan_frames import Mission, Reply, Request, read_frame, tour_problem, write_frame
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +39,7 @@ class ReplanHelper:
         self._lock = threading.Lock()
         self._replies: dict[int, tuple[FleetTour | None, str]] = {}
         self._open: dict[int, subprocess.Popen] = {}  # the request not answered yet -> the child asked
+        self._survivors: dict[int, int] = {}  # request -> how many UAVs its tour must have entries for
         self.started = 0  # children started
         self.superseded = 0  # children stopped busy with a request a newer one replaced
         self.seconds: list[float] = []  # wall time of each re-plan, as the child measured it
@@ -61,6 +62,7 @@ class ReplanHelper:
             busy = bool(self._open)
             self._open.clear()
             self._replies.clear()
+            self._survivors = {key: len(req.pos_m)}
         if busy and self._proc is not None:  # planning for a fleet that is no more: start afresh
             self._stop(self._proc, kill=True)
             self._proc = None
@@ -77,9 +79,13 @@ class ReplanHelper:
             return self._replies.pop(key, None)
 
     def close(self) -> None:
+        """Stop the child: at once if it is busy (it reads its input only between requests), else by
+        ending its input. The next request starts a new one."""
         proc, self._proc = self._proc, None
+        with self._lock:
+            busy = bool(self._open)
         if proc is not None:
-            self._stop(proc, kill=False)
+            self._stop(proc, kill=busy)
 
     @staticmethod
     def _stop(proc: subprocess.Popen, kill: bool) -> None:
@@ -92,6 +98,11 @@ class ReplanHelper:
         except (OSError, subprocess.TimeoutExpired):
             proc.kill()
             proc.wait(timeout=5.0)
+        try:
+            if proc.stdin is not None:
+                proc.stdin.close()  # (its output is the reader thread's, which closes it at its end)
+        except OSError:
+            pass
 
     def _send(self, req) -> None:
         proc = self._proc
@@ -113,17 +124,21 @@ class ReplanHelper:
             while (rep := read_frame(proc.stdout)) is not None:
                 if not isinstance(rep, Reply):
                     raise ValueError(f"a {type(rep).__name__} is no Reply")
+                unfit = "" if rep.tour is None else tour_problem(rep.tour, self.model.n_sensor, self._survivors.get(rep.key, -1))
                 with self._lock:
                     if self._open.get(rep.key) is proc:
                         del self._open[rep.key]
-                        self._replies[rep.key] = (rep.tour, rep.error)
+                        self._replies[rep.key] = (
+                            (None, f"the re-plan helper's tour is unusable: {unfit}") if unfit else (rep.tour, rep.error)
+                        )
                         self.seconds.append(rep.seconds)
-                        if rep.tour is not None:
+                        if rep.tour is not None and not unfit:
                             self.last_peak_s = rep.flown_peak_s
         except Exception as exc:  # a reply that does not parse: this child is no use any more
             why = f"the re-plan helper's reply did not parse: {exc}"
             log.warning(why)
             proc.kill()
+        proc.stdout.close()
         self._fail(proc, f"{why} (code {proc.wait()})")
 
     def _fail(self, proc: subprocess.Popen | None, why: str) -> None:

@@ -65,8 +65,15 @@ def save(path: str | Path, mission: str, rec: ReplannedTour) -> None:
         "pos_m": [[float(x), float(y)] for x, y in rec.pos_m],
         "tour": tour_to_dict(rec.tour),
     }
+    try:
+        text = json.dumps(doc, allow_nan=False)
+    except ValueError as exc:  # (a NaN or infinity in the tour or the positions)
+        raise ValueError(f"{path}: the tour or the positions hold a value that is not finite ({exc})") from None
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, allow_nan=False))
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())  # on disk before it replaces the last whole file (a companion loses power)
     os.replace(tmp, path)
 
 
@@ -74,14 +81,25 @@ def load(path: str | Path, mission: str, n_sensor: int, n_uav: int) -> Replanned
     """The record at `path` if it is `mission`'s; None if there is none or it is another mission's;
     ValueError naming the file and what is wrong with it."""
     path = Path(path)
-    try:
-        if path.stat().st_size > MAX_BYTES:
-            raise ValueError(f"{path}: {path.stat().st_size} bytes, more than a state file's {MAX_BYTES}")
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
+    if not path.exists():
         return None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a state file ({exc})") from None
+    if not path.is_file():
+        raise ValueError(f"{path}: not a regular file")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_BYTES + 1)  # (a size that changes under us is bounded too)
+        if len(data) > MAX_BYTES:
+            raise ValueError(f"more than a state file's {MAX_BYTES} bytes")
+        doc = json.loads(data.decode())
+    except (OSError, ValueError, RecursionError, MemoryError) as exc:  # (too deep, too long a number, not UTF-8)
+        raise ValueError(f"{path}: not a state file ({type(exc).__name__}: {exc})") from None
+    try:
+        return _record(path, doc, mission, n_sensor, n_uav)
+    except (TypeError, KeyError, IndexError, AttributeError, OverflowError, RecursionError) as exc:
+        raise ValueError(f"{path}: not a state file ({type(exc).__name__}: {exc})") from None
+
+
+def _record(path: Path, doc, mission: str, n_sensor: int, n_uav: int) -> ReplannedTour | None:
     if not isinstance(doc, dict) or doc.get("kind") != KIND or doc.get("format") != FORMAT:
         raise ValueError(f"{path}: not a state file of format {FORMAT} (kind {KIND!r})")
     if doc.get("mission") != mission:

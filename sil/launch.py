@@ -369,10 +369,10 @@ def _runtime(
     rc = replace(rc, resume_fraction=max(rc.resume_fraction, min(failsafe + 0.15, 0.95)))
     if cfg.policy in PLANNERS or flies_a_tour(cfg.spec):  # the mission's scenario, and its plan made once (`plan`)
         rc = replace(rc, scenario=cfg.scenario, plan=plan)
-    if flies_a_tour(cfg.spec):  # a runtime restarted into the session (`runtime --config`) takes up a re-planned tour
-        rc = replace(rc, state_file=str(out / "runtime-{sysid}.state.json"))
     elif cfg.scenario.overrides:
         rc = replace(rc, scenario=cfg.scenario, allow_scenario_change=True)
+    if flies_a_tour(cfg.spec):  # a runtime restarted into the session (`runtime --config`) takes up a re-planned tour
+        rc = replace(rc, state_file=str(out / "runtime-{sysid}.state.json"))
     return rc
 
 

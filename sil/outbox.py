@@ -78,6 +78,24 @@ class Outbox:
                 self.fleet_due.add(u)
                 self.fleet_sent_s[u] = sim_s
 
+    def beat(self, u: int, frame: bytes, sim_s: float) -> None:
+        """A frame of vehicle u sent while the clock holds (its heartbeat): recorded and bridged, and
+        on the link alone, after the fixed latency and in order, but never dropped or jittered: how
+        many go depends on wall time, and the impairments' random draws stay those of the slots, so
+        an impaired lockstep session replays the same."""
+        self.tlog.write(sim_s, frame)
+        if self.gcs is not None:
+            self.gcs.send(frame)
+        key = self.link.cfg.vehicle_out(u + 1)
+        if self.latency_s or self.jitter_s:
+            release = time.monotonic() + self.latency_s
+            if self.fifo:
+                release = self.last_release[key] = max(release, self.last_release.get(key, 0.0))
+            heapq.heappush(self.delayed, (release, self.seq, key, frame, 1))
+            self.seq += 1
+        else:
+            self._publish(key, frame, 1)
+
     def commit(self) -> None:
         """Turn what each vehicle queued into one sample (and a fleet-state sample when one is due),
         sent now or after the configured delay."""

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import os
 import sys
 import tempfile
@@ -61,10 +62,13 @@ MAV_IN_MAXLEN = 4096
 """mav/in holds at most this many samples and bytes while the loop is busy (then the oldest go)."""
 STATUS_MAX_SAMPLE_BYTES = 16 * 1024
 STATUS_PER_TICK = 64
-HELD_HEARTBEAT_S = 1.0
-"""Wall seconds between the vehicles' heartbeats while a lockstep slot waits (ArduPilot beats at 1 Hz)."""
 """Runtime status samples read per clock tick (the rest wait for the next tick)."""
 GCS_DATAGRAMS_PER_PASS = 64
+HELD_HEARTBEAT_S = 1.0
+"""Wall seconds between the vehicles' heartbeats while a lockstep slot waits (ArduPilot beats at 1 Hz)."""
+REPLAN_CLAIM_FRESH_S = 2.0
+"""A runtime's claim to be re-planning counts while its status is this recent (it publishes one every
+0.25 s): the last status of a runtime that died re-planning, or stopped, holds no slot up."""
 
 
 def run(cfg: WorldProcessConfig, stop: threading.Event | None = None) -> dict:
@@ -129,6 +133,7 @@ class WorldServer:
         self.expected: list[int] = []
         """Vehicles whose runtime came: in lockstep from the ground, t = 0 waits for their takeoff."""
         self.runtime_status: dict[int, RuntimeReport] = {}  # sysid -> the runtime's latest report
+        self.runtime_heard: dict[int, float] = {}  # sysid -> monotonic wall time of that report
         self.target_delay_s: list[float] = []  # each slot's waypoint: wall time after the slot's tick
         self.budget_stops = 0  # passes that ended on their budget with samples still queued
         self.start_wall_s = 0.0
@@ -279,7 +284,9 @@ class WorldServer:
         now = time.monotonic()
         if now - self._beat_wall >= HELD_HEARTBEAT_S:
             self._beat_wall = now
-            self._queue(self.world.heartbeats())
+            for u, frames in self.world.heartbeats().items():
+                for frame in frames:
+                    self.out.beat(u, frame, self.world.now_s)
 
     def _step(self) -> None:
         """One sub-step: its frames go out, after the clock tick when a slot starts."""
@@ -319,7 +326,12 @@ class WorldServer:
         """Vehicles whose runtime's latest status says it is re-planning (the clock asks while a slot
         waits beyond lockstep_timeout_s; the status is otherwise read once per tick)."""
         self._read_runtime_status()
-        return frozenset(sysid - 1 for sysid, r in self.runtime_status.items() if r.replanning)
+        fresh = time.monotonic() - REPLAN_CLAIM_FRESH_S
+        return frozenset(
+            sysid - 1
+            for sysid, r in self.runtime_status.items()
+            if r.replanning and r.phase != "stopped" and self.runtime_heard.get(sysid, -math.inf) >= fresh
+        )
 
     def _read_runtime_status(self) -> None:
         for key, data in self.status_inbox.drain(max_items=STATUS_PER_TICK):
@@ -331,6 +343,7 @@ class WorldServer:
                 if not 1 <= named.sysid <= self.world.model.n_uav:  # the metrics carry this fleet's runtimes only
                     raise MessageError(f"runtime status: sysid {named.sysid} is no vehicle of this world")
                 self.runtime_status[named.sysid] = RuntimeReport.from_status(doc)
+                self.runtime_heard[named.sysid] = time.monotonic()
             except MessageError:
                 self.counters.bad_status += 1
                 log.debug("runtime status on %s refused", key, exc_info=True)

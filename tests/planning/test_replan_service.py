@@ -192,3 +192,39 @@ def test_a_request_that_supersedes_a_busy_one_stops_its_child_and_is_answered_by
     finally:
         helper.close()
     assert first.poll() is not None
+
+
+_BAD_TOUR_SERVICE = """
+import sys
+import numpy as np
+from fleet_brain.driver import FleetTour
+from fleet_brain.replan_frames import Reply, read_frame, write_frame
+inp, out = sys.stdin.buffer, sys.stdout.buffer
+S = read_frame(inp).model.n_sensor
+while (req := read_frame(inp)) is not None:
+    n = len(req.pos_m) + (1 if req.key == 0 else 0)  # key 0: an entry too many; key 1: a NaN goal
+    goal = np.zeros((S, 2))
+    goal[0, 0] = np.nan if req.key == 1 else 0.0
+    tour = FleetTour(np.linspace(0, 1, S, endpoint=False), 100.0, goal, np.arange(n))
+    write_frame(out, Reply(req.key, tour, "", 123.0))
+"""
+
+
+def test_a_tour_from_the_child_that_a_driver_could_not_fly_is_no_tour_and_says_why():
+    from policy_runtime.replan_helper import ReplanHelper, wait_for_reply
+
+    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
+    model = WorldModel.from_scenario(sc)
+    S = model.n_sensor
+    state = (model.sensor_layout(), np.zeros((2, 2)), np.full(2, 1e4), np.zeros(S), np.ones(S, dtype=bool), 100)
+    helper = ReplanHelper(model, TEACHER_TARGETS, command=(sys.executable, "-c", _BAD_TOUR_SERVICE))
+    try:
+        helper.request(0, *state)
+        tour, why = wait_for_reply(helper, 0, 60.0)
+        assert tour is None and "unusable" in why and "tour.entries has shape (3,), the mission needs (2,)" in why
+        helper.request(1, *state)
+        tour, why = wait_for_reply(helper, 1, 60.0)
+        assert tour is None and "tour.goal_m holds a value that is not finite" in why
+        assert np.isnan(helper.last_peak_s)  # nothing taken from it
+    finally:
+        helper.close()

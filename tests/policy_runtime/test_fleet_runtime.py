@@ -655,3 +655,47 @@ def test_a_state_file_with_bad_content_is_refused_by_name(tmp_path):
     path.write_bytes(b" " * (tour_memory.MAX_BYTES + 1))
     with pytest.raises(ValueError, match="more than a state file's"):
         tour_memory.load(path, "m", 5, 2)
+
+
+def test_a_mutated_state_file_is_taken_or_refused_by_name_never_raising_anything_else(tmp_path):
+    """Seeded mutations of a whole record (values swapped for others of any JSON type, bytes cut or
+    flipped, arrays nested deep): `load` gives a record, None, or a ValueError naming the file."""
+    from policy_runtime import tour_memory
+
+    path = tmp_path / "s.json"
+    tour = {"source": "", "length_m": 10.0, "tour_pos": [0.0, 0.2, 0.4, 0.6, 0.8], "goal_m": [[0, 0]] * 5, "entries": [0, 2]}
+    tour.update(via_m=[None, [[1.0, 2.0]], None, None, None], via_from=[-1, 0, -1, -1, -1], entry_via_m=None)
+    good = {"format": 1, "kind": "fleet_replan", "mission": "m", "slot": 4, "alive": [True, False], "pos_m": [[0, 0], [1, 1]]}
+    good["tour"] = tour
+    rng = np.random.default_rng(20261225)
+    values = [None, True, -1, 0, 2**70, 1e308, "x", [], {}, [[1, 2]], [None], [[[1]]], "NaN", -0.5, [1, 2, 3, 4, 5]]
+
+    def mutate(node):
+        if isinstance(node, dict) and node and rng.random() < 0.7:
+            k = list(node)[rng.integers(len(node))]
+            node[k] = mutate(node[k])
+        elif isinstance(node, list) and node and rng.random() < 0.7:
+            i = int(rng.integers(len(node)))
+            node[i] = mutate(node[i])
+        else:
+            return values[rng.integers(len(values))]
+        return node
+
+    outcomes = {"record": 0, "none": 0, "refused": 0}
+    for case in range(1500):
+        text = json.dumps(mutate(json.loads(json.dumps(good))))
+        if case % 5 == 0:  # bytes cut or flipped
+            data = bytearray(text.encode())
+            data[rng.integers(len(data))] ^= 1 << int(rng.integers(8))
+            text = data[: rng.integers(1, len(data) + 1)].decode(errors="replace")
+        if case % 97 == 0:
+            text = "[" * 50000
+        path.write_text(text)
+        try:
+            got = tour_memory.load(path, "m", 5, 2)
+        except ValueError as exc:
+            assert str(path) in str(exc)
+            outcomes["refused"] += 1
+        else:
+            outcomes["none" if got is None else "record"] += 1
+    assert all(outcomes.values()), outcomes  # each outcome came up
