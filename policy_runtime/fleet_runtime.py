@@ -99,6 +99,7 @@ class FleetBrain:
         self.state_file = state_file
         self._state_read = False  # the state file is read once, at this process's first decision
         self.resumed = False  # this process took up a re-planned tour from the state file (and flew it)
+        self._resume_loss: np.ndarray | None = None  # (U,) UAVs whose loss a former process was re-planning
         self.state_file_error = ""  # why the state file could not be read or written ("" = it could)
 
     def bind(self, rt: PolicyRuntime) -> None:
@@ -290,6 +291,10 @@ class FleetBrain:
                 # a UAV lost before and not heard from yet: heard again, the fleet re-spaces as its teammates did
                 self.driver.gone[0] = ~rec.alive & ~self.rt.fleet_alive[0]
             self._started = True
+        if self._resume_loss is not None:
+            if self.driver.alive_was is None:  # (U,) the fleet before that loss: its first step sees the loss
+                self.driver.alive_was = (self.rt.fleet_alive[0] | self._resume_loss)[None]
+            self._resume_loss = None
         if self.cfg.waypoints == "target":
             self._adopt_reported_targets(t_s)
         inputs = (self.rt.fleet_pos, self.rt.fleet_energy, self.rt.fleet_alive, np.array([slot]), self.layout_m, age, ok)
@@ -339,6 +344,8 @@ class FleetBrain:
             p = _PendingReplan(next(self._keys), slot, alive.copy(), time.monotonic(), slot + (ahead.slots if ahead else 0))
             self._pending = p
             helper.request(p.key, sensor_pos, pos, energy, age, ok, left, ahead=ahead)
+            assert self.driver.alive_was is not None  # (a loss is a change since the last step)
+            self._save(slot, self.driver.alive_was[0] & ~alive)  # a restart during the re-plan re-asks
         if not self.rt.lockstep:
             return False
         if p.reply is None:
@@ -384,9 +391,12 @@ class FleetBrain:
         self._pending = None
         if p.reply is None:
             self.replan_failed = f"no re-plan within {self.cfg.replan_timeout_s:g} s"
+            self._save()  # (the fleet re-spaces: no loss left to re-plan)
             return None
         tour, why = p.reply
         self.replan_failed = "" if tour is not None else why
+        if tour is None:
+            self._save()
         return tour
 
     def _replanned_tour(self, model, sensor_pos_m, pos_m, energy_j, age_s, sensor_ok, slots_left) -> FleetTour | None:
@@ -410,12 +420,17 @@ class FleetBrain:
             via[alive] = tour.entry_via_m
         full = replace(tour, entries=entries, entry_via_m=via)
         self._replanned = ReplannedTour(slot, np.array(alive, dtype=bool), self.rt.fleet_pos[0].copy(), full)
-        if self.state_file:
-            try:
-                tour_memory.save(self.state_file, self._mission(), self._replanned)
-                self.state_file_error = ""
-            except (OSError, ValueError) as exc:  # flying goes on; a restart would fly the plan's tour
-                self._state_trouble(f"state file not written: {exc}")
+        self._save()
+
+    def _save(self, pending_slot: int = -1, lost: np.ndarray | None = None) -> None:
+        """The state file: the re-planned tour (if any), and the loss being re-planned (if any)."""
+        if not self.state_file:
+            return
+        try:
+            tour_memory.save(self.state_file, self._mission(), tour_memory.FleetMemory(self._replanned, pending_slot, lost))
+            self.state_file_error = ""
+        except (OSError, ValueError) as exc:  # flying goes on; a restart would fly the plan's tour
+            self._state_trouble(f"state file not written: {exc}")
 
     def _mission(self) -> str:
         return tour_memory.mission_digest(self.scenario, self.mission_tour())
@@ -428,16 +443,20 @@ class FleetBrain:
             return
         self._state_read = True
         try:
-            rec = tour_memory.load(self.state_file, self._mission(), self.model.n_sensor, self.model.n_uav)
+            mem = tour_memory.load(self.state_file, self._mission(), self.model.n_sensor, self.model.n_uav)
         except ValueError as exc:  # a bad file is never fatal: the plan's tour is flown
             self._state_trouble(f"state file not read: {exc}")
             return
-        if rec is None or self._replanned is not None:
+        if mem is None or self._replanned is not None:
             return
-        if slot < rec.slot:
-            self._forget_replan()
-        else:
+        rec = mem.replanned
+        if (rec is not None and slot < rec.slot) or slot < mem.pending_slot:
+            self._forget_replan()  # a former mission's
+            return
+        if rec is not None:
             self._replanned, self.resumed = rec, True
+        if mem.pending_slot >= 0:  # a loss was being re-planned: the first step sees it again, and asks
+            self._resume_loss = mem.pending_lost
 
     def _state_trouble(self, why: str) -> None:
         self.state_file_error = why

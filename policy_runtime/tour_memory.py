@@ -6,12 +6,14 @@ after a crash) would take up its plan file's tour, which its teammates no longer
 among them. With `--state-file` the runtime writes down the tour it took, the slot it took it at
 and where each UAV stood then. A restarted runtime takes it up instead of the plan's if it is this
 mission's (the same scenario and mission tour) and the slot it resumes at is not before it; a slot
-before it (a new mission) or the episode's end removes the file.
+before it (a new mission) or the episode's end removes the file. A loss whose re-plan was still
+under way is written down too: a runtime restarted then sees the loss again and re-plans.
 
-The file is JSON: format 1, kind "fleet_replan", `mission` (`mission_digest`), `slot`, `alive` (U
-booleans: the fleet it was planned for), `pos_m` (U x [x, y]) and `tour` (as in a plan file, with
-every UAV's entry). It is written under a temporary name and renamed over the old one, so a crash
-while writing leaves the last whole file.
+The file is JSON: format 2, kind "fleet_replan", `mission` (`mission_digest`), `replanned` (null, or
+the tour's `slot`, `alive` (U booleans: the fleet it was planned for), `pos_m` (U x [x, y]) and
+`tour` (as in a plan file, with every UAV's entry)) and `pending` (null, or the loss's `slot` and
+`lost`, U booleans: the UAVs it took out). It is written under a temporary name, synced and renamed
+over the old one, so a crash while writing leaves the last whole file.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from fleet_brain.plan_file import tour_from_dict, tour_to_dict
 from world_model import Scenario
 from world_model.interface import scenario_digest
 
-FORMAT = 1
+FORMAT = 2
 KIND = "fleet_replan"
 MAX_BYTES = 4 << 20
 """A state file larger than this is refused unread (a tour of 1000 sensors takes ~0.2 MB)."""
@@ -45,6 +47,16 @@ class ReplannedTour:
     tour: FleetTour
 
 
+@dataclass(frozen=True)
+class FleetMemory:
+    """What the state file keeps: the re-planned tour (None: the mission's), and a loss whose
+    re-plan was under way (`pending_slot` -1: none)."""
+
+    replanned: ReplannedTour | None = None
+    pending_slot: int = -1
+    pending_lost: np.ndarray | None = None  # (U,) the UAVs that loss took out
+
+
 def mission_digest(scenario: Scenario, tour: FleetTour) -> str:
     """16 hex digits naming the mission: its scenario and the tour it was planned with."""
     h = hashlib.sha256(scenario_digest(scenario).encode())
@@ -53,17 +65,25 @@ def mission_digest(scenario: Scenario, tour: FleetTour) -> str:
     return h.hexdigest()[:16]
 
 
-def save(path: str | Path, mission: str, rec: ReplannedTour) -> None:
-    """Write `rec` for `mission` (OSError if it cannot be written)."""
+def save(path: str | Path, mission: str, memory: FleetMemory) -> None:
+    """Write `memory` for `mission` (OSError if it cannot be written)."""
     path = Path(path)
+    rec, lost = memory.replanned, memory.pending_lost
     doc = {
         "format": FORMAT,
         "kind": KIND,
         "mission": mission,
-        "slot": int(rec.slot),
-        "alive": [bool(a) for a in rec.alive],
-        "pos_m": [[float(x), float(y)] for x, y in rec.pos_m],
-        "tour": tour_to_dict(rec.tour),
+        "replanned": None
+        if rec is None
+        else {
+            "slot": int(rec.slot),
+            "alive": [bool(a) for a in rec.alive],
+            "pos_m": [[float(x), float(y)] for x, y in rec.pos_m],
+            "tour": tour_to_dict(rec.tour),
+        },
+        "pending": None
+        if memory.pending_slot < 0 or lost is None
+        else {"slot": int(memory.pending_slot), "lost": [bool(a) for a in lost]},
     }
     try:
         text = json.dumps(doc, allow_nan=False)
@@ -77,8 +97,8 @@ def save(path: str | Path, mission: str, rec: ReplannedTour) -> None:
     os.replace(tmp, path)
 
 
-def load(path: str | Path, mission: str, n_sensor: int, n_uav: int) -> ReplannedTour | None:
-    """The record at `path` if it is `mission`'s; None if there is none or it is another mission's;
+def load(path: str | Path, mission: str, n_sensor: int, n_uav: int) -> FleetMemory | None:
+    """The memory at `path` if it is `mission`'s; None if there is none or it is another mission's;
     ValueError naming the file and what is wrong with it."""
     path = Path(path)
     if not path.exists():
@@ -99,25 +119,44 @@ def load(path: str | Path, mission: str, n_sensor: int, n_uav: int) -> Replanned
         raise ValueError(f"{path}: not a state file ({type(exc).__name__}: {exc})") from None
 
 
-def _record(path: Path, doc, mission: str, n_sensor: int, n_uav: int) -> ReplannedTour | None:
+def _record(path: Path, doc, mission: str, n_sensor: int, n_uav: int) -> FleetMemory | None:
     if not isinstance(doc, dict) or doc.get("kind") != KIND or doc.get("format") != FORMAT:
         raise ValueError(f"{path}: not a state file of format {FORMAT} (kind {KIND!r})")
     if doc.get("mission") != mission:
         return None
-    slot = doc.get("slot")
-    if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0:
-        raise ValueError(f"{path}: slot = {slot!r}: must be an integer >= 0")
-    alive = doc.get("alive")
-    if not (isinstance(alive, list) and len(alive) == n_uav and all(isinstance(a, bool) for a in alive)):
-        raise ValueError(f"{path}: alive must be {n_uav} booleans")
-    try:
-        pos = np.asarray(doc.get("pos_m"), dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{path}: pos_m is not numeric") from None
-    if pos.shape != (n_uav, 2) or not np.isfinite(pos).all():
-        raise ValueError(f"{path}: pos_m must be {n_uav} finite [x, y] points")
-    tour = tour_from_dict(doc.get("tour") or {}, n_sensor, n_uav, what=str(path))
-    return ReplannedTour(slot, np.array(alive, dtype=bool), pos, tour)
+
+    def slot_of(d: dict, where: str) -> int:
+        slot = d.get("slot")
+        if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0:
+            raise ValueError(f"{path}: {where}.slot = {slot!r}: must be an integer >= 0")
+        return slot
+
+    def flags(d: dict, key: str, where: str) -> np.ndarray:
+        v = d.get(key)
+        if not (isinstance(v, list) and len(v) == n_uav and all(isinstance(a, bool) for a in v)):
+            raise ValueError(f"{path}: {where}.{key} must be {n_uav} booleans")
+        return np.array(v, dtype=bool)
+
+    rec = doc.get("replanned")
+    replanned = None
+    if rec is not None:
+        if not isinstance(rec, dict):
+            raise ValueError(f"{path}: replanned must be an object or null")
+        try:
+            pos = np.asarray(rec.get("pos_m"), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: replanned.pos_m is not numeric") from None
+        if pos.shape != (n_uav, 2) or not np.isfinite(pos).all():
+            raise ValueError(f"{path}: replanned.pos_m must be {n_uav} finite [x, y] points")
+        slot, alive = slot_of(rec, "replanned"), flags(rec, "alive", "replanned")
+        tour = tour_from_dict(rec.get("tour") or {}, n_sensor, n_uav, what=str(path))
+        replanned = ReplannedTour(slot, alive, pos, tour)
+    pending = doc.get("pending")
+    if pending is None:
+        return FleetMemory(replanned)
+    if not isinstance(pending, dict):
+        raise ValueError(f"{path}: pending must be an object or null")
+    return FleetMemory(replanned, slot_of(pending, "pending"), flags(pending, "lost", "pending"))
 
 
 def forget(path: str | Path) -> None:

@@ -579,7 +579,9 @@ def test_a_runtime_process_restarted_after_a_re_plan_flies_the_re_planned_tour_f
         _until(lambda: cmds[-1].kind != "wait", rt, lambda: cmds.append(rt.decide(float(loss), loss)))
         assert rt.brain.driver.replanned == 1 and state.is_file() and not rt.brain.resumed
         mission = tour_memory.mission_digest(sc, rt.brain.mission_tour())
-        rec = tour_memory.load(state, mission, rt.model.n_sensor, rt.model.n_uav)
+        mem = tour_memory.load(state, mission, rt.model.n_sensor, rt.model.n_uav)
+        rec = mem.replanned
+        assert mem.pending_slot == -1  # (written when the loss was asked about, cleared by the tour)
         assert rec.slot == loss and list(rec.alive) == [True, True, False]
         np.testing.assert_array_equal(rec.tour.tour_pos, rt.brain.driver.tour_pos[0])
         np.testing.assert_array_equal(rec.tour.entries, rt.brain.driver.entry_sensor[0])
@@ -604,22 +606,22 @@ def test_a_runtime_process_restarted_after_a_re_plan_flies_the_re_planned_tour_f
         assert plain.brain.tour_digest() != rt.brain.tour_digest()
 
         # a broken file: said, counted, and the plan's tour flown
-        state.write_text(json.dumps({"format": 1, "kind": "fleet_replan", "mission": mission, "slot": "x"}))
+        state.write_text(json.dumps({"format": 2, "kind": "fleet_replan", "mission": mission, "replanned": {"slot": "x"}}))
         broken = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
         restarted.append(broken)
         _feed(broken, float(loss + 1), pos, silent=(2,))
         broken.decide(float(loss + 1), loss + 1)
-        assert "slot" in broken.brain.state_file_error and broken.counters["state_file_errors"] == 1
+        assert "replanned.pos_m" in broken.brain.state_file_error and broken.counters["state_file_errors"] == 1
         assert not broken.brain.resumed and broken.brain.tour_digest() == plain.brain.tour_digest()
 
         # a new mission removes it; so does the end of the episode
-        tour_memory.save(state, mission, rec)
+        tour_memory.save(state, mission, mem)
         fresh = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
         restarted.append(fresh)
         _feed(fresh, 0.0, pos)
         fresh.decide(0.0, 0)
         assert not state.exists() and not fresh.brain.resumed
-        tour_memory.save(state, mission, rec)
+        tour_memory.save(state, mission, mem)
         rt.end_mission()
         assert not state.exists() and rt.brain._replanned is None
     finally:
@@ -632,26 +634,38 @@ def test_a_state_file_with_bad_content_is_refused_by_name(tmp_path):
 
     path = tmp_path / "s.json"
     assert tour_memory.load(path, "m", 5, 2) is None  # none yet
-    good = {"format": 1, "kind": "fleet_replan", "mission": "m", "slot": 4, "alive": [True, False], "pos_m": [[0, 0], [1, 1]]}
+    rec = {"slot": 4, "alive": [True, False], "pos_m": [[0, 0], [1, 1]]}
     tour = {"source": "", "length_m": 10.0, "tour_pos": [0.0, 0.2, 0.4, 0.6, 0.8], "goal_m": [[0, 0]] * 5, "entries": [0, 2]}
     tour.update(via_m=None, via_from=None, entry_via_m=None)
+
+    def doc(replanned=None, pending=None, **top):
+        return {"format": 2, "kind": "fleet_replan", "mission": "m", "replanned": replanned, "pending": pending, **top}
+
     cases = [
         ("not json", "not a state file"),
-        ({**good, "kind": "fleet_tour"}, "not a state file of format 1"),
-        ({**good, "slot": -1, "tour": tour}, "slot = -1"),
-        ({**good, "alive": [True], "tour": tour}, "alive must be 2 booleans"),
-        ({**good, "pos_m": [[0, "x"], [1, 1]], "tour": tour}, "pos_m is not numeric"),
-        ({**good, "pos_m": [[0, float("nan")], [1, 1]], "tour": tour}, "finite"),
-        ({**good, "tour": {**tour, "entries": [0, 9]}}, "tour.entries must be sensor indices"),
-        ({**good}, "tour.tour_pos is missing"),
+        (doc(kind="fleet_tour"), "not a state file of format 2"),
+        (doc({**rec, "slot": -1, "tour": tour}), "replanned.slot = -1"),
+        (doc({**rec, "alive": [True], "tour": tour}), "replanned.alive must be 2 booleans"),
+        (doc({**rec, "pos_m": [[0, "x"], [1, 1]], "tour": tour}), "replanned.pos_m is not numeric"),
+        (doc({**rec, "pos_m": [[0, float("nan")], [1, 1]], "tour": tour}), "finite"),
+        (doc({**rec, "tour": {**tour, "entries": [0, 9]}}), "tour.entries must be sensor indices"),
+        (doc(rec), "tour.tour_pos is missing"),
+        (doc([1]), "replanned must be an object or null"),
+        (doc(None, {"slot": 3, "lost": [0, 1]}), "pending.lost must be 2 booleans"),
+        (doc(None, {"slot": None, "lost": [False, True]}), "pending.slot = None"),
     ]
-    for doc, why in cases:
-        path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    for d, why in cases:
+        path.write_text(d if isinstance(d, str) else json.dumps(d))
         with pytest.raises(ValueError, match=why):
             tour_memory.load(path, "m", 5, 2)
-    path.write_text(json.dumps({**good, "tour": tour}))
-    rec = tour_memory.load(path, "m", 5, 2)
-    assert rec.slot == 4 and list(rec.alive) == [True, False] and list(rec.tour.entries) == [0, 2]
+    path.write_text(json.dumps(doc({**rec, "tour": tour}, {"slot": 9, "lost": [False, True]})))
+    mem = tour_memory.load(path, "m", 5, 2)
+    got = mem.replanned
+    assert got.slot == 4 and list(got.alive) == [True, False] and list(got.tour.entries) == [0, 2]
+    assert mem.pending_slot == 9 and list(mem.pending_lost) == [False, True]
+    tour_memory.save(path, "m", mem)  # and back
+    again = tour_memory.load(path, "m", 5, 2)
+    assert again.pending_slot == 9 and np.array_equal(again.replanned.tour.tour_pos, got.tour.tour_pos)
     path.write_bytes(b" " * (tour_memory.MAX_BYTES + 1))
     with pytest.raises(ValueError, match="more than a state file's"):
         tour_memory.load(path, "m", 5, 2)
@@ -665,8 +679,8 @@ def test_a_mutated_state_file_is_taken_or_refused_by_name_never_raising_anything
     path = tmp_path / "s.json"
     tour = {"source": "", "length_m": 10.0, "tour_pos": [0.0, 0.2, 0.4, 0.6, 0.8], "goal_m": [[0, 0]] * 5, "entries": [0, 2]}
     tour.update(via_m=[None, [[1.0, 2.0]], None, None, None], via_from=[-1, 0, -1, -1, -1], entry_via_m=None)
-    good = {"format": 1, "kind": "fleet_replan", "mission": "m", "slot": 4, "alive": [True, False], "pos_m": [[0, 0], [1, 1]]}
-    good["tour"] = tour
+    good = {"format": 2, "kind": "fleet_replan", "mission": "m", "pending": {"slot": 9, "lost": [False, True]}}
+    good["replanned"] = {"slot": 4, "alive": [True, False], "pos_m": [[0, 0], [1, 1]], "tour": tour}
     rng = np.random.default_rng(20261225)
     values = [None, True, -1, 0, 2**70, 1e308, "x", [], {}, [[1, 2]], [None], [[[1]]], "NaN", -0.5, [1, 2, 3, 4, 5]]
 
@@ -699,3 +713,43 @@ def test_a_mutated_state_file_is_taken_or_refused_by_name_never_raising_anything
         else:
             outcomes["none" if got is None else "record"] += 1
     assert all(outcomes.values()), outcomes  # each outcome came up
+
+
+def test_a_runtime_restarted_while_its_fleet_re_plans_sees_the_loss_again_and_plans_the_same_tour(tmp_path):
+    """Lockstep: a runtime that dies while its slot waits for the re-plan has written the loss down
+    (`pending`); its next process, at the same slot, counts the teammate as lost again (not as
+    never heard of), asks its own child from the same picture, and takes the same tour."""
+    from policy_runtime import tour_memory
+
+    sc = make_scenario(*SMALL)
+    state = tmp_path / "uav1.state.json"
+    first = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
+    first.clock_speed = 0.0
+    runtimes = [first]
+    try:
+        pos = first.model.start_pos_m.copy()
+        loss, cmd = _lose_teammate(first, pos)
+        assert cmd.kind == "wait"
+        mem = tour_memory.load(state, tour_memory.mission_digest(sc, first.brain.mission_tour()), 30, 3)
+        assert mem.replanned is None and mem.pending_slot == loss and list(mem.pending_lost) == [False, False, True]
+        first.close()  # the process dies, its child with it
+        again = fleet_policy_runtime(None, sc, 0, EXACT, state_file=str(state))
+        again.clock_speed = 0.0
+        runtimes.append(again)
+        _feed(again, float(loss), pos, silent=(2,))
+        cmds = [again.decide(float(loss), loss)]
+        assert cmds[0].kind == "wait" and again.replanning  # the loss, seen again
+        _until(lambda: cmds[-1].kind != "wait", again, lambda: cmds.append(again.decide(float(loss), loss)))
+        # the tour an unbroken runtime takes from the same picture
+        whole = fleet_policy_runtime(None, sc, 0, EXACT)
+        whole.clock_speed = 0.0
+        runtimes.append(whole)
+        wloss, wcmd = _lose_teammate(whole, pos)
+        wcmds = [wcmd]
+        _until(lambda: wcmds[-1].kind != "wait", whole, lambda: wcmds.append(whole.decide(float(wloss), wloss)))
+        assert wloss == loss and again.brain.tour_digest() == whole.brain.tour_digest()
+        assert again.brain.driver.replanned == 1 and (cmds[-1].kind, cmds[-1].action) == (wcmds[-1].kind, wcmds[-1].action)
+        assert tour_memory.load(state, tour_memory.mission_digest(sc, again.brain.mission_tour()), 30, 3).pending_slot == -1
+    finally:
+        for r in runtimes:
+            r.close()
