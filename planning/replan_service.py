@@ -66,8 +66,10 @@ def answer(mission: Mission, replanner, req: Request) -> Reply:
         flown = None
         if req.ahead is not None:
             a = req.ahead
-            if len(a.pos_m) != mission.model.n_uav or a.slots < 0:
-                raise ValueError(f"ahead: {len(a.pos_m)} UAVs for a fleet of {mission.model.n_uav}, {a.slots} slots")
+            if len(a.pos_m) != mission.model.n_uav:
+                raise ValueError(f"ahead: {len(a.pos_m)} UAVs for a fleet of {mission.model.n_uav}")
+            if a.slots < 0:
+                raise ValueError(f"ahead: {a.slots} slots to fly ahead, must be >= 0")
             flown = pos_u, energy_u, _, alive, _ = fly_ahead(mission.model, a, req.age_s, req.sensor_ok)
             if not np.array_equal(alive, a.alive):
                 return Reply(req.key, None, error="a survivor dies in the flight ahead", seconds=time.perf_counter() - start)
