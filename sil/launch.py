@@ -200,6 +200,12 @@ class LaunchConfig:
                 "flies from t = 0 (takeoff_slots models a start from the ground)"
             )
         self._check_policy(mission)
+        wait_s, timeout_s = w.replan_wait_s, self.runtime.runtime.replan_timeout_s
+        if self.clock == "lockstep" and wait_s < timeout_s:
+            raise ValueError(
+                f"replan_wait_s = {wait_s:g}: below the runtimes' replan_timeout_s = {timeout_s:g}; a lockstep "
+                "slot would run on while its runtimes still wait for their re-plan (give the world the longer wait)"
+            )
         for name, value in (
             ("gps_noise_m", w.world.gps_noise_m),
             ("sim_latency_s", self.sim_latency_s),

@@ -59,6 +59,10 @@ def test_the_worlds_own_metrics_pass_and_a_fake_sample_is_refused():
         ),
         (["launch", "--port", "7447", "--router", "tcp/127.0.0.1:7448"], "with a router the world listens nowhere"),
         (["launch", "--router", "tcp/127.0.0.1:99999"], "99999"),
+        (
+            ["launch", "--clock", "lockstep", "--replan-wait", "30", "--replan-timeout", "60"],
+            "replan_wait_s = 30: below the runtimes' replan_timeout_s = 60",
+        ),
     ],
 )
 def test_bad_numbers_on_the_command_line_name_the_flag(argv, message, capsys, tmp_path):
