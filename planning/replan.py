@@ -186,8 +186,11 @@ def replan_tour(
         raise InfeasiblePlan("replan_tour: no candidate cycle for the survivors")
     sampled.sort(key=lambda f: f[0])
     finalists = []  # the refined cycles' best entries: (kinematic key, name, margin, cycle, table, entries)
+    for _, _, _, _, _, search in sampled[cfg.refined :]:
+        search.release()
     for _, name, margin, cycle, table, search in sampled[: cfg.refined]:
         key, per = search.descend()
+        search.release()  # the peak is then the sampled searches' tables plus one descent's
         finalists.append((key, name, margin, cycle, table, per))
     finalists.sort(key=lambda f: f[0])
     finalists = finalists[: cfg.flown]
@@ -272,6 +275,11 @@ class _EntrySearch:
             top = top[: cfg.descents]
         self.top = [(k, trials[i]) for k, i in top]
         return self.top[0][0]
+
+    def release(self) -> None:
+        """Free the hit tables (S x slots bytes per route scored, ~10 MB a cycle): the search is done."""
+        r = self.routes
+        r.hits, r.e_min, r.row, r.count = r.hits[:0].copy(), r.e_min[:0].copy(), np.full_like(r.row, -1), 0
 
     def descend(self) -> tuple[tuple[float, float], np.ndarray]:
         """The best key and entries after the descents."""

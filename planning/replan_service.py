@@ -1,7 +1,7 @@
 """The survivors' re-plan after a loss, served to a policy runtime from a process of its own.
 
 A runtime that loses a teammate asks for a new tour (`planning.replan`). The search needs numba's
-compiled kernels and takes seconds (10-15 s for the paper scenario) and about 1 GB at its peak:
+compiled kernels and takes seconds (10-15 s for the paper scenario) and about 440 MB at its peak:
 run inside the runtime it would hold the runtime's loop that long and take the runtime past its
 memory budget. So the runtime starts this module as a child process at its first loss
 (`policy_runtime.replan_helper`, `python -m planning.replan_service`) and goes on serving its

@@ -218,7 +218,7 @@ class LossReplan:
 
     def end_mission(self) -> None:
         """The episode is over: the next one starts on the mission's tour, and a re-plan still
-        running is of no use (its child, ~1 GB and a core, is stopped)."""
+        running is of no use (its child, ~440 MB and a core, is stopped)."""
         self._forget_replan()
         self._pending = None
         if self.helper is not None:

@@ -77,7 +77,7 @@ class RuntimeConfig:
     replan_after_loss: bool = True
     """Fleet policies: after a teammate is lost, re-plan the survivors' tour from this runtime's
     picture in a helper process started then (`policy_runtime.replan_helper`: it needs numba, the
-    `jit` extra, and takes about 1 GB at its peak and 10-15 s for the paper scenario). False, the
+    `jit` extra, and takes about 440 MB at its peak and 10-15 s for the paper scenario). False, the
     policy's own `targets.replan_after_loss` off, or no numba installed: re-space on the old tour."""
     replan_lead_s: float = 30.0
     """Free-running: the wall time a re-plan is expected to take. The helper plans for the state the
