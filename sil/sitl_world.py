@@ -436,8 +436,8 @@ def _flies(m, msg) -> bool:
     """Whether a frame would make a vehicle fly (arm, change mode, take off, move): what a stopped
     vehicle is refused. Disarming, requests and parameters pass."""
     t = msg.get_type()
-    if t.startswith("SET_POSITION_TARGET_") or t == "SET_MODE":
-        return True
+    if t.startswith("SET_POSITION_TARGET_") or t in ("SET_MODE", "RC_CHANNELS_OVERRIDE", "MANUAL_CONTROL"):
+        return True  # (sticks too: ArduCopter arms on a rudder stick held right)
     if t not in ("COMMAND_LONG", "COMMAND_INT"):
         return False
     if msg.command == m.MAV_CMD_COMPONENT_ARM_DISARM:

@@ -352,3 +352,37 @@ def test_a_dead_sitl_ends_the_world_naming_the_vehicle(tmp_path):
     finally:
         world.close()
     assert os.path.isfile(tmp_path / "uav1" / "arducopter.log")
+
+
+def test_what_a_stopped_vehicle_is_refused_is_what_would_fly_it():
+    """`sil.sitl_world._flies`: arming, modes, sticks, NAV/DO commands, MISSION_START and targets are
+    refused to a vehicle the world stopped; disarming, requests, parameters and heartbeats pass."""
+    from sil.sitl_world import _flies
+    from wire import dialect
+
+    m = dialect.load()
+
+    def cmd(command, p1=0.0):
+        return m.MAVLink_command_long_message(1, 1, command, 0, p1, 0, 0, 0, 0, 0, 0)
+
+    refused = [
+        cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0),
+        cmd(m.MAV_CMD_NAV_TAKEOFF),
+        cmd(m.MAV_CMD_DO_SET_MODE, 1.0),
+        cmd(m.MAV_CMD_DO_REPOSITION),
+        cmd(m.MAV_CMD_MISSION_START),
+        m.MAVLink_command_int_message(1, 1, 0, m.MAV_CMD_DO_REPOSITION, 0, 0, 0, 0, 0, 0, 0, 0, 0),
+        m.MAVLink_set_mode_message(1, 1, 4),
+        m.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0),
+        m.MAVLink_rc_channels_override_message(1, 1, *[1500] * 8),
+        m.MAVLink_manual_control_message(1, 0, 0, 500, 0, 0),
+    ]
+    passed = [
+        cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 0.0),
+        cmd(m.MAV_CMD_REQUEST_MESSAGE, 33.0),
+        cmd(m.MAV_CMD_SET_MESSAGE_INTERVAL, 33.0),
+        m.MAVLink_param_request_read_message(1, 1, b"WPNAV_SPEED", -1),
+        m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3),
+    ]
+    assert [_flies(m, x) for x in refused] == [True] * len(refused)
+    assert [_flies(m, x) for x in passed] == [False] * len(passed)
