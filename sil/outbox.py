@@ -88,11 +88,7 @@ class Outbox:
             self.gcs.send(frame)
         key = self.link.cfg.vehicle_out(u + 1)
         if self.latency_s or self.jitter_s:
-            release = time.monotonic() + self.latency_s
-            if self.fifo:
-                release = self.last_release[key] = max(release, self.last_release.get(key, 0.0))
-            heapq.heappush(self.delayed, (release, self.seq, key, frame, 1))
-            self.seq += 1
+            self._delay(key, frame, 1, 0.0)
         else:
             self._publish(key, frame, 1)
 
@@ -112,15 +108,19 @@ class Outbox:
                 continue
             payload = b"".join(frames)
             if delay:
-                release = time.monotonic() + self.latency_s + self.rng.uniform(0.0, self.jitter_s)
-                if self.fifo:
-                    release = self.last_release[key] = max(release, self.last_release.get(key, 0.0))
-                heapq.heappush(self.delayed, (release, self.seq, key, payload, len(frames)))
-                self.seq += 1
+                self._delay(key, payload, len(frames), self.rng.uniform(0.0, self.jitter_s))
             else:
                 self._publish(key, payload, len(frames))
         self.pending.clear()
         self.fleet_due.clear()
+
+    def _delay(self, key: str, payload: bytes, n_frames: int, jitter_s: float) -> None:
+        """Publish after the latency plus `jitter_s`; with signing, never before the key's earlier samples."""
+        release = time.monotonic() + self.latency_s + jitter_s
+        if self.fifo:
+            release = self.last_release[key] = max(release, self.last_release.get(key, 0.0))
+        heapq.heappush(self.delayed, (release, self.seq, key, payload, n_frames))
+        self.seq += 1
 
     def flush(self, everything: bool = False) -> None:
         """Publish delayed samples that are due (all of them if `everything`)."""

@@ -168,15 +168,20 @@ while (req := read_frame(inp)) is not None:
 """
 
 
+def _two_survivors():
+    """A 3-UAV, 20-sensor mission and a request's state for two survivors (what a stand-in child answers)."""
+    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
+    model = WorldModel.from_scenario(sc)
+    S = model.n_sensor
+    return model, (model.sensor_layout(), np.zeros((2, 2)), np.full(2, 1e4), np.zeros(S), np.ones(S, dtype=bool), 100)
+
+
 def test_a_request_that_supersedes_a_busy_one_stops_its_child_and_is_answered_by_a_new_one():
     """A second loss while the child still plans for the first: the child is stopped (its reply
     would be dropped anyway) and a new one answers the new request, not after the old one."""
     from policy_runtime.replan_helper import ReplanHelper, wait_for_reply
 
-    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
-    model = WorldModel.from_scenario(sc)
-    S = model.n_sensor
-    state = (model.sensor_layout(), np.zeros((2, 2)), np.full(2, 1e4), np.zeros(S), np.ones(S, dtype=bool), 100)
+    model, state = _two_survivors()
     helper = ReplanHelper(model, TEACHER_TARGETS, command=(sys.executable, "-c", _STALLING_SERVICE))
     try:
         helper.request(0, *state)
@@ -213,10 +218,7 @@ while (req := read_frame(inp)) is not None:
 def test_a_tour_from_the_child_that_a_driver_could_not_fly_is_no_tour_and_says_why():
     from policy_runtime.replan_helper import ReplanHelper, wait_for_reply
 
-    sc = make_scenario("uav.count=3", "uav.start_positions_m=[[2,0],[-2,0],[0,2]]", "sensors.count=20")
-    model = WorldModel.from_scenario(sc)
-    S = model.n_sensor
-    state = (model.sensor_layout(), np.zeros((2, 2)), np.full(2, 1e4), np.zeros(S), np.ones(S, dtype=bool), 100)
+    model, state = _two_survivors()
     helper = ReplanHelper(model, TEACHER_TARGETS, command=(sys.executable, "-c", _BAD_TOUR_SERVICE))
     try:
         helper.request(0, *state)
